@@ -1,0 +1,143 @@
+"""The ``slamlab`` command line: thin entry points over the library (evo style).
+
+Every user error (config, data, output folder) is one line on stderr and exit code 2.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import click
+import typer
+
+from app.errors import SlamlabError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="slamlab: SLAM experiments from YAML — hand-written filters vs GTSAM smoothers.",
+)
+
+# Sub-command modules; each exposes ``register(app: typer.Typer) -> None``.
+COMMAND_MODULES: list[str] = []
+
+DATA_ROOT_ENV = "SLAMLAB_DATA"
+DEFAULT_DATA_ROOT = Path("data")
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+DataRootOpt = Annotated[
+    Optional[Path],
+    typer.Option("--data-root", help=f"Dataset root (default: ${DATA_ROOT_ENV} or ./data)."),
+]
+SetOpt = Annotated[
+    Optional[list[str]],
+    typer.Option("--set", help="Override a config key: --set dataset.num_steps=50 (repeatable)."),
+]
+
+
+def resolve_data_root(cli_value: Path | None) -> Path:
+    if cli_value is not None:
+        root = cli_value
+    elif os.environ.get(DATA_ROOT_ENV):
+        root = Path(os.environ[DATA_ROOT_ENV])
+    else:
+        root = DEFAULT_DATA_ROOT
+    return root.expanduser().resolve()
+
+
+@app.command()
+def run(
+    config: Annotated[Path, typer.Argument(help="Experiment YAML file.")],
+    out: Annotated[Optional[Path], typer.Option("--out", help="Run folder (default: results/<time>_<experiment>).")] = None,
+    set_: SetOpt = None,
+    data_root: DataRootOpt = None,
+    force: Annotated[bool, typer.Option("--force", help="Reuse a non-empty --out (the old folder is moved aside).")] = False,
+) -> None:
+    """Run an experiment and write its run folder (config, metrics, trajectories, plots, report)."""
+    from app.pipeline.runner import run_experiment
+
+    result = run_experiment(config, set_ or [], resolve_data_root(data_root), out, force)
+    typer.echo(f"report: {result.path / 'report.html'}")
+
+
+@app.command()
+def report(
+    run_dirs: Annotated[list[Path], typer.Argument(help="Saved run folders to compare.")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for the comparison report.")],
+    force: Annotated[bool, typer.Option("--force")] = False,
+) -> None:
+    """Compare saved runs (reads their metrics.json; nothing is re-run)."""
+    from app.reports.report import render_comparison
+    from app.run_folder import prepare_output_dir
+
+    for d in run_dirs:
+        if not (d / "metrics.json").is_file():
+            raise SlamlabError(f"{d}: not a finished run folder (no metrics.json)")
+    out_dir = prepare_output_dir(out, "report", force=force)
+    _, html_path = render_comparison(run_dirs, out_dir)
+    typer.echo(f"report: {html_path}")
+
+
+@app.command("list")
+def list_() -> None:
+    """List experiment configs, dataset kinds and estimator kinds."""
+    from app.config import FAMILY_CONFIGS
+    from app.pipeline.registry import CATALOGUE
+
+    typer.echo("experiments (configs/):")
+    for p in sorted(CONFIG_DIR.glob("*.yaml")):
+        typer.echo(f"  {p.name}")
+    for family in FAMILY_CONFIGS:
+        cat = CATALOGUE.get(family, {})
+        typer.echo(f"family {family}:")
+        typer.echo(f"  datasets:   {', '.join(cat.get('datasets', []))}")
+        typer.echo(f"  estimators: {', '.join(cat.get('estimators', []))}")
+
+
+@app.command("dump-config")
+def dump_config(
+    config: Annotated[Optional[Path], typer.Argument(help="Experiment YAML (default: the built-in default).")] = None,
+    family: Annotated[str, typer.Option("--family", help="Family of the default config.")] = "planar",
+    set_: SetOpt = None,
+) -> None:
+    """Print the resolved config (defaults filled in, overrides applied)."""
+    from app.config import config_to_yaml, load_config
+
+    cfg = load_config(config, set_ or [], family=None if config is not None else family)
+    typer.echo(config_to_yaml(cfg), nl=False)
+
+
+def _register_commands() -> None:
+    for mod in COMMAND_MODULES:
+        importlib.import_module(mod).register(app)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console-script entry point; returns the exit code (2 for user errors)."""
+    _register_commands()
+    try:
+        app(args=argv, prog_name="slamlab", standalone_mode=False)
+    except SlamlabError as exc:
+        print(f"slamlab: error: {exc}", file=sys.stderr)
+        return 2
+    except click.exceptions.Exit as exc:
+        return int(exc.exit_code)
+    except click.ClickException as exc:
+        exc.show()
+        return 2
+    except click.exceptions.Abort:
+        print("slamlab: aborted", file=sys.stderr)
+        return 130
+    return 0
+
+
+def entry() -> None:
+    sys.exit(main())
+
+
+if __name__ == "__main__":
+    entry()

@@ -1,0 +1,24 @@
+"""Filter consistency: normalised estimation error squared (NEES) and its chi-square band."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2
+
+from factors.planar import wrap_angle
+
+NEES_BAND_PROBABILITY = 0.95
+
+
+def planar_pose_nees(est: np.ndarray, gt: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """Per-step NEES of (N,3) planar poses with (N,3,3) world-frame covariances (heading wrapped)."""
+    e = np.asarray(est, float) - np.asarray(gt, float)
+    e[:, 2] = wrap_angle(e[:, 2])
+    covs = np.asarray(covs, float)
+    sol = np.linalg.solve(covs, e[:, :, None])[:, :, 0]
+    return np.einsum("ni,ni->n", e, sol)
+
+
+def nees_band(dof: int, runs: int, probability: float = NEES_BAND_PROBABILITY) -> tuple[float, float]:
+    """Two-sided band for the NEES averaged over ``runs`` independent runs (chi2 with runs*dof / runs)."""
+    lo, hi = chi2.ppf([(1 - probability) / 2, (1 + probability) / 2], runs * dof)
+    return float(lo / runs), float(hi / runs)

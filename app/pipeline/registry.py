@@ -1,0 +1,26 @@
+"""Experiment families -> pipeline classes (imported lazily)."""
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from app.errors import ConfigError
+
+PIPELINES: dict[str, str] = {
+    "planar": "app.pipeline.planar:PlanarPipeline",
+}
+
+# What `slamlab list` prints: estimator kinds and dataset kinds per family.
+CATALOGUE: dict[str, dict[str, list[str]]] = {
+    "planar": {
+        "datasets": ["freiburg", "victoria_park", "planar_sim"],
+        "estimators": ["ekf", "gtsam_batch", "gtsam_isam2"],
+    },
+}
+
+
+def pipeline_class(family: str) -> Any:
+    if family not in PIPELINES:
+        raise ConfigError(f"key 'family': no pipeline for family {family!r}; known: {sorted(PIPELINES)}")
+    module, _, attr = PIPELINES[family].partition(":")
+    return getattr(importlib.import_module(module), attr)

@@ -1,0 +1,35 @@
+"""Run one experiment: config -> run folder -> family pipeline -> reports."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from app.config import config_to_yaml, load_config
+from app.pipeline.registry import pipeline_class
+from app.run_folder import RunFolder, prepare_output_dir
+
+
+@dataclass
+class RunResult:
+    path: Path
+    metrics: dict[str, Any]
+
+
+def run_experiment(config_path: Path | None, overrides: list[str], data_root: Path,
+                   out: Path | None = None, force: bool = False) -> RunResult:
+    cfg = load_config(config_path, overrides)
+    pipeline_cls = pipeline_class(cfg.family)
+    out_dir = prepare_output_dir(out, cfg.experiment, force=force)
+    run = RunFolder(out_dir)
+    try:
+        run.write_config(config_to_yaml(cfg))
+        run.log.info("slamlab run %s (data root %s) started %s", config_path, data_root, time.ctime())
+        metrics = pipeline_cls(cfg, data_root, run).run()
+    except Exception as exc:
+        run.log.exception("run failed: %s", exc)
+        raise
+    finally:
+        run.close()
+    return RunResult(out_dir, metrics)
