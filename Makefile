@@ -1,0 +1,48 @@
+# slamlab: two commands do all set-up on a fresh Debian machine with Python 3.11.
+#   make run   — create .venv if missing, run the main job on the embedded default data, print the report path
+#   make test  — create .venv if missing, run the whole test suite
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+# Data root for the tests and real-data configs (README: "Data root").
+SLAMLAB_DATA ?= $(abspath ../shared/data)
+export SLAMLAB_DATA
+
+.PHONY: run test test-fast bench venv sysdeps clean
+
+venv: $(STAMP)
+
+# open3d needs libusb-1.0-0 at import time; install it when missing and we are root.
+sysdeps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  if [ "$$(id -u)" = "0" ]; then \
+	    (apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || (apt-get update -q >/dev/null && apt-get install -y -q libusb-1.0-0 >/dev/null)); \
+	  else echo "warning: libusb-1.0-0 missing and not root: open3d will not import (apt-get install libusb-1.0-0)"; fi; \
+	fi
+
+$(STAMP): pyproject.toml | sysdeps
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[test]'
+	@touch $(STAMP)
+
+# Main job: the embedded defaults (simulator Monte Carlo + Victoria Park shipped inside the gtsam wheel);
+# needs nothing from ../shared. Ends by printing where the report is.
+run: sysdeps $(STAMP)
+	$(VENV)/bin/slamlab run configs/planar_sim.yaml --out results/main/planar_sim --force
+	$(VENV)/bin/slamlab run configs/planar_victoria_park.yaml --out results/main/planar_victoria_park --force
+	$(VENV)/bin/slamlab report results/main/planar_sim results/main/planar_victoria_park --out results/main/comparison --force
+	@echo "main job done: open results/main/comparison/report.html (per-run reports: results/main/*/report.html)"
+
+test: sysdeps $(STAMP)
+	$(VENV)/bin/pytest -q
+
+test-fast: sysdeps $(STAMP)
+	$(VENV)/bin/pytest -q -m "not slow"
+
+bench: sysdeps $(STAMP)
+	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) .pytest_cache

@@ -1,0 +1,104 @@
+"""CLI end to end on a tiny config: every run-folder file, report over two runs, refusal to overwrite."""
+import json
+
+import numpy as np
+import pytest
+
+from app.cli import main
+
+TINY = """
+family: planar
+experiment: tiny
+seed: 3
+dataset: {kind: planar_sim, num_steps: 25, num_landmarks: 12, world_size_m: 12.0, sensor_range_m: 6.0}
+noise: {motion_var: [0.01, 0.01, 0.0004], meas_var: [0.01, 0.0004]}
+monte_carlo: {runs: 2}
+output: {video: true, video_stride: 5}
+"""
+REQUIRED_ESTIMATOR_KEYS = {"kind", "runtime_s", "step_ms", "final_pose", "ate_rmse_m", "landmark_rmse_m", "nees_mean"}
+
+
+@pytest.fixture()
+def tiny_config(tmp_path):
+    p = tmp_path / "tiny.yaml"
+    p.write_text(TINY)
+    return p
+
+
+def test_run_writes_every_file_and_report_compares(tmp_path, tiny_config, capsys):
+    out1, out2 = tmp_path / "run1", tmp_path / "run2"
+    assert main(["run", str(tiny_config), "--out", str(out1)]) == 0
+    assert main(["run", str(tiny_config), "--out", str(out2), "--set", "seed=4"]) == 0
+    for name in ["config.yaml", "metrics.json", "report.md", "report.html", "log.txt",
+                 "trajectories/ekf.tum", "trajectories/gtsam_batch.tum", "trajectories/gtsam_isam2.tum",
+                 "trajectories/ground_truth.tum", "plots/overlay.png", "plots/video_ekf.mp4"]:
+        assert (out1 / name).is_file(), name
+    m = json.loads((out1 / "metrics.json").read_text())
+    assert m["experiment"] == "tiny"
+    assert set(m["estimators"]) == {"ekf", "gtsam_batch", "gtsam_isam2"}
+    for entry in m["estimators"].values():
+        assert REQUIRED_ESTIMATOR_KEYS <= set(entry)
+        assert set(entry["step_ms"]) == {"median", "p95", "max"}
+        assert len(entry["final_pose"]) == 3
+        assert entry["ate_rmse_m"] > 0
+    # the trajectory file holds the final pose at full precision
+    last = (out1 / "trajectories" / "ekf.tum").read_text().strip().splitlines()[-1].split()
+    np.testing.assert_allclose([float(last[1]), float(last[2])], m["estimators"]["ekf"]["final_pose"][:2], rtol=0, atol=1e-12)
+    assert "seed: 4" in (out2 / "config.yaml").read_text()
+    html = (out1 / "report.html").read_text()
+    assert "data:image/png;base64," in html and "<table>" in html
+
+    cmp_dir = tmp_path / "cmp"
+    assert main(["report", str(out1), str(out2), "--out", str(cmp_dir)]) == 0
+    cmp = json.loads((cmp_dir / "metrics.json").read_text())
+    assert "run1 / ekf" in cmp["estimators"] and "run2 / gtsam_batch" in cmp["estimators"]
+    assert (cmp_dir / "report.html").is_file()
+
+
+def test_refuses_to_overwrite_and_force_moves_aside(tmp_path, tiny_config, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep me")
+    assert main(["run", str(tiny_config), "--out", str(out), "--set", "output.video=false"]) == 2
+    err = capsys.readouterr().err
+    assert "not empty" in err and err.count("\n") == 1
+    assert (out / "precious.txt").read_text() == "keep me"
+    assert main(["run", str(tiny_config), "--out", str(out), "--force", "--set", "output.video=false"]) == 0
+    aside = [p for p in tmp_path.iterdir() if p.name.startswith("run.replaced-")]
+    assert len(aside) == 1 and (aside[0] / "precious.txt").read_text() == "keep me"
+
+
+def test_default_out_makes_new_folder_and_latest_link(tmp_path, tiny_config, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    args = ["run", str(tiny_config), "--set", "output.video=false", "--set", "monte_carlo.runs=1"]
+    assert main(args) == 0 and main(args) == 0
+    runs = sorted(p for p in (tmp_path / "results").iterdir() if not p.is_symlink())
+    assert len(runs) == 2
+    assert (tmp_path / "results" / "latest").resolve() == runs[-1].resolve()
+
+
+def test_config_errors_exit_2_with_one_line(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("dataset: {kind: planar_sim, num_stepz: 3}\n")
+    assert main(["run", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "dataset.num_stepz" in err and "\n" not in err
+    assert main(["run", str(tmp_path / "missing.yaml")]) == 2
+    assert "not found" in capsys.readouterr().err
+    assert main(["dump-config", "--set", "nope=1"]) == 2
+
+
+def test_missing_dataset_file_is_one_line(tmp_path, capsys):
+    cfg = tmp_path / "f.yaml"
+    cfg.write_text("dataset: {kind: freiburg, sensor_file: nowhere/sensor.dat, world_file: null}\n")
+    assert main(["run", str(cfg), "--data-root", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "sensor.dat" in err and "\n" not in err
+
+
+def test_list_and_dump_config(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    assert "planar_freiburg.yaml" in out and "gtsam_isam2" in out
+    assert main(["dump-config", "--set", "dataset.num_steps=9"]) == 0
+    assert "num_steps: 9" in capsys.readouterr().out

@@ -1,0 +1,83 @@
+"""Config loading: strict keys at every level, overrides, one-line errors naming the key or file."""
+import pytest
+
+from app.config import config_to_yaml, load_config
+from app.errors import ConfigError
+
+
+def test_defaults_resolve_and_round_trip(tmp_path):
+    cfg = load_config(None)
+    p = tmp_path / "c.yaml"
+    p.write_text(config_to_yaml(cfg))
+    assert load_config(p) == cfg
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("bogus: 1\n", "bogus"),
+        ("dataset: {kind: planar_sim, num_stepz: 3}\n", "dataset.num_stepz"),
+        ("noise: {motion_var: [0.1, 0.1, 0.01], extra: 1}\n", "noise.extra"),
+        ("estimators: [{name: a, kind: ekf, typo: 1}]\n", "estimators.0.typo"),
+        ("output: {video: true, fpss: 3}\n", "output.fpss"),
+        ("monte_carlo: {runs: 0}\n", "monte_carlo.runs"),
+        ("seed: abc\n", "seed"),
+    ],
+)
+def test_bad_keys_and_values_name_the_key(tmp_path, text, key):
+    p = tmp_path / "bad.yaml"
+    p.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(p)
+    msg = str(e.value)
+    assert f"'{key}'" in msg and str(p) in msg and "\n" not in msg
+
+
+def test_negative_variance_rejected(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("noise: {meas_var: [-0.1, 0.1]}\n")
+    with pytest.raises(ConfigError, match="noise.meas_var.0"):
+        load_config(p)
+
+
+def test_missing_file_and_invalid_yaml(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "nope.yaml")
+    p = tmp_path / "broken.yaml"
+    p.write_text("a: [1, 2\nb: 3\n")
+    with pytest.raises(ConfigError, match=r"broken.yaml:\d+"):
+        load_config(p)
+
+
+def test_overrides_apply_and_are_validated(tmp_path):
+    cfg = load_config(None, ["dataset.num_steps=7", "estimators.1.kind=gtsam_isam2", "noise.meas_var=[0.2, 0.3]"])
+    assert cfg.dataset.num_steps == 7
+    assert cfg.estimators[1].kind == "gtsam_isam2"
+    assert cfg.noise.meas_var == (0.2, 0.3)
+    cfg = load_config(None, ["dataset.kind=freiburg"])
+    assert cfg.dataset.kind == "freiburg"
+    with pytest.raises(ConfigError, match="'dataset.nope'"):
+        load_config(None, ["dataset.nope=1"])
+    with pytest.raises(ConfigError, match="index 9 out of range"):
+        load_config(None, ["estimators.9.kind=ekf"])
+    with pytest.raises(ConfigError, match="KEY=VALUE"):
+        load_config(None, ["novalue"])
+
+
+def test_unknown_family(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("family: quantum\n")
+    with pytest.raises(ConfigError, match="unknown family 'quantum'"):
+        load_config(p)
+
+
+def test_duplicate_estimator_names_rejected(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("estimators: [{name: a, kind: ekf}, {name: a, kind: gtsam_batch}]\n")
+    with pytest.raises(ConfigError, match="unique"):
+        load_config(p)
+
+
+def test_every_shipped_config_validates(repo_root):
+    for p in sorted((repo_root / "configs").glob("*.yaml")):
+        load_config(p)
