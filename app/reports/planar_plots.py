@@ -10,7 +10,9 @@ from __future__ import annotations
 import math
 import os
 import pathlib
+from collections import deque
 from collections.abc import Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import imageio.v2 as imageio
 import numpy as np
@@ -33,6 +35,9 @@ _VIDEO_FIGSIZE_IN = (6.4, 6.4)
 _VIDEO_DPI = 100
 # PNG compression for video frames: level 1 is several times faster than the default 6.
 _PNG_COMPRESS_LEVEL = 1
+# PNG frames are encoded on a worker thread (zlib releases the GIL) while the next frame is drawn;
+# at most this many frames wait in memory.
+_PNG_QUEUE = 4
 _STATIC_DPI = 120
 # Relative margin around the plotted data.
 _MARGIN_FRAC = 0.05
@@ -266,7 +271,8 @@ def render_planar_video(
     and the step's observations as rays from the estimated pose. Landmarks: from
     ``per_step_landmarks[k]`` when given; otherwise the FINAL estimates (``result.landmarks`` /
     ``landmark_covs``) of the landmarks observed so far (the frame title says so). Frames are
-    ``frames_dir/frame_00000.png`` ... (existing frame files there are overwritten). Returns the PNG paths.
+    ``frames_dir/frame_00000.png`` ... (stale ``frame_*.png`` there are removed first, so the folder
+    matches the MP4). Returns the PNG paths.
     """
     n = len(result.poses)
     if n != sequence.num_steps + 1:
@@ -276,6 +282,8 @@ def render_planar_video(
     indices = video_frame_indices(n, stride, max_frames)
     frames = pathlib.Path(frames_dir)
     frames.mkdir(parents=True, exist_ok=True)
+    for stale in frames.glob("frame_*.png"):
+        stale.unlink()
     mp4 = pathlib.Path(mp4_path)
     mp4.parent.mkdir(parents=True, exist_ok=True)
     seen = _seen_by_step(sequence)
@@ -330,8 +338,10 @@ def render_planar_video(
 
     paths: list[pathlib.Path] = []
     sep = np.full((1, 2), np.nan)
-    with imageio.get_writer(mp4, fps=fps, codec="libx264", macro_block_size=16,
-                            ffmpeg_log_level="error") as writer:
+    pending: deque[Future[None]] = deque()
+    with ThreadPoolExecutor(max_workers=1) as pool, imageio.get_writer(
+        mp4, fps=fps, codec="libx264", macro_block_size=16, ffmpeg_log_level="error"
+    ) as writer:
         for frame_no, k in enumerate(indices):
             k = int(k)
             pose = poses[k]
@@ -374,7 +384,15 @@ def render_planar_video(
                 ax.draw_artist(artist)
             rgb = np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[:, :, :3])
             png = frames / f"frame_{frame_no:05d}.png"
-            imageio.imwrite(png, rgb, compress_level=_PNG_COMPRESS_LEVEL)
+            if len(pending) >= _PNG_QUEUE:
+                pending.popleft().result()  # re-raises a failed write
+            pending.append(pool.submit(_write_png, png, rgb))
             writer.append_data(rgb)
             paths.append(png)
+        while pending:
+            pending.popleft().result()
     return paths
+
+
+def _write_png(path: pathlib.Path, rgb: np.ndarray) -> None:
+    imageio.imwrite(path, rgb, compress_level=_PNG_COMPRESS_LEVEL)
