@@ -1,0 +1,59 @@
+"""``slamlab render``: a synthetic TUM RGB-D sequence along a TUM-format trajectory."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from app.errors import ConfigError
+
+
+def load_render_config(config: Path | None, overrides: dict) -> "RenderConfig":  # noqa: F821
+    """RenderConfig from an optional YAML file, then CLI values (only those given) on top."""
+    from pydantic import ValidationError
+
+    from app.config import format_validation_error, read_yaml
+    from app.rendering.synthetic import RenderConfig
+
+    raw = read_yaml(config) if config is not None else {}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{config}: top level must be a mapping")
+    raw.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return RenderConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, str(config or "render options"))) from None
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def render(
+        trajectory: Annotated[Path, typer.Option("--trajectory", help="TUM trajectory (camera-to-world).")],
+        out: Annotated[Path, typer.Option("--out", help="Output sequence folder.")],
+        camera: Annotated[Optional[str], typer.Option("--camera", help="fr1|fr2|fr3 intrinsics.")] = None,
+        fps: Annotated[Optional[float], typer.Option("--fps")] = None,
+        start: Annotated[Optional[float], typer.Option("--start", help="Offset from the first pose [s].")] = None,
+        duration: Annotated[Optional[float], typer.Option("--duration", help="Length [s] (default: all).")] = None,
+        seed: Annotated[Optional[int], typer.Option("--seed")] = None,
+        width: Annotated[Optional[int], typer.Option("--width")] = None,
+        height: Annotated[Optional[int], typer.Option("--height")] = None,
+        config: Annotated[Optional[Path], typer.Option("--config", help="RenderConfig YAML (scene, sensor).")] = None,
+        force: Annotated[bool, typer.Option("--force", help="Render into a non-empty --out.")] = False,
+    ) -> None:
+        """Render rgb/, depth/, rgb.txt, depth.txt, groundtruth.txt (+ render.json) of a textured room."""
+        from app.datasets.tum_rgbd import read_tum_trajectory
+        from app.progress import progress
+        from app.rendering.synthetic import frame_stamps, render_sequence
+
+        cfg = load_render_config(config, dict(camera=camera, fps=fps, start_s=start, duration_s=duration,
+                                              seed=seed, width=width, height=height))
+        if out.exists() and any(out.iterdir()) and not force:
+            raise ConfigError(f"{out}: output folder is not empty (use --force)")
+        traj = read_tum_trajectory(trajectory)
+        n = len(frame_stamps(traj, cfg))
+        with progress(n, "render") as advance:
+            info = render_sequence(traj, out, cfg, on_step=advance, source=str(trajectory))
+        t = info["timing"]
+        typer.echo(f"{out}: {info['frames']} frames {cfg.width}x{cfg.height} in {t['total_s']:.1f} s "
+                   f"({1e3 * t['frame_median_s']:.0f} ms/frame median)")
