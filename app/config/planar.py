@@ -33,7 +33,7 @@ class PlanarNoiseConfig(StrictModel):
 
 
 class FreiburgDatasetConfig(StrictModel):
-    kind: Literal["freiburg"] = "freiburg"
+    kind: Literal["freiburg"] = Field("freiburg", description="Freiburg EKF-SLAM files (sensor_data.dat, world.dat).")
     sensor_file: str = Field("freiburg_ekf/sensor_data.dat", description="Relative to the data root.")
     world_file: str | None = Field("freiburg_ekf/world.dat", description="Ground-truth landmarks, or null.")
     negative_range: Literal["drop", "error"] = Field(
@@ -45,7 +45,7 @@ class FreiburgDatasetConfig(StrictModel):
 
 
 class VictoriaParkDatasetConfig(StrictModel):
-    kind: Literal["victoria_park"] = "victoria_park"
+    kind: Literal["victoria_park"] = Field("victoria_park", description="Victoria Park in gtsam's text format.")
     file: str = Field(
         "gtsam:victoria_park.txt",
         description="'gtsam:NAME' = gtsam.findExampleDataFile(NAME); otherwise relative to the data root.",
@@ -54,13 +54,13 @@ class VictoriaParkDatasetConfig(StrictModel):
 
 
 class PlanarSimDatasetConfig(StrictModel):
-    kind: Literal["planar_sim"] = "planar_sim"
-    num_steps: int = Field(200, ge=1)
-    num_landmarks: int = Field(40, ge=1)
+    kind: Literal["planar_sim"] = Field("planar_sim", description="Seeded simulator with exact ground truth.")
+    num_steps: int = Field(200, ge=1, description="Time steps (odometry + measurements each).")
+    num_landmarks: int = Field(40, ge=1, description="Landmarks placed in the world.")
     world_size_m: PositiveFloat = Field(20.0, description="Landmarks uniform in a square of this side [m].")
     trajectory: Literal["loop", "random"] = Field("loop", description="'loop': a circuit inside the world.")
-    speed_m_per_step: PositiveFloat = 0.5
-    sensor_range_m: PositiveFloat = 8.0
+    speed_m_per_step: PositiveFloat = Field(0.5, description="Commanded translation per step [m].")
+    sensor_range_m: PositiveFloat = Field(8.0, description="Maximum measured range [m].")
     fov_rad: Annotated[float, Field(gt=0.0, le=6.2832)] = Field(
         3.1416, description="Full field of view centred on the heading [rad]."
     )
@@ -75,7 +75,7 @@ PlanarDatasetConfig = Annotated[
 
 class PlanarEstimatorConfig(StrictModel):
     name: str = Field(description="Name in metrics.json and trajectories/<name>.tum.")
-    kind: Literal["ekf", "gtsam_batch", "gtsam_isam2"]
+    kind: Literal["ekf", "gtsam_batch", "gtsam_isam2"] = Field(description="ekf (numpy EKF-SLAM) | gtsam_batch (LM) | gtsam_isam2.")
     marginals: Literal["all", "final", "none"] = Field(
         "all", description="Smoothers: marginal covariances for every pose / only the last / none."
     )
@@ -92,7 +92,7 @@ class OutputConfig(StrictModel):
     video: bool = Field(True, description="PNG frame per step with covariance ellipses + MP4.")
     video_stride: int = Field(1, ge=1, description="Render every N-th step.")
     video_max_frames: int | None = Field(None, ge=1, description="Cap on rendered frames (long runs).")
-    fps: int = Field(15, ge=1)
+    fps: int = Field(15, ge=1, description="Video frame rate [frames/s].")
 
 
 def _default_planar_estimators() -> list[PlanarEstimatorConfig]:
@@ -104,14 +104,20 @@ def _default_planar_estimators() -> list[PlanarEstimatorConfig]:
 
 
 class PlanarExperimentConfig(StrictModel):
-    family: Literal["planar"] = "planar"
-    experiment: str = "planar_sim"
+    family: Literal["planar"] = Field("planar", description="Experiment family (picks this schema).")
+    experiment: str = Field("planar_sim", description="Name used for the run folder and reports.")
     seed: int = Field(0, description="Seeds every random generator (simulator, Monte Carlo).")
-    dataset: PlanarDatasetConfig = Field(default_factory=PlanarSimDatasetConfig)
-    noise: PlanarNoiseConfig = Field(default_factory=PlanarNoiseConfig)
-    estimators: list[PlanarEstimatorConfig] = Field(default_factory=_default_planar_estimators)
-    monte_carlo: MonteCarloConfig = Field(default_factory=MonteCarloConfig)
-    output: OutputConfig = Field(default_factory=OutputConfig)
+    dataset: PlanarDatasetConfig = Field(
+        default_factory=PlanarSimDatasetConfig, description="Tagged by `kind`: freiburg | victoria_park | planar_sim."
+    )
+    noise: PlanarNoiseConfig = Field(
+        default_factory=PlanarNoiseConfig, description="One noise config for the simulator, the EKF and GTSAM."
+    )
+    estimators: list[PlanarEstimatorConfig] = Field(
+        default_factory=_default_planar_estimators, description="Estimators run on identical inputs."
+    )
+    monte_carlo: MonteCarloConfig = Field(default_factory=MonteCarloConfig, description="Seeds for simulated data.")
+    output: OutputConfig = Field(default_factory=OutputConfig, description="Video rendering.")
 
     @model_validator(mode="after")
     def _unique_names(self) -> "PlanarExperimentConfig":
