@@ -35,9 +35,10 @@ _VIDEO_FIGSIZE_IN = (6.4, 6.4)
 _VIDEO_DPI = 100
 # PNG compression for video frames: level 1 is several times faster than the default 6.
 _PNG_COMPRESS_LEVEL = 1
-# PNG frames are encoded on a worker thread (zlib releases the GIL) while the next frame is drawn;
+# PNG frames are encoded on worker threads (zlib releases the GIL) while the next frame is drawn;
 # at most this many frames wait in memory.
 _PNG_QUEUE = 4
+_PNG_WORKERS = 2
 _STATIC_DPI = 120
 # Relative margin around the plotted data.
 _MARGIN_FRAC = 0.05
@@ -326,11 +327,14 @@ def render_planar_video(
     if gt_poses is None:
         gt_line.set_label("_nolegend_")
     ax.legend(loc="upper right", fontsize=7, framealpha=0.7)
-    title = ax.set_title("")
     lm_source = "per-step" if per_step_landmarks is not None else "final"
+    ax.set_title(f"{sequence.name} — {result.name} (ellipses 95 %, landmarks: {lm_source})", fontsize=10)
+    # only this short label changes per frame (text layout is the costliest part of a frame)
+    label = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=9,
+                    bbox={"facecolor": "white", "alpha": 0.7, "lw": 0})
     # Blitting: axes, ticks, grid, legend and static landmarks are rendered once into a background;
     # each frame restores it and draws only the animated artists (text layout dominates otherwise).
-    dynamic = [gt_line, traj_line, rays, lm_pts, lm_ell, pose_ell, heading, robot, title]
+    dynamic = [gt_line, traj_line, rays, lm_pts, lm_ell, pose_ell, heading, robot, label]
     for artist in dynamic:
         artist.set_animated(True)
     canvas.draw()
@@ -339,7 +343,7 @@ def render_planar_video(
     paths: list[pathlib.Path] = []
     sep = np.full((1, 2), np.nan)
     pending: deque[Future[None]] = deque()
-    with ThreadPoolExecutor(max_workers=1) as pool, imageio.get_writer(
+    with ThreadPoolExecutor(max_workers=_PNG_WORKERS) as pool, imageio.get_writer(
         mp4, fps=fps, codec="libx264", macro_block_size=16, ffmpeg_log_level="error"
     ) as writer:
         for frame_no, k in enumerate(indices):
@@ -377,22 +381,21 @@ def render_planar_video(
                 rays.set_data(segs[:, 0], segs[:, 1])
             else:
                 rays.set_data([], [])
-            title.set_text(f"{sequence.name} — {result.name} — pose {k}/{n - 1} "
-                           f"(ellipses 95 %, landmarks: {lm_source})")
+            label.set_text(f"pose {k}/{n - 1}")
             canvas.restore_region(background)
             for artist in dynamic:
                 ax.draw_artist(artist)
-            rgb = np.ascontiguousarray(np.asarray(canvas.buffer_rgba())[:, :, :3])
+            rgba = np.array(canvas.buffer_rgba())  # a copy: the canvas buffer is reused
             png = frames / f"frame_{frame_no:05d}.png"
             if len(pending) >= _PNG_QUEUE:
                 pending.popleft().result()  # re-raises a failed write
-            pending.append(pool.submit(_write_png, png, rgb))
-            writer.append_data(rgb)
+            pending.append(pool.submit(_write_png, png, rgba))
+            writer.append_data(rgba)
             paths.append(png)
         while pending:
             pending.popleft().result()
     return paths
 
 
-def _write_png(path: pathlib.Path, rgb: np.ndarray) -> None:
-    imageio.imwrite(path, rgb, compress_level=_PNG_COMPRESS_LEVEL)
+def _write_png(path: pathlib.Path, rgba: np.ndarray) -> None:
+    imageio.imwrite(path, np.ascontiguousarray(rgba[:, :, :3]), compress_level=_PNG_COMPRESS_LEVEL)
