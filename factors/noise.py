@@ -40,13 +40,18 @@ def prior_cov(cfg: PlanarNoiseConfig) -> np.ndarray:
     return np.diag(np.asarray(cfg.prior_var, dtype=float))
 
 
+def is_rotation_invariant(cov_world: np.ndarray) -> bool:
+    """True if the translational block of a 3x3 pose covariance is ``s I`` with no x/y-theta cross
+    terms, so that ``J^T cov J`` with ``J = blkdiag(R, 1)`` equals ``cov`` for every rotation."""
+    var_x, var_y = cov_world[0, 0], cov_world[1, 1]
+    diagonal = np.count_nonzero(cov_world - np.diag(np.diag(cov_world))) == 0
+    return bool(diagonal and abs(var_x - var_y) <= ISOTROPY_RTOL * max(var_x, var_y))
+
+
 def _pose_noise_from_world_cov(cov_world: np.ndarray, theta_rad: float):
     import gtsam  # local: the numpy EKF imports this module and must not pay for gtsam
 
-
-    var_x, var_y = cov_world[0, 0], cov_world[1, 1]
-    diagonal = np.count_nonzero(cov_world - np.diag(np.diag(cov_world))) == 0
-    if diagonal and abs(var_x - var_y) <= ISOTROPY_RTOL * max(var_x, var_y):
+    if is_rotation_invariant(cov_world):
         # R^T (s I) R = s I: the body-frame covariance equals the world one.
         return gtsam.noiseModel.Diagonal.Variances(np.diag(cov_world).copy())
     return gtsam.noiseModel.Gaussian.Covariance(pose_cov_world_to_body(cov_world, theta_rad))
