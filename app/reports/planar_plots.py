@@ -220,8 +220,11 @@ def plot_nees(
     if a.ndim == 2:
         if a.shape[0] != runs:
             raise ValueError(f"nees_per_step has {a.shape[0]} runs, expected {runs}")
-        with np.errstate(invalid="ignore"):
-            mean = np.nanmean(np.where(np.isfinite(a), a, np.nan), axis=0) if np.any(np.isfinite(a)) else a[0]
+        finite = np.isfinite(a)
+        count = finite.sum(axis=0)
+        total = np.where(finite, a, 0.0).sum(axis=0)
+        mean = np.full(a.shape[1], np.nan)
+        np.divide(total, count, out=mean, where=count > 0)
     elif a.ndim == 1:
         mean = a
     else:
