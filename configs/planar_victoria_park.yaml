@@ -6,8 +6,8 @@ dataset:
   kind: victoria_park
   file: gtsam:victoria_park.txt
 noise:                       # VARIANCES
-  motion_var: [0.0001, 0.0001, 0.000004]   # the file's odometry covariance (x, theta; y set isotropic = x)
-  meas_var: [0.04, 0.0009]                 # range [m^2] (0.2 m), bearing [rad^2] (~1.7 deg)
+  motion_var: [0.0001, 0.0001, 0.000004]   # sigmas 0.01 m, 0.01 m, 0.002 rad: the file's odometry noise (y made isotropic)
+  meas_var: [0.4, 0.04]                    # sigmas 0.63 m range, 0.2 rad bearing: as gtsam.load2D reads the file
 estimators:
   - {name: ekf, kind: ekf}
   - {name: gtsam_batch, kind: gtsam_batch, marginals: final}

@@ -20,5 +20,7 @@ def planar_pose_nees(est: np.ndarray, gt: np.ndarray, covs: np.ndarray) -> np.nd
 
 def nees_band(dof: int, runs: int, probability: float = NEES_BAND_PROBABILITY) -> tuple[float, float]:
     """Two-sided band for the NEES averaged over ``runs`` independent runs (chi2 with runs*dof / runs)."""
+    if dof < 1 or runs < 1 or not 0.0 < probability < 1.0:
+        raise ValueError(f"need dof >= 1, runs >= 1, 0 < probability < 1; got {dof}, {runs}, {probability}")
     lo, hi = chi2.ppf([(1 - probability) / 2, (1 + probability) / 2], runs * dof)
     return float(lo / runs), float(hi / runs)

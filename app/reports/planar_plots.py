@@ -22,6 +22,7 @@ from scipy.stats import chi2
 
 from app.datasets.base import PlanarSequence
 from app.estimators.base import EstimatorResult
+from app.evaluation.consistency import nees_band
 from factors.planar import wrap_angle
 
 PathLike = str | os.PathLike[str]
@@ -80,15 +81,6 @@ def _joined_ellipses(items: Sequence[tuple[np.ndarray, np.ndarray]], nsigma: flo
         parts.append(ellipse_points(mean, cov, nsigma))
         parts.append(sep)
     return np.vstack(parts)
-
-
-def nees_band(dof: int, runs: int, band: float = 0.95) -> tuple[float, float]:
-    """Two-sided ``band`` interval of the average of ``runs`` independent chi2(dof) NEES values:
-    ``chi2.ppf([(1-band)/2, (1+band)/2], runs*dof) / runs``."""
-    if dof < 1 or runs < 1 or not 0.0 < band < 1.0:
-        raise ValueError(f"need dof >= 1, runs >= 1, 0 < band < 1; got {dof}, {runs}, {band}")
-    lo, hi = chi2.ppf([(1.0 - band) / 2.0, (1.0 + band) / 2.0], runs * dof) / runs
-    return float(lo), float(hi)
 
 
 def video_frame_indices(num_poses: int, stride: int, max_frames: int | None) -> np.ndarray:
