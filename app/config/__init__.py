@@ -20,6 +20,7 @@ from app.errors import ConfigError
 # dependencies load only when that family is used).
 FAMILY_CONFIGS: dict[str, str] = {
     "planar": "app.config.planar:PlanarExperimentConfig",
+    "rgbd": "app.config.rgbd:RgbdExperimentConfig",
 }
 DEFAULT_FAMILY = "planar"
 

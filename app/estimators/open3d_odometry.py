@@ -43,7 +43,7 @@ class Open3DOdometryConfig(StrictModel):
     min_fitness: float = Field(0.3, ge=0.0, le=1.0, description="Tensor backend: minimum inlier fraction.")
     image_scale: float = Field(1.0, gt=0.0, le=1.0, description="Resize inputs (0.5 = 320x240) for speed.")
     fallback_to_previous: bool = Field(True, description="On failure against the keyframe, try the previous frame.")
-    keyframes: KeyframePolicyConfig = Field(default_factory=KeyframePolicyConfig)
+    keyframes: KeyframePolicyConfig | None = Field(None, description="null = the experiment's (or the default).")
 
 
 def _unpack(sequence: Any) -> tuple[Iterable, np.ndarray]:
@@ -132,6 +132,7 @@ class Open3DOdometry(Estimator):
     def run(self, sequence: Any, on_step: StepCallback | None = None, T_w_c0: np.ndarray | None = None) -> EstimatorResult:
         cfg = self.cfg
         frames, K = _unpack(sequence)
+        policy = cfg.keyframes or KeyframePolicyConfig()
         Ks = self._scaled_K(K)
         stamps, poses, steps, kf_idx = [], [], [], []
         n_fail = n_fallback = 0
@@ -148,7 +149,7 @@ class Open3DOdometry(Estimator):
                 ok, T_c_kf, _info = self.odometry(kf, cur, Ks, shape, np.linalg.inv(T_kf_prev))
                 if ok:
                     T_w_cur = T_w_kf @ np.linalg.inv(T_c_kf)
-                    new_kf = needs_keyframe(np.linalg.inv(T_c_kf), cfg.keyframes)
+                    new_kf = needs_keyframe(np.linalg.inv(T_c_kf), policy)
                 else:
                     n_fail += 1
                     T_w_cur = T_w_prev

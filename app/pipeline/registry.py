@@ -8,6 +8,7 @@ from app.errors import ConfigError
 
 PIPELINES: dict[str, str] = {
     "planar": "app.pipeline.planar:PlanarPipeline",
+    "rgbd": "app.pipeline.rgbd:RgbdPipeline",
 }
 
 # What `slamlab list` prints: estimator kinds and dataset kinds per family.
@@ -16,6 +17,7 @@ CATALOGUE: dict[str, dict[str, list[str]]] = {
         "datasets": ["freiburg", "victoria_park", "planar_sim"],
         "estimators": ["ekf", "gtsam_batch", "gtsam_isam2"],
     },
+    "rgbd": {"datasets": ["tum_rgbd", "synthetic"], "estimators": ["direct_vo", "open3d_rgbd_odometry"]},
 }
 
 

@@ -1,0 +1,208 @@
+"""RGB-D odometry pipeline: TUM-format sequence (real or rendered) -> direct VO + Open3D peer -> ATE/RPE."""
+from __future__ import annotations
+
+import importlib
+import inspect
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from app.config.rgbd import RgbdExperimentConfig, SyntheticDatasetConfig  # noqa: E402
+from app.datasets.tum_rgbd import (  # noqa: E402
+    TumDatasetConfig,
+    TumSequence,
+    load_tum_sequence,
+    matrices_to_tum,
+    read_tum_trajectory,
+)
+from app.errors import ConfigError  # noqa: E402
+from app.estimators.base import Estimator, EstimatorResult  # noqa: E402
+from app.estimators.open3d_odometry import Open3DOdometry, Open3DOdometryConfig  # noqa: E402
+from app.evaluation.trajectory import ate, rpe_per_second, step_stats  # noqa: E402
+from app.pipeline.base import Pipeline  # noqa: E402
+from app.progress import progress  # noqa: E402
+from app.rendering.synthetic import existing_render_matches, orbit_trajectory, render_sequence  # noqa: E402
+
+BUILTIN_ORBIT = "builtin:orbit"
+# helper-3's keyframe VO ("module:Class"); imported lazily so the peer runs even before it exists
+DIRECT_VO_CLASS = os.environ.get("SLAMLAB_DIRECT_VO", "app.frontend.keyframe_vo:DirectVO")
+
+
+@dataclass
+class RgbdData:
+    sequence: TumSequence
+    gt_stamps_s: np.ndarray  # frame stamps with a ground-truth pose
+    gt_T_w_c: np.ndarray  # (M, 4, 4)
+    render_info: dict[str, Any] | None = None
+
+
+def make_rgbd_estimator(est_cfg: Any, exp: RgbdExperimentConfig) -> Estimator:
+    kf = exp.keyframes_for(est_cfg)
+    if isinstance(est_cfg, Open3DOdometryConfig):
+        return Open3DOdometry(est_cfg.model_copy(update={"keyframes": kf}))
+    module, _, attr = DIRECT_VO_CLASS.partition(":")
+    try:
+        cls = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"estimator kind 'direct_vo': {DIRECT_VO_CLASS} is not available ({exc})") from None
+    return cls(est_cfg.model_copy(update={"keyframes": kf}))
+
+
+def _trajectory(ds: SyntheticDatasetConfig, data_root: Path) -> tuple[np.ndarray, str]:
+    if ds.trajectory == BUILTIN_ORBIT:
+        return orbit_trajectory(), BUILTIN_ORBIT
+    p = Path(ds.trajectory)
+    p = p if p.is_absolute() else data_root / p
+    return read_tum_trajectory(p), str(p)
+
+
+def prepare_synthetic(ds: SyntheticDatasetConfig, data_root: Path, run_cache: Path, log) -> tuple[Path, dict]:
+    """Render (or re-use) the sequence; the folder appears only when complete (temp folder + rename)."""
+    import json
+
+    traj, source = _trajectory(ds, data_root)
+    h = ds.render.config_hash(traj)
+    base = Path(ds.cache_dir) if ds.cache_dir is not None else run_cache
+    out = base / f"render_{h[:16]}"
+    if existing_render_matches(out, ds.render, traj):
+        log.info("re-using render %s (config hash %s)", out, h[:16])
+        return out, json.loads((out / "render.json").read_text())
+    tmp = base / f".render_{h[:16]}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    from app.rendering.synthetic import frame_stamps
+
+    n = len(frame_stamps(traj, ds.render))
+    try:
+        with progress(n, "render") as advance:
+            info = render_sequence(traj, tmp, ds.render, on_step=advance, source=source, log=log.info)
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return out, info
+
+
+class RgbdPipeline(Pipeline):
+    cfg: RgbdExperimentConfig
+
+    def load(self) -> RgbdData:
+        ds = self.cfg.dataset
+        info = None
+        if isinstance(ds, SyntheticDatasetConfig):
+            folder, info = prepare_synthetic(ds, self.data_root, self.run_folder.path / "cache", self.log)
+            K = info["K"]
+            tum = TumDatasetConfig(path=str(folder.resolve()), camera="custom", fx=K[0][0], fy=K[1][1],
+                                   cx=K[0][2], cy=K[1][2], depth_scale=ds.render.depth_scale,
+                                   max_time_diff_s=ds.max_time_diff_s, start=ds.start,
+                                   max_frames=ds.max_frames, stride=ds.stride)
+        else:
+            tum = ds
+        seq = load_tum_sequence(tum, self.data_root)
+        T, ok = seq.gt_T_w_c()
+        self.log.info("sequence %s: %d frames, %d with ground truth", seq.name, len(seq), int(ok.sum()))
+        return RgbdData(seq, seq.stamps_s[ok], T[ok], info)
+
+    def estimate(self, data: RgbdData) -> list[EstimatorResult]:
+        seq = data.sequence
+        T0 = None
+        if self.cfg.initialise_from_ground_truth and len(data.gt_stamps_s) and data.gt_stamps_s[0] == seq.stamps_s[0]:
+            T0 = data.gt_T_w_c[0]
+        results = []
+        for est_cfg in self.cfg.estimators:
+            est = make_rgbd_estimator(est_cfg, self.cfg)
+            kwargs = {"T_w_c0": T0} if "T_w_c0" in inspect.signature(est.run).parameters else {}
+            with progress(len(seq), est_cfg.name) as advance:
+                r = est.run(seq, on_step=advance, **kwargs)
+            self.log.info("%s: %d frames in %.2f s", r.name, len(r.stamps_s), r.runtime_s)
+            results.append(r)
+        return results
+
+    def evaluate(self, data: RgbdData, results: list[EstimatorResult]) -> dict[str, Any]:
+        seq = data.sequence
+        estimators: dict[str, Any] = {}
+        self._aligned: dict[str, dict[str, np.ndarray]] = {}
+        for r in results:
+            m: dict[str, Any] = {
+                "kind": r.kind,
+                "runtime_s": r.runtime_s,
+                "frames": len(r.stamps_s),
+                "fps": len(r.stamps_s) / r.runtime_s if r.runtime_s > 0 else None,
+                "step_ms": step_stats(r.step_s),
+                "final_pose": matrices_to_tum([0.0], r.poses[-1:])[0, 1:].tolist(),  # x y z qx qy qz qw
+                "ate_rmse_m": None,
+                "rpe_trans_rmse_m_per_s": None,
+                "rpe_rot_rmse_deg_per_s": None,
+            }
+            if len(data.gt_stamps_s) >= 3:
+                a = ate(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c, align="se3")
+                rpe = rpe_per_second(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c)
+                m.update({"ate_rmse_m": a["rmse_m"], "ate_max_m": a["max_m"], "ate_matched_poses": a["matched_poses"],
+                          "rpe_trans_rmse_m_per_s": rpe["trans_rmse_m_per_s"],
+                          "rpe_rot_rmse_deg_per_s": rpe["rot_rmse_deg_per_s"], "rpe_pairs": rpe["pairs"]})
+                self._aligned[r.name] = {"est": a["aligned_positions"], "ref": a["ref_positions"]}
+            m.update({k: v for k, v in r.extra.items() if k != "keyframe_indices"})
+            estimators[r.name] = m
+        dataset = dict(seq.info)
+        dataset["name"] = seq.name
+        dataset["ground_truth_frames"] = len(data.gt_stamps_s)
+        if data.render_info is not None:
+            dataset["render"] = {k: data.render_info[k] for k in ("config_hash", "frames", "timing", "source_trajectory")}
+        return {"experiment": self.cfg.experiment, "family": "rgbd", "dataset": dataset, "estimators": estimators}
+
+    def plot(self, data: RgbdData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
+        if not self.cfg.plots.trajectories or len(data.gt_stamps_s) < 2:
+            return
+        gt = data.gt_T_w_c[:, :3, 3]
+        spread = gt.max(0) - gt.min(0)
+        ax_i = np.argsort(spread)[::-1][:2]  # "top view": the two axes of largest extent
+        names = "xyz"
+        fig, ax = plt.subplots(figsize=(6.5, 6))
+        ax.plot(gt[:, ax_i[0]], gt[:, ax_i[1]], "k-", lw=2, label="ground truth")
+        for r in results:
+            p = self._aligned.get(r.name, {}).get("est", np.asarray(r.poses)[:, :3, 3])
+            ate_v = metrics["estimators"][r.name]["ate_rmse_m"]
+            lab = f"{r.name}" + (f" (ATE {100 * ate_v:.1f} cm)" if ate_v is not None else "")
+            ax.plot(p[:, ax_i[0]], p[:, ax_i[1]], "-", lw=1.2, label=lab)
+        ax.set_xlabel(f"{names[ax_i[0]]} [m]")
+        ax.set_ylabel(f"{names[ax_i[1]]} [m]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        ax.set_title(f"{data.sequence.name}: trajectories (SE(3)-aligned to ground truth)")
+        self.run_folder.add_plot(fig, "trajectory_top", "Top view (two axes of largest extent), estimates "
+                                 "SE(3)-aligned to the ground truth")
+        plt.close(fig)
+        fig, axs = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+        t0 = data.gt_stamps_s[0]
+        for k in range(3):
+            axs[k].plot(data.gt_stamps_s - t0, gt[:, k], "k-", lw=2, label="ground truth")
+            for r in results:
+                al = self._aligned.get(r.name)
+                if al is None:
+                    continue
+                # the aligned positions are those matched to ground truth, in frame order
+                ts = r.stamps_s[np.isin(np.round(r.stamps_s, 6), np.round(data.gt_stamps_s, 6))]
+                if len(ts) == len(al["est"]):
+                    axs[k].plot(ts - t0, al["est"][:, k], "-", lw=1.2, label=r.name)
+            axs[k].set_ylabel(f"{names[k]} [m]")
+            axs[k].grid(alpha=0.3)
+        axs[0].legend(fontsize=8)
+        axs[-1].set_xlabel("time [s]")
+        self.run_folder.add_plot(fig, "trajectory_xyz", "Position vs time (estimates SE(3)-aligned)")
+        plt.close(fig)
+
+    def ground_truth(self, data: RgbdData):
+        if len(data.gt_stamps_s) == 0:
+            return None
+        return data.gt_stamps_s, data.gt_T_w_c

@@ -1,0 +1,65 @@
+"""RGB-D family end to end on the tiny synthetic config (render -> estimators -> metrics/plots/report)."""
+from __future__ import annotations
+
+import importlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.config import load_config
+from app.pipeline.rgbd import DIRECT_VO_CLASS
+from app.pipeline.runner import run_experiment
+
+REPO = Path(__file__).resolve().parents[1]
+SHORT = REPO / "configs" / "rgbd_synthetic_short.yaml"
+# 1.5 s orbit at 10 Hz, 160x120 with Kinect-like noise: Open3D tracks to ~2 mm ATE; 1 cm still
+# catches a broken convention (which gives the 0.4 m path length as error) or a wrong depth scale.
+ATE_TOL_M = 0.01
+PEER_ONLY = ["estimators=[{kind: open3d_rgbd_odometry, name: open3d, backend: tensor}]"]
+
+
+def test_all_rgbd_configs_validate():
+    for p in sorted((REPO / "configs").glob("rgbd_*.yaml")):
+        cfg = load_config(p)
+        assert cfg.family == "rgbd" and cfg.estimators
+
+
+def test_short_synthetic_run_with_peer(tmp_path):
+    res = run_experiment(SHORT, PEER_ONLY, tmp_path / "data", tmp_path / "run")
+    m = json.loads((res.path / "metrics.json").read_text())
+    e = m["estimators"]["open3d"]
+    assert m["dataset"]["frames"] == 16 and m["dataset"]["ground_truth_frames"] == 16
+    assert e["ate_rmse_m"] < ATE_TOL_M
+    assert e["rpe_trans_rmse_m_per_s"] is not None and e["rpe_pairs"] > 0
+    assert len(e["final_pose"]) == 7 and e["keyframes"] >= 1
+    assert (res.path / "plots" / "trajectory_top.png").is_file()
+    assert (res.path / "trajectories" / "open3d.tum").is_file()
+    assert (res.path / "trajectories" / "ground_truth.tum").is_file()
+    assert (res.path / "report.html").is_file()
+    # a second run with cache_dir re-uses the render (same hash -> same folder, rendered once)
+    cache = tmp_path / "cache"
+    over = PEER_ONLY + [f"dataset.cache_dir={cache}"]
+    run_experiment(SHORT, over, tmp_path / "data", tmp_path / "run2")
+    stamp = next(cache.glob("render_*/render.json")).stat().st_mtime_ns
+    run_experiment(SHORT, over, tmp_path / "data", tmp_path / "run3")
+    assert next(cache.glob("render_*/render.json")).stat().st_mtime_ns == stamp
+    assert len(list(cache.iterdir())) == 1
+
+
+def _direct_vo_available() -> bool:
+    module, _, attr = DIRECT_VO_CLASS.partition(":")
+    try:
+        return hasattr(importlib.import_module(module), attr)
+    except ImportError:
+        return False
+
+
+@pytest.mark.skipif(not _direct_vo_available(), reason=f"{DIRECT_VO_CLASS} (helper-3's keyframe VO) not in the tree yet")
+def test_short_synthetic_run_both_estimators(tmp_path):
+    res = run_experiment(SHORT, [], tmp_path / "data", tmp_path / "run")
+    m = json.loads((res.path / "metrics.json").read_text())
+    assert set(m["estimators"]) == {"direct_vo", "open3d"}
+    for e in m["estimators"].values():
+        assert np.isfinite(e["ate_rmse_m"]) and e["ate_rmse_m"] < ATE_TOL_M
