@@ -1,0 +1,327 @@
+"""SE(3) EKFs of the ECE 276A visual-inertial SLAM report: dead reckoning, visual mapping, VI-SLAM.
+
+Pose state: the IMU pose ``T_w_i`` (returned as ``poses``); its error ``delta = [v; w]`` is a left
+perturbation of ``T_i_w`` (= right perturbation of ``T_w_i`` with opposite sign), see
+:mod:`factors.stereo`. Hence the report's equations hold as written:
+
+- prediction ``mu_{t+1} = mu_t exp(tau hat(u))`` (mu = T_w_i), ``Sigma <- A Sigma A^T + W`` with
+  ``A = exp(-tau curly_hat(u)) = Ad(exp(-tau hat(u)))``;
+- observation ``z = K_s pi(T_c_i T_i_w m)``, ``H_pose = K_s dpi/dq T_c_i odot(T_i_w m)``,
+  ``H_m = K_s dpi/dq T_c_i T_i_w P^T``; pose update ``T_i_w <- exp(hat(K r)_pose) T_i_w``.
+
+Motion noise: W = diag((tau sigma_v)^2 [m^2], (tau sigma_w)^2 [rad^2]) per step, from the velocity
+sigmas (m/s, rad/s) of the config; pixel noise V = sigma_px^2 I_4.
+
+VI-SLAM sparsity (the approximation, stated honestly): the joint state holds the pose and only the
+ACTIVE landmarks (observed within the last ``marginalize_after_frames`` frames). A landmark that has
+left view is marginalised out of the Gaussian (drop its rows/columns — exact for a Gaussian) and its
+mean/marginal covariance frozen into the map. This is exact as long as a marginalised landmark is never
+observed again; if it is (not the case in the ECE 276A files, whose tracks have no gaps), it is
+re-initialised as a fresh landmark (its old information is discarded; counted in ``extra``).
+New landmarks are added by EKF state augmentation (triangulation with the pose cross-covariance).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+from scipy.stats import chi2
+
+from app.datasets.ece276a import VISequence
+from app.estimators.base import Estimator, EstimatorResult, StepCallback
+from factors.se3 import adjoint, exp_se3, inv_se3
+from factors.stereo import (
+    dpi_dq,
+    homogeneous,
+    landmark_from_stereo,
+    landmark_pose_jacobian,
+    odot_batch,
+    pi,
+)
+
+
+@dataclass(frozen=True)
+class ViEkfParams:
+    sigma_px: float = 2.0
+    sigma_v_mps: float = 0.5
+    sigma_w_radps: float = 0.05
+    prior_sigma_m: float = 1e-3          # initial pose sigma (translation)
+    prior_sigma_rad: float = 1e-4        # initial pose sigma (rotation)
+    landmark_sigma_floor_m: float = 0.0  # added in quadrature to the triangulated landmark sigma
+    gate_probability: float = 0.999      # chi-square(4) Mahalanobis gate; 1.0 disables gating
+    min_disparity_px: float = 1.0
+    max_depth_m: float = 80.0
+    marginalize_after_frames: int = 1
+    max_features_per_frame: int | None = None
+
+
+def motion_covariance(tau_s: float, p: ViEkfParams) -> np.ndarray:
+    return np.diag(np.r_[np.full(3, (tau_s * p.sigma_v_mps) ** 2), np.full(3, (tau_s * p.sigma_w_radps) ** 2)])
+
+
+def twist(seq: VISequence, t: int) -> np.ndarray:
+    return np.r_[seq.linear_velocity_mps[t], seq.angular_velocity_radps[t]]
+
+
+def predict(T_w_i: np.ndarray, P_pose_cols: np.ndarray, u: np.ndarray, tau_s: float, W: np.ndarray):
+    """One prediction. ``P_pose_cols``: the joint covariance (D, D) whose first 6 rows/cols are the pose;
+    modified in place. Returns the new T_w_i."""
+    E = exp_se3(tau_s * u)
+    A = adjoint(inv_se3(E))  # exp(-tau curly_hat(u))
+    P = P_pose_cols
+    P[:6, :] = A @ P[:6, :]
+    P[:, :6] = P[:, :6] @ A.T
+    P[:6, :6] += W
+    return T_w_i @ E
+
+
+def _initial_cov(p: ViEkfParams) -> np.ndarray:
+    return np.diag(np.r_[np.full(3, p.prior_sigma_m**2), np.full(3, p.prior_sigma_rad**2)])
+
+
+def _valid_for_init(seq: VISequence, z: np.ndarray, p: ViEkfParams) -> np.ndarray:
+    disp = z[:, 0] - z[:, 2]
+    ok = disp >= p.min_disparity_px
+    depth = np.where(ok, seq.calib.fx_px * seq.calib.baseline_m / np.maximum(disp, 1e-9), np.inf)
+    return ok & (depth <= p.max_depth_m)
+
+
+class DeadReckoning(Estimator):
+    kind = "ekf_dead_reckoning"
+
+    def __init__(self, name: str, params: ViEkfParams) -> None:
+        super().__init__(name)
+        self.p = params
+
+    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
+        t0 = time.perf_counter()
+        n = seq.num_frames
+        poses = np.zeros((n, 4, 4))
+        covs = np.zeros((n, 6, 6))
+        steps = np.zeros(n)
+        T = seq.T_w_i0.copy()
+        P = _initial_cov(self.p)
+        poses[0], covs[0] = T, P
+        for t in range(1, n):
+            ts = time.perf_counter()
+            tau = seq.stamps_s[t] - seq.stamps_s[t - 1]
+            T = predict(T, P, twist(seq, t - 1), tau, motion_covariance(tau, self.p))
+            poses[t], covs[t] = T, P
+            steps[t] = time.perf_counter() - ts
+            if on_step:
+                on_step()
+        return EstimatorResult(self.name, self.kind, seq.stamps_s.copy(), poses, steps,
+                               time.perf_counter() - t0, pose_covs=covs, step_unit="frame")
+
+
+class VisualMapping(Estimator):
+    """Landmarks only; poses = dead reckoning (known). Observations of different landmarks are
+    independent given the pose, and landmarks start uncorrelated, so each landmark's 3x3 block is
+    updated on its own: this is exactly the joint 3M x 3M EKF of the report, at O(M) cost."""
+
+    kind = "ekf_visual_mapping"
+
+    def __init__(self, name: str, params: ViEkfParams) -> None:
+        super().__init__(name)
+        self.p = params
+
+    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
+        t0 = time.perf_counter()
+        dr = DeadReckoning("dr", self.p).run(seq)
+        p = self.p
+        K_s = seq.calib.K_s
+        V = p.sigma_px**2 * np.eye(4)
+        gate = chi2.ppf(p.gate_probability, 4) if p.gate_probability < 1 else np.inf
+        M = seq.num_landmarks
+        mean = np.full((M, 3), np.nan)
+        cov = np.zeros((M, 3, 3))
+        steps = np.zeros(seq.num_frames)
+        rejected = 0
+        for t in range(seq.num_frames):
+            ts = time.perf_counter()
+            ids, z = seq.obs_ids[t], seq.obs_z[t]
+            T_w_i = dr.poses[t]
+            T_c_w = seq.T_c_i @ inv_se3(T_w_i)
+            known = ~np.isnan(mean[ids, 0])
+            # update existing landmarks (batched 3x3 EKF)
+            ku = ids[known]
+            if len(ku):
+                zu = z[known]
+                q = homogeneous(mean[ku]) @ T_c_w.T
+                front = q[:, 2] > 0
+                ku, zu, q = ku[front], zu[front], q[front]
+                H = K_s @ dpi_dq(q) @ T_c_w[:, :3]
+                r = zu - pi(q) @ K_s.T
+                Pm = cov[ku]
+                S = H @ Pm @ H.transpose(0, 2, 1) + V
+                Sinv = np.linalg.inv(S)
+                d2 = np.einsum("ni,nij,nj->n", r, Sinv, r)
+                ok = d2 < gate
+                rejected += int((~ok).sum())
+                ku, H, r, Pm, Sinv = ku[ok], H[ok], r[ok], Pm[ok], Sinv[ok]
+                Kg = Pm @ H.transpose(0, 2, 1) @ Sinv
+                mean[ku] += np.einsum("nij,nj->ni", Kg, r)
+                cov[ku] = (np.eye(3) - Kg @ H) @ Pm
+            # initialise new ones by triangulation
+            kn, zn = ids[~known], z[~known]
+            valid = _valid_for_init(seq, zn, p)
+            kn, zn = kn[valid], zn[valid]
+            if len(kn):
+                m_w, G = landmark_from_stereo(seq.calib, T_w_i @ seq.T_i_c, zn)
+                mean[kn] = m_w
+                cov[kn] = G @ V @ G.transpose(0, 2, 1) + p.landmark_sigma_floor_m**2 * np.eye(3)
+            steps[t] = time.perf_counter() - ts
+            if on_step:
+                on_step()
+        seen = np.nonzero(~np.isnan(mean[:, 0]))[0]
+        return EstimatorResult(
+            self.name, self.kind, seq.stamps_s.copy(), dr.poses, steps, time.perf_counter() - t0,
+            pose_covs=dr.pose_covs,
+            landmarks={int(j): mean[j] for j in seen}, landmark_covs={int(j): cov[j] for j in seen},
+            step_unit="frame", extra={"gated_observations": rejected, "landmarks_mapped": int(len(seen))},
+        )
+
+
+class ViSlamEkf(Estimator):
+    """Joint pose + active-landmark EKF (see the module docstring for the marginalisation)."""
+
+    kind = "ekf_vislam"
+
+    def __init__(self, name: str, params: ViEkfParams) -> None:
+        super().__init__(name)
+        self.p = params
+
+    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
+        p = self.p
+        t0 = time.perf_counter()
+        seq = seq.subsample_features(p.max_features_per_frame)
+        K_s = seq.calib.K_s
+        T_c_i, T_i_c = seq.T_c_i, seq.T_i_c
+        V1 = p.sigma_px**2
+        gate = chi2.ppf(p.gate_probability, 4) if p.gate_probability < 1 else np.inf
+        n = seq.num_frames
+        poses = np.zeros((n, 4, 4))
+        covs = np.zeros((n, 6, 6))
+        steps = np.zeros(n)
+        T_w_i = seq.T_w_i0.copy()
+        P = _initial_cov(p)
+        act_ids = np.zeros(0, dtype=int)       # landmark id of each active slot
+        act_mean = np.zeros((0, 3))
+        last_seen = np.zeros(0, dtype=int)
+        map_mean: dict[int, np.ndarray] = {}
+        map_cov: dict[int, np.ndarray] = {}
+        ever = np.zeros(seq.num_landmarks, dtype=bool)
+        stats = {"gated_observations": 0, "behind_camera": 0, "reinitialised": 0, "max_active": 0,
+                 "updates_used": 0, "init_rejected": 0}
+        for t in range(n):
+            ts = time.perf_counter()
+            if t > 0:
+                tau = seq.stamps_s[t] - seq.stamps_s[t - 1]
+                T_w_i = predict(T_w_i, P, twist(seq, t - 1), tau, motion_covariance(tau, p))
+            ids, z = seq.obs_ids[t], seq.obs_z[t]
+            slot_of = {int(j): s for s, j in enumerate(act_ids)}
+            slots = np.array([slot_of.get(int(j), -1) for j in ids], dtype=int)
+            upd = slots >= 0
+            # ---- joint update with the active landmarks observed now
+            if upd.any():
+                sl, zu = slots[upd], z[upd]
+                T_i_w = inv_se3(T_w_i)
+                p_i = homogeneous(act_mean[sl]) @ T_i_w.T
+                q = p_i @ T_c_i.T
+                front = q[:, 2] > 0
+                stats["behind_camera"] += int((~front).sum())
+                sl, zu, p_i, q = sl[front], zu[front], p_i[front], q[front]
+                Kd = K_s @ dpi_dq(q)
+                Hp = Kd @ T_c_i @ odot_batch(p_i)              # (k,4,6)
+                Hl = Kd @ (T_c_i @ T_i_w)[:, :3]              # (k,4,3)
+                r = zu - pi(q) @ K_s.T                        # (k,4)
+                cols = 6 + 3 * sl[:, None] + np.arange(3)     # (k,3)
+                # per-observation gate with the 4x4 marginal innovation covariance
+                Ppp = P[:6, :6]
+                Ppl = P[:6][:, cols].transpose(1, 0, 2)       # (k,6,3)
+                Pll = P[cols[:, :, None], cols[:, None, :]]   # (k,3,3)
+                Sj = (Hp @ Ppp @ Hp.transpose(0, 2, 1) + Hp @ Ppl @ Hl.transpose(0, 2, 1)
+                      + Hl @ Ppl.transpose(0, 2, 1) @ Hp.transpose(0, 2, 1)
+                      + Hl @ Pll @ Hl.transpose(0, 2, 1)) + V1 * np.eye(4)
+                d2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(Sj), r)
+                ok = d2 < gate
+                stats["gated_observations"] += int((~ok).sum())
+                sl, Hp, Hl, r, cols = sl[ok], Hp[ok], Hl[ok], r[ok], cols[ok]
+                k = len(sl)
+                if k:
+                    stats["updates_used"] += k
+                    D = P.shape[0]
+                    Hp_s = Hp.reshape(4 * k, 6)
+                    # PHt = P H^T  (D, 4k)
+                    PHt = P[:, :6] @ Hp_s.T
+                    Pc = P[:, cols.reshape(-1)].reshape(D, k, 3)
+                    PHt += np.einsum("dkj,kij->dki", Pc, Hl).reshape(D, 4 * k)
+                    # S = H P H^T + V
+                    PHt_k = PHt.reshape(D, k, 4)
+                    S = Hp_s @ PHt[:6]
+                    rows = PHt_k[cols.reshape(-1)].reshape(k, 3, k, 4)   # rows of landmark j
+                    S += np.einsum("aij,ajbl->aibl", Hl, rows).reshape(4 * k, 4 * k)
+                    S = 0.5 * (S + S.T) + V1 * np.eye(4 * k)
+                    cf = cho_factor(S, lower=True, check_finite=False)
+                    dx = PHt @ cho_solve(cf, r.reshape(-1), check_finite=False)
+                    P -= PHt @ cho_solve(cf, PHt.T, check_finite=False)
+                    P = 0.5 * (P + P.T)
+                    T_w_i = T_w_i @ inv_se3(exp_se3(dx[:6]))  # T_i_w <- exp(dx) T_i_w
+                    act_mean += dx[6:].reshape(-1, 3)
+                last_seen[slots[upd]] = t
+            # ---- marginalise landmarks not seen for a while (drop rows/cols of the Gaussian)
+            stale = t - last_seen >= p.marginalize_after_frames
+            if stale.any():
+                for s in np.nonzero(stale)[0]:
+                    j = int(act_ids[s])
+                    c = 6 + 3 * s
+                    map_mean[j] = act_mean[s].copy()
+                    map_cov[j] = P[c:c + 3, c:c + 3].copy()
+                keep = ~stale
+                idx = np.r_[np.arange(6), (6 + 3 * np.nonzero(keep)[0][:, None] + np.arange(3)).reshape(-1)]
+                P = P[np.ix_(idx, idx)]
+                act_ids, act_mean, last_seen = act_ids[keep], act_mean[keep], last_seen[keep]
+            # ---- augment with new landmarks (EKF state augmentation, keeps pose correlation)
+            new = ~upd
+            kn, zn = ids[new], z[new]
+            valid = _valid_for_init(seq, zn, p)
+            stats["init_rejected"] += int((~valid).sum())
+            kn, zn = kn[valid], zn[valid]
+            if len(kn):
+                stats["reinitialised"] += int(ever[kn].sum())
+                ever[kn] = True
+                T_w_c = T_w_i @ T_i_c
+                m_w, Gz = landmark_from_stereo(seq.calib, T_w_c, zn)
+                p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
+                Gx = landmark_pose_jacobian(T_w_i, p_i).reshape(-1, 6)   # (3k,6)
+                k = len(kn)
+                D = P.shape[0]
+                Pxx_all = P[:6, :]                                       # (6,D)
+                cross = Gx @ Pxx_all                                      # (3k,D)
+                Pmm = Gx @ P[:6, :6] @ Gx.T
+                Rz = V1 * (Gz @ Gz.transpose(0, 2, 1)) + p.landmark_sigma_floor_m**2 * np.eye(3)
+                for a in range(k):
+                    Pmm[3 * a:3 * a + 3, 3 * a:3 * a + 3] += Rz[a]
+                Pn = np.empty((D + 3 * k, D + 3 * k))
+                Pn[:D, :D] = P
+                Pn[D:, :D] = cross
+                Pn[:D, D:] = cross.T
+                Pn[D:, D:] = Pmm
+                P = Pn
+                act_ids = np.r_[act_ids, kn]
+                act_mean = np.vstack([act_mean, m_w])
+                last_seen = np.r_[last_seen, np.full(k, t)]
+            stats["max_active"] = max(stats["max_active"], len(act_ids))
+            poses[t], covs[t] = T_w_i, P[:6, :6]
+            steps[t] = time.perf_counter() - ts
+            if on_step:
+                on_step()
+        for s, j in enumerate(act_ids):
+            c = 6 + 3 * s
+            map_mean[int(j)] = act_mean[s].copy()
+            map_cov[int(j)] = P[c:c + 3, c:c + 3].copy()
+        return EstimatorResult(self.name, self.kind, seq.stamps_s.copy(), poses, steps,
+                               time.perf_counter() - t0, pose_covs=covs, landmarks=map_mean,
+                               landmark_covs=map_cov, step_unit="frame", extra=stats)

@@ -1,0 +1,368 @@
+"""GTSAM smoothers on the same inputs as the EKF: velocity-input graph and IMU-preintegration graph.
+
+Velocity-input graph (identical information to the EKF):
+- ``X(k)``: Pose3 = ``T_w_i`` at frame k; prior on X(0) = the known initial pose (EKF prior sigmas).
+- ``BetweenFactorPose3(X(k), X(k+1), exp(tau_k hat(u_k)))`` with noise sigmas ``tau_k * sigma`` in
+  GTSAM's [rot; trans] order (the EKF's W: the motion noise enters as a body-frame perturbation of the
+  pose at k+1, the same as a BetweenFactor's error ``Log(meas^-1 X_k^-1 X_{k+1})``).
+- ``GenericStereoFactor3D(StereoPoint2(uL, uR, vL), Isotropic(3, sigma_px), X(k), L(j),
+  Cal3_S2Stereo(fx, fy, 0, cx, cy, b), body_P_sensor=T_i_c)`` under a Huber kernel. GTSAM's stereo
+  point has one row coordinate (rectified), so ``vR`` is not used (the EKF uses all four numbers).
+- A landmark enters the graph once it has >= ``min_observations`` usable observations (a landmark
+  seen once is unconstrained along the ray for a Huber-weighted graph -> IndeterminantLinearSystem);
+  its initial value is triangulated from its first observation with the current pose estimate.
+  Observations with disparity < min_disparity_px or triangulated behind the camera / beyond
+  max_depth_m are skipped and counted ("cheirality_skipped").
+- iSAM2: one update per frame; batch: Levenberg-Marquardt on the full graph from the dead-reckoning
+  + triangulation initial values.
+If GTSAM throws (IndeterminantLinearSystemException and similar arrive as RuntimeError), the run is
+not aborted: weak priors (``fallback_landmark_sigma_m``) are added on all landmarks, the solver is
+rebuilt, the event is counted in ``extra["indeterminant_recoveries"]``.
+
+IMU-preintegration graph (simulator raw IMU): ``X(k)``, ``V(k)`` (world velocity m/s), ``B(k)``
+(imuBias.ConstantBias) per camera frame; ``CombinedImuFactor`` from ``PreintegratedCombinedMeasurements``
+with ``PreintegrationCombinedParams.MakeSharedU(g)`` (z-up world). ``set*Covariance`` take sigma^2 of
+continuous-time densities (accel (m/s^2)^2/Hz, gyro (rad/s)^2/Hz, bias random walk); the stereo
+factors are those of the velocity graph.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, L, V, X
+
+from app.datasets.ece276a import VISequence
+from app.estimators.base import Estimator, EstimatorResult, StepCallback
+from factors.se3 import exp_se3, inv_se3
+from factors.stereo import landmark_from_stereo
+
+# permutation between slamlab's [v; w] and GTSAM's [w; v] tangent order
+_PERM = np.r_[3, 4, 5, 0, 1, 2]
+
+
+@dataclass(frozen=True)
+class ViGraphParams:
+    sigma_px: float = 2.0
+    sigma_v_mps: float = 0.5
+    sigma_w_radps: float = 0.05
+    prior_sigma_m: float = 1e-3
+    prior_sigma_rad: float = 1e-4
+    huber_k: float = 1.345
+    min_observations: int = 2
+    min_disparity_px: float = 1.0
+    max_depth_m: float = 80.0
+    max_features_per_frame: int | None = None
+    relinearize_threshold: float = 0.1
+    relinearize_skip: int = 1
+    batch_max_iterations: int = 50
+    fallback_landmark_sigma_m: float = 100.0
+    landmark_prior_sigma_m: float | None = 50.0  # weak prior at the triangulated initial value
+    compute_marginals: bool = False
+    # IMU preintegration
+    velocity_prior_sigma_mps: float = 0.1
+    bias_prior_sigma_accel_mps2: float = 0.1
+    bias_prior_sigma_gyro_radps: float = 0.01
+    integration_sigma: float = 1e-4
+
+
+def _pose3(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(np.asarray(T, dtype=float))
+
+
+def to_ekf_cov(cov_gtsam_rot_trans: np.ndarray) -> np.ndarray:
+    """GTSAM Pose3 marginal ([w; v], right perturbation of T_w_i) -> slamlab [v; w]."""
+    return cov_gtsam_rot_trans[np.ix_(_PERM, _PERM)]
+
+
+class _StereoBook:
+    """Buffers stereo observations until a landmark has enough of them; builds the factors."""
+
+    def __init__(self, seq: VISequence, p: ViGraphParams) -> None:
+        self.seq, self.p = seq, p
+        c = seq.calib
+        self.K = gtsam.Cal3_S2Stereo(c.fx_px, c.fy_px, 0.0, c.cx_px, c.cy_px, c.baseline_m)
+        base = gtsam.noiseModel.Isotropic.Sigma(3, p.sigma_px)
+        self.noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(p.huber_k), base)
+        self.body_P_sensor = _pose3(seq.T_i_c)
+        if p.landmark_prior_sigma_m is not None:
+            self.lm_prior = gtsam.noiseModel.Isotropic.Sigma(3, p.landmark_prior_sigma_m)
+        self.pending: dict[int, list[tuple[int, np.ndarray]]] = {}
+        self.in_graph: set[int] = set()
+        self.stats = {"cheirality_skipped": 0, "single_observation_landmarks": 0, "stereo_factors": 0}
+
+    def factor(self, k: int, j: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
+        self.stats["stereo_factors"] += 1
+        return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(z[0], z[2], z[1]), self.noise, X(k), L(j),
+                                           self.K, self.body_P_sensor)
+
+    def usable(self, z: np.ndarray) -> np.ndarray:
+        disp = z[:, 0] - z[:, 2]
+        ok = disp >= self.p.min_disparity_px
+        depth = self.seq.calib.fx_px * self.seq.calib.baseline_m / np.where(ok, disp, 1.0)
+        return ok & (depth <= self.p.max_depth_m)
+
+    def frame(self, k: int, T_w_i_of, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        """Add frame k's observations: factors for landmarks in the graph, new landmarks when ready.
+        ``T_w_i_of(k)`` returns the current estimate of a pose (for triangulation)."""
+        ids, z = self.seq.obs_ids[k], self.seq.obs_z[k]
+        ok = self.usable(z)
+        self.stats["cheirality_skipped"] += int((~ok).sum())
+        for j, zz in zip(ids[ok].tolist(), z[ok]):
+            if j in self.in_graph:
+                graph.add(self.factor(k, j, zz))
+                continue
+            buf = self.pending.setdefault(j, [])
+            buf.append((k, zz))
+            if len(buf) >= self.p.min_observations:
+                k0, z0 = buf[0]
+                m_w, _ = landmark_from_stereo(self.seq.calib, T_w_i_of(k0) @ self.seq.T_i_c, z0[None])
+                values.insert(L(j), gtsam.Point3(*m_w[0]))
+                if self.p.landmark_prior_sigma_m is not None:
+                    graph.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(*m_w[0]), self.lm_prior))
+                for kk, zk in buf:
+                    graph.add(self.factor(kk, j, zk))
+                self.in_graph.add(j)
+                del self.pending[j]
+
+    def finish(self) -> None:
+        self.stats["single_observation_landmarks"] = sum(1 for b in self.pending.values() if len(b) < self.p.min_observations)
+
+
+def _between_noise(tau: float, p: ViGraphParams):
+    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, tau * p.sigma_w_radps), np.full(3, tau * p.sigma_v_mps)])
+
+
+def _prior_noise(p: ViGraphParams):
+    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, p.prior_sigma_rad), np.full(3, p.prior_sigma_m)])
+
+
+def _landmark_priors(values: gtsam.Values, sigma_m: float) -> gtsam.NonlinearFactorGraph:
+    g = gtsam.NonlinearFactorGraph()
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma_m)
+    for key in gtsam.KeyVector(values.keys()):
+        if gtsam.Symbol(key).chr() == ord("l"):
+            g.add(gtsam.PriorFactorPoint3(key, values.atPoint3(key), noise))
+    return g
+
+
+def _cheirality_violations(seq: VISequence, values: gtsam.Values, n_frames: int, book: _StereoBook) -> int:
+    """Observations whose final landmark estimate lies behind the camera (they stopped constraining)."""
+    bad = 0
+    for k in range(n_frames):
+        T_c_w = seq.T_c_i @ inv_se3(values.atPose3(X(k)).matrix())
+        for j in seq.obs_ids[k].tolist():
+            if j in book.in_graph and values.exists(L(j)):
+                m = values.atPoint3(L(j))
+                if (T_c_w[:3, :3] @ m + T_c_w[:3, 3])[2] <= 0:
+                    bad += 1
+    return bad
+
+
+def _result(name, kind, seq, values, steps, runtime, book, extra, marg=None, unit="frame") -> EstimatorResult:
+    n = seq.num_frames
+    poses = np.array([values.atPose3(X(k)).matrix() for k in range(n)])
+    lms = {j: np.asarray(values.atPoint3(L(j))) for j in book.in_graph if values.exists(L(j))}
+    covs = None
+    lcovs = {}
+    if marg is not None:
+        covs = np.array([to_ekf_cov(marg.marginalCovariance(X(k))) for k in range(n)])
+    extra = dict(extra)
+    extra.update(book.stats)
+    extra["landmarks_in_graph"] = len(lms)
+    extra["cheirality_violations_final"] = _cheirality_violations(seq, values, n, book)
+    return EstimatorResult(name, kind, seq.stamps_s.copy(), poses, steps, runtime, pose_covs=covs,
+                           landmarks=lms, landmark_covs=lcovs, step_unit=unit, extra=extra)
+
+
+def _marginals(graph, values):
+    try:
+        return gtsam.Marginals(graph, values)
+    except RuntimeError:
+        return None
+
+
+class _Builder:
+    """Shared frame-by-frame construction of motion factors for both graph kinds."""
+
+    def __init__(self, seq: VISequence, p: ViGraphParams, preint: bool) -> None:
+        self.seq, self.p, self.preint = seq, p, preint
+        if preint:
+            if seq.raw_imu is None or seq.v_w_i0_mps is None:
+                raise ValueError("the IMU-preintegration graph needs raw IMU (simulator dataset)")
+            imu = seq.raw_imu
+            prm = gtsam.PreintegrationCombinedParams.MakeSharedU(imu.gravity_mps2)
+            prm.setAccelerometerCovariance(np.eye(3) * imu.accel_noise_density**2)
+            prm.setGyroscopeCovariance(np.eye(3) * imu.gyro_noise_density**2)
+            prm.setBiasAccCovariance(np.eye(3) * imu.accel_bias_rw_density**2)
+            prm.setBiasOmegaCovariance(np.eye(3) * imu.gyro_bias_rw_density**2)
+            prm.setIntegrationCovariance(np.eye(3) * p.integration_sigma**2)
+            self.prm = prm
+            self.nav = gtsam.NavState(_pose3(seq.T_w_i0), seq.v_w_i0_mps)
+            self.bias = gtsam.imuBias.ConstantBias()
+            self.imu_k = 0
+
+    def initial(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        seq, p = self.seq, self.p
+        graph.add(gtsam.PriorFactorPose3(X(0), _pose3(seq.T_w_i0), _prior_noise(p)))
+        values.insert(X(0), _pose3(seq.T_w_i0))
+        if self.preint:
+            graph.add(gtsam.PriorFactorVector(V(0), seq.v_w_i0_mps, gtsam.noiseModel.Isotropic.Sigma(3, p.velocity_prior_sigma_mps)))
+            graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(
+                np.r_[np.full(3, p.bias_prior_sigma_accel_mps2), np.full(3, p.bias_prior_sigma_gyro_radps)])))
+            values.insert(V(0), seq.v_w_i0_mps)
+            values.insert(B(0), gtsam.imuBias.ConstantBias())
+
+    def motion(self, k: int, T_prev: np.ndarray, graph, values, nav_prev=None, bias_prev=None) -> np.ndarray:
+        """Add the factor(s) from frame k-1 to k and initial values of frame k; returns the guess T_w_i(k)."""
+        seq, p = self.seq, self.p
+        tau = seq.stamps_s[k] - seq.stamps_s[k - 1]
+        if not self.preint:
+            u = np.r_[seq.linear_velocity_mps[k - 1], seq.angular_velocity_radps[k - 1]]
+            E = exp_se3(tau * u)
+            graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), _pose3(E), _between_noise(tau, p)))
+            guess = T_prev @ E
+            values.insert(X(k), _pose3(guess))
+            return guess
+        imu = seq.raw_imu
+        pim = gtsam.PreintegratedCombinedMeasurements(self.prm, bias_prev if bias_prev is not None else self.bias)
+        t0, t1 = seq.stamps_s[k - 1], seq.stamps_s[k]
+        st = imu.stamps_s
+        i = self.imu_k
+        while i + 1 < len(st) and st[i] < t1 - 1e-9:
+            if st[i] >= t0 - 1e-9:
+                dt = min(st[i + 1], t1) - st[i]
+                if dt > 0:
+                    pim.integrateMeasurement(imu.accel_mps2[i], imu.gyro_radps[i], dt)
+            i += 1
+        self.imu_k = i
+        graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
+        nav = nav_prev if nav_prev is not None else self.nav
+        b = bias_prev if bias_prev is not None else self.bias
+        pred = pim.predict(nav, b)
+        values.insert(X(k), pred.pose())
+        values.insert(V(k), pred.velocity())
+        values.insert(B(k), b)
+        self.nav = pred
+        return pred.pose().matrix()
+
+
+class ViIsam2(Estimator):
+    kind = "gtsam_isam2"
+
+    def __init__(self, name: str, params: ViGraphParams, preintegration: bool = False) -> None:
+        super().__init__(name)
+        self.p, self.preint = params, preintegration
+        if preintegration:
+            self.kind = "gtsam_isam2_preint"
+
+    def _new_isam(self) -> gtsam.ISAM2:
+        ip = gtsam.ISAM2Params()
+        ip.setRelinearizeThreshold(self.p.relinearize_threshold)
+        ip.relinearizeSkip = self.p.relinearize_skip
+        return gtsam.ISAM2(ip)
+
+    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
+        p = self.p
+        t_start = time.perf_counter()
+        seq = seq.subsample_features(p.max_features_per_frame)
+        n = seq.num_frames
+        isam = self._new_isam()
+        book = _StereoBook(seq, p)
+        builder = _Builder(seq, p, self.preint)
+        full_graph, full_values = gtsam.NonlinearFactorGraph(), gtsam.Values()  # for recovery only
+        steps = np.zeros(n)
+        online = np.zeros((n, 4, 4))
+        recoveries = 0
+        for k in range(n):
+            ts = time.perf_counter()
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            if k == 0:
+                builder.initial(graph, values)
+                guess = seq.T_w_i0
+            else:
+                nav_prev = bias_prev = None
+                if self.preint:
+                    nav_prev = gtsam.NavState(isam.calculateEstimatePose3(X(k - 1)),
+                                              isam.calculateEstimateVector(V(k - 1)))
+                    bias_prev = isam.calculateEstimateConstantBias(B(k - 1))
+                guess = builder.motion(k, online[k - 1], graph, values, nav_prev, bias_prev)
+
+            def pose_of(kk: int, _guess=guess, _k=k) -> np.ndarray:
+                return _guess if kk == _k else isam.calculateEstimatePose3(X(kk)).matrix()
+
+            book.frame(k, pose_of, graph, values)
+            full_graph.push_back(graph)
+            full_values.insert(values)
+            try:
+                isam.update(graph, values)
+            except RuntimeError:
+                # under-determined system: rebuild from everything so far with weak landmark priors
+                recoveries += 1
+                isam = self._new_isam()
+                g = gtsam.NonlinearFactorGraph(full_graph)
+                g.push_back(_landmark_priors(full_values, p.fallback_landmark_sigma_m))
+                isam.update(g, full_values)
+            online[k] = isam.calculateEstimatePose3(X(k)).matrix()
+            steps[k] = time.perf_counter() - ts
+            if on_step:
+                on_step()
+        book.finish()
+        current = isam.calculateEstimate()
+        runtime = time.perf_counter() - t_start
+        marg = _marginals(full_graph, current) if p.compute_marginals else None
+        res = _result(self.name, self.kind, seq, current, steps, runtime, book,
+                      {"indeterminant_recoveries": recoveries,
+                       "online_ate_note": "poses = final smoothed estimate; extra.online_poses = filtered"}, marg)
+        res.extra["online_final_position_m"] = online[-1, :3, 3].tolist()
+        self.online_poses = online
+        return res
+
+
+class ViBatch(Estimator):
+    kind = "gtsam_batch"
+
+    def __init__(self, name: str, params: ViGraphParams, preintegration: bool = False) -> None:
+        super().__init__(name)
+        self.p, self.preint = params, preintegration
+        if preintegration:
+            self.kind = "gtsam_batch_preint"
+
+    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
+        p = self.p
+        t_start = time.perf_counter()
+        seq = seq.subsample_features(p.max_features_per_frame)
+        n = seq.num_frames
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        book = _StereoBook(seq, p)
+        builder = _Builder(seq, p, self.preint)
+        builder.initial(graph, values)
+        guesses = [seq.T_w_i0]
+        for k in range(n):
+            if k > 0:
+                guesses.append(builder.motion(k, guesses[-1], graph, values))
+            book.frame(k, lambda kk: guesses[kk], graph, values)
+        book.finish()
+        lm_params = gtsam.LevenbergMarquardtParams()
+        lm_params.setMaxIterations(p.batch_max_iterations)
+        recoveries = 0
+        ts = time.perf_counter()
+        try:
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params)
+            current = opt.optimize()
+        except RuntimeError:
+            recoveries += 1
+            graph.push_back(_landmark_priors(values, p.fallback_landmark_sigma_m))
+            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params)
+            current = opt.optimize()
+        iters = max(int(opt.iterations()), 1)
+        steps = [(time.perf_counter() - ts) / iters] * iters  # mean time per LM iteration
+        if on_step:
+            on_step()
+        runtime = time.perf_counter() - t_start
+        marg = _marginals(graph, current) if p.compute_marginals else None
+        return _result(self.name, self.kind, seq, current, np.array(steps), runtime, book,
+                       {"indeterminant_recoveries": recoveries, "lm_iterations": iters,
+                        "final_error": float(graph.error(current))}, marg, unit="LM iteration")

@@ -1,0 +1,191 @@
+"""Stereo-camera observation model of the ECE 276A visual-inertial SLAM report, vectorised over points.
+
+Model (report eq. 17/18, with the stereo matrix's third row corrected to ``[fsu, 0, cu, -fsu*b]``)::
+
+    z = K_s @ pi(T_c_w @ m_h),   K_s = [[fsu, 0, cu, 0],
+                                        [0, fsv, cv, 0],
+                                        [fsu, 0, cu, -fsu*b],
+                                        [0, fsv, cv, 0]],
+    pi(q) = q / q[2],            z = (uL, vL, uR, vR) in pixels,
+
+with ``m_h = [m; 1]`` the homogeneous world point and ``T_c_w = T_c_i @ T_i_w``.
+
+Pose convention (the one used by the EKF, :mod:`app.estimators.vi_ekf`):
+the state's pose is the IMU pose ``T_w_i`` (IMU -> world); its error ``delta = [v; w]`` (6,) is a LEFT
+perturbation of the inverse pose, ``T_i_w = exp(hat(delta)) @ mean(T_i_w)``, which is the same as a
+right perturbation of ``T_w_i`` with the opposite sign, ``T_w_i = mean(T_w_i) @ exp(-hat(delta))``.
+With this choice the report's pose Jacobian holds literally,
+``dz/ddelta = K_s dpi/dq(T_c_w m_h) T_c_i odot(T_i_w m_h)``, and so does its prediction
+``Sigma' = exp(-tau curly_hat(u)) Sigma exp(-tau curly_hat(u))^T + W`` (the sign of delta does not change
+a covariance). Covariances are therefore those of a body-frame (right) perturbation of ``T_w_i``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+
+@dataclass(frozen=True)
+class StereoCalib:
+    """Rectified stereo pair: left-camera intrinsics (pixels) and baseline (metres, right camera at +x)."""
+
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    baseline_m: float
+
+    @property
+    def K_s(self) -> np.ndarray:
+        return stereo_matrix(self.fx_px, self.fy_px, self.cx_px, self.cy_px, self.baseline_m)
+
+    @classmethod
+    def from_K(cls, K: np.ndarray, baseline_m: float) -> StereoCalib:
+        K = np.asarray(K, dtype=float)
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), float(baseline_m))
+
+
+def stereo_matrix(fsu: float, fsv: float, cu: float, cv: float, b_m: float) -> np.ndarray:
+    """4x4 stereo projection matrix ``K_s`` (pixels; ``b_m`` in metres)."""
+    return np.array(
+        [
+            [fsu, 0.0, cu, 0.0],
+            [0.0, fsv, cv, 0.0],
+            [fsu, 0.0, cu, -fsu * b_m],
+            [0.0, fsv, cv, 0.0],
+        ]
+    )
+
+
+def homogeneous(p: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 4) with a trailing 1."""
+    p = np.atleast_2d(np.asarray(p, dtype=float))
+    return np.hstack([p, np.ones((p.shape[0], 1))])
+
+
+def pi(q: np.ndarray) -> np.ndarray:
+    """Projection ``q / q_3`` (third component, index 2) of (N, 4) homogeneous camera points."""
+    q = np.atleast_2d(q)
+    return q / q[:, 2:3]
+
+
+def dpi_dq(q: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) Jacobian of :func:`pi`: ``(I - pi(q) e3^T) / q_3``."""
+    q = np.atleast_2d(q)
+    n = q.shape[0]
+    J = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    J[:, :, 2] -= q / q[:, 2:3]
+    return J / q[:, 2, None, None]
+
+
+def project(K_s: np.ndarray, T_c_w: np.ndarray, m_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Predicted stereo pixels of world points. Returns ``(z (N, 4), q (N, 4))``, q = camera point."""
+    q = homogeneous(m_w) @ np.asarray(T_c_w).T
+    return pi(q) @ K_s.T, q
+
+
+def triangulate(calib: StereoCalib, z: np.ndarray) -> np.ndarray:
+    """Camera-frame points (N, 3) from stereo pixels (N, 4); inverse of projection for ``vL == vR``.
+
+    Uses ``uL, vL, uR`` (``vR`` is redundant in a rectified pair). Disparity ``uL - uR`` must be > 0;
+    non-positive disparities give inf/negative depths — filter them before calling.
+    """
+    z = np.atleast_2d(np.asarray(z, dtype=float))
+    disparity_px = z[:, 0] - z[:, 2]
+    depth_m = calib.fx_px * calib.baseline_m / disparity_px
+    x = (z[:, 0] - calib.cx_px) * depth_m / calib.fx_px
+    y = (z[:, 1] - calib.cy_px) * depth_m / calib.fy_px
+    return np.stack([x, y, depth_m], axis=1)
+
+
+def triangulate_jacobian(calib: StereoCalib, z: np.ndarray) -> np.ndarray:
+    """(N, 3, 4) Jacobian of :func:`triangulate` wrt ``(uL, vL, uR, vR)`` (zero column for vR)."""
+    z = np.atleast_2d(np.asarray(z, dtype=float))
+    fx, fy, cx, cy, b = calib.fx_px, calib.fy_px, calib.cx_px, calib.cy_px, calib.baseline_m
+    d = z[:, 0] - z[:, 2]
+    depth = fx * b / d
+    dD_duL = -fx * b / d**2
+    dD_duR = fx * b / d**2
+    n = z.shape[0]
+    J = np.zeros((n, 3, 4))
+    J[:, 2, 0] = dD_duL
+    J[:, 2, 2] = dD_duR
+    ux = (z[:, 0] - cx) / fx
+    vy = (z[:, 1] - cy) / fy
+    J[:, 0, 0] = depth / fx + ux * dD_duL
+    J[:, 0, 2] = ux * dD_duR
+    J[:, 1, 0] = vy * dD_duL
+    J[:, 1, 1] = depth / fy
+    J[:, 1, 2] = vy * dD_duR
+    return J
+
+
+def odot_batch(p_h: np.ndarray) -> np.ndarray:
+    """(N, 4, 6) ``odot`` of homogeneous points (N, 4): ``hat(xi) @ p == odot(p) @ xi``."""
+    p_h = np.atleast_2d(p_h)
+    n = p_h.shape[0]
+    M = np.zeros((n, 4, 6))
+    M[:, 0, 0] = M[:, 1, 1] = M[:, 2, 2] = p_h[:, 3]
+    s = p_h[:, :3]
+    # -hat3(s)
+    M[:, 0, 4] = s[:, 2]
+    M[:, 0, 5] = -s[:, 1]
+    M[:, 1, 3] = -s[:, 2]
+    M[:, 1, 5] = s[:, 0]
+    M[:, 2, 3] = s[:, 1]
+    M[:, 2, 4] = -s[:, 0]
+    return M
+
+
+def jacobian_landmark(K_s: np.ndarray, T_c_w: np.ndarray, m_w: np.ndarray) -> np.ndarray:
+    """(N, 4, 3) ``dz/dm = K_s dpi/dq(q) T_c_w P^T`` (report eq. 19)."""
+    q = homogeneous(m_w) @ np.asarray(T_c_w).T
+    return K_s @ dpi_dq(q) @ np.asarray(T_c_w)[:, :3]
+
+
+def jacobian_pose(K_s: np.ndarray, T_c_i: np.ndarray, T_i_w: np.ndarray, m_w: np.ndarray) -> np.ndarray:
+    """(N, 4, 6) ``dz/ddelta`` for the left perturbation ``T_i_w <- exp(hat(delta)) T_i_w`` (report eq. 21).
+
+    ``K_s dpi/dq(T_c_i T_i_w m) T_c_i odot(T_i_w m)``; delta = [v; w]. See the module docstring for the
+    equivalent right perturbation of ``T_w_i`` (opposite sign).
+    """
+    p_i = homogeneous(m_w) @ np.asarray(T_i_w).T
+    q = p_i @ np.asarray(T_c_i).T
+    return K_s @ dpi_dq(q) @ np.asarray(T_c_i) @ odot_batch(p_i)
+
+
+def landmark_from_stereo(
+    calib: StereoCalib, T_w_c: np.ndarray, z: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) and d m_w / d z (N, 3, 4) from stereo pixels seen by a camera at ``T_w_c``."""
+    p_c = triangulate(calib, z)
+    R_w_c = np.asarray(T_w_c)[:3, :3]
+    m_w = p_c @ R_w_c.T + np.asarray(T_w_c)[:3, 3]
+    return m_w, R_w_c @ triangulate_jacobian(calib, z)
+
+
+def landmark_pose_jacobian(T_w_i: np.ndarray, p_i: np.ndarray) -> np.ndarray:
+    """(N, 3, 6) d m_w / d delta of ``m_w = T_w_i p_i`` for the EKF's pose error (module docstring).
+
+    ``T_w_i = mean @ exp(-hat(delta))`` gives ``m_w ~ mean (p_i - odot(p_i) delta)``, i.e.
+    ``-R_w_i [I, -hat3(p_i)]``.
+    """
+    p_i = np.atleast_2d(p_i)
+    R = np.asarray(T_w_i)[:3, :3]
+    n = p_i.shape[0]
+    J = np.zeros((n, 3, 6))
+    J[:, :, :3] = -R
+    J[:, :, 3:] = R @ hat3_batch(p_i[:, :3])
+    return J
+
+
+def hat3_batch(w: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) skew matrices of (N, 3) vectors."""
+    w = np.atleast_2d(w)
+    H = np.zeros((w.shape[0], 3, 3))
+    H[:, 0, 1], H[:, 0, 2] = -w[:, 2], w[:, 1]
+    H[:, 1, 0], H[:, 1, 2] = w[:, 2], -w[:, 0]
+    H[:, 2, 0], H[:, 2, 1] = -w[:, 1], w[:, 0]
+    return H
