@@ -148,6 +148,8 @@ def test_state_grows_with_late_landmarks_and_capacity_growth_is_transparent():
     assert [small.landmark_slots[i] for i in first_seen] == list(range(3, 3 + 2 * n, 2))
     np.testing.assert_allclose(r_small.poses, r_big.poses, atol=EXACT)
     np.testing.assert_allclose(small.P, big.P, atol=EXACT)
+    np.testing.assert_array_equal(small.P, small.P.T)  # symmetric bit for bit after 60 steps
+    assert np.all(np.linalg.eigvalsh(small.P) > 0)
     assert r_small.poses.shape == (61, 3) and r_small.pose_covs.shape == (61, 3, 3)
     assert r_small.step_s.shape == (60,) and np.all(r_small.step_s > 0)
     for lid, cov in r_small.landmark_covs.items():

@@ -12,7 +12,9 @@ id -> slot map keeps the association). Per step:
 * correction: all other measurements of the step stacked into ONE update with innovation
   ``wrap(z - h(x))``; H is sparse (robot columns + 2 columns per observed landmark), so ``P H^T``
   costs O(n M) and the covariance update ``P - W W^T`` (``W = P H^T L^-T``, ``S = L L^T``) costs
-  O(n^2 M); the only factorisation is of the 2M x 2M innovation covariance S. P is symmetrised after.
+  O(n^2 M); the only factorisation is of the 2M x 2M innovation covariance S. Every block update
+  is exactly symmetric (``W W^T`` via BLAS syrk), so P stays exactly symmetric without an O(n^2)
+  symmetrisation pass (tested bit for bit).
 
 See ``docs/planar_models.md``.
 """
@@ -154,7 +156,8 @@ class PlanarEKF(Estimator):
         gx, gy = -t * s, t * c
         p_rr = p[:3, :3]
         g = np.array([[1.0, 0.0, gx], [0.0, 1.0, gy], [0.0, 0.0, 1.0]])
-        p[:3, :3] = g @ p_rr @ g.T + self._q
+        p_rr_new = g @ p_rr @ g.T + self._q
+        p[:3, :3] = 0.5 * (p_rr_new + p_rr_new.T)  # keeps P exactly symmetric
         if d > ROBOT_DIM:
             cross = p[:3, 3:d]
             cross[0] += gx * cross[2]
@@ -251,10 +254,11 @@ class PlanarEKF(Estimator):
             raise ValueError(f"EKF innovation covariance is not positive definite ({err})") from err
         x[:d] += pht @ cho_solve(chol, nu, check_finite=False)
         x[2] = wrap_angle(x[2])
-        # P -= W W^T with W = P H^T L^-T  (= K S K^T); O(n^2 m)
-        w = solve_triangular(chol[0], pht.T, lower=True, check_finite=False)  # (2m x d) = L^-1 H P
+        # P -= W^T W with W = L^-1 H P (2m x d), i.e. K S K^T; O(n^2 m). numpy evaluates ``w.T @ w``
+        # with BLAS syrk and mirrors the triangle, so the update is exactly symmetric and P stays
+        # exactly symmetric (a full symmetrisation pass would cost more than the update itself).
+        w = np.ascontiguousarray(solve_triangular(chol[0], pht.T, lower=True, check_finite=False))
         pv -= w.T @ w
-        pv[:] = 0.5 * (pv + pv.T)
 
     # ------------------------------------------------------------------------------------ run
     def run(self, sequence: PlanarSequence, on_step: StepCallback | None = None) -> EstimatorResult:
