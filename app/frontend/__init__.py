@@ -1,0 +1,1 @@
+"""RGB-D frontend: image pyramids, direct image alignment, keyframe visual odometry."""

@@ -1,0 +1,522 @@
+"""Numba kernels of direct (photometric + optional geometric) RGB-D image alignment.
+
+Conventions (shared with ``factors.se3`` and ``app.frontend.direct_alignment``):
+
+- pixel coordinates ``(u, v)`` = (column, row), 0-based, the centre of the top-left pixel is ``(0, 0)``;
+  ``u = fx X/Z + cx``, ``v = fy Y/Z + cy``;
+- ``T`` (4x4) maps reference-camera points into the target camera (``T_t_r``);
+- a twist is ``xi = [v; w]``; increments are left-multiplied: ``T <- exp(delta^) T``.
+
+Photometric residual of a reference pixel p with valid depth ``Z_r(p)``::
+
+    P  = Z_r(p) K^-1 [p; 1]          (reference camera)
+    P' = T P = [X, Y, Z]             (target camera)
+    r  = I_t(pi(P')) - I_r(p)
+
+Its Jacobian wrt the left increment: ``d P' / d delta = [I_3, -hat(P')]`` (because
+``exp(delta^) P' ~= P' + v + w x P'``), so for any scalar residual whose derivative wrt P' is the row
+``q = dr/dP'`` the 1x6 Jacobian is ``[q, P' x q]`` (``-q hat(P') = (P' x q)^T``). For the photometric term
+``q = [gx fx/Z, gy fy/Z, -(gx fx X + gy fy Y)/Z^2]`` with ``(gx, gy)`` the target image gradient at the
+warped position. The optional depth residual ``r_d = Z_t(pi(P')) - Z`` has
+``q = [zx fx/Z, zy fy/Z, -(zx fx X + zy fy Y)/Z^2 - 1]`` with ``(zx, zy)`` the target depth gradient.
+
+Image gradients are central differences (one-sided at the border), interpolated bilinearly at the warped
+position, as in the TUM exercise and DVO. A warp is valid when the projected point lies inside
+``[0, W-1] x [0, H-1]`` and ``Z > MIN_DEPTH_M``; the depth term additionally needs the four target depth
+neighbours valid (> 0) and a finite depth gradient.
+
+Robust weights take the residual divided by its scale, ``x = r / sigma``:
+Huber ``w = 1 if |x| <= k else k/|x|``; Student-t ``w = (nu + 1) / (nu + x^2)`` (Kerl et al., DVO 2013).
+
+Kernels never allocate per pixel and never call back into Python; per-pixel loops are ``prange`` loops.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+MIN_DEPTH_M = 1e-3  # warped points closer than this (or behind the camera) are invalid
+
+ROBUST_NONE = 0
+ROBUST_HUBER = 1
+ROBUST_STUDENT_T = 2
+
+FLAG_PHOTO = np.uint8(1)  # the photometric residual of this pixel is valid
+FLAG_DEPTH = np.uint8(2)  # the depth residual of this pixel is valid
+
+# layout of one accumulation row: 21 upper-triangular H entries, 6 g entries, then sums/counts
+_N_ACC = 32
+_I_SWRR_PHOTO = 27
+_I_SWRR_DEPTH = 28
+_I_N_PHOTO = 29
+_I_N_DEPTH = 30
+_ZERO27 = (0.0,) * 27
+
+
+# ----------------------------------------------------------------------------------- robust weights
+
+
+@njit(cache=True)
+def huber_weight(x: float, k: float) -> float:
+    """IRLS weight of the Huber loss for a scale-normalised residual x (threshold k)."""
+    a = abs(x)
+    if a <= k:
+        return 1.0
+    return k / a
+
+
+@njit(cache=True)
+def student_t_weight(x: float, nu: float) -> float:
+    """IRLS weight of the Student-t loss (nu degrees of freedom) for a scale-normalised residual x."""
+    return (nu + 1.0) / (nu + x * x)
+
+
+@njit(cache=True)
+def robust_weight(kind: int, x: float, param: float) -> float:
+    """``kind`` is ROBUST_NONE | ROBUST_HUBER (param = k) | ROBUST_STUDENT_T (param = nu)."""
+    if kind == ROBUST_HUBER:
+        return huber_weight(x, param)
+    if kind == ROBUST_STUDENT_T:
+        return student_t_weight(x, param)
+    return 1.0
+
+
+# ------------------------------------------------------------------------------------ image helpers
+
+
+@njit(cache=True, parallel=True)
+def image_gradients(img):
+    """Central-difference gradients ``(gx, gy)`` of a 2-D image (one-sided differences at the border)."""
+    h, w = img.shape
+    gx = np.zeros((h, w), dtype=np.float32)
+    gy = np.zeros((h, w), dtype=np.float32)
+    for y in prange(h):
+        ym = max(y - 1, 0)
+        yp = min(y + 1, h - 1)
+        sy = 1.0 / max(yp - ym, 1)
+        for x in range(w):
+            xm = max(x - 1, 0)
+            xp = min(x + 1, w - 1)
+            gx[y, x] = (img[y, xp] - img[y, xm]) / max(xp - xm, 1)
+            gy[y, x] = (img[yp, x] - img[ym, x]) * sy
+    return gx, gy
+
+
+@njit(cache=True, parallel=True)
+def depth_gradients(depth):
+    """Central-difference gradients of a depth image [m/px]; NaN where a needed neighbour is invalid (<= 0).
+
+    One-sided differences at the image border and next to a single invalid neighbour are NOT used: at a
+    depth edge the gradient is meaningless, so the depth term simply drops such pixels.
+    """
+    h, w = depth.shape
+    gx = np.full((h, w), np.nan, dtype=np.float32)
+    gy = np.full((h, w), np.nan, dtype=np.float32)
+    for y in prange(1, h - 1):
+        for x in range(1, w - 1):
+            if depth[y, x] <= 0.0:
+                continue
+            a = depth[y, x - 1]
+            b = depth[y, x + 1]
+            if a > 0.0 and b > 0.0:
+                gx[y, x] = 0.5 * (b - a)
+            a = depth[y - 1, x]
+            b = depth[y + 1, x]
+            if a > 0.0 and b > 0.0:
+                gy[y, x] = 0.5 * (b - a)
+    return gx, gy
+
+
+@njit(cache=True)
+def bilinear(img, x: float, y: float) -> float:
+    """Bilinear interpolation at (x, y); the caller guarantees ``0 <= x <= W-1``, ``0 <= y <= H-1``."""
+    h, w = img.shape
+    x0 = min(int(x), w - 2)
+    y0 = min(int(y), h - 2)
+    ax = x - x0
+    ay = y - y0
+    top = (1.0 - ax) * img[y0, x0] + ax * img[y0, x0 + 1]
+    bot = (1.0 - ax) * img[y0 + 1, x0] + ax * img[y0 + 1, x0 + 1]
+    return (1.0 - ay) * top + ay * bot
+
+
+@njit(cache=True)
+def bilinear_depth(depth, x: float, y: float) -> float:
+    """Bilinear depth at (x, y), NaN unless all four neighbours are valid (> 0)."""
+    h, w = depth.shape
+    x0 = min(int(x), w - 2)
+    y0 = min(int(y), h - 2)
+    d00 = depth[y0, x0]
+    d01 = depth[y0, x0 + 1]
+    d10 = depth[y0 + 1, x0]
+    d11 = depth[y0 + 1, x0 + 1]
+    if d00 <= 0.0 or d01 <= 0.0 or d10 <= 0.0 or d11 <= 0.0:
+        return np.nan
+    ax = x - x0
+    ay = y - y0
+    return (1.0 - ay) * ((1.0 - ax) * d00 + ax * d01) + ay * ((1.0 - ax) * d10 + ax * d11)
+
+
+@njit(cache=True)
+def backproject(gray, depth, fx: float, fy: float, cx: float, cy: float):
+    """Points ``(N, 3)`` [m] of every pixel with valid depth (row-major order), their intensities ``(N,)``
+    and pixel coordinates ``(N, 2)`` as (u, v)."""
+    h, w = depth.shape
+    n = 0
+    for y in range(h):
+        for x in range(w):
+            if depth[y, x] > 0.0:
+                n += 1
+    pts = np.empty((n, 3), dtype=np.float64)
+    inten = np.empty(n, dtype=np.float64)
+    pix = np.empty((n, 2), dtype=np.float64)
+    i = 0
+    for y in range(h):
+        for x in range(w):
+            z = depth[y, x]
+            if z > 0.0:
+                pts[i, 0] = (x - cx) / fx * z
+                pts[i, 1] = (y - cy) / fy * z
+                pts[i, 2] = z
+                inten[i] = gray[y, x]
+                pix[i, 0] = x
+                pix[i, 1] = y
+                i += 1
+    return pts, inten, pix
+
+
+# --------------------------------------------------------------------------------- warp + residual
+
+
+@njit(cache=True, parallel=True)
+def pack_target(gray, gx, gy):
+    """Interleave a target image and its gradients as ``(H, W, 4)`` float32 ``[I, gx, gy, 0]``: one bilinear
+    look-up then reads two contiguous 32-byte runs instead of twelve scattered values."""
+    h, w = gray.shape
+    out = np.zeros((h, w, 4), dtype=np.float32)
+    for y in prange(h):
+        for x in range(w):
+            out[y, x, 0] = gray[y, x]
+            out[y, x, 1] = gx[y, x]
+            out[y, x, 2] = gy[y, x]
+    return out
+
+
+@njit(cache=True, inline="always")
+def _bilinear3(tp, x, y):
+    """Bilinear (I, gx, gy) from a packed target at (x, y) inside ``[0, W-1] x [0, H-1]``."""
+    h = tp.shape[0]
+    w = tp.shape[1]
+    x0 = min(int(x), w - 2)
+    y0 = min(int(y), h - 2)
+    ax = x - x0
+    ay = y - y0
+    w00 = (1.0 - ax) * (1.0 - ay)
+    w01 = ax * (1.0 - ay)
+    w10 = (1.0 - ax) * ay
+    w11 = ax * ay
+    i = w00 * tp[y0, x0, 0] + w01 * tp[y0, x0 + 1, 0] + w10 * tp[y0 + 1, x0, 0] + w11 * tp[y0 + 1, x0 + 1, 0]
+    gx = w00 * tp[y0, x0, 1] + w01 * tp[y0, x0 + 1, 1] + w10 * tp[y0 + 1, x0, 1] + w11 * tp[y0 + 1, x0 + 1, 1]
+    gy = w00 * tp[y0, x0, 2] + w01 * tp[y0, x0 + 1, 2] + w10 * tp[y0 + 1, x0, 2] + w11 * tp[y0 + 1, x0 + 1, 2]
+    return i, gx, gy
+
+
+@njit(cache=True, inline="always")
+def _warp_pixel(px, py, pz, ref_i, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth):
+    """Warp one reference point: returns ``(flag, Z', r, q0, q1, q2, rd, d0, d1, d2, X, Y)`` with
+    ``q = dr/dP'`` and ``d = dr_d/dP'`` (see the module docstring); flag 0 = invalid."""
+    X = T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3]
+    Y = T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3]
+    Z = T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3]
+    if not Z > MIN_DEPTH_M:
+        return 0, Z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, X, Y
+    iz = 1.0 / Z
+    u = fx * X * iz + cx
+    v = fy * Y * iz + cy
+    if not (u >= 0.0 and u <= tp.shape[1] - 1.0 and v >= 0.0 and v <= tp.shape[0] - 1.0):  # rejects NaN
+        return 0, Z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, X, Y
+    it, gx, gy = _bilinear3(tp, u, v)
+    a = gx * fx * iz
+    b = gy * fy * iz
+    q2 = -(a * X + b * Y) * iz
+    flag = 1
+    rd = 0.0
+    d0 = 0.0
+    d1 = 0.0
+    d2 = 0.0
+    if use_depth:
+        zt = bilinear_depth(depth_t, u, v)
+        if zt == zt:
+            zx = bilinear(dzx_t, u, v)
+            zy = bilinear(dzy_t, u, v)
+            if zx == zx and zy == zy:
+                rd = zt - Z
+                d0 = zx * fx * iz
+                d1 = zy * fy * iz
+                d2 = -(d0 * X + d1 * Y) * iz - 1.0
+                flag = 3
+    return flag, Z, it - ref_i, a, b, q2, rd, d0, d1, d2, X, Y
+
+
+@njit(cache=True)
+def _jacobian_row(q0: float, q1: float, q2: float, X: float, Y: float, Z: float, out, i: int) -> None:
+    """out[i] = [q, P' x q]: the 1x6 Jacobian of a residual with dr/dP' = q under T <- exp(delta^) T."""
+    out[i, 0] = q0
+    out[i, 1] = q1
+    out[i, 2] = q2
+    out[i, 3] = Y * q2 - Z * q1
+    out[i, 4] = Z * q0 - X * q2
+    out[i, 5] = X * q1 - Y * q0
+
+
+@njit(cache=True, parallel=True)
+def warp_residuals(
+    pts, ref_int, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth, r, J, rd, Jd, zw, flags,
+):
+    """Warp every reference point with T, fill residuals, Jacobians and validity flags (in place).
+
+    pts (N, 3) reference-camera points, ref_int (N,) their intensities; ``fx..cy`` the TARGET intrinsics;
+    tp the packed target ``[I, gx, gy]`` (:func:`pack_target`); depth_t/dzx_t/dzy_t the target depth [m]
+    and its gradients (only read when ``use_depth``). Outputs: r (N,) photometric residual, J (N, 6),
+    rd (N,) depth residual [m], Jd (N, 6), zw (N,) transformed depth Z' [m], flags (N,) uint8
+    (FLAG_PHOTO | FLAG_DEPTH). Returns the number of pixels with a valid photometric residual.
+    """
+    n = pts.shape[0]
+    count = 0
+    for i in prange(n):
+        flag, Z, e, q0, q1, q2, ed, d0, d1, d2, X, Y = _warp_pixel(
+            pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
+            use_depth,
+        )
+        flags[i] = flag
+        zw[i] = Z
+        if flag == 0:
+            continue
+        r[i] = e
+        _jacobian_row(q0, q1, q2, X, Y, Z, J, i)
+        if flag & 2:
+            rd[i] = ed
+            _jacobian_row(d0, d1, d2, X, Y, Z, Jd, i)
+        count += 1
+    return count
+
+
+@njit(cache=True, inline="always")
+def _acc_row(s, q0, q1, q2, X, Y, Z, e, ws):
+    """Return the 27-tuple s (21 upper-triangular H entries row by row, then 6 g entries) plus
+    ``ws J^T J`` and ``ws J^T e`` for ``J = [q, P' x q]``. A tuple (not an array) keeps the running sums
+    in registers inside the pixel loop."""
+    j0 = q0
+    j1 = q1
+    j2 = q2
+    j3 = Y * q2 - Z * q1
+    j4 = Z * q0 - X * q2
+    j5 = X * q1 - Y * q0
+    w0 = ws * j0
+    w1 = ws * j1
+    w2 = ws * j2
+    w3 = ws * j3
+    w4 = ws * j4
+    w5 = ws * j5
+    return (
+        s[0] + w0 * j0, s[1] + w0 * j1, s[2] + w0 * j2,
+        s[3] + w0 * j3, s[4] + w0 * j4, s[5] + w0 * j5,
+        s[6] + w1 * j1, s[7] + w1 * j2, s[8] + w1 * j3,
+        s[9] + w1 * j4, s[10] + w1 * j5, s[11] + w2 * j2,
+        s[12] + w2 * j3, s[13] + w2 * j4, s[14] + w2 * j5,
+        s[15] + w3 * j3, s[16] + w3 * j4, s[17] + w3 * j5,
+        s[18] + w4 * j4, s[19] + w4 * j5, s[20] + w5 * j5,
+        s[21] + w0 * e, s[22] + w1 * e, s[23] + w2 * e,
+        s[24] + w3 * e, s[25] + w4 * e, s[26] + w5 * e,
+    )
+
+
+@njit(cache=True, parallel=True)
+def warp_accumulate(
+    pts, ref_int, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth,
+    robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m, nchunks,
+):
+    """Fused warp + robust weighting + normal equations in ONE pass, nothing stored per pixel.
+
+    Weights use the given photometric scale ``sigma_photo`` (e.g. from the previous iteration); the
+    returned ``sw_photo = sum w r^2`` divided by ``n_photo`` is the next fixed-point iterate of the
+    Student-t scale (and with robust 'none' the mean squared residual). Same normalisation and outputs
+    as :func:`accumulate_normal_equations`.
+    """
+    n = pts.shape[0]
+    acc = np.zeros((nchunks, _N_ACC), dtype=np.float64)
+    chunk = (n + nchunks - 1) // nchunks
+    inv_sp = 1.0 / sigma_photo if sigma_photo > 0.0 else 1.0
+    inv_s2 = inv_sp * inv_sp
+    for c in prange(nchunks):
+        s = _ZERO27
+        sw_p = 0.0
+        sw_d = 0.0
+        n_p = 0
+        n_d = 0
+        for i in range(c * chunk, min(n, c * chunk + chunk)):
+            flag, Z, e, q0, q1, q2, ed, d0, d1, d2, X, Y = _warp_pixel(
+                pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
+                use_depth,
+            )
+            if flag == 0:
+                continue
+            wgt = robust_weight(robust_kind, e * inv_sp, robust_param)
+            sw_p += wgt * e * e
+            n_p += 1
+            s = _acc_row(s, q0, q1, q2, X, Y, Z, e, wgt * inv_s2)
+            if flag & 2:
+                inv_sd = 1.0 / (depth_sigma_m * Z * Z)
+                wgt = robust_weight(robust_kind, ed * inv_sd, robust_param)
+                ws = depth_weight * wgt * inv_sd * inv_sd
+                sw_d += ws * ed * ed
+                n_d += 1
+                s = _acc_row(s, d0, d1, d2, X, Y, Z, ed, ws)
+        for k in range(27):
+            acc[c, k] = s[k]
+        acc[c, _I_SWRR_PHOTO] = sw_p
+        acc[c, _I_SWRR_DEPTH] = sw_d
+        acc[c, _I_N_PHOTO] = n_p
+        acc[c, _I_N_DEPTH] = n_d
+    return _reduce(acc)
+
+
+# ------------------------------------------------------------------------------------ robust scale
+
+
+@njit(cache=True, parallel=True)
+def _weighted_sq_sum_student(r, flags, bit, nu, lam):
+    s = 0.0
+    n = 0
+    for i in prange(r.shape[0]):
+        if flags[i] & bit:
+            e2 = r[i] * r[i]
+            s += e2 * (nu + 1.0) / (nu + lam * e2)
+            n += 1
+    return s, n
+
+
+@njit(cache=True)
+def student_t_scale(r, flags, bit, nu, sigma_init, max_iter, rel_tol):
+    """Scale sigma of the Student-t distribution fitted to the flagged residuals, iteratively as DVO:
+    ``sigma^2 <- mean(r^2 (nu + 1) / (nu + r^2 / sigma^2))`` until the relative change < rel_tol.
+
+    ``sigma_init <= 0`` starts from the RMS of the residuals. Returns 0 when no residual is flagged.
+    """
+    if sigma_init > 0.0:
+        var = sigma_init * sigma_init
+    else:
+        s = 0.0
+        n = 0
+        for i in range(r.shape[0]):
+            if flags[i] & bit:
+                s += r[i] * r[i]
+                n += 1
+        if n == 0:
+            return 0.0
+        var = s / n
+    if var <= 0.0:
+        return 0.0
+    for _ in range(max_iter):
+        s, n = _weighted_sq_sum_student(r, flags, bit, nu, 1.0 / var)
+        if n == 0:
+            return 0.0
+        new_var = s / n
+        if new_var <= 0.0:
+            return 0.0
+        done = abs(new_var - var) <= rel_tol * var
+        var = new_var
+        if done:
+            break
+    return np.sqrt(var)
+
+
+@njit(cache=True)
+def median_abs(r, flags, bit):
+    """Median of |r| over the flagged residuals (0 if none)."""
+    n = 0
+    for i in range(r.shape[0]):
+        if flags[i] & bit:
+            n += 1
+    if n == 0:
+        return 0.0
+    a = np.empty(n, dtype=np.float64)
+    j = 0
+    for i in range(r.shape[0]):
+        if flags[i] & bit:
+            a[j] = abs(r[i])
+            j += 1
+    return np.median(a)
+
+
+# ---------------------------------------------------------------------------- normal equations
+
+
+@njit(cache=True)
+def _reduce(acc):
+    nchunks = acc.shape[0]
+    tot = np.zeros(_N_ACC, dtype=np.float64)
+    for c in range(nchunks):
+        for k in range(_N_ACC):
+            tot[k] += acc[c, k]
+    H = np.empty((6, 6), dtype=np.float64)
+    k = 0
+    for p in range(6):
+        for q in range(p, 6):
+            H[p, q] = tot[k]
+            H[q, p] = tot[k]
+            k += 1
+    g = tot[21:27].copy()
+    return H, g, tot[_I_SWRR_PHOTO], tot[_I_SWRR_DEPTH], int(tot[_I_N_PHOTO]), int(tot[_I_N_DEPTH])
+
+
+@njit(cache=True, parallel=True)
+def accumulate_normal_equations(
+    r, J, rd, Jd, zw, flags, robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m, nchunks
+):
+    """One pass over stored residuals: ``H = sum w J^T J / s^2``, ``g = sum w J^T r / s^2`` of both terms.
+
+    Photometric residuals are normalised by ``sigma_photo``; depth residuals by
+    ``depth_sigma_m * Z'^2`` (noise grows with depth squared, depth_sigma_m is the sigma at 1 m) and scaled
+    by ``depth_weight``. The robust weight of each term uses its normalised residual.
+    Returns ``H (6, 6)``, ``g (6,)``, ``sw_photo = sum w r^2`` (un-normalised, intensity^2),
+    ``sw_depth = sum depth_weight * w (r_d/s_d)^2``, ``n_photo``, ``n_depth``.
+    """
+    n = r.shape[0]
+    acc = np.zeros((nchunks, _N_ACC), dtype=np.float64)
+    chunk = (n + nchunks - 1) // nchunks
+    inv_sp = 1.0 / sigma_photo if sigma_photo > 0.0 else 1.0
+    inv_s2 = inv_sp * inv_sp
+    for c in prange(nchunks):
+        a = acc[c]
+        for i in range(c * chunk, min(n, c * chunk + chunk)):
+            f = flags[i]
+            if f & FLAG_PHOTO:
+                e = r[i]
+                wgt = robust_weight(robust_kind, e * inv_sp, robust_param)
+                a[_I_SWRR_PHOTO] += wgt * e * e
+                a[_I_N_PHOTO] += 1.0
+                ws = wgt * inv_s2
+                k = 0
+                for p in range(6):
+                    jp = J[i, p] * ws
+                    a[21 + p] += jp * e
+                    for q in range(p, 6):
+                        a[k] += jp * J[i, q]
+                        k += 1
+            if f & FLAG_DEPTH:
+                z = zw[i]
+                inv_sd = 1.0 / (depth_sigma_m * z * z)
+                e = rd[i]
+                wgt = robust_weight(robust_kind, e * inv_sd, robust_param)
+                ws = depth_weight * wgt * inv_sd * inv_sd
+                a[_I_SWRR_DEPTH] += ws * e * e
+                a[_I_N_DEPTH] += 1.0
+                k = 0
+                for p in range(6):
+                    jp = Jd[i, p] * ws
+                    a[21 + p] += jp * e
+                    for q in range(p, 6):
+                        a[k] += jp * Jd[i, q]
+                        k += 1
+    return _reduce(acc)

@@ -1,0 +1,61 @@
+"""Exact ray-cast RGB-D frames of a small textured room, for alignment and VO tests (not `slamlab render`).
+
+The room is the box ``[-2, 2] x [-1.5, 1.5] x [-1, 4]`` m (camera frame at the origin looks along +z, y
+down), with an axis-aligned crate standing on the floor, so frames have depth edges and occlusions.
+Intensity is a smooth solid texture (sum of sinusoids in world coordinates, wavelengths 6 cm .. 1 m) in
+[0, 1]; depth is the exact z of the hit point [m]. Deterministic for a given seed.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+ROOM_MIN = np.array([-2.0, -1.5, -1.0])
+ROOM_MAX = np.array([2.0, 1.5, 4.0])
+CRATE_MIN = np.array([-0.9, 0.6, 2.0])
+CRATE_MAX = np.array([0.1, 1.5, 2.8])
+
+K_FR1 = np.array([[517.3, 0.0, 318.6], [0.0, 516.5, 255.3], [0.0, 0.0, 1.0]])
+
+
+def _texture(P: np.ndarray, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = np.full(P.shape[:-1], 0.5)
+    n_waves = 24
+    wavelengths = np.exp(rng.uniform(np.log(0.06), np.log(1.0), n_waves))
+    amps = 0.1 * np.sqrt(wavelengths)
+    for lam, a in zip(wavelengths, amps):
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        out += a * np.sin((2 * np.pi / lam) * (P @ d) + rng.uniform(0, 2 * np.pi))
+    return np.clip(out, 0.0, 1.0)
+
+
+def render(T_w_c: np.ndarray, K: np.ndarray = K_FR1, width: int = 640, height: int = 480, seed: int = 0):
+    """Grey image (float32, [0, 1]) and depth (float32 metres) seen by a camera with pose ``T_w_c``."""
+    u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+    rays_c = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    R, o = T_w_c[:3, :3], T_w_c[:3, 3]
+    d = rays_c @ R.T  # world directions; hit point = o + t d, camera depth Z = t
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # inside the room: the exit distance along each axis, the nearest wall wins
+        t_room = np.min(np.where(d > 0, (ROOM_MAX - o) / d, (ROOM_MIN - o) / d), axis=-1)
+        # crate: slab test
+        t1 = (CRATE_MIN - o) / d
+        t2 = (CRATE_MAX - o) / d
+    t_near = np.max(np.minimum(t1, t2), axis=-1)
+    t_far = np.min(np.maximum(t1, t2), axis=-1)
+    hit_crate = (t_near <= t_far) & (t_near > 0)
+    t = np.where(hit_crate & (t_near < t_room), t_near, t_room)
+    P = o + t[..., None] * d
+    gray = _texture(P, seed).astype(np.float32)
+    return gray, t.astype(np.float32)
+
+
+def pose(t_xyz, rotvec) -> np.ndarray:
+    """4x4 pose from a translation and a rotation vector."""
+    from factors.se3 import exp_so3
+
+    T = np.eye(4)
+    T[:3, :3] = exp_so3(np.asarray(rotvec, dtype=float))
+    T[:3, 3] = t_xyz
+    return T
