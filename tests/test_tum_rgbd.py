@@ -89,6 +89,25 @@ def test_load_selection_and_gt(tmp_path):
     assert root.exists()
 
 
+def test_accelerometer_and_undistort(tmp_path):
+    root = _write_seq(tmp_path / "seq", [0.0], [0.0], size=(64, 48))
+    (root / "accelerometer.txt").write_text("# accel\n0.0 0.1 -9.8 0.2\n0.01 0.1 -9.8\n")
+    with pytest.raises(DataError, match=r"accelerometer\.txt:3: expected 4 fields"):
+        load_tum_sequence(TumDatasetConfig(path="seq", camera="fr1"), tmp_path)
+    (root / "accelerometer.txt").write_text("0.0 0.1 -9.8 0.2\n")
+    img = (np.indices((48, 64)).sum(0) % 7 * 30).astype(np.uint8)
+    cv2.imwrite(str(root / "rgb" / "0.000000.png"), np.dstack([img] * 3))
+    raw = load_tum_sequence(TumDatasetConfig(path="seq", camera="custom", fx=50, fy=50, cx=32, cy=24,
+                                             distortion=(0.3, 0, 0, 0, 0)), tmp_path)
+    und = load_tum_sequence(TumDatasetConfig(path="seq", camera="custom", fx=50, fy=50, cx=32, cy=24,
+                                             distortion=(0.3, 0, 0, 0, 0), undistort=True), tmp_path)
+    assert raw.accelerometer.shape == (1, 4)
+    g_raw, g_und = raw.read_frame(0)[1], und.read_frame(0)[1]
+    assert g_und.shape == g_raw.shape
+    assert np.allclose(g_und[24, 32], g_raw[24, 32])  # the principal point does not move
+    assert not np.allclose(g_und, g_raw)  # barrel distortion removed elsewhere
+
+
 def test_malformed_lines_name_file_and_line(tmp_path):
     root = _write_seq(tmp_path / "seq", [0.0, 0.1], [0.0, 0.1])
     (root / "rgb.txt").write_text("# c\n0.0 rgb/0.000000.png\n0.1 rgb/a.png extra\n")

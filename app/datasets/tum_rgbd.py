@@ -235,6 +235,17 @@ def read_tum_trajectory(path: Path) -> np.ndarray:
     return np.asarray(rows, dtype=float)
 
 
+def read_accelerometer(path: Path) -> np.ndarray:
+    """accelerometer.txt 'timestamp ax ay az' (Kinect accelerometer, m/s^2) -> (M, 4)."""
+    path = Path(path)
+    rows = []
+    for lineno, parts in _data_lines(path):
+        if len(parts) != 4:
+            raise DataError(path, f"expected 4 fields 'timestamp ax ay az', got {len(parts)}", lineno)
+        rows.append([_parse_float(p, path, lineno, "value") for p in parts])
+    return np.asarray(rows, dtype=float).reshape(-1, 4)
+
+
 def tum_to_matrices(traj: np.ndarray) -> np.ndarray:
     """(N, 8) TUM rows -> (N, 4, 4) T_w_c."""
     traj = np.asarray(traj, dtype=float).reshape(-1, 8)
@@ -421,6 +432,7 @@ class TumSequence:
     registration: DepthRegistrationConfig | None = None
     groundtruth: np.ndarray | None = None
     gt_max_time_diff_s: float = 0.02
+    accelerometer: np.ndarray | None = None  # (M, 4) "timestamp ax ay az" [s, m/s^2] if the file exists
     info: dict[str, Any] = field(default_factory=dict)
     _shape: tuple[int, int] | None = field(default=None, repr=False)
     _maps: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
@@ -538,6 +550,7 @@ def load_tum_sequence(cfg: TumDatasetConfig, data_root: Path) -> TumSequence:
     gt = None
     if cfg.groundtruth is not None and (root / cfg.groundtruth).is_file():
         gt = read_tum_trajectory(root / cfg.groundtruth)
+    accel = read_accelerometer(root / "accelerometer.txt") if (root / "accelerometer.txt").is_file() else None
     seq = TumSequence(
         name=root.name,
         root=root,
@@ -551,6 +564,7 @@ def load_tum_sequence(cfg: TumDatasetConfig, data_root: Path) -> TumSequence:
         registration=cfg.registration,
         groundtruth=gt,
         gt_max_time_diff_s=cfg.gt_max_time_diff_s,
+        accelerometer=accel,
     )
     H, W = seq.shape
     seq.info = {
@@ -568,6 +582,7 @@ def load_tum_sequence(cfg: TumDatasetConfig, data_root: Path) -> TumSequence:
         "depth_scale": cfg.depth_scale,
         "registration": cfg.registration.model_dump() if cfg.registration else None,
         "groundtruth_poses": 0 if gt is None else len(gt),
+        "accelerometer_samples": 0 if accel is None else len(accel),
         "duration_s": float(seq.stamps_s[-1] - seq.stamps_s[0]),
     }
     return seq
