@@ -23,7 +23,7 @@ app = typer.Typer(
 )
 
 # Sub-command modules; each exposes ``register(app: typer.Typer) -> None``.
-COMMAND_MODULES: list[str] = ["app.commands.render", "app.commands.data"]
+COMMAND_MODULES: list[str] = ["app.commands.render", "app.commands.data", "app.commands.sweep"]
 
 DATA_ROOT_ENV = "SLAMLAB_DATA"
 DEFAULT_DATA_ROOT = Path("data")
@@ -70,10 +70,19 @@ def report(
     out: Annotated[Path, typer.Option("--out", help="Folder for the comparison report.")],
     force: Annotated[bool, typer.Option("--force")] = False,
 ) -> None:
-    """Compare saved runs (reads their metrics.json; nothing is re-run)."""
+    """Compare saved runs (reads their metrics.json; nothing is re-run). A sweep folder (with index.json)
+    gets the sweep report: statistics across seeds, filter - smoother differences, plots, CSV/Parquet."""
     from app.reports.report import render_comparison
     from app.run_folder import prepare_output_dir
 
+    if any((d / "index.json").is_file() for d in run_dirs):
+        from app.reports.sweep_report import render_sweep_report
+
+        if len(run_dirs) != 1:
+            raise SlamlabError("give exactly one sweep folder (a folder with index.json) to report on")
+        html_path = render_sweep_report(run_dirs[0], prepare_output_dir(out, "sweep_report", force=force))
+        typer.echo(f"report: {html_path}")
+        return
     for d in run_dirs:
         if not (d / "metrics.json").is_file():
             raise SlamlabError(f"{d}: not a finished run folder (no metrics.json)")

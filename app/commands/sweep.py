@@ -1,0 +1,41 @@
+"""``slamlab sweep SWEEP.yaml --out DIR``: run every cell of a sweep (resumable), then its report."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def sweep(
+        sweep_file: Annotated[Path, typer.Argument(help="Sweep YAML (base config + matrix).")],
+        out: Annotated[Path, typer.Option("--out", help="Sweep folder; re-run the same command to resume.")],
+        executor: Annotated[str, typer.Option("--executor", help="local (process per run) | dask.")] = "local",
+        scheduler: Annotated[Optional[str], typer.Option(
+            "--scheduler", help="Dask scheduler address (tcp://host:8786); default: a LocalCluster.")] = None,
+        workers: Annotated[int, typer.Option("--workers", help="Parallel runs (LocalCluster workers for dask).")] = 2,
+        data_root: Annotated[Optional[Path], typer.Option(
+            "--data-root", help="Shipped with every run; default: $SLAMLAB_DATA (or ./data) where the run executes.")] = None,
+        set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override a key in every run (repeatable).")] = None,
+        report: Annotated[bool, typer.Option("--report/--no-report", help="Write <out>/report/ afterwards.")] = True,
+    ) -> None:
+        """Expand a sweep into runs and execute them; finished runs are skipped, failed ones retried."""
+        from app.sweep.runner import SweepInterrupted, run_sweep
+
+        try:
+            result = run_sweep(sweep_file, out, executor=executor, workers=workers, scheduler=scheduler,
+                               data_root=data_root, overrides=set_ or [], log=lambda m: typer.echo(m, err=True))
+        except SweepInterrupted as exc:
+            typer.echo(f"slamlab: {exc}", err=True)
+            raise typer.Exit(130) from None
+        ok, failed, timeout = result.count("ok"), result.count("failed"), result.count("timeout")
+        typer.echo(f"sweep: {ok} ok, {failed} failed, {timeout} timed out; index: {result.out / 'index.csv'}")
+        if report and ok:
+            from app.reports.sweep_report import render_sweep_report
+
+            html_path = render_sweep_report(result.out, result.out / "report")
+            typer.echo(f"report: {html_path}")
+        if failed or timeout:
+            raise typer.Exit(1)
