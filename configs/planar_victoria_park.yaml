@@ -10,7 +10,8 @@ noise:                       # VARIANCES
   meas_var: [0.4, 0.04]                    # sigmas 0.63 m range, 0.2 rad bearing: as gtsam.load2D reads the file
 estimators:
   - {name: ekf, kind: ekf}
-  - {name: gtsam_batch, kind: gtsam_batch, marginals: final}
+  - {name: gtsam_batch, kind: gtsam_batch, marginals: final}          # LM from dead reckoning (stalls: reported as is)
+  - {name: gtsam_batch_from_isam2, kind: gtsam_batch, marginals: final, init: isam2}
   - {name: gtsam_isam2, kind: gtsam_isam2, marginals: final}
 output:
   video: true

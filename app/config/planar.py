@@ -80,6 +80,11 @@ class PlanarEstimatorConfig(StrictModel):
         "all", description="Smoothers: marginal covariances for every pose / only the last / none."
     )
     max_iterations: int = Field(100, ge=1, description="Batch LM iteration cap.")
+    init: Literal["dead_reckoning", "isam2"] = Field(
+        "dead_reckoning",
+        description="Batch LM initial values: chained odometry, or an iSAM2 pass first (its time is "
+        "counted in runtime_s; LM from dead reckoning stalls in a local minimum on Victoria Park).",
+    )
     relative_error_tol: PositiveFloat = Field(1e-6, description="Batch LM convergence: relative error decrease.")
     relinearize_threshold: PositiveFloat = Field(0.01, description="iSAM2 relinearisation threshold.")
 

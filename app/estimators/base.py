@@ -36,6 +36,9 @@ class EstimatorResult:
     landmark_covs: dict[int, np.ndarray] = field(default_factory=dict)
     step_unit: str = "step"
     extra: dict[str, Any] = field(default_factory=dict)
+    # Optional per-pose landmark snapshots for videos: entry k is {id: (mean, cov)} or None
+    # where not recorded. Not written to metrics.json.
+    landmark_history: list[dict[int, tuple[np.ndarray, np.ndarray]] | None] | None = None
 
 
 class Estimator(ABC):

@@ -57,6 +57,7 @@ class PlanarEKF(Estimator):
         cfg: PlanarEstimatorConfig,
         noise_cfg: PlanarNoiseConfig,
         initial_capacity: int = 64,
+        snapshot_indices: object = None,
     ) -> None:
         super().__init__(name)
         if cfg.kind != self.kind:
@@ -68,6 +69,8 @@ class PlanarEKF(Estimator):
         self._q = noise.motion_cov(noise_cfg)
         self._r = noise.meas_cov(noise_cfg)
         self._initial_capacity = int(initial_capacity)
+        # pose indices at which landmark means/covariances are copied for the video (None: never)
+        self._snapshots = None if snapshot_indices is None else {int(i) for i in snapshot_indices}
         self.reset(np.zeros(3))
 
     # ----------------------------------------------------------------------------------- state
@@ -270,6 +273,9 @@ class PlanarEKF(Estimator):
         step_s = np.empty(n)
         poses[0] = self._x[:3]
         covs[0] = self._p[:3, :3]
+        history = None if self._snapshots is None else [None] * (n + 1)
+        if history is not None and 0 in self._snapshots:
+            history[0] = {}
         for k, step in enumerate(sequence.steps):
             t0 = time.perf_counter()
             try:
@@ -280,6 +286,9 @@ class PlanarEKF(Estimator):
             step_s[k] = time.perf_counter() - t0
             poses[k + 1] = self._x[:3]
             covs[k + 1] = self._p[:3, :3]
+            if history is not None and (k + 1) in self._snapshots:
+                lm_pos, lm_cov = self.landmarks()
+                history[k + 1] = {i: (lm_pos[i], lm_cov[i]) for i in lm_pos}
             if on_step is not None:
                 on_step()
         lms, lm_covs = self.landmarks()
@@ -295,4 +304,5 @@ class PlanarEKF(Estimator):
             landmark_covs=lm_covs,
             step_unit="step",
             extra={"num_landmarks": self.num_landmarks, "state_dim": self._dim},
+            landmark_history=history,
         )

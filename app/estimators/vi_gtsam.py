@@ -39,6 +39,12 @@ from app.estimators.base import Estimator, EstimatorResult, StepCallback
 from factors.se3 import exp_se3, inv_se3
 from factors.stereo import landmark_from_stereo
 
+# initialisation: triangulations of one landmark from different frames agree within
+# INIT_AGREE_REL * range + INIT_AGREE_ABS_M (stereo depth error grows with range; DR pose drift ~0.5 m)
+INIT_AGREE_REL = 0.1
+INIT_AGREE_ABS_M = 1.0
+MAX_PENDING = 6  # observations buffered per not-yet-initialised landmark
+
 # permutation between slamlab's [v; w] and GTSAM's [w; v] tangent order
 _PERM = np.r_[3, 4, 5, 0, 1, 2]
 
@@ -59,7 +65,8 @@ class ViGraphParams:
     relinearize_skip: int = 1
     batch_max_iterations: int = 50
     fallback_landmark_sigma_m: float = 100.0
-    landmark_prior_sigma_m: float | None = 50.0  # weak prior at the triangulated initial value
+    landmark_prior_sigma_m: float | None = 50.0
+    factor_gate_px: float = 50.0  # drop an observation this far from the landmark's initial reprojection  # weak prior at the triangulated initial value
     compute_marginals: bool = False
     # IMU preintegration
     velocity_prior_sigma_mps: float = 0.1
@@ -91,7 +98,8 @@ class _StereoBook:
             self.lm_prior = gtsam.noiseModel.Isotropic.Sigma(3, p.landmark_prior_sigma_m)
         self.pending: dict[int, list[tuple[int, np.ndarray]]] = {}
         self.in_graph: set[int] = set()
-        self.stats = {"cheirality_skipped": 0, "single_observation_landmarks": 0, "stereo_factors": 0}
+        self.landmark_init: dict[int, np.ndarray] = {}
+        self.stats = {"gated_observations": 0, "init_outliers_dropped": 0, "cheirality_skipped": 0, "single_observation_landmarks": 0, "stereo_factors": 0}
 
     def factor(self, k: int, j: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
         self.stats["stereo_factors"] += 1
@@ -112,23 +120,50 @@ class _StereoBook:
         self.stats["cheirality_skipped"] += int((~ok).sum())
         for j, zz in zip(ids[ok].tolist(), z[ok]):
             if j in self.in_graph:
+                m = self.landmark_init[j]
+                T_c_w = self.seq.T_c_i @ inv_se3(T_w_i_of(k))
+                pc = T_c_w[:3, :3] @ m + T_c_w[:3, 3]
+                if pc[2] <= 0 or np.linalg.norm(project_point(self.seq.calib, pc) - zz[[0, 1, 2]]) > self.p.factor_gate_px:
+                    self.stats["gated_observations"] += 1
+                    continue
                 graph.add(self.factor(k, j, zz))
                 continue
             buf = self.pending.setdefault(j, [])
             buf.append((k, zz))
             if len(buf) >= self.p.min_observations:
-                k0, z0 = buf[0]
-                m_w, _ = landmark_from_stereo(self.seq.calib, T_w_i_of(k0) @ self.seq.T_i_c, z0[None])
-                values.insert(L(j), gtsam.Point3(*m_w[0]))
+                # triangulate every buffered observation; keep those that agree with the median point
+                pts = np.array([landmark_from_stereo(self.seq.calib, T_w_i_of(kk) @ self.seq.T_i_c, zk[None])[0][0]
+                                for kk, zk in buf])
+                med = np.median(pts, axis=0)
+                dist = np.linalg.norm(pts - med, axis=1)
+                tol = INIT_AGREE_REL * np.linalg.norm(med - T_w_i_of(k)[:3, 3]) + INIT_AGREE_ABS_M
+                agree = dist < tol
+                if agree.sum() < self.p.min_observations:
+                    if len(buf) >= MAX_PENDING:
+                        buf.pop(0)
+                        self.stats["init_outliers_dropped"] += 1
+                    continue
+                self.stats["init_outliers_dropped"] += int((~agree).sum())
+                m_w = pts[agree].mean(axis=0)
+                values.insert(L(j), gtsam.Point3(*m_w))
+                self.landmark_init[j] = m_w
                 if self.p.landmark_prior_sigma_m is not None:
-                    graph.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(*m_w[0]), self.lm_prior))
-                for kk, zk in buf:
-                    graph.add(self.factor(kk, j, zk))
+                    graph.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(*m_w), self.lm_prior))
+                for (kk, zk), a in zip(buf, agree):
+                    if a:
+                        graph.add(self.factor(kk, j, zk))
                 self.in_graph.add(j)
                 del self.pending[j]
 
     def finish(self) -> None:
         self.stats["single_observation_landmarks"] = sum(1 for b in self.pending.values() if len(b) < self.p.min_observations)
+
+
+def project_point(calib, p_c: np.ndarray) -> np.ndarray:
+    """(uL, vL, uR) of one camera point."""
+    u = calib.fx_px * p_c[0] / p_c[2] + calib.cx_px
+    v = calib.fy_px * p_c[1] / p_c[2] + calib.cy_px
+    return np.array([u, v, u - calib.fx_px * calib.baseline_m / p_c[2]])
 
 
 def _between_noise(tau: float, p: ViGraphParams):

@@ -14,20 +14,23 @@ from app.evaluation.consistency import nees_band, planar_pose_nees
 from app.evaluation.trajectory import ate, step_stats
 from app.pipeline.base import Pipeline
 from app.progress import progress
+from app.reports.planar_plots import video_frame_indices
 
 POSE_DOF = 3
 EXTRA_SKIP = {"online_poses"}  # per-step arrays: too large for metrics.json
 
 
-def make_planar_estimator(cfg: PlanarEstimatorConfig, exp: PlanarExperimentConfig) -> Estimator:
+def make_planar_estimator(cfg: PlanarEstimatorConfig, exp: PlanarExperimentConfig,
+                          snapshot_indices: np.ndarray | None = None) -> Estimator:
+    """Build an estimator; ``snapshot_indices``: pose indices where the EKF keeps landmark snapshots."""
     if cfg.kind == "ekf":
         from app.estimators.planar_ekf import PlanarEKF
 
-        return PlanarEKF(cfg.name, cfg, exp.noise)
+        return PlanarEKF(cfg.name, cfg, exp.noise, snapshot_indices=snapshot_indices)
     from app.estimators.planar_gtsam import PlanarGtsamBatch, PlanarGtsamISAM2
 
     if cfg.kind == "gtsam_batch":
-        return PlanarGtsamBatch(cfg.name, cfg, exp.noise)
+        return PlanarGtsamBatch(cfg.name, cfg, exp.noise, init_from=cfg.init)
     return PlanarGtsamISAM2(cfg.name, cfg, exp.noise)
 
 
@@ -56,9 +59,14 @@ class PlanarPipeline(Pipeline):
 
     def estimate(self, data: PlanarData) -> list[EstimatorResult]:
         results = []
+        video_est = self._video_estimator_name()
         for k, seq in enumerate(data.sequences):
             for ecfg in self.cfg.estimators:
-                est = make_planar_estimator(ecfg, self.cfg)
+                snaps = None
+                if k == 0 and ecfg.name == video_est:
+                    out = self.cfg.output
+                    snaps = video_frame_indices(seq.num_steps + 1, out.video_stride, out.video_max_frames)
+                est = make_planar_estimator(ecfg, self.cfg, snaps)
                 label = ecfg.name if len(data.sequences) == 1 else f"{ecfg.name} (seed {data.seeds[k]})"
                 with progress(seq.num_steps, label) as advance:
                     r = est.run(seq, on_step=advance)
@@ -69,6 +77,12 @@ class PlanarPipeline(Pipeline):
                 self.log.info("%s: %.3f s", r.name, r.runtime_s)
                 results.append(r)
         return results
+
+    def _video_estimator_name(self) -> str | None:
+        if not self.cfg.output.video:
+            return None
+        ekfs = [e.name for e in self.cfg.estimators if e.kind == "ekf"]
+        return ekfs[0] if ekfs else self.cfg.estimators[0].name
 
     def evaluate(self, data: PlanarData, results: list[EstimatorResult]) -> dict[str, Any]:
         s0 = data.sequences[0]
@@ -130,7 +144,7 @@ class PlanarPipeline(Pipeline):
                 "estimators": estimators, "notes": notes}
 
     def plot(self, data: PlanarData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
-        from app.reports import planar_plots
+        from app.reports import planar_plots  # noqa: PLC0415 (matplotlib only when plotting)
 
         s0 = data.sequences[0]
         run0 = [r for r in results if r.extra["run_index"] == 0]
@@ -148,12 +162,12 @@ class PlanarPipeline(Pipeline):
                                      "with the chi-square 95 % band")
         out = self.cfg.output
         if out.video:
-            ekf = next((r for r in run0 if r.kind == "ekf"), run0[0])
+            ekf = next(r for r in run0 if r.name == self._video_estimator_name())
             mp4 = plots / f"video_{ekf.name}.mp4"
             planar_plots.render_planar_video(
                 s0, ekf, plots / f"frames_{ekf.name}", mp4, stride=out.video_stride,
                 max_frames=out.video_max_frames, fps=out.fps,
-                per_step_landmarks=ekf.extra.get("landmark_history"))
+                per_step_landmarks=ekf.landmark_history)
             self.run_folder.add_artifact_note(str(mp4.relative_to(self.run_folder.path)),
                                               f"{ekf.name}: state estimate with covariance ellipses per step (MP4; PNG frames beside it)")
 

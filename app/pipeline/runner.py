@@ -6,9 +6,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from threadpoolctl import threadpool_limits
+
 from app.config import config_to_yaml, load_config
 from app.pipeline.registry import pipeline_class
 from app.run_folder import RunFolder, prepare_output_dir
+
+
+BLAS_THREADS = 1
 
 
 @dataclass
@@ -26,7 +31,10 @@ def run_experiment(config_path: Path | None, overrides: list[str], data_root: Pa
     try:
         run.write_config(config_to_yaml(cfg))
         run.log.info("slamlab run %s (data root %s) started %s", config_path, data_root, time.ctime())
-        metrics = pipeline_cls(cfg, data_root, run).run()
+        # Small dense linear algebra (EKF updates of a few hundred states) is several times slower
+        # with multi-threaded BLAS on this class of machine; estimators run single-threaded BLAS.
+        with threadpool_limits(limits=BLAS_THREADS, user_api="blas"):
+            metrics = pipeline_cls(cfg, data_root, run).run()
     except Exception as exc:
         run.log.exception("run failed: %s", exc)
         raise

@@ -295,7 +295,7 @@ def render_planar_video(
     if result.landmarks:
         extent_sets.append(_landmark_array(result.landmarks))
     if per_step_landmarks is not None:
-        extent_sets.extend(_landmark_array({i: v[0] for i, v in d.items()}) for d in per_step_landmarks)
+        extent_sets.extend(_landmark_array({i: v[0] for i, v in d.items()}) for d in per_step_landmarks if d)
     x0, x1, y0, y1 = _bounds(extent_sets)
     heading_len = 0.04 * max(x1 - x0, y1 - y0)
 
@@ -322,7 +322,8 @@ def render_planar_video(
     if gt_poses is None:
         gt_line.set_label("_nolegend_")
     ax.legend(loc="upper right", fontsize=7, framealpha=0.7)
-    lm_source = "per-step" if per_step_landmarks is not None else "final"
+    lm_source = "per-step" if per_step_landmarks is not None and all(
+        per_step_landmarks[k] is not None for k in indices) else "final"
     ax.set_title(f"{sequence.name} — {result.name} (ellipses 95 %, landmarks: {lm_source})", fontsize=10)
     # only this short label changes per frame (text layout is the costliest part of a frame)
     label = ax.text(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=9,
@@ -354,8 +355,8 @@ def render_planar_video(
                 e = ellipse_points(pose[:2], result.pose_covs[k][:2, :2], NSIGMA_95_2D)
                 pose_ell.set_data(e[:, 0], e[:, 1])
             # landmarks
-            if per_step_landmarks is not None:
-                cur = per_step_landmarks[k]
+            cur = per_step_landmarks[k] if per_step_landmarks is not None else None
+            if cur is not None:
                 means = {i: np.asarray(v[0], dtype=float) for i, v in cur.items()}
                 covs = [(means[i], np.asarray(cur[i][1])) for i in sorted(cur) if cur[i][1] is not None]
             else:

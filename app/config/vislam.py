@@ -1,0 +1,94 @@
+"""Config schema of the visual-inertial SLAM family (ECE 276A report vs GTSAM smoothing)."""
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field
+
+from app.config.base import StrictModel
+
+PositiveFloat = Annotated[float, Field(gt=0.0)]
+
+
+class VislamNoiseConfig(StrictModel):
+    """Noise shared by the EKF and the GTSAM graphs. All values are SIGMAS (standard deviations)."""
+
+    sigma_px: PositiveFloat = Field(2.0, description="Pixel noise sigma of each of (uL, vL, uR, vR) [px].")
+    motion_sigma_v_mps: PositiveFloat = Field(
+        0.5, description="Linear-velocity noise sigma [m/s]; per step W_v = (tau * sigma)^2 [m^2].")
+    motion_sigma_w_radps: PositiveFloat = Field(
+        0.05, description="Angular-velocity noise sigma [rad/s]; per step W_w = (tau * sigma)^2 [rad^2].")
+    prior_sigma_m: PositiveFloat = Field(1e-3, description="Initial-pose sigma, translation [m].")
+    prior_sigma_rad: PositiveFloat = Field(1e-4, description="Initial-pose sigma, rotation [rad].")
+    landmark_sigma_floor_m: float = Field(
+        0.0, ge=0.0, description="EKF: added in quadrature to the triangulated landmark sigma [m].")
+    landmark_prior_sigma_m: PositiveFloat | None = Field(
+        50.0, description="GTSAM: weak prior on each landmark's triangulated initial value [m]; null = none.")
+
+
+class VislamEkfConfig(StrictModel):
+    gate_probability: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
+        0.999, description="Chi-square(4) Mahalanobis gate probability; 1.0 disables gating.")
+    min_disparity_px: PositiveFloat = Field(1.0, description="Observations with smaller disparity are not triangulated.")
+    max_depth_m: PositiveFloat = Field(80.0, description="Landmarks triangulated farther are not initialised [m].")
+    marginalize_after_frames: int = Field(
+        1, ge=1, description="A landmark not observed for this many frames is marginalised out of the joint state.")
+
+
+class Ece276aDatasetConfig(StrictModel):
+    kind: Literal["ece276a"] = "ece276a"
+    path: str = Field(description="The .npz file, relative to the data root.")
+    ground_truth: str | None = Field(None, description="Optional KITTI odometry poses file (relative to the data root).")
+    extrinsic: Literal["auto", "as_stored", "inverted"] = Field(
+        "auto", description="'auto': key name checked against geometry; the others override the detection.")
+    max_frames: int | None = Field(None, ge=2, description="Use only the first N frames.")
+
+
+class ViSimDatasetConfig(StrictModel):
+    kind: Literal["vi_sim"] = "vi_sim"
+    duration_s: PositiveFloat = 30.0
+    camera_rate_hz: PositiveFloat = 10.0
+    imu_rate_hz: Annotated[float, Field(ge=100.0)] = 200.0
+    trajectory: Literal["generated", "file"] = "generated"
+    trajectory_file: str | None = Field(None, description="TUM/KITTI poses (relative to the data root) for 'file'.")
+    speed_mps: PositiveFloat = 8.0
+    num_landmarks: int = Field(2000, ge=1)
+    track_length_frames: int = Field(20, ge=2)
+    max_features_per_frame: int = Field(200, ge=1)
+    sigma_px: PositiveFloat = Field(1.0, description="True pixel noise sigma [px].")
+    outlier_prob: Annotated[float, Field(ge=0.0, le=1.0)] = 0.01
+    velocity_noise_mps: float = Field(0.1, ge=0.0, description="True body-velocity noise sigma [m/s] (per sample).")
+    velocity_noise_radps: float = Field(0.005, ge=0.0, description="True angular-velocity noise sigma [rad/s].")
+    accel_noise_density: float = Field(0.01, ge=0.0, description="Accelerometer white noise [m/s^2/sqrt(Hz)].")
+    gyro_noise_density: float = Field(1e-3, ge=0.0, description="Gyro white noise [rad/s/sqrt(Hz)].")
+    accel_bias_rw_density: float = Field(1e-3, ge=0.0, description="Accel bias random walk [m/s^3/sqrt(Hz)].")
+    gyro_bias_rw_density: float = Field(1e-5, ge=0.0, description="Gyro bias random walk [rad/s^2/sqrt(Hz)].")
+    gravity_mps2: PositiveFloat = Field(9.81, description="Gravity magnitude; world is z-up (MakeSharedU).")
+
+
+VislamDatasetConfig = Annotated[Ece276aDatasetConfig | ViSimDatasetConfig, Field(discriminator="kind")]
+
+EstimatorName = Literal["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint"]
+
+
+class VislamGtsamConfig(StrictModel):
+    huber_k: PositiveFloat = Field(1.345, description="Huber threshold in sigmas.")
+    min_observations: int = Field(2, ge=2, description="Observations needed before a landmark enters the graph.")
+    relinearize_threshold: PositiveFloat = 0.1
+    relinearize_skip: int = Field(1, ge=1)
+    batch_max_iterations: int = Field(50, ge=1)
+    compute_marginals: bool = Field(False, description="Pose marginals for NEES (slow on long runs).")
+
+
+class VislamExperimentConfig(StrictModel):
+    family: Literal["vislam"] = "vislam"
+    experiment: str
+    seed: int = 0
+    dataset: VislamDatasetConfig
+    noise: VislamNoiseConfig = VislamNoiseConfig()
+    ekf: VislamEkfConfig = VislamEkfConfig()
+    gtsam: VislamGtsamConfig = VislamGtsamConfig()
+    max_features_per_frame: int | None = Field(
+        None, ge=1, description="Feature subsampling for ekf_vislam and the graphs (null = all).")
+    estimators: list[EstimatorName] = Field(
+        default_factory=lambda: ["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch"])

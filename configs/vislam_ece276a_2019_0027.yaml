@@ -1,0 +1,13 @@
+# ECE 276A 2019 file of drive 2011_09_30_drive_0027 (KITTI odometry 07): cleaner IMU, 206 features.
+family: vislam
+experiment: vislam_ece276a_2019_0027
+seed: 0
+dataset:
+  kind: ece276a
+  path: ece276a/2019/0027.npz
+  ground_truth: kitti_odometry/poses/07.txt
+noise:
+  sigma_px: 2.0
+  motion_sigma_v_mps: 0.3
+  motion_sigma_w_radps: 0.02
+estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch]

@@ -1,0 +1,15 @@
+# Simulated drive with raw IMU at 200 Hz: velocity-input graph vs IMU-preintegration graph.
+family: vislam
+experiment: vislam_sim_preint
+seed: 1
+dataset:
+  kind: vi_sim
+  duration_s: 30.0
+  num_landmarks: 2000
+  velocity_noise_mps: 0.3
+  velocity_noise_radps: 0.01
+noise:
+  sigma_px: 1.0
+  motion_sigma_v_mps: 0.3
+  motion_sigma_w_radps: 0.01
+estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, isam2_preint, batch_preint]

@@ -1,0 +1,16 @@
+# Tiny simulated run for tests.
+family: vislam
+experiment: vislam_sim_short
+seed: 3
+dataset:
+  kind: vi_sim
+  duration_s: 8.0
+  num_landmarks: 400
+  max_features_per_frame: 60
+  velocity_noise_mps: 0.3
+  velocity_noise_radps: 0.01
+noise:
+  sigma_px: 1.0
+  motion_sigma_v_mps: 0.3
+  motion_sigma_w_radps: 0.01
+estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, isam2_preint, batch_preint]

@@ -1,0 +1,106 @@
+"""ECE 276A loader variants on small generated files, KITTI poses loader, real files if present."""
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.datasets.ece276a import (attach_kitti_ground_truth, cam0_to_imu_poses, load_ece276a,
+                                  load_kitti_poses)
+from app.datasets.vi_sim import T_C_I_KITTI
+from app.errors import DataError
+from factors.se3 import exp_se3, inv_se3
+
+DATA = Path(os.environ.get("SLAMLAB_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
+
+
+def _write(path, T=6, M=3, angular="rotational_velocity", extrinsic="cam_T_imu", transpose=False, **over):
+    rng = np.random.default_rng(0)
+    F = rng.uniform(10, 500, (4, M, T))
+    F[:, 1, 2] = -1
+    d = {"time_stamps": (1e9 + 0.1 * np.arange(T))[None], "linear_velocity": rng.normal(size=(3, T)),
+         angular: rng.normal(size=(3, T)), "features": F, "K": np.array([[700, 0, 600], [0, 700, 180], [0, 0, 1.0]]),
+         "b": np.array(0.5)}
+    d[extrinsic] = T_C_I_KITTI if extrinsic == "cam_T_imu" else inv_se3(T_C_I_KITTI)
+    if transpose:
+        d["linear_velocity"] = d["linear_velocity"].T
+        d[angular] = d[angular].T
+        d["time_stamps"] = d["time_stamps"].ravel()
+    d.update(over)
+    np.savez(path, **d)
+    return path
+
+
+@pytest.mark.parametrize("angular", ["rotational_velocity", "angular_velocity"])
+@pytest.mark.parametrize("extrinsic", ["cam_T_imu", "imu_T_cam"])
+@pytest.mark.parametrize("transpose", [False, True])
+def test_variants_normalise_to_T_c_i(tmp_path, angular, extrinsic, transpose):
+    seq = load_ece276a(_write(tmp_path / "a.npz", angular=angular, extrinsic=extrinsic, transpose=transpose))
+    assert np.allclose(seq.T_c_i, T_C_I_KITTI)
+    assert seq.linear_velocity_mps.shape == (6, 3) and seq.angular_velocity_radps.shape == (6, 3)
+    assert seq.stamps_s[0] == 0.0
+    assert list(seq.obs_ids[2]) == [0, 2]  # -1 = not seen
+    assert seq.info["keys"]["angular"] == angular
+
+
+def test_key_contradicting_geometry_is_refused_unless_overridden(tmp_path):
+    p = _write(tmp_path / "b.npz", cam_T_imu=inv_se3(T_C_I_KITTI))
+    with pytest.raises(DataError, match="b.npz.*cam_T_imu"):
+        load_ece276a(p)
+    assert np.allclose(load_ece276a(p, extrinsic="inverted").T_c_i, T_C_I_KITTI)
+
+
+@pytest.mark.parametrize("over,key", [({"features": np.zeros((4, 3, 5))}, "features"),
+                                      ({"linear_velocity": np.zeros((3, 4))}, "linear_velocity"),
+                                      ({"K": np.eye(4)}, "K")])
+def test_inconsistent_shapes(tmp_path, over, key):
+    with pytest.raises(DataError, match=f"c.npz: key '{key}'"):
+        load_ece276a(_write(tmp_path / "c.npz", **over))
+
+
+def test_missing_key(tmp_path):
+    p = tmp_path / "d.npz"
+    np.savez(p, time_stamps=np.arange(3.0))
+    with pytest.raises(DataError, match="d.npz: missing key 'linear_velocity'"):
+        load_ece276a(p)
+
+
+def test_kitti_poses_and_frame_conversion(tmp_path):
+    T_c = np.array([exp_se3([0, 0, k, 0, 0.01 * k, 0]) for k in range(4)])
+    p = tmp_path / "p.txt"
+    p.write_text("\n".join(" ".join(f"{v:.9f}" for v in T[:3].ravel()) for T in T_c) + "\n")
+    loaded = load_kitti_poses(p)
+    assert np.allclose(loaded, T_c, atol=1e-8)
+    T_w_i = cam0_to_imu_poses(loaded, T_C_I_KITTI)
+    assert np.allclose(T_w_i[0], np.eye(4), atol=1e-8)
+    # camera forward (z) motion is IMU forward (x) motion
+    assert (inv_se3(T_w_i[0]) @ T_w_i[1])[0, 3] > 0.9
+    bad = tmp_path / "bad.txt"
+    bad.write_text("1 0 0 0 0 1 0 0 0 0 1 0\n1 2 3\n")
+    with pytest.raises(DataError, match="bad.txt:2"):
+        load_kitti_poses(bad)
+
+
+REAL = DATA / "ece276a" / "2019" / "0027.npz"
+
+
+@pytest.mark.skipif(not REAL.is_file(), reason=f"real data not at {REAL}")
+def test_real_files_and_extrinsic_direction():
+    """With the file's direction, dead reckoning stays near KITTI GT; with the inverse it is far off."""
+    for f in sorted((DATA / "ece276a").glob("*/*.npz")):
+        s = load_ece276a(f)
+        assert s.info["keys"]["extrinsic"] == "cam_T_imu" and s.T_c_i[2, 0] > 0.99
+    seq = attach_kitti_ground_truth(load_ece276a(REAL), DATA / "kitti_odometry" / "poses" / "07.txt")
+    T = np.eye(4)
+    pos = [T[:3, 3]]
+    for t in range(len(seq.gt_T_w_i) - 1):
+        tau = seq.stamps_s[t + 1] - seq.stamps_s[t]
+        T = T @ exp_se3(tau * np.r_[seq.linear_velocity_mps[t], seq.angular_velocity_radps[t]])
+        pos.append(T[:3, 3])
+    pos = np.array(pos)
+    right = np.linalg.norm(pos - seq.gt_T_w_i[:, :3, 3], axis=1).max()
+    wrong_gt = cam0_to_imu_poses(load_kitti_poses(DATA / "kitti_odometry" / "poses" / "07.txt")[:len(pos)],
+                                 inv_se3(seq.T_c_i))
+    wrong = np.linalg.norm(pos - wrong_gt[:, :3, 3], axis=1).max()
+    DR_OK_M = 20.0  # measured 8.3 m max over the 700 m drive with the 2019 velocities
+    assert right < DR_OK_M < wrong

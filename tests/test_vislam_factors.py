@@ -1,0 +1,81 @@
+"""Stereo model: projection/triangulation inverse, Jacobians vs central differences (incl. the odot pose form)."""
+import numpy as np
+import pytest
+
+from factors.se3 import exp_se3, inv_se3
+from factors.stereo import (StereoCalib, jacobian_landmark, jacobian_pose, landmark_from_stereo,
+                            landmark_pose_jacobian, project, triangulate, triangulate_jacobian)
+
+CALIB = StereoCalib(707.09, 707.09, 601.89, 183.11, 0.537)
+EPS = 1e-6          # finite-difference step
+JAC_RTOL = 1e-5     # central differences are O(eps^2) accurate; pixel Jacobians are O(10..1e4)
+JAC_ATOL = 1e-4
+T_C_I = np.array([[0, -1, 0, 0.1], [0, 0, -1, -0.3], [1, 0, 0, 0.7], [0, 0, 0, 1.0]])
+
+
+def _setup(seed=0, n=5):
+    rng = np.random.default_rng(seed)
+    T_w_i = exp_se3(rng.normal(0, 0.5, 6))
+    p_i = np.c_[rng.uniform(5, 30, n), rng.uniform(-5, 5, n), rng.uniform(-2, 2, n)]
+    m_w = p_i @ T_w_i[:3, :3].T + T_w_i[:3, 3]
+    return T_w_i, m_w
+
+
+def test_triangulation_inverts_projection():
+    T_w_i, m_w = _setup()
+    T_c_w = T_C_I @ inv_se3(T_w_i)
+    z, q = project(CALIB.K_s, T_c_w, m_w)
+    assert np.allclose(z[:, 1], z[:, 3])  # rectified: same row
+    assert np.all(z[:, 0] > z[:, 2])      # positive disparity in front
+    assert np.allclose(triangulate(CALIB, z), q[:, :3], atol=1e-9)
+    m_back, _ = landmark_from_stereo(CALIB, T_w_i @ inv_se3(T_C_I), z)
+    assert np.allclose(m_back, m_w, atol=1e-8)
+
+
+def _num_jac(f, x0, eps=EPS):
+    cols = []
+    for k in range(len(x0)):
+        d = np.zeros(len(x0)); d[k] = eps
+        cols.append((f(x0 + d) - f(x0 - d)) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+def test_landmark_jacobian():
+    T_w_i, m_w = _setup(1)
+    T_c_w = T_C_I @ inv_se3(T_w_i)
+    J = jacobian_landmark(CALIB.K_s, T_c_w, m_w)
+    for j in range(len(m_w)):
+        num = _num_jac(lambda m: project(CALIB.K_s, T_c_w, m[None])[0][0], m_w[j])
+        assert np.allclose(J[j], num, rtol=JAC_RTOL, atol=JAC_ATOL)
+
+
+def test_pose_jacobian_left_perturbation_of_T_i_w():
+    T_w_i, m_w = _setup(2)
+    T_i_w = inv_se3(T_w_i)
+    J = jacobian_pose(CALIB.K_s, T_C_I, T_i_w, m_w)
+    for j in range(len(m_w)):
+        f = lambda d: project(CALIB.K_s, T_C_I @ exp_se3(d) @ T_i_w, m_w[j][None])[0][0]
+        assert np.allclose(J[j], _num_jac(f, np.zeros(6)), rtol=JAC_RTOL, atol=JAC_ATOL)
+        # equivalently: right perturbation of T_w_i with the opposite sign
+        g = lambda d: project(CALIB.K_s, T_C_I @ inv_se3(T_w_i @ exp_se3(-d)), m_w[j][None])[0][0]
+        assert np.allclose(J[j], _num_jac(g, np.zeros(6)), rtol=JAC_RTOL, atol=JAC_ATOL)
+
+
+def test_triangulation_jacobians():
+    T_w_i, m_w = _setup(3)
+    z, _ = project(CALIB.K_s, T_C_I @ inv_se3(T_w_i), m_w)
+    J = triangulate_jacobian(CALIB, z)
+    for j in range(len(z)):
+        assert np.allclose(J[j], _num_jac(lambda zz: triangulate(CALIB, zz[None])[0], z[j]), rtol=1e-5, atol=1e-7)
+    p_i = (np.c_[m_w, np.ones(len(m_w))] @ inv_se3(T_w_i).T)[:, :3]
+    G = landmark_pose_jacobian(T_w_i, p_i)
+    for j in range(len(p_i)):
+        f = lambda d: (T_w_i @ exp_se3(-d) @ np.r_[p_i[j], 1.0])[:3]
+        assert np.allclose(G[j], _num_jac(f, np.zeros(6)), atol=1e-6)
+
+
+@pytest.mark.parametrize("bad_disp", [0.0, -3.0])
+def test_triangulation_nonpositive_disparity_is_not_in_front(bad_disp):
+    z = np.array([[600.0, 180.0, 600.0 - bad_disp, 180.0]])
+    depth = triangulate(CALIB, z)[0, 2]
+    assert not (np.isfinite(depth) and depth > 0)
