@@ -21,6 +21,7 @@ from app.errors import ConfigError
 FAMILY_CONFIGS: dict[str, str] = {
     "planar": "app.config.planar:PlanarExperimentConfig",
     "rgbd": "app.config.rgbd:RgbdExperimentConfig",
+    "vislam": "app.config.vislam:VislamExperimentConfig",
 }
 DEFAULT_FAMILY = "planar"
 

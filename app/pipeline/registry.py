@@ -9,6 +9,7 @@ from app.errors import ConfigError
 PIPELINES: dict[str, str] = {
     "planar": "app.pipeline.planar:PlanarPipeline",
     "rgbd": "app.pipeline.rgbd:RgbdPipeline",
+    "vislam": "app.pipeline.vislam:VislamPipeline",
 }
 
 # What `slamlab list` prints: estimator kinds and dataset kinds per family.
