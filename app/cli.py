@@ -23,7 +23,7 @@ app = typer.Typer(
 )
 
 # Sub-command modules; each exposes ``register(app: typer.Typer) -> None``.
-COMMAND_MODULES: list[str] = ["app.commands.render", "app.commands.data", "app.commands.sweep"]
+COMMAND_MODULES: list[str] = ["app.commands.render", "app.commands.data", "app.commands.sweep", "app.commands.pgo"]
 
 DATA_ROOT_ENV = "SLAMLAB_DATA"
 DEFAULT_DATA_ROOT = Path("data")

@@ -264,7 +264,7 @@ def resolve_graph_path(spec: str) -> Path:
         name = spec[len("gtsam:"):]
         try:
             return Path(gtsam.findExampleDataFile(name))
-        except (RuntimeError, IndexError, ValueError) as exc:
+        except (FileNotFoundError, RuntimeError, IndexError, ValueError) as exc:
             raise DataError(spec, f"gtsam example data file not found ({exc})") from None
     return Path(spec)
 

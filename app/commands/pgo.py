@@ -1,0 +1,54 @@
+"""``slamlab pgo``: optimise a pose-graph file (g2o / GTSAM text) with one of three solvers."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def pgo(
+        graph_file: Annotated[str, typer.Argument(
+            help="Pose graph (g2o VERTEX_SE3:QUAT/EDGE_SE3:QUAT or GTSAM EDGE3), or gtsam:NAME "
+                 "for a file shipped with gtsam (e.g. gtsam:sphere2500.txt).")],
+        solver: Annotated[str, typer.Option("--solver", help="gauss-newton | gtsam-lm | gtsam-isam2")] = "gauss-newton",
+        out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: results/<time>_pgo).")] = None,
+        max_iterations: Annotated[Optional[int], typer.Option("--max-iterations")] = None,
+        robust: Annotated[str, typer.Option("--robust", help="none | huber | cauchy")] = "none",
+        robust_threshold: Annotated[float, typer.Option("--robust-threshold", help="Kernel width, Mahalanobis units.")] = 1.345,
+        force: Annotated[bool, typer.Option("--force", help="Reuse a non-empty --out (old one moved aside).")] = False,
+    ) -> None:
+        """Optimise GRAPH_FILE; write optimised.g2o, metrics.json (initial/final error = GTSAM's
+        graph.error of the between factors, iterations, runtime_s, solver) and iterations.json."""
+        from pydantic import ValidationError
+
+        from app.backend.optimise import SOLVERS, PGOConfig, optimise_pose_graph
+        from app.backend.pose_graph import read_graph, resolve_graph_path, write_g2o
+        from app.errors import ConfigError
+        from app.run_folder import prepare_output_dir
+
+        if solver not in SOLVERS:
+            raise ConfigError(f"--solver: unknown solver {solver!r} (choose {', '.join(SOLVERS)})")
+        try:
+            cfg = PGOConfig(solver=solver, robust_kernel=robust, robust_threshold=robust_threshold)
+            if max_iterations is not None:
+                cfg.gauss_newton.max_iterations = max_iterations
+                cfg.gtsam_lm.max_iterations = max_iterations
+        except ValidationError as exc:
+            raise ConfigError(f"pgo options: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}") from None
+        path = resolve_graph_path(graph_file)
+        graph = read_graph(path)
+        res = optimise_pose_graph(graph, cfg)
+        out_dir = prepare_output_dir(out, "pgo", force=force)
+        opt = graph.copy()
+        opt.poses = res.poses
+        write_g2o(opt, out_dir / "optimised.g2o")
+        metrics = res.metrics() | {"graph_file": str(path), "poses": len(graph.poses),
+                                   "edges": len(graph.edges), "robust_kernel": robust}
+        (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
+        (out_dir / "iterations.json").write_text(json.dumps(res.log, indent=1) + "\n")
+        typer.echo(f"{solver}: error {res.initial_error:.6g} -> {res.final_error:.6g} in "
+                   f"{res.iterations} iterations, {res.runtime_s:.2f} s; wrote {out_dir}")
