@@ -90,12 +90,16 @@ class PlanarPipeline(Pipeline):
         for r in results:
             by_est.setdefault(r.extra["estimator"], []).append(r)
         runs = len(data.sequences)
-        reference = _reference_name(self.cfg)
+        graphs = [smoothing_graph(seq, self.cfg) for seq in data.sequences]
+        objective = {id(r): smoothing_objective(graphs[r.extra["run_index"]], r) for r in results}
+        reference = _reference_name(self.cfg, by_est, objective)
         ref_run0 = by_est[reference][0] if reference else None
         estimators: dict[str, Any] = {}
         nees_curves: dict[str, np.ndarray] = {}
         for name, rs in by_est.items():
             per_run = [_run_metrics(r, data.sequences[r.extra["run_index"]], ref_run0) for r in rs]
+            for m, r in zip(per_run, rs):
+                m["graph_error"] = objective[id(r)]
             r0 = rs[0]
             entry: dict[str, Any] = {
                 "kind": r0.kind,
@@ -105,7 +109,7 @@ class PlanarPipeline(Pipeline):
                 "final_pose": [float(v) for v in r0.poses[-1]],
                 "final_landmarks": {str(i): [float(v) for v in p] for i, p in sorted(r0.landmarks.items())},
             }
-            for key in ("ate_rmse_m", "ate_rmse_aligned_m", "landmark_rmse_m", "nees_mean",
+            for key in ("ate_rmse_m", "ate_rmse_aligned_m", "landmark_rmse_m", "nees_mean", "graph_error",
                         "landmark_rms_diff_to_reference_m", "pose_rms_diff_to_reference_m"):
                 vals = [m[key] for m in per_run if m.get(key) is not None]
                 entry[key] = float(np.mean(vals)) if vals else None
@@ -138,8 +142,12 @@ class PlanarPipeline(Pipeline):
             "ate_rmse_m: no alignment (all estimators share the known initial pose as gauge); "
             "ate_rmse_aligned_m: SE(3) Umeyama alignment without scale (evo).",
         ]
+        notes.append("graph_error: the smoothing objective 1/2 sum ||r||^2_Sigma of the full factor graph "
+                     "(same measurements, same noise) evaluated at each estimator's final poses and landmarks "
+                     "— lower explains the data better; the EKF's filtered poses are not expected to minimise it.")
         if reference:
-            notes.append(f"*_diff_to_reference_m: RMS difference to '{reference}' (map and trajectory agreement).")
+            notes.append(f"*_diff_to_reference_m: RMS difference to '{reference}' (the smoother with the lowest "
+                         "graph_error): map and trajectory agreement.")
         return {"experiment": self.cfg.experiment, "family": "planar", "dataset": dataset,
                 "estimators": estimators, "notes": notes}
 
@@ -178,12 +186,36 @@ class PlanarPipeline(Pipeline):
         return s0.stamps_s, s0.gt_poses
 
 
-def _reference_name(cfg: PlanarExperimentConfig) -> str | None:
-    for kind in ("gtsam_batch", "gtsam_isam2"):
-        for e in cfg.estimators:
-            if e.kind == kind:
-                return e.name
-    return None
+def _reference_name(cfg: PlanarExperimentConfig, by_est: dict[str, list[EstimatorResult]],
+                    objective: dict[int, float]) -> str | None:
+    """The smoother whose first-run estimate has the lowest smoothing objective."""
+    smoothers = [e.name for e in cfg.estimators if e.kind != "ekf"]
+    if not smoothers:
+        return None
+    return min(smoothers, key=lambda n: objective[id(by_est[n][0])])
+
+
+def smoothing_graph(seq: PlanarSequence, cfg: PlanarExperimentConfig):
+    """The full GTSAM smoothing graph of a sequence (the batch smoother's), its initial values, landmark ids."""
+    from app.estimators.planar_gtsam import PlanarGtsamBatch
+
+    probe = PlanarEstimatorConfig(name="objective", kind="gtsam_batch")
+    return PlanarGtsamBatch("objective", probe, cfg.noise).build(seq)
+
+
+def smoothing_objective(graph_values_ids, r: EstimatorResult) -> float:
+    """``graph.error`` of the smoothing graph at the estimator's poses and final landmarks."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    graph, initial, lm_ids = graph_values_ids
+    values = gtsam.Values()
+    for i, p in enumerate(np.asarray(r.poses, dtype=float)):
+        values.insert(X(i), gtsam.Pose2(float(p[0]), float(p[1]), float(p[2])))
+    for lid in lm_ids:
+        lm = r.landmarks.get(lid)
+        values.insert(L(lid), initial.atPoint2(L(lid)) if lm is None else np.asarray(lm, dtype=float))
+    return float(graph.error(values))
 
 
 def _std(vals: list[float | None]) -> float | None:
