@@ -33,7 +33,7 @@ from app.rendering.synthetic import existing_render_matches, orbit_trajectory, r
 
 BUILTIN_ORBIT = "builtin:orbit"
 # helper-3's keyframe VO ("module:Class"); imported lazily so the peer runs even before it exists
-DIRECT_VO_CLASS = os.environ.get("SLAMLAB_DIRECT_VO", "app.frontend.keyframe_vo:DirectVO")
+DIRECT_VO_CLASS = os.environ.get("SLAMLAB_DIRECT_VO", "app.frontend.vo:DirectVO")
 
 
 @dataclass
