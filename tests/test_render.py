@@ -107,3 +107,16 @@ def test_render_cli_refuses_nonempty_out(tmp_path, traj):
     with pytest.raises(ConfigError, match="sensor.depth_noise"):
         load_render_config(None, {"sensor": {"depth_noise": 1.0}})
     assert load_render_config(None, {"fps": 15.0, "seed": None}).fps == 15.0
+
+
+def test_motion_blur_smooths_along_the_motion(traj):
+    T = tum_to_matrices(traj)
+    sharp_cfg = RenderConfig(width=W, height=H, sensor=NOISELESS)
+    blur_cfg = RenderConfig(width=W, height=H, sensor=NOISELESS.model_copy(
+        update={"motion_blur_samples": 5, "exposure_time_s": 0.2}))
+    sharp = SyntheticRenderer(sharp_cfg, T).render_frame(0.0, T[100], 0)
+    sub = T[90:111:5]  # poses over the 0.2 s exposure (100 Hz trajectory)
+    blur = SyntheticRenderer(blur_cfg, T).render_frame(0.0, T[100], 0, T_w_c_blur=sub)
+    grad = lambda im: np.abs(np.diff(im.astype(float), axis=1)).mean()  # noqa: E731
+    assert grad(blur.rgb) < 0.9 * grad(sharp.rgb)  # the orbit moves sideways: horizontal edges smear
+    np.testing.assert_array_equal(blur.depth_raw, sharp.depth_raw)  # depth from the centre pose only
