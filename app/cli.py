@@ -129,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     """Console-script entry point; returns the exit code (2 for user errors)."""
     _register_commands()
     try:
-        app(args=argv, prog_name="slamlab", standalone_mode=False)
+        # standalone_mode=False: click *returns* the code of a typer.Exit(code) instead of raising
+        rv = app(args=argv, prog_name="slamlab", standalone_mode=False)
     except SlamlabError as exc:
         print(f"slamlab: error: {exc}", file=sys.stderr)
         return 2
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     except click.exceptions.Abort:
         print("slamlab: aborted", file=sys.stderr)
         return 130
-    return 0
+    return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 
 
 def entry() -> None:

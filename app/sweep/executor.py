@@ -129,9 +129,9 @@ def supervise(task: dict[str, Any], cancel: threading.Event | None = None) -> di
 
     Outcome ``status``: ok | failed | timeout | interrupted (``cancel`` was set).
     """
-    t0 = time.monotonic()
     timeout = task.get("timeout_s")
-    child = start_child(task)
+    child = start_child(task)  # the first call also starts the fork server: not the run's time
+    t0 = time.monotonic()
     paths = tmp_paths(Path(task["runs_dir"]), task["id"], child.pid)
     status: str | None = None
     error = ""

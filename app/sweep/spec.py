@@ -165,7 +165,8 @@ def slugify(text: str) -> str:
 
 
 def run_id(slug_parts: list[str], overrides: list[str]) -> str:
-    digest = hashlib.sha1(json.dumps(overrides).encode()).hexdigest()[:HASH_CHARS]
+    # sorted: reordering keys in the sweep file must not change the ids (and so re-run everything)
+    digest = hashlib.sha1(json.dumps(sorted(overrides)).encode()).hexdigest()[:HASH_CHARS]
     return f"{slugify('_'.join(p for p in slug_parts if p))}-{digest}"
 
 
@@ -226,7 +227,7 @@ def expand(path: Path, extra_overrides: list[str] | None = None) -> Sweep:
         if seed is not None:
             overrides.append(_assign("seed", seed))
         slug_parts = [ds.name if ds else "", est.name if est else ""]
-        slug_parts += [f"{k.rsplit('.', 1)[-1]}={_short(v)}" for k, v in params.items()]
+        slug_parts += [f"{k.rsplit('.', 1)[-1]}={_short(v)}" for k, v in sorted(params.items())]
         slug_parts.append(f"s{seed}" if seed is not None else "")
         rid = run_id(slug_parts, overrides)
         where = f"{path}: run {rid}"
