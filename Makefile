@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed
 SLAMLAB_DATA ?= $(abspath ../shared/data)
 export SLAMLAB_DATA
 
-.PHONY: run test test-fast bench venv sysdeps clean
+.PHONY: run test test-fast bench venv sysdeps browserdeps clean
 
 venv: $(STAMP)
 
@@ -19,6 +19,15 @@ sysdeps:
 	  if [ "$$(id -u)" = "0" ]; then \
 	    (apt-get install -y -q libusb-1.0-0 >/dev/null 2>&1 || (apt-get update -q >/dev/null && apt-get install -y -q libusb-1.0-0 >/dev/null)); \
 	  else echo "warning: libusb-1.0-0 missing and not root: open3d will not import (apt-get install libusb-1.0-0)"; fi; \
+	fi
+
+# The report browser test needs headless Chromium + chromedriver (Debian packages); root installs them.
+browserdeps:
+	@if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then \
+	  if [ "$$(id -u)" = "0" ]; then \
+	    (apt-get install -y -q chromium chromium-driver >/dev/null 2>&1 || (apt-get update -q >/dev/null && apt-get install -y -q chromium chromium-driver >/dev/null)) \
+	      || echo "warning: could not install chromium/chromium-driver: the browser test will be skipped"; \
+	  else echo "warning: chromium/chromium-driver missing and not root: the browser test will be skipped"; fi; \
 	fi
 
 $(STAMP): pyproject.toml | sysdeps
@@ -35,10 +44,10 @@ run: sysdeps $(STAMP)
 	$(VENV)/bin/slamlab report results/main/planar_sim results/main/planar_victoria_park --out results/main/comparison --force
 	@echo "main job done: open results/main/comparison/report.html (per-run reports: results/main/*/report.html)"
 
-test: sysdeps $(STAMP)
+test: sysdeps browserdeps $(STAMP)
 	$(VENV)/bin/pytest -q
 
-test-fast: sysdeps $(STAMP)
+test-fast: sysdeps browserdeps $(STAMP)
 	$(VENV)/bin/pytest -q -m "not slow"
 
 bench: sysdeps $(STAMP)
