@@ -15,12 +15,6 @@ import typer
 
 from app.errors import SlamlabError
 
-app = typer.Typer(
-    add_completion=False,
-    no_args_is_help=True,
-    pretty_exceptions_enable=False,
-    help="slamlab: SLAM experiments from YAML — hand-written filters vs GTSAM smoothers.",
-)
 
 # Sub-command modules; each exposes ``register(app: typer.Typer) -> None``.
 COMMAND_MODULES: list[str] = ["app.commands.render", "app.commands.data", "app.commands.sweep", "app.commands.pgo"]
@@ -49,7 +43,6 @@ def resolve_data_root(cli_value: Path | None) -> Path:
     return root.expanduser().resolve()
 
 
-@app.command()
 def run(
     config: Annotated[Path, typer.Argument(help="Experiment YAML file.")],
     out: Annotated[Optional[Path], typer.Option("--out", help="Run folder (default: results/<time>_<experiment>).")] = None,
@@ -64,7 +57,6 @@ def run(
     typer.echo(f"report: {result.path / 'report.html'}")
 
 
-@app.command()
 def report(
     run_dirs: Annotated[list[Path], typer.Argument(help="Saved run folders to compare.")],
     out: Annotated[Path, typer.Option("--out", help="Folder for the comparison report.")],
@@ -91,7 +83,6 @@ def report(
     typer.echo(f"report: {html_path}")
 
 
-@app.command("list")
 def list_() -> None:
     """List experiment configs, dataset kinds and estimator kinds."""
     from app.config import FAMILY_CONFIGS
@@ -107,7 +98,6 @@ def list_() -> None:
         typer.echo(f"  estimators: {', '.join(cat.get('estimators', []))}")
 
 
-@app.command("dump-config")
 def dump_config(
     config: Annotated[Optional[Path], typer.Argument(help="Experiment YAML (default: the built-in default).")] = None,
     family: Annotated[str, typer.Option("--family", help="Family of the default config.")] = "planar",
@@ -120,14 +110,26 @@ def dump_config(
     typer.echo(config_to_yaml(cfg), nl=False)
 
 
-def _register_commands() -> None:
+def make_app() -> typer.Typer:
+    """A fresh CLI app with the core commands and every module in COMMAND_MODULES (no global state)."""
+    app = typer.Typer(
+        add_completion=False,
+        no_args_is_help=True,
+        pretty_exceptions_enable=False,
+        help="slamlab: SLAM experiments from YAML — hand-written filters vs GTSAM smoothers.",
+    )
+    app.command()(run)
+    app.command()(report)
+    app.command("list")(list_)
+    app.command("dump-config")(dump_config)
     for mod in COMMAND_MODULES:
         importlib.import_module(mod).register(app)
+    return app
 
 
 def main(argv: list[str] | None = None) -> int:
     """Console-script entry point; returns the exit code (2 for user errors)."""
-    _register_commands()
+    app = make_app()
     try:
         # standalone_mode=False: click *returns* the code of a typer.Exit(code) instead of raising
         rv = app(args=argv, prog_name="slamlab", standalone_mode=False)
