@@ -42,6 +42,9 @@ class GaussNewtonConfig(StrictModel):
     jacobian_mode: Literal["exact", "first_order"] = "exact"
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"
     robust_threshold: float = 1.345  # k, in units of the Mahalanobis distance d (dimensionless)
+    # edges the kernel applies to: "loops" (kind == "loop": odometry stays Gaussian, so a wrong
+    # closure cannot drag consistent odometry along) or "all"
+    robust_on: Literal["loops", "all"] = "loops"
     divergence: Literal["lm", "halving"] = "lm"
     lm_lambda_init: float = 1e-4  # first damping after a rejected GN step (relative to diag(H))
     lm_lambda_min: float = 1e-7  # below this the damping is dropped (pure GN again)
@@ -119,6 +122,15 @@ class _Problem:
         self.rows = rows.ravel()[self.keep]
         self.cols = cols.ravel()[self.keep]
         self.fi, self.fj = fi, fj
+        self.robust_mask = np.array([cfg.robust_on == "all" or e.kind == "loop" for e in graph.edges],
+                                    dtype=bool)
+
+    def loss_and_weight(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rho, w = robust_loss_and_weight(d, self.cfg.robust_kernel, self.cfg.robust_threshold)
+        if self.cfg.robust_kernel != "none" and not self.robust_mask.all():
+            rho = np.where(self.robust_mask, rho, 0.5 * d**2)
+            w = np.where(self.robust_mask, w, 1.0)
+        return rho, w
 
     def evaluate(self, poses: np.ndarray):
         r, Ji, Jj = pgm.between_residuals_and_jacobians(
@@ -128,7 +140,7 @@ class _Problem:
     def error(self, poses: np.ndarray) -> tuple[float, np.ndarray]:
         r = pgm.between_residuals(poses[self.ii], poses[self.jj], self.Z)
         d = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", r, self.Om, r), 0.0))
-        rho, _ = robust_loss_and_weight(d, self.cfg.robust_kernel, self.cfg.robust_threshold)
+        rho, _ = self.loss_and_weight(d)
         return float(rho.sum()), d
 
     def normal_equations(self, r, Ji, Jj, weights):
@@ -204,7 +216,7 @@ def optimise(graph: PoseGraph, cfg: GaussNewtonConfig | None = None) -> GaussNew
     log: list[IterationLog] = []
     lam = 0.0
     converged, reason = False, "max_iterations"
-    weights = robust_loss_and_weight(d, cfg.robust_kernel, cfg.robust_threshold)[1]
+    weights = prob.loss_and_weight(d)[1]
     if len(prob.ii) == 0 or prob.n_free == 0:
         return GaussNewtonResult({k: poses[n] for n, k in enumerate(prob.ids)}, err, err, 0, True,
                                  "nothing to optimise", time.perf_counter() - t0, [], weights)
@@ -242,7 +254,7 @@ def optimise(graph: PoseGraph, cfg: GaussNewtonConfig | None = None) -> GaussNew
             break
         rel = (err - new_err) / max(err, 1e-300)
         poses, err = new_poses, new_err
-        weights = robust_loss_and_weight(new_d, cfg.robust_kernel, cfg.robust_threshold)[1]
+        weights = prob.loss_and_weight(new_d)[1]
         if lam > 0:
             lam = lam / 10.0 if lam / 10.0 >= cfg.lm_lambda_min else 0.0
         if err <= cfg.abs_error_tol:

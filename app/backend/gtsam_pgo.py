@@ -28,6 +28,7 @@ class GtsamLMConfig(StrictModel):
     abs_error_tol: float = 1e-5  # GTSAM default absoluteErrorTol (on the decrease)
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"
     robust_threshold: float = 1.345  # Mahalanobis-distance units, as in our Gauss-Newton
+    robust_on: Literal["loops", "all"] = "loops"
 
 
 class Isam2Config(StrictModel):
@@ -36,6 +37,7 @@ class Isam2Config(StrictModel):
     final_updates: int = 5  # extra update() calls after the last pose, to let relinearisation settle
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"
     robust_threshold: float = 1.345
+    robust_on: Literal["loops", "all"] = "loops"
 
 
 @dataclass
@@ -88,8 +90,8 @@ def optimise_lm(graph: PoseGraph, cfg: GtsamLMConfig | None = None,
     cfg = cfg or GtsamLMConfig()
     t0 = time.perf_counter()
     robust = robust_estimator(cfg.robust_kernel, cfg.robust_threshold)
-    fg, values = to_gtsam(graph, with_prior=True, robust=robust)
-    fg_edges, _ = to_gtsam(graph, with_prior=False, robust=robust)
+    fg, values = to_gtsam(graph, with_prior=True, robust=robust, robust_on=cfg.robust_on)
+    fg_edges, _ = to_gtsam(graph, with_prior=False, robust=robust, robust_on=cfg.robust_on)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(cfg.max_iterations)
     params.setRelativeErrorTol(cfg.rel_error_tol)
@@ -136,7 +138,7 @@ class IncrementalPoseGraph:
                                           gtsam.noiseModel.Isotropic.Sigma(6, GAUGE_PRIOR_SIGMA)))
         for e in edges:
             noise = gtsam_noise(e.information)
-            if self.robust is not None:
+            if self.robust is not None and (self.cfg.robust_on == "all" or e.kind == "loop"):
                 noise = gtsam.noiseModel.Robust.Create(self.robust, noise)
             fg.add(gtsam.BetweenFactorPose3(e.i, e.j, pose3(e.Z_ij), noise))
         for k, T in new_poses.items():
@@ -190,7 +192,7 @@ def optimise_isam2(graph: PoseGraph, cfg: Isam2Config | None = None,
     poses = inc.estimate()
     runtime = time.perf_counter() - t0
     robust = inc.robust
-    fg_edges, values0 = to_gtsam(graph, with_prior=False, robust=robust)
+    fg_edges, values0 = to_gtsam(graph, with_prior=False, robust=robust, robust_on=cfg.robust_on)
     g_opt = graph.copy()
     g_opt.poses = poses
     _, values = to_gtsam(g_opt, with_prior=False)

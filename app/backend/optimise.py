@@ -34,6 +34,7 @@ class PGOConfig(StrictModel):
     isam2: Isam2Config = Field(default_factory=Isam2Config)
     robust_kernel: Literal["none", "huber", "cauchy"] = "none"  # applied to every solver
     robust_threshold: float = 1.345  # Mahalanobis-distance units
+    robust_on: Literal["loops", "all"] = "loops"  # edges the kernel applies to
     marginals: bool = False  # marginal covariances of the poses (GTSAM solvers)
 
 
@@ -58,7 +59,8 @@ class PGOResult:
 
 def optimise_pose_graph(graph: PoseGraph, cfg: PGOConfig | None = None) -> PGOResult:
     cfg = cfg or PGOConfig()
-    rk = dict(robust_kernel=cfg.robust_kernel, robust_threshold=cfg.robust_threshold)
+    rk = dict(robust_kernel=cfg.robust_kernel, robust_threshold=cfg.robust_threshold,
+              robust_on=cfg.robust_on)
     if cfg.solver == "gauss-newton":
         gcfg = cfg.gauss_newton.model_copy(update=rk)
         r = gn_optimise(graph, gcfg)

@@ -289,17 +289,18 @@ def gtsam_noise(information_vw: np.ndarray):
     return gtsam.noiseModel.Gaussian.Information(reorder_vw_wv(information_vw))
 
 
-def to_gtsam(graph: PoseGraph, with_prior: bool = True, robust=None):
+def to_gtsam(graph: PoseGraph, with_prior: bool = True, robust=None, robust_on: str = "all"):
     """(NonlinearFactorGraph, Values) with BetweenFactorPose3 per edge (+ PriorFactorPose3 gauge).
 
-    ``robust``: an optional ``gtsam.noiseModel.mEstimator`` base applied to every between factor.
+    ``robust``: an optional ``gtsam.noiseModel.mEstimator`` base applied to the between factors of
+    ``robust_on`` ("all" edges, or only "loops": edges of kind "loop").
     """
     import gtsam
 
     fg = gtsam.NonlinearFactorGraph()
     for e in graph.edges:
         noise = gtsam_noise(e.information)
-        if robust is not None:
+        if robust is not None and (robust_on == "all" or e.kind == "loop"):
             noise = gtsam.noiseModel.Robust.Create(robust, noise)
         fg.add(gtsam.BetweenFactorPose3(e.i, e.j, pose3(e.Z_ij), noise))
     if with_prior:

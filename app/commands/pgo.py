@@ -19,6 +19,7 @@ def register(app: typer.Typer) -> None:
         max_iterations: Annotated[Optional[int], typer.Option("--max-iterations")] = None,
         robust: Annotated[str, typer.Option("--robust", help="none | huber | cauchy")] = "none",
         robust_threshold: Annotated[float, typer.Option("--robust-threshold", help="Kernel width, Mahalanobis units.")] = 1.345,
+        robust_on: Annotated[str, typer.Option("--robust-on", help="loops (edges with |j - i| > 1) | all")] = "all",
         force: Annotated[bool, typer.Option("--force", help="Reuse a non-empty --out (old one moved aside).")] = False,
     ) -> None:
         """Optimise GRAPH_FILE; write optimised.g2o, metrics.json (initial/final error = GTSAM's
@@ -33,7 +34,8 @@ def register(app: typer.Typer) -> None:
         if solver not in SOLVERS:
             raise ConfigError(f"--solver: unknown solver {solver!r} (choose {', '.join(SOLVERS)})")
         try:
-            cfg = PGOConfig(solver=solver, robust_kernel=robust, robust_threshold=robust_threshold)
+            cfg = PGOConfig(solver=solver, robust_kernel=robust, robust_threshold=robust_threshold,
+                            robust_on=robust_on)
             if max_iterations is not None:
                 cfg.gauss_newton.max_iterations = max_iterations
                 cfg.gtsam_lm.max_iterations = max_iterations
