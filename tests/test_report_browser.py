@@ -1,0 +1,137 @@
+"""The sweep report in a real browser: headless Chromium (selenium + chromedriver) renders it, takes a
+full-page screenshot, and the test fails on console errors, broken images or a blank page.
+
+Also the report's numbers: the per-run export round-trips, and the filter - smoother differences
+equal a direct paired computation from the exported table.
+"""
+from __future__ import annotations
+
+import base64
+import io
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+from scipy import stats
+
+from app.reports.sweep_report import CONFIDENCE, render_sweep_report
+from app.sweep.runner import run_sweep
+
+REPO = Path(__file__).resolve().parent.parent
+LAPTOP_W, LAPTOP_H = 1366, 768          # a common laptop screen
+PAGE_LOAD_S = 60                        # generous: the machine is shared
+MIN_SCREENSHOT_BYTES = 20_000           # a rendered page with plots is far larger than an empty PNG
+MIN_PIXEL_STD = 10.0                    # grey-level std of a blank/solid page is ~0
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--disable-dev-shm-usage"]
+
+
+@pytest.fixture(scope="module")
+def sweep_report(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A real 2 noise levels x 3 seeds sweep (EKF and batch GTSAM on a short simulated run)."""
+    root = tmp_path_factory.mktemp("sweep")
+    base = yaml.safe_load((REPO / "configs" / "planar_sim.yaml").read_text())
+    base["dataset"]["num_steps"] = 20
+    (root / "base.yaml").write_text(yaml.safe_dump(base))
+    (root / "s.yaml").write_text(yaml.safe_dump({
+        "name": "browser_check", "base": "base.yaml",
+        "set": {"monte_carlo.runs": 1, "output.video": False},
+        "matrix": {"estimators": [[{"name": "ekf", "kind": "ekf"}, {"name": "gtsam_batch", "kind": "gtsam_batch"}]],
+                   "grid": {"noise.meas_var": [[0.01, 0.0004], [0.04, 0.0016]]},
+                   "seeds": {"start": 0, "count": 3}},
+        "retries": 0,
+    }))
+    result = run_sweep(root / "s.yaml", root / "out", workers=2)
+    assert result.count("ok") == 6
+    html_path = render_sweep_report(root / "out", root / "report")
+    return root / "out", html_path
+
+
+def test_export_round_trips_and_differences_match_direct_computation(sweep_report: tuple[Path, Path]) -> None:
+    _, html_path = sweep_report
+    report_dir = html_path.parent
+    csv = pd.read_csv(report_dir / "runs.csv")
+    parquet = pd.read_parquet(report_dir / "runs.parquet")
+    assert len(csv) == len(parquet) == 6 * 2
+    pd.testing.assert_series_equal(csv["ate_rmse_m"], parquet["ate_rmse_m"], check_exact=False)
+    diff = pd.read_csv(report_dir / "differences.csv")
+    assert len(diff) == 2
+    for _, row in diff.iterrows():
+        cell = parquet[parquet["noise.meas_var"] == row["noise.meas_var"]]
+        f = cell[cell["estimator"] == "ekf"].set_index("seed")["ate_rmse_m"]
+        s = cell[cell["estimator"] == "gtsam_batch"].set_index("seed")["ate_rmse_m"]
+        d = (f - s.loc[f.index]).to_numpy()
+        lo, hi = stats.t.interval(CONFIDENCE, len(d) - 1, loc=d.mean(), scale=stats.sem(d))
+        assert row["n"] == 3
+        assert row["mean_diff"] == pytest.approx(d.mean(), rel=1e-9)
+        assert (row["ci_low"], row["ci_high"]) == pytest.approx((lo, hi), rel=1e-9)
+    summary = pd.read_csv(report_dir / "summary.csv")
+    ekf = parquet[parquet["estimator"] == "ekf"].groupby("noise.meas_var")["ate_rmse_m"]
+    got = summary[summary["estimator"] == "ekf"].set_index("noise.meas_var")
+    for key, vals in ekf:
+        assert got.loc[key, "ate_rmse_m.median"] == pytest.approx(vals.median())
+        assert got.loc[key, "ate_rmse_m.std"] == pytest.approx(vals.std(ddof=1))
+
+
+def _chromium() -> tuple[str, str]:
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    driver = shutil.which("chromedriver")
+    if not browser or not driver:
+        pytest.skip("chromium / chromedriver not installed (Debian: apt-get install chromium chromium-driver; "
+                    "`make test` does this as root)")
+    return browser, driver
+
+
+def test_report_renders_in_headless_chromium(sweep_report: tuple[Path, Path], tmp_path: Path) -> None:
+    webdriver = pytest.importorskip("selenium.webdriver")
+    from PIL import Image
+    from selenium.webdriver.chrome.service import Service
+
+    browser, driver_path = _chromium()
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = browser
+    for flag in CHROMIUM_FLAGS + [f"--user-data-dir={tmp_path / 'profile'}", f"--window-size={LAPTOP_W},{LAPTOP_H}"]:
+        opts.add_argument(flag)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    _, html_path = sweep_report
+    driver = webdriver.Chrome(service=Service(executable_path=driver_path), options=opts)
+    try:
+        driver.set_page_load_timeout(PAGE_LOAD_S)
+        driver.get(html_path.as_uri())
+        state = driver.execute_script("""
+            const imgs = [...document.images];
+            const order = [...document.querySelectorAll('h2, table, figure')].map(e => e.tagName + ':' + (e.id || e.textContent.slice(0, 30)));
+            return {
+              images: imgs.length,
+              broken: imgs.filter(i => !i.complete || i.naturalWidth === 0).map(i => i.alt),
+              external: imgs.filter(i => !i.src.startsWith('data:image/')).map(i => i.src),
+              uncaptioned: [...document.querySelectorAll('figure')].filter(f => !(f.querySelector('figcaption')?.textContent.trim())).length,
+              overflowX: document.documentElement.scrollWidth - window.innerWidth,
+              firstH2: document.querySelector('h2')?.textContent,
+              firstIsTable: document.querySelector('h2 ~ table, h2 ~ figure')?.tagName,
+              height: document.documentElement.scrollHeight,
+              clientWidth: document.documentElement.clientWidth,
+              innerWidth: window.innerWidth,
+              order: order,
+            };""")
+        console = [e for e in driver.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
+        shot = driver.execute_cdp_cmd("Page.captureScreenshot", {"format": "png", "captureBeyondViewport": True})
+    finally:
+        driver.quit()
+    assert console == [], console
+    assert state["images"] >= 3 and state["broken"] == [] and state["external"] == []
+    assert state["uncaptioned"] == 0
+    assert state["firstH2"] == "Headline" and state["firstIsTable"] == "TABLE"  # headline table before any plot
+    assert state["overflowX"] <= 0, "page scrolls sideways on a laptop screen"
+    png = base64.b64decode(shot["data"])
+    out = tmp_path / "report.png"
+    out.write_bytes(png)
+    assert out.stat().st_size > MIN_SCREENSHOT_BYTES
+    img = Image.open(io.BytesIO(png)).convert("L")
+    assert state["clientWidth"] <= img.size[0] <= state["innerWidth"]  # the viewport, less any scrollbar
+    assert img.size[1] >= min(state["height"], LAPTOP_H)
+    assert float(np.asarray(img, dtype=float).std()) > MIN_PIXEL_STD
