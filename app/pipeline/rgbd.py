@@ -93,6 +93,21 @@ def prepare_synthetic(ds: SyntheticDatasetConfig, data_root: Path, run_cache: Pa
     return out, info
 
 
+def _drop_nonfinite(r: EstimatorResult, log) -> EstimatorResult:
+    """A diverged estimator may return NaN/inf poses: keep the finite ones and say so in the metrics."""
+    poses = np.asarray(r.poses, dtype=float)
+    ok = np.isfinite(poses).all(axis=(1, 2))
+    r.extra["nonfinite_poses"] = int((~ok).sum())
+    if ok.all():
+        return r
+    first = int(np.argmin(ok))
+    log.warning("%s: %d non-finite poses (first at frame %d, t=%.6f): dropped from trajectory and metrics",
+                r.name, int((~ok).sum()), first, float(r.stamps_s[first]))
+    r.extra["first_nonfinite_frame"] = first
+    r.stamps_s, r.poses = np.asarray(r.stamps_s)[ok], poses[ok]
+    return r
+
+
 class RgbdPipeline(Pipeline):
     cfg: RgbdExperimentConfig
 
@@ -125,7 +140,7 @@ class RgbdPipeline(Pipeline):
             with progress(len(seq), est_cfg.name) as advance:
                 r = est.run(seq, on_step=advance, **kwargs)
             self.log.info("%s: %d frames in %.2f s", r.name, len(r.stamps_s), r.runtime_s)
-            results.append(r)
+            results.append(_drop_nonfinite(r, self.log))
         return results
 
     def evaluate(self, data: RgbdData, results: list[EstimatorResult]) -> dict[str, Any]:
@@ -136,15 +151,15 @@ class RgbdPipeline(Pipeline):
             m: dict[str, Any] = {
                 "kind": r.kind,
                 "runtime_s": r.runtime_s,
-                "frames": len(r.stamps_s),
-                "fps": len(r.stamps_s) / r.runtime_s if r.runtime_s > 0 else None,
+                "frames": len(r.step_s),
+                "fps": len(r.step_s) / r.runtime_s if r.runtime_s > 0 else None,
                 "step_ms": step_stats(r.step_s),
-                "final_pose": matrices_to_tum([0.0], r.poses[-1:])[0, 1:].tolist(),  # x y z qx qy qz qw
+                "final_pose": matrices_to_tum([0.0], r.poses[-1:])[0, 1:].tolist() if len(r.poses) else None,
                 "ate_rmse_m": None,
                 "rpe_trans_rmse_m_per_s": None,
                 "rpe_rot_rmse_deg_per_s": None,
             }
-            if len(data.gt_stamps_s) >= 3:
+            if len(data.gt_stamps_s) >= 3 and len(r.poses) >= 3:
                 a = ate(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c, align="se3")
                 rpe = rpe_per_second(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c)
                 m.update({"ate_rmse_m": a["rmse_m"], "ate_max_m": a["max_m"], "ate_matched_poses": a["matched_poses"],
