@@ -2,7 +2,7 @@
 
 The room is the box ``[-2, 2] x [-1.5, 1.5] x [-1, 4]`` m (camera frame at the origin looks along +z, y
 down), with an axis-aligned crate standing on the floor, so frames have depth edges and occlusions.
-Intensity is a smooth solid texture (sum of sinusoids in world coordinates, wavelengths 6 cm .. 1 m) in
+Intensity is a smooth solid texture (sum of sinusoids in world coordinates, wavelengths 15 cm .. 2 m, amplitude ~ wavelength) in
 [0, 1]; depth is the exact z of the hit point [m]. Deterministic for a given seed.
 """
 from __future__ import annotations
@@ -20,9 +20,9 @@ K_FR1 = np.array([[517.3, 0.0, 318.6], [0.0, 516.5, 255.3], [0.0, 0.0, 1.0]])
 def _texture(P: np.ndarray, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     out = np.full(P.shape[:-1], 0.5)
-    n_waves = 24
-    wavelengths = np.exp(rng.uniform(np.log(0.06), np.log(1.0), n_waves))
-    amps = 0.1 * np.sqrt(wavelengths)
+    n_waves = 32
+    wavelengths = np.exp(rng.uniform(np.log(0.15), np.log(2.0), n_waves))
+    amps = 0.08 * wavelengths  # 1/f like natural images: little energy near the coarse levels' Nyquist
     for lam, a in zip(wavelengths, amps):
         d = rng.normal(size=3)
         d /= np.linalg.norm(d)

@@ -455,3 +455,72 @@ def test_wrong_loop_closure_down_weighted_by_robust_kernel():
     plain = optimise_keyframe_graph(ref_poses, cons_bad)  # without the kernel the wrong loop bends it
     plain_poses = np.stack([plain.poses[k] for k in range(len(poses))])
     assert np.max(np.linalg.norm(plain_poses[:, :3, 3] - ref_poses[:, :3, 3], axis=1)) > WRONG_LOOP_TOL_M
+
+
+# ------------------------------------------------------------------- keyframe SLAM (VO adapter)
+
+
+@dataclass
+class FakeVOKeyframe:
+    id: int
+    frame_index: int
+    stamp_s: float
+    T_w_c: np.ndarray
+
+
+@dataclass
+class FakeVOEdge:
+    from_kf: int
+    to_kf: int
+    T_to_from: np.ndarray
+    information: np.ndarray
+    success: bool = True
+
+
+@dataclass
+class FakeVOResult:
+    T_w_c: np.ndarray
+    keyframes: list
+    edges: list
+    frame_kf: np.ndarray
+
+
+def _fake_vo(truth, rng):
+    """Two frames per keyframe: the keyframe itself and one tracked frame half-way to the next."""
+    poses, Zs, infos = _drifting_odometry(truth, rng)
+    kfs = [FakeVOKeyframe(10 + k, 2 * k, 1.0 * k, poses[k]) for k in range(len(poses))]
+    edges = [FakeVOEdge(10 + k - 1, 10 + k, se3.inv_se3(Zs[k]), infos[k]) for k in range(1, len(poses))]
+    frames, frame_kf = [], []
+    for k in range(len(poses)):
+        frames.append(poses[k])
+        frame_kf.append(10 + k - 1 if k else -1)
+        half = poses[k] @ se3.exp_se3(np.r_[0.05, 0, 0, 0, 0, 0.02])
+        frames.append(half)
+        frame_kf.append(10 + k)
+    return FakeVOResult(np.array(frames), kfs, edges, np.array(frame_kf))
+
+
+@pytest.mark.parametrize("solver", ["gauss-newton", "gtsam-lm", "gtsam-isam2"])
+def test_keyframe_slam_auto_closure_per_solver(solver):
+    from app.backend.keyframe_slam import KeyframeSLAMConfig, run_keyframe_slam
+
+    truth = _circle_truth()
+    vo = _fake_vo(truth, np.random.default_rng(20))
+    lcfg = lc.LoopClosureConfig(mode="auto", max_distance_m=0.5, max_angle_deg=45.0, skip_recent=10,
+                                max_candidates=1, odometry_cov_scale=ODO_COV_SCALE)
+    cfg = KeyframeSLAMConfig(pgo=PGOConfig(solver=solver), loop_closure=lcfg)
+
+    def align(ref, tgt, T_init):  # keyframes carry frame_index = 2 * index
+        return _make_align(truth)(FakeKeyframe(ref.frame_index // 2, 0), FakeKeyframe(tgt.frame_index // 2, 0), T_init)
+
+    res = run_keyframe_slam(vo, align, cfg)
+    assert res.loop_stats.accepted >= 1 and res.optimisations == res.loop_stats.accepted
+    kf_before = np.stack([k.T_w_c for k in vo.keyframes])
+    assert _ate(res.keyframe_T_w_c, truth) * ATE_IMPROVEMENT < _ate(kf_before, truth)
+    np.testing.assert_allclose(res.frame_T_w_c[0::2], res.keyframe_T_w_c, atol=1e-12)
+    # tracked frames move rigidly with their keyframe
+    rel_before = se3.inv_se3(vo.T_w_c[2]) @ vo.T_w_c[3]
+    rel_after = se3.inv_se3(res.frame_T_w_c[2]) @ res.frame_T_w_c[3]
+    np.testing.assert_allclose(rel_after, rel_before, atol=1e-9)
+    m = res.metrics()
+    assert m["loop_closures"]["accepted"] == res.loop_stats.accepted and m["keyframes"] == len(truth)

@@ -173,7 +173,8 @@ def verify(i: int, j: int, keyframes: Sequence[Any], poses: np.ndarray,
     return LoopConstraint(int(i), int(j), Z, info, float(alpha), chi2), rec
 
 
-def _count(stats: LoopClosureStats, rec: dict) -> None:
+def record(stats: LoopClosureStats, rec: dict) -> None:
+    """Count one verified candidate (its record from :func:`verify`) in the stats."""
     stats.found += 1
     stats.records.append(rec)
     if rec["accepted"]:
@@ -229,7 +230,7 @@ def find_loop_closures(keyframes: Sequence[Any], poses: np.ndarray,
         for i in cands:
             c, rec = verify(i, j, keyframes, poses, odometry_information, align, cfg,
                             tests=cfg.mode == "auto" or cfg.verify_manual)
-            _count(stats, rec)
+            record(stats, rec)
             if c is not None:
                 out.append(c)
                 if on_accept is not None:

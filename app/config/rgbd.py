@@ -11,6 +11,7 @@ from app.datasets.tum_rgbd import TumDatasetConfig
 from app.estimators.keyframe_policy import KeyframePolicyConfig
 from app.estimators.open3d_odometry import Open3DOdometryConfig
 from app.frontend.direct_alignment import DirectAlignmentConfig
+from app.frontend.vo import TrackingConfig
 from app.rendering.synthetic import RenderConfig
 
 
@@ -43,6 +44,8 @@ class DirectVOEstimatorConfig(StrictModel):
     kind: Literal["direct_vo"] = "direct_vo"
     name: str = "direct_vo"
     alignment: DirectAlignmentConfig = Field(default_factory=DirectAlignmentConfig)
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="Keyframe or frame-to-frame mode, "
+                                     "motion prior, overlap limits.")
     keyframes: KeyframePolicyConfig | None = Field(None, description="null = the experiment's keyframes.")
 
 

@@ -64,6 +64,9 @@ class ViSimDatasetConfig(StrictModel):
     accel_bias_rw_density: float = Field(1e-3, ge=0.0, description="Accel bias random walk [m/s^3/sqrt(Hz)].")
     gyro_bias_rw_density: float = Field(1e-5, ge=0.0, description="Gyro bias random walk [rad/s^2/sqrt(Hz)].")
     gravity_mps2: PositiveFloat = Field(9.81, description="Gravity magnitude; world is z-up (MakeSharedU).")
+    velocity_sampling: Literal["interval", "instantaneous"] = Field(
+        "interval", description="Body velocities: the constant twist carrying frame k to k+1 (exact for the "
+        "EKF's motion model) or the instantaneous twist at t_k (includes discretisation error).")
 
 
 VislamDatasetConfig = Annotated[Ece276aDatasetConfig | ViSimDatasetConfig, Field(discriminator="kind")]

@@ -17,7 +17,13 @@ Sensors (all noise from one ``numpy.random.Generator(seed)``):
   pixels get N(0, sigma_px^2) on each of (uL, vL, uR, vR); with probability ``outlier_prob`` an
   observation is replaced by a random pixel (same row in both images, positive disparity).
 - body velocities at each camera frame (the npz kind): true twist + N(0, sigma^2) white noise
-  (``velocity_noise_mps`` / ``velocity_noise_radps`` are per-sample sigmas).
+  (``velocity_noise_mps`` / ``velocity_noise_radps`` are per-sample sigmas). ``velocity_sampling``:
+  ``"interval"`` (default) gives at frame k the constant twist ``log(T_k^-1 T_{k+1}) / tau`` that carries
+  frame k exactly to k+1, so the EKF's motion model ``T_{k+1} = T_k exp(tau u_k)`` is exact and any
+  estimation error comes from the simulated noise alone (needed to test consistency: with the
+  instantaneous twist the first-order discretisation error is ~0.2 m over 12 s, systematic, and made
+  dead reckoning's NEES ~11 instead of 6); ``"instantaneous"`` gives the analytic twist at t_k (like a
+  real IMU sample, includes that discretisation error).
 - raw IMU at ``imu_rate_hz``: specific force ``R_w_i^T (a_w - g_w)`` + bias + white noise; gyro
   ``omega_i`` + bias + white noise. White noise is given as a continuous-time DENSITY (accel
   m/s^2/sqrt(Hz), gyro rad/s/sqrt(Hz)), per-sample sigma = density / sqrt(dt); biases are random walks
@@ -76,6 +82,7 @@ class ViSimParams:
     accel_bias_init_mps2: float = 0.05
     gyro_bias_init_radps: float = 0.002
     gravity_mps2: float = 9.81
+    velocity_sampling: str = "interval"  # or "instantaneous" (module docstring)
 
 
 def _rz(a: np.ndarray) -> np.ndarray:
@@ -153,6 +160,13 @@ def _read_trajectory_file(path: Path) -> tuple[np.ndarray | None, np.ndarray]:
     return (np.array(stamps) if stamps else None), np.array(poses)
 
 
+def _interval_twists(stamps: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Body twists (v (N,3), w (N,3)) with ``T[k+1] = T[k] exp(tau_k [v_k; w_k])`` exactly (last repeated)."""
+    xi = np.array([log_se3(inv_se3(T[k]) @ T[k + 1]) / (stamps[k + 1] - stamps[k]) for k in range(len(T) - 1)])
+    xi = np.vstack([xi, xi[-1:]])
+    return xi[:, :3].copy(), xi[:, 3:].copy()
+
+
 def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
     rng = np.random.default_rng(p.seed)
     T_c_i = T_C_I_KITTI.copy()
@@ -171,8 +185,13 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
         stamps = t_imu[cam_idx]
         T_gt = T_imu[cam_idx]
         R = T_gt[:, :3, :3]
-        v_body = np.einsum("nji,nj->ni", R, v_w[cam_idx])
-        w_body = om[cam_idx]
+        if p.velocity_sampling == "interval":
+            v_body, w_body = _interval_twists(stamps, T_gt)
+        elif p.velocity_sampling == "instantaneous":
+            v_body = np.einsum("nji,nj->ni", R, v_w[cam_idx])
+            w_body = om[cam_idx]
+        else:
+            raise DataError("vi_sim", f"unknown velocity_sampling {p.velocity_sampling!r}")
         v0 = v_w[0].copy()
         # raw IMU
         dt = 1.0 / p.imu_rate_hz
@@ -213,10 +232,7 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
             raise DataError(path, "timestamps not strictly increasing")
         # express the file's poses as IMU poses with world = first pose
         T_gt = inv_se3(T_gt[0])[None] @ T_gt
-        n_cam = len(T_gt)
-        xi = np.array([log_se3(inv_se3(T_gt[k]) @ T_gt[k + 1]) / (stamps[k + 1] - stamps[k]) for k in range(n_cam - 1)])
-        xi = np.vstack([xi, xi[-1:]])
-        v_body, w_body = xi[:, :3], xi[:, 3:]
+        v_body, w_body = _interval_twists(stamps, T_gt)
     else:
         raise DataError("vi_sim", f"unknown trajectory kind {p.trajectory!r}")
 

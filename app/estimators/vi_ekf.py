@@ -31,9 +31,10 @@ from scipy.stats import chi2
 
 from app.datasets.ece276a import VISequence
 from app.estimators.base import Estimator, EstimatorResult, StepCallback
-from factors.se3 import adjoint, exp_se3, inv_se3
+from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_so3
 from factors.stereo import (
     dpi_dq,
+    hat3_batch,
     homogeneous,
     landmark_from_stereo,
     landmark_pose_jacobian,
@@ -55,6 +56,11 @@ class ViEkfParams:
     max_depth_m: float = 80.0
     marginalize_after_frames: int = 1
     max_features_per_frame: int | None = None
+    max_epipolar_px: float = 5.0         # |vL - vR| above this: not a rectified stereo match, dropped
+    pose_error: str = "invariant"        # "invariant" (consistent, default) or "report" (module docstring)
+
+
+POSE_ERRORS = ("invariant", "report")
 
 
 def motion_covariance(tau_s: float, p: ViEkfParams) -> np.ndarray:
@@ -79,6 +85,11 @@ def predict(T_w_i: np.ndarray, P_pose_cols: np.ndarray, u: np.ndarray, tau_s: fl
 
 def _initial_cov(p: ViEkfParams) -> np.ndarray:
     return np.diag(np.r_[np.full(3, p.prior_sigma_m**2), np.full(3, p.prior_sigma_rad**2)])
+
+
+def _epipolar_ok(z: np.ndarray, p: ViEkfParams) -> np.ndarray:
+    """Rectified-stereo sanity of each observation: rows agree (|vL - vR| small) and disparity > 0."""
+    return (np.abs(z[:, 1] - z[:, 3]) <= p.max_epipolar_px) & (z[:, 0] - z[:, 2] > 0)
 
 
 def _valid_for_init(seq: VISequence, z: np.ndarray, p: ViEkfParams) -> np.ndarray:
@@ -185,16 +196,20 @@ class VisualMapping(Estimator):
 
 
 class ViSlamEkf(Estimator):
-    """Joint pose + active-landmark EKF (see the module docstring for the marginalisation)."""
+    """Joint pose + active-landmark EKF (see the module docstring for the marginalisation and the two
+    error parametrisations, ``pose_error = "invariant"`` (default) or ``"report"``)."""
 
     kind = "ekf_vislam"
 
     def __init__(self, name: str, params: ViEkfParams) -> None:
         super().__init__(name)
+        if params.pose_error not in POSE_ERRORS:
+            raise ValueError(f"pose_error must be one of {POSE_ERRORS}, got {params.pose_error!r}")
         self.p = params
 
     def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
         p = self.p
+        inv = p.pose_error == "invariant"
         t0 = time.perf_counter()
         seq = seq.subsample_features(p.max_features_per_frame)
         K_s = seq.calib.K_s
@@ -206,7 +221,10 @@ class ViSlamEkf(Estimator):
         covs = np.zeros((n, 6, 6))
         steps = np.zeros(n)
         T_w_i = seq.T_w_i0.copy()
-        P = _initial_cov(p)
+        P = _initial_cov(p)  # body-frame prior; the invariant error is world-frame: Ad(T) P Ad(T)^T
+        if inv:
+            A0 = adjoint(T_w_i)
+            P = A0 @ P @ A0.T
         act_ids = np.zeros(0, dtype=int)       # landmark id of each active slot
         act_mean = np.zeros((0, 3))
         last_seen = np.zeros(0, dtype=int)
@@ -214,13 +232,43 @@ class ViSlamEkf(Estimator):
         map_cov: dict[int, np.ndarray] = {}
         ever = np.zeros(seq.num_landmarks, dtype=bool)
         stats = {"gated_observations": 0, "behind_camera": 0, "reinitialised": 0, "max_active": 0,
-                 "updates_used": 0, "init_rejected": 0}
+                 "updates_used": 0, "init_rejected": 0, "epipolar_rejected": 0}
+
+        def world_landmark_cov(P: np.ndarray, s: int, m: np.ndarray) -> np.ndarray:
+            c = 6 + 3 * s
+            Pmm = P[c:c + 3, c:c + 3]
+            if not inv:
+                return Pmm.copy()
+            # m_true = m + theta x m + xi_m  ->  world error = [-hat3(m), I] [theta; xi_m]
+            J = -hat3(m)
+            Pth = P[3:6, 3:6]
+            Ptm = P[3:6, c:c + 3]
+            return J @ Pth @ J.T + J @ Ptm + Ptm.T @ J.T + Pmm
+
         for t in range(n):
             ts = time.perf_counter()
             if t > 0:
                 tau = seq.stamps_s[t] - seq.stamps_s[t - 1]
-                T_w_i = predict(T_w_i, P, twist(seq, t - 1), tau, motion_covariance(tau, p))
+                W = motion_covariance(tau, p)
+                if inv:
+                    # T' = T exp(tau (u - n)): the world-frame error is unchanged by the motion
+                    # (A = I); the noise enters through Ad(T').
+                    T_w_i = T_w_i @ exp_se3(tau * twist(seq, t - 1))
+                    Ad = adjoint(T_w_i)
+                    Q = Ad @ W @ Ad.T  # world-frame increment eta of the pose error
+                    # the landmark errors xi_m = m - m_hat - theta x m_hat absorb -eta_theta x m_hat:
+                    # G = [I_6; 0, hat3(m_j)] (the SE_{1+K}(3) adjoint of the noise)
+                    G = np.zeros((P.shape[0], 6))
+                    G[:6] = np.eye(6)
+                    G[6:, 3:] = hat3_batch(act_mean).reshape(-1, 3)
+                    GQ = G @ Q
+                    P += GQ @ G.T
+                else:
+                    T_w_i = predict(T_w_i, P, twist(seq, t - 1), tau, W)
             ids, z = seq.obs_ids[t], seq.obs_z[t]
+            epi = _epipolar_ok(z, p)
+            stats["epipolar_rejected"] += int((~epi).sum())
+            ids, z = ids[epi], z[epi]
             slot_of = {int(j): s for s, j in enumerate(act_ids)}
             slots = np.array([slot_of.get(int(j), -1) for j in ids], dtype=int)
             upd = slots >= 0
@@ -234,8 +282,13 @@ class ViSlamEkf(Estimator):
                 stats["behind_camera"] += int((~front).sum())
                 sl, zu, p_i, q = sl[front], zu[front], p_i[front], q[front]
                 Kd = K_s @ dpi_dq(q)
-                Hp = Kd @ T_c_i @ odot_batch(p_i)              # (k,4,6)
                 Hl = Kd @ (T_c_i @ T_i_w)[:, :3]              # (k,4,3)
+                if inv:
+                    # p_i = T_i_w exp(-xi)(m + theta x m + xi_m) ~ T_i_w (m + xi_m - rho): no theta term
+                    Hp = np.zeros((len(sl), 4, 6))
+                    Hp[:, :, :3] = -Hl
+                else:
+                    Hp = Kd @ T_c_i @ odot_batch(p_i)          # (k,4,6) the report's odot form
                 r = zu - pi(q) @ K_s.T                        # (k,4)
                 cols = 6 + 3 * sl[:, None] + np.arange(3)     # (k,3)
                 # per-observation gate with the 4x4 marginal innovation covariance
@@ -268,17 +321,22 @@ class ViSlamEkf(Estimator):
                     dx = PHt @ cho_solve(cf, r.reshape(-1), check_finite=False)
                     P -= PHt @ cho_solve(cf, PHt.T, check_finite=False)
                     P = 0.5 * (P + P.T)
-                    T_w_i = T_w_i @ inv_se3(exp_se3(dx[:6]))  # T_i_w <- exp(dx) T_i_w
-                    act_mean += dx[6:].reshape(-1, 3)
+                    if inv:
+                        # retraction of SE_{1+K}(3): T <- exp(xi) T, m <- exp(theta) m + J_l(theta) xi_m
+                        T_w_i = exp_se3(dx[:6]) @ T_w_i
+                        R = exp_so3(dx[3:6])
+                        act_mean = act_mean @ R.T + dx[6:].reshape(-1, 3) @ left_jacobian_so3(dx[3:6]).T
+                    else:
+                        T_w_i = T_w_i @ inv_se3(exp_se3(dx[:6]))  # T_i_w <- exp(dx) T_i_w
+                        act_mean += dx[6:].reshape(-1, 3)
                 last_seen[slots[upd]] = t
             # ---- marginalise landmarks not seen for a while (drop rows/cols of the Gaussian)
             stale = t - last_seen >= p.marginalize_after_frames
             if stale.any():
                 for s in np.nonzero(stale)[0]:
                     j = int(act_ids[s])
-                    c = 6 + 3 * s
                     map_mean[j] = act_mean[s].copy()
-                    map_cov[j] = P[c:c + 3, c:c + 3].copy()
+                    map_cov[j] = world_landmark_cov(P, s, act_mean[s])
                 keep = ~stale
                 idx = np.r_[np.arange(6), (6 + 3 * np.nonzero(keep)[0][:, None] + np.arange(3)).reshape(-1)]
                 P = P[np.ix_(idx, idx)]
@@ -294,12 +352,17 @@ class ViSlamEkf(Estimator):
                 ever[kn] = True
                 T_w_c = T_w_i @ T_i_c
                 m_w, Gz = landmark_from_stereo(seq.calib, T_w_c, zn)
-                p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
-                Gx = landmark_pose_jacobian(T_w_i, p_i).reshape(-1, 6)   # (3k,6)
                 k = len(kn)
+                if inv:
+                    # m = exp(xi) T p_i ~ m_hat + theta x m_hat + rho  ->  xi_m = rho (+ pixel noise)
+                    Gx = np.zeros((k, 3, 6))
+                    Gx[:, :, :3] = np.eye(3)
+                    Gx = Gx.reshape(-1, 6)
+                else:
+                    p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
+                    Gx = landmark_pose_jacobian(T_w_i, p_i).reshape(-1, 6)   # (3k,6)
                 D = P.shape[0]
-                Pxx_all = P[:6, :]                                       # (6,D)
-                cross = Gx @ Pxx_all                                      # (3k,D)
+                cross = Gx @ P[:6, :]                                      # (3k,D)
                 Pmm = Gx @ P[:6, :6] @ Gx.T
                 Rz = V1 * (Gz @ Gz.transpose(0, 2, 1)) + p.landmark_sigma_floor_m**2 * np.eye(3)
                 for a in range(k):
@@ -314,14 +377,18 @@ class ViSlamEkf(Estimator):
                 act_mean = np.vstack([act_mean, m_w])
                 last_seen = np.r_[last_seen, np.full(k, t)]
             stats["max_active"] = max(stats["max_active"], len(act_ids))
-            poses[t], covs[t] = T_w_i, P[:6, :6]
+            poses[t] = T_w_i
+            if inv:  # report the body-frame covariance (same convention as the "report" error)
+                Ab = adjoint(inv_se3(T_w_i))
+                covs[t] = Ab @ P[:6, :6] @ Ab.T
+            else:
+                covs[t] = P[:6, :6]
             steps[t] = time.perf_counter() - ts
             if on_step:
                 on_step()
         for s, j in enumerate(act_ids):
-            c = 6 + 3 * s
             map_mean[int(j)] = act_mean[s].copy()
-            map_cov[int(j)] = P[c:c + 3, c:c + 3].copy()
+            map_cov[int(j)] = world_landmark_cov(P, s, act_mean[s])
         return EstimatorResult(self.name, self.kind, seq.stamps_s.copy(), poses, steps,
                                time.perf_counter() - t0, pose_covs=covs, landmarks=map_mean,
                                landmark_covs=map_cov, step_unit="frame", extra=stats)
