@@ -65,15 +65,16 @@ def test_short_synthetic_run_both_estimators(tmp_path):
         assert np.isfinite(e["ate_rmse_m"]) and e["ate_rmse_m"] < ATE_TOL_M
 
 
-def test_nonfinite_poses_are_dropped_and_reported():
+def test_invalid_poses_are_dropped_and_reported():
     import logging
 
     from app.estimators.base import EstimatorResult
-    from app.pipeline.rgbd import _drop_nonfinite
+    from app.pipeline.rgbd import _drop_invalid
 
     poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[2, :3, :3] *= 1e3  # finite but not a rotation (a diverged Gauss-Newton)
     poses[3:, 0, 3] = np.nan
     r = EstimatorResult("vo", "direct_vo", np.arange(5.0), poses, np.full(5, 0.01), 0.05)
-    out = _drop_nonfinite(r, logging.getLogger("test"))
-    assert len(out.poses) == 3 and len(out.stamps_s) == 3 and len(out.step_s) == 5
-    assert out.extra["nonfinite_poses"] == 2 and out.extra["first_nonfinite_frame"] == 3
+    out = _drop_invalid(r, logging.getLogger("test"))
+    assert len(out.poses) == 2 and len(out.stamps_s) == 2 and len(out.step_s) == 5
+    assert out.extra["invalid_poses"] == 3 and out.extra["first_invalid_frame"] == 2

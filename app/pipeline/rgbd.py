@@ -93,17 +93,23 @@ def prepare_synthetic(ds: SyntheticDatasetConfig, data_root: Path, run_cache: Pa
     return out, info
 
 
-def _drop_nonfinite(r: EstimatorResult, log) -> EstimatorResult:
-    """A diverged estimator may return NaN/inf poses: keep the finite ones and say so in the metrics."""
+ROTATION_ORTHO_TOL = 1e-3  # |R R^T - I| beyond this is not a rotation (a diverged estimate)
+
+
+def _drop_invalid(r: EstimatorResult, log) -> EstimatorResult:
+    """A diverged estimator may return NaN/inf poses or non-rotations: keep the valid poses and say so."""
     poses = np.asarray(r.poses, dtype=float)
     ok = np.isfinite(poses).all(axis=(1, 2))
-    r.extra["nonfinite_poses"] = int((~ok).sum())
+    R = np.where(ok[:, None, None], poses[:, :3, :3], np.eye(3))
+    ok &= np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2)) < ROTATION_ORTHO_TOL
+    ok &= np.linalg.det(R) > 0
+    r.extra["invalid_poses"] = int((~ok).sum())
     if ok.all():
         return r
     first = int(np.argmin(ok))
-    log.warning("%s: %d non-finite poses (first at frame %d, t=%.6f): dropped from trajectory and metrics",
-                r.name, int((~ok).sum()), first, float(r.stamps_s[first]))
-    r.extra["first_nonfinite_frame"] = first
+    log.warning("%s: %d invalid (non-finite or non-rotation) poses, first at frame %d (t=%.6f): dropped "
+                "from the trajectory and the metrics", r.name, int((~ok).sum()), first, float(r.stamps_s[first]))
+    r.extra["first_invalid_frame"] = first
     r.stamps_s, r.poses = np.asarray(r.stamps_s)[ok], poses[ok]
     return r
 
@@ -140,7 +146,7 @@ class RgbdPipeline(Pipeline):
             with progress(len(seq), est_cfg.name) as advance:
                 r = est.run(seq, on_step=advance, **kwargs)
             self.log.info("%s: %d frames in %.2f s", r.name, len(r.stamps_s), r.runtime_s)
-            results.append(_drop_nonfinite(r, self.log))
+            results.append(_drop_invalid(r, self.log))
         return results
 
     def evaluate(self, data: RgbdData, results: list[EstimatorResult]) -> dict[str, Any]:
