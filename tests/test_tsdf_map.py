@@ -80,3 +80,8 @@ def test_mismatched_frame_sizes_are_refused(tmp_path):
     bad = MapFrame(f.rgb[:-1], f.depth_m, f.K, f.T_w_c)
     with pytest.raises(ValueError, match="differ in size"):
         build_and_export([bad], tmp_path)
+
+
+def test_single_frame_map_is_not_empty(tmp_path):
+    res = build_and_export(_frames(1), tmp_path, TSDFMapConfig(voxel_length_m=VOXEL_M))
+    assert res.frames_integrated == 1 and res.triangles > 100

@@ -33,7 +33,9 @@ class TSDFMapConfig(StrictModel):
     voxel_length_m: float = 0.01
     sdf_trunc_m: float = 0.04  # truncation distance of the signed distance (~4 voxels)
     depth_trunc_m: float = 4.0  # depth beyond this is ignored
-    min_weight: float = 1.0  # voxels observed fewer times (integrated frames) are not extracted
+    # voxels with integration weight not above this are not extracted (open3d compares strictly:
+    # 1.0 drops everything seen by one frame only); 0.5 keeps single observations
+    min_weight: float = 0.5
     block_resolution: int = 8  # voxels per block edge (tensor VoxelBlockGrid)
     # initial hash-map capacity in blocks (Open3D grows it on demand); memory is allocated up front:
     # block_count * block_resolution^3 * 5 floats (4000 * 512 * 20 B = 41 MB)
@@ -165,9 +167,16 @@ def export_map(volume, out_dir: Path, trajectory_T_w_c: np.ndarray | None = None
 
 def build_and_export(frames: Iterable[MapFrame], out_dir: Path, cfg: TSDFMapConfig | None = None,
                      name: str = "map") -> MapExport:
-    """Integrate the frames and write mesh, cloud and top view (trajectory from the frames' poses)."""
+    """Integrate the frames (streamed: images are not kept) and write mesh, cloud and top view, with
+    the frames' poses as the trajectory."""
     cfg = cfg or TSDFMapConfig()
-    frames = list(frames)
-    vol, n = integrate(frames, cfg)
-    traj = np.stack([f.T_w_c for f in frames]) if frames else None
+    poses: list[np.ndarray] = []
+
+    def tap():
+        for f in frames:
+            poses.append(np.asarray(f.T_w_c, dtype=float))
+            yield f
+
+    vol, n = integrate(tap(), cfg)
+    traj = np.stack(poses) if poses else None
     return export_map(vol, out_dir, traj, cfg, name, n)
