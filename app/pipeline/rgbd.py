@@ -168,9 +168,13 @@ class RgbdPipeline(Pipeline):
             if len(data.gt_stamps_s) >= 3 and len(r.poses) >= 3:
                 a = ate(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c, align="se3")
                 rpe = rpe_per_second(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c)
-                m.update({"ate_rmse_m": a["rmse_m"], "ate_max_m": a["max_m"], "ate_matched_poses": a["matched_poses"],
-                          "rpe_trans_rmse_m_per_s": rpe["trans_rmse_m_per_s"],
-                          "rpe_rot_rmse_deg_per_s": rpe["rot_rmse_deg_per_s"], "rpe_pairs": rpe["pairs"]})
+                diverged = r.extra.get("invalid_poses", 0) > 0
+                # a diverged estimate has no ATE: the valid-only figure would flatter it
+                m.update({"ate_rmse_m": None if diverged else a["rmse_m"], "ate_max_m": a["max_m"],
+                          "ate_rmse_valid_only_m": a["rmse_m"], "ate_matched_poses": a["matched_poses"],
+                          "rpe_trans_rmse_m_per_s": None if diverged else rpe["trans_rmse_m_per_s"],
+                          "rpe_rot_rmse_deg_per_s": None if diverged else rpe["rot_rmse_deg_per_s"],
+                          "rpe_pairs": rpe["pairs"]})
                 self._aligned[r.name] = {"est": a["aligned_positions"], "ref": a["ref_positions"]}
             m.update({k: v for k, v in r.extra.items() if k != "keyframe_indices"})
             estimators[r.name] = m
