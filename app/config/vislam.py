@@ -33,6 +33,11 @@ class VislamEkfConfig(StrictModel):
     max_depth_m: PositiveFloat = Field(80.0, description="Landmarks triangulated farther are not initialised [m].")
     marginalize_after_frames: int = Field(
         1, ge=1, description="A landmark not observed for this many frames is marginalised out of the joint state.")
+    max_epipolar_px: PositiveFloat = Field(
+        5.0, description="Observations with |vL - vR| above this [px] (or disparity <= 0) are dropped.")
+    pose_error: Literal["invariant", "report"] = Field(
+        "invariant", description="'invariant': right-invariant (world-frame) pose error with landmark errors "
+        "coupled to it (consistent); 'report': the report's body-frame error and odot Jacobian.")
 
 
 class Ece276aDatasetConfig(StrictModel):

@@ -1,16 +1,33 @@
 """SE(3) EKFs of the ECE 276A visual-inertial SLAM report: dead reckoning, visual mapping, VI-SLAM.
 
-Pose state: the IMU pose ``T_w_i`` (returned as ``poses``); its error ``delta = [v; w]`` is a left
-perturbation of ``T_i_w`` (= right perturbation of ``T_w_i`` with opposite sign), see
-:mod:`factors.stereo`. Hence the report's equations hold as written:
+Pose state: the IMU pose ``T_w_i`` (returned as ``poses``); returned pose covariances are always those
+of the body-frame error of ``T_w_i`` (= left perturbation of ``T_i_w``, see :mod:`factors.stereo`).
+
+``pose_error = "report"`` (DeadReckoning, VisualMapping, and ViSlamEkf on request): the report's
+equations as written:
 
 - prediction ``mu_{t+1} = mu_t exp(tau hat(u))`` (mu = T_w_i), ``Sigma <- A Sigma A^T + W`` with
   ``A = exp(-tau curly_hat(u)) = Ad(exp(-tau hat(u)))``;
 - observation ``z = K_s pi(T_c_i T_i_w m)``, ``H_pose = K_s dpi/dq T_c_i odot(T_i_w m)``,
   ``H_m = K_s dpi/dq T_c_i T_i_w P^T``; pose update ``T_i_w <- exp(hat(K r)_pose) T_i_w``.
 
+``pose_error = "invariant"`` (ViSlamEkf default): the right-invariant EKF (Barrau & Bonnabel; Zhang et
+al. 2017, "Convergence and consistency analysis for a 3-D invariant-EKF SLAM"). Errors:
+``T_w_i = exp(hat(xi)) T_hat`` (xi = [rho; theta], world frame) and for each landmark
+``m = m_hat + theta x m_hat + xi_m``. Then the motion Jacobian is the identity, the noise enters as
+``G Ad(T') W Ad(T')^T G^T`` with ``G = [I_6; 0, hat3(m_j)]``, the observation Jacobians are
+``H_m = K_s dpi/dq T_c_i T_i_w P^T``, ``H_rho = -H_m``, ``H_theta = 0``, and a new landmark's error is
+``xi_m = rho`` (+ pixel noise). The unobservable directions (global translation and rotation) are
+then independent of the estimate, so the filter gains no spurious information along them -- the
+"report" form does (its Jacobians are evaluated at estimates that change between steps, the classic
+EKF-SLAM inconsistency of Huang et al.). Measured on the simulator (4 seeds, 12 s, sigma_px 1):
+mean NEES 13.7 (invariant) vs 40.7 (report), 6-dof expected; see docs/vislam.md.
+
 Motion noise: W = diag((tau sigma_v)^2 [m^2], (tau sigma_w)^2 [rad^2]) per step, from the velocity
-sigmas (m/s, rad/s) of the config; pixel noise V = sigma_px^2 I_4.
+sigmas (m/s, rad/s) of the config, i.e. per-sample (discrete) velocity noise, not a density;
+pixel noise V = sigma_px^2 I_4. Observations with ``|vL - vR| > max_epipolar_px`` or disparity <= 0
+are dropped (not a rectified match); landmarks are initialised only with disparity >= min_disparity_px
+and depth <= max_depth_m.
 
 VI-SLAM sparsity (the approximation, stated honestly): the joint state holds the pose and only the
 ACTIVE landmarks (observed within the last ``marginalize_after_frames`` frames). A landmark that has
