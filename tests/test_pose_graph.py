@@ -524,3 +524,16 @@ def test_keyframe_slam_auto_closure_per_solver(solver):
     np.testing.assert_allclose(rel_after, rel_before, atol=1e-9)
     m = res.metrics()
     assert m["loop_closures"]["accepted"] == res.loop_stats.accepted and m["keyframes"] == len(truth)
+
+
+def test_keyframe_slam_survives_diverged_vo():
+    from app.backend.keyframe_slam import KeyframeSLAMConfig, run_keyframe_slam
+
+    truth = _circle_truth()
+    vo = _fake_vo(truth, np.random.default_rng(21))
+    for kf in vo.keyframes[30:]:
+        kf.T_w_c = np.full((4, 4), np.nan)
+    vo.T_w_c[60:] = np.nan
+    res = run_keyframe_slam(vo, None, KeyframeSLAMConfig())
+    assert res.extra == {"keyframes_in_graph": 30, "non_finite_vo_keyframes": len(truth) - 30}
+    assert np.isfinite(res.keyframe_T_w_c[:30]).all() and np.isfinite(res.frame_T_w_c[:60]).all()

@@ -60,7 +60,7 @@ class KeyframeSLAMResult:
         return {"keyframes": int(len(self.keyframe_T_w_c)),
                 "loop_closures": {k: v for k, v in self.loop_stats.as_dict().items() if k != "records"},
                 "pgo": self.pgo.metrics(), "closure_optimisations": self.optimisations,
-                "backend_runtime_s": self.runtime_s}
+                "backend_runtime_s": self.runtime_s, **self.extra}
 
 
 def odometry_from_vo(vo: Any, lost_edge_var: float = 1.0):
@@ -136,7 +136,13 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
         raise ValueError("loop closure needs an alignment callable")
     t0 = time.perf_counter()
     kf_init, odo, infos = odometry_from_vo(vo, cfg.lost_edge_var)
-    n_kf = len(kf_init)
+    # a diverged VO leaves non-finite poses: the graph is built over the finite prefix only, later
+    # keyframes (and their frames) keep the VO's poses (the pipeline drops non-finite ones)
+    finite = np.isfinite(kf_init).all(axis=(1, 2))
+    n_kf = int(np.argmin(finite)) if not finite.all() else len(kf_init)
+    odo = [c for c in odo if c.i < n_kf and c.j < n_kf and np.isfinite(c.T_i_j).all()
+           and np.isfinite(c.information).all()]
+    infos = [x if (x is None or np.isfinite(x).all()) else None for x in infos]
     by_target: dict[int, list[KeyframeConstraint]] = {}
     for c in odo:
         by_target.setdefault(max(c.i, c.j), []).append(c)
@@ -195,25 +201,32 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
         t_set = time.perf_counter()
         inc.settle(cfg.pgo.isam2.final_updates)
         cur = inc.estimate()
-        final = np.stack([cur[k] for k in range(n_kf)])
+        final = kf_init.copy()
+        final[:n_kf] = np.stack([cur[k] for k in range(n_kf)])
         # errors of the same graph, evaluated the same way as for the batch solvers
         from app.backend.pose_graph import PoseGraph, error_of
 
         g = PoseGraph(gauge_id=0)
         for k in range(n_kf):
-            g.add_pose(k, kf_init[k])
+            g.add_pose(k, kf_init[k])  # noqa: keyframes beyond n_kf are not in the graph
         for c in constraints:
             g.add_edge(c.i, c.j, c.T_i_j, c.information, c.kind)
-        pgo = PGOResult("gtsam-isam2", {k: final[k] for k in range(n_kf)}, error_of(g, kf_init),
-                        error_of(g, final), inc.updates, time.perf_counter() - t_set)
+        pgo = PGOResult("gtsam-isam2", {k: final[k] for k in range(n_kf)},
+                        error_of(g, kf_init[:n_kf]), error_of(g, final[:n_kf]), inc.updates,
+                        time.perf_counter() - t_set)
     else:
-        pgo = optimise_keyframe_graph(est, constraints, cfg.pgo)
-        final = np.stack([pgo.poses[k] for k in range(n_kf)])
+        pgo = optimise_keyframe_graph(est[:n_kf], constraints, cfg.pgo)
+        final = kf_init.copy()
+        final[:n_kf] = np.stack([pgo.poses[k] for k in range(n_kf)])
     index = {kf.id: n for n, kf in enumerate(vo.keyframes)}
     frame_kf = np.array([index.get(int(k), -1) for k in vo.frame_kf])
     frames = reanchor_frames(np.asarray(vo.T_w_c, dtype=float), frame_kf, kf_init, final)
     for n, kf in enumerate(vo.keyframes):  # a keyframe's own frame IS the keyframe
         if 0 <= kf.frame_index < len(frames):
             frames[kf.frame_index] = final[n]
-    return KeyframeSLAMResult(kf_init, final, frames, constraints, loops, stats, pgo,
-                              time.perf_counter() - t0, optimisations)
+    res = KeyframeSLAMResult(kf_init, final, frames, constraints, loops, stats, pgo,
+                             time.perf_counter() - t0, optimisations)
+    if n_kf < len(kf_init):
+        res.extra["keyframes_in_graph"] = n_kf
+        res.extra["non_finite_vo_keyframes"] = int(len(kf_init) - n_kf)
+    return res
