@@ -537,3 +537,12 @@ def test_keyframe_slam_survives_diverged_vo():
     res = run_keyframe_slam(vo, None, KeyframeSLAMConfig())
     assert res.extra == {"keyframes_in_graph": 30, "non_finite_vo_keyframes": len(truth) - 30}
     assert np.isfinite(res.keyframe_T_w_c[:30]).all() and np.isfinite(res.frame_T_w_c[:60]).all()
+
+
+def test_singular_system_is_damped_not_fatal():
+    g = _random_graph(np.random.default_rng(22))
+    g.add_pose(99, _rand_pose(np.random.default_rng(23)))  # no edges: its block of H is zero
+    res = optimise(g, GaussNewtonConfig())
+    ref = optimise(_random_graph(np.random.default_rng(22)), GaussNewtonConfig())
+    assert res.final_error == pytest.approx(ref.final_error, rel=1e-6)
+    np.testing.assert_allclose(res.poses[99], g.poses[99], atol=1e-9)

@@ -228,19 +228,24 @@ def optimise(graph: PoseGraph, cfg: GaussNewtonConfig | None = None) -> GaussNew
         diag = H.diagonal()
         rejections, halvings = 0, 0
         while True:
-            if cfg.divergence == "lm" and lam > 0:
-                Hd = H + sp.diags(lam * np.maximum(diag, 1e-12), format="csc")
-                delta = -_solve(Hd, b, cfg.linear_solver)
+            try:
+                if lam > 0:
+                    Hd = H + sp.diags(lam * np.maximum(diag, 1e-12), format="csc")
+                    delta = -_solve(Hd, b, cfg.linear_solver)
+                else:
+                    delta = -_solve(H, b, cfg.linear_solver) * 0.5**halvings
+            except RuntimeError:  # SuperLU: "Factor is exactly singular" -> damp (also in halving mode)
+                delta = np.zeros_like(b)
+                new_err, new_d = np.inf, d
             else:
-                delta = -_solve(H, b, cfg.linear_solver) * 0.5**halvings
-            new_poses = prob.retract(poses, delta)
-            new_err, new_d = prob.error(new_poses)
+                new_poses = prob.retract(poses, delta)
+                new_err, new_d = prob.error(new_poses)
             if np.isfinite(new_err) and new_err <= err:
                 break
             rejections += 1
             if rejections > cfg.max_rejections:
                 break
-            if cfg.divergence == "lm":
+            if cfg.divergence == "lm" or not np.isfinite(new_err):
                 lam = cfg.lm_lambda_init if lam == 0 else lam * 10.0
             else:
                 halvings += 1

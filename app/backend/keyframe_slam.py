@@ -35,6 +35,11 @@ from app.config.base import StrictModel
 from factors import pose_graph as pgm
 
 
+# a VO pose farther than this from the origin has diverged (the constant-velocity prior of a lost
+# tracker runs away); such keyframes and everything after them are left out of the graph
+MAX_ABS_POSITION_M = 1e4
+
+
 class KeyframeSLAMConfig(StrictModel):
     pgo: PGOConfig = Field(default_factory=PGOConfig)
     loop_closure: lc.LoopClosureConfig = Field(default_factory=lc.LoopClosureConfig)
@@ -138,7 +143,8 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
     kf_init, odo, infos = odometry_from_vo(vo, cfg.lost_edge_var)
     # a diverged VO leaves non-finite poses: the graph is built over the finite prefix only, later
     # keyframes (and their frames) keep the VO's poses (the pipeline drops non-finite ones)
-    finite = np.isfinite(kf_init).all(axis=(1, 2))
+    finite = np.isfinite(kf_init).all(axis=(1, 2)) & (
+        np.abs(kf_init[:, :3, 3]).max(axis=1) < MAX_ABS_POSITION_M)
     n_kf = int(np.argmin(finite)) if not finite.all() else len(kf_init)
     odo = [c for c in odo if c.i < n_kf and c.j < n_kf and np.isfinite(c.T_i_j).all()
            and np.isfinite(c.information).all()]
