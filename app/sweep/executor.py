@@ -88,7 +88,7 @@ class _PopenChild:
 
 def _forkserver(preload: list[str]) -> multiprocessing.context.BaseContext:
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["app.sweep.child", "app.pipeline.runner", *preload])
+    ctx.set_forkserver_preload(["app.sweep.child", "app.pipeline.runner", *preload, "app.sweep.preload"])
     return ctx
 
 
