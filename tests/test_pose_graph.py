@@ -546,3 +546,14 @@ def test_singular_system_is_damped_not_fatal():
     ref = optimise(_random_graph(np.random.default_rng(22)), GaussNewtonConfig())
     assert res.final_error == pytest.approx(ref.final_error, rel=1e-6)
     np.testing.assert_allclose(res.poses[99], g.poses[99], atol=1e-9)
+
+
+def test_marginals_agree_between_solvers():
+    g = _random_graph(np.random.default_rng(24), n=8, loops=3)
+    covs = {s: optimise_keyframe_graph(g.pose_array(), [KeyframeConstraint(e.i, e.j, e.Z_ij, e.information)
+                                                        for e in g.edges],
+                                       PGOConfig(solver=s, marginals=True)).covariances
+            for s in ("gauss-newton", "gtsam-lm")}
+    for k in range(1, 8):
+        np.testing.assert_allclose(covs["gauss-newton"][k], covs["gtsam-lm"][k], rtol=1e-3, atol=1e-10)
+    assert np.all(np.linalg.eigvalsh(covs["gtsam-lm"][7]) > 0)

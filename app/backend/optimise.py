@@ -19,7 +19,8 @@ from pydantic import Field
 
 from app.backend.gauss_newton import GaussNewtonConfig
 from app.backend.gauss_newton import optimise as gn_optimise
-from app.backend.gtsam_pgo import GtsamLMConfig, Isam2Config, optimise_isam2, optimise_lm
+from app.backend.gtsam_pgo import (GtsamLMConfig, Isam2Config, marginal_covariances, optimise_isam2,
+                                   optimise_lm)
 from app.backend.pose_graph import PoseGraph
 from app.config.base import StrictModel
 
@@ -64,8 +65,10 @@ def optimise_pose_graph(graph: PoseGraph, cfg: PGOConfig | None = None) -> PGORe
     if cfg.solver == "gauss-newton":
         gcfg = cfg.gauss_newton.model_copy(update=rk)
         r = gn_optimise(graph, gcfg)
+        # marginals at our optimum from GTSAM's Marginals (same graph, same convention as below)
+        cov = marginal_covariances(graph, r.poses) if cfg.marginals else {}
         return PGOResult("gauss-newton", r.poses, r.initial_error, r.final_error, r.iterations,
-                         r.runtime_s, r.converged, r.log_dicts(), {}, r.edge_weights)
+                         r.runtime_s, r.converged, r.log_dicts(), cov, r.edge_weights)
     if cfg.solver == "gtsam-lm":
         r = optimise_lm(graph, cfg.gtsam_lm.model_copy(update=rk), covariances=cfg.marginals)
     elif cfg.solver == "gtsam-isam2":
