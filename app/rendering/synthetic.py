@@ -374,32 +374,45 @@ class SyntheticScene:
             m.translate(base + [0, 0, tube])
             self._add(m, SceneObject(name, "torus", mat, base + [0, 0, tube]))
 
-    # -- shading
+    # -- shading (pixels grouped by object with one stable sort instead of a mask per object)
+    @staticmethod
+    def _groups(gid: np.ndarray):
+        order = np.argsort(gid, kind="stable")
+        g_sorted = gid[order]
+        starts = np.flatnonzero(np.r_[True, g_sorted[1:] != g_sorted[:-1]])
+        ends = np.r_[starts[1:], len(g_sorted)]
+        return order, [(int(g_sorted[a]), a, b) for a, b in zip(starts, ends)]
+
     def albedo(self, gid: np.ndarray, p_s: np.ndarray) -> np.ndarray:
-        out = np.zeros((len(gid), 3))
-        for g in np.unique(gid):
-            if g >= len(self.objects):
-                continue
-            sel = gid == g
-            out[sel] = _texture(self.objects[g].material, p_s[sel])
+        order, groups = self._groups(gid)
+        p_sorted = p_s[order]
+        out_sorted = np.zeros((len(gid), 3))
+        for g, a, b in groups:
+            if 0 <= g < len(self.objects):
+                out_sorted[a:b] = _texture(self.objects[g].material, p_sorted[a:b])
+        out = np.empty_like(out_sorted)
+        out[order] = out_sorted
         return out
 
     def smooth_normals(self, gid: np.ndarray, p_s: np.ndarray, n_face: np.ndarray) -> np.ndarray:
         """Analytic normals on spheres and cylinder sides (the meshes are faceted)."""
-        n = n_face.copy()
-        for g in np.unique(gid):
-            if g >= len(self.objects):
-                continue
+        n = np.array(n_face, dtype=np.float64)
+        curved = [i for i, o in enumerate(self.objects) if o.kind in ("sphere", "cylinder")]
+        sel_any = np.isin(gid, curved)
+        if not sel_any.any():
+            return n
+        idx = np.flatnonzero(sel_any)
+        order, groups = self._groups(gid[idx])
+        idx = idx[order]
+        for g, a, b in groups:
             ob = self.objects[g]
-            if ob.kind not in ("sphere", "cylinder"):
-                continue
-            sel = gid == g
-            d = p_s[sel] - ob.centre_s
+            ii = idx[a:b]
+            d = p_s[ii] - ob.centre_s
             if ob.kind == "cylinder":
-                side = np.abs(n_face[sel, 2]) < 0.5
+                side = np.abs(n[ii, 2]) < 0.5
                 d[:, 2] = 0.0
-                d[~side] = n_face[sel][~side]
-            n[sel] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+                d[~side] = n[ii][~side]
+            n[ii] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
         return n
 
 
