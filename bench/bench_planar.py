@@ -11,7 +11,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 from app.config import load_config
 from app.datasets.planar import load_planar_dataset

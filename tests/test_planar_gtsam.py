@@ -4,7 +4,7 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 import pytest
-from gtsam.symbol_shorthand import L, X
+from gtsam.symbol_shorthand import X
 
 from app.config.planar import PlanarEstimatorConfig, PlanarNoiseConfig
 from app.datasets.base import PlanarSequence, PlanarStep

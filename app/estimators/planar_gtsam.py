@@ -90,6 +90,26 @@ def _measurement_factors(
         graph.add(gtsam.BearingRangeFactor2D(X(i), L(lid), gtsam.Rot2(brg), rng, model))
 
 
+def _add_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, sequence: PlanarSequence, k: int,
+              previous: gtsam.Pose2, models: "_Models", seen: set[int]) -> gtsam.Pose2:
+    """Factors and initial values of step k: odometry X(k)->X(k+1), its measurements, new landmarks.
+
+    ``previous`` is the current estimate of X(k); returns the guess for X(k+1). ``seen`` is updated.
+    """
+    u, z, ids = _check_step(sequence, k)
+    rel = _pose2(odometry_to_relative_pose(u))
+    guess = previous.compose(rel)
+    graph.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), rel, models.odometry(guess.theta())))
+    values.insert(X(k + 1), guess)
+    _measurement_factors(graph, k + 1, z, ids, models.bearing_range)
+    gv = _vec(guess)
+    for zi, lid in zip(z, ids.tolist()):
+        if lid not in seen:
+            seen.add(lid)
+            values.insert(L(lid), landmark_from_observation(gv, zi))
+    return guess
+
+
 def _marginals_into_result(
     get_cov, estimate: gtsam.Values, n_poses: int, lm_ids: list[int], mode: str
 ) -> tuple[np.ndarray | None, dict[int, np.ndarray]]:
@@ -148,21 +168,9 @@ class PlanarGtsamBatch(Estimator):
         graph.add(gtsam.PriorFactorPose2(X(0), _pose2(x0), noise.gtsam_prior_noise(self.noise_cfg, x0[2])))
         pose = _pose2(x0)
         values.insert(X(0), pose)
-        seen: list[int] = []
-        seen_set: set[int] = set()
+        seen: set[int] = set()
         for k in range(sequence.num_steps):
-            u, z, ids = _check_step(sequence, k)
-            rel = _pose2(odometry_to_relative_pose(u))
-            pose = pose.compose(rel)
-            graph.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), rel, models.odometry(pose.theta())))
-            values.insert(X(k + 1), pose)
-            _measurement_factors(graph, k + 1, z, ids, models.bearing_range)
-            pv = _vec(pose)
-            for zi, lid in zip(z, ids.tolist()):
-                if lid not in seen_set:
-                    seen_set.add(lid)
-                    seen.append(lid)
-                    values.insert(L(lid), landmark_from_observation(pv, zi))
+            pose = _add_step(graph, values, sequence, k, pose, models, seen)
         return graph, values, sorted(seen)
 
     def run(self, sequence: PlanarSequence, on_step: StepCallback | None = None) -> EstimatorResult:
@@ -266,17 +274,7 @@ class PlanarGtsamISAM2(Estimator):
         step_s = np.empty(n)
         for k in range(n):
             t0 = time.perf_counter()
-            u, z, ids = _check_step(sequence, k)
-            rel = _pose2(odometry_to_relative_pose(u))
-            guess = current.compose(rel)
-            graph.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), rel, models.odometry(guess.theta())))
-            values.insert(X(k + 1), guess)
-            _measurement_factors(graph, k + 1, z, ids, models.bearing_range)
-            gv = _vec(guess)
-            for zi, lid in zip(z, ids.tolist()):
-                if lid not in seen:
-                    seen.add(lid)
-                    values.insert(L(lid), landmark_from_observation(gv, zi))
+            _add_step(graph, values, sequence, k, current, models, seen)
             try:
                 isam.update(graph, values)
             except RuntimeError as err:
