@@ -34,7 +34,14 @@ import open3d as o3d
 from pydantic import Field
 
 from app.config.base import StrictModel
-from app.datasets.tum_rgbd import CAMERAS, DEPTH_SCALE_TUM, TumCamera, interpolate_poses, write_tum_trajectory
+from app.datasets.tum_rgbd import (
+    CAMERAS,
+    DEPTH_SCALE_TUM,
+    TumCamera,
+    interpolate_poses,
+    tum_to_matrices,
+    write_tum_trajectory,
+)
 from app.errors import ConfigError
 
 RENDER_INFO_FILE = "render.json"
@@ -634,8 +641,6 @@ def render_sequence(traj: np.ndarray, out_dir: Path, cfg: RenderConfig,
     if not ok.all():
         raise ConfigError("render: frame stamps outside the trajectory")  # cannot happen by construction
     t_start = time.perf_counter()
-    from app.datasets.tum_rgbd import tum_to_matrices
-
     renderer = SyntheticRenderer(cfg, tum_to_matrices(traj))
     t_scene = time.perf_counter() - t_start
     (out_dir / "rgb").mkdir(parents=True, exist_ok=True)
