@@ -172,10 +172,12 @@ class PlanarPipeline(Pipeline):
         if out.video:
             ekf = next(r for r in run0 if r.name == self._video_estimator_name())
             mp4 = plots / f"video_{ekf.name}.mp4"
-            planar_plots.render_planar_video(
-                s0, ekf, plots / f"frames_{ekf.name}", mp4, stride=out.video_stride,
-                max_frames=out.video_max_frames, fps=out.fps,
-                per_step_landmarks=ekf.landmark_history)
+            frames = video_frame_indices(len(ekf.poses), out.video_stride, out.video_max_frames)
+            with progress(len(frames), f"video {ekf.name}") as advance:
+                planar_plots.render_planar_video(
+                    s0, ekf, plots / f"frames_{ekf.name}", mp4, stride=out.video_stride,
+                    max_frames=out.video_max_frames, fps=out.fps,
+                    per_step_landmarks=ekf.landmark_history, on_frame=advance)
             self.run_folder.add_artifact_note(str(mp4.relative_to(self.run_folder.path)),
                                               f"{ekf.name}: state estimate with covariance ellipses per step (MP4; PNG frames beside it)")
 

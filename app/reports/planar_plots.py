@@ -11,7 +11,7 @@ import math
 import os
 import pathlib
 from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 
 import imageio.v2 as imageio
@@ -259,6 +259,7 @@ def render_planar_video(
     max_frames: int | None = None,
     fps: int = 15,
     per_step_landmarks: LandmarkHistory | None = None,
+    on_frame: Callable[[], None] | None = None,
 ) -> list[pathlib.Path]:
     """One PNG per rendered pose index (see :func:`video_frame_indices`) and an MP4 of them.
 
@@ -388,6 +389,8 @@ def render_planar_video(
             pending.append(pool.submit(_write_png, png, rgba))
             writer.append_data(rgba)
             paths.append(png)
+            if on_frame is not None:
+                on_frame()
         while pending:
             pending.popleft().result()
     return paths
