@@ -100,10 +100,21 @@ def test_seeded_determinism_and_noise(traj):
     assert 0.8 < ratio < 1.2  # ~6900 pixels: the sample std of N(0,1) is within +-20% by far
 
 
-def test_render_cli_refuses_nonempty_out(tmp_path, traj):
+def test_render_cli(tmp_path, traj, capsys):
+    from app.cli import main
     from app.commands.render import load_render_config
+    from app.datasets.tum_rgbd import write_tum_trajectory
     from app.errors import ConfigError
 
+    gt = tmp_path / "gt.txt"
+    write_tum_trajectory(gt, traj[:, 0], tum_to_matrices(traj))
+    args = ["render", "--trajectory", str(gt), "--out", str(tmp_path / "seq"), "--duration", "0.1",
+            "--width", "48", "--height", "36", "--fps", "20", "--seed", "2"]
+    assert main(args) == 0
+    assert len(list((tmp_path / "seq" / "rgb").iterdir())) == 3
+    assert json.loads((tmp_path / "seq" / "render.json").read_text())["config"]["seed"] == 2
+    assert main(args) == 2  # non-empty --out without --force
+    assert "not empty" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="sensor.depth_noise"):
         load_render_config(None, {"sensor": {"depth_noise": 1.0}})
     assert load_render_config(None, {"fps": 15.0, "seed": None}).fps == 15.0
