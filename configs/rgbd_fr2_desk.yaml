@@ -1,6 +1,8 @@
 # Real TUM RGB-D fr2/desk (2965 frames, ~99 s) for users who have the full sequence:
-#   slamlab data fetch tum freiburg2_desk      (-> <data root>/tum_rgbd/rgbd_dataset_freiburg2_desk)
-# The offline copy under ../shared/data holds only 3 frames; point dataset.path at the full one.
+#   slamlab data fetch tum freiburg2_desk --data-root DATA   (-> DATA/tum_rgbd/rgbd_dataset_freiburg2_desk)
+#   slamlab run configs/rgbd_fr2_desk.yaml --data-root DATA --set dataset.path=tum_rgbd/rgbd_dataset_freiburg2_desk
+# The default path below is deliberately different: the offline ../shared/data copy of
+# rgbd_dataset_freiburg2_desk holds only 3 frames, so rename a full download to ..._full or use --set.
 family: rgbd
 experiment: rgbd_fr2_desk
 dataset:
