@@ -22,21 +22,25 @@ DATA_RATE_HZ = 10.0
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data-root", type=Path, default=Path(os.environ.get("SLAMLAB_DATA", "../shared/data")))
+    # defaults = configs/vislam_ece276a_0027.yaml (tuned, docs/vislam.md)
     ap.add_argument("--sigma-v", type=float, default=0.5)
-    ap.add_argument("--sigma-w", type=float, default=0.05)
+    ap.add_argument("--sigma-w", type=float, default=0.01)
     ap.add_argument("--sigma-px", type=float, default=2.0)
+    ap.add_argument("--relinearize-skip", type=int, default=10)
+    ap.add_argument("--relinearize-threshold", type=float, default=1.0)
     a = ap.parse_args()
     seq = load_ece276a(a.data_root / "ece276a/2020/0027.npz")
     attach_kitti_ground_truth(seq, a.data_root / "kitti_odometry/poses/07.txt")
     print(f"2020/0027: {seq.num_frames} frames, {seq.num_landmarks} features, {seq.info['observations']} observations")
     ep = ViEkfParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w)
-    gp = ViGraphParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w)
+    gp = ViGraphParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w,
+                       relinearize_skip=a.relinearize_skip, relinearize_threshold=a.relinearize_threshold)
     n = len(seq.gt_T_w_i)
     for est in (DeadReckoning("dead_reckoning", ep), ViSlamEkf("ekf_vislam", ep), ViIsam2("isam2", gp)):
         r = est.run(seq)
         s = step_stats(r.step_s)
         e = ate(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)["rmse_m"]
-        ok = "yes" if s["p95"] < 1e3 / DATA_RATE_HZ else "no"
+        ok = "yes" if max(s["p95"], s["median"]) < 1e3 / DATA_RATE_HZ else "no"
         print(f"{r.name:15s} ms/frame median {s['median']:7.2f}  p95 {s['p95']:7.2f}  max {s['max']:7.1f}  "
               f"(p95 < 100 ms: {ok})  ATE {e:7.2f} m  total {r.runtime_s:6.1f} s")
 

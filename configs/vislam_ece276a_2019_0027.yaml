@@ -6,8 +6,12 @@ dataset:
   kind: ece276a
   path: ece276a/2019/0027.npz
   ground_truth: kitti_odometry/poses/07.txt
+# noise tuned against KITTI 07 (docs/vislam.md): the 2019 velocities are good and this file has few
+# features (<= 7 active per frame), so the best EKF is one that trusts the IMU: ATE 2.23 m vs DR 2.34 m
 noise:
-  sigma_px: 2.0
+  sigma_px: 3.0
   motion_sigma_v_mps: 0.3
-  motion_sigma_w_radps: 0.02
+  motion_sigma_w_radps: 0.002
+gtsam:
+  relinearize_skip: 10
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch]

@@ -82,8 +82,10 @@ EstimatorName = Literal["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2
 class VislamGtsamConfig(StrictModel):
     huber_k: PositiveFloat = Field(1.345, description="Huber threshold in sigmas.")
     min_observations: int = Field(2, ge=2, description="Observations needed before a landmark enters the graph.")
-    relinearize_threshold: PositiveFloat = 0.1
-    relinearize_skip: int = Field(1, ge=1)
+    relinearize_threshold: PositiveFloat = Field(0.1, description="iSAM2: relinearise a variable whose "
+                                                 "update exceeds this (tangent units: rad, m).")
+    relinearize_skip: int = Field(10, ge=1, description="iSAM2: check relinearisation every N updates "
+                                  "(GTSAM's default 10; 1 is ~6x slower on 2020/0027).")
     batch_max_iterations: int = Field(50, ge=1)
     compute_marginals: bool = Field(False, description="Pose marginals for NEES (slow on long runs).")
 

@@ -62,7 +62,7 @@ class ViGraphParams:
     max_depth_m: float = 80.0
     max_features_per_frame: int | None = None
     relinearize_threshold: float = 0.1
-    relinearize_skip: int = 1
+    relinearize_skip: int = 10
     batch_max_iterations: int = 50
     fallback_landmark_sigma_m: float = 100.0
     landmark_prior_sigma_m: float | None = 50.0
@@ -325,8 +325,12 @@ class ViIsam2(Estimator):
                     bias_prev = isam.calculateEstimateConstantBias(B(k - 1))
                 guess = builder.motion(k, online[k - 1], graph, values, nav_prev, bias_prev)
 
-            def pose_of(kk: int, _guess=guess, _k=k) -> np.ndarray:
-                return _guess if kk == _k else isam.calculateEstimatePose3(X(kk)).matrix()
+            cache = {k: guess}  # one calculateEstimatePose3 per buffered frame, not per observation
+
+            def pose_of(kk: int, _cache=cache) -> np.ndarray:
+                if kk not in _cache:
+                    _cache[kk] = isam.calculateEstimatePose3(X(kk)).matrix()
+                return _cache[kk]
 
             book.frame(k, pose_of, graph, values)
             full_graph.push_back(graph)
@@ -378,6 +382,15 @@ class ViBatch(Estimator):
         for k in range(n):
             if k > 0:
                 guesses.append(builder.motion(k, guesses[-1], graph, values))
+                if self.preint:
+                    # raw-IMU dead reckoning drifts quadratically (accel bias): over 30 s it is tens of
+                    # metres off, the stereo gate then drops most observations and LM starts far from
+                    # the optimum. Initial values (only) from the body-velocity dead reckoning instead.
+                    tau = seq.stamps_s[k] - seq.stamps_s[k - 1]
+                    u = np.r_[seq.linear_velocity_mps[k - 1], seq.angular_velocity_radps[k - 1]]
+                    guesses[-1] = guesses[-2] @ exp_se3(tau * u)
+                    values.update(X(k), _pose3(guesses[-1]))
+                    values.update(V(k), guesses[-1][:3, :3] @ seq.linear_velocity_mps[k])
             book.frame(k, lambda kk: guesses[kk], graph, values)
         book.finish()
         lm_params = gtsam.LevenbergMarquardtParams()
