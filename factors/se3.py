@@ -144,3 +144,17 @@ def odot(p: np.ndarray) -> np.ndarray:
     M[:3, :3] = p[3] * np.eye(3)
     M[:3, 3:] = -hat3(p[:3])
     return M
+
+
+def project_se3(T: np.ndarray) -> np.ndarray:
+    """Nearest rigid transform: the rotation block replaced by its closest rotation (SVD, det +1).
+
+    Chains of products (``T_w_kf @ T_r_t``, constant-velocity predictions ``T @ inv(T2) @ T``) slowly
+    lose orthonormality, and ``inv_se3`` (a transpose) then amplifies the defect: re-project such chains.
+    """
+    T = np.array(T, dtype=float)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    T[:3, :3] = U @ D @ Vt
+    T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T

@@ -37,7 +37,7 @@ from pydantic import Field, model_validator
 from app.config.base import StrictModel
 from app.frontend.pyramid import PyramidLevel
 from factors import photometric as ph
-from factors.se3 import exp_se3, inv_se3, log_se3
+from factors.se3 import exp_se3, inv_se3, log_se3, project_se3
 
 _ROBUST_KIND = {"none": ph.ROBUST_NONE, "huber": ph.ROBUST_HUBER, "student_t": ph.ROBUST_STUDENT_T}
 _MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian = 1.4826 * median absolute deviation
@@ -306,8 +306,9 @@ def align(
         raise ValueError(f"finest_level {cfg.finest_level} not in pyramids of {n_levels} levels")
     coarsest = min(cfg.coarsest_level, n_levels - 1)
     T = np.eye(4) if T_init is None else np.array(T_init, dtype=float)
-    if T.shape != (4, 4):
-        raise ValueError(f"T_init must be 4x4, got {T.shape}")
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_init must be a finite 4x4 matrix, got shape {T.shape}")
+    T = project_se3(T)
     lm = cfg.solver == "levenberg_marquardt"
     iterations: dict[int, int] = {}
     stats: list[LevelStats] = []
@@ -372,6 +373,7 @@ def align(
         info = np.zeros((6, 6))
     else:
         info = cfg.information_scale * last.H
+    T = project_se3(T)
     res = AlignmentResult(
         T_t_r=T, xi=log_se3(T), information=info, success=success, reason=reason,
         iterations=iterations, levels=stats, time_s=0.0,
