@@ -23,6 +23,7 @@ from app.errors import DataError
 
 ERROR_GAP_TARGET = 1e-3  # relative
 TIME_RATIO_TARGET = 2.0
+TARGET_GRAPH = "sphere2500.txt"  # the target is stated for this graph
 
 
 def _position_rmse(poses: dict, ref: dict) -> float:
@@ -77,7 +78,7 @@ def main() -> None:
               f"median {r['lm_time_s']:.3f} s")
         print(f"  error gap {100 * r['error_gap_rel']:+.4f} %  time ratio ours/GTSAM "
               f"{r['time_ratio']:.2f}  max position diff {r['pose_diff_m']:.2e} m  "
-              f"target {'MET' if ok else 'MISSED'}")
+              + (f"target {'MET' if ok else 'MISSED'}" if name == TARGET_GRAPH else "(no target: tiny graph)"))
         if "gn_rmse_vs_gt_m" in r:
             print(f"  position RMSE vs ground truth: ours {r['gn_rmse_vs_gt_m']:.4f} m, "
                   f"GTSAM {r['lm_rmse_vs_gt_m']:.4f} m")
