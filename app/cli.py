@@ -17,7 +17,7 @@ from app.errors import SlamlabError
 
 
 # Sub-command modules; each exposes ``register(app: typer.Typer) -> None``.
-COMMAND_MODULES: list[str] = ["app.commands.render", "app.commands.data", "app.commands.sweep", "app.commands.pgo"]
+COMMAND_MODULES: list[str] = ["app.commands.render", "app.commands.data", "app.commands.sweep", "app.commands.pgo", "app.commands.align"]
 
 DATA_ROOT_ENV = "SLAMLAB_DATA"
 DEFAULT_DATA_ROOT = Path("data")

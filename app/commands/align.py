@@ -1,0 +1,74 @@
+"""``slamlab align``: direct image alignment of one RGB-D pair (the exercise 3.2 / 4.2 (b) check)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import numpy as np
+import typer
+
+from app.errors import ConfigError
+
+
+def align_files(
+    ref_rgb: Path, ref_depth: Path, target_rgb: Path, target_depth: Path, camera: str,
+    depth_scale: float = 5000.0, config: Any = None,
+):
+    """Read the two frames (grey in [0, 1], depth / depth_scale in metres), build the pyramids, align.
+
+    ``camera``: fr1 | fr2 | fr3 (TUM calibrations, no undistortion) or 'fx,fy,cx,cy'. Returns the
+    :class:`~app.frontend.direct_alignment.AlignmentResult`.
+    """
+    from app.datasets.tum_rgbd import camera_from_name, read_color, read_depth_raw, rgb_to_gray
+    from app.frontend.direct_alignment import DirectAlignmentConfig, align
+    from app.frontend.pyramid import build_pyramid
+
+    if depth_scale <= 0:
+        raise ConfigError(f"--depth-scale must be positive, got {depth_scale}")
+    cfg = config or DirectAlignmentConfig()
+    K = camera_from_name(camera).K
+    pyrs = []
+    for rgb, depth in ((ref_rgb, ref_depth), (target_rgb, target_depth)):
+        gray = rgb_to_gray(read_color(rgb))
+        depth_m = read_depth_raw(depth).astype(np.float32) / np.float32(depth_scale)
+        if depth_m.shape != gray.shape:
+            raise ConfigError(f"{depth}: depth size {depth_m.shape[::-1]} differs from {rgb} {gray.shape[::-1]}")
+        pyrs.append(build_pyramid(gray, depth_m, K, cfg.levels))
+    return align(pyrs[0], pyrs[1], cfg)
+
+
+def register(app: typer.Typer) -> None:
+    @app.command()
+    def align(
+        ref_rgb: Annotated[Path, typer.Option("--ref-rgb", help="Reference colour image.")],
+        ref_depth: Annotated[Path, typer.Option("--ref-depth", help="Reference 16-bit depth PNG.")],
+        target_rgb: Annotated[Path, typer.Option("--target-rgb", help="Target colour image.")],
+        target_depth: Annotated[Path, typer.Option("--target-depth", help="Target 16-bit depth PNG.")],
+        camera: Annotated[str, typer.Option("--camera", help="fr1|fr2|fr3 or fx,fy,cx,cy [px].")] = "fr1",
+        depth_scale: Annotated[float, typer.Option("--depth-scale", help="Depth units per metre.")] = 5000.0,
+        finest_level: Annotated[int, typer.Option("--finest-level", help="0 = full resolution, 1 = half, ...")] = 1,
+        robust: Annotated[str, typer.Option("--robust", help="none|huber|student_t")] = "student_t",
+        depth_term: Annotated[bool, typer.Option("--depth-term/--no-depth-term")] = False,
+        out: Annotated[Optional[Path], typer.Option("--out", help="Write the result as JSON here.")] = None,
+    ) -> None:
+        """Align a reference RGB-D frame to a target frame; prints xi = [v; w] with T = exp(xi^) mapping
+        reference-camera points into the target camera."""
+        from pydantic import ValidationError
+
+        from app.frontend.direct_alignment import DirectAlignmentConfig
+
+        try:
+            cfg = DirectAlignmentConfig(finest_level=finest_level, robust=robust, depth_term=depth_term)
+        except ValidationError as exc:
+            raise ConfigError(f"align options: {exc.errors()[0]['msg']}") from None
+        res = align_files(ref_rgb, ref_depth, target_rgb, target_depth, camera, depth_scale, cfg)
+        xi = ", ".join(f"{x:+.6f}" for x in res.xi)
+        typer.echo(f"xi = [v; w] = [{xi}]")
+        typer.echo(f"success: {res.success} ({res.reason}); iterations per level: "
+                   f"{dict(sorted(res.iterations.items(), reverse=True))}; valid pixels: "
+                   f"{100 * res.valid_fraction:.1f}%; {1e3 * res.time_s:.1f} ms")
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(res.to_dict(), indent=2) + "\n")
+            typer.echo(f"wrote {out}")

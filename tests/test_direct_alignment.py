@@ -1,0 +1,211 @@
+"""Direct image alignment: a known synthetic SE(3) warp, the real fr1/xyz exercise pair, failure modes,
+the information matrix and its GTSAM form, and the ``slamlab align`` command."""
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from _rgbd_synth import K_FR1, pose, render
+
+from app.frontend.direct_alignment import (
+    DirectAlignmentConfig,
+    align,
+    gtsam_between_factor,
+    information_vw_to_wv,
+)
+from app.frontend.pyramid import build_pyramid
+from factors.se3 import exp_se3, inv_se3, log_se3, project_se3
+
+REPO = Path(__file__).resolve().parents[1]
+DATA_ROOT = Path(os.environ.get("SLAMLAB_DATA", REPO.parent / "shared" / "data"))
+FR1 = DATA_ROOT / "tum_rgbd" / "rgbd_dataset_freiburg1_xyz"
+REF = ("rgb/1305031102.275326.png", "depth/1305031102.262886.png")
+TGT = ("rgb/1305031102.175304.png", "depth/1305031102.160407.png")
+# the exercise's target result (SOURCE.md); tolerance 0.003 per component as issue 3 asks
+XI_EXPECTED = np.array([-0.0018, 0.0065, 0.0369, -0.0287, -0.0184, -0.0004])
+
+# Synthetic pair: 640x480, 5 cm / 2.5 deg apart, image noise 0.01 (8-bit). Robust estimates land within
+# ~0.3 mm / 0.01 deg (interpolation and occlusion edges, not noise, dominate); 1 mm / 0.05 deg leaves
+# margin and still catches a wrong Jacobian sign or intrinsics convention (errors of centimetres).
+T_W_REF = pose([0.1, -0.2, 0.0], [0.05, -0.1, 0.02])
+T_REF_TGT = pose([0.03, -0.02, 0.04], [0.02, 0.03, -0.015])
+TRANS_TOL_M = 1e-3
+ROT_TOL_DEG = 0.05
+
+
+def _errors(T_est, T_true):
+    E = log_se3(T_est @ inv_se3(T_true))
+    return np.linalg.norm(inv_se3(T_true)[:3, :3] @ (T_est[:3, 3] - T_true[:3, 3])), np.degrees(np.linalg.norm(E[3:]))
+
+
+@pytest.fixture(scope="module")
+def synthetic_pair():
+    T_w_tgt = T_W_REF @ T_REF_TGT
+    gr, zr = render(T_W_REF, noise_sigma=0.01, noise_seed=1)
+    gt, zt = render(T_w_tgt, noise_sigma=0.01, noise_seed=2)
+    return (gr, zr), (gt, zt), inv_se3(T_w_tgt) @ T_W_REF
+
+
+def _pyr(frame, K=K_FR1):
+    return build_pyramid(frame[0], frame[1], K, 5)
+
+
+@pytest.mark.parametrize("kw", [
+    {},
+    {"robust": "huber"},
+    {"solver": "levenberg_marquardt"},
+    {"depth_term": True},
+    {"finest_level": 0, "coarsest_level": 3},
+])
+def test_recovers_known_synthetic_warp(synthetic_pair, kw):
+    ref, tgt, T_true = synthetic_pair
+    res = align(_pyr(ref), _pyr(tgt), DirectAlignmentConfig(**kw))
+    assert res.success, res.reason
+    dt, dr = _errors(res.T_t_r, T_true)
+    assert dt < TRANS_TOL_M and dr < ROT_TOL_DEG, (dt, dr)
+    np.testing.assert_allclose(exp_se3(res.xi), res.T_t_r, atol=1e-12)
+    assert res.valid_fraction > 0.5 and res.robust_scale > 0 and res.total_iterations > 0
+
+
+def test_least_squares_is_biased_by_occlusions_robust_is_not(synthetic_pair):
+    # a foreign 160x160 patch pasted into the target (an object that is not in the reference)
+    ref, (gt, zt), T_true = synthetic_pair
+    gt = gt.copy()
+    gt[100:260, 300:460] = np.random.default_rng(5).random((160, 160)).astype(np.float32)
+    err = {}
+    for robust in ("none", "student_t", "huber"):
+        res = align(_pyr(ref), _pyr((gt, zt)), DirectAlignmentConfig(robust=robust))
+        err[robust] = _errors(res.T_t_r, T_true)
+    assert err["student_t"][0] < TRANS_TOL_M and err["huber"][0] < 2 * TRANS_TOL_M
+    assert err["none"][0] > 2 * err["student_t"][0]
+
+
+def test_initial_guess_is_used(synthetic_pair):
+    ref, tgt, T_true = synthetic_pair
+    cfg = DirectAlignmentConfig(coarsest_level=1)  # one level only: needs a good start
+    res = align(_pyr(ref), _pyr(tgt), cfg, T_init=exp_se3(np.full(6, 1e-3)) @ T_true)
+    assert res.success and _errors(res.T_t_r, T_true)[0] < TRANS_TOL_M
+    assert set(res.iterations) == {1}
+
+
+def test_no_depth_and_no_overlap_fail_cleanly(synthetic_pair):
+    (gr, zr), tgt, T_true = synthetic_pair
+    res = align(_pyr((gr, np.zeros_like(zr))), _pyr(tgt))
+    assert not res.success and "too few" in res.reason
+    assert np.all(res.information == 0) and np.allclose(res.T_t_r, np.eye(4))
+    few = np.zeros_like(zr)
+    few[200:210, 300:310] = 2.0  # 100 pixels with depth
+    assert not align(_pyr((gr, few)), _pyr(tgt)).success
+    far = np.eye(4)
+    far[0, 3] = 20.0  # everything warps out of the image
+    res = align(_pyr((gr, zr)), _pyr(tgt), T_init=far)
+    assert not res.success and res.valid_fraction == 0.0
+    with pytest.raises(ValueError):
+        align(_pyr((gr, zr)), _pyr(tgt), DirectAlignmentConfig(finest_level=1), T_init=np.full((4, 4), np.nan))
+
+
+def test_information_matrix_scale_and_gtsam_form(synthetic_pair):
+    ref, tgt, T_true = synthetic_pair
+    rng = np.random.default_rng(0)
+    chi2 = []
+    for _ in range(4):  # fresh noise on the same pair
+        a = (np.clip(ref[0] + rng.normal(0, 0.01, ref[0].shape), 0, 1).astype(np.float32), ref[1])
+        b = (np.clip(tgt[0] + rng.normal(0, 0.01, tgt[0].shape), 0, 1).astype(np.float32), tgt[1])
+        res = align(_pyr(a), _pyr(b))
+        e = log_se3(res.T_t_r @ inv_se3(T_true))  # left error, the information's tangent
+        chi2.append(e @ res.information @ e)
+    info = res.information
+    np.testing.assert_allclose(info, info.T, rtol=1e-10, atol=1e-6 * np.abs(info).max())
+    assert np.linalg.eigvalsh(info).min() > 0
+    # chi^2 with 6 dof averages 6 for a consistent information; interpolation and edge biases make the raw
+    # information optimistic (measured ~4x here), but not by orders of magnitude (a missing 1/sigma^2
+    # would be ~1e4 off)
+    assert 6 / 10 < np.mean(chi2) < 6 * 10, chi2
+    # GTSAM ordering [w; v] and the ready-made BetweenFactorPose3 between T_w_ref and T_w_target
+    perm = [3, 4, 5, 0, 1, 2]
+    np.testing.assert_allclose(res.information_gtsam, info[np.ix_(perm, perm)])
+    np.testing.assert_allclose(information_vw_to_wv(res.information_gtsam), info)
+    import gtsam
+
+    f = gtsam_between_factor(res, 0, 1)
+    v = gtsam.Values()
+    v.insert(0, gtsam.Pose3())
+    v.insert(1, gtsam.Pose3(res.T_r_t))
+    assert f.error(v) < 1e-9
+    # a small right perturbation xi = [w; v] of the target pose costs 0.5 xi^T I_gtsam xi
+    xi = np.array([1e-4, -2e-4, 5e-5, 3e-4, 1e-4, -2e-4])
+    v.update(1, gtsam.Pose3(res.T_r_t).retract(xi))
+    assert f.error(v) == pytest.approx(0.5 * xi @ res.information_gtsam @ xi, rel=1e-3)
+
+
+def test_project_se3_restores_rotation():
+    T = exp_se3(np.array([0.1, -0.2, 0.3, 0.4, -0.5, 0.6]))
+    bad = T.copy()
+    bad[:3, :3] *= 1.0 + 1e-6
+    P = project_se3(bad)
+    np.testing.assert_allclose(P[:3, :3] @ P[:3, :3].T, np.eye(3), atol=1e-14)
+    np.testing.assert_allclose(P, T, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------ the real exercise pair
+
+
+def _fr1_or_skip():
+    if not (FR1 / REF[0]).is_file():
+        pytest.skip(f"fr1/xyz exercise pair not under {FR1} (set SLAMLAB_DATA)")
+    return FR1
+
+
+def _read(root, names):
+    from app.datasets.tum_rgbd import read_color, read_depth_raw, rgb_to_gray
+
+    return rgb_to_gray(read_color(root / names[0])), read_depth_raw(root / names[1]).astype(np.float32) / 5000.0
+
+
+def _gt_relative(root):
+    """inv(T_w_target) T_w_ref from the interpolated ground truth at the rgb stamps."""
+    from app.datasets.tum_rgbd import interpolate_poses, read_tum_trajectory
+
+    traj = read_tum_trajectory(root / "groundtruth.txt")
+    (T_ref, T_tgt), ok = interpolate_poses(traj, np.array([1305031102.275326, 1305031102.175304]))
+    assert ok.all()
+    return inv_se3(T_tgt) @ T_ref
+
+
+@pytest.mark.parametrize("kw", [{}, {"robust": "huber"}, {"finest_level": 0}])
+def test_fr1_xyz_exercise_pair(kw):
+    root = _fr1_or_skip()
+    from app.datasets.tum_rgbd import CAMERAS
+
+    K = CAMERAS["fr1"].K
+    res = align(_pyr(_read(root, REF), K), _pyr(_read(root, TGT), K), DirectAlignmentConfig(**kw))
+    assert res.success, res.reason
+    assert np.abs(res.xi - XI_EXPECTED).max() < 0.003, res.xi
+    dt, dr = _errors(res.T_t_r, _gt_relative(root))
+    assert dt < 0.01 and dr < 1.0, (dt, dr)
+
+
+def test_align_cli_writes_json(tmp_path):
+    root = _fr1_or_skip()
+    from typer.testing import CliRunner
+
+    from app.cli import make_app
+
+    out = tmp_path / "res" / "result.json"
+    args = ["align", "--ref-rgb", str(root / REF[0]), "--ref-depth", str(root / REF[1]),
+            "--target-rgb", str(root / TGT[0]), "--target-depth", str(root / TGT[1]),
+            "--camera", "517.3,516.5,318.6,255.3", "--out", str(out)]
+    r = CliRunner().invoke(make_app(), args)
+    assert r.exit_code == 0, r.output
+    assert "xi = [v; w]" in r.output
+    d = json.loads(out.read_text())
+    assert set(d) >= {"xi", "T", "information", "iterations", "success"}
+    assert d["success"] is True
+    assert np.abs(np.array(d["xi"]) - XI_EXPECTED).max() < 0.003
+    np.testing.assert_allclose(np.array(d["T"]), exp_se3(np.array(d["xi"])), atol=1e-9)
+    assert np.array(d["information"]).shape == (6, 6)
+    # a bad camera is a user error (exit code 2 through main)
+    from app.cli import main
+
+    assert main(args[:-4] + ["--camera", "fr9"]) == 2
