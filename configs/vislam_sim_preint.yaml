@@ -9,7 +9,7 @@ dataset:
   velocity_noise_mps: 0.3
   velocity_noise_radps: 0.01
 noise:
-  sigma_px: 1.0
+  sigma_px: 1.5   # filter: 1.5x the true 1 px absorbs the single-frame triangulation linearisation (tests/test_vi_ekf.py)
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.01
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, isam2_preint, batch_preint]

@@ -63,6 +63,7 @@ class ViGraphParams:
     max_features_per_frame: int | None = None
     relinearize_threshold: float = 0.1
     relinearize_skip: int = 10
+    partial_relinearization_check: bool = True
     batch_max_iterations: int = 50
     fallback_landmark_sigma_m: float = 100.0
     landmark_prior_sigma_m: float | None = 50.0
@@ -297,6 +298,9 @@ class ViIsam2(Estimator):
         ip = gtsam.ISAM2Params()
         ip.setRelinearizeThreshold(self.p.relinearize_threshold)
         ip.relinearizeSkip = self.p.relinearize_skip
+        # check only the variables whose delta this update touched (top of the Bayes tree), not all of
+        # them: the full check made every relinearize_skip-th frame cost 140-320 ms on 2020/0027
+        ip.enablePartialRelinearizationCheck = self.p.partial_relinearization_check
         return gtsam.ISAM2(ip)
 
     def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:

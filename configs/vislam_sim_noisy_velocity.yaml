@@ -1,0 +1,15 @@
+# Simulator with noisy body velocities (DR drift ~0.5%, closer to the real files than 0.18%); see docs/vislam.md.
+family: vislam
+experiment: vislam_sim_noisy_velocity
+seed: 1
+dataset:
+  kind: vi_sim
+  duration_s: 30.0
+  num_landmarks: 2000
+  velocity_noise_mps: 1.0
+  velocity_noise_radps: 0.03
+noise:
+  sigma_px: 1.5   # filter: 1.5x the true 1 px absorbs the single-frame triangulation linearisation (tests/test_vi_ekf.py)
+  motion_sigma_v_mps: 1.0
+  motion_sigma_w_radps: 0.03
+estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, isam2_preint, batch_preint]
