@@ -12,7 +12,18 @@ from __future__ import annotations
 
 import numpy as np
 
-_SMALL_ANGLE_RAD = 1e-8  # below this, use Taylor expansions (exact to double precision)
+_SMALL_ANGLE_RAD = 1e-8  # log_so3: below this the skew part is the exact answer to double precision
+# Below this angle the Jacobian coefficients use Taylor series to theta^4: the truncation error is
+# O(theta^6) < 1e-12, while the closed forms lose digits to cancellation (1 - cos) near zero.
+_SERIES_ANGLE_RAD = 1e-2
+
+
+def _coeffs(th: float) -> tuple[float, float, float]:
+    """sin(t)/t, (1 - cos t)/t^2, (t - sin t)/t^3 — stable for every t >= 0."""
+    if th < _SERIES_ANGLE_RAD:
+        t2 = th * th
+        return 1.0 - t2 / 6.0 + t2 * t2 / 120.0, 0.5 - t2 / 24.0 + t2 * t2 / 720.0, 1.0 / 6.0 - t2 / 120.0 + t2 * t2 / 5040.0
+    return np.sin(th) / th, (1.0 - np.cos(th)) / th**2, (th - np.sin(th)) / th**3
 
 
 def hat3(w: np.ndarray) -> np.ndarray:
@@ -40,11 +51,9 @@ def vee(M: np.ndarray) -> np.ndarray:
 
 def exp_so3(w: np.ndarray) -> np.ndarray:
     w = np.asarray(w, dtype=float).reshape(3)
-    th = float(np.linalg.norm(w))
     W = hat3(w)
-    if th < _SMALL_ANGLE_RAD:
-        return np.eye(3) + W + 0.5 * W @ W
-    return np.eye(3) + (np.sin(th) / th) * W + ((1.0 - np.cos(th)) / th**2) * (W @ W)
+    a, b, _ = _coeffs(float(np.linalg.norm(w)))
+    return np.eye(3) + a * W + b * (W @ W)
 
 
 def log_so3(R: np.ndarray) -> np.ndarray:
@@ -70,24 +79,20 @@ def log_so3(R: np.ndarray) -> np.ndarray:
 def left_jacobian_so3(w: np.ndarray) -> np.ndarray:
     """J_l(w) with ``exp(w + dw) ~= exp(J_l dw) exp(w)``; also the V matrix of exp_se3."""
     w = np.asarray(w, dtype=float).reshape(3)
-    th = float(np.linalg.norm(w))
     W = hat3(w)
-    if th < _SMALL_ANGLE_RAD:
-        return np.eye(3) + 0.5 * W + (W @ W) / 6.0
-    return (
-        np.eye(3)
-        + ((1.0 - np.cos(th)) / th**2) * W
-        + ((th - np.sin(th)) / th**3) * (W @ W)
-    )
+    _, b, c = _coeffs(float(np.linalg.norm(w)))
+    return np.eye(3) + b * W + c * (W @ W)
 
 
 def left_jacobian_inv_so3(w: np.ndarray) -> np.ndarray:
     w = np.asarray(w, dtype=float).reshape(3)
     th = float(np.linalg.norm(w))
     W = hat3(w)
-    if th < _SMALL_ANGLE_RAD:
-        return np.eye(3) - 0.5 * W + (W @ W) / 12.0
-    coef = (1.0 / th**2) * (1.0 - (th * np.sin(th)) / (2.0 * (1.0 - np.cos(th))))
+    if th < _SERIES_ANGLE_RAD:
+        t2 = th * th
+        coef = 1.0 / 12.0 + t2 / 720.0 + t2 * t2 / 30240.0
+    else:
+        coef = (1.0 / th**2) * (1.0 - (th * np.sin(th)) / (2.0 * (1.0 - np.cos(th))))
     return np.eye(3) - 0.5 * W + coef * (W @ W)
 
 

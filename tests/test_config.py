@@ -79,5 +79,12 @@ def test_duplicate_estimator_names_rejected(tmp_path):
 
 
 def test_every_shipped_config_validates(repo_root):
-    for p in sorted((repo_root / "configs").glob("*.yaml")):
-        load_config(p)
+    from app.sweep.spec import expand
+
+    paths = sorted((repo_root / "configs").glob("*.yaml"))
+    assert paths
+    for p in paths:
+        if p.name.startswith("sweep_"):
+            assert expand(p).runs  # a sweep validates every one of its cells up front
+        else:
+            load_config(p)

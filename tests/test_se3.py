@@ -6,6 +6,7 @@ from scipy.linalg import expm
 from factors import se3
 
 CLOSED_FORM_TOL = 1e-10  # closed forms vs scipy expm agree to near machine precision
+NEAR_ZERO_TOL = 1e-12    # small-angle forms: series to theta^4 below 1e-2 rad, closed form above (cancellation ~1e-13)
 NUMERIC_JAC_TOL = 1e-6   # central differences with step 1e-6 have O(h^2) ~ 1e-12 error plus rounding ~1e-10/h
 
 
@@ -67,3 +68,16 @@ def test_left_jacobian_numeric():
         num = se3.log_so3(se3.exp_so3(w + d) @ se3.exp_so3(w).T) / h
         np.testing.assert_allclose(num, J[:, k], atol=1e-5)
     np.testing.assert_allclose(se3.left_jacobian_inv_so3(w) @ J, np.eye(3), atol=CLOSED_FORM_TOL)
+
+
+@pytest.mark.parametrize("angle", [1e-9, 1e-7, 1e-5, 9.99e-3, 1.001e-2, 0.3])
+def test_jacobians_accurate_near_zero(angle):
+    # the closed forms just above the series switch still lose ~3 digits to cancellation (1 - cos)
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    w = angle * axis
+    J = se3.left_jacobian_so3(w)
+    Jinv = se3.left_jacobian_inv_so3(w)
+    np.testing.assert_allclose(Jinv @ J, np.eye(3), atol=NEAR_ZERO_TOL)
+    np.testing.assert_allclose(se3.exp_so3(w), expm(se3.hat3(w)), atol=1e-15)
+    xi = np.concatenate([[0.2, -0.1, 0.4], w])
+    np.testing.assert_allclose(se3.log_se3(se3.exp_se3(xi)), xi, atol=NEAR_ZERO_TOL)
