@@ -88,13 +88,13 @@ EXACT_ROT = 1e-7
 EXACT_LANDMARK_M = 1e-4  # landmarks up to 60 m away: depth error ~ (Z^2 / f b) * pose round-off
 
 
-@pytest.mark.parametrize("pose_error", ["invariant", "report"])
-def test_ekf_noise_free_tracks_ground_truth_exactly(pose_error):
+@pytest.mark.parametrize("pose_error,iterations", [("invariant", 1), ("report", 1), ("invariant", 3)])
+def test_ekf_noise_free_tracks_ground_truth_exactly(pose_error, iterations):
     """No pixel/velocity noise, no outliers: poses and landmarks must match ground truth."""
     seq = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=400, max_features_per_frame=40,
                                sigma_px=1e-9, outlier_prob=0.0, velocity_noise_mps=0.0, velocity_noise_radps=0.0))
     r = ViSlamEkf("ekf", ViEkfParams(sigma_px=1e-3, sigma_v_mps=1e-3, sigma_w_radps=1e-4,
-                                     pose_error=pose_error)).run(seq)
+                                     pose_error=pose_error, iterations=iterations)).run(seq)
     assert r.extra["updates_used"] > 1000 and r.extra["gated_observations"] == 0
     pos_err = np.linalg.norm(r.poses[:, :3, 3] - seq.gt_T_w_i[:, :3, 3], axis=1)
     rot_err = np.linalg.norm(r.poses[:, :3, :3] - seq.gt_T_w_i[:, :3, :3], axis=(1, 2))

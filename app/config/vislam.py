@@ -35,6 +35,9 @@ class VislamEkfConfig(StrictModel):
         1, ge=1, description="A landmark not observed for this many frames is marginalised out of the joint state.")
     max_epipolar_px: PositiveFloat = Field(
         5.0, description="Observations with |vL - vR| above this [px] (or disparity <= 0) are dropped.")
+    iterations: int = Field(1, ge=1, description="Update iterations (>1: iterated EKF). Measured WORSE on the "
+                            "simulator (ATE 0.11 -> 0.96 m at 3): it converges to the MAP of the skewed "
+                            "single-frame landmark prior.")
     pose_error: Literal["invariant", "report"] = Field(
         "invariant", description="'invariant': right-invariant (world-frame) pose error with landmark errors "
         "coupled to it (consistent); 'report': the report's body-frame error and odot Jacobian.")

@@ -75,9 +75,11 @@ class ViEkfParams:
     max_features_per_frame: int | None = None
     max_epipolar_px: float = 5.0         # |vL - vR| above this: not a rectified stereo match, dropped
     pose_error: str = "invariant"        # "invariant" (consistent, default) or "report" (module docstring)
+    iterations: int = 1                  # >1: iterated EKF update (relinearise at the iterate)
 
 
 POSE_ERRORS = ("invariant", "report")
+IEKF_STEP_TOL = 1e-6  # iterated update: stop when no state component moves more than this (m / rad)
 
 
 def motion_covariance(tau_s: float, p: ViEkfParams) -> np.ndarray:
@@ -249,7 +251,8 @@ class ViSlamEkf(Estimator):
         map_cov: dict[int, np.ndarray] = {}
         ever = np.zeros(seq.num_landmarks, dtype=bool)
         stats = {"gated_observations": 0, "behind_camera": 0, "reinitialised": 0, "max_active": 0,
-                 "updates_used": 0, "init_rejected": 0, "epipolar_rejected": 0}
+                 "updates_used": 0, "init_rejected": 0, "epipolar_rejected": 0,
+                 "iekf_iterations": 0}
 
         def world_landmark_cov(P: np.ndarray, s: int, m: np.ndarray) -> np.ndarray:
             c = 6 + 3 * s
@@ -261,6 +264,29 @@ class ViSlamEkf(Estimator):
             Pth = P[3:6, 3:6]
             Ptm = P[3:6, c:c + 3]
             return J @ Pth @ J.T + J @ Ptm + Ptm.T @ J.T + Pmm
+
+        def observe(T_w_i: np.ndarray, m: np.ndarray, zz: np.ndarray):
+            """Jacobians (k,4,6), (k,4,3), residuals (k,4) and in-front mask at (T_w_i, m)."""
+            T_i_w = inv_se3(T_w_i)
+            p_i = homogeneous(m) @ T_i_w.T
+            q = p_i @ T_c_i.T
+            front = q[:, 2] > 0
+            qs = np.where(front[:, None], q, 1.0)  # behind-camera rows are discarded by the caller
+            Kd = K_s @ dpi_dq(qs)
+            Hl = Kd @ (T_c_i @ T_i_w)[:, :3]
+            if inv:
+                # p_i = T_i_w exp(-xi)(m + theta x m + xi_m) ~ T_i_w (m + xi_m - rho): no theta term
+                Hp = np.zeros((len(m), 4, 6))
+                Hp[:, :, :3] = -Hl
+            else:
+                Hp = Kd @ T_c_i @ odot_batch(p_i)  # the report's odot form
+            return Hp, Hl, zz - pi(qs) @ K_s.T, front
+
+        def retract(T_w_i: np.ndarray, m: np.ndarray, dx: np.ndarray):
+            if inv:  # SE_{1+K}(3): T <- exp(xi) T, m <- exp(theta) m + J_l(theta) xi_m
+                R = exp_so3(dx[3:6])
+                return exp_se3(dx[:6]) @ T_w_i, m @ R.T + dx[6:].reshape(-1, 3) @ left_jacobian_so3(dx[3:6]).T
+            return T_w_i @ inv_se3(exp_se3(dx[:6])), m + dx[6:].reshape(-1, 3)  # T_i_w <- exp(dx) T_i_w
 
         for t in range(n):
             ts = time.perf_counter()
@@ -292,21 +318,9 @@ class ViSlamEkf(Estimator):
             # ---- joint update with the active landmarks observed now
             if upd.any():
                 sl, zu = slots[upd], z[upd]
-                T_i_w = inv_se3(T_w_i)
-                p_i = homogeneous(act_mean[sl]) @ T_i_w.T
-                q = p_i @ T_c_i.T
-                front = q[:, 2] > 0
+                Hp, Hl, r, front = observe(T_w_i, act_mean[sl], zu)
                 stats["behind_camera"] += int((~front).sum())
-                sl, zu, p_i, q = sl[front], zu[front], p_i[front], q[front]
-                Kd = K_s @ dpi_dq(q)
-                Hl = Kd @ (T_c_i @ T_i_w)[:, :3]              # (k,4,3)
-                if inv:
-                    # p_i = T_i_w exp(-xi)(m + theta x m + xi_m) ~ T_i_w (m + xi_m - rho): no theta term
-                    Hp = np.zeros((len(sl), 4, 6))
-                    Hp[:, :, :3] = -Hl
-                else:
-                    Hp = Kd @ T_c_i @ odot_batch(p_i)          # (k,4,6) the report's odot form
-                r = zu - pi(q) @ K_s.T                        # (k,4)
+                sl, zu, Hp, Hl, r = sl[front], zu[front], Hp[front], Hl[front], r[front]
                 cols = 6 + 3 * sl[:, None] + np.arange(3)     # (k,3)
                 # per-observation gate with the 4x4 marginal innovation covariance
                 Ppp = P[:6, :6]
@@ -318,34 +332,41 @@ class ViSlamEkf(Estimator):
                 d2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(Sj), r)
                 ok = d2 < gate
                 stats["gated_observations"] += int((~ok).sum())
-                sl, Hp, Hl, r, cols = sl[ok], Hp[ok], Hl[ok], r[ok], cols[ok]
+                sl, zu, Hp, Hl, r, cols = sl[ok], zu[ok], Hp[ok], Hl[ok], r[ok], cols[ok]
                 k = len(sl)
                 if k:
                     stats["updates_used"] += k
                     D = P.shape[0]
-                    Hp_s = Hp.reshape(4 * k, 6)
-                    # PHt = P H^T  (D, 4k)
-                    PHt = P[:, :6] @ Hp_s.T
-                    Pc = P[:, cols.reshape(-1)].reshape(D, k, 3)
-                    PHt += np.einsum("dkj,kij->dki", Pc, Hl).reshape(D, 4 * k)
-                    # S = H P H^T + V
-                    PHt_k = PHt.reshape(D, k, 4)
-                    S = Hp_s @ PHt[:6]
-                    rows = PHt_k[cols.reshape(-1)].reshape(k, 3, k, 4)   # rows of landmark j
-                    S += np.einsum("aij,ajbl->aibl", Hl, rows).reshape(4 * k, 4 * k)
-                    S = 0.5 * (S + S.T) + V1 * np.eye(4 * k)
-                    cf = cho_factor(S, lower=True, check_finite=False)
-                    dx = PHt @ cho_solve(cf, r.reshape(-1), check_finite=False)
+                    T_prior, m_prior = T_w_i, act_mean
+                    dx = np.zeros(D)
+                    for it in range(p.iterations):
+                        # iterated EKF (Gauss-Newton on the MAP of this update): relinearise at the
+                        # current iterate; dx_{i+1} = K_i (r_i + H_i dx_i), in the prior's error coordinates
+                        Hp_s = Hp.reshape(4 * k, 6)
+                        PHt = P[:, :6] @ Hp_s.T                                   # P H^T (D, 4k)
+                        Pc = P[:, cols.reshape(-1)].reshape(D, k, 3)
+                        PHt += np.einsum("dkj,kij->dki", Pc, Hl).reshape(D, 4 * k)
+                        PHt_k = PHt.reshape(D, k, 4)
+                        S = Hp_s @ PHt[:6]
+                        rows = PHt_k[cols.reshape(-1)].reshape(k, 3, k, 4)       # rows of landmark j
+                        S += np.einsum("aij,ajbl->aibl", Hl, rows).reshape(4 * k, 4 * k)
+                        S = 0.5 * (S + S.T) + V1 * np.eye(4 * k)
+                        cf = cho_factor(S, lower=True, check_finite=False)
+                        Hdx = Hp @ dx[:6] + np.einsum("kij,kj->ki", Hl, dx[cols])
+                        dx_new = PHt @ cho_solve(cf, (r + Hdx).reshape(-1), check_finite=False)
+                        step = float(np.max(np.abs(dx_new - dx)))
+                        dx = dx_new
+                        if it + 1 == p.iterations or step < IEKF_STEP_TOL:
+                            break
+                        T_it, m_it = retract(T_prior, m_prior, dx)
+                        Hp2, Hl2, r2, front2 = observe(T_it, m_it[sl], zu)
+                        if not front2.all():
+                            break  # keep the last valid linearisation
+                        Hp, Hl, r = Hp2, Hl2, r2
+                        stats["iekf_iterations"] += 1
                     P -= PHt @ cho_solve(cf, PHt.T, check_finite=False)
                     P = 0.5 * (P + P.T)
-                    if inv:
-                        # retraction of SE_{1+K}(3): T <- exp(xi) T, m <- exp(theta) m + J_l(theta) xi_m
-                        T_w_i = exp_se3(dx[:6]) @ T_w_i
-                        R = exp_so3(dx[3:6])
-                        act_mean = act_mean @ R.T + dx[6:].reshape(-1, 3) @ left_jacobian_so3(dx[3:6]).T
-                    else:
-                        T_w_i = T_w_i @ inv_se3(exp_se3(dx[:6]))  # T_i_w <- exp(dx) T_i_w
-                        act_mean += dx[6:].reshape(-1, 3)
+                    T_w_i, act_mean = retract(T_prior, m_prior, dx)
                 last_seen[slots[upd]] = t
             # ---- marginalise landmarks not seen for a while (drop rows/cols of the Gaussian)
             stale = t - last_seen >= p.marginalize_after_frames

@@ -45,7 +45,7 @@ def ekf_params(cfg: VislamExperimentConfig) -> ViEkfParams:
                        landmark_sigma_floor_m=n.landmark_sigma_floor_m, gate_probability=e.gate_probability,
                        min_disparity_px=e.min_disparity_px, max_depth_m=e.max_depth_m,
                        marginalize_after_frames=e.marginalize_after_frames,
-                       max_epipolar_px=e.max_epipolar_px, pose_error=e.pose_error,
+                       max_epipolar_px=e.max_epipolar_px, pose_error=e.pose_error, iterations=e.iterations,
                        max_features_per_frame=cfg.max_features_per_frame)
 
 
