@@ -51,6 +51,8 @@ _I_SWRR_DEPTH = 28
 _I_N_PHOTO = 29
 _I_N_DEPTH = 30
 _ZERO27 = (0.0,) * 27
+# LLVM fast-math without 'nnan'/'ninf': NaN tests (invalid depth, warps outside the image) must survive
+_FASTMATH = {"contract", "reassoc", "arcp", "nsz"}
 
 
 # ----------------------------------------------------------------------------------- robust weights
@@ -202,7 +204,7 @@ def pack_target(gray, gx, gy):
     return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=_FASTMATH)
 def _bilinear3(tp, x, y):
     """Bilinear (I, gx, gy) from a packed target at (x, y) inside ``[0, W-1] x [0, H-1]``."""
     h = tp.shape[0]
@@ -221,7 +223,7 @@ def _bilinear3(tp, x, y):
     return i, gx, gy
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=_FASTMATH)
 def _warp_pixel(px, py, pz, ref_i, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth):
     """Warp one reference point: returns ``(flag, Z', r, q0, q1, q2, rd, d0, d1, d2, X, Y)`` with
     ``q = dr/dP'`` and ``d = dr_d/dP'`` (see the module docstring); flag 0 = invalid."""
@@ -301,7 +303,7 @@ def warp_residuals(
     return count
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, inline="always", fastmath=_FASTMATH)
 def _acc_row(s, q0, q1, q2, X, Y, Z, e, ws):
     """Return the 27-tuple s (21 upper-triangular H entries row by row, then 6 g entries) plus
     ``ws J^T J`` and ``ws J^T e`` for ``J = [q, P' x q]``. A tuple (not an array) keeps the running sums
@@ -331,7 +333,7 @@ def _acc_row(s, q0, q1, q2, X, Y, Z, e, ws):
     )
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, fastmath=_FASTMATH)
 def warp_accumulate(
     pts, ref_int, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth,
     robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m, nchunks,
