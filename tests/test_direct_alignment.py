@@ -209,3 +209,17 @@ def test_align_cli_writes_json(tmp_path):
     from app.cli import main
 
     assert main(args[:-4] + ["--camera", "fr9"]) == 2
+
+
+def test_pyramid_cli_writes_figure(tmp_path):
+    root = _fr1_or_skip()
+    from typer.testing import CliRunner
+
+    from app.cli import make_app
+
+    out = tmp_path / "pyr.png"
+    r = CliRunner().invoke(make_app(), ["pyramid", "--rgb", str(root / REF[0]), "--depth", str(root / REF[1]),
+                                        "--camera", "fr1", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "640x480, 320x240, 160x120, 80x60, 40x30" in r.output
+    assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"\x89PNG"

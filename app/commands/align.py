@@ -38,7 +38,55 @@ def align_files(
     return align(pyrs[0], pyrs[1], cfg)
 
 
+def save_pyramid_figure(rgb: Path, depth: Path, camera: str, out: Path, depth_scale: float = 5000.0,
+                        levels: int = 5) -> list[tuple[int, int]]:
+    """Exercise 4.2 (a): grey image and depth at the original resolution and every downsampled level,
+    side by side at their true pixel sizes (one PNG). Returns the (width, height) of each level."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from app.datasets.tum_rgbd import camera_from_name, read_color, read_depth_raw, rgb_to_gray
+    from app.frontend.pyramid import build_pyramid
+
+    gray = rgb_to_gray(read_color(rgb))
+    depth_m = read_depth_raw(depth).astype(np.float32) / np.float32(depth_scale)
+    pyr = build_pyramid(gray, depth_m, camera_from_name(camera).K, levels)
+    fig, axs = plt.subplots(2, levels, figsize=(3.0 * levels, 5.0), squeeze=False, layout="constrained")
+    vmax = float(np.percentile(depth_m[depth_m > 0], 99)) if (depth_m > 0).any() else 1.0
+    for lvl in pyr:
+        h, w = lvl.shape
+        K = lvl.K
+        axs[0, lvl.level].imshow(lvl.gray, cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+        axs[0, lvl.level].set_title(f"level {lvl.level}: {w}x{h}\nfx={K[0, 0]:.1f} cx={K[0, 2]:.2f}", fontsize=9)
+        d = np.where(lvl.depth > 0, lvl.depth, np.nan)
+        im = axs[1, lvl.level].imshow(d, cmap="viridis", vmin=0, vmax=vmax, interpolation="nearest")
+        axs[1, lvl.level].set_title(f"depth ({100 * (lvl.depth > 0).mean():.0f}% valid)", fontsize=9)
+        for ax in axs[:, lvl.level]:
+            ax.set_xticks([])
+            ax.set_yticks([])
+    fig.colorbar(im, ax=axs[1, :].tolist(), shrink=0.8, label="depth [m] (white: invalid)")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return [(lv.shape[1], lv.shape[0]) for lv in pyr]
+
+
 def register(app: typer.Typer) -> None:
+    @app.command()
+    def pyramid(
+        rgb: Annotated[Path, typer.Option("--rgb", help="Colour image.")],
+        depth: Annotated[Path, typer.Option("--depth", help="16-bit depth PNG.")],
+        out: Annotated[Path, typer.Option("--out", help="PNG to write.")],
+        camera: Annotated[str, typer.Option("--camera", help="fr1|fr2|fr3 or fx,fy,cx,cy [px].")] = "fr1",
+        depth_scale: Annotated[float, typer.Option("--depth-scale", help="Depth units per metre.")] = 5000.0,
+        levels: Annotated[int, typer.Option("--levels", min=1, max=8)] = 5,
+    ) -> None:
+        """Show an RGB-D frame at full resolution and every downsampled pyramid level (one PNG)."""
+        sizes = save_pyramid_figure(rgb, depth, camera, out, depth_scale, levels)
+        typer.echo("levels: " + ", ".join(f"{w}x{h}" for w, h in sizes) + f"; wrote {out}")
+
     @app.command()
     def align(
         ref_rgb: Annotated[Path, typer.Option("--ref-rgb", help="Reference colour image.")],
