@@ -64,9 +64,9 @@ def test_graphs_beat_dead_reckoning():
 # The EKF initialises each landmark from ONE stereo frame with the linearised triangulation covariance;
 # at 20-60 m (disparity 6-19 px) that Gaussian is skewed and the linearisation error is not in the
 # model. Inflating the filter's pixel sigma by this factor over the true 1 px absorbs it (measured:
-# NEES 12.5 at 1.0x, 6.0 at 1.5x over the 4 seeds below; documented in docs/vislam.md).
+# NEES 10.4 at 1.0x, 7.7 at 1.25x, 6.3 at 1.5x over the 4 seeds below; documented in docs/vislam.md).
 PIXEL_NOISE_INFLATION = 1.5
-# The EKF must remove at least this fraction of dead reckoning's mean ATE over the seeds (measured 27%).
+# The EKF must remove at least this fraction of dead reckoning's mean ATE over the seeds (measured 30%).
 EKF_MIN_GAIN = 0.15
 NEES_SEEDS = (0, 1, 2, 3)
 

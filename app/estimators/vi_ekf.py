@@ -76,6 +76,8 @@ class ViEkfParams:
     max_epipolar_px: float = 5.0         # |vL - vR| above this: not a rectified stereo match, dropped
     pose_error: str = "invariant"        # "invariant" (consistent, default) or "report" (module docstring)
     iterations: int = 1                  # >1: iterated EKF update (relinearise at the iterate)
+    posterior_check: bool = True         # re-gate on posterior residuals, drop outliers, redo the update
+    delayed_init: bool = True            # initialise a landmark only when 2 consecutive frames agree
 
 
 POSE_ERRORS = ("invariant", "report")
@@ -252,7 +254,12 @@ class ViSlamEkf(Estimator):
         ever = np.zeros(seq.num_landmarks, dtype=bool)
         stats = {"gated_observations": 0, "behind_camera": 0, "reinitialised": 0, "max_active": 0,
                  "updates_used": 0, "init_rejected": 0, "epipolar_rejected": 0,
-                 "iekf_iterations": 0}
+                 "iekf_iterations": 0, "posterior_rejected": 0, "init_disagree": 0}
+        gate3 = chi2.ppf(p.gate_probability, 3) if p.gate_probability < 1 else np.inf
+        pend_frame = np.full(seq.num_landmarks, -2)      # delayed init: frame of the pending triangulation
+        pend_mean = np.zeros((seq.num_landmarks, 3))
+        pend_cov = np.zeros((seq.num_landmarks, 3, 3))
+        tau_last = 0.0
 
         def world_landmark_cov(P: np.ndarray, s: int, m: np.ndarray) -> np.ndarray:
             c = 6 + 3 * s
@@ -292,6 +299,7 @@ class ViSlamEkf(Estimator):
             ts = time.perf_counter()
             if t > 0:
                 tau = seq.stamps_s[t] - seq.stamps_s[t - 1]
+                tau_last = tau
                 W = motion_covariance(tau, p)
                 if inv:
                     # T' = T exp(tau (u - n)): the world-frame error is unchanged by the motion
@@ -339,7 +347,8 @@ class ViSlamEkf(Estimator):
                     D = P.shape[0]
                     T_prior, m_prior = T_w_i, act_mean
                     dx = np.zeros(D)
-                    for it in range(p.iterations):
+                    it, cleaned = 0, False
+                    while True:
                         # iterated EKF (Gauss-Newton on the MAP of this update): relinearise at the
                         # current iterate; dx_{i+1} = K_i (r_i + H_i dx_i), in the prior's error coordinates
                         Hp_s = Hp.reshape(4 * k, 6)
@@ -354,9 +363,23 @@ class ViSlamEkf(Estimator):
                         cf = cho_factor(S, lower=True, check_finite=False)
                         Hdx = Hp @ dx[:6] + np.einsum("kij,kj->ki", Hl, dx[cols])
                         dx_new = PHt @ cho_solve(cf, (r + Hdx).reshape(-1), check_finite=False)
+                        if not cleaned and p.posterior_check:
+                            # second gate on the POSTERIOR residuals (pixel noise only): an outlier that
+                            # passed the marginal gate because the pose was uncertain now stands out
+                            # against the pose fixed by the other observations; drop it, redo the update
+                            cleaned = True
+                            rp = r - Hp @ dx_new[:6] - np.einsum("kij,kj->ki", Hl, dx_new[cols])
+                            bad = np.einsum("ki,ki->k", rp, rp) / V1 > gate
+                            if bad.any() and not bad.all():
+                                stats["posterior_rejected"] += int(bad.sum())
+                                keep = ~bad
+                                sl, zu, Hp, Hl, r, cols = sl[keep], zu[keep], Hp[keep], Hl[keep], r[keep], cols[keep]
+                                k = len(sl)
+                                continue
                         step = float(np.max(np.abs(dx_new - dx)))
                         dx = dx_new
-                        if it + 1 == p.iterations or step < IEKF_STEP_TOL:
+                        it += 1
+                        if it >= p.iterations or step < IEKF_STEP_TOL:
                             break
                         T_it, m_it = retract(T_prior, m_prior, dx)
                         Hp2, Hl2, r2, front2 = observe(T_it, m_it[sl], zu)
@@ -385,6 +408,25 @@ class ViSlamEkf(Estimator):
             valid = _valid_for_init(seq, zn, p)
             stats["init_rejected"] += int((~valid).sum())
             kn, zn = kn[valid], zn[valid]
+            if len(kn) and p.delayed_init:
+                # delayed initialisation: a landmark enters only when its triangulation now agrees with
+                # the one from the previous frame (Mahalanobis, both triangulation covariances plus one
+                # step of motion noise); this rejects tracks whose first observation is an outlier
+                m_now, G_now = landmark_from_stereo(seq.calib, T_w_i @ T_i_c, zn)
+                C_now = V1 * (G_now @ G_now.transpose(0, 2, 1))
+                prev = pend_frame[kn] == t - 1
+                rng_m = np.linalg.norm(m_now - T_w_i[:3, 3], axis=1)
+                step_var = (tau_last * p.sigma_v_mps) ** 2 + (tau_last * p.sigma_w_radps * rng_m) ** 2
+                C = C_now + pend_cov[kn] + step_var[:, None, None] * np.eye(3)
+                d = m_now - pend_mean[kn]
+                d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(C), d)
+                agree = prev & (d2 < gate3)
+                stats["init_disagree"] += int((prev & ~agree).sum())
+                wait = ~agree
+                pend_frame[kn[wait]] = t
+                pend_mean[kn[wait]] = m_now[wait]
+                pend_cov[kn[wait]] = C_now[wait]
+                kn, zn = kn[agree], zn[agree]
             if len(kn):
                 stats["reinitialised"] += int(ever[kn].sum())
                 ever[kn] = True
