@@ -35,6 +35,10 @@ class VislamEkfConfig(StrictModel):
         1, ge=1, description="A landmark not observed for this many frames is marginalised out of the joint state.")
     max_epipolar_px: PositiveFloat = Field(
         5.0, description="Observations with |vL - vR| above this [px] (or disparity <= 0) are dropped.")
+    delayed_init: bool = Field(True, description="Initialise a landmark only when the triangulations of two "
+                               "consecutive frames agree (chi2(3) at gate_probability); rejects outlier-first tracks.")
+    posterior_check: bool = Field(True, description="Re-gate observations on their posterior residual (pixel "
+                                  "noise only), drop outliers and redo the update.")
     iterations: int = Field(1, ge=1, description="Update iterations (>1: iterated EKF). Measured WORSE on the "
                             "simulator (ATE 0.11 -> 0.96 m at 3): it converges to the MAP of the skewed "
                             "single-frame landmark prior.")

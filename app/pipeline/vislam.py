@@ -46,6 +46,7 @@ def ekf_params(cfg: VislamExperimentConfig) -> ViEkfParams:
                        min_disparity_px=e.min_disparity_px, max_depth_m=e.max_depth_m,
                        marginalize_after_frames=e.marginalize_after_frames,
                        max_epipolar_px=e.max_epipolar_px, pose_error=e.pose_error, iterations=e.iterations,
+                       delayed_init=e.delayed_init, posterior_check=e.posterior_check,
                        max_features_per_frame=cfg.max_features_per_frame)
 
 
