@@ -14,3 +14,5 @@ noise:
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.01
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, isam2_preint, batch_preint]
+gtsam:
+  compute_marginals: true   # smoother NEES (pose marginals of the final graph)
