@@ -392,3 +392,21 @@ def align(
     res.time_s = time.perf_counter() - t0
     return res
 
+
+
+def warm_up() -> float:
+    """Load (or compile, the first time) every numba kernel of the alignment on a tiny synthetic pair, so
+    that timed runs do not pay for it; returns the seconds spent (~1 s from the on-disk cache)."""
+    from app.frontend.pyramid import build_pyramid
+
+    t0 = time.perf_counter()
+    v, u = np.mgrid[0:48, 0:64].astype(np.float32)
+    gray = (0.5 + 0.2 * np.sin(u / 5.0) * np.cos(v / 7.0)).astype(np.float32)
+    depth = np.full_like(gray, 2.0)
+    K = np.array([[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]])
+    pyr = build_pyramid(gray, depth, K, 2)
+    for robust in ("student_t", "huber"):
+        cfg = DirectAlignmentConfig(levels=2, finest_level=0, coarsest_level=1, max_iterations=3, robust=robust,
+                                    depth_term=robust == "huber", min_valid_pixels=7)
+        align(pyr, pyr, cfg, exp_se3(np.full(6, 1e-3)))
+    return time.perf_counter() - t0

@@ -33,6 +33,7 @@ from app.frontend.direct_alignment import (
     AlignmentResult,
     DirectAlignmentConfig,
     information_vw_to_wv,
+    warm_up,
 )
 from app.frontend.direct_alignment import align as align_pyramids
 from app.frontend.pyramid import PyramidLevel, build_pyramid
@@ -256,6 +257,7 @@ class DirectVO(Estimator):
 
     def run(self, sequence: Any, on_step: StepCallback | None = None, T_w_c0: np.ndarray | None = None) -> EstimatorResult:
         frames, K = _frames_and_K(sequence, self.K)
+        jit_s = warm_up()  # kernel loading is not a per-frame cost: keep it out of fps and step times
         t0 = time.perf_counter()
         tracking = getattr(self.cfg, "tracking", None)
         vo = track(frames, K, self.cfg.alignment, self.cfg.keyframes, tracking, T_w_c0, on_step)
@@ -274,5 +276,6 @@ class DirectVO(Estimator):
                 "fallback_successes": vo.fallback_successes,
                 "lost_frames": vo.lost_frames,
                 "mean_iterations": float(np.mean(vo.frame_iterations[1:])) if len(vo.stamps_s) > 1 else 0.0,
+                "jit_warmup_s": jit_s,
             },
         )
