@@ -104,3 +104,24 @@ def test_real_files_and_extrinsic_direction():
     wrong = np.linalg.norm(pos - wrong_gt[:, :3, 3], axis=1).max()
     DR_OK_M = 20.0  # measured 8.3 m max over the 700 m drive with the 2019 velocities
     assert right < DR_OK_M < wrong
+
+
+# closed-form log/exp round trip of the interval twists over 60 frames (measured ~1e-6 m)
+TWIST_ROUNDTRIP_M = 1e-5
+# the instantaneous twist misses the within-interval change of velocity and yaw rate: over 6 s at
+# 8 m/s it is centimetres off, far above the round-off
+INSTANTANEOUS_MIN_ERROR_M = 1e-3
+
+
+def test_simulator_velocity_sampling():
+    from app.datasets.vi_sim import ViSimParams, exact_twist_integration, simulate
+
+    base = dict(seed=2, duration_s=6.0, num_landmarks=50, velocity_noise_mps=0.0, velocity_noise_radps=0.0)
+    interval = simulate(ViSimParams(**base))
+    err = np.abs(exact_twist_integration(interval)[:, :3, 3] - interval.gt_T_w_i[:, :3, 3]).max()
+    assert err < TWIST_ROUNDTRIP_M
+    inst = simulate(ViSimParams(**base, velocity_sampling="instantaneous"))
+    err = np.abs(exact_twist_integration(inst)[:, :3, 3] - inst.gt_T_w_i[:, :3, 3]).max()
+    assert err > INSTANTANEOUS_MIN_ERROR_M
+    with pytest.raises(DataError):
+        simulate(ViSimParams(**base, velocity_sampling="bogus"))
