@@ -36,6 +36,9 @@ import numpy as np
 from numba import njit, prange
 
 MIN_DEPTH_M = 1e-3  # warped points closer than this (or behind the camera) are invalid
+# depth neighbours (two pixels apart) differing by more than this fraction of the depth = a depth edge;
+# 10 % leaves slanted surfaces (a floor seen at 60 deg from its normal at the coarsest level) usable
+DEPTH_EDGE_REL_STEP = 0.1
 
 ROBUST_NONE = 0
 ROBUST_HUBER = 1
@@ -105,26 +108,30 @@ def image_gradients(img):
 
 
 @njit(cache=True, parallel=True)
-def depth_gradients(depth):
-    """Central-difference gradients of a depth image [m/px]; NaN where a needed neighbour is invalid (<= 0).
+def depth_gradients(depth, max_rel_step=DEPTH_EDGE_REL_STEP):
+    """Central-difference gradients of a depth image [m/px]; NaN where a needed neighbour is invalid (<= 0)
+    or where the two neighbours differ by more than ``max_rel_step`` times the depth (a depth edge).
 
-    One-sided differences at the image border and next to a single invalid neighbour are NOT used: at a
-    depth edge the gradient is meaningless, so the depth term simply drops such pixels.
+    At a depth discontinuity the interpolated depth mixes two surfaces and its "gradient" is metres per
+    pixel: such pixels would dominate the depth term's normal equations whatever their (small) robust
+    weight, so the depth term drops them, as it drops pixels next to holes and at the image border.
     """
     h, w = depth.shape
     gx = np.full((h, w), np.nan, dtype=np.float32)
     gy = np.full((h, w), np.nan, dtype=np.float32)
     for y in prange(1, h - 1):
         for x in range(1, w - 1):
-            if depth[y, x] <= 0.0:
+            z = depth[y, x]
+            if z <= 0.0:
                 continue
+            lim = max_rel_step * z
             a = depth[y, x - 1]
             b = depth[y, x + 1]
-            if a > 0.0 and b > 0.0:
+            if a > 0.0 and b > 0.0 and abs(b - a) <= lim:
                 gx[y, x] = 0.5 * (b - a)
             a = depth[y - 1, x]
             b = depth[y + 1, x]
-            if a > 0.0 and b > 0.0:
+            if a > 0.0 and b > 0.0 and abs(b - a) <= lim:
                 gy[y, x] = 0.5 * (b - a)
     return gx, gy
 

@@ -184,3 +184,15 @@ def test_normal_equations_fused_equals_stored():
         np.testing.assert_allclose(stored[0], H, rtol=1e-9)
         np.testing.assert_allclose(stored[1], g, rtol=1e-9, atol=1e-9)
         assert stored[4] == m.sum() and stored[5] == md.sum()
+
+
+def test_depth_gradients_drop_edges_and_holes():
+    depth = np.full((5, 6), 2.0, np.float32)
+    depth[:, 3:] = 3.0  # a 1 m step between columns 2 and 3
+    depth[0, 0] = 0.0
+    gx, gy = ph.depth_gradients(depth)
+    assert np.isnan(gx[2, 2]) and np.isnan(gx[2, 3])  # neighbours straddle the edge
+    assert gx[2, 1] == 0.0 and gx[2, 4] == 0.0 and gy[2, 4] == 0.0
+    assert np.isnan(gy[1, 0]) and np.isnan(gx[0, 2])  # next to the hole; image border
+    ramp = (2.0 + 0.01 * np.arange(6, dtype=np.float32))[None].repeat(5, 0)  # a slanted surface stays
+    assert ph.depth_gradients(ramp)[0][2, 2] == pytest.approx(0.01, rel=1e-4)

@@ -69,7 +69,9 @@ class DirectAlignmentConfig(StrictModel):
     depth_term: bool = Field(False, description="Add the geometric residual Z_t(pi(T P)) - [T P]_z.")
     depth_weight: float = Field(1.0, ge=0.0, description="Weight of the depth term (after normalisation).")
     depth_sigma_m: float = Field(
-        0.01, gt=0.0, description="Depth residual sigma at 1 m [m]; grows with Z^2 (Kinect noise model)."
+        0.01, gt=0.0, description="Floor of the depth residual sigma at 1 m [m]; sigma grows with Z^2 (Kinect "
+        "noise model). Each level fits the actual scale of r_d / Z^2 like the photometric one and uses "
+        "max(fit, this).",
     )
     min_valid_pixels: int = Field(
         300, ge=7, description="Fewer valid warped pixels at the finest level -> failure; coarser levels "
@@ -216,6 +218,7 @@ class _LevelProblem:
         self.param = cfg.huber_k if cfg.robust == "huber" else cfg.student_t_nu
         self.nchunks = max(1, 4 * numba.get_num_threads())
         self.sigma = 0.0  # photometric scale for the next evaluation (0 = not yet estimated)
+        self.sigma_depth = cfg.depth_sigma_m  # depth scale at 1 m [m], fitted with sigma
 
     def residuals(self, T: np.ndarray, stride: int = 1) -> tuple[np.ndarray, ...]:
         """Stored residuals at T of every ``stride``-th reference point: (r, J, rd, Jd, zw, flags, n)."""
@@ -232,15 +235,14 @@ class _LevelProblem:
         )
         return r, J, rd, Jd, zw, flags, count
 
-    def _fit_scale(self, r: np.ndarray, flags: np.ndarray) -> float:
+    def _fit_scale(self, r: np.ndarray, flags: np.ndarray, bit: int = ph.FLAG_PHOTO) -> float:
         cfg = self.cfg
         if cfg.robust == "student_t":
-            return ph.student_t_scale(
-                r, flags, ph.FLAG_PHOTO, cfg.student_t_nu, 0.0, cfg.scale_max_iterations, cfg.scale_rel_tol
-            )
+            return ph.student_t_scale(r, flags, bit, cfg.student_t_nu, 0.0, cfg.scale_max_iterations,
+                                      cfg.scale_rel_tol)
         if cfg.robust == "huber":
-            return _MAD_TO_SIGMA * ph.median_abs(r, flags, ph.FLAG_PHOTO)
-        return ph.student_t_scale(r, flags, ph.FLAG_PHOTO, 1e30, 0.0, 1, 1.0)  # nu -> inf: the RMS
+            return _MAD_TO_SIGMA * ph.median_abs(r, flags, bit)
+        return ph.student_t_scale(r, flags, bit, 1e30, 0.0, 1, 1.0)  # nu -> inf: the RMS
 
     def evaluate(self, T: np.ndarray, sigma_ref: float | None) -> tuple[_Eval, float]:
         """Scale and normal equations at T; the cost is normalised by sigma_ref (frozen per level)."""
@@ -249,20 +251,29 @@ class _LevelProblem:
             r, J, rd, Jd, zw, flags, count = self.residuals(T)
             sigma = self._fit_scale(r, flags) if count > 0 else 0.0
             sigma = sigma if sigma > 0.0 else 1e-12
+            sigma_d = cfg.depth_sigma_m
+            if cfg.depth_term and count > 0:
+                # scale of r_d / Z'^2 (the noise model's sigma at 1 m) at this pose: large while the
+                # level starts far from the optimum, so the depth term is not non-convex from the start
+                m = (flags & ph.FLAG_DEPTH) > 0
+                rd_1m = np.zeros_like(rd)
+                rd_1m[m] = rd[m] / (zw[m] * zw[m])
+                sigma_d = max(sigma_d, self._fit_scale(rd_1m, flags, ph.FLAG_DEPTH))
+            self.sigma_depth = sigma_d
             H, g, sw_photo, sw_depth, n_photo, n_depth = ph.accumulate_normal_equations(
                 r, J, rd, Jd, zw, flags, self.kind, self.param, sigma,
-                cfg.depth_weight, cfg.depth_sigma_m, self.nchunks,
+                cfg.depth_weight, sigma_d, self.nchunks,
             )
         else:
             sigma = self.sigma
             fx, fy, cx, cy = self.intr
             H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
                 self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
-                cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, cfg.depth_sigma_m,
+                cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
                 self.nchunks,
             )
         if n_photo > 0 and self.sigma <= 0.0:
-            self.sigma = sigma  # frozen for the rest of the level
+            self.sigma = sigma  # both scales are frozen for the rest of the level
         s_ref = sigma if sigma_ref is None else sigma_ref
         n_tot = n_photo + n_depth
         cost = (sw_photo / (s_ref * s_ref) + sw_depth) / n_tot if n_tot > 0 else np.inf
