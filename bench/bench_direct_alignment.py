@@ -105,7 +105,8 @@ def bench_fr2_desk(root: Path) -> None:
             et = np.linalg.norm(res.T_r_t[:3, 3] - inv_se3(T_true)[:3, 3])
             er = np.degrees(np.linalg.norm(log_se3(E)[3:]))
             print(f"      {name:22s} error {100 * et:6.2f} cm {er:6.2f} deg  success={res.success} "
-                  f"valid {100 * res.valid_fraction:4.1f}%  iterations {res.total_iterations}")
+                  f"valid {100 * res.valid_fraction:4.1f}%  residual scale {res.robust_scale:.3f} ({res.relative_residual_scale:.2f} of the intensity std)  "
+                  f"iterations {res.total_iterations}")
 
 
 def main() -> None:

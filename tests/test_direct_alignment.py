@@ -105,6 +105,17 @@ def test_no_depth_and_no_overlap_fail_cleanly(synthetic_pair):
         align(_pyr((gr, zr)), _pyr(tgt), DirectAlignmentConfig(finest_level=1), T_init=np.full((4, 4), np.nan))
 
 
+def test_unrelated_images_are_not_a_success(synthetic_pair):
+    # a target that shows something else (the reference upside down): the optimiser ends somewhere, but
+    # the residuals stay as large as the intensity spread, which the success check catches
+    ref, (gt, zt), _ = synthetic_pair
+    res = align(_pyr(ref), _pyr((np.ascontiguousarray(ref[0][::-1]), np.ascontiguousarray(ref[1][::-1]))))
+    assert not res.success and "no photometric fit" in res.reason
+    assert res.relative_residual_scale > 0.5 and np.all(res.information == 0)
+    good = align(_pyr(ref), _pyr((gt, zt)))
+    assert good.success and good.relative_residual_scale < 0.2
+
+
 def test_information_matrix_scale_and_gtsam_form(synthetic_pair):
     ref, tgt, T_true = synthetic_pair
     rng = np.random.default_rng(0)

@@ -78,6 +78,11 @@ class DirectAlignmentConfig(StrictModel):
         "need this / 4^(level - finest), at least 12."
     )
     information_scale: float = Field(1.0, gt=0.0, description="Multiplies the returned information matrix.")
+    max_relative_residual_scale: float = Field(
+        0.5, gt=0.0, description="Failure when the final photometric residual scale exceeds this fraction of "
+        "the reference intensities' standard deviation (a wrong basin: measured ~1.4 there vs ~0.05-0.15 "
+        "for converged real pairs).",
+    )
 
     @model_validator(mode="after")
     def _check_levels(self) -> DirectAlignmentConfig:
@@ -113,6 +118,7 @@ class AlignmentResult:
     levels: list[LevelStats] = field(default_factory=list)
     median_abs_residual: float = float("nan")  # photometric, at the finest processed level
     robust_scale: float = float("nan")  # sigma of the photometric residuals there
+    relative_residual_scale: float = float("nan")  # robust_scale / std of the reference intensities
     valid_fraction: float = 0.0  # valid warped pixels / pixels of the finest processed level
     overlap_fraction: float = 0.0  # valid warped pixels / reference pixels with depth (same level)
     num_valid: int = 0
@@ -147,6 +153,7 @@ class AlignmentResult:
             "reason": self.reason,
             "median_abs_residual": float(self.median_abs_residual),
             "robust_scale": float(self.robust_scale),
+            "relative_residual_scale": float(self.relative_residual_scale),
             "valid_fraction": float(self.valid_fraction),
             "overlap_fraction": float(self.overlap_fraction),
             "time_s": float(self.time_s),
@@ -378,12 +385,17 @@ def align(
         )
 
     fin = stats[-1] if stats else None
+    rel_scale = np.nan
+    if last is not None and problem is not None:
+        rel_scale = last.sigma / max(float(np.std(problem.inten)), 1e-12)
     if last is None or fin is None or fin.level != cfg.finest_level or fin.skipped:
         success = False
         reason = f"finest level {cfg.finest_level}: " + (fin.skipped if fin and fin.skipped else "no valid evaluation")
-        info = np.zeros((6, 6))
-    else:
-        info = cfg.information_scale * last.H
+    elif not rel_scale <= cfg.max_relative_residual_scale:
+        success = False
+        reason = (f"no photometric fit: residual scale {rel_scale:.2f} x the intensity spread "
+                  f"(> {cfg.max_relative_residual_scale})")
+    info = cfg.information_scale * last.H if success else np.zeros((6, 6))
     T = project_se3(T)
     res = AlignmentResult(
         T_t_r=T, xi=log_se3(T), information=info, success=success, reason=reason,
@@ -395,6 +407,7 @@ def align(
         r, *_, flags, _ = problem.residuals(last.T, stride=4)
         res.median_abs_residual = float(ph.median_abs(r, flags, ph.FLAG_PHOTO))
         res.robust_scale = last.sigma
+        res.relative_residual_scale = float(rel_scale)
         res.num_valid = last.n_photo
         res.num_depth_valid = last.n_depth
         h, w = problem.tp.shape[:2]
