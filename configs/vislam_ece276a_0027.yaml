@@ -12,6 +12,11 @@ noise:
   motion_sigma_v_mps: 0.5     # the 2020 linear velocities are noisy (field notes)
   motion_sigma_w_radps: 0.01  # ... but the gyro is good: trusting it is what beats dead reckoning
 gtsam:
+  # real matches are heavy-tailed: the stronger Huber and the per-observation depth cut (an outlier filter
+  # for bad far matches here; biased on Gaussian simulator noise) are measured better on 2020/0027:
+  # iSAM2 ATE 9.53 m vs 11.33 (huber 2.8) / 10.25 (no depth cut) -- docs/vislam.md
+  huber_k: 1.345
+  observation_max_depth_m: 80.0
   relinearize_skip: 10        # GTSAM's default; 1 made iSAM2 miss 10 Hz (p95 304 ms)
   relinearize_threshold: 1.0  # relinearise only large changes: p95 43 ms instead of 130 ms (0.5)
 max_features_per_frame: null  # all features

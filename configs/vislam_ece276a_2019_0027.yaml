@@ -13,5 +13,10 @@ noise:
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
 gtsam:
+  # real matches are heavy-tailed: the stronger Huber and the per-observation depth cut (an outlier filter
+  # for bad far matches here; biased on Gaussian simulator noise) are measured better on 2020/0027:
+  # iSAM2 ATE 9.53 m vs 11.33 (huber 2.8) / 10.25 (no depth cut) -- docs/vislam.md
+  huber_k: 1.345
+  observation_max_depth_m: 80.0
   relinearize_skip: 10
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch]

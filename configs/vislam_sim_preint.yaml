@@ -14,4 +14,5 @@ noise:
   motion_sigma_w_radps: 0.01
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, isam2_preint, batch_preint]
 gtsam:
+  sigma_px: 1.0            # the smoothers use the true pixel sigma (no single-frame initialisation to absorb)
   compute_marginals: true   # smoother NEES (pose marginals of the final graph)

@@ -87,7 +87,18 @@ EstimatorName = Literal["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2
 
 
 class VislamGtsamConfig(StrictModel):
-    huber_k: PositiveFloat = Field(1.345, description="Huber threshold in sigmas.")
+    sigma_px: PositiveFloat | None = Field(
+        None, description="Pixel sigma of the stereo factors [px]; null = noise.sigma_px. The EKF may need an "
+        "inflated sigma for its single-frame landmark initialisation, the smoother does not.")
+    huber_k: PositiveFloat = Field(2.8, description="Huber threshold on the NORM of the whitened 3-vector "
+                                   "(GTSAM Robust): sqrt(chi2_3(0.95)) = 2.8; 1.345 down-weights 61 % of inliers.")
+    max_depth_m: PositiveFloat | None = Field(
+        None, description="Skip LANDMARKS whose initial triangulation is farther [m]; null = none. Never applied "
+        "per observation (a cut on the measured disparity biases far landmarks near: docs/vislam.md).")
+    observation_max_depth_m: PositiveFloat | None = Field(
+        None, description="Drop OBSERVATIONS with measured depth above this [m] (or disparity < "
+        "ekf.min_disparity_px). Biased under Gaussian noise (simulator); on the real files it filters bad far "
+        "matches (docs/vislam.md). null = keep every observation with positive disparity.")
     min_observations: int = Field(2, ge=2, description="Observations needed before a landmark enters the graph.")
     relinearize_threshold: PositiveFloat = Field(0.1, description="iSAM2: relinearise a variable whose "
                                                  "update exceeds this (tangent units: rad, m).")

@@ -11,8 +11,15 @@ Velocity-input graph (identical information to the EKF):
 - A landmark enters the graph once it has >= ``min_observations`` usable observations (a landmark
   seen once is unconstrained along the ray for a Huber-weighted graph -> IndeterminantLinearSystem);
   its initial value is triangulated from its first observation with the current pose estimate.
-  Observations with disparity < min_disparity_px or triangulated behind the camera / beyond
-  max_depth_m are skipped and counted ("cheirality_skipped").
+  Every observation with a positive disparity becomes a factor (non-positive ones are counted in
+  "cheirality_skipped"); ``min_disparity_px`` only limits which observations are TRIANGULATED for the
+  initial value. There is deliberately no cut on an observation's measured depth: selecting observations
+  by their own noisy disparity keeps the too-large disparities of far landmarks and drops the too-small
+  ones, so far landmarks come out too near and the whole trajectory too short (simulator, 30 s, 1 px:
+  scale -0.74 %, batch ATE 0.46 m with EXACT velocities; without the cut 0.07 m; docs/vislam.md). An
+  optional ``max_depth_m`` is applied per LANDMARK, to the mean of its agreeing triangulations (a landmark
+  skipped as too far is retried with its next observations; ``far_landmarks_skipped`` counts attempts);
+  ``observation_max_depth_m`` restores the per-observation cut (real-data configs, as an outlier filter).
 - iSAM2: one update per frame; batch: Levenberg-Marquardt on the full graph from the dead-reckoning
   + triangulation initial values.
 If GTSAM throws (IndeterminantLinearSystemException and similar arrive as RuntimeError), the run is
@@ -56,10 +63,16 @@ class ViGraphParams:
     sigma_w_radps: float = 0.05
     prior_sigma_m: float = 1e-3
     prior_sigma_rad: float = 1e-4
-    huber_k: float = 1.345
+    # GTSAM's Robust model applies the m-estimator to the NORM of the whitened 3-vector, so 1.345 (the
+    # scalar 95 %-efficiency value) down-weights 61 % of exact-model inliers; sqrt(chi2_3(0.95)) = 2.80
+    huber_k: float = 2.8
     min_observations: int = 2
     min_disparity_px: float = 1.0
-    max_depth_m: float = 80.0
+    max_depth_m: float | None = None  # per landmark (mean triangulation), None = no limit
+    # per OBSERVATION (the old rule: disparity >= min_disparity_px and measured depth <= this). Biased under
+    # Gaussian pixel noise (module docstring); on the real files it acts as an outlier filter for bad
+    # far matches (2020/0027 iSAM2 ATE 9.5 m with it, 10.2 m without: docs/vislam.md)
+    observation_max_depth_m: float | None = None
     max_features_per_frame: int | None = None
     relinearize_threshold: float = 0.1
     relinearize_skip: int = 10
@@ -74,6 +87,7 @@ class ViGraphParams:
     bias_prior_sigma_accel_mps2: float = 0.1
     bias_prior_sigma_gyro_radps: float = 0.01
     integration_sigma: float = 1e-4
+    imu_integration: str = "trapezoid"  # or "euler" (hold each sample over its interval)
 
 
 def _pose3(T: np.ndarray) -> gtsam.Pose3:
@@ -100,7 +114,7 @@ class _StereoBook:
         self.pending: dict[int, list[tuple[int, np.ndarray]]] = {}
         self.in_graph: set[int] = set()
         self.landmark_init: dict[int, np.ndarray] = {}
-        self.stats = {"gated_observations": 0, "init_outliers_dropped": 0, "cheirality_skipped": 0, "single_observation_landmarks": 0, "stereo_factors": 0}
+        self.stats = {"gated_observations": 0, "init_outliers_dropped": 0, "cheirality_skipped": 0, "single_observation_landmarks": 0, "stereo_factors": 0, "far_landmarks_skipped": 0}
 
     def factor(self, k: int, j: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
         self.stats["stereo_factors"] += 1
@@ -108,10 +122,14 @@ class _StereoBook:
                                            self.K, self.body_P_sensor)
 
     def usable(self, z: np.ndarray) -> np.ndarray:
+        """Observations that become factors: positive disparity (no selection on the measured depth unless
+        ``observation_max_depth_m`` is set)."""
         disp = z[:, 0] - z[:, 2]
+        if self.p.observation_max_depth_m is None:
+            return disp > 0.0
         ok = disp >= self.p.min_disparity_px
         depth = self.seq.calib.fx_px * self.seq.calib.baseline_m / np.where(ok, disp, 1.0)
-        return ok & (depth <= self.p.max_depth_m)
+        return ok & (depth <= self.p.observation_max_depth_m)
 
     def frame(self, k: int, T_w_i_of, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """Add frame k's observations: factors for landmarks in the graph, new landmarks when ready.
@@ -121,10 +139,7 @@ class _StereoBook:
         self.stats["cheirality_skipped"] += int((~ok).sum())
         for j, zz in zip(ids[ok].tolist(), z[ok]):
             if j in self.in_graph:
-                m = self.landmark_init[j]
-                T_c_w = self.seq.T_c_i @ inv_se3(T_w_i_of(k))
-                pc = T_c_w[:3, :3] @ m + T_c_w[:3, 3]
-                if pc[2] <= 0 or np.linalg.norm(project_point(self.seq.calib, pc) - zz[[0, 1, 2]]) > self.p.factor_gate_px:
+                if not self._reprojection_ok(self.landmark_init[j], T_w_i_of(k), zz):
                     self.stats["gated_observations"] += 1
                     continue
                 graph.add(self.factor(k, j, zz))
@@ -132,29 +147,50 @@ class _StereoBook:
             buf = self.pending.setdefault(j, [])
             buf.append((k, zz))
             if len(buf) >= self.p.min_observations:
-                # triangulate every buffered observation; keep those that agree with the median point
-                pts = np.array([landmark_from_stereo(self.seq.calib, T_w_i_of(kk) @ self.seq.T_i_c, zk[None])[0][0]
-                                for kk, zk in buf])
-                med = np.median(pts, axis=0)
-                dist = np.linalg.norm(pts - med, axis=1)
-                tol = INIT_AGREE_REL * np.linalg.norm(med - T_w_i_of(k)[:3, 3]) + INIT_AGREE_ABS_M
-                agree = dist < tol
-                if agree.sum() < self.p.min_observations:
-                    if len(buf) >= MAX_PENDING:
-                        buf.pop(0)
-                        self.stats["init_outliers_dropped"] += 1
-                    continue
-                self.stats["init_outliers_dropped"] += int((~agree).sum())
-                m_w = pts[agree].mean(axis=0)
-                values.insert(L(j), gtsam.Point3(*m_w))
-                self.landmark_init[j] = m_w
-                if self.p.landmark_prior_sigma_m is not None:
-                    graph.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(*m_w), self.lm_prior))
-                for (kk, zk), a in zip(buf, agree):
-                    if a:
-                        graph.add(self.factor(kk, j, zk))
-                self.in_graph.add(j)
+                self._try_admit(j, k, buf, T_w_i_of, graph, values)
+
+    def _reprojection_ok(self, m_w: np.ndarray, T_w_i: np.ndarray, z: np.ndarray) -> bool:
+        T_c_w = self.seq.T_c_i @ inv_se3(T_w_i)
+        pc = T_c_w[:3, :3] @ m_w + T_c_w[:3, 3]
+        return bool(pc[2] > 0 and np.linalg.norm(project_point(self.seq.calib, pc) - z[[0, 1, 2]]) <= self.p.factor_gate_px)
+
+    def _try_admit(self, j: int, k: int, buf, T_w_i_of, graph, values) -> None:
+        """Landmark j enters the graph when >= min_observations triangulations agree with their median."""
+        disp = np.array([zk[0] - zk[2] for _, zk in buf])
+        tri = disp >= self.p.min_disparity_px  # only these are triangulated (depth ~ 1/disparity)
+        if tri.sum() < self.p.min_observations:
+            return
+        pts = np.full((len(buf), 3), np.nan)
+        pts[tri] = [landmark_from_stereo(self.seq.calib, T_w_i_of(kk) @ self.seq.T_i_c, zk[None])[0][0]
+                    for (kk, zk), t in zip(buf, tri) if t]
+        med = np.median(pts[tri], axis=0)
+        dist = np.linalg.norm(pts - med, axis=1)
+        tol = INIT_AGREE_REL * np.linalg.norm(med - T_w_i_of(k)[:3, 3]) + INIT_AGREE_ABS_M
+        agree = tri & (np.nan_to_num(dist, nan=np.inf) < tol)
+        if agree.sum() < self.p.min_observations:
+            if len(buf) >= MAX_PENDING:
+                buf.pop(0)
+                self.stats["init_outliers_dropped"] += 1
+            return
+        m_w = pts[agree].mean(axis=0)
+        if self.p.max_depth_m is not None:
+            p_c = self.seq.T_c_i @ inv_se3(T_w_i_of(k)) @ np.r_[m_w, 1.0]
+            if p_c[2] > self.p.max_depth_m:  # per landmark, never per observation (module docstring)
+                self.stats["far_landmarks_skipped"] += 1
                 del self.pending[j]
+                return
+        # low-disparity observations were not triangulated: they join when they reproject near m_w
+        use = agree | (~tri & np.array([self._reprojection_ok(m_w, T_w_i_of(kk), zk) for kk, zk in buf]))
+        self.stats["init_outliers_dropped"] += int((~use).sum())
+        values.insert(L(j), gtsam.Point3(*m_w))
+        self.landmark_init[j] = m_w
+        if self.p.landmark_prior_sigma_m is not None:
+            graph.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(*m_w), self.lm_prior))
+        for (kk, zk), a in zip(buf, use):
+            if a:
+                graph.add(self.factor(kk, j, zk))
+        self.in_graph.add(j)
+        del self.pending[j]
 
     def finish(self) -> None:
         self.stats["single_observation_landmarks"] = sum(1 for b in self.pending.values() if len(b) < self.p.min_observations)
@@ -271,7 +307,15 @@ class _Builder:
             if st[i] >= t0 - 1e-9:
                 dt = min(st[i + 1], t1) - st[i]
                 if dt > 0:
-                    pim.integrateMeasurement(imu.accel_mps2[i], imu.gyro_radps[i], dt)
+                    if p.imu_integration == "trapezoid":
+                        # the mean of the two bracketing samples: the simulator's samples are instantaneous,
+                        # holding the first one over dt is a first-order (Euler) error: noise-free,
+                        # 200 Hz, 30 s: 0.50 m position drift (Euler) -> see docs/vislam.md
+                        a = 0.5 * (imu.accel_mps2[i] + imu.accel_mps2[i + 1])
+                        w = 0.5 * (imu.gyro_radps[i] + imu.gyro_radps[i + 1])
+                    else:
+                        a, w = imu.accel_mps2[i], imu.gyro_radps[i]
+                    pim.integrateMeasurement(a, w, dt)
             i += 1
         self.imu_k = i
         graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))

@@ -52,10 +52,11 @@ def ekf_params(cfg: VislamExperimentConfig) -> ViEkfParams:
 
 def graph_params(cfg: VislamExperimentConfig) -> ViGraphParams:
     n, g, e = cfg.noise, cfg.gtsam, cfg.ekf
-    return ViGraphParams(sigma_px=n.sigma_px, sigma_v_mps=n.motion_sigma_v_mps, sigma_w_radps=n.motion_sigma_w_radps,
+    return ViGraphParams(sigma_px=g.sigma_px or n.sigma_px, sigma_v_mps=n.motion_sigma_v_mps, sigma_w_radps=n.motion_sigma_w_radps,
                          prior_sigma_m=n.prior_sigma_m, prior_sigma_rad=n.prior_sigma_rad, huber_k=g.huber_k,
                          min_observations=g.min_observations, min_disparity_px=e.min_disparity_px,
-                         max_depth_m=e.max_depth_m, max_features_per_frame=cfg.max_features_per_frame,
+                         max_depth_m=g.max_depth_m, observation_max_depth_m=g.observation_max_depth_m,
+                         max_features_per_frame=cfg.max_features_per_frame,
                          relinearize_threshold=g.relinearize_threshold, relinearize_skip=g.relinearize_skip,
                          batch_max_iterations=g.batch_max_iterations, compute_marginals=g.compute_marginals,
                          landmark_prior_sigma_m=n.landmark_prior_sigma_m)
