@@ -1,0 +1,101 @@
+"""GTSAM smoothers on the simulator: exact without noise, no depth-selection bias, IMU integration order,
+and the issue's ordering (smoother < EKF < dead reckoning) on the short simulated config."""
+from pathlib import Path
+
+import gtsam
+import numpy as np
+
+from app.config import load_config
+from app.datasets.vi_sim import ViSimParams, simulate
+from app.estimators.vi_gtsam import ViBatch, ViGraphParams, _Builder
+from app.evaluation.trajectory import ate
+from app.pipeline.vislam import load_vislam_dataset, make_estimator
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# noise-free data, exact interval twists: LM from the (exact) dead reckoning must stay on ground truth;
+# measured 3e-8 m over 8 s (round-off of the closed-form exp/log and of the projection)
+EXACT_POS_M = 1e-6
+
+
+def _ate(seq, r):
+    return ate(seq.stamps_s, r.poses, seq.gt_stamps_s, seq.gt_T_w_i)["rmse_m"]
+
+
+def _sim3_scale(P, G):
+    """Umeyama scale s with s * est ~ GT (s > 1: the estimate is too short)."""
+    A, Bm = P[:, :3, 3], G[:, :3, 3]
+    A0, B0 = A - A.mean(0), Bm - Bm.mean(0)
+    U, S, Vt = np.linalg.svd(B0.T @ A0 / len(A))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    return float((S * np.diag(D)).sum() / A0.var(0).sum())
+
+
+def test_batch_noise_free_is_exact():
+    seq = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
+                               velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+    r = ViBatch("batch", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)).run(seq)
+    assert r.extra["stereo_factors"] > 3000 and r.extra["final_error"] < 1e-6
+    assert np.abs(r.poses[:, :3, 3] - seq.gt_T_w_i[:, :3, 3]).max() < EXACT_POS_M
+
+
+# Exact velocities (the graph is told 0.3 m/s), 1 px pixel noise, no outliers: every pose error comes
+# from vision. Cutting OBSERVATIONS at a measured depth of 80 m keeps the too-large disparities of far
+# landmarks and drops the too-small ones: landmarks too near, trajectory too short. Measured over 12 s:
+# seed 1 ATE 0.058 m (scale -0.01 %) without the cut, 0.171 m (+0.52 %) with it; seed 2 0.080 / 0.240 m.
+SELECTION_BIAS_ATE_RATIO = 2.0   # the cut must at least double the ATE (measured 3.0x)
+SELECTION_BIAS_MIN_SCALE = 3e-3  # ... and make the trajectory this much too short (measured 5.2e-3, 8.3e-3)
+
+
+def test_no_depth_selection_bias():
+    seq = simulate(ViSimParams(seed=1, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
+                               velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+    kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
+    unbiased = ViBatch("b", ViGraphParams(**kw)).run(seq)
+    cut = ViBatch("b_cut", ViGraphParams(**kw, observation_max_depth_m=80.0)).run(seq)
+    assert _ate(seq, unbiased) * SELECTION_BIAS_ATE_RATIO < _ate(seq, cut)
+    assert _sim3_scale(cut.poses, seq.gt_T_w_i) - 1 > SELECTION_BIAS_MIN_SCALE
+    assert abs(_sim3_scale(unbiased.poses, seq.gt_T_w_i) - 1) < SELECTION_BIAS_MIN_SCALE
+
+
+# Noise-free 200 Hz IMU, 10 s of preintegration chained from the exact start: holding each instantaneous
+# sample over its interval (Euler) drifts 0.058 m, the mean of the bracketing samples 0.023 m (the rest is
+# GTSAM's per-step rotation, first order too); a wrong gravity sign or frame gives hundreds of metres.
+TRAPEZOID_GAIN = 2.0
+EULER_MAX_DRIFT_M = 0.1
+
+
+def _preint_drift(rule: str) -> float:
+    seq = simulate(ViSimParams(seed=1, duration_s=10.0, num_landmarks=10, accel_noise_density=1e-9,
+                               gyro_noise_density=1e-9, accel_bias_init_mps2=0.0, gyro_bias_init_radps=0.0,
+                               accel_bias_rw_density=0.0, gyro_bias_rw_density=0.0, outlier_prob=0.0))
+    b = _Builder(seq, ViGraphParams(imu_integration=rule), True)
+    g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    b.initial(g, v)
+    for k in range(1, seq.num_frames):
+        T = b.motion(k, None, g, v)
+    return float(np.linalg.norm(T[:3, 3] - seq.gt_T_w_i[-1][:3, 3]))
+
+
+def test_imu_trapezoid_integration():
+    euler, trap = _preint_drift("euler"), _preint_drift("trapezoid")
+    assert euler < EULER_MAX_DRIFT_M
+    assert trap * TRAPEZOID_GAIN < euler
+
+
+# configs/vislam_sim_short.yaml (8 s): measured DR 0.118, EKF 0.062, iSAM2 0.047, batch 0.050, preint 0.020 m.
+# The EKF must remove this fraction of the DR error (measured 47 %) ...
+EKF_GAIN_OVER_DR = 0.3
+# ... and every smoother must be below the EKF by this factor (measured 0.76-0.81 velocity graphs, 0.32 preint)
+SMOOTHER_BELOW_EKF = 0.9
+
+
+def test_ordering_on_short_simulation():
+    cfg = load_config(ROOT / "configs" / "vislam_sim_short.yaml")
+    seq = load_vislam_dataset(cfg, ROOT)
+    e = {n: _ate(seq, make_estimator(n, cfg).run(seq)) for n in
+         ("dead_reckoning", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint")}
+    assert e["ekf_vislam"] < (1 - EKF_GAIN_OVER_DR) * e["dead_reckoning"], e
+    for n in ("isam2", "batch", "isam2_preint", "batch_preint"):
+        assert e[n] < SMOOTHER_BELOW_EKF * e["ekf_vislam"], (n, e)
