@@ -61,6 +61,9 @@ def test_short_synthetic_run_both_estimators(tmp_path):
     res = run_experiment(SHORT, [], tmp_path / "data", tmp_path / "run")
     m = json.loads((res.path / "metrics.json").read_text())
     assert set(m["estimators"]) == {"direct_vo", "open3d"}
+    for name in ("direct_vo", "open3d"):  # the keyframe lists, as TUM trajectories
+        kf = np.loadtxt(res.path / "trajectories" / f"{name}_keyframes.tum", ndmin=2)
+        assert len(kf) == m["estimators"][name]["keyframes"] and kf.shape[1] == 8
     for e in m["estimators"].values():
         assert np.isfinite(e["ate_rmse_m"]) and e["ate_rmse_m"] < ATE_TOL_M
 

@@ -26,7 +26,7 @@ from app.datasets.tum_rgbd import (  # noqa: E402
 from app.errors import ConfigError  # noqa: E402
 from app.estimators.base import Estimator, EstimatorResult  # noqa: E402
 from app.estimators.open3d_odometry import Open3DOdometry, Open3DOdometryConfig  # noqa: E402
-from app.evaluation.trajectory import ate, rpe_per_second, step_stats  # noqa: E402
+from app.evaluation.trajectory import as_se3, ate, rpe_per_second, step_stats  # noqa: E402
 from app.pipeline.base import Pipeline  # noqa: E402
 from app.progress import progress  # noqa: E402
 from app.rendering.synthetic import existing_render_matches, orbit_trajectory, render_sequence  # noqa: E402
@@ -226,6 +226,16 @@ class RgbdPipeline(Pipeline):
         axs[-1].set_xlabel("time [s]")
         self.run_folder.add_plot(fig, "trajectory_xyz", "Position vs time (estimates SE(3)-aligned)")
         plt.close(fig)
+
+    def write_trajectories(self, data: RgbdData, results: list[EstimatorResult]) -> None:
+        """Every trajectory, plus each estimator's keyframes as ``<name>_keyframes.tum`` (the keyframe list
+        at full precision: the frames the pose graph optimises)."""
+        super().write_trajectories(data, results)
+        for r in results:
+            idx = np.asarray(r.extra.get("keyframe_indices") or [], dtype=int)
+            idx = idx[idx < r.extra.get("first_invalid_frame", len(r.stamps_s))]  # indices valid before a drop
+            if len(idx):
+                self.run_folder.write_trajectory_tum(f"{r.name}_keyframes", r.stamps_s[idx], as_se3(r.poses[idx]))
 
     def ground_truth(self, data: RgbdData):
         if len(data.gt_stamps_s) == 0:
