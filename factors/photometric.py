@@ -479,6 +479,18 @@ def _reduce(acc):
     return H, g, tot[_I_SWRR_PHOTO], tot[_I_SWRR_DEPTH], int(tot[_I_N_PHOTO]), int(tot[_I_N_DEPTH])
 
 
+@njit(cache=True, inline="always")
+def _add_stored_row(a, J, i, e, ws):
+    """a[0:21] += ws J_i^T J_i (upper triangle, row by row), a[21:27] += ws J_i^T e."""
+    k = 0
+    for p in range(6):
+        jp = J[i, p] * ws
+        a[21 + p] += jp * e
+        for q in range(p, 6):
+            a[k] += jp * J[i, q]
+            k += 1
+
+
 @njit(cache=True, parallel=True)
 def accumulate_normal_equations(
     r, J, rd, Jd, zw, flags, robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m, nchunks
@@ -505,27 +517,13 @@ def accumulate_normal_equations(
                 wgt = robust_weight(robust_kind, e * inv_sp, robust_param)
                 a[_I_SWRR_PHOTO] += wgt * e * e
                 a[_I_N_PHOTO] += 1.0
-                ws = wgt * inv_s2
-                k = 0
-                for p in range(6):
-                    jp = J[i, p] * ws
-                    a[21 + p] += jp * e
-                    for q in range(p, 6):
-                        a[k] += jp * J[i, q]
-                        k += 1
+                _add_stored_row(a, J, i, e, wgt * inv_s2)
             if f & FLAG_DEPTH:
                 z = zw[i]
                 inv_sd = 1.0 / (depth_sigma_m * z * z)
                 e = rd[i]
-                wgt = robust_weight(robust_kind, e * inv_sd, robust_param)
-                ws = depth_weight * wgt * inv_sd * inv_sd
+                ws = depth_weight * robust_weight(robust_kind, e * inv_sd, robust_param) * inv_sd * inv_sd
                 a[_I_SWRR_DEPTH] += ws * e * e
                 a[_I_N_DEPTH] += 1.0
-                k = 0
-                for p in range(6):
-                    jp = Jd[i, p] * ws
-                    a[21 + p] += jp * e
-                    for q in range(p, 6):
-                        a[k] += jp * Jd[i, q]
-                        k += 1
+                _add_stored_row(a, Jd, i, e, ws)
     return _reduce(acc)
