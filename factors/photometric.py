@@ -393,11 +393,12 @@ def warp_accumulate(
 # ------------------------------------------------------------------------------------ robust scale
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _weighted_sq_sum_student(r, flags, bit, nu, lam):
+    # serial: called up to scale_max_iterations times in a row, each call would be a thread barrier
     s = 0.0
     n = 0
-    for i in prange(r.shape[0]):
+    for i in range(r.shape[0]):
         if flags[i] & bit:
             e2 = r[i] * r[i]
             s += e2 * (nu + 1.0) / (nu + lam * e2)
