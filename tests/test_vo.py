@@ -113,3 +113,16 @@ def test_estimator_wrapper_and_lost_tracking(sequence):
     T_est = inv_se3(r.poses[14]) @ r.poses[-1]
     T_true = inv_se3(gts[14]) @ gts[-1]
     assert np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]) < DRIFT_TOL_M
+
+
+def test_failure_against_keyframe_falls_back_to_previous_frame(sequence):
+    frames, gts = sequence
+    # keyframes only through failures: an alignment "fails" below 93 % overlap, which the motion reaches
+    # 2-4 frames after a keyframe; the previous frame is then promoted and tracking goes on from it
+    tracking = TrackingConfig(min_success_overlap_fraction=0.93, min_overlap_fraction=0.0)
+    policy = KeyframePolicyConfig(max_translation_m=1.0, max_rotation_deg=90.0)
+    vo = track(frames, K, ALIGN, policy, tracking, T_w_c0=gts[0])
+    assert vo.tracking_failures > 0 and vo.fallback_successes == vo.tracking_failures and vo.lost_frames == 0
+    assert vo.frame_success.all() and len(vo.keyframes) == 1 + vo.tracking_failures
+    assert all(e.success for e in vo.edges)
+    assert _pos_err(vo.T_w_c, gts).max() < DRIFT_TOL_M

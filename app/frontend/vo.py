@@ -177,37 +177,28 @@ def track(
         else:
             T_w_pred = _motion_prior(T_w_prev, T_w_prev2, tcfg.motion_prior)
             res = align_pyramids(kf_pyr, pyr, acfg, inv_se3(T_w_pred) @ T_w_kf)
-            ref_id = len(kfs) - 1
             success = ok(res)
-            if success:
-                T_w_cur = project_se3(T_w_kf @ res.T_r_t)
-                new_kf = (f2f or res.overlap_fraction < tcfg.min_overlap_fraction
-                          or needs_keyframe(res.T_r_t, policy))
-            else:
+            if not success:
                 n_fail += 1
-                recovered = False
-                if tcfg.fallback_to_previous and prev_pyr is not None and prev_res is not None and kf_frame != i - 1:
+                if tcfg.fallback_to_previous and prev_res is not None and kf_frame != i - 1:
                     # promote the previous frame (tracked against the keyframe) and retry against it
                     add_keyframe(i - 1, stamps[-1], T_w_prev, prev_res, prev_res.T_t_r)
                     kf_pyr, kf_frame, T_w_kf = prev_pyr, i - 1, T_w_prev
                     res = align_pyramids(kf_pyr, pyr, acfg, inv_se3(T_w_pred) @ T_w_kf)
-                    ref_id = len(kfs) - 1
-                    recovered = ok(res)
-                if recovered:
-                    n_fallback += 1
-                    success = True
-                    T_w_cur = project_se3(T_w_kf @ res.T_r_t)
-                    new_kf = f2f or res.overlap_fraction < tcfg.min_overlap_fraction or needs_keyframe(res.T_r_t, policy)
-                else:
-                    n_lost += 1
-                    T_w_cur, ref_id, new_kf = T_w_pred, -1, True
+                    success = ok(res)
+                    n_fallback += int(success)
+            if success:
+                ref_id = len(kfs) - 1
+                T_w_cur = project_se3(T_w_kf @ res.T_r_t)
+                new_kf = (f2f or res.overlap_fraction < tcfg.min_overlap_fraction
+                          or needs_keyframe(res.T_r_t, policy))
+            else:  # lost: the motion prior, and a fresh keyframe without a measured edge
+                n_lost += 1
+                T_w_cur, ref_id, new_kf = T_w_pred, -1, True
             if new_kf:
                 add_keyframe(i, stamp, T_w_cur, res, inv_se3(T_w_cur) @ T_w_kf)
                 kf_pyr, kf_frame, T_w_kf = pyr, i, T_w_cur
-                res_vs_kf = None
-            else:
-                res_vs_kf = res
-            prev_res = res_vs_kf
+            prev_res = None if new_kf else res  # the previous frame vs the current keyframe
         prev_pyr = pyr
         T_w_prev2, T_w_prev = T_w_prev if i > 0 else None, T_w_cur
         stamps.append(float(stamp))
