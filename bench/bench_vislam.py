@@ -30,11 +30,13 @@ def main() -> None:
     ap.add_argument("--relinearize-threshold", type=float, default=1.0)
     ap.add_argument("--huber-k", type=float, default=1.345)
     ap.add_argument("--observation-max-depth", type=float, default=80.0)
+    ap.add_argument("--landmark-param", default="cartesian", choices=["cartesian", "inverse_depth"])
     a = ap.parse_args()
     seq = load_ece276a(a.data_root / "ece276a/2020/0027.npz")
     attach_kitti_ground_truth(seq, a.data_root / "kitti_odometry/poses/07.txt")
     print(f"2020/0027: {seq.num_frames} frames, {seq.num_landmarks} features, {seq.info['observations']} observations")
-    ep = ViEkfParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w)
+    ep = ViEkfParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w,
+                     landmark_param=a.landmark_param)
     gp = ViGraphParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w,
                        relinearize_skip=a.relinearize_skip, relinearize_threshold=a.relinearize_threshold,
                        huber_k=a.huber_k, observation_max_depth_m=a.observation_max_depth)

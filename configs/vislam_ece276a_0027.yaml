@@ -21,3 +21,7 @@ gtsam:
   relinearize_threshold: 1.0  # relinearise only large changes: p95 43 ms instead of 130 ms (0.5)
 max_features_per_frame: null  # all features
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch]
+ekf:
+  # measured on this file: cartesian ATE 5.72 m (2020) / 2.28 m (2019) vs inverse depth 6.79 / 3.14 m: the real
+  # error is not the simulator's Gaussian-pixel depth bias (docs/vislam.md); the real depth cut stays 80 m
+  landmark_param: cartesian

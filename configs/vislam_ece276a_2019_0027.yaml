@@ -20,3 +20,7 @@ gtsam:
   observation_max_depth_m: 80.0
   relinearize_skip: 10
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch]
+ekf:
+  # measured on this file: cartesian ATE 5.72 m (2020) / 2.28 m (2019) vs inverse depth 6.79 / 3.14 m: the real
+  # error is not the simulator's Gaussian-pixel depth bias (docs/vislam.md); the real depth cut stays 80 m
+  landmark_param: cartesian

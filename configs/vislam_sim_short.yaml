@@ -16,3 +16,7 @@ noise:
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, isam2_preint, batch_preint]
 gtsam:
   compute_marginals: true   # smoother NEES (pose marginals of the final graph)
+ekf:
+  # inverse-depth landmarks (default) need no depth cut; a cut on the measured depth of the initialising
+  # observation is a selection bias (keeps too-near far landmarks): exact-velocity scale +0.29 % at 80 m vs +0.16 %
+  max_depth_m: 1000.0

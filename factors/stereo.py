@@ -89,12 +89,13 @@ def project(K_s: np.ndarray, T_c_w: np.ndarray, m_w: np.ndarray) -> tuple[np.nda
 def triangulate(calib: StereoCalib, z: np.ndarray) -> np.ndarray:
     """Camera-frame points (N, 3) from stereo pixels (N, 4); inverse of projection for ``vL == vR``.
 
-    Uses ``uL, vL, uR`` (``vR`` is redundant in a rectified pair). Disparity ``uL - uR`` must be > 0;
-    non-positive disparities give inf/negative depths — filter them before calling.
+    Uses ``uL, vL, uR`` (``vR`` is redundant in a rectified pair). A non-positive disparity ``uL - uR``
+    has no point in front of the pair: its row is NaN (an invalid match to filter, not a warning).
     """
     z = np.atleast_2d(np.asarray(z, dtype=float))
     disparity_px = z[:, 0] - z[:, 2]
-    depth_m = calib.fx_px * calib.baseline_m / disparity_px
+    valid = disparity_px > 0
+    depth_m = np.divide(calib.fx_px * calib.baseline_m, disparity_px, out=np.full(len(z), np.nan), where=valid)
     x = (z[:, 0] - calib.cx_px) * depth_m / calib.fx_px
     y = (z[:, 1] - calib.cy_px) * depth_m / calib.fy_px
     return np.stack([x, y, depth_m], axis=1)
@@ -189,3 +190,56 @@ def hat3_batch(w: np.ndarray) -> np.ndarray:
     H[:, 1, 0], H[:, 1, 2] = w[:, 2], -w[:, 0]
     H[:, 2, 0], H[:, 2, 1] = -w[:, 1], w[:, 0]
     return H
+
+
+# ---------------------------------------------------------------------------------------------------
+# Anchored inverse-depth landmarks (EKF ``landmark_param = "inverse_depth"``).
+# A landmark is ``y = [alpha, beta, rho]`` in an anchor camera frame ``(R_a, t_a)`` (world <- anchor):
+#     m_w = t_a + R_a [alpha, beta, 1] / rho,
+# alpha, beta the normalised image coordinates, rho = 1 / depth. A rectified stereo observation gives
+# ``y`` LINEARLY: alpha = (uL - cx)/fx, beta = ((vL + vR)/2 - cy)/fy, rho = (uL - uR)/(fx b), so Gaussian
+# pixel noise gives an exactly Gaussian y -- unlike the Cartesian triangulation (depth ~ 1/disparity),
+# whose linearised Gaussian is skewed and biased at 20-60 m (docs/vislam.md).
+
+
+def inverse_depth_from_stereo(calib: StereoCalib, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Anchor-camera inverse-depth coordinates (N, 3) of stereo pixels (N, 4) and the CONSTANT (3, 4)
+    Jacobian dy/dz (the map is linear). Non-positive disparity gives rho <= 0: filter before use."""
+    z = np.atleast_2d(np.asarray(z, dtype=float))
+    fx, fy, cx, cy, b = calib.fx_px, calib.fy_px, calib.cx_px, calib.cy_px, calib.baseline_m
+    J = np.array([[1 / fx, 0.0, 0.0, 0.0],
+                  [0.0, 0.5 / fy, 0.0, 0.5 / fy],
+                  [1 / (fx * b), 0.0, -1 / (fx * b), 0.0]])
+    y = z @ J.T - np.array([cx / fx, cy / fy, 0.0])
+    return y, J
+
+
+def inverse_depth_point(R_a: np.ndarray, t_a: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """World points (N, 3) of inverse-depth landmarks ``y`` (N, 3) anchored at ``(R_a (N,3,3), t_a (N,3))``."""
+    y = np.atleast_2d(y)
+    ray = np.c_[y[:, :2], np.ones(len(y))] / y[:, 2:3]
+    return t_a + np.einsum("nij,nj->ni", R_a, ray)
+
+
+def inverse_depth_jacobian(R_a: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) d m_w / d y of :func:`inverse_depth_point`."""
+    y = np.atleast_2d(y)
+    a, b, r = y[:, 0], y[:, 1], y[:, 2]
+    B = np.zeros((len(y), 3, 3))
+    B[:, 0, 0] = B[:, 1, 1] = 1.0 / r
+    B[:, 0, 2] = -a / r**2
+    B[:, 1, 2] = -b / r**2
+    B[:, 2, 2] = -1.0 / r**2
+    return R_a @ B
+
+
+def inverse_depth_jacobian_inv(R_a: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) inverse of :func:`inverse_depth_jacobian` (closed form: rho B^-1 R_a^T)."""
+    y = np.atleast_2d(y)
+    a, b, r = y[:, 0], y[:, 1], y[:, 2]
+    Bi = np.zeros((len(y), 3, 3))
+    Bi[:, 0, 0] = Bi[:, 1, 1] = r
+    Bi[:, 0, 2] = -a * r
+    Bi[:, 1, 2] = -b * r
+    Bi[:, 2, 2] = -r**2
+    return Bi @ R_a.transpose(0, 2, 1)

@@ -106,10 +106,44 @@ def test_ekf_noise_free_tracks_ground_truth_exactly(pose_error, iterations):
 def test_ekf_consistent_and_beats_dead_reckoning():
     """Seed-averaged NEES (then averaged over time: a looser check than per step, the steps are correlated)
     inside the two-sided 95% chi-square band of the seed average; mean ATE clearly below dead reckoning."""
-    runs = _seeded_runs(dict(sigma_px=PIXEL_NOISE_INFLATION * 1.0))
+    # calibrated for the Cartesian landmark; inverse depth (lower ATE, 0.083 vs 0.146 m DR) is NOT yet
+    # consistent at this inflation: NEES 10.6 at 1.5x, 8.0 at 2x (docs/vislam.md, open item)
+    runs = _seeded_runs(dict(sigma_px=PIXEL_NOISE_INFLATION * 1.0, landmark_param="cartesian"))
     nees = np.mean([pose_nees(r.poses[1:], s.gt_T_w_i[1:], r.pose_covs[1:]) for s, _, r in runs], axis=0)
     lo, hi = nees_band(POSE_DOF, len(runs))
     assert lo < nees.mean() < hi, (nees.mean(), lo, hi)
     dr = np.mean([_ate(s, d) for s, d, _ in runs])
     ekf = np.mean([_ate(s, r) for s, _, r in runs])
     assert ekf < (1 - EKF_MIN_GAIN) * dr, (ekf, dr)
+
+
+# Scale bias with EXACT velocities (filter told sigma_v 0.3 m/s, so vision dominates), no outliers, 12 s.
+# The Cartesian single-frame triangulation is skewed/biased at 20-60 m (depth ~ 1/disparity): the
+# trajectory comes out short by SCALE_BIAS_CARTESIAN_MIN or more (measured +0.60 %); the inverse-depth
+# landmark (linear in the pixels, exact Gaussian prior) must stay within SCALE_BIAS_MAX of 1 (measured
+# +0.16 %: the rest is the EKF's update linearisation, it shrinks with sigma_px^2) and remove most of the
+# Cartesian bias (SCALE_BIAS_RATIO). 30 s runs, 4 seeds: Cartesian +0.64..0.72 %, inverse depth +0.07..0.16 %.
+SCALE_BIAS_CARTESIAN_MIN = 0.004
+SCALE_BIAS_MAX = 0.0025
+SCALE_BIAS_RATIO = 0.4
+
+
+def _sim3_scale(P, G):
+    """Umeyama scale s with s * est ~ GT (s > 1: the estimate is too short)."""
+    A, B = P[:, :3, 3], G[:, :3, 3]
+    A0, B0 = A - A.mean(0), B - B.mean(0)
+    U, S, Vt = np.linalg.svd(B0.T @ A0 / len(A))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    return float((S * np.diag(D)).sum() / A0.var(0).sum())
+
+
+def test_inverse_depth_removes_scale_bias():
+    seq = simulate(ViSimParams(seed=1, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
+                               velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+    kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, max_depth_m=1e3)
+    s = {lp: _sim3_scale(ViSlamEkf("ekf", ViEkfParams(landmark_param=lp, **kw)).run(seq).poses, seq.gt_T_w_i) - 1
+         for lp in ("cartesian", "inverse_depth")}
+    assert s["cartesian"] > SCALE_BIAS_CARTESIAN_MIN, s
+    assert abs(s["inverse_depth"]) < SCALE_BIAS_MAX, s
+    assert abs(s["inverse_depth"]) < SCALE_BIAS_RATIO * s["cartesian"], s

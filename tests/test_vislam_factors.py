@@ -79,3 +79,28 @@ def test_triangulation_nonpositive_disparity_is_not_in_front(bad_disp):
     z = np.array([[600.0, 180.0, 600.0 - bad_disp, 180.0]])
     depth = triangulate(CALIB, z)[0, 2]
     assert not (np.isfinite(depth) and depth > 0)
+
+
+def test_inverse_depth_landmarks():
+    """Anchored inverse depth: stereo -> y -> world point inverts projection; d m/d y, its closed-form
+    inverse, and the chained observation Jacobian (the EKF's H_y = dz/dm M) vs central differences."""
+    from factors.stereo import (inverse_depth_from_stereo, inverse_depth_jacobian, inverse_depth_jacobian_inv,
+                                inverse_depth_point)
+    T_w_i, m_w = _setup(3)
+    T_w_c = T_w_i @ inv_se3(T_C_I)
+    z, _ = project(CALIB.K_s, inv_se3(T_w_c), m_w)
+    y, Jy = inverse_depth_from_stereo(CALIB, z)
+    n = len(y)
+    Ra, ta = np.broadcast_to(T_w_c[:3, :3], (n, 3, 3)), np.broadcast_to(T_w_c[:3, 3], (n, 3))
+    assert np.allclose(inverse_depth_point(Ra, ta, y), m_w, atol=1e-9)
+    assert np.allclose(Jy, _num_jac(lambda zz: inverse_depth_from_stereo(CALIB, zz[None])[0][0], z[0]), atol=1e-9)
+    M, Mi = inverse_depth_jacobian(Ra, y), inverse_depth_jacobian_inv(Ra, y)
+    # second camera 1.5 m ahead: observation of the anchored landmark
+    T_c2_w = inv_se3(T_w_c @ exp_se3(np.array([0.2, -0.1, 1.5, 0.01, 0.02, -0.01])))
+    Hw = jacobian_landmark(CALIB.K_s, T_c2_w, m_w)
+    for j in range(n):
+        f = lambda yy: inverse_depth_point(Ra[j:j + 1], ta[j:j + 1], yy[None])[0]
+        assert np.allclose(M[j], _num_jac(f, y[j]), rtol=JAC_RTOL, atol=JAC_ATOL)
+        assert np.allclose(M[j] @ Mi[j], np.eye(3), atol=1e-9)
+        g = lambda yy: project(CALIB.K_s, T_c2_w, f(yy)[None])[0][0]
+        assert np.allclose(Hw[j] @ M[j], _num_jac(g, y[j]), rtol=JAC_RTOL, atol=JAC_ATOL * 1e2)

@@ -42,6 +42,10 @@ class VislamEkfConfig(StrictModel):
     iterations: int = Field(1, ge=1, description="Update iterations (>1: iterated EKF). Measured WORSE on the "
                             "simulator (ATE 0.11 -> 0.96 m at 3): it converges to the MAP of the skewed "
                             "single-frame landmark prior.")
+    landmark_param: Literal["inverse_depth", "cartesian"] = Field(
+        "inverse_depth", description="'inverse_depth': [alpha, beta, rho] anchored in the first camera (linear in "
+        "the stereo pixels, so the initial Gaussian is exact); 'cartesian': world point from one stereo "
+        "triangulation (skewed at 20-60 m: trajectory 0.7 % short on the simulator, docs/vislam.md).")
     pose_error: Literal["invariant", "report"] = Field(
         "invariant", description="'invariant': right-invariant (world-frame) pose error with landmark errors "
         "coupled to it (consistent); 'report': the report's body-frame error and odot Jacobian.")

@@ -53,6 +53,10 @@ from factors.stereo import (
     dpi_dq,
     hat3_batch,
     homogeneous,
+    inverse_depth_from_stereo,
+    inverse_depth_jacobian,
+    inverse_depth_jacobian_inv,
+    inverse_depth_point,
     landmark_from_stereo,
     landmark_pose_jacobian,
     odot_batch,
@@ -78,9 +82,14 @@ class ViEkfParams:
     iterations: int = 1                  # >1: iterated EKF update (relinearise at the iterate)
     posterior_check: bool = True         # re-gate on posterior residuals, drop outliers, redo the update
     delayed_init: bool = True            # initialise a landmark only when 2 consecutive frames agree
+    landmark_param: str = "inverse_depth"  # "inverse_depth" (anchored, unbiased) or "cartesian" (world point)
 
 
 POSE_ERRORS = ("invariant", "report")
+LANDMARK_PARAMS = ("inverse_depth", "cartesian")
+# inverse-depth landmarks with rho below this (beyond 1e6 m or behind the anchor) are not linearised:
+# the observation is skipped (counted with behind_camera)
+MIN_INVERSE_DEPTH = 1e-6
 IEKF_STEP_TOL = 1e-6  # iterated update: stop when no state component moves more than this (m / rad)
 
 
@@ -226,11 +235,14 @@ class ViSlamEkf(Estimator):
         super().__init__(name)
         if params.pose_error not in POSE_ERRORS:
             raise ValueError(f"pose_error must be one of {POSE_ERRORS}, got {params.pose_error!r}")
+        if params.landmark_param not in LANDMARK_PARAMS:
+            raise ValueError(f"landmark_param must be one of {LANDMARK_PARAMS}, got {params.landmark_param!r}")
         self.p = params
 
     def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
         p = self.p
         inv = p.pose_error == "invariant"
+        idp = p.landmark_param == "inverse_depth"
         t0 = time.perf_counter()
         seq = seq.subsample_features(p.max_features_per_frame)
         K_s = seq.calib.K_s
@@ -247,7 +259,10 @@ class ViSlamEkf(Estimator):
             A0 = adjoint(T_w_i)
             P = A0 @ P @ A0.T
         act_ids = np.zeros(0, dtype=int)       # landmark id of each active slot
-        act_mean = np.zeros((0, 3))
+        act_mean = np.zeros((0, 3))            # world point of each active landmark
+        act_y = np.zeros((0, 3))               # its state: = act_mean (cartesian) or [alpha, beta, rho]
+        act_Ra = np.zeros((0, 3, 3))           # inverse depth: anchor camera (world <- anchor)
+        act_ta = np.zeros((0, 3))
         last_seen = np.zeros(0, dtype=int)
         map_mean: dict[int, np.ndarray] = {}
         map_cov: dict[int, np.ndarray] = {}
@@ -261,39 +276,61 @@ class ViSlamEkf(Estimator):
         pend_cov = np.zeros((seq.num_landmarks, 3, 3))
         tau_last = 0.0
 
+        def jac_m(sl: np.ndarray) -> np.ndarray:
+            """(k,3,3) d m / d (landmark state error) of the slots: M (inverse depth) or I (cartesian)."""
+            if idp:
+                return inverse_depth_jacobian(act_Ra[sl], act_y[sl])
+            return np.broadcast_to(np.eye(3), (len(sl), 3, 3))
+
+        def jac_m_inv(sl: np.ndarray) -> np.ndarray:
+            if idp:
+                return inverse_depth_jacobian_inv(act_Ra[sl], act_y[sl])
+            return np.broadcast_to(np.eye(3), (len(sl), 3, 3))
+
         def world_landmark_cov(P: np.ndarray, s: int, m: np.ndarray) -> np.ndarray:
             c = 6 + 3 * s
-            Pmm = P[c:c + 3, c:c + 3]
+            M = jac_m(np.array([s]))[0]
+            Pmm = M @ P[c:c + 3, c:c + 3] @ M.T
             if not inv:
-                return Pmm.copy()
-            # m_true = m + theta x m + xi_m  ->  world error = [-hat3(m), I] [theta; xi_m]
+                return Pmm
+            # m_true = m + theta x m + M dy  ->  world error = [-hat3(m), M] [theta; dy]
             J = -hat3(m)
             Pth = P[3:6, 3:6]
-            Ptm = P[3:6, c:c + 3]
+            Ptm = P[3:6, c:c + 3] @ M.T
             return J @ Pth @ J.T + J @ Ptm + Ptm.T @ J.T + Pmm
 
-        def observe(T_w_i: np.ndarray, m: np.ndarray, zz: np.ndarray):
-            """Jacobians (k,4,6), (k,4,3), residuals (k,4) and in-front mask at (T_w_i, m)."""
+        def observe(T_w_i: np.ndarray, m: np.ndarray, M: np.ndarray, zz: np.ndarray, ok: np.ndarray):
+            """Jacobians (k,4,6), (k,4,3) wrt (pose error, landmark state error), residuals (k,4) and
+            valid mask (in front, and ``ok``) at (T_w_i, m); ``M`` = d m / d landmark state error."""
             T_i_w = inv_se3(T_w_i)
             p_i = homogeneous(m) @ T_i_w.T
             q = p_i @ T_c_i.T
-            front = q[:, 2] > 0
+            front = (q[:, 2] > 0) & ok
             qs = np.where(front[:, None], q, 1.0)  # behind-camera rows are discarded by the caller
             Kd = K_s @ dpi_dq(qs)
-            Hl = Kd @ (T_c_i @ T_i_w)[:, :3]
+            Hw = Kd @ (T_c_i @ T_i_w)[:, :3]       # d z / d m (world point)
             if inv:
-                # p_i = T_i_w exp(-xi)(m + theta x m + xi_m) ~ T_i_w (m + xi_m - rho): no theta term
+                # p_i = T_i_w exp(-xi)(m + theta x m + M dy) ~ T_i_w (m + M dy - rho): no theta term
                 Hp = np.zeros((len(m), 4, 6))
-                Hp[:, :, :3] = -Hl
+                Hp[:, :, :3] = -Hw
             else:
                 Hp = Kd @ T_c_i @ odot_batch(p_i)  # the report's odot form
-            return Hp, Hl, zz - pi(qs) @ K_s.T, front
+            return Hp, Hw @ M, zz - pi(qs) @ K_s.T, front
 
-        def retract(T_w_i: np.ndarray, m: np.ndarray, dx: np.ndarray):
-            if inv:  # SE_{1+K}(3): T <- exp(xi) T, m <- exp(theta) m + J_l(theta) xi_m
-                R = exp_so3(dx[3:6])
-                return exp_se3(dx[:6]) @ T_w_i, m @ R.T + dx[6:].reshape(-1, 3) @ left_jacobian_so3(dx[3:6]).T
-            return T_w_i @ inv_se3(exp_se3(dx[:6])), m + dx[6:].reshape(-1, 3)  # T_i_w <- exp(dx) T_i_w
+        def points(y: np.ndarray, Ra: np.ndarray, ta: np.ndarray) -> np.ndarray:
+            return inverse_depth_point(Ra, ta, y) if idp else y
+
+        def retract(T_w_i: np.ndarray, lm: tuple, dx: np.ndarray):
+            """Apply the error dx to (pose, landmarks); ``lm = (y, R_a, t_a)``."""
+            y, Ra, ta = lm
+            dy = dx[6:].reshape(-1, 3)
+            if not inv:  # T_i_w <- exp(dx) T_i_w; additive landmark state
+                return T_w_i @ inv_se3(exp_se3(dx[:6])), (y + dy, Ra, ta)
+            R = exp_so3(dx[3:6])
+            if idp:  # m <- exp(theta) m(y + dy): rotate the anchors about the world origin
+                return exp_se3(dx[:6]) @ T_w_i, (y + dy, R @ Ra, ta @ R.T)
+            # SE_{1+K}(3): T <- exp(xi) T, m <- exp(theta) m + J_l(theta) xi_m
+            return exp_se3(dx[:6]) @ T_w_i, (y @ R.T + dy @ left_jacobian_so3(dx[3:6]).T, Ra, ta)
 
         for t in range(n):
             ts = time.perf_counter()
@@ -311,7 +348,8 @@ class ViSlamEkf(Estimator):
                     # G = [I_6; 0, hat3(m_j)] (the SE_{1+K}(3) adjoint of the noise)
                     G = np.zeros((P.shape[0], 6))
                     G[:6] = np.eye(6)
-                    G[6:, 3:] = hat3_batch(act_mean).reshape(-1, 3)
+                    # (inverse depth: M dy absorbs it, dy rows M^-1 hat3(m_j))
+                    G[6:, 3:] = (jac_m_inv(np.arange(len(act_ids))) @ hat3_batch(act_mean)).reshape(-1, 3)
                     GQ = G @ Q
                     P += GQ @ G.T
                 else:
@@ -326,7 +364,8 @@ class ViSlamEkf(Estimator):
             # ---- joint update with the active landmarks observed now
             if upd.any():
                 sl, zu = slots[upd], z[upd]
-                Hp, Hl, r, front = observe(T_w_i, act_mean[sl], zu)
+                Hp, Hl, r, front = observe(T_w_i, act_mean[sl], jac_m(sl), zu,
+                                           act_y[sl, 2] > MIN_INVERSE_DEPTH if idp else np.ones(len(sl), bool))
                 stats["behind_camera"] += int((~front).sum())
                 sl, zu, Hp, Hl, r = sl[front], zu[front], Hp[front], Hl[front], r[front]
                 cols = 6 + 3 * sl[:, None] + np.arange(3)     # (k,3)
@@ -345,7 +384,7 @@ class ViSlamEkf(Estimator):
                 if k:
                     stats["updates_used"] += k
                     D = P.shape[0]
-                    T_prior, m_prior = T_w_i, act_mean
+                    T_prior, lm_prior = T_w_i, (act_y, act_Ra, act_ta)
                     dx = np.zeros(D)
                     it, cleaned = 0, False
                     while True:
@@ -381,15 +420,21 @@ class ViSlamEkf(Estimator):
                         it += 1
                         if it >= p.iterations or step < IEKF_STEP_TOL:
                             break
-                        T_it, m_it = retract(T_prior, m_prior, dx)
-                        Hp2, Hl2, r2, front2 = observe(T_it, m_it[sl], zu)
+                        T_it, (y_it, Ra_it, ta_it) = retract(T_prior, lm_prior, dx)
+                        y_s, Ra_s, ta_s = y_it[sl], Ra_it[sl], ta_it[sl]
+                        M_s = (inverse_depth_jacobian(Ra_s, y_s) if idp
+                               else np.broadcast_to(np.eye(3), (len(sl), 3, 3)))
+                        Hp2, Hl2, r2, front2 = observe(T_it, points(y_s, Ra_s, ta_s), M_s, zu,
+                                                       y_s[:, 2] > MIN_INVERSE_DEPTH if idp
+                                                       else np.ones(len(sl), bool))
                         if not front2.all():
                             break  # keep the last valid linearisation
                         Hp, Hl, r = Hp2, Hl2, r2
                         stats["iekf_iterations"] += 1
                     P -= PHt @ cho_solve(cf, PHt.T, check_finite=False)
                     P = 0.5 * (P + P.T)
-                    T_w_i, act_mean = retract(T_prior, m_prior, dx)
+                    T_w_i, (act_y, act_Ra, act_ta) = retract(T_prior, lm_prior, dx)
+                    act_mean = points(act_y, act_Ra, act_ta)
                 last_seen[slots[upd]] = t
             # ---- marginalise landmarks not seen for a while (drop rows/cols of the Gaussian)
             stale = t - last_seen >= p.marginalize_after_frames
@@ -402,6 +447,7 @@ class ViSlamEkf(Estimator):
                 idx = np.r_[np.arange(6), (6 + 3 * np.nonzero(keep)[0][:, None] + np.arange(3)).reshape(-1)]
                 P = P[np.ix_(idx, idx)]
                 act_ids, act_mean, last_seen = act_ids[keep], act_mean[keep], last_seen[keep]
+                act_y, act_Ra, act_ta = act_y[keep], act_Ra[keep], act_ta[keep]
             # ---- augment with new landmarks (EKF state augmentation, keeps pose correlation)
             new = ~upd
             kn, zn = ids[new], z[new]
@@ -417,10 +463,24 @@ class ViSlamEkf(Estimator):
                 prev = pend_frame[kn] == t - 1
                 rng_m = np.linalg.norm(m_now - T_w_i[:3, 3], axis=1)
                 step_var = (tau_last * p.sigma_v_mps) ** 2 + (tau_last * p.sigma_w_radps * rng_m) ** 2
-                C = C_now + pend_cov[kn] + step_var[:, None, None] * np.eye(3)
-                d = m_now - pend_mean[kn]
-                d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(C), d)
-                agree = prev & (d2 < gate3)
+                if idp:
+                    # in PIXELS: the current measurement vs the projection of the previous triangulation.
+                    # The current z initialises the landmark; a gate on its Cartesian triangulation (skewed,
+                    # its covariance grows with the measured depth) would favour too-far measurements
+                    T_c_w = T_c_i @ inv_se3(T_w_i)
+                    q = homogeneous(pend_mean[kn]) @ T_c_w.T
+                    prev &= q[:, 2] > 0
+                    qs = np.where(prev[:, None], q, 1.0)
+                    Hz = K_s @ dpi_dq(qs) @ T_c_w[:, :3]
+                    S = Hz @ (pend_cov[kn] + step_var[:, None, None] * np.eye(3)) @ Hz.transpose(0, 2, 1)
+                    d = zn - pi(qs) @ K_s.T
+                    d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + V1 * np.eye(4)), d)
+                    agree = prev & (d2 < gate)
+                else:
+                    C = C_now + pend_cov[kn] + step_var[:, None, None] * np.eye(3)
+                    d = m_now - pend_mean[kn]
+                    d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(C), d)
+                    agree = prev & (d2 < gate3)
                 stats["init_disagree"] += int((prev & ~agree).sum())
                 wait = ~agree
                 pend_frame[kn[wait]] = t
@@ -431,20 +491,33 @@ class ViSlamEkf(Estimator):
                 stats["reinitialised"] += int(ever[kn].sum())
                 ever[kn] = True
                 T_w_c = T_w_i @ T_i_c
-                m_w, Gz = landmark_from_stereo(seq.calib, T_w_c, zn)
                 k = len(kn)
+                if idp:
+                    # anchored at the current camera estimate: y is linear in z (exact Gaussian pixel part)
+                    y_new, Jy = inverse_depth_from_stereo(seq.calib, zn)
+                    Ra_new = np.broadcast_to(T_w_c[:3, :3], (k, 3, 3)).copy()
+                    ta_new = np.broadcast_to(T_w_c[:3, 3], (k, 3)).copy()
+                    m_w = inverse_depth_point(Ra_new, ta_new, y_new)
+                    Minv = inverse_depth_jacobian_inv(Ra_new, y_new)
+                    Rz = np.broadcast_to(V1 * (Jy @ Jy.T), (k, 3, 3))
+                else:
+                    m_w, Gz = landmark_from_stereo(seq.calib, T_w_c, zn)
+                    y_new, Ra_new, ta_new = m_w, np.zeros((k, 3, 3)), np.zeros((k, 3))
+                    Minv = np.broadcast_to(np.eye(3), (k, 3, 3))
+                    Rz = V1 * (Gz @ Gz.transpose(0, 2, 1))
                 if inv:
-                    # m = exp(xi) T p_i ~ m_hat + theta x m_hat + rho  ->  xi_m = rho (+ pixel noise)
+                    # m = exp(xi) T p ~ m_hat + theta x m_hat + rho  ->  M dy = rho (+ pixel noise)
                     Gx = np.zeros((k, 3, 6))
-                    Gx[:, :, :3] = np.eye(3)
-                    Gx = Gx.reshape(-1, 6)
+                    Gx[:, :, :3] = Minv
                 else:
                     p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
-                    Gx = landmark_pose_jacobian(T_w_i, p_i).reshape(-1, 6)   # (3k,6)
+                    Gx = Minv @ landmark_pose_jacobian(T_w_i, p_i)
+                Gx = Gx.reshape(-1, 6)                                     # (3k,6)
                 D = P.shape[0]
                 cross = Gx @ P[:6, :]                                      # (3k,D)
                 Pmm = Gx @ P[:6, :6] @ Gx.T
-                Rz = V1 * (Gz @ Gz.transpose(0, 2, 1)) + p.landmark_sigma_floor_m**2 * np.eye(3)
+                # the floor is in metres: mapped into the landmark state coordinates by M^-1
+                Rz = Rz + p.landmark_sigma_floor_m**2 * Minv @ Minv.transpose(0, 2, 1)
                 for a in range(k):
                     Pmm[3 * a:3 * a + 3, 3 * a:3 * a + 3] += Rz[a]
                 Pn = np.empty((D + 3 * k, D + 3 * k))
@@ -455,6 +528,9 @@ class ViSlamEkf(Estimator):
                 P = Pn
                 act_ids = np.r_[act_ids, kn]
                 act_mean = np.vstack([act_mean, m_w])
+                act_y = np.vstack([act_y, y_new])
+                act_Ra = np.concatenate([act_Ra, Ra_new])
+                act_ta = np.vstack([act_ta, ta_new])
                 last_seen = np.r_[last_seen, np.full(k, t)]
             stats["max_active"] = max(stats["max_active"], len(act_ids))
             poses[t] = T_w_i

@@ -19,6 +19,7 @@ from app.progress import progress
 from factors.se3 import inv_se3, log_se3
 
 POSE_DOF = 6
+PLOT_MAX_COLUMNS = 3  # trajectories_landmarks grid: readable on a laptop screen
 
 
 def load_vislam_dataset(cfg: VislamExperimentConfig, data_root) -> VISequence:
@@ -47,6 +48,7 @@ def ekf_params(cfg: VislamExperimentConfig) -> ViEkfParams:
                        marginalize_after_frames=e.marginalize_after_frames,
                        max_epipolar_px=e.max_epipolar_px, pose_error=e.pose_error, iterations=e.iterations,
                        delayed_init=e.delayed_init, posterior_check=e.posterior_check,
+                       landmark_param=e.landmark_param,
                        max_features_per_frame=cfg.max_features_per_frame)
 
 
@@ -110,14 +112,18 @@ class VislamPipeline(Pipeline):
         for r in results:
             m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
                                  "step_unit": r.step_unit, "final_pose": r.poses[-1][:3].ravel().tolist(),  # 3x4 row-major
-                                 "landmarks": len(r.landmarks), "ate_rmse_m": None, "landmark_rmse_m": None,
+                                 "landmarks": len(r.landmarks), "ate_rmse_m": None, "rpe_trans_rmse_m_per_s": None, "rpe_rot_rmse_deg_per_s": None,
+                                 "landmark_rmse_m": None,
                                  "nees_mean": None}
             if seq.gt_T_w_i is not None:
                 n = len(seq.gt_T_w_i)
                 a = ate(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)
                 m["ate_rmse_m"] = a["rmse_m"]
                 m["ate_max_m"] = a["max_m"]
-                m["rpe"] = rpe_per_second(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)
+                rpe = rpe_per_second(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)
+                m["rpe_trans_rmse_m_per_s"] = rpe["trans_rmse_m_per_s"]  # top level, as the RGB-D family
+                m["rpe_rot_rmse_deg_per_s"] = rpe["rot_rmse_deg_per_s"]
+                m["rpe_pairs"] = rpe["pairs"]
                 if r.pose_covs is not None:
                     m["nees_mean"] = float(np.mean(pose_nees(r.poses[:n], seq.gt_T_w_i, r.pose_covs[:n])))
                     m["nees_dof"] = POSE_DOF
@@ -137,8 +143,12 @@ class VislamPipeline(Pipeline):
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(1, len(results), figsize=(5 * len(results), 5), squeeze=False)
-        for ax, r in zip(axes[0], results):
+        ncols = min(PLOT_MAX_COLUMNS, len(results))
+        nrows = -(-len(results) // ncols)
+        fig, axes = plt.subplots(nrows, ncols, figsize=(4.5 * ncols, 4.0 * nrows), squeeze=False)
+        for ax in axes.ravel()[len(results):]:
+            ax.set_visible(False)
+        for ax, r in zip(axes.ravel(), results):
             if r.landmarks:
                 L = np.array(list(r.landmarks.values()))
                 ax.scatter(L[:, 0], L[:, 1], s=1, c="tab:green", label="landmarks")
@@ -148,7 +158,7 @@ class VislamPipeline(Pipeline):
             ax.set_title(r.name)
             ax.set_xlabel("x [m]")
             ax.set_ylabel("y [m]")
-            ax.axis("equal")
+            ax.set_aspect("equal", adjustable="datalim")
             ax.legend(fontsize=7)
         fig.tight_layout()
         self.run_folder.add_plot(fig, "trajectories_landmarks", "Trajectories and landmarks, top view (IMU-0 frame)")
