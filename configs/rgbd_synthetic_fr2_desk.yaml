@@ -1,8 +1,14 @@
-# Synthetic fr2/desk: a textured room rendered along the REAL fr2/desk ground truth (99 s loop
-# around a desk) at 30 Hz, 640x480, fr2 intrinsics, Kinect-like noise; then our direct VO and the
-# Open3D peer on the same frames. The render is cached under results/cache/ and re-used while the
-# render config and trajectory are unchanged. The first 20 s by default (~600 frames, a few minutes
-# of rendering); --set dataset.render.duration_s=null renders all 2980 frames.
+# Synthetic fr2/desk: a textured room rendered along the REAL fr2/desk ground truth (99 s, a loop
+# around the desk that comes back near its start at ~89 s), fr2 intrinsics, Kinect-like noise; then
+# frame-to-keyframe direct VO, keyframe pose-graph SLAM (issue 4: no / manual / automatic loop closure,
+# our Gauss-Newton vs GTSAM LM vs iSAM2) and the Open3D peer, all on the same frames, in one report.
+# Default: the whole loop at 10 Hz and 320x240 (994 frames; ~2.5 min of rendering on this 2-core
+# machine, once: cached under results/cache/ while render config and trajectory are unchanged), so a
+# run stays at a few minutes. Full rate and size (~0.35 s CPU per frame to render, ~17 min):
+#   --set dataset.render.fps=30 --set dataset.render.width=640 --set dataset.render.height=480
+# and align from level 4 to level 1 again (the estimators' `alignment`).
+# Every pose-graph estimator has the frontend settings of direct_vo: the pipeline runs the VO ONCE and
+# shares it, so the solvers are compared on the same graph (report notes: final errors side by side).
 family: rgbd
 experiment: rgbd_synthetic_fr2_desk
 dataset:
@@ -11,11 +17,39 @@ dataset:
   cache_dir: results/cache
   render:
     camera: fr2
-    fps: 30
+    width: 320
+    height: 240
+    fps: 10
     start_s: 0.0
-    duration_s: 20.0
+    duration_s: null
     seed: 0
 keyframes: {max_translation_m: 0.10, max_rotation_deg: 5.0}
 estimators:
-  - {kind: direct_vo, name: direct_vo}
+  # 320x240 input: align at full resolution (level 0) from 40x30 (level 3)
+  - {kind: direct_vo, name: direct_vo, alignment: &align {finest_level: 0, coarsest_level: 3}}
+  - {kind: pose_graph_gn, name: pg_gn_none, alignment: *align}
+  # manual closure "at the end of the trajectory": the camera returns near its start at ~89 s;
+  # keyframes nearest to these times (seconds after the first keyframe) are closed
+  - kind: pose_graph_gn
+    name: pg_gn_manual
+    alignment: *align
+    loop_closure: &manual
+      mode: manual
+      manual_stamps_s: [[0.6, 89.5], [5.0, 92.5]]
+      manual_stamps_relative: true
+      stamp_tolerance_s: 1.0
+    export_map: true
+    map: {voxel_length_m: 0.02, sdf_trunc_m: 0.06, block_count: 12000}
+  - {kind: pose_graph_gtsam_lm, name: pg_lm_manual, alignment: *align, loop_closure: *manual}
+  - {kind: pose_graph_isam2, name: pg_isam2_manual, alignment: *align, loop_closure: *manual}
+  # automatic closure: candidates within 0.5 m / 30 deg, 10 most recent keyframes skipped, DVO-SLAM's
+  # entropy ratio >= 0.9, consistency chi2 with the odometry covariance x2500 (sigma x50: the
+  # alignment's information is that optimistic over a loop, measured: correct closures had chi2 ~45000
+  # at x1, ~450 at x100)
+  - kind: pose_graph_gn
+    name: pg_gn_auto
+    alignment: *align
+    loop_closure: &auto {mode: auto, odometry_cov_scale: 2500.0}
+  - {kind: pose_graph_gtsam_lm, name: pg_lm_auto, alignment: *align, loop_closure: *auto}
+  - {kind: pose_graph_isam2, name: pg_isam2_auto, alignment: *align, loop_closure: *auto}
   - {kind: open3d_rgbd_odometry, name: open3d_hybrid, backend: legacy, term: hybrid}

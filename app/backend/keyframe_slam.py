@@ -59,13 +59,16 @@ class KeyframeSLAMResult:
     pgo: PGOResult
     runtime_s: float
     optimisations: int = 0  # solves / iSAM2 updates triggered by accepted closures
+    error_at_vo: float = float("nan")  # final graph's error (no kernel) at the VO keyframe poses
+    error_at_result: float = float("nan")  # ... and at the optimised poses
     extra: dict[str, Any] = field(default_factory=dict)
 
     def metrics(self) -> dict[str, Any]:
         return {"keyframes": int(len(self.keyframe_T_w_c)),
                 "loop_closures": {k: v for k, v in self.loop_stats.as_dict().items() if k != "records"},
                 "pgo": self.pgo.metrics(), "closure_optimisations": self.optimisations,
-                "backend_runtime_s": self.runtime_s, **self.extra}
+                "backend_runtime_s": self.runtime_s, "graph_error_at_vo": self.error_at_vo,
+                "graph_error_at_result": self.error_at_result, **self.extra}
 
 
 def odometry_from_vo(vo: Any, lost_edge_var: float = 1.0):
@@ -132,6 +135,18 @@ def reanchor_frames(frame_T_w_c: np.ndarray, frame_kf_index: np.ndarray, kf_old:
     return corr[idx] @ frame_T_w_c
 
 
+def _graph_error(poses: np.ndarray, constraints: list[KeyframeConstraint]) -> float:
+    """Between-factor error 1/2 sum r^T Omega r of the keyframe graph at ``poses`` (no kernel)."""
+    from app.backend.pose_graph import PoseGraph, error_of
+
+    g = PoseGraph(gauge_id=0)
+    for k in range(len(poses)):
+        g.add_pose(k, poses[k])
+    for c in constraints:
+        g.add_edge(c.i, c.j, c.T_i_j, c.information, c.kind)
+    return float(error_of(g, poses))
+
+
 def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMConfig | None = None
                       ) -> KeyframeSLAMResult:
     """Pose-graph SLAM over the VO's keyframes (see the module docstring)."""
@@ -161,6 +176,7 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
     loops: list[lc.LoopConstraint] = []
     stats = lc.LoopClosureStats()
     optimisations = 0
+    processed = 0  # keyframes 0..processed-1 are in the graph so far
 
     def as_edges(cs):
         return [PoseEdge(c.i, c.j, c.T_i_j, c.information, c.kind) for c in cs]
@@ -177,12 +193,15 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
             for k, T in cur.items():
                 est[k] = T
         else:
-            m = c.j + 1
+            # the whole graph so far (in manual mode: every keyframe, so none is left behind at its
+            # VO pose while its neighbours move)
+            m = processed
             sub = [x for x in constraints if x.i < m and x.j < m]
             r = optimise_keyframe_graph(est[:m], sub, cfg.pgo)
             est[:m] = np.stack([r.poses[k] for k in range(m)])
 
     for j in range(n_kf):
+        processed = j + 1
         new = by_target.get(j, [])
         constraints.extend(new)
         pred = [c for c in new if c.j == j and c.i < j]
@@ -210,16 +229,9 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
         final = kf_init.copy()
         final[:n_kf] = np.stack([cur[k] for k in range(n_kf)])
         # errors of the same graph, evaluated the same way as for the batch solvers
-        from app.backend.pose_graph import PoseGraph, error_of
-
-        g = PoseGraph(gauge_id=0)
-        for k in range(n_kf):
-            g.add_pose(k, kf_init[k])  # noqa: keyframes beyond n_kf are not in the graph
-        for c in constraints:
-            g.add_edge(c.i, c.j, c.T_i_j, c.information, c.kind)
         pgo = PGOResult("gtsam-isam2", {k: final[k] for k in range(n_kf)},
-                        error_of(g, kf_init[:n_kf]), error_of(g, final[:n_kf]), inc.updates,
-                        time.perf_counter() - t_set)
+                        _graph_error(kf_init[:n_kf], constraints), _graph_error(final[:n_kf], constraints),
+                        inc.updates, time.perf_counter() - t_set)
     else:
         pgo = optimise_keyframe_graph(est[:n_kf], constraints, cfg.pgo)
         final = kf_init.copy()
@@ -232,6 +244,11 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
             frames[kf.frame_index] = final[n]
     res = KeyframeSLAMResult(kf_init, final, frames, constraints, loops, stats, pgo,
                              time.perf_counter() - t0, optimisations)
+    # the final graph's error at the VO poses: the same starting point for every solver (pgo's own
+    # initial_error is that of its last solve, which starts after the closures were optimised in)
+    res.error_at_vo = _graph_error(kf_init[:n_kf], constraints)
+    # and at the result, without a robust kernel: comparable between solvers whatever their kernel
+    res.error_at_result = _graph_error(final[:n_kf], constraints)
     if n_kf < len(kf_init):
         res.extra["keyframes_in_graph"] = n_kf
         res.extra["non_finite_vo_keyframes"] = int(len(kf_init) - n_kf)

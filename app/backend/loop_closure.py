@@ -49,9 +49,12 @@ LOST_ODOMETRY_VAR = 1.0
 class LoopClosureConfig(StrictModel):
     mode: Literal["none", "manual", "auto"] = "none"
     manual_pairs: list[tuple[int, int]] = Field(
-        default_factory=list, description="Keyframe index pairs (earlier, later) to close.")
+        default_factory=list, description="Keyframe index pairs (earlier, later) to close; negative "
+        "indices count from the end (-1 = the last keyframe).")
     manual_stamps_s: list[tuple[float, float]] = Field(
         default_factory=list, description="Timestamp pairs; each matched to the nearest keyframe.")
+    manual_stamps_relative: bool = Field(
+        False, description="manual_stamps_s are seconds after the first keyframe's stamp (not absolute).")
     stamp_tolerance_s: float = 0.1  # a manual timestamp must be this close to a keyframe's stamp
     max_distance_m: float = 0.5  # candidate search radius around the current keyframe position
     max_angle_deg: float = 30.0  # max angle between the optical axes (camera z) of the two keyframes
@@ -188,13 +191,16 @@ def manual_pairs(keyframes: Sequence[Any], cfg: LoopClosureConfig) -> list[tuple
     """Keyframe index pairs from ``manual_pairs`` and ``manual_stamps_s`` (nearest stamp)."""
     n = len(keyframes)
     pairs = []
-    for a, b in cfg.manual_pairs:
+    for a0, b0 in cfg.manual_pairs:
+        a, b = (a0 + n if a0 < 0 else a0), (b0 + n if b0 < 0 else b0)
         if not (0 <= a < n and 0 <= b < n) or a == b:
-            raise ConfigError(f"loop_closure.manual_pairs: ({a}, {b}) not two distinct keyframe "
+            raise ConfigError(f"loop_closure.manual_pairs: ({a0}, {b0}) not two distinct keyframe "
                               f"indices in 0..{n - 1}")
         pairs.append((min(a, b), max(a, b)))
     if cfg.manual_stamps_s:
         stamps = np.array([float(getattr(kf, "stamp_s")) for kf in keyframes])
+        if cfg.manual_stamps_relative:
+            stamps = stamps - stamps[0]
         for ta, tb in cfg.manual_stamps_s:
             ka, kb = int(np.argmin(abs(stamps - ta))), int(np.argmin(abs(stamps - tb)))
             for t, k in ((ta, ka), (tb, kb)):

@@ -49,7 +49,11 @@ class DirectVOEstimatorConfig(StrictModel):
     keyframes: KeyframePolicyConfig | None = Field(None, description="null = the experiment's keyframes.")
 
 
-RgbdEstimatorConfig = Annotated[DirectVOEstimatorConfig | Open3DOdometryConfig, Field(discriminator="kind")]
+# issue 4: keyframe pose-graph SLAM (kinds pose_graph_gn | pose_graph_gtsam_lm | pose_graph_isam2)
+from app.estimators.rgbd_pose_graph import PoseGraphEstimatorConfig
+
+RgbdEstimatorConfig = Annotated[DirectVOEstimatorConfig | Open3DOdometryConfig | PoseGraphEstimatorConfig,
+                                Field(discriminator="kind")]
 
 
 def _default_estimators() -> list:
@@ -87,5 +91,6 @@ class RgbdExperimentConfig(StrictModel):
             raise ValueError("at least one estimator is required")
         return self
 
-    def keyframes_for(self, est: DirectVOEstimatorConfig | Open3DOdometryConfig) -> KeyframePolicyConfig:
+    def keyframes_for(self, est: DirectVOEstimatorConfig | Open3DOdometryConfig | PoseGraphEstimatorConfig
+                      ) -> KeyframePolicyConfig:
         return est.keyframes if est.keyframes is not None else self.keyframes

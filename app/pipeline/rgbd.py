@@ -26,6 +26,13 @@ from app.datasets.tum_rgbd import (  # noqa: E402
 from app.errors import ConfigError  # noqa: E402
 from app.estimators.base import Estimator, EstimatorResult  # noqa: E402
 from app.estimators.open3d_odometry import Open3DOdometry, Open3DOdometryConfig  # noqa: E402
+from app.estimators.rgbd_pose_graph import (  # noqa: E402 (issue 4: pose-graph SLAM)
+    PoseGraphEstimatorConfig,
+    PoseGraphSLAM,
+    export_map_to_run,
+    pose_graph_notes,
+    register_vo,
+)
 from app.evaluation.trajectory import as_se3, ate, rpe_per_second, step_stats  # noqa: E402
 from app.pipeline.base import Pipeline  # noqa: E402
 from app.progress import progress  # noqa: E402
@@ -48,6 +55,8 @@ def make_rgbd_estimator(est_cfg: Any, exp: RgbdExperimentConfig) -> Estimator:
     kf = exp.keyframes_for(est_cfg)
     if isinstance(est_cfg, Open3DOdometryConfig):
         return Open3DOdometry(est_cfg.model_copy(update={"keyframes": kf}))
+    if isinstance(est_cfg, PoseGraphEstimatorConfig):
+        return PoseGraphSLAM(est_cfg.model_copy(update={"keyframes": kf}))
     module, _, attr = DIRECT_VO_CLASS.partition(":")
     try:
         cls = getattr(importlib.import_module(module), attr)
@@ -140,12 +149,19 @@ class RgbdPipeline(Pipeline):
         if self.cfg.initialise_from_ground_truth and len(data.gt_stamps_s) and data.gt_stamps_s[0] == seq.stamps_s[0]:
             T0 = data.gt_T_w_c[0]
         results = []
+        vo_cache: dict = {}  # one DirectVO run per frontend setting, shared by the pose-graph estimators
         for est_cfg in self.cfg.estimators:
             est = make_rgbd_estimator(est_cfg, self.cfg)
             kwargs = {"T_w_c0": T0} if "T_w_c0" in inspect.signature(est.run).parameters else {}
+            if isinstance(est, PoseGraphSLAM):
+                kwargs["vo_cache"] = vo_cache
             with progress(len(seq), est_cfg.name) as advance:
                 r = est.run(seq, on_step=advance, **kwargs)
             self.log.info("%s: %d frames in %.2f s", r.name, len(r.stamps_s), r.runtime_s)
+            register_vo(vo_cache, est, r, T0)  # a plain DirectVO run is offered to the pose graphs
+            if isinstance(est, PoseGraphSLAM) and est.cfg.export_map:
+                r.extra["map"] = export_map_to_run(seq, est, self.run_folder.path, est.cfg)
+                self.log.info("%s: map %s", r.name, r.extra["map"])
             results.append(_drop_invalid(r, self.log))
         return results
 
@@ -183,9 +199,23 @@ class RgbdPipeline(Pipeline):
         dataset["ground_truth_frames"] = len(data.gt_stamps_s)
         if data.render_info is not None:
             dataset["render"] = {k: data.render_info[k] for k in ("config_hash", "frames", "timing", "source_trajectory")}
-        return {"experiment": self.cfg.experiment, "family": "rgbd", "dataset": dataset, "estimators": estimators}
+        out = {"experiment": self.cfg.experiment, "family": "rgbd", "dataset": dataset, "estimators": estimators}
+        notes = pose_graph_notes(estimators)
+        if notes:
+            out["notes"] = notes
+        return out
 
     def plot(self, data: RgbdData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
+        for r in results:  # TSDF maps of the estimators configured to export one (issue 4)
+            mp = r.extra.get("map")
+            if mp:
+                self.run_folder.add_plot(self.run_folder.path / mp["top_view_png"], f"{r.name}_map_top",
+                                         f"{r.name}: TSDF map of {mp['frames_integrated']} keyframes at the "
+                                         "optimised poses, top view, trajectory in red")
+                self.run_folder.add_artifact_note(mp["mesh_ply"], f"{r.name}: TSDF mesh ({mp['vertices']} "
+                                                  f"vertices, {mp['triangles']} triangles)")
+                self.run_folder.add_artifact_note(mp["cloud_ply"], f"{r.name}: coloured point cloud "
+                                                  f"({mp['points']} points)")
         if not self.cfg.plots.trajectories or len(data.gt_stamps_s) < 2:
             return
         gt = data.gt_T_w_c[:, :3, 3]
