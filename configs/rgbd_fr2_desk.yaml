@@ -32,10 +32,13 @@ estimators:
     export_map: true
     map: {voxel_length_m: 0.02, sdf_trunc_m: 0.06, block_count: 12000}
   - {kind: pose_graph_gtsam_lm, name: pg_lm_manual, loop_closure: *manual}
-  - {kind: pose_graph_isam2, name: pg_isam2_manual, loop_closure: *manual}
+  # iSAM2 relinearises a variable only when its delta exceeds the threshold: GTSAM's default 0.1 (m, rad)
+  # leaves the cm-level corrections of this graph unrelinearised (final error 1 % above GN's, measured)
+  - {kind: pose_graph_isam2, name: pg_isam2_manual,
+     pgo: &isam2 {isam2: {relinearize_threshold: 0.001, final_updates: 10}}, loop_closure: *manual}
   - kind: pose_graph_gn
     name: pg_gn_auto
     loop_closure: &auto {mode: auto, odometry_cov_scale: 2500.0}
   - {kind: pose_graph_gtsam_lm, name: pg_lm_auto, loop_closure: *auto}
-  - {kind: pose_graph_isam2, name: pg_isam2_auto, loop_closure: *auto}
+  - {kind: pose_graph_isam2, name: pg_isam2_auto, pgo: *isam2, loop_closure: *auto}
   - {kind: open3d_rgbd_odometry, name: open3d_hybrid, backend: legacy, term: hybrid}

@@ -41,7 +41,10 @@ estimators:
     export_map: true
     map: {voxel_length_m: 0.02, sdf_trunc_m: 0.06, block_count: 12000}
   - {kind: pose_graph_gtsam_lm, name: pg_lm_manual, alignment: *align, loop_closure: *manual}
-  - {kind: pose_graph_isam2, name: pg_isam2_manual, alignment: *align, loop_closure: *manual}
+  # iSAM2 relinearises a variable only when its delta exceeds the threshold: GTSAM's default 0.1 (m, rad)
+  # leaves the cm-level corrections of this graph unrelinearised (final error 1 % above GN's, measured)
+  - {kind: pose_graph_isam2, name: pg_isam2_manual,
+     pgo: &isam2 {isam2: {relinearize_threshold: 0.001, final_updates: 10}}, alignment: *align, loop_closure: *manual}
   # automatic closure: candidates within 0.5 m / 30 deg, 10 most recent keyframes skipped, DVO-SLAM's
   # entropy ratio >= 0.9, consistency chi2 with the odometry covariance x2500 (sigma x50: the
   # alignment's information is that optimistic over a loop, measured: correct closures had chi2 ~45000
@@ -51,5 +54,5 @@ estimators:
     alignment: *align
     loop_closure: &auto {mode: auto, odometry_cov_scale: 2500.0}
   - {kind: pose_graph_gtsam_lm, name: pg_lm_auto, alignment: *align, loop_closure: *auto}
-  - {kind: pose_graph_isam2, name: pg_isam2_auto, alignment: *align, loop_closure: *auto}
+  - {kind: pose_graph_isam2, name: pg_isam2_auto, pgo: *isam2, alignment: *align, loop_closure: *auto}
   - {kind: open3d_rgbd_odometry, name: open3d_hybrid, backend: legacy, term: hybrid}
