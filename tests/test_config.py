@@ -88,3 +88,29 @@ def test_every_shipped_config_validates(repo_root):
             assert expand(p).runs  # a sweep validates every one of its cells up front
         else:
             load_config(p)
+
+
+def test_every_reachable_config_model_forbids_unknown_keys():
+    """extra="forbid" at every level (kiss-icp silently accepts nested typos): walk every model reachable
+    from each family's experiment schema and the sweep file schema."""
+    from app.config import FAMILY_CONFIGS, experiment_model
+    from app.config.docgen import _models_in
+    from app.sweep.spec import SweepSpec
+
+    seen, lax = set(), []
+
+    def walk(model):
+        if model in seen:
+            return
+        seen.add(model)
+        if model.model_config.get("extra") != "forbid":
+            lax.append(f"{model.__module__}.{model.__qualname__}")
+        for field in model.model_fields.values():
+            for sub in _models_in(field.annotation):
+                walk(sub)
+
+    for family in FAMILY_CONFIGS:
+        walk(experiment_model(family))
+    walk(SweepSpec)
+    assert len(seen) > 3 * len(FAMILY_CONFIGS)  # the walk really descended into nested sections
+    assert lax == []

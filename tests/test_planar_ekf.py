@@ -188,3 +188,18 @@ def test_correct_rejects_bad_input(z, ids, match):
 def test_wrong_config_kind_is_rejected():
     with pytest.raises(ValueError, match="kind 'ekf'"):
         PlanarEKF("x", PlanarEstimatorConfig(name="x", kind="gtsam_batch"), NOISE)
+
+
+def test_in_place_blas_downdate_path_gives_the_same_filter(monkeypatch):
+    """The correction's in-place syrk path (used for large states) on the same run as numpy's path."""
+    import app.estimators.linalg as linalg
+
+    seq = _late_landmark_sequence()
+    ref = _ekf(capacity=1)
+    r_ref = ref.run(seq)
+    monkeypatch.setattr(linalg, "SMALL_DIM", 0)  # force the BLAS path (state here is 83-dimensional)
+    blas = _ekf(capacity=1)
+    r_blas = blas.run(seq)
+    np.testing.assert_allclose(r_blas.poses, r_ref.poses, atol=EXACT)
+    np.testing.assert_allclose(blas.P, ref.P, atol=EXACT)
+    np.testing.assert_array_equal(blas.P, blas.P.T)

@@ -13,7 +13,7 @@ id -> slot map keeps the association). Per step:
   ``wrap(z - h(x))``; H is sparse (robot columns + 2 columns per observed landmark), so ``P H^T``
   costs O(n M) and the covariance update ``P - W W^T`` (``W = P H^T L^-T``, ``S = L L^T``) costs
   O(n^2 M); the only factorisation is of the 2M x 2M innovation covariance S. Every block update
-  is exactly symmetric (``W W^T`` via BLAS syrk), so P stays exactly symmetric without an O(n^2)
+  is exactly symmetric (``W W^T`` via in-place BLAS syrk + mirror), so P stays exactly symmetric without an O(n^2)
   symmetrisation pass (tested bit for bit).
 
 See ``docs/planar_models.md``.
@@ -28,6 +28,7 @@ from scipy.linalg import cho_factor, cho_solve, solve_triangular
 from app.config.planar import PlanarEstimatorConfig, PlanarNoiseConfig
 from app.datasets.base import PlanarSequence
 from app.estimators.base import Estimator, EstimatorResult, StepCallback
+from app.estimators.linalg import downdate_symmetric
 from factors import noise
 from factors.planar import (
     h_jacobians_fast,
@@ -257,11 +258,11 @@ class PlanarEKF(Estimator):
             raise ValueError(f"EKF innovation covariance is not positive definite ({err})") from err
         x[:d] += pht @ cho_solve(chol, nu, check_finite=False)
         x[2] = wrap_angle(x[2])
-        # P -= W^T W with W = L^-1 H P (2m x d), i.e. K S K^T; O(n^2 m). numpy evaluates ``w.T @ w``
-        # with BLAS syrk and mirrors the triangle, so the update is exactly symmetric and P stays
-        # exactly symmetric (a full symmetrisation pass would cost more than the update itself).
-        w = np.ascontiguousarray(solve_triangular(chol[0], pht.T, lower=True, check_finite=False))
-        pv -= w.T @ w
+        # P -= W^T W with W = L^-1 H P (2m x d), i.e. K S K^T; O(n^2 m). In place through BLAS syrk on the
+        # view of the preallocated buffer, triangle mirrored (app/estimators/linalg.py): exactly
+        # symmetric, so P stays exactly symmetric without a symmetrisation pass, and no d x d temporary.
+        w = solve_triangular(chol[0], pht.T, lower=True, check_finite=False)
+        downdate_symmetric(pv, w)
 
     # ------------------------------------------------------------------------------------ run
     def run(self, sequence: PlanarSequence, on_step: StepCallback | None = None) -> EstimatorResult:
