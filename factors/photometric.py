@@ -32,8 +32,14 @@ Kernels never allocate per pixel and never call back into Python; per-pixel loop
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numba import njit, prange
+
+# Parallel kernels: OpenMP first. numba's default order tries TBB first, and the libtbb Open3D brings
+# is too old for numba (a NumbaWarning in every run log); the choice is made at the first parallel
+# launch, so setting it at import suffices. OpenMP and workqueue behave the same for these kernels.
+numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 MIN_DEPTH_M = 1e-3  # warped points closer than this (or behind the camera) are invalid
 # depth neighbours (two pixels apart) differing by more than this fraction of the depth = a depth edge;
