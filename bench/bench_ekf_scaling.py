@@ -20,6 +20,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
+from app.estimators import linalg  # noqa: E402
 from app.config.planar import PlanarEstimatorConfig, PlanarNoiseConfig  # noqa: E402
 from app.estimators.planar_ekf import PlanarEKF  # noqa: E402
 from factors.planar import h  # noqa: E402
@@ -65,6 +66,17 @@ def main() -> None:
         print(f"{n:>6} {3 + 2 * n:>6} {med:>10.3f} {p95:>8.3f} {ratio:>7}")
         prev = med
     print("ratio = median(n) / median(previous n); n grows x4: O(n^2) -> x16, O(n^3) -> x64")
+    # Peer in the same run: the covariance downdate through numpy's temporary (P -= W^T W) instead of
+    # the in-place BLAS path (app/estimators/linalg.py) — what the EKF did before.
+    linalg.SMALL_DIM = 1 << 30
+    print("peer: numpy temporary downdate (P -= W^T @ W)")
+    prev = None
+    for n in SIZES:
+        t = bench(n, args.steps, args.meas, args.seed) * 1e3
+        med, p95 = np.median(t), np.percentile(t, 95)
+        ratio = f"x{med / prev:.1f}" if prev else "-"
+        print(f"{n:>6} {3 + 2 * n:>6} {med:>10.3f} {p95:>8.3f} {ratio:>7}")
+        prev = med
 
 
 if __name__ == "__main__":
