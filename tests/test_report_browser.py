@@ -86,9 +86,27 @@ def _chromium() -> tuple[str, str]:
     return browser, driver
 
 
-def test_report_renders_in_headless_chromium(sweep_report: tuple[Path, Path], tmp_path: Path) -> None:
+_INSPECT_JS = """
+    const imgs = [...document.images];
+    const order = [...document.querySelectorAll('h2, table, figure')].map(e => e.tagName + ':' + (e.id || e.textContent.slice(0, 30)));
+    return {
+      images: imgs.length,
+      broken: imgs.filter(i => !i.complete || i.naturalWidth === 0).map(i => i.alt),
+      external: imgs.filter(i => !i.src.startsWith('data:image/')).map(i => i.src),
+      uncaptioned: [...document.querySelectorAll('figure')].filter(f => !(f.querySelector('figcaption')?.textContent.trim())).length,
+      overflowX: document.documentElement.scrollWidth - window.innerWidth,
+      firstH2: document.querySelector('h2')?.textContent,
+      firstIsTable: document.querySelector('h2 ~ table, h2 ~ figure')?.tagName,
+      height: document.documentElement.scrollHeight,
+      clientWidth: document.documentElement.clientWidth,
+      innerWidth: window.innerWidth,
+      order: order,
+    };"""
+
+
+def _inspect(html_path: Path, tmp_path: Path) -> tuple[dict, list[dict], bytes]:
+    """Render ``html_path`` in headless Chromium at laptop size: (page state, console errors, screenshot)."""
     webdriver = pytest.importorskip("selenium.webdriver")
-    from PIL import Image
     from selenium.webdriver.chrome.service import Service
 
     browser, driver_path = _chromium()
@@ -97,37 +115,25 @@ def test_report_renders_in_headless_chromium(sweep_report: tuple[Path, Path], tm
     for flag in CHROMIUM_FLAGS + [f"--user-data-dir={tmp_path / 'profile'}", f"--window-size={LAPTOP_W},{LAPTOP_H}"]:
         opts.add_argument(flag)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    _, html_path = sweep_report
     driver = webdriver.Chrome(service=Service(executable_path=driver_path), options=opts)
     try:
         driver.set_page_load_timeout(PAGE_LOAD_S)
         driver.get(html_path.as_uri())
-        state = driver.execute_script("""
-            const imgs = [...document.images];
-            const order = [...document.querySelectorAll('h2, table, figure')].map(e => e.tagName + ':' + (e.id || e.textContent.slice(0, 30)));
-            return {
-              images: imgs.length,
-              broken: imgs.filter(i => !i.complete || i.naturalWidth === 0).map(i => i.alt),
-              external: imgs.filter(i => !i.src.startsWith('data:image/')).map(i => i.src),
-              uncaptioned: [...document.querySelectorAll('figure')].filter(f => !(f.querySelector('figcaption')?.textContent.trim())).length,
-              overflowX: document.documentElement.scrollWidth - window.innerWidth,
-              firstH2: document.querySelector('h2')?.textContent,
-              firstIsTable: document.querySelector('h2 ~ table, h2 ~ figure')?.tagName,
-              height: document.documentElement.scrollHeight,
-              clientWidth: document.documentElement.clientWidth,
-              innerWidth: window.innerWidth,
-              order: order,
-            };""")
+        state = driver.execute_script(_INSPECT_JS)
         console = [e for e in driver.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
         shot = driver.execute_cdp_cmd("Page.captureScreenshot", {"format": "png", "captureBeyondViewport": True})
     finally:
         driver.quit()
+    return state, console, base64.b64decode(shot["data"])
+
+
+def _assert_renders_well(state: dict, console: list[dict], png: bytes, tmp_path: Path, min_images: int) -> None:
+    from PIL import Image
+
     assert console == [], console
-    assert state["images"] >= 3 and state["broken"] == [] and state["external"] == []
+    assert state["images"] >= min_images and state["broken"] == [] and state["external"] == []
     assert state["uncaptioned"] == 0
-    assert state["firstH2"] == "Headline" and state["firstIsTable"] == "TABLE"  # headline table before any plot
     assert state["overflowX"] <= 0, "page scrolls sideways on a laptop screen"
-    png = base64.b64decode(shot["data"])
     out = tmp_path / "report.png"
     out.write_bytes(png)
     assert out.stat().st_size > MIN_SCREENSHOT_BYTES
@@ -135,3 +141,51 @@ def test_report_renders_in_headless_chromium(sweep_report: tuple[Path, Path], tm
     assert state["clientWidth"] <= img.size[0] <= state["innerWidth"]  # the viewport, less any scrollbar
     assert img.size[1] >= min(state["height"], LAPTOP_H)
     assert float(np.asarray(img, dtype=float).std()) > MIN_PIXEL_STD
+
+
+def test_report_renders_in_headless_chromium(sweep_report: tuple[Path, Path], tmp_path: Path) -> None:
+    _, html_path = sweep_report
+    state, console, png = _inspect(html_path, tmp_path)
+    _assert_renders_well(state, console, png, tmp_path, min_images=3)
+    assert state["firstH2"] == "Headline" and state["firstIsTable"] == "TABLE"  # headline table before any plot
+
+
+def test_run_report_renders_in_headless_chromium(tmp_path: Path) -> None:
+    """The per-run report of `slamlab run` (planar simulator, with plots) passes the same checks."""
+    from app.cli import main
+
+    cfg = yaml.safe_load((REPO / "configs" / "planar_sim.yaml").read_text())
+    cfg["dataset"]["num_steps"] = 25
+    cfg["monte_carlo"] = {"runs": 2}
+    cfg.setdefault("output", {})["video"] = False
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
+    assert main(["run", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "run")]) == 0
+    state, console, png = _inspect(tmp_path / "run" / "report.html", tmp_path)
+    _assert_renders_well(state, console, png, tmp_path, min_images=2)
+
+
+def test_browser_checks_catch_a_broken_page(tmp_path: Path) -> None:
+    """The checks above can fail: a page with a corrupt embedded image, a linked (not embedded) image, an
+    uncaptioned figure, a table wider than the screen and a script error is flagged on every count."""
+    tiny_png = base64.b64encode(_png_bytes()).decode()
+    page = tmp_path / "broken.html"
+    page.write_text(f"""<!doctype html><html><head><meta charset="utf-8"><title>broken</title></head><body>
+<h2>Headline</h2><table><tr>{'<td>wide_cell_without_breaks_xxxxxxxxxxxxxxxx</td>' * 60}</tr></table>
+<figure><img alt="ok" src="data:image/png;base64,{tiny_png}"><figcaption>fine</figcaption></figure>
+<figure><img alt="corrupt" src="data:image/png;base64,iVBORw0KGgoAAAANSUhEUgAAAAEAAAAB"></figure>
+<img alt="linked" src="plots/missing.png">
+<script>undefinedFunctionCall();</script></body></html>""")
+    state, console, _ = _inspect(page, tmp_path)
+    assert any("undefinedFunctionCall" in e["message"] for e in console), console
+    assert set(state["broken"]) == {"corrupt", "linked"}
+    assert len(state["external"]) == 1 and state["external"][0].endswith("plots/missing.png")
+    assert state["uncaptioned"] == 1
+    assert state["overflowX"] > 0
+
+
+def _png_bytes() -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.full((8, 8, 3), 128, dtype=np.uint8)).save(buf, format="PNG")
+    return buf.getvalue()
