@@ -99,3 +99,44 @@ def test_ordering_on_short_simulation():
     assert e["ekf_vislam"] < (1 - EKF_GAIN_OVER_DR) * e["dead_reckoning"], e
     for n in ("isam2", "batch", "isam2_preint", "batch_preint"):
         assert e[n] < SMOOTHER_BELOW_EKF * e["ekf_vislam"], (n, e)
+
+
+class _FailingOnce:
+    """An ISAM2 stand-in whose ``fail_at``-th update raises as GTSAM's IndeterminantLinearSystemException
+    does in Python (RuntimeError); everything else is forwarded to a real ISAM2."""
+
+    def __init__(self, real: gtsam.ISAM2, counter: dict, fail_at: int) -> None:
+        self._real, self._counter, self._fail_at = real, counter, fail_at
+
+    def update(self, *args):
+        self._counter["updates"] += 1
+        if self._counter["updates"] == self._fail_at:
+            raise RuntimeError("Indeterminant linear system detected while working near variable l42")
+        return self._real.update(*args)
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
+def test_isam2_recovers_from_an_indeterminant_system_and_reports_it(monkeypatch):
+    """A solver exception mid-run (GTSAM's IndeterminantLinearSystemException) must not abort the run:
+    the smoother is rebuilt with weak landmark priors, the event counted in extra, the result still sane."""
+    from app.estimators import vi_gtsam
+
+    seq = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
+    kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
+    clean = vi_gtsam.ViIsam2("isam2", ViGraphParams(**kw)).run(seq)
+    counter = {"updates": 0}
+    real_new = vi_gtsam.ViIsam2._new_isam
+    monkeypatch.setattr(vi_gtsam.ViIsam2, "_new_isam",
+                        lambda self: _FailingOnce(real_new(self), counter, fail_at=len(seq.stamps_s) // 2))
+    hit = vi_gtsam.ViIsam2("isam2", ViGraphParams(**kw)).run(seq)
+    assert clean.extra["indeterminant_recoveries"] == 0
+    assert hit.extra["indeterminant_recoveries"] == 1
+    assert np.isfinite(hit.poses).all() and len(hit.poses) == len(clean.poses)
+    # the rebuilt smoother saw the same factors (plus weak priors): the final trajectory agrees closely
+    assert _ate(seq, hit) < RECOVERY_ATE_FACTOR * _ate(seq, clean) + RECOVERY_ATE_SLACK_M
+
+
+RECOVERY_ATE_FACTOR = 1.5    # weak landmark priors barely change the optimum (measured 0.0388 vs 0.0379 m)
+RECOVERY_ATE_SLACK_M = 0.02  # absolute slack on a ~cm-level ATE over 4 s
