@@ -25,6 +25,7 @@ from typing import Literal
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from pydantic import Field
 
 from app.backend.pose_graph import PoseGraph
 from app.config.base import StrictModel
@@ -32,24 +33,46 @@ from factors import pose_graph as pgm
 
 
 class GaussNewtonConfig(StrictModel):
-    max_iterations: int = 100
+    max_iterations: int = Field(100, description="Cap on Gauss-Newton iterations.")
     # stopping rules as GTSAM's NonlinearOptimizerParams defaults (relativeErrorTol,
     # absoluteErrorTol, errorTol), so both stop at comparable points of a flat valley:
-    rel_error_tol: float = 1e-5  # stop when (E_old - E_new) / E_old <= this
-    abs_decrease_tol: float = 1e-5  # stop when E_old - E_new <= this
-    abs_error_tol: float = 0.0  # stop when the error itself <= this
-    step_tol: float = 1e-9  # stop when max |delta| (rad or m) below this
-    jacobian_mode: Literal["exact", "first_order"] = "exact"
-    robust_kernel: Literal["none", "huber", "cauchy"] = "none"
-    robust_threshold: float = 1.345  # k, in units of the Mahalanobis distance d (dimensionless)
-    # edges the kernel applies to: "loops" (kind == "loop": odometry stays Gaussian, so a wrong
-    # closure cannot drag consistent odometry along) or "all"
-    robust_on: Literal["loops", "all"] = "loops"
-    divergence: Literal["lm", "halving"] = "lm"
-    lm_lambda_init: float = 1e-4  # first damping after a rejected GN step (relative to diag(H))
-    lm_lambda_min: float = 1e-7  # below this the damping is dropped (pure GN again)
-    max_rejections: int = 20  # per iteration
-    linear_solver: Literal["splu", "cholmod"] = "splu"
+    rel_error_tol: float = Field(
+        1e-5, description="Converged when the relative error decrease (E_old - E_new) / E_old <= this "
+        "(GTSAM's relativeErrorTol default).")
+    abs_decrease_tol: float = Field(
+        1e-5, description="Converged when the absolute error decrease E_old - E_new <= this "
+        "(GTSAM's absoluteErrorTol default).")
+    abs_error_tol: float = Field(0.0, description="Converged when the error itself <= this (GTSAM's errorTol).")
+    step_tol: float = Field(
+        1e-9, description="Converged when the largest increment component max |delta| is below this "
+        "[m or rad, mixed].")
+    jacobian_mode: Literal["exact", "first_order"] = Field(
+        "exact", description="Between-factor Jacobians: 'exact' = closed-form SE(3) inverse Jacobian; "
+        "'first_order' = the approximation J_r^-1(r) ~ I + ad(r)/2.")
+    robust_kernel: Literal["none", "huber", "cauchy"] = Field(
+        "none", description="Robust loss (IRLS): 'none', 'huber' or 'cauchy'. Inside a `pgo` section this is "
+        "replaced by `pgo.robust_kernel`.")
+    robust_threshold: float = Field(
+        1.345, description="Kernel parameter k in units of the Mahalanobis distance d (dimensionless); "
+        "replaced by `pgo.robust_threshold` inside a `pgo` section.")
+    robust_on: Literal["loops", "all"] = Field(
+        "loops", description="Edges the kernel applies to: 'loops' = loop closures only (odometry stays "
+        "Gaussian, so a wrong closure cannot drag consistent odometry along), 'all' = every edge; replaced by "
+        "`pgo.robust_on` inside a `pgo` section.")
+    divergence: Literal["lm", "halving"] = Field(
+        "lm", description="When a Gauss-Newton step increases the error: 'lm' = retry with Levenberg-Marquardt "
+        "damping (H + lambda diag(H)); 'halving' = retry with the step halved.")
+    lm_lambda_init: float = Field(
+        1e-4, description="First damping lambda after a rejected step (relative to diag(H)); x10 per further "
+        "rejection.")
+    lm_lambda_min: float = Field(
+        1e-7, description="After accepted damped steps lambda is divided by 10; below this the damping is "
+        "dropped (pure Gauss-Newton again).")
+    max_rejections: int = Field(
+        20, description="Rejected steps allowed per iteration before the solve stops as not converged.")
+    linear_solver: Literal["splu", "cholmod"] = Field(
+        "splu", description="Sparse solver of the normal equations: 'splu' = SciPy SuperLU (block "
+        "minimum-degree ordering); 'cholmod' = CHOLMOD via scikit-sparse (optional dependency).")
 
 
 @dataclass

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from pydantic import Field
 
 from app.backend.pose_graph import PoseGraph, pose3, reorder_vw_wv, to_gtsam, values_to_poses
 from app.config.base import StrictModel
@@ -23,21 +24,41 @@ from factors import pose_graph as pgm
 
 
 class GtsamLMConfig(StrictModel):
-    max_iterations: int = 100
-    rel_error_tol: float = 1e-5  # GTSAM default relativeErrorTol
-    abs_error_tol: float = 1e-5  # GTSAM default absoluteErrorTol (on the decrease)
-    robust_kernel: Literal["none", "huber", "cauchy"] = "none"
-    robust_threshold: float = 1.345  # Mahalanobis-distance units, as in our Gauss-Newton
-    robust_on: Literal["loops", "all"] = "loops"
+    max_iterations: int = Field(100, description="Cap on Levenberg-Marquardt iterations (setMaxIterations).")
+    rel_error_tol: float = Field(
+        1e-5, description="Converged when the relative error decrease is below this (GTSAM relativeErrorTol, "
+        "its default).")
+    abs_error_tol: float = Field(
+        1e-5, description="Converged when the absolute error decrease is below this (GTSAM absoluteErrorTol, "
+        "its default).")
+    robust_kernel: Literal["none", "huber", "cauchy"] = Field(
+        "none", description="Robust loss: 'none', 'huber' or 'cauchy' (GTSAM mEstimator). Inside a `pgo` section "
+        "this is replaced by `pgo.robust_kernel`.")
+    robust_threshold: float = Field(
+        1.345, description="Kernel parameter k in Mahalanobis-distance units (dimensionless), as in our "
+        "Gauss-Newton; replaced by `pgo.robust_threshold` inside a `pgo` section.")
+    robust_on: Literal["loops", "all"] = Field(
+        "loops", description="Edges the kernel applies to: 'loops' = loop closures only, 'all' = every edge; "
+        "replaced by `pgo.robust_on` inside a `pgo` section.")
 
 
 class Isam2Config(StrictModel):
-    relinearize_threshold: float = 0.1  # rad / m on the tangent delta
-    relinearize_skip: int = 1
-    final_updates: int = 5  # extra update() calls after the last pose, to let relinearisation settle
-    robust_kernel: Literal["none", "huber", "cauchy"] = "none"
-    robust_threshold: float = 1.345
-    robust_on: Literal["loops", "all"] = "loops"
+    relinearize_threshold: float = Field(
+        0.1, description="iSAM2 relinearises a variable whose tangent-space update exceeds this "
+        "[rad for rotation, m for translation].")
+    relinearize_skip: int = Field(1, description="iSAM2 checks for relinearisation every N update() calls.")
+    final_updates: int = Field(
+        5, description="Extra update() calls without new factors after the last pose (and closure), to let "
+        "relinearisation settle.")
+    robust_kernel: Literal["none", "huber", "cauchy"] = Field(
+        "none", description="Robust loss: 'none', 'huber' or 'cauchy' (GTSAM mEstimator). Inside a `pgo` section "
+        "this is replaced by `pgo.robust_kernel`.")
+    robust_threshold: float = Field(
+        1.345, description="Kernel parameter k in Mahalanobis-distance units (dimensionless); replaced by "
+        "`pgo.robust_threshold` inside a `pgo` section.")
+    robust_on: Literal["loops", "all"] = Field(
+        "loops", description="Edges the kernel applies to: 'loops' = loop closures only, 'all' = every edge; "
+        "replaced by `pgo.robust_on` inside a `pgo` section.")
 
 
 @dataclass

@@ -47,7 +47,10 @@ LOST_ODOMETRY_VAR = 1.0
 
 
 class LoopClosureConfig(StrictModel):
-    mode: Literal["none", "manual", "auto"] = "none"
+    mode: Literal["none", "manual", "auto"] = Field(
+        "none", description="'none': odometry-only pose graph; 'manual': close the keyframe pairs given in "
+        "manual_pairs / manual_stamps_s (after the whole trajectory); 'auto': search candidates near every new "
+        "keyframe and verify them (alignment success, entropy ratio, chi-square consistency).")
     manual_pairs: list[tuple[int, int]] = Field(
         default_factory=list, description="Keyframe index pairs (earlier, later) to close; negative "
         "indices count from the end (-1 = the last keyframe).")
@@ -55,15 +58,32 @@ class LoopClosureConfig(StrictModel):
         default_factory=list, description="Timestamp pairs; each matched to the nearest keyframe.")
     manual_stamps_relative: bool = Field(
         False, description="manual_stamps_s are seconds after the first keyframe's stamp (not absolute).")
-    stamp_tolerance_s: float = 0.1  # a manual timestamp must be this close to a keyframe's stamp
-    max_distance_m: float = 0.5  # candidate search radius around the current keyframe position
-    max_angle_deg: float = 30.0  # max angle between the optical axes (camera z) of the two keyframes
-    skip_recent: int = 10  # the most recent keyframes (odometry neighbours) are never candidates
-    max_candidates: int = 3  # per keyframe, nearest first
-    entropy_ratio_min: float = 0.9  # DVO-SLAM's threshold
-    consistency_chi2: float = CHI2_6DOF_999
-    odometry_cov_scale: float = 1.0  # inflates the odometry covariance (frontends are optimistic)
-    verify_manual: bool = False  # run the quality/consistency tests on manual closures too
+    stamp_tolerance_s: float = Field(
+        0.1, description="A manual_stamps_s entry must be within this of its nearest keyframe's stamp, "
+        "otherwise a config error [s].")
+    max_distance_m: float = Field(
+        0.5, description="Auto mode: candidate search radius between keyframe positions in the current "
+        "world-frame estimate [m].")
+    max_angle_deg: float = Field(
+        30.0, description="Auto mode: maximum angle between the optical axes (camera z in the world frame) "
+        "of the two keyframes [deg].")
+    skip_recent: int = Field(
+        10, description="Auto mode: the most recent keyframes (odometry neighbours) before the current one "
+        "are never candidates [keyframes].")
+    max_candidates: int = Field(3, description="Auto mode: candidates verified per keyframe, nearest first.")
+    entropy_ratio_min: float = Field(
+        0.9, description="Quality test: accept a closure only if the entropy ratio H(closure) / H(odometry "
+        "of the later keyframe) reaches this (DVO-SLAM's threshold; dimensionless).")
+    consistency_chi2: float = Field(
+        CHI2_6DOF_999, description="Consistency test: maximum Mahalanobis distance squared of the closure's "
+        "disagreement with the current estimate, under the compounded odometry plus closure covariance "
+        "(default: chi-square 6 dof, 99.9 %).")
+    odometry_cov_scale: float = Field(
+        1.0, description="Factor on the odometry covariance compounded in the consistency test (> 1 when "
+        "the frontend's covariances are optimistic).")
+    verify_manual: bool = Field(
+        False, description="Also run the quality and consistency tests on manual closures (false: only "
+        "alignment success is required).")
 
 
 @dataclass

@@ -29,14 +29,26 @@ SOLVERS: tuple[str, ...] = ("gauss-newton", "gtsam-lm", "gtsam-isam2")
 
 
 class PGOConfig(StrictModel):
-    solver: Solver = "gauss-newton"
-    gauss_newton: GaussNewtonConfig = Field(default_factory=GaussNewtonConfig)
-    gtsam_lm: GtsamLMConfig = Field(default_factory=GtsamLMConfig)
-    isam2: Isam2Config = Field(default_factory=Isam2Config)
-    robust_kernel: Literal["none", "huber", "cauchy"] = "none"  # applied to every solver
-    robust_threshold: float = 1.345  # Mahalanobis-distance units
-    robust_on: Literal["loops", "all"] = "loops"  # edges the kernel applies to
-    marginals: bool = False  # marginal covariances of the poses (GTSAM solvers)
+    solver: Solver = Field(
+        "gauss-newton", description="'gauss-newton': our sparse Gauss-Newton on SE(3); 'gtsam-lm': GTSAM "
+        "Levenberg-Marquardt (batch); 'gtsam-isam2': GTSAM iSAM2 (incremental). In an RGB-D estimator it is "
+        "set from the estimator's `kind`.")
+    gauss_newton: GaussNewtonConfig = Field(
+        default_factory=GaussNewtonConfig, description="Settings of the 'gauss-newton' solver.")
+    gtsam_lm: GtsamLMConfig = Field(default_factory=GtsamLMConfig, description="Settings of the 'gtsam-lm' solver.")
+    isam2: Isam2Config = Field(default_factory=Isam2Config, description="Settings of the 'gtsam-isam2' solver.")
+    robust_kernel: Literal["none", "huber", "cauchy"] = Field(
+        "none", description="Robust loss on the edges, for every solver (replaces the solver sections' own "
+        "robust_* keys): 'none' = plain least squares, 'huber' or 'cauchy' (GTSAM's mEstimator losses).")
+    robust_threshold: float = Field(
+        1.345, description="Robust kernel parameter k, in units of the edge's Mahalanobis distance "
+        "(dimensionless).")
+    robust_on: Literal["loops", "all"] = Field(
+        "loops", description="Edges the robust kernel applies to: 'loops' = loop-closure edges only "
+        "(odometry stays Gaussian), 'all' = every edge.")
+    marginals: bool = Field(
+        False, description="Also compute marginal pose covariances with GTSAM's Marginals (world-frame left "
+        "perturbation, [v; w]) into the solver result; not part of the RGB-D run outputs.")
 
 
 @dataclass

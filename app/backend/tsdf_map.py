@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+from pydantic import Field
 
 from app.config.base import StrictModel
 
@@ -30,22 +31,27 @@ TOP_VIEW_MAX_POINTS = 150_000
 
 
 class TSDFMapConfig(StrictModel):
-    voxel_length_m: float = 0.01
-    sdf_trunc_m: float = 0.04  # truncation distance of the signed distance (~4 voxels)
-    depth_trunc_m: float = 4.0  # depth beyond this is ignored
-    # voxels with integration weight not above this are not extracted (open3d compares strictly:
-    # 1.0 drops everything seen by one frame only); 0.5 keeps single observations
-    min_weight: float = 0.5
-    block_resolution: int = 8  # voxels per block edge (tensor VoxelBlockGrid)
-    # initial hash-map capacity in blocks (Open3D grows it on demand); memory is allocated up front:
-    # block_count * block_resolution^3 * 5 floats (4000 * 512 * 20 B = 41 MB)
-    block_count: int = 4000
-    keyframe_stride: int = 1  # integrate every n-th keyframe
-    cloud_voxel_m: float = 0.01  # point-cloud downsampling voxel (0: none)
-    top_view_plane: Literal["xy", "xz", "yz"] = "xy"  # the ground plane of the world frame
-    top_view_dpi: int = 110
-    top_view_point_size: float = 2.0  # matplotlib marker area [pt^2]
-    seed: int = 0  # subsampling of the points drawn in the top view
+    voxel_length_m: float = Field(0.01, description="TSDF voxel edge length [m].")
+    sdf_trunc_m: float = Field(
+        0.04, description="Truncation distance of the signed distance [m] (~4 voxels).")
+    depth_trunc_m: float = Field(4.0, description="Depth beyond this is not integrated [m].")
+    min_weight: float = Field(
+        0.5, description="Voxels whose integration weight is not above this are not extracted (Open3D compares "
+        "strictly: 1.0 drops everything seen by one frame only; 0.5 keeps single observations).")
+    block_resolution: int = Field(8, description="Voxels per block edge of the tensor VoxelBlockGrid.")
+    block_count: int = Field(
+        4000, description="Initial hash-map capacity in blocks (Open3D grows it on demand); allocated up front: "
+        "block_count * block_resolution^3 * 5 floats (4000 * 512 * 20 B = 41 MB).")
+    keyframe_stride: int = Field(1, description="Integrate every N-th keyframe.")
+    cloud_voxel_m: float = Field(
+        0.01, description="Voxel size for downsampling the exported point cloud [m]; 0 = no downsampling.")
+    top_view_plane: Literal["xy", "xz", "yz"] = Field(
+        "xy", description="World-frame plane the top-view PNG projects on (the ground plane): 'xy' looks "
+        "along z, 'xz' along y, 'yz' along x.")
+    top_view_dpi: int = Field(110, description="Resolution of the top-view PNG [dots per inch].")
+    top_view_point_size: float = Field(2.0, description="Marker area of the top-view points [pt^2] (matplotlib).")
+    seed: int = Field(
+        0, description="Seed of the random subset of points drawn in the top view (at most 150000).")
 
 
 @dataclass

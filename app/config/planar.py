@@ -58,7 +58,10 @@ class PlanarSimDatasetConfig(StrictModel):
     num_steps: int = Field(200, ge=1, description="Time steps (odometry + measurements each).")
     num_landmarks: int = Field(40, ge=1, description="Landmarks placed in the world.")
     world_size_m: PositiveFloat = Field(20.0, description="Landmarks uniform in a square of this side [m].")
-    trajectory: Literal["loop", "random"] = Field("loop", description="'loop': a circuit inside the world.")
+    trajectory: Literal["loop", "random"] = Field(
+        "loop", description="'loop': counter-clockwise laps of a circle of radius 0.3 * world_size_m about the "
+        "centre (repeated laps = loop closures); 'random': heading changes of sigma 0.3 rad per step, turning "
+        "back towards the centre outside the central box.")
     speed_m_per_step: PositiveFloat = Field(0.5, description="Commanded translation per step [m].")
     sensor_range_m: PositiveFloat = Field(8.0, description="Maximum measured range [m].")
     fov_rad: Annotated[float, Field(gt=0.0, le=6.2832)] = Field(

@@ -18,7 +18,9 @@ from app.rendering.synthetic import RenderConfig
 class SyntheticDatasetConfig(StrictModel):
     """Render a TUM-format sequence along a trajectory first (cached by config hash), then load it."""
 
-    kind: Literal["synthetic"] = "synthetic"
+    kind: Literal["synthetic"] = Field(
+        "synthetic", description="Selects this dataset section: a TUM-format sequence rendered from a trajectory "
+        "(cached), then loaded like tum_rgbd.")
     trajectory: str = Field(
         "tum_rgbd/rgbd_dataset_freiburg2_desk/groundtruth.txt",
         description="TUM trajectory (camera-to-world), relative to the data root; 'builtin:orbit' = a "
@@ -31,8 +33,9 @@ class SyntheticDatasetConfig(StrictModel):
     )
     max_time_diff_s: float = Field(0.02, gt=0.0, description="rgb<->depth association window [s].")
     start: int = Field(0, ge=0, description="First rendered frame used.")
-    max_frames: int | None = Field(None, ge=1)
-    stride: int = Field(1, ge=1)
+    max_frames: int | None = Field(
+        None, ge=1, description="Use at most this many frames (counted after start and stride); null = all.")
+    stride: int = Field(1, ge=1, description="Use every N-th rendered frame from start.")
 
 
 RgbdDatasetConfig = Annotated[TumDatasetConfig | SyntheticDatasetConfig, Field(discriminator="kind")]
@@ -41,9 +44,15 @@ RgbdDatasetConfig = Annotated[TumDatasetConfig | SyntheticDatasetConfig, Field(d
 class DirectVOEstimatorConfig(StrictModel):
     """Our frame-to-keyframe direct VO (helper-3's app.frontend); alignment settings are theirs."""
 
-    kind: Literal["direct_vo"] = "direct_vo"
-    name: str = "direct_vo"
-    alignment: DirectAlignmentConfig = Field(default_factory=DirectAlignmentConfig)
+    kind: Literal["direct_vo"] = Field(
+        "direct_vo", description="Selects this section: our frame-to-keyframe direct RGB-D visual odometry "
+        "(app.frontend.vo.DirectVO), no back end.")
+    name: str = Field(
+        "direct_vo", description="The estimator's key in metrics.json and its trajectory file name "
+        "(trajectories/<name>.tum); unique per experiment.")
+    alignment: DirectAlignmentConfig = Field(
+        default_factory=DirectAlignmentConfig, description="Direct photometric (+ depth) alignment of a frame "
+        "against its reference.")
     tracking: TrackingConfig = Field(default_factory=TrackingConfig, description="Keyframe or frame-to-frame mode, "
                                      "motion prior, overlap limits.")
     keyframes: KeyframePolicyConfig | None = Field(None, description="null = the experiment's keyframes.")
@@ -74,12 +83,14 @@ class RgbdExperimentConfig(StrictModel):
     keyframes: KeyframePolicyConfig = Field(
         default_factory=KeyframePolicyConfig, description="Shared by every estimator unless it overrides it."
     )
-    estimators: list[RgbdEstimatorConfig] = Field(default_factory=_default_estimators)
+    estimators: list[RgbdEstimatorConfig] = Field(
+        default_factory=_default_estimators, description="Estimators run on the same sequence, each tagged by "
+        "`kind`: direct_vo | open3d_rgbd_odometry | pose_graph_gn | pose_graph_gtsam_lm | pose_graph_isam2.")
     initialise_from_ground_truth: bool = Field(
         True, description="Start every estimate at the ground-truth pose of the first frame (plots overlay "
         "without alignment; ATE still uses SE(3) alignment).",
     )
-    plots: RgbdPlotConfig = Field(default_factory=RgbdPlotConfig)
+    plots: RgbdPlotConfig = Field(default_factory=RgbdPlotConfig, description="Which figures are written.")
 
     @model_validator(mode="after")
     def _unique_names(self) -> RgbdExperimentConfig:

@@ -52,7 +52,9 @@ class VislamEkfConfig(StrictModel):
 
 
 class Ece276aDatasetConfig(StrictModel):
-    kind: Literal["ece276a"] = "ece276a"
+    kind: Literal["ece276a"] = Field(
+        "ece276a", description="Selects this dataset section: an ECE 276A visual-inertial .npz file (KITTI "
+        "stereo features + body velocities).")
     path: str = Field(description="The .npz file, relative to the data root.")
     ground_truth: str | None = Field(None, description="Optional KITTI odometry poses file (relative to the data root).")
     extrinsic: Literal["auto", "as_stored", "inverted"] = Field(
@@ -61,18 +63,33 @@ class Ece276aDatasetConfig(StrictModel):
 
 
 class ViSimDatasetConfig(StrictModel):
-    kind: Literal["vi_sim"] = "vi_sim"
-    duration_s: PositiveFloat = 30.0
-    camera_rate_hz: PositiveFloat = 10.0
-    imu_rate_hz: Annotated[float, Field(ge=100.0)] = 200.0
-    trajectory: Literal["generated", "file"] = "generated"
+    kind: Literal["vi_sim"] = Field(
+        "vi_sim", description="Selects this dataset section: the seeded visual-inertial simulator (KITTI-like "
+        "stereo, body velocities, raw IMU; exact ground truth; seeded by the experiment's `seed`).")
+    duration_s: PositiveFloat = Field(30.0, description="Length of the generated drive [s] ('generated' only).")
+    camera_rate_hz: PositiveFloat = Field(
+        10.0, description="Camera (and body-velocity) rate [Hz]; for 'file' with KITTI poses (no stamps), the "
+        "rate assigned to the poses.")
+    imu_rate_hz: Annotated[float, Field(ge=100.0)] = Field(
+        200.0, description="Raw IMU rate [Hz] ('generated' only); rounded to an integer multiple of "
+        "camera_rate_hz.")
+    trajectory: Literal["generated", "file"] = Field(
+        "generated", description="'generated': a smooth car-like drive (sums of sinusoids) with raw IMU; 'file': "
+        "the poses of trajectory_file as the camera frames (TUM stamps, or camera_rate_hz for KITTI poses); no raw "
+        "IMU, so no *_preint estimators.")
     trajectory_file: str | None = Field(None, description="TUM/KITTI poses (relative to the data root) for 'file'.")
-    speed_mps: PositiveFloat = 8.0
-    num_landmarks: int = Field(2000, ge=1)
-    track_length_frames: int = Field(20, ge=2)
-    max_features_per_frame: int = Field(200, ge=1)
+    speed_mps: PositiveFloat = Field(
+        8.0, description="Mean forward speed of the generated drive [m/s] (varies by +-25 %).")
+    num_landmarks: int = Field(2000, ge=1, description="Landmarks scattered left and right of the path.")
+    track_length_frames: int = Field(
+        20, ge=2, description="A landmark is observed for at most this many consecutive frames after it is first "
+        "seen; an ended track never restarts [frames].")
+    max_features_per_frame: int = Field(
+        200, ge=1, description="Observations per frame at most (live tracks first, then new ones at random).")
     sigma_px: PositiveFloat = Field(1.0, description="True pixel noise sigma [px].")
-    outlier_prob: Annotated[float, Field(ge=0.0, le=1.0)] = 0.01
+    outlier_prob: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
+        0.01, description="Probability that an observation is replaced by a random pixel (same row in both "
+        "images, positive disparity).")
     velocity_noise_mps: float = Field(0.1, ge=0.0, description="True body-velocity noise sigma [m/s] (per sample).")
     velocity_noise_radps: float = Field(0.005, ge=0.0, description="True angular-velocity noise sigma [rad/s].")
     accel_noise_density: float = Field(0.01, ge=0.0, description="Accelerometer white noise [m/s^2/sqrt(Hz)].")
@@ -108,19 +125,26 @@ class VislamGtsamConfig(StrictModel):
                                                  "update exceeds this (tangent units: rad, m).")
     relinearize_skip: int = Field(10, ge=1, description="iSAM2: check relinearisation every N updates "
                                   "(GTSAM's default 10; 1 is ~6x slower on 2020/0027).")
-    batch_max_iterations: int = Field(50, ge=1)
+    batch_max_iterations: int = Field(50, ge=1, description="Batch graphs: cap on Levenberg-Marquardt iterations.")
     compute_marginals: bool = Field(False, description="Pose marginals for NEES (slow on long runs).")
 
 
 class VislamExperimentConfig(StrictModel):
-    family: Literal["vislam"] = "vislam"
-    experiment: str
-    seed: int = 0
-    dataset: VislamDatasetConfig
-    noise: VislamNoiseConfig = VislamNoiseConfig()
-    ekf: VislamEkfConfig = VislamEkfConfig()
-    gtsam: VislamGtsamConfig = VislamGtsamConfig()
+    family: Literal["vislam"] = Field("vislam", description="Experiment family (picks this schema).")
+    experiment: str = Field(description="Name used for the run folder and reports.")
+    seed: int = Field(0, description="Seed of the simulator (dataset kind vi_sim); unused by ece276a.")
+    dataset: VislamDatasetConfig = Field(description="Tagged by `kind`: ece276a | vi_sim.")
+    noise: VislamNoiseConfig = Field(
+        VislamNoiseConfig(), description="Noise sigmas assumed by the EKFs and the GTSAM graphs (not the "
+        "simulator's).")
+    ekf: VislamEkfConfig = Field(VislamEkfConfig(), description="Settings of the EKF estimators.")
+    gtsam: VislamGtsamConfig = Field(VislamGtsamConfig(), description="Settings of the GTSAM smoothers.")
     max_features_per_frame: int | None = Field(
         None, ge=1, description="Feature subsampling for ekf_vislam and the graphs (null = all).")
     estimators: list[EstimatorName] = Field(
-        default_factory=lambda: ["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch"])
+        default_factory=lambda: ["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch"],
+        description="Estimators to run; each name is its key in metrics.json and its trajectory file name. "
+        "'dead_reckoning': integrated velocities (EKF prediction only); 'visual_mapping': EKF landmarks on the "
+        "dead-reckoned poses; 'ekf_vislam': joint pose + landmark EKF; 'isam2' / 'batch': GTSAM iSAM2 / batch LM "
+        "on the velocity-input graph; 'isam2_preint' / 'batch_preint': the same on an IMU-preintegration graph "
+        "(needs raw IMU: vi_sim).")

@@ -88,12 +88,14 @@ class DepthRegistrationConfig(StrictModel):
     keep the nearest depth per colour pixel (z-buffer); ``shift_px`` is applied afterwards if non-zero.
     """
 
-    mode: Literal["shift", "reproject"] = "shift"
+    mode: Literal["shift", "reproject"] = Field(
+        "shift", description="'shift': translate the depth image by shift_px; 'reproject': back-project with the "
+        "depth intrinsics, transform by T_c_d, project with the colour K (z-buffer), then apply shift_px.")
     shift_px: tuple[int, int] = Field((0, 0), description="(dx, dy) [px] translation of the depth image.")
-    depth_fx: float | None = Field(None, gt=0.0)
-    depth_fy: float | None = Field(None, gt=0.0)
-    depth_cx: float | None = None
-    depth_cy: float | None = None
+    depth_fx: float | None = Field(None, gt=0.0, description="Depth-camera focal length x [px]; needed by 'reproject'.")
+    depth_fy: float | None = Field(None, gt=0.0, description="Depth-camera focal length y [px]; needed by 'reproject'.")
+    depth_cx: float | None = Field(None, description="Depth-camera principal point x [px]; needed by 'reproject'.")
+    depth_cy: float | None = Field(None, description="Depth-camera principal point y [px]; needed by 'reproject'.")
     T_c_d: list[list[float]] | None = Field(
         None, description="4x4 depth-to-colour extrinsic (maps depth-camera points into the colour camera)."
     )
@@ -113,7 +115,8 @@ class DepthRegistrationConfig(StrictModel):
 
 
 class TumDatasetConfig(StrictModel):
-    kind: Literal["tum_rgbd"] = "tum_rgbd"
+    kind: Literal["tum_rgbd"] = Field(
+        "tum_rgbd", description="Selects this dataset section: a TUM RGB-D format sequence folder on disk.")
     path: str = Field(..., description="Sequence folder, relative to the data root (or absolute).")
     camera: Literal["auto", "fr1", "fr2", "fr3", "custom"] = Field(
         "auto", description="'auto' = from 'freiburgN' in the folder name; 'custom' needs fx, fy, cx, cy."
@@ -130,9 +133,12 @@ class TumDatasetConfig(StrictModel):
     max_time_diff_s: float = Field(0.02, gt=0.0, description="rgb<->depth association window [s].")
     gt_max_time_diff_s: float = Field(0.02, gt=0.0, description="Frame<->ground-truth matching window [s].")
     start: int = Field(0, ge=0, description="First associated frame used.")
-    max_frames: int | None = Field(None, ge=1)
-    stride: int = Field(1, ge=1)
-    registration: DepthRegistrationConfig | None = None
+    max_frames: int | None = Field(
+        None, ge=1, description="Use at most this many frames (counted after start and stride); null = all.")
+    stride: int = Field(1, ge=1, description="Use every N-th associated frame from start.")
+    registration: DepthRegistrationConfig | None = Field(
+        None, description="Map an unregistered depth image into the colour camera (e.g. 7-Scenes); null = "
+        "depth already registered (TUM).")
     groundtruth: str | None = Field("groundtruth.txt", description="Relative to the sequence; null = none.")
 
     @model_validator(mode="after")

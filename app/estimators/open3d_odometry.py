@@ -32,11 +32,20 @@ from app.estimators.keyframe_policy import KeyframePolicyConfig, needs_keyframe
 
 
 class Open3DOdometryConfig(StrictModel):
-    kind: Literal["open3d_rgbd_odometry"] = "open3d_rgbd_odometry"
-    name: str = "open3d"
-    backend: Literal["legacy", "tensor"] = "legacy"
-    term: Literal["color", "hybrid"] = Field("hybrid", description="Legacy Jacobian; tensor: intensity / hybrid.")
-    depth_min_m: float = Field(0.0, ge=0.0)
+    kind: Literal["open3d_rgbd_odometry"] = Field(
+        "open3d_rgbd_odometry", description="Selects this section: the Open3D RGB-D odometry peer, tracked "
+        "frame to keyframe with the shared keyframe policy.")
+    name: str = Field(
+        "open3d", description="The estimator's key in metrics.json and its trajectory file name "
+        "(trajectories/<name>.tum); unique per experiment.")
+    backend: Literal["legacy", "tensor"] = Field(
+        "legacy", description="'legacy': o3d.pipelines.odometry.compute_rgbd_odometry (~0.5 s per 640x480 pair); "
+        "'tensor': o3d.t.pipelines.odometry.rgbd_odometry_multi_scale (~40 ms), accepted only above "
+        "min_fitness.")
+    term: Literal["color", "hybrid"] = Field(
+        "hybrid", description="Residual term: 'color' = photometric only (legacy: Steinbruecker colour term; "
+        "tensor: Intensity), 'hybrid' = photometric + depth (legacy: Park et al. hybrid term; tensor: Hybrid).")
+    depth_min_m: float = Field(0.0, ge=0.0, description="Legacy backend: depth below this is not used [m].")
     depth_max_m: float = Field(4.0, gt=0.0, description="Depth truncation [m] (tensor default would be 3 m).")
     depth_diff_max_m: float = Field(0.03, gt=0.0, description="Legacy: max depth difference of a correspondence.")
     iterations_per_level: list[int] = Field([20, 10, 5], description="Coarse levels last (Open3D order: fine→coarse).")

@@ -47,16 +47,29 @@ _SOLVER = {"pose_graph_gn": "gauss-newton", "pose_graph_gtsam_lm": "gtsam-lm",
 
 
 class PoseGraphEstimatorConfig(StrictModel):
-    kind: Literal["pose_graph_gn", "pose_graph_gtsam_lm", "pose_graph_isam2"] = "pose_graph_gn"
-    name: str = "pose_graph_gn"
-    alignment: DirectAlignmentConfig = Field(default_factory=DirectAlignmentConfig)
-    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+    kind: Literal["pose_graph_gn", "pose_graph_gtsam_lm", "pose_graph_isam2"] = Field(
+        "pose_graph_gn", description="Selects this section (keyframe pose-graph SLAM on the direct VO) and its "
+        "solver: 'pose_graph_gn' = our Gauss-Newton, 'pose_graph_gtsam_lm' = GTSAM Levenberg-Marquardt, "
+        "'pose_graph_isam2' = GTSAM iSAM2 (one update per keyframe / accepted closure).")
+    name: str = Field(
+        "pose_graph_gn", description="The estimator's key in metrics.json and its trajectory file name "
+        "(trajectories/<name>.tum); unique per experiment.")
+    alignment: DirectAlignmentConfig = Field(
+        default_factory=DirectAlignmentConfig, description="Direct RGB-D alignment of the VO frontend "
+        "(each frame against its reference).")
+    tracking: TrackingConfig = Field(
+        default_factory=TrackingConfig, description="VO tracking: keyframe or frame-to-frame mode, motion "
+        "prior, overlap limits.")
     keyframes: KeyframePolicyConfig | None = Field(None, description="null = the experiment's keyframes.")
-    loop_closure: LoopClosureConfig = Field(default_factory=LoopClosureConfig)
+    loop_closure: LoopClosureConfig = Field(
+        default_factory=LoopClosureConfig, description="Loop-closure edges between keyframes: none, manual "
+        "pairs or automatic search with verification.")
     loop_alignment: DirectAlignmentConfig | None = Field(
         None, description="Alignment settings for closure candidates (null = `alignment`).")
     pgo: PGOConfig = Field(default_factory=PGOConfig, description="`solver` is set from `kind`.")
-    lost_edge_var: float = 1.0  # m^2 / rad^2 per axis for odometry edges of failed alignments
+    lost_edge_var: float = Field(
+        1.0, description="Variance per axis [m^2 / rad^2] of an odometry edge whose alignment failed (or whose "
+        "information is singular): weak, so the graph stays connected.")
     export_map: bool = Field(False, description="Fuse this estimator's keyframes into a TSDF map (mesh + "
                              "cloud PLY, top-view PNG in the report).")
     map: TSDFMapConfig = Field(default_factory=TSDFMapConfig, description="TSDF settings of the map export.")

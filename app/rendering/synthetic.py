@@ -57,22 +57,27 @@ class SceneConfig(StrictModel):
         0.4, description="Desk top above the optical-axis convergence point along up [m] (cameras circling a "
         "desk converge below its top; 0.4 m gives fr2/desk views like the real frames).")
     desk_height_m: float = Field(0.75, gt=0.2, description="Desk top above the floor [m].")
-    num_desk_objects: int = Field(10, ge=0, le=40)
-    num_floor_objects: int = Field(6, ge=0, le=40)
-    num_posters: int = Field(16, ge=0, le=40)
+    num_desk_objects: int = Field(
+        10, ge=0, le=40, description="Random solids (boxes, cylinders, spheres, cones, tori) placed on the desk "
+        "top without overlap (fewer if they do not fit).")
+    num_floor_objects: int = Field(
+        6, ge=0, le=40, description="Larger random solids on the floor, kept away from the desk and the camera "
+        "path (fewer if they do not fit).")
+    num_posters: int = Field(16, ge=0, le=40, description="Textured posters (thin boxes) spread over the four walls.")
     room_margin_m: float = Field(0.9, gt=0.2, description="Walls this far beyond the camera positions [m].")
     ceiling_height_m: float = Field(2.9, gt=1.0, description="Ceiling above the floor [m] (raised if needed).")
     up: tuple[float, float, float] | None = Field(None, description="World up direction; null = estimate.")
     centre: tuple[float, float, float] | None = Field(None, description="Desk-top centre in the world; null = "
                                                       "where the optical axes converge.")
-    shadows: bool = True
+    shadows: bool = Field(True, description="Hard shadows: a shadow ray per hit point; shadowed points get a "
+                          "quarter of the direct light.")
     ambient: float = Field(0.35, ge=0.0, le=1.0, description="Ambient share of the illumination.")
 
 
 class SensorConfig(StrictModel):
     depth_noise_k_per_m: float = Field(0.0015, ge=0.0, description="Depth noise sigma = k * z^2 [m] (Kinect ~1.5e-3).")
-    depth_min_m: float = Field(0.45, ge=0.0)
-    depth_max_m: float = Field(6.0, gt=0.0)
+    depth_min_m: float = Field(0.45, ge=0.0, description="Depth below this is missing (0 in the depth image) [m].")
+    depth_max_m: float = Field(6.0, gt=0.0, description="Depth beyond this is missing (0 in the depth image) [m].")
     grazing_max_deg: float = Field(80.0, gt=0.0, le=90.0, description="No depth beyond this incidence angle.")
     edge_rel_jump: float = Field(0.04, gt=0.0, description="Depth discontinuity: neighbour jump > this * z.")
     edge_dropout_prob: float = Field(0.6, ge=0.0, le=1.0, description="Probability of losing an edge pixel.")
@@ -85,17 +90,22 @@ class SensorConfig(StrictModel):
 
 
 class RenderConfig(StrictModel):
-    camera: Literal["fr1", "fr2", "fr3"] = "fr2"
+    camera: Literal["fr1", "fr2", "fr3"] = Field(
+        "fr2", description="Intrinsics of this TUM Freiburg Kinect colour camera (fr1, fr2 or fr3), rendered "
+        "without distortion.")
     width: int = Field(640, ge=16, le=4096, description="Intrinsics are scaled from 640x480 if different.")
-    height: int = Field(480, ge=12, le=4096)
-    fps: float = Field(30.0, gt=0.0)
+    height: int = Field(480, ge=12, le=4096, description="Image height [px]; intrinsics are scaled from 640x480.")
+    fps: float = Field(30.0, gt=0.0, description="Frame rate of the rendered sequence [Hz].")
     start_s: float = Field(0.0, ge=0.0, description="Offset from the trajectory's first stamp [s].")
     duration_s: float | None = Field(None, gt=0.0, description="null = to the end of the trajectory.")
-    seed: int = 0
-    depth_scale: float = Field(DEPTH_SCALE_TUM, gt=0.0)
+    seed: int = Field(0, description="Seeds the scene layout and textures and the per-frame sensor noise.")
+    depth_scale: float = Field(
+        DEPTH_SCALE_TUM, gt=0.0, description="Depth PNG units per metre (TUM: 5000); depth is quantised to "
+        "1/depth_scale [m].")
     supersample: Literal[1, 3] = Field(1, description="Colour rays per pixel side (anti-aliasing).")
-    scene: SceneConfig = Field(default_factory=SceneConfig)
-    sensor: SensorConfig = Field(default_factory=SensorConfig)
+    scene: SceneConfig = Field(default_factory=SceneConfig, description="Room, desk, objects and lighting.")
+    sensor: SensorConfig = Field(
+        default_factory=SensorConfig, description="Depth noise and dropout, image noise, exposure drift, motion blur.")
 
     def camera_model(self) -> TumCamera:
         """Benchmark intrinsics scaled to width x height (pixel centres at integers: c' = (c + 0.5) s - 0.5)."""

@@ -107,7 +107,9 @@ class SweepSpec(StrictModel):
     name: str | None = Field(None, description="Sweep name (default: the sweep file's stem).")
     base: str | dict[str, Any] = Field(description="Experiment config path (relative to the sweep file) or mapping.")
     set: dict[str, Any] = Field(default_factory=dict, description="Overrides applied to every run.")
-    matrix: Matrix = Field(default_factory=Matrix)
+    matrix: Matrix = Field(
+        default_factory=Matrix, description="The runs: cartesian product datasets x estimators x grid x seeds "
+        "(an empty axis contributes the base's value).")
     timeout_s: float | None = Field(600.0, gt=0, description="Per-run wall-time limit [s]; null: none.")
     retries: int = Field(1, ge=0, description="Extra attempts for a run that failed or timed out.")
 
