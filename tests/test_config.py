@@ -114,3 +114,58 @@ def test_every_reachable_config_model_forbids_unknown_keys():
     walk(SweepSpec)
     assert len(seen) > 3 * len(FAMILY_CONFIGS)  # the walk really descended into nested sections
     assert lax == []
+
+
+def _reachable_config_models():
+    """Every pydantic model reachable from the three experiment schemas and the sweep file schema (the walk of
+    app.config.docgen: nested models in field annotations, through unions, lists and Optional)."""
+    from app.config import FAMILY_CONFIGS, experiment_model
+    from app.config.docgen import _models_in
+    from app.sweep.spec import SweepSpec
+
+    seen = []
+
+    def walk(model):
+        if model in seen:
+            return
+        seen.append(model)
+        for field in model.model_fields.values():
+            for sub in _models_in(field.annotation):
+                walk(sub)
+
+    for family in FAMILY_CONFIGS:
+        walk(experiment_model(family))
+    walk(SweepSpec)
+    return seen
+
+
+# Fields of models owned by app/frontend/ that still lack a description (their owners add them; remove an
+# entry here when it gets one). Nothing outside app/frontend/ may be listed.
+FRONTEND_FIELDS_WITHOUT_DESCRIPTION = {
+    "app.frontend.direct_alignment.DirectAlignmentConfig.solver",
+    "app.frontend.direct_alignment.DirectAlignmentConfig.robust",
+}
+
+
+def test_every_reachable_config_field_has_a_description():
+    """docs/config.md explains every key: each field of each reachable model has a non-empty description."""
+    models = _reachable_config_models()
+    assert len(models) > 30  # the walk reached the nested sections (RGB-D backend, renderer, sweep matrix)
+    missing = [f"{m.__module__}.{m.__qualname__}.{name}" for m in models
+               for name, field in m.model_fields.items() if not (field.description or "").strip()]
+    assert all(k.startswith("app.frontend.") for k in FRONTEND_FIELDS_WITHOUT_DESCRIPTION)
+    assert sorted(set(missing) - FRONTEND_FIELDS_WITHOUT_DESCRIPTION) == []
+
+
+def test_docs_config_md_is_current():
+    """docs/config.md is exactly what the generator prints: regenerate with
+    `python -m app.config.docgen > docs/config.md` after changing a schema."""
+    from pathlib import Path
+
+    from app.config.docgen import generate
+
+    text = generate()
+    assert "Annotated[" not in text and "FieldInfo(" not in text  # readable types
+    assert "## Sweep file" in text
+    doc = Path(__file__).resolve().parents[1] / "docs" / "config.md"
+    assert doc.read_text() == text, "docs/config.md is stale: run `python -m app.config.docgen > docs/config.md`"
