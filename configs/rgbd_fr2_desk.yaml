@@ -24,6 +24,7 @@ estimators:
   # the keyframes nearest to these times (seconds after the first keyframe) are closed
   - kind: pose_graph_gn
     name: pg_gn_manual
+    pgo: {marginals: true}  # keyframe covariances (file) + keyframe NEES vs ground truth
     loop_closure: &manual
       mode: manual
       manual_stamps_s: [[0.6, 89.5], [5.0, 92.5]]
@@ -38,6 +39,7 @@ estimators:
      pgo: &isam2 {isam2: {relinearize_threshold: 0.001, final_updates: 10}}, loop_closure: *manual}
   - kind: pose_graph_gn
     name: pg_gn_auto
+    pgo: {marginals: true}
     loop_closure: &auto {mode: auto, odometry_cov_scale: 2500.0}
   - {kind: pose_graph_gtsam_lm, name: pg_lm_auto, loop_closure: *auto}
   - {kind: pose_graph_isam2, name: pg_isam2_auto, pgo: *isam2, loop_closure: *auto}

@@ -32,6 +32,7 @@ estimators:
   # keyframes nearest to these times (seconds after the first keyframe) are closed
   - kind: pose_graph_gn
     name: pg_gn_manual
+    pgo: {marginals: true}  # keyframe covariances (file) + keyframe NEES vs ground truth
     alignment: *align
     loop_closure: &manual
       mode: manual
@@ -51,6 +52,7 @@ estimators:
   # at x1, ~450 at x100)
   - kind: pose_graph_gn
     name: pg_gn_auto
+    pgo: {marginals: true}
     alignment: *align
     loop_closure: &auto {mode: auto, odometry_cov_scale: 2500.0}
   - {kind: pose_graph_gtsam_lm, name: pg_lm_auto, alignment: *align, loop_closure: *auto}

@@ -23,6 +23,7 @@ estimators:
     name: pg_gn_manual
     alignment: {finest_level: 0, coarsest_level: 2}
     loop_closure: {mode: manual, manual_pairs: [[0, -1]]}
+    pgo: {marginals: true}  # keyframe covariances + keyframe NEES in metrics.json
     export_map: true
     map: {voxel_length_m: 0.02, sdf_trunc_m: 0.08, block_count: 2000}
   - kind: pose_graph_gtsam_lm
@@ -33,6 +34,7 @@ estimators:
     name: pg_isam2_manual
     alignment: {finest_level: 0, coarsest_level: 2}
     loop_closure: {mode: manual, manual_pairs: [[0, -1]]}
+    pgo: {marginals: true}
   - kind: pose_graph_gn
     name: pg_gn_auto
     alignment: {finest_level: 0, coarsest_level: 2}

@@ -135,3 +135,55 @@ def test_frontend_key_separates_settings():
     assert frontend_key(pg) != frontend_key(pg.model_copy(update={"keyframes": KeyframePolicyConfig(
         max_translation_m=kf.max_translation_m * 2)}))
     assert frontend_key(pg) != frontend_key(pg, np.eye(4))  # a different start pose is another run
+
+
+# GN and iSAM2 reach the same optimum here (final errors within ISAM2_REL_TOL), so GTSAM's Marginals at
+# the two results agree closely; 1e-3 relative still catches a [w; v] vs [v; w] reordering or a
+# right-vs-left perturbation (which change entries by O(1))
+MARGINAL_REL_TOL = 1e-3
+
+
+def test_keyframe_marginals_written_and_nees_reported(short_run):
+    run, m, _ = short_run
+    covs = {}
+    for name in ("pg_gn_manual", "pg_isam2_manual"):
+        e = m["estimators"][name]
+        rows = np.loadtxt(run / "trajectories" / f"{name}_keyframe_covariances.txt", ndmin=2)
+        assert rows.shape == (e["keyframes"], 37)
+        kf_stamps = np.loadtxt(run / "trajectories" / f"{name}_keyframes.tum", ndmin=2)[:, 0]
+        np.testing.assert_array_equal(rows[:, 0], kf_stamps)
+        c = rows[:, 1:].reshape(-1, 6, 6)
+        np.testing.assert_allclose(c, np.swapaxes(c, 1, 2), rtol=1e-9, atol=1e-18)
+        assert (np.linalg.eigvalsh(c[1:]) > 0).all()  # the gauge keyframe is (nearly) fixed
+        # uncertainty grows away from the gauge along the chain, before the closure ties it back
+        assert np.trace(c[1, :3, :3]) < np.trace(c[len(c) // 2, :3, :3])
+        assert e["nees_dof"] == 6 and e["nees_poses"] == e["keyframes"] - 1
+        assert np.isfinite(e["nees_mean"]) and e["nees_mean"] > 0
+        covs[name] = c
+    scale = np.abs(covs["pg_gn_manual"]).max()
+    assert np.abs(covs["pg_gn_manual"] - covs["pg_isam2_manual"]).max() <= MARGINAL_REL_TOL * scale
+    # estimators without marginals have no NEES (null, not a made-up number)
+    assert m["estimators"]["pg_lm_manual"]["nees_mean"] is None
+    assert m["estimators"]["direct_vo"]["nees_mean"] is None
+
+
+def test_se3_left_nees_is_chi2_with_6_dof_for_sampled_errors():
+    from app.evaluation.consistency import se3_left_nees
+    from factors.se3 import exp_se3
+
+    rng = np.random.default_rng(7)
+    n = 4000
+    a = rng.normal(size=(6, 6)) * np.array([0.01] * 3 + [0.002] * 3)
+    cov = a @ a.T + 1e-8 * np.eye(6)
+    gt = np.stack([exp_se3(rng.normal(size=6)) for _ in range(n)])
+    err = rng.multivariate_normal(np.zeros(6), cov, size=n)
+    est = np.stack([exp_se3(e) @ g for e, g in zip(err, gt)])  # left perturbation of the truth
+    nees = se3_left_nees(est, gt, np.repeat(cov[None], n, axis=0))
+    assert abs(nees.mean() - 6.0) < NEES_MEAN_TOL
+    # and a covariance 4x too small (overconfident) shows as ~4x the NEES
+    assert se3_left_nees(est, gt, np.repeat(cov[None] / 4, n, axis=0)).mean() > 3.5 * 6.0
+    with pytest.raises(ValueError, match="do not match"):
+        se3_left_nees(est[:3], gt[:3], np.repeat(cov[None], 2, axis=0))
+
+
+NEES_MEAN_TOL = 0.3  # sd of the mean of 4000 chi2(6) samples is sqrt(12/4000) = 0.055: ~5 sigma

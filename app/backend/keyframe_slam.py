@@ -29,7 +29,8 @@ from pydantic import Field
 
 from app.backend import loop_closure as lc
 from app.backend.gtsam_pgo import IncrementalPoseGraph
-from app.backend.optimise import KeyframeConstraint, PGOConfig, PGOResult, optimise_keyframe_graph
+from app.backend.optimise import (KeyframeConstraint, PGOConfig, PGOResult, keyframe_marginals,
+                                  optimise_keyframe_graph)
 from app.backend.pose_graph import PoseEdge
 from app.config.base import StrictModel
 from factors import pose_graph as pgm
@@ -62,6 +63,8 @@ class KeyframeSLAMResult:
     error_at_vo: float = float("nan")  # final graph's error (no kernel) at the VO keyframe poses
     error_at_result: float = float("nan")  # ... and at the optimised poses
     extra: dict[str, Any] = field(default_factory=dict)
+    # (K', 6, 6) marginals of the keyframes in the graph at the result (left, [v; w]); pgo.marginals only
+    keyframe_covariances: np.ndarray | None = None
 
     def metrics(self) -> dict[str, Any]:
         return {"keyframes": int(len(self.keyframe_T_w_c)),
@@ -167,6 +170,10 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
     by_target: dict[int, list[KeyframeConstraint]] = {}
     for c in odo:
         by_target.setdefault(max(c.i, c.j), []).append(c)
+    want_marginals = cfg.pgo.marginals
+    # every solve without marginals (intermediate closure solves would pay for them each time); the
+    # marginals are computed once, at the result, for every solver alike (below)
+    cfg = cfg.model_copy(update={"pgo": cfg.pgo.model_copy(update={"marginals": False})})
     isam2 = cfg.pgo.solver == "gtsam-isam2"
     inc = IncrementalPoseGraph(cfg.pgo.isam2.model_copy(update={
         "robust_kernel": cfg.pgo.robust_kernel, "robust_threshold": cfg.pgo.robust_threshold,
@@ -249,6 +256,8 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
     res.error_at_vo = _graph_error(kf_init[:n_kf], constraints)
     # and at the result, without a robust kernel: comparable between solvers whatever their kernel
     res.error_at_result = _graph_error(final[:n_kf], constraints)
+    if want_marginals and n_kf:
+        res.keyframe_covariances = keyframe_marginals(final[:n_kf], constraints)
     if n_kf < len(kf_init):
         res.extra["keyframes_in_graph"] = n_kf
         res.extra["non_finite_vo_keyframes"] = int(len(kf_init) - n_kf)

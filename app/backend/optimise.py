@@ -48,7 +48,9 @@ class PGOConfig(StrictModel):
         "(odometry stays Gaussian), 'all' = every edge.")
     marginals: bool = Field(
         False, description="Also compute marginal pose covariances with GTSAM's Marginals (world-frame left "
-        "perturbation, [v; w]) into the solver result; not part of the RGB-D run outputs.")
+        "perturbation, [v; w] in m and rad). In the RGB-D pipeline: once at the result, for every solver "
+        "alike; written to trajectories/<name>_keyframe_covariances.txt and evaluated as keyframe NEES "
+        "against ground truth (metrics nees_mean, nees_median).")
 
 
 @dataclass
@@ -111,11 +113,25 @@ def optimise_keyframe_graph(keyframe_poses: Sequence[np.ndarray] | np.ndarray,
     for k in range(N)])`` gives the (N,4,4) array.
     """
     t0 = time.perf_counter()
+    res = optimise_pose_graph(keyframe_pose_graph(keyframe_poses, constraints), config)
+    res.runtime_s = max(res.runtime_s, time.perf_counter() - t0)
+    return res
+
+
+def keyframe_pose_graph(keyframe_poses: Sequence[np.ndarray] | np.ndarray,
+                        constraints: Sequence[KeyframeConstraint]) -> PoseGraph:
+    """The pose graph of keyframes ``0..N-1`` (keyframe 0 the gauge) with the given constraints."""
     graph = PoseGraph(gauge_id=0)
     for k, T in enumerate(keyframe_poses):
         graph.add_pose(k, T)
     for c in constraints:
         graph.add_edge(c.i, c.j, c.T_i_j, c.information, c.kind)
-    res = optimise_pose_graph(graph, config)
-    res.runtime_s = max(res.runtime_s, time.perf_counter() - t0)
-    return res
+    return graph
+
+
+def keyframe_marginals(keyframe_poses: np.ndarray, constraints: Sequence[KeyframeConstraint]) -> np.ndarray:
+    """(N, 6, 6) marginal covariances (world-frame left perturbation, [v; w] in m and rad) of the keyframes
+    at ``keyframe_poses`` — GTSAM's Marginals on the same graph, whichever solver produced the poses."""
+    poses = {k: np.asarray(T, dtype=float) for k, T in enumerate(keyframe_poses)}
+    cov = marginal_covariances(keyframe_pose_graph(keyframe_poses, constraints), poses)
+    return np.stack([cov[k] for k in range(len(poses))])

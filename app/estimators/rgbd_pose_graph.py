@@ -168,9 +168,15 @@ class PoseGraphSLAM(Estimator):
                      vo_frontend_key=key, loop_closure_mode=lcfg.mode, closure_key=_closure_key(self.cfg),
                      graph_initial_error=slam.error_at_vo, graph_final_error=slam.error_at_result,
                      loop_records=slam.loop_stats.records)
+        pose_covs = None
+        if slam.keyframe_covariances is not None:  # pgo.marginals: keyframe frames only, NaN elsewhere
+            pose_covs = np.full((len(vo_res.stamps_s), 6, 6), np.nan)
+            for kf, cov in zip(vo.keyframes, slam.keyframe_covariances):
+                if 0 <= kf.frame_index < len(pose_covs):
+                    pose_covs[kf.frame_index] = cov
         return EstimatorResult(
             name=self.name, kind=self.cfg.kind, stamps_s=vo_res.stamps_s, poses=slam.frame_T_w_c,
-            step_s=vo_res.step_s, runtime_s=t_vo + t_be, step_unit="frame", extra=extra)
+            step_s=vo_res.step_s, runtime_s=t_vo + t_be, pose_covs=pose_covs, step_unit="frame", extra=extra)
 
 
 def export_result_map(sequence: Any, estimator: PoseGraphSLAM, out_dir, cfg=None, name: str = "map"):

@@ -33,6 +33,7 @@ from app.estimators.rgbd_pose_graph import (  # noqa: E402 (issue 4: pose-graph 
     pose_graph_notes,
     register_vo,
 )
+from app.evaluation.consistency import se3_left_nees  # noqa: E402
 from app.evaluation.trajectory import as_se3, ate, rpe_per_second, step_stats  # noqa: E402
 from app.pipeline.base import Pipeline  # noqa: E402
 from app.progress import progress  # noqa: E402
@@ -120,7 +121,33 @@ def _drop_invalid(r: EstimatorResult, log) -> EstimatorResult:
                 "from the trajectory and the metrics", r.name, int((~ok).sum()), first, float(r.stamps_s[first]))
     r.extra["first_invalid_frame"] = first
     r.stamps_s, r.poses = np.asarray(r.stamps_s)[ok], poses[ok]
+    if r.pose_covs is not None:
+        r.pose_covs = np.asarray(r.pose_covs)[ok]
     return r
+
+
+def keyframe_nees(r: EstimatorResult, gt_stamps_s: np.ndarray, gt_T_w_c: np.ndarray) -> dict[str, Any] | None:
+    """NEES of the keyframe poses that carry a marginal covariance (pose graph with ``pgo.marginals``).
+
+    The graph's gauge is its first keyframe (fixed by a prior), so ground truth is expressed in the
+    estimate's frame through that keyframe: ``T_gt'_k = T_est_g T_gt_g^-1 T_gt_k``, and the gauge itself
+    is left out. Keyframe errors are correlated along the chain, so the mean is compared with its
+    expectation (6, the pose's dof), not with an independent-samples chi-square band.
+    """
+    if r.pose_covs is None:
+        return None
+    covs = np.asarray(r.pose_covs, dtype=float)
+    has = np.isfinite(covs).all(axis=(1, 2))
+    gt_index = {float(t): n for n, t in enumerate(np.asarray(gt_stamps_s, dtype=float))}
+    idx = [k for k in np.flatnonzero(has) if float(r.stamps_s[k]) in gt_index]
+    if len(idx) < 2:
+        return None
+    g, rest = idx[0], idx[1:]
+    gt = np.asarray(gt_T_w_c, dtype=float)[[gt_index[float(r.stamps_s[k])] for k in idx]]
+    gt_in_est = r.poses[g] @ np.linalg.inv(gt[0]) @ gt[1:]
+    nees = se3_left_nees(r.poses[rest], gt_in_est, covs[rest])
+    return {"nees_mean": float(nees.mean()), "nees_median": float(np.median(nees)),
+            "nees_dof": 6, "nees_poses": len(rest), "nees_of": "keyframes (pose-graph marginals, gauge excluded)"}
 
 
 class RgbdPipeline(Pipeline):
@@ -180,6 +207,7 @@ class RgbdPipeline(Pipeline):
                 "ate_rmse_m": None,
                 "rpe_trans_rmse_m_per_s": None,
                 "rpe_rot_rmse_deg_per_s": None,
+                "nees_mean": None,  # defined for pose graphs with pgo.marginals (keyframe NEES)
             }
             if len(data.gt_stamps_s) >= 3 and len(r.poses) >= 3:
                 a = ate(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c, align="se3")
@@ -192,6 +220,9 @@ class RgbdPipeline(Pipeline):
                           "rpe_rot_rmse_deg_per_s": None if diverged else rpe["rot_rmse_deg_per_s"],
                           "rpe_pairs": rpe["pairs"]})
                 self._aligned[r.name] = {"est": a["aligned_positions"], "ref": a["ref_positions"]}
+                consistency = keyframe_nees(r, data.gt_stamps_s, data.gt_T_w_c)
+                if consistency is not None and not diverged:
+                    m.update(consistency)
             m.update({k: v for k, v in r.extra.items() if k != "keyframe_indices"})
             estimators[r.name] = m
         dataset = dict(seq.info)
@@ -266,6 +297,21 @@ class RgbdPipeline(Pipeline):
             idx = idx[idx < r.extra.get("first_invalid_frame", len(r.stamps_s))]  # indices valid before a drop
             if len(idx):
                 self.run_folder.write_trajectory_tum(f"{r.name}_keyframes", r.stamps_s[idx], as_se3(r.poses[idx]))
+            if r.pose_covs is not None:
+                self._write_keyframe_covariances(r)
+
+    def _write_keyframe_covariances(self, r: EstimatorResult) -> None:
+        """``trajectories/<name>_keyframe_covariances.txt``: stamp + the 36 entries (row-major) of each
+        keyframe's marginal covariance, full precision."""
+        covs = np.asarray(r.pose_covs, dtype=float)
+        has = np.isfinite(covs).all(axis=(1, 2))
+        rows = np.column_stack([np.asarray(r.stamps_s, dtype=float)[has], covs[has].reshape(-1, 36)])
+        path = self.run_folder.path / "trajectories" / f"{r.name}_keyframe_covariances.txt"
+        header = ("marginal covariance of each keyframe pose T_w_c (world-frame left perturbation "
+                  "T = exp(e^) T_est, e = [v (m); w (rad)]): stamp_s then the 6x6 matrix row-major")
+        tmp = path.with_suffix(".txt.tmp")
+        np.savetxt(tmp, rows, fmt="%.17g", header=header)
+        os.replace(tmp, path)
 
     def ground_truth(self, data: RgbdData):
         if len(data.gt_stamps_s) == 0:
