@@ -34,6 +34,7 @@ factors are those of the velocity graph.
 """
 from __future__ import annotations
 
+import heapq
 import time
 from dataclasses import dataclass
 
@@ -82,6 +83,7 @@ class ViGraphParams:
     landmark_prior_sigma_m: float | None = 50.0
     factor_gate_px: float = 50.0  # drop an observation this far from the landmark's initial reprojection  # weak prior at the triangulated initial value
     compute_marginals: bool = False
+    fixed_lag_s: float = 3.0  # ViFixedLag: window length [s] (keys older than newest stamp - lag are marginalised)
     # IMU preintegration
     velocity_prior_sigma_mps: float = 0.1
     bias_prior_sigma_accel_mps2: float = 0.1
@@ -114,6 +116,11 @@ class _StereoBook:
         self.pending: dict[int, list[tuple[int, np.ndarray]]] = {}
         self.in_graph: set[int] = set()
         self.landmark_init: dict[int, np.ndarray] = {}
+        # fixed-lag window (inert for iSAM2 / batch): landmarks marginalised out of the smoother (their
+        # observations are skipped, counted in stats["obs_of_marginalised_landmarks"]) and the oldest frame
+        # still in the window (older buffered observations still triangulate, but make no factor)
+        self.gone: set[int] = set()
+        self.first_frame = 0
         self.stats = {"gated_observations": 0, "init_outliers_dropped": 0, "cheirality_skipped": 0, "single_observation_landmarks": 0, "stereo_factors": 0, "far_landmarks_skipped": 0}
 
     def factor(self, k: int, j: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
@@ -138,6 +145,9 @@ class _StereoBook:
         ok = self.usable(z)
         self.stats["cheirality_skipped"] += int((~ok).sum())
         for j, zz in zip(ids[ok].tolist(), z[ok]):
+            if j in self.gone:
+                self.stats["obs_of_marginalised_landmarks"] += 1
+                continue
             if j in self.in_graph:
                 if not self._reprojection_ok(self.landmark_init[j], T_w_i_of(k), zz):
                     self.stats["gated_observations"] += 1
@@ -187,7 +197,9 @@ class _StereoBook:
         if self.p.landmark_prior_sigma_m is not None:
             graph.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(*m_w), self.lm_prior))
         for (kk, zk), a in zip(buf, use):
-            if a:
+            if a and kk < self.first_frame:
+                self.stats["obs_outside_window_skipped"] += 1
+            elif a:
                 graph.add(self.factor(kk, j, zk))
         self.in_graph.add(j)
         del self.pending[j]
@@ -329,6 +341,16 @@ class _Builder:
         return pred.pose().matrix()
 
 
+def _isam2_params(p: ViGraphParams) -> gtsam.ISAM2Params:
+    ip = gtsam.ISAM2Params()
+    ip.setRelinearizeThreshold(p.relinearize_threshold)
+    ip.relinearizeSkip = p.relinearize_skip
+    # check only the variables whose delta this update touched (top of the Bayes tree), not all of
+    # them: the full check made every relinearize_skip-th frame cost 140-320 ms on 2020/0027
+    ip.enablePartialRelinearizationCheck = p.partial_relinearization_check
+    return ip
+
+
 class ViIsam2(Estimator):
     kind = "gtsam_isam2"
 
@@ -339,13 +361,7 @@ class ViIsam2(Estimator):
             self.kind = "gtsam_isam2_preint"
 
     def _new_isam(self) -> gtsam.ISAM2:
-        ip = gtsam.ISAM2Params()
-        ip.setRelinearizeThreshold(self.p.relinearize_threshold)
-        ip.relinearizeSkip = self.p.relinearize_skip
-        # check only the variables whose delta this update touched (top of the Bayes tree), not all of
-        # them: the full check made every relinearize_skip-th frame cost 140-320 ms on 2020/0027
-        ip.enablePartialRelinearizationCheck = self.p.partial_relinearization_check
-        return gtsam.ISAM2(ip)
+        return gtsam.ISAM2(_isam2_params(self.p))
 
     def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
         p = self.p
@@ -462,3 +478,157 @@ class ViBatch(Estimator):
         return _result(self.name, self.kind, seq, current, np.array(steps), runtime, book,
                        {"indeterminant_recoveries": recoveries, "lm_iterations": iters,
                         "final_error": float(graph.error(current))}, marg, unit="LM iteration")
+
+
+def _is_landmark(key: int) -> bool:
+    return gtsam.Symbol(key).chr() == ord("l")
+
+
+class ViFixedLag(Estimator):
+    """Fixed-lag smoother (``gtsam.IncrementalFixedLagSmoother``: iSAM2 + marginalisation of the keys older
+    than ``fixed_lag_s``) on the same graphs as ViIsam2 (``_Builder`` motion factors, ``_StereoBook``).
+
+    Key timestamps: X/V/B(k) get t_k; a landmark gets the stamp of its latest FACTOR (refreshed on every
+    frame that adds one), so it stays while it is tracked. The smoother marginalises, inside update k, every
+    key with stamp < t_k - lag; the same rule is mirrored here (a lazy heap over landmark stamps, a pointer
+    over frames) so that each leaving key's latest in-window estimate is read just before update k.
+    Observations of marginalised landmarks are skipped (``obs_of_marginalised_landmarks``); buffered
+    observations from frames that left the window still triangulate new landmarks (with the kept
+    per-frame estimates) but make no factor (``obs_outside_window_skipped``).
+    Result poses: each frame's estimate when it left the window, the final estimate for frames still in it;
+    landmarks: the final window's plus the marginalised ones' last estimates. No marginals (the full
+    graph no longer exists).
+    """
+
+    kind = "gtsam_fixed_lag"
+
+    def __init__(self, name: str, params: ViGraphParams, preintegration: bool = False) -> None:
+        super().__init__(name)
+        self.p, self.preint = params, preintegration
+        if preintegration:
+            self.kind = "gtsam_fixed_lag_preint"
+
+    def _new_smoother(self):
+        return gtsam.IncrementalFixedLagSmoother(self.p.fixed_lag_s, _isam2_params(self.p))
+
+    def _rebuild(self, old, graph, values, k: int, stamp: dict[int, float]):
+        """After a solver exception: a new smoother on the old one's window (factors incl. the marginal
+        factors, linearisation point), frame k's factors unless the failed update already holds them, and
+        weak priors on all landmarks (as ViIsam2's recovery)."""
+        old_f = old.getFactors()
+        g = gtsam.NonlinearFactorGraph()
+        for i in range(old_f.size()):
+            f = old_f.at(i)
+            if f is not None:
+                g.add(f)
+        vals = gtsam.Values(old.getLinearizationPoint())
+        if not vals.exists(X(k)):
+            g.push_back(graph)
+            vals.insert(values)
+        g.push_back(_landmark_priors(vals, self.p.fallback_landmark_sigma_m))
+        sm = self._new_smoother()
+        ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        for key in gtsam.KeyVector(vals.keys()):
+            ts[key] = stamp[key]
+        sm.update(g, vals, ts)
+        return sm
+
+    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
+        p = self.p
+        lag = p.fixed_lag_s
+        t_start = time.perf_counter()
+        seq = seq.subsample_features(p.max_features_per_frame)
+        n, t = seq.num_frames, seq.stamps_s
+        sm = self._new_smoother()
+        book = _StereoBook(seq, p)
+        book.stats.update(obs_of_marginalised_landmarks=0, obs_outside_window_skipped=0)
+        builder = _Builder(seq, p, self.preint)
+        frame_keys = (lambda kk: (X(kk), V(kk), B(kk))) if self.preint else (lambda kk: (X(kk),))
+        stamp: dict[int, float] = {}  # key -> stamp given to the smoother, for the keys in the window
+        heap: list[tuple[float, int]] = []  # (stamp, landmark id); stale entries skipped on pop
+        left_pose: dict[int, np.ndarray] = {}  # frame -> estimate when it left the window
+        lm_last: dict[int, np.ndarray] = {}  # marginalised landmark -> its last estimate
+        steps = np.zeros(n)
+        online = np.zeros((n, 4, 4))
+        recoveries = 0
+        for k in range(n):
+            ts0 = time.perf_counter()
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            if k == 0:
+                builder.initial(graph, values)
+                guess = seq.T_w_i0
+            else:
+                nav_prev = bias_prev = None
+                if self.preint:
+                    nav_prev = gtsam.NavState(sm.calculateEstimatePose3(X(k - 1)), sm.calculateEstimateVector(V(k - 1)))
+                    bias_prev = sm.calculateEstimateConstantBias(B(k - 1))
+                guess = builder.motion(k, online[k - 1], graph, values, nav_prev, bias_prev)
+            cache = {k: guess}
+
+            def pose_of(kk: int, _cache=cache) -> np.ndarray:
+                if kk not in _cache:
+                    _cache[kk] = left_pose[kk] if kk in left_pose else sm.calculateEstimatePose3(X(kk)).matrix()
+                return _cache[kk]
+
+            book.frame(k, pose_of, graph, values)
+            new_ts = gtsam.FixedLagSmootherKeyTimestampMap()
+            for key in gtsam.KeyVector(values.keys()):
+                new_ts[key] = t[k]
+            for key in graph.keyVector():  # every landmark with a factor in this frame: refreshed to t_k
+                if _is_landmark(key):
+                    new_ts[key] = t[k]
+            for key, tk in new_ts.items():
+                stamp[key] = tk
+                if _is_landmark(key):
+                    heapq.heappush(heap, (tk, gtsam.Symbol(key).index()))
+            # keys the smoother marginalises inside this update: read their latest estimates first
+            cutoff = t[k] - lag
+            leaving_frames = []
+            m = book.first_frame
+            while m < k and t[m] < cutoff:
+                leaving_frames.append((m, pose_of(m)))
+                m += 1
+            leaving_lms = []
+            while heap and heap[0][0] < cutoff:
+                tj, j = heapq.heappop(heap)
+                if stamp.get(L(j)) == tj:
+                    leaving_lms.append((j, np.asarray(sm.calculateEstimatePoint3(L(j)))))
+            try:
+                sm.update(graph, values, new_ts)
+            except RuntimeError:
+                recoveries += 1
+                sm = self._rebuild(sm, graph, values, k, stamp)
+            for mm, T in leaving_frames:
+                left_pose[mm] = T
+                for key in frame_keys(mm):
+                    del stamp[key]
+            book.first_frame = m
+            for j, mj in leaving_lms:
+                lm_last[j] = mj
+                book.gone.add(j)
+                del stamp[L(j)]
+            online[k] = sm.calculateEstimatePose3(X(k)).matrix()
+            steps[k] = time.perf_counter() - ts0
+            if on_step:
+                on_step()
+        book.finish()
+        final = sm.calculateEstimate()
+        window_keys = set(sm.timestamps().keys())
+        runtime = time.perf_counter() - t_start
+        values = gtsam.Values()
+        for k in range(n):
+            values.insert(X(k), _pose3(left_pose[k]) if k in left_pose else final.atPose3(X(k)))
+        for j in book.in_graph:
+            if final.exists(L(j)):
+                values.insert(L(j), final.atPoint3(L(j)))
+            elif j in lm_last:
+                values.insert(L(j), gtsam.Point3(*lm_last[j]))
+        res = _result(self.name, self.kind, seq, values, steps, runtime, book,
+                      {"indeterminant_recoveries": recoveries, "fixed_lag_s": lag,
+                       "marginalised_landmarks": len(book.gone), "frames_in_window_final": n - len(left_pose),
+                       # 0 unless the mirrored marginalisation rule disagrees with the smoother's window
+                       "window_key_mismatch": len(window_keys ^ set(stamp)),
+                       "online_ate_note": "poses = estimate when the frame left the window"})
+        res.extra["online_final_position_m"] = online[-1, :3, 3].tolist()
+        self.online_poses = online
+        return res
