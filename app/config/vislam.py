@@ -104,7 +104,8 @@ class ViSimDatasetConfig(StrictModel):
 
 VislamDatasetConfig = Annotated[Ece276aDatasetConfig | ViSimDatasetConfig, Field(discriminator="kind")]
 
-EstimatorName = Literal["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint"]
+EstimatorName = Literal["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint",
+                        "fixed_lag", "fixed_lag_preint"]
 
 
 class VislamGtsamConfig(StrictModel):
@@ -126,7 +127,12 @@ class VislamGtsamConfig(StrictModel):
     relinearize_skip: int = Field(10, ge=1, description="iSAM2: check relinearisation every N updates "
                                   "(GTSAM's default 10; 1 is ~6x slower on 2020/0027).")
     batch_max_iterations: int = Field(50, ge=1, description="Batch graphs: cap on Levenberg-Marquardt iterations.")
-    compute_marginals: bool = Field(False, description="Pose marginals for NEES (slow on long runs).")
+    compute_marginals: bool = Field(False, description="Pose marginals for NEES (slow on long runs; not for "
+                                    "fixed_lag*, whose full graph no longer exists).")
+    fixed_lag_s: PositiveFloat = Field(
+        3.0, description="fixed_lag / fixed_lag_preint: smoother window [s] of camera time; poses (and V, B) "
+        "older than the newest frame minus this, and landmarks without a factor for this long, are "
+        "marginalised (IncrementalFixedLagSmoother).")
 
 
 class VislamExperimentConfig(StrictModel):
@@ -147,4 +153,5 @@ class VislamExperimentConfig(StrictModel):
         "'dead_reckoning': integrated velocities (EKF prediction only); 'visual_mapping': EKF landmarks on the "
         "dead-reckoned poses; 'ekf_vislam': joint pose + landmark EKF; 'isam2' / 'batch': GTSAM iSAM2 / batch LM "
         "on the velocity-input graph; 'isam2_preint' / 'batch_preint': the same on an IMU-preintegration graph "
-        "(needs raw IMU: vi_sim).")
+        "(needs raw IMU: vi_sim); 'fixed_lag' / 'fixed_lag_preint': GTSAM incremental fixed-lag smoother "
+        "(window gtsam.fixed_lag_s) on the velocity-input / IMU-preintegration graph.")

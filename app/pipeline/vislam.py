@@ -1,4 +1,5 @@
-"""Visual-inertial SLAM pipeline: dead reckoning / visual mapping / VI-SLAM EKF vs GTSAM iSAM2 and batch."""
+"""Visual-inertial SLAM pipeline: dead reckoning / visual mapping / VI-SLAM EKF vs GTSAM iSAM2, batch and
+fixed-lag smoothing."""
 from __future__ import annotations
 
 import dataclasses
@@ -12,7 +13,7 @@ from app.datasets.vi_sim import ViSimParams, simulate
 from app.errors import ConfigError
 from app.estimators.base import Estimator, EstimatorResult
 from app.estimators.vi_ekf import DeadReckoning, ViEkfParams, ViSlamEkf, VisualMapping
-from app.estimators.vi_gtsam import ViBatch, ViGraphParams, ViIsam2
+from app.estimators.vi_gtsam import ViBatch, ViFixedLag, ViGraphParams, ViIsam2
 from app.evaluation.trajectory import ate, rpe_per_second, step_stats
 from app.pipeline.base import Pipeline
 from app.progress import progress
@@ -61,7 +62,7 @@ def graph_params(cfg: VislamExperimentConfig) -> ViGraphParams:
                          max_features_per_frame=cfg.max_features_per_frame,
                          relinearize_threshold=g.relinearize_threshold, relinearize_skip=g.relinearize_skip,
                          batch_max_iterations=g.batch_max_iterations, compute_marginals=g.compute_marginals,
-                         landmark_prior_sigma_m=n.landmark_prior_sigma_m)
+                         landmark_prior_sigma_m=n.landmark_prior_sigma_m, fixed_lag_s=g.fixed_lag_s)
 
 
 def make_estimator(name: str, cfg: VislamExperimentConfig) -> Estimator:
@@ -73,7 +74,8 @@ def make_estimator(name: str, cfg: VislamExperimentConfig) -> Estimator:
         return ViSlamEkf(name, ekf_params(cfg))
     gp = graph_params(cfg)
     return {"isam2": lambda: ViIsam2(name, gp), "batch": lambda: ViBatch(name, gp),
-            "isam2_preint": lambda: ViIsam2(name, gp, True), "batch_preint": lambda: ViBatch(name, gp, True)}[name]()
+            "isam2_preint": lambda: ViIsam2(name, gp, True), "batch_preint": lambda: ViBatch(name, gp, True),
+            "fixed_lag": lambda: ViFixedLag(name, gp), "fixed_lag_preint": lambda: ViFixedLag(name, gp, True)}[name]()
 
 
 def pose_nees(poses: np.ndarray, gt: np.ndarray, covs: np.ndarray) -> np.ndarray:
