@@ -140,3 +140,101 @@ def test_isam2_recovers_from_an_indeterminant_system_and_reports_it(monkeypatch)
 
 RECOVERY_ATE_FACTOR = 1.5    # weak landmark priors barely change the optimum (measured 0.0388 vs 0.0379 m)
 RECOVERY_ATE_SLACK_M = 0.02  # absolute slack on a ~cm-level ATE over 4 s
+
+
+# ---- fixed-lag smoother (ViFixedLag: gtsam.IncrementalFixedLagSmoother on the same graphs) ----
+
+# noise-free data as test_batch_noise_free_is_exact, 1 s window (marginalisation of poses and landmarks
+# happens): the smoother must stay on ground truth; measured 5.7e-9 m over 6 s (223 landmarks marginalised)
+FIXED_LAG_EXACT_POS_M = 1e-6
+
+
+def test_fixed_lag_noise_free_is_exact():
+    from app.estimators.vi_gtsam import ViFixedLag
+
+    seq = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
+                               velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+    r = ViFixedLag("fl", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=1.0)).run(seq)
+    assert r.extra["stereo_factors"] > 3000 and r.extra["marginalised_landmarks"] > 100
+    assert r.extra["frames_in_window_final"] < 15 and r.extra["window_key_mismatch"] == 0
+    assert np.abs(r.poses[:, :3, 3] - seq.gt_T_w_i[:, :3, 3]).max() < FIXED_LAG_EXACT_POS_M
+
+
+# A lag longer than the sequence marginalises nothing: IncrementalFixedLagSmoother then passes no ordering
+# constraints and makes the same iSAM2 updates as ViIsam2 (same params, same factors in the same order), so
+# the results agree to round-off; measured max position difference 0.0 m (both graphs, 4 s noisy sim).
+LONG_LAG_AGREE_M = 1e-9
+
+
+def test_fixed_lag_with_long_lag_equals_isam2():
+    from app.estimators.vi_gtsam import ViFixedLag, ViIsam2
+
+    seq = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
+    kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
+    for preint in (False, True):
+        fl = ViFixedLag("fl", ViGraphParams(**kw, fixed_lag_s=100.0), preint).run(seq)
+        i2 = ViIsam2("i", ViGraphParams(**kw), preint).run(seq)
+        assert fl.extra["marginalised_landmarks"] == 0 and fl.extra["frames_in_window_final"] == seq.num_frames
+        assert np.abs(fl.poses[:, :3, 3] - i2.poses[:, :3, 3]).max() < LONG_LAG_AGREE_M, preint
+
+
+# configs/vislam_sim_short.yaml (8 s, 3 s window): measured ATE DR 0.118, isam2 0.0467, fixed_lag 0.0474,
+# isam2_preint 0.0204, fixed_lag_preint 0.0173 m. Fixed-lag must remove this fraction of the DR error
+# (measured 60 %; preint 85 %) ...
+FIXED_LAG_GAIN_OVER_DR = 0.4
+# ... and stay within this factor of iSAM2 on the same graph (measured 1.015 velocity, 0.85 preint): the
+# window loses the information of marginalised landmarks re-observed later and the old poses are frozen
+# at their estimate when they left, so it may be somewhat worse, never far worse.
+FIXED_LAG_WITHIN_ISAM2 = 1.25
+
+
+def test_fixed_lag_on_short_simulation():
+    cfg = load_config(ROOT / "configs" / "vislam_sim_short.yaml")
+    seq = load_vislam_dataset(cfg, ROOT)
+    e = {n: _ate(seq, make_estimator(n, cfg).run(seq)) for n in
+         ("dead_reckoning", "isam2", "fixed_lag", "isam2_preint", "fixed_lag_preint")}
+    for fl, i2 in (("fixed_lag", "isam2"), ("fixed_lag_preint", "isam2_preint")):
+        assert e[fl] < (1 - FIXED_LAG_GAIN_OVER_DR) * e["dead_reckoning"], (fl, e)
+        assert e[fl] < FIXED_LAG_WITHIN_ISAM2 * e[i2], (fl, e)
+
+
+# 0.5 s window, tracks up to 40 frames (4 s): landmarks outlive the window many times over. A tracked
+# landmark must stay (stamp refreshed on every factor): measured 185 skipped observations of marginalised
+# landmarks (they come from gated observations, which refresh nothing, and from tracks the simulator
+# restarts) for 3705 stereo factors; stamping landmarks only at admission instead skips 2751 observations
+# and keeps only 1353 factors. ATE measured 0.028 m (the 4 s iSAM2 level), DR ~0.1 m.
+MARGINALISED_OBS_MAX_FRACTION = 0.15  # of the stereo factors (measured 0.05 with refresh, 2.0 without)
+SHORT_LAG_MAX_ATE_M = 0.06
+
+
+def test_fixed_lag_short_window_skips_marginalised_landmarks():
+    from app.estimators.vi_gtsam import ViFixedLag
+
+    seq = simulate(ViSimParams(seed=2, duration_s=5.0, num_landmarks=300, track_length_frames=40))
+    r = ViFixedLag("fl", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=0.5)).run(seq)
+    x = r.extra
+    assert x["obs_of_marginalised_landmarks"] > 0 and x["marginalised_landmarks"] > 0
+    assert x["obs_of_marginalised_landmarks"] < MARGINALISED_OBS_MAX_FRACTION * x["stereo_factors"], x
+    assert x["indeterminant_recoveries"] == 0 and x["window_key_mismatch"] == 0
+    assert np.isfinite(r.poses).all() and len(r.poses) == seq.num_frames
+    assert _ate(seq, r) < SHORT_LAG_MAX_ATE_M
+    assert len(r.landmarks) == x["landmarks_in_graph"] > x["marginalised_landmarks"]
+
+
+def test_fixed_lag_recovers_from_an_indeterminant_system(monkeypatch):
+    """As ViIsam2: a solver exception mid-run rebuilds the smoother from its window (+ weak landmark priors);
+    same tolerances as the iSAM2 test (measured ATE 0.0217 m vs 0.0210 m without the failure)."""
+    from app.estimators import vi_gtsam
+
+    seq = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
+    p = ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=1.0)
+    clean = vi_gtsam.ViFixedLag("fl", p).run(seq)
+    counter = {"updates": 0}
+    real_new = vi_gtsam.ViFixedLag._new_smoother
+    monkeypatch.setattr(vi_gtsam.ViFixedLag, "_new_smoother",
+                        lambda self: _FailingOnce(real_new(self), counter, fail_at=len(seq.stamps_s) // 2))
+    hit = vi_gtsam.ViFixedLag("fl", p).run(seq)
+    assert clean.extra["indeterminant_recoveries"] == 0 and hit.extra["indeterminant_recoveries"] == 1
+    assert hit.extra["window_key_mismatch"] == 0
+    assert np.isfinite(hit.poses).all() and len(hit.poses) == len(clean.poses)
+    assert _ate(seq, hit) < RECOVERY_ATE_FACTOR * _ate(seq, clean) + RECOVERY_ATE_SLACK_M
