@@ -22,8 +22,15 @@ warped position. The optional depth residual ``r_d = Z_t(pi(P')) - Z`` has
 
 Image gradients are central differences (one-sided at the border), interpolated bilinearly at the warped
 position, as in the TUM exercise and DVO. A warp is valid when the projected point lies inside
-``[0, W-1] x [0, H-1]`` and ``Z > MIN_DEPTH_M``; the depth term additionally needs the four target depth
-neighbours valid (> 0) and a finite depth gradient.
+``[0, W-1] x [0, H-1]``, ``Z > MIN_DEPTH_M`` and (occlusion gate, ``occl_rel_tol > 0``) none of the four
+target pixels the bilinear look-up reads has a valid depth differing from ``Z`` by more than
+``occl_rel_tol * Z``: such a pixel is occluded in the target, or its interpolated intensity mixes the
+surface with another one across a depth edge. Without the gate those pixels bias the estimate along the
+translation/rotation ambiguity (sideways translation vs rotation about the vertical axis): mixed pixels
+move with neither surface, so the images show less parallax than the depths predict, the translation is
+under-estimated and a rotation makes up the mean image shift (docs/rgbd_direct_alignment.md). Target
+pixels without depth do not gate (holes are common exactly at depth edges of real sensors). The depth term
+additionally needs the four target depth neighbours valid (> 0) and a finite depth gradient.
 
 Robust weights take the residual divided by its scale, ``x = r / sigma``:
 Huber ``w = 1 if |x| <= k else k/|x|``; Student-t ``w = (nu + 1) / (nu + x^2)`` (Kerl et al., DVO 2013).
@@ -45,6 +52,10 @@ MIN_DEPTH_M = 1e-3  # warped points closer than this (or behind the camera) are 
 # depth neighbours (two pixels apart) differing by more than this fraction of the depth = a depth edge;
 # 10 % leaves slanted surfaces (a floor seen at 60 deg from its normal at the coarsest level) usable
 DEPTH_EDGE_REL_STEP = 0.1
+# occlusion gate of the warp (see the module docstring): 5 % of the depth is ~7 sigma of Kinect noise at 5 m
+# (1.5e-3 z^2 at 1 m) and a 2.5x margin over 2 %, where the gate starts to reject good pixels (measured on the
+# synthetic fr2/desk keyframe pairs: 2 % lost one pair, 3-10 % all gave the same bias reduction)
+OCCLUSION_REL_TOL = 0.05
 
 ROBUST_NONE = 0
 ROBUST_HUBER = 1
@@ -204,9 +215,10 @@ def backproject(gray, depth, fx: float, fy: float, cx: float, cy: float):
 
 
 @njit(cache=True, parallel=True)
-def pack_target(gray, gx, gy):
-    """Interleave a target image and its gradients as ``(H, W, 4)`` float32 ``[I, gx, gy, 0]``: one bilinear
-    look-up then reads two contiguous 32-byte runs instead of twelve scattered values."""
+def pack_target(gray, gx, gy, depth):
+    """Interleave a target image, its gradients and its depth as ``(H, W, 4)`` float32 ``[I, gx, gy, Z]``:
+    one bilinear look-up (and the occlusion gate) then reads two contiguous 32-byte runs instead of sixteen
+    scattered values."""
     h, w = gray.shape
     out = np.zeros((h, w, 4), dtype=np.float32)
     for y in prange(h):
@@ -214,7 +226,22 @@ def pack_target(gray, gx, gy):
             out[y, x, 0] = gray[y, x]
             out[y, x, 1] = gx[y, x]
             out[y, x, 2] = gy[y, x]
+            out[y, x, 3] = depth[y, x]
     return out
+
+
+@njit(cache=True, inline="always", fastmath=_FASTMATH)
+def _occluded(tp, x, y, z, tol):
+    """True when one of the four target pixels around (x, y) has a valid depth (> 0) off ``z`` by more
+    than ``tol`` [m] (the occlusion gate of the module docstring)."""
+    x0 = min(int(x), tp.shape[1] - 2)
+    y0 = min(int(y), tp.shape[0] - 2)
+    for dy in range(2):
+        for dx in range(2):
+            zn = tp[y0 + dy, x0 + dx, 3]
+            if zn > 0.0 and abs(zn - z) > tol:
+                return True
+    return False
 
 
 @njit(cache=True, inline="always", fastmath=_FASTMATH)
@@ -237,7 +264,7 @@ def _bilinear3(tp, x, y):
 
 
 @njit(cache=True, inline="always", fastmath=_FASTMATH)
-def _warp_pixel(px, py, pz, ref_i, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth):
+def _warp_pixel(px, py, pz, ref_i, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth, occl_rel_tol):
     """Warp one reference point: returns ``(flag, Z', r, q0, q1, q2, rd, d0, d1, d2, X, Y)`` with
     ``q = dr/dP'`` and ``d = dr_d/dP'`` (see the module docstring); flag 0 = invalid."""
     X = T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3]
@@ -249,6 +276,8 @@ def _warp_pixel(px, py, pz, ref_i, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
     u = fx * X * iz + cx
     v = fy * Y * iz + cy
     if not (u >= 0.0 and u <= tp.shape[1] - 1.0 and v >= 0.0 and v <= tp.shape[0] - 1.0):  # rejects NaN
+        return 0, Z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, X, Y
+    if occl_rel_tol > 0.0 and _occluded(tp, u, v, Z, occl_rel_tol * Z):
         return 0, Z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, X, Y
     it, gx, gy = _bilinear3(tp, u, v)
     a = gx * fx * iz
@@ -287,12 +316,13 @@ def _jacobian_row(q0: float, q1: float, q2: float, X: float, Y: float, Z: float,
 @njit(cache=True, parallel=True)
 def warp_residuals(
     pts, ref_int, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth, r, J, rd, Jd, zw, flags,
+    occl_rel_tol=OCCLUSION_REL_TOL,
 ):
     """Warp every reference point with T, fill residuals, Jacobians and validity flags (in place).
 
     pts (N, 3) reference-camera points, ref_int (N,) their intensities; ``fx..cy`` the TARGET intrinsics;
-    tp the packed target ``[I, gx, gy]`` (:func:`pack_target`); depth_t/dzx_t/dzy_t the target depth [m]
-    and its gradients (only read when ``use_depth``). Outputs: r (N,) photometric residual, J (N, 6),
+    tp the packed target ``[I, gx, gy, Z]`` (:func:`pack_target`); depth_t/dzx_t/dzy_t the target depth [m]
+    and its gradients (only read when ``use_depth``); ``occl_rel_tol`` the occlusion gate (0 = off). Outputs: r (N,) photometric residual, J (N, 6),
     rd (N,) depth residual [m], Jd (N, 6), zw (N,) transformed depth Z' [m], flags (N,) uint8
     (FLAG_PHOTO | FLAG_DEPTH). Returns the number of pixels with a valid photometric residual.
     """
@@ -301,7 +331,7 @@ def warp_residuals(
     for i in prange(n):
         flag, Z, e, q0, q1, q2, ed, d0, d1, d2, X, Y = _warp_pixel(
             pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
-            use_depth,
+            use_depth, occl_rel_tol,
         )
         flags[i] = flag
         zw[i] = Z
@@ -350,6 +380,7 @@ def _acc_row(s, q0, q1, q2, X, Y, Z, e, ws):
 def warp_accumulate(
     pts, ref_int, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth,
     robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m, nchunks,
+    occl_rel_tol=OCCLUSION_REL_TOL,
 ):
     """Fused warp + robust weighting + normal equations in ONE pass, nothing stored per pixel.
 
@@ -372,7 +403,7 @@ def warp_accumulate(
         for i in range(c * chunk, min(n, c * chunk + chunk)):
             flag, Z, e, q0, q1, q2, ed, d0, d1, d2, X, Y = _warp_pixel(
                 pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
-                use_depth,
+                use_depth, occl_rel_tol,
             )
             if flag == 0:
                 continue

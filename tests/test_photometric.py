@@ -35,16 +35,19 @@ def _target(kind):
     depth = depth.astype(np.float32)
     gx, gy = ph.image_gradients(gray)
     dzx, dzy = ph.depth_gradients(depth)
-    return ph.pack_target(gray, gx, gy), depth, dzx, dzy
+    return ph.pack_target(gray, gx, gy, depth), depth, dzx, dzy
 
 
-def _residuals(T, pts, inten, tgt):
+def _residuals(T, pts, inten, tgt, occl_rel_tol=0.0):
+    """Stored residuals; the occlusion gate is off by default (these targets' depth is not the depth of the
+    warped points: the tests of the derivatives would lose most pixels to it)."""
     tp, depth, dzx, dzy = tgt
     n = pts.shape[0]
     r, rd, zw = np.zeros(n), np.zeros(n), np.zeros(n)
     J, Jd = np.zeros((n, 6)), np.zeros((n, 6))
     flags = np.zeros(n, np.uint8)
-    ph.warp_residuals(pts, inten, T, FX, FY, CX, CY, tp, depth, dzx, dzy, True, r, J, rd, Jd, zw, flags)
+    ph.warp_residuals(pts, inten, T, FX, FY, CX, CY, tp, depth, dzx, dzy, True, r, J, rd, Jd, zw, flags,
+                      occl_rel_tol)
     return r, J, rd, Jd, flags
 
 
@@ -123,6 +126,28 @@ def test_depth_term_needs_four_valid_neighbours():
     assert flags[0] == ph.FLAG_PHOTO
 
 
+def test_occlusion_gate_reads_the_four_bilinear_neighbours():
+    """A warped point is dropped when one of the four target pixels its bilinear look-up reads has a valid
+    depth off its own by more than ``occl_rel_tol`` (relative); target holes do not gate."""
+    gray = np.full((H_IMG, W_IMG), 0.5, np.float32)
+    gx, gy = ph.image_gradients(gray)
+    z = 2.0
+    pts = np.array([[(80.5 - CX) / FX * z, (60.5 - CY) / FY * z, z]])  # lands between pixels 80..81, 60..61
+
+    def flags_with(depth_nb, tol):
+        depth = np.full((H_IMG, W_IMG), z, np.float32)
+        depth[61, 81] = depth_nb  # one of the four neighbours
+        tgt = (ph.pack_target(gray, gx, gy, depth), depth, *ph.depth_gradients(depth))
+        return _residuals(np.eye(4), pts, np.zeros(1), tgt, occl_rel_tol=tol)[4][0]
+
+    tol = ph.OCCLUSION_REL_TOL
+    assert flags_with(z * (1 - 2 * tol), tol) == 0  # a nearer surface there: occluded / mixed pixel
+    assert flags_with(z * (1 + 2 * tol), tol) == 0  # a farther surface there: mixed pixel across an edge
+    assert flags_with(z * (1 + 0.5 * tol), tol) & ph.FLAG_PHOTO  # within the tolerance (noise, slant)
+    assert flags_with(0.0, tol) == ph.FLAG_PHOTO  # a hole gates nothing (the depth term needs all four)
+    assert flags_with(z * (1 - 2 * tol), 0.0) & ph.FLAG_PHOTO  # gate off
+
+
 def _rho_huber(x, k):
     return np.where(np.abs(x) <= k, 0.5 * x**2, k * np.abs(x) - 0.5 * k**2)
 
@@ -166,7 +191,7 @@ def test_normal_equations_fused_equals_stored():
     for kind, param in ((ph.ROBUST_NONE, 0.0), (ph.ROBUST_HUBER, 1.345), (ph.ROBUST_STUDENT_T, 5.0)):
         stored = ph.accumulate_normal_equations(r, J, rd, Jd, zw, flags, kind, param, 0.1, 0.5, 0.01, 7)
         fused = ph.warp_accumulate(pts, inten, T, FX, FY, CX, CY, tp, depth, dzx, dzy, True,
-                                   kind, param, 0.1, 0.5, 0.01, 3)
+                                   kind, param, 0.1, 0.5, 0.01, 3, 0.0)
         for a, b in zip(stored, fused):
             np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10)
         # against a plain numpy computation

@@ -66,6 +66,11 @@ class DirectAlignmentConfig(StrictModel):
     student_t_nu: float = Field(5.0, gt=0.0, description="Student-t degrees of freedom (DVO: 5).")
     scale_max_iterations: int = Field(20, ge=1, description="Student-t scale fixed-point iterations.")
     scale_rel_tol: float = Field(1e-3, gt=0.0, description="Student-t scale convergence (relative variance).")
+    occlusion_rel_tol: float = Field(
+        ph.OCCLUSION_REL_TOL, ge=0.0, description="Occlusion gate: a warped pixel is dropped when a target "
+        "pixel its bilinear look-up reads has a valid depth off the warped depth by more than this fraction "
+        "(occluded, or mixing two surfaces across a depth edge); 0 = off (biased: docs/rgbd_direct_alignment.md).",
+    )
     depth_term: bool = Field(False, description="Add the geometric residual Z_t(pi(T P)) - [T P]_z.")
     depth_weight: float = Field(1.0, ge=0.0, description="Weight of the depth term (after normalisation).")
     depth_sigma_m: float = Field(
@@ -238,7 +243,7 @@ class _LevelProblem:
         fx, fy, cx, cy = self.intr
         count = ph.warp_residuals(
             pts, inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy, self.cfg.depth_term,
-            r, J, rd, Jd, zw, flags,
+            r, J, rd, Jd, zw, flags, self.cfg.occlusion_rel_tol,
         )
         return r, J, rd, Jd, zw, flags, count
 
@@ -277,7 +282,7 @@ class _LevelProblem:
             H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
                 self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
                 cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
-                self.nchunks,
+                self.nchunks, cfg.occlusion_rel_tol,
             )
         if n_photo > 0 and self.sigma <= 0.0:
             self.sigma = sigma  # both scales are frozen for the rest of the level

@@ -103,10 +103,10 @@ class PyramidLevel:
 
     @property
     def packed(self) -> np.ndarray:
-        """``(H, W, 4)`` float32 ``[I, gx, gy, 0]``: the layout the alignment kernels read as target."""
+        """``(H, W, 4)`` float32 ``[I, gx, gy, Z]``: the layout the alignment kernels read as target."""
         if self._packed is None:
             gx, gy = self.gradients
-            self._packed = pack_target(self.gray, gx, gy)
+            self._packed = pack_target(self.gray, gx, gy, self.depth)
         return self._packed
 
     @property
