@@ -1,5 +1,6 @@
 """GTSAM smoothers on the simulator: exact without noise, no depth-selection bias, IMU integration order,
 and the issue's ordering (smoother < EKF < dead reckoning) on the short simulated config."""
+import dataclasses
 from pathlib import Path
 
 import gtsam
@@ -198,22 +199,32 @@ def test_fixed_lag_on_short_simulation():
         assert e[fl] < FIXED_LAG_WITHIN_ISAM2 * e[i2], (fl, e)
 
 
-# 0.5 s window, tracks up to 40 frames (4 s): landmarks outlive the window many times over. A tracked
-# landmark must stay (stamp refreshed on every factor): measured 185 skipped observations of marginalised
-# landmarks (they come from gated observations, which refresh nothing, and from tracks the simulator
-# restarts) for 3705 stereo factors; stamping landmarks only at admission instead skips 2751 observations
-# and keeps only 1353 factors. ATE measured 0.028 m (the 4 s iSAM2 level), DR ~0.1 m.
-MARGINALISED_OBS_MAX_FRACTION = 0.15  # of the stereo factors (measured 0.05 with refresh, 2.0 without)
-SHORT_LAG_MAX_ATE_M = 0.06
+# 0.5 s window, tracks up to 40 frames (4 s): landmarks outlive the window many times over, and every
+# even-id landmark is hidden for frames 20-27 (0.8 s > lag): those still in the window are marginalised and
+# then re-observed. A tracked landmark must stay (stamp refreshed on every observation): measured 307
+# skipped observations of marginalised landmarks for 3291 stereo factors; stamping landmarks only at
+# admission instead skips 2476 and keeps 1342 factors. ATE measured 0.022 m (DR ~0.1 m).
+MARGINALISED_OBS_MIN = 100            # the hidden landmarks alone give ~300 (measured 307)
+MARGINALISED_OBS_MAX_FRACTION = 0.15  # of the stereo factors (measured 0.093 with refresh, 1.8 without)
+SHORT_LAG_MAX_ATE_M = 0.06            # ~2.5x the measured 0.022 m, half the DR error
+
+
+def _hide_even_ids(seq, k0: int, k1: int):
+    ids, zs = [], []
+    for k, (i, z) in enumerate(zip(seq.obs_ids, seq.obs_z)):
+        keep = (i % 2 == 1) if k0 <= k < k1 else np.ones(len(i), bool)
+        ids.append(i[keep])
+        zs.append(z[keep])
+    return dataclasses.replace(seq, obs_ids=ids, obs_z=zs)
 
 
 def test_fixed_lag_short_window_skips_marginalised_landmarks():
     from app.estimators.vi_gtsam import ViFixedLag
 
-    seq = simulate(ViSimParams(seed=2, duration_s=5.0, num_landmarks=300, track_length_frames=40))
+    seq = _hide_even_ids(simulate(ViSimParams(seed=2, duration_s=5.0, num_landmarks=300, track_length_frames=40)), 20, 28)
     r = ViFixedLag("fl", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=0.5)).run(seq)
     x = r.extra
-    assert x["obs_of_marginalised_landmarks"] > 0 and x["marginalised_landmarks"] > 0
+    assert x["obs_of_marginalised_landmarks"] > MARGINALISED_OBS_MIN and x["marginalised_landmarks"] > 0, x
     assert x["obs_of_marginalised_landmarks"] < MARGINALISED_OBS_MAX_FRACTION * x["stereo_factors"], x
     assert x["indeterminant_recoveries"] == 0 and x["window_key_mismatch"] == 0
     assert np.isfinite(r.poses).all() and len(r.poses) == seq.num_frames

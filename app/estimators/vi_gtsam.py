@@ -21,7 +21,8 @@ Velocity-input graph (identical information to the EKF):
   skipped as too far is retried with its next observations; ``far_landmarks_skipped`` counts attempts);
   ``observation_max_depth_m`` restores the per-observation cut (real-data configs, as an outlier filter).
 - iSAM2: one update per frame; batch: Levenberg-Marquardt on the full graph from the dead-reckoning
-  + triangulation initial values.
+  + triangulation initial values; fixed-lag (``ViFixedLag``): the same per-frame updates into a
+  ``gtsam.IncrementalFixedLagSmoother`` that marginalises keys older than ``fixed_lag_s``.
 If GTSAM throws (IndeterminantLinearSystemException and similar arrive as RuntimeError), the run is
 not aborted: weak priors (``fallback_landmark_sigma_m``) are added on all landmarks, the solver is
 rebuilt, the event is counted in ``extra["indeterminant_recoveries"]``.
@@ -488,8 +489,8 @@ class ViFixedLag(Estimator):
     """Fixed-lag smoother (``gtsam.IncrementalFixedLagSmoother``: iSAM2 + marginalisation of the keys older
     than ``fixed_lag_s``) on the same graphs as ViIsam2 (``_Builder`` motion factors, ``_StereoBook``).
 
-    Key timestamps: X/V/B(k) get t_k; a landmark gets the stamp of its latest FACTOR (refreshed on every
-    frame that adds one), so it stays while it is tracked. The smoother marginalises, inside update k, every
+    Key timestamps: X/V/B(k) get t_k; a landmark gets the stamp of its latest observation (refreshed on
+    every frame that observes it, also when the observation is gated out), so it stays while it is tracked. The smoother marginalises, inside update k, every
     key with stamp < t_k - lag; the same rule is mirrored here (a lazy heap over landmark stamps, a pointer
     over frames) so that each leaving key's latest in-window estimate is read just before update k.
     Observations of marginalised landmarks are skipped (``obs_of_marginalised_landmarks``); buffered
@@ -574,9 +575,9 @@ class ViFixedLag(Estimator):
             new_ts = gtsam.FixedLagSmootherKeyTimestampMap()
             for key in gtsam.KeyVector(values.keys()):
                 new_ts[key] = t[k]
-            for key in graph.keyVector():  # every landmark with a factor in this frame: refreshed to t_k
-                if _is_landmark(key):
-                    new_ts[key] = t[k]
+            for j in seq.obs_ids[k].tolist():  # every landmark in the window observed now (also by an
+                if j in book.in_graph and j not in book.gone:  # observation the gate dropped): refreshed
+                    new_ts[L(j)] = t[k]
             for key, tk in new_ts.items():
                 stamp[key] = tk
                 if _is_landmark(key):
