@@ -20,7 +20,8 @@ gtsam:
   relinearize_skip: 10        # GTSAM's default; 1 made iSAM2 miss 10 Hz (p95 304 ms)
   relinearize_threshold: 1.0  # relinearise only large changes: p95 43 ms instead of 130 ms (0.5)
 max_features_per_frame: null  # all features
-estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch]
+# fixed_lag: ATE 8.66 m, 7.5 / 12.7 ms median / p95 per frame (docs/vislam.md)
+estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   # measured on this file: cartesian ATE 5.72 m (2020) / 2.28 m (2019) vs inverse depth 6.79 / 3.14 m: the real
   # error is not the simulator's Gaussian-pixel depth bias (docs/vislam.md); the real depth cut stays 80 m

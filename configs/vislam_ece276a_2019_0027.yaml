@@ -19,7 +19,8 @@ gtsam:
   huber_k: 1.345
   observation_max_depth_m: 80.0
   relinearize_skip: 10
-estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch]
+# fixed_lag: ATE 2.25 m, 0.65 ms median per frame (docs/vislam.md)
+estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   # measured on this file: cartesian ATE 5.72 m (2020) / 2.28 m (2019) vs inverse depth 6.79 / 3.14 m: the real
   # error is not the simulator's Gaussian-pixel depth bias (docs/vislam.md); the real depth cut stays 80 m

@@ -12,10 +12,11 @@ noise:
   sigma_px: 1.5   # filter: 1.5x the true 1 px absorbs the single-frame triangulation linearisation (tests/test_vi_ekf.py)
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.01
-estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, isam2_preint, batch_preint]
+estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag, isam2_preint, batch_preint, fixed_lag_preint]
 gtsam:
   sigma_px: 1.0            # the smoothers use the true pixel sigma (no single-frame initialisation to absorb)
   compute_marginals: true   # smoother NEES (pose marginals of the final graph)
+  fixed_lag_s: 3.0          # fixed_lag*: window [s] (no marginals for them: docs/vislam.md)
 ekf:
   # inverse-depth landmarks (default) need no depth cut; a cut on the measured depth of the initialising
   # observation is a selection bias (keeps too-near far landmarks): exact-velocity scale +0.29 % at 80 m vs +0.16 %
