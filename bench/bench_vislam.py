@@ -1,4 +1,4 @@
-"""VI-SLAM EKF and iSAM2 ms/frame (median, p95) on the 2020 0027 file with ALL features; ATE vs KITTI 07.
+"""VI-SLAM EKF, iSAM2 and fixed-lag ms/frame (median, p95) on the 2020 0027 file with ALL features; ATE vs KITTI 07.
 
 Usage: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_vislam.py [--data-root ../shared/data]
 (single-threaded BLAS: on this shared 2-core machine multi-threaded OpenBLAS is ~10x slower under load).
@@ -13,7 +13,7 @@ import numpy as np
 
 from app.datasets.ece276a import attach_kitti_ground_truth, load_ece276a
 from app.estimators.vi_ekf import DeadReckoning, ViEkfParams, ViSlamEkf
-from app.estimators.vi_gtsam import ViGraphParams, ViIsam2
+from app.estimators.vi_gtsam import ViFixedLag, ViGraphParams, ViIsam2
 from app.evaluation.trajectory import ate, step_stats
 
 DATA_RATE_HZ = 10.0
@@ -31,6 +31,7 @@ def main() -> None:
     ap.add_argument("--huber-k", type=float, default=1.345)
     ap.add_argument("--observation-max-depth", type=float, default=80.0)
     ap.add_argument("--landmark-param", default="cartesian", choices=["cartesian", "inverse_depth"])
+    ap.add_argument("--fixed-lag", type=float, default=3.0, help="fixed_lag window [s]")
     a = ap.parse_args()
     seq = load_ece276a(a.data_root / "ece276a/2020/0027.npz")
     attach_kitti_ground_truth(seq, a.data_root / "kitti_odometry/poses/07.txt")
@@ -39,9 +40,11 @@ def main() -> None:
                      landmark_param=a.landmark_param)
     gp = ViGraphParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w,
                        relinearize_skip=a.relinearize_skip, relinearize_threshold=a.relinearize_threshold,
-                       huber_k=a.huber_k, observation_max_depth_m=a.observation_max_depth)
+                       huber_k=a.huber_k, observation_max_depth_m=a.observation_max_depth,
+                       fixed_lag_s=a.fixed_lag)
     n = len(seq.gt_T_w_i)
-    for est in (DeadReckoning("dead_reckoning", ep), ViSlamEkf("ekf_vislam", ep), ViIsam2("isam2", gp)):
+    for est in (DeadReckoning("dead_reckoning", ep), ViSlamEkf("ekf_vislam", ep), ViIsam2("isam2", gp),
+                ViFixedLag("fixed_lag", gp)):
         r = est.run(seq)
         s = step_stats(r.step_s)
         e = ate(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)["rmse_m"]
