@@ -69,7 +69,16 @@ class DirectAlignmentConfig(StrictModel):
     occlusion_rel_tol: float = Field(
         ph.OCCLUSION_REL_TOL, ge=0.0, description="Occlusion gate: a warped pixel is dropped when a target "
         "pixel its bilinear look-up reads has a valid depth off the warped depth by more than this fraction "
-        "(occluded, or mixing two surfaces across a depth edge); 0 = off (biased: docs/rgbd_direct_alignment.md).",
+        "(occluded, or mixing two surfaces across a depth edge); 0 = off (biased: docs/rgbd_direct_alignment.md). "
+        "Applied on the finest occlusion_levels levels.",
+    )
+    occlusion_levels: int = Field(
+        2, ge=0, description="Number of pyramid levels, counted from the finest one aligned, where the occlusion "
+        "gate applies (coarser levels run without it). Far from the optimum — the coarse levels of a large "
+        "motion — the warped depth is off by the pose error itself, and the gate drops the pixels that would "
+        "pull the pose in (fr2/desk frames 1.2 s apart, gate on every level: pair 0->1 converged 15 cm off, "
+        "pair 1->2 failed; on the 2 finest: 1.13 and 0.80 cm). Synthetic fr2/desk VO ATE: every level 1.09 cm, "
+        "2 finest 1.22 cm, finest only 2.12 cm, no gate 3.13 cm (docs/rgbd_direct_alignment.md).",
     )
     depth_term: bool = Field(False, description="Add the geometric residual Z_t(pi(T P)) - [T P]_z.")
     depth_weight: float = Field(1.0, ge=0.0, description="Weight of the depth term (after normalisation).")
@@ -214,8 +223,10 @@ class _LevelProblem:
     evaluations run the fused one-pass kernel. The next level re-fits sigma at the improved pose.
     """
 
-    def __init__(self, ref: PyramidLevel, tgt: PyramidLevel, cfg: DirectAlignmentConfig) -> None:
+    def __init__(self, ref: PyramidLevel, tgt: PyramidLevel, cfg: DirectAlignmentConfig,
+                 occlusion_rel_tol: float) -> None:
         self.cfg = cfg
+        self.occlusion_rel_tol = occlusion_rel_tol  # this level's gate (0 = off)
         self.pts, self.inten = ref.points
         self.n_ref = self.pts.shape[0]
         self.tp = tgt.packed
@@ -243,7 +254,7 @@ class _LevelProblem:
         fx, fy, cx, cy = self.intr
         count = ph.warp_residuals(
             pts, inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy, self.cfg.depth_term,
-            r, J, rd, Jd, zw, flags, self.cfg.occlusion_rel_tol,
+            r, J, rd, Jd, zw, flags, self.occlusion_rel_tol,
         )
         return r, J, rd, Jd, zw, flags, count
 
@@ -282,7 +293,7 @@ class _LevelProblem:
             H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
                 self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
                 cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
-                self.nchunks, cfg.occlusion_rel_tol,
+                self.nchunks, self.occlusion_rel_tol,
             )
         if n_photo > 0 and self.sigma <= 0.0:
             self.sigma = sigma  # both scales are frozen for the rest of the level
@@ -345,7 +356,8 @@ def align(
         ref, tgt = ref_pyramid[lvl], target_pyramid[lvl]
         h, w = tgt.shape
         min_valid = max(12, cfg.min_valid_pixels // (4 ** (lvl - cfg.finest_level)))
-        problem = _LevelProblem(ref, tgt, cfg)
+        occl = cfg.occlusion_rel_tol if lvl - cfg.finest_level < cfg.occlusion_levels else 0.0
+        problem = _LevelProblem(ref, tgt, cfg, occl)
         iterations[lvl] = 0
         last = None
         if problem.n_ref < min_valid:
