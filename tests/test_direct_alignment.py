@@ -234,3 +234,30 @@ def test_pyramid_cli_writes_figure(tmp_path):
     assert r.exit_code == 0, r.output
     assert "640x480, 320x240, 160x120, 80x60, 40x30" in r.output
     assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"\x89PNG"
+
+
+# The real fr2/desk frames are ~1.2 s apart (22-26 cm, 7.5-8.5 deg of motion): a large-motion check of the
+# default coarse-to-fine alignment from identity. Measured 1.13 cm / 0.53 deg (0->1) and 0.80 cm / 0.81 deg
+# (1->2); with the occlusion gate on every level 0->1 ended 15 cm off and 1->2 failed. 2 cm / 1.5 deg is the
+# bound (well above the ~1 cm the successful variants reach, far below the failure modes).
+FR2_LARGE_MOTION_TOL_M, FR2_LARGE_MOTION_TOL_DEG = 0.02, 1.5
+
+
+@pytest.mark.parametrize("pair", [(0, 1), (1, 2)])
+def test_fr2_desk_large_motion_pairs_converge(pair):
+    from app.datasets.tum_rgbd import CAMERAS, interpolate_poses, read_file_list, read_tum_trajectory
+
+    root = FR1.parent / "rgbd_dataset_freiburg2_desk"
+    if not (root / "rgb.txt").is_file():
+        pytest.skip(f"fr2/desk frames not under {root} (set SLAMLAB_DATA)")
+    rgb_t, rgb_n = read_file_list(root / "rgb.txt")
+    _, dep_n = read_file_list(root / "depth.txt")
+    K = CAMERAS["fr2"].K
+    a, b = pair
+    T_gt, ok = interpolate_poses(read_tum_trajectory(root / "groundtruth.txt"), rgb_t)
+    assert ok.all()
+    res = align(_pyr(_read(root, (f"{rgb_n[a]}", f"{dep_n[a]}")), K),
+                _pyr(_read(root, (f"{rgb_n[b]}", f"{dep_n[b]}")), K), DirectAlignmentConfig())
+    assert res.success, res.reason
+    dt, dr = _errors(res.T_t_r, inv_se3(T_gt[b]) @ T_gt[a])
+    assert dt < FR2_LARGE_MOTION_TOL_M and dr < FR2_LARGE_MOTION_TOL_DEG, (dt, dr)
