@@ -139,22 +139,13 @@ def _reachable_config_models():
     return seen
 
 
-# Fields of models owned by app/frontend/ that still lack a description (their owners add them; remove an
-# entry here when it gets one). Nothing outside app/frontend/ may be listed.
-FRONTEND_FIELDS_WITHOUT_DESCRIPTION = {
-    "app.frontend.direct_alignment.DirectAlignmentConfig.solver",
-    "app.frontend.direct_alignment.DirectAlignmentConfig.robust",
-}
-
-
 def test_every_reachable_config_field_has_a_description():
     """docs/config.md explains every key: each field of each reachable model has a non-empty description."""
     models = _reachable_config_models()
     assert len(models) > 30  # the walk reached the nested sections (RGB-D backend, renderer, sweep matrix)
     missing = [f"{m.__module__}.{m.__qualname__}.{name}" for m in models
                for name, field in m.model_fields.items() if not (field.description or "").strip()]
-    assert all(k.startswith("app.frontend.") for k in FRONTEND_FIELDS_WITHOUT_DESCRIPTION)
-    assert sorted(set(missing) - FRONTEND_FIELDS_WITHOUT_DESCRIPTION) == []
+    assert missing == []
 
 
 def test_docs_config_md_is_current():

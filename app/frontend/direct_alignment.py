@@ -56,10 +56,16 @@ class DirectAlignmentConfig(StrictModel):
     rel_cost_tol: float = Field(
         1e-4, ge=0.0, description="Converged when the cost decreases by less than this fraction."
     )
-    solver: Literal["gauss_newton", "levenberg_marquardt"] = "gauss_newton"
+    solver: Literal["gauss_newton", "levenberg_marquardt"] = Field(
+        "gauss_newton", description="'gauss_newton' = full Gauss-Newton steps on the SE(3) increment; "
+        "'levenberg_marquardt' = damped steps (H + lambda diag H), rejected when the cost rises (slower, "
+        "more iterations; can help from far initial guesses).")
     lm_lambda_init: float = Field(1e-4, gt=0.0, description="LM damping: H + lambda * diag(H).")
     lm_lambda_factor: float = Field(10.0, gt=1.0, description="LM: lambda *= this on a rejected step, /= on accept.")
-    robust: Literal["none", "huber", "student_t"] = "student_t"
+    robust: Literal["none", "huber", "student_t"] = Field(
+        "student_t", description="Robust weights of the photometric (and depth) residuals (IRLS): 'none' = "
+        "least squares, 'huber' = Huber with threshold huber_k, 'student_t' = DVO's t-distribution weights "
+        "with student_t_nu degrees of freedom and a fitted scale.")
     huber_k: float = Field(
         1.345, gt=0.0, description="Huber threshold in units of the robust residual scale (1.4826 MAD)."
     )
