@@ -126,6 +126,7 @@ def test_ekf_consistent_and_beats_dead_reckoning():
 SCALE_BIAS_CARTESIAN_MIN = 0.004
 SCALE_BIAS_MAX = 0.0025
 SCALE_BIAS_RATIO = 0.4
+BIAS_SEEDS = (1, 2, 3)  # seeds 1-3 measured: Cartesian median +0.58 %, inverse depth +0.12 %
 
 
 def _sim3_scale(P, G):
@@ -138,12 +139,19 @@ def _sim3_scale(P, G):
     return float((S * np.diag(D)).sum() / A0.var(0).sum())
 
 
+@pytest.mark.slow
 def test_inverse_depth_removes_scale_bias():
-    seq = simulate(ViSimParams(seed=1, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
-                               velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+    """Medians over seeds: single realisations scatter (seeds 1..6, 12 s: Cartesian +0.20..+0.65 %, median
+    +0.53 %; inverse depth -0.38..+0.36 %, median +0.13 %)."""
     kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, max_depth_m=1e3)
-    s = {lp: _sim3_scale(ViSlamEkf("ekf", ViEkfParams(landmark_param=lp, **kw)).run(seq).poses, seq.gt_T_w_i) - 1
-         for lp in ("cartesian", "inverse_depth")}
-    assert s["cartesian"] > SCALE_BIAS_CARTESIAN_MIN, s
-    assert abs(s["inverse_depth"]) < SCALE_BIAS_MAX, s
-    assert abs(s["inverse_depth"]) < SCALE_BIAS_RATIO * s["cartesian"], s
+    s = {"cartesian": [], "inverse_depth": []}
+    for seed in BIAS_SEEDS:
+        seq = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
+                                   velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+        for lp in s:
+            s[lp].append(_sim3_scale(ViSlamEkf("ekf", ViEkfParams(landmark_param=lp, **kw)).run(seq).poses,
+                                     seq.gt_T_w_i) - 1)
+    med = {lp: float(np.median(v)) for lp, v in s.items()}
+    assert med["cartesian"] > SCALE_BIAS_CARTESIAN_MIN, s
+    assert abs(med["inverse_depth"]) < SCALE_BIAS_MAX, s
+    assert abs(med["inverse_depth"]) < SCALE_BIAS_RATIO * med["cartesian"], s

@@ -125,3 +125,23 @@ def test_simulator_velocity_sampling():
     assert err > INSTANTANEOUS_MIN_ERROR_M
     with pytest.raises(DataError):
         simulate(ViSimParams(**base, velocity_sampling="bogus"))
+
+
+def test_simulator_tracks_are_contiguous_and_never_restart():
+    """Each simulated landmark is observed in ONE contiguous run of frames, at most track_length_frames long
+    (an earlier version restarted tracks lost within the first track_length_frames frames)."""
+    from app.datasets.vi_sim import ViSimParams, simulate
+
+    p = ViSimParams(seed=4, duration_s=8.0, num_landmarks=600)
+    seq = simulate(p)
+    frames: dict[int, list[int]] = {}
+    for k, ids in enumerate(seq.obs_ids):
+        for i in ids.tolist():
+            frames.setdefault(i, []).append(k)
+    assert len(frames) > 100
+    early = 0
+    for i, ks in frames.items():
+        assert ks == list(range(ks[0], ks[0] + len(ks))), (i, ks)  # no gap: never restarted
+        assert len(ks) <= p.track_length_frames, (i, len(ks))
+        early += ks[0] < p.track_length_frames and len(ks) < p.track_length_frames
+    assert early > 0  # the case that used to restart (lost within the first frames) does occur here

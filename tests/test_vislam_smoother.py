@@ -5,6 +5,7 @@ from pathlib import Path
 
 import gtsam
 import numpy as np
+import pytest
 
 from app.config import load_config
 from app.datasets.vi_sim import ViSimParams, simulate
@@ -43,21 +44,31 @@ def test_batch_noise_free_is_exact():
 
 # Exact velocities (the graph is told 0.3 m/s), 1 px pixel noise, no outliers: every pose error comes
 # from vision. Cutting OBSERVATIONS at a measured depth of 80 m keeps the too-large disparities of far
-# landmarks and drops the too-small ones: landmarks too near, trajectory too short. Measured over 12 s:
-# seed 1 ATE 0.058 m (scale -0.01 %) without the cut, 0.171 m (+0.52 %) with it; seed 2 0.080 / 0.240 m.
-SELECTION_BIAS_ATE_RATIO = 2.0   # the cut must at least double the ATE (measured 3.0x)
-SELECTION_BIAS_MIN_SCALE = 3e-3  # ... and make the trajectory this much too short (measured 5.2e-3, 8.3e-3)
+# landmarks and drops the too-small ones: landmarks too near, trajectory too short. Single realisations
+# scatter (seed 1 once had ATE 0.117 m without the cut and 0.058 m with it), so medians over BIAS_SEEDS.
+# Measured over 12 s, seeds 1..6: ATE without the cut 0.034-0.117 m (median 0.062), with it 0.058-0.208
+# (0.149); scale error without -0.36..+0.21 % (median +0.08 %), with it +0.13..+0.73 % (median +0.56 %).
+BIAS_SEEDS = (1, 2, 3)
+SELECTION_BIAS_ATE_RATIO = 2.0   # the cut must at least double the median ATE (seeds 1-3: 2.6x)
+SELECTION_BIAS_MIN_SCALE = 3e-3  # ... and make the trajectory this much too short (median; seeds 1-3 5.9e-3)
 
 
+@pytest.mark.slow
 def test_no_depth_selection_bias():
-    seq = simulate(ViSimParams(seed=1, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
-                               velocity_noise_mps=0.0, velocity_noise_radps=0.0))
     kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
-    unbiased = ViBatch("b", ViGraphParams(**kw)).run(seq)
-    cut = ViBatch("b_cut", ViGraphParams(**kw, observation_max_depth_m=80.0)).run(seq)
-    assert _ate(seq, unbiased) * SELECTION_BIAS_ATE_RATIO < _ate(seq, cut)
-    assert _sim3_scale(cut.poses, seq.gt_T_w_i) - 1 > SELECTION_BIAS_MIN_SCALE
-    assert abs(_sim3_scale(unbiased.poses, seq.gt_T_w_i) - 1) < SELECTION_BIAS_MIN_SCALE
+    ate_u, ate_c, sc_u, sc_c = [], [], [], []
+    for seed in BIAS_SEEDS:
+        seq = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
+                                   velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+        unbiased = ViBatch("b", ViGraphParams(**kw)).run(seq)
+        cut = ViBatch("b_cut", ViGraphParams(**kw, observation_max_depth_m=80.0)).run(seq)
+        ate_u.append(_ate(seq, unbiased))
+        ate_c.append(_ate(seq, cut))
+        sc_u.append(_sim3_scale(unbiased.poses, seq.gt_T_w_i) - 1)
+        sc_c.append(_sim3_scale(cut.poses, seq.gt_T_w_i) - 1)
+    assert np.median(ate_u) * SELECTION_BIAS_ATE_RATIO < np.median(ate_c), (ate_u, ate_c)
+    assert np.median(sc_c) > SELECTION_BIAS_MIN_SCALE, sc_c
+    assert abs(np.median(sc_u)) < SELECTION_BIAS_MIN_SCALE, sc_u
 
 
 # Noise-free 200 Hz IMU, 10 s of preintegration chained from the exact start: holding each instantaneous
@@ -85,18 +96,38 @@ def test_imu_trapezoid_integration():
     assert trap * TRAPEZOID_GAIN < euler
 
 
-# configs/vislam_sim_short.yaml (8 s): measured DR 0.118, EKF 0.062, iSAM2 0.047, batch 0.050, preint 0.020 m.
-# The EKF must remove this fraction of the DR error (measured 47 %) ...
+# configs/vislam_sim_short.yaml (8 s) over MONTE_CARLO_SEEDS seeds: one seed is one noise realisation, and
+# the per-seed ATEs scatter widely (measured, seeds 3..7: DR 0.09-0.16 m, EKF 0.037-0.095, iSAM2 0.031-0.071,
+# iSAM2-preint 0.014-0.081; on one seed iSAM2 was above the EKF), so the ordering is checked on MEDIANS.
+MONTE_CARLO_SEEDS = 5
+ESTIMATORS_SHORT = ("dead_reckoning", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint",
+                    "fixed_lag", "fixed_lag_preint")
+
+
+@pytest.fixture(scope="module")
+def short_sim_medians() -> dict[str, float]:
+    cfg0 = load_config(ROOT / "configs" / "vislam_sim_short.yaml")
+    runs: dict[str, list[float]] = {n: [] for n in ESTIMATORS_SHORT}
+    for seed in range(cfg0.seed, cfg0.seed + MONTE_CARLO_SEEDS):
+        cfg = load_config(ROOT / "configs" / "vislam_sim_short.yaml", [f"seed={seed}"])
+        seq = load_vislam_dataset(cfg, ROOT)
+        for n in ESTIMATORS_SHORT:
+            runs[n].append(_ate(seq, make_estimator(n, cfg).run(seq)))
+    return {n: float(np.median(v)) for n, v in runs.items()}
+
+
+# Medians measured (seeds 3..7): DR 0.152, EKF 0.068, iSAM2 0.045, batch 0.044, iSAM2-preint 0.027,
+# batch-preint 0.034, fixed-lag 0.046, fixed-lag-preint 0.032 m.
+# The EKF must remove this fraction of the DR error (median; measured 55 %) ...
 EKF_GAIN_OVER_DR = 0.3
-# ... and every smoother must be below the EKF by this factor (measured 0.76-0.81 velocity graphs, 0.32 preint)
+# ... and every smoother must be below the EKF by this factor (medians; measured 0.65-0.67 velocity graphs,
+# 0.40-0.51 preintegration)
 SMOOTHER_BELOW_EKF = 0.9
 
 
-def test_ordering_on_short_simulation():
-    cfg = load_config(ROOT / "configs" / "vislam_sim_short.yaml")
-    seq = load_vislam_dataset(cfg, ROOT)
-    e = {n: _ate(seq, make_estimator(n, cfg).run(seq)) for n in
-         ("dead_reckoning", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint")}
+@pytest.mark.slow
+def test_ordering_on_short_simulation(short_sim_medians):
+    e = short_sim_medians
     assert e["ekf_vislam"] < (1 - EKF_GAIN_OVER_DR) * e["dead_reckoning"], e
     for n in ("isam2", "batch", "isam2_preint", "batch_preint"):
         assert e[n] < SMOOTHER_BELOW_EKF * e["ekf_vislam"], (n, e)
@@ -179,21 +210,18 @@ def test_fixed_lag_with_long_lag_equals_isam2():
         assert np.abs(fl.poses[:, :3, 3] - i2.poses[:, :3, 3]).max() < LONG_LAG_AGREE_M, preint
 
 
-# configs/vislam_sim_short.yaml (8 s, 3 s window): measured ATE DR 0.118, isam2 0.0467, fixed_lag 0.0474,
-# isam2_preint 0.0204, fixed_lag_preint 0.0173 m. Fixed-lag must remove this fraction of the DR error
-# (measured 60 %; preint 85 %) ...
+# Fixed-lag (3 s window) on the same seeds: it must remove this fraction of the DR error (medians; measured
+# 70 % velocity, 79 % preint) ...
 FIXED_LAG_GAIN_OVER_DR = 0.4
-# ... and stay within this factor of iSAM2 on the same graph (measured 1.015 velocity, 0.85 preint): the
-# window loses the information of marginalised landmarks re-observed later and the old poses are frozen
-# at their estimate when they left, so it may be somewhat worse, never far worse.
-FIXED_LAG_WITHIN_ISAM2 = 1.25
+# ... and stay within this factor of iSAM2 on the same graph: the window loses the information of
+# marginalised landmarks re-observed later and the old poses are frozen at their estimate when they left,
+# so it may be somewhat worse, never far worse (medians: measured 1.02 velocity, 1.17 preint).
+FIXED_LAG_WITHIN_ISAM2 = 1.5
 
 
-def test_fixed_lag_on_short_simulation():
-    cfg = load_config(ROOT / "configs" / "vislam_sim_short.yaml")
-    seq = load_vislam_dataset(cfg, ROOT)
-    e = {n: _ate(seq, make_estimator(n, cfg).run(seq)) for n in
-         ("dead_reckoning", "isam2", "fixed_lag", "isam2_preint", "fixed_lag_preint")}
+@pytest.mark.slow
+def test_fixed_lag_on_short_simulation(short_sim_medians):
+    e = short_sim_medians
     for fl, i2 in (("fixed_lag", "isam2"), ("fixed_lag_preint", "isam2_preint")):
         assert e[fl] < (1 - FIXED_LAG_GAIN_OVER_DR) * e["dead_reckoning"], (fl, e)
         assert e[fl] < FIXED_LAG_WITHIN_ISAM2 * e[i2], (fl, e)

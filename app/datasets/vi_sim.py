@@ -168,7 +168,12 @@ def _interval_twists(stamps: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
-    rng = np.random.default_rng(p.seed)
+    # independent streams, all from the config's seed, so that changing how one part is drawn (e.g. the
+    # feature selection) does not reshuffle the others (e.g. the velocity noise): the trajectory and the raw
+    # IMU come from the seed's own generator (as in earlier versions: the same trajectories per seed), the
+    # landmark map, the observations and the velocity noise from spawned child streams
+    rng_motion = np.random.default_rng(p.seed)
+    rng_map, rng_obs, rng_vel = (np.random.default_rng(s) for s in np.random.SeedSequence(p.seed).spawn(3))
     T_c_i = T_C_I_KITTI.copy()
     calib = KITTI_CALIB
     raw_imu = None
@@ -180,7 +185,7 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
             raise DataError("vi_sim", "imu_rate_hz must be >= camera_rate_hz")
         n_imu = (n_cam - 1) * ratio + 1
         t_imu = np.arange(n_imu) / (p.camera_rate_hz * ratio)
-        T_imu, v_w, a_w, om = _generated_trajectory(p, rng, t_imu)
+        T_imu, v_w, a_w, om = _generated_trajectory(p, rng_motion, t_imu)
         cam_idx = np.arange(n_cam) * ratio
         stamps = t_imu[cam_idx]
         T_gt = T_imu[cam_idx]
@@ -197,14 +202,14 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
         dt = 1.0 / p.imu_rate_hz
         g_w = np.array([0.0, 0.0, -p.gravity_mps2])
         f_b = np.einsum("nji,nj->ni", T_imu[:, :3, :3], a_w - g_w)
-        ba = rng.normal(0, p.accel_bias_init_mps2, 3) + np.cumsum(
-            rng.normal(0, p.accel_bias_rw_density * np.sqrt(dt), (n_imu, 3)), axis=0
+        ba = rng_motion.normal(0, p.accel_bias_init_mps2, 3) + np.cumsum(
+            rng_motion.normal(0, p.accel_bias_rw_density * np.sqrt(dt), (n_imu, 3)), axis=0
         )
-        bg = rng.normal(0, p.gyro_bias_init_radps, 3) + np.cumsum(
-            rng.normal(0, p.gyro_bias_rw_density * np.sqrt(dt), (n_imu, 3)), axis=0
+        bg = rng_motion.normal(0, p.gyro_bias_init_radps, 3) + np.cumsum(
+            rng_motion.normal(0, p.gyro_bias_rw_density * np.sqrt(dt), (n_imu, 3)), axis=0
         )
-        acc = f_b + ba + rng.normal(0, p.accel_noise_density / np.sqrt(dt), (n_imu, 3))
-        gyr = om + bg + rng.normal(0, p.gyro_noise_density / np.sqrt(dt), (n_imu, 3))
+        acc = f_b + ba + rng_motion.normal(0, p.accel_noise_density / np.sqrt(dt), (n_imu, 3))
+        gyr = om + bg + rng_motion.normal(0, p.gyro_noise_density / np.sqrt(dt), (n_imu, 3))
         raw_imu = RawImu(
             stamps_s=t_imu,
             accel_mps2=acc,
@@ -238,16 +243,17 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
 
     # landmarks: scattered left/right of the path
     n_cam = len(stamps)
-    k_anchor = rng.integers(0, n_cam, p.num_landmarks)
-    side = rng.choice([-1.0, 1.0], p.num_landmarks)
-    lateral = side * rng.uniform(*p.landmark_lateral_m, p.num_landmarks)
-    along = rng.uniform(-10.0, 40.0, p.num_landmarks)
-    height = rng.uniform(*p.landmark_height_m, p.num_landmarks)
+    k_anchor = rng_map.integers(0, n_cam, p.num_landmarks)
+    side = rng_map.choice([-1.0, 1.0], p.num_landmarks)
+    lateral = side * rng_map.uniform(*p.landmark_lateral_m, p.num_landmarks)
+    along = rng_map.uniform(-10.0, 40.0, p.num_landmarks)
+    height = rng_map.uniform(*p.landmark_height_m, p.num_landmarks)
     off_i = np.stack([along, lateral, height], axis=1)
     L = np.einsum("nij,nj->ni", T_gt[k_anchor, :3, :3], off_i) + T_gt[k_anchor, :3, 3]
 
     K_s = stereo_matrix(calib.fx_px, calib.fy_px, calib.cx_px, calib.cy_px, calib.baseline_m)
     first_seen = np.full(p.num_landmarks, -1)
+    track_ended = np.zeros(p.num_landmarks, dtype=bool)  # budget used or lost: never observed again
     obs_ids, obs_z = [], []
     n_outliers = 0
     for k in range(n_cam):
@@ -259,33 +265,35 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
         ok &= (z[:, 0] - z[:, 2]) >= p.min_disparity_px
         within = (first_seen < 0) | (k - first_seen < p.track_length_frames)
         # a track, once ended (budget used or left view), never restarts
-        ended = (first_seen >= 0) & ~within
-        ok &= ~ended
+        track_ended |= (first_seen >= 0) & ~within
+        ok &= ~track_ended
         ids = np.nonzero(ok)[0]
         # keep tracks alive first, then new ones, up to the per-frame budget
         alive = ids[first_seen[ids] >= 0]
         new = ids[first_seen[ids] < 0]
         budget = max(p.max_features_per_frame - len(alive), 0)
-        new = new[rng.permutation(len(new))[:budget]]
+        new = new[rng_obs.permutation(len(new))[:budget]]
         ids = np.sort(np.concatenate([alive[: p.max_features_per_frame], new]))
         first_seen[ids[first_seen[ids] < 0]] = k
         # landmarks that were tracked but not observed now: end their track
-        lost = (first_seen >= 0) & (first_seen < k) & within & ~np.isin(np.arange(p.num_landmarks), ids)
-        first_seen[lost] = k - p.track_length_frames  # marks as ended
-        zk = z[ids] + rng.normal(0, p.sigma_px, (len(ids), 4))
-        out = rng.random(len(ids)) < p.outlier_prob
+        lost = (first_seen >= 0) & (first_seen < k) & ~track_ended & ~np.isin(np.arange(p.num_landmarks), ids)
+        # (an earlier version marked this by moving first_seen back by track_length_frames, which went
+        # negative — "never seen" — for tracks lost in the first frames, so those tracks restarted later)
+        track_ended |= lost
+        zk = z[ids] + rng_obs.normal(0, p.sigma_px, (len(ids), 4))
+        out = rng_obs.random(len(ids)) < p.outlier_prob
         if out.any():
             n_out = int(out.sum())
             n_outliers += n_out
-            uL = rng.uniform(0, IMAGE_W_PX, n_out)
-            vL = rng.uniform(0, IMAGE_H_PX, n_out)
-            d = rng.uniform(p.min_disparity_px, 60.0, n_out)
+            uL = rng_obs.uniform(0, IMAGE_W_PX, n_out)
+            vL = rng_obs.uniform(0, IMAGE_H_PX, n_out)
+            d = rng_obs.uniform(p.min_disparity_px, 60.0, n_out)
             zk[out] = np.stack([uL, vL, uL - d, vL], axis=1)
         obs_ids.append(ids)
         obs_z.append(zk)
 
-    v_meas = v_body + rng.normal(0, p.velocity_noise_mps, v_body.shape)
-    w_meas = w_body + rng.normal(0, p.velocity_noise_radps, w_body.shape)
+    v_meas = v_body + rng_vel.normal(0, p.velocity_noise_mps, v_body.shape)
+    w_meas = w_body + rng_vel.normal(0, p.velocity_noise_radps, w_body.shape)
     return VISequence(
         name=f"vi_sim_seed{p.seed}",
         stamps_s=stamps,
