@@ -58,18 +58,16 @@ def main() -> None:
     blas = os.environ["OPENBLAS_NUM_THREADS"]
     print(f"EKF correction, {args.meas} measurements/step, {args.steps} steps per size, OPENBLAS_NUM_THREADS={blas}")
     print(f"{'n':>6} {'state':>6} {'median ms':>10} {'p95 ms':>8} {'ratio':>7}")
-    prev = None
-    for n in SIZES:
-        t = bench(n, args.steps, args.meas, args.seed) * 1e3
-        med, p95 = np.median(t), np.percentile(t, 95)
-        ratio = f"x{med / prev:.1f}" if prev else "-"
-        print(f"{n:>6} {3 + 2 * n:>6} {med:>10.3f} {p95:>8.3f} {ratio:>7}")
-        prev = med
+    _table(args)
     print("ratio = median(n) / median(previous n); n grows x4: O(n^2) -> x16, O(n^3) -> x64")
     # Peer in the same run: the covariance downdate through numpy's temporary (P -= W^T W) instead of
     # the in-place BLAS path (app/estimators/linalg.py) — what the EKF did before.
     linalg.SMALL_DIM = 1 << 30
     print("peer: numpy temporary downdate (P -= W^T @ W)")
+    _table(args)
+
+
+def _table(args: argparse.Namespace) -> None:
     prev = None
     for n in SIZES:
         t = bench(n, args.steps, args.meas, args.seed) * 1e3

@@ -9,7 +9,6 @@ import argparse
 import os
 from pathlib import Path
 
-import numpy as np
 
 from app.datasets.ece276a import attach_kitti_ground_truth, load_ece276a
 from app.estimators.vi_ekf import DeadReckoning, ViEkfParams, ViSlamEkf

@@ -300,6 +300,19 @@ class _Builder:
             values.insert(V(0), seq.v_w_i0_mps)
             values.insert(B(0), gtsam.imuBias.ConstantBias())
 
+    def step(self, k: int, smoother, online_prev: np.ndarray | None, graph, values) -> np.ndarray:
+        """Frame k's motion factors and initial values (frame 0: the priors) for an incremental smoother
+        (ISAM2 or a fixed-lag smoother: anything with calculateEstimate*); returns the pose guess."""
+        if k == 0:
+            self.initial(graph, values)
+            return self.seq.T_w_i0
+        nav_prev = bias_prev = None
+        if self.preint:
+            nav_prev = gtsam.NavState(smoother.calculateEstimatePose3(X(k - 1)),
+                                      smoother.calculateEstimateVector(V(k - 1)))
+            bias_prev = smoother.calculateEstimateConstantBias(B(k - 1))
+        return self.motion(k, online_prev, graph, values, nav_prev, bias_prev)
+
     def motion(self, k: int, T_prev: np.ndarray, graph, values, nav_prev=None, bias_prev=None) -> np.ndarray:
         """Add the factor(s) from frame k-1 to k and initial values of frame k; returns the guess T_w_i(k)."""
         seq, p = self.seq, self.p
@@ -379,16 +392,7 @@ class ViIsam2(Estimator):
         for k in range(n):
             ts = time.perf_counter()
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-            if k == 0:
-                builder.initial(graph, values)
-                guess = seq.T_w_i0
-            else:
-                nav_prev = bias_prev = None
-                if self.preint:
-                    nav_prev = gtsam.NavState(isam.calculateEstimatePose3(X(k - 1)),
-                                              isam.calculateEstimateVector(V(k - 1)))
-                    bias_prev = isam.calculateEstimateConstantBias(B(k - 1))
-                guess = builder.motion(k, online[k - 1], graph, values, nav_prev, bias_prev)
+            guess = builder.step(k, isam, online[k - 1] if k else None, graph, values)
 
             cache = {k: guess}  # one calculateEstimatePose3 per buffered frame, not per observation
 
@@ -555,15 +559,7 @@ class ViFixedLag(Estimator):
         for k in range(n):
             ts0 = time.perf_counter()
             graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-            if k == 0:
-                builder.initial(graph, values)
-                guess = seq.T_w_i0
-            else:
-                nav_prev = bias_prev = None
-                if self.preint:
-                    nav_prev = gtsam.NavState(sm.calculateEstimatePose3(X(k - 1)), sm.calculateEstimateVector(V(k - 1)))
-                    bias_prev = sm.calculateEstimateConstantBias(B(k - 1))
-                guess = builder.motion(k, online[k - 1], graph, values, nav_prev, bias_prev)
+            guess = builder.step(k, sm, online[k - 1] if k else None, graph, values)
             cache = {k: guess}
 
             def pose_of(kk: int, _cache=cache) -> np.ndarray:
