@@ -90,32 +90,6 @@ def test_every_shipped_config_validates(repo_root):
             load_config(p)
 
 
-def test_every_reachable_config_model_forbids_unknown_keys():
-    """extra="forbid" at every level (kiss-icp silently accepts nested typos): walk every model reachable
-    from each family's experiment schema and the sweep file schema."""
-    from app.config import FAMILY_CONFIGS, experiment_model
-    from app.config.docgen import _models_in
-    from app.sweep.spec import SweepSpec
-
-    seen, lax = set(), []
-
-    def walk(model):
-        if model in seen:
-            return
-        seen.add(model)
-        if model.model_config.get("extra") != "forbid":
-            lax.append(f"{model.__module__}.{model.__qualname__}")
-        for field in model.model_fields.values():
-            for sub in _models_in(field.annotation):
-                walk(sub)
-
-    for family in FAMILY_CONFIGS:
-        walk(experiment_model(family))
-    walk(SweepSpec)
-    assert len(seen) > 3 * len(FAMILY_CONFIGS)  # the walk really descended into nested sections
-    assert lax == []
-
-
 def _reachable_config_models():
     """Every pydantic model reachable from the three experiment schemas and the sweep file schema (the walk of
     app.config.docgen: nested models in field annotations, through unions, lists and Optional)."""
@@ -137,6 +111,17 @@ def _reachable_config_models():
         walk(experiment_model(family))
     walk(SweepSpec)
     return seen
+
+
+def test_every_reachable_config_model_forbids_unknown_keys():
+    """extra="forbid" at every level (kiss-icp silently accepts nested typos): every model reachable from
+    each family's experiment schema and the sweep file schema."""
+    from app.config import FAMILY_CONFIGS
+
+    models = _reachable_config_models()
+    assert len(models) > 3 * len(FAMILY_CONFIGS)  # the walk really descended into nested sections
+    lax = [f"{m.__module__}.{m.__qualname__}" for m in models if m.model_config.get("extra") != "forbid"]
+    assert lax == []
 
 
 def test_every_reachable_config_field_has_a_description():
