@@ -193,8 +193,9 @@ def test_fixed_lag_noise_free_is_exact():
 
 
 # A lag longer than the sequence marginalises nothing: IncrementalFixedLagSmoother then passes no ordering
-# constraints and makes the same iSAM2 updates as ViIsam2 (same params, same factors in the same order), so
-# the results agree to round-off; measured max position difference 0.0 m (both graphs, 4 s noisy sim).
+# constraints and makes the same iSAM2 updates as ViIsam2 (same params -- ViFixedLag uses
+# fixed_lag_relinearize_skip, so iSAM2 gets that skip --, same factors in the same order), so the results
+# agree to round-off; measured max position difference 0.0 m (both graphs, 4 s noisy sim).
 LONG_LAG_AGREE_M = 1e-9
 
 
@@ -205,7 +206,8 @@ def test_fixed_lag_with_long_lag_equals_isam2():
     kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
     for preint in (False, True):
         fl = ViFixedLag("fl", ViGraphParams(**kw, fixed_lag_s=100.0), preint).run(seq)
-        i2 = ViIsam2("i", ViGraphParams(**kw), preint).run(seq)
+        fl_skip = ViGraphParams().fixed_lag_relinearize_skip
+        i2 = ViIsam2("i", ViGraphParams(**kw, relinearize_skip=fl_skip), preint).run(seq)
         assert fl.extra["marginalised_landmarks"] == 0 and fl.extra["frames_in_window_final"] == seq.num_frames
         assert np.abs(fl.poses[:, :3, 3] - i2.poses[:, :3, 3]).max() < LONG_LAG_AGREE_M, preint
 
@@ -277,3 +279,57 @@ def test_fixed_lag_recovers_from_an_indeterminant_system(monkeypatch):
     assert hit.extra["window_key_mismatch"] == 0
     assert np.isfinite(hit.poses).all() and len(hit.poses) == len(clean.poses)
     assert _ate(seq, hit) < RECOVERY_ATE_FACTOR * _ate(seq, clean) + RECOVERY_ATE_SLACK_M
+
+
+# ---- 30 s simulator (configs/vislam_sim_preint.yaml, seed 1): batch LM flips, fixed-lag relinearisation ----
+# Batch from dead reckoning: GTSAM's default lambdaInitial 1e-5 makes LM's first step ~Gauss-Newton; it threw
+# far landmarks behind the camera, where GenericStereoFactor3D returns a constant error with a zero Jacobian
+# (they never come back): velocity graph final error 138667 (LM from the iSAM2 solution: 39667), 12 stereo
+# factors behind the camera, ATE 0.244 vs iSAM2 0.146 m; preint graph 14 factors behind, ATE 0.515 vs 0.130 m.
+# With the retry (batch_retry_lambda = 1: LM re-run from the same start with lambdaInitial 1, lower error kept):
+# error 39667, none behind, ATE 0.148 / 0.123 m (ratio to iSAM2 1.01 / 0.95; before 1.67 / 3.97).
+# batch_init = "isam2" (option): 0.150 m velocity graph (1.03).
+# Fixed-lag: with relinearize_skip 10 a key could leave the 3 s window still linearised at its guess and the
+# marginal factor anchored the window there: velocity ATE 0.438 m (2.99x iSAM2), preint 0.210 (1.62x); with
+# fixed_lag_relinearize_skip = 1: 0.147 / 0.126 m (1.00x / 0.97x).
+LONG_SIM_SEED = 1
+BATCH_WITHIN_ISAM2 = 1.2      # batch ATE / iSAM2 ATE on the same graph (measured 0.95-1.03; before 1.67 / 3.97)
+LONG_FIXED_LAG_WITHIN_ISAM2 = 1.3  # fixed-lag ATE / iSAM2 ATE (measured 1.00 / 0.97; before 2.99 / 1.62)
+
+
+@pytest.fixture(scope="module")
+def long_sim():
+    from app.pipeline.vislam import graph_params
+
+    cfg = load_config(ROOT / "configs" / "vislam_sim_preint.yaml", [f"seed={LONG_SIM_SEED}"])
+    seq = load_vislam_dataset(cfg, ROOT)
+    return seq, dataclasses.replace(graph_params(cfg), compute_marginals=False)
+
+
+@pytest.fixture(scope="module")
+def long_sim_isam2(long_sim):
+    from app.estimators.vi_gtsam import ViIsam2
+
+    seq, gp = long_sim
+    return {pre: _ate(seq, ViIsam2("i", gp, pre).run(seq)) for pre in (False, True)}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preint,init", [(False, "dead_reckoning"), (True, "dead_reckoning"), (False, "isam2")])
+def test_batch_lm_reaches_the_isam2_minimum_on_the_long_simulation(long_sim, long_sim_isam2, preint, init):
+    seq, gp = long_sim
+    r = ViBatch("b", dataclasses.replace(gp, batch_init=init), preint).run(seq)
+    assert r.extra["cheirality_violations_final"] == 0, r.extra
+    assert _ate(seq, r) < BATCH_WITHIN_ISAM2 * long_sim_isam2[preint], (_ate(seq, r), long_sim_isam2)
+    if init == "dead_reckoning":  # this seed's first LM run flips landmarks: the retry must have been kept
+        assert r.extra["lm_behind_factors_first"] > 0 and r.extra["lm_retry"] == "kept_retry", r.extra
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preint", [False, True])
+def test_fixed_lag_relinearises_before_marginalising_on_the_long_simulation(long_sim, long_sim_isam2, preint):
+    from app.estimators.vi_gtsam import ViFixedLag
+
+    seq, gp = long_sim
+    r = ViFixedLag("fl", gp, preint).run(seq)
+    assert _ate(seq, r) < LONG_FIXED_LAG_WITHIN_ISAM2 * long_sim_isam2[preint], (_ate(seq, r), long_sim_isam2)

@@ -21,8 +21,12 @@ Velocity-input graph (identical information to the EKF):
   skipped as too far is retried with its next observations; ``far_landmarks_skipped`` counts attempts);
   ``observation_max_depth_m`` restores the per-observation cut (real-data configs, as an outlier filter).
 - iSAM2: one update per frame; batch: Levenberg-Marquardt on the full graph from the dead-reckoning
-  + triangulation initial values; fixed-lag (``ViFixedLag``): the same per-frame updates into a
-  ``gtsam.IncrementalFixedLagSmoother`` that marginalises keys older than ``fixed_lag_s``.
+  + triangulation initial values (or, ``batch_init="isam2"``, from an iSAM2 pass); if LM's result has stereo
+  factors with the landmark behind the camera (flipped by a ~Gauss-Newton first step: constant error, zero
+  Jacobian, stuck), LM is re-run with ``batch_retry_lambda`` and the lower-error result kept; fixed-lag
+  (``ViFixedLag``): the same per-frame updates into a ``gtsam.IncrementalFixedLagSmoother`` that
+  marginalises keys older than ``fixed_lag_s`` (relinearisation checked every ``fixed_lag_relinearize_skip``
+  updates, so leaving keys are not marginalised at a stale linearisation point).
 If GTSAM throws (IndeterminantLinearSystemException and similar arrive as RuntimeError), the run is
 not aborted: weak priors (``fallback_landmark_sigma_m``) are added on all landmarks, the solver is
 rebuilt, the event is counted in ``extra["indeterminant_recoveries"]``.
@@ -35,6 +39,7 @@ factors are those of the velocity graph.
 """
 from __future__ import annotations
 
+import dataclasses
 import heapq
 import time
 from dataclasses import dataclass
@@ -80,11 +85,32 @@ class ViGraphParams:
     relinearize_skip: int = 10
     partial_relinearization_check: bool = True
     batch_max_iterations: int = 50
+    # Batch LM start. "dead_reckoning": DR (+ single-pose triangulation) initial values; "isam2": an iSAM2 pass
+    # on the same inputs first (graph built at its poses, LM from its estimate; its time is in runtime_s,
+    # extra["init_s"]). From DR, GTSAM's default lambdaInitial 1e-5 makes LM's first step ~Gauss-Newton: over
+    # 30 s it throws far landmarks behind the camera, where GenericStereoFactor3D returns a constant error (2 fx
+    # per row) with a ZERO Jacobian, so they never come back and LM stops in a worse minimum (sim_preint seed 1:
+    # error 138667 vs 39667 at the iSAM2 solution, ATE 0.244 vs 0.148 m; docs/vislam.md).
+    batch_init: str = "dead_reckoning"
+    # LM's initial damping (GTSAM's default 1e-5). 1.0 from the start also avoids the flips on the simulator,
+    # but needs 171 iterations on 2020/0027 (ATE 13.2 m at the 50-iteration cap vs 9.56 m): not the default
+    batch_lambda_initial: float = 1e-5
+    # If LM's result has stereo FACTORS whose landmark is behind the camera (flipped during LM; the initial
+    # values have none: the gate requires a positive depth), LM is re-run from the same initial values with
+    # this lambdaInitial and the lower-error result is kept (extra["lm_retry"], "lm_behind_factors_first"). None = no retry (old).
+    # Simulator: triggers where LM flipped landmarks (sim_preint seed 1 both graphs, seed 2 preint); 2020/0027
+    # never triggers (no factor behind the camera at its result).
+    batch_retry_lambda: float | None = 1.0
     fallback_landmark_sigma_m: float = 100.0
     landmark_prior_sigma_m: float | None = 50.0
     factor_gate_px: float = 50.0  # drop an observation this far from the landmark's initial reprojection  # weak prior at the triangulated initial value
     compute_marginals: bool = False
     fixed_lag_s: float = 3.0  # ViFixedLag: window length [s] (keys older than newest stamp - lag are marginalised)
+    # ViFixedLag's relinearize_skip (None = relinearize_skip, the old behaviour). A key leaves the window with
+    # a marginal factor linearised at its CURRENT linearisation point; checked only every 10th update, a
+    # pose/landmark may leave still linearised at its dead-reckoning / triangulation guess and the
+    # marginal then anchors the window there (sim_preint seed 1, velocity graph: ATE 0.438 -> 0.147 m with 1)
+    fixed_lag_relinearize_skip: int | None = 1
     # IMU preintegration
     velocity_prior_sigma_mps: float = 0.1
     bias_prior_sigma_accel_mps2: float = 0.1
@@ -246,6 +272,20 @@ def _cheirality_violations(seq: VISequence, values: gtsam.Values, n_frames: int,
     return bad
 
 
+def _stereo_factors_behind(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, T_c_i: np.ndarray) -> int:
+    """Stereo factors whose landmark lies behind the camera in ``values`` (GenericStereoFactor3D then gives a
+    constant error with a zero Jacobian: such a landmark never comes back)."""
+    bad = 0
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if isinstance(f, gtsam.GenericStereoFactor3D):
+            kx, kl = f.keys()
+            T_c_w = T_c_i @ inv_se3(values.atPose3(kx).matrix())
+            m = values.atPoint3(kl)
+            bad += int((T_c_w[2, :3] @ m + T_c_w[2, 3]) <= 0)
+    return bad
+
+
 def _result(name, kind, seq, values, steps, runtime, book, extra, marg=None, unit="frame") -> EstimatorResult:
     n = seq.num_frames
     poses = np.array([values.atPose3(X(k)).matrix() for k in range(n)])
@@ -355,10 +395,10 @@ class _Builder:
         return pred.pose().matrix()
 
 
-def _isam2_params(p: ViGraphParams) -> gtsam.ISAM2Params:
+def _isam2_params(p: ViGraphParams, relinearize_skip: int | None = None) -> gtsam.ISAM2Params:
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(p.relinearize_threshold)
-    ip.relinearizeSkip = p.relinearize_skip
+    ip.relinearizeSkip = p.relinearize_skip if relinearize_skip is None else relinearize_skip
     # check only the variables whose delta this update touched (top of the Bayes tree), not all of
     # them: the full check made every relinearize_skip-th frame cost 140-320 ms on 2020/0027
     ip.enablePartialRelinearizationCheck = p.partial_relinearization_check
@@ -419,6 +459,7 @@ class ViIsam2(Estimator):
                 on_step()
         book.finish()
         current = isam.calculateEstimate()
+        self.final_values = current  # ViBatch(batch_init="isam2") starts from it
         runtime = time.perf_counter() - t_start
         marg = _marginals(full_graph, current) if p.compute_marginals else None
         res = _result(self.name, self.kind, seq, current, steps, runtime, book,
@@ -441,6 +482,14 @@ class ViBatch(Estimator):
     def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
         p = self.p
         t_start = time.perf_counter()
+        if p.batch_init not in ("dead_reckoning", "isam2"):
+            raise ValueError(f"batch_init must be 'dead_reckoning' or 'isam2', got {p.batch_init!r}")
+        init = None
+        if p.batch_init == "isam2":
+            i2 = ViIsam2(f"{self.name}_init", dataclasses.replace(p, compute_marginals=False), self.preint)
+            i2.run(seq)
+            init = i2.final_values
+        init_s = time.perf_counter() - t_start
         seq = seq.subsample_features(p.max_features_per_frame)
         n = seq.num_frames
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -449,7 +498,15 @@ class ViBatch(Estimator):
         builder.initial(graph, values)
         guesses = [seq.T_w_i0]
         for k in range(n):
-            if k > 0:
+            if init is not None:
+                if k > 0:
+                    builder.motion(k, guesses[-1], graph, values)  # the same factors; values replaced below
+                    guesses.append(init.atPose3(X(k)).matrix())
+                    values.update(X(k), init.atPose3(X(k)))
+                if self.preint:
+                    values.update(V(k), init.atVector(V(k)))
+                    values.update(B(k), init.atConstantBias(B(k)))
+            elif k > 0:
                 guesses.append(builder.motion(k, guesses[-1], graph, values))
                 if self.preint:
                     # raw-IMU dead reckoning drifts quadratically (accel bias): over 30 s it is tens of
@@ -462,8 +519,13 @@ class ViBatch(Estimator):
                     values.update(V(k), guesses[-1][:3, :3] @ seq.linear_velocity_mps[k])
             book.frame(k, lambda kk: guesses[kk], graph, values)
         book.finish()
+        if init is not None:  # landmarks: iSAM2's estimate (the book triangulated at iSAM2's poses otherwise)
+            for j in book.in_graph:
+                if init.exists(L(j)):
+                    values.update(L(j), init.atPoint3(L(j)))
         lm_params = gtsam.LevenbergMarquardtParams()
         lm_params.setMaxIterations(p.batch_max_iterations)
+        lm_params.setlambdaInitial(p.batch_lambda_initial)
         recoveries = 0
         ts = time.perf_counter()
         try:
@@ -475,14 +537,29 @@ class ViBatch(Estimator):
             opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params)
             current = opt.optimize()
         iters = max(int(opt.iterations()), 1)
-        steps = [(time.perf_counter() - ts) / iters] * iters  # mean time per LM iteration
+        behind = _stereo_factors_behind(graph, current, seq.T_c_i) if p.batch_retry_lambda is not None else 0
+        retry = "none"
+        if behind:
+            lm2 = gtsam.LevenbergMarquardtParams()
+            lm2.setMaxIterations(p.batch_max_iterations)
+            lm2.setlambdaInitial(p.batch_retry_lambda)
+            opt2 = gtsam.LevenbergMarquardtOptimizer(graph, values, lm2)
+            cur2 = opt2.optimize()
+            e1, e2 = graph.error(current), graph.error(cur2)
+            retry = "kept_retry" if e2 < e1 else "kept_first"
+            iters += max(int(opt2.iterations()), 1)
+            if e2 < e1:
+                current = cur2
+        steps = [(time.perf_counter() - ts) / iters] * iters  # mean time per LM iteration (both runs)
         if on_step:
             on_step()
         runtime = time.perf_counter() - t_start
         marg = _marginals(graph, current) if p.compute_marginals else None
         return _result(self.name, self.kind, seq, current, np.array(steps), runtime, book,
                        {"indeterminant_recoveries": recoveries, "lm_iterations": iters,
-                        "final_error": float(graph.error(current))}, marg, unit="LM iteration")
+                        "final_error": float(graph.error(current)), "batch_init": p.batch_init,
+                        "init_s": init_s, "lm_retry": retry,
+                        "lm_behind_factors_first": behind}, marg, unit="LM iteration")
 
 
 def _is_landmark(key: int) -> bool:
@@ -514,7 +591,7 @@ class ViFixedLag(Estimator):
             self.kind = "gtsam_fixed_lag_preint"
 
     def _new_smoother(self):
-        return gtsam.IncrementalFixedLagSmoother(self.p.fixed_lag_s, _isam2_params(self.p))
+        return gtsam.IncrementalFixedLagSmoother(self.p.fixed_lag_s, _isam2_params(self.p, self.p.fixed_lag_relinearize_skip))
 
     def _rebuild(self, old, graph, values, k: int, stamp: dict[int, float]):
         """After a solver exception: a new smoother on the old one's window (factors incl. the marginal
