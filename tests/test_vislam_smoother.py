@@ -333,3 +333,14 @@ def test_fixed_lag_relinearises_before_marginalising_on_the_long_simulation(long
     seq, gp = long_sim
     r = ViFixedLag("fl", gp, preint).run(seq)
     assert _ate(seq, r) < LONG_FIXED_LAG_WITHIN_ISAM2 * long_sim_isam2[preint], (_ate(seq, r), long_sim_isam2)
+
+
+def test_config_keys_reach_the_graph_params():
+    """gtsam.batch_init / batch_retry_lambda / fixed_lag_relinearize_skip are passed through to the smoothers."""
+    from app.pipeline.vislam import graph_params
+
+    over = ["gtsam.batch_init=isam2", "gtsam.batch_retry_lambda=null", "gtsam.fixed_lag_relinearize_skip=4"]
+    p = graph_params(load_config(ROOT / "configs" / "vislam_sim_short.yaml", over))
+    assert (p.batch_init, p.batch_retry_lambda, p.fixed_lag_relinearize_skip) == ("isam2", None, 4)
+    d = graph_params(load_config(ROOT / "configs" / "vislam_sim_short.yaml"))
+    assert (d.batch_init, d.batch_retry_lambda, d.fixed_lag_relinearize_skip) == ("dead_reckoning", 1.0, 1)

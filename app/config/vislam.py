@@ -127,6 +127,19 @@ class VislamGtsamConfig(StrictModel):
     relinearize_skip: int = Field(10, ge=1, description="iSAM2: check relinearisation every N updates "
                                   "(GTSAM's default 10; 1 is ~6x slower on 2020/0027).")
     batch_max_iterations: int = Field(50, ge=1, description="Batch graphs: cap on Levenberg-Marquardt iterations.")
+    batch_init: Literal["dead_reckoning", "isam2"] = Field(
+        "dead_reckoning", description="Batch graphs' initial values: 'dead_reckoning' = integrated velocities "
+        "(or IMU) + stereo triangulation; 'isam2' = the result of an iSAM2 pass over the same graph (standard; "
+        "measured better on the 30 s simulator, worse on the real 2020/0027 file: docs/vislam.md).")
+    batch_retry_lambda: PositiveFloat | None = Field(
+        1.0, description="Batch graphs: if LM's result has stereo factors whose landmark ended behind the camera "
+        "(GenericStereoFactor3D then has a zero Jacobian: stuck), re-run LM from the same initial values with "
+        "this initial damping (GTSAM lambdaInitial; default 1e-5) and keep the lower-error result; null = no "
+        "retry.")
+    fixed_lag_relinearize_skip: int | None = Field(
+        1, ge=1, description="fixed_lag*: check relinearisation every N updates (null = relinearize_skip). A "
+        "key leaves the window with a marginal linearised at its current point; checked only every 10th update "
+        "it may leave still at its first guess and anchor the window there (docs/vislam.md).")
     compute_marginals: bool = Field(False, description="Pose marginals for NEES (slow on long runs; not for "
                                     "fixed_lag*, whose full graph no longer exists).")
     fixed_lag_s: PositiveFloat = Field(

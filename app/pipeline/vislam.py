@@ -62,7 +62,9 @@ def graph_params(cfg: VislamExperimentConfig) -> ViGraphParams:
                          max_features_per_frame=cfg.max_features_per_frame,
                          relinearize_threshold=g.relinearize_threshold, relinearize_skip=g.relinearize_skip,
                          batch_max_iterations=g.batch_max_iterations, compute_marginals=g.compute_marginals,
-                         landmark_prior_sigma_m=n.landmark_prior_sigma_m, fixed_lag_s=g.fixed_lag_s)
+                         landmark_prior_sigma_m=n.landmark_prior_sigma_m, fixed_lag_s=g.fixed_lag_s,
+                         batch_init=g.batch_init, batch_retry_lambda=g.batch_retry_lambda,
+                         fixed_lag_relinearize_skip=g.fixed_lag_relinearize_skip)
 
 
 def make_estimator(name: str, cfg: VislamExperimentConfig) -> Estimator:
