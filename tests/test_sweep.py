@@ -283,3 +283,19 @@ def test_dask_local_cluster_runs_a_four_run_sweep(tmp_path: Path) -> None:
     assert_consistent(out)
     metrics = json.loads((out / result.index[0]["path"] / "metrics.json").read_text())
     assert set(metrics["estimators"]) == {"ekf", "gtsam_batch"}
+
+
+@pytest.mark.parametrize("numba_first", [True, False])
+def test_run_process_limits_numba_threads(numba_first):
+    """A sweep's run process uses at most compute_threads numba threads (cores split between worker slots),
+    whether or not the fork server had already imported numba."""
+    import subprocess
+    import sys
+
+    code = ("import numba; " if numba_first else "") + (
+        "from app.sweep.child import limit_compute_threads; limit_compute_threads(1); "
+        "import numba; print(numba.get_num_threads())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env={**os.environ, "NUMBA_NUM_THREADS": "2"} if numba_first else
+                         {k: v for k, v in os.environ.items() if k != "NUMBA_NUM_THREADS"})
+    assert out.stdout.strip() == "1", out

@@ -59,6 +59,21 @@ def tmp_paths(runs_dir: Path, run_id: str, pid: int) -> dict[str, Path]:
             "outcome": base.with_name(base.name + ".outcome.json")}
 
 
+def limit_compute_threads(n: int | None) -> None:
+    """At most ``n`` threads for numba's parallel kernels in this run process (None: numba's default, one per
+    core). The sweep's parallelism is across runs: with several runs on a 2-core machine, kernels that
+    each start one thread per core oversubscribe it, and their barriers then wait for descheduled threads
+    (a direct-VO run took 246 s instead of 19 s beside two other jobs). BLAS is limited per run already."""
+    if not n:
+        return
+    if "numba" in sys.modules:  # preloaded by the fork server: set the number of threads used from now on
+        import numba
+
+        numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    else:
+        os.environ["NUMBA_NUM_THREADS"] = str(max(1, int(n)))
+
+
 def child_main(task: dict[str, Any]) -> None:
     """Entry point of the run process; exits 0 after writing the outcome, whatever the run did."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the sweep driver's to handle
@@ -68,6 +83,7 @@ def child_main(task: dict[str, Any]) -> None:
     print(f"== run {task['id']} attempt {task['attempt']} pid {os.getpid()} {time.ctime()}", flush=True)
     paths = tmp_paths(Path(task["runs_dir"]), task["id"], os.getpid())
     outcome_file = paths["outcome"]
+    limit_compute_threads(task.get("compute_threads"))
     t0 = time.perf_counter()
     try:
         from app.cli import resolve_data_root

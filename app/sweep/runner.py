@@ -209,6 +209,9 @@ def run_sweep(sweep_path: Path, out: Path, executor: str = "local", workers: int
                 return {"id": run.id, "config_yaml": run.config_yaml, "runs_dir": str(runs_dir),
                         "log_file": str(logs_dir / f"{run.id}.log"), "attempt": rows[run.id]["attempts"] + 1,
                         "timeout_s": sweep.spec.timeout_s, "preload": preload,
+                        # local runs share this machine's cores: split them between the worker slots
+                        "compute_threads": max(1, (os.cpu_count() or 1) // max(1, workers))
+                        if executor == "local" else None,
                         "data_root": str(Path(data_root).resolve()) if data_root is not None else None}
 
             _execute(make(executor, workers, scheduler), todo, rows, task_for, sweep.spec.retries,
