@@ -5,7 +5,6 @@ Every user error (config, data, output folder) is one line on stderr and exit co
 from __future__ import annotations
 
 import importlib
-import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -13,14 +12,13 @@ from typing import Annotated, Optional
 import click
 import typer
 
-from app.errors import SlamlabError
+from app.core.errors import SlamlabError
+from app.core.paths import DATA_ROOT_ENV, resolve_data_root
 
 
 # Sub-command modules; each exposes ``register(app: typer.Typer) -> None``.
 COMMAND_MODULES: list[str] = ["app.commands.render", "app.commands.data", "app.commands.sweep", "app.commands.pgo", "app.commands.align"]
 
-DATA_ROOT_ENV = "SLAMLAB_DATA"
-DEFAULT_DATA_ROOT = Path("data")
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 DataRootOpt = Annotated[
@@ -33,16 +31,6 @@ SetOpt = Annotated[
 ]
 
 
-def resolve_data_root(cli_value: Path | None) -> Path:
-    if cli_value is not None:
-        root = cli_value
-    elif os.environ.get(DATA_ROOT_ENV):
-        root = Path(os.environ[DATA_ROOT_ENV])
-    else:
-        root = DEFAULT_DATA_ROOT
-    return root.expanduser().resolve()
-
-
 def run(
     config: Annotated[Path, typer.Argument(help="Experiment YAML file.")],
     out: Annotated[Optional[Path], typer.Option("--out", help="Run folder (default: results/<time>_<experiment>).")] = None,
@@ -51,7 +39,7 @@ def run(
     force: Annotated[bool, typer.Option("--force", help="Reuse a non-empty --out (the old folder is moved aside).")] = False,
 ) -> None:
     """Run an experiment and write its run folder (config, metrics, trajectories, plots, report)."""
-    from app.pipeline.runner import run_experiment
+    from app.runner import run_experiment
 
     result = run_experiment(config, set_ or [], resolve_data_root(data_root), out, force)
     typer.echo(f"report: {result.path / 'report.html'}")
@@ -64,11 +52,11 @@ def report(
 ) -> None:
     """Compare saved runs (reads their metrics.json; nothing is re-run). A sweep folder (with index.json)
     gets the sweep report: statistics across seeds, filter - smoother differences, plots, CSV/Parquet."""
-    from app.reports.report import render_comparison
-    from app.run_folder import prepare_output_dir
+    from app.core.report import render_comparison
+    from app.core.run_folder import prepare_output_dir
 
     if any((d / "index.json").is_file() for d in run_dirs):
-        from app.reports.sweep_report import render_sweep_report
+        from app.sweep.report import render_sweep_report
 
         if len(run_dirs) != 1:
             raise SlamlabError("give exactly one sweep folder (a folder with index.json) to report on")
@@ -85,8 +73,8 @@ def report(
 
 def list_() -> None:
     """List experiment configs, dataset kinds and estimator kinds."""
-    from app.config import FAMILY_CONFIGS
-    from app.pipeline.registry import CATALOGUE
+    from app.experiment import FAMILY_CONFIGS
+    from app.experiment import CATALOGUE
 
     typer.echo("experiments (configs/):")
     for p in sorted(CONFIG_DIR.glob("*.yaml")):
@@ -104,7 +92,7 @@ def dump_config(
     set_: SetOpt = None,
 ) -> None:
     """Print the resolved config (defaults filled in, overrides applied)."""
-    from app.config import config_to_yaml, load_config
+    from app.experiment import config_to_yaml, load_config
 
     cfg = load_config(config, set_ or [], family=None if config is not None else family)
     typer.echo(config_to_yaml(cfg), nl=False)

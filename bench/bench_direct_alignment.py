@@ -24,7 +24,7 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 
-from app.datasets.tum_rgbd import (  # noqa: E402
+from app.rgbd.tum import (  # noqa: E402
     CAMERAS,
     interpolate_poses,
     read_color,
@@ -33,8 +33,8 @@ from app.datasets.tum_rgbd import (  # noqa: E402
     read_tum_trajectory,
     rgb_to_gray,
 )
-from app.frontend.direct_alignment import DirectAlignmentConfig, align  # noqa: E402
-from app.frontend.pyramid import build_pyramid  # noqa: E402
+from app.rgbd.frontend.alignment import DirectAlignmentConfig, align  # noqa: E402
+from app.rgbd.frontend.pyramid import build_pyramid  # noqa: E402
 from factors.se3 import exp_se3, inv_se3, log_se3  # noqa: E402
 
 FR1 = "tum_rgbd/rgbd_dataset_freiburg1_xyz"

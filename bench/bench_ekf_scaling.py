@@ -20,9 +20,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-from app.estimators import linalg  # noqa: E402
-from app.config.planar import PlanarEstimatorConfig, PlanarNoiseConfig  # noqa: E402
-from app.estimators.planar_ekf import PlanarEKF  # noqa: E402
+from app.core import linalg  # noqa: E402
+from app.planar.config import PlanarEstimatorConfig, PlanarNoiseConfig  # noqa: E402
+from app.planar.ekf import PlanarEKF  # noqa: E402
 from factors.planar import h  # noqa: E402
 
 SIZES = (50, 200, 800)
@@ -61,7 +61,7 @@ def main() -> None:
     _table(args)
     print("ratio = median(n) / median(previous n); n grows x4: O(n^2) -> x16, O(n^3) -> x64")
     # Peer in the same run: the covariance downdate through numpy's temporary (P -= W^T W) instead of
-    # the in-place BLAS path (app/estimators/linalg.py) — what the EKF did before.
+    # the in-place BLAS path (app/core/linalg.py) — what the EKF did before.
     linalg.SMALL_DIM = 1 << 30
     print("peer: numpy temporary downdate (P -= W^T @ W)")
     _table(args)

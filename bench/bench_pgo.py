@@ -15,11 +15,11 @@ import time
 
 import numpy as np
 
-from app.backend.gauss_newton import GaussNewtonConfig
-from app.backend.gauss_newton import optimise as gn_optimise
-from app.backend.gtsam_pgo import optimise_lm
-from app.backend.pose_graph import read_graph, resolve_graph_path
-from app.errors import DataError
+from app.rgbd.backend.gauss_newton import GaussNewtonConfig
+from app.rgbd.backend.gauss_newton import optimise as gn_optimise
+from app.rgbd.backend.gtsam_solver import optimise_lm
+from app.rgbd.backend.graph import read_graph, resolve_graph_path
+from app.core.errors import DataError
 
 ERROR_GAP_TARGET = 1e-3  # relative
 TIME_RATIO_TARGET = 2.0

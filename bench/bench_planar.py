@@ -12,11 +12,11 @@ import time
 from pathlib import Path
 
 
-from app.config import load_config
-from app.datasets.planar import load_planar_dataset
-from app.evaluation.trajectory import step_stats
-from app.pipeline.planar import make_planar_estimator
-from app.pipeline.runner import run_experiment
+from app.experiment import load_config
+from app.planar.data import load_planar_dataset
+from app.core.trajectory_metrics import step_stats
+from app.planar.pipeline import make_planar_estimator
+from app.runner import run_experiment
 
 REPO = Path(__file__).resolve().parent.parent
 FREIBURG_TARGET_S = 60.0  # issue 2: the Freiburg experiment (3 estimators, with video) in under a minute

@@ -10,10 +10,10 @@ import os
 from pathlib import Path
 
 
-from app.datasets.ece276a import attach_kitti_ground_truth, load_ece276a
-from app.estimators.vi_ekf import DeadReckoning, ViEkfParams, ViSlamEkf
-from app.estimators.vi_gtsam import ViFixedLag, ViGraphParams, ViIsam2
-from app.evaluation.trajectory import ate, step_stats
+from app.vislam.data.ece276a import attach_kitti_ground_truth, load_ece276a
+from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf
+from app.vislam.smoothers import ViFixedLag, ViGraphParams, ViIsam2
+from app.core.trajectory_metrics import ate, step_stats
 
 DATA_RATE_HZ = 10.0
 

@@ -12,8 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from app.datasets.tum_rgbd import read_tum_trajectory
-from app.rendering.synthetic import RenderConfig, render_sequence
+from app.rgbd.tum import read_tum_trajectory
+from app.rgbd.render import RenderConfig, render_sequence
 
 REPO = Path(__file__).resolve().parents[1]
 

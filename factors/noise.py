@@ -15,10 +15,21 @@ Frames (derivation in ``docs/planar_models.md``):
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Protocol
+
 import numpy as np
 
-from app.config.planar import PlanarNoiseConfig
 from factors.planar import pose_cov_world_to_body
+
+
+class PlanarNoiseConfig(Protocol):
+    """The variances the builders read (``app.planar.config.PlanarNoiseConfig`` is one; factors
+    imports nothing from app, so the shape is stated here)."""
+
+    motion_var: Sequence[float]  # (x [m^2], y [m^2], theta [rad^2]), world-additive
+    meas_var: Sequence[float]  # (range [m^2], bearing [rad^2])
+    prior_var: Sequence[float]  # (x [m^2], y [m^2], theta [rad^2])
 
 # Below this relative anisotropy of the translational block it is treated as isotropic (rotation
 # invariant), and a diagonal model is built (exact, and cheaper in GTSAM).

@@ -1,6 +1,6 @@
 """Numba kernels of direct (photometric + optional geometric) RGB-D image alignment.
 
-Conventions (shared with ``factors.se3`` and ``app.frontend.direct_alignment``):
+Conventions (shared with ``factors.se3`` and ``app.rgbd.frontend.alignment``):
 
 - pixel coordinates ``(u, v)`` = (column, row), 0-based, the centre of the top-left pixel is ``(0, 0)``;
   ``u = fx X/Z + cx``, ``v = fy Y/Z + cy``;
@@ -44,9 +44,14 @@ import numpy as np
 from numba import njit, prange
 
 # Parallel kernels: OpenMP first. numba's default order tries TBB first, and the libtbb Open3D brings
-# is too old for numba (a NumbaWarning in every run log); the choice is made at the first parallel
-# launch, so setting it at import suffices. OpenMP and workqueue behave the same for these kernels.
-numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+# is too old for numba (a NumbaWarning in every run log). OpenMP and workqueue behave the same here.
+THREADING_LAYER_PRIORITY = ("omp", "workqueue", "tbb")
+
+
+def select_threading_layer() -> None:
+    """Set numba's threading-layer order before the first parallel launch (numba fixes the layer
+    then); called by the entry points that launch kernels (pyramid build, alignment)."""
+    numba.config.THREADING_LAYER_PRIORITY = list(THREADING_LAYER_PRIORITY)
 
 MIN_DEPTH_M = 1e-3  # warped points closer than this (or behind the camera) are invalid
 # depth neighbours (two pixels apart) differing by more than this fraction of the depth = a depth edge;

@@ -10,7 +10,7 @@ Model (report eq. 17/18, with the stereo matrix's third row corrected to ``[fsu,
 
 with ``m_h = [m; 1]`` the homogeneous world point and ``T_c_w = T_c_i @ T_i_w``.
 
-Pose convention (the one used by the EKF, :mod:`app.estimators.vi_ekf`):
+Pose convention (the one used by the EKF, :mod:`app.vislam.ekf`):
 the state's pose is the IMU pose ``T_w_i`` (IMU -> world); its error ``delta = [v; w]`` (6,) is a LEFT
 perturbation of the inverse pose, ``T_i_w = exp(hat(delta)) @ mean(T_i_w)``, which is the same as a
 right perturbation of ``T_w_i`` with the opposite sign, ``T_w_i = mean(T_w_i) @ exp(-hat(delta))``.

@@ -1,8 +1,8 @@
 """Config loading: strict keys at every level, overrides, one-line errors naming the key or file."""
 import pytest
 
-from app.config import config_to_yaml, load_config
-from app.errors import ConfigError
+from app.experiment import config_to_yaml, load_config
+from app.core.errors import ConfigError
 
 
 def test_defaults_resolve_and_round_trip(tmp_path):
@@ -92,9 +92,9 @@ def test_every_shipped_config_validates(repo_root):
 
 def _reachable_config_models():
     """Every pydantic model reachable from the three experiment schemas and the sweep file schema (the walk of
-    app.config.docgen: nested models in field annotations, through unions, lists and Optional)."""
-    from app.config import FAMILY_CONFIGS, experiment_model
-    from app.config.docgen import _models_in
+    app.docgen: nested models in field annotations, through unions, lists and Optional)."""
+    from app.experiment import FAMILY_CONFIGS, experiment_model
+    from app.docgen import _models_in
     from app.sweep.spec import SweepSpec
 
     seen = []
@@ -116,7 +116,7 @@ def _reachable_config_models():
 def test_every_reachable_config_model_forbids_unknown_keys():
     """extra="forbid" at every level (kiss-icp silently accepts nested typos): every model reachable from
     each family's experiment schema and the sweep file schema."""
-    from app.config import FAMILY_CONFIGS
+    from app.experiment import FAMILY_CONFIGS
 
     models = _reachable_config_models()
     assert len(models) > 3 * len(FAMILY_CONFIGS)  # the walk really descended into nested sections
@@ -135,13 +135,13 @@ def test_every_reachable_config_field_has_a_description():
 
 def test_docs_config_md_is_current():
     """docs/config.md is exactly what the generator prints: regenerate with
-    `python -m app.config.docgen > docs/config.md` after changing a schema."""
+    `python -m app.docgen > docs/config.md` after changing a schema."""
     from pathlib import Path
 
-    from app.config.docgen import generate
+    from app.docgen import generate
 
     text = generate()
     assert "Annotated[" not in text and "FieldInfo(" not in text  # readable types
     assert "## Sweep file" in text
     doc = Path(__file__).resolve().parents[1] / "docs" / "config.md"
-    assert doc.read_text() == text, "docs/config.md is stale: run `python -m app.config.docgen > docs/config.md`"
+    assert doc.read_text() == text, "docs/config.md is stale: run `python -m app.docgen > docs/config.md`"

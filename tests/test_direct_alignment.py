@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from _rgbd_synth import K_FR1, pose, render
 
-from app.frontend.direct_alignment import (
+from app.rgbd.frontend.alignment import (
     DirectAlignmentConfig,
     align,
     gtsam_between_factor,
     information_vw_to_wv,
 )
-from app.frontend.pyramid import build_pyramid
+from app.rgbd.frontend.pyramid import build_pyramid
 from factors.se3 import exp_se3, inv_se3, log_se3, project_se3
 
 REPO = Path(__file__).resolve().parents[1]
@@ -169,14 +169,14 @@ def _fr1_or_skip():
 
 
 def _read(root, names):
-    from app.datasets.tum_rgbd import read_color, read_depth_raw, rgb_to_gray
+    from app.rgbd.tum import read_color, read_depth_raw, rgb_to_gray
 
     return rgb_to_gray(read_color(root / names[0])), read_depth_raw(root / names[1]).astype(np.float32) / 5000.0
 
 
 def _gt_relative(root):
     """inv(T_w_target) T_w_ref from the interpolated ground truth at the rgb stamps."""
-    from app.datasets.tum_rgbd import interpolate_poses, read_tum_trajectory
+    from app.rgbd.tum import interpolate_poses, read_tum_trajectory
 
     traj = read_tum_trajectory(root / "groundtruth.txt")
     (T_ref, T_tgt), ok = interpolate_poses(traj, np.array([1305031102.275326, 1305031102.175304]))
@@ -187,7 +187,7 @@ def _gt_relative(root):
 @pytest.mark.parametrize("kw", [{}, {"robust": "huber"}, {"finest_level": 0}])
 def test_fr1_xyz_exercise_pair(kw):
     root = _fr1_or_skip()
-    from app.datasets.tum_rgbd import CAMERAS
+    from app.rgbd.tum import CAMERAS
 
     K = CAMERAS["fr1"].K
     res = align(_pyr(_read(root, REF), K), _pyr(_read(root, TGT), K), DirectAlignmentConfig(**kw))
@@ -245,7 +245,7 @@ FR2_LARGE_MOTION_TOL_M, FR2_LARGE_MOTION_TOL_DEG = 0.02, 1.5
 
 @pytest.mark.parametrize("pair", [(0, 1), (1, 2)])
 def test_fr2_desk_large_motion_pairs_converge(pair):
-    from app.datasets.tum_rgbd import CAMERAS, interpolate_poses, read_file_list, read_tum_trajectory
+    from app.rgbd.tum import CAMERAS, interpolate_poses, read_file_list, read_tum_trajectory
 
     root = FR1.parent / "rgbd_dataset_freiburg2_desk"
     if not (root / "rgb.txt").is_file():

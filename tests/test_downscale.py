@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from app.frontend.pyramid import build_pyramid, downscale, scale_intrinsics
+from app.rgbd.frontend.pyramid import build_pyramid, downscale, scale_intrinsics
 
 K = np.array([[517.3, 0.0, 318.6], [0.0, 516.5, 255.3], [0.0, 0.0, 1.0]])
 

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from app.evaluation.consistency import nees_band, planar_pose_nees
-from app.evaluation.trajectory import ate, planar_to_se3, rpe_per_second, step_stats
-from app.run_folder import write_tum
+from app.core.consistency import nees_band, planar_pose_nees
+from app.core.trajectory_metrics import ate, planar_to_se3, rpe_per_second, step_stats
+from app.core.run_folder import write_tum
 from factors.se3 import exp_se3
 
 EXACT_TOL = 1e-9          # pure arithmetic on exactly representable test trajectories
@@ -41,7 +41,7 @@ def test_ate_association_window():
     t, T = _circle()
     res = ate(t + 0.015, T, t, T, align="none")   # within the 0.02 s TUM window
     assert res["matched_poses"] == len(t)
-    from app.errors import SlamlabError
+    from app.core.errors import SlamlabError
     with pytest.raises(SlamlabError, match="no matching timestamps"):
         ate(t + 1000.0, T, t, T)
 

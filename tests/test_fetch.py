@@ -9,8 +9,8 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import pytest
 
-from app.datasets.fetch import FetchError, fetch_tum, sequence_name, sequence_url
-from app.errors import DataError
+from app.rgbd.fetch import FetchError, fetch_tum, sequence_name, sequence_url
+from app.core.errors import DataError
 
 NAME = "rgbd_dataset_freiburg2_tiny"
 

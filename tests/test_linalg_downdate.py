@@ -1,10 +1,10 @@
-"""In-place symmetric downdate P -= W^T W used by the planar EKF (app/estimators/linalg.py)."""
+"""In-place symmetric downdate P -= W^T W used by the planar EKF (app/core/linalg.py)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from app.estimators.linalg import SMALL_DIM, downdate_symmetric
+from app.core.linalg import SMALL_DIM, downdate_symmetric
 
 # Same products, different BLAS summation blocking than numpy's syrk path: agreement to a few ulp of the
 # largest entry, not bit for bit.

@@ -8,8 +8,8 @@ shift (measured on synthetic fr2/desk: +17 mdeg per keyframe edge; docs/rgbd_dir
 """
 import numpy as np
 
-from app.frontend.direct_alignment import DirectAlignmentConfig, align
-from app.frontend.pyramid import build_pyramid
+from app.rgbd.frontend.alignment import DirectAlignmentConfig, align
+from app.rgbd.frontend.pyramid import build_pyramid
 from factors.se3 import inv_se3, log_se3
 
 K = np.array([[260.0, 0.0, 159.5], [0.0, 260.0, 119.5], [0.0, 0.0, 1.0]])

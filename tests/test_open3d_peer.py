@@ -4,10 +4,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.datasets.tum_rgbd import rgb_to_gray, tum_to_matrices
-from app.estimators.keyframe_policy import KeyframePolicyConfig, needs_keyframe
-from app.estimators.open3d_odometry import Open3DOdometry, Open3DOdometryConfig
-from app.rendering.synthetic import RenderConfig, SyntheticRenderer, orbit_trajectory
+from app.rgbd.tum import rgb_to_gray, tum_to_matrices
+from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig, needs_keyframe
+from app.rgbd.open3d_peer import Open3DOdometry, Open3DOdometryConfig
+from app.rgbd.render import RenderConfig, SyntheticRenderer, orbit_trajectory
 from factors.se3 import exp_se3, log_se3
 
 W, H = 320, 240

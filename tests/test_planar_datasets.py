@@ -8,13 +8,13 @@ import pathlib
 import numpy as np
 import pytest
 
-from app.config.planar import (
+from app.planar.config import (
     FreiburgDatasetConfig,
     PlanarNoiseConfig,
     PlanarSimDatasetConfig,
     VictoriaParkDatasetConfig,
 )
-from app.datasets.planar import (
+from app.planar.data import (
     load_freiburg,
     load_freiburg_world,
     load_planar_dataset,
@@ -22,7 +22,7 @@ from app.datasets.planar import (
     relative_pose_to_odometry,
     simulate_planar,
 )
-from app.errors import DataError
+from app.core.errors import DataError
 from factors.planar import g, h, odometry_to_relative_pose, wrap_angle
 
 REPO = pathlib.Path(__file__).resolve().parents[1]

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.config.planar import PlanarEstimatorConfig, PlanarNoiseConfig
-from app.datasets.base import PlanarSequence, PlanarStep
-from app.estimators.planar_ekf import PlanarEKF
+from app.planar.config import PlanarEstimatorConfig, PlanarNoiseConfig
+from app.planar.sequence import PlanarSequence, PlanarStep
+from app.planar.ekf import PlanarEKF
 from factors.planar import g, h, h_jacobians, landmark_from_observation, landmark_from_observation_jacobians
 
 # Covariance-form vs information-form of one linear step: both are exact, differing only by the
@@ -192,7 +192,7 @@ def test_wrong_config_kind_is_rejected():
 
 def test_in_place_blas_downdate_path_gives_the_same_filter(monkeypatch):
     """The correction's in-place syrk path (used for large states) on the same run as numpy's path."""
-    import app.estimators.linalg as linalg
+    import app.core.linalg as linalg
 
     seq = _late_landmark_sequence()
     ref = _ekf(capacity=1)

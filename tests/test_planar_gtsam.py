@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from app.config.planar import PlanarEstimatorConfig, PlanarNoiseConfig
-from app.datasets.base import PlanarSequence, PlanarStep
-from app.estimators.planar_ekf import PlanarEKF
-from app.estimators.planar_gtsam import PlanarGtsamBatch, PlanarGtsamISAM2
+from app.planar.config import PlanarEstimatorConfig, PlanarNoiseConfig
+from app.planar.sequence import PlanarSequence, PlanarStep
+from app.planar.ekf import PlanarEKF
+from app.planar.smoothers import PlanarGtsamBatch, PlanarGtsamISAM2
 from factors import noise
 from factors.planar import g, h, odometry_to_relative_pose, pose_cov_body_to_world, rot2, wrap_angle
 

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from app.pipeline.runner import run_experiment
+from app.runner import run_experiment
 
 NOISE_FREE_TOL_M = 1e-5        # exact data: every estimator recovers ground truth up to solver tolerance
 # Freiburg with the exercise's large noise (sigma 0.32 m range): the course solution's map lies within

@@ -8,10 +8,10 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
-from app.config.planar import PlanarNoiseConfig, PlanarSimDatasetConfig
-from app.datasets.planar import simulate_planar
-from app.estimators.base import EstimatorResult
-from app.reports.planar_plots import (
+from app.planar.config import PlanarNoiseConfig, PlanarSimDatasetConfig
+from app.planar.data import simulate_planar
+from app.core.estimator import EstimatorResult
+from app.planar.plots import (
     NSIGMA_95_2D,
     ellipse_points,
     nees_band,

@@ -9,13 +9,13 @@ import gtsam
 import numpy as np
 import pytest
 
-from app.backend import gtsam_pgo, loop_closure as lc
-from app.backend.gauss_newton import GaussNewtonConfig, optimise
-from app.backend.optimise import KeyframeConstraint, PGOConfig, optimise_keyframe_graph
-from app.backend.pose_graph import (PoseGraph, error_of, read_graph, reorder_vw_wv, to_gtsam,
+from app.rgbd.backend import gtsam_solver as gtsam_pgo, loop_closure as lc
+from app.rgbd.backend.gauss_newton import GaussNewtonConfig, optimise
+from app.rgbd.backend.optimise import KeyframeConstraint, PGOConfig, optimise_keyframe_graph
+from app.rgbd.backend.graph import (PoseGraph, error_of, read_graph, reorder_vw_wv, to_gtsam,
                                     write_g2o)
-from app.errors import DataError
-from factors import pose_graph as pgm
+from app.core.errors import DataError
+from factors import between as pgm
 from factors import se3
 
 # Central differences with h = 1e-6: truncation O(h^2) ~ 1e-12, rounding ~ 1e-16 / h ~ 1e-10.
@@ -502,7 +502,7 @@ def _fake_vo(truth, rng):
 
 @pytest.mark.parametrize("solver", ["gauss-newton", "gtsam-lm", "gtsam-isam2"])
 def test_keyframe_slam_auto_closure_per_solver(solver):
-    from app.backend.keyframe_slam import KeyframeSLAMConfig, run_keyframe_slam
+    from app.rgbd.backend.keyframe_slam import KeyframeSLAMConfig, run_keyframe_slam
 
     truth = _circle_truth()
     vo = _fake_vo(truth, np.random.default_rng(20))
@@ -527,7 +527,7 @@ def test_keyframe_slam_auto_closure_per_solver(solver):
 
 
 def test_keyframe_slam_survives_diverged_vo():
-    from app.backend.keyframe_slam import KeyframeSLAMConfig, run_keyframe_slam
+    from app.rgbd.backend.keyframe_slam import KeyframeSLAMConfig, run_keyframe_slam
 
     truth = _circle_truth()
     vo = _fake_vo(truth, np.random.default_rng(21))

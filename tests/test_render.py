@@ -7,8 +7,8 @@ import cv2
 import numpy as np
 import pytest
 
-from app.datasets.tum_rgbd import TumDatasetConfig, load_tum_sequence, read_tum_trajectory, tum_to_matrices
-from app.rendering.synthetic import (
+from app.rgbd.tum import TumDatasetConfig, load_tum_sequence, read_tum_trajectory, tum_to_matrices
+from app.rgbd.render import (
     RenderConfig,
     SensorConfig,
     SyntheticRenderer,
@@ -103,8 +103,8 @@ def test_seeded_determinism_and_noise(traj):
 def test_render_cli(tmp_path, traj, capsys):
     from app.cli import main
     from app.commands.render import load_render_config
-    from app.datasets.tum_rgbd import write_tum_trajectory
-    from app.errors import ConfigError
+    from app.rgbd.tum import write_tum_trajectory
+    from app.core.errors import ConfigError
 
     gt = tmp_path / "gt.txt"
     write_tum_trajectory(gt, traj[:, 0], tum_to_matrices(traj))

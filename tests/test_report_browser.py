@@ -17,7 +17,7 @@ import pytest
 import yaml
 from scipy import stats
 
-from app.reports.sweep_report import CONFIDENCE, render_sweep_report
+from app.sweep.report import CONFIDENCE, render_sweep_report
 from app.sweep.runner import run_sweep
 
 REPO = Path(__file__).resolve().parent.parent

@@ -1,16 +1,14 @@
 """RGB-D family end to end on the tiny synthetic config (render -> estimators -> metrics/plots/report)."""
 from __future__ import annotations
 
-import importlib
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from app.config import load_config
-from app.pipeline.rgbd import DIRECT_VO_CLASS
-from app.pipeline.runner import run_experiment
+from app.experiment import load_config
+from app.runner import run_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT = REPO / "configs" / "rgbd_synthetic_short.yaml"
@@ -48,15 +46,6 @@ def test_short_synthetic_run_with_peer(tmp_path):
     assert len(list(cache.iterdir())) == 1
 
 
-def _direct_vo_available() -> bool:
-    module, _, attr = DIRECT_VO_CLASS.partition(":")
-    try:
-        return hasattr(importlib.import_module(module), attr)
-    except ImportError:
-        return False
-
-
-@pytest.mark.skipif(not _direct_vo_available(), reason=f"{DIRECT_VO_CLASS} (helper-3's keyframe VO) not in the tree yet")
 def test_short_synthetic_run_both_estimators(tmp_path):
     res = run_experiment(SHORT, [], tmp_path / "data", tmp_path / "run")
     m = json.loads((res.path / "metrics.json").read_text())
@@ -71,8 +60,8 @@ def test_short_synthetic_run_both_estimators(tmp_path):
 def test_invalid_poses_are_dropped_and_reported():
     import logging
 
-    from app.estimators.base import EstimatorResult
-    from app.pipeline.rgbd import _drop_invalid
+    from app.core.estimator import EstimatorResult
+    from app.rgbd.pipeline import _drop_invalid
 
     poses = np.tile(np.eye(4), (5, 1, 1))
     poses[2, :3, :3] *= 1e3  # finite but not a rotation (a diverged Gauss-Newton)

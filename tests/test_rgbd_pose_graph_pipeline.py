@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.backend.loop_closure import LoopClosureConfig, manual_pairs
-from app.errors import ConfigError
-from app.pipeline.runner import run_experiment
+from app.rgbd.backend.loop_closure import LoopClosureConfig, manual_pairs
+from app.core.errors import ConfigError
+from app.runner import run_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT_PG = REPO / "configs" / "rgbd_synthetic_pose_graph_short.yaml"
@@ -29,7 +29,7 @@ ATE_TOL_M = 0.01
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
-    import app.frontend.vo as vo_mod
+    import app.rgbd.frontend.tracker as vo_mod
 
     calls = []
     real_track = vo_mod.track
@@ -124,9 +124,9 @@ def test_manual_pairs_negative_index_and_relative_stamps():
 
 
 def test_frontend_key_separates_settings():
-    from app.config.rgbd import DirectVOEstimatorConfig
-    from app.estimators.keyframe_policy import KeyframePolicyConfig
-    from app.estimators.rgbd_pose_graph import PoseGraphEstimatorConfig, frontend_key
+    from app.rgbd.config import DirectVOEstimatorConfig
+    from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig
+    from app.rgbd.slam_estimator import PoseGraphEstimatorConfig, frontend_key
 
     kf = KeyframePolicyConfig()
     pg = PoseGraphEstimatorConfig(keyframes=kf)
@@ -168,7 +168,7 @@ def test_keyframe_marginals_written_and_nees_reported(short_run):
 
 
 def test_se3_left_nees_is_chi2_with_6_dof_for_sampled_errors():
-    from app.evaluation.consistency import se3_left_nees
+    from app.core.consistency import se3_left_nees
     from factors.se3 import exp_se3
 
     rng = np.random.default_rng(7)

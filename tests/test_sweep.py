@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from app.errors import ConfigError
+from app.core.errors import ConfigError
 from app.sweep.runner import SweepInterrupted, read_index, run_sweep
 from app.sweep.spec import expand
 

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from app.datasets.tum_rgbd import (
+from app.rgbd.tum import (
     CAMERAS,
     DepthRegistrationConfig,
     TumDatasetConfig,
@@ -20,7 +20,7 @@ from app.datasets.tum_rgbd import (
     register_depth,
     tum_to_matrices,
 )
-from app.errors import ConfigError, DataError
+from app.core.errors import ConfigError, DataError
 
 REPO = Path(__file__).resolve().parents[1]
 DATA_ROOT = Path(os.environ.get("SLAMLAB_DATA", REPO.parent / "shared" / "data"))

@@ -4,12 +4,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.datasets.vi_sim import ViSimParams, simulate
-from app.estimators.vi_ekf import DeadReckoning, ViEkfParams, ViSlamEkf
-from app.estimators.vi_gtsam import ViBatch, ViGraphParams, ViIsam2
-from app.evaluation.consistency import nees_band
-from app.evaluation.trajectory import ate
-from app.pipeline.vislam import POSE_DOF, pose_nees
+from app.vislam.data.simulator import ViSimParams, simulate
+from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf
+from app.vislam.smoothers import ViBatch, ViGraphParams, ViIsam2
+from app.core.consistency import nees_band
+from app.core.trajectory_metrics import ate
+from app.vislam.pipeline import POSE_DOF, pose_nees
 from factors.se3 import adjoint, curly_hat, exp_se3
 from scipy.linalg import expm
 

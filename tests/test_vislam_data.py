@@ -5,10 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.datasets.ece276a import (attach_kitti_ground_truth, cam0_to_imu_poses, load_ece276a,
+from app.vislam.data.ece276a import (attach_kitti_ground_truth, cam0_to_imu_poses, load_ece276a,
                                   load_kitti_poses)
-from app.datasets.vi_sim import T_C_I_KITTI
-from app.errors import DataError
+from app.vislam.data.simulator import T_C_I_KITTI
+from app.core.errors import DataError
 from factors.se3 import exp_se3, inv_se3
 
 DATA = Path(os.environ.get("SLAMLAB_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
@@ -114,7 +114,7 @@ INSTANTANEOUS_MIN_ERROR_M = 1e-3
 
 
 def test_simulator_velocity_sampling():
-    from app.datasets.vi_sim import ViSimParams, exact_twist_integration, simulate
+    from app.vislam.data.simulator import ViSimParams, exact_twist_integration, simulate
 
     base = dict(seed=2, duration_s=6.0, num_landmarks=50, velocity_noise_mps=0.0, velocity_noise_radps=0.0)
     interval = simulate(ViSimParams(**base))
@@ -130,7 +130,7 @@ def test_simulator_velocity_sampling():
 def test_simulator_tracks_are_contiguous_and_never_restart():
     """Each simulated landmark is observed in ONE contiguous run of frames, at most track_length_frames long
     (an earlier version restarted tracks lost within the first track_length_frames frames)."""
-    from app.datasets.vi_sim import ViSimParams, simulate
+    from app.vislam.data.simulator import ViSimParams, simulate
 
     p = ViSimParams(seed=4, duration_s=8.0, num_landmarks=600)
     seq = simulate(p)

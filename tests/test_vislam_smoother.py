@@ -7,11 +7,11 @@ import gtsam
 import numpy as np
 import pytest
 
-from app.config import load_config
-from app.datasets.vi_sim import ViSimParams, simulate
-from app.estimators.vi_gtsam import ViBatch, ViGraphParams, _Builder
-from app.evaluation.trajectory import ate
-from app.pipeline.vislam import load_vislam_dataset, make_estimator
+from app.experiment import load_config
+from app.vislam.data.simulator import ViSimParams, simulate
+from app.vislam.smoothers import ViBatch, ViGraphParams, _Builder
+from app.core.trajectory_metrics import ate
+from app.vislam.pipeline import load_vislam_dataset, make_estimator
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -153,7 +153,7 @@ class _FailingOnce:
 def test_isam2_recovers_from_an_indeterminant_system_and_reports_it(monkeypatch):
     """A solver exception mid-run (GTSAM's IndeterminantLinearSystemException) must not abort the run:
     the smoother is rebuilt with weak landmark priors, the event counted in extra, the result still sane."""
-    from app.estimators import vi_gtsam
+    from app.vislam import smoothers as vi_gtsam
 
     seq = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
     kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
@@ -182,7 +182,7 @@ FIXED_LAG_EXACT_POS_M = 1e-6
 
 
 def test_fixed_lag_noise_free_is_exact():
-    from app.estimators.vi_gtsam import ViFixedLag
+    from app.vislam.smoothers import ViFixedLag
 
     seq = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
                                velocity_noise_mps=0.0, velocity_noise_radps=0.0))
@@ -200,7 +200,7 @@ LONG_LAG_AGREE_M = 1e-9
 
 
 def test_fixed_lag_with_long_lag_equals_isam2():
-    from app.estimators.vi_gtsam import ViFixedLag, ViIsam2
+    from app.vislam.smoothers import ViFixedLag, ViIsam2
 
     seq = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
     kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
@@ -249,7 +249,7 @@ def _hide_even_ids(seq, k0: int, k1: int):
 
 
 def test_fixed_lag_short_window_skips_marginalised_landmarks():
-    from app.estimators.vi_gtsam import ViFixedLag
+    from app.vislam.smoothers import ViFixedLag
 
     seq = _hide_even_ids(simulate(ViSimParams(seed=2, duration_s=5.0, num_landmarks=300, track_length_frames=40)), 20, 28)
     r = ViFixedLag("fl", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=0.5)).run(seq)
@@ -265,7 +265,7 @@ def test_fixed_lag_short_window_skips_marginalised_landmarks():
 def test_fixed_lag_recovers_from_an_indeterminant_system(monkeypatch):
     """As ViIsam2: a solver exception mid-run rebuilds the smoother from its window (+ weak landmark priors);
     same tolerances as the iSAM2 test (measured ATE 0.0217 m vs 0.0210 m without the failure)."""
-    from app.estimators import vi_gtsam
+    from app.vislam import smoothers as vi_gtsam
 
     seq = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
     p = ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=1.0)
@@ -299,7 +299,7 @@ LONG_FIXED_LAG_WITHIN_ISAM2 = 1.3  # fixed-lag ATE / iSAM2 ATE (measured 1.00 / 
 
 @pytest.fixture(scope="module")
 def long_sim():
-    from app.pipeline.vislam import graph_params
+    from app.vislam.pipeline import graph_params
 
     cfg = load_config(ROOT / "configs" / "vislam_sim_preint.yaml", [f"seed={LONG_SIM_SEED}"])
     seq = load_vislam_dataset(cfg, ROOT)
@@ -308,7 +308,7 @@ def long_sim():
 
 @pytest.fixture(scope="module")
 def long_sim_isam2(long_sim):
-    from app.estimators.vi_gtsam import ViIsam2
+    from app.vislam.smoothers import ViIsam2
 
     seq, gp = long_sim
     return {pre: _ate(seq, ViIsam2("i", gp, pre).run(seq)) for pre in (False, True)}
@@ -328,7 +328,7 @@ def test_batch_lm_reaches_the_isam2_minimum_on_the_long_simulation(long_sim, lon
 @pytest.mark.slow
 @pytest.mark.parametrize("preint", [False, True])
 def test_fixed_lag_relinearises_before_marginalising_on_the_long_simulation(long_sim, long_sim_isam2, preint):
-    from app.estimators.vi_gtsam import ViFixedLag
+    from app.vislam.smoothers import ViFixedLag
 
     seq, gp = long_sim
     r = ViFixedLag("fl", gp, preint).run(seq)
@@ -337,7 +337,7 @@ def test_fixed_lag_relinearises_before_marginalising_on_the_long_simulation(long
 
 def test_config_keys_reach_the_graph_params():
     """gtsam.batch_init / batch_retry_lambda / fixed_lag_relinearize_skip are passed through to the smoothers."""
-    from app.pipeline.vislam import graph_params
+    from app.vislam.pipeline import graph_params
 
     over = ["gtsam.batch_init=isam2", "gtsam.batch_retry_lambda=null", "gtsam.fixed_lag_relinearize_skip=4"]
     p = graph_params(load_config(ROOT / "configs" / "vislam_sim_short.yaml", over))

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 from _rgbd_synth import K_FR1, pose, render
 
-from app.estimators.keyframe_policy import KeyframePolicyConfig
-from app.frontend.direct_alignment import DirectAlignmentConfig
-from app.frontend.pyramid import scale_intrinsics
-from app.frontend.vo import DirectVO, TrackingConfig, track
+from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig
+from app.rgbd.frontend.alignment import DirectAlignmentConfig
+from app.rgbd.frontend.pyramid import scale_intrinsics
+from app.rgbd.frontend.tracker import DirectVO, TrackingConfig, track
 from factors.se3 import inv_se3, log_se3
 
 N_FRAMES = 30

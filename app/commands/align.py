@@ -8,7 +8,7 @@ from typing import Annotated, Any, Optional
 import numpy as np
 import typer
 
-from app.errors import ConfigError
+from app.core.errors import ConfigError
 
 
 def align_files(
@@ -18,11 +18,11 @@ def align_files(
     """Read the two frames (grey in [0, 1], depth / depth_scale in metres), build the pyramids, align.
 
     ``camera``: fr1 | fr2 | fr3 (TUM calibrations, no undistortion) or 'fx,fy,cx,cy'. Returns the
-    :class:`~app.frontend.direct_alignment.AlignmentResult`.
+    :class:`~app.rgbd.frontend.alignment.AlignmentResult`.
     """
-    from app.datasets.tum_rgbd import camera_from_name, read_color, read_depth_raw, rgb_to_gray
-    from app.frontend.direct_alignment import DirectAlignmentConfig, align
-    from app.frontend.pyramid import build_pyramid
+    from app.rgbd.tum import camera_from_name, read_color, read_depth_raw, rgb_to_gray
+    from app.rgbd.frontend.alignment import DirectAlignmentConfig, align
+    from app.rgbd.frontend.pyramid import build_pyramid
 
     if depth_scale <= 0:
         raise ConfigError(f"--depth-scale must be positive, got {depth_scale}")
@@ -42,18 +42,15 @@ def save_pyramid_figure(rgb: Path, depth: Path, camera: str, out: Path, depth_sc
                         levels: int = 5) -> list[tuple[int, int]]:
     """Exercise 4.2 (a): grey image and depth at the original resolution and every downsampled level,
     side by side at their true pixel sizes (one PNG). Returns the (width, height) of each level."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from app.datasets.tum_rgbd import camera_from_name, read_color, read_depth_raw, rgb_to_gray
-    from app.frontend.pyramid import build_pyramid
+    from app.core.figures import new_figure
+    from app.rgbd.tum import camera_from_name, read_color, read_depth_raw, rgb_to_gray
+    from app.rgbd.frontend.pyramid import build_pyramid
 
     gray = rgb_to_gray(read_color(rgb))
     depth_m = read_depth_raw(depth).astype(np.float32) / np.float32(depth_scale)
     pyr = build_pyramid(gray, depth_m, camera_from_name(camera).K, levels)
-    fig, axs = plt.subplots(2, levels, figsize=(3.0 * levels, 5.0), squeeze=False, layout="constrained")
+    fig = new_figure(figsize=(3.0 * levels, 5.0), layout="constrained")
+    axs = fig.subplots(2, levels, squeeze=False)
     vmax = float(np.percentile(depth_m[depth_m > 0], 99)) if (depth_m > 0).any() else 1.0
     for lvl in pyr:
         h, w = lvl.shape
@@ -69,7 +66,6 @@ def save_pyramid_figure(rgb: Path, depth: Path, camera: str, out: Path, depth_sc
     fig.colorbar(im, ax=axs[1, :].tolist(), shrink=0.8, label="depth [m] (white: invalid)")
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
-    plt.close(fig)
     return [(lv.shape[1], lv.shape[0]) for lv in pyr]
 
 
@@ -104,7 +100,7 @@ def register(app: typer.Typer) -> None:
         reference-camera points into the target camera."""
         from pydantic import ValidationError
 
-        from app.frontend.direct_alignment import DirectAlignmentConfig
+        from app.rgbd.frontend.alignment import DirectAlignmentConfig
 
         try:
             cfg = DirectAlignmentConfig(finest_level=finest_level, robust=robust, depth_term=depth_term)

@@ -23,9 +23,9 @@ def register(app: typer.Typer) -> None:
         data_root: Annotated[Optional[Path], typer.Option("--data-root")] = None,
     ) -> None:
         """Download (resumable) and unpack rgbd_dataset_<sequence>.tgz; never leaves a half-unpacked folder."""
-        from app.cli import resolve_data_root
-        from app.datasets.fetch import DEFAULT_BASE_URL, fetch_tum
-        from app.progress import progress
+        from app.core.paths import resolve_data_root
+        from app.rgbd.fetch import DEFAULT_BASE_URL, fetch_tum
+        from app.core.progress import progress
 
         target = dest if dest is not None else resolve_data_root(data_root) / "tum_rgbd"
         state = {"last": 0}

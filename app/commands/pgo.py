@@ -26,10 +26,10 @@ def register(app: typer.Typer) -> None:
         graph.error of the between factors, iterations, runtime_s, solver) and iterations.json."""
         from pydantic import ValidationError
 
-        from app.backend.optimise import SOLVERS, PGOConfig, optimise_pose_graph
-        from app.backend.pose_graph import read_graph, resolve_graph_path, write_g2o
-        from app.errors import ConfigError
-        from app.run_folder import prepare_output_dir
+        from app.rgbd.backend.optimise import SOLVERS, PGOConfig, optimise_pose_graph
+        from app.rgbd.backend.graph import read_graph, resolve_graph_path, write_g2o
+        from app.core.errors import ConfigError
+        from app.core.run_folder import prepare_output_dir
 
         if solver not in SOLVERS:
             raise ConfigError(f"--solver: unknown solver {solver!r} (choose {', '.join(SOLVERS)})")

@@ -6,15 +6,15 @@ from typing import Annotated, Optional
 
 import typer
 
-from app.errors import ConfigError
+from app.core.errors import ConfigError
 
 
 def load_render_config(config: Path | None, overrides: dict) -> "RenderConfig":  # noqa: F821
     """RenderConfig from an optional YAML file, then CLI values (only those given) on top."""
     from pydantic import ValidationError
 
-    from app.config import format_validation_error, read_yaml
-    from app.rendering.synthetic import RenderConfig
+    from app.experiment import format_validation_error, read_yaml
+    from app.rgbd.render import RenderConfig
 
     raw = read_yaml(config) if config is not None else {}
     if not isinstance(raw, dict):
@@ -42,9 +42,9 @@ def register(app: typer.Typer) -> None:
         force: Annotated[bool, typer.Option("--force", help="Render into a non-empty --out.")] = False,
     ) -> None:
         """Render rgb/, depth/, rgb.txt, depth.txt, groundtruth.txt (+ render.json) of a textured room."""
-        from app.datasets.tum_rgbd import read_tum_trajectory
-        from app.progress import progress
-        from app.rendering.synthetic import frame_stamps, render_sequence
+        from app.rgbd.tum import read_tum_trajectory
+        from app.core.progress import progress
+        from app.rgbd.render import frame_stamps, render_sequence
 
         cfg = load_render_config(config, dict(camera=camera, fps=fps, start_s=start, duration_s=duration,
                                               seed=seed, width=width, height=height))

@@ -33,7 +33,7 @@ def register(app: typer.Typer) -> None:
         ok, failed, timeout = result.count("ok"), result.count("failed"), result.count("timeout")
         typer.echo(f"sweep: {ok} ok, {failed} failed, {timeout} timed out; index: {result.out / 'index.csv'}")
         if report and ok:
-            from app.reports.sweep_report import render_sweep_report
+            from app.sweep.report import render_sweep_report
 
             html_path = render_sweep_report(result.out, result.out / "report")
             typer.echo(f"report: {html_path}")

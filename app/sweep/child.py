@@ -47,7 +47,7 @@ def _write_outcome(path: Path, outcome: dict[str, Any]) -> None:
 
 def one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
-    from app.errors import SlamlabError
+    from app.core.errors import SlamlabError
 
     return text if isinstance(exc, SlamlabError) and text else f"{type(exc).__name__}: {text}"
 
@@ -86,8 +86,8 @@ def child_main(task: dict[str, Any]) -> None:
     limit_compute_threads(task.get("compute_threads"))
     t0 = time.perf_counter()
     try:
-        from app.cli import resolve_data_root
-        from app.pipeline.runner import run_experiment
+        from app.core.paths import resolve_data_root
+        from app.runner import run_experiment
 
         paths["config"].write_text(task["config_yaml"])
         data_root = resolve_data_root(Path(task["data_root"]) if task.get("data_root") else None)

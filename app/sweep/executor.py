@@ -26,7 +26,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, Protocol
 
-from app.errors import SlamlabError
+from app.core.errors import SlamlabError
 from app.sweep.child import child_main, tmp_paths
 
 POLL_S = 0.05             # how often a supervisor checks its run process (timeout / cancel latency)
@@ -88,7 +88,7 @@ class _PopenChild:
 
 def _forkserver(preload: list[str]) -> multiprocessing.context.BaseContext:
     ctx = multiprocessing.get_context("forkserver")
-    ctx.set_forkserver_preload(["app.sweep.child", "app.pipeline.runner", *preload, "app.sweep.preload"])
+    ctx.set_forkserver_preload(["app.sweep.child", "app.runner", *preload, "app.sweep.preload"])
     return ctx
 
 

@@ -28,8 +28,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from app.errors import SlamlabError
-from app.progress import progress
+from app.core.errors import SlamlabError
+from app.core.progress import progress
 from app.sweep.executor import Executor, make_executor, supervise
 from app.sweep.spec import RunSpec, Sweep, expand
 
@@ -159,7 +159,7 @@ def _check_unchanged(run: RunSpec, folder: Path) -> None:
 
 
 def _preload_modules(sweep: Sweep) -> list[str]:
-    from app.pipeline.registry import PIPELINES
+    from app.experiment import PIPELINES
 
     return sorted({PIPELINES[r.family].partition(":")[0] for r in sweep.runs if r.family in PIPELINES})
 

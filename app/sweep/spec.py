@@ -34,9 +34,9 @@ from typing import Any
 import yaml
 from pydantic import Field, ValidationError, field_validator
 
-from app.config import apply_override, config_to_yaml, format_validation_error, load_config, read_yaml, validate_raw
-from app.config.base import StrictModel
-from app.errors import ConfigError
+from app.experiment import apply_override, config_to_yaml, format_validation_error, load_config, read_yaml, validate_raw
+from app.core.config import StrictModel
+from app.core.errors import ConfigError
 
 SLUG_MAX_CHARS = 64      # keeps run folder names readable in a terminal
 HASH_CHARS = 8           # 32 bits of sha1: collisions among a sweep's cells are checked, not assumed away

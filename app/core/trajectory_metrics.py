@@ -1,0 +1,123 @@
+"""Trajectory metrics through evo: ATE (Umeyama SE(3), no scale), TUM per-second RPE, timing stats.
+
+evo conventions respected (see shared field notes): ``align()`` works in place, so every
+alignment happens on a deep copy; timestamps are matched with an explicit ``max_diff``.
+"""
+from __future__ import annotations
+
+import copy
+from typing import Any, Literal
+
+import numpy as np
+from evo.core import metrics as evo_metrics
+from evo.core import sync
+from evo.core.trajectory import PoseTrajectory3D
+
+from app.core.errors import SlamlabError
+
+DEFAULT_MAX_DIFF_S = 0.02  # TUM benchmark tools' association window (evo's default is 0.01 s)
+RPE_DELTA_S = 1.0          # TUM RPE: pose pairs one second apart
+RPE_DELTA_TOL_S = 0.05     # accept a pair if its spacing is within 1 s +- 50 ms
+
+
+def planar_to_se3(poses: np.ndarray) -> np.ndarray:
+    """(N,3) ``[x, y, theta]`` -> (N,4,4) with z = 0 and a rotation about z."""
+    poses = np.asarray(poses, dtype=float)
+    n = len(poses)
+    T = np.tile(np.eye(4), (n, 1, 1))
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+    T[:, 0, 3], T[:, 1, 3] = poses[:, 0], poses[:, 1]
+    return T
+
+
+def as_se3(poses: np.ndarray) -> np.ndarray:
+    poses = np.asarray(poses, dtype=float)
+    if poses.ndim == 2 and poses.shape[1] == 3:
+        return planar_to_se3(poses)
+    if poses.ndim == 3 and poses.shape[1:] == (4, 4):
+        return poses
+    raise ValueError(f"poses must be (N,3) planar or (N,4,4) SE(3), got shape {poses.shape}")
+
+
+def _traj(stamps_s: np.ndarray, T: np.ndarray) -> PoseTrajectory3D:
+    return PoseTrajectory3D(poses_se3=list(as_se3(T)), timestamps=np.asarray(stamps_s, dtype=float))
+
+
+def associate(stamps_est, T_est, stamps_gt, T_gt, max_diff_s: float = DEFAULT_MAX_DIFF_S):
+    ref, est = _traj(stamps_gt, T_gt), _traj(stamps_est, T_est)
+    try:
+        ref, est = sync.associate_trajectories(ref, est, max_diff=max_diff_s)
+    except sync.SyncException as exc:
+        raise SlamlabError(
+            f"no matching timestamps between estimate and ground truth within {max_diff_s} s "
+            f"(are both in seconds?): {exc}"
+        ) from None
+    return ref, est
+
+
+def ate(stamps_est: np.ndarray, T_est: np.ndarray, stamps_gt: np.ndarray, T_gt: np.ndarray,
+        align: Literal["se3", "sim3", "none"] = "se3",
+        max_diff_s: float = DEFAULT_MAX_DIFF_S) -> dict[str, Any]:
+    """Absolute trajectory error of the translation part (metres)."""
+    ref, est = associate(stamps_est, T_est, stamps_gt, T_gt, max_diff_s)
+    est_aligned = copy.deepcopy(est)
+    if align in ("se3", "sim3") and est.num_poses >= 3:
+        est_aligned.align(ref, correct_scale=(align == "sim3"))
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref, est_aligned))
+    stats = ape.get_all_statistics()
+    return {
+        "rmse_m": float(stats["rmse"]),
+        "mean_m": float(stats["mean"]),
+        "median_m": float(stats["median"]),
+        "max_m": float(stats["max"]),
+        "matched_poses": int(est.num_poses),
+        "align": align,
+        "errors_m": np.asarray(ape.error, dtype=float),
+        "aligned_positions": est_aligned.positions_xyz,
+        "ref_positions": ref.positions_xyz,
+    }
+
+
+def rpe_per_second(stamps_est: np.ndarray, T_est: np.ndarray, stamps_gt: np.ndarray, T_gt: np.ndarray,
+                   max_diff_s: float = DEFAULT_MAX_DIFF_S, delta_s: float = RPE_DELTA_S) -> dict[str, Any]:
+    """TUM RPE: for every pose, the pair ``delta_s`` later by timestamp; RMSE of the relative error.
+
+    evo's ``delta_unit`` has no seconds, so pairs are picked here by timestamp (TUM
+    ``evaluate_rpe.py --fixed_delta --delta 1 --delta_unit s``). Returns m/s and deg/s (error per pair
+    divided by the pair's actual spacing).
+    """
+    ref, est = associate(stamps_est, T_est, stamps_gt, T_gt, max_diff_s)
+    t = est.timestamps
+    P, Q = est.poses_se3, ref.poses_se3
+    trans, rot = [], []
+    for i in range(len(t)):
+        j = int(np.searchsorted(t, t[i] + delta_s))
+        if j >= len(t):
+            break
+        if j > 0 and abs(t[j - 1] - t[i] - delta_s) < abs(t[j] - t[i] - delta_s):
+            j -= 1
+        dt = t[j] - t[i]
+        if j <= i or abs(dt - delta_s) > RPE_DELTA_TOL_S:
+            continue
+        E = np.linalg.inv(np.linalg.inv(Q[i]) @ Q[j]) @ (np.linalg.inv(P[i]) @ P[j])
+        trans.append(np.linalg.norm(E[:3, 3]) / dt)
+        cos_a = np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        rot.append(np.degrees(np.arccos(cos_a)) / dt)
+    if not trans:
+        return {"trans_rmse_m_per_s": None, "rot_rmse_deg_per_s": None, "pairs": 0}
+    trans_a, rot_a = np.asarray(trans), np.asarray(rot)
+    return {
+        "trans_rmse_m_per_s": float(np.sqrt(np.mean(trans_a**2))),
+        "rot_rmse_deg_per_s": float(np.sqrt(np.mean(rot_a**2))),
+        "pairs": len(trans),
+    }
+
+
+def step_stats(step_s: np.ndarray) -> dict[str, float | None]:
+    """Median / 95th percentile / max of per-step wall time, in milliseconds."""
+    a = np.asarray(step_s, dtype=float) * 1e3
+    if a.size == 0:
+        return {"median": None, "p95": None, "max": None}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}

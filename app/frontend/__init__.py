@@ -1,1 +1,0 @@
-"""RGB-D frontend: image pyramids, direct image alignment, keyframe visual odometry."""

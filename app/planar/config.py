@@ -1,0 +1,138 @@
+"""Config schema of the planar landmark-SLAM family (exercise 4.1)."""
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field, model_validator
+
+from app.core.config import StrictModel
+
+PositiveFloat = Annotated[float, Field(gt=0.0)]
+
+
+class PlanarNoiseConfig(StrictModel):
+    """One noise configuration shared by the EKF and the GTSAM graphs.
+
+    All values are VARIANCES (sigma^2), as in the exercise sheet's Sigma_d and Sigma_m.
+    """
+
+    motion_var: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = Field(
+        (0.1, 0.1, 0.01),
+        description="Sigma_d diagonal: variances of the additive world-frame motion noise on "
+        "(x [m^2], y [m^2], theta [rad^2]) per step.",
+    )
+    meas_var: tuple[PositiveFloat, PositiveFloat] = Field(
+        (0.1, 0.1),
+        description="Sigma_m diagonal per landmark: variances of (range [m^2], bearing [rad^2]).",
+    )
+    prior_var: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = Field(
+        (1e-6, 1e-6, 1e-8),
+        description="Variances of the prior on the initial pose (x [m^2], y [m^2], theta [rad^2]); "
+        "the EKF starts with this covariance, the smoother uses it as its gauge prior.",
+    )
+
+
+class FreiburgDatasetConfig(StrictModel):
+    kind: Literal["freiburg"] = Field("freiburg", description="Freiburg EKF-SLAM files (sensor_data.dat, world.dat).")
+    sensor_file: str = Field("freiburg_ekf/sensor_data.dat", description="Relative to the data root.")
+    world_file: str | None = Field("freiburg_ekf/world.dat", description="Ground-truth landmarks, or null.")
+    negative_range: Literal["drop", "error"] = Field(
+        "drop",
+        description="What to do with a SENSOR line whose range is negative (the last line of the "
+        "original file): 'drop' the measurement (logged and counted in metrics) or raise an error.",
+    )
+    max_steps: int | None = Field(None, ge=1, description="Use only the first N steps.")
+
+
+class VictoriaParkDatasetConfig(StrictModel):
+    kind: Literal["victoria_park"] = Field("victoria_park", description="Victoria Park in gtsam's text format.")
+    file: str = Field(
+        "gtsam:victoria_park.txt",
+        description="'gtsam:NAME' = gtsam.findExampleDataFile(NAME); otherwise relative to the data root.",
+    )
+    max_steps: int | None = Field(None, ge=1, description="Use only the first N odometry steps.")
+
+
+class PlanarSimDatasetConfig(StrictModel):
+    kind: Literal["planar_sim"] = Field("planar_sim", description="Seeded simulator with exact ground truth.")
+    num_steps: int = Field(200, ge=1, description="Time steps (odometry + measurements each).")
+    num_landmarks: int = Field(40, ge=1, description="Landmarks placed in the world.")
+    world_size_m: PositiveFloat = Field(20.0, description="Landmarks uniform in a square of this side [m].")
+    trajectory: Literal["loop", "random"] = Field(
+        "loop", description="'loop': counter-clockwise laps of a circle of radius 0.3 * world_size_m about the "
+        "centre (repeated laps = loop closures); 'random': heading changes of sigma 0.3 rad per step, turning "
+        "back towards the centre outside the central box.")
+    speed_m_per_step: PositiveFloat = Field(0.5, description="Commanded translation per step [m].")
+    sensor_range_m: PositiveFloat = Field(8.0, description="Maximum measured range [m].")
+    fov_rad: Annotated[float, Field(gt=0.0, le=6.2832)] = Field(
+        3.1416, description="Full field of view centred on the heading [rad]."
+    )
+    noise_free: bool = Field(False, description="True: odometry and measurements exact (tests).")
+
+
+PlanarDatasetConfig = Annotated[
+    FreiburgDatasetConfig | VictoriaParkDatasetConfig | PlanarSimDatasetConfig,
+    Field(discriminator="kind"),
+]
+
+
+class PlanarEstimatorConfig(StrictModel):
+    name: str = Field(description="Name in metrics.json and trajectories/<name>.tum.")
+    kind: Literal["ekf", "gtsam_batch", "gtsam_isam2"] = Field(description="ekf (numpy EKF-SLAM) | gtsam_batch (LM) | gtsam_isam2.")
+    marginals: Literal["all", "final", "none"] = Field(
+        "all", description="Smoothers: marginal covariances for every pose / only the last / none."
+    )
+    max_iterations: int = Field(100, ge=1, description="Batch LM iteration cap.")
+    init: Literal["dead_reckoning", "isam2"] = Field(
+        "dead_reckoning",
+        description="Batch LM initial values: chained odometry, or an iSAM2 pass first (its time is "
+        "counted in runtime_s; LM from dead reckoning stalls in a local minimum on Victoria Park).",
+    )
+    relative_error_tol: PositiveFloat = Field(1e-6, description="Batch LM convergence: relative error decrease.")
+    relinearize_threshold: PositiveFloat = Field(0.01, description="iSAM2 relinearisation threshold.")
+
+
+class MonteCarloConfig(StrictModel):
+    runs: int = Field(1, ge=1, description="Number of seeds (seed, seed+1, ...) for simulated datasets.")
+
+
+class OutputConfig(StrictModel):
+    video: bool = Field(True, description="PNG frame per step with covariance ellipses + MP4.")
+    video_stride: int = Field(1, ge=1, description="Render every N-th step.")
+    video_max_frames: int | None = Field(None, ge=1, description="Cap on rendered frames (long runs).")
+    fps: int = Field(15, ge=1, description="Video frame rate [frames/s].")
+
+
+def _default_planar_estimators() -> list[PlanarEstimatorConfig]:
+    return [
+        PlanarEstimatorConfig(name="ekf", kind="ekf"),
+        PlanarEstimatorConfig(name="gtsam_batch", kind="gtsam_batch"),
+        PlanarEstimatorConfig(name="gtsam_isam2", kind="gtsam_isam2"),
+    ]
+
+
+class PlanarExperimentConfig(StrictModel):
+    family: Literal["planar"] = Field("planar", description="Experiment family (picks this schema).")
+    experiment: str = Field("planar_sim", description="Name used for the run folder and reports.")
+    seed: int = Field(0, description="Seeds every random generator (simulator, Monte Carlo).")
+    dataset: PlanarDatasetConfig = Field(
+        default_factory=PlanarSimDatasetConfig, description="Tagged by `kind`: freiburg | victoria_park | planar_sim."
+    )
+    noise: PlanarNoiseConfig = Field(
+        default_factory=PlanarNoiseConfig, description="One noise config for the simulator, the EKF and GTSAM."
+    )
+    estimators: list[PlanarEstimatorConfig] = Field(
+        default_factory=_default_planar_estimators, description="Estimators run on identical inputs."
+    )
+    monte_carlo: MonteCarloConfig = Field(default_factory=MonteCarloConfig, description="Seeds for simulated data.")
+    output: OutputConfig = Field(default_factory=OutputConfig, description="Video rendering.")
+
+    @model_validator(mode="after")
+    def _unique_names(self) -> "PlanarExperimentConfig":
+        names = [e.name for e in self.estimators]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"estimator names must be unique, repeated: {sorted(dup)}")
+        if not names:
+            raise ValueError("at least one estimator is required")
+        return self

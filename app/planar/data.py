@@ -1,0 +1,469 @@
+"""Planar landmark-SLAM datasets: the Freiburg EKF files, Victoria Park (gtsam) and a seeded simulator.
+
+Every loader returns a :class:`~app.planar.sequence.PlanarSequence`; every malformed input raises
+:class:`~app.core.errors.DataError` naming ``file:line``.
+
+Decisions (documented in ``docs/`` and reported in ``PlanarSequence.info``):
+
+* Freiburg ``sensor_data.dat``: bearings are wrapped to [-pi, pi) (they are not wrapped in the file).
+  A SENSOR line with a range <= 0 (the file's last line has ``-0.035``; a range of exactly 0 has an
+  undefined bearing) is unusable: ``negative_range="drop"`` (default) drops it and records it in
+  ``info["dropped_measurements"]`` (count) and ``info["dropped_measurement_details"]`` (``file:line``
+  and values); ``"error"`` raises DataError. The files carry no time stamps: ``stamps_s`` is the
+  step index (1 s per step, synthetic). No ground-truth poses; ``world.dat`` gives ground-truth
+  landmarks. The initial pose is the origin.
+* Victoria Park (``victoria_park.txt`` shipped with gtsam): ``ODOMETRY i j dx dy dtheta`` + 6
+  covariance values is the relative Pose2 of pose j in the frame of pose i; it is converted exactly to
+  the rotate-translate-rotate controls ``r1 = atan2(dy, dx)``, ``t = hypot(dx, dy)``,
+  ``r2 = dtheta - r1`` (``r1 = 0`` when ``t`` is ~0). ``LANDMARK p l lx ly`` + 3 covariance values
+  is landmark l in the robot frame of pose p, converted to range ``hypot(lx, ly)`` and bearing
+  ``atan2(ly, lx)`` (as gtsam's own ``dataset.cpp`` does) and attached to the step that ends at pose
+  p. Measurements of the initial pose (p = the first ODOMETRY's ``i``) have no step to attach to and
+  are dropped and counted (the shipped file has none). Pose and landmark ids share one namespace in
+  the file; landmark ids are kept as in the file. No time stamps (step index) and no ground truth.
+* Simulator: see :func:`simulate_planar`.
+"""
+from __future__ import annotations
+
+import math
+import os
+import pathlib
+from collections.abc import Iterator
+from typing import Literal
+
+import numpy as np
+
+from app.planar.config import (
+    FreiburgDatasetConfig,
+    PlanarNoiseConfig,
+    PlanarSimDatasetConfig,
+    VictoriaParkDatasetConfig,
+)
+from app.planar.sequence import PlanarSequence, PlanarStep
+from app.core.errors import DataError
+from factors.planar import g, h, wrap_angle
+
+PathLike = str | os.PathLike[str]
+
+# Below this translation [m] an odometry step is a pure rotation: r1 = atan2(dy, dx) would be
+# numerically meaningless, so r1 = 0 and r2 = dtheta (g() then reproduces the step exactly).
+_PURE_ROTATION_T_M = 1e-12
+
+_STAMP_NOTE = "synthetic: step index in seconds (the file has no time stamps)"
+
+
+# --------------------------------------------------------------------------------------------- utils
+def _lines(path: pathlib.Path) -> Iterator[tuple[int, list[str]]]:
+    """(1-based line number, tokens) of every non-blank, non-comment (``#``) line."""
+    if not path.is_file():
+        raise DataError(path, "file not found")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(path, f"cannot read: {exc}") from exc
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        stripped = raw.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        yield lineno, stripped.split()
+
+
+def _number(tok: str, path: pathlib.Path, lineno: int, what: str) -> float:
+    try:
+        value = float(tok)
+    except ValueError:
+        raise DataError(path, f"{what}: {tok!r} is not a number", lineno) from None
+    if not math.isfinite(value):
+        raise DataError(path, f"{what}: {tok!r} is not finite", lineno)
+    return value
+
+
+def _integer(tok: str, path: pathlib.Path, lineno: int, what: str) -> int:
+    try:
+        value = int(tok)
+    except ValueError:
+        raise DataError(path, f"{what}: {tok!r} is not an integer", lineno) from None
+    if value < 0:
+        raise DataError(path, f"{what}: {value} is negative", lineno)
+    return value
+
+
+def _expect_tokens(toks: list[str], n: int, path: pathlib.Path, lineno: int, form: str) -> None:
+    if len(toks) != n:
+        raise DataError(path, f"expected {n} tokens ({form}), got {len(toks)}", lineno)
+
+
+class _StepBuilder:
+    """Accumulates the measurements of one step, rejecting a landmark seen twice in it."""
+
+    def __init__(self, odometry: np.ndarray) -> None:
+        self.odometry = odometry
+        self.ids: list[int] = []
+        self.z: list[tuple[float, float]] = []
+        self._lines: dict[int, int] = {}
+
+    def add(self, lid: int, rng: float, bearing: float, path: pathlib.Path, lineno: int) -> None:
+        if lid in self._lines:
+            raise DataError(
+                path, f"landmark {lid} observed twice in one step (first at line {self._lines[lid]})", lineno
+            )
+        self._lines[lid] = lineno
+        self.ids.append(lid)
+        self.z.append((rng, float(wrap_angle(bearing))))
+
+    def build(self) -> PlanarStep:
+        return PlanarStep(
+            odometry=self.odometry,
+            landmark_ids=np.asarray(self.ids, dtype=np.int64),
+            z=np.asarray(self.z, dtype=float).reshape(-1, 2),
+        )
+
+
+def _count_info(steps: list[PlanarStep]) -> dict[str, int]:
+    ids: set[int] = set()
+    for s in steps:
+        ids.update(int(i) for i in s.landmark_ids)
+    return {
+        "num_steps": len(steps),
+        "num_measurements": int(sum(len(s.landmark_ids) for s in steps)),
+        "num_landmarks_observed": len(ids),
+    }
+
+
+# ------------------------------------------------------------------------------------------ Freiburg
+def load_freiburg_world(world_path: PathLike) -> dict[int, np.ndarray]:
+    """``world.dat``: lines ``id x y`` -> {id: (2,) position [m]}."""
+    path = pathlib.Path(world_path)
+    landmarks: dict[int, np.ndarray] = {}
+    first_line: dict[int, int] = {}
+    for lineno, toks in _lines(path):
+        _expect_tokens(toks, 3, path, lineno, "id x y")
+        lid = _integer(toks[0], path, lineno, "landmark id")
+        xy = np.array([_number(t, path, lineno, "landmark position") for t in toks[1:]])
+        if lid in landmarks:
+            raise DataError(path, f"landmark {lid} defined twice (first at line {first_line[lid]})", lineno)
+        landmarks[lid] = xy
+        first_line[lid] = lineno
+    if not landmarks:
+        raise DataError(path, "no landmarks in file")
+    return landmarks
+
+
+def load_freiburg(
+    sensor_path: PathLike,
+    world_path: PathLike | None = None,
+    negative_range: Literal["drop", "error"] = "drop",
+    max_steps: int | None = None,
+) -> PlanarSequence:
+    """Load the Freiburg ``sensor_data.dat`` (``ODOMETRY r1 t r2`` / ``SENSOR id range bearing``).
+
+    Raises DataError (``file:line``) on a wrong token count, a non-number, NaN/inf, an unknown record
+    type, a SENSOR line before the first ODOMETRY, a landmark observed twice in one step, a missing
+    file, and (``negative_range="error"``) on a range <= 0. See the module docstring.
+    ``max_steps``: stop reading at the ODOMETRY line that would start step ``max_steps + 1``.
+    """
+    if negative_range not in ("drop", "error"):
+        raise ValueError(f"negative_range must be 'drop' or 'error', got {negative_range!r}")
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    path = pathlib.Path(sensor_path)
+    builders: list[_StepBuilder] = []
+    dropped: list[dict[str, object]] = []
+    for lineno, toks in _lines(path):
+        tag = toks[0]
+        if tag == "ODOMETRY":
+            _expect_tokens(toks, 4, path, lineno, "ODOMETRY r1 t r2")
+            u = np.array([_number(t, path, lineno, "odometry") for t in toks[1:]])
+            if max_steps is not None and len(builders) >= max_steps:
+                break
+            builders.append(_StepBuilder(u))
+        elif tag == "SENSOR":
+            _expect_tokens(toks, 4, path, lineno, "SENSOR id range bearing")
+            if not builders:
+                raise DataError(path, "SENSOR line before the first ODOMETRY line", lineno)
+            lid = _integer(toks[1], path, lineno, "landmark id")
+            rng = _number(toks[2], path, lineno, "range")
+            bearing = _number(toks[3], path, lineno, "bearing")
+            if rng <= 0.0:
+                reason = "negative range" if rng < 0.0 else "zero range (bearing undefined)"
+                if negative_range == "error":
+                    raise DataError(path, f"{reason} {rng} for landmark {lid}", lineno)
+                dropped.append(
+                    {"where": f"{path}:{lineno}", "landmark_id": lid, "range_m": rng,
+                     "bearing_rad": bearing, "reason": reason}
+                )
+                continue
+            builders[-1].add(lid, rng, bearing, path, lineno)
+        else:
+            raise DataError(path, f"unknown record type {tag!r} (expected ODOMETRY or SENSOR)", lineno)
+    if not builders:
+        raise DataError(path, "no ODOMETRY lines in file")
+    steps = [b.build() for b in builders]
+    gt_landmarks = None if world_path is None else load_freiburg_world(world_path)
+    info: dict[str, object] = {
+        "name": "freiburg",
+        "kind": "freiburg",
+        "sensor_file": str(path),
+        "world_file": None if world_path is None else str(world_path),
+        **_count_info(steps),
+        "num_gt_landmarks": 0 if gt_landmarks is None else len(gt_landmarks),
+        "max_steps": max_steps,
+        "negative_range": negative_range,
+        "dropped_measurements": len(dropped),
+        "dropped_measurement_details": dropped,
+        "stamps": _STAMP_NOTE,
+        "ground_truth": "landmarks (world.dat)" if gt_landmarks is not None else "none",
+    }
+    return PlanarSequence(
+        name="freiburg",
+        steps=steps,
+        stamps_s=np.arange(len(steps) + 1, dtype=float),
+        initial_pose=np.zeros(3),
+        gt_poses=None,
+        gt_landmarks=gt_landmarks,
+        info=info,
+    )
+
+
+# -------------------------------------------------------------------------------------- Victoria Park
+def relative_pose_to_odometry(dx: float, dy: float, dtheta: float) -> np.ndarray:
+    """Relative Pose2 (dx, dy in the start frame, dtheta) -> ``[r1, t, r2]``; the inverse of
+    :func:`factors.planar.odometry_to_relative_pose`, so ``g(pose, u)`` reproduces the file's step."""
+    t = math.hypot(dx, dy)
+    r1 = math.atan2(dy, dx) if t > _PURE_ROTATION_T_M else 0.0
+    r2 = float(wrap_angle(dtheta - r1))
+    return np.array([r1, t, r2])
+
+
+def load_victoria_park(path: PathLike, max_steps: int | None = None) -> PlanarSequence:
+    """Load gtsam's ``victoria_park.txt`` (see the module docstring for the format and decisions).
+
+    ``max_steps``: stop after that many ODOMETRY lines (their LANDMARK lines included).
+    """
+    if max_steps is not None and max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    p = pathlib.Path(path)
+    builders: list[_StepBuilder] = []
+    pose_ids: list[int] = []  # pose_ids[k] = file id of pose k (k = 0 initial pose)
+    step_of_pose: dict[int, int] = {}  # file pose id -> index into builders of the step ending there
+    dropped_initial = 0
+    odo_cov: list[np.ndarray] = []
+    meas_cov: list[np.ndarray] = []
+    for lineno, toks in _lines(p):
+        tag = toks[0]
+        if tag == "ODOMETRY":
+            _expect_tokens(toks, 12, p, lineno, "ODOMETRY i j dx dy dtheta + 6 covariance values")
+            i = _integer(toks[1], p, lineno, "pose id")
+            j = _integer(toks[2], p, lineno, "pose id")
+            vals = [_number(t, p, lineno, "odometry") for t in toks[3:]]
+            if not pose_ids:
+                pose_ids.append(i)
+            elif i != pose_ids[-1]:
+                raise DataError(p, f"odometry chain broken: edge starts at pose {i}, last pose is {pose_ids[-1]}", lineno)
+            if j in step_of_pose or j == pose_ids[0]:
+                raise DataError(p, f"pose {j} defined twice", lineno)
+            if max_steps is not None and len(builders) >= max_steps:
+                break
+            pose_ids.append(j)
+            step_of_pose[j] = len(builders)
+            builders.append(_StepBuilder(relative_pose_to_odometry(*vals[:3])))
+            odo_cov.append(np.asarray(vals[3:]))
+        elif tag == "LANDMARK":
+            _expect_tokens(toks, 8, p, lineno, "LANDMARK pose_id landmark_id lx ly + 3 covariance values")
+            pid = _integer(toks[1], p, lineno, "pose id")
+            lid = _integer(toks[2], p, lineno, "landmark id")
+            vals = [_number(t, p, lineno, "landmark") for t in toks[3:]]
+            if not pose_ids:
+                raise DataError(p, "LANDMARK line before the first ODOMETRY line", lineno)
+            if pid == pose_ids[0]:
+                dropped_initial += 1
+                continue
+            if pid not in step_of_pose:
+                raise DataError(p, f"LANDMARK refers to unknown pose {pid}", lineno)
+            lx, ly = vals[0], vals[1]
+            rng = math.hypot(lx, ly)
+            if rng <= 0.0:
+                raise DataError(p, f"landmark {lid} at zero range (bearing undefined)", lineno)
+            builders[step_of_pose[pid]].add(lid, rng, math.atan2(ly, lx), p, lineno)
+            meas_cov.append(np.asarray(vals[2:]))
+        else:
+            raise DataError(p, f"unknown record type {tag!r} (expected ODOMETRY or LANDMARK)", lineno)
+    if not builders:
+        raise DataError(p, "no ODOMETRY lines in file")
+    steps = [b.build() for b in builders]
+    info: dict[str, object] = {
+        "name": "victoria_park",
+        "kind": "victoria_park",
+        "file": str(p),
+        **_count_info(steps),
+        "max_steps": max_steps,
+        "dropped_initial_pose_measurements": dropped_initial,
+        "file_pose_ids": {"first": pose_ids[0], "last": pose_ids[-1]},
+        # The file's own covariances are not used (the experiment's noise config is); summarised here.
+        "file_odometry_cov_upper_median": np.median(np.asarray(odo_cov), axis=0).tolist(),
+        "file_landmark_cov_xx_xy_yy_median": (
+            np.median(np.asarray(meas_cov), axis=0).tolist() if meas_cov else None
+        ),
+        "stamps": _STAMP_NOTE,
+        "ground_truth": "none",
+    }
+    return PlanarSequence(
+        name="victoria_park",
+        steps=steps,
+        stamps_s=np.arange(len(steps) + 1, dtype=float),
+        initial_pose=np.zeros(3),
+        gt_poses=None,
+        gt_landmarks=None,
+        info=info,
+    )
+
+
+# ------------------------------------------------------------------------------------------ simulator
+# Landmarks closer than this many range standard deviations are not reported (a sensor blind zone):
+# a noisy range then stays positive with probability 1 - 1e-9, so every measurement is usable by the
+# inverse observation model (which needs range > 0).
+_MIN_RANGE_SIGMAS = 6.0
+# "loop": radius of the circuit as a fraction of the world side (inside the landmark square).
+_LOOP_RADIUS_FRAC = 0.3
+# "loop": the pursuit target is this many steps ahead on the circle.
+_LOOP_LOOKAHEAD_STEPS = 3.0
+# Largest commanded heading change per step [rad] (r1 + r2).
+_MAX_TURN_RAD = 0.6
+# "random": std-dev of the random heading change per step [rad], and the half-width (fraction of the
+# world side) of the central box outside which the walker turns back towards the centre.
+_RANDOM_TURN_SIGMA_RAD = 0.3
+_RANDOM_BOX_FRAC = 0.35
+
+
+def _steer(delta: float) -> np.ndarray:
+    """Control for a heading change ``delta`` (clipped), split equally before/after the translation."""
+    d = float(np.clip(delta, -_MAX_TURN_RAD, _MAX_TURN_RAD))
+    return np.array([d / 2.0, 0.0, d / 2.0])
+
+
+def simulate_planar(cfg: PlanarSimDatasetConfig, noise: PlanarNoiseConfig, seed: int) -> PlanarSequence:
+    """A seeded planar world with exact ground truth, generated with the estimators' own model.
+
+    * Landmarks (ids 0..N-1) uniform in the square ``[-W/2, W/2]^2`` (W = ``world_size_m``).
+    * Controls ``u = [r1, t, r2]`` with ``t = speed_m_per_step``, steering computed from the TRUE pose:
+      ``"loop"`` pursues a point a few steps ahead on a circle of radius 0.3 W about the centre
+      (counter-clockwise, repeated laps = loop closures); ``"random"`` turns by N(0, 0.3^2) rad per step
+      and heads back to the centre when outside the central box of half-width 0.35 W.
+    * True motion ``x_t = g(x_{t-1}, u_t) + eps_t``, ``eps ~ N(0, diag(noise.motion_var))`` in world
+      (x, y, theta), theta wrapped: exactly the EKF's model, so NEES is meaningful. The reported
+      odometry is ``u_t`` itself.
+    * Measurements ``z = h(x_t, l) + delta``, ``delta ~ N(0, diag(noise.meas_var))``, bearing wrapped,
+      for every landmark with ``min_range <= true range <= sensor_range_m`` and
+      ``|true bearing| <= fov_rad / 2``; ``min_range`` = 6 range sigmas (a blind zone keeping noisy
+      ranges positive).
+    * ``noise_free``: eps = delta = 0. All randomness comes from ``np.random.default_rng(seed)``.
+    """
+    rng = np.random.default_rng(seed)
+    w = float(cfg.world_size_m)
+    n_steps = int(cfg.num_steps)
+    speed = float(cfg.speed_m_per_step)
+    landmarks = rng.uniform(-w / 2.0, w / 2.0, size=(int(cfg.num_landmarks), 2))
+    ids = np.arange(landmarks.shape[0], dtype=np.int64)
+    motion_sd = np.sqrt(np.asarray(noise.motion_var, dtype=float))
+    meas_sd = np.sqrt(np.asarray(noise.meas_var, dtype=float))
+    min_range = _MIN_RANGE_SIGMAS * float(meas_sd[0])
+    half_fov = float(cfg.fov_rad) / 2.0
+    radius = _LOOP_RADIUS_FRAC * w
+
+    if cfg.trajectory == "loop":
+        pose = np.array([radius, 0.0, np.pi / 2.0])
+    else:
+        pose = np.array([0.0, 0.0, 0.0])
+    initial = pose.copy()
+    poses = np.empty((n_steps + 1, 3))
+    poses[0] = pose
+    steps: list[PlanarStep] = []
+    for k in range(n_steps):
+        x, y, th = pose
+        if cfg.trajectory == "loop":
+            phi = math.atan2(y, x) + _LOOP_LOOKAHEAD_STEPS * speed / radius
+            target = radius * np.array([math.cos(phi), math.sin(phi)])
+            u = _steer(wrap_angle(math.atan2(target[1] - y, target[0] - x) - th))
+        else:
+            if max(abs(x), abs(y)) > _RANDOM_BOX_FRAC * w:
+                u = _steer(wrap_angle(math.atan2(-y, -x) - th))
+            else:
+                u = _steer(rng.normal(0.0, _RANDOM_TURN_SIGMA_RAD))
+        u[1] = speed
+        pose = g(pose, u)
+        if not cfg.noise_free:
+            pose = pose + rng.normal(0.0, 1.0, 3) * motion_sd
+            pose[2] = wrap_angle(pose[2])
+        poses[k + 1] = pose
+        z_true = h(pose, landmarks)
+        visible = (z_true[:, 0] >= min_range) & (z_true[:, 0] <= cfg.sensor_range_m) & (
+            np.abs(z_true[:, 1]) <= half_fov
+        )
+        z = z_true[visible]
+        if not cfg.noise_free:
+            z = z + rng.normal(0.0, 1.0, z.shape) * meas_sd
+            z[:, 1] = wrap_angle(z[:, 1])
+        steps.append(PlanarStep(odometry=u, landmark_ids=ids[visible].copy(), z=z.reshape(-1, 2)))
+
+    info: dict[str, object] = {
+        "name": "planar_sim",
+        "kind": "planar_sim",
+        "seed": int(seed),
+        "trajectory": cfg.trajectory,
+        "num_landmarks": int(cfg.num_landmarks),
+        **_count_info(steps),
+        "world_size_m": w,
+        "speed_m_per_step": speed,
+        "sensor_range_m": float(cfg.sensor_range_m),
+        "min_range_m": min_range,
+        "fov_rad": float(cfg.fov_rad),
+        "noise_free": bool(cfg.noise_free),
+        "motion_var": list(noise.motion_var),
+        "meas_var": list(noise.meas_var),
+        "stamps": "synthetic: step index in seconds",
+        "ground_truth": "poses and landmarks (exact)",
+    }
+    return PlanarSequence(
+        name="planar_sim",
+        steps=steps,
+        stamps_s=np.arange(n_steps + 1, dtype=float),
+        initial_pose=initial,
+        gt_poses=poses,
+        gt_landmarks={int(i): landmarks[i].copy() for i in ids},
+        info=info,
+    )
+
+
+# ---------------------------------------------------------------------------------------- dispatcher
+_GTSAM_PREFIX = "gtsam:"
+
+
+def resolve_data_path(ref: str, data_root: pathlib.Path) -> pathlib.Path:
+    """``"gtsam:NAME"`` -> ``gtsam.findExampleDataFile(NAME)``; otherwise ``data_root / ref``."""
+    if ref.startswith(_GTSAM_PREFIX):
+        name = ref[len(_GTSAM_PREFIX):]
+        import gtsam  # deferred: importing gtsam costs ~0.3 s and only this branch needs it
+
+        try:
+            return pathlib.Path(gtsam.findExampleDataFile(name))
+        except (FileNotFoundError, RuntimeError) as exc:
+            raise DataError(ref, f"not a gtsam example data file: {exc}") from exc
+    return pathlib.Path(data_root) / ref
+
+
+def load_planar_dataset(
+    cfg: FreiburgDatasetConfig | VictoriaParkDatasetConfig | PlanarSimDatasetConfig,
+    data_root: pathlib.Path,
+    noise: PlanarNoiseConfig,
+    seed: int,
+) -> PlanarSequence:
+    """Build the sequence a planar experiment config asks for (paths relative to ``data_root``)."""
+    if isinstance(cfg, FreiburgDatasetConfig):
+        sensor = resolve_data_path(cfg.sensor_file, data_root)
+        world = None if cfg.world_file is None else resolve_data_path(cfg.world_file, data_root)
+        return load_freiburg(sensor, world, negative_range=cfg.negative_range, max_steps=cfg.max_steps)
+    if isinstance(cfg, VictoriaParkDatasetConfig):
+        return load_victoria_park(resolve_data_path(cfg.file, data_root), max_steps=cfg.max_steps)
+    if isinstance(cfg, PlanarSimDatasetConfig):
+        return simulate_planar(cfg, noise, seed)
+    raise TypeError(f"unknown planar dataset config {type(cfg).__name__}")

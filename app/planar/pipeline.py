@@ -1,0 +1,251 @@
+"""Planar landmark SLAM pipeline: EKF-SLAM vs GTSAM batch / iSAM2 on identical measurements."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from app.planar.config import PlanarEstimatorConfig, PlanarExperimentConfig, PlanarSimDatasetConfig
+from app.planar.sequence import PlanarSequence
+from app.planar.data import load_planar_dataset
+from app.core.estimator import Estimator, EstimatorResult
+from app.core.consistency import nees_band, planar_pose_nees
+from app.core.trajectory_metrics import ate, step_stats
+from app.core.pipeline import Pipeline
+from app.core.progress import progress
+from app.planar.plots import video_frame_indices
+
+POSE_DOF = 3
+EXTRA_SKIP = {"online_poses"}  # per-step arrays: too large for metrics.json
+
+
+def make_planar_estimator(cfg: PlanarEstimatorConfig, exp: PlanarExperimentConfig,
+                          snapshot_indices: np.ndarray | None = None) -> Estimator:
+    """Build an estimator; ``snapshot_indices``: pose indices where the EKF keeps landmark snapshots."""
+    if cfg.kind == "ekf":
+        from app.planar.ekf import PlanarEKF
+
+        return PlanarEKF(cfg.name, cfg, exp.noise, snapshot_indices=snapshot_indices)
+    from app.planar.smoothers import PlanarGtsamBatch, PlanarGtsamISAM2
+
+    if cfg.kind == "gtsam_batch":
+        return PlanarGtsamBatch(cfg.name, cfg, exp.noise, init_from=cfg.init)
+    return PlanarGtsamISAM2(cfg.name, cfg, exp.noise)
+
+
+@dataclass
+class PlanarData:
+    sequences: list[PlanarSequence]  # one per Monte Carlo run (seed, seed+1, ...)
+    seeds: list[int]
+
+
+class PlanarPipeline(Pipeline):
+    cfg: PlanarExperimentConfig
+
+    def load(self) -> PlanarData:
+        cfg = self.cfg
+        simulated = isinstance(cfg.dataset, PlanarSimDatasetConfig)
+        runs = cfg.monte_carlo.runs if simulated else 1
+        if cfg.monte_carlo.runs > 1 and not simulated:
+            self.log.warning("monte_carlo.runs=%d ignored: dataset %s is not simulated",
+                             cfg.monte_carlo.runs, cfg.dataset.kind)
+        seeds = [cfg.seed + k for k in range(runs)]
+        seqs = [load_planar_dataset(cfg.dataset, self.data_root, cfg.noise, s) for s in seeds]
+        s0 = seqs[0]
+        self.log.info("dataset %s: %d steps, %d landmarks, %d runs", s0.name, s0.num_steps,
+                      len(s0.landmark_ids), runs)
+        return PlanarData(seqs, seeds)
+
+    def estimate(self, data: PlanarData) -> list[EstimatorResult]:
+        results = []
+        video_est = self._video_estimator_name()
+        for k, seq in enumerate(data.sequences):
+            for ecfg in self.cfg.estimators:
+                snaps = None
+                if k == 0 and ecfg.name == video_est:
+                    out = self.cfg.output
+                    snaps = video_frame_indices(seq.num_steps + 1, out.video_stride, out.video_max_frames)
+                est = make_planar_estimator(ecfg, self.cfg, snaps)
+                label = ecfg.name if len(data.sequences) == 1 else f"{ecfg.name} (seed {data.seeds[k]})"
+                with progress(seq.num_steps, label) as advance:
+                    r = est.run(seq, on_step=advance)
+                r.extra["estimator"] = ecfg.name
+                r.extra["run_index"] = k
+                if k > 0:
+                    r.name = f"{ecfg.name}_seed{data.seeds[k]}"
+                self.log.info("%s: %.3f s", r.name, r.runtime_s)
+                results.append(r)
+        return results
+
+    def _video_estimator_name(self) -> str | None:
+        if not self.cfg.output.video:
+            return None
+        ekfs = [e.name for e in self.cfg.estimators if e.kind == "ekf"]
+        return ekfs[0] if ekfs else self.cfg.estimators[0].name
+
+    def evaluate(self, data: PlanarData, results: list[EstimatorResult]) -> dict[str, Any]:
+        s0 = data.sequences[0]
+        by_est: dict[str, list[EstimatorResult]] = {}
+        for r in results:
+            by_est.setdefault(r.extra["estimator"], []).append(r)
+        runs = len(data.sequences)
+        graphs = [smoothing_graph(seq, self.cfg) for seq in data.sequences]
+        objective = {id(r): smoothing_objective(graphs[r.extra["run_index"]], r) for r in results}
+        reference = _reference_name(self.cfg, by_est, objective)
+        ref_run0 = by_est[reference][0] if reference else None
+        estimators: dict[str, Any] = {}
+        nees_curves: dict[str, np.ndarray] = {}
+        for name, rs in by_est.items():
+            per_run = [_run_metrics(r, data.sequences[r.extra["run_index"]], ref_run0) for r in rs]
+            for m, r in zip(per_run, rs):
+                m["graph_error"] = objective[id(r)]
+            r0 = rs[0]
+            entry: dict[str, Any] = {
+                "kind": r0.kind,
+                "runtime_s": float(np.mean([r.runtime_s for r in rs])),
+                "step_ms": step_stats(np.concatenate([r.step_s for r in rs])),
+                "step_unit": r0.step_unit,
+                "final_pose": [float(v) for v in r0.poses[-1]],
+                "final_landmarks": {str(i): [float(v) for v in p] for i, p in sorted(r0.landmarks.items())},
+            }
+            for key in ("ate_rmse_m", "ate_rmse_aligned_m", "landmark_rmse_m", "nees_mean", "graph_error",
+                        "landmark_rms_diff_to_reference_m", "pose_rms_diff_to_reference_m"):
+                vals = [m[key] for m in per_run if m.get(key) is not None]
+                entry[key] = float(np.mean(vals)) if vals else None
+            if runs > 1:
+                entry["ate_rmse_m_std"] = _std([m.get("ate_rmse_m") for m in per_run])
+                entry["per_run"] = per_run
+            curves = [m.pop("_nees_curve") for m in per_run if m.get("_nees_curve") is not None]
+            for m in per_run:
+                m.pop("_nees_curve", None)
+            if curves and len(curves) == runs:
+                avg = np.mean(np.stack(curves), axis=0)
+                lo, hi = nees_band(POSE_DOF, runs)
+                nees_curves[name] = avg
+                entry["nees_band_95"] = [lo, hi]
+                entry["nees_fraction_in_band"] = float(np.mean((avg >= lo) & (avg <= hi)))
+            entry.update({k: v for k, v in r0.extra.items()
+                          if k not in EXTRA_SKIP and k not in ("estimator", "run_index")})
+            estimators[name] = entry
+        self._nees_curves = nees_curves
+        dataset = dict(s0.info)
+        dataset.update({"name": s0.name, "steps": s0.num_steps, "landmarks": len(s0.landmark_ids),
+                        "ground_truth_poses": s0.gt_poses is not None,
+                        "ground_truth_landmarks": s0.gt_landmarks is not None,
+                        "monte_carlo_runs": runs, "seeds": data.seeds,
+                        "reference_estimator": reference})
+        notes = [
+            "EKF poses are filtered (each estimated from data up to its step); smoother poses are the "
+            "final smoothed estimates of every step. NEES uses each estimator's own pose covariance in "
+            "world-additive (x, y, theta) coordinates.",
+            "ate_rmse_m: no alignment (all estimators share the known initial pose as gauge); "
+            "ate_rmse_aligned_m: SE(3) Umeyama alignment without scale (evo).",
+        ]
+        notes.append("graph_error: the smoothing objective 1/2 sum ||r||^2_Sigma of the full factor graph "
+                     "(same measurements, same noise) evaluated at each estimator's final poses and landmarks "
+                     "— lower explains the data better; the EKF's filtered poses are not expected to minimise it.")
+        if reference:
+            notes.append(f"*_diff_to_reference_m: RMS difference to '{reference}' (the smoother with the lowest "
+                         "graph_error): map and trajectory agreement.")
+        return {"experiment": self.cfg.experiment, "family": "planar", "dataset": dataset,
+                "estimators": estimators, "notes": notes}
+
+    def plot(self, data: PlanarData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
+        from app.planar import plots as planar_plots  # noqa: PLC0415 (matplotlib only when plotting)
+
+        s0 = data.sequences[0]
+        run0 = [r for r in results if r.extra["run_index"] == 0]
+        plots = self.run_folder.plots_dir
+        self.run_folder.add_plot(planar_plots.plot_planar_overlay(s0, run0, plots / "overlay.png"),
+                                 "overlay", "Trajectories and landmark maps of every estimator "
+                                 "(95 % landmark ellipses)" + (" against ground truth" if s0.gt_poses is not None else ""))
+        err = planar_plots.plot_planar_errors(s0, run0, plots / "errors.png")
+        if err is not None:
+            self.run_folder.add_plot(err, "errors", "Position and heading error vs step (first run)")
+        runs = len(data.sequences)
+        for name, curve in self._nees_curves.items():
+            p = planar_plots.plot_nees(curve, POSE_DOF, runs, plots / f"nees_{name}.png")
+            self.run_folder.add_plot(p, f"nees_{name}", f"{name}: pose NEES averaged over {runs} run(s) "
+                                     "with the chi-square 95 % band")
+        out = self.cfg.output
+        if out.video:
+            ekf = next(r for r in run0 if r.name == self._video_estimator_name())
+            mp4 = plots / f"video_{ekf.name}.mp4"
+            frames = video_frame_indices(len(ekf.poses), out.video_stride, out.video_max_frames)
+            with progress(len(frames), f"video {ekf.name}") as advance:
+                planar_plots.render_planar_video(
+                    s0, ekf, plots / f"frames_{ekf.name}", mp4, stride=out.video_stride,
+                    max_frames=out.video_max_frames, fps=out.fps,
+                    per_step_landmarks=ekf.landmark_history, on_frame=advance)
+            self.run_folder.add_artifact_note(str(mp4.relative_to(self.run_folder.path)),
+                                              f"{ekf.name}: state estimate with covariance ellipses per step (MP4; PNG frames beside it)")
+
+    def ground_truth(self, data: PlanarData):
+        s0 = data.sequences[0]
+        if s0.gt_poses is None:
+            return None
+        return s0.stamps_s, s0.gt_poses
+
+
+def _reference_name(cfg: PlanarExperimentConfig, by_est: dict[str, list[EstimatorResult]],
+                    objective: dict[int, float]) -> str | None:
+    """The smoother whose first-run estimate has the lowest smoothing objective."""
+    smoothers = [e.name for e in cfg.estimators if e.kind != "ekf"]
+    if not smoothers:
+        return None
+    return min(smoothers, key=lambda n: objective[id(by_est[n][0])])
+
+
+def smoothing_graph(seq: PlanarSequence, cfg: PlanarExperimentConfig):
+    """The full GTSAM smoothing graph of a sequence (the batch smoother's), its initial values, landmark ids."""
+    from app.planar.smoothers import PlanarGtsamBatch
+
+    probe = PlanarEstimatorConfig(name="objective", kind="gtsam_batch")
+    return PlanarGtsamBatch("objective", probe, cfg.noise).build(seq)
+
+
+def smoothing_objective(graph_values_ids, r: EstimatorResult) -> float:
+    """``graph.error`` of the smoothing graph at the estimator's poses and final landmarks."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    graph, initial, lm_ids = graph_values_ids
+    values = gtsam.Values()
+    for i, p in enumerate(np.asarray(r.poses, dtype=float)):
+        values.insert(X(i), gtsam.Pose2(float(p[0]), float(p[1]), float(p[2])))
+    for lid in lm_ids:
+        lm = r.landmarks.get(lid)
+        values.insert(L(lid), initial.atPoint2(L(lid)) if lm is None else np.asarray(lm, dtype=float))
+    return float(graph.error(values))
+
+
+def _std(vals: list[float | None]) -> float | None:
+    v = [x for x in vals if x is not None]
+    return float(np.std(v, ddof=1)) if len(v) > 1 else None
+
+
+def _run_metrics(r: EstimatorResult, seq: PlanarSequence, ref: EstimatorResult | None) -> dict[str, Any]:
+    m: dict[str, Any] = {"seed_run": r.extra["run_index"], "runtime_s": r.runtime_s}
+    if seq.gt_poses is not None:
+        m["ate_rmse_m"] = ate(r.stamps_s, r.poses, seq.stamps_s, seq.gt_poses, align="none")["rmse_m"]
+        m["ate_rmse_aligned_m"] = ate(r.stamps_s, r.poses, seq.stamps_s, seq.gt_poses, align="se3")["rmse_m"]
+        if r.pose_covs is not None and np.all(np.isfinite(r.pose_covs[1:])):
+            curve = planar_pose_nees(r.poses[1:], seq.gt_poses[1:], r.pose_covs[1:])
+            m["nees_mean"] = float(np.mean(curve))
+            m["_nees_curve"] = curve
+    if seq.gt_landmarks:
+        common = [i for i in r.landmarks if i in seq.gt_landmarks]
+        if common:
+            d = np.array([r.landmarks[i] - seq.gt_landmarks[i] for i in common])
+            m["landmark_rmse_m"] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+    if ref is not None and ref is not r and ref.extra["run_index"] == r.extra["run_index"]:
+        common = [i for i in r.landmarks if i in ref.landmarks]
+        if common:
+            d = np.array([r.landmarks[i] - ref.landmarks[i] for i in common])
+            m["landmark_rms_diff_to_reference_m"] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
+        if len(ref.poses) == len(r.poses):
+            dp = r.poses[:, :2] - ref.poses[:, :2]
+            m["pose_rms_diff_to_reference_m"] = float(np.sqrt(np.mean(np.sum(dp**2, axis=1))))
+    return m
+

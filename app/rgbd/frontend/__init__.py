@@ -1,0 +1,1 @@
+"""Front end: image pyramid -> direct photometric alignment -> keyframe policy -> tracker (direct VO)."""

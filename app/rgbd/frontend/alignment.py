@@ -1,0 +1,460 @@
+"""Direct RGB-D image alignment (exercise 3.2 / 4.2 (b)): coarse-to-fine photometric (+ depth) Gauss–Newton
+or Levenberg–Marquardt over SE(3) with robust weights.
+
+API for the VO and the pose graph::
+
+    ref = build_pyramid(gray_r, depth_r, K)        # app.rgbd.frontend.pyramid
+    tgt = build_pyramid(gray_t, depth_t, K)
+    res = align(ref, tgt, DirectAlignmentConfig(), T_init=None)
+    res.T_t_r        # 4x4, maps reference-camera points into the target camera
+    res.xi           # log(T_t_r) = [v; w]  (T_t_r = exp_se3(xi))
+    res.information  # 6x6 information of the left increment delta, [v; w] order
+    res.information_gtsam  # same, reordered to GTSAM's Pose3 tangent [w; v]
+    gtsam_between_factor(res, key_ref, key_target)  # ready-made BetweenFactorPose3
+
+Uncertainty convention. The estimate is perturbed as ``T_t_r <- exp(delta^) T_t_r``, delta = [v; w]; the
+information ``H`` is ``sum_i w_i J_i^T J_i / sigma^2`` of the final normal equations at the finest processed
+level, residuals normalised by their robust scale sigma (the Fisher information of independent pixels
+under the fitted noise model; multiplied by ``information_scale``). Because
+``exp(delta^) T_t_r = (T_r_t exp(-delta^))^-1``, the same matrix is the information of GTSAM's
+right-perturbation ``T_r_t exp(xi^)`` of the relative pose ``T_r_t = inv(T_t_r)`` — which is what
+``BetweenFactorPose3(key_ref, key_target, T_r_t, model)`` measures — up to the order of the tangent
+coordinates: GTSAM's Pose3 tangent is [w; v], hence :func:`information_vw_to_wv`.
+
+Pixels are not independent (interpolation, blur, unmodelled effects), so the raw information is
+optimistic; ``information_scale`` < 1 deflates it for pose-graph use.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numba
+import numpy as np
+from pydantic import Field, model_validator
+
+from app.core.config import StrictModel
+from app.rgbd.frontend.pyramid import PyramidLevel
+from factors import photometric as ph
+from factors.se3 import exp_se3, inv_se3, log_se3, project_se3
+
+_ROBUST_KIND = {"none": ph.ROBUST_NONE, "huber": ph.ROBUST_HUBER, "student_t": ph.ROBUST_STUDENT_T}
+_MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian = 1.4826 * median absolute deviation
+
+
+class DirectAlignmentConfig(StrictModel):
+    """Configuration of :func:`align`. Levels: 0 = input resolution (640x480), 1 = 320x240, ..."""
+
+    levels: int = Field(5, ge=1, le=10, description="Pyramid levels built by callers (build_pyramid).")
+    finest_level: int = Field(1, ge=0, description="Finest level processed (1 = 320x240 for 640x480 input).")
+    coarsest_level: int = Field(4, ge=0, description="Coarsest level processed (clamped to the pyramid).")
+    max_iterations: int = Field(30, ge=1, description="Cap on residual evaluations per level.")
+    step_tol: float = Field(
+        1e-4, gt=0.0, description="Converged when the update norm |delta| (m and rad mixed) is below this."
+    )
+    rel_cost_tol: float = Field(
+        1e-4, ge=0.0, description="Converged when the cost decreases by less than this fraction."
+    )
+    solver: Literal["gauss_newton", "levenberg_marquardt"] = Field(
+        "gauss_newton", description="'gauss_newton' = full Gauss-Newton steps on the SE(3) increment; "
+        "'levenberg_marquardt' = damped steps (H + lambda diag H), rejected when the cost rises (slower, "
+        "more iterations; can help from far initial guesses).")
+    lm_lambda_init: float = Field(1e-4, gt=0.0, description="LM damping: H + lambda * diag(H).")
+    lm_lambda_factor: float = Field(10.0, gt=1.0, description="LM: lambda *= this on a rejected step, /= on accept.")
+    robust: Literal["none", "huber", "student_t"] = Field(
+        "student_t", description="Robust weights of the photometric (and depth) residuals (IRLS): 'none' = "
+        "least squares, 'huber' = Huber with threshold huber_k, 'student_t' = DVO's t-distribution weights "
+        "with student_t_nu degrees of freedom and a fitted scale.")
+    huber_k: float = Field(
+        1.345, gt=0.0, description="Huber threshold in units of the robust residual scale (1.4826 MAD)."
+    )
+    student_t_nu: float = Field(5.0, gt=0.0, description="Student-t degrees of freedom (DVO: 5).")
+    scale_max_iterations: int = Field(20, ge=1, description="Student-t scale fixed-point iterations.")
+    scale_rel_tol: float = Field(1e-3, gt=0.0, description="Student-t scale convergence (relative variance).")
+    occlusion_rel_tol: float = Field(
+        ph.OCCLUSION_REL_TOL, ge=0.0, description="Occlusion gate: a warped pixel is dropped when a target "
+        "pixel its bilinear look-up reads has a valid depth off the warped depth by more than this fraction "
+        "(occluded, or mixing two surfaces across a depth edge); 0 = off (biased: docs/rgbd_direct_alignment.md). "
+        "Applied on the finest occlusion_levels levels.",
+    )
+    occlusion_levels: int = Field(
+        2, ge=0, description="Number of pyramid levels, counted from the finest one aligned, where the occlusion "
+        "gate applies (coarser levels run without it). Far from the optimum — the coarse levels of a large "
+        "motion — the warped depth is off by the pose error itself, and the gate drops the pixels that would "
+        "pull the pose in (fr2/desk frames 1.2 s apart, gate on every level: pair 0->1 converged 15 cm off, "
+        "pair 1->2 failed; on the 2 finest: 1.13 and 0.80 cm). Synthetic fr2/desk VO ATE: every level 1.09 cm, "
+        "2 finest 1.22 cm, finest only 2.12 cm, no gate 3.13 cm (docs/rgbd_direct_alignment.md).",
+    )
+    depth_term: bool = Field(False, description="Add the geometric residual Z_t(pi(T P)) - [T P]_z.")
+    depth_weight: float = Field(1.0, ge=0.0, description="Weight of the depth term (after normalisation).")
+    depth_sigma_m: float = Field(
+        0.01, gt=0.0, description="Floor of the depth residual sigma at 1 m [m]; sigma grows with Z^2 (Kinect "
+        "noise model). Each level fits the actual scale of r_d / Z^2 like the photometric one and uses "
+        "max(fit, this).",
+    )
+    min_valid_pixels: int = Field(
+        300, ge=7, description="Fewer valid warped pixels at the finest level -> failure; coarser levels "
+        "need this / 4^(level - finest), at least 12."
+    )
+    information_scale: float = Field(1.0, gt=0.0, description="Multiplies the returned information matrix.")
+    max_relative_residual_scale: float = Field(
+        0.5, gt=0.0, description="Failure when the final photometric residual scale exceeds this fraction of "
+        "the reference intensities' standard deviation (a wrong basin: measured ~1.4 there vs ~0.05-0.15 "
+        "for converged real pairs).",
+    )
+
+    @model_validator(mode="after")
+    def _check_levels(self) -> DirectAlignmentConfig:
+        if self.finest_level > self.coarsest_level:
+            raise ValueError("finest_level must be <= coarsest_level")
+        if self.finest_level >= self.levels:
+            raise ValueError("finest_level must be < levels")
+        return self
+
+
+@dataclass
+class LevelStats:
+    level: int
+    width: int
+    height: int
+    iterations: int  # residual + normal-equation evaluations on this level
+    num_valid: int  # pixels with a valid photometric residual at the last accepted evaluation
+    cost: float  # weighted mean squared residual, see align()
+    time_s: float
+    skipped: str = ""  # non-empty: why this level was not used
+
+
+@dataclass
+class AlignmentResult:
+    """Outcome of :func:`align`. On failure ``T_t_r`` is the best estimate so far, information is zero."""
+
+    T_t_r: np.ndarray
+    xi: np.ndarray
+    information: np.ndarray
+    success: bool
+    reason: str
+    iterations: dict[int, int]
+    levels: list[LevelStats] = field(default_factory=list)
+    median_abs_residual: float = float("nan")  # photometric, at the finest processed level
+    robust_scale: float = float("nan")  # sigma of the photometric residuals there
+    relative_residual_scale: float = float("nan")  # robust_scale / std of the reference intensities
+    valid_fraction: float = 0.0  # valid warped pixels / pixels of the finest processed level
+    overlap_fraction: float = 0.0  # valid warped pixels / reference pixels with depth (same level)
+    num_valid: int = 0
+    num_depth_valid: int = 0
+    time_s: float = 0.0
+
+    @property
+    def T_r_t(self) -> np.ndarray:
+        """Inverse of ``T_t_r``: maps target-camera points into the reference camera."""
+        return inv_se3(self.T_t_r)
+
+    @property
+    def information_gtsam(self) -> np.ndarray:
+        """Information in GTSAM's Pose3 tangent order [w; v] (see the module docstring)."""
+        return information_vw_to_wv(self.information)
+
+    @property
+    def total_iterations(self) -> int:
+        return int(sum(self.iterations.values()))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-serialisable summary (the ``slamlab align`` output)."""
+        return {
+            "xi": [float(x) for x in self.xi],
+            "xi_order": "[v; w]",
+            "T": self.T_t_r.tolist(),
+            "T_convention": "T maps reference-camera points into the target camera",
+            "information": self.information.tolist(),
+            "information_order": "[v; w], left increment T <- exp(delta^) T",
+            "iterations": {str(k): int(v) for k, v in self.iterations.items()},
+            "success": bool(self.success),
+            "reason": self.reason,
+            "median_abs_residual": float(self.median_abs_residual),
+            "robust_scale": float(self.robust_scale),
+            "relative_residual_scale": float(self.relative_residual_scale),
+            "valid_fraction": float(self.valid_fraction),
+            "overlap_fraction": float(self.overlap_fraction),
+            "time_s": float(self.time_s),
+        }
+
+
+def information_vw_to_wv(info: np.ndarray) -> np.ndarray:
+    """Reorder a 6x6 matrix (information or covariance) from [v; w] to [w; v] (and back: it is an
+    involution)."""
+    info = np.asarray(info, dtype=float)
+    perm = [3, 4, 5, 0, 1, 2]
+    return info[np.ix_(perm, perm)]
+
+
+def gtsam_between_factor(result: AlignmentResult, key_ref: int, key_target: int):
+    """``BetweenFactorPose3(key_ref, key_target, Pose3(T_r_t), Gaussian.Information([w; v] info))``.
+
+    With poses ``T_w_ref``, ``T_w_target`` as the variables, the factor's measured relative pose is
+    ``inv(T_w_ref) T_w_target = T_r_t``. Raises ValueError for a failed alignment (no information).
+    """
+    import gtsam
+
+    if not result.success:
+        raise ValueError(f"alignment failed ({result.reason}): no constraint")
+    info = result.information_gtsam
+    info = 0.5 * (info + info.T)
+    model = gtsam.noiseModel.Gaussian.Information(info)
+    return gtsam.BetweenFactorPose3(key_ref, key_target, gtsam.Pose3(result.T_r_t), model)
+
+
+# ------------------------------------------------------------------------------------------ align
+
+
+@dataclass
+class _Eval:
+    """One residual evaluation at pose T."""
+
+    T: np.ndarray
+    H: np.ndarray
+    g: np.ndarray
+    cost: float
+    sigma: float
+    n_photo: int
+    n_depth: int
+
+
+class _LevelProblem:
+    """Buffers and kernels of one pyramid level (reference points warped into the target level).
+
+    The first evaluation on a level stores residuals and fits the photometric scale sigma to convergence
+    (Student-t fixed point as DVO, Huber 1.4826 MAD, 'none' RMS); sigma is then frozen for the level, so
+    every level minimises one fixed robust cost (exact cost comparisons, plain IRLS convergence), and later
+    evaluations run the fused one-pass kernel. The next level re-fits sigma at the improved pose.
+    """
+
+    def __init__(self, ref: PyramidLevel, tgt: PyramidLevel, cfg: DirectAlignmentConfig,
+                 occlusion_rel_tol: float) -> None:
+        self.cfg = cfg
+        self.occlusion_rel_tol = occlusion_rel_tol  # this level's gate (0 = off)
+        self.pts, self.inten = ref.points
+        self.n_ref = self.pts.shape[0]
+        self.tp = tgt.packed
+        K = tgt.K
+        self.intr = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
+        if cfg.depth_term:
+            self.depth = tgt.depth
+            self.dzx, self.dzy = tgt.depth_gradients
+        else:
+            self.depth = self.dzx = self.dzy = np.zeros((2, 2), dtype=np.float32)
+        self.kind = _ROBUST_KIND[cfg.robust]
+        self.param = cfg.huber_k if cfg.robust == "huber" else cfg.student_t_nu
+        self.nchunks = max(1, 4 * numba.get_num_threads())
+        self.sigma = 0.0  # photometric scale for the next evaluation (0 = not yet estimated)
+        self.sigma_depth = cfg.depth_sigma_m  # depth scale at 1 m [m], fitted with sigma
+
+    def residuals(self, T: np.ndarray, stride: int = 1) -> tuple[np.ndarray, ...]:
+        """Stored residuals at T of every ``stride``-th reference point: (r, J, rd, Jd, zw, flags, n)."""
+        pts, inten = (self.pts, self.inten) if stride == 1 else (
+            np.ascontiguousarray(self.pts[::stride]), np.ascontiguousarray(self.inten[::stride]))
+        n = pts.shape[0]
+        r, rd, zw = np.empty(n), np.empty(n), np.empty(n)
+        J, Jd = np.empty((n, 6)), np.empty((n, 6))
+        flags = np.zeros(n, dtype=np.uint8)
+        fx, fy, cx, cy = self.intr
+        count = ph.warp_residuals(
+            pts, inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy, self.cfg.depth_term,
+            r, J, rd, Jd, zw, flags, self.occlusion_rel_tol,
+        )
+        return r, J, rd, Jd, zw, flags, count
+
+    def _fit_scale(self, r: np.ndarray, flags: np.ndarray, bit: int = ph.FLAG_PHOTO) -> float:
+        cfg = self.cfg
+        if cfg.robust == "student_t":
+            return ph.student_t_scale(r, flags, bit, cfg.student_t_nu, 0.0, cfg.scale_max_iterations,
+                                      cfg.scale_rel_tol)
+        if cfg.robust == "huber":
+            return _MAD_TO_SIGMA * ph.median_abs(r, flags, bit)
+        return ph.student_t_scale(r, flags, bit, 1e30, 0.0, 1, 1.0)  # nu -> inf: the RMS
+
+    def evaluate(self, T: np.ndarray, sigma_ref: float | None) -> tuple[_Eval, float]:
+        """Scale and normal equations at T; the cost is normalised by sigma_ref (frozen per level)."""
+        cfg = self.cfg
+        if self.sigma <= 0.0:
+            r, J, rd, Jd, zw, flags, count = self.residuals(T)
+            sigma = self._fit_scale(r, flags) if count > 0 else 0.0
+            sigma = sigma if sigma > 0.0 else 1e-12
+            sigma_d = cfg.depth_sigma_m
+            if cfg.depth_term and count > 0:
+                # scale of r_d / Z'^2 (the noise model's sigma at 1 m) at this pose: large while the
+                # level starts far from the optimum, so the depth term is not non-convex from the start
+                m = (flags & ph.FLAG_DEPTH) > 0
+                rd_1m = np.zeros_like(rd)
+                rd_1m[m] = rd[m] / (zw[m] * zw[m])
+                sigma_d = max(sigma_d, self._fit_scale(rd_1m, flags, ph.FLAG_DEPTH))
+            self.sigma_depth = sigma_d
+            H, g, sw_photo, sw_depth, n_photo, n_depth = ph.accumulate_normal_equations(
+                r, J, rd, Jd, zw, flags, self.kind, self.param, sigma,
+                cfg.depth_weight, sigma_d, self.nchunks,
+            )
+        else:
+            sigma = self.sigma
+            fx, fy, cx, cy = self.intr
+            H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
+                self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
+                cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
+                self.nchunks, self.occlusion_rel_tol,
+            )
+        if n_photo > 0 and self.sigma <= 0.0:
+            self.sigma = sigma  # both scales are frozen for the rest of the level
+        s_ref = sigma if sigma_ref is None else sigma_ref
+        n_tot = n_photo + n_depth
+        cost = (sw_photo / (s_ref * s_ref) + sw_depth) / n_tot if n_tot > 0 else np.inf
+        return _Eval(T, H, g, float(cost), float(sigma), int(n_photo), int(n_depth)), s_ref
+
+
+def _solve(H: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray | None:
+    A = H + lam * np.diag(np.diag(H)) if lam > 0.0 else H
+    try:
+        L = np.linalg.cholesky(A)
+    except np.linalg.LinAlgError:
+        return None
+    y = np.linalg.solve(L, -g)
+    return np.linalg.solve(L.T, y)
+
+
+def align(
+    ref_pyramid: list[PyramidLevel],
+    target_pyramid: list[PyramidLevel],
+    config: DirectAlignmentConfig | None = None,
+    T_init: np.ndarray | None = None,
+) -> AlignmentResult:
+    """Estimate ``T_t_r`` (reference-camera points -> target camera) by direct image alignment.
+
+    Minimises ``sum_p w_p (I_t(pi(T pi^-1(p, Z_r(p)))) - I_r(p))^2 / sigma^2`` (+ the depth term) over the
+    reference pixels with valid depth, coarse (``coarsest_level``) to fine (``finest_level``), updating
+    ``T <- exp(delta^) T``. Each level iterates until ``|delta| < step_tol``, the relative cost decrease
+    is below ``rel_cost_tol``, the cost increases (Gauss–Newton: the step is undone and the level ends;
+    LM: the step is rejected and lambda raised) or ``max_iterations`` evaluations are spent.
+
+    The cost compared between iterations is the weighted mean squared normalised residual with the
+    photometric scale frozen at its first estimate on the level (DVO's error measure).
+
+    Never raises for bad data: invalid depth, warps leaving the image and too few valid pixels give
+    ``success=False`` with a ``reason``.
+    """
+    cfg = config or DirectAlignmentConfig()
+    ph.select_threading_layer()
+    t0 = time.perf_counter()
+    n_levels = min(len(ref_pyramid), len(target_pyramid))
+    if cfg.finest_level >= n_levels:
+        raise ValueError(f"finest_level {cfg.finest_level} not in pyramids of {n_levels} levels")
+    coarsest = min(cfg.coarsest_level, n_levels - 1)
+    T = np.eye(4) if T_init is None else np.array(T_init, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_init must be a finite 4x4 matrix, got shape {T.shape}")
+    T = project_se3(T)
+    lm = cfg.solver == "levenberg_marquardt"
+    iterations: dict[int, int] = {}
+    stats: list[LevelStats] = []
+    last: _Eval | None = None
+    problem: _LevelProblem | None = None
+    reason = "converged"
+    success = True
+
+    for lvl in range(coarsest, cfg.finest_level - 1, -1):
+        tl = time.perf_counter()
+        ref, tgt = ref_pyramid[lvl], target_pyramid[lvl]
+        h, w = tgt.shape
+        min_valid = max(12, cfg.min_valid_pixels // (4 ** (lvl - cfg.finest_level)))
+        occl = cfg.occlusion_rel_tol if lvl - cfg.finest_level < cfg.occlusion_levels else 0.0
+        problem = _LevelProblem(ref, tgt, cfg, occl)
+        iterations[lvl] = 0
+        last = None
+        if problem.n_ref < min_valid:
+            stats.append(LevelStats(lvl, w, h, 0, 0, np.nan, time.perf_counter() - tl, "too few depth pixels"))
+            continue
+        lam = cfg.lm_lambda_init if lm else 0.0
+        sigma_ref: float | None = None
+        cur = T
+        small_step = False
+        skipped = ""
+        while iterations[lvl] < cfg.max_iterations:
+            ev, sigma_ref = problem.evaluate(cur, sigma_ref)
+            iterations[lvl] += 1
+            if ev.n_photo < min_valid or not np.isfinite(ev.cost):
+                skipped = f"too few valid pixels ({ev.n_photo} < {min_valid})"
+                break
+            if last is not None and ev.cost > last.cost:
+                if not lm:  # Gauss-Newton: undo the step and end the level
+                    break
+                lam *= cfg.lm_lambda_factor  # LM: reject, damp more, re-solve from the last accepted
+            else:
+                converged = last is not None and (last.cost - ev.cost) <= cfg.rel_cost_tol * last.cost
+                last = ev
+                if lm:
+                    lam = max(lam / cfg.lm_lambda_factor, 1e-12)
+                if converged:
+                    break
+            delta = _solve(last.H, last.g, lam)
+            if delta is None or not np.all(np.isfinite(delta)):
+                skipped = "singular normal equations"
+                break
+            cur = exp_se3(delta) @ last.T
+            if np.linalg.norm(delta) < cfg.step_tol:
+                small_step = True
+                break
+        if last is not None:
+            # the pose of the last accepted evaluation; a final step below step_tol is kept as well
+            T = cur if small_step else last.T
+        stats.append(
+            LevelStats(lvl, w, h, iterations[lvl], last.n_photo if last else 0,
+                       last.cost if last else np.nan, time.perf_counter() - tl, skipped)
+        )
+
+    fin = stats[-1] if stats else None
+    rel_scale = np.nan
+    if last is not None and problem is not None:
+        rel_scale = last.sigma / max(float(np.std(problem.inten)), 1e-12)
+    if last is None or fin is None or fin.level != cfg.finest_level or fin.skipped:
+        success = False
+        reason = f"finest level {cfg.finest_level}: " + (fin.skipped if fin and fin.skipped else "no valid evaluation")
+    elif not rel_scale <= cfg.max_relative_residual_scale:
+        success = False
+        reason = (f"no photometric fit: residual scale {rel_scale:.2f} x the intensity spread "
+                  f"(> {cfg.max_relative_residual_scale})")
+    info = cfg.information_scale * last.H if success else np.zeros((6, 6))
+    T = project_se3(T)
+    res = AlignmentResult(
+        T_t_r=T, xi=log_se3(T), information=info, success=success, reason=reason,
+        iterations=iterations, levels=stats, time_s=0.0,
+    )
+    if problem is not None and last is not None:
+        # residual statistics at the pose of the last accepted evaluation on the finest processed level;
+        # the median from every 4th reference pixel (a statistic, not worth a full pass)
+        r, *_, flags, _ = problem.residuals(last.T, stride=4)
+        res.median_abs_residual = float(ph.median_abs(r, flags, ph.FLAG_PHOTO))
+        res.robust_scale = last.sigma
+        res.relative_residual_scale = float(rel_scale)
+        res.num_valid = last.n_photo
+        res.num_depth_valid = last.n_depth
+        h, w = problem.tp.shape[:2]
+        res.valid_fraction = last.n_photo / float(h * w)
+        res.overlap_fraction = last.n_photo / float(max(problem.n_ref, 1))
+    res.time_s = time.perf_counter() - t0
+    return res
+
+
+
+def warm_up() -> float:
+    """Load (or compile, the first time) every numba kernel of the alignment on a tiny synthetic pair, so
+    that timed runs do not pay for it; returns the seconds spent (~1 s from the on-disk cache)."""
+    from app.rgbd.frontend.pyramid import build_pyramid
+
+    t0 = time.perf_counter()
+    v, u = np.mgrid[0:48, 0:64].astype(np.float32)
+    gray = (0.5 + 0.2 * np.sin(u / 5.0) * np.cos(v / 7.0)).astype(np.float32)
+    depth = np.full_like(gray, 2.0)
+    K = np.array([[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]])
+    pyr = build_pyramid(gray, depth, K, 2)
+    for robust in ("student_t", "huber"):
+        cfg = DirectAlignmentConfig(levels=2, finest_level=0, coarsest_level=1, max_iterations=3, robust=robust,
+                                    depth_term=robust == "huber", min_valid_pixels=7)
+        align(pyr, pyr, cfg, exp_se3(np.full(6, 1e-3)))
+    return time.perf_counter() - t0

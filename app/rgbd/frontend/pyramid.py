@@ -1,0 +1,150 @@
+"""Image pyramids of RGB-D frames (exercise 4.2 (a): the exercise's ``downscale``).
+
+``downscale(gray, depth, K)`` halves the resolution:
+
+- intensity: mean of each 2x2 block;
+- depth: mean of the VALID (non-zero) depths of each 2x2 block, 0 where none is valid (averaging an
+  invalid 0 in would invent depths that no surface has);
+- intrinsics: ``fx' = fx/2, fy' = fy/2, cx' = (cx + 0.5)/2 - 0.5, cy' = (cy + 0.5)/2 - 0.5``.
+
+Pixel-centre convention (0-based, as everywhere in slamlab): the centre of pixel (u, v) is at the integer
+coordinates (u, v). Coarse pixel u' covers fine pixels 2u' and 2u'+1, so its centre is the fine
+coordinate 2u' + 0.5, i.e. ``u = 2u' + 0.5  <=>  u' = (u + 0.5)/2 - 0.5``. Applying this to
+``u = fx X/Z + cx`` gives ``u' = (fx/2) X/Z + (cx + 0.5)/2 - 0.5`` — the formulas above. (Dividing cx by 2
+alone would shift every coarse image by a quarter pixel against its projection model.)
+
+Odd widths/heights drop their last column/row. Images are float32 (intensity in whatever unit the caller
+uses — slamlab's loaders give [0, 1]; depth in metres, 0 = invalid); K is 3x3 float64.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit, prange
+
+from factors.photometric import select_threading_layer
+from factors.photometric import backproject, depth_gradients, image_gradients, pack_target
+
+
+@njit(cache=True, parallel=True)
+def _downscale_kernel(gray, depth):
+    h = gray.shape[0] // 2
+    w = gray.shape[1] // 2
+    g2 = np.empty((h, w), dtype=np.float32)
+    d2 = np.empty((h, w), dtype=np.float32)
+    for y in prange(h):
+        for x in range(w):
+            y0 = 2 * y
+            x0 = 2 * x
+            g2[y, x] = 0.25 * (gray[y0, x0] + gray[y0, x0 + 1] + gray[y0 + 1, x0] + gray[y0 + 1, x0 + 1])
+            s = 0.0
+            n = 0
+            for dy in range(2):
+                for dx in range(2):
+                    d = depth[y0 + dy, x0 + dx]
+                    if d > 0.0:
+                        s += d
+                        n += 1
+            d2[y, x] = s / n if n > 0 else 0.0
+    return g2, d2
+
+
+def scale_intrinsics(K: np.ndarray) -> np.ndarray:
+    """Intrinsics of the half-resolution image (pixel-centre convention, see the module docstring)."""
+    K = np.asarray(K, dtype=float)
+    K2 = K.copy()
+    K2[0, 0] = K[0, 0] / 2.0
+    K2[1, 1] = K[1, 1] / 2.0
+    K2[0, 1] = K[0, 1] / 2.0
+    K2[0, 2] = (K[0, 2] + 0.5) / 2.0 - 0.5
+    K2[1, 2] = (K[1, 2] + 0.5) / 2.0 - 0.5
+    return K2
+
+
+def downscale(gray: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Half-resolution ``(gray, depth, K)``: 2x2 intensity mean, mean of valid depths, scaled K."""
+    gray = np.ascontiguousarray(gray, dtype=np.float32)
+    depth = np.ascontiguousarray(depth, dtype=np.float32)
+    if gray.ndim != 2 or gray.shape != depth.shape:
+        raise ValueError(f"gray {gray.shape} and depth {depth.shape} must be 2-D images of one size")
+    if gray.shape[0] < 2 or gray.shape[1] < 2:
+        raise ValueError(f"image {gray.shape} too small to downscale")
+    g2, d2 = _downscale_kernel(gray, depth)
+    return g2, d2, scale_intrinsics(K)
+
+
+@dataclass
+class PyramidLevel:
+    """One pyramid level: ``level`` 0 = input resolution, each level halves it.
+
+    Gradients (intensity and depth) are computed on first use and cached: a frame used only as the
+    reference of an alignment never needs them.
+    """
+
+    level: int
+    gray: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+    _grad: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    _dgrad: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    _points: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    _packed: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.gray.shape  # (height, width)
+
+    @property
+    def gradients(self) -> tuple[np.ndarray, np.ndarray]:
+        """Central-difference intensity gradients (gx, gy) per pixel."""
+        if self._grad is None:
+            self._grad = image_gradients(self.gray)
+        return self._grad
+
+    @property
+    def packed(self) -> np.ndarray:
+        """``(H, W, 4)`` float32 ``[I, gx, gy, Z]``: the layout the alignment kernels read as target."""
+        if self._packed is None:
+            gx, gy = self.gradients
+            self._packed = pack_target(self.gray, gx, gy, self.depth)
+        return self._packed
+
+    @property
+    def depth_gradients(self) -> tuple[np.ndarray, np.ndarray]:
+        """Depth gradients [m/px], NaN next to invalid depth."""
+        if self._dgrad is None:
+            self._dgrad = depth_gradients(self.depth)
+        return self._dgrad
+
+
+    @property
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(pts (N, 3) [m], intensities (N,))`` of the pixels with valid depth, back-projected with K."""
+        if self._points is None:
+            K = self.K
+            pts, inten, _ = backproject(self.gray, self.depth, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+            self._points = (pts, inten)
+        return self._points
+
+
+def build_pyramid(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, levels: int = 5) -> list[PyramidLevel]:
+    """``levels`` levels (the input plus levels-1 downsamplings by 2), finest first.
+
+    The default 5 levels turn 640x480 into 320x240, 160x120, 80x60 and 40x30.
+    """
+    if levels < 1:
+        raise ValueError("levels must be >= 1")
+    select_threading_layer()
+    g = np.ascontiguousarray(gray, dtype=np.float32)
+    d = np.ascontiguousarray(depth, dtype=np.float32)
+    if g.ndim != 2 or g.shape != d.shape:
+        raise ValueError(f"gray {g.shape} and depth {d.shape} must be 2-D images of one size")
+    K = np.asarray(K, dtype=float)
+    if K.shape != (3, 3):
+        raise ValueError(f"K must be 3x3, got {K.shape}")
+    pyr = [PyramidLevel(0, g, d, K.copy())]
+    for lvl in range(1, levels):
+        g, d, K = downscale(g, d, K)
+        pyr.append(PyramidLevel(lvl, g, d, K))
+    return pyr

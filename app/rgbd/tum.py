@@ -1,0 +1,594 @@
+"""TUM RGB-D benchmark format: sequence folders, rgb<->depth association, intrinsics, ground truth.
+
+Folder layout (as distributed by the benchmark, also used by 7-Scenes excerpts and ``slamlab render``)::
+
+    rgb.txt           "timestamp filename" per line, '#' comments
+    depth.txt         same, depth images (uint16 PNG, metres = value / depth_scale, 0 = invalid)
+    groundtruth.txt   "timestamp tx ty tz qx qy qz qw" (camera-to-world T_w_c, quaternion x-y-z-w)
+    rgb/  depth/      the images (PNG or JPEG colour; 16-bit PNG depth)
+
+Association follows the benchmark's ``associate.py``: every rgb/depth pair with
+``|t_rgb - t_depth| < max_time_diff_s`` is a candidate; candidates are taken greedily by increasing time
+difference, each stamp used at most once; the result is sorted by rgb time.
+
+Intensities are float32 grey values in [0, 1] (ITU-R 601 luma of the RGB image, OpenCV's weights);
+depth is float32 metres with 0 where the sensor has no measurement.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+from pydantic import Field, model_validator
+from scipy.spatial.transform import Rotation, Slerp
+
+from app.core.config import StrictModel
+from app.core.errors import ConfigError, DataError
+
+DEPTH_SCALE_TUM = 5000.0  # TUM file-formats page: 5000 units = 1 m
+DEPTH_SCALE_7SCENES = 1000.0  # 7-Scenes: millimetres
+
+
+@dataclass(frozen=True)
+class TumCamera:
+    """Pinhole intrinsics [px] and OpenCV distortion (k1, k2, p1, p2, k3) of a Freiburg colour camera."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    width: int = 640
+    height: int = 480
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+# TUM RGB-D "file formats" page, "Intrinsic Camera Calibration of the Kinect" (colour cameras; fr3 images
+# are already undistorted, hence zero distortion). d0..d4 in OpenCV order k1 k2 p1 p2 k3.
+CAMERAS: dict[str, TumCamera] = {
+    "fr1": TumCamera(517.3, 516.5, 318.6, 255.3, (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)),
+    "fr2": TumCamera(520.9, 521.0, 325.1, 249.7, (0.2312, -0.7849, -0.0033, -0.0001, 0.9172)),
+    "fr3": TumCamera(535.4, 539.2, 320.1, 247.6),
+}
+
+
+def camera_from_name(name: str) -> TumCamera:
+    """'fr1'|'fr2'|'fr3' or 'fx,fy,cx,cy' (no distortion); ConfigError otherwise."""
+    key = name.strip().lower().replace("freiburg", "fr")
+    if key in CAMERAS:
+        return CAMERAS[key]
+    parts = name.split(",")
+    if len(parts) == 4:
+        try:
+            fx, fy, cx, cy = (float(p) for p in parts)
+        except ValueError:
+            pass
+        else:
+            return TumCamera(fx, fy, cx, cy)
+    raise ConfigError(f"camera {name!r}: expected fr1, fr2, fr3 or 'fx,fy,cx,cy'")
+
+
+# ---------------------------------------------------------------------------------------------- config
+
+
+class DepthRegistrationConfig(StrictModel):
+    """Map an unregistered depth image into the colour camera (e.g. 7-Scenes).
+
+    mode 'shift': translate the depth image by ``shift_px = (dx, dy)`` pixels (dx > 0 right, dy > 0 down;
+    7-Scenes redkitchen frame 0: about (-16, +18)), vacated pixels become invalid.
+    mode 'reproject': back-project every depth pixel with the depth intrinsics, transform it by
+    ``T_c_d`` (depth-camera points into the colour camera, 4x4 row-major), project with the colour K and
+    keep the nearest depth per colour pixel (z-buffer); ``shift_px`` is applied afterwards if non-zero.
+    """
+
+    mode: Literal["shift", "reproject"] = Field(
+        "shift", description="'shift': translate the depth image by shift_px; 'reproject': back-project with the "
+        "depth intrinsics, transform by T_c_d, project with the colour K (z-buffer), then apply shift_px.")
+    shift_px: tuple[int, int] = Field((0, 0), description="(dx, dy) [px] translation of the depth image.")
+    depth_fx: float | None = Field(None, gt=0.0, description="Depth-camera focal length x [px]; needed by 'reproject'.")
+    depth_fy: float | None = Field(None, gt=0.0, description="Depth-camera focal length y [px]; needed by 'reproject'.")
+    depth_cx: float | None = Field(None, description="Depth-camera principal point x [px]; needed by 'reproject'.")
+    depth_cy: float | None = Field(None, description="Depth-camera principal point y [px]; needed by 'reproject'.")
+    T_c_d: list[list[float]] | None = Field(
+        None, description="4x4 depth-to-colour extrinsic (maps depth-camera points into the colour camera)."
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> DepthRegistrationConfig:
+        if self.mode == "reproject":
+            if None in (self.depth_fx, self.depth_fy, self.depth_cx, self.depth_cy):
+                raise ValueError("mode 'reproject' needs depth_fx, depth_fy, depth_cx, depth_cy")
+            if self.T_c_d is not None:
+                T = np.asarray(self.T_c_d, dtype=float)
+                if T.shape != (4, 4):
+                    raise ValueError("T_c_d must be a 4x4 matrix")
+                if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
+                    raise ValueError("T_c_d rotation block is not orthonormal")
+        return self
+
+
+class TumDatasetConfig(StrictModel):
+    kind: Literal["tum_rgbd"] = Field(
+        "tum_rgbd", description="Selects this dataset section: a TUM RGB-D format sequence folder on disk.")
+    path: str = Field(..., description="Sequence folder, relative to the data root (or absolute).")
+    camera: Literal["auto", "fr1", "fr2", "fr3", "custom"] = Field(
+        "auto", description="'auto' = from 'freiburgN' in the folder name; 'custom' needs fx, fy, cx, cy."
+    )
+    fx: float | None = Field(None, gt=0.0, description="Override [px].")
+    fy: float | None = Field(None, gt=0.0, description="Override [px].")
+    cx: float | None = Field(None, description="Override [px].")
+    cy: float | None = Field(None, description="Override [px].")
+    distortion: tuple[float, float, float, float, float] | None = Field(
+        None, description="Override k1 k2 p1 p2 k3 (OpenCV order)."
+    )
+    depth_scale: float = Field(DEPTH_SCALE_TUM, gt=0.0, description="Depth units per metre (7-Scenes 1000).")
+    undistort: bool = Field(False, description="Undistort colour and depth with the camera's distortion.")
+    max_time_diff_s: float = Field(0.02, gt=0.0, description="rgb<->depth association window [s].")
+    gt_max_time_diff_s: float = Field(0.02, gt=0.0, description="Frame<->ground-truth matching window [s].")
+    start: int = Field(0, ge=0, description="First associated frame used.")
+    max_frames: int | None = Field(
+        None, ge=1, description="Use at most this many frames (counted after start and stride); null = all.")
+    stride: int = Field(1, ge=1, description="Use every N-th associated frame from start.")
+    registration: DepthRegistrationConfig | None = Field(
+        None, description="Map an unregistered depth image into the colour camera (e.g. 7-Scenes); null = "
+        "depth already registered (TUM).")
+    groundtruth: str | None = Field("groundtruth.txt", description="Relative to the sequence; null = none.")
+
+    @model_validator(mode="after")
+    def _check_custom(self) -> TumDatasetConfig:
+        if self.camera == "custom" and None in (self.fx, self.fy, self.cx, self.cy):
+            raise ValueError("camera 'custom' needs fx, fy, cx and cy")
+        return self
+
+    def resolve_camera(self) -> TumCamera:
+        name = self.camera
+        if name == "auto":
+            folder = Path(self.path).name.lower()
+            for i in (1, 2, 3):
+                if f"freiburg{i}" in folder or f"fr{i}_" in folder:
+                    name = f"fr{i}"
+                    break
+            else:
+                if None in (self.fx, self.fy, self.cx, self.cy):
+                    raise ConfigError(
+                        f"dataset.camera: cannot infer fr1/fr2/fr3 from {self.path!r}; "
+                        "set dataset.camera or fx, fy, cx, cy"
+                    )
+                name = "custom"
+        base = CAMERAS.get(name, TumCamera(0.0, 0.0, 0.0, 0.0))
+        return TumCamera(
+            fx=self.fx if self.fx is not None else base.fx,
+            fy=self.fy if self.fy is not None else base.fy,
+            cx=self.cx if self.cx is not None else base.cx,
+            cy=self.cy if self.cy is not None else base.cy,
+            dist=tuple(self.distortion) if self.distortion is not None else base.dist,  # type: ignore[arg-type]
+        )
+
+
+# ---------------------------------------------------------------------------------------------- parsing
+
+
+def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
+    """(1-based line number, fields) of the non-comment, non-empty lines; commas count as spaces."""
+    if not path.is_file():
+        raise DataError(path, "file not found")
+    out = []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for lineno, raw in enumerate(f, start=1):
+            s = raw.strip()
+            if not s or s.startswith("#"):
+                continue
+            out.append((lineno, s.replace(",", " ").split()))
+    return out
+
+
+def _parse_float(tok: str, path: Path, lineno: int, what: str) -> float:
+    try:
+        v = float(tok)
+    except ValueError:
+        raise DataError(path, f"{what} {tok!r} is not a number", lineno) from None
+    if not math.isfinite(v):
+        raise DataError(path, f"{what} {tok!r} is not finite", lineno)
+    return v
+
+
+def read_file_list(path: Path) -> tuple[np.ndarray, list[str]]:
+    """rgb.txt / depth.txt: (stamps_s (N,), relative file names). Strictly increasing stamps required."""
+    path = Path(path)
+    stamps, names = [], []
+    for lineno, parts in _data_lines(path):
+        if len(parts) != 2:
+            raise DataError(path, f"expected 'timestamp filename', got {len(parts)} fields", lineno)
+        t = _parse_float(parts[0], path, lineno, "timestamp")
+        if stamps and t <= stamps[-1]:
+            raise DataError(path, f"timestamp {parts[0]} not after the previous one", lineno)
+        stamps.append(t)
+        names.append(parts[1])
+    if not stamps:
+        raise DataError(path, "no entries")
+    return np.asarray(stamps, dtype=float), names
+
+
+def read_tum_trajectory(path: Path) -> np.ndarray:
+    """TUM trajectory 'timestamp tx ty tz qx qy qz qw' -> (N, 8) float64, quaternions normalised.
+
+    Stamps must not decrease; a repeated stamp (4-decimal rounding in real files) keeps its first pose.
+    """
+    path = Path(path)
+    rows = []
+    for lineno, parts in _data_lines(path):
+        if len(parts) != 8:
+            raise DataError(path, f"expected 8 fields 'timestamp tx ty tz qx qy qz qw', got {len(parts)}", lineno)
+        row = [_parse_float(p, path, lineno, "value") for p in parts]
+        qn = math.sqrt(sum(q * q for q in row[4:]))
+        if qn < 1e-6:
+            raise DataError(path, "zero quaternion", lineno)
+        row[4:] = [q / qn for q in row[4:]]
+        if rows and row[0] < rows[-1][0]:
+            raise DataError(path, f"timestamp {parts[0]} before the previous one", lineno)
+        if rows and row[0] == rows[-1][0]:
+            continue  # the real fr2/desk file repeats 4-decimal stamps: keep the first pose
+        rows.append(row)
+    if not rows:
+        raise DataError(path, "no poses")
+    return np.asarray(rows, dtype=float)
+
+
+def read_accelerometer(path: Path) -> np.ndarray:
+    """accelerometer.txt 'timestamp ax ay az' (Kinect accelerometer, m/s^2) -> (M, 4)."""
+    path = Path(path)
+    rows = []
+    for lineno, parts in _data_lines(path):
+        if len(parts) != 4:
+            raise DataError(path, f"expected 4 fields 'timestamp ax ay az', got {len(parts)}", lineno)
+        rows.append([_parse_float(p, path, lineno, "value") for p in parts])
+    return np.asarray(rows, dtype=float).reshape(-1, 4)
+
+
+def tum_to_matrices(traj: np.ndarray) -> np.ndarray:
+    """(N, 8) TUM rows -> (N, 4, 4) T_w_c."""
+    traj = np.asarray(traj, dtype=float).reshape(-1, 8)
+    T = np.tile(np.eye(4), (len(traj), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(traj[:, 4:8]).as_matrix()  # scipy: x, y, z, w
+    T[:, :3, 3] = traj[:, 1:4]
+    return T
+
+
+def matrices_to_tum(stamps_s: np.ndarray, T_w_c: np.ndarray) -> np.ndarray:
+    """(N,), (N, 4, 4) -> (N, 8) TUM rows (quaternion x-y-z-w, qw >= 0)."""
+    T_w_c = np.asarray(T_w_c, dtype=float).reshape(-1, 4, 4)
+    q = Rotation.from_matrix(T_w_c[:, :3, :3]).as_quat()
+    q[q[:, 3] < 0] *= -1.0
+    return np.column_stack([np.asarray(stamps_s, dtype=float), T_w_c[:, :3, 3], q])
+
+
+def write_tum_trajectory(path: Path, stamps_s: np.ndarray, T_w_c: np.ndarray, header: str = "") -> None:
+    """Full precision: stamps with 6 decimals, poses with 9 significant digits."""
+    rows = matrices_to_tum(stamps_s, T_w_c)
+    with open(path, "w", encoding="utf-8") as f:
+        if header:
+            for h in header.splitlines():
+                f.write(f"# {h}\n")
+        f.write("# timestamp tx ty tz qx qy qz qw\n")
+        for r in rows:
+            f.write(f"{r[0]:.6f} " + " ".join(f"{v:.9f}" for v in r[1:]) + "\n")
+
+
+def interpolate_poses(traj: np.ndarray, stamps_s: np.ndarray, max_gap_s: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at ``stamps_s`` from TUM rows: linear translation, slerp rotation between bracketing samples.
+
+    Returns (T_w_c (N, 4, 4), valid (N,) bool); invalid = outside the trajectory's time span or inside a
+    gap longer than ``max_gap_s`` (those poses are left as identity).
+    """
+    traj = np.asarray(traj, dtype=float)
+    stamps_s = np.asarray(stamps_s, dtype=float).reshape(-1)
+    t = traj[:, 0]
+    out = np.tile(np.eye(4), (len(stamps_s), 1, 1))
+    valid = (stamps_s >= t[0]) & (stamps_s <= t[-1])
+    if len(t) == 1:
+        valid &= stamps_s == t[0]
+        out[valid] = tum_to_matrices(traj)[0]
+        return out, valid
+    j = np.clip(np.searchsorted(t, stamps_s, side="right") - 1, 0, len(t) - 2)
+    valid &= (t[j + 1] - t[j]) <= max_gap_s
+    if not valid.any():
+        return out, valid
+    s = stamps_s[valid]
+    jj = j[valid]
+    a = ((s - t[jj]) / (t[jj + 1] - t[jj]))[:, None]
+    out[valid, :3, 3] = (1.0 - a) * traj[jj, 1:4] + a * traj[jj + 1, 1:4]
+    slerp = Slerp(t, Rotation.from_quat(traj[:, 4:8]))
+    out[valid, :3, :3] = slerp(s).as_matrix()
+    return out, valid
+
+
+def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff_s: float, offset_s: float = 0.0) -> list[tuple[int, int]]:
+    """Benchmark ``associate.py``: greedy unique pairs by increasing |a - (b + offset)| < max_diff_s.
+
+    Returns index pairs (i_a, i_b) sorted by i_a. Candidates come from a sorted-search window, so the cost
+    is O(N log N) instead of the original all-pairs loop; the result is identical.
+    """
+    a = np.asarray(stamps_a, dtype=float)
+    b = np.asarray(stamps_b, dtype=float) + offset_s
+    order_b = np.argsort(b, kind="stable")
+    bs = b[order_b]
+    lo = np.searchsorted(bs, a - max_diff_s, side="left")
+    hi = np.searchsorted(bs, a + max_diff_s, side="right")
+    cand: list[tuple[float, int, int]] = []
+    for i in range(len(a)):
+        for k in range(lo[i], hi[i]):
+            d = abs(a[i] - bs[k])
+            if d < max_diff_s:
+                cand.append((d, i, int(order_b[k])))
+    cand.sort()
+    used_a: set[int] = set()
+    used_b: set[int] = set()
+    pairs = []
+    for _d, i, k in cand:
+        if i in used_a or k in used_b:
+            continue
+        used_a.add(i)
+        used_b.add(k)
+        pairs.append((i, k))
+    pairs.sort()
+    return pairs
+
+
+# ---------------------------------------------------------------------------------------------- images
+
+
+def read_color(path: Path) -> np.ndarray:
+    """8-bit colour image as (H, W, 3) uint8 RGB (grey images are replicated)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "image file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataError(path, "cannot decode image (not a PNG/JPEG?)")
+    if img.dtype != np.uint8:
+        raise DataError(path, f"colour image must be 8-bit, got {img.dtype}")
+    if img.ndim == 2:
+        return np.repeat(img[:, :, None], 3, axis=2)
+    if img.shape[2] == 4:
+        img = img[:, :, :3]
+    if img.shape[2] != 3:
+        raise DataError(path, f"colour image must have 1, 3 or 4 channels, got {img.shape[2]}")
+    return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def rgb_to_gray(rgb: np.ndarray) -> np.ndarray:
+    """uint8 RGB (H, W, 3) -> float32 grey in [0, 1] (OpenCV luma: 0.299 R + 0.587 G + 0.114 B)."""
+    return cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32) * np.float32(1.0 / 255.0)
+
+
+def read_depth_raw(path: Path) -> np.ndarray:
+    """16-bit depth PNG as (H, W) uint16; anything else is a DataError."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "depth file not found")
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DataError(path, "cannot decode depth image")
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise DataError(path, f"depth must be single-channel uint16, got {img.dtype} with shape {img.shape}")
+    return img
+
+
+def register_depth(
+    depth_m: np.ndarray, reg: DepthRegistrationConfig, K_color: np.ndarray, out_shape: tuple[int, int]
+) -> np.ndarray:
+    """Depth image in the colour camera (see DepthRegistrationConfig). Vectorised, 0 = invalid."""
+    H, W = out_shape
+    if reg.mode == "reproject":
+        hd, wd = depth_m.shape
+        v, u = np.nonzero(depth_m > 0)
+        z = depth_m[v, u].astype(np.float64)
+        p = np.stack([(u - reg.depth_cx) / reg.depth_fx * z, (v - reg.depth_cy) / reg.depth_fy * z, z])
+        T = np.asarray(reg.T_c_d, dtype=float) if reg.T_c_d is not None else np.eye(4)
+        q = T[:3, :3] @ p + T[:3, 3:4]
+        zc = q[2]
+        ok = zc > 1e-6
+        uc = np.round(K_color[0, 0] * q[0, ok] / zc[ok] + K_color[0, 2]).astype(np.int64)
+        vc = np.round(K_color[1, 1] * q[1, ok] / zc[ok] + K_color[1, 2]).astype(np.int64)
+        zc = zc[ok]
+        inside = (uc >= 0) & (uc < W) & (vc >= 0) & (vc < H)
+        uc, vc, zc = uc[inside], vc[inside], zc[inside]
+        order = np.argsort(-zc, kind="stable")  # far first: nearer points overwrite (z-buffer)
+        out = np.zeros((H, W), dtype=np.float32)
+        out[vc[order], uc[order]] = zc[order]
+        depth_m = out
+    dx, dy = reg.shift_px
+    if dx or dy:
+        src = depth_m
+        out = np.zeros((H, W), dtype=np.float32)
+        h, w = src.shape
+        ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
+        xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
+        out[yd, xd] = src[ys, xs]
+        depth_m = out
+    return depth_m
+
+
+# ---------------------------------------------------------------------------------------------- sequence
+
+
+@dataclass
+class TumSequence:
+    """An associated TUM RGB-D sequence with lazy image access.
+
+    stamps_s are the rgb stamps (the frame time); ``groundtruth`` holds the raw (M, 8) TUM rows or None.
+    """
+
+    name: str
+    root: Path
+    stamps_s: np.ndarray
+    depth_stamps_s: np.ndarray
+    rgb_paths: list[Path]
+    depth_paths: list[Path]
+    camera: TumCamera
+    depth_scale: float
+    undistort: bool = False
+    registration: DepthRegistrationConfig | None = None
+    groundtruth: np.ndarray | None = None
+    gt_max_time_diff_s: float = 0.02
+    accelerometer: np.ndarray | None = None  # (M, 4) "timestamp ax ay az" [s, m/s^2] if the file exists
+    info: dict[str, Any] = field(default_factory=dict)
+    _shape: tuple[int, int] | None = field(default=None, repr=False)
+    _maps: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.stamps_s)
+
+    @property
+    def K(self) -> np.ndarray:
+        return self.camera.K
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, W) of the images (from the first frame)."""
+        if self._shape is None:
+            self._shape = read_color(self.rgb_paths[0]).shape[:2]
+        return self._shape
+
+    def _undistort_maps(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._maps is None:
+            H, W = self.shape
+            self._maps = cv2.initUndistortRectifyMap(
+                self.K, np.asarray(self.camera.dist), None, self.K, (W, H), cv2.CV_32FC1
+            )
+        return self._maps
+
+    def read_rgb(self, i: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of frame i (undistorted if configured)."""
+        rgb = read_color(self.rgb_paths[i])
+        if rgb.shape[:2] != self.shape:
+            raise DataError(self.rgb_paths[i], f"image size {rgb.shape[1]}x{rgb.shape[0]} differs from "
+                            f"the sequence's {self.shape[1]}x{self.shape[0]}")
+        if self.undistort and any(self.camera.dist):
+            m1, m2 = self._undistort_maps()
+            rgb = cv2.remap(rgb, m1, m2, cv2.INTER_LINEAR)
+        return rgb
+
+    def read_depth(self, i: int) -> np.ndarray:
+        """(H, W) float32 depth [m] of frame i in the colour camera, 0 = invalid."""
+        raw = read_depth_raw(self.depth_paths[i])
+        if self.registration is None and raw.shape != self.shape:
+            raise DataError(self.depth_paths[i], f"depth size {raw.shape[1]}x{raw.shape[0]} differs from "
+                            f"the colour size {self.shape[1]}x{self.shape[0]}")
+        depth_m = raw.astype(np.float32) / np.float32(self.depth_scale)
+        if self.registration is not None:
+            depth_m = register_depth(depth_m, self.registration, self.K, self.shape)
+        if self.undistort and any(self.camera.dist):
+            m1, m2 = self._undistort_maps()
+            depth_m = cv2.remap(depth_m, m1, m2, cv2.INTER_NEAREST)
+        return depth_m
+
+    def read_frame(self, i: int) -> tuple[float, np.ndarray, np.ndarray]:
+        """(stamp_s, grey float32 [0, 1] (H, W), depth_m float32 (H, W))."""
+        return float(self.stamps_s[i]), rgb_to_gray(self.read_rgb(i)), self.read_depth(i)
+
+    def frames(self, color: bool = False):
+        """Iterate (stamp_s, grey or RGB uint8, depth_m) lazily."""
+        for i in range(len(self)):
+            if color:
+                yield float(self.stamps_s[i]), self.read_rgb(i), self.read_depth(i)
+            else:
+                yield self.read_frame(i)
+
+    def T_w_c_at(self, stamp_s: float, max_diff_s: float | None = None) -> np.ndarray | None:
+        """Ground-truth T_w_c at a stamp: interpolated between bracketing samples when both lie within
+        ``max_diff_s`` of it (slerp), else the nearest sample within ``max_diff_s``, else None."""
+        T, ok = self.gt_poses_at(np.array([stamp_s]), max_diff_s)
+        return T[0] if ok[0] else None
+
+    def gt_poses_at(self, stamps_s: np.ndarray, max_diff_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Vectorised T_w_c_at: ((N, 4, 4), valid (N,))."""
+        tol = self.gt_max_time_diff_s if max_diff_s is None else max_diff_s
+        stamps_s = np.asarray(stamps_s, dtype=float).reshape(-1)
+        if self.groundtruth is None:
+            return np.tile(np.eye(4), (len(stamps_s), 1, 1)), np.zeros(len(stamps_s), bool)
+        gt = self.groundtruth
+        t = gt[:, 0]
+        T_int, ok_int = interpolate_poses(gt, stamps_s, max_gap_s=2.0 * tol)
+        j = np.clip(np.searchsorted(t, stamps_s), 0, len(t) - 1)
+        jm = np.maximum(j - 1, 0)
+        near = np.where(np.abs(t[jm] - stamps_s) <= np.abs(t[j] - stamps_s), jm, j)
+        ok_near = np.abs(t[near] - stamps_s) <= tol
+        T = np.where(ok_int[:, None, None], T_int, tum_to_matrices(gt[near]))
+        return T, ok_int | ok_near
+
+    def gt_T_w_c(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground truth at every frame stamp: ((N, 4, 4), valid (N,))."""
+        return self.gt_poses_at(self.stamps_s)
+
+
+def load_tum_sequence(cfg: TumDatasetConfig, data_root: Path) -> TumSequence:
+    """Parse, associate and select frames; checks that every selected image file exists."""
+    root = Path(cfg.path)
+    if not root.is_absolute():
+        root = Path(data_root) / root
+    if not root.is_dir():
+        raise DataError(root, "sequence folder not found (dataset.path is relative to the data root)")
+    camera = cfg.resolve_camera()
+    rgb_t, rgb_names = read_file_list(root / "rgb.txt")
+    dep_t, dep_names = read_file_list(root / "depth.txt")
+    pairs = associate(rgb_t, dep_t, cfg.max_time_diff_s)
+    if not pairs:
+        raise DataError(root / "depth.txt", f"no depth image within {cfg.max_time_diff_s} s of any rgb.txt stamp")
+    n_assoc = len(pairs)
+    sel = pairs[cfg.start :: cfg.stride]
+    if cfg.max_frames is not None:
+        sel = sel[: cfg.max_frames]
+    if not sel:
+        raise ConfigError(f"dataset.start={cfg.start} is beyond the {n_assoc} associated frames of {root}")
+    rgb_paths = [root / rgb_names[i] for i, _ in sel]
+    depth_paths = [root / dep_names[k] for _, k in sel]
+    for p in rgb_paths + depth_paths:
+        if not p.is_file():
+            raise DataError(p, "image file listed in rgb.txt/depth.txt not found")
+    gt = None
+    if cfg.groundtruth is not None and (root / cfg.groundtruth).is_file():
+        gt = read_tum_trajectory(root / cfg.groundtruth)
+    accel = read_accelerometer(root / "accelerometer.txt") if (root / "accelerometer.txt").is_file() else None
+    seq = TumSequence(
+        name=root.name,
+        root=root,
+        stamps_s=np.array([rgb_t[i] for i, _ in sel]),
+        depth_stamps_s=np.array([dep_t[k] for _, k in sel]),
+        rgb_paths=rgb_paths,
+        depth_paths=depth_paths,
+        camera=camera,
+        depth_scale=cfg.depth_scale,
+        undistort=cfg.undistort,
+        registration=cfg.registration,
+        groundtruth=gt,
+        gt_max_time_diff_s=cfg.gt_max_time_diff_s,
+        accelerometer=accel,
+    )
+    H, W = seq.shape
+    seq.info = {
+        "kind": "tum_rgbd",
+        "path": str(root),
+        "frames": len(seq),
+        "associated_frames": n_assoc,
+        "rgb_entries": len(rgb_t),
+        "depth_entries": len(dep_t),
+        "width": W,
+        "height": H,
+        "K": camera.K.tolist(),
+        "distortion": list(camera.dist),
+        "undistort": cfg.undistort,
+        "depth_scale": cfg.depth_scale,
+        "registration": cfg.registration.model_dump() if cfg.registration else None,
+        "groundtruth_poses": 0 if gt is None else len(gt),
+        "accelerometer_samples": 0 if accel is None else len(accel),
+        "duration_s": float(seq.stamps_s[-1] - seq.stamps_s[0]),
+    }
+    return seq

@@ -1,0 +1,405 @@
+"""Report of a sweep folder: statistics across seeds, filter - smoother differences, plots, exports.
+
+Reads only ``index.json``, ``sweep.json`` and the finished runs' ``metrics.json``; writes into the
+report folder ``report.html`` (one self-contained file, images embedded), ``runs.csv`` and
+``runs.parquet`` (one row per run x estimator) and ``summary.csv`` (one row per cell).
+"""
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from app.core.errors import DataError
+from app.core.report import _html_page, _html_table, fmt, load_metrics
+
+# (column, label) of the per-estimator metrics summarised in the tables, in display order; the
+# first one present is the headline metric of the report
+METRICS: list[tuple[str, str]] = [
+    ("ate_rmse_m", "ATE RMSE [m]"),
+    ("ate_rmse_aligned_m", "ATE RMSE aligned [m]"),
+    ("landmark_rmse_m", "landmark RMSE [m]"),
+    ("rpe_trans_rmse_m_per_s", "RPE trans [m/s]"),
+    ("rpe_rot_rmse_deg_per_s", "RPE rot [deg/s]"),
+    ("nees_mean", "mean NEES"),
+    ("runtime_s", "runtime [s]"),
+]
+# Estimator kinds compared as "filter - smoother" (paired by dataset, parameters and seed).
+FILTER_KINDS = frozenset({"ekf", "vi_ekf", "msckf"})
+SMOOTHER_KINDS = frozenset({"gtsam_batch", "gtsam_isam2", "vi_gtsam"})
+# besides the headline metric, the headline table shows the means of these (when present)
+HEADLINE_EXTRA = ["landmark_rmse_m", "nees_mean", "runtime_s"]
+# box plots: the headline metric plus these, side by side in one figure
+BOX_EXTRA = ["landmark_rmse_m", "nees_mean"]
+CONFIDENCE = 0.95
+ID_COLUMNS = ["run_id", "dataset", "estimator_set", "estimator", "kind", "seed"]
+PLOT_DPI = 100
+MAX_LINES_PER_PLOT = 12  # more lines than this are unreadable; the rest are listed in the caption
+ESTIMATOR_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
+                     "tab:pink", "tab:gray", "tab:olive", "tab:cyan"]
+
+_EXTRA_CSS = """
+.lead{font-size:1.05em;color:#333}.muted{color:#666;font-size:0.9em}
+.ok{color:#1a7f37}.bad{color:#b42318}
+nav ul{columns:2;font-size:0.95em}
+"""
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise DataError(path, "not found: is this a slamlab sweep folder?")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(path, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+
+
+def _param_columns(runs: list[dict[str, Any]], grid_keys: list[str]) -> dict[str, list[Any]]:
+    """Grid values per run; a key whose values are not all numbers becomes text (e.g. '[0.01, 0.0004]')."""
+    cols: dict[str, list[Any]] = {}
+    for key in grid_keys:
+        vals = [r["params"].get(key) for r in runs]
+        numeric = all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vals)
+        cols[key] = [float(v) for v in vals] if numeric else [json.dumps(v) for v in vals]
+    return cols
+
+
+def per_run_table(sweep_dir: Path) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """One row per (finished run, estimator): labels, grid values and every numeric metric."""
+    sweep_dir = Path(sweep_dir)
+    index = _read_json(sweep_dir / "index.json")
+    grid_keys = list(index.get("grid_keys", []))
+    ok_runs = [r for r in index["runs"] if r["status"] == "ok"]
+    params = _param_columns(ok_runs, grid_keys)
+    rows: list[dict[str, Any]] = []
+    for i, r in enumerate(ok_runs):
+        metrics = load_metrics(sweep_dir / r["path"])
+        for name, est in metrics.get("estimators", {}).items():
+            row: dict[str, Any] = {"run_id": r["id"], "dataset": r["dataset"], "estimator_set": r["estimators"],
+                                   "estimator": name, "kind": str(est.get("kind", name)),
+                                   "seed": r["seed"]}
+            row.update({k: params[k][i] for k in grid_keys})
+            for key, value in est.items():
+                if isinstance(value, (int, float)) and not isinstance(value, bool):
+                    row[key] = float(value)
+                elif value is None and key in dict(METRICS):
+                    row[key] = math.nan
+            rows.append(row)
+    df = pd.DataFrame(rows, columns=None if rows else ID_COLUMNS + grid_keys)
+    return df, index
+
+
+def t_interval(values: np.ndarray, confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Student-t confidence interval of the mean; (nan, nan) with fewer than two values."""
+    x = np.asarray(values, dtype=float)
+    x = x[np.isfinite(x)]
+    if len(x) < 2:
+        return math.nan, math.nan
+    half = stats.t.ppf(0.5 + confidence / 2, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
+    return float(x.mean() - half), float(x.mean() + half)
+
+
+def summary_table(df: pd.DataFrame, grid_keys: list[str], metrics: list[str]) -> pd.DataFrame:
+    """Mean / median / std / count across seeds per (dataset, estimator, parameters) cell."""
+    keys = ["dataset", "estimator", *grid_keys]
+    if df.empty:
+        return pd.DataFrame(columns=keys)
+    agg = df.groupby(keys, sort=False, dropna=False)[metrics].agg(["mean", "median", "std", "count"])
+    agg.columns = [f"{m}.{s}" for m, s in agg.columns]
+    return agg.reset_index()
+
+
+def differences(df: pd.DataFrame, grid_keys: list[str], metric: str) -> pd.DataFrame:
+    """filter - smoother of ``metric`` paired by (dataset, parameters, seed), with a t-interval."""
+    cols = ["dataset", "filter", "smoother", *grid_keys, "n", "mean_diff", "ci_low", "ci_high",
+            "filter_better", "metric"]
+    if df.empty or metric not in df:
+        return pd.DataFrame(columns=cols)
+    cell = ["dataset", *grid_keys]
+    keyed = df.groupby([*cell, "seed", "estimator", "kind"], sort=False, dropna=False)[metric].mean().reset_index()
+    filters = keyed[keyed["kind"].isin(FILTER_KINDS)]
+    smoothers = keyed[keyed["kind"].isin(SMOOTHER_KINDS)]
+    out: list[dict[str, Any]] = []
+    for f_name in filters["estimator"].unique():
+        for s_name in smoothers["estimator"].unique():
+            a = filters[filters["estimator"] == f_name]
+            b = smoothers[smoothers["estimator"] == s_name]
+            paired = a.merge(b, on=[*cell, "seed"], suffixes=("_f", "_s"))
+            if paired.empty:
+                continue
+            for key, grp in paired.groupby(cell, sort=False, dropna=False):
+                key = key if isinstance(key, tuple) else (key,)
+                d = (grp[f"{metric}_f"] - grp[f"{metric}_s"]).to_numpy(dtype=float)
+                d = d[np.isfinite(d)]
+                if len(d) == 0:
+                    continue
+                lo, hi = t_interval(d)
+                out.append({**dict(zip(cell, key)), "filter": f_name, "smoother": s_name, "n": len(d),
+                            "mean_diff": float(d.mean()), "ci_low": lo, "ci_high": hi,
+                            "filter_better": int((d < 0).sum()), "metric": metric})
+    return pd.DataFrame(out, columns=cols)
+
+
+def _cell_label(row: Any, grid_keys: list[str]) -> str:
+    return ", ".join(f"{k.rsplit('.', 1)[-1]}={_value_text(row[k])}" for k in grid_keys) or "all"
+
+
+def _value_text(v: Any) -> str:
+    return fmt(v) if isinstance(v, float) else str(v)
+
+
+def _colour(names: list[str], name: str) -> str:
+    return ESTIMATOR_COLOURS[names.index(name) % len(ESTIMATOR_COLOURS)]
+
+
+def _save(fig: Any, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=PLOT_DPI, bbox_inches="tight")
+    return path
+
+
+def box_plot(df: pd.DataFrame, dataset: str, grid_keys: list[str], metrics: list[tuple[str, str]],
+             path: Path) -> Path:
+    """Boxes of each metric across seeds, one per estimator, grouped by parameter cell (one panel per metric)."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Patch
+
+    d = df[df["dataset"] == dataset]
+    names = list(dict.fromkeys(d["estimator"]))
+    cells = d[grid_keys].drop_duplicates() if grid_keys else pd.DataFrame(index=[0])
+    panel_w = min(6.0, 1.6 + 0.55 * len(cells) * max(1, len(names)))
+    fig = Figure(figsize=(min(11.0, panel_w * len(metrics)), 3.8))
+    width = 0.8 / max(1, len(names))
+    rotate = len(cells) > 1
+    for mi, (metric, label) in enumerate(metrics):
+        ax = fig.add_subplot(1, len(metrics), mi + 1)
+        ticks, tick_labels = [], []
+        for ci, (_, cell) in enumerate(cells.iterrows()):
+            sel = d
+            for k in grid_keys:
+                sel = sel[sel[k] == cell[k]]
+            for ei, name in enumerate(names):
+                vals = sel.loc[sel["estimator"] == name, metric].dropna().to_numpy()
+                if len(vals) == 0:
+                    continue
+                pos = ci + (ei - (len(names) - 1) / 2) * width
+                bp = ax.boxplot(vals, positions=[pos], widths=width * 0.9, patch_artist=True, manage_ticks=False)
+                for patch in bp["boxes"]:
+                    patch.set_facecolor(_colour(names, name))
+                    patch.set_alpha(0.6)
+            ticks.append(ci)
+            tick_labels.append(_cell_label(cell, grid_keys) if grid_keys else dataset)
+        ax.set_xticks(ticks, tick_labels, rotation=25 if rotate else 0, ha="right" if rotate else "center",
+                      fontsize=8)
+        ax.set_ylabel(label)
+        ax.grid(axis="y", alpha=0.3)
+    fig.legend(handles=[Patch(facecolor=_colour(names, n), alpha=0.6, label=n) for n in names],
+               loc="upper center", ncol=min(len(names), 6), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.92))
+    return _save(fig, path)
+
+
+def error_vs_parameter(df: pd.DataFrame, dataset: str, key: str, grid_keys: list[str], metric: str,
+                       label: str, path: Path) -> tuple[Path, int]:
+    """Mean of ``metric`` over seeds vs the grid key ``key`` with 95 % t-interval error bars."""
+    from matplotlib.figure import Figure
+
+    d = df[df["dataset"] == dataset]
+    others = [k for k in grid_keys if k != key]
+    values = list(dict.fromkeys(d[key]))
+    numeric = all(isinstance(v, float) for v in values)
+    if numeric:
+        values = sorted(values)
+    xpos = {v: (v if numeric else i) for i, v in enumerate(values)}
+    fig = Figure(figsize=(7.5, 4.0))
+    ax = fig.add_subplot()
+    names = list(dict.fromkeys(d["estimator"]))
+    groups = list(d.groupby(["estimator", *others], sort=False, dropna=False))
+    for gkey, g in groups[:MAX_LINES_PER_PLOT]:
+        gkey = gkey if isinstance(gkey, tuple) else (gkey,)
+        name = gkey[0]
+        xs, ys, lo, hi = [], [], [], []
+        for v in values:
+            vals = g.loc[g[key] == v, metric].to_numpy(dtype=float)
+            vals = vals[np.isfinite(vals)]
+            if len(vals) == 0:
+                continue
+            a, b = t_interval(vals)
+            xs.append(xpos[v])
+            ys.append(vals.mean())
+            lo.append(vals.mean() - a if np.isfinite(a) else 0.0)
+            hi.append(b - vals.mean() if np.isfinite(b) else 0.0)
+        extra = ", ".join(f"{k.rsplit('.', 1)[-1]}={_value_text(x)}" for k, x in zip(others, gkey[1:]))
+        ax.errorbar(xs, ys, yerr=[lo, hi], marker="o", capsize=3, color=_colour(names, name),
+                    label=name + (f" ({extra})" if extra else ""))
+    if numeric:
+        positive = all(v > 0 for v in values)
+        if positive and max(values) / min(values) > 20:
+            ax.set_xscale("log")
+    else:
+        ax.set_xticks(range(len(values)), [str(v) for v in values], rotation=15)
+    ax.set_xlabel(key)
+    ax.set_ylabel(label)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path), max(0, len(groups) - MAX_LINES_PER_PLOT)
+
+
+def difference_plot(diff: pd.DataFrame, dataset: str, grid_keys: list[str], label: str, path: Path) -> Path:
+    """filter - smoother mean difference per cell with its 95 % confidence interval."""
+    from matplotlib.figure import Figure
+
+    d = diff[diff["dataset"] == dataset].reset_index(drop=True)
+    fig = Figure(figsize=(7.5, 0.45 * len(d) + 1.4))
+    ax = fig.add_subplot()
+    ys = np.arange(len(d))
+    err_lo = (d["mean_diff"] - d["ci_low"]).fillna(0.0).to_numpy()
+    err_hi = (d["ci_high"] - d["mean_diff"]).fillna(0.0).to_numpy()
+    ax.errorbar(d["mean_diff"], ys, xerr=[err_lo, err_hi], fmt="o", capsize=3, color="tab:blue")
+    ax.axvline(0.0, color="k", lw=0.8)
+    ax.set_yticks(ys, [f"{r['filter']} − {r['smoother']}: {_cell_label(r, grid_keys)}" for _, r in d.iterrows()],
+                  fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel(f"difference of {label} (filter − smoother)")
+    ax.grid(axis="x", alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _figure(path: Path, caption: str) -> str:
+    data = base64.b64encode(path.read_bytes()).decode("ascii")
+    cap = html.escape(caption)
+    return f'<figure><img alt="{cap}" src="data:image/png;base64,{data}"><figcaption>{cap}</figcaption></figure>'
+
+
+def _ci_text(lo: float, hi: float) -> str:
+    return "–" if not (np.isfinite(lo) and np.isfinite(hi)) else f"[{fmt(lo)}, {fmt(hi)}]"
+
+
+def _headline_rows(summary: pd.DataFrame, grid_keys: list[str], primary: str, others: list[str]) -> list[list[str]]:
+    rows = []
+    for _, r in summary.iterrows():
+        row = [str(r["dataset"]), str(r["estimator"])] + [_value_text(r[k]) for k in grid_keys]
+        row += [str(int(r[f"{primary}.count"])), fmt(r[f"{primary}.mean"]), fmt(r[f"{primary}.median"]),
+                fmt(_nan_none(r[f"{primary}.std"]))]
+        row += [fmt(_nan_none(r[f"{m}.mean"])) for m in others]
+        rows.append(row)
+    return rows
+
+
+def _nan_none(v: Any) -> Any:
+    return None if isinstance(v, float) and not np.isfinite(v) else v
+
+
+def _diff_rows(diff: pd.DataFrame, grid_keys: list[str]) -> list[list[str]]:
+    return [[str(r["dataset"]), f"{r['filter']} − {r['smoother']}"] + [_value_text(r[k]) for k in grid_keys]
+            + [str(int(r["n"])), fmt(r["mean_diff"]), _ci_text(r["ci_low"], r["ci_high"]),
+               f"{int(r['filter_better'])}/{int(r['n'])}"]
+            for _, r in diff.iterrows()]
+
+
+def render_sweep_report(sweep_dir: Path, out_dir: Path) -> Path:
+    """Write the sweep report into ``out_dir``; returns the path of ``report.html``."""
+    sweep_dir, out_dir = Path(sweep_dir), Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    df, index = per_run_table(sweep_dir)
+    grid_keys = list(index.get("grid_keys", []))
+    name = index.get("sweep", sweep_dir.name)
+    runs = index["runs"]
+    counts = {s: sum(1 for r in runs if r["status"] == s) for s in ("ok", "failed", "timeout", "pending")}
+
+    df.to_csv(out_dir / "runs.csv", index=False)
+    df.to_parquet(out_dir / "runs.parquet", index=False)
+    present = [(m, lbl) for m, lbl in METRICS if m in df and df[m].notna().any()]
+    metric_names = [m for m, _ in present]
+    labels = dict(present)
+    summary = summary_table(df, grid_keys, metric_names)
+    summary.to_csv(out_dir / "summary.csv", index=False)
+    primary = metric_names[0] if metric_names else None
+    diff = differences(df, grid_keys, primary) if primary else pd.DataFrame()
+    if not diff.empty:
+        diff.to_csv(out_dir / "differences.csv", index=False)
+
+    title = f"Sweep report — {name}"
+    parts = [f"<h1>{html.escape(title)}</h1>"]
+    status_bits = [f"<span class='ok'>{counts['ok']} finished</span>"]
+    status_bits += [f"<span class='bad'>{counts[s]} {s}</span>" for s in ("failed", "timeout") if counts[s]]
+    if counts["pending"]:
+        status_bits.append(f"{counts['pending']} not run yet")
+    seeds = sorted({r["seed"] for r in runs if r.get("seed") is not None})
+    parts.append(
+        f"<p class='lead'>{len(runs)} runs: {', '.join(status_bits)}. Datasets: "
+        f"{html.escape(', '.join(dict.fromkeys(r['dataset'] for r in runs)))}; estimators: "
+        f"{html.escape(', '.join(dict.fromkeys(df['estimator'])) if not df.empty else '–')}; "
+        f"{len(seeds)} seeds; parameters: {html.escape(', '.join(grid_keys) or 'none')}.</p>")
+    if primary is None:
+        parts.append("<p>No finished run has metrics to summarise yet.</p>")
+    else:
+        others = [m for m in HEADLINE_EXTRA if m in metric_names and m != primary]
+        header = ["dataset", "estimator", *grid_keys, "seeds", f"{labels[primary]} mean", "median", "std"]
+        header += [labels[m] for m in others]
+        parts += ["<h2>Headline</h2>",
+                  f"<p>{html.escape(labels[primary])} per cell (dataset, estimator, parameters) across seeds; "
+                  "the other columns are means across the same seeds.</p>",
+                  _html_table(header, _headline_rows(summary, grid_keys, primary, others))]
+        if not diff.empty:
+            parts += [f"<h3>Filter − smoother ({html.escape(labels[primary])})</h3>",
+                      f"<p>Differences paired by seed (same simulated data for both); interval: "
+                      f"{CONFIDENCE:.0%} Student-t confidence interval of the mean difference. A negative "
+                      "difference means the filter's error is smaller; 'filter better' counts seeds.</p>",
+                      _html_table(["dataset", "pair", *grid_keys, "n", "mean diff", f"{CONFIDENCE:.0%} CI",
+                                   "filter better"], _diff_rows(diff, grid_keys))]
+        datasets = list(dict.fromkeys(df["dataset"]))
+        if len(datasets) > 1:
+            parts.append("<nav><ul>" + "".join(f"<li><a href='#ds-{i}'>{html.escape(d)}</a></li>"
+                                               for i, d in enumerate(datasets)) + "</ul></nav>")
+        plots_dir = out_dir / "plots"
+        for i, ds in enumerate(datasets):
+            parts += [f"<h2 id='ds-{i}'>Experiment: {html.escape(ds)}</h2>"]
+            box_metrics = [primary] + [x for x in BOX_EXTRA if x in metric_names and x != primary]
+            p = box_plot(df, ds, grid_keys, [(m, labels[m]) for m in box_metrics], plots_dir / f"box_{i}.png")
+            parts.append(_figure(p, f"{', '.join(labels[m] for m in box_metrics)} on {ds}: distribution across "
+                                    "seeds, one box per estimator" + (" and parameter cell" if grid_keys else "")
+                                    + " (box: quartiles, line: median, whiskers: 1.5 IQR, circles: outliers)."))
+            for k in grid_keys:
+                if df.loc[df["dataset"] == ds, k].nunique() < 2:
+                    continue
+                p, dropped = error_vs_parameter(df, ds, k, grid_keys, primary, labels[primary],
+                                                plots_dir / f"vs_{i}_{k}.png")
+                cap = (f"{labels[primary]} on {ds} versus {k}: mean across seeds with {CONFIDENCE:.0%} t-interval "
+                       "error bars, one line per estimator" + (" and value of the other parameters" if len(grid_keys) > 1 else "")
+                       + (f"; {dropped} further lines omitted" if dropped else "") + ".")
+                parts.append(_figure(p, cap))
+            if not diff.empty and (diff["dataset"] == ds).any():
+                p = difference_plot(diff, ds, grid_keys, labels[primary], plots_dir / f"diff_{i}.png")
+                parts.append(_figure(p, f"Filter − smoother difference of {labels[primary]} on {ds}, paired by seed: "
+                                        f"mean with {CONFIDENCE:.0%} t-interval; left of the black line the filter "
+                                        "is more accurate."))
+            sub = summary[summary["dataset"] == ds]
+            header = ["estimator", *grid_keys] + [f"{labels[m]} mean ± std" for m in metric_names]
+            rows = [[str(r["estimator"])] + [_value_text(r[k]) for k in grid_keys]
+                    + [f"{fmt(_nan_none(r[f'{m}.mean']))} ± {fmt(_nan_none(r[f'{m}.std']))}" for m in metric_names]
+                    for _, r in sub.iterrows()]
+            parts += ["<h3>All metrics</h3>", _html_table(header, rows)]
+    bad = [r for r in runs if r["status"] in ("failed", "timeout")]
+    if bad:
+        parts += ["<h2>Failed runs</h2>", "<p>Per-run logs (output and traceback of every attempt) are in "
+                  f"<code>{html.escape(str(sweep_dir / 'logs'))}</code>.</p>",
+                  _html_table(["run", "status", "attempts", "error"],
+                              [[r["id"], r["status"], str(r["attempts"]), r["error"]] for r in bad])]
+    parts += ["<h2>Data</h2>", "<p class='muted'>Per-run table (one row per run and estimator): "
+              "<a href='runs.csv'>runs.csv</a>, <a href='runs.parquet'>runs.parquet</a>; per-cell statistics: "
+              "<a href='summary.csv'>summary.csv</a>; run index with status and errors: "
+              f"<code>{html.escape(str(sweep_dir / 'index.csv'))}</code>.</p>"]
+    page = _html_page(title, "\n".join(parts)).replace("</style>", _EXTRA_CSS + "</style>", 1)
+    html_path = out_dir / "report.html"
+    html_path.write_text(page)
+    return html_path

@@ -1,0 +1,170 @@
+"""Config schema of the visual-inertial SLAM family (ECE 276A report vs GTSAM smoothing)."""
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import Field
+
+from app.core.config import StrictModel
+
+PositiveFloat = Annotated[float, Field(gt=0.0)]
+
+
+class VislamNoiseConfig(StrictModel):
+    """Noise shared by the EKF and the GTSAM graphs. All values are SIGMAS (standard deviations)."""
+
+    sigma_px: PositiveFloat = Field(2.0, description="Pixel noise sigma of each of (uL, vL, uR, vR) [px].")
+    motion_sigma_v_mps: PositiveFloat = Field(
+        0.5, description="Linear-velocity noise sigma [m/s]; per step W_v = (tau * sigma)^2 [m^2].")
+    motion_sigma_w_radps: PositiveFloat = Field(
+        0.05, description="Angular-velocity noise sigma [rad/s]; per step W_w = (tau * sigma)^2 [rad^2].")
+    prior_sigma_m: PositiveFloat = Field(1e-3, description="Initial-pose sigma, translation [m].")
+    prior_sigma_rad: PositiveFloat = Field(1e-4, description="Initial-pose sigma, rotation [rad].")
+    landmark_sigma_floor_m: float = Field(
+        0.0, ge=0.0, description="EKF: added in quadrature to the triangulated landmark sigma [m].")
+    landmark_prior_sigma_m: PositiveFloat | None = Field(
+        50.0, description="GTSAM: weak prior on each landmark's triangulated initial value [m]; null = none.")
+
+
+class VislamEkfConfig(StrictModel):
+    gate_probability: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
+        0.999, description="Chi-square(4) Mahalanobis gate probability; 1.0 disables gating.")
+    min_disparity_px: PositiveFloat = Field(1.0, description="Observations with smaller disparity are not triangulated.")
+    max_depth_m: PositiveFloat = Field(80.0, description="Landmarks triangulated farther are not initialised [m].")
+    marginalize_after_frames: int = Field(
+        1, ge=1, description="A landmark not observed for this many frames is marginalised out of the joint state.")
+    max_epipolar_px: PositiveFloat = Field(
+        5.0, description="Observations with |vL - vR| above this [px] (or disparity <= 0) are dropped.")
+    delayed_init: bool = Field(True, description="Initialise a landmark only when the triangulations of two "
+                               "consecutive frames agree (chi2(3) at gate_probability); rejects outlier-first tracks.")
+    posterior_check: bool = Field(True, description="Re-gate observations on their posterior residual (pixel "
+                                  "noise only), drop outliers and redo the update.")
+    iterations: int = Field(1, ge=1, description="Update iterations (>1: iterated EKF). Measured WORSE on the "
+                            "simulator (ATE 0.11 -> 0.96 m at 3): it converges to the MAP of the skewed "
+                            "single-frame landmark prior.")
+    landmark_param: Literal["inverse_depth", "cartesian"] = Field(
+        "inverse_depth", description="'inverse_depth': [alpha, beta, rho] anchored in the first camera (linear in "
+        "the stereo pixels, so the initial Gaussian is exact); 'cartesian': world point from one stereo "
+        "triangulation (skewed at 20-60 m: trajectory 0.7 % short on the simulator, docs/vislam.md).")
+    pose_error: Literal["invariant", "report"] = Field(
+        "invariant", description="'invariant': right-invariant (world-frame) pose error with landmark errors "
+        "coupled to it (consistent); 'report': the report's body-frame error and odot Jacobian.")
+
+
+class Ece276aDatasetConfig(StrictModel):
+    kind: Literal["ece276a"] = Field(
+        "ece276a", description="Selects this dataset section: an ECE 276A visual-inertial .npz file (KITTI "
+        "stereo features + body velocities).")
+    path: str = Field(description="The .npz file, relative to the data root.")
+    ground_truth: str | None = Field(None, description="Optional KITTI odometry poses file (relative to the data root).")
+    extrinsic: Literal["auto", "as_stored", "inverted"] = Field(
+        "auto", description="'auto': key name checked against geometry; the others override the detection.")
+    max_frames: int | None = Field(None, ge=2, description="Use only the first N frames.")
+
+
+class ViSimDatasetConfig(StrictModel):
+    kind: Literal["vi_sim"] = Field(
+        "vi_sim", description="Selects this dataset section: the seeded visual-inertial simulator (KITTI-like "
+        "stereo, body velocities, raw IMU; exact ground truth; seeded by the experiment's `seed`).")
+    duration_s: PositiveFloat = Field(30.0, description="Length of the generated drive [s] ('generated' only).")
+    camera_rate_hz: PositiveFloat = Field(
+        10.0, description="Camera (and body-velocity) rate [Hz]; for 'file' with KITTI poses (no stamps), the "
+        "rate assigned to the poses.")
+    imu_rate_hz: Annotated[float, Field(ge=100.0)] = Field(
+        200.0, description="Raw IMU rate [Hz] ('generated' only); rounded to an integer multiple of "
+        "camera_rate_hz.")
+    trajectory: Literal["generated", "file"] = Field(
+        "generated", description="'generated': a smooth car-like drive (sums of sinusoids) with raw IMU; 'file': "
+        "the poses of trajectory_file as the camera frames (TUM stamps, or camera_rate_hz for KITTI poses); no raw "
+        "IMU, so no *_preint estimators.")
+    trajectory_file: str | None = Field(None, description="TUM/KITTI poses (relative to the data root) for 'file'.")
+    speed_mps: PositiveFloat = Field(
+        8.0, description="Mean forward speed of the generated drive [m/s] (varies by +-25 %).")
+    num_landmarks: int = Field(2000, ge=1, description="Landmarks scattered left and right of the path.")
+    track_length_frames: int = Field(
+        20, ge=2, description="A landmark is observed for at most this many consecutive frames after it is first "
+        "seen; an ended track never restarts [frames].")
+    max_features_per_frame: int = Field(
+        200, ge=1, description="Observations per frame at most (live tracks first, then new ones at random).")
+    sigma_px: PositiveFloat = Field(1.0, description="True pixel noise sigma [px].")
+    outlier_prob: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
+        0.01, description="Probability that an observation is replaced by a random pixel (same row in both "
+        "images, positive disparity).")
+    velocity_noise_mps: float = Field(0.1, ge=0.0, description="True body-velocity noise sigma [m/s] (per sample).")
+    velocity_noise_radps: float = Field(0.005, ge=0.0, description="True angular-velocity noise sigma [rad/s].")
+    accel_noise_density: float = Field(0.01, ge=0.0, description="Accelerometer white noise [m/s^2/sqrt(Hz)].")
+    gyro_noise_density: float = Field(1e-3, ge=0.0, description="Gyro white noise [rad/s/sqrt(Hz)].")
+    accel_bias_rw_density: float = Field(1e-3, ge=0.0, description="Accel bias random walk [m/s^3/sqrt(Hz)].")
+    gyro_bias_rw_density: float = Field(1e-5, ge=0.0, description="Gyro bias random walk [rad/s^2/sqrt(Hz)].")
+    gravity_mps2: PositiveFloat = Field(9.81, description="Gravity magnitude; world is z-up (MakeSharedU).")
+    velocity_sampling: Literal["interval", "instantaneous"] = Field(
+        "interval", description="Body velocities: the constant twist carrying frame k to k+1 (exact for the "
+        "EKF's motion model) or the instantaneous twist at t_k (includes discretisation error).")
+
+
+VislamDatasetConfig = Annotated[Ece276aDatasetConfig | ViSimDatasetConfig, Field(discriminator="kind")]
+
+EstimatorName = Literal["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint",
+                        "fixed_lag", "fixed_lag_preint"]
+
+
+class VislamGtsamConfig(StrictModel):
+    sigma_px: PositiveFloat | None = Field(
+        None, description="Pixel sigma of the stereo factors [px]; null = noise.sigma_px. The EKF may need an "
+        "inflated sigma for its single-frame landmark initialisation, the smoother does not.")
+    huber_k: PositiveFloat = Field(2.8, description="Huber threshold on the NORM of the whitened 3-vector "
+                                   "(GTSAM Robust): sqrt(chi2_3(0.95)) = 2.8; 1.345 down-weights 61 % of inliers.")
+    max_depth_m: PositiveFloat | None = Field(
+        None, description="Skip LANDMARKS whose initial triangulation is farther [m]; null = none. Never applied "
+        "per observation (a cut on the measured disparity biases far landmarks near: docs/vislam.md).")
+    observation_max_depth_m: PositiveFloat | None = Field(
+        None, description="Drop OBSERVATIONS with measured depth above this [m] (or disparity < "
+        "ekf.min_disparity_px). Biased under Gaussian noise (simulator); on the real files it filters bad far "
+        "matches (docs/vislam.md). null = keep every observation with positive disparity.")
+    min_observations: int = Field(2, ge=2, description="Observations needed before a landmark enters the graph.")
+    relinearize_threshold: PositiveFloat = Field(0.1, description="iSAM2: relinearise a variable whose "
+                                                 "update exceeds this (tangent units: rad, m).")
+    relinearize_skip: int = Field(10, ge=1, description="iSAM2: check relinearisation every N updates "
+                                  "(GTSAM's default 10; 1 is ~6x slower on 2020/0027).")
+    batch_max_iterations: int = Field(50, ge=1, description="Batch graphs: cap on Levenberg-Marquardt iterations.")
+    batch_init: Literal["dead_reckoning", "isam2"] = Field(
+        "dead_reckoning", description="Batch graphs' initial values: 'dead_reckoning' = integrated velocities "
+        "(or IMU) + stereo triangulation; 'isam2' = the result of an iSAM2 pass over the same graph (standard; "
+        "measured better on the 30 s simulator, worse on the real 2020/0027 file: docs/vislam.md).")
+    batch_retry_lambda: PositiveFloat | None = Field(
+        1.0, description="Batch graphs: if LM's result has stereo factors whose landmark ended behind the camera "
+        "(GenericStereoFactor3D then has a zero Jacobian: stuck), re-run LM from the same initial values with "
+        "this initial damping (GTSAM lambdaInitial; default 1e-5) and keep the lower-error result; null = no "
+        "retry.")
+    fixed_lag_relinearize_skip: int | None = Field(
+        1, ge=1, description="fixed_lag*: check relinearisation every N updates (null = relinearize_skip). A "
+        "key leaves the window with a marginal linearised at its current point; checked only every 10th update "
+        "it may leave still at its first guess and anchor the window there (docs/vislam.md).")
+    compute_marginals: bool = Field(False, description="Pose marginals for NEES (slow on long runs; not for "
+                                    "fixed_lag*, whose full graph no longer exists).")
+    fixed_lag_s: PositiveFloat = Field(
+        3.0, description="fixed_lag / fixed_lag_preint: smoother window [s] of camera time; poses (and V, B) "
+        "older than the newest frame minus this, and landmarks without a factor for this long, are "
+        "marginalised (IncrementalFixedLagSmoother).")
+
+
+class VislamExperimentConfig(StrictModel):
+    family: Literal["vislam"] = Field("vislam", description="Experiment family (picks this schema).")
+    experiment: str = Field(description="Name used for the run folder and reports.")
+    seed: int = Field(0, description="Seed of the simulator (dataset kind vi_sim); unused by ece276a.")
+    dataset: VislamDatasetConfig = Field(description="Tagged by `kind`: ece276a | vi_sim.")
+    noise: VislamNoiseConfig = Field(
+        VislamNoiseConfig(), description="Noise sigmas assumed by the EKFs and the GTSAM graphs (not the "
+        "simulator's).")
+    ekf: VislamEkfConfig = Field(VislamEkfConfig(), description="Settings of the EKF estimators.")
+    gtsam: VislamGtsamConfig = Field(VislamGtsamConfig(), description="Settings of the GTSAM smoothers.")
+    max_features_per_frame: int | None = Field(
+        None, ge=1, description="Feature subsampling for ekf_vislam and the graphs (null = all).")
+    estimators: list[EstimatorName] = Field(
+        default_factory=lambda: ["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch"],
+        description="Estimators to run; each name is its key in metrics.json and its trajectory file name. "
+        "'dead_reckoning': integrated velocities (EKF prediction only); 'visual_mapping': EKF landmarks on the "
+        "dead-reckoned poses; 'ekf_vislam': joint pose + landmark EKF; 'isam2' / 'batch': GTSAM iSAM2 / batch LM "
+        "on the velocity-input graph; 'isam2_preint' / 'batch_preint': the same on an IMU-preintegration graph "
+        "(needs raw IMU: vi_sim); 'fixed_lag' / 'fixed_lag_preint': GTSAM incremental fixed-lag smoother "
+        "(window gtsam.fixed_lag_s) on the velocity-input / IMU-preintegration graph.")

@@ -1,0 +1,286 @@
+"""Visual-inertial sequences: the ECE 276A ``.npz`` loader, KITTI odometry poses, and the shared container.
+
+Frames (names say which): ``w`` world = IMU frame of the first frame for real data (gravity-aligned
+z-up world for the simulator), ``i`` IMU/body (x forward, y left, z up on KITTI), ``c`` left camera
+(x right, y down, z forward). ``T_a_b`` maps b-frame points into frame a.
+
+Extrinsic direction. Course years name the 4x4 extrinsic ``cam_T_imu`` (2019/2020: maps IMU points into
+the camera, i.e. ``T_c_i``) or ``imu_T_cam`` (later years: ``T_i_c``). The loader normalises to ``T_c_i``
+and CHECKS the direction from the geometry: the camera's optical axis z must be (nearly) the IMU's
+forward axis x, i.e. ``T_c_i[2, 0] ~ +1``; for the inverse matrix the same entry is ~0 and ``[0, 2] ~ 1``.
+A file whose key contradicts its matrix raises :class:`DataError` unless ``extrinsic="as_stored"`` /
+``"inverted"`` overrides the detection (``metrics.json`` records which rule was used).
+All four real files (2019/0020, 2019/0027, 2019/0042, 2020/0027) carry ``cam_T_imu`` = ``T_c_i``
+(checked: ``R[2, 0] = 0.99996``), and ``rotational_velocity``.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from app.core.errors import DataError
+from factors.se3 import inv_se3
+from factors.stereo import StereoCalib
+
+NOT_SEEN = -1.0
+# |R[2,0]| of T_c_i for a forward-looking camera on an x-forward IMU; the real files give 0.99996.
+_AXIS_ALIGNED_MIN = 0.9
+
+ANGULAR_KEYS = ("rotational_velocity", "angular_velocity")
+EXTRINSIC_KEYS = {"cam_T_imu": "T_c_i", "imu_T_cam": "T_i_c"}
+
+ExtrinsicRule = Literal["auto", "as_stored", "inverted"]
+
+
+@dataclass
+class RawImu:
+    """Raw IMU samples (simulator): body-frame specific force and angular rate, with noise densities.
+
+    accel_mps2 / gyro_radps: (K, 3) at stamps_s (K,). Densities are continuous-time (white noise:
+    accel m/s^2/sqrt(Hz), gyro rad/s/sqrt(Hz); bias random walk: accel m/s^3/sqrt(Hz), gyro
+    rad/s^2/sqrt(Hz)); the per-sample sigma is density / sqrt(dt).
+    """
+
+    stamps_s: np.ndarray
+    accel_mps2: np.ndarray
+    gyro_radps: np.ndarray
+    accel_noise_density: float
+    gyro_noise_density: float
+    accel_bias_rw_density: float
+    gyro_bias_rw_density: float
+    gravity_mps2: float
+    gt_accel_bias_mps2: np.ndarray | None = None  # (K, 3)
+    gt_gyro_bias_radps: np.ndarray | None = None  # (K, 3)
+
+
+@dataclass
+class VISequence:
+    """A stereo visual-inertial sequence with T frames (estimators get only this object).
+
+    linear_velocity_mps / angular_velocity_radps: (T, 3) IMU-frame body twist at each frame; the
+    motion from frame t to t+1 uses the twist at t over ``tau_t = stamps_s[t+1] - stamps_s[t]``.
+    obs_ids[t]: (n_t,) landmark ids seen at frame t; obs_z[t]: (n_t, 4) ``(uL, vL, uR, vR)`` pixels.
+    T_w_i0: the known initial IMU pose (the gauge). gt_T_w_i: (T_gt, 4, 4) ground truth at gt_stamps_s.
+    v_w_i0_mps: initial world velocity (needed by the IMU-preintegration graph; simulator only).
+    """
+
+    name: str
+    stamps_s: np.ndarray
+    linear_velocity_mps: np.ndarray
+    angular_velocity_radps: np.ndarray
+    obs_ids: list[np.ndarray]
+    obs_z: list[np.ndarray]
+    num_landmarks: int
+    calib: StereoCalib
+    T_c_i: np.ndarray
+    T_w_i0: np.ndarray = field(default_factory=lambda: np.eye(4))
+    gt_stamps_s: np.ndarray | None = None
+    gt_T_w_i: np.ndarray | None = None
+    gt_landmarks_w: np.ndarray | None = None  # (M, 3)
+    raw_imu: RawImu | None = None
+    v_w_i0_mps: np.ndarray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.stamps_s)
+
+    @property
+    def T_i_c(self) -> np.ndarray:
+        return inv_se3(self.T_c_i)
+
+    def subsample_features(self, max_per_frame: int | None, stride: int = 1) -> VISequence:
+        """Keep landmarks with ``id % stride == 0`` and at most ``max_per_frame`` per frame (lowest ids).
+
+        Selection is by landmark id so a kept landmark keeps its whole track.
+        """
+        if (max_per_frame is None or max_per_frame <= 0) and stride == 1:
+            return self
+        ids_out, z_out = [], []
+        for ids, z in zip(self.obs_ids, self.obs_z):
+            keep = ids % stride == 0
+            ids, z = ids[keep], z[keep]
+            if max_per_frame:
+                ids, z = ids[:max_per_frame], z[:max_per_frame]
+            ids_out.append(ids)
+            z_out.append(z)
+        return dataclasses.replace(self, obs_ids=ids_out, obs_z=z_out)
+
+
+def features_to_observations(features: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(4, M, T) with -1 = not seen -> per-frame (ids, z) lists. A landmark counts as seen only if all
+    four coordinates differ from -1."""
+    seen = np.all(features != NOT_SEEN, axis=0)  # (M, T)
+    ids_out, z_out = [], []
+    for t in range(features.shape[2]):
+        ids = np.nonzero(seen[:, t])[0]
+        ids_out.append(ids)
+        z_out.append(np.ascontiguousarray(features[:, ids, t].T))
+    return ids_out, z_out
+
+
+def _as_rows(path: Path, key: str, a: np.ndarray, rows: int, T: int | None) -> np.ndarray:
+    """Accept (rows, T), (T, rows) or, for rows == 1, (T,); return (T, rows)."""
+    a = np.asarray(a, dtype=float)
+    if rows == 1 and a.ndim == 1:
+        return a.reshape(-1, 1)
+    if a.ndim == 2 and a.shape[0] == rows and (T is None or a.shape[1] == T):
+        return a.T
+    if a.ndim == 2 and a.shape[1] == rows and (T is None or a.shape[0] == T):
+        return a
+    want = f"({rows}, {T if T is not None else 'T'})"
+    raise DataError(path, f"key '{key}' has shape {a.shape}, expected {want} or its transpose")
+
+
+def detect_extrinsic(path: Path, key: str, E: np.ndarray, rule: ExtrinsicRule = "auto") -> tuple[np.ndarray, str]:
+    """Normalise the stored extrinsic to ``T_c_i``; returns it and a description of what was done."""
+    E = np.asarray(E, dtype=float)
+    if E.shape != (4, 4):
+        raise DataError(path, f"key '{key}' has shape {E.shape}, expected (4, 4)")
+    if not np.allclose(E[3], [0, 0, 0, 1]) or not np.allclose(E[:3, :3] @ E[:3, :3].T, np.eye(3), atol=1e-4):
+        raise DataError(path, f"key '{key}' is not a rigid transform (bottom row or rotation invalid)")
+    named = EXTRINSIC_KEYS[key]
+    stored_is_T_c_i = named == "T_c_i"
+    if rule == "as_stored":
+        as_T_c_i = stored_is_T_c_i
+        how = f"'{key}' taken as {named} by configuration"
+    elif rule == "inverted":
+        as_T_c_i = not stored_is_T_c_i
+        how = f"'{key}' inverted by configuration (stored matrix taken as the opposite of {named})"
+    else:
+        looks_T_c_i = abs(E[2, 0]) > _AXIS_ALIGNED_MIN
+        looks_T_i_c = abs(E[0, 2]) > _AXIS_ALIGNED_MIN
+        if looks_T_c_i == looks_T_i_c:
+            # cannot tell from geometry (e.g. a non-KITTI rig): trust the key name
+            as_T_c_i = stored_is_T_c_i
+            how = f"'{key}' taken as {named} (key name; geometry inconclusive)"
+        elif looks_T_c_i != stored_is_T_c_i:
+            raise DataError(
+                path,
+                f"key '{key}' says {named} but the matrix maps the camera optical axis the other way "
+                f"(R[2,0]={E[2, 0]:.3f}, R[0,2]={E[0, 2]:.3f}); set dataset.extrinsic to 'as_stored' or "
+                "'inverted' to override",
+            )
+        else:
+            as_T_c_i = stored_is_T_c_i
+            how = f"'{key}' is {named} (key name and geometry agree: camera z = IMU x)"
+    T_c_i = E if as_T_c_i else inv_se3(E)
+    return T_c_i, how
+
+
+def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISequence:
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "file not found")
+    try:
+        npz = np.load(path, allow_pickle=False)
+        data = {k: npz[k] for k in npz.files}
+    except (OSError, ValueError) as exc:
+        raise DataError(path, f"not a readable .npz file ({exc})") from None
+
+    def need(*keys: str) -> str:
+        for k in keys:
+            if k in data:
+                return k
+        raise DataError(path, f"missing key {' or '.join(repr(k) for k in keys)} (has: {sorted(data)})")
+
+    k_t = need("time_stamps", "t")
+    stamps = _as_rows(path, k_t, data[k_t], 1, None)[:, 0]
+    T = len(stamps)
+    if T < 2:
+        raise DataError(path, f"key '{k_t}' holds {T} stamps; need at least 2")
+    if np.any(np.diff(stamps) <= 0):
+        raise DataError(path, f"key '{k_t}' is not strictly increasing")
+    k_v = need("linear_velocity")
+    k_w = need(*ANGULAR_KEYS)
+    v = _as_rows(path, k_v, data[k_v], 3, T)
+    w = _as_rows(path, k_w, data[k_w], 3, T)
+    k_f = need("features")
+    F = np.asarray(data[k_f], dtype=float)
+    if F.ndim != 3 or F.shape[0] != 4 or F.shape[2] != T:
+        raise DataError(path, f"key '{k_f}' has shape {F.shape}, expected (4, M, {T}) (T from '{k_t}')")
+    k_K = need("K")
+    K = np.asarray(data[k_K], dtype=float)
+    if K.shape != (3, 3):
+        raise DataError(path, f"key 'K' has shape {K.shape}, expected (3, 3)")
+    k_b = need("b", "baseline")
+    b = np.asarray(data[k_b], dtype=float)
+    if b.size != 1 or not float(b.ravel()[0]) > 0:
+        raise DataError(path, f"key '{k_b}' must be one positive number (metres), got {b.ravel()[:3]}")
+    k_e = need(*EXTRINSIC_KEYS)
+    T_c_i, how = detect_extrinsic(path, k_e, data[k_e], extrinsic)
+    for name, arr in ((k_v, v), (k_w, w), (k_t, stamps)):
+        if not np.all(np.isfinite(arr)):
+            raise DataError(path, f"key '{name}' contains non-finite values")
+    ids, z = features_to_observations(F)
+    calib = StereoCalib.from_K(K, float(b.ravel()[0]))
+    return VISequence(
+        name=path.stem,
+        stamps_s=stamps - stamps[0],
+        linear_velocity_mps=v,
+        angular_velocity_radps=w,
+        obs_ids=ids,
+        obs_z=z,
+        num_landmarks=F.shape[1],
+        calib=calib,
+        T_c_i=T_c_i,
+        info={
+            "kind": "ece276a",
+            "file": str(path),
+            "frames": T,
+            "landmarks": int(F.shape[1]),
+            "observations": int(sum(len(i) for i in ids)),
+            "keys": {"angular": k_w, "extrinsic": k_e},
+            "extrinsic": how,
+            "start_unix_s": float(stamps[0]),
+        },
+    )
+
+
+def load_kitti_poses(path: str | Path) -> np.ndarray:
+    """KITTI odometry poses: one line per frame, 12 numbers (row-major 3x4). Returns (N, 4, 4)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "file not found")
+    poses = []
+    with path.open() as fh:
+        for lineno, line in enumerate(fh, start=1):
+            s = line.strip()
+            if not s or s.startswith("#"):
+                continue
+            parts = s.split()
+            if len(parts) != 12:
+                raise DataError(path, f"expected 12 numbers, got {len(parts)}", line=lineno)
+            try:
+                vals = np.array([float(p) for p in parts])
+            except ValueError:
+                raise DataError(path, f"not a number in {s[:60]!r}", line=lineno) from None
+            if not np.all(np.isfinite(vals)):
+                raise DataError(path, "non-finite value", line=lineno)
+            T = np.eye(4)
+            T[:3, :] = vals.reshape(3, 4)
+            poses.append(T)
+    if not poses:
+        raise DataError(path, "no poses")
+    return np.array(poses)
+
+
+def cam0_to_imu_poses(T_c0_ck: np.ndarray, T_c_i: np.ndarray) -> np.ndarray:
+    """KITTI cam0 poses (camera k in camera-0 frame) -> IMU poses in the IMU-0 world frame:
+    ``T_w_ik = T_i_c T_c0_ck T_c_i`` with world = IMU frame of frame 0 (the estimators' gauge)."""
+    T_i_c = inv_se3(T_c_i)
+    return T_i_c[None] @ np.asarray(T_c0_ck) @ T_c_i[None]
+
+
+def attach_kitti_ground_truth(seq: VISequence, poses_path: str | Path) -> VISequence:
+    """Attach KITTI poses as IMU ground truth; frame k of the poses file = frame k of the sequence."""
+    T_c0 = load_kitti_poses(poses_path)
+    n = min(len(T_c0), seq.num_frames)
+    seq.gt_T_w_i = cam0_to_imu_poses(T_c0[:n], seq.T_c_i)
+    seq.gt_stamps_s = seq.stamps_s[:n].copy()
+    seq.info["ground_truth"] = {"file": str(poses_path), "frames": int(n), "frames_in_file": int(len(T_c0))}
+    return seq

@@ -1,0 +1,332 @@
+"""Seeded visual-inertial simulator: smooth car-like drive, landmark field, KITTI-like stereo, IMU.
+
+World: z-up, gravity ``g_w = (0, 0, -g)``. Body = IMU: x forward, y left, z up. The camera looks along
+the IMU x axis with the extrinsic of the real ECE 276A files (``T_c_i``, camera x right, y down, z fwd).
+
+Trajectory ``generated``: yaw ``psi(t)``, pitch ``theta(t)`` (small), speed ``s(t)`` and height ``h(t)``
+are sums of sinusoids; ``R_w_i = Rz(psi) Ry(theta)``, world velocity ``s (cos psi, sin psi, 0) + h' e_z``.
+Position is integrated on a fine grid (trapezoid, ``1/sim_rate_hz``); velocity, acceleration, angular
+rate come from the analytic derivatives, so the IMU is exact up to the grid integration (<1e-6 m).
+Trajectory ``file``: a TUM or KITTI poses file, resampled at the camera rate, body twists from the
+relative poses (constant twist per interval); no raw IMU for this kind (documented limitation).
+
+Sensors (all noise from one ``numpy.random.Generator(seed)``):
+- camera at ``camera_rate_hz``: a landmark is observed if in front (depth in [min_depth_m, max_depth_m]),
+  inside the 1241x376 image, disparity >= min_disparity_px, and within its track-length budget
+  (each landmark is observable for at most ``track_length_frames`` consecutive frames after first seen);
+  pixels get N(0, sigma_px^2) on each of (uL, vL, uR, vR); with probability ``outlier_prob`` an
+  observation is replaced by a random pixel (same row in both images, positive disparity).
+- body velocities at each camera frame (the npz kind): true twist + N(0, sigma^2) white noise
+  (``velocity_noise_mps`` / ``velocity_noise_radps`` are per-sample sigmas). ``velocity_sampling``:
+  ``"interval"`` (default) gives at frame k the constant twist ``log(T_k^-1 T_{k+1}) / tau`` that carries
+  frame k exactly to k+1, so the EKF's motion model ``T_{k+1} = T_k exp(tau u_k)`` is exact and any
+  estimation error comes from the simulated noise alone (needed to test consistency: with the
+  instantaneous twist the first-order discretisation error is ~0.2 m over 12 s, systematic, and made
+  dead reckoning's NEES ~11 instead of 6); ``"instantaneous"`` gives the analytic twist at t_k (like a
+  real IMU sample, includes that discretisation error).
+- raw IMU at ``imu_rate_hz``: specific force ``R_w_i^T (a_w - g_w)`` + bias + white noise; gyro
+  ``omega_i`` + bias + white noise. White noise is given as a continuous-time DENSITY (accel
+  m/s^2/sqrt(Hz), gyro rad/s/sqrt(Hz)), per-sample sigma = density / sqrt(dt); biases are random walks
+  with densities (accel m/s^3/sqrt(Hz), gyro rad/s^2/sqrt(Hz)): per-sample step sigma = density*sqrt(dt).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from app.vislam.data.ece276a import RawImu, VISequence
+from app.core.errors import DataError
+from factors.se3 import exp_se3, inv_se3, log_se3
+from factors.stereo import StereoCalib, project, stereo_matrix
+
+KITTI_CALIB = StereoCalib(707.0912, 707.0912, 601.8873, 183.1104, 0.537)
+IMAGE_W_PX, IMAGE_H_PX = 1241, 376
+# T_c_i of the real ECE 276A files (2019/2020, drives of 2011_09_30)
+T_C_I_KITTI = np.array(
+    [
+        [-1.08863514e-03, -9.99976347e-01, 6.78718180e-03, 1.14389871e00],
+        [-8.51207214e-03, -6.77767115e-03, -9.99940872e-01, -3.12718471e-01],
+        [9.99963177e-01, -1.14634293e-03, -8.50449310e-03, 7.26546045e-01],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
+
+
+@dataclass(frozen=True)
+class ViSimParams:
+    seed: int = 0
+    duration_s: float = 30.0
+    camera_rate_hz: float = 10.0
+    imu_rate_hz: float = 200.0
+    trajectory: str = "generated"  # or "file"
+    trajectory_file: str | None = None
+    speed_mps: float = 8.0
+    num_landmarks: int = 2000
+    landmark_lateral_m: tuple[float, float] = (4.0, 30.0)
+    landmark_height_m: tuple[float, float] = (-1.5, 8.0)
+    min_depth_m: float = 2.0
+    max_depth_m: float = 60.0
+    min_disparity_px: float = 2.0
+    track_length_frames: int = 20
+    max_features_per_frame: int = 200
+    sigma_px: float = 1.0
+    outlier_prob: float = 0.01
+    velocity_noise_mps: float = 0.1
+    velocity_noise_radps: float = 0.005
+    accel_noise_density: float = 0.01
+    gyro_noise_density: float = 1e-3
+    accel_bias_rw_density: float = 1e-3
+    gyro_bias_rw_density: float = 1e-5
+    accel_bias_init_mps2: float = 0.05
+    gyro_bias_init_radps: float = 0.002
+    gravity_mps2: float = 9.81
+    velocity_sampling: str = "interval"  # or "instantaneous" (module docstring)
+
+
+def _rz(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros((len(a), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def _ry(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros((len(a), 3, 3))
+    R[:, 0, 0], R[:, 0, 2], R[:, 2, 0], R[:, 2, 2], R[:, 1, 1] = c, s, -s, c, 1.0
+    return R
+
+
+def _generated_trajectory(p: ViSimParams, rng: np.random.Generator, t: np.ndarray):
+    """Analytic drive on the time grid t: returns T_w_i (N,4,4), v_w (N,3), a_w (N,3), omega_i (N,3)."""
+    # random phases; amplitudes chosen for a car (yaw rate <~ 0.3 rad/s, pitch < 2 deg)
+    ph = rng.uniform(0, 2 * np.pi, 6)
+    A1, w1, A2, w2 = 0.8, 2 * np.pi / 25.0, 0.4, 2 * np.pi / 11.0
+    psi = A1 * np.sin(w1 * t + ph[0]) + A2 * np.sin(w2 * t + ph[1])
+    dpsi = A1 * w1 * np.cos(w1 * t + ph[0]) + A2 * w2 * np.cos(w2 * t + ph[1])
+    At, wt = 0.02, 2 * np.pi / 7.0
+    th = At * np.sin(wt * t + ph[2])
+    dth = At * wt * np.cos(wt * t + ph[2])
+    S1, ws = 0.25 * p.speed_mps, 2 * np.pi / 17.0
+    s = p.speed_mps + S1 * np.sin(ws * t + ph[3])
+    ds = S1 * ws * np.cos(ws * t + ph[3])
+    H, wh = 0.5, 2 * np.pi / 13.0
+    dh = H * wh * np.cos(wh * t + ph[4])
+    ddh = -H * wh**2 * np.sin(wh * t + ph[4])
+    c, sn = np.cos(psi), np.sin(psi)
+    v_w = np.stack([s * c, s * sn, dh], axis=1)
+    a_w = np.stack([ds * c - s * sn * dpsi, ds * sn + s * c * dpsi, ddh], axis=1)
+    dt = np.diff(t)
+    pos = np.zeros_like(v_w)
+    pos[1:] = np.cumsum(0.5 * (v_w[1:] + v_w[:-1]) * dt[:, None], axis=0)
+    R_w_i = _rz(psi) @ _ry(th)
+    # omega_i = Ry(th)^T (dpsi e_z) + dth e_y
+    om = np.einsum("nji,j->ni", _ry(th), np.array([0.0, 0.0, 1.0])) * dpsi[:, None]
+    om[:, 1] += dth
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, :3, :3] = R_w_i
+    T[:, :3, 3] = pos
+    return T, v_w, a_w, om
+
+
+def _read_trajectory_file(path: Path) -> tuple[np.ndarray | None, np.ndarray]:
+    """TUM (8 numbers: t x y z qx qy qz qw) or KITTI (12 numbers) lines -> stamps (or None), (N,4,4)."""
+    from scipy.spatial.transform import Rotation
+
+    stamps, poses = [], []
+    with path.open() as fh:
+        for lineno, line in enumerate(fh, start=1):
+            s = line.strip()
+            if not s or s.startswith("#"):
+                continue
+            try:
+                vals = [float(x) for x in s.split()]
+            except ValueError:
+                raise DataError(path, f"not a number in {s[:60]!r}", line=lineno) from None
+            T = np.eye(4)
+            if len(vals) == 8:
+                stamps.append(vals[0])
+                T[:3, :3] = Rotation.from_quat(vals[4:8]).as_matrix()
+                T[:3, 3] = vals[1:4]
+            elif len(vals) == 12:
+                T[:3, :] = np.reshape(vals, (3, 4))
+            else:
+                raise DataError(path, f"expected 8 (TUM) or 12 (KITTI) numbers, got {len(vals)}", line=lineno)
+            poses.append(T)
+    if len(poses) < 2:
+        raise DataError(path, "need at least 2 poses")
+    return (np.array(stamps) if stamps else None), np.array(poses)
+
+
+def _interval_twists(stamps: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Body twists (v (N,3), w (N,3)) with ``T[k+1] = T[k] exp(tau_k [v_k; w_k])`` exactly (last repeated)."""
+    xi = np.array([log_se3(inv_se3(T[k]) @ T[k + 1]) / (stamps[k + 1] - stamps[k]) for k in range(len(T) - 1)])
+    xi = np.vstack([xi, xi[-1:]])
+    return xi[:, :3].copy(), xi[:, 3:].copy()
+
+
+def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
+    # independent streams, all from the config's seed, so that changing how one part is drawn (e.g. the
+    # feature selection) does not reshuffle the others (e.g. the velocity noise): the trajectory and the raw
+    # IMU come from the seed's own generator (as in earlier versions: the same trajectories per seed), the
+    # landmark map, the observations and the velocity noise from spawned child streams
+    rng_motion = np.random.default_rng(p.seed)
+    rng_map, rng_obs, rng_vel = (np.random.default_rng(s) for s in np.random.SeedSequence(p.seed).spawn(3))
+    T_c_i = T_C_I_KITTI.copy()
+    calib = KITTI_CALIB
+    raw_imu = None
+    v0 = None
+    if p.trajectory == "generated":
+        n_cam = int(round(p.duration_s * p.camera_rate_hz)) + 1
+        ratio = int(round(p.imu_rate_hz / p.camera_rate_hz))
+        if ratio < 1:
+            raise DataError("vi_sim", "imu_rate_hz must be >= camera_rate_hz")
+        n_imu = (n_cam - 1) * ratio + 1
+        t_imu = np.arange(n_imu) / (p.camera_rate_hz * ratio)
+        T_imu, v_w, a_w, om = _generated_trajectory(p, rng_motion, t_imu)
+        cam_idx = np.arange(n_cam) * ratio
+        stamps = t_imu[cam_idx]
+        T_gt = T_imu[cam_idx]
+        R = T_gt[:, :3, :3]
+        if p.velocity_sampling == "interval":
+            v_body, w_body = _interval_twists(stamps, T_gt)
+        elif p.velocity_sampling == "instantaneous":
+            v_body = np.einsum("nji,nj->ni", R, v_w[cam_idx])
+            w_body = om[cam_idx]
+        else:
+            raise DataError("vi_sim", f"unknown velocity_sampling {p.velocity_sampling!r}")
+        v0 = v_w[0].copy()
+        # raw IMU
+        dt = 1.0 / p.imu_rate_hz
+        g_w = np.array([0.0, 0.0, -p.gravity_mps2])
+        f_b = np.einsum("nji,nj->ni", T_imu[:, :3, :3], a_w - g_w)
+        ba = rng_motion.normal(0, p.accel_bias_init_mps2, 3) + np.cumsum(
+            rng_motion.normal(0, p.accel_bias_rw_density * np.sqrt(dt), (n_imu, 3)), axis=0
+        )
+        bg = rng_motion.normal(0, p.gyro_bias_init_radps, 3) + np.cumsum(
+            rng_motion.normal(0, p.gyro_bias_rw_density * np.sqrt(dt), (n_imu, 3)), axis=0
+        )
+        acc = f_b + ba + rng_motion.normal(0, p.accel_noise_density / np.sqrt(dt), (n_imu, 3))
+        gyr = om + bg + rng_motion.normal(0, p.gyro_noise_density / np.sqrt(dt), (n_imu, 3))
+        raw_imu = RawImu(
+            stamps_s=t_imu,
+            accel_mps2=acc,
+            gyro_radps=gyr,
+            accel_noise_density=p.accel_noise_density,
+            gyro_noise_density=p.gyro_noise_density,
+            accel_bias_rw_density=p.accel_bias_rw_density,
+            gyro_bias_rw_density=p.gyro_bias_rw_density,
+            gravity_mps2=p.gravity_mps2,
+            gt_accel_bias_mps2=ba,
+            gt_gyro_bias_radps=bg,
+        )
+    elif p.trajectory == "file":
+        if not p.trajectory_file:
+            raise DataError("vi_sim", "trajectory 'file' needs trajectory_file")
+        path = Path(p.trajectory_file)
+        if data_root is not None and not path.is_absolute():
+            path = data_root / path
+        if not path.is_file():
+            raise DataError(path, "file not found")
+        st, T_gt = _read_trajectory_file(path)
+        stamps = st - st[0] if st is not None else np.arange(len(T_gt)) / p.camera_rate_hz
+        stamps = np.asarray(stamps, dtype=float)
+        if np.any(np.diff(stamps) <= 0):
+            raise DataError(path, "timestamps not strictly increasing")
+        # express the file's poses as IMU poses with world = first pose
+        T_gt = inv_se3(T_gt[0])[None] @ T_gt
+        v_body, w_body = _interval_twists(stamps, T_gt)
+    else:
+        raise DataError("vi_sim", f"unknown trajectory kind {p.trajectory!r}")
+
+    # landmarks: scattered left/right of the path
+    n_cam = len(stamps)
+    k_anchor = rng_map.integers(0, n_cam, p.num_landmarks)
+    side = rng_map.choice([-1.0, 1.0], p.num_landmarks)
+    lateral = side * rng_map.uniform(*p.landmark_lateral_m, p.num_landmarks)
+    along = rng_map.uniform(-10.0, 40.0, p.num_landmarks)
+    height = rng_map.uniform(*p.landmark_height_m, p.num_landmarks)
+    off_i = np.stack([along, lateral, height], axis=1)
+    L = np.einsum("nij,nj->ni", T_gt[k_anchor, :3, :3], off_i) + T_gt[k_anchor, :3, 3]
+
+    K_s = stereo_matrix(calib.fx_px, calib.fy_px, calib.cx_px, calib.cy_px, calib.baseline_m)
+    first_seen = np.full(p.num_landmarks, -1)
+    track_ended = np.zeros(p.num_landmarks, dtype=bool)  # budget used or lost: never observed again
+    obs_ids, obs_z = [], []
+    n_outliers = 0
+    for k in range(n_cam):
+        T_c_w = T_c_i @ inv_se3(T_gt[k])
+        z, q = project(K_s, T_c_w, L)
+        depth = q[:, 2]
+        ok = (depth > p.min_depth_m) & (depth < p.max_depth_m)
+        ok &= (z[:, 0] >= 0) & (z[:, 0] < IMAGE_W_PX) & (z[:, 2] >= 0) & (z[:, 1] >= 0) & (z[:, 1] < IMAGE_H_PX)
+        ok &= (z[:, 0] - z[:, 2]) >= p.min_disparity_px
+        within = (first_seen < 0) | (k - first_seen < p.track_length_frames)
+        # a track, once ended (budget used or left view), never restarts
+        track_ended |= (first_seen >= 0) & ~within
+        ok &= ~track_ended
+        ids = np.nonzero(ok)[0]
+        # keep tracks alive first, then new ones, up to the per-frame budget
+        alive = ids[first_seen[ids] >= 0]
+        new = ids[first_seen[ids] < 0]
+        budget = max(p.max_features_per_frame - len(alive), 0)
+        new = new[rng_obs.permutation(len(new))[:budget]]
+        ids = np.sort(np.concatenate([alive[: p.max_features_per_frame], new]))
+        first_seen[ids[first_seen[ids] < 0]] = k
+        # landmarks that were tracked but not observed now: end their track
+        lost = (first_seen >= 0) & (first_seen < k) & ~track_ended & ~np.isin(np.arange(p.num_landmarks), ids)
+        # (an earlier version marked this by moving first_seen back by track_length_frames, which went
+        # negative — "never seen" — for tracks lost in the first frames, so those tracks restarted later)
+        track_ended |= lost
+        zk = z[ids] + rng_obs.normal(0, p.sigma_px, (len(ids), 4))
+        out = rng_obs.random(len(ids)) < p.outlier_prob
+        if out.any():
+            n_out = int(out.sum())
+            n_outliers += n_out
+            uL = rng_obs.uniform(0, IMAGE_W_PX, n_out)
+            vL = rng_obs.uniform(0, IMAGE_H_PX, n_out)
+            d = rng_obs.uniform(p.min_disparity_px, 60.0, n_out)
+            zk[out] = np.stack([uL, vL, uL - d, vL], axis=1)
+        obs_ids.append(ids)
+        obs_z.append(zk)
+
+    v_meas = v_body + rng_vel.normal(0, p.velocity_noise_mps, v_body.shape)
+    w_meas = w_body + rng_vel.normal(0, p.velocity_noise_radps, w_body.shape)
+    return VISequence(
+        name=f"vi_sim_seed{p.seed}",
+        stamps_s=stamps,
+        linear_velocity_mps=v_meas,
+        angular_velocity_radps=w_meas,
+        obs_ids=obs_ids,
+        obs_z=obs_z,
+        num_landmarks=p.num_landmarks,
+        calib=calib,
+        T_c_i=T_c_i,
+        T_w_i0=T_gt[0].copy(),
+        gt_stamps_s=stamps.copy(),
+        gt_T_w_i=T_gt,
+        gt_landmarks_w=L,
+        raw_imu=raw_imu,
+        v_w_i0_mps=v0,
+        info={
+            "kind": "vi_sim",
+            "seed": p.seed,
+            "frames": int(n_cam),
+            "landmarks": int(p.num_landmarks),
+            "observations": int(sum(len(i) for i in obs_ids)),
+            "outliers": int(n_outliers),
+            "trajectory": p.trajectory,
+            "path_length_m": float(np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1).sum()),
+        },
+    )
+
+
+def exact_twist_integration(seq: VISequence) -> np.ndarray:
+    """Dead reckoning with noise-free inputs is exact only for constant twists; helper for tests."""
+    T = [seq.T_w_i0]
+    for k in range(seq.num_frames - 1):
+        tau = seq.stamps_s[k + 1] - seq.stamps_s[k]
+        T.append(T[-1] @ exp_se3(tau * np.r_[seq.linear_velocity_mps[k], seq.angular_velocity_radps[k]]))
+    return np.array(T)

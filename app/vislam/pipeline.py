@@ -1,0 +1,177 @@
+"""Visual-inertial SLAM pipeline: dead reckoning / visual mapping / VI-SLAM EKF vs GTSAM iSAM2, batch and
+fixed-lag smoothing."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
+from app.vislam.data.ece276a import VISequence, attach_kitti_ground_truth, load_ece276a
+from app.vislam.data.simulator import ViSimParams, simulate
+from app.core.errors import ConfigError
+from app.core.estimator import Estimator, EstimatorResult
+from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf, VisualMapping
+from app.vislam.smoothers import ViBatch, ViFixedLag, ViGraphParams, ViIsam2
+from app.core.trajectory_metrics import ate, rpe_per_second, step_stats
+from app.core.pipeline import Pipeline
+from app.core.progress import progress
+from factors.se3 import inv_se3, log_se3
+
+POSE_DOF = 6
+PLOT_MAX_COLUMNS = 3  # trajectories_landmarks grid: readable on a laptop screen
+
+
+def load_vislam_dataset(cfg: VislamExperimentConfig, data_root) -> VISequence:
+    d = cfg.dataset
+    if isinstance(d, Ece276aDatasetConfig):
+        seq = load_ece276a(data_root / d.path, d.extrinsic)
+        if d.max_frames:
+            n = min(d.max_frames, seq.num_frames)
+            seq = dataclasses.replace(seq, stamps_s=seq.stamps_s[:n], linear_velocity_mps=seq.linear_velocity_mps[:n],
+                                      angular_velocity_radps=seq.angular_velocity_radps[:n],
+                                      obs_ids=seq.obs_ids[:n], obs_z=seq.obs_z[:n])
+        if d.ground_truth:
+            attach_kitti_ground_truth(seq, data_root / d.ground_truth)
+        return seq
+    fields = {f.name for f in dataclasses.fields(ViSimParams)}
+    params = ViSimParams(seed=cfg.seed, **{k: v for k, v in d.model_dump().items() if k in fields})
+    return simulate(params, data_root)
+
+
+def ekf_params(cfg: VislamExperimentConfig) -> ViEkfParams:
+    n, e = cfg.noise, cfg.ekf
+    return ViEkfParams(sigma_px=n.sigma_px, sigma_v_mps=n.motion_sigma_v_mps, sigma_w_radps=n.motion_sigma_w_radps,
+                       prior_sigma_m=n.prior_sigma_m, prior_sigma_rad=n.prior_sigma_rad,
+                       landmark_sigma_floor_m=n.landmark_sigma_floor_m, gate_probability=e.gate_probability,
+                       min_disparity_px=e.min_disparity_px, max_depth_m=e.max_depth_m,
+                       marginalize_after_frames=e.marginalize_after_frames,
+                       max_epipolar_px=e.max_epipolar_px, pose_error=e.pose_error, iterations=e.iterations,
+                       delayed_init=e.delayed_init, posterior_check=e.posterior_check,
+                       landmark_param=e.landmark_param,
+                       max_features_per_frame=cfg.max_features_per_frame)
+
+
+def graph_params(cfg: VislamExperimentConfig) -> ViGraphParams:
+    n, g, e = cfg.noise, cfg.gtsam, cfg.ekf
+    return ViGraphParams(sigma_px=g.sigma_px or n.sigma_px, sigma_v_mps=n.motion_sigma_v_mps, sigma_w_radps=n.motion_sigma_w_radps,
+                         prior_sigma_m=n.prior_sigma_m, prior_sigma_rad=n.prior_sigma_rad, huber_k=g.huber_k,
+                         min_observations=g.min_observations, min_disparity_px=e.min_disparity_px,
+                         max_depth_m=g.max_depth_m, observation_max_depth_m=g.observation_max_depth_m,
+                         max_features_per_frame=cfg.max_features_per_frame,
+                         relinearize_threshold=g.relinearize_threshold, relinearize_skip=g.relinearize_skip,
+                         batch_max_iterations=g.batch_max_iterations, compute_marginals=g.compute_marginals,
+                         landmark_prior_sigma_m=n.landmark_prior_sigma_m, fixed_lag_s=g.fixed_lag_s,
+                         batch_init=g.batch_init, batch_retry_lambda=g.batch_retry_lambda,
+                         fixed_lag_relinearize_skip=g.fixed_lag_relinearize_skip)
+
+
+def make_estimator(name: str, cfg: VislamExperimentConfig) -> Estimator:
+    if name == "dead_reckoning":
+        return DeadReckoning(name, ekf_params(cfg))
+    if name == "visual_mapping":
+        return VisualMapping(name, ekf_params(cfg))
+    if name == "ekf_vislam":
+        return ViSlamEkf(name, ekf_params(cfg))
+    gp = graph_params(cfg)
+    return {"isam2": lambda: ViIsam2(name, gp), "batch": lambda: ViBatch(name, gp),
+            "isam2_preint": lambda: ViIsam2(name, gp, True), "batch_preint": lambda: ViBatch(name, gp, True),
+            "fixed_lag": lambda: ViFixedLag(name, gp), "fixed_lag_preint": lambda: ViFixedLag(name, gp, True)}[name]()
+
+
+def pose_nees(poses: np.ndarray, gt: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """NEES of the body-frame pose error log(T_gt^-1 T_est) = [v; w] with (N,6,6) covariances."""
+    e = np.array([log_se3(inv_se3(g) @ p) for p, g in zip(poses, gt)])
+    return np.einsum("ni,ni->n", e, np.linalg.solve(covs, e[:, :, None])[:, :, 0])
+
+
+class VislamPipeline(Pipeline):
+    cfg: VislamExperimentConfig
+
+    def load(self) -> VISequence:
+        seq = load_vislam_dataset(self.cfg, self.data_root)
+        needs_imu = any(n.endswith("_preint") for n in self.cfg.estimators)
+        if needs_imu and seq.raw_imu is None:
+            raise ConfigError("key 'estimators': the *_preint estimators need raw IMU (dataset kind 'vi_sim')")
+        self.log.info("dataset %s: %d frames, %d landmarks, %s", seq.name, seq.num_frames, seq.num_landmarks,
+                      seq.info.get("extrinsic", ""))
+        return seq
+
+    def estimate(self, seq: VISequence) -> list[EstimatorResult]:
+        results = []
+        for name in self.cfg.estimators:
+            est = make_estimator(name, self.cfg)
+            with progress(seq.num_frames, name) as advance:
+                r = est.run(seq, on_step=advance)
+            self.log.info("%s: %.2f s", name, r.runtime_s)
+            results.append(r)
+        return results
+
+    def ground_truth(self, seq: VISequence):
+        return None if seq.gt_T_w_i is None else (seq.gt_stamps_s, seq.gt_T_w_i)
+
+    def evaluate(self, seq: VISequence, results: list[EstimatorResult]) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for r in results:
+            m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
+                                 "step_unit": r.step_unit, "final_pose": r.poses[-1][:3].ravel().tolist(),  # 3x4 row-major
+                                 "landmarks": len(r.landmarks), "ate_rmse_m": None, "rpe_trans_rmse_m_per_s": None, "rpe_rot_rmse_deg_per_s": None,
+                                 "landmark_rmse_m": None,
+                                 "nees_mean": None}
+            if seq.gt_T_w_i is not None:
+                n = len(seq.gt_T_w_i)
+                a = ate(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)
+                m["ate_rmse_m"] = a["rmse_m"]
+                m["ate_max_m"] = a["max_m"]
+                rpe = rpe_per_second(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)
+                m["rpe_trans_rmse_m_per_s"] = rpe["trans_rmse_m_per_s"]  # top level, as the RGB-D family
+                m["rpe_rot_rmse_deg_per_s"] = rpe["rot_rmse_deg_per_s"]
+                m["rpe_pairs"] = rpe["pairs"]
+                if r.pose_covs is not None:
+                    m["nees_mean"] = float(np.mean(pose_nees(r.poses[:n], seq.gt_T_w_i, r.pose_covs[:n])))
+                    m["nees_dof"] = POSE_DOF
+            if seq.gt_landmarks_w is not None and r.landmarks:
+                ids = np.array(sorted(r.landmarks))
+                est = np.array([r.landmarks[i] for i in ids])
+                err = np.linalg.norm(est - seq.gt_landmarks_w[ids], axis=1)
+                m["landmark_rmse_m"] = float(np.sqrt(np.mean(err**2)))
+                m["landmark_median_error_m"] = float(np.median(err))
+            m.update({k: v for k, v in r.extra.items() if isinstance(v, (int, float, str, bool, list))})
+            out[r.name] = m
+        return {"experiment": self.cfg.experiment, "dataset": seq.info, "estimators": out}
+
+    def plot(self, seq: VISequence, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
+        from app.core.figures import new_figure
+
+        ncols = min(PLOT_MAX_COLUMNS, len(results))
+        nrows = -(-len(results) // ncols)
+        fig = new_figure(figsize=(4.5 * ncols, 4.0 * nrows))
+        axes = fig.subplots(nrows, ncols, squeeze=False)
+        for ax in axes.ravel()[len(results):]:
+            ax.set_visible(False)
+        for ax, r in zip(axes.ravel(), results):
+            if r.landmarks:
+                L = np.array(list(r.landmarks.values()))
+                ax.scatter(L[:, 0], L[:, 1], s=1, c="tab:green", label="landmarks")
+            if seq.gt_T_w_i is not None:
+                ax.plot(seq.gt_T_w_i[:, 0, 3], seq.gt_T_w_i[:, 1, 3], "k--", lw=1, label="ground truth")
+            ax.plot(r.poses[:, 0, 3], r.poses[:, 1, 3], "r", lw=1.5, label=r.name)
+            ax.set_title(r.name)
+            ax.set_xlabel("x [m]")
+            ax.set_ylabel("y [m]")
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        self.run_folder.add_plot(fig, "trajectories_landmarks", "Trajectories and landmarks, top view (IMU-0 frame)")
+        fig = new_figure(figsize=(7, 6))
+        ax = fig.subplots()
+        if seq.gt_T_w_i is not None:
+            ax.plot(seq.gt_T_w_i[:, 0, 3], seq.gt_T_w_i[:, 1, 3], "k--", lw=1, label="ground truth")
+        for r in results:
+            ax.plot(r.poses[:, 0, 3], r.poses[:, 1, 3], lw=1.2, label=r.name)
+        ax.axis("equal")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.legend(fontsize=8)
+        self.run_folder.add_plot(fig, "trajectories_superimposed", "All estimators superimposed (top view)")
