@@ -21,14 +21,18 @@ sysdeps:
 	  else echo "warning: libusb-1.0-0 missing and not root: open3d will not import (apt-get install libusb-1.0-0)"; fi; \
 	fi
 
-# The report browser test needs headless Chromium + chromedriver (Debian packages); root installs them.
+# The report browser test needs headless Chromium + chromedriver (Debian packages); root installs them
+# (apt-get update first when the package lists are empty, as on a fresh machine). Without them the browser
+# test is skipped, or fails under SLAMLAB_REQUIRE_DATA=1 (.ci/run).
 browserdeps:
 	@if ! command -v chromium >/dev/null 2>&1 || ! command -v chromedriver >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = "0" ]; then \
-	    (apt-get install -y -q chromium chromium-driver >/dev/null 2>&1 || (apt-get update -q >/dev/null && apt-get install -y -q chromium chromium-driver >/dev/null)) \
-	      || echo "warning: could not install chromium/chromium-driver: the browser test will be skipped"; \
-	  else echo "warning: chromium/chromium-driver missing and not root: the browser test will be skipped"; fi; \
-	fi
+	    (DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver >/dev/null 2>&1 \
+	      || (apt-get update -q >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium chromium-driver >/dev/null)) \
+	      || echo "warning: could not install chromium/chromium-driver: the browser test will be skipped (fail with SLAMLAB_REQUIRE_DATA=1)"; \
+	  else echo "warning: chromium/chromium-driver missing and not root: the browser test will be skipped (fail with SLAMLAB_REQUIRE_DATA=1)"; fi; \
+	fi; \
+	command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1 && echo "browserdeps: $$(command -v chromium), $$(command -v chromedriver)" || true
 
 $(STAMP): pyproject.toml | sysdeps
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)

@@ -1,12 +1,11 @@
 """Direct image alignment: a known synthetic SE(3) warp, the real fr1/xyz exercise pair, failure modes,
 the information matrix and its GTSAM form, and the ``slamlab align`` command."""
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 from _rgbd_synth import K_FR1, pose, render
+from conftest import data_root_path, require_data
 
 from app.rgbd.frontend.alignment import (
     DirectAlignmentConfig,
@@ -17,9 +16,7 @@ from app.rgbd.frontend.alignment import (
 from app.rgbd.frontend.pyramid import build_pyramid
 from factors.se3 import exp_se3, inv_se3, log_se3, project_se3
 
-REPO = Path(__file__).resolve().parents[1]
-DATA_ROOT = Path(os.environ.get("SLAMLAB_DATA", REPO.parent / "shared" / "data"))
-FR1 = DATA_ROOT / "tum_rgbd" / "rgbd_dataset_freiburg1_xyz"
+FR1 = data_root_path() / "tum_rgbd" / "rgbd_dataset_freiburg1_xyz"
 REF = ("rgb/1305031102.275326.png", "depth/1305031102.262886.png")
 TGT = ("rgb/1305031102.175304.png", "depth/1305031102.160407.png")
 # the exercise's target result (SOURCE.md); tolerance 0.003 per component as issue 3 asks
@@ -162,9 +159,9 @@ def test_project_se3_restores_rotation():
 # ------------------------------------------------------------------------------ the real exercise pair
 
 
-def _fr1_or_skip():
-    if not (FR1 / REF[0]).is_file():
-        pytest.skip(f"fr1/xyz exercise pair not under {FR1} (set SLAMLAB_DATA)")
+def _fr1():
+    for name in (*REF, *TGT, "groundtruth.txt"):
+        require_data(FR1 / name, "fr1/xyz exercise pair")
     return FR1
 
 
@@ -186,7 +183,7 @@ def _gt_relative(root):
 
 @pytest.mark.parametrize("kw", [{}, {"robust": "huber"}, {"finest_level": 0}])
 def test_fr1_xyz_exercise_pair(kw):
-    root = _fr1_or_skip()
+    root = _fr1()
     from app.rgbd.tum import CAMERAS
 
     K = CAMERAS["fr1"].K
@@ -198,7 +195,7 @@ def test_fr1_xyz_exercise_pair(kw):
 
 
 def test_align_cli_writes_json(tmp_path):
-    root = _fr1_or_skip()
+    root = _fr1()
     from typer.testing import CliRunner
 
     from app.cli import make_app
@@ -223,7 +220,7 @@ def test_align_cli_writes_json(tmp_path):
 
 
 def test_pyramid_cli_writes_figure(tmp_path):
-    root = _fr1_or_skip()
+    root = _fr1()
     from typer.testing import CliRunner
 
     from app.cli import make_app
@@ -248,8 +245,8 @@ def test_fr2_desk_large_motion_pairs_converge(pair):
     from app.rgbd.tum import CAMERAS, interpolate_poses, read_file_list, read_tum_trajectory
 
     root = FR1.parent / "rgbd_dataset_freiburg2_desk"
-    if not (root / "rgb.txt").is_file():
-        pytest.skip(f"fr2/desk frames not under {root} (set SLAMLAB_DATA)")
+    for name in ("rgb.txt", "depth.txt", "groundtruth.txt"):
+        require_data(root / name, "fr2/desk sequence")
     rgb_t, rgb_n = read_file_list(root / "rgb.txt")
     _, dep_n = read_file_list(root / "depth.txt")
     K = CAMERAS["fr2"].K

@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from conftest import unavailable
 from scipy import stats
 
 from app.sweep.report import CONFIDENCE, render_sweep_report
@@ -81,8 +82,8 @@ def _chromium() -> tuple[str, str]:
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     driver = shutil.which("chromedriver")
     if not browser or not driver:
-        pytest.skip("chromium / chromedriver not installed (Debian: apt-get install chromium chromium-driver; "
-                    "`make test` does this as root)")
+        unavailable("chromium / chromedriver not installed (Debian: apt-get install chromium chromium-driver; "
+                    "`make browserdeps` does this as root)")
     return browser, driver
 
 
@@ -106,7 +107,7 @@ _INSPECT_JS = """
 
 def _inspect(html_path: Path, tmp_path: Path) -> tuple[dict, list[dict], bytes]:
     """Render ``html_path`` in headless Chromium at laptop size: (page state, console errors, screenshot)."""
-    webdriver = pytest.importorskip("selenium.webdriver")
+    from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
     browser, driver_path = _chromium()

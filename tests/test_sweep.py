@@ -273,7 +273,6 @@ def test_interrupt_in_process_keeps_finished_runs(tmp_path: Path, monkeypatch: p
 
 
 def test_dask_local_cluster_runs_a_four_run_sweep(tmp_path: Path) -> None:
-    pytest.importorskip("dask.distributed")
     path = write_sweep(tmp_path / "s.yaml", matrix={
         "estimators": TWO_ESTIMATORS, "grid": {"noise.meas_var": [[0.01, 0.0004], [0.04, 0.0016]]},
         "seeds": [0, 1]})

@@ -2,11 +2,10 @@
 from __future__ import annotations
 
 import numpy as np
+import open3d as o3d
 import pytest
 
-o3d = pytest.importorskip("open3d")
-
-from app.rgbd.backend.tsdf import MapFrame, TSDFMapConfig, build_and_export  # noqa: E402
+from app.rgbd.backend.tsdf import MapFrame, TSDFMapConfig, build_and_export
 
 W, H, F = 160, 120, 120.0  # pixels, focal length [px]
 WALL_Y_M, BOX_Y_M, BOX_HALF_M = 2.0, 1.5, 0.3  # wall plane y = 2, box front face y = 1.5
