@@ -5,11 +5,13 @@ Every user error (config, data, output folder) is one line on stderr and exit co
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
+import re
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from types import ModuleType
+from typing import Annotated, Any, Optional
 
-import click
 import typer
 
 from app.core.errors import SlamlabError
@@ -98,14 +100,37 @@ def dump_config(
     typer.echo(config_to_yaml(cfg), nl=False)
 
 
+def _version_callback(value: bool) -> None:
+    if value:
+        typer.echo(f"slamlab {package_version()}")
+        raise typer.Exit(0)
+
+
+def package_version() -> str:
+    """The installed distribution's version (pyproject ``version``), read by importlib.metadata."""
+    try:
+        return importlib.metadata.version("slamlab")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown (not installed: pip install -e .)"
+
+
+def _root(
+    version: Annotated[bool, typer.Option("--version", is_eager=True, callback=_version_callback,
+                                          help="Print the slamlab version and exit.")] = False,
+) -> None:
+    """slamlab: SLAM experiments from YAML — hand-written filters vs GTSAM smoothers."""
+
+
 def make_app() -> typer.Typer:
     """A fresh CLI app with the core commands and every module in COMMAND_MODULES (no global state)."""
     app = typer.Typer(
         add_completion=False,
-        no_args_is_help=True,
+        # a bare `slamlab` is a usage error ("Missing command.", exit 2), the same on every click version
+        # (click >= 8.2 raises NoArgsIsHelpError for no_args_is_help, older click prints help and exits 0)
+        no_args_is_help=False,
         pretty_exceptions_enable=False,
-        help="slamlab: SLAM experiments from YAML — hand-written filters vs GTSAM smoothers.",
     )
+    app.callback()(_root)
     app.command()(run)
     app.command()(report)
     app.command("list")(list_)
@@ -115,21 +140,52 @@ def make_app() -> typer.Typer:
     return app
 
 
+def click_exceptions() -> ModuleType:
+    """The exceptions module of the click that typer runs on: the click package for typer < 0.26, the copy
+    typer vendors (``typer._click``) from 0.26 on, where click is no dependency. Every typer version
+    re-exports its ``BadParameter`` from there, so this needs no version check and no ``import click``."""
+    return importlib.import_module(typer.BadParameter.__module__)
+
+
+def usage_error_line(exc: Any, exceptions: ModuleType) -> str:
+    """One line for a click usage error: the message, the commands of a group, where to get help."""
+    ctx = getattr(exc, "ctx", None)
+    no_args = getattr(exceptions, "NoArgsIsHelpError", None)
+    # NoArgsIsHelpError's message is the whole help text
+    message = "Missing command." if no_args is not None and isinstance(exc, no_args) else exc.format_message()
+    line = " ".join(str(message).split())
+    # typer 0.2x adds its own "Did you mean" to click's for an unknown command
+    line = re.sub(r"(Did you mean [^?]*\?)(?: \1)+", r"\1", line)
+    if ctx is not None:
+        hints = []
+        list_commands = getattr(ctx.command, "list_commands", None)
+        if callable(list_commands):
+            hints.append("commands: " + ", ".join(list_commands(ctx)))
+        hints.append(f"see '{ctx.command_path} --help'")
+        line += f" ({'; '.join(hints)})"
+    return f"slamlab: error: {line}"
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Console-script entry point; returns the exit code (2 for user errors)."""
-    app = make_app()
+    """Console-script entry point; returns the exit code (2 for user errors: one line on stderr)."""
+    exceptions = click_exceptions()
+    command = typer.main.get_command(make_app())
     try:
-        # standalone_mode=False: click *returns* the code of a typer.Exit(code) instead of raising
-        rv = app(args=argv, prog_name="slamlab", standalone_mode=False)
+        # standalone_mode=False: click raises usage errors instead of printing them over several lines
+        # and *returns* the code of a typer.Exit(code) (and of --help, --version: 0)
+        rv = command.main(args=argv, prog_name="slamlab", standalone_mode=False)
     except SlamlabError as exc:
         print(f"slamlab: error: {exc}", file=sys.stderr)
         return 2
-    except click.exceptions.Exit as exc:
+    except typer.Exit as exc:
         return int(exc.exit_code)
-    except click.ClickException as exc:
-        exc.show()
+    except exceptions.UsageError as exc:
+        print(usage_error_line(exc, exceptions), file=sys.stderr)
         return 2
-    except click.exceptions.Abort:
+    except exceptions.ClickException as exc:
+        print(f"slamlab: error: {' '.join(exc.format_message().split())}", file=sys.stderr)
+        return int(exc.exit_code)
+    except typer.Abort:
         print("slamlab: aborted", file=sys.stderr)
         return 130
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0

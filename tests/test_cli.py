@@ -102,3 +102,68 @@ def test_list_and_dump_config(capsys):
     assert "planar_freiburg.yaml" in out and "gtsam_isam2" in out
     assert main(["dump-config", "--set", "dataset.num_steps=9"]) == 0
     assert "num_steps: 9" in capsys.readouterr().out
+
+
+# ------------------------------------------------------------------------------- usage errors
+
+USAGE_ERRORS = {
+    "no command": ([], "Missing command"),
+    "run without config": (["run"], "Missing argument"),
+    "unknown command": (["rnu"], "rnu"),
+    "unknown option": (["run", "--sett", "x", "C"], "--sett"),
+    "option without value": (["run", "C", "--out"], "--out"),
+    "report without --out": (["report", "A", "B"], "--out"),
+    "group without sub-command": (["data"], "Missing command"),
+}
+
+
+@pytest.mark.parametrize("argv,fragment", list(USAGE_ERRORS.values()), ids=list(USAGE_ERRORS))
+def test_usage_error_is_one_line_exit_2(argv, fragment, capsys):
+    """Click usage errors (raised by the click typer vendors from 0.26 on, or the click package before)
+    reach the user as one line, not a traceback or click's multi-line usage block."""
+    assert main(argv) == 2
+    captured = capsys.readouterr()
+    assert captured.out == ""
+    lines = captured.err.splitlines()
+    assert len(lines) == 1, captured.err
+    assert lines[0].startswith("slamlab: error: ") and fragment in lines[0]
+
+
+def test_no_command_lists_the_commands(capsys):
+    assert main([]) == 2
+    err = capsys.readouterr().err
+    for name in ("run", "report", "list", "dump-config", "pgo", "sweep"):
+        assert f" {name}," in err or f" {name};" in err, name
+
+
+def test_version_prints_the_package_version(capsys):
+    from importlib.metadata import version
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out == f"slamlab {version('slamlab')}\n"
+
+
+def test_console_script_usage_error_has_no_traceback():
+    """The real process: stderr is one line and the exit code 2 (no exception escapes ``entry``)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "app.cli", "run", "--sett", "x", "C"], capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 2
+    assert proc.stdout == "" and len(proc.stderr.splitlines()) == 1 and "Traceback" not in proc.stderr
+
+
+def test_no_module_imports_the_click_package():
+    """click is not a declared dependency (typer >= 0.26 vendors it): the app must not import it."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    bad = []
+    for path in sorted((root / "app").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            bad += [f"{path.relative_to(root)}:{node.lineno}" for n in names if n.split(".")[0] == "click"]
+    assert bad == []

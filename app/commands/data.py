@@ -8,8 +8,8 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
-    data_app = typer.Typer(no_args_is_help=True, help="Dataset management (download).")
-    fetch_app = typer.Typer(no_args_is_help=True, help="Download a dataset.")
+    data_app = typer.Typer(no_args_is_help=False, help="Dataset management (download).")
+    fetch_app = typer.Typer(no_args_is_help=False, help="Download a dataset.")
     data_app.add_typer(fetch_app, name="fetch")
     app.add_typer(data_app, name="data")
 
