@@ -19,7 +19,8 @@ from factors.se3 import exp_se3, inv_se3, log_se3, project_se3
 FR1 = data_root_path() / "tum_rgbd" / "rgbd_dataset_freiburg1_xyz"
 REF = ("rgb/1305031102.275326.png", "depth/1305031102.262886.png")
 TGT = ("rgb/1305031102.175304.png", "depth/1305031102.160407.png")
-# the exercise's target result (SOURCE.md); tolerance 0.003 per component as issue 3 asks
+# the exercise's expected twist (SOURCE.md); 0.003 per component, far below the components that a sign, order
+# or frame error would change (up to 0.037)
 XI_EXPECTED = np.array([-0.0018, 0.0065, 0.0369, -0.0287, -0.0184, -0.0004])
 
 # Synthetic pair: 640x480, 5 cm / 2.5 deg apart, image noise 0.01 (8-bit). Robust estimates land within
@@ -29,6 +30,16 @@ T_W_REF = pose([0.1, -0.2, 0.0], [0.05, -0.1, 0.02])
 T_REF_TGT = pose([0.03, -0.02, 0.04], [0.02, 0.03, -0.015])
 TRANS_TOL_M = 1e-3
 ROT_TOL_DEG = 0.05
+IMAGE_NOISE_SIGMA = 0.01
+# valid_fraction = the share of reference pixels whose warp lands in the target image: the same count from the
+# true pose and the rendered depth (one pixel of border for the bilinear look-up) agrees to 0.0012 (measured at
+# levels 0 and 1); the occlusion gate drops a few more pixels at box edges
+VALID_FRACTION_TOL = 0.005
+# robust_scale is the scale of the photometric residual: per-image noise sigma / 2^level after block averaging,
+# times sqrt(1 + 4/9) for two images of which the target is bilinearly interpolated (mean sum of squared weights
+# 4/9). Measured ratios to that model: Student-t 1.07 (level 1) and 0.87 (level 0), Huber 1.21.
+ROBUST_SCALE_RATIO_BAND = (0.75, 1.35)
+MIN_FIGURE_PIXEL_STD = 10.0  # grey-level std of a blank or single-colour PNG is ~0
 
 
 def _errors(T_est, T_true):
@@ -39,13 +50,27 @@ def _errors(T_est, T_true):
 @pytest.fixture(scope="module")
 def synthetic_pair():
     T_w_tgt = T_W_REF @ T_REF_TGT
-    gr, zr = render(T_W_REF, noise_sigma=0.01, noise_seed=1)
-    gt, zt = render(T_w_tgt, noise_sigma=0.01, noise_seed=2)
+    gr, zr = render(T_W_REF, noise_sigma=IMAGE_NOISE_SIGMA, noise_seed=1)
+    gt, zt = render(T_w_tgt, noise_sigma=IMAGE_NOISE_SIGMA, noise_seed=2)
     return (gr, zr), (gt, zt), inv_se3(T_w_tgt) @ T_W_REF
 
 
 def _pyr(frame, K=K_FR1):
     return build_pyramid(frame[0], frame[1], K, 5)
+
+
+def _overlap_fraction(level, T_t_r, border_px=1):
+    """Share of the pixels of pyramid ``level`` with depth whose true warp lands inside the target image."""
+    h, w = level.shape
+    K = level.K
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    z = level.depth.reshape(-1)
+    P = np.stack([(u.reshape(-1) - K[0, 2]) / K[0, 0] * z, (v.reshape(-1) - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    Q = P @ T_t_r[:3, :3].T + T_t_r[:3, 3]
+    uu, vv = K[0, 0] * Q[:, 0] / Q[:, 2] + K[0, 2], K[1, 1] * Q[:, 1] / Q[:, 2] + K[1, 2]
+    inside = (z > 0) & (Q[:, 2] > 0) & (uu >= border_px) & (uu <= w - 1 - border_px) \
+        & (vv >= border_px) & (vv <= h - 1 - border_px)
+    return inside.mean()
 
 
 @pytest.mark.parametrize("kw", [
@@ -57,12 +82,19 @@ def _pyr(frame, K=K_FR1):
 ])
 def test_recovers_known_synthetic_warp(synthetic_pair, kw):
     ref, tgt, T_true = synthetic_pair
-    res = align(_pyr(ref), _pyr(tgt), DirectAlignmentConfig(**kw))
+    cfg = DirectAlignmentConfig(**kw)
+    ref_pyr = _pyr(ref)
+    res = align(ref_pyr, _pyr(tgt), cfg)
     assert res.success, res.reason
     dt, dr = _errors(res.T_t_r, T_true)
     assert dt < TRANS_TOL_M and dr < ROT_TOL_DEG, (dt, dr)
     np.testing.assert_allclose(exp_se3(res.xi), res.T_t_r, atol=1e-12)
-    assert res.valid_fraction > 0.5 and res.robust_scale > 0 and res.total_iterations > 0
+    assert set(res.iterations) == set(range(cfg.finest_level, cfg.coarsest_level + 1))  # every level ran
+    finest = ref_pyr[cfg.finest_level]
+    assert res.valid_fraction == pytest.approx(_overlap_fraction(finest, T_true), abs=VALID_FRACTION_TOL)
+    noise_scale = IMAGE_NOISE_SIGMA / 2 ** cfg.finest_level * np.sqrt(1 + 4 / 9)
+    lo, hi = ROBUST_SCALE_RATIO_BAND
+    assert lo < res.robust_scale / noise_scale < hi, res.robust_scale
 
 
 def test_least_squares_is_biased_by_occlusions_robust_is_not(synthetic_pair):
@@ -113,23 +145,50 @@ def test_unrelated_images_are_not_a_success(synthetic_pair):
     assert good.success and good.relative_residual_scale < 0.2
 
 
-def test_information_matrix_scale_and_gtsam_form(synthetic_pair):
+INFO_DRAWS = 4  # fresh image noise on the same pair
+# chi^2 = e^T I e of the pose error averages 6 (6 dof) for a consistent information. Interpolation and edge
+# effects make the raw information optimistic: measured mean 15.6 over these 4 draws (14.6 over 12). The window
+# is a factor 2 around the measured value: it catches a sigma / variance mix-up (~100x) or a lost robust weight.
+CHI2_MEAN_MEASURED = 15.6
+CHI2_WINDOW_FACTOR = 2.0
+
+
+@pytest.fixture(scope="module")
+def information_draws(synthetic_pair):
     ref, tgt, T_true = synthetic_pair
     rng = np.random.default_rng(0)
-    chi2 = []
-    for _ in range(4):  # fresh noise on the same pair
-        a = (np.clip(ref[0] + rng.normal(0, 0.01, ref[0].shape), 0, 1).astype(np.float32), ref[1])
-        b = (np.clip(tgt[0] + rng.normal(0, 0.01, tgt[0].shape), 0, 1).astype(np.float32), tgt[1])
+    chi2, res = [], None
+    for _ in range(INFO_DRAWS):
+        a = (np.clip(ref[0] + rng.normal(0, IMAGE_NOISE_SIGMA, ref[0].shape), 0, 1).astype(np.float32), ref[1])
+        b = (np.clip(tgt[0] + rng.normal(0, IMAGE_NOISE_SIGMA, tgt[0].shape), 0, 1).astype(np.float32), tgt[1])
         res = align(_pyr(a), _pyr(b))
         e = log_se3(res.T_t_r @ inv_se3(T_true))  # left error, the information's tangent
         chi2.append(e @ res.information @ e)
+    return np.array(chi2), res
+
+
+def test_information_matrix_scale(information_draws):
+    chi2, res = information_draws
     info = res.information
     np.testing.assert_allclose(info, info.T, rtol=1e-10, atol=1e-6 * np.abs(info).max())
-    assert np.linalg.eigvalsh(info).min() > 0
-    # chi^2 with 6 dof averages 6 for a consistent information; interpolation and edge biases make the raw
-    # information optimistic (measured ~4x here), but not by orders of magnitude (a missing 1/sigma^2
-    # would be ~1e4 off)
-    assert 6 / 10 < np.mean(chi2) < 6 * 10, chi2
+    assert np.linalg.eigvalsh(info).min() > 0  # every direction observed (J^T W J is only semi-definite)
+    lo, hi = CHI2_MEAN_MEASURED / CHI2_WINDOW_FACTOR, CHI2_MEAN_MEASURED * CHI2_WINDOW_FACTOR
+    assert lo < chi2.mean() < hi, chi2
+
+
+@pytest.mark.xfail(strict=True, reason=f"raw information optimistic: mean chi^2 measured {CHI2_MEAN_MEASURED} "
+                                       "over 4 draws vs 6 (95 % band 3.1 .. 9.9)")
+def test_information_matrix_is_consistent(information_draws):
+    from scipy import stats
+
+    chi2, _ = information_draws
+    lo, hi = stats.chi2.ppf([0.025, 0.975], 6 * len(chi2)) / len(chi2)
+    assert lo < chi2.mean() < hi, chi2
+
+
+def test_information_gtsam_form(information_draws):
+    _, res = information_draws
+    info = res.information
     # GTSAM ordering [w; v] and the ready-made BetweenFactorPose3 between T_w_ref and T_w_target
     perm = [3, 4, 5, 0, 1, 2]
     np.testing.assert_allclose(res.information_gtsam, info[np.ix_(perm, perm)])
@@ -230,7 +289,12 @@ def test_pyramid_cli_writes_figure(tmp_path):
                                         "--camera", "fr1", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "640x480, 320x240, 160x120, 80x60, 40x30" in r.output
-    assert out.stat().st_size > 10_000 and out.read_bytes()[:4] == b"\x89PNG"
+    from PIL import Image
+
+    img = Image.open(out)
+    # one 3 x 5 in column of panels (grey over depth) per level, 5 levels, at 110 dpi
+    assert img.size == (3 * 5 * 110, 5 * 110)
+    assert float(np.asarray(img.convert("L"), dtype=float).std()) > MIN_FIGURE_PIXEL_STD  # not a blank canvas
 
 
 # The real fr2/desk frames are ~1.2 s apart (22-26 cm, 7.5-8.5 deg of motion): a large-motion check of the
