@@ -34,14 +34,18 @@ def test_ate_se3_alignment_removes_rigid_transform_and_does_not_modify_input():
     res = ate(t, moved, t, T, align="se3")
     assert res["rmse_m"] < ALIGN_TOL
     np.testing.assert_array_equal(moved, before)   # evo's align() works in place: we must copy
-    assert ate(t, moved, t, T, align="none")["rmse_m"] > 1.0
+    # without alignment: the RMS of the position differences, computed directly
+    direct = np.sqrt(np.mean(np.sum((moved[:, :3, 3] - T[:, :3, 3]) ** 2, axis=1)))
+    assert ate(t, moved, t, T, align="none")["rmse_m"] == pytest.approx(direct, rel=EXACT_TOL)
 
 
 def test_ate_association_window():
-    t, T = _circle()
+    t, T = _circle()  # stamps 0.05 s apart
     res = ate(t + 0.015, T, t, T, align="none")   # within the 0.02 s TUM window
     assert res["matched_poses"] == len(t)
     from app.core.errors import SlamlabError
+    with pytest.raises(SlamlabError, match="no matching timestamps"):  # 0.021 s and 0.029 s from the nearest
+        ate(t + 0.021, T, t, T)
     with pytest.raises(SlamlabError, match="no matching timestamps"):
         ate(t + 1000.0, T, t, T)
 
@@ -72,10 +76,11 @@ def test_nees_known_values_and_band():
     nees = planar_pose_nees(est, gt, covs)
     # heading error wraps to -0.1 rad: 1 + 0.01/0.01 = 2 ; second: 4/4 = 1
     np.testing.assert_allclose(nees, [2.0, 1.0], atol=EXACT_TOL)
+    # chi-square table: 2.5 % / 97.5 % points of 3 dof 0.2158 / 9.348; of 150 dof 117.98 / 185.80 (over 50 runs)
     lo, hi = nees_band(3, 1)
     assert lo == pytest.approx(0.2158, abs=1e-3) and hi == pytest.approx(9.348, abs=1e-3)
     lo50, hi50 = nees_band(3, 50)
-    assert lo < lo50 < 3 < hi50 < hi
+    assert lo50 == pytest.approx(117.98 / 50, abs=1e-3) and hi50 == pytest.approx(185.80 / 50, abs=1e-3)
 
 
 def test_tum_writer_full_precision(tmp_path):
