@@ -14,14 +14,14 @@ import os
 import time
 
 # Single-threaded BLAS unless the caller says otherwise (must precede the numpy import): the EKF's
-# matrices are small, and on this shared 2-core machine threaded OpenBLAS ran the n=50 correction
-# ~50x slower (spin-waiting threads) than one thread did.
+# matrices are small, and on a 2-core machine threaded OpenBLAS ran the n=50 correction ~50x slower
+# (spin-waiting threads) than one thread did.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
 from app.core import linalg  # noqa: E402
-from app.planar.config import PlanarEstimatorConfig, PlanarNoiseConfig  # noqa: E402
+from app.planar.config import EkfEstimatorConfig, PlanarNoiseConfig  # noqa: E402
 from app.planar.ekf import PlanarEKF  # noqa: E402
 from factors.planar import h  # noqa: E402
 
@@ -34,7 +34,7 @@ def bench(n: int, steps: int, meas: int, seed: int) -> np.ndarray:
     grid = np.stack(np.meshgrid(np.arange(side), np.arange(side)), -1).reshape(-1, 2)[:n]
     lms = (grid - side / 2 + 0.5) * 3.0 + rng.normal(0, 0.2, (n, 2))
     noise_cfg = PlanarNoiseConfig(meas_var=(0.01, 1e-4))
-    ekf = PlanarEKF("bench", PlanarEstimatorConfig(name="bench", kind="ekf"), noise_cfg, initial_capacity=n)
+    ekf = PlanarEKF("bench", EkfEstimatorConfig(name="bench", kind="ekf", initial_capacity=n), noise_cfg)
     pose = np.array([0.1, -0.2, 0.3])
     ekf.reset(pose)
     ekf.correct(h(pose, lms), np.arange(n))  # initialise all n landmarks (not timed)

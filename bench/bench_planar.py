@@ -14,6 +14,7 @@ from pathlib import Path
 
 from app.experiment import load_config
 from app.planar.data import load_planar_dataset
+from app.core.estimator import run_estimator
 from app.core.trajectory_metrics import step_stats
 from app.planar.pipeline import make_planar_estimator
 from app.runner import run_experiment
@@ -24,7 +25,7 @@ FREIBURG_TARGET_S = 60.0  # issue 2: the Freiburg experiment (3 estimators, with
 
 def bench_victoria() -> None:
     cfg = load_config(REPO / "configs" / "planar_victoria_park.yaml")
-    seq = load_planar_dataset(cfg.dataset, REPO / "data", cfg.noise, cfg.seed)
+    seq, _ = load_planar_dataset(cfg.dataset, REPO / "data", cfg.noise, cfg.seed)  # truth unused
     print(f"Victoria Park: {seq.num_steps} steps, {len(seq.landmark_ids)} landmarks")
     rows = {}
     for ecfg in cfg.estimators:
@@ -32,7 +33,7 @@ def bench_victoria() -> None:
             continue
         est = make_planar_estimator(ecfg, cfg)
         t0 = time.perf_counter()
-        r = est.run(seq)
+        r = run_estimator(est, seq)
         total = time.perf_counter() - t0
         s = step_stats(r.step_s)
         rows[ecfg.name] = (s, total)
@@ -52,8 +53,10 @@ def bench_freiburg(data_root: Path) -> None:
     print(f"Freiburg experiment (3 estimators + video): {wall:.1f} s wall "
           f"(target < {FREIBURG_TARGET_S:.0f} s: {'met' if wall < FREIBURG_TARGET_S else 'MISSED'})")
     for name, e in res.metrics["estimators"].items():
-        print(f"  {name:12s} runtime {e['runtime_s']:.3f} s  ms/{e['step_unit']} median {e['step_ms']['median']:.3f}"
-              f"  landmark RMSE {e['landmark_rmse_m']:.4f} m")
+        it = e.get("iteration_ms")
+        lm_iter = f"  LM ms/iteration median {it['median']:.2f}" if it else ""
+        print(f"  {name:12s} runtime {e['runtime_s']:.3f} s  ms/step median {e['step_ms']['median']:.3f}"
+              f"  finish {e['finish_s']:.3f} s{lm_iter}  landmark RMSE {e['landmark_rmse_m']:.4f} m")
 
 
 def main() -> None:

@@ -71,6 +71,19 @@ def rot2(theta_rad: float) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ motion
+def motion_jacobians_fast(p: np.ndarray, r1: float, t: float, r2: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`g` and :func:`motion_jacobian_pose` in one pass, no validation (the EKF's prediction).
+
+    Returns ``(g(p, u), G)`` with ``G = d g / d pose`` (3x3): identity plus the heading column
+    ``(-t sin(th + r1), t cos(th + r1), 1)``.
+    """
+    a = p[2] + r1
+    c, s = np.cos(a), np.sin(a)
+    new = np.array([p[0] + t * c, p[1] + t * s, wrap_angle(p[2] + r1 + r2)])
+    jac = np.array([[1.0, 0.0, -t * s], [0.0, 1.0, t * c], [0.0, 0.0, 1.0]])
+    return new, jac
+
+
 def g(pose: object, u: object) -> np.ndarray:
     """Odometry motion model: pose_{t} = pose_{t-1} + (t cos(th+r1), t sin(th+r1), r1+r2), th wrapped.
 
@@ -78,16 +91,14 @@ def g(pose: object, u: object) -> np.ndarray:
     """
     p = as_pose(pose)
     r1, t, r2 = as_control(u)
-    a = p[2] + r1
-    return np.array([p[0] + t * np.cos(a), p[1] + t * np.sin(a), wrap_angle(p[2] + r1 + r2)])
+    return motion_jacobians_fast(p, r1, t, r2)[0]
 
 
 def motion_jacobian_pose(pose: object, u: object) -> np.ndarray:
     """d g / d pose (3x3) at ``(pose, u)``: identity plus the heading column."""
     p = as_pose(pose)
-    r1, t, _ = as_control(u)
-    a = p[2] + r1
-    return np.array([[1.0, 0.0, -t * np.sin(a)], [0.0, 1.0, t * np.cos(a)], [0.0, 0.0, 1.0]])
+    r1, t, r2 = as_control(u)
+    return motion_jacobians_fast(p, r1, t, r2)[1]
 
 
 def motion_jacobian_control(pose: object, u: object) -> np.ndarray:

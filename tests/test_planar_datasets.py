@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import os
 import pathlib
 
 import numpy as np
@@ -25,7 +24,6 @@ from app.planar.data import (
 from app.core.errors import DataError
 from factors.planar import g, h, odometry_to_relative_pose, wrap_angle
 
-REPO = pathlib.Path(__file__).resolve().parents[1]
 
 # Victoria Park values are printed by gtsam's writer with 6 significant digits; the r1/t/r2 round
 # trip is exact up to floating-point rounding of atan2/hypot/cos/sin.
@@ -39,17 +37,20 @@ COV_TEST_STEPS = 20_000
 
 
 @pytest.fixture(scope="module")
-def data_root() -> pathlib.Path:
-    root = pathlib.Path(os.environ.get("SLAMLAB_DATA", REPO.parent / "shared" / "data"))
-    if not (root / "freiburg_ekf" / "sensor_data.dat").is_file():
-        pytest.skip(f"Freiburg data not found under data root {root} (set SLAMLAB_DATA)")
-    return root
+def data_root(shared_data: pathlib.Path) -> pathlib.Path:
+    """The data root (conftest's ``shared_data``, which decides skip vs fail when it is missing)."""
+    return shared_data
 
 
 @pytest.fixture(scope="module")
-def freiburg(data_root: pathlib.Path):
+def freiburg_pair(data_root: pathlib.Path):
     d = data_root / "freiburg_ekf"
     return load_freiburg(d / "sensor_data.dat", d / "world.dat")
+
+
+@pytest.fixture(scope="module")
+def freiburg(freiburg_pair):
+    return freiburg_pair[0]
 
 
 @pytest.fixture(scope="module")
@@ -59,11 +60,12 @@ def victoria_path() -> pathlib.Path:
 
 
 # ---------------------------------------------------------------------------------------- Freiburg
-def test_freiburg_real_file_counts(freiburg) -> None:
+def test_freiburg_real_file_counts(freiburg, freiburg_pair) -> None:
+    truth = freiburg_pair[1]
     assert freiburg.num_steps == 331
     assert freiburg.landmark_ids == list(range(1, 10))
-    assert freiburg.gt_landmarks is not None and sorted(freiburg.gt_landmarks) == list(range(1, 10))
-    assert freiburg.gt_poses is None
+    assert truth.landmarks is not None and sorted(truth.landmarks) == list(range(1, 10))
+    assert truth.poses is None
     np.testing.assert_array_equal(freiburg.initial_pose, np.zeros(3))
     assert freiburg.stamps_s.shape == (332,)
     assert all(2 <= len(s.landmark_ids) <= 7 for s in freiburg.steps[:-1])
@@ -138,7 +140,7 @@ def test_freiburg_malformed_lines(tmp_path: pathlib.Path, body: str, bad_line: i
 def test_freiburg_zero_range_treated_like_negative(tmp_path: pathlib.Path) -> None:
     f = tmp_path / "sensor_data.dat"
     f.write_text(GOOD_HEAD + "SENSOR 2 0.0 0.1\n")
-    seq = load_freiburg(f)
+    seq, _ = load_freiburg(f)
     assert seq.info["dropped_measurements"] == 1
     assert seq.steps[0].landmark_ids.tolist() == [1]
     with pytest.raises(DataError, match=f"{f}:3: zero range"):
@@ -161,32 +163,33 @@ def test_freiburg_missing_and_bad_world(tmp_path: pathlib.Path) -> None:
 
 def test_dispatcher_freiburg_max_steps(data_root: pathlib.Path) -> None:
     cfg = FreiburgDatasetConfig(max_steps=10)
-    seq = load_planar_dataset(cfg, data_root, PlanarNoiseConfig(), seed=0)
+    seq, _ = load_planar_dataset(cfg, data_root, PlanarNoiseConfig(), seed=0)
     assert seq.num_steps == 10 and seq.stamps_s.shape == (11,)
     assert seq.info["dropped_measurements"] == 0  # the negative range is in the last step
-    full = load_planar_dataset(FreiburgDatasetConfig(world_file=None), data_root, PlanarNoiseConfig(), seed=0)
-    assert full.gt_landmarks is None and full.num_steps == 331
+    full, full_truth = load_planar_dataset(FreiburgDatasetConfig(world_file=None), data_root, PlanarNoiseConfig(),
+                                           seed=0)
+    assert full_truth.landmarks is None and full.num_steps == 331
     with pytest.raises(DataError, match="file not found"):
         load_planar_dataset(FreiburgDatasetConfig(sensor_file="nope/x.dat"), data_root, PlanarNoiseConfig(), 0)
 
 
 # ------------------------------------------------------------------------------------ Victoria Park
 def test_victoria_park_counts(victoria_path: pathlib.Path) -> None:
-    seq = load_victoria_park(victoria_path)
+    seq, truth = load_victoria_park(victoria_path)
     lines = victoria_path.read_text().splitlines()
     n_odo = sum(1 for ln in lines if ln.startswith("ODOMETRY"))
     n_lm = sum(1 for ln in lines if ln.startswith("LANDMARK"))
     assert seq.num_steps == n_odo == 6968
     assert len(seq.landmark_ids) == 151
     assert seq.info["num_measurements"] + seq.info["dropped_initial_pose_measurements"] == n_lm
-    assert seq.gt_poses is None and seq.gt_landmarks is None
+    assert truth.poses is None and truth.landmarks is None
     z = np.concatenate([s.z for s in seq.steps])
     assert np.all(z[:, 0] > 0) and np.all((z[:, 1] >= -np.pi) & (z[:, 1] < np.pi))
 
 
 def test_victoria_park_round_trip(victoria_path: pathlib.Path) -> None:
     """r1/t/r2 back to (dx, dy, dtheta) reproduces the file; range/bearing back to (lx, ly) too."""
-    seq = load_victoria_park(victoria_path)
+    seq, _ = load_victoria_park(victoria_path)
     lines = victoria_path.read_text().splitlines()
     odo = np.array([[float(v) for v in ln.split()[3:6]] for ln in lines if ln.startswith("ODOMETRY")])
     back = np.array([odometry_to_relative_pose(s.odometry) for s in seq.steps])
@@ -208,7 +211,7 @@ def test_victoria_park_landmarks_attached_to_their_pose(tmp_path: pathlib.Path) 
         "LANDMARK 2 9 0.0 -2.0 0.4 0 0.4\n"
         "LANDMARK 1 8 3.0 4.0 0.4 0 0.4\n"  # attached to the step ending at pose 1
     )
-    seq = load_victoria_park(f)
+    seq, _ = load_victoria_park(f)
     assert seq.num_steps == 2 and seq.info["dropped_initial_pose_measurements"] == 1
     assert seq.steps[0].landmark_ids.tolist() == [8]
     np.testing.assert_allclose(seq.steps[0].z[0], [5.0, math.atan2(4.0, 3.0)])
@@ -216,7 +219,7 @@ def test_victoria_park_landmarks_attached_to_their_pose(tmp_path: pathlib.Path) 
     np.testing.assert_allclose(seq.steps[1].odometry, [0.0, 0.0, 0.2])
     pose = g(g(np.zeros(3), seq.steps[0].odometry), seq.steps[1].odometry)
     np.testing.assert_allclose(pose, [1.0, 0.0, 0.7], atol=1e-15)
-    assert load_victoria_park(f, max_steps=1).num_steps == 1
+    assert load_victoria_park(f, max_steps=1)[0].num_steps == 1
 
 
 @pytest.mark.parametrize(
@@ -244,17 +247,18 @@ def test_relative_pose_to_odometry_pure_rotation() -> None:
 
 
 def test_dispatcher_victoria_and_unknown_gtsam_file(victoria_path: pathlib.Path, tmp_path: pathlib.Path) -> None:
-    seq = load_planar_dataset(VictoriaParkDatasetConfig(max_steps=50), tmp_path, PlanarNoiseConfig(), 0)
+    seq, _ = load_planar_dataset(VictoriaParkDatasetConfig(max_steps=50), tmp_path, PlanarNoiseConfig(), 0)
     assert seq.num_steps == 50
     with pytest.raises(DataError, match="gtsam:no_such_file.txt"):
         load_planar_dataset(VictoriaParkDatasetConfig(file="gtsam:no_such_file.txt"), tmp_path, PlanarNoiseConfig(), 0)
 
 
 # ---------------------------------------------------------------------------------------- simulator
-def _same(a, b) -> bool:
-    if a.num_steps != b.num_steps or not np.array_equal(a.gt_poses, b.gt_poses):
+def _same(pa, pb) -> bool:
+    (a, ta), (b, tb) = pa, pb
+    if a.num_steps != b.num_steps or not np.array_equal(ta.poses, tb.poses):
         return False
-    if any(not np.array_equal(a.gt_landmarks[i], b.gt_landmarks[i]) for i in a.gt_landmarks):
+    if any(not np.array_equal(ta.landmarks[i], tb.landmarks[i]) for i in ta.landmarks):
         return False
     return all(
         np.array_equal(sa.odometry, sb.odometry) and np.array_equal(sa.landmark_ids, sb.landmark_ids)
@@ -270,23 +274,25 @@ def test_simulator_determinism(trajectory: str) -> None:
     a, b, c = simulate_planar(cfg, noise, 7), simulate_planar(cfg, noise, 7), simulate_planar(cfg, noise, 8)
     assert _same(a, b)
     assert not _same(a, c)
-    assert a.gt_poses.shape == (61, 3) and len(a.steps) == 60
-    np.testing.assert_array_equal(a.gt_poses[0], a.initial_pose)
+    seq, truth = a
+    assert truth.poses.shape == (61, 3) and len(seq.steps) == 60
+    # the gauge convention: the sequence starts at the simulator's true start pose
+    np.testing.assert_array_equal(truth.poses[0], seq.initial_pose)
 
 
 @pytest.mark.parametrize("trajectory", ["loop", "random"])
 def test_simulator_noise_free_is_exact_and_sensor_limits(trajectory: str) -> None:
     cfg = PlanarSimDatasetConfig(num_steps=150, trajectory=trajectory, noise_free=True,
                                  sensor_range_m=6.0, fov_rad=np.pi / 2)
-    seq = simulate_planar(cfg, PlanarNoiseConfig(), 3)
-    ids_all = np.array(sorted(seq.gt_landmarks))
-    lm_all = np.vstack([seq.gt_landmarks[i] for i in ids_all])
+    seq, truth = simulate_planar(cfg, PlanarNoiseConfig(), 3)
+    ids_all = np.array(sorted(truth.landmarks))
+    lm_all = np.vstack([truth.landmarks[i] for i in ids_all])
     n_obs = 0
     for k, step in enumerate(seq.steps):
-        pose = seq.gt_poses[k + 1]
-        np.testing.assert_array_equal(g(seq.gt_poses[k], step.odometry), pose)
+        pose = truth.poses[k + 1]
+        np.testing.assert_array_equal(g(truth.poses[k], step.odometry), pose)
         if len(step.landmark_ids):
-            lm = np.vstack([seq.gt_landmarks[int(i)] for i in step.landmark_ids])
+            lm = np.vstack([truth.landmarks[int(i)] for i in step.landmark_ids])
             np.testing.assert_array_equal(step.z, h(pose, lm))
         # visible set = exactly those inside range and field of view (and outside the blind zone)
         zz = h(pose, lm_all)
@@ -301,11 +307,11 @@ def test_simulator_noise_free_is_exact_and_sensor_limits(trajectory: str) -> Non
 
 def test_simulator_noisy_measurements_within_sensor_limits() -> None:
     cfg = PlanarSimDatasetConfig(num_steps=100, sensor_range_m=5.0, fov_rad=2.0)
-    seq = simulate_planar(cfg, PlanarNoiseConfig(), 11)
+    seq, truth = simulate_planar(cfg, PlanarNoiseConfig(), 11)
     for k, step in enumerate(seq.steps):
         if len(step.landmark_ids):
-            lm = np.vstack([seq.gt_landmarks[int(i)] for i in step.landmark_ids])
-            zt = h(seq.gt_poses[k + 1], lm)
+            lm = np.vstack([truth.landmarks[int(i)] for i in step.landmark_ids])
+            zt = h(truth.poses[k + 1], lm)
             assert np.all(zt[:, 0] <= 5.0) and np.all(np.abs(zt[:, 1]) <= 1.0)
             assert np.all(step.z[:, 0] > 0) and np.all((step.z[:, 1] >= -np.pi) & (step.z[:, 1] < np.pi))
 
@@ -313,9 +319,9 @@ def test_simulator_noisy_measurements_within_sensor_limits() -> None:
 def test_simulator_motion_noise_covariance() -> None:
     noise = PlanarNoiseConfig(motion_var=(0.1, 0.05, 0.01))
     cfg = PlanarSimDatasetConfig(num_steps=COV_TEST_STEPS, num_landmarks=1, trajectory="random")
-    seq = simulate_planar(cfg, noise, 123)
-    pred = np.array([g(seq.gt_poses[k], s.odometry) for k, s in enumerate(seq.steps)])
-    eps = seq.gt_poses[1:] - pred
+    seq, truth = simulate_planar(cfg, noise, 123)
+    pred = np.array([g(truth.poses[k], s.odometry) for k, s in enumerate(seq.steps)])
+    eps = truth.poses[1:] - pred
     eps[:, 2] = wrap_angle(eps[:, 2])
     n = eps.shape[0]
     emp = eps.T @ eps / n  # zero-mean noise: second moment about 0
@@ -330,12 +336,12 @@ def test_simulator_motion_noise_covariance() -> None:
 def test_simulator_measurement_noise_variance() -> None:
     noise = PlanarNoiseConfig(meas_var=(0.04, 0.01))
     cfg = PlanarSimDatasetConfig(num_steps=2000)
-    seq = simulate_planar(cfg, noise, 5)
+    seq, truth = simulate_planar(cfg, noise, 5)
     resid = []
     for k, step in enumerate(seq.steps):
         if len(step.landmark_ids):
-            lm = np.vstack([seq.gt_landmarks[int(i)] for i in step.landmark_ids])
-            d = step.z - h(seq.gt_poses[k + 1], lm)
+            lm = np.vstack([truth.landmarks[int(i)] for i in step.landmark_ids])
+            d = step.z - h(truth.poses[k + 1], lm)
             d[:, 1] = wrap_angle(d[:, 1])
             resid.append(d)
     r = np.vstack(resid)

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.planar.config import PlanarEstimatorConfig, PlanarNoiseConfig
-from app.planar.sequence import PlanarSequence, PlanarStep
+from app.planar.config import EkfEstimatorConfig, GtsamBatchEstimatorConfig, PlanarNoiseConfig
+from app.planar.sequence import PlanarGroundTruth, PlanarSequence, PlanarStep
 from app.planar.ekf import PlanarEKF
 from factors.planar import g, h, h_jacobians, landmark_from_observation, landmark_from_observation_jacobians
 
@@ -17,7 +17,7 @@ EXACT = 0.0
 
 # well-conditioned noise so that P^-1 in the reference solution is accurate
 NOISE = PlanarNoiseConfig(motion_var=(0.05, 0.08, 0.01), meas_var=(0.04, 0.003), prior_var=(0.02, 0.03, 0.005))
-CFG = PlanarEstimatorConfig(name="ekf", kind="ekf")
+CFG = EkfEstimatorConfig(name="ekf", kind="ekf")
 
 
 def _wrap(a):
@@ -25,7 +25,7 @@ def _wrap(a):
 
 
 def _ekf(capacity: int = 64) -> PlanarEKF:
-    return PlanarEKF("ekf", CFG, NOISE, initial_capacity=capacity)
+    return PlanarEKF("ekf", CFG.model_copy(update={"initial_capacity": capacity}), NOISE)
 
 
 def _seeded_ekf(rng: np.random.Generator, lms: np.ndarray, pose: np.ndarray, controls) -> PlanarEKF:
@@ -115,7 +115,7 @@ def test_new_landmark_initialisation_covariance():
     assert np.all(np.linalg.eigvalsh(ekf.P) > 0)
 
 
-def _late_landmark_sequence() -> PlanarSequence:
+def _late_landmark_sequence() -> tuple[PlanarSequence, PlanarGroundTruth]:
     """40 landmarks on a ring, seen 3 at a time: new ids keep appearing late, with repeats."""
     rng = np.random.default_rng(2)
     ang = np.linspace(-np.pi, np.pi, 40, endpoint=False)
@@ -129,11 +129,12 @@ def _late_landmark_sequence() -> PlanarSequence:
         ids = np.array([(k // 2) % 40, (k // 2 + 7) % 40, (3 * k) % 40])
         z = h(pose, lms[ids]) + rng.normal(0, 0.01, (3, 2))
         steps.append(PlanarStep(u + rng.normal(0, 0.01, 3), ids, z))
-    return PlanarSequence("ring", steps, np.arange(61.0), np.zeros(3), np.array(gt), dict(enumerate(lms)))
+    return (PlanarSequence("ring", steps, np.arange(61.0), np.zeros(3)),
+            PlanarGroundTruth(np.array(gt), dict(enumerate(lms))))
 
 
 def test_state_grows_with_late_landmarks_and_capacity_growth_is_transparent():
-    seq = _late_landmark_sequence()
+    seq, truth = _late_landmark_sequence()
     small, big = _ekf(capacity=1), _ekf(capacity=64)
     calls = []
     r_small = small.run(seq, on_step=lambda: calls.append(1))
@@ -154,7 +155,7 @@ def test_state_grows_with_late_landmarks_and_capacity_growth_is_transparent():
     assert r_small.step_s.shape == (60,) and np.all(r_small.step_s > 0)
     for lid, cov in r_small.landmark_covs.items():
         assert cov.shape == (2, 2) and np.all(np.linalg.eigvalsh(cov) > 0)
-        assert np.linalg.norm(r_small.landmarks[lid] - seq.gt_landmarks[lid]) < 1.0
+        assert np.linalg.norm(r_small.landmarks[lid] - truth.landmarks[lid]) < 1.0
 
 
 def test_duplicate_new_id_in_one_step_initialises_once_then_corrects():
@@ -187,14 +188,14 @@ def test_correct_rejects_bad_input(z, ids, match):
 
 def test_wrong_config_kind_is_rejected():
     with pytest.raises(ValueError, match="kind 'ekf'"):
-        PlanarEKF("x", PlanarEstimatorConfig(name="x", kind="gtsam_batch"), NOISE)
+        PlanarEKF("x", GtsamBatchEstimatorConfig(name="x", kind="gtsam_batch"), NOISE)
 
 
 def test_in_place_blas_downdate_path_gives_the_same_filter(monkeypatch):
     """The correction's in-place syrk path (used for large states) on the same run as numpy's path."""
     import app.core.linalg as linalg
 
-    seq = _late_landmark_sequence()
+    seq, _ = _late_landmark_sequence()
     ref = _ekf(capacity=1)
     r_ref = ref.run(seq)
     monkeypatch.setattr(linalg, "SMALL_DIM", 0)  # force the BLAS path (state here is 83-dimensional)

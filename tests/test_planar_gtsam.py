@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 from gtsam.symbol_shorthand import X
 
-from app.planar.config import PlanarEstimatorConfig, PlanarNoiseConfig
-from app.planar.sequence import PlanarSequence, PlanarStep
+from app.planar.config import (
+    EkfEstimatorConfig,
+    GtsamBatchEstimatorConfig,
+    GtsamIsam2EstimatorConfig,
+    PlanarNoiseConfig,
+)
+from app.planar.sequence import PlanarGroundTruth, PlanarSequence, PlanarStep
 from app.planar.ekf import PlanarEKF
 from app.planar.smoothers import PlanarGtsamBatch, PlanarGtsamISAM2
 from factors import noise
@@ -26,8 +31,12 @@ VAR_RTOL = 1e-12
 ANISO = PlanarNoiseConfig(motion_var=(0.09, 0.02, 0.004), meas_var=(0.05, 0.002), prior_var=(0.04, 0.01, 0.003))
 
 
-def _cfg(kind: str, **kw) -> PlanarEstimatorConfig:
-    return PlanarEstimatorConfig(name=kind, kind=kind, **kw)
+_MODELS = {"ekf": EkfEstimatorConfig, "gtsam_batch": GtsamBatchEstimatorConfig,
+           "gtsam_isam2": GtsamIsam2EstimatorConfig}
+
+
+def _cfg(kind: str, **kw):
+    return _MODELS[kind](name=kind, kind=kind, **kw)
 
 
 def test_noise_model_variances_and_bearing_range_order():
@@ -80,7 +89,7 @@ def test_odometry_conversion_matches_motion_model():
         assert wrap_angle(p.theta() - expect[2]) == pytest.approx(0.0, abs=1e-12)
 
 
-def _sequence(num_steps: int, noisy: bool, seed: int) -> PlanarSequence:
+def _sequence(num_steps: int, noisy: bool, seed: int) -> tuple[PlanarSequence, PlanarGroundTruth]:
     """A hand-built loop among 6 landmarks; every landmark visible every step (known association)."""
     rng = np.random.default_rng(seed)
     lms = np.array([[3.0, 4.0], [-2.0, 5.0], [6.0, -1.0], [0.5, -3.0], [-4.0, -2.0], [2.0, 1.5]])
@@ -98,32 +107,33 @@ def _sequence(num_steps: int, noisy: bool, seed: int) -> PlanarSequence:
             z[:, 1] = wrap_angle(z[:, 1])
             u_meas = u + rng.normal(0, [0.01, 0.02, 0.01])
         steps.append(PlanarStep(u_meas, ids, z))
-    return PlanarSequence(
-        "hand", steps, np.arange(num_steps + 1.0), gt[0].copy(), np.array(gt), {i: lms[i] for i in range(6)}
-    )
+    return (PlanarSequence("hand", steps, np.arange(num_steps + 1.0), gt[0].copy()),
+            PlanarGroundTruth(np.array(gt), {i: lms[i] for i in range(6)}))
 
 
 def test_ekf_and_batch_agree_on_noise_free_run():
-    seq = _sequence(20, noisy=False, seed=0)
+    seq, truth = _sequence(20, noisy=False, seed=0)
     ekf = PlanarEKF("ekf", _cfg("ekf"), ANISO).run(seq)
     batch = PlanarGtsamBatch("batch", _cfg("gtsam_batch", marginals="all"), ANISO).run(seq)
     for res in (ekf, batch):
-        np.testing.assert_allclose(res.poses, seq.gt_poses, atol=NOISE_FREE_ATOL)
-        for lid, lm in seq.gt_landmarks.items():
+        np.testing.assert_allclose(res.poses, truth.poses, atol=NOISE_FREE_ATOL)
+        for lid, lm in truth.landmarks.items():
             np.testing.assert_allclose(res.landmarks[lid], lm, atol=NOISE_FREE_ATOL)
     np.testing.assert_allclose(ekf.poses[-1], batch.poses[-1], atol=NOISE_FREE_ATOL)
     # linear-Gaussian at the truth: filter's final marginals == smoother's final marginals. This
     # checks the odometry-noise rotation (anisotropic ANISO), the (bearing, range) order and the
     # body-to-world rotation of Pose2 marginals together.
     np.testing.assert_allclose(batch.pose_covs[-1], ekf.pose_covs[-1], rtol=COV_RTOL, atol=1e-12)
-    for lid in seq.gt_landmarks:
+    for lid in truth.landmarks:
         np.testing.assert_allclose(batch.landmark_covs[lid], ekf.landmark_covs[lid], rtol=COV_RTOL, atol=1e-12)
-    assert batch.step_unit == "lm_iteration" and batch.step_s.size == batch.extra["iterations"] >= 1
+    # step_s: one entry per step call; the LM iterations are timed apart, one entry each
+    assert batch.step_unit == "step" and batch.step_s.shape == (seq.num_steps,)
+    assert len(batch.extra["iteration_ms"]) == batch.extra["iterations"] >= 1
     assert batch.extra["final_error"] <= batch.extra["initial_error"]
 
 
 def test_isam2_final_matches_batch_on_noisy_run():
-    seq = _sequence(40, noisy=True, seed=1)
+    seq, truth = _sequence(40, noisy=True, seed=1)
     cfg = PlanarNoiseConfig(motion_var=(4e-4, 4e-4, 2e-4), meas_var=(0.0025, 1e-4))
     batch = PlanarGtsamBatch("b", _cfg("gtsam_batch", relative_error_tol=1e-10), cfg).run(seq)
     ticks = []
@@ -139,7 +149,7 @@ def test_isam2_final_matches_batch_on_noisy_run():
     np.testing.assert_allclose(online[-1], isam.poses[-1], atol=ISAM2_VS_BATCH_ATOL)  # last = smoothed
     np.testing.assert_allclose(online[0], seq.initial_pose)
     # the noisy run actually moved the estimate away from dead reckoning (the test is not vacuous)
-    assert np.abs(batch.poses - seq.gt_poses)[:, :2].max() < 0.3
+    assert np.abs(batch.poses - truth.poses)[:, :2].max() < 0.3
     assert batch.extra["final_error"] < batch.extra["initial_error"]
 
 
@@ -163,7 +173,7 @@ def test_pose_marginal_is_rotated_to_world():
 
 @pytest.mark.parametrize("mode", ["final", "none"])
 def test_marginal_modes(mode):
-    seq = _sequence(8, noisy=False, seed=0)
+    seq, _ = _sequence(8, noisy=False, seed=0)
     res = PlanarGtsamISAM2("i", _cfg("gtsam_isam2", marginals=mode), ANISO).run(seq)
     if mode == "none":
         assert res.pose_covs is None and res.landmark_covs == {}
@@ -174,7 +184,7 @@ def test_marginal_modes(mode):
 
 def test_landmark_seen_once_is_determined_in_isam2():
     """One range-bearing observation fixes a 2-D point: no IndeterminantLinearSystem."""
-    seq = _sequence(5, noisy=False, seed=0)
+    seq, _ = _sequence(5, noisy=False, seed=0)
     extra = PlanarStep(np.array([0.0, 0.5, 0.0]), np.array([99]), np.array([[2.0, 0.3]]))
     seq = PlanarSequence("once", seq.steps + [extra], np.arange(7.0), seq.initial_pose)
     res = PlanarGtsamISAM2("i", _cfg("gtsam_isam2"), ANISO).run(seq)
@@ -182,18 +192,17 @@ def test_landmark_seen_once_is_determined_in_isam2():
 
 
 def test_batch_init_from_isam2_reaches_same_optimum():
-    seq = _sequence(30, noisy=True, seed=2)
+    seq, _ = _sequence(30, noisy=True, seed=2)
     cfg = PlanarNoiseConfig(motion_var=(4e-4, 4e-4, 2e-4), meas_var=(0.0025, 1e-4))
     a = PlanarGtsamBatch("a", _cfg("gtsam_batch", relative_error_tol=1e-10, marginals="none"), cfg).run(seq)
-    b = PlanarGtsamBatch("b", _cfg("gtsam_batch", relative_error_tol=1e-10, marginals="none"), cfg, init_from="isam2").run(seq)
+    b = PlanarGtsamBatch("b", _cfg("gtsam_batch", relative_error_tol=1e-10, marginals="none", init="isam2"),
+                         cfg).run(seq)
     assert b.extra["init_from"] == "isam2" and b.extra["init_s"] > 0
     np.testing.assert_allclose(b.poses, a.poses, atol=ISAM2_VS_BATCH_ATOL)
-    with pytest.raises(ValueError, match="init_from"):
-        PlanarGtsamBatch("c", _cfg("gtsam_batch"), cfg, init_from="ekf")
 
 
 def test_bad_step_input_names_the_step():
-    seq = _sequence(3, noisy=False, seed=0)
+    seq, _ = _sequence(3, noisy=False, seed=0)
     bad = PlanarStep(np.array([0.0, np.nan, 0.0]), np.array([0]), np.array([[1.0, 0.0]]))
     seq = PlanarSequence("bad", seq.steps + [bad], np.arange(5.0), seq.initial_pose)
     with pytest.raises(ValueError, match="bad step 3: odometry contains NaN"):

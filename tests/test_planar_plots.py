@@ -1,4 +1,4 @@
-"""Planar plots: covariance-ellipse helper, NEES band, frame selection, and a tiny rendered video."""
+"""Planar plots: covariance ellipses, NEES band, frame selection, and a tiny rendered video."""
 from __future__ import annotations
 
 import math
@@ -84,13 +84,14 @@ def test_video_frame_indices() -> None:
     np.testing.assert_array_equal(capped, [0, 250, 500, 749, 999])
 
 
-def _tiny_result(seq) -> EstimatorResult:
+def _tiny_result(pair) -> EstimatorResult:
+    seq, truth = pair
     n = seq.num_steps + 1
     rng = np.random.default_rng(0)
-    poses = seq.gt_poses + rng.normal(0.0, 0.05, seq.gt_poses.shape)
+    poses = truth.poses + rng.normal(0.0, 0.05, truth.poses.shape)
     covs = np.array([np.diag([0.01 + 0.002 * k, 0.02, 0.001]) for k in range(n)])
-    lms = {i: p + 0.1 for i, p in seq.gt_landmarks.items()}
-    lcov = {i: np.array([[0.04, 0.01], [0.01, 0.02]]) for i in seq.gt_landmarks}
+    lms = {i: p + 0.1 for i, p in truth.landmarks.items()}
+    lcov = {i: np.array([[0.04, 0.01], [0.01, 0.02]]) for i in truth.landmarks}
     return EstimatorResult(name="fake", kind="ekf", stamps_s=seq.stamps_s, poses=poses,
                            step_s=np.zeros(n - 1), runtime_s=0.0, pose_covs=covs,
                            landmarks=lms, landmark_covs=lcov)
@@ -105,7 +106,7 @@ def tiny_seq():
 def test_render_video_frame_count(tiny_seq, tmp_path: pathlib.Path) -> None:
     res = _tiny_result(tiny_seq)
     mp4 = tmp_path / "video.mp4"
-    frames = render_planar_video(tiny_seq, res, tmp_path / "frames", mp4, stride=2, max_frames=None, fps=5)
+    frames = render_planar_video(*tiny_seq, res, tmp_path / "frames", mp4, stride=2, max_frames=None, fps=5)
     expected = len(video_frame_indices(13, 2, None))  # poses 0,2,...,12 -> 7
     assert expected == 7
     assert len(frames) == expected
@@ -126,26 +127,24 @@ def test_render_video_with_per_step_history_and_cap(tiny_seq, tmp_path: pathlib.
     history = []
     seen: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     history.append(dict(seen))
-    for step in tiny_seq.steps:
+    for step in tiny_seq[0].steps:
         for i in step.landmark_ids:
             seen[int(i)] = (res.landmarks[int(i)], res.landmark_covs[int(i)])
         history.append(dict(seen))
     mp4 = tmp_path / "v.mp4"
-    frames = render_planar_video(tiny_seq, res, tmp_path / "f", mp4, stride=1, max_frames=4, fps=5,
+    frames = render_planar_video(*tiny_seq, res, tmp_path / "f", mp4, stride=1, max_frames=4, fps=5,
                                  per_step_landmarks=history)
     assert len(frames) == 4
     with pytest.raises(ValueError, match="per_step_landmarks"):
-        render_planar_video(tiny_seq, res, tmp_path / "g", tmp_path / "w.mp4", 1, None, 5,
+        render_planar_video(*tiny_seq, res, tmp_path / "g", tmp_path / "w.mp4", 1, None, 5,
                             per_step_landmarks=history[:-1])
 
 
 def test_static_plots(tiny_seq, tmp_path: pathlib.Path) -> None:
     res = _tiny_result(tiny_seq)
-    assert plot_planar_overlay(tiny_seq, [res], tmp_path / "overlay.png").stat().st_size > 0
-    assert plot_planar_errors(tiny_seq, [res], tmp_path / "errors.png").stat().st_size > 0
-    no_gt = type(tiny_seq)(name="x", steps=tiny_seq.steps, stamps_s=tiny_seq.stamps_s,
-                           initial_pose=tiny_seq.initial_pose)
-    assert plot_planar_errors(no_gt, [res], tmp_path / "none.png") is None
+    assert plot_planar_overlay(*tiny_seq, [res], tmp_path / "overlay.png").stat().st_size > 0
+    assert plot_planar_errors(*tiny_seq, [res], tmp_path / "errors.png").stat().st_size > 0
+    assert plot_planar_errors(tiny_seq[0], None, [res], tmp_path / "none.png") is None
     assert not (tmp_path / "none.png").exists()
     nees = np.random.default_rng(2).chisquare(3, size=(5, 12))
     assert plot_nees(nees, 3, 5, tmp_path / "nees.png").stat().st_size > 0

@@ -76,20 +76,66 @@ PlanarDatasetConfig = Annotated[
 ]
 
 
-class PlanarEstimatorConfig(StrictModel):
+Marginals = Literal["all", "final", "none"]
+DEFAULT_RELINEARIZE_THRESHOLD = 0.01  # the planar iSAM2 default (gtsam's own ISAM2Params default is 0.1)
+_MARGINALS_DESCRIPTION = ("Marginal covariances for every pose / only the last / none (landmark covariances "
+                          "with 'all' and 'final').")
+
+
+class EkfEstimatorConfig(StrictModel):
+    """The numpy EKF-SLAM (app/planar/ekf.py); its noise is the experiment's ``noise`` section."""
+
     name: str = Field(description="Name in metrics.json and trajectories/<name>.tum.")
-    kind: Literal["ekf", "gtsam_batch", "gtsam_isam2"] = Field(description="ekf (numpy EKF-SLAM) | gtsam_batch (LM) | gtsam_isam2.")
-    marginals: Literal["all", "final", "none"] = Field(
-        "all", description="Smoothers: marginal covariances for every pose / only the last / none."
-    )
-    max_iterations: int = Field(100, ge=1, description="Batch LM iteration cap.")
+    kind: Literal["ekf"] = Field(description="numpy EKF-SLAM with known data association.")
+    initial_capacity: int = Field(
+        64, ge=1, description="Landmarks preallocated in the state before the first growth (storage "
+        "doubles when full; results do not depend on it, only the number of reallocations does).")
+
+
+class GtsamBatchEstimatorConfig(StrictModel):
+    """GTSAM Levenberg–Marquardt over the whole graph, solved once in ``finish``."""
+
+    name: str = Field(description="Name in metrics.json and trajectories/<name>.tum.")
+    kind: Literal["gtsam_batch"] = Field(description="GTSAM batch Levenberg–Marquardt.")
+    marginals: Marginals = Field("all", description=_MARGINALS_DESCRIPTION)
+    max_iterations: int = Field(100, ge=1, description="LM iteration cap.")
+    relative_error_tol: PositiveFloat = Field(1e-6, description="LM convergence: relative error decrease.")
     init: Literal["dead_reckoning", "isam2"] = Field(
         "dead_reckoning",
-        description="Batch LM initial values: chained odometry, or an iSAM2 pass first (its time is "
-        "counted in runtime_s; LM from dead reckoning stalls in a local minimum on Victoria Park).",
+        description="LM initial values: chained odometry, or an iSAM2 pass over the same measurements "
+        "first (timed inside finish; LM from dead reckoning stalls in a local minimum on Victoria Park).",
     )
-    relative_error_tol: PositiveFloat = Field(1e-6, description="Batch LM convergence: relative error decrease.")
-    relinearize_threshold: PositiveFloat = Field(0.01, description="iSAM2 relinearisation threshold.")
+    init_relinearize_threshold: PositiveFloat | None = Field(
+        None, description="iSAM2 relinearisation threshold of the init pass (init: isam2 only; "
+        "null = 0.01, the gtsam_isam2 default).")
+
+    @model_validator(mode="after")
+    def _init_keys(self) -> "GtsamBatchEstimatorConfig":
+        if self.init != "isam2" and self.init_relinearize_threshold is not None:
+            raise ValueError("init_relinearize_threshold applies only with init: isam2")
+        return self
+
+    @property
+    def init_threshold(self) -> float:
+        """The iSAM2 init pass's relinearisation threshold (default when the key is null)."""
+        return DEFAULT_RELINEARIZE_THRESHOLD if self.init_relinearize_threshold is None \
+            else self.init_relinearize_threshold
+
+
+class GtsamIsam2EstimatorConfig(StrictModel):
+    """GTSAM iSAM2, one update per step."""
+
+    name: str = Field(description="Name in metrics.json and trajectories/<name>.tum.")
+    kind: Literal["gtsam_isam2"] = Field(description="GTSAM iSAM2, one update per step.")
+    marginals: Marginals = Field("all", description=_MARGINALS_DESCRIPTION)
+    relinearize_threshold: PositiveFloat = Field(DEFAULT_RELINEARIZE_THRESHOLD,
+                                                 description="iSAM2 relinearisation threshold.")
+
+
+PlanarEstimatorConfig = Annotated[
+    EkfEstimatorConfig | GtsamBatchEstimatorConfig | GtsamIsam2EstimatorConfig,
+    Field(discriminator="kind"),
+]
 
 
 class MonteCarloConfig(StrictModel):
@@ -105,9 +151,9 @@ class OutputConfig(StrictModel):
 
 def _default_planar_estimators() -> list[PlanarEstimatorConfig]:
     return [
-        PlanarEstimatorConfig(name="ekf", kind="ekf"),
-        PlanarEstimatorConfig(name="gtsam_batch", kind="gtsam_batch"),
-        PlanarEstimatorConfig(name="gtsam_isam2", kind="gtsam_isam2"),
+        EkfEstimatorConfig(name="ekf", kind="ekf"),
+        GtsamBatchEstimatorConfig(name="gtsam_batch", kind="gtsam_batch"),
+        GtsamIsam2EstimatorConfig(name="gtsam_isam2", kind="gtsam_isam2"),
     ]
 
 
@@ -122,7 +168,9 @@ class PlanarExperimentConfig(StrictModel):
         default_factory=PlanarNoiseConfig, description="One noise config for the simulator, the EKF and GTSAM."
     )
     estimators: list[PlanarEstimatorConfig] = Field(
-        default_factory=_default_planar_estimators, description="Estimators run on identical inputs."
+        default_factory=_default_planar_estimators,
+        description="Estimators run on identical inputs, each tagged by `kind`: ekf | gtsam_batch | gtsam_isam2 "
+        "(a key of another kind is rejected).",
     )
     monte_carlo: MonteCarloConfig = Field(default_factory=MonteCarloConfig, description="Seeds for simulated data.")
     output: OutputConfig = Field(default_factory=OutputConfig, description="Video rendering.")

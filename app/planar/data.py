@@ -1,7 +1,20 @@
 """Planar landmark-SLAM datasets: the Freiburg EKF files, Victoria Park (gtsam) and a seeded simulator.
 
-Every loader returns a :class:`~app.planar.sequence.PlanarSequence`; every malformed input raises
-:class:`~app.core.errors.DataError` naming ``file:line``.
+Every loader returns a ``(PlanarSequence, PlanarGroundTruth)`` pair (:mod:`app.planar.sequence`): the
+measurements estimators receive and, apart, the ground truth only evaluation reads. Every malformed
+input raises :class:`~app.core.errors.DataError` naming ``file:line``.
+
+The initial pose of each sequence is the gauge every estimator anchors pose 0 to (EKF initial mean,
+smoother prior). Where it comes from (also in ``info["initial_pose"]``):
+
+* Freiburg: the origin ``(0, 0, 0)``, the exercise framework's initial state; ``world.dat`` gives the
+  landmarks in that same frame (every estimator's map lies ~0.3 m RMS from it with no alignment), so
+  landmark errors are computed unaligned.
+* Victoria Park: the origin, i.e. the frame of the file's first pose (the file holds only relative
+  odometry and relative landmark observations). No ground truth.
+* Simulator: the true start pose of the simulated run, ``(0.3 W, 0, pi/2)`` on the loop and the
+  origin on the random walk. It is a constant of the trajectory type, not a draw, and it is the gauge
+  convention: estimates are expressed in the simulator's world frame, so ATE needs no alignment.
 
 Decisions (documented in ``docs/`` and reported in ``PlanarSequence.info``):
 
@@ -11,7 +24,7 @@ Decisions (documented in ``docs/`` and reported in ``PlanarSequence.info``):
   ``info["dropped_measurements"]`` (count) and ``info["dropped_measurement_details"]`` (``file:line``
   and values); ``"error"`` raises DataError. The files carry no time stamps: ``stamps_s`` is the
   step index (1 s per step, synthetic). No ground-truth poses; ``world.dat`` gives ground-truth
-  landmarks. The initial pose is the origin.
+  landmarks.
 * Victoria Park (``victoria_park.txt`` shipped with gtsam): ``ODOMETRY i j dx dy dtheta`` + 6
   covariance values is the relative Pose2 of pose j in the frame of pose i; it is converted exactly to
   the rotate-translate-rotate controls ``r1 = atan2(dy, dx)``, ``t = hypot(dx, dy)``,
@@ -39,7 +52,7 @@ from app.planar.config import (
     PlanarSimDatasetConfig,
     VictoriaParkDatasetConfig,
 )
-from app.planar.sequence import PlanarSequence, PlanarStep
+from app.planar.sequence import PlanarGroundTruth, PlanarSequence, PlanarStep
 from app.core.errors import DataError
 from factors.planar import g, h, wrap_angle
 
@@ -50,6 +63,7 @@ PathLike = str | os.PathLike[str]
 _PURE_ROTATION_T_M = 1e-12
 
 _STAMP_NOTE = "synthetic: step index in seconds (the file has no time stamps)"
+_ORIGIN_GAUGE = "origin (0, 0, 0): the frame of the first pose"
 
 
 # --------------------------------------------------------------------------------------------- utils
@@ -154,8 +168,9 @@ def load_freiburg(
     world_path: PathLike | None = None,
     negative_range: Literal["drop", "error"] = "drop",
     max_steps: int | None = None,
-) -> PlanarSequence:
-    """Load the Freiburg ``sensor_data.dat`` (``ODOMETRY r1 t r2`` / ``SENSOR id range bearing``).
+) -> tuple[PlanarSequence, PlanarGroundTruth]:
+    """Load the Freiburg ``sensor_data.dat`` (``ODOMETRY r1 t r2`` / ``SENSOR id range bearing``) and,
+    as the ground truth, the landmarks of ``world_path`` (no ground-truth poses).
 
     Raises DataError (``file:line``) on a wrong token count, a non-number, NaN/inf, an unknown record
     type, a SENSOR line before the first ODOMETRY, a landmark observed twice in one step, a missing
@@ -212,17 +227,17 @@ def load_freiburg(
         "dropped_measurements": len(dropped),
         "dropped_measurement_details": dropped,
         "stamps": _STAMP_NOTE,
+        "initial_pose": _ORIGIN_GAUGE + " (the exercise's convention; world.dat is in this frame)",
         "ground_truth": "landmarks (world.dat)" if gt_landmarks is not None else "none",
     }
-    return PlanarSequence(
+    seq = PlanarSequence(
         name="freiburg",
         steps=steps,
         stamps_s=np.arange(len(steps) + 1, dtype=float),
         initial_pose=np.zeros(3),
-        gt_poses=None,
-        gt_landmarks=gt_landmarks,
         info=info,
     )
+    return seq, PlanarGroundTruth(poses=None, landmarks=gt_landmarks)
 
 
 # -------------------------------------------------------------------------------------- Victoria Park
@@ -235,8 +250,9 @@ def relative_pose_to_odometry(dx: float, dy: float, dtheta: float) -> np.ndarray
     return np.array([r1, t, r2])
 
 
-def load_victoria_park(path: PathLike, max_steps: int | None = None) -> PlanarSequence:
-    """Load gtsam's ``victoria_park.txt`` (see the module docstring for the format and decisions).
+def load_victoria_park(path: PathLike, max_steps: int | None = None) -> tuple[PlanarSequence, PlanarGroundTruth]:
+    """Load gtsam's ``victoria_park.txt`` (see the module docstring for the format and decisions); the
+    ground truth is empty (the file has none).
 
     ``max_steps``: stop after that many ODOMETRY lines (their LANDMARK lines included).
     """
@@ -305,17 +321,17 @@ def load_victoria_park(path: PathLike, max_steps: int | None = None) -> PlanarSe
             np.median(np.asarray(meas_cov), axis=0).tolist() if meas_cov else None
         ),
         "stamps": _STAMP_NOTE,
+        "initial_pose": _ORIGIN_GAUGE + " (the file holds relative odometry only)",
         "ground_truth": "none",
     }
-    return PlanarSequence(
+    seq = PlanarSequence(
         name="victoria_park",
         steps=steps,
         stamps_s=np.arange(len(steps) + 1, dtype=float),
         initial_pose=np.zeros(3),
-        gt_poses=None,
-        gt_landmarks=None,
         info=info,
     )
+    return seq, PlanarGroundTruth()
 
 
 # ------------------------------------------------------------------------------------------ simulator
@@ -341,8 +357,14 @@ def _steer(delta: float) -> np.ndarray:
     return np.array([d / 2.0, 0.0, d / 2.0])
 
 
-def simulate_planar(cfg: PlanarSimDatasetConfig, noise: PlanarNoiseConfig, seed: int) -> PlanarSequence:
+def simulate_planar(cfg: PlanarSimDatasetConfig, noise: PlanarNoiseConfig, seed: int
+                    ) -> tuple[PlanarSequence, PlanarGroundTruth]:
     """A seeded planar world with exact ground truth, generated with the estimators' own model.
+
+    Returns the measurements (odometry, range-bearing observations, the initial pose) and, apart, the
+    ground truth (true poses, true landmarks, and in its ``info`` the noise variances drawn with).
+    The initial pose is the TRUE start pose (a constant of the trajectory type, see the module
+    docstring): the gauge convention, so every estimate is in the simulator's world frame.
 
     * Landmarks (ids 0..N-1) uniform in the square ``[-W/2, W/2]^2`` (W = ``world_size_m``).
     * Controls ``u = [r1, t, r2]`` with ``t = speed_m_per_step``, steering computed from the TRUE pose:
@@ -418,20 +440,24 @@ def simulate_planar(cfg: PlanarSimDatasetConfig, noise: PlanarNoiseConfig, seed:
         "min_range_m": min_range,
         "fov_rad": float(cfg.fov_rad),
         "noise_free": bool(cfg.noise_free),
-        "motion_var": list(noise.motion_var),
-        "meas_var": list(noise.meas_var),
         "stamps": "synthetic: step index in seconds",
+        "initial_pose": "the simulator's true start pose (gauge convention: estimates in its world frame)",
         "ground_truth": "poses and landmarks (exact)",
     }
-    return PlanarSequence(
+    seq = PlanarSequence(
         name="planar_sim",
         steps=steps,
         stamps_s=np.arange(n_steps + 1, dtype=float),
         initial_pose=initial,
-        gt_poses=poses,
-        gt_landmarks={int(i): landmarks[i].copy() for i in ids},
         info=info,
     )
+    truth = PlanarGroundTruth(
+        poses=poses,
+        landmarks={int(i): landmarks[i].copy() for i in ids},
+        info={"true_motion_var": [0.0] * 3 if cfg.noise_free else list(noise.motion_var),
+              "true_meas_var": [0.0] * 2 if cfg.noise_free else list(noise.meas_var)},
+    )
+    return seq, truth
 
 
 # ---------------------------------------------------------------------------------------- dispatcher
@@ -456,8 +482,9 @@ def load_planar_dataset(
     data_root: pathlib.Path,
     noise: PlanarNoiseConfig,
     seed: int,
-) -> PlanarSequence:
-    """Build the sequence a planar experiment config asks for (paths relative to ``data_root``)."""
+) -> tuple[PlanarSequence, PlanarGroundTruth]:
+    """Build the (measurements, ground truth) pair a planar experiment config asks for (paths relative
+    to ``data_root``; ``noise`` and ``seed`` drive only the simulator)."""
     if isinstance(cfg, FreiburgDatasetConfig):
         sensor = resolve_data_path(cfg.sensor_file, data_root)
         world = None if cfg.world_file is None else resolve_data_path(cfg.world_file, data_root)

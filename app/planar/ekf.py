@@ -20,14 +20,12 @@ See ``docs/planar_models.md``.
 """
 from __future__ import annotations
 
-import time
-
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, solve_triangular
 
-from app.planar.config import PlanarEstimatorConfig, PlanarNoiseConfig
-from app.planar.sequence import PlanarSequence
-from app.core.estimator import Estimator, EstimatorResult, StepCallback
+from app.planar.config import EkfEstimatorConfig, PlanarNoiseConfig
+from app.planar.sequence import PlanarSequence, PlanarStep
+from app.core.estimator import Estimator, EstimatorResult
 from app.core.linalg import downdate_symmetric
 from factors import noise
 from factors.planar import (
@@ -37,6 +35,7 @@ from factors.planar import (
     landmark_from_observation_fast,
     as_control,
     as_pose,
+    motion_jacobians_fast,
     wrap_angle,
 )
 
@@ -47,7 +46,8 @@ LANDMARK_DIM = 2
 class PlanarEKF(Estimator):
     """EKF-SLAM with known data association. Kind ``"ekf"``.
 
-    ``initial_capacity``: landmarks preallocated before the first growth (storage doubles when full).
+    ``cfg.initial_capacity``: landmarks preallocated before the first growth (storage doubles when full).
+    ``snapshot_indices``: pose indices at which landmark means/covariances are copied for the video.
     """
 
     kind = "ekf"
@@ -55,21 +55,18 @@ class PlanarEKF(Estimator):
     def __init__(
         self,
         name: str,
-        cfg: PlanarEstimatorConfig,
+        cfg: EkfEstimatorConfig,
         noise_cfg: PlanarNoiseConfig,
-        initial_capacity: int = 64,
         snapshot_indices: object = None,
     ) -> None:
         super().__init__(name)
         if cfg.kind != self.kind:
             raise ValueError(f"PlanarEKF needs an estimator config of kind 'ekf', got {cfg.kind!r}")
-        if initial_capacity < 1:
-            raise ValueError(f"initial_capacity must be >= 1, got {initial_capacity}")
         self.cfg = cfg
         self.noise_cfg = noise_cfg
         self._q = noise.motion_cov(noise_cfg)
         self._r = noise.meas_cov(noise_cfg)
-        self._initial_capacity = int(initial_capacity)
+        self._initial_capacity = int(cfg.initial_capacity)
         # pose indices at which landmark means/covariances are copied for the video (None: never)
         self._snapshots = None if snapshot_indices is None else {int(i) for i in snapshot_indices}
         self.reset(np.zeros(3))
@@ -148,24 +145,24 @@ class PlanarEKF(Estimator):
 
     # ------------------------------------------------------------------------------ prediction
     def predict(self, u: object) -> None:
-        """Propagate with odometry ``u = [r1_rad, t_m, r2_rad]``; touches only the robot row/column."""
+        """Propagate with odometry ``u = [r1_rad, t_m, r2_rad]``; touches only the robot row/column.
+
+        Mean through :func:`factors.planar.g` (via ``motion_jacobians_fast``, which returns the new pose
+        and ``G = dg/dpose``); ``P_rr <- G P_rr G^T + Sigma_d``, ``P_rl <- G P_rl``. The additive
+        world-frame noise enters with ``V = I`` (``Sigma_d`` is the covariance of the pose increment),
+        the model the simulator draws from (docs/planar_models.md §1).
+        """
         r1, t, r2 = as_control(u)
         x, p, d = self._x, self._p, self._dim
-        a = x[2] + r1
-        c, s = np.cos(a), np.sin(a)
-        x[0] += t * c
-        x[1] += t * s
-        x[2] = wrap_angle(x[2] + r1 + r2)
-        # G = I + e_{0,1} * dtheta-column: G P_rr G^T and G P_rl without building matrices of size n.
-        gx, gy = -t * s, t * c
-        p_rr = p[:3, :3]
-        g = np.array([[1.0, 0.0, gx], [0.0, 1.0, gy], [0.0, 0.0, 1.0]])
-        p_rr_new = g @ p_rr @ g.T + self._q
+        new_pose, gj = motion_jacobians_fast(x[:3], r1, t, r2)
+        x[:3] = new_pose
+        p_rr_new = gj @ p[:3, :3] @ gj.T + self._q
         p[:3, :3] = 0.5 * (p_rr_new + p_rr_new.T)  # keeps P exactly symmetric
         if d > ROBOT_DIM:
+            # G = I + (heading column): G P_rl adds gx, gy times the theta row — O(n), no n-size matrix.
             cross = p[:3, 3:d]
-            cross[0] += gx * cross[2]
-            cross[1] += gy * cross[2]
+            cross[0] += gj[0, 2] * cross[2]
+            cross[1] += gj[1, 2] * cross[2]
             p[3:d, :3] = cross.T
 
     # ------------------------------------------------------------------------------ correction
@@ -264,46 +261,47 @@ class PlanarEKF(Estimator):
         w = solve_triangular(chol[0], pht.T, lower=True, check_finite=False)
         downdate_symmetric(pv, w)
 
-    # ------------------------------------------------------------------------------------ run
-    def run(self, sequence: PlanarSequence, on_step: StepCallback | None = None) -> EstimatorResult:
-        t_start = time.perf_counter()
+    # ---------------------------------------------------------------------- start / step / finish
+    def start(self, sequence: PlanarSequence) -> None:
+        """Reset to the sequence's initial pose (the gauge) with the prior covariance."""
         self.reset(sequence.initial_pose)
         n = sequence.num_steps
-        poses = np.empty((n + 1, 3))
-        covs = np.empty((n + 1, 3, 3))
-        step_s = np.empty(n)
-        poses[0] = self._x[:3]
-        covs[0] = self._p[:3, :3]
-        history = None if self._snapshots is None else [None] * (n + 1)
-        if history is not None and 0 in self._snapshots:
-            history[0] = {}
-        for k, step in enumerate(sequence.steps):
-            t0 = time.perf_counter()
-            try:
-                self.predict(step.odometry)
-                self.correct(step.z, step.landmark_ids)
-            except ValueError as err:
-                raise ValueError(f"{sequence.name} step {k}: {err}") from err
-            step_s[k] = time.perf_counter() - t0
-            poses[k + 1] = self._x[:3]
-            covs[k + 1] = self._p[:3, :3]
-            if history is not None and (k + 1) in self._snapshots:
-                lm_pos, lm_cov = self.landmarks()
-                history[k + 1] = {i: (lm_pos[i], lm_cov[i]) for i in lm_pos}
-            if on_step is not None:
-                on_step()
+        self._seq_name = sequence.name
+        self._stamps_s = np.asarray(sequence.stamps_s, dtype=float)
+        self._poses = np.empty((n + 1, 3))
+        self._covs = np.empty((n + 1, 3, 3))
+        self._poses[0] = self._x[:3]
+        self._covs[0] = self._p[:3, :3]
+        self._history = None if self._snapshots is None else [None] * (n + 1)
+        self._record(0)
+
+    def _record(self, i: int) -> None:
+        if self._history is not None and i in self._snapshots:
+            lm_pos, lm_cov = self.landmarks()
+            self._history[i] = {j: (lm_pos[j], lm_cov[j]) for j in lm_pos}
+
+    def step(self, k: int, frame: PlanarStep) -> None:
+        """Predict with step k's odometry, then initialise / correct with its measurements."""
+        try:
+            self.predict(frame.odometry)
+            self.correct(frame.z, frame.landmark_ids)
+        except ValueError as err:
+            raise ValueError(f"{self._seq_name} step {k}: {err}") from err
+        self._poses[k + 1] = self._x[:3]
+        self._covs[k + 1] = self._p[:3, :3]
+        self._record(k + 1)
+
+    def finish(self) -> EstimatorResult:
         lms, lm_covs = self.landmarks()
         return EstimatorResult(
             name=self.name,
             kind=self.kind,
-            stamps_s=np.asarray(sequence.stamps_s, dtype=float),
-            poses=poses,
-            step_s=step_s,
-            runtime_s=time.perf_counter() - t_start,
-            pose_covs=covs,
+            stamps_s=self._stamps_s,
+            poses=self._poses,
+            pose_covs=self._covs,
             landmarks=lms,
             landmark_covs=lm_covs,
             step_unit="step",
             extra={"num_landmarks": self.num_landmarks, "state_dim": self._dim},
-            landmark_history=history,
+            landmark_history=self._history,
         )

@@ -7,9 +7,9 @@ from typing import Any
 import numpy as np
 
 from app.planar.config import PlanarEstimatorConfig, PlanarExperimentConfig, PlanarSimDatasetConfig
-from app.planar.sequence import PlanarSequence
+from app.planar.sequence import PlanarGroundTruth, PlanarSequence
 from app.planar.data import load_planar_dataset
-from app.core.estimator import Estimator, EstimatorResult
+from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from app.core.consistency import nees_band, planar_pose_nees
 from app.core.trajectory_metrics import ate, step_stats
 from app.core.pipeline import Pipeline
@@ -17,12 +17,14 @@ from app.core.progress import progress
 from app.planar.plots import video_frame_indices
 
 POSE_DOF = 3
-EXTRA_SKIP = {"online_poses"}  # per-step arrays: too large for metrics.json
+# per-step / per-iteration arrays: too large for metrics.json, or summarised into their own key
+EXTRA_SKIP = {"online_poses", "iteration_ms"}
 
 
 def make_planar_estimator(cfg: PlanarEstimatorConfig, exp: PlanarExperimentConfig,
                           snapshot_indices: np.ndarray | None = None) -> Estimator:
-    """Build an estimator; ``snapshot_indices``: pose indices where the EKF keeps landmark snapshots."""
+    """Build an estimator from its config and the experiment's one noise section (nothing else: no
+    ground truth); ``snapshot_indices``: pose indices where the EKF keeps landmark snapshots (video)."""
     if cfg.kind == "ekf":
         from app.planar.ekf import PlanarEKF
 
@@ -30,13 +32,19 @@ def make_planar_estimator(cfg: PlanarEstimatorConfig, exp: PlanarExperimentConfi
     from app.planar.smoothers import PlanarGtsamBatch, PlanarGtsamISAM2
 
     if cfg.kind == "gtsam_batch":
-        return PlanarGtsamBatch(cfg.name, cfg, exp.noise, init_from=cfg.init)
-    return PlanarGtsamISAM2(cfg.name, cfg, exp.noise)
+        return PlanarGtsamBatch(cfg.name, cfg, exp.noise)
+    if cfg.kind == "gtsam_isam2":
+        return PlanarGtsamISAM2(cfg.name, cfg, exp.noise)
+    raise ValueError(f"unknown planar estimator kind {cfg.kind!r}")
 
 
 @dataclass
 class PlanarData:
-    sequences: list[PlanarSequence]  # one per Monte Carlo run (seed, seed+1, ...)
+    """One entry per Monte Carlo run (seed, seed+1, ...): the measurements estimators receive and,
+    kept apart, the ground truth only evaluation and plots read."""
+
+    sequences: list[PlanarSequence]
+    truths: list[PlanarGroundTruth]
     seeds: list[int]
 
 
@@ -51,11 +59,12 @@ class PlanarPipeline(Pipeline):
             self.log.warning("monte_carlo.runs=%d ignored: dataset %s is not simulated",
                              cfg.monte_carlo.runs, cfg.dataset.kind)
         seeds = [cfg.seed + k for k in range(runs)]
-        seqs = [load_planar_dataset(cfg.dataset, self.data_root, cfg.noise, s) for s in seeds]
+        loaded = [load_planar_dataset(cfg.dataset, self.data_root, cfg.noise, s) for s in seeds]
+        seqs = [seq for seq, _ in loaded]
         s0 = seqs[0]
         self.log.info("dataset %s: %d steps, %d landmarks, %d runs", s0.name, s0.num_steps,
                       len(s0.landmark_ids), runs)
-        return PlanarData(seqs, seeds)
+        return PlanarData(seqs, [truth for _, truth in loaded], seeds)
 
     def estimate(self, data: PlanarData) -> list[EstimatorResult]:
         results = []
@@ -69,7 +78,7 @@ class PlanarPipeline(Pipeline):
                 est = make_planar_estimator(ecfg, self.cfg, snaps)
                 label = ecfg.name if len(data.sequences) == 1 else f"{ecfg.name} (seed {data.seeds[k]})"
                 with progress(seq.num_steps, label) as advance:
-                    r = est.run(seq, on_step=advance)
+                    r = run_estimator(est, seq, on_step=advance)
                 r.extra["estimator"] = ecfg.name
                 r.extra["run_index"] = k
                 if k > 0:
@@ -97,18 +106,23 @@ class PlanarPipeline(Pipeline):
         estimators: dict[str, Any] = {}
         nees_curves: dict[str, np.ndarray] = {}
         for name, rs in by_est.items():
-            per_run = [_run_metrics(r, data.sequences[r.extra["run_index"]], ref_run0) for r in rs]
+            per_run = [_run_metrics(r, data.sequences[r.extra["run_index"]].stamps_s,
+                                    data.truths[r.extra["run_index"]], ref_run0) for r in rs]
             for m, r in zip(per_run, rs):
                 m["graph_error"] = objective[id(r)]
             r0 = rs[0]
             entry: dict[str, Any] = {
                 "kind": r0.kind,
                 "runtime_s": float(np.mean([r.runtime_s for r in rs])),
+                "finish_s": float(np.mean([r.finish_s for r in rs])),
                 "step_ms": step_stats(np.concatenate([r.step_s for r in rs])),
                 "step_unit": r0.step_unit,
                 "final_pose": [float(v) for v in r0.poses[-1]],
                 "final_landmarks": {str(i): [float(v) for v in p] for i, p in sorted(r0.landmarks.items())},
             }
+            if "iteration_ms" in r0.extra:  # batch solvers: LM iterations inside finish, pooled over runs
+                entry["iteration_ms"] = step_stats(
+                    1e-3 * np.concatenate([np.asarray(r.extra["iteration_ms"], dtype=float) for r in rs]))
             for key in ("ate_rmse_m", "ate_rmse_aligned_m", "landmark_rmse_m", "nees_mean", "graph_error",
                         "landmark_rms_diff_to_reference_m", "pose_rms_diff_to_reference_m"):
                 vals = [m[key] for m in per_run if m.get(key) is not None]
@@ -129,18 +143,24 @@ class PlanarPipeline(Pipeline):
                           if k not in EXTRA_SKIP and k not in ("estimator", "run_index")})
             estimators[name] = entry
         self._nees_curves = nees_curves
+        t0 = data.truths[0]
         dataset = dict(s0.info)
+        dataset.update(t0.info)
         dataset.update({"name": s0.name, "steps": s0.num_steps, "landmarks": len(s0.landmark_ids),
-                        "ground_truth_poses": s0.gt_poses is not None,
-                        "ground_truth_landmarks": s0.gt_landmarks is not None,
+                        "ground_truth_poses": t0.poses is not None,
+                        "ground_truth_landmarks": t0.landmarks is not None,
                         "monte_carlo_runs": runs, "seeds": data.seeds,
                         "reference_estimator": reference})
         notes = [
             "EKF poses are filtered (each estimated from data up to its step); smoother poses are the "
             "final smoothed estimates of every step. NEES uses each estimator's own pose covariance in "
             "world-additive (x, y, theta) coordinates.",
-            "ate_rmse_m: no alignment (all estimators share the known initial pose as gauge); "
+            "ate_rmse_m: no alignment (all estimators share the known initial pose as gauge: "
+            f"{s0.info.get('initial_pose', 'the sequence initial pose')}); "
             "ate_rmse_aligned_m: SE(3) Umeyama alignment without scale (evo).",
+            "step_ms: one step call (predict + update; an iSAM2 update; the batch smoother's factor "
+            "bookkeeping) for every estimator; finish_s: the work done once at the end (batch LM solve, "
+            "marginals); iteration_ms: the batch LM's iterations inside finish.",
         ]
         notes.append("graph_error: the smoothing objective 1/2 sum ||r||^2_Sigma of the full factor graph "
                      "(same measurements, same noise) evaluated at each estimator's final poses and landmarks "
@@ -154,13 +174,13 @@ class PlanarPipeline(Pipeline):
     def plot(self, data: PlanarData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
         from app.planar import plots as planar_plots  # noqa: PLC0415 (matplotlib only when plotting)
 
-        s0 = data.sequences[0]
+        s0, t0 = data.sequences[0], data.truths[0]
         run0 = [r for r in results if r.extra["run_index"] == 0]
         plots = self.run_folder.plots_dir
-        self.run_folder.add_plot(planar_plots.plot_planar_overlay(s0, run0, plots / "overlay.png"),
+        self.run_folder.add_plot(planar_plots.plot_planar_overlay(s0, t0, run0, plots / "overlay.png"),
                                  "overlay", "Trajectories and landmark maps of every estimator "
-                                 "(95 % landmark ellipses)" + (" against ground truth" if s0.gt_poses is not None else ""))
-        err = planar_plots.plot_planar_errors(s0, run0, plots / "errors.png")
+                                 "(95 % landmark ellipses)" + (" against ground truth" if t0.poses is not None else ""))
+        err = planar_plots.plot_planar_errors(s0, t0, run0, plots / "errors.png")
         if err is not None:
             self.run_folder.add_plot(err, "errors", "Position and heading error vs step (first run)")
         runs = len(data.sequences)
@@ -175,17 +195,17 @@ class PlanarPipeline(Pipeline):
             frames = video_frame_indices(len(ekf.poses), out.video_stride, out.video_max_frames)
             with progress(len(frames), f"video {ekf.name}") as advance:
                 planar_plots.render_planar_video(
-                    s0, ekf, plots / f"frames_{ekf.name}", mp4, stride=out.video_stride,
+                    s0, t0, ekf, plots / f"frames_{ekf.name}", mp4, stride=out.video_stride,
                     max_frames=out.video_max_frames, fps=out.fps,
                     per_step_landmarks=ekf.landmark_history, on_frame=advance)
             self.run_folder.add_artifact_note(str(mp4.relative_to(self.run_folder.path)),
                                               f"{ekf.name}: state estimate with covariance ellipses per step (MP4; PNG frames beside it)")
 
     def ground_truth(self, data: PlanarData):
-        s0 = data.sequences[0]
-        if s0.gt_poses is None:
+        t0 = data.truths[0]
+        if t0.poses is None:
             return None
-        return s0.stamps_s, s0.gt_poses
+        return data.sequences[0].stamps_s, t0.poses
 
 
 def _reference_name(cfg: PlanarExperimentConfig, by_est: dict[str, list[EstimatorResult]],
@@ -199,10 +219,9 @@ def _reference_name(cfg: PlanarExperimentConfig, by_est: dict[str, list[Estimato
 
 def smoothing_graph(seq: PlanarSequence, cfg: PlanarExperimentConfig):
     """The full GTSAM smoothing graph of a sequence (the batch smoother's), its initial values, landmark ids."""
-    from app.planar.smoothers import PlanarGtsamBatch
+    from app.planar.smoothers import build_graph
 
-    probe = PlanarEstimatorConfig(name="objective", kind="gtsam_batch")
-    return PlanarGtsamBatch("objective", probe, cfg.noise).build(seq)
+    return build_graph(seq, cfg.noise)
 
 
 def smoothing_objective(graph_values_ids, r: EstimatorResult) -> float:
@@ -225,19 +244,22 @@ def _std(vals: list[float | None]) -> float | None:
     return float(np.std(v, ddof=1)) if len(v) > 1 else None
 
 
-def _run_metrics(r: EstimatorResult, seq: PlanarSequence, ref: EstimatorResult | None) -> dict[str, Any]:
+def _run_metrics(r: EstimatorResult, stamps_s: np.ndarray, truth: PlanarGroundTruth,
+                 ref: EstimatorResult | None) -> dict[str, Any]:
+    """Per-run figures: errors against the ground truth (poses at the sequence's ``stamps_s``) and
+    agreement with the reference smoother."""
     m: dict[str, Any] = {"seed_run": r.extra["run_index"], "runtime_s": r.runtime_s}
-    if seq.gt_poses is not None:
-        m["ate_rmse_m"] = ate(r.stamps_s, r.poses, seq.stamps_s, seq.gt_poses, align="none")["rmse_m"]
-        m["ate_rmse_aligned_m"] = ate(r.stamps_s, r.poses, seq.stamps_s, seq.gt_poses, align="se3")["rmse_m"]
+    if truth.poses is not None:
+        m["ate_rmse_m"] = ate(r.stamps_s, r.poses, stamps_s, truth.poses, align="none")["rmse_m"]
+        m["ate_rmse_aligned_m"] = ate(r.stamps_s, r.poses, stamps_s, truth.poses, align="se3")["rmse_m"]
         if r.pose_covs is not None and np.all(np.isfinite(r.pose_covs[1:])):
-            curve = planar_pose_nees(r.poses[1:], seq.gt_poses[1:], r.pose_covs[1:])
+            curve = planar_pose_nees(r.poses[1:], truth.poses[1:], r.pose_covs[1:])
             m["nees_mean"] = float(np.mean(curve))
             m["_nees_curve"] = curve
-    if seq.gt_landmarks:
-        common = [i for i in r.landmarks if i in seq.gt_landmarks]
+    if truth.landmarks:
+        common = [i for i in r.landmarks if i in truth.landmarks]
         if common:
-            d = np.array([r.landmarks[i] - seq.gt_landmarks[i] for i in common])
+            d = np.array([r.landmarks[i] - truth.landmarks[i] for i in common])
             m["landmark_rmse_m"] = float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
     if ref is not None and ref is not r and ref.extra["run_index"] == r.extra["run_index"]:
         common = [i for i in r.landmarks if i in ref.landmarks]

@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 from scipy.stats import chi2
 
 from app.core.figures import new_figure
-from app.planar.sequence import PlanarSequence
+from app.planar.sequence import PlanarGroundTruth, PlanarSequence
 from app.core.estimator import EstimatorResult
 from app.core.consistency import nees_band
 from factors.planar import wrap_angle
@@ -49,7 +49,7 @@ _MARGIN_FRAC = 0.05
 LandmarkHistory = Sequence[Mapping[int, tuple[np.ndarray, np.ndarray | None]]]
 
 
-# ------------------------------------------------------------------------------------------ helpers
+# ------------------------------------------------------- ellipses, frame selection, plot bounds
 def ellipse_points(mean: np.ndarray, cov: np.ndarray, nsigma: float, num: int = _ELLIPSE_POINTS) -> np.ndarray:
     """(num, 2) points of the ellipse ``{p : (p - mean)^T cov^-1 (p - mean) = nsigma^2}``.
 
@@ -125,17 +125,19 @@ def _landmark_array(lms: Mapping[int, np.ndarray]) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------ static figures
 def plot_planar_overlay(
-    sequence: PlanarSequence, results: Sequence[EstimatorResult], path: PathLike
+    sequence: PlanarSequence, truth: PlanarGroundTruth | None, results: Sequence[EstimatorResult],
+    path: PathLike
 ) -> pathlib.Path:
     """Trajectories of every estimator (+ ground truth), estimated landmarks with 95 % ellipses (+ true
     landmarks), equal aspect, metres."""
+    truth = truth or PlanarGroundTruth()
     fig = new_figure((7.5, 7.0), _STATIC_DPI)
     ax = fig.add_subplot(1, 1, 1)
-    if sequence.gt_poses is not None:
-        ax.plot(sequence.gt_poses[:, 0], sequence.gt_poses[:, 1], color="k", lw=1.4, ls="--",
+    if truth.poses is not None:
+        ax.plot(truth.poses[:, 0], truth.poses[:, 1], color="k", lw=1.4, ls="--",
                 label="ground truth")
-    if sequence.gt_landmarks:
-        gt = _landmark_array(sequence.gt_landmarks)
+    if truth.landmarks:
+        gt = _landmark_array(truth.landmarks)
         ax.plot(gt[:, 0], gt[:, 1], ls="none", marker="*", ms=11, mfc="none", mec="k",
                 label="true landmarks")
     for k, res in enumerate(results):
@@ -161,14 +163,15 @@ def plot_planar_overlay(
 
 
 def plot_planar_errors(
-    sequence: PlanarSequence, results: Sequence[EstimatorResult], path: PathLike
+    sequence: PlanarSequence, truth: PlanarGroundTruth | None, results: Sequence[EstimatorResult],
+    path: PathLike
 ) -> pathlib.Path | None:
     """Position error ``|p_est - p_gt|`` and heading error ``wrap(theta_est - theta_gt)`` vs step for
     every estimator, with the estimator's own 95 % heading bound where it has pose covariances.
-    Returns None (and writes nothing) when the sequence has no ground-truth poses."""
-    if sequence.gt_poses is None:
+    Returns None (and writes nothing) when there are no ground-truth poses."""
+    if truth is None or truth.poses is None:
         return None
-    gt = sequence.gt_poses
+    gt = truth.poses
     fig = new_figure((8.0, 6.0), _STATIC_DPI)
     ax_p = fig.add_subplot(2, 1, 1)
     ax_h = fig.add_subplot(2, 1, 2, sharex=ax_p)
@@ -246,6 +249,7 @@ def _seen_by_step(sequence: PlanarSequence) -> list[set[int]]:
 
 def render_planar_video(
     sequence: PlanarSequence,
+    truth: PlanarGroundTruth | None,
     result: EstimatorResult,
     frames_dir: PathLike,
     mp4_path: PathLike,
@@ -279,14 +283,15 @@ def render_planar_video(
     mp4.parent.mkdir(parents=True, exist_ok=True)
     seen = _seen_by_step(sequence)
     poses = np.asarray(result.poses, dtype=float)
-    gt_poses = sequence.gt_poses
+    truth = truth or PlanarGroundTruth()
+    gt_poses = truth.poses
 
     # Static extent: everything that can appear in any frame.
     extent_sets: list[np.ndarray] = [poses[:, :2]]
     if gt_poses is not None:
         extent_sets.append(gt_poses[:, :2])
-    if sequence.gt_landmarks:
-        extent_sets.append(_landmark_array(sequence.gt_landmarks))
+    if truth.landmarks:
+        extent_sets.append(_landmark_array(truth.landmarks))
     if result.landmarks:
         extent_sets.append(_landmark_array(result.landmarks))
     if per_step_landmarks is not None:
@@ -303,8 +308,8 @@ def render_planar_video(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.grid(True, alpha=0.3)
-    if sequence.gt_landmarks:
-        gt = _landmark_array(sequence.gt_landmarks)
+    if truth.landmarks:
+        gt = _landmark_array(truth.landmarks)
         ax.plot(gt[:, 0], gt[:, 1], ls="none", marker="*", ms=10, mfc="none", mec="k", label="true landmarks")
     (gt_line,) = ax.plot([], [], color="k", lw=1.0, ls="--", label="ground truth")
     (traj_line,) = ax.plot([], [], color="C0", lw=1.2, label=f"{result.name} trajectory")

@@ -19,6 +19,11 @@ world-additive ``(x, y, theta)`` convention with ``J = blkdiag(R(theta), 1)`` so
 with like. Point2 marginals are world-frame already. ``marginals``: ``"all"`` every pose,
 ``"final"`` only the last pose (the other rows of ``pose_covs`` are NaN), ``"none"`` no covariances;
 landmark covariances are computed for ``"all"`` and ``"final"``.
+
+Both follow the estimator protocol (``start`` / ``step`` / ``finish``, timed by
+:func:`app.core.estimator.run_estimator`): iSAM2 updates in ``step``; the batch smoother only adds the
+step's factors in ``step`` and solves in ``finish``, timing its LM iterations itself into
+``extra["iteration_ms"]`` (the pipeline reports them as their own ``iteration_ms``, never as steps).
 """
 from __future__ import annotations
 
@@ -29,9 +34,9 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
 
-from app.planar.config import PlanarEstimatorConfig, PlanarNoiseConfig
-from app.planar.sequence import PlanarSequence
-from app.core.estimator import Estimator, EstimatorResult, StepCallback
+from app.planar.config import GtsamBatchEstimatorConfig, GtsamIsam2EstimatorConfig, PlanarNoiseConfig
+from app.planar.sequence import PlanarSequence, PlanarStep
+from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from factors import noise
 from factors.planar import (
     as_control,
@@ -50,9 +55,7 @@ def _vec(p: gtsam.Pose2) -> np.ndarray:
     return np.array([p.x(), p.y(), p.theta()])
 
 
-def _check_step(sequence: PlanarSequence, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    step = sequence.steps[k]
-    where = f"{sequence.name} step {k}"
+def _check_step(step: PlanarStep, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     u = as_control(step.odometry, f"{where}: odometry")
     z = np.asarray(step.z, dtype=float)
     ids = np.asarray(step.landmark_ids)
@@ -90,13 +93,14 @@ def _measurement_factors(
         graph.add(gtsam.BearingRangeFactor2D(X(i), L(lid), gtsam.Rot2(brg), rng, model))
 
 
-def _add_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, sequence: PlanarSequence, k: int,
+def _add_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, step: PlanarStep, k: int, where: str,
               previous: gtsam.Pose2, models: "_Models", seen: set[int]) -> gtsam.Pose2:
     """Factors and initial values of step k: odometry X(k)->X(k+1), its measurements, new landmarks.
 
     ``previous`` is the current estimate of X(k); returns the guess for X(k+1). ``seen`` is updated.
+    ``where`` names the step in errors.
     """
-    u, z, ids = _check_step(sequence, k)
+    u, z, ids = _check_step(step, where)
     rel = _pose2(odometry_to_relative_pose(u))
     guess = previous.compose(rel)
     graph.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), rel, models.odometry(guess.theta())))
@@ -129,85 +133,112 @@ def _result_landmarks(estimate: gtsam.Values, lm_ids: list[int]) -> dict[int, np
     return {lid: np.asarray(estimate.atPoint2(L(lid)), dtype=float).copy() for lid in lm_ids}
 
 
-def _check_kind(cfg: PlanarEstimatorConfig, kind: str, cls: str) -> None:
+def _check_kind(cfg: GtsamBatchEstimatorConfig | GtsamIsam2EstimatorConfig, kind: str, cls: str) -> None:
     if cfg.kind != kind:
         raise ValueError(f"{cls} needs an estimator config of kind {kind!r}, got {cfg.kind!r}")
 
 
+class _GraphBuilder:
+    """The smoothing graph grown step by step: the gauge prior on X(0) at the sequence's initial pose,
+    then per step its odometry factor, measurement factors and new initial values."""
+
+    def __init__(self, noise_cfg: PlanarNoiseConfig, sequence: PlanarSequence) -> None:
+        self.models = _Models(noise_cfg)
+        self.name = sequence.name
+        x0 = as_pose(sequence.initial_pose, f"{sequence.name}: initial pose")
+        self.x0 = x0
+        self.graph = gtsam.NonlinearFactorGraph()
+        self.values = gtsam.Values()
+        self.graph.add(gtsam.PriorFactorPose2(X(0), _pose2(x0), noise.gtsam_prior_noise(noise_cfg, x0[2])))
+        self.values.insert(X(0), _pose2(x0))
+        self.seen: set[int] = set()
+        self.num_steps = 0
+
+    def add(self, k: int, frame: PlanarStep, previous: gtsam.Pose2) -> gtsam.Pose2:
+        """Step k's factors and values, X(k+1) guessed from ``previous`` (the estimate of X(k))."""
+        guess = _add_step(self.graph, self.values, frame, k, f"{self.name} step {k}", previous, self.models,
+                          self.seen)
+        self.num_steps = k + 1
+        return guess
+
+
+def build_graph(sequence: PlanarSequence, noise_cfg: PlanarNoiseConfig
+                ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[int]]:
+    """The full smoothing graph of a sequence, its dead-reckoning initial values and the landmark ids
+    (what the batch smoother solves; evaluation scores every estimator's result on it)."""
+    b = _GraphBuilder(noise_cfg, sequence)
+    pose = _pose2(b.x0)
+    for k, frame in enumerate(sequence):
+        pose = b.add(k, frame, pose)
+    return b.graph, b.values, sorted(b.seen)
+
+
 class PlanarGtsamBatch(Estimator):
-    """Batch Levenberg–Marquardt over the whole graph. Kind ``"gtsam_batch"``; one step = one LM
-    iteration (``step_unit="lm_iteration"``)."""
+    """Batch Levenberg–Marquardt over the whole graph. Kind ``"gtsam_batch"``.
+
+    ``step`` adds one step's factors and dead-reckoning initial values (bookkeeping, timed as
+    ``step_s`` like every estimator's step); ``finish`` runs the optional iSAM2 init pass, the LM
+    iterations (each timed into ``extra["iteration_ms"]``) and the marginals.
+    ``cfg.init``: ``"dead_reckoning"`` (chained odometry + first observations) or ``"isam2"`` (start LM
+    from an iSAM2 pass over the same steps: LM from dead reckoning stalls in a local minimum on long
+    loopy runs such as Victoria Park); the pass is timed in ``extra["init_s"]``."""
 
     kind = "gtsam_batch"
 
-    def __init__(
-        self,
-        name: str,
-        cfg: PlanarEstimatorConfig,
-        noise_cfg: PlanarNoiseConfig,
-        init_from: str = "dead_reckoning",
-    ) -> None:
-        """``init_from``: ``"dead_reckoning"`` (default; chained odometry + first observations) or
-        ``"isam2"`` (start LM from an iSAM2 pass over the same graph: LM from dead reckoning stalls in
-        a local minimum on long loopy runs such as Victoria Park). The iSAM2 pass is timed in
-        ``extra["init_s"]`` and included in ``runtime_s``, not in ``step_s``."""
+    def __init__(self, name: str, cfg: GtsamBatchEstimatorConfig, noise_cfg: PlanarNoiseConfig) -> None:
         super().__init__(name)
         _check_kind(cfg, self.kind, type(self).__name__)
-        if init_from not in ("dead_reckoning", "isam2"):
-            raise ValueError(f"init_from must be 'dead_reckoning' or 'isam2', got {init_from!r}")
         self.cfg = cfg
         self.noise_cfg = noise_cfg
-        self.init_from = init_from
 
-    def build(self, sequence: PlanarSequence) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, list[int]]:
-        """The factor graph, the initial values (dead reckoning + first observations), landmark ids."""
-        models = _Models(self.noise_cfg)
-        x0 = as_pose(sequence.initial_pose, f"{sequence.name}: initial pose")
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        graph.add(gtsam.PriorFactorPose2(X(0), _pose2(x0), noise.gtsam_prior_noise(self.noise_cfg, x0[2])))
-        pose = _pose2(x0)
-        values.insert(X(0), pose)
-        seen: set[int] = set()
-        for k in range(sequence.num_steps):
-            pose = _add_step(graph, values, sequence, k, pose, models, seen)
-        return graph, values, sorted(seen)
+    def start(self, sequence: PlanarSequence) -> None:
+        self._builder = _GraphBuilder(self.noise_cfg, sequence)
+        self._pose = _pose2(self._builder.x0)
+        self._sequence = sequence  # measurements only: replayed by the iSAM2 init pass
+        self._stamps_s = np.asarray(sequence.stamps_s, dtype=float)
 
-    def run(self, sequence: PlanarSequence, on_step: StepCallback | None = None) -> EstimatorResult:
-        t_start = time.perf_counter()
-        graph, initial, lm_ids = self.build(sequence)
+    def step(self, k: int, frame: PlanarStep) -> None:
+        self._pose = self._builder.add(k, frame, self._pose)
+
+    def _isam2_initial_values(self) -> gtsam.Values:
+        """Initial values from an iSAM2 pass over the same steps (marginals skipped)."""
+        isam_cfg = GtsamIsam2EstimatorConfig(name=f"{self.name}_init", kind="gtsam_isam2", marginals="none",
+                                             relinearize_threshold=self.cfg.init_threshold)
+        seed = run_estimator(PlanarGtsamISAM2(isam_cfg.name, isam_cfg, self.noise_cfg), self._sequence)
+        initial = gtsam.Values()
+        for i, pose in enumerate(seed.poses):
+            initial.insert(X(i), _pose2(pose))
+        for lid, pt in seed.landmarks.items():
+            initial.insert(L(lid), np.asarray(pt, dtype=float))
+        return initial
+
+    def finish(self) -> EstimatorResult:
+        b = self._builder
+        graph, initial, lm_ids = b.graph, b.values, sorted(b.seen)
         init_s = 0.0
-        if self.init_from == "isam2":
+        if self.cfg.init == "isam2":
             t_init = time.perf_counter()
-            isam_cfg = self.cfg.model_copy(update={"kind": "gtsam_isam2", "marginals": "none"})
-            seed = PlanarGtsamISAM2(f"{self.name}_init", isam_cfg, self.noise_cfg).run(sequence)
-            initial = gtsam.Values()
-            for i, pose in enumerate(seed.poses):
-                initial.insert(X(i), _pose2(pose))
-            for lid, pt in seed.landmarks.items():
-                initial.insert(L(lid), np.asarray(pt, dtype=float))
+            initial = self._isam2_initial_values()
             init_s = time.perf_counter() - t_init
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.max_iterations)
         params.setRelativeErrorTol(self.cfg.relative_error_tol)
         optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
         initial_error = optimizer.error()
-        step_s: list[float] = []
+        iteration_ms: list[float] = []
         converged = False
         prev = initial_error
         for _ in range(self.cfg.max_iterations):
             t0 = time.perf_counter()
             optimizer.iterate()
-            step_s.append(time.perf_counter() - t0)
-            if on_step is not None:
-                on_step()
+            iteration_ms.append(1e3 * (time.perf_counter() - t0))
             new = optimizer.error()
             if gtsam.checkConvergence(params, prev, new):
                 converged = True
                 break
             prev = new
         estimate = optimizer.values()
-        n_poses = sequence.num_steps + 1
+        n_poses = b.num_steps + 1
         poses = np.array([_vec(estimate.atPose2(X(i))) for i in range(n_poses)])
         t_marg = time.perf_counter()
         if self.cfg.marginals != "none":
@@ -221,76 +252,70 @@ class PlanarGtsamBatch(Estimator):
         return EstimatorResult(
             name=self.name,
             kind=self.kind,
-            stamps_s=np.asarray(sequence.stamps_s, dtype=float),
+            stamps_s=self._stamps_s,
             poses=poses,
-            step_s=np.asarray(step_s),
-            runtime_s=time.perf_counter() - t_start,
             pose_covs=pose_covs,
             landmarks=_result_landmarks(estimate, lm_ids),
             landmark_covs=lm_covs,
-            step_unit="lm_iteration",
+            step_unit="step",
             extra={
                 "iterations": int(optimizer.iterations()),
+                "iteration_ms": iteration_ms,
                 "converged": converged,
                 "initial_error": float(initial_error),
                 "final_error": float(optimizer.error()),
                 "num_factors": int(graph.size()),
                 "num_landmarks": len(lm_ids),
                 "marginals_s": marginals_s,
-                "init_from": self.init_from,
+                "init_from": self.cfg.init,
                 "init_s": init_s,
             },
         )
 
 
 class PlanarGtsamISAM2(Estimator):
-    """iSAM2, one ``update`` per time step with that step's new factors and values. Kind
+    """iSAM2, one ``update`` per time step (in ``step``) with that step's new factors and values. Kind
     ``"gtsam_isam2"``. ``poses`` is the final smoothed trajectory; ``extra["online_poses"]`` holds the
     at-the-time estimate of pose k right after update k (index 0 = the initial pose)."""
 
     kind = "gtsam_isam2"
 
-    def __init__(self, name: str, cfg: PlanarEstimatorConfig, noise_cfg: PlanarNoiseConfig) -> None:
+    def __init__(self, name: str, cfg: GtsamIsam2EstimatorConfig, noise_cfg: PlanarNoiseConfig) -> None:
         super().__init__(name)
         _check_kind(cfg, self.kind, type(self).__name__)
         self.cfg = cfg
         self.noise_cfg = noise_cfg
 
-    def run(self, sequence: PlanarSequence, on_step: StepCallback | None = None) -> EstimatorResult:
-        t_start = time.perf_counter()
-        models = _Models(self.noise_cfg)
+    def start(self, sequence: PlanarSequence) -> None:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.cfg.relinearize_threshold)
-        isam = gtsam.ISAM2(params)
-        x0 = as_pose(sequence.initial_pose, f"{sequence.name}: initial pose")
-        n = sequence.num_steps
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        graph.add(gtsam.PriorFactorPose2(X(0), _pose2(x0), noise.gtsam_prior_noise(self.noise_cfg, x0[2])))
-        values.insert(X(0), _pose2(x0))
-        current = _pose2(x0)
-        online = [x0.copy()]
-        seen: set[int] = set()
-        step_s = np.empty(n)
-        for k in range(n):
-            t0 = time.perf_counter()
-            _add_step(graph, values, sequence, k, current, models, seen)
-            try:
-                isam.update(graph, values)
-            except RuntimeError as err:
-                # e.g. gtsam's IndeterminantLinearSystemException: name the step, keep the cause
-                raise RuntimeError(f"{sequence.name} step {k}: iSAM2 update failed: {err}") from err
-            current = isam.calculateEstimatePose2(X(k + 1))
-            graph = gtsam.NonlinearFactorGraph()
-            values = gtsam.Values()
-            step_s[k] = time.perf_counter() - t0
-            online.append(_vec(current))
-            if on_step is not None:
-                on_step()
+        self._isam = gtsam.ISAM2(params)
+        # the builder's graph / values hold the factors not yet handed to iSAM2 (the prior at first)
+        self._builder = _GraphBuilder(self.noise_cfg, sequence)
+        self._current = _pose2(self._builder.x0)
+        self._online = [self._builder.x0.copy()]
+        self._stamps_s = np.asarray(sequence.stamps_s, dtype=float)
+
+    def step(self, k: int, frame: PlanarStep) -> None:
+        b = self._builder
+        b.add(k, frame, self._current)
+        try:
+            self._isam.update(b.graph, b.values)
+        except RuntimeError as err:
+            # e.g. gtsam's IndeterminantLinearSystemException: name the step, keep the cause
+            raise RuntimeError(f"{b.name} step {k}: iSAM2 update failed: {err}") from err
+        self._current = self._isam.calculateEstimatePose2(X(k + 1))
+        b.graph = gtsam.NonlinearFactorGraph()
+        b.values = gtsam.Values()
+        self._online.append(_vec(self._current))
+
+    def finish(self) -> EstimatorResult:
+        b, isam = self._builder, self._isam
+        n = b.num_steps
         if n == 0:
-            isam.update(graph, values)
+            isam.update(b.graph, b.values)
         estimate = isam.calculateEstimate()
-        lm_ids = sorted(seen)
+        lm_ids = sorted(b.seen)
         poses = np.array([_vec(estimate.atPose2(X(i))) for i in range(n + 1)])
         t_marg = time.perf_counter()
         pose_covs, lm_covs = _marginals_into_result(
@@ -300,16 +325,14 @@ class PlanarGtsamISAM2(Estimator):
         return EstimatorResult(
             name=self.name,
             kind=self.kind,
-            stamps_s=np.asarray(sequence.stamps_s, dtype=float),
+            stamps_s=self._stamps_s,
             poses=poses,
-            step_s=step_s,
-            runtime_s=time.perf_counter() - t_start,
             pose_covs=pose_covs,
             landmarks=_result_landmarks(estimate, lm_ids),
             landmark_covs=lm_covs,
             step_unit="step",
             extra={
-                "online_poses": np.array(online).tolist(),
+                "online_poses": np.array(self._online).tolist(),
                 "final_error": float(isam.getFactorsUnsafe().error(estimate)),
                 "num_landmarks": len(lm_ids),
                 "marginals_s": marginals_s,
