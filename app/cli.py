@@ -14,8 +14,10 @@ from typing import Annotated, Any, Optional
 
 import typer
 
+from app.config_schema import choice_enum
 from app.core.errors import SlamlabError
 from app.core.paths import DATA_ROOT_ENV, resolve_data_root
+from app.experiment import DEFAULT_FAMILY, FAMILY_CONFIGS
 
 
 # Sub-command modules; each exposes ``register(app: typer.Typer) -> None``.
@@ -74,30 +76,60 @@ def report(
 
 
 def list_() -> None:
-    """List experiment configs, dataset kinds and estimator kinds."""
-    from app.experiment import FAMILY_CONFIGS
-    from app.experiment import CATALOGUE
+    """List experiment configs and, per family, the dataset and estimator kinds its schema accepts."""
+    from app.experiment import catalogue
 
     typer.echo("experiments (configs/):")
     for p in sorted(CONFIG_DIR.glob("*.yaml")):
         typer.echo(f"  {p.name}")
     for family in FAMILY_CONFIGS:
-        cat = CATALOGUE.get(family, {})
+        cat = catalogue(family)
         typer.echo(f"family {family}:")
-        typer.echo(f"  datasets:   {', '.join(cat.get('datasets', []))}")
-        typer.echo(f"  estimators: {', '.join(cat.get('estimators', []))}")
+        typer.echo(f"  datasets:   {', '.join(cat['datasets'])}")
+        typer.echo(f"  estimators: {', '.join(cat['estimators'])}")
+
+
+Family = choice_enum("Family", list(FAMILY_CONFIGS))
 
 
 def dump_config(
     config: Annotated[Optional[Path], typer.Argument(help="Experiment YAML (default: the built-in default).")] = None,
-    family: Annotated[str, typer.Option("--family", help="Family of the default config.")] = "planar",
+    family: Annotated[Optional[Family], typer.Option(
+        "--family", help=f"Family of the built-in default (default: {DEFAULT_FAMILY}).")] = None,
     set_: SetOpt = None,
 ) -> None:
     """Print the resolved config (defaults filled in, overrides applied)."""
     from app.experiment import config_to_yaml, load_config
 
-    cfg = load_config(config, set_ or [], family=None if config is not None else family)
+    if config is not None and family is not None:
+        raise SlamlabError("give a config file or --family, not both (the file's 'family' key picks its family)")
+    cfg = load_config(config, set_ or [], family=None if config is not None else (
+        family.value if family is not None else DEFAULT_FAMILY))
     typer.echo(config_to_yaml(cfg), nl=False)
+
+
+def schema(
+    family: Annotated[Optional[Family], typer.Option(
+        "--family", help="One family's schema (default: a schema any family's file validates against).")] = None,
+    out: Annotated[Optional[Path], typer.Option(
+        "--out", help="Write the schema to this file (an existing file is moved aside with --force).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing --out (the old file is moved "
+                                        "aside, never deleted).")] = False,
+) -> None:
+    """Write the JSON Schema of experiment YAML files, for editors to validate and complete them
+    (e.g. '# yaml-language-server: $schema=slamlab.schema.json' at the top of a YAML file)."""
+    import json
+
+    from app.experiment import experiment_json_schema
+
+    text = json.dumps(experiment_json_schema(None if family is None else family.value), indent=2) + "\n"
+    if out is None:
+        typer.echo(text, nl=False)
+        return
+    from app.core.output_guard import prepare_output_file
+
+    prepare_output_file(out, force=force).write_text(text)
+    typer.echo(f"wrote {out}")
 
 
 def _version_callback(value: bool) -> None:
@@ -135,6 +167,7 @@ def make_app() -> typer.Typer:
     app.command()(report)
     app.command("list")(list_)
     app.command("dump-config")(dump_config)
+    app.command()(schema)
     for mod in COMMAND_MODULES:
         importlib.import_module(mod).register(app)
     return app

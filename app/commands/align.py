@@ -8,7 +8,13 @@ from typing import Annotated, Any, Optional
 import numpy as np
 import typer
 
+from app.config_schema import choice_enum, field_choices
 from app.core.errors import ConfigError
+from app.rgbd.frontend.alignment import DirectAlignmentConfig
+from app.rgbd.tum import CAMERAS
+
+Robust = choice_enum("Robust", field_choices(DirectAlignmentConfig, "robust"))
+CAMERA_HELP = f"TUM camera ({' | '.join(CAMERAS)}; no undistortion) or 'fx,fy,cx,cy' in px."
 
 
 def align_files(
@@ -21,7 +27,7 @@ def align_files(
     :class:`~app.rgbd.frontend.alignment.AlignmentResult`.
     """
     from app.rgbd.tum import camera_from_name, read_color, read_depth_raw, rgb_to_gray
-    from app.rgbd.frontend.alignment import DirectAlignmentConfig, align
+    from app.rgbd.frontend.alignment import align
     from app.rgbd.frontend.pyramid import build_pyramid
 
     if depth_scale <= 0:
@@ -75,7 +81,7 @@ def register(app: typer.Typer) -> None:
         rgb: Annotated[Path, typer.Option("--rgb", help="Colour image.")],
         depth: Annotated[Path, typer.Option("--depth", help="16-bit depth PNG.")],
         out: Annotated[Path, typer.Option("--out", help="PNG to write.")],
-        camera: Annotated[str, typer.Option("--camera", help="fr1|fr2|fr3 or fx,fy,cx,cy [px].")] = "fr1",
+        camera: Annotated[str, typer.Option("--camera", help=CAMERA_HELP)] = "fr1",
         depth_scale: Annotated[float, typer.Option("--depth-scale", help="Depth units per metre.")] = 5000.0,
         levels: Annotated[int, typer.Option("--levels", min=1, max=8)] = 5,
     ) -> None:
@@ -89,21 +95,20 @@ def register(app: typer.Typer) -> None:
         ref_depth: Annotated[Path, typer.Option("--ref-depth", help="Reference 16-bit depth PNG.")],
         target_rgb: Annotated[Path, typer.Option("--target-rgb", help="Target colour image.")],
         target_depth: Annotated[Path, typer.Option("--target-depth", help="Target 16-bit depth PNG.")],
-        camera: Annotated[str, typer.Option("--camera", help="fr1|fr2|fr3 or fx,fy,cx,cy [px].")] = "fr1",
+        camera: Annotated[str, typer.Option("--camera", help=CAMERA_HELP)] = "fr1",
         depth_scale: Annotated[float, typer.Option("--depth-scale", help="Depth units per metre.")] = 5000.0,
         finest_level: Annotated[int, typer.Option("--finest-level", help="0 = full resolution, 1 = half, ...")] = 1,
-        robust: Annotated[str, typer.Option("--robust", help="none|huber|student_t")] = "student_t",
+        robust: Annotated[Robust, typer.Option("--robust", help="Robust weights of the residuals.")] = Robust(
+            DirectAlignmentConfig.model_fields["robust"].default),
         depth_term: Annotated[bool, typer.Option("--depth-term/--no-depth-term")] = False,
         out: Annotated[Optional[Path], typer.Option("--out", help="Write the result as JSON here.")] = None,
     ) -> None:
-        """Align a reference RGB-D frame to a target frame; prints xi = [v; w] with T = exp(xi^) mapping
+        """Align a reference RGB-D frame to a target frame; prints xi = (v, w) with T = exp(xi^) mapping
         reference-camera points into the target camera."""
         from pydantic import ValidationError
 
-        from app.rgbd.frontend.alignment import DirectAlignmentConfig
-
         try:
-            cfg = DirectAlignmentConfig(finest_level=finest_level, robust=robust, depth_term=depth_term)
+            cfg = DirectAlignmentConfig(finest_level=finest_level, robust=robust.value, depth_term=depth_term)
         except ValidationError as exc:
             raise ConfigError(f"align options: {exc.errors()[0]['msg']}") from None
         res = align_files(ref_rgb, ref_depth, target_rgb, target_depth, camera, depth_scale, cfg)

@@ -7,6 +7,13 @@ from typing import Annotated, Optional
 
 import typer
 
+from app.config_schema import choice_enum, field_choices
+from app.rgbd.backend.optimise import SOLVERS, PGOConfig
+
+Solver = choice_enum("Solver", SOLVERS)
+RobustKernel = choice_enum("RobustKernel", field_choices(PGOConfig, "robust_kernel"))
+RobustOn = choice_enum("RobustOn", field_choices(PGOConfig, "robust_on"))
+
 
 def register(app: typer.Typer) -> None:
     @app.command()
@@ -14,28 +21,28 @@ def register(app: typer.Typer) -> None:
         graph_file: Annotated[str, typer.Argument(
             help="Pose graph (g2o VERTEX_SE3:QUAT/EDGE_SE3:QUAT or GTSAM EDGE3), or gtsam:NAME "
                  "for a file shipped with gtsam (e.g. gtsam:sphere2500.txt).")],
-        solver: Annotated[str, typer.Option("--solver", help="gauss-newton | gtsam-lm | gtsam-isam2")] = "gauss-newton",
+        solver: Annotated[Solver, typer.Option("--solver", help="Pose-graph solver.")] = Solver(
+            PGOConfig.model_fields["solver"].default),
         out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: results/<time>_pgo).")] = None,
         max_iterations: Annotated[Optional[int], typer.Option("--max-iterations")] = None,
-        robust: Annotated[str, typer.Option("--robust", help="none | huber | cauchy")] = "none",
+        robust: Annotated[RobustKernel, typer.Option("--robust", help="Robust kernel on the edges.")] = RobustKernel("none"),
         robust_threshold: Annotated[float, typer.Option("--robust-threshold", help="Kernel width, Mahalanobis units.")] = 1.345,
-        robust_on: Annotated[str, typer.Option("--robust-on", help="loops (edges with |j - i| > 1) | all")] = "all",
+        robust_on: Annotated[RobustOn, typer.Option("--robust-on", help="Edges the kernel applies to: loops "
+                                                    "(edges with |j - i| > 1) or all.")] = RobustOn("all"),
         force: Annotated[bool, typer.Option("--force", help="Reuse a non-empty --out (old one moved aside).")] = False,
     ) -> None:
         """Optimise GRAPH_FILE; write optimised.g2o, metrics.json (initial/final error = GTSAM's
         graph.error of the between factors, iterations, runtime_s, solver) and iterations.json."""
         from pydantic import ValidationError
 
-        from app.rgbd.backend.optimise import SOLVERS, PGOConfig, optimise_pose_graph
+        from app.rgbd.backend.optimise import optimise_pose_graph
         from app.rgbd.backend.graph import read_graph, resolve_graph_path, write_g2o
         from app.core.errors import ConfigError
         from app.core.run_folder import prepare_output_dir
 
-        if solver not in SOLVERS:
-            raise ConfigError(f"--solver: unknown solver {solver!r} (choose {', '.join(SOLVERS)})")
         try:
-            cfg = PGOConfig(solver=solver, robust_kernel=robust, robust_threshold=robust_threshold,
-                            robust_on=robust_on)
+            cfg = PGOConfig(solver=solver.value, robust_kernel=robust.value, robust_threshold=robust_threshold,
+                            robust_on=robust_on.value)
             if max_iterations is not None:
                 cfg.gauss_newton.max_iterations = max_iterations
                 cfg.gtsam_lm.max_iterations = max_iterations
@@ -49,8 +56,8 @@ def register(app: typer.Typer) -> None:
         opt.poses = res.poses
         write_g2o(opt, out_dir / "optimised.g2o")
         metrics = res.metrics() | {"graph_file": str(path), "poses": len(graph.poses),
-                                   "edges": len(graph.edges), "robust_kernel": robust}
+                                   "edges": len(graph.edges), "robust_kernel": robust.value}
         (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
         (out_dir / "iterations.json").write_text(json.dumps(res.log, indent=1) + "\n")
-        typer.echo(f"{solver}: error {res.initial_error:.6g} -> {res.final_error:.6g} in "
+        typer.echo(f"{solver.value}: error {res.initial_error:.6g} -> {res.final_error:.6g} in "
                    f"{res.iterations} iterations, {res.runtime_s:.2f} s; wrote {out_dir}")

@@ -6,7 +6,12 @@ from typing import Annotated, Optional
 
 import typer
 
+from app.config_schema import choice_enum
 from app.core.errors import ConfigError
+from app.rgbd.tum import CAMERAS
+
+# app.rgbd.render (RenderConfig) is imported by the command itself: it loads open3d (0.7 s)
+Camera = choice_enum("Camera", list(CAMERAS))
 
 
 def load_render_config(config: Path | None, overrides: dict) -> "RenderConfig":  # noqa: F821
@@ -23,7 +28,7 @@ def load_render_config(config: Path | None, overrides: dict) -> "RenderConfig": 
     try:
         return RenderConfig.model_validate(raw)
     except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, str(config or "render options"))) from None
+        raise ConfigError(format_validation_error(exc, str(config or "render options"), RenderConfig)) from None
 
 
 def register(app: typer.Typer) -> None:
@@ -31,10 +36,11 @@ def register(app: typer.Typer) -> None:
     def render(
         trajectory: Annotated[Path, typer.Option("--trajectory", help="TUM trajectory (camera-to-world).")],
         out: Annotated[Path, typer.Option("--out", help="Output sequence folder.")],
-        camera: Annotated[Optional[str], typer.Option("--camera", help="fr1|fr2|fr3 intrinsics.")] = None,
+        camera: Annotated[Optional[Camera], typer.Option(
+            "--camera", help="Intrinsics of this TUM Kinect (default: the render config's).")] = None,
         fps: Annotated[Optional[float], typer.Option("--fps")] = None,
-        start: Annotated[Optional[float], typer.Option("--start", help="Offset from the first pose [s].")] = None,
-        duration: Annotated[Optional[float], typer.Option("--duration", help="Length [s] (default: all).")] = None,
+        start: Annotated[Optional[float], typer.Option("--start", help="Offset from the first pose (s).")] = None,
+        duration: Annotated[Optional[float], typer.Option("--duration", help="Length in s (default: all).")] = None,
         seed: Annotated[Optional[int], typer.Option("--seed")] = None,
         width: Annotated[Optional[int], typer.Option("--width")] = None,
         height: Annotated[Optional[int], typer.Option("--height")] = None,
@@ -46,7 +52,8 @@ def register(app: typer.Typer) -> None:
         from app.core.progress import progress
         from app.rgbd.render import frame_stamps, render_sequence
 
-        cfg = load_render_config(config, dict(camera=camera, fps=fps, start_s=start, duration_s=duration,
+        cfg = load_render_config(config, dict(camera=None if camera is None else camera.value, fps=fps,
+                                              start_s=start, duration_s=duration,
                                               seed=seed, width=width, height=height))
         if out.exists() and any(out.iterdir()) and not force:
             raise ConfigError(f"{out}: output folder is not empty (use --force)")

@@ -6,13 +6,19 @@ from typing import Annotated, Optional
 
 import typer
 
+from app.config_schema import choice_enum
+from app.sweep.executor import DaskExecutor, LocalExecutor
+
+Executor = choice_enum("Executor", [LocalExecutor.name, DaskExecutor.name])
+
 
 def register(app: typer.Typer) -> None:
     @app.command()
     def sweep(
         sweep_file: Annotated[Path, typer.Argument(help="Sweep YAML (base config + matrix).")],
         out: Annotated[Path, typer.Option("--out", help="Sweep folder; re-run the same command to resume.")],
-        executor: Annotated[str, typer.Option("--executor", help="local (process per run) | dask.")] = "local",
+        executor: Annotated[Executor, typer.Option(
+            "--executor", help="local: a process per run; dask: a dask cluster.")] = Executor(LocalExecutor.name),
         scheduler: Annotated[Optional[str], typer.Option(
             "--scheduler", help="Dask scheduler address (tcp://host:8786); default: a LocalCluster.")] = None,
         workers: Annotated[int, typer.Option("--workers", help="Parallel runs (LocalCluster workers for dask).")] = 2,
@@ -25,7 +31,7 @@ def register(app: typer.Typer) -> None:
         from app.sweep.runner import SweepInterrupted, run_sweep
 
         try:
-            result = run_sweep(sweep_file, out, executor=executor, workers=workers, scheduler=scheduler,
+            result = run_sweep(sweep_file, out, executor=executor.value, workers=workers, scheduler=scheduler,
                                data_root=data_root, overrides=set_ or [], log=lambda m: typer.echo(m, err=True))
         except SweepInterrupted as exc:
             typer.echo(f"slamlab: {exc}", err=True)
