@@ -16,16 +16,17 @@ import pandas as pd
 import pytest
 import yaml
 from conftest import unavailable
-from scipy import stats
 
 from app.sweep.report import CONFIDENCE, render_sweep_report
 from app.sweep.runner import run_sweep
 
 REPO = Path(__file__).resolve().parent.parent
 LAPTOP_W, LAPTOP_H = 1366, 768          # a common laptop screen
-PAGE_LOAD_S = 60                        # generous: the machine is shared
-MIN_SCREENSHOT_BYTES = 20_000           # a rendered page with plots is far larger than an empty PNG
+PAGE_LOAD_S = 60                        # generous: a 2-core machine running other tests is slow
 MIN_PIXEL_STD = 10.0                    # grey-level std of a blank/solid page is ~0
+# Student-t 97.5 % point with 2 degrees of freedom (3 seeds), from the t table: the 95 % interval's half-width
+# is T_975_DF2 * s / sqrt(3)
+T_975_DF2 = 4.302652729911275
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
                   "--disable-dev-shm-usage"]
@@ -61,21 +62,24 @@ def test_export_round_trips_and_differences_match_direct_computation(sweep_repor
     pd.testing.assert_series_equal(csv["ate_rmse_m"], parquet["ate_rmse_m"], check_exact=False)
     diff = pd.read_csv(report_dir / "differences.csv")
     assert len(diff) == 2
+    assert CONFIDENCE == 0.95  # T_975_DF2 is the 95 % two-sided point
     for _, row in diff.iterrows():
         cell = parquet[parquet["noise.meas_var"] == row["noise.meas_var"]]
         f = cell[cell["estimator"] == "ekf"].set_index("seed")["ate_rmse_m"]
         s = cell[cell["estimator"] == "gtsam_batch"].set_index("seed")["ate_rmse_m"]
         d = (f - s.loc[f.index]).to_numpy()
-        lo, hi = stats.t.interval(CONFIDENCE, len(d) - 1, loc=d.mean(), scale=stats.sem(d))
+        half = T_975_DF2 * np.sqrt(np.sum((d - d.mean()) ** 2) / (len(d) - 1)) / np.sqrt(len(d))
         assert row["n"] == 3
         assert row["mean_diff"] == pytest.approx(d.mean(), rel=1e-9)
-        assert (row["ci_low"], row["ci_high"]) == pytest.approx((lo, hi), rel=1e-9)
+        assert (row["ci_low"], row["ci_high"]) == pytest.approx((d.mean() - half, d.mean() + half), rel=1e-9)
+        assert row["filter_better"] == int(np.sum(d < 0))
     summary = pd.read_csv(report_dir / "summary.csv")
-    ekf = parquet[parquet["estimator"] == "ekf"].groupby("noise.meas_var")["ate_rmse_m"]
     got = summary[summary["estimator"] == "ekf"].set_index("noise.meas_var")
-    for key, vals in ekf:
-        assert got.loc[key, "ate_rmse_m.median"] == pytest.approx(vals.median())
-        assert got.loc[key, "ate_rmse_m.std"] == pytest.approx(vals.std(ddof=1))
+    for key in got.index:
+        vals = np.sort(parquet[(parquet["estimator"] == "ekf") & (parquet["noise.meas_var"] == key)]["ate_rmse_m"])
+        assert len(vals) == 3 and got.loc[key, "ate_rmse_m.count"] == 3
+        assert got.loc[key, "ate_rmse_m.median"] == pytest.approx(vals[1])  # the middle of three
+        assert got.loc[key, "ate_rmse_m.std"] == pytest.approx(np.sqrt(np.sum((vals - vals.mean()) ** 2) / 2))
 
 
 def _chromium() -> tuple[str, str]:
@@ -128,26 +132,37 @@ def _inspect(html_path: Path, tmp_path: Path) -> tuple[dict, list[dict], bytes]:
     return state, console, base64.b64decode(shot["data"])
 
 
-def _assert_renders_well(state: dict, console: list[dict], png: bytes, tmp_path: Path, min_images: int) -> None:
+def _render_problems(state: dict, console: list[dict], png: bytes, min_images: int) -> set[str]:
+    """What is wrong with a rendered page, by name (empty: it renders well)."""
     from PIL import Image
 
-    assert console == [], console
-    assert state["images"] >= min_images and state["broken"] == [] and state["external"] == []
-    assert state["uncaptioned"] == 0
-    assert state["overflowX"] <= 0, "page scrolls sideways on a laptop screen"
-    out = tmp_path / "report.png"
-    out.write_bytes(png)
-    assert out.stat().st_size > MIN_SCREENSHOT_BYTES
+    problems = set()
+    if console:
+        problems.add("console")
+    if state["images"] < min_images:
+        problems.add("too_few_images")
+    if state["broken"]:
+        problems.add("broken")
+    if state["external"]:
+        problems.add("external")
+    if state["uncaptioned"]:
+        problems.add("uncaptioned")
+    if state["overflowX"] > 0:  # the page scrolls sideways on a laptop screen
+        problems.add("overflow")
     img = Image.open(io.BytesIO(png)).convert("L")
-    assert state["clientWidth"] <= img.size[0] <= state["innerWidth"]  # the viewport, less any scrollbar
-    assert img.size[1] >= min(state["height"], LAPTOP_H)
-    assert float(np.asarray(img, dtype=float).std()) > MIN_PIXEL_STD
+    if not state["clientWidth"] <= img.size[0] <= state["innerWidth"]:  # the viewport, less any scrollbar
+        problems.add("screenshot_width")
+    if img.size[1] < min(state["height"], LAPTOP_H):
+        problems.add("screenshot_height")
+    if float(np.asarray(img, dtype=float).std()) <= MIN_PIXEL_STD:
+        problems.add("blank")
+    return problems
 
 
 def test_report_renders_in_headless_chromium(sweep_report: tuple[Path, Path], tmp_path: Path) -> None:
     _, html_path = sweep_report
     state, console, png = _inspect(html_path, tmp_path)
-    _assert_renders_well(state, console, png, tmp_path, min_images=3)
+    assert _render_problems(state, console, png, min_images=3) == set(), (state, console)
     assert state["firstH2"] == "Headline" and state["firstIsTable"] == "TABLE"  # headline table before any plot
 
 
@@ -162,11 +177,11 @@ def test_run_report_renders_in_headless_chromium(tmp_path: Path) -> None:
     (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
     assert main(["run", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "run")]) == 0
     state, console, png = _inspect(tmp_path / "run" / "report.html", tmp_path)
-    _assert_renders_well(state, console, png, tmp_path, min_images=2)
+    assert _render_problems(state, console, png, min_images=2) == set(), (state, console)
 
 
 def test_browser_checks_catch_a_broken_page(tmp_path: Path) -> None:
-    """The checks above can fail: a page with a corrupt embedded image, a linked (not embedded) image, an
+    """The checks can fail: a page with a corrupt embedded image, a linked (not embedded) image, an
     uncaptioned figure, a table wider than the screen and a script error is flagged on every count."""
     tiny_png = base64.b64encode(_png_bytes()).decode()
     page = tmp_path / "broken.html"
@@ -176,12 +191,22 @@ def test_browser_checks_catch_a_broken_page(tmp_path: Path) -> None:
 <figure><img alt="corrupt" src="data:image/png;base64,iVBORw0KGgoAAAANSUhEUgAAAAEAAAAB"></figure>
 <img alt="linked" src="plots/missing.png">
 <script>undefinedFunctionCall();</script></body></html>""")
-    state, console, _ = _inspect(page, tmp_path)
+    state, console, png = _inspect(page, tmp_path)
     assert any("undefinedFunctionCall" in e["message"] for e in console), console
     assert set(state["broken"]) == {"corrupt", "linked"}
     assert len(state["external"]) == 1 and state["external"][0].endswith("plots/missing.png")
     assert state["uncaptioned"] == 1
-    assert state["overflowX"] > 0
+    # three images where four are asked for; the full-page screenshot is as wide as the overflowing table
+    assert _render_problems(state, console, png, min_images=4) == {
+        "console", "too_few_images", "broken", "external", "uncaptioned", "overflow", "screenshot_width"}
+
+
+def test_browser_checks_catch_a_blank_page(tmp_path: Path) -> None:
+    """An empty page passes every structural check and is caught by the screenshot's pixel contrast alone."""
+    page = tmp_path / "blank.html"
+    page.write_text('<!doctype html><html><head><meta charset="utf-8"><title>blank</title></head><body></body></html>')
+    state, console, png = _inspect(page, tmp_path)
+    assert _render_problems(state, console, png, min_images=0) == {"blank"}
 
 
 def _png_bytes() -> bytes:

@@ -20,10 +20,10 @@ from app.sweep.spec import expand
 
 REPO = Path(__file__).resolve().parent.parent
 BASE = REPO / "configs" / "planar_sim.yaml"
-# a run is ~1 s on an idle core; the machine is shared, so waits are generous
+# a run is ~1 s on an idle core; the waits allow for both cores being busy with other tests
 RUN_WAIT_S = 120.0
 POLL_S = 0.01
-HANG_TIMEOUT_S = 10.0  # the endless run is killed after this; a tiny run takes < 2 s (~5 s on a loaded box)
+HANG_TIMEOUT_S = 10.0  # the endless run is killed after this; a tiny run takes < 2 s (~5 s with both cores busy)
 ENDLESS_STEPS = 50_000
 TINY_STEPS = 20
 TINY = {"monte_carlo.runs": 1, "output.video": False}
@@ -267,8 +267,10 @@ def test_interrupt_in_process_keeps_finished_runs(tmp_path: Path, monkeypatch: p
     with pytest.raises(SweepInterrupted):
         run_sweep(path, out, workers=1)
     rows = rows_by_id(out)
-    assert sum(r["status"] == "ok" for r in rows.values()) >= 1
-    assert {r["status"] for r in rows.values()} <= {"ok", "pending"}
+    first, second, third = (r.id for r in expand(path).runs)  # one slot: they run in this order
+    assert rows[first]["status"] == "ok" and rows[first]["attempts"] == 1
+    assert rows[second]["status"] in ("ok", "pending")  # running when interrupted: kept if it finished meanwhile
+    assert rows[third]["status"] == "pending" and rows[third]["attempts"] == 0  # never started
     assert_consistent(out)
 
 
@@ -288,9 +290,6 @@ def test_dask_local_cluster_runs_a_four_run_sweep(tmp_path: Path) -> None:
 def test_run_process_limits_numba_threads(numba_first):
     """A sweep's run process uses at most compute_threads numba threads (cores split between worker slots),
     whether or not the fork server had already imported numba."""
-    import subprocess
-    import sys
-
     code = ("import numba; " if numba_first else "") + (
         "from app.sweep.child import limit_compute_threads; limit_compute_threads(1); "
         "import numba; print(numba.get_num_threads())")
