@@ -63,7 +63,8 @@ def limit_compute_threads(n: int | None) -> None:
     """At most ``n`` threads for numba's parallel kernels in this run process (None: numba's default, one per
     core). The sweep's parallelism is across runs: with several runs on a 2-core machine, kernels that
     each start one thread per core oversubscribe it, and their barriers then wait for descheduled threads
-    (a direct-VO run took 246 s instead of 19 s beside two other jobs). BLAS is limited per run already."""
+    (two 7-Scenes VO runs at once with 2 threads each took 70 s each, with 1 thread each 7.6 s; docs/sweeps.md).
+    BLAS is limited per run already."""
     if not n:
         return
     if "numba" in sys.modules:  # preloaded by the fork server: set the number of threads used from now on
