@@ -84,9 +84,10 @@ def _preint_drift(rule: str) -> float:
                                accel_bias_rw_density=0.0, gyro_bias_rw_density=0.0, outlier_prob=0.0))
     b = _Builder(seq, ViGraphParams(imu_integration=rule), True)
     g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    b.initial(g, v)
+    frames = list(seq)
+    b.initial(frames[0], g, v)
     for k in range(1, seq.num_frames):
-        T = b.motion(k, None, g, v)
+        T = b.motion(k, frames[k], None, g, v)
     return float(np.linalg.norm(T[:3, 3] - seq.gt_T_w_i[-1][:3, 3]))
 
 

@@ -39,15 +39,14 @@ New landmarks are added by EKF state augmentation (triangulation with the pose c
 """
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 from scipy.stats import chi2
 
-from app.vislam.data.ece276a import VISequence
-from app.core.estimator import Estimator, EstimatorResult, StepCallback
+from app.core.estimator import Estimator, EstimatorResult
+from app.vislam.data.sequence import ViFrame, VISequence, first_features
 from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_so3
 from factors.stereo import (
     dpi_dq,
@@ -97,10 +96,6 @@ def motion_covariance(tau_s: float, p: ViEkfParams) -> np.ndarray:
     return np.diag(np.r_[np.full(3, (tau_s * p.sigma_v_mps) ** 2), np.full(3, (tau_s * p.sigma_w_radps) ** 2)])
 
 
-def twist(seq: VISequence, t: int) -> np.ndarray:
-    return np.r_[seq.linear_velocity_mps[t], seq.angular_velocity_radps[t]]
-
-
 def predict(T_w_i: np.ndarray, P_pose_cols: np.ndarray, u: np.ndarray, tau_s: float, W: np.ndarray):
     """One prediction. ``P_pose_cols``: the joint covariance (D, D) whose first 6 rows/cols are the pose;
     modified in place. Returns the new T_w_i."""
@@ -122,39 +117,43 @@ def _epipolar_ok(z: np.ndarray, p: ViEkfParams) -> np.ndarray:
     return (np.abs(z[:, 1] - z[:, 3]) <= p.max_epipolar_px) & (z[:, 0] - z[:, 2] > 0)
 
 
-def _valid_for_init(seq: VISequence, z: np.ndarray, p: ViEkfParams) -> np.ndarray:
+def _valid_for_init(calib, z: np.ndarray, p: ViEkfParams) -> np.ndarray:
     disp = z[:, 0] - z[:, 2]
     ok = disp >= p.min_disparity_px
-    depth = np.where(ok, seq.calib.fx_px * seq.calib.baseline_m / np.maximum(disp, 1e-9), np.inf)
+    depth = np.where(ok, calib.fx_px * calib.baseline_m / np.maximum(disp, 1e-9), np.inf)
     return ok & (depth <= p.max_depth_m)
 
 
 class DeadReckoning(Estimator):
+    """Integrated body velocities: the EKF's prediction only (report error form)."""
+
     kind = "ekf_dead_reckoning"
 
     def __init__(self, name: str, params: ViEkfParams) -> None:
         super().__init__(name)
         self.p = params
 
-    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
-        t0 = time.perf_counter()
-        n = seq.num_frames
-        poses = np.zeros((n, 4, 4))
-        covs = np.zeros((n, 6, 6))
-        steps = np.zeros(n)
-        T = seq.T_w_i0.copy()
-        P = _initial_cov(self.p)
-        poses[0], covs[0] = T, P
-        for t in range(1, n):
-            ts = time.perf_counter()
-            tau = seq.stamps_s[t] - seq.stamps_s[t - 1]
-            T = predict(T, P, twist(seq, t - 1), tau, motion_covariance(tau, self.p))
-            poses[t], covs[t] = T, P
-            steps[t] = time.perf_counter() - ts
-            if on_step:
-                on_step()
-        return EstimatorResult(self.name, self.kind, seq.stamps_s.copy(), poses, steps,
-                               time.perf_counter() - t0, pose_covs=covs, step_unit="frame")
+    def start(self, seq: VISequence) -> None:
+        self.T_w_i = seq.T_w_i0.copy()
+        self.P = _initial_cov(self.p)
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._covs: list[np.ndarray] = []
+        self._t_prev = 0.0
+        self._u_prev = np.zeros(6)
+
+    def step(self, k: int, frame: ViFrame) -> None:
+        if k > 0:
+            tau = frame.stamp_s - self._t_prev
+            self.T_w_i = predict(self.T_w_i, self.P, self._u_prev, tau, motion_covariance(tau, self.p))
+        self._stamps.append(frame.stamp_s)
+        self._poses.append(self.T_w_i.copy())
+        self._covs.append(self.P.copy())
+        self._t_prev, self._u_prev = frame.stamp_s, frame.twist
+
+    def finish(self) -> EstimatorResult:
+        return EstimatorResult(self.name, self.kind, np.array(self._stamps), np.array(self._poses),
+                               pose_covs=np.array(self._covs), step_unit="frame")
 
 
 class VisualMapping(Estimator):
@@ -168,66 +167,70 @@ class VisualMapping(Estimator):
         super().__init__(name)
         self.p = params
 
-    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
-        t0 = time.perf_counter()
-        dr = DeadReckoning("dr", self.p).run(seq)
+    def start(self, seq: VISequence) -> None:
+        self.dr = DeadReckoning("dead_reckoning", self.p)
+        self.dr.start(seq)
+        self.calib, self.T_c_i, self.T_i_c = seq.calib, seq.T_c_i, seq.T_i_c
         p = self.p
-        K_s = seq.calib.K_s
-        V = p.sigma_px**2 * np.eye(4)
-        gate = chi2.ppf(p.gate_probability, 4) if p.gate_probability < 1 else np.inf
-        M = seq.num_landmarks
-        mean = np.full((M, 3), np.nan)
-        cov = np.zeros((M, 3, 3))
-        steps = np.zeros(seq.num_frames)
-        rejected = 0
-        for t in range(seq.num_frames):
-            ts = time.perf_counter()
-            ids, z = seq.obs_ids[t], seq.obs_z[t]
-            T_w_i = dr.poses[t]
-            T_c_w = seq.T_c_i @ inv_se3(T_w_i)
-            known = ~np.isnan(mean[ids, 0])
-            # update existing landmarks (batched 3x3 EKF)
-            ku = ids[known]
-            if len(ku):
-                zu = z[known]
-                q = homogeneous(mean[ku]) @ T_c_w.T
-                front = q[:, 2] > 0
-                ku, zu, q = ku[front], zu[front], q[front]
-                H = K_s @ dpi_dq(q) @ T_c_w[:, :3]
-                r = zu - pi(q) @ K_s.T
-                Pm = cov[ku]
-                S = H @ Pm @ H.transpose(0, 2, 1) + V
-                Sinv = np.linalg.inv(S)
-                d2 = np.einsum("ni,nij,nj->n", r, Sinv, r)
-                ok = d2 < gate
-                rejected += int((~ok).sum())
-                ku, H, r, Pm, Sinv = ku[ok], H[ok], r[ok], Pm[ok], Sinv[ok]
-                Kg = Pm @ H.transpose(0, 2, 1) @ Sinv
-                mean[ku] += np.einsum("nij,nj->ni", Kg, r)
-                cov[ku] = (np.eye(3) - Kg @ H) @ Pm
-            # initialise new ones by triangulation
-            kn, zn = ids[~known], z[~known]
-            valid = _valid_for_init(seq, zn, p)
-            kn, zn = kn[valid], zn[valid]
-            if len(kn):
-                m_w, G = landmark_from_stereo(seq.calib, T_w_i @ seq.T_i_c, zn)
-                mean[kn] = m_w
-                cov[kn] = G @ V @ G.transpose(0, 2, 1) + p.landmark_sigma_floor_m**2 * np.eye(3)
-            steps[t] = time.perf_counter() - ts
-            if on_step:
-                on_step()
+        self.V = p.sigma_px**2 * np.eye(4)
+        self.gate = chi2.ppf(p.gate_probability, 4) if p.gate_probability < 1 else np.inf
+        self.mean = np.full((seq.num_landmarks, 3), np.nan)
+        self.cov = np.zeros((seq.num_landmarks, 3, 3))
+        self.rejected = 0
+
+    def step(self, k: int, frame: ViFrame) -> None:
+        self.dr.step(k, frame)
+        p, mean, cov, V = self.p, self.mean, self.cov, self.V
+        K_s = self.calib.K_s
+        ids, z = frame.obs_ids, frame.obs_z
+        T_w_i = self.dr.T_w_i
+        T_c_w = self.T_c_i @ inv_se3(T_w_i)
+        known = ~np.isnan(mean[ids, 0])
+        # update existing landmarks (batched 3x3 EKF)
+        ku = ids[known]
+        if len(ku):
+            zu = z[known]
+            q = homogeneous(mean[ku]) @ T_c_w.T
+            front = q[:, 2] > 0
+            ku, zu, q = ku[front], zu[front], q[front]
+            H = K_s @ dpi_dq(q) @ T_c_w[:, :3]
+            r = zu - pi(q) @ K_s.T
+            Pm = cov[ku]
+            S = H @ Pm @ H.transpose(0, 2, 1) + V
+            Sinv = np.linalg.inv(S)
+            d2 = np.einsum("ni,nij,nj->n", r, Sinv, r)
+            ok = d2 < self.gate
+            self.rejected += int((~ok).sum())
+            ku, H, r, Pm, Sinv = ku[ok], H[ok], r[ok], Pm[ok], Sinv[ok]
+            Kg = Pm @ H.transpose(0, 2, 1) @ Sinv
+            mean[ku] += np.einsum("nij,nj->ni", Kg, r)
+            cov[ku] = (np.eye(3) - Kg @ H) @ Pm
+        # initialise new ones by triangulation
+        kn, zn = ids[~known], z[~known]
+        valid = _valid_for_init(self.calib, zn, p)
+        kn, zn = kn[valid], zn[valid]
+        if len(kn):
+            m_w, G = landmark_from_stereo(self.calib, T_w_i @ self.T_i_c, zn)
+            mean[kn] = m_w
+            cov[kn] = G @ V @ G.transpose(0, 2, 1) + p.landmark_sigma_floor_m**2 * np.eye(3)
+
+    def finish(self) -> EstimatorResult:
+        dr = self.dr.finish()
+        mean, cov = self.mean, self.cov
         seen = np.nonzero(~np.isnan(mean[:, 0]))[0]
         return EstimatorResult(
-            self.name, self.kind, seq.stamps_s.copy(), dr.poses, steps, time.perf_counter() - t0,
-            pose_covs=dr.pose_covs,
+            self.name, self.kind, dr.stamps_s, dr.poses, pose_covs=dr.pose_covs,
             landmarks={int(j): mean[j] for j in seen}, landmark_covs={int(j): cov[j] for j in seen},
-            step_unit="frame", extra={"gated_observations": rejected, "landmarks_mapped": int(len(seen))},
+            step_unit="frame", extra={"gated_observations": self.rejected, "landmarks_mapped": int(len(seen))},
         )
 
 
 class ViSlamEkf(Estimator):
     """Joint pose + active-landmark EKF (see the module docstring for the marginalisation and the two
-    error parametrisations, ``pose_error = "invariant"`` (default) or ``"report"``)."""
+    error parametrisations, ``pose_error = "invariant"`` (default) or ``"report"``).
+
+    One ``step`` = :meth:`predict` (from the previous frame's twist), :meth:`update` with the active
+    landmarks observed now, marginalisation of landmarks out of view, augmentation with new ones."""
 
     kind = "ekf_vislam"
 
@@ -238,313 +241,339 @@ class ViSlamEkf(Estimator):
         if params.landmark_param not in LANDMARK_PARAMS:
             raise ValueError(f"landmark_param must be one of {LANDMARK_PARAMS}, got {params.landmark_param!r}")
         self.p = params
+        self.inv = params.pose_error == "invariant"
+        self.idp = params.landmark_param == "inverse_depth"
 
-    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
+    # ---------------------------------------------------------------- state
+    def start(self, seq: VISequence) -> None:
         p = self.p
-        inv = p.pose_error == "invariant"
-        idp = p.landmark_param == "inverse_depth"
-        t0 = time.perf_counter()
-        seq = seq.subsample_features(p.max_features_per_frame)
-        K_s = seq.calib.K_s
-        T_c_i, T_i_c = seq.T_c_i, seq.T_i_c
-        V1 = p.sigma_px**2
-        gate = chi2.ppf(p.gate_probability, 4) if p.gate_probability < 1 else np.inf
-        n = seq.num_frames
-        poses = np.zeros((n, 4, 4))
-        covs = np.zeros((n, 6, 6))
-        steps = np.zeros(n)
-        T_w_i = seq.T_w_i0.copy()
+        self.calib, self.K_s = seq.calib, seq.calib.K_s
+        self.T_c_i, self.T_i_c = seq.T_c_i, seq.T_i_c
+        self.V1 = p.sigma_px**2
+        self.gate = chi2.ppf(p.gate_probability, 4) if p.gate_probability < 1 else np.inf
+        self.gate3 = chi2.ppf(p.gate_probability, 3) if p.gate_probability < 1 else np.inf
+        self.T_w_i = seq.T_w_i0.copy()
         P = _initial_cov(p)  # body-frame prior; the invariant error is world-frame: Ad(T) P Ad(T)^T
-        if inv:
-            A0 = adjoint(T_w_i)
+        if self.inv:
+            A0 = adjoint(self.T_w_i)
             P = A0 @ P @ A0.T
-        act_ids = np.zeros(0, dtype=int)       # landmark id of each active slot
-        act_mean = np.zeros((0, 3))            # world point of each active landmark
-        act_y = np.zeros((0, 3))               # its state: = act_mean (cartesian) or [alpha, beta, rho]
-        act_Ra = np.zeros((0, 3, 3))           # inverse depth: anchor camera (world <- anchor)
-        act_ta = np.zeros((0, 3))
-        last_seen = np.zeros(0, dtype=int)
-        map_mean: dict[int, np.ndarray] = {}
-        map_cov: dict[int, np.ndarray] = {}
-        ever = np.zeros(seq.num_landmarks, dtype=bool)
-        stats = {"gated_observations": 0, "behind_camera": 0, "reinitialised": 0, "max_active": 0,
-                 "updates_used": 0, "init_rejected": 0, "epipolar_rejected": 0,
-                 "iekf_iterations": 0, "posterior_rejected": 0, "init_disagree": 0}
-        gate3 = chi2.ppf(p.gate_probability, 3) if p.gate_probability < 1 else np.inf
-        pend_frame = np.full(seq.num_landmarks, -2)      # delayed init: frame of the pending triangulation
-        pend_mean = np.zeros((seq.num_landmarks, 3))
-        pend_cov = np.zeros((seq.num_landmarks, 3, 3))
-        tau_last = 0.0
+        self.P = P
+        self.act_ids = np.zeros(0, dtype=int)       # landmark id of each active slot
+        self.act_mean = np.zeros((0, 3))            # world point of each active landmark
+        self.act_y = np.zeros((0, 3))               # its state: = act_mean (cartesian) or [alpha, beta, rho]
+        self.act_Ra = np.zeros((0, 3, 3))           # inverse depth: anchor camera (world <- anchor)
+        self.act_ta = np.zeros((0, 3))
+        self.last_seen = np.zeros(0, dtype=int)
+        self.map_mean: dict[int, np.ndarray] = {}
+        self.map_cov: dict[int, np.ndarray] = {}
+        M = seq.num_landmarks
+        self.ever = np.zeros(M, dtype=bool)
+        self.stats = {"gated_observations": 0, "behind_camera": 0, "reinitialised": 0, "max_active": 0,
+                      "updates_used": 0, "init_rejected": 0, "epipolar_rejected": 0,
+                      "iekf_iterations": 0, "posterior_rejected": 0, "init_disagree": 0}
+        self.pend_frame = np.full(M, -2)      # delayed init: frame of the pending triangulation
+        self.pend_mean = np.zeros((M, 3))
+        self.pend_cov = np.zeros((M, 3, 3))
+        self.tau_last = 0.0
+        self._t_prev = 0.0
+        self._u_prev = np.zeros(6)
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._covs: list[np.ndarray] = []
 
-        def jac_m(sl: np.ndarray) -> np.ndarray:
-            """(k,3,3) d m / d (landmark state error) of the slots: M (inverse depth) or I (cartesian)."""
+    def jac_m(self, sl: np.ndarray) -> np.ndarray:
+        """(k,3,3) d m / d (landmark state error) of the slots: M (inverse depth) or I (cartesian)."""
+        if self.idp:
+            return inverse_depth_jacobian(self.act_Ra[sl], self.act_y[sl])
+        return np.broadcast_to(np.eye(3), (len(sl), 3, 3))
+
+    def jac_m_inv(self, sl: np.ndarray) -> np.ndarray:
+        if self.idp:
+            return inverse_depth_jacobian_inv(self.act_Ra[sl], self.act_y[sl])
+        return np.broadcast_to(np.eye(3), (len(sl), 3, 3))
+
+    def world_landmark_cov(self, s: int, m: np.ndarray) -> np.ndarray:
+        P = self.P
+        c = 6 + 3 * s
+        M = self.jac_m(np.array([s]))[0]
+        Pmm = M @ P[c:c + 3, c:c + 3] @ M.T
+        if not self.inv:
+            return Pmm
+        # m_true = m + theta x m + M dy  ->  world error = [-hat3(m), M] [theta; dy]
+        J = -hat3(m)
+        Pth = P[3:6, 3:6]
+        Ptm = P[3:6, c:c + 3] @ M.T
+        return J @ Pth @ J.T + J @ Ptm + Ptm.T @ J.T + Pmm
+
+    def observe(self, T_w_i: np.ndarray, m: np.ndarray, M: np.ndarray, zz: np.ndarray, ok: np.ndarray):
+        """Jacobians (k,4,6), (k,4,3) wrt (pose error, landmark state error), residuals (k,4) and
+        valid mask (in front, and ``ok``) at (T_w_i, m); ``M`` = d m / d landmark state error."""
+        K_s, T_c_i = self.K_s, self.T_c_i
+        T_i_w = inv_se3(T_w_i)
+        p_i = homogeneous(m) @ T_i_w.T
+        q = p_i @ T_c_i.T
+        front = (q[:, 2] > 0) & ok
+        qs = np.where(front[:, None], q, 1.0)  # behind-camera rows are discarded by the caller
+        Kd = K_s @ dpi_dq(qs)
+        Hw = Kd @ (T_c_i @ T_i_w)[:, :3]       # d z / d m (world point)
+        if self.inv:
+            # p_i = T_i_w exp(-xi)(m + theta x m + M dy) ~ T_i_w (m + M dy - rho): no theta term
+            Hp = np.zeros((len(m), 4, 6))
+            Hp[:, :, :3] = -Hw
+        else:
+            Hp = Kd @ T_c_i @ odot_batch(p_i)  # the report's odot form
+        return Hp, Hw @ M, zz - pi(qs) @ K_s.T, front
+
+    def points(self, y: np.ndarray, Ra: np.ndarray, ta: np.ndarray) -> np.ndarray:
+        return inverse_depth_point(Ra, ta, y) if self.idp else y
+
+    def retract(self, T_w_i: np.ndarray, lm: tuple, dx: np.ndarray):
+        """Apply the error dx to (pose, landmarks); ``lm = (y, R_a, t_a)``."""
+        y, Ra, ta = lm
+        dy = dx[6:].reshape(-1, 3)
+        if not self.inv:  # T_i_w <- exp(dx) T_i_w; additive landmark state
+            return T_w_i @ inv_se3(exp_se3(dx[:6])), (y + dy, Ra, ta)
+        R = exp_so3(dx[3:6])
+        if self.idp:  # m <- exp(theta) m(y + dy): rotate the anchors about the world origin
+            return exp_se3(dx[:6]) @ T_w_i, (y + dy, R @ Ra, ta @ R.T)
+        # SE_{1+K}(3): T <- exp(xi) T, m <- exp(theta) m + J_l(theta) xi_m
+        return exp_se3(dx[:6]) @ T_w_i, (y @ R.T + dy @ left_jacobian_so3(dx[3:6]).T, Ra, ta)
+
+    # ---------------------------------------------------------------- one frame
+    def step(self, k: int, frame: ViFrame) -> None:
+        p = self.p
+        if k > 0:
+            tau = frame.stamp_s - self._t_prev
+            self.tau_last = tau
+            self.predict(tau, self._u_prev)
+        ids, z = first_features(frame, p.max_features_per_frame)
+        epi = _epipolar_ok(z, p)
+        self.stats["epipolar_rejected"] += int((~epi).sum())
+        ids, z = ids[epi], z[epi]
+        slot_of = {int(j): s for s, j in enumerate(self.act_ids)}
+        slots = np.array([slot_of.get(int(j), -1) for j in ids], dtype=int)
+        upd = slots >= 0
+        if upd.any():
+            self.update(slots[upd], z[upd])
+            self.last_seen[slots[upd]] = k
+        self.marginalise(k)
+        self.augment(k, ids[~upd], z[~upd])
+        self.stats["max_active"] = max(self.stats["max_active"], len(self.act_ids))
+        self._stamps.append(frame.stamp_s)
+        self._poses.append(self.T_w_i.copy())
+        if self.inv:  # report the body-frame covariance (same convention as the "report" error)
+            Ab = adjoint(inv_se3(self.T_w_i))
+            self._covs.append(Ab @ self.P[:6, :6] @ Ab.T)
+        else:
+            self._covs.append(self.P[:6, :6].copy())
+        self._t_prev, self._u_prev = frame.stamp_s, frame.twist
+
+    def predict(self, tau: float, u: np.ndarray) -> None:
+        W = motion_covariance(tau, self.p)
+        if self.inv:
+            # T' = T exp(tau (u - n)): the world-frame error is unchanged by the motion
+            # (A = I); the noise enters through Ad(T').
+            self.T_w_i = self.T_w_i @ exp_se3(tau * u)
+            Ad = adjoint(self.T_w_i)
+            Q = Ad @ W @ Ad.T  # world-frame increment eta of the pose error
+            # the landmark errors xi_m = m - m_hat - theta x m_hat absorb -eta_theta x m_hat:
+            # G = [I_6; 0, hat3(m_j)] (the SE_{1+K}(3) adjoint of the noise)
+            G = np.zeros((self.P.shape[0], 6))
+            G[:6] = np.eye(6)
+            # (inverse depth: M dy absorbs it, dy rows M^-1 hat3(m_j))
+            G[6:, 3:] = (self.jac_m_inv(np.arange(len(self.act_ids))) @ hat3_batch(self.act_mean)).reshape(-1, 3)
+            GQ = G @ Q
+            self.P += GQ @ G.T
+        else:
+            self.T_w_i = predict(self.T_w_i, self.P, u, tau, W)
+
+    def update(self, sl: np.ndarray, zu: np.ndarray) -> None:
+        """Joint update with the active landmarks in slots ``sl`` observed as ``zu`` (k, 4)."""
+        p, stats, idp = self.p, self.stats, self.idp
+        V1 = self.V1
+        P = self.P
+        Hp, Hl, r, front = self.observe(self.T_w_i, self.act_mean[sl], self.jac_m(sl), zu,
+                                        self.act_y[sl, 2] > MIN_INVERSE_DEPTH if idp else np.ones(len(sl), bool))
+        stats["behind_camera"] += int((~front).sum())
+        sl, zu, Hp, Hl, r = sl[front], zu[front], Hp[front], Hl[front], r[front]
+        cols = 6 + 3 * sl[:, None] + np.arange(3)     # (k,3)
+        # per-observation gate with the 4x4 marginal innovation covariance
+        Ppp = P[:6, :6]
+        Ppl = P[:6][:, cols].transpose(1, 0, 2)       # (k,6,3)
+        Pll = P[cols[:, :, None], cols[:, None, :]]   # (k,3,3)
+        Sj = (Hp @ Ppp @ Hp.transpose(0, 2, 1) + Hp @ Ppl @ Hl.transpose(0, 2, 1)
+              + Hl @ Ppl.transpose(0, 2, 1) @ Hp.transpose(0, 2, 1)
+              + Hl @ Pll @ Hl.transpose(0, 2, 1)) + V1 * np.eye(4)
+        d2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(Sj), r)
+        ok = d2 < self.gate
+        stats["gated_observations"] += int((~ok).sum())
+        sl, zu, Hp, Hl, r, cols = sl[ok], zu[ok], Hp[ok], Hl[ok], r[ok], cols[ok]
+        k = len(sl)
+        if not k:
+            return
+        stats["updates_used"] += k
+        D = P.shape[0]
+        T_prior, lm_prior = self.T_w_i, (self.act_y, self.act_Ra, self.act_ta)
+        dx = np.zeros(D)
+        it, cleaned = 0, False
+        while True:
+            # iterated EKF (Gauss-Newton on the MAP of this update): relinearise at the
+            # current iterate; dx_{i+1} = K_i (r_i + H_i dx_i), in the prior's error coordinates
+            Hp_s = Hp.reshape(4 * k, 6)
+            PHt = P[:, :6] @ Hp_s.T                                   # P H^T (D, 4k)
+            Pc = P[:, cols.reshape(-1)].reshape(D, k, 3)
+            PHt += np.einsum("dkj,kij->dki", Pc, Hl).reshape(D, 4 * k)
+            PHt_k = PHt.reshape(D, k, 4)
+            S = Hp_s @ PHt[:6]
+            rows = PHt_k[cols.reshape(-1)].reshape(k, 3, k, 4)       # rows of landmark j
+            S += np.einsum("aij,ajbl->aibl", Hl, rows).reshape(4 * k, 4 * k)
+            S = 0.5 * (S + S.T) + V1 * np.eye(4 * k)
+            cf = cho_factor(S, lower=True, check_finite=False)
+            Hdx = Hp @ dx[:6] + np.einsum("kij,kj->ki", Hl, dx[cols])
+            dx_new = PHt @ cho_solve(cf, (r + Hdx).reshape(-1), check_finite=False)
+            if not cleaned and p.posterior_check:
+                # second gate on the POSTERIOR residuals (pixel noise only): an outlier that
+                # passed the marginal gate because the pose was uncertain now stands out
+                # against the pose fixed by the other observations; drop it, redo the update
+                cleaned = True
+                rp = r - Hp @ dx_new[:6] - np.einsum("kij,kj->ki", Hl, dx_new[cols])
+                bad = np.einsum("ki,ki->k", rp, rp) / V1 > self.gate
+                if bad.any() and not bad.all():
+                    stats["posterior_rejected"] += int(bad.sum())
+                    keep = ~bad
+                    sl, zu, Hp, Hl, r, cols = sl[keep], zu[keep], Hp[keep], Hl[keep], r[keep], cols[keep]
+                    k = len(sl)
+                    continue
+            step = float(np.max(np.abs(dx_new - dx)))
+            dx = dx_new
+            it += 1
+            if it >= p.iterations or step < IEKF_STEP_TOL:
+                break
+            T_it, (y_it, Ra_it, ta_it) = self.retract(T_prior, lm_prior, dx)
+            y_s, Ra_s, ta_s = y_it[sl], Ra_it[sl], ta_it[sl]
+            M_s = (inverse_depth_jacobian(Ra_s, y_s) if idp
+                   else np.broadcast_to(np.eye(3), (len(sl), 3, 3)))
+            Hp2, Hl2, r2, front2 = self.observe(T_it, self.points(y_s, Ra_s, ta_s), M_s, zu,
+                                                y_s[:, 2] > MIN_INVERSE_DEPTH if idp
+                                                else np.ones(len(sl), bool))
+            if not front2.all():
+                break  # keep the last valid linearisation
+            Hp, Hl, r = Hp2, Hl2, r2
+            stats["iekf_iterations"] += 1
+        P -= PHt @ cho_solve(cf, PHt.T, check_finite=False)
+        self.P = 0.5 * (P + P.T)
+        self.T_w_i, (self.act_y, self.act_Ra, self.act_ta) = self.retract(T_prior, lm_prior, dx)
+        self.act_mean = self.points(self.act_y, self.act_Ra, self.act_ta)
+
+    def marginalise(self, k: int) -> None:
+        """Landmarks not seen for ``marginalize_after_frames`` frames leave the joint state (rows/cols of
+        the Gaussian dropped) and are frozen into the map."""
+        stale = k - self.last_seen >= self.p.marginalize_after_frames
+        if not stale.any():
+            return
+        for s in np.nonzero(stale)[0]:
+            j = int(self.act_ids[s])
+            self.map_mean[j] = self.act_mean[s].copy()
+            self.map_cov[j] = self.world_landmark_cov(s, self.act_mean[s])
+        keep = ~stale
+        idx = np.r_[np.arange(6), (6 + 3 * np.nonzero(keep)[0][:, None] + np.arange(3)).reshape(-1)]
+        self.P = self.P[np.ix_(idx, idx)]
+        self.act_ids, self.act_mean, self.last_seen = self.act_ids[keep], self.act_mean[keep], self.last_seen[keep]
+        self.act_y, self.act_Ra, self.act_ta = self.act_y[keep], self.act_Ra[keep], self.act_ta[keep]
+
+    def augment(self, k: int, kn: np.ndarray, zn: np.ndarray) -> None:
+        """EKF state augmentation with the new landmarks ``kn`` observed as ``zn`` (keeps the pose
+        correlation); with ``delayed_init`` only those whose previous-frame triangulation agrees."""
+        p, stats, idp, V1 = self.p, self.stats, self.idp, self.V1
+        K_s, T_c_i, T_i_c, T_w_i = self.K_s, self.T_c_i, self.T_i_c, self.T_w_i
+        valid = _valid_for_init(self.calib, zn, p)
+        stats["init_rejected"] += int((~valid).sum())
+        kn, zn = kn[valid], zn[valid]
+        if len(kn) and p.delayed_init:
+            # delayed initialisation: a landmark enters only when its triangulation now agrees with
+            # the one from the previous frame (Mahalanobis, both triangulation covariances plus one
+            # step of motion noise); this rejects tracks whose first observation is an outlier
+            m_now, G_now = landmark_from_stereo(self.calib, T_w_i @ T_i_c, zn)
+            C_now = V1 * (G_now @ G_now.transpose(0, 2, 1))
+            prev = self.pend_frame[kn] == k - 1
+            rng_m = np.linalg.norm(m_now - T_w_i[:3, 3], axis=1)
+            step_var = (self.tau_last * p.sigma_v_mps) ** 2 + (self.tau_last * p.sigma_w_radps * rng_m) ** 2
             if idp:
-                return inverse_depth_jacobian(act_Ra[sl], act_y[sl])
-            return np.broadcast_to(np.eye(3), (len(sl), 3, 3))
-
-        def jac_m_inv(sl: np.ndarray) -> np.ndarray:
-            if idp:
-                return inverse_depth_jacobian_inv(act_Ra[sl], act_y[sl])
-            return np.broadcast_to(np.eye(3), (len(sl), 3, 3))
-
-        def world_landmark_cov(P: np.ndarray, s: int, m: np.ndarray) -> np.ndarray:
-            c = 6 + 3 * s
-            M = jac_m(np.array([s]))[0]
-            Pmm = M @ P[c:c + 3, c:c + 3] @ M.T
-            if not inv:
-                return Pmm
-            # m_true = m + theta x m + M dy  ->  world error = [-hat3(m), M] [theta; dy]
-            J = -hat3(m)
-            Pth = P[3:6, 3:6]
-            Ptm = P[3:6, c:c + 3] @ M.T
-            return J @ Pth @ J.T + J @ Ptm + Ptm.T @ J.T + Pmm
-
-        def observe(T_w_i: np.ndarray, m: np.ndarray, M: np.ndarray, zz: np.ndarray, ok: np.ndarray):
-            """Jacobians (k,4,6), (k,4,3) wrt (pose error, landmark state error), residuals (k,4) and
-            valid mask (in front, and ``ok``) at (T_w_i, m); ``M`` = d m / d landmark state error."""
-            T_i_w = inv_se3(T_w_i)
-            p_i = homogeneous(m) @ T_i_w.T
-            q = p_i @ T_c_i.T
-            front = (q[:, 2] > 0) & ok
-            qs = np.where(front[:, None], q, 1.0)  # behind-camera rows are discarded by the caller
-            Kd = K_s @ dpi_dq(qs)
-            Hw = Kd @ (T_c_i @ T_i_w)[:, :3]       # d z / d m (world point)
-            if inv:
-                # p_i = T_i_w exp(-xi)(m + theta x m + M dy) ~ T_i_w (m + M dy - rho): no theta term
-                Hp = np.zeros((len(m), 4, 6))
-                Hp[:, :, :3] = -Hw
+                # in PIXELS: the current measurement vs the projection of the previous triangulation.
+                # The current z initialises the landmark; a gate on its Cartesian triangulation (skewed,
+                # its covariance grows with the measured depth) would favour too-far measurements
+                T_c_w = T_c_i @ inv_se3(T_w_i)
+                q = homogeneous(self.pend_mean[kn]) @ T_c_w.T
+                prev &= q[:, 2] > 0
+                qs = np.where(prev[:, None], q, 1.0)
+                Hz = K_s @ dpi_dq(qs) @ T_c_w[:, :3]
+                S = Hz @ (self.pend_cov[kn] + step_var[:, None, None] * np.eye(3)) @ Hz.transpose(0, 2, 1)
+                d = zn - pi(qs) @ K_s.T
+                d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + V1 * np.eye(4)), d)
+                agree = prev & (d2 < self.gate)
             else:
-                Hp = Kd @ T_c_i @ odot_batch(p_i)  # the report's odot form
-            return Hp, Hw @ M, zz - pi(qs) @ K_s.T, front
+                C = C_now + self.pend_cov[kn] + step_var[:, None, None] * np.eye(3)
+                d = m_now - self.pend_mean[kn]
+                d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(C), d)
+                agree = prev & (d2 < self.gate3)
+            stats["init_disagree"] += int((prev & ~agree).sum())
+            wait = ~agree
+            self.pend_frame[kn[wait]] = k
+            self.pend_mean[kn[wait]] = m_now[wait]
+            self.pend_cov[kn[wait]] = C_now[wait]
+            kn, zn = kn[agree], zn[agree]
+        if not len(kn):
+            return
+        stats["reinitialised"] += int(self.ever[kn].sum())
+        self.ever[kn] = True
+        T_w_c = T_w_i @ T_i_c
+        n = len(kn)
+        if idp:
+            # anchored at the current camera estimate: y is linear in z (exact Gaussian pixel part)
+            y_new, Jy = inverse_depth_from_stereo(self.calib, zn)
+            Ra_new = np.broadcast_to(T_w_c[:3, :3], (n, 3, 3)).copy()
+            ta_new = np.broadcast_to(T_w_c[:3, 3], (n, 3)).copy()
+            m_w = inverse_depth_point(Ra_new, ta_new, y_new)
+            Minv = inverse_depth_jacobian_inv(Ra_new, y_new)
+            Rz = np.broadcast_to(V1 * (Jy @ Jy.T), (n, 3, 3))
+        else:
+            m_w, Gz = landmark_from_stereo(self.calib, T_w_c, zn)
+            y_new, Ra_new, ta_new = m_w, np.zeros((n, 3, 3)), np.zeros((n, 3))
+            Minv = np.broadcast_to(np.eye(3), (n, 3, 3))
+            Rz = V1 * (Gz @ Gz.transpose(0, 2, 1))
+        if self.inv:
+            # m = exp(xi) T p ~ m_hat + theta x m_hat + rho  ->  M dy = rho (+ pixel noise)
+            Gx = np.zeros((n, 3, 6))
+            Gx[:, :, :3] = Minv
+        else:
+            p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
+            Gx = Minv @ landmark_pose_jacobian(T_w_i, p_i)
+        Gx = Gx.reshape(-1, 6)                                     # (3n,6)
+        P = self.P
+        D = P.shape[0]
+        cross = Gx @ P[:6, :]                                      # (3n,D)
+        Pmm = Gx @ P[:6, :6] @ Gx.T
+        # the floor is in metres: mapped into the landmark state coordinates by M^-1
+        Rz = Rz + p.landmark_sigma_floor_m**2 * Minv @ Minv.transpose(0, 2, 1)
+        for a in range(n):
+            Pmm[3 * a:3 * a + 3, 3 * a:3 * a + 3] += Rz[a]
+        Pn = np.empty((D + 3 * n, D + 3 * n))
+        Pn[:D, :D] = P
+        Pn[D:, :D] = cross
+        Pn[:D, D:] = cross.T
+        Pn[D:, D:] = Pmm
+        self.P = Pn
+        self.act_ids = np.r_[self.act_ids, kn]
+        self.act_mean = np.vstack([self.act_mean, m_w])
+        self.act_y = np.vstack([self.act_y, y_new])
+        self.act_Ra = np.concatenate([self.act_Ra, Ra_new])
+        self.act_ta = np.vstack([self.act_ta, ta_new])
+        self.last_seen = np.r_[self.last_seen, np.full(n, k)]
 
-        def points(y: np.ndarray, Ra: np.ndarray, ta: np.ndarray) -> np.ndarray:
-            return inverse_depth_point(Ra, ta, y) if idp else y
-
-        def retract(T_w_i: np.ndarray, lm: tuple, dx: np.ndarray):
-            """Apply the error dx to (pose, landmarks); ``lm = (y, R_a, t_a)``."""
-            y, Ra, ta = lm
-            dy = dx[6:].reshape(-1, 3)
-            if not inv:  # T_i_w <- exp(dx) T_i_w; additive landmark state
-                return T_w_i @ inv_se3(exp_se3(dx[:6])), (y + dy, Ra, ta)
-            R = exp_so3(dx[3:6])
-            if idp:  # m <- exp(theta) m(y + dy): rotate the anchors about the world origin
-                return exp_se3(dx[:6]) @ T_w_i, (y + dy, R @ Ra, ta @ R.T)
-            # SE_{1+K}(3): T <- exp(xi) T, m <- exp(theta) m + J_l(theta) xi_m
-            return exp_se3(dx[:6]) @ T_w_i, (y @ R.T + dy @ left_jacobian_so3(dx[3:6]).T, Ra, ta)
-
-        for t in range(n):
-            ts = time.perf_counter()
-            if t > 0:
-                tau = seq.stamps_s[t] - seq.stamps_s[t - 1]
-                tau_last = tau
-                W = motion_covariance(tau, p)
-                if inv:
-                    # T' = T exp(tau (u - n)): the world-frame error is unchanged by the motion
-                    # (A = I); the noise enters through Ad(T').
-                    T_w_i = T_w_i @ exp_se3(tau * twist(seq, t - 1))
-                    Ad = adjoint(T_w_i)
-                    Q = Ad @ W @ Ad.T  # world-frame increment eta of the pose error
-                    # the landmark errors xi_m = m - m_hat - theta x m_hat absorb -eta_theta x m_hat:
-                    # G = [I_6; 0, hat3(m_j)] (the SE_{1+K}(3) adjoint of the noise)
-                    G = np.zeros((P.shape[0], 6))
-                    G[:6] = np.eye(6)
-                    # (inverse depth: M dy absorbs it, dy rows M^-1 hat3(m_j))
-                    G[6:, 3:] = (jac_m_inv(np.arange(len(act_ids))) @ hat3_batch(act_mean)).reshape(-1, 3)
-                    GQ = G @ Q
-                    P += GQ @ G.T
-                else:
-                    T_w_i = predict(T_w_i, P, twist(seq, t - 1), tau, W)
-            ids, z = seq.obs_ids[t], seq.obs_z[t]
-            epi = _epipolar_ok(z, p)
-            stats["epipolar_rejected"] += int((~epi).sum())
-            ids, z = ids[epi], z[epi]
-            slot_of = {int(j): s for s, j in enumerate(act_ids)}
-            slots = np.array([slot_of.get(int(j), -1) for j in ids], dtype=int)
-            upd = slots >= 0
-            # ---- joint update with the active landmarks observed now
-            if upd.any():
-                sl, zu = slots[upd], z[upd]
-                Hp, Hl, r, front = observe(T_w_i, act_mean[sl], jac_m(sl), zu,
-                                           act_y[sl, 2] > MIN_INVERSE_DEPTH if idp else np.ones(len(sl), bool))
-                stats["behind_camera"] += int((~front).sum())
-                sl, zu, Hp, Hl, r = sl[front], zu[front], Hp[front], Hl[front], r[front]
-                cols = 6 + 3 * sl[:, None] + np.arange(3)     # (k,3)
-                # per-observation gate with the 4x4 marginal innovation covariance
-                Ppp = P[:6, :6]
-                Ppl = P[:6][:, cols].transpose(1, 0, 2)       # (k,6,3)
-                Pll = P[cols[:, :, None], cols[:, None, :]]   # (k,3,3)
-                Sj = (Hp @ Ppp @ Hp.transpose(0, 2, 1) + Hp @ Ppl @ Hl.transpose(0, 2, 1)
-                      + Hl @ Ppl.transpose(0, 2, 1) @ Hp.transpose(0, 2, 1)
-                      + Hl @ Pll @ Hl.transpose(0, 2, 1)) + V1 * np.eye(4)
-                d2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(Sj), r)
-                ok = d2 < gate
-                stats["gated_observations"] += int((~ok).sum())
-                sl, zu, Hp, Hl, r, cols = sl[ok], zu[ok], Hp[ok], Hl[ok], r[ok], cols[ok]
-                k = len(sl)
-                if k:
-                    stats["updates_used"] += k
-                    D = P.shape[0]
-                    T_prior, lm_prior = T_w_i, (act_y, act_Ra, act_ta)
-                    dx = np.zeros(D)
-                    it, cleaned = 0, False
-                    while True:
-                        # iterated EKF (Gauss-Newton on the MAP of this update): relinearise at the
-                        # current iterate; dx_{i+1} = K_i (r_i + H_i dx_i), in the prior's error coordinates
-                        Hp_s = Hp.reshape(4 * k, 6)
-                        PHt = P[:, :6] @ Hp_s.T                                   # P H^T (D, 4k)
-                        Pc = P[:, cols.reshape(-1)].reshape(D, k, 3)
-                        PHt += np.einsum("dkj,kij->dki", Pc, Hl).reshape(D, 4 * k)
-                        PHt_k = PHt.reshape(D, k, 4)
-                        S = Hp_s @ PHt[:6]
-                        rows = PHt_k[cols.reshape(-1)].reshape(k, 3, k, 4)       # rows of landmark j
-                        S += np.einsum("aij,ajbl->aibl", Hl, rows).reshape(4 * k, 4 * k)
-                        S = 0.5 * (S + S.T) + V1 * np.eye(4 * k)
-                        cf = cho_factor(S, lower=True, check_finite=False)
-                        Hdx = Hp @ dx[:6] + np.einsum("kij,kj->ki", Hl, dx[cols])
-                        dx_new = PHt @ cho_solve(cf, (r + Hdx).reshape(-1), check_finite=False)
-                        if not cleaned and p.posterior_check:
-                            # second gate on the POSTERIOR residuals (pixel noise only): an outlier that
-                            # passed the marginal gate because the pose was uncertain now stands out
-                            # against the pose fixed by the other observations; drop it, redo the update
-                            cleaned = True
-                            rp = r - Hp @ dx_new[:6] - np.einsum("kij,kj->ki", Hl, dx_new[cols])
-                            bad = np.einsum("ki,ki->k", rp, rp) / V1 > gate
-                            if bad.any() and not bad.all():
-                                stats["posterior_rejected"] += int(bad.sum())
-                                keep = ~bad
-                                sl, zu, Hp, Hl, r, cols = sl[keep], zu[keep], Hp[keep], Hl[keep], r[keep], cols[keep]
-                                k = len(sl)
-                                continue
-                        step = float(np.max(np.abs(dx_new - dx)))
-                        dx = dx_new
-                        it += 1
-                        if it >= p.iterations or step < IEKF_STEP_TOL:
-                            break
-                        T_it, (y_it, Ra_it, ta_it) = retract(T_prior, lm_prior, dx)
-                        y_s, Ra_s, ta_s = y_it[sl], Ra_it[sl], ta_it[sl]
-                        M_s = (inverse_depth_jacobian(Ra_s, y_s) if idp
-                               else np.broadcast_to(np.eye(3), (len(sl), 3, 3)))
-                        Hp2, Hl2, r2, front2 = observe(T_it, points(y_s, Ra_s, ta_s), M_s, zu,
-                                                       y_s[:, 2] > MIN_INVERSE_DEPTH if idp
-                                                       else np.ones(len(sl), bool))
-                        if not front2.all():
-                            break  # keep the last valid linearisation
-                        Hp, Hl, r = Hp2, Hl2, r2
-                        stats["iekf_iterations"] += 1
-                    P -= PHt @ cho_solve(cf, PHt.T, check_finite=False)
-                    P = 0.5 * (P + P.T)
-                    T_w_i, (act_y, act_Ra, act_ta) = retract(T_prior, lm_prior, dx)
-                    act_mean = points(act_y, act_Ra, act_ta)
-                last_seen[slots[upd]] = t
-            # ---- marginalise landmarks not seen for a while (drop rows/cols of the Gaussian)
-            stale = t - last_seen >= p.marginalize_after_frames
-            if stale.any():
-                for s in np.nonzero(stale)[0]:
-                    j = int(act_ids[s])
-                    map_mean[j] = act_mean[s].copy()
-                    map_cov[j] = world_landmark_cov(P, s, act_mean[s])
-                keep = ~stale
-                idx = np.r_[np.arange(6), (6 + 3 * np.nonzero(keep)[0][:, None] + np.arange(3)).reshape(-1)]
-                P = P[np.ix_(idx, idx)]
-                act_ids, act_mean, last_seen = act_ids[keep], act_mean[keep], last_seen[keep]
-                act_y, act_Ra, act_ta = act_y[keep], act_Ra[keep], act_ta[keep]
-            # ---- augment with new landmarks (EKF state augmentation, keeps pose correlation)
-            new = ~upd
-            kn, zn = ids[new], z[new]
-            valid = _valid_for_init(seq, zn, p)
-            stats["init_rejected"] += int((~valid).sum())
-            kn, zn = kn[valid], zn[valid]
-            if len(kn) and p.delayed_init:
-                # delayed initialisation: a landmark enters only when its triangulation now agrees with
-                # the one from the previous frame (Mahalanobis, both triangulation covariances plus one
-                # step of motion noise); this rejects tracks whose first observation is an outlier
-                m_now, G_now = landmark_from_stereo(seq.calib, T_w_i @ T_i_c, zn)
-                C_now = V1 * (G_now @ G_now.transpose(0, 2, 1))
-                prev = pend_frame[kn] == t - 1
-                rng_m = np.linalg.norm(m_now - T_w_i[:3, 3], axis=1)
-                step_var = (tau_last * p.sigma_v_mps) ** 2 + (tau_last * p.sigma_w_radps * rng_m) ** 2
-                if idp:
-                    # in PIXELS: the current measurement vs the projection of the previous triangulation.
-                    # The current z initialises the landmark; a gate on its Cartesian triangulation (skewed,
-                    # its covariance grows with the measured depth) would favour too-far measurements
-                    T_c_w = T_c_i @ inv_se3(T_w_i)
-                    q = homogeneous(pend_mean[kn]) @ T_c_w.T
-                    prev &= q[:, 2] > 0
-                    qs = np.where(prev[:, None], q, 1.0)
-                    Hz = K_s @ dpi_dq(qs) @ T_c_w[:, :3]
-                    S = Hz @ (pend_cov[kn] + step_var[:, None, None] * np.eye(3)) @ Hz.transpose(0, 2, 1)
-                    d = zn - pi(qs) @ K_s.T
-                    d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + V1 * np.eye(4)), d)
-                    agree = prev & (d2 < gate)
-                else:
-                    C = C_now + pend_cov[kn] + step_var[:, None, None] * np.eye(3)
-                    d = m_now - pend_mean[kn]
-                    d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(C), d)
-                    agree = prev & (d2 < gate3)
-                stats["init_disagree"] += int((prev & ~agree).sum())
-                wait = ~agree
-                pend_frame[kn[wait]] = t
-                pend_mean[kn[wait]] = m_now[wait]
-                pend_cov[kn[wait]] = C_now[wait]
-                kn, zn = kn[agree], zn[agree]
-            if len(kn):
-                stats["reinitialised"] += int(ever[kn].sum())
-                ever[kn] = True
-                T_w_c = T_w_i @ T_i_c
-                k = len(kn)
-                if idp:
-                    # anchored at the current camera estimate: y is linear in z (exact Gaussian pixel part)
-                    y_new, Jy = inverse_depth_from_stereo(seq.calib, zn)
-                    Ra_new = np.broadcast_to(T_w_c[:3, :3], (k, 3, 3)).copy()
-                    ta_new = np.broadcast_to(T_w_c[:3, 3], (k, 3)).copy()
-                    m_w = inverse_depth_point(Ra_new, ta_new, y_new)
-                    Minv = inverse_depth_jacobian_inv(Ra_new, y_new)
-                    Rz = np.broadcast_to(V1 * (Jy @ Jy.T), (k, 3, 3))
-                else:
-                    m_w, Gz = landmark_from_stereo(seq.calib, T_w_c, zn)
-                    y_new, Ra_new, ta_new = m_w, np.zeros((k, 3, 3)), np.zeros((k, 3))
-                    Minv = np.broadcast_to(np.eye(3), (k, 3, 3))
-                    Rz = V1 * (Gz @ Gz.transpose(0, 2, 1))
-                if inv:
-                    # m = exp(xi) T p ~ m_hat + theta x m_hat + rho  ->  M dy = rho (+ pixel noise)
-                    Gx = np.zeros((k, 3, 6))
-                    Gx[:, :, :3] = Minv
-                else:
-                    p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
-                    Gx = Minv @ landmark_pose_jacobian(T_w_i, p_i)
-                Gx = Gx.reshape(-1, 6)                                     # (3k,6)
-                D = P.shape[0]
-                cross = Gx @ P[:6, :]                                      # (3k,D)
-                Pmm = Gx @ P[:6, :6] @ Gx.T
-                # the floor is in metres: mapped into the landmark state coordinates by M^-1
-                Rz = Rz + p.landmark_sigma_floor_m**2 * Minv @ Minv.transpose(0, 2, 1)
-                for a in range(k):
-                    Pmm[3 * a:3 * a + 3, 3 * a:3 * a + 3] += Rz[a]
-                Pn = np.empty((D + 3 * k, D + 3 * k))
-                Pn[:D, :D] = P
-                Pn[D:, :D] = cross
-                Pn[:D, D:] = cross.T
-                Pn[D:, D:] = Pmm
-                P = Pn
-                act_ids = np.r_[act_ids, kn]
-                act_mean = np.vstack([act_mean, m_w])
-                act_y = np.vstack([act_y, y_new])
-                act_Ra = np.concatenate([act_Ra, Ra_new])
-                act_ta = np.vstack([act_ta, ta_new])
-                last_seen = np.r_[last_seen, np.full(k, t)]
-            stats["max_active"] = max(stats["max_active"], len(act_ids))
-            poses[t] = T_w_i
-            if inv:  # report the body-frame covariance (same convention as the "report" error)
-                Ab = adjoint(inv_se3(T_w_i))
-                covs[t] = Ab @ P[:6, :6] @ Ab.T
-            else:
-                covs[t] = P[:6, :6]
-            steps[t] = time.perf_counter() - ts
-            if on_step:
-                on_step()
-        for s, j in enumerate(act_ids):
-            map_mean[int(j)] = act_mean[s].copy()
-            map_cov[int(j)] = world_landmark_cov(P, s, act_mean[s])
-        return EstimatorResult(self.name, self.kind, seq.stamps_s.copy(), poses, steps,
-                               time.perf_counter() - t0, pose_covs=covs, landmarks=map_mean,
-                               landmark_covs=map_cov, step_unit="frame", extra=stats)
+    def finish(self) -> EstimatorResult:
+        for s, j in enumerate(self.act_ids):
+            self.map_mean[int(j)] = self.act_mean[s].copy()
+            self.map_cov[int(j)] = self.world_landmark_cov(s, self.act_mean[s])
+        return EstimatorResult(self.name, self.kind, np.array(self._stamps), np.array(self._poses),
+                               pose_covs=np.array(self._covs), landmarks=self.map_mean,
+                               landmark_covs=self.map_cov, step_unit="frame", extra=dict(self.stats))

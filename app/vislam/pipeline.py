@@ -8,10 +8,11 @@ from typing import Any
 import numpy as np
 
 from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
-from app.vislam.data.ece276a import VISequence, attach_kitti_ground_truth, load_ece276a
+from app.vislam.data.ece276a import attach_kitti_ground_truth, load_ece276a
+from app.vislam.data.sequence import VISequence
 from app.vislam.data.simulator import ViSimParams, simulate
 from app.core.errors import ConfigError
-from app.core.estimator import Estimator, EstimatorResult
+from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf, VisualMapping
 from app.vislam.smoothers import ViBatch, ViFixedLag, ViGraphParams, ViIsam2
 from app.core.trajectory_metrics import ate, rpe_per_second, step_stats
@@ -28,10 +29,7 @@ def load_vislam_dataset(cfg: VislamExperimentConfig, data_root) -> VISequence:
     if isinstance(d, Ece276aDatasetConfig):
         seq = load_ece276a(data_root / d.path, d.extrinsic)
         if d.max_frames:
-            n = min(d.max_frames, seq.num_frames)
-            seq = dataclasses.replace(seq, stamps_s=seq.stamps_s[:n], linear_velocity_mps=seq.linear_velocity_mps[:n],
-                                      angular_velocity_radps=seq.angular_velocity_radps[:n],
-                                      obs_ids=seq.obs_ids[:n], obs_z=seq.obs_z[:n])
+            seq = seq.truncated(min(d.max_frames, seq.num_frames))
         if d.ground_truth:
             attach_kitti_ground_truth(seq, data_root / d.ground_truth)
         return seq
@@ -103,7 +101,7 @@ class VislamPipeline(Pipeline):
         for name in self.cfg.estimators:
             est = make_estimator(name, self.cfg)
             with progress(seq.num_frames, name) as advance:
-                r = est.run(seq, on_step=advance)
+                r = run_estimator(est, seq, on_step=advance)
             self.log.info("%s: %.2f s", name, r.runtime_s)
             results.append(r)
         return results
@@ -115,7 +113,8 @@ class VislamPipeline(Pipeline):
         out: dict[str, Any] = {}
         for r in results:
             m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
-                                 "step_unit": r.step_unit, "final_pose": r.poses[-1][:3].ravel().tolist(),  # 3x4 row-major
+                                 "step_unit": r.step_unit, "finish_s": r.finish_s,
+                                 "final_pose": r.poses[-1][:3].ravel().tolist(),  # 3x4 row-major
                                  "landmarks": len(r.landmarks), "ate_rmse_m": None, "rpe_trans_rmse_m_per_s": None, "rpe_rot_rmse_deg_per_s": None,
                                  "landmark_rmse_m": None,
                                  "nees_mean": None}
@@ -137,9 +136,16 @@ class VislamPipeline(Pipeline):
                 err = np.linalg.norm(est - seq.gt_landmarks_w[ids], axis=1)
                 m["landmark_rmse_m"] = float(np.sqrt(np.mean(err**2)))
                 m["landmark_median_error_m"] = float(np.median(err))
-            m.update({k: v for k, v in r.extra.items() if isinstance(v, (int, float, str, bool, list))})
+            if "iteration_ms" in r.extra:  # batch LM: its iterations inside finish
+                m["iteration_ms"] = step_stats(1e-3 * np.asarray(r.extra["iteration_ms"], dtype=float))
+            m.update({k: v for k, v in r.extra.items()
+                      if k != "iteration_ms" and isinstance(v, (int, float, str, bool, list))})
             out[r.name] = m
-        return {"experiment": self.cfg.experiment, "dataset": seq.info, "estimators": out}
+        notes = ["step_ms: one step call per frame for every estimator (a filter's predict + update, an "
+                 "incremental smoother's update, the batch smoother's factor bookkeeping); finish_s: the work "
+                 "done once at the end (batch LM solve, marginals); iteration_ms: the batch LM's iterations "
+                 "inside finish."]
+        return {"experiment": self.cfg.experiment, "dataset": seq.info, "estimators": out, "notes": notes}
 
     def plot(self, seq: VISequence, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
         from app.core.figures import new_figure

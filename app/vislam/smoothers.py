@@ -48,8 +48,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
 
-from app.vislam.data.ece276a import VISequence
-from app.core.estimator import Estimator, EstimatorResult, StepCallback
+from app.core.estimator import Estimator, EstimatorResult
+from app.vislam.data.sequence import IMU_STAMP_TOL_S, ViFrame, VISequence, first_features
 from factors.se3 import exp_se3, inv_se3
 from factors.stereo import landmark_from_stereo
 
@@ -132,7 +132,8 @@ class _StereoBook:
     """Buffers stereo observations until a landmark has enough of them; builds the factors."""
 
     def __init__(self, seq: VISequence, p: ViGraphParams) -> None:
-        self.seq, self.p = seq, p
+        self.seq, self.p = seq, p  # the sequence's calibration and extrinsic only
+        self.observed: list[np.ndarray] = []  # landmark ids offered per frame (final cheirality count)
         c = seq.calib
         self.K = gtsam.Cal3_S2Stereo(c.fx_px, c.fy_px, 0.0, c.cx_px, c.cy_px, c.baseline_m)
         base = gtsam.noiseModel.Isotropic.Sigma(3, p.sigma_px)
@@ -165,10 +166,11 @@ class _StereoBook:
         depth = self.seq.calib.fx_px * self.seq.calib.baseline_m / np.where(ok, disp, 1.0)
         return ok & (depth <= self.p.observation_max_depth_m)
 
-    def frame(self, k: int, T_w_i_of, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
-        """Add frame k's observations: factors for landmarks in the graph, new landmarks when ready.
-        ``T_w_i_of(k)`` returns the current estimate of a pose (for triangulation)."""
-        ids, z = self.seq.obs_ids[k], self.seq.obs_z[k]
+    def frame(self, k: int, ids: np.ndarray, z: np.ndarray, T_w_i_of, graph: gtsam.NonlinearFactorGraph,
+              values: gtsam.Values) -> None:
+        """Add frame k's observations (ids (n,), z (n, 4)): factors for landmarks in the graph, new
+        landmarks when ready. ``T_w_i_of(k)`` returns the current estimate of a pose (for triangulation)."""
+        self.observed.append(ids)
         ok = self.usable(z)
         self.stats["cheirality_skipped"] += int((~ok).sum())
         for j, zz in zip(ids[ok].tolist(), z[ok]):
@@ -259,12 +261,12 @@ def _landmark_priors(values: gtsam.Values, sigma_m: float) -> gtsam.NonlinearFac
     return g
 
 
-def _cheirality_violations(seq: VISequence, values: gtsam.Values, n_frames: int, book: _StereoBook) -> int:
+def _cheirality_violations(values: gtsam.Values, book: _StereoBook) -> int:
     """Observations whose final landmark estimate lies behind the camera (they stopped constraining)."""
     bad = 0
-    for k in range(n_frames):
-        T_c_w = seq.T_c_i @ inv_se3(values.atPose3(X(k)).matrix())
-        for j in seq.obs_ids[k].tolist():
+    for k, ids in enumerate(book.observed):
+        T_c_w = book.seq.T_c_i @ inv_se3(values.atPose3(X(k)).matrix())
+        for j in ids.tolist():
             if j in book.in_graph and values.exists(L(j)):
                 m = values.atPoint3(L(j))
                 if (T_c_w[:3, :3] @ m + T_c_w[:3, 3])[2] <= 0:
@@ -286,8 +288,8 @@ def _stereo_factors_behind(graph: gtsam.NonlinearFactorGraph, values: gtsam.Valu
     return bad
 
 
-def _result(name, kind, seq, values, steps, runtime, book, extra, marg=None, unit="frame") -> EstimatorResult:
-    n = seq.num_frames
+def _result(name, kind, stamps_s, values, book, extra, marg=None) -> EstimatorResult:
+    n = len(stamps_s)
     poses = np.array([values.atPose3(X(k)).matrix() for k in range(n)])
     lms = {j: np.asarray(values.atPoint3(L(j))) for j in book.in_graph if values.exists(L(j))}
     covs = None
@@ -297,9 +299,9 @@ def _result(name, kind, seq, values, steps, runtime, book, extra, marg=None, uni
     extra = dict(extra)
     extra.update(book.stats)
     extra["landmarks_in_graph"] = len(lms)
-    extra["cheirality_violations_final"] = _cheirality_violations(seq, values, n, book)
-    return EstimatorResult(name, kind, seq.stamps_s.copy(), poses, steps, runtime, pose_covs=covs,
-                           landmarks=lms, landmark_covs=lcovs, step_unit=unit, extra=extra)
+    extra["cheirality_violations_final"] = _cheirality_violations(values, book)
+    return EstimatorResult(name, kind, np.asarray(stamps_s, dtype=float), poses, pose_covs=covs,
+                           landmarks=lms, landmark_covs=lcovs, step_unit="frame", extra=extra)
 
 
 def _marginals(graph, values):
@@ -313,7 +315,9 @@ class _Builder:
     """Shared frame-by-frame construction of motion factors for both graph kinds."""
 
     def __init__(self, seq: VISequence, p: ViGraphParams, preint: bool) -> None:
-        self.seq, self.p, self.preint = seq, p, preint
+        self.T_w_i0, self.p, self.preint = seq.T_w_i0, p, preint
+        self.t_prev = 0.0          # stamp and measured twist of the previous frame (velocity input)
+        self.u_prev = np.zeros(6)
         if preint:
             if seq.raw_imu is None or seq.v_w_i0_mps is None:
                 raise ValueError("the IMU-preintegration graph needs raw IMU (simulator dataset)")
@@ -325,65 +329,65 @@ class _Builder:
             prm.setBiasOmegaCovariance(np.eye(3) * imu.gyro_bias_rw_density**2)
             prm.setIntegrationCovariance(np.eye(3) * p.integration_sigma**2)
             self.prm = prm
+            self.v_w_i0 = seq.v_w_i0_mps
             self.nav = gtsam.NavState(_pose3(seq.T_w_i0), seq.v_w_i0_mps)
             self.bias = gtsam.imuBias.ConstantBias()
-            self.imu_k = 0
 
-    def initial(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
-        seq, p = self.seq, self.p
-        graph.add(gtsam.PriorFactorPose3(X(0), _pose3(seq.T_w_i0), _prior_noise(p)))
-        values.insert(X(0), _pose3(seq.T_w_i0))
+    def initial(self, frame: ViFrame, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        p = self.p
+        graph.add(gtsam.PriorFactorPose3(X(0), _pose3(self.T_w_i0), _prior_noise(p)))
+        values.insert(X(0), _pose3(self.T_w_i0))
         if self.preint:
-            graph.add(gtsam.PriorFactorVector(V(0), seq.v_w_i0_mps, gtsam.noiseModel.Isotropic.Sigma(3, p.velocity_prior_sigma_mps)))
+            graph.add(gtsam.PriorFactorVector(V(0), self.v_w_i0, gtsam.noiseModel.Isotropic.Sigma(3, p.velocity_prior_sigma_mps)))
             graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(
                 np.r_[np.full(3, p.bias_prior_sigma_accel_mps2), np.full(3, p.bias_prior_sigma_gyro_radps)])))
-            values.insert(V(0), seq.v_w_i0_mps)
+            values.insert(V(0), self.v_w_i0)
             values.insert(B(0), gtsam.imuBias.ConstantBias())
+        self.t_prev, self.u_prev = frame.stamp_s, frame.twist
 
-    def step(self, k: int, smoother, online_prev: np.ndarray | None, graph, values) -> np.ndarray:
+    def step(self, k: int, frame: ViFrame, smoother, online_prev: np.ndarray | None, graph, values) -> np.ndarray:
         """Frame k's motion factors and initial values (frame 0: the priors) for an incremental smoother
         (ISAM2 or a fixed-lag smoother: anything with calculateEstimate*); returns the pose guess."""
         if k == 0:
-            self.initial(graph, values)
-            return self.seq.T_w_i0
+            self.initial(frame, graph, values)
+            return self.T_w_i0
         nav_prev = bias_prev = None
         if self.preint:
             nav_prev = gtsam.NavState(smoother.calculateEstimatePose3(X(k - 1)),
                                       smoother.calculateEstimateVector(V(k - 1)))
             bias_prev = smoother.calculateEstimateConstantBias(B(k - 1))
-        return self.motion(k, online_prev, graph, values, nav_prev, bias_prev)
+        return self.motion(k, frame, online_prev, graph, values, nav_prev, bias_prev)
 
-    def motion(self, k: int, T_prev: np.ndarray, graph, values, nav_prev=None, bias_prev=None) -> np.ndarray:
+    def motion(self, k: int, frame: ViFrame, T_prev: np.ndarray | None, graph, values, nav_prev=None,
+               bias_prev=None) -> np.ndarray:
         """Add the factor(s) from frame k-1 to k and initial values of frame k; returns the guess T_w_i(k)."""
-        seq, p = self.seq, self.p
-        tau = seq.stamps_s[k] - seq.stamps_s[k - 1]
+        p = self.p
+        tau = frame.stamp_s - self.t_prev
         if not self.preint:
-            u = np.r_[seq.linear_velocity_mps[k - 1], seq.angular_velocity_radps[k - 1]]
-            E = exp_se3(tau * u)
+            E = exp_se3(tau * self.u_prev)
             graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), _pose3(E), _between_noise(tau, p)))
             guess = T_prev @ E
             values.insert(X(k), _pose3(guess))
+            self.t_prev, self.u_prev = frame.stamp_s, frame.twist
             return guess
-        imu = seq.raw_imu
         pim = gtsam.PreintegratedCombinedMeasurements(self.prm, bias_prev if bias_prev is not None else self.bias)
-        t0, t1 = seq.stamps_s[k - 1], seq.stamps_s[k]
-        st = imu.stamps_s
-        i = self.imu_k
-        while i + 1 < len(st) and st[i] < t1 - 1e-9:
-            if st[i] >= t0 - 1e-9:
-                dt = min(st[i + 1], t1) - st[i]
-                if dt > 0:
-                    if p.imu_integration == "trapezoid":
-                        # the mean of the two bracketing samples: the simulator's samples are instantaneous,
-                        # holding the first one over dt is a first-order (Euler) error: noise-free,
-                        # 200 Hz, 30 s: 0.50 m position drift (Euler) -> see docs/vislam.md
-                        a = 0.5 * (imu.accel_mps2[i] + imu.accel_mps2[i + 1])
-                        w = 0.5 * (imu.gyro_radps[i] + imu.gyro_radps[i + 1])
-                    else:
-                        a, w = imu.accel_mps2[i], imu.gyro_radps[i]
-                    pim.integrateMeasurement(a, w, dt)
-            i += 1
-        self.imu_k = i
+        t1 = frame.stamp_s
+        w = frame.imu
+        st = w.stamps_s
+        for i in range(len(st) - 1):
+            if st[i] >= t1 - IMU_STAMP_TOL_S:
+                break
+            dt = min(st[i + 1], t1) - st[i]
+            if dt > 0:
+                if p.imu_integration == "trapezoid":
+                    # the mean of the two bracketing samples: the simulator's samples are instantaneous,
+                    # holding the first one over dt is a first-order (Euler) error: noise-free,
+                    # 200 Hz, 30 s: 0.50 m position drift (Euler) -> see docs/vislam.md
+                    a = 0.5 * (w.accel_mps2[i] + w.accel_mps2[i + 1])
+                    om = 0.5 * (w.gyro_radps[i] + w.gyro_radps[i + 1])
+                else:
+                    a, om = w.accel_mps2[i], w.gyro_radps[i]
+                pim.integrateMeasurement(a, om, dt)
         graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
         nav = nav_prev if nav_prev is not None else self.nav
         b = bias_prev if bias_prev is not None else self.bias
@@ -392,6 +396,7 @@ class _Builder:
         values.insert(V(k), pred.velocity())
         values.insert(B(k), b)
         self.nav = pred
+        self.t_prev, self.u_prev = frame.stamp_s, frame.twist
         return pred.pose().matrix()
 
 
@@ -406,6 +411,8 @@ def _isam2_params(p: ViGraphParams, relinearize_skip: int | None = None) -> gtsa
 
 
 class ViIsam2(Estimator):
+    """One iSAM2 update per frame (``step``); the final smoothed estimate (and marginals) in ``finish``."""
+
     kind = "gtsam_isam2"
 
     def __init__(self, name: str, params: ViGraphParams, preintegration: bool = False) -> None:
@@ -417,149 +424,175 @@ class ViIsam2(Estimator):
     def _new_isam(self) -> gtsam.ISAM2:
         return gtsam.ISAM2(_isam2_params(self.p))
 
-    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
+    def start(self, seq: VISequence) -> None:
+        self.isam = self._new_isam()
+        self.book = _StereoBook(seq, self.p)
+        self.builder = _Builder(seq, self.p, self.preint)
+        self.full_graph, self.full_values = gtsam.NonlinearFactorGraph(), gtsam.Values()  # for recovery only
+        self.online: list[np.ndarray] = []
+        self.stamps: list[float] = []
+        self.recoveries = 0
+
+    def step(self, k: int, frame: ViFrame) -> None:
         p = self.p
-        t_start = time.perf_counter()
-        seq = seq.subsample_features(p.max_features_per_frame)
-        n = seq.num_frames
-        isam = self._new_isam()
-        book = _StereoBook(seq, p)
-        builder = _Builder(seq, p, self.preint)
-        full_graph, full_values = gtsam.NonlinearFactorGraph(), gtsam.Values()  # for recovery only
-        steps = np.zeros(n)
-        online = np.zeros((n, 4, 4))
-        recoveries = 0
-        for k in range(n):
-            ts = time.perf_counter()
-            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-            guess = builder.step(k, isam, online[k - 1] if k else None, graph, values)
+        ids, z = first_features(frame, p.max_features_per_frame)
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        isam = self.isam
+        guess = self.builder.step(k, frame, isam, self.online[-1] if k else None, graph, values)
 
-            cache = {k: guess}  # one calculateEstimatePose3 per buffered frame, not per observation
+        cache = {k: guess}  # one calculateEstimatePose3 per buffered frame, not per observation
 
-            def pose_of(kk: int, _cache=cache) -> np.ndarray:
-                if kk not in _cache:
-                    _cache[kk] = isam.calculateEstimatePose3(X(kk)).matrix()
-                return _cache[kk]
+        def pose_of(kk: int) -> np.ndarray:
+            if kk not in cache:
+                cache[kk] = isam.calculateEstimatePose3(X(kk)).matrix()
+            return cache[kk]
 
-            book.frame(k, pose_of, graph, values)
-            full_graph.push_back(graph)
-            full_values.insert(values)
-            try:
-                isam.update(graph, values)
-            except RuntimeError:
-                # under-determined system: rebuild from everything so far with weak landmark priors
-                recoveries += 1
-                isam = self._new_isam()
-                g = gtsam.NonlinearFactorGraph(full_graph)
-                g.push_back(_landmark_priors(full_values, p.fallback_landmark_sigma_m))
-                isam.update(g, full_values)
-            online[k] = isam.calculateEstimatePose3(X(k)).matrix()
-            steps[k] = time.perf_counter() - ts
-            if on_step:
-                on_step()
-        book.finish()
-        current = isam.calculateEstimate()
+        self.book.frame(k, ids, z, pose_of, graph, values)
+        self.full_graph.push_back(graph)
+        self.full_values.insert(values)
+        try:
+            isam.update(graph, values)
+        except RuntimeError:
+            # under-determined system: rebuild from everything so far with weak landmark priors
+            self.recoveries += 1
+            isam = self.isam = self._new_isam()
+            g = gtsam.NonlinearFactorGraph(self.full_graph)
+            g.push_back(_landmark_priors(self.full_values, p.fallback_landmark_sigma_m))
+            isam.update(g, self.full_values)
+        self.online.append(isam.calculateEstimatePose3(X(k)).matrix())
+        self.stamps.append(frame.stamp_s)
+
+    def finish(self) -> EstimatorResult:
+        self.book.finish()
+        current = self.isam.calculateEstimate()
         self.final_values = current  # ViBatch(batch_init="isam2") starts from it
-        runtime = time.perf_counter() - t_start
-        marg = _marginals(full_graph, current) if p.compute_marginals else None
-        res = _result(self.name, self.kind, seq, current, steps, runtime, book,
-                      {"indeterminant_recoveries": recoveries,
-                       "online_ate_note": "poses = final smoothed estimate; extra.online_poses = filtered"}, marg)
-        res.extra["online_final_position_m"] = online[-1, :3, 3].tolist()
-        self.online_poses = online
+        marg = _marginals(self.full_graph, current) if self.p.compute_marginals else None
+        res = _result(self.name, self.kind, self.stamps, current, self.book,
+                      {"indeterminant_recoveries": self.recoveries,
+                       "online_ate_note": "poses = final smoothed estimate; extra.online_final_position_m = "
+                                          "the filtered estimate of the last frame"}, marg)
+        res.extra["online_final_position_m"] = self.online[-1][:3, 3].tolist()
         return res
 
 
+def _optimize_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
+                 lambda_initial: float) -> tuple[gtsam.Values, int, list[float]]:
+    """Levenberg-Marquardt; returns the result, the iteration count and each iteration's wall time [ms]
+    (GTSAM's iteration hook; the first also holds the optimizer's start)."""
+    prm = gtsam.LevenbergMarquardtParams()
+    prm.setMaxIterations(max_iterations)
+    prm.setlambdaInitial(lambda_initial)
+    marks: list[float] = []
+    prm.iterationHook = lambda it, err_before, err_after: marks.append(time.perf_counter())
+    t0 = time.perf_counter()
+    opt = gtsam.LevenbergMarquardtOptimizer(graph, values, prm)
+    result = opt.optimize()
+    ms = list(1e3 * np.diff(np.r_[t0, marks]))
+    return result, max(int(opt.iterations()), 1), ms
+
+
 class ViBatch(Estimator):
+    """Levenberg-Marquardt on the full graph. ``step`` adds one frame's factors and initial values
+    (from dead reckoning) or, with ``batch_init="isam2"``, runs one update of an iSAM2 pass whose final
+    estimate gives the initial values; ``finish`` builds (isam2) and solves the graph. Each LM iteration's
+    time is in ``extra["iteration_ms"]``."""
+
     kind = "gtsam_batch"
 
     def __init__(self, name: str, params: ViGraphParams, preintegration: bool = False) -> None:
         super().__init__(name)
+        if params.batch_init not in ("dead_reckoning", "isam2"):
+            raise ValueError(f"batch_init must be 'dead_reckoning' or 'isam2', got {params.batch_init!r}")
         self.p, self.preint = params, preintegration
         if preintegration:
             self.kind = "gtsam_batch_preint"
 
-    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
+    def start(self, seq: VISequence) -> None:
+        self.graph, self.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        self.book = _StereoBook(seq, self.p)
+        self.builder = _Builder(seq, self.p, self.preint)
+        self.T_c_i = seq.T_c_i
+        self.guesses: list[np.ndarray] = [seq.T_w_i0]
+        self.stamps: list[float] = []
+        self.frames_kept: list[ViFrame] = []
+        self.inner: ViIsam2 | None = None
+        if self.p.batch_init == "isam2":
+            self.inner = ViIsam2(f"{self.name}_init", dataclasses.replace(self.p, compute_marginals=False), self.preint)
+            self.inner.start(seq)
+
+    def step(self, k: int, frame: ViFrame) -> None:
+        self.stamps.append(frame.stamp_s)
+        if self.inner is not None:
+            self.inner.step(k, frame)
+            self.frames_kept.append(frame)
+            return
+        graph, values, guesses = self.graph, self.values, self.guesses
+        ids, z = first_features(frame, self.p.max_features_per_frame)
+        if k == 0:
+            self.builder.initial(frame, graph, values)
+        else:
+            t_prev, u_prev = self.builder.t_prev, self.builder.u_prev
+            guesses.append(self.builder.motion(k, frame, guesses[-1], graph, values))
+            if self.preint:
+                # raw-IMU dead reckoning drifts quadratically (accel bias): over 30 s it is tens of
+                # metres off, the stereo gate then drops most observations and LM starts far from
+                # the optimum. Initial values (only) from the body-velocity dead reckoning instead.
+                guesses[-1] = guesses[-2] @ exp_se3((frame.stamp_s - t_prev) * u_prev)
+                values.update(X(k), _pose3(guesses[-1]))
+                values.update(V(k), guesses[-1][:3, :3] @ frame.linear_velocity_mps)
+        self.book.frame(k, ids, z, lambda kk: guesses[kk], graph, values)
+
+    def _build_from_isam2(self) -> None:
+        """The same factors, built at the iSAM2 pass's poses, with its estimate as initial values."""
+        self.inner.finish()
+        init = self.inner.final_values
+        graph, values, guesses = self.graph, self.values, self.guesses
+        for k, frame in enumerate(self.frames_kept):
+            ids, z = first_features(frame, self.p.max_features_per_frame)
+            if k == 0:
+                self.builder.initial(frame, graph, values)
+            else:
+                self.builder.motion(k, frame, guesses[-1], graph, values)  # the same factors; values replaced
+                guesses.append(init.atPose3(X(k)).matrix())
+                values.update(X(k), init.atPose3(X(k)))
+            if self.preint:
+                values.update(V(k), init.atVector(V(k)))
+                values.update(B(k), init.atConstantBias(B(k)))
+            self.book.frame(k, ids, z, lambda kk: guesses[kk], graph, values)
+        # landmarks: iSAM2's estimate (the book triangulated at iSAM2's poses otherwise)
+        for j in self.book.in_graph:
+            if init.exists(L(j)):
+                values.update(L(j), init.atPoint3(L(j)))
+
+    def finish(self) -> EstimatorResult:
         p = self.p
-        t_start = time.perf_counter()
-        if p.batch_init not in ("dead_reckoning", "isam2"):
-            raise ValueError(f"batch_init must be 'dead_reckoning' or 'isam2', got {p.batch_init!r}")
-        init = None
-        if p.batch_init == "isam2":
-            i2 = ViIsam2(f"{self.name}_init", dataclasses.replace(p, compute_marginals=False), self.preint)
-            i2.run(seq)
-            init = i2.final_values
-        init_s = time.perf_counter() - t_start
-        seq = seq.subsample_features(p.max_features_per_frame)
-        n = seq.num_frames
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        book = _StereoBook(seq, p)
-        builder = _Builder(seq, p, self.preint)
-        builder.initial(graph, values)
-        guesses = [seq.T_w_i0]
-        for k in range(n):
-            if init is not None:
-                if k > 0:
-                    builder.motion(k, guesses[-1], graph, values)  # the same factors; values replaced below
-                    guesses.append(init.atPose3(X(k)).matrix())
-                    values.update(X(k), init.atPose3(X(k)))
-                if self.preint:
-                    values.update(V(k), init.atVector(V(k)))
-                    values.update(B(k), init.atConstantBias(B(k)))
-            elif k > 0:
-                guesses.append(builder.motion(k, guesses[-1], graph, values))
-                if self.preint:
-                    # raw-IMU dead reckoning drifts quadratically (accel bias): over 30 s it is tens of
-                    # metres off, the stereo gate then drops most observations and LM starts far from
-                    # the optimum. Initial values (only) from the body-velocity dead reckoning instead.
-                    tau = seq.stamps_s[k] - seq.stamps_s[k - 1]
-                    u = np.r_[seq.linear_velocity_mps[k - 1], seq.angular_velocity_radps[k - 1]]
-                    guesses[-1] = guesses[-2] @ exp_se3(tau * u)
-                    values.update(X(k), _pose3(guesses[-1]))
-                    values.update(V(k), guesses[-1][:3, :3] @ seq.linear_velocity_mps[k])
-            book.frame(k, lambda kk: guesses[kk], graph, values)
-        book.finish()
-        if init is not None:  # landmarks: iSAM2's estimate (the book triangulated at iSAM2's poses otherwise)
-            for j in book.in_graph:
-                if init.exists(L(j)):
-                    values.update(L(j), init.atPoint3(L(j)))
-        lm_params = gtsam.LevenbergMarquardtParams()
-        lm_params.setMaxIterations(p.batch_max_iterations)
-        lm_params.setlambdaInitial(p.batch_lambda_initial)
+        if self.inner is not None:
+            self._build_from_isam2()
+        self.book.finish()
+        graph, values = self.graph, self.values
         recoveries = 0
-        ts = time.perf_counter()
         try:
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params)
-            current = opt.optimize()
+            current, iters, iteration_ms = _optimize_lm(graph, values, p.batch_max_iterations, p.batch_lambda_initial)
         except RuntimeError:
             recoveries += 1
             graph.push_back(_landmark_priors(values, p.fallback_landmark_sigma_m))
-            opt = gtsam.LevenbergMarquardtOptimizer(graph, values, lm_params)
-            current = opt.optimize()
-        iters = max(int(opt.iterations()), 1)
-        behind = _stereo_factors_behind(graph, current, seq.T_c_i) if p.batch_retry_lambda is not None else 0
+            current, iters, iteration_ms = _optimize_lm(graph, values, p.batch_max_iterations, p.batch_lambda_initial)
+        behind = _stereo_factors_behind(graph, current, self.T_c_i) if p.batch_retry_lambda is not None else 0
         retry = "none"
         if behind:
-            lm2 = gtsam.LevenbergMarquardtParams()
-            lm2.setMaxIterations(p.batch_max_iterations)
-            lm2.setlambdaInitial(p.batch_retry_lambda)
-            opt2 = gtsam.LevenbergMarquardtOptimizer(graph, values, lm2)
-            cur2 = opt2.optimize()
+            cur2, iters2, ms2 = _optimize_lm(graph, values, p.batch_max_iterations, p.batch_retry_lambda)
             e1, e2 = graph.error(current), graph.error(cur2)
             retry = "kept_retry" if e2 < e1 else "kept_first"
-            iters += max(int(opt2.iterations()), 1)
+            iters += iters2
+            iteration_ms += ms2
             if e2 < e1:
                 current = cur2
-        steps = [(time.perf_counter() - ts) / iters] * iters  # mean time per LM iteration (both runs)
-        if on_step:
-            on_step()
-        runtime = time.perf_counter() - t_start
         marg = _marginals(graph, current) if p.compute_marginals else None
-        return _result(self.name, self.kind, seq, current, np.array(steps), runtime, book,
+        return _result(self.name, self.kind, self.stamps, current, self.book,
                        {"indeterminant_recoveries": recoveries, "lm_iterations": iters,
+                        "iteration_ms": iteration_ms,
                         "final_error": float(graph.error(current)), "batch_init": p.batch_init,
-                        "init_s": init_s, "lm_retry": retry,
-                        "lm_behind_factors_first": behind}, marg, unit="LM iteration")
+                        "lm_retry": retry, "lm_behind_factors_first": behind}, marg)
 
 
 def _is_landmark(key: int) -> bool:
@@ -615,94 +648,94 @@ class ViFixedLag(Estimator):
         sm.update(g, vals, ts)
         return sm
 
-    def run(self, seq: VISequence, on_step: StepCallback | None = None) -> EstimatorResult:
-        p = self.p
-        lag = p.fixed_lag_s
-        t_start = time.perf_counter()
-        seq = seq.subsample_features(p.max_features_per_frame)
-        n, t = seq.num_frames, seq.stamps_s
-        sm = self._new_smoother()
-        book = _StereoBook(seq, p)
-        book.stats.update(obs_of_marginalised_landmarks=0, obs_outside_window_skipped=0)
-        builder = _Builder(seq, p, self.preint)
-        frame_keys = (lambda kk: (X(kk), V(kk), B(kk))) if self.preint else (lambda kk: (X(kk),))
-        stamp: dict[int, float] = {}  # key -> stamp given to the smoother, for the keys in the window
-        heap: list[tuple[float, int]] = []  # (stamp, landmark id); stale entries skipped on pop
-        left_pose: dict[int, np.ndarray] = {}  # frame -> estimate when it left the window
-        lm_last: dict[int, np.ndarray] = {}  # marginalised landmark -> its last estimate
-        steps = np.zeros(n)
-        online = np.zeros((n, 4, 4))
-        recoveries = 0
-        for k in range(n):
-            ts0 = time.perf_counter()
-            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-            guess = builder.step(k, sm, online[k - 1] if k else None, graph, values)
-            cache = {k: guess}
+    def start(self, seq: VISequence) -> None:
+        self.sm = self._new_smoother()
+        self.book = _StereoBook(seq, self.p)
+        self.book.stats.update(obs_of_marginalised_landmarks=0, obs_outside_window_skipped=0)
+        self.builder = _Builder(seq, self.p, self.preint)
+        self.t: list[float] = []  # frame stamps
+        self.stamp: dict[int, float] = {}  # key -> stamp given to the smoother, for the keys in the window
+        self.heap: list[tuple[float, int]] = []  # (stamp, landmark id); stale entries skipped on pop
+        self.left_pose: dict[int, np.ndarray] = {}  # frame -> estimate when it left the window
+        self.lm_last: dict[int, np.ndarray] = {}  # marginalised landmark -> its last estimate
+        self.online: list[np.ndarray] = []
+        self.recoveries = 0
 
-            def pose_of(kk: int, _cache=cache) -> np.ndarray:
-                if kk not in _cache:
-                    _cache[kk] = left_pose[kk] if kk in left_pose else sm.calculateEstimatePose3(X(kk)).matrix()
-                return _cache[kk]
+    def _frame_keys(self, kk: int) -> tuple[int, ...]:
+        return (X(kk), V(kk), B(kk)) if self.preint else (X(kk),)
 
-            book.frame(k, pose_of, graph, values)
-            new_ts = gtsam.FixedLagSmootherKeyTimestampMap()
-            for key in gtsam.KeyVector(values.keys()):
-                new_ts[key] = t[k]
-            for j in seq.obs_ids[k].tolist():  # every landmark in the window observed now (also by an
-                if j in book.in_graph and j not in book.gone:  # observation the gate dropped): refreshed
-                    new_ts[L(j)] = t[k]
-            for key, tk in new_ts.items():
-                stamp[key] = tk
-                if _is_landmark(key):
-                    heapq.heappush(heap, (tk, gtsam.Symbol(key).index()))
-            # keys the smoother marginalises inside this update: read their latest estimates first
-            cutoff = t[k] - lag
-            leaving_frames = []
-            m = book.first_frame
-            while m < k and t[m] < cutoff:
-                leaving_frames.append((m, pose_of(m)))
-                m += 1
-            leaving_lms = []
-            while heap and heap[0][0] < cutoff:
-                tj, j = heapq.heappop(heap)
-                if stamp.get(L(j)) == tj:
-                    leaving_lms.append((j, np.asarray(sm.calculateEstimatePoint3(L(j)))))
-            try:
-                sm.update(graph, values, new_ts)
-            except RuntimeError:
-                recoveries += 1
-                sm = self._rebuild(sm, graph, values, k, stamp)
-            for mm, T in leaving_frames:
-                left_pose[mm] = T
-                for key in frame_keys(mm):
-                    del stamp[key]
-            book.first_frame = m
-            for j, mj in leaving_lms:
-                lm_last[j] = mj
-                book.gone.add(j)
-                del stamp[L(j)]
-            online[k] = sm.calculateEstimatePose3(X(k)).matrix()
-            steps[k] = time.perf_counter() - ts0
-            if on_step:
-                on_step()
+    def step(self, k: int, frame: ViFrame) -> None:
+        p, book, stamp, heap, left_pose, t = self.p, self.book, self.stamp, self.heap, self.left_pose, self.t
+        t.append(frame.stamp_s)
+        ids, z = first_features(frame, p.max_features_per_frame)
+        sm = self.sm
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        guess = self.builder.step(k, frame, sm, self.online[-1] if k else None, graph, values)
+        cache = {k: guess}
+
+        def pose_of(kk: int) -> np.ndarray:
+            if kk not in cache:
+                cache[kk] = left_pose[kk] if kk in left_pose else sm.calculateEstimatePose3(X(kk)).matrix()
+            return cache[kk]
+
+        book.frame(k, ids, z, pose_of, graph, values)
+        new_ts = gtsam.FixedLagSmootherKeyTimestampMap()
+        for key in gtsam.KeyVector(values.keys()):
+            new_ts[key] = t[k]
+        for j in ids.tolist():  # every landmark in the window observed now (also by an
+            if j in book.in_graph and j not in book.gone:  # observation the gate dropped): refreshed
+                new_ts[L(j)] = t[k]
+        for key, tk in new_ts.items():
+            stamp[key] = tk
+            if _is_landmark(key):
+                heapq.heappush(heap, (tk, gtsam.Symbol(key).index()))
+        # keys the smoother marginalises inside this update: read their latest estimates first
+        cutoff = t[k] - p.fixed_lag_s
+        leaving_frames = []
+        m = book.first_frame
+        while m < k and t[m] < cutoff:
+            leaving_frames.append((m, pose_of(m)))
+            m += 1
+        leaving_lms = []
+        while heap and heap[0][0] < cutoff:
+            tj, j = heapq.heappop(heap)
+            if stamp.get(L(j)) == tj:
+                leaving_lms.append((j, np.asarray(sm.calculateEstimatePoint3(L(j)))))
+        try:
+            sm.update(graph, values, new_ts)
+        except RuntimeError:
+            self.recoveries += 1
+            sm = self.sm = self._rebuild(sm, graph, values, k, stamp)
+        for mm, T in leaving_frames:
+            left_pose[mm] = T
+            for key in self._frame_keys(mm):
+                del stamp[key]
+        book.first_frame = m
+        for j, mj in leaving_lms:
+            self.lm_last[j] = mj
+            book.gone.add(j)
+            del stamp[L(j)]
+        self.online.append(sm.calculateEstimatePose3(X(k)).matrix())
+
+    def finish(self) -> EstimatorResult:
+        book, sm, left_pose = self.book, self.sm, self.left_pose
+        n = len(self.t)
         book.finish()
         final = sm.calculateEstimate()
         window_keys = set(sm.timestamps().keys())
-        runtime = time.perf_counter() - t_start
         values = gtsam.Values()
         for k in range(n):
             values.insert(X(k), _pose3(left_pose[k]) if k in left_pose else final.atPose3(X(k)))
         for j in book.in_graph:
             if final.exists(L(j)):
                 values.insert(L(j), final.atPoint3(L(j)))
-            elif j in lm_last:
-                values.insert(L(j), gtsam.Point3(*lm_last[j]))
-        res = _result(self.name, self.kind, seq, values, steps, runtime, book,
-                      {"indeterminant_recoveries": recoveries, "fixed_lag_s": lag,
+            elif j in self.lm_last:
+                values.insert(L(j), gtsam.Point3(*self.lm_last[j]))
+        res = _result(self.name, self.kind, self.t, values, book,
+                      {"indeterminant_recoveries": self.recoveries, "fixed_lag_s": self.p.fixed_lag_s,
                        "marginalised_landmarks": len(book.gone), "frames_in_window_final": n - len(left_pose),
                        # 0 unless the mirrored marginalisation rule disagrees with the smoother's window
-                       "window_key_mismatch": len(window_keys ^ set(stamp)),
+                       "window_key_mismatch": len(window_keys ^ set(self.stamp)),
                        "online_ate_note": "poses = estimate when the frame left the window"})
-        res.extra["online_final_position_m"] = online[-1, :3, 3].tolist()
-        self.online_poses = online
+        res.extra["online_final_position_m"] = self.online[-1][:3, 3].tolist()
         return res

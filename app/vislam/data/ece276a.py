@@ -1,4 +1,4 @@
-"""Visual-inertial sequences: the ECE 276A ``.npz`` loader, KITTI odometry poses, and the shared container.
+"""The ECE 276A ``.npz`` loader and KITTI odometry poses.
 
 Frames (names say which): ``w`` world = IMU frame of the first frame for real data (gravity-aligned
 z-up world for the simulator), ``i`` IMU/body (x forward, y left, z up on KITTI), ``c`` left camera
@@ -15,14 +15,13 @@ All four real files (2019/0020, 2019/0027, 2019/0042, 2020/0027) carry ``cam_T_i
 """
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 
 from app.core.errors import DataError
+from app.vislam.data.sequence import VISequence
 from factors.se3 import inv_se3
 from factors.stereo import StereoCalib
 
@@ -34,81 +33,6 @@ ANGULAR_KEYS = ("rotational_velocity", "angular_velocity")
 EXTRINSIC_KEYS = {"cam_T_imu": "T_c_i", "imu_T_cam": "T_i_c"}
 
 ExtrinsicRule = Literal["auto", "as_stored", "inverted"]
-
-
-@dataclass
-class RawImu:
-    """Raw IMU samples (simulator): body-frame specific force and angular rate, with noise densities.
-
-    accel_mps2 / gyro_radps: (K, 3) at stamps_s (K,). Densities are continuous-time (white noise:
-    accel m/s^2/sqrt(Hz), gyro rad/s/sqrt(Hz); bias random walk: accel m/s^3/sqrt(Hz), gyro
-    rad/s^2/sqrt(Hz)); the per-sample sigma is density / sqrt(dt).
-    """
-
-    stamps_s: np.ndarray
-    accel_mps2: np.ndarray
-    gyro_radps: np.ndarray
-    accel_noise_density: float
-    gyro_noise_density: float
-    accel_bias_rw_density: float
-    gyro_bias_rw_density: float
-    gravity_mps2: float
-    gt_accel_bias_mps2: np.ndarray | None = None  # (K, 3)
-    gt_gyro_bias_radps: np.ndarray | None = None  # (K, 3)
-
-
-@dataclass
-class VISequence:
-    """A stereo visual-inertial sequence with T frames (estimators get only this object).
-
-    linear_velocity_mps / angular_velocity_radps: (T, 3) IMU-frame body twist at each frame; the
-    motion from frame t to t+1 uses the twist at t over ``tau_t = stamps_s[t+1] - stamps_s[t]``.
-    obs_ids[t]: (n_t,) landmark ids seen at frame t; obs_z[t]: (n_t, 4) ``(uL, vL, uR, vR)`` pixels.
-    T_w_i0: the known initial IMU pose (the gauge). gt_T_w_i: (T_gt, 4, 4) ground truth at gt_stamps_s.
-    v_w_i0_mps: initial world velocity (needed by the IMU-preintegration graph; simulator only).
-    """
-
-    name: str
-    stamps_s: np.ndarray
-    linear_velocity_mps: np.ndarray
-    angular_velocity_radps: np.ndarray
-    obs_ids: list[np.ndarray]
-    obs_z: list[np.ndarray]
-    num_landmarks: int
-    calib: StereoCalib
-    T_c_i: np.ndarray
-    T_w_i0: np.ndarray = field(default_factory=lambda: np.eye(4))
-    gt_stamps_s: np.ndarray | None = None
-    gt_T_w_i: np.ndarray | None = None
-    gt_landmarks_w: np.ndarray | None = None  # (M, 3)
-    raw_imu: RawImu | None = None
-    v_w_i0_mps: np.ndarray | None = None
-    info: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def num_frames(self) -> int:
-        return len(self.stamps_s)
-
-    @property
-    def T_i_c(self) -> np.ndarray:
-        return inv_se3(self.T_c_i)
-
-    def subsample_features(self, max_per_frame: int | None, stride: int = 1) -> VISequence:
-        """Keep landmarks with ``id % stride == 0`` and at most ``max_per_frame`` per frame (lowest ids).
-
-        Selection is by landmark id so a kept landmark keeps its whole track.
-        """
-        if (max_per_frame is None or max_per_frame <= 0) and stride == 1:
-            return self
-        ids_out, z_out = [], []
-        for ids, z in zip(self.obs_ids, self.obs_z):
-            keep = ids % stride == 0
-            ids, z = ids[keep], z[keep]
-            if max_per_frame:
-                ids, z = ids[:max_per_frame], z[:max_per_frame]
-            ids_out.append(ids)
-            z_out.append(z)
-        return dataclasses.replace(self, obs_ids=ids_out, obs_z=z_out)
 
 
 def features_to_observations(features: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from app.vislam.data.ece276a import RawImu, VISequence
+from app.vislam.data.sequence import RawImu, VISequence
 from app.core.errors import DataError
 from factors.se3 import exp_se3, inv_se3, log_se3
 from factors.stereo import StereoCalib, project, stereo_matrix

@@ -1,0 +1,142 @@
+"""The measurement container of the visual-inertial family and its per-frame view.
+
+Frames (names say which): ``w`` world, ``i`` IMU/body (x forward, y left, z up), ``c`` left camera
+(x right, y down, z forward). ``T_a_b`` maps b-frame points into frame a.
+
+A :class:`VISequence` is iterated frame by frame (:class:`ViFrame`): that iteration is what
+:func:`app.core.estimator.run_estimator` feeds to each estimator's ``step``.
+"""
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from factors.se3 import inv_se3
+from factors.stereo import StereoCalib
+
+# IMU samples whose stamp is within this of a camera stamp count as taken at that stamp [s]
+IMU_STAMP_TOL_S = 1e-9
+
+
+@dataclass
+class RawImu:
+    """Raw IMU samples (simulator): body-frame specific force and angular rate, with noise densities.
+
+    accel_mps2 / gyro_radps: (K, 3) at stamps_s (K,). Densities are continuous-time (white noise:
+    accel m/s^2/sqrt(Hz), gyro rad/s/sqrt(Hz); bias random walk: accel m/s^3/sqrt(Hz), gyro
+    rad/s^2/sqrt(Hz)); the per-sample sigma is density / sqrt(dt).
+    """
+
+    stamps_s: np.ndarray
+    accel_mps2: np.ndarray
+    gyro_radps: np.ndarray
+    accel_noise_density: float
+    gyro_noise_density: float
+    accel_bias_rw_density: float
+    gyro_bias_rw_density: float
+    gravity_mps2: float
+    gt_accel_bias_mps2: np.ndarray | None = None  # (K, 3)
+    gt_gyro_bias_radps: np.ndarray | None = None  # (K, 3)
+
+
+@dataclass(frozen=True)
+class ImuSamples:
+    """Raw IMU samples of one camera interval: (n,) stamps, (n, 3) specific force and angular rate."""
+
+    stamps_s: np.ndarray
+    accel_mps2: np.ndarray
+    gyro_radps: np.ndarray
+
+
+@dataclass(frozen=True)
+class ViFrame:
+    """The measurements of camera frame ``k``.
+
+    linear_velocity_mps / angular_velocity_radps: the body twist measured at this frame; it carries the
+    body from this frame to the next (``T_{k+1} = T_k exp(tau_k [v_k; w_k])``), so an estimator applies
+    it when the next frame arrives. obs_ids (n,) landmark ids and obs_z (n, 4) ``(uL, vL, uR, vR)`` pixels
+    seen now. imu: raw IMU samples from the previous camera stamp through the first sample at or after
+    this one (the bracketing sample); None at frame 0 or without raw IMU.
+    """
+
+    k: int
+    stamp_s: float
+    linear_velocity_mps: np.ndarray
+    angular_velocity_radps: np.ndarray
+    obs_ids: np.ndarray
+    obs_z: np.ndarray
+    imu: ImuSamples | None = None
+
+    @property
+    def twist(self) -> np.ndarray:
+        """``[v; w]`` (6,) measured at this frame."""
+        return np.r_[self.linear_velocity_mps, self.angular_velocity_radps]
+
+
+@dataclass
+class VISequence:
+    """A stereo visual-inertial sequence with T frames (estimators get only this object).
+
+    linear_velocity_mps / angular_velocity_radps: (T, 3) IMU-frame body twist at each frame; the
+    motion from frame t to t+1 uses the twist at t over ``tau_t = stamps_s[t+1] - stamps_s[t]``.
+    obs_ids[t]: (n_t,) landmark ids seen at frame t (ascending); obs_z[t]: (n_t, 4) ``(uL, vL, uR, vR)``.
+    T_w_i0: the known initial IMU pose (the gauge). gt_T_w_i: (T_gt, 4, 4) ground truth at gt_stamps_s.
+    v_w_i0_mps: initial world velocity (needed by the IMU-preintegration graph; simulator only).
+    """
+
+    name: str
+    stamps_s: np.ndarray
+    linear_velocity_mps: np.ndarray
+    angular_velocity_radps: np.ndarray
+    obs_ids: list[np.ndarray]
+    obs_z: list[np.ndarray]
+    num_landmarks: int
+    calib: StereoCalib
+    T_c_i: np.ndarray
+    T_w_i0: np.ndarray = field(default_factory=lambda: np.eye(4))
+    gt_stamps_s: np.ndarray | None = None
+    gt_T_w_i: np.ndarray | None = None
+    gt_landmarks_w: np.ndarray | None = None  # (M, 3)
+    raw_imu: RawImu | None = None
+    v_w_i0_mps: np.ndarray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def num_frames(self) -> int:
+        return len(self.stamps_s)
+
+    @property
+    def T_i_c(self) -> np.ndarray:
+        return inv_se3(self.T_c_i)
+
+    def __iter__(self) -> Iterator[ViFrame]:
+        """The frames in order, each with the raw IMU samples of the interval that ends at it."""
+        imu = self.raw_imu
+        for k in range(self.num_frames):
+            window = None
+            if imu is not None and k > 0:
+                st = imu.stamps_s
+                i0 = int(np.searchsorted(st, self.stamps_s[k - 1] - IMU_STAMP_TOL_S, side="left"))
+                i1 = int(np.searchsorted(st, self.stamps_s[k] - IMU_STAMP_TOL_S, side="left"))
+                i1 = min(i1, len(st) - 1)
+                window = ImuSamples(st[i0:i1 + 1], imu.accel_mps2[i0:i1 + 1], imu.gyro_radps[i0:i1 + 1])
+            yield ViFrame(k, float(self.stamps_s[k]), self.linear_velocity_mps[k], self.angular_velocity_radps[k],
+                          self.obs_ids[k], self.obs_z[k], window)
+
+    def truncated(self, n: int) -> VISequence:
+        """The first ``n`` frames."""
+        return dataclasses.replace(self, stamps_s=self.stamps_s[:n], linear_velocity_mps=self.linear_velocity_mps[:n],
+                                   angular_velocity_radps=self.angular_velocity_radps[:n],
+                                   obs_ids=self.obs_ids[:n], obs_z=self.obs_z[:n])
+
+
+def first_features(frame: ViFrame, max_per_frame: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's observations, at most ``max_per_frame`` (lowest landmark ids: a kept landmark keeps its
+    whole track); all of them for None."""
+    if not max_per_frame:
+        return frame.obs_ids, frame.obs_z
+    return frame.obs_ids[:max_per_frame], frame.obs_z[:max_per_frame]
