@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from math import factorial
 
 import gtsam
 import numpy as np
@@ -12,11 +11,11 @@ import pytest
 from app.rgbd.backend import gtsam_solver as gtsam_pgo, loop_closure as lc
 from app.rgbd.backend.gauss_newton import GaussNewtonConfig, optimise
 from app.rgbd.backend.optimise import KeyframeConstraint, PGOConfig, optimise_keyframe_graph
-from app.rgbd.backend.graph import (PoseGraph, error_of, read_graph, reorder_vw_wv, to_gtsam,
-                                    write_g2o)
+from app.rgbd.backend.graph import PoseGraph, error_of, read_graph, to_gtsam, write_g2o
 from app.core.errors import DataError
 from factors import between as pgm
 from factors import se3
+from factors.gtsam_adapters import reorder_vw_wv
 
 # Central differences with h = 1e-6: truncation O(h^2) ~ 1e-12, rounding ~ 1e-16 / h ~ 1e-10.
 NUM_JAC_STEP = 1e-6
@@ -46,41 +45,7 @@ def _info(sigma_t, sigma_r):
     return np.diag([1 / sigma_t**2] * 3 + [1 / sigma_r**2] * 3)
 
 
-# --------------------------------------------------------------------------------- SE(3) maths
-
-
-@pytest.mark.parametrize("scale", [1e-7, 0.05, 0.5, 2.0])
-def test_batched_left_jacobian_and_inverse(scale):
-    rng = np.random.default_rng(3)
-    xis = rng.normal(size=(10, 6)) * scale
-    for xi, J, Jinv in zip(xis, pgm.jl_se3(xis), pgm.jl_inv_se3(xis)):
-        A = se3.curly_hat(xi)
-        series, P = np.zeros((6, 6)), np.eye(6)
-        for n in range(40):  # J_l = sum ad^n / (n+1)!
-            series += P / factorial(n + 1)
-            P = P @ A
-        np.testing.assert_allclose(J, series, atol=1e-12)
-        np.testing.assert_allclose(Jinv @ series, np.eye(6), atol=1e-10)
-
-
-@pytest.mark.parametrize("scale", [1e-9, 1e-3, 0.7, 2.5])
-def test_batched_exp_log(scale):
-    rng = np.random.default_rng(4)
-    xis = rng.normal(size=(30, 6)) * scale
-    xis = xis[np.linalg.norm(xis[:, 3:], axis=1) < np.pi - 1e-3]
-    T = pgm.exp_se3(xis)
-    for xi, Tk in zip(xis, T):
-        np.testing.assert_allclose(Tk, se3.exp_se3(xi), atol=1e-12)
-    np.testing.assert_allclose(pgm.log_se3(T), xis, atol=1e-9)
-
-
-def test_log_so3_near_pi():
-    for ang in [np.pi - 1e-9, np.pi - 1e-5, np.pi]:
-        axis = np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5])
-        w = pgm.log_so3(pgm.exp_so3((ang * axis)[None]))[0]
-        np.testing.assert_allclose(pgm.exp_so3(w[None])[0], pgm.exp_so3((ang * axis)[None])[0],
-                                   atol=1e-9)
-        assert abs(np.linalg.norm(w) - ang) < 1e-8
+# ---------------------------------------------------------------------------- between factor
 
 
 @pytest.mark.parametrize("mode,tol,err_scale", [("exact", NUM_JAC_TOL, 0.5),
@@ -210,7 +175,7 @@ def test_marginal_covariance_convention():
     g.add_pose(1, Z)
     g.add_edge(0, 1, Z, info)
     cov = gtsam_pgo.marginal_covariances(g, g.poses, [1])[1]
-    Ad = pgm.adjoint(Z[None])[0]
+    Ad = se3.adjoint(Z)
     np.testing.assert_allclose(cov, Ad @ np.linalg.inv(info) @ Ad.T, rtol=1e-6, atol=1e-9)
 
 

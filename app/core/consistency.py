@@ -5,6 +5,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from factors.planar import wrap_angle
+from factors.se3 import inv_se3, log_se3
 
 NEES_BAND_PROBABILITY = 0.95
 
@@ -29,12 +30,10 @@ def nees_band(dof: int, runs: int, probability: float = NEES_BAND_PROBABILITY) -
 def se3_left_nees(est: np.ndarray, gt: np.ndarray, covs: np.ndarray) -> np.ndarray:
     """Per-pose NEES of (N,4,4) poses against ground truth with (N,6,6) covariances of a world-frame LEFT
     perturbation ``T_est = exp(e^) T_gt``, ``e = [v; w]`` (m, rad) — the pose-graph back end's convention."""
-    from factors.se3 import inv_se3, log_se3
-
     est, gt, covs = (np.asarray(a, dtype=float) for a in (est, gt, covs))
     if est.shape != gt.shape or est.shape[1:] != (4, 4) or covs.shape != (len(est), 6, 6):
         raise ValueError(f"se3_left_nees: shapes {est.shape}, {gt.shape}, {covs.shape} do not match "
                          "(N,4,4), (N,4,4), (N,6,6)")
-    e = np.array([log_se3(a @ inv_se3(b)) for a, b in zip(est, gt)]).reshape(-1, 6)
+    e = log_se3(est @ inv_se3(gt))
     sol = np.linalg.solve(covs, e[:, :, None])[:, :, 0]
     return np.einsum("ni,ni->n", e, sol)

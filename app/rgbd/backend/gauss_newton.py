@@ -27,9 +27,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from pydantic import Field
 
-from app.rgbd.backend.graph import PoseGraph
 from app.core.config import StrictModel
-from factors import between as pgm
+from app.rgbd.backend.graph import PoseGraph, robust_applies
+from factors.between import between_residuals, between_residuals_and_jacobians
+from factors.se3 import exp_se3
 
 
 class GaussNewtonConfig(StrictModel):
@@ -145,8 +146,7 @@ class _Problem:
         self.rows = rows.ravel()[self.keep]
         self.cols = cols.ravel()[self.keep]
         self.fi, self.fj = fi, fj
-        self.robust_mask = np.array([cfg.robust_on == "all" or e.kind == "loop" for e in graph.edges],
-                                    dtype=bool)
+        self.robust_mask = np.array([robust_applies(e.kind, cfg.robust_on) for e in graph.edges], dtype=bool)
 
     def loss_and_weight(self, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         rho, w = robust_loss_and_weight(d, self.cfg.robust_kernel, self.cfg.robust_threshold)
@@ -156,12 +156,12 @@ class _Problem:
         return rho, w
 
     def evaluate(self, poses: np.ndarray):
-        r, Ji, Jj = pgm.between_residuals_and_jacobians(
+        r, Ji, Jj = between_residuals_and_jacobians(
             poses[self.ii], poses[self.jj], self.Z, self.cfg.jacobian_mode)
         return r, Ji, Jj
 
     def error(self, poses: np.ndarray) -> tuple[float, np.ndarray]:
-        r = pgm.between_residuals(poses[self.ii], poses[self.jj], self.Z)
+        r = between_residuals(poses[self.ii], poses[self.jj], self.Z)
         d = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", r, self.Om, r), 0.0))
         rho, _ = self.loss_and_weight(d)
         return float(rho.sum()), d
@@ -188,7 +188,7 @@ class _Problem:
     def retract(self, poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
         out = poses.copy()
         free = self.free_index >= 0
-        out[free] = pgm.exp_se3(delta.reshape(-1, 6)[self.free_index[free]]) @ poses[free]
+        out[free] = exp_se3(delta.reshape(-1, 6)[self.free_index[free]]) @ poses[free]
         return out
 
 

@@ -25,21 +25,14 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import DataError
-from factors import between as pgm
+from factors.between import between_residuals
+from factors.gtsam_adapters import between_factor, pose3, pose_matrix, prior_factor, reorder_vw_wv
+from factors.se3 import inv_se3, quaternion_to_rotation, rotation_to_quaternion
 
 # Quaternions in files are normalised; a norm this far from 1 means a malformed line, not rounding.
 QUAT_NORM_TOL = 1e-2
 # Information matrices must be symmetric positive definite; smallest eigenvalue relative to largest.
 INFO_MIN_REL_EIG = 1e-14
-
-# Permutation between our [v; w] and GTSAM's [w; v] (it is its own inverse).
-PERM_VW_WV = np.array([3, 4, 5, 0, 1, 2])
-
-
-def reorder_vw_wv(M: np.ndarray) -> np.ndarray:
-    """Reorder a 6x6 (information or covariance) between [v; w] and [w; v] (an involution)."""
-    M = np.asarray(M, dtype=float)
-    return M[np.ix_(PERM_VW_WV, PERM_VW_WV)]
 
 
 @dataclass
@@ -113,7 +106,7 @@ class PoseGraph:
         adj: dict[int, list[tuple[int, np.ndarray]]] = {}
         for e in self.edges:
             adj.setdefault(e.i, []).append((e.j, e.Z_ij))
-            adj.setdefault(e.j, []).append((e.i, pgm.inv_se3(e.Z_ij)))
+            adj.setdefault(e.j, []).append((e.i, inv_se3(e.Z_ij)))
         queue = deque(self.poses)
         while queue:
             a = queue.popleft()
@@ -130,7 +123,7 @@ def error_of(graph: PoseGraph, poses: np.ndarray, ids: list[int] | None = None) 
     ii, jj, Z, Om = graph.edge_arrays(ids)
     if len(ii) == 0:
         return 0.0
-    r = pgm.between_residuals(poses[ii], poses[jj], Z)
+    r = between_residuals(poses[ii], poses[jj], Z)
     return 0.5 * float(np.einsum("ni,nij,nj->", r, Om, r))
 
 
@@ -198,7 +191,7 @@ def read_graph(path: str | Path) -> PoseGraph:
                 q = np.array(nums[3:7])
                 if abs(np.linalg.norm(q) - 1.0) > QUAT_NORM_TOL:
                     raise DataError(path, f"quaternion norm {np.linalg.norm(q):.4f} is not 1", lineno)
-                T = _pose(nums[:3], pgm.quaternion_to_rotation(q))
+                T = _pose(nums[:3], quaternion_to_rotation(q))
                 info_vals = nums[7:]
             else:
                 T = _pose(nums[:3], _rpy_to_rotation(*nums[3:6]))
@@ -241,12 +234,12 @@ def write_g2o(graph: PoseGraph, path: str | Path) -> Path:
     path = Path(path)
     ids = graph.ids()
     lines = []
-    q_all = pgm.rotation_to_quaternion(graph.pose_array(ids)[:, :3, :3]) if ids else []
+    q_all = rotation_to_quaternion(graph.pose_array(ids)[:, :3, :3]) if ids else []
     for k, q in zip(ids, q_all):
         t = graph.poses[k][:3, 3]
         lines.append("VERTEX_SE3:QUAT %d %s" % (k, " ".join("%.12g" % x for x in (*t, *q))))
     if graph.edges:
-        qe = pgm.rotation_to_quaternion(np.stack([e.Z_ij[:3, :3] for e in graph.edges]))
+        qe = rotation_to_quaternion(np.stack([e.Z_ij[:3, :3] for e in graph.edges]))
         for e, q in zip(graph.edges, qe):
             vals = [*e.Z_ij[:3, 3], *q] + [e.information[a, b] for a, b in _UPPER]
             lines.append("EDGE_SE3:QUAT %d %d %s" % (e.i, e.j, " ".join("%.12g" % x for x in vals)))
@@ -276,17 +269,21 @@ def resolve_graph_path(spec: str) -> Path:
 GAUGE_PRIOR_SIGMA = 1e-6
 
 
-def pose3(T: np.ndarray):
-    import gtsam
+def robust_applies(kind: str, robust_on: str) -> bool:
+    """Whether a robust kernel set for ``robust_on`` ("all" | "loops") applies to an edge of ``kind``."""
+    return robust_on == "all" or kind == "loop"
 
-    return gtsam.Pose3(np.asarray(T, dtype=float))
+
+def edge_factor(e: PoseEdge, robust=None, robust_on: str = "all"):
+    """``BetweenFactorPose3`` of one edge (information reordered to GTSAM's [w; v]); ``robust`` (an
+    ``mEstimator``) wraps it if :func:`robust_applies` to the edge."""
+    use = robust if robust is not None and robust_applies(e.kind, robust_on) else None
+    return between_factor(e.i, e.j, e.Z_ij, e.information, use)
 
 
-def gtsam_noise(information_vw: np.ndarray):
-    """``noiseModel.Gaussian.Information`` from an information matrix in [v; w] order."""
-    import gtsam
-
-    return gtsam.noiseModel.Gaussian.Information(reorder_vw_wv(information_vw))
+def gauge_prior(k: int, T: np.ndarray):
+    """The tight ``PriorFactorPose3`` that fixes the gauge pose for GTSAM."""
+    return prior_factor(k, T, GAUGE_PRIOR_SIGMA)
 
 
 def to_gtsam(graph: PoseGraph, with_prior: bool = True, robust=None, robust_on: str = "all"):
@@ -299,14 +296,10 @@ def to_gtsam(graph: PoseGraph, with_prior: bool = True, robust=None, robust_on: 
 
     fg = gtsam.NonlinearFactorGraph()
     for e in graph.edges:
-        noise = gtsam_noise(e.information)
-        if robust is not None and (robust_on == "all" or e.kind == "loop"):
-            noise = gtsam.noiseModel.Robust.Create(robust, noise)
-        fg.add(gtsam.BetweenFactorPose3(e.i, e.j, pose3(e.Z_ij), noise))
+        fg.add(edge_factor(e, robust, robust_on))
     if with_prior:
         k = graph.fixed_id
-        fg.add(gtsam.PriorFactorPose3(k, pose3(graph.poses[k]),
-                                      gtsam.noiseModel.Isotropic.Sigma(6, GAUGE_PRIOR_SIGMA)))
+        fg.add(gauge_prior(k, graph.poses[k]))
     values = gtsam.Values()
     for k, T in graph.poses.items():
         values.insert(k, pose3(T))
@@ -314,7 +307,7 @@ def to_gtsam(graph: PoseGraph, with_prior: bool = True, robust=None, robust_on: 
 
 
 def values_to_poses(values, ids) -> dict[int, np.ndarray]:
-    return {k: values.atPose3(k).matrix() for k in ids}
+    return {k: pose_matrix(values.atPose3(k)) for k in ids}
 
 
 def from_gtsam(fg, values) -> PoseGraph:
@@ -323,13 +316,13 @@ def from_gtsam(fg, values) -> PoseGraph:
 
     graph = PoseGraph()
     for k in values.keys():
-        graph.add_pose(int(k), values.atPose3(k).matrix())
+        graph.add_pose(int(k), pose_matrix(values.atPose3(k)))
     for n in range(fg.size()):
         f = fg.at(n)
         if not isinstance(f, gtsam.BetweenFactorPose3):
             continue
         a, b = f.keys()
         R = f.noiseModel().R()
-        graph.add_edge(int(a), int(b), f.measured().matrix(), reorder_vw_wv(R.T @ R),
+        graph.add_edge(int(a), int(b), pose_matrix(f.measured()), reorder_vw_wv(R.T @ R),
                        "odometry" if abs(int(b) - int(a)) == 1 else "loop")
     return graph

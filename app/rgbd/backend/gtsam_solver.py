@@ -18,9 +18,10 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from app.rgbd.backend.graph import PoseGraph, pose3, reorder_vw_wv, to_gtsam, values_to_poses
 from app.core.config import StrictModel
-from factors import between as pgm
+from app.rgbd.backend.graph import PoseGraph, edge_factor, gauge_prior, to_gtsam, values_to_poses
+from factors.gtsam_adapters import pose3, pose_matrix, reorder_vw_wv
+from factors.se3 import adjoint
 
 
 class GtsamLMConfig(StrictModel):
@@ -87,7 +88,7 @@ def robust_estimator(kernel: str, k: float):
 
 def covariance_to_left_vw(cov_gtsam: np.ndarray, T: np.ndarray) -> np.ndarray:
     """GTSAM Pose3 marginal (right perturbation, [w; v]) -> ours (left perturbation, [v; w])."""
-    Ad = pgm.adjoint(np.asarray(T)[None])[0]
+    Ad = adjoint(T)
     return Ad @ reorder_vw_wv(cov_gtsam) @ Ad.T
 
 
@@ -150,18 +151,12 @@ class IncrementalPoseGraph:
         """Add poses (initial estimates) and edges (PoseEdge list) in one iSAM2 update."""
         import gtsam
 
-        from app.rgbd.backend.graph import GAUGE_PRIOR_SIGMA, gtsam_noise
-
         fg = gtsam.NonlinearFactorGraph()
         vals = gtsam.Values()
         if prior_id is not None:
-            fg.add(gtsam.PriorFactorPose3(prior_id, pose3(prior_pose),
-                                          gtsam.noiseModel.Isotropic.Sigma(6, GAUGE_PRIOR_SIGMA)))
+            fg.add(gauge_prior(prior_id, prior_pose))
         for e in edges:
-            noise = gtsam_noise(e.information)
-            if self.robust is not None and (self.cfg.robust_on == "all" or e.kind == "loop"):
-                noise = gtsam.noiseModel.Robust.Create(self.robust, noise)
-            fg.add(gtsam.BetweenFactorPose3(e.i, e.j, pose3(e.Z_ij), noise))
+            fg.add(edge_factor(e, self.robust, self.cfg.robust_on))
         for k, T in new_poses.items():
             vals.insert(k, pose3(T))
             self.known.add(k)
@@ -178,7 +173,7 @@ class IncrementalPoseGraph:
         return values_to_poses(est, sorted(self.known))
 
     def covariance(self, k: int) -> np.ndarray:
-        T = self.isam.calculateEstimate().atPose3(k).matrix()
+        T = pose_matrix(self.isam.calculateEstimate().atPose3(k))
         return covariance_to_left_vw(self.isam.marginalCovariance(k), T)
 
 
@@ -205,7 +200,7 @@ def optimise_isam2(graph: PoseGraph, cfg: Isam2Config | None = None,
         init = graph.poses[k]
         odo = [e for e in edges if e.j == k and e.i in inc.known]
         if odo:
-            init = inc.isam.calculateEstimatePose3(odo[0].i).matrix() @ odo[0].Z_ij
+            init = pose_matrix(inc.isam.calculateEstimatePose3(odo[0].i)) @ odo[0].Z_ij
         inc.add({k: init}, edges, prior_id=root if k == root else None,
                 prior_pose=graph.poses[root] if k == root else None)
         step_s.append(time.perf_counter() - ts)

@@ -3,7 +3,7 @@
 For the RGB-D pipeline's estimators ``pose_graph_gn`` / ``pose_graph_gtsam_lm`` / ``pose_graph_isam2``
 (loop closure none / manual / auto)::
 
-    vo = DirectVO(cfg).run(sequence); vo_result = estimator.last_vo          # helper-3's VOResult
+    est = DirectVO(cfg); est.run(sequence); vo_result = est.last_vo   # app.rgbd.frontend.tracker.VOResult
     align_fn = make_sequence_aligner(sequence.read_frame, sequence.K, vo_alignment_config)
     res = run_keyframe_slam(vo_result, align_fn, KeyframeSLAMConfig(...))
     res.frame_T_w_c      # (N,4,4) every frame, re-anchored on its optimised keyframe
@@ -27,13 +27,13 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
+from app.core.config import StrictModel
 from app.rgbd.backend import loop_closure as lc
+from app.rgbd.backend.graph import PoseEdge, error_of
 from app.rgbd.backend.gtsam_solver import IncrementalPoseGraph
 from app.rgbd.backend.optimise import (KeyframeConstraint, PGOConfig, PGOResult, keyframe_marginals,
-                                  optimise_keyframe_graph)
-from app.rgbd.backend.graph import PoseEdge
-from app.core.config import StrictModel
-from factors import between as pgm
+                                       keyframe_pose_graph, optimise_keyframe_graph)
+from factors.se3 import inv_se3
 
 
 # a VO pose farther than this from the origin has diverged (the constant-velocity prior of a lost
@@ -86,7 +86,7 @@ def odometry_from_vo(vo: Any, lost_edge_var: float = 1.0):
         info = np.asarray(e.information, dtype=float)
         if not e.success or np.linalg.eigvalsh(info)[0] <= lc.MIN_INFO_EIG:
             info = np.eye(6) / lost_edge_var
-        T_i_j = pgm.inv_se3(np.asarray(e.T_to_from, dtype=float)[None])[0]
+        T_i_j = inv_se3(e.T_to_from)
         cons.append(KeyframeConstraint(i, j, T_i_j, info, "odometry"))
         if j == i + 1:
             infos[j] = info
@@ -96,7 +96,7 @@ def odometry_from_vo(vo: Any, lost_edge_var: float = 1.0):
 def make_sequence_aligner(read_frame: Callable[[int], tuple[float, np.ndarray, np.ndarray]],
                           K: np.ndarray, alignment_config: Any = None, levels: int | None = None,
                           cache_size: int = 32) -> lc.AlignFn:
-    """Alignment callable for loop closure over keyframes with a ``frame_index`` (helper-3's
+    """Alignment callable for loop closure over keyframes with a ``frame_index`` (the tracker's
     Keyframe): builds (and caches, LRU) the pyramids of the frames ``read_frame(i) -> (stamp,
     gray, depth_m)`` and calls :func:`app.rgbd.frontend.alignment.align`."""
     from app.rgbd.frontend.alignment import DirectAlignmentConfig, align
@@ -134,20 +134,13 @@ def reanchor_frames(frame_T_w_c: np.ndarray, frame_kf_index: np.ndarray, kf_old:
         if idx[f] < 0:
             idx[f] = last
         last = idx[f]
-    corr = kf_new @ pgm.inv_se3(kf_old)  # (K,4,4)
+    corr = kf_new @ inv_se3(kf_old)  # (K,4,4)
     return corr[idx] @ frame_T_w_c
 
 
 def _graph_error(poses: np.ndarray, constraints: list[KeyframeConstraint]) -> float:
     """Between-factor error 1/2 sum r^T Omega r of the keyframe graph at ``poses`` (no kernel)."""
-    from app.rgbd.backend.graph import PoseGraph, error_of
-
-    g = PoseGraph(gauge_id=0)
-    for k in range(len(poses)):
-        g.add_pose(k, poses[k])
-    for c in constraints:
-        g.add_edge(c.i, c.j, c.T_i_j, c.information, c.kind)
-    return float(error_of(g, poses))
+    return float(error_of(keyframe_pose_graph(poses, constraints), poses))
 
 
 def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMConfig | None = None

@@ -34,7 +34,8 @@ from pydantic import Field
 
 from app.core.config import StrictModel
 from app.core.errors import ConfigError
-from factors import between as pgm
+from factors.between import between_residuals
+from factors.se3 import adjoint, inv_se3
 
 AlignFn = Callable[[Any, Any, np.ndarray], Any]
 
@@ -146,8 +147,7 @@ def chain_covariance(poses: np.ndarray, i: int, j: int,
     S = np.zeros((6, 6))
     T_j = poses[j]
     for k in range(i + 1, j + 1):
-        P_inv = pgm.inv_se3(pgm.inv_se3(poses[k][None]) @ T_j[None])  # (T_k^-1 T_j)^-1
-        A = pgm.adjoint(P_inv)[0]
+        A = adjoint(inv_se3(inv_se3(poses[k]) @ T_j))  # Ad((T_k^-1 T_j)^-1)
         S += A @ _covariance(odometry_information[k], scale) @ A.T
     return S
 
@@ -171,17 +171,17 @@ def verify(i: int, j: int, keyframes: Sequence[Any], poses: np.ndarray,
            cfg: LoopClosureConfig, tests: bool = True) -> tuple[LoopConstraint | None, dict]:
     """Align keyframe j against i and run the quality and consistency tests."""
     T_i, T_j = poses[i], poses[j]
-    T_init = pgm.inv_se3(T_j[None])[0] @ T_i  # T_t_r = T_j^-1 T_i
+    T_init = inv_se3(T_j) @ T_i  # T_t_r = T_j^-1 T_i
     res = align(keyframes[i], keyframes[j], T_init)
     rec: dict[str, Any] = {"i": int(i), "j": int(j)}
     if not getattr(res, "success", False):
         rec.update(accepted=False, reason="alignment")
         return None, rec
     info = np.asarray(res.information, dtype=float)
-    Z = pgm.inv_se3(np.asarray(res.T_t_r, dtype=float)[None])[0]
+    Z = inv_se3(res.T_t_r)
     info_odo = odometry_information[j] if j < len(odometry_information) else None
     alpha = entropy_ratio(info, info_odo) if info_odo is not None else float("inf")
-    e = pgm.between_residuals(T_i[None], T_j[None], Z[None])[0]
+    e = between_residuals(T_i, T_j, Z)
     S = chain_covariance(poses, i, j, odometry_information, cfg.odometry_cov_scale) \
         + _covariance(info, 1.0)
     chi2 = float(e @ np.linalg.solve(S, e))

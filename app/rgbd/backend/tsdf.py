@@ -24,6 +24,7 @@ import numpy as np
 from pydantic import Field
 
 from app.core.config import StrictModel
+from factors.se3 import inv_se3
 
 _PLANE_AXES = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
 # at most this many points are drawn in the top view (random subset, seeded)
@@ -102,7 +103,7 @@ def integrate(frames: Iterable[MapFrame], cfg: TSDFMapConfig | None = None):
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, dtype=np.float32) / 255.0))
         depth_img = o3d.t.geometry.Image(o3c.Tensor(depth))
         K = o3c.Tensor(np.asarray(f.K, dtype=np.float64))
-        T_c_w = o3c.Tensor(np.linalg.inv(np.asarray(f.T_w_c, dtype=np.float64)))
+        T_c_w = o3c.Tensor(inv_se3(f.T_w_c))
         blocks = vbg.compute_unique_block_coordinates(depth_img, K, T_c_w, 1.0, cfg.depth_trunc_m,
                                                       trunc_mult)
         vbg.integrate(blocks, depth_img, color, K, K, T_c_w, 1.0, cfg.depth_trunc_m, trunc_mult)

@@ -37,6 +37,8 @@ from pydantic import Field, model_validator
 from app.core.config import StrictModel
 from app.rgbd.frontend.pyramid import PyramidLevel
 from factors import photometric as ph
+from factors.gtsam_adapters import between_factor
+from factors.gtsam_adapters import reorder_vw_wv as information_vw_to_wv  # the name the frontend uses
 from factors.se3 import exp_se3, inv_se3, log_se3, project_se3
 
 _ROBUST_KIND = {"none": ph.ROBUST_NONE, "huber": ph.ROBUST_HUBER, "student_t": ph.ROBUST_STUDENT_T}
@@ -180,28 +182,15 @@ class AlignmentResult:
         }
 
 
-def information_vw_to_wv(info: np.ndarray) -> np.ndarray:
-    """Reorder a 6x6 matrix (information or covariance) from [v; w] to [w; v] (and back: it is an
-    involution)."""
-    info = np.asarray(info, dtype=float)
-    perm = [3, 4, 5, 0, 1, 2]
-    return info[np.ix_(perm, perm)]
-
-
 def gtsam_between_factor(result: AlignmentResult, key_ref: int, key_target: int):
     """``BetweenFactorPose3(key_ref, key_target, Pose3(T_r_t), Gaussian.Information([w; v] info))``.
 
     With poses ``T_w_ref``, ``T_w_target`` as the variables, the factor's measured relative pose is
     ``inv(T_w_ref) T_w_target = T_r_t``. Raises ValueError for a failed alignment (no information).
     """
-    import gtsam
-
     if not result.success:
         raise ValueError(f"alignment failed ({result.reason}): no constraint")
-    info = result.information_gtsam
-    info = 0.5 * (info + info.T)
-    model = gtsam.noiseModel.Gaussian.Information(info)
-    return gtsam.BetweenFactorPose3(key_ref, key_target, gtsam.Pose3(result.T_r_t), model)
+    return between_factor(key_ref, key_target, result.T_r_t, result.information)
 
 
 # ------------------------------------------------------------------------------------------ align
