@@ -14,6 +14,7 @@ from evo.core import sync
 from evo.core.trajectory import PoseTrajectory3D
 
 from app.core.errors import SlamlabError
+from factors.se3 import inv_se3, rotation_angle
 
 DEFAULT_MAX_DIFF_S = 0.02  # TUM benchmark tools' association window (evo's default is 0.01 s)
 RPE_DELTA_S = 1.0          # TUM RPE: pose pairs one second apart
@@ -101,10 +102,9 @@ def rpe_per_second(stamps_est: np.ndarray, T_est: np.ndarray, stamps_gt: np.ndar
         dt = t[j] - t[i]
         if j <= i or abs(dt - delta_s) > RPE_DELTA_TOL_S:
             continue
-        E = np.linalg.inv(np.linalg.inv(Q[i]) @ Q[j]) @ (np.linalg.inv(P[i]) @ P[j])
+        E = inv_se3(inv_se3(Q[i]) @ Q[j]) @ (inv_se3(P[i]) @ P[j])
         trans.append(np.linalg.norm(E[:3, 3]) / dt)
-        cos_a = np.clip((np.trace(E[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
-        rot.append(np.degrees(np.arccos(cos_a)) / dt)
+        rot.append(np.degrees(rotation_angle(E)) / dt)
     if not trans:
         return {"trans_rmse_m_per_s": None, "rot_rmse_deg_per_s": None, "pairs": 0}
     trans_a, rot_a = np.asarray(trans), np.asarray(rot)

@@ -5,6 +5,7 @@ import numpy as np
 from pydantic import Field
 
 from app.core.config import StrictModel
+from factors.se3 import rotation_angle
 
 
 class KeyframePolicyConfig(StrictModel):
@@ -15,11 +16,7 @@ class KeyframePolicyConfig(StrictModel):
     max_rotation_deg: float = Field(5.0, gt=0.0, description="Rotation angle from the keyframe [deg].")
 
 
-def rotation_angle_deg(R: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(R[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
-
-
 def needs_keyframe(T_kf_c: np.ndarray, policy: KeyframePolicyConfig) -> bool:
     """True if the camera pose relative to the keyframe exceeds a threshold."""
     return bool(np.linalg.norm(T_kf_c[:3, 3]) > policy.max_translation_m
-                or rotation_angle_deg(T_kf_c) > policy.max_rotation_deg)
+                or np.degrees(rotation_angle(T_kf_c)) > policy.max_rotation_deg)
