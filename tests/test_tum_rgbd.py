@@ -7,6 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from app.rgbd.tum import (
     CAMERAS,
@@ -19,8 +20,11 @@ from app.rgbd.tum import (
     read_tum_trajectory,
     register_depth,
     tum_to_matrices,
+    write_tum_trajectory,
 )
 from app.core.errors import ConfigError, DataError
+from app.core.run_folder import write_tum
+from factors.se3 import exp_se3
 
 REPO = Path(__file__).resolve().parents[1]
 DATA_ROOT = Path(os.environ.get("SLAMLAB_DATA", REPO.parent / "shared" / "data"))
@@ -169,6 +173,29 @@ def test_pose_conversions_and_interpolation():
     Ti, ok = interpolate_poses(rows, np.array([0.0, 2.0, 4.0, 4.5]))
     np.testing.assert_array_equal(ok, [True, True, True, False])
     np.testing.assert_allclose(Ti[:3], T[[0, 2, 4]], atol=POSE_TOL)
+
+
+def test_tum_writer_keeps_every_double(tmp_path):
+    rng = np.random.default_rng(1)
+    T = exp_se3(rng.normal(size=(6, 6)) * [1e3, 1e3, 1e3, 1.0, 1.0, 1.0])
+    T[0, :3, 3] = [1e-7, -3e-12, 2.5e8]  # tiny and large coordinates
+    stamps = 1305031102.175304 + np.arange(6) / 30.0
+    p = tmp_path / "traj.txt"
+    write_tum_trajectory(p, stamps, T, header="ground truth\nsecond line")
+    lines = p.read_text().splitlines()
+    assert lines[:3] == ["# ground truth", "# second line", "# timestamp tx ty tz qx qy qz qw"]
+    rows = np.loadtxt(p)
+    np.testing.assert_array_equal(rows, matrices_to_tum(stamps, T))  # exact: nothing rounded away
+    np.testing.assert_array_equal(rows[:, 0], stamps)
+    np.testing.assert_array_equal(rows[:, 1:4], T[:, :3, 3])
+    np.testing.assert_allclose(rows[:, 4:], Rotation.from_matrix(T[:, :3, :3]).as_quat(canonical=True),
+                               atol=1e-15, rtol=0)
+    assert (rows[:, 7] >= 0).all()
+    np.testing.assert_allclose(tum_to_matrices(rows), T, atol=1e-12 * np.abs(T).max(), rtol=0)
+    # the run folder's trajectories and the dataset writer are the same writer
+    q = tmp_path / "core.txt"
+    write_tum(q, stamps, T, header="ground truth\nsecond line")
+    assert q.read_text() == p.read_text()
 
 
 def test_register_depth_shift_and_reproject():

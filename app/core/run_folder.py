@@ -14,9 +14,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from app.core.errors import RunFolderError
+from factors.se3 import rotation_to_quaternion
 
 DEFAULT_RESULTS_DIR = Path("results")
 PLOT_DPI = 110
@@ -77,20 +77,23 @@ def _update_latest(results_dir: Path, target: Path) -> None:
     os.replace(tmp, link)
 
 
-def se3_to_tum_line(stamp_s: float, T: np.ndarray) -> str:
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()  # x, y, z, w
-    vals = [T[0, 3], T[1, 3], T[2, 3], q[0], q[1], q[2], q[3]]
-    return f"{stamp_s:.9f} " + " ".join(f"{v:.17g}" for v in vals)
-
-
-def write_tum(path: Path, stamps_s: np.ndarray, T_w_b: np.ndarray) -> None:
-    """TUM ``t x y z qx qy qz qw`` at full double precision (17 significant digits)."""
+def poses_to_tum(stamps_s: np.ndarray, T_w_b: np.ndarray) -> np.ndarray:
+    """``(N,)`` stamps and ``(N, 4, 4)`` poses -> ``(N, 8)`` TUM rows ``t x y z qx qy qz qw`` (qw >= 0)."""
     T_w_b = np.asarray(T_w_b, dtype=float)
-    stamps_s = np.asarray(stamps_s, dtype=float)
+    stamps_s = np.asarray(stamps_s, dtype=float).reshape(-1)
     if T_w_b.ndim != 3 or T_w_b.shape[1:] != (4, 4) or len(stamps_s) != len(T_w_b):
-        raise ValueError(f"write_tum: need (N,4,4) poses and N stamps, got {T_w_b.shape}, {stamps_s.shape}")
-    lines = [se3_to_tum_line(t, T) for t, T in zip(stamps_s, T_w_b)]
-    path.write_text("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n")
+        raise ValueError(f"TUM rows need (N,4,4) poses and N stamps, got {T_w_b.shape}, {stamps_s.shape}")
+    return np.column_stack([stamps_s, T_w_b[:, :3, 3], rotation_to_quaternion(T_w_b[:, :3, :3])])
+
+
+def write_tum(path: Path, stamps_s: np.ndarray, T_w_b: np.ndarray, header: str = "") -> None:
+    """TUM trajectory file ``t x y z qx qy qz qw`` (quaternion x-y-z-w, qw >= 0) at full double
+    precision: every number as its shortest round-trip repr (at most 17 significant digits), so reading
+    the file gives back the same doubles. ``header`` lines are written first as ``# `` comments."""
+    rows = poses_to_tum(stamps_s, T_w_b)
+    lines = [f"# {h}" for h in header.splitlines()] + ["# timestamp tx ty tz qx qy qz qw"]
+    lines += [" ".join(repr(float(v)) for v in row) for row in rows]
+    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
 class RunFolder:

@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from app.core.config import StrictModel
 from app.core.errors import ConfigError, DataError
+from app.core.run_folder import poses_to_tum, write_tum
 
 DEPTH_SCALE_TUM = 5000.0  # TUM file-formats page: 5000 units = 1 m
 DEPTH_SCALE_7SCENES = 1000.0  # 7-Scenes: millimetres
@@ -262,23 +263,13 @@ def tum_to_matrices(traj: np.ndarray) -> np.ndarray:
 
 
 def matrices_to_tum(stamps_s: np.ndarray, T_w_c: np.ndarray) -> np.ndarray:
-    """(N,), (N, 4, 4) -> (N, 8) TUM rows (quaternion x-y-z-w, qw >= 0)."""
-    T_w_c = np.asarray(T_w_c, dtype=float).reshape(-1, 4, 4)
-    q = Rotation.from_matrix(T_w_c[:, :3, :3]).as_quat()
-    q[q[:, 3] < 0] *= -1.0
-    return np.column_stack([np.asarray(stamps_s, dtype=float), T_w_c[:, :3, 3], q])
+    """(N,), (N, 4, 4) -> (N, 8) TUM rows (quaternion x-y-z-w, qw >= 0): :func:`app.core.run_folder.poses_to_tum`."""
+    return poses_to_tum(stamps_s, np.asarray(T_w_c, dtype=float).reshape(-1, 4, 4))
 
 
 def write_tum_trajectory(path: Path, stamps_s: np.ndarray, T_w_c: np.ndarray, header: str = "") -> None:
-    """Full precision: stamps with 6 decimals, poses with 9 significant digits."""
-    rows = matrices_to_tum(stamps_s, T_w_c)
-    with open(path, "w", encoding="utf-8") as f:
-        if header:
-            for h in header.splitlines():
-                f.write(f"# {h}\n")
-        f.write("# timestamp tx ty tz qx qy qz qw\n")
-        for r in rows:
-            f.write(f"{r[0]:.6f} " + " ".join(f"{v:.9f}" for v in r[1:]) + "\n")
+    """TUM trajectory at full precision: :func:`app.core.run_folder.write_tum`."""
+    write_tum(path, stamps_s, np.asarray(T_w_c, dtype=float).reshape(-1, 4, 4), header)
 
 
 def interpolate_poses(traj: np.ndarray, stamps_s: np.ndarray, max_gap_s: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
