@@ -50,15 +50,18 @@ def _downscale_kernel(gray, depth):
     return g2, d2
 
 
-def scale_intrinsics(K: np.ndarray) -> np.ndarray:
-    """Intrinsics of the half-resolution image (pixel-centre convention, see the module docstring)."""
+def scale_intrinsics(K: np.ndarray, sx: float = 0.5, sy: float | None = None) -> np.ndarray:
+    """Intrinsics of the image resized by ``sx`` horizontally and ``sy`` (default ``sx``) vertically,
+    pixel centres at integer coordinates (see the module docstring): ``u' = (u + 0.5) sx - 0.5``, so
+    ``fx' = fx sx``, ``skew' = skew sx``, ``cx' = (cx + 0.5) sx - 0.5`` and likewise ``fy', cy'`` with
+    ``sy``. The default halves the resolution (one pyramid level)."""
+    sy = sx if sy is None else sy
     K = np.asarray(K, dtype=float)
     K2 = K.copy()
-    K2[0, 0] = K[0, 0] / 2.0
-    K2[1, 1] = K[1, 1] / 2.0
-    K2[0, 1] = K[0, 1] / 2.0
-    K2[0, 2] = (K[0, 2] + 0.5) / 2.0 - 0.5
-    K2[1, 2] = (K[1, 2] + 0.5) / 2.0 - 0.5
+    K2[0, :2] = K[0, :2] * sx
+    K2[1, 1] = K[1, 1] * sy
+    K2[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    K2[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
     return K2
 
 
