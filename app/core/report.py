@@ -14,11 +14,11 @@ from typing import Any
 from app.core.errors import DataError
 
 # Columns shown first in the headline table when present; other scalar fields follow.
-PREFERRED_COLUMNS = [
+PREFERRED_COLUMNS = (
     "kind", "ate_rmse_m", "ate_rmse_aligned_m", "rpe_trans_rmse_m_per_s", "rpe_rot_rmse_deg_per_s",
     "landmark_rmse_m", "nees_mean", "runtime_s", "step_ms.median", "step_ms.p95", "step_ms.max", "fps",
-]
-HIDDEN_COLUMNS = {"final_pose", "final_landmarks", "per_run", "step_unit"}
+)
+HIDDEN_COLUMNS = frozenset({"final_pose", "final_landmarks", "per_run", "step_unit"})
 
 _CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;

@@ -2,7 +2,10 @@
 text layout, PNG writer) there, so that every run process forked from it starts warm.
 
 In a fresh process the first figure costs ~1 s more than later ones; without this, a short run of
-~1 s would spend half of its time on it. Threads must not be started here (they do not survive fork).
+~1 s would spend half of its time on it. ``multiprocessing.set_forkserver_preload`` takes module names and
+calls nothing, so importing this module is the warm-up: it runs :func:`warm_matplotlib` at import, and only
+the fork server imports it (``app.sweep.executor``). Threads must not be started here (they do not survive
+fork).
 """
 from __future__ import annotations
 

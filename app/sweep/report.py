@@ -22,7 +22,7 @@ from app.core.report import _html_page, _html_table, fmt, load_metrics
 
 # (column, label) of the per-estimator metrics summarised in the tables, in display order; the
 # first one present is the headline metric of the report
-METRICS: list[tuple[str, str]] = [
+METRICS: tuple[tuple[str, str], ...] = (
     ("ate_rmse_m", "ATE RMSE [m]"),
     ("ate_rmse_aligned_m", "ATE RMSE aligned [m]"),
     ("landmark_rmse_m", "landmark RMSE [m]"),
@@ -30,20 +30,21 @@ METRICS: list[tuple[str, str]] = [
     ("rpe_rot_rmse_deg_per_s", "RPE rot [deg/s]"),
     ("nees_mean", "mean NEES"),
     ("runtime_s", "runtime [s]"),
-]
+)
+METRIC_LABELS = dict(METRICS)
 # Estimator kinds compared as "filter - smoother" (paired by dataset, parameters and seed).
 FILTER_KINDS = frozenset({"ekf", "vi_ekf", "msckf"})
 SMOOTHER_KINDS = frozenset({"gtsam_batch", "gtsam_isam2", "vi_gtsam"})
 # besides the headline metric, the headline table shows the means of these (when present)
-HEADLINE_EXTRA = ["landmark_rmse_m", "nees_mean", "runtime_s"]
+HEADLINE_EXTRA = ("landmark_rmse_m", "nees_mean", "runtime_s")
 # box plots: the headline metric plus these, side by side in one figure
-BOX_EXTRA = ["landmark_rmse_m", "nees_mean"]
+BOX_EXTRA = ("landmark_rmse_m", "nees_mean")
 CONFIDENCE = 0.95
-ID_COLUMNS = ["run_id", "dataset", "estimator_set", "estimator", "kind", "seed"]
+ID_COLUMNS = ("run_id", "dataset", "estimator_set", "estimator", "kind", "seed")
 PLOT_DPI = 100
 MAX_LINES_PER_PLOT = 12  # more lines than this are unreadable; the rest are listed in the caption
-ESTIMATOR_COLOURS = ["tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
-                     "tab:pink", "tab:gray", "tab:olive", "tab:cyan"]
+ESTIMATOR_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
+                     "tab:pink", "tab:gray", "tab:olive", "tab:cyan")
 
 _EXTRA_CSS = """
 .lead{font-size:1.05em;color:#333}.muted{color:#666;font-size:0.9em}
@@ -89,10 +90,10 @@ def per_run_table(sweep_dir: Path) -> tuple[pd.DataFrame, dict[str, Any]]:
             for key, value in est.items():
                 if isinstance(value, (int, float)) and not isinstance(value, bool):
                     row[key] = float(value)
-                elif value is None and key in dict(METRICS):
+                elif value is None and key in METRIC_LABELS:
                     row[key] = math.nan
             rows.append(row)
-    df = pd.DataFrame(rows, columns=None if rows else ID_COLUMNS + grid_keys)
+    df = pd.DataFrame(rows, columns=None if rows else [*ID_COLUMNS, *grid_keys])
     return df, index
 
 

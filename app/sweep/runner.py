@@ -33,8 +33,8 @@ from app.core.progress import progress
 from app.sweep.executor import Executor, make_executor, supervise
 from app.sweep.spec import RunSpec, Sweep, expand
 
-INDEX_COLUMNS = ["id", "dataset", "estimators", "params", "seed", "status", "error", "runtime_s",
-                 "attempts", "path", "overrides"]
+INDEX_COLUMNS = ("id", "dataset", "estimators", "params", "seed", "status", "error", "runtime_s",
+                 "attempts", "path", "overrides")
 STATUSES = ("ok", "failed", "timeout", "pending")
 LOCK_FILE = ".sweep.lock"
 
