@@ -50,10 +50,14 @@ def test_missing_file_and_invalid_yaml(tmp_path):
 
 
 def test_overrides_apply_and_are_validated(tmp_path):
-    cfg = load_config(None, ["dataset.num_steps=7", "estimators.1.kind=gtsam_isam2", "noise.meas_var=[0.2, 0.3]"])
+    cfg = load_config(None, ["dataset.num_steps=7", "estimators.1.max_iterations=9", "noise.meas_var=[0.2, 0.3]"])
     assert cfg.dataset.num_steps == 7
-    assert cfg.estimators[1].kind == "gtsam_isam2"
+    assert cfg.estimators[1].max_iterations == 9
     assert cfg.noise.meas_var == (0.2, 0.3)
+    # estimators are a union tagged by kind: switching a batch estimator to iSAM2 leaves its batch-only keys,
+    # which are named instead of being ignored
+    with pytest.raises(ConfigError, match="'estimators.1.max_iterations': unknown key"):
+        load_config(None, ["estimators.1.kind=gtsam_isam2"])
     cfg = load_config(None, ["dataset.kind=freiburg"])
     assert cfg.dataset.kind == "freiburg"
     with pytest.raises(ConfigError, match="'dataset.nope'"):

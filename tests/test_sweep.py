@@ -140,9 +140,10 @@ def test_failures_are_isolated_recorded_and_retried_on_resume(tmp_path: Path) ->
     data.mkdir()
     corrupt = data / "corrupt.dat"
     corrupt.write_text("ODOMETRY 0.1 0.2 0.0\nSENSOR 1 2.0 0.1\nODOMETRY 0.1 oops 0.0\n")
+    # two estimator sets, not two seeds, give each dataset two runs: a seed is refused for recorded data
     path = write_sweep(tmp_path / "s.yaml", matrix={
         "datasets": [sim(), freiburg("corrupt", "corrupt.dat"), freiburg("missing", "nowhere.dat")],
-        "estimators": TWO_ESTIMATORS, "seeds": [0, 1]})
+        "estimators": [TWO_ESTIMATORS[0], "ekf"]})
     out = tmp_path / "out"
     result = run_sweep(path, out, workers=2, data_root=data)
     rows = rows_by_id(out)
