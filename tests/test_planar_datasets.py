@@ -22,6 +22,7 @@ from app.planar.data import (
     simulate_planar,
 )
 from app.core.errors import DataError
+from conftest import require_data
 from factors.planar import g, h, odometry_to_relative_pose, wrap_angle
 
 
@@ -38,7 +39,8 @@ COV_TEST_STEPS = 20_000
 
 @pytest.fixture(scope="module")
 def data_root(shared_data: pathlib.Path) -> pathlib.Path:
-    """The data root (conftest's ``shared_data``, which decides skip vs fail when it is missing)."""
+    """The data root with the Freiburg files (missing: skipped, or failed under SLAMLAB_REQUIRE_DATA)."""
+    require_data(shared_data / "freiburg_ekf" / "sensor_data.dat", "Freiburg data")
     return shared_data
 
 

@@ -139,7 +139,8 @@ PlanarEstimatorConfig = Annotated[
 
 
 class MonteCarloConfig(StrictModel):
-    runs: int = Field(1, ge=1, description="Number of seeds (seed, seed+1, ...) for simulated datasets.")
+    runs: int = Field(1, ge=1, description="Number of seeds (seed, seed+1, ...); more than 1 only for the "
+                      "simulator (a real dataset is one run).")
 
 
 class OutputConfig(StrictModel):
@@ -160,7 +161,8 @@ def _default_planar_estimators() -> list[PlanarEstimatorConfig]:
 class PlanarExperimentConfig(StrictModel):
     family: Literal["planar"] = Field("planar", description="Experiment family (picks this schema).")
     experiment: str = Field("planar_sim", description="Name used for the run folder and reports.")
-    seed: int = Field(0, description="Seeds every random generator (simulator, Monte Carlo).")
+    seed: int = Field(0, description="Seeds the simulator (Monte Carlo run k uses seed + k); real datasets have "
+                      "no randomness and accept only 0.")
     dataset: PlanarDatasetConfig = Field(
         default_factory=PlanarSimDatasetConfig, description="Tagged by `kind`: freiburg | victoria_park | planar_sim."
     )
@@ -183,4 +185,16 @@ class PlanarExperimentConfig(StrictModel):
             raise ValueError(f"estimator names must be unique, repeated: {sorted(dup)}")
         if not names:
             raise ValueError("at least one estimator is required")
+        return self
+
+    @model_validator(mode="after")
+    def _simulator_only_keys(self) -> "PlanarExperimentConfig":
+        # Accepting these for a real dataset would give N identical runs (or one run labelled otherwise).
+        if not isinstance(self.dataset, PlanarSimDatasetConfig):
+            if self.seed != 0:
+                raise ValueError(f"seed applies only to dataset kind planar_sim (the {self.dataset.kind} data "
+                                 f"has no randomness), got seed={self.seed}")
+            if self.monte_carlo.runs != 1:
+                raise ValueError(f"monte_carlo.runs > 1 applies only to dataset kind planar_sim, got "
+                                 f"{self.monte_carlo.runs} for {self.dataset.kind}")
         return self

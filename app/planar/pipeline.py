@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from app.planar.config import PlanarEstimatorConfig, PlanarExperimentConfig, PlanarSimDatasetConfig
+from app.planar.config import PlanarEstimatorConfig, PlanarExperimentConfig
 from app.planar.sequence import PlanarGroundTruth, PlanarSequence
 from app.planar.data import load_planar_dataset
 from app.core.estimator import Estimator, EstimatorResult, run_estimator
@@ -53,11 +53,7 @@ class PlanarPipeline(Pipeline):
 
     def load(self) -> PlanarData:
         cfg = self.cfg
-        simulated = isinstance(cfg.dataset, PlanarSimDatasetConfig)
-        runs = cfg.monte_carlo.runs if simulated else 1
-        if cfg.monte_carlo.runs > 1 and not simulated:
-            self.log.warning("monte_carlo.runs=%d ignored: dataset %s is not simulated",
-                             cfg.monte_carlo.runs, cfg.dataset.kind)
+        runs = cfg.monte_carlo.runs  # > 1 only for the simulator (the config rejects it otherwise)
         seeds = [cfg.seed + k for k in range(runs)]
         loaded = [load_planar_dataset(cfg.dataset, self.data_root, cfg.noise, s) for s in seeds]
         seqs = [seq for seq, _ in loaded]
