@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-
-from app.rgbd.tum import (  # noqa: E402
+from app.rgbd.frontend.alignment import DirectAlignmentConfig, align
+from app.rgbd.frontend.pyramid import build_pyramid
+from app.rgbd.tum import (
     CAMERAS,
     interpolate_poses,
     read_color,
@@ -33,9 +33,9 @@ from app.rgbd.tum import (  # noqa: E402
     read_tum_trajectory,
     rgb_to_gray,
 )
-from app.rgbd.frontend.alignment import DirectAlignmentConfig, align  # noqa: E402
-from app.rgbd.frontend.pyramid import build_pyramid  # noqa: E402
-from factors.se3 import exp_se3, inv_se3, log_se3  # noqa: E402
+from factors.se3 import exp_se3, inv_se3, rotation_angle
+
+REPO = Path(__file__).resolve().parents[1]
 
 FR1 = "tum_rgbd/rgbd_dataset_freiburg1_xyz"
 FR2 = "tum_rgbd/rgbd_dataset_freiburg2_desk"
@@ -95,13 +95,13 @@ def bench_fr2_desk(root: Path) -> None:
     for a, b in ((0, 1), (1, 2), (0, 2)):
         T_true = inv_se3(T_gt[b]) @ T_gt[a]  # reference a, target b
         mot_t = np.linalg.norm(T_true[:3, 3])
-        mot_r = np.degrees(np.linalg.norm(log_se3(T_true)[3:]))
+        mot_r = np.degrees(rotation_angle(T_true))
         print(f"  pair {a}->{b} ({rgb_t[b] - rgb_t[a]:.2f} s apart; true motion {100 * mot_t:.1f} cm, {mot_r:.1f} deg)")
         for name, cfg in configs.items():
             res = align(pyrs[a], pyrs[b], cfg)
             E = res.T_t_r @ inv_se3(T_true)
             et = np.linalg.norm(res.T_r_t[:3, 3] - inv_se3(T_true)[:3, 3])
-            er = np.degrees(np.linalg.norm(log_se3(E)[3:]))
+            er = np.degrees(rotation_angle(E))
             print(f"      {name:22s} error {100 * et:6.2f} cm {er:6.2f} deg  success={res.success} "
                   f"valid {100 * res.valid_fraction:4.1f}%  residual scale {res.robust_scale:.3f} ({res.relative_residual_scale:.2f} of the intensity std)  "
                   f"iterations {res.total_iterations}")
