@@ -112,20 +112,21 @@ def test_accelerometer_and_undistort(tmp_path):
     assert not np.allclose(g_und, g_raw)  # barrel distortion removed elsewhere
 
 
-def test_malformed_lines_name_file_and_line(tmp_path):
+GOOD_RGB = "0.0 rgb/0.000000.png\n"
+
+
+@pytest.mark.parametrize("rgb,gt,message", [
+    ("# c\n0.0 rgb/0.000000.png\n0.1 rgb/a.png extra\n", None, r"rgb\.txt:3: expected 'timestamp filename'"),
+    ("abc rgb/0.000000.png\n", None, r"rgb\.txt:1: timestamp 'abc' is not a number"),
+    (GOOD_RGB, "# gt\n0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 1\n", r"groundtruth\.txt:3: expected 8 fields"),
+    (GOOD_RGB, "0.0 0 0 0 0 0 0 0\n", r"groundtruth\.txt:1: zero quaternion"),
+])
+def test_malformed_lines_name_file_and_line(tmp_path, rgb, gt, message):
     root = _write_seq(tmp_path / "seq", [0.0, 0.1], [0.0, 0.1])
-    (root / "rgb.txt").write_text("# c\n0.0 rgb/0.000000.png\n0.1 rgb/a.png extra\n")
-    with pytest.raises(DataError, match=r"rgb\.txt:3: expected 'timestamp filename'"):
-        load_tum_sequence(TumDatasetConfig(path="seq", camera="fr1"), tmp_path)
-    (root / "rgb.txt").write_text("abc rgb/0.000000.png\n")
-    with pytest.raises(DataError, match=r"rgb\.txt:1: timestamp 'abc' is not a number"):
-        load_tum_sequence(TumDatasetConfig(path="seq", camera="fr1"), tmp_path)
-    (root / "rgb.txt").write_text("0.0 rgb/0.000000.png\n")
-    (root / "groundtruth.txt").write_text("# gt\n0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 1\n")
-    with pytest.raises(DataError, match=r"groundtruth\.txt:3: expected 8 fields"):
-        load_tum_sequence(TumDatasetConfig(path="seq", camera="fr1"), tmp_path)
-    (root / "groundtruth.txt").write_text("0.0 0 0 0 0 0 0 0\n")
-    with pytest.raises(DataError, match=r"groundtruth\.txt:1: zero quaternion"):
+    (root / "rgb.txt").write_text(rgb)
+    if gt is not None:
+        (root / "groundtruth.txt").write_text(gt)
+    with pytest.raises(DataError, match=message):
         load_tum_sequence(TumDatasetConfig(path="seq", camera="fr1"), tmp_path)
 
 
