@@ -168,31 +168,25 @@ def _changes(cfg, data_root: Path, tmp: Path):
         yield key, new
 
 
-@pytest.fixture(scope="module")
-def walked(observe, shared_data, tmp_path_factory):
+def _walk(observe, names, data_root: Path, tmp_factory):
     """Per config: (key, generic key, by-kind key, base observation, changed observation or None)."""
     out = {}
-    for name in PLANAR_CONFIGS:
+    for name in names:
         cfg = load_config(REPO / "configs" / name)
         base = observe(cfg)
         rows = []
-        for key, new in _changes(cfg, shared_data, tmp_path_factory.mktemp(name.replace(".", "_"))):
+        for key, new in _changes(cfg, data_root, tmp_factory.mktemp(name.replace(".", "_"))):
             rows.append((key, _generic(key, cfg), _by_kind(key, cfg), base, None if new is None else observe(new)))
         out[name] = rows
     return out
 
 
-@SLOW_WALK
-def test_the_walk_covers_every_section(walked):
-    """The walk is not vacuous: each config's leaves include every section's keys."""
-    for name, rows in walked.items():
-        sections = {r[0].split(".")[0] for r in rows}
-        assert {"seed", "dataset", "noise", "estimators", "monte_carlo", "output"} <= sections, name
-        assert len(rows) >= 20, (name, len(rows))
+@pytest.fixture(scope="module")
+def walked(observe, shared_data, tmp_path_factory):
+    return _walk(observe, PLANAR_CONFIGS, shared_data, tmp_path_factory)
 
 
-@SLOW_WALK
-def test_every_key_changes_what_the_estimators_receive(walked):
+def _problems(walked) -> dict[str, list[str]]:
     vacuous, not_output_only, truth_problems = [], [], []
     for name, rows in walked.items():
         for key, generic, _, (base_inputs, base_truth), changed in rows:
@@ -207,9 +201,40 @@ def test_every_key_changes_what_the_estimators_receive(walked):
                     not_output_only.append(f"{name}: {key}")
             elif inputs == base_inputs:
                 vacuous.append(f"{name}: {key}")
-    assert not vacuous, f"keys whose change reaches no estimator: {vacuous}"
-    assert not not_output_only, f"allow-listed output keys that change estimator inputs: {not_output_only}"
-    assert not truth_problems, f"ground-truth keys that reach an estimator or not the truth: {truth_problems}"
+    return {"keys whose change reaches no estimator": vacuous,
+            "allow-listed output keys that change estimator inputs": not_output_only,
+            "ground-truth keys that reach an estimator or not the truth": truth_problems}
+
+
+@SLOW_WALK
+def test_the_walk_covers_every_section(walked):
+    """The walk is not vacuous: each config's leaves include every section's keys."""
+    for name, rows in walked.items():
+        sections = {r[0].split(".")[0] for r in rows}
+        assert {"seed", "dataset", "noise", "estimators", "monte_carlo", "output"} <= sections, name
+        assert len(rows) >= 20, (name, len(rows))
+
+
+@SLOW_WALK
+def test_every_key_changes_what_the_estimators_receive(walked):
+    problems = _problems(walked)
+    assert not any(problems.values()), problems
+
+
+def test_control_a_key_the_pipeline_drops_is_caught(observe, shared_data, tmp_path_factory, monkeypatch):
+    """The same walk on the Freiburg config with a pipeline that builds iSAM2 with a fixed threshold
+    (the key accepted and ignored) reports exactly that key."""
+    real = planar_pipeline.make_planar_estimator
+
+    def dropping(cfg, exp, snapshot_indices=None):
+        if cfg.kind == "gtsam_isam2":
+            cfg = cfg.model_copy(update={"relinearize_threshold": 0.01})
+        return real(cfg, exp, snapshot_indices)
+
+    monkeypatch.setattr(planar_pipeline, "make_planar_estimator", dropping)
+    problems = _problems(_walk(observe, ["planar_freiburg.yaml"], shared_data, tmp_path_factory))
+    assert problems["keys whose change reaches no estimator"] == ["planar_freiburg.yaml: estimators.2.relinearize_threshold"]
+    assert not problems["allow-listed output keys that change estimator inputs"]
 
 
 @SLOW_WALK
