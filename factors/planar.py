@@ -222,6 +222,30 @@ def landmark_from_observation_jacobians(pose: object, z: object) -> tuple[np.nda
     return (j_p[0], j_z[0]) if single else (j_p, j_z)
 
 
+# ------------------------------------------------------------------------------ the graph's form
+# The GTSAM smoothers express the same two models as factors. gtsam is imported inside the functions:
+# the numpy EKF imports this module and must not pay for gtsam.
+def gtsam_odometry_factor(key_i: int, key_j: int, u: object, noise_model):
+    """:func:`g` as a ``BetweenFactorPose2(X_i, X_j)``: the control as the relative pose
+    :func:`odometry_to_relative_pose`, so the factor's error is zero exactly at ``X_j = g(X_i, u)``."""
+    import gtsam
+
+    rel = odometry_to_relative_pose(u)
+    return gtsam.BetweenFactorPose2(key_i, key_j, gtsam.Pose2(float(rel[0]), float(rel[1]), float(rel[2])),
+                                    noise_model)
+
+
+def gtsam_bearing_range_factor(pose_key: int, landmark_key: int, z: object, noise_model):
+    """:func:`h` as a ``BearingRangeFactor2D``: measurement ``(Rot2(bearing), range)`` of ``z = [range_m,
+    bearing_rad]``. Its error is ``(wrap(b_hat - b), r_hat - r)``, i.e. minus the EKF innovation in
+    GTSAM's (bearing, range) order, and its Jacobians are :func:`h_jacobians` with the rows swapped and
+    the pose columns in the Pose2 body-frame tangent (tested in tests/test_planar_factors.py)."""
+    import gtsam
+
+    rng, brg = (float(v) for v in np.asarray(z, dtype=float).reshape(2))
+    return gtsam.BearingRangeFactor2D(pose_key, landmark_key, gtsam.Rot2(brg), rng, noise_model)
+
+
 # ------------------------------------------------------------------------- covariance frame change
 def pose_cov_body_to_world(cov_body: object, theta_rad: float) -> np.ndarray:
     """Rotate a 3x3 pose covariance from GTSAM's Pose2 tangent (body-frame translation, theta) into

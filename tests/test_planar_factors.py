@@ -164,3 +164,58 @@ def test_pose_cov_rotation_roundtrip():
 def test_bad_inputs_raise_value_error(call, match):
     with pytest.raises(ValueError, match=match):
         call()
+
+
+# ------------------------------------------------------------------ the graph's form of the same models
+def _body_to_world_columns(theta: float) -> np.ndarray:
+    """d(Pose2 tangent) -> d(world x, y, theta): a Pose2 retract moves the position by R(theta) v_xy."""
+    j = np.eye(3)
+    j[:2, :2] = rot2(theta)
+    return j
+
+
+@pytest.mark.parametrize("pose,lm", LANDMARKS_NEAR_SEAM)
+def test_graph_bearing_range_factor_is_h(pose, lm):
+    """The smoothers' BearingRangeFactor2D (factors.planar.gtsam_bearing_range_factor) is the EKF's h: its
+    error is minus the wrapped innovation in (bearing, range) order and its Jacobians are h's, rows swapped,
+    pose columns in the body tangent — at a measurement off the prediction (error not zero)."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+
+    from factors.planar import gtsam_bearing_range_factor
+
+    z = h(pose, lm) + np.array([0.07, -0.05])
+    z[1] = wrap_angle(z[1])
+    f = gtsam_bearing_range_factor(X(0), L(0), z, gtsam.noiseModel.Unit.Create(2))
+    vals = gtsam.Values()
+    vals.insert(X(0), gtsam.Pose2(*pose))
+    vals.insert(L(0), np.asarray(lm, float))
+    innov = z - h(pose, lm)
+    innov[1] = wrap_angle(innov[1])
+    np.testing.assert_allclose(f.unwhitenedError(vals), -innov[[1, 0]], atol=1e-12)
+    a = f.linearize(vals).jacobian()[0]  # unit noise: whitened == unwhitened; columns X(0) then L(0)
+    h_pose, h_lm = h_jacobians(pose, lm)
+    np.testing.assert_allclose(a[:, :3], h_pose[[1, 0]] @ _body_to_world_columns(pose[2]), atol=1e-9)
+    np.testing.assert_allclose(a[:, 3:], h_lm[[1, 0]], atol=1e-9)
+
+
+@pytest.mark.parametrize("pose", POSES)
+@pytest.mark.parametrize("u", CONTROLS)
+def test_graph_odometry_factor_is_g(pose, u):
+    """The smoothers' BetweenFactorPose2 (factors.planar.gtsam_odometry_factor) vanishes exactly at
+    X_j = g(X_i, u), and its Jacobian in X_i, in world coordinates, is -blkdiag(R_j^T, 1) G."""
+    import gtsam
+    from gtsam.symbol_shorthand import X
+
+    from factors.planar import gtsam_odometry_factor
+
+    f = gtsam_odometry_factor(X(0), X(1), u, gtsam.noiseModel.Unit.Create(3))
+    xj = g(pose, u)
+    vals = gtsam.Values()
+    vals.insert(X(0), gtsam.Pose2(*pose))
+    vals.insert(X(1), gtsam.Pose2(*xj))
+    np.testing.assert_allclose(f.unwhitenedError(vals), 0.0, atol=1e-12)
+    a = f.linearize(vals).jacobian()[0]
+    world_i = a[:, :3] @ np.linalg.inv(_body_to_world_columns(pose[2]))
+    expect = -_body_to_world_columns(xj[2]).T @ motion_jacobian_pose(pose, u)
+    np.testing.assert_allclose(world_i, expect, atol=1e-9)

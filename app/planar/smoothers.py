@@ -1,6 +1,7 @@
 """GTSAM smoothers for planar range-bearing SLAM: batch Levenberg–Marquardt and iSAM2.
 
-Graph (same measurements and the same :class:`PlanarNoiseConfig` as the EKF, via ``factors.noise``):
+Graph (same measurements, the same models of ``factors.planar`` in their factor form, and the same
+:class:`PlanarNoiseConfig` as the EKF, via ``factors.noise``):
 
 * ``X(i)`` Pose2 for poses 0..T, ``L(id)`` Point2 per landmark;
 * ``PriorFactorPose2`` on ``X(0)`` at the sequence's initial pose (the gauge);
@@ -41,6 +42,8 @@ from factors import noise
 from factors.planar import (
     as_control,
     as_pose,
+    gtsam_bearing_range_factor,
+    gtsam_odometry_factor,
     landmark_from_observation,
     odometry_to_relative_pose,
     pose_cov_body_to_world,
@@ -89,8 +92,8 @@ class _Models:
 def _measurement_factors(
     graph: gtsam.NonlinearFactorGraph, i: int, z: np.ndarray, ids: np.ndarray, model
 ) -> None:
-    for (rng, brg), lid in zip(z.tolist(), ids.tolist()):
-        graph.add(gtsam.BearingRangeFactor2D(X(i), L(lid), gtsam.Rot2(brg), rng, model))
+    for zi, lid in zip(z, ids.tolist()):
+        graph.add(gtsam_bearing_range_factor(X(i), L(lid), zi, model))
 
 
 def _add_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, step: PlanarStep, k: int, where: str,
@@ -101,9 +104,8 @@ def _add_step(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, step: Pla
     ``where`` names the step in errors.
     """
     u, z, ids = _check_step(step, where)
-    rel = _pose2(odometry_to_relative_pose(u))
-    guess = previous.compose(rel)
-    graph.add(gtsam.BetweenFactorPose2(X(k), X(k + 1), rel, models.odometry(guess.theta())))
+    guess = previous.compose(_pose2(odometry_to_relative_pose(u)))
+    graph.add(gtsam_odometry_factor(X(k), X(k + 1), u, models.odometry(guess.theta())))
     values.insert(X(k + 1), guess)
     _measurement_factors(graph, k + 1, z, ids, models.bearing_range)
     gv = _vec(guess)
