@@ -140,12 +140,27 @@ def vee3(W: np.ndarray) -> np.ndarray:
     return np.stack([W[..., 2, 1], W[..., 0, 2], W[..., 1, 0]], axis=-1)
 
 
+def _so3_parts(w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(theta, W, W^2)`` of rotation vectors ``(..., 3)``."""
+    w = np.asarray(w, dtype=float)
+    W = hat3(w)
+    return _angle(w), W, W @ W
+
+
+def _quadratic(W: np.ndarray, W2: np.ndarray, a, b) -> np.ndarray:
+    """``I + a W + b W^2`` with per-element coefficients ``a``, ``b`` (the form of every SO(3) map here)."""
+    return np.eye(3) + _bcast(a) * W + _bcast(b) * W2
+
+
 def exp_so3(w: np.ndarray) -> np.ndarray:
     """``(..., 3) -> (..., 3, 3)``: Rodrigues, ``I + sin(t)/t W + (1 - cos t)/t^2 W^2``."""
-    w = np.asarray(w, dtype=float)
-    th = _angle(w)
-    W = hat3(w)
-    return np.eye(3) + _bcast(_sinc(th)) * W + _bcast(_one_minus_cos(th)) * (W @ W)
+    th, W, W2 = _so3_parts(w)
+    return _quadratic(W, W2, _sinc(th), _one_minus_cos(th))
+
+
+# floor under 1 + (diagonal combination) in Shepperd's branches, so that the branches not taken for some
+# elements of a stack stay finite
+_TINY = float(np.finfo(float).tiny)
 
 
 def _quaternion_branch(m, k: int) -> np.ndarray:
@@ -155,13 +170,13 @@ def _quaternion_branch(m, k: int) -> np.ndarray:
     stack."""
     m00, m11, m22 = m(0, 0), m(1, 1), m(2, 2)
     big = (m00 + m11 + m22, m00 - m11 - m22, m11 - m00 - m22, m22 - m00 - m11)[k]
-    # floored only so that the branches not taken for some elements of a stack stay finite
-    s = 2.0 * np.sqrt(np.maximum(1.0 + big, np.finfo(float).tiny))
+    s = 2.0 * np.sqrt(np.maximum(1.0 + big, _TINY))
     d21, d02, d10 = m(2, 1) - m(1, 2), m(0, 2) - m(2, 0), m(1, 0) - m(0, 1)
     s01, s02, s12 = m(0, 1) + m(1, 0), m(0, 2) + m(2, 0), m(1, 2) + m(2, 1)
     comps = ((d21 / s, d02 / s, d10 / s, 0.25 * s), (0.25 * s, s01 / s, s02 / s, d21 / s),
              (s01 / s, 0.25 * s, s12 / s, d02 / s), (s02 / s, s12 / s, 0.25 * s, d10 / s))[k]
-    return np.moveaxis(np.array(comps, dtype=float), 0, -1)
+    q = np.array(comps, dtype=float)  # (4, ...)
+    return q if q.ndim == 1 else np.moveaxis(q, 0, -1)
 
 
 def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
@@ -230,19 +245,15 @@ def rotation_angle(R: np.ndarray) -> np.ndarray:
 def left_jacobian_so3(w: np.ndarray) -> np.ndarray:
     """``(..., 3) -> (..., 3, 3)`` ``J_l(w)`` with ``exp(w + dw) ~= exp(J_l dw) exp(w)``; also the V matrix
     of :func:`exp_se3`: ``I + (1 - cos t)/t^2 W + (t - sin t)/t^3 W^2``."""
-    w = np.asarray(w, dtype=float)
-    th = _angle(w)
-    W = hat3(w)
-    return np.eye(3) + _bcast(_one_minus_cos(th)) * W + _bcast(_t_minus_sin(th)) * (W @ W)
+    th, W, W2 = _so3_parts(w)
+    return _quadratic(W, W2, _one_minus_cos(th), _t_minus_sin(th))
 
 
 def left_jacobian_inv_so3(w: np.ndarray) -> np.ndarray:
     """``(..., 3) -> (..., 3, 3)`` ``J_l(w)^-1 = I - W/2 + (1 - t sin t / (2 (1 - cos t)))/t^2 W^2``
     (singular at |w| = 2 pi)."""
-    w = np.asarray(w, dtype=float)
-    th = _angle(w)
-    W = hat3(w)
-    return np.eye(3) - 0.5 * W + _bcast(_jl_inv_coefficient(th)) * (W @ W)
+    th, W, W2 = _so3_parts(w)
+    return _quadratic(W, W2, -0.5, _jl_inv_coefficient(th))
 
 
 # ------------------------------------------------------------------------------------ SE(3)
@@ -266,9 +277,11 @@ def vee(M: np.ndarray) -> np.ndarray:
 def exp_se3(xi: np.ndarray) -> np.ndarray:
     """``(..., 6) -> (..., 4, 4)``: ``[[exp_so3(w), J_l(w) v], [0, 1]]`` for ``xi = [v; w]``."""
     xi = np.asarray(xi, dtype=float)
+    th, W, W2 = _so3_parts(xi[..., 3:])
+    b = _one_minus_cos(th)
     T = np.zeros(xi.shape[:-1] + (4, 4))
-    T[..., :3, :3] = exp_so3(xi[..., 3:])
-    T[..., :3, 3] = _mv(left_jacobian_so3(xi[..., 3:]), xi[..., :3])
+    T[..., :3, :3] = _quadratic(W, W2, _sinc(th), b)
+    T[..., :3, 3] = _mv(_quadratic(W, W2, b, _t_minus_sin(th)), xi[..., :3])
     T[..., 3, 3] = 1.0
     return T
 
