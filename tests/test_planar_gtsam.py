@@ -194,11 +194,17 @@ def test_landmark_seen_once_is_determined_in_isam2():
 def test_batch_init_from_isam2_reaches_same_optimum():
     seq, _ = _sequence(30, noisy=True, seed=2)
     cfg = PlanarNoiseConfig(motion_var=(4e-4, 4e-4, 2e-4), meas_var=(0.0025, 1e-4))
-    a = PlanarGtsamBatch("a", _cfg("gtsam_batch", relative_error_tol=1e-10, marginals="none"), cfg).run(seq)
-    b = PlanarGtsamBatch("b", _cfg("gtsam_batch", relative_error_tol=1e-10, marginals="none", init="isam2"),
-                         cfg).run(seq)
-    assert b.extra["init_from"] == "isam2" and b.extra["init_s"] > 0
+    common = {"relative_error_tol": 1e-10, "marginals": "none"}
+    a = PlanarGtsamBatch("a", _cfg("gtsam_batch", **common), cfg).run(seq)
+    b = PlanarGtsamBatch("b", _cfg("gtsam_batch", init="isam2", **common), cfg).run(seq)
+    stiff = _cfg("gtsam_batch", init="isam2", init_relinearize_threshold=10.0, **common)  # never relinearises
+    c = PlanarGtsamBatch("c", stiff, cfg).run(seq)
+    assert b.extra["init_from"] == "isam2"
     np.testing.assert_allclose(b.poses, a.poses, atol=ISAM2_VS_BATCH_ATOL)
+    # LM starts at the iSAM2 estimate: already at the optimum (dead reckoning starts 7x above it)
+    assert b.extra["initial_error"] < 1.001 * a.extra["final_error"] < 0.2 * a.extra["initial_error"]
+    # the init pass's own relinearisation threshold reaches it
+    assert c.extra["initial_error"] != b.extra["initial_error"]
 
 
 def test_bad_step_input_names_the_step():

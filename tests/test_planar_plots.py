@@ -111,7 +111,6 @@ def test_render_video_frame_count(tiny_seq, tmp_path: pathlib.Path) -> None:
     assert expected == 7
     assert len(frames) == expected
     assert sorted(p.name for p in (tmp_path / "frames").glob("*.png")) == [p.name for p in frames]
-    assert mp4.is_file() and mp4.stat().st_size > 0
     reader = imageio.get_reader(mp4)
     try:
         assert reader.count_frames() == expected
@@ -119,7 +118,9 @@ def test_render_video_frame_count(tiny_seq, tmp_path: pathlib.Path) -> None:
     finally:
         reader.close()
     png = imageio.imread(frames[0])
-    assert first.shape[:2] == png.shape[:2]
+    assert first.shape[:2] == png.shape[:2] == (640, 640)  # 6.4 in at 100 dpi, no resize by ffmpeg
+    # the frames show the run progressing: the last frame differs from the first
+    assert not np.array_equal(imageio.imread(frames[-1]), png)
 
 
 def test_render_video_with_per_step_history_and_cap(tiny_seq, tmp_path: pathlib.Path) -> None:
@@ -140,14 +141,34 @@ def test_render_video_with_per_step_history_and_cap(tiny_seq, tmp_path: pathlib.
                             per_step_landmarks=history[:-1])
 
 
-def test_static_plots(tiny_seq, tmp_path: pathlib.Path) -> None:
+def _pixels(path: pathlib.Path) -> np.ndarray:
+    return np.asarray(imageio.imread(path))
+
+
+def test_static_plots_draw_what_they_are_given(tiny_seq, tmp_path: pathlib.Path) -> None:
+    seq, truth = tiny_seq
     res = _tiny_result(tiny_seq)
-    assert plot_planar_overlay(*tiny_seq, [res], tmp_path / "overlay.png").stat().st_size > 0
-    assert plot_planar_errors(*tiny_seq, [res], tmp_path / "errors.png").stat().st_size > 0
-    assert plot_planar_errors(tiny_seq[0], None, [res], tmp_path / "none.png") is None
-    assert not (tmp_path / "none.png").exists()
+    with_truth = _pixels(plot_planar_overlay(seq, truth, [res], tmp_path / "overlay.png"))
+    without = _pixels(plot_planar_overlay(seq, None, [res], tmp_path / "overlay_no_truth.png"))
+    assert with_truth.shape[:2] == (840, 900)  # 7.5 x 7.0 in at 120 dpi
+    assert not np.array_equal(with_truth, without)  # the ground truth is drawn
+    errors = _pixels(plot_planar_errors(seq, truth, [res], tmp_path / "errors.png"))
+    worse = _tiny_result(tiny_seq)
+    worse.poses = worse.poses + 0.5
+    assert errors.shape[:2] == (720, 960)
+    assert not np.array_equal(errors, _pixels(plot_planar_errors(seq, truth, [worse], tmp_path / "worse.png")))
+    assert plot_planar_errors(seq, None, [res], tmp_path / "none.png") is None
+    assert not (tmp_path / "none.png").exists()  # no truth: nothing written
+
+
+def test_nees_plot_averages_runs_ignoring_nan(tmp_path: pathlib.Path) -> None:
+    """(runs, steps) input is averaged over runs (NaN skipped): the same figure as its average given
+    directly; a different curve gives a different figure."""
     nees = np.random.default_rng(2).chisquare(3, size=(5, 12))
-    assert plot_nees(nees, 3, 5, tmp_path / "nees.png").stat().st_size > 0
-    assert plot_nees(nees.mean(axis=0), 3, 5, tmp_path / "nees1.png").stat().st_size > 0
+    nees[1, 4] = np.nan
+    per_run = _pixels(plot_nees(nees, 3, 5, tmp_path / "nees.png"))
+    averaged = _pixels(plot_nees(np.nanmean(nees, axis=0), 3, 5, tmp_path / "nees1.png"))
+    np.testing.assert_array_equal(per_run, averaged)
+    assert not np.array_equal(per_run, _pixels(plot_nees(nees.mean(axis=0) * 3, 3, 5, tmp_path / "nees3.png")))
     with pytest.raises(ValueError, match="runs"):
         plot_nees(nees, 3, 4, tmp_path / "bad.png")
