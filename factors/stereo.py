@@ -10,14 +10,23 @@ Model (report eq. 17/18, with the stereo matrix's third row corrected to ``[fsu,
 
 with ``m_h = [m; 1]`` the homogeneous world point and ``T_c_w = T_c_i @ T_i_w``.
 
-Pose convention (the one used by the EKF, :mod:`app.vislam.ekf`):
-the state's pose is the IMU pose ``T_w_i`` (IMU -> world); its error ``delta = [v; w]`` (6,) is a LEFT
-perturbation of the inverse pose, ``T_i_w = exp(hat(delta)) @ mean(T_i_w)``, which is the same as a
-right perturbation of ``T_w_i`` with the opposite sign, ``T_w_i = mean(T_w_i) @ exp(-hat(delta))``.
-With this choice the report's pose Jacobian holds literally,
-``dz/ddelta = K_s dpi/dq(T_c_w m_h) T_c_i odot(T_i_w m_h)``, and so does its prediction
-``Sigma' = exp(-tau curly_hat(u)) Sigma exp(-tau curly_hat(u))^T + W`` (the sign of delta does not change
-a covariance). Covariances are therefore those of a body-frame (right) perturbation of ``T_w_i``.
+The pose is the IMU pose ``T_w_i`` (IMU -> world); :func:`stereo_observation` gives the Jacobians for the
+two pose errors of the EKF (:mod:`app.vislam.ekf`), ``pose_error``:
+
+- ``"report"``: ``delta = [v; w]`` (6,) is a LEFT perturbation of the inverse pose,
+  ``T_i_w = exp(hat(delta)) @ mean(T_i_w)``, the same as a right perturbation of ``T_w_i`` with the
+  opposite sign, ``T_w_i = mean(T_w_i) @ exp(-hat(delta))``; the landmark error is additive in the world,
+  ``m = mean(m) + dm``. The report's pose Jacobian then holds literally,
+  ``dz/ddelta = K_s dpi/dq(T_c_w m_h) T_c_i odot(T_i_w m_h)``, and so does its prediction
+  ``Sigma' = exp(-tau curly_hat(u)) Sigma exp(-tau curly_hat(u))^T + W`` (the sign of delta does not
+  change a covariance): covariances of a body-frame (right) perturbation of ``T_w_i``.
+- ``"invariant"`` (right-invariant, world frame): ``T_w_i = exp(hat(xi)) @ mean(T_w_i)`` with
+  ``xi = [rho; theta]``, and the landmark error is coupled to the pose's rotation,
+  ``m = exp(theta) mean(m) + dm ~ mean(m) + theta x mean(m) + dm``. The camera point then depends on
+  ``rho`` and ``dm`` only: ``dz/drho = -dz/dm``, ``dz/dtheta = 0`` (exactly, not to first order).
+
+Either way ``dz/dm = K_s dpi/dq(q) T_c_w P^T`` (report eq. 19). A landmark parametrised by a state ``y``
+with ``m = m(y)`` chains it: ``dz/dy = dz/dm dm/dy``.
 """
 from __future__ import annotations
 
@@ -25,6 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from factors.se3 import inv_se3
+
+POSE_ERRORS = ("invariant", "report")
 
 
 @dataclass(frozen=True)
@@ -81,9 +93,38 @@ def dpi_dq(q: np.ndarray) -> np.ndarray:
 
 
 def project(K_s: np.ndarray, T_c_w: np.ndarray, m_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Predicted stereo pixels of world points. Returns ``(z (N, 4), q (N, 4))``, q = camera point."""
+    """Predicted stereo pixels of world points: the one projection of slamlab's stereo model (simulator,
+    EKF, the graphs' gating). Returns ``(z (N, 4), q (N, 4))``, q = homogeneous camera point; a point with
+    camera depth ``q_3 <= 0`` has no image: its row of z is NaN."""
     q = homogeneous(m_w) @ np.asarray(T_c_w).T
-    return pi(q) @ K_s.T, q
+    front = q[:, 2:3] > 0
+    return pi(np.where(front, q, np.nan)) @ K_s.T, q
+
+
+def stereo_observation(K_s: np.ndarray, T_c_i: np.ndarray, T_w_i: np.ndarray, m_w: np.ndarray,
+                       pose_error: str = "invariant") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted pixels of world points seen from the IMU pose ``T_w_i`` and their Jacobians.
+
+    Returns ``z (N, 4)``, ``H_pose (N, 4, 6)`` wrt the pose error of ``pose_error`` (module docstring),
+    ``H_m (N, 4, 3)`` wrt the world point, and ``front (N,)`` (camera depth > 0). Rows not in front are NaN.
+    """
+    if pose_error not in POSE_ERRORS:
+        raise ValueError(f"pose_error must be one of {POSE_ERRORS}, got {pose_error!r}")
+    T_i_w = inv_se3(np.asarray(T_w_i))
+    T_c_w = np.asarray(T_c_i) @ T_i_w
+    z, q = project(K_s, T_c_w, m_w)
+    front = q[:, 2] > 0
+    qs = np.where(front[:, None], q, np.nan)
+    Kd = K_s @ dpi_dq(qs)
+    H_m = Kd @ T_c_w[:, :3]
+    if pose_error == "invariant":
+        # p_i = T_i_w exp(-xi) exp(theta) m ~ T_i_w (m - rho): no theta term
+        H_pose = np.zeros((len(z), 4, 6))
+        H_pose[:, :, :3] = -H_m
+    else:
+        p_i = homogeneous(m_w) @ T_i_w.T
+        H_pose = Kd @ np.asarray(T_c_i) @ odot_batch(p_i)  # the report's odot form
+    return z, H_pose, H_m, front
 
 
 def triangulate(calib: StereoCalib, z: np.ndarray) -> np.ndarray:
@@ -140,23 +181,6 @@ def odot_batch(p_h: np.ndarray) -> np.ndarray:
     return M
 
 
-def jacobian_landmark(K_s: np.ndarray, T_c_w: np.ndarray, m_w: np.ndarray) -> np.ndarray:
-    """(N, 4, 3) ``dz/dm = K_s dpi/dq(q) T_c_w P^T`` (report eq. 19)."""
-    q = homogeneous(m_w) @ np.asarray(T_c_w).T
-    return K_s @ dpi_dq(q) @ np.asarray(T_c_w)[:, :3]
-
-
-def jacobian_pose(K_s: np.ndarray, T_c_i: np.ndarray, T_i_w: np.ndarray, m_w: np.ndarray) -> np.ndarray:
-    """(N, 4, 6) ``dz/ddelta`` for the left perturbation ``T_i_w <- exp(hat(delta)) T_i_w`` (report eq. 21).
-
-    ``K_s dpi/dq(T_c_i T_i_w m) T_c_i odot(T_i_w m)``; delta = [v; w]. See the module docstring for the
-    equivalent right perturbation of ``T_w_i`` (opposite sign).
-    """
-    p_i = homogeneous(m_w) @ np.asarray(T_i_w).T
-    q = p_i @ np.asarray(T_c_i).T
-    return K_s @ dpi_dq(q) @ np.asarray(T_c_i) @ odot_batch(p_i)
-
-
 def landmark_from_stereo(
     calib: StereoCalib, T_w_c: np.ndarray, z: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -167,16 +191,23 @@ def landmark_from_stereo(
     return m_w, R_w_c @ triangulate_jacobian(calib, z)
 
 
-def landmark_pose_jacobian(T_w_i: np.ndarray, p_i: np.ndarray) -> np.ndarray:
-    """(N, 3, 6) d m_w / d delta of ``m_w = T_w_i p_i`` for the EKF's pose error (module docstring).
+def landmark_pose_jacobian(T_w_i: np.ndarray, p_i: np.ndarray, pose_error: str = "report") -> np.ndarray:
+    """(N, 3, 6) d(landmark error) / d(pose error) of a new landmark ``m_w = T_w_i p_i`` (IMU point p_i fixed).
 
-    ``T_w_i = mean @ exp(-hat(delta))`` gives ``m_w ~ mean (p_i - odot(p_i) delta)``, i.e.
-    ``-R_w_i [I, -hat3(p_i)]``.
+    ``"report"``: ``T_w_i = mean @ exp(-hat(delta))`` gives ``m_w ~ mean (p_i - odot(p_i) delta)``, i.e.
+    ``-R_w_i [I, -hat3(p_i)]`` (the landmark error is ``dm``). ``"invariant"``: ``exp(xi) T p_i
+    = exp(theta) m + J_l(theta) rho``, so the coupled landmark error ``dm = m - exp(theta) mean(m)`` is
+    ``rho`` to first order: ``[I, 0]``.
     """
+    if pose_error not in POSE_ERRORS:
+        raise ValueError(f"pose_error must be one of {POSE_ERRORS}, got {pose_error!r}")
     p_i = np.atleast_2d(p_i)
-    R = np.asarray(T_w_i)[:3, :3]
     n = p_i.shape[0]
     J = np.zeros((n, 3, 6))
+    if pose_error == "invariant":
+        J[:, :, :3] = np.eye(3)
+        return J
+    R = np.asarray(T_w_i)[:3, :3]
     J[:, :, :3] = -R
     J[:, :, 3:] = R @ hat3_batch(p_i[:, :3])
     return J

@@ -10,7 +10,8 @@ from app.vislam.smoothers import ViBatch, ViGraphParams, ViIsam2
 from app.core.consistency import nees_band
 from app.core.trajectory_metrics import ate
 from app.vislam.pipeline import POSE_DOF, pose_nees
-from factors.se3 import adjoint, curly_hat, exp_se3
+from factors.se3 import adjoint, curly_hat, exp_se3, inv_se3
+from factors.stereo import stereo_observation
 from scipy.linalg import expm
 
 
@@ -155,3 +156,157 @@ def test_inverse_depth_removes_scale_bias():
     assert med["cartesian"] > SCALE_BIAS_CARTESIAN_MIN, s
     assert abs(med["inverse_depth"]) < SCALE_BIAS_MAX, s
     assert abs(med["inverse_depth"]) < SCALE_BIAS_RATIO * med["cartesian"], s
+
+# ---- the EXECUTED observation Jacobian of the VI EKF vs central differences at a perturbed state ----
+# Central differences through the filter's own retraction (its error coordinates); step in m, rad and
+# inverse-depth units. Tolerance relative to the largest entry of each block (pixel Jacobians are
+# O(1e1..1e4)); the truncation error is O(eps^2) (measured agreement < 1e-7 relative).
+FD_EPS = 1e-6
+H_REL_TOL = 1e-5
+# the state is moved this far from the filter's own estimate before linearising (not the truth, so a
+# wrong H would not be hidden by a zero residual): pose [m]*3 + [rad]*3, Cartesian landmarks [m],
+# inverse-depth landmarks relative to rho and absolute in (alpha, beta)
+PERTURB_POSE = np.r_[np.full(3, 0.3), np.full(3, 0.02)]
+PERTURB_LANDMARK_M = 0.5
+PERTURB_RHO_REL = 0.1
+PERTURB_ALPHA_BETA = 0.01
+WARMUP_FRAMES = 10
+# the update reproduced from the spied H: round-off of the same algebra in a different order
+UPDATE_REPRO_TOL = 1e-9
+
+
+def _pixels(calib, T_c_i, T_w_i, m):
+    """(uL, vL, uR, vR) of one world point, written out here (independent of factors.stereo)."""
+    p_c = (T_c_i @ inv_se3(T_w_i) @ np.r_[m, 1.0])[:3]
+    u = calib.fx_px * p_c[0] / p_c[2] + calib.cx_px
+    v = calib.fy_px * p_c[1] / p_c[2] + calib.cy_px
+    return np.array([u, v, u - calib.fx_px * calib.baseline_m / p_c[2], v])
+
+
+def _filter_before_update(pose_error, landmark_param):
+    """A VI EKF after WARMUP_FRAMES noisy frames, its state perturbed, predicted to the next frame; returns
+    (filter, slots of the active landmarks observed in that frame, their measurements)."""
+    seq = simulate(ViSimParams(seed=2, duration_s=3.0, num_landmarks=400, max_features_per_frame=40,
+                               outlier_prob=0.0, velocity_noise_mps=0.3, velocity_noise_radps=0.01))
+    ekf = ViSlamEkf("ekf", ViEkfParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, pose_error=pose_error,
+                                       landmark_param=landmark_param, gate_probability=1.0, posterior_check=False))
+    frames = list(seq)
+    ekf.start(seq)
+    for k in range(WARMUP_FRAMES):
+        ekf.step(k, frames[k])
+    rng = np.random.default_rng(5)
+    ekf.T_w_i = exp_se3(rng.normal(0.0, PERTURB_POSE)) @ ekf.T_w_i
+    n = len(ekf.act_ids)
+    if landmark_param == "inverse_depth":
+        ekf.act_y = ekf.act_y + np.c_[rng.normal(0, PERTURB_ALPHA_BETA, (n, 2)),
+                                      ekf.act_y[:, 2] * rng.normal(0, PERTURB_RHO_REL, n)]
+    else:
+        ekf.act_y = ekf.act_y + rng.normal(0, PERTURB_LANDMARK_M, (n, 3))
+    ekf.act_mean = ekf.points(ekf.act_y, ekf.act_Ra, ekf.act_ta)
+    f = frames[WARMUP_FRAMES]
+    ekf.predict(f.stamp_s - frames[WARMUP_FRAMES - 1].stamp_s, frames[WARMUP_FRAMES - 1].twist)
+    slot_of = {int(j): s for s, j in enumerate(ekf.act_ids)}
+    slots = np.array([slot_of.get(int(j), -1) for j in f.obs_ids])
+    obs = slots >= 0
+    assert obs.sum() >= 10  # enough observations to make the comparison meaningful
+    return ekf, slots[obs], f.obs_z[obs], seq
+
+
+def _numeric_H(ekf, seq, T_prior, lm_prior, slot):
+    """d z / d (pose error, landmark-state error of ``slot``) by central differences of the filter's own
+    retraction followed by the written-out projection."""
+    D = 6 + 3 * len(lm_prior[0])
+    idx = np.r_[np.arange(6), 6 + 3 * slot + np.arange(3)]
+
+    def h(d):
+        dx = np.zeros(D)
+        dx[idx] = d
+        T, (y, Ra, ta) = ekf.retract(T_prior, lm_prior, dx)
+        m = ekf.points(y[slot:slot + 1], Ra[slot:slot + 1], ta[slot:slot + 1])[0]
+        return _pixels(seq.calib, seq.T_c_i, T, m)
+
+    cols = []
+    for i in range(9):
+        d = np.zeros(9)
+        d[i] = FD_EPS
+        cols.append((h(d) - h(-d)) / (2 * FD_EPS))
+    J = np.stack(cols, axis=1)
+    return J[:, :6], J[:, 6:]
+
+
+def _rel_error(H, H_num):
+    return float(np.abs(H - H_num).max() / np.abs(H_num).max())
+
+
+def _executed_update(monkeypatch, pose_error, landmark_param):
+    """Run the filter's update with spies on ``observe`` (what the update linearises with) and on the
+    factors.stereo function it must call; returns everything the checks need."""
+    import app.vislam.ekf as ekf_module
+
+    ekf, sl, zu, seq = _filter_before_update(pose_error, landmark_param)
+    model_calls, observe_calls = [], []
+    real_model, real_observe = ekf_module.stereo_observation, ekf.observe
+
+    def model_spy(*args):
+        out = real_model(*args)
+        model_calls.append((args, out))
+        return out
+
+    def observe_spy(*args):
+        out = real_observe(*args)
+        observe_calls.append(out)
+        return out
+
+    monkeypatch.setattr(ekf_module, "stereo_observation", model_spy)
+    monkeypatch.setattr(ekf, "observe", observe_spy)
+    prior = dict(T=ekf.T_w_i.copy(), lm=(ekf.act_y.copy(), ekf.act_Ra.copy(), ekf.act_ta.copy()), P=ekf.P.copy())
+    ekf.update(sl, zu)
+    return ekf, sl, seq, prior, model_calls, observe_calls
+
+
+@pytest.mark.parametrize("landmark_param", ["inverse_depth", "cartesian"])
+@pytest.mark.parametrize("pose_error", ["invariant", "report"])
+def test_executed_observation_jacobian_matches_central_differences(monkeypatch, pose_error, landmark_param):
+    ekf, sl, seq, prior, model_calls, observe_calls = _executed_update(monkeypatch, pose_error, landmark_param)
+    # the update linearised once (iterations 1) through factors.stereo.stereo_observation, with this error form
+    assert len(observe_calls) == 1 and len(model_calls) == 1
+    assert model_calls[0][0][4] == pose_error
+    Hp, Hl, r, front = observe_calls[0]
+    assert front.all()
+    assert np.array_equal(Hp, model_calls[0][1][1])  # the pose block is the factor function's, unchanged
+    assert np.abs(r).max() > 1.0  # perturbed state: residuals of pixels, not zero
+    for j, s in enumerate(sl):
+        Hp_num, Hl_num = _numeric_H(ekf, seq, prior["T"], prior["lm"], s)
+        assert _rel_error(Hp[j], Hp_num) < H_REL_TOL, (j, _rel_error(Hp[j], Hp_num))
+        assert _rel_error(Hl[j], Hl_num) < H_REL_TOL, (j, _rel_error(Hl[j], Hl_num))
+    # ... and the update's result is the Kalman update with exactly these H and r (gating and the
+    # posterior check are off): the executed H is the one tested above
+    P0, k = prior["P"], len(sl)
+    H = np.zeros((4 * k, P0.shape[0]))
+    for j, s in enumerate(sl):
+        H[4 * j:4 * j + 4, :6] = Hp[j]
+        H[4 * j:4 * j + 4, 6 + 3 * s:9 + 3 * s] = Hl[j]
+    S = H @ P0 @ H.T + ekf.V1 * np.eye(4 * k)
+    K = P0 @ H.T @ np.linalg.inv(S)
+    T1, lm1 = ekf.retract(prior["T"], prior["lm"], K @ r.reshape(-1))
+    P1 = P0 - K @ S @ K.T
+    assert np.abs(ekf.T_w_i - T1).max() < UPDATE_REPRO_TOL
+    assert np.abs(ekf.act_mean - ekf.points(*lm1)).max() < UPDATE_REPRO_TOL * 1e3  # metres at up to 60 m
+    assert np.abs(ekf.P - P1).max() < UPDATE_REPRO_TOL * np.abs(P0).max()
+
+
+@pytest.mark.parametrize("landmark_param", ["inverse_depth", "cartesian"])
+@pytest.mark.parametrize("pose_error", ["invariant", "report"])
+def test_jacobian_check_catches_a_wrong_jacobian(monkeypatch, pose_error, landmark_param):
+    """Control: the plausible mistakes (the other error form's pose block; the landmark block without the
+    chain through the landmark parametrisation, or with the wrong sign) fail the same comparison."""
+    ekf, sl, seq, prior, model_calls, observe_calls = _executed_update(monkeypatch, pose_error, landmark_param)
+    Hp, Hl, _, _ = observe_calls[0]
+    (K_s, T_c_i, T_w_i, m, _), _ = model_calls[0]
+    other = "report" if pose_error == "invariant" else "invariant"
+    _, Hp_other, Hw, _ = stereo_observation(K_s, T_c_i, T_w_i, m, other)
+    wrong_l = Hw if landmark_param == "inverse_depth" else -Hl
+    j, s = 0, sl[0]
+    Hp_num, Hl_num = _numeric_H(ekf, seq, prior["T"], prior["lm"], s)
+    assert _rel_error(Hp_other[j], Hp_num) > 100 * H_REL_TOL
+    assert _rel_error(wrong_l[j], Hl_num) > 100 * H_REL_TOL

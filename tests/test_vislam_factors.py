@@ -1,10 +1,11 @@
-"""Stereo model: projection/triangulation inverse, Jacobians vs central differences (incl. the odot pose form)."""
+"""Stereo model: projection/triangulation inverse, the Jacobians of stereo_observation (both pose errors) and
+of the landmark initialisation vs central differences, at generic (non-identity) poses."""
 import numpy as np
 import pytest
 
-from factors.se3 import exp_se3, inv_se3
-from factors.stereo import (StereoCalib, jacobian_landmark, jacobian_pose, landmark_from_stereo,
-                            landmark_pose_jacobian, project, triangulate, triangulate_jacobian)
+from factors.se3 import exp_se3, exp_so3, inv_se3
+from factors.stereo import (StereoCalib, landmark_from_stereo, landmark_pose_jacobian, project,
+                            stereo_observation, triangulate, triangulate_jacobian)
 
 CALIB = StereoCalib(707.09, 707.09, 601.89, 183.11, 0.537)
 EPS = 1e-6          # finite-difference step
@@ -40,25 +41,54 @@ def _num_jac(f, x0, eps=EPS):
     return np.stack(cols, axis=-1)
 
 
-def test_landmark_jacobian():
+def _z(T_w_i, m):
+    """Stereo pixels of one world point, written out here (not through factors.stereo)."""
+    p_c = (T_C_I @ inv_se3(T_w_i) @ np.r_[m, 1.0])[:3]
+    f, c = np.array([CALIB.fx_px, CALIB.fy_px]), np.array([CALIB.cx_px, CALIB.cy_px])
+    uv = f * p_c[:2] / p_c[2] + c
+    return np.r_[uv, uv[0] - CALIB.fx_px * CALIB.baseline_m / p_c[2], uv[1]]
+
+
+def test_projection_and_landmark_jacobian():
     T_w_i, m_w = _setup(1)
-    T_c_w = T_C_I @ inv_se3(T_w_i)
-    J = jacobian_landmark(CALIB.K_s, T_c_w, m_w)
-    for j in range(len(m_w)):
-        num = _num_jac(lambda m: project(CALIB.K_s, T_c_w, m[None])[0][0], m_w[j])
-        assert np.allclose(J[j], num, rtol=JAC_RTOL, atol=JAC_ATOL)
+    for pose_error in ("invariant", "report"):
+        z, _, H_m, front = stereo_observation(CALIB.K_s, T_C_I, T_w_i, m_w, pose_error)
+        assert front.all()
+        for j in range(len(m_w)):
+            assert np.allclose(z[j], _z(T_w_i, m_w[j]), rtol=1e-12, atol=1e-9)
+            num = _num_jac(lambda m: _z(T_w_i, m), m_w[j])
+            assert np.allclose(H_m[j], num, rtol=JAC_RTOL, atol=JAC_ATOL)
 
 
-def test_pose_jacobian_left_perturbation_of_T_i_w():
+def test_pose_jacobian_report_form_left_perturbation_of_T_i_w():
     T_w_i, m_w = _setup(2)
-    T_i_w = inv_se3(T_w_i)
-    J = jacobian_pose(CALIB.K_s, T_C_I, T_i_w, m_w)
+    _, H, _, _ = stereo_observation(CALIB.K_s, T_C_I, T_w_i, m_w, "report")
     for j in range(len(m_w)):
-        f = lambda d: project(CALIB.K_s, T_C_I @ exp_se3(d) @ T_i_w, m_w[j][None])[0][0]
-        assert np.allclose(J[j], _num_jac(f, np.zeros(6)), rtol=JAC_RTOL, atol=JAC_ATOL)
+        f = lambda d: _z(inv_se3(exp_se3(d) @ inv_se3(T_w_i)), m_w[j])
+        assert np.allclose(H[j], _num_jac(f, np.zeros(6)), rtol=JAC_RTOL, atol=JAC_ATOL)
         # equivalently: right perturbation of T_w_i with the opposite sign
-        g = lambda d: project(CALIB.K_s, T_C_I @ inv_se3(T_w_i @ exp_se3(-d)), m_w[j][None])[0][0]
-        assert np.allclose(J[j], _num_jac(g, np.zeros(6)), rtol=JAC_RTOL, atol=JAC_ATOL)
+        g = lambda d: _z(T_w_i @ exp_se3(-d), m_w[j])
+        assert np.allclose(H[j], _num_jac(g, np.zeros(6)), rtol=JAC_RTOL, atol=JAC_ATOL)
+
+
+def test_pose_jacobian_invariant_form_moves_the_coupled_landmark():
+    """Right-invariant error: T_w_i <- exp(xi) T_w_i and the landmark rotates with it (m <- exp(theta) m):
+    dz/drho = -dz/dm, dz/dtheta = 0."""
+    T_w_i, m_w = _setup(4)
+    _, H, H_m, _ = stereo_observation(CALIB.K_s, T_C_I, T_w_i, m_w, "invariant")
+    for j in range(len(m_w)):
+        f = lambda d: _z(exp_se3(d) @ T_w_i, exp_so3(d[3:]) @ m_w[j])
+        num = _num_jac(f, np.zeros(6))
+        assert np.allclose(H[j], num, rtol=JAC_RTOL, atol=JAC_ATOL)
+        assert np.abs(num[:, 3:]).max() < JAC_ATOL and np.allclose(H[j][:, :3], -H_m[j])
+
+
+def test_projection_of_a_point_behind_the_camera_is_undefined():
+    T_w_i, m_w = _setup(5, n=2)
+    behind = 2 * T_w_i[:3, 3] - m_w[0]  # mirrored through the body origin: behind the forward camera
+    z, H, H_m, front = stereo_observation(CALIB.K_s, T_C_I, T_w_i, np.vstack([m_w[0], behind]), "report")
+    assert front.tolist() == [True, False]
+    assert np.isfinite(z[0]).all() and np.isnan(z[1]).all() and np.isnan(H_m[1]).all() and np.isnan(H[1]).all()
 
 
 def test_triangulation_jacobians():
@@ -68,10 +98,14 @@ def test_triangulation_jacobians():
     for j in range(len(z)):
         assert np.allclose(J[j], _num_jac(lambda zz: triangulate(CALIB, zz[None])[0], z[j]), rtol=1e-5, atol=1e-7)
     p_i = (np.c_[m_w, np.ones(len(m_w))] @ inv_se3(T_w_i).T)[:, :3]
-    G = landmark_pose_jacobian(T_w_i, p_i)
+    G = landmark_pose_jacobian(T_w_i, p_i, "report")
+    Gi = landmark_pose_jacobian(T_w_i, p_i, "invariant")
     for j in range(len(p_i)):
         f = lambda d: (T_w_i @ exp_se3(-d) @ np.r_[p_i[j], 1.0])[:3]
         assert np.allclose(G[j], _num_jac(f, np.zeros(6)), atol=1e-6)
+        # invariant: the landmark error is coupled, dm = m - exp(theta) m_hat
+        g = lambda d: (exp_se3(d) @ T_w_i @ np.r_[p_i[j], 1.0])[:3] - exp_so3(d[3:]) @ m_w[j]
+        assert np.allclose(Gi[j], _num_jac(g, np.zeros(6)), atol=1e-6)
 
 
 @pytest.mark.parametrize("bad_disp", [0.0, -3.0])
@@ -96,11 +130,11 @@ def test_inverse_depth_landmarks():
     assert np.allclose(Jy, _num_jac(lambda zz: inverse_depth_from_stereo(CALIB, zz[None])[0][0], z[0]), atol=1e-9)
     M, Mi = inverse_depth_jacobian(Ra, y), inverse_depth_jacobian_inv(Ra, y)
     # second camera 1.5 m ahead: observation of the anchored landmark
-    T_c2_w = inv_se3(T_w_c @ exp_se3(np.array([0.2, -0.1, 1.5, 0.01, 0.02, -0.01])))
-    Hw = jacobian_landmark(CALIB.K_s, T_c2_w, m_w)
+    T_w_i2 = T_w_c @ exp_se3(np.array([0.2, -0.1, 1.5, 0.01, 0.02, -0.01])) @ T_C_I
+    _, _, Hw, _ = stereo_observation(CALIB.K_s, T_C_I, T_w_i2, m_w)
     for j in range(n):
         f = lambda yy: inverse_depth_point(Ra[j:j + 1], ta[j:j + 1], yy[None])[0]
         assert np.allclose(M[j], _num_jac(f, y[j]), rtol=JAC_RTOL, atol=JAC_ATOL)
         assert np.allclose(M[j] @ Mi[j], np.eye(3), atol=1e-9)
-        g = lambda yy: project(CALIB.K_s, T_c2_w, f(yy)[None])[0][0]
+        g = lambda yy: _z(T_w_i2, f(yy))
         assert np.allclose(Hw[j] @ M[j], _num_jac(g, y[j]), rtol=JAC_RTOL, atol=JAC_ATOL * 1e2)

@@ -345,3 +345,26 @@ def test_config_keys_reach_the_graph_params():
     assert (p.batch_init, p.batch_retry_lambda, p.fixed_lag_relinearize_skip) == ("isam2", None, 4)
     d = graph_params(load_config(ROOT / "configs" / "vislam_sim_short.yaml"))
     assert (d.batch_init, d.batch_retry_lambda, d.fixed_lag_relinearize_skip) == ("dead_reckoning", 1.0, 1)
+
+
+def test_graph_gating_and_the_ekf_use_the_one_stereo_projection(monkeypatch):
+    """The smoothers' reprojection gate and the EKF's observation model both call factors.stereo.project."""
+    import factors.stereo as stereo
+    from app.vislam import smoothers
+    from app.vislam.ekf import ViEkfParams, ViSlamEkf
+
+    assert smoothers.project is stereo.project
+    calls = []
+    real = stereo.project
+
+    def spy(*args):
+        calls.append(args)
+        return real(*args)
+
+    monkeypatch.setattr(stereo, "project", spy)      # stereo_observation (the EKF's model) looks it up here
+    monkeypatch.setattr(smoothers, "project", spy)   # the graphs' gate
+    seq = simulate(ViSimParams(seed=3, duration_s=2.0, num_landmarks=300))
+    smoothers.ViIsam2("isam2", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)).run(seq)
+    gate_calls = len(calls)
+    ViSlamEkf("ekf", ViEkfParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)).run(seq)
+    assert gate_calls > seq.num_frames and len(calls) - gate_calls >= seq.num_frames - 1

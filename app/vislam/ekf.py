@@ -49,7 +49,7 @@ from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.data.sequence import ViFrame, VISequence, first_features
 from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_so3
 from factors.stereo import (
-    dpi_dq,
+    POSE_ERRORS,
     hat3_batch,
     homogeneous,
     inverse_depth_from_stereo,
@@ -58,8 +58,7 @@ from factors.stereo import (
     inverse_depth_point,
     landmark_from_stereo,
     landmark_pose_jacobian,
-    odot_batch,
-    pi,
+    stereo_observation,
 )
 
 
@@ -84,7 +83,6 @@ class ViEkfParams:
     landmark_param: str = "inverse_depth"  # "inverse_depth" (anchored, unbiased) or "cartesian" (world point)
 
 
-POSE_ERRORS = ("invariant", "report")
 LANDMARK_PARAMS = ("inverse_depth", "cartesian")
 # inverse-depth landmarks with rho below this (beyond 1e6 m or behind the anchor) are not linearised:
 # the observation is skipped (counted with behind_camera)
@@ -184,17 +182,14 @@ class VisualMapping(Estimator):
         K_s = self.calib.K_s
         ids, z = frame.obs_ids, frame.obs_z
         T_w_i = self.dr.T_w_i
-        T_c_w = self.T_c_i @ inv_se3(T_w_i)
         known = ~np.isnan(mean[ids, 0])
         # update existing landmarks (batched 3x3 EKF)
         ku = ids[known]
         if len(ku):
             zu = z[known]
-            q = homogeneous(mean[ku]) @ T_c_w.T
-            front = q[:, 2] > 0
-            ku, zu, q = ku[front], zu[front], q[front]
-            H = K_s @ dpi_dq(q) @ T_c_w[:, :3]
-            r = zu - pi(q) @ K_s.T
+            z_hat, _, H, front = stereo_observation(K_s, self.T_c_i, T_w_i, mean[ku], "report")
+            ku, zu, z_hat, H = ku[front], zu[front], z_hat[front], H[front]
+            r = zu - z_hat
             Pm = cov[ku]
             S = H @ Pm @ H.transpose(0, 2, 1) + V
             Sinv = np.linalg.inv(S)
@@ -307,22 +302,11 @@ class ViSlamEkf(Estimator):
 
     def observe(self, T_w_i: np.ndarray, m: np.ndarray, M: np.ndarray, zz: np.ndarray, ok: np.ndarray):
         """Jacobians (k,4,6), (k,4,3) wrt (pose error, landmark state error), residuals (k,4) and
-        valid mask (in front, and ``ok``) at (T_w_i, m); ``M`` = d m / d landmark state error."""
-        K_s, T_c_i = self.K_s, self.T_c_i
-        T_i_w = inv_se3(T_w_i)
-        p_i = homogeneous(m) @ T_i_w.T
-        q = p_i @ T_c_i.T
-        front = (q[:, 2] > 0) & ok
-        qs = np.where(front[:, None], q, 1.0)  # behind-camera rows are discarded by the caller
-        Kd = K_s @ dpi_dq(qs)
-        Hw = Kd @ (T_c_i @ T_i_w)[:, :3]       # d z / d m (world point)
-        if self.inv:
-            # p_i = T_i_w exp(-xi)(m + theta x m + M dy) ~ T_i_w (m + M dy - rho): no theta term
-            Hp = np.zeros((len(m), 4, 6))
-            Hp[:, :, :3] = -Hw
-        else:
-            Hp = Kd @ T_c_i @ odot_batch(p_i)  # the report's odot form
-        return Hp, Hw @ M, zz - pi(qs) @ K_s.T, front
+        valid mask (in front, and ``ok``) at (T_w_i, m); ``M`` = d m / d landmark state error. The model
+        and its Jacobians are :func:`factors.stereo.stereo_observation`'s (rows not valid: NaN, discarded
+        by the caller)."""
+        z_hat, Hp, Hw, front = stereo_observation(self.K_s, self.T_c_i, T_w_i, m, self.p.pose_error)
+        return Hp, Hw @ M, zz - z_hat, front & ok
 
     def points(self, y: np.ndarray, Ra: np.ndarray, ta: np.ndarray) -> np.ndarray:
         return inverse_depth_point(Ra, ta, y) if self.idp else y
@@ -502,14 +486,14 @@ class ViSlamEkf(Estimator):
                 # in PIXELS: the current measurement vs the projection of the previous triangulation.
                 # The current z initialises the landmark; a gate on its Cartesian triangulation (skewed,
                 # its covariance grows with the measured depth) would favour too-far measurements
-                T_c_w = T_c_i @ inv_se3(T_w_i)
-                q = homogeneous(self.pend_mean[kn]) @ T_c_w.T
-                prev &= q[:, 2] > 0
-                qs = np.where(prev[:, None], q, 1.0)
-                Hz = K_s @ dpi_dq(qs) @ T_c_w[:, :3]
-                S = Hz @ (self.pend_cov[kn] + step_var[:, None, None] * np.eye(3)) @ Hz.transpose(0, 2, 1)
-                d = zn - pi(qs) @ K_s.T
-                d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + V1 * np.eye(4)), d)
+                z_hat, _, Hz, front = stereo_observation(K_s, T_c_i, T_w_i, self.pend_mean[kn], p.pose_error)
+                prev &= front
+                d2 = np.full(len(kn), np.inf)
+                if prev.any():
+                    Hz = Hz[prev]
+                    S = Hz @ (self.pend_cov[kn[prev]] + step_var[prev, None, None] * np.eye(3)) @ Hz.transpose(0, 2, 1)
+                    d = zn[prev] - z_hat[prev]
+                    d2[prev] = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + V1 * np.eye(4)), d)
                 agree = prev & (d2 < self.gate)
             else:
                 C = C_now + self.pend_cov[kn] + step_var[:, None, None] * np.eye(3)
@@ -541,13 +525,9 @@ class ViSlamEkf(Estimator):
             y_new, Ra_new, ta_new = m_w, np.zeros((n, 3, 3)), np.zeros((n, 3))
             Minv = np.broadcast_to(np.eye(3), (n, 3, 3))
             Rz = V1 * (Gz @ Gz.transpose(0, 2, 1))
-        if self.inv:
-            # m = exp(xi) T p ~ m_hat + theta x m_hat + rho  ->  M dy = rho (+ pixel noise)
-            Gx = np.zeros((n, 3, 6))
-            Gx[:, :, :3] = Minv
-        else:
-            p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
-            Gx = Minv @ landmark_pose_jacobian(T_w_i, p_i)
+        # invariant: m = exp(xi) T p ~ m_hat + theta x m_hat + rho  ->  M dy = rho (+ pixel noise)
+        p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
+        Gx = Minv @ landmark_pose_jacobian(T_w_i, p_i, p.pose_error)
         Gx = Gx.reshape(-1, 6)                                     # (3n,6)
         P = self.P
         D = P.shape[0]

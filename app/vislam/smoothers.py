@@ -51,7 +51,7 @@ from gtsam.symbol_shorthand import B, L, V, X
 from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.data.sequence import IMU_STAMP_TOL_S, ViFrame, VISequence, first_features
 from factors.se3 import exp_se3, inv_se3
-from factors.stereo import landmark_from_stereo
+from factors.stereo import landmark_from_stereo, project
 
 # initialisation: triangulations of one landmark from different frames agree within
 # INIT_AGREE_REL * range + INIT_AGREE_ABS_M (stereo depth error grows with range; DR pose drift ~0.5 m)
@@ -136,6 +136,7 @@ class _StereoBook:
         self.observed: list[np.ndarray] = []  # landmark ids offered per frame (final cheirality count)
         c = seq.calib
         self.K = gtsam.Cal3_S2Stereo(c.fx_px, c.fy_px, 0.0, c.cx_px, c.cy_px, c.baseline_m)
+        self.K_s = c.K_s
         base = gtsam.noiseModel.Isotropic.Sigma(3, p.sigma_px)
         self.noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(p.huber_k), base)
         self.body_P_sensor = _pose3(seq.T_i_c)
@@ -189,9 +190,10 @@ class _StereoBook:
                 self._try_admit(j, k, buf, T_w_i_of, graph, values)
 
     def _reprojection_ok(self, m_w: np.ndarray, T_w_i: np.ndarray, z: np.ndarray) -> bool:
-        T_c_w = self.seq.T_c_i @ inv_se3(T_w_i)
-        pc = T_c_w[:3, :3] @ m_w + T_c_w[:3, 3]
-        return bool(pc[2] > 0 and np.linalg.norm(project_point(self.seq.calib, pc) - z[[0, 1, 2]]) <= self.p.factor_gate_px)
+        """(uL, vL, uR) within factor_gate_px of the projection (the stereo factor's three numbers); a
+        landmark behind the camera projects to NaN and fails."""
+        z_hat, _ = project(self.K_s, self.seq.T_c_i @ inv_se3(T_w_i), m_w[None])
+        return bool(np.linalg.norm(z_hat[0, :3] - z[:3]) <= self.p.factor_gate_px)
 
     def _try_admit(self, j: int, k: int, buf, T_w_i_of, graph, values) -> None:
         """Landmark j enters the graph when >= min_observations triangulations agree with their median."""
@@ -235,13 +237,6 @@ class _StereoBook:
 
     def finish(self) -> None:
         self.stats["single_observation_landmarks"] = sum(1 for b in self.pending.values() if len(b) < self.p.min_observations)
-
-
-def project_point(calib, p_c: np.ndarray) -> np.ndarray:
-    """(uL, vL, uR) of one camera point."""
-    u = calib.fx_px * p_c[0] / p_c[2] + calib.cx_px
-    v = calib.fy_px * p_c[1] / p_c[2] + calib.cy_px
-    return np.array([u, v, u - calib.fx_px * calib.baseline_m / p_c[2]])
 
 
 def _between_noise(tau: float, p: ViGraphParams):
