@@ -55,8 +55,9 @@ def test_sequence_keyframes_and_poses(frames):
     # grey float input (odd frames) must work as well as uint8 RGB
     seq = ([(t, rgb_to_gray(rgb) if i % 2 else rgb, d) for i, (t, rgb, d, _) in enumerate(fr)], K)
     cfg = Open3DOdometryConfig(keyframes=KeyframePolicyConfig(max_translation_m=0.05, max_rotation_deg=30.0))
-    res = Open3DOdometry(cfg).run(seq, T_w_c0=T_w_c0)
+    res = Open3DOdometry(cfg, T_w_c0=T_w_c0).run(seq)
     assert res.poses.shape == (4, 4, 4) and res.step_s.shape == (4,) and res.stamps_s.shape == (4,)
+    np.testing.assert_array_equal(res.stamps_s, [f[0] for f in fr])
     np.testing.assert_allclose(res.poses[0], T_w_c0)
     for (_t, _rgb, _d, T_true), T_est in zip(fr, res.poses):
         dt, dr = _err(T_est, T_true)

@@ -45,7 +45,7 @@ def test_render_writes_complete_tum_sequence(tmp_path, traj):
     _t, gray, depth_m = seq.read_frame(0)
     assert gray.shape == (H, W) and gray.std() > 0.02  # textured, not blank
     valid = depth_m > 0
-    assert 0.5 < valid.mean() <= 1.0
+    assert 0.5 < valid.mean() < 1.0  # holes: range limits, edges and random dropout
     # every valid depth is an integer multiple of 1/5000 m
     np.testing.assert_allclose(depth_m[valid] * DEPTH_SCALE, np.rint(depth_m[valid] * DEPTH_SCALE), atol=1e-3)
     # ground truth at the frame stamps = the trajectory interpolated there

@@ -1,6 +1,7 @@
-"""Pose-graph SLAM in the RGB-D pipeline (issue 4) on the tiny synthetic config: every estimator gets
-metrics, one VO run is shared, GN and GTSAM reach the same optimum, the manual closure is reported and
-the TSDF map is exported into the report."""
+"""Pose-graph SLAM in the RGB-D pipeline on the tiny synthetic config: every estimator gets metrics and
+tracks for itself, the solvers optimise the same odometry graph and reach the same optimum, the manual
+closure is reported, the TSDF map is exported into the report; the known overconfidence of the
+alignment's information is pinned where it shows (keyframe NEES, closure consistency statistic)."""
 from __future__ import annotations
 
 import json
@@ -9,41 +10,52 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.rgbd.backend.loop_closure import LoopClosureConfig, manual_pairs
+from app.rgbd.backend.loop_closure import CHI2_6DOF_999, LoopClosureConfig, manual_pairs
 from app.core.errors import ConfigError
 from app.runner import run_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT_PG = REPO / "configs" / "rgbd_synthetic_pose_graph_short.yaml"
-PG_NAMES = ("pg_gn_none", "pg_gn_manual", "pg_lm_manual", "pg_isam2_manual", "pg_gn_auto")
+PG_NAMES = ("pg_gn_none", "pg_gn_manual", "pg_lm_manual", "pg_isam2_manual", "pg_gn_auto", "pg_gn_auto_x2500")
+N_FRAMES = 21  # 2 s at 10 Hz
 # Our GN and GTSAM LM stop by the same relative-decrease rule (1e-5); on this 6-keyframe graph both
-# reach the optimum to ~1e-15 (measured), 1e-6 still separates a different optimum or a wrong
+# reach the optimum to ~1e-13 (measured), 1e-6 still separates a different optimum or a wrong
 # information convention (which shifts the error by O(1))
 GN_LM_REL_TOL = 1e-6
-# iSAM2 relinearises only above its threshold (0.1): measured gap 1.7e-7 here
+# iSAM2 relinearises only above its threshold (0.1): measured gap 2.2e-7 here
 ISAM2_REL_TOL = 1e-4
-# 2 s orbit at 160x120: the VO is at ~2 mm; a pose graph over its keyframes must not make it worse
+# 2 s orbit at 160x120: the VO is at ~1.6 mm; a pose graph over its keyframes must not make it worse
 # than 1 cm (a wrongly composed closure edge moves the end by its 0.6 m baseline)
 ATE_TOL_M = 0.01
+# closures of this orbit are true (rendered frames of one scene): optimising them in may move the ATE by
+# a fraction of a millimetre either way (measured -0.03 mm), not by the 0.5 mm allowed here
+CLOSURE_ATE_SLACK_M = 5e-4
+# a GN solve of an odometry-only graph (a tree: zero residual at the VO poses) leaves them in place
+NO_CLOSURE_POSE_TOL = 1e-9
+RPE_TOL_M_PER_S = 0.01  # measured ~2 mm/s; the orbit moves ~0.27 m/s
+# a consistent 6-dof keyframe NEES averages 6; three times that is still far from today's hundreds
+NEES_CONSISTENT_MAX = 3 * 6.0
+# the recomputation below and the pipeline's agree to rounding
+NEES_RECOMPUTE_REL_TOL = 1e-6
 
 
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
-    import app.rgbd.frontend.tracker as vo_mod
+    from app.rgbd.frontend.tracker import Tracker
 
     calls = []
-    real_track = vo_mod.track
+    real_step = Tracker.step
 
-    def counting_track(*a, **kw):
-        calls.append(1)
-        return real_track(*a, **kw)
+    def counting_step(self, *a, **kw):
+        calls.append(id(self))
+        return real_step(self, *a, **kw)
 
     tmp = tmp_path_factory.mktemp("pg")
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(vo_mod, "track", counting_track)
+        mp.setattr(Tracker, "step", counting_step)
         res = run_experiment(SHORT_PG, [], tmp / "data", tmp / "run")
     m = json.loads((res.path / "metrics.json").read_text())
-    return res.path, m, len(calls)
+    return res.path, m, calls
 
 
 def test_every_estimator_has_metrics(short_run):
@@ -52,24 +64,29 @@ def test_every_estimator_has_metrics(short_run):
     assert set(est) == {"direct_vo", *PG_NAMES}
     for name in PG_NAMES:
         e = est[name]
-        assert np.isfinite(e["ate_rmse_m"]) and e["ate_rmse_m"] < ATE_TOL_M, name
-        assert e["rpe_trans_rmse_m_per_s"] is not None and e["rpe_rot_rmse_deg_per_s"] is not None
-        assert e["keyframes"] == est["direct_vo"]["keyframes"] >= 3
-        assert e["vo_runtime_s"] > 0 and e["backend_runtime_s"] > 0
-        assert e["runtime_s"] == pytest.approx(e["vo_runtime_s"] + e["backend_runtime_s"])
+        assert e["ate_rmse_m"] < ATE_TOL_M, name
+        assert e["rpe_trans_rmse_m_per_s"] < RPE_TOL_M_PER_S, name
+        assert e["keyframes"] == est["direct_vo"]["keyframes"] == 6
+        # the estimator's time: its own tracking steps, reading frames, and the back end in finish
+        assert e["frames"] == N_FRAMES and e["step_unit"] == "frame"
+        assert e["tracking_s"] + e["reading_s"] + e["finish_s"] <= e["runtime_s"]
+        assert e["fps"] == pytest.approx(N_FRAMES / e["runtime_s"])
         lc = e["loop_closures"]
-        assert lc["found"] == lc["accepted"] + lc["rejected"]
-        assert np.isfinite(e["graph_final_error"]) and e["graph_final_error"] <= e["graph_initial_error"] + 1e-9
+        assert lc["found"] == lc["accepted"] + lc["rejected"] == len(e["loop_records"])
+        assert e["graph_final_error"] <= e["graph_initial_error"] + 1e-9
     assert est["pg_gn_none"]["loop_closures"]["found"] == 0
-    assert est["pg_gn_auto"]["loop_closures"]["found"] > 0  # candidates were searched and verified
+    assert est["direct_vo"]["finish_s"] < est["pg_gn_auto"]["finish_s"]  # closures are searched in finish
 
 
-def test_one_vo_run_shared(short_run):
-    _, m, n_track = short_run
-    assert n_track == 1  # direct_vo ran it; the five pose-graph estimators re-used it
-    for name in PG_NAMES:
-        assert m["estimators"][name]["vo_shared_from"] == "direct_vo"
-    assert len({m["estimators"][n]["vo_runtime_s"] for n in PG_NAMES}) == 1
+def test_each_pose_graph_tracks_for_itself_on_one_odometry_graph(short_run):
+    path, m, calls = short_run
+    # direct_vo and every pose-graph estimator ran their own tracking step on every frame
+    assert len(calls) == (1 + len(PG_NAMES)) * N_FRAMES and len(set(calls)) == 1 + len(PG_NAMES)
+    keys = {m["estimators"][n]["odometry_graph_key"] for n in PG_NAMES}
+    assert len(keys) == 1  # the same frontend settings give the same odometry graph (deterministic VO)
+    vo = np.loadtxt(path / "trajectories" / "direct_vo.tum", ndmin=2)
+    none = np.loadtxt(path / "trajectories" / "pg_gn_none.tum", ndmin=2)
+    np.testing.assert_allclose(none, vo, rtol=0, atol=NO_CLOSURE_POSE_TOL)
 
 
 def test_manual_closure_reported_and_solvers_agree(short_run):
@@ -82,7 +99,7 @@ def test_manual_closure_reported_and_solvers_agree(short_run):
         rec = est[name]["loop_records"]
         assert [(r["i"], r["j"], r["accepted"]) for r in rec] == [(0, n_kf - 1, True)]
         # the closure is in the graph: the optimum has a non-zero error, far below the VO poses' one
-        assert 0 < est[name]["graph_final_error"] < est[name]["graph_initial_error"]
+        assert 0 < est[name]["graph_final_error"] < 0.5 * est[name]["graph_initial_error"]
     gn, lm, isam = (est[n]["graph_final_error"] for n in ("pg_gn_manual", "pg_lm_manual", "pg_isam2_manual"))
     assert abs(gn - lm) <= GN_LM_REL_TOL * lm
     assert abs(isam - lm) <= ISAM2_REL_TOL * lm
@@ -98,11 +115,11 @@ def test_map_exported_into_report(short_run):
     for k in ("mesh_ply", "cloud_ply", "top_view_png"):
         assert (path / mp[k]).is_file(), k
     mesh = o3d.io.read_triangle_mesh(str(path / mp["mesh_ply"]))
-    assert len(mesh.triangles) > 0 and len(mesh.triangles) == mp["triangles"]
+    assert len(mesh.triangles) == mp["triangles"] > 1000  # a room's worth of surface, not a few faces
     assert mp["frames_integrated"] == m["estimators"]["pg_gn_manual"]["keyframes"]
     files = [p["file"] for p in m["plots"]]
     assert mp["top_view_png"] in files and mp["mesh_ply"] in files and mp["cloud_ply"] in files
-    assert "pg_gn_manual_top" in (path / "report.md").read_text() or mp["top_view_png"] in (path / "report.md").read_text()
+    assert mp["top_view_png"] in (path / "report.md").read_text()
 
 
 class _KF:
@@ -126,21 +143,63 @@ def test_manual_pairs_negative_index_and_relative_stamps():
 def test_frontend_key_separates_settings():
     from app.rgbd.config import DirectVOEstimatorConfig
     from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig
-    from app.rgbd.slam_estimator import PoseGraphEstimatorConfig, frontend_key
+    from app.rgbd.slam_estimator import PoseGraphGNConfig, frontend_key
 
     kf = KeyframePolicyConfig()
-    pg = PoseGraphEstimatorConfig(keyframes=kf)
+    pg = PoseGraphGNConfig(keyframes=kf)
     vo = DirectVOEstimatorConfig(keyframes=kf)
-    assert frontend_key(pg) == frontend_key(vo)  # same frontend: shared
+    assert frontend_key(pg) == frontend_key(vo)  # same frontend settings
     assert frontend_key(pg) != frontend_key(pg.model_copy(update={"keyframes": KeyframePolicyConfig(
         max_translation_m=kf.max_translation_m * 2)}))
     assert frontend_key(pg) != frontend_key(pg, np.eye(4))  # a different start pose is another run
+
+
+def test_pgo_solver_and_nested_robust_keys_are_rejected():
+    """The solver is the estimator's kind and the robust kernel is pgo.robust_*: neither is accepted twice."""
+    from app.experiment import load_config
+
+    with pytest.raises(ConfigError, match="kind"):
+        load_config(SHORT_PG, ["estimators.1.pgo.solver=gtsam-lm"])
+    with pytest.raises(ConfigError, match="pgo.robust_kernel"):
+        load_config(SHORT_PG, ["estimators.1.pgo.gauss_newton.robust_kernel=huber"])
+    with pytest.raises(ConfigError, match="isam2"):  # another solver's section under pose_graph_gn
+        load_config(SHORT_PG, ["estimators.1.pgo.isam2.final_updates=3"])
+    cfg = load_config(SHORT_PG, ["estimators.1.pgo.robust_kernel=huber"])
+    from app.rgbd.pipeline import make_rgbd_estimator
+
+    est = make_rgbd_estimator(cfg.estimators[1], cfg)
+    assert est.slam_cfg.pgo.solver == "gauss-newton" and est.slam_cfg.pgo.robust_kernel == "huber"
+    isam = make_rgbd_estimator(cfg.estimators[4], cfg)
+    assert isam.slam_cfg.pgo.solver == "gtsam-isam2"
 
 
 # GN and iSAM2 reach the same optimum here (final errors within ISAM2_REL_TOL), so GTSAM's Marginals at
 # the two results agree closely; 1e-3 relative still catches a [w; v] vs [v; w] reordering or a
 # right-vs-left perturbation (which change entries by O(1))
 MARGINAL_REL_TOL = 1e-3
+
+
+def _keyframe_nees_from_files(run: Path, name: str) -> np.ndarray:
+    """Keyframe NEES recomputed from the run folder's files with GTSAM's Pose3 Logmap (the pipeline
+    uses factors.se3): world-frame left error, ground truth through the gauge keyframe, gauge left out."""
+    import gtsam
+
+    from app.rgbd.tum import tum_to_matrices
+
+    rows = np.loadtxt(run / "trajectories" / f"{name}_keyframe_covariances.txt", ndmin=2)
+    kf = np.loadtxt(run / "trajectories" / f"{name}_keyframes.tum", ndmin=2)
+    gt = np.loadtxt(run / "trajectories" / "ground_truth.tum", ndmin=2)
+    est = tum_to_matrices(kf)
+    gt_by_stamp = {round(t, 6): T for t, T in zip(gt[:, 0], tum_to_matrices(gt))}
+    G = np.stack([gt_by_stamp[round(t, 6)] for t in kf[:, 0]])
+    covs = rows[:, 1:].reshape(-1, 6, 6)
+    out = []
+    for k in range(1, len(est)):
+        gt_in_est = est[0] @ np.linalg.inv(G[0]) @ G[k]
+        wv = gtsam.Pose3.Logmap(gtsam.Pose3(est[k] @ np.linalg.inv(gt_in_est)))
+        e = np.concatenate([wv[3:], wv[:3]])  # GTSAM [w; v] -> [v; w]
+        out.append(float(e @ np.linalg.solve(covs[k], e)))
+    return np.array(out)
 
 
 def test_keyframe_marginals_written_and_nees_reported(short_run):
@@ -154,17 +213,58 @@ def test_keyframe_marginals_written_and_nees_reported(short_run):
         np.testing.assert_array_equal(rows[:, 0], kf_stamps)
         c = rows[:, 1:].reshape(-1, 6, 6)
         np.testing.assert_allclose(c, np.swapaxes(c, 1, 2), rtol=1e-9, atol=1e-18)
-        assert (np.linalg.eigvalsh(c[1:]) > 0).all()  # the gauge keyframe is (nearly) fixed
+        assert (np.linalg.eigvalsh(c[1:]) > 0).all()  # positive definite off the gauge
         # uncertainty grows away from the gauge along the chain, before the closure ties it back
         assert np.trace(c[1, :3, :3]) < np.trace(c[len(c) // 2, :3, :3])
         assert e["nees_dof"] == 6 and e["nees_poses"] == e["keyframes"] - 1
-        assert np.isfinite(e["nees_mean"]) and e["nees_mean"] > 0
+        nees = _keyframe_nees_from_files(run, name)
+        assert e["nees_mean"] == pytest.approx(nees.mean(), rel=NEES_RECOMPUTE_REL_TOL)
+        assert e["nees_median"] == pytest.approx(np.median(nees), rel=NEES_RECOMPUTE_REL_TOL)
         covs[name] = c
     scale = np.abs(covs["pg_gn_manual"]).max()
     assert np.abs(covs["pg_gn_manual"] - covs["pg_isam2_manual"]).max() <= MARGINAL_REL_TOL * scale
     # estimators without marginals have no NEES (null, not a made-up number)
     assert m["estimators"]["pg_lm_manual"]["nees_mean"] is None
     assert m["estimators"]["direct_vo"]["nees_mean"] is None
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "known shortfall: the direct alignment's information treats thousands of correlated pixel residuals as "
+    "independent; keyframe NEES measured 749 (pg_gn_manual and pg_isam2_manual, 5 keyframes) on this "
+    "config and 2358 / 2884 (manual / auto closure) on configs/rgbd_synthetic_fr2_desk.yaml, for 6 expected"))
+def test_keyframe_nees_is_consistent(short_run):
+    _, m, _ = short_run
+    for name in ("pg_gn_manual", "pg_isam2_manual"):
+        assert m["estimators"][name]["nees_mean"] <= NEES_CONSISTENT_MAX, name
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "known shortfall (the same overconfidence): with the frontend's own covariances the automatic closure's "
+    "consistency test rejects every true closure of this orbit; measured chi2 88-588 (mean 321) against "
+    "the 22.46 gate, 0 of 6 accepted; the fr2/desk configs therefore set odometry_cov_scale: 2500 by hand"))
+def test_auto_closure_accepts_true_closures_with_the_frontend_covariance(short_run):
+    _, m, _ = short_run
+    e = m["estimators"]["pg_gn_auto"]
+    assert e["loop_closures"]["found"] >= 3
+    assert e["loop_closures"]["accepted"] == e["loop_closures"]["found"]
+
+
+def test_auto_closure_with_the_hand_set_covariance_scale(short_run):
+    """The hand-set x2500 of the fr2/desk configs lets the true closures through (all of them, and the
+    result does not get worse than the VO); it over-compensates here: their chi2 falls far below the
+    6 a consistent statistic averages (measured 0.03-0.31), so the gate only stops gross errors."""
+    _, m, _ = short_run
+    est = m["estimators"]
+    e, plain = est["pg_gn_auto_x2500"], est["pg_gn_auto"]
+    # the same candidates as without the scale (the search does not depend on it) ...
+    assert [(r["i"], r["j"]) for r in e["loop_records"]] == [(r["i"], r["j"]) for r in plain["loop_records"]]
+    assert e["loop_closures"]["accepted"] == e["loop_closures"]["found"] >= 3
+    chi2 = np.array([r["chi2"] for r in e["loop_records"]])
+    assert chi2.max() < 6.0 < CHI2_6DOF_999
+    # ... and at scale 1 the same closures' statistic was hundreds of times larger
+    chi2_plain = np.array([r["chi2"] for r in plain["loop_records"]])
+    assert (chi2_plain > 100 * chi2).all()
+    assert e["ate_rmse_m"] <= est["direct_vo"]["ate_rmse_m"] + CLOSURE_ATE_SLACK_M
 
 
 def test_se3_left_nees_is_chi2_with_6_dof_for_sampled_errors():

@@ -1,5 +1,7 @@
 """Keyframe direct VO on a short synthetic sequence: trajectory accuracy, keyframe policy, keyframe edges
-for the pose graph, frame-to-frame mode, the Estimator wrapper and lost-tracking handling."""
+for the pose graph, frame-to-frame mode, the Estimator (start / step / finish) and lost-tracking handling."""
+import time
+
 import numpy as np
 import pytest
 from _rgbd_synth import K_FR1, pose, render
@@ -92,14 +94,15 @@ def test_estimator_wrapper_and_lost_tracking(sequence):
         tracking = TrackingConfig(motion_prior="previous_pose")
 
     steps = []
-    est = DirectVO(Cfg())
+    est = DirectVO(Cfg(), T_w_c0=gts[0])
     # a blank frame in the middle (no depth): tracking is lost there and resumes after it
     broken = list(frames[:12])
     blank = (frames[12][0], np.zeros_like(frames[12][1]), np.zeros_like(frames[12][2]))
     broken += [blank] + list(frames[13:])
-    r = est.run((broken, K), on_step=lambda: steps.append(1), T_w_c0=gts[0])
+    r = est.run((broken, K), on_step=lambda: steps.append(1))
     assert est.kind == "direct_vo" and r.kind == "direct_vo" and r.step_unit == "frame"
     assert len(steps) == N_FRAMES and r.poses.shape == (N_FRAMES, 4, 4) and r.step_s.shape == (N_FRAMES,)
+    np.testing.assert_array_equal(r.poses[0], gts[0])
     vo = est.last_vo
     # frame 12 has nothing to track (lost: motion prior, new keyframe without a measured edge); frame 13
     # has only that empty keyframe as reference (lost again, becomes the keyframe); from 14 on it tracks
@@ -126,3 +129,49 @@ def test_failure_against_keyframe_falls_back_to_previous_frame(sequence):
     assert vo.frame_success.all() and len(vo.keyframes) == 1 + vo.tracking_failures
     assert all(e.success for e in vo.edges)
     assert _pos_err(vo.T_w_c, gts).max() < DRIFT_TOL_M
+
+
+class _SlowDecoding:
+    """A sequence whose frames take DECODE_S each to "decode" (as an image reader would)."""
+
+    def __init__(self, frames, K):
+        self._frames, self.K = frames, K
+
+    def frames(self, color=False):
+        for f in self._frames:
+            time.sleep(DECODE_S)
+            yield f
+
+
+DECODE_S = 0.02
+
+
+def test_frame_decoding_is_read_time_not_step_time(sequence):
+    """DirectVO reads frames lazily through frames(): decoding lands in read_s, outside step_s, and the
+    run is the same as on decoded frames."""
+    frames, gts = sequence
+
+    class Cfg:
+        name = "direct_vo"
+        alignment = ALIGN
+        keyframes = POLICY
+        tracking = TrackingConfig()
+
+    r = DirectVO(Cfg()).run(_SlowDecoding(frames[:8], K))
+    assert r.read_s.shape == (8,) and (r.read_s >= DECODE_S).all()
+    assert r.runtime_s >= r.read_s.sum() + r.step_s.sum()
+    ref = DirectVO(Cfg()).run((frames[:8], K))
+    np.testing.assert_array_equal(r.poses, ref.poses)
+
+
+def test_tracking_is_deterministic(sequence):
+    """Two runs on the same frames give bit-identical poses and keyframe edges (the pose-graph estimators
+    each track for themselves and are compared as optimising the same graph)."""
+    frames, gts = sequence
+    a = track(frames[:12], K, ALIGN, POLICY, TrackingConfig())
+    b = track(frames[:12], K, ALIGN, POLICY, TrackingConfig())
+    np.testing.assert_array_equal(a.T_w_c, b.T_w_c)
+    assert len(a.edges) == len(b.edges) >= 2
+    for ea, eb in zip(a.edges, b.edges):
+        np.testing.assert_array_equal(ea.T_to_from, eb.T_to_from)
+        np.testing.assert_array_equal(ea.information, eb.information)

@@ -1,8 +1,8 @@
-"""Config schema of the RGB-D odometry family (issue 3): TUM-format sequences (real or rendered),
-our direct keyframe VO and the Open3D peer, with one shared keyframe policy."""
+"""Config schema of the RGB-D family: TUM-format sequences (real or rendered), our direct keyframe VO,
+keyframe pose-graph SLAM on it and the Open3D peer, with one shared keyframe policy."""
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -13,6 +13,12 @@ from app.rgbd.open3d_peer import Open3DOdometryConfig
 from app.rgbd.frontend.alignment import DirectAlignmentConfig
 from app.rgbd.frontend.tracker import TrackingConfig
 from app.rgbd.render import RenderConfig
+from app.rgbd.slam_estimator import (
+    PoseGraphEstimatorConfig,
+    PoseGraphGNConfig,
+    PoseGraphIsam2Config,
+    PoseGraphLMConfig,
+)
 
 
 class SyntheticDatasetConfig(StrictModel):
@@ -42,7 +48,7 @@ RgbdDatasetConfig = Annotated[TumDatasetConfig | SyntheticDatasetConfig, Field(d
 
 
 class DirectVOEstimatorConfig(StrictModel):
-    """Our frame-to-keyframe direct VO (helper-3's app.frontend); alignment settings are theirs."""
+    """Our frame-to-keyframe direct VO (app.rgbd.frontend.tracker), no back end."""
 
     kind: Literal["direct_vo"] = Field(
         "direct_vo", description="Selects this section: our frame-to-keyframe direct RGB-D visual odometry "
@@ -58,11 +64,8 @@ class DirectVOEstimatorConfig(StrictModel):
     keyframes: KeyframePolicyConfig | None = Field(None, description="null = the experiment's keyframes.")
 
 
-# issue 4: keyframe pose-graph SLAM (kinds pose_graph_gn | pose_graph_gtsam_lm | pose_graph_isam2)
-from app.rgbd.slam_estimator import PoseGraphEstimatorConfig
-
-RgbdEstimatorConfig = Annotated[DirectVOEstimatorConfig | Open3DOdometryConfig | PoseGraphEstimatorConfig,
-                                Field(discriminator="kind")]
+RgbdEstimatorConfig = Annotated[DirectVOEstimatorConfig | Open3DOdometryConfig | PoseGraphGNConfig
+                                | PoseGraphLMConfig | PoseGraphIsam2Config, Field(discriminator="kind")]
 
 
 def _default_estimators() -> list:
@@ -76,7 +79,6 @@ class RgbdPlotConfig(StrictModel):
 class RgbdExperimentConfig(StrictModel):
     family: Literal["rgbd"] = Field("rgbd", description="Experiment family (picks this schema).")
     experiment: str = Field("rgbd", description="Name used for the run folder and reports.")
-    seed: int = Field(0, description="Experiment seed (the renderer uses dataset.render.seed).")
     dataset: RgbdDatasetConfig = Field(
         default_factory=SyntheticDatasetConfig, description="Tagged by `kind`: tum_rgbd | synthetic."
     )
@@ -87,10 +89,21 @@ class RgbdExperimentConfig(StrictModel):
         default_factory=_default_estimators, description="Estimators run on the same sequence, each tagged by "
         "`kind`: direct_vo | open3d_rgbd_odometry | pose_graph_gn | pose_graph_gtsam_lm | pose_graph_isam2.")
     initialise_from_ground_truth: bool = Field(
-        True, description="Start every estimate at the ground-truth pose of the first frame (plots overlay "
-        "without alignment; ATE still uses SE(3) alignment).",
+        False, description="Start every estimate at the ground-truth pose of the first frame instead of the "
+        "identity (the only ground truth an estimator then receives; metrics.json `initialised_from_ground_"
+        "truth` and a report note say so). ATE and RPE are the same either way (SE(3) alignment, relative "
+        "poses); only the written trajectories' frame changes.",
     )
     plots: RgbdPlotConfig = Field(default_factory=RgbdPlotConfig, description="Which figures are written.")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _no_seed(cls, data: Any) -> Any:
+        if isinstance(data, dict) and "seed" in data:
+            raise ValueError("'seed' is not an RGB-D key: a synthetic sequence is seeded by dataset.render.seed "
+                             "(scene, textures and sensor noise; vary it with a sweep grid over that key), and "
+                             "a recorded TUM sequence has nothing to seed")
+        return data
 
     @model_validator(mode="after")
     def _unique_names(self) -> RgbdExperimentConfig:
@@ -104,4 +117,5 @@ class RgbdExperimentConfig(StrictModel):
 
     def keyframes_for(self, est: DirectVOEstimatorConfig | Open3DOdometryConfig | PoseGraphEstimatorConfig
                       ) -> KeyframePolicyConfig:
+        """The estimator's own keyframe policy, or the experiment's."""
         return est.keyframes if est.keyframes is not None else self.keyframes

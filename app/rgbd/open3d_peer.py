@@ -12,12 +12,12 @@ Convention (checked in tests/test_open3d_peer.py): Open3D's result maps SOURCE-c
 TARGET camera. We use source = keyframe, target = current frame, so the result is ``T_c_kf``.
 
 Input: an object with ``K`` (3x3) and ``frames(color=True)`` yielding (stamp_s, image, depth_m) —
-e.g. :class:`app.rgbd.tum.TumSequence` — or a tuple ``(iterable_of_frames, K)``. Images are
-uint8 RGB (H, W, 3) or float grey in [0, 1] (H, W). No files are read here.
+:class:`app.rgbd.measurements.RgbdFrames` — or a tuple ``(iterable_of_frames, K)``. Images are
+uint8 RGB (H, W, 3) or float grey in [0, 1] (H, W); frames are decoded by ``frames()`` (the pipeline's
+``read_s``), a step converts them to Open3D images and runs the odometry.
 """
 from __future__ import annotations
 
-import time
 from collections.abc import Iterable
 from typing import Any, Literal
 
@@ -27,8 +27,9 @@ import open3d as o3d
 from pydantic import Field
 
 from app.core.config import StrictModel
-from app.core.estimator import Estimator, EstimatorResult, StepCallback
+from app.core.estimator import Estimator, EstimatorResult
 from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig, needs_keyframe
+from app.rgbd.measurements import frames_of, intrinsics_of
 
 
 class Open3DOdometryConfig(StrictModel):
@@ -55,14 +56,6 @@ class Open3DOdometryConfig(StrictModel):
     keyframes: KeyframePolicyConfig | None = Field(None, description="null = the experiment's (or the default).")
 
 
-def _unpack(sequence: Any) -> tuple[Iterable, np.ndarray]:
-    if isinstance(sequence, tuple) and len(sequence) == 2:
-        return sequence[0], np.asarray(sequence[1], dtype=float)
-    if hasattr(sequence, "frames") and hasattr(sequence, "K"):
-        return sequence.frames(color=True), np.asarray(sequence.K, dtype=float)
-    raise TypeError("sequence must be (frames, K) or have .frames(color=...) and .K")
-
-
 def _to_rgb_u8(img: np.ndarray) -> np.ndarray:
     if img.dtype == np.uint8:
         return np.ascontiguousarray(img if img.ndim == 3 else np.repeat(img[:, :, None], 3, axis=2))
@@ -73,9 +66,10 @@ def _to_rgb_u8(img: np.ndarray) -> np.ndarray:
 class Open3DOdometry(Estimator):
     kind = "open3d_rgbd_odometry"
 
-    def __init__(self, cfg: Open3DOdometryConfig) -> None:
+    def __init__(self, cfg: Open3DOdometryConfig, T_w_c0: np.ndarray | None = None) -> None:
         super().__init__(cfg.name)
         self.cfg = cfg
+        self.T_w_c0 = None if T_w_c0 is None else np.asarray(T_w_c0, dtype=float)
 
     # -- one pair
     def _prepare(self, rgb: np.ndarray, depth_m: np.ndarray, K: np.ndarray):
@@ -137,50 +131,56 @@ class Open3DOdometry(Estimator):
         b, _ = self._prepare(_to_rgb_u8(tgt[0]), tgt[1], K)
         return self.odometry(a, b, Ks, shape, np.eye(4) if T_init is None else T_init)
 
-    # -- a sequence
-    def run(self, sequence: Any, on_step: StepCallback | None = None, T_w_c0: np.ndarray | None = None) -> EstimatorResult:
+    # -- a sequence: one step per frame
+    def frames(self, sequence: Any) -> Iterable:
+        return frames_of(sequence, color=True)
+
+    def start(self, sequence: Any) -> None:
+        self._K = intrinsics_of(sequence)
+        self._Ks = self._scaled_K(self._K)
+        self._policy = self.cfg.keyframes or KeyframePolicyConfig()
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._kf_idx: list[int] = []
+        self._n_fail = self._n_fallback = 0
+        self._kf = self._prev = None
+        self._T_w_kf = self._T_w_prev = np.eye(4) if self.T_w_c0 is None else self.T_w_c0.copy()
+        self._T_kf_prev = np.eye(4)
+
+    def step(self, k: int, frame: Any) -> None:
         cfg = self.cfg
-        frames, K = _unpack(sequence)
-        policy = cfg.keyframes or KeyframePolicyConfig()
-        Ks = self._scaled_K(K)
-        stamps, poses, steps, kf_idx = [], [], [], []
-        n_fail = n_fallback = 0
-        t_run = time.perf_counter()
-        kf = prev = None
-        T_w_kf = T_w_prev = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, float)
-        T_kf_prev = np.eye(4)
-        for i, (stamp, img, depth_m) in enumerate(frames):
-            t0 = time.perf_counter()
-            cur, shape = self._prepare(_to_rgb_u8(img), depth_m, K)
-            if kf is None:
-                kf, T_w_cur, new_kf = cur, T_w_kf, True
+        stamp, img, depth_m = frame
+        cur, shape = self._prepare(_to_rgb_u8(img), depth_m, self._K)
+        if self._kf is None:
+            T_w_cur, new_kf = self._T_w_kf, True
+        else:
+            ok, T_c_kf, _info = self.odometry(self._kf, cur, self._Ks, shape, np.linalg.inv(self._T_kf_prev))
+            if ok:
+                T_w_cur = self._T_w_kf @ np.linalg.inv(T_c_kf)
+                new_kf = needs_keyframe(np.linalg.inv(T_c_kf), self._policy)
             else:
-                ok, T_c_kf, _info = self.odometry(kf, cur, Ks, shape, np.linalg.inv(T_kf_prev))
-                if ok:
-                    T_w_cur = T_w_kf @ np.linalg.inv(T_c_kf)
-                    new_kf = needs_keyframe(np.linalg.inv(T_c_kf), policy)
-                else:
-                    n_fail += 1
-                    T_w_cur = T_w_prev
-                    if cfg.fallback_to_previous and prev is not None and prev is not kf:
-                        ok2, T_c_p, _ = self.odometry(prev, cur, Ks, shape, np.eye(4))
-                        if ok2:
-                            n_fallback += 1
-                            T_w_cur = T_w_prev @ np.linalg.inv(T_c_p)
-                    new_kf = True
-            if new_kf:
-                kf, T_w_kf = cur, T_w_cur
-                kf_idx.append(i)
-            T_kf_prev = np.linalg.inv(T_w_kf) @ T_w_cur
-            prev, T_w_prev = cur, T_w_cur
-            stamps.append(float(stamp))
-            poses.append(T_w_cur)
-            steps.append(time.perf_counter() - t0)
-            if on_step is not None:
-                on_step()
+                self._n_fail += 1
+                T_w_cur = self._T_w_prev
+                if cfg.fallback_to_previous and self._prev is not None and self._prev is not self._kf:
+                    ok2, T_c_p, _ = self.odometry(self._prev, cur, self._Ks, shape, np.eye(4))
+                    if ok2:
+                        self._n_fallback += 1
+                        T_w_cur = self._T_w_prev @ np.linalg.inv(T_c_p)
+                new_kf = True
+        if new_kf:
+            self._kf, self._T_w_kf = cur, T_w_cur
+            self._kf_idx.append(k)
+        self._T_kf_prev = np.linalg.inv(self._T_w_kf) @ T_w_cur
+        self._prev, self._T_w_prev = cur, T_w_cur
+        self._stamps.append(float(stamp))
+        self._poses.append(T_w_cur)
+
+    def finish(self) -> EstimatorResult:
+        cfg = self.cfg
         return EstimatorResult(
-            name=self.name, kind=self.kind, stamps_s=np.asarray(stamps), poses=np.asarray(poses).reshape(-1, 4, 4),
-            step_s=np.asarray(steps), runtime_s=time.perf_counter() - t_run, step_unit="frame",
-            extra={"backend": cfg.backend, "term": cfg.term, "keyframes": len(kf_idx),
-                   "keyframe_indices": kf_idx, "tracking_failures": n_fail, "fallback_successes": n_fallback},
+            name=self.name, kind=self.kind, stamps_s=np.asarray(self._stamps),
+            poses=np.asarray(self._poses).reshape(-1, 4, 4), step_unit="frame",
+            extra={"backend": cfg.backend, "term": cfg.term, "keyframes": len(self._kf_idx),
+                   "keyframe_indices": list(self._kf_idx), "tracking_failures": self._n_fail,
+                   "fallback_successes": self._n_fallback},
         )

@@ -1,59 +1,90 @@
-"""RGB-D odometry pipeline: TUM-format sequence (real or rendered) -> direct VO + Open3D peer -> ATE/RPE."""
+"""RGB-D pipeline: TUM-format sequence (real or rendered) -> direct VO, pose-graph SLAM, Open3D peer ->
+ATE / RPE / keyframe NEES.
+
+Loading splits the sequence into what the estimators receive (:class:`~app.rgbd.measurements.RgbdFrames`:
+stamps, intrinsics, images) and the ground truth, which only evaluation (and, when
+``initialise_from_ground_truth`` is set, the start pose) sees. Each estimator runs through
+:func:`app.core.estimator.run_estimator`, which times it: ``step_ms`` per frame, frame decoding apart
+(``read_ms``), the final solve as ``finish_s``; ``fps`` = frames / ``runtime_s`` is end to end.
+"""
 from __future__ import annotations
 
-import inspect
+import json
 import os
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from app.rgbd.config import RgbdExperimentConfig, SyntheticDatasetConfig  # noqa: E402
-from app.rgbd.tum import (  # noqa: E402
-    TumDatasetConfig,
-    TumSequence,
-    load_tum_sequence,
-    matrices_to_tum,
-    read_tum_trajectory,
-)
-from app.core.figures import new_figure  # noqa: E402
-from app.core.errors import ConfigError  # noqa: E402
-from app.core.estimator import Estimator, EstimatorResult  # noqa: E402
-from app.rgbd.open3d_peer import Open3DOdometry, Open3DOdometryConfig  # noqa: E402
-from app.rgbd.slam_estimator import (  # noqa: E402 (issue 4: pose-graph SLAM)
+from app.core.consistency import se3_left_nees
+from app.core.estimator import Estimator, EstimatorResult, run_estimator
+from app.core.figures import new_figure
+from app.core.pipeline import Pipeline
+from app.core.progress import progress
+from app.core.trajectory_metrics import as_se3, ate, rpe_per_second, step_stats
+from app.rgbd.config import RgbdExperimentConfig, SyntheticDatasetConfig
+from app.rgbd.frontend.alignment import warm_up
+from app.rgbd.frontend.tracker import DirectVO
+from app.rgbd.measurements import RgbdFrames, RgbdGroundTruth, split_ground_truth
+from app.rgbd.open3d_peer import Open3DOdometry, Open3DOdometryConfig
+from app.rgbd.render import existing_render_matches, frame_stamps, orbit_trajectory, render_sequence
+from app.rgbd.slam_estimator import (
     PoseGraphEstimatorConfig,
     PoseGraphSLAM,
     export_map_to_run,
     pose_graph_notes,
-    register_vo,
 )
-from app.core.consistency import se3_left_nees  # noqa: E402
-from app.core.trajectory_metrics import as_se3, ate, rpe_per_second, step_stats  # noqa: E402
-from app.core.pipeline import Pipeline  # noqa: E402
-from app.core.progress import progress  # noqa: E402
-from app.rgbd.frontend.tracker import DirectVO  # noqa: E402
-from app.rgbd.render import existing_render_matches, orbit_trajectory, render_sequence  # noqa: E402
+from app.rgbd.tum import TumDatasetConfig, load_tum_sequence, matrices_to_tum, read_tum_trajectory
 
 BUILTIN_ORBIT = "builtin:orbit"
 
 
 @dataclass
 class RgbdData:
-    sequence: TumSequence
-    gt_stamps_s: np.ndarray  # frame stamps with a ground-truth pose
-    gt_T_w_c: np.ndarray  # (M, 4, 4)
+    frames: RgbdFrames  # what the estimators receive
+    ground_truth: RgbdGroundTruth  # evaluation only
+    info: dict[str, Any]  # the loader's description of the sequence (metrics.json "dataset")
     render_info: dict[str, Any] | None = None
 
+    @property
+    def gt_stamps_s(self) -> np.ndarray:
+        return self.ground_truth.stamps_s
 
-def make_rgbd_estimator(est_cfg: Any, exp: RgbdExperimentConfig) -> Estimator:
+    @property
+    def gt_T_w_c(self) -> np.ndarray:
+        return self.ground_truth.T_w_c
+
+
+def make_rgbd_estimator(est_cfg: Any, exp: RgbdExperimentConfig, T_w_c0: np.ndarray | None = None) -> Estimator:
+    """The estimator of one config section, with the experiment's keyframe policy unless it has its own;
+    ``T_w_c0`` = its first pose (None: identity)."""
     kf = exp.keyframes_for(est_cfg)
+    cfg = est_cfg.model_copy(update={"keyframes": kf})
     if isinstance(est_cfg, Open3DOdometryConfig):
-        return Open3DOdometry(est_cfg.model_copy(update={"keyframes": kf}))
+        return Open3DOdometry(cfg, T_w_c0=T_w_c0)
     if isinstance(est_cfg, PoseGraphEstimatorConfig):
-        return PoseGraphSLAM(est_cfg.model_copy(update={"keyframes": kf}))
-    return DirectVO(est_cfg.model_copy(update={"keyframes": kf}))
+        return PoseGraphSLAM(cfg, T_w_c0=T_w_c0)
+    return DirectVO(cfg, T_w_c0=T_w_c0)
+
+
+def start_pose(cfg: RgbdExperimentConfig, gt: RgbdGroundTruth) -> np.ndarray | None:
+    """The estimators' first pose: the ground truth at the first frame with ``initialise_from_ground_truth``
+    (if the first frame has one), else None (identity)."""
+    if cfg.initialise_from_ground_truth and gt.first_frame:
+        return np.array(gt.T_w_c[0], dtype=float)
+    return None
+
+
+def synthetic_tum_config(ds: SyntheticDatasetConfig, folder: Path, K: np.ndarray) -> TumDatasetConfig:
+    """How a rendered sequence in ``folder`` (intrinsics ``K``) is loaded: the frame selection of ``ds``."""
+    K = np.asarray(K, dtype=float)
+    return TumDatasetConfig(path=str(Path(folder).resolve()), camera="custom", fx=K[0, 0], fy=K[1, 1],
+                            cx=K[0, 2], cy=K[1, 2], depth_scale=ds.render.depth_scale,
+                            max_time_diff_s=ds.max_time_diff_s, start=ds.start, max_frames=ds.max_frames,
+                            stride=ds.stride)
 
 
 def _trajectory(ds: SyntheticDatasetConfig, data_root: Path) -> tuple[np.ndarray, str]:
@@ -66,8 +97,6 @@ def _trajectory(ds: SyntheticDatasetConfig, data_root: Path) -> tuple[np.ndarray
 
 def prepare_synthetic(ds: SyntheticDatasetConfig, data_root: Path, run_cache: Path, log) -> tuple[Path, dict]:
     """Render (or re-use) the sequence; the folder appears only when complete (temp folder + rename)."""
-    import json
-
     traj, source = _trajectory(ds, data_root)
     h = ds.render.config_hash(traj)
     base = Path(ds.cache_dir) if ds.cache_dir is not None else run_cache
@@ -78,8 +107,6 @@ def prepare_synthetic(ds: SyntheticDatasetConfig, data_root: Path, run_cache: Pa
     tmp = base / f".render_{h[:16]}.tmp-{os.getpid()}"
     if tmp.exists():
         shutil.rmtree(tmp)
-    from app.rgbd.render import frame_stamps
-
     n = len(frame_stamps(traj, ds.render))
     try:
         with progress(n, "render") as advance:
@@ -148,42 +175,43 @@ class RgbdPipeline(Pipeline):
         info = None
         if isinstance(ds, SyntheticDatasetConfig):
             folder, info = prepare_synthetic(ds, self.data_root, self.run_folder.path / "cache", self.log)
-            K = info["K"]
-            tum = TumDatasetConfig(path=str(folder.resolve()), camera="custom", fx=K[0][0], fy=K[1][1],
-                                   cx=K[0][2], cy=K[1][2], depth_scale=ds.render.depth_scale,
-                                   max_time_diff_s=ds.max_time_diff_s, start=ds.start,
-                                   max_frames=ds.max_frames, stride=ds.stride)
+            tum = synthetic_tum_config(ds, folder, np.asarray(info["K"], dtype=float))
         else:
             tum = ds
         seq = load_tum_sequence(tum, self.data_root)
-        T, ok = seq.gt_T_w_c()
-        self.log.info("sequence %s: %d frames, %d with ground truth", seq.name, len(seq), int(ok.sum()))
-        return RgbdData(seq, seq.stamps_s[ok], T[ok], info)
+        frames, gt = split_ground_truth(seq)
+        self.log.info("sequence %s: %d frames, %d with ground truth", seq.name, len(frames), len(gt))
+        return RgbdData(frames, gt, dict(seq.info), info)
 
     def estimate(self, data: RgbdData) -> list[EstimatorResult]:
-        seq = data.sequence
-        T0 = None
-        if self.cfg.initialise_from_ground_truth and len(data.gt_stamps_s) and data.gt_stamps_s[0] == seq.stamps_s[0]:
-            T0 = data.gt_T_w_c[0]
+        """Every estimator on the same frames; none of them sees the ground truth, except the start pose
+        with ``initialise_from_ground_truth``."""
+        frames = data.frames
+        T0 = start_pose(self.cfg, data.ground_truth)
+        if self.cfg.initialise_from_ground_truth and T0 is None:
+            self.log.warning("initialise_from_ground_truth: the first frame has no ground-truth pose; "
+                             "estimates start at the identity")
+        self._initialised_from_ground_truth = T0 is not None
+        estimators = [make_rgbd_estimator(c, self.cfg, T0) for c in self.cfg.estimators]
+        self._jit_warmup_s = None
+        if any(isinstance(e, (DirectVO, PoseGraphSLAM)) for e in estimators):
+            # load the alignment's numba kernels once, outside every estimator's clock (a per-process
+            # cost, not a per-frame one)
+            self._jit_warmup_s = warm_up()
         results = []
-        vo_cache: dict = {}  # one DirectVO run per frontend setting, shared by the pose-graph estimators
-        for est_cfg in self.cfg.estimators:
-            est = make_rgbd_estimator(est_cfg, self.cfg)
-            kwargs = {"T_w_c0": T0} if "T_w_c0" in inspect.signature(est.run).parameters else {}
-            if isinstance(est, PoseGraphSLAM):
-                kwargs["vo_cache"] = vo_cache
-            with progress(len(seq), est_cfg.name) as advance:
-                r = est.run(seq, on_step=advance, **kwargs)
-            self.log.info("%s: %d frames in %.2f s", r.name, len(r.stamps_s), r.runtime_s)
-            register_vo(vo_cache, est, r, T0)  # a plain DirectVO run is offered to the pose graphs
+        for est in estimators:
+            with progress(len(frames), est.name) as advance:
+                r = run_estimator(est, frames, on_step=advance)
+            self.log.info("%s: %d frames in %.2f s (steps %.2f s, reading %.2f s, finish %.2f s)", r.name,
+                          len(r.stamps_s), r.runtime_s, float(np.sum(r.step_s)), float(np.sum(r.read_s)),
+                          r.finish_s)
             if isinstance(est, PoseGraphSLAM) and est.cfg.export_map:
-                r.extra["map"] = export_map_to_run(seq, est, self.run_folder.path, est.cfg)
+                r.extra["map"] = export_map_to_run(frames, est, self.run_folder.path, est.cfg)
                 self.log.info("%s: map %s", r.name, r.extra["map"])
             results.append(_drop_invalid(r, self.log))
         return results
 
     def evaluate(self, data: RgbdData, results: list[EstimatorResult]) -> dict[str, Any]:
-        seq = data.sequence
         estimators: dict[str, Any] = {}
         self._aligned: dict[str, dict[str, np.ndarray]] = {}
         for r in results:
@@ -193,6 +221,11 @@ class RgbdPipeline(Pipeline):
                 "frames": len(r.step_s),
                 "fps": len(r.step_s) / r.runtime_s if r.runtime_s > 0 else None,
                 "step_ms": step_stats(r.step_s),
+                "step_unit": r.step_unit,
+                "read_ms": step_stats(r.read_s),
+                "tracking_s": float(np.sum(r.step_s)),
+                "reading_s": float(np.sum(r.read_s)),
+                "finish_s": r.finish_s,
                 "final_pose": matrices_to_tum([0.0], r.poses[-1:])[0, 1:].tolist() if len(r.poses) else None,
                 "ate_rmse_m": None,
                 "rpe_trans_rmse_m_per_s": None,
@@ -215,19 +248,32 @@ class RgbdPipeline(Pipeline):
                     m.update(consistency)
             m.update({k: v for k, v in r.extra.items() if k != "keyframe_indices"})
             estimators[r.name] = m
-        dataset = dict(seq.info)
-        dataset["name"] = seq.name
+        dataset = dict(data.info)
+        dataset["name"] = data.frames.name
         dataset["ground_truth_frames"] = len(data.gt_stamps_s)
         if data.render_info is not None:
             dataset["render"] = {k: data.render_info[k] for k in ("config_hash", "frames", "timing", "source_trajectory")}
-        out = {"experiment": self.cfg.experiment, "family": "rgbd", "dataset": dataset, "estimators": estimators}
-        notes = pose_graph_notes(estimators)
-        if notes:
-            out["notes"] = notes
+        initialised = start_pose(self.cfg, data.ground_truth) is not None
+        out = {"experiment": self.cfg.experiment, "family": "rgbd", "dataset": dataset,
+               "initialised_from_ground_truth": initialised, "jit_warmup_s": getattr(self, "_jit_warmup_s", None),
+               "estimators": estimators}
+        notes = [
+            "step_ms: one step call per frame (pyramid + alignment for the direct VO and the pose graphs' "
+            "tracking, image conversion + odometry for Open3D); read_ms: decoding that frame's images, "
+            "outside step_ms; finish_s: work done once at the end (the pose graphs' loop closure and "
+            "optimisation); fps = frames / runtime_s (all of it). The alignment's numba kernels are loaded "
+            "once before the estimators (jit_warmup_s), outside every estimator's time.",
+        ]
+        if initialised:
+            notes.append("initialise_from_ground_truth: every estimate starts at the ground-truth pose of the "
+                         "first frame (the only ground truth the estimators received); ATE / RPE do not "
+                         "depend on it (SE(3) alignment, relative poses).")
+        notes += pose_graph_notes(estimators)
+        out["notes"] = notes
         return out
 
     def plot(self, data: RgbdData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
-        for r in results:  # TSDF maps of the estimators configured to export one (issue 4)
+        for r in results:  # TSDF maps of the estimators configured to export one
             mp = r.extra.get("map")
             if mp:
                 self.run_folder.add_plot(self.run_folder.path / mp["top_view_png"], f"{r.name}_map_top",
@@ -256,7 +302,7 @@ class RgbdPipeline(Pipeline):
         ax.set_aspect("equal", adjustable="datalim")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
-        ax.set_title(f"{data.sequence.name}: trajectories (SE(3)-aligned to ground truth)")
+        ax.set_title(f"{data.frames.name}: trajectories (SE(3)-aligned to ground truth)")
         self.run_folder.add_plot(fig, "trajectory_top", "Top view (two axes of largest extent), estimates "
                                  "SE(3)-aligned to the ground truth")
         fig = new_figure(figsize=(8, 7))
@@ -304,6 +350,6 @@ class RgbdPipeline(Pipeline):
         os.replace(tmp, path)
 
     def ground_truth(self, data: RgbdData):
-        if len(data.gt_stamps_s) == 0:
+        if len(data.ground_truth) == 0:
             return None
         return data.gt_stamps_s, data.gt_T_w_c

@@ -1,32 +1,35 @@
-"""RGB-D keyframe pose-graph SLAM estimators: direct VO (helper-3's DirectVO) + our back end.
+"""RGB-D keyframe pose-graph SLAM estimators: the direct VO frontend + our pose-graph back end.
 
 Kinds ``pose_graph_gn`` (our Gauss-Newton), ``pose_graph_gtsam_lm`` (GTSAM LM), ``pose_graph_isam2``
 (GTSAM iSAM2, one update per keyframe / accepted closure); loop closure ``none | manual | auto``
-(:class:`app.rgbd.backend.loop_closure.LoopClosureConfig`).
+(:class:`app.rgbd.backend.loop_closure.LoopClosureConfig`). The TSDF map of an estimator's result:
+:func:`export_result_map`.
 
-To plug into the RGB-D family (owners of app/rgbd/config.py and app/rgbd/pipeline.py):
-``RgbdEstimatorConfig = Annotated[DirectVOEstimatorConfig | Open3DOdometryConfig |
-PoseGraphEstimatorConfig, Field(discriminator="kind")]`` and in ``make_rgbd_estimator``:
-``if isinstance(est_cfg, PoseGraphEstimatorConfig): return PoseGraphSLAM(est_cfg.model_copy(update=
-{"keyframes": kf}))``. The TSDF map of an estimator's result: :func:`export_result_map`.
+Per frame (``step``) an estimator runs its own frame-to-keyframe tracking step (the direct VO's), so
+its ``step_s`` is its own tracking time and ``fps`` is end to end. The back end -- odometry graph,
+loop-closure search and verification, optimisation, marginals -- runs once in ``finish`` (its time is
+``finish_s``). Estimators that differ only in the solver therefore track the same frames with the same
+settings; the VO is deterministic, and ``odometry_graph_key`` (a hash of the keyframes and odometry
+edges) lets the report check that they optimised the same graph instead of assuming it.
 
-One VO run is shared (``vo_cache``, a dict owned by the caller for one sequence) between estimators
-whose frontend settings (alignment, tracking, resolved keyframe policy, start pose) are identical --
-the pose-graph variants, and the plain ``direct_vo`` estimator (:func:`register_vo`) -- so GN, GTSAM LM
-and iSAM2 optimise the same graph and the VO is paid once.
+The `pgo` section of each kind holds only what that solver uses: the robust kernel (``pgo.robust_*``,
+for every solver), ``pgo.marginals`` and the settings section of the kind's solver
+(``gauss_newton`` | ``gtsam_lm`` | ``isam2``, without the solver sections' own ``robust_*`` keys, which
+``pgo.robust_*`` replaces). The solver itself is the ``kind``; there is no ``pgo.solver`` key.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import time
-from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import BaseModel, Field, create_model, model_validator
 
+from app.rgbd.backend.gauss_newton import GaussNewtonConfig
+from app.rgbd.backend.gtsam_solver import GtsamLMConfig, Isam2Config
 from app.rgbd.backend.keyframe_slam import (
     KeyframeSLAMConfig,
     make_sequence_aligner,
@@ -37,20 +40,84 @@ from app.rgbd.backend.optimise import PGOConfig
 from app.rgbd.backend.tsdf import TSDFMapConfig
 from app.core.config import StrictModel
 from app.core.errors import ConfigError
-from app.core.estimator import Estimator, EstimatorResult, StepCallback
+from app.core.estimator import Estimator, EstimatorResult
 from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig
 from app.rgbd.frontend.alignment import DirectAlignmentConfig
 from app.rgbd.frontend.tracker import DirectVO, TrackingConfig
 
+# the solver of each pose-graph kind, and the PGOConfig section holding its settings
 _SOLVER = {"pose_graph_gn": "gauss-newton", "pose_graph_gtsam_lm": "gtsam-lm",
            "pose_graph_isam2": "gtsam-isam2"}
+_SECTION = {"pose_graph_gn": "gauss_newton", "pose_graph_gtsam_lm": "gtsam_lm", "pose_graph_isam2": "isam2"}
+_BACKEND_SECTION = {"gauss_newton": GaussNewtonConfig, "gtsam_lm": GtsamLMConfig, "isam2": Isam2Config}
+# keys of the solver sections that pgo.robust_* replaces (not accepted inside a pose-graph estimator)
+_NESTED_ROBUST_KEYS = ("robust_kernel", "robust_threshold", "robust_on")
+# PGOConfig keys that apply to every solver
+_COMMON_PGO_KEYS = ("robust_kernel", "robust_threshold", "robust_on", "marginals")
+
+
+def _fields_of(model: type[BaseModel], keep) -> dict[str, Any]:
+    return {n: (f.annotation, f) for n, f in model.model_fields.items() if keep(n)}
+
+
+def _solver_section(model: type[BaseModel], name: str) -> type[StrictModel]:
+    """``model``'s keys without the nested ``robust_*`` ones (pgo.robust_* is the one robust setting)."""
+    return create_model(name, __base__=StrictModel, __doc__=f"{model.__name__} without the robust_* keys "
+                        "(set by pgo.robust_*).",
+                        **_fields_of(model, lambda n: n not in _NESTED_ROBUST_KEYS))
+
+
+GaussNewtonSection = _solver_section(GaussNewtonConfig, "GaussNewtonSection")
+GtsamLMSection = _solver_section(GtsamLMConfig, "GtsamLMSection")
+Isam2Section = _solver_section(Isam2Config, "Isam2Section")
+class _RejectReplacedKeys(StrictModel):
+    """Says why ``pgo.solver`` and a solver section's ``robust_*`` are not keys here (instead of the
+    generic unknown-key message)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _replaced(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            if "solver" in data:
+                raise ValueError("'solver' is not a key of a pose-graph estimator's pgo: the estimator's kind "
+                                 "(pose_graph_gn | pose_graph_gtsam_lm | pose_graph_isam2) is its solver")
+            for section in _SECTION.values():
+                nested = data.get(section)
+                if isinstance(nested, dict) and any(k in nested for k in _NESTED_ROBUST_KEYS):
+                    raise ValueError(f"{section}.robust_* are not keys here: pgo.robust_kernel, "
+                                     "pgo.robust_threshold and pgo.robust_on apply to every solver")
+        return data
+
+
+_PGOCommon = create_model("PoseGraphPGOCommon", __base__=_RejectReplacedKeys,
+                          **_fields_of(PGOConfig, lambda n: n in _COMMON_PGO_KEYS))
+
+
+class GaussNewtonPGO(_PGOCommon):
+    """Back-end settings of ``pose_graph_gn``."""
+
+    gauss_newton: GaussNewtonSection = Field(default_factory=GaussNewtonSection,
+                                             description="Settings of our Gauss-Newton solver.")
+
+
+class GtsamLMPGO(_PGOCommon):
+    """Back-end settings of ``pose_graph_gtsam_lm``."""
+
+    gtsam_lm: GtsamLMSection = Field(default_factory=GtsamLMSection,
+                                     description="Settings of GTSAM's Levenberg-Marquardt solver.")
+
+
+class Isam2PGO(_PGOCommon):
+    """Back-end settings of ``pose_graph_isam2``."""
+
+    isam2: Isam2Section = Field(default_factory=Isam2Section, description="Settings of GTSAM's iSAM2.")
 
 
 class PoseGraphEstimatorConfig(StrictModel):
-    kind: Literal["pose_graph_gn", "pose_graph_gtsam_lm", "pose_graph_isam2"] = Field(
-        "pose_graph_gn", description="Selects this section (keyframe pose-graph SLAM on the direct VO) and its "
-        "solver: 'pose_graph_gn' = our Gauss-Newton, 'pose_graph_gtsam_lm' = GTSAM Levenberg-Marquardt, "
-        "'pose_graph_isam2' = GTSAM iSAM2 (one update per keyframe / accepted closure).")
+    """Keyframe pose-graph SLAM on the direct VO; the subclasses fix the solver (``kind``) and the
+    matching `pgo` section."""
+
+    kind: str = Field(description="The pose-graph kind (set by each subclass).")
     name: str = Field(
         "pose_graph_gn", description="The estimator's key in metrics.json and its trajectory file name "
         "(trajectories/<name>.tum); unique per experiment.")
@@ -66,20 +133,56 @@ class PoseGraphEstimatorConfig(StrictModel):
         "pairs or automatic search with verification.")
     loop_alignment: DirectAlignmentConfig | None = Field(
         None, description="Alignment settings for closure candidates (null = `alignment`).")
-    pgo: PGOConfig = Field(default_factory=PGOConfig, description="`solver` is set from `kind`.")
     lost_edge_var: float = Field(
         1.0, description="Variance per axis [m^2 / rad^2] of an odometry edge whose alignment failed (or whose "
         "information is singular): weak, so the graph stays connected.")
     export_map: bool = Field(False, description="Fuse this estimator's keyframes into a TSDF map (mesh + "
                              "cloud PLY, top-view PNG in the report).")
     map: TSDFMapConfig = Field(default_factory=TSDFMapConfig, description="TSDF settings of the map export.")
+    pgo: _PGOCommon = Field(default_factory=_PGOCommon, description="Back end (set by each subclass).")
+
+    def pgo_config(self) -> PGOConfig:
+        """The back end's PGOConfig: the solver of ``kind``, the common keys and the kind's section."""
+        section = _SECTION[self.kind]
+        backend_section = _BACKEND_SECTION[section]
+        return PGOConfig(solver=_SOLVER[self.kind],
+                         **{k: getattr(self.pgo, k) for k in _COMMON_PGO_KEYS},
+                         **{section: backend_section(**getattr(self.pgo, section).model_dump())})
+
+
+class PoseGraphGNConfig(PoseGraphEstimatorConfig):
+    kind: Literal["pose_graph_gn"] = Field(
+        "pose_graph_gn", description="Selects this section: keyframe pose-graph SLAM on the direct VO, "
+        "optimised by our Gauss-Newton (pose_graph_gtsam_lm: GTSAM Levenberg-Marquardt, pose_graph_isam2: "
+        "GTSAM iSAM2, one update per keyframe / accepted closure).")
+    pgo: GaussNewtonPGO = Field(default_factory=GaussNewtonPGO, description="Back end: robust kernel, "
+                                "marginals, Gauss-Newton settings.")
+
+
+class PoseGraphLMConfig(PoseGraphEstimatorConfig):
+    kind: Literal["pose_graph_gtsam_lm"] = Field(
+        "pose_graph_gtsam_lm", description="Selects this section: keyframe pose-graph SLAM on the direct VO, "
+        "optimised by GTSAM Levenberg-Marquardt (batch).")
+    name: str = Field("pose_graph_gtsam_lm", description=PoseGraphEstimatorConfig.model_fields["name"].description)
+    pgo: GtsamLMPGO = Field(default_factory=GtsamLMPGO, description="Back end: robust kernel, marginals, "
+                            "GTSAM LM settings.")
+
+
+class PoseGraphIsam2Config(PoseGraphEstimatorConfig):
+    kind: Literal["pose_graph_isam2"] = Field(
+        "pose_graph_isam2", description="Selects this section: keyframe pose-graph SLAM on the direct VO, "
+        "optimised by GTSAM iSAM2 (one update per keyframe / accepted closure).")
+    name: str = Field("pose_graph_isam2", description=PoseGraphEstimatorConfig.model_fields["name"].description)
+    pgo: Isam2PGO = Field(default_factory=Isam2PGO, description="Back end: robust kernel, marginals, "
+                          "iSAM2 settings.")
+
+
+POSE_GRAPH_CONFIGS = (PoseGraphGNConfig, PoseGraphLMConfig, PoseGraphIsam2Config)
 
 
 def frontend_key(cfg: Any, T_w_c0: np.ndarray | None = None) -> str:
     """Hash of what determines a DirectVO run on a given sequence: alignment, tracking, keyframe
     policy (resolved: call on the config the estimator was built with) and the start pose."""
-    from app.rgbd.frontend.tracker import TrackingConfig
-
     tracking = getattr(cfg, "tracking", None) or TrackingConfig()
     kf = cfg.keyframes.model_dump(mode="json") if cfg.keyframes is not None else None
     blob = json.dumps({"alignment": cfg.alignment.model_dump(mode="json"),
@@ -87,6 +190,20 @@ def frontend_key(cfg: Any, T_w_c0: np.ndarray | None = None) -> str:
     h = hashlib.sha256(blob.encode())
     if T_w_c0 is not None:
         h.update(np.ascontiguousarray(T_w_c0, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+def odometry_graph_key(vo: Any) -> str:
+    """Hash of a VO run's keyframes (frame index, pose) and odometry edges (measurement, information):
+    equal keys = the back ends start from the same odometry graph."""
+    h = hashlib.sha256()
+    for kf in vo.keyframes:
+        h.update(np.int64(kf.frame_index).tobytes())
+        h.update(np.ascontiguousarray(kf.T_w_c, dtype=np.float64).tobytes())
+    for e in vo.edges:
+        h.update(np.array([e.from_kf, e.to_kf, e.success], dtype=np.int64).tobytes())
+        h.update(np.ascontiguousarray(e.T_to_from, dtype=np.float64).tobytes())
+        h.update(np.ascontiguousarray(e.information, dtype=np.float64).tobytes())
     return h.hexdigest()[:16]
 
 
@@ -101,71 +218,55 @@ def _closure_key(cfg: PoseGraphEstimatorConfig) -> str:
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-@dataclass
-class CachedVO:
-    result: EstimatorResult  # the VO's own EstimatorResult (a private copy)
-    vo: Any  # helper-3's VOResult
-    runtime_s: float  # VO tracking time (JIT warm-up excluded)
-    owner: str  # name of the estimator that ran it
-
-
-def register_vo(vo_cache: dict | None, estimator: Any, result: EstimatorResult,
-                T_w_c0: np.ndarray | None = None) -> None:
-    """Offer a finished plain DirectVO run (the ``direct_vo`` estimator's) to later pose-graph estimators
-    with the same frontend settings; other estimators are ignored. Call before anything modifies
-    ``result``."""
-    if vo_cache is None or type(estimator) is not DirectVO or estimator.last_vo is None:
-        return
-    key = frontend_key(estimator.cfg, T_w_c0)
-    if key not in vo_cache:
-        vo_cache[key] = CachedVO(replace(result, extra=dict(result.extra)), estimator.last_vo,
-                                 result.runtime_s, result.name)
-
-
 class PoseGraphSLAM(Estimator):
+    """Per frame: the direct VO's tracking step (:class:`DirectVO`); in ``finish``: the keyframe graph,
+    loop closures and the optimisation (:func:`run_keyframe_slam`).
+
+    What the back end receives is built here, once: ``slam_cfg`` (the kind's solver and settings, loop
+    closure, lost-edge variance) and ``loop_alignment``.
+    """
+
     kind = "pose_graph"
 
-    def __init__(self, cfg: PoseGraphEstimatorConfig, K: np.ndarray | None = None) -> None:
+    def __init__(self, cfg: PoseGraphEstimatorConfig, K: np.ndarray | None = None,
+                 T_w_c0: np.ndarray | None = None) -> None:
         super().__init__(cfg.name)
         self.cfg = cfg
-        self.vo = DirectVO(cfg, K)
+        self.vo = DirectVO(cfg, K, T_w_c0)
+        self.slam_cfg = KeyframeSLAMConfig(pgo=cfg.pgo_config(), loop_closure=cfg.loop_closure,
+                                           lost_edge_var=cfg.lost_edge_var)
+        self.loop_alignment: DirectAlignmentConfig = cfg.loop_alignment or cfg.alignment
         self.last_slam = None
+        self._align_fn = None
 
-    def run(self, sequence: Any, on_step: StepCallback | None = None,
-            T_w_c0: np.ndarray | None = None, vo_cache: dict | None = None) -> EstimatorResult:
-        """VO (or the cached run of an estimator with the same frontend settings), then the back end.
-        ``runtime_s`` = VO tracking time + back-end time, also when the VO was shared."""
-        key = frontend_key(self.cfg, T_w_c0)
-        cached = vo_cache.get(key) if vo_cache is not None else None
-        if cached is None:
-            vo_res = self.vo.run(sequence, on_step=on_step, T_w_c0=T_w_c0)
-            cached = CachedVO(replace(vo_res, extra=dict(vo_res.extra)), self.vo.last_vo, vo_res.runtime_s,
-                              self.name)
-            if vo_cache is not None:
-                vo_cache[key] = cached
-            shared_from = None
-        else:
-            self.vo.last_vo = cached.vo
-            shared_from = cached.owner
-        vo_res, vo, t_vo = cached.result, cached.vo, cached.runtime_s
-        lcfg = self.cfg.loop_closure
-        align_fn = None
-        if lcfg.mode != "none":
+    def frames(self, sequence: Any):
+        return self.vo.frames(sequence)
+
+    def start(self, sequence: Any) -> None:
+        self.vo.start(sequence)
+        self.last_slam = None
+        self._align_fn = None
+        if self.slam_cfg.loop_closure.mode != "none":
             if not hasattr(sequence, "read_frame"):
                 raise ConfigError(f"estimator {self.name}: loop closure needs a sequence with "
-                                  "random access (read_frame), e.g. a TumSequence")
-            align_fn = make_sequence_aligner(sequence.read_frame, np.asarray(sequence.K, float),
-                                             self.cfg.loop_alignment or self.cfg.alignment)
-        pgo = self.cfg.pgo.model_copy(update={"solver": _SOLVER[self.cfg.kind]})
-        t_be = time.perf_counter()
-        slam = run_keyframe_slam(vo, align_fn, KeyframeSLAMConfig(
-            pgo=pgo, loop_closure=lcfg, lost_edge_var=self.cfg.lost_edge_var))
-        t_be = time.perf_counter() - t_be
-        self.last_slam = slam
+                                  "random access (read_frame), e.g. RgbdFrames")
+            # keyframes are re-read by frame index when a closure candidate is aligned (in finish)
+            self._align_fn = make_sequence_aligner(sequence.read_frame, np.asarray(sequence.K, float),
+                                                   self.loop_alignment)
+
+    def step(self, k: int, frame: Any) -> None:
+        self.vo.step(k, frame)
+
+    def finish(self) -> EstimatorResult:
+        vo_res = self.vo.finish()
+        vo = self.vo.last_vo
+        slam = self.last_slam = run_keyframe_slam(vo, self._align_fn, self.slam_cfg)
         extra = dict(vo_res.extra)
         extra.update(slam.metrics())
-        extra.update(vo_runtime_s=t_vo, backend_runtime_s=t_be, vo_shared_from=shared_from,
-                     vo_frontend_key=key, loop_closure_mode=lcfg.mode, closure_key=_closure_key(self.cfg),
+        extra.pop("backend_runtime_s", None)  # the back end is this estimator's finish: finish_s
+        lcfg = self.slam_cfg.loop_closure
+        extra.update(vo_frontend_key=frontend_key(self.cfg, self.vo.T_w_c0), odometry_graph_key=odometry_graph_key(vo),
+                     loop_closure_mode=lcfg.mode, closure_key=_closure_key(self.cfg),
                      graph_initial_error=slam.error_at_vo, graph_final_error=slam.error_at_result,
                      loop_records=slam.loop_stats.records)
         pose_covs = None
@@ -176,7 +277,7 @@ class PoseGraphSLAM(Estimator):
                     pose_covs[kf.frame_index] = cov
         return EstimatorResult(
             name=self.name, kind=self.cfg.kind, stamps_s=vo_res.stamps_s, poses=slam.frame_T_w_c,
-            step_s=vo_res.step_s, runtime_s=t_vo + t_be, pose_covs=pose_covs, step_unit="frame", extra=extra)
+            pose_covs=pose_covs, step_unit="frame", extra=extra)
 
 
 def export_result_map(sequence: Any, estimator: PoseGraphSLAM, out_dir, cfg=None, name: str = "map"):
@@ -214,8 +315,9 @@ def _accepted_pairs(m: dict[str, Any]) -> list[tuple[int, int]]:
 
 
 def pose_graph_notes(estimators: dict[str, dict[str, Any]]) -> list[str]:
-    """Report notes: per pose-graph estimator the keyframes, closures, graph errors and the VO / back-end
-    split; and the relative final-error gap between solvers on the same frontend and closure mode."""
+    """Report notes: per pose-graph estimator the keyframes, closures, graph errors and the tracking /
+    back-end split; and the relative final-error gap between solvers that optimised the same odometry
+    graph (equal ``odometry_graph_key``) with the same closure settings."""
     notes = []
     groups: dict[tuple, list[str]] = {}
     for name, m in estimators.items():
@@ -223,15 +325,14 @@ def pose_graph_notes(estimators: dict[str, dict[str, Any]]) -> list[str]:
             continue
         lc = m.get("loop_closures", {})
         ate_v = m.get("ate_rmse_m")
-        shared = f" (shared with {m['vo_shared_from']})" if m.get("vo_shared_from") else ""
         notes.append(
             f"{name}: {m.get('keyframes')} keyframes, closures ({m.get('loop_closure_mode')}) found "
             f"{lc.get('found', 0)} / accepted {lc.get('accepted', 0)} / rejected {lc.get('rejected', 0)} "
             f"{lc.get('rejected_by', {}) or ''}; graph error {m.get('graph_initial_error', float('nan')):.6g} -> "
-            f"{m.get('graph_final_error', float('nan')):.6g}; VO {m.get('vo_runtime_s', 0.0):.2f} s{shared}"
-            f" + back end {m.get('backend_runtime_s', 0.0):.3f} s; ATE "
+            f"{m.get('graph_final_error', float('nan')):.6g}; tracking {m.get('tracking_s', float('nan')):.2f} s"
+            f" + back end {m.get('finish_s', float('nan')):.3f} s; ATE "
             + (f"{100 * ate_v:.2f} cm" if ate_v is not None else "n/a"))
-        groups.setdefault((m.get("vo_frontend_key"), m.get("closure_key"), m.get("loop_closure_mode")),
+        groups.setdefault((m.get("odometry_graph_key"), m.get("closure_key"), m.get("loop_closure_mode")),
                           []).append(name)
     for (_, _, mode), names in groups.items():
         if len(names) < 2:

@@ -18,7 +18,6 @@ increment (``information_gtsam`` gives GTSAM's [w; v] order for
 """
 from __future__ import annotations
 
-import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -27,16 +26,16 @@ import numpy as np
 from pydantic import Field
 
 from app.core.config import StrictModel
-from app.core.estimator import Estimator, EstimatorResult, StepCallback
+from app.core.estimator import Estimator, EstimatorResult
 from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig, needs_keyframe
 from app.rgbd.frontend.alignment import (
     AlignmentResult,
     DirectAlignmentConfig,
     information_vw_to_wv,
-    warm_up,
 )
 from app.rgbd.frontend.alignment import align as align_pyramids
 from app.rgbd.frontend.pyramid import PyramidLevel, build_pyramid
+from app.rgbd.measurements import frames_of, intrinsics_of
 from factors.se3 import inv_se3, project_se3
 
 
@@ -95,7 +94,6 @@ class KeyframeEdge:
 class VOResult:
     stamps_s: np.ndarray  # (N,)
     T_w_c: np.ndarray  # (N, 4, 4) camera-to-world
-    step_s: np.ndarray  # (N,) wall-clock seconds per frame (pyramid + alignment(s))
     keyframes: list[Keyframe]
     edges: list[KeyframeEdge]
     frame_kf: np.ndarray  # (N,) id of the keyframe each frame was tracked against (-1 first / lost)
@@ -128,6 +126,101 @@ def _to_gray(img: np.ndarray) -> np.ndarray:
     return img
 
 
+class Tracker:
+    """Frame-to-keyframe tracking state; :meth:`step` takes one ``(stamp_s, gray, depth_m)`` frame (gray
+    float in one fixed unit, or RGB uint8), :meth:`result` gives poses, keyframes and keyframe edges (see
+    the module docstring). ``T_w_c0`` is the first frame's pose (identity: the estimate's own frame)."""
+
+    def __init__(self, K: np.ndarray, alignment: DirectAlignmentConfig | None = None,
+                 keyframes: KeyframePolicyConfig | None = None, tracking: TrackingConfig | None = None,
+                 T_w_c0: np.ndarray | None = None) -> None:
+        self.acfg = alignment or DirectAlignmentConfig()
+        self.policy = keyframes or KeyframePolicyConfig()
+        self.tcfg = tracking or TrackingConfig()
+        self.K = np.asarray(K, dtype=float)
+        self.stamps: list[float] = []
+        self.poses: list[np.ndarray] = []
+        self.fkf: list[int] = []
+        self.fsucc: list[bool] = []
+        self.fit: list[int] = []
+        self.fov: list[float] = []
+        self.kfs: list[Keyframe] = []
+        self.edges: list[KeyframeEdge] = []
+        self.n_fail = self.n_fallback = self.n_lost = 0
+        self.kf_pyr: list[PyramidLevel] | None = None
+        self.kf_frame = -1
+        self.T_w_kf = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, dtype=float)
+        self.prev_pyr: list[PyramidLevel] | None = None
+        self.prev_res: AlignmentResult | None = None  # previous frame vs current keyframe
+        self.T_w_prev = self.T_w_kf
+        self.T_w_prev2: np.ndarray | None = None
+
+    def _ok(self, res: AlignmentResult) -> bool:
+        return res.success and res.overlap_fraction >= self.tcfg.min_success_overlap_fraction
+
+    def _add_keyframe(self, i: int, stamp: float, T_w: np.ndarray, res: AlignmentResult | None,
+                      T_to_from: np.ndarray) -> None:
+        kid = len(self.kfs)
+        if kid > 0:
+            good = res is not None and self._ok(res)
+            self.edges.append(KeyframeEdge(kid - 1, kid, T_to_from.copy(),
+                                           res.information.copy() if good else np.zeros((6, 6)), good))
+        self.kfs.append(Keyframe(kid, i, float(stamp), T_w.copy()))
+
+    def step(self, stamp: float, img: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """Track the next frame; returns its pose ``T_w_c``."""
+        acfg, tcfg = self.acfg, self.tcfg
+        i = len(self.stamps)
+        pyr = build_pyramid(_to_gray(img), depth, self.K, acfg.levels)
+        if self.kf_pyr is None:
+            T_w_cur, res, ref_id, success = self.T_w_kf, None, -1, True
+            self._add_keyframe(i, stamp, T_w_cur, None, np.eye(4))
+            self.kf_pyr, self.kf_frame = pyr, i
+        else:
+            T_w_pred = _motion_prior(self.T_w_prev, self.T_w_prev2, tcfg.motion_prior)
+            res = align_pyramids(self.kf_pyr, pyr, acfg, inv_se3(T_w_pred) @ self.T_w_kf)
+            success = self._ok(res)
+            if not success:
+                self.n_fail += 1
+                if tcfg.fallback_to_previous and self.prev_res is not None and self.kf_frame != i - 1:
+                    # promote the previous frame (tracked against the keyframe) and retry against it
+                    self._add_keyframe(i - 1, self.stamps[-1], self.T_w_prev, self.prev_res, self.prev_res.T_t_r)
+                    self.kf_pyr, self.kf_frame, self.T_w_kf = self.prev_pyr, i - 1, self.T_w_prev
+                    res = align_pyramids(self.kf_pyr, pyr, acfg, inv_se3(T_w_pred) @ self.T_w_kf)
+                    success = self._ok(res)
+                    self.n_fallback += int(success)
+            if success:
+                ref_id = len(self.kfs) - 1
+                T_w_cur = project_se3(self.T_w_kf @ res.T_r_t)
+                new_kf = (tcfg.mode == "frame_to_frame" or res.overlap_fraction < tcfg.min_overlap_fraction
+                          or needs_keyframe(res.T_r_t, self.policy))
+            else:  # lost: the motion prior, and a fresh keyframe without a measured edge
+                self.n_lost += 1
+                T_w_cur, ref_id, new_kf = T_w_pred, -1, True
+            if new_kf:
+                self._add_keyframe(i, stamp, T_w_cur, res, inv_se3(T_w_cur) @ self.T_w_kf)
+                self.kf_pyr, self.kf_frame, self.T_w_kf = pyr, i, T_w_cur
+            self.prev_res = None if new_kf else res  # the previous frame vs the current keyframe
+        self.prev_pyr = pyr
+        self.T_w_prev2, self.T_w_prev = self.T_w_prev if i > 0 else None, T_w_cur
+        self.stamps.append(float(stamp))
+        self.poses.append(T_w_cur)
+        self.fkf.append(ref_id)
+        self.fsucc.append(success)
+        self.fit.append(res.total_iterations if res is not None else 0)
+        self.fov.append(res.overlap_fraction if res is not None else 1.0)
+        return T_w_cur
+
+    def result(self) -> VOResult:
+        return VOResult(
+            stamps_s=np.asarray(self.stamps), T_w_c=np.asarray(self.poses).reshape(-1, 4, 4),
+            keyframes=list(self.kfs), edges=list(self.edges), frame_kf=np.asarray(self.fkf, dtype=int),
+            frame_success=np.asarray(self.fsucc, bool), frame_iterations=np.asarray(self.fit, dtype=int),
+            frame_overlap=np.asarray(self.fov), tracking_failures=self.n_fail,
+            fallback_successes=self.n_fallback, lost_frames=self.n_lost,
+        )
+
+
 def track(
     frames: Iterable[tuple[float, np.ndarray, np.ndarray]],
     K: np.ndarray,
@@ -135,138 +228,59 @@ def track(
     keyframes: KeyframePolicyConfig | None = None,
     tracking: TrackingConfig | None = None,
     T_w_c0: np.ndarray | None = None,
-    on_step: StepCallback | None = None,
 ) -> VOResult:
-    """Track a sequence of ``(stamp_s, gray, depth_m)`` frames (gray float in one fixed unit, or RGB
-    uint8); returns camera poses ``T_w_c``, keyframes and keyframe edges (see the module docstring)."""
-    acfg = alignment or DirectAlignmentConfig()
-    policy = keyframes or KeyframePolicyConfig()
-    tcfg = tracking or TrackingConfig()
-    K = np.asarray(K, dtype=float)
-    f2f = tcfg.mode == "frame_to_frame"
-
-    def ok(res: AlignmentResult) -> bool:
-        return res.success and res.overlap_fraction >= tcfg.min_success_overlap_fraction
-
-    stamps, poses, steps, fkf, fsucc, fit, fov = [], [], [], [], [], [], []
-    kfs: list[Keyframe] = []
-    edges: list[KeyframeEdge] = []
-    n_fail = n_fallback = n_lost = 0
-    kf_pyr: list[PyramidLevel] | None = None
-    T_w_kf = np.eye(4) if T_w_c0 is None else np.asarray(T_w_c0, dtype=float)
-    prev_pyr: list[PyramidLevel] | None = None
-    prev_res: AlignmentResult | None = None  # previous frame vs current keyframe
-    T_w_prev = T_w_kf
-    T_w_prev2: np.ndarray | None = None
-
-    def add_keyframe(i: int, stamp: float, T_w: np.ndarray, res: AlignmentResult | None, T_to_from: np.ndarray) -> None:
-        kid = len(kfs)
-        if kid > 0:
-            good = res is not None and ok(res)
-            edges.append(KeyframeEdge(kid - 1, kid, T_to_from.copy(),
-                                      res.information.copy() if good else np.zeros((6, 6)), good))
-        kfs.append(Keyframe(kid, i, float(stamp), T_w.copy()))
-
-    for i, (stamp, img, depth) in enumerate(frames):
-        t0 = time.perf_counter()
-        pyr = build_pyramid(_to_gray(img), depth, K, acfg.levels)
-        if kf_pyr is None:
-            T_w_cur, res, ref_id, success = T_w_kf, None, -1, True
-            add_keyframe(i, stamp, T_w_cur, None, np.eye(4))
-            kf_pyr, kf_frame, new_kf = pyr, i, False
-        else:
-            T_w_pred = _motion_prior(T_w_prev, T_w_prev2, tcfg.motion_prior)
-            res = align_pyramids(kf_pyr, pyr, acfg, inv_se3(T_w_pred) @ T_w_kf)
-            success = ok(res)
-            if not success:
-                n_fail += 1
-                if tcfg.fallback_to_previous and prev_res is not None and kf_frame != i - 1:
-                    # promote the previous frame (tracked against the keyframe) and retry against it
-                    add_keyframe(i - 1, stamps[-1], T_w_prev, prev_res, prev_res.T_t_r)
-                    kf_pyr, kf_frame, T_w_kf = prev_pyr, i - 1, T_w_prev
-                    res = align_pyramids(kf_pyr, pyr, acfg, inv_se3(T_w_pred) @ T_w_kf)
-                    success = ok(res)
-                    n_fallback += int(success)
-            if success:
-                ref_id = len(kfs) - 1
-                T_w_cur = project_se3(T_w_kf @ res.T_r_t)
-                new_kf = (f2f or res.overlap_fraction < tcfg.min_overlap_fraction
-                          or needs_keyframe(res.T_r_t, policy))
-            else:  # lost: the motion prior, and a fresh keyframe without a measured edge
-                n_lost += 1
-                T_w_cur, ref_id, new_kf = T_w_pred, -1, True
-            if new_kf:
-                add_keyframe(i, stamp, T_w_cur, res, inv_se3(T_w_cur) @ T_w_kf)
-                kf_pyr, kf_frame, T_w_kf = pyr, i, T_w_cur
-            prev_res = None if new_kf else res  # the previous frame vs the current keyframe
-        prev_pyr = pyr
-        T_w_prev2, T_w_prev = T_w_prev if i > 0 else None, T_w_cur
-        stamps.append(float(stamp))
-        poses.append(T_w_cur)
-        steps.append(time.perf_counter() - t0)
-        fkf.append(ref_id)
-        fsucc.append(success)
-        fit.append(res.total_iterations if res is not None else 0)
-        fov.append(res.overlap_fraction if res is not None else 1.0)
-        if on_step is not None:
-            on_step()
-    return VOResult(
-        stamps_s=np.asarray(stamps), T_w_c=np.asarray(poses).reshape(-1, 4, 4), step_s=np.asarray(steps),
-        keyframes=kfs, edges=edges, frame_kf=np.asarray(fkf, dtype=int), frame_success=np.asarray(fsucc, bool),
-        frame_iterations=np.asarray(fit, dtype=int), frame_overlap=np.asarray(fov),
-        tracking_failures=n_fail, fallback_successes=n_fallback, lost_frames=n_lost,
-    )
-
-
-def _frames_and_K(sequence: Any, K: np.ndarray | None) -> tuple[Iterable, np.ndarray]:
-    """(frames, K) from a tuple ``(frames, K)``, an object with ``.frames()`` and ``.K`` (TumSequence),
-    or a plain iterable of frames with K given to the estimator."""
-    if isinstance(sequence, tuple) and len(sequence) == 2 and np.asarray(sequence[1]).shape == (3, 3):
-        return sequence[0], np.asarray(sequence[1], dtype=float)
-    if hasattr(sequence, "frames") and hasattr(sequence, "K"):
-        return sequence.frames(), np.asarray(sequence.K, dtype=float)
-    if K is None:
-        raise TypeError("sequence must be (frames, K), have .frames() and .K, or K must be given to DirectVO")
-    return sequence, np.asarray(K, dtype=float)
+    """Track a whole sequence of ``(stamp_s, gray, depth_m)`` frames with a :class:`Tracker`."""
+    tracker = Tracker(K, alignment, keyframes, tracking, T_w_c0)
+    for stamp, img, depth in frames:
+        tracker.step(stamp, img, depth)
+    return tracker.result()
 
 
 class DirectVO(Estimator):
-    """Estimator wrapper of :func:`track` (kind ``direct_vo``).
+    """Estimator on :class:`Tracker` (kind ``direct_vo``): one tracking step per frame, no back end.
 
     ``cfg`` is any object with ``name``, ``alignment`` (DirectAlignmentConfig), ``keyframes``
-    (KeyframePolicyConfig or None) and optionally ``tracking`` (TrackingConfig) — the RGB-D family's
-    ``DirectVOEstimatorConfig``. The full :class:`VOResult` of the last run is kept in ``last_vo``.
+    (KeyframePolicyConfig or None) and optionally ``tracking`` (TrackingConfig) -- the RGB-D family's
+    ``DirectVOEstimatorConfig``. ``T_w_c0`` is the first frame's pose (default identity). Frames are
+    decoded in :meth:`frames` (the pipeline's ``read_s``); a step is pyramid + alignment(s). The full
+    :class:`VOResult` of the last run is kept in ``last_vo``. The numba kernels are loaded by the caller
+    (:func:`app.rgbd.frontend.alignment.warm_up`) or on the first step.
     """
 
     kind = "direct_vo"
 
-    def __init__(self, cfg: Any, K: np.ndarray | None = None) -> None:
+    def __init__(self, cfg: Any, K: np.ndarray | None = None, T_w_c0: np.ndarray | None = None) -> None:
         super().__init__(cfg.name)
         self.cfg = cfg
         self.K = K
+        self.T_w_c0 = None if T_w_c0 is None else np.asarray(T_w_c0, dtype=float)
+        self.tracking: TrackingConfig = getattr(cfg, "tracking", None) or TrackingConfig()
+        self.tracker: Tracker | None = None
         self.last_vo: VOResult | None = None
 
-    def run(self, sequence: Any, on_step: StepCallback | None = None, T_w_c0: np.ndarray | None = None) -> EstimatorResult:
-        frames, K = _frames_and_K(sequence, self.K)
-        jit_s = warm_up()  # kernel loading is not a per-frame cost: keep it out of fps and step times
-        t0 = time.perf_counter()
-        tracking = getattr(self.cfg, "tracking", None)
-        vo = track(frames, K, self.cfg.alignment, self.cfg.keyframes, tracking, T_w_c0, on_step)
-        runtime = time.perf_counter() - t0
-        self.last_vo = vo
-        acfg = self.cfg.alignment
+    def frames(self, sequence: Any) -> Iterable:
+        return frames_of(sequence)
+
+    def start(self, sequence: Any) -> None:
+        self.tracker = Tracker(intrinsics_of(sequence, self.K), self.cfg.alignment, self.cfg.keyframes, self.tracking, self.T_w_c0)
+        self.last_vo = None
+
+    def step(self, k: int, frame: Any) -> None:
+        stamp, img, depth = frame
+        self.tracker.step(stamp, img, depth)
+
+    def finish(self) -> EstimatorResult:
+        vo = self.last_vo = self.tracker.result()
         return EstimatorResult(
-            name=self.name, kind=self.kind, stamps_s=vo.stamps_s, poses=vo.T_w_c, step_s=vo.step_s,
-            runtime_s=runtime, step_unit="frame",
+            name=self.name, kind=self.kind, stamps_s=vo.stamps_s, poses=vo.T_w_c, step_unit="frame",
             extra={
-                "mode": (tracking or TrackingConfig()).mode,
-                "finest_level": acfg.finest_level,
+                "mode": self.tracking.mode,
+                "finest_level": self.cfg.alignment.finest_level,
                 "keyframes": len(vo.keyframes),
                 "keyframe_indices": vo.keyframe_indices,
                 "tracking_failures": vo.tracking_failures,
                 "fallback_successes": vo.fallback_successes,
                 "lost_frames": vo.lost_frames,
                 "mean_iterations": float(np.mean(vo.frame_iterations[1:])) if len(vo.stamps_s) > 1 else 0.0,
-                "jit_warmup_s": jit_s,
             },
         )
