@@ -3,9 +3,9 @@
 #   slamlab run configs/rgbd_fr2_desk.yaml --data-root DATA --set dataset.path=tum_rgbd/rgbd_dataset_freiburg2_desk
 # The default path below is deliberately different: the offline ../shared/data copy of
 # rgbd_dataset_freiburg2_desk holds only 3 frames, so rename a full download to ..._full or use --set.
-# Estimators as in configs/rgbd_synthetic_fr2_desk.yaml (issue 4): frame-to-keyframe VO, pose graph
-# without / with manual / with automatic loop closure, our Gauss-Newton vs GTSAM LM vs iSAM2 on ONE
-# shared VO run, the Open3D peer. Not measured here (no full copy offline): the closure thresholds are
+# Estimators as in configs/rgbd_synthetic_fr2_desk.yaml: frame-to-keyframe VO, pose graph without /
+# with manual / with automatic loop closure, our Gauss-Newton vs GTSAM LM vs iSAM2 on the same odometry
+# graph (each tracks with the same settings), the Open3D peer. Not measured here (no full copy offline): the closure thresholds are
 # those measured on the synthetic render of this trajectory.
 family: rgbd
 experiment: rgbd_fr2_desk
@@ -37,6 +37,8 @@ estimators:
   # leaves the cm-level corrections of this graph unrelinearised (final error 1 % above GN's, measured)
   - {kind: pose_graph_isam2, name: pg_isam2_manual,
      pgo: &isam2 {isam2: {relinearize_threshold: 0.001, final_updates: 10}}, loop_closure: *manual}
+  # automatic closure: the odometry covariance x2500 in the consistency test is set by hand (see
+  # configs/rgbd_synthetic_fr2_desk.yaml: it compensates the alignment's overconfident information)
   - kind: pose_graph_gn
     name: pg_gn_auto
     pgo: {marginals: true}

@@ -1,14 +1,15 @@
 # Synthetic fr2/desk: a textured room rendered along the REAL fr2/desk ground truth (99 s, a loop
 # around the desk that comes back near its start at ~89 s), fr2 intrinsics, Kinect-like noise; then
-# frame-to-keyframe direct VO, keyframe pose-graph SLAM (issue 4: no / manual / automatic loop closure,
-# our Gauss-Newton vs GTSAM LM vs iSAM2) and the Open3D peer, all on the same frames, in one report.
+# frame-to-keyframe direct VO, keyframe pose-graph SLAM (no / manual / automatic loop closure, our
+# Gauss-Newton vs GTSAM LM vs iSAM2) and the Open3D peer, all on the same frames, in one report.
 # Default: the whole loop at 10 Hz and 320x240 (994 frames; ~2.5 min of rendering on this 2-core
 # machine, once: cached under results/cache/ while render config and trajectory are unchanged), so a
 # run stays at a few minutes. Full rate and size (~0.35 s CPU per frame to render, ~17 min):
 #   --set dataset.render.fps=30 --set dataset.render.width=640 --set dataset.render.height=480
 # and align from level 4 to level 1 again (the estimators' `alignment`).
-# Every pose-graph estimator has the frontend settings of direct_vo: the pipeline runs the VO ONCE and
-# shares it, so the solvers are compared on the same graph (report notes: final errors side by side).
+# Every pose-graph estimator has the frontend settings of direct_vo and tracks the frames itself (its
+# step_ms and fps are its own); the VO is deterministic, so the solvers optimise the same odometry graph
+# (odometry_graph_key; report notes: final errors side by side).
 family: rgbd
 experiment: rgbd_synthetic_fr2_desk
 dataset:
@@ -47,9 +48,11 @@ estimators:
   - {kind: pose_graph_isam2, name: pg_isam2_manual,
      pgo: &isam2 {isam2: {relinearize_threshold: 0.001, final_updates: 10}}, alignment: *align, loop_closure: *manual}
   # automatic closure: candidates within 0.5 m / 30 deg, 10 most recent keyframes skipped, DVO-SLAM's
-  # entropy ratio >= 0.9, consistency chi2 with the odometry covariance x2500 (sigma x50: the
-  # alignment's information is that optimistic over a loop, measured: correct closures had chi2 ~45000
-  # at x1, ~450 at x100)
+  # entropy ratio >= 0.9, consistency chi2 with the odometry covariance x2500 (sigma x50), set BY HAND:
+  # the alignment's information is that optimistic over a loop (measured: correct closures had chi2
+  # ~45000 at x1, ~450 at x100; keyframe NEES ~2400 for 6 expected). The overconfidence itself is pinned
+  # as an expected failure in tests/test_rgbd_pose_graph_pipeline.py; with the factor the gate only
+  # stops gross errors.
   - kind: pose_graph_gn
     name: pg_gn_auto
     pgo: {marginals: true}

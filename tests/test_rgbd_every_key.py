@@ -98,7 +98,7 @@ def observe(cfg, make=None) -> str:
 def _validate(raw: dict[str, Any]):
     try:
         return validate_raw(raw, "every-key test")
-    except ConfigError as exc:  # the helper skips candidates that do not validate
+    except ConfigError as exc:  # changed_configs skips candidates that do not validate
         raise ValueError(str(exc)) from None
 
 

@@ -9,7 +9,7 @@ successfully) is promoted to keyframe and the frame is aligned against it; if th
 frame takes the motion-prior pose, is counted as lost and starts a new keyframe whose edge is marked
 ``success=False``.
 
-Output for the pose graph (issue 4): the keyframes (frame index, stamp, ``T_w_c``) and one edge per
+Output for the pose graph: the keyframes (frame index, stamp, ``T_w_c``) and one edge per
 consecutive keyframe pair with the measured ``T_to_from`` (maps points of the earlier keyframe's camera
 into the later one's: the alignment's ``T_t_r``) and its 6x6 information in [v; w] order for the left
 increment (``information_gtsam`` gives GTSAM's [w; v] order for
