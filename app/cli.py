@@ -56,9 +56,11 @@ def report(
 ) -> None:
     """Compare saved runs (reads their metrics.json; nothing is re-run). A sweep folder (with index.json)
     gets the sweep report: statistics across seeds, filter - smoother differences, plots, CSV/Parquet."""
+    from app.core.output_guard import check_output_folder
     from app.core.report import render_comparison
     from app.core.run_folder import prepare_output_dir
 
+    check_output_folder(out, force)
     if any((d / "index.json").is_file() for d in run_dirs):
         from app.sweep.report import render_sweep_report
 

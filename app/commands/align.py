@@ -81,12 +81,17 @@ def register(app: typer.Typer) -> None:
         rgb: Annotated[Path, typer.Option("--rgb", help="Colour image.")],
         depth: Annotated[Path, typer.Option("--depth", help="16-bit depth PNG.")],
         out: Annotated[Path, typer.Option("--out", help="PNG to write.")],
+        force: Annotated[bool, typer.Option("--force", help="Replace an existing --out (moved aside, never "
+                                            "overwritten).")] = False,
         camera: Annotated[str, typer.Option("--camera", help=CAMERA_HELP)] = "fr1",
         depth_scale: Annotated[float, typer.Option("--depth-scale", help="Depth units per metre.")] = 5000.0,
         levels: Annotated[int, typer.Option("--levels", min=1, max=8)] = 5,
     ) -> None:
         """Show an RGB-D frame at full resolution and every downsampled pyramid level (one PNG)."""
-        sizes = save_pyramid_figure(rgb, depth, camera, out, depth_scale, levels)
+        from app.core.output_guard import check_output_file, prepare_output_file
+
+        check_output_file(out, force)
+        sizes = save_pyramid_figure(rgb, depth, camera, prepare_output_file(out, force), depth_scale, levels)
         typer.echo("levels: " + ", ".join(f"{w}x{h}" for w, h in sizes) + f"; wrote {out}")
 
     @app.command()
@@ -102,11 +107,17 @@ def register(app: typer.Typer) -> None:
             DirectAlignmentConfig.model_fields["robust"].default),
         depth_term: Annotated[bool, typer.Option("--depth-term/--no-depth-term")] = False,
         out: Annotated[Optional[Path], typer.Option("--out", help="Write the result as JSON here.")] = None,
+        force: Annotated[bool, typer.Option("--force", help="Replace an existing --out (moved aside, never "
+                                            "overwritten).")] = False,
     ) -> None:
         """Align a reference RGB-D frame to a target frame; prints xi = (v, w) with T = exp(xi^) mapping
         reference-camera points into the target camera."""
         from pydantic import ValidationError
 
+        from app.core.output_guard import check_output_file, prepare_output_file
+
+        if out is not None:
+            check_output_file(out, force)  # before the work: a refused --out costs nothing
         try:
             cfg = DirectAlignmentConfig(finest_level=finest_level, robust=robust.value, depth_term=depth_term)
         except ValidationError as exc:
@@ -118,6 +129,5 @@ def register(app: typer.Typer) -> None:
                    f"{dict(sorted(res.iterations.items(), reverse=True))}; valid pixels: "
                    f"{100 * res.valid_fraction:.1f}%; {1e3 * res.time_s:.1f} ms")
         if out is not None:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(res.to_dict(), indent=2) + "\n")
+            prepare_output_file(out, force).write_text(json.dumps(res.to_dict(), indent=2) + "\n")
             typer.echo(f"wrote {out}")

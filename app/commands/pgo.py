@@ -38,6 +38,7 @@ def register(app: typer.Typer) -> None:
         from app.rgbd.backend.optimise import optimise_pose_graph
         from app.rgbd.backend.graph import read_graph, resolve_graph_path, write_g2o
         from app.core.errors import ConfigError
+        from app.core.output_guard import check_output_folder
         from app.core.run_folder import prepare_output_dir
 
         try:
@@ -48,6 +49,8 @@ def register(app: typer.Typer) -> None:
                 cfg.gtsam_lm.max_iterations = max_iterations
         except ValidationError as exc:
             raise ConfigError(f"pgo options: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}") from None
+        if out is not None:
+            check_output_folder(out, force)  # before reading and optimising a possibly large graph
         path = resolve_graph_path(graph_file)
         graph = read_graph(path)
         res = optimise_pose_graph(graph, cfg)

@@ -45,22 +45,31 @@ def register(app: typer.Typer) -> None:
         width: Annotated[Optional[int], typer.Option("--width")] = None,
         height: Annotated[Optional[int], typer.Option("--height")] = None,
         config: Annotated[Optional[Path], typer.Option("--config", help="RenderConfig YAML (scene, sensor).")] = None,
-        force: Annotated[bool, typer.Option("--force", help="Render into a non-empty --out.")] = False,
+        force: Annotated[bool, typer.Option("--force", help="Replace a non-empty --out: the old folder is moved "
+                                            "aside, never overwritten or deleted.")] = False,
     ) -> None:
-        """Render rgb/, depth/, rgb.txt, depth.txt, groundtruth.txt (+ render.json) of a textured room."""
-        from app.rgbd.tum import read_tum_trajectory
+        """Render rgb/, depth/, rgb.txt, depth.txt, groundtruth.txt (+ render.json) of a textured room.
+        Never writes into a folder holding a dataset (its own earlier renders excepted)."""
+        from app.core.output_guard import check_output_folder, move_aside
         from app.core.progress import progress
         from app.rgbd.render import frame_stamps, render_sequence
+        from app.rgbd.tum import read_tum_trajectory
 
         cfg = load_render_config(config, dict(camera=None if camera is None else camera.value, fps=fps,
                                               start_s=start, duration_s=duration,
                                               seed=seed, width=width, height=height))
-        if out.exists() and any(out.iterdir()) and not force:
-            raise ConfigError(f"{out}: output folder is not empty (use --force)")
+        check_output_folder(out, force)
         traj = read_tum_trajectory(trajectory)
         n = len(frame_stamps(traj, cfg))
+        source = trajectory
+        if out.is_dir() and any(out.iterdir()):
+            aside = move_aside(out)
+            typer.echo(f"moved the old {out} aside to {aside}", err=True)
+            if trajectory.absolute().is_relative_to(out.absolute()):  # the trajectory went with it
+                source = aside / trajectory.absolute().relative_to(out.absolute())
+        out.mkdir(parents=True, exist_ok=True)
         with progress(n, "render") as advance:
-            info = render_sequence(traj, out, cfg, on_step=advance, source=str(trajectory))
+            info = render_sequence(traj, out, cfg, on_step=advance, source=str(source))
         t = info["timing"]
         typer.echo(f"{out}: {info['frames']} frames {cfg.width}x{cfg.height} in {t['total_s']:.1f} s "
                    f"({1e3 * t['frame_median_s']:.0f} ms/frame median)")

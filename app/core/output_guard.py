@@ -4,7 +4,9 @@
   ``<name>.replaced-<timestamp>`` (the naming of :func:`app.core.run_folder.prepare_output_dir`): nothing
   is overwritten or deleted;
 - nothing is ever written into a folder that holds a dataset (a folder of the data root, a TUM-format
-  sequence), nor below one, ``--force`` or not.
+  sequence), nor below one, ``--force`` or not; no folder with datasets below it is moved aside (the
+  data root itself); and no output folder is added to a folder of datasets (``<data root>/tum_rgbd/``: a
+  mistyped sequence name must not land a render among the sequences).
 
 Checks come before any work (:func:`check_output_file`, :func:`check_output_folder`); the move happens
 when the result is written (:func:`prepare_output_file`, :func:`move_aside`).
@@ -21,46 +23,87 @@ from app.core.errors import RunFolderError
 # (its provenance note); the others are the index files of a TUM RGB-D sequence.
 DATASET_MARKERS: tuple[str, ...] = ("SOURCE.md", "rgb.txt", "depth.txt", "groundtruth.txt", "associations.txt")
 PROVENANCE_MARKER = "SOURCE.md"
+# A sequence with this file is one slamlab rendered (app.rgbd.render.RENDER_INFO_FILE): an output, which
+# --force may move aside, and next to which other renders may sit - unless it also has a provenance note.
+OUTPUT_MARKERS: tuple[str, ...] = ("render.json",)
+# How far below a folder that --force would move aside datasets are looked for, and the most folders
+# looked at (a results tree is 2-3 levels deep; a data root's datasets sit 1-2 levels down)
+SCAN_DEPTH = 3
+SCAN_MAX_FOLDERS = 5000
 
 
 def _timestamp() -> str:
     return _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
 
 
-def holds_dataset(folder: Path, own_marker: str | None = None) -> bool:
-    """True if ``folder`` holds a dataset. ``own_marker``: a file that marks the folder as an earlier output
-    of the same command (``render.json`` of a rendered sequence), which may be replaced - unless the folder
-    also has a provenance note."""
+def holds_dataset(folder: Path) -> bool:
+    """True if ``folder`` itself holds a dataset (see DATASET_MARKERS, OUTPUT_MARKERS)."""
     folder = Path(folder)
     if not folder.is_dir():
         return False
-    present = [m for m in DATASET_MARKERS if (folder / m).exists()]
-    if not present:
+    if (folder / PROVENANCE_MARKER).exists():
+        return True
+    if any((folder / m).exists() for m in OUTPUT_MARKERS):
         return False
-    if own_marker is not None and (folder / own_marker).is_file() and PROVENANCE_MARKER not in present:
-        return False
-    return True
+    return any((folder / m).exists() for m in DATASET_MARKERS)
 
 
-def dataset_folder(path: Path, own_marker: str | None = None) -> Path | None:
-    """The folder holding a dataset that ``path`` is, or lies in (the nearest one), or None.
-    ``own_marker`` applies to ``path`` itself only: below an earlier output nothing is written either."""
+def dataset_folder(path: Path) -> Path | None:
+    """The folder holding a dataset that ``path`` is, or lies in (the nearest one), or None."""
     path = Path(path).absolute()
-    if holds_dataset(path, own_marker):
-        return path
-    for parent in path.parents:
-        if holds_dataset(parent):
-            return parent
+    for folder in (path, *path.parents):
+        if holds_dataset(folder):
+            return folder
     return None
 
 
-def refuse_dataset_folder(path: Path, own_marker: str | None = None) -> None:
-    found = dataset_folder(path, own_marker)
+def dataset_below(folder: Path, depth: int = SCAN_DEPTH) -> Path | None:
+    """A folder holding a dataset at most ``depth`` levels below ``folder`` (breadth first), or None."""
+    level, seen = [Path(folder)], 0
+    for _ in range(depth):
+        children = []
+        for parent in level:
+            try:
+                children += sorted(p for p in parent.iterdir() if p.is_dir() and not p.is_symlink())
+            except OSError:
+                continue
+        for child in children:
+            if holds_dataset(child):
+                return child
+        seen += len(children)
+        if seen > SCAN_MAX_FOLDERS:
+            return None
+        level = children
+    return None
+
+
+def refuse_dataset_folder(path: Path) -> None:
+    """Refuse ``path`` if it is, or lies in, a folder holding a dataset."""
+    found = dataset_folder(path)
     if found is not None:
         markers = ", ".join(m for m in DATASET_MARKERS if (found / m).exists())
         where = "is" if found == Path(path).absolute() else "is inside"
         raise RunFolderError(f"{path}: {where} a dataset folder ({found} holds {markers}); "
                              "slamlab never writes there, --force or not: choose another --out")
+
+
+def refuse_dataset_collection(path: Path) -> None:
+    """Refuse an output folder that would replace, or be created in, a folder of datasets: an existing
+    ``path`` (which --force moves aside) must have no dataset below it; a new one is created in its nearest
+    existing ancestor, which must have no sub-folder holding a dataset (``<data root>/tum_rgbd/``: a
+    mistyped sequence name must not land a render among the sequences)."""
+    path = Path(path).absolute()
+    if path.is_dir():
+        found = dataset_below(path)
+        if found is not None:
+            raise RunFolderError(f"{path}: holds a dataset ({found}); slamlab never replaces it, --force or "
+                                 "not: choose another --out")
+        return
+    parent = next((p for p in path.parents if p.is_dir()), None)
+    found = dataset_below(parent, depth=1) if parent is not None else None
+    if found is not None:
+        raise RunFolderError(f"{path}: would be created in {parent}, which holds datasets ({found.name}); "
+                             "slamlab adds no output there: choose another --out")
 
 
 def aside_path(path: Path) -> Path:
@@ -105,13 +148,14 @@ def prepare_output_file(path: Path, force: bool) -> Path:
     return path
 
 
-def check_output_folder(path: Path, force: bool, own_marker: str | None = None) -> None:
-    """Refuse an output folder that cannot be written as asked: a file, a dataset folder (or inside one),
-    or a non-empty folder without ``force``. Call before doing the work."""
+def check_output_folder(path: Path, force: bool) -> None:
+    """Refuse an output folder that cannot be written as asked: a file, a dataset folder (or inside one, or
+    holding or among datasets), or a non-empty folder without ``force``. Call before doing the work."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise RunFolderError(f"{path}: exists and is not a folder")
-    refuse_dataset_folder(path, own_marker)
+    refuse_dataset_folder(path)
+    refuse_dataset_collection(path)
     if path.is_dir() and any(path.iterdir()) and not force:
         raise RunFolderError(f"{path}: folder exists and is not empty; choose another --out or pass --force "
                              "(which moves the old folder aside, it never deletes it)")
