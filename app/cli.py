@@ -43,10 +43,36 @@ def run(
     force: Annotated[bool, typer.Option("--force", help="Reuse a non-empty --out (the old folder is moved aside).")] = False,
 ) -> None:
     """Run an experiment and write its run folder (config, metrics, trajectories, plots, report)."""
+    from app.core.errors import DataError
     from app.runner import run_experiment
 
-    result = run_experiment(config, set_ or [], resolve_data_root(data_root), out, force)
+    root = resolve_data_root(data_root)
+    try:
+        result = run_experiment(config, set_ or [], root, out, force)
+    except DataError as exc:
+        if exc.path is None or Path(str(exc.path)).exists():
+            raise
+        hint = missing_data_hint(config, set_ or [], data_root, root, Path(str(exc.path)))
+        raise SlamlabError(f"{exc} {hint}") from None
     typer.echo(f"report: {result.path / 'report.html'}")
+
+
+def missing_data_hint(config: Path, overrides: list[str], data_root_opt: Path | None, root: Path,
+                      missing: Path) -> str:
+    """'(key 'dataset.path' is relative to the data root /x, from $SLAMLAB_DATA; set it with ...)'."""
+    import os
+
+    from app.experiment import keys_naming_path, load_config
+
+    try:
+        keys = keys_naming_path(load_config(config, overrides), root, missing)
+    except SlamlabError:
+        keys = []
+    origin = ("--data-root" if data_root_opt is not None else f"${DATA_ROOT_ENV}" if os.environ.get(DATA_ROOT_ENV)
+              else "the default ./data")
+    named = f"key {', '.join(repr(k) for k in keys)} is relative to" if keys else "data paths are relative to"
+    return (f"({named} the data root {root}, from {origin}; set it with --data-root DIR or "
+            f"{DATA_ROOT_ENV}=DIR)")
 
 
 def report(

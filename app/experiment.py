@@ -148,6 +148,28 @@ def experiment_json_schema(family: str | None = None) -> dict[str, Any]:
     return schema
 
 
+def keys_naming_path(cfg: BaseModel, data_root: Path, path: Path) -> list[str]:
+    """Dotted keys of ``cfg`` whose string value, taken relative to ``data_root``, is ``path`` (or a folder
+    above it): the keys a missing-file message can point at."""
+    target = Path(path).absolute()
+    found: list[str] = []
+
+    def walk(node: Any, key: str) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                walk(v, f"{key}.{k}" if key else str(k))
+        elif isinstance(node, list):
+            for i, v in enumerate(node):
+                walk(v, f"{key}.{i}")
+        elif isinstance(node, str) and node:
+            candidate = (Path(data_root) / node).absolute()
+            if candidate == target or candidate in target.parents:
+                found.append(key)
+
+    walk(cfg.model_dump(mode="json"), "")
+    return found
+
+
 def pipeline_class(family: str) -> Any:
     if family not in PIPELINES:
         raise ConfigError(f"key 'family': no pipeline for family {family!r}; known: {sorted(PIPELINES)}")

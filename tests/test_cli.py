@@ -94,6 +94,27 @@ def test_missing_dataset_file_is_one_line(tmp_path, capsys):
     assert main(["run", str(cfg), "--data-root", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
     assert "sensor.dat" in err and "\n" not in err
+    # the key, the data root in use, where it came from and how to set it
+    assert f"key 'dataset.sensor_file' is relative to the data root {tmp_path.resolve()}, from --data-root" in err
+    assert "--data-root DIR or SLAMLAB_DATA=DIR" in err
+
+
+def test_missing_dataset_names_the_environment_variable_as_origin(tmp_path, capsys, monkeypatch):
+    cfg = tmp_path / "f.yaml"
+    cfg.write_text("dataset: {kind: freiburg, sensor_file: nowhere/sensor.dat, world_file: null}\n")
+    monkeypatch.setenv("SLAMLAB_DATA", str(tmp_path / "root"))
+    assert main(["run", str(cfg), "--out", str(tmp_path / "o")]) == 2
+    assert f"data root {(tmp_path / 'root').resolve()}, from $SLAMLAB_DATA" in capsys.readouterr().err
+
+
+def test_keys_naming_path_finds_the_key_of_a_file_or_of_a_folder_above_it(tmp_path):
+    from app.experiment import keys_naming_path, load_config
+
+    cfg = load_config(None, ["dataset.kind=freiburg", "dataset.sensor_file=a/sensor.dat", "dataset.world_file=a/w.dat"])
+    assert keys_naming_path(cfg, tmp_path, tmp_path / "a" / "sensor.dat") == ["dataset.sensor_file"]
+    assert keys_naming_path(cfg, tmp_path, tmp_path / "b.dat") == []
+    rgbd = load_config(None, ["dataset.kind=tum_rgbd", "dataset.path=tum/seq"], family="rgbd")
+    assert keys_naming_path(rgbd, tmp_path, tmp_path / "tum" / "seq" / "rgb.txt") == ["dataset.path"]
 
 
 def test_list_and_dump_config(capsys):
