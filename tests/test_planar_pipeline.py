@@ -94,7 +94,7 @@ def _mc_metrics(tmp_path, repo_root, estimator_scale: float):
                                             "output.video=false"])
     data = pipe.load()  # simulated with the config's noise
     if estimator_scale != 1.0:
-        told = {k: [v * estimator_scale for v in getattr(pipe.cfg.noise, k)] for k in ("motion_var", "meas_var")}
+        told = {k: tuple(v * estimator_scale for v in getattr(pipe.cfg.noise, k)) for k in ("motion_var", "meas_var")}
         pipe.cfg = pipe.cfg.model_copy(update={"noise": pipe.cfg.noise.model_copy(update=told)})
     return pipe.evaluate(data, pipe.estimate(data))
 
@@ -117,6 +117,10 @@ def test_monte_carlo_nees_separates_consistent_from_overconfident(tmp_path, repo
         o = over["estimators"][name]
         assert o["nees_mean"] > hi and o["nees_mean"] > 3 * e["nees_mean"], (name, o["nees_mean"])
         assert o["nees_fraction_in_band"] < 0.5 < e["nees_fraction_in_band"], name
+    # metrics say what the estimators were given and, apart, what the simulator drew with
+    told = over["estimators"]["ekf"]["noise"]["meas_var"]
+    assert told == pytest.approx([v / OVERCONFIDENT_FACTOR for v in over["dataset"]["true_meas_var"]], rel=1e-12)
+    assert consistent["estimators"]["ekf"]["noise"]["meas_var"] == consistent["dataset"]["true_meas_var"]
     # the batch smoother minimises the objective: nobody explains the data better
     best = consistent["estimators"]["gtsam_batch"]["graph_error"]
     assert all(e["graph_error"] >= best * (1 - 1e-6) for e in consistent["estimators"].values())

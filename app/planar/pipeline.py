@@ -115,6 +115,7 @@ class PlanarPipeline(Pipeline):
                 "step_unit": r0.step_unit,
                 "final_pose": [float(v) for v in r0.poses[-1]],
                 "final_landmarks": {str(i): [float(v) for v in p] for i, p in sorted(r0.landmarks.items())},
+                "noise": self.cfg.noise.model_dump(mode="json"),  # what this estimator was given
             }
             if "iteration_ms" in r0.extra:  # batch solvers: LM iterations inside finish, pooled over runs
                 entry["iteration_ms"] = step_stats(
@@ -157,6 +158,9 @@ class PlanarPipeline(Pipeline):
             "step_ms: one step call (predict + update; an iSAM2 update; the batch smoother's factor "
             "bookkeeping) for every estimator; finish_s: the work done once at the end (batch LM solve, "
             "marginals); iteration_ms: the batch LM's iterations inside finish.",
+            "noise used by every estimator (config section noise, variances): motion_var "
+            f"{list(self.cfg.noise.motion_var)}, meas_var {list(self.cfg.noise.meas_var)}, prior_var "
+            f"{list(self.cfg.noise.prior_var)}.",
         ]
         notes.append("graph_error: the smoothing objective 1/2 sum ||r||^2_Sigma of the full factor graph "
                      "(same measurements, same noise) evaluated at each estimator's final poses and landmarks "
