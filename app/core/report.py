@@ -17,6 +17,7 @@ from app.core.errors import DataError
 PREFERRED_COLUMNS = (
     "kind", "ate_rmse_m", "ate_rmse_aligned_m", "rpe_trans_rmse_m_per_s", "rpe_rot_rmse_deg_per_s",
     "landmark_rmse_m", "nees_mean", "runtime_s", "step_ms.median", "step_ms.p95", "step_ms.max", "fps",
+    "finish_s", "iteration_ms.median",
 )
 HIDDEN_COLUMNS = frozenset({"final_pose", "final_landmarks", "per_run", "step_unit"})
 
