@@ -10,7 +10,7 @@ import os
 from pathlib import Path
 
 
-from app.vislam.data.ece276a import attach_kitti_ground_truth, load_ece276a
+from app.vislam.data.ece276a import load_ece276a, load_kitti_ground_truth
 from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf
 from app.vislam.smoothers import ViFixedLag, ViGraphParams, ViIsam2
 from app.core.trajectory_metrics import ate, step_stats
@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--fixed-lag", type=float, default=3.0, help="fixed_lag window [s]")
     a = ap.parse_args()
     seq = load_ece276a(a.data_root / "ece276a/2020/0027.npz")
-    attach_kitti_ground_truth(seq, a.data_root / "kitti_odometry/poses/07.txt")
+    gt = load_kitti_ground_truth(seq, a.data_root / "kitti_odometry/poses/07.txt")
     print(f"2020/0027: {seq.num_frames} frames, {seq.num_landmarks} features, {seq.info['observations']} observations")
     ep = ViEkfParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w,
                      landmark_param=a.landmark_param)
@@ -41,12 +41,12 @@ def main() -> None:
                        relinearize_skip=a.relinearize_skip, relinearize_threshold=a.relinearize_threshold,
                        huber_k=a.huber_k, observation_max_depth_m=a.observation_max_depth,
                        fixed_lag_s=a.fixed_lag)
-    n = len(seq.gt_T_w_i)
+    n = len(gt.T_w_i)
     for est in (DeadReckoning("dead_reckoning", ep), ViSlamEkf("ekf_vislam", ep), ViIsam2("isam2", gp),
                 ViFixedLag("fixed_lag", gp)):
         r = est.run(seq)
         s = step_stats(r.step_s)
-        e = ate(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)["rmse_m"]
+        e = ate(r.stamps_s[:n], r.poses[:n], gt.stamps_s, gt.T_w_i)["rmse_m"]
         ok = "yes" if max(s["p95"], s["median"]) < 1e3 / DATA_RATE_HZ else "no"
         print(f"{r.name:15s} ms/frame median {s['median']:7.2f}  p95 {s['p95']:7.2f}  max {s['max']:7.1f}  "
               f"(p95 < 100 ms: {ok})  ATE {e:7.2f} m  total {r.runtime_s:6.1f} s")

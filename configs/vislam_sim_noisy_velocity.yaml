@@ -4,6 +4,9 @@ experiment: vislam_sim_noisy_velocity
 seed: 1
 dataset:
   kind: vi_sim
+  # the *_preint estimators need the gravity direction at frame 0: the true first pose is the estimators'
+  # initial pose (recorded in metrics.json dataset.initial_pose); the others would do as well with identity
+  initial_pose: ground_truth
   duration_s: 30.0
   num_landmarks: 2000
   velocity_noise_mps: 1.0

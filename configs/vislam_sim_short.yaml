@@ -4,6 +4,9 @@ experiment: vislam_sim_short
 seed: 3
 dataset:
   kind: vi_sim
+  # the *_preint estimators need the gravity direction at frame 0: the true first pose is the estimators'
+  # initial pose (recorded in metrics.json dataset.initial_pose); the others would do as well with identity
+  initial_pose: ground_truth
   duration_s: 8.0
   num_landmarks: 400
   max_features_per_frame: 60

@@ -9,14 +9,14 @@ from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf
 from app.vislam.smoothers import ViBatch, ViGraphParams, ViIsam2
 from app.core.consistency import nees_band
 from app.core.trajectory_metrics import ate
-from app.vislam.pipeline import POSE_DOF, pose_nees
+from app.vislam.pipeline import POSE_DOF, ground_truth_in_estimate_world, pose_nees
 from factors.se3 import adjoint, curly_hat, exp_se3, inv_se3
 from factors.stereo import stereo_observation
 from scipy.linalg import expm
 
 
 def test_prediction_matches_constant_twist():
-    seq = simulate(ViSimParams(seed=0, duration_s=2.0, num_landmarks=10))
+    seq, _ = simulate(ViSimParams(seed=0, duration_s=2.0, num_landmarks=10))
     u = np.array([5.0, 0.2, -0.1, 0.01, -0.02, 0.3])
     n = seq.num_frames
     seq = dataclasses.replace(seq, linear_velocity_mps=np.tile(u[:3], (n, 1)), angular_velocity_radps=np.tile(u[3:], (n, 1)))
@@ -42,23 +42,28 @@ PREINT_IMPROVEMENT = 1.2
 
 
 def _short_run():
-    seq = simulate(ViSimParams(seed=3, duration_s=12.0, num_landmarks=600, max_features_per_frame=60,
-                               velocity_noise_mps=0.3, velocity_noise_radps=0.01))
+    seq, gt = simulate(ViSimParams(seed=3, duration_s=12.0, num_landmarks=600, max_features_per_frame=60,
+                                   velocity_noise_mps=0.3, velocity_noise_radps=0.01, initial_pose="ground_truth"))
     ep = ViEkfParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
     gp = ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
-    return seq, ep, gp
+    return seq, gt, ep, gp
 
 
-def _ate(seq, r):
-    return ate(seq.stamps_s, r.poses, seq.gt_stamps_s, seq.gt_T_w_i)["rmse_m"]
+def _truth(seq, gt):
+    """Ground-truth poses and landmarks in the estimators' world (the gauge of the sequence's initial pose)."""
+    return ground_truth_in_estimate_world(seq, gt)
+
+
+def _ate(seq, gt, r):
+    return ate(r.stamps_s, r.poses, gt.stamps_s, _truth(seq, gt)[0])["rmse_m"]
 
 
 def test_graphs_beat_dead_reckoning():
-    seq, ep, gp = _short_run()
-    dr = _ate(seq, DeadReckoning("dr", ep).run(seq))
+    seq, gt, ep, gp = _short_run()
+    dr = _ate(seq, gt, DeadReckoning("dr", ep).run(seq))
     for est, gain in ((ViIsam2("isam2", gp), IMPROVEMENT), (ViBatch("batch", gp), IMPROVEMENT),
                       (ViIsam2("isam2_preint", gp, True), PREINT_IMPROVEMENT)):
-        e = _ate(seq, est.run(seq))
+        e = _ate(seq, gt, est.run(seq))
         assert e * gain < dr, (est.name, e, dr)
 
 
@@ -75,10 +80,10 @@ NEES_SEEDS = (0, 1, 2, 3)
 def _seeded_runs(ekf_kw):
     out = []
     for seed in NEES_SEEDS:
-        seq = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=600, max_features_per_frame=60,
-                                   velocity_noise_mps=0.3, velocity_noise_radps=0.01))
+        seq, gt = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=600, max_features_per_frame=60,
+                                       velocity_noise_mps=0.3, velocity_noise_radps=0.01))
         ep = ViEkfParams(sigma_v_mps=0.3, sigma_w_radps=0.01, **ekf_kw)
-        out.append((seq, DeadReckoning("dr", ep).run(seq), ViSlamEkf("ekf", ep).run(seq)))
+        out.append((seq, gt, DeadReckoning("dr", ep).run(seq), ViSlamEkf("ekf", ep).run(seq)))
     return out
 
 
@@ -92,15 +97,16 @@ EXACT_LANDMARK_M = 1e-4  # landmarks up to 60 m away: depth error ~ (Z^2 / f b) 
 @pytest.mark.parametrize("pose_error,iterations", [("invariant", 1), ("report", 1), ("invariant", 3)])
 def test_ekf_noise_free_tracks_ground_truth_exactly(pose_error, iterations):
     """No pixel/velocity noise, no outliers: poses and landmarks must match ground truth."""
-    seq = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=400, max_features_per_frame=40,
-                               sigma_px=1e-9, outlier_prob=0.0, velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+    seq, gt = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=400, max_features_per_frame=40,
+                                   sigma_px=1e-9, outlier_prob=0.0, velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+    gt_T, gt_L = _truth(seq, gt)
     r = ViSlamEkf("ekf", ViEkfParams(sigma_px=1e-3, sigma_v_mps=1e-3, sigma_w_radps=1e-4,
                                      pose_error=pose_error, iterations=iterations)).run(seq)
     assert r.extra["updates_used"] > 1000 and r.extra["gated_observations"] == 0
-    pos_err = np.linalg.norm(r.poses[:, :3, 3] - seq.gt_T_w_i[:, :3, 3], axis=1)
-    rot_err = np.linalg.norm(r.poses[:, :3, :3] - seq.gt_T_w_i[:, :3, :3], axis=(1, 2))
+    pos_err = np.linalg.norm(r.poses[:, :3, 3] - gt_T[:, :3, 3], axis=1)
+    rot_err = np.linalg.norm(r.poses[:, :3, :3] - gt_T[:, :3, :3], axis=(1, 2))
     assert pos_err.max() < EXACT_POS_M and rot_err.max() < EXACT_ROT
-    lm = np.array([r.landmarks[j] - seq.gt_landmarks_w[j] for j in r.landmarks])
+    lm = np.array([r.landmarks[j] - gt_L[j] for j in r.landmarks])
     assert np.abs(lm).max() < EXACT_LANDMARK_M
 
 
@@ -110,11 +116,11 @@ def test_ekf_consistent_and_beats_dead_reckoning():
     # calibrated for the Cartesian landmark; inverse depth (lower ATE, 0.083 vs 0.146 m DR) is NOT yet
     # consistent at this inflation: NEES 10.6 at 1.5x, 8.0 at 2x (docs/vislam.md, open item)
     runs = _seeded_runs(dict(sigma_px=PIXEL_NOISE_INFLATION * 1.0, landmark_param="cartesian"))
-    nees = np.mean([pose_nees(r.poses[1:], s.gt_T_w_i[1:], r.pose_covs[1:]) for s, _, r in runs], axis=0)
+    nees = np.mean([pose_nees(r.poses[1:], _truth(s, g)[0][1:], r.pose_covs[1:]) for s, g, _, r in runs], axis=0)
     lo, hi = nees_band(POSE_DOF, len(runs))
     assert lo < nees.mean() < hi, (nees.mean(), lo, hi)
-    dr = np.mean([_ate(s, d) for s, d, _ in runs])
-    ekf = np.mean([_ate(s, r) for s, _, r in runs])
+    dr = np.mean([_ate(s, g, d) for s, g, d, _ in runs])
+    ekf = np.mean([_ate(s, g, r) for s, g, _, r in runs])
     assert ekf < (1 - EKF_MIN_GAIN) * dr, (ekf, dr)
 
 
@@ -147,11 +153,11 @@ def test_inverse_depth_removes_scale_bias():
     kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, max_depth_m=1e3)
     s = {"cartesian": [], "inverse_depth": []}
     for seed in BIAS_SEEDS:
-        seq = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
+        seq, gt = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
                                    velocity_noise_mps=0.0, velocity_noise_radps=0.0))
         for lp in s:
             s[lp].append(_sim3_scale(ViSlamEkf("ekf", ViEkfParams(landmark_param=lp, **kw)).run(seq).poses,
-                                     seq.gt_T_w_i) - 1)
+                                     _truth(seq, gt)[0]) - 1)
     med = {lp: float(np.median(v)) for lp, v in s.items()}
     assert med["cartesian"] > SCALE_BIAS_CARTESIAN_MIN, s
     assert abs(med["inverse_depth"]) < SCALE_BIAS_MAX, s
@@ -186,7 +192,7 @@ def _pixels(calib, T_c_i, T_w_i, m):
 def _filter_before_update(pose_error, landmark_param):
     """A VI EKF after WARMUP_FRAMES noisy frames, its state perturbed, predicted to the next frame; returns
     (filter, slots of the active landmarks observed in that frame, their measurements)."""
-    seq = simulate(ViSimParams(seed=2, duration_s=3.0, num_landmarks=400, max_features_per_frame=40,
+    seq, _ = simulate(ViSimParams(seed=2, duration_s=3.0, num_landmarks=400, max_features_per_frame=40,
                                outlier_prob=0.0, velocity_noise_mps=0.3, velocity_noise_radps=0.01))
     ekf = ViSlamEkf("ekf", ViEkfParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, pose_error=pose_error,
                                        landmark_param=landmark_param, gate_probability=1.0, posterior_check=False))

@@ -5,8 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.vislam.data.ece276a import (attach_kitti_ground_truth, cam0_to_imu_poses, load_ece276a,
-                                  load_kitti_poses)
+from app.vislam.data.ece276a import cam0_to_imu_poses, load_ece276a, load_kitti_ground_truth, load_kitti_poses
 from app.vislam.data.simulator import T_C_I_KITTI
 from app.core.errors import DataError
 from factors.se3 import exp_se3, inv_se3
@@ -90,15 +89,16 @@ def test_real_files_and_extrinsic_direction():
     for f in sorted((DATA / "ece276a").glob("*/*.npz")):
         s = load_ece276a(f)
         assert s.info["keys"]["extrinsic"] == "cam_T_imu" and s.T_c_i[2, 0] > 0.99
-    seq = attach_kitti_ground_truth(load_ece276a(REAL), DATA / "kitti_odometry" / "poses" / "07.txt")
+    seq = load_ece276a(REAL)
+    gt = load_kitti_ground_truth(seq, DATA / "kitti_odometry" / "poses" / "07.txt")
     T = np.eye(4)
     pos = [T[:3, 3]]
-    for t in range(len(seq.gt_T_w_i) - 1):
+    for t in range(len(gt.T_w_i) - 1):
         tau = seq.stamps_s[t + 1] - seq.stamps_s[t]
         T = T @ exp_se3(tau * np.r_[seq.linear_velocity_mps[t], seq.angular_velocity_radps[t]])
         pos.append(T[:3, 3])
     pos = np.array(pos)
-    right = np.linalg.norm(pos - seq.gt_T_w_i[:, :3, 3], axis=1).max()
+    right = np.linalg.norm(pos - gt.T_w_i[:, :3, 3], axis=1).max()
     wrong_gt = cam0_to_imu_poses(load_kitti_poses(DATA / "kitti_odometry" / "poses" / "07.txt")[:len(pos)],
                                  inv_se3(seq.T_c_i))
     wrong = np.linalg.norm(pos - wrong_gt[:, :3, 3], axis=1).max()
@@ -113,15 +113,25 @@ TWIST_ROUNDTRIP_M = 1e-5
 INSTANTANEOUS_MIN_ERROR_M = 1e-3
 
 
-def test_simulator_velocity_sampling():
-    from app.vislam.data.simulator import ViSimParams, exact_twist_integration, simulate
+def _integrate_twists(seq):
+    """Constant-twist integration of the measured body velocities from the initial pose."""
+    T = [seq.T_w_i0]
+    for k in range(seq.num_frames - 1):
+        tau = seq.stamps_s[k + 1] - seq.stamps_s[k]
+        T.append(T[-1] @ exp_se3(tau * np.r_[seq.linear_velocity_mps[k], seq.angular_velocity_radps[k]]))
+    return np.array(T)
 
-    base = dict(seed=2, duration_s=6.0, num_landmarks=50, velocity_noise_mps=0.0, velocity_noise_radps=0.0)
-    interval = simulate(ViSimParams(**base))
-    err = np.abs(exact_twist_integration(interval)[:, :3, 3] - interval.gt_T_w_i[:, :3, 3]).max()
+
+def test_simulator_velocity_sampling():
+    from app.vislam.data.simulator import ViSimParams, simulate
+
+    base = dict(seed=2, duration_s=6.0, num_landmarks=50, velocity_noise_mps=0.0, velocity_noise_radps=0.0,
+                initial_pose="ground_truth")
+    interval, gt = simulate(ViSimParams(**base))
+    err = np.abs(_integrate_twists(interval)[:, :3, 3] - gt.T_w_i[:, :3, 3]).max()
     assert err < TWIST_ROUNDTRIP_M
-    inst = simulate(ViSimParams(**base, velocity_sampling="instantaneous"))
-    err = np.abs(exact_twist_integration(inst)[:, :3, 3] - inst.gt_T_w_i[:, :3, 3]).max()
+    inst, gt = simulate(ViSimParams(**base, velocity_sampling="instantaneous"))
+    err = np.abs(_integrate_twists(inst)[:, :3, 3] - gt.T_w_i[:, :3, 3]).max()
     assert err > INSTANTANEOUS_MIN_ERROR_M
     with pytest.raises(DataError):
         simulate(ViSimParams(**base, velocity_sampling="bogus"))
@@ -133,7 +143,7 @@ def test_simulator_tracks_are_contiguous_and_never_restart():
     from app.vislam.data.simulator import ViSimParams, simulate
 
     p = ViSimParams(seed=4, duration_s=8.0, num_landmarks=600)
-    seq = simulate(p)
+    seq, _ = simulate(p)
     frames: dict[int, list[int]] = {}
     for k, ids in enumerate(seq.obs_ids):
         for i in ids.tolist():

@@ -11,7 +11,7 @@ from app.experiment import load_config
 from app.vislam.data.simulator import ViSimParams, simulate
 from app.vislam.smoothers import ViBatch, ViGraphParams, _Builder
 from app.core.trajectory_metrics import ate
-from app.vislam.pipeline import load_vislam_dataset, make_estimator
+from app.vislam.pipeline import ground_truth_in_estimate_world, load_vislam_dataset, make_estimator
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -20,8 +20,13 @@ ROOT = Path(__file__).resolve().parents[1]
 EXACT_POS_M = 1e-6
 
 
-def _ate(seq, r):
-    return ate(seq.stamps_s, r.poses, seq.gt_stamps_s, seq.gt_T_w_i)["rmse_m"]
+def _truth(seq, gt):
+    """Ground-truth poses in the estimators' world (the gauge of the sequence's initial pose)."""
+    return ground_truth_in_estimate_world(seq, gt)[0]
+
+
+def _ate(seq, gt, r):
+    return ate(r.stamps_s, r.poses, gt.stamps_s, _truth(seq, gt))["rmse_m"]
 
 
 def _sim3_scale(P, G):
@@ -35,11 +40,11 @@ def _sim3_scale(P, G):
 
 
 def test_batch_noise_free_is_exact():
-    seq = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
+    seq, gt = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
                                velocity_noise_mps=0.0, velocity_noise_radps=0.0))
     r = ViBatch("batch", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)).run(seq)
     assert r.extra["stereo_factors"] > 3000 and r.extra["final_error"] < 1e-6
-    assert np.abs(r.poses[:, :3, 3] - seq.gt_T_w_i[:, :3, 3]).max() < EXACT_POS_M
+    assert np.abs(r.poses[:, :3, 3] - _truth(seq, gt)[:, :3, 3]).max() < EXACT_POS_M
 
 
 # Exact velocities (the graph is told 0.3 m/s), 1 px pixel noise, no outliers: every pose error comes
@@ -58,14 +63,14 @@ def test_no_depth_selection_bias():
     kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
     ate_u, ate_c, sc_u, sc_c = [], [], [], []
     for seed in BIAS_SEEDS:
-        seq = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
+        seq, gt = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
                                    velocity_noise_mps=0.0, velocity_noise_radps=0.0))
         unbiased = ViBatch("b", ViGraphParams(**kw)).run(seq)
         cut = ViBatch("b_cut", ViGraphParams(**kw, observation_max_depth_m=80.0)).run(seq)
-        ate_u.append(_ate(seq, unbiased))
-        ate_c.append(_ate(seq, cut))
-        sc_u.append(_sim3_scale(unbiased.poses, seq.gt_T_w_i) - 1)
-        sc_c.append(_sim3_scale(cut.poses, seq.gt_T_w_i) - 1)
+        ate_u.append(_ate(seq, gt, unbiased))
+        ate_c.append(_ate(seq, gt, cut))
+        sc_u.append(_sim3_scale(unbiased.poses, _truth(seq, gt)) - 1)
+        sc_c.append(_sim3_scale(cut.poses, _truth(seq, gt)) - 1)
     assert np.median(ate_u) * SELECTION_BIAS_ATE_RATIO < np.median(ate_c), (ate_u, ate_c)
     assert np.median(sc_c) > SELECTION_BIAS_MIN_SCALE, sc_c
     assert abs(np.median(sc_u)) < SELECTION_BIAS_MIN_SCALE, sc_u
@@ -79,16 +84,20 @@ EULER_MAX_DRIFT_M = 0.1
 
 
 def _preint_drift(rule: str) -> float:
-    seq = simulate(ViSimParams(seed=1, duration_s=10.0, num_landmarks=10, accel_noise_density=1e-9,
-                               gyro_noise_density=1e-9, accel_bias_init_mps2=0.0, gyro_bias_init_radps=0.0,
-                               accel_bias_rw_density=0.0, gyro_bias_rw_density=0.0, outlier_prob=0.0))
+    seq, gt = simulate(ViSimParams(seed=1, duration_s=10.0, num_landmarks=10, initial_pose="ground_truth",
+                                   accel_noise_density=1e-9, gyro_noise_density=1e-9, accel_bias_init_mps2=0.0,
+                                   gyro_bias_init_radps=0.0, accel_bias_rw_density=0.0, gyro_bias_rw_density=0.0,
+                                   outlier_prob=0.0))
+    # the integration alone from the exact start: frame 0's velocity "measurement" is the true velocity
+    # (the measured interval twist differs from the instantaneous velocity by ~a tau / 2)
+    seq.linear_velocity_mps[0] = gt.T_w_i[0, :3, :3].T @ gt.v_w_mps[0]
     b = _Builder(seq, ViGraphParams(imu_integration=rule), True)
     g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
     frames = list(seq)
     b.initial(frames[0], g, v)
     for k in range(1, seq.num_frames):
         T = b.motion(k, frames[k], None, g, v)
-    return float(np.linalg.norm(T[:3, 3] - seq.gt_T_w_i[-1][:3, 3]))
+    return float(np.linalg.norm(T[:3, 3] - _truth(seq, gt)[-1][:3, 3]))
 
 
 def test_imu_trapezoid_integration():
@@ -111,9 +120,10 @@ def short_sim_medians() -> dict[str, float]:
     runs: dict[str, list[float]] = {n: [] for n in ESTIMATORS_SHORT}
     for seed in range(cfg0.seed, cfg0.seed + MONTE_CARLO_SEEDS):
         cfg = load_config(ROOT / "configs" / "vislam_sim_short.yaml", [f"seed={seed}"])
-        seq = load_vislam_dataset(cfg, ROOT)
+        data = load_vislam_dataset(cfg, ROOT)
+        seq, gt = data.sequence, data.ground_truth
         for n in ESTIMATORS_SHORT:
-            runs[n].append(_ate(seq, make_estimator(n, cfg).run(seq)))
+            runs[n].append(_ate(seq, gt, make_estimator(n, cfg).run(seq)))
     return {n: float(np.median(v)) for n, v in runs.items()}
 
 
@@ -156,7 +166,7 @@ def test_isam2_recovers_from_an_indeterminant_system_and_reports_it(monkeypatch)
     the smoother is rebuilt with weak landmark priors, the event counted in extra, the result still sane."""
     from app.vislam import smoothers as vi_gtsam
 
-    seq = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
+    seq, gt = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
     kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
     clean = vi_gtsam.ViIsam2("isam2", ViGraphParams(**kw)).run(seq)
     counter = {"updates": 0}
@@ -168,7 +178,7 @@ def test_isam2_recovers_from_an_indeterminant_system_and_reports_it(monkeypatch)
     assert hit.extra["indeterminant_recoveries"] == 1
     assert np.isfinite(hit.poses).all() and len(hit.poses) == len(clean.poses)
     # the rebuilt smoother saw the same factors (plus weak priors): the final trajectory agrees closely
-    assert _ate(seq, hit) < RECOVERY_ATE_FACTOR * _ate(seq, clean) + RECOVERY_ATE_SLACK_M
+    assert _ate(seq, gt, hit) < RECOVERY_ATE_FACTOR * _ate(seq, gt, clean) + RECOVERY_ATE_SLACK_M
 
 
 RECOVERY_ATE_FACTOR = 1.5    # weak landmark priors barely change the optimum (measured 0.0388 vs 0.0379 m)
@@ -185,12 +195,12 @@ FIXED_LAG_EXACT_POS_M = 1e-6
 def test_fixed_lag_noise_free_is_exact():
     from app.vislam.smoothers import ViFixedLag
 
-    seq = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
+    seq, gt = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
                                velocity_noise_mps=0.0, velocity_noise_radps=0.0))
     r = ViFixedLag("fl", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=1.0)).run(seq)
     assert r.extra["stereo_factors"] > 3000 and r.extra["marginalised_landmarks"] > 100
     assert r.extra["frames_in_window_final"] < 15 and r.extra["window_key_mismatch"] == 0
-    assert np.abs(r.poses[:, :3, 3] - seq.gt_T_w_i[:, :3, 3]).max() < FIXED_LAG_EXACT_POS_M
+    assert np.abs(r.poses[:, :3, 3] - _truth(seq, gt)[:, :3, 3]).max() < FIXED_LAG_EXACT_POS_M
 
 
 # A lag longer than the sequence marginalises nothing: IncrementalFixedLagSmoother then passes no ordering
@@ -203,7 +213,7 @@ LONG_LAG_AGREE_M = 1e-9
 def test_fixed_lag_with_long_lag_equals_isam2():
     from app.vislam.smoothers import ViFixedLag, ViIsam2
 
-    seq = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
+    seq, gt = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300, initial_pose="ground_truth"))
     kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
     for preint in (False, True):
         fl = ViFixedLag("fl", ViGraphParams(**kw, fixed_lag_s=100.0), preint).run(seq)
@@ -252,14 +262,15 @@ def _hide_even_ids(seq, k0: int, k1: int):
 def test_fixed_lag_short_window_skips_marginalised_landmarks():
     from app.vislam.smoothers import ViFixedLag
 
-    seq = _hide_even_ids(simulate(ViSimParams(seed=2, duration_s=5.0, num_landmarks=300, track_length_frames=40)), 20, 28)
+    seq, gt = simulate(ViSimParams(seed=2, duration_s=5.0, num_landmarks=300, track_length_frames=40))
+    seq = _hide_even_ids(seq, 20, 28)
     r = ViFixedLag("fl", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=0.5)).run(seq)
     x = r.extra
     assert x["obs_of_marginalised_landmarks"] > MARGINALISED_OBS_MIN and x["marginalised_landmarks"] > 0, x
     assert x["obs_of_marginalised_landmarks"] < MARGINALISED_OBS_MAX_FRACTION * x["stereo_factors"], x
     assert x["indeterminant_recoveries"] == 0 and x["window_key_mismatch"] == 0
     assert np.isfinite(r.poses).all() and len(r.poses) == seq.num_frames
-    assert _ate(seq, r) < SHORT_LAG_MAX_ATE_M
+    assert _ate(seq, gt, r) < SHORT_LAG_MAX_ATE_M
     assert len(r.landmarks) == x["landmarks_in_graph"] > x["marginalised_landmarks"]
 
 
@@ -268,7 +279,7 @@ def test_fixed_lag_recovers_from_an_indeterminant_system(monkeypatch):
     same tolerances as the iSAM2 test (measured ATE 0.0217 m vs 0.0210 m without the failure)."""
     from app.vislam import smoothers as vi_gtsam
 
-    seq = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
+    seq, gt = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
     p = ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=1.0)
     clean = vi_gtsam.ViFixedLag("fl", p).run(seq)
     counter = {"updates": 0}
@@ -279,7 +290,7 @@ def test_fixed_lag_recovers_from_an_indeterminant_system(monkeypatch):
     assert clean.extra["indeterminant_recoveries"] == 0 and hit.extra["indeterminant_recoveries"] == 1
     assert hit.extra["window_key_mismatch"] == 0
     assert np.isfinite(hit.poses).all() and len(hit.poses) == len(clean.poses)
-    assert _ate(seq, hit) < RECOVERY_ATE_FACTOR * _ate(seq, clean) + RECOVERY_ATE_SLACK_M
+    assert _ate(seq, gt, hit) < RECOVERY_ATE_FACTOR * _ate(seq, gt, clean) + RECOVERY_ATE_SLACK_M
 
 
 # ---- 30 s simulator (configs/vislam_sim_preint.yaml, seed 1): batch LM flips, fixed-lag relinearisation ----
@@ -303,25 +314,25 @@ def long_sim():
     from app.vislam.pipeline import graph_params
 
     cfg = load_config(ROOT / "configs" / "vislam_sim_preint.yaml", [f"seed={LONG_SIM_SEED}"])
-    seq = load_vislam_dataset(cfg, ROOT)
-    return seq, dataclasses.replace(graph_params(cfg), compute_marginals=False)
+    data = load_vislam_dataset(cfg, ROOT)
+    return data.sequence, data.ground_truth, dataclasses.replace(graph_params(cfg), compute_marginals=False)
 
 
 @pytest.fixture(scope="module")
 def long_sim_isam2(long_sim):
     from app.vislam.smoothers import ViIsam2
 
-    seq, gp = long_sim
-    return {pre: _ate(seq, ViIsam2("i", gp, pre).run(seq)) for pre in (False, True)}
+    seq, gt, gp = long_sim
+    return {pre: _ate(seq, gt, ViIsam2("i", gp, pre).run(seq)) for pre in (False, True)}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("preint,init", [(False, "dead_reckoning"), (True, "dead_reckoning"), (False, "isam2")])
 def test_batch_lm_reaches_the_isam2_minimum_on_the_long_simulation(long_sim, long_sim_isam2, preint, init):
-    seq, gp = long_sim
+    seq, gt, gp = long_sim
     r = ViBatch("b", dataclasses.replace(gp, batch_init=init), preint).run(seq)
     assert r.extra["cheirality_violations_final"] == 0, r.extra
-    assert _ate(seq, r) < BATCH_WITHIN_ISAM2 * long_sim_isam2[preint], (_ate(seq, r), long_sim_isam2)
+    assert _ate(seq, gt, r) < BATCH_WITHIN_ISAM2 * long_sim_isam2[preint], (_ate(seq, gt, r), long_sim_isam2)
     if init == "dead_reckoning":  # this seed's first LM run flips landmarks: the retry must have been kept
         assert r.extra["lm_behind_factors_first"] > 0 and r.extra["lm_retry"] == "kept_retry", r.extra
 
@@ -331,9 +342,9 @@ def test_batch_lm_reaches_the_isam2_minimum_on_the_long_simulation(long_sim, lon
 def test_fixed_lag_relinearises_before_marginalising_on_the_long_simulation(long_sim, long_sim_isam2, preint):
     from app.vislam.smoothers import ViFixedLag
 
-    seq, gp = long_sim
+    seq, gt, gp = long_sim
     r = ViFixedLag("fl", gp, preint).run(seq)
-    assert _ate(seq, r) < LONG_FIXED_LAG_WITHIN_ISAM2 * long_sim_isam2[preint], (_ate(seq, r), long_sim_isam2)
+    assert _ate(seq, gt, r) < LONG_FIXED_LAG_WITHIN_ISAM2 * long_sim_isam2[preint], (_ate(seq, gt, r), long_sim_isam2)
 
 
 def test_config_keys_reach_the_graph_params():
@@ -363,7 +374,7 @@ def test_graph_gating_and_the_ekf_use_the_one_stereo_projection(monkeypatch):
 
     monkeypatch.setattr(stereo, "project", spy)      # stereo_observation (the EKF's model) looks it up here
     monkeypatch.setattr(smoothers, "project", spy)   # the graphs' gate
-    seq = simulate(ViSimParams(seed=3, duration_s=2.0, num_landmarks=300))
+    seq, gt = simulate(ViSimParams(seed=3, duration_s=2.0, num_landmarks=300))
     smoothers.ViIsam2("isam2", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)).run(seq)
     gate_calls = len(calls)
     ViSlamEkf("ekf", ViEkfParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)).run(seq)

@@ -24,6 +24,26 @@ class VislamNoiseConfig(StrictModel):
         0.0, ge=0.0, description="EKF: added in quadrature to the triangulated landmark sigma [m].")
     landmark_prior_sigma_m: PositiveFloat | None = Field(
         50.0, description="GTSAM: weak prior on each landmark's triangulated initial value [m]; null = none.")
+    accel_noise_density: PositiveFloat = Field(
+        0.01, description="*_preint: accelerometer white-noise density [m/s^2/sqrt(Hz)] (GTSAM's accelerometer "
+        "covariance is its square). The simulator's own value is dataset.accel_noise_density.")
+    gyro_noise_density: PositiveFloat = Field(
+        1e-3, description="*_preint: gyro white-noise density [rad/s/sqrt(Hz)].")
+    accel_bias_rw_density: PositiveFloat = Field(
+        1e-3, description="*_preint: accelerometer bias random-walk density [m/s^3/sqrt(Hz)].")
+    gyro_bias_rw_density: PositiveFloat = Field(
+        1e-5, description="*_preint: gyro bias random-walk density [rad/s^2/sqrt(Hz)].")
+    initial_velocity_sigma_mps: PositiveFloat | None = Field(
+        None, description="*_preint: sigma of the prior on the initial world velocity, which is the first "
+        "measured body velocity rotated by the initial pose [m/s]; null = motion_sigma_v_mps (that "
+        "measurement's sigma).")
+    bias_prior_sigma_accel_mps2: PositiveFloat = Field(
+        0.1, description="*_preint: sigma of the zero prior on the initial accelerometer bias [m/s^2].")
+    bias_prior_sigma_gyro_radps: PositiveFloat = Field(
+        0.01, description="*_preint: sigma of the zero prior on the initial gyro bias [rad/s].")
+    imu_integration_sigma: PositiveFloat = Field(
+        1e-4, description="*_preint: GTSAM's integration-uncertainty sigma (setIntegrationCovariance gets its "
+        "square): the error of integrating the samples, on top of the sensor noise.")
 
 
 class VislamEkfConfig(StrictModel):
@@ -100,6 +120,12 @@ class ViSimDatasetConfig(StrictModel):
     velocity_sampling: Literal["interval", "instantaneous"] = Field(
         "interval", description="Body velocities: the constant twist carrying frame k to k+1 (exact for the "
         "EKF's motion model) or the instantaneous twist at t_k (includes discretisation error).")
+    initial_pose: Literal["identity", "ground_truth"] = Field(
+        "identity", description="The initial IMU pose given to the estimators (their gauge): 'identity' = world "
+        "is the IMU frame of frame 0 (nothing from the truth; evaluation expresses the ground truth in it); "
+        "'ground_truth' = the true first pose in the gravity-aligned world, which the *_preint estimators need "
+        "(the simulated data has no other source of the gravity direction at frame 0; metrics.json "
+        "dataset.initial_pose says so).")
 
 
 VislamDatasetConfig = Annotated[Ece276aDatasetConfig | ViSimDatasetConfig, Field(discriminator="kind")]
@@ -142,6 +168,12 @@ class VislamGtsamConfig(StrictModel):
         "it may leave still at its first guess and anchor the window there (docs/vislam.md).")
     compute_marginals: bool = Field(False, description="Pose marginals for NEES (slow on long runs; not for "
                                     "fixed_lag*, whose full graph no longer exists).")
+    gravity_mps2: PositiveFloat = Field(
+        9.81, description="*_preint: gravity magnitude of the z-up world [m/s^2] (GTSAM MakeSharedU).")
+    imu_integration: Literal["trapezoid", "euler"] = Field(
+        "trapezoid", description="*_preint: each IMU interval integrated with the mean of its two bracketing "
+        "samples ('trapezoid') or its first sample held ('euler': first-order error, 0.50 m drift in 30 s "
+        "noise-free at 200 Hz; docs/vislam.md).")
     fixed_lag_s: PositiveFloat = Field(
         3.0, description="fixed_lag / fixed_lag_preint: smoother window [s] of camera time; poses (and V, B) "
         "older than the newest frame minus this, and landmarks without a factor for this long, are "

@@ -110,6 +110,15 @@ def _initial_cov(p: ViEkfParams) -> np.ndarray:
     return np.diag(np.r_[np.full(3, p.prior_sigma_m**2), np.full(3, p.prior_sigma_rad**2)])
 
 
+def _motion_noise_used(p: ViEkfParams) -> dict[str, float]:
+    return {"motion_sigma_v_mps": p.sigma_v_mps, "motion_sigma_w_radps": p.sigma_w_radps,
+            "prior_sigma_m": p.prior_sigma_m, "prior_sigma_rad": p.prior_sigma_rad}
+
+
+def _filter_noise_used(p: ViEkfParams) -> dict[str, float]:
+    return {"sigma_px": p.sigma_px, **_motion_noise_used(p), "landmark_sigma_floor_m": p.landmark_sigma_floor_m}
+
+
 def _epipolar_ok(z: np.ndarray, p: ViEkfParams) -> np.ndarray:
     """Rectified-stereo sanity of each observation: rows agree (|vL - vR| small) and disparity > 0."""
     return (np.abs(z[:, 1] - z[:, 3]) <= p.max_epipolar_px) & (z[:, 0] - z[:, 2] > 0)
@@ -130,6 +139,10 @@ class DeadReckoning(Estimator):
     def __init__(self, name: str, params: ViEkfParams) -> None:
         super().__init__(name)
         self.p = params
+
+    def noise_used(self) -> dict[str, float]:
+        """The noise values (sigmas) this estimator uses, under their config key names."""
+        return _motion_noise_used(self.p)
 
     def start(self, seq: VISequence) -> None:
         self.T_w_i = seq.T_w_i0.copy()
@@ -164,6 +177,9 @@ class VisualMapping(Estimator):
     def __init__(self, name: str, params: ViEkfParams) -> None:
         super().__init__(name)
         self.p = params
+
+    def noise_used(self) -> dict[str, float]:
+        return _filter_noise_used(self.p)
 
     def start(self, seq: VISequence) -> None:
         self.dr = DeadReckoning("dead_reckoning", self.p)
@@ -238,6 +254,9 @@ class ViSlamEkf(Estimator):
         self.p = params
         self.inv = params.pose_error == "invariant"
         self.idp = params.landmark_param == "inverse_depth"
+
+    def noise_used(self) -> dict[str, float]:
+        return _filter_noise_used(self.p)
 
     # ---------------------------------------------------------------- state
     def start(self, seq: VISequence) -> None:

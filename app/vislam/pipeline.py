@@ -3,39 +3,48 @@ fixed-lag smoothing."""
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
-from app.vislam.data.ece276a import attach_kitti_ground_truth, load_ece276a
-from app.vislam.data.sequence import VISequence
+from app.vislam.data.ece276a import load_ece276a, load_kitti_ground_truth
+from app.vislam.data.sequence import ViGroundTruth, VISequence
 from app.vislam.data.simulator import ViSimParams, simulate
-from app.core.errors import ConfigError
+from app.core.errors import ConfigError, DataError
 from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf, VisualMapping
 from app.vislam.smoothers import ViBatch, ViFixedLag, ViGraphParams, ViIsam2
 from app.core.trajectory_metrics import ate, rpe_per_second, step_stats
 from app.core.pipeline import Pipeline
 from app.core.progress import progress
+from app.core.run_folder import se3_to_tum_line
 from factors.se3 import inv_se3, log_se3
 
 POSE_DOF = 6
 PLOT_MAX_COLUMNS = 3  # trajectories_landmarks grid: readable on a laptop screen
 
 
-def load_vislam_dataset(cfg: VislamExperimentConfig, data_root) -> VISequence:
+@dataclass
+class ViData:
+    """A loaded dataset: the measurements the estimators get, and the ground truth only evaluation sees."""
+
+    sequence: VISequence
+    ground_truth: ViGroundTruth
+
+
+def load_vislam_dataset(cfg: VislamExperimentConfig, data_root) -> ViData:
     d = cfg.dataset
     if isinstance(d, Ece276aDatasetConfig):
         seq = load_ece276a(data_root / d.path, d.extrinsic)
         if d.max_frames:
             seq = seq.truncated(min(d.max_frames, seq.num_frames))
-        if d.ground_truth:
-            attach_kitti_ground_truth(seq, data_root / d.ground_truth)
-        return seq
+        gt = load_kitti_ground_truth(seq, data_root / d.ground_truth) if d.ground_truth else ViGroundTruth()
+        return ViData(seq, gt)
     fields = {f.name for f in dataclasses.fields(ViSimParams)}
     params = ViSimParams(seed=cfg.seed, **{k: v for k, v in d.model_dump().items() if k in fields})
-    return simulate(params, data_root)
+    return ViData(*simulate(params, data_root))
 
 
 def ekf_params(cfg: VislamExperimentConfig) -> ViEkfParams:
@@ -62,7 +71,14 @@ def graph_params(cfg: VislamExperimentConfig) -> ViGraphParams:
                          batch_max_iterations=g.batch_max_iterations, compute_marginals=g.compute_marginals,
                          landmark_prior_sigma_m=n.landmark_prior_sigma_m, fixed_lag_s=g.fixed_lag_s,
                          batch_init=g.batch_init, batch_retry_lambda=g.batch_retry_lambda,
-                         fixed_lag_relinearize_skip=g.fixed_lag_relinearize_skip)
+                         fixed_lag_relinearize_skip=g.fixed_lag_relinearize_skip,
+                         accel_noise_density=n.accel_noise_density, gyro_noise_density=n.gyro_noise_density,
+                         accel_bias_rw_density=n.accel_bias_rw_density, gyro_bias_rw_density=n.gyro_bias_rw_density,
+                         velocity_prior_sigma_mps=n.initial_velocity_sigma_mps,
+                         bias_prior_sigma_accel_mps2=n.bias_prior_sigma_accel_mps2,
+                         bias_prior_sigma_gyro_radps=n.bias_prior_sigma_gyro_radps,
+                         integration_sigma=n.imu_integration_sigma, gravity_mps2=g.gravity_mps2,
+                         imu_integration=g.imu_integration)
 
 
 def make_estimator(name: str, cfg: VislamExperimentConfig) -> Estimator:
@@ -84,72 +100,108 @@ def pose_nees(poses: np.ndarray, gt: np.ndarray, covs: np.ndarray) -> np.ndarray
     return np.einsum("ni,ni->n", e, np.linalg.solve(covs, e[:, :, None])[:, :, 0])
 
 
+def ground_truth_in_estimate_world(seq: VISequence, gt: ViGroundTruth) -> tuple[np.ndarray, np.ndarray | None]:
+    """Ground-truth poses (and landmarks) in the estimators' world: the frame in which the IMU pose of
+    frame 0 is ``seq.T_w_i0`` (their gauge). Identity when T_w_i0 is the true first pose."""
+    if gt.stamps_s[0] != seq.stamps_s[0]:
+        raise DataError("ground truth", f"first pose at {gt.stamps_s[0]} s, the sequence starts at "
+                        f"{seq.stamps_s[0]} s: the gauge (frame 0) cannot be matched")
+    G = seq.T_w_i0 @ inv_se3(gt.T_w_i[0])
+    T = G[None] @ gt.T_w_i
+    L = None if gt.landmarks_w is None else gt.landmarks_w @ G[:3, :3].T + G[:3, 3]
+    return T, L
+
+
+def final_pose_tum(T_w_i: np.ndarray) -> list[float]:
+    """``[x, y, z, qx, qy, qz, qw]`` of one pose (the TUM line without its stamp, full precision)."""
+    return [float(v) for v in se3_to_tum_line(0.0, T_w_i).split()[1:]]
+
+
 class VislamPipeline(Pipeline):
     cfg: VislamExperimentConfig
 
-    def load(self) -> VISequence:
-        seq = load_vislam_dataset(self.cfg, self.data_root)
+    def load(self) -> ViData:
+        data = load_vislam_dataset(self.cfg, self.data_root)
+        seq = data.sequence
         needs_imu = any(n.endswith("_preint") for n in self.cfg.estimators)
         if needs_imu and seq.raw_imu is None:
             raise ConfigError("key 'estimators': the *_preint estimators need raw IMU (dataset kind 'vi_sim')")
+        if needs_imu and not seq.world_z_up:
+            raise ConfigError("key 'dataset.initial_pose': the *_preint estimators need the gravity direction at "
+                              "frame 0; set it to 'ground_truth' (the simulated data has no other source)")
         self.log.info("dataset %s: %d frames, %d landmarks, %s", seq.name, seq.num_frames, seq.num_landmarks,
                       seq.info.get("extrinsic", ""))
-        return seq
+        return data
 
-    def estimate(self, seq: VISequence) -> list[EstimatorResult]:
+    def estimate(self, data: ViData) -> list[EstimatorResult]:
+        """Each configured estimator on the measurements only (never the ground truth)."""
+        seq = data.sequence
         results = []
         for name in self.cfg.estimators:
             est = make_estimator(name, self.cfg)
             with progress(seq.num_frames, name) as advance:
                 r = run_estimator(est, seq, on_step=advance)
+            r.extra["noise"] = est.noise_used()
             self.log.info("%s: %.2f s", name, r.runtime_s)
             results.append(r)
         return results
 
-    def ground_truth(self, seq: VISequence):
-        return None if seq.gt_T_w_i is None else (seq.gt_stamps_s, seq.gt_T_w_i)
+    def ground_truth(self, data: ViData):
+        gt = data.ground_truth
+        return None if gt.T_w_i is None else (gt.stamps_s, ground_truth_in_estimate_world(data.sequence, gt)[0])
 
-    def evaluate(self, seq: VISequence, results: list[EstimatorResult]) -> dict[str, Any]:
+    def evaluate(self, data: ViData, results: list[EstimatorResult]) -> dict[str, Any]:
+        seq, gt = data.sequence, data.ground_truth
+        gt_T = gt_L = None
+        if gt.T_w_i is not None:
+            gt_T, gt_L = ground_truth_in_estimate_world(seq, gt)
         out: dict[str, Any] = {}
+        notes = ["step_ms: one step call per frame for every estimator (a filter's predict + update, an "
+                 "incremental smoother's update, the batch smoother's factor bookkeeping); finish_s: the work "
+                 "done once at the end (batch LM solve, marginals); iteration_ms: the batch LM's iterations "
+                 "inside finish.",
+                 f"initial pose: {seq.info.get('initial_pose', '')}"]
         for r in results:
             m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
                                  "step_unit": r.step_unit, "finish_s": r.finish_s,
-                                 "final_pose": r.poses[-1][:3].ravel().tolist(),  # 3x4 row-major
-                                 "landmarks": len(r.landmarks), "ate_rmse_m": None, "rpe_trans_rmse_m_per_s": None, "rpe_rot_rmse_deg_per_s": None,
-                                 "landmark_rmse_m": None,
-                                 "nees_mean": None}
-            if seq.gt_T_w_i is not None:
-                n = len(seq.gt_T_w_i)
-                a = ate(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)
+                                 "final_pose": final_pose_tum(r.poses[-1]),
+                                 "landmarks": len(r.landmarks), "ate_rmse_m": None, "rpe_trans_rmse_m_per_s": None,
+                                 "rpe_rot_rmse_deg_per_s": None, "landmark_rmse_m": None, "nees_mean": None}
+            if gt_T is not None:
+                n = len(gt_T)
+                a = ate(r.stamps_s[:n], r.poses[:n], gt.stamps_s, gt_T)
                 m["ate_rmse_m"] = a["rmse_m"]
                 m["ate_max_m"] = a["max_m"]
-                rpe = rpe_per_second(r.stamps_s[:n], r.poses[:n], seq.gt_stamps_s, seq.gt_T_w_i)
+                rpe = rpe_per_second(r.stamps_s[:n], r.poses[:n], gt.stamps_s, gt_T)
                 m["rpe_trans_rmse_m_per_s"] = rpe["trans_rmse_m_per_s"]  # top level, as the RGB-D family
                 m["rpe_rot_rmse_deg_per_s"] = rpe["rot_rmse_deg_per_s"]
                 m["rpe_pairs"] = rpe["pairs"]
                 if r.pose_covs is not None:
-                    m["nees_mean"] = float(np.mean(pose_nees(r.poses[:n], seq.gt_T_w_i, r.pose_covs[:n])))
+                    m["nees_mean"] = float(np.mean(pose_nees(r.poses[:n], gt_T, r.pose_covs[:n])))
                     m["nees_dof"] = POSE_DOF
-            if seq.gt_landmarks_w is not None and r.landmarks:
+            if gt_L is not None and r.landmarks:
                 ids = np.array(sorted(r.landmarks))
                 est = np.array([r.landmarks[i] for i in ids])
-                err = np.linalg.norm(est - seq.gt_landmarks_w[ids], axis=1)
+                err = np.linalg.norm(est - gt_L[ids], axis=1)
                 m["landmark_rmse_m"] = float(np.sqrt(np.mean(err**2)))
                 m["landmark_median_error_m"] = float(np.median(err))
             if "iteration_ms" in r.extra:  # batch LM: its iterations inside finish
                 m["iteration_ms"] = step_stats(1e-3 * np.asarray(r.extra["iteration_ms"], dtype=float))
             m.update({k: v for k, v in r.extra.items()
-                      if k != "iteration_ms" and isinstance(v, (int, float, str, bool, list))})
+                      if k not in ("iteration_ms", "noise") and isinstance(v, (int, float, str, bool, list))})
+            m["noise"] = r.extra["noise"]  # the noise values this estimator used (sigmas, densities)
+            notes.append(f"{r.name} noise: " + ", ".join(f"{k} {v:g}" for k, v in r.extra["noise"].items()))
             out[r.name] = m
-        notes = ["step_ms: one step call per frame for every estimator (a filter's predict + update, an "
-                 "incremental smoother's update, the batch smoother's factor bookkeeping); finish_s: the work "
-                 "done once at the end (batch LM solve, marginals); iteration_ms: the batch LM's iterations "
-                 "inside finish."]
-        return {"experiment": self.cfg.experiment, "dataset": seq.info, "estimators": out, "notes": notes}
+        dataset = {**seq.info, "ground_truth": gt.info or None}
+        return {"experiment": self.cfg.experiment, "family": "vislam", "dataset": dataset, "estimators": out,
+                "notes": notes}
 
-    def plot(self, seq: VISequence, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
+    def plot(self, data: ViData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
         from app.core.figures import new_figure
 
+        gt_T = None
+        if data.ground_truth.T_w_i is not None:
+            gt_T = ground_truth_in_estimate_world(data.sequence, data.ground_truth)[0]
         ncols = min(PLOT_MAX_COLUMNS, len(results))
         nrows = -(-len(results) // ncols)
         fig = new_figure(figsize=(4.5 * ncols, 4.0 * nrows))
@@ -160,8 +212,8 @@ class VislamPipeline(Pipeline):
             if r.landmarks:
                 L = np.array(list(r.landmarks.values()))
                 ax.scatter(L[:, 0], L[:, 1], s=1, c="tab:green", label="landmarks")
-            if seq.gt_T_w_i is not None:
-                ax.plot(seq.gt_T_w_i[:, 0, 3], seq.gt_T_w_i[:, 1, 3], "k--", lw=1, label="ground truth")
+            if gt_T is not None:
+                ax.plot(gt_T[:, 0, 3], gt_T[:, 1, 3], "k--", lw=1, label="ground truth")
             ax.plot(r.poses[:, 0, 3], r.poses[:, 1, 3], "r", lw=1.5, label=r.name)
             ax.set_title(r.name)
             ax.set_xlabel("x [m]")
@@ -169,11 +221,11 @@ class VislamPipeline(Pipeline):
             ax.set_aspect("equal", adjustable="datalim")
             ax.legend(fontsize=7)
         fig.tight_layout()
-        self.run_folder.add_plot(fig, "trajectories_landmarks", "Trajectories and landmarks, top view (IMU-0 frame)")
+        self.run_folder.add_plot(fig, "trajectories_landmarks", "Trajectories and landmarks, top view (estimators' world)")
         fig = new_figure(figsize=(7, 6))
         ax = fig.subplots()
-        if seq.gt_T_w_i is not None:
-            ax.plot(seq.gt_T_w_i[:, 0, 3], seq.gt_T_w_i[:, 1, 3], "k--", lw=1, label="ground truth")
+        if gt_T is not None:
+            ax.plot(gt_T[:, 0, 3], gt_T[:, 1, 3], "k--", lw=1, label="ground truth")
         for r in results:
             ax.plot(r.poses[:, 0, 3], r.poses[:, 1, 3], lw=1.2, label=r.name)
         ax.axis("equal")

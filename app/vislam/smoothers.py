@@ -34,8 +34,10 @@ rebuilt, the event is counted in ``extra["indeterminant_recoveries"]``.
 IMU-preintegration graph (simulator raw IMU): ``X(k)``, ``V(k)`` (world velocity m/s), ``B(k)``
 (imuBias.ConstantBias) per camera frame; ``CombinedImuFactor`` from ``PreintegratedCombinedMeasurements``
 with ``PreintegrationCombinedParams.MakeSharedU(g)`` (z-up world). ``set*Covariance`` take sigma^2 of
-continuous-time densities (accel (m/s^2)^2/Hz, gyro (rad/s)^2/Hz, bias random walk); the stereo
-factors are those of the velocity graph.
+continuous-time densities (accel (m/s^2)^2/Hz, gyro (rad/s)^2/Hz, bias random walk): the configured
+densities (``noise.*``), never the simulator's; the prior on V(0) is the first measured body velocity
+rotated into the world, with that measurement's sigma. Needs a gravity-aligned world at frame 0
+(``VISequence.world_z_up``). The stereo factors are those of the velocity graph.
 """
 from __future__ import annotations
 
@@ -111,12 +113,33 @@ class ViGraphParams:
     # pose/landmark may leave still linearised at its dead-reckoning / triangulation guess and the
     # marginal then anchors the window there (sim_preint seed 1, velocity graph: ATE 0.438 -> 0.147 m with 1)
     fixed_lag_relinearize_skip: int | None = 1
-    # IMU preintegration
-    velocity_prior_sigma_mps: float = 0.1
+    # IMU preintegration: noise densities (continuous time), gravity, priors
+    accel_noise_density: float = 0.01     # m/s^2/sqrt(Hz)
+    gyro_noise_density: float = 1e-3      # rad/s/sqrt(Hz)
+    accel_bias_rw_density: float = 1e-3   # m/s^3/sqrt(Hz)
+    gyro_bias_rw_density: float = 1e-5    # rad/s^2/sqrt(Hz)
+    gravity_mps2: float = 9.81
+    velocity_prior_sigma_mps: float | None = None  # on the measured initial velocity; None = sigma_v_mps
     bias_prior_sigma_accel_mps2: float = 0.1
     bias_prior_sigma_gyro_radps: float = 0.01
     integration_sigma: float = 1e-4
     imu_integration: str = "trapezoid"  # or "euler" (hold each sample over its interval)
+
+
+def graph_noise_used(p: ViGraphParams, preint: bool) -> dict[str, float]:
+    """The noise values (sigmas, densities) a graph uses, under their config key names."""
+    out = {"sigma_px": p.sigma_px, "prior_sigma_m": p.prior_sigma_m, "prior_sigma_rad": p.prior_sigma_rad}
+    if p.landmark_prior_sigma_m is not None:
+        out["landmark_prior_sigma_m"] = p.landmark_prior_sigma_m
+    if not preint:
+        return {**out, "motion_sigma_v_mps": p.sigma_v_mps, "motion_sigma_w_radps": p.sigma_w_radps}
+    return {**out, "accel_noise_density": p.accel_noise_density, "gyro_noise_density": p.gyro_noise_density,
+            "accel_bias_rw_density": p.accel_bias_rw_density, "gyro_bias_rw_density": p.gyro_bias_rw_density,
+            "initial_velocity_sigma_mps": p.sigma_v_mps if p.velocity_prior_sigma_mps is None
+            else p.velocity_prior_sigma_mps,
+            "bias_prior_sigma_accel_mps2": p.bias_prior_sigma_accel_mps2,
+            "bias_prior_sigma_gyro_radps": p.bias_prior_sigma_gyro_radps,
+            "imu_integration_sigma": p.integration_sigma}
 
 
 def _pose3(T: np.ndarray) -> gtsam.Pose3:
@@ -314,30 +337,35 @@ class _Builder:
         self.t_prev = 0.0          # stamp and measured twist of the previous frame (velocity input)
         self.u_prev = np.zeros(6)
         if preint:
-            if seq.raw_imu is None or seq.v_w_i0_mps is None:
+            if seq.raw_imu is None:
                 raise ValueError("the IMU-preintegration graph needs raw IMU (simulator dataset)")
-            imu = seq.raw_imu
-            prm = gtsam.PreintegrationCombinedParams.MakeSharedU(imu.gravity_mps2)
-            prm.setAccelerometerCovariance(np.eye(3) * imu.accel_noise_density**2)
-            prm.setGyroscopeCovariance(np.eye(3) * imu.gyro_noise_density**2)
-            prm.setBiasAccCovariance(np.eye(3) * imu.accel_bias_rw_density**2)
-            prm.setBiasOmegaCovariance(np.eye(3) * imu.gyro_bias_rw_density**2)
+            if not seq.world_z_up:
+                raise ValueError("the IMU-preintegration graph needs a gravity-aligned z-up world at frame 0 "
+                                 "(simulator: dataset.initial_pose ground_truth)")
+            prm = gtsam.PreintegrationCombinedParams.MakeSharedU(p.gravity_mps2)
+            prm.setAccelerometerCovariance(np.eye(3) * p.accel_noise_density**2)
+            prm.setGyroscopeCovariance(np.eye(3) * p.gyro_noise_density**2)
+            prm.setBiasAccCovariance(np.eye(3) * p.accel_bias_rw_density**2)
+            prm.setBiasOmegaCovariance(np.eye(3) * p.gyro_bias_rw_density**2)
             prm.setIntegrationCovariance(np.eye(3) * p.integration_sigma**2)
             self.prm = prm
-            self.v_w_i0 = seq.v_w_i0_mps
-            self.nav = gtsam.NavState(_pose3(seq.T_w_i0), seq.v_w_i0_mps)
             self.bias = gtsam.imuBias.ConstantBias()
 
     def initial(self, frame: ViFrame, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
+        """Priors and initial values of frame 0. Preintegration: the initial world velocity is the first
+        measured body velocity rotated by the initial pose, with the prior sigma of that measurement."""
         p = self.p
         graph.add(gtsam.PriorFactorPose3(X(0), _pose3(self.T_w_i0), _prior_noise(p)))
         values.insert(X(0), _pose3(self.T_w_i0))
         if self.preint:
-            graph.add(gtsam.PriorFactorVector(V(0), self.v_w_i0, gtsam.noiseModel.Isotropic.Sigma(3, p.velocity_prior_sigma_mps)))
+            v0 = self.T_w_i0[:3, :3] @ frame.linear_velocity_mps
+            sigma_v0 = p.sigma_v_mps if p.velocity_prior_sigma_mps is None else p.velocity_prior_sigma_mps
+            graph.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, sigma_v0)))
             graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(
                 np.r_[np.full(3, p.bias_prior_sigma_accel_mps2), np.full(3, p.bias_prior_sigma_gyro_radps)])))
-            values.insert(V(0), self.v_w_i0)
+            values.insert(V(0), v0)
             values.insert(B(0), gtsam.imuBias.ConstantBias())
+            self.nav = gtsam.NavState(_pose3(self.T_w_i0), v0)
         self.t_prev, self.u_prev = frame.stamp_s, frame.twist
 
     def step(self, k: int, frame: ViFrame, smoother, online_prev: np.ndarray | None, graph, values) -> np.ndarray:
@@ -415,6 +443,9 @@ class ViIsam2(Estimator):
         self.p, self.preint = params, preintegration
         if preintegration:
             self.kind = "gtsam_isam2_preint"
+
+    def noise_used(self) -> dict[str, float]:
+        return graph_noise_used(self.p, self.preint)
 
     def _new_isam(self) -> gtsam.ISAM2:
         return gtsam.ISAM2(_isam2_params(self.p))
@@ -501,6 +532,9 @@ class ViBatch(Estimator):
         self.p, self.preint = params, preintegration
         if preintegration:
             self.kind = "gtsam_batch_preint"
+
+    def noise_used(self) -> dict[str, float]:
+        return graph_noise_used(self.p, self.preint)
 
     def start(self, seq: VISequence) -> None:
         self.graph, self.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -617,6 +651,9 @@ class ViFixedLag(Estimator):
         self.p, self.preint = params, preintegration
         if preintegration:
             self.kind = "gtsam_fixed_lag_preint"
+
+    def noise_used(self) -> dict[str, float]:
+        return graph_noise_used(self.p, self.preint)
 
     def _new_smoother(self):
         return gtsam.IncrementalFixedLagSmoother(self.p.fixed_lag_s, _isam2_params(self.p, self.p.fixed_lag_relinearize_skip))

@@ -21,7 +21,7 @@ from typing import Literal
 import numpy as np
 
 from app.core.errors import DataError
-from app.vislam.data.sequence import VISequence
+from app.vislam.data.sequence import ViGroundTruth, VISequence
 from factors.se3 import inv_se3
 from factors.stereo import StereoCalib
 
@@ -152,7 +152,9 @@ def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISeque
         num_landmarks=F.shape[1],
         calib=calib,
         T_c_i=T_c_i,
+        T_w_i0=np.eye(4),
         info={
+            "initial_pose": "identity (world = IMU frame of frame 0)",
             "kind": "ece276a",
             "file": str(path),
             "frames": T,
@@ -200,11 +202,10 @@ def cam0_to_imu_poses(T_c0_ck: np.ndarray, T_c_i: np.ndarray) -> np.ndarray:
     return T_i_c[None] @ np.asarray(T_c0_ck) @ T_c_i[None]
 
 
-def attach_kitti_ground_truth(seq: VISequence, poses_path: str | Path) -> VISequence:
-    """Attach KITTI poses as IMU ground truth; frame k of the poses file = frame k of the sequence."""
+def load_kitti_ground_truth(seq: VISequence, poses_path: str | Path) -> ViGroundTruth:
+    """KITTI poses as the IMU ground truth of ``seq`` (frame k of the poses file = frame k of the sequence),
+    in the sequence's world (IMU frame of frame 0)."""
     T_c0 = load_kitti_poses(poses_path)
     n = min(len(T_c0), seq.num_frames)
-    seq.gt_T_w_i = cam0_to_imu_poses(T_c0[:n], seq.T_c_i)
-    seq.gt_stamps_s = seq.stamps_s[:n].copy()
-    seq.info["ground_truth"] = {"file": str(poses_path), "frames": int(n), "frames_in_file": int(len(T_c0))}
-    return seq
+    return ViGroundTruth(stamps_s=seq.stamps_s[:n].copy(), T_w_i=cam0_to_imu_poses(T_c0[:n], seq.T_c_i),
+                         info={"file": str(poses_path), "frames": int(n), "frames_in_file": int(len(T_c0))})

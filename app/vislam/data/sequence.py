@@ -22,30 +22,9 @@ from factors.stereo import StereoCalib
 IMU_STAMP_TOL_S = 1e-9
 
 
-@dataclass
-class RawImu:
-    """Raw IMU samples (simulator): body-frame specific force and angular rate, with noise densities.
-
-    accel_mps2 / gyro_radps: (K, 3) at stamps_s (K,). Densities are continuous-time (white noise:
-    accel m/s^2/sqrt(Hz), gyro rad/s/sqrt(Hz); bias random walk: accel m/s^3/sqrt(Hz), gyro
-    rad/s^2/sqrt(Hz)); the per-sample sigma is density / sqrt(dt).
-    """
-
-    stamps_s: np.ndarray
-    accel_mps2: np.ndarray
-    gyro_radps: np.ndarray
-    accel_noise_density: float
-    gyro_noise_density: float
-    accel_bias_rw_density: float
-    gyro_bias_rw_density: float
-    gravity_mps2: float
-    gt_accel_bias_mps2: np.ndarray | None = None  # (K, 3)
-    gt_gyro_bias_radps: np.ndarray | None = None  # (K, 3)
-
-
 @dataclass(frozen=True)
 class ImuSamples:
-    """Raw IMU samples of one camera interval: (n,) stamps, (n, 3) specific force and angular rate."""
+    """Raw IMU samples: (n,) stamps, (n, 3) body-frame specific force [m/s^2] and angular rate [rad/s]."""
 
     stamps_s: np.ndarray
     accel_mps2: np.ndarray
@@ -79,13 +58,16 @@ class ViFrame:
 
 @dataclass
 class VISequence:
-    """A stereo visual-inertial sequence with T frames (estimators get only this object).
+    """The measurements of a stereo visual-inertial sequence with T frames: all an estimator gets (the
+    ground truth is a separate :class:`ViGroundTruth`, seen by evaluation only).
 
     linear_velocity_mps / angular_velocity_radps: (T, 3) IMU-frame body twist at each frame; the
     motion from frame t to t+1 uses the twist at t over ``tau_t = stamps_s[t+1] - stamps_s[t]``.
-    obs_ids[t]: (n_t,) landmark ids seen at frame t (ascending); obs_z[t]: (n_t, 4) ``(uL, vL, uR, vR)``.
-    T_w_i0: the known initial IMU pose (the gauge). gt_T_w_i: (T_gt, 4, 4) ground truth at gt_stamps_s.
-    v_w_i0_mps: initial world velocity (needed by the IMU-preintegration graph; simulator only).
+    obs_ids[t]: (n_t,) landmark ids seen at frame t (ascending); obs_z[t]: (n_t, 4) ``(uL, vL, uR, vR)``;
+    ids are below num_landmarks. T_w_i0: the initial IMU pose, which fixes the gauge (identity: world = IMU
+    frame of frame 0; ``info["initial_pose"]`` says where it comes from). world_z_up: the world frame of
+    T_w_i0 is gravity-aligned with z up (what the IMU-preintegration graph needs). raw_imu: raw samples
+    (simulator only).
     """
 
     name: str
@@ -98,11 +80,8 @@ class VISequence:
     calib: StereoCalib
     T_c_i: np.ndarray
     T_w_i0: np.ndarray = field(default_factory=lambda: np.eye(4))
-    gt_stamps_s: np.ndarray | None = None
-    gt_T_w_i: np.ndarray | None = None
-    gt_landmarks_w: np.ndarray | None = None  # (M, 3)
-    raw_imu: RawImu | None = None
-    v_w_i0_mps: np.ndarray | None = None
+    world_z_up: bool = False
+    raw_imu: ImuSamples | None = None
     info: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -132,6 +111,32 @@ class VISequence:
         return dataclasses.replace(self, stamps_s=self.stamps_s[:n], linear_velocity_mps=self.linear_velocity_mps[:n],
                                    angular_velocity_radps=self.angular_velocity_radps[:n],
                                    obs_ids=self.obs_ids[:n], obs_z=self.obs_z[:n])
+
+
+@dataclass
+class ViGroundTruth:
+    """What the data knows but no estimator may see: evaluation's reference.
+
+    stamps_s / T_w_i: (N,) and (N, 4, 4) true IMU poses in the dataset's world frame (None: no ground truth);
+    landmarks_w: (M, 3) true landmark positions by id; accel_bias_mps2 / gyro_bias_radps: (K, 3) true IMU
+    biases at the raw IMU stamps; v_w_mps: (T, 3) true world velocity at the camera frames; info: what
+    evaluation reports about it (file, frames, path length, simulated outliers).
+    """
+
+    stamps_s: np.ndarray | None = None
+    T_w_i: np.ndarray | None = None
+    landmarks_w: np.ndarray | None = None
+    accel_bias_mps2: np.ndarray | None = None
+    gyro_bias_radps: np.ndarray | None = None
+    v_w_mps: np.ndarray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def truncated(self, n: int) -> ViGroundTruth:
+        """Poses of the first ``n`` camera frames."""
+        if self.T_w_i is None:
+            return self
+        return dataclasses.replace(self, stamps_s=self.stamps_s[:n], T_w_i=self.T_w_i[:n],
+                                   v_w_mps=None if self.v_w_mps is None else self.v_w_mps[:n])
 
 
 def first_features(frame: ViFrame, max_per_frame: int | None) -> tuple[np.ndarray, np.ndarray]:

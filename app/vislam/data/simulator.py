@@ -28,6 +28,12 @@ Sensors (all noise from one ``numpy.random.Generator(seed)``):
   ``omega_i`` + bias + white noise. White noise is given as a continuous-time DENSITY (accel
   m/s^2/sqrt(Hz), gyro rad/s/sqrt(Hz)), per-sample sigma = density / sqrt(dt); biases are random walks
   with densities (accel m/s^3/sqrt(Hz), gyro rad/s^2/sqrt(Hz)): per-sample step sigma = density*sqrt(dt).
+
+Output: the measurements (:class:`VISequence`: twists, pixels, raw IMU, calibration, the initial pose) and,
+separately, the ground truth (:class:`ViGroundTruth`: poses, landmarks, biases, velocities). The
+initial pose that fixes the estimators' gauge (``initial_pose``): ``"identity"`` (world = IMU frame of
+frame 0, nothing taken from the truth) or ``"ground_truth"`` (the true first pose in the gravity-aligned
+world: the only source of the gravity direction at frame 0 that the IMU-preintegration graph needs).
 """
 from __future__ import annotations
 
@@ -36,9 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-from app.vislam.data.sequence import RawImu, VISequence
+from app.vislam.data.sequence import ImuSamples, ViGroundTruth, VISequence
 from app.core.errors import DataError
-from factors.se3 import exp_se3, inv_se3, log_se3
+from factors.se3 import inv_se3, log_se3
 from factors.stereo import StereoCalib, project, stereo_matrix
 
 KITTI_CALIB = StereoCalib(707.0912, 707.0912, 601.8873, 183.1104, 0.537)
@@ -83,6 +89,7 @@ class ViSimParams:
     gyro_bias_init_radps: float = 0.002
     gravity_mps2: float = 9.81
     velocity_sampling: str = "interval"  # or "instantaneous" (module docstring)
+    initial_pose: str = "identity"  # or "ground_truth" (module docstring)
 
 
 def _rz(a: np.ndarray) -> np.ndarray:
@@ -167,7 +174,8 @@ def _interval_twists(stamps: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.
     return xi[:, :3].copy(), xi[:, 3:].copy()
 
 
-def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
+def simulate(p: ViSimParams, data_root: Path | None = None) -> tuple[VISequence, ViGroundTruth]:
+    """The measurements and, separately, the ground truth of one seeded realisation."""
     # independent streams, all from the config's seed, so that changing how one part is drawn (e.g. the
     # feature selection) does not reshuffle the others (e.g. the velocity noise): the trajectory and the raw
     # IMU come from the seed's own generator (as in earlier versions: the same trajectories per seed), the
@@ -177,7 +185,8 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
     T_c_i = T_C_I_KITTI.copy()
     calib = KITTI_CALIB
     raw_imu = None
-    v0 = None
+    v_w_cam = None
+    ba = bg = None
     if p.trajectory == "generated":
         n_cam = int(round(p.duration_s * p.camera_rate_hz)) + 1
         ratio = int(round(p.imu_rate_hz / p.camera_rate_hz))
@@ -197,7 +206,7 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
             w_body = om[cam_idx]
         else:
             raise DataError("vi_sim", f"unknown velocity_sampling {p.velocity_sampling!r}")
-        v0 = v_w[0].copy()
+        v_w_cam = v_w[cam_idx].copy()
         # raw IMU
         dt = 1.0 / p.imu_rate_hz
         g_w = np.array([0.0, 0.0, -p.gravity_mps2])
@@ -210,18 +219,7 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
         )
         acc = f_b + ba + rng_motion.normal(0, p.accel_noise_density / np.sqrt(dt), (n_imu, 3))
         gyr = om + bg + rng_motion.normal(0, p.gyro_noise_density / np.sqrt(dt), (n_imu, 3))
-        raw_imu = RawImu(
-            stamps_s=t_imu,
-            accel_mps2=acc,
-            gyro_radps=gyr,
-            accel_noise_density=p.accel_noise_density,
-            gyro_noise_density=p.gyro_noise_density,
-            accel_bias_rw_density=p.accel_bias_rw_density,
-            gyro_bias_rw_density=p.gyro_bias_rw_density,
-            gravity_mps2=p.gravity_mps2,
-            gt_accel_bias_mps2=ba,
-            gt_gyro_bias_radps=bg,
-        )
+        raw_imu = ImuSamples(stamps_s=t_imu, accel_mps2=acc, gyro_radps=gyr)
     elif p.trajectory == "file":
         if not p.trajectory_file:
             raise DataError("vi_sim", "trajectory 'file' needs trajectory_file")
@@ -294,7 +292,16 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
 
     v_meas = v_body + rng_vel.normal(0, p.velocity_noise_mps, v_body.shape)
     w_meas = w_body + rng_vel.normal(0, p.velocity_noise_radps, w_body.shape)
-    return VISequence(
+    if p.initial_pose == "ground_truth":
+        T_w_i0 = T_gt[0].copy()
+        initial = ("ground_truth: the true first pose in the gravity-aligned world (the simulated data offers "
+                   "no other source of the gravity direction at frame 0, which the IMU-preintegration graph needs)")
+    elif p.initial_pose == "identity":
+        T_w_i0 = np.eye(4)
+        initial = "identity (world = IMU frame of frame 0; evaluation expresses the ground truth in it)"
+    else:
+        raise DataError("vi_sim", f"unknown initial_pose {p.initial_pose!r}")
+    seq = VISequence(
         name=f"vi_sim_seed{p.seed}",
         stamps_s=stamps,
         linear_velocity_mps=v_meas,
@@ -304,29 +311,23 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> VISequence:
         num_landmarks=p.num_landmarks,
         calib=calib,
         T_c_i=T_c_i,
-        T_w_i0=T_gt[0].copy(),
-        gt_stamps_s=stamps.copy(),
-        gt_T_w_i=T_gt,
-        gt_landmarks_w=L,
+        T_w_i0=T_w_i0,
+        world_z_up=p.initial_pose == "ground_truth",
         raw_imu=raw_imu,
-        v_w_i0_mps=v0,
         info={
             "kind": "vi_sim",
             "seed": p.seed,
             "frames": int(n_cam),
             "landmarks": int(p.num_landmarks),
             "observations": int(sum(len(i) for i in obs_ids)),
-            "outliers": int(n_outliers),
             "trajectory": p.trajectory,
-            "path_length_m": float(np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1).sum()),
+            "initial_pose": initial,
         },
     )
-
-
-def exact_twist_integration(seq: VISequence) -> np.ndarray:
-    """Dead reckoning with noise-free inputs is exact only for constant twists; helper for tests."""
-    T = [seq.T_w_i0]
-    for k in range(seq.num_frames - 1):
-        tau = seq.stamps_s[k + 1] - seq.stamps_s[k]
-        T.append(T[-1] @ exp_se3(tau * np.r_[seq.linear_velocity_mps[k], seq.angular_velocity_radps[k]]))
-    return np.array(T)
+    gt = ViGroundTruth(
+        stamps_s=stamps.copy(), T_w_i=T_gt, landmarks_w=L, accel_bias_mps2=ba, gyro_bias_radps=bg,
+        v_w_mps=v_w_cam,
+        info={"outliers": int(n_outliers),
+              "path_length_m": float(np.linalg.norm(np.diff(T_gt[:, :3, 3], axis=0), axis=1).sum())},
+    )
+    return seq, gt
