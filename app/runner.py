@@ -24,8 +24,10 @@ class RunResult:
 
 def run_experiment(config_path: Path | None, overrides: list[str], data_root: Path,
                    out: Path | None = None, force: bool = False) -> RunResult:
+    # everything that can be checked without running is checked before a folder is created
     cfg = load_config(config_path, overrides)
     pipeline_cls = pipeline_class(cfg.family)
+    pipeline_cls.check_inputs(cfg, data_root)
     out_dir = prepare_output_dir(out, cfg.experiment, force=force)
     run = RunFolder(out_dir)
     try:

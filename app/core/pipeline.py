@@ -3,6 +3,9 @@
 ``run()`` = load -> estimate -> evaluate -> plot -> write trajectories, metrics.json and reports.
 Families implement the first four; the base owns the run-folder outputs so every family's run
 folder has the same layout.
+
+:meth:`Pipeline.check_inputs` runs before the run folder exists (the runner calls it right after the
+config validated), so a missing data file is reported without creating any folder.
 """
 from __future__ import annotations
 
@@ -13,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from app.core.errors import DataError
 from app.core.estimator import EstimatorResult
 from app.core.trajectory_metrics import as_se3
 from app.core.report import render_run_report
@@ -25,6 +29,12 @@ class Pipeline(ABC):
         self.data_root = Path(data_root)
         self.run_folder = run
         self.log = run.log
+
+    @classmethod
+    def check_inputs(cls, cfg: Any, data_root: Path) -> None:
+        """Raise :class:`~app.core.errors.DataError` for an input the run would fail on (a data file or
+        folder named in ``cfg`` that is not there), before any run folder is created. The default checks
+        nothing; a family lists its config's data paths with :func:`require_paths`."""
 
     def run(self) -> dict[str, Any]:
         t0 = time.perf_counter()
@@ -65,6 +75,19 @@ class Pipeline(ABC):
         gt = self.ground_truth(data)
         if gt is not None:
             self.run_folder.write_trajectory_tum("ground_truth", gt[0], as_se3(gt[1]))
+
+
+def require_paths(data_root: Path, paths: dict[str, str | Path | None]) -> None:
+    """``paths``: config key -> path relative to ``data_root`` (None: the key is not set). Raises
+    :class:`~app.core.errors.DataError` for the first path that does not exist; its ``path`` is the
+    missing file or folder, from which the command line finds the key to name and adds the data root in use
+    (as for a loader's "file not found")."""
+    for key, rel in paths.items():
+        if rel is None:
+            continue
+        path = Path(data_root) / rel
+        if not path.exists():
+            raise DataError(path, "not found")
 
 
 def _reload(path: Path) -> dict[str, Any]:
