@@ -13,6 +13,7 @@ from types import ModuleType
 from typing import Annotated, Any, Optional
 
 import typer
+from typer.core import TyperGroup
 
 from app.config_schema import choice_enum
 from app.core.errors import SlamlabError
@@ -20,8 +21,17 @@ from app.core.paths import DATA_ROOT_ENV, resolve_data_root
 from app.experiment import DEFAULT_FAMILY, FAMILY_CONFIGS
 
 
-# Sub-command modules; each exposes ``register(app: typer.Typer) -> None``.
-COMMAND_MODULES: list[str] = ["app.commands.render", "app.commands.data", "app.commands.sweep", "app.commands.pgo", "app.commands.align"]
+# Sub-command name -> the module that registers it (``register(app: typer.Typer) -> None``), imported when the
+# command is first looked up: their choices come from library constants whose modules load gtsam, numba and
+# OpenCV (importing them all made every call, --version and usage errors included, ~2 s slower).
+LAZY_COMMANDS: dict[str, str] = {
+    "render": "app.commands.render",
+    "sweep": "app.commands.sweep",
+    "pgo": "app.commands.pgo",
+    "pyramid": "app.commands.align",
+    "align": "app.commands.align",
+    "data": "app.commands.data",
+}
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
@@ -181,9 +191,34 @@ def _root(
     """slamlab: SLAM experiments from YAML — hand-written filters vs GTSAM smoothers."""
 
 
+def module_commands(module: str) -> dict[str, Any]:
+    """The click commands a module of app.commands registers, by name."""
+    sub = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
+    importlib.import_module(module).register(sub)
+    return dict(typer.main.get_group(sub).commands)
+
+
+class LazyCommandGroup(TyperGroup):
+    """The root command group: lists every command, imports a LAZY_COMMANDS module on first look-up (all of
+    them for an unknown name, so that typer's "Did you mean" sees every command)."""
+
+    def list_commands(self, ctx: Any) -> list[str]:
+        names = list(super().list_commands(ctx))
+        return names + [n for n in LAZY_COMMANDS if n not in names]
+
+    def get_command(self, ctx: Any, cmd_name: str) -> Any:
+        if cmd_name not in self.commands:
+            wanted = [LAZY_COMMANDS[cmd_name]] if cmd_name in LAZY_COMMANDS else list(LAZY_COMMANDS.values())
+            for module in dict.fromkeys(wanted):
+                for name, command in module_commands(module).items():
+                    self.commands.setdefault(name, command)
+        return super().get_command(ctx, cmd_name)
+
+
 def make_app() -> typer.Typer:
-    """A fresh CLI app with the core commands and every module in COMMAND_MODULES (no global state)."""
+    """A fresh CLI app: the core commands, and the LAZY_COMMANDS imported when used (no global state)."""
     app = typer.Typer(
+        cls=LazyCommandGroup,
         add_completion=False,
         # a bare `slamlab` is a usage error ("Missing command.", exit 2), the same on every click version
         # (click >= 8.2 raises NoArgsIsHelpError for no_args_is_help, older click prints help and exits 0)
@@ -196,8 +231,6 @@ def make_app() -> typer.Typer:
     app.command("list")(list_)
     app.command("dump-config")(dump_config)
     app.command()(schema)
-    for mod in COMMAND_MODULES:
-        importlib.import_module(mod).register(app)
     return app
 
 

@@ -149,7 +149,8 @@ def model_at(annotation: Any, loc: Sequence[Any], discriminator: str | None = No
             for member in members:
                 bare, _ = _unwrap(member)
                 name_match = isinstance(bare, type) and loc[0] == bare.__name__
-                tag_match = discriminator is not None and _is_model(bare) and str(loc[0]) in model_tags(bare, discriminator)
+                tag_match = (discriminator is not None and _is_model(bare)
+                             and str(loc[0]) in model_tags(bare, discriminator))
                 if name_match or tag_match:
                     return model_at(bare, loc[1:])
         models = [m for m in (_unwrap(m)[0] for m in members) if _is_model(m)]

@@ -188,3 +188,25 @@ def test_no_module_imports_the_click_package():
                 [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
             bad += [f"{path.relative_to(root)}:{node.lineno}" for n in names if n.split(".")[0] == "click"]
     assert bad == []
+
+
+def test_lazy_commands_are_the_ones_their_modules_register():
+    """LAZY_COMMANDS names each module's commands exactly (a renamed or added command cannot go missing)."""
+    from app.cli import LAZY_COMMANDS, module_commands
+
+    for module in set(LAZY_COMMANDS.values()):
+        assert set(module_commands(module)) == {n for n, m in LAZY_COMMANDS.items() if m == module}, module
+
+
+def test_version_and_usage_errors_do_not_import_the_numerical_stack():
+    """--version and usage errors answer without loading gtsam, numba, OpenCV or open3d (~2 s here); an
+    unknown command name loads every command module, so that the "Did you mean" sees all of them."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from app.cli import main; main(['--version']); main(['run']); "
+            "main(['run', '--sett', 'x', 'C']); main([]); "
+            "print(sorted(m for m in ('gtsam', 'numba', 'cv2', 'open3d', 'scipy') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.splitlines()[-1] == "[]"

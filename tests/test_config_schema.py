@@ -168,7 +168,8 @@ def test_list_follows_a_schema_it_has_never_seen(monkeypatch, capsys):
     monkeypatch.setattr(app.experiment, "experiment_model", lambda f: ToyExperiment if f == "toy" else real(f))
     assert main(["list"]) == 0
     out = capsys.readouterr().out
-    assert "family toy:\n  datasets:   toy_file, toy_sim\n  estimators: toy_filter, toy_smoother_a, toy_smoother_b\n" in out
+    assert ("family toy:\n  datasets:   toy_file, toy_sim\n"
+            "  estimators: toy_filter, toy_smoother_a, toy_smoother_b\n") in out
 
 
 # ------------------------------------------------------------------- did you mean

@@ -25,7 +25,8 @@ def register(app: typer.Typer) -> None:
             PGOConfig.model_fields["solver"].default),
         out: Annotated[Optional[Path], typer.Option("--out", help="Output folder (default: results/<time>_pgo).")] = None,
         max_iterations: Annotated[Optional[int], typer.Option("--max-iterations")] = None,
-        robust: Annotated[RobustKernel, typer.Option("--robust", help="Robust kernel on the edges.")] = RobustKernel("none"),
+        robust: Annotated[RobustKernel, typer.Option("--robust", help="Robust kernel on the edges.")] = RobustKernel(
+            PGOConfig.model_fields["robust_kernel"].default),
         robust_threshold: Annotated[float, typer.Option("--robust-threshold", help="Kernel width, Mahalanobis units.")] = 1.345,
         robust_on: Annotated[RobustOn, typer.Option("--robust-on", help="Edges the kernel applies to: loops "
                                                     "(edges with |j - i| > 1) or all.")] = RobustOn("all"),
