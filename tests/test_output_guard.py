@@ -228,7 +228,7 @@ def test_pyramid_refuses_an_existing_png(tmp_path, frame_pair, capsys):
     assert [p.read_bytes() for p in tmp_path.glob("pyr.replaced-*.png")] == [b"precious"]
 
 
-# ------------------------------------------------------------------------------- pgo / report / helpers
+# ------------------------------------------------------------------------------- pgo / report / move aside
 
 def test_pgo_refuses_a_dataset_folder_before_optimising(tum_sequence, capsys):
     assert main(["pgo", str(tum_sequence / "missing.g2o"), "--out", str(tum_sequence), "--force"]) == 2
