@@ -23,7 +23,7 @@ from app.rgbd.tum import (
     write_tum_trajectory,
 )
 from app.core.errors import ConfigError, DataError
-from app.core.run_folder import write_tum
+from app.core.run_folder import se3_to_tum_line, write_tum
 from factors.se3 import exp_se3
 
 REPO = Path(__file__).resolve().parents[1]
@@ -185,6 +185,7 @@ def test_tum_writer_keeps_every_double(tmp_path):
     write_tum_trajectory(p, stamps, T, header="ground truth\nsecond line")
     lines = p.read_text().splitlines()
     assert lines[:3] == ["# ground truth", "# second line", "# timestamp tx ty tz qx qy qz qw"]
+    assert lines[3:] == [se3_to_tum_line(t, T_k) for t, T_k in zip(stamps, T)]
     rows = np.loadtxt(p)
     np.testing.assert_array_equal(rows, matrices_to_tum(stamps, T))  # exact: nothing rounded away
     np.testing.assert_array_equal(rows[:, 0], stamps)

@@ -2,6 +2,15 @@
 
 Layout: ``config.yaml`` (resolved), ``metrics.json``, ``trajectories/<estimator>.tum``,
 ``plots/*.png``, ``report.md``, ``report.html``, ``log.txt``.
+
+Lifecycle (:func:`plan_run_folder`, :func:`place_run`, :func:`keep_failed`): a run writes into a staging
+folder ``<out>.incomplete-<time>-<pid>`` beside its ``--out``, holding an ``INCOMPLETE`` marker (start time,
+pid, command line) while it runs; ``metrics.json`` is the last file written, and the marker is removed as it
+is. The complete folder is then renamed to ``--out``. A run that raises keeps its folder for inspection as
+``<out>.failed-<time>`` with a ``FAILED`` marker (the error and traceback); a killed run stays at its staging
+name with its ``INCOMPLETE`` marker. Neither has a ``metrics.json``, so neither counts as a result: reports
+and sweeps read only folders with one (:func:`check_finished` says why a folder is not a result), and
+``--out`` itself is untouched, so the corrected rerun with the same ``--out`` goes ahead.
 """
 from __future__ import annotations
 
@@ -10,16 +19,23 @@ import json
 import logging
 import os
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from app.core.errors import RunFolderError
+from app.core.output_guard import check_output_folder, move_aside
 from factors.se3 import rotation_to_quaternion
 
 DEFAULT_RESULTS_DIR = Path("results")
 PLOT_DPI = 110
+METRICS_FILE = "metrics.json"
+INCOMPLETE_MARKER = "INCOMPLETE"   # present while the run runs; a killed run keeps it
+FAILED_MARKER = "FAILED"           # a run that raised: its error and traceback
+STAGING_INFIX = ".incomplete-"     # <out>.incomplete-<time>-<pid>: where a run writes until it is complete
+FAILED_INFIX = ".failed-"          # <out>.failed-<time>[-k]: a failed run's folder, kept for inspection
 
 
 def _timestamp() -> str:
@@ -68,6 +84,126 @@ def prepare_output_dir(out: Path | None, name: str, force: bool = False,
     return out
 
 
+@dataclass(frozen=True)
+class RunPlacement:
+    """Where a run writes (``staging``, beside ``final``) and where it goes when complete."""
+
+    final: Path
+    staging: Path
+    force: bool
+    latest_in: Path | None  # the results folder whose ``latest`` link points at the run once complete
+
+
+def _free(path: Path) -> Path:
+    """``path``, or ``path-2``, ``path-3``... : the first name not taken."""
+    found, k = path, 1
+    while found.exists() or found.is_symlink():
+        k += 1
+        found = path.with_name(f"{path.name}-{k}")
+    return found
+
+
+def plan_run_folder(out: Path | None, name: str, force: bool = False, started: str = "",
+                    results_dir: Path = DEFAULT_RESULTS_DIR) -> RunPlacement:
+    """Check where a run goes and create its staging folder, marked ``INCOMPLETE`` (``started``: what the
+    marker says besides the start time and pid, e.g. the command line).
+
+    - ``out`` None: ``results/<timestamp>_<name>`` (suffix ``-2``, ``-3``... if taken); ``results/latest``
+      points at it once it is complete.
+    - ``out`` given: checked as every command checks an output folder (never a dataset folder; an existing
+      non-empty folder only with ``force``, and it is moved aside only when the new run is complete).
+    """
+    if out is None:
+        results_dir.mkdir(parents=True, exist_ok=True)
+        final, latest_in = _free(results_dir / f"{_timestamp()}_{name}"), results_dir
+    else:
+        final, latest_in = Path(out), None
+        check_output_folder(final, force)
+        final.absolute().parent.mkdir(parents=True, exist_ok=True)
+    staging = _free(final.with_name(f"{final.name}{STAGING_INFIX}{_timestamp()}-{os.getpid()}"))
+    staging.mkdir()
+    marker = f"started {_dt.datetime.now().isoformat(timespec='seconds')} pid {os.getpid()}\n"
+    (staging / INCOMPLETE_MARKER).write_text(marker + (f"{started}\n" if started else ""))
+    return RunPlacement(final, staging, force, latest_in)
+
+
+def place_run(placement: RunPlacement) -> Path:
+    """Rename the complete staging folder to its final name (an earlier run there moved aside with
+    ``force``); returns the final path."""
+    final, staging = placement.final, placement.staging
+    if (staging / INCOMPLETE_MARKER).exists() or not (staging / METRICS_FILE).is_file():
+        raise RunFolderError(f"{staging}: the run is not complete (no {METRICS_FILE}); not placed at {final}")
+    if final.is_dir() and any(final.iterdir()):
+        if not placement.force:
+            raise RunFolderError(f"{final}: became non-empty while the run was running; the complete run "
+                                 f"is at {staging}")
+        move_aside(final)
+    try:
+        os.rename(staging, final)  # replaces an empty folder
+    except OSError as exc:
+        raise RunFolderError(f"{final}: cannot move the complete run there ({exc.strerror}); it is at "
+                             f"{staging}") from None
+    if placement.latest_in is not None:
+        _update_latest(placement.latest_in, final)
+    return final
+
+
+def keep_failed(placement: RunPlacement, error: str) -> Path:
+    """Mark the staging folder of a run that raised ``FAILED`` (``error``: the message and traceback) and
+    rename it to ``<out>.failed-<time>``, beside ``--out`` (which stays free for the retry)."""
+    staging = placement.staging
+    (staging / FAILED_MARKER).write_text(error if error.endswith("\n") else error + "\n")
+    (staging / INCOMPLETE_MARKER).unlink(missing_ok=True)
+    final = placement.final
+    kept = _free(final.with_name(f"{final.name}{FAILED_INFIX}{_timestamp()}"))
+    os.rename(staging, kept)
+    return kept
+
+
+def run_status(path: Path) -> str:
+    """``"failed"`` (a FAILED marker), ``"incomplete"`` (an INCOMPLETE marker: killed, or still running),
+    ``"finished"`` (metrics.json) or ``"none"`` (not a run folder)."""
+    path = Path(path)
+    if (path / FAILED_MARKER).is_file():
+        return "failed"
+    if (path / INCOMPLETE_MARKER).is_file():
+        return "incomplete"
+    if (path / METRICS_FILE).is_file():
+        return "finished"
+    return "none"
+
+
+def _first_line(path: Path) -> str:
+    lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    return lines[0] if lines else ""
+
+
+def check_finished(path: Path) -> None:
+    """Raise :class:`RunFolderError` (one line) unless ``path`` is a finished run folder: a failed or an
+    incomplete (killed) run is no result."""
+    path = Path(path)
+    status = run_status(path)
+    if status == "failed":
+        raise RunFolderError(f"{path}: a failed run, not a result ({FAILED_MARKER}: "
+                             f"{_first_line(path / FAILED_MARKER)})")
+    if status == "incomplete":
+        raise RunFolderError(f"{path}: an incomplete run (killed, or still running: "
+                             f"{_first_line(path / INCOMPLETE_MARKER)}), not a result")
+    if status == "none":
+        raise RunFolderError(f"{path}: not a finished slamlab run folder (no {METRICS_FILE})")
+
+
+def unfinished_beside(out: Path) -> list[Path]:
+    """The staging and failed folders of runs that were to go to ``out`` (``<out>.incomplete-*``,
+    ``<out>.failed-*``), oldest name first."""
+    out = Path(out)
+    if not out.parent.is_dir():
+        return []
+    found = [p for p in out.parent.iterdir() if p.is_dir() and not p.is_symlink()
+             and (p.name.startswith(out.name + STAGING_INFIX) or p.name.startswith(out.name + FAILED_INFIX))]
+    return sorted(found)
+
+
 def _update_latest(results_dir: Path, target: Path) -> None:
     link = results_dir / "latest"
     tmp = results_dir / f".latest-{os.getpid()}"
@@ -86,13 +222,22 @@ def poses_to_tum(stamps_s: np.ndarray, T_w_b: np.ndarray) -> np.ndarray:
     return np.column_stack([stamps_s, T_w_b[:, :3, 3], rotation_to_quaternion(T_w_b[:, :3, :3])])
 
 
+def _tum_line(row: np.ndarray) -> str:
+    """One TUM row, every number as its shortest round-trip repr (at most 17 significant digits)."""
+    return " ".join(repr(float(v)) for v in row)
+
+
+def se3_to_tum_line(stamp_s: float, T_w_b: np.ndarray) -> str:
+    """The TUM line ``t x y z qx qy qz qw`` of one pose, as :func:`write_tum` writes it."""
+    return _tum_line(poses_to_tum([stamp_s], np.asarray(T_w_b, dtype=float)[None])[0])
+
+
 def write_tum(path: Path, stamps_s: np.ndarray, T_w_b: np.ndarray, header: str = "") -> None:
     """TUM trajectory file ``t x y z qx qy qz qw`` (quaternion x-y-z-w, qw >= 0) at full double
-    precision: every number as its shortest round-trip repr (at most 17 significant digits), so reading
-    the file gives back the same doubles. ``header`` lines are written first as ``# `` comments."""
-    rows = poses_to_tum(stamps_s, T_w_b)
+    precision, so reading the file gives back the same doubles. ``header`` lines are written first as
+    ``# `` comments."""
     lines = [f"# {h}" for h in header.splitlines()] + ["# timestamp tx ty tz qx qy qz qw"]
-    lines += [" ".join(repr(float(v)) for v in row) for row in rows]
+    lines += [_tum_line(row) for row in poses_to_tum(stamps_s, T_w_b)]
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
@@ -139,12 +284,18 @@ class RunFolder:
         write_tum(path, stamps_s, T_w_b)
         return path
 
+    def metrics_document(self, metrics: dict[str, Any]) -> dict[str, Any]:
+        """What :meth:`write_metrics` writes: ``metrics`` with the plots, as JSON values (NaN -> null)."""
+        return json.loads(json.dumps(to_jsonable({**metrics, "plots": self.plots}), allow_nan=False))
+
     def write_metrics(self, metrics: dict[str, Any]) -> Path:
-        metrics = dict(metrics)
-        metrics["plots"] = self.plots
-        path = self.path / "metrics.json"
+        """Write ``metrics.json``: the last file of a run (a folder with it is complete), so the
+        ``INCOMPLETE`` marker goes as it is written."""
+        text = json.dumps(self.metrics_document(metrics), indent=2, allow_nan=False)
+        path = self.path / METRICS_FILE
         tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(to_jsonable(metrics), indent=2, allow_nan=False))
+        tmp.write_text(text)
+        (self.path / INCOMPLETE_MARKER).unlink(missing_ok=True)
         os.replace(tmp, path)
         return path
 
