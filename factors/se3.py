@@ -107,6 +107,15 @@ def _q3(t):
     return _coefficient(t, lambda x: (2.0 * x - 3.0 * np.sin(x) + x * np.cos(x)) / (2.0 * x**5), _SER_Q3)
 
 
+def _arg(x, core: tuple[int, ...]) -> np.ndarray:
+    """``x`` as a float array whose trailing dimensions are ``core`` (a (3, 1) column is not a (3,)
+    vector here: it would be read as three 1-vectors)."""
+    x = np.asarray(x, dtype=float)
+    if x.shape[x.ndim - len(core):] != core:
+        raise ValueError(f"expected an array of shape (..., {', '.join(map(str, core))}), got {x.shape}")
+    return x
+
+
 def _angle(w: np.ndarray) -> np.ndarray:
     return np.linalg.norm(w, axis=-1)
 
@@ -126,7 +135,7 @@ def _mv(M: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def hat3(w: np.ndarray) -> np.ndarray:
     """``(..., 3) -> (..., 3, 3)`` skew-symmetric matrices with ``hat3(w) @ x == cross(w, x)``."""
-    w = np.asarray(w, dtype=float)
+    w = _arg(w, (3,))
     W = np.zeros(w.shape + (3,))
     W[..., 0, 1], W[..., 0, 2] = -w[..., 2], w[..., 1]
     W[..., 1, 0], W[..., 1, 2] = w[..., 2], -w[..., 0]
@@ -136,13 +145,13 @@ def hat3(w: np.ndarray) -> np.ndarray:
 
 def vee3(W: np.ndarray) -> np.ndarray:
     """``(..., 3, 3) -> (..., 3)``, the inverse of :func:`hat3` (reads ``W[2, 1], W[0, 2], W[1, 0]``)."""
-    W = np.asarray(W, dtype=float)
+    W = _arg(W, (3, 3))
     return np.stack([W[..., 2, 1], W[..., 0, 2], W[..., 1, 0]], axis=-1)
 
 
 def _so3_parts(w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(theta, W, W^2)`` of rotation vectors ``(..., 3)``."""
-    w = np.asarray(w, dtype=float)
+    w = _arg(w, (3,))
     W = hat3(w)
     return _angle(w), W, W @ W
 
@@ -183,7 +192,7 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
     """``(..., 3, 3) -> (..., 4)`` unit quaternions ``[x, y, z, w]`` with ``w >= 0`` (Shepperd's method:
     each rotation takes the branch of its largest of ``tr R, R_00, R_11, R_22``, so no division by a
     small number)."""
-    R = np.asarray(R, dtype=float)
+    R = _arg(R, (3, 3))
     if R.ndim == 2:  # one rotation: the chosen branch only, in float arithmetic
         rows = R.tolist()
         diag = (rows[0][0] + rows[1][1] + rows[2][2], rows[0][0], rows[1][1], rows[2][2])
@@ -204,7 +213,7 @@ def rotation_to_quaternion(R: np.ndarray) -> np.ndarray:
 
 def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:
     """``(..., 4)`` ``[x, y, z, w]`` (normalised here) ``-> (..., 3, 3)``."""
-    q = np.asarray(q, dtype=float)
+    q = _arg(q, (4,))
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     R = np.empty(q.shape[:-1] + (3, 3))
@@ -261,7 +270,7 @@ def left_jacobian_inv_so3(w: np.ndarray) -> np.ndarray:
 
 def hat(xi: np.ndarray) -> np.ndarray:
     """``(..., 6) -> (..., 4, 4)`` twist matrices of ``xi = [v; w]``."""
-    xi = np.asarray(xi, dtype=float)
+    xi = _arg(xi, (6,))
     M = np.zeros(xi.shape[:-1] + (4, 4))
     M[..., :3, :3] = hat3(xi[..., 3:])
     M[..., :3, 3] = xi[..., :3]
@@ -270,13 +279,13 @@ def hat(xi: np.ndarray) -> np.ndarray:
 
 def vee(M: np.ndarray) -> np.ndarray:
     """``(..., 4, 4) -> (..., 6)`` ``[v; w]``, the inverse of :func:`hat`."""
-    M = np.asarray(M, dtype=float)
+    M = _arg(M, (4, 4))
     return np.concatenate([M[..., :3, 3], vee3(M[..., :3, :3])], axis=-1)
 
 
 def exp_se3(xi: np.ndarray) -> np.ndarray:
     """``(..., 6) -> (..., 4, 4)``: ``[[exp_so3(w), J_l(w) v], [0, 1]]`` for ``xi = [v; w]``."""
-    xi = np.asarray(xi, dtype=float)
+    xi = _arg(xi, (6,))
     th, W, W2 = _so3_parts(xi[..., 3:])
     b = _one_minus_cos(th)
     T = np.zeros(xi.shape[:-1] + (4, 4))
@@ -288,14 +297,14 @@ def exp_se3(xi: np.ndarray) -> np.ndarray:
 
 def log_se3(T: np.ndarray) -> np.ndarray:
     """``(..., 4, 4) -> (..., 6)`` ``[v; w]``, the inverse of :func:`exp_se3` (rotation angle <= pi)."""
-    T = np.asarray(T, dtype=float)
+    T = _arg(T, (4, 4))
     w = log_so3(T[..., :3, :3])
     return np.concatenate([_mv(left_jacobian_inv_so3(w), T[..., :3, 3]), w], axis=-1)
 
 
 def inv_se3(T: np.ndarray) -> np.ndarray:
     """``(..., 4, 4)`` rigid transforms inverted in closed form: ``[[R^T, -R^T t], [0, 1]]``."""
-    T = np.asarray(T, dtype=float)
+    T = _arg(T, (4, 4))
     Rt = np.swapaxes(T[..., :3, :3], -1, -2)
     Ti = np.zeros(T.shape)
     Ti[..., :3, :3] = Rt
@@ -306,7 +315,7 @@ def inv_se3(T: np.ndarray) -> np.ndarray:
 
 def adjoint(T: np.ndarray) -> np.ndarray:
     """``(..., 4, 4) -> (..., 6, 6)`` adjoint for ``[v; w]`` twists: ``[[R, hat3(t) R], [0, R]]``."""
-    T = np.asarray(T, dtype=float)
+    T = _arg(T, (4, 4))
     R, t = T[..., :3, :3], T[..., :3, 3]
     A = np.zeros(T.shape[:-2] + (6, 6))
     A[..., :3, :3] = R
@@ -317,7 +326,7 @@ def adjoint(T: np.ndarray) -> np.ndarray:
 
 def curly_hat(xi: np.ndarray) -> np.ndarray:
     """``(..., 6) -> (..., 6, 6)`` ``ad(xi) = [[hat3(w), hat3(v)], [0, hat3(w)]]`` (the report's curly hat)."""
-    xi = np.asarray(xi, dtype=float)
+    xi = _arg(xi, (6,))
     A = np.zeros(xi.shape[:-1] + (6, 6))
     W = hat3(xi[..., 3:])
     A[..., :3, :3] = W
@@ -328,7 +337,7 @@ def curly_hat(xi: np.ndarray) -> np.ndarray:
 
 def odot(p: np.ndarray) -> np.ndarray:
     """``(..., 4) -> (..., 4, 6)`` with ``hat(xi) @ p == odot(p) @ xi`` for homogeneous ``p = [s; lam]``."""
-    p = np.asarray(p, dtype=float)
+    p = _arg(p, (4,))
     M = np.zeros(p.shape[:-1] + (4, 6))
     M[..., :3, :3] = p[..., 3, None, None] * np.eye(3)
     M[..., :3, 3:] = -hat3(p[..., :3])
@@ -342,7 +351,7 @@ def q_matrix(xi: np.ndarray) -> np.ndarray:
         c1 = (t - sin t)/t^3,  c2 = (t^2 + 2 cos t - 2)/(2 t^4),  c3 = (2t - 3 sin t + t cos t)/(2 t^5)
 
     with ``V = hat3(v)``, ``W = hat3(w)``, ``t = |w|``."""
-    xi = np.asarray(xi, dtype=float)
+    xi = _arg(xi, (6,))
     V, W = hat3(xi[..., :3]), hat3(xi[..., 3:])
     th = _angle(xi[..., 3:])
     WV, VW = W @ V, V @ W
@@ -354,7 +363,7 @@ def q_matrix(xi: np.ndarray) -> np.ndarray:
 def left_jacobian_se3(xi: np.ndarray) -> np.ndarray:
     """``(..., 6) -> (..., 6, 6)`` ``J_l(xi) = [[J, Q], [0, J]]`` (``J = J_l_SO3(w)``) with
     ``exp(xi + d) ~= exp(J_l d) exp(xi)``; equals ``sum_n ad(xi)^n / (n + 1)!``."""
-    xi = np.asarray(xi, dtype=float)
+    xi = _arg(xi, (6,))
     J = left_jacobian_so3(xi[..., 3:])
     out = np.zeros(xi.shape[:-1] + (6, 6))
     out[..., :3, :3] = J
@@ -365,7 +374,7 @@ def left_jacobian_se3(xi: np.ndarray) -> np.ndarray:
 
 def left_jacobian_inv_se3(xi: np.ndarray) -> np.ndarray:
     """``(..., 6) -> (..., 6, 6)`` closed-form ``J_l(xi)^-1 = [[A, -A Q A], [0, A]]``, ``A = J_l_SO3(w)^-1``."""
-    xi = np.asarray(xi, dtype=float)
+    xi = _arg(xi, (6,))
     A = left_jacobian_inv_so3(xi[..., 3:])
     out = np.zeros(xi.shape[:-1] + (6, 6))
     out[..., :3, :3] = A

@@ -277,3 +277,11 @@ def test_between_factor_error_is_our_residual_norm():
     np.testing.assert_allclose(twist_vw_wv(f.unwhitenedError(values)), r, atol=LIE_TOL, rtol=0)
     R = gaussian_noise(info_vw).R()
     np.testing.assert_allclose(reorder_vw_wv(R.T @ R), info_vw, rtol=1e-12)
+
+
+@pytest.mark.parametrize("name,bad", [("exp_so3", np.zeros((3, 1))), ("exp_se3", np.zeros((6, 1))),
+                                      ("hat3", np.zeros(4)), ("log_se3", np.eye(3)), ("adjoint", np.zeros((3, 4)))])
+def test_wrong_trailing_shape_is_an_error(name, bad):
+    # a (3, 1) column would otherwise be read as three 1-vectors
+    with pytest.raises(ValueError, match="expected an array of shape"):
+        getattr(se3, name)(bad)
