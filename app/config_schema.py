@@ -107,6 +107,16 @@ def _nested(annotation: Any) -> list[tuple[Any, str | None]]:
     return [n for a in typing.get_args(annotation) if a is not Ellipsis for n in _nested(a)]
 
 
+def models_in(annotation: Any) -> list[type[BaseModel]]:
+    """The models nested in one field annotation (through unions, lists, dicts, Optional), in order."""
+    return [t for t, _ in _nested(annotation) if _is_model(t)]
+
+
+def discriminators_in(annotation: Any) -> list[str]:
+    """The string discriminators of the tagged unions nested in one field annotation."""
+    return [d for _, d in _nested(annotation) if d is not None]
+
+
 def reachable_models(model: type[BaseModel]) -> list[type[BaseModel]]:
     """``model`` and every model nested in its fields (through unions, lists, dicts, Optional)."""
     seen: list[type[BaseModel]] = []
@@ -117,7 +127,7 @@ def reachable_models(model: type[BaseModel]) -> list[type[BaseModel]]:
             continue
         seen.append(m)
         for info in m.model_fields.values():
-            todo += [t for t, _ in _nested(info.annotation) if _is_model(t)]
+            todo += models_in(info.annotation)
     return seen
 
 

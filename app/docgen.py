@@ -13,6 +13,7 @@ from pydantic import BaseModel
 from pydantic.fields import FieldInfo
 from pydantic_core import PydanticUndefined
 
+from app.config_schema import discriminators_in, models_in
 from app.experiment import FAMILY_CONFIGS, experiment_model
 
 INTRO = ("Generated from the schemas by `python -m app.docgen > docs/config.md`. Every level "
@@ -20,27 +21,6 @@ INTRO = ("Generated from the schemas by `python -m app.docgen > docs/config.md`.
          "`--set estimators.0.kind=ekf`); `slamlab dump-config [--family F]` prints the resolved default.")
 SWEEP_INTRO = ("The file given to `slamlab sweep FILE` (docs/sweeps.md): a base experiment plus a matrix. "
                "Keys below are the sweep file's own; the experiment keys of each run are those of its family above.")
-
-
-def _models_in(annotation: Any) -> list[type[BaseModel]]:
-    out: list[type[BaseModel]] = []
-    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        return [annotation]
-    for arg in typing.get_args(annotation):
-        out.extend(_models_in(arg))
-    return out
-
-
-def _discriminators(annotation: Any) -> list[str]:
-    """Discriminator keys of tagged unions nested in ``annotation`` (``Annotated[A | B, Field(discriminator=...)]``)."""
-    out: list[str] = []
-    if typing.get_origin(annotation) is typing.Annotated:
-        for meta in annotation.__metadata__:
-            if isinstance(meta, FieldInfo) and isinstance(meta.discriminator, str):
-                out.append(meta.discriminator)
-    for arg in typing.get_args(annotation):
-        out.extend(_discriminators(arg))
-    return out
 
 
 def _type_name(annotation: Any) -> str:
@@ -102,7 +82,7 @@ def _layout(model: type[BaseModel], prefix: str, seen: dict[type[BaseModel], str
     seen[model] = prefix
     order.append((prefix, model))
     nested = [(f"{prefix}.{name}" if prefix else name, sub)
-              for name, field in model.model_fields.items() for sub in _models_in(field.annotation)]
+              for name, field in model.model_fields.items() for sub in models_in(field.annotation)]
     for path, sub in nested:
         _layout(sub, path, seen, order)
 
@@ -114,10 +94,10 @@ def model_section(model: type[BaseModel], prefix: str, where: dict[type[BaseMode
         path = f"{prefix}.{name}" if prefix else name
         ann = field.annotation
         desc = (field.description or "").strip()
-        keys = ([field.discriminator] if isinstance(field.discriminator, str) else []) + _discriminators(ann)
+        keys = ([field.discriminator] if isinstance(field.discriminator, str) else []) + discriminators_in(ann)
         if keys and f"`{keys[0]}`" not in desc:
             desc += f" (discriminated by `{keys[0]}`)"
-        elsewhere = sorted({f"`{where[m]}`" for m in _models_in(ann) if where.get(m, path) != path})
+        elsewhere = sorted({f"`{where[m]}`" for m in models_in(ann) if where.get(m, path) != path})
         if elsewhere:
             desc += f" Keys: see section {', '.join(elsewhere)}."
         lines.append(f"| `{name}` | {_cell('`' + _type_name(ann) + '`')} | {_cell(_default(field, where))} "

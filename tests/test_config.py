@@ -98,7 +98,7 @@ def _reachable_config_models():
     """Every pydantic model reachable from the three experiment schemas and the sweep file schema (the walk of
     app.docgen: nested models in field annotations, through unions, lists and Optional)."""
     from app.experiment import FAMILY_CONFIGS, experiment_model
-    from app.docgen import _models_in
+    from app.config_schema import models_in
     from app.sweep.spec import SweepSpec
 
     seen = []
@@ -108,7 +108,7 @@ def _reachable_config_models():
             return
         seen.append(model)
         for field in model.model_fields.values():
-            for sub in _models_in(field.annotation):
+            for sub in models_in(field.annotation):
                 walk(sub)
 
     for family in FAMILY_CONFIGS:
