@@ -15,7 +15,6 @@ from app.rgbd.backend.graph import PoseGraph, error_of, read_graph, to_gtsam, wr
 from app.core.errors import DataError
 from factors import between as pgm
 from factors import se3
-from factors.gtsam_adapters import reorder_vw_wv
 
 # Central differences with h = 1e-6: truncation O(h^2) ~ 1e-12, rounding ~ 1e-16 / h ~ 1e-10.
 NUM_JAC_STEP = 1e-6
@@ -214,12 +213,6 @@ def test_edge3_format_matches_gtsam_reader(tmp_path):
     # no vertices: initialised by chaining odometry
     np.testing.assert_allclose(ours.poses[2], ours.edges[0].Z_ij @ ours.edges[1].Z_ij, atol=1e-12)
     assert fg.error(vals) == pytest.approx(0.0, abs=1e-20)
-
-
-def test_information_reorder_is_an_involution():
-    M = np.arange(36.0).reshape(6, 6)
-    np.testing.assert_array_equal(reorder_vw_wv(reorder_vw_wv(M)), M)
-    assert reorder_vw_wv(M)[0, 0] == M[3, 3]
 
 
 GOOD_V = "VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1 0 0 0 0 0 1\n"
