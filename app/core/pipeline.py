@@ -44,9 +44,11 @@ class Pipeline(ABC):
         self.plot(data, results, metrics)
         self.write_trajectories(data, results)
         metrics["wall_time_s"] = time.perf_counter() - t0
-        self.run_folder.write_metrics(metrics)
-        render_run_report(self.run_folder.path, _reload(self.run_folder.path))
+        # the report from the document metrics.json will hold; metrics.json itself is written last, so a
+        # folder that has it is complete
+        render_run_report(self.run_folder.path, self.run_folder.metrics_document(metrics))
         self.log.info("run finished in %.2f s", metrics["wall_time_s"])
+        self.run_folder.write_metrics(metrics)
         return metrics
 
     @abstractmethod
@@ -88,9 +90,3 @@ def require_paths(data_root: Path, paths: dict[str, str | Path | None]) -> None:
         path = Path(data_root) / rel
         if not path.exists():
             raise DataError(path, "not found")
-
-
-def _reload(path: Path) -> dict[str, Any]:
-    import json
-
-    return json.loads((path / "metrics.json").read_text())

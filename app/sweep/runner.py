@@ -5,7 +5,10 @@ Output folder::
     <out>/index.json, index.csv    one row per run: id, labels, overrides, status, error, runtime, path
     <out>/sweep.json               the sweep's name, file and settings (read by the sweep report)
     <out>/runs/<id>/               finished run folders (renamed into place only when complete)
-    <out>/runs/.tmp-<id>-<pid>/    a run in progress (never counted as finished)
+    <out>/runs/.tmp-<id>-<pid>/    a run in progress (never counted as finished); the run writes it via
+                                   its own staging folder beside it (``.tmp-<id>-<pid>.incomplete-*``,
+                                   ``.failed-*`` when it raised: app.core.run_folder), whose log.txt goes
+                                   into the run's log before it is removed
     <out>/logs/<id>.log            per-run log: every attempt's output and traceback
 
 A run is finished iff ``runs/<id>/metrics.json`` exists; re-running the same command skips those
@@ -29,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from app.core.errors import SlamlabError
+from app.core.run_folder import unfinished_beside
 from app.core.progress import progress
 from app.sweep.executor import Executor, make_executor, supervise
 from app.sweep.spec import RunSpec, Sweep, expand
@@ -77,9 +81,9 @@ def execute_run(task: dict[str, Any], cancel: threading.Event | None = None) -> 
                 # another attempt got there first; keep the first complete folder
             outcome["path"] = str(final)
         else:
-            _append_run_log(log_file, tmp["dir"] / "log.txt", outcome)
+            _append_run_log(log_file, [tmp["dir"], *unfinished_beside(tmp["dir"])], outcome)
     finally:
-        for leftover in (tmp["dir"], tmp["config"], tmp["outcome"]):
+        for leftover in (tmp["dir"], tmp["config"], tmp["outcome"], *unfinished_beside(tmp["dir"])):
             if leftover.is_dir():
                 shutil.rmtree(leftover)
             else:
@@ -87,11 +91,14 @@ def execute_run(task: dict[str, Any], cancel: threading.Event | None = None) -> 
     return outcome
 
 
-def _append_run_log(log_file: Path, run_log: Path, outcome: dict[str, Any]) -> None:
+def _append_run_log(log_file: Path, run_dirs: list[Path], outcome: dict[str, Any]) -> None:
+    """The log.txt of each folder the failed attempt left (failed, killed), then its outcome."""
     with open(log_file, "a") as f:
-        if run_log.is_file():
-            f.write("-- run folder log.txt:\n")
-            f.write(run_log.read_text())
+        for run_dir in run_dirs:
+            run_log = run_dir / "log.txt"
+            if run_log.is_file():
+                f.write(f"-- run folder log.txt ({run_dir.name}):\n")
+                f.write(run_log.read_text())
         f.write(f"== {outcome['status']}: {outcome['error']}\n")
 
 
