@@ -241,26 +241,49 @@ def write_tum(path: Path, stamps_s: np.ndarray, T_w_b: np.ndarray, header: str =
     Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
-class RunFolder:
-    """The folder of one run: log, plots, trajectories, metrics and reports."""
+class _WarningList(logging.Handler):
+    """Keeps the message of every WARNING-or-worse record of a run's log (for metrics.json and the console)."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self) -> None:
+        super().__init__(level=logging.WARNING)
+        self.messages: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(" ".join(record.getMessage().split()))
+
+
+class RunFolder:
+    """The folder of one run: log, plots, trajectories, metrics and reports.
+
+    ``provenance``: how the run was made (command line, versions; see :func:`app.runner.provenance`),
+    written into metrics.json under ``provenance``; the log's warnings go there under ``warnings``."""
+
+    def __init__(self, path: Path, provenance: dict[str, Any] | None = None) -> None:
         self.path = Path(path)
         self.plots_dir = self.path / "plots"
         self.trajectories_dir = self.path / "trajectories"
         self.plots_dir.mkdir(parents=True, exist_ok=True)
         self.trajectories_dir.mkdir(parents=True, exist_ok=True)
         self.plots: list[dict[str, str]] = []
+        self.provenance = provenance
         self.log = logging.getLogger(f"slamlab.run.{id(self)}")
         self.log.setLevel(logging.INFO)
         self.log.propagate = False
         self._handler = logging.FileHandler(self.path / "log.txt")
         self._handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
         self.log.addHandler(self._handler)
+        self._warnings = _WarningList()
+        self.log.addHandler(self._warnings)
+
+    @property
+    def warnings(self) -> list[str]:
+        """The messages of the run log's warnings (and errors) so far, one line each."""
+        return list(self._warnings.messages)
 
     def close(self) -> None:
-        self.log.removeHandler(self._handler)
-        self._handler.close()
+        for handler in (self._handler, self._warnings):
+            self.log.removeHandler(handler)
+            handler.close()
 
     def write_config(self, text: str) -> None:
         (self.path / "config.yaml").write_text(text)
@@ -285,8 +308,12 @@ class RunFolder:
         return path
 
     def metrics_document(self, metrics: dict[str, Any]) -> dict[str, Any]:
-        """What :meth:`write_metrics` writes: ``metrics`` with the plots, as JSON values (NaN -> null)."""
-        return json.loads(json.dumps(to_jsonable({**metrics, "plots": self.plots}), allow_nan=False))
+        """What :meth:`write_metrics` writes: ``metrics`` with the plots, the log's warnings and the
+        provenance, as JSON values (NaN -> null)."""
+        doc = {**metrics, "plots": self.plots, "warnings": self.warnings}
+        if self.provenance is not None:
+            doc["provenance"] = self.provenance
+        return json.loads(json.dumps(to_jsonable(doc), allow_nan=False))
 
     def write_metrics(self, metrics: dict[str, Any]) -> Path:
         """Write ``metrics.json``: the last file of a run (a folder with it is complete), so the
