@@ -1,10 +1,14 @@
 """Run lifecycle: what is checked before a run folder exists, and that a failed run never blocks its retry."""
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
+import re
 import subprocess
+import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -16,7 +20,8 @@ from app.core.report import load_metrics
 from app.core.run_folder import (INCOMPLETE_MARKER, RunFolder, check_finished, place_run, plan_run_folder,
                                  run_status, unfinished_beside)
 from app.planar.pipeline import PlanarPipeline
-from app.runner import run_experiment
+from app import runner
+from app.runner import run_experiment, summary_lines
 
 # a small simulator run: every estimator, 2 Monte Carlo runs, no video
 SMALL_SIM = ["monte_carlo.runs=2", "dataset.num_steps=20", "output.video=false"]
@@ -209,3 +214,66 @@ def test_sweep_logs_and_removes_a_failed_runs_folder(tmp_path, sim_config):
     assert _entries(tmp_path / "out" / "runs") == []
     log = (tmp_path / "out" / "logs" / f"{row['id']}.log").read_text()
     assert f"-- run folder log.txt (.tmp-{row['id']}-" in log and ".failed-" in log and "run failed" in log
+
+
+# --- provenance and the end-of-run summary -------------------------------------------------------------------
+
+def test_metrics_record_provenance(tmp_path, sim_config, repo_root):
+    import numpy
+    import scipy
+
+    command = ["slamlab", "run", str(sim_config), "--set", "dataset.num_steps=20"]
+    res = run_experiment(sim_config, SMALL_SIM, tmp_path, tmp_path / "run", command_line=command)
+    prov = json.loads((res.path / "metrics.json").read_text())["provenance"]
+    assert prov["command_line"] == f"slamlab run {sim_config} --set dataset.num_steps=20"
+    assert prov["packages"]["numpy"] == numpy.__version__ and prov["packages"]["scipy"] == scipy.__version__
+    assert set(prov["packages"]) == {"numpy", "scipy", "gtsam", "evo", "open3d", "numba"}
+    assert all(isinstance(v, str) for v in prov["packages"].values())  # every one is installed here
+    assert prov["python"] == ".".join(map(str, sys.version_info[:3]))
+    assert prov["slamlab_version"] == importlib.metadata.version("slamlab")
+    assert prov["cpu_count"] == os.cpu_count()
+    if (repo_root / ".git").exists():
+        assert re.fullmatch(r"[0-9a-f]{40}", prov["git_commit"]) and isinstance(prov["git_dirty"], bool)
+
+
+def test_provenance_outside_a_checkout_or_without_git(tmp_path, monkeypatch):
+    monkeypatch.setattr(runner, "SOURCE_DIR", tmp_path)  # not a git checkout
+    assert runner.provenance(["x"])["git_commit"] is None
+    monkeypatch.setenv("PATH", str(tmp_path))  # no git executable at all
+    prov = runner.provenance(["x"])
+    assert prov["git_commit"] is None and prov["git_dirty"] is None
+
+
+def test_run_warnings_reach_metrics_and_the_summary(tmp_path, sim_config, monkeypatch):
+    """A warning of the run log and a Python warning raised during the run are in RunResult.warnings,
+    metrics.json and the console summary, not only in log.txt."""
+    evaluate = PlanarPipeline.evaluate
+
+    def warning_evaluate(self, data, results):
+        self.log.warning("landmark 7 seen once: no map estimate")
+        warnings.warn("ill-conditioned marginals", RuntimeWarning, stacklevel=1)
+        return evaluate(self, data, results)
+
+    monkeypatch.setattr(PlanarPipeline, "evaluate", warning_evaluate)
+    res = run_experiment(sim_config, SMALL_SIM, tmp_path, tmp_path / "run")
+    assert res.warnings[0] == "landmark 7 seen once: no map estimate"
+    assert res.warnings[1].endswith("RuntimeWarning: ill-conditioned marginals") and len(res.warnings) == 2
+    assert json.loads((res.path / "metrics.json").read_text())["warnings"] == res.warnings
+    lines = res.summary_lines
+    assert lines[-4:] == ["warnings (2, also in log.txt):", f"  {res.warnings[0]}", f"  {res.warnings[1]}",
+                          f"report: {res.path / 'report.html'}"]
+    assert "ill-conditioned marginals" in (res.path / "log.txt").read_text()
+
+
+def test_summary_table_columns_and_values():
+    metrics = {"dataset": {"monte_carlo_runs": 1}, "estimators": {
+        "ekf": {"ate_rmse_m": 0.123456, "nees_mean": 3.2, "step_ms": {"median": 0.52}},
+        "gtsam_isam2": {"ate_rmse_m": None, "nees_mean": float("nan"), "step_ms": {"median": 1.5}}}}
+    lines = summary_lines(metrics, [])
+    assert lines[0].split() == ["estimator", "ATE", "[m]", "NEES", "ms/frame"]  # no RPE: no estimator has one
+    assert lines[1].split() == ["ekf", "0.1235", "3.2", "0.52"]
+    assert lines[2].split() == ["gtsam_isam2", "–", "–", "1.5"]
+    assert len(lines) == 3
+    assert len({len(line) for line in lines}) == 1  # aligned columns
+    many = summary_lines({"dataset": {"monte_carlo_runs": 4}, "estimators": {}}, [f"w{i}" for i in range(25)])
+    assert many[1] == "(means over 4 Monte Carlo runs)" and many[-1] == "  ... and 5 more"
