@@ -101,7 +101,7 @@ _INSPECT_JS = """
       uncaptioned: [...document.querySelectorAll('figure')].filter(f => !(f.querySelector('figcaption')?.textContent.trim())).length,
       overflowX: document.documentElement.scrollWidth - window.innerWidth,
       firstH2: document.querySelector('h2')?.textContent,
-      firstIsTable: document.querySelector('h2 ~ table, h2 ~ figure')?.tagName,
+      firstIsTable: document.querySelector('h2 ~ .wrap table, h2 ~ figure')?.tagName,
       height: document.documentElement.scrollHeight,
       clientWidth: document.documentElement.clientWidth,
       innerWidth: window.innerWidth,

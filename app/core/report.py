@@ -1,49 +1,103 @@
-"""Reports from saved metrics: ``report.md`` and a self-contained ``report.html`` (images embedded).
+"""Reports from saved metrics: ``report.md`` and a self-contained ``report.html`` (images and videos embedded).
 
-Reports read only ``metrics.json`` and the files it lists, so ``slamlab report`` can compare saved
-runs without re-running anything.
+Reports read only ``metrics.json``, ``config.yaml`` and the files ``metrics.json`` lists, so ``slamlab report``
+can compare saved runs without re-running anything. Pages are built from the Jinja2 templates in
+``app/core/templates`` (HTML autoescaped).
+
+Every page starts with one headline table per dataset: the estimators side by side (filters, smoothers,
+odometry) in the columns that compare them, with units in the headers and the best value of each column
+marked. The headline table fits a 1280 px window; the detailed tables below it scroll inside their own box.
 """
 from __future__ import annotations
 
 import base64
-import html
 import json
+import math
+import os
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from app.core.errors import DataError
 
-# Columns shown first in the headline table when present; other scalar fields follow.
-PREFERRED_COLUMNS = (
-    "kind", "ate_rmse_m", "ate_rmse_aligned_m", "rpe_trans_rmse_m_per_s", "rpe_rot_rmse_deg_per_s",
-    "landmark_rmse_m", "nees_mean", "runtime_s", "step_ms.median", "step_ms.p95", "step_ms.max", "fps",
-    "finish_s", "iteration_ms.median",
+# --- headline columns -------------------------------------------------------------------------------
+LOWER, HIGHER, NEES = "lower", "higher", "nees"  # what "best" means in a column
+
+
+@dataclass(frozen=True)
+class HeadlineColumn:
+    key: str          # dotted key in the flattened estimator entry
+    label: str        # header text; "{unit}" is replaced by the estimators' step unit
+    best: str | None  # LOWER, HIGHER, NEES (closest to the expected value) or None (not compared)
+    scale: float = 1.0  # shown value = stored value * scale (fractions as percent)
+
+
+HEADLINE_COLUMNS = (
+    HeadlineColumn("ate_rmse_m", "ATE RMSE [m]", LOWER),
+    HeadlineColumn("ate_rmse_aligned_m", "ATE RMSE, SE(3)-aligned [m]", LOWER),
+    HeadlineColumn("rpe_trans_rmse_m_per_s", "RPE trans. [m/s]", LOWER),
+    HeadlineColumn("rpe_rot_rmse_deg_per_s", "RPE rot. [deg/s]", LOWER),
+    HeadlineColumn("landmark_rmse_m", "landmark RMSE [m]", LOWER),
+    HeadlineColumn("nees_mean", "NEES mean", NEES),
+    HeadlineColumn("nees_fraction_in_band", "NEES in χ² band [% of steps]", HIGHER, scale=100.0),
+    HeadlineColumn("step_ms.median", "step median [ms per {unit}]", LOWER),
+    HeadlineColumn("step_ms.p95", "step p95 [ms per {unit}]", LOWER),
+    HeadlineColumn("iteration_ms.median", "solver iteration median [ms]", LOWER),
+    HeadlineColumn("finish_s", "finish [s]", LOWER),
+    HeadlineColumn("runtime_s", "runtime [s]", LOWER),
 )
-HIDDEN_COLUMNS = frozenset({"final_pose", "final_landmarks", "per_run", "step_unit"})
+NAME_CHARS = 26       # estimator and run names longer than this are shortened in the headline (full text on hover)
+VALUE_CHARS = 60      # values in the other tables longer than this are shortened (full text on hover)
+METRIC_CHARS = 32     # the same in the all-metrics table (one column per estimator)
+DISTINCT_FIELDS = 4   # data fields named to tell apart two datasets of the same name
+LANDMARK_ROWS = 60    # landmark table: the first ids only (the trajectories folder has everything)
+HIDDEN_KEYS = frozenset({"final_pose", "final_landmarks", "per_run", "step_unit"})
+RUN_KEYS_SHOWN_ELSEWHERE = frozenset({"experiment", "family", "dataset", "estimators", "notes", "plots"})
+VIDEO_EMBED_MAX_BYTES = 64 * 2 ** 20  # larger videos are linked (relative path) instead of embedded
+# estimator type by substrings of its kind, first match wins (the families' kinds: ekf, ekf_vislam,
+# ekf_dead_reckoning, gtsam_batch, gtsam_isam2_preint, pose_graph_gn, direct_vo, open3d_rgbd_odometry, ...)
+TYPE_RULES = (("odometry", ("dead_reckoning", "odometry", "_vo")),
+              ("filter", ("ekf", "filter", "msckf")),
+              ("smoother", ("gtsam", "isam2", "batch", "fixed_lag", "pose_graph", "smoother")))
+BEST_NOTE = ("bold: best in its column (lowest error and time, highest share in the χ² band, NEES closest to its "
+             "expected value = the pose dimension, by ratio)")
 
-_CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1100px;margin:2em auto;
-padding:0 1em;color:#222;line-height:1.45}
-h1{font-size:1.6em;border-bottom:2px solid #444}h2{margin-top:1.6em;border-bottom:1px solid #ccc}
-table{border-collapse:collapse;margin:0.6em 0;font-size:0.9em;overflow-x:auto;display:block}
-th,td{border:1px solid #ccc;padding:3px 8px;text-align:right;white-space:nowrap}
-th{background:#f0f0f0}td:first-child,th:first-child{text-align:left}
-figure{margin:1em 0}figure img{max-width:100%;border:1px solid #ddd}
-figcaption{font-size:0.9em;color:#555}code{background:#f4f4f4;padding:0 3px}
-"""
+
+def estimator_type(kind: str) -> str:
+    """'filter', 'smoother', 'odometry' or 'other', from an estimator's kind."""
+    k = kind.lower()
+    for name, needles in TYPE_RULES:
+        if any(n in k for n in needles):
+            return name
+    return "other"
 
 
-def _flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        key = f"{prefix}{k}"
-        if key in HIDDEN_COLUMNS:
-            continue
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{key}."))
-        elif v is None or isinstance(v, (int, float, str, bool)):
-            out[key] = v
-    return out
+# --- table model --------------------------------------------------------------------------------------
+@dataclass
+class Cell:
+    text: str
+    title: str | None = None   # full text on hover
+    css: str = ""
+    sub: tuple[str, ...] = ()  # smaller lines under the text (header units, expected values)
+    full: str | None = None    # the text before shortening
+
+    @property
+    def md(self) -> str:
+        """Markdown text: the full text (Markdown has no hover), ``|`` escaped, best values bold."""
+        t = " ".join([self.full or self.text, *self.sub]).replace("|", "\\|").replace("\n", " ")
+        return f"**{t}**" if "best" in self.css.split() else t
+
+
+@dataclass
+class Table:
+    header: list[Cell]
+    rows: list[list[Cell]]
+    caption: str = ""
+    fit: bool = False  # True: must fit the page width (headline); False: scrolls inside its own box
+    css: str = ""
+    id: str = ""
 
 
 def fmt(v: Any) -> str:
@@ -54,6 +108,8 @@ def fmt(v: Any) -> str:
     if isinstance(v, int):
         return str(v)
     if isinstance(v, float):
+        if not math.isfinite(v):
+            return str(v)
         if v == 0:
             return "0"
         if abs(v) >= 1e4 or abs(v) < 1e-3:
@@ -62,55 +118,339 @@ def fmt(v: Any) -> str:
     return str(v)
 
 
-def estimator_table(estimators: dict[str, dict[str, Any]], max_columns: int = 14) -> tuple[list[str], list[list[str]]]:
-    flat = {name: _flatten(entry) for name, entry in estimators.items()}
-    present: list[str] = []
-    for col in PREFERRED_COLUMNS:
-        if any(col in f for f in flat.values()):
-            present.append(col)
-    for f in flat.values():
-        for col in f:
-            if col not in present and isinstance(f[col], (int, float)) and not isinstance(f[col], bool):
-                present.append(col)
-    present = present[:max_columns]
-    rows = [[name] + [fmt(f.get(c)) for c in present] for name, f in flat.items()]
-    return ["estimator"] + present, rows
+def shorten(text: str, limit: int = VALUE_CHARS) -> Cell:
+    """A text cell, shortened to ``limit`` characters with the full text on hover; paths keep their end."""
+    if len(text) <= limit:
+        return Cell(text, css="text")
+    if "/" in text and " " not in text:
+        return Cell("…" + text[-(limit - 1):], title=text, css="text", full=text)
+    return Cell(text[:limit - 1] + "…", title=text, css="text", full=text)
 
 
-def _md_table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
+def value_cell(v: Any, limit: int = VALUE_CHARS) -> Cell:
+    if isinstance(v, (list, dict)):
+        return shorten(json.dumps(v), limit)
+    if isinstance(v, str):
+        return shorten(v, limit)
+    return Cell(fmt(v), css="num")
 
 
-def _html_table(header: list[str], rows: list[list[str]]) -> str:
-    h = "".join(f"<th>{html.escape(c)}</th>" for c in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+def _header(*labels: str) -> list[Cell]:
+    return [Cell(s, css="text" if i == 0 else "") for i, s in enumerate(labels)]
 
 
-def _final_pose_rows(estimators: dict[str, dict[str, Any]]) -> list[list[str]]:
-    rows = []
-    for name, e in estimators.items():
-        pose = e.get("final_pose")
+def _flatten(d: dict[str, Any], prefix: str = "", hidden: frozenset[str] = HIDDEN_KEYS) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        key = f"{prefix}{k}"
+        if key in hidden:
+            continue
+        if isinstance(v, dict) and v:
+            out.update(_flatten(v, f"{key}.", hidden))
+        else:
+            out[key] = v
+    return out
+
+
+def _number(v: Any) -> float | None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return None
+    return float(v)
+
+
+def _headline_number(v: float) -> str:
+    """Four significant digits, no exponent between 1e-4 and 1e5 (narrow columns)."""
+    if v == 0:
+        return "0"
+    if abs(v) >= 1e5 or abs(v) < 1e-4:
+        return f"{v:.2e}"
+    if abs(v) >= 1000:
+        return f"{v:.0f}"
+    return f"{v:.4g}"
+
+
+# --- NEES expectations -------------------------------------------------------------------------------
+NEES_BAND_MATCH_REL = 1e-9  # a band recomputed for the right dof equals the stored one to rounding
+NEES_MAX_DOF = 30
+
+
+def nees_expectation(entry: dict[str, Any], dataset: dict[str, Any]) -> tuple[int | None, list[float] | None]:
+    """(expected NEES = dof, 95 % chi-square band) of an estimator, from metrics.json.
+
+    ``nees_dof`` when the family writes it; otherwise the dof whose chi-square band over
+    ``dataset.monte_carlo_runs`` runs equals the stored ``nees_band_95`` (the band is
+    ``chi2.ppf(.., runs * dof) / runs``, which fixes dof). None where metrics.json holds neither.
+    """
+    band = entry.get("nees_band_95")
+    band = [float(b) for b in band] if isinstance(band, list) and len(band) == 2 else None
+    dof = entry.get("nees_dof")
+    if isinstance(dof, int) and not isinstance(dof, bool):
+        return dof, band
+    runs = dataset.get("monte_carlo_runs")
+    if band is None or not isinstance(runs, int) or runs < 1:
+        return None, band
+    from app.core.consistency import nees_band
+
+    for d in range(1, NEES_MAX_DOF + 1):
+        lo, hi = nees_band(d, runs)
+        if math.isclose(lo, band[0], rel_tol=NEES_BAND_MATCH_REL) and math.isclose(hi, band[1], rel_tol=NEES_BAND_MATCH_REL):
+            return d, band
+    return None, band
+
+
+# --- headline table -----------------------------------------------------------------------------------
+@dataclass
+class HeadlineRow:
+    run: str | None          # run label (comparisons) or None (one run)
+    run_title: str | None
+    name: str
+    entry: dict[str, Any]
+    dataset: dict[str, Any]  # metrics["dataset"] of the row's run (NEES expectations)
+    run_column: bool = True  # False: the headline leaves out the run column (a section of one run)
+
+
+def _best_indices(values: list[float | None], rule: str, expected: list[int | None]) -> set[int]:
+    scored = []
+    for i, v in enumerate(values):
+        if v is None:
+            continue
+        if rule == LOWER:
+            scored.append((v, i))
+        elif rule == HIGHER:
+            scored.append((-v, i))
+        elif rule == NEES and expected[i] and v > 0:
+            scored.append((abs(math.log(v / expected[i])), i))
+    if len(scored) < 2:
+        return set()
+    best = min(s for s, _ in scored)
+    return {i for s, i in scored if s == best}
+
+
+def headline_table(rows: list[HeadlineRow], label: str) -> Table:
+    """Estimators side by side in the comparable columns that have a value, best of each column marked."""
+    flat = [_flatten(r.entry) for r in rows]
+    expectations = [nees_expectation(r.entry, r.dataset) for r in rows]
+    units = sorted({str(r.entry.get("step_unit", "frame")) for r in rows})
+    columns = [c for c in HEADLINE_COLUMNS if any(_number(f.get(c.key)) is not None for f in flat)]
+    with_run = any(r.run is not None and r.run_column for r in rows)
+    header = ([Cell("run", css="text")] if with_run else []) + [Cell("estimator", css="text"), Cell("type", css="text")]
+    body = []
+    for r, f in zip(rows, flat):
+        cells = []
+        if with_run:
+            run = shorten(r.run or "", NAME_CHARS)
+            run.title = r.run_title or run.title
+            cells.append(run)
+        cells.append(shorten(r.name, NAME_CHARS))
+        kind = str(r.entry.get("kind", r.name))
+        cells.append(Cell(estimator_type(kind), title=f"kind: {kind}", css="text"))
+        body.append(cells)
+    for c in columns:
+        values = [_number(f.get(c.key)) for f in flat]
+        dofs = [e[0] for e in expectations]
+        # step times per frame and per step are not compared with each other
+        comparable = c.best is not None and not (c.key.startswith("step_ms") and len(units) > 1)
+        best = _best_indices(values, c.best, dofs) if comparable else set()
+        sub: list[str] = []
+        if c.best == NEES:
+            shown = {(d, tuple(b) if b else None) for (d, b), v in zip(expectations, values) if v is not None}
+            if len({d for d, _ in shown}) == 1 and next(iter(shown))[0] is not None:
+                sub.append(f"expected {next(iter(shown))[0]} (dof)")
+            if len(shown) == 1 and next(iter(shown))[1] is not None:
+                lo, hi = next(iter(shown))[1]
+                sub.append(f"95 % band {lo:.3g}–{hi:.3g}")
+        header.append(Cell(c.label.replace("{unit}", "/".join(units)), sub=tuple(sub)))
+        for i, (v, cells) in enumerate(zip(values, body)):
+            if v is None:
+                cells.append(Cell("–", css="num"))
+                continue
+            title = None
+            if c.best == NEES:
+                d, b = expectations[i]
+                title = f"expected {d if d is not None else '?'}" + (
+                    f", 95 % band [{fmt(b[0])}, {fmt(b[1])}]" if b else "")
+            cells.append(Cell(_headline_number(v * c.scale), title=title,
+                              css="num best" if i in best else "num"))
+    caption = f"{label}: {BEST_NOTE}; – : not measured."
+    return Table(header, body, caption=caption, fit=True, css="headline")
+
+
+# --- other tables -------------------------------------------------------------------------------------
+def all_metrics_table(rows: list[HeadlineRow]) -> Table:
+    """Every metric (rows) of every estimator (columns); the table scrolls inside its box."""
+    flat = [_flatten(r.entry) for r in rows]
+    keys: list[str] = []
+    for f in flat:
+        keys += [k for k in f if k not in keys]
+    names = [f"{r.run} / {r.name}" if r.run else r.name for r in rows]
+    header = [Cell("metric", css="text")] + [shorten(n, NAME_CHARS) for n in names]
+    body = [[Cell(k, css="text")] + [value_cell(f.get(k), METRIC_CHARS) if k in f else Cell("", css="num")
+                                      for f in flat] for k in keys]
+    return Table(header, body)
+
+
+def field_table(d: dict[str, Any]) -> Table | None:
+    flat = _flatten(d, hidden=frozenset())
+    if not flat:
+        return None
+    return Table(_header("field", "value"), [[Cell(k, css="text"), value_cell(v)] for k, v in flat.items()])
+
+
+def final_pose_table(rows: list[HeadlineRow]) -> Table | None:
+    body = []
+    for r in rows:
+        pose = r.entry.get("final_pose")
         if pose is not None:
-            rows.append([name, " ".join(f"{float(v):.4f}" for v in pose)])
-    return rows
+            name = f"{r.run} / {r.name}" if r.run else r.name
+            body.append([Cell(name, css="text"), Cell(" ".join(f"{float(v):.4f}" for v in pose), css="text")])
+    return Table(_header("estimator", "final pose"), body) if body else None
 
 
-def _landmark_rows(estimators: dict[str, dict[str, Any]], limit: int = 60) -> tuple[list[str], list[list[str]]]:
-    names = [n for n, e in estimators.items() if e.get("final_landmarks")]
-    if not names:
-        return [], []
-    ids = sorted({int(i) for n in names for i in estimators[n]["final_landmarks"]})[:limit]
-    rows = []
-    for i in ids:
-        row = [str(i)]
-        for n in names:
-            lm = estimators[n]["final_landmarks"].get(str(i))
-            row.append("–" if lm is None else ", ".join(f"{float(v):.3f}" for v in lm))
-        rows.append(row)
-    return ["landmark"] + names, rows
+def landmark_table(rows: list[HeadlineRow], limit: int = LANDMARK_ROWS) -> Table | None:
+    """Final landmark estimates by id; only rows of ONE dataset (the same ids mean the same landmarks)."""
+    with_lm = [r for r in rows if r.entry.get("final_landmarks")]
+    if not with_lm:
+        return None
+    ids = sorted({int(i) for r in with_lm for i in r.entry["final_landmarks"]})
+    body = []
+    for i in ids[:limit]:
+        row = [Cell(str(i), css="text")]
+        for r in with_lm:
+            lm = r.entry["final_landmarks"].get(str(i))
+            row.append(Cell("–" if lm is None else ", ".join(f"{float(v):.3f}" for v in lm), css="num"))
+        body.append(row)
+    names = [f"{r.run} / {r.name}" if r.run else r.name for r in with_lm]
+    caption = f"first {limit} of {len(ids)} landmarks" if len(ids) > limit else ""
+    return Table([Cell("landmark", css="text")] + [shorten(n, NAME_CHARS) for n in names], body, caption=caption)
+
+
+# --- media --------------------------------------------------------------------------------------------
+@dataclass
+class Media:
+    kind: str     # "image", "video" or "link"
+    src: str      # data URI or relative link
+    file: str
+    caption: str
+    note: str = ""
+
+
+def _data_uri(path: Path, mime: str) -> str:
+    return f"data:{mime};base64," + base64.b64encode(path.read_bytes()).decode("ascii")
+
+
+def media_entry(base: Path, plot: dict[str, str], link_base: Path | None = None) -> Media:
+    """A plots entry of metrics.json as an embedded image, an embedded video or a link.
+
+    Videos (``.mp4``) are embedded as data URIs up to VIDEO_EMBED_MAX_BYTES so the page stays one file that
+    can be moved or mailed on its own; a larger video is linked relative to the page's folder
+    (``link_base``, default ``base``) and the caption says so.
+    """
+    path = base / plot["file"]
+    caption = plot["caption"]
+    suffix = path.suffix.lower()
+    if suffix in (".png", ".mp4") and not path.is_file():
+        raise DataError(path, "plot listed in metrics.json is missing")
+    rel = _relative(path, link_base or base)
+    if suffix == ".png":
+        return Media("image", _data_uri(path, "image/png"), plot["file"], caption)
+    if suffix == ".mp4":
+        size = path.stat().st_size
+        if size <= VIDEO_EMBED_MAX_BYTES:
+            return Media("video", _data_uri(path, "video/mp4"), plot["file"], caption)
+        return Media("video", rel, plot["file"], caption,
+                     note=f"{size / 2 ** 20:.0f} MB video linked, not embedded: keep it beside the report")
+    return Media("link", rel, plot["file"], caption)
+
+
+def _relative(path: Path, start: Path) -> str:
+    return Path(os.path.relpath(path.resolve(), start.resolve())).as_posix()
+
+
+# --- pages --------------------------------------------------------------------------------------------
+def _env() -> Any:
+    import jinja2
+
+    return jinja2.Environment(
+        loader=jinja2.PackageLoader("app.core", "templates"),
+        autoescape=jinja2.select_autoescape(enabled_extensions=("html.j2",), default=False),
+        undefined=jinja2.StrictUndefined, trim_blocks=True, lstrip_blocks=True)
+
+
+def render_template(name: str, **context: Any) -> str:
+    return _env().get_template(name).render(**context)
+
+
+@dataclass
+class Section:
+    """One dataset of a report: its headline and detail tables."""
+    label: str
+    rows: list[HeadlineRow]
+    headline: Table = field(init=False)
+    all_metrics: Table = field(init=False)
+    dataset: Table | None = None
+    final_poses: Table | None = field(init=False)
+    landmarks: Table | None = field(init=False)
+    media: list[Media] = field(default_factory=list)
+    note: str = ""  # which runs the section holds; what tells it apart from a section of the same name
+
+    def __post_init__(self) -> None:
+        self.headline = headline_table(self.rows, self.label)
+        self.all_metrics = all_metrics_table(self.rows)
+        self.final_poses = final_pose_table(self.rows)
+        self.landmarks = landmark_table(self.rows)
+
+
+def read_config(run_dir: Path) -> dict[str, Any] | None:
+    """The run's resolved ``config.yaml`` as a dict, None if the folder has none."""
+    path = Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        return None
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise DataError(path, f"invalid YAML: {exc}") from None
+    return raw if isinstance(raw, dict) else None
+
+
+def dataset_label(metrics: dict[str, Any], config: dict[str, Any] | None) -> str:
+    """A short human name of the data a run used: name or kind, and the simulator seed(s)."""
+    ds = metrics.get("dataset", {}) or {}
+    name = str(ds.get("name") or ds.get("kind") or metrics.get("experiment", "?"))
+    cfg_kind = ((config or {}).get("dataset") or {}).get("kind")
+    parts = [f"{cfg_kind}: {name}" if cfg_kind and cfg_kind not in name else name]
+    seeds = ds.get("seeds")
+    if isinstance(seeds, list) and len(seeds) > 1:
+        parts.append(f"seeds {seeds[0]}–{seeds[-1]} ({len(seeds)} runs)")
+    elif ds.get("seed") is not None:
+        parts.append(f"seed {ds['seed']}")
+    return ", ".join(parts)
+
+
+# metrics.json dataset fields that describe the run rather than the data (left out of the data identity)
+NOT_DATA_KEYS = frozenset({"reference_estimator"})  # planar: the smoother the others are compared with
+NOT_DATA_SUBTREES = frozenset({"timing"})            # rgbd render timings
+
+
+def data_identity(metrics: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+    """What metrics.json says about the data a run used, as flat dotted keys: runs with equal identities saw
+    the same data (same landmark ids = same landmarks). The family's own ``dataset`` record (source files,
+    simulator settings and seeds, sizes, counts) without timings, run-local paths (a render cache inside the
+    run folder) and NOT_DATA_KEYS."""
+    inside = str(Path(run_dir).resolve())
+    out = {}
+    for k, v in _flatten(metrics.get("dataset", {}) or {}, hidden=frozenset()).items():
+        parts = k.split(".")
+        if k in NOT_DATA_KEYS or NOT_DATA_SUBTREES & set(parts[:-1]):
+            continue
+        if isinstance(v, str) and v.startswith(inside):
+            continue
+        out[k] = v
+    out["family"] = metrics.get("family")
+    return out
+
+
+def dataset_key(metrics: dict[str, Any], run_dir: Path) -> str:
+    return json.dumps(data_identity(metrics, run_dir), sort_keys=True, default=str)
 
 
 def load_metrics(run_dir: Path) -> dict[str, Any]:
@@ -123,106 +463,182 @@ def load_metrics(run_dir: Path) -> dict[str, Any]:
         raise DataError(path, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
 
 
+def _lead(metrics: dict[str, Any], label: str) -> str:
+    ests = metrics.get("estimators", {})
+    return (f"Experiment {metrics.get('experiment', '?')} (family {metrics.get('family', '?')}) on {label}: "
+            f"{len(ests)} estimators ({', '.join(ests)}).")
+
+
 def render_run_report(run_dir: Path, metrics: dict[str, Any]) -> tuple[Path, Path]:
     """Write ``report.md`` and ``report.html`` for one run folder."""
     run_dir = Path(run_dir)
-    title = f"slamlab report — {metrics.get('experiment', '?')}"
-    ests = metrics.get("estimators", {})
-    header, rows = estimator_table(ests)
-    dataset_rows = [[k, fmt(v) if not isinstance(v, (list, dict)) else json.dumps(v)[:120]]
-                    for k, v in metrics.get("dataset", {}).items()]
-    pose_rows = _final_pose_rows(ests)
-    lm_header, lm_rows = _landmark_rows(ests)
-    notes = metrics.get("notes", [])
-    plots = metrics.get("plots", [])
-
-    md = [f"# {title}", "", "## Estimators", "", _md_table(header, rows), ""]
-    if notes:
-        md += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
-    md += ["## Dataset", "", _md_table(["field", "value"], dataset_rows), ""]
-    if pose_rows:
-        md += ["## Final poses", "", _md_table(["estimator", "final pose"], pose_rows), ""]
-    if lm_rows:
-        md += ["## Final landmark estimates", "", _md_table(lm_header, lm_rows), ""]
-    if plots:
-        md += ["## Plots", ""]
-        for p in plots:
-            if p.get("kind") == "link":
-                md += [f"- [{p['file']}]({p['file']}): {p['caption']}", ""]
-            else:
-                md += [f"![{p['caption']}]({p['file']})", "", f"*{p['caption']}*", ""]
-    md_path = run_dir / "report.md"
-    md_path.write_text("\n".join(md))
-
-    parts = [f"<h1>{html.escape(title)}</h1>", "<h2>Estimators</h2>", _html_table(header, rows)]
-    if notes:
-        parts += ["<h2>Notes</h2><ul>"] + [f"<li>{html.escape(n)}</li>" for n in notes] + ["</ul>"]
-    parts += ["<h2>Dataset</h2>", _html_table(["field", "value"], dataset_rows)]
-    if pose_rows:
-        parts += ["<h2>Final poses</h2>", _html_table(["estimator", "final pose"], pose_rows)]
-    if lm_rows:
-        parts += ["<h2>Final landmark estimates</h2>", _html_table(lm_header, lm_rows)]
-    if plots:
-        parts.append("<h2>Plots</h2>")
-        for p in plots:
-            parts.append(_html_figure(run_dir, p))
-    html_path = run_dir / "report.html"
-    html_path.write_text(_html_page(title, "\n".join(parts)))
+    config = read_config(run_dir)
+    label = dataset_label(metrics, config)
+    ds = metrics.get("dataset", {}) or {}
+    rows = [HeadlineRow(None, None, name, e, ds) for name, e in metrics.get("estimators", {}).items()]
+    section = Section(label, rows, dataset=field_table(ds))
+    run_facts = {k: v for k, v in metrics.items() if k not in RUN_KEYS_SHOWN_ELSEWHERE}
+    media = [media_entry(run_dir, p) for p in metrics.get("plots", [])]
+    context = dict(title=f"slamlab report — {metrics.get('experiment', '?')}", lead=_lead(metrics, label),
+                   sections=[section], notes=metrics.get("notes", []), media=media,
+                   run_table=field_table(run_facts), config_diff=None)
+    md_path, html_path = run_dir / "report.md", run_dir / "report.html"
+    md_path.write_text(render_template("run_report.md.j2", **context))
+    html_path.write_text(render_template("run_report.html.j2", **context))
     return md_path, html_path
 
 
-def _html_figure(base: Path, plot: dict[str, str]) -> str:
-    cap = html.escape(plot["caption"])
-    path = base / plot["file"]
-    if plot.get("kind") == "link" or path.suffix.lower() != ".png":
-        return f'<p><a href="{html.escape(plot["file"])}">{html.escape(plot["file"])}</a>: {cap}</p>'
-    if not path.is_file():
-        raise DataError(path, "plot listed in metrics.json is missing")
-    data = base64.b64encode(path.read_bytes()).decode("ascii")
-    return f'<figure><img alt="{cap}" src="data:image/png;base64,{data}"><figcaption>{cap}</figcaption></figure>'
+# --- comparison ---------------------------------------------------------------------------------------
+def flatten_config(cfg: Any, prefix: str = "") -> dict[str, Any]:
+    """Dotted keys of a config; lists of named dicts (estimators) keyed by name: ``estimators[ekf].kind``."""
+    out: dict[str, Any] = {}
+    if isinstance(cfg, dict) and cfg:
+        for k, v in cfg.items():
+            out.update(flatten_config(v, f"{prefix}.{k}" if prefix else str(k)))
+    elif (isinstance(cfg, list) and cfg and all(isinstance(x, dict) and "name" in x for x in cfg)
+          and len({x["name"] for x in cfg}) == len(cfg)):
+        for x in cfg:
+            rest = {k: v for k, v in x.items() if k != "name"}
+            out.update(flatten_config(rest, f"{prefix}[{x['name']}]") if rest else {f"{prefix}[{x['name']}]": "present"})
+    else:
+        out[prefix] = cfg
+    return out
 
 
-def _html_page(title: str, body: str) -> str:
-    return (f"<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
-            f"<meta name='viewport' content='width=device-width,initial-scale=1'>"
-            f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>{body}</body></html>")
+class _Absent:
+    """A key one config does not have (shown as "(absent)")."""
+
+    def __repr__(self) -> str:
+        return "(absent)"
 
 
-def render_comparison(run_dirs: list[Path], out_dir: Path) -> tuple[Path, Path]:
-    """Compare saved runs: one table row per (run, estimator), plus a bar chart per headline metric."""
+ABSENT = _Absent()
+
+
+def config_differences(configs: list[dict[str, Any] | None]) -> dict[str, list[Any]]:
+    """Dotted keys whose values differ between the configs, with each config's value (ABSENT where absent)."""
+    flat = [flatten_config(c) if c is not None else {} for c in configs]
+    keys: list[str] = []
+    for f in flat:
+        keys += [k for k in f if k not in keys]
+    diff = {}
+    for k in keys:
+        vals = [f.get(k, ABSENT) for f in flat]
+        canonical = {"(absent)" if v is ABSENT else json.dumps(v, sort_keys=True, default=str) for v in vals}
+        if len(canonical) > 1:
+            diff[k] = vals
+    return diff
+
+
+def _run_labels(run_dirs: list[Path]) -> list[str]:
+    """Folder names, with the parent prepended where two runs share a name."""
+    names = [d.name for d in run_dirs]
+    return [f"{d.parent.name}/{d.name}" if names.count(d.name) > 1 else d.name for d in run_dirs]
+
+
+def _section_labels(firsts: list[tuple[Path, dict[str, Any], dict[str, Any] | None]]) -> list[tuple[str, str]]:
+    """(label, note) of each section; sections whose labels coincide are numbered, and the note names the data
+    fields that tell them apart."""
+    labels = [dataset_label(m, c) for _, m, c in firsts]
+    identities = [data_identity(m, d) for d, m, _ in firsts]
+    out = []
+    for i, label in enumerate(labels):
+        twins = [j for j, other in enumerate(labels) if other == label]
+        if len(twins) == 1:
+            out.append((label, ""))
+            continue
+        keys = sorted({k for j in twins for k in identities[j]
+                       if any(identities[t].get(k) != identities[j].get(k) for t in twins)})
+        shown = ", ".join(f"{k} = {json.dumps(identities[i].get(k), default=str)}" for k in keys[:DISTINCT_FIELDS])
+        more = f" and {len(keys) - DISTINCT_FIELDS} more" if len(keys) > DISTINCT_FIELDS else ""
+        out.append((f"{label}, data {twins.index(i) + 1} of {len(twins)}",
+                    f"Not the same data as the other {label} section(s): {shown}{more}."))
+    return out
+
+
+def _comparison_charts(section_index: int, rows: list[HeadlineRow], out_dir: Path) -> list[dict[str, str]]:
     from matplotlib.figure import Figure
 
-    runs = [(Path(d), load_metrics(Path(d))) for d in run_dirs]
-    combined: dict[str, dict[str, Any]] = {}
-    for d, m in runs:
-        for name, e in m.get("estimators", {}).items():
-            combined[f"{d.name} / {name}"] = e
-    header, rows = estimator_table(combined)
-    plots_dir = out_dir / "plots"
-    plots_dir.mkdir(parents=True, exist_ok=True)
-    plots: list[dict[str, str]] = []
-    for metric, label in [("ate_rmse_m", "ATE RMSE [m]"), ("landmark_rmse_m", "landmark RMSE [m]"),
-                          ("runtime_s", "runtime [s]")]:
-        vals = [(k, e.get(metric)) for k, e in combined.items() if isinstance(e.get(metric), (int, float))]
+    plots = []
+    for metric, label, log in [("ate_rmse_m", "ATE RMSE [m]", False), ("landmark_rmse_m", "landmark RMSE [m]", False),
+                               ("runtime_s", "runtime [s], log scale", True)]:
+        vals = [(f"{r.run} / {r.name}", _number(r.entry.get(metric))) for r in rows]
+        vals = [(k, v) for k, v in vals if v is not None and (v > 0 or not log)]
         if not vals:
             continue
         fig = Figure(figsize=(8, 0.4 * len(vals) + 1.2))
         ax = fig.add_subplot()
         ax.barh([k for k, _ in vals], [v for _, v in vals], color="tab:blue")
+        if log:
+            ax.set_xscale("log")
         ax.set_xlabel(label)
+        ax.grid(axis="x", alpha=0.3)
         ax.invert_yaxis()
         fig.tight_layout()
-        path = plots_dir / f"compare_{metric}.png"
+        path = out_dir / "plots" / f"compare_{section_index}_{metric}.png"
+        path.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=110)
-        plots.append({"file": str(path.relative_to(out_dir)), "caption": f"{label} per run and estimator"})
+        plots.append({"file": path.relative_to(out_dir).as_posix(), "caption": f"{label} per run and estimator"})
+    return plots
+
+
+def render_comparison(run_dirs: list[Path], out_dir: Path) -> tuple[Path, Path]:
+    """Compare saved runs: per dataset, one headline row per (run, estimator); what differs in the configs."""
+    run_dirs = [Path(d) for d in run_dirs]
+    out_dir = Path(out_dir)
+    runs = [(d, load_metrics(d), read_config(d)) for d in run_dirs]
+    labels = _run_labels(run_dirs)
+    groups: dict[str, list[int]] = {}
+    for i, (d, m, _) in enumerate(runs):
+        groups.setdefault(dataset_key(m, d), []).append(i)
+    section_labels = _section_labels([runs[idx[0]] for idx in groups.values()])
+    sections: list[Section] = []
+    plots: list[dict[str, str]] = []
+    combined: dict[str, dict[str, Any]] = {}
+    for si, (idx, (label, distinct)) in enumerate(zip(groups.values(), section_labels)):
+        rows = []
+        for i in idx:
+            d, m, _ = runs[i]
+            for name, e in m.get("estimators", {}).items():
+                rows.append(HeadlineRow(labels[i], str(d), name, e, m.get("dataset", {}) or {},
+                                        run_column=len(idx) > 1))
+                combined[f"{labels[i]} / {name}"] = e
+        chart_plots = _comparison_charts(si + 1, rows, out_dir)
+        plots += chart_plots
+        # the dataset record of the section's first run (the others saw the same data)
+        sections.append(Section(label, rows, dataset=field_table(runs[idx[0]][1].get("dataset", {}) or {}),
+                                media=[media_entry(out_dir, p) for p in chart_plots],
+                                note=("Runs " if len(idx) > 1 else "Run ") + ", ".join(labels[i] for i in idx)
+                                + ". " + distinct))
+    diff = config_differences([c for _, _, c in runs])
+    missing = [labels[i] for i, (_, _, c) in enumerate(runs) if c is None]
+    diff_table = None
+    if diff:
+        diff_table = Table([Cell("config key", css="text")] + [shorten(n, NAME_CHARS) for n in labels],
+                           [[Cell(k, css="text")] + [Cell("(absent)", css="text muted") if v is ABSENT
+                                                     else value_cell(v, NAME_CHARS) for v in vals]
+                            for k, vals in diff.items()],
+                           caption="keys of the resolved config.yaml whose values differ between the runs")
+    note = ("no config.yaml in " + ", ".join(missing)) if missing else "the runs' config.yaml files are identical"
+    runs_table = Table(_header("run", "experiment", "family", "dataset", "folder"),
+                       [[shorten(labels[i], NAME_CHARS), value_cell(m.get("experiment")), value_cell(m.get("family")),
+                         shorten(dataset_label(m, c)), shorten(str(d.resolve()))]
+                        for i, (d, m, c) in enumerate(runs)])
     summary = {
         "experiment": "comparison",
-        "dataset": {"runs": [str(d) for d, _ in runs],
-                    "experiments": [m.get("experiment") for _, m in runs]},
+        "dataset": {"runs": [str(d) for d in run_dirs], "experiments": [m.get("experiment") for _, m, _ in runs]},
+        "sections": [{"dataset": s.label, "runs": sorted({r.run for r in s.rows if r.run})} for s in sections],
+        "config_differences": {k: [None if v is ABSENT else v for v in vals] for k, vals in diff.items()},
         "estimators": combined,
         "plots": plots,
     }
-    (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2))
-    md_path, html_path = render_run_report(out_dir, summary)
-    del header, rows
+    (out_dir / "metrics.json").write_text(json.dumps(summary, indent=2, default=str))
+    context = dict(title="slamlab comparison — " + ", ".join(labels),
+                   lead=f"{len(runs)} runs on {len(sections)} dataset(s); rows of different datasets are never "
+                        "joined. Each headline table compares the estimators of the runs on one dataset.",
+                   sections=sections, config_diff=diff_table, config_diff_note=note, runs_table=runs_table,
+                   notes=[], media=[])
+    md_path, html_path = out_dir / "report.md", out_dir / "report.html"
+    md_path.write_text(render_template("run_report.md.j2", **context))
+    html_path.write_text(render_template("comparison.html.j2", **context))
     return md_path, html_path

@@ -1,13 +1,13 @@
 """Report of a sweep folder: statistics across seeds, filter - smoother differences, plots, exports.
 
 Reads only ``index.json``, ``sweep.json`` and the finished runs' ``metrics.json``; writes into the
-report folder ``report.html`` (one self-contained file, images embedded), ``runs.csv`` and
-``runs.parquet`` (one row per run x estimator) and ``summary.csv`` (one row per cell).
+report folder ``report.html`` (one self-contained file from the ``sweep_report.html.j2`` template, images
+embedded), ``runs.csv`` and ``runs.parquet`` (one row per run x estimator) and ``summary.csv`` (one row per
+cell). The headline table fits a 1280 px window; within each (dataset, parameters) cell the best mean of every
+error and time column is marked.
 """
 from __future__ import annotations
 
-import base64
-import html
 import json
 import math
 from pathlib import Path
@@ -18,7 +18,8 @@ import pandas as pd
 from scipy import stats
 
 from app.core.errors import DataError
-from app.core.report import _html_page, _html_table, fmt, load_metrics
+from app.core.report import (NAME_CHARS, Cell, Media, Table, fmt, load_metrics, media_entry,
+                             render_template, shorten)
 
 # (column, label) of the per-estimator metrics summarised in the tables, in display order; the
 # first one present is the headline metric of the report
@@ -46,11 +47,8 @@ MAX_LINES_PER_PLOT = 12  # more lines than this are unreadable; the rest are lis
 ESTIMATOR_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown",
                      "tab:pink", "tab:gray", "tab:olive", "tab:cyan")
 
-_EXTRA_CSS = """
-.lead{font-size:1.05em;color:#333}.muted{color:#666;font-size:0.9em}
-.ok{color:#1a7f37}.bad{color:#b42318}
-nav ul{columns:2;font-size:0.95em}
-"""
+# headline columns marked "best" within a (dataset, parameters) cell: the lowest mean
+LOWER_IS_BETTER = frozenset(m for m, _ in METRICS if m != "nees_mean")
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -275,36 +273,72 @@ def difference_plot(diff: pd.DataFrame, dataset: str, grid_keys: list[str], labe
     return _save(fig, path)
 
 
-def _figure(path: Path, caption: str) -> str:
-    data = base64.b64encode(path.read_bytes()).decode("ascii")
-    cap = html.escape(caption)
-    return f'<figure><img alt="{cap}" src="data:image/png;base64,{data}"><figcaption>{cap}</figcaption></figure>'
+def _figure(path: Path, caption: str) -> Media:
+    return media_entry(path.parent, {"file": path.name, "caption": caption})
 
 
 def _ci_text(lo: float, hi: float) -> str:
     return "–" if not (np.isfinite(lo) and np.isfinite(hi)) else f"[{fmt(lo)}, {fmt(hi)}]"
 
 
-def _headline_rows(summary: pd.DataFrame, grid_keys: list[str], primary: str, others: list[str]) -> list[list[str]]:
-    rows = []
+def _text(v: Any, limit: int = NAME_CHARS) -> Cell:
+    return shorten(_value_text(v), limit)
+
+
+def _num(v: Any) -> Cell:
+    return Cell(fmt(_nan_none(v)), css="num")
+
+
+def _headline_table(summary: pd.DataFrame, grid_keys: list[str], primary: str, others: list[str],
+                    labels: dict[str, str]) -> Table:
+    """Per cell (dataset, estimator, parameters): seeds, the primary metric's mean / median / std and the other
+    means; the best mean of each comparable column among the estimators of one (dataset, parameters) cell marked."""
+    header = [Cell("dataset", css="text"), Cell("estimator", css="text")] + [Cell(k) for k in grid_keys]
+    header += [Cell("seeds"), Cell(f"{labels[primary]} mean"), Cell("median"), Cell("std")]
+    header += [Cell(f"{labels[m]} mean") for m in others]
+    rows: list[list[Cell]] = []
     for _, r in summary.iterrows():
-        row = [str(r["dataset"]), str(r["estimator"])] + [_value_text(r[k]) for k in grid_keys]
-        row += [str(int(r[f"{primary}.count"])), fmt(r[f"{primary}.mean"]), fmt(r[f"{primary}.median"]),
-                fmt(_nan_none(r[f"{primary}.std"]))]
-        row += [fmt(_nan_none(r[f"{m}.mean"])) for m in others]
+        row = [_text(r["dataset"]), _text(r["estimator"])] + [_text(r[k]) for k in grid_keys]
+        row += [Cell(str(int(r[f"{primary}.count"])), css="num"), _num(r[f"{primary}.mean"]),
+                _num(r[f"{primary}.median"]), _num(r[f"{primary}.std"])]
+        row += [_num(r[f"{m}.mean"]) for m in others]
         rows.append(row)
-    return rows
+    cell_keys = ["dataset", *grid_keys]
+    first = 2 + len(grid_keys)  # column of "seeds"
+    marked = [(first + 1, primary)] + [(first + 4 + i, m) for i, m in enumerate(others)]
+    # positions (row numbers) of the estimators of each (dataset, parameters) cell
+    groups = summary.reset_index(drop=True).groupby(cell_keys, sort=False, dropna=False).indices if len(summary) else {}
+    for idx in groups.values():
+        if len(idx) < 2:
+            continue
+        for col, metric in marked:
+            if metric not in LOWER_IS_BETTER:
+                continue
+            vals = summary[f"{metric}.mean"].to_numpy(dtype=float)[idx]
+            if np.isfinite(vals).sum() < 2:
+                continue
+            best = np.nanmin(vals)
+            for i, v in zip(idx, vals):
+                if v == best:
+                    rows[i][col].css = "num best"
+    caption = ("bold: best mean among the estimators of one dataset and parameter cell (lowest error and time); "
+               "– : not measured.")
+    return Table(header, rows, caption=caption, fit=True, css="headline")
 
 
 def _nan_none(v: Any) -> Any:
     return None if isinstance(v, float) and not np.isfinite(v) else v
 
 
-def _diff_rows(diff: pd.DataFrame, grid_keys: list[str]) -> list[list[str]]:
-    return [[str(r["dataset"]), f"{r['filter']} − {r['smoother']}"] + [_value_text(r[k]) for k in grid_keys]
-            + [str(int(r["n"])), fmt(r["mean_diff"]), _ci_text(r["ci_low"], r["ci_high"]),
-               f"{int(r['filter_better'])}/{int(r['n'])}"]
+def _diff_table(diff: pd.DataFrame, grid_keys: list[str]) -> Table:
+    header = [Cell("dataset", css="text"), Cell("pair", css="text")] + [Cell(k) for k in grid_keys]
+    header += [Cell("n"), Cell("mean diff"), Cell(f"{CONFIDENCE:.0%} CI"), Cell("filter better")]
+    rows = [[_text(r["dataset"]), _text(f"{r['filter']} − {r['smoother']}", 2 * NAME_CHARS)]
+            + [_text(r[k]) for k in grid_keys]
+            + [Cell(str(int(r["n"])), css="num"), _num(r["mean_diff"]), Cell(_ci_text(r["ci_low"], r["ci_high"]), css="num"),
+               Cell(f"{int(r['filter_better'])}/{int(r['n'])}", css="num")]
             for _, r in diff.iterrows()]
+    return Table(header, rows)
 
 
 def render_sweep_report(sweep_dir: Path, out_dir: Path) -> Path:
@@ -329,45 +363,28 @@ def render_sweep_report(sweep_dir: Path, out_dir: Path) -> Path:
     if not diff.empty:
         diff.to_csv(out_dir / "differences.csv", index=False)
 
-    title = f"Sweep report — {name}"
-    parts = [f"<h1>{html.escape(title)}</h1>"]
-    status_bits = [f"<span class='ok'>{counts['ok']} finished</span>"]
-    status_bits += [f"<span class='bad'>{counts[s]} {s}</span>" for s in ("failed", "timeout") if counts[s]]
-    if counts["pending"]:
-        status_bits.append(f"{counts['pending']} not run yet")
     seeds = sorted({r["seed"] for r in runs if r.get("seed") is not None})
-    parts.append(
-        f"<p class='lead'>{len(runs)} runs: {', '.join(status_bits)}. Datasets: "
-        f"{html.escape(', '.join(dict.fromkeys(r['dataset'] for r in runs)))}; estimators: "
-        f"{html.escape(', '.join(dict.fromkeys(df['estimator'])) if not df.empty else '–')}; "
-        f"{len(seeds)} seeds; parameters: {html.escape(', '.join(grid_keys) or 'none')}.</p>")
-    if primary is None:
-        parts.append("<p>No finished run has metrics to summarise yet.</p>")
-    else:
+    context: dict[str, Any] = dict(
+        title=f"Sweep report — {name}", runs_total=len(runs), counts=counts, n_seeds=len(seeds),
+        datasets_text=", ".join(dict.fromkeys(r["dataset"] for r in runs)),
+        estimators_text=", ".join(dict.fromkeys(df["estimator"])) if not df.empty else "–",
+        params_text=", ".join(grid_keys) or "none", headline=None, differences=None, datasets=[],
+        primary_label=labels.get(primary, ""), confidence_text=f"{CONFIDENCE:.0%}", failed=None,
+        logs_dir=str(sweep_dir / "logs"), index_csv=str(sweep_dir / "index.csv"),
+        index_csv_short=shorten(str(sweep_dir / "index.csv")).text)
+    if primary is not None:
         others = [m for m in HEADLINE_EXTRA if m in metric_names and m != primary]
-        header = ["dataset", "estimator", *grid_keys, "seeds", f"{labels[primary]} mean", "median", "std"]
-        header += [labels[m] for m in others]
-        parts += ["<h2>Headline</h2>",
-                  f"<p>{html.escape(labels[primary])} per cell (dataset, estimator, parameters) across seeds; "
-                  "the other columns are means across the same seeds.</p>",
-                  _html_table(header, _headline_rows(summary, grid_keys, primary, others))]
+        context["headline"] = _headline_table(summary, grid_keys, primary, others, labels)
+        context["headline_intro"] = (f"{labels[primary]} per cell (dataset, estimator, parameters) across seeds; "
+                                     "the other columns are means across the same seeds.")
         if not diff.empty:
-            parts += [f"<h3>Filter − smoother ({html.escape(labels[primary])})</h3>",
-                      f"<p>Differences paired by seed (same simulated data for both); interval: "
-                      f"{CONFIDENCE:.0%} Student-t confidence interval of the mean difference. A negative "
-                      "difference means the filter's error is smaller; 'filter better' counts seeds.</p>",
-                      _html_table(["dataset", "pair", *grid_keys, "n", "mean diff", f"{CONFIDENCE:.0%} CI",
-                                   "filter better"], _diff_rows(diff, grid_keys))]
-        datasets = list(dict.fromkeys(df["dataset"]))
-        if len(datasets) > 1:
-            parts.append("<nav><ul>" + "".join(f"<li><a href='#ds-{i}'>{html.escape(d)}</a></li>"
-                                               for i, d in enumerate(datasets)) + "</ul></nav>")
+            context["differences"] = _diff_table(diff, grid_keys)
         plots_dir = out_dir / "plots"
-        for i, ds in enumerate(datasets):
-            parts += [f"<h2 id='ds-{i}'>Experiment: {html.escape(ds)}</h2>"]
+        for i, ds in enumerate(dict.fromkeys(df["dataset"])):
+            media: list[Media] = []
             box_metrics = [primary] + [x for x in BOX_EXTRA if x in metric_names and x != primary]
             p = box_plot(df, ds, grid_keys, [(m, labels[m]) for m in box_metrics], plots_dir / f"box_{i}.png")
-            parts.append(_figure(p, f"{', '.join(labels[m] for m in box_metrics)} on {ds}: distribution across "
+            media.append(_figure(p, f"{', '.join(labels[m] for m in box_metrics)} on {ds}: distribution across "
                                     "seeds, one box per estimator" + (" and parameter cell" if grid_keys else "")
                                     + " (box: quartiles, line: median, whiskers: 1.5 IQR, circles: outliers)."))
             for k in grid_keys:
@@ -378,29 +395,26 @@ def render_sweep_report(sweep_dir: Path, out_dir: Path) -> Path:
                 cap = (f"{labels[primary]} on {ds} versus {k}: mean across seeds with {CONFIDENCE:.0%} t-interval "
                        "error bars, one line per estimator" + (" and value of the other parameters" if len(grid_keys) > 1 else "")
                        + (f"; {dropped} further lines omitted" if dropped else "") + ".")
-                parts.append(_figure(p, cap))
+                media.append(_figure(p, cap))
             if not diff.empty and (diff["dataset"] == ds).any():
                 p = difference_plot(diff, ds, grid_keys, labels[primary], plots_dir / f"diff_{i}.png")
-                parts.append(_figure(p, f"Filter − smoother difference of {labels[primary]} on {ds}, paired by seed: "
+                media.append(_figure(p, f"Filter − smoother difference of {labels[primary]} on {ds}, paired by seed: "
                                         f"mean with {CONFIDENCE:.0%} t-interval; left of the black line the filter "
                                         "is more accurate."))
             sub = summary[summary["dataset"] == ds]
-            header = ["estimator", *grid_keys] + [f"{labels[m]} mean ± std" for m in metric_names]
-            rows = [[str(r["estimator"])] + [_value_text(r[k]) for k in grid_keys]
-                    + [f"{fmt(_nan_none(r[f'{m}.mean']))} ± {fmt(_nan_none(r[f'{m}.std']))}" for m in metric_names]
+            header = [Cell("estimator", css="text")] + [Cell(k) for k in grid_keys]
+            header += [Cell(f"{labels[m]} mean ± std") for m in metric_names]
+            rows = [[_text(r["estimator"])] + [_text(r[k]) for k in grid_keys]
+                    + [Cell(f"{fmt(_nan_none(r[f'{m}.mean']))} ± {fmt(_nan_none(r[f'{m}.std']))}", css="num")
+                       for m in metric_names]
                     for _, r in sub.iterrows()]
-            parts += ["<h3>All metrics</h3>", _html_table(header, rows)]
+            context["datasets"].append({"name": ds, "media": media, "all_metrics": Table(header, rows)})
     bad = [r for r in runs if r["status"] in ("failed", "timeout")]
     if bad:
-        parts += ["<h2>Failed runs</h2>", "<p>Per-run logs (output and traceback of every attempt) are in "
-                  f"<code>{html.escape(str(sweep_dir / 'logs'))}</code>.</p>",
-                  _html_table(["run", "status", "attempts", "error"],
-                              [[r["id"], r["status"], str(r["attempts"]), r["error"]] for r in bad])]
-    parts += ["<h2>Data</h2>", "<p class='muted'>Per-run table (one row per run and estimator): "
-              "<a href='runs.csv'>runs.csv</a>, <a href='runs.parquet'>runs.parquet</a>; per-cell statistics: "
-              "<a href='summary.csv'>summary.csv</a>; run index with status and errors: "
-              f"<code>{html.escape(str(sweep_dir / 'index.csv'))}</code>.</p>"]
-    page = _html_page(title, "\n".join(parts)).replace("</style>", _EXTRA_CSS + "</style>", 1)
+        context["failed"] = Table([Cell("run", css="text"), Cell("status", css="text"), Cell("attempts"),
+                                   Cell("error", css="text")],
+                                  [[_text(r["id"]), Cell(r["status"], css="text"), Cell(str(r["attempts"]), css="num"),
+                                    shorten(str(r["error"]))] for r in bad])
     html_path = out_dir / "report.html"
-    html_path.write_text(page)
+    html_path.write_text(render_template("sweep_report.html.j2", **context))
     return html_path
