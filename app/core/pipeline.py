@@ -1,8 +1,8 @@
 """Pipeline stage: a fixed sequence of steps, the same for every experiment family (kiss-icp style).
 
-``run()`` = load -> estimate -> evaluate -> plot -> write trajectories, metrics.json and reports.
-Families implement the first four; the base owns the run-folder outputs so every family's run
-folder has the same layout.
+``run()`` = load -> estimate -> evaluate -> plot -> write trajectories (each with its ground truth), evo
+result files, reports and, last, metrics.json. Families implement the first four; the base owns the
+run-folder outputs so every family's run folder has the same layout.
 
 :meth:`Pipeline.check_inputs` runs before the run folder exists (the runner calls it right after the
 config validated), so a missing data file is reported without creating any folder.
@@ -15,12 +15,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from evo import EvoException
+from evo.tools.file_interface import save_res_file
 
 from app.core.errors import DataError
 from app.core.estimator import EstimatorResult
-from app.core.trajectory_metrics import as_se3
+from app.core.trajectory_metrics import EVO_APE_ARGS, as_se3, evo_ape_command, evo_ape_result
 from app.core.report import render_run_report
 from app.core.run_folder import RunFolder
+
+EVO_RESULTS_DIR = "evo"
 
 
 class Pipeline(ABC):
@@ -29,6 +33,7 @@ class Pipeline(ABC):
         self.data_root = Path(data_root)
         self.run_folder = run
         self.log = run.log
+        self._evo_pairs: list[tuple[str, Path, Path]] = []  # (result name, ground truth TUM, estimate TUM)
 
     @classmethod
     def check_inputs(cls, cfg: Any, data_root: Path) -> None:
@@ -43,6 +48,7 @@ class Pipeline(ABC):
         metrics = self.evaluate(data, results)
         self.plot(data, results, metrics)
         self.write_trajectories(data, results)
+        metrics["evo_ape"] = self.write_evo_results()
         metrics["wall_time_s"] = time.perf_counter() - t0
         # the report from the document metrics.json will hold; metrics.json itself is written last, so a
         # folder that has it is complete
@@ -71,12 +77,58 @@ class Pipeline(ABC):
         """(stamps_s, poses) of the ground truth, if the dataset has one (written as a trajectory)."""
         return None
 
+    def ground_truth_for(self, data: Any, result: EstimatorResult) -> tuple[str, np.ndarray, np.ndarray] | None:
+        """(file stem, stamps_s, poses) of the ground truth ``result`` is scored against, written as
+        ``trajectories/<stem>.tum`` and paired with the result's trajectory in its evo result file. A family
+        with Monte Carlo runs (results carrying ``extra["run_index"]``) returns each run's own ground truth
+        (e.g. ``ground_truth_seed<seed>``). Default: :meth:`ground_truth` as ``ground_truth`` for the first
+        run's results and None (no pairing, no evo result) for another run's, whose ground truth it is not."""
+        if result.extra.get("run_index", 0) != 0:
+            return None
+        gt = self.ground_truth(data)
+        return None if gt is None else ("ground_truth", gt[0], gt[1])
+
     def write_trajectories(self, data: Any, results: list[EstimatorResult]) -> None:
-        for r in results:
-            self.run_folder.write_trajectory_tum(r.name, r.stamps_s, as_se3(r.poses))
+        """Every result's ``trajectories/<name>.tum`` and the ground truth of each (one file per distinct
+        ground truth, see :meth:`ground_truth_for`)."""
+        written: dict[str, Path] = {}
         gt = self.ground_truth(data)
         if gt is not None:
-            self.run_folder.write_trajectory_tum("ground_truth", gt[0], as_se3(gt[1]))
+            written["ground_truth"] = self.run_folder.write_trajectory_tum("ground_truth", gt[0], as_se3(gt[1]))
+        self._evo_pairs = []
+        for r in results:
+            est = self.run_folder.write_trajectory_tum(r.name, r.stamps_s, as_se3(r.poses))
+            own = self.ground_truth_for(data, r)
+            if own is None:
+                continue
+            stem, stamps_s, poses = own
+            if stem not in written:
+                written[stem] = self.run_folder.write_trajectory_tum(stem, stamps_s, as_se3(poses))
+            self._evo_pairs.append((r.name, written[stem], est))
+
+    def write_evo_results(self) -> dict[str, Any]:
+        """``evo/<name>.zip`` for every trajectory written with a ground truth: the result file that
+        ``evo_ape tum trajectories/<ground truth>.tum trajectories/<name>.tum -a --t_max_diff 0.02
+        --save_results evo/<name>.zip`` saves in the run folder (names: those two relative paths), for
+        ``evo_res`` to compare estimators and seeds (and runs, with ``--use_filenames``). Returns what
+        metrics.json lists under ``evo_ape``."""
+        folder = self.run_folder.path / EVO_RESULTS_DIR
+        base = self.run_folder.path
+        listed: dict[str, Any] = {}
+        for name, ref, est in self._evo_pairs:
+            ref_rel, est_rel = str(ref.relative_to(base)), str(est.relative_to(base))
+            try:
+                result = evo_ape_result(ref, est, names=(ref_rel, est_rel))
+            except EvoException as exc:
+                self.log.warning("%s: no evo result file (%s)", name, " ".join(str(exc).split()))
+                continue
+            folder.mkdir(exist_ok=True)
+            path = folder / f"{name}.zip"
+            save_res_file(path, result)
+            listed[name] = {"estimate": est_rel, "reference": ref_rel, "result": str(path.relative_to(base)),
+                            "rmse_m": float(result.stats["rmse"])}
+        return {"command": evo_ape_command("<reference>", "<estimate>"), "args": list(EVO_APE_ARGS),
+                "pose_relation": "translation_part", "align": "se3", "results": listed}
 
 
 def require_paths(data_root: Path, paths: dict[str, str | Path | None]) -> None:

@@ -1,4 +1,5 @@
-"""Trajectory metrics through evo: ATE (Umeyama SE(3), no scale), TUM per-second RPE, timing stats.
+"""Trajectory metrics through evo: ATE (Umeyama SE(3), no scale), TUM per-second RPE, timing stats, and
+the result files ``evo_ape`` writes (:func:`evo_ape_result`), so ``evo_res`` can compare runs and seeds.
 
 evo conventions respected (see shared field notes): ``align()`` works in place, so every
 alignment happens on a deep copy; timestamps are matched with an explicit ``max_diff``.
@@ -6,6 +7,7 @@ alignment happens on a deep copy; timestamps are matched with an explicit ``max_
 from __future__ import annotations
 
 import copy
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -17,6 +19,8 @@ from app.core.errors import SlamlabError
 from factors.se3 import inv_se3, rotation_angle
 
 DEFAULT_MAX_DIFF_S = 0.02  # TUM benchmark tools' association window (evo's default is 0.01 s)
+# what every run's evo result files are: the command that makes the same file from the run's TUM files
+EVO_APE_ARGS: tuple[str, ...] = ("-a", "--t_max_diff", f"{DEFAULT_MAX_DIFF_S:g}")
 RPE_DELTA_S = 1.0          # TUM RPE: pose pairs one second apart
 RPE_DELTA_TOL_S = 0.05     # accept a pair if its spacing is within 1 s +- 50 ms
 
@@ -121,3 +125,28 @@ def step_stats(step_s: np.ndarray) -> dict[str, float | None]:
     if a.size == 0:
         return {"median": None, "p95": None, "max": None}
     return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
+
+
+def evo_ape_command(reference: str, estimate: str) -> str:
+    """The ``evo_ape`` command line that computes :func:`evo_ape_result` from two TUM files."""
+    return " ".join(["evo_ape", "tum", reference, estimate, *EVO_APE_ARGS])
+
+
+def evo_ape_result(reference_tum: Path, estimate_tum: Path, max_diff_s: float = DEFAULT_MAX_DIFF_S,
+                   names: tuple[str, str] | None = None):
+    """The ``evo.core.result.Result`` that ``evo_ape tum REF EST -a --t_max_diff MAX --save_results`` saves:
+    both files read as evo reads them, associated by timestamp within ``max_diff_s``, the estimate SE(3)
+    Umeyama-aligned (no scale), APE of the translation part in metres; without the trajectories (evo's
+    default ``save_traj_in_zip`` false: the TUM files are beside). ``names``: the reference's and estimate's
+    names in the result, which evo_ape takes from its two arguments (default: the paths as given).
+    Raises ``evo.EvoException`` when the files do not associate or align (< 3 matched poses)."""
+    from evo.main_ape import ape
+    from evo.tools import file_interface
+
+    ref = file_interface.read_tum_trajectory_file(str(reference_tum))
+    est = file_interface.read_tum_trajectory_file(str(estimate_tum))
+    ref, est = sync.associate_trajectories(ref, est, max_diff=max_diff_s)
+    result = ape(ref, est, evo_metrics.PoseRelation.translation_part, align=True, correct_scale=False)
+    result.info["ref_name"], result.info["est_name"] = names or (str(reference_tum), str(estimate_tum))
+    result.trajectories.clear()
+    return result
