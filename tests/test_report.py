@@ -1,0 +1,270 @@
+"""The report engine on hand-made run folders: headline table (columns, units, best marks, NEES expectation),
+shortened values, autoescaping, video embedding, comparisons split by dataset with the config differences.
+
+No estimator runs here: each test writes the metrics.json / config.yaml a run would have written, so the
+expected table cells are known exactly. The rendered pages in a real browser: tests/test_report_browser.py.
+"""
+from __future__ import annotations
+
+import base64
+import json
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from app.core import report
+from app.core.consistency import nees_band
+from app.core.report import (HeadlineRow, config_differences, estimator_type, headline_table, nees_expectation,
+                             render_comparison, render_run_report, shorten)
+
+
+class _Tables(HTMLParser):
+    """Tables of a page: {"css": class, "rows": [[(text, class, title), ...], ...]} (header row first)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.tables: list[dict] = []
+        self._cell: list | None = None
+        self.videos: list[dict] = []
+
+    def handle_starttag(self, tag: str, attrs: list) -> None:
+        a = dict(attrs)
+        if tag == "table":
+            self.tables.append({"css": a.get("class", ""), "rows": []})
+        elif tag == "tr" and self.tables:
+            self.tables[-1]["rows"].append([])
+        elif tag in ("td", "th") and self.tables:
+            self._cell = ["", a.get("class", ""), a.get("title")]
+        elif tag == "video":
+            self.videos.append(a)
+
+    def handle_endtag(self, tag: str) -> None:
+        if tag in ("td", "th") and self._cell is not None:
+            self.tables[-1]["rows"][-1].append(tuple(self._cell))
+            self._cell = None
+
+    def handle_data(self, data: str) -> None:
+        if self._cell is not None:
+            self._cell[0] += data
+
+
+def _parse(path: Path) -> _Tables:
+    p = _Tables()
+    p.feed(path.read_text())
+    return p
+
+
+def _entry(**values: object) -> dict:
+    base = {"kind": "ekf", "runtime_s": 1.0, "finish_s": 0.0, "step_unit": "step",
+            "step_ms": {"median": 1.0, "p95": 2.0, "max": 3.0}}
+    base.update(values)
+    return base
+
+
+def _run_folder(path: Path, metrics: dict, config: dict | None = None) -> Path:
+    path.mkdir(parents=True)
+    (path / "metrics.json").write_text(json.dumps(metrics))
+    if config is not None:
+        (path / "config.yaml").write_text(yaml.safe_dump(config))
+    return path
+
+
+def _column(table: dict, header_start: str) -> list[tuple[str, str, str | None]]:
+    header = [c[0] for c in table["rows"][0]]
+    idx = next(i for i, h in enumerate(header) if h.startswith(header_start))
+    return [row[idx] for row in table["rows"][1:]]
+
+
+PLANAR_DS = {"name": "planar_sim", "kind": "planar_sim", "seed": 0, "monte_carlo_runs": 5, "seeds": [0, 1, 2, 3, 4]}
+
+
+def _planar_metrics() -> dict:
+    band = list(nees_band(3, 5))
+    return {"experiment": "demo", "family": "planar", "dataset": PLANAR_DS, "notes": ["a note"], "plots": [],
+            "estimators": {
+                "ekf": _entry(ate_rmse_m=0.30, nees_mean=3.6, nees_band_95=band, nees_fraction_in_band=0.9,
+                              step_ms={"median": 0.5, "p95": 4.0, "max": 9.0}, final_landmarks={"1": [1.0, 2.0]}),
+                "gtsam_batch": _entry(kind="gtsam_batch", ate_rmse_m=0.20, nees_mean=2.0, nees_band_95=band,
+                                      nees_fraction_in_band=0.95, iteration_ms={"median": 7.0, "p95": 8.0, "max": 9.0},
+                                      finish_s=0.4, final_landmarks={"1": [1.1, 2.1]}),
+                "gtsam_isam2": _entry(kind="gtsam_isam2", ate_rmse_m=0.25, nees_mean=None, nees_band_95=band,
+                                      step_ms={"median": 0.3, "p95": 5.0, "max": 6.0}, finish_s=0.1),
+            }}
+
+
+def test_headline_columns_units_and_best_marks(tmp_path: Path) -> None:
+    run = _run_folder(tmp_path / "run", _planar_metrics())
+    render_run_report(run, _planar_metrics())
+    page = _parse(run / "report.html")
+    headline = page.tables[0]
+    assert headline["css"] == "headline"  # the first table on the page
+    header = [c[0] for c in headline["rows"][0]]
+    # only the columns with a value, units in the headers, iteration time in its own column; the band is
+    # chi2.ppf([0.025, 0.975], 5 runs * 3 dof) / 5 = [1.252, 5.498]
+    assert header == ["estimator", "type", "ATE RMSE [m]", "NEES meanexpected 3 (dof)95 % band 1.25–5.5",
+                      "NEES in χ² band [% of steps]", "step median [ms per step]", "step p95 [ms per step]",
+                      "solver iteration median [ms]", "finish [s]", "runtime [s]"]
+    assert [c[0] for c in _column(headline, "type")] == ["filter", "smoother", "smoother"]
+    ate = _column(headline, "ATE")
+    assert [c[0] for c in ate] == ["0.3", "0.2", "0.25"] and [("best" in c[1]) for c in ate] == [False, True, False]
+    # NEES expected 3: 3.6 (ratio 1.2) is closer than 2.0 (ratio 1.5); the missing value is "–" and unmarked
+    nees = _column(headline, "NEES mean")
+    assert [c[0] for c in nees] == ["3.6", "2", "–"] and [("best" in c[1]) for c in nees] == [True, False, False]
+    assert [c[0] for c in _column(headline, "NEES in")] == ["90", "95", "–"]
+    step = _column(headline, "step median")
+    assert [("best" in c[1]) for c in step] == [False, False, True]  # 0.3 ms lowest
+    iteration = _column(headline, "solver iteration")
+    assert [c[0] for c in iteration] == ["–", "7", "–"] and "best" not in iteration[1][1]  # one value: nothing to compare
+    runtime = _column(headline, "runtime")
+    assert all("best" in c[1] for c in runtime)  # a three-way tie marks all three
+    md = (run / "report.md").read_text()
+    assert "| ekf | filter | 0.3 | **3.6** |" in md
+
+
+def test_nees_expectation_from_dof_or_the_stored_band() -> None:
+    ds = {"monte_carlo_runs": 4}
+    assert nees_expectation({"nees_dof": 6}, ds) == (6, None)
+    band = list(nees_band(3, 4))
+    assert nees_expectation({"nees_band_95": band}, ds) == (3, band)
+    # a band that belongs to no dof for this run count (here: 3 dof over 5 runs) gives no expectation
+    other = list(nees_band(3, 5))
+    assert nees_expectation({"nees_band_95": other}, ds) == (None, other)
+
+
+@pytest.mark.parametrize(("kind", "expected"), [
+    ("ekf", "filter"), ("ekf_vislam", "filter"), ("ekf_dead_reckoning", "odometry"), ("ekf_visual_mapping", "filter"),
+    ("gtsam_batch", "smoother"), ("gtsam_fixed_lag_preint", "smoother"), ("pose_graph_gtsam_lm", "smoother"),
+    ("direct_vo", "odometry"), ("open3d_rgbd_odometry", "odometry"), ("something_else", "other")])
+def test_estimator_type(kind: str, expected: str) -> None:
+    assert estimator_type(kind) == expected
+
+
+def test_step_times_per_frame_and_per_step_are_not_ranked_together() -> None:
+    rows = [HeadlineRow("a", None, "x", _entry(step_unit="frame", step_ms={"median": 1.0, "p95": 1.0}), {}),
+            HeadlineRow("b", None, "y", _entry(step_unit="step", step_ms={"median": 2.0, "p95": 2.0}), {})]
+    t = headline_table(rows, "mixed")
+    labels = [h.text for h in t.header]
+    assert "step median [ms per frame/step]" in labels
+    col = labels.index("step median [ms per frame/step]")
+    assert [r[col].css for r in t.rows] == ["num", "num"]
+
+
+def test_long_values_are_shortened_with_the_full_text_on_hover(tmp_path: Path) -> None:
+    long_path = "/very/long/folder/" + "x" * 80 + "/sensor_data.dat"
+    m = _planar_metrics()
+    m["dataset"] = {**PLANAR_DS, "sensor_file": long_path, "details": [{"where": "line 1541", "range_m": -0.035}] * 5}
+    run = _run_folder(tmp_path / "run", m)
+    render_run_report(run, m)
+    cells = [c for t in _parse(run / "report.html").tables for row in t["rows"] for c in row]
+    path_cell = next(c for c in cells if c[2] == long_path)
+    assert path_cell[0].startswith("…") and path_cell[0].endswith("/sensor_data.dat")
+    assert len(path_cell[0]) == report.VALUE_CHARS
+    json_cell = next(c for c in cells if c[2] and c[2].startswith('[{"where"'))
+    assert json_cell[0].endswith("…") and len(json_cell[0]) == report.VALUE_CHARS
+    assert json.loads(json_cell[2]) == m["dataset"]["details"]
+    assert long_path in (run / "report.md").read_text()  # Markdown has no hover: the full text
+    assert shorten("short").title is None
+
+
+def test_pages_are_autoescaped(tmp_path: Path) -> None:
+    m = _planar_metrics()
+    m["estimators"] = {"<script>alert(1)</script>": m["estimators"]["ekf"]}
+    m["notes"] = ["<img src=x onerror=alert(2)>"]
+    run = _run_folder(tmp_path / "run", m)
+    render_run_report(run, m)
+    html = (run / "report.html").read_text()
+    assert "<script>alert(1)" not in html and "&lt;script&gt;alert(1)&lt;/script&gt;" in html
+    assert "<img src=x" not in html and "&lt;img src=x onerror=alert(2)&gt;" in html
+
+
+def test_video_embedded_as_data_uri_or_linked_when_large(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    video = b"\x00\x00\x00\x18ftypmp42" + bytes(range(256)) * 4  # the bytes only travel, nothing decodes them here
+    m = _planar_metrics()
+    m["plots"] = [{"file": "plots/video_ekf.mp4", "caption": "ekf video", "kind": "link"}]
+    run = _run_folder(tmp_path / "run", m)
+    (run / "plots").mkdir()
+    (run / "plots" / "video_ekf.mp4").write_bytes(video)
+    render_run_report(run, m)
+    (tag,) = _parse(run / "report.html").videos
+    prefix = "data:video/mp4;base64,"
+    assert tag["src"].startswith(prefix) and base64.b64decode(tag["src"][len(prefix):]) == video
+    monkeypatch.setattr(report, "VIDEO_EMBED_MAX_BYTES", len(video) - 1)
+    render_run_report(run, m)
+    (tag,) = _parse(run / "report.html").videos
+    assert tag["src"] == "plots/video_ekf.mp4"
+
+
+def test_config_differences_dotted_keys() -> None:
+    a = {"seed": 0, "noise": {"meas_var": [0.1, 0.1]}, "estimators": [{"name": "ekf", "kind": "ekf"},
+                                                                          {"name": "gb", "kind": "gtsam_batch"}]}
+    b = {"seed": 0, "noise": {"meas_var": [0.2, 0.1]}, "estimators": [{"name": "ekf", "kind": "ekf"}],
+         "output": {"video": False}}
+    diff = config_differences([a, b])
+    assert list(diff) == ["noise.meas_var", "estimators[gb].kind", "output.video"]
+    assert diff["noise.meas_var"] == [[0.1, 0.1], [0.2, 0.1]]
+    assert diff["estimators[gb].kind"][0] == "gtsam_batch" and diff["estimators[gb].kind"][1] is report.ABSENT
+    assert config_differences([a, a]) == {}
+
+
+def _vp_metrics() -> dict:
+    return {"experiment": "vp", "family": "planar", "dataset": {"name": "victoria_park", "kind": "victoria_park",
+                                                                  "seeds": [0]},
+            "estimators": {"ekf": _entry(landmark_rmse_m=None, final_landmarks={"1": [50.0, 60.0]})}, "plots": []}
+
+
+def test_comparison_splits_datasets_and_lists_config_differences(tmp_path: Path) -> None:
+    cfg = {"family": "planar", "seed": 0, "dataset": {"kind": "planar_sim"}, "noise": {"meas_var": [0.1, 0.1]}}
+    sim_a = _run_folder(tmp_path / "sim_a", _planar_metrics(), cfg)
+    sim_b = _run_folder(tmp_path / "sim_b", _planar_metrics(),
+                        {**cfg, "output": {"video": False}})  # same data, another output setting
+    vp = _run_folder(tmp_path / "vp", _vp_metrics(), {"family": "planar", "seed": 0, "dataset": {"kind": "victoria_park"}})
+    out = tmp_path / "cmp"
+    out.mkdir()
+    _, html_path = render_comparison([sim_a, vp, sim_b], out)
+    summary = json.loads((out / "metrics.json").read_text())
+    assert [s["runs"] for s in summary["sections"]] == [["sim_a", "sim_b"], ["vp"]]
+    assert "sim_a / ekf" in summary["estimators"] and "vp / ekf" in summary["estimators"]
+    page = _parse(html_path)
+    headlines = [t for t in page.tables if t["css"] == "headline"]
+    assert len(headlines) == 2
+    assert [c[0] for c in _column(headlines[0], "run")] == ["sim_a"] * 3 + ["sim_b"] * 3
+    assert [c[0] for c in headlines[1]["rows"][0]][:2] == ["estimator", "type"]  # one run: no run column
+    # landmark id 1 of the simulator and of Victoria Park are different landmarks: never in one table
+    lm_tables = [t for t in page.tables if t["rows"][0][0][0] == "landmark"]
+    assert [[c[0] for c in t["rows"][0][1:]] for t in lm_tables] == [["sim_a / ekf", "sim_a / gtsam_batch",
+                                                                      "sim_b / ekf", "sim_b / gtsam_batch"],
+                                                                     ["vp / ekf"]]
+    diff = next(t for t in page.tables if t["rows"][0][0][0] == "config key")
+    assert [r[0][0] for r in diff["rows"][1:]] == ["dataset.kind", "noise.meas_var", "output.video"]
+    assert [c[0] for c in diff["rows"][1]] == ["dataset.kind", "planar_sim", "victoria_park", "planar_sim"]
+    assert [c[0] for c in diff["rows"][3]] == ["output.video", "(absent)", "(absent)", "no"]
+
+
+def test_comparison_separates_simulator_runs_on_different_data(tmp_path: Path) -> None:
+    a, b = _planar_metrics(), _planar_metrics()
+    b["dataset"] = {**PLANAR_DS, "true_meas_var": [0.04, 0.0016]}
+    a["dataset"] = {**PLANAR_DS, "true_meas_var": [0.01, 0.0004]}
+    runs = [_run_folder(tmp_path / "a", a), _run_folder(tmp_path / "b", b)]
+    out = tmp_path / "cmp"
+    out.mkdir()
+    _, html_path = render_comparison(runs, out)
+    sections = json.loads((out / "metrics.json").read_text())["sections"]
+    assert [s["runs"] for s in sections] == [["a"], ["b"]]
+    assert sections[0]["dataset"].endswith("data 1 of 2") and sections[1]["dataset"].endswith("data 2 of 2")
+    assert "true_meas_var = [0.04, 0.0016]" in html_path.read_text()
+
+
+def test_all_metrics_table_holds_every_numeric_metric(tmp_path: Path) -> None:
+    m = _planar_metrics()
+    m["estimators"]["ekf"]["graph_error"] = 123.456
+    run = _run_folder(tmp_path / "run", m)
+    render_run_report(run, m)
+    tables = _parse(run / "report.html").tables
+    all_metrics = next(t for t in tables if t["rows"][0][0][0] == "metric")
+    rows = {r[0][0]: [c[0] for c in r[1:]] for r in all_metrics["rows"][1:]}
+    assert rows["graph_error"] == ["123.5", "", ""]
+    assert rows["iteration_ms.p95"] == ["", "8", ""]
+    assert np.isclose(float(rows["nees_band_95"][0].strip("[").split(",")[0]), nees_band(3, 5)[0])
