@@ -122,6 +122,22 @@ def test_force_moves_the_earlier_run_aside_only_when_the_new_one_is_complete(tmp
     assert (aside / "metrics.json").read_text() == before
 
 
+def test_default_folder_and_latest_link_only_for_complete_runs(tmp_path, sim_config, monkeypatch):
+    """Without --out: results/<time>_<experiment>, and results/latest moves to a run only when it is complete."""
+    monkeypatch.chdir(tmp_path)
+    done = run_experiment(sim_config, SMALL_SIM, tmp_path, None).path
+    latest = tmp_path / "results" / "latest"
+    assert done.parent.resolve() == (tmp_path / "results").resolve() and done.name.endswith("_planar_sim")
+    assert latest.resolve() == done.resolve()
+    with monkeypatch.context() as m:
+        m.setattr(PlanarPipeline, "plot", _broken_plot)
+        with pytest.raises(Boom):
+            run_experiment(sim_config, SMALL_SIM, tmp_path, None)
+    failed = [p for p in (tmp_path / "results").iterdir() if ".failed-" in p.name]
+    assert len(failed) == 1 and run_status(failed[0]) == "failed"
+    assert latest.resolve() == done.resolve()
+
+
 def test_run_folder_is_complete_only_once_metrics_json_is_written(tmp_path):
     """metrics.json is the last file of a run and the INCOMPLETE marker goes as it is written."""
     placement = plan_run_folder(tmp_path / "run", "x", started="slamlab run c.yaml")
