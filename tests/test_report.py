@@ -268,3 +268,19 @@ def test_all_metrics_table_holds_every_numeric_metric(tmp_path: Path) -> None:
     assert rows["graph_error"] == ["123.5", "", ""]
     assert rows["iteration_ms.p95"] == ["", "8", ""]
     assert np.isclose(float(rows["nees_band_95"][0].strip("[").split(",")[0]), nees_band(3, 5)[0])
+
+
+def test_comparison_joins_runs_on_one_render_cached_in_each_run_folder(tmp_path: Path) -> None:
+    """A synthetic sequence rendered into each run's own cache: same data, different absolute paths."""
+    runs = []
+    for name in ("a", "b"):
+        m = _planar_metrics()
+        m["family"] = "rgbd"
+        m["dataset"] = {"kind": "tum_rgbd", "name": "render_3c60", "frames": 11,
+                        "path": str(tmp_path / f"{name}.incomplete-1" / "cache" / "render_3c60"),
+                        "render": {"config_hash": "3c60", "timing": {"total_s": 0.5 if name == "a" else 0.7}}}
+        runs.append(_run_folder(tmp_path / name, m))
+    out = tmp_path / "cmp"
+    out.mkdir()
+    render_comparison(runs, out)
+    assert [s["runs"] for s in json.loads((out / "metrics.json").read_text())["sections"]] == [["a", "b"]]

@@ -431,26 +431,24 @@ NOT_DATA_KEYS = frozenset({"reference_estimator"})  # planar: the smoother the o
 NOT_DATA_SUBTREES = frozenset({"timing"})            # rgbd render timings
 
 
-def data_identity(metrics: dict[str, Any], run_dir: Path) -> dict[str, Any]:
+def data_identity(metrics: dict[str, Any]) -> dict[str, Any]:
     """What metrics.json says about the data a run used, as flat dotted keys: runs with equal identities saw
     the same data (same landmark ids = same landmarks). The family's own ``dataset`` record (source files,
-    simulator settings and seeds, sizes, counts) without timings, run-local paths (a render cache inside the
-    run folder) and NOT_DATA_KEYS."""
-    inside = str(Path(run_dir).resolve())
+    simulator settings and seeds, sizes, counts) without timings and NOT_DATA_KEYS; absolute paths count by
+    their last component only, so a render cache inside each run folder (or the temporary folder a run was
+    written in), or a data root mounted elsewhere, does not split one dataset into two."""
     out = {}
     for k, v in _flatten(metrics.get("dataset", {}) or {}, hidden=frozenset()).items():
         parts = k.split(".")
         if k in NOT_DATA_KEYS or NOT_DATA_SUBTREES & set(parts[:-1]):
             continue
-        if isinstance(v, str) and v.startswith(inside):
-            continue
-        out[k] = v
+        out[k] = Path(v).name if isinstance(v, str) and v.startswith("/") else v
     out["family"] = metrics.get("family")
     return out
 
 
-def dataset_key(metrics: dict[str, Any], run_dir: Path) -> str:
-    return json.dumps(data_identity(metrics, run_dir), sort_keys=True, default=str)
+def dataset_key(metrics: dict[str, Any]) -> str:
+    return json.dumps(data_identity(metrics), sort_keys=True, default=str)
 
 
 def load_metrics(run_dir: Path) -> dict[str, Any]:
@@ -540,7 +538,7 @@ def _section_labels(firsts: list[tuple[Path, dict[str, Any], dict[str, Any] | No
     """(label, note) of each section; sections whose labels coincide are numbered, and the note names the data
     fields that tell them apart."""
     labels = [dataset_label(m, c) for _, m, c in firsts]
-    identities = [data_identity(m, d) for d, m, _ in firsts]
+    identities = [data_identity(m) for _, m, _ in firsts]
     out = []
     for i, label in enumerate(labels):
         twins = [j for j, other in enumerate(labels) if other == label]
@@ -590,7 +588,7 @@ def render_comparison(run_dirs: list[Path], out_dir: Path) -> tuple[Path, Path]:
     labels = _run_labels(run_dirs)
     groups: dict[str, list[int]] = {}
     for i, (d, m, _) in enumerate(runs):
-        groups.setdefault(dataset_key(m, d), []).append(i)
+        groups.setdefault(dataset_key(m), []).append(i)
     section_labels = _section_labels([runs[idx[0]] for idx in groups.values()])
     sections: list[Section] = []
     plots: list[dict[str, str]] = []
