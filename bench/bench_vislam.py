@@ -1,7 +1,10 @@
 """VI-SLAM EKF, iSAM2 and fixed-lag ms/frame (median, p95) on the 2020 0027 file with ALL features; ATE vs KITTI 07.
 
 Usage: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_vislam.py [--data-root ../shared/data]
-(single-threaded BLAS: on this shared 2-core machine multi-threaded OpenBLAS is ~10x slower under load).
+       [--set gtsam.relinearize_skip=1 ...]
+The estimators are configured by configs/vislam_ece276a_0027.yaml (``--config``) with ``--set`` overrides, as
+``slamlab run`` would. Single-threaded BLAS: multi-threaded OpenBLAS on 2 cores that other work shares is
+~10x slower.
 """
 from __future__ import annotations
 
@@ -9,44 +12,32 @@ import argparse
 import os
 from pathlib import Path
 
-
-from app.vislam.data.ece276a import load_ece276a, load_kitti_ground_truth
-from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf
-from app.vislam.smoothers import ViFixedLag, ViGraphParams, ViIsam2
+from app.core.estimator import run_estimator
 from app.core.trajectory_metrics import ate, step_stats
+from app.experiment import load_config
+from app.vislam.pipeline import ground_truth_in_estimate_world, load_vislam_dataset, make_estimator
 
 DATA_RATE_HZ = 10.0
+ROOT = Path(__file__).resolve().parents[1]
+ESTIMATORS = ("dead_reckoning", "ekf_vislam", "isam2", "fixed_lag")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--data-root", type=Path, default=Path(os.environ.get("SLAMLAB_DATA", "../shared/data")))
-    # defaults = configs/vislam_ece276a_0027.yaml (tuned, docs/vislam.md)
-    ap.add_argument("--sigma-v", type=float, default=0.5)
-    ap.add_argument("--sigma-w", type=float, default=0.01)
-    ap.add_argument("--sigma-px", type=float, default=2.0)
-    ap.add_argument("--relinearize-skip", type=int, default=10)
-    ap.add_argument("--relinearize-threshold", type=float, default=1.0)
-    ap.add_argument("--huber-k", type=float, default=1.345)
-    ap.add_argument("--observation-max-depth", type=float, default=80.0)
-    ap.add_argument("--landmark-param", default="cartesian", choices=["cartesian", "inverse_depth"])
-    ap.add_argument("--fixed-lag", type=float, default=3.0, help="fixed_lag window [s]")
+    ap.add_argument("--config", type=Path, default=ROOT / "configs" / "vislam_ece276a_0027.yaml")
+    ap.add_argument("--set", action="append", default=[], help="config override KEY=VALUE (repeatable)")
     a = ap.parse_args()
-    seq = load_ece276a(a.data_root / "ece276a/2020/0027.npz")
-    gt = load_kitti_ground_truth(seq, a.data_root / "kitti_odometry/poses/07.txt")
-    print(f"2020/0027: {seq.num_frames} frames, {seq.num_landmarks} features, {seq.info['observations']} observations")
-    ep = ViEkfParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w,
-                     landmark_param=a.landmark_param)
-    gp = ViGraphParams(sigma_px=a.sigma_px, sigma_v_mps=a.sigma_v, sigma_w_radps=a.sigma_w,
-                       relinearize_skip=a.relinearize_skip, relinearize_threshold=a.relinearize_threshold,
-                       huber_k=a.huber_k, observation_max_depth_m=a.observation_max_depth,
-                       fixed_lag_s=a.fixed_lag)
-    n = len(gt.T_w_i)
-    for est in (DeadReckoning("dead_reckoning", ep), ViSlamEkf("ekf_vislam", ep), ViIsam2("isam2", gp),
-                ViFixedLag("fixed_lag", gp)):
-        r = est.run(seq)
+    cfg = load_config(a.config, a.set)
+    data = load_vislam_dataset(cfg, a.data_root)
+    seq = data.sequence
+    gt_T, _ = ground_truth_in_estimate_world(seq, data.ground_truth)
+    print(f"{seq.name}: {seq.num_frames} frames, {seq.num_landmarks} features, {seq.info['observations']} observations")
+    n = len(gt_T)
+    for name in ESTIMATORS:
+        r = run_estimator(make_estimator(name, cfg), seq)
         s = step_stats(r.step_s)
-        e = ate(r.stamps_s[:n], r.poses[:n], gt.stamps_s, gt.T_w_i)["rmse_m"]
+        e = ate(r.stamps_s[:n], r.poses[:n], data.ground_truth.stamps_s, gt_T)["rmse_m"]
         ok = "yes" if max(s["p95"], s["median"]) < 1e3 / DATA_RATE_HZ else "no"
         print(f"{r.name:15s} ms/frame median {s['median']:7.2f}  p95 {s['p95']:7.2f}  max {s['max']:7.1f}  "
               f"(p95 < 100 ms: {ok})  ATE {e:7.2f} m  total {r.runtime_s:6.1f} s")

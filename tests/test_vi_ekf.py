@@ -4,9 +4,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.vislam.data.simulator import ViSimParams, simulate
-from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf
-from app.vislam.smoothers import ViBatch, ViGraphParams, ViIsam2
+from app.vislam.config import ViSimDatasetConfig, VislamEkfConfig, VislamGtsamConfig, VislamNoiseConfig
+from app.vislam.data.simulator import simulate
+from app.vislam.ekf import DeadReckoning, ViSlamEkf
+from app.vislam.smoothers import ViBatch, ViIsam2
 from app.core.consistency import nees_band
 from app.core.trajectory_metrics import ate
 from app.vislam.pipeline import POSE_DOF, ground_truth_in_estimate_world, pose_nees
@@ -16,11 +17,11 @@ from scipy.linalg import expm
 
 
 def test_prediction_matches_constant_twist():
-    seq, _ = simulate(ViSimParams(seed=0, duration_s=2.0, num_landmarks=10))
+    seq, _ = simulate(ViSimDatasetConfig(duration_s=2.0, num_landmarks=10), 0)
     u = np.array([5.0, 0.2, -0.1, 0.01, -0.02, 0.3])
     n = seq.num_frames
     seq = dataclasses.replace(seq, linear_velocity_mps=np.tile(u[:3], (n, 1)), angular_velocity_radps=np.tile(u[3:], (n, 1)))
-    p = ViEkfParams()
+    p = VislamNoiseConfig()
     r = DeadReckoning("dr", p).run(seq)
     t = seq.stamps_s[-1]
     assert np.allclose(r.poses[-1], seq.T_w_i0 @ exp_se3(t * u), atol=1e-9)
@@ -29,7 +30,7 @@ def test_prediction_matches_constant_twist():
     A = expm(-tau * curly_hat(u))
     assert np.allclose(A, adjoint(exp_se3(-tau * u)), atol=1e-12)
     P = r.pose_covs[0].copy()
-    W = np.diag(np.r_[np.full(3, (tau * p.sigma_v_mps) ** 2), np.full(3, (tau * p.sigma_w_radps) ** 2)])
+    W = np.diag(np.r_[np.full(3, (tau * p.motion_sigma_v_mps) ** 2), np.full(3, (tau * p.motion_sigma_w_radps) ** 2)])
     for _ in range(n - 1):
         P = A @ P @ A.T + W
     assert np.allclose(r.pose_covs[-1], P, rtol=1e-6)
@@ -42,11 +43,13 @@ PREINT_IMPROVEMENT = 1.2
 
 
 def _short_run():
-    seq, gt = simulate(ViSimParams(seed=3, duration_s=12.0, num_landmarks=600, max_features_per_frame=60,
-                                   velocity_noise_mps=0.3, velocity_noise_radps=0.01, initial_pose="ground_truth"))
-    ep = ViEkfParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
-    gp = ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
-    return seq, gt, ep, gp
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=12.0, num_landmarks=600, max_features_per_frame=60,
+                                   velocity_noise_mps=0.3, velocity_noise_radps=0.01, initial_pose="ground_truth"), 3)
+    return seq, gt, _noise(1.0)
+
+
+def _noise(sigma_px, sigma_v_mps=0.3, sigma_w_radps=0.01, **kw):
+    return VislamNoiseConfig(sigma_px=sigma_px, motion_sigma_v_mps=sigma_v_mps, motion_sigma_w_radps=sigma_w_radps, **kw)
 
 
 def _truth(seq, gt):
@@ -59,10 +62,11 @@ def _ate(seq, gt, r):
 
 
 def test_graphs_beat_dead_reckoning():
-    seq, gt, ep, gp = _short_run()
-    dr = _ate(seq, gt, DeadReckoning("dr", ep).run(seq))
-    for est, gain in ((ViIsam2("isam2", gp), IMPROVEMENT), (ViBatch("batch", gp), IMPROVEMENT),
-                      (ViIsam2("isam2_preint", gp, True), PREINT_IMPROVEMENT)):
+    seq, gt, noise = _short_run()
+    g = VislamGtsamConfig()
+    dr = _ate(seq, gt, DeadReckoning("dr", noise).run(seq))
+    for est, gain in ((ViIsam2("isam2", noise, g), IMPROVEMENT), (ViBatch("batch", noise, g), IMPROVEMENT),
+                      (ViIsam2("isam2_preint", noise, g, None, True), PREINT_IMPROVEMENT)):
         e = _ate(seq, gt, est.run(seq))
         assert e * gain < dr, (est.name, e, dr)
 
@@ -77,13 +81,14 @@ EKF_MIN_GAIN = 0.15
 NEES_SEEDS = (0, 1, 2, 3)
 
 
-def _seeded_runs(ekf_kw):
+def _seeded_runs(sigma_px, **ekf_kw):
     out = []
     for seed in NEES_SEEDS:
-        seq, gt = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=600, max_features_per_frame=60,
-                                       velocity_noise_mps=0.3, velocity_noise_radps=0.01))
-        ep = ViEkfParams(sigma_v_mps=0.3, sigma_w_radps=0.01, **ekf_kw)
-        out.append((seq, gt, DeadReckoning("dr", ep).run(seq), ViSlamEkf("ekf", ep).run(seq)))
+        seq, gt = simulate(ViSimDatasetConfig(duration_s=12.0, num_landmarks=600, max_features_per_frame=60,
+                                              velocity_noise_mps=0.3, velocity_noise_radps=0.01), seed)
+        noise = _noise(sigma_px)
+        out.append((seq, gt, DeadReckoning("dr", noise).run(seq),
+                    ViSlamEkf("ekf", noise, VislamEkfConfig(**ekf_kw)).run(seq)))
     return out
 
 
@@ -97,11 +102,11 @@ EXACT_LANDMARK_M = 1e-4  # landmarks up to 60 m away: depth error ~ (Z^2 / f b) 
 @pytest.mark.parametrize("pose_error,iterations", [("invariant", 1), ("report", 1), ("invariant", 3)])
 def test_ekf_noise_free_tracks_ground_truth_exactly(pose_error, iterations):
     """No pixel/velocity noise, no outliers: poses and landmarks must match ground truth."""
-    seq, gt = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=400, max_features_per_frame=40,
-                                   sigma_px=1e-9, outlier_prob=0.0, velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=6.0, num_landmarks=400, max_features_per_frame=40,
+                                   sigma_px=1e-9, outlier_prob=0.0, velocity_noise_mps=0.0, velocity_noise_radps=0.0), 1)
     gt_T, gt_L = _truth(seq, gt)
-    r = ViSlamEkf("ekf", ViEkfParams(sigma_px=1e-3, sigma_v_mps=1e-3, sigma_w_radps=1e-4,
-                                     pose_error=pose_error, iterations=iterations)).run(seq)
+    r = ViSlamEkf("ekf", _noise(1e-3, 1e-3, 1e-4),
+                  VislamEkfConfig(pose_error=pose_error, iterations=iterations)).run(seq)
     assert r.extra["updates_used"] > 1000 and r.extra["gated_observations"] == 0
     pos_err = np.linalg.norm(r.poses[:, :3, 3] - gt_T[:, :3, 3], axis=1)
     rot_err = np.linalg.norm(r.poses[:, :3, :3] - gt_T[:, :3, :3], axis=(1, 2))
@@ -115,7 +120,7 @@ def test_ekf_consistent_and_beats_dead_reckoning():
     inside the two-sided 95% chi-square band of the seed average; mean ATE clearly below dead reckoning."""
     # calibrated for the Cartesian landmark; inverse depth (lower ATE, 0.083 vs 0.146 m DR) is NOT yet
     # consistent at this inflation: NEES 10.6 at 1.5x, 8.0 at 2x (docs/vislam.md, open item)
-    runs = _seeded_runs(dict(sigma_px=PIXEL_NOISE_INFLATION * 1.0, landmark_param="cartesian"))
+    runs = _seeded_runs(PIXEL_NOISE_INFLATION * 1.0, landmark_param="cartesian")
     nees = np.mean([pose_nees(r.poses[1:], _truth(s, g)[0][1:], r.pose_covs[1:]) for s, g, _, r in runs], axis=0)
     lo, hi = nees_band(POSE_DOF, len(runs))
     assert lo < nees.mean() < hi, (nees.mean(), lo, hi)
@@ -150,13 +155,13 @@ def _sim3_scale(P, G):
 def test_inverse_depth_removes_scale_bias():
     """Medians over seeds: single realisations scatter (seeds 1..6, 12 s: Cartesian +0.20..+0.65 %, median
     +0.53 %; inverse depth -0.38..+0.36 %, median +0.13 %)."""
-    kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, max_depth_m=1e3)
     s = {"cartesian": [], "inverse_depth": []}
     for seed in BIAS_SEEDS:
-        seq, gt = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
-                                   velocity_noise_mps=0.0, velocity_noise_radps=0.0))
+        seq, gt = simulate(ViSimDatasetConfig(duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
+                                   velocity_noise_mps=0.0, velocity_noise_radps=0.0), seed)
         for lp in s:
-            s[lp].append(_sim3_scale(ViSlamEkf("ekf", ViEkfParams(landmark_param=lp, **kw)).run(seq).poses,
+            ekf = ViSlamEkf("ekf", _noise(1.0), VislamEkfConfig(landmark_param=lp, max_depth_m=1e3))
+            s[lp].append(_sim3_scale(ekf.run(seq).poses,
                                      _truth(seq, gt)[0]) - 1)
     med = {lp: float(np.median(v)) for lp, v in s.items()}
     assert med["cartesian"] > SCALE_BIAS_CARTESIAN_MIN, s
@@ -192,10 +197,10 @@ def _pixels(calib, T_c_i, T_w_i, m):
 def _filter_before_update(pose_error, landmark_param):
     """A VI EKF after WARMUP_FRAMES noisy frames, its state perturbed, predicted to the next frame; returns
     (filter, slots of the active landmarks observed in that frame, their measurements)."""
-    seq, _ = simulate(ViSimParams(seed=2, duration_s=3.0, num_landmarks=400, max_features_per_frame=40,
-                               outlier_prob=0.0, velocity_noise_mps=0.3, velocity_noise_radps=0.01))
-    ekf = ViSlamEkf("ekf", ViEkfParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, pose_error=pose_error,
-                                       landmark_param=landmark_param, gate_probability=1.0, posterior_check=False))
+    seq, _ = simulate(ViSimDatasetConfig(duration_s=3.0, num_landmarks=400, max_features_per_frame=40,
+                               outlier_prob=0.0, velocity_noise_mps=0.3, velocity_noise_radps=0.01), 2)
+    ekf = ViSlamEkf("ekf", _noise(1.0), VislamEkfConfig(pose_error=pose_error, landmark_param=landmark_param,
+                                                        gate_probability=1.0, posterior_check=False))
     frames = list(seq)
     ekf.start(seq)
     for k in range(WARMUP_FRAMES):

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from app.vislam.data.ece276a import cam0_to_imu_poses, load_ece276a, load_kitti_ground_truth, load_kitti_poses
 from app.vislam.data.simulator import T_C_I_KITTI
@@ -123,27 +124,29 @@ def _integrate_twists(seq):
 
 
 def test_simulator_velocity_sampling():
-    from app.vislam.data.simulator import ViSimParams, simulate
+    from app.vislam.config import ViSimDatasetConfig
+    from app.vislam.data.simulator import simulate
 
-    base = dict(seed=2, duration_s=6.0, num_landmarks=50, velocity_noise_mps=0.0, velocity_noise_radps=0.0,
+    base = dict(duration_s=6.0, num_landmarks=50, velocity_noise_mps=0.0, velocity_noise_radps=0.0,
                 initial_pose="ground_truth")
-    interval, gt = simulate(ViSimParams(**base))
+    interval, gt = simulate(ViSimDatasetConfig(**base), 2)
     err = np.abs(_integrate_twists(interval)[:, :3, 3] - gt.T_w_i[:, :3, 3]).max()
     assert err < TWIST_ROUNDTRIP_M
-    inst, gt = simulate(ViSimParams(**base, velocity_sampling="instantaneous"))
+    inst, gt = simulate(ViSimDatasetConfig(**base, velocity_sampling="instantaneous"), 2)
     err = np.abs(_integrate_twists(inst)[:, :3, 3] - gt.T_w_i[:, :3, 3]).max()
     assert err > INSTANTANEOUS_MIN_ERROR_M
-    with pytest.raises(DataError):
-        simulate(ViSimParams(**base, velocity_sampling="bogus"))
+    with pytest.raises(ValidationError):
+        ViSimDatasetConfig(**base, velocity_sampling="bogus")
 
 
 def test_simulator_tracks_are_contiguous_and_never_restart():
     """Each simulated landmark is observed in ONE contiguous run of frames, at most track_length_frames long
     (an earlier version restarted tracks lost within the first track_length_frames frames)."""
-    from app.vislam.data.simulator import ViSimParams, simulate
+    from app.vislam.config import ViSimDatasetConfig
+    from app.vislam.data.simulator import simulate
 
-    p = ViSimParams(seed=4, duration_s=8.0, num_landmarks=600)
-    seq, _ = simulate(p)
+    p = ViSimDatasetConfig(duration_s=8.0, num_landmarks=600)
+    seq, _ = simulate(p, 4)
     frames: dict[int, list[int]] = {}
     for k, ids in enumerate(seq.obs_ids):
         for i in ids.tolist():

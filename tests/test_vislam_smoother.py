@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from app.experiment import load_config
-from app.vislam.data.simulator import ViSimParams, simulate
-from app.vislam.smoothers import ViBatch, ViGraphParams, _Builder
+from app.vislam.config import ViSimDatasetConfig, VislamEkfConfig, VislamGtsamConfig, VislamNoiseConfig
+from app.vislam.data.simulator import simulate
+from app.vislam.smoothers import ViBatch, _Builder
 from app.core.trajectory_metrics import ate
 from app.vislam.pipeline import ground_truth_in_estimate_world, load_vislam_dataset, make_estimator
 
@@ -18,6 +19,11 @@ ROOT = Path(__file__).resolve().parents[1]
 # noise-free data, exact interval twists: LM from the (exact) dead reckoning must stay on ground truth;
 # measured 3e-8 m over 8 s (round-off of the closed-form exp/log and of the projection)
 EXACT_POS_M = 1e-6
+
+
+def _noise(**kw):
+    """The noise the smoothers of these tests are told (the simulations' velocity noise is 0.3 / 0.01)."""
+    return VislamNoiseConfig(sigma_px=1.0, motion_sigma_v_mps=0.3, motion_sigma_w_radps=0.01, **kw)
 
 
 def _truth(seq, gt):
@@ -40,9 +46,9 @@ def _sim3_scale(P, G):
 
 
 def test_batch_noise_free_is_exact():
-    seq, gt = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
-                               velocity_noise_mps=0.0, velocity_noise_radps=0.0))
-    r = ViBatch("batch", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)).run(seq)
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
+                               velocity_noise_mps=0.0, velocity_noise_radps=0.0), 1)
+    r = ViBatch("batch", _noise(), VislamGtsamConfig()).run(seq)
     assert r.extra["stereo_factors"] > 3000 and r.extra["final_error"] < 1e-6
     assert np.abs(r.poses[:, :3, 3] - _truth(seq, gt)[:, :3, 3]).max() < EXACT_POS_M
 
@@ -60,13 +66,12 @@ SELECTION_BIAS_MIN_SCALE = 3e-3  # ... and make the trajectory this much too sho
 
 @pytest.mark.slow
 def test_no_depth_selection_bias():
-    kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
     ate_u, ate_c, sc_u, sc_c = [], [], [], []
     for seed in BIAS_SEEDS:
-        seq, gt = simulate(ViSimParams(seed=seed, duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
-                                   velocity_noise_mps=0.0, velocity_noise_radps=0.0))
-        unbiased = ViBatch("b", ViGraphParams(**kw)).run(seq)
-        cut = ViBatch("b_cut", ViGraphParams(**kw, observation_max_depth_m=80.0)).run(seq)
+        seq, gt = simulate(ViSimDatasetConfig(duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
+                                   velocity_noise_mps=0.0, velocity_noise_radps=0.0), seed)
+        unbiased = ViBatch("b", _noise(), VislamGtsamConfig()).run(seq)
+        cut = ViBatch("b_cut", _noise(), VislamGtsamConfig(observation_max_depth_m=80.0)).run(seq)
         ate_u.append(_ate(seq, gt, unbiased))
         ate_c.append(_ate(seq, gt, cut))
         sc_u.append(_sim3_scale(unbiased.poses, _truth(seq, gt)) - 1)
@@ -84,14 +89,14 @@ EULER_MAX_DRIFT_M = 0.1
 
 
 def _preint_drift(rule: str) -> float:
-    seq, gt = simulate(ViSimParams(seed=1, duration_s=10.0, num_landmarks=10, initial_pose="ground_truth",
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=10.0, num_landmarks=10, initial_pose="ground_truth",
                                    accel_noise_density=1e-9, gyro_noise_density=1e-9, accel_bias_init_mps2=0.0,
                                    gyro_bias_init_radps=0.0, accel_bias_rw_density=0.0, gyro_bias_rw_density=0.0,
-                                   outlier_prob=0.0))
+                                   outlier_prob=0.0), 1)
     # the integration alone from the exact start: frame 0's velocity "measurement" is the true velocity
     # (the measured interval twist differs from the instantaneous velocity by ~a tau / 2)
     seq.linear_velocity_mps[0] = gt.T_w_i[0, :3, :3].T @ gt.v_w_mps[0]
-    b = _Builder(seq, ViGraphParams(imu_integration=rule), True)
+    b = _Builder(seq, VislamNoiseConfig(), VislamGtsamConfig(imu_integration=rule), True)
     g, v = gtsam.NonlinearFactorGraph(), gtsam.Values()
     frames = list(seq)
     b.initial(frames[0], g, v)
@@ -166,14 +171,13 @@ def test_isam2_recovers_from_an_indeterminant_system_and_reports_it(monkeypatch)
     the smoother is rebuilt with weak landmark priors, the event counted in extra, the result still sane."""
     from app.vislam import smoothers as vi_gtsam
 
-    seq, gt = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
-    kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
-    clean = vi_gtsam.ViIsam2("isam2", ViGraphParams(**kw)).run(seq)
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=4.0, num_landmarks=300), 3)
+    clean = vi_gtsam.ViIsam2("isam2", _noise(), VislamGtsamConfig()).run(seq)
     counter = {"updates": 0}
     real_new = vi_gtsam.ViIsam2._new_isam
     monkeypatch.setattr(vi_gtsam.ViIsam2, "_new_isam",
                         lambda self: _FailingOnce(real_new(self), counter, fail_at=len(seq.stamps_s) // 2))
-    hit = vi_gtsam.ViIsam2("isam2", ViGraphParams(**kw)).run(seq)
+    hit = vi_gtsam.ViIsam2("isam2", _noise(), VislamGtsamConfig()).run(seq)
     assert clean.extra["indeterminant_recoveries"] == 0
     assert hit.extra["indeterminant_recoveries"] == 1
     assert np.isfinite(hit.poses).all() and len(hit.poses) == len(clean.poses)
@@ -195,9 +199,9 @@ FIXED_LAG_EXACT_POS_M = 1e-6
 def test_fixed_lag_noise_free_is_exact():
     from app.vislam.smoothers import ViFixedLag
 
-    seq, gt = simulate(ViSimParams(seed=1, duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
-                               velocity_noise_mps=0.0, velocity_noise_radps=0.0))
-    r = ViFixedLag("fl", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=1.0)).run(seq)
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=6.0, num_landmarks=300, sigma_px=1e-9, outlier_prob=0.0,
+                               velocity_noise_mps=0.0, velocity_noise_radps=0.0), 1)
+    r = ViFixedLag("fl", _noise(), VislamGtsamConfig(fixed_lag_s=1.0)).run(seq)
     assert r.extra["stereo_factors"] > 3000 and r.extra["marginalised_landmarks"] > 100
     assert r.extra["frames_in_window_final"] < 15 and r.extra["window_key_mismatch"] == 0
     assert np.abs(r.poses[:, :3, 3] - _truth(seq, gt)[:, :3, 3]).max() < FIXED_LAG_EXACT_POS_M
@@ -213,12 +217,11 @@ LONG_LAG_AGREE_M = 1e-9
 def test_fixed_lag_with_long_lag_equals_isam2():
     from app.vislam.smoothers import ViFixedLag, ViIsam2
 
-    seq, gt = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300, initial_pose="ground_truth"))
-    kw = dict(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=4.0, num_landmarks=300, initial_pose="ground_truth"), 3)
     for preint in (False, True):
-        fl = ViFixedLag("fl", ViGraphParams(**kw, fixed_lag_s=100.0), preint).run(seq)
-        fl_skip = ViGraphParams().fixed_lag_relinearize_skip
-        i2 = ViIsam2("i", ViGraphParams(**kw, relinearize_skip=fl_skip), preint).run(seq)
+        fl = ViFixedLag("fl", _noise(), VislamGtsamConfig(fixed_lag_s=100.0), None, preint).run(seq)
+        fl_skip = VislamGtsamConfig().fixed_lag_relinearize_skip
+        i2 = ViIsam2("i", _noise(), VislamGtsamConfig(relinearize_skip=fl_skip), None, preint).run(seq)
         assert fl.extra["marginalised_landmarks"] == 0 and fl.extra["frames_in_window_final"] == seq.num_frames
         assert np.abs(fl.poses[:, :3, 3] - i2.poses[:, :3, 3]).max() < LONG_LAG_AGREE_M, preint
 
@@ -262,9 +265,9 @@ def _hide_even_ids(seq, k0: int, k1: int):
 def test_fixed_lag_short_window_skips_marginalised_landmarks():
     from app.vislam.smoothers import ViFixedLag
 
-    seq, gt = simulate(ViSimParams(seed=2, duration_s=5.0, num_landmarks=300, track_length_frames=40))
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=5.0, num_landmarks=300, track_length_frames=40), 2)
     seq = _hide_even_ids(seq, 20, 28)
-    r = ViFixedLag("fl", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=0.5)).run(seq)
+    r = ViFixedLag("fl", _noise(), VislamGtsamConfig(fixed_lag_s=0.5)).run(seq)
     x = r.extra
     assert x["obs_of_marginalised_landmarks"] > MARGINALISED_OBS_MIN and x["marginalised_landmarks"] > 0, x
     assert x["obs_of_marginalised_landmarks"] < MARGINALISED_OBS_MAX_FRACTION * x["stereo_factors"], x
@@ -279,14 +282,14 @@ def test_fixed_lag_recovers_from_an_indeterminant_system(monkeypatch):
     same tolerances as the iSAM2 test (measured ATE 0.0217 m vs 0.0210 m without the failure)."""
     from app.vislam import smoothers as vi_gtsam
 
-    seq, gt = simulate(ViSimParams(seed=3, duration_s=4.0, num_landmarks=300))
-    p = ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01, fixed_lag_s=1.0)
-    clean = vi_gtsam.ViFixedLag("fl", p).run(seq)
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=4.0, num_landmarks=300), 3)
+    g = VislamGtsamConfig(fixed_lag_s=1.0)
+    clean = vi_gtsam.ViFixedLag("fl", _noise(), g).run(seq)
     counter = {"updates": 0}
     real_new = vi_gtsam.ViFixedLag._new_smoother
     monkeypatch.setattr(vi_gtsam.ViFixedLag, "_new_smoother",
                         lambda self: _FailingOnce(real_new(self), counter, fail_at=len(seq.stamps_s) // 2))
-    hit = vi_gtsam.ViFixedLag("fl", p).run(seq)
+    hit = vi_gtsam.ViFixedLag("fl", _noise(), g).run(seq)
     assert clean.extra["indeterminant_recoveries"] == 0 and hit.extra["indeterminant_recoveries"] == 1
     assert hit.extra["window_key_mismatch"] == 0
     assert np.isfinite(hit.poses).all() and len(hit.poses) == len(clean.poses)
@@ -311,26 +314,26 @@ LONG_FIXED_LAG_WITHIN_ISAM2 = 1.3  # fixed-lag ATE / iSAM2 ATE (measured 1.00 / 
 
 @pytest.fixture(scope="module")
 def long_sim():
-    from app.vislam.pipeline import graph_params
-
-    cfg = load_config(ROOT / "configs" / "vislam_sim_preint.yaml", [f"seed={LONG_SIM_SEED}"])
+    cfg = load_config(ROOT / "configs" / "vislam_sim_preint.yaml", [f"seed={LONG_SIM_SEED}", "gtsam.compute_marginals=false"])
     data = load_vislam_dataset(cfg, ROOT)
-    return data.sequence, data.ground_truth, dataclasses.replace(graph_params(cfg), compute_marginals=False)
+    return data.sequence, data.ground_truth, cfg
 
 
 @pytest.fixture(scope="module")
 def long_sim_isam2(long_sim):
     from app.vislam.smoothers import ViIsam2
 
-    seq, gt, gp = long_sim
-    return {pre: _ate(seq, gt, ViIsam2("i", gp, pre).run(seq)) for pre in (False, True)}
+    seq, gt, cfg = long_sim
+    return {pre: _ate(seq, gt, ViIsam2("i", cfg.noise, cfg.gtsam, cfg.max_features_per_frame, pre).run(seq))
+            for pre in (False, True)}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("preint,init", [(False, "dead_reckoning"), (True, "dead_reckoning"), (False, "isam2")])
 def test_batch_lm_reaches_the_isam2_minimum_on_the_long_simulation(long_sim, long_sim_isam2, preint, init):
-    seq, gt, gp = long_sim
-    r = ViBatch("b", dataclasses.replace(gp, batch_init=init), preint).run(seq)
+    seq, gt, cfg = long_sim
+    g = cfg.gtsam.model_copy(update={"batch_init": init})
+    r = ViBatch("b", cfg.noise, g, cfg.max_features_per_frame, preint).run(seq)
     assert r.extra["cheirality_violations_final"] == 0, r.extra
     assert _ate(seq, gt, r) < BATCH_WITHIN_ISAM2 * long_sim_isam2[preint], (_ate(seq, gt, r), long_sim_isam2)
     if init == "dead_reckoning":  # this seed's first LM run flips landmarks: the retry must have been kept
@@ -342,27 +345,16 @@ def test_batch_lm_reaches_the_isam2_minimum_on_the_long_simulation(long_sim, lon
 def test_fixed_lag_relinearises_before_marginalising_on_the_long_simulation(long_sim, long_sim_isam2, preint):
     from app.vislam.smoothers import ViFixedLag
 
-    seq, gt, gp = long_sim
-    r = ViFixedLag("fl", gp, preint).run(seq)
+    seq, gt, cfg = long_sim
+    r = ViFixedLag("fl", cfg.noise, cfg.gtsam, cfg.max_features_per_frame, preint).run(seq)
     assert _ate(seq, gt, r) < LONG_FIXED_LAG_WITHIN_ISAM2 * long_sim_isam2[preint], (_ate(seq, gt, r), long_sim_isam2)
-
-
-def test_config_keys_reach_the_graph_params():
-    """gtsam.batch_init / batch_retry_lambda / fixed_lag_relinearize_skip are passed through to the smoothers."""
-    from app.vislam.pipeline import graph_params
-
-    over = ["gtsam.batch_init=isam2", "gtsam.batch_retry_lambda=null", "gtsam.fixed_lag_relinearize_skip=4"]
-    p = graph_params(load_config(ROOT / "configs" / "vislam_sim_short.yaml", over))
-    assert (p.batch_init, p.batch_retry_lambda, p.fixed_lag_relinearize_skip) == ("isam2", None, 4)
-    d = graph_params(load_config(ROOT / "configs" / "vislam_sim_short.yaml"))
-    assert (d.batch_init, d.batch_retry_lambda, d.fixed_lag_relinearize_skip) == ("dead_reckoning", 1.0, 1)
 
 
 def test_graph_gating_and_the_ekf_use_the_one_stereo_projection(monkeypatch):
     """The smoothers' reprojection gate and the EKF's observation model both call factors.stereo.project."""
     import factors.stereo as stereo
     from app.vislam import smoothers
-    from app.vislam.ekf import ViEkfParams, ViSlamEkf
+    from app.vislam.ekf import ViSlamEkf
 
     assert smoothers.project is stereo.project
     calls = []
@@ -374,8 +366,8 @@ def test_graph_gating_and_the_ekf_use_the_one_stereo_projection(monkeypatch):
 
     monkeypatch.setattr(stereo, "project", spy)      # stereo_observation (the EKF's model) looks it up here
     monkeypatch.setattr(smoothers, "project", spy)   # the graphs' gate
-    seq, gt = simulate(ViSimParams(seed=3, duration_s=2.0, num_landmarks=300))
-    smoothers.ViIsam2("isam2", ViGraphParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)).run(seq)
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=2.0, num_landmarks=300), 3)
+    smoothers.ViIsam2("isam2", _noise(), VislamGtsamConfig()).run(seq)
     gate_calls = len(calls)
-    ViSlamEkf("ekf", ViEkfParams(sigma_px=1.0, sigma_v_mps=0.3, sigma_w_radps=0.01)).run(seq)
+    ViSlamEkf("ekf", _noise(), VislamEkfConfig()).run(seq)
     assert gate_calls > seq.num_frames and len(calls) - gate_calls >= seq.num_frames - 1

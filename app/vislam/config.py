@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 
 from app.core.config import StrictModel
 
@@ -11,7 +11,9 @@ PositiveFloat = Annotated[float, Field(gt=0.0)]
 
 
 class VislamNoiseConfig(StrictModel):
-    """Noise shared by the EKF and the GTSAM graphs. All values are SIGMAS (standard deviations)."""
+    """Noise the estimators assume, shared by the EKFs and the GTSAM graphs unless a key says otherwise
+    (the simulator's true noise is in the dataset section). Sigmas (standard deviations) or, for the raw
+    IMU, continuous-time densities."""
 
     sigma_px: PositiveFloat = Field(2.0, description="Pixel noise sigma of each of (uL, vL, uR, vR) [px].")
     motion_sigma_v_mps: PositiveFloat = Field(
@@ -41,6 +43,9 @@ class VislamNoiseConfig(StrictModel):
         0.1, description="*_preint: sigma of the zero prior on the initial accelerometer bias [m/s^2].")
     bias_prior_sigma_gyro_radps: PositiveFloat = Field(
         0.01, description="*_preint: sigma of the zero prior on the initial gyro bias [rad/s].")
+    recovery_landmark_prior_sigma_m: PositiveFloat = Field(
+        100.0, description="GTSAM: prior sigma put on every landmark when the solver throws (an "
+        "indeterminant system) and the smoother is rebuilt [m] (extra.indeterminant_recoveries).")
     imu_integration_sigma: PositiveFloat = Field(
         1e-4, description="*_preint: GTSAM's integration-uncertainty sigma (setIntegrationCovariance gets its "
         "square): the error of integrating the samples, on top of the sensor noise.")
@@ -49,7 +54,8 @@ class VislamNoiseConfig(StrictModel):
 class VislamEkfConfig(StrictModel):
     gate_probability: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
         0.999, description="Chi-square(4) Mahalanobis gate probability; 1.0 disables gating.")
-    min_disparity_px: PositiveFloat = Field(1.0, description="Observations with smaller disparity are not triangulated.")
+    min_disparity_px: PositiveFloat = Field(1.0, description="Observations with smaller disparity are not "
+                                            "triangulated into new landmarks [px].")
     max_depth_m: PositiveFloat = Field(80.0, description="Landmarks triangulated farther are not initialised [m].")
     marginalize_after_frames: int = Field(
         1, ge=1, description="A landmark not observed for this many frames is marginalised out of the joint state.")
@@ -69,6 +75,9 @@ class VislamEkfConfig(StrictModel):
     pose_error: Literal["invariant", "report"] = Field(
         "invariant", description="'invariant': right-invariant (world-frame) pose error with landmark errors "
         "coupled to it (consistent); 'report': the report's body-frame error and odot Jacobian.")
+    iteration_step_tol: PositiveFloat = Field(
+        1e-6, description="Iterated update (iterations > 1): stop when no state component moves more than "
+        "this between iterations (m, rad, inverse-depth units).")
 
 
 class Ece276aDatasetConfig(StrictModel):
@@ -101,6 +110,21 @@ class ViSimDatasetConfig(StrictModel):
     speed_mps: PositiveFloat = Field(
         8.0, description="Mean forward speed of the generated drive [m/s] (varies by +-25 %).")
     num_landmarks: int = Field(2000, ge=1, description="Landmarks scattered left and right of the path.")
+    landmark_lateral_m: tuple[float, float] = Field(
+        (4.0, 30.0), description="Lateral distance range of the landmarks from the path (either side) [m].")
+    landmark_height_m: tuple[float, float] = Field(
+        (-1.5, 8.0), description="Height range of the landmarks relative to the body at their anchor [m].")
+    landmark_along_m: tuple[float, float] = Field(
+        (-10.0, 40.0), description="Along-track range of the landmarks relative to their anchor frame [m].")
+    min_depth_m: PositiveFloat = Field(2.0, description="A landmark is observed only beyond this camera depth [m].")
+    max_depth_m: PositiveFloat = Field(60.0, description="... and only below this camera depth [m].")
+    min_disparity_px: PositiveFloat = Field(
+        2.0, description="A landmark is observed only with at least this true disparity [px]; outliers get a "
+        "random disparity between this and outlier_max_disparity_px.")
+    outlier_max_disparity_px: PositiveFloat = Field(60.0, description="Largest disparity of an outlier [px].")
+    image_width_px: int = Field(1241, ge=1, description="Image width: observations have 0 <= uL, uR < width [px] "
+                                "(KITTI; the calibration is KITTI's).")
+    image_height_px: int = Field(376, ge=1, description="Image height: observations have 0 <= vL < height [px].")
     track_length_frames: int = Field(
         20, ge=2, description="A landmark is observed for at most this many consecutive frames after it is first "
         "seen; an ended track never restarts [frames].")
@@ -116,7 +140,12 @@ class ViSimDatasetConfig(StrictModel):
     gyro_noise_density: float = Field(1e-3, ge=0.0, description="Gyro white noise [rad/s/sqrt(Hz)].")
     accel_bias_rw_density: float = Field(1e-3, ge=0.0, description="Accel bias random walk [m/s^3/sqrt(Hz)].")
     gyro_bias_rw_density: float = Field(1e-5, ge=0.0, description="Gyro bias random walk [rad/s^2/sqrt(Hz)].")
-    gravity_mps2: PositiveFloat = Field(9.81, description="Gravity magnitude; world is z-up (MakeSharedU).")
+    accel_bias_init_mps2: float = Field(0.05, ge=0.0, description="Sigma of the initial accelerometer bias "
+                                        "(per axis) [m/s^2].")
+    gyro_bias_init_radps: float = Field(0.002, ge=0.0, description="Sigma of the initial gyro bias (per axis) "
+                                        "[rad/s].")
+    gravity_mps2: PositiveFloat = Field(9.81, description="True gravity magnitude of the simulated z-up world "
+                                        "[m/s^2] (the estimators use gtsam.gravity_mps2).")
     velocity_sampling: Literal["interval", "instantaneous"] = Field(
         "interval", description="Body velocities: the constant twist carrying frame k to k+1 (exact for the "
         "EKF's motion model) or the instantaneous twist at t_k (includes discretisation error).")
@@ -126,6 +155,41 @@ class ViSimDatasetConfig(StrictModel):
         "'ground_truth' = the true first pose in the gravity-aligned world, which the *_preint estimators need "
         "(the simulated data has no other source of the gravity direction at frame 0; metrics.json "
         "dataset.initial_pose says so).")
+
+
+    @field_validator("landmark_lateral_m", "landmark_height_m", "landmark_along_m")
+    @classmethod
+    def _increasing(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not v[0] < v[1]:
+            raise ValueError(f"range must be (low, high) with low < high, got {v}")
+        return v
+
+    @field_validator("max_depth_m")
+    @classmethod
+    def _depths(cls, v: float, info) -> float:
+        if "min_depth_m" in info.data and not v > info.data["min_depth_m"]:
+            raise ValueError(f"max_depth_m ({v}) must exceed min_depth_m ({info.data['min_depth_m']})")
+        return v
+
+    @model_validator(mode="after")
+    def _trajectory_keys(self) -> "ViSimDatasetConfig":
+        if self.trajectory == "file":
+            if not self.trajectory_file:
+                raise ValueError("trajectory 'file' needs trajectory_file")
+            default = ViSimDatasetConfig()
+            changed = [k for k in GENERATED_ONLY_KEYS if getattr(self, k) != getattr(default, k)]
+            if changed:
+                raise ValueError(f"{changed[0]} applies only to trajectory 'generated' (a file trajectory has "
+                                 "its own stamps and no raw IMU)")
+        elif self.trajectory_file is not None:
+            raise ValueError("trajectory_file applies only to trajectory 'file'")
+        return self
+
+
+# simulator keys of the generated drive and its raw IMU; a file trajectory has its poses' stamps and twists
+GENERATED_ONLY_KEYS = ("duration_s", "imu_rate_hz", "speed_mps", "velocity_sampling", "accel_noise_density",
+                       "gyro_noise_density", "accel_bias_rw_density", "gyro_bias_rw_density", "accel_bias_init_mps2",
+                       "gyro_bias_init_radps", "gravity_mps2")
 
 
 VislamDatasetConfig = Annotated[Ece276aDatasetConfig | ViSimDatasetConfig, Field(discriminator="kind")]
@@ -145,14 +209,36 @@ class VislamGtsamConfig(StrictModel):
         "per observation (a cut on the measured disparity biases far landmarks near: docs/vislam.md).")
     observation_max_depth_m: PositiveFloat | None = Field(
         None, description="Drop OBSERVATIONS with measured depth above this [m] (or disparity < "
-        "ekf.min_disparity_px). Biased under Gaussian noise (simulator); on the real files it filters bad far "
+        "gtsam.min_disparity_px). Biased under Gaussian noise (simulator); on the real files it filters bad far "
         "matches (docs/vislam.md). null = keep every observation with positive disparity.")
     min_observations: int = Field(2, ge=2, description="Observations needed before a landmark enters the graph.")
+    min_disparity_px: PositiveFloat = Field(
+        1.0, description="Only observations with at least this disparity are triangulated for a landmark's "
+        "initial value (and, with observation_max_depth_m, become factors) [px].")
+    init_agree_rel: float = Field(
+        0.1, ge=0.0, description="Landmark admission: triangulations from different frames agree within "
+        "init_agree_rel * range + init_agree_abs_m of their median (stereo depth error grows with range).")
+    init_agree_abs_m: float = Field(
+        1.0, ge=0.0, description="Landmark admission: the absolute part of the agreement radius [m] (dead-"
+        "reckoning pose drift between the frames).")
+    max_pending_observations: int = Field(
+        6, ge=2, description="Observations buffered per not-yet-admitted landmark; when full without agreement "
+        "the oldest is dropped (init_outliers_dropped).")
+    factor_gate_px: PositiveFloat = Field(
+        50.0, description="An observation of a landmark in the graph becomes a factor only if (uL, vL, uR) is "
+        "within this of the landmark's initial value reprojected at the current pose [px] "
+        "(gated_observations).")
     relinearize_threshold: PositiveFloat = Field(0.1, description="iSAM2: relinearise a variable whose "
                                                  "update exceeds this (tangent units: rad, m).")
     relinearize_skip: int = Field(10, ge=1, description="iSAM2: check relinearisation every N updates "
                                   "(GTSAM's default 10; 1 is ~6x slower on 2020/0027).")
+    partial_relinearization_check: bool = Field(
+        True, description="iSAM2 enablePartialRelinearizationCheck: check only the variables this update "
+        "touched (the full check made every relinearize_skip-th frame cost 140-320 ms on 2020/0027).")
     batch_max_iterations: int = Field(50, ge=1, description="Batch graphs: cap on Levenberg-Marquardt iterations.")
+    batch_lambda_initial: PositiveFloat = Field(
+        1e-5, description="Batch graphs: LM's initial damping (GTSAM lambdaInitial). 1.0 from the start avoids "
+        "landmark flips on the simulator but needs 171 iterations on 2020/0027 (docs/vislam.md).")
     batch_init: Literal["dead_reckoning", "isam2"] = Field(
         "dead_reckoning", description="Batch graphs' initial values: 'dead_reckoning' = integrated velocities "
         "(or IMU) + stereo triangulation; 'isam2' = the result of an iSAM2 pass over the same graph (standard; "
@@ -183,7 +269,8 @@ class VislamGtsamConfig(StrictModel):
 class VislamExperimentConfig(StrictModel):
     family: Literal["vislam"] = Field("vislam", description="Experiment family (picks this schema).")
     experiment: str = Field(description="Name used for the run folder and reports.")
-    seed: int = Field(0, description="Seed of the simulator (dataset kind vi_sim); unused by ece276a.")
+    seed: int = Field(0, description="Seed of the simulator (dataset kind vi_sim); must stay 0 for ece276a (a "
+                      "recorded file has no randomness).")
     dataset: VislamDatasetConfig = Field(description="Tagged by `kind`: ece276a | vi_sim.")
     noise: VislamNoiseConfig = Field(
         VislamNoiseConfig(), description="Noise sigmas assumed by the EKFs and the GTSAM graphs (not the "
@@ -200,3 +287,28 @@ class VislamExperimentConfig(StrictModel):
         "on the velocity-input graph; 'isam2_preint' / 'batch_preint': the same on an IMU-preintegration graph "
         "(needs raw IMU: vi_sim); 'fixed_lag' / 'fixed_lag_preint': GTSAM incremental fixed-lag smoother "
         "(window gtsam.fixed_lag_s) on the velocity-input / IMU-preintegration graph.")
+
+    @model_validator(mode="after")
+    def _keys_that_apply(self) -> "VislamExperimentConfig":
+        # a key accepted where it does nothing would make runs that differ only in it identical
+        if not isinstance(self.dataset, ViSimDatasetConfig) and self.seed != 0:
+            raise ValueError(f"seed applies only to dataset kind vi_sim (the {self.dataset.kind} file has no "
+                             f"randomness), got seed={self.seed}")
+        if not any(n.endswith("_preint") for n in self.estimators):
+            for section, keys in PREINT_ONLY_KEYS.items():
+                model = getattr(self, section)
+                default = type(model)()
+                changed = [k for k in keys if getattr(model, k) != getattr(default, k)]
+                if changed:
+                    raise ValueError(f"{section}.{changed[0]} applies only to the *_preint estimators, none is "
+                                     "in 'estimators'")
+        return self
+
+
+# keys used only by the IMU-preintegration graphs
+PREINT_ONLY_KEYS = {
+    "noise": ("accel_noise_density", "gyro_noise_density", "accel_bias_rw_density", "gyro_bias_rw_density",
+              "initial_velocity_sigma_mps", "bias_prior_sigma_accel_mps2", "bias_prior_sigma_gyro_radps",
+              "imu_integration_sigma"),
+    "gtsam": ("gravity_mps2", "imu_integration"),
+}

@@ -39,13 +39,12 @@ New landmarks are added by EKF state augmentation (triangulation with the pose c
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 from scipy.stats import chi2
 
 from app.core.estimator import Estimator, EstimatorResult
+from app.vislam.config import VislamEkfConfig, VislamNoiseConfig
 from app.vislam.data.sequence import ViFrame, VISequence, first_features
 from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_so3
 from factors.stereo import (
@@ -62,36 +61,14 @@ from factors.stereo import (
 )
 
 
-@dataclass(frozen=True)
-class ViEkfParams:
-    sigma_px: float = 2.0
-    sigma_v_mps: float = 0.5
-    sigma_w_radps: float = 0.05
-    prior_sigma_m: float = 1e-3          # initial pose sigma (translation)
-    prior_sigma_rad: float = 1e-4        # initial pose sigma (rotation)
-    landmark_sigma_floor_m: float = 0.0  # added in quadrature to the triangulated landmark sigma
-    gate_probability: float = 0.999      # chi-square(4) Mahalanobis gate; 1.0 disables gating
-    min_disparity_px: float = 1.0
-    max_depth_m: float = 80.0
-    marginalize_after_frames: int = 1
-    max_features_per_frame: int | None = None
-    max_epipolar_px: float = 5.0         # |vL - vR| above this: not a rectified stereo match, dropped
-    pose_error: str = "invariant"        # "invariant" (consistent, default) or "report" (module docstring)
-    iterations: int = 1                  # >1: iterated EKF update (relinearise at the iterate)
-    posterior_check: bool = True         # re-gate on posterior residuals, drop outliers, redo the update
-    delayed_init: bool = True            # initialise a landmark only when 2 consecutive frames agree
-    landmark_param: str = "inverse_depth"  # "inverse_depth" (anchored, unbiased) or "cartesian" (world point)
-
-
 LANDMARK_PARAMS = ("inverse_depth", "cartesian")
 # inverse-depth landmarks with rho below this (beyond 1e6 m or behind the anchor) are not linearised:
 # the observation is skipped (counted with behind_camera)
 MIN_INVERSE_DEPTH = 1e-6
-IEKF_STEP_TOL = 1e-6  # iterated update: stop when no state component moves more than this (m / rad)
 
 
-def motion_covariance(tau_s: float, p: ViEkfParams) -> np.ndarray:
-    return np.diag(np.r_[np.full(3, (tau_s * p.sigma_v_mps) ** 2), np.full(3, (tau_s * p.sigma_w_radps) ** 2)])
+def motion_covariance(tau_s: float, n: VislamNoiseConfig) -> np.ndarray:
+    return np.diag(np.r_[np.full(3, (tau_s * n.motion_sigma_v_mps) ** 2), np.full(3, (tau_s * n.motion_sigma_w_radps) ** 2)])
 
 
 def predict(T_w_i: np.ndarray, P_pose_cols: np.ndarray, u: np.ndarray, tau_s: float, W: np.ndarray):
@@ -106,29 +83,25 @@ def predict(T_w_i: np.ndarray, P_pose_cols: np.ndarray, u: np.ndarray, tau_s: fl
     return T_w_i @ E
 
 
-def _initial_cov(p: ViEkfParams) -> np.ndarray:
-    return np.diag(np.r_[np.full(3, p.prior_sigma_m**2), np.full(3, p.prior_sigma_rad**2)])
+def _initial_cov(n: VislamNoiseConfig) -> np.ndarray:
+    return np.diag(np.r_[np.full(3, n.prior_sigma_m**2), np.full(3, n.prior_sigma_rad**2)])
 
 
-def _motion_noise_used(p: ViEkfParams) -> dict[str, float]:
-    return {"motion_sigma_v_mps": p.sigma_v_mps, "motion_sigma_w_radps": p.sigma_w_radps,
-            "prior_sigma_m": p.prior_sigma_m, "prior_sigma_rad": p.prior_sigma_rad}
+# the noise keys (config section ``noise``) each estimator uses
+MOTION_NOISE_KEYS = ("motion_sigma_v_mps", "motion_sigma_w_radps", "prior_sigma_m", "prior_sigma_rad")
+FILTER_NOISE_KEYS = ("sigma_px", *MOTION_NOISE_KEYS, "landmark_sigma_floor_m")
 
 
-def _filter_noise_used(p: ViEkfParams) -> dict[str, float]:
-    return {"sigma_px": p.sigma_px, **_motion_noise_used(p), "landmark_sigma_floor_m": p.landmark_sigma_floor_m}
-
-
-def _epipolar_ok(z: np.ndarray, p: ViEkfParams) -> np.ndarray:
+def _epipolar_ok(z: np.ndarray, c: VislamEkfConfig) -> np.ndarray:
     """Rectified-stereo sanity of each observation: rows agree (|vL - vR| small) and disparity > 0."""
-    return (np.abs(z[:, 1] - z[:, 3]) <= p.max_epipolar_px) & (z[:, 0] - z[:, 2] > 0)
+    return (np.abs(z[:, 1] - z[:, 3]) <= c.max_epipolar_px) & (z[:, 0] - z[:, 2] > 0)
 
 
-def _valid_for_init(calib, z: np.ndarray, p: ViEkfParams) -> np.ndarray:
+def _valid_for_init(calib, z: np.ndarray, c: VislamEkfConfig) -> np.ndarray:
     disp = z[:, 0] - z[:, 2]
-    ok = disp >= p.min_disparity_px
+    ok = disp >= c.min_disparity_px
     depth = np.where(ok, calib.fx_px * calib.baseline_m / np.maximum(disp, 1e-9), np.inf)
-    return ok & (depth <= p.max_depth_m)
+    return ok & (depth <= c.max_depth_m)
 
 
 class DeadReckoning(Estimator):
@@ -136,17 +109,21 @@ class DeadReckoning(Estimator):
 
     kind = "ekf_dead_reckoning"
 
-    def __init__(self, name: str, params: ViEkfParams) -> None:
+    def __init__(self, name: str, noise: VislamNoiseConfig) -> None:
         super().__init__(name)
-        self.p = params
+        self.noise = noise
+
+    def noise_keys(self) -> tuple[str, ...]:
+        """The keys of the ``noise`` section this estimator uses."""
+        return MOTION_NOISE_KEYS
 
     def noise_used(self) -> dict[str, float]:
         """The noise values (sigmas) this estimator uses, under their config key names."""
-        return _motion_noise_used(self.p)
+        return {k: getattr(self.noise, k) for k in self.noise_keys()}
 
     def start(self, seq: VISequence) -> None:
         self.T_w_i = seq.T_w_i0.copy()
-        self.P = _initial_cov(self.p)
+        self.P = _initial_cov(self.noise)
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
         self._covs: list[np.ndarray] = []
@@ -156,7 +133,7 @@ class DeadReckoning(Estimator):
     def step(self, k: int, frame: ViFrame) -> None:
         if k > 0:
             tau = frame.stamp_s - self._t_prev
-            self.T_w_i = predict(self.T_w_i, self.P, self._u_prev, tau, motion_covariance(tau, self.p))
+            self.T_w_i = predict(self.T_w_i, self.P, self._u_prev, tau, motion_covariance(tau, self.noise))
         self._stamps.append(frame.stamp_s)
         self._poses.append(self.T_w_i.copy())
         self._covs.append(self.P.copy())
@@ -174,27 +151,30 @@ class VisualMapping(Estimator):
 
     kind = "ekf_visual_mapping"
 
-    def __init__(self, name: str, params: ViEkfParams) -> None:
+    def __init__(self, name: str, noise: VislamNoiseConfig, ekf: VislamEkfConfig) -> None:
         super().__init__(name)
-        self.p = params
+        self.noise, self.cfg = noise, ekf
+
+    def noise_keys(self) -> tuple[str, ...]:
+        return FILTER_NOISE_KEYS
 
     def noise_used(self) -> dict[str, float]:
-        return _filter_noise_used(self.p)
+        return {k: getattr(self.noise, k) for k in self.noise_keys()}
 
     def start(self, seq: VISequence) -> None:
-        self.dr = DeadReckoning("dead_reckoning", self.p)
+        self.dr = DeadReckoning("dead_reckoning", self.noise)
         self.dr.start(seq)
         self.calib, self.T_c_i, self.T_i_c = seq.calib, seq.T_c_i, seq.T_i_c
-        p = self.p
-        self.V = p.sigma_px**2 * np.eye(4)
-        self.gate = chi2.ppf(p.gate_probability, 4) if p.gate_probability < 1 else np.inf
+        c = self.cfg
+        self.V = self.noise.sigma_px**2 * np.eye(4)
+        self.gate = chi2.ppf(c.gate_probability, 4) if c.gate_probability < 1 else np.inf
         self.mean = np.full((seq.num_landmarks, 3), np.nan)
         self.cov = np.zeros((seq.num_landmarks, 3, 3))
         self.rejected = 0
 
     def step(self, k: int, frame: ViFrame) -> None:
         self.dr.step(k, frame)
-        p, mean, cov, V = self.p, self.mean, self.cov, self.V
+        mean, cov, V = self.mean, self.cov, self.V
         K_s = self.calib.K_s
         ids, z = frame.obs_ids, frame.obs_z
         T_w_i = self.dr.T_w_i
@@ -218,12 +198,12 @@ class VisualMapping(Estimator):
             cov[ku] = (np.eye(3) - Kg @ H) @ Pm
         # initialise new ones by triangulation
         kn, zn = ids[~known], z[~known]
-        valid = _valid_for_init(self.calib, zn, p)
+        valid = _valid_for_init(self.calib, zn, self.cfg)
         kn, zn = kn[valid], zn[valid]
         if len(kn):
             m_w, G = landmark_from_stereo(self.calib, T_w_i @ self.T_i_c, zn)
             mean[kn] = m_w
-            cov[kn] = G @ V @ G.transpose(0, 2, 1) + p.landmark_sigma_floor_m**2 * np.eye(3)
+            cov[kn] = G @ V @ G.transpose(0, 2, 1) + self.noise.landmark_sigma_floor_m**2 * np.eye(3)
 
     def finish(self) -> EstimatorResult:
         dr = self.dr.finish()
@@ -245,29 +225,33 @@ class ViSlamEkf(Estimator):
 
     kind = "ekf_vislam"
 
-    def __init__(self, name: str, params: ViEkfParams) -> None:
+    def __init__(self, name: str, noise: VislamNoiseConfig, ekf: VislamEkfConfig,
+                 max_features_per_frame: int | None = None) -> None:
         super().__init__(name)
-        if params.pose_error not in POSE_ERRORS:
-            raise ValueError(f"pose_error must be one of {POSE_ERRORS}, got {params.pose_error!r}")
-        if params.landmark_param not in LANDMARK_PARAMS:
-            raise ValueError(f"landmark_param must be one of {LANDMARK_PARAMS}, got {params.landmark_param!r}")
-        self.p = params
-        self.inv = params.pose_error == "invariant"
-        self.idp = params.landmark_param == "inverse_depth"
+        if ekf.pose_error not in POSE_ERRORS:
+            raise ValueError(f"pose_error must be one of {POSE_ERRORS}, got {ekf.pose_error!r}")
+        if ekf.landmark_param not in LANDMARK_PARAMS:
+            raise ValueError(f"landmark_param must be one of {LANDMARK_PARAMS}, got {ekf.landmark_param!r}")
+        self.noise, self.cfg, self.max_features_per_frame = noise, ekf, max_features_per_frame
+        self.inv = ekf.pose_error == "invariant"
+        self.idp = ekf.landmark_param == "inverse_depth"
+
+    def noise_keys(self) -> tuple[str, ...]:
+        return FILTER_NOISE_KEYS
 
     def noise_used(self) -> dict[str, float]:
-        return _filter_noise_used(self.p)
+        return {k: getattr(self.noise, k) for k in self.noise_keys()}
 
     # ---------------------------------------------------------------- state
     def start(self, seq: VISequence) -> None:
-        p = self.p
+        c = self.cfg
         self.calib, self.K_s = seq.calib, seq.calib.K_s
         self.T_c_i, self.T_i_c = seq.T_c_i, seq.T_i_c
-        self.V1 = p.sigma_px**2
-        self.gate = chi2.ppf(p.gate_probability, 4) if p.gate_probability < 1 else np.inf
-        self.gate3 = chi2.ppf(p.gate_probability, 3) if p.gate_probability < 1 else np.inf
+        self.V1 = self.noise.sigma_px**2
+        self.gate = chi2.ppf(c.gate_probability, 4) if c.gate_probability < 1 else np.inf
+        self.gate3 = chi2.ppf(c.gate_probability, 3) if c.gate_probability < 1 else np.inf
         self.T_w_i = seq.T_w_i0.copy()
-        P = _initial_cov(p)  # body-frame prior; the invariant error is world-frame: Ad(T) P Ad(T)^T
+        P = _initial_cov(self.noise)  # body-frame prior; the invariant error is world-frame: Ad(T) P Ad(T)^T
         if self.inv:
             A0 = adjoint(self.T_w_i)
             P = A0 @ P @ A0.T
@@ -324,7 +308,7 @@ class ViSlamEkf(Estimator):
         valid mask (in front, and ``ok``) at (T_w_i, m); ``M`` = d m / d landmark state error. The model
         and its Jacobians are :func:`factors.stereo.stereo_observation`'s (rows not valid: NaN, discarded
         by the caller)."""
-        z_hat, Hp, Hw, front = stereo_observation(self.K_s, self.T_c_i, T_w_i, m, self.p.pose_error)
+        z_hat, Hp, Hw, front = stereo_observation(self.K_s, self.T_c_i, T_w_i, m, self.cfg.pose_error)
         return Hp, Hw @ M, zz - z_hat, front & ok
 
     def points(self, y: np.ndarray, Ra: np.ndarray, ta: np.ndarray) -> np.ndarray:
@@ -344,13 +328,12 @@ class ViSlamEkf(Estimator):
 
     # ---------------------------------------------------------------- one frame
     def step(self, k: int, frame: ViFrame) -> None:
-        p = self.p
         if k > 0:
             tau = frame.stamp_s - self._t_prev
             self.tau_last = tau
             self.predict(tau, self._u_prev)
-        ids, z = first_features(frame, p.max_features_per_frame)
-        epi = _epipolar_ok(z, p)
+        ids, z = first_features(frame, self.max_features_per_frame)
+        epi = _epipolar_ok(z, self.cfg)
         self.stats["epipolar_rejected"] += int((~epi).sum())
         ids, z = ids[epi], z[epi]
         slot_of = {int(j): s for s, j in enumerate(self.act_ids)}
@@ -372,7 +355,7 @@ class ViSlamEkf(Estimator):
         self._t_prev, self._u_prev = frame.stamp_s, frame.twist
 
     def predict(self, tau: float, u: np.ndarray) -> None:
-        W = motion_covariance(tau, self.p)
+        W = motion_covariance(tau, self.noise)
         if self.inv:
             # T' = T exp(tau (u - n)): the world-frame error is unchanged by the motion
             # (A = I); the noise enters through Ad(T').
@@ -392,7 +375,7 @@ class ViSlamEkf(Estimator):
 
     def update(self, sl: np.ndarray, zu: np.ndarray) -> None:
         """Joint update with the active landmarks in slots ``sl`` observed as ``zu`` (k, 4)."""
-        p, stats, idp = self.p, self.stats, self.idp
+        c, stats, idp = self.cfg, self.stats, self.idp
         V1 = self.V1
         P = self.P
         Hp, Hl, r, front = self.observe(self.T_w_i, self.act_mean[sl], self.jac_m(sl), zu,
@@ -434,7 +417,7 @@ class ViSlamEkf(Estimator):
             cf = cho_factor(S, lower=True, check_finite=False)
             Hdx = Hp @ dx[:6] + np.einsum("kij,kj->ki", Hl, dx[cols])
             dx_new = PHt @ cho_solve(cf, (r + Hdx).reshape(-1), check_finite=False)
-            if not cleaned and p.posterior_check:
+            if not cleaned and c.posterior_check:
                 # second gate on the POSTERIOR residuals (pixel noise only): an outlier that
                 # passed the marginal gate because the pose was uncertain now stands out
                 # against the pose fixed by the other observations; drop it, redo the update
@@ -450,7 +433,7 @@ class ViSlamEkf(Estimator):
             step = float(np.max(np.abs(dx_new - dx)))
             dx = dx_new
             it += 1
-            if it >= p.iterations or step < IEKF_STEP_TOL:
+            if it >= c.iterations or step < c.iteration_step_tol:
                 break
             T_it, (y_it, Ra_it, ta_it) = self.retract(T_prior, lm_prior, dx)
             y_s, Ra_s, ta_s = y_it[sl], Ra_it[sl], ta_it[sl]
@@ -471,7 +454,7 @@ class ViSlamEkf(Estimator):
     def marginalise(self, k: int) -> None:
         """Landmarks not seen for ``marginalize_after_frames`` frames leave the joint state (rows/cols of
         the Gaussian dropped) and are frozen into the map."""
-        stale = k - self.last_seen >= self.p.marginalize_after_frames
+        stale = k - self.last_seen >= self.cfg.marginalize_after_frames
         if not stale.any():
             return
         for s in np.nonzero(stale)[0]:
@@ -487,12 +470,12 @@ class ViSlamEkf(Estimator):
     def augment(self, k: int, kn: np.ndarray, zn: np.ndarray) -> None:
         """EKF state augmentation with the new landmarks ``kn`` observed as ``zn`` (keeps the pose
         correlation); with ``delayed_init`` only those whose previous-frame triangulation agrees."""
-        p, stats, idp, V1 = self.p, self.stats, self.idp, self.V1
+        c, n_cfg, stats, idp, V1 = self.cfg, self.noise, self.stats, self.idp, self.V1
         K_s, T_c_i, T_i_c, T_w_i = self.K_s, self.T_c_i, self.T_i_c, self.T_w_i
-        valid = _valid_for_init(self.calib, zn, p)
+        valid = _valid_for_init(self.calib, zn, c)
         stats["init_rejected"] += int((~valid).sum())
         kn, zn = kn[valid], zn[valid]
-        if len(kn) and p.delayed_init:
+        if len(kn) and c.delayed_init:
             # delayed initialisation: a landmark enters only when its triangulation now agrees with
             # the one from the previous frame (Mahalanobis, both triangulation covariances plus one
             # step of motion noise); this rejects tracks whose first observation is an outlier
@@ -500,12 +483,13 @@ class ViSlamEkf(Estimator):
             C_now = V1 * (G_now @ G_now.transpose(0, 2, 1))
             prev = self.pend_frame[kn] == k - 1
             rng_m = np.linalg.norm(m_now - T_w_i[:3, 3], axis=1)
-            step_var = (self.tau_last * p.sigma_v_mps) ** 2 + (self.tau_last * p.sigma_w_radps * rng_m) ** 2
+            step_var = ((self.tau_last * n_cfg.motion_sigma_v_mps) ** 2
+                        + (self.tau_last * n_cfg.motion_sigma_w_radps * rng_m) ** 2)
             if idp:
                 # in PIXELS: the current measurement vs the projection of the previous triangulation.
                 # The current z initialises the landmark; a gate on its Cartesian triangulation (skewed,
                 # its covariance grows with the measured depth) would favour too-far measurements
-                z_hat, _, Hz, front = stereo_observation(K_s, T_c_i, T_w_i, self.pend_mean[kn], p.pose_error)
+                z_hat, _, Hz, front = stereo_observation(K_s, T_c_i, T_w_i, self.pend_mean[kn], c.pose_error)
                 prev &= front
                 d2 = np.full(len(kn), np.inf)
                 if prev.any():
@@ -546,14 +530,14 @@ class ViSlamEkf(Estimator):
             Rz = V1 * (Gz @ Gz.transpose(0, 2, 1))
         # invariant: m = exp(xi) T p ~ m_hat + theta x m_hat + rho  ->  M dy = rho (+ pixel noise)
         p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
-        Gx = Minv @ landmark_pose_jacobian(T_w_i, p_i, p.pose_error)
+        Gx = Minv @ landmark_pose_jacobian(T_w_i, p_i, c.pose_error)
         Gx = Gx.reshape(-1, 6)                                     # (3n,6)
         P = self.P
         D = P.shape[0]
         cross = Gx @ P[:6, :]                                      # (3n,D)
         Pmm = Gx @ P[:6, :6] @ Gx.T
         # the floor is in metres: mapped into the landmark state coordinates by M^-1
-        Rz = Rz + p.landmark_sigma_floor_m**2 * Minv @ Minv.transpose(0, 2, 1)
+        Rz = Rz + n_cfg.landmark_sigma_floor_m**2 * Minv @ Minv.transpose(0, 2, 1)
         for a in range(n):
             Pmm[3 * a:3 * a + 3, 3 * a:3 * a + 3] += Rz[a]
         Pn = np.empty((D + 3 * n, D + 3 * n))

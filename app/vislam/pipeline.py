@@ -2,7 +2,6 @@
 fixed-lag smoothing."""
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,11 +10,11 @@ import numpy as np
 from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
 from app.vislam.data.ece276a import load_ece276a, load_kitti_ground_truth
 from app.vislam.data.sequence import ViGroundTruth, VISequence
-from app.vislam.data.simulator import ViSimParams, simulate
+from app.vislam.data.simulator import simulate
 from app.core.errors import ConfigError, DataError
 from app.core.estimator import Estimator, EstimatorResult, run_estimator
-from app.vislam.ekf import DeadReckoning, ViEkfParams, ViSlamEkf, VisualMapping
-from app.vislam.smoothers import ViBatch, ViFixedLag, ViGraphParams, ViIsam2
+from app.vislam.ekf import DeadReckoning, ViSlamEkf, VisualMapping
+from app.vislam.smoothers import ViBatch, ViFixedLag, ViIsam2
 from app.core.trajectory_metrics import ate, rpe_per_second, step_stats
 from app.core.pipeline import Pipeline
 from app.core.progress import progress
@@ -42,56 +41,20 @@ def load_vislam_dataset(cfg: VislamExperimentConfig, data_root) -> ViData:
             seq = seq.truncated(min(d.max_frames, seq.num_frames))
         gt = load_kitti_ground_truth(seq, data_root / d.ground_truth) if d.ground_truth else ViGroundTruth()
         return ViData(seq, gt)
-    fields = {f.name for f in dataclasses.fields(ViSimParams)}
-    params = ViSimParams(seed=cfg.seed, **{k: v for k, v in d.model_dump().items() if k in fields})
-    return ViData(*simulate(params, data_root))
-
-
-def ekf_params(cfg: VislamExperimentConfig) -> ViEkfParams:
-    n, e = cfg.noise, cfg.ekf
-    return ViEkfParams(sigma_px=n.sigma_px, sigma_v_mps=n.motion_sigma_v_mps, sigma_w_radps=n.motion_sigma_w_radps,
-                       prior_sigma_m=n.prior_sigma_m, prior_sigma_rad=n.prior_sigma_rad,
-                       landmark_sigma_floor_m=n.landmark_sigma_floor_m, gate_probability=e.gate_probability,
-                       min_disparity_px=e.min_disparity_px, max_depth_m=e.max_depth_m,
-                       marginalize_after_frames=e.marginalize_after_frames,
-                       max_epipolar_px=e.max_epipolar_px, pose_error=e.pose_error, iterations=e.iterations,
-                       delayed_init=e.delayed_init, posterior_check=e.posterior_check,
-                       landmark_param=e.landmark_param,
-                       max_features_per_frame=cfg.max_features_per_frame)
-
-
-def graph_params(cfg: VislamExperimentConfig) -> ViGraphParams:
-    n, g, e = cfg.noise, cfg.gtsam, cfg.ekf
-    return ViGraphParams(sigma_px=g.sigma_px or n.sigma_px, sigma_v_mps=n.motion_sigma_v_mps, sigma_w_radps=n.motion_sigma_w_radps,
-                         prior_sigma_m=n.prior_sigma_m, prior_sigma_rad=n.prior_sigma_rad, huber_k=g.huber_k,
-                         min_observations=g.min_observations, min_disparity_px=e.min_disparity_px,
-                         max_depth_m=g.max_depth_m, observation_max_depth_m=g.observation_max_depth_m,
-                         max_features_per_frame=cfg.max_features_per_frame,
-                         relinearize_threshold=g.relinearize_threshold, relinearize_skip=g.relinearize_skip,
-                         batch_max_iterations=g.batch_max_iterations, compute_marginals=g.compute_marginals,
-                         landmark_prior_sigma_m=n.landmark_prior_sigma_m, fixed_lag_s=g.fixed_lag_s,
-                         batch_init=g.batch_init, batch_retry_lambda=g.batch_retry_lambda,
-                         fixed_lag_relinearize_skip=g.fixed_lag_relinearize_skip,
-                         accel_noise_density=n.accel_noise_density, gyro_noise_density=n.gyro_noise_density,
-                         accel_bias_rw_density=n.accel_bias_rw_density, gyro_bias_rw_density=n.gyro_bias_rw_density,
-                         velocity_prior_sigma_mps=n.initial_velocity_sigma_mps,
-                         bias_prior_sigma_accel_mps2=n.bias_prior_sigma_accel_mps2,
-                         bias_prior_sigma_gyro_radps=n.bias_prior_sigma_gyro_radps,
-                         integration_sigma=n.imu_integration_sigma, gravity_mps2=g.gravity_mps2,
-                         imu_integration=g.imu_integration)
+    return ViData(*simulate(d, cfg.seed, data_root))
 
 
 def make_estimator(name: str, cfg: VislamExperimentConfig) -> Estimator:
+    """The estimator ``name`` configured by the config sections themselves (noise, ekf, gtsam)."""
+    n, e, g, mf = cfg.noise, cfg.ekf, cfg.gtsam, cfg.max_features_per_frame
     if name == "dead_reckoning":
-        return DeadReckoning(name, ekf_params(cfg))
+        return DeadReckoning(name, n)
     if name == "visual_mapping":
-        return VisualMapping(name, ekf_params(cfg))
+        return VisualMapping(name, n, e)
     if name == "ekf_vislam":
-        return ViSlamEkf(name, ekf_params(cfg))
-    gp = graph_params(cfg)
-    return {"isam2": lambda: ViIsam2(name, gp), "batch": lambda: ViBatch(name, gp),
-            "isam2_preint": lambda: ViIsam2(name, gp, True), "batch_preint": lambda: ViBatch(name, gp, True),
-            "fixed_lag": lambda: ViFixedLag(name, gp), "fixed_lag_preint": lambda: ViFixedLag(name, gp, True)}[name]()
+        return ViSlamEkf(name, n, e, mf)
+    cls = {"isam2": ViIsam2, "batch": ViBatch, "fixed_lag": ViFixedLag}[name.removesuffix("_preint")]
+    return cls(name, n, g, mf, name.endswith("_preint"))
 
 
 def pose_nees(poses: np.ndarray, gt: np.ndarray, covs: np.ndarray) -> np.ndarray:
@@ -190,7 +153,8 @@ class VislamPipeline(Pipeline):
             m.update({k: v for k, v in r.extra.items()
                       if k not in ("iteration_ms", "noise") and isinstance(v, (int, float, str, bool, list))})
             m["noise"] = r.extra["noise"]  # the noise values this estimator used (sigmas, densities)
-            notes.append(f"{r.name} noise: " + ", ".join(f"{k} {v:g}" for k, v in r.extra["noise"].items()))
+            notes.append(f"{r.name} noise: " + ", ".join(f"{k} {'none' if v is None else f'{v:g}'}"
+                                                           for k, v in r.extra["noise"].items()))
             out[r.name] = m
         dataset = {**seq.info, "ground_truth": gt.info or None}
         return {"experiment": self.cfg.experiment, "family": "vislam", "dataset": dataset, "estimators": out,

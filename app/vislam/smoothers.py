@@ -41,105 +41,58 @@ rotated into the world, with that measurement's sigma. Needs a gravity-aligned w
 """
 from __future__ import annotations
 
-import dataclasses
 import heapq
 import time
-from dataclasses import dataclass
 
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
 
 from app.core.estimator import Estimator, EstimatorResult
+from app.vislam.config import VislamGtsamConfig, VislamNoiseConfig
 from app.vislam.data.sequence import IMU_STAMP_TOL_S, ViFrame, VISequence, first_features
 from factors.se3 import exp_se3, inv_se3
 from factors.stereo import landmark_from_stereo, project
-
-# initialisation: triangulations of one landmark from different frames agree within
-# INIT_AGREE_REL * range + INIT_AGREE_ABS_M (stereo depth error grows with range; DR pose drift ~0.5 m)
-INIT_AGREE_REL = 0.1
-INIT_AGREE_ABS_M = 1.0
-MAX_PENDING = 6  # observations buffered per not-yet-initialised landmark
 
 # permutation between slamlab's [v; w] and GTSAM's [w; v] tangent order
 _PERM = np.r_[3, 4, 5, 0, 1, 2]
 
 
-@dataclass(frozen=True)
-class ViGraphParams:
-    sigma_px: float = 2.0
-    sigma_v_mps: float = 0.5
-    sigma_w_radps: float = 0.05
-    prior_sigma_m: float = 1e-3
-    prior_sigma_rad: float = 1e-4
-    # GTSAM's Robust model applies the m-estimator to the NORM of the whitened 3-vector, so 1.345 (the
-    # scalar 95 %-efficiency value) down-weights 61 % of exact-model inliers; sqrt(chi2_3(0.95)) = 2.80
-    huber_k: float = 2.8
-    min_observations: int = 2
-    min_disparity_px: float = 1.0
-    max_depth_m: float | None = None  # per landmark (mean triangulation), None = no limit
-    # per OBSERVATION (the old rule: disparity >= min_disparity_px and measured depth <= this). Biased under
-    # Gaussian pixel noise (module docstring); on the real files it acts as an outlier filter for bad
-    # far matches (2020/0027 iSAM2 ATE 9.5 m with it, 10.2 m without: docs/vislam.md)
-    observation_max_depth_m: float | None = None
-    max_features_per_frame: int | None = None
-    relinearize_threshold: float = 0.1
-    relinearize_skip: int = 10
-    partial_relinearization_check: bool = True
-    batch_max_iterations: int = 50
-    # Batch LM start. "dead_reckoning": DR (+ single-pose triangulation) initial values; "isam2": an iSAM2 pass
-    # on the same inputs first (graph built at its poses, LM from its estimate; its time is in runtime_s,
-    # extra["init_s"]). From DR, GTSAM's default lambdaInitial 1e-5 makes LM's first step ~Gauss-Newton: over
-    # 30 s it throws far landmarks behind the camera, where GenericStereoFactor3D returns a constant error (2 fx
-    # per row) with a ZERO Jacobian, so they never come back and LM stops in a worse minimum (sim_preint seed 1:
-    # error 138667 vs 39667 at the iSAM2 solution, ATE 0.244 vs 0.148 m; docs/vislam.md).
-    batch_init: str = "dead_reckoning"
-    # LM's initial damping (GTSAM's default 1e-5). 1.0 from the start also avoids the flips on the simulator,
-    # but needs 171 iterations on 2020/0027 (ATE 13.2 m at the 50-iteration cap vs 9.56 m): not the default
-    batch_lambda_initial: float = 1e-5
-    # If LM's result has stereo FACTORS whose landmark is behind the camera (flipped during LM; the initial
-    # values have none: the gate requires a positive depth), LM is re-run from the same initial values with
-    # this lambdaInitial and the lower-error result is kept (extra["lm_retry"], "lm_behind_factors_first"). None = no retry (old).
-    # Simulator: triggers where LM flipped landmarks (sim_preint seed 1 both graphs, seed 2 preint); 2020/0027
-    # never triggers (no factor behind the camera at its result).
-    batch_retry_lambda: float | None = 1.0
-    fallback_landmark_sigma_m: float = 100.0
-    landmark_prior_sigma_m: float | None = 50.0
-    factor_gate_px: float = 50.0  # drop an observation this far from the landmark's initial reprojection  # weak prior at the triangulated initial value
-    compute_marginals: bool = False
-    fixed_lag_s: float = 3.0  # ViFixedLag: window length [s] (keys older than newest stamp - lag are marginalised)
-    # ViFixedLag's relinearize_skip (None = relinearize_skip, the old behaviour). A key leaves the window with
-    # a marginal factor linearised at its CURRENT linearisation point; checked only every 10th update, a
-    # pose/landmark may leave still linearised at its dead-reckoning / triangulation guess and the
-    # marginal then anchors the window there (sim_preint seed 1, velocity graph: ATE 0.438 -> 0.147 m with 1)
-    fixed_lag_relinearize_skip: int | None = 1
-    # IMU preintegration: noise densities (continuous time), gravity, priors
-    accel_noise_density: float = 0.01     # m/s^2/sqrt(Hz)
-    gyro_noise_density: float = 1e-3      # rad/s/sqrt(Hz)
-    accel_bias_rw_density: float = 1e-3   # m/s^3/sqrt(Hz)
-    gyro_bias_rw_density: float = 1e-5    # rad/s^2/sqrt(Hz)
-    gravity_mps2: float = 9.81
-    velocity_prior_sigma_mps: float | None = None  # on the measured initial velocity; None = sigma_v_mps
-    bias_prior_sigma_accel_mps2: float = 0.1
-    bias_prior_sigma_gyro_radps: float = 0.01
-    integration_sigma: float = 1e-4
-    imu_integration: str = "trapezoid"  # or "euler" (hold each sample over its interval)
+def stereo_sigma_px(n: VislamNoiseConfig, g: VislamGtsamConfig) -> float:
+    """The stereo factors' pixel sigma: gtsam.sigma_px, else noise.sigma_px."""
+    return n.sigma_px if g.sigma_px is None else g.sigma_px
 
 
-def graph_noise_used(p: ViGraphParams, preint: bool) -> dict[str, float]:
-    """The noise values (sigmas, densities) a graph uses, under their config key names."""
-    out = {"sigma_px": p.sigma_px, "prior_sigma_m": p.prior_sigma_m, "prior_sigma_rad": p.prior_sigma_rad}
-    if p.landmark_prior_sigma_m is not None:
-        out["landmark_prior_sigma_m"] = p.landmark_prior_sigma_m
+def initial_velocity_sigma_mps(n: VislamNoiseConfig) -> float:
+    """Sigma of the prior on the (measured) initial velocity: its key, else the velocity noise sigma."""
+    return n.motion_sigma_v_mps if n.initial_velocity_sigma_mps is None else n.initial_velocity_sigma_mps
+
+
+# the noise keys (config section ``noise``) a graph uses
+GRAPH_NOISE_KEYS = ("prior_sigma_m", "prior_sigma_rad", "landmark_prior_sigma_m", "recovery_landmark_prior_sigma_m")
+PREINT_NOISE_KEYS = ("accel_noise_density", "gyro_noise_density", "accel_bias_rw_density", "gyro_bias_rw_density",
+                     "initial_velocity_sigma_mps", "bias_prior_sigma_accel_mps2", "bias_prior_sigma_gyro_radps",
+                     "imu_integration_sigma")
+
+
+def graph_noise_keys(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -> tuple[str, ...]:
+    """The keys of the ``noise`` section a graph reads (sigma_px only without gtsam.sigma_px; the velocity
+    sigma of a preintegration graph only as the default of its initial-velocity prior)."""
+    keys = GRAPH_NOISE_KEYS + (("sigma_px",) if g.sigma_px is None else ())
     if not preint:
-        return {**out, "motion_sigma_v_mps": p.sigma_v_mps, "motion_sigma_w_radps": p.sigma_w_radps}
-    return {**out, "accel_noise_density": p.accel_noise_density, "gyro_noise_density": p.gyro_noise_density,
-            "accel_bias_rw_density": p.accel_bias_rw_density, "gyro_bias_rw_density": p.gyro_bias_rw_density,
-            "initial_velocity_sigma_mps": p.sigma_v_mps if p.velocity_prior_sigma_mps is None
-            else p.velocity_prior_sigma_mps,
-            "bias_prior_sigma_accel_mps2": p.bias_prior_sigma_accel_mps2,
-            "bias_prior_sigma_gyro_radps": p.bias_prior_sigma_gyro_radps,
-            "imu_integration_sigma": p.integration_sigma}
+        return keys + ("motion_sigma_v_mps", "motion_sigma_w_radps")
+    return keys + PREINT_NOISE_KEYS + (("motion_sigma_v_mps",) if n.initial_velocity_sigma_mps is None else ())
+
+
+def graph_noise_used(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -> dict[str, float | None]:
+    """The noise values (sigmas, densities) a graph uses, resolved, under their config key names."""
+    out: dict[str, float | None] = {"sigma_px": stereo_sigma_px(n, g)}
+    for k in graph_noise_keys(n, g, preint):
+        if k not in ("sigma_px", "motion_sigma_v_mps") or not preint:
+            out[k] = getattr(n, k)
+    if preint:
+        out["initial_velocity_sigma_mps"] = initial_velocity_sigma_mps(n)
+    return out
 
 
 def _pose3(T: np.ndarray) -> gtsam.Pose3:
@@ -154,17 +107,17 @@ def to_ekf_cov(cov_gtsam_rot_trans: np.ndarray) -> np.ndarray:
 class _StereoBook:
     """Buffers stereo observations until a landmark has enough of them; builds the factors."""
 
-    def __init__(self, seq: VISequence, p: ViGraphParams) -> None:
-        self.seq, self.p = seq, p  # the sequence's calibration and extrinsic only
+    def __init__(self, seq: VISequence, n: VislamNoiseConfig, g: VislamGtsamConfig) -> None:
+        self.seq, self.n, self.g = seq, n, g  # the sequence's calibration and extrinsic only
         self.observed: list[np.ndarray] = []  # landmark ids offered per frame (final cheirality count)
         c = seq.calib
         self.K = gtsam.Cal3_S2Stereo(c.fx_px, c.fy_px, 0.0, c.cx_px, c.cy_px, c.baseline_m)
         self.K_s = c.K_s
-        base = gtsam.noiseModel.Isotropic.Sigma(3, p.sigma_px)
-        self.noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(p.huber_k), base)
+        base = gtsam.noiseModel.Isotropic.Sigma(3, stereo_sigma_px(n, g))
+        self.noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(g.huber_k), base)
         self.body_P_sensor = _pose3(seq.T_i_c)
-        if p.landmark_prior_sigma_m is not None:
-            self.lm_prior = gtsam.noiseModel.Isotropic.Sigma(3, p.landmark_prior_sigma_m)
+        if n.landmark_prior_sigma_m is not None:
+            self.lm_prior = gtsam.noiseModel.Isotropic.Sigma(3, n.landmark_prior_sigma_m)
         self.pending: dict[int, list[tuple[int, np.ndarray]]] = {}
         self.in_graph: set[int] = set()
         self.landmark_init: dict[int, np.ndarray] = {}
@@ -184,11 +137,11 @@ class _StereoBook:
         """Observations that become factors: positive disparity (no selection on the measured depth unless
         ``observation_max_depth_m`` is set)."""
         disp = z[:, 0] - z[:, 2]
-        if self.p.observation_max_depth_m is None:
+        if self.g.observation_max_depth_m is None:
             return disp > 0.0
-        ok = disp >= self.p.min_disparity_px
+        ok = disp >= self.g.min_disparity_px
         depth = self.seq.calib.fx_px * self.seq.calib.baseline_m / np.where(ok, disp, 1.0)
-        return ok & (depth <= self.p.observation_max_depth_m)
+        return ok & (depth <= self.g.observation_max_depth_m)
 
     def frame(self, k: int, ids: np.ndarray, z: np.ndarray, T_w_i_of, graph: gtsam.NonlinearFactorGraph,
               values: gtsam.Values) -> None:
@@ -209,37 +162,37 @@ class _StereoBook:
                 continue
             buf = self.pending.setdefault(j, [])
             buf.append((k, zz))
-            if len(buf) >= self.p.min_observations:
+            if len(buf) >= self.g.min_observations:
                 self._try_admit(j, k, buf, T_w_i_of, graph, values)
 
     def _reprojection_ok(self, m_w: np.ndarray, T_w_i: np.ndarray, z: np.ndarray) -> bool:
         """(uL, vL, uR) within factor_gate_px of the projection (the stereo factor's three numbers); a
         landmark behind the camera projects to NaN and fails."""
         z_hat, _ = project(self.K_s, self.seq.T_c_i @ inv_se3(T_w_i), m_w[None])
-        return bool(np.linalg.norm(z_hat[0, :3] - z[:3]) <= self.p.factor_gate_px)
+        return bool(np.linalg.norm(z_hat[0, :3] - z[:3]) <= self.g.factor_gate_px)
 
     def _try_admit(self, j: int, k: int, buf, T_w_i_of, graph, values) -> None:
         """Landmark j enters the graph when >= min_observations triangulations agree with their median."""
         disp = np.array([zk[0] - zk[2] for _, zk in buf])
-        tri = disp >= self.p.min_disparity_px  # only these are triangulated (depth ~ 1/disparity)
-        if tri.sum() < self.p.min_observations:
+        tri = disp >= self.g.min_disparity_px  # only these are triangulated (depth ~ 1/disparity)
+        if tri.sum() < self.g.min_observations:
             return
         pts = np.full((len(buf), 3), np.nan)
         pts[tri] = [landmark_from_stereo(self.seq.calib, T_w_i_of(kk) @ self.seq.T_i_c, zk[None])[0][0]
                     for (kk, zk), t in zip(buf, tri) if t]
         med = np.median(pts[tri], axis=0)
         dist = np.linalg.norm(pts - med, axis=1)
-        tol = INIT_AGREE_REL * np.linalg.norm(med - T_w_i_of(k)[:3, 3]) + INIT_AGREE_ABS_M
+        tol = self.g.init_agree_rel * np.linalg.norm(med - T_w_i_of(k)[:3, 3]) + self.g.init_agree_abs_m
         agree = tri & (np.nan_to_num(dist, nan=np.inf) < tol)
-        if agree.sum() < self.p.min_observations:
-            if len(buf) >= MAX_PENDING:
+        if agree.sum() < self.g.min_observations:
+            if len(buf) >= self.g.max_pending_observations:
                 buf.pop(0)
                 self.stats["init_outliers_dropped"] += 1
             return
         m_w = pts[agree].mean(axis=0)
-        if self.p.max_depth_m is not None:
+        if self.g.max_depth_m is not None:
             p_c = self.seq.T_c_i @ inv_se3(T_w_i_of(k)) @ np.r_[m_w, 1.0]
-            if p_c[2] > self.p.max_depth_m:  # per landmark, never per observation (module docstring)
+            if p_c[2] > self.g.max_depth_m:  # per landmark, never per observation (module docstring)
                 self.stats["far_landmarks_skipped"] += 1
                 del self.pending[j]
                 return
@@ -248,7 +201,7 @@ class _StereoBook:
         self.stats["init_outliers_dropped"] += int((~use).sum())
         values.insert(L(j), gtsam.Point3(*m_w))
         self.landmark_init[j] = m_w
-        if self.p.landmark_prior_sigma_m is not None:
+        if self.n.landmark_prior_sigma_m is not None:
             graph.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(*m_w), self.lm_prior))
         for (kk, zk), a in zip(buf, use):
             if a and kk < self.first_frame:
@@ -259,24 +212,24 @@ class _StereoBook:
         del self.pending[j]
 
     def finish(self) -> None:
-        self.stats["single_observation_landmarks"] = sum(1 for b in self.pending.values() if len(b) < self.p.min_observations)
+        self.stats["single_observation_landmarks"] = sum(1 for b in self.pending.values() if len(b) < self.g.min_observations)
 
 
-def _between_noise(tau: float, p: ViGraphParams):
-    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, tau * p.sigma_w_radps), np.full(3, tau * p.sigma_v_mps)])
+def _between_noise(tau: float, n: VislamNoiseConfig):
+    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, tau * n.motion_sigma_w_radps), np.full(3, tau * n.motion_sigma_v_mps)])
 
 
-def _prior_noise(p: ViGraphParams):
-    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, p.prior_sigma_rad), np.full(3, p.prior_sigma_m)])
+def _prior_noise(n: VislamNoiseConfig):
+    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, n.prior_sigma_rad), np.full(3, n.prior_sigma_m)])
 
 
 def _landmark_priors(values: gtsam.Values, sigma_m: float) -> gtsam.NonlinearFactorGraph:
-    g = gtsam.NonlinearFactorGraph()
+    fg = gtsam.NonlinearFactorGraph()
     noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma_m)
     for key in gtsam.KeyVector(values.keys()):
         if gtsam.Symbol(key).chr() == ord("l"):
-            g.add(gtsam.PriorFactorPoint3(key, values.atPoint3(key), noise))
-    return g
+            fg.add(gtsam.PriorFactorPoint3(key, values.atPoint3(key), noise))
+    return fg
 
 
 def _cheirality_violations(values: gtsam.Values, book: _StereoBook) -> int:
@@ -332,8 +285,8 @@ def _marginals(graph, values):
 class _Builder:
     """Shared frame-by-frame construction of motion factors for both graph kinds."""
 
-    def __init__(self, seq: VISequence, p: ViGraphParams, preint: bool) -> None:
-        self.T_w_i0, self.p, self.preint = seq.T_w_i0, p, preint
+    def __init__(self, seq: VISequence, n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -> None:
+        self.T_w_i0, self.n, self.g, self.preint = seq.T_w_i0, n, g, preint
         self.t_prev = 0.0          # stamp and measured twist of the previous frame (velocity input)
         self.u_prev = np.zeros(6)
         if preint:
@@ -342,27 +295,26 @@ class _Builder:
             if not seq.world_z_up:
                 raise ValueError("the IMU-preintegration graph needs a gravity-aligned z-up world at frame 0 "
                                  "(simulator: dataset.initial_pose ground_truth)")
-            prm = gtsam.PreintegrationCombinedParams.MakeSharedU(p.gravity_mps2)
-            prm.setAccelerometerCovariance(np.eye(3) * p.accel_noise_density**2)
-            prm.setGyroscopeCovariance(np.eye(3) * p.gyro_noise_density**2)
-            prm.setBiasAccCovariance(np.eye(3) * p.accel_bias_rw_density**2)
-            prm.setBiasOmegaCovariance(np.eye(3) * p.gyro_bias_rw_density**2)
-            prm.setIntegrationCovariance(np.eye(3) * p.integration_sigma**2)
+            prm = gtsam.PreintegrationCombinedParams.MakeSharedU(g.gravity_mps2)
+            prm.setAccelerometerCovariance(np.eye(3) * n.accel_noise_density**2)
+            prm.setGyroscopeCovariance(np.eye(3) * n.gyro_noise_density**2)
+            prm.setBiasAccCovariance(np.eye(3) * n.accel_bias_rw_density**2)
+            prm.setBiasOmegaCovariance(np.eye(3) * n.gyro_bias_rw_density**2)
+            prm.setIntegrationCovariance(np.eye(3) * n.imu_integration_sigma**2)
             self.prm = prm
             self.bias = gtsam.imuBias.ConstantBias()
 
     def initial(self, frame: ViFrame, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """Priors and initial values of frame 0. Preintegration: the initial world velocity is the first
         measured body velocity rotated by the initial pose, with the prior sigma of that measurement."""
-        p = self.p
-        graph.add(gtsam.PriorFactorPose3(X(0), _pose3(self.T_w_i0), _prior_noise(p)))
+        n = self.n
+        graph.add(gtsam.PriorFactorPose3(X(0), _pose3(self.T_w_i0), _prior_noise(n)))
         values.insert(X(0), _pose3(self.T_w_i0))
         if self.preint:
             v0 = self.T_w_i0[:3, :3] @ frame.linear_velocity_mps
-            sigma_v0 = p.sigma_v_mps if p.velocity_prior_sigma_mps is None else p.velocity_prior_sigma_mps
-            graph.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, sigma_v0)))
+            graph.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, initial_velocity_sigma_mps(n))))
             graph.add(gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Diagonal.Sigmas(
-                np.r_[np.full(3, p.bias_prior_sigma_accel_mps2), np.full(3, p.bias_prior_sigma_gyro_radps)])))
+                np.r_[np.full(3, n.bias_prior_sigma_accel_mps2), np.full(3, n.bias_prior_sigma_gyro_radps)])))
             values.insert(V(0), v0)
             values.insert(B(0), gtsam.imuBias.ConstantBias())
             self.nav = gtsam.NavState(_pose3(self.T_w_i0), v0)
@@ -384,11 +336,10 @@ class _Builder:
     def motion(self, k: int, frame: ViFrame, T_prev: np.ndarray | None, graph, values, nav_prev=None,
                bias_prev=None) -> np.ndarray:
         """Add the factor(s) from frame k-1 to k and initial values of frame k; returns the guess T_w_i(k)."""
-        p = self.p
         tau = frame.stamp_s - self.t_prev
         if not self.preint:
             E = exp_se3(tau * self.u_prev)
-            graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), _pose3(E), _between_noise(tau, p)))
+            graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), _pose3(E), _between_noise(tau, self.n)))
             guess = T_prev @ E
             values.insert(X(k), _pose3(guess))
             self.t_prev, self.u_prev = frame.stamp_s, frame.twist
@@ -402,7 +353,7 @@ class _Builder:
                 break
             dt = min(st[i + 1], t1) - st[i]
             if dt > 0:
-                if p.imu_integration == "trapezoid":
+                if self.g.imu_integration == "trapezoid":
                     # the mean of the two bracketing samples: the simulator's samples are instantaneous,
                     # holding the first one over dt is a first-order (Euler) error: noise-free,
                     # 200 Hz, 30 s: 0.50 m position drift (Euler) -> see docs/vislam.md
@@ -423,45 +374,54 @@ class _Builder:
         return pred.pose().matrix()
 
 
-def _isam2_params(p: ViGraphParams, relinearize_skip: int | None = None) -> gtsam.ISAM2Params:
+def _isam2_params(g: VislamGtsamConfig, relinearize_skip: int | None = None) -> gtsam.ISAM2Params:
     ip = gtsam.ISAM2Params()
-    ip.setRelinearizeThreshold(p.relinearize_threshold)
-    ip.relinearizeSkip = p.relinearize_skip if relinearize_skip is None else relinearize_skip
+    ip.setRelinearizeThreshold(g.relinearize_threshold)
+    ip.relinearizeSkip = g.relinearize_skip if relinearize_skip is None else relinearize_skip
     # check only the variables whose delta this update touched (top of the Bayes tree), not all of
     # them: the full check made every relinearize_skip-th frame cost 140-320 ms on 2020/0027
-    ip.enablePartialRelinearizationCheck = p.partial_relinearization_check
+    ip.enablePartialRelinearizationCheck = g.partial_relinearization_check
     return ip
 
 
-class ViIsam2(Estimator):
+class _GraphEstimator(Estimator):
+    """A GTSAM smoother configured by the ``noise`` and ``gtsam`` config sections themselves."""
+
+    def __init__(self, name: str, noise: VislamNoiseConfig, gtsam_cfg: VislamGtsamConfig,
+                 max_features_per_frame: int | None = None, preintegration: bool = False) -> None:
+        super().__init__(name)
+        self.n, self.g, self.max_features_per_frame, self.preint = noise, gtsam_cfg, max_features_per_frame, preintegration
+        if preintegration:
+            self.kind = f"{self.kind}_preint"
+
+    def noise_keys(self) -> tuple[str, ...]:
+        """The keys of the ``noise`` section this estimator uses."""
+        return graph_noise_keys(self.n, self.g, self.preint)
+
+    def noise_used(self) -> dict[str, float | None]:
+        """The noise values (sigmas, densities) this estimator uses, under their config key names."""
+        return graph_noise_used(self.n, self.g, self.preint)
+
+
+class ViIsam2(_GraphEstimator):
     """One iSAM2 update per frame (``step``); the final smoothed estimate (and marginals) in ``finish``."""
 
     kind = "gtsam_isam2"
 
-    def __init__(self, name: str, params: ViGraphParams, preintegration: bool = False) -> None:
-        super().__init__(name)
-        self.p, self.preint = params, preintegration
-        if preintegration:
-            self.kind = "gtsam_isam2_preint"
-
-    def noise_used(self) -> dict[str, float]:
-        return graph_noise_used(self.p, self.preint)
-
     def _new_isam(self) -> gtsam.ISAM2:
-        return gtsam.ISAM2(_isam2_params(self.p))
+        return gtsam.ISAM2(_isam2_params(self.g))
 
     def start(self, seq: VISequence) -> None:
         self.isam = self._new_isam()
-        self.book = _StereoBook(seq, self.p)
-        self.builder = _Builder(seq, self.p, self.preint)
+        self.book = _StereoBook(seq, self.n, self.g)
+        self.builder = _Builder(seq, self.n, self.g, self.preint)
         self.full_graph, self.full_values = gtsam.NonlinearFactorGraph(), gtsam.Values()  # for recovery only
         self.online: list[np.ndarray] = []
         self.stamps: list[float] = []
         self.recoveries = 0
 
     def step(self, k: int, frame: ViFrame) -> None:
-        p = self.p
-        ids, z = first_features(frame, p.max_features_per_frame)
+        ids, z = first_features(frame, self.max_features_per_frame)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         isam = self.isam
         guess = self.builder.step(k, frame, isam, self.online[-1] if k else None, graph, values)
@@ -482,9 +442,9 @@ class ViIsam2(Estimator):
             # under-determined system: rebuild from everything so far with weak landmark priors
             self.recoveries += 1
             isam = self.isam = self._new_isam()
-            g = gtsam.NonlinearFactorGraph(self.full_graph)
-            g.push_back(_landmark_priors(self.full_values, p.fallback_landmark_sigma_m))
-            isam.update(g, self.full_values)
+            fg = gtsam.NonlinearFactorGraph(self.full_graph)
+            fg.push_back(_landmark_priors(self.full_values, self.n.recovery_landmark_prior_sigma_m))
+            isam.update(fg, self.full_values)
         self.online.append(isam.calculateEstimatePose3(X(k)).matrix())
         self.stamps.append(frame.stamp_s)
 
@@ -492,7 +452,7 @@ class ViIsam2(Estimator):
         self.book.finish()
         current = self.isam.calculateEstimate()
         self.final_values = current  # ViBatch(batch_init="isam2") starts from it
-        marg = _marginals(self.full_graph, current) if self.p.compute_marginals else None
+        marg = _marginals(self.full_graph, current) if self.g.compute_marginals else None
         res = _result(self.name, self.kind, self.stamps, current, self.book,
                       {"indeterminant_recoveries": self.recoveries,
                        "online_ate_note": "poses = final smoothed estimate; extra.online_final_position_m = "
@@ -517,7 +477,7 @@ def _optimize_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_it
     return result, max(int(opt.iterations()), 1), ms
 
 
-class ViBatch(Estimator):
+class ViBatch(_GraphEstimator):
     """Levenberg-Marquardt on the full graph. ``step`` adds one frame's factors and initial values
     (from dead reckoning) or, with ``batch_init="isam2"``, runs one update of an iSAM2 pass whose final
     estimate gives the initial values; ``finish`` builds (isam2) and solves the graph. Each LM iteration's
@@ -525,28 +485,18 @@ class ViBatch(Estimator):
 
     kind = "gtsam_batch"
 
-    def __init__(self, name: str, params: ViGraphParams, preintegration: bool = False) -> None:
-        super().__init__(name)
-        if params.batch_init not in ("dead_reckoning", "isam2"):
-            raise ValueError(f"batch_init must be 'dead_reckoning' or 'isam2', got {params.batch_init!r}")
-        self.p, self.preint = params, preintegration
-        if preintegration:
-            self.kind = "gtsam_batch_preint"
-
-    def noise_used(self) -> dict[str, float]:
-        return graph_noise_used(self.p, self.preint)
-
     def start(self, seq: VISequence) -> None:
         self.graph, self.values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        self.book = _StereoBook(seq, self.p)
-        self.builder = _Builder(seq, self.p, self.preint)
+        self.book = _StereoBook(seq, self.n, self.g)
+        self.builder = _Builder(seq, self.n, self.g, self.preint)
         self.T_c_i = seq.T_c_i
         self.guesses: list[np.ndarray] = [seq.T_w_i0]
         self.stamps: list[float] = []
         self.frames_kept: list[ViFrame] = []
         self.inner: ViIsam2 | None = None
-        if self.p.batch_init == "isam2":
-            self.inner = ViIsam2(f"{self.name}_init", dataclasses.replace(self.p, compute_marginals=False), self.preint)
+        if self.g.batch_init == "isam2":
+            self.inner = ViIsam2(f"{self.name}_init", self.n, self.g.model_copy(update={"compute_marginals": False}),
+                                 self.max_features_per_frame, self.preint)
             self.inner.start(seq)
 
     def step(self, k: int, frame: ViFrame) -> None:
@@ -556,7 +506,7 @@ class ViBatch(Estimator):
             self.frames_kept.append(frame)
             return
         graph, values, guesses = self.graph, self.values, self.guesses
-        ids, z = first_features(frame, self.p.max_features_per_frame)
+        ids, z = first_features(frame, self.max_features_per_frame)
         if k == 0:
             self.builder.initial(frame, graph, values)
         else:
@@ -577,7 +527,7 @@ class ViBatch(Estimator):
         init = self.inner.final_values
         graph, values, guesses = self.graph, self.values, self.guesses
         for k, frame in enumerate(self.frames_kept):
-            ids, z = first_features(frame, self.p.max_features_per_frame)
+            ids, z = first_features(frame, self.max_features_per_frame)
             if k == 0:
                 self.builder.initial(frame, graph, values)
             else:
@@ -594,33 +544,33 @@ class ViBatch(Estimator):
                 values.update(L(j), init.atPoint3(L(j)))
 
     def finish(self) -> EstimatorResult:
-        p = self.p
+        g = self.g
         if self.inner is not None:
             self._build_from_isam2()
         self.book.finish()
         graph, values = self.graph, self.values
         recoveries = 0
         try:
-            current, iters, iteration_ms = _optimize_lm(graph, values, p.batch_max_iterations, p.batch_lambda_initial)
+            current, iters, iteration_ms = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_lambda_initial)
         except RuntimeError:
             recoveries += 1
-            graph.push_back(_landmark_priors(values, p.fallback_landmark_sigma_m))
-            current, iters, iteration_ms = _optimize_lm(graph, values, p.batch_max_iterations, p.batch_lambda_initial)
-        behind = _stereo_factors_behind(graph, current, self.T_c_i) if p.batch_retry_lambda is not None else 0
+            graph.push_back(_landmark_priors(values, self.n.recovery_landmark_prior_sigma_m))
+            current, iters, iteration_ms = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_lambda_initial)
+        behind = _stereo_factors_behind(graph, current, self.T_c_i) if g.batch_retry_lambda is not None else 0
         retry = "none"
         if behind:
-            cur2, iters2, ms2 = _optimize_lm(graph, values, p.batch_max_iterations, p.batch_retry_lambda)
+            cur2, iters2, ms2 = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_retry_lambda)
             e1, e2 = graph.error(current), graph.error(cur2)
             retry = "kept_retry" if e2 < e1 else "kept_first"
             iters += iters2
             iteration_ms += ms2
             if e2 < e1:
                 current = cur2
-        marg = _marginals(graph, current) if p.compute_marginals else None
+        marg = _marginals(graph, current) if g.compute_marginals else None
         return _result(self.name, self.kind, self.stamps, current, self.book,
                        {"indeterminant_recoveries": recoveries, "lm_iterations": iters,
                         "iteration_ms": iteration_ms,
-                        "final_error": float(graph.error(current)), "batch_init": p.batch_init,
+                        "final_error": float(graph.error(current)), "batch_init": g.batch_init,
                         "lm_retry": retry, "lm_behind_factors_first": behind}, marg)
 
 
@@ -628,7 +578,7 @@ def _is_landmark(key: int) -> bool:
     return gtsam.Symbol(key).chr() == ord("l")
 
 
-class ViFixedLag(Estimator):
+class ViFixedLag(_GraphEstimator):
     """Fixed-lag smoother (``gtsam.IncrementalFixedLagSmoother``: iSAM2 + marginalisation of the keys older
     than ``fixed_lag_s``) on the same graphs as ViIsam2 (``_Builder`` motion factors, ``_StereoBook``).
 
@@ -646,45 +596,36 @@ class ViFixedLag(Estimator):
 
     kind = "gtsam_fixed_lag"
 
-    def __init__(self, name: str, params: ViGraphParams, preintegration: bool = False) -> None:
-        super().__init__(name)
-        self.p, self.preint = params, preintegration
-        if preintegration:
-            self.kind = "gtsam_fixed_lag_preint"
-
-    def noise_used(self) -> dict[str, float]:
-        return graph_noise_used(self.p, self.preint)
-
     def _new_smoother(self):
-        return gtsam.IncrementalFixedLagSmoother(self.p.fixed_lag_s, _isam2_params(self.p, self.p.fixed_lag_relinearize_skip))
+        return gtsam.IncrementalFixedLagSmoother(self.g.fixed_lag_s, _isam2_params(self.g, self.g.fixed_lag_relinearize_skip))
 
     def _rebuild(self, old, graph, values, k: int, stamp: dict[int, float]):
         """After a solver exception: a new smoother on the old one's window (factors incl. the marginal
         factors, linearisation point), frame k's factors unless the failed update already holds them, and
         weak priors on all landmarks (as ViIsam2's recovery)."""
         old_f = old.getFactors()
-        g = gtsam.NonlinearFactorGraph()
+        fg = gtsam.NonlinearFactorGraph()
         for i in range(old_f.size()):
             f = old_f.at(i)
             if f is not None:
-                g.add(f)
+                fg.add(f)
         vals = gtsam.Values(old.getLinearizationPoint())
         if not vals.exists(X(k)):
-            g.push_back(graph)
+            fg.push_back(graph)
             vals.insert(values)
-        g.push_back(_landmark_priors(vals, self.p.fallback_landmark_sigma_m))
+        fg.push_back(_landmark_priors(vals, self.n.recovery_landmark_prior_sigma_m))
         sm = self._new_smoother()
         ts = gtsam.FixedLagSmootherKeyTimestampMap()
         for key in gtsam.KeyVector(vals.keys()):
             ts[key] = stamp[key]
-        sm.update(g, vals, ts)
+        sm.update(fg, vals, ts)
         return sm
 
     def start(self, seq: VISequence) -> None:
         self.sm = self._new_smoother()
-        self.book = _StereoBook(seq, self.p)
+        self.book = _StereoBook(seq, self.n, self.g)
         self.book.stats.update(obs_of_marginalised_landmarks=0, obs_outside_window_skipped=0)
-        self.builder = _Builder(seq, self.p, self.preint)
+        self.builder = _Builder(seq, self.n, self.g, self.preint)
         self.t: list[float] = []  # frame stamps
         self.stamp: dict[int, float] = {}  # key -> stamp given to the smoother, for the keys in the window
         self.heap: list[tuple[float, int]] = []  # (stamp, landmark id); stale entries skipped on pop
@@ -697,9 +638,9 @@ class ViFixedLag(Estimator):
         return (X(kk), V(kk), B(kk)) if self.preint else (X(kk),)
 
     def step(self, k: int, frame: ViFrame) -> None:
-        p, book, stamp, heap, left_pose, t = self.p, self.book, self.stamp, self.heap, self.left_pose, self.t
+        g, book, stamp, heap, left_pose, t = self.g, self.book, self.stamp, self.heap, self.left_pose, self.t
         t.append(frame.stamp_s)
-        ids, z = first_features(frame, p.max_features_per_frame)
+        ids, z = first_features(frame, self.max_features_per_frame)
         sm = self.sm
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         guess = self.builder.step(k, frame, sm, self.online[-1] if k else None, graph, values)
@@ -722,7 +663,7 @@ class ViFixedLag(Estimator):
             if _is_landmark(key):
                 heapq.heappush(heap, (tk, gtsam.Symbol(key).index()))
         # keys the smoother marginalises inside this update: read their latest estimates first
-        cutoff = t[k] - p.fixed_lag_s
+        cutoff = t[k] - g.fixed_lag_s
         leaving_frames = []
         m = book.first_frame
         while m < k and t[m] < cutoff:
@@ -764,7 +705,7 @@ class ViFixedLag(Estimator):
             elif j in self.lm_last:
                 values.insert(L(j), gtsam.Point3(*self.lm_last[j]))
         res = _result(self.name, self.kind, self.t, values, book,
-                      {"indeterminant_recoveries": self.recoveries, "fixed_lag_s": self.p.fixed_lag_s,
+                      {"indeterminant_recoveries": self.recoveries, "fixed_lag_s": self.g.fixed_lag_s,
                        "marginalised_landmarks": len(book.gone), "frames_in_window_final": n - len(left_pose),
                        # 0 unless the mirrored marginalisation rule disagrees with the smoother's window
                        "window_key_mismatch": len(window_keys ^ set(self.stamp)),

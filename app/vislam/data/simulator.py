@@ -10,9 +10,14 @@ rate come from the analytic derivatives, so the IMU is exact up to the grid inte
 Trajectory ``file``: a TUM or KITTI poses file, resampled at the camera rate, body twists from the
 relative poses (constant twist per interval); no raw IMU for this kind (documented limitation).
 
-Sensors (all noise from one ``numpy.random.Generator(seed)``):
+Landmarks: uniform in ``landmark_along_m`` x ``landmark_lateral_m`` (either side) x ``landmark_height_m``
+around a random anchor frame of the path. Every parameter is a key of the dataset section
+(:class:`app.vislam.config.ViSimDatasetConfig`); the seed is the experiment's.
+
+Sensors (all noise from independent streams of ``numpy.random.SeedSequence(seed)``):
 - camera at ``camera_rate_hz``: a landmark is observed if in front (depth in [min_depth_m, max_depth_m]),
-  inside the 1241x376 image, disparity >= min_disparity_px, and within its track-length budget
+  inside the image (``image_width_px`` x ``image_height_px``), disparity >= min_disparity_px, and within
+  its track-length budget
   (each landmark is observable for at most ``track_length_frames`` consecutive frames after first seen);
   pixels get N(0, sigma_px^2) on each of (uL, vL, uR, vR); with probability ``outlier_prob`` an
   observation is replaced by a random pixel (same row in both images, positive disparity).
@@ -37,18 +42,17 @@ world: the only source of the gravity direction at frame 0 that the IMU-preinteg
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from app.vislam.config import ViSimDatasetConfig
 from app.vislam.data.sequence import ImuSamples, ViGroundTruth, VISequence
 from app.core.errors import DataError
 from factors.se3 import inv_se3, log_se3
 from factors.stereo import StereoCalib, project, stereo_matrix
 
 KITTI_CALIB = StereoCalib(707.0912, 707.0912, 601.8873, 183.1104, 0.537)
-IMAGE_W_PX, IMAGE_H_PX = 1241, 376
 # T_c_i of the real ECE 276A files (2019/2020, drives of 2011_09_30)
 T_C_I_KITTI = np.array(
     [
@@ -58,38 +62,6 @@ T_C_I_KITTI = np.array(
         [0.0, 0.0, 0.0, 1.0],
     ]
 )
-
-
-@dataclass(frozen=True)
-class ViSimParams:
-    seed: int = 0
-    duration_s: float = 30.0
-    camera_rate_hz: float = 10.0
-    imu_rate_hz: float = 200.0
-    trajectory: str = "generated"  # or "file"
-    trajectory_file: str | None = None
-    speed_mps: float = 8.0
-    num_landmarks: int = 2000
-    landmark_lateral_m: tuple[float, float] = (4.0, 30.0)
-    landmark_height_m: tuple[float, float] = (-1.5, 8.0)
-    min_depth_m: float = 2.0
-    max_depth_m: float = 60.0
-    min_disparity_px: float = 2.0
-    track_length_frames: int = 20
-    max_features_per_frame: int = 200
-    sigma_px: float = 1.0
-    outlier_prob: float = 0.01
-    velocity_noise_mps: float = 0.1
-    velocity_noise_radps: float = 0.005
-    accel_noise_density: float = 0.01
-    gyro_noise_density: float = 1e-3
-    accel_bias_rw_density: float = 1e-3
-    gyro_bias_rw_density: float = 1e-5
-    accel_bias_init_mps2: float = 0.05
-    gyro_bias_init_radps: float = 0.002
-    gravity_mps2: float = 9.81
-    velocity_sampling: str = "interval"  # or "instantaneous" (module docstring)
-    initial_pose: str = "identity"  # or "ground_truth" (module docstring)
 
 
 def _rz(a: np.ndarray) -> np.ndarray:
@@ -106,7 +78,7 @@ def _ry(a: np.ndarray) -> np.ndarray:
     return R
 
 
-def _generated_trajectory(p: ViSimParams, rng: np.random.Generator, t: np.ndarray):
+def _generated_trajectory(p: ViSimDatasetConfig, rng: np.random.Generator, t: np.ndarray):
     """Analytic drive on the time grid t: returns T_w_i (N,4,4), v_w (N,3), a_w (N,3), omega_i (N,3)."""
     # random phases; amplitudes chosen for a car (yaw rate <~ 0.3 rad/s, pitch < 2 deg)
     ph = rng.uniform(0, 2 * np.pi, 6)
@@ -174,14 +146,14 @@ def _interval_twists(stamps: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.
     return xi[:, :3].copy(), xi[:, 3:].copy()
 
 
-def simulate(p: ViSimParams, data_root: Path | None = None) -> tuple[VISequence, ViGroundTruth]:
-    """The measurements and, separately, the ground truth of one seeded realisation."""
+def simulate(p: ViSimDatasetConfig, seed: int, data_root: Path | None = None) -> tuple[VISequence, ViGroundTruth]:
+    """The measurements and, separately, the ground truth of the realisation of ``seed``."""
     # independent streams, all from the config's seed, so that changing how one part is drawn (e.g. the
     # feature selection) does not reshuffle the others (e.g. the velocity noise): the trajectory and the raw
     # IMU come from the seed's own generator (as in earlier versions: the same trajectories per seed), the
     # landmark map, the observations and the velocity noise from spawned child streams
-    rng_motion = np.random.default_rng(p.seed)
-    rng_map, rng_obs, rng_vel = (np.random.default_rng(s) for s in np.random.SeedSequence(p.seed).spawn(3))
+    rng_motion = np.random.default_rng(seed)
+    rng_map, rng_obs, rng_vel = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
     T_c_i = T_C_I_KITTI.copy()
     calib = KITTI_CALIB
     raw_imu = None
@@ -201,11 +173,9 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> tuple[VISequence,
         R = T_gt[:, :3, :3]
         if p.velocity_sampling == "interval":
             v_body, w_body = _interval_twists(stamps, T_gt)
-        elif p.velocity_sampling == "instantaneous":
+        else:  # "instantaneous"
             v_body = np.einsum("nji,nj->ni", R, v_w[cam_idx])
             w_body = om[cam_idx]
-        else:
-            raise DataError("vi_sim", f"unknown velocity_sampling {p.velocity_sampling!r}")
         v_w_cam = v_w[cam_idx].copy()
         # raw IMU
         dt = 1.0 / p.imu_rate_hz
@@ -220,7 +190,7 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> tuple[VISequence,
         acc = f_b + ba + rng_motion.normal(0, p.accel_noise_density / np.sqrt(dt), (n_imu, 3))
         gyr = om + bg + rng_motion.normal(0, p.gyro_noise_density / np.sqrt(dt), (n_imu, 3))
         raw_imu = ImuSamples(stamps_s=t_imu, accel_mps2=acc, gyro_radps=gyr)
-    elif p.trajectory == "file":
+    else:  # "file"
         if not p.trajectory_file:
             raise DataError("vi_sim", "trajectory 'file' needs trajectory_file")
         path = Path(p.trajectory_file)
@@ -236,15 +206,13 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> tuple[VISequence,
         # express the file's poses as IMU poses with world = first pose
         T_gt = inv_se3(T_gt[0])[None] @ T_gt
         v_body, w_body = _interval_twists(stamps, T_gt)
-    else:
-        raise DataError("vi_sim", f"unknown trajectory kind {p.trajectory!r}")
 
     # landmarks: scattered left/right of the path
     n_cam = len(stamps)
     k_anchor = rng_map.integers(0, n_cam, p.num_landmarks)
     side = rng_map.choice([-1.0, 1.0], p.num_landmarks)
     lateral = side * rng_map.uniform(*p.landmark_lateral_m, p.num_landmarks)
-    along = rng_map.uniform(-10.0, 40.0, p.num_landmarks)
+    along = rng_map.uniform(*p.landmark_along_m, p.num_landmarks)
     height = rng_map.uniform(*p.landmark_height_m, p.num_landmarks)
     off_i = np.stack([along, lateral, height], axis=1)
     L = np.einsum("nij,nj->ni", T_gt[k_anchor, :3, :3], off_i) + T_gt[k_anchor, :3, 3]
@@ -259,7 +227,8 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> tuple[VISequence,
         z, q = project(K_s, T_c_w, L)
         depth = q[:, 2]
         ok = (depth > p.min_depth_m) & (depth < p.max_depth_m)
-        ok &= (z[:, 0] >= 0) & (z[:, 0] < IMAGE_W_PX) & (z[:, 2] >= 0) & (z[:, 1] >= 0) & (z[:, 1] < IMAGE_H_PX)
+        ok &= (z[:, 0] >= 0) & (z[:, 0] < p.image_width_px) & (z[:, 2] >= 0) & (z[:, 1] >= 0)
+        ok &= z[:, 1] < p.image_height_px
         ok &= (z[:, 0] - z[:, 2]) >= p.min_disparity_px
         within = (first_seen < 0) | (k - first_seen < p.track_length_frames)
         # a track, once ended (budget used or left view), never restarts
@@ -283,9 +252,9 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> tuple[VISequence,
         if out.any():
             n_out = int(out.sum())
             n_outliers += n_out
-            uL = rng_obs.uniform(0, IMAGE_W_PX, n_out)
-            vL = rng_obs.uniform(0, IMAGE_H_PX, n_out)
-            d = rng_obs.uniform(p.min_disparity_px, 60.0, n_out)
+            uL = rng_obs.uniform(0, p.image_width_px, n_out)
+            vL = rng_obs.uniform(0, p.image_height_px, n_out)
+            d = rng_obs.uniform(p.min_disparity_px, p.outlier_max_disparity_px, n_out)
             zk[out] = np.stack([uL, vL, uL - d, vL], axis=1)
         obs_ids.append(ids)
         obs_z.append(zk)
@@ -296,13 +265,11 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> tuple[VISequence,
         T_w_i0 = T_gt[0].copy()
         initial = ("ground_truth: the true first pose in the gravity-aligned world (the simulated data offers "
                    "no other source of the gravity direction at frame 0, which the IMU-preintegration graph needs)")
-    elif p.initial_pose == "identity":
+    else:  # "identity"
         T_w_i0 = np.eye(4)
         initial = "identity (world = IMU frame of frame 0; evaluation expresses the ground truth in it)"
-    else:
-        raise DataError("vi_sim", f"unknown initial_pose {p.initial_pose!r}")
     seq = VISequence(
-        name=f"vi_sim_seed{p.seed}",
+        name=f"vi_sim_seed{seed}",
         stamps_s=stamps,
         linear_velocity_mps=v_meas,
         angular_velocity_radps=w_meas,
@@ -316,7 +283,7 @@ def simulate(p: ViSimParams, data_root: Path | None = None) -> tuple[VISequence,
         raw_imu=raw_imu,
         info={
             "kind": "vi_sim",
-            "seed": p.seed,
+            "seed": seed,
             "frames": int(n_cam),
             "landmarks": int(p.num_landmarks),
             "observations": int(sum(len(i) for i in obs_ids)),
