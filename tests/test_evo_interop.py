@@ -9,9 +9,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from evo.tools.file_interface import load_res_file
 
+from app.core.estimator import EstimatorResult
+from app.core.pipeline import Pipeline
+from app.core.run_folder import RunFolder
 from app.planar.pipeline import PlanarPipeline
 from app.runner import run_experiment
 
@@ -114,3 +118,55 @@ def test_planar_monte_carlo_seed_has_its_own_ground_truth(sim_run, tmp_path):
     assert listed["reference"] == "trajectories/ground_truth_seed1.tum"
     got = evo_ape_rmse(run, listed["reference"], listed["estimate"], tmp_path)
     assert got == pytest.approx(m["estimators"]["ekf"]["per_run"][1]["ate_rmse_aligned_m"], abs=EVO_MATCH_TOL_M)
+
+
+class _Bare(Pipeline):
+    """Only the base's output steps: trajectories, their ground truths and evo results."""
+
+    def load(self):
+        return None
+
+    def estimate(self, data):
+        return []
+
+    def evaluate(self, data, results):
+        return {}
+
+    def plot(self, data, results, metrics):
+        return None
+
+    def ground_truth(self, data):
+        return STAMPS_S, _line_poses(0.0)
+
+
+STAMPS_S = np.arange(10, dtype=float)
+
+
+def _line_poses(offset_y_m: float) -> np.ndarray:
+    T = np.tile(np.eye(4), (len(STAMPS_S), 1, 1))
+    T[:, 0, 3], T[:, 1, 3] = STAMPS_S, offset_y_m + 0.01 * np.sin(STAMPS_S)
+    return T
+
+
+def test_default_pairing_and_unevaluable_trajectories(tmp_path):
+    """Default ground_truth_for: results of the first run (no run_index, or 0) are paired with ground_truth(data),
+    another run's are not; a trajectory evo cannot align (a NaN pose) gets a warning instead of a result file."""
+    nan = _line_poses(1.0)
+    nan[4, 0, 3] = np.nan
+    results = [EstimatorResult("plain", "x", STAMPS_S, _line_poses(1.0)),
+               EstimatorResult("first_run", "x", STAMPS_S, _line_poses(2.0), extra={"run_index": 0}),
+               EstimatorResult("second_run", "x", STAMPS_S, _line_poses(3.0), extra={"run_index": 1}),
+               EstimatorResult("broken", "x", STAMPS_S, nan)]
+    run = RunFolder(tmp_path)
+    pipe = _Bare(None, tmp_path, run)
+    pipe.write_trajectories(None, results)
+    listed = pipe.write_evo_results()["results"]
+    run.close()
+    assert sorted(listed) == ["first_run", "plain"]
+    assert {e["reference"] for e in listed.values()} == {"trajectories/ground_truth.tum"}
+    assert sorted(p.name for p in (tmp_path / "trajectories").iterdir()) == [
+        "broken.tum", "first_run.tum", "ground_truth.tum", "plain.tum", "second_run.tum"]
+    # the SE(3) alignment removes the constant offset: what is left is the 0.01 m wiggle's difference (none)
+    assert listed["plain"]["rmse_m"] == pytest.approx(0.0, abs=EVO_MATCH_TOL_M)
+    [warning] = run.warnings
+    assert warning.startswith("broken: no evo result file (LinAlgError")

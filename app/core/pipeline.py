@@ -119,8 +119,9 @@ class Pipeline(ABC):
             ref_rel, est_rel = str(ref.relative_to(base)), str(est.relative_to(base))
             try:
                 result = evo_ape_result(ref, est, names=(ref_rel, est_rel))
-            except EvoException as exc:
-                self.log.warning("%s: no evo result file (%s)", name, " ".join(str(exc).split()))
+            except (EvoException, ValueError) as exc:  # no association / alignment; SVD of NaN poses
+                self.log.warning("%s: no evo result file (%s: %s)", name, type(exc).__name__,
+                                 " ".join(str(exc).split()))
                 continue
             folder.mkdir(exist_ok=True)
             path = folder / f"{name}.zip"
