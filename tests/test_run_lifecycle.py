@@ -293,3 +293,13 @@ def test_summary_table_columns_and_values():
     assert len({len(line) for line in lines}) == 1  # aligned columns
     many = summary_lines({"dataset": {"monte_carlo_runs": 4}, "estimators": {}}, [f"w{i}" for i in range(25)])
     assert many[1] == "(means over 4 Monte Carlo runs)" and many[-1] == "  ... and 5 more"
+
+
+def test_record_path_is_relative_inside_the_run_folder(tmp_path):
+    """A path into the staging folder would go stale when the run is renamed into place."""
+    placement = plan_run_folder(tmp_path / "run", "x")
+    run = RunFolder(placement.staging)
+    assert run.record_path(placement.staging / "cache" / "render_1") == "cache/render_1"
+    assert run.record_path(tmp_path / "data" / "seq") == str(tmp_path / "data" / "seq")
+    assert run.record_path(tmp_path / "run.incomplete-other") == str(tmp_path / "run.incomplete-other")
+    run.close()

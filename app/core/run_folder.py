@@ -285,6 +285,14 @@ class RunFolder:
             self.log.removeHandler(handler)
             handler.close()
 
+    def record_path(self, path: Path | str) -> str:
+        """How metrics.json names ``path``: relative to the run folder when it lies inside it (a run is
+        written in a staging folder and renamed when complete, so an absolute path into it goes stale),
+        else absolute."""
+        path = Path(path).absolute()
+        base = self.path.absolute()
+        return str(path.relative_to(base)) if path == base or base in path.parents else str(path)
+
     def write_config(self, text: str) -> None:
         (self.path / "config.yaml").write_text(text)
 
