@@ -1,7 +1,8 @@
 """Run folders: one per experiment run, never overwriting an earlier run's results.
 
-Layout: ``config.yaml`` (resolved), ``metrics.json``, ``trajectories/<estimator>.tum``,
-``plots/*.png``, ``report.md``, ``report.html``, ``log.txt``.
+Layout: ``config.yaml`` (resolved), ``metrics.json``, ``trajectories/<estimator>.tum`` (and each
+ground truth), ``evo/<estimator>.zip`` (evo_ape result files), ``plots/*.png``, ``report.md``,
+``report.html``, ``log.txt``.
 
 Lifecycle (:func:`plan_run_folder`, :func:`place_run`, :func:`keep_failed`): a run writes into a staging
 folder ``<out>.incomplete-<time>-<pid>`` beside its ``--out``, holding an ``INCOMPLETE`` marker (start time,
@@ -48,7 +49,8 @@ def _is_nonempty_dir(path: Path) -> bool:
 
 def prepare_output_dir(out: Path | None, name: str, force: bool = False,
                        results_dir: Path = DEFAULT_RESULTS_DIR) -> Path:
-    """Create the folder a run writes into.
+    """Create an output folder that is written in place (comparison reports, pgo; an experiment run
+    goes through :func:`plan_run_folder` instead).
 
     - ``out`` None: a new ``results/<timestamp>_<name>`` (suffix ``-2``, ``-3``... if taken) and a
       ``results/latest`` symlink to it.
