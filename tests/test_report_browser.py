@@ -1,7 +1,10 @@
-"""The sweep report in a real browser: headless Chromium (selenium + chromedriver) renders it, takes a
-full-page screenshot, and the test fails on console errors, broken images or a blank page.
+"""Every report kind in a real browser: headless Chromium (selenium + chromedriver) renders the planar, RGB-D and
+visual-inertial run reports, a comparison report and a sweep report at a 1280 px window, takes a full-page
+screenshot, and the test fails on a clipped headline table (wider than its box or the window), a page that
+scrolls sideways, console (script) errors, broken or linked images, videos that do not load, or a blank page.
+The run folders come from short runs of the shipped configs (a few seconds each).
 
-Also the report's numbers: the per-run export round-trips, and the filter - smoother differences
+Also the sweep report's numbers: the per-run export round-trips, and the filter - smoother differences
 equal a direct paired computation from the exported table.
 """
 from __future__ import annotations
@@ -21,8 +24,9 @@ from app.sweep.report import CONFIDENCE, render_sweep_report
 from app.sweep.runner import run_sweep
 
 REPO = Path(__file__).resolve().parent.parent
-LAPTOP_W, LAPTOP_H = 1366, 768          # a common laptop screen
+WINDOW_W, WINDOW_H = 1280, 800          # the window the headline table must fit without horizontal scrolling
 PAGE_LOAD_S = 60                        # generous: a 2-core machine running other tests is slow
+VIDEO_LOAD_S = 20                       # time for an embedded video's metadata to load
 MIN_PIXEL_STD = 10.0                    # grey-level std of a blank/solid page is ~0
 # Student-t 97.5 % point with 2 degrees of freedom (3 seeds), from the t table: the 95 % interval's half-width
 # is T_975_DF2 * s / sqrt(3)
@@ -51,6 +55,56 @@ def sweep_report(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     assert result.count("ok") == 6
     html_path = render_sweep_report(root / "out", root / "report")
     return root / "out", html_path
+
+
+def _run(out: Path, config: str, *sets: str) -> Path:
+    """``slamlab run configs/<config> --out <out> --set ...``; the run folder."""
+    from app.cli import main
+
+    args = ["run", str(REPO / "configs" / config), "--out", str(out)]
+    for assignment in sets:
+        args += ["--set", assignment]
+    assert main(args) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def planar_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Planar simulator, 25 steps x 2 Monte Carlo runs, EKF + batch + iSAM2, with the EKF video."""
+    return _run(tmp_path_factory.mktemp("planar") / "run", "planar_sim.yaml", "dataset.num_steps=25",
+                "monte_carlo.runs=2", "output.video=true", "output.video_stride=5")
+
+
+@pytest.fixture(scope="module")
+def planar_run_b(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same simulated data as ``planar_run`` with two of its estimators and no video."""
+    return _run(tmp_path_factory.mktemp("planar_b") / "run_b", "planar_sim.yaml", "dataset.num_steps=25",
+                "monte_carlo.runs=2", "output.video=false",
+                "estimators=[{name: ekf, kind: ekf}, {name: gtsam_isam2, kind: gtsam_isam2}]")
+
+
+@pytest.fixture(scope="module")
+def rgbd_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """1 s of the synthetic RGB-D orbit (11 frames at 160x120): direct VO and the Open3D peer."""
+    return _run(tmp_path_factory.mktemp("rgbd") / "run", "rgbd_synthetic_short.yaml", "dataset.render.duration_s=1.0")
+
+
+@pytest.fixture(scope="module")
+def vislam_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """2 s of the visual-inertial simulator: dead reckoning, the EKF, iSAM2 and the batch smoother."""
+    return _run(tmp_path_factory.mktemp("vislam") / "run", "vislam_sim_short.yaml", "dataset.duration_s=2.0",
+                "estimators=[dead_reckoning, ekf_vislam, isam2, batch]")
+
+
+@pytest.fixture(scope="module")
+def comparison_report(tmp_path_factory: pytest.TempPathFactory, planar_run: Path, planar_run_b: Path,
+                      vislam_run: Path) -> Path:
+    """``slamlab report`` over two planar runs on the same data and a visual-inertial run: two dataset sections."""
+    from app.cli import main
+
+    out = tmp_path_factory.mktemp("cmp") / "report"
+    assert main(["report", str(planar_run), str(planar_run_b), str(vislam_run), "--out", str(out)]) == 0
+    return out / "report.html"
 
 
 def test_export_round_trips_and_differences_match_direct_computation(sweep_report: tuple[Path, Path]) -> None:
@@ -101,12 +155,20 @@ _INSPECT_JS = """
       uncaptioned: [...document.querySelectorAll('figure')].filter(f => !(f.querySelector('figcaption')?.textContent.trim())).length,
       overflowX: document.documentElement.scrollWidth - window.innerWidth,
       firstH2: document.querySelector('h2')?.textContent,
-      firstIsTable: document.querySelector('h2 ~ .wrap table, h2 ~ figure')?.tagName,
       height: document.documentElement.scrollHeight,
       clientWidth: document.documentElement.clientWidth,
       innerWidth: window.innerWidth,
       order: order,
+      tables: document.querySelectorAll('table').length,
+      firstTableIsHeadline: document.querySelector('table')?.classList.contains('headline') ?? false,
+      headlines: [...document.querySelectorAll('table.headline')].map(t => ({
+        scroll: t.scrollWidth, client: t.clientWidth,
+        boxScroll: t.parentElement.scrollWidth, boxClient: t.parentElement.clientWidth,
+        right: Math.ceil(t.getBoundingClientRect().right), window: document.documentElement.clientWidth})),
+      videos: [...document.querySelectorAll('video')].map(v => ({error: v.error ? v.error.code : null,
+                                                              ready: v.readyState, width: v.videoWidth})),
     };"""
+_VIDEOS_SETTLED_JS = """return [...document.querySelectorAll('video')].every(v => v.error || v.readyState >= 1);"""
 
 
 def _inspect(html_path: Path, tmp_path: Path) -> tuple[dict, list[dict], bytes]:
@@ -117,13 +179,20 @@ def _inspect(html_path: Path, tmp_path: Path) -> tuple[dict, list[dict], bytes]:
     browser, driver_path = _chromium()
     opts = webdriver.ChromeOptions()
     opts.binary_location = browser
-    for flag in CHROMIUM_FLAGS + [f"--user-data-dir={tmp_path / 'profile'}", f"--window-size={LAPTOP_W},{LAPTOP_H}"]:
+    for flag in CHROMIUM_FLAGS + [f"--user-data-dir={tmp_path / 'profile'}", f"--window-size={WINDOW_W},{WINDOW_H}"]:
         opts.add_argument(flag)
     opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     driver = webdriver.Chrome(service=Service(executable_path=driver_path), options=opts)
     try:
         driver.set_page_load_timeout(PAGE_LOAD_S)
         driver.get(html_path.as_uri())
+        from selenium.common.exceptions import TimeoutException
+        from selenium.webdriver.support.ui import WebDriverWait
+
+        try:  # embedded videos load their metadata after the page's load event
+            WebDriverWait(driver, VIDEO_LOAD_S).until(lambda d: d.execute_script(_VIDEOS_SETTLED_JS))
+        except TimeoutException:
+            pass  # reported below as a video that did not load
         state = driver.execute_script(_INSPECT_JS)
         console = [e for e in driver.get_log("browser") if e["level"] in ("SEVERE", "ERROR")]
         shot = driver.execute_cdp_cmd("Page.captureScreenshot", {"format": "png", "captureBeyondViewport": True})
@@ -132,11 +201,25 @@ def _inspect(html_path: Path, tmp_path: Path) -> tuple[dict, list[dict], bytes]:
     return state, console, base64.b64decode(shot["data"])
 
 
-def _render_problems(state: dict, console: list[dict], png: bytes, min_images: int) -> set[str]:
+def _clipped(h: dict) -> bool:
+    """A headline table wider than itself, than its box or than the window (it would need scrolling)."""
+    return h["scroll"] > h["client"] or h["boxScroll"] > h["boxClient"] or h["right"] > h["window"]
+
+
+def _render_problems(state: dict, console: list[dict], png: bytes, min_images: int, min_headlines: int = 0,
+                     min_videos: int = 0) -> set[str]:
     """What is wrong with a rendered page, by name (empty: it renders well)."""
     from PIL import Image
 
     problems = set()
+    if len(state["headlines"]) < min_headlines:
+        problems.add("too_few_headlines")
+    if any(_clipped(h) for h in state["headlines"]):
+        problems.add("headline_clipped")
+    if min_headlines and state["tables"] and not state["firstTableIsHeadline"]:
+        problems.add("headline_not_first")
+    if len(state["videos"]) < min_videos or any(v["error"] is not None or v["ready"] < 1 for v in state["videos"]):
+        problems.add("video")
     if console:
         problems.add("console")
     if state["images"] < min_images:
@@ -152,41 +235,70 @@ def _render_problems(state: dict, console: list[dict], png: bytes, min_images: i
     img = Image.open(io.BytesIO(png)).convert("L")
     if not state["clientWidth"] <= img.size[0] <= state["innerWidth"]:  # the viewport, less any scrollbar
         problems.add("screenshot_width")
-    if img.size[1] < min(state["height"], LAPTOP_H):
+    if img.size[1] < min(state["height"], WINDOW_H):
         problems.add("screenshot_height")
     if float(np.asarray(img, dtype=float).std()) <= MIN_PIXEL_STD:
         problems.add("blank")
     return problems
 
 
-def test_report_renders_in_headless_chromium(sweep_report: tuple[Path, Path], tmp_path: Path) -> None:
-    _, html_path = sweep_report
+# report kind -> (fixture giving report.html or its run folder, min images, min headline tables, min videos)
+REPORT_KINDS = {
+    "planar": ("planar_run", 3, 1, 1),          # overlay, errors, NEES plots; the EKF video
+    "rgbd": ("rgbd_run", 2, 1, 0),              # top view, position vs time
+    "vislam": ("vislam_run", 2, 1, 0),          # trajectories + landmarks, superimposed
+    "comparison": ("comparison_report", 6, 2, 0),  # ATE, landmark RMSE, runtime per dataset section
+    "sweep": ("sweep_report", 3, 1, 0),         # box plot, error vs parameter, difference plot
+}
+
+
+@pytest.mark.parametrize("kind", list(REPORT_KINDS))
+def test_report_renders_in_headless_chromium(kind: str, request: pytest.FixtureRequest, tmp_path: Path) -> None:
+    """Each report kind: headline table(s) first and within a 1280 px window, no sideways scrolling, every image
+    embedded and loading, every video loading, no script errors."""
+    fixture, min_images, min_headlines, min_videos = REPORT_KINDS[kind]
+    value = request.getfixturevalue(fixture)
+    html_path = value[1] if isinstance(value, tuple) else value
+    html_path = html_path / "report.html" if html_path.is_dir() else html_path
     state, console, png = _inspect(html_path, tmp_path)
-    assert _render_problems(state, console, png, min_images=3) == set(), (state, console)
-    assert state["firstH2"] == "Headline" and state["firstIsTable"] == "TABLE"  # headline table before any plot
+    assert _render_problems(state, console, png, min_images=min_images, min_headlines=min_headlines,
+                            min_videos=min_videos) == set(), (state, console)
+    assert state["firstH2"].startswith("Headline")  # the headline before any plot or other table
 
 
-def test_run_report_renders_in_headless_chromium(tmp_path: Path) -> None:
-    """The per-run report of `slamlab run` (planar simulator, with plots) passes the same checks."""
-    from app.cli import main
+def test_browser_checks_catch_a_clipped_headline_of_a_real_report(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """The clipping check on a page of the real templates: estimator names too long to fit (the engine shortens
+    names to report.NAME_CHARS; raised here) make the headline wider than the window."""
+    import json
 
-    cfg = yaml.safe_load((REPO / "configs" / "planar_sim.yaml").read_text())
-    cfg["dataset"]["num_steps"] = 25
-    cfg["monte_carlo"] = {"runs": 2}
-    cfg.setdefault("output", {})["video"] = False
-    (tmp_path / "c.yaml").write_text(yaml.safe_dump(cfg))
-    assert main(["run", str(tmp_path / "c.yaml"), "--out", str(tmp_path / "run")]) == 0
-    state, console, png = _inspect(tmp_path / "run" / "report.html", tmp_path)
-    assert _render_problems(state, console, png, min_images=2) == set(), (state, console)
+    from app.core import report
+
+    entry = {"kind": "ekf", "ate_rmse_m": 0.1, "runtime_s": 1.0, "step_ms": {"median": 1.0, "p95": 2.0}}
+    metrics = {"experiment": "wide", "family": "planar", "dataset": {"name": "d"}, "plots": [],
+               "estimators": {f"estimator_{i}_" + "x" * 150: entry for i in range(3)}}
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.json").write_text(json.dumps(metrics))
+    report.render_run_report(run, metrics)
+    state, console, png = _inspect(run / "report.html", tmp_path)
+    assert _render_problems(state, console, png, min_images=0, min_headlines=1) == set(), state  # shortened: fits
+    monkeypatch.setattr(report, "NAME_CHARS", 400)
+    report.render_run_report(run, metrics)
+    state, console, png = _inspect(run / "report.html", tmp_path)
+    assert "headline_clipped" in _render_problems(state, console, png, min_images=0, min_headlines=1), state
 
 
 def test_browser_checks_catch_a_broken_page(tmp_path: Path) -> None:
     """The checks can fail: a page with a corrupt embedded image, a linked (not embedded) image, an
-    uncaptioned figure, a table wider than the screen and a script error is flagged on every count."""
+    uncaptioned figure, a table wider than the screen before the headline, a headline table wider than its
+    scrolling box, a video that cannot load and a script error is flagged on every count."""
     tiny_png = base64.b64encode(_png_bytes()).decode()
     page = tmp_path / "broken.html"
     page.write_text(f"""<!doctype html><html><head><meta charset="utf-8"><title>broken</title></head><body>
 <h2>Headline</h2><table><tr>{'<td>wide_cell_without_breaks_xxxxxxxxxxxxxxxx</td>' * 60}</tr></table>
+<div style="overflow-x:auto"><table class="headline"><tr>{'<td>headline_cell_xxxxxxxxxxxxxxxx</td>' * 50}</tr></table></div>
+<video src="data:video/mp4;base64,AAAAGGZ0eXBtcDQy"></video>
 <figure><img alt="ok" src="data:image/png;base64,{tiny_png}"><figcaption>fine</figcaption></figure>
 <figure><img alt="corrupt" src="data:image/png;base64,iVBORw0KGgoAAAANSUhEUgAAAAEAAAAB"></figure>
 <img alt="linked" src="plots/missing.png">
@@ -197,8 +309,10 @@ def test_browser_checks_catch_a_broken_page(tmp_path: Path) -> None:
     assert len(state["external"]) == 1 and state["external"][0].endswith("plots/missing.png")
     assert state["uncaptioned"] == 1
     # three images where four are asked for; the full-page screenshot is as wide as the overflowing table
-    assert _render_problems(state, console, png, min_images=4) == {
-        "console", "too_few_images", "broken", "external", "uncaptioned", "overflow", "screenshot_width"}
+    assert state["videos"][0]["error"] is not None
+    assert _render_problems(state, console, png, min_images=4, min_headlines=2, min_videos=1) == {
+        "console", "too_few_images", "broken", "external", "uncaptioned", "overflow", "screenshot_width",
+        "too_few_headlines", "headline_clipped", "headline_not_first", "video"}
 
 
 def test_browser_checks_catch_a_blank_page(tmp_path: Path) -> None:
