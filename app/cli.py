@@ -64,7 +64,7 @@ def run(
             raise
         hint = missing_data_hint(config, set_ or [], data_root, root, Path(str(exc.path)))
         raise SlamlabError(f"{exc} {hint}") from None
-    typer.echo(f"report: {result.path / 'report.html'}")
+    typer.echo("\n".join(result.summary_lines))
 
 
 def missing_data_hint(config: Path, overrides: list[str], data_root_opt: Path | None, root: Path,

@@ -108,10 +108,6 @@ def test_each_seed_paired_with_its_own_ground_truth_when_the_family_supplies_it(
     assert abs(wrong - m["estimators"]["ekf"]["per_run"][1]["ate_rmse_aligned_m"]) > 10 * EVO_MATCH_TOL_M
 
 
-@pytest.mark.xfail(strict=True, reason="measured: the planar pipeline does not yet return each Monte Carlo run's "
-                   "ground truth from Pipeline.ground_truth_for, so seed 1 has no ground-truth file or evo result; "
-                   "evo_ape of ekf_seed1.tum against ground_truth.tum (seed 0's) gives 0.406 m where metrics.json "
-                   "has 0.0563 m")
 def test_planar_monte_carlo_seed_has_its_own_ground_truth(sim_run, tmp_path):
     run, m = sim_run
     listed = m["evo_ape"]["results"]["ekf_seed1"]

@@ -212,7 +212,8 @@ def _cli(argv: list[str]) -> tuple[int, str]:
 
 def test_sweep_logs_and_removes_a_failed_runs_folder(tmp_path, sim_config):
     """In a sweep, a failed run's kept folder (``runs/.tmp-<id>-<pid>.failed-*``) is not a result: its log.txt
-    goes into ``logs/<id>.log`` and the folder is removed; the index says failed."""
+    goes into ``logs/<id>.log`` and the folder is removed; the index says failed. The sensor file exists (so the
+    input check passes) but is malformed, so the run fails mid-way, after its folder was made."""
     from app.sweep.runner import run_sweep
 
     cfg = yaml.safe_load(sim_config.read_text())
@@ -220,13 +221,14 @@ def test_sweep_logs_and_removes_a_failed_runs_folder(tmp_path, sim_config):
     (tmp_path / "base.yaml").write_text(yaml.safe_dump(cfg))
     spec = {"base": "base.yaml", "set": {"monte_carlo.runs": 1, "output.video": False},
             "matrix": {"datasets": [{"name": "missing", "dataset": {
-                "kind": "freiburg", "sensor_file": "nowhere.dat", "world_file": None}}],
+                "kind": "freiburg", "sensor_file": "malformed.dat", "world_file": None}}],
                 "estimators": ["ekf"]}, "retries": 0}
     (tmp_path / "s.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
     (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "malformed.dat").write_text("ODOMETRY 0.1 not-a-number 0.0\n")
     result = run_sweep(tmp_path / "s.yaml", tmp_path / "out", workers=1, data_root=tmp_path / "data")
     [row] = result.index
-    assert row["status"] == "failed" and "nowhere.dat" in row["error"]
+    assert row["status"] == "failed" and "malformed.dat" in row["error"]
     assert _entries(tmp_path / "out" / "runs") == []
     log = (tmp_path / "out" / "logs" / f"{row['id']}.log").read_text()
     assert f"-- run folder log.txt (.tmp-{row['id']}-" in log and ".failed-" in log and "run failed" in log

@@ -12,7 +12,7 @@ from app.planar.data import load_planar_dataset
 from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from app.core.consistency import nees_band, planar_pose_nees
 from app.core.trajectory_metrics import ate, step_stats
-from app.core.pipeline import Pipeline
+from app.core.pipeline import Pipeline, require_paths
 from app.core.progress import progress
 from app.planar.plots import video_frame_indices
 
@@ -201,11 +201,27 @@ class PlanarPipeline(Pipeline):
             self.run_folder.add_artifact_note(str(mp4.relative_to(self.run_folder.path)),
                                               f"{ekf.name}: state estimate with covariance ellipses per step (MP4; PNG frames beside it)")
 
+    @classmethod
+    def check_inputs(cls, cfg: PlanarExperimentConfig, data_root) -> None:
+        """The dataset files the config names exist (before any run folder is made)."""
+        ds = cfg.dataset
+        paths = {f"dataset.{key}": getattr(ds, key, None) for key in ("sensor_file", "world_file", "file")}
+        require_paths(data_root, {k: v for k, v in paths.items() if not (isinstance(v, str) and v.startswith("gtsam:"))})
+
     def ground_truth(self, data: PlanarData):
         t0 = data.truths[0]
         if t0.poses is None:
             return None
         return data.sequences[0].stamps_s, t0.poses
+
+    def ground_truth_for(self, data: PlanarData, result: EstimatorResult):
+        """Each Monte Carlo run is scored against its own ground truth (``ground_truth_seed<seed>.tum``)."""
+        k = result.extra.get("run_index", 0)
+        truth = data.truths[k]
+        if truth.poses is None:
+            return None
+        stem = "ground_truth" if k == 0 else f"ground_truth_seed{data.seeds[k]}"
+        return stem, data.sequences[k].stamps_s, truth.poses
 
 
 def _reference_name(cfg: PlanarExperimentConfig, by_est: dict[str, list[EstimatorResult]],
