@@ -269,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
         # and *returns* the code of a typer.Exit(code) (and of --help, --version: 0)
         rv = command.main(args=argv, prog_name="slamlab", standalone_mode=False)
     except SlamlabError as exc:
-        print(f"slamlab: error: {exc}", file=sys.stderr)
+        notes = "; ".join(getattr(exc, "__notes__", ()))  # e.g. where a failed run's folder was kept
+        print(f"slamlab: error: {exc}" + (f" ({notes})" if notes else ""), file=sys.stderr)
         return 2
     except typer.Exit as exc:
         return int(exc.exit_code)
