@@ -268,13 +268,16 @@ def test_report_renders_in_headless_chromium(kind: str, request: pytest.FixtureR
 
 def test_browser_checks_catch_a_clipped_headline_of_a_real_report(tmp_path: Path,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    """The clipping check on a page of the real templates: estimator names too long to fit (the engine shortens
-    names to report.NAME_CHARS; raised here) make the headline wider than the window."""
+    """The clipping check on a page of the real templates: long estimator names wrap and the headline fits; with
+    three times the headline columns (numbers never wrap) the same page's headline is wider than the window."""
     import json
+    from dataclasses import replace
 
     from app.core import report
 
-    entry = {"kind": "ekf", "ate_rmse_m": 0.1, "runtime_s": 1.0, "step_ms": {"median": 1.0, "p95": 2.0}}
+    entry = {"kind": "ekf", "runtime_s": 1.0, "finish_s": 0.5, "step_unit": "step",
+             "step_ms": {"median": 1.0, "p95": 2.0}, "iteration_ms": {"median": 3.0},
+             **{c.key: 0.123456 for c in report.HEADLINE_COLUMNS if "." not in c.key}}
     metrics = {"experiment": "wide", "family": "planar", "dataset": {"name": "d"}, "plots": [],
                "estimators": {f"estimator_{i}_" + "x" * 150: entry for i in range(3)}}
     run = tmp_path / "run"
@@ -282,8 +285,9 @@ def test_browser_checks_catch_a_clipped_headline_of_a_real_report(tmp_path: Path
     (run / "metrics.json").write_text(json.dumps(metrics))
     report.render_run_report(run, metrics)
     state, console, png = _inspect(run / "report.html", tmp_path)
-    assert _render_problems(state, console, png, min_images=0, min_headlines=1) == set(), state  # shortened: fits
-    monkeypatch.setattr(report, "NAME_CHARS", 400)
+    assert _render_problems(state, console, png, min_images=0, min_headlines=1) == set(), state
+    tripled = tuple(replace(c, label=f"{c.label} #{k}") for k in range(3) for c in report.HEADLINE_COLUMNS)
+    monkeypatch.setattr(report, "HEADLINE_COLUMNS", tripled)
     report.render_run_report(run, metrics)
     state, console, png = _inspect(run / "report.html", tmp_path)
     assert "headline_clipped" in _render_problems(state, console, png, min_images=0, min_headlines=1), state
