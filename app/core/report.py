@@ -338,19 +338,20 @@ def _data_uri(path: Path, mime: str) -> str:
     return f"data:{mime};base64," + base64.b64encode(path.read_bytes()).decode("ascii")
 
 
-def media_entry(base: Path, plot: dict[str, str], link_base: Path | None = None) -> Media:
-    """A plots entry of metrics.json as an embedded image, an embedded video or a link.
+def media_entry(base: Path, plot: dict[str, str]) -> Media:
+    """A plots entry of metrics.json (``file`` relative to ``base``, the page's folder) as an embedded image, an
+    embedded video or a link.
 
     Videos (``.mp4``) are embedded as data URIs up to VIDEO_EMBED_MAX_BYTES so the page stays one file that
-    can be moved or mailed on its own; a larger video is linked relative to the page's folder
-    (``link_base``, default ``base``) and the caption says so.
+    can be moved or mailed on its own (and a comparison report in another folder needs no path back to the
+    run); a larger video is linked relative to ``base`` and the caption says so.
     """
     path = base / plot["file"]
     caption = plot["caption"]
     suffix = path.suffix.lower()
     if suffix in (".png", ".mp4") and not path.is_file():
         raise DataError(path, "plot listed in metrics.json is missing")
-    rel = _relative(path, link_base or base)
+    rel = _relative(path, base)
     if suffix == ".png":
         return Media("image", _data_uri(path, "image/png"), plot["file"], caption)
     if suffix == ".mp4":
