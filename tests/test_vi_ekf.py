@@ -73,10 +73,11 @@ def test_graphs_beat_dead_reckoning():
 
 # The EKF initialises each landmark from ONE stereo frame with the linearised triangulation covariance;
 # at 20-60 m (disparity 6-19 px) that Gaussian is skewed and the linearisation error is not in the
-# model. Inflating the filter's pixel sigma by this factor over the true 1 px absorbs it (measured:
-# NEES 10.4 at 1.0x, 7.7 at 1.25x, 6.3 at 1.5x over the 4 seeds below; documented in docs/vislam.md).
+# model. Inflating the filter's pixel sigma by this factor over the true 1 px absorbs it for Cartesian
+# landmarks (measured NEES 6.81 at 1.5x over the 4 seeds below; docs/vislam.md).
 PIXEL_NOISE_INFLATION = 1.5
-# The EKF must remove at least this fraction of dead reckoning's mean ATE over the seeds (measured 30%).
+# The EKF must remove at least this fraction of dead reckoning's mean ATE over the seeds (measured 27 %:
+# Cartesian 0.153 vs DR 0.210 m).
 EKF_MIN_GAIN = 0.15
 NEES_SEEDS = (0, 1, 2, 3)
 
@@ -115,18 +116,39 @@ def test_ekf_noise_free_tracks_ground_truth_exactly(pose_error, iterations):
     assert np.abs(lm).max() < EXACT_LANDMARK_M
 
 
-def test_ekf_consistent_and_beats_dead_reckoning():
-    """Seed-averaged NEES (then averaged over time: a looser check than per step, the steps are correlated)
-    inside the two-sided 95% chi-square band of the seed average; mean ATE clearly below dead reckoning."""
-    # calibrated for the Cartesian landmark; inverse depth (lower ATE, 0.083 vs 0.146 m DR) is NOT yet
-    # consistent at this inflation: NEES 10.6 at 1.5x, 8.0 at 2x (docs/vislam.md, open item)
-    runs = _seeded_runs(PIXEL_NOISE_INFLATION * 1.0, landmark_param="cartesian")
+# The NEES is averaged over the seeds and over the steps of each run. The steps are correlated: the integrated
+# autocorrelation time of the per-step NEES is 24-37 steps of 120 (measured on the runs below), i.e. 3.3-5.1
+# independent samples per run; the band is the chi-square band of that many samples (the lower value, so
+# the band is the wider one): [4.25, 8.07] for 4 seeds. The per-step band of the 4-seed average
+# ([3.10, 9.84]) would accept the inverse-depth filter's 9.42.
+EFFECTIVE_SAMPLES_PER_RUN = 3
+
+
+def _time_averaged_nees(runs) -> tuple[float, float, float]:
     nees = np.mean([pose_nees(r.poses[1:], _truth(s, g)[0][1:], r.pose_covs[1:]) for s, g, _, r in runs], axis=0)
-    lo, hi = nees_band(POSE_DOF, len(runs))
-    assert lo < nees.mean() < hi, (nees.mean(), lo, hi)
+    lo, hi = nees_band(POSE_DOF, len(runs) * EFFECTIVE_SAMPLES_PER_RUN)
+    return float(nees.mean()), lo, hi
+
+
+def test_ekf_consistent_and_beats_dead_reckoning():
+    """Cartesian landmarks at 1.5x pixel sigma: the seed- and time-averaged NEES inside the band of its
+    effective sample count (measured 6.81 in [4.25, 8.07]); mean ATE clearly below dead reckoning."""
+    runs = _seeded_runs(PIXEL_NOISE_INFLATION * 1.0, landmark_param="cartesian")
+    nees, lo, hi = _time_averaged_nees(runs)
+    assert lo < nees < hi, (nees, lo, hi)
     dr = np.mean([_ate(s, g, d) for s, g, d, _ in runs])
     ekf = np.mean([_ate(s, g, r) for s, g, _, r in runs])
     assert ekf < (1 - EKF_MIN_GAIN) * dr, (ekf, dr)
+
+
+@pytest.mark.xfail(strict=True, reason="measured NEES 9.42 (4 seeds, 12 s, 1.5x pixel sigma) above the band "
+                   "[4.25, 8.07]: the default inverse-depth VI EKF is overconfident (docs/vislam.md, open item)")
+def test_default_inverse_depth_ekf_is_consistent():
+    """The default filter (inverse-depth landmarks, invariant error) on the same runs: lower ATE than the
+    Cartesian one (0.111 vs 0.153 m, DR 0.210) but not consistent yet."""
+    runs = _seeded_runs(PIXEL_NOISE_INFLATION * 1.0)
+    nees, lo, hi = _time_averaged_nees(runs)
+    assert lo < nees < hi, (nees, lo, hi)
 
 
 # Scale bias with EXACT velocities (filter told sigma_v 0.3 m/s, so vision dominates), no outliers, 12 s.

@@ -1,7 +1,4 @@
 """ECE 276A loader variants on small generated files, KITTI poses loader, real files if present."""
-import os
-from pathlib import Path
-
 import numpy as np
 import pytest
 from pydantic import ValidationError
@@ -10,9 +7,6 @@ from app.vislam.data.ece276a import cam0_to_imu_poses, load_ece276a, load_kitti_
 from app.vislam.data.simulator import T_C_I_KITTI
 from app.core.errors import DataError
 from factors.se3 import exp_se3, inv_se3
-
-DATA = Path(os.environ.get("SLAMLAB_DATA", Path(__file__).resolve().parents[1] / ".." / "shared" / "data"))
-
 
 def _write(path, T=6, M=3, angular="rotational_velocity", extrinsic="cam_T_imu", transpose=False, **over):
     rng = np.random.default_rng(0)
@@ -81,13 +75,13 @@ def test_kitti_poses_and_frame_conversion(tmp_path):
         load_kitti_poses(bad)
 
 
-REAL = DATA / "ece276a" / "2019" / "0027.npz"
-
-
-@pytest.mark.skipif(not REAL.is_file(), reason=f"real data not at {REAL}")
-def test_real_files_and_extrinsic_direction():
+def test_real_files_and_extrinsic_direction(shared_data):
     """With the file's direction, dead reckoning stays near KITTI GT; with the inverse it is far off."""
-    for f in sorted((DATA / "ece276a").glob("*/*.npz")):
+    DATA = shared_data
+    REAL = DATA / "ece276a" / "2019" / "0027.npz"
+    files = sorted((DATA / "ece276a").glob("*/*.npz"))
+    assert len(files) == 4  # 2019/0020, 2019/0027, 2019/0042, 2020/0027
+    for f in files:
         s = load_ece276a(f)
         assert s.info["keys"]["extrinsic"] == "cam_T_imu" and s.T_c_i[2, 0] > 0.99
     seq = load_ece276a(REAL)

@@ -3,6 +3,7 @@ compute), the gauge option, the end-to-end run against docs/results.md."""
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
@@ -79,3 +80,71 @@ def test_identity_initial_pose_gives_the_same_errors_as_the_true_one(tmp_path):
         assert abs(m["ate_rmse_m"] - g["ate_rmse_m"]) < GAUGE_ATE_TOL_M, name
         if g["nees_mean"] is not None:  # fixed_lag has no marginals
             assert abs(m["nees_mean"] - g["nees_mean"]) < GAUGE_NEES_REL_TOL * g["nees_mean"], name
+
+
+def _documented_example() -> dict:
+    """The JSON example of docs/results.md's visual-inertial section."""
+    text = (ROOT / "docs" / "results.md").read_text()
+    sec = text[text.index("## metrics.json, visual-inertial"):]
+    start = sec.index("```json") + len("```json")
+    return json.loads(sec[start:sec.index("```", start)])
+
+
+def _check_like(doc, got, path: str) -> None:
+    """``got`` has what ``doc`` documents: the same keys (a documented estimator entry may hold more:
+    estimator-specific counters), numbers where numbers are documented, lists of the documented length."""
+    if isinstance(doc, dict):
+        assert isinstance(got, dict), path
+        missing = set(doc) - set(got)
+        assert not missing, (path, missing)
+        for k in doc:
+            _check_like(doc[k], got[k], f"{path}.{k}")
+    elif isinstance(doc, list):
+        assert isinstance(got, list), path
+        if doc and all(isinstance(x, (int, float)) for x in doc):
+            assert len(got) == len(doc) and all(isinstance(x, (int, float)) for x in got), (path, got)
+        elif doc and isinstance(doc[0], dict):
+            assert len(got) == len(doc), path
+            for i, (d, g) in enumerate(zip(doc, got)):
+                _check_like(d, g, f"{path}.{i}")
+    elif isinstance(doc, bool) or isinstance(doc, str):
+        assert type(got) is type(doc), (path, got)
+    elif isinstance(doc, (int, float)):
+        assert isinstance(got, (int, float)) and not isinstance(got, bool), (path, got)
+
+
+QUATERNION_NORM_TOL = 1e-12
+
+
+def test_slamlab_run_writes_what_docs_results_md_documents(tmp_path):
+    """End to end: ``slamlab run`` on the short simulator config; metrics.json as docs/results.md's
+    visual-inertial section documents it, trajectories and plots written, final_pose = the TUM file's last line."""
+    from app.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", str(SHORT), "--out", str(out), "--data-root", str(ROOT), "--set", SHORT_S]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    doc = _documented_example()
+    assert set(doc) <= set(m)  # the generic keys every family has are documented above this section
+    assert m["family"] == "vislam" and m["experiment"] == "vislam_sim_short"
+    cfg = load_config(SHORT, [SHORT_S])
+    assert list(m["estimators"]) == list(cfg.estimators)
+    _check_like({k: v for k, v in doc.items() if k != "estimators"}, m, "metrics")
+    for name, entry in doc["estimators"].items():
+        _check_like(entry, m["estimators"][name], name)
+    for name, e in m["estimators"].items():
+        assert e["step_unit"] == "frame" and set(e["step_ms"]) == {"median", "p95", "max"}, name
+        assert ("iteration_ms" in e) == name.startswith("batch"), name
+        last = (out / "trajectories" / f"{name}.tum").read_text().strip().splitlines()[-1].split()
+        assert [float(v) for v in last[1:]] == e["final_pose"], name
+        q = np.array(e["final_pose"][3:])
+        assert abs(np.linalg.norm(q) - 1) < QUATERNION_NORM_TOL and q[3] >= 0, name
+        assert isinstance(e["ate_rmse_m"], float), name
+        assert isinstance(e["landmark_rmse_m"], float) == (name != "dead_reckoning"), name  # DR maps nothing
+        assert (e["nees_mean"] is None) == name.startswith("fixed_lag"), name  # sim_short: compute_marginals
+    assert m["estimators"]["ekf_vislam"]["noise"] == {k: getattr(cfg.noise, k) for k in m["estimators"]["ekf_vislam"]["noise"]}
+    assert (out / "trajectories" / "ground_truth.tum").is_file()
+    for p in m["plots"]:
+        assert (out / p["file"]).is_file(), p
+    report = (out / "report.md").read_text()
+    assert "ekf_vislam noise: sigma_px 1," in report and "initial pose: ground_truth" in report

@@ -128,8 +128,10 @@ class VislamPipeline(Pipeline):
             m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
                                  "step_unit": r.step_unit, "finish_s": r.finish_s,
                                  "final_pose": final_pose_tum(r.poses[-1]),
-                                 "landmarks": len(r.landmarks), "ate_rmse_m": None, "rpe_trans_rmse_m_per_s": None,
-                                 "rpe_rot_rmse_deg_per_s": None, "landmark_rmse_m": None, "nees_mean": None}
+                                 "landmarks": len(r.landmarks), "ate_rmse_m": None, "ate_max_m": None,
+                                 "rpe_trans_rmse_m_per_s": None, "rpe_rot_rmse_deg_per_s": None, "rpe_pairs": None,
+                                 "landmark_rmse_m": None, "landmark_median_error_m": None, "nees_mean": None,
+                                 "nees_dof": None}
             if gt_T is not None:
                 n = len(gt_T)
                 a = ate(r.stamps_s[:n], r.poses[:n], gt.stamps_s, gt_T)
