@@ -15,6 +15,13 @@ noise:
   sigma_px: 1.5   # filter: 1.5x the true 1 px absorbs the single-frame triangulation linearisation (tests/test_vi_ekf.py)
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.01
+  # *_preint graphs: told the densities the simulator draws with (its dataset defaults), as the velocity
+  # graphs are told the velocity noise above; their initial velocity is the first measured one (sigma
+  # motion_sigma_v_mps)
+  accel_noise_density: 0.01
+  gyro_noise_density: 0.001
+  accel_bias_rw_density: 0.001
+  gyro_bias_rw_density: 0.00001
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag, isam2_preint, batch_preint, fixed_lag_preint]
 gtsam:
   sigma_px: 1.0            # the smoothers use the true pixel sigma (no single-frame initialisation to absorb)

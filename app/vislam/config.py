@@ -136,10 +136,13 @@ class ViSimDatasetConfig(StrictModel):
         "images, positive disparity).")
     velocity_noise_mps: float = Field(0.1, ge=0.0, description="True body-velocity noise sigma [m/s] (per sample).")
     velocity_noise_radps: float = Field(0.005, ge=0.0, description="True angular-velocity noise sigma [rad/s].")
-    accel_noise_density: float = Field(0.01, ge=0.0, description="Accelerometer white noise [m/s^2/sqrt(Hz)].")
-    gyro_noise_density: float = Field(1e-3, ge=0.0, description="Gyro white noise [rad/s/sqrt(Hz)].")
-    accel_bias_rw_density: float = Field(1e-3, ge=0.0, description="Accel bias random walk [m/s^3/sqrt(Hz)].")
-    gyro_bias_rw_density: float = Field(1e-5, ge=0.0, description="Gyro bias random walk [rad/s^2/sqrt(Hz)].")
+    accel_noise_density: float = Field(0.01, ge=0.0, description="True accelerometer white-noise density "
+                                       "[m/s^2/sqrt(Hz)] (the estimators are told noise.accel_noise_density).")
+    gyro_noise_density: float = Field(1e-3, ge=0.0, description="True gyro white-noise density [rad/s/sqrt(Hz)].")
+    accel_bias_rw_density: float = Field(1e-3, ge=0.0, description="True accelerometer bias random-walk density "
+                                         "[m/s^3/sqrt(Hz)].")
+    gyro_bias_rw_density: float = Field(1e-5, ge=0.0, description="True gyro bias random-walk density "
+                                        "[rad/s^2/sqrt(Hz)].")
     accel_bias_init_mps2: float = Field(0.05, ge=0.0, description="Sigma of the initial accelerometer bias "
                                         "(per axis) [m/s^2].")
     gyro_bias_init_radps: float = Field(0.002, ge=0.0, description="Sigma of the initial gyro bias (per axis) "

@@ -1,5 +1,8 @@
 """SE(3) EKFs of the ECE 276A visual-inertial SLAM report: dead reckoning, visual mapping, VI-SLAM.
 
+Configured by the ``noise`` and ``ekf`` config sections (:mod:`app.vislam.config`); the keys named below
+are theirs. The observation model and its Jacobians are :func:`factors.stereo.stereo_observation`'s.
+
 Pose state: the IMU pose ``T_w_i`` (returned as ``poses``); returned pose covariances are always those
 of the body-frame error of ``T_w_i`` (= left perturbation of ``T_i_w``, see :mod:`factors.stereo`).
 

@@ -1,5 +1,8 @@
 """GTSAM smoothers on the same inputs as the EKF: velocity-input graph and IMU-preintegration graph.
 
+Configured by the ``noise`` and ``gtsam`` config sections (:mod:`app.vislam.config`); the keys named below
+are theirs.
+
 Velocity-input graph (identical information to the EKF):
 - ``X(k)``: Pose3 = ``T_w_i`` at frame k; prior on X(0) = the known initial pose (EKF prior sigmas).
 - ``BetweenFactorPose3(X(k), X(k+1), exp(tau_k hat(u_k)))`` with noise sigmas ``tau_k * sigma`` in
@@ -12,7 +15,7 @@ Velocity-input graph (identical information to the EKF):
   seen once is unconstrained along the ray for a Huber-weighted graph -> IndeterminantLinearSystem);
   its initial value is triangulated from its first observation with the current pose estimate.
   Every observation with a positive disparity becomes a factor (non-positive ones are counted in
-  "cheirality_skipped"); ``min_disparity_px`` only limits which observations are TRIANGULATED for the
+  "cheirality_skipped"); ``gtsam.min_disparity_px`` only limits which observations are TRIANGULATED for the
   initial value. There is deliberately no cut on an observation's measured depth: selecting observations
   by their own noisy disparity keeps the too-large disparities of far landmarks and drops the too-small
   ones, so far landmarks come out too near and the whole trajectory too short (simulator, 30 s, 1 px:
@@ -28,7 +31,7 @@ Velocity-input graph (identical information to the EKF):
   marginalises keys older than ``fixed_lag_s`` (relinearisation checked every ``fixed_lag_relinearize_skip``
   updates, so leaving keys are not marginalised at a stale linearisation point).
 If GTSAM throws (IndeterminantLinearSystemException and similar arrive as RuntimeError), the run is
-not aborted: weak priors (``fallback_landmark_sigma_m``) are added on all landmarks, the solver is
+not aborted: weak priors (``noise.recovery_landmark_prior_sigma_m``) are added on all landmarks, the solver is
 rebuilt, the event is counted in ``extra["indeterminant_recoveries"]``.
 
 IMU-preintegration graph (simulator raw IMU): ``X(k)``, ``V(k)`` (world velocity m/s), ``B(k)``
