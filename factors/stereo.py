@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from factors.se3 import inv_se3
+from factors.se3 import hat3, inv_se3, odot
 
 POSE_ERRORS = ("invariant", "report")
 
@@ -123,7 +123,7 @@ def stereo_observation(K_s: np.ndarray, T_c_i: np.ndarray, T_w_i: np.ndarray, m_
         H_pose[:, :, :3] = -H_m
     else:
         p_i = homogeneous(m_w) @ T_i_w.T
-        H_pose = Kd @ np.asarray(T_c_i) @ odot_batch(p_i)  # the report's odot form
+        H_pose = Kd @ np.asarray(T_c_i) @ odot(p_i)  # the report's odot form
     return z, H_pose, H_m, front
 
 
@@ -164,23 +164,6 @@ def triangulate_jacobian(calib: StereoCalib, z: np.ndarray) -> np.ndarray:
     return J
 
 
-def odot_batch(p_h: np.ndarray) -> np.ndarray:
-    """(N, 4, 6) ``odot`` of homogeneous points (N, 4): ``hat(xi) @ p == odot(p) @ xi``."""
-    p_h = np.atleast_2d(p_h)
-    n = p_h.shape[0]
-    M = np.zeros((n, 4, 6))
-    M[:, 0, 0] = M[:, 1, 1] = M[:, 2, 2] = p_h[:, 3]
-    s = p_h[:, :3]
-    # -hat3(s)
-    M[:, 0, 4] = s[:, 2]
-    M[:, 0, 5] = -s[:, 1]
-    M[:, 1, 3] = -s[:, 2]
-    M[:, 1, 5] = s[:, 0]
-    M[:, 2, 3] = s[:, 1]
-    M[:, 2, 4] = -s[:, 0]
-    return M
-
-
 def landmark_from_stereo(
     calib: StereoCalib, T_w_c: np.ndarray, z: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -209,18 +192,8 @@ def landmark_pose_jacobian(T_w_i: np.ndarray, p_i: np.ndarray, pose_error: str =
         return J
     R = np.asarray(T_w_i)[:3, :3]
     J[:, :, :3] = -R
-    J[:, :, 3:] = R @ hat3_batch(p_i[:, :3])
+    J[:, :, 3:] = R @ hat3(p_i[:, :3])
     return J
-
-
-def hat3_batch(w: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) skew matrices of (N, 3) vectors."""
-    w = np.atleast_2d(w)
-    H = np.zeros((w.shape[0], 3, 3))
-    H[:, 0, 1], H[:, 0, 2] = -w[:, 2], w[:, 1]
-    H[:, 1, 0], H[:, 1, 2] = w[:, 2], -w[:, 0]
-    H[:, 2, 0], H[:, 2, 1] = -w[:, 1], w[:, 0]
-    return H
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -52,7 +52,6 @@ from app.vislam.data.sequence import ViFrame, VISequence, first_features
 from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_so3
 from factors.stereo import (
     POSE_ERRORS,
-    hat3_batch,
     homogeneous,
     inverse_depth_from_stereo,
     inverse_depth_jacobian,
@@ -370,7 +369,7 @@ class ViSlamEkf(Estimator):
             G = np.zeros((self.P.shape[0], 6))
             G[:6] = np.eye(6)
             # (inverse depth: M dy absorbs it, dy rows M^-1 hat3(m_j))
-            G[6:, 3:] = (self.jac_m_inv(np.arange(len(self.act_ids))) @ hat3_batch(self.act_mean)).reshape(-1, 3)
+            G[6:, 3:] = (self.jac_m_inv(np.arange(len(self.act_ids))) @ hat3(self.act_mean)).reshape(-1, 3)
             GQ = G @ Q
             self.P += GQ @ G.T
         else:

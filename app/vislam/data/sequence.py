@@ -131,13 +131,6 @@ class ViGroundTruth:
     v_w_mps: np.ndarray | None = None
     info: dict[str, Any] = field(default_factory=dict)
 
-    def truncated(self, n: int) -> ViGroundTruth:
-        """Poses of the first ``n`` camera frames."""
-        if self.T_w_i is None:
-            return self
-        return dataclasses.replace(self, stamps_s=self.stamps_s[:n], T_w_i=self.T_w_i[:n],
-                                   v_w_mps=None if self.v_w_mps is None else self.v_w_mps[:n])
-
 
 def first_features(frame: ViFrame, max_per_frame: int | None) -> tuple[np.ndarray, np.ndarray]:
     """The frame's observations, at most ``max_per_frame`` (lowest landmark ids: a kept landmark keeps its

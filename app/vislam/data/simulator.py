@@ -50,7 +50,7 @@ from app.vislam.config import ViSimDatasetConfig
 from app.vislam.data.sequence import ImuSamples, ViGroundTruth, VISequence
 from app.core.errors import DataError
 from factors.se3 import inv_se3, log_se3
-from factors.stereo import StereoCalib, project, stereo_matrix
+from factors.stereo import StereoCalib, project
 
 KITTI_CALIB = StereoCalib(707.0912, 707.0912, 601.8873, 183.1104, 0.537)
 # T_c_i of the real ECE 276A files (2019/2020, drives of 2011_09_30)
@@ -217,7 +217,7 @@ def simulate(p: ViSimDatasetConfig, seed: int, data_root: Path | None = None) ->
     off_i = np.stack([along, lateral, height], axis=1)
     L = np.einsum("nij,nj->ni", T_gt[k_anchor, :3, :3], off_i) + T_gt[k_anchor, :3, 3]
 
-    K_s = stereo_matrix(calib.fx_px, calib.fy_px, calib.cx_px, calib.cy_px, calib.baseline_m)
+    K_s = calib.K_s
     first_seen = np.full(p.num_landmarks, -1)
     track_ended = np.zeros(p.num_landmarks, dtype=bool)  # budget used or lost: never observed again
     obs_ids, obs_z = [], []
