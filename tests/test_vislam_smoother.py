@@ -371,3 +371,19 @@ def test_graph_gating_and_the_ekf_use_the_one_stereo_projection(monkeypatch):
     gate_calls = len(calls)
     ViSlamEkf("ekf", _noise(), VislamEkfConfig()).run(seq)
     assert gate_calls > seq.num_frames and len(calls) - gate_calls >= seq.num_frames - 1
+
+
+def test_each_estimator_is_timed_per_frame_and_the_batch_per_lm_iteration():
+    """run_estimator times one step per frame for every estimator; the batch solve happens in finish and
+    its iterations are timed one by one (as many times as LM iterated, together inside finish)."""
+    from app.core.estimator import run_estimator
+    from app.vislam.smoothers import ViFixedLag, ViIsam2
+
+    seq, _ = simulate(ViSimDatasetConfig(duration_s=3.0, num_landmarks=300), 3)
+    for est in (ViIsam2("isam2", _noise(), VislamGtsamConfig()), ViFixedLag("fl", _noise(), VislamGtsamConfig()),
+                ViBatch("batch", _noise(), VislamGtsamConfig())):
+        r = run_estimator(est, seq)
+        assert len(r.step_s) == seq.num_frames and r.step_unit == "frame", est.name
+    x = r.extra
+    assert x["lm_iterations"] >= 2 and len(x["iteration_ms"]) == x["lm_iterations"], x
+    assert sum(x["iteration_ms"]) <= 1e3 * r.finish_s

@@ -477,7 +477,7 @@ def _optimize_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_it
     opt = gtsam.LevenbergMarquardtOptimizer(graph, values, prm)
     result = opt.optimize()
     ms = list(1e3 * np.diff(np.r_[t0, marks]))
-    return result, max(int(opt.iterations()), 1), ms
+    return result, int(opt.iterations()), ms
 
 
 class ViBatch(_GraphEstimator):
