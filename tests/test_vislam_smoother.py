@@ -112,8 +112,8 @@ def test_imu_trapezoid_integration():
 
 
 # configs/vislam_sim_short.yaml (8 s) over MONTE_CARLO_SEEDS seeds: one seed is one noise realisation, and
-# the per-seed ATEs scatter widely (measured, seeds 3..7: DR 0.09-0.16 m, EKF 0.037-0.095, iSAM2 0.031-0.071,
-# iSAM2-preint 0.014-0.081; on one seed iSAM2 was above the EKF), so the ordering is checked on MEDIANS.
+# the per-seed ATEs scatter widely (iSAM2-preint 0.020-0.056 m over seeds 3..7; on the earlier simulator
+# realisations one seed had iSAM2 above the EKF), so the ordering is checked on MEDIANS.
 MONTE_CARLO_SEEDS = 5
 ESTIMATORS_SHORT = ("dead_reckoning", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint",
                     "fixed_lag", "fixed_lag_preint")
@@ -132,12 +132,12 @@ def short_sim_medians() -> dict[str, float]:
     return {n: float(np.median(v)) for n, v in runs.items()}
 
 
-# Medians measured (seeds 3..7): DR 0.152, EKF 0.068, iSAM2 0.045, batch 0.044, iSAM2-preint 0.027,
-# batch-preint 0.034, fixed-lag 0.046, fixed-lag-preint 0.032 m.
-# The EKF must remove this fraction of the DR error (median; measured 55 %) ...
+# Medians measured (seeds 3..7, current simulator): DR 0.116, EKF 0.060, iSAM2 0.046, batch 0.047,
+# iSAM2-preint 0.035, batch-preint 0.034, fixed-lag 0.047, fixed-lag-preint 0.033 m.
+# The EKF must remove this fraction of the DR error (median; measured 48 %) ...
 EKF_GAIN_OVER_DR = 0.3
-# ... and every smoother must be below the EKF by this factor (medians; measured 0.65-0.67 velocity graphs,
-# 0.40-0.51 preintegration)
+# ... and every smoother must be below the EKF by this factor (medians; measured 0.77-0.79 velocity graphs,
+# 0.57-0.59 preintegration)
 SMOOTHER_BELOW_EKF = 0.9
 
 
@@ -227,11 +227,11 @@ def test_fixed_lag_with_long_lag_equals_isam2():
 
 
 # Fixed-lag (3 s window) on the same seeds: it must remove this fraction of the DR error (medians; measured
-# 70 % velocity, 79 % preint) ...
+# 59 % velocity, 72 % preint) ...
 FIXED_LAG_GAIN_OVER_DR = 0.4
 # ... and stay within this factor of iSAM2 on the same graph: the window loses the information of
 # marginalised landmarks re-observed later and the old poses are frozen at their estimate when they left,
-# so it may be somewhat worse, never far worse (medians: measured 1.02 velocity, 1.17 preint).
+# so it may be somewhat worse, never far worse (medians: measured 1.02 velocity, 0.93 preint).
 FIXED_LAG_WITHIN_ISAM2 = 1.5
 
 
