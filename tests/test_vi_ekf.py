@@ -37,7 +37,7 @@ def test_prediction_matches_constant_twist():
 
 
 IMPROVEMENT = 1.4  # visual constraints must remove 30% of the drift (measured 2.86x iSAM2, 1.95x batch)
-# the preintegration graph does not use the body velocities at all; its raw IMU (accel bias 0.05 m/s^2,
+# the preintegration graph uses the body velocities only for its initial velocity; its raw IMU (accel bias 0.05 m/s^2,
 # random walk) is a weaker motion source than those velocities, so it is held to less (measured 2.55x)
 PREINT_IMPROVEMENT = 1.2
 
