@@ -54,12 +54,9 @@ from gtsam.symbol_shorthand import B, L, V, X
 from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import VislamGtsamConfig, VislamNoiseConfig
 from app.vislam.data.sequence import IMU_STAMP_TOL_S, ViFrame, VISequence, first_features
+from factors.gtsam_adapters import pose3, reorder_vw_wv
 from factors.se3 import exp_se3, inv_se3
 from factors.stereo import landmark_from_stereo, project
-
-# permutation between slamlab's [v; w] and GTSAM's [w; v] tangent order
-_PERM = np.r_[3, 4, 5, 0, 1, 2]
-
 
 def stereo_sigma_px(n: VislamNoiseConfig, g: VislamGtsamConfig) -> float:
     """The stereo factors' pixel sigma: gtsam.sigma_px, else noise.sigma_px."""
@@ -98,13 +95,9 @@ def graph_noise_used(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -
     return out
 
 
-def _pose3(T: np.ndarray) -> gtsam.Pose3:
-    return gtsam.Pose3(np.asarray(T, dtype=float))
-
-
 def to_ekf_cov(cov_gtsam_rot_trans: np.ndarray) -> np.ndarray:
     """GTSAM Pose3 marginal ([w; v], right perturbation of T_w_i) -> slamlab [v; w]."""
-    return cov_gtsam_rot_trans[np.ix_(_PERM, _PERM)]
+    return reorder_vw_wv(cov_gtsam_rot_trans)
 
 
 class _StereoBook:
@@ -118,7 +111,7 @@ class _StereoBook:
         self.K_s = c.K_s
         base = gtsam.noiseModel.Isotropic.Sigma(3, stereo_sigma_px(n, g))
         self.noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(g.huber_k), base)
-        self.body_P_sensor = _pose3(seq.T_i_c)
+        self.body_P_sensor = pose3(seq.T_i_c)
         if n.landmark_prior_sigma_m is not None:
             self.lm_prior = gtsam.noiseModel.Isotropic.Sigma(3, n.landmark_prior_sigma_m)
         self.pending: dict[int, list[tuple[int, np.ndarray]]] = {}
@@ -311,8 +304,8 @@ class _Builder:
         """Priors and initial values of frame 0. Preintegration: the initial world velocity is the first
         measured body velocity rotated by the initial pose, with the prior sigma of that measurement."""
         n = self.n
-        graph.add(gtsam.PriorFactorPose3(X(0), _pose3(self.T_w_i0), _prior_noise(n)))
-        values.insert(X(0), _pose3(self.T_w_i0))
+        graph.add(gtsam.PriorFactorPose3(X(0), pose3(self.T_w_i0), _prior_noise(n)))
+        values.insert(X(0), pose3(self.T_w_i0))
         if self.preint:
             v0 = self.T_w_i0[:3, :3] @ frame.linear_velocity_mps
             graph.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, initial_velocity_sigma_mps(n))))
@@ -320,7 +313,7 @@ class _Builder:
                 np.r_[np.full(3, n.bias_prior_sigma_accel_mps2), np.full(3, n.bias_prior_sigma_gyro_radps)])))
             values.insert(V(0), v0)
             values.insert(B(0), gtsam.imuBias.ConstantBias())
-            self.nav = gtsam.NavState(_pose3(self.T_w_i0), v0)
+            self.nav = gtsam.NavState(pose3(self.T_w_i0), v0)
         self.t_prev, self.u_prev = frame.stamp_s, frame.twist
 
     def step(self, k: int, frame: ViFrame, smoother, online_prev: np.ndarray | None, graph, values) -> np.ndarray:
@@ -342,9 +335,9 @@ class _Builder:
         tau = frame.stamp_s - self.t_prev
         if not self.preint:
             E = exp_se3(tau * self.u_prev)
-            graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), _pose3(E), _between_noise(tau, self.n)))
+            graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), pose3(E), _between_noise(tau, self.n)))
             guess = T_prev @ E
-            values.insert(X(k), _pose3(guess))
+            values.insert(X(k), pose3(guess))
             self.t_prev, self.u_prev = frame.stamp_s, frame.twist
             return guess
         pim = gtsam.PreintegratedCombinedMeasurements(self.prm, bias_prev if bias_prev is not None else self.bias)
@@ -520,7 +513,7 @@ class ViBatch(_GraphEstimator):
                 # metres off, the stereo gate then drops most observations and LM starts far from
                 # the optimum. Initial values (only) from the body-velocity dead reckoning instead.
                 guesses[-1] = guesses[-2] @ exp_se3((frame.stamp_s - t_prev) * u_prev)
-                values.update(X(k), _pose3(guesses[-1]))
+                values.update(X(k), pose3(guesses[-1]))
                 values.update(V(k), guesses[-1][:3, :3] @ frame.linear_velocity_mps)
         self.book.frame(k, ids, z, lambda kk: guesses[kk], graph, values)
 
@@ -701,7 +694,7 @@ class ViFixedLag(_GraphEstimator):
         window_keys = set(sm.timestamps().keys())
         values = gtsam.Values()
         for k in range(n):
-            values.insert(X(k), _pose3(left_pose[k]) if k in left_pose else final.atPose3(X(k)))
+            values.insert(X(k), pose3(left_pose[k]) if k in left_pose else final.atPose3(X(k)))
         for j in book.in_graph:
             if final.exists(L(j)):
                 values.insert(L(j), final.atPoint3(L(j)))
