@@ -221,7 +221,7 @@ INFO_I = "1 0 0 0 0 0 1 0 0 0 0 1 0 0 0 1 0 0 1 0 1"
 
 @pytest.mark.parametrize("text,line,fragment", [
     (GOOD_V + "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 " + INFO_I.replace("1 0 0 0 0 0 1", "1 0 0 0 0 0 x", 1) + "\n",
-     3, "non-numeric"),
+     3, "is not a number"),
     (GOOD_V + "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 1 0 0\n", 3, "needs 30 fields"),
     (GOOD_V + "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 2 " + INFO_I + "\n", 3, "quaternion norm"),
     (GOOD_V + "EDGE_SE3:QUAT 0 7 1 0 0 0 0 0 1 " + INFO_I + "\n", 3, "undefined vertex 7"),

@@ -13,6 +13,9 @@ from app.rgbd.backend.optimise import SOLVERS, PGOConfig
 Solver = choice_enum("Solver", SOLVERS)
 RobustKernel = choice_enum("RobustKernel", field_choices(PGOConfig, "robust_kernel"))
 RobustOn = choice_enum("RobustOn", field_choices(PGOConfig, "robust_on"))
+# the command-line option that sets each PGOConfig key (named in a validation error)
+OPTION_OF = {"solver": "--solver", "max_iterations": "--max-iterations", "robust_kernel": "--robust",
+             "robust_threshold": "--robust-threshold", "robust_on": "--robust-on"}
 
 
 def register(app: typer.Typer) -> None:
@@ -49,7 +52,9 @@ def register(app: typer.Typer) -> None:
                 cfg.gauss_newton.max_iterations = max_iterations
                 cfg.gtsam_lm.max_iterations = max_iterations
         except ValidationError as exc:
-            raise ConfigError(f"pgo options: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}") from None
+            raise ConfigError("pgo: " + "; ".join(
+                f"{OPTION_OF.get(str(err['loc'][-1]), '.'.join(map(str, err['loc'])))}: {err['msg']}"
+                for err in exc.errors())) from None
         if out is not None:
             check_output_folder(out, force)  # before reading and optimising a possibly large graph
         path = resolve_graph_path(graph_file)

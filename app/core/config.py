@@ -1,19 +1,124 @@
 """Config base: strict pydantic models (every level forbids unknown keys, kiss-icp silently accepts
-typos), YAML reading with line numbers, ``--set`` overrides and one-line validation messages."""
+typos), YAML reading with line numbers, ``--set`` overrides and one-line validation messages.
+
+Every :class:`StrictModel` (every config section of every family) also rejects, naming the key:
+
+- NaN and +-inf in any float field (``allow_inf_nan=False``): an infinite measurement variance would
+  silently turn every estimator into dead reckoning;
+- a boolean where a number belongs (pydantic's lax mode reads ``true`` as ``1``) and anything but a
+  boolean where a boolean belongs (lax mode reads ``1`` or ``"yes"`` as ``True``), also inside tuples,
+  lists and mappings.
+"""
 from __future__ import annotations
 
 import copy
+import types
+import typing
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+from pydantic_core import PydanticCustomError
 
 from app.core.errors import ConfigError
+from app.core.parsing import utf8_error
+
+_SEQUENCE_ORIGINS = (list, tuple, set, frozenset)
+
+
+def _strip_annotated(ann: Any) -> Any:
+    while typing.get_origin(ann) is Annotated:
+        ann = typing.get_args(ann)[0]
+    return ann
+
+
+def _applies(ann: Any, value: Any) -> bool:
+    """Whether a member ``ann`` of a union could be the one ``value`` is meant for."""
+    ann = _strip_annotated(ann)
+    if ann is type(None):
+        return value is None
+    if ann in (bool, int, float):
+        return isinstance(value, (bool, int, float, str))
+    origin = typing.get_origin(ann)
+    if origin in _SEQUENCE_ORIGINS:
+        return isinstance(value, (list, tuple))
+    if origin is dict:
+        return isinstance(value, dict)
+    if origin is Literal:
+        return value in typing.get_args(ann)
+    if isinstance(ann, type) and issubclass(ann, BaseModel):
+        return isinstance(value, dict)
+    return True
+
+
+def misplaced_bool(ann: Any, value: Any, where: str = "") -> str | None:
+    """Where in ``value`` (``""``: the value itself, ``".1"``: its item 1, ...) a boolean stands for a
+    number that ``ann`` asks for, or a non-boolean for a boolean; None when there is no such place.
+    Nested models are not entered (each checks its own fields)."""
+    ann = _strip_annotated(ann)
+    if ann is bool:
+        return None if isinstance(value, bool) else where
+    if ann in (int, float):
+        return where if isinstance(value, bool) else None
+    origin = typing.get_origin(ann)
+    if origin in (Union, types.UnionType):
+        places = [misplaced_bool(a, value, where) for a in typing.get_args(ann) if _applies(a, value)]
+        return places[0] if places and all(p is not None for p in places) else None
+    args = typing.get_args(ann)
+    if origin in _SEQUENCE_ORIGINS and isinstance(value, (list, tuple)):
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            items = list(zip(args, value))
+        else:
+            items = [(args[0] if args else Any, v) for v in value]
+        for i, (item_ann, v) in enumerate(items):
+            found = misplaced_bool(item_ann, v, f"{where}.{i}")
+            if found is not None:
+                return found
+    if origin is dict and isinstance(value, dict) and len(args) == 2:
+        for k, v in value.items():
+            found = misplaced_bool(args[1], v, f"{where}.{k}")
+            if found is not None:
+                return found
+    return None
+
+
+# error types of a misplaced boolean; the error's context names the key inside the model (``key``), which
+# :func:`format_validation_error` appends to the error's location
+MISPLACED_BOOL_ERRORS = ("bool_not_number", "not_a_bool")
+
+
+def _item(value: Any, where: str) -> Any:
+    for part in where.split(".")[1:]:
+        value = value[int(part)] if isinstance(value, (list, tuple)) else value[part]
+    return value
 
 
 class StrictModel(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, frozen=False, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _booleans_are_not_numbers(cls, data: Any) -> Any:
+        # a model validator, not a field validator on "*": pydantic forbids before-validators on the
+        # discriminator fields (``kind``) of tagged unions
+        if not isinstance(data, dict):
+            return data
+        for name, field in cls.model_fields.items():
+            key = name if name in data else field.alias if field.alias in data else None
+            if key is None:
+                continue
+            where = misplaced_bool(field.annotation, data[key])
+            if where is None:
+                continue
+            item = _item(data[key], where)
+            ctx = {"key": f"{key}{where}"}
+            if isinstance(item, bool):
+                raise PydanticCustomError(MISPLACED_BOOL_ERRORS[0], "a boolean ({item}) where a number belongs",
+                                          {**ctx, "item": str(item).lower()})
+            raise PydanticCustomError(MISPLACED_BOOL_ERRORS[1], "{item} where a boolean (true or false) belongs",
+                                      {**ctx, "item": repr(item)})
+        return data
 
 
 def _parse_value(text: str) -> Any:
@@ -90,6 +195,8 @@ def format_validation_error(exc: ValidationError, source: str, union_tags: froze
     problems = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in union_tags))
+        if err["type"] in MISPLACED_BOOL_ERRORS:  # raised for the model: the key inside it is in the context
+            loc = ".".join(p for p in (loc, str(err.get("ctx", {}).get("key", ""))) if p)
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
@@ -99,10 +206,21 @@ def format_validation_error(exc: ValidationError, source: str, union_tags: froze
 
 def read_yaml(path: Path) -> dict[str, Any]:
     path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{path}: is a folder, not a config file")
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")
     try:
-        raw = yaml.safe_load(path.read_text())
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line, what = utf8_error(data, exc)
+        raise ConfigError(f"{path}:{line}: {what}") from None
+    try:
+        raw = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark is not None else str(path)

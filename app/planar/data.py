@@ -54,6 +54,7 @@ from app.planar.config import (
 )
 from app.planar.sequence import PlanarGroundTruth, PlanarSequence, PlanarStep
 from app.core.errors import DataError
+from app.core.parsing import parse_float, parse_int, read_text
 from factors.planar import g, h, wrap_angle
 
 PathLike = str | os.PathLike[str]
@@ -69,13 +70,7 @@ _ORIGIN_GAUGE = "origin (0, 0, 0): the frame of the first pose"
 # --------------------------------------------------------------------------------------------- utils
 def _lines(path: pathlib.Path) -> Iterator[tuple[int, list[str]]]:
     """(1-based line number, tokens) of every non-blank, non-comment (``#``) line."""
-    if not path.is_file():
-        raise DataError(path, "file not found")
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(path, f"cannot read: {exc}") from exc
-    for lineno, raw in enumerate(text.splitlines(), start=1):
+    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
         stripped = raw.strip()
         if not stripped or stripped.startswith("#"):
             continue
@@ -83,23 +78,11 @@ def _lines(path: pathlib.Path) -> Iterator[tuple[int, list[str]]]:
 
 
 def _number(tok: str, path: pathlib.Path, lineno: int, what: str) -> float:
-    try:
-        value = float(tok)
-    except ValueError:
-        raise DataError(path, f"{what}: {tok!r} is not a number", lineno) from None
-    if not math.isfinite(value):
-        raise DataError(path, f"{what}: {tok!r} is not finite", lineno)
-    return value
+    return parse_float(tok, path, lineno, what)
 
 
 def _integer(tok: str, path: pathlib.Path, lineno: int, what: str) -> int:
-    try:
-        value = int(tok)
-    except ValueError:
-        raise DataError(path, f"{what}: {tok!r} is not an integer", lineno) from None
-    if value < 0:
-        raise DataError(path, f"{what}: {value} is negative", lineno)
-    return value
+    return parse_int(tok, path, lineno, what, minimum=0)
 
 
 def _expect_tokens(toks: list[str], n: int, path: pathlib.Path, lineno: int, form: str) -> None:

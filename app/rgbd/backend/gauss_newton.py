@@ -34,18 +34,18 @@ from factors.se3 import exp_se3
 
 
 class GaussNewtonConfig(StrictModel):
-    max_iterations: int = Field(100, description="Cap on Gauss-Newton iterations.")
+    max_iterations: int = Field(100, ge=1, description="Cap on Gauss-Newton iterations.")
     # stopping rules as GTSAM's NonlinearOptimizerParams defaults (relativeErrorTol,
     # absoluteErrorTol, errorTol), so both stop at comparable points of a flat valley:
     rel_error_tol: float = Field(
-        1e-5, description="Converged when the relative error decrease (E_old - E_new) / E_old <= this "
+        1e-5, ge=0.0, description="Converged when the relative error decrease (E_old - E_new) / E_old <= this "
         "(GTSAM's relativeErrorTol default).")
     abs_decrease_tol: float = Field(
-        1e-5, description="Converged when the absolute error decrease E_old - E_new <= this "
+        1e-5, ge=0.0, description="Converged when the absolute error decrease E_old - E_new <= this "
         "(GTSAM's absoluteErrorTol default).")
-    abs_error_tol: float = Field(0.0, description="Converged when the error itself <= this (GTSAM's errorTol).")
+    abs_error_tol: float = Field(0.0, ge=0.0, description="Converged when the error itself <= this (GTSAM's errorTol).")
     step_tol: float = Field(
-        1e-9, description="Converged when the largest increment component max |delta| is below this "
+        1e-9, ge=0.0, description="Converged when the largest increment component max |delta| is below this "
         "[m or rad, mixed].")
     jacobian_mode: Literal["exact", "first_order"] = Field(
         "exact", description="Between-factor Jacobians: 'exact' = closed-form SE(3) inverse Jacobian; "
@@ -54,7 +54,7 @@ class GaussNewtonConfig(StrictModel):
         "none", description="Robust loss (IRLS): 'none', 'huber' or 'cauchy'. Inside a `pgo` section this is "
         "replaced by `pgo.robust_kernel`.")
     robust_threshold: float = Field(
-        1.345, description="Kernel parameter k in units of the Mahalanobis distance d (dimensionless); "
+        1.345, gt=0.0, description="Kernel parameter k in units of the Mahalanobis distance d (dimensionless); "
         "replaced by `pgo.robust_threshold` inside a `pgo` section.")
     robust_on: Literal["loops", "all"] = Field(
         "loops", description="Edges the kernel applies to: 'loops' = loop closures only (odometry stays "
@@ -64,13 +64,13 @@ class GaussNewtonConfig(StrictModel):
         "lm", description="When a Gauss-Newton step increases the error: 'lm' = retry with Levenberg-Marquardt "
         "damping (H + lambda diag(H)); 'halving' = retry with the step halved.")
     lm_lambda_init: float = Field(
-        1e-4, description="First damping lambda after a rejected step (relative to diag(H)); x10 per further "
+        1e-4, gt=0.0, description="First damping lambda after a rejected step (relative to diag(H)); x10 per further "
         "rejection.")
     lm_lambda_min: float = Field(
-        1e-7, description="After accepted damped steps lambda is divided by 10; below this the damping is "
+        1e-7, ge=0.0, description="After accepted damped steps lambda is divided by 10; below this the damping is "
         "dropped (pure Gauss-Newton again).")
     max_rejections: int = Field(
-        20, description="Rejected steps allowed per iteration before the solve stops as not converged.")
+        20, ge=0, description="Rejected steps allowed per iteration before the solve stops as not converged.")
     linear_solver: Literal["splu", "cholmod"] = Field(
         "splu", description="Sparse solver of the normal equations: 'splu' = SciPy SuperLU (block "
         "minimum-degree ordering); 'cholmod' = CHOLMOD via scikit-sparse (optional dependency).")

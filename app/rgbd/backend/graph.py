@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from app.core.errors import DataError
+from app.core.parsing import parse_float, parse_int, read_text
 from factors.between import between_residuals
 from factors.gtsam_adapters import between_factor, pose3, pose_matrix, prior_factor, reorder_vw_wv
 from factors.se3 import inv_se3, quaternion_to_rotation, rotation_to_quaternion
@@ -162,58 +163,55 @@ _TOKENS = {"VERTEX_SE3:QUAT": 9, "EDGE_SE3:QUAT": 31, "VERTEX3": 8, "EDGE3": 30,
 def read_graph(path: str | Path) -> PoseGraph:
     """Read a g2o / GTSAM-text 3-D pose graph; DataError(path, msg, line) on any malformed line."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "pose graph file not found")
     graph = PoseGraph()
-    with path.open() as fh:
-        for lineno, line in enumerate(fh, start=1):
-            tok = line.split()
-            if not tok or tok[0].startswith("#"):
-                continue
-            tag = tok[0]
-            if tag not in _TOKENS:
-                raise DataError(path, f"unsupported record {tag!r} (expected one of "
-                                      f"{', '.join(_TOKENS)})", lineno)
-            if len(tok) != _TOKENS[tag]:
-                raise DataError(path, f"{tag} needs {_TOKENS[tag] - 1} fields, got {len(tok) - 1}",
-                                lineno)
-            try:
-                ids = [int(t) for t in tok[1:3 if tag.startswith("EDGE") else 2]]
-                nums = [float(t) for t in tok[1 + len(ids):]]
-            except ValueError as exc:
-                raise DataError(path, f"non-numeric field in {tag}: {exc}", lineno) from None
-            if not np.all(np.isfinite(nums)):
-                raise DataError(path, f"non-finite value in {tag}", lineno)
-            if tag == "FIX":
-                graph.gauge_id = ids[0]
-                continue
-            if tag.endswith(":QUAT"):
-                q = np.array(nums[3:7])
-                if abs(np.linalg.norm(q) - 1.0) > QUAT_NORM_TOL:
-                    raise DataError(path, f"quaternion norm {np.linalg.norm(q):.4f} is not 1", lineno)
-                T = _pose(nums[:3], quaternion_to_rotation(q))
-                info_vals = nums[7:]
-            else:
-                T = _pose(nums[:3], _rpy_to_rotation(*nums[3:6]))
-                info_vals = nums[6:]
-            if tag.startswith("VERTEX"):
-                if ids[0] in graph.poses:
-                    raise DataError(path, f"duplicate vertex {ids[0]}", lineno)
-                graph.add_pose(ids[0], T)
-                continue
-            info = _info_from_upper(info_vals)
-            if tag == "EDGE3":
-                info = reorder_vw_wv(info)  # file holds GTSAM order [w; v]
-            eig = np.linalg.eigvalsh(info)
-            if eig[0] <= INFO_MIN_REL_EIG * max(eig[-1], 0.0) or eig[-1] <= 0:
-                raise DataError(path, f"information matrix of edge {ids[0]}-{ids[1]} is not "
-                                      f"positive definite (eigenvalues {eig.min():.3g}..{eig.max():.3g})",
-                                lineno)
-            if ids[0] == ids[1]:
-                raise DataError(path, f"edge from pose {ids[0]} to itself", lineno)
-            kind = "odometry" if abs(ids[1] - ids[0]) == 1 else "loop"
-            graph.add_edge(ids[0], ids[1], T, info, kind)
-            graph.edges[-1].line = lineno
+    for lineno, line in enumerate(read_text(path, "pose graph file").splitlines(), start=1):
+        tok = line.split()
+        if not tok or tok[0].startswith("#"):
+            continue
+        tag = tok[0]
+        if tag not in _TOKENS:
+            raise DataError(path, f"unsupported record {tag!r} (expected one of "
+                                  f"{', '.join(_TOKENS)})", lineno)
+        if len(tok) != _TOKENS[tag]:
+            raise DataError(path, f"{tag} needs {_TOKENS[tag] - 1} fields, got {len(tok) - 1}",
+                            lineno)
+        n_ids = 2 if tag.startswith("EDGE") else 1
+        ids = [parse_int(t, path, lineno, f"{tag} id") for t in tok[1:1 + n_ids]]
+        nums = [parse_float(t, path, lineno, f"{tag} field {n}") for n, t in enumerate(tok[1 + n_ids:],
+                                                                                     start=1 + n_ids)]
+        if tag == "FIX":
+            graph.gauge_id = ids[0]
+            continue
+        if tag.endswith(":QUAT"):
+            q = np.array(nums[3:7])
+            if abs(np.linalg.norm(q) - 1.0) > QUAT_NORM_TOL:
+                raise DataError(path, f"quaternion norm {np.linalg.norm(q):.4f} is not 1", lineno)
+            T = _pose(nums[:3], quaternion_to_rotation(q))
+            info_vals = nums[7:]
+        else:
+            T = _pose(nums[:3], _rpy_to_rotation(*nums[3:6]))
+            info_vals = nums[6:]
+        if tag.startswith("VERTEX"):
+            if ids[0] in graph.poses:
+                raise DataError(path, f"duplicate vertex {ids[0]}", lineno)
+            graph.add_pose(ids[0], T)
+            continue
+        info = _info_from_upper(info_vals)
+        if tag == "EDGE3":
+            info = reorder_vw_wv(info)  # file holds GTSAM order [w; v]
+        eig = np.linalg.eigvalsh(info)
+        if not np.all(np.isfinite(eig)):  # finite entries whose products overflow (1e300)
+            raise DataError(path, f"information matrix of edge {ids[0]}-{ids[1]} overflows (entries up to "
+                                  f"{np.max(np.abs(info)):.3g})", lineno)
+        if eig[0] <= INFO_MIN_REL_EIG * max(eig[-1], 0.0) or eig[-1] <= 0:
+            raise DataError(path, f"information matrix of edge {ids[0]}-{ids[1]} is not "
+                                  f"positive definite (eigenvalues {eig.min():.3g}..{eig.max():.3g})",
+                            lineno)
+        if ids[0] == ids[1]:
+            raise DataError(path, f"edge from pose {ids[0]} to itself", lineno)
+        kind = "odometry" if abs(ids[1] - ids[0]) == 1 else "loop"
+        graph.add_edge(ids[0], ids[1], T, info, kind)
+        graph.edges[-1].line = lineno
     if not graph.edges and not graph.poses:
         raise DataError(path, "no VERTEX/EDGE records")
     if graph.poses:

@@ -25,18 +25,18 @@ from factors.se3 import adjoint
 
 
 class GtsamLMConfig(StrictModel):
-    max_iterations: int = Field(100, description="Cap on Levenberg-Marquardt iterations (setMaxIterations).")
+    max_iterations: int = Field(100, ge=1, description="Cap on Levenberg-Marquardt iterations (setMaxIterations).")
     rel_error_tol: float = Field(
-        1e-5, description="Converged when the relative error decrease is below this (GTSAM relativeErrorTol, "
+        1e-5, ge=0.0, description="Converged when the relative error decrease is below this (GTSAM relativeErrorTol, "
         "its default).")
     abs_error_tol: float = Field(
-        1e-5, description="Converged when the absolute error decrease is below this (GTSAM absoluteErrorTol, "
+        1e-5, ge=0.0, description="Converged when the absolute error decrease is below this (GTSAM absoluteErrorTol, "
         "its default).")
     robust_kernel: Literal["none", "huber", "cauchy"] = Field(
         "none", description="Robust loss: 'none', 'huber' or 'cauchy' (GTSAM mEstimator). Inside a `pgo` section "
         "this is replaced by `pgo.robust_kernel`.")
     robust_threshold: float = Field(
-        1.345, description="Kernel parameter k in Mahalanobis-distance units (dimensionless), as in our "
+        1.345, gt=0.0, description="Kernel parameter k in Mahalanobis-distance units (dimensionless), as in our "
         "Gauss-Newton; replaced by `pgo.robust_threshold` inside a `pgo` section.")
     robust_on: Literal["loops", "all"] = Field(
         "loops", description="Edges the kernel applies to: 'loops' = loop closures only, 'all' = every edge; "
@@ -45,17 +45,17 @@ class GtsamLMConfig(StrictModel):
 
 class Isam2Config(StrictModel):
     relinearize_threshold: float = Field(
-        0.1, description="iSAM2 relinearises a variable whose tangent-space update exceeds this "
+        0.1, ge=0.0, description="iSAM2 relinearises a variable whose tangent-space update exceeds this "
         "[rad for rotation, m for translation].")
-    relinearize_skip: int = Field(1, description="iSAM2 checks for relinearisation every N update() calls.")
+    relinearize_skip: int = Field(1, ge=1, description="iSAM2 checks for relinearisation every N update() calls.")
     final_updates: int = Field(
-        5, description="Extra update() calls without new factors after the last pose (and closure), to let "
+        5, ge=0, description="Extra update() calls without new factors after the last pose (and closure), to let "
         "relinearisation settle.")
     robust_kernel: Literal["none", "huber", "cauchy"] = Field(
         "none", description="Robust loss: 'none', 'huber' or 'cauchy' (GTSAM mEstimator). Inside a `pgo` section "
         "this is replaced by `pgo.robust_kernel`.")
     robust_threshold: float = Field(
-        1.345, description="Kernel parameter k in Mahalanobis-distance units (dimensionless); replaced by "
+        1.345, gt=0.0, description="Kernel parameter k in Mahalanobis-distance units (dimensionless); replaced by "
         "`pgo.robust_threshold` inside a `pgo` section.")
     robust_on: Literal["loops", "all"] = Field(
         "loops", description="Edges the kernel applies to: 'loops' = loop closures only, 'all' = every edge; "

@@ -41,7 +41,7 @@ class PGOConfig(StrictModel):
         "none", description="Robust loss on the edges, for every solver (replaces the solver sections' own "
         "robust_* keys): 'none' = plain least squares, 'huber' or 'cauchy' (GTSAM's mEstimator losses).")
     robust_threshold: float = Field(
-        1.345, description="Robust kernel parameter k, in units of the edge's Mahalanobis distance "
+        1.345, gt=0.0, description="Robust kernel parameter k, in units of the edge's Mahalanobis distance "
         "(dimensionless).")
     robust_on: Literal["loops", "all"] = Field(
         "loops", description="Edges the robust kernel applies to: 'loops' = loop-closure edges only "
