@@ -165,4 +165,5 @@ def test_default_pairing_and_unevaluable_trajectories(tmp_path):
     # the SE(3) alignment removes the constant offset: what is left is the 0.01 m wiggle's difference (none)
     assert listed["plain"]["rmse_m"] == pytest.approx(0.0, abs=EVO_MATCH_TOL_M)
     [warning] = run.warnings
-    assert warning.startswith("broken: no evo result file (LinAlgError")
+    # checked before evo is called (LAPACK's SVD of a NaN can loop): named as the ATE flags it
+    assert warning.startswith("broken: no evo result file (EvoException: tracking_lost: 1 of 10")

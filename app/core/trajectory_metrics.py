@@ -3,6 +3,12 @@ the result files ``evo_ape`` writes (:func:`evo_ape_result`), so ``evo_res`` can
 
 evo conventions respected (see shared field notes): ``align()`` works in place, so every
 alignment happens on a deep copy; timestamps are matched with an explicit ``max_diff``.
+
+A trajectory that cannot be scored does not fail the run (the estimation is kept): :func:`ate` then returns
+``rmse_m`` None with ``flag`` :data:`TRACKING_LOST` (estimated poses that are not finite) or
+:data:`ALIGNMENT_FAILED` (Umeyama impossible: degenerate - e.g. every pose at one point -, or positions so
+large that the alignment's covariance overflows, on which LAPACK's SVD can loop forever) and the reason in
+``flag_reason``. Both are checked before evo is called.
 """
 from __future__ import annotations
 
@@ -11,6 +17,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+from evo import EvoException
 from evo.core import metrics as evo_metrics
 from evo.core import sync
 from evo.core.trajectory import PoseTrajectory3D
@@ -23,6 +30,9 @@ DEFAULT_MAX_DIFF_S = 0.02  # TUM benchmark tools' association window (evo's defa
 EVO_APE_ARGS: tuple[str, ...] = ("-a", "--t_max_diff", f"{DEFAULT_MAX_DIFF_S:g}")
 RPE_DELTA_S = 1.0          # TUM RPE: pose pairs one second apart
 RPE_DELTA_TOL_S = 0.05     # accept a pair if its spacing is within 1 s +- 50 ms
+# ATE flags (metrics.json: "<metric>_flag" next to a null ATE)
+TRACKING_LOST = "tracking_lost"        # estimated poses that are not finite
+ALIGNMENT_FAILED = "alignment_failed"  # no SE(3)/Sim(3) alignment: degenerate, overflow, bad ground truth
 
 
 def planar_to_se3(poses: np.ndarray) -> np.ndarray:
@@ -61,17 +71,57 @@ def associate(stamps_est, T_est, stamps_gt, T_gt, max_diff_s: float = DEFAULT_MA
     return ref, est
 
 
+def scoring_problem(ref_xyz: np.ndarray, est_xyz: np.ndarray, align: bool = True) -> tuple[str, str] | None:
+    """(flag, reason) when associated positions ``(N, 3)`` cannot be scored, else None: estimated positions
+    that are not finite (:data:`TRACKING_LOST`); ground truth that is not finite, or (``align``) an alignment
+    whose cross-covariance is not finite (:data:`ALIGNMENT_FAILED`; LAPACK's SVD of inf/NaN can hang)."""
+    ref_xyz, est_xyz = np.asarray(ref_xyz, dtype=float), np.asarray(est_xyz, dtype=float)
+    bad = int(np.sum(~np.all(np.isfinite(est_xyz), axis=1))) if est_xyz.size else 0
+    if bad:
+        return TRACKING_LOST, f"{bad} of {len(est_xyz)} estimated positions are not finite"
+    if ref_xyz.size and not np.all(np.isfinite(ref_xyz)):
+        return ALIGNMENT_FAILED, "ground-truth positions are not finite"
+    if align and len(est_xyz):
+        with np.errstate(over="ignore", invalid="ignore"):
+            d_ref, d_est = ref_xyz - ref_xyz.mean(axis=0), est_xyz - est_xyz.mean(axis=0)
+            finite = np.all(np.isfinite(d_ref.T @ d_est)) and np.isfinite(np.sum(d_est**2))
+        if not finite:
+            return ALIGNMENT_FAILED, (f"positions too large to align (up to {np.max(np.abs(est_xyz)):.3g} m "
+                                      "estimated): the alignment overflows")
+    return None
+
+
+def _unscored(ref, est, align: str, flag: str, reason: str) -> dict[str, Any]:
+    return {"rmse_m": None, "mean_m": None, "median_m": None, "max_m": None,
+            "matched_poses": int(est.num_poses), "align": align, "flag": flag, "flag_reason": reason,
+            "errors_m": np.full(est.num_poses, np.nan), "aligned_positions": est.positions_xyz,
+            "ref_positions": ref.positions_xyz}
+
+
 def ate(stamps_est: np.ndarray, T_est: np.ndarray, stamps_gt: np.ndarray, T_gt: np.ndarray,
         align: Literal["se3", "sim3", "none"] = "se3",
         max_diff_s: float = DEFAULT_MAX_DIFF_S) -> dict[str, Any]:
-    """Absolute trajectory error of the translation part (metres)."""
+    """Absolute trajectory error of the translation part (metres). A trajectory that cannot be scored
+    (:func:`scoring_problem`, or evo's Umeyama refusing a degenerate one) gives ``rmse_m`` None (and the
+    other statistics), ``flag`` and ``flag_reason``; ``errors_m`` is then NaN and ``aligned_positions``
+    the unaligned estimate. A scored one has ``flag`` None."""
     ref, est = associate(stamps_est, T_est, stamps_gt, T_gt, max_diff_s)
+    aligning = align in ("se3", "sim3") and est.num_poses >= 3
+    problem = scoring_problem(ref.positions_xyz, est.positions_xyz, aligning)
+    if problem is not None:
+        return _unscored(ref, est, align, *problem)
     est_aligned = copy.deepcopy(est)
-    if align in ("se3", "sim3") and est.num_poses >= 3:
-        est_aligned.align(ref, correct_scale=(align == "sim3"))
+    if aligning:
+        try:
+            est_aligned.align(ref, correct_scale=(align == "sim3"))
+        except (EvoException, np.linalg.LinAlgError) as exc:  # degenerate covariance rank
+            return _unscored(ref, est, align, ALIGNMENT_FAILED, " ".join(str(exc).split()))
     ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
-    ape.process_data((ref, est_aligned))
-    stats = ape.get_all_statistics()
+    with np.errstate(over="ignore", invalid="ignore"):
+        ape.process_data((ref, est_aligned))
+        stats = ape.get_all_statistics()
+    if not np.isfinite(stats["rmse"]):
+        return _unscored(ref, est, align, ALIGNMENT_FAILED, f"the error overflows (rmse {stats['rmse']})")
     return {
         "rmse_m": float(stats["rmse"]),
         "mean_m": float(stats["mean"]),
@@ -79,6 +129,8 @@ def ate(stamps_est: np.ndarray, T_est: np.ndarray, stamps_gt: np.ndarray, T_gt: 
         "max_m": float(stats["max"]),
         "matched_poses": int(est.num_poses),
         "align": align,
+        "flag": None,
+        "flag_reason": None,
         "errors_m": np.asarray(ape.error, dtype=float),
         "aligned_positions": est_aligned.positions_xyz,
         "ref_positions": ref.positions_xyz,
@@ -139,13 +191,17 @@ def evo_ape_result(reference_tum: Path, estimate_tum: Path, max_diff_s: float = 
     Umeyama-aligned (no scale), APE of the translation part in metres; without the trajectories (evo's
     default ``save_traj_in_zip`` false: the TUM files are beside). ``names``: the reference's and estimate's
     names in the result, which evo_ape takes from its two arguments (default: the paths as given).
-    Raises ``evo.EvoException`` when the files do not associate or align (< 3 matched poses)."""
+    Raises ``evo.EvoException`` when the files do not associate or align (< 3 matched poses, degenerate,
+    not finite or overflowing: :func:`scoring_problem`)."""
     from evo.main_ape import ape
     from evo.tools import file_interface
 
     ref = file_interface.read_tum_trajectory_file(str(reference_tum))
     est = file_interface.read_tum_trajectory_file(str(estimate_tum))
     ref, est = sync.associate_trajectories(ref, est, max_diff=max_diff_s)
+    problem = scoring_problem(ref.positions_xyz, est.positions_xyz)
+    if problem is not None:  # evo's Umeyama would hang (SVD of inf) or give NaN
+        raise EvoException(f"{problem[0]}: {problem[1]}")
     result = ape(ref, est, evo_metrics.PoseRelation.translation_part, align=True, correct_scale=False)
     result.info["ref_name"], result.info["est_name"] = names or (str(reference_tum), str(estimate_tum))
     result.trajectories.clear()
