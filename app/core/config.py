@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
 from app.core.errors import ConfigError
@@ -81,6 +81,31 @@ def misplaced_bool(ann: Any, value: Any, where: str = "") -> str | None:
             if found is not None:
                 return found
     return None
+
+
+# characters a name that becomes part of a file or folder name may not hold: path separators, NUL and
+# other control characters (a newline in a file name breaks every listing)
+UNSAFE_NAME_CHARS = frozenset("/\\") | frozenset(chr(c) for c in range(32)) | {chr(127)}
+NAME_MAX_CHARS = 100
+
+
+def check_path_name(value: str) -> str:
+    """A name that becomes part of a path (the experiment name in ``results/<time>_<name>``, an estimator's
+    in ``trajectories/<name>.tum``): non-empty, no path separator or control character, not ``.`` / ``..``,
+    so no run folder or file is ever written outside the results root or the run folder."""
+    bad = sorted({repr(c) for c in value if c in UNSAFE_NAME_CHARS})
+    if bad:
+        raise ValueError(f"{value!r} becomes part of a file or folder name and may not contain "
+                         f"{', '.join(bad)}")
+    if value.strip() in ("", ".", ".."):
+        raise ValueError(f"{value!r} is no file or folder name")
+    if len(value) > NAME_MAX_CHARS:
+        raise ValueError(f"longer than {NAME_MAX_CHARS} characters (it becomes part of a file name)")
+    return value
+
+
+# a str field whose value becomes part of a path (see check_path_name)
+PathName = Annotated[str, AfterValidator(check_path_name)]
 
 
 # error types of a misplaced boolean; the error's context names the key inside the model (``key``), which

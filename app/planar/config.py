@@ -5,7 +5,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from app.core.config import StrictModel
+from app.core.config import PathName, StrictModel
 
 PositiveFloat = Annotated[float, Field(gt=0.0)]
 
@@ -85,7 +85,7 @@ _MARGINALS_DESCRIPTION = ("Marginal covariances for every pose / only the last /
 class EkfEstimatorConfig(StrictModel):
     """The numpy EKF-SLAM (app/planar/ekf.py); its noise is the experiment's ``noise`` section."""
 
-    name: str = Field(description="Name in metrics.json and trajectories/<name>.tum.")
+    name: PathName = Field(description="Name in metrics.json and trajectories/<name>.tum.")
     kind: Literal["ekf"] = Field(description="numpy EKF-SLAM with known data association.")
     initial_capacity: int = Field(
         64, ge=1, description="Landmarks preallocated in the state before the first growth (storage "
@@ -95,7 +95,7 @@ class EkfEstimatorConfig(StrictModel):
 class GtsamBatchEstimatorConfig(StrictModel):
     """GTSAM Levenberg–Marquardt over the whole graph, solved once in ``finish``."""
 
-    name: str = Field(description="Name in metrics.json and trajectories/<name>.tum.")
+    name: PathName = Field(description="Name in metrics.json and trajectories/<name>.tum.")
     kind: Literal["gtsam_batch"] = Field(description="GTSAM batch Levenberg–Marquardt.")
     marginals: Marginals = Field("all", description=_MARGINALS_DESCRIPTION)
     max_iterations: int = Field(100, ge=1, description="LM iteration cap.")
@@ -125,7 +125,7 @@ class GtsamBatchEstimatorConfig(StrictModel):
 class GtsamIsam2EstimatorConfig(StrictModel):
     """GTSAM iSAM2, one update per step."""
 
-    name: str = Field(description="Name in metrics.json and trajectories/<name>.tum.")
+    name: PathName = Field(description="Name in metrics.json and trajectories/<name>.tum.")
     kind: Literal["gtsam_isam2"] = Field(description="GTSAM iSAM2, one update per step.")
     marginals: Marginals = Field("all", description=_MARGINALS_DESCRIPTION)
     relinearize_threshold: PositiveFloat = Field(DEFAULT_RELINEARIZE_THRESHOLD,
@@ -160,7 +160,7 @@ def _default_planar_estimators() -> list[PlanarEstimatorConfig]:
 
 class PlanarExperimentConfig(StrictModel):
     family: Literal["planar"] = Field("planar", description="Experiment family (picks this schema).")
-    experiment: str = Field("planar_sim", description="Name used for the run folder and reports.")
+    experiment: PathName = Field("planar_sim", description="Name used for the run folder and reports.")
     seed: int = Field(0, description="Seeds the simulator (Monte Carlo run k uses seed + k); real datasets have "
                       "no randomness and accept only 0.")
     dataset: PlanarDatasetConfig = Field(
