@@ -1,6 +1,7 @@
 """The ``slamlab`` command line: thin entry points over the library (evo style).
 
-Every user error (config, data, output folder) is one line on stderr and exit code 2.
+Every user error (config, data, output folder) is one line on stderr and exit code 2; an estimator that
+failed gives exit code 3 (the exit codes: :mod:`app.core.errors`).
 """
 from __future__ import annotations
 
@@ -65,6 +66,12 @@ def run(
         hint = missing_data_hint(config, set_ or [], data_root, root, Path(str(exc.path)))
         raise SlamlabError(f"{exc} {hint}") from None
     typer.echo("\n".join(result.summary_lines))
+    if result.failed:
+        from app.core.errors import EXIT_ESTIMATOR_FAILED
+
+        typer.echo(f"slamlab: {len(result.failed)} estimator(s) failed: {', '.join(result.failed)} (see "
+                   f"{result.path / 'metrics.json'})", err=True)
+        raise typer.Exit(EXIT_ESTIMATOR_FAILED)
 
 
 def missing_data_hint(config: Path, overrides: list[str], data_root_opt: Path | None, root: Path,
@@ -206,6 +213,13 @@ class LazyCommandGroup(TyperGroup):
         names = list(super().list_commands(ctx))
         return names + [n for n in LAZY_COMMANDS if n not in names]
 
+    def invoke(self, ctx: Any) -> Any:
+        try:
+            return super().invoke(ctx)
+        except KeyboardInterrupt as exc:  # typer then exits with 130 silently: say so, and where the run went
+            _interrupted(exc)
+            raise
+
     def get_command(self, ctx: Any, cmd_name: str) -> Any:
         if cmd_name not in self.commands:
             wanted = [LAZY_COMMANDS[cmd_name]] if cmd_name in LAZY_COMMANDS else list(LAZY_COMMANDS.values())
@@ -271,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
     except SlamlabError as exc:
         notes = "; ".join(getattr(exc, "__notes__", ()))  # e.g. where a failed run's folder was kept
         print(f"slamlab: error: {exc}" + (f" ({notes})" if notes else ""), file=sys.stderr)
-        return 2
+        return int(getattr(exc, "exit_code", 2))
     except typer.Exit as exc:
         return int(exc.exit_code)
     except exceptions.UsageError as exc:
@@ -280,10 +294,22 @@ def main(argv: list[str] | None = None) -> int:
     except exceptions.ClickException as exc:
         print(f"slamlab: error: {' '.join(exc.format_message().split())}", file=sys.stderr)
         return int(exc.exit_code)
-    except typer.Abort:
-        print("slamlab: aborted", file=sys.stderr)
+    except typer.Abort as exc:
+        if isinstance(exc.__cause__, KeyboardInterrupt):  # click turns Ctrl-C into Abort
+            _interrupted(exc.__cause__)
+        else:
+            print("slamlab: aborted", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt as exc:
+        _interrupted(exc)
         return 130
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
+
+
+def _interrupted(exc: KeyboardInterrupt) -> None:
+    """'slamlab: interrupted' on stderr, with where the interrupted run's folder was kept (its note)."""
+    notes = "; ".join(getattr(exc, "__notes__", ()))
+    print("slamlab: interrupted" + (f" ({notes})" if notes else ""), file=sys.stderr)
 
 
 def entry() -> None:

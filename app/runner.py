@@ -40,6 +40,8 @@ SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
     ("ATE [m]", "ate_rmse_m"), ("RPE [m/s]", "rpe_trans_rmse_m_per_s"), ("NEES", "nees_mean"),
     ("ms/frame", "step_ms.median"))
 SUMMARY_MAX_WARNINGS = 20  # more are counted, all are in log.txt and metrics.json
+# what log.txt and the FAILED marker of a run stopped by Ctrl-C (SIGINT) say
+INTERRUPTED = "interrupted (SIGINT / Ctrl-C): the run is incomplete, nothing of it is a result"
 
 
 @dataclass
@@ -47,6 +49,11 @@ class RunResult:
     path: Path
     metrics: dict[str, Any]
     warnings: list[str] = field(default_factory=list)
+
+    @property
+    def failed(self) -> list[str]:
+        """The estimators that failed (the run is complete; ``slamlab run`` exits with code 3)."""
+        return list(self.metrics.get("failed_estimators", []))
 
     @property
     def summary_lines(self) -> list[str]:
@@ -117,6 +124,10 @@ def summary_lines(metrics: dict[str, Any], warnings_: list[str], report: Path | 
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))).rstrip()
              for r in rows]
+    failed = {name: e.get("error", "") for name, e in ests.items() if isinstance(e, dict) and e.get("status") == "failed"}
+    if failed:
+        lines.append(f"FAILED ({len(failed)} of {len(ests)} estimators; the others' results are kept):")
+        lines += [f"  {name}: {error}" for name, error in failed.items()]
     runs = (metrics.get("dataset") or {}).get("monte_carlo_runs")
     if isinstance(runs, int) and runs > 1:
         lines.append(f"(means over {runs} Monte Carlo runs)")
@@ -167,10 +178,16 @@ def run_experiment(config_path: Path | None, overrides: list[str], data_root: Pa
             warnings.showwarning = _warnings_to(run.log)  # restored when catch_warnings exits
             metrics = pipeline_cls(cfg, data_root, run).run()
     except BaseException as exc:  # noqa: BLE001 - Ctrl-C too: the folder is marked, then the exception goes on
-        run.log.exception("run failed: %s", exc)
+        if isinstance(exc, KeyboardInterrupt):
+            run.log.error("%s", INTERRUPTED)
+            reason = f"{INTERRUPTED}\n\n{traceback.format_exc()}"
+        else:
+            run.log.exception("run failed: %s", exc)
+            reason = f"{error_line(exc)}\n\n{traceback.format_exc()}"
         run.close()
-        kept = keep_failed(placement, f"{error_line(exc)}\n\n{traceback.format_exc()}")
-        exc.add_note(f"the failed run's folder is kept for inspection: {kept}")
+        kept = keep_failed(placement, reason)
+        what = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+        exc.add_note(f"the {what} run's folder is kept for inspection: {kept}")
         raise
     run.close()
     return RunResult(place_run(placement), metrics, run.warnings)

@@ -308,3 +308,499 @@ def test_strict_parser_grammar():
 
 def _json_ok(path: Path) -> dict:
     return json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"bare {c} in {path}"))
+
+
+# ------------------------------------------------------------------------- class 3: path-escaping names
+
+@pytest.mark.parametrize("override, key", [
+    ("experiment=../../x", "experiment"),
+    ("experiment=/tmp/absolute_experiment", "experiment"),
+    ("experiment=..", "experiment"),
+    ("estimators.0.name=a/b", "estimators.0.name"),
+    ("estimators.0.name=../../../escaped", "estimators.0.name"),
+    ("estimators.1.name=/tmp/absolute_estimator", "estimators.1.name"),
+    ('estimators.0.name="two\\nlines"', "estimators.0.name"),
+])
+def test_names_that_become_paths_are_rejected_before_anything_is_written(tmp_path, monkeypatch, override, key):
+    from app.runner import run_experiment
+
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError) as exc:
+        run_experiment(None, [override, "dataset.num_steps=3", "output.video=false"], tmp_path)
+    assert f"'{key}'" in str(exc.value)
+    assert list(tmp_path.iterdir()) == []  # no results/ folder, nothing beside
+
+
+def test_run_folder_paths_stay_inside_their_folder_whatever_the_name(tmp_path):
+    """The class guard under the config check: names that reach the run folder code unchecked (another
+    family's config, a library caller) are made one path component."""
+    import numpy as np
+
+    from app.core.run_folder import RunFolder, plan_run_folder, prepare_output_dir, safe_component
+
+    results = tmp_path / "results"
+    for name in ("../../x", "/abs/olute", "..", "a\\b", ""):
+        assert "/" not in safe_component(name) and safe_component(name) not in (".", "..", "")
+        placement = plan_run_folder(None, name, results_dir=results)
+        assert placement.final.resolve().parent == results.resolve()
+        assert prepare_output_dir(None, name, results_dir=results).resolve().parent == results.resolve()
+    run = RunFolder(tmp_path / "run")
+    written = run.write_trajectory_tum("../../escaped", np.zeros(1), np.eye(4)[None])
+    assert written.resolve().parent == (tmp_path / "run" / "trajectories").resolve()
+    run.close()
+    assert not (tmp_path / "escaped.tum").exists()
+
+
+def test_sweep_ids_from_hostile_labels_stay_inside_runs(tmp_path):
+    from app.sweep.spec import expand
+
+    base = {"experiment": "sweep_names", "dataset": {"kind": "planar_sim", "num_steps": 3},
+            "estimators": [{"name": "ekf", "kind": "ekf"}], "output": {"video": False}}
+    sweep = tmp_path / "s.yaml"
+    sweep.write_text(json.dumps({"base": base, "matrix": {
+        "datasets": [{"name": "../../up", "set": {"dataset.num_steps": 3}},
+                     {"name": "/abs", "set": {"dataset.num_steps": 4}}],
+        "estimators": [{"name": "..", "estimators": [{"name": "ekf", "kind": "ekf"}]}]}}))
+    runs = expand(sweep).runs
+    assert len(runs) == 2
+    runs_dir = tmp_path / "out" / "runs"
+    for r in runs:
+        assert "/" not in r.id and r.id not in (".", "..")
+        assert (runs_dir / r.id).resolve().parent == runs_dir.resolve()
+
+
+# ------------------------------------------------------------- class 4: diverged results, strict JSON
+
+def _strict_json(path: Path) -> Any:
+    """JSON as a strict reader takes it: a bare NaN / Infinity fails the test."""
+    def refuse(constant: str) -> None:
+        raise AssertionError(f"bare {constant} in {path}")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_metrics_writer_writes_null_for_non_finite_values(tmp_path):
+    import numpy as np
+
+    from app.core.run_folder import RunFolder, json_text, write_json
+
+    run = RunFolder(tmp_path / "run")
+    run.write_metrics({"a": float("inf"), "b": np.float32("nan"), "c": [1.0, -np.inf], "d": {"e": np.nan}})
+    run.close()
+    doc = _strict_json(tmp_path / "run" / "metrics.json")
+    assert (doc["a"], doc["b"], doc["c"], doc["d"]) == (None, None, [1.0, None], {"e": None})
+    write_json(tmp_path / "x.json", {"error": float("inf")})
+    assert _strict_json(tmp_path / "x.json") == {"error": None}
+    assert json_text([np.inf]).strip() == "[\n  null\n]"
+
+
+@pytest.mark.parametrize("solver", ["gauss-newton", "gtsam-lm", "gtsam-isam2"])
+def test_pose_graph_with_a_negative_robust_threshold_is_a_failure_not_a_result(solver):
+    """A negative Huber k (the config refuses it; here built without validation) gave our Gauss-Newton a
+    negative 'error' of -368 reported as converged, and gtsam a traceback."""
+    from app.core.errors import EstimatorFailed
+    from app.rgbd.backend.graph import read_graph, resolve_graph_path
+    from app.rgbd.backend.optimise import PGOConfig, optimise_pose_graph
+
+    graph = read_graph(resolve_graph_path("gtsam:pose3example.txt"))
+    fields = {k: getattr(PGOConfig(), k) for k in PGOConfig.model_fields}
+    cfg = PGOConfig.model_construct(**{**fields, "solver": solver, "robust_kernel": "huber",
+                                       "robust_threshold": -1.0, "robust_on": "all"})
+    with pytest.raises(EstimatorFailed, match=solver):
+        optimise_pose_graph(graph, cfg)
+
+
+HUGE_GRAPH = ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1e300 0 0 0 0 0 1\nVERTEX_SE3:QUAT 2 2 0 0 0 0 0 1\n"
+              f"EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 {INFO_I}\nEDGE_SE3:QUAT 1 2 1 0 0 0 0 0 1 {INFO_I}\n")
+SINGULAR_GRAPH = ("VERTEX_SE3:QUAT 0 0 0 0 0 0 0 1\nVERTEX_SE3:QUAT 1 1 0 0 0 0 0 1\n"
+                  "EDGE_SE3:QUAT 0 1 1 0 0 0 0 0 1 " + INFO_I.replace("1", "1e300") + "\n"
+                  "VERTEX_SE3:QUAT 2 2 0 0 0 0 0 1\nEDGE_SE3:QUAT 1 2 1 0 0 0 0 0 1 "
+                  + INFO_I.replace("1", "1e300") + f"\nEDGE_SE3:QUAT 0 2 5 0 0 0 0 0 1 {INFO_I}\n")
+
+
+@pytest.mark.parametrize("solver", ["gauss-newton", "gtsam-lm", "gtsam-isam2"])
+def test_pgo_on_an_overflowing_graph_exits_3_with_one_line_and_writes_nothing(tmp_path, capsys, solver):
+    from app.cli import main
+
+    graph = tmp_path / "huge.g2o"
+    graph.write_text(HUGE_GRAPH)
+    out = tmp_path / "pgo"
+    assert main(["pgo", str(graph), "--solver", solver, "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "diverged" in err and solver in err
+    assert not out.exists()
+
+
+def test_pgo_solver_that_throws_on_a_singular_graph_exits_3(tmp_path, capsys):
+    """gtsam's iSAM2 throws IndeterminantLinearSystem on information 1e300 next to 1: a traceback before."""
+    from app.cli import main
+
+    graph = tmp_path / "singular.g2o"
+    graph.write_text(SINGULAR_GRAPH)
+    out = tmp_path / "pgo"
+    assert main(["pgo", str(graph), "--solver", "gtsam-isam2", "--out", str(out)]) == 3
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "Indeterminate" in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_divergence_of_an_estimator_result():
+    import numpy as np
+
+    from app.core.estimator import EstimatorResult
+    from app.core.pipeline import divergence
+
+    def result(poses, **extra):
+        return EstimatorResult("e", "k", np.arange(len(poses), dtype=float), np.asarray(poses, float), extra=extra)
+
+    assert divergence(result([[0, 0, 0], [1, 0, 0]], final_error=2.0)) is None
+    assert "not finite" in divergence(result([[0, 0, 0], [np.nan, 0, 0]]))
+    assert divergence(result([[0, 0, 0], [np.nan, 0, 0]]), finite_poses=False) is None
+    assert "inf" in divergence(result([[0, 0, 0]], final_error=float("inf")))
+    assert "negative" in divergence(result([[0, 0, 0]], final_error=-3.0))
+
+
+# --------------------------------------------------- class 5: numerically singular estimators
+
+SHORT = ["dataset.num_steps=20", "monte_carlo.runs=1", "output.video=false"]
+
+
+def test_singular_smoothers_fail_alone_the_ekf_result_is_kept_and_the_exit_code_is_3(tmp_path, capsys):
+    """Motion variances of 1e-18 make gtsam's batch and iSAM2 solves throw (indeterminant system); the EKF
+    copes. Before: the run raised, every estimator's work was lost."""
+    from app.cli import main
+
+    out = tmp_path / "run"
+    argv = ["run", str(CONFIG_DIR / "planar_sim.yaml"), "--out", str(out), "--set", "noise.motion_var=[1e-18,1e-18,1e-18]"]
+    for s in SHORT:
+        argv += ["--set", s]
+    assert main(argv) == 3
+    captured = capsys.readouterr()
+    assert "gtsam_batch" in captured.err and "failed" in captured.err
+    doc = _strict_json(out / "metrics.json")
+    assert doc["failed_estimators"] == ["gtsam_batch", "gtsam_isam2"]
+    for name in doc["failed_estimators"]:
+        entry = doc["estimators"][name]
+        assert entry["status"] == "failed" and "Indeterminate" in entry["error"]
+    assert isinstance(doc["estimators"]["ekf"]["ate_rmse_m"], float)
+    assert (out / "trajectories" / "ekf.tum").is_file() and not (out / "trajectories" / "gtsam_batch.tum").exists()
+    assert any("gtsam_batch (gtsam_batch) FAILED" in n for n in doc["notes"])
+    assert "gtsam_batch (gtsam_batch) FAILED" in (out / "report.html").read_text()
+    assert "FAILED (2 of 3 estimators" in captured.out
+
+
+def test_every_estimator_singular_fails_the_run_with_exit_code_3(tmp_path, capsys):
+    from app.cli import main
+
+    out = tmp_path / "run"
+    argv = ["run", str(CONFIG_DIR / "planar_sim.yaml"), "--out", str(out), "--set", "noise.meas_var=[1e-18,1e-18]"]
+    for s in SHORT:
+        argv += ["--set", s]
+    assert main(argv) == 3
+    err = capsys.readouterr().err
+    assert "every estimator failed" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
+    [kept] = [p for p in tmp_path.iterdir() if p.name.startswith("run.failed-")]
+    assert "every estimator failed" in (kept / "FAILED").read_text()
+
+
+def test_an_estimator_bug_is_not_recorded_as_a_numerical_failure(tmp_path):
+    """guarded() catches what a solver raises on its input, not a programming error (TypeError)."""
+    from app.core.pipeline import Pipeline
+    from app.core.run_folder import RunFolder
+
+    class Bare(Pipeline):
+        def load(self): ...
+        def estimate(self, data): ...
+        def evaluate(self, data, results): ...
+        def plot(self, data, results, metrics): ...
+
+    run = RunFolder(tmp_path / "run")
+    p = Bare(None, tmp_path, run)
+
+    def singular():
+        raise RuntimeError("Indeterminant linear system\ndetected near x3")
+
+    def bug():
+        raise TypeError("unsupported operand")
+
+    assert p.guarded("a", "kind_a", singular) is None
+    assert p.failures[0].error == "RuntimeError: Indeterminant linear system detected near x3"
+    with pytest.raises(TypeError):
+        p.guarded("b", "kind_b", bug)
+    metrics = {"estimators": {}}
+    p.record_failures(metrics)
+    assert metrics["estimators"]["a"] == {"kind": "kind_a", "status": "failed",
+                                          "error": "RuntimeError: Indeterminant linear system detected near x3"}
+    run.close()
+
+
+# -------------------------------------------------------------- class 6: degenerate evaluation
+
+def _stamps_poses(n, positions):
+    import numpy as np
+
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, 3] = positions
+    return np.arange(n, dtype=float), T
+
+
+def test_ate_of_a_lost_or_degenerate_trajectory_is_null_with_a_flag():
+    """evo's Umeyama raised on a trajectory stuck at one point (tracking lost on black frames) and hung in
+    LAPACK on positions of 1e300: the estimation was lost with the traceback, or never finished."""
+    import numpy as np
+
+    from app.core.trajectory_metrics import ALIGNMENT_FAILED, TRACKING_LOST, ate
+
+    n = 10
+    angle = np.linspace(0.0, np.pi, n)
+    stamps, gt = _stamps_poses(n, np.c_[np.cos(angle), np.sin(angle), np.zeros(n)])  # a half circle of 1 m
+    _, stuck = _stamps_poses(n, np.zeros((n, 3)))
+    a = ate(stamps, stuck, stamps, gt)
+    assert a["rmse_m"] is None and a["flag"] == ALIGNMENT_FAILED and "Degenerate" in a["flag_reason"]
+    assert ate(stamps, stuck, stamps, gt, align="none")["rmse_m"] == pytest.approx(1.0)  # every error 1 m
+    _, lost = _stamps_poses(n, np.r_[np.zeros((3, 3)), np.full((n - 3, 3), np.nan)])
+    a = ate(stamps, lost, stamps, gt)
+    assert a["rmse_m"] is None and a["flag"] == TRACKING_LOST and "7 of 10" in a["flag_reason"]
+    _, huge = _stamps_poses(n, np.c_[np.arange(n) * 1e300, np.zeros(n), np.zeros(n)])
+    a = ate(stamps, huge, stamps, gt)
+    assert a["rmse_m"] is None and a["flag"] == ALIGNMENT_FAILED and "overflows" in a["flag_reason"]
+    good = ate(stamps, gt, stamps, gt)
+    assert good["flag"] is None and good["rmse_m"] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_evo_result_of_an_overflowing_trajectory_raises_instead_of_hanging(tmp_path):
+    import numpy as np
+    from evo import EvoException
+
+    from app.core.run_folder import write_tum
+    from app.core.trajectory_metrics import evo_ape_result
+
+    n = 10
+    stamps, gt = _stamps_poses(n, np.c_[np.arange(n), np.zeros(n), np.zeros(n)])
+    _, huge = _stamps_poses(n, np.c_[np.arange(n) * 1e300, np.zeros(n), np.zeros(n)])
+    write_tum(tmp_path / "gt.tum", stamps, gt)
+    write_tum(tmp_path / "est.tum", stamps, huge)
+    with pytest.raises(EvoException, match="alignment_failed"):
+        evo_ape_result(tmp_path / "gt.tum", tmp_path / "est.tum")
+
+
+def test_a_run_whose_trajectories_cannot_be_aligned_keeps_its_results_and_flags_the_ate(tmp_path):
+    from app.runner import run_experiment
+
+    result = run_experiment(None, SHORT + ["dataset.world_size_m=1e300"], tmp_path, tmp_path / "run")
+    doc = _strict_json(result.path / "metrics.json")
+    for name in ("ekf", "gtsam_batch", "gtsam_isam2"):
+        entry = doc["estimators"][name]
+        assert entry["ate_rmse_aligned_m"] is None and entry["ate_flag"] == "alignment_failed"
+        assert (result.path / "trajectories" / f"{name}.tum").is_file()
+    assert any("ATE null" in w for w in doc["warnings"])
+
+
+# ------------------------------------------------------------ class 7: impossible or unwritable --out
+
+def _unwritable_folder(tmp_path) -> Path:
+    """A folder no file can be created in: a read-only one, or (as root, to whom permissions do not apply)
+    /sys, which is read-only for everyone."""
+    import os
+    import tempfile
+
+    ro = tmp_path / "read_only"
+    ro.mkdir()
+    os.chmod(ro, 0o555)
+    for candidate in (ro, Path("/sys")):
+        try:
+            fd, probe = tempfile.mkstemp(dir=candidate)
+        except OSError:
+            return candidate
+        os.close(fd)
+        os.unlink(probe)
+    from conftest import unavailable
+
+    unavailable("no unwritable folder on this machine (root without a read-only /sys)")
+
+
+def _bad_outs(tmp_path) -> dict[str, str]:
+    (tmp_path / "a_file").write_text("x")
+    return {"dot": ".", "under a file": str(tmp_path / "a_file" / "out"),
+            "unwritable": str(_unwritable_folder(tmp_path) / "out")}
+
+
+def _run_argv(out):
+    return ["run", str(CONFIG_DIR / "planar_sim.yaml"), "--out", out, "--set", "dataset.num_steps=3"]
+
+
+def _pgo_argv(out):
+    return ["pgo", "gtsam:pose3example.txt", "--out", out]
+
+
+def _sweep_argv(out, sweep):
+    return ["sweep", str(sweep), "--out", out, "--no-report"]
+
+
+@pytest.mark.parametrize("command", ["run", "pgo", "report", "sweep"])
+def test_impossible_out_is_one_line_before_any_work(tmp_path, monkeypatch, capsys, command):
+    import app.rgbd.backend.graph as graph_module
+    import app.runner as runner_module
+    from app.cli import main
+
+    work = tmp_path / "cwd"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    sweep = tmp_path / "s.yaml"
+    sweep.write_text(json.dumps({"base": {"dataset": {"kind": "planar_sim", "num_steps": 3}}}))
+    done = tmp_path / "done"  # a finished run for report
+    (done).mkdir()
+    (done / "metrics.json").write_text("{}")
+
+    def no_work(*a, **k):
+        raise AssertionError("work started before --out was checked")
+
+    monkeypatch.setattr(graph_module, "read_graph", no_work)
+    monkeypatch.setattr(runner_module, "provenance", no_work)  # the run folder's first step
+    for label, out in _bad_outs(tmp_path).items():
+        argv = {"run": _run_argv, "pgo": _pgo_argv, "report": lambda o: ["report", str(done), "--out", o],
+                "sweep": lambda o: _sweep_argv(o, sweep)}[command](out)
+        before = sorted(p.name for p in tmp_path.rglob("*") if "read_only" not in str(p))
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 2, (label, err)
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, (label, err)
+        assert sorted(p.name for p in tmp_path.rglob("*") if "read_only" not in str(p)) == before, label
+
+
+def test_sweep_with_zero_workers_is_refused_before_anything_is_written(tmp_path, capsys):
+    from app.cli import main
+
+    sweep = tmp_path / "s.yaml"
+    sweep.write_text(json.dumps({"base": {"dataset": {"kind": "planar_sim", "num_steps": 3}}}))
+    out = tmp_path / "sweep_out"
+    assert main(["sweep", str(sweep), "--out", str(out), "--workers", "0"]) == 2
+    assert "--workers" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", ["run", "pgo", "report"])
+def test_force_never_moves_the_current_folder_aside(tmp_path, monkeypatch, capsys, command):
+    """--out . --force: the working folder itself would have been moved aside (or written into)."""
+    from app.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "keep.txt").write_text("mine")
+    done = tmp_path / "done"
+    done.mkdir()
+    (done / "metrics.json").write_text("{}")
+    argv = {"run": _run_argv, "pgo": _pgo_argv, "report": lambda o: ["report", str(done), "--out", o]}[command]
+    assert main(argv(".") + ["--force"]) == 2
+    assert "current folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["done", "keep.txt"]
+    assert [p.name for p in tmp_path.parent.iterdir() if p.name.startswith(tmp_path.name + ".")] == []
+
+
+# ------------------------------------------------------------------ class 8: sweep resume, matrix size
+
+def _tiny_sweep(folder: Path) -> Path:
+    base = {"experiment": "resume", "dataset": {"kind": "planar_sim", "num_steps": 5},
+            "estimators": [{"name": "ekf", "kind": "ekf"}], "output": {"video": False}}
+    sweep = folder / "s.yaml"
+    sweep.write_text(json.dumps({"base": base, "matrix": {"seeds": [0, 1]}, "retries": 0}))
+    return sweep
+
+
+@pytest.mark.parametrize("damage", ["missing", "empty", "truncated", "not an object"])
+def test_sweep_resume_reruns_a_finished_run_whose_metrics_json_is_broken(tmp_path, damage):
+    """Before: a missing metrics.json made the run pending, and its rename then failed on 'Directory not
+    empty' at every attempt; an empty or truncated one counted as finished."""
+    from app.sweep.runner import read_index, run_sweep
+
+    sweep = _tiny_sweep(tmp_path)
+    out = tmp_path / "out"
+    first = run_sweep(sweep, out, workers=1, show_progress=False)
+    assert first.count("ok") == 2
+    broken_id = first.index[0]["id"]
+    metrics = out / "runs" / broken_id / "metrics.json"
+    text = metrics.read_text()
+    if damage == "missing":
+        metrics.unlink()
+    else:
+        metrics.write_text({"empty": "", "truncated": text[: len(text) // 2], "not an object": "[1, 2]"}[damage])
+    messages: list[str] = []
+    second = run_sweep(sweep, out, workers=1, show_progress=False, log=messages.append)
+    assert second.count("ok") == 2
+    assert _strict_json(metrics)["experiment"] == "resume"
+    [stale] = [p for p in (out / "runs").iterdir() if p.name.startswith(f"{broken_id}.stale-")]
+    assert (stale / "config.yaml").is_file()  # moved aside, not deleted
+    assert any(broken_id in m and "moved aside" in m for m in messages)
+    rows = {r["id"]: r for r in read_index(out)["runs"]}
+    assert rows[broken_id]["attempts"] == 2 and rows[first.index[1]["id"]]["attempts"] == 1
+
+
+def test_sweep_matrix_size_is_bounded_before_it_is_expanded(tmp_path):
+    from app.sweep.spec import MAX_SWEEP_RUNS, expand
+
+    sweep = tmp_path / "s.yaml"
+    sweep.write_text(json.dumps({"base": {"dataset": {"kind": "planar_sim"}},
+                                 "matrix": {"grid": {"noise.meas_var": [[0.1, 0.1]] * 200},
+                                            "seeds": {"start": 0, "count": 10**9}}}))
+    with pytest.raises(ConfigError, match=f"more than the {MAX_SWEEP_RUNS}") as exc:
+        expand(sweep)
+    assert "200000000000 runs" in str(exc.value) and "\n" not in str(exc.value)
+
+
+def test_report_refuses_a_run_whose_metrics_json_is_broken(tmp_path):
+    from app.core.errors import RunFolderError
+    from app.core.run_folder import check_finished
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.json").write_text('{"estimators": {')
+    with pytest.raises(RunFolderError, match="not valid JSON"):
+        check_finished(run)
+
+
+# ---------------------------------------------------------------------------- class 9: SIGINT
+
+INTERRUPT_WAIT_S = 120.0  # the run must reach its estimators; generous when both cores are busy
+
+
+def test_sigint_says_interrupted_on_stderr_and_in_the_log_and_leaves_no_result(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import time
+
+    from app.core.errors import RunFolderError
+    from app.core.run_folder import FAILED_MARKER, check_finished, unfinished_beside
+
+    out = tmp_path / "run"
+    repo = CONFIG_DIR.parent
+    cmd = [str(repo / ".venv" / "bin" / "slamlab"), "run", str(CONFIG_DIR / "planar_sim.yaml"), "--out", str(out),
+           "--set", "monte_carlo.runs=50", "--set", "output.video=false"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env={**os.environ, "MPLBACKEND": "Agg"},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + INTERRUPT_WAIT_S
+        while time.monotonic() < deadline and proc.poll() is None:
+            staging = unfinished_beside(out)
+            log = staging[0] / "log.txt" if staging else None
+            if log is not None and log.is_file() and "dataset planar_sim" in log.read_text():
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, proc.stderr.read().decode()
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=INTERRUPT_WAIT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    err = err.decode()
+    assert proc.returncode == 130
+    assert "slamlab: interrupted" in err and "Traceback" not in err
+    assert not out.exists()
+    [kept] = unfinished_beside(out)
+    assert kept.name.startswith("run.failed-") and str(kept) in err
+    assert "interrupted" in (kept / "log.txt").read_text()
+    assert "interrupted" in (kept / FAILED_MARKER).read_text()
+    assert not (kept / "metrics.json").exists()
+    with pytest.raises(RunFolderError, match="a failed run"):
+        check_finished(kept)

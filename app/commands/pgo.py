@@ -1,7 +1,6 @@
 """``slamlab pgo``: optimise a pose-graph file (g2o / GTSAM text) with one of three solvers."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -36,14 +35,16 @@ def register(app: typer.Typer) -> None:
         force: Annotated[bool, typer.Option("--force", help="Reuse a non-empty --out (old one moved aside).")] = False,
     ) -> None:
         """Optimise GRAPH_FILE; write optimised.g2o, metrics.json (initial/final error = GTSAM's
-        graph.error of the between factors, iterations, runtime_s, solver) and iterations.json."""
+        graph.error of the between factors, iterations, runtime_s, solver) and iterations.json. A solver
+        that fails on the graph (numerically singular) or diverges (non-finite or negative error) writes
+        nothing: one line, exit code 3."""
         from pydantic import ValidationError
 
         from app.rgbd.backend.optimise import optimise_pose_graph
         from app.rgbd.backend.graph import read_graph, resolve_graph_path, write_g2o
         from app.core.errors import ConfigError
-        from app.core.output_guard import check_output_folder
-        from app.core.run_folder import prepare_output_dir
+        from app.core.output_guard import check_output_folder, check_output_location
+        from app.core.run_folder import DEFAULT_RESULTS_DIR, prepare_output_dir, write_json
 
         try:
             cfg = PGOConfig(solver=solver.value, robust_kernel=robust.value, robust_threshold=robust_threshold,
@@ -55,8 +56,11 @@ def register(app: typer.Typer) -> None:
             raise ConfigError("pgo: " + "; ".join(
                 f"{OPTION_OF.get(str(err['loc'][-1]), '.'.join(map(str, err['loc'])))}: {err['msg']}"
                 for err in exc.errors())) from None
+        # before reading and optimising a possibly large graph
         if out is not None:
-            check_output_folder(out, force)  # before reading and optimising a possibly large graph
+            check_output_folder(out, force)
+        else:
+            check_output_location(DEFAULT_RESULTS_DIR / "pgo", in_place=False)
         path = resolve_graph_path(graph_file)
         graph = read_graph(path)
         res = optimise_pose_graph(graph, cfg)
@@ -66,7 +70,7 @@ def register(app: typer.Typer) -> None:
         write_g2o(opt, out_dir / "optimised.g2o")
         metrics = res.metrics() | {"graph_file": str(path), "poses": len(graph.poses),
                                    "edges": len(graph.edges), "robust_kernel": robust.value}
-        (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-        (out_dir / "iterations.json").write_text(json.dumps(res.log, indent=1) + "\n")
+        write_json(out_dir / "metrics.json", metrics)  # NaN / inf as null
+        write_json(out_dir / "iterations.json", res.log, indent=1)
         typer.echo(f"{solver.value}: error {res.initial_error:.6g} -> {res.final_error:.6g} in "
                    f"{res.iterations} iterations, {res.runtime_s:.2f} s; wrote {out_dir}")

@@ -1,4 +1,12 @@
-"""User-facing errors: the CLI prints them as one line and exits with code 2."""
+"""User-facing errors: the CLI prints them as one line and exits with code 2 (an :class:`EstimatorFailed`
+with code 3).
+
+Exit codes of every command: 0 success; 1 a sweep with failed or timed-out runs; 2 a user error (config,
+data, arguments, output folder); 3 an estimator or solver failed on its input (numerically singular,
+overflow) or diverged: ``slamlab run`` writes the run (the other estimators' results kept, the failure in
+metrics.json and the report) and exits with 3; ``slamlab pgo`` writes nothing and exits with 3;
+130 interrupted (Ctrl-C).
+"""
 from __future__ import annotations
 
 
@@ -22,3 +30,21 @@ class DataError(SlamlabError):
 
 class RunFolderError(SlamlabError):
     """The output folder exists and is not empty (and --force was not given)."""
+
+
+EXIT_USER_ERROR = 2
+EXIT_ESTIMATOR_FAILED = 3
+EXIT_INTERRUPTED = 130
+
+
+class EstimatorFailed(SlamlabError):
+    """An estimator or solver failed on its input (a numerically singular problem, an overflow) or its result
+    diverged (non-finite poses, a non-finite or negative error). The message names the estimator."""
+
+    exit_code = EXIT_ESTIMATOR_FAILED
+
+
+def one_line(exc: BaseException) -> str:
+    """``Type: message`` on one line (gtsam's messages span several)."""
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__

@@ -9,12 +9,18 @@
   mistyped sequence name must not land a render among the sequences).
 
 Checks come before any work (:func:`check_output_file`, :func:`check_output_folder`); the move happens
-when the result is written (:func:`prepare_output_file`, :func:`move_aside`).
+when the result is written (:func:`prepare_output_file`, :func:`move_aside`). They also refuse an output
+that cannot be written at all (:func:`check_output_location`): ``.``, ``..``, the current folder or one
+above it (``--force`` would move the working folder aside), a path below a regular file, a folder that
+cannot be written (read-only, no permission: probed by creating a file, which also holds for root and
+read-only mounts).
 """
 from __future__ import annotations
 
 import datetime as _dt
+import os
 import shutil
+import tempfile
 from pathlib import Path
 
 from app.core.errors import RunFolderError
@@ -106,23 +112,66 @@ def refuse_dataset_collection(path: Path) -> None:
                              "slamlab adds no output there: choose another --out")
 
 
-def aside_path(path: Path) -> Path:
-    """A free ``<name>.replaced-<timestamp>[-k]`` beside ``path`` (files keep their suffix)."""
+def aside_path(path: Path, label: str = "replaced") -> Path:
+    """A free ``<name>.<label>-<timestamp>[-k]`` beside ``path`` (files keep their suffix)."""
     path = Path(path)
     stem, suffix = (path.stem, path.suffix) if path.is_file() else (path.name, "")
     stamp = _timestamp()
-    aside, k = path.with_name(f"{stem}.replaced-{stamp}{suffix}"), 1
+    aside, k = path.with_name(f"{stem}.{label}-{stamp}{suffix}"), 1
     while aside.exists() or aside.is_symlink():
         k += 1
-        aside = path.with_name(f"{stem}.replaced-{stamp}-{k}{suffix}")
+        aside = path.with_name(f"{stem}.{label}-{stamp}-{k}{suffix}")
     return aside
 
 
-def move_aside(path: Path) -> Path:
-    """Move an existing file or folder aside (never delete it); returns where it went."""
-    aside = aside_path(path)
+def move_aside(path: Path, label: str = "replaced") -> Path:
+    """Move an existing file or folder aside to ``<name>.<label>-<timestamp>`` (never delete it); returns
+    where it went."""
+    aside = aside_path(path, label)
     shutil.move(str(path), str(aside))
     return aside
+
+
+def _nearest_existing(path: Path) -> Path:
+    for p in (path, *path.parents):
+        if p.exists() or p.is_symlink():
+            return p
+    return Path(path.anchor or ".")
+
+
+def _writable(folder: Path) -> str | None:
+    """None if a file can be created in ``folder``, else why not (a probe file: os.access says yes to root
+    on a read-only folder)."""
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".slamlab-write-probe-", dir=folder)
+    except OSError as exc:
+        return exc.strerror or str(exc)
+    os.close(fd)
+    os.unlink(probe)
+    return None
+
+
+def check_output_location(path: Path, in_place: bool = True) -> None:
+    """Refuse an output path that can never be written (before any work): ``.``, ``..``, a root, the
+    current folder or one above it; a path below a regular file; a folder it would be created in that is not
+    writable; and (``in_place``: the command writes into an existing folder itself, not beside it) an
+    existing folder that is not writable."""
+    path = Path(path)
+    here = Path.cwd().resolve()
+    resolved = path.resolve()
+    if path.name in ("", ".", "..") or resolved == here or resolved in here.parents:
+        raise RunFolderError(f"{path}: is the current folder or above it; --out needs a new folder's name "
+                             "(e.g. results/my_run)")
+    anchor = _nearest_existing(path.absolute().parent)
+    if not anchor.is_dir():
+        raise RunFolderError(f"{path}: cannot be created: {anchor} is a file, not a folder")
+    why = _writable(anchor)
+    if why is not None:
+        raise RunFolderError(f"{path}: cannot be created: {anchor} is not writable ({why})")
+    if in_place and path.is_dir():
+        why = _writable(path)
+        if why is not None:
+            raise RunFolderError(f"{path}: is not writable ({why})")
 
 
 def check_output_file(path: Path, force: bool) -> None:
@@ -132,6 +181,7 @@ def check_output_file(path: Path, force: bool) -> None:
     if path.is_dir():
         raise RunFolderError(f"{path}: is a folder; --out needs a file name")
     refuse_dataset_folder(path.parent)
+    check_output_location(path, in_place=False)  # after: its probe file must not land in a dataset
     if path.exists() and not force:
         raise RunFolderError(f"{path}: file exists; choose another --out or pass --force "
                              "(which moves the old file aside, it never deletes it)")
@@ -148,14 +198,17 @@ def prepare_output_file(path: Path, force: bool) -> Path:
     return path
 
 
-def check_output_folder(path: Path, force: bool) -> None:
-    """Refuse an output folder that cannot be written as asked: a file, a dataset folder (or inside one, or
-    holding or among datasets), or a non-empty folder without ``force``. Call before doing the work."""
+def check_output_folder(path: Path, force: bool, in_place: bool = True) -> None:
+    """Refuse an output folder that cannot be written as asked: one that can never be written
+    (:func:`check_output_location`; ``in_place`` False: the command writes beside it and renames), a file,
+    a dataset folder (or inside one, or holding or among datasets), or a non-empty folder without ``force``.
+    Call before doing the work."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise RunFolderError(f"{path}: exists and is not a folder")
     refuse_dataset_folder(path)
     refuse_dataset_collection(path)
+    check_output_location(path, in_place)  # after: its probe file must not land in a dataset
     if path.is_dir() and any(path.iterdir()) and not force:
         raise RunFolderError(f"{path}: folder exists and is not empty; choose another --out or pass --force "
                              "(which moves the old folder aside, it never deletes it)")

@@ -4,13 +4,25 @@
 result files, reports and, last, metrics.json. Families implement the first four; the base owns the
 run-folder outputs so every family's run folder has the same layout.
 
+One estimator failing does not fail the run: a family's ``estimate`` runs each estimator through
+:meth:`Pipeline.guarded`, which records an estimator that raises on its input (a numerically singular
+problem: gtsam's indeterminant-system error, a Cholesky of a matrix that is not positive definite; an
+overflow) or whose result diverged (:func:`divergence`: non-finite poses, a non-finite or negative
+error) as failed and goes on with the others. ``run`` writes each failure into metrics.json
+(``estimators.<name>``: ``kind``, ``status: failed``, ``error``; ``failed_estimators``) and the report's
+notes; ``slamlab run`` then exits with code 3. When every estimator failed there is no result to evaluate:
+the run fails with :class:`~app.core.errors.EstimatorFailed`.
+
 :meth:`Pipeline.check_inputs` runs before the run folder exists (the runner calls it right after the
 config validated), so a missing data file is reported without creating any folder.
 """
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -18,13 +30,55 @@ import numpy as np
 from evo import EvoException
 from evo.tools.file_interface import save_res_file
 
-from app.core.errors import DataError
+from app.core.errors import DataError, EstimatorFailed, one_line
 from app.core.estimator import EstimatorResult
 from app.core.trajectory_metrics import EVO_APE_ARGS, as_se3, evo_ape_command, evo_ape_result
 from app.core.report import render_run_report
-from app.core.run_folder import RunFolder
+from app.core.run_folder import RunFolder, safe_component
 
 EVO_RESULTS_DIR = "evo"
+# What an estimator raises on a problem it cannot solve: gtsam's IndeterminantLinearSystemException and
+# other solver errors are RuntimeErrors, numpy's LinAlgError (Cholesky of a matrix that is not positive
+# definite) a ValueError, overflow an ArithmeticError, a pose-graph solve that diverged EstimatorFailed.
+# Anything else (a TypeError: a bug; another SlamlabError: bad input data; KeyboardInterrupt) fails the run.
+ESTIMATOR_FAILURES: tuple[type[BaseException], ...] = (RuntimeError, ValueError, ArithmeticError, EstimatorFailed)
+# keys of EstimatorResult.extra holding the estimator's own objective at its result: non-finite or negative
+# means it diverged (a negative robust cost came from a negative kernel threshold)
+OBJECTIVE_KEYS: tuple[str, ...] = ("final_error", "graph_error_at_result")
+FAILED_STATUS = "failed"
+# a failure's reason in metrics.json, the report and the console is cut to this (gtsam's messages run to
+# ~600 characters of generic advice); log.txt has it whole
+FAILURE_MAX_CHARS = 240
+
+
+@dataclass(frozen=True)
+class EstimatorFailure:
+    """An estimator that failed: its name and kind, and why (``Type: message`` on one line)."""
+
+    name: str
+    kind: str
+    error: str
+
+
+def shorten(text: str, max_chars: int = FAILURE_MAX_CHARS) -> str:
+    return text if len(text) <= max_chars else text[: max_chars - 4].rstrip() + " ..."
+
+
+def divergence(result: EstimatorResult, finite_poses: bool = True) -> str | None:
+    """Why ``result`` diverged, or None: non-finite poses (``finite_poses``: a family whose estimators mark
+    lost frames with NaN poses passes False), a non-finite or negative objective (:data:`OBJECTIVE_KEYS`)."""
+    poses = np.asarray(result.poses, dtype=float)
+    if finite_poses and poses.size and not np.all(np.isfinite(poses)):
+        bad = int(np.sum(~np.all(np.isfinite(poses.reshape(len(poses), -1)), axis=1)))
+        return f"diverged: {bad} of {len(poses)} poses are not finite"
+    for key in OBJECTIVE_KEYS:
+        value = result.extra.get(key)
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                return f"diverged: {key} is {value}"
+            if value < 0:
+                return f"diverged: {key} is negative ({value:.6g}; a negative robust cost)"
+    return None
 
 
 class Pipeline(ABC):
@@ -34,6 +88,7 @@ class Pipeline(ABC):
         self.run_folder = run
         self.log = run.log
         self._evo_pairs: list[tuple[str, Path, Path]] = []  # (result name, ground truth TUM, estimate TUM)
+        self.failures: list[EstimatorFailure] = []  # estimators that failed (see guarded)
 
     @classmethod
     def check_inputs(cls, cfg: Any, data_root: Path) -> None:
@@ -45,8 +100,13 @@ class Pipeline(ABC):
         t0 = time.perf_counter()
         data = self.load()
         results = self.estimate(data)
+        if not results and self.failures:
+            first = self.failures[0]
+            raise EstimatorFailed(f"every estimator failed ({', '.join(f.name for f in self.failures)}); "
+                                  f"{first.name}: {first.error} (all reasons in log.txt)")
         metrics = self.evaluate(data, results)
         self.plot(data, results, metrics)
+        self.record_failures(metrics)
         self.write_trajectories(data, results)
         metrics["evo_ape"] = self.write_evo_results()
         metrics["wall_time_s"] = time.perf_counter() - t0
@@ -56,6 +116,43 @@ class Pipeline(ABC):
         self.log.info("run finished in %.2f s", metrics["wall_time_s"])
         self.run_folder.write_metrics(metrics)
         return metrics
+
+    def guarded(self, name: str, kind: str, run: Callable[[], EstimatorResult],
+                finite_poses: bool = True) -> EstimatorResult | None:
+        """``run()`` (build one estimator and :func:`~app.core.estimator.run_estimator` it) with its failure
+        recorded instead of failing the run: an exception of :data:`ESTIMATOR_FAILURES`, or a result that
+        :func:`divergence` rejects, is logged as an error, kept in :attr:`failures` and gives None (the
+        family goes on with its other estimators). ``name`` / ``kind``: the estimator's, for the record."""
+        try:
+            result = run()
+        except ESTIMATOR_FAILURES as exc:
+            return self._failed(name, kind, one_line(exc))
+        why = divergence(result, finite_poses)
+        return result if why is None else self._failed(name, kind, why)
+
+    def _failed(self, name: str, kind: str, error: str) -> None:
+        failure = EstimatorFailure(name, kind, shorten(error))
+        self.log.error("estimator %s (%s) failed: %s", name, kind, failure.error)
+        if failure.error != error:
+            self.log.info("estimator %s: the whole reason: %s", name, error)
+        self.failures.append(failure)
+        return None
+
+    def record_failures(self, metrics: dict[str, Any]) -> None:
+        """Each failed estimator into ``metrics``: ``estimators.<name>`` (kind, status, error), the
+        ``failed_estimators`` list and a note for the report."""
+        if not self.failures:
+            return
+        estimators = metrics.setdefault("estimators", {})
+        notes = metrics.setdefault("notes", [])
+        for f in self.failures:
+            # an entry of that name (a family's aggregate over runs the estimator did not fail) keeps its
+            # figures and is marked
+            estimators[f.name] = {**estimators.get(f.name, {}), "kind": f.kind, "status": FAILED_STATUS,
+                                  "error": f.error}
+            notes.append(f"{f.name} ({f.kind}) FAILED: {f.error}. It has no results; the other estimators' "
+                         "results are kept (the run's exit code is 3).")
+        metrics["failed_estimators"] = [f.name for f in self.failures]
 
     @abstractmethod
     def load(self) -> Any:
@@ -124,7 +221,7 @@ class Pipeline(ABC):
                                  " ".join(str(exc).split()))
                 continue
             folder.mkdir(exist_ok=True)
-            path = folder / f"{name}.zip"
+            path = folder / f"{safe_component(name)}.zip"
             save_res_file(path, result)
             listed[name] = {"estimate": est_rel, "reference": ref_rel, "result": str(path.relative_to(base)),
                             "rmse_m": float(result.stats["rmse"])}

@@ -39,6 +39,14 @@ STAGING_INFIX = ".incomplete-"     # <out>.incomplete-<time>-<pid>: where a run 
 FAILED_INFIX = ".failed-"          # <out>.failed-<time>[-k]: a failed run's folder, kept for inspection
 
 
+def safe_component(name: str) -> str:
+    """``name`` made one safe path component: path separators and control characters become ``-``, and
+    ``.`` / ``..`` / empty become ``_`` (configs reject such names; this keeps any other caller inside its
+    folder)."""
+    text = "".join("-" if c in "/\\" or ord(c) < 32 or ord(c) == 127 else c for c in str(name))
+    return "_" if text.strip() in ("", ".", "..") else text
+
+
 def _timestamp() -> str:
     return _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
 
@@ -59,7 +67,7 @@ def prepare_output_dir(out: Path | None, name: str, force: bool = False,
     """
     if out is None:
         results_dir.mkdir(parents=True, exist_ok=True)
-        base = results_dir / f"{_timestamp()}_{name}"
+        base = results_dir / f"{_timestamp()}_{safe_component(name)}"
         path, k = base, 1
         while path.exists():
             k += 1
@@ -117,10 +125,10 @@ def plan_run_folder(out: Path | None, name: str, force: bool = False, started: s
     """
     if out is None:
         results_dir.mkdir(parents=True, exist_ok=True)
-        final, latest_in = _free(results_dir / f"{_timestamp()}_{name}"), results_dir
+        final, latest_in = _free(results_dir / f"{_timestamp()}_{safe_component(name)}"), results_dir
     else:
         final, latest_in = Path(out), None
-        check_output_folder(final, force)
+        check_output_folder(final, force, in_place=False)  # written beside it, renamed into place
         final.absolute().parent.mkdir(parents=True, exist_ok=True)
     staging = _free(final.with_name(f"{final.name}{STAGING_INFIX}{_timestamp()}-{os.getpid()}"))
     staging.mkdir()
@@ -162,6 +170,32 @@ def keep_failed(placement: RunPlacement, error: str) -> Path:
     return kept
 
 
+def metrics_problem(path: Path) -> str | None:
+    """Why ``path``'s metrics.json is no finished run's (missing, empty, not valid JSON, not a JSON object:
+    a disk that filled up, a copy that stopped), or None when it is one."""
+    metrics = Path(path) / METRICS_FILE
+    if not metrics.is_file():
+        return f"no {METRICS_FILE}"
+    try:
+        text = metrics.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        return f"{METRICS_FILE} cannot be read ({exc})"
+    if not text.strip():
+        return f"{METRICS_FILE} is empty"
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        return f"{METRICS_FILE} is not valid JSON ({exc.msg} at line {exc.lineno})"
+    if not isinstance(doc, dict):
+        return f"{METRICS_FILE} is not a JSON object"
+    return None
+
+
+def is_finished_run(path: Path) -> bool:
+    """A run folder that completed: no FAILED / INCOMPLETE marker and a valid metrics.json."""
+    return run_status(path) == "finished" and metrics_problem(path) is None
+
+
 def run_status(path: Path) -> str:
     """``"failed"`` (a FAILED marker), ``"incomplete"`` (an INCOMPLETE marker: killed, or still running),
     ``"finished"`` (metrics.json) or ``"none"`` (not a run folder)."""
@@ -193,6 +227,9 @@ def check_finished(path: Path) -> None:
                              f"{_first_line(path / INCOMPLETE_MARKER)}), not a result")
     if status == "none":
         raise RunFolderError(f"{path}: not a finished slamlab run folder (no {METRICS_FILE})")
+    problem = metrics_problem(path)
+    if problem is not None:
+        raise RunFolderError(f"{path}: not a finished run: {problem}")
 
 
 def unfinished_beside(out: Path) -> list[Path]:
@@ -303,7 +340,7 @@ class RunFolder:
         if isinstance(fig_or_path, (str, Path)):
             path = Path(fig_or_path)
         else:
-            path = self.plots_dir / f"{name}.png"
+            path = self.plots_dir / f"{safe_component(name)}.png"
             fig_or_path.savefig(path, dpi=PLOT_DPI, bbox_inches="tight")
         self.plots.append({"file": str(path.relative_to(self.path)), "caption": caption})
         return path
@@ -313,7 +350,7 @@ class RunFolder:
         self.plots.append({"file": rel_path, "caption": caption, "kind": "link"})
 
     def write_trajectory_tum(self, name: str, stamps_s: np.ndarray, T_w_b: np.ndarray) -> Path:
-        path = self.trajectories_dir / f"{name}.tum"
+        path = self.trajectories_dir / f"{safe_component(name)}.tum"
         write_tum(path, stamps_s, T_w_b)
         return path
 
@@ -328,13 +365,28 @@ class RunFolder:
     def write_metrics(self, metrics: dict[str, Any]) -> Path:
         """Write ``metrics.json``: the last file of a run (a folder with it is complete), so the
         ``INCOMPLETE`` marker goes as it is written."""
-        text = json.dumps(self.metrics_document(metrics), indent=2, allow_nan=False)
-        path = self.path / METRICS_FILE
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(text)
-        (self.path / INCOMPLETE_MARKER).unlink(missing_ok=True)
-        os.replace(tmp, path)
-        return path
+        return write_json(self.path / METRICS_FILE, self.metrics_document(metrics),
+                          before_replace=lambda: (self.path / INCOMPLETE_MARKER).unlink(missing_ok=True))
+
+
+def json_text(obj: Any, indent: int | None = 2) -> str:
+    """``obj`` as strict JSON: numpy values as Python ones, NaN and +-inf as null (:func:`to_jsonable`);
+    ``allow_nan=False`` makes a non-finite float that slipped through an error, never a bare ``Infinity``
+    or ``NaN`` that JSON readers reject."""
+    return json.dumps(to_jsonable(obj), indent=indent, allow_nan=False) + "\n"
+
+
+def write_json(path: Path, obj: Any, indent: int | None = 2,
+               before_replace: Any = None) -> Path:
+    """Write ``obj`` to ``path`` as :func:`json_text`, atomically (a temporary file renamed over it: a
+    reader never sees half a file); ``before_replace`` is called just before the rename."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json_text(obj, indent), encoding="utf-8")
+    if before_replace is not None:
+        before_replace()
+    os.replace(tmp, path)
+    return path
 
 
 def to_jsonable(obj: Any) -> Any:

@@ -13,6 +13,7 @@ from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from app.core.consistency import nees_band, planar_pose_nees
 from app.core.trajectory_metrics import ate, step_stats
 from app.core.pipeline import Pipeline, require_paths
+from app.core.run_folder import safe_component
 from app.core.progress import progress
 from app.planar.plots import video_frame_indices
 
@@ -71,14 +72,22 @@ class PlanarPipeline(Pipeline):
                 if k == 0 and ecfg.name == video_est:
                     out = self.cfg.output
                     snaps = video_frame_indices(seq.num_steps + 1, out.video_stride, out.video_max_frames)
-                est = make_planar_estimator(ecfg, self.cfg, snaps)
                 label = ecfg.name if len(data.sequences) == 1 else f"{ecfg.name} (seed {data.seeds[k]})"
-                with progress(seq.num_steps, label) as advance:
-                    r = run_estimator(est, seq, on_step=advance)
+                name = ecfg.name if k == 0 else f"{ecfg.name}_seed{data.seeds[k]}"
+
+                def run(ecfg=ecfg, snaps=snaps, label=label, seq=seq) -> EstimatorResult:
+                    est = make_planar_estimator(ecfg, self.cfg, snaps)
+                    with progress(seq.num_steps, label) as advance:
+                        return run_estimator(est, seq, on_step=advance)
+
+                # an estimator that fails on this input (singular marginals, overflow) is recorded as
+                # failed; the others go on
+                r = self.guarded(name, ecfg.kind, run)
+                if r is None:
+                    continue
                 r.extra["estimator"] = ecfg.name
                 r.extra["run_index"] = k
-                if k > 0:
-                    r.name = f"{ecfg.name}_seed{data.seeds[k]}"
+                r.name = name
                 self.log.info("%s: %.3f s", r.name, r.runtime_s)
                 results.append(r)
         return results
@@ -124,6 +133,12 @@ class PlanarPipeline(Pipeline):
                         "landmark_rms_diff_to_reference_m", "pose_rms_diff_to_reference_m"):
                 vals = [m[key] for m in per_run if m.get(key) is not None]
                 entry[key] = float(np.mean(vals)) if vals else None
+            flagged = [m for m in per_run if m.get("ate_flag")]
+            if flagged:
+                entry["ate_flag"], entry["ate_flag_reason"] = flagged[0]["ate_flag"], flagged[0]["ate_flag_reason"]
+                entry["ate_flagged_runs"] = len(flagged)
+                self.log.warning("%s: ATE null in %d of %d runs (%s: %s)", name, len(flagged), runs,
+                                 flagged[0]["ate_flag"], flagged[0]["ate_flag_reason"])
             if runs > 1:
                 entry["ate_rmse_m_std"] = _std([m.get("ate_rmse_m") for m in per_run])
                 entry["per_run"] = per_run
@@ -185,17 +200,19 @@ class PlanarPipeline(Pipeline):
             self.run_folder.add_plot(err, "errors", "Position and heading error vs step (first run)")
         runs = len(data.sequences)
         for name, curve in self._nees_curves.items():
-            p = planar_plots.plot_nees(curve, POSE_DOF, runs, plots / f"nees_{name}.png")
+            p = planar_plots.plot_nees(curve, POSE_DOF, runs, plots / f"nees_{safe_component(name)}.png")
             self.run_folder.add_plot(p, f"nees_{name}", f"{name}: pose NEES averaged over {runs} run(s) "
                                      "with the chi-square 95 % band")
         out = self.cfg.output
-        if out.video:
-            ekf = next(r for r in run0 if r.name == self._video_estimator_name())
-            mp4 = plots / f"video_{ekf.name}.mp4"
+        ekf = next((r for r in run0 if r.name == self._video_estimator_name()), None)
+        if out.video and ekf is None:
+            self.log.warning("no video: its estimator %s failed", self._video_estimator_name())
+        if out.video and ekf is not None:
+            mp4 = plots / f"video_{safe_component(ekf.name)}.mp4"
             frames = video_frame_indices(len(ekf.poses), out.video_stride, out.video_max_frames)
             with progress(len(frames), f"video {ekf.name}") as advance:
                 planar_plots.render_planar_video(
-                    s0, t0, ekf, plots / f"frames_{ekf.name}", mp4, stride=out.video_stride,
+                    s0, t0, ekf, plots / f"frames_{safe_component(ekf.name)}", mp4, stride=out.video_stride,
                     max_frames=out.video_max_frames, fps=out.fps,
                     per_step_landmarks=ekf.landmark_history, on_frame=advance)
             self.run_folder.add_artifact_note(str(mp4.relative_to(self.run_folder.path)),
@@ -227,7 +244,9 @@ class PlanarPipeline(Pipeline):
 def _reference_name(cfg: PlanarExperimentConfig, by_est: dict[str, list[EstimatorResult]],
                     objective: dict[int, float]) -> str | None:
     """The smoother whose first-run estimate has the lowest smoothing objective."""
-    smoothers = [e.name for e in cfg.estimators if e.kind != "ekf"]
+    # the first run's result of each smoother that did not fail
+    smoothers = [e.name for e in cfg.estimators if e.kind != "ekf" and e.name in by_est
+                 and by_est[e.name][0].extra["run_index"] == 0]
     if not smoothers:
         return None
     return min(smoothers, key=lambda n: objective[id(by_est[n][0])])
@@ -266,8 +285,12 @@ def _run_metrics(r: EstimatorResult, stamps_s: np.ndarray, truth: PlanarGroundTr
     agreement with the reference smoother."""
     m: dict[str, Any] = {"seed_run": r.extra["run_index"], "runtime_s": r.runtime_s}
     if truth.poses is not None:
-        m["ate_rmse_m"] = ate(r.stamps_s, r.poses, stamps_s, truth.poses, align="none")["rmse_m"]
-        m["ate_rmse_aligned_m"] = ate(r.stamps_s, r.poses, stamps_s, truth.poses, align="se3")["rmse_m"]
+        unaligned = ate(r.stamps_s, r.poses, stamps_s, truth.poses, align="none")
+        aligned = ate(r.stamps_s, r.poses, stamps_s, truth.poses, align="se3")
+        m["ate_rmse_m"], m["ate_rmse_aligned_m"] = unaligned["rmse_m"], aligned["rmse_m"]
+        flagged = unaligned if unaligned["flag"] else aligned
+        if flagged["flag"]:  # the trajectory could not be scored: ATE null, and why
+            m["ate_flag"], m["ate_flag_reason"] = flagged["flag"], flagged["flag_reason"]
         if r.pose_covs is not None and np.all(np.isfinite(r.pose_covs[1:])):
             curve = planar_pose_nees(r.poses[1:], truth.poses[1:], r.pose_covs[1:])
             m["nees_mean"] = float(np.mean(curve))

@@ -93,7 +93,7 @@ def child_main(task: dict[str, Any]) -> None:
         paths["config"].write_text(task["config_yaml"])
         data_root = resolve_data_root(Path(task["data_root"]) if task.get("data_root") else None)
         print(f"data root {data_root}", flush=True)
-        run_experiment(paths["config"], [], data_root, out=paths["dir"], force=False)
+        result = run_experiment(paths["config"], [], data_root, out=paths["dir"], force=False)
     except BaseException as exc:  # noqa: BLE001 - every failure becomes the run's outcome, then we exit
         traceback.print_exc()
         _write_outcome(outcome_file, {"status": "failed", "error": one_line(exc),
@@ -101,7 +101,8 @@ def child_main(task: dict[str, Any]) -> None:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(0)
-    _write_outcome(outcome_file, {"status": "ok", "error": "", "runtime_s": time.perf_counter() - t0})
+    failed = f"estimators failed: {', '.join(result.failed)}" if result.failed else ""  # complete run, exit 3
+    _write_outcome(outcome_file, {"status": "ok", "error": failed, "runtime_s": time.perf_counter() - t0})
     print(f"== run {task['id']} finished in {time.perf_counter() - t0:.2f} s", flush=True)
     sys.stdout.flush()
     sys.stderr.flush()

@@ -11,9 +11,12 @@ Output folder::
                                    into the run's log before it is removed
     <out>/logs/<id>.log            per-run log: every attempt's output and traceback
 
-A run is finished iff ``runs/<id>/metrics.json`` exists; re-running the same command skips those
-and retries everything else. The index is rewritten atomically after every run, so Ctrl-C (or a
-crash of the driver) leaves it consistent with the folders.
+A run is finished iff ``runs/<id>/metrics.json`` exists and is a valid JSON object
+(:func:`app.core.run_folder.is_finished_run`); re-running the same command skips those and retries
+everything else. A ``runs/<id>/`` whose metrics.json is missing, empty or not valid JSON (a full disk, a
+copy that stopped) is moved aside to ``runs/<id>.stale-<time>`` and its run is done again. The index is
+rewritten atomically after every run, so Ctrl-C (or a crash of the driver) leaves it consistent with the
+folders.
 """
 from __future__ import annotations
 
@@ -32,7 +35,9 @@ from pathlib import Path
 from typing import Any
 
 from app.core.errors import SlamlabError
-from app.core.run_folder import unfinished_beside
+from app.core.output_guard import (check_output_location, move_aside, refuse_dataset_collection,
+                                   refuse_dataset_folder)
+from app.core.run_folder import is_finished_run, json_text, metrics_problem, unfinished_beside
 from app.core.progress import progress
 from app.sweep.executor import Executor, make_executor, supervise
 from app.sweep.spec import RunSpec, Sweep, expand
@@ -41,6 +46,7 @@ INDEX_COLUMNS = ("id", "dataset", "estimators", "params", "seed", "status", "err
                  "attempts", "path", "overrides")
 STATUSES = ("ok", "failed", "timeout", "pending")
 LOCK_FILE = ".sweep.lock"
+STALE_LABEL = "stale"  # runs/<id>.stale-<time>: a run folder whose metrics.json is missing or broken
 
 
 class SweepInterrupted(SlamlabError):
@@ -64,8 +70,10 @@ def execute_run(task: dict[str, Any], cancel: threading.Event | None = None) -> 
     """Run one cell (on a local slot or a Dask worker): temporary folder, then rename when complete."""
     runs_dir = Path(task["runs_dir"])
     final = runs_dir / task["id"]
-    if (final / "metrics.json").is_file():  # finished meanwhile (e.g. by an earlier, interrupted sweep)
+    if is_finished_run(final):  # finished meanwhile (e.g. by an earlier, interrupted sweep)
         return {"status": "ok", "error": "", "runtime_s": 0.0, "path": str(final)}
+    if final.exists():  # a broken folder (no valid metrics.json) would make the rename fail
+        move_aside(final, STALE_LABEL)
     outcome = supervise(task, cancel)
     tmp = {k: Path(v) for k, v in outcome.pop("tmp").items()}
     log_file = Path(task["log_file"])
@@ -76,7 +84,7 @@ def execute_run(task: dict[str, Any], cancel: threading.Event | None = None) -> 
             try:
                 os.rename(tmp["dir"], final)
             except OSError:
-                if not (final / "metrics.json").is_file():
+                if not is_finished_run(final):
                     raise
                 # another attempt got there first; keep the first complete folder
             outcome["path"] = str(final)
@@ -109,7 +117,7 @@ def _atomic_write(path: Path, text: str) -> None:
 
 
 def write_index(out: Path, rows: list[dict[str, Any]], meta: dict[str, Any]) -> None:
-    _atomic_write(out / "index.json", json.dumps({**meta, "runs": rows}, indent=2))
+    _atomic_write(out / "index.json", json_text({**meta, "runs": rows}))  # non-finite runtimes as null
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=INDEX_COLUMNS, extrasaction="ignore")
     w.writeheader()
@@ -182,10 +190,17 @@ def run_sweep(sweep_path: Path, out: Path, executor: str = "local", workers: int
     given: shipped with every task (it must then be the same path on every worker).
     Raises :class:`SweepInterrupted` on Ctrl-C after leaving a consistent index.
     """
+    # every option and the output folder are checked before anything is written
+    if workers < 1:
+        raise SlamlabError(f"--workers must be >= 1, got {workers}")
     sweep = expand(sweep_path, overrides)  # a bad key fails here, before anything runs
-    out = Path(out).resolve()
-    if out.exists() and not out.is_dir():
-        raise SlamlabError(f"{out}: exists and is not a folder")
+    given = Path(out)
+    if given.exists() and not given.is_dir():
+        raise SlamlabError(f"{given}: exists and is not a folder")
+    refuse_dataset_folder(given)
+    refuse_dataset_collection(given)
+    check_output_location(given)  # after: its probe file must not land in a dataset
+    out = given.resolve()
     if out.is_dir() and any(out.iterdir()) and not (out / "index.json").is_file():
         raise SlamlabError(f"{out}: not empty and not a sweep folder; choose another --out")
     runs_dir, logs_dir = out / "runs", out / "logs"
@@ -197,9 +212,13 @@ def run_sweep(sweep_path: Path, out: Path, executor: str = "local", workers: int
         rows = {run.id: _row(run, previous.get(run.id)) for run in sweep.runs}
         for run in sweep.runs:
             folder = runs_dir / run.id
-            if (folder / "metrics.json").is_file():
+            if is_finished_run(folder):
                 _check_unchanged(run, folder)
                 rows[run.id].update(status="ok", path=f"runs/{run.id}")
+            elif folder.exists():  # finished once, but its metrics.json is missing or broken: run it again
+                problem = metrics_problem(folder) or "not a finished run"
+                aside = move_aside(folder, STALE_LABEL)
+                log(f"run {run.id}: {problem}; moved aside to {aside.name}, it runs again")
         meta = {"sweep": sweep.name, "sweep_file": str(Path(sweep_path).resolve()), "executor": executor,
                 "grid_keys": list(sweep.spec.matrix.grid), "timeout_s": sweep.spec.timeout_s,
                 "retries": sweep.spec.retries}
@@ -247,8 +266,8 @@ def _execute(ex: Executor, todo: list[RunSpec], rows: dict[str, dict[str, Any]],
             return True
         row["attempts"] += 1
         row["runtime_s"] = outcome.get("runtime_s")
-        if status == "ok":
-            row.update(status="ok", error="", path=f"runs/{rid}")
+        if status == "ok":  # error: estimators that failed in a run that completed (its exit code 3)
+            row.update(status="ok", error=outcome.get("error", ""), path=f"runs/{rid}")
             return True
         row["attempt_errors"].append(f"attempt {row['attempts']}: {status}: {outcome['error']}")
         row.update(status=status, error=outcome["error"], path="")

@@ -26,6 +26,7 @@ import copy
 import hashlib
 import itertools
 import json
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +40,9 @@ from app.core.config import StrictModel
 from app.core.errors import ConfigError
 
 SLUG_MAX_CHARS = 64      # keeps run folder names readable in a terminal
+# The most cells a sweep may have: each is a run folder and a process, and the cells are expanded (and
+# validated) up front; a matrix beyond this is a typo (seeds: {count: 1e9}), not a plan.
+MAX_SWEEP_RUNS = 10_000
 HASH_CHARS = 8           # 32 bits of sha1: collisions among a sweep's cells are checked, not assumed away
 
 
@@ -211,6 +215,13 @@ def expand(path: Path, extra_overrides: list[str] | None = None) -> Sweep:
     datasets: list[DatasetEntry | None] = list(m.datasets) or [None]
     estimators: list[EstimatorEntry | None] = list(m.estimators) or [None]
     grid_keys = list(m.grid)
+    n_seeds = 1 if m.seeds is None else m.seeds.count if isinstance(m.seeds, SeedRange) else len(m.seeds) or 1
+    sizes = {"datasets": len(datasets), "estimators": len(estimators),
+             **{f"grid {k}": len(m.grid[k]) for k in grid_keys}, "seeds": n_seeds}
+    total = math.prod(sizes.values())  # before anything is expanded
+    if total > MAX_SWEEP_RUNS:
+        raise ConfigError(f"{path}: key 'matrix': {total} runs (" + " x ".join(f"{v} {k}" for k, v in sizes.items())
+                          + f"), more than the {MAX_SWEEP_RUNS} a sweep may have; split it into several sweeps")
     grid_cells = list(itertools.product(*(m.grid[k] for k in grid_keys))) if grid_keys else [()]
     seeds: list[int | None] = m.seed_list() or [None]  # type: ignore[assignment]
 

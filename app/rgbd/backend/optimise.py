@@ -23,6 +23,7 @@ from app.rgbd.backend.gtsam_solver import (GtsamLMConfig, Isam2Config, marginal_
                                    optimise_lm)
 from app.rgbd.backend.graph import PoseGraph
 from app.core.config import StrictModel
+from app.core.errors import EstimatorFailed, one_line
 
 Solver = Literal["gauss-newton", "gtsam-lm", "gtsam-isam2"]
 SOLVERS: tuple[str, ...] = ("gauss-newton", "gtsam-lm", "gtsam-isam2")
@@ -72,8 +73,46 @@ class PGOResult:
                 "runtime_s": self.runtime_s, "converged": self.converged}
 
 
+# what the solvers raise on a problem they cannot solve (gtsam: IndeterminantLinearSystemException and its
+# other errors are RuntimeErrors; numpy / SciPy: LinAlgError, a ValueError; overflow)
+SOLVER_FAILURES: tuple[type[BaseException], ...] = (RuntimeError, ValueError, ArithmeticError)
+
+
+def divergence(res: PGOResult) -> str | None:
+    """Why a solve's result is no result, or None: a non-finite or negative error (a robust cost is never
+    negative), non-finite poses."""
+    for what, value in (("initial error", res.initial_error), ("final error", res.final_error)):
+        if not np.isfinite(value):
+            return f"{what} is {value}"
+        if value < 0:
+            return f"{what} is negative ({value:.6g})"
+    bad = [k for k, T in res.poses.items() if not np.all(np.isfinite(T))]
+    if bad:
+        return f"{len(bad)} of {len(res.poses)} poses are not finite (first: {bad[0]})"
+    return None
+
+
 def optimise_pose_graph(graph: PoseGraph, cfg: PGOConfig | None = None) -> PGOResult:
+    """Optimise ``graph`` with ``cfg.solver``. Raises :class:`~app.core.errors.EstimatorFailed` (naming the
+    solver) when the solver raises on the problem (numerically singular, e.g. marginals of a graph with
+    variances ~1e-18) or its result diverged (:func:`divergence`)."""
     cfg = cfg or PGOConfig()
+    with np.errstate(over="ignore", invalid="ignore"):
+        start = graph.error() if graph.poses else 0.0
+    if not np.isfinite(start):  # overflow (values like 1e300): no solver can start from here
+        raise EstimatorFailed(f"pose-graph solver {cfg.solver} diverged: the error at the initial poses is "
+                              f"{start} (poses or information too large)")
+    try:
+        res = _optimise(graph, cfg)
+    except SOLVER_FAILURES as exc:
+        raise EstimatorFailed(f"pose-graph solver {cfg.solver} failed: {one_line(exc)}") from exc
+    why = divergence(res)
+    if why is not None:
+        raise EstimatorFailed(f"pose-graph solver {cfg.solver} diverged: {why}")
+    return res
+
+
+def _optimise(graph: PoseGraph, cfg: PGOConfig) -> PGOResult:
     rk = dict(robust_kernel=cfg.robust_kernel, robust_threshold=cfg.robust_threshold,
               robust_on=cfg.robust_on)
     if cfg.solver == "gauss-newton":
