@@ -804,3 +804,33 @@ def test_sigint_says_interrupted_on_stderr_and_in_the_log_and_leaves_no_result(t
     assert not (kept / "metrics.json").exists()
     with pytest.raises(RunFolderError, match="a failed run"):
         check_finished(kept)
+
+
+def test_every_reachable_config_model_inherits_the_strict_number_rules():
+    """The class fix lives in StrictModel: a config section built on BaseModel would accept inf, NaN and
+    booleans again."""
+    import sys
+
+    from app.core.config import StrictModel
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from test_config import _reachable_config_models
+
+    models = _reachable_config_models()
+    assert len(models) > 30
+    assert [m.__qualname__ for m in models if not issubclass(m, StrictModel)] == []
+    assert all(m.model_config.get("allow_inf_nan") is False for m in models)
+
+
+@pytest.mark.parametrize("command", ["run", "pgo"])
+def test_default_results_folder_that_cannot_be_created_is_one_line(tmp_path, monkeypatch, capsys, command):
+    """Without --out the run goes to ./results/: in a folder that cannot be written that was a
+    PermissionError traceback."""
+    from app.cli import main
+
+    monkeypatch.chdir(_unwritable_folder(tmp_path))
+    argv = {"run": ["run", str(CONFIG_DIR / "planar_sim.yaml"), "--set", "dataset.num_steps=3"],
+            "pgo": ["pgo", "gtsam:pose3example.txt"]}[command]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "not writable" in err and len(err.strip().splitlines()) == 1

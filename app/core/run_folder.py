@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from app.core.errors import RunFolderError
-from app.core.output_guard import check_output_folder, move_aside
+from app.core.output_guard import check_output_folder, check_output_location, move_aside
 from factors.se3 import rotation_to_quaternion
 
 DEFAULT_RESULTS_DIR = Path("results")
@@ -66,6 +66,7 @@ def prepare_output_dir(out: Path | None, name: str, force: bool = False,
       aside to ``<out>.replaced-<timestamp>`` (results are never deleted).
     """
     if out is None:
+        check_output_location(results_dir / safe_component(name), in_place=False)
         results_dir.mkdir(parents=True, exist_ok=True)
         base = results_dir / f"{_timestamp()}_{safe_component(name)}"
         path, k = base, 1
@@ -124,6 +125,7 @@ def plan_run_folder(out: Path | None, name: str, force: bool = False, started: s
       non-empty folder only with ``force``, and it is moved aside only when the new run is complete).
     """
     if out is None:
+        check_output_location(results_dir / safe_component(name), in_place=False)
         results_dir.mkdir(parents=True, exist_ok=True)
         final, latest_in = _free(results_dir / f"{_timestamp()}_{safe_component(name)}"), results_dir
     else:
