@@ -256,3 +256,12 @@ def read_yaml(path: Path) -> dict[str, Any]:
 
 def config_to_yaml(cfg: BaseModel) -> str:
     return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+def check_estimator_names(names: list[str]) -> None:
+    """An experiment runs at least one estimator, and each name is unique (names key results and files)."""
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        raise ValueError(f"estimator names must be unique, repeated: {sorted(dup)}")
+    if not names:
+        raise ValueError("at least one estimator is required")

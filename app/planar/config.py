@@ -5,7 +5,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
-from app.core.config import PathName, StrictModel
+from app.core.config import PathName, StrictModel, check_estimator_names
 
 PositiveFloat = Annotated[float, Field(gt=0.0)]
 
@@ -179,12 +179,7 @@ class PlanarExperimentConfig(StrictModel):
 
     @model_validator(mode="after")
     def _unique_names(self) -> "PlanarExperimentConfig":
-        names = [e.name for e in self.estimators]
-        dup = {n for n in names if names.count(n) > 1}
-        if dup:
-            raise ValueError(f"estimator names must be unique, repeated: {sorted(dup)}")
-        if not names:
-            raise ValueError("at least one estimator is required")
+        check_estimator_names([e.name for e in self.estimators])
         return self
 
     @model_validator(mode="after")

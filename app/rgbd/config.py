@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
-from app.core.config import StrictModel
+from app.core.config import StrictModel, check_estimator_names
 from app.rgbd.tum import TumDatasetConfig
 from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig
 from app.rgbd.open3d_peer import Open3DOdometryConfig
@@ -107,12 +107,7 @@ class RgbdExperimentConfig(StrictModel):
 
     @model_validator(mode="after")
     def _unique_names(self) -> RgbdExperimentConfig:
-        names = [e.name for e in self.estimators]
-        dup = {n for n in names if names.count(n) > 1}
-        if dup:
-            raise ValueError(f"estimator names must be unique, repeated: {sorted(dup)}")
-        if not names:
-            raise ValueError("at least one estimator is required")
+        check_estimator_names([e.name for e in self.estimators])
         return self
 
     def keyframes_for(self, est: DirectVOEstimatorConfig | Open3DOdometryConfig | PoseGraphEstimatorConfig
