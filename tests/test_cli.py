@@ -210,3 +210,13 @@ def test_version_and_usage_errors_do_not_import_the_numerical_stack():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.splitlines()[-1] == "[]"
+
+
+@pytest.mark.parametrize("camera", ["0,0,0,0", "-525,525,319.5,239.5", "525,525,nan,239.5", "525,1_0,3,4"])
+def test_impossible_intrinsics_are_a_one_line_error(camera, tmp_path, capsys):
+    """`--camera` with impossible intrinsics (zero/negative focal length, NaN, a token float() accepts but a
+    number should not be) is exit 2 with one line, before any image is read."""
+    code = main(["align", "--ref-rgb", "r.png", "--ref-depth", "rd.png", "--target-rgb", "t.png",
+                 "--target-depth", "td.png", "--camera", camera, "--out", str(tmp_path / "xi.json")])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err and "Traceback" not in err and "camera" in err

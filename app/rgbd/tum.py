@@ -27,6 +27,7 @@ from pydantic import Field, model_validator
 from scipy.spatial.transform import Rotation, Slerp
 
 from app.core.config import StrictModel
+from app.core.parsing import strict_float
 from app.core.errors import ConfigError, DataError
 from app.core.run_folder import poses_to_tum, write_tum
 
@@ -68,10 +69,13 @@ def camera_from_name(name: str) -> TumCamera:
     parts = name.split(",")
     if len(parts) == 4:
         try:
-            fx, fy, cx, cy = (float(p) for p in parts)
+            fx, fy, cx, cy = (strict_float(p.strip()) for p in parts)
         except ValueError:
             pass
         else:
+            if not (fx > 0 and fy > 0 and cx >= 0 and cy >= 0):
+                raise ConfigError(f"camera {name!r}: focal lengths must be > 0 and the principal point >= 0 "
+                                  "(pixels)")
             return TumCamera(fx, fy, cx, cy)
     raise ConfigError(f"camera {name!r}: expected fr1, fr2, fr3 or 'fx,fy,cx,cy'")
 
