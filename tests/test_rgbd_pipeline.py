@@ -145,8 +145,10 @@ def test_estimators_receive_no_ground_truth(tmp_path):
     # the test can fail: with initialise_from_ground_truth the NaN start pose reaches the estimator
     pipe.cfg = pipe.cfg.model_copy(update={"initialise_from_ground_truth": True,
                                            "estimators": pipe.cfg.estimators[:1]})
-    with pytest.raises(ValueError, match="T_init must be a finite"):
-        pipe.estimate(poisoned)
+    pipe.failures.clear()
+    assert pipe.estimate(poisoned) == []  # the estimator refuses the NaN start pose and is recorded as failed
+    [failure] = pipe.failures
+    assert "T_init must be a finite" in failure.error
 
 
 def test_invalid_poses_are_dropped_and_reported():

@@ -201,7 +201,11 @@ class RgbdPipeline(Pipeline):
         results = []
         for est in estimators:
             with progress(len(frames), est.name) as advance:
-                r = run_estimator(est, frames, on_step=advance)
+                # lost frames are NaN until _drop_invalid, so only the error / exception is checked here
+                r = self.guarded(est.name, est.kind, lambda: run_estimator(est, frames, on_step=advance),
+                                 finite_poses=False)
+            if r is None:
+                continue
             self.log.info("%s: %d frames in %.2f s (steps %.2f s, reading %.2f s, finish %.2f s)", r.name,
                           len(r.stamps_s), r.runtime_s, float(np.sum(r.step_s)), float(np.sum(r.read_s)),
                           r.finish_s)

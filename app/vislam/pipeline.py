@@ -103,7 +103,10 @@ class VislamPipeline(Pipeline):
         for name in self.cfg.estimators:
             est = make_estimator(name, self.cfg)
             with progress(seq.num_frames, name) as advance:
-                r = run_estimator(est, seq, on_step=advance)
+                # a singular or diverged estimator is recorded as failed; the others' results are kept
+                r = self.guarded(name, est.kind, lambda: run_estimator(est, seq, on_step=advance))
+            if r is None:
+                continue
             r.extra["noise"] = est.noise_used()
             self.log.info("%s: %.2f s", name, r.runtime_s)
             results.append(r)
