@@ -10,6 +10,9 @@ from typing import Any
 
 from pydantic import BaseModel, ValidationError
 
+from app.core.errors import ConfigError
+from app.experiment import validate_raw
+
 
 def leaves(cfg: BaseModel, prefix: str = "") -> Iterator[tuple[str, Any]]:
     """(dotted key, annotation) of every leaf of a resolved config; list items by index."""
@@ -86,3 +89,12 @@ def changed_configs(cfg: BaseModel, validate: Callable[[dict[str, Any]], BaseMod
                 found = new
                 break
         yield key, found
+
+
+def validate_experiment(raw: dict[str, Any]) -> BaseModel:
+    """An experiment config from a raw mapping; a ConfigError becomes the ValueError that
+    :func:`changed_configs` treats as "this candidate does not validate"."""
+    try:
+        return validate_raw(raw, "every-key test")
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None

@@ -22,11 +22,11 @@ import app.planar.pipeline as planar_pipeline
 from app.core.errors import ConfigError, DataError
 from app.core.estimator import EstimatorResult
 from app.core.run_folder import RunFolder
-from app.experiment import load_config, validate_raw
+from app.experiment import load_config
 from app.planar.config import EkfEstimatorConfig, GtsamBatchEstimatorConfig, GtsamIsam2EstimatorConfig
 from app.planar.data import resolve_data_path
 from app.planar.pipeline import PlanarPipeline
-from _every_key import changed_configs
+from _every_key import changed_configs, validate_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 PLANAR_CONFIGS = sorted(p.name for p in (REPO / "configs").glob("planar_*.yaml"))
@@ -129,13 +129,6 @@ def observe(tmp_path_factory, shared_data):
     run.close()
 
 
-def _validate(raw: dict[str, Any]):
-    try:
-        return validate_raw(raw, "every-key test")
-    except ConfigError as exc:  # the helper skips candidates that do not validate
-        raise ValueError(str(exc)) from None
-
-
 def _string_key_alternatives(cfg, data_root: Path, tmp: Path) -> dict[str, Any]:
     """Different valid values for the string keys the generic walk cannot vary (data file paths):
     truncated copies of the files (different measurements) and, for the ground-truth file, none."""
@@ -159,12 +152,12 @@ def _string_key_alternatives(cfg, data_root: Path, tmp: Path) -> dict[str, Any]:
 def _changes(cfg, data_root: Path, tmp: Path):
     """(key, changed config or None): the generic walk, with the data-file string keys filled in."""
     extra = _string_key_alternatives(cfg, data_root, tmp)
-    for key, new in changed_configs(cfg, _validate):
+    for key, new in changed_configs(cfg, validate_experiment):
         if new is None and key in extra:
             raw = cfg.model_dump(mode="json")
             section, field = key.split(".")
             raw[section][field] = extra[key]
-            new = _validate(raw)
+            new = validate_experiment(raw)
         yield key, new
 
 

@@ -24,13 +24,12 @@ import numpy as np
 import pytest
 
 import app.rgbd.pipeline as rgbd_pipeline
-from app.core.errors import ConfigError
-from app.experiment import load_config, validate_raw
+from app.experiment import load_config
 from app.rgbd.frontend.tracker import DirectVO
 from app.rgbd.measurements import RgbdGroundTruth
 from app.rgbd.open3d_peer import Open3DOdometry
 from app.rgbd.slam_estimator import PoseGraphSLAM
-from _every_key import changed_configs
+from _every_key import changed_configs, validate_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 SYNTHETIC_CONFIGS = ("rgbd_synthetic_short.yaml", "rgbd_synthetic_pose_graph_short.yaml",
@@ -95,13 +94,6 @@ def observe(cfg, make=None) -> str:
     return json.dumps([estimators, dataset], sort_keys=True)
 
 
-def _validate(raw: dict[str, Any]):
-    try:
-        return validate_raw(raw, "every-key test")
-    except ConfigError as exc:  # changed_configs skips candidates that do not validate
-        raise ValueError(str(exc)) from None
-
-
 def _hand_alternative(key: str, raw: dict[str, Any]) -> Any:
     """A different valid value for a key the generic walk cannot vary (None: none here)."""
     generic = _generic(key)
@@ -136,13 +128,13 @@ def _set(raw: dict[str, Any], key: str, value: Any) -> None:
 
 def _changes(cfg):
     """(key, changed config or None): the generic walk, with hand-picked values where it finds none."""
-    for key, new in changed_configs(cfg, _validate):
+    for key, new in changed_configs(cfg, validate_experiment):
         if new is None:
             raw = cfg.model_dump(mode="json")
             alt = _hand_alternative(key, raw)
             if alt is not None:
                 _set(raw, key, alt)
-                new = _validate(raw)
+                new = validate_experiment(raw)
         yield key, new
 
 

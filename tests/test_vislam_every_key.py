@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -22,9 +21,9 @@ import pytest
 
 import app.vislam.pipeline as vislam_pipeline
 from app.core.errors import ConfigError
-from app.experiment import load_config, validate_raw
+from app.experiment import load_config
 from app.vislam.config import VislamEkfConfig, VislamGtsamConfig, VislamNoiseConfig
-from _every_key import changed_configs
+from _every_key import changed_configs, validate_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 SIM_CONFIGS = ("vislam_sim_short.yaml", "vislam_sim_preint.yaml", "vislam_sim_noisy_velocity.yaml")
@@ -94,13 +93,6 @@ class _Observer:
         return json.dumps([estimators, self.cache[key]], sort_keys=True)
 
 
-def _validate(raw: dict[str, Any]):
-    try:
-        return validate_raw(raw, "every-key test")
-    except ConfigError as exc:  # changed_configs skips candidates that do not validate
-        raise ValueError(str(exc)) from None
-
-
 def _hand_alternative(key: str, raw: dict[str, Any]) -> Any:
     """A different valid value for a key the generic walk cannot vary (None: none here)."""
     if key == "estimators":
@@ -122,7 +114,7 @@ INSTEAD = {"dataset.extrinsic": "inverted", "dataset.min_depth_m": 10.0}
 def _changes(cfg):
     """(key, changed config or None): the generic walk, with hand-picked values where it finds none and the
     INSTEAD values."""
-    for key, new in changed_configs(cfg, _validate):
+    for key, new in changed_configs(cfg, validate_experiment):
         raw = cfg.model_dump(mode="json")
         alt = INSTEAD.get(key) if key in INSTEAD else (_hand_alternative(key, raw) if new is None else None)
         if alt is not None:
@@ -131,7 +123,7 @@ def _changes(cfg):
             for p in parts[:-1]:
                 node = node[p]
             node[parts[-1]] = alt
-            new = _validate(raw)
+            new = validate_experiment(raw)
         yield key, new
 
 
