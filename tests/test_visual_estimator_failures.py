@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import pytest
 
 from app.core.errors import EXIT_ESTIMATOR_FAILED
 

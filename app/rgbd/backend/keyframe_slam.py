@@ -182,7 +182,7 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
         return [PoseEdge(c.i, c.j, c.T_i_j, c.information, c.kind) for c in cs]
 
     def add_loop(c: lc.LoopConstraint) -> None:
-        nonlocal est, optimisations
+        nonlocal optimisations
         kc = KeyframeConstraint(c.i, c.j, c.T_i_j, c.information, "loop")
         constraints.append(kc)
         loops.append(c)
