@@ -117,9 +117,9 @@ GOOD_RGB = "0.0 rgb/0.000000.png\n"
 
 @pytest.mark.parametrize("rgb,gt,message", [
     ("# c\n0.0 rgb/0.000000.png\n0.1 rgb/a.png extra\n", None, r"rgb\.txt:3: expected 'timestamp filename'"),
-    ("abc rgb/0.000000.png\n", None, r"rgb\.txt:1: timestamp 'abc' is not a number"),
+    ("abc rgb/0.000000.png\n", None, r"rgb\.txt:1: timestamp: 'abc' is not a number"),
     (GOOD_RGB, "# gt\n0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 1\n", r"groundtruth\.txt:3: expected 8 fields"),
-    (GOOD_RGB, "0.0 0 0 0 0 0 0 0\n", r"groundtruth\.txt:1: zero quaternion"),
+    (GOOD_RGB, "0.0 0 0 0 0 0 0 0\n", r"groundtruth\.txt:1: quaternion norm 0 is not 1"),
 ])
 def test_malformed_lines_name_file_and_line(tmp_path, rgb, gt, message):
     root = _write_seq(tmp_path / "seq", [0.0, 0.1], [0.0, 0.1])

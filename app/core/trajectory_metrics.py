@@ -206,3 +206,18 @@ def evo_ape_result(reference_tum: Path, estimate_tum: Path, max_diff_s: float = 
     result.info["ref_name"], result.info["est_name"] = names or (str(reference_tum), str(estimate_tum))
     result.trajectories.clear()
     return result
+
+
+# Per-estimator flags: a result that ran but whose figures mean less than they seem. metrics.json holds them
+# as ``estimators.<name>.flags`` (list of flag names) and ``estimators.<name>.flag_reasons`` ({flag: reason});
+# the ATE flags above (``ate_flag``) are copied into the same list by the pipeline, and every flag is logged
+# as a WARNING and noted in the report (app.core.pipeline.Pipeline.record_flags).
+NO_MEASUREMENTS_USED = "no_measurements_used"  # an estimator meant to use measurements used none
+
+
+def add_flag(entry: dict[str, Any], flag: str, reason: str) -> None:
+    """Flag ``entry`` (one estimator's metrics) with ``flag`` and its reason (once per flag)."""
+    flags = entry.setdefault("flags", [])
+    if flag not in flags:
+        flags.append(flag)
+    entry.setdefault("flag_reasons", {})[flag] = reason

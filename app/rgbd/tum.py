@@ -27,7 +27,8 @@ from pydantic import Field, model_validator
 from scipy.spatial.transform import Rotation, Slerp
 
 from app.core.config import StrictModel
-from app.core.parsing import strict_float
+from app.core.ground_truth import check_quaternion_norms
+from app.core.parsing import parse_float, read_text, strict_float
 from app.core.errors import ConfigError, DataError
 from app.core.run_folder import poses_to_tum, write_tum
 
@@ -181,27 +182,22 @@ class TumDatasetConfig(StrictModel):
 
 
 def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
-    """(1-based line number, fields) of the non-comment, non-empty lines; commas count as spaces."""
-    if not path.is_file():
+    """(1-based line number, fields) of the non-comment, non-empty lines; commas count as spaces. The file
+    must be UTF-8 text (app.core.parsing.read_text: a non-UTF-8 byte is an error naming its line)."""
+    if not path.exists():
         raise DataError(path, "file not found")
     out = []
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for lineno, raw in enumerate(f, start=1):
-            s = raw.strip()
-            if not s or s.startswith("#"):
-                continue
-            out.append((lineno, s.replace(",", " ").split()))
+    for lineno, raw in enumerate(read_text(path, "text file").splitlines(), start=1):
+        s = raw.strip()
+        if not s or s.startswith("#"):
+            continue
+        out.append((lineno, s.replace(",", " ").split()))
     return out
 
 
 def _parse_float(tok: str, path: Path, lineno: int, what: str) -> float:
-    try:
-        v = float(tok)
-    except ValueError:
-        raise DataError(path, f"{what} {tok!r} is not a number", lineno) from None
-    if not math.isfinite(v):
-        raise DataError(path, f"{what} {tok!r} is not finite", lineno)
-    return v
+    """Strict and finite (app.core.parsing.parse_float): ``1_0``, ``nan``, ``inf``, ``1e400`` are errors."""
+    return parse_float(tok, path, lineno, what)
 
 
 def read_file_list(path: Path) -> tuple[np.ndarray, list[str]]:
@@ -231,10 +227,9 @@ def read_tum_trajectory(path: Path) -> np.ndarray:
     for lineno, parts in _data_lines(path):
         if len(parts) != 8:
             raise DataError(path, f"expected 8 fields 'timestamp tx ty tz qx qy qz qw', got {len(parts)}", lineno)
-        row = [_parse_float(p, path, lineno, "value") for p in parts]
+        row = [_parse_float(p, path, lineno, f"value {i + 1}") for i, p in enumerate(parts)]
+        check_quaternion_norms(np.array(row[4:]), path, [lineno])  # a unit quaternion within the tolerance
         qn = math.sqrt(sum(q * q for q in row[4:]))
-        if qn < 1e-6:
-            raise DataError(path, "zero quaternion", lineno)
         row[4:] = [q / qn for q in row[4:]]
         if rows and row[0] < rows[-1][0]:
             raise DataError(path, f"timestamp {parts[0]} before the previous one", lineno)
@@ -549,6 +544,8 @@ def load_tum_sequence(cfg: TumDatasetConfig, data_root: Path) -> TumSequence:
         if not p.is_file():
             raise DataError(p, "image file listed in rgb.txt/depth.txt not found")
     gt = None
+    if cfg.groundtruth is not None and (root / cfg.groundtruth).is_dir():
+        raise DataError(root / cfg.groundtruth, "is a folder, not a ground-truth file (dataset.groundtruth)")
     if cfg.groundtruth is not None and (root / cfg.groundtruth).is_file():
         gt = read_tum_trajectory(root / cfg.groundtruth)
     accel = read_accelerometer(root / "accelerometer.txt") if (root / "accelerometer.txt").is_file() else None

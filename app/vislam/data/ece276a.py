@@ -15,12 +15,16 @@ All four real files (2019/0020, 2019/0027, 2019/0042, 2020/0027) carry ``cam_T_i
 """
 from __future__ import annotations
 
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
 from app.core.errors import DataError
+from app.core.ground_truth import check_rotation_matrices
+from app.core.parsing import parse_float, read_text
 from app.vislam.data.sequence import ViGroundTruth, VISequence
 from factors.se3 import inv_se3
 from factors.stereo import StereoCalib
@@ -35,10 +39,15 @@ EXTRINSIC_KEYS = {"cam_T_imu": "T_c_i", "imu_T_cam": "T_i_c"}
 ExtrinsicRule = Literal["auto", "as_stored", "inverted"]
 
 
+# what np.load raises on a damaged (truncated, bit-flipped, empty) or renamed file
+_NPZ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error, NotImplementedError)
+
+
 def features_to_observations(features: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """(4, M, T) with -1 = not seen -> per-frame (ids, z) lists. A landmark counts as seen only if all
-    four coordinates differ from -1."""
-    seen = np.all(features != NOT_SEEN, axis=0)  # (M, T)
+    four coordinates differ from -1 and are finite (a NaN / inf pixel is no observation)."""
+    with np.errstate(invalid="ignore"):
+        seen = np.all((features != NOT_SEEN) & np.isfinite(features), axis=0)  # (M, T)
     ids_out, z_out = [], []
     for t in range(features.shape[2]):
         ids = np.nonzero(seen[:, t])[0]
@@ -47,9 +56,29 @@ def features_to_observations(features: np.ndarray) -> tuple[list[np.ndarray], li
     return ids_out, z_out
 
 
+def _numbers(path: Path, key: str, a: np.ndarray) -> np.ndarray:
+    """The array of ``key`` as float64; DataError when it holds no numbers (strings, booleans, complex)."""
+    a = np.asarray(a)
+    if a.dtype.kind not in "iuf":
+        raise DataError(path, f"key '{key}' holds {a.dtype} values, not real numbers")
+    return a.astype(float)
+
+
+def check_intrinsics(path: Path, key: str, K: np.ndarray) -> None:
+    """``K`` a pinhole camera matrix: finite, focal lengths > 0, principal point >= 0, last row (0, 0, 1)
+    and no skew row entry; else DataError (NaN or 0 intrinsics silently gave every visual estimator 0
+    landmarks)."""
+    if not np.all(np.isfinite(K)):
+        raise DataError(path, f"key '{key}' (intrinsics) contains non-finite values")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (fx > 0 and fy > 0 and cx >= 0 and cy >= 0) or K[1, 0] != 0 or not np.array_equal(K[2], [0, 0, 1]):
+        raise DataError(path, f"key '{key}' is not a camera matrix (need fx, fy > 0, cx, cy >= 0, last row "
+                              f"0 0 1; got fx={fx:g} fy={fy:g} cx={cx:g} cy={cy:g}, last row {K[2].tolist()})")
+
+
 def _as_rows(path: Path, key: str, a: np.ndarray, rows: int, T: int | None) -> np.ndarray:
     """Accept (rows, T), (T, rows) or, for rows == 1, (T,); return (T, rows)."""
-    a = np.asarray(a, dtype=float)
+    a = _numbers(path, key, a)
     if rows == 1 and a.ndim == 1:
         return a.reshape(-1, 1)
     if a.ndim == 2 and a.shape[0] == rows and (T is None or a.shape[1] == T):
@@ -62,9 +91,11 @@ def _as_rows(path: Path, key: str, a: np.ndarray, rows: int, T: int | None) -> n
 
 def detect_extrinsic(path: Path, key: str, E: np.ndarray, rule: ExtrinsicRule = "auto") -> tuple[np.ndarray, str]:
     """Normalise the stored extrinsic to ``T_c_i``; returns it and a description of what was done."""
-    E = np.asarray(E, dtype=float)
+    E = _numbers(path, key, E)
     if E.shape != (4, 4):
         raise DataError(path, f"key '{key}' has shape {E.shape}, expected (4, 4)")
+    if not np.all(np.isfinite(E)):
+        raise DataError(path, f"key '{key}' contains non-finite values")
     if not np.allclose(E[3], [0, 0, 0, 1]) or not np.allclose(E[:3, :3] @ E[:3, :3].T, np.eye(3), atol=1e-4):
         raise DataError(path, f"key '{key}' is not a rigid transform (bottom row or rotation invalid)")
     named = EXTRINSIC_KEYS[key]
@@ -98,13 +129,21 @@ def detect_extrinsic(path: Path, key: str, E: np.ndarray, rule: ExtrinsicRule = 
 
 def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISequence:
     path = Path(path)
+    if path.is_dir():
+        raise DataError(path, "is a folder, not an .npz file")
     if not path.is_file():
         raise DataError(path, "file not found")
+    if path.stat().st_size == 0:
+        raise DataError(path, "is empty, not an .npz file")
     try:
         npz = np.load(path, allow_pickle=False)
-        data = {k: npz[k] for k in npz.files}
-    except (OSError, ValueError) as exc:
-        raise DataError(path, f"not a readable .npz file ({exc})") from None
+        if not isinstance(npz, np.lib.npyio.NpzFile):  # a renamed .npy (an array) or pickle
+            raise DataError(path, "is not an .npz archive (a single array: a renamed .npy file?)")
+        with npz:
+            data = {k: npz[k] for k in npz.files}
+    except _NPZ_ERRORS as exc:
+        why = " ".join(str(exc).split())[:160] or type(exc).__name__
+        raise DataError(path, f"not a readable .npz file (damaged, truncated or of another format: {why})") from None
 
     def need(*keys: str) -> str:
         for k in keys:
@@ -124,16 +163,17 @@ def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISeque
     v = _as_rows(path, k_v, data[k_v], 3, T)
     w = _as_rows(path, k_w, data[k_w], 3, T)
     k_f = need("features")
-    F = np.asarray(data[k_f], dtype=float)
+    F = _numbers(path, k_f, data[k_f])
     if F.ndim != 3 or F.shape[0] != 4 or F.shape[2] != T:
         raise DataError(path, f"key '{k_f}' has shape {F.shape}, expected (4, M, {T}) (T from '{k_t}')")
     k_K = need("K")
-    K = np.asarray(data[k_K], dtype=float)
+    K = _numbers(path, k_K, data[k_K])
     if K.shape != (3, 3):
         raise DataError(path, f"key 'K' has shape {K.shape}, expected (3, 3)")
+    check_intrinsics(path, k_K, K)
     k_b = need("b", "baseline")
-    b = np.asarray(data[k_b], dtype=float)
-    if b.size != 1 or not float(b.ravel()[0]) > 0:
+    b = _numbers(path, k_b, data[k_b])
+    if b.size != 1 or not (np.isfinite(b.ravel()[0]) and float(b.ravel()[0]) > 0):
         raise DataError(path, f"key '{k_b}' must be one positive number (metres), got {b.ravel()[:3]}")
     k_e = need(*EXTRINSIC_KEYS)
     T_c_i, how = detect_extrinsic(path, k_e, data[k_e], extrinsic)
@@ -141,6 +181,8 @@ def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISeque
         if not np.all(np.isfinite(arr)):
             raise DataError(path, f"key '{name}' contains non-finite values")
     ids, z = features_to_observations(F)
+    with np.errstate(invalid="ignore"):
+        non_finite = int(np.sum(np.any(~np.isfinite(F), axis=0)))
     calib = StereoCalib.from_K(K, float(b.ravel()[0]))
     return VISequence(
         name=path.stem,
@@ -160,6 +202,7 @@ def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISeque
             "frames": T,
             "landmarks": int(F.shape[1]),
             "observations": int(sum(len(i) for i in ids)),
+            "non_finite_features_ignored": non_finite,
             "keys": {"angular": k_w, "extrinsic": k_e},
             "extrinsic": how,
             "start_unix_s": float(stamps[0]),
@@ -168,31 +211,28 @@ def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISeque
 
 
 def load_kitti_poses(path: str | Path) -> np.ndarray:
-    """KITTI odometry poses: one line per frame, 12 numbers (row-major 3x4). Returns (N, 4, 4)."""
+    """KITTI odometry poses: one line per frame, 12 numbers (row-major 3x4), each rotation block a rotation
+    (:func:`app.core.ground_truth.check_rotation_matrices`). Returns (N, 4, 4)."""
     path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "file not found")
-    poses = []
-    with path.open() as fh:
-        for lineno, line in enumerate(fh, start=1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            parts = s.split()
-            if len(parts) != 12:
-                raise DataError(path, f"expected 12 numbers, got {len(parts)}", line=lineno)
-            try:
-                vals = np.array([float(p) for p in parts])
-            except ValueError:
-                raise DataError(path, f"not a number in {s[:60]!r}", line=lineno) from None
-            if not np.all(np.isfinite(vals)):
-                raise DataError(path, "non-finite value", line=lineno)
-            T = np.eye(4)
-            T[:3, :] = vals.reshape(3, 4)
-            poses.append(T)
+    text = read_text(path, "KITTI poses file")
+    poses, lines = [], []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        parts = s.split()
+        if len(parts) != 12:
+            raise DataError(path, f"expected 12 numbers, got {len(parts)}", line=lineno)
+        vals = np.array([parse_float(p, path, lineno, f"value {i + 1}") for i, p in enumerate(parts)])
+        T = np.eye(4)
+        T[:3, :] = vals.reshape(3, 4)
+        poses.append(T)
+        lines.append(lineno)
     if not poses:
         raise DataError(path, "no poses")
-    return np.array(poses)
+    out = np.array(poses)
+    check_rotation_matrices(out[:, :3, :3], path, lines)
+    return out
 
 
 def cam0_to_imu_poses(T_c0_ck: np.ndarray, T_c_i: np.ndarray) -> np.ndarray:

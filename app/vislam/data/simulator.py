@@ -49,6 +49,8 @@ import numpy as np
 from app.vislam.config import ViSimDatasetConfig
 from app.vislam.data.sequence import ImuSamples, ViGroundTruth, VISequence
 from app.core.errors import DataError
+from app.core.ground_truth import check_quaternion_norms, check_rotation_matrices
+from app.core.parsing import parse_float, read_text
 from factors.se3 import inv_se3, log_se3
 from factors.stereo import StereoCalib, project
 
@@ -111,32 +113,39 @@ def _generated_trajectory(p: ViSimDatasetConfig, rng: np.random.Generator, t: np
 
 
 def _read_trajectory_file(path: Path) -> tuple[np.ndarray | None, np.ndarray]:
-    """TUM (8 numbers: t x y z qx qy qz qw) or KITTI (12 numbers) lines -> stamps (or None), (N,4,4)."""
+    """TUM (8 numbers: t x y z qx qy qz qw) or KITTI (12 numbers) lines -> stamps (or None), (N,4,4).
+
+    The same strict reading as every text loader (app.core.parsing: UTF-8, finite numbers as data files
+    write them) and the same ground-truth checks (app.core.ground_truth: unit quaternions, rotation blocks
+    that are rotations); one format per file. Errors name ``file:line``."""
     from scipy.spatial.transform import Rotation
 
-    stamps, poses = [], []
-    with path.open() as fh:
-        for lineno, line in enumerate(fh, start=1):
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            try:
-                vals = [float(x) for x in s.split()]
-            except ValueError:
-                raise DataError(path, f"not a number in {s[:60]!r}", line=lineno) from None
-            T = np.eye(4)
-            if len(vals) == 8:
-                stamps.append(vals[0])
-                T[:3, :3] = Rotation.from_quat(vals[4:8]).as_matrix()
-                T[:3, 3] = vals[1:4]
-            elif len(vals) == 12:
-                T[:3, :] = np.reshape(vals, (3, 4))
-            else:
-                raise DataError(path, f"expected 8 (TUM) or 12 (KITTI) numbers, got {len(vals)}", line=lineno)
-            poses.append(T)
-    if len(poses) < 2:
+    text = read_text(path, "trajectory file")
+    rows, lines = [], []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        vals = [parse_float(x, path, lineno, f"value {i + 1}") for i, x in enumerate(s.split())]
+        if len(vals) not in (8, 12):
+            raise DataError(path, f"expected 8 (TUM) or 12 (KITTI) numbers, got {len(vals)}", line=lineno)
+        if rows and len(vals) != len(rows[0]):
+            raise DataError(path, f"{len(vals)} numbers after lines of {len(rows[0])}: one format per file "
+                                  "(8 = TUM, 12 = KITTI)", line=lineno)
+        rows.append(vals)
+        lines.append(lineno)
+    if len(rows) < 2:
         raise DataError(path, "need at least 2 poses")
-    return (np.array(stamps) if stamps else None), np.array(poses)
+    a = np.array(rows, dtype=float)
+    T = np.tile(np.eye(4), (len(a), 1, 1))
+    if a.shape[1] == 8:
+        check_quaternion_norms(a[:, 4:8], path, lines)
+        T[:, :3, :3] = Rotation.from_quat(a[:, 4:8]).as_matrix()
+        T[:, :3, 3] = a[:, 1:4]
+        return a[:, 0].copy(), T
+    T[:, :3, :] = a.reshape(-1, 3, 4)
+    check_rotation_matrices(T[:, :3, :3], path, lines)
+    return None, T
 
 
 def _interval_twists(stamps: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
