@@ -108,3 +108,22 @@ def coverage_flag(matched_poses: int, frames: int) -> tuple[str, str] | None:
                                            f"have ground truth (< {100 * GROUND_TRUTH_COVERAGE_MIN:.0f} %): "
                                            "the figures describe that part only")
     return None
+
+
+def annotate_scoring(entry: dict[str, Any], ate_result: dict[str, Any] | None, frames: int,
+                     ground_truth_poses: int) -> None:
+    """Into one estimator's metrics ``entry``: the ATE flag of ``ate_result`` (``ate_flag`` /
+    ``ate_flag_reason``, as app.core.trajectory_metrics.ate gives them; None: no ATE was computed) and the
+    ground-truth coverage of its ``frames`` poses (``ground_truth_coverage``), flagged when low or none
+    while the dataset has ``ground_truth_poses`` > 0 (without any ground truth nothing is flagged: the
+    dataset records that it has none)."""
+    from app.core.trajectory_metrics import add_flag
+
+    matched = 0 if ate_result is None else int(ate_result["matched_poses"])
+    if ate_result is not None and ate_result.get("flag"):
+        entry["ate_flag"], entry["ate_flag_reason"] = ate_result["flag"], ate_result["flag_reason"]
+    entry["ground_truth_coverage"] = coverage(matched, frames)
+    if ground_truth_poses > 0:
+        flag = coverage_flag(matched, frames)
+        if flag is not None:
+            add_flag(entry, *flag)

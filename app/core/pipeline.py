@@ -13,6 +13,10 @@ error) as failed and goes on with the others. ``run`` writes each failure into m
 notes; ``slamlab run`` then exits with code 3. When every estimator failed there is no result to evaluate:
 the run fails with :class:`~app.core.errors.EstimatorFailed`.
 
+An estimator that ran but whose figures mean less than they seem (ATE not scored, no measurement used,
+little ground truth) carries ``estimators.<name>.flags`` / ``flag_reasons`` (:meth:`Pipeline.record_flags`:
+logged as WARNINGs, noted in the report, listed in ``flagged_estimators``).
+
 :meth:`Pipeline.check_inputs` runs before the run folder exists (the runner calls it right after the
 config validated), so a missing data file is reported without creating any folder.
 """
@@ -32,7 +36,7 @@ from evo.tools.file_interface import save_res_file
 
 from app.core.errors import DataError, EstimatorFailed, one_line
 from app.core.estimator import EstimatorResult
-from app.core.trajectory_metrics import EVO_APE_ARGS, as_se3, evo_ape_command, evo_ape_result
+from app.core.trajectory_metrics import EVO_APE_ARGS, add_flag, as_se3, evo_ape_command, evo_ape_result
 from app.core.report import render_run_report
 from app.core.run_folder import RunFolder, safe_component
 
@@ -107,6 +111,7 @@ class Pipeline(ABC):
         metrics = self.evaluate(data, results)
         self.plot(data, results, metrics)
         self.record_failures(metrics)
+        self.record_flags(metrics)
         self.write_trajectories(data, results)
         metrics["evo_ape"] = self.write_evo_results()
         metrics["wall_time_s"] = time.perf_counter() - t0
@@ -153,6 +158,26 @@ class Pipeline(ABC):
             notes.append(f"{f.name} ({f.kind}) FAILED: {f.error}. It has no results; the other estimators' "
                          "results are kept (the run's exit code is 3).")
         metrics["failed_estimators"] = [f.name for f in self.failures]
+
+    def record_flags(self, metrics: dict[str, Any]) -> None:
+        """Every estimator's flags made visible: an ATE flag (``ate_flag`` / ``ate_flag_reason``) joins the
+        estimator's ``flags`` list (see :func:`app.core.trajectory_metrics.add_flag`); each flag is logged as
+        a WARNING and noted in the report, and ``flagged_estimators`` ({name: [flags]}) lists them all."""
+        flagged: dict[str, list[str]] = {}
+        notes = metrics.setdefault("notes", [])
+        for name, entry in metrics.get("estimators", {}).items():
+            if not isinstance(entry, dict) or entry.get("status") == FAILED_STATUS:
+                continue
+            if entry.get("ate_flag"):
+                add_flag(entry, entry["ate_flag"], entry.get("ate_flag_reason") or "ATE not scored")
+            for flag in entry.get("flags", []):
+                reason = entry.get("flag_reasons", {}).get(flag, "")
+                self.log.warning("estimator %s flagged %s: %s", name, flag, reason)
+                notes.append(f"{name} FLAGGED {flag}: {reason}")
+            if entry.get("flags"):
+                flagged[name] = list(entry["flags"])
+        if flagged:
+            metrics["flagged_estimators"] = flagged
 
     @abstractmethod
     def load(self) -> Any:

@@ -215,6 +215,8 @@ class RgbdPipeline(Pipeline):
         return results
 
     def evaluate(self, data: RgbdData, results: list[EstimatorResult]) -> dict[str, Any]:
+        from app.core.ground_truth import annotate_scoring
+
         estimators: dict[str, Any] = {}
         self._aligned: dict[str, dict[str, np.ndarray]] = {}
         for r in results:
@@ -235,6 +237,7 @@ class RgbdPipeline(Pipeline):
                 "rpe_rot_rmse_deg_per_s": None,
                 "nees_mean": None,  # defined for pose graphs with pgo.marginals (keyframe NEES)
             }
+            a = None
             if len(data.gt_stamps_s) >= 3 and len(r.poses) >= 3:
                 a = ate(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c, align="se3")
                 rpe = rpe_per_second(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c)
@@ -249,6 +252,8 @@ class RgbdPipeline(Pipeline):
                 consistency = keyframe_nees(r, data.gt_stamps_s, data.gt_T_w_c)
                 if consistency is not None and not diverged:
                     m.update(consistency)
+            # ATE flag (tracking lost / alignment failed) and ground-truth coverage, as every family records them
+            annotate_scoring(m, a, len(r.poses), int(data.info.get("groundtruth_poses") or 0))
             m.update({k: v for k, v in r.extra.items() if k != "keyframe_indices"})
             estimators[r.name] = m
         dataset = dict(data.info)

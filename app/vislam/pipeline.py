@@ -117,6 +117,9 @@ class VislamPipeline(Pipeline):
         return None if gt.T_w_i is None else (gt.stamps_s, ground_truth_in_estimate_world(data.sequence, gt)[0])
 
     def evaluate(self, data: ViData, results: list[EstimatorResult]) -> dict[str, Any]:
+        from app.core.ground_truth import annotate_scoring
+        from app.core.trajectory_metrics import NO_MEASUREMENTS_USED, add_flag
+
         seq, gt = data.sequence, data.ground_truth
         gt_T = gt_L = None
         if gt.T_w_i is not None:
@@ -135,6 +138,7 @@ class VislamPipeline(Pipeline):
                                  "rpe_trans_rmse_m_per_s": None, "rpe_rot_rmse_deg_per_s": None, "rpe_pairs": None,
                                  "landmark_rmse_m": None, "landmark_median_error_m": None, "nees_mean": None,
                                  "nees_dof": None}
+            a = None
             if gt_T is not None:
                 n = len(gt_T)
                 a = ate(r.stamps_s[:n], r.poses[:n], gt.stamps_s, gt_T)
@@ -147,6 +151,13 @@ class VislamPipeline(Pipeline):
                 if r.pose_covs is not None:
                     m["nees_mean"] = float(np.mean(pose_nees(r.poses[:n], gt_T, r.pose_covs[:n])))
                     m["nees_dof"] = POSE_DOF
+            # ATE flag (tracking lost / alignment failed) and ground-truth coverage, as every family records them
+            annotate_scoring(m, a, len(r.poses), 0 if gt_T is None else len(gt_T))
+            if r.kind != DeadReckoning.kind and not r.landmarks:
+                # a visual estimator with no landmark used no camera measurement: its result is dead
+                # reckoning (features all -1 / NaN, every observation gated), which must not pass as its own
+                add_flag(m, NO_MEASUREMENTS_USED, f"0 landmarks from {seq.info.get('observations', 'the')} "
+                         "observations: no camera measurement was used, the result is dead reckoning")
             if gt_L is not None and r.landmarks:
                 ids = np.array(sorted(r.landmarks))
                 est = np.array([r.landmarks[i] for i in ids])
