@@ -111,6 +111,8 @@ PathName = Annotated[str, AfterValidator(check_path_name)]
 # error types of a misplaced boolean; the error's context names the key inside the model (``key``), which
 # :func:`format_validation_error` appends to the error's location
 MISPLACED_BOOL_ERRORS = ("bool_not_number", "not_a_bool")
+# an estimator name checked by the experiment (check_estimator_names): its key is in the context too
+UNSAFE_NAME_ERROR = "unsafe_name"
 
 
 def _item(value: Any, where: str) -> Any:
@@ -220,7 +222,8 @@ def format_validation_error(exc: ValidationError, source: str, union_tags: froze
     problems = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in union_tags))
-        if err["type"] in MISPLACED_BOOL_ERRORS:  # raised for the model: the key inside it is in the context
+        # raised for the model: the key inside it is in the context
+        if err["type"] in (*MISPLACED_BOOL_ERRORS, UNSAFE_NAME_ERROR):
             loc = ".".join(p for p in (loc, str(err.get("ctx", {}).get("key", ""))) if p)
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
@@ -259,7 +262,14 @@ def config_to_yaml(cfg: BaseModel) -> str:
 
 
 def check_estimator_names(names: list[str]) -> None:
-    """An experiment runs at least one estimator, and each name is unique (names key results and files)."""
+    """An experiment runs at least one estimator, and each name is unique and a safe file name
+    (:func:`check_path_name`: names key results and become ``trajectories/<name>.tum``)."""
+    for i, name in enumerate(names):
+        try:
+            check_path_name(name)
+        except ValueError as exc:
+            raise PydanticCustomError(UNSAFE_NAME_ERROR, "{why}", {"key": f"estimators.{i}.name", "why": str(exc)}
+                                      ) from None
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise ValueError(f"estimator names must be unique, repeated: {sorted(dup)}")

@@ -6,7 +6,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
-from app.core.config import StrictModel, check_estimator_names
+from app.core.config import PathName, StrictModel, check_estimator_names
 from app.rgbd.tum import TumDatasetConfig
 from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig
 from app.rgbd.open3d_peer import Open3DOdometryConfig
@@ -78,7 +78,7 @@ class RgbdPlotConfig(StrictModel):
 
 class RgbdExperimentConfig(StrictModel):
     family: Literal["rgbd"] = Field("rgbd", description="Experiment family (picks this schema).")
-    experiment: str = Field("rgbd", description="Name used for the run folder and reports.")
+    experiment: PathName = Field("rgbd", description="Name used for the run folder and reports.")
     dataset: RgbdDatasetConfig = Field(
         default_factory=SyntheticDatasetConfig, description="Tagged by `kind`: tum_rgbd | synthetic."
     )

@@ -5,7 +5,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from app.core.config import StrictModel
+from app.core.config import PathName, StrictModel
 
 PositiveFloat = Annotated[float, Field(gt=0.0)]
 
@@ -271,7 +271,7 @@ class VislamGtsamConfig(StrictModel):
 
 class VislamExperimentConfig(StrictModel):
     family: Literal["vislam"] = Field("vislam", description="Experiment family (picks this schema).")
-    experiment: str = Field(description="Name used for the run folder and reports.")
+    experiment: PathName = Field(description="Name used for the run folder and reports.")
     seed: int = Field(0, description="Seed of the simulator (dataset kind vi_sim); must stay 0 for ece276a (a "
                       "recorded file has no randomness).")
     dataset: VislamDatasetConfig = Field(description="Tagged by `kind`: ece276a | vi_sim.")
