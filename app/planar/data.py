@@ -53,7 +53,7 @@ from app.planar.config import (
     VictoriaParkDatasetConfig,
 )
 from app.planar.sequence import PlanarGroundTruth, PlanarSequence, PlanarStep
-from app.core.errors import DataError
+from app.core.errors import ConfigError, DataError
 from app.core.parsing import parse_float, parse_int, read_text
 from factors.planar import g, h, wrap_angle
 
@@ -471,9 +471,42 @@ def load_planar_dataset(
     if isinstance(cfg, FreiburgDatasetConfig):
         sensor = resolve_data_path(cfg.sensor_file, data_root)
         world = None if cfg.world_file is None else resolve_data_path(cfg.world_file, data_root)
-        return load_freiburg(sensor, world, negative_range=cfg.negative_range, max_steps=cfg.max_steps)
-    if isinstance(cfg, VictoriaParkDatasetConfig):
-        return load_victoria_park(resolve_data_path(cfg.file, data_root), max_steps=cfg.max_steps)
-    if isinstance(cfg, PlanarSimDatasetConfig):
-        return simulate_planar(cfg, noise, seed)
-    raise TypeError(f"unknown planar dataset config {type(cfg).__name__}")
+        loaded = load_freiburg(sensor, world, negative_range=cfg.negative_range, max_steps=cfg.max_steps)
+    elif isinstance(cfg, VictoriaParkDatasetConfig):
+        loaded = load_victoria_park(resolve_data_path(cfg.file, data_root), max_steps=cfg.max_steps)
+    elif isinstance(cfg, PlanarSimDatasetConfig):
+        loaded = simulate_planar(cfg, noise, seed)
+        if not any(len(st.landmark_ids) for st in loaded[0].steps):
+            raise ConfigError(
+                f"keys 'noise.meas_var' / 'dataset.sensor_range_m': the simulator produced no landmark "
+                f"observation in {cfg.num_steps} steps (it keeps ranges between {_MIN_RANGE_SIGMAS:g} range "
+                f"sigmas = {_MIN_RANGE_SIGMAS * math.sqrt(noise.meas_var[0]):.3g} m and sensor_range_m "
+                f"{cfg.sensor_range_m:g} m): every estimator would be dead reckoning")
+    else:
+        raise TypeError(f"unknown planar dataset config {type(cfg).__name__}")
+    check_measurements_carry_weight(loaded[0], noise)
+    return loaded
+
+
+# A range measurement whose noise sigma exceeds this many times the longest range measured says nothing about
+# where the landmark is; a bearing whose sigma exceeds pi is uniform on the circle. When both hold, no
+# measurement carries weight: the EKF's gain and the smoothers' factors vanish next to the motion noise and
+# every estimator silently returns dead reckoning (meas_var 1e300 did, with exit code 0).
+RANGE_SIGMA_MAX_RANGES = 10.0
+BEARING_SIGMA_MAX_RAD = math.pi
+
+
+def check_measurements_carry_weight(seq: PlanarSequence, noise: PlanarNoiseConfig) -> None:
+    """ConfigError naming ``noise.meas_var`` when, for the ranges in ``seq``, neither the range nor the
+    bearing variance leaves a measurement any weight (:data:`RANGE_SIGMA_MAX_RANGES`,
+    :data:`BEARING_SIGMA_MAX_RAD`). A sequence without measurements passes (nothing to weigh)."""
+    ranges = [float(np.max(st.z[:, 0])) for st in seq.steps if len(st.z)]
+    if not ranges:
+        return
+    longest = max(ranges)
+    sigma_r, sigma_b = math.sqrt(noise.meas_var[0]), math.sqrt(noise.meas_var[1])
+    if sigma_r > RANGE_SIGMA_MAX_RANGES * longest and sigma_b > BEARING_SIGMA_MAX_RAD:
+        raise ConfigError(
+            f"key 'noise.meas_var': range sigma {sigma_r:.3g} m is over {RANGE_SIGMA_MAX_RANGES:g} x the longest "
+            f"range of {seq.name} ({longest:.3g} m) and bearing sigma {sigma_b:.3g} rad over pi: no measurement "
+            "carries weight, every estimator would return dead reckoning")
