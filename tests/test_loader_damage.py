@@ -23,7 +23,7 @@ K_GOOD = np.array([[700.0, 0.0, 600.0], [0.0, 700.0, 180.0], [0.0, 0.0, 1.0]])
 
 
 def _arrays() -> dict[str, np.ndarray]:
-    """A small valid ECE 276A file's arrays: every landmark seen in every frame."""
+    """A small valid ECE 276A file's arrays: every landmark seen in every frame, driving a left curve."""
     rng = np.random.default_rng(0)
     feats = np.empty((4, FEATURES, FRAMES))
     feats[0] = rng.uniform(100, 1100, (FEATURES, FRAMES))
@@ -31,7 +31,7 @@ def _arrays() -> dict[str, np.ndarray]:
     feats[2] = feats[0] - 20.0
     feats[3] = feats[1]
     return {"time_stamps": (1e9 + 0.1 * np.arange(FRAMES))[None], "linear_velocity": np.ones((3, FRAMES)),
-            "rotational_velocity": np.zeros((3, FRAMES)), "features": feats, "K": K_GOOD.copy(),
+            "rotational_velocity": np.array([[0.0], [0.0], [0.5]]) * np.ones((3, FRAMES)), "features": feats, "K": K_GOOD.copy(),
             "b": np.array(0.54), "cam_T_imu": T_C_I_KITTI.copy()}
 
 
