@@ -183,3 +183,59 @@ def test_ground_truth_of_a_few_frames_is_flagged_with_its_coverage(tmp_path):
         assert e["ground_truth_coverage"]["matched_poses"] == 2 and e["ground_truth_coverage"]["frames"] == FRAMES
         assert LOW_GROUND_TRUTH_COVERAGE in e["flags"]
         assert f"estimator {name} flagged {LOW_GROUND_TRUTH_COVERAGE}" in log
+
+
+# ------------------------------------------------------------------------------- end to end: RGB-D
+
+def _tum_copy(tmp_path: Path, shared_data: Path, groundtruth: str | None) -> Path:
+    """A sequence folder whose images and lists are the real fr1/xyz excerpt's (links), with its own
+    ground truth: ``groundtruth`` text, or None for a folder in its place."""
+    from conftest import require_data
+
+    src = require_data(shared_data / "tum_rgbd" / "rgbd_dataset_freiburg1_xyz", "TUM fr1/xyz excerpt")
+    seq = tmp_path / "data" / "seq"
+    seq.mkdir(parents=True)
+    for name in ("rgb", "depth", "rgb.txt", "depth.txt"):
+        (seq / name).symlink_to(src / name)
+    if groundtruth is None:
+        (seq / "groundtruth.txt").mkdir()
+    else:
+        (seq / "groundtruth.txt").write_text(groundtruth)
+    return seq
+
+
+def _rgbd_config(tmp_path: Path) -> Path:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(json.dumps({"family": "rgbd", "experiment": "gt", "dataset": {
+        "kind": "tum_rgbd", "path": "seq", "camera": "fr1"},
+        "estimators": [{"kind": "open3d_rgbd_odometry", "name": "open3d"}]}))
+    return cfg
+
+
+def test_rgbd_ground_truth_1000_s_off_is_flagged_not_silent(tmp_path, shared_data):
+    from app.cli import main
+
+    from conftest import require_data
+
+    real = require_data(shared_data / "tum_rgbd" / "rgbd_dataset_freiburg1_xyz" / "groundtruth.txt",
+                        "TUM fr1/xyz ground truth")
+    rows = [ln.split() for ln in real.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    shifted = "".join(f"{float(r[0]) + 1000.0:.4f} {' '.join(r[1:])}\n" for r in rows)
+    _tum_copy(tmp_path, shared_data, shifted)
+    out = tmp_path / "run"
+    code = main(["run", str(_rgbd_config(tmp_path)), "--data-root", str(tmp_path / "data"), "--out", str(out)])
+    m = json.loads((out / "metrics.json").read_text())
+    e = m["estimators"]["open3d"]
+    assert code == 0 and e["flags"] == [NO_GROUND_TRUTH_MATCHED] and e["ate_rmse_m"] is None
+    assert e["ground_truth_coverage"]["matched_poses"] == 0 and e["ground_truth_coverage"]["frames"] > 0
+    assert "WARNING" in (out / "log.txt").read_text()
+
+
+def test_rgbd_ground_truth_path_that_is_a_folder_is_one_line_exit_2(tmp_path, shared_data, capsys):
+    from app.cli import main
+
+    seq = _tum_copy(tmp_path, shared_data, None)
+    code = main(["run", str(_rgbd_config(tmp_path)), "--data-root", str(tmp_path / "data"),
+                 "--out", str(tmp_path / "run")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and f"{seq / 'groundtruth.txt'}: is a folder" in err[0]
