@@ -127,6 +127,34 @@ def test_planar_noise_and_numbers_rejected_with_the_key(override, key, fragment)
     assert f"'{key}'" in msg and fragment in msg and "\n" not in msg
 
 
+@pytest.mark.parametrize("meas_var", ["[1e300, 1e300]", "[1e6, 1e6]"])
+def test_a_measurement_variance_that_leaves_no_weight_is_refused_naming_the_key(tmp_path, meas_var):
+    """meas_var 1e300 ran with exit 0 and three identical dead-reckoning results; now the simulator (which
+    then produces no observation) and a real dataset both refuse it."""
+    from app.runner import run_experiment
+
+    with pytest.raises(ConfigError) as exc:
+        run_experiment(None, [f"noise.meas_var={meas_var}", "dataset.num_steps=20", "output.video=false"],
+                       tmp_path / "out")
+    assert "'noise.meas_var'" in str(exc.value) and "dead reckoning" in str(exc.value)
+
+
+def test_measurement_weight_check_on_a_real_dataset(shared_data):
+    """Freiburg's longest range is 5.2 m: a range sigma of 1e150 m with a bearing sigma over pi is no
+    measurement; with an informative bearing (variance 0.1) the same range variance is accepted."""
+    from conftest import require_data
+
+    from app.planar.config import FreiburgDatasetConfig, PlanarNoiseConfig
+    from app.planar.data import BEARING_SIGMA_MAX_RAD, load_planar_dataset
+
+    require_data(shared_data / "freiburg_ekf" / "sensor_data.dat", "Freiburg EKF-SLAM data")
+    ds = FreiburgDatasetConfig(max_steps=40)
+    load_planar_dataset(ds, shared_data, PlanarNoiseConfig(meas_var=(1e300, 0.1)), 0)
+    load_planar_dataset(ds, shared_data, PlanarNoiseConfig(meas_var=(0.1, 1e300)), 0)
+    with pytest.raises(ConfigError, match="'noise.meas_var'.*no measurement carries weight"):
+        load_planar_dataset(ds, shared_data, PlanarNoiseConfig(meas_var=(1e300, 1.01 * BEARING_SIGMA_MAX_RAD**2)), 0)
+
+
 @pytest.mark.parametrize("field, value", [("robust_threshold", -1.0), ("robust_threshold", 0.0),
                                           ("robust_threshold", float("inf"))])
 def test_pose_graph_robust_threshold_must_be_positive(field, value):
@@ -329,6 +357,27 @@ def test_names_that_become_paths_are_rejected_before_anything_is_written(tmp_pat
         run_experiment(None, [override, "dataset.num_steps=3", "output.video=false"], tmp_path)
     assert f"'{key}'" in str(exc.value)
     assert list(tmp_path.iterdir()) == []  # no results/ folder, nothing beside
+
+
+@pytest.mark.parametrize("config, override, key", [
+    ("rgbd_synthetic_short.yaml", "experiment=../../x", "experiment"),
+    ("rgbd_synthetic_short.yaml", "experiment=..", "experiment"),
+    ("rgbd_synthetic_short.yaml", "estimators.0.name=../../escaped", "estimators.0.name"),
+    ("rgbd_synthetic_short.yaml", "estimators.1.name=/tmp/absolute_estimator", "estimators.1.name"),
+    ("vislam_sim_short.yaml", "experiment=../../x", "experiment"),
+    ("vislam_sim_short.yaml", "experiment=/tmp/absolute_experiment", "experiment"),
+])
+def test_names_that_become_paths_in_the_visual_families_are_rejected(tmp_path, monkeypatch, capsys, config,
+                                                                   override, key):
+    """The RGB-D and visual-inertial experiment names (and the RGB-D estimator names, free-form there) are
+    path names as in the planar family: one line naming the key, nothing written."""
+    from app.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(CONFIG_DIR / config), "--set", override]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"key '{key}'" in err[0]
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_run_folder_paths_stay_inside_their_folder_whatever_the_name(tmp_path):

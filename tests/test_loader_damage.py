@@ -210,3 +210,58 @@ def test_a_damaged_npz_from_the_command_line_is_one_line_exit_2(tmp_path):
     assert proc.returncode == 2
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "truncated.npz" in lines[0] and "Traceback" not in proc.stderr
+
+
+# ---------------------------------------------------------------- native decoder messages on stderr
+
+def _corrupt_png(path: Path) -> Path:
+    """A PNG whose compressed pixel data is damaged: libpng prints 'libpng error: ...' to descriptor 2."""
+    import cv2
+
+    ok, png = cv2.imencode(".png", np.tile(np.arange(64, dtype=np.uint8), (64, 1)))
+    b = bytearray(png.tobytes())
+    idat = b.find(b"IDAT") + 4
+    b[idat + 10: idat + 40] = bytes(30)
+    path.write_bytes(bytes(b))
+    return path
+
+
+def test_native_decoder_messages_are_captured_not_printed(tmp_path):
+    """In a child process (descriptor 2 is what is checked): cv2.imread of a corrupt PNG prints libpng's
+    message; inside captured_native_stderr the message is handed back and stderr stays empty."""
+    png = _corrupt_png(tmp_path / "bad.png")
+    plain = f"import cv2; assert cv2.imread({str(png)!r}) is None"
+    captured = ("import cv2, sys\nfrom app.core.native_stderr import captured_native_stderr\n"
+                f"with captured_native_stderr() as native:\n    img = cv2.imread({str(png)!r})\n"
+                "assert img is None\nprint(native.text)\nprint('python stderr still works', file=sys.stderr)\n")
+    loud = subprocess.run([sys.executable, "-c", plain], capture_output=True, text=True, timeout=60)
+    quiet = subprocess.run([sys.executable, "-c", captured], capture_output=True, text=True, timeout=60)
+    assert loud.returncode == 0 and "libpng" in loud.stderr  # the message exists without the capture
+    assert quiet.returncode == 0, quiet.stderr
+    assert "libpng" in quiet.stdout and quiet.stderr.strip() == "python stderr still works"
+
+
+@pytest.mark.xfail(strict=True, reason="measured: `slamlab run` on a sequence with a corrupt PNG prints "
+                   "'libpng error: ...' before its one-line error (2 stderr lines); OpenCV's log level does not "
+                   "reach libpng, so app.rgbd.tum.read_color / read_depth_raw must decode inside "
+                   "app.core.native_stderr.captured_native_stderr (those functions belong to the image "
+                   "decoding change and are not edited here)")
+def test_a_corrupt_image_gives_exactly_one_stderr_line(tmp_path):
+    import cv2
+
+    seq = tmp_path / "data" / "seq"
+    (seq / "rgb").mkdir(parents=True)
+    (seq / "depth").mkdir()
+    for i in range(2):
+        _corrupt_png(seq / "rgb" / f"{i}.png")
+        cv2.imwrite(str(seq / "depth" / f"{i}.png"), np.full((64, 64), 5000, np.uint16))
+    (seq / "rgb.txt").write_text("0.0 rgb/0.png\n0.1 rgb/1.png\n")
+    (seq / "depth.txt").write_text("0.0 depth/0.png\n0.1 depth/1.png\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(json.dumps({"family": "rgbd", "experiment": "corrupt", "dataset": {
+        "kind": "tum_rgbd", "path": "seq", "camera": "custom", "fx": 50, "fy": 50, "cx": 32, "cy": 32},
+        "estimators": [{"kind": "open3d_rgbd_odometry", "name": "open3d"}]}))
+    proc = subprocess.run([sys.executable, "-m", "app.cli", "run", str(cfg), "--data-root", str(tmp_path / "data"),
+                           "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "0.png" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
