@@ -265,3 +265,25 @@ def test_a_corrupt_image_gives_exactly_one_stderr_line(tmp_path):
                            "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "0.png" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+@pytest.mark.xfail(strict=True, reason="measured: a PNG whose header claims 100000 x 100000 pixels makes "
+                   "cv2.imread raise cv2.error (validateInputImageSize), a traceback from `slamlab run`; "
+                   "app.rgbd.tum.read_color / read_depth_raw (the image decoding change) must turn it into a "
+                   "DataError")
+@pytest.mark.parametrize("reader", ["read_color", "read_depth_raw"])
+def test_an_image_header_claiming_a_huge_size_is_a_data_error(tmp_path, reader):
+    import struct
+    import zlib
+
+    import cv2
+
+    from app.rgbd import tum
+
+    ok, png = cv2.imencode(".png", np.zeros((8, 8), np.uint8))
+    b = bytearray(png.tobytes())
+    b[16:24] = struct.pack(">II", 100_000, 100_000)  # IHDR width, height
+    b[29:33] = struct.pack(">I", zlib.crc32(bytes(b[12:29])) & 0xFFFFFFFF)  # a valid chunk CRC
+    p = tmp_path / "huge.png"
+    p.write_bytes(bytes(b))
+    _one_line_error(p, getattr(tum, reader))
