@@ -822,8 +822,10 @@ def test_sigint_says_interrupted_on_stderr_and_in_the_log_and_leaves_no_result(t
     from app.core.run_folder import FAILED_MARKER, check_finished, unfinished_beside
 
     out = tmp_path / "run"
-    repo = CONFIG_DIR.parent
-    cmd = [str(repo / ".venv" / "bin" / "slamlab"), "run", str(CONFIG_DIR / "planar_sim.yaml"), "--out", str(out),
+    import sys
+
+    # the interpreter running the tests (a checkout need not hold its own .venv)
+    cmd = [sys.executable, "-m", "app.cli", "run", str(CONFIG_DIR / "planar_sim.yaml"), "--out", str(out),
            "--set", "monte_carlo.runs=50", "--set", "output.video=false"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, env={**os.environ, "MPLBACKEND": "Agg"},
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

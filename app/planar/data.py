@@ -475,13 +475,14 @@ def load_planar_dataset(
     elif isinstance(cfg, VictoriaParkDatasetConfig):
         loaded = load_victoria_park(resolve_data_path(cfg.file, data_root), max_steps=cfg.max_steps)
     elif isinstance(cfg, PlanarSimDatasetConfig):
-        loaded = simulate_planar(cfg, noise, seed)
-        if not any(len(st.landmark_ids) for st in loaded[0].steps):
+        min_range = _MIN_RANGE_SIGMAS * math.sqrt(noise.meas_var[0])
+        if min_range >= cfg.sensor_range_m:
             raise ConfigError(
-                f"keys 'noise.meas_var' / 'dataset.sensor_range_m': the simulator produced no landmark "
-                f"observation in {cfg.num_steps} steps (it keeps ranges between {_MIN_RANGE_SIGMAS:g} range "
-                f"sigmas = {_MIN_RANGE_SIGMAS * math.sqrt(noise.meas_var[0]):.3g} m and sensor_range_m "
-                f"{cfg.sensor_range_m:g} m): every estimator would be dead reckoning")
+                f"keys 'noise.meas_var' / 'dataset.sensor_range_m': the simulator observes ranges from "
+                f"{_MIN_RANGE_SIGMAS:g} range sigmas ({min_range:.3g} m) up to sensor_range_m "
+                f"({cfg.sensor_range_m:g} m), so it would produce no observation: every estimator would be "
+                "dead reckoning")
+        loaded = simulate_planar(cfg, noise, seed)
     else:
         raise TypeError(f"unknown planar dataset config {type(cfg).__name__}")
     check_measurements_carry_weight(loaded[0], noise)
