@@ -176,6 +176,37 @@ def test_visual_estimators_with_measurements_and_full_ground_truth_carry_no_flag
     assert m["estimators"]["ekf_vislam"]["landmarks"] > 0
 
 
+def test_a_smoother_whose_measurements_had_no_weight_is_flagged(tmp_path):
+    """noise.sigma_px 1e300: iSAM2 keeps its landmarks but every pose is dead reckoning's (measured within
+    1.8e-14 m); it ran with exit 0 and nothing said so."""
+    from app.cli import main
+
+    out = tmp_path / "run"
+    code = main(["run", str(Path(__file__).resolve().parents[1] / "configs" / "vislam_sim_short.yaml"),
+                 "--out", str(out), "--set", "estimators=[dead_reckoning, isam2]", "--set", "noise.sigma_px=1e300",
+                 "--set", "dataset.duration_s=2.0"])
+    m = json.loads((out / "metrics.json").read_text())
+    assert code == 0 and m["estimators"]["isam2"]["landmarks"] > 0
+    assert m["estimators"]["isam2"]["flags"] == [NO_MEASUREMENTS_USED]
+    assert "no weight" in m["estimators"]["isam2"]["flag_reasons"][NO_MEASUREMENTS_USED]
+    assert "flags" not in m["estimators"]["dead_reckoning"]
+
+
+def test_equals_dead_reckoning_tolerance():
+    from app.core.trajectory_metrics import DEAD_RECKONING_EQUAL_TOL_M, equals_dead_reckoning
+
+    dr = np.tile(np.eye(4), (5, 1, 1))
+    dr[:, 0, 3] = np.arange(5.0)
+    near, moved = dr.copy(), dr.copy()
+    near[3, 1, 3] += 0.5 * DEAD_RECKONING_EQUAL_TOL_M
+    moved[3, 1, 3] += 2 * DEAD_RECKONING_EQUAL_TOL_M
+    assert equals_dead_reckoning(near, dr) and not equals_dead_reckoning(moved, dr)
+    assert not equals_dead_reckoning(dr[:4], dr)  # other frames: no comparison
+    planar = np.zeros((5, 3))
+    planar[:, 0] = np.arange(5.0)
+    assert equals_dead_reckoning(planar, dr)
+
+
 def test_ground_truth_of_a_few_frames_is_flagged_with_its_coverage(tmp_path):
     code, m, log = _vislam_run(tmp_path, None, 2)
     assert code == 0

@@ -221,3 +221,20 @@ def add_flag(entry: dict[str, Any], flag: str, reason: str) -> None:
     if flag not in flags:
         flags.append(flag)
     entry.setdefault("flag_reasons", {})[flag] = reason
+
+
+# an estimate whose every position is within this of the dead-reckoned one used no measurement: a measurement
+# that moved a pose by more than a nanometre counts as used (a measurement noise of 1e300 left the smoothers'
+# poses within 1.8e-14 m of dead reckoning; a used measurement moves them by centimetres)
+DEAD_RECKONING_EQUAL_TOL_M = 1e-9
+
+
+def equals_dead_reckoning(T_est: np.ndarray, T_dead_reckoning: np.ndarray,
+                          tol_m: float = DEAD_RECKONING_EQUAL_TOL_M) -> bool:
+    """True when the two trajectories (same frames, (N,3) planar or (N,4,4)) have every position within
+    ``tol_m``: the estimate is dead reckoning, whatever it was meant to fuse."""
+    a, b = as_se3(T_est)[:, :3, 3], as_se3(T_dead_reckoning)[:, :3, 3]
+    if a.shape != b.shape or not len(a):
+        return False
+    with np.errstate(invalid="ignore", over="ignore"):
+        return bool(np.all(np.abs(a - b) <= tol_m))

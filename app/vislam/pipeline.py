@@ -118,7 +118,7 @@ class VislamPipeline(Pipeline):
 
     def evaluate(self, data: ViData, results: list[EstimatorResult]) -> dict[str, Any]:
         from app.core.ground_truth import annotate_scoring
-        from app.core.trajectory_metrics import NO_MEASUREMENTS_USED, add_flag
+        from app.core.trajectory_metrics import NO_MEASUREMENTS_USED, add_flag, equals_dead_reckoning
 
         seq, gt = data.sequence, data.ground_truth
         gt_T = gt_L = None
@@ -130,6 +130,7 @@ class VislamPipeline(Pipeline):
                  "done once at the end (batch LM solve, marginals); iteration_ms: the batch LM's iterations "
                  "inside finish.",
                  f"initial pose: {seq.info.get('initial_pose', '')}"]
+        dead_reckoning = next((r for r in results if r.kind == DeadReckoning.kind), None)
         for r in results:
             m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
                                  "step_unit": r.step_unit, "finish_s": r.finish_s,
@@ -158,6 +159,12 @@ class VislamPipeline(Pipeline):
                 # reckoning (features all -1 / NaN, every observation gated), which must not pass as its own
                 add_flag(m, NO_MEASUREMENTS_USED, f"0 landmarks from {seq.info.get('observations', 'the')} "
                          "observations: no camera measurement was used, the result is dead reckoning")
+            elif r.kind not in (DeadReckoning.kind, VisualMapping.kind) and dead_reckoning is not None \
+                    and equals_dead_reckoning(r.poses, dead_reckoning.poses):
+                # landmarks, but no weight: every pose is the dead-reckoned one (e.g. noise.sigma_px 1e300);
+                # visual_mapping keeps the dead-reckoned poses by design (its measurements map landmarks)
+                add_flag(m, NO_MEASUREMENTS_USED, f"{len(r.landmarks)} landmarks, but every position equals "
+                         f"{dead_reckoning.name}'s: the camera measurements had no weight")
             if gt_L is not None and r.landmarks:
                 ids = np.array(sorted(r.landmarks))
                 est = np.array([r.landmarks[i] for i in ids])
