@@ -122,20 +122,21 @@ def test_add_flag_keeps_one_entry_per_flag():
 
 # ---------------------------------------------------------------- end to end: the visual-inertial family
 
-def _kitti_file(path: Path, n: int) -> Path:
-    # a curve, not a line: Umeyama's alignment needs positions of rank >= 2
-    rows = [np.hstack([np.eye(3), [[0.1 * k], [0.02 * k * k], [0.0]]]).ravel() for k in range(n)]
+def _kitti_file(path: Path, n: int, bend: float = 0.02) -> Path:
+    # a curve (bend > 0), not a line: Umeyama's alignment needs positions of rank >= 2
+    rows = [np.hstack([np.eye(3), [[0.1 * k], [bend * k * k], [0.0]]]).ravel() for k in range(n)]
     path.write_text("".join(" ".join(f"{v:.6e}" for v in r) + "\n" for r in rows))
     return path
 
 
-def _vislam_run(tmp_path: Path, features: np.ndarray | None, gt_poses: int) -> tuple[int, dict, str]:
+def _vislam_run(tmp_path: Path, features: np.ndarray | None, gt_poses: int,
+                bend: float = 0.02) -> tuple[int, dict, str]:
     from app.cli import main
 
     root = tmp_path / "data"
     root.mkdir()
     _npz(root, "seq.npz", **({} if features is None else {"features": features}))
-    _kitti_file(root / "poses.txt", gt_poses)
+    _kitti_file(root / "poses.txt", gt_poses, bend)
     cfg = tmp_path / "c.yaml"
     cfg.write_text(json.dumps({"family": "vislam", "experiment": "flags", "seed": 0,
                                "dataset": {"kind": "ece276a", "path": "seq.npz", "ground_truth": "poses.txt"},
@@ -205,6 +206,17 @@ def test_equals_dead_reckoning_tolerance():
     planar = np.zeros((5, 3))
     planar[:, 0] = np.arange(5.0)
     assert equals_dead_reckoning(planar, dr)
+
+
+def test_vislam_copies_the_ate_flag_of_a_trajectory_that_cannot_be_aligned(tmp_path):
+    """A straight-line ground truth: evo's Umeyama alignment is degenerate; ATE null, the flag and its
+    reason in metrics.json (as the planar family records them), the trajectories written."""
+    code, m, _ = _vislam_run(tmp_path, None, FRAMES, bend=0.0)
+    assert code == 0
+    for name, e in m["estimators"].items():
+        assert e["ate_rmse_m"] is None and e["ate_flag"] == "alignment_failed" and e["ate_flag_reason"]
+        assert "alignment_failed" in e["flags"]
+        assert (tmp_path / "run" / "trajectories" / f"{name}.tum").is_file()
 
 
 def test_ground_truth_of_a_few_frames_is_flagged_with_its_coverage(tmp_path):

@@ -646,6 +646,39 @@ def test_a_run_whose_trajectories_cannot_be_aligned_keeps_its_results_and_flags_
     assert any("ATE null" in w for w in doc["warnings"])
 
 
+def test_an_rgbd_run_on_all_black_frames_keeps_its_results_and_flags_the_ate(tmp_path):
+    """All-black frames: the odometry never moves, evo's Umeyama alignment is degenerate. The RGB-D
+    evaluation copies the ATE flag as the planar one does: trajectories written, ATE null, flag and reason."""
+    import cv2
+    import numpy as np
+
+    from app.cli import main
+
+    seq = tmp_path / "data" / "black"
+    (seq / "rgb").mkdir(parents=True)
+    (seq / "depth").mkdir()
+    lines: dict[str, list[str]] = {"rgb": [], "depth": [], "groundtruth": []}
+    for i in range(6):
+        cv2.imwrite(str(seq / "rgb" / f"{i}.png"), np.zeros((48, 64, 3), np.uint8))
+        cv2.imwrite(str(seq / "depth" / f"{i}.png"), np.zeros((48, 64), np.uint16))
+        lines["rgb"].append(f"{0.1 * i:.6f} rgb/{i}.png")
+        lines["depth"].append(f"{0.1 * i:.6f} depth/{i}.png")
+        lines["groundtruth"].append(f"{0.1 * i:.6f} {0.1 * i} {0.01 * i * i} 0 0 0 0 1")  # a curve
+    for name, rows in lines.items():
+        (seq / f"{name}.txt").write_text("\n".join(rows) + "\n")
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(json.dumps({"family": "rgbd", "experiment": "black", "dataset": {
+        "kind": "tum_rgbd", "path": "black", "camera": "custom", "fx": 50, "fy": 50, "cx": 32, "cy": 24},
+        "estimators": [{"kind": "open3d_rgbd_odometry", "name": "open3d"}]}))
+    out = tmp_path / "run"
+    assert main(["run", str(cfg), "--data-root", str(tmp_path / "data"), "--out", str(out)]) == 0
+    doc = _strict_json(out / "metrics.json")
+    e = doc["estimators"]["open3d"]
+    assert e["ate_rmse_m"] is None and e["ate_flag"] == "alignment_failed" and e["ate_flag_reason"]
+    assert e["flags"] == ["alignment_failed"] and doc["flagged_estimators"] == {"open3d": ["alignment_failed"]}
+    assert (out / "trajectories" / "open3d.tum").is_file()
+
+
 # ------------------------------------------------------------ class 7: impossible or unwritable --out
 
 def _unwritable_folder(tmp_path) -> Path:
