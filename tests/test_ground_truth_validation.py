@@ -158,6 +158,8 @@ def test_visual_estimators_that_used_no_measurement_are_flagged(tmp_path, bad):
     assert "flags" not in est["dead_reckoning"]  # it uses no measurement by design
     assert m["flagged_estimators"] == {"visual_mapping": [NO_MEASUREMENTS_USED], "ekf_vislam": [NO_MEASUREMENTS_USED]}
     assert any(NO_MEASUREMENTS_USED in n for n in m["notes"])
+    report = (tmp_path / "run" / "report.md").read_text()
+    assert f"ekf_vislam FLAGGED {NO_MEASUREMENTS_USED}" in report  # visible in the report, not only the JSON
 
 
 def test_visual_estimators_with_measurements_and_full_ground_truth_carry_no_flag(tmp_path):
