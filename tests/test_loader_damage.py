@@ -31,8 +31,8 @@ def _arrays() -> dict[str, np.ndarray]:
     feats[2] = feats[0] - 20.0
     feats[3] = feats[1]
     return {"time_stamps": (1e9 + 0.1 * np.arange(FRAMES))[None], "linear_velocity": np.ones((3, FRAMES)),
-            "rotational_velocity": np.array([[0.0], [0.0], [0.5]]) * np.ones((3, FRAMES)), "features": feats, "K": K_GOOD.copy(),
-            "b": np.array(0.54), "cam_T_imu": T_C_I_KITTI.copy()}
+            "rotational_velocity": np.array([[0.0], [0.0], [0.5]]) * np.ones((3, FRAMES)),
+            "features": feats, "K": K_GOOD.copy(), "b": np.array(0.54), "cam_T_imu": T_C_I_KITTI.copy()}
 
 
 def _npz(tmp_path: Path, name: str = "good.npz", compressed: bool = False, **changes) -> Path:
@@ -151,15 +151,19 @@ def _tum(tmp_path, body: bytes) -> Path:
     return p
 
 
+def _two_kitti(d: Path, tok: str) -> Path:
+    return _kitti(d, (KITTI_LINE + KITTI_LINE.replace("0.5", tok, 1)).encode())
+
+
+def _two_tum(d: Path, tok: str) -> Path:
+    return _tum(d, (TUM_LINE.format(t="1.0") + TUM_LINE.format(t=tok)).encode())
+
+
 TEXT_READERS = {  # name: (writer of two good lines, one number of the 2nd replaced by the token, reader)
-    "kitti poses": (lambda d, tok: _kitti(d, (KITTI_LINE + KITTI_LINE.replace("0.5", tok, 1)).encode()),
-                    load_kitti_poses),
-    "tum groundtruth": (lambda d, tok: _tum(d, (TUM_LINE.format(t="1.0") + TUM_LINE.format(t=tok)).encode()),
-                        read_tum_trajectory),
-    "vi_sim trajectory (tum)": (lambda d, tok: _tum(d, (TUM_LINE.format(t="1.0") + TUM_LINE.format(t=tok)).encode()),
-                                _read_trajectory_file),
-    "vi_sim trajectory (kitti)": (lambda d, tok: _kitti(d, (KITTI_LINE + KITTI_LINE.replace("0.5", tok, 1)).encode()),
-                                  _read_trajectory_file),
+    "kitti poses": (_two_kitti, load_kitti_poses),
+    "tum groundtruth": (_two_tum, read_tum_trajectory),
+    "vi_sim trajectory (tum)": (_two_tum, _read_trajectory_file),
+    "vi_sim trajectory (kitti)": (_two_kitti, _read_trajectory_file),
     "rgb.txt": (lambda d, tok: _tum(d, f"1.0 rgb/a.png\n{tok} rgb/b.png\n".encode()), read_file_list),
 }
 
