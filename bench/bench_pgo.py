@@ -1,29 +1,38 @@
-"""Benchmark: our Gauss-Newton vs GTSAM Levenberg-Marquardt on the pose graphs shipped with gtsam.
+"""Benchmark: our Gauss-Newton vs GTSAM's Gauss-Newton and Levenberg-Marquardt on gtsam's pose graphs.
 
     .venv/bin/python bench/bench_pgo.py [--runs 3] [--graphs sphere2500.txt pose3example.txt]
+                                        [--linear-solver block_cholesky|splu]
 
-Prints, per graph, the final error (GTSAM's graph.error of the between factors, the same number for
-both) and the median wall time over ``--runs`` runs of each solver in this one process, the error
-gap and the time ratio; for sphere2500 also the position RMSE against sphere2500_groundtruth.txt
-(same gauge: pose 0). Target (issue 4): our error within 0.1 % of GTSAM's in <= 2x GTSAM's time.
+Per graph, in this one process (runs interleaved, so machine load hits every solver alike; medians):
+
+- reading the file: our ``read_graph`` vs ``gtsam.readG2o``;
+- each solver's final error (GTSAM's ``graph.error`` of the between factors: the same quantity for
+  all), iterations, total time and time per iteration. GTSAM's times are its ``optimize()`` on a
+  graph built beforehand; ours is ``optimise()`` whole (problem set-up, ordering, symbolic
+  factorisation, every iteration including damped retries);
+- for sphere2500 the targets: per-iteration time <= 1.2x GTSAM GN's, total <= 0.5x GTSAM LM's,
+  final error no worse than GTSAM LM's (+0.001 %), and the position RMSE against the ground truth.
+
+The first run includes numba's compilation unless its cache is warm (reported as ``first run``).
 """
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
 import numpy as np
 
+from app.core.errors import DataError
 from app.rgbd.backend.gauss_newton import GaussNewtonConfig
 from app.rgbd.backend.gauss_newton import optimise as gn_optimise
-from app.rgbd.backend.gtsam_solver import optimise_lm
-from app.rgbd.backend.graph import read_graph, resolve_graph_path
-from app.core.errors import DataError
+from app.rgbd.backend.graph import read_graph, resolve_graph_path, to_gtsam, values_to_poses
 
-ERROR_GAP_TARGET = 1e-3  # relative
-TIME_RATIO_TARGET = 2.0
-TARGET_GRAPH = "sphere2500.txt"  # the issue's target is stated for this graph
+PER_ITERATION_RATIO_TARGET = 1.2  # ours / GTSAM GN, time per iteration
+TOTAL_RATIO_TARGET = 0.5  # ours / GTSAM LM, total time
+ERROR_GAP_TARGET = 1e-5  # relative: ours may not be worse than GTSAM LM's error by more than this
+TARGET_GRAPH = "sphere2500.txt"  # the targets are stated for this graph
 
 
 def _position_rmse(poses: dict, ref: dict) -> float:
@@ -32,56 +41,91 @@ def _position_rmse(poses: dict, ref: dict) -> float:
     return float(np.sqrt(np.mean(np.sum(d**2, axis=1))))
 
 
-def bench(name: str, runs: int) -> dict:
+def _gtsam(graph, kind: str) -> dict:
+    import gtsam
+
+    fg, values = to_gtsam(graph, with_prior=True)
+    fg_edges, _ = to_gtsam(graph, with_prior=False)
     t = time.perf_counter()
-    graph = read_graph(resolve_graph_path(f"gtsam:{name}"))
+    if kind == "gn":
+        opt = gtsam.GaussNewtonOptimizer(fg, values, gtsam.GaussNewtonParams())
+    else:
+        opt = gtsam.LevenbergMarquardtOptimizer(fg, values, gtsam.LevenbergMarquardtParams())
+    result = opt.optimize()
+    time_s = time.perf_counter() - t
+    return dict(error=fg_edges.error(result), iterations=opt.iterations(), time_s=time_s,
+                poses=values_to_poses(result, graph.ids()))
+
+
+def bench(name: str, runs: int, linear_solver: str) -> dict:
+    import gtsam
+
+    path = resolve_graph_path(f"gtsam:{name}")
+    t = time.perf_counter()
+    graph = read_graph(path)
     read_s = time.perf_counter() - t
-    gn_times, lm_times = [], []
-    gn = lm = None
-    for _ in range(runs):  # interleaved so machine load hits both alike
-        gn = gn_optimise(graph, GaussNewtonConfig())
-        gn_times.append(gn.runtime_s)
-        lm = optimise_lm(graph)
-        lm_times.append(lm.runtime_s)
-    row = dict(graph=name, poses=len(graph.poses), edges=len(graph.edges), read_s=read_s,
-               initial_error=gn.initial_error, gn_error=gn.final_error, lm_error=lm.final_error,
-               gn_iterations=gn.iterations, lm_iterations=lm.iterations,
-               gn_time_s=statistics.median(gn_times), lm_time_s=statistics.median(lm_times))
-    row["error_gap_rel"] = (row["gn_error"] - row["lm_error"]) / row["lm_error"]
-    row["time_ratio"] = row["gn_time_s"] / row["lm_time_s"]
-    row["pose_diff_m"] = max(float(np.linalg.norm(gn.poses[k][:3, 3] - lm.poses[k][:3, 3]))
-                             for k in graph.poses)
+    t = time.perf_counter()
+    gtsam.readG2o(str(path), True)
+    gtsam_read_s = time.perf_counter() - t
+    cfg = GaussNewtonConfig(linear_solver=linear_solver)
+    t = time.perf_counter()
+    gn_optimise(graph, cfg)  # warm-up: numba compilation / cache load
+    first_s = time.perf_counter() - t
+    rows: dict[str, list[dict]] = {"ours GN": [], "GTSAM GN": [], "GTSAM LM": []}
+    for _ in range(runs):
+        res = gn_optimise(graph, cfg)
+        rows["ours GN"].append(dict(error=res.final_error, iterations=res.iterations, time_s=res.runtime_s,
+                                    poses=res.poses, rejections=sum(x.rejections for x in res.log)))
+        rows["GTSAM GN"].append(_gtsam(graph, "gn"))
+        rows["GTSAM LM"].append(_gtsam(graph, "lm"))
+    out = dict(graph=name, poses=len(graph.poses), edges=len(graph.edges), read_s=read_s,
+               gtsam_read_s=gtsam_read_s, first_s=first_s, initial_error=res.initial_error, solvers={})
+    for k, rs in rows.items():
+        med = statistics.median(r["time_s"] for r in rs)
+        out["solvers"][k] = dict(error=rs[-1]["error"], iterations=rs[-1]["iterations"], time_s=med,
+                                 per_iteration_s=med / rs[-1]["iterations"], poses=rs[-1]["poses"],
+                                 rejections=rs[-1].get("rejections", 0))
     stem = name.rsplit(".", 1)[0]
     try:
-        gt = read_graph(resolve_graph_path(f"gtsam:{stem}_groundtruth.txt"))
-    except DataError as exc:  # a missing ground truth is reported, not fatal
-        row["groundtruth"] = f"none ({exc})"
-    else:
-        row["gn_rmse_vs_gt_m"] = _position_rmse(gn.poses, gt.poses)
-        row["lm_rmse_vs_gt_m"] = _position_rmse(lm.poses, gt.poses)
-    return row
+        out["groundtruth"] = read_graph(resolve_graph_path(f"gtsam:{stem}_groundtruth.txt")).poses
+    except DataError:  # a missing ground truth is reported, not fatal
+        out["groundtruth"] = None
+    return out
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--graphs", nargs="+", default=["sphere2500.txt", "pose3example.txt"])
+    ap.add_argument("--linear-solver", default="block_cholesky", choices=["block_cholesky", "splu"])
     args = ap.parse_args()
+    print(f"load average {' '.join(open('/proc/loadavg').read().split()[:3])}, {os.cpu_count()} cores, "
+          f"median of {args.runs} interleaved runs, our linear solver {args.linear_solver}")
     for name in args.graphs:
-        r = bench(name, args.runs)
-        ok = r["error_gap_rel"] <= ERROR_GAP_TARGET and r["time_ratio"] <= TIME_RATIO_TARGET
-        print(f"== {name}: {r['poses']} poses, {r['edges']} edges (read {r['read_s']:.2f} s), "
-              f"initial error {r['initial_error']:.6g}")
-        print(f"  ours GN   : error {r['gn_error']:.6f}  {r['gn_iterations']:3d} it  "
-              f"median {r['gn_time_s']:.3f} s")
-        print(f"  GTSAM LM  : error {r['lm_error']:.6f}  {r['lm_iterations']:3d} it  "
-              f"median {r['lm_time_s']:.3f} s")
-        print(f"  error gap {100 * r['error_gap_rel']:+.4f} %  time ratio ours/GTSAM "
-              f"{r['time_ratio']:.2f}  max position diff {r['pose_diff_m']:.2e} m  "
-              + (f"target {'MET' if ok else 'MISSED'}" if name == TARGET_GRAPH else "(no target: tiny graph)"))
-        if "gn_rmse_vs_gt_m" in r:
-            print(f"  position RMSE vs ground truth: ours {r['gn_rmse_vs_gt_m']:.4f} m, "
-                  f"GTSAM {r['lm_rmse_vs_gt_m']:.4f} m")
+        r = bench(name, args.runs, args.linear_solver)
+        s = r["solvers"]
+        print(f"== {name}: {r['poses']} poses, {r['edges']} edges, initial error {r['initial_error']:.6g}")
+        print(f"  read: ours {r['read_s']:.3f} s, gtsam.readG2o {r['gtsam_read_s']:.3f} s "
+              f"(ratio {r['read_s'] / max(r['gtsam_read_s'], 1e-9):.1f}); our first run {r['first_s']:.2f} s")
+        for k, v in s.items():
+            extra = f"  ({v['rejections']} rejected steps)" if k == "ours GN" else ""
+            print(f"  {k:9s}: error {v['error']:.6f}  {v['iterations']:3d} it  total {v['time_s']:.3f} s  "
+                  f"per it {1e3 * v['per_iteration_s']:.1f} ms{extra}")
+        ours, gn, lm = s["ours GN"], s["GTSAM GN"], s["GTSAM LM"]
+        per_it = ours["per_iteration_s"] / gn["per_iteration_s"]
+        total = ours["time_s"] / lm["time_s"]
+        gap = (ours["error"] - lm["error"]) / lm["error"]
+        if name == TARGET_GRAPH:
+            print(f"  per-iteration ours/GTSAM GN {per_it:.2f} (target <= {PER_ITERATION_RATIO_TARGET}: "
+                  f"{'MET' if per_it <= PER_ITERATION_RATIO_TARGET else 'MISSED'}); total ours/GTSAM LM "
+                  f"{total:.2f} (target <= {TOTAL_RATIO_TARGET}: {'MET' if total <= TOTAL_RATIO_TARGET else 'MISSED'}); "
+                  f"error vs LM {100 * gap:+.4f} % ({'MET' if gap <= ERROR_GAP_TARGET else 'MISSED'})")
+        else:
+            print(f"  per-iteration ratio {per_it:.2f}, total ratio {total:.2f}, error vs LM {100 * gap:+.4f} % "
+                  "(no target: tiny graph)")
+        if r["groundtruth"] is not None:
+            print("  position RMSE vs ground truth: " + ", ".join(
+                f"{k} {_position_rmse(v['poses'], r['groundtruth']):.4f} m" for k, v in s.items()))
 
 
 if __name__ == "__main__":

@@ -151,6 +151,80 @@ def test_isam2_close_to_batch():
     assert inc.final_error == pytest.approx(ref.final_error, rel=ISAM2_REL_ERR)
 
 
+# Block Cholesky vs a dense solve of the same 60x60 system: condition number ~1e3, so the two
+# agree to ~1e-16 * 1e3; 1e-10 relative leaves room for summation order.
+BLOCK_CHOLESKY_REL_TOL = 1e-10
+
+
+def _random_block_system(rng, n, edges, fixed=0):
+    """Random SPD normal equations of a block graph: per edge random Jacobians J_i, J_j and an SPD
+    information matrix; returns (fi, fj, Hii, Hij, Hjj, dense H over the free blocks)."""
+    ii = rng.integers(0, n, size=edges)
+    jj = (ii + rng.integers(1, n, size=edges)) % n
+    ii, jj = np.r_[np.arange(n - 1), ii], np.r_[np.arange(1, n), jj]  # a chain keeps H positive definite
+    Ji, Jj = rng.normal(size=(len(ii), 6, 6)), rng.normal(size=(len(ii), 6, 6))
+    A = rng.normal(size=(len(ii), 6, 6))
+    Om = A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(6)
+    Hii = np.swapaxes(Ji, 1, 2) @ Om @ Ji
+    Hij = np.swapaxes(Ji, 1, 2) @ Om @ Jj
+    Hjj = np.swapaxes(Jj, 1, 2) @ Om @ Jj
+    order = rng.permutation(n - 1)  # an arbitrary elimination order of the free blocks
+    pos = np.full(n, -1)
+    pos[np.arange(n) != fixed] = order
+    fi, fj = pos[ii], pos[jj]
+    H = np.zeros((6 * (n - 1), 6 * (n - 1)))
+    for e in range(len(ii)):  # dense assembly entry by entry: a different path from the block storage
+        for a, b, blk in ((fi[e], fi[e], Hii[e]), (fi[e], fj[e], Hij[e]), (fj[e], fi[e], Hij[e].T),
+                          (fj[e], fj[e], Hjj[e])):
+            if a >= 0 and b >= 0:
+                H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += blk
+    return fi, fj, Hii, Hij, Hjj, H
+
+
+def test_block_cholesky_solves_like_a_dense_solver():
+    from app.rgbd.backend.block_cholesky import BlockCholesky
+
+    rng = np.random.default_rng(31)
+    fi, fj, Hii, Hij, Hjj, H = _random_block_system(rng, n=11, edges=12)
+    chol = BlockCholesky(10, fi, fj)
+    V = chol.assemble(Hii, Hij, Hjj)
+    np.testing.assert_allclose(chol.diagonal(V), np.diag(H), rtol=1e-12)
+    rhs = rng.normal(size=60)
+    chol.factorise(V)
+    x = chol.solve(rhs)
+    expected = np.linalg.solve(H, rhs)
+    np.testing.assert_allclose(x, expected, rtol=0, atol=BLOCK_CHOLESKY_REL_TOL * np.abs(expected).max())
+    damp = np.full(60, 2.5)  # Levenberg-Marquardt damping added to the diagonal at factorisation
+    chol.factorise(V, damp)
+    expected = np.linalg.solve(H + np.diag(damp), rhs)
+    np.testing.assert_allclose(chol.solve(rhs), expected, rtol=0,
+                               atol=BLOCK_CHOLESKY_REL_TOL * np.abs(expected).max())
+
+
+def test_block_cholesky_reports_a_singular_matrix():
+    from app.rgbd.backend.block_cholesky import BlockCholesky, NotPositiveDefinite
+
+    rng = np.random.default_rng(32)
+    fi, fj, Hii, Hij, Hjj, _ = _random_block_system(rng, n=6, edges=3)
+    chol = BlockCholesky(5, fi, fj)
+    V = chol.assemble(Hii, Hij, Hjj)
+    V[chol.diag_slots[2]] = 0.0  # a pose without information, as one without edges
+    V[chol.soff[chol.soff >= 0]] = 0.0
+    with pytest.raises(NotPositiveDefinite):
+        chol.factorise(V)
+    with pytest.raises(RuntimeError):
+        chol.solve(np.zeros(30))  # no factor to solve with
+
+
+@pytest.mark.parametrize("solver", ["block_cholesky", "splu"])
+def test_linear_solvers_reach_the_same_optimum(solver):
+    g = _random_graph(np.random.default_rng(33))
+    ref = gtsam_pgo.optimise_lm(g, TIGHT_LM)
+    ours = optimise(g, TIGHT_GN.model_copy(update={"linear_solver": solver}))
+    assert ours.final_error == pytest.approx(ref.final_error, rel=SAME_OPTIMUM_REL_ERR)
+    _assert_same_poses(ours.poses, ref.poses, SAME_OPTIMUM_POSE_TOL)
+
+
 def test_divergence_handling_never_increases_the_error():
     # rotations initialised up to ~1 rad off: plain GN steps overshoot, damping must catch them
     g = _random_graph(np.random.default_rng(9), n=15, loops=8, init_t=2.0, init_r=1.0)

@@ -1,9 +1,12 @@
 """Our pose-graph optimiser: Gauss-Newton on SE(3) with left-multiplied increments.
 
-All poses are solved at once from the sparse normal equations ``H delta = -b`` (scipy.sparse CSC,
-SuperLU with a symmetric minimum-degree ordering; CHOLMOD via scikit-sparse if it is installed and
-requested). Residuals and Jacobians of all edges are computed batched in numpy
-(:func:`factors.between.between_residuals_and_jacobians`) and assembled as COO triplets.
+All poses are solved at once from the sparse normal equations ``H delta = -b`` in a block
+minimum-degree order of the poses: by default with our 6x6-block sparse Cholesky
+(:mod:`app.rgbd.backend.block_cholesky`: symbolic analysis once per graph, one numeric factorisation
+per linear solve); SciPy SuperLU or CHOLMOD (scikit-sparse, if installed) on request. Residuals and
+Jacobians of all edges are computed batched in numpy
+(:func:`factors.between.between_residuals_and_jacobians`) and added into the factor's block storage
+(or COO triplets for the scalar solvers).
 
 - Gauge: the graph's fixed pose is removed from the unknowns (exactly fixed; GTSAM gets a tight prior).
 - Error: ``sum_k rho(d_k)``, ``d_k^2 = r_k^T Omega_k r_k``, ``rho(d) = d^2 / 2`` without a robust kernel,
@@ -28,6 +31,7 @@ import scipy.sparse.linalg as spla
 from pydantic import Field
 
 from app.core.config import StrictModel
+from app.rgbd.backend.block_cholesky import BlockCholesky
 from app.rgbd.backend.graph import PoseGraph, robust_applies
 from factors.between import between_residuals, between_residuals_and_jacobians
 from factors.se3 import exp_se3
@@ -71,9 +75,10 @@ class GaussNewtonConfig(StrictModel):
         "dropped (pure Gauss-Newton again).")
     max_rejections: int = Field(
         20, ge=0, description="Rejected steps allowed per iteration before the solve stops as not converged.")
-    linear_solver: Literal["splu", "cholmod"] = Field(
-        "splu", description="Sparse solver of the normal equations: 'splu' = SciPy SuperLU (block "
-        "minimum-degree ordering); 'cholmod' = CHOLMOD via scikit-sparse (optional dependency).")
+    linear_solver: Literal["block_cholesky", "splu", "cholmod"] = Field(
+        "block_cholesky", description="Sparse solver of the normal equations (all in the block minimum-degree "
+        "order): 'block_cholesky' = our 6x6-block Cholesky, symbolic analysis once per graph; 'splu' = SciPy "
+        "SuperLU; 'cholmod' = CHOLMOD via scikit-sparse (optional dependency, not installed by the project).")
 
 
 @dataclass
@@ -166,16 +171,14 @@ class _Problem:
         rho, _ = self.loss_and_weight(d)
         return float(rho.sum()), d
 
-    def normal_equations(self, r, Ji, Jj, weights):
+    def edge_blocks(self, r, Ji, Jj, weights):
+        """(Hii, Hij, Hjj) (E,6,6) of every edge and the gradient b = sum J^T W Omega r (6 n_free,)."""
         Omw = self.Om * weights[:, None, None]
         OJi = Omw @ Ji
         OJj = Omw @ Jj
         JiT = np.swapaxes(Ji, 1, 2)
         JjT = np.swapaxes(Jj, 1, 2)
         Hii, Hij, Hjj = JiT @ OJi, JiT @ OJj, JjT @ OJj
-        blocks = np.stack([Hii, Hij, np.swapaxes(Hij, 1, 2), Hjj], axis=1)  # (E,4,6,6)
-        H = sp.coo_matrix((blocks.ravel()[self.keep], (self.rows, self.cols)),
-                          shape=(6 * self.n_free, 6 * self.n_free)).tocsc()
         Or = np.einsum("nij,nj->ni", Omw, r)
         gi = np.einsum("nji,nj->ni", Ji, Or)  # Ji^T Omega r
         gj = np.einsum("nji,nj->ni", Jj, Or)
@@ -183,7 +186,15 @@ class _Problem:
         mi, mj = self.fi >= 0, self.fj >= 0
         np.add.at(b, self.fi[mi], gi[mi])
         np.add.at(b, self.fj[mj], gj[mj])
-        return H, b.ravel()
+        return (Hii, Hij, Hjj), b.ravel()
+
+    def normal_equations(self, r, Ji, Jj, weights):
+        """(H as scipy CSC, b) for the scalar sparse solvers."""
+        (Hii, Hij, Hjj), b = self.edge_blocks(r, Ji, Jj, weights)
+        blocks = np.stack([Hii, Hij, np.swapaxes(Hij, 1, 2), Hjj], axis=1)  # (E,4,6,6)
+        H = sp.coo_matrix((blocks.ravel()[self.keep], (self.rows, self.cols)),
+                          shape=(6 * self.n_free, 6 * self.n_free)).tocsc()
+        return H, b
 
     def retract(self, poses: np.ndarray, delta: np.ndarray) -> np.ndarray:
         out = poses.copy()
@@ -215,17 +226,41 @@ def _block_ordering(free_ids, ii, jj, n_free, n) -> np.ndarray:
     return np.asarray(lu.perm_c, dtype=np.int64)
 
 
-def _solve(H: sp.csc_matrix, rhs: np.ndarray, solver: str) -> np.ndarray:
-    if solver == "cholmod":
-        try:
-            from sksparse.cholmod import cholesky  # optional dependency
-        except ImportError as exc:
-            raise RuntimeError("linear_solver 'cholmod' needs scikit-sparse (not installed); "
-                               "use 'splu'") from exc
-        return cholesky(H)(rhs)
-    # the unknowns are already in fill-reducing block order (_block_ordering): keep it
-    lu = spla.splu(H, permc_spec="NATURAL", options={"SymmetricMode": True, "DiagPivotThresh": 0.0})
-    return lu.solve(rhs)
+class _LinearSolver:
+    """Solves ``(H + lam diag(H)) delta = -b`` with the configured solver; for 'block_cholesky' the
+    symbolic analysis is done once (constructor) and reused by every factorisation."""
+
+    def __init__(self, prob: _Problem, solver: str) -> None:
+        self.prob, self.solver = prob, solver
+        self.chol = BlockCholesky(prob.n_free, prob.fi, prob.fj) if solver == "block_cholesky" else None
+
+    def linearise(self, r, Ji, Jj, weights) -> None:
+        """Assemble H and b at the current linearisation point."""
+        if self.chol is not None:
+            blocks, self.b = self.prob.edge_blocks(r, Ji, Jj, weights)
+            self.V = self.chol.assemble(*blocks)
+            self.diag = self.chol.diagonal(self.V)
+        else:
+            self.H, self.b = self.prob.normal_equations(r, Ji, Jj, weights)
+            self.diag = self.H.diagonal()
+
+    def step(self, lam: float) -> np.ndarray:
+        """delta; raises RuntimeError (NotPositiveDefinite / SuperLU's "exactly singular") if singular."""
+        damp = lam * np.maximum(self.diag, 1e-12) if lam > 0 else None
+        if self.chol is not None:
+            self.chol.factorise(self.V, damp)
+            return -self.chol.solve(self.b)
+        H = self.H if damp is None else self.H + sp.diags(damp, format="csc")
+        if self.solver == "cholmod":
+            try:
+                from sksparse.cholmod import cholesky  # optional dependency
+            except ImportError as exc:
+                raise RuntimeError("linear_solver 'cholmod' needs scikit-sparse (not installed); "
+                                   "use 'block_cholesky'") from exc
+            return -cholesky(H)(self.b)
+        # the unknowns are already in fill-reducing block order (_block_ordering): keep it
+        lu = spla.splu(H, permc_spec="NATURAL", options={"SymmetricMode": True, "DiagPivotThresh": 0.0})
+        return -lu.solve(self.b)
 
 
 def optimise(graph: PoseGraph, cfg: GaussNewtonConfig | None = None) -> GaussNewtonResult:
@@ -243,22 +278,24 @@ def optimise(graph: PoseGraph, cfg: GaussNewtonConfig | None = None) -> GaussNew
     if len(prob.ii) == 0 or prob.n_free == 0:
         return GaussNewtonResult({k: poses[n] for n, k in enumerate(prob.ids)}, err, err, 0, True,
                                  "nothing to optimise", time.perf_counter() - t0, [], weights)
+    solver = _LinearSolver(prob, cfg.linear_solver)
     it = 0
     for it in range(1, cfg.max_iterations + 1):
         t_it = time.perf_counter()
         r, Ji, Jj = prob.evaluate(poses)
-        H, b = prob.normal_equations(r, Ji, Jj, weights)
-        diag = H.diagonal()
+        solver.linearise(r, Ji, Jj, weights)
         rejections, halvings = 0, 0
+        delta_gn = None  # the undamped step, reused by step halving
         while True:
             try:
                 if lam > 0:
-                    Hd = H + sp.diags(lam * np.maximum(diag, 1e-12), format="csc")
-                    delta = -_solve(Hd, b, cfg.linear_solver)
+                    delta = solver.step(lam)
                 else:
-                    delta = -_solve(H, b, cfg.linear_solver) * 0.5**halvings
-            except RuntimeError:  # SuperLU: "Factor is exactly singular" -> damp (also in halving mode)
-                delta = np.zeros_like(b)
+                    if delta_gn is None:
+                        delta_gn = solver.step(0.0)
+                    delta = delta_gn * 0.5**halvings
+            except RuntimeError:  # singular / indefinite -> damp (also in halving mode)
+                delta = np.zeros_like(solver.b)
                 new_err, new_d = np.inf, d
             else:
                 new_poses = prob.retract(poses, delta)
