@@ -20,6 +20,10 @@ from app.config_schema import choice_enum
 from app.core.errors import SlamlabError
 from app.core.paths import DATA_ROOT_ENV, resolve_data_root
 from app.experiment import DEFAULT_FAMILY, FAMILY_CONFIGS
+from factors.threads import configure_thread_environment
+
+# the OpenMP wait policy is read once, when numba's threading layer loads libgomp: set it first
+configure_thread_environment()
 
 
 # Sub-command name -> the module that registers it (``register(app: typer.Typer) -> None``), imported when the

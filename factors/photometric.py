@@ -43,14 +43,18 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from factors.threads import configure_thread_environment
+
 # Parallel kernels: OpenMP first. numba's default order tries TBB first, and the libtbb Open3D brings
 # is too old for numba (a NumbaWarning in every run log). OpenMP and workqueue behave the same here.
 THREADING_LAYER_PRIORITY = ("omp", "workqueue", "tbb")
 
 
 def select_threading_layer() -> None:
-    """Set numba's threading-layer order before the first parallel launch (numba fixes the layer
-    then); called by the entry points that launch kernels (pyramid build, alignment)."""
+    """Set numba's threading-layer order and the OpenMP wait policy (PASSIVE unless set, see
+    factors/threads.py) before the first parallel launch (numba fixes the layer then, libgomp reads the
+    policy when it is loaded); called by the entry points that launch kernels (pyramid build, alignment)."""
+    configure_thread_environment()
     numba.config.THREADING_LAYER_PRIORITY = list(THREADING_LAYER_PRIORITY)
 
 MIN_DEPTH_M = 1e-3  # warped points closer than this (or behind the camera) are invalid

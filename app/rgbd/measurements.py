@@ -3,7 +3,8 @@
 A loaded :class:`~app.rgbd.tum.TumSequence` carries the sequence's ground truth next to its images.
 :func:`split_ground_truth` turns it into
 
-- :class:`RgbdFrames` -- frame stamps, intrinsics and lazily decoded images (``frames``, ``read_frame``,
+- :class:`RgbdFrames` -- frame stamps, intrinsics and lazily decoded images (``frames``: decoded ahead in a
+  prefetch thread, ``read_frame``,
   ``read_rgb``, ``read_depth``): the only input of every RGB-D estimator. It reads the images through a
   copy of the sequence whose ground truth is removed, so nothing reachable from it holds the truth;
 - :class:`RgbdGroundTruth` -- ``T_w_c`` at the frames that have a ground-truth pose, for evaluation.
@@ -19,7 +20,12 @@ from typing import Any
 
 import numpy as np
 
+from app.rgbd.reader import prefetch
 from app.rgbd.tum import TumSequence
+
+# frames decoded ahead by the prefetch thread: 2 keeps the decoder busy while a frame is aligned
+# (one in the queue, one being decoded) at 2 x ~2.5 MB of 640x480 images
+PREFETCH_DEPTH = 2
 
 
 class RgbdFrames:
@@ -53,8 +59,10 @@ class RgbdFrames:
         return self._seq.read_frame(i)
 
     def frames(self, color: bool = False) -> Iterator[tuple[float, np.ndarray, np.ndarray]]:
-        """Iterate ``(stamp_s, grey or RGB uint8, depth_m)``, decoding each frame when it is reached."""
-        return self._seq.frames(color=color)
+        """Iterate ``(stamp_s, grey or RGB uint8, depth_m)`` in order, decoded by a prefetch thread
+        (:func:`app.rgbd.reader.prefetch`) up to PREFETCH_DEPTH frames ahead of the consumer; a frame
+        that cannot be decoded raises its DataError after every earlier frame was delivered."""
+        return prefetch(self._seq.frames(color=color), PREFETCH_DEPTH)
 
 
 @dataclass(frozen=True)
