@@ -312,6 +312,28 @@ def test_malformed_graph_file_names_file_and_line(tmp_path, text, line, fragment
     assert f"{p}:{line}:" in str(exc.value) and fragment in str(exc.value)
 
 
+# the vectorised reader composes roll-pitch-yaw in closed form, the line reader as Rz @ Ry @ Rx: rounding
+# differs by ~1e-16 per edge, chained over 2500 odometry edges to ~3e-13 m
+READER_POSE_TOL = 1e-11
+
+
+@pytest.mark.parametrize("name", ["sphere2500.txt", "pose3example.txt"])
+def test_vectorised_reader_equals_the_line_reader(name):
+    from app.core.parsing import read_text
+    from app.rgbd.backend import graph as graph_io
+
+    path = gtsam.findExampleDataFile(name)
+    lines = read_text(path).splitlines()
+    fast = graph_io._finish(graph_io._read_graph_vectorised(path, lines), path)
+    slow = graph_io._finish(graph_io._read_graph_lines(path, lines), path)
+    assert fast.ids() == slow.ids() and fast.gauge_id == slow.gauge_id
+    assert [(e.i, e.j, e.kind, e.line) for e in fast.edges] == [(e.i, e.j, e.kind, e.line) for e in slow.edges]
+    _assert_same_poses(fast.poses, slow.poses, READER_POSE_TOL)
+    for a, b in zip(fast.edges, slow.edges):
+        np.testing.assert_allclose(a.Z_ij, b.Z_ij, atol=1e-15)
+        np.testing.assert_array_equal(a.information, b.information)
+
+
 def test_pgo_cli_writes_metrics_and_graph(tmp_path):
     from app.cli import main
 

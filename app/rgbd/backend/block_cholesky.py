@@ -25,6 +25,9 @@ import numpy as np
 from numba import njit
 
 B = 6  # block size (an SE(3) pose)
+# LLVM fast-math without 'nnan'/'ninf': the pivot test must see a NaN (reassociation lets the 6-term
+# dot products vectorise)
+_FASTMATH = {"contract", "reassoc", "arcp", "nsz"}
 
 
 class NotPositiveDefinite(RuntimeError):
@@ -121,7 +124,7 @@ def _updates(n, colptr, rows):  # pragma: no cover - numba
     return uptr, src_i, src_j, dst
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=_FASTMATH)
 def _factorise(V, colptr, uptr, src_i, src_j, dst):  # pragma: no cover - numba
     """In-place right-looking block Cholesky of V (lower blocks of H in L's pattern).
     Returns -1 on success, else the block column with a non-positive pivot."""
