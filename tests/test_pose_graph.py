@@ -73,6 +73,15 @@ def test_between_jacobians_vs_central_differences(mode, tol, err_scale):
             np.testing.assert_allclose(J, num, atol=tol, err_msg=f"{mode} J_{T_which}")
 
 
+@pytest.mark.parametrize("mode", ["exact", "first_order"])
+def test_jacobian_of_i_is_minus_that_of_j(mode):
+    # the optimiser's normal equations use Hii = Hjj = -Hij (gauss_newton._Problem.edge_blocks)
+    rng = np.random.default_rng(5)
+    Ti, Tj, Z = (np.stack([_rand_pose(rng) for _ in range(4)]) for _ in range(3))
+    _, Ji, Jj = pgm.between_residuals_and_jacobians(Ti, Tj, Z, mode)
+    np.testing.assert_array_equal(Ji, -Jj)
+
+
 def test_error_matches_gtsam_graph_error():
     rng = np.random.default_rng(6)
     g = _random_graph(rng, n=8, loops=4)
@@ -187,6 +196,8 @@ def test_block_cholesky_solves_like_a_dense_solver():
     rng = np.random.default_rng(31)
     fi, fj, Hii, Hij, Hjj, H = _random_block_system(rng, n=11, edges=12)
     chol = BlockCholesky(10, fi, fj)
+    widths = np.diff(chol.sn_start)
+    assert (widths == 1).any() and (widths > 1).any()  # both kernels: single columns and dense panels
     V = chol.assemble(Hii, Hij, Hjj)
     np.testing.assert_allclose(chol.diagonal(V), np.diag(H), rtol=1e-12)
     rhs = rng.normal(size=60)
@@ -206,14 +217,17 @@ def test_block_cholesky_reports_a_singular_matrix():
 
     rng = np.random.default_rng(32)
     fi, fj, Hii, Hij, Hjj, _ = _random_block_system(rng, n=6, edges=3)
+    touches = (fi == 2) | (fj == 2)  # block 2 gets no information, as a pose without edges
+    for Hb in (Hii, Hij, Hjj):
+        Hb[touches] = 0.0
     chol = BlockCholesky(5, fi, fj)
     V = chol.assemble(Hii, Hij, Hjj)
-    V[chol.diag_slots[2]] = 0.0  # a pose without information, as one without edges
-    V[chol.soff[chol.soff >= 0]] = 0.0
     with pytest.raises(NotPositiveDefinite):
         chol.factorise(V)
     with pytest.raises(RuntimeError):
         chol.solve(np.zeros(30))  # no factor to solve with
+    chol.factorise(V, np.full(30, 1e-3))  # damping makes it positive definite
+    assert np.isfinite(chol.solve(np.ones(30))).all()
 
 
 @pytest.mark.parametrize("solver", ["block_cholesky", "splu"])

@@ -5,19 +5,20 @@ them as a scalar sparse matrix (SciPy's SuperLU, the previous solver) pays for L
 pivoting bookkeeping and per-entry indexing; here the sparsity is handled at the level of poses:
 
 - **Symbolic phase, once per graph** (:class:`BlockCholesky`): the block pattern of L in the given
-  (fill-reducing) order by the elimination-tree column merge, the position of every edge block in
-  L's storage, and the flat list of block updates ``L_ij -= L_ik L_jk^T`` (source, source,
-  destination) in elimination order. Reused by every numeric factorisation of the same graph
-  (every Gauss-Newton iteration and every damped retry).
-- **Numeric phase** (:meth:`BlockCholesky.factorise`): right-looking: for each block column k, the
-  6x6 Cholesky of its diagonal block, the off-diagonal blocks times its inverse transpose, then
-  its updates of later columns. No pivoting; a non-positive pivot (singular or indefinite H)
-  raises :class:`NotPositiveDefinite`.
-- **Solve** (:meth:`BlockCholesky.solve`): block forward and backward substitution.
+  (fill-reducing) order by the elimination-tree column merge; fundamental supernodes (runs of
+  block columns with nested patterns) stored as dense row-major panels; the position of every
+  edge block in that storage. Reused by every numeric factorisation of the same graph (every
+  Gauss-Newton iteration and every damped retry).
+- **Numeric phase** (:meth:`BlockCholesky.factorise`): right-looking supernodal: per supernode the
+  dense Cholesky of its diagonal part (LAPACK via numba), the panel below times its inverse
+  transpose, the update ``U = L_below L_below^T`` (one BLAS product) scattered into the later
+  panels. A supernode of one block column (most of them) runs as direct 6x6 loops instead (no LAPACK
+  call or allocation). No pivoting; a non-positive pivot raises :class:`NotPositiveDefinite`.
+- **Solve** (:meth:`BlockCholesky.solve`): forward and backward substitution by panels.
 
 Measured on sphere2500 (2499 free poses, 14994 unknowns, block minimum-degree order): L holds
-35893 off-diagonal blocks (1.34 M scalars), 621452 block updates (0.27 GFlop); see
-docs/pose_graph.md for timings.
+35893 off-diagonal blocks (1.34 M scalars, 0.27 GFlop per factorisation) in 1877 supernodes
+(1728 of one column; those of >= 4 columns hold 84 % of the flops); see docs/pose_graph.md.
 """
 from __future__ import annotations
 
@@ -92,135 +93,194 @@ def _symbolic(n, a_rows, a_cols):  # pragma: no cover - numba
     return colptr, rows
 
 
-@njit(cache=True)
-def _find(colptr, rows, i, j):  # pragma: no cover - numba
-    """Storage index of block (i, j), i >= j (must be in the pattern)."""
-    lo, hi = colptr[j], colptr[j + 1]
-    return lo + np.searchsorted(rows[lo:hi], i)
+# ------------------------------------------------------------------------------------- supernodal
 
 
 @njit(cache=True)
-def _updates(n, colptr, rows):  # pragma: no cover - numba
-    """Flat block updates V[dst] -= V[src_i] V[src_j]^T grouped by eliminated column (uptr)."""
-    total = 0
-    for k in range(n):
+def _supernodes(n, colptr, rows):  # pragma: no cover - numba
+    """Fundamental supernodes: column k+1 joins k's when struct(L_k) = {k+1} U struct(L_k+1).
+    Returns (sn_start (S+1,), sn_of (n,), sn_rowptr (S+1,), sn_rows): supernode s holds block columns
+    sn_start[s]..sn_start[s+1]-1; its panel's block rows are sn_rows[sn_rowptr[s]:sn_rowptr[s+1]]
+    (its own columns, then the rows below, ascending)."""
+    starts = [0]
+    for k in range(n - 1):
         m = colptr[k + 1] - colptr[k] - 1
-        total += m * (m + 1) // 2
-    src_i = np.empty(total, np.int64)
-    src_j = np.empty(total, np.int64)
-    dst = np.empty(total, np.int64)
-    uptr = np.zeros(n + 1, np.int64)
-    t = 0
-    for k in range(n):
-        lo, hi = colptr[k] + 1, colptr[k + 1]
-        for pj in range(lo, hi):
-            j = rows[pj]
-            for pi in range(pj, hi):
-                src_i[t] = pi
-                src_j[t] = pj
-                dst[t] = _find(colptr, rows, rows[pi], j)
-                t += 1
-        uptr[k + 1] = t
-    return uptr, src_i, src_j, dst
+        m1 = colptr[k + 2] - colptr[k + 1] - 1
+        if not (m >= 1 and rows[colptr[k] + 1] == k + 1 and m - 1 == m1):
+            starts.append(k + 1)
+    starts.append(n)
+    S = len(starts) - 1
+    sn_start = np.array(starts, np.int64)
+    sn_of = np.empty(n, np.int64)
+    sn_rowptr = np.zeros(S + 1, np.int64)
+    for s in range(S):
+        c0, c1 = sn_start[s], sn_start[s + 1]
+        sn_of[c0:c1] = s
+        sn_rowptr[s + 1] = sn_rowptr[s] + (c1 - c0) + (colptr[c1] - colptr[c1 - 1] - 1)
+    sn_rows = np.empty(sn_rowptr[S], np.int64)
+    for s in range(S):
+        c0, c1 = sn_start[s], sn_start[s + 1]
+        p = sn_rowptr[s]
+        for c in range(c0, c1):
+            sn_rows[p] = c
+            p += 1
+        for q in range(colptr[c1 - 1] + 1, colptr[c1]):
+            sn_rows[p] = rows[q]
+            p += 1
+    return sn_start, sn_of, sn_rowptr, sn_rows
+
+
+@njit(cache=True)
+def _element(sn_start, sn_of, sn_rowptr, sn_rows, sn_off, i, j):  # pragma: no cover - numba
+    """Flat index of the top-left scalar of block (i, j), i >= j, in the panel storage."""
+    s = sn_of[j]
+    lo, hi = sn_rowptr[s], sn_rowptr[s + 1]
+    nc = B * (sn_start[s + 1] - sn_start[s])
+    w = sn_start[s + 1] - sn_start[s]
+    if i < sn_start[s + 1]:
+        rp = i - sn_start[s]
+    else:
+        rp = w + np.searchsorted(sn_rows[lo + w:hi], i)
+    return sn_off[s] + B * rp * nc + B * (j - sn_start[s])
 
 
 @njit(cache=True, fastmath=_FASTMATH)
-def _factorise(V, colptr, uptr, src_i, src_j, dst):  # pragma: no cover - numba
-    """In-place right-looking block Cholesky of V (lower blocks of H in L's pattern).
-    Returns -1 on success, else the block column with a non-positive pivot."""
-    n = colptr.size - 1
-    LjT = np.empty((B, B))
-    for k in range(n):
-        d = colptr[k]
-        D = V[d]
-        # dense 6x6 Cholesky of the diagonal block (lower triangle; upper zeroed)
+def _narrow_column(V, P, s, nb, sn_start, sn_rowptr, sn_rows, sn_off, sn_of, scratch):  # pragma: no cover
+    """Supernode of one block column: 6x6 Cholesky, off-diagonal blocks times its inverse transpose,
+    block updates of the later panels. False on a non-positive pivot."""
+    for c in range(B):
+        t = P[c, c]
+        for q in range(c):
+            t -= P[c, q] * P[c, q]
+        if not t > 0.0:
+            return False
+        t = np.sqrt(t)
+        P[c, c] = t
+        for r in range(c + 1, B):
+            u = P[r, c]
+            for q in range(c):
+                u -= P[r, q] * P[c, q]
+            P[r, c] = u / t
+        for r in range(c):
+            P[r, c] = 0.0
+    for r in range(B, B * nb):  # X <- X D^-T, row by row
         for c in range(B):
-            s = D[c, c]
-            for m in range(c):
-                s -= D[c, m] * D[c, m]
-            if not s > 0.0:
-                return k
-            s = np.sqrt(s)
-            D[c, c] = s
-            for r in range(c + 1, B):
-                t = D[r, c]
-                for m in range(c):
-                    t -= D[r, m] * D[c, m]
-                D[r, c] = t / s
-            for r in range(c):
-                D[r, c] = 0.0
-        # off-diagonal blocks: X <- X D^-T (row-wise forward substitution)
-        for p in range(d + 1, colptr[k + 1]):
-            X = V[p]
+            u = P[r, c]
+            for q in range(c):
+                u -= P[r, q] * P[c, q]
+            P[r, c] = u / P[c, c]
+    base_rows = sn_rowptr[s]
+    t_prev = -1
+    for b in range(1, nb):
+        j = sn_rows[base_rows + b]
+        t = sn_of[j]
+        if t != t_prev:
+            lo, hi = sn_rowptr[t], sn_rowptr[t + 1]
+            for q in range(lo, hi):
+                scratch[sn_rows[q]] = q - lo
+            t_prev = t
+        tnc = B * (sn_start[t + 1] - sn_start[t])
+        col0 = sn_off[t] + B * (j - sn_start[t])
+        for a in range(b, nb):
+            base = col0 + B * scratch[sn_rows[base_rows + a]] * tnc
             for r in range(B):
                 for c in range(B):
-                    t = X[r, c]
-                    for m in range(c):
-                        t -= X[r, m] * D[c, m]
-                    X[r, c] = t / D[c, c]
-        # updates of later columns, grouped by destination column j (L_jk^T loaded once)
-        t = uptr[k]
-        while t < uptr[k + 1]:
-            pj = src_j[t]
-            Lj = V[pj]
-            for r in range(B):
-                for c in range(B):
-                    LjT[r, c] = Lj[c, r]
-            while t < uptr[k + 1] and src_j[t] == pj:
-                Li = V[src_i[t]]
-                Y = V[dst[t]]
+                    u = 0.0
+                    for q in range(B):
+                        u += P[B * a + r, q] * P[B * b + c, q]
+                    V[base + r * tnc + c] -= u
+    return True
+
+
+@njit(cache=True)
+def _sn_factorise(V, sn_start, sn_rowptr, sn_rows, sn_off, sn_of, scratch):  # pragma: no cover - numba
+    """In-place supernodal right-looking Cholesky; -1 on success, else the failing supernode."""
+    S = sn_start.size - 1
+    for s in range(S):
+        w = sn_start[s + 1] - sn_start[s]
+        nb = sn_rowptr[s + 1] - sn_rowptr[s]
+        nc, nr = B * w, B * nb
+        P = V[sn_off[s]:sn_off[s] + nr * nc].reshape(nr, nc)
+        if w == 1:  # a single 6x6 column (most supernodes): direct loops, no LAPACK call or allocation
+            if not _narrow_column(V, P, s, nb, sn_start, sn_rowptr, sn_rows, sn_off, sn_of, scratch):
+                return s
+            continue
+        try:
+            LD = np.linalg.cholesky(P[:nc, :])
+        except Exception:  # noqa: BLE001 - numba: LinAlgError, the matrix is not positive definite
+            return s
+        P[:nc, :] = LD
+        if nb == w:
+            continue
+        X = np.linalg.solve(LD, np.ascontiguousarray(P[nc:, :].T))  # (nc, 6m): L_below^T
+        P[nc:, :] = X.T
+        U = np.dot(X.T, X)  # (6m, 6m) update of the rows below
+        below = sn_rows[sn_rowptr[s] + w:sn_rowptr[s + 1]]
+        m = below.size
+        t_prev = -1
+        for b in range(m):
+            j = below[b]
+            t = sn_of[j]
+            if t != t_prev:  # row positions of the target panel
+                lo, hi = sn_rowptr[t], sn_rowptr[t + 1]
+                for q in range(lo, hi):
+                    scratch[sn_rows[q]] = q - lo
+                t_prev = t
+            tnc = B * (sn_start[t + 1] - sn_start[t])
+            col0 = sn_off[t] + B * (j - sn_start[t])
+            for a in range(b, m):
+                base = col0 + B * scratch[below[a]] * tnc
                 for r in range(B):
                     for c in range(B):
-                        s = 0.0
-                        for m in range(B):
-                            s += Li[r, m] * LjT[m, c]
-                        Y[r, c] -= s
-                t += 1
+                        V[base + r * tnc + c] -= U[B * a + r, B * b + c]
     return -1
 
 
 @njit(cache=True)
-def _solve(V, colptr, rows, rhs):  # pragma: no cover - numba
-    """x with L L^T x = rhs, rhs (n, 6) (not modified)."""
-    n = colptr.size - 1
-    y = rhs.copy()
-    for k in range(n):
-        D = V[colptr[k]]
-        for r in range(B):
-            t = y[k, r]
-            for m in range(r):
-                t -= D[r, m] * y[k, m]
-            y[k, r] = t / D[r, r]
-        for p in range(colptr[k] + 1, colptr[k + 1]):
-            i = rows[p]
-            X = V[p]
+def _sn_solve(V, sn_start, sn_rowptr, sn_rows, sn_off, rhs):  # pragma: no cover - numba
+    S = sn_start.size - 1
+    y = rhs.copy().ravel()
+    for s in range(S):
+        w = sn_start[s + 1] - sn_start[s]
+        nb = sn_rowptr[s + 1] - sn_rowptr[s]
+        nc, nr = B * w, B * nb
+        P = V[sn_off[s]:sn_off[s] + nr * nc].reshape(nr, nc)
+        x0 = B * sn_start[s]
+        for r in range(nc):  # forward substitution with the diagonal part
+            t = y[x0 + r]
+            for q in range(r):
+                t -= P[r, q] * y[x0 + q]
+            y[x0 + r] = t / P[r, r]
+        for a in range(w, nb):
+            i = B * sn_rows[sn_rowptr[s] + a]
             for r in range(B):
                 t = 0.0
-                for m in range(B):
-                    t += X[r, m] * y[k, m]
-                y[i, r] -= t
-    for k in range(n - 1, -1, -1):
-        for p in range(colptr[k] + 1, colptr[k + 1]):
-            i = rows[p]
-            X = V[p]
-            for r in range(B):
+                for q in range(nc):
+                    t += P[B * a + r, q] * y[x0 + q]
+                y[i + r] -= t
+    for s in range(S - 1, -1, -1):
+        w = sn_start[s + 1] - sn_start[s]
+        nb = sn_rowptr[s + 1] - sn_rowptr[s]
+        nc, nr = B * w, B * nb
+        P = V[sn_off[s]:sn_off[s] + nr * nc].reshape(nr, nc)
+        x0 = B * sn_start[s]
+        for a in range(w, nb):
+            i = B * sn_rows[sn_rowptr[s] + a]
+            for q in range(nc):
                 t = 0.0
-                for m in range(B):
-                    t += X[m, r] * y[i, m]
-                y[k, r] -= t
-        D = V[colptr[k]]
-        for r in range(B - 1, -1, -1):
-            t = y[k, r]
-            for m in range(r + 1, B):
-                t -= D[m, r] * y[k, m]
-            y[k, r] = t / D[r, r]
+                for r in range(B):
+                    t += P[B * a + r, q] * y[i + r]
+                y[x0 + q] -= t
+        for r in range(nc - 1, -1, -1):  # backward substitution with the diagonal part transposed
+            t = y[x0 + r]
+            for q in range(r + 1, nc):
+                t -= P[q, r] * y[x0 + q]
+            y[x0 + r] = t / P[r, r]
     return y
 
 
 @njit(cache=True)
-def _edge_slots(colptr, rows, fi, fj):  # pragma: no cover - numba
-    """Storage indices of each edge's blocks: (ii, jj, lower off-diagonal) or -1 for a fixed end;
-    ``flip`` = the lower block is H_ij^T (fi < fj), else H_ij."""
+def _sn_slots(sn_start, sn_of, sn_rowptr, sn_rows, sn_off, fi, fj):  # pragma: no cover - numba
     E = fi.size
     sii = np.full(E, -1, np.int64)
     sjj = np.full(E, -1, np.int64)
@@ -229,35 +289,44 @@ def _edge_slots(colptr, rows, fi, fj):  # pragma: no cover - numba
     for e in range(E):
         a, b = fi[e], fj[e]
         if a >= 0:
-            sii[e] = colptr[a]
+            sii[e] = _element(sn_start, sn_of, sn_rowptr, sn_rows, sn_off, a, a)
         if b >= 0:
-            sjj[e] = colptr[b]
+            sjj[e] = _element(sn_start, sn_of, sn_rowptr, sn_rows, sn_off, b, b)
         if a >= 0 and b >= 0 and a != b:
             if a > b:
-                soff[e] = _find(colptr, rows, a, b)
+                soff[e] = _element(sn_start, sn_of, sn_rowptr, sn_rows, sn_off, a, b)
             else:
-                soff[e] = _find(colptr, rows, b, a)
+                soff[e] = _element(sn_start, sn_of, sn_rowptr, sn_rows, sn_off, b, a)
                 flip[e] = True
     return sii, sjj, soff, flip
 
 
 @njit(cache=True)
-def _assemble(nslots, sii, sjj, soff, flip, Hii, Hij, Hjj):  # pragma: no cover - numba
-    """Lower blocks of H = sum over edges, in L's storage (fill blocks zero)."""
-    V = np.zeros((nslots, B, B))
+def _sn_assemble(size, sn_of, sn_start, fi, sii, sjj, soff, flip, Hii, Hij, Hjj, fj):  # pragma: no cover
+    V = np.zeros(size)
     for e in range(sii.size):
+        # row stride of the panel holding each block = 6 x (width of the supernode of its column)
         if sii[e] >= 0:
-            V[sii[e]] += Hii[e]
+            st = B * (sn_start[sn_of[fi[e]] + 1] - sn_start[sn_of[fi[e]]])
+            for r in range(B):
+                for c in range(B):
+                    V[sii[e] + r * st + c] += Hii[e, r, c]
+            if sii[e] == sjj[e]:  # self-edge: H_ij + H_ji on the diagonal
+                for r in range(B):
+                    for c in range(B):
+                        V[sii[e] + r * st + c] += Hij[e, r, c] + Hij[e, c, r]
         if sjj[e] >= 0:
-            V[sjj[e]] += Hjj[e]
-        if sii[e] == sjj[e] and sii[e] >= 0:  # self-edge (i == j): H_ij + H_ji on the diagonal
-            V[sii[e]] += Hij[e] + Hij[e].T
+            st = B * (sn_start[sn_of[fj[e]] + 1] - sn_start[sn_of[fj[e]]])
+            for r in range(B):
+                for c in range(B):
+                    V[sjj[e] + r * st + c] += Hjj[e, r, c]
         o = soff[e]
         if o >= 0:
-            if flip[e]:
-                V[o] += Hij[e].T
-            else:
-                V[o] += Hij[e]
+            col = min(fi[e], fj[e])
+            st = B * (sn_start[sn_of[col] + 1] - sn_start[sn_of[col]])
+            for r in range(B):
+                for c in range(B):
+                    V[o + r * st + c] += Hij[e, c, r] if flip[e] else Hij[e, r, c]
     return V
 
 
@@ -274,45 +343,56 @@ class BlockCholesky:
         m = (fi >= 0) & (fj >= 0) & (fi != fj)
         lo, hi = np.minimum(fi[m], fj[m]), np.maximum(fi[m], fj[m])
         self.n = int(n)
-        self.colptr, self.rows = _symbolic(self.n, hi, lo)
-        self.uptr, self.src_i, self.src_j, self.dst = _updates(self.n, self.colptr, self.rows)
-        self.sii, self.sjj, self.soff, self.flip = _edge_slots(self.colptr, self.rows, fi, fj)
-        self.diag_slots = self.colptr[:-1]
+        self.fi, self.fj = fi, fj
+        colptr, rows = _symbolic(self.n, hi, lo)
+        self.nnz_blocks = int(rows.size - self.n)  # off-diagonal blocks of L
+        self.sn_start, self.sn_of, self.sn_rowptr, self.sn_rows = _supernodes(self.n, colptr, rows)
+        width = np.diff(self.sn_start)
+        height = np.diff(self.sn_rowptr)
+        self.sn_off = np.r_[0, np.cumsum(B * B * width * height)].astype(np.int64)
+        self.size = int(self.sn_off[-1])
+        self.sn_off = self.sn_off[:-1].copy()
+        self.sii, self.sjj, self.soff, self.flip = _sn_slots(
+            self.sn_start, self.sn_of, self.sn_rowptr, self.sn_rows, self.sn_off, fi, fj)
+        # flat index of every scalar diagonal entry (damping, diagonal())
+        k = np.arange(self.n)
+        top = np.array([_element(self.sn_start, self.sn_of, self.sn_rowptr, self.sn_rows, self.sn_off, j, j)
+                        for j in k], dtype=np.int64)
+        stride = B * width[self.sn_of]
+        self.diag_index = (top[:, None] + np.arange(B)[None, :] * (stride[:, None] + 1)).ravel()
+        self._scratch = np.zeros(max(self.n, 1), np.int64)
         self.L: np.ndarray | None = None
 
     @property
-    def nnz_blocks(self) -> int:
-        """Off-diagonal blocks of L."""
-        return int(self.rows.size - self.n)
-
-    @property
-    def n_updates(self) -> int:
-        return int(self.dst.size)
+    def n_supernodes(self) -> int:
+        return int(self.sn_start.size - 1)
 
     def assemble(self, Hii: np.ndarray, Hij: np.ndarray, Hjj: np.ndarray) -> np.ndarray:
-        """Lower blocks of ``H = sum_e`` [[Hii, Hij], [Hij^T, Hjj]] of each edge, in L's storage."""
-        return _assemble(self.rows.size, self.sii, self.sjj, self.soff, self.flip,
-                         np.ascontiguousarray(Hii), np.ascontiguousarray(Hij), np.ascontiguousarray(Hjj))
+        """Lower blocks of ``H = sum_e`` [[Hii, Hij], [Hij^T, Hjj]] of each edge, in L's panel storage."""
+        return _sn_assemble(self.size, self.sn_of, self.sn_start, self.fi, self.sii, self.sjj, self.soff,
+                            self.flip, np.ascontiguousarray(Hii), np.ascontiguousarray(Hij),
+                            np.ascontiguousarray(Hjj), self.fj)
 
     def diagonal(self, V: np.ndarray) -> np.ndarray:
         """(6n,) scalar diagonal of the assembled H."""
-        return np.diagonal(V[self.diag_slots], axis1=1, axis2=2).ravel().copy()
+        return V[self.diag_index].copy()
 
     def factorise(self, V: np.ndarray, add_diag: np.ndarray | None = None) -> None:
         """Numeric factorisation of the assembled ``V`` (copied) plus an optional scalar diagonal
         ``add_diag`` (6n,) (Levenberg-Marquardt damping). Raises NotPositiveDefinite."""
         L = V.copy()
         if add_diag is not None:
-            idx = np.arange(B)
-            L[self.diag_slots[:, None], idx[None, :], idx[None, :]] += add_diag.reshape(-1, B)
-        k = _factorise(L, self.colptr, self.uptr, self.src_i, self.src_j, self.dst)
-        if k >= 0:
+            L[self.diag_index] += add_diag
+        s = _sn_factorise(L, self.sn_start, self.sn_rowptr, self.sn_rows, self.sn_off, self.sn_of, self._scratch)
+        if s >= 0:
             self.L = None
-            raise NotPositiveDefinite(f"non-positive pivot in block column {k}")
+            raise NotPositiveDefinite(f"not positive definite in block columns {self.sn_start[s]}.."
+                                      f"{self.sn_start[s + 1] - 1}")
         self.L = L
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
         """x with H x = rhs for the last factorisation; rhs (6n,)."""
         if self.L is None:
             raise RuntimeError("solve() before a successful factorise()")
-        return _solve(self.L, self.colptr, self.rows, np.ascontiguousarray(rhs, dtype=float).reshape(-1, B)).ravel()
+        return _sn_solve(self.L, self.sn_start, self.sn_rowptr, self.sn_rows, self.sn_off,
+                         np.ascontiguousarray(rhs, dtype=float))

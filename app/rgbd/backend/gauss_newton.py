@@ -29,6 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from pydantic import Field
+from threadpoolctl import threadpool_limits
 
 from app.core.config import StrictModel
 from app.rgbd.backend.block_cholesky import BlockCholesky
@@ -172,21 +173,19 @@ class _Problem:
         return float(rho.sum()), d
 
     def edge_blocks(self, r, Ji, Jj, weights):
-        """(Hii, Hij, Hjj) (E,6,6) of every edge and the gradient b = sum J^T W Omega r (6 n_free,)."""
+        """(Hii, Hij, Hjj) (E,6,6) of every edge and the gradient b = sum J^T W Omega r (6 n_free,).
+
+        Uses ``dr/dd_i = -dr/dd_j``, exact for the between factor with left increments
+        (factors/between.py returns ``Ji = -Jj``; tested): ``Hii = Hjj = -Hij = Jj^T W Omega Jj``,
+        ``gi = -gj`` -- two batched products instead of five."""
         Omw = self.Om * weights[:, None, None]
-        OJi = Omw @ Ji
-        OJj = Omw @ Jj
-        JiT = np.swapaxes(Ji, 1, 2)
-        JjT = np.swapaxes(Jj, 1, 2)
-        Hii, Hij, Hjj = JiT @ OJi, JiT @ OJj, JjT @ OJj
-        Or = np.einsum("nij,nj->ni", Omw, r)
-        gi = np.einsum("nji,nj->ni", Ji, Or)  # Ji^T Omega r
-        gj = np.einsum("nji,nj->ni", Jj, Or)
+        A = np.swapaxes(Jj, 1, 2) @ (Omw @ Jj)
+        gj = np.einsum("nji,nj->ni", Jj, np.einsum("nij,nj->ni", Omw, r))  # Jj^T W Omega r
         b = np.zeros((self.n_free, 6))
         mi, mj = self.fi >= 0, self.fj >= 0
-        np.add.at(b, self.fi[mi], gi[mi])
+        np.add.at(b, self.fi[mi], -gj[mi])
         np.add.at(b, self.fj[mj], gj[mj])
-        return (Hii, Hij, Hjj), b.ravel()
+        return (A, -A, A), b.ravel()
 
     def normal_equations(self, r, Ji, Jj, weights):
         """(H as scipy CSC, b) for the scalar sparse solvers."""
@@ -263,8 +262,19 @@ class _LinearSolver:
         return -lu.solve(self.b)
 
 
+# BLAS threads of the factorisation: its dense products are small (at most a few hundred rows on
+# sphere2500) and a second OpenBLAS thread spin-waits between them; measured under load 6 on 2 cores:
+# factorisation 0.13 s single-threaded vs 0.55-2.8 s with OpenBLAS's default 2 threads
+SOLVER_BLAS_THREADS = 1
+
+
 def optimise(graph: PoseGraph, cfg: GaussNewtonConfig | None = None) -> GaussNewtonResult:
     """Optimise all poses of ``graph`` (not modified); returns the optimised poses and the log."""
+    with threadpool_limits(limits=SOLVER_BLAS_THREADS, user_api="blas"):
+        return _optimise(graph, cfg)
+
+
+def _optimise(graph: PoseGraph, cfg: GaussNewtonConfig | None) -> GaussNewtonResult:
     cfg = cfg or GaussNewtonConfig()
     t0 = time.perf_counter()
     prob = _Problem(graph, cfg)
