@@ -266,10 +266,16 @@ class _LinearSolver:
 # sphere2500) and a second OpenBLAS thread spin-waits between them; measured under load 6 on 2 cores:
 # factorisation 0.13 s single-threaded vs 0.55-2.8 s with OpenBLAS's default 2 threads
 SOLVER_BLAS_THREADS = 1
+# below this many poses the products stay under OpenBLAS's own single-thread size threshold, and setting
+# the limit (threadpoolctl scans the loaded libraries: ~2-9 ms per call) would cost more than the solve of
+# a keyframe graph, which the keyframe SLAM re-optimises after every accepted closure
+SOLVER_BLAS_LIMIT_MIN_POSES = 500
 
 
 def optimise(graph: PoseGraph, cfg: GaussNewtonConfig | None = None) -> GaussNewtonResult:
     """Optimise all poses of ``graph`` (not modified); returns the optimised poses and the log."""
+    if len(graph.poses) < SOLVER_BLAS_LIMIT_MIN_POSES:
+        return _optimise(graph, cfg)
     with threadpool_limits(limits=SOLVER_BLAS_THREADS, user_api="blas"):
         return _optimise(graph, cfg)
 
