@@ -98,3 +98,29 @@ def test_early_stop_joins_the_thread(tmp_path):
     it.close()  # what a consumer that breaks out of its loop (or raises) does
     assert not _prefetch_threads()
     assert PREFETCH_DEPTH >= 1
+
+
+def test_wait_policy_is_passive_unless_the_user_chose_one(monkeypatch):
+    from factors.threads import OMP_WAIT_POLICY, configure_thread_environment
+
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    configure_thread_environment()
+    import os
+
+    assert os.environ["OMP_WAIT_POLICY"] == OMP_WAIT_POLICY == "PASSIVE"
+    monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
+    configure_thread_environment()
+    assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"  # an explicit choice wins
+
+
+def test_entry_point_sets_the_policy_before_numba_is_loaded():
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    code = ("import sys, os, app.cli; "
+            "print(os.environ.get('OMP_WAIT_POLICY'), 'numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    # set at import of the entry point, while numba (and so libgomp) is not loaded yet
+    assert out.stdout.split() == ["PASSIVE", "False"]
