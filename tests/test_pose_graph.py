@@ -73,6 +73,15 @@ def test_between_jacobians_vs_central_differences(mode, tol, err_scale):
             np.testing.assert_allclose(J, num, atol=tol, err_msg=f"{mode} J_{T_which}")
 
 
+@pytest.mark.parametrize("mode", ["exact", "first_order"])
+def test_jacobian_of_i_is_minus_that_of_j(mode):
+    # the optimiser's normal equations use Hii = Hjj = -Hij (gauss_newton._Problem.edge_blocks)
+    rng = np.random.default_rng(5)
+    Ti, Tj, Z = (np.stack([_rand_pose(rng) for _ in range(4)]) for _ in range(3))
+    _, Ji, Jj = pgm.between_residuals_and_jacobians(Ti, Tj, Z, mode)
+    np.testing.assert_array_equal(Ji, -Jj)
+
+
 def test_error_matches_gtsam_graph_error():
     rng = np.random.default_rng(6)
     g = _random_graph(rng, n=8, loops=4)
@@ -149,6 +158,85 @@ def test_isam2_close_to_batch():
     inc = gtsam_pgo.optimise_isam2(g)
     ref = gtsam_pgo.optimise_lm(g, TIGHT_LM)
     assert inc.final_error == pytest.approx(ref.final_error, rel=ISAM2_REL_ERR)
+
+
+# Block Cholesky vs a dense solve of the same 60x60 system: condition number ~1e3, so the two
+# agree to ~1e-16 * 1e3; 1e-10 relative leaves room for summation order.
+BLOCK_CHOLESKY_REL_TOL = 1e-10
+
+
+def _random_block_system(rng, n, edges, fixed=0):
+    """Random SPD normal equations of a block graph: per edge random Jacobians J_i, J_j and an SPD
+    information matrix; returns (fi, fj, Hii, Hij, Hjj, dense H over the free blocks)."""
+    ii = rng.integers(0, n, size=edges)
+    jj = (ii + rng.integers(1, n, size=edges)) % n
+    ii, jj = np.r_[np.arange(n - 1), ii], np.r_[np.arange(1, n), jj]  # a chain keeps H positive definite
+    Ji, Jj = rng.normal(size=(len(ii), 6, 6)), rng.normal(size=(len(ii), 6, 6))
+    A = rng.normal(size=(len(ii), 6, 6))
+    Om = A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(6)
+    Hii = np.swapaxes(Ji, 1, 2) @ Om @ Ji
+    Hij = np.swapaxes(Ji, 1, 2) @ Om @ Jj
+    Hjj = np.swapaxes(Jj, 1, 2) @ Om @ Jj
+    order = rng.permutation(n - 1)  # an arbitrary elimination order of the free blocks
+    pos = np.full(n, -1)
+    pos[np.arange(n) != fixed] = order
+    fi, fj = pos[ii], pos[jj]
+    H = np.zeros((6 * (n - 1), 6 * (n - 1)))
+    for e in range(len(ii)):  # dense assembly entry by entry: a different path from the block storage
+        for a, b, blk in ((fi[e], fi[e], Hii[e]), (fi[e], fj[e], Hij[e]), (fj[e], fi[e], Hij[e].T),
+                          (fj[e], fj[e], Hjj[e])):
+            if a >= 0 and b >= 0:
+                H[6 * a:6 * a + 6, 6 * b:6 * b + 6] += blk
+    return fi, fj, Hii, Hij, Hjj, H
+
+
+def test_block_cholesky_solves_like_a_dense_solver():
+    from app.rgbd.backend.block_cholesky import BlockCholesky
+
+    rng = np.random.default_rng(31)
+    fi, fj, Hii, Hij, Hjj, H = _random_block_system(rng, n=11, edges=12)
+    chol = BlockCholesky(10, fi, fj)
+    widths = np.diff(chol.sn_start)
+    assert (widths == 1).any() and (widths > 1).any()  # both kernels: single columns and dense panels
+    V = chol.assemble(Hii, Hij, Hjj)
+    np.testing.assert_allclose(chol.diagonal(V), np.diag(H), rtol=1e-12)
+    rhs = rng.normal(size=60)
+    chol.factorise(V)
+    x = chol.solve(rhs)
+    expected = np.linalg.solve(H, rhs)
+    np.testing.assert_allclose(x, expected, rtol=0, atol=BLOCK_CHOLESKY_REL_TOL * np.abs(expected).max())
+    damp = np.full(60, 2.5)  # Levenberg-Marquardt damping added to the diagonal at factorisation
+    chol.factorise(V, damp)
+    expected = np.linalg.solve(H + np.diag(damp), rhs)
+    np.testing.assert_allclose(chol.solve(rhs), expected, rtol=0,
+                               atol=BLOCK_CHOLESKY_REL_TOL * np.abs(expected).max())
+
+
+def test_block_cholesky_reports_a_singular_matrix():
+    from app.rgbd.backend.block_cholesky import BlockCholesky, NotPositiveDefinite
+
+    rng = np.random.default_rng(32)
+    fi, fj, Hii, Hij, Hjj, _ = _random_block_system(rng, n=6, edges=3)
+    touches = (fi == 2) | (fj == 2)  # block 2 gets no information, as a pose without edges
+    for Hb in (Hii, Hij, Hjj):
+        Hb[touches] = 0.0
+    chol = BlockCholesky(5, fi, fj)
+    V = chol.assemble(Hii, Hij, Hjj)
+    with pytest.raises(NotPositiveDefinite):
+        chol.factorise(V)
+    with pytest.raises(RuntimeError):
+        chol.solve(np.zeros(30))  # no factor to solve with
+    chol.factorise(V, np.full(30, 1e-3))  # damping makes it positive definite
+    assert np.isfinite(chol.solve(np.ones(30))).all()
+
+
+@pytest.mark.parametrize("solver", ["block_cholesky", "splu"])
+def test_linear_solvers_reach_the_same_optimum(solver):
+    g = _random_graph(np.random.default_rng(33))
+    ref = gtsam_pgo.optimise_lm(g, TIGHT_LM)
+    ours = optimise(g, TIGHT_GN.model_copy(update={"linear_solver": solver}))
+    assert ours.final_error == pytest.approx(ref.final_error, rel=SAME_OPTIMUM_REL_ERR)
+    _assert_same_poses(ours.poses, ref.poses, SAME_OPTIMUM_POSE_TOL)
 
 
 def test_divergence_handling_never_increases_the_error():
@@ -236,6 +324,28 @@ def test_malformed_graph_file_names_file_and_line(tmp_path, text, line, fragment
     with pytest.raises(DataError) as exc:
         read_graph(p)
     assert f"{p}:{line}:" in str(exc.value) and fragment in str(exc.value)
+
+
+# the vectorised reader composes roll-pitch-yaw in closed form, the line reader as Rz @ Ry @ Rx: rounding
+# differs by ~1e-16 per edge, chained over 2500 odometry edges to ~3e-13 m
+READER_POSE_TOL = 1e-11
+
+
+@pytest.mark.parametrize("name", ["sphere2500.txt", "pose3example.txt"])
+def test_vectorised_reader_equals_the_line_reader(name):
+    from app.core.parsing import read_text
+    from app.rgbd.backend import graph as graph_io
+
+    path = gtsam.findExampleDataFile(name)
+    lines = read_text(path).splitlines()
+    fast = graph_io._finish(graph_io._read_graph_vectorised(path, lines), path)
+    slow = graph_io._finish(graph_io._read_graph_lines(path, lines), path)
+    assert fast.ids() == slow.ids() and fast.gauge_id == slow.gauge_id
+    assert [(e.i, e.j, e.kind, e.line) for e in fast.edges] == [(e.i, e.j, e.kind, e.line) for e in slow.edges]
+    _assert_same_poses(fast.poses, slow.poses, READER_POSE_TOL)
+    for a, b in zip(fast.edges, slow.edges):
+        np.testing.assert_allclose(a.Z_ij, b.Z_ij, atol=1e-15)
+        np.testing.assert_array_equal(a.information, b.information)
 
 
 def test_pgo_cli_writes_metrics_and_graph(tmp_path):
