@@ -245,11 +245,6 @@ def test_native_decoder_messages_are_captured_not_printed(tmp_path):
     assert "libpng" in quiet.stdout and quiet.stderr.strip() == "python stderr still works"
 
 
-@pytest.mark.xfail(strict=True, reason="measured: `slamlab run` on a sequence with a corrupt PNG prints "
-                   "'libpng error: ...' before its one-line error (2 stderr lines); OpenCV's log level does not "
-                   "reach libpng, so app.rgbd.tum.read_color / read_depth_raw must decode inside "
-                   "app.core.native_stderr.captured_native_stderr (those functions belong to the image "
-                   "decoding change and are not edited here)")
 def test_a_corrupt_image_gives_exactly_one_stderr_line(tmp_path):
     import cv2
 
@@ -271,10 +266,6 @@ def test_a_corrupt_image_gives_exactly_one_stderr_line(tmp_path):
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="measured: a PNG whose header claims 100000 x 100000 pixels makes "
-                   "cv2.imread raise cv2.error (validateInputImageSize), a traceback from `slamlab run`; "
-                   "app.rgbd.tum.read_color / read_depth_raw (the image decoding change) must turn it into a "
-                   "DataError")
 @pytest.mark.parametrize("reader", ["read_color", "read_depth_raw"])
 def test_an_image_header_claiming_a_huge_size_is_a_data_error(tmp_path, reader):
     import struct
@@ -291,3 +282,21 @@ def test_an_image_header_claiming_a_huge_size_is_a_data_error(tmp_path, reader):
     p = tmp_path / "huge.png"
     p.write_bytes(bytes(b))
     _one_line_error(p, getattr(tum, reader))
+
+
+def test_what_other_threads_write_during_a_decode_is_replayed_not_lost(tmp_path):
+    """In a child process: a line written to descriptor 2 while an image is decoded (as a log line from
+    another thread would be) reaches stderr after the decode; the corrupt image's libpng line does not, it
+    is in the DataError."""
+    png = _corrupt_png(tmp_path / "bad.png")
+    code = ("import os\nfrom app.core.native_stderr import captured_native_stderr\n"
+            "from app.core.errors import DataError\nfrom app.rgbd import tum\nimport cv2\n"
+            "with captured_native_stderr() as native:\n    os.write(2, b'log line from elsewhere\\n')\n"
+            f"    img = cv2.imread({str(png)!r})\n"
+            "native.replay(drop_decoder_lines=True)\n"
+            f"try:\n    tum.read_color(__import__('pathlib').Path({str(png)!r}))\n"
+            "except DataError as e:\n    print(e)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip() == "log line from elsewhere"
+    assert "libpng" in proc.stdout and "bad.png" in proc.stdout

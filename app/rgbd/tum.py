@@ -30,6 +30,7 @@ from app.core.config import StrictModel
 from app.core.ground_truth import check_quaternion_norms
 from app.core.parsing import parse_float, read_text, strict_float
 from app.core.errors import ConfigError, DataError
+from app.core.native_stderr import NATIVE_TEXT_MAX_CHARS, captured_native_stderr
 from app.core.run_folder import poses_to_tum, write_tum
 
 DEPTH_SCALE_TUM = 5000.0  # TUM file-formats page: 5000 units = 1 m
@@ -334,14 +335,29 @@ def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff_s: float, off
 # ---------------------------------------------------------------------------------------------- images
 
 
+def _imread(path: Path, what: str) -> np.ndarray:
+    """cv2.imread of an existing file; what the decoders print on a corrupt file goes into the one-line
+    DataError instead of the console (app.core.native_stderr), and OpenCV's own refusals (a header claiming
+    an impossible size) are DataErrors too."""
+    try:
+        with captured_native_stderr() as native:
+            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        native.replay(drop_decoder_lines=True)
+        reason = " ".join(str(exc).split())[:NATIVE_TEXT_MAX_CHARS]
+        raise DataError(path, f"cannot decode {what}: OpenCV refused it ({reason})") from None
+    native.replay(drop_decoder_lines=img is None)
+    if img is None:
+        raise DataError(path, f"cannot decode {what} ({native.text or 'not a PNG/JPEG?'})")
+    return img
+
+
 def read_color(path: Path) -> np.ndarray:
     """8-bit colour image as (H, W, 3) uint8 RGB (grey images are replicated)."""
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "image file not found")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DataError(path, "cannot decode image (not a PNG/JPEG?)")
+    img = _imread(path, "image")
     if img.dtype != np.uint8:
         raise DataError(path, f"colour image must be 8-bit, got {img.dtype}")
     if img.ndim == 2:
@@ -363,9 +379,7 @@ def read_depth_raw(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "depth file not found")
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise DataError(path, "cannot decode depth image")
+    img = _imread(path, "depth image")
     if img.dtype != np.uint16 or img.ndim != 2:
         raise DataError(path, f"depth must be single-channel uint16, got {img.dtype} with shape {img.shape}")
     return img
