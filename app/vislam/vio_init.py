@@ -1,0 +1,88 @@
+"""Static-start initialisation of a visual-inertial estimator from the IMU alone (no ground truth).
+
+EuRoC sequences start with the vehicle standing still for a few seconds (V1_01_easy: the ground-truth speed
+first exceeds 0.05 m/s 5.2 s after the first frame). Over the first ``still_s`` seconds:
+
+- gyro bias = the mean gyro reading (a body at rest does not rotate; Earth rate, 7e-5 rad/s, is below the
+  gyro noise and ignored);
+- gravity direction: at rest the accelerometer measures the specific force ``f = R_w_i^T [0, 0, g] + b_a``,
+  so the mean reading's direction ``f / |f|`` is the world's up axis in the body frame (the accelerometer
+  bias tilts it by at most ``|b_a| / g``: 0.008 rad for EuRoC's ~0.08 m/s^2). ``R_w_i0`` is the rotation
+  that maps it to world ``+z`` with ZYX yaw 0: ``R = Ry(pitch) Rx(roll)``, pitch = asin(-f_x / |f|),
+  roll = atan2(f_y, f_z). Yaw is unobservable from the IMU: world x is the body's heading at frame 0;
+- position 0 (the world origin is the IMU at frame 0), velocity 0;
+- accelerometer bias: only its component along gravity is observable at rest, ``(|f| - g) f / |f|``
+  (``accel_bias="along_gravity"``, the default), or zero (``"zero"``). Measured on V1_01_easy over 4 s:
+  |f| = 9.7767 m/s^2, so -0.033 m/s^2 along up with g = 9.81 (ground truth's component: -0.027 m/s^2).
+
+Every estimator (filter and smoothers) starts from the one :class:`StaticInit` the pipeline computes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from app.core.errors import DataError
+from app.vislam.data.euroc import MonoViSequence
+
+MIN_STILL_SAMPLES = 10  # fewer IMU samples than this cannot average the noise out
+
+
+@dataclass(frozen=True)
+class StaticInit:
+    """The initial state every estimator starts from: at ``stamp_s`` (frame 0), ``T_w_i0`` (world z up,
+    gravity-aligned, yaw 0, position 0), world velocity, IMU biases, the gravity magnitude used, and
+    ``info`` (still window, sample counts, reading spreads)."""
+
+    stamp_s: float
+    T_w_i0: np.ndarray
+    v_w0_mps: np.ndarray
+    gyro_bias_radps: np.ndarray
+    accel_bias_mps2: np.ndarray
+    gravity_mps2: float
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def gravity_aligned_rotation(f_body: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """``R_w_i`` mapping the body-frame up direction ``f_body`` (any length) to world +z with ZYX yaw 0;
+    also (roll, pitch) in radians."""
+    u = np.asarray(f_body, dtype=float) / np.linalg.norm(f_body)
+    pitch = float(np.arcsin(np.clip(-u[0], -1.0, 1.0)))
+    roll = float(np.arctan2(u[1], u[2]))
+    cp, sp, cr, sr = np.cos(pitch), np.sin(pitch), np.cos(roll), np.sin(roll)
+    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return Ry @ Rx, roll, pitch
+
+
+def static_start_init(seq: MonoViSequence, still_s: float, gravity_mps2: float,
+                      accel_bias: Literal["along_gravity", "zero"] = "along_gravity") -> StaticInit:
+    """The initial state from the IMU samples of the first ``still_s`` seconds (module docstring)."""
+    t0 = float(seq.stamps_s[0])
+    imu = seq.raw_imu
+    sel = (imu.stamps_s >= t0 - 1e-9) & (imu.stamps_s <= t0 + still_s + 1e-9)
+    n = int(np.count_nonzero(sel))
+    if n < MIN_STILL_SAMPLES:
+        raise DataError(seq.info.get("file", seq.name), f"static-start window of {still_s} s holds {n} IMU "
+                        f"samples; need at least {MIN_STILL_SAMPLES}")
+    g_mean = imu.gyro_radps[sel].mean(axis=0)
+    f_mean = imu.accel_mps2[sel].mean(axis=0)
+    f_norm = float(np.linalg.norm(f_mean))
+    R, roll, pitch = gravity_aligned_rotation(f_mean)
+    up_b = f_mean / f_norm
+    b_a = (f_norm - gravity_mps2) * up_b if accel_bias == "along_gravity" else np.zeros(3)
+    T = np.eye(4)
+    T[:3, :3] = R
+    info = {"still_s": float(still_s), "imu_samples": n, "t_first_s": t0,
+            "t_last_s": float(imu.stamps_s[sel][-1]),
+            "mean_gyro_radps": g_mean.tolist(), "mean_specific_force_mps2": f_mean.tolist(),
+            "specific_force_norm_mps2": f_norm, "gyro_std_radps": imu.gyro_radps[sel].std(axis=0).tolist(),
+            "accel_std_mps2": imu.accel_mps2[sel].std(axis=0).tolist(),
+            "roll_deg": float(np.degrees(roll)), "pitch_deg": float(np.degrees(pitch)),
+            "accel_bias": accel_bias,
+            # residual of the model: gravity in the world after the rotation (should be (0, 0, |f|))
+            "up_residual_mps2": (R @ f_mean - np.array([0.0, 0.0, f_norm])).tolist()}
+    return StaticInit(stamp_s=t0, T_w_i0=T, v_w0_mps=np.zeros(3), gyro_bias_radps=g_mean,
+                      accel_bias_mps2=b_a, gravity_mps2=float(gravity_mps2), info=info)
