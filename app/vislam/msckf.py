@@ -1,0 +1,330 @@
+"""Error-state EKF for monocular visual-inertial odometry: the MSCKF (Mourikis & Roumeliotis 2007).
+
+State: the IMU core ``(R_w_i, v_w, p_w, b_g, b_a)`` with the 15-dim error of :mod:`factors.imu`
+(``[dtheta, dv, dp, db_g, db_a]``, body-frame attitude error) and a sliding window of stochastic clones of
+the IMU pose ``(R_w_i, p_w)`` at past camera frames, each with the error ``[dtheta_k, dp_k]`` of the same
+convention. Configured by the ``msckf`` section (:mod:`app.vislam.msckf_config`); the noise values are the
+shared ``noise`` section's (the same the GTSAM graph uses): ``sigma_px``, the four IMU densities, the bias
+priors ``bias_prior_sigma_*`` and the gauge priors ``prior_sigma_m`` (position) / ``prior_sigma_rad`` (yaw).
+
+Per camera frame (``step``):
+
+1. Propagation through the frame's IMU samples: :func:`factors.imu.propagate` (GTSAM's discretisation,
+   sample intervals clipped to the frame stamps) gives the mean and ``Phi``, ``Q``; the core covariance
+   becomes ``Phi P_II Phi^T + Q`` and the core-clone cross-covariance ``Phi P_IC``.
+2. Zero-velocity update (``msckf.zupt``) when the tracks stand still (median pixel motion since the
+   previous frame below ``zupt_max_disparity_px``) and ``v_w = 0`` passes the chi-square gate. A still frame
+   is not cloned (identical clones carry no parallax).
+3. Otherwise a clone of the IMU pose is appended (exact augmentation: its error IS the core's).
+4. Tracks that ended (not seen in this frame), and tracks seen in the oldest clone when the window is full,
+   are used once with all their cloned observations: triangulated from the clone cameras
+   (:func:`factors.monocular.triangulate`, inverse-depth Gauss-Newton), checked (cheirality / depth range,
+   parallax, reprojection in pixels), linearised with :func:`factors.monocular.observe`, projected onto
+   the left null space of their landmark Jacobian ``H_f`` (so the landmark drops out of the residual:
+   ``A^T r ~ A^T H_x dx + A^T n`` with ``A^T H_f = 0``), chi-square gated at ``gate_probability``
+   (2m - 3 dof), stacked, QR-compressed to at most the state dimension and applied in one EKF update
+   (Joseph form). Then the oldest clone is marginalised (its rows and columns dropped).
+
+Outputs the IMU pose of every frame, its 6x6 covariance in the body-frame ``[v; w]`` tangent of ``T_w_i``
+(:func:`app.vislam.pipeline.pose_nees`: ``T = T_hat exp([rho; dtheta])`` with ``rho = R^T dp``), and the
+final biases with their sigmas in ``extra``.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+from scipy.stats import chi2
+
+from app.core.estimator import Estimator, EstimatorResult
+from app.vislam.config import VislamNoiseConfig
+from app.vislam.data.euroc import MonoFrame, MonoViSequence
+from app.vislam.msckf_config import MsckfConfig
+from app.vislam.vio_init import StaticInit
+from factors.imu import BA, BG, POS, STATE_DIM, TH, VEL, gravity_vector, propagate
+from factors.monocular import PinholeCalib, observe, triangulate
+from factors.se3 import exp_so3
+
+CLONE_DIM = 6
+# rows of the core error that a clone copies: attitude and position
+CLONE_ROWS = np.r_[0:3, 6:9]
+# the noise keys (config section ``noise``) the filter uses
+MSCKF_NOISE_KEYS = ("sigma_px", "gyro_noise_density", "accel_noise_density", "gyro_bias_rw_density",
+                    "accel_bias_rw_density", "bias_prior_sigma_gyro_radps", "bias_prior_sigma_accel_mps2",
+                    "prior_sigma_m", "prior_sigma_rad")
+# IMU intervals shorter than this are skipped (duplicate stamps) [s]
+MIN_INTERVAL_S = 1e-9
+
+
+def imu_intervals(imu, t0_s: float, t1_s: float, mode: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(w (n, 3), a (n, 3), dt (n,))`` of the sample intervals between ``t0_s`` and ``t1_s`` (clipped to
+    them). ``mode`` 'midpoint': the mean of the readings at the ends of the clipped interval (linear
+    interpolation between the samples); 'zero_order_hold': the interval's first sample."""
+    st = imu.stamps_s
+    lo = np.maximum(st[:-1], t0_s)
+    hi = np.minimum(st[1:], t1_s)
+    keep = hi - lo > MIN_INTERVAL_S
+    lo, hi = lo[keep], hi[keep]
+    j = np.nonzero(keep)[0]
+    gyro, acc = imu.gyro_radps, imu.accel_mps2
+    if mode == "zero_order_hold":
+        return gyro[j], acc[j], hi - lo
+    span = (st[j + 1] - st[j])[:, None]
+    mid = (0.5 * (lo + hi))[:, None]
+    frac = (mid - st[j][:, None]) / span
+    w = gyro[j] + frac * (gyro[j + 1] - gyro[j])
+    a = acc[j] + frac * (acc[j + 1] - acc[j])
+    return w, a, hi - lo
+
+
+def nullspace_projection(H_x: np.ndarray, H_f: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(A^T H_x, A^T r)`` with ``A`` (2m, 2m - 3) an orthonormal basis of the left null space of ``H_f``
+    (2m, 3) (complete QR: its last 2m - 3 columns). Orthonormal, so white pixel noise stays white."""
+    Qf, _ = np.linalg.qr(H_f, mode="complete")
+    A = Qf[:, 3:]
+    return A.T @ H_x, A.T @ r
+
+
+def compress(H: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """QR compression of a tall stacked measurement: ``(R1, Q1^T r)`` with ``H = Q1 R1`` (thin QR) when
+    ``H`` has more rows than columns; unchanged otherwise (isotropic noise stays isotropic)."""
+    if H.shape[0] <= H.shape[1]:
+        return H, r
+    Q1, R1 = np.linalg.qr(H, mode="reduced")
+    return R1, Q1.T @ r
+
+
+def ekf_update(P: np.ndarray, H: np.ndarray, r: np.ndarray, var: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(dx, P+)`` of the linear update ``r = H dx + n``, ``n ~ N(0, var I)``, Joseph form."""
+    S = H @ P @ H.T + var * np.eye(len(r))
+    PHt = P @ H.T
+    c = cho_factor(S)
+    K = cho_solve(c, PHt.T).T
+    IKH = np.eye(len(P)) - K @ H
+    P_new = IKH @ P @ IKH.T + var * (K @ K.T)
+    return K @ r, 0.5 * (P_new + P_new.T)
+
+
+class Msckf(Estimator):
+    """MSCKF visual-inertial odometry on a :class:`MonoViSequence` from a :class:`StaticInit`."""
+
+    kind = "msckf"
+
+    def __init__(self, name: str, noise: VislamNoiseConfig, cfg: MsckfConfig, init: StaticInit) -> None:
+        super().__init__(name)
+        self.noise, self.cfg, self.init = noise, cfg, init
+
+    def noise_keys(self) -> tuple[str, ...]:
+        """The keys of the ``noise`` section this estimator uses."""
+        return MSCKF_NOISE_KEYS
+
+    def noise_used(self) -> dict[str, float]:
+        """The noise values this estimator uses, under their config key names."""
+        return {k: getattr(self.noise, k) for k in self.noise_keys()}
+
+    # ------------------------------------------------------------------ start
+    def start(self, seq: MonoViSequence) -> None:
+        n, c, init = self.noise, self.cfg, self.init
+        self.cal = PinholeCalib.from_K(seq.K)
+        self.R_i_c, self.p_i_c = seq.T_i_c[:3, :3].copy(), seq.T_i_c[:3, 3].copy()
+        self.g_w = gravity_vector(init.gravity_mps2)
+        self.densities = (n.gyro_noise_density, n.accel_noise_density, n.gyro_bias_rw_density, n.accel_bias_rw_density)
+        self.R = init.T_w_i0[:3, :3].copy()
+        self.p = init.T_w_i0[:3, 3].copy()
+        self.v = np.asarray(init.v_w0_mps, dtype=float).copy()
+        self.bg = np.asarray(init.gyro_bias_radps, dtype=float).copy()
+        self.ba = np.asarray(init.accel_bias_mps2, dtype=float).copy()
+        sig = np.r_[c.initial_tilt_sigma_rad, c.initial_tilt_sigma_rad, n.prior_sigma_rad,
+                    np.full(3, c.initial_velocity_sigma_mps), np.full(3, n.prior_sigma_m),
+                    np.full(3, n.bias_prior_sigma_gyro_radps), np.full(3, n.bias_prior_sigma_accel_mps2)]
+        # roll / pitch / yaw sigmas are world-frame; the attitude error is body-frame: rotate
+        P = np.diag(sig**2)
+        P[TH, TH] = self.R.T @ P[TH, TH] @ self.R
+        self.P = P
+        self.var_px = n.sigma_px**2
+        self.clone_k: list[int] = []
+        self.clone_R: list[np.ndarray] = []
+        self.clone_p: list[np.ndarray] = []
+        self.tracks: dict[int, tuple[list[int], list[np.ndarray]]] = {}
+        self.prev_obs: dict[int, np.ndarray] = {}
+        self.t_prev = float(init.stamp_s)
+        self.gate_cache: dict[int, float] = {}
+        self.zupt_gate = float(chi2.ppf(c.gate_probability, 3))
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._covs: list[np.ndarray] = []
+        self.counts = {k: 0 for k in ("tracks_used", "too_short", "triangulation_failed", "depth", "parallax",
+                                      "reprojection", "chi2", "zupt_frames", "zupt_rejected", "updates")}
+
+    # ------------------------------------------------------------------ step
+    def step(self, k: int, frame: MonoFrame) -> None:
+        if frame.imu is not None and frame.stamp_s > self.t_prev:
+            self._propagate(frame.imu, self.t_prev, frame.stamp_s)
+            self.t_prev = frame.stamp_s
+        obs = dict(zip(frame.track_ids.tolist(), frame.uv_px))
+        still = k > 0 and self.cfg.zupt and self._still(obs) and self._zupt()
+        if not still:
+            self._augment(k)
+            for tid, uv in obs.items():
+                ks, uvs = self.tracks.setdefault(tid, ([], []))
+                ks.append(k)
+                uvs.append(uv)
+        ended = [t for t in self.tracks if t not in obs]
+        leaving: list[int] = []
+        if len(self.clone_k) > self.cfg.window_clones:
+            oldest = self.clone_k[0]
+            leaving = [t for t, (ks, _) in self.tracks.items() if ks[0] == oldest and t in obs]
+        self._visual_update(ended + leaving)
+        for t in ended + leaving:
+            del self.tracks[t]
+        if len(self.clone_k) > self.cfg.window_clones:
+            self._marginalise_oldest()
+        self.prev_obs = obs
+        self._record(frame.stamp_s)
+
+    def _propagate(self, imu, t0: float, t1: float) -> None:
+        w, a, dt = imu_intervals(imu, t0, t1, self.cfg.imu_integration)
+        if len(dt) == 0:
+            return
+        self.R, self.v, self.p, Phi, Q = propagate(self.R, self.v, self.p, self.bg, self.ba, w, a, dt, self.g_w,
+                                                   self.densities)
+        P = self.P
+        P[:STATE_DIM, :] = Phi @ P[:STATE_DIM, :]
+        P[:, :STATE_DIM] = P[:, :STATE_DIM] @ Phi.T
+        P[:STATE_DIM, :STATE_DIM] += Q
+
+    def _still(self, obs: dict[int, np.ndarray]) -> bool:
+        common = [t for t in obs if t in self.prev_obs]
+        if not common:
+            return False
+        d = np.linalg.norm(np.array([obs[t] - self.prev_obs[t] for t in common]), axis=1)
+        return bool(np.median(d) < self.cfg.zupt_max_disparity_px)
+
+    def _zupt(self) -> bool:
+        """The update ``v_w = 0`` (sigma zupt_sigma_mps) if it passes the chi-square(3) gate."""
+        D = len(self.P)
+        H = np.zeros((3, D))
+        H[:, VEL] = np.eye(3)
+        r = -self.v
+        var = self.cfg.zupt_sigma_mps**2
+        S = self.P[VEL, VEL] + var * np.eye(3)
+        if float(r @ np.linalg.solve(S, r)) > self.zupt_gate:
+            self.counts["zupt_rejected"] += 1
+            return False
+        dx, self.P = ekf_update(self.P, H, r, var)
+        self._apply(dx)
+        self.counts["zupt_frames"] += 1
+        return True
+
+    def _augment(self, k: int) -> None:
+        D = len(self.P)
+        P = np.zeros((D + CLONE_DIM, D + CLONE_DIM))
+        P[:D, :D] = self.P
+        rows = self.P[CLONE_ROWS, :]
+        P[D:, :D] = rows
+        P[:D, D:] = rows.T
+        P[D:, D:] = rows[:, CLONE_ROWS]
+        self.P = P
+        self.clone_k.append(k)
+        self.clone_R.append(self.R.copy())
+        self.clone_p.append(self.p.copy())
+
+    def _marginalise_oldest(self) -> None:
+        keep = np.r_[0:STATE_DIM, STATE_DIM + CLONE_DIM:len(self.P)]
+        self.P = self.P[np.ix_(keep, keep)]
+        del self.clone_k[0], self.clone_R[0], self.clone_p[0]
+
+    def _gate(self, dof: int) -> float:
+        if dof not in self.gate_cache:
+            self.gate_cache[dof] = float(chi2.ppf(self.cfg.gate_probability, dof))
+        return self.gate_cache[dof]
+
+    def _track_rows(self, ks: Sequence[int], uvs: Sequence[np.ndarray], index: dict[int, int]):
+        """The null-space rows ``(H_o, r_o)`` of one track, or the name of the check it failed."""
+        c = self.cfg
+        idx = [index[k] for k in ks if k in index]
+        uv = np.array([u for k, u in zip(ks, uvs) if k in index])
+        m = len(idx)
+        if m < c.min_track_observations:
+            return "too_short"
+        R_w_i = np.array([self.clone_R[i] for i in idx])
+        p_w_i = np.array([self.clone_p[i] for i in idx])
+        R_w_c = R_w_i @ self.R_i_c
+        p_w_c = p_w_i + R_w_i @ self.p_i_c
+        tri = triangulate(self.cal, R_w_c, p_w_c, uv, c.triangulation_iterations, c.triangulation_step_tol)
+        if tri is None:
+            return "triangulation_failed"
+        if tri.parallax_rad < c.min_parallax_rad:
+            return "parallax"
+        if np.any(tri.depths_m < c.min_depth_m) or np.any(tri.depths_m > c.max_depth_m):
+            return "depth"
+        if np.max(tri.reprojection_px) > c.max_reprojection_px:
+            return "reprojection"
+        uv_hat, H_th, H_p, H_f, _ = observe(self.cal, R_w_i, p_w_i, self.R_i_c, self.p_i_c, tri.point_w)
+        D = len(self.P)
+        H_x = np.zeros((2 * m, D))
+        for j, ci in enumerate(idx):
+            col = STATE_DIM + CLONE_DIM * ci
+            H_x[2 * j:2 * j + 2, col:col + 3] = H_th[j]
+            H_x[2 * j:2 * j + 2, col + 3:col + 6] = H_p[j]
+        H_o, r_o = nullspace_projection(H_x, H_f.reshape(2 * m, 3), (uv - uv_hat).ravel())
+        # gate on the clone columns only (the rows are zero elsewhere)
+        cols = np.concatenate([np.arange(STATE_DIM + CLONE_DIM * ci, STATE_DIM + CLONE_DIM * (ci + 1)) for ci in idx])
+        Hc = H_o[:, cols]
+        S = Hc @ self.P[np.ix_(cols, cols)] @ Hc.T + self.var_px * np.eye(len(r_o))
+        if float(r_o @ np.linalg.solve(S, r_o)) > self._gate(len(r_o)):
+            return "chi2"
+        return H_o, r_o
+
+    def _visual_update(self, tids: list[int]) -> None:
+        if not tids or not self.clone_k:
+            return
+        index = {k: i for i, k in enumerate(self.clone_k)}
+        Hs, rs = [], []
+        for t in tids:
+            ks, uvs = self.tracks[t]
+            out = self._track_rows(ks, uvs, index)
+            if isinstance(out, str):
+                self.counts[out] += 1
+                continue
+            Hs.append(out[0])
+            rs.append(out[1])
+            self.counts["tracks_used"] += 1
+        if not Hs:
+            return
+        H, r = compress(np.vstack(Hs), np.concatenate(rs))
+        dx, self.P = ekf_update(self.P, H, r, self.var_px)
+        self._apply(dx)
+        self.counts["updates"] += 1
+
+    def _apply(self, dx: np.ndarray) -> None:
+        self.R = self.R @ exp_so3(dx[TH])
+        self.v = self.v + dx[VEL]
+        self.p = self.p + dx[POS]
+        self.bg = self.bg + dx[BG]
+        self.ba = self.ba + dx[BA]
+        for i in range(len(self.clone_k)):
+            o = STATE_DIM + CLONE_DIM * i
+            self.clone_R[i] = self.clone_R[i] @ exp_so3(dx[o:o + 3])
+            self.clone_p[i] = self.clone_p[i] + dx[o + 3:o + 6]
+
+    def _record(self, stamp_s: float) -> None:
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R, self.p
+        J = np.zeros((6, STATE_DIM))
+        J[0:3, POS] = self.R.T  # rho = R^T dp
+        J[3:6, TH] = np.eye(3)
+        self._stamps.append(stamp_s)
+        self._poses.append(T)
+        self._covs.append(J @ self.P[:STATE_DIM, :STATE_DIM] @ J.T)
+
+    # ------------------------------------------------------------------ finish
+    def finish(self) -> EstimatorResult:
+        sg = np.sqrt(np.diag(self.P)[BG])
+        sa = np.sqrt(np.diag(self.P)[BA])
+        extra = {"accel_bias_mps2": self.ba.tolist(), "gyro_bias_radps": self.bg.tolist(),
+                 "accel_bias_sigma_mps2": sa.tolist(), "gyro_bias_sigma_radps": sg.tolist(),
+                 "tracks": dict(self.counts), "window_clones": self.cfg.window_clones}
+        return EstimatorResult(self.name, self.kind, np.array(self._stamps), np.array(self._poses),
+                               pose_covs=np.array(self._covs), step_unit="frame", extra=extra)
