@@ -24,6 +24,7 @@ variances ``sigma^2 / dt``, so ``Q = G diag(sigma^2 / dt) G^T``.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 from factors.se3 import exp_so3, hat3, left_jacobian_so3
 
@@ -77,17 +78,79 @@ def imu_noise_variances(dt: float, gyro_density: float, accel_density: float, gy
     return np.repeat(np.array([gyro_density, accel_density, gyro_rw_density, accel_rw_density]) ** 2 / dt, 3)
 
 
+@njit(cache=True)
+def _skew(x):
+    S = np.zeros((3, 3))
+    S[0, 1], S[0, 2] = -x[2], x[1]
+    S[1, 0], S[1, 2] = x[2], -x[0]
+    S[2, 0], S[2, 1] = -x[1], x[0]
+    return S
+
+
+@njit(cache=True)
+def _exp_and_right_jacobian(phi):
+    """``(Exp(phi), J_r(phi))`` (Rodrigues; Taylor terms below 1e-6 rad)."""
+    th = np.sqrt(phi[0] ** 2 + phi[1] ** 2 + phi[2] ** 2)
+    W = _skew(phi)
+    W2 = W @ W
+    if th < 1e-6:
+        a, b, c = 1.0 - th * th / 6.0, 0.5 - th * th / 24.0, 1.0 / 6.0 - th * th / 120.0
+    else:
+        a, b, c = np.sin(th) / th, (1.0 - np.cos(th)) / (th * th), (th - np.sin(th)) / th**3
+    E = np.eye(3) + a * W + b * W2
+    Jr = np.eye(3) - b * W + c * W2
+    return E, Jr
+
+
+@njit(cache=True)
+def _propagate_kernel(R, v, p, b_g, b_a, w_m, a_m, dt, g_w, var):
+    n = dt.shape[0]
+    Phi_tot = np.eye(STATE_DIM)
+    Q_tot = np.zeros((STATE_DIM, STATE_DIM))
+    R = R.copy()
+    v = v.copy()
+    p = p.copy()
+    for j in range(n):
+        t = dt[j]
+        w = w_m[j] - b_g
+        a = a_m[j] - b_a
+        dR, Jr = _exp_and_right_jacobian(w * t)
+        RA = R @ _skew(a)
+        Phi = np.eye(STATE_DIM)
+        Phi[0:3, 0:3] = dR.T
+        Phi[0:3, 9:12] = -Jr * t
+        Phi[3:6, 0:3] = -RA * t
+        Phi[3:6, 12:15] = -R * t
+        Phi[6:9, 0:3] = -0.5 * t * t * RA
+        Phi[6:9, 3:6] = np.eye(3) * t
+        Phi[6:9, 12:15] = -0.5 * t * t * R
+        Qj = np.zeros((STATE_DIM, STATE_DIM))
+        Qj[0:3, 0:3] = var[0] * t * (Jr @ Jr.T)
+        for k in range(3):
+            Qj[3 + k, 3 + k] = var[1] * t
+            Qj[3 + k, 6 + k] = 0.5 * var[1] * t * t
+            Qj[6 + k, 3 + k] = 0.5 * var[1] * t * t
+            Qj[6 + k, 6 + k] = 0.25 * var[1] * t**3
+            Qj[9 + k, 9 + k] = var[2] * t
+            Qj[12 + k, 12 + k] = var[3] * t
+        a_w = R @ a + g_w
+        p = p + v * t + 0.5 * t * t * a_w
+        v = v + a_w * t
+        R = R @ dR
+        Phi_tot = Phi @ Phi_tot
+        Q_tot = Phi @ Q_tot @ Phi.T + Qj
+    return R, v, p, Phi_tot, Q_tot
+
+
 def propagate(R: np.ndarray, v: np.ndarray, p: np.ndarray, b_g: np.ndarray, b_a: np.ndarray,
               w_m: np.ndarray, a_m: np.ndarray, dt: np.ndarray, g_w: np.ndarray, densities: tuple[float, float, float, float]):
     """Several intervals (``w_m``, ``a_m`` (n, 3), ``dt`` (n,)): ``(R, v, p, Phi, Q)`` with ``Phi`` the
     product of the interval transitions and ``Q`` the accumulated noise, so that the 15x15 core covariance
-    becomes ``Phi P Phi^T + Q`` and its cross-covariances ``Phi P_x``."""
-    Phi_tot = np.eye(STATE_DIM)
-    Q_tot = np.zeros((STATE_DIM, STATE_DIM))
-    for j in range(len(dt)):
-        Phi, G = imu_step_jacobians(R, b_g, b_a, w_m[j], a_m[j], dt[j])
-        var = imu_noise_variances(dt[j], *densities)
-        R, v, p = imu_step(R, v, p, b_g, b_a, w_m[j], a_m[j], dt[j], g_w)
-        Phi_tot = Phi @ Phi_tot
-        Q_tot = Phi @ Q_tot @ Phi.T + (G * var) @ G.T
-    return R, v, p, Phi_tot, Q_tot
+    becomes ``Phi P Phi^T + Q`` and its cross-covariances ``Phi P_x``.
+
+    The steps of :func:`imu_step` / :func:`imu_step_jacobians` one after the other with
+    ``Q_j = G diag(sigma^2 / dt) G^T`` in closed form (``R R^T = I``), compiled with numba (a camera frame's
+    10 intervals cost ~20 numpy calls each otherwise)."""
+    f = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
+    var = np.asarray(densities, dtype=float) ** 2
+    return _propagate_kernel(f(R), f(v), f(p), f(b_g), f(b_a), f(w_m), f(a_m), f(dt), f(g_w), var)

@@ -135,16 +135,23 @@ def triangulate(cal: PinholeCalib, R_w_c: np.ndarray, p_w_c: np.ndarray, uv: np.
     t_rel = np.einsum("mji,mj->mi", R_w_c, p0 - p_w_c)  # R_w_cj^T (p0 - pj)
     converged = False
     it = 0
+    fx, fy = cal.fx_px, cal.fy_px
+    Jx = np.empty((m, 2, 3))
+    dh = np.stack([R_rel[:, :, 0], R_rel[:, :, 1], t_rel], axis=2)  # (m, 3, 3) dh / d(alpha, beta, rho)
     for it in range(1, max_iterations + 1):
-        h = R_rel @ np.array([x[0], x[1], 1.0]) + x[2] * t_rel  # = rho * p_cj
+        # h = rho * p_cj = R_rel (alpha, beta, 1) + rho t_rel; the projection of h is that of p_cj
+        h = R_rel[:, :, 0] * x[0] + R_rel[:, :, 1] * x[1] + R_rel[:, :, 2] + x[2] * t_rel
         if np.any(h[:, 2] <= 0):
             break
-        res = (uv - project(cal, h)).ravel()
-        Jh = projection_jacobian(cal, h)  # projection is scale invariant: d uv / d h
-        dh = np.concatenate([R_rel[:, :, :2], t_rel[:, :, None]], axis=2)  # (m, 3, 3) dh / d(a, b, rho)
-        Jx = (Jh @ dh).reshape(2 * m, 3)
+        iz = 1.0 / h[:, 2]
+        xn, yn = h[:, 0] * iz, h[:, 1] * iz
+        res = np.column_stack([uv[:, 0] - (fx * xn + cal.cx_px), uv[:, 1] - (fy * yn + cal.cy_px)]).ravel()
+        # d uv / d(alpha, beta, rho): the projection Jacobian times dh
+        Jx[:, 0, :] = (fx * iz)[:, None] * (dh[:, 0, :] - xn[:, None] * dh[:, 2, :])
+        Jx[:, 1, :] = (fy * iz)[:, None] * (dh[:, 1, :] - yn[:, None] * dh[:, 2, :])
+        J2 = Jx.reshape(2 * m, 3)
         try:
-            step = np.linalg.solve(Jx.T @ Jx, Jx.T @ res)
+            step = np.linalg.solve(J2.T @ J2, J2.T @ res)
         except np.linalg.LinAlgError:
             return None
         x = x + step

@@ -135,3 +135,25 @@ def test_covariance_matches_gtsam_preintegration(attitude_seed):
                                   (DENSITIES[0], 1e-9, DENSITIES[2], DENSITIES[3]))
     bad = (T @ Q_bad @ T.T)[np.ix_(OURS_TO_GTSAM, OURS_TO_GTSAM)]
     assert np.max(np.abs(bad - expected) / scale) > GTSAM_COV_RTOL
+
+
+def test_propagate_equals_the_single_steps():
+    """The compiled multi-interval propagation equals imu_step / imu_step_jacobians applied one by one
+    (mean, Phi product, and Q accumulated as Phi Q Phi^T + G diag(sigma^2 / dt) G^T)."""
+    from factors.imu import imu_noise_variances
+
+    rng = np.random.default_rng(5)
+    R, v, p, bg, ba = _random_state(rng)
+    w, a = _samples(rng, 12)
+    dt = np.full(12, DT_S) + rng.uniform(0, 1e-3, 12)
+    Rr, vr, pr = R, v, p
+    Phi_r, Q_r = np.eye(STATE_DIM), np.zeros((STATE_DIM, STATE_DIM))
+    for j in range(12):
+        Phi, G = imu_step_jacobians(Rr, bg, ba, w[j], a[j], dt[j])
+        Rr, vr, pr = imu_step(Rr, vr, pr, bg, ba, w[j], a[j], dt[j], gravity_vector(G_MPS2))
+        Phi_r = Phi @ Phi_r
+        Q_r = Phi @ Q_r @ Phi.T + (G * imu_noise_variances(dt[j], *DENSITIES)) @ G.T
+    R2, v2, p2, Phi2, Q2 = propagate(R, v, p, bg, ba, w, a, dt, gravity_vector(G_MPS2), DENSITIES)
+    assert np.allclose(R2, Rr, atol=1e-12) and np.allclose(v2, vr, atol=1e-12) and np.allclose(p2, pr, atol=1e-12)
+    assert np.allclose(Phi2, Phi_r, atol=1e-12)
+    assert np.allclose(Q2, Q_r, rtol=1e-10, atol=1e-18)

@@ -144,8 +144,8 @@ class Msckf(Estimator):
         self.P = P
         self.var_px = n.sigma_px**2
         self.clone_k: list[int] = []
-        self.clone_R: list[np.ndarray] = []
-        self.clone_p: list[np.ndarray] = []
+        self.clone_R = np.zeros((0, 3, 3))
+        self.clone_p = np.zeros((0, 3))
         self.tracks: dict[int, tuple[list[int], list[np.ndarray]]] = {}
         self.prev_obs: dict[int, np.ndarray] = {}
         self.t_prev = float(init.stamp_s)
@@ -227,13 +227,14 @@ class Msckf(Estimator):
         P[D:, D:] = rows[:, CLONE_ROWS]
         self.P = P
         self.clone_k.append(k)
-        self.clone_R.append(self.R.copy())
-        self.clone_p.append(self.p.copy())
+        self.clone_R = np.concatenate([self.clone_R, self.R[None]])
+        self.clone_p = np.concatenate([self.clone_p, self.p[None]])
 
     def _marginalise_oldest(self) -> None:
         keep = np.r_[0:STATE_DIM, STATE_DIM + CLONE_DIM:len(self.P)]
         self.P = self.P[np.ix_(keep, keep)]
-        del self.clone_k[0], self.clone_R[0], self.clone_p[0]
+        del self.clone_k[0]
+        self.clone_R, self.clone_p = self.clone_R[1:], self.clone_p[1:]
 
     def _gate(self, dof: int) -> float:
         if dof not in self.gate_cache:
@@ -248,8 +249,8 @@ class Msckf(Estimator):
         m = len(idx)
         if m < c.min_track_observations:
             return "too_short"
-        R_w_i = np.array([self.clone_R[i] for i in idx])
-        p_w_i = np.array([self.clone_p[i] for i in idx])
+        R_w_i = self.clone_R[idx]
+        p_w_i = self.clone_p[idx]
         R_w_c = R_w_i @ self.R_i_c
         p_w_c = p_w_i + R_w_i @ self.p_i_c
         tri = triangulate(self.cal, R_w_c, p_w_c, uv, c.triangulation_iterations, c.triangulation_step_tol)
@@ -304,10 +305,10 @@ class Msckf(Estimator):
         self.p = self.p + dx[POS]
         self.bg = self.bg + dx[BG]
         self.ba = self.ba + dx[BA]
-        for i in range(len(self.clone_k)):
-            o = STATE_DIM + CLONE_DIM * i
-            self.clone_R[i] = self.clone_R[i] @ exp_so3(dx[o:o + 3])
-            self.clone_p[i] = self.clone_p[i] + dx[o + 3:o + 6]
+        if len(self.clone_k):
+            dc = dx[STATE_DIM:].reshape(-1, CLONE_DIM)
+            self.clone_R = self.clone_R @ exp_so3(dc[:, :3])
+            self.clone_p = self.clone_p + dc[:, 3:]
 
     def _record(self, stamp_s: float) -> None:
         T = np.eye(4)
