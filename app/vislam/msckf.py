@@ -149,6 +149,7 @@ class Msckf(Estimator):
         self.tracks: dict[int, tuple[list[int], list[np.ndarray]]] = {}
         self.prev_obs: dict[int, np.ndarray] = {}
         self.t_prev = float(init.stamp_s)
+        self.moving_frames = 0
         self.gate_cache: dict[int, float] = {}
         self.zupt_gate = float(chi2.ppf(c.gate_probability, 3))
         self._stamps: list[float] = []
@@ -165,6 +166,8 @@ class Msckf(Estimator):
         obs = dict(zip(frame.track_ids.tolist(), frame.uv_px))
         still = k > 0 and self.cfg.zupt and self._still(obs) and self._zupt()
         if not still:
+            self.moving_frames += 1
+        if not still and (self.moving_frames - 1) % self.cfg.clone_every_frames == 0:
             self._augment(k)
             for tid, uv in obs.items():
                 ks, uvs = self.tracks.setdefault(tid, ([], []))

@@ -16,8 +16,11 @@ class MsckfConfig(StrictModel):
     """Sliding window of IMU-pose clones with the MSCKF null-space visual update (Mourikis & Roumeliotis 2007)."""
 
     window_clones: int = Field(
-        11, ge=2, description="Clones of the IMU pose kept (one per moving camera frame); when one more is "
+        20, ge=2, description="Clones of the IMU pose kept (one per moving camera frame); when one more is "
         "added the oldest is marginalised, after the tracks seen in it are used in an update [frames].")
+    clone_every_frames: int = Field(
+        2, ge=1, description="A moving frame is cloned (and its observations kept) only every this many "
+        "frames: a longer time span, so a larger baseline, for the same window [frames].")
     min_track_observations: int = Field(
         3, ge=2, description="A track is used only with at least this many observations at cloned frames.")
     triangulation_iterations: int = Field(
@@ -45,7 +48,7 @@ class MsckfConfig(StrictModel):
         True, description="Zero-velocity update on frames where the vehicle stands still (tracked pixels "
         "move less than zupt_max_disparity_px and v = 0 passes the gate); such frames are not cloned.")
     zupt_max_disparity_px: PositiveFloat = Field(
-        0.3, description="Still frame: median pixel motion of the tracks seen in this and the previous "
+        0.6, description="Still frame: median pixel motion of the tracks seen in this and the previous "
         "frame below this [px].")
     zupt_sigma_mps: PositiveFloat = Field(
         0.01, description="Sigma of the zero-velocity pseudo-measurement v_w = 0 [m/s].")
