@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from factors.se3 import hat3
 
@@ -102,6 +103,94 @@ class Triangulation:
     converged: bool
 
 
+@njit(cache=True)
+def _triangulate_kernel(fx, fy, cx, cy, R_w_c, p_w_c, uv, max_iterations, step_tol):
+    """Compiled body of :func:`triangulate`: ``(ok, point, depths, reprojection, parallax, iterations,
+    converged)``."""
+    m = uv.shape[0]
+    b = np.empty((m, 3))
+    for j in range(m):
+        bc = np.array([(uv[j, 0] - cx) / fx, (uv[j, 1] - cy) / fy, 1.0])
+        bw = R_w_c[j] @ bc
+        b[j] = bw / np.sqrt(bw @ bw)
+    cmin = 1.0
+    for j in range(m):
+        for i in range(j + 1, m):
+            c = b[j] @ b[i]
+            if c < cmin:
+                cmin = c
+    parallax = np.arccos(max(-1.0, min(1.0, cmin)))
+    A = np.zeros((3, 3))
+    rhs = np.zeros(3)
+    for j in range(m):
+        Pj = np.eye(3) - np.outer(b[j], b[j])  # projector orthogonal to ray j
+        A += Pj
+        rhs += Pj @ p_w_c[j]
+    empty = np.zeros(0)
+    if abs(np.linalg.det(A)) < 1e-12:
+        return False, np.zeros(3), empty, empty, parallax, 0, False
+    f = np.linalg.solve(A, rhs)
+    R0 = R_w_c[0]
+    p0 = p_w_c[0]
+    q = R0.T @ (f - p0)
+    if not q[2] > 0:
+        return False, f, empty, empty, parallax, 0, False
+    x = np.array([q[0] / q[2], q[1] / q[2], 1.0 / q[2]])
+    # every view relative to the anchor: rho p_cj = R_rel (alpha, beta, 1) + rho t_rel
+    R_rel = np.empty((m, 3, 3))
+    t_rel = np.empty((m, 3))
+    for j in range(m):
+        R_rel[j] = R_w_c[j].T @ R0
+        t_rel[j] = R_w_c[j].T @ (p0 - p_w_c[j])
+    converged = False
+    it = 0
+    JtJ = np.zeros((3, 3))
+    Jtr = np.zeros(3)
+    ju = np.zeros(3)
+    jv = np.zeros(3)
+    for it in range(1, max_iterations + 1):
+        JtJ[:] = 0.0
+        Jtr[:] = 0.0
+        behind = False
+        for j in range(m):
+            h = R_rel[j, :, 0] * x[0] + R_rel[j, :, 1] * x[1] + R_rel[j, :, 2] + x[2] * t_rel[j]
+            if h[2] <= 0:
+                behind = True
+                break
+            iz = 1.0 / h[2]
+            xn, yn = h[0] * iz, h[1] * iz
+            ru = uv[j, 0] - (fx * xn + cx)
+            rv = uv[j, 1] - (fy * yn + cy)
+            for c in range(3):
+                d = R_rel[j, :, c] if c < 2 else t_rel[j]
+                ju[c] = fx * iz * (d[0] - xn * d[2])
+                jv[c] = fy * iz * (d[1] - yn * d[2])
+            JtJ += np.outer(ju, ju) + np.outer(jv, jv)
+            Jtr += ju * ru + jv * rv
+        if behind or abs(np.linalg.det(JtJ)) < 1e-300:
+            break
+        step = np.linalg.solve(JtJ, Jtr)
+        x = x + step
+        if np.max(np.abs(step)) < step_tol:
+            converged = True
+            break
+    if not x[2] > 0:
+        return False, f, empty, empty, parallax, it, False
+    f = p0 + R0 @ np.array([x[0], x[1], 1.0]) / x[2]
+    depths = np.empty(m)
+    reproj = np.empty(m)
+    for j in range(m):
+        pc = R_w_c[j].T @ (f - p_w_c[j])
+        depths[j] = pc[2]
+        if pc[2] > 0:
+            du = uv[j, 0] - (fx * pc[0] / pc[2] + cx)
+            dv = uv[j, 1] - (fy * pc[1] / pc[2] + cy)
+            reproj[j] = np.sqrt(du * du + dv * dv)
+        else:
+            reproj[j] = np.inf
+    return True, f, depths, reproj, parallax, it, converged
+
+
 def triangulate(cal: PinholeCalib, R_w_c: np.ndarray, p_w_c: np.ndarray, uv: np.ndarray,
                 max_iterations: int, step_tol: float) -> Triangulation | None:
     """Triangulate one track seen from camera poses ``(R_w_c (m, 3, 3), p_w_c (m, 3))`` at pixels ``uv``.
@@ -110,58 +199,10 @@ def triangulate(cal: PinholeCalib, R_w_c: np.ndarray, p_w_c: np.ndarray, uv: np.
     the pixel reprojection error in inverse-depth coordinates ``(alpha, beta, rho)`` anchored in the
     first view: ``f = p_0 + R_0 [alpha, beta, 1] / rho``. Stops when the step's largest component is below
     ``step_tol`` (alpha, beta unitless; rho in 1/m). None when the linear system is singular or the
-    start is behind the anchor."""
-    m = len(uv)
-    bear_c = np.column_stack([(uv[:, 0] - cal.cx_px) / cal.fx_px, (uv[:, 1] - cal.cy_px) / cal.fy_px, np.ones(m)])
-    b = np.einsum("mij,mj->mi", R_w_c, bear_c)
-    b /= np.linalg.norm(b, axis=1, keepdims=True)
-    # parallax: the largest angle between any ray and the anchor's ray, or the pair of extreme rays
-    cosang = np.clip(b @ b.T, -1.0, 1.0)
-    parallax = float(np.arccos(cosang.min()))
-    Pm = np.eye(3)[None] - b[:, :, None] * b[:, None, :]  # projectors orthogonal to each ray
-    A = Pm.sum(axis=0)
-    rhs = np.einsum("mij,mj->i", Pm, p_w_c)
-    try:
-        f = np.linalg.solve(A, rhs)
-    except np.linalg.LinAlgError:
+    point ends behind the anchor. Compiled with numba (a track costs ~100 numpy calls otherwise)."""
+    f = lambda x: np.ascontiguousarray(x, dtype=float)  # noqa: E731
+    ok, point, depths, reproj, parallax, it, conv = _triangulate_kernel(
+        cal.fx_px, cal.fy_px, cal.cx_px, cal.cy_px, f(R_w_c), f(p_w_c), f(uv), int(max_iterations), float(step_tol))
+    if not ok:
         return None
-    R0, p0 = R_w_c[0], p_w_c[0]
-    q = R0.T @ (f - p0)
-    if not q[2] > 0:
-        return None
-    x = np.array([q[0] / q[2], q[1] / q[2], 1.0 / q[2]])
-    # relative poses of every view w.r.t. the anchor: p_c = R_cj_c0 (a, b, 1) + rho t, scaled by 1/rho
-    R_rel = np.einsum("mji,jk->mik", R_w_c, R0)  # R_w_cj^T R_w_c0
-    t_rel = np.einsum("mji,mj->mi", R_w_c, p0 - p_w_c)  # R_w_cj^T (p0 - pj)
-    converged = False
-    it = 0
-    fx, fy = cal.fx_px, cal.fy_px
-    Jx = np.empty((m, 2, 3))
-    dh = np.stack([R_rel[:, :, 0], R_rel[:, :, 1], t_rel], axis=2)  # (m, 3, 3) dh / d(alpha, beta, rho)
-    for it in range(1, max_iterations + 1):
-        # h = rho * p_cj = R_rel (alpha, beta, 1) + rho t_rel; the projection of h is that of p_cj
-        h = R_rel[:, :, 0] * x[0] + R_rel[:, :, 1] * x[1] + R_rel[:, :, 2] + x[2] * t_rel
-        if np.any(h[:, 2] <= 0):
-            break
-        iz = 1.0 / h[:, 2]
-        xn, yn = h[:, 0] * iz, h[:, 1] * iz
-        res = np.column_stack([uv[:, 0] - (fx * xn + cal.cx_px), uv[:, 1] - (fy * yn + cal.cy_px)]).ravel()
-        # d uv / d(alpha, beta, rho): the projection Jacobian times dh
-        Jx[:, 0, :] = (fx * iz)[:, None] * (dh[:, 0, :] - xn[:, None] * dh[:, 2, :])
-        Jx[:, 1, :] = (fy * iz)[:, None] * (dh[:, 1, :] - yn[:, None] * dh[:, 2, :])
-        J2 = Jx.reshape(2 * m, 3)
-        try:
-            step = np.linalg.solve(J2.T @ J2, J2.T @ res)
-        except np.linalg.LinAlgError:
-            return None
-        x = x + step
-        if np.max(np.abs(step)) < step_tol:
-            converged = True
-            break
-    if not x[2] > 0:
-        return None
-    f = p0 + R0 @ np.array([x[0], x[1], 1.0]) / x[2]
-    p_c = np.einsum("mji,mj->mi", R_w_c, f - p_w_c)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        reproj = np.linalg.norm(uv - project(cal, p_c), axis=1)
-    return Triangulation(f, p_c[:, 2], np.where(p_c[:, 2] > 0, reproj, np.inf), parallax, it, converged)
+    return Triangulation(point, depths, reproj, float(parallax), int(it), bool(conv))

@@ -73,6 +73,15 @@ def test_update_matches_information_form():
     assert np.allclose(P_new, P_exp, atol=UPDATE_TOL) and np.allclose(dx, dx_exp, atol=UPDATE_TOL)
     dx2, P2 = ekf_update(P, H, r, var)  # uncompressed, the same
     assert np.allclose(P2, P_exp, atol=UPDATE_TOL) and np.allclose(dx2, dx_exp, atol=UPDATE_TOL)
+    # a measurement that touches only some states (zero columns: a track and its clones) is the same
+    # problem embedded in a larger state
+    P9 = np.eye(9) * 2.0
+    P9[:6, :6] = P
+    H9 = np.zeros((14, 9))
+    H9[:, :6] = H
+    dx9, P9_new = ekf_update(P9, *compress(H9, r), var)
+    assert np.allclose(dx9[:6], dx_exp, atol=UPDATE_TOL) and np.allclose(P9_new[:6, :6], P_exp, atol=UPDATE_TOL)
+    assert np.allclose(P9_new[6:, 6:], 2.0 * np.eye(3)) and np.allclose(dx9[6:], 0.0)
     # control: a wrong noise variance gives another posterior
     _, P_bad = ekf_update(P, Hc, rc, 2 * var)
     assert not np.allclose(P_bad, P_exp, atol=1e-3)

@@ -23,7 +23,7 @@ Per camera frame (``step``):
    the left null space of their landmark Jacobian ``H_f`` (so the landmark drops out of the residual:
    ``A^T r ~ A^T H_x dx + A^T n`` with ``A^T H_f = 0``), chi-square gated at ``gate_probability``
    (2m - 3 dof), stacked, QR-compressed to at most the state dimension and applied in one EKF update
-   (Joseph form). Then the oldest clone is marginalised (its rows and columns dropped).
+   (on the columns it touches). Then the oldest clone is marginalised (its rows and columns dropped).
 
 Outputs the IMU pose of every frame, its 6x6 covariance in the body-frame ``[v; w]`` tangent of ``T_w_i``
 (:func:`app.vislam.pipeline.pose_nees`: ``T = T_hat exp([rho; dtheta])`` with ``rho = R^T dp``), and the
@@ -87,22 +87,29 @@ def nullspace_projection(H_x: np.ndarray, H_f: np.ndarray, r: np.ndarray) -> tup
 
 
 def compress(H: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """QR compression of a tall stacked measurement: ``(R1, Q1^T r)`` with ``H = Q1 R1`` (thin QR) when
-    ``H`` has more rows than columns; unchanged otherwise (isotropic noise stays isotropic)."""
-    if H.shape[0] <= H.shape[1]:
+    """QR compression of a tall stacked measurement: ``(R1, Q1^T r)`` with ``H = Q1 R1`` (thin QR of its
+    non-zero columns) when ``H`` has more rows than non-zero columns; unchanged otherwise (isotropic noise
+    stays isotropic)."""
+    cols = np.flatnonzero(np.any(H != 0.0, axis=0))
+    if H.shape[0] <= len(cols):
         return H, r
-    Q1, R1 = np.linalg.qr(H, mode="reduced")
-    return R1, Q1.T @ r
+    Q1, R1 = np.linalg.qr(H[:, cols], mode="reduced")  # zero columns stay zero
+    Hc = np.zeros((len(cols), H.shape[1]))
+    Hc[:, cols] = R1
+    return Hc, Q1.T @ r
 
 
 def ekf_update(P: np.ndarray, H: np.ndarray, r: np.ndarray, var: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(dx, P+)`` of the linear update ``r = H dx + n``, ``n ~ N(0, var I)``, Joseph form."""
-    S = H @ P @ H.T + var * np.eye(len(r))
-    PHt = P @ H.T
+    """``(dx, P+)`` of the linear update ``r = H dx + n``, ``n ~ N(0, var I)``: ``K = P H^T S^-1``,
+    ``P+ = P - K S K^T`` (symmetrised), computed on the columns where ``H`` is not zero (a track touches
+    only its clones)."""
+    cols = np.flatnonzero(np.any(H != 0.0, axis=0))
+    Hs = H[:, cols]
+    PHt = P[:, cols] @ Hs.T
+    S = Hs @ PHt[cols] + var * np.eye(len(r))
     c = cho_factor(S)
     K = cho_solve(c, PHt.T).T
-    IKH = np.eye(len(P)) - K @ H
-    P_new = IKH @ P @ IKH.T + var * (K @ K.T)
+    P_new = P - K @ PHt.T
     return K @ r, 0.5 * (P_new + P_new.T)
 
 
@@ -147,11 +154,16 @@ class Msckf(Estimator):
         self.clone_R = np.zeros((0, 3, 3))
         self.clone_p = np.zeros((0, 3))
         self.tracks: dict[int, tuple[list[int], list[np.ndarray]]] = {}
-        self.prev_obs: dict[int, np.ndarray] = {}
+        self.prev_frame: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
         self.t_prev = float(init.stamp_s)
         self.moving_frames = 0
         self.gate_cache: dict[int, float] = {}
         self.zupt_gate = float(chi2.ppf(c.gate_probability, 3))
+        # load (or compile) the numba kernels here, not in the first timed step
+        propagate(self.R, self.v, self.p, self.bg, self.ba, np.zeros((1, 3)), np.zeros((1, 3)), np.full(1, 1e-3),
+                  self.g_w, self.densities)
+        triangulate(self.cal, np.stack([np.eye(3)] * 2), np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]]),
+                    np.array([[self.cal.cx_px, self.cal.cy_px], [self.cal.cx_px - 1.0, self.cal.cy_px]]), 1, 1.0)
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
         self._covs: list[np.ndarray] = []
@@ -164,7 +176,7 @@ class Msckf(Estimator):
             self._propagate(frame.imu, self.t_prev, frame.stamp_s)
             self.t_prev = frame.stamp_s
         obs = dict(zip(frame.track_ids.tolist(), frame.uv_px))
-        still = k > 0 and self.cfg.zupt and self._still(obs) and self._zupt()
+        still = k > 0 and self.cfg.zupt and self._still(frame) and self._zupt()
         if not still:
             self.moving_frames += 1
         if not still and (self.moving_frames - 1) % self.cfg.clone_every_frames == 0:
@@ -183,7 +195,7 @@ class Msckf(Estimator):
             del self.tracks[t]
         if len(self.clone_k) > self.cfg.window_clones:
             self._marginalise_oldest()
-        self.prev_obs = obs
+        self.prev_frame = (frame.track_ids, frame.uv_px)
         self._record(frame.stamp_s)
 
     def _propagate(self, imu, t0: float, t1: float) -> None:
@@ -197,11 +209,12 @@ class Msckf(Estimator):
         P[:, :STATE_DIM] = P[:, :STATE_DIM] @ Phi.T
         P[:STATE_DIM, :STATE_DIM] += Q
 
-    def _still(self, obs: dict[int, np.ndarray]) -> bool:
-        common = [t for t in obs if t in self.prev_obs]
-        if not common:
+    def _still(self, frame: MonoFrame) -> bool:
+        ids0, uv0 = self.prev_frame
+        _, i1, i0 = np.intersect1d(frame.track_ids, ids0, assume_unique=True, return_indices=True)
+        if len(i1) == 0:
             return False
-        d = np.linalg.norm(np.array([obs[t] - self.prev_obs[t] for t in common]), axis=1)
+        d = np.linalg.norm(frame.uv_px[i1] - uv0[i0], axis=1)
         return bool(np.median(d) < self.cfg.zupt_max_disparity_px)
 
     def _zupt(self) -> bool:
@@ -220,22 +233,31 @@ class Msckf(Estimator):
         self.counts["zupt_frames"] += 1
         return True
 
+    def _col(self, i: int) -> int:
+        """First covariance column of clone ``i`` (list order, oldest first): the newest clone sits right
+        after the core, the oldest last, so marginalising it is dropping the last rows and columns."""
+        return STATE_DIM + CLONE_DIM * (len(self.clone_k) - 1 - i)
+
     def _augment(self, k: int) -> None:
-        D = len(self.P)
-        P = np.zeros((D + CLONE_DIM, D + CLONE_DIM))
-        P[:D, :D] = self.P
-        rows = self.P[CLONE_ROWS, :]
-        P[D:, :D] = rows
-        P[:D, D:] = rows.T
-        P[D:, D:] = rows[:, CLONE_ROWS]
+        D, S, C = len(self.P), STATE_DIM, CLONE_DIM
+        P = np.empty((D + C, D + C))
+        P[:S, :S] = self.P[:S, :S]
+        P[:S, S + C:] = self.P[:S, S:]
+        P[S + C:, :S] = self.P[S:, :S]
+        P[S + C:, S + C:] = self.P[S:, S:]
+        rows = self.P[CLONE_ROWS, :]  # the new clone's error is the core's attitude and position error
+        P[S:S + C, :S] = rows[:, :S]
+        P[S:S + C, S + C:] = rows[:, S:]
+        P[:S, S:S + C] = rows[:, :S].T
+        P[S + C:, S:S + C] = rows[:, S:].T
+        P[S:S + C, S:S + C] = rows[:, CLONE_ROWS]
         self.P = P
         self.clone_k.append(k)
         self.clone_R = np.concatenate([self.clone_R, self.R[None]])
         self.clone_p = np.concatenate([self.clone_p, self.p[None]])
 
     def _marginalise_oldest(self) -> None:
-        keep = np.r_[0:STATE_DIM, STATE_DIM + CLONE_DIM:len(self.P)]
-        self.P = self.P[np.ix_(keep, keep)]
+        self.P = np.ascontiguousarray(self.P[:-CLONE_DIM, :-CLONE_DIM])
         del self.clone_k[0]
         self.clone_R, self.clone_p = self.clone_R[1:], self.clone_p[1:]
 
@@ -269,12 +291,12 @@ class Msckf(Estimator):
         D = len(self.P)
         H_x = np.zeros((2 * m, D))
         for j, ci in enumerate(idx):
-            col = STATE_DIM + CLONE_DIM * ci
+            col = self._col(ci)
             H_x[2 * j:2 * j + 2, col:col + 3] = H_th[j]
             H_x[2 * j:2 * j + 2, col + 3:col + 6] = H_p[j]
         H_o, r_o = nullspace_projection(H_x, H_f.reshape(2 * m, 3), (uv - uv_hat).ravel())
         # gate on the clone columns only (the rows are zero elsewhere)
-        cols = np.concatenate([np.arange(STATE_DIM + CLONE_DIM * ci, STATE_DIM + CLONE_DIM * (ci + 1)) for ci in idx])
+        cols = np.concatenate([np.arange(self._col(ci), self._col(ci) + CLONE_DIM) for ci in idx])
         Hc = H_o[:, cols]
         S = Hc @ self.P[np.ix_(cols, cols)] @ Hc.T + self.var_px * np.eye(len(r_o))
         if float(r_o @ np.linalg.solve(S, r_o)) > self._gate(len(r_o)):
@@ -309,7 +331,7 @@ class Msckf(Estimator):
         self.bg = self.bg + dx[BG]
         self.ba = self.ba + dx[BA]
         if len(self.clone_k):
-            dc = dx[STATE_DIM:].reshape(-1, CLONE_DIM)
+            dc = dx[STATE_DIM:].reshape(-1, CLONE_DIM)[::-1]  # covariance order is newest first
             self.clone_R = self.clone_R @ exp_so3(dc[:, :3])
             self.clone_p = self.clone_p + dc[:, 3:]
 
