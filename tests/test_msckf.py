@@ -17,8 +17,11 @@ CAL = PinholeCalib(458.654, 457.296, 367.215, 248.375)
 NULL_TOL = 1e-9  # A^T H_f of an orthonormal QR basis: rounding of entries ~ f / depth ~ 1e2 px
 UPDATE_TOL = 1e-9  # two exact solutions of the same 6-dim linear-Gaussian problem, double rounding
 # EuRoC (Kalibr) IMU densities x5, the reference setting of the task
+# and the static-start priors of configs/vio_euroc_v1_01.yaml
 EUROC_NOISE = VislamNoiseConfig(sigma_px=1.5, gyro_noise_density=1.6968e-4 * 5, accel_noise_density=2.0e-3 * 5,
-                                gyro_bias_rw_density=1.9393e-5 * 5, accel_bias_rw_density=3.0e-3 * 5)
+                                gyro_bias_rw_density=1.9393e-5 * 5, accel_bias_rw_density=3.0e-3 * 5,
+                                prior_sigma_m=1e-3, prior_sigma_rad=0.01, initial_velocity_sigma_mps=0.01,
+                                bias_prior_sigma_accel_mps2=0.1, bias_prior_sigma_gyro_radps=0.005)
 
 
 def _track(rng, m):

@@ -4,8 +4,10 @@ State: the IMU core ``(R_w_i, v_w, p_w, b_g, b_a)`` with the 15-dim error of :mo
 (``[dtheta, dv, dp, db_g, db_a]``, body-frame attitude error) and a sliding window of stochastic clones of
 the IMU pose ``(R_w_i, p_w)`` at past camera frames, each with the error ``[dtheta_k, dp_k]`` of the same
 convention. Configured by the ``msckf`` section (:mod:`app.vislam.msckf_config`); the noise values are the
-shared ``noise`` section's (the same the GTSAM graph uses): ``sigma_px``, the four IMU densities, the bias
-priors ``bias_prior_sigma_*`` and the gauge priors ``prior_sigma_m`` (position) / ``prior_sigma_rad`` (yaw).
+shared ``noise`` section's (the same the GTSAM graph uses): ``sigma_px``, the four IMU densities and the priors
+on the static-start state: ``bias_prior_sigma_*``, ``prior_sigma_m`` (position), ``prior_sigma_rad``
+(attitude, every axis: the start's tilt error and its yaw gauge), ``initial_velocity_sigma_mps`` (null:
+``motion_sigma_v_mps``), as the GTSAM graphs' priors.
 
 Per camera frame (``step``):
 
@@ -52,7 +54,7 @@ CLONE_ROWS = np.r_[0:3, 6:9]
 # the noise keys (config section ``noise``) the filter uses
 MSCKF_NOISE_KEYS = ("sigma_px", "gyro_noise_density", "accel_noise_density", "gyro_bias_rw_density",
                     "accel_bias_rw_density", "bias_prior_sigma_gyro_radps", "bias_prior_sigma_accel_mps2",
-                    "prior_sigma_m", "prior_sigma_rad")
+                    "prior_sigma_m", "prior_sigma_rad", "initial_velocity_sigma_mps")
 # IMU intervals shorter than this are skipped (duplicate stamps) [s]
 MIN_INTERVAL_S = 1e-9
 
@@ -127,8 +129,12 @@ class Msckf(Estimator):
         return MSCKF_NOISE_KEYS
 
     def noise_used(self) -> dict[str, float]:
-        """The noise values this estimator uses, under their config key names."""
-        return {k: getattr(self.noise, k) for k in self.noise_keys()}
+        """The noise values this estimator uses, under their config key names (the initial-velocity sigma
+        as used, after its fallback)."""
+        used = {k: getattr(self.noise, k) for k in self.noise_keys()}
+        if used["initial_velocity_sigma_mps"] is None:
+            used["initial_velocity_sigma_mps"] = self.noise.motion_sigma_v_mps
+        return used
 
     # ------------------------------------------------------------------ start
     def start(self, seq: MonoViSequence) -> None:
@@ -142,13 +148,10 @@ class Msckf(Estimator):
         self.v = np.asarray(init.v_w0_mps, dtype=float).copy()
         self.bg = np.asarray(init.gyro_bias_radps, dtype=float).copy()
         self.ba = np.asarray(init.accel_bias_mps2, dtype=float).copy()
-        sig = np.r_[c.initial_tilt_sigma_rad, c.initial_tilt_sigma_rad, n.prior_sigma_rad,
-                    np.full(3, c.initial_velocity_sigma_mps), np.full(3, n.prior_sigma_m),
+        sig_v = n.initial_velocity_sigma_mps if n.initial_velocity_sigma_mps is not None else n.motion_sigma_v_mps
+        sig = np.r_[np.full(3, n.prior_sigma_rad), np.full(3, sig_v), np.full(3, n.prior_sigma_m),
                     np.full(3, n.bias_prior_sigma_gyro_radps), np.full(3, n.bias_prior_sigma_accel_mps2)]
-        # roll / pitch / yaw sigmas are world-frame; the attitude error is body-frame: rotate
-        P = np.diag(sig**2)
-        P[TH, TH] = self.R.T @ P[TH, TH] @ self.R
-        self.P = P
+        self.P = np.diag(sig**2)  # isotropic attitude sigma: the same in the world and the body frame
         self.var_px = n.sigma_px**2
         self.clone_k: list[int] = []
         self.clone_R = np.zeros((0, 3, 3))

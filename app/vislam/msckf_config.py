@@ -52,11 +52,6 @@ class MsckfConfig(StrictModel):
         "frame below this [px].")
     zupt_sigma_mps: PositiveFloat = Field(
         0.01, description="Sigma of the zero-velocity pseudo-measurement v_w = 0 [m/s].")
-    initial_tilt_sigma_rad: PositiveFloat = Field(
-        0.01, description="Sigma of the initial roll and pitch of the static-start pose [rad] (its "
-        "gravity direction ignores the horizontal accelerometer bias: |b_a| / g, 0.008 rad on EuRoC).")
-    initial_velocity_sigma_mps: PositiveFloat = Field(
-        0.01, description="Sigma of the initial world velocity (the static start: zero) [m/s].")
 
     @model_validator(mode="after")
     def _depths(self) -> "MsckfConfig":
