@@ -90,6 +90,22 @@ def test_update_matches_information_form():
     assert not np.allclose(P_bad, P_exp, atol=1e-3)
 
 
+def test_imu_intervals_clipped_to_the_frame():
+    """Samples at 0, 5, 10 ms; a frame from 2 to 8 ms: intervals [2, 5] and [5, 8] ms, midpoint readings
+    interpolated at 3.5 and 6.5 ms; zero-order hold takes each interval's first sample."""
+    from app.vislam.data.sequence import ImuSamples
+
+    st = np.array([0.0, 0.005, 0.010])
+    gyro = np.array([[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]])
+    acc = np.array([[0.0, 0, 9], [0.0, 1, 9], [0.0, 3, 9]])
+    imu = ImuSamples(st, acc, gyro)
+    w, a, dt = imu_intervals(imu, 0.002, 0.008, "midpoint")
+    assert np.allclose(dt, [0.003, 0.003])
+    assert np.allclose(w[:, 0], [0.7, 1.6]) and np.allclose(a[:, 1], [0.7, 1.6])
+    w0, _, dt0 = imu_intervals(imu, 0.002, 0.008, "zero_order_hold")
+    assert np.allclose(dt0, [0.003, 0.003]) and np.allclose(w0[:, 0], [0.0, 1.0])
+
+
 def test_config_depth_range_checked():
     with pytest.raises(ValidationError, match="max_depth_m"):
         MsckfConfig(min_depth_m=5.0, max_depth_m=1.0)
