@@ -104,6 +104,30 @@ class Triangulation:
 
 
 @njit(cache=True)
+def inverse_depth_residual(fx, fy, cx, cy, R_rel, t_rel, uv, x):
+    """Pixel residuals ``uv - proj(p_cj)`` (2m,) of an inverse-depth point ``x = (alpha, beta, rho)``
+    anchored in view 0, and their Jacobian (2m, 3) ``d proj / d x``; views j see ``rho p_cj = R_rel[j]
+    (alpha, beta, 1) + rho t_rel[j]`` (``R_rel[j] = R_w_cj^T R_w_c0``, ``t_rel[j] = R_w_cj^T (p_c0 - p_cj)``).
+    ``ok`` False when a view has the point at or behind it."""
+    m = uv.shape[0]
+    res = np.empty(2 * m)
+    J = np.empty((2 * m, 3))
+    for j in range(m):
+        h = R_rel[j, :, 0] * x[0] + R_rel[j, :, 1] * x[1] + R_rel[j, :, 2] + x[2] * t_rel[j]
+        if h[2] <= 0:
+            return False, res, J
+        iz = 1.0 / h[2]
+        xn, yn = h[0] * iz, h[1] * iz
+        res[2 * j] = uv[j, 0] - (fx * xn + cx)
+        res[2 * j + 1] = uv[j, 1] - (fy * yn + cy)
+        for c in range(3):
+            d = R_rel[j, :, c] if c < 2 else t_rel[j]  # dh / dx_c
+            J[2 * j, c] = fx * iz * (d[0] - xn * d[2])
+            J[2 * j + 1, c] = fy * iz * (d[1] - yn * d[2])
+    return True, res, J
+
+
+@njit(cache=True)
 def _triangulate_kernel(fx, fy, cx, cy, R_w_c, p_w_c, uv, max_iterations, step_tol):
     """Compiled body of :func:`triangulate`: ``(ok, point, depths, reprojection, parallax, iterations,
     converged)``."""
@@ -144,32 +168,14 @@ def _triangulate_kernel(fx, fy, cx, cy, R_w_c, p_w_c, uv, max_iterations, step_t
         t_rel[j] = R_w_c[j].T @ (p0 - p_w_c[j])
     converged = False
     it = 0
-    JtJ = np.zeros((3, 3))
-    Jtr = np.zeros(3)
-    ju = np.zeros(3)
-    jv = np.zeros(3)
     for it in range(1, max_iterations + 1):
-        JtJ[:] = 0.0
-        Jtr[:] = 0.0
-        behind = False
-        for j in range(m):
-            h = R_rel[j, :, 0] * x[0] + R_rel[j, :, 1] * x[1] + R_rel[j, :, 2] + x[2] * t_rel[j]
-            if h[2] <= 0:
-                behind = True
-                break
-            iz = 1.0 / h[2]
-            xn, yn = h[0] * iz, h[1] * iz
-            ru = uv[j, 0] - (fx * xn + cx)
-            rv = uv[j, 1] - (fy * yn + cy)
-            for c in range(3):
-                d = R_rel[j, :, c] if c < 2 else t_rel[j]
-                ju[c] = fx * iz * (d[0] - xn * d[2])
-                jv[c] = fy * iz * (d[1] - yn * d[2])
-            JtJ += np.outer(ju, ju) + np.outer(jv, jv)
-            Jtr += ju * ru + jv * rv
-        if behind or abs(np.linalg.det(JtJ)) < 1e-300:
+        ok, res, J = inverse_depth_residual(fx, fy, cx, cy, R_rel, t_rel, uv, x)
+        if not ok:
             break
-        step = np.linalg.solve(JtJ, Jtr)
+        JtJ = J.T @ J
+        if abs(np.linalg.det(JtJ)) < 1e-300:
+            break
+        step = np.linalg.solve(JtJ, J.T @ res)
         x = x + step
         if np.max(np.abs(step)) < step_tol:
             converged = True

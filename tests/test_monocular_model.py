@@ -122,3 +122,31 @@ def test_triangulation_rejects_point_behind_cameras():
     assert np.all(p_c[:, 2] < 0)
     tri = triangulate(CAL, R_w_c, p_w_c, project(CAL, p_c), max_iterations=10, step_tol=1e-10)
     assert tri is None or np.any(tri.depths_m <= 0)
+
+
+def test_inverse_depth_jacobian_matches_central_differences():
+    """The Gauss-Newton Jacobian of the triangulation, d proj / d(alpha, beta, rho), at a point off the
+    solution."""
+    from factors.monocular import inverse_depth_residual
+
+    rng = np.random.default_rng(4)
+    R_w_i, p_w_i, R_i_c, p_i_c, f = _scene(rng, 5)
+    R_w_c = R_w_i @ R_i_c
+    p_w_c = p_w_i + np.einsum("mij,j->mi", R_w_i, p_i_c)
+    uv = project(CAL, camera_point(R_w_i, p_w_i, R_i_c, p_i_c, f))
+    R_rel = np.einsum("mji,jk->mik", R_w_c, R_w_c[0])
+    t_rel = np.einsum("mji,mj->mi", R_w_c, p_w_c[0] - p_w_c)
+    q = R_w_c[0].T @ (f - p_w_c[0])
+    x = np.array([q[0] / q[2] + 0.01, q[1] / q[2] - 0.02, 1.0 / q[2] * 1.3])  # perturbed
+    ok, res, J = inverse_depth_residual(CAL.fx_px, CAL.fy_px, CAL.cx_px, CAL.cy_px, R_rel, t_rel, uv, x)
+    assert ok
+
+    def proj(d):
+        return uv.ravel() - inverse_depth_residual(CAL.fx_px, CAL.fy_px, CAL.cx_px, CAL.cy_px, R_rel, t_rel, uv,
+                                                   x + d)[1]
+
+    num = _numeric(proj, None, 3)
+    assert np.max(np.abs(J - num)) < FD_TOL
+    bad = J.copy()
+    bad[:, 2] *= -1  # a sign error in the inverse-depth column
+    assert np.max(np.abs(bad - num)) > WRONG_JACOBIAN_MIN_ERR
