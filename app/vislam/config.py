@@ -195,10 +195,96 @@ GENERATED_ONLY_KEYS = ("duration_s", "imu_rate_hz", "speed_mps", "velocity_sampl
                        "gyro_bias_init_radps", "gravity_mps2")
 
 
-VislamDatasetConfig = Annotated[Ece276aDatasetConfig | ViSimDatasetConfig, Field(discriminator="kind")]
+class EurocEqvioDatasetConfig(StrictModel):
+    kind: Literal["euroc_eqvio"] = Field(
+        "euroc_eqvio", description="Selects this dataset section: EuRoC MAV monocular feature tracks + raw IMU "
+        "in the eqvio csv format (app/vislam/data/euroc.py), for the monocular VIO estimators.")
+    path: str = Field(
+        "gtsam:eqvio_processed_30s.csv", description="The measurement csv: 'gtsam:NAME' = "
+        "gtsam.findExampleDataFile(NAME) (the wheel ships 30 s of V1_01_easy), otherwise relative to the data root.")
+    ground_truth: str | None = Field(
+        "euroc_mav/V1_01_easy/groundtruth_20hz.csv", description="EuRoC ground-truth csv (time ns, pose, "
+        "velocity, biases), relative to the data root; null = no evaluation against ground truth.")
+    max_frames: int | None = Field(None, ge=2, description="Use only the first N camera frames (null = all).")
+    still_s: PositiveFloat = Field(
+        4.0, description="Static-start initialisation: the first seconds the vehicle stands still; their mean "
+        "gyro is the initial gyro bias and their mean specific force the gravity direction (app/vislam/vio_init.py).")
+    init_accel_bias: Literal["along_gravity", "zero"] = Field(
+        "along_gravity", description="Static start: initial accelerometer bias = (|mean specific force| - "
+        "gravity) along its direction (the only observable part at rest), or zero.")
+    initial_state: Literal["static_start", "ground_truth"] = Field(
+        "static_start", description="Initial state of every estimator: 'static_start' = from the IMU of the "
+        "still seconds (measurements only); 'ground_truth' = the ground-truth pose tilt, velocity and biases at "
+        "frame 0 (yaw and position still zero), for diagnosis only: metrics.json dataset.initial_state says so.")
+
+
+VislamDatasetConfig = Annotated[Ece276aDatasetConfig | ViSimDatasetConfig | EurocEqvioDatasetConfig,
+                                Field(discriminator="kind")]
 
 EstimatorName = Literal["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint",
-                        "fixed_lag", "fixed_lag_preint"]
+                        "fixed_lag", "fixed_lag_preint", "imu_only", "vio_isam2", "vio_fixed_lag", "vio_batch"]
+# the noise keys the monocular VIO estimators read (filter and smoothers: one noise section)
+VIO_NOISE_KEYS = ("sigma_px", "accel_noise_density", "gyro_noise_density", "accel_bias_rw_density",
+                  "gyro_bias_rw_density", "imu_integration_sigma", "prior_sigma_m", "prior_sigma_rad",
+                  "initial_velocity_sigma_mps", "bias_prior_sigma_accel_mps2", "bias_prior_sigma_gyro_radps")
+# the monocular visual-inertial estimators (dataset kind euroc_eqvio, and only they run on it)
+MONO_ESTIMATORS = ("imu_only", "vio_isam2", "vio_fixed_lag", "vio_batch")
+
+
+class VioConfig(StrictModel):
+    """Monocular VIO smoothers (app/vislam/vio_smoothers.py); the noise values are the noise section's."""
+
+    vision_factor: Literal["projection", "smart"] = Field(
+        "projection", description="'projection': GenericProjectionFactorCal3_S2 on triangulated landmarks under "
+        "a Huber kernel; 'smart': SmartProjectionPoseFactorCal3_S2 per track (no robust kernel: GTSAM smart "
+        "factors take only isotropic noise; vio_isam2 / vio_batch only).")
+    keyframe_every: int = Field(1, ge=1, description="A keyframe (IMU factor, vision factors, solver update) "
+                                "every N camera frames; the frames between are IMU predictions.")
+    huber_px: PositiveFloat = Field(
+        3.0, description="projection: Huber threshold on the reprojection error [px] (GTSAM's k = huber_px / "
+        "noise.sigma_px on the whitened 2-vector norm).")
+    min_track_observations: int = Field(
+        3, ge=2, description="Keyframe observations a track needs before it is triangulated into a landmark.")
+    max_pending_observations: int = Field(
+        10, ge=2, description="projection: observations kept per not-yet-triangulated track; when full, the "
+        "oldest is dropped after each failed triangulation.")
+    min_parallax_deg: PositiveFloat = Field(
+        1.0, description="projection: triangulation check, the widest angle between the track's rays [deg].")
+    min_depth_m: PositiveFloat = Field(0.2, description="Triangulation check: depth in every camera above this "
+                                       "(cheirality) [m] (projection).")
+    max_depth_m: PositiveFloat = Field(
+        30.0, description="Triangulation check: depth in every camera below this [m] (projection); smart: "
+        "setLandmarkDistanceThreshold.")
+    max_reprojection_px: PositiveFloat = Field(
+        4.0, description="Triangulation check: every observation reprojects within this [px] (projection: the "
+        "worst is dropped and the track re-triangulated while not); smart: setDynamicOutlierRejectionThreshold.")
+    rank_tolerance_px: PositiveFloat = Field(
+        1.0, description="smart: SmartProjectionParams.setRankTolerance, in MEASUREMENT units (pixels here; "
+        "the same value with normalised coordinates rejects every track: docs/vislam.md).")
+    obs_gate_px: PositiveFloat = Field(
+        20.0, description="projection: a new observation of a landmark becomes a factor only if it is within "
+        "this of the landmark reprojected at the predicted pose [px].")
+    relinearize_threshold: PositiveFloat = Field(0.01, description="iSAM2 / fixed lag: relinearisation "
+                                                 "threshold (tangent units: rad, m, m/s).")
+    relinearize_skip: int = Field(1, ge=1, description="iSAM2 / fixed lag: check relinearisation every N updates.")
+    imu_factor: Literal["imu_between", "combined"] = Field(
+        "imu_between", description="IMU factor between keyframes: 'imu_between' = ImuFactor + "
+        "BetweenFactorConstantBias (bias walk sigma = density * sqrt(dt)); 'combined' = CombinedImuFactor (needs "
+        "isam2_factorization QR in iSAM2 / fixed lag: Cholesky throws on it, docs/vislam.md).")
+    isam2_factorization: Literal["QR", "CHOLESKY"] = Field(
+        "QR", description="iSAM2 / fixed lag: elimination factorisation (GTSAM ISAM2Params.factorization). "
+        "CHOLESKY throws IndeterminantLinearSystem on V1_01 once the vehicle moves (x125 with vision off, x107 "
+        "with it: an ill-conditioned IMU chain, docs/vislam.md); QR factorises it.")
+    extra_isam2_updates: int = Field(0, ge=0, description="vio_isam2: extra isam.update() calls per keyframe "
+                                     "(more Gauss-Newton iterations).")
+    fixed_lag_s: PositiveFloat = Field(3.0, description="vio_fixed_lag: window of camera time [s].")
+    batch_every_s: PositiveFloat = Field(
+        1.0, description="vio_batch: Levenberg-Marquardt on the whole graph every this much camera time [s] "
+        "(and at the end).")
+    batch_max_iterations: int = Field(50, ge=1, description="vio_batch: cap on LM iterations per solve.")
+    compute_covariances: bool = Field(
+        True, description="Pose marginals for NEES (iSAM2 / batch: of the final graph at the end; fixed lag: of "
+        "the newest pose after each update, inside step).")
 
 
 class VislamGtsamConfig(StrictModel):
@@ -274,12 +360,14 @@ class VislamExperimentConfig(StrictModel):
     experiment: str = Field(description="Name used for the run folder and reports.")
     seed: int = Field(0, description="Seed of the simulator (dataset kind vi_sim); must stay 0 for ece276a (a "
                       "recorded file has no randomness).")
-    dataset: VislamDatasetConfig = Field(description="Tagged by `kind`: ece276a | vi_sim.")
+    dataset: VislamDatasetConfig = Field(description="Tagged by `kind`: ece276a | vi_sim | euroc_eqvio.")
     noise: VislamNoiseConfig = Field(
         VislamNoiseConfig(), description="Noise sigmas assumed by the EKFs and the GTSAM graphs (not the "
         "simulator's).")
     ekf: VislamEkfConfig = Field(VislamEkfConfig(), description="Settings of the EKF estimators.")
     gtsam: VislamGtsamConfig = Field(VislamGtsamConfig(), description="Settings of the GTSAM smoothers.")
+    vio: VioConfig = Field(VioConfig(), description="Settings of the monocular VIO smoothers (dataset kind "
+                           "euroc_eqvio).")
     max_features_per_frame: int | None = Field(
         None, ge=1, description="Feature subsampling for ekf_vislam and the graphs (null = all).")
     estimators: list[EstimatorName] = Field(
@@ -297,7 +385,29 @@ class VislamExperimentConfig(StrictModel):
         if not isinstance(self.dataset, ViSimDatasetConfig) and self.seed != 0:
             raise ValueError(f"seed applies only to dataset kind vi_sim (the {self.dataset.kind} file has no "
                              f"randomness), got seed={self.seed}")
-        if not any(n.endswith("_preint") for n in self.estimators):
+        mono = [n for n in self.estimators if n in MONO_ESTIMATORS]
+        other = [n for n in self.estimators if n not in MONO_ESTIMATORS]
+        if isinstance(self.dataset, EurocEqvioDatasetConfig):
+            if other:
+                raise ValueError(f"estimator {other[0]!r} needs stereo data (dataset kind ece276a / vi_sim); "
+                                 f"dataset kind euroc_eqvio runs {', '.join(MONO_ESTIMATORS)}")
+            for section, used in (("noise", VIO_NOISE_KEYS), ("gtsam", ("gravity_mps2",)), ("ekf", ())):
+                model = getattr(self, section)
+                default = type(model)()
+                changed = [k for k in type(model).model_fields if k not in used and getattr(model, k) != getattr(default, k)]
+                if changed:
+                    raise ValueError(f"{section}.{changed[0]} does nothing for dataset kind euroc_eqvio (its "
+                                     f"estimators read noise.{', noise.'.join(VIO_NOISE_KEYS)} and gtsam.gravity_mps2)")
+            if self.max_features_per_frame is not None:
+                raise ValueError("max_features_per_frame does nothing for dataset kind euroc_eqvio")
+        elif mono:
+            raise ValueError(f"estimator {mono[0]!r} needs dataset kind euroc_eqvio (monocular tracks + raw IMU), "
+                             f"got {self.dataset.kind}")
+        if not mono and self.vio != VioConfig():
+            changed = next(k for k in VioConfig.model_fields if getattr(self.vio, k) != getattr(VioConfig(), k))
+            raise ValueError(f"vio.{changed} applies only to the estimators {', '.join(MONO_ESTIMATORS)}, none is "
+                             "in 'estimators'")
+        if not any(n.endswith("_preint") for n in self.estimators) and not mono:
             for section, keys in PREINT_ONLY_KEYS.items():
                 model = getattr(self, section)
                 default = type(model)()

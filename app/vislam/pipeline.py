@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
+from app.vislam.config import Ece276aDatasetConfig, EurocEqvioDatasetConfig, VislamExperimentConfig
 from app.vislam.data.ece276a import load_ece276a, load_kitti_ground_truth
 from app.vislam.data.sequence import ViGroundTruth, VISequence
 from app.vislam.data.simulator import simulate
@@ -83,7 +83,46 @@ def final_pose_tum(T_w_i: np.ndarray) -> list[float]:
 class VislamPipeline(Pipeline):
     cfg: VislamExperimentConfig
 
-    def load(self) -> ViData:
+    @classmethod
+    def check_inputs(cls, cfg: VislamExperimentConfig, data_root) -> None:
+        if isinstance(cfg.dataset, EurocEqvioDatasetConfig):
+            from app.vislam.vio_pipeline import check_mono_inputs
+
+            check_mono_inputs(cfg, data_root)
+
+    def _mono(self):
+        if not hasattr(self, "_mono_stages"):
+            from app.vislam.vio_pipeline import MonoStages
+
+            self._mono_stages = MonoStages(self)
+        return self._mono_stages
+
+    def load(self):
+        if isinstance(self.cfg.dataset, EurocEqvioDatasetConfig):
+            return self._mono().load()
+        return self._load_stereo()
+
+    def estimate(self, data) -> list[EstimatorResult]:
+        if isinstance(self.cfg.dataset, EurocEqvioDatasetConfig):
+            return self._mono().estimate(data)
+        return self._estimate_stereo(data)
+
+    def ground_truth(self, data):
+        if isinstance(self.cfg.dataset, EurocEqvioDatasetConfig):
+            return self._mono().ground_truth(data)
+        return self._ground_truth_stereo(data)
+
+    def evaluate(self, data, results: list[EstimatorResult]) -> dict[str, Any]:
+        if isinstance(self.cfg.dataset, EurocEqvioDatasetConfig):
+            return self._mono().evaluate(data, results)
+        return self._evaluate_stereo(data, results)
+
+    def plot(self, data, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
+        if isinstance(self.cfg.dataset, EurocEqvioDatasetConfig):
+            return self._mono().plot(data, results, metrics)
+        return self._plot_stereo(data, results, metrics)
+
+    def _load_stereo(self) -> ViData:
         data = load_vislam_dataset(self.cfg, self.data_root)
         seq = data.sequence
         needs_imu = any(n.endswith("_preint") for n in self.cfg.estimators)
@@ -96,7 +135,7 @@ class VislamPipeline(Pipeline):
                       seq.info.get("extrinsic", ""))
         return data
 
-    def estimate(self, data: ViData) -> list[EstimatorResult]:
+    def _estimate_stereo(self, data: ViData) -> list[EstimatorResult]:
         """Each configured estimator on the measurements only (never the ground truth)."""
         seq = data.sequence
         results = []
@@ -112,11 +151,11 @@ class VislamPipeline(Pipeline):
             results.append(r)
         return results
 
-    def ground_truth(self, data: ViData):
+    def _ground_truth_stereo(self, data: ViData):
         gt = data.ground_truth
         return None if gt.T_w_i is None else (gt.stamps_s, ground_truth_in_estimate_world(data.sequence, gt)[0])
 
-    def evaluate(self, data: ViData, results: list[EstimatorResult]) -> dict[str, Any]:
+    def _evaluate_stereo(self, data: ViData, results: list[EstimatorResult]) -> dict[str, Any]:
         seq, gt = data.sequence, data.ground_truth
         gt_T = gt_L = None
         if gt.T_w_i is not None:
@@ -165,7 +204,7 @@ class VislamPipeline(Pipeline):
         return {"experiment": self.cfg.experiment, "family": "vislam", "dataset": dataset, "estimators": out,
                 "notes": notes}
 
-    def plot(self, data: ViData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
+    def _plot_stereo(self, data: ViData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
         from app.core.figures import new_figure
 
         gt_T = None

@@ -1,0 +1,267 @@
+"""The monocular visual-inertial stages of the vislam pipeline (dataset kind ``euroc_eqvio``): load the
+EuRoC tracks + IMU, compute ONE static-start initial state from the measurements, run the estimators from
+it, evaluate against the EuRoC ground truth (which only this evaluation sees).
+
+Evaluation per estimator: ATE after an SE(3) (Umeyama, evo) alignment and after a yaw-only (4-DoF: rotation
+about gravity + translation) alignment, the per-second RPE, the pose NEES against the 4-DoF-aligned ground
+truth with its chi-square band, the final IMU biases against the ground-truth biases (within 2 sigma per
+axis), ms per frame (median, p95, mean; the pipeline times each ``step``).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.core.consistency import nees_band
+from app.core.errors import DataError
+from app.core.estimator import Estimator, EstimatorResult, run_estimator
+from app.core.pipeline import require_paths
+from app.core.progress import progress
+from app.core.trajectory_metrics import ate, rpe_per_second, step_stats
+from app.vislam.config import EurocEqvioDatasetConfig, VislamExperimentConfig
+from app.vislam.data.euroc import MonoViSequence, load_eqvio, load_euroc_ground_truth
+from app.vislam.data.sequence import ViGroundTruth
+from app.vislam.vio_init import StaticInit, gravity_aligned_rotation, static_start_init
+from factors.se3 import inv_se3, log_se3
+
+GTSAM_PREFIX = "gtsam:"
+# a ground-truth row belongs to a camera frame when their stamps differ by less than this [s]
+# (V1_01: the 20 Hz rows equal the frame stamps within 2.4e-7 s)
+GT_MATCH_TOL_S = 1e-3
+POSE_DOF = 6
+BIAS_SIGMAS = 2.0  # the target: final biases within 2 sigma of the ground truth
+
+
+@dataclass
+class MonoViData:
+    sequence: MonoViSequence
+    ground_truth: ViGroundTruth
+    init: StaticInit
+
+
+def resolve_measurements(ref: str, data_root: Path) -> Path:
+    """``gtsam:NAME`` -> gtsam.findExampleDataFile(NAME); otherwise ``data_root / ref``."""
+    if ref.startswith(GTSAM_PREFIX):
+        import gtsam
+
+        name = ref[len(GTSAM_PREFIX):]
+        try:
+            return Path(gtsam.findExampleDataFile(name))
+        except (FileNotFoundError, RuntimeError, IndexError, ValueError) as exc:
+            raise DataError(ref, f"not a gtsam example data file ({' '.join(str(exc).split())})") from None
+    return Path(data_root) / ref
+
+
+def check_mono_inputs(cfg: VislamExperimentConfig, data_root: Path) -> None:
+    d = cfg.dataset
+    if d.path.startswith(GTSAM_PREFIX):
+        resolve_measurements(d.path, data_root)
+    require_paths(data_root, {"dataset.path": None if d.path.startswith(GTSAM_PREFIX) else d.path,
+                              "dataset.ground_truth": d.ground_truth})
+
+
+def match_ground_truth(stamps_s: np.ndarray, gt: ViGroundTruth) -> np.ndarray:
+    """Index of the ground-truth row of each stamp (-1 where none is within GT_MATCH_TOL_S)."""
+    g = gt.stamps_s
+    i = np.clip(np.searchsorted(g, stamps_s), 1, len(g) - 1)
+    j = np.where(np.abs(g[i - 1] - stamps_s) <= np.abs(g[i] - stamps_s), i - 1, i)
+    return np.where(np.abs(g[j] - stamps_s) <= GT_MATCH_TOL_S, j, -1)
+
+
+def ground_truth_init(seq: MonoViSequence, gt: ViGroundTruth, gravity_mps2: float) -> StaticInit:
+    """Diagnosis only (dataset.initial_state ground_truth): the ground truth's tilt, velocity and biases at
+    frame 0, yaw and position zero as in the static start."""
+    j = int(match_ground_truth(seq.stamps_s[:1], gt)[0])
+    if j < 0:
+        raise DataError(gt.info.get("file", "ground truth"), f"no row at the first frame {seq.stamps_s[0]} s")
+    R = gt.T_w_i[j, :3, :3]
+    R0, _, _ = gravity_aligned_rotation(R.T @ np.array([0.0, 0.0, 1.0]))
+    T = np.eye(4)
+    T[:3, :3] = R0
+    v_b = R.T @ gt.v_w_mps[j]
+    return StaticInit(stamp_s=float(seq.stamps_s[0]), T_w_i0=T, v_w0_mps=R0 @ v_b,
+                      gyro_bias_radps=gt.gyro_bias_radps[j].copy(), accel_bias_mps2=gt.accel_bias_mps2[j].copy(),
+                      gravity_mps2=gravity_mps2, info={"source": "ground truth at frame 0 (diagnosis option)"})
+
+
+def yaw_alignment(est_xyz: np.ndarray, ref_xyz: np.ndarray) -> np.ndarray:
+    """4x4 ``T`` (rotation about z + translation) minimising sum |T est - ref|^2 (closed form)."""
+    me, mr = est_xyz.mean(axis=0), ref_xyz.mean(axis=0)
+    e, r = est_xyz - me, ref_xyz - mr
+    yaw = np.arctan2(np.sum(e[:, 0] * r[:, 1] - e[:, 1] * r[:, 0]), np.sum(e[:, 0] * r[:, 0] + e[:, 1] * r[:, 1]))
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = mr - T[:3, :3] @ me
+    return T
+
+
+def yaw_aligned_ate(est_T: np.ndarray, ref_T: np.ndarray) -> tuple[float, np.ndarray]:
+    """RMSE [m] of the positions after :func:`yaw_alignment`, and the alignment (estimate -> reference)."""
+    T = yaw_alignment(est_T[:, :3, 3], ref_T[:, :3, 3])
+    p = est_T[:, :3, 3] @ T[:3, :3].T + T[:3, 3]
+    return float(np.sqrt(np.mean(np.sum((p - ref_T[:, :3, 3]) ** 2, axis=1)))), T
+
+
+def right_nees(est_T: np.ndarray, gt_T: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """NEES of the body-frame error log(T_gt^-1 T_est) = [v; w] with (N,6,6) covariances (GTSAM's right
+    perturbation reordered to [v; w])."""
+    e = np.array([log_se3(inv_se3(g) @ p) for p, g in zip(est_T, gt_T)])
+    return np.einsum("ni,ni->n", e, np.linalg.solve(covs, e[:, :, None])[:, :, 0])
+
+
+def make_mono_estimator(name: str, cfg: VislamExperimentConfig, init: StaticInit) -> Estimator:
+    from app.vislam.vio_smoothers import ImuOnly, VioBatch, VioFixedLag, VioIsam2
+
+    cls = {"imu_only": ImuOnly, "vio_isam2": VioIsam2, "vio_fixed_lag": VioFixedLag, "vio_batch": VioBatch}[name]
+    return cls(name, cfg.noise, cfg.vio, init)
+
+
+class MonoStages:
+    """load / estimate / ground_truth / evaluate / plot of :class:`app.vislam.pipeline.VislamPipeline` for
+    dataset kind euroc_eqvio."""
+
+    def __init__(self, pipeline) -> None:
+        self.p = pipeline
+        self.cfg: VislamExperimentConfig = pipeline.cfg
+
+    def load(self) -> MonoViData:
+        d: EurocEqvioDatasetConfig = self.cfg.dataset
+        seq = load_eqvio(resolve_measurements(d.path, self.p.data_root))
+        if d.max_frames:
+            seq = seq.truncated(min(d.max_frames, seq.num_frames))
+        gt = load_euroc_ground_truth(self.p.data_root / d.ground_truth) if d.ground_truth else ViGroundTruth()
+        g = self.cfg.gtsam.gravity_mps2
+        if d.initial_state == "ground_truth":
+            if gt.T_w_i is None:
+                raise DataError("dataset.ground_truth", "initial_state ground_truth needs a ground-truth file")
+            init = ground_truth_init(seq, gt, g)
+        else:
+            init = static_start_init(seq, d.still_s, g, d.init_accel_bias)
+        seq = dataclasses.replace(seq, info={**seq.info, "initial_state": d.initial_state, "static_init": init.info})
+        self.p.log.info("dataset %s: %d frames, %d IMU samples; initial state %s", seq.name, seq.num_frames,
+                        len(seq.raw_imu.stamps_s), d.initial_state)
+        return MonoViData(seq, gt, init)
+
+    def estimate(self, data: MonoViData) -> list[EstimatorResult]:
+        """Each estimator from the one initial state, on the measurements only."""
+        results = []
+        for name in self.cfg.estimators:
+            est = make_mono_estimator(name, self.cfg, data.init)
+            with progress(data.sequence.num_frames, name) as advance:
+                r = self.p.guarded(name, est.kind, lambda: run_estimator(est, data.sequence, on_step=advance))
+            if r is None:
+                continue
+            r.extra["noise"] = est.noise_used()
+            self.p.log.info("%s: %.2f s", name, r.runtime_s)
+            results.append(r)
+        return results
+
+    def _matched(self, data: MonoViData) -> tuple[np.ndarray, np.ndarray]:
+        """(frame indices with a ground-truth row, their rows)."""
+        j = match_ground_truth(data.sequence.stamps_s, data.ground_truth)
+        k = np.nonzero(j >= 0)[0]
+        return k, j[k]
+
+    def ground_truth(self, data: MonoViData):
+        if data.ground_truth.T_w_i is None:
+            return None
+        _, j = self._matched(data)
+        return data.ground_truth.stamps_s[j], data.ground_truth.T_w_i[j]
+
+    def evaluate(self, data: MonoViData, results: list[EstimatorResult]) -> dict[str, Any]:
+        seq, gt = data.sequence, data.ground_truth
+        out: dict[str, Any] = {}
+        has_gt = gt.T_w_i is not None
+        if has_gt:
+            kk, jj = self._matched(data)
+            gt_T = gt.T_w_i[jj]
+        band = nees_band(POSE_DOF, 1)
+        for r in results:
+            m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
+                                 "step_ms_mean": float(1e3 * np.mean(r.step_s)) if len(r.step_s) else None,
+                                 "step_unit": r.step_unit, "finish_s": r.finish_s,
+                                 "ate_rmse_m": None, "ate_yaw_aligned_rmse_m": None, "nees_mean": None}
+            if has_gt:
+                a = ate(r.stamps_s, r.poses, gt.stamps_s[jj], gt_T)
+                m["ate_rmse_m"], m["ate_max_m"] = a["rmse_m"], a["max_m"]
+                if np.all(np.isfinite(r.poses[kk])):
+                    m["ate_yaw_aligned_rmse_m"], T_al = yaw_aligned_ate(r.poses[kk], gt_T)
+                    if r.pose_covs is not None:
+                        gt_est = inv_se3(T_al)[None] @ gt_T  # ground truth in the estimate's world
+                        nees = right_nees(r.poses[kk], gt_est, r.pose_covs[kk])
+                        m["nees_mean"], m["nees_median"] = float(np.mean(nees)), float(np.median(nees))
+                        m["nees_dof"], m["nees_band_95"] = POSE_DOF, list(band)
+                        m["nees_in_band_fraction"] = float(np.mean((nees >= band[0]) & (nees <= band[1])))
+                rpe = rpe_per_second(r.stamps_s, r.poses, gt.stamps_s[jj], gt_T)
+                m["rpe_trans_rmse_m_per_s"], m["rpe_rot_rmse_deg_per_s"] = rpe["trans_rmse_m_per_s"], rpe["rot_rmse_deg_per_s"]
+                m.update(self._bias_check(r, gt, int(jj[-1])))
+            m.update({k: v for k, v in r.extra.items() if k != "noise" and isinstance(v, (int, float, str, bool, list))})
+            m["noise"] = r.extra["noise"]
+            out[r.name] = m
+        notes = ["Every estimator starts from one initial state: " + (
+                 "static start (IMU of the first dataset.still_s seconds: gyro bias, gravity direction; yaw 0, "
+                 "position 0, velocity 0)" if self.cfg.dataset.initial_state == "static_start"
+                 else "GROUND TRUTH at frame 0 (dataset.initial_state: ground_truth, a diagnosis option)"),
+                 "ate_rmse_m: SE(3)-aligned (evo Umeyama); ate_yaw_aligned_rmse_m: rotation about gravity + "
+                 "translation only; NEES against the yaw-aligned ground truth, band for 6 dof at 95 %.",
+                 "step_ms: each frame's step (IMU integration, and on keyframes the vision factors and solver "
+                 "update; vio_batch: its periodic LM solves)."]
+        dataset = {**seq.info, "ground_truth": gt.info or None}
+        return {"experiment": self.cfg.experiment, "family": "vislam", "dataset": dataset, "estimators": out,
+                "notes": notes}
+
+    @staticmethod
+    def _bias_check(r: EstimatorResult, gt: ViGroundTruth, j: int) -> dict[str, Any]:
+        out: dict[str, Any] = {"gt_accel_bias_mps2": gt.accel_bias_mps2[j].tolist(),
+                               "gt_gyro_bias_radps": gt.gyro_bias_radps[j].tolist()}
+        for part, gtb in (("accel", gt.accel_bias_mps2[j]), ("gyro", gt.gyro_bias_radps[j])):
+            unit = "mps2" if part == "accel" else "radps"
+            est = r.extra.get(f"final_{part}_bias_{unit}")
+            sig = r.extra.get(f"final_{part}_bias_sigma_{unit}")
+            if est is None:
+                continue
+            err = np.asarray(est) - gtb
+            out[f"{part}_bias_error_{unit}"] = err.tolist()
+            if sig is not None:
+                z = np.abs(err) / np.asarray(sig)
+                out[f"{part}_bias_error_sigmas"] = z.tolist()
+                out[f"{part}_bias_within_2sigma"] = bool(np.all(z <= BIAS_SIGMAS))
+        return out
+
+    def plot(self, data: MonoViData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
+        from app.core.figures import new_figure
+
+        if data.ground_truth.T_w_i is None or not results:
+            return
+        kk, jj = self._matched(data)
+        gt_T = data.ground_truth.T_w_i[jj]
+        t = data.sequence.stamps_s[kk] - data.sequence.stamps_s[0]
+        fig = new_figure(figsize=(12, 5))
+        ax_xy, ax_z = fig.subplots(1, 2)
+        ax_xy.plot(gt_T[:, 0, 3], gt_T[:, 1, 3], "k--", lw=1.2, label="ground truth")
+        ax_z.plot(t, gt_T[:, 2, 3], "k--", lw=1.2, label="ground truth")
+        for r in results:
+            if not np.all(np.isfinite(r.poses[kk])):
+                continue
+            _, T = yaw_aligned_ate(r.poses[kk], gt_T)
+            p = r.poses[kk][:, :3, 3] @ T[:3, :3].T + T[:3, 3]
+            if r.kind == "imu_only":  # tens of metres off: clipped to the ground truth's extent
+                span = np.ptp(gt_T[:, :3, 3], axis=0).max()
+                keep = np.linalg.norm(p - gt_T[:, :3, 3], axis=1) < span
+                p = np.where(keep[:, None], p, np.nan)
+            ax_xy.plot(p[:, 0], p[:, 1], lw=1, label=r.name)
+            ax_z.plot(t, p[:, 2], lw=1, label=r.name)
+        ax_xy.set_xlabel("x [m]")
+        ax_xy.set_ylabel("y [m]")
+        ax_xy.set_aspect("equal", adjustable="datalim")
+        ax_z.set_xlabel("t [s]")
+        ax_z.set_ylabel("z [m]")
+        ax_xy.legend(fontsize=7)
+        fig.tight_layout()
+        self.p.run_folder.add_plot(fig, "vio_trajectories", "Top view and altitude, yaw-aligned to the ground "
+                                   "truth (imu_only clipped where it leaves the room)")
