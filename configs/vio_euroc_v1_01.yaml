@@ -21,4 +21,4 @@ noise:
   bias_prior_sigma_gyro_radps: 0.005
 gtsam:
   gravity_mps2: 9.81
-estimators: [imu_only, vio_isam2, vio_fixed_lag, vio_batch]
+estimators: [imu_only, msckf, vio_isam2, vio_fixed_lag, vio_batch]

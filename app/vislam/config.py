@@ -6,6 +6,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 
 from app.core.config import StrictModel
+from app.vislam.msckf_config import MsckfConfig
 
 PositiveFloat = Annotated[float, Field(gt=0.0)]
 
@@ -222,13 +223,15 @@ VislamDatasetConfig = Annotated[Ece276aDatasetConfig | ViSimDatasetConfig | Euro
                                 Field(discriminator="kind")]
 
 EstimatorName = Literal["dead_reckoning", "visual_mapping", "ekf_vislam", "isam2", "batch", "isam2_preint", "batch_preint",
-                        "fixed_lag", "fixed_lag_preint", "imu_only", "vio_isam2", "vio_fixed_lag", "vio_batch"]
+                        "fixed_lag", "fixed_lag_preint", "imu_only", "vio_isam2", "vio_fixed_lag", "vio_batch", "msckf"]
 # the noise keys the monocular VIO estimators read (filter and smoothers: one noise section)
 VIO_NOISE_KEYS = ("sigma_px", "accel_noise_density", "gyro_noise_density", "accel_bias_rw_density",
                   "gyro_bias_rw_density", "imu_integration_sigma", "prior_sigma_m", "prior_sigma_rad",
                   "initial_velocity_sigma_mps", "bias_prior_sigma_accel_mps2", "bias_prior_sigma_gyro_radps")
 # the monocular visual-inertial estimators (dataset kind euroc_eqvio, and only they run on it)
-MONO_ESTIMATORS = ("imu_only", "vio_isam2", "vio_fixed_lag", "vio_batch")
+MONO_ESTIMATORS = ("imu_only", "vio_isam2", "vio_fixed_lag", "vio_batch", "msckf")
+# the VIO smoothers (config section vio)
+VIO_GRAPH_ESTIMATORS = ("vio_isam2", "vio_fixed_lag", "vio_batch")
 
 
 class VioConfig(StrictModel):
@@ -368,6 +371,8 @@ class VislamExperimentConfig(StrictModel):
     gtsam: VislamGtsamConfig = Field(VislamGtsamConfig(), description="Settings of the GTSAM smoothers.")
     vio: VioConfig = Field(VioConfig(), description="Settings of the monocular VIO smoothers (dataset kind "
                            "euroc_eqvio).")
+    msckf: MsckfConfig = Field(MsckfConfig(), description="Settings of the msckf estimator (error-state EKF, "
+                               "dataset kind euroc_eqvio).")
     max_features_per_frame: int | None = Field(
         None, ge=1, description="Feature subsampling for ekf_vislam and the graphs (null = all).")
     estimators: list[EstimatorName] = Field(
@@ -403,10 +408,14 @@ class VislamExperimentConfig(StrictModel):
         elif mono:
             raise ValueError(f"estimator {mono[0]!r} needs dataset kind euroc_eqvio (monocular tracks + raw IMU), "
                              f"got {self.dataset.kind}")
-        if not mono and self.vio != VioConfig():
-            changed = next(k for k in VioConfig.model_fields if getattr(self.vio, k) != getattr(VioConfig(), k))
-            raise ValueError(f"vio.{changed} applies only to the estimators {', '.join(MONO_ESTIMATORS)}, none is "
-                             "in 'estimators'")
+        for section, users in (("vio", VIO_GRAPH_ESTIMATORS), ("msckf", ("msckf",))):
+            model = getattr(self, section)
+            if not any(n in users for n in self.estimators) and model != type(model)():
+                changed = next(k for k in type(model).model_fields if getattr(model, k) != getattr(type(model)(), k))
+                raise ValueError(f"{section}.{changed} applies only to the estimators {', '.join(users)}, none is "
+                                 "in 'estimators'")
+        if self.vio.vision_factor == "smart" and "vio_fixed_lag" in self.estimators:
+            raise ValueError("vio.vision_factor 'smart' is not supported by vio_fixed_lag (use 'projection')")
         if not any(n.endswith("_preint") for n in self.estimators) and not mono:
             for section, keys in PREINT_ONLY_KEYS.items():
                 model = getattr(self, section)

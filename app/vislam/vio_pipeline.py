@@ -115,6 +115,10 @@ def right_nees(est_T: np.ndarray, gt_T: np.ndarray, covs: np.ndarray) -> np.ndar
 
 
 def make_mono_estimator(name: str, cfg: VislamExperimentConfig, init: StaticInit) -> Estimator:
+    if name == "msckf":
+        from app.vislam.msckf import Msckf
+
+        return Msckf(name, cfg.noise, cfg.msckf, init)
     from app.vislam.vio_smoothers import ImuOnly, VioBatch, VioFixedLag, VioIsam2
 
     cls = {"imu_only": ImuOnly, "vio_isam2": VioIsam2, "vio_fixed_lag": VioFixedLag, "vio_batch": VioBatch}[name]
@@ -221,8 +225,9 @@ class MonoStages:
                                "gt_gyro_bias_radps": gt.gyro_bias_radps[j].tolist()}
         for part, gtb in (("accel", gt.accel_bias_mps2[j]), ("gyro", gt.gyro_bias_radps[j])):
             unit = "mps2" if part == "accel" else "radps"
-            est = r.extra.get(f"final_{part}_bias_{unit}")
-            sig = r.extra.get(f"final_{part}_bias_sigma_{unit}")
+            # the smoothers' final_*; the filter's keys have no prefix
+            est = r.extra.get(f"final_{part}_bias_{unit}", r.extra.get(f"{part}_bias_{unit}"))
+            sig = r.extra.get(f"final_{part}_bias_sigma_{unit}", r.extra.get(f"{part}_bias_sigma_{unit}"))
             if est is None:
                 continue
             err = np.asarray(est) - gtb
