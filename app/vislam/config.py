@@ -270,14 +270,20 @@ class VioConfig(StrictModel):
     relinearize_threshold: PositiveFloat = Field(0.01, description="iSAM2 / fixed lag: relinearisation "
                                                  "threshold (tangent units: rad, m, m/s).")
     relinearize_skip: int = Field(1, ge=1, description="iSAM2 / fixed lag: check relinearisation every N updates.")
+    zupt: bool = Field(True, description="Zero-velocity prior v_w = 0 on keyframes whose tracks stand still "
+                       "(the static start gives no parallax).")
+    zupt_max_disparity_px: PositiveFloat = Field(
+        0.6, description="Still keyframe: median pixel motion since the previous frame of the tracks seen in both "
+        "below this [px] (the filter's msckf.zupt_max_disparity_px test).")
+    zupt_sigma_mps: PositiveFloat = Field(0.01, description="Sigma of the zero-velocity prior [m/s].")
     imu_factor: Literal["imu_between", "combined"] = Field(
         "imu_between", description="IMU factor between keyframes: 'imu_between' = ImuFactor + "
         "BetweenFactorConstantBias (bias walk sigma = density * sqrt(dt)); 'combined' = CombinedImuFactor (needs "
         "isam2_factorization QR in iSAM2 / fixed lag: Cholesky throws on it, docs/vislam.md).")
     isam2_factorization: Literal["QR", "CHOLESKY"] = Field(
-        "QR", description="iSAM2 / fixed lag: elimination factorisation (GTSAM ISAM2Params.factorization). "
-        "CHOLESKY throws IndeterminantLinearSystem on V1_01 once the vehicle moves (x125 with vision off, x107 "
-        "with it: an ill-conditioned IMU chain, docs/vislam.md); QR factorises it.")
+        "CHOLESKY", description="iSAM2 / fixed lag: elimination factorisation (GTSAM ISAM2Params.factorization). "
+        "Without the zero-velocity prior CHOLESKY threw IndeterminantLinearSystem on V1_01 once the vehicle moves "
+        "(x107; x125 with vision off: an ill-conditioned IMU chain, docs/vislam.md); QR factorised it.")
     extra_isam2_updates: int = Field(0, ge=0, description="vio_isam2: extra isam.update() calls per keyframe "
                                      "(more Gauss-Newton iterations).")
     fixed_lag_s: PositiveFloat = Field(3.0, description="vio_fixed_lag: window of camera time [s].")

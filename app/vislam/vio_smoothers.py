@@ -178,7 +178,7 @@ class _VioGraph(Estimator):
         self.bias = self.bias0
         self.stats = {"landmarks": 0, "projection_factors": 0, "gated_observations": 0,
                       "triangulation_failed": 0, "observations_dropped_at_admission": 0, "smart_factors": 0,
-                      "new_track_segments": 0, "indeterminant_recoveries": 0}
+                      "new_track_segments": 0, "indeterminant_recoveries": 0, "zero_velocity_frames": 0}
         self.online: list[np.ndarray] = []
         self._start_solver()
 
@@ -189,6 +189,12 @@ class _VioGraph(Estimator):
     def step(self, k: int, frame: MonoFrame) -> None:
         self.stamps.append(frame.stamp_s)
         self.frame_imu.append(frame.imu)
+        try:
+            self._step(k, frame)
+        finally:
+            self.prev_tracks = (frame.track_ids, frame.uv_px)
+
+    def _step(self, k: int, frame: MonoFrame) -> None:
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         if k == 0:
             self._priors(graph, values)
@@ -201,6 +207,10 @@ class _VioGraph(Estimator):
             self.online.append(self.pim.predict(self.nav, self.bias).pose().matrix())
             return
         kp = self.keyframes[-1]
+        if self.cfg.zupt and self._still(frame):
+            # standing still: v_w = 0 at this keyframe (the static start gives the tracks no parallax)
+            graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, self.cfg.zupt_sigma_mps)))
+            self.stats["zero_velocity_frames"] += 1
         if self.combined:
             graph.add(gtsam.CombinedImuFactor(X(kp), V(kp), X(k), V(k), B(kp), B(k), self.pim))
         else:
@@ -212,6 +222,15 @@ class _VioGraph(Estimator):
         values.insert(V(k), pred.velocity())
         values.insert(B(k), self.bias)
         self._keyframe(k, frame, graph, values, pred.pose().matrix())
+
+    def _still(self, frame: MonoFrame) -> bool:
+        """Median pixel motion of the tracks seen in this frame and the previous one below
+        ``vio.zupt_max_disparity_px`` (the filter's still-frame test)."""
+        prev_ids, prev_uv = self.prev_tracks
+        _, a, b = np.intersect1d(frame.track_ids, prev_ids, assume_unique=True, return_indices=True)
+        if len(a) == 0:
+            return False
+        return bool(np.median(np.linalg.norm(frame.uv_px[a] - prev_uv[b], axis=1)) < self.cfg.zupt_max_disparity_px)
 
     def _priors(self, graph, values) -> None:
         n, init = self.n, self.init
