@@ -1,0 +1,103 @@
+"""Monocular VIO smoothers (app/vislam/vio_smoothers.py): the smart-factor rank-tolerance pitfall, the midpoint
+triangulation, and iSAM2 / fixed lag on a short EuRoC slice against IMU-only integration from the same start."""
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from app.core.estimator import run_estimator
+from app.vislam.config import VioConfig, VislamNoiseConfig
+from app.vislam.data.euroc import load_eqvio, load_euroc_ground_truth
+from app.vislam.vio_init import static_start_init
+from app.vislam.vio_pipeline import match_ground_truth, yaw_aligned_ate
+from app.vislam.vio_smoothers import ImuOnly, VioFixedLag, VioIsam2, smart_params, triangulate_midpoint
+from conftest import data_root_path, require_data
+
+FX_PX = 458.654  # EuRoC cam0
+SLICE_FRAMES = 160  # 8 s: 5.2 s standing still, then take-off
+# the noise of configs/vio_euroc_v1_01.yaml (Kalibr densities x5)
+NOISE = VislamNoiseConfig(sigma_px=1.5, accel_noise_density=0.01, gyro_noise_density=0.00085,
+                          accel_bias_rw_density=0.015, gyro_bias_rw_density=0.0001, prior_sigma_m=0.001,
+                          prior_sigma_rad=0.01, initial_velocity_sigma_mps=0.01, bias_prior_sigma_accel_mps2=0.1,
+                          bias_prior_sigma_gyro_radps=0.005)
+# measured on the 8 s slice (load ~10 on 2 cores): vio_isam2 0.0019 m, imu_only 0.076 m (yaw-aligned alike)
+SMOOTHER_ATE_MAX_M = 0.01
+IMU_ONLY_OVER_SMOOTHER_MIN = 5.0  # imu_only ATE at least this many times the smoother's
+
+
+def _smart_point(K: gtsam.Cal3_S2, sigma: float, rank_tolerance: float):
+    """A 5-view track of a point 3 m away over an 8 cm baseline (1.5 deg parallax), noise-free."""
+    p_w = np.array([0.3, -0.2, 3.0])
+    poses = [gtsam.Pose3(gtsam.Rot3(), np.array([0.02 * i, 0.0, 0.0])) for i in range(5)]
+    f = gtsam.SmartProjectionPoseFactorCal3_S2(gtsam.noiseModel.Isotropic.Sigma(2, sigma), K,
+                                               smart_params(VioConfig(), rank_tolerance))
+    vals = gtsam.Values()
+    for i, P in enumerate(poses):
+        vals.insert(gtsam.symbol("x", i), P)
+        f.add(gtsam.PinholeCameraCal3_S2(P, K).project(p_w), gtsam.symbol("x", i))
+    return f.point(vals), p_w
+
+
+def test_rank_tolerance_is_in_measurement_units():
+    """The pitfall of the task: the same track in normalised coordinates (f = 1) with the default rank
+    tolerance 1 is declared degenerate; in pixels, or with the tolerance scaled by 1/f, it triangulates."""
+    px, p_w = _smart_point(gtsam.Cal3_S2(FX_PX, FX_PX, 0.0, 367.2, 248.4), 1.5, VioConfig().rank_tolerance_px)
+    assert px.valid()
+    np.testing.assert_allclose(np.asarray(px.get()), p_w, atol=1e-6)
+    unit = gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0)
+    norm_default, _ = _smart_point(unit, 1.5 / FX_PX, 1.0)
+    assert norm_default.degenerate() and not norm_default.valid()
+    norm_scaled, _ = _smart_point(unit, 1.5 / FX_PX, VioConfig().rank_tolerance_px / FX_PX)
+    assert norm_scaled.valid()
+
+
+def test_midpoint_triangulation_recovers_a_point():
+    rng = np.random.default_rng(3)
+    p = np.array([0.5, -0.3, 4.0])
+    T = np.tile(np.eye(4), (4, 1, 1))
+    T[:, :3, 3] = rng.normal(scale=0.2, size=(4, 3))
+    rays = p[None] - T[:, :3, 3]
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    np.testing.assert_allclose(triangulate_midpoint(T, rays), p, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def slice_data():
+    gt = load_euroc_ground_truth(require_data(data_root_path() / "euroc_mav/V1_01_easy/groundtruth_20hz.csv",
+                                              "EuRoC V1_01 ground truth"))
+    seq = load_eqvio(gtsam.findExampleDataFile("eqvio_processed_30s.csv")).truncated(SLICE_FRAMES)
+    init = static_start_init(seq, 4.0, 9.81)
+    return seq, gt, init
+
+
+def _ate(result, seq, gt) -> float:
+    j = match_ground_truth(seq.stamps_s, gt)
+    return yaw_aligned_ate(result.poses, gt.T_w_i[j])[0]
+
+
+@pytest.mark.slow
+def test_isam2_on_a_short_slice_beats_imu_only(slice_data):
+    seq, gt, init = slice_data
+    imu = run_estimator(ImuOnly("imu_only", NOISE, VioConfig(), init), seq)
+    sm = run_estimator(VioIsam2("vio_isam2", NOISE, VioConfig(), init), seq)
+    a_imu, a_sm = _ate(imu, seq, gt), _ate(sm, seq, gt)
+    assert a_sm < SMOOTHER_ATE_MAX_M
+    assert a_imu > IMU_ONLY_OVER_SMOOTHER_MIN * a_sm
+    assert sm.extra["landmarks"] > 0 and sm.extra["zero_velocity_frames"] > 50
+    assert sm.pose_covs is not None and sm.pose_covs.shape == (SLICE_FRAMES, 6, 6)
+    assert len(sm.extra["final_gyro_bias_sigma_radps"]) == 3
+
+
+@pytest.mark.slow
+def test_without_zero_velocity_prior_the_slice_is_worse(slice_data):
+    """The still start gives the tracks no parallax: without the zero-velocity prior the smoother drifts like the
+    IMU (iSAM2, measured 0.042 m vs 0.0019 m on this slice), and Cholesky elimination finds its IMU chain
+    indeterminant once the vehicle moves (QR factorises it)."""
+    seq, gt, init = slice_data
+    cfg = dict(compute_covariances=False, isam2_factorization="QR")
+    with_zupt = run_estimator(VioFixedLag("fl", NOISE, VioConfig(**cfg), init), seq)
+    without = run_estimator(VioFixedLag("fl", NOISE, VioConfig(zupt=False, **cfg), init), seq)
+    assert _ate(without, seq, gt) > 3.0 * _ate(with_zupt, seq, gt)
+    with pytest.raises(RuntimeError, match="Indeterminate"):
+        run_estimator(VioFixedLag("fl", NOISE, VioConfig(zupt=False, compute_covariances=False), init), seq)
