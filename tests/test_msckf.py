@@ -128,7 +128,7 @@ def _imu_only(seq, init):
 
 
 # measured (default config, EUROC_NOISE): first 12 s (5.2 s still, then take-off) MSCKF 0.018 m, IMU-only 0.14 m
-# (ratio 8); the 30 s: MSCKF 0.021 m, IMU-only 8.8 m (ratio 420)
+# (ratio 8); the 30 s: MSCKF 0.0198 m, IMU-only 8.8 m (ratio 440)
 SLICE_S = 12.0
 SLICE_IMU_ONLY_RATIO = 4.0
 FULL_IMU_ONLY_RATIO = 100.0
@@ -177,11 +177,11 @@ def test_msckf_30s_ate_and_accel_bias(full_run):
     _, _, e_f, e_i, z = full_run
     assert e_f < ATE_TARGET_M
     assert e_i > FULL_IMU_ONLY_RATIO * e_f
-    assert np.all(np.abs(z["accel"]) < BIAS_SIGMAS), z["accel"]  # measured -1.18, -0.91, 0.40 sigma
+    assert np.all(np.abs(z["accel"]) < BIAS_SIGMAS), z["accel"]  # measured -1.18, -0.98, 0.41 sigma
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured gyro bias error (-2.29, -0.60, 0.18) sigma at 30 s: x just "
+@pytest.mark.xfail(strict=True, reason="measured gyro bias error (-2.41, -0.63, 0.25) sigma at 30 s: x just "
                    "outside 2 sigma")
 def test_msckf_30s_gyro_bias_within_2_sigma(full_run):
     z = full_run[4]

@@ -36,8 +36,9 @@ class MsckfConfig(StrictModel):
         0.005, description="A track whose viewing rays span a smaller angle is rejected (depth "
         "unconstrained) [rad].")
     max_reprojection_px: PositiveFloat = Field(
-        8.0, description="A track with any observation farther than this from its triangulated point's "
-        "projection is rejected (outlier track) [px].")
+        15.0, description="A track with any observation farther than this from its triangulated point's "
+        "projection is rejected (outlier track) [px]. Loose: the clone poses' own error also shows here, "
+        "and the chi-square gate (which knows their covariance) does the fine rejection.")
     gate_probability: Probability = Field(
         0.95, description="Chi-square gate of each track's null-space residual (2m - 3 dof) and of the "
         "zero-velocity update (3 dof): rejected above this quantile.")
