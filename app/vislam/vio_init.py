@@ -62,6 +62,9 @@ def static_start_init(seq: MonoViSequence, still_s: float, gravity_mps2: float,
     """The initial state from the IMU samples of the first ``still_s`` seconds (module docstring)."""
     t0 = float(seq.stamps_s[0])
     imu = seq.raw_imu
+    if imu.stamps_s[-1] < t0 + still_s - 1e-6:
+        raise DataError(seq.info.get("file", seq.name), f"static-start window of {still_s} s exceeds the "
+                        f"{imu.stamps_s[-1] - t0:.3f} s of IMU in the sequence (lower dataset.still_s)")
     sel = (imu.stamps_s >= t0 - 1e-9) & (imu.stamps_s <= t0 + still_s + 1e-9)
     n = int(np.count_nonzero(sel))
     if n < MIN_STILL_SAMPLES:
