@@ -20,7 +20,6 @@ from app.core.trajectory_metrics import ate, step_stats
 from app.experiment import load_config
 from app.vislam.vio_pipeline import MonoStages, make_mono_estimator, match_ground_truth, yaw_aligned_ate
 
-FRAME_BUDGET_MS = 50.0  # 20 Hz
 ROOT = Path(__file__).resolve().parents[1]
 
 
