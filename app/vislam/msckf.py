@@ -291,38 +291,38 @@ class Msckf(Estimator):
         if np.max(tri.reprojection_px) > c.max_reprojection_px:
             return "reprojection"
         uv_hat, H_th, H_p, H_f, _ = observe(self.cal, R_w_i, p_w_i, self.R_i_c, self.p_i_c, tri.point_w)
-        D = len(self.P)
-        H_x = np.zeros((2 * m, D))
-        for j, ci in enumerate(idx):
-            col = self._col(ci)
-            H_x[2 * j:2 * j + 2, col:col + 3] = H_th[j]
-            H_x[2 * j:2 * j + 2, col + 3:col + 6] = H_p[j]
-        H_o, r_o = nullspace_projection(H_x, H_f.reshape(2 * m, 3), (uv - uv_hat).ravel())
-        # gate on the clone columns only (the rows are zero elsewhere)
-        cols = np.concatenate([np.arange(self._col(ci), self._col(ci) + CLONE_DIM) for ci in idx])
-        Hc = H_o[:, cols]
-        S = Hc @ self.P[np.ix_(cols, cols)] @ Hc.T + self.var_px * np.eye(len(r_o))
+        # the rows on the track's own clone columns only (zero elsewhere): block j = [H_theta_j, H_p_j]
+        H_c = np.zeros((m, 2, m, CLONE_DIM))
+        H_c[np.arange(m), :, np.arange(m), :] = np.concatenate([H_th, H_p], axis=2)
+        H_c = H_c.reshape(2 * m, CLONE_DIM * m)
+        cols = (np.array([self._col(ci) for ci in idx])[:, None] + np.arange(CLONE_DIM)).ravel()
+        H_o, r_o = nullspace_projection(H_c, H_f.reshape(2 * m, 3), (uv - uv_hat).ravel())
+        S = H_o @ self.P[np.ix_(cols, cols)] @ H_o.T + self.var_px * np.eye(len(r_o))
         if float(r_o @ np.linalg.solve(S, r_o)) > self._gate(len(r_o)):
             return "chi2"
-        return H_o, r_o
+        return cols, H_o, r_o
 
     def _visual_update(self, tids: list[int]) -> None:
         if not tids or not self.clone_k:
             return
         index = {k: i for i, k in enumerate(self.clone_k)}
-        Hs, rs = [], []
+        rows = []
         for t in tids:
             ks, uvs = self.tracks[t]
             out = self._track_rows(ks, uvs, index)
             if isinstance(out, str):
                 self.counts[out] += 1
                 continue
-            Hs.append(out[0])
-            rs.append(out[1])
+            rows.append(out)
             self.counts["tracks_used"] += 1
-        if not Hs:
+        if not rows:
             return
-        H, r = compress(np.vstack(Hs), np.concatenate(rs))
+        H = np.zeros((sum(len(r) for _, _, r in rows), len(self.P)))
+        i = 0
+        for cols, H_o, r_o in rows:
+            H[i:i + len(r_o), cols] = H_o
+            i += len(r_o)
+        H, r = compress(H, np.concatenate([r for _, _, r in rows]))
         dx, self.P = ekf_update(self.P, H, r, self.var_px)
         self._apply(dx)
         self.counts["updates"] += 1
