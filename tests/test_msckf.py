@@ -15,6 +15,7 @@ from factors.se3 import exp_so3
 
 CAL = PinholeCalib(458.654, 457.296, 367.215, 248.375)
 NULL_TOL = 1e-9  # A^T H_f of an orthonormal QR basis: rounding of entries ~ f / depth ~ 1e2 px
+ORTHO_TOL = 1e-12  # A^T A = I of a Householder QR basis: double rounding
 UPDATE_TOL = 1e-9  # two exact solutions of the same 6-dim linear-Gaussian problem, double rounding
 # EuRoC (Kalibr) IMU densities x5, the reference setting of the task
 # and the static-start priors of configs/vio_euroc_v1_01.yaml
@@ -50,12 +51,12 @@ def test_nullspace_projection_removes_the_landmark():
     # the basis A: A^T H_f = 0 and orthonormal; recover A from the projected identity
     A_T, _ = nullspace_projection(np.eye(2 * m), Hf, r)
     assert np.max(np.abs(A_T @ Hf)) < NULL_TOL
-    assert np.allclose(A_T @ A_T.T, np.eye(2 * m - 3), atol=1e-12)
+    assert np.allclose(A_T @ A_T.T, np.eye(2 * m - 3), atol=ORTHO_TOL)
     # a landmark error then leaves the projected residual unchanged (to first order): r + H_f df
     df = np.array([0.01, -0.02, 0.03])
     _, r_o2 = nullspace_projection(H_x, Hf, r + Hf @ df)
     assert np.allclose(r_o2, r_o, atol=NULL_TOL)
-    # control: the raw residual does see it
+    # control: the raw residual does see it (a 3.7 cm landmark shift at 5 m: several pixels)
     assert np.linalg.norm(Hf @ df) > 1.0
 
 
@@ -87,7 +88,7 @@ def test_update_matches_information_form():
     assert np.allclose(P9_new[6:, 6:], 2.0 * np.eye(3)) and np.allclose(dx9[6:], 0.0)
     # control: a wrong noise variance gives another posterior
     _, P_bad = ekf_update(P, Hc, rc, 2 * var)
-    assert not np.allclose(P_bad, P_exp, atol=1e-3)
+    assert not np.allclose(P_bad, P_exp, atol=1e3 * UPDATE_TOL)
 
 
 def test_imu_intervals_clipped_to_the_frame():

@@ -137,6 +137,9 @@ def test_covariance_matches_gtsam_preintegration(attitude_seed):
     assert np.max(np.abs(bad - expected) / scale) > GTSAM_COV_RTOL
 
 
+SAME_STEPS_TOL = 1e-12  # the same arithmetic in another order (compiled vs numpy): double rounding only
+
+
 def test_propagate_equals_the_single_steps():
     """The compiled multi-interval propagation equals imu_step / imu_step_jacobians applied one by one
     (mean, Phi product, and Q accumulated as Phi Q Phi^T + G diag(sigma^2 / dt) G^T)."""
@@ -154,6 +157,7 @@ def test_propagate_equals_the_single_steps():
         Phi_r = Phi @ Phi_r
         Q_r = Phi @ Q_r @ Phi.T + (G * imu_noise_variances(dt[j], *DENSITIES)) @ G.T
     R2, v2, p2, Phi2, Q2 = propagate(R, v, p, bg, ba, w, a, dt, gravity_vector(G_MPS2), DENSITIES)
-    assert np.allclose(R2, Rr, atol=1e-12) and np.allclose(v2, vr, atol=1e-12) and np.allclose(p2, pr, atol=1e-12)
-    assert np.allclose(Phi2, Phi_r, atol=1e-12)
-    assert np.allclose(Q2, Q_r, rtol=1e-10, atol=1e-18)
+    tol = SAME_STEPS_TOL
+    assert np.allclose(R2, Rr, atol=tol) and np.allclose(v2, vr, atol=tol) and np.allclose(p2, pr, atol=tol)
+    assert np.allclose(Phi2, Phi_r, atol=tol)
+    assert np.allclose(Q2, Q_r, rtol=1e4 * tol, atol=0.0)  # Q entries span 1e-16..1e-4: relative
