@@ -159,6 +159,8 @@ class _VioGraph(Estimator):
         self.T_c_i = inv_se3(self.T_i_c)
         self.body_P_sensor = pose3(self.T_i_c)
         self.fx = fx
+        self.Kinv = np.linalg.inv(self.cal.K())
+        self.K2, self.c2 = np.array([[fx, 0.0], [0.0, fy]]), np.array([cx, cy])
         self.pix_noise = gtsam.noiseModel.Isotropic.Sigma(2, n.sigma_px)
         self.proj_noise = gtsam.noiseModel.Robust.Create(
             gtsam.noiseModel.mEstimator.Huber.Create(c.huber_px / n.sigma_px), self.pix_noise)
@@ -338,29 +340,28 @@ class _VioGraph(Estimator):
         """Midpoint triangulation with the cheirality / parallax / reprojection checks (module docstring);
         drops the worst observation while the reprojection check fails."""
         c = self.cfg
-        Kinv = np.linalg.inv(self.cal.K())
         obs = list(obs)
-        while len(obs) >= c.min_track_observations:
-            T_w_c = np.array([self._pose_estimate(kk) @ self.T_i_c for kk, _ in obs])
-            rays = np.array([Kinv @ np.r_[z, 1.0] for _, z in obs])
-            rays /= np.linalg.norm(rays, axis=1, keepdims=True)
-            d = np.einsum("mij,mj->mi", T_w_c[:, :3, :3], rays)
-            cosmin = float(np.min(d @ d.T))
-            if np.degrees(np.arccos(np.clip(cosmin, -1.0, 1.0))) < c.min_parallax_deg:
+        T_w_c = np.array([self._pose_estimate(kk) @ self.T_i_c for kk, _ in obs])
+        z = np.array([zz for _, zz in obs])
+        uv1 = np.column_stack([z, np.ones(len(z))])
+        rays = uv1 @ self.Kinv.T
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        keep = np.ones(len(obs), dtype=bool)
+        while keep.sum() >= c.min_track_observations:
+            Tk, rk, zk = T_w_c[keep], rays[keep], z[keep]
+            d = np.einsum("mij,mj->mi", Tk[:, :3, :3], rk)
+            if np.degrees(np.arccos(np.clip(np.min(d @ d.T), -1.0, 1.0))) < c.min_parallax_deg:
                 return None, []
-            p = triangulate_midpoint(T_w_c, rays)
-            err, depth = [], []
-            for kk, z in obs:
-                zh, dz = self._reproject(self._pose_estimate(kk), p)
-                err.append(np.linalg.norm(zh - z))
-                depth.append(dz)
-            depth = np.array(depth)
+            p = triangulate_midpoint(Tk, rk)
+            pc = np.einsum("mji,mj->mi", Tk[:, :3, :3], p[None] - Tk[:, :3, 3])  # R^T (p - t)
+            depth = pc[:, 2]
             if np.any(depth < c.min_depth_m) or np.any(depth > c.max_depth_m):
                 return None, []
-            err = np.array(err)
+            zh = pc[:, :2] / depth[:, None] @ self.K2.T + self.c2
+            err = np.linalg.norm(zh - zk, axis=1)
             if np.all(err <= c.max_reprojection_px):
-                return p, obs
-            obs.pop(int(np.argmax(err)))
+                return p, [o for o, kp in zip(obs, keep) if kp]
+            keep[np.nonzero(keep)[0][int(np.argmax(err))]] = False
         return None, []
 
     # hooks the solvers define
