@@ -6,12 +6,12 @@ from pydantic import ValidationError
 
 from app.core.trajectory_metrics import ate
 from app.vislam.config import VislamNoiseConfig
-from app.vislam.msckf import Msckf, compress, ekf_update, imu_intervals, nullspace_projection
+from app.vislam.msckf import Msckf, compress, ekf_update, imu_intervals, nullspace_projection, pose_error_jacobian
 from app.vislam.msckf_config import MsckfConfig
 from conftest import data_root_path, require_data
 from factors.imu import gravity_vector, propagate
 from factors.monocular import PinholeCalib, observe
-from factors.se3 import exp_so3
+from factors.se3 import exp_so3, inv_se3, log_se3
 
 CAL = PinholeCalib(458.654, 457.296, 367.215, 248.375)
 NULL_TOL = 1e-9  # A^T H_f of an orthonormal QR basis: rounding of entries ~ f / depth ~ 1e2 px
@@ -89,6 +89,32 @@ def test_update_matches_information_form():
     # control: a wrong noise variance gives another posterior
     _, P_bad = ekf_update(P, Hc, rc, 2 * var)
     assert not np.allclose(P_bad, P_exp, atol=1e3 * UPDATE_TOL)
+
+
+FD_STEP = 1e-6
+FD_TOL = 1e-8  # central differences of log(T_hat^-1 T) in metres / radians of order 1
+
+
+def test_pose_error_jacobian_matches_central_differences():
+    """The reported pose covariance's map: the core error [dtheta, dv, dp, ...] -> log(T_hat^-1 T) = [rho; phi]."""
+    rng = np.random.default_rng(2)
+    R, p = exp_so3(rng.normal(0, 1, 3)), rng.normal(0, 2, 3)
+    T_hat = np.eye(4)
+    T_hat[:3, :3], T_hat[:3, 3] = R, p
+
+    def err(dx):
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = R @ exp_so3(dx[0:3]), p + dx[6:9]
+        return log_se3(inv_se3(T_hat) @ T)
+
+    num = np.zeros((6, 15))
+    for i in range(15):
+        d = np.zeros(15)
+        d[i] = FD_STEP
+        num[:, i] = (err(d) - err(-d)) / (2 * FD_STEP)
+    J = pose_error_jacobian(R)
+    assert np.max(np.abs(J - num)) < FD_TOL
+    assert np.max(np.abs(pose_error_jacobian(np.eye(3)) - num)) > 0.1  # control: R^T matters
 
 
 def test_imu_intervals_clipped_to_the_frame():

@@ -115,6 +115,16 @@ def ekf_update(P: np.ndarray, H: np.ndarray, r: np.ndarray, var: float) -> tuple
     return K @ r, 0.5 * (P_new + P_new.T)
 
 
+def pose_error_jacobian(R_w_i: np.ndarray) -> np.ndarray:
+    """(6, 15) map from the core error to the body-frame pose error ``[rho; phi]`` of
+    ``T = T_hat exp([rho; phi])`` (:func:`app.vislam.pipeline.pose_nees`'s tangent): ``phi = dtheta``,
+    ``rho = R^T dp`` (to first order)."""
+    J = np.zeros((6, STATE_DIM))
+    J[0:3, POS] = R_w_i.T
+    J[3:6, TH] = np.eye(3)
+    return J
+
+
 class Msckf(Estimator):
     """MSCKF visual-inertial odometry on a :class:`MonoViSequence` from a :class:`StaticInit`."""
 
@@ -341,9 +351,7 @@ class Msckf(Estimator):
     def _record(self, stamp_s: float) -> None:
         T = np.eye(4)
         T[:3, :3], T[:3, 3] = self.R, self.p
-        J = np.zeros((6, STATE_DIM))
-        J[0:3, POS] = self.R.T  # rho = R^T dp
-        J[3:6, TH] = np.eye(3)
+        J = pose_error_jacobian(self.R)
         self._stamps.append(stamp_s)
         self._poses.append(T)
         self._covs.append(J @ self.P[:STATE_DIM, :STATE_DIM] @ J.T)
