@@ -92,3 +92,73 @@ def test_end_to_end_short_slice_writes_metrics(tmp_path):
         assert e["step_ms"]["median"] is not None, name
     assert est["vio_isam2"]["nees_mean"] is not None and "gyro_bias_error_sigmas" in est["vio_isam2"]
     assert (out / "trajectories" / "vio_isam2.tum").is_file() and (out / "plots" / "vio_trajectories.png").is_file()
+
+
+# ---- every key of the EuRoC config changes what the estimators receive ----
+
+def _mono_inputs(cfg, seq_cache: dict) -> str:
+    """Each estimator's class, the noise values it uses, its config section (vio / msckf) and the initial state
+    it gets, plus a fingerprint of the measurement sequence (never the ground truth)."""
+    import hashlib
+
+    from app.vislam.vio_pipeline import make_mono_estimator
+
+    key = json.dumps([cfg.dataset.model_dump(mode="json"), cfg.gtsam.gravity_mps2])  # both shape the initial state
+    if key not in seq_cache:
+        pipe = VislamPipeline(cfg, data_root_path(), RunFolder(Path(seq_cache["tmp"]) / str(len(seq_cache))))
+        data = pipe.load()
+        s = data.sequence
+        h = hashlib.sha256()
+        for a in (s.stamps_s, np.concatenate(s.uv_px), np.concatenate(s.track_ids), s.raw_imu.accel_mps2, s.K, s.T_i_c):
+            h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+        seq_cache[key] = (h.hexdigest(), data.init)
+    fp, init = seq_cache[key]
+    out = []
+    for name in cfg.estimators:
+        est = make_mono_estimator(name, cfg, init)
+        section = est.cfg.model_dump(mode="json") if name != "imu_only" else None
+        out.append([name, type(est).__name__, est.noise_used(), section])
+    init_fp = [init.T_w_i0.tolist(), init.gyro_bias_radps.tolist(), init.accel_bias_mps2.tolist(), init.gravity_mps2]
+    return json.dumps([out, fp, init_fp], sort_keys=True)
+
+
+# keys that only affect output (checked: their change leaves every estimator input unchanged)
+MONO_OUTPUT_ONLY = {"experiment", "dataset.ground_truth"}
+# keys that do not apply to this dataset kind (rejected when changed: test_mono_estimators_need_...) or tags
+MONO_NOT_APPLICABLE_PREFIXES = ("family", "dataset.kind", "seed", "ekf.", "gtsam.", "max_features_per_frame")
+# varied by the other tests of this file and tests/test_euroc_data.py: the estimator list (a list of names the
+# generic walk has no alternative for) and the measurement file (the only one of its format)
+MONO_VARIED_ELSEWHERE = {"estimators", "dataset.path", "vio.vision_factor"}
+
+
+@pytest.mark.slow
+def test_every_euroc_key_changes_what_the_estimators_receive(tmp_path):
+    from _every_key import changed_configs, validate_experiment
+
+    from app.vislam.config import VIO_NOISE_KEYS
+
+    require_data(data_root_path() / "euroc_mav/V1_01_easy/groundtruth_20hz.csv", "EuRoC V1_01 ground truth")
+    # a short slice keeps the loads cheap; still_s and max_frames are varied like every other key
+    cfg = load_config(CONFIG, ["dataset.max_frames=120", "dataset.still_s=3.0"])
+    cache: dict = {"tmp": str(tmp_path)}
+    base = _mono_inputs(cfg, cache)
+    vacuous, unvaried = [], []
+    for key, new in changed_configs(cfg, validate_experiment):
+        if key.startswith(MONO_NOT_APPLICABLE_PREFIXES) and key != "gtsam.gravity_mps2" or key in MONO_VARIED_ELSEWHERE:
+            continue
+        if key.startswith("noise.") and key.removeprefix("noise.") not in VIO_NOISE_KEYS:
+            continue  # rejected for this dataset kind (test_mono_estimators_need_...)
+        if new is None:
+            if key not in MONO_OUTPUT_ONLY:  # free-text keys: no generic alternative
+                unvaried.append(key)
+            continue
+        changed = _mono_inputs(new, cache)
+        if (key in MONO_OUTPUT_ONLY) != (changed == base):
+            vacuous.append(key)
+    # vio.vision_factor 'smart' does not validate with vio_fixed_lag in the list: varied without it
+    proj = load_config(CONFIG, ["dataset.max_frames=120", "dataset.still_s=3.0", "estimators=[vio_isam2]"])
+    smart = load_config(CONFIG, ["dataset.max_frames=120", "dataset.still_s=3.0", "estimators=[vio_isam2]",
+                                 "vio.vision_factor=smart"])
+    assert _mono_inputs(proj, cache) != _mono_inputs(smart, cache)
+    assert not vacuous and not unvaried, {"no effect (or output-only key with an effect)": vacuous,
+                                          "no different valid value": unvaried}

@@ -39,6 +39,9 @@ TAGS = {"family", "dataset.kind"}
 # Keys whose single-key change cannot validate in any shipped config (they come in pairs), exercised by
 # test_trajectory_file_keys below instead.
 VARIED_ELSEWHERE = {"dataset.trajectory", "dataset.trajectory_file"}
+# Sections of the monocular EuRoC estimators: rejected when changed in these stereo configs, walked by
+# tests/test_vio_pipeline.py::test_every_euroc_key_changes_what_the_estimators_receive on configs/vio_euroc_v1_01.yaml.
+MONO_SECTIONS = ("vio.", "msckf.")
 
 
 def _fingerprint(*arrays) -> str:
@@ -143,7 +146,8 @@ def _problems(walked) -> dict[str, list[str]]:
     for name, rows in walked.items():
         for key, base, changed in rows:
             if changed is None:
-                if key not in TAGS | OUTPUT_ONLY | VARIED_ELSEWHERE and key not in varied:
+                if (key not in TAGS | OUTPUT_ONLY | VARIED_ELSEWHERE and key not in varied
+                        and not key.startswith(MONO_SECTIONS)):
                     unvaried.append(f"{name}: {key}")
             elif key in OUTPUT_ONLY:
                 if changed != base:
