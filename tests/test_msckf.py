@@ -213,3 +213,27 @@ def test_msckf_30s_ate_and_accel_bias(full_run):
 def test_msckf_30s_gyro_bias_within_2_sigma(full_run):
     z = full_run[4]
     assert np.all(np.abs(z["gyro"]) < BIAS_SIGMAS), z["gyro"]
+
+
+FEJ_TOL = 1e-10  # composite blocks from the state differences vs the product of 20 interval Jacobians
+
+
+def test_fej_transition_is_the_composite_transition_at_the_same_start():
+    """The closed forms of the composite attitude columns (R_1^T R_0, -hat(dv) R_0, -hat(dp) R_0) equal the
+    product of the interval transitions when the first estimate is the state the frame started from; a
+    different start changes exactly those columns."""
+    from app.vislam.msckf import fej_transition
+
+    rng = np.random.default_rng(6)
+    R0, v0, p0 = exp_so3(rng.normal(0, 1, 3)), rng.normal(0, 1, 3), rng.normal(0, 1, 3)
+    bg, ba = rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)
+    w, a = rng.normal(0, 0.8, (20, 3)), rng.normal(0, 2, (20, 3)) + [0, 0, 9.81]
+    dt = np.full(20, 0.005)
+    g = gravity_vector(9.81)
+    R1, v1, p1, Phi, _ = propagate(R0, v0, p0, bg, ba, w, a, dt, g, (1e-3, 1e-2, 1e-4, 1e-3))
+    same = fej_transition(Phi, (R0, v0, p0), (R1, v1, p1), float(dt.sum()), g)
+    assert np.max(np.abs(same - Phi)) < FEJ_TOL
+    other = fej_transition(Phi, (R0 @ exp_so3(np.array([0.01, 0, 0])), v0 + 0.01, p0), (R1, v1, p1),
+                           float(dt.sum()), g)
+    changed = np.abs(other - Phi) > FEJ_TOL
+    assert changed[:, 0:3].any() and not changed[:, 3:].any()

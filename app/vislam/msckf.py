@@ -46,7 +46,7 @@ from app.vislam.msckf_config import MsckfConfig
 from app.vislam.vio_init import StaticInit
 from factors.imu import BA, BG, POS, STATE_DIM, TH, VEL, gravity_vector, propagate
 from factors.monocular import PinholeCalib, observe, triangulate
-from factors.se3 import exp_so3
+from factors.se3 import exp_so3, hat3
 
 CLONE_DIM = 6
 # rows of the core error that a clone copies: attitude and position
@@ -115,6 +115,24 @@ def ekf_update(P: np.ndarray, H: np.ndarray, r: np.ndarray, var: float) -> tuple
     return K @ r, 0.5 * (P_new + P_new.T)
 
 
+def fej_transition(Phi: np.ndarray, first_start, first_end, dt_s: float, g_w: np.ndarray) -> np.ndarray:
+    """A frame's composite transition with its attitude columns at first estimates (FEJ, Li & Mourikis 2013).
+
+    Over a frame the composite blocks are exactly ``Phi_thth = R_1^T R_0``, ``Phi_vth = -hat3(v_1 - v_0 -
+    g dt) R_0`` and ``Phi_pth = -hat3(p_1 - p_0 - v_0 dt - g dt^2 / 2) R_0`` of its start and end states;
+    here the start is the first estimate (the propagated state before that frame's updates) and the end
+    the new propagated state, so the unobservable yaw direction ``(R^T e_z, [e_z]x v, [e_z]x p)`` at one
+    frame's first estimate maps onto the next one's. With ``first_start`` equal to the state the frame was
+    propagated from this returns ``Phi`` unchanged (tested)."""
+    R0, v0, p0 = first_start
+    R1, v1, p1 = first_end
+    Phi = Phi.copy()
+    Phi[TH, TH] = R1.T @ R0
+    Phi[VEL, TH] = -hat3(v1 - v0 - g_w * dt_s) @ R0
+    Phi[POS, TH] = -hat3(p1 - p0 - v0 * dt_s - 0.5 * g_w * dt_s**2) @ R0
+    return Phi
+
+
 def pose_error_jacobian(R_w_i: np.ndarray) -> np.ndarray:
     """(6, 15) map from the core error to the body-frame pose error ``[rho; phi]`` of
     ``T = T_hat exp([rho; phi])`` (:func:`app.vislam.pipeline.pose_nees`'s tangent): ``phi = dtheta``,
@@ -166,9 +184,12 @@ class Msckf(Estimator):
         self.clone_k: list[int] = []
         self.clone_R = np.zeros((0, 3, 3))
         self.clone_p = np.zeros((0, 3))
+        self.fej_R = np.zeros((0, 3, 3))  # each clone's first estimate (its value when cloned)
+        self.fej_p = np.zeros((0, 3))
         self.tracks: dict[int, tuple[list[int], list[np.ndarray]]] = {}
         self.prev_frame: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
         self.t_prev = float(init.stamp_s)
+        self.fej_core = (self.R.copy(), self.v.copy(), self.p.copy())  # core first estimate at the last frame
         self.moving_frames = 0
         self.gate_cache: dict[int, float] = {}
         self.zupt_gate = float(chi2.ppf(c.gate_probability, 3))
@@ -217,6 +238,9 @@ class Msckf(Estimator):
             return
         self.R, self.v, self.p, Phi, Q = propagate(self.R, self.v, self.p, self.bg, self.ba, w, a, dt, self.g_w,
                                                    self.densities)
+        if self.cfg.first_estimate_jacobians:
+            Phi = fej_transition(Phi, self.fej_core, (self.R, self.v, self.p), float(dt.sum()), self.g_w)
+            self.fej_core = (self.R.copy(), self.v.copy(), self.p.copy())
         P = self.P
         P[:STATE_DIM, :] = Phi @ P[:STATE_DIM, :]
         P[:, :STATE_DIM] = P[:, :STATE_DIM] @ Phi.T
@@ -268,11 +292,15 @@ class Msckf(Estimator):
         self.clone_k.append(k)
         self.clone_R = np.concatenate([self.clone_R, self.R[None]])
         self.clone_p = np.concatenate([self.clone_p, self.p[None]])
+        fR, _, fp = self.fej_core if self.cfg.first_estimate_jacobians else (self.R, None, self.p)
+        self.fej_R = np.concatenate([self.fej_R, fR[None]])
+        self.fej_p = np.concatenate([self.fej_p, fp[None]])
 
     def _marginalise_oldest(self) -> None:
         self.P = np.ascontiguousarray(self.P[:-CLONE_DIM, :-CLONE_DIM])
         del self.clone_k[0]
         self.clone_R, self.clone_p = self.clone_R[1:], self.clone_p[1:]
+        self.fej_R, self.fej_p = self.fej_R[1:], self.fej_p[1:]
 
     def _gate(self, dof: int) -> float:
         if dof not in self.gate_cache:
@@ -301,6 +329,9 @@ class Msckf(Estimator):
         if np.max(tri.reprojection_px) > c.max_reprojection_px:
             return "reprojection"
         uv_hat, H_th, H_p, H_f, _ = observe(self.cal, R_w_i, p_w_i, self.R_i_c, self.p_i_c, tri.point_w)
+        if c.first_estimate_jacobians:  # Jacobians at the clones' first estimates, residual at the current
+            _, H_th, H_p, H_f, _ = observe(self.cal, self.fej_R[idx], self.fej_p[idx], self.R_i_c, self.p_i_c,
+                                           tri.point_w)
         # the rows on the track's own clone columns only (zero elsewhere): block j = [H_theta_j, H_p_j]
         H_c = np.zeros((m, 2, m, CLONE_DIM))
         H_c[np.arange(m), :, np.arange(m), :] = np.concatenate([H_th, H_p], axis=2)

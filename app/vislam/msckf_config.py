@@ -39,6 +39,10 @@ class MsckfConfig(StrictModel):
         15.0, description="A track with any observation farther than this from its triangulated point's "
         "projection is rejected (outlier track) [px]. Loose: the clone poses' own error also shows here, "
         "and the chi-square gate (which knows their covariance) does the fine rejection.")
+    first_estimate_jacobians: bool = Field(
+        False, description="First-estimate Jacobians: each frame's transition at the propagated state "
+        "before that frame's updates, each clone's visual Jacobians at its value when cloned (the residual "
+        "always at the current estimate), so the unobservable yaw gains no information.")
     gate_probability: Probability = Field(
         0.95, description="Chi-square gate of each track's null-space residual (2m - 3 dof) and of the "
         "zero-velocity update (3 dof): rejected above this quantile.")
