@@ -42,6 +42,7 @@ from scipy.stats import chi2
 from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import VislamNoiseConfig
 from app.vislam.data.euroc import MonoFrame, MonoViSequence
+from app.vislam.data.sequence import ImuSamples
 from app.vislam.msckf_config import MsckfConfig
 from app.vislam.vio_init import StaticInit
 from factors.imu import BA, BG, POS, STATE_DIM, TH, VEL, gravity_vector, propagate
@@ -78,6 +79,26 @@ def imu_intervals(imu, t0_s: float, t1_s: float, mode: str) -> tuple[np.ndarray,
     w = gyro[j] + frac * (gyro[j + 1] - gyro[j])
     a = acc[j] + frac * (acc[j + 1] - acc[j])
     return w, a, hi - lo
+
+
+def with_previous_sample(imu, previous: tuple[float, np.ndarray, np.ndarray] | None, t0_s: float):
+    """``imu`` (a frame's samples: the first at or after the previous frame's stamp ``t0_s``) with the last
+    earlier sample ``previous = (stamp, gyro, accel)`` put in front when the first sample is after
+    ``t0_s``: without it the stretch from ``t0_s`` to that first sample would not be integrated (camera
+    stamps between IMU samples)."""
+    st = imu.stamps_s
+    if previous is None or len(st) == 0 or st[0] <= t0_s + MIN_INTERVAL_S or previous[0] >= st[0]:
+        return imu
+    return ImuSamples(np.r_[previous[0], st], np.vstack([previous[2], imu.accel_mps2]),
+                      np.vstack([previous[1], imu.gyro_radps]))
+
+
+def last_sample_until(imu, t_s: float) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """``(stamp, gyro, accel)`` of the last sample at or before ``t_s``, None if there is none."""
+    j = int(np.searchsorted(imu.stamps_s, t_s + MIN_INTERVAL_S, side="right")) - 1
+    if j < 0:
+        return None
+    return float(imu.stamps_s[j]), imu.gyro_radps[j].copy(), imu.accel_mps2[j].copy()
 
 
 def nullspace_projection(H_x: np.ndarray, H_f: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -189,6 +210,7 @@ class Msckf(Estimator):
         self.tracks: dict[int, tuple[list[int], list[np.ndarray]]] = {}
         self.prev_frame: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
         self.t_prev = float(init.stamp_s)
+        self.prev_sample: tuple[float, np.ndarray, np.ndarray] | None = None  # last IMU sample <= t_prev
         self.fej_core = (self.R.copy(), self.v.copy(), self.p.copy())  # core first estimate at the last frame
         self.moving_frames = 0
         self.gate_cache: dict[int, float] = {}
@@ -233,6 +255,8 @@ class Msckf(Estimator):
         self._record(frame.stamp_s)
 
     def _propagate(self, imu, t0: float, t1: float) -> None:
+        imu = with_previous_sample(imu, self.prev_sample, t0)
+        self.prev_sample = last_sample_until(imu, t1)
         w, a, dt = imu_intervals(imu, t0, t1, self.cfg.imu_integration)
         if len(dt) == 0:
             return
