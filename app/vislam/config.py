@@ -241,11 +241,13 @@ class VioConfig(StrictModel):
         "projection", description="'projection': GenericProjectionFactorCal3_S2 on triangulated landmarks under "
         "a Huber kernel; 'smart': SmartProjectionPoseFactorCal3_S2 per track (no robust kernel: GTSAM smart "
         "factors take only isotropic noise; vio_isam2 / vio_batch only).")
-    keyframe_every: int = Field(1, ge=1, description="A keyframe (IMU factor, vision factors, solver update) "
-                                "every N camera frames; the frames between are IMU predictions.")
+    keyframe_every: int = Field(2, ge=1, description="A keyframe (IMU factor, vision factors, solver update) "
+                                "every N camera frames; the frames between are IMU predictions (30 s fixed lag: "
+                                "every frame 0.0250 m, every 2nd 0.0236 m at half the step time, docs/vislam.md).")
     huber_px: PositiveFloat = Field(
-        3.0, description="projection: Huber threshold on the reprojection error [px] (GTSAM's k = huber_px / "
-        "noise.sigma_px on the whitened 2-vector norm).")
+        1.0, description="projection: Huber threshold on the reprojection error [px] (GTSAM's k = huber_px / "
+        "noise.sigma_px on the whitened 2-vector norm). 30 s fixed lag: 3 px 0.0250 m, 1.5 px 0.0149 m, 1 px "
+        "0.0141 m (the data's outlier tracks, docs/vislam.md).")
     min_track_observations: int = Field(
         3, ge=2, description="Keyframe observations a track needs before it is triangulated into a landmark.")
     max_pending_observations: int = Field(
@@ -267,9 +269,11 @@ class VioConfig(StrictModel):
     obs_gate_px: PositiveFloat = Field(
         20.0, description="projection: a new observation of a landmark becomes a factor only if it is within "
         "this of the landmark reprojected at the predicted pose [px].")
-    relinearize_threshold: PositiveFloat = Field(0.01, description="iSAM2 / fixed lag: relinearisation "
+    relinearize_threshold: PositiveFloat = Field(0.1, description="iSAM2 / fixed lag: relinearisation "
                                                  "threshold (tangent units: rad, m, m/s).")
-    relinearize_skip: int = Field(1, ge=1, description="iSAM2 / fixed lag: check relinearisation every N updates.")
+    relinearize_skip: int = Field(10, ge=1, description="iSAM2 / fixed lag: check relinearisation every N updates "
+                                  "(1 with threshold 0.01: iSAM2 264 ms/frame on the 30 s, 0.0343 m; 10 / 0.1: "
+                                  "21 ms, 0.0365 m in the same load).")
     zupt: bool = Field(True, description="Zero-velocity prior v_w = 0 on keyframes whose tracks stand still "
                        "(the static start gives no parallax).")
     zupt_max_disparity_px: PositiveFloat = Field(
