@@ -283,10 +283,11 @@ class VioConfig(StrictModel):
     imu_factor: Literal["imu_between", "combined"] = Field(
         "imu_between", description="IMU factor between keyframes: 'imu_between' = ImuFactor + "
         "BetweenFactorConstantBias (bias walk sigma = density * sqrt(dt)); 'combined' = CombinedImuFactor (needs "
-        "isam2_factorization QR in iSAM2 / fixed lag: Cholesky throws on it, docs/vislam.md).")
+        "isam2_factorization QR in iSAM2 / fixed lag: Cholesky threw on a one-interval static graph, docs/vislam.md).")
     isam2_factorization: Literal["QR", "CHOLESKY"] = Field(
         "CHOLESKY", description="iSAM2 / fixed lag: elimination factorisation (GTSAM ISAM2Params.factorization). "
-        "Without the zero-velocity prior and with keyframes every frame, CHOLESKY threw IndeterminantLinearSystem on V1_01 once it moves "
+        "Without the zero-velocity prior and with keyframes every frame, CHOLESKY threw "
+        "IndeterminantLinearSystem on V1_01 once the vehicle moves "
         "(x107; x125 with vision off: an ill-conditioned IMU chain, docs/vislam.md); QR factorised it.")
     extra_isam2_updates: int = Field(0, ge=0, description="vio_isam2: extra isam.update() calls per keyframe "
                                      "(more Gauss-Newton iterations).")
