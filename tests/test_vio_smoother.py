@@ -144,3 +144,13 @@ def test_isam2_30s_gyro_bias_within_2_sigma(full_isam2):
     r, _, gt, j = full_isam2
     err = np.asarray(r.extra["final_gyro_bias_radps"]) - gt.gyro_bias_radps[j]
     assert np.all(np.abs(err) <= BIAS_SIGMAS * np.asarray(r.extra["final_gyro_bias_sigma_radps"]))
+
+
+@pytest.mark.slow
+def test_smart_factors_in_pixels_help_on_the_slice(slice_data):
+    """vio.vision_factor smart (one SmartProjectionPoseFactor per track, rebuilt in iSAM2 on each observation):
+    in pixels with rank tolerance 1 px it constrains the slice (measured 0.0029 m vs IMU-only 0.076 m)."""
+    seq, gt, init = slice_data
+    r = run_estimator(VioIsam2("smart", NOISE, VioConfig(vision_factor="smart", compute_covariances=False), init), seq)
+    assert r.extra["smart_factors"] > 0 and r.extra["landmarks"] == 0
+    assert _ate(r, seq, gt) < SMOOTHER_ATE_MAX_M

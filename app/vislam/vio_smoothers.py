@@ -268,6 +268,7 @@ class _VioGraph(Estimator):
                         remove.append(tr.factor_index)
                     tr.factor_index = -1 - graph.size()  # placeholder: resolved after the update
                     graph.add(f)
+                    self.stats["smart_factors"] += 1
                 continue
             self._projection_obs(k, frame.stamp_s, tid, tr, uv, graph, values, timestamps)
         for key in gtsam.KeyVector(values.keys()):
@@ -443,7 +444,7 @@ class VioIsam2(_VioGraph):
         return np.asarray(self.est.atPoint3(key))
 
     def _update(self, k, graph, values, timestamps, remove) -> list[int]:
-        res = self.isam.update(graph, values, gtsam.FactorIndices(remove)) if remove else self.isam.update(graph, values)
+        res = self.isam.update(graph, values, list(remove))
         for _ in range(self.cfg.extra_isam2_updates):
             self.isam.update()
         self.est = self.isam.calculateEstimate()
