@@ -92,6 +92,7 @@ def test_end_to_end_short_slice_writes_metrics(tmp_path):
         assert e["step_ms"]["median"] is not None, name
     assert est["vio_isam2"]["nees_mean"] is not None and "gyro_bias_error_sigmas" in est["vio_isam2"]
     assert (out / "trajectories" / "vio_isam2.tum").is_file() and (out / "plots" / "vio_trajectories.png").is_file()
+    assert (out / "plots" / "vio_nees.png").is_file() and (out / "plots" / "vio_biases.png").is_file()
 
 
 # ---- every key of the EuRoC config changes what the estimators receive ----

@@ -132,6 +132,7 @@ class MonoStages:
     def __init__(self, pipeline) -> None:
         self.p = pipeline
         self.cfg: VislamExperimentConfig = pipeline.cfg
+        self.nees_series: dict[str, np.ndarray] = {}  # per-frame NEES of evaluate, for the plot
 
     def load(self) -> MonoViData:
         d: EurocEqvioDatasetConfig = self.cfg.dataset
@@ -198,6 +199,7 @@ class MonoStages:
                     if r.pose_covs is not None:
                         gt_est = inv_se3(T_al)[None] @ gt_T  # ground truth in the estimate's world
                         nees = right_nees(r.poses[kk], gt_est, r.pose_covs[kk])
+                        self.nees_series[r.name] = nees
                         m["nees_mean"], m["nees_median"] = float(np.mean(nees)), float(np.median(nees))
                         m["nees_dof"], m["nees_band_95"] = POSE_DOF, list(band)
                         m["nees_in_band_fraction"] = float(np.mean((nees >= band[0]) & (nees <= band[1])))
@@ -270,3 +272,31 @@ class MonoStages:
         fig.tight_layout()
         self.p.run_folder.add_plot(fig, "vio_trajectories", "Top view and altitude, yaw-aligned to the ground "
                                    "truth (imu_only clipped where it leaves the room)")
+        if self.nees_series:
+            lo, hi = nees_band(POSE_DOF, 1)
+            fig = new_figure(figsize=(9, 4))
+            ax = fig.subplots()
+            for name, series in self.nees_series.items():
+                ax.semilogy(t[: len(series)], series, lw=0.8, label=name)
+            ax.axhspan(lo, hi, color="0.85", label="95 % band, 6 dof")
+            ax.set_xlabel("t [s]")
+            ax.set_ylabel("pose NEES")
+            ax.legend(fontsize=7)
+            self.p.run_folder.add_plot(fig, "vio_nees", "Pose NEES per frame against the yaw-aligned ground truth, "
+                                       "with the chi-square 95 % band (6 dof)")
+        est = metrics["estimators"]
+        rows = [(n, e) for n, e in est.items() if "gyro_bias_error_sigmas" in e and "accel_bias_error_sigmas" in e]
+        if rows:
+            fig = new_figure(figsize=(9, 3.5))
+            axes = fig.subplots(1, 2)
+            for ax, part in zip(axes, ("accel", "gyro")):
+                for i, (name, e) in enumerate(rows):
+                    ax.bar(np.arange(3) + 0.8 * i / len(rows), e[f"{part}_bias_error_sigmas"], 0.8 / len(rows),
+                           label=name)
+                ax.axhline(BIAS_SIGMAS, color="k", ls="--", lw=1)
+                ax.set_xticks(np.arange(3) + 0.4 - 0.4 / len(rows), ["x", "y", "z"])
+                ax.set_title(f"{part} bias |est - gt| / sigma at the end")
+            axes[0].legend(fontsize=7)
+            fig.tight_layout()
+            self.p.run_folder.add_plot(fig, "vio_biases", "Final IMU bias errors against the ground truth in "
+                                       "sigmas (dashed: the 2 sigma target)")
