@@ -53,8 +53,10 @@ def main() -> None:
         s = step_stats(r.step_s)
         e = ate(r.stamps_s, r.poses, gt.stamps_s[j], gt.T_w_i[j])["rmse_m"]
         y = yaw_aligned_ate(r.poses, gt.T_w_i[j])[0]
+        kf = r.extra.get("keyframe_indices")
+        kf_med = f"  keyframe steps median {1e3 * np.median(r.step_s[np.asarray(kf, dtype=int)]):.2f}" if kf else ""
         print(f"{name:14s} {s['median']:8.2f} {s['p95']:8.2f} {1e3 * np.mean(r.step_s):8.2f}            "
-              f"{e:9.4f} {y:9.4f}  {r.runtime_s:7.1f}")
+              f"{e:9.4f} {y:9.4f}  {r.runtime_s:7.1f}{kf_med}")
 
 
 if __name__ == "__main__":

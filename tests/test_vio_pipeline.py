@@ -91,6 +91,7 @@ def test_end_to_end_short_slice_writes_metrics(tmp_path):
         assert e["ate_rmse_m"] is not None and e["ate_yaw_aligned_rmse_m"] is not None, name
         assert e["step_ms"]["median"] is not None, name
     assert est["vio_isam2"]["nees_mean"] is not None and "gyro_bias_error_sigmas" in est["vio_isam2"]
+    assert est["vio_isam2"]["keyframe_step_ms"]["median"] is not None and "keyframe_indices" not in est["vio_isam2"]
     assert (out / "trajectories" / "vio_isam2.tum").is_file() and (out / "plots" / "vio_trajectories.png").is_file()
     assert (out / "plots" / "vio_nees.png").is_file() and (out / "plots" / "vio_biases.png").is_file()
 

@@ -206,7 +206,14 @@ class MonoStages:
                 rpe = rpe_per_second(r.stamps_s, r.poses, gt.stamps_s[jj], gt_T)
                 m["rpe_trans_rmse_m_per_s"], m["rpe_rot_rmse_deg_per_s"] = rpe["trans_rmse_m_per_s"], rpe["rot_rmse_deg_per_s"]
                 m.update(self._bias_check(r, gt, int(jj[-1])))
-            m.update({k: v for k, v in r.extra.items() if k != "noise" and isinstance(v, (int, float, str, bool, list))})
+            kf = r.extra.get("keyframe_indices")
+            if kf is not None and len(r.step_s):  # a keyframe step (solver update) vs an IMU-only frame
+                is_kf = np.zeros(len(r.step_s), dtype=bool)
+                is_kf[np.asarray(kf, dtype=int)] = True
+                m["keyframe_step_ms"] = step_stats(r.step_s[is_kf])
+                m["other_frame_step_ms"] = step_stats(r.step_s[~is_kf])
+            m.update({k: v for k, v in r.extra.items()
+                      if k not in ("noise", "keyframe_indices") and isinstance(v, (int, float, str, bool, list))})
             m["noise"] = r.extra["noise"]
             out[r.name] = m
         notes = ["Every estimator starts from one initial state: " + (

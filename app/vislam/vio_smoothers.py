@@ -400,7 +400,7 @@ class _VioGraph(Estimator):
                 pose_covs.append(covs[kf])
         last = self.keyframes[-1]
         _, b = kf_nav_bias(last)
-        extra = {**self.stats, **extra, "keyframes": len(self.keyframes),
+        extra = {**self.stats, **extra, "keyframes": len(self.keyframes), "keyframe_indices": list(self.keyframes),
                  "final_accel_bias_mps2": np.asarray(b.accelerometer()).tolist(),
                  "final_gyro_bias_radps": np.asarray(b.gyroscope()).tolist()}
         if bias_cov is not None:
