@@ -22,6 +22,7 @@ from app.core.consistency import se3_left_nees
 from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from app.core.figures import new_figure
 from app.core.pipeline import Pipeline
+from app.core.ground_truth import annotate_scoring
 from app.core.progress import progress
 from app.core.trajectory_metrics import as_se3, ate, rpe_per_second, step_stats
 from app.rgbd.config import RgbdExperimentConfig, SyntheticDatasetConfig
@@ -215,7 +216,6 @@ class RgbdPipeline(Pipeline):
         return results
 
     def evaluate(self, data: RgbdData, results: list[EstimatorResult]) -> dict[str, Any]:
-        from app.core.ground_truth import annotate_scoring
 
         estimators: dict[str, Any] = {}
         self._aligned: dict[str, dict[str, np.ndarray]] = {}
