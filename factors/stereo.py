@@ -247,3 +247,36 @@ def inverse_depth_jacobian_inv(R_a: np.ndarray, y: np.ndarray) -> np.ndarray:
     Bi[:, 1, 2] = -b * r
     Bi[:, 2, 2] = -r**2
     return Bi @ R_a.transpose(0, 2, 1)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Consecutive-frame prediction (the per-frame outlier gate of app.vislam.outliers): a point triangulated
+# from its stereo observation z0 in the camera of frame k-1, moved by the IMU motion E = T_i0_i1 of the
+# interval, projected into frame k. Motion error: a right (body-frame) perturbation E exp(hat(delta)),
+# delta = [v; w], the same as the EKF's process noise W and the BetweenFactorPose3 noise.
+
+
+def predict_next_observation(calib: StereoCalib, T_c_i: np.ndarray, E_i0_i1: np.ndarray, z0: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted stereo pixels (N, 4) in frame k of the points observed as ``z0`` (N, 4) in frame k-1, when
+    the IMU moved by ``E_i0_i1`` (T_{i,k-1} -> T_{i,k}), and the Jacobians d z1 / d z0 (N, 4, 4) and
+    d z1 / d delta (N, 4, 6) for ``E_i0_i1 exp(hat(delta))``. Rows whose point is not in front of either
+    camera (non-positive disparity in z0, or behind the camera at k) are NaN."""
+    z0 = np.atleast_2d(np.asarray(z0, dtype=float))
+    T_c_i = np.asarray(T_c_i)
+    T_i_c = inv_se3(T_c_i)
+    p_c0 = triangulate(calib, z0)                                    # NaN rows for disparity <= 0
+    J_p_z0 = triangulate_jacobian(calib, z0)                         # (N, 3, 4)
+    p_i0 = p_c0 @ T_i_c[:3, :3].T + T_i_c[:3, 3]
+    E_inv = inv_se3(np.asarray(E_i0_i1))
+    q = p_i0 @ E_inv[:3, :3].T + E_inv[:3, 3]                        # point in IMU frame k
+    p_c1 = q @ T_c_i[:3, :3].T + T_c_i[:3, 3]
+    z1, qh = project(calib.K_s, np.eye(4), p_c1)
+    front = qh[:, 2] > 0
+    Kd = calib.K_s @ dpi_dq(np.where(front[:, None], qh, np.nan))[:, :, :3]  # (N, 4, 3) d z1 / d p_c1
+    R_c1_c0 = T_c_i[:3, :3] @ E_inv[:3, :3] @ T_i_c[:3, :3]
+    J_z0 = Kd @ R_c1_c0 @ J_p_z0
+    # exp(-hat(delta)) q ~ q - [I, -hat3(q)] delta
+    J_q_delta = -np.concatenate([np.broadcast_to(np.eye(3), (len(q), 3, 3)), -hat3(q)], axis=2)
+    J_delta = Kd @ T_c_i[:3, :3] @ J_q_delta
+    return z1, J_z0, J_delta

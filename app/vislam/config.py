@@ -80,6 +80,30 @@ class VislamEkfConfig(StrictModel):
         "this between iterations (m, rad, inverse-depth units).")
 
 
+class VislamTracksConfig(StrictModel):
+    """Per-frame outlier rejection of the stereo tracks, shared by the EKF and the GTSAM graphs
+    (app/vislam/outliers.py): the same observations reach every estimator."""
+
+    frame_gate: bool = Field(
+        False, description="Gate each observation of a track seen in the previous frame against its prediction "
+        "from that observation and the measured motion (noise.sigma_px on both frames, noise.motion_sigma_* "
+        "over the interval): rejected beyond chi2(4, frame_gate_probability).")
+    frame_gate_probability: Annotated[float, Field(gt=0.0, lt=1.0)] = Field(
+        0.999, description="frame_gate: chi-square(4) probability of the gate (0.999: 18.5).")
+    on_reject: Literal["split", "drop"] = Field(
+        "split", description="frame_gate: a rejected observation starts a NEW landmark with the rest of its "
+        "track ('split': the tracker re-seeded the track on another scene point) or is discarded and the track "
+        "keeps its id ('drop').")
+
+    @model_validator(mode="after")
+    def _gate_keys(self) -> "VislamTracksConfig":
+        if not self.frame_gate:
+            for k in ("frame_gate_probability", "on_reject"):
+                if getattr(self, k) != type(self).model_fields[k].default:
+                    raise ValueError(f"{k} applies only with frame_gate: true")
+        return self
+
+
 class Ece276aDatasetConfig(StrictModel):
     kind: Literal["ece276a"] = Field(
         "ece276a", description="Selects this dataset section: an ECE 276A visual-inertial .npz file (KITTI "
@@ -280,6 +304,9 @@ class VislamExperimentConfig(StrictModel):
         "simulator's).")
     ekf: VislamEkfConfig = Field(VislamEkfConfig(), description="Settings of the EKF estimators.")
     gtsam: VislamGtsamConfig = Field(VislamGtsamConfig(), description="Settings of the GTSAM smoothers.")
+    tracks: VislamTracksConfig = Field(
+        VislamTracksConfig(), description="Outlier rejection of the stereo tracks, the same for the EKF and the "
+        "GTSAM graphs.")
     max_features_per_frame: int | None = Field(
         None, ge=1, description="Feature subsampling for ekf_vislam and the graphs (null = all).")
     estimators: list[EstimatorName] = Field(

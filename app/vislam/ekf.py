@@ -47,8 +47,9 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.stats import chi2
 
 from app.core.estimator import Estimator, EstimatorResult
-from app.vislam.config import VislamEkfConfig, VislamNoiseConfig
+from app.vislam.config import VislamEkfConfig, VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import ViFrame, VISequence, first_features
+from app.vislam.outliers import TrackGate, motion_covariance
 from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_so3
 from factors.stereo import (
     POSE_ERRORS,
@@ -67,10 +68,6 @@ LANDMARK_PARAMS = ("inverse_depth", "cartesian")
 # inverse-depth landmarks with rho below this (beyond 1e6 m or behind the anchor) are not linearised:
 # the observation is skipped (counted with behind_camera)
 MIN_INVERSE_DEPTH = 1e-6
-
-
-def motion_covariance(tau_s: float, n: VislamNoiseConfig) -> np.ndarray:
-    return np.diag(np.r_[np.full(3, (tau_s * n.motion_sigma_v_mps) ** 2), np.full(3, (tau_s * n.motion_sigma_w_radps) ** 2)])
 
 
 def predict(T_w_i: np.ndarray, P_pose_cols: np.ndarray, u: np.ndarray, tau_s: float, W: np.ndarray):
@@ -228,8 +225,9 @@ class ViSlamEkf(Estimator):
     kind = "ekf_vislam"
 
     def __init__(self, name: str, noise: VislamNoiseConfig, ekf: VislamEkfConfig,
-                 max_features_per_frame: int | None = None) -> None:
+                 max_features_per_frame: int | None = None, tracks: VislamTracksConfig | None = None) -> None:
         super().__init__(name)
+        self.tracks = tracks if tracks is not None else VislamTracksConfig()
         if ekf.pose_error not in POSE_ERRORS:
             raise ValueError(f"pose_error must be one of {POSE_ERRORS}, got {ekf.pose_error!r}")
         if ekf.landmark_param not in LANDMARK_PARAMS:
@@ -266,7 +264,9 @@ class ViSlamEkf(Estimator):
         self.last_seen = np.zeros(0, dtype=int)
         self.map_mean: dict[int, np.ndarray] = {}
         self.map_cov: dict[int, np.ndarray] = {}
-        M = seq.num_landmarks
+        # the per-frame gate shared with the graphs (app/vislam/outliers.py); split tracks get new ids
+        self.track_gate = TrackGate(seq, self.noise, self.tracks) if self.tracks.frame_gate else None
+        M = seq.num_landmarks if self.track_gate is None else self.track_gate.capacity
         self.ever = np.zeros(M, dtype=bool)
         self.stats = {"gated_observations": 0, "behind_camera": 0, "reinitialised": 0, "max_active": 0,
                       "updates_used": 0, "init_rejected": 0, "epipolar_rejected": 0,
@@ -335,6 +335,8 @@ class ViSlamEkf(Estimator):
             self.tau_last = tau
             self.predict(tau, self._u_prev)
         ids, z = first_features(frame, self.max_features_per_frame)
+        if self.track_gate is not None:
+            ids, z = self.track_gate.frame(k, frame.stamp_s, frame.twist, ids, z)
         epi = _epipolar_ok(z, self.cfg)
         self.stats["epipolar_rejected"] += int((~epi).sum())
         ids, z = ids[epi], z[epi]
@@ -559,6 +561,10 @@ class ViSlamEkf(Estimator):
         for s, j in enumerate(self.act_ids):
             self.map_mean[int(j)] = self.act_mean[s].copy()
             self.map_cov[int(j)] = self.world_landmark_cov(s, self.act_mean[s])
+        lms, lcovs, extra = self.map_mean, self.map_cov, dict(self.stats)
+        if self.track_gate is not None:
+            lms, lcovs = self.track_gate.fold_landmarks(lms, lcovs)
+            extra.update(self.track_gate.stats)
         return EstimatorResult(self.name, self.kind, np.array(self._stamps), np.array(self._poses),
-                               pose_covs=np.array(self._covs), landmarks=self.map_mean,
-                               landmark_covs=self.map_cov, step_unit="frame", extra=dict(self.stats))
+                               pose_covs=np.array(self._covs), landmarks=lms,
+                               landmark_covs=lcovs, step_unit="frame", extra=extra)

@@ -46,15 +46,15 @@ def load_vislam_dataset(cfg: VislamExperimentConfig, data_root) -> ViData:
 
 def make_estimator(name: str, cfg: VislamExperimentConfig) -> Estimator:
     """The estimator ``name`` configured by the config sections themselves (noise, ekf, gtsam)."""
-    n, e, g, mf = cfg.noise, cfg.ekf, cfg.gtsam, cfg.max_features_per_frame
+    n, e, g, mf, tr = cfg.noise, cfg.ekf, cfg.gtsam, cfg.max_features_per_frame, cfg.tracks
     if name == "dead_reckoning":
         return DeadReckoning(name, n)
     if name == "visual_mapping":
         return VisualMapping(name, n, e)
     if name == "ekf_vislam":
-        return ViSlamEkf(name, n, e, mf)
+        return ViSlamEkf(name, n, e, mf, tr)
     cls = {"isam2": ViIsam2, "batch": ViBatch, "fixed_lag": ViFixedLag}[name.removesuffix("_preint")]
-    return cls(name, n, g, mf, name.endswith("_preint"))
+    return cls(name, n, g, mf, name.endswith("_preint"), tr)
 
 
 def pose_nees(poses: np.ndarray, gt: np.ndarray, covs: np.ndarray) -> np.ndarray:

@@ -52,8 +52,9 @@ import numpy as np
 from gtsam.symbol_shorthand import B, L, V, X
 
 from app.core.estimator import Estimator, EstimatorResult
-from app.vislam.config import VislamGtsamConfig, VislamNoiseConfig
+from app.vislam.config import VislamGtsamConfig, VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import IMU_STAMP_TOL_S, ViFrame, VISequence, first_features
+from app.vislam.outliers import TrackGate
 from factors.gtsam_adapters import pose3, reorder_vw_wv
 from factors.se3 import exp_se3, inv_se3
 from factors.stereo import landmark_from_stereo, project
@@ -255,7 +256,7 @@ def _stereo_factors_behind(graph: gtsam.NonlinearFactorGraph, values: gtsam.Valu
     return bad
 
 
-def _result(name, kind, stamps_s, values, book, extra, marg=None) -> EstimatorResult:
+def _result(name, kind, stamps_s, values, book, extra, marg=None, gate: TrackGate | None = None) -> EstimatorResult:
     n = len(stamps_s)
     poses = np.array([values.atPose3(X(k)).matrix() for k in range(n)])
     lms = {j: np.asarray(values.atPoint3(L(j))) for j in book.in_graph if values.exists(L(j))}
@@ -267,6 +268,9 @@ def _result(name, kind, stamps_s, values, book, extra, marg=None) -> EstimatorRe
     extra.update(book.stats)
     extra["landmarks_in_graph"] = len(lms)
     extra["cheirality_violations_final"] = _cheirality_violations(values, book)
+    if gate is not None:  # landmarks under their original ids; the gate's counts
+        lms, lcovs = gate.fold_landmarks(lms, lcovs)
+        extra.update(gate.stats)
     return EstimatorResult(name, kind, np.asarray(stamps_s, dtype=float), poses, pose_covs=covs,
                            landmarks=lms, landmark_covs=lcovs, step_unit="frame", extra=extra)
 
@@ -384,11 +388,25 @@ class _GraphEstimator(Estimator):
     """A GTSAM smoother configured by the ``noise`` and ``gtsam`` config sections themselves."""
 
     def __init__(self, name: str, noise: VislamNoiseConfig, gtsam_cfg: VislamGtsamConfig,
-                 max_features_per_frame: int | None = None, preintegration: bool = False) -> None:
+                 max_features_per_frame: int | None = None, preintegration: bool = False,
+                 tracks: VislamTracksConfig | None = None) -> None:
         super().__init__(name)
         self.n, self.g, self.max_features_per_frame, self.preint = noise, gtsam_cfg, max_features_per_frame, preintegration
+        self.tracks = tracks if tracks is not None else VislamTracksConfig()
+        self.gate: TrackGate | None = None
         if preintegration:
             self.kind = f"{self.kind}_preint"
+
+    def _new_gate(self, seq: VISequence) -> None:
+        """The per-frame track gate shared with the EKF (app/vislam/outliers.py), if enabled."""
+        self.gate = TrackGate(seq, self.n, self.tracks) if self.tracks.frame_gate else None
+
+    def _features(self, k: int, frame: ViFrame) -> tuple[np.ndarray, np.ndarray]:
+        """Frame k's observations (max_features_per_frame), through the track gate."""
+        ids, z = first_features(frame, self.max_features_per_frame)
+        if self.gate is not None:
+            ids, z = self.gate.frame(k, frame.stamp_s, frame.twist, ids, z)
+        return ids, z
 
     def noise_keys(self) -> tuple[str, ...]:
         """The keys of the ``noise`` section this estimator uses."""
@@ -415,9 +433,10 @@ class ViIsam2(_GraphEstimator):
         self.online: list[np.ndarray] = []
         self.stamps: list[float] = []
         self.recoveries = 0
+        self._new_gate(seq)
 
     def step(self, k: int, frame: ViFrame) -> None:
-        ids, z = first_features(frame, self.max_features_per_frame)
+        ids, z = self._features(k, frame)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         isam = self.isam
         guess = self.builder.step(k, frame, isam, self.online[-1] if k else None, graph, values)
@@ -452,7 +471,7 @@ class ViIsam2(_GraphEstimator):
         res = _result(self.name, self.kind, self.stamps, current, self.book,
                       {"indeterminant_recoveries": self.recoveries,
                        "online_ate_note": "poses = final smoothed estimate; extra.online_final_position_m = "
-                                          "the filtered estimate of the last frame"}, marg)
+                                          "the filtered estimate of the last frame"}, marg, self.gate)
         res.extra["online_final_position_m"] = self.online[-1][:3, 3].tolist()
         return res
 
@@ -490,9 +509,11 @@ class ViBatch(_GraphEstimator):
         self.stamps: list[float] = []
         self.frames_kept: list[ViFrame] = []
         self.inner: ViIsam2 | None = None
+        self.seq = seq
+        self._new_gate(seq)
         if self.g.batch_init == "isam2":
             self.inner = ViIsam2(f"{self.name}_init", self.n, self.g.model_copy(update={"compute_marginals": False}),
-                                 self.max_features_per_frame, self.preint)
+                                 self.max_features_per_frame, self.preint, self.tracks)
             self.inner.start(seq)
 
     def step(self, k: int, frame: ViFrame) -> None:
@@ -502,7 +523,7 @@ class ViBatch(_GraphEstimator):
             self.frames_kept.append(frame)
             return
         graph, values, guesses = self.graph, self.values, self.guesses
-        ids, z = first_features(frame, self.max_features_per_frame)
+        ids, z = self._features(k, frame)
         if k == 0:
             self.builder.initial(frame, graph, values)
         else:
@@ -522,8 +543,9 @@ class ViBatch(_GraphEstimator):
         self.inner.finish()
         init = self.inner.final_values
         graph, values, guesses = self.graph, self.values, self.guesses
+        self._new_gate(self.seq)  # the same gate decisions as the iSAM2 pass (measurements only)
         for k, frame in enumerate(self.frames_kept):
-            ids, z = first_features(frame, self.max_features_per_frame)
+            ids, z = self._features(k, frame)
             if k == 0:
                 self.builder.initial(frame, graph, values)
             else:
@@ -567,7 +589,7 @@ class ViBatch(_GraphEstimator):
                        {"indeterminant_recoveries": recoveries, "lm_iterations": iters,
                         "iteration_ms": iteration_ms,
                         "final_error": float(graph.error(current)), "batch_init": g.batch_init,
-                        "lm_retry": retry, "lm_behind_factors_first": behind}, marg)
+                        "lm_retry": retry, "lm_behind_factors_first": behind}, marg, self.gate)
 
 
 def _is_landmark(key: int) -> bool:
@@ -629,6 +651,7 @@ class ViFixedLag(_GraphEstimator):
         self.lm_last: dict[int, np.ndarray] = {}  # marginalised landmark -> its last estimate
         self.online: list[np.ndarray] = []
         self.recoveries = 0
+        self._new_gate(seq)
 
     def _frame_keys(self, kk: int) -> tuple[int, ...]:
         return (X(kk), V(kk), B(kk)) if self.preint else (X(kk),)
@@ -636,7 +659,7 @@ class ViFixedLag(_GraphEstimator):
     def step(self, k: int, frame: ViFrame) -> None:
         g, book, stamp, heap, left_pose, t = self.g, self.book, self.stamp, self.heap, self.left_pose, self.t
         t.append(frame.stamp_s)
-        ids, z = first_features(frame, self.max_features_per_frame)
+        ids, z = self._features(k, frame)
         sm = self.sm
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         guess = self.builder.step(k, frame, sm, self.online[-1] if k else None, graph, values)
@@ -705,6 +728,6 @@ class ViFixedLag(_GraphEstimator):
                        "marginalised_landmarks": len(book.gone), "frames_in_window_final": n - len(left_pose),
                        # 0 unless the mirrored marginalisation rule disagrees with the smoother's window
                        "window_key_mismatch": len(window_keys ^ set(self.stamp)),
-                       "online_ate_note": "poses = estimate when the frame left the window"})
+                       "online_ate_note": "poses = estimate when the frame left the window"}, gate=self.gate)
         res.extra["online_final_position_m"] = self.online[-1][:3, 3].tolist()
         return res

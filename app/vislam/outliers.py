@@ -1,0 +1,125 @@
+"""Per-frame outlier rejection of stereo tracks against the predicted motion, shared by the filter and the graphs.
+
+Configured by the ``tracks`` config section (:class:`app.vislam.config.VislamTracksConfig`) and the ``noise``
+section (the same pixel and velocity sigmas the estimators assume). The gate uses measurements only (the
+previous frame's observation of the track and the measured twist), never an estimator's state, so the EKF
+and every smoother that enable it see exactly the same observations.
+
+For an observation ``z1`` of a track whose previous observation ``z0`` is from the previous frame, the
+point triangulated from ``z0`` is moved by the measured motion ``E = exp(tau u_{k-1})`` and projected
+(:func:`factors.stereo.predict_next_observation`); the residual ``r = z1 - z1_hat`` is gated with
+
+    S = J_z0 (sigma_px^2 I_4) J_z0^T + J_delta W J_delta^T + sigma_px^2 I_4,   r^T S^-1 r < chi2_4(p),
+
+``W = motion_covariance(tau, noise)`` (the EKF's per-step process noise, the graphs' between-factor noise).
+A rejected observation breaks the track (``on_reject``):
+
+- ``split``: it and the rest of the track become a NEW landmark (a fresh id): a tracker that re-seeds a track
+  at a wrong position follows another scene point from then on (the ECE 276A files: 91 of 1100 frames of
+  2020/0027 repeat the previous frame's pixels of every old track, docs/vislam_real_drives.md);
+- ``drop``: the observation is discarded and the track keeps its id (its next observation is not gated,
+  having no previous-frame observation).
+
+A track seen for the first time, or after a gap of more than one frame, is not gated.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2
+
+from app.vislam.config import VislamNoiseConfig, VislamTracksConfig
+from app.vislam.data.sequence import VISequence
+from factors.se3 import exp_se3
+from factors.stereo import StereoCalib, predict_next_observation
+
+STEREO_DOF = 4  # (uL, vL, uR, vR)
+
+
+def motion_covariance(tau_s: float, n: VislamNoiseConfig) -> np.ndarray:
+    """Per-step covariance of the body-frame motion error ``[v; w]`` from the velocity sigmas (m/s, rad/s):
+    ``diag((tau sigma_v)^2, (tau sigma_w)^2)`` -- the EKF's W and the between factors' noise."""
+    return np.diag(np.r_[np.full(3, (tau_s * n.motion_sigma_v_mps) ** 2), np.full(3, (tau_s * n.motion_sigma_w_radps) ** 2)])
+
+
+def consecutive_frame_d2(calib: StereoCalib, T_c_i: np.ndarray, E_i0_i1: np.ndarray, W: np.ndarray,
+                         sigma_px: float, z0: np.ndarray, z1: np.ndarray) -> np.ndarray:
+    """Mahalanobis distances (N,) of the observations ``z1`` (N, 4) from their prediction out of the previous
+    frame's ``z0`` (N, 4) after the IMU motion ``E_i0_i1`` with motion covariance ``W`` (6, 6, [v; w]) and
+    pixel sigma ``sigma_px`` on both frames' pixels. Rows without a prediction (non-positive disparity in
+    z0, point behind the camera) are +inf."""
+    z1_hat, J_z0, J_d = predict_next_observation(calib, T_c_i, E_i0_i1, z0)
+    v = sigma_px**2
+    S = v * (J_z0 @ J_z0.transpose(0, 2, 1)) + J_d @ W @ J_d.transpose(0, 2, 1) + v * np.eye(STEREO_DOF)
+    r = np.asarray(z1, dtype=float) - z1_hat
+    ok = np.all(np.isfinite(r), axis=1) & np.all(np.isfinite(S), axis=(1, 2))
+    d2 = np.full(len(r), np.inf)
+    if ok.any():
+        d2[ok] = np.einsum("ni,nij,nj->n", r[ok], np.linalg.inv(S[ok]), r[ok])
+    return d2
+
+
+class TrackGate:
+    """Stateful per-run gate (one per estimator run): ``frame`` takes a frame's (ids, z) and returns the
+    accepted observations under their (possibly new) track ids. New ids start at the sequence's
+    ``num_landmarks``; :attr:`capacity` bounds every id this gate can return, :meth:`original_id` maps back."""
+
+    def __init__(self, seq: VISequence, noise: VislamNoiseConfig, cfg: VislamTracksConfig) -> None:
+        self.calib, self.T_c_i, self.noise, self.cfg = seq.calib, seq.T_c_i, noise, cfg
+        self.threshold = chi2.ppf(cfg.frame_gate_probability, STEREO_DOF)
+        self.capacity = seq.num_landmarks + sum(len(i) for i in seq.obs_ids)
+        self.next_id = seq.num_landmarks
+        self.alias: dict[int, int] = {}          # original id -> its current track id (only split ones)
+        self.origin: dict[int, int] = {}         # new track id -> original id
+        self.prev: dict[int, np.ndarray] = {}    # original id -> its observation in the previous frame
+        self.prev_k = -2
+        self.t_prev = 0.0
+        self.u_prev = np.zeros(6)
+        self.counts: dict[int, int] = {}         # track id -> observations returned
+        self.stats = {"frame_gate_checked": 0, "frame_gate_rejected": 0, "frame_gate_new_tracks": 0}
+
+    def original_id(self, j: int) -> int:
+        return self.origin.get(j, j)
+
+    def frame(self, k: int, stamp_s: float, twist: np.ndarray, ids: np.ndarray, z: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """Gate frame k's observations ``ids (n,)``, ``z (n, 4)``; ``twist`` is this frame's measured
+        ``[v; w]`` (used for the motion to the next frame). Returns (track ids, z) of the accepted ones."""
+        keep = np.ones(len(ids), dtype=bool)
+        if k == self.prev_k + 1 and len(ids):
+            has_prev = np.array([int(j) in self.prev for j in ids], dtype=bool)
+            if has_prev.any():
+                tau = stamp_s - self.t_prev
+                E = exp_se3(tau * self.u_prev)
+                z0 = np.array([self.prev[int(j)] for j in ids[has_prev]])
+                d2 = consecutive_frame_d2(self.calib, self.T_c_i, E, motion_covariance(tau, self.noise),
+                                          self.noise.sigma_px, z0, z[has_prev])
+                bad = np.zeros(len(ids), dtype=bool)
+                bad[has_prev] = ~(d2 < self.threshold)
+                self.stats["frame_gate_checked"] += int(has_prev.sum())
+                self.stats["frame_gate_rejected"] += int(bad.sum())
+                if self.cfg.on_reject == "split":
+                    for j in ids[bad].tolist():
+                        self.alias[j] = self.next_id
+                        self.origin[self.next_id] = j
+                        self.next_id += 1
+                    self.stats["frame_gate_new_tracks"] += int(bad.sum())
+                else:
+                    keep &= ~bad
+        self.prev = {int(j): zz for j, zz, kp in zip(ids.tolist(), z, keep) if kp}
+        self.prev_k, self.t_prev, self.u_prev = k, stamp_s, np.asarray(twist, dtype=float)
+        out = np.array([self.alias.get(int(j), int(j)) for j in ids[keep]], dtype=int)
+        for j in out.tolist():
+            self.counts[j] = self.counts.get(j, 0) + 1
+        return out, z[keep]
+
+    def fold_landmarks(self, landmarks: dict, covs: dict) -> tuple[dict, dict]:
+        """Landmarks under their ORIGINAL ids (evaluation compares ids with the ground truth): of the tracks
+        an original id was split into, the one with the most accepted observations."""
+        counts = self.counts
+        best: dict[int, int] = {}
+        for j in landmarks:
+            o = self.original_id(int(j))
+            if o not in best or counts.get(int(j), 0) > counts.get(best[o], 0):
+                best[o] = int(j)
+        return ({o: landmarks[j] for o, j in best.items()},
+                {o: covs[j] for o, j in best.items() if j in covs})
