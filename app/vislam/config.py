@@ -230,7 +230,15 @@ class VislamGtsamConfig(StrictModel):
         None, description="Pixel sigma of the stereo factors [px]; null = noise.sigma_px. The EKF may need an "
         "inflated sigma for its single-frame landmark initialisation, the smoother does not.")
     huber_k: PositiveFloat = Field(2.8, description="Huber threshold on the NORM of the whitened 3-vector "
-                                   "(GTSAM Robust): sqrt(chi2_3(0.95)) = 2.8; 1.345 down-weights 61 % of inliers.")
+                                   "(GTSAM Robust): sqrt(chi2_3(0.95)) = 2.8; 1.345 down-weights 61 % of inliers. "
+                                   "Used when robust_threshold_px is null.")
+    robust_kernel: Literal["huber", "cauchy", "none"] = Field(
+        "huber", description="M-estimator of the stereo factors (GTSAM Robust, on the norm of the whitened "
+        "(uL, uR, vL) residual): 'huber' (linear beyond the threshold), 'cauchy' (redescending-like, weight "
+        "1/(1+(r/c)^2)), 'none' (Gaussian).")
+    robust_threshold_px: PositiveFloat | None = Field(
+        None, description="Threshold of robust_kernel on the norm of the (uL, uR, vL) residual [px] (the kernel "
+        "gets it divided by the stereo sigma); null = huber_k whitened units (huber_k * sigma px).")
     max_depth_m: PositiveFloat | None = Field(
         None, description="Skip LANDMARKS whose initial triangulation is farther [m]; null = none. Never applied "
         "per observation (a cut on the measured disparity biases far landmarks near: docs/vislam.md).")
@@ -291,6 +299,14 @@ class VislamGtsamConfig(StrictModel):
         3.0, description="fixed_lag / fixed_lag_preint: smoother window [s] of camera time; poses (and V, B) "
         "older than the newest frame minus this, and landmarks without a factor for this long, are "
         "marginalised (IncrementalFixedLagSmoother).")
+
+    @model_validator(mode="after")
+    def _robust_keys(self) -> "VislamGtsamConfig":
+        if self.robust_kernel == "none" and self.robust_threshold_px is not None:
+            raise ValueError("robust_threshold_px applies only with a robust_kernel (not 'none')")
+        if self.robust_kernel == "cauchy" and self.robust_threshold_px is None:
+            raise ValueError("robust_kernel 'cauchy' needs robust_threshold_px (its threshold in pixels)")
+        return self
 
 
 class VislamExperimentConfig(StrictModel):

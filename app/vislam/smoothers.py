@@ -64,6 +64,19 @@ def stereo_sigma_px(n: VislamNoiseConfig, g: VislamGtsamConfig) -> float:
     return n.sigma_px if g.sigma_px is None else g.sigma_px
 
 
+def stereo_noise_model(n: VislamNoiseConfig, g: VislamGtsamConfig):
+    """The stereo factors' noise: isotropic sigma (px) under ``gtsam.robust_kernel``; GTSAM's kernels act on the
+    whitened norm, so a threshold in pixels is divided by the sigma."""
+    sigma = stereo_sigma_px(n, g)
+    base = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+    if g.robust_kernel == "none":
+        return base
+    k = g.huber_k if g.robust_threshold_px is None else g.robust_threshold_px / sigma
+    m = gtsam.noiseModel.mEstimator
+    kernel = m.Huber.Create(k) if g.robust_kernel == "huber" else m.Cauchy.Create(k)
+    return gtsam.noiseModel.Robust.Create(kernel, base)
+
+
 def initial_velocity_sigma_mps(n: VislamNoiseConfig) -> float:
     """Sigma of the prior on the (measured) initial velocity: its key, else the velocity noise sigma."""
     return n.motion_sigma_v_mps if n.initial_velocity_sigma_mps is None else n.initial_velocity_sigma_mps
@@ -110,8 +123,7 @@ class _StereoBook:
         c = seq.calib
         self.K = gtsam.Cal3_S2Stereo(c.fx_px, c.fy_px, 0.0, c.cx_px, c.cy_px, c.baseline_m)
         self.K_s = c.K_s
-        base = gtsam.noiseModel.Isotropic.Sigma(3, stereo_sigma_px(n, g))
-        self.noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(g.huber_k), base)
+        self.noise = stereo_noise_model(n, g)
         self.body_P_sensor = pose3(seq.T_i_c)
         if n.landmark_prior_sigma_m is not None:
             self.lm_prior = gtsam.noiseModel.Isotropic.Sigma(3, n.landmark_prior_sigma_m)
