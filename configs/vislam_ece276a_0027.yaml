@@ -6,15 +6,21 @@ dataset:
   kind: ece276a
   path: ece276a/2020/0027.npz
   ground_truth: kitti_odometry/poses/07.txt
-# noise tuned against KITTI 07 (docs/vislam.md): EKF ATE 5.1 m (sigma_w 0.01) vs 13.3 m (0.05), DR 16.4 m
+# one noise section for the EKF and the graphs (gtsam.sigma_px unset). The velocity sigmas are MEASURED, not
+# tuned: this file = the 2019 file of the same drive + white noise of std 0.50 m/s and 0.050 rad/s per axis
+# (docs/vislam_real_drives.md). The old sigma_w 0.01 (tuned for EKF ATE) compensated for the repeated frames
+# the track gate now rejects: without the gate sigma_w 0.05 gives EKF 14.6 m / iSAM2 17.8 m.
 noise:
   sigma_px: 2.0
-  motion_sigma_v_mps: 0.5     # the 2020 linear velocities are noisy (field notes)
-  motion_sigma_w_radps: 0.01  # ... but the gyro is good: trusting it is what beats dead reckoning
+  motion_sigma_v_mps: 0.5
+  motion_sigma_w_radps: 0.05
+# the per-frame track gate against the measured motion (app/vislam/outliers.py), the same for the EKF and the
+# graphs: 91 of 1100 frames repeat the previous frame's pixels of every old track (docs/vislam_real_drives.md)
+tracks:
+  frame_gate: true
 gtsam:
-  # real matches are heavy-tailed: the stronger Huber and the per-observation depth cut (an outlier filter
-  # for bad far matches here; biased on Gaussian simulator noise) are measured better on 2020/0027:
-  # iSAM2 ATE 9.53 m vs 11.33 (huber 2.8) / 10.25 (no depth cut) -- docs/vislam.md
+  # with the track gate (docs/vislam_real_drives.md): iSAM2 ATE 2.98 m with Huber 1.345 (= 2.7 px at sigma 2 px)
+  # vs 3.54 m with 2.8; the per-observation depth cut now matters little (3.02 m without it)
   huber_k: 1.345
   observation_max_depth_m: 80.0
   relinearize_skip: 10        # GTSAM's default; 1 made iSAM2 miss 10 Hz (p95 304 ms)

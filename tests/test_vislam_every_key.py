@@ -22,7 +22,7 @@ import pytest
 import app.vislam.pipeline as vislam_pipeline
 from app.core.errors import ConfigError
 from app.experiment import load_config
-from app.vislam.config import VislamEkfConfig, VislamGtsamConfig, VislamNoiseConfig
+from app.vislam.config import VislamEkfConfig, VislamGtsamConfig, VislamNoiseConfig, VislamTracksConfig
 from _every_key import changed_configs, validate_experiment
 
 REPO = Path(__file__).resolve().parents[1]
@@ -72,6 +72,8 @@ def estimator_inputs(est) -> dict[str, Any]:
     if hasattr(est, "g"):        # the graphs: the gtsam section
         out["gtsam"] = est.g.model_dump(mode="json")
         out["preint"] = est.preint
+    if hasattr(est, "tracks"):   # ViSlamEkf and the graphs: the tracks section (the shared track gate)
+        out["tracks"] = est.tracks.model_dump(mode="json")
     if hasattr(est, "max_features_per_frame"):
         out["max_features_per_frame"] = est.max_features_per_frame
     return out
@@ -257,6 +259,7 @@ READ_SCENARIOS = (
     ["ekf.landmark_param=cartesian", "ekf.pose_error=report", "ekf.iterations=3", "gtsam.batch_init=isam2",
      "gtsam.observation_max_depth_m=80.0", "gtsam.max_depth_m=50.0", "gtsam.sigma_px=1.5",
      "noise.initial_velocity_sigma_mps=0.5", "gtsam.imu_integration=euler", "max_features_per_frame=30"],
+    ["tracks.frame_gate=true", "tracks.on_reject=drop", "gtsam.robust_kernel=cauchy", "gtsam.robust_threshold_px=3.0"],
 )
 
 
@@ -270,6 +273,7 @@ def test_every_section_field_is_read(tmp_path):
         seq, _ = simulate(_Recording(cfg.dataset, reads, "dataset."), cfg.seed)
         rec = SimpleNamespace(noise=_Recording(cfg.noise, reads, "noise."), ekf=_Recording(cfg.ekf, reads, "ekf."),
                               gtsam=_Recording(cfg.gtsam, reads, "gtsam."),
+                              tracks=_Recording(cfg.tracks, reads, "tracks."),
                               max_features_per_frame=cfg.max_features_per_frame)
         for name in cfg.estimators:
             est = vislam_pipeline.make_estimator(name, rec)
@@ -280,7 +284,8 @@ def test_every_section_field_is_read(tmp_path):
         "dataset.duration_s=30.0", "estimators=[dead_reckoning]", "dataset.initial_pose=identity"])
     simulate(_Recording(traj.dataset, reads, "dataset."), traj.seed, tmp_path)
     fields = {f"{sec}.{k}" for sec, model in (("noise", VislamNoiseConfig), ("ekf", VislamEkfConfig),
-                                               ("gtsam", VislamGtsamConfig)) for k in model.model_fields}
+                                               ("gtsam", VislamGtsamConfig), ("tracks", VislamTracksConfig))
+              for k in model.model_fields}
     fields |= {f"dataset.{k}" for k in type(load_config(REPO / "configs" / "vislam_sim_short.yaml").dataset).model_fields}
     never = sorted(fields - reads - READ_ONLY_ELSEWHERE - {"dataset.kind"})
     assert never == [], never

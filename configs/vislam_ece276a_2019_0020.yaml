@@ -1,0 +1,20 @@
+# ECE 276A 2019 file of drive 2011_09_30_drive_0020 (KITTI odometry 06): 1104 frames, 260 features.
+family: vislam
+experiment: vislam_ece276a_2019_0020
+seed: 0
+dataset:
+  kind: ece276a
+  path: ece276a/2019/0020.npz
+  ground_truth: kitti_odometry/poses/06.txt
+# the noise of the 2019/0027 config (same course year, same sensor processing)
+noise:
+  sigma_px: 3.0
+  motion_sigma_v_mps: 0.3
+  motion_sigma_w_radps: 0.002
+gtsam:
+  huber_k: 1.345
+  observation_max_depth_m: 80.0
+  relinearize_skip: 10
+estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
+ekf:
+  landmark_param: cartesian
