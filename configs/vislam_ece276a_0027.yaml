@@ -11,7 +11,9 @@ dataset:
 # (docs/vislam_real_drives.md). The old sigma_w 0.01 (tuned for EKF ATE) compensated for the repeated frames
 # the track gate now rejects: without the gate sigma_w 0.05 gives EKF 14.6 m / iSAM2 17.8 m.
 noise:
-  sigma_px: 2.0
+  # pixel sigma: the one value tried that serves both (inverse-depth EKF / Cauchy-4-px iSAM2 ATE): 2 px 4.70 / 2.58,
+  # 2.5 px 3.60 / -, 3 px 3.90 / 2.16 m (docs/vislam_real_drives.md); no per-estimator inflation
+  sigma_px: 2.5
   motion_sigma_v_mps: 0.5
   motion_sigma_w_radps: 0.05
 # the per-frame track gate against the measured motion (app/vislam/outliers.py), the same for the EKF and the
@@ -19,16 +21,18 @@ noise:
 tracks:
   frame_gate: true
 gtsam:
-  # with the track gate (docs/vislam_real_drives.md): iSAM2 ATE 2.98 m with Huber 1.345 (= 2.7 px at sigma 2 px)
-  # vs 3.54 m with 2.8; the per-observation depth cut now matters little (3.02 m without it)
-  huber_k: 1.345
+  # with the track gate (docs/vislam_real_drives.md): iSAM2 ATE 2.58 m with Cauchy 4 px vs 2.98 m with Huber
+  # 1.345 (= 2.7 px at sigma 2 px) and 3.54 m with Huber 2.8; the per-observation depth cut now matters little
+  # (iSAM2 3.02 m without it, Huber)
+  robust_kernel: cauchy
+  robust_threshold_px: 4.0
   observation_max_depth_m: 80.0
+  # the batch graph gated and triangulated at the dead-reckoned poses (16 m off) drops 13052 observations
+  # (iSAM2: 1950) and ends at 14.1 m; from the iSAM2 pass 3.2 m
+  batch_init: isam2
   relinearize_skip: 10        # GTSAM's default; 1 made iSAM2 miss 10 Hz (p95 304 ms)
   relinearize_threshold: 1.0  # relinearise only large changes: p95 43 ms instead of 130 ms (0.5)
 max_features_per_frame: null  # all features
-# fixed_lag: ATE 8.66 m, 7.5 / 12.7 ms median / p95 per frame (docs/vislam.md)
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
-ekf:
-  # measured on this file: cartesian ATE 5.72 m (2020) / 2.28 m (2019) vs inverse depth 6.79 / 3.14 m: the real
-  # error is not the simulator's Gaussian-pixel depth bias (docs/vislam.md); the real depth cut stays 80 m
-  landmark_param: cartesian
+# ekf: inverse-depth landmarks (the default): with the gate 4.70 m vs Cartesian 5.58 m (before the gate the
+# Cartesian filter was better, 5.72 vs 6.79 m: docs/vislam_real_drives.md)

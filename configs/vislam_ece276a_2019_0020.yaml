@@ -11,6 +11,10 @@ noise:
   sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
+# the per-frame track gate shared by the EKF and the graphs: 151 of 1100 frames repeat the previous
+# frame's pixels; EKF 4.57 -> 4.43 m, iSAM2 3.96 -> 3.87, batch 3.94 -> 3.80 (docs/vislam_real_drives.md)
+tracks:
+  frame_gate: true
 gtsam:
   huber_k: 1.345
   observation_max_depth_m: 80.0

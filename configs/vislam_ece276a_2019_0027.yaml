@@ -12,6 +12,10 @@ noise:
   sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
+# the per-frame track gate shared by the EKF and the graphs: the same 91 repeated frames as the 2020 file;
+# EKF 2.28 -> 2.24 m, iSAM2 2.25 -> 1.96, batch 2.29 -> 2.07, fixed-lag 2.27 -> 1.96 (docs/vislam_real_drives.md)
+tracks:
+  frame_gate: true
 gtsam:
   # real matches are heavy-tailed: the stronger Huber and the per-observation depth cut (an outlier filter
   # for bad far matches here; biased on Gaussian simulator noise) are measured better on 2020/0027:

@@ -11,6 +11,9 @@ noise:
   sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
+# the per-frame track gate shared by the EKF and the graphs (this file has no repeated frames: no change)
+tracks:
+  frame_gate: true
 gtsam:
   huber_k: 1.345
   observation_max_depth_m: 80.0
