@@ -16,9 +16,13 @@ noise:
 tracks:
   frame_gate: true
 gtsam:
+  # landmark depth policy, the same 40 m for filter and graphs, per LANDMARK (no per-observation selection):
+  # EKF 4.43 -> 3.85 (DR 4.13), iSAM2 3.87 -> 3.79, batch 3.80 -> 3.74, fixed-lag 3.92 -> 3.81 m (docs/vislam_real_drives.md)
+  max_depth_m: 40.0
   huber_k: 1.345
   observation_max_depth_m: 80.0
   relinearize_skip: 10
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   landmark_param: cartesian
+  max_depth_m: 40.0  # the graphs' gtsam.max_depth_m (above)

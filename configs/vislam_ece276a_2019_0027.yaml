@@ -17,15 +17,18 @@ noise:
 tracks:
   frame_gate: true
 gtsam:
-  # real matches are heavy-tailed: the stronger Huber and the per-observation depth cut (an outlier filter
-  # for bad far matches here; biased on Gaussian simulator noise) are measured better on 2020/0027:
-  # iSAM2 ATE 9.53 m vs 11.33 (huber 2.8) / 10.25 (no depth cut) -- docs/vislam.md
+  # landmark depth policy, the same 40 m for filter and graphs, per LANDMARK (no per-observation selection):
+  # EKF 2.24 -> 1.96, iSAM2 1.96 -> 1.94, batch 2.07 -> 1.95, fixed-lag 1.96 -> 1.92 m (docs/vislam_real_drives.md)
+  max_depth_m: 40.0
+  # Huber 1.345 and the per-observation 80 m cut: measured on 2020/0027 before the track gate (docs/vislam.md);
+  # Cauchy 4 px + inverse-depth EKF are worse on this file (EKF 3.13, iSAM2 2.17 m: docs/vislam_real_drives.md)
   huber_k: 1.345
   observation_max_depth_m: 80.0
   relinearize_skip: 10
-# fixed_lag: ATE 2.25 m, 0.65 ms median per frame (docs/vislam.md)
+# shipped config: DR 2.34, EKF 1.96, iSAM2 1.94, batch 1.95, fixed-lag 1.92 m (docs/vislam_real_drives.md)
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   # measured on this file: cartesian ATE 5.72 m (2020) / 2.28 m (2019) vs inverse depth 6.79 / 3.14 m: the real
   # error is not the simulator's Gaussian-pixel depth bias (docs/vislam.md); the real depth cut stays 80 m
   landmark_param: cartesian
+  max_depth_m: 40.0  # the graphs' gtsam.max_depth_m (above)
