@@ -81,6 +81,30 @@ class VislamEkfConfig(StrictModel):
         "this between iterations (m, rad, inverse-depth units).")
 
 
+class VislamTracksConfig(StrictModel):
+    """Per-frame outlier rejection of the stereo tracks, shared by the EKF and the GTSAM graphs
+    (app/vislam/outliers.py): the same observations reach every estimator."""
+
+    frame_gate: bool = Field(
+        False, description="Gate each observation of a track seen in the previous frame against its prediction "
+        "from that observation and the measured motion (noise.sigma_px on both frames, noise.motion_sigma_* "
+        "over the interval): rejected beyond chi2(4, frame_gate_probability).")
+    frame_gate_probability: Annotated[float, Field(gt=0.0, lt=1.0)] = Field(
+        0.999, description="frame_gate: chi-square(4) probability of the gate (0.999: 18.5).")
+    on_reject: Literal["split", "drop"] = Field(
+        "split", description="frame_gate: a rejected observation starts a NEW landmark with the rest of its "
+        "track ('split': the tracker re-seeded the track on another scene point) or is discarded and the track "
+        "keeps its id ('drop').")
+
+    @model_validator(mode="after")
+    def _gate_keys(self) -> "VislamTracksConfig":
+        if not self.frame_gate:
+            for k in ("frame_gate_probability", "on_reject"):
+                if getattr(self, k) != type(self).model_fields[k].default:
+                    raise ValueError(f"{k} applies only with frame_gate: true")
+        return self
+
+
 class Ece276aDatasetConfig(StrictModel):
     kind: Literal["ece276a"] = Field(
         "ece276a", description="Selects this dataset section: an ECE 276A visual-inertial .npz file (KITTI "
@@ -306,7 +330,15 @@ class VislamGtsamConfig(StrictModel):
         None, description="Pixel sigma of the stereo factors [px]; null = noise.sigma_px. The EKF may need an "
         "inflated sigma for its single-frame landmark initialisation, the smoother does not.")
     huber_k: PositiveFloat = Field(2.8, description="Huber threshold on the NORM of the whitened 3-vector "
-                                   "(GTSAM Robust): sqrt(chi2_3(0.95)) = 2.8; 1.345 down-weights 61 % of inliers.")
+                                   "(GTSAM Robust): sqrt(chi2_3(0.95)) = 2.8; 1.345 down-weights 61 % of inliers. "
+                                   "Used when robust_threshold_px is null.")
+    robust_kernel: Literal["huber", "cauchy", "none"] = Field(
+        "huber", description="M-estimator of the stereo factors (GTSAM Robust, on the norm of the whitened "
+        "(uL, uR, vL) residual): 'huber' (linear beyond the threshold), 'cauchy' (redescending-like, weight "
+        "1/(1+(r/c)^2)), 'none' (Gaussian).")
+    robust_threshold_px: PositiveFloat | None = Field(
+        None, description="Threshold of robust_kernel on the norm of the (uL, uR, vL) residual [px] (the kernel "
+        "gets it divided by the stereo sigma); null = huber_k whitened units (huber_k * sigma px).")
     max_depth_m: PositiveFloat | None = Field(
         None, description="Skip LANDMARKS whose initial triangulation is farther [m]; null = none. Never applied "
         "per observation (a cut on the measured disparity biases far landmarks near: docs/vislam.md).")
@@ -368,6 +400,14 @@ class VislamGtsamConfig(StrictModel):
         "older than the newest frame minus this, and landmarks without a factor for this long, are "
         "marginalised (IncrementalFixedLagSmoother).")
 
+    @model_validator(mode="after")
+    def _robust_keys(self) -> "VislamGtsamConfig":
+        if self.robust_kernel == "none" and self.robust_threshold_px is not None:
+            raise ValueError("robust_threshold_px applies only with a robust_kernel (not 'none')")
+        if self.robust_kernel == "cauchy" and self.robust_threshold_px is None:
+            raise ValueError("robust_kernel 'cauchy' needs robust_threshold_px (its threshold in pixels)")
+        return self
+
 
 class VislamExperimentConfig(StrictModel):
     family: Literal["vislam"] = Field("vislam", description="Experiment family (picks this schema).")
@@ -384,6 +424,9 @@ class VislamExperimentConfig(StrictModel):
                            "euroc_eqvio).")
     msckf: MsckfConfig = Field(MsckfConfig(), description="Settings of the msckf estimator (error-state EKF, "
                                "dataset kind euroc_eqvio).")
+    tracks: VislamTracksConfig = Field(
+        VislamTracksConfig(), description="Outlier rejection of the stereo tracks, the same for the EKF and the "
+        "GTSAM graphs.")
     max_features_per_frame: int | None = Field(
         None, ge=1, description="Feature subsampling for ekf_vislam and the graphs (null = all).")
     estimators: list[EstimatorName] = Field(
@@ -407,7 +450,8 @@ class VislamExperimentConfig(StrictModel):
             if other:
                 raise ValueError(f"estimator {other[0]!r} needs stereo data (dataset kind ece276a / vi_sim); "
                                  f"dataset kind euroc_eqvio runs {', '.join(MONO_ESTIMATORS)}")
-            for section, used in (("noise", VIO_NOISE_KEYS), ("gtsam", ("gravity_mps2",)), ("ekf", ())):
+            for section, used in (("noise", VIO_NOISE_KEYS), ("gtsam", ("gravity_mps2",)), ("ekf", ()),
+                                  ("tracks", ())):
                 model = getattr(self, section)
                 default = type(model)()
                 changed = [k for k in type(model).model_fields if k not in used and getattr(model, k) != getattr(default, k)]

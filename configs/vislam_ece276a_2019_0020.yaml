@@ -1,0 +1,28 @@
+# ECE 276A 2019 file of drive 2011_09_30_drive_0020 (KITTI odometry 06): 1104 frames, 260 features.
+family: vislam
+experiment: vislam_ece276a_2019_0020
+seed: 0
+dataset:
+  kind: ece276a
+  path: ece276a/2019/0020.npz
+  ground_truth: kitti_odometry/poses/06.txt
+# the noise of the 2019/0027 config (same course year, same sensor processing)
+noise:
+  sigma_px: 3.0
+  motion_sigma_v_mps: 0.3
+  motion_sigma_w_radps: 0.002
+# the per-frame track gate shared by the EKF and the graphs: 151 of 1100 frames repeat the previous
+# frame's pixels; EKF 4.57 -> 4.43 m, iSAM2 3.96 -> 3.87, batch 3.94 -> 3.80 (docs/vislam_real_drives.md)
+tracks:
+  frame_gate: true
+gtsam:
+  # landmark depth policy, the same 40 m for filter and graphs, per LANDMARK (no per-observation selection):
+  # EKF 4.43 -> 3.85 (DR 4.13), iSAM2 3.87 -> 3.79, batch 3.80 -> 3.74, fixed-lag 3.92 -> 3.81 m (docs/vislam_real_drives.md)
+  max_depth_m: 40.0
+  huber_k: 1.345
+  observation_max_depth_m: 80.0
+  relinearize_skip: 10
+estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
+ekf:
+  landmark_param: cartesian
+  max_depth_m: 40.0  # the graphs' gtsam.max_depth_m (above)
