@@ -39,6 +39,7 @@ OUTPUT_ONLY = {
     "output.video_stride",
     "output.video_max_frames",
     "output.fps",
+    "output.video_frames_png",  # PNG files of the video frames beside the MP4
 }
 # Keys that feed evaluation only: they must change the ground truth and leave estimator inputs unchanged.
 TRUTH_ONLY = {"dataset.world_file"}

@@ -144,10 +144,14 @@ class MonteCarloConfig(StrictModel):
 
 
 class OutputConfig(StrictModel):
-    video: bool = Field(True, description="PNG frame per step with covariance ellipses + MP4.")
+    video: bool = Field(True, description="MP4 of the state estimate with covariance ellipses per step "
+                        "(PNG frames too with video_frames_png).")
     video_stride: int = Field(1, ge=1, description="Render every N-th step.")
     video_max_frames: int | None = Field(None, ge=1, description="Cap on rendered frames (long runs).")
     fps: int = Field(15, ge=1, description="Video frame rate [frames/s].")
+    video_frames_png: bool = Field(False, description="Also write every video frame as a PNG file "
+                                   "(plots/frames_<estimator>/); off: the MP4 only (the frames made most "
+                                   "of a long run's folder).")
 
 
 def _default_planar_estimators() -> list[PlanarEstimatorConfig]:

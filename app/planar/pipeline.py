@@ -23,17 +23,20 @@ EXTRA_SKIP = {"online_poses", "iteration_ms"}
 
 
 def make_planar_estimator(cfg: PlanarEstimatorConfig, exp: PlanarExperimentConfig,
-                          snapshot_indices: np.ndarray | None = None) -> Estimator:
+                          snapshot_indices: np.ndarray | None = None,
+                          done: list[EstimatorResult] | None = None) -> Estimator:
     """Build an estimator from its config and the experiment's one noise section (nothing else: no
-    ground truth); ``snapshot_indices``: pose indices where the EKF keeps landmark snapshots (video)."""
+    ground truth); ``snapshot_indices``: pose indices where the EKF keeps landmark snapshots (video);
+    ``done``: the results of the estimators that already ran on the same sequence (a batch smoother with
+    init: isam2 reuses an iSAM2 estimator's pass instead of repeating it, see ``reusable_init_pass``)."""
     if cfg.kind == "ekf":
         from app.planar.ekf import PlanarEKF
 
         return PlanarEKF(cfg.name, cfg, exp.noise, snapshot_indices=snapshot_indices)
-    from app.planar.smoothers import PlanarGtsamBatch, PlanarGtsamISAM2
+    from app.planar.smoothers import PlanarGtsamBatch, PlanarGtsamISAM2, reusable_init_pass
 
     if cfg.kind == "gtsam_batch":
-        return PlanarGtsamBatch(cfg.name, cfg, exp.noise)
+        return PlanarGtsamBatch(cfg.name, cfg, exp.noise, init_pass=reusable_init_pass(cfg, done or []))
     if cfg.kind == "gtsam_isam2":
         return PlanarGtsamISAM2(cfg.name, cfg, exp.noise)
     raise ValueError(f"unknown planar estimator kind {cfg.kind!r}")
@@ -66,8 +69,12 @@ class PlanarPipeline(Pipeline):
     def estimate(self, data: PlanarData) -> list[EstimatorResult]:
         results = []
         video_est = self._video_estimator_name()
+        # iSAM2 estimators run before the batch smoothers that start from an iSAM2 pass (which reuse theirs);
+        # results stay in config order
+        order = sorted(self.cfg.estimators, key=lambda e: e.kind == "gtsam_batch" and e.init == "isam2")
         for k, seq in enumerate(data.sequences):
-            for ecfg in self.cfg.estimators:
+            done: list[EstimatorResult] = []
+            for ecfg in order:
                 snaps = None
                 if k == 0 and ecfg.name == video_est:
                     out = self.cfg.output
@@ -75,8 +82,8 @@ class PlanarPipeline(Pipeline):
                 label = ecfg.name if len(data.sequences) == 1 else f"{ecfg.name} (seed {data.seeds[k]})"
                 name = ecfg.name if k == 0 else f"{ecfg.name}_seed{data.seeds[k]}"
 
-                def run(ecfg=ecfg, snaps=snaps, label=label, seq=seq) -> EstimatorResult:
-                    est = make_planar_estimator(ecfg, self.cfg, snaps)
+                def run(ecfg=ecfg, snaps=snaps, label=label, seq=seq, done=done) -> EstimatorResult:
+                    est = make_planar_estimator(ecfg, self.cfg, snaps, done)
                     with progress(seq.num_steps, label) as advance:
                         return run_estimator(est, seq, on_step=advance)
 
@@ -89,7 +96,12 @@ class PlanarPipeline(Pipeline):
                 r.extra["run_index"] = k
                 r.name = name
                 self.log.info("%s: %.3f s", r.name, r.runtime_s)
-                results.append(r)
+                if r.extra.get("init_reused_from"):
+                    self.log.info("%s: started from the iSAM2 pass of %s (not run again)", r.name,
+                                  r.extra["init_reused_from"])
+                done.append(r)
+            rank = {e.name: i for i, e in enumerate(self.cfg.estimators)}
+            results += sorted(done, key=lambda r: rank[r.extra["estimator"]])
         return results
 
     def _video_estimator_name(self) -> str | None:
@@ -198,11 +210,28 @@ class PlanarPipeline(Pipeline):
         err = planar_plots.plot_planar_errors(s0, t0, run0, plots / "errors.png")
         if err is not None:
             self.run_folder.add_plot(err, "errors", "Position and heading error vs step (first run)")
+        if t0.poses is not None and run0:
+            from app.core.figures import error_coloured_trajectories
+
+            n_gt = len(t0.poses)
+            items = [(r.name, r.poses[:n_gt, :2], np.linalg.norm(r.poses[:n_gt, :2] - t0.poses[:len(r.poses), :2], axis=1))
+                     for r in run0]
+            fig = error_coloured_trajectories(items, t0.poses[:, :2], "x [m]", "y [m]",
+                                              f"{s0.name}: trajectories coloured by position error (no alignment, "
+                                              "first run)")
+            self.run_folder.add_plot(fig, "trajectory_error", "Each estimator's trajectory coloured by its "
+                                     "position error against ground truth at every step (one colour scale, "
+                                     "metres; first run)")
         runs = len(data.sequences)
-        for name, curve in self._nees_curves.items():
-            p = planar_plots.plot_nees(curve, POSE_DOF, runs, plots / f"nees_{safe_component(name)}.png")
-            self.run_folder.add_plot(p, f"nees_{name}", f"{name}: pose NEES averaged over {runs} run(s) "
-                                     "with the chi-square 95 % band")
+        if self._nees_curves:
+            from app.core.figures import nees_figure
+
+            curves = {name: (np.arange(1, len(c) + 1), c) for name, c in self._nees_curves.items()}
+            fig = nees_figure(curves, POSE_DOF, runs, "step",
+                              f"{s0.name}: pose NEES (x, y, θ) averaged over {runs} run(s)")
+            self.run_folder.add_plot(fig, "nees", f"Pose NEES of every estimator averaged over {runs} Monte Carlo "
+                                     f"run(s), with its expected value {POSE_DOF} and the chi-square 95 % band "
+                                     f"for {runs} run(s)")
         out = self.cfg.output
         ekf = next((r for r in run0 if r.name == self._video_estimator_name()), None)
         if out.video and ekf is None:
@@ -212,11 +241,13 @@ class PlanarPipeline(Pipeline):
             frames = video_frame_indices(len(ekf.poses), out.video_stride, out.video_max_frames)
             with progress(len(frames), f"video {ekf.name}") as advance:
                 planar_plots.render_planar_video(
-                    s0, t0, ekf, plots / f"frames_{safe_component(ekf.name)}", mp4, stride=out.video_stride,
+                    s0, t0, ekf, plots / f"frames_{safe_component(ekf.name)}" if out.video_frames_png else None,
+                    mp4, stride=out.video_stride,
                     max_frames=out.video_max_frames, fps=out.fps,
                     per_step_landmarks=ekf.landmark_history, on_frame=advance)
             self.run_folder.add_artifact_note(str(mp4.relative_to(self.run_folder.path)),
-                                              f"{ekf.name}: state estimate with covariance ellipses per step (MP4; PNG frames beside it)")
+                                              f"{ekf.name}: state estimate with covariance ellipses per step (MP4"
+                                              + ("; PNG frames beside it)" if out.video_frames_png else ")"))
 
     @classmethod
     def check_inputs(cls, cfg: PlanarExperimentConfig, data_root) -> None:

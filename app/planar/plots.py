@@ -251,7 +251,7 @@ def render_planar_video(
     sequence: PlanarSequence,
     truth: PlanarGroundTruth | None,
     result: EstimatorResult,
-    frames_dir: PathLike,
+    frames_dir: PathLike | None,
     mp4_path: PathLike,
     stride: int = 1,
     max_frames: int | None = None,
@@ -259,7 +259,9 @@ def render_planar_video(
     per_step_landmarks: LandmarkHistory | None = None,
     on_frame: Callable[[], None] | None = None,
 ) -> list[pathlib.Path]:
-    """One PNG per rendered pose index (see :func:`video_frame_indices`) and an MP4 of them.
+    """An MP4 of the rendered pose indices (see :func:`video_frame_indices`) and, when ``frames_dir`` is
+    given, one PNG per frame (``frames_dir`` None: the MP4 only; frames as PNGs are opt-in, they made most of
+    a long run's folder).
 
     Each frame: the estimated pose with its 95 % position ellipse and heading, the trajectory so far,
     landmark estimates with 95 % ellipses, ground truth (trajectory so far, landmarks) when present,
@@ -267,7 +269,7 @@ def render_planar_video(
     ``per_step_landmarks[k]`` when given; otherwise the FINAL estimates (``result.landmarks`` /
     ``landmark_covs``) of the landmarks observed so far (the frame title says so). Frames are
     ``frames_dir/frame_00000.png`` ... (stale ``frame_*.png`` there are removed first, so the folder
-    matches the MP4). Returns the PNG paths.
+    matches the MP4). Returns the PNG paths (none without ``frames_dir``).
     """
     n = len(result.poses)
     if n != sequence.num_steps + 1:
@@ -275,10 +277,11 @@ def render_planar_video(
     if per_step_landmarks is not None and len(per_step_landmarks) != n:
         raise ValueError(f"per_step_landmarks has {len(per_step_landmarks)} entries, expected {n}")
     indices = video_frame_indices(n, stride, max_frames)
-    frames = pathlib.Path(frames_dir)
-    frames.mkdir(parents=True, exist_ok=True)
-    for stale in frames.glob("frame_*.png"):
-        stale.unlink()
+    frames = None if frames_dir is None else pathlib.Path(frames_dir)
+    if frames is not None:
+        frames.mkdir(parents=True, exist_ok=True)
+        for stale in frames.glob("frame_*.png"):
+            stale.unlink()
     mp4 = pathlib.Path(mp4_path)
     mp4.parent.mkdir(parents=True, exist_ok=True)
     seen = _seen_by_step(sequence)
@@ -382,12 +385,13 @@ def render_planar_video(
             for artist in dynamic:
                 ax.draw_artist(artist)
             rgba = np.array(canvas.buffer_rgba())  # a copy: the canvas buffer is reused
-            png = frames / f"frame_{frame_no:05d}.png"
-            if len(pending) >= _PNG_QUEUE:
-                pending.popleft().result()  # re-raises a failed write
-            pending.append(pool.submit(_write_png, png, rgba))
+            if frames is not None:
+                png = frames / f"frame_{frame_no:05d}.png"
+                if len(pending) >= _PNG_QUEUE:
+                    pending.popleft().result()  # re-raises a failed write
+                pending.append(pool.submit(_write_png, png, rgba))
+                paths.append(png)
             writer.append_data(rgba)
-            paths.append(png)
             if on_frame is not None:
                 on_frame()
         while pending:

@@ -187,11 +187,19 @@ class PlanarGtsamBatch(Estimator):
 
     kind = "gtsam_batch"
 
-    def __init__(self, name: str, cfg: GtsamBatchEstimatorConfig, noise_cfg: PlanarNoiseConfig) -> None:
+    def __init__(self, name: str, cfg: GtsamBatchEstimatorConfig, noise_cfg: PlanarNoiseConfig,
+                 init_pass: EstimatorResult | None = None) -> None:
         super().__init__(name)
         _check_kind(cfg, self.kind, type(self).__name__)
         self.cfg = cfg
         self.noise_cfg = noise_cfg
+        if init_pass is not None and (cfg.init != "isam2" or init_pass.kind != PlanarGtsamISAM2.kind):
+            raise ValueError(f"{name}: an iSAM2 pass is reused only by init: isam2 (got init {cfg.init!r}, "
+                             f"a {init_pass.kind!r} result)")
+        # init: isam2 with the result of an iSAM2 estimator that already ran on the same measurements with
+        # the init pass's relinearisation threshold: its estimate (poses, landmarks; computed before any
+        # marginals) IS the init pass's, so the pass is not run a second time (see reusable_init_pass)
+        self.init_pass = init_pass
 
     def start(self, sequence: PlanarSequence) -> None:
         self._builder = _GraphBuilder(self.noise_cfg, sequence)
@@ -203,10 +211,16 @@ class PlanarGtsamBatch(Estimator):
         self._pose = self._builder.add(k, frame, self._pose)
 
     def _isam2_initial_values(self) -> gtsam.Values:
-        """Initial values from an iSAM2 pass over the same steps (marginals skipped)."""
-        isam_cfg = GtsamIsam2EstimatorConfig(name=f"{self.name}_init", kind="gtsam_isam2", marginals="none",
-                                             relinearize_threshold=self.cfg.init_threshold)
-        seed = run_estimator(PlanarGtsamISAM2(isam_cfg.name, isam_cfg, self.noise_cfg), self._sequence)
+        """Initial values from an iSAM2 pass over the same steps (marginals skipped), or from the reused
+        pass given as ``init_pass``."""
+        seed = self.init_pass
+        if seed is None:
+            isam_cfg = GtsamIsam2EstimatorConfig(name=f"{self.name}_init", kind="gtsam_isam2",
+                                                 marginals="none", relinearize_threshold=self.cfg.init_threshold)
+            seed = run_estimator(PlanarGtsamISAM2(isam_cfg.name, isam_cfg, self.noise_cfg), self._sequence)
+        elif len(seed.poses) != self._builder.num_steps + 1:
+            raise ValueError(f"{self.name}: the reused iSAM2 pass has {len(seed.poses)} poses, the graph "
+                             f"{self._builder.num_steps + 1}")
         initial = gtsam.Values()
         for i, pose in enumerate(seed.poses):
             initial.insert(X(i), _pose2(pose))
@@ -271,6 +285,8 @@ class PlanarGtsamBatch(Estimator):
                 "marginals_s": marginals_s,
                 "init_from": self.cfg.init,
                 "init_s": init_s,
+                # the iSAM2 estimator whose pass was reused (its runtime_s is that pass's cost), else null
+                "init_reused_from": None if self.init_pass is None else self.init_pass.name,
             },
         )
 
@@ -334,9 +350,22 @@ class PlanarGtsamISAM2(Estimator):
             landmark_covs=lm_covs,
             step_unit="step",
             extra={
+                "relinearize_threshold": float(self.cfg.relinearize_threshold),
                 "online_poses": np.array(self._online).tolist(),
                 "final_error": float(isam.getFactorsUnsafe().error(estimate)),
                 "num_landmarks": len(lm_ids),
                 "marginals_s": marginals_s,
             },
         )
+
+
+def reusable_init_pass(cfg: GtsamBatchEstimatorConfig, done: list[EstimatorResult]) -> EstimatorResult | None:
+    """Among the results ``done`` of one sequence, an iSAM2 estimator's whose estimate equals the iSAM2 init
+    pass of ``cfg`` (init: isam2, the same relinearisation threshold: the same updates on the same
+    measurements and noise), or None (the batch smoother then runs its own pass)."""
+    if cfg.init != "isam2":
+        return None
+    for r in done:
+        if r.kind == PlanarGtsamISAM2.kind and r.extra.get("relinearize_threshold") == float(cfg.init_threshold):
+            return r
+    return None
