@@ -308,6 +308,17 @@ class RgbdPipeline(Pipeline):
         ax.set_title(f"{data.frames.name}: trajectories (SE(3)-aligned to ground truth)")
         self.run_folder.add_plot(fig, "trajectory_top", "Top view (two axes of largest extent), estimates "
                                  "SE(3)-aligned to the ground truth")
+        items = [(r.name, al["est"][:, ax_i], np.linalg.norm(al["est"] - al["ref"], axis=1))
+                 for r in results if (al := self._aligned.get(r.name)) is not None and len(al["est"])]
+        if items:
+            from app.core.figures import error_coloured_trajectories
+
+            fig = error_coloured_trajectories(items, gt[:, ax_i], f"{names[ax_i[0]]} [m]", f"{names[ax_i[1]]} [m]",
+                                              f"{data.frames.name}: trajectories coloured by position error "
+                                              "(SE(3)-aligned)")
+            self.run_folder.add_plot(fig, "trajectory_error", "Each estimator's trajectory (top view) coloured by "
+                                     "its position error against ground truth at every matched frame after the "
+                                     "SE(3) alignment of its ATE (one colour scale, metres)")
         fig = new_figure(figsize=(8, 7))
         axs = fig.subplots(3, 1, sharex=True)
         t0 = data.gt_stamps_s[0]

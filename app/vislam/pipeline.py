@@ -202,3 +202,30 @@ class VislamPipeline(Pipeline):
         ax.set_ylabel("y [m]")
         ax.legend(fontsize=8)
         self.run_folder.add_plot(fig, "trajectories_superimposed", "All estimators superimposed (top view)")
+        if gt_T is None:
+            return
+        from app.core.figures import error_coloured_trajectories, nees_figure
+
+        n = len(gt_T)
+        items = [(r.name, r.poses[:n, :2, 3], np.linalg.norm(r.poses[:n, :3, 3] - gt_T[:len(r.poses), :3, 3], axis=1))
+                 for r in results]
+        fig = error_coloured_trajectories(items, gt_T[:, :2, 3], "x [m]", "y [m]",
+                                          f"{data.sequence.name}: trajectories coloured by 3-D position error "
+                                          "(estimators' world, no alignment)")
+        self.run_folder.add_plot(fig, "trajectory_error", "Each estimator's trajectory (top view) coloured by its "
+                                 "3-D position error against ground truth at every frame (one colour scale, metres; "
+                                 "no alignment: every estimator shares the frame-0 gauge)")
+        t0 = data.sequence.stamps_s[0]
+        curves = {}
+        for r in results:
+            if r.pose_covs is None:
+                continue
+            m = min(n, len(r.pose_covs))
+            ok = np.all(np.isfinite(r.pose_covs[:m].reshape(m, -1)), axis=1)
+            ok[0] = False  # frame 0: the gauge (no error, a prior covariance)
+            if ok.any():
+                curves[r.name] = (r.stamps_s[:m][ok] - t0, pose_nees(r.poses[:m][ok], gt_T[:m][ok], r.pose_covs[:m][ok]))
+        if curves:
+            fig = nees_figure(curves, POSE_DOF, 1, "time [s]", f"{data.sequence.name}: pose NEES (6-DoF, body frame)")
+            self.run_folder.add_plot(fig, "nees", "Pose NEES of every estimator with pose covariances (one run), its "
+                                     f"expected value {POSE_DOF} and the chi-square 95 % band")
