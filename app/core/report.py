@@ -82,12 +82,47 @@ class Cell:
     css: str = ""
     sub: tuple[str, ...] = ()  # smaller lines under the text (header units, expected values)
     full: str | None = None    # the text before shortening
+    badges: tuple["Badge", ...] = ()  # warnings shown beside the text (a failed estimator, its flags)
 
     @property
     def md(self) -> str:
-        """Markdown text: the full text (Markdown has no hover), ``|`` escaped, best values bold."""
-        t = " ".join([self.full or self.text, *self.sub]).replace("|", "\\|").replace("\n", " ")
+        """Markdown text: the full text (Markdown has no hover), ``|`` escaped, best values bold, badges in
+        brackets."""
+        t = " ".join([self.full or self.text, *self.sub, *(f"[{b.text}]" for b in self.badges)])
+        t = t.replace("|", "\\|").replace("\n", " ")
         return f"**{t}**" if "best" in self.css.split() else t
+
+
+@dataclass(frozen=True)
+class Badge:
+    text: str
+    title: str = ""
+    css: str = "warn"  # "warn" (a flag) or "bad" (failed)
+
+
+FLAG_SUFFIX = "_flag"  # metrics.json: "<metric>_flag" (e.g. ate_flag: tracking_lost), "<metric>_flag_reason"
+
+
+def estimator_badges(entry: dict[str, Any]) -> tuple[Badge, ...]:
+    """What the headline shows beside an estimator's name: FAILED (status failed, the error on hover), each
+    ``<metric>_flag`` (e.g. ``ate: tracking_lost``, its ``_flag_reason`` on hover) and each item of a ``flags``
+    list (e.g. ``no_measurements_used``, ``gt_coverage_low``)."""
+    badges = []
+    if entry.get("status") == "failed":
+        badges.append(Badge("FAILED", str(entry.get("error", "")), "bad"))
+    for key, value in entry.items():
+        if key.endswith(FLAG_SUFFIX) and isinstance(value, str) and value:
+            reason = entry.get(f"{key}_reason")
+            badges.append(Badge(f"{key.removesuffix(FLAG_SUFFIX)}: {value}", str(reason) if reason else ""))
+    flags = entry.get("flags")
+    if isinstance(flags, list):
+        for f in flags:
+            text = f if isinstance(f, str) else json.dumps(f, default=str)
+            badges.append(Badge(shorten(text, NAME_CHARS).text, text if len(text) > NAME_CHARS else ""))
+    elif isinstance(flags, dict):  # {flag: reason}
+        for f, reason in flags.items():
+            badges.append(Badge(str(f), "" if reason is None else str(reason)))
+    return tuple(badges)
 
 
 @dataclass
@@ -241,7 +276,9 @@ def headline_table(rows: list[HeadlineRow], label: str) -> Table:
             run = shorten(r.run or "", NAME_CHARS)
             run.title = r.run_title or run.title
             cells.append(run)
-        cells.append(shorten(r.name, NAME_CHARS))
+        name = shorten(r.name, NAME_CHARS)
+        name.badges = estimator_badges(r.entry)
+        cells.append(name)
         kind = str(r.entry.get("kind", r.name))
         cells.append(Cell(estimator_type(kind), title=f"kind: {kind}", css="text"))
         body.append(cells)
@@ -272,6 +309,9 @@ def headline_table(rows: list[HeadlineRow], label: str) -> Table:
             cells.append(Cell(_headline_number(v * c.scale), title=title,
                               css="num best" if i in best else "num"))
     caption = f"{label}: {BEST_NOTE}; – : not measured."
+    if any(c.badges for row in body for c in row):
+        caption += (" Badges beside a name: FAILED (no results; the error on hover) and the estimator's flags "
+                    "(a metric it could not be scored on, a warning about its input; the reason on hover).")
     return Table(header, body, caption=caption, fit=True, css="headline")
 
 
@@ -581,14 +621,16 @@ def _comparison_charts(section_index: int, rows: list[HeadlineRow], out_dir: Pat
     return plots
 
 
-def render_comparison(run_dirs: list[Path], out_dir: Path) -> tuple[Path, Path]:
-    """Compare saved runs: per dataset, one headline row per (run, estimator); what differs in the configs."""
-    run_dirs = [Path(d) for d in run_dirs]
-    out_dir = Path(out_dir)
-    runs = [(d, load_metrics(d), read_config(d)) for d in run_dirs]
-    labels = _run_labels(run_dirs)
+RunRecord = tuple[Path, dict[str, Any], dict[str, Any] | None]  # (run folder, metrics.json, config.yaml)
+
+
+def dataset_sections(runs: list[RunRecord], labels: list[str], out_dir: Path, charts: bool = True
+                     ) -> tuple[list[Section], list[dict[str, str]], dict[str, dict[str, Any]]]:
+    """One :class:`Section` per dataset (runs on the same data share one; rows of different data are never
+    joined): (sections, the chart plots written under ``out_dir/plots`` when ``charts``, every estimator
+    entry by ``<run label> / <estimator>``)."""
     groups: dict[str, list[int]] = {}
-    for i, (d, m, _) in enumerate(runs):
+    for i, (_, m, _) in enumerate(runs):
         groups.setdefault(dataset_key(m), []).append(i)
     section_labels = _section_labels([runs[idx[0]] for idx in groups.values()])
     sections: list[Section] = []
@@ -602,13 +644,23 @@ def render_comparison(run_dirs: list[Path], out_dir: Path) -> tuple[Path, Path]:
                 rows.append(HeadlineRow(labels[i], str(d), name, e, m.get("dataset", {}) or {},
                                         run_column=len(idx) > 1))
                 combined[f"{labels[i]} / {name}"] = e
-        chart_plots = _comparison_charts(si + 1, rows, out_dir)
+        chart_plots = _comparison_charts(si + 1, rows, out_dir) if charts else []
         plots += chart_plots
         # the dataset record of the section's first run (the others saw the same data)
         sections.append(Section(label, rows, dataset=field_table(runs[idx[0]][1].get("dataset", {}) or {}),
                                 media=[media_entry(out_dir, p) for p in chart_plots],
                                 note=("Runs " if len(idx) > 1 else "Run ") + ", ".join(labels[i] for i in idx)
                                 + ". " + distinct))
+    return sections, plots, combined
+
+
+def render_comparison(run_dirs: list[Path], out_dir: Path) -> tuple[Path, Path]:
+    """Compare saved runs: per dataset, one headline row per (run, estimator); what differs in the configs."""
+    run_dirs = [Path(d) for d in run_dirs]
+    out_dir = Path(out_dir)
+    runs = [(d, load_metrics(d), read_config(d)) for d in run_dirs]
+    labels = _run_labels(run_dirs)
+    sections, plots, combined = dataset_sections(runs, labels, out_dir)
     diff = config_differences([c for _, _, c in runs])
     missing = [labels[i] for i, (_, _, c) in enumerate(runs) if c is None]
     diff_table = None
@@ -640,4 +692,73 @@ def render_comparison(run_dirs: list[Path], out_dir: Path) -> tuple[Path, Path]:
     md_path, html_path = out_dir / "report.md", out_dir / "report.html"
     md_path.write_text(render_template("run_report.md.j2", **context))
     html_path.write_text(render_template("comparison.html.j2", **context))
+    return md_path, html_path
+
+
+# --- index of several runs (the main job) -------------------------------------------------------------
+@dataclass
+class IndexPart:
+    """One part of a job shown on an index page: a run folder (``metrics.json``, ``report.html``) or a
+    pose-graph solve (``pgo``: one metrics.json per solver), how long it took and whether it finished."""
+    name: str
+    what: str                      # what the part ran (config file, graph file)
+    seconds: float
+    folder: Path | None = None     # run folder / pgo folder
+    status: str = "ok"             # "ok", "estimator(s) failed", "failed"
+    error: str = ""
+    solvers: dict[str, Path] = field(default_factory=dict)  # pgo: solver -> its folder (metrics.json)
+
+
+PGO_COLUMNS = (("initial_error", "initial error (χ², GTSAM graph.error)", None),
+               ("final_error", "final error (χ², GTSAM graph.error)", LOWER),
+               ("iterations", "iterations", None),
+               ("runtime_s", "runtime [s]", LOWER))
+
+
+def pgo_table(part: IndexPart, base: Path) -> Table:
+    """The solvers of one pose-graph part side by side, lowest final error and runtime marked."""
+    docs = {solver: load_metrics(folder) for solver, folder in part.solvers.items()}
+    header = [Cell("solver", css="text"), Cell("result", css="text")] + [Cell(label) for _, label, _ in PGO_COLUMNS]
+    body = [[Cell(solver, css="text"),
+             Cell("metrics.json", title=_relative(folder / "metrics.json", base), css="text")]
+            for solver, folder in part.solvers.items()]
+    for key, _, rule in PGO_COLUMNS:
+        values = [_number(d.get(key)) for d in docs.values()]
+        best = _best_indices(values, rule, [None] * len(values)) if rule else set()
+        for i, (v, row) in enumerate(zip(values, body)):
+            row.append(Cell("–" if v is None else _headline_number(v), css="num best" if i in best else "num"))
+    graph = next(iter(docs.values()), {})
+    caption = (f"{part.what}: {graph.get('poses', '?')} poses, {graph.get('edges', '?')} edges; the same graph for "
+               f"every solver. {BEST_NOTE}")
+    return Table(header, body, caption=caption, fit=True, css="headline")
+
+
+def render_index(parts: list[IndexPart], out_dir: Path, title: str = "slamlab main job") -> tuple[Path, Path]:
+    """``index.html`` / ``index.md`` in ``out_dir``: every part with its time and a link to its report, then one
+    headline table per dataset over the parts' run folders (runs on different data never share a table:
+    :func:`dataset_sections`) and one per pose graph."""
+    out_dir = Path(out_dir)
+    runs: list[RunRecord] = []
+    labels: list[str] = []
+    for p in parts:
+        if p.folder is not None and p.status != "failed" and not p.solvers and (p.folder / "metrics.json").is_file():
+            runs.append((p.folder, load_metrics(p.folder), read_config(p.folder)))
+            labels.append(p.name)
+    sections, _, _ = dataset_sections(runs, labels, out_dir, charts=False)
+    pgo = [(p, pgo_table(p, out_dir)) for p in parts if p.solvers and p.status != "failed"]
+    rows = []
+    for p in parts:
+        report = p.folder / "report.html" if p.folder is not None else None
+        link = (_relative(report, out_dir) if report is not None and report.is_file() else
+                _relative(p.folder, out_dir) if p.folder is not None and p.folder.exists() else None)
+        rows.append({"name": p.name, "what": p.what, "seconds": f"{p.seconds:.1f}", "status": p.status,
+                     "error": p.error, "link": link,
+                     "link_text": "report.html" if link and link.endswith("report.html") else "folder"})
+    total = sum(p.seconds for p in parts)
+    context = dict(title=title, parts=rows, total=f"{total:.1f}", sections=sections, pgo=pgo,
+                   lead=f"{len(parts)} parts in {total:.0f} s. Each headline table compares the estimators "
+                        "that ran on one dataset; rows of different datasets are never joined.")
+    md_path, html_path = out_dir / "index.md", out_dir / "index.html"
+    md_path.write_text(render_template("index.md.j2", **context))
+    html_path.write_text(render_template("index.html.j2", **context))
     return md_path, html_path
