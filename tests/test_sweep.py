@@ -298,3 +298,31 @@ def test_run_process_limits_numba_threads(numba_first):
                          env={**os.environ, "NUMBA_NUM_THREADS": "2"} if numba_first else
                          {k: v for k, v in os.environ.items() if k != "NUMBA_NUM_THREADS"})
     assert out.stdout.strip() == "1", out
+
+
+@pytest.mark.parametrize("filter_kind, smoother_kinds", [
+    ("ekf", ["gtsam_batch", "gtsam_isam2"]),                  # planar
+    ("ekf_vislam", ["isam2", "batch_preint", "fixed_lag"]),   # visual-inertial
+])
+def test_filter_minus_smoother_pairs_every_family(filter_kind: str, smoother_kinds: list[str]) -> None:
+    """The filter - smoother differences pair by the estimators' types, so the visual-inertial kinds (which no
+    hand-written kind list matched) are paired as the planar ones; odometry (dead reckoning) is in neither."""
+    import numpy as np
+    import pandas as pd
+
+    from app.sweep.report import differences
+
+    rng = np.random.default_rng(7)
+    rows = []
+    for seed in range(4):
+        for name, kind in [("f", filter_kind), ("odo", "dead_reckoning"), *((k, k) for k in smoother_kinds)]:
+            rows.append({"dataset": "d", "seed": seed, "estimator": name, "kind": kind,
+                         "ate_rmse_m": float(rng.uniform(0.1, 1.0))})
+    df = pd.DataFrame(rows)
+    got = differences(df, [], "ate_rmse_m")
+    assert sorted(zip(got["filter"], got["smoother"])) == sorted(("f", k) for k in smoother_kinds)
+    for _, row in got.iterrows():  # each against a direct paired computation
+        f = df[df["estimator"] == "f"].set_index("seed")["ate_rmse_m"]
+        s = df[df["estimator"] == row["smoother"]].set_index("seed")["ate_rmse_m"]
+        assert row["n"] == 4
+        assert row["mean_diff"] == pytest.approx(float((f - s).mean()), rel=1e-12)

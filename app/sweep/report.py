@@ -18,7 +18,7 @@ import pandas as pd
 from scipy import stats
 
 from app.core.errors import DataError
-from app.core.report import (NAME_CHARS, Cell, Media, Table, fmt, load_metrics, media_entry,
+from app.core.report import (NAME_CHARS, Cell, Media, Table, estimator_type, fmt, load_metrics, media_entry,
                              render_template, shorten)
 
 # (column, label) of the per-estimator metrics summarised in the tables, in display order; the
@@ -33,9 +33,10 @@ METRICS: tuple[tuple[str, str], ...] = (
     ("runtime_s", "runtime [s]"),
 )
 METRIC_LABELS = dict(METRICS)
-# Estimator kinds compared as "filter - smoother" (paired by dataset, parameters and seed).
-FILTER_KINDS = frozenset({"ekf", "vi_ekf", "msckf"})
-SMOOTHER_KINDS = frozenset({"gtsam_batch", "gtsam_isam2", "vi_gtsam"})
+# Estimators compared as "filter - smoother" (paired by dataset, parameters and seed): by the type of their kind
+# (app.core.report.estimator_type, the rule the headline tables use), so every family's kinds take part
+# (planar ekf / gtsam_*, vislam ekf_vislam / isam2 / batch / fixed_lag*, RGB-D pose_graph_* as smoothers)
+FILTER, SMOOTHER = "filter", "smoother"
 # besides the headline metric, the headline table shows the means of these (when present)
 HEADLINE_EXTRA = ("landmark_rmse_m", "nees_mean", "runtime_s")
 # box plots: the headline metric plus these, side by side in one figure
@@ -123,8 +124,9 @@ def differences(df: pd.DataFrame, grid_keys: list[str], metric: str) -> pd.DataF
         return pd.DataFrame(columns=cols)
     cell = ["dataset", *grid_keys]
     keyed = df.groupby([*cell, "seed", "estimator", "kind"], sort=False, dropna=False)[metric].mean().reset_index()
-    filters = keyed[keyed["kind"].isin(FILTER_KINDS)]
-    smoothers = keyed[keyed["kind"].isin(SMOOTHER_KINDS)]
+    types = keyed["kind"].astype(str).map(estimator_type)
+    filters = keyed[types == FILTER]
+    smoothers = keyed[types == SMOOTHER]
     out: list[dict[str, Any]] = []
     for f_name in filters["estimator"].unique():
         for s_name in smoothers["estimator"].unique():
