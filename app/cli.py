@@ -32,6 +32,7 @@ LAZY_COMMANDS: dict[str, str] = {
     "pyramid": "app.commands.align",
     "align": "app.commands.align",
     "data": "app.commands.data",
+    "main": "app.commands.main",
 }
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"

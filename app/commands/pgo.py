@@ -40,11 +40,10 @@ def register(app: typer.Typer) -> None:
         nothing: one line, exit code 3."""
         from pydantic import ValidationError
 
-        from app.rgbd.backend.optimise import optimise_pose_graph
-        from app.rgbd.backend.graph import read_graph, resolve_graph_path, write_g2o
+        from app.rgbd.backend.graph import read_graph, resolve_graph_path
         from app.core.errors import ConfigError
         from app.core.output_guard import check_output_folder, check_output_location
-        from app.core.run_folder import DEFAULT_RESULTS_DIR, prepare_output_dir, write_json
+        from app.core.run_folder import DEFAULT_RESULTS_DIR
 
         try:
             cfg = PGOConfig(solver=solver.value, robust_kernel=robust.value, robust_threshold=robust_threshold,
@@ -63,14 +62,26 @@ def register(app: typer.Typer) -> None:
             check_output_location(DEFAULT_RESULTS_DIR / "pgo", in_place=False)
         path = resolve_graph_path(graph_file)
         graph = read_graph(path)
-        res = optimise_pose_graph(graph, cfg)
-        out_dir = prepare_output_dir(out, "pgo", force=force)
-        opt = graph.copy()
-        opt.poses = res.poses
-        write_g2o(opt, out_dir / "optimised.g2o")
-        metrics = res.metrics() | {"graph_file": str(path), "poses": len(graph.poses),
-                                   "edges": len(graph.edges), "robust_kernel": robust.value}
-        write_json(out_dir / "metrics.json", metrics)  # NaN / inf as null
-        write_json(out_dir / "iterations.json", res.log, indent=1)
+        out_dir, res = solve_to_folder(graph, path, cfg, out, force)
         typer.echo(f"{solver.value}: error {res.initial_error:.6g} -> {res.final_error:.6g} in "
                    f"{res.iterations} iterations, {res.runtime_s:.2f} s; wrote {out_dir}")
+
+
+def solve_to_folder(graph, path: Path, cfg: PGOConfig, out: Path | None, force: bool):
+    """Optimise ``graph`` (read from ``path``) with ``cfg`` and write ``optimised.g2o``, ``metrics.json`` and
+    ``iterations.json`` into ``out`` (None: ``results/<time>_pgo``); (the folder, the result). A solver that
+    fails raises before the folder is made."""
+    from app.core.run_folder import prepare_output_dir, write_json
+    from app.rgbd.backend.graph import write_g2o
+    from app.rgbd.backend.optimise import optimise_pose_graph
+
+    res = optimise_pose_graph(graph, cfg)
+    out_dir = prepare_output_dir(out, "pgo", force=force)
+    opt = graph.copy()
+    opt.poses = res.poses
+    write_g2o(opt, out_dir / "optimised.g2o")
+    metrics = res.metrics() | {"graph_file": str(path), "poses": len(graph.poses),
+                               "edges": len(graph.edges), "robust_kernel": cfg.robust_kernel}
+    write_json(out_dir / "metrics.json", metrics)  # NaN / inf as null
+    write_json(out_dir / "iterations.json", res.log, indent=1)
+    return out_dir, res
