@@ -37,7 +37,7 @@ browserdeps:
 $(STAMP): pyproject.toml | sysdeps
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q -e '.[test,sweep]'
 	@touch $(STAMP)
 
 # Main job: the embedded defaults (simulator Monte Carlo + Victoria Park shipped inside the gtsam wheel);

@@ -23,7 +23,12 @@ parts:
   - kind: run
     name: rgbd_synthetic_pose_graph
     config: rgbd_synthetic_pose_graph_short.yaml
-    quick_set: [dataset.render.duration_s=1.5]
+    quick_set:  # our Gauss-Newton vs GTSAM LM on the manual closure only (each pose-graph estimator tracks itself)
+      - dataset.render.duration_s=1.5
+      - "estimators=[{kind: pose_graph_gn, name: pg_gn_manual, alignment: {finest_level: 0, coarsest_level: 2},
+         loop_closure: {mode: manual, manual_pairs: [[0, -1]]}, pgo: {marginals: true}},
+         {kind: pose_graph_gtsam_lm, name: pg_lm_manual, alignment: {finest_level: 0, coarsest_level: 2},
+         loop_closure: {mode: manual, manual_pairs: [[0, -1]]}}]"
   # visual-inertial: the simulator (stereo landmarks + IMU): EKF vs GTSAM smoothers
   - kind: run
     name: vislam_sim

@@ -58,3 +58,67 @@ def test_bounds_are_major_versions_and_hold_the_installed_version(req):
 ])
 def test_control_expiring_or_violated_bounds_are_caught(line, installed):
     assert len(bound_problems(Requirement(line), installed)) == 1
+
+
+# typer releases before 0.18 with click >= 8.2 (click 8.5.1 here) ignore a missing required argument: `slamlab run`
+# ran the default experiment, `slamlab report A B` (no --out) raised a TypeError traceback (measured for 0.12.5,
+# 0.15.4, 0.16.0, 0.17.5; 0.18.0 .. 0.29.3 give one line, exit 2: docs/dependencies.md)
+TYPER_MIN_WORKING = Version("0.18")
+SWEEP_EXTRA = {"pandas", "pyarrow", "dask"}
+
+
+def _project() -> dict:
+    return tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]
+
+
+def test_typer_lower_bound_excludes_the_versions_that_ignore_required_arguments():
+    typer = next(r for r in map(Requirement, _project()["dependencies"]) if r.name == "typer")
+    lows = [Version(s.version) for s in typer.specifier if s.operator == ">="]
+    assert lows and min(lows) >= TYPER_MIN_WORKING, str(typer)
+    assert not typer.specifier.contains("0.17.5")
+
+
+def test_sweep_stack_is_an_optional_extra_that_make_installs():
+    project = _project()
+    core = {Requirement(r).name for r in project["dependencies"]}
+    extra = {Requirement(r).name for r in project["optional-dependencies"]["sweep"]}
+    assert extra == SWEEP_EXTRA and not (core & SWEEP_EXTRA)
+    makefile = (REPO_ROOT / "Makefile").read_text()
+    assert "pip install -q -e '.[test,sweep]'" in makefile
+
+
+def _without_sweep_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The interpreter as if pandas / pyarrow / dask were not installed (None in sys.modules: import fails)."""
+    import sys
+
+    for name in list(sys.modules):
+        if name.split(".")[0] in SWEEP_EXTRA or name == "app.sweep.report":
+            monkeypatch.delitem(sys.modules, name)
+    for name in SWEEP_EXTRA | {"dask.distributed"}:
+        monkeypatch.setitem(sys.modules, name, None)
+
+
+def test_without_the_sweep_extra_sweep_commands_say_what_to_install(tmp_path, monkeypatch, capsys):
+    import json
+
+    import yaml
+
+    from app.cli import main
+
+    _without_sweep_extra(monkeypatch)
+    sweep_dir = tmp_path / "sweep"
+    sweep_dir.mkdir()
+    (sweep_dir / "index.json").write_text(json.dumps({"runs": []}))
+    assert main(["report", str(sweep_dir), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "pandas, pyarrow" in err and ".[sweep]" in err, err
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({"name": "x", "base": str(REPO_ROOT / "configs" / "planar_sim.yaml"),
+                                    "matrix": {"seeds": {"start": 0, "count": 1}}}))
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and ".[sweep]" in err, err
+    assert not (tmp_path / "s").exists()  # refused before any run
+    # everything else works without it: a run and its report
+    assert main(["run", str(REPO_ROOT / "configs" / "planar_sim.yaml"), "--out", str(tmp_path / "run"),
+                 "--set", "dataset.num_steps=5", "--set", "monte_carlo.runs=1", "--set", "output.video=false"]) == 0

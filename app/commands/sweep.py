@@ -28,7 +28,11 @@ def register(app: typer.Typer) -> None:
         report: Annotated[bool, typer.Option("--report/--no-report", help="Write <out>/report/ afterwards.")] = True,
     ) -> None:
         """Expand a sweep into runs and execute them; finished runs are skipped, failed ones retried."""
+        from app.sweep import require_sweep_extra
         from app.sweep.runner import SweepInterrupted, run_sweep
+
+        # before any run: the report at the end and the Dask executor need the optional sweep dependencies
+        require_sweep_extra("slamlab sweep", report=report, dask=executor.value == DaskExecutor.name)
 
         try:
             result = run_sweep(sweep_file, out, executor=executor.value, workers=workers, scheduler=scheduler,

@@ -14,8 +14,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 from scipy import stats
+
+from app.sweep import require_sweep_extra
+
+require_sweep_extra("the sweep report")  # pandas, pyarrow: the optional sweep dependencies
+import pandas as pd  # noqa: E402 - after the check, so a missing extra is one line naming what to install
 
 from app.core.errors import DataError
 from app.core.report import (NAME_CHARS, Cell, Media, Table, estimator_type, fmt, load_metrics, media_entry,
