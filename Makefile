@@ -37,6 +37,9 @@ browserdeps:
 $(STAMP): pyproject.toml | sysdeps
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	@# open3d-cpu replaces a full open3d build of an older venv (both install the module open3d)
+	@if [ "$$(uname -sm)" = "Linux x86_64" ] && $(PY) -m pip show -q open3d >/dev/null 2>&1; then \
+	  echo "replacing open3d with open3d-cpu"; $(PY) -m pip uninstall -y -q open3d; fi
 	$(PY) -m pip install -q -e '.[test,sweep]'
 	@touch $(STAMP)
 

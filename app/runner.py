@@ -33,6 +33,7 @@ BLAS_THREADS = 1
 # distributions whose versions metrics.json records (alternatives: the first one installed)
 PROVENANCE_PACKAGES: tuple[tuple[str, ...], ...] = (
     ("numpy",), ("scipy",), ("gtsam",), ("evo",), ("open3d", "open3d-cpu"), ("numba",))
+OPEN3D_BUILDS = ("open3d-cpu", "open3d")  # distributions of the module open3d (provenance names the installed one)
 SOURCE_DIR = Path(__file__).resolve().parent.parent  # the checkout (or install) the code ran from
 GIT_TIMEOUT_S = 10.0
 # the console summary: (header, metrics key in an estimator's entry; a dot goes one level down)
@@ -94,6 +95,7 @@ def provenance(command_line: list[str]) -> dict[str, Any]:
         "git_dirty": None if status is None else bool(status),
         "python": platform.python_version(),
         "packages": {names[0]: _version(*names) for names in PROVENANCE_PACKAGES},
+        "open3d_distribution": next((d for d in OPEN3D_BUILDS if _version(d) is not None), None),
         "cpu_count": os.cpu_count(),
         "cpus_usable": len(affinity(0)) if affinity is not None else os.cpu_count(),
         "platform": platform.platform(),

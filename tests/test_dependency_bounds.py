@@ -41,13 +41,27 @@ def bound_problems(req: Requirement, installed: str) -> list[str]:
     return problems
 
 
-@pytest.mark.parametrize("req", REQUIREMENTS, ids=lambda r: r.name)
+# builds of one project that install the same module: an environment made before the switch to the CPU build
+# (docs/dependencies.md) holds the full one of the same version
+SAME_MODULE_BUILDS = {"open3d-cpu": ("open3d",)}
+
+
+def installed_version(name: str) -> str:
+    for dist in (name, *SAME_MODULE_BUILDS.get(name, ())):
+        try:
+            return importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            continue
+    pytest.fail(f"{name} is declared but not installed in this environment")
+
+
+@pytest.mark.parametrize("req", REQUIREMENTS, ids=lambda r: f"{r.name}{'@' + str(r.marker) if r.marker else ''}")
 def test_bounds_are_major_versions_and_hold_the_installed_version(req):
-    try:
-        installed = importlib.metadata.version(req.name)
-    except importlib.metadata.PackageNotFoundError:
-        pytest.fail(f"{req.name} is declared but not installed in this environment")
-    assert bound_problems(req, installed) == []
+    if req.marker is not None and not req.marker.evaluate():
+        assert bound_problems(req, "0.0" if not req.specifier else str(min(
+            Version(s.version) for s in req.specifier if s.operator == ">="))) == []  # bounds only
+        return
+    assert bound_problems(req, installed_version(req.name)) == []
 
 
 @pytest.mark.parametrize("line, installed", [
