@@ -1,5 +1,5 @@
 # slamlab: two commands do all set-up on a fresh Debian machine with Python 3.11.
-#   make run   — create .venv if missing, run the main job on the embedded default data, print the report path
+#   make run   — create .venv if missing, run the main job (configs/main.yaml), print the index page path
 #   make test  — create .venv if missing, run the whole test suite
 PYTHON ?= python3
 VENV   ?= .venv
@@ -43,13 +43,12 @@ $(STAMP): pyproject.toml | sysdeps
 	$(PY) -m pip install -q -e '.[test,sweep]'
 	@touch $(STAMP)
 
-# Main job: the embedded defaults (simulator Monte Carlo + Victoria Park shipped inside the gtsam wheel);
-# needs nothing from ../shared. Ends by printing where the report is.
+# Main job (configs/main.yaml): planar (simulator Monte Carlo, Victoria Park), RGB-D (a rendered synthetic
+# sequence: VO, pose graph with loop closure, the Open3D peer), visual-inertial (simulator) and the sphere2500
+# pose graph (our Gauss-Newton vs GTSAM); needs nothing from ../shared. Prints the time of each part and ends
+# with one index page, results/main/index.html (an earlier results/main is moved aside, never deleted).
 run: sysdeps $(STAMP)
-	$(VENV)/bin/slamlab run configs/planar_sim.yaml --out results/main/planar_sim --force
-	$(VENV)/bin/slamlab run configs/planar_victoria_park.yaml --out results/main/planar_victoria_park --force
-	$(VENV)/bin/slamlab report results/main/planar_sim results/main/planar_victoria_park --out results/main/comparison --force
-	@echo "main job done: open results/main/comparison/report.html (per-run reports: results/main/*/report.html)"
+	$(VENV)/bin/slamlab main configs/main.yaml --out results/main --force
 
 test: sysdeps browserdeps $(STAMP)
 	$(VENV)/bin/pytest -q

@@ -284,3 +284,76 @@ def test_comparison_joins_runs_on_one_render_cached_in_each_run_folder(tmp_path:
     out.mkdir()
     render_comparison(runs, out)
     assert [s["runs"] for s in json.loads((out / "metrics.json").read_text())["sections"]] == [["a", "b"]]
+
+
+def _badges(html: str) -> list[tuple[str, str, str | None]]:
+    """(css, text, title) of every badge span of a page."""
+    import re
+
+    out = []
+    for m in re.finditer(r'<span class="badge ([a-z]+)"(?: title="([^"]*)")?>([^<]*)</span>', html):
+        out.append((m.group(1), m.group(3), m.group(2)))
+    return out
+
+
+def test_failed_estimators_and_flags_are_badges_in_the_headline(tmp_path: Path) -> None:
+    """A failed estimator shows FAILED (its error on hover), a <metric>_flag and each item of a flags list a
+    warning badge beside the estimator's name in the headline table; Markdown has them in brackets."""
+    m = _planar_metrics()
+    m["estimators"]["gtsam_batch"] = {"kind": "gtsam_batch", "status": "failed",
+                                      "error": "RuntimeError: Indeterminant linear system"}
+    m["estimators"]["ekf"].update(ate_flag="tracking_lost", ate_flag_reason="estimated positions not finite",
+                                  flags=["no_measurements_used", "gt_coverage_low"])
+    run = _run_folder(tmp_path / "run", m)
+    render_run_report(run, m)
+    html = (run / "report.html").read_text()
+    headline_html = html[html.index('<table class="headline"'):html.index("</table>", html.index('<table class="headline"'))]
+    assert _badges(headline_html) == [
+        ("warn", "ate: tracking_lost", "estimated positions not finite"),
+        ("warn", "no_measurements_used", None), ("warn", "gt_coverage_low", None),
+        ("bad", "FAILED", "RuntimeError: Indeterminant linear system")]
+    headline = _parse(run / "report.html").tables[0]
+    names = [c[0] for c in _column(headline, "estimator")]
+    assert names[1].startswith("gtsam_batch") and "FAILED" in names[1]
+    assert "Badges beside a name" in html
+    md = (run / "report.md").read_text()
+    assert "| gtsam_batch [FAILED] |" in md and "ekf [ate: tracking_lost] [no_measurements_used] [gt_coverage_low]" in md
+    # an estimator without status / flags has none
+    clean = _planar_metrics()
+    render_run_report(run, clean)
+    assert _badges((run / "report.html").read_text()) == []
+
+
+def test_nees_figure_has_every_estimator_named_with_the_band() -> None:
+    from app.core.figures import nees_figure
+
+    x = np.arange(1, 51)
+    curves = {"ekf": (x, np.full(50, 3.0)), "gtsam_batch": (x, np.full(50, 30.0)), "isam2": (x, np.full(50, 0.1))}
+    fig = nees_figure(curves, 3, 5, "step", "t")
+    ax = fig.axes[0]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    lo, hi = nees_band(3, 5)
+    assert labels[0] == f"χ² 95% band, 5 run(s): [{lo:.2f}, {hi:.2f}]"
+    # 3.0 inside [1.25, 5.50], 30 and 0.1 outside: the legend says which share of each curve is in the band
+    assert labels[2:] == ["ekf (mean 3, 100% inside)", "gtsam_batch (mean 30, 0% inside)",
+                          "isam2 (mean 0.1, 0% inside)"]
+    assert ax.get_yscale() == "log" and ax.get_xlabel() == "step" and "NEES" in ax.get_ylabel()
+
+
+def test_error_coloured_trajectories_share_one_colour_scale() -> None:
+    from matplotlib.collections import LineCollection
+
+    from app.core.figures import error_coloured_trajectories
+
+    t = np.linspace(0, 1, 11)
+    pos = np.column_stack([t, t ** 2])
+    small, large = 0.1 * t, 2.0 * t  # per-pose errors [m]
+    fig = error_coloured_trajectories([("a", pos, small), ("b", pos, large)], pos, "x [m]", "y [m]", "t")
+    panels, colourbar = fig.axes[:2], fig.axes[-1]
+    assert len(fig.axes) == 3  # two panels and the one colour bar
+    lines = [c for ax in panels for c in ax.collections if isinstance(c, LineCollection)]
+    assert len(lines) == 2
+    for line, err in zip(lines, (small, large)):
+        np.testing.assert_allclose(line.get_array(), 0.5 * (err[:-1] + err[1:]))  # segment = mean of its ends
+        assert (line.norm.vmin, line.norm.vmax) == (0.0, 2.0)  # one scale: the largest error of all
+    assert colourbar.get_ylabel() == "position error [m]"
