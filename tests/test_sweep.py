@@ -326,3 +326,21 @@ def test_filter_minus_smoother_pairs_every_family(filter_kind: str, smoother_kin
         s = df[df["estimator"] == row["smoother"]].set_index("seed")["ate_rmse_m"]
         assert row["n"] == 4
         assert row["mean_diff"] == pytest.approx(float((f - s).mean()), rel=1e-12)
+
+
+@pytest.mark.parametrize("metric, values, scale", [
+    ("runtime_s", [0.01, 3.0, 40.0], "log"),     # a filter's and a batch smoother's runtimes: decades apart
+    ("nees_mean", [2.5, 300.0], "log"),
+    ("ate_rmse_m", [0.1, 0.2], "linear"),        # errors stay linear
+    ("runtime_s", [0.0, 3.0], "linear"),         # a zero cannot be shown on a log axis
+])
+def test_runtime_and_nees_plots_use_a_log_axis(metric: str, values: list[float], scale: str) -> None:
+    from matplotlib.figure import Figure
+
+    from app.sweep.report import _log_axis_if
+
+    ax = Figure().add_subplot()
+    ax.set_ylabel("runtime [s]")
+    _log_axis_if(ax, metric, values)
+    assert ax.get_yscale() == scale
+    assert ax.get_ylabel() == ("runtime [s], log scale" if scale == "log" else "runtime [s]")

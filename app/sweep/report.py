@@ -54,6 +54,19 @@ ESTIMATOR_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purp
 
 # headline columns marked "best" within a (dataset, parameters) cell: the lowest mean
 LOWER_IS_BETTER = frozenset(m for m, _ in METRICS if m != "nees_mean")
+# plotted on a log axis: times span decades between a filter and a batch smoother; NEES spans decades too
+LOG_AXIS_METRICS = frozenset({"runtime_s", "nees_mean"})
+
+
+def _log_axis_if(ax: Any, metric: str, values: Any, axis: str = "y") -> None:
+    """A log axis for a runtime or NEES metric whose plotted values are all > 0 (the label says so)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if metric in LOG_AXIS_METRICS and v.size and np.all(v > 0):
+        (ax.set_yscale if axis == "y" else ax.set_xscale)("log")
+        label = ax.get_ylabel() if axis == "y" else ax.get_xlabel()
+        if "log" not in label:
+            (ax.set_ylabel if axis == "y" else ax.set_xlabel)(f"{label}, log scale")
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -204,6 +217,7 @@ def box_plot(df: pd.DataFrame, dataset: str, grid_keys: list[str], metrics: list
         ax.set_xticks(ticks, tick_labels, rotation=25 if rotate else 0, ha="right" if rotate else "center",
                       fontsize=8)
         ax.set_ylabel(label)
+        _log_axis_if(ax, metric, d[metric] if metric in d else [])
         ax.grid(axis="y", alpha=0.3)
     fig.legend(handles=[Patch(facecolor=_colour(names, n), alpha=0.6, label=n) for n in names],
                loc="upper center", ncol=min(len(names), 6), fontsize=8, frameon=False)
@@ -252,6 +266,7 @@ def error_vs_parameter(df: pd.DataFrame, dataset: str, key: str, grid_keys: list
         ax.set_xticks(range(len(values)), [str(v) for v in values], rotation=15)
     ax.set_xlabel(key)
     ax.set_ylabel(label)
+    _log_axis_if(ax, metric, d[metric] if metric in d else [])
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
