@@ -31,7 +31,7 @@ class _Links(HTMLParser):
         a = dict(attrs)
         if tag == "a" and a.get("href"):
             self.links.append(a["href"])
-        if tag == "table" and "headline" in (a.get("class") or "").split():
+        if tag == "table" and "headline" in (a.get("class") or "").split() and a.get("id") != "parts-table":
             self.headlines += 1
         if tag == "h2":
             self._in_h2 = True

@@ -357,3 +357,27 @@ def test_error_coloured_trajectories_share_one_colour_scale() -> None:
         np.testing.assert_allclose(line.get_array(), 0.5 * (err[:-1] + err[1:]))  # segment = mean of its ends
         assert (line.norm.vmin, line.norm.vmax) == (0.0, 2.0)  # one scale: the largest error of all
     assert colourbar.get_ylabel() == "position error [m]"
+
+
+@pytest.mark.parametrize("frames_png", [False, True])
+def test_planar_video_embedded_and_png_frames_opt_in(tmp_path: Path, frames_png: bool) -> None:
+    """The planar run's MP4 is embedded in report.html as a <video>; its frames are PNG files only with
+    output.video_frames_png (default off), one per rendered frame."""
+    from app.cli import main
+    from app.planar.plots import video_frame_indices
+
+    steps, stride = 12, 4
+    args = ["run", str(Path(__file__).resolve().parent.parent / "configs" / "planar_sim.yaml"), "--out",
+            str(tmp_path / "run"), "--set", f"dataset.num_steps={steps}", "--set", "monte_carlo.runs=1",
+            "--set", "output.video=true", "--set", f"output.video_stride={stride}",
+            "--set", "estimators=[{name: ekf, kind: ekf}]"]
+    if frames_png:
+        args += ["--set", "output.video_frames_png=true"]
+    assert main(args) == 0
+    run = tmp_path / "run"
+    assert (run / "plots" / "video_ekf.mp4").stat().st_size > 0
+    videos = _parse(run / "report.html").videos
+    assert len(videos) == 1 and videos[0]["src"].startswith("data:video/mp4;base64,")
+    frames = sorted((run / "plots").glob("frames_ekf/frame_*.png"))
+    assert len(frames) == (len(video_frame_indices(steps + 1, stride, None)) if frames_png else 0)
+    assert (run / "plots" / "frames_ekf").exists() == frames_png

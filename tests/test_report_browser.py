@@ -107,6 +107,19 @@ def comparison_report(tmp_path_factory: pytest.TempPathFactory, planar_run: Path
     return out / "report.html"
 
 
+@pytest.fixture(scope="module")
+def index_page(tmp_path_factory: pytest.TempPathFactory, planar_run: Path, planar_run_b: Path, rgbd_run: Path,
+               vislam_run: Path) -> Path:
+    """The main job's index page over runs of every family (two planar runs on the same data share a table)."""
+    from app.core.report import IndexPart, render_index
+
+    out = tmp_path_factory.mktemp("index")
+    parts = [IndexPart(name, f"{name}.yaml", 1.5, folder) for name, folder in
+             (("planar", planar_run), ("planar_b", planar_run_b), ("rgbd", rgbd_run), ("vislam", vislam_run))]
+    parts.append(IndexPart("broken", "missing.yaml", 0.1, None, status="failed", error="ConfigError: x " * 40))
+    return render_index(parts, out)[1]
+
+
 def test_export_round_trips_and_differences_match_direct_computation(sweep_report: tuple[Path, Path]) -> None:
     _, html_path = sweep_report
     report_dir = html_path.parent
@@ -249,6 +262,7 @@ REPORT_KINDS = {
     "vislam": ("vislam_run", 2, 1, 0),          # trajectories + landmarks, superimposed
     "comparison": ("comparison_report", 6, 2, 0),  # ATE, landmark RMSE, runtime per dataset section
     "sweep": ("sweep_report", 3, 1, 0),         # box plot, error vs parameter, difference plot
+    "index": ("index_page", 0, 4, 0),           # the parts table; planar (2 runs on one data set), RGB-D, vislam
 }
 
 
@@ -263,7 +277,10 @@ def test_report_renders_in_headless_chromium(kind: str, request: pytest.FixtureR
     state, console, png = _inspect(html_path, tmp_path)
     assert _render_problems(state, console, png, min_images=min_images, min_headlines=min_headlines,
                             min_videos=min_videos) == set(), (state, console)
-    assert state["firstH2"].startswith("Headline")  # the headline before any plot or other table
+    if kind == "index":  # the parts table (time, status, links) first, then the headlines
+        assert state["firstH2"] == "Parts"
+    else:
+        assert state["firstH2"].startswith("Headline")  # the headline before any plot or other table
 
 
 def test_browser_checks_catch_a_clipped_headline_of_a_real_report(tmp_path: Path,
