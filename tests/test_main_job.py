@@ -154,3 +154,12 @@ def test_batch_smoother_reuses_the_isam2_pass_of_the_run() -> None:
     assert reusable_init_pass(other, [isam]) is None
     dead_reckoning = GtsamBatchEstimatorConfig(name="b", kind="gtsam_batch")
     assert reusable_init_pass(dead_reckoning, [isam]) is None
+
+
+def test_missing_pose_graph_file_is_one_line_before_anything_runs(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    job = tmp_path / "job.yaml"
+    job.write_text(yaml.safe_dump({"parts": [{"kind": "pgo", "name": "g", "graph": "nowhere.g2o"}]}))
+    assert main(["main", str(job), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "nowhere.g2o" in err and "part 'g'" in err
+    assert not (tmp_path / "out").exists()

@@ -98,13 +98,23 @@ def load_job(path: Path, only: list[str] | None = None) -> MainJobConfig:
     return job
 
 
+def _graph_file(p: PgoPart, base: Path) -> str:
+    return p.graph if p.graph.startswith("gtsam:") else str(base / p.graph)
+
+
 def _check_parts(job: MainJobConfig, base: Path, quick: bool) -> None:
-    """Every part's config validates (with its overrides) before anything runs."""
+    """Every part's config validates (with its overrides) and every graph file exists, before anything runs."""
     from app.experiment import load_config
+    from app.rgbd.backend.graph import resolve_graph_path
 
     for p in job.parts:
         if isinstance(p, RunPart):
             load_config(base / p.config, p.set + (p.quick_set if quick else []))
+        elif not resolve_graph_path(_graph_file(p, base)).is_file():
+            from app.core.errors import DataError
+
+            raise DataError(_graph_file(p, base), f"pose-graph file of part {p.name!r} not found (key 'graph', "
+                            "relative to the job file's folder)")
 
 
 def run_main_job(job_file: Path, out: Path, data_root: Path, force: bool = False, quick: bool = False,
@@ -161,8 +171,7 @@ def _run_pgo(p: PgoPart, base: Path, folder: Path, quick: bool) -> dict[str, Pat
     from app.rgbd.backend.graph import read_graph, resolve_graph_path
     from app.rgbd.backend.optimise import PGOConfig
 
-    graph_file = p.graph if p.graph.startswith("gtsam:") else str(base / p.graph)
-    path = resolve_graph_path(graph_file)
+    path = resolve_graph_path(_graph_file(p, base))
     graph = read_graph(path)
     done = {}
     for solver in p.solvers:
