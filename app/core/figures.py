@@ -64,7 +64,7 @@ def error_coloured_trajectories(items: list[tuple[str, np.ndarray, np.ndarray]],
     norm = Normalize(vmin=0.0, vmax=float(finite.max()) if finite.size and finite.max() > 0 else 1.0)
     cols = min(ERROR_MAP_COLUMNS, max(1, len(items)))
     rows = -(-max(1, len(items)) // cols)
-    fig = new_figure((4.2 * cols + 1.2, 3.9 * rows), 110)
+    fig = new_figure((4.2 * cols + 1.2, 3.9 * rows), 110, layout="constrained")
     axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
     line = None
     for ax in axes[len(items):]:
