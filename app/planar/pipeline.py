@@ -23,20 +23,17 @@ EXTRA_SKIP = {"online_poses", "iteration_ms"}
 
 
 def make_planar_estimator(cfg: PlanarEstimatorConfig, exp: PlanarExperimentConfig,
-                          snapshot_indices: np.ndarray | None = None,
-                          done: list[EstimatorResult] | None = None) -> Estimator:
+                          snapshot_indices: np.ndarray | None = None) -> Estimator:
     """Build an estimator from its config and the experiment's one noise section (nothing else: no
-    ground truth); ``snapshot_indices``: pose indices where the EKF keeps landmark snapshots (video);
-    ``done``: the results of the estimators that already ran on the same sequence (a batch smoother with
-    init: isam2 reuses an iSAM2 estimator's pass instead of repeating it, see ``reusable_init_pass``)."""
+    ground truth); ``snapshot_indices``: pose indices where the EKF keeps landmark snapshots (video)."""
     if cfg.kind == "ekf":
         from app.planar.ekf import PlanarEKF
 
         return PlanarEKF(cfg.name, cfg, exp.noise, snapshot_indices=snapshot_indices)
-    from app.planar.smoothers import PlanarGtsamBatch, PlanarGtsamISAM2, reusable_init_pass
+    from app.planar.smoothers import PlanarGtsamBatch, PlanarGtsamISAM2
 
     if cfg.kind == "gtsam_batch":
-        return PlanarGtsamBatch(cfg.name, cfg, exp.noise, init_pass=reusable_init_pass(cfg, done or []))
+        return PlanarGtsamBatch(cfg.name, cfg, exp.noise)
     if cfg.kind == "gtsam_isam2":
         return PlanarGtsamISAM2(cfg.name, cfg, exp.noise)
     raise ValueError(f"unknown planar estimator kind {cfg.kind!r}")
@@ -83,7 +80,11 @@ class PlanarPipeline(Pipeline):
                 name = ecfg.name if k == 0 else f"{ecfg.name}_seed{data.seeds[k]}"
 
                 def run(ecfg=ecfg, snaps=snaps, label=label, seq=seq, done=done) -> EstimatorResult:
-                    est = make_planar_estimator(ecfg, self.cfg, snaps, done)
+                    est = make_planar_estimator(ecfg, self.cfg, snaps)
+                    if ecfg.kind == "gtsam_batch":  # init: isam2 reuses an iSAM2 estimator's pass of this sequence
+                        from app.planar.smoothers import reusable_init_pass
+
+                        est.use_init_pass(reusable_init_pass(ecfg, done))
                     with progress(seq.num_steps, label) as advance:
                         return run_estimator(est, seq, on_step=advance)
 

@@ -193,12 +193,17 @@ class PlanarGtsamBatch(Estimator):
         _check_kind(cfg, self.kind, type(self).__name__)
         self.cfg = cfg
         self.noise_cfg = noise_cfg
-        if init_pass is not None and (cfg.init != "isam2" or init_pass.kind != PlanarGtsamISAM2.kind):
-            raise ValueError(f"{name}: an iSAM2 pass is reused only by init: isam2 (got init {cfg.init!r}, "
-                             f"a {init_pass.kind!r} result)")
-        # init: isam2 with the result of an iSAM2 estimator that already ran on the same measurements with
-        # the init pass's relinearisation threshold: its estimate (poses, landmarks; computed before any
-        # marginals) IS the init pass's, so the pass is not run a second time (see reusable_init_pass)
+        self.init_pass: EstimatorResult | None = None
+        self.use_init_pass(init_pass)
+
+    def use_init_pass(self, init_pass: EstimatorResult | None) -> None:
+        """init: isam2 with the result of an iSAM2 estimator that already ran on the same measurements with
+        the init pass's relinearisation threshold: its estimate (poses, landmarks; computed before any
+        marginals) IS the init pass's, so the pass is not run a second time (see reusable_init_pass).
+        None: run the pass in ``finish``."""
+        if init_pass is not None and (self.cfg.init != "isam2" or init_pass.kind != PlanarGtsamISAM2.kind):
+            raise ValueError(f"{self.name}: an iSAM2 pass is reused only by init: isam2 (got init "
+                             f"{self.cfg.init!r}, a {init_pass.kind!r} result)")
         self.init_pass = init_pass
 
     def start(self, sequence: PlanarSequence) -> None:
