@@ -1,5 +1,5 @@
 # slamlab: two commands do all set-up on a fresh Debian machine with Python 3.11.
-#   make run   — create .venv if missing, run the main job (configs/main.yaml), print the index page path
+#   make run   — create .venv if missing, run the main job (configs/jobs/main.yaml), print the index page path
 #   make test  — create .venv if missing, run the whole test suite
 PYTHON ?= python3
 VENV   ?= .venv
@@ -43,12 +43,12 @@ $(STAMP): pyproject.toml | sysdeps
 	$(PY) -m pip install -q -e '.[test,sweep]'
 	@touch $(STAMP)
 
-# Main job (configs/main.yaml): planar (simulator Monte Carlo, Victoria Park), RGB-D (a rendered synthetic
+# Main job (configs/jobs/main.yaml): planar (simulator Monte Carlo, Victoria Park), RGB-D (a rendered synthetic
 # sequence: VO, pose graph with loop closure, the Open3D peer), visual-inertial (simulator) and the sphere2500
 # pose graph (our Gauss-Newton vs GTSAM); needs nothing from ../shared. Prints the time of each part and ends
 # with one index page, results/main/index.html (an earlier results/main is moved aside, never deleted).
 run: sysdeps $(STAMP)
-	$(VENV)/bin/slamlab main configs/main.yaml --out results/main --force
+	$(VENV)/bin/slamlab main configs/jobs/main.yaml --out results/main --force
 
 test: sysdeps browserdeps $(STAMP)
 	$(VENV)/bin/pytest -q

@@ -1,4 +1,4 @@
-"""The main job (`slamlab main`, run by `make run`): a shortened job (--quick) over every part of configs/main.yaml
+"""The main job (`slamlab main`, run by `make run`): a shortened job (--quick) over every part of configs/jobs/main.yaml
 with an EMPTY data root (nothing from ../shared), its index page linking every part's report with headline tables
 that never join different data; job-file errors; the batch smoother reusing the iSAM2 pass of the same run."""
 from __future__ import annotations
@@ -14,7 +14,7 @@ import yaml
 from app.cli import main
 from conftest import REPO_ROOT
 
-JOB = REPO_ROOT / "configs" / "main.yaml"
+JOB = REPO_ROOT / "configs" / "jobs" / "main.yaml"
 
 
 class _Links(HTMLParser):

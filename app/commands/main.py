@@ -1,6 +1,6 @@
 """``slamlab main [JOB.yaml] --out DIR``: the main job, every family on data that needs nothing from a data root.
 
-A job file (``configs/main.yaml``) lists parts: experiment runs (``kind: run``: a config file and ``--set``
+A job file (``configs/jobs/main.yaml``) lists parts: experiment runs (``kind: run``: a config file and ``--set``
 overrides) and pose-graph solves (``kind: pgo``: one graph file, several solvers). Each part writes its own
 folder under ``--out`` (``<out>/<part>``; a pose graph ``<out>/<part>/<solver>``), is timed, and a part that
 fails is recorded and the others go on. The job ends with ONE index page (``<out>/index.html``): every part, its
@@ -24,7 +24,7 @@ from app.core.config import PathName, StrictModel
 from app.core.errors import EXIT_ESTIMATOR_FAILED, SlamlabError
 from app.rgbd.backend.optimise import SOLVERS
 
-DEFAULT_JOB = Path(__file__).resolve().parent.parent.parent / "configs" / "main.yaml"
+DEFAULT_JOB = Path(__file__).resolve().parent.parent.parent / "configs" / "jobs" / "main.yaml"
 
 
 class RunPart(StrictModel):
@@ -139,7 +139,7 @@ def run_main_job(job_file: Path, out: Path, data_root: Path, force: bool = False
         t0 = time.perf_counter()
         folder = out / p.name
         if isinstance(p, RunPart):
-            part = IndexPart(p.name, p.config, 0.0, folder)
+            part = IndexPart(p.name, Path(p.config).name, 0.0, folder)
             try:
                 result = run_experiment(base / p.config, p.set + (p.quick_set if quick else []), data_root,
                                         folder, command_line=["slamlab", "main", str(job_file), "--part", p.name])
