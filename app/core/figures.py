@@ -64,7 +64,11 @@ def error_coloured_trajectories(items: list[tuple[str, np.ndarray, np.ndarray]],
     norm = Normalize(vmin=0.0, vmax=float(finite.max()) if finite.size and finite.max() > 0 else 1.0)
     cols = min(ERROR_MAP_COLUMNS, max(1, len(items)))
     rows = -(-max(1, len(items)) // cols)
-    fig = new_figure((4.2 * cols + 1.2, 3.9 * rows), 110, layout="constrained")
+    fig = new_figure((4.2 * cols + 1.2, 3.9 * rows), 110)
+    # a fixed layout (constrained layout tripled the time to save the figure): panels left, the colour bar right
+    width_in = 4.2 * cols + 1.2
+    fig.subplots_adjust(left=0.9 / width_in, right=1 - 1.35 / width_in, bottom=0.55 / (3.9 * rows),
+                        top=1 - 0.55 / (3.9 * rows), wspace=0.38, hspace=0.42)
     axes = np.atleast_1d(fig.subplots(rows, cols, squeeze=False)).ravel()
     line = None
     for ax in axes[len(items):]:
@@ -87,6 +91,7 @@ def error_coloured_trajectories(items: list[tuple[str, np.ndarray, np.ndarray]],
         ax.grid(True, alpha=0.3)
         ax.legend(loc="best", fontsize=7)
     if line is not None:
-        fig.colorbar(line, ax=list(axes[:len(items)]), label=error_label, shrink=0.9)
+        cax = fig.add_axes((1 - 1.0 / width_in, 0.15, 0.25 / width_in, 0.7))
+        fig.colorbar(line, cax=cax, label=error_label)
     fig.suptitle(title, fontsize=10)
     return fig
