@@ -14,11 +14,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 from scipy import stats
 
+from app.sweep import require_sweep_extra
+
+require_sweep_extra("the sweep report")  # pandas, pyarrow: the optional sweep dependencies
+import pandas as pd  # noqa: E402 - after the check, so a missing extra is one line naming what to install
+
 from app.core.errors import DataError
-from app.core.report import (NAME_CHARS, Cell, Media, Table, fmt, load_metrics, media_entry,
+from app.core.report import (NAME_CHARS, Cell, Media, Table, estimator_type, fmt, load_metrics, media_entry,
                              render_template, shorten)
 
 # (column, label) of the per-estimator metrics summarised in the tables, in display order; the
@@ -33,9 +37,10 @@ METRICS: tuple[tuple[str, str], ...] = (
     ("runtime_s", "runtime [s]"),
 )
 METRIC_LABELS = dict(METRICS)
-# Estimator kinds compared as "filter - smoother" (paired by dataset, parameters and seed).
-FILTER_KINDS = frozenset({"ekf", "vi_ekf", "msckf"})
-SMOOTHER_KINDS = frozenset({"gtsam_batch", "gtsam_isam2", "vi_gtsam"})
+# Estimators compared as "filter - smoother" (paired by dataset, parameters and seed): by the type of their kind
+# (app.core.report.estimator_type, the rule the headline tables use), so every family's kinds take part
+# (planar ekf / gtsam_*, vislam ekf_vislam / isam2 / batch / fixed_lag*, RGB-D pose_graph_* as smoothers)
+FILTER, SMOOTHER = "filter", "smoother"
 # besides the headline metric, the headline table shows the means of these (when present)
 HEADLINE_EXTRA = ("landmark_rmse_m", "nees_mean", "runtime_s")
 # box plots: the headline metric plus these, side by side in one figure
@@ -49,6 +54,19 @@ ESTIMATOR_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purp
 
 # headline columns marked "best" within a (dataset, parameters) cell: the lowest mean
 LOWER_IS_BETTER = frozenset(m for m, _ in METRICS if m != "nees_mean")
+# plotted on a log axis: times span decades between a filter and a batch smoother; NEES spans decades too
+LOG_AXIS_METRICS = frozenset({"runtime_s", "nees_mean"})
+
+
+def _log_axis_if(ax: Any, metric: str, values: Any, axis: str = "y") -> None:
+    """A log axis for a runtime or NEES metric whose plotted values are all > 0 (the label says so)."""
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if metric in LOG_AXIS_METRICS and v.size and np.all(v > 0):
+        (ax.set_yscale if axis == "y" else ax.set_xscale)("log")
+        label = ax.get_ylabel() if axis == "y" else ax.get_xlabel()
+        if "log" not in label:
+            (ax.set_ylabel if axis == "y" else ax.set_xlabel)(f"{label}, log scale")
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -123,8 +141,9 @@ def differences(df: pd.DataFrame, grid_keys: list[str], metric: str) -> pd.DataF
         return pd.DataFrame(columns=cols)
     cell = ["dataset", *grid_keys]
     keyed = df.groupby([*cell, "seed", "estimator", "kind"], sort=False, dropna=False)[metric].mean().reset_index()
-    filters = keyed[keyed["kind"].isin(FILTER_KINDS)]
-    smoothers = keyed[keyed["kind"].isin(SMOOTHER_KINDS)]
+    types = keyed["kind"].astype(str).map(estimator_type)
+    filters = keyed[types == FILTER]
+    smoothers = keyed[types == SMOOTHER]
     out: list[dict[str, Any]] = []
     for f_name in filters["estimator"].unique():
         for s_name in smoothers["estimator"].unique():
@@ -198,6 +217,7 @@ def box_plot(df: pd.DataFrame, dataset: str, grid_keys: list[str], metrics: list
         ax.set_xticks(ticks, tick_labels, rotation=25 if rotate else 0, ha="right" if rotate else "center",
                       fontsize=8)
         ax.set_ylabel(label)
+        _log_axis_if(ax, metric, d[metric] if metric in d else [])
         ax.grid(axis="y", alpha=0.3)
     fig.legend(handles=[Patch(facecolor=_colour(names, n), alpha=0.6, label=n) for n in names],
                loc="upper center", ncol=min(len(names), 6), fontsize=8, frameon=False)
@@ -246,6 +266,7 @@ def error_vs_parameter(df: pd.DataFrame, dataset: str, key: str, grid_keys: list
         ax.set_xticks(range(len(values)), [str(v) for v in values], rotation=15)
     ax.set_xlabel(key)
     ax.set_ylabel(label)
+    _log_axis_if(ax, metric, d[metric] if metric in d else [])
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
