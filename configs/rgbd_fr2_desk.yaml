@@ -37,12 +37,12 @@ estimators:
   # leaves the cm-level corrections of this graph unrelinearised (final error 1 % above GN's, measured)
   - {kind: pose_graph_isam2, name: pg_isam2_manual,
      pgo: &isam2 {isam2: {relinearize_threshold: 0.001, final_updates: 10}}, loop_closure: *manual}
-  # automatic closure: the odometry covariance x2500 in the consistency test is set by hand (see
-  # configs/rgbd_synthetic_fr2_desk.yaml: it compensates the alignment's overconfident information)
+  # automatic closure: the consistency test uses the frontend's own calibrated odometry covariance
+  # (odometry_cov_scale 1; docs/rgbd_covariance.md)
   - kind: pose_graph_gn
     name: pg_gn_auto
     pgo: {marginals: true}
-    loop_closure: &auto {mode: auto, odometry_cov_scale: 2500.0}
+    loop_closure: &auto {mode: auto}
   - {kind: pose_graph_gtsam_lm, name: pg_lm_auto, loop_closure: *auto}
   - {kind: pose_graph_isam2, name: pg_isam2_auto, pgo: *isam2, loop_closure: *auto}
   - {kind: open3d_rgbd_odometry, name: open3d_hybrid, backend: legacy, term: hybrid}

@@ -48,16 +48,13 @@ estimators:
   - {kind: pose_graph_isam2, name: pg_isam2_manual,
      pgo: &isam2 {isam2: {relinearize_threshold: 0.001, final_updates: 10}}, alignment: *align, loop_closure: *manual}
   # automatic closure: candidates within 0.5 m / 30 deg, 10 most recent keyframes skipped, DVO-SLAM's
-  # entropy ratio >= 0.9, consistency chi2 with the odometry covariance x2500 (sigma x50), set BY HAND:
-  # the alignment's information is that optimistic over a loop (measured: correct closures had chi2
-  # ~45000 at x1, ~450 at x100; keyframe NEES ~2400 for 6 expected). The overconfidence itself is pinned
-  # as an expected failure in tests/test_rgbd_pose_graph_pipeline.py; with the factor the gate only
-  # stops gross errors.
+  # entropy ratio >= 0.9, consistency chi2 with the frontend's own (calibrated) odometry covariance
+  # (odometry_cov_scale 1; docs/rgbd_covariance.md: keyframe NEES 4.5 manual / 5.7 automatic)
   - kind: pose_graph_gn
     name: pg_gn_auto
     pgo: {marginals: true}
     alignment: *align
-    loop_closure: &auto {mode: auto, odometry_cov_scale: 2500.0}
+    loop_closure: &auto {mode: auto}
   - {kind: pose_graph_gtsam_lm, name: pg_lm_auto, alignment: *align, loop_closure: *auto}
   - {kind: pose_graph_isam2, name: pg_isam2_auto, pgo: *isam2, alignment: *align, loop_closure: *auto}
   - {kind: open3d_rgbd_odometry, name: open3d_hybrid, backend: legacy, term: hybrid}

@@ -2,8 +2,7 @@
 # 10 Hz, rendered into the run folder's cache (needs no data). Every pose-graph estimator tracks with the
 # frontend settings of direct_vo (so all optimise the same odometry graph); a manual closure first
 # keyframe -> last keyframe solved by our Gauss-Newton, GTSAM LM and iSAM2; automatic closure with the
-# frontend's own covariance and with the odometry covariance x2500 of the fr2/desk configs; the TSDF map
-# of the GN estimate.
+# frontend's own (calibrated) covariance; the TSDF map of the GN estimate.
 family: rgbd
 experiment: rgbd_synthetic_pose_graph_short
 dataset:
@@ -41,10 +40,3 @@ estimators:
     name: pg_gn_auto
     alignment: {finest_level: 0, coarsest_level: 2}
     loop_closure: {mode: auto, skip_recent: 2, max_distance_m: 1.0, max_angle_deg: 45.0}
-  # the hand-set x2500 of configs/rgbd_synthetic_fr2_desk.yaml: it compensates the alignment's
-  # overconfident information in the consistency test (tests/test_rgbd_pose_graph_pipeline.py pins the
-  # overconfidence itself as an expected failure)
-  - kind: pose_graph_gn
-    name: pg_gn_auto_x2500
-    alignment: {finest_level: 0, coarsest_level: 2}
-    loop_closure: {mode: auto, skip_recent: 2, max_distance_m: 1.0, max_angle_deg: 45.0, odometry_cov_scale: 2500.0}

@@ -570,3 +570,55 @@ def accumulate_normal_equations(
                 a[_I_N_DEPTH] += 1.0
                 _add_stored_row(a, Jd, i, e, ws)
     return _reduce(acc)
+
+
+# ------------------------------------------------------------------ information calibration (scores)
+
+
+@njit(cache=True)
+def block_scores(
+    pts, r, J, rd, Jd, zw, flags, fx, fy, cx, cy, block_px, n_bx, n_by,
+    robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m,
+):
+    """Per image block, the sum of the per-pixel scores (gradient contributions) of the robust cost.
+
+    A reference point ``pts[i]`` lies in block ``(floor(u / block_px), floor(v / block_px))`` of the
+    reference image (``u, v`` its pixel, re-projected with the REFERENCE intrinsics ``fx..cy``); its score
+    is ``w r J / sigma^2`` for the photometric term and ``depth_weight w r_d J_d / s_d^2`` for the depth
+    term, with the weights and normalisations of :func:`accumulate_normal_equations`. Returns
+    ``(n_by * n_bx, 6)`` block sums and the ``(n_by * n_bx,)`` count of valid residuals per block.
+
+    The outer products of these sums estimate the score covariance without assuming the pixels inside a
+    block independent (the "meat" of a cluster-robust sandwich covariance, app/rgbd/frontend/covariance.py).
+    Serial: one pass over stored residuals, a fraction of one alignment iteration.
+    """
+    nb = n_bx * n_by
+    G = np.zeros((nb, 6), dtype=np.float64)
+    cnt = np.zeros(nb, dtype=np.int64)
+    inv_sp = 1.0 / sigma_photo if sigma_photo > 0.0 else 1.0
+    inv_s2 = inv_sp * inv_sp
+    for i in range(r.shape[0]):
+        f = flags[i]
+        if f == 0:
+            continue
+        z = pts[i, 2]
+        u = fx * pts[i, 0] / z + cx
+        v = fy * pts[i, 1] / z + cy
+        bx = min(max(int(u / block_px), 0), n_bx - 1)
+        by = min(max(int(v / block_px), 0), n_by - 1)
+        b = by * n_bx + bx
+        if f & FLAG_PHOTO:
+            e = r[i]
+            ws = robust_weight(robust_kind, e * inv_sp, robust_param) * inv_s2 * e
+            for k in range(6):
+                G[b, k] += ws * J[i, k]
+            cnt[b] += 1
+        if f & FLAG_DEPTH:
+            zt = zw[i]
+            inv_sd = 1.0 / (depth_sigma_m * zt * zt)
+            e = rd[i]
+            ws = depth_weight * robust_weight(robust_kind, e * inv_sd, robust_param) * inv_sd * inv_sd * e
+            for k in range(6):
+                G[b, k] += ws * Jd[i, k]
+            cnt[b] += 1
+    return G, cnt

@@ -1,7 +1,7 @@
 """Pose-graph SLAM in the RGB-D pipeline on the tiny synthetic config: every estimator gets metrics and
 tracks for itself, the solvers optimise the same odometry graph and reach the same optimum, the manual
-closure is reported, the TSDF map is exported into the report; the known overconfidence of the
-alignment's information is pinned where it shows (keyframe NEES, closure consistency statistic)."""
+closure is reported, the TSDF map is exported into the report; the calibrated information of the alignment
+is consistent where it shows (keyframe NEES, closure consistency statistic)."""
 from __future__ import annotations
 
 import json
@@ -16,7 +16,7 @@ from app.runner import run_experiment
 
 REPO = Path(__file__).resolve().parents[1]
 SHORT_PG = REPO / "configs" / "rgbd_synthetic_pose_graph_short.yaml"
-PG_NAMES = ("pg_gn_none", "pg_gn_manual", "pg_lm_manual", "pg_isam2_manual", "pg_gn_auto", "pg_gn_auto_x2500")
+PG_NAMES = ("pg_gn_none", "pg_gn_manual", "pg_lm_manual", "pg_isam2_manual", "pg_gn_auto")
 N_FRAMES = 21  # 2 s at 10 Hz
 # Our GN and GTSAM LM stop by the same relative-decrease rule (1e-5); on this 6-keyframe graph both
 # reach the optimum to ~1e-13 (measured), 1e-6 still separates a different optimum or a wrong
@@ -30,11 +30,17 @@ ATE_TOL_M = 0.01
 # closures of this orbit are true (rendered frames of one scene): optimising them in may move the ATE by
 # a fraction of a millimetre either way (measured -0.03 mm), not by the 0.5 mm allowed here
 CLOSURE_ATE_SLACK_M = 5e-4
+# graph error at the optimum / at the VO poses with one closure: measured 0.51 with the calibrated information
+# (the closure's disagreement is spread over the chain); 1 = the closure did nothing
+CLOSURE_ERROR_RATIO_MAX = 0.75
 # a GN solve of an odometry-only graph (a tree: zero residual at the VO poses) leaves them in place
 NO_CLOSURE_POSE_TOL = 1e-9
 RPE_TOL_M_PER_S = 0.01  # measured ~2 mm/s; the orbit moves ~0.27 m/s
-# a consistent 6-dof keyframe NEES averages 6; three times that is still far from today's hundreds
-NEES_CONSISTENT_MAX = 3 * 6.0
+# a consistent 6-dof keyframe NEES averages 6; the target band of docs/rgbd_covariance.md is [3, 12] (the raw
+# information gave 749 here, 2358 / 2884 on the synthetic fr2/desk sequence)
+NEES_BAND = (3.0, 12.0)
+# on the tiny orbit of this config: not overconfident (<= 12) and not 100x pessimistic either (measured 1.69)
+NEES_SHORT_BAND = (1.0, 12.0)
 # the recomputation below and the pipeline's agree to rounding
 NEES_RECOMPUTE_REL_TOL = 1e-6
 
@@ -98,8 +104,9 @@ def test_manual_closure_reported_and_solvers_agree(short_run):
         assert (lc["found"], lc["accepted"]) == (1, 1), name
         rec = est[name]["loop_records"]
         assert [(r["i"], r["j"], r["accepted"]) for r in rec] == [(0, n_kf - 1, True)]
-        # the closure is in the graph: the optimum has a non-zero error, far below the VO poses' one
-        assert 0 < est[name]["graph_final_error"] < 0.5 * est[name]["graph_initial_error"]
+        # the closure is in the graph: the optimum has a non-zero error, well below the VO poses' one
+        # (one cycle: the optimum spreads the disagreement over the chain; measured ratio 0.51)
+        assert 0 < est[name]["graph_final_error"] < CLOSURE_ERROR_RATIO_MAX * est[name]["graph_initial_error"]
     gn, lm, isam = (est[n]["graph_final_error"] for n in ("pg_gn_manual", "pg_lm_manual", "pg_isam2_manual"))
     assert abs(gn - lm) <= GN_LM_REL_TOL * lm
     assert abs(isam - lm) <= ISAM2_REL_TOL * lm
@@ -228,42 +235,35 @@ def test_keyframe_marginals_written_and_nees_reported(short_run):
     assert m["estimators"]["direct_vo"]["nees_mean"] is None
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known shortfall: the direct alignment's information treats thousands of correlated pixel residuals as "
-    "independent; keyframe NEES measured 749 (pg_gn_manual and pg_isam2_manual, 5 keyframes) on this "
-    "config and 2358 / 2884 (manual / auto closure) on configs/rgbd_synthetic_fr2_desk.yaml, for 6 expected"))
-def test_keyframe_nees_is_consistent(short_run):
+def test_keyframe_nees_is_not_overconfident(short_run):
     _, m, _ = short_run
     for name in ("pg_gn_manual", "pg_isam2_manual"):
-        assert m["estimators"][name]["nees_mean"] <= NEES_CONSISTENT_MAX, name
+        assert NEES_SHORT_BAND[0] <= m["estimators"][name]["nees_mean"] <= NEES_SHORT_BAND[1], name
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "known shortfall (the same overconfidence): with the frontend's own covariances the automatic closure's "
-    "consistency test rejects every true closure of this orbit; measured chi2 88-588 (mean 321) against "
-    "the 22.46 gate, 0 of 6 accepted; the fr2/desk configs therefore set odometry_cov_scale: 2500 by hand"))
-def test_auto_closure_accepts_true_closures_with_the_frontend_covariance(short_run):
+    "measured keyframe NEES 1.69 (pg_gn_manual and pg_isam2_manual) on this 2 s, 160x120 orbit of 5 "
+    "keyframe edges: the model-error factor is calibrated on 10-edge chains of the 320x240 fr2/desk render, "
+    "where the NEES is 4.5 / 5.7 (manual / automatic closure); shorter chains are less correlated "
+    "(chi2/6 178 at 5 edges vs 220 at 10), so the short orbit is ~3x conservative"))
+def test_keyframe_nees_in_target_band_on_the_short_orbit(short_run):
     _, m, _ = short_run
-    e = m["estimators"]["pg_gn_auto"]
-    assert e["loop_closures"]["found"] >= 3
-    assert e["loop_closures"]["accepted"] == e["loop_closures"]["found"]
+    for name in ("pg_gn_manual", "pg_isam2_manual"):
+        assert NEES_BAND[0] <= m["estimators"][name]["nees_mean"] <= NEES_BAND[1], name
 
 
-def test_auto_closure_with_the_hand_set_covariance_scale(short_run):
-    """The hand-set x2500 of the fr2/desk configs lets the true closures through (all of them, and the
-    result does not get worse than the VO); it over-compensates here: their chi2 falls far below the
-    6 a consistent statistic averages (measured 0.03-0.31), so the gate only stops gross errors."""
+def test_auto_closure_accepts_true_closures_with_the_frontend_covariance(short_run):
+    """With the calibrated information (odometry_cov_scale 1) the consistency test lets every true closure of
+    this orbit through (with the raw information: chi2 88-588 against the 22.46 gate, 0 of 6 accepted);
+    measured chi2 0.16-1.24. The entropy-ratio quality test still rejects the three weakest (0.85-0.90)."""
     _, m, _ = short_run
     est = m["estimators"]
-    e, plain = est["pg_gn_auto_x2500"], est["pg_gn_auto"]
-    # the same candidates as without the scale (the search does not depend on it) ...
-    assert [(r["i"], r["j"]) for r in e["loop_records"]] == [(r["i"], r["j"]) for r in plain["loop_records"]]
-    assert e["loop_closures"]["accepted"] == e["loop_closures"]["found"] >= 3
+    e = est["pg_gn_auto"]
+    lc = e["loop_closures"]
+    assert lc["found"] >= 3 and lc["accepted"] >= 3
+    assert "consistency" not in lc["rejected_by"]
     chi2 = np.array([r["chi2"] for r in e["loop_records"]])
-    assert chi2.max() < 6.0 < CHI2_6DOF_999
-    # ... and at scale 1 the same closures' statistic was hundreds of times larger
-    chi2_plain = np.array([r["chi2"] for r in plain["loop_records"]])
-    assert (chi2_plain > 100 * chi2).all()
+    assert chi2.max() < CHI2_6DOF_999
     assert e["ate_rmse_m"] <= est["direct_vo"]["ate_rmse_m"] + CLOSURE_ATE_SLACK_M
 
 

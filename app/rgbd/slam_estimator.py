@@ -134,7 +134,7 @@ class PoseGraphEstimatorConfig(StrictModel):
     loop_alignment: DirectAlignmentConfig | None = Field(
         None, description="Alignment settings for closure candidates (null = `alignment`).")
     lost_edge_var: float = Field(
-        1.0, description="Variance per axis [m^2 / rad^2] of an odometry edge whose alignment failed (or whose "
+        1.0, gt=0.0, description="Variance per axis [m^2 / rad^2] of an odometry edge whose alignment failed (or whose "
         "information is singular): weak, so the graph stays connected.")
     export_map: bool = Field(False, description="Fuse this estimator's keyframes into a TSDF map (mesh + "
                              "cloud PLY, top-view PNG in the report).")

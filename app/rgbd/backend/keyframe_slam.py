@@ -46,7 +46,7 @@ class KeyframeSLAMConfig(StrictModel):
     loop_closure: lc.LoopClosureConfig = Field(default_factory=lc.LoopClosureConfig)
     # information of an odometry edge whose alignment failed (VO used its motion prior): weak, so
     # the graph stays connected; variance per axis in m^2 / rad^2
-    lost_edge_var: float = 1.0
+    lost_edge_var: float = Field(1.0, gt=0.0, description="Variance per axis [m^2 / rad^2] of a lost odometry edge.")
 
 
 @dataclass

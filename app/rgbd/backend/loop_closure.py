@@ -34,6 +34,7 @@ from pydantic import Field
 
 from app.core.config import StrictModel
 from app.core.errors import ConfigError
+from app.rgbd.frontend.covariance import entropy
 from factors.between import between_residuals
 from factors.se3 import adjoint, inv_se3
 
@@ -60,27 +61,27 @@ class LoopClosureConfig(StrictModel):
     manual_stamps_relative: bool = Field(
         False, description="manual_stamps_s are seconds after the first keyframe's stamp (not absolute).")
     stamp_tolerance_s: float = Field(
-        0.1, description="A manual_stamps_s entry must be within this of its nearest keyframe's stamp, "
+        0.1, gt=0.0, description="A manual_stamps_s entry must be within this of its nearest keyframe's stamp, "
         "otherwise a config error [s].")
     max_distance_m: float = Field(
-        0.5, description="Auto mode: candidate search radius between keyframe positions in the current "
+        0.5, gt=0.0, description="Auto mode: candidate search radius between keyframe positions in the current "
         "world-frame estimate [m].")
     max_angle_deg: float = Field(
-        30.0, description="Auto mode: maximum angle between the optical axes (camera z in the world frame) "
+        30.0, gt=0.0, le=180.0, description="Auto mode: maximum angle between the optical axes (camera z in the world frame) "
         "of the two keyframes [deg].")
     skip_recent: int = Field(
-        10, description="Auto mode: the most recent keyframes (odometry neighbours) before the current one "
+        10, ge=0, description="Auto mode: the most recent keyframes (odometry neighbours) before the current one "
         "are never candidates [keyframes].")
-    max_candidates: int = Field(3, description="Auto mode: candidates verified per keyframe, nearest first.")
+    max_candidates: int = Field(3, ge=1, description="Auto mode: candidates verified per keyframe, nearest first.")
     entropy_ratio_min: float = Field(
-        0.9, description="Quality test: accept a closure only if the entropy ratio H(closure) / H(odometry "
+        0.9, ge=0.0, description="Quality test: accept a closure only if the entropy ratio H(closure) / H(odometry "
         "of the later keyframe) reaches this (DVO-SLAM's threshold; dimensionless).")
     consistency_chi2: float = Field(
-        CHI2_6DOF_999, description="Consistency test: maximum Mahalanobis distance squared of the closure's "
+        CHI2_6DOF_999, gt=0.0, description="Consistency test: maximum Mahalanobis distance squared of the closure's "
         "disagreement with the current estimate, under the compounded odometry plus closure covariance "
         "(default: chi-square 6 dof, 99.9 %).")
     odometry_cov_scale: float = Field(
-        1.0, description="Factor on the odometry covariance compounded in the consistency test (> 1 when "
+        1.0, gt=0.0, description="Factor on the odometry covariance compounded in the consistency test (> 1 when "
         "the frontend's covariances are optimistic).")
     verify_manual: bool = Field(
         False, description="Also run the quality and consistency tests on manual closures (false: only "
@@ -109,15 +110,6 @@ class LoopClosureStats:
     def as_dict(self) -> dict:
         return {"found": self.found, "accepted": self.accepted, "rejected": self.rejected,
                 "rejected_by": dict(self.rejected_by), "records": list(self.records)}
-
-
-def entropy(information: np.ndarray) -> float:
-    """Differential entropy of N(0, Omega^-1) in nats."""
-    sign, logdet = np.linalg.slogdet(np.asarray(information, dtype=float))
-    if sign <= 0:
-        return float("inf")
-    n = information.shape[0]
-    return 0.5 * (n * np.log(2 * np.pi * np.e) - logdet)
 
 
 def entropy_ratio(info_closure: np.ndarray, info_odometry: np.ndarray) -> float:

@@ -27,6 +27,7 @@ optimistic; ``information_scale`` < 1 deflates it for pose-graph use.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -35,6 +36,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from app.core.config import StrictModel
+from app.rgbd.frontend.covariance import CalibratedInformation, sandwich_information
 from app.rgbd.frontend.pyramid import PyramidLevel
 from factors import photometric as ph
 from factors.gtsam_adapters import between_factor
@@ -43,6 +45,11 @@ from factors.se3 import exp_se3, inv_se3, log_se3, project_se3
 
 _ROBUST_KIND = {"none": ph.ROBUST_NONE, "huber": ph.ROBUST_HUBER, "student_t": ph.ROBUST_STUDENT_T}
 _MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian = 1.4826 * median absolute deviation
+# model-error factor of the information (docs/rgbd_covariance.md): on the synthetic fr2/desk sequence (994
+# frames, 176 keyframes) the block-sandwich information of the keyframe edges gives chi2/6 = 78 for single
+# edges and 220 for chains of 10 edges (errors of consecutive edges are correlated), 1/220 makes the
+# keyframe NEES 4.5 (manual closures) / 5.7 (automatic) for 6 expected
+INFORMATION_SCALE = 1.0 / 220.0
 
 
 class DirectAlignmentConfig(StrictModel):
@@ -88,6 +95,11 @@ class DirectAlignmentConfig(StrictModel):
         "pair 1->2 failed; on the 2 finest: 1.13 and 0.80 cm). Synthetic fr2/desk VO ATE: every level 1.09 cm, "
         "2 finest 1.22 cm, finest only 2.12 cm, no gate 3.13 cm (docs/rgbd_direct_alignment.md).",
     )
+    brightness: Literal["fixed", "affine"] = Field(
+        "fixed", description="'affine': the reference intensities are mapped by a x I_r + b before the residual, "
+        "(a, b) matching the mean and standard deviation of the warped target intensities over the valid pixels "
+        "at the start of every level (the pose of the coarser level), for auto-exposure changes between the "
+        "frames; 'fixed': a = 1, b = 0.")
     depth_term: bool = Field(False, description="Add the geometric residual Z_t(pi(T P)) - [T P]_z.")
     depth_weight: float = Field(1.0, ge=0.0, description="Weight of the depth term (after normalisation).")
     depth_sigma_m: float = Field(
@@ -99,7 +111,20 @@ class DirectAlignmentConfig(StrictModel):
         300, ge=7, description="Fewer valid warped pixels at the finest level -> failure; coarser levels "
         "need this / 4^(level - finest), at least 12."
     )
-    information_scale: float = Field(1.0, gt=0.0, description="Multiplies the returned information matrix.")
+    information_model: Literal["raw", "block_sandwich"] = Field(
+        "block_sandwich", description="Information matrix returned: 'raw' = H = sum w J^T J / sigma^2 of the "
+        "finest level (pixels treated as independent: ~400x optimistic on the synthetic fr2/desk sequence); "
+        "'block_sandwich' = H S^-1 H with S the covariance of the cost's gradient estimated from sums over "
+        "image blocks of information_block_px (correlated pixels and model error counted; "
+        "app/rgbd/frontend/covariance.py, docs/rgbd_covariance.md).")
+    information_block_px: int = Field(
+        8, ge=1, description="Side of the image blocks [px of the finest level aligned] whose score sums are "
+        "treated as independent by information_model 'block_sandwich'.")
+    information_scale: float = Field(
+        INFORMATION_SCALE, gt=0.0, description="Multiplies the returned information matrix (after "
+        "information_model): the model error the residuals of one pair do not show, calibrated against ground "
+        "truth (default 1/220: the mean chi2/6 of 10-keyframe chains of the synthetic fr2/desk sequence under "
+        "the block sandwich; docs/rgbd_covariance.md). 1 = the information of the pixel noise alone.")
     max_relative_residual_scale: float = Field(
         0.5, gt=0.0, description="Failure when the final photometric residual scale exceeds this fraction of "
         "the reference intensities' standard deviation (a wrong basin: measured ~1.4 there vs ~0.05-0.15 "
@@ -133,7 +158,7 @@ class AlignmentResult:
 
     T_t_r: np.ndarray
     xi: np.ndarray
-    information: np.ndarray
+    information_raw: np.ndarray  # information_scale * H (pixels independent); zeros on failure
     success: bool
     reason: str
     iterations: dict[int, int]
@@ -146,6 +171,23 @@ class AlignmentResult:
     num_valid: int = 0
     num_depth_valid: int = 0
     time_s: float = 0.0
+    # information_model 'block_sandwich': computed on first use of `information` (only keyframe edges and
+    # closures need it), then trace(H^-1 S) / 6 is in information_inflation
+    information_inflation: float = float("nan")
+    _calibrate: Callable[[], CalibratedInformation] | None = field(default=None, repr=False)
+    _information: np.ndarray | None = field(default=None, repr=False)
+
+    @property
+    def information(self) -> np.ndarray:
+        """6x6 information of the left increment, [v; w] (``information_model``; zeros on failure)."""
+        if self._information is None:
+            if self._calibrate is None:
+                self._information = self.information_raw
+            else:
+                cal = self._calibrate()
+                self._information, self.information_inflation = cal.information, cal.inflation
+                self._calibrate = None
+        return self._information
 
     @property
     def T_r_t(self) -> np.ndarray:
@@ -170,6 +212,7 @@ class AlignmentResult:
             "T_convention": "T maps reference-camera points into the target camera",
             "information": self.information.tolist(),
             "information_order": "[v; w], left increment T <- exp(delta^) T",
+            "information_inflation": float(self.information_inflation),
             "iterations": {str(k): int(v) for k, v in self.iterations.items()},
             "success": bool(self.success),
             "reason": self.reason,
@@ -223,8 +266,13 @@ class _LevelProblem:
         self.cfg = cfg
         self.occlusion_rel_tol = occlusion_rel_tol  # this level's gate (0 = off)
         self.pts, self.inten = ref.points
+        self.inten_ref = self.inten  # the reference intensities before the brightness model
+        self.brightness = (1.0, 0.0)  # (a, b) of the affine brightness model
         self.n_ref = self.pts.shape[0]
         self.tp = tgt.packed
+        Kr = ref.K
+        self.ref_intr = (float(Kr[0, 0]), float(Kr[1, 1]), float(Kr[0, 2]), float(Kr[1, 2]))
+        self.ref_shape = ref.shape
         K = tgt.K
         self.intr = (float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
         if cfg.depth_term:
@@ -253,6 +301,36 @@ class _LevelProblem:
         )
         return r, J, rd, Jd, zw, flags, count
 
+    def calibrated_information(self, T: np.ndarray, H: np.ndarray, sigma: float, block_px: int
+                               ) -> CalibratedInformation:
+        """Sandwich information at T (app.rgbd.frontend.covariance) from block sums of the scores."""
+        r, J, rd, Jd, zw, flags, _ = self.residuals(T)
+        fx, fy, cx, cy = self.ref_intr
+        h, w = self.ref_shape
+        n_bx, n_by = -(-w // block_px), -(-h // block_px)
+        G, cnt = ph.block_scores(self.pts, r, J, rd, Jd, zw, flags, fx, fy, cx, cy, float(block_px), n_bx, n_by,
+                                 self.kind, self.param, sigma, self.cfg.depth_weight, self.sigma_depth)
+        return sandwich_information(H, G, cnt)
+
+    def _fit_brightness(self, r: np.ndarray, flags: np.ndarray) -> np.ndarray:
+        """Fit (a, b) of ``I_t(w) = a I_r + b`` to the valid pixels at this pose, apply it to the reference
+        intensities used from now on and return the residuals under it. Moments are matched (a = ratio of
+        the standard deviations, b from the means) rather than regressed: a regression slope shrinks
+        towards 0 while the pose is still off (the coarse levels), the moments of the overlap do not."""
+        m = (flags & ph.FLAG_PHOTO) > 0
+        x = self.inten_ref[m]
+        y = r[m] + x  # the warped target intensities
+        vx = float(np.var(x))
+        if x.size < 2 or vx <= 1e-12:
+            return r
+        a = float(np.sqrt(np.var(y) / vx))
+        b = float(y.mean() - a * x.mean())
+        self.brightness = (a, b)
+        self.inten = np.ascontiguousarray(a * self.inten_ref + b)
+        out = r.copy()
+        out[m] = y - self.inten[m]
+        return out
+
     def _fit_scale(self, r: np.ndarray, flags: np.ndarray, bit: int = ph.FLAG_PHOTO) -> float:
         cfg = self.cfg
         if cfg.robust == "student_t":
@@ -267,6 +345,8 @@ class _LevelProblem:
         cfg = self.cfg
         if self.sigma <= 0.0:
             r, J, rd, Jd, zw, flags, count = self.residuals(T)
+            if cfg.brightness == "affine" and count > 0:
+                r = self._fit_brightness(r, flags)
             sigma = self._fit_scale(r, flags) if count > 0 else 0.0
             sigma = sigma if sigma > 0.0 else 1e-12
             sigma_d = cfg.depth_sigma_m
@@ -411,9 +491,19 @@ def align(
     info = cfg.information_scale * last.H if success else np.zeros((6, 6))
     T = project_se3(T)
     res = AlignmentResult(
-        T_t_r=T, xi=log_se3(T), information=info, success=success, reason=reason,
+        T_t_r=T, xi=log_se3(T), information_raw=info, success=success, reason=reason,
         iterations=iterations, levels=stats, time_s=0.0,
     )
+    if success and cfg.information_model == "block_sandwich":
+        fin_problem, fin_eval = problem, last
+
+        def calibrate() -> CalibratedInformation:
+            cal = fin_problem.calibrated_information(fin_eval.T, fin_eval.H, fin_eval.sigma,
+                                                     cfg.information_block_px)
+            cal.information = cfg.information_scale * cal.information
+            return cal
+
+        res._calibrate = calibrate
     if problem is not None and last is not None:
         # residual statistics at the pose of the last accepted evaluation on the finest processed level;
         # the median from every 4th reference pixel (a statistic, not worth a full pass)
