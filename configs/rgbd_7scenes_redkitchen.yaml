@@ -1,6 +1,9 @@
 # Microsoft 7-Scenes redkitchen, 300 contiguous real frames in TUM layout (../shared/data/7scenes_redkitchen).
-# Depth in millimetres (scale 1000); colour and depth are NOT registered: the depth image is shifted
-# 16 px left and 18 px down, which lines the edges up on frame 0 (SOURCE.md; rough, varies with depth).
+# Depth in millimetres (scale 1000); colour and depth are NOT registered. SOURCE.md lines the edges of frame 0
+# up by eye with the depth shifted 16 px left and 18 px down; the registration below is ESTIMATED from the
+# data instead (app/rgbd/frontend/registration.py: depth principal point and depth-to-colour translation that
+# minimise the photometric residual scale of 5 frame pairs; docs/rgbd_direct_alignment.md "7-Scenes"):
+# VO ATE 3.26 cm with the shift, 2.29 cm with the estimate.
 # Intrinsics: the depth-camera defaults 7-Scenes recommends (fx = fy = 585, cx = 320, cy = 240).
 family: rgbd
 experiment: rgbd_7scenes_redkitchen
@@ -15,9 +18,25 @@ dataset:
   depth_scale: 1000
   max_time_diff_s: 0.01
   registration:
-    mode: shift
-    shift_px: [-16, 18]
+    mode: reproject
+    depth_fx: 585.0
+    depth_fy: 585.0
+    depth_cx: 336.37
+    depth_cy: 229.90
+    T_c_d: [[1, 0, 0, 0.0076], [0, 1, 0, -0.0431], [0, 0, 1, 0], [0, 0, 0, 1]]
 keyframes: {max_translation_m: 0.10, max_rotation_deg: 5.0}
 estimators:
-  - {kind: direct_vo, name: direct_vo}
+  # Huber weights (2.29 -> 2.17 cm) and a new keyframe also aligned against the 3 keyframes before its
+  # predecessor (windowed refinement; with Student-t 2.29 -> 2.11 cm, with Huber 2.06 cm)
+  - kind: direct_vo
+    name: direct_vo
+    alignment: &align {robust: huber}
+    tracking: &track {window_keyframes: 3}
+  # keyframe pose graph with automatic loop closure on the same frontend; keyframe marginals -> NEES
+  - kind: pose_graph_gn
+    name: pg_gn_auto
+    alignment: *align
+    tracking: *track
+    loop_closure: {mode: auto}
+    pgo: {marginals: true}
   - {kind: open3d_rgbd_odometry, name: open3d_hybrid, backend: legacy, term: hybrid}

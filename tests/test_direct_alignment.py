@@ -151,6 +151,9 @@ INFO_DRAWS = 4  # fresh image noise on the same pair
 # is a factor 2 around the measured value: it catches a sigma / variance mix-up (~100x) or a lost robust weight.
 CHI2_MEAN_MEASURED = 15.6
 CHI2_WINDOW_FACTOR = 2.0
+# these tests are about the raw normal-equation information (the calibrated default is tested in
+# tests/test_alignment_covariance.py)
+RAW_INFORMATION = DirectAlignmentConfig(information_model="raw", information_scale=1.0)
 
 
 @pytest.fixture(scope="module")
@@ -161,7 +164,7 @@ def information_draws(synthetic_pair):
     for _ in range(INFO_DRAWS):
         a = (np.clip(ref[0] + rng.normal(0, IMAGE_NOISE_SIGMA, ref[0].shape), 0, 1).astype(np.float32), ref[1])
         b = (np.clip(tgt[0] + rng.normal(0, IMAGE_NOISE_SIGMA, tgt[0].shape), 0, 1).astype(np.float32), tgt[1])
-        res = align(_pyr(a), _pyr(b))
+        res = align(_pyr(a), _pyr(b), RAW_INFORMATION)
         e = log_se3(res.T_t_r @ inv_se3(T_true))  # left error, the information's tangent
         chi2.append(e @ res.information @ e)
     return np.array(chi2), res
@@ -177,7 +180,8 @@ def test_information_matrix_scale(information_draws):
 
 
 @pytest.mark.xfail(strict=True, reason=f"raw information optimistic: mean chi^2 measured {CHI2_MEAN_MEASURED} "
-                                       "over 4 draws vs 6 (95 % band 3.1 .. 9.9)")
+                                       "over 4 draws vs 6 (95 % band 3.1 .. 9.9); the default calibrated "
+                                       "information is tested in tests/test_alignment_covariance.py")
 def test_information_matrix_is_consistent(information_draws):
     from scipy import stats
 
@@ -322,3 +326,51 @@ def test_fr2_desk_large_motion_pairs_converge(pair):
     assert res.success, res.reason
     dt, dr = _errors(res.T_t_r, inv_se3(T_gt[b]) @ T_gt[a])
     assert dt < FR2_LARGE_MOTION_TOL_M and dr < FR2_LARGE_MOTION_TOL_DEG, (dt, dr)
+
+
+# ------------------------------------------------------------ tracker: windowed refinement, entropy keyframes
+
+def _short_sequence(n=20):
+    from app.rgbd.frontend.pyramid import scale_intrinsics
+
+    K = scale_intrinsics(K_FR1)
+    gts, frames = [], []
+    for i in range(n):
+        s = i / 40.0
+        T = pose([0.4 * s - 0.2, -0.1 * np.sin(3 * s), 0.5 * s], [0.05 * np.sin(2 * s), 0.3 * s - 0.15, 0.02 * s])
+        g, z = render(T, K, 320, 240, noise_sigma=IMAGE_NOISE_SIGMA, noise_seed=i)
+        gts.append(T)
+        frames.append((i / 30.0, g, z))
+    return K, frames, np.asarray(gts)
+
+
+# 20 frames, ~1.6 cm / 0.5 deg apart: the end-point errors of the plain VO are ~1 mm; the refinement must not
+# break the chain (a wrong frame or composition in it moves the end by centimetres)
+WINDOW_END_TOL_M = 3e-3
+
+
+def test_window_refinement_and_entropy_keyframes_run_and_track():
+    from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig
+    from app.rgbd.frontend.tracker import TrackingConfig, Tracker
+
+    K, frames, gts = _short_sequence()
+    acfg = DirectAlignmentConfig(levels=4, finest_level=0, coarsest_level=2)
+    dense = KeyframePolicyConfig(max_translation_m=0.03, max_rotation_deg=2.0)
+    sparse = KeyframePolicyConfig(max_translation_m=0.5, max_rotation_deg=20.0)  # thresholds never reached
+    out = {}
+    for name, policy, tcfg in (("plain", dense, TrackingConfig()),
+                               ("window", dense, TrackingConfig(window_keyframes=2)),
+                               ("sparse", sparse, TrackingConfig()),
+                               ("entropy", sparse, TrackingConfig(keyframe_entropy_ratio=0.98))):
+        tr = Tracker(K, acfg, policy, tcfg)
+        for f in frames:
+            tr.step(*f)
+        vo = tr.result()
+        rel_est = inv_se3(vo.T_w_c[0]) @ vo.T_w_c[-1]
+        rel_gt = inv_se3(gts[0]) @ gts[-1]
+        out[name] = (np.linalg.norm((inv_se3(rel_gt) @ rel_est)[:3, 3]), len(vo.keyframes), tr.window_edges)
+    assert out["plain"][2] == 0 and out["window"][2] > 0  # the extra alignments ran (and were accepted)
+    assert out["window"][0] < WINDOW_END_TOL_M, out
+    # with thresholds that are never reached, the entropy ratio makes keyframes of its own
+    assert out["entropy"][1] > out["sparse"][1], out
+    assert out["entropy"][0] < WINDOW_END_TOL_M, out

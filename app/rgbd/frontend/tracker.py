@@ -36,7 +36,12 @@ from app.rgbd.frontend.alignment import (
 from app.rgbd.frontend.alignment import align as align_pyramids
 from app.rgbd.frontend.pyramid import PyramidLevel, build_pyramid
 from app.rgbd.measurements import frames_of, intrinsics_of
-from factors.se3 import inv_se3, project_se3
+from app.rgbd.frontend.covariance import entropy
+from factors.between import between_residuals_and_jacobians
+from factors.se3 import exp_se3, inv_se3, project_se3
+
+WINDOW_GN_ITERATIONS = 5  # Gauss-Newton on one free pose from a few relative poses: converges in 2-3
+WINDOW_GN_STEP_TOL = 1e-9  # [m, rad]
 
 
 class TrackingConfig(StrictModel):
@@ -59,6 +64,17 @@ class TrackingConfig(StrictModel):
     fallback_to_previous: bool = Field(
         True, description="On failure against the keyframe, promote the previous frame and retry."
     )
+    window_keyframes: int = Field(
+        0, ge=0, description="Windowed refinement: a new keyframe is also aligned against up to this many "
+        "keyframes before its predecessor, and its pose is re-estimated from all these alignments and the "
+        "odometry one (the earlier keyframes fixed; Gauss-Newton on the between residuals weighted by each "
+        "alignment's information); later frames are tracked from the refined pose. 0 = off.")
+    keyframe_entropy_ratio: float | None = Field(
+        None, gt=0.0, le=1.0, description="DVO-SLAM's keyframe test, in addition to the keyframe thresholds: "
+        "a frame becomes a keyframe when the differential entropy of its alignment against the keyframe, "
+        "divided by that of the first frame tracked against the keyframe, drops below this (raw information "
+        "of the alignment, so both entropies are negative and the ratio falls as the estimate gets less "
+        "certain); null = off.")
 
 
 @dataclass
@@ -154,9 +170,52 @@ class Tracker:
         self.prev_res: AlignmentResult | None = None  # previous frame vs current keyframe
         self.T_w_prev = self.T_w_kf
         self.T_w_prev2: np.ndarray | None = None
+        self.kf_entropy: float | None = None  # entropy of the first frame tracked against the keyframe
+        self.window: list[tuple[np.ndarray, list[PyramidLevel]]] = []  # (T_w_kf, pyramid) of earlier keyframes
+        self.window_edges = 0  # accepted extra alignments of the windowed refinement
 
     def _ok(self, res: AlignmentResult) -> bool:
         return res.success and res.overlap_fraction >= self.tcfg.min_success_overlap_fraction
+
+    def _refine_in_window(self, pyr: list[PyramidLevel], T_w_new: np.ndarray, res: AlignmentResult
+                          ) -> np.ndarray:
+        """Pose of a new keyframe from its odometry alignment ``res`` (against the current keyframe) and
+        alignments against the earlier keyframes of the window (see TrackingConfig.window_keyframes)."""
+        meas = [(self.T_w_kf, inv_se3(res.T_t_r), res.information)]
+        for T_w_m, pyr_m in self.window:
+            r = align_pyramids(pyr_m, pyr, self.acfg, inv_se3(T_w_new) @ T_w_m)
+            if self._ok(r):
+                meas.append((T_w_m, inv_se3(r.T_t_r), r.information))
+                self.window_edges += 1
+        if len(meas) == 1:
+            return T_w_new
+        T = T_w_new
+        for _ in range(WINDOW_GN_ITERATIONS):
+            A, b = np.zeros((6, 6)), np.zeros(6)
+            for T_w_m, Z, info in meas:
+                r, _, J = between_residuals_and_jacobians(T_w_m, T, Z)
+                A += J.T @ info @ J
+                b += J.T @ info @ r
+            try:
+                delta = -np.linalg.solve(A, b)
+            except np.linalg.LinAlgError:
+                return T_w_new
+            T = project_se3(exp_se3(delta) @ T)
+            if np.linalg.norm(delta) < WINDOW_GN_STEP_TOL:
+                break
+        return T
+
+    def _entropy_drop(self, res: AlignmentResult) -> bool:
+        """keyframe_entropy_ratio test (see TrackingConfig); the first frame after a keyframe sets the
+        reference entropy and never triggers."""
+        lim = self.tcfg.keyframe_entropy_ratio
+        if lim is None:
+            return False
+        h = entropy(res.information_raw)
+        if self.kf_entropy is None:
+            self.kf_entropy = h
+            return False
+        return bool(self.kf_entropy < 0 and h / self.kf_entropy < lim)
 
     def _add_keyframe(self, i: int, stamp: float, T_w: np.ndarray, res: AlignmentResult | None,
                       T_to_from: np.ndarray) -> None:
@@ -193,13 +252,21 @@ class Tracker:
                 ref_id = len(self.kfs) - 1
                 T_w_cur = project_se3(self.T_w_kf @ res.T_r_t)
                 new_kf = (tcfg.mode == "frame_to_frame" or res.overlap_fraction < tcfg.min_overlap_fraction
-                          or needs_keyframe(res.T_r_t, self.policy))
+                          or needs_keyframe(res.T_r_t, self.policy) or self._entropy_drop(res))
             else:  # lost: the motion prior, and a fresh keyframe without a measured edge
                 self.n_lost += 1
                 T_w_cur, ref_id, new_kf = T_w_pred, -1, True
             if new_kf:
-                self._add_keyframe(i, stamp, T_w_cur, res, inv_se3(T_w_cur) @ self.T_w_kf)
+                T_to_from = inv_se3(T_w_cur) @ self.T_w_kf
+                if success and tcfg.window_keyframes > 0:
+                    # the edge keeps its own measurement; the keyframe pose is the refined one
+                    T_to_from = res.T_t_r
+                    T_w_cur = self._refine_in_window(pyr, T_w_cur, res)
+                self._add_keyframe(i, stamp, T_w_cur, res, T_to_from)
+                self.window = (self.window + [(self.T_w_kf, self.kf_pyr)])[-tcfg.window_keyframes:] \
+                    if tcfg.window_keyframes > 0 else []
                 self.kf_pyr, self.kf_frame, self.T_w_kf = pyr, i, T_w_cur
+                self.kf_entropy = None
             self.prev_res = None if new_kf else res  # the previous frame vs the current keyframe
         self.prev_pyr = pyr
         self.T_w_prev2, self.T_w_prev = self.T_w_prev if i > 0 else None, T_w_cur
@@ -281,6 +348,7 @@ class DirectVO(Estimator):
                 "tracking_failures": vo.tracking_failures,
                 "fallback_successes": vo.fallback_successes,
                 "lost_frames": vo.lost_frames,
+                "window_edges": self.tracker.window_edges,
                 "mean_iterations": float(np.mean(vo.frame_iterations[1:])) if len(vo.stamps_s) > 1 else 0.0,
             },
         )
