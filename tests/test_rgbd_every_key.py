@@ -202,7 +202,7 @@ def test_control_a_key_the_pipeline_drops_is_caught():
         return real(est_cfg, exp, T_w_c0)
 
     problems = _problems(_walk(["rgbd_synthetic_pose_graph_short.yaml"], dropping))
-    n_pose_graphs = 6
+    n_pose_graphs = 5  # the pose-graph estimators of configs/rgbd_synthetic_pose_graph_short.yaml
     assert problems["keys whose change reaches no estimator"] == [
         f"rgbd_synthetic_pose_graph_short.yaml: estimators.{i}.lost_edge_var" for i in range(1, 1 + n_pose_graphs)]
     assert not problems["allow-listed output keys that change estimator inputs"]
