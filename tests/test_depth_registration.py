@@ -68,3 +68,30 @@ def test_reprojection_without_translation_is_the_shift(redkitchen):
     reproj = register_depth(depth[0], reproject_registration(K, (K[0, 2] + 16, K[1, 2] - 18, 0.0, 0.0)), K,
                             gray[0].shape)
     np.testing.assert_array_equal(reproj, shifted)
+
+
+def _numpy_reproject(depth_m, reg, K, shape):
+    """Reference z-buffer by sorting (the implementation register_depth had before its numba kernel)."""
+    H, W = shape
+    v, u = np.nonzero(depth_m > 0)
+    z = depth_m[v, u].astype(np.float64)
+    p = np.stack([(u - reg.depth_cx) / reg.depth_fx * z, (v - reg.depth_cy) / reg.depth_fy * z, z])
+    T = np.asarray(reg.T_c_d, dtype=float)
+    q = T[:3, :3] @ p + T[:3, 3:4]
+    ok = q[2] > 1e-6
+    uc = np.round(K[0, 0] * q[0, ok] / q[2, ok] + K[0, 2]).astype(np.int64)
+    vc = np.round(K[1, 1] * q[1, ok] / q[2, ok] + K[1, 2]).astype(np.int64)
+    zc = q[2, ok]
+    inside = (uc >= 0) & (uc < W) & (vc >= 0) & (vc < H)
+    uc, vc, zc = uc[inside], vc[inside], zc[inside]
+    order = np.argsort(-zc, kind="stable")  # far first: nearer points overwrite
+    out = np.zeros((H, W), dtype=np.float32)
+    out[vc[order], uc[order]] = zc[order]
+    return out
+
+
+def test_reproject_kernel_matches_a_sorting_z_buffer(redkitchen):
+    cfg, K, gray, depth, _ = redkitchen
+    for d in depth[:3]:
+        np.testing.assert_array_equal(register_depth(d, cfg.dataset.registration, K, gray[0].shape),
+                                      _numpy_reproject(d, cfg.dataset.registration, K, gray[0].shape))
