@@ -12,17 +12,20 @@ API for the VO and the pose graph::
     res.information_gtsam  # same, reordered to GTSAM's Pose3 tangent [w; v]
     gtsam_between_factor(res, key_ref, key_target)  # ready-made BetweenFactorPose3
 
-Uncertainty convention. The estimate is perturbed as ``T_t_r <- exp(delta^) T_t_r``, delta = [v; w]; the
+Uncertainty convention. The estimate is perturbed as ``T_t_r <- exp(delta^) T_t_r``, delta = [v; w]. The raw
 information ``H`` is ``sum_i w_i J_i^T J_i / sigma^2`` of the final normal equations at the finest processed
 level, residuals normalised by their robust scale sigma (the Fisher information of independent pixels
-under the fitted noise model; multiplied by ``information_scale``). Because
+under the fitted noise model); the returned ``information`` is by default the block sandwich ``H S^-1 H``
+(app/rgbd/frontend/covariance.py) times the model-error factor ``information_scale``
+(docs/rgbd_covariance.md). Because
 ``exp(delta^) T_t_r = (T_r_t exp(-delta^))^-1``, the same matrix is the information of GTSAM's
 right-perturbation ``T_r_t exp(xi^)`` of the relative pose ``T_r_t = inv(T_t_r)`` — which is what
 ``BetweenFactorPose3(key_ref, key_target, T_r_t, model)`` measures — up to the order of the tangent
 coordinates: GTSAM's Pose3 tangent is [w; v], hence :func:`information_vw_to_wv`.
 
 Pixels are not independent (interpolation, blur, unmodelled effects), so the raw information is
-optimistic; ``information_scale`` < 1 deflates it for pose-graph use.
+optimistic (~1000x in chi2 on rendered keyframe edges); the sandwich counts correlated pixels and the
+factor the model error the pair's residuals do not show.
 """
 from __future__ import annotations
 
