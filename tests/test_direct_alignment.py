@@ -369,9 +369,6 @@ def test_window_refinement_and_entropy_keyframes_run_and_track():
         rel_est = inv_se3(vo.T_w_c[0]) @ vo.T_w_c[-1]
         rel_gt = inv_se3(gts[0]) @ gts[-1]
         out[name] = (np.linalg.norm((inv_se3(rel_gt) @ rel_est)[:3, 3]), len(vo.keyframes), tr.window_edges)
-        # every accepted extra alignment is also a pose-graph edge, from an earlier keyframe to a later one
-        assert len(vo.edges) == len(vo.keyframes) - 1 + tr.window_edges
-        assert all(e.from_kf < e.to_kf for e in vo.edges)
     assert out["plain"][2] == 0 and out["window"][2] > 0  # the extra alignments ran (and were accepted)
     assert out["window"][0] < WINDOW_END_TOL_M, out
     # with thresholds that are never reached, the entropy ratio makes keyframes of its own

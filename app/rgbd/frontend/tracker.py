@@ -10,7 +10,7 @@ frame takes the motion-prior pose, is counted as lost and starts a new keyframe 
 ``success=False``.
 
 Output for the pose graph: the keyframes (frame index, stamp, ``T_w_c``) and one edge per
-consecutive keyframe pair (plus, with ``window_keyframes``, the windowed refinement's edges to earlier keyframes) with the measured ``T_to_from`` (maps points of the earlier keyframe's camera
+consecutive keyframe pair with the measured ``T_to_from`` (maps points of the earlier keyframe's camera
 into the later one's: the alignment's ``T_t_r``) and its 6x6 information in [v; w] order for the left
 increment (``information_gtsam`` gives GTSAM's [w; v] order for
 ``BetweenFactorPose3(from, to, Pose3(T_from_to), ...)``). Images are not kept: re-read a keyframe by its
@@ -68,9 +68,7 @@ class TrackingConfig(StrictModel):
         0, ge=0, description="Windowed refinement: a new keyframe is also aligned against up to this many "
         "keyframes before its predecessor, and its pose is re-estimated from all these alignments and the "
         "odometry one (the earlier keyframes fixed; Gauss-Newton on the between residuals weighted by each "
-        "alignment's information); later frames are tracked from the refined pose, and the accepted extra "
-        "alignments are also keyframe edges for the pose graph (VOResult.edges, after the odometry edge of the "
-        "new keyframe). 0 = off.")
+        "alignment's information); later frames are tracked from the refined pose. 0 = off.")
     keyframe_entropy_ratio: float | None = Field(
         None, gt=0.0, le=1.0, description="DVO-SLAM's keyframe test, in addition to the keyframe thresholds: "
         "a frame becomes a keyframe when the differential entropy of its alignment against the keyframe, "
@@ -173,10 +171,8 @@ class Tracker:
         self.T_w_prev = self.T_w_kf
         self.T_w_prev2: np.ndarray | None = None
         self.kf_entropy: float | None = None  # entropy of the first frame tracked against the keyframe
-        # (keyframe id, T_w_kf, pyramid) of the earlier keyframes of the window
-        self.window: list[tuple[int, np.ndarray, list[PyramidLevel]]] = []
+        self.window: list[tuple[np.ndarray, list[PyramidLevel]]] = []  # (T_w_kf, pyramid) of earlier keyframes
         self.window_edges = 0  # accepted extra alignments of the windowed refinement
-        self.pending_edges: list[KeyframeEdge] = []
 
     def _ok(self, res: AlignmentResult) -> bool:
         return res.success and res.overlap_fraction >= self.tcfg.min_success_overlap_fraction
@@ -186,14 +182,11 @@ class Tracker:
         """Pose of a new keyframe from its odometry alignment ``res`` (against the current keyframe) and
         alignments against the earlier keyframes of the window (see TrackingConfig.window_keyframes)."""
         meas = [(self.T_w_kf, inv_se3(res.T_t_r), res.information)]
-        for kid_m, T_w_m, pyr_m in self.window:
+        for T_w_m, pyr_m in self.window:
             r = align_pyramids(pyr_m, pyr, self.acfg, inv_se3(T_w_new) @ T_w_m)
             if self._ok(r):
                 meas.append((T_w_m, inv_se3(r.T_t_r), r.information))
                 self.window_edges += 1
-                # also an edge of the pose graph (after the new keyframe's odometry edge, see step)
-                self.pending_edges.append(KeyframeEdge(kid_m, len(self.kfs), r.T_t_r.copy(),
-                                                       r.information.copy(), True))
         if len(meas) == 1:
             return T_w_new
         T = T_w_new
@@ -270,10 +263,8 @@ class Tracker:
                     T_to_from = res.T_t_r
                     T_w_cur = self._refine_in_window(pyr, T_w_cur, res)
                 self._add_keyframe(i, stamp, T_w_cur, res, T_to_from)
-                self.edges.extend(self.pending_edges)  # windowed refinement's extra edges, after odometry
-                self.pending_edges = []
-                self.window = (self.window + [(len(self.kfs) - 2, self.T_w_kf, self.kf_pyr)])[
-                    -tcfg.window_keyframes:] if tcfg.window_keyframes > 0 else []
+                self.window = (self.window + [(self.T_w_kf, self.kf_pyr)])[-tcfg.window_keyframes:] \
+                    if tcfg.window_keyframes > 0 else []
                 self.kf_pyr, self.kf_frame, self.T_w_kf = pyr, i, T_w_cur
                 self.kf_entropy = None
             self.prev_res = None if new_kf else res  # the previous frame vs the current keyframe
