@@ -33,6 +33,8 @@ def test_mono_estimators_need_the_euroc_dataset_and_vice_versa():
         load_config(CONFIG, ["noise.motion_sigma_v_mps=0.3"])
     with pytest.raises(ConfigError, match="smart.*vio_fixed_lag"):
         load_config(CONFIG, ["vio.vision_factor=smart"])
+    with pytest.raises(ConfigError, match="tracks.frame_gate does nothing"):  # the stereo track gate
+        load_config(CONFIG, ["tracks.frame_gate=true"])
 
 
 def test_yaw_alignment_recovers_a_yaw_and_shift():
@@ -127,7 +129,7 @@ def _mono_inputs(cfg, seq_cache: dict) -> str:
 # keys that only affect output (checked: their change leaves every estimator input unchanged)
 MONO_OUTPUT_ONLY = {"experiment", "dataset.ground_truth"}
 # keys that do not apply to this dataset kind (rejected when changed: test_mono_estimators_need_...) or tags
-MONO_NOT_APPLICABLE_PREFIXES = ("family", "dataset.kind", "seed", "ekf.", "gtsam.", "max_features_per_frame")
+MONO_NOT_APPLICABLE_PREFIXES = ("family", "dataset.kind", "seed", "ekf.", "gtsam.", "tracks.", "max_features_per_frame")
 # varied by the other tests of this file and tests/test_euroc_data.py: the estimator list (a list of names the
 # generic walk has no alternative for) and the measurement file (the only one of its format)
 MONO_VARIED_ELSEWHERE = {"estimators", "dataset.path", "vio.vision_factor"}
