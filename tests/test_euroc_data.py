@@ -11,7 +11,8 @@ from app.core.errors import DataError
 from app.vislam.data.euroc import load_eqvio, load_euroc_ground_truth
 from app.vislam.vio_init import static_start_init
 from app.vislam.vio_pipeline import match_ground_truth
-from app.vislam.vio_smoothers import integrate, new_pim, preintegration_params
+from app.vislam.data.sequence import integrate_interval as integrate
+from app.vislam.vio_smoothers import new_pim, preintegration_params
 from conftest import data_root_path, require_data
 
 GT_REL = "euroc_mav/V1_01_easy/groundtruth_20hz.csv"

@@ -53,7 +53,7 @@ from gtsam.symbol_shorthand import B, L, V, X
 
 from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import VislamGtsamConfig, VislamNoiseConfig, VislamTracksConfig
-from app.vislam.data.sequence import IMU_STAMP_TOL_S, ViFrame, VISequence, first_features
+from app.vislam.data.sequence import ViFrame, VISequence, first_features, integrate_interval
 from app.vislam.outliers import TrackGate
 from factors.gtsam_adapters import pose3, reorder_vw_wv
 from factors.se3 import exp_se3, inv_se3
@@ -357,23 +357,7 @@ class _Builder:
             self.t_prev, self.u_prev = frame.stamp_s, frame.twist
             return guess
         pim = gtsam.PreintegratedCombinedMeasurements(self.prm, bias_prev if bias_prev is not None else self.bias)
-        t1 = frame.stamp_s
-        w = frame.imu
-        st = w.stamps_s
-        for i in range(len(st) - 1):
-            if st[i] >= t1 - IMU_STAMP_TOL_S:
-                break
-            dt = min(st[i + 1], t1) - st[i]
-            if dt > 0:
-                if self.g.imu_integration == "trapezoid":
-                    # the mean of the two bracketing samples: the simulator's samples are instantaneous,
-                    # holding the first one over dt is a first-order (Euler) error: noise-free,
-                    # 200 Hz, 30 s: 0.50 m position drift (Euler) -> see docs/vislam.md
-                    a = 0.5 * (w.accel_mps2[i] + w.accel_mps2[i + 1])
-                    om = 0.5 * (w.gyro_radps[i] + w.gyro_radps[i + 1])
-                else:
-                    a, om = w.accel_mps2[i], w.gyro_radps[i]
-                pim.integrateMeasurement(a, om, dt)
+        integrate_interval(pim, frame.imu, frame.stamp_s, trapezoid=self.g.imu_integration == "trapezoid")
         graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
         nav = nav_prev if nav_prev is not None else self.nav
         b = bias_prev if bias_prev is not None else self.bias

@@ -44,7 +44,7 @@ from gtsam.symbol_shorthand import B, L, V, X
 from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import VIO_NOISE_KEYS, VioConfig, VislamNoiseConfig
 from app.vislam.data.euroc import MonoFrame, MonoViSequence
-from app.vislam.data.sequence import IMU_STAMP_TOL_S, ImuSamples
+from app.vislam.data.sequence import IMU_STAMP_TOL_S, ImuSamples, integrate_interval
 from app.vislam.vio_init import StaticInit
 from factors.gtsam_adapters import pose3, reorder_vw_wv
 from factors.se3 import inv_se3
@@ -79,19 +79,6 @@ def bias_walk_noise(n: VislamNoiseConfig, dt_s: float):
     """BetweenFactorConstantBias noise over ``dt_s``: the random-walk densities times sqrt(dt)."""
     return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, n.accel_bias_rw_density * np.sqrt(dt_s)),
                                                   np.full(3, n.gyro_bias_rw_density * np.sqrt(dt_s))])
-
-
-def integrate(pim, imu: ImuSamples, t1_s: float) -> None:
-    """Add the samples of one frame interval (``MonoFrame.imu``: from the previous stamp through the
-    bracketing sample) up to ``t1_s``, each sub-interval with the mean of its two samples."""
-    st = imu.stamps_s
-    for i in range(len(st) - 1):
-        if st[i] >= t1_s - IMU_STAMP_TOL_S:
-            break
-        dt = min(st[i + 1], t1_s) - st[i]
-        if dt > 0:
-            pim.integrateMeasurement(0.5 * (imu.accel_mps2[i] + imu.accel_mps2[i + 1]),
-                                     0.5 * (imu.gyro_radps[i] + imu.gyro_radps[i + 1]), dt)
 
 
 def initial_bias(init: StaticInit):
@@ -203,7 +190,7 @@ class _VioGraph(Estimator):
             self._keyframe(k, frame, graph, values)
             self.online.append(np.asarray(self.init.T_w_i0, float))
             return
-        integrate(self.pim, frame.imu, frame.stamp_s)
+        integrate_interval(self.pim, frame.imu, frame.stamp_s)
         if k % self.cfg.keyframe_every:
             self.kf_of_frame.append(self.keyframes[-1])
             self.online.append(self.pim.predict(self.nav, self.bias).pose().matrix())
@@ -394,7 +381,7 @@ class _VioGraph(Estimator):
                 nav, bias = kf_nav_bias(k)
                 pim = new_pim(self.prm, bias)
             else:
-                integrate(pim, self.frame_imu[k], self.stamps[k])
+                integrate_interval(pim, self.frame_imu[k], self.stamps[k])
                 poses.append(pim.predict(nav, bias).pose().matrix())
             if covs is not None:
                 pose_covs.append(covs[kf])
@@ -617,7 +604,7 @@ class ImuOnly(Estimator):
         self.stamps.append(frame.stamp_s)
         if k > 0:
             pim = new_pim(self.prm, self.bias)
-            integrate(pim, frame.imu, frame.stamp_s)
+            integrate_interval(pim, frame.imu, frame.stamp_s)
             self.nav = pim.predict(self.nav, self.bias)
         self.poses.append(self.nav.pose().matrix())
 

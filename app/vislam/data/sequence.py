@@ -31,6 +31,25 @@ class ImuSamples:
     gyro_radps: np.ndarray
 
 
+def integrate_interval(pim, imu: ImuSamples, t1_s: float, trapezoid: bool = True) -> None:
+    """Add one frame interval's samples (a frame's ``imu``: from the previous stamp through the bracketing
+    sample) up to ``t1_s`` to a GTSAM preintegration ``pim``. ``trapezoid``: each sub-interval with the mean of
+    its two samples (the samples are instantaneous; holding the first one over dt is a first-order error:
+    noise-free, 200 Hz, 30 s, 0.50 m position drift, docs/vislam.md); else the first sample held (Euler)."""
+    st = imu.stamps_s
+    for i in range(len(st) - 1):
+        if st[i] >= t1_s - IMU_STAMP_TOL_S:
+            break
+        dt = min(st[i + 1], t1_s) - st[i]
+        if dt > 0:
+            if trapezoid:
+                a = 0.5 * (imu.accel_mps2[i] + imu.accel_mps2[i + 1])
+                om = 0.5 * (imu.gyro_radps[i] + imu.gyro_radps[i + 1])
+            else:
+                a, om = imu.accel_mps2[i], imu.gyro_radps[i]
+            pim.integrateMeasurement(a, om, dt)
+
+
 @dataclass(frozen=True)
 class ViFrame:
     """The measurements of camera frame ``k``.
