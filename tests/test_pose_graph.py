@@ -230,6 +230,55 @@ def test_block_cholesky_reports_a_singular_matrix():
     assert np.isfinite(chol.solve(np.ones(30))).all()
 
 
+def test_block_cholesky_dense_panel_reports_a_singular_matrix():
+    from app.rgbd.backend.block_cholesky import BlockCholesky, NotPositiveDefinite
+
+    # three mutually connected blocks: one supernode of width 3, factorised by LAPACK potrf
+    fi, fj = np.array([0, 1, 0]), np.array([1, 2, 2])
+    chol = BlockCholesky(3, fi, fj)
+    assert chol.n_supernodes == 1 and chol.sn_start[1] == 3
+    J = np.broadcast_to(np.eye(6), (3, 6, 6))
+    V0, _ = chol.assemble_opposite(J, np.zeros((3, 6, 6)), np.zeros((3, 6)))
+    with pytest.raises(NotPositiveDefinite):  # edges without information: the first pivot is 0
+        chol.factorise(V0)
+    V, _ = chol.assemble_opposite(J, np.broadcast_to(np.eye(6), (3, 6, 6)), np.zeros((3, 6)))
+    chol.factorise(V, np.full(18, 1e-3))  # a triangle alone leaves the gauge free: damped
+    x = chol.solve(np.ones(18))
+    H = np.kron(np.array([[2.0, -1, -1], [-1, 2, -1], [-1, -1, 2]]), np.eye(6)) + 1e-3 * np.eye(18)
+    np.testing.assert_allclose(x, np.linalg.solve(H, np.ones(18)), rtol=BLOCK_CHOLESKY_REL_TOL)
+
+
+def test_fused_assembly_equals_the_block_products():
+    """assemble_opposite (edges with Jacobians -J, J, one pass) gives the same H and b as the explicit
+    products J^T Om J assembled block by block, including a fixed end and a self-edge."""
+    from app.rgbd.backend.block_cholesky import BlockCholesky
+
+    rng = np.random.default_rng(34)
+    n, E = 9, 20
+    ii = np.r_[np.arange(n - 1), rng.integers(0, n, size=E - n), 4]
+    jj = np.r_[np.arange(1, n), (ii[n - 1:-1] + rng.integers(1, n, size=E - n)) % n, 4]  # last: a self-edge
+    pos = np.full(n, -1)
+    pos[np.arange(1, n)] = rng.permutation(n - 1)  # pose 0 fixed
+    fi, fj = pos[ii], pos[jj]
+    J = rng.normal(size=(len(ii), 6, 6))
+    A = rng.normal(size=(len(ii), 6, 6))
+    Om = A @ np.swapaxes(A, 1, 2) + 0.5 * np.eye(6)
+    r = rng.normal(size=(len(ii), 6))
+    chol = BlockCholesky(n - 1, fi, fj)
+    V, b = chol.assemble_opposite(J, Om, r)
+    Hjj = np.swapaxes(J, 1, 2) @ Om @ J
+    V_ref = chol.assemble(Hjj, -Hjj, Hjj)
+    np.testing.assert_allclose(V, V_ref, rtol=0, atol=1e-12 * np.abs(V_ref).max())
+    g = np.einsum("nji,njk,nk->ni", J, Om, r)
+    b_ref = np.zeros((n - 1, 6))
+    for e in range(len(ii)):
+        if fi[e] >= 0:
+            b_ref[fi[e]] -= g[e]
+        if fj[e] >= 0:
+            b_ref[fj[e]] += g[e]
+    np.testing.assert_allclose(b, b_ref.ravel(), rtol=0, atol=1e-12 * np.abs(b_ref).max())
+
+
 @pytest.mark.parametrize("solver", ["block_cholesky", "splu"])
 def test_linear_solvers_reach_the_same_optimum(solver):
     g = _random_graph(np.random.default_rng(33))

@@ -22,13 +22,30 @@ Measured on sphere2500 (2499 free poses, 14994 unknowns, block minimum-degree or
 """
 from __future__ import annotations
 
+import ctypes
+
 import numpy as np
 from numba import njit
+from numba.extending import get_cython_function_address
 
 B = 6  # block size (an SE(3) pose)
 # LLVM fast-math without 'nnan'/'ninf': the pivot test must see a NaN (reassociation lets the 6-term
 # dot products vectorise)
 _FASTMATH = {"contract", "reassoc", "arcp", "nsz"}
+
+
+# SciPy's BLAS / LAPACK (the library numba's own np.linalg calls), Fortran interface: every argument a
+# pointer. Passed to the kernels as arguments (not globals), so numba's on-disk cache stays valid.
+_VP = ctypes.c_void_p
+
+
+def _fortran(module: str, name: str, nargs: int):
+    return ctypes.CFUNCTYPE(None, *([_VP] * nargs))(get_cython_function_address(f"scipy.linalg.{module}", name))
+
+
+_POTRF = _fortran("cython_lapack", "dpotrf", 5)  # uplo, n, a, lda, info
+_TRSM = _fortran("cython_blas", "dtrsm", 11)  # side, uplo, transa, diag, m, n, alpha, a, lda, b, ldb
+_SYRK = _fortran("cython_blas", "dsyrk", 10)  # uplo, trans, n, k, alpha, a, lda, beta, c, ldc
 
 
 class NotPositiveDefinite(RuntimeError):
@@ -193,30 +210,47 @@ def _narrow_column(V, P, s, nb, sn_start, sn_rowptr, sn_rows, sn_off, sn_of, scr
 
 
 @njit(cache=True)
-def _sn_factorise(V, sn_start, sn_rowptr, sn_rows, sn_off, sn_of, scratch):  # pragma: no cover - numba
-    """In-place supernodal right-looking Cholesky; -1 on success, else the failing supernode."""
+def _sn_factorise(V, sn_start, sn_rowptr, sn_rows, sn_off, sn_of, scratch, U,
+                  potrf, trsm, syrk):  # pragma: no cover - numba
+    """In-place supernodal right-looking Cholesky; -1 on success, else the failing supernode.
+
+    A row-major (nr, nc) panel is, to BLAS, the column-major (nc, nr) matrix ``[D^T | X^T]``: LAPACK
+    ``potrf('U')`` on its first nc columns leaves the row-major lower factor L (reads only the row-major
+    lower triangle), ``trsm('L', 'U', 'T')`` turns ``X^T`` into ``L^-1 X^T`` (the panel below, times
+    ``L^-T``, in place) and ``syrk('U', 'T')`` forms the row-major lower triangle of the update
+    ``L_below L_below^T`` into ``U``, from which the lower blocks are subtracted from later panels."""
     S = sn_start.size - 1
+    ch = np.array([ord("U"), ord("T"), ord("L"), ord("N")], np.uint8)
+    ints = np.zeros(4, np.int32)  # n, ld, m, info
+    dbl = np.array([1.0, 0.0, -1.0])
     for s in range(S):
         w = sn_start[s + 1] - sn_start[s]
         nb = sn_rowptr[s + 1] - sn_rowptr[s]
         nc, nr = B * w, B * nb
         P = V[sn_off[s]:sn_off[s] + nr * nc].reshape(nr, nc)
-        if w == 1:  # a single 6x6 column (most supernodes): direct loops, no LAPACK call or allocation
+        if w == 1:  # a single 6x6 column (most supernodes): direct loops, no LAPACK call
             if not _narrow_column(V, P, s, nb, sn_start, sn_rowptr, sn_rows, sn_off, sn_of, scratch):
                 return s
             continue
-        try:
-            LD = np.linalg.cholesky(P[:nc, :])
-        except Exception:  # noqa: BLE001 - numba: LinAlgError, the matrix is not positive definite
+        ints[0] = nc
+        ints[1] = nc
+        ints[3] = 0
+        potrf(ch[0:].ctypes, ints[0:].ctypes, P.ctypes, ints[1:].ctypes, ints[3:].ctypes)
+        if ints[3] != 0:
             return s
-        P[:nc, :] = LD
         if nb == w:
             continue
-        X = np.linalg.solve(LD, np.ascontiguousarray(P[nc:, :].T))  # (nc, 6m): L_below^T
-        P[nc:, :] = X.T
-        U = np.dot(X.T, X)  # (6m, 6m) update of the rows below
+        m = nb - w
+        ints[2] = B * m
+        below_ptr = P[nc:].ctypes
+        # X^T <- L^-1 X^T: side L, uplo U, trans T, diag N, (nc x 6m), alpha 1
+        trsm(ch[2:].ctypes, ch[0:].ctypes, ch[1:].ctypes, ch[3:].ctypes, ints[0:].ctypes, ints[2:].ctypes,
+             dbl[0:].ctypes, P.ctypes, ints[1:].ctypes, below_ptr, ints[1:].ctypes)
+        # U (6m x 6m, row-major lower) <- L_below L_below^T
+        Um = U[:B * m * B * m].reshape(B * m, B * m)
+        syrk(ch[0:].ctypes, ch[1:].ctypes, ints[2:].ctypes, ints[0:].ctypes, dbl[0:].ctypes, below_ptr,
+             ints[1:].ctypes, dbl[1:].ctypes, Um.ctypes, ints[2:].ctypes)
         below = sn_rows[sn_rowptr[s] + w:sn_rowptr[s + 1]]
-        m = below.size
         t_prev = -1
         for b in range(m):
             j = below[b]
@@ -228,11 +262,15 @@ def _sn_factorise(V, sn_start, sn_rowptr, sn_rows, sn_off, sn_of, scratch):  # p
                 t_prev = t
             tnc = B * (sn_start[t + 1] - sn_start[t])
             col0 = sn_off[t] + B * (j - sn_start[t])
-            for a in range(b, m):
+            base = col0 + B * scratch[below[b]] * tnc  # diagonal block: its lower triangle only
+            for r in range(B):
+                for c in range(r + 1):
+                    V[base + r * tnc + c] -= Um[B * b + r, B * b + c]
+            for a in range(b + 1, m):
                 base = col0 + B * scratch[below[a]] * tnc
                 for r in range(B):
                     for c in range(B):
-                        V[base + r * tnc + c] -= U[B * a + r, B * b + c]
+                        V[base + r * tnc + c] -= Um[B * a + r, B * b + c]
     return -1
 
 
@@ -330,6 +368,65 @@ def _sn_assemble(size, sn_of, sn_start, fi, sii, sjj, soff, flip, Hii, Hij, Hjj,
     return V
 
 
+@njit(cache=True, fastmath=_FASTMATH)
+def _sn_assemble_opposite(size, n, sn_of, sn_start, fi, fj, sii, sjj, soff, flip, J, Om, r):  # pragma: no cover
+    """Normal equations of edges whose Jacobians wrt their two ends are -J and J: per edge
+    ``A = J^T Om J`` enters as Hii = Hjj = A, Hij = -A and ``g = J^T Om r`` as b_i -= g, b_j += g."""
+    V = np.zeros(size)
+    bvec = np.zeros(B * n)
+    OJ = np.empty((B, B))
+    A = np.empty((B, B))
+    Or = np.empty(B)
+    for e in range(sii.size):
+        for p in range(B):  # OJ = Om J, Or = Om r
+            u = 0.0
+            for q in range(B):
+                u += Om[e, p, q] * r[e, q]
+            Or[p] = u
+            for c in range(B):
+                u = 0.0
+                for q in range(B):
+                    u += Om[e, p, q] * J[e, q, c]
+                OJ[p, c] = u
+        for p in range(B):  # A = J^T OJ (symmetric: lower half computed, mirrored)
+            for c in range(p + 1):
+                u = 0.0
+                for q in range(B):
+                    u += J[e, q, p] * OJ[q, c]
+                A[p, c] = u
+                A[c, p] = u
+        a, bb = fi[e], fj[e]
+        for p in range(B):
+            u = 0.0
+            for q in range(B):
+                u += J[e, q, p] * Or[q]
+            if a >= 0:
+                bvec[B * a + p] -= u
+            if bb >= 0:
+                bvec[B * bb + p] += u
+        if sii[e] >= 0:
+            st = B * (sn_start[sn_of[a] + 1] - sn_start[sn_of[a]])
+            for p in range(B):
+                for c in range(B):
+                    V[sii[e] + p * st + c] += A[p, c]
+            if sii[e] == sjj[e]:  # self-edge: H_ij + H_ji = -2A on the diagonal
+                for p in range(B):
+                    for c in range(B):
+                        V[sii[e] + p * st + c] -= 2.0 * A[p, c]
+        if sjj[e] >= 0:
+            st = B * (sn_start[sn_of[bb] + 1] - sn_start[sn_of[bb]])
+            for p in range(B):
+                for c in range(B):
+                    V[sjj[e] + p * st + c] += A[p, c]
+        o = soff[e]
+        if o >= 0:  # -A is symmetric: the same block whichever end comes first
+            st = B * (sn_start[sn_of[min(a, bb)] + 1] - sn_start[sn_of[min(a, bb)]])
+            for p in range(B):
+                for c in range(B):
+                    V[o + p * st + c] -= A[p, c]
+    return V, bvec
+
+
 class BlockCholesky:
     """Symbolic analysis of one block pattern, reused by every numeric factorisation.
 
@@ -361,6 +458,8 @@ class BlockCholesky:
         stride = B * width[self.sn_of]
         self.diag_index = (top[:, None] + np.arange(B)[None, :] * (stride[:, None] + 1)).ravel()
         self._scratch = np.zeros(max(self.n, 1), np.int64)
+        below = B * (height - width)
+        self._update = np.empty(max(int((below**2).max()) if below.size else 0, 1))  # syrk output
         self.L: np.ndarray | None = None
 
     @property
@@ -373,6 +472,15 @@ class BlockCholesky:
                             self.flip, np.ascontiguousarray(Hii), np.ascontiguousarray(Hij),
                             np.ascontiguousarray(Hjj), self.fj)
 
+    def assemble_opposite(self, J: np.ndarray, Om: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(V, b): the lower blocks of ``H = sum_e J_e^T Om_e J_e`` in L's panel storage and
+        ``b = sum_e J_e^T Om_e r_e`` (6n,) for edges whose Jacobians are ``-J_e`` (end i) and ``J_e``
+        (end j), e.g. the SE(3) between factor with left increments; one pass, no (E,6,6) temporaries.
+        ``J, Om`` (E,6,6), ``r`` (E,6)."""
+        return _sn_assemble_opposite(self.size, self.n, self.sn_of, self.sn_start, self.fi, self.fj, self.sii,
+                                     self.sjj, self.soff, self.flip, np.ascontiguousarray(J, dtype=float),
+                                     np.ascontiguousarray(Om, dtype=float), np.ascontiguousarray(r, dtype=float))
+
     def diagonal(self, V: np.ndarray) -> np.ndarray:
         """(6n,) scalar diagonal of the assembled H."""
         return V[self.diag_index].copy()
@@ -383,7 +491,8 @@ class BlockCholesky:
         L = V.copy()
         if add_diag is not None:
             L[self.diag_index] += add_diag
-        s = _sn_factorise(L, self.sn_start, self.sn_rowptr, self.sn_rows, self.sn_off, self.sn_of, self._scratch)
+        s = _sn_factorise(L, self.sn_start, self.sn_rowptr, self.sn_rows, self.sn_off, self.sn_of, self._scratch,
+                          self._update, _POTRF, _TRSM, _SYRK)
         if s >= 0:
             self.L = None
             raise NotPositiveDefinite(f"not positive definite in block columns {self.sn_start[s]}.."

@@ -236,8 +236,8 @@ class _LinearSolver:
     def linearise(self, r, Ji, Jj, weights) -> None:
         """Assemble H and b at the current linearisation point."""
         if self.chol is not None:
-            blocks, self.b = self.prob.edge_blocks(r, Ji, Jj, weights)
-            self.V = self.chol.assemble(*blocks)
+            # Ji = -Jj exactly (factors/between.py; tested): one fused pass over the edges
+            self.V, self.b = self.chol.assemble_opposite(Jj, self.prob.Om * weights[:, None, None], r)
             self.diag = self.chol.diagonal(self.V)
         else:
             self.H, self.b = self.prob.normal_equations(r, Ji, Jj, weights)
