@@ -7,10 +7,14 @@ Per graph, in this one process (runs interleaved, so machine load hits every sol
 
 - reading the file: our ``read_graph`` vs ``gtsam.readG2o``;
 - each solver's final error (GTSAM's ``graph.error`` of the between factors: the same quantity for
-  all), iterations, total time and time per iteration. GTSAM's times are its ``optimize()`` on a
+  all), iterations, total time and time per iteration (= total / iterations for every solver; GTSAM's
+  iterations are its optimizer's ``iterations()``; linearisation, ordering and error evaluation are
+  inside both totals), median and [min-max] over the repeats; the ratios are taken per repeat (our run
+  and GTSAM's adjacent in time) and summarised the same way. GTSAM's times are its ``optimize()`` on a
   graph built beforehand; ours is ``optimise()`` whole (problem set-up, ordering, symbolic
   factorisation, every iteration including damped retries);
-- for sphere2500 the targets: per-iteration time <= 1.2x GTSAM GN's, total <= 0.5x GTSAM LM's,
+- for sphere2500 the targets (on the median ratio; the worst repeat is shown too): per-iteration time
+  <= 1.2x GTSAM GN's, total <= 0.5x GTSAM LM's,
   final error no worse than GTSAM LM's (+0.001 %), and the position RMSE against the ground truth.
 
 The first run includes numba's compilation unless its cache is warm (reported as ``first run``).
@@ -33,6 +37,11 @@ PER_ITERATION_RATIO_TARGET = 1.2  # ours / GTSAM GN, time per iteration
 TOTAL_RATIO_TARGET = 0.5  # ours / GTSAM LM, total time
 ERROR_GAP_TARGET = 1e-5  # relative: ours may not be worse than GTSAM LM's error by more than this
 TARGET_GRAPH = "sphere2500.txt"  # the targets are stated for this graph
+
+
+def _load() -> str:
+    with open("/proc/loadavg") as f:
+        return " ".join(f.read().split()[:3])
 
 
 def _position_rmse(poses: dict, ref: dict) -> float:
@@ -79,12 +88,20 @@ def bench(name: str, runs: int, linear_solver: str) -> dict:
         rows["GTSAM GN"].append(_gtsam(graph, "gn"))
         rows["GTSAM LM"].append(_gtsam(graph, "lm"))
     out = dict(graph=name, poses=len(graph.poses), edges=len(graph.edges), read_s=read_s,
-               gtsam_read_s=gtsam_read_s, first_s=first_s, initial_error=res.initial_error, solvers={})
+               gtsam_read_s=gtsam_read_s, first_s=first_s, initial_error=res.initial_error, solvers={},
+               runs=runs)
     for k, rs in rows.items():
-        med = statistics.median(r["time_s"] for r in rs)
-        out["solvers"][k] = dict(error=rs[-1]["error"], iterations=rs[-1]["iterations"], time_s=med,
-                                 per_iteration_s=med / rs[-1]["iterations"], poses=rs[-1]["poses"],
-                                 rejections=rs[-1].get("rejections", 0))
+        times = [r["time_s"] for r in rs]
+        per_it = [r["time_s"] / max(r["iterations"], 1) for r in rs]
+        out["solvers"][k] = dict(error=rs[-1]["error"], iterations=rs[-1]["iterations"],
+                                 time_s=statistics.median(times), time_range=(min(times), max(times)),
+                                 per_iteration_s=statistics.median(per_it), per_it_range=(min(per_it), max(per_it)),
+                                 poses=rs[-1]["poses"], rejections=rs[-1].get("rejections", 0),
+                                 errors=[r["error"] for r in rs], per_it_all=per_it, times_all=times)
+    s = out["solvers"]
+    # ratios of the same repeat (ours and GTSAM's runs are adjacent in time): median and range
+    out["per_it_ratios"] = [a / b for a, b in zip(s["ours GN"]["per_it_all"], s["GTSAM GN"]["per_it_all"])]
+    out["total_ratios"] = [a / b for a, b in zip(s["ours GN"]["times_all"], s["GTSAM LM"]["times_all"])]
     stem = name.rsplit(".", 1)[0]
     try:
         out["groundtruth"] = read_graph(resolve_graph_path(f"gtsam:{stem}_groundtruth.txt")).poses
@@ -99,8 +116,8 @@ def main() -> None:
     ap.add_argument("--graphs", nargs="+", default=["sphere2500.txt", "pose3example.txt"])
     ap.add_argument("--linear-solver", default="block_cholesky", choices=["block_cholesky", "splu"])
     args = ap.parse_args()
-    print(f"load average {' '.join(open('/proc/loadavg').read().split()[:3])}, {os.cpu_count()} cores, "
-          f"median of {args.runs} interleaved runs, our linear solver {args.linear_solver}")
+    print(f"load average {_load()}, {os.cpu_count()} cores, "
+          f"median [min-max] of {args.runs} interleaved repeats, our linear solver {args.linear_solver}")
     for name in args.graphs:
         r = bench(name, args.runs, args.linear_solver)
         s = r["solvers"]
@@ -109,23 +126,30 @@ def main() -> None:
               f"(ratio {r['read_s'] / max(r['gtsam_read_s'], 1e-9):.1f}); our first run {r['first_s']:.2f} s")
         for k, v in s.items():
             extra = f"  ({v['rejections']} rejected steps)" if k == "ours GN" else ""
-            print(f"  {k:9s}: error {v['error']:.6f}  {v['iterations']:3d} it  total {v['time_s']:.3f} s  "
-                  f"per it {1e3 * v['per_iteration_s']:.1f} ms{extra}")
+            print(f"  {k:9s}: error {v['error']:.9f}  {v['iterations']:3d} it  total {v['time_s']:.3f} s "
+                  f"[{v['time_range'][0]:.3f}-{v['time_range'][1]:.3f}]  per it {1e3 * v['per_iteration_s']:.1f} ms "
+                  f"[{1e3 * v['per_it_range'][0]:.1f}-{1e3 * v['per_it_range'][1]:.1f}]{extra}")
+            if max(v["errors"]) != min(v["errors"]):
+                print(f"    final error differs between repeats: {min(v['errors']):.12g}..{max(v['errors']):.12g}")
         ours, gn, lm = s["ours GN"], s["GTSAM GN"], s["GTSAM LM"]
-        per_it = ours["per_iteration_s"] / gn["per_iteration_s"]
-        total = ours["time_s"] / lm["time_s"]
+        pr, tr = r["per_it_ratios"], r["total_ratios"]
+        per_it, total = statistics.median(pr), statistics.median(tr)
         gap = (ours["error"] - lm["error"]) / lm["error"]
+        spread = (f"per repeat: per-iteration ours/GTSAM GN median {per_it:.2f} [{min(pr):.2f}-{max(pr):.2f}], "
+                  f"total ours/GTSAM LM median {total:.2f} [{min(tr):.2f}-{max(tr):.2f}] over {r['runs']} repeats")
+        print("  " + spread)
         if name == TARGET_GRAPH:
-            print(f"  per-iteration ours/GTSAM GN {per_it:.2f} (target <= {PER_ITERATION_RATIO_TARGET}: "
-                  f"{'MET' if per_it <= PER_ITERATION_RATIO_TARGET else 'MISSED'}); total ours/GTSAM LM "
-                  f"{total:.2f} (target <= {TOTAL_RATIO_TARGET}: {'MET' if total <= TOTAL_RATIO_TARGET else 'MISSED'}); "
+            print(f"  targets: per-iteration {per_it:.2f} <= {PER_ITERATION_RATIO_TARGET}: "
+                  f"{'MET' if per_it <= PER_ITERATION_RATIO_TARGET else 'MISSED'} (worst repeat "
+                  f"{max(pr):.2f}: {'MET' if max(pr) <= PER_ITERATION_RATIO_TARGET else 'MISSED'}); total {total:.2f} "
+                  f"<= {TOTAL_RATIO_TARGET}: {'MET' if total <= TOTAL_RATIO_TARGET else 'MISSED'}; "
                   f"error vs LM {100 * gap:+.4f} % ({'MET' if gap <= ERROR_GAP_TARGET else 'MISSED'})")
         else:
-            print(f"  per-iteration ratio {per_it:.2f}, total ratio {total:.2f}, error vs LM {100 * gap:+.4f} % "
-                  "(no target: tiny graph)")
+            print(f"  error vs LM {100 * gap:+.4f} % (no target: tiny graph)")
         if r["groundtruth"] is not None:
             print("  position RMSE vs ground truth: " + ", ".join(
                 f"{k} {_position_rmse(v['poses'], r['groundtruth']):.4f} m" for k, v in s.items()))
+    print(f"load average at the end {_load()}")
 
 
 if __name__ == "__main__":
