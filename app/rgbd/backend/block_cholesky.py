@@ -274,7 +274,7 @@ def _sn_factorise(V, sn_start, sn_rowptr, sn_rows, sn_off, sn_of, scratch, U,
     return -1
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FASTMATH)
 def _sn_solve(V, sn_start, sn_rowptr, sn_rows, sn_off, rhs):  # pragma: no cover - numba
     S = sn_start.size - 1
     y = rhs.copy().ravel()
@@ -461,6 +461,7 @@ class BlockCholesky:
         below = B * (height - width)
         self._update = np.empty(max(int((below**2).max()) if below.size else 0, 1))  # syrk output
         self.L: np.ndarray | None = None
+        self._factor_buf: np.ndarray | None = None
 
     @property
     def n_supernodes(self) -> int:
@@ -488,7 +489,10 @@ class BlockCholesky:
     def factorise(self, V: np.ndarray, add_diag: np.ndarray | None = None) -> None:
         """Numeric factorisation of the assembled ``V`` (copied) plus an optional scalar diagonal
         ``add_diag`` (6n,) (Levenberg-Marquardt damping). Raises NotPositiveDefinite."""
-        L = V.copy()
+        if self._factor_buf is None:  # kept: a fresh 12 MB copy per factorisation costs its page faults
+            self._factor_buf = np.empty(self.size)
+        L = self._factor_buf
+        np.copyto(L, V)
         if add_diag is not None:
             L[self.diag_index] += add_diag
         s = _sn_factorise(L, self.sn_start, self.sn_rowptr, self.sn_rows, self.sn_off, self.sn_of, self._scratch,
