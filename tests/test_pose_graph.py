@@ -397,6 +397,28 @@ def test_vectorised_reader_equals_the_line_reader(name):
         np.testing.assert_array_equal(a.information, b.information)
 
 
+# sphere2500, default settings: the block Cholesky path (LAPACK/BLAS panels, fused normal equations)
+# and SciPy's SuperLU on the same block-ordered matrix (the solver the block path replaced) differ only
+# in the rounding of the linear solves (~1e-11 relative per step on this graph, measured); over the 16
+# iterations the final errors agree to ~1e-13 relative (measured 1.1e-14, docs/pose_graph.md).
+SPHERE_SOLVERS_REL_ERR = 1e-10
+# GTSAM LM stops by the same relative-decrease rule at a slightly higher point of the flat valley
+# (1133.018 vs our 1133.003): ours may not be worse than LM's by more than this relative amount.
+SPHERE_VS_LM_REL_ERR = 1e-5
+
+
+@pytest.mark.slow
+def test_sphere2500_block_cholesky_reaches_the_superlu_and_lm_error():
+    path = gtsam.findExampleDataFile("sphere2500.txt")
+    g = read_graph(path)
+    ours = optimise(g, GaussNewtonConfig())
+    superlu = optimise(g, GaussNewtonConfig(linear_solver="splu"))
+    assert ours.converged and ours.iterations == superlu.iterations
+    assert ours.final_error == pytest.approx(superlu.final_error, rel=SPHERE_SOLVERS_REL_ERR)
+    lm = gtsam_pgo.optimise_lm(g)
+    assert ours.final_error <= lm.final_error * (1 + SPHERE_VS_LM_REL_ERR)
+
+
 def test_pgo_cli_writes_metrics_and_graph(tmp_path):
     from app.cli import main
 
