@@ -10,10 +10,13 @@ pivoting bookkeeping and per-entry indexing; here the sparsity is handled at the
   edge block in that storage. Reused by every numeric factorisation of the same graph (every
   Gauss-Newton iteration and every damped retry).
 - **Numeric phase** (:meth:`BlockCholesky.factorise`): right-looking supernodal: per supernode the
-  dense Cholesky of its diagonal part (LAPACK via numba), the panel below times its inverse
-  transpose, the update ``U = L_below L_below^T`` (one BLAS product) scattered into the later
-  panels. A supernode of one block column (most of them) runs as direct 6x6 loops instead (no LAPACK
-  call or allocation). No pivoting; a non-positive pivot raises :class:`NotPositiveDefinite`.
+  dense Cholesky of its diagonal part (LAPACK ``dpotrf``), the panel below times its inverse
+  transpose (BLAS ``dtrsm``), the lower triangle of the update ``U = L_below L_below^T`` (BLAS
+  ``dsyrk``) scattered into the later panels; SciPy's BLAS/LAPACK, called from numba through function
+  pointers. A supernode of one block column (most of them) runs as direct 6x6 loops instead (no
+  LAPACK call). No pivoting; a non-positive pivot raises :class:`NotPositiveDefinite`.
+- **Assembly** (:meth:`BlockCholesky.assemble` from edge blocks, :meth:`BlockCholesky.assemble_opposite`
+  from one Jacobian per edge when the other end's is its negative): straight into the panels.
 - **Solve** (:meth:`BlockCholesky.solve`): forward and backward substitution by panels.
 
 Measured on sphere2500 (2499 free poses, 14994 unknowns, block minimum-degree order): L holds
