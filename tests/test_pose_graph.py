@@ -248,6 +248,11 @@ def test_block_cholesky_dense_panel_reports_a_singular_matrix():
     np.testing.assert_allclose(x, np.linalg.solve(H, np.ones(18)), rtol=BLOCK_CHOLESKY_REL_TOL)
 
 
+# The fused pass and the numpy products sum the same 6-term dot products in a different order (and
+# the fused kernel may reassociate): ~1e-16 relative measured on sphere2500's blocks.
+FUSED_ASSEMBLY_REL_TOL = 1e-12
+
+
 def test_fused_assembly_equals_the_block_products():
     """assemble_opposite (edges with Jacobians -J, J, one pass) gives the same H and b as the explicit
     products J^T Om J assembled block by block, including a fixed end and a self-edge."""
@@ -268,7 +273,7 @@ def test_fused_assembly_equals_the_block_products():
     V, b = chol.assemble_opposite(J, Om, r)
     Hjj = np.swapaxes(J, 1, 2) @ Om @ J
     V_ref = chol.assemble(Hjj, -Hjj, Hjj)
-    np.testing.assert_allclose(V, V_ref, rtol=0, atol=1e-12 * np.abs(V_ref).max())
+    np.testing.assert_allclose(V, V_ref, rtol=0, atol=FUSED_ASSEMBLY_REL_TOL * np.abs(V_ref).max())
     g = np.einsum("nji,njk,nk->ni", J, Om, r)
     b_ref = np.zeros((n - 1, 6))
     for e in range(len(ii)):
@@ -276,7 +281,7 @@ def test_fused_assembly_equals_the_block_products():
             b_ref[fi[e]] -= g[e]
         if fj[e] >= 0:
             b_ref[fj[e]] += g[e]
-    np.testing.assert_allclose(b, b_ref.ravel(), rtol=0, atol=1e-12 * np.abs(b_ref).max())
+    np.testing.assert_allclose(b, b_ref.ravel(), rtol=0, atol=FUSED_ASSEMBLY_REL_TOL * np.abs(b_ref).max())
 
 
 @pytest.mark.parametrize("solver", ["block_cholesky", "splu"])
