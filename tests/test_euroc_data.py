@@ -11,6 +11,8 @@ from app.core.errors import DataError
 from app.vislam.data.euroc import load_eqvio, load_euroc_ground_truth
 from app.vislam.vio_init import static_start_init
 from app.vislam.vio_pipeline import match_ground_truth
+from app.vislam.config import VislamNoiseConfig
+from app.vislam.data.sequence import ImuSamples, imu_window
 from app.vislam.data.sequence import integrate_interval as integrate
 from app.vislam.vio_smoothers import new_pim, preintegration_params
 from conftest import data_root_path, require_data
@@ -71,6 +73,77 @@ def test_frames_carry_the_imu_of_their_interval(seq):
     f = frames[2]
     assert f.imu.stamps_s[0] <= seq.stamps_s[1] + 1e-6 and f.imu.stamps_s[-1] >= seq.stamps_s[2] - 1e-6
     assert len(f.imu.stamps_s) == 11  # 200 Hz over 50 ms, both ends
+
+
+def test_imu_window_interpolates_at_stamps_between_samples():
+    """Samples at 0, 5, 10 ms; the window of a frame from 2 to 8 ms is (2, 5, 8) ms with the readings
+    interpolated at 2 and 8 ms; stamps on samples take them unchanged."""
+    st = np.array([0.0, 0.005, 0.010])
+    gyro = np.array([[0.0, 0, 0], [1.0, 0, 0], [3.0, 0, 0]])
+    acc = np.array([[0.0, 0, 9], [0.0, 1, 9], [0.0, 3, 9]])
+    imu = ImuSamples(st, acc, gyro)
+    w = imu_window(imu, 0.002, 0.008)
+    np.testing.assert_allclose(w.stamps_s, [0.002, 0.005, 0.008], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(w.gyro_radps[:, 0], [0.4, 1.0, 2.2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(w.accel_mps2[:, 1], [0.4, 1.0, 2.2], rtol=0, atol=1e-12)
+    on = imu_window(imu, 0.0, 0.005)
+    np.testing.assert_array_equal(on.stamps_s, st[:2])
+    np.testing.assert_array_equal(on.gyro_radps, gyro[:2])
+
+
+# camera stamps moved off the IMU sample times (EuRoC's coincide): between two samples
+STAMP_SHIFT_S = 0.0023
+SHIFT_FRAMES = 60  # 3 s
+DT_TOL_S = 1e-9  # sum of the frames' preintegrated times vs the span: rounding of 60 sums
+# one preintegration over the whole span vs frame by frame (composed): the same piecewise-linear readings,
+# split at different points (a held reading is rotated by the attitude at the start of its interval),
+# measured 2.5e-4 m/s of the 48 m/s free-fall velocity over 3 s; losing 2.3 ms per frame costs ~1 m/s
+SPLIT_VEL_TOL_MPS = 1e-3
+SPLIT_ROT_TOL_RAD = 1e-6
+
+
+def test_shifted_stamps_integrate_the_whole_span(seq):
+    """With every camera stamp 2.3 ms after an IMU sample, each frame's window starts at the previous stamp
+    (interpolated sample), so the frames' preintegrated times add up to the span and their composition equals
+    one preintegration of the whole span. The former window (first sample at/after the previous stamp) lost
+    2.3 ms per frame: 0.14 s over 3 s."""
+    import dataclasses
+
+    short = seq.truncated(SHIFT_FRAMES)
+    shifted = dataclasses.replace(short, stamps_s=short.stamps_s + STAMP_SHIFT_S, raw_imu=seq.raw_imu)
+    prm = preintegration_params(VislamNoiseConfig(), 9.81, combined=False)
+    bias = gtsam.imuBias.ConstantBias()
+    nav = gtsam.NavState()
+    total = 0.0
+    for f in shifted:
+        if f.imu is None:
+            continue
+        assert abs(f.imu.stamps_s[0] - shifted.stamps_s[f.k - 1]) < DT_TOL_S
+        assert abs(f.imu.stamps_s[-1] - f.stamp_s) < DT_TOL_S
+        pim = new_pim(prm, bias)
+        integrate(pim, f.imu, f.stamp_s)
+        total += pim.deltaTij()
+        nav = pim.predict(nav, bias)
+    span = shifted.stamps_s[-1] - shifted.stamps_s[0]
+    assert abs(total - span) < DT_TOL_S
+    whole = new_pim(prm, bias)
+    integrate(whole, imu_window(seq.raw_imu, shifted.stamps_s[0], shifted.stamps_s[-1]), shifted.stamps_s[-1])
+    one = whole.predict(gtsam.NavState(), bias)
+    assert abs(whole.deltaTij() - span) < DT_TOL_S
+    assert np.linalg.norm(one.velocity() - nav.velocity()) < SPLIT_VEL_TOL_MPS
+    assert np.linalg.norm(gtsam.Rot3.Logmap(one.attitude().between(nav.attitude()))) < SPLIT_ROT_TOL_RAD
+
+
+def test_unshifted_windows_are_raw_samples(seq):
+    """EuRoC's camera stamps are IMU sample times: every window is the raw samples from the previous stamp's
+    through this stamp's, unchanged (so the results on the file are those before the interpolation)."""
+    st = seq.raw_imu.stamps_s
+    for f in seq.truncated(40):
+        if f.imu is None:
+            continue
+        i0, i1 = np.searchsorted(st, [seq.stamps_s[f.k - 1], f.stamp_s])
+        np.testing.assert_array_equal(f.imu.stamps_s, st[i0:i1 + 1])
+        np.testing.assert_array_equal(f.imu.accel_mps2, seq.raw_imu.accel_mps2[i0:i1 + 1])
 
 
 def _write(tmp_path: Path, lines: list[str]) -> Path:

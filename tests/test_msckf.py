@@ -6,8 +6,7 @@ from pydantic import ValidationError
 
 from app.core.trajectory_metrics import ate
 from app.vislam.config import VislamNoiseConfig
-from app.vislam.msckf import (Msckf, compress, ekf_update, imu_intervals, last_sample_until, nullspace_projection,
-                              pose_error_jacobian, with_previous_sample)
+from app.vislam.msckf import Msckf, compress, ekf_update, imu_intervals, nullspace_projection, pose_error_jacobian
 from app.vislam.msckf_config import MsckfConfig
 from conftest import data_root_path, require_data
 from factors.imu import gravity_vector, propagate
@@ -135,18 +134,18 @@ def test_imu_intervals_clipped_to_the_frame():
 
 
 def test_frames_between_imu_samples_integrate_every_stretch():
-    """Camera stamps between IMU samples: each frame's window starts at the first sample after the previous
-    stamp, so the stretch before it needs the previous frame's last sample. Frame by frame, the integrated
-    time is the whole span, and the state equals one integration over all samples (up to the splitting of
-    intervals at frame stamps); without the previous sample ~2.5 ms per frame are lost."""
-    from app.vislam.data.sequence import ImuSamples
+    """Camera stamps between IMU samples: the loader's window (:func:`imu_window`) starts with a sample
+    interpolated at the previous stamp, so frame by frame the integrated time is the whole span and the state
+    equals one integration over all samples (up to the splitting of intervals at frame stamps). The control is
+    the former window (first sample at/after the previous stamp), which lost ~2.5 ms per frame."""
+    from app.vislam.data.sequence import ImuSamples, imu_window
 
     rng = np.random.default_rng(8)
     st = np.arange(0.0, 0.2001, 0.005)
     imu_all = ImuSamples(st, rng.normal(0, 1, (len(st), 3)) + [0, 0, 9.81], rng.normal(0, 0.5, (len(st), 3)))
     frames = np.array([0.0, 0.0132, 0.0371, 0.0618, 0.0883, 0.1244, 0.1517, 0.1999])
 
-    def window(t0, t1):  # the loader's: first sample at/after t0 through first at/after t1
+    def former_window(t0, t1):  # first sample at/after t0 through first at/after t1
         i0 = int(np.searchsorted(st, t0, side="left"))
         i1 = min(int(np.searchsorted(st, t1, side="left")), len(st) - 1)
         return ImuSamples(st[i0:i1 + 1], imu_all.accel_mps2[i0:i1 + 1], imu_all.gyro_radps[i0:i1 + 1])
@@ -155,25 +154,21 @@ def test_frames_between_imu_samples_integrate_every_stretch():
     dens = (1e-3, 1e-2, 1e-4, 1e-3)
     z3 = np.zeros(3)
 
-    def run(use_previous):
-        R, v, p, prev, total = np.eye(3), z3, z3, None, 0.0
+    def run(window):
+        R, v, p, total = np.eye(3), z3, z3, 0.0
         for t0, t1 in zip(frames[:-1], frames[1:]):
-            imu = window(t0, t1)
-            if use_previous:
-                imu = with_previous_sample(imu, prev, t0)
-                prev = last_sample_until(imu, t1)
-            w, a, dt = imu_intervals(imu, t0, t1, "midpoint")
+            w, a, dt = imu_intervals(window(t0, t1), t0, t1, "midpoint")
             R, v, p, _, _ = propagate(R, v, p, z3, z3, w, a, dt, g, dens)
             total += dt.sum()
         return R, v, p, total
 
-    R, v, p, total = run(True)
+    R, v, p, total = run(lambda t0, t1: imu_window(imu_all, t0, t1))
     assert abs(total - (frames[-1] - frames[0])) < 1e-12
     w, a, dt = imu_intervals(imu_all, frames[0], frames[-1], "midpoint")
     R1, v1, p1, _, _ = propagate(np.eye(3), z3, z3, z3, z3, w, a, dt, g, dens)
     # splitting 7 of 40 intervals at frame stamps changes the midpoint readings: ~1e-4 m/s
     assert np.linalg.norm(v - v1) < 1e-3 and np.linalg.norm(p - p1) < 1e-4
-    _, v_bad, _, total_bad = run(False)  # control: the stretches before each window's first sample are lost
+    _, v_bad, _, total_bad = run(former_window)  # control: the stretches before each window's first sample
     assert total_bad < total - 0.01 and np.linalg.norm(v_bad - v1) > 10 * np.linalg.norm(v - v1)
 
 

@@ -11,7 +11,8 @@ on the static-start state: ``bias_prior_sigma_*``, ``prior_sigma_m`` (position),
 
 Per camera frame (``step``):
 
-1. Propagation through the frame's IMU samples: :func:`factors.imu.propagate` (GTSAM's discretisation,
+1. Propagation through the frame's IMU samples (the loader's window, with a sample at each frame stamp:
+   :func:`app.vislam.data.sequence.imu_window`): :func:`factors.imu.propagate` (GTSAM's discretisation,
    sample intervals clipped to the frame stamps) gives the mean and ``Phi``, ``Q``; the core covariance
    becomes ``Phi P_II Phi^T + Q`` and the core-clone cross-covariance ``Phi P_IC``.
 2. Zero-velocity update (``msckf.zupt``) when the tracks stand still (median pixel motion since the
@@ -42,7 +43,6 @@ from scipy.stats import chi2
 from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import VislamNoiseConfig
 from app.vislam.data.euroc import MonoFrame, MonoViSequence
-from app.vislam.data.sequence import ImuSamples
 from app.vislam.msckf_config import MsckfConfig
 from app.vislam.vio_init import StaticInit
 from factors.imu import BA, BG, POS, STATE_DIM, TH, VEL, gravity_vector, propagate
@@ -79,26 +79,6 @@ def imu_intervals(imu, t0_s: float, t1_s: float, mode: str) -> tuple[np.ndarray,
     w = gyro[j] + frac * (gyro[j + 1] - gyro[j])
     a = acc[j] + frac * (acc[j + 1] - acc[j])
     return w, a, hi - lo
-
-
-def with_previous_sample(imu, previous: tuple[float, np.ndarray, np.ndarray] | None, t0_s: float):
-    """``imu`` (a frame's samples: the first at or after the previous frame's stamp ``t0_s``) with the last
-    earlier sample ``previous = (stamp, gyro, accel)`` put in front when the first sample is after
-    ``t0_s``: without it the stretch from ``t0_s`` to that first sample would not be integrated (camera
-    stamps between IMU samples)."""
-    st = imu.stamps_s
-    if previous is None or len(st) == 0 or st[0] <= t0_s + MIN_INTERVAL_S or previous[0] >= st[0]:
-        return imu
-    return ImuSamples(np.r_[previous[0], st], np.vstack([previous[2], imu.accel_mps2]),
-                      np.vstack([previous[1], imu.gyro_radps]))
-
-
-def last_sample_until(imu, t_s: float) -> tuple[float, np.ndarray, np.ndarray] | None:
-    """``(stamp, gyro, accel)`` of the last sample at or before ``t_s``, None if there is none."""
-    j = int(np.searchsorted(imu.stamps_s, t_s + MIN_INTERVAL_S, side="right")) - 1
-    if j < 0:
-        return None
-    return float(imu.stamps_s[j]), imu.gyro_radps[j].copy(), imu.accel_mps2[j].copy()
 
 
 def nullspace_projection(H_x: np.ndarray, H_f: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -210,11 +190,11 @@ class Msckf(Estimator):
         self.tracks: dict[int, tuple[list[int], list[np.ndarray]]] = {}
         self.prev_frame: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=np.int64), np.zeros((0, 2)))
         self.t_prev = float(init.stamp_s)
-        self.prev_sample: tuple[float, np.ndarray, np.ndarray] | None = None  # last IMU sample <= t_prev
         self.fej_core = (self.R.copy(), self.v.copy(), self.p.copy())  # core first estimate at the last frame
         self.moving_frames = 0
         self.gate_cache: dict[int, float] = {}
         self.zupt_gate = float(chi2.ppf(c.gate_probability, 3))
+        self.nis_sum, self.nis_dof, self.px_rss = 0.0, 0, 0.0  # the used tracks' innovation statistics
         # load (or compile) the numba kernels here, not in the first timed step
         propagate(self.R, self.v, self.p, self.bg, self.ba, np.zeros((1, 3)), np.zeros((1, 3)), np.full(1, 1e-3),
                   self.g_w, self.densities)
@@ -255,8 +235,6 @@ class Msckf(Estimator):
         self._record(frame.stamp_s)
 
     def _propagate(self, imu, t0: float, t1: float) -> None:
-        imu = with_previous_sample(imu, self.prev_sample, t0)
-        self.prev_sample = last_sample_until(imu, t1)
         w, a, dt = imu_intervals(imu, t0, t1, self.cfg.imu_integration)
         if len(dt) == 0:
             return
@@ -363,8 +341,13 @@ class Msckf(Estimator):
         cols = (np.array([self._col(ci) for ci in idx])[:, None] + np.arange(CLONE_DIM)).ravel()
         H_o, r_o = nullspace_projection(H_c, H_f.reshape(2 * m, 3), (uv - uv_hat).ravel())
         S = H_o @ self.P[np.ix_(cols, cols)] @ H_o.T + self.var_px * np.eye(len(r_o))
-        if float(r_o @ np.linalg.solve(S, r_o)) > self._gate(len(r_o)):
+        d2 = float(r_o @ np.linalg.solve(S, r_o))
+        if d2 > self._gate(len(r_o)):
             return "chi2"
+        self.nis_sum += d2
+        self.nis_dof += len(r_o)
+        # the part of the residual the pixel noise alone explains: r_o^T r_o / sigma_px^2 per dof is >= NIS
+        self.px_rss += float(r_o @ r_o)
         return cols, H_o, r_o
 
     def _visual_update(self, tids: list[int]) -> None:
@@ -417,6 +400,10 @@ class Msckf(Estimator):
         sa = np.sqrt(np.diag(self.P)[BA])
         extra = {"accel_bias_mps2": self.ba.tolist(), "gyro_bias_radps": self.bg.tolist(),
                  "accel_bias_sigma_mps2": sa.tolist(), "gyro_bias_sigma_radps": sg.tolist(),
-                 "tracks": dict(self.counts), "window_clones": self.cfg.window_clones}
+                 "tracks": dict(self.counts), "window_clones": self.cfg.window_clones,
+                 # normalised innovation squared per dof of the used tracks' null-space residuals (1 when
+                 # sigma_px and the clone covariance are right) and their rms in pixels per dof
+                 "nis_per_dof": self.nis_sum / max(self.nis_dof, 1),
+                 "residual_rms_px": float(np.sqrt(self.px_rss / max(self.nis_dof, 1)))}
         return EstimatorResult(self.name, self.kind, np.array(self._stamps), np.array(self._poses),
                                pose_covs=np.array(self._covs), step_unit="frame", extra=extra)

@@ -33,7 +33,7 @@ import numpy as np
 
 from app.core.errors import DataError
 from app.core.parsing import parse_float, parse_int, read_text
-from app.vislam.data.sequence import IMU_STAMP_TOL_S, ImuSamples, ViGroundTruth
+from app.vislam.data.sequence import IMU_STAMP_TOL_S, ImuSamples, ViGroundTruth, imu_window, raw_imu_span
 from factors.se3 import quaternion_to_rotation
 
 IMAGE_SIZE_PX = (752, 480)  # EuRoC cam0 (width, height)
@@ -52,8 +52,9 @@ GT_COLUMNS = 17  # time_ns, p xyz, q wxyz, v xyz, gyro bias xyz, accel bias xyz
 @dataclass(frozen=True)
 class MonoFrame:
     """The measurements of camera frame ``k``: tracked features in pixels and the IMU samples since the
-    previous frame (from the previous frame's stamp through the first sample at or after this one, as
-    :meth:`app.vislam.data.sequence.VISequence.__iter__`); ``imu`` is None at k = 0."""
+    previous frame (:func:`app.vislam.data.sequence.imu_window`: one sample at the previous frame's stamp,
+    the raw ones between, one at this stamp; interpolated where a stamp falls between samples);
+    ``imu`` is None at k = 0."""
 
     k: int
     stamp_s: float
@@ -89,11 +90,9 @@ class MonoViSequence:
         return float(self.K[0, 0]), float(self.K[1, 1]), float(self.K[0, 2]), float(self.K[1, 2])
 
     def imu_between(self, t0_s: float, t1_s: float) -> ImuSamples:
-        """Samples from the first at/after ``t0_s`` through the first at/after ``t1_s`` (the bracketing one)."""
-        st = self.raw_imu.stamps_s
-        i0 = int(np.searchsorted(st, t0_s - IMU_STAMP_TOL_S, side="left"))
-        i1 = min(int(np.searchsorted(st, t1_s - IMU_STAMP_TOL_S, side="left")), len(st) - 1)
-        return ImuSamples(st[i0:i1 + 1], self.raw_imu.accel_mps2[i0:i1 + 1], self.raw_imu.gyro_radps[i0:i1 + 1])
+        """The samples of ``[t0_s, t1_s]``: :func:`app.vislam.data.sequence.imu_window` (one at each stamp,
+        interpolated when it falls between raw samples)."""
+        return imu_window(self.raw_imu, t0_s, t1_s)
 
     def __iter__(self) -> Iterator[MonoFrame]:
         for k in range(self.num_frames):
@@ -101,12 +100,13 @@ class MonoViSequence:
             yield MonoFrame(k, float(self.stamps_s[k]), self.track_ids[k], self.uv_px[k], imu)
 
     def truncated(self, n: int) -> MonoViSequence:
-        """The first ``n`` frames (IMU samples kept through the one bracketing the last frame)."""
+        """The first ``n`` frames (raw IMU samples kept from the one at or before the first frame through the
+        one at or after the last)."""
         return self._frames(slice(0, n))
 
     def window(self, t0_s: float, t1_s: float) -> MonoViSequence:
-        """The frames with ``t0_s <= stamp <= t1_s`` (absolute seconds) and the IMU samples from the first
-        frame's stamp through the last one's bracketing sample."""
+        """The frames with ``t0_s <= stamp <= t1_s`` (absolute seconds) and the raw IMU samples from the one
+        at or before the first frame's stamp through the one at or after the last frame's."""
         sel = np.nonzero((self.stamps_s >= t0_s - FRAME_STAMP_TOL_S) & (self.stamps_s <= t1_s + FRAME_STAMP_TOL_S))[0]
         if len(sel) == 0:
             raise DataError(self.name, f"no frame between {t0_s} s and {t1_s} s")
@@ -114,7 +114,7 @@ class MonoViSequence:
 
     def _frames(self, s: slice) -> MonoViSequence:
         stamps = self.stamps_s[s]
-        imu = self.imu_between(stamps[0], stamps[-1]) if len(stamps) else self.raw_imu
+        imu = raw_imu_span(self.raw_imu, stamps[0], stamps[-1]) if len(stamps) else self.raw_imu
         return dataclasses.replace(self, stamps_s=stamps, track_ids=self.track_ids[s], uv_px=self.uv_px[s],
                                    raw_imu=imu, info={**self.info, "frames": int(len(stamps))})
 

@@ -31,9 +31,50 @@ class ImuSamples:
     gyro_radps: np.ndarray
 
 
+def _interpolated(imu: ImuSamples, j: int, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(accel, gyro)`` linearly interpolated at ``t_s`` between samples ``j`` and ``j + 1``."""
+    st = imu.stamps_s
+    f = (t_s - st[j]) / (st[j + 1] - st[j])
+    return (imu.accel_mps2[j] + f * (imu.accel_mps2[j + 1] - imu.accel_mps2[j]),
+            imu.gyro_radps[j] + f * (imu.gyro_radps[j + 1] - imu.gyro_radps[j]))
+
+
+def imu_window(imu: ImuSamples, t0_s: float, t1_s: float) -> ImuSamples:
+    """The samples of the camera interval ``[t0_s, t1_s]``: one at ``t0_s``, the raw samples strictly
+    between, one at ``t1_s``. An end stamp within IMU_STAMP_TOL_S of a raw sample takes that sample
+    unchanged (EuRoC, the simulator: camera stamps are IMU sample times); an end between two samples gets
+    the linear interpolation of its bracketing samples at the stamp, so the stretch from the previous
+    camera stamp to the first raw sample after it is integrated too. Beyond the first / last raw sample
+    the window starts / ends at that sample (no extrapolation)."""
+    st = imu.stamps_s
+    n = len(st)
+    i0 = max(int(np.searchsorted(st, t0_s + IMU_STAMP_TOL_S, side="right")) - 1, 0)  # last at/before t0
+    i1 = min(int(np.searchsorted(st, t1_s - IMU_STAMP_TOL_S, side="left")), n - 1)    # first at/after t1
+    i1 = max(i1, i0)
+    stamps = st[i0:i1 + 1].copy()
+    acc = imu.accel_mps2[i0:i1 + 1].copy()
+    gyr = imu.gyro_radps[i0:i1 + 1].copy()
+    if stamps[0] < t0_s - IMU_STAMP_TOL_S and i0 + 1 < n:
+        stamps[0] = t0_s
+        acc[0], gyr[0] = _interpolated(imu, i0, t0_s)
+    if stamps[-1] > t1_s + IMU_STAMP_TOL_S and i1 >= 1 and len(stamps) > 1:
+        stamps[-1] = t1_s
+        acc[-1], gyr[-1] = _interpolated(imu, i1 - 1, t1_s)
+    return ImuSamples(stamps, acc, gyr)
+
+
+def raw_imu_span(imu: ImuSamples, t0_s: float, t1_s: float) -> ImuSamples:
+    """The raw samples from the last at or before ``t0_s`` through the first at or after ``t1_s`` (no
+    interpolation: a truncated sequence's ``raw_imu``, from which every frame window can be cut)."""
+    st = imu.stamps_s
+    i0 = max(int(np.searchsorted(st, t0_s + IMU_STAMP_TOL_S, side="right")) - 1, 0)
+    i1 = min(int(np.searchsorted(st, t1_s - IMU_STAMP_TOL_S, side="left")), len(st) - 1)
+    return ImuSamples(st[i0:i1 + 1], imu.accel_mps2[i0:i1 + 1], imu.gyro_radps[i0:i1 + 1])
+
+
 def integrate_interval(pim, imu: ImuSamples, t1_s: float, trapezoid: bool = True) -> None:
-    """Add one frame interval's samples (a frame's ``imu``: from the previous stamp through the bracketing
-    sample) up to ``t1_s`` to a GTSAM preintegration ``pim``. ``trapezoid``: each sub-interval with the mean of
+    """Add one frame interval's samples (a frame's ``imu``: :func:`imu_window`, from a sample at the
+    previous stamp through one at this stamp) up to ``t1_s`` to a GTSAM preintegration ``pim``. ``trapezoid``: each sub-interval with the mean of
     its two samples (the samples are instantaneous; holding the first one over dt is a first-order error:
     noise-free, 200 Hz, 30 s, 0.50 m position drift, docs/vislam.md); else the first sample held (Euler)."""
     st = imu.stamps_s
@@ -58,7 +99,8 @@ class ViFrame:
     body from this frame to the next (``T_{k+1} = T_k exp(tau_k [v_k; w_k])``), so an estimator applies
     it when the next frame arrives. obs_ids (n,) landmark ids and obs_z (n, 4) ``(uL, vL, uR, vR)`` pixels
     seen now. imu: raw IMU samples from the previous camera stamp through the first sample at or after
-    this one (the bracketing sample); None at frame 0 or without raw IMU.
+    this one (:func:`imu_window`: interpolated at the stamps when they fall between samples); None at frame 0
+    or without raw IMU.
     """
 
     k: int
@@ -117,11 +159,7 @@ class VISequence:
         for k in range(self.num_frames):
             window = None
             if imu is not None and k > 0:
-                st = imu.stamps_s
-                i0 = int(np.searchsorted(st, self.stamps_s[k - 1] - IMU_STAMP_TOL_S, side="left"))
-                i1 = int(np.searchsorted(st, self.stamps_s[k] - IMU_STAMP_TOL_S, side="left"))
-                i1 = min(i1, len(st) - 1)
-                window = ImuSamples(st[i0:i1 + 1], imu.accel_mps2[i0:i1 + 1], imu.gyro_radps[i0:i1 + 1])
+                window = imu_window(imu, float(self.stamps_s[k - 1]), float(self.stamps_s[k]))
             yield ViFrame(k, float(self.stamps_s[k]), self.linear_velocity_mps[k], self.angular_velocity_radps[k],
                           self.obs_ids[k], self.obs_z[k], window)
 
