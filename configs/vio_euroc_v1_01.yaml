@@ -9,16 +9,20 @@ dataset:
   still_s: 4.0            # ground-truth speed first exceeds 0.05 m/s 5.2 s after the first frame
 noise:
   sigma_px: 1.5
-  # Kalibr's EuRoC ADIS16448 densities x5 (the reference sliding batch's values)
-  accel_noise_density: 0.01
-  gyro_noise_density: 0.00085
+  # white-noise densities measured from the still first 4 s (vio_init.still_noise, no ground truth): the spread
+  # of the 0.1 s means (the keyframe / clone interval) x sqrt(0.1 s), rms over the axes (docs/vio_euroc.md);
+  # Kalibr's EuRoC ADIS16448 datasheet values x5 were 0.01 / 0.00085
+  accel_noise_density: 0.0135
+  gyro_noise_density: 0.001
+  # bias random walks: Kalibr's EuRoC values x5 (the still 4 s cannot measure a walk)
   accel_bias_rw_density: 0.015
   gyro_bias_rw_density: 0.0001
   prior_sigma_m: 0.001
   prior_sigma_rad: 0.01       # static-start tilt: |b_a| / g ~ 0.008 rad
   initial_velocity_sigma_mps: 0.01
   bias_prior_sigma_accel_mps2: 0.1
-  bias_prior_sigma_gyro_radps: 0.005
+  # the standard error of the still mean gyro (0.5 s batch means), rms over the axes (docs/vio_euroc.md)
+  bias_prior_sigma_gyro_radps: 0.00035
 gtsam:
   gravity_mps2: 9.81
 estimators: [imu_only, msckf, vio_isam2, vio_fixed_lag, vio_batch]

@@ -1,7 +1,10 @@
 """The MSCKF (app/vislam/msckf.py): null-space projection, the update against the information form, and
 the filter on a slice of EuRoC V1_01 against IMU-only integration from the same static start."""
+from pathlib import Path
+
 import numpy as np
 import pytest
+import yaml
 from pydantic import ValidationError
 
 from app.core.trajectory_metrics import ate
@@ -17,12 +20,10 @@ CAL = PinholeCalib(458.654, 457.296, 367.215, 248.375)
 NULL_TOL = 1e-9  # A^T H_f of an orthonormal QR basis: rounding of entries ~ f / depth ~ 1e2 px
 ORTHO_TOL = 1e-12  # A^T A = I of a Householder QR basis: double rounding
 UPDATE_TOL = 1e-9  # two exact solutions of the same 6-dim linear-Gaussian problem, double rounding
-# EuRoC (Kalibr) IMU densities x5, the reference setting of the task
-# and the static-start priors of configs/vio_euroc_v1_01.yaml
-EUROC_NOISE = VislamNoiseConfig(sigma_px=1.5, gyro_noise_density=1.6968e-4 * 5, accel_noise_density=2.0e-3 * 5,
-                                gyro_bias_rw_density=1.9393e-5 * 5, accel_bias_rw_density=3.0e-3 * 5,
-                                prior_sigma_m=1e-3, prior_sigma_rad=0.01, initial_velocity_sigma_mps=0.01,
-                                bias_prior_sigma_accel_mps2=0.1, bias_prior_sigma_gyro_radps=0.005)
+# the shared noise section of configs/vio_euroc_v1_01.yaml (densities and gyro-bias prior measured from the
+# still start, docs/vio_euroc.md)
+EUROC_NOISE = VislamNoiseConfig(**yaml.safe_load(
+    (Path(__file__).resolve().parents[1] / "configs" / "vio_euroc_v1_01.yaml").read_text())["noise"])
 
 
 def _track(rng, m):
@@ -194,7 +195,8 @@ def _imu_only(seq, init):
 
 
 # measured (default config, EUROC_NOISE): first 12 s (5.2 s still, then take-off) MSCKF 0.018 m, IMU-only 0.14 m
-# (ratio 8); the 30 s: MSCKF 0.0198 m, IMU-only 8.8 m (ratio 440)
+# (ratio 8); the 30 s: MSCKF 0.0198 m, IMU-only 8.8 m (ratio 440); measured again with the still-start noise
+# (docs/vio_euroc.md): 30 s 0.0198 m
 SLICE_S = 12.0
 SLICE_IMU_ONLY_RATIO = 4.0
 FULL_IMU_ONLY_RATIO = 100.0
@@ -243,12 +245,14 @@ def test_msckf_30s_ate_and_accel_bias(full_run):
     _, _, e_f, e_i, z = full_run
     assert e_f < ATE_TARGET_M
     assert e_i > FULL_IMU_ONLY_RATIO * e_f
-    assert np.all(np.abs(z["accel"]) < BIAS_SIGMAS), z["accel"]  # measured -1.18, -0.98, 0.41 sigma
+    assert np.all(np.abs(z["accel"]) < BIAS_SIGMAS), z["accel"]  # measured -1.13, -0.93, 0.44 sigma
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured gyro bias error (-2.41, -0.63, 0.25) sigma at 30 s: x just "
-                   "outside 2 sigma")
+@pytest.mark.xfail(strict=True, reason="measured gyro bias error (-2.08, -0.49, 0.61) sigma at 30 s (before the "
+                   "still-start noise: -2.41): x just outside 2 sigma, body x is within 22 deg of vertical (the yaw "
+                   "rate); the ground truth's gyro bias disagrees with its own rotation by up to 8e-4 rad/s about "
+                   "x over 5 s windows, twice this sigma (docs/vio_euroc.md)")
 def test_msckf_30s_gyro_bias_within_2_sigma(full_run):
     z = full_run[4]
     assert np.all(np.abs(z["gyro"]) < BIAS_SIGMAS), z["gyro"]

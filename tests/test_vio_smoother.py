@@ -2,27 +2,29 @@
 triangulation, and iSAM2 / fixed lag on a short EuRoC slice against IMU-only integration from the same start."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import gtsam
 import numpy as np
 import pytest
+import yaml
 
 from app.core.estimator import run_estimator
 from app.vislam.config import VioConfig, VislamNoiseConfig
 from app.vislam.data.euroc import load_eqvio, load_euroc_ground_truth
 from app.vislam.vio_init import static_start_init
 from app.vislam.vio_pipeline import match_ground_truth, yaw_aligned_ate
-from app.vislam.vio_smoothers import ImuOnly, VioFixedLag, VioIsam2, smart_params, triangulate_midpoint
+from app.vislam.vio_smoothers import ImuOnly, VioBatch, VioFixedLag, VioIsam2, smart_params, triangulate_midpoint
 from conftest import data_root_path, require_data
 
 FX_PX = 458.654  # EuRoC cam0
 SLICE_FRAMES = 160  # 8 s: 5.2 s standing still, then take-off
-# the noise of configs/vio_euroc_v1_01.yaml (Kalibr densities x5)
-NOISE = VislamNoiseConfig(sigma_px=1.5, accel_noise_density=0.01, gyro_noise_density=0.00085,
-                          accel_bias_rw_density=0.015, gyro_bias_rw_density=0.0001, prior_sigma_m=0.001,
-                          prior_sigma_rad=0.01, initial_velocity_sigma_mps=0.01, bias_prior_sigma_accel_mps2=0.1,
-                          bias_prior_sigma_gyro_radps=0.005)
+# the noise of configs/vio_euroc_v1_01.yaml (densities and gyro-bias prior measured from the still start)
+NOISE = VislamNoiseConfig(**yaml.safe_load(
+    (Path(__file__).resolve().parents[1] / "configs" / "vio_euroc_v1_01.yaml").read_text())["noise"])
 # measured on the 8 s slice with the defaults: vio_isam2 0.0036 m, imu_only 0.076 m (yaw-aligned alike)
 SMOOTHER_ATE_MAX_M = 0.01
+LOOSE_GYRO_BIAS_PRIOR_RADPS = 0.005  # the gyro-bias prior before it was derived from the still start
 IMU_ONLY_OVER_SMOOTHER_MIN = 5.0  # imu_only ATE at least this many times the smoother's
 
 
@@ -92,8 +94,10 @@ def test_isam2_on_a_short_slice_beats_imu_only(slice_data):
 @pytest.mark.slow
 def test_without_zero_velocity_prior_the_slice_is_worse(slice_data):
     """The still start gives the tracks no parallax: without the zero-velocity prior the smoother drifts like the
-    IMU (iSAM2, measured 0.027 m vs 0.0036 m on this slice), and Cholesky elimination (keyframes every frame,
-    relinearisation every update) finds its IMU chain indeterminant once the vehicle moves (QR factorises it)."""
+    IMU (iSAM2, measured 0.027 m vs 0.0036 m on this slice), and with a loose gyro-bias prior (0.005 rad/s, the
+    former config) Cholesky elimination (keyframes every frame, relinearisation every update) finds its IMU chain
+    indeterminant once the vehicle moves (QR factorises it; so does Cholesky with the still-start prior 0.00035
+    rad/s, measured)."""
     seq, gt, init = slice_data
     cfg = dict(compute_covariances=False, isam2_factorization="QR")
     with_zupt = run_estimator(VioFixedLag("fl", NOISE, VioConfig(**cfg), init), seq)
@@ -101,49 +105,104 @@ def test_without_zero_velocity_prior_the_slice_is_worse(slice_data):
     assert _ate(without, seq, gt) > 3.0 * _ate(with_zupt, seq, gt)
     # (with keyframes every frame and relinearisation every update; every 2nd frame / every 10th it factorised)
     every = dict(keyframe_every=1, relinearize_skip=1, relinearize_threshold=0.01, compute_covariances=False)
+    loose = NOISE.model_copy(update={"bias_prior_sigma_gyro_radps": LOOSE_GYRO_BIAS_PRIOR_RADPS})
     with pytest.raises(RuntimeError, match="Indeterminate"):
-        run_estimator(VioFixedLag("fl", NOISE, VioConfig(zupt=False, **every), init), seq)
+        run_estimator(VioFixedLag("fl", loose, VioConfig(zupt=False, **every), init), seq)
+    run_estimator(VioFixedLag("fl", NOISE, VioConfig(zupt=False, **every), init), seq)  # the config's prior: factorises
 
 
-# the task's targets on the 30 s; measured with the defaults: vio_isam2 0.0113 m SE(3)-aligned, final accel bias
-# (0.37, 1.91, 1.18) sigma and gyro bias (2.05, 0.27, 0.87) sigma from the ground truth
+# the task's targets on the 30 s (SE(3)-aligned ATE; final biases within 2 sigma of the ground truth). Measured with
+# the defaults and the config's noise (densities and gyro-bias prior from the still start, docs/vio_euroc.md),
+# (est - gt) / sigma:
+#   vio_isam2      ATE 0.0125 m, accel (-0.55, -1.85, 1.03), gyro (-1.75, 0.32, 1.00)
+#   vio_fixed_lag  ATE 0.0099 m, accel (-0.57, -1.54, 1.02), gyro (-1.61, 0.63, 1.01)
+#   vio_batch      ATE 0.0149 m, accel (-0.45, -2.75, 1.29), gyro (-1.31, -0.35, 1.09)
+# (before, with Kalibr's densities x5 and a 0.005 rad/s gyro-bias prior: gyro x 2.05 / 2.16 / 1.59 sigma, batch
+# accel y 2.84 sigma)
 SMOOTHER_30S_ATE_MAX_M = 0.015
 BIAS_SIGMAS = 2.0
 
 
-@pytest.fixture(scope="module")
-def full_isam2():
+def _full_run(cls):
     from app.core.trajectory_metrics import ate
 
     gt = load_euroc_ground_truth(require_data(data_root_path() / "euroc_mav/V1_01_easy/groundtruth_20hz.csv",
                                               "EuRoC V1_01 ground truth"))
     seq = load_eqvio(gtsam.findExampleDataFile("eqvio_processed_30s.csv"))
     init = static_start_init(seq, 4.0, 9.81)
-    r = run_estimator(VioIsam2("vio_isam2", NOISE, VioConfig(compute_covariances=False), init), seq)
+    r = run_estimator(cls(cls.__name__, NOISE, VioConfig(compute_covariances=False), init), seq)
     j = match_ground_truth(seq.stamps_s, gt)
     return r, ate(r.stamps_s, r.poses, gt.stamps_s[j], gt.T_w_i[j])["rmse_m"], gt, int(j[-1])
 
 
+def _bias_sigmas(run, part: str) -> np.ndarray:
+    r, _, gt, j = run
+    unit = "mps2" if part == "accel" else "radps"
+    truth = gt.accel_bias_mps2[j] if part == "accel" else gt.gyro_bias_radps[j]
+    err = np.asarray(r.extra[f"final_{part}_bias_{unit}"]) - truth
+    return err / np.asarray(r.extra[f"final_{part}_bias_sigma_{unit}"])
+
+
+@pytest.fixture(scope="module")
+def full_isam2():
+    return _full_run(VioIsam2)
+
+
+@pytest.fixture(scope="module")
+def full_fixed_lag():
+    return _full_run(VioFixedLag)
+
+
+@pytest.fixture(scope="module")
+def full_batch():
+    return _full_run(VioBatch)
+
+
 @pytest.mark.slow
 def test_isam2_30s_ate_target(full_isam2):
-    _, a, _, _ = full_isam2
-    assert a <= SMOOTHER_30S_ATE_MAX_M
+    assert full_isam2[1] <= SMOOTHER_30S_ATE_MAX_M
 
 
 @pytest.mark.slow
 def test_isam2_30s_accel_bias_within_2_sigma(full_isam2):
-    r, _, gt, j = full_isam2
-    err = np.asarray(r.extra["final_accel_bias_mps2"]) - gt.accel_bias_mps2[j]
-    assert np.all(np.abs(err) <= BIAS_SIGMAS * np.asarray(r.extra["final_accel_bias_sigma_mps2"]))
+    z = _bias_sigmas(full_isam2, "accel")
+    assert np.all(np.abs(z) <= BIAS_SIGMAS), z
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured gyro bias x at 2.05 sigma from the ground truth at 30 s "
-                   "(y 0.27, z 0.87): the smoother is over-confident in the gyro x bias (NEES mean 20.6 for 6 dof)")
 def test_isam2_30s_gyro_bias_within_2_sigma(full_isam2):
-    r, _, gt, j = full_isam2
-    err = np.asarray(r.extra["final_gyro_bias_radps"]) - gt.gyro_bias_radps[j]
-    assert np.all(np.abs(err) <= BIAS_SIGMAS * np.asarray(r.extra["final_gyro_bias_sigma_radps"]))
+    z = _bias_sigmas(full_isam2, "gyro")
+    assert np.all(np.abs(z) <= BIAS_SIGMAS), z
+
+
+@pytest.mark.slow
+def test_fixed_lag_30s_ate_target(full_fixed_lag):
+    assert full_fixed_lag[1] <= SMOOTHER_30S_ATE_MAX_M
+
+
+@pytest.mark.slow
+def test_fixed_lag_30s_biases_within_2_sigma(full_fixed_lag):
+    z = np.r_[_bias_sigmas(full_fixed_lag, "accel"), _bias_sigmas(full_fixed_lag, "gyro")]
+    assert np.all(np.abs(z) <= BIAS_SIGMAS), z
+
+
+@pytest.mark.slow
+def test_batch_30s_ate_target(full_batch):
+    assert full_batch[1] <= SMOOTHER_30S_ATE_MAX_M
+
+
+@pytest.mark.slow
+def test_batch_30s_gyro_bias_within_2_sigma(full_batch):
+    z = _bias_sigmas(full_batch, "gyro")
+    assert np.all(np.abs(z) <= BIAS_SIGMAS), z
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured accel bias y at -2.75 sigma from the ground truth at 30 s "
+                   "(x -0.45, z 1.29); the ground truth's own accel bias y drifts 0.09 m/s^2 over these 30 s")
+def test_batch_30s_accel_bias_within_2_sigma(full_batch):
+    z = _bias_sigmas(full_batch, "accel")
+    assert np.all(np.abs(z) <= BIAS_SIGMAS), z
 
 
 @pytest.mark.slow

@@ -16,6 +16,11 @@ first exceeds 0.05 m/s 5.2 s after the first frame). Over the first ``still_s`` 
   |f| = 9.7767 m/s^2, so -0.033 m/s^2 along up with g = 9.81 (ground truth's component: -0.027 m/s^2).
 
 Every estimator (filter and smoothers) starts from the one :class:`StaticInit` the pipeline computes.
+
+The still samples also measure the IMU noise (:func:`still_noise`, ``info["gyro_still_noise"]`` /
+``["accel_still_noise"]``): the white-noise density at the keyframe horizon and the standard error of the
+mean gyro, from which the ``noise`` section's densities and gyro-bias prior sigma are derived
+(docs/vio_euroc.md).
 """
 from __future__ import annotations
 
@@ -28,6 +33,38 @@ from app.core.errors import DataError
 from app.vislam.data.euroc import MonoViSequence
 
 MIN_STILL_SAMPLES = 10  # fewer IMU samples than this cannot average the noise out
+# horizon of the white-noise densities measured from the still samples: the keyframe interval of the smoothers
+# (vio.keyframe_every 2 frames at 20 Hz) and the clone spacing of the filter (msckf.clone_every_frames 2) [s]
+NOISE_HORIZON_S = 0.1
+# batch length of the standard error of the still mean (the static gyro bias): much longer than the rotor
+# vibration's correlation (lag-1 autocorrelation 0.8 at 5 ms on V1_01, gone within ~50 ms) [s]
+BIAS_BATCH_S = 0.5
+
+
+def still_noise(stamps_s: np.ndarray, samples: np.ndarray, horizon_s: float = NOISE_HORIZON_S,
+                batch_s: float = BIAS_BATCH_S) -> dict[str, list[float]]:
+    """White-noise figures of IMU samples taken at rest (n, 3), per axis, no ground truth needed:
+
+    - ``sample_density``: the sample spread times sqrt(dt), the density of a white sequence with that spread;
+    - ``density``: the spread of the means over ``horizon_s`` batches times sqrt(horizon_s), the white density
+      that gives the measured uncertainty of the increments over that horizon (what a preintegration over it
+      sees; vibration averages out faster than white noise, so this is below ``sample_density``);
+    - ``mean_standard_error``: the standard error of the mean over all samples from ``batch_s`` batch means
+      (std / sqrt(number of batches)), the uncertainty of a bias taken as that mean."""
+    dt = float(np.median(np.diff(stamps_s)))
+    x = samples - samples.mean(axis=0)
+    n = len(x)
+
+    def batch_means(span_s: float) -> np.ndarray:
+        m = max(int(round(span_s / dt)), 1)
+        if n // m < 2:
+            raise ValueError(f"{n} samples make fewer than 2 batches of {span_s} s")
+        return x[: (n // m) * m].reshape(-1, m, 3).mean(axis=1)
+
+    b = batch_means(batch_s)
+    return {"sample_density": (x.std(axis=0, ddof=1) * np.sqrt(dt)).tolist(),
+            "density": (batch_means(horizon_s).std(axis=0, ddof=1) * np.sqrt(horizon_s)).tolist(),
+            "mean_standard_error": (b.std(axis=0, ddof=1) / np.sqrt(len(b))).tolist()}
 
 
 @dataclass(frozen=True)
@@ -84,6 +121,9 @@ def static_start_init(seq: MonoViSequence, still_s: float, gravity_mps2: float,
             "specific_force_norm_mps2": f_norm, "gyro_std_radps": imu.gyro_radps[sel].std(axis=0).tolist(),
             "accel_std_mps2": imu.accel_mps2[sel].std(axis=0).tolist(),
             "roll_deg": float(np.degrees(roll)), "pitch_deg": float(np.degrees(pitch)),
+            # the noise figures of the still samples (still_noise): where the noise section's values come from
+            "gyro_still_noise": still_noise(imu.stamps_s[sel], imu.gyro_radps[sel]),
+            "accel_still_noise": still_noise(imu.stamps_s[sel], imu.accel_mps2[sel]),
             "accel_bias": accel_bias,
             # residual of the model: gravity in the world after the rotation (should be (0, 0, |f|))
             "up_residual_mps2": (R @ f_mean - np.array([0.0, 0.0, f_norm])).tolist()}
