@@ -1,13 +1,15 @@
 """The MSCKF (app/vislam/msckf.py): null-space projection, the update against the information form, and
 the filter on a slice of EuRoC V1_01 against IMU-only integration from the same static start."""
+from pathlib import Path
+
 import numpy as np
 import pytest
+import yaml
 from pydantic import ValidationError
 
 from app.core.trajectory_metrics import ate
 from app.vislam.config import VislamNoiseConfig
-from app.vislam.msckf import (Msckf, compress, ekf_update, imu_intervals, last_sample_until, nullspace_projection,
-                              pose_error_jacobian, with_previous_sample)
+from app.vislam.msckf import Msckf, compress, ekf_update, imu_intervals, nullspace_projection, pose_error_jacobian
 from app.vislam.msckf_config import MsckfConfig
 from conftest import data_root_path, require_data
 from factors.imu import gravity_vector, propagate
@@ -18,12 +20,10 @@ CAL = PinholeCalib(458.654, 457.296, 367.215, 248.375)
 NULL_TOL = 1e-9  # A^T H_f of an orthonormal QR basis: rounding of entries ~ f / depth ~ 1e2 px
 ORTHO_TOL = 1e-12  # A^T A = I of a Householder QR basis: double rounding
 UPDATE_TOL = 1e-9  # two exact solutions of the same 6-dim linear-Gaussian problem, double rounding
-# EuRoC (Kalibr) IMU densities x5, the reference setting of the task
-# and the static-start priors of configs/vio_euroc_v1_01.yaml
-EUROC_NOISE = VislamNoiseConfig(sigma_px=1.5, gyro_noise_density=1.6968e-4 * 5, accel_noise_density=2.0e-3 * 5,
-                                gyro_bias_rw_density=1.9393e-5 * 5, accel_bias_rw_density=3.0e-3 * 5,
-                                prior_sigma_m=1e-3, prior_sigma_rad=0.01, initial_velocity_sigma_mps=0.01,
-                                bias_prior_sigma_accel_mps2=0.1, bias_prior_sigma_gyro_radps=0.005)
+# the shared noise section of configs/vio_euroc_v1_01.yaml (densities and gyro-bias prior measured from the
+# still start, docs/vio_euroc.md)
+EUROC_NOISE = VislamNoiseConfig(**yaml.safe_load(
+    (Path(__file__).resolve().parents[1] / "configs" / "vio_euroc_v1_01.yaml").read_text())["noise"])
 
 
 def _track(rng, m):
@@ -135,18 +135,18 @@ def test_imu_intervals_clipped_to_the_frame():
 
 
 def test_frames_between_imu_samples_integrate_every_stretch():
-    """Camera stamps between IMU samples: each frame's window starts at the first sample after the previous
-    stamp, so the stretch before it needs the previous frame's last sample. Frame by frame, the integrated
-    time is the whole span, and the state equals one integration over all samples (up to the splitting of
-    intervals at frame stamps); without the previous sample ~2.5 ms per frame are lost."""
-    from app.vislam.data.sequence import ImuSamples
+    """Camera stamps between IMU samples: the loader's window (:func:`imu_window`) starts with a sample
+    interpolated at the previous stamp, so frame by frame the integrated time is the whole span and the state
+    equals one integration over all samples (up to the splitting of intervals at frame stamps). The control is
+    the former window (first sample at/after the previous stamp), which lost ~2.5 ms per frame."""
+    from app.vislam.data.sequence import ImuSamples, imu_window
 
     rng = np.random.default_rng(8)
     st = np.arange(0.0, 0.2001, 0.005)
     imu_all = ImuSamples(st, rng.normal(0, 1, (len(st), 3)) + [0, 0, 9.81], rng.normal(0, 0.5, (len(st), 3)))
     frames = np.array([0.0, 0.0132, 0.0371, 0.0618, 0.0883, 0.1244, 0.1517, 0.1999])
 
-    def window(t0, t1):  # the loader's: first sample at/after t0 through first at/after t1
+    def former_window(t0, t1):  # first sample at/after t0 through first at/after t1
         i0 = int(np.searchsorted(st, t0, side="left"))
         i1 = min(int(np.searchsorted(st, t1, side="left")), len(st) - 1)
         return ImuSamples(st[i0:i1 + 1], imu_all.accel_mps2[i0:i1 + 1], imu_all.gyro_radps[i0:i1 + 1])
@@ -155,25 +155,21 @@ def test_frames_between_imu_samples_integrate_every_stretch():
     dens = (1e-3, 1e-2, 1e-4, 1e-3)
     z3 = np.zeros(3)
 
-    def run(use_previous):
-        R, v, p, prev, total = np.eye(3), z3, z3, None, 0.0
+    def run(window):
+        R, v, p, total = np.eye(3), z3, z3, 0.0
         for t0, t1 in zip(frames[:-1], frames[1:]):
-            imu = window(t0, t1)
-            if use_previous:
-                imu = with_previous_sample(imu, prev, t0)
-                prev = last_sample_until(imu, t1)
-            w, a, dt = imu_intervals(imu, t0, t1, "midpoint")
+            w, a, dt = imu_intervals(window(t0, t1), t0, t1, "midpoint")
             R, v, p, _, _ = propagate(R, v, p, z3, z3, w, a, dt, g, dens)
             total += dt.sum()
         return R, v, p, total
 
-    R, v, p, total = run(True)
+    R, v, p, total = run(lambda t0, t1: imu_window(imu_all, t0, t1))
     assert abs(total - (frames[-1] - frames[0])) < 1e-12
     w, a, dt = imu_intervals(imu_all, frames[0], frames[-1], "midpoint")
     R1, v1, p1, _, _ = propagate(np.eye(3), z3, z3, z3, z3, w, a, dt, g, dens)
     # splitting 7 of 40 intervals at frame stamps changes the midpoint readings: ~1e-4 m/s
     assert np.linalg.norm(v - v1) < 1e-3 and np.linalg.norm(p - p1) < 1e-4
-    _, v_bad, _, total_bad = run(False)  # control: the stretches before each window's first sample are lost
+    _, v_bad, _, total_bad = run(former_window)  # control: the stretches before each window's first sample
     assert total_bad < total - 0.01 and np.linalg.norm(v_bad - v1) > 10 * np.linalg.norm(v - v1)
 
 
@@ -199,7 +195,8 @@ def _imu_only(seq, init):
 
 
 # measured (default config, EUROC_NOISE): first 12 s (5.2 s still, then take-off) MSCKF 0.018 m, IMU-only 0.14 m
-# (ratio 8); the 30 s: MSCKF 0.0198 m, IMU-only 8.8 m (ratio 440)
+# (ratio 8); the 30 s: MSCKF 0.0198 m, IMU-only 8.8 m (ratio 440); measured again with the still-start noise
+# (docs/vio_euroc.md): 30 s 0.0198 m
 SLICE_S = 12.0
 SLICE_IMU_ONLY_RATIO = 4.0
 FULL_IMU_ONLY_RATIO = 100.0
@@ -248,12 +245,14 @@ def test_msckf_30s_ate_and_accel_bias(full_run):
     _, _, e_f, e_i, z = full_run
     assert e_f < ATE_TARGET_M
     assert e_i > FULL_IMU_ONLY_RATIO * e_f
-    assert np.all(np.abs(z["accel"]) < BIAS_SIGMAS), z["accel"]  # measured -1.18, -0.98, 0.41 sigma
+    assert np.all(np.abs(z["accel"]) < BIAS_SIGMAS), z["accel"]  # measured -1.13, -0.93, 0.44 sigma
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured gyro bias error (-2.41, -0.63, 0.25) sigma at 30 s: x just "
-                   "outside 2 sigma")
+@pytest.mark.xfail(strict=True, reason="measured gyro bias error (-2.08, -0.49, 0.61) sigma at 30 s (before the "
+                   "still-start noise: -2.41): x just outside 2 sigma, body x is within 22 deg of vertical (the yaw "
+                   "rate); the ground truth's gyro bias disagrees with its own rotation by up to 8e-4 rad/s about "
+                   "x over 5 s windows, twice this sigma (docs/vio_euroc.md)")
 def test_msckf_30s_gyro_bias_within_2_sigma(full_run):
     z = full_run[4]
     assert np.all(np.abs(z["gyro"]) < BIAS_SIGMAS), z["gyro"]
