@@ -37,11 +37,15 @@ class HeadlineColumn:
 HEADLINE_COLUMNS = (
     HeadlineColumn("ate_rmse_m", "ATE RMSE [m]", LOWER),
     HeadlineColumn("ate_rmse_aligned_m", "ATE RMSE, SE(3)-aligned [m]", LOWER),
+    HeadlineColumn("ate_yaw_aligned_rmse_m", "ATE RMSE, yaw-aligned [m]", LOWER),
     HeadlineColumn("rpe_trans_rmse_m_per_s", "RPE trans. [m/s]", LOWER),
     HeadlineColumn("rpe_rot_rmse_deg_per_s", "RPE rot. [deg/s]", LOWER),
     HeadlineColumn("landmark_rmse_m", "landmark RMSE [m]", LOWER),
     HeadlineColumn("nees_mean", "NEES mean", NEES),
     HeadlineColumn("nees_fraction_in_band", "NEES in χ² band [% of steps]", HIGHER, scale=100.0),
+    # IMU bias estimates vs the ground truth at the end: |error| / sigma of the worst axis
+    HeadlineColumn("accel_bias_error_sigmas_max", "final accel bias error [σ, worst axis]", LOWER),
+    HeadlineColumn("gyro_bias_error_sigmas_max", "final gyro bias error [σ, worst axis]", LOWER),
     HeadlineColumn("step_ms.median", "step median [ms per {unit}]", LOWER),
     HeadlineColumn("step_ms.p95", "step p95 [ms per {unit}]", LOWER),
     HeadlineColumn("iteration_ms.median", "solver iteration median [ms]", LOWER),

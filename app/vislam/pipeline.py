@@ -15,7 +15,9 @@ from app.core.errors import ConfigError, DataError
 from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from app.vislam.ekf import DeadReckoning, ViSlamEkf, VisualMapping
 from app.vislam.smoothers import ViBatch, ViFixedLag, ViIsam2
+from app.vislam.vio_pipeline import final_bias_tracks, frame_period_ms, real_time_ratios, yaw_aligned_ate
 from app.core.ground_truth import annotate_scoring
+from app.core.consistency import nees_band
 from app.core.trajectory_metrics import (NO_MEASUREMENTS_USED, add_flag, ate, equals_dead_reckoning, rpe_per_second,
                                          step_stats)
 from app.core.pipeline import Pipeline
@@ -168,10 +170,15 @@ class VislamPipeline(Pipeline):
                  "done once at the end (batch LM solve, marginals); iteration_ms: the batch LM's iterations "
                  "inside finish.",
                  f"initial pose: {seq.info.get('initial_pose', '')}"]
+        if gt.accel_bias_mps2 is not None and not any("final_accel_bias_mps2" in r.extra for r in results):
+            notes.append("IMU biases: the data has ground-truth biases, but no estimator here records its bias "
+                         "estimate (the *_preint graphs estimate them without exporting them): no bias figure.")
+        band = nees_band(POSE_DOF, 1)
         dead_reckoning = next((r for r in results if r.kind == DeadReckoning.kind), None)
         for r in results:
             m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
                                  "step_unit": r.step_unit, "finish_s": r.finish_s,
+                                 **real_time_ratios(r.step_s, seq.stamps_s),
                                  "final_pose": final_pose_tum(r.poses[-1]),
                                  "landmarks": len(r.landmarks), "ate_rmse_m": None, "ate_max_m": None,
                                  "rpe_trans_rmse_m_per_s": None, "rpe_rot_rmse_deg_per_s": None, "rpe_pairs": None,
@@ -187,9 +194,15 @@ class VislamPipeline(Pipeline):
                 m["rpe_trans_rmse_m_per_s"] = rpe["trans_rmse_m_per_s"]  # top level, as the RGB-D family
                 m["rpe_rot_rmse_deg_per_s"] = rpe["rot_rmse_deg_per_s"]
                 m["rpe_pairs"] = rpe["pairs"]
+                if seq.world_z_up and np.all(np.isfinite(r.poses[:n])):
+                    # gravity along the world z: the 4-DoF (yaw + translation) alignment of the VIO runs
+                    m["ate_yaw_aligned_rmse_m"] = yaw_aligned_ate(r.poses[:n], gt_T[:len(r.poses)])[0]
                 if r.pose_covs is not None:
-                    m["nees_mean"] = float(np.mean(pose_nees(r.poses[:n], gt_T, r.pose_covs[:n])))
+                    nees = pose_nees(r.poses[:n], gt_T, r.pose_covs[:n])
+                    m["nees_mean"] = float(np.mean(nees))
                     m["nees_dof"] = POSE_DOF
+                    m["nees_band_95"] = list(band)
+                    m["nees_fraction_in_band"] = float(np.mean((nees >= band[0]) & (nees <= band[1])))
             # ATE flag (tracking lost / alignment failed) and ground-truth coverage, as every family records them
             annotate_scoring(m, a, len(r.poses), 0 if gt_T is None else len(gt_T))
             if r.kind != DeadReckoning.kind and not r.landmarks:
@@ -258,9 +271,34 @@ class VislamPipeline(Pipeline):
         ax.set_ylabel("y [m]")
         ax.legend(fontsize=8)
         self.run_folder.add_plot(fig, "trajectories_superimposed", "All estimators superimposed (top view)")
+        from app.core.figures import (error_coloured_trajectories, imu_bias_figure, nees_figure, step_time_figure,
+                                      trajectory_and_altitude)
+
+        seq = data.sequence
+        t0 = seq.stamps_s[0]
+        self.run_folder.add_plot(
+            step_time_figure({r.name: r.step_s for r in results}, "frame", f"{seq.name}: wall-clock time of every "
+                             "frame's step", frame_period_ms(seq.stamps_s)),
+            "step_times", "Milliseconds of every frame's step per estimator (log scale), median and p95 in the "
+            "legend; dashed: the camera period (real time)")
+        self.run_folder.add_plot(
+            trajectory_and_altitude([(r.name, r.stamps_s - t0, r.poses[:, :3, 3]) for r in results],
+                                    None if gt_T is None else (data.ground_truth.stamps_s - t0, gt_T[:, :3, 3]),
+                                    f"{seq.name}: estimators' world, no alignment"),
+            "trajectories_altitude", "Top view and altitude (z over time) of every estimator and the ground truth "
+            "(estimators' world: the frame-0 gauge, no alignment)")
+        gt = data.ground_truth
+        tracks = {r.name: final_bias_tracks(r, r.stamps_s[-1] - t0) for r in results}
+        tracks = {n: tr for n, tr in tracks.items() if tr}
+        if tracks and gt.accel_bias_mps2 is not None and seq.raw_imu is not None:
+            # the true biases are given at the raw IMU stamps
+            t_imu = np.asarray(seq.raw_imu.stamps_s) - t0
+            ref = {"accel": (t_imu, gt.accel_bias_mps2), "gyro": (t_imu, gt.gyro_bias_radps)}
+            self.run_folder.add_plot(imu_bias_figure(ref, tracks, f"{seq.name}: IMU biases vs ground truth"),
+                                     "bias_time", "IMU biases per axis over time: the ground truth (dashed) and "
+                                     "each estimator's final bias with ±2 σ")
         if gt_T is None:
             return
-        from app.core.figures import error_coloured_trajectories, nees_figure
 
         n = len(gt_T)
         items = [(r.name, r.poses[:n, :2, 3], np.linalg.norm(r.poses[:n, :3, 3] - gt_T[:len(r.poses), :3, 3], axis=1))

@@ -190,6 +190,7 @@ class MonoStages:
         for r in results:
             m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
                                  "step_ms_mean": float(1e3 * np.mean(r.step_s)) if len(r.step_s) else None,
+                                 **real_time_ratios(r.step_s, seq.stamps_s),
                                  "step_unit": r.step_unit, "finish_s": r.finish_s,
                                  "ate_rmse_m": None, "ate_yaw_aligned_rmse_m": None, "nees_mean": None}
             if has_gt:
@@ -205,7 +206,7 @@ class MonoStages:
                         self.nees_series[r.name] = nees
                         m["nees_mean"], m["nees_median"] = float(np.mean(nees)), float(np.median(nees))
                         m["nees_dof"], m["nees_band_95"] = POSE_DOF, list(band)
-                        m["nees_in_band_fraction"] = float(np.mean((nees >= band[0]) & (nees <= band[1])))
+                        m["nees_fraction_in_band"] = float(np.mean((nees >= band[0]) & (nees <= band[1])))
                 rpe = rpe_per_second(r.stamps_s, r.poses, gt.stamps_s[jj], gt_T)
                 m["rpe_trans_rmse_m_per_s"], m["rpe_rot_rmse_deg_per_s"] = rpe["trans_rmse_m_per_s"], rpe["rot_rmse_deg_per_s"]
                 m.update(self._bias_check(r, gt, int(jj[-1])))
@@ -247,21 +248,28 @@ class MonoStages:
             if sig is not None:
                 z = np.abs(err) / np.asarray(sig)
                 out[f"{part}_bias_error_sigmas"] = z.tolist()
+                out[f"{part}_bias_error_sigmas_max"] = float(np.max(z))  # the worst axis: the headline's column
                 out[f"{part}_bias_within_2sigma"] = bool(np.all(z <= BIAS_SIGMAS))
         return out
 
     def plot(self, data: MonoViData, results: list[EstimatorResult], metrics: dict[str, Any]) -> None:
-        from app.core.figures import new_figure
+        from app.core.figures import imu_bias_figure, nees_figure, new_figure, step_time_figure, trajectory_and_altitude
 
-        if data.ground_truth.T_w_i is None or not results:
+        if not results:
+            return
+        seq, gt = data.sequence, data.ground_truth
+        t0 = seq.stamps_s[0]
+        self.p.run_folder.add_plot(
+            step_time_figure({r.name: r.step_s for r in results}, "frame",
+                             f"{seq.name}: wall-clock time of every frame's step", frame_period_ms(seq.stamps_s)),
+            "vio_step_times", "Milliseconds of every frame's step per estimator (log scale; keyframe steps are the "
+            "peaks), median and p95 in the legend; dashed: the camera period (real time)")
+        if gt.T_w_i is None:
             return
         kk, jj = self._matched(data)
-        gt_T = data.ground_truth.T_w_i[jj]
-        t = data.sequence.stamps_s[kk] - data.sequence.stamps_s[0]
-        fig = new_figure(figsize=(12, 5))
-        ax_xy, ax_z = fig.subplots(1, 2)
-        ax_xy.plot(gt_T[:, 0, 3], gt_T[:, 1, 3], "k--", lw=1.2, label="ground truth")
-        ax_z.plot(t, gt_T[:, 2, 3], "k--", lw=1.2, label="ground truth")
+        gt_T = gt.T_w_i[jj]
+        t = seq.stamps_s[kk] - t0
+        items = []
         for r in results:
             if not np.all(np.isfinite(r.poses[kk])):
                 continue
@@ -271,29 +279,30 @@ class MonoStages:
                 span = np.ptp(gt_T[:, :3, 3], axis=0).max()
                 keep = np.linalg.norm(p - gt_T[:, :3, 3], axis=1) < span
                 p = np.where(keep[:, None], p, np.nan)
-            ax_xy.plot(p[:, 0], p[:, 1], lw=1, label=r.name)
-            ax_z.plot(t, p[:, 2], lw=1, label=r.name)
-        ax_xy.set_xlabel("x [m]")
-        ax_xy.set_ylabel("y [m]")
-        ax_xy.set_aspect("equal", adjustable="datalim")
-        ax_z.set_xlabel("t [s]")
-        ax_z.set_ylabel("z [m]")
-        ax_xy.legend(fontsize=7)
-        fig.tight_layout()
-        self.p.run_folder.add_plot(fig, "vio_trajectories", "Top view and altitude, yaw-aligned to the ground "
-                                   "truth (imu_only clipped where it leaves the room)")
+            items.append((r.name, t, p))
+        fig = trajectory_and_altitude(items, (t, gt_T[:, :3, 3]), f"{seq.name}: estimates yaw-aligned to the "
+                                      "ground truth")
+        self.p.run_folder.add_plot(fig, "vio_trajectories", "Top view and altitude (z over time), yaw-aligned to "
+                                   "the ground truth (imu_only clipped where it leaves the room)")
         if self.nees_series:
-            lo, hi = nees_band(POSE_DOF, 1)
-            fig = new_figure(figsize=(9, 4))
-            ax = fig.subplots()
-            for name, series in self.nees_series.items():
-                ax.semilogy(t[: len(series)], series, lw=0.8, label=name)
-            ax.axhspan(lo, hi, color="0.85", label="95 % band, 6 dof")
-            ax.set_xlabel("t [s]")
-            ax.set_ylabel("pose NEES")
-            ax.legend(fontsize=7)
+            curves = {name: (t[: len(series)], series) for name, series in self.nees_series.items()}
+            fig = nees_figure(curves, POSE_DOF, 1, "t [s]", f"{seq.name}: pose NEES against the yaw-aligned "
+                              "ground truth (6 dof, body frame)")
             self.p.run_folder.add_plot(fig, "vio_nees", "Pose NEES per frame against the yaw-aligned ground truth, "
-                                       "with the chi-square 95 % band (6 dof)")
+                                       f"its expected value {POSE_DOF} and the chi-square 95 % band (6 dof, one run)")
+        if gt.accel_bias_mps2 is not None:
+            span = (gt.stamps_s >= t0) & (gt.stamps_s <= seq.stamps_s[-1])
+            ref = {"accel": (gt.stamps_s[span] - t0, gt.accel_bias_mps2[span]),
+                   "gyro": (gt.stamps_s[span] - t0, gt.gyro_bias_radps[span])}
+            tracks = {r.name: final_bias_tracks(r, r.stamps_s[-1] - t0) for r in results}
+            tracks = {n: tr for n, tr in tracks.items() if tr}
+            if tracks:
+                fig = imu_bias_figure(ref, tracks, f"{seq.name}: IMU biases, estimates ±{BIAS_SIGMAS:g} σ vs "
+                                      "ground truth")
+                self.p.run_folder.add_plot(fig, "vio_bias_time", "IMU biases per axis over time: the ground truth "
+                                           f"(dashed) and each estimator's final bias with ±{BIAS_SIGMAS:g} σ (the "
+                                           "estimators record no bias history, only the final value and sigma; "
+                                           "imu_only keeps the static-start bias, no sigma)")
         est = metrics["estimators"]
         rows = [(n, e) for n, e in est.items() if "gyro_bias_error_sigmas" in e and "accel_bias_error_sigmas" in e]
         if rows:
@@ -310,3 +319,33 @@ class MonoStages:
             fig.tight_layout()
             self.p.run_folder.add_plot(fig, "vio_biases", "Final IMU bias errors against the ground truth in "
                                        "sigmas (dashed: the 2 sigma target)")
+
+
+def frame_period_ms(stamps_s: np.ndarray) -> float | None:
+    """The median spacing of the frame stamps [ms] (the sensor period real time allows per frame)."""
+    d = np.diff(np.asarray(stamps_s, dtype=float))
+    return float(1e3 * np.median(d)) if len(d) else None
+
+
+def real_time_ratios(step_s: np.ndarray, stamps_s: np.ndarray) -> dict[str, float | None]:
+    """Step time over the frame period: ``step_median_over_period`` and ``step_p95_over_period`` (< 1: the
+    median / p95 frame is processed within the camera period), and ``frame_period_ms``."""
+    period = frame_period_ms(stamps_s)
+    if period is None or not len(step_s):
+        return {"frame_period_ms": period, "step_median_over_period": None, "step_p95_over_period": None}
+    s = step_stats(step_s)
+    return {"frame_period_ms": period, "step_median_over_period": s["median"] / period,
+            "step_p95_over_period": s["p95"] / period}
+
+
+def final_bias_tracks(r: EstimatorResult, t_s: float) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
+    """The final IMU biases an estimator records (the smoothers' ``final_*`` keys, the filter's unprefixed ones)
+    as single-sample tracks at ``t_s`` for :func:`app.core.figures.imu_bias_figure`; empty when it records none."""
+    out = {}
+    for part, unit in (("accel", "mps2"), ("gyro", "radps")):
+        est = r.extra.get(f"final_{part}_bias_{unit}", r.extra.get(f"{part}_bias_{unit}"))
+        sig = r.extra.get(f"final_{part}_bias_sigma_{unit}", r.extra.get(f"{part}_bias_sigma_{unit}"))
+        if est is not None:
+            out[part] = (np.array([t_s]), np.asarray(est, dtype=float)[None],
+                         None if sig is None else np.asarray(sig, dtype=float)[None])
+    return out
