@@ -291,7 +291,7 @@ class MonoStages:
             self.p.run_folder.add_plot(fig, "vio_nees", "Pose NEES per frame against the yaw-aligned ground truth, "
                                        f"its expected value {POSE_DOF} and the chi-square 95 % band (6 dof, one run)")
         if gt.accel_bias_mps2 is not None:
-            span = (gt.stamps_s >= t0) & (gt.stamps_s <= seq.stamps_s[-1])
+            span = (gt.stamps_s >= t0 - GT_MATCH_TOL_S) & (gt.stamps_s <= seq.stamps_s[-1] + GT_MATCH_TOL_S)
             ref = {"accel": (gt.stamps_s[span] - t0, gt.accel_bias_mps2[span]),
                    "gyro": (gt.stamps_s[span] - t0, gt.gyro_bias_radps[span])}
             tracks = {r.name: final_bias_tracks(r, r.stamps_s[-1] - t0) for r in results}
