@@ -27,8 +27,10 @@ IMU_ONLY_OVER_EITHER_MIN = 4.0      # imu_only ATE at least this many times each
 SMOOTHER_OVER_FILTER_MAX = 0.5      # the smoother's ATE at most this share of the filter's (measured 0.29)
 POSE_AGREEMENT_QUANTILE = 0.99      # chi-square quantile (6 dof) for the Mahalanobis distance of the final poses
 BIAS_AGREEMENT_SIGMAS = 3.0         # per-axis final bias difference within this many sigma of the summed variance
+                                    # (measured at most 0.38 accel, 0.52 gyro)
 SAME_START_TOL = 1e-9               # the filters' first poses are the initial state itself (double rounding)
 PRIOR_SIGMAS = 3.0                  # the smoother's smoothed first pose within this many prior sigmas of it
+                                    # (measured: 0 m, tilt 0.0019 rad of the 0.01 rad prior)
 
 
 @pytest.fixture(scope="module")
