@@ -169,3 +169,38 @@ def test_euroc_altitude_and_bias_figures_draw_the_ground_truth(euroc_run):
     gt_accel_x = next(ln for ln in bias.axes[0].get_lines() if ln.get_label() == "ground truth")
     # the ground-truth line ends at the bias the evaluation compares with
     assert gt_accel_x.get_ydata()[-1] == pytest.approx(metrics["estimators"]["msckf"]["gt_accel_bias_mps2"][0])
+
+
+def test_bias_figure_draws_a_history_band_and_single_values_with_their_bars():
+    """A recorded bias history is a line inside a ±2 σ band; a final value alone a marker with ±2 σ bars."""
+    from matplotlib.collections import PolyCollection
+
+    from app.core.figures import imu_bias_figure
+
+    t = np.linspace(0.0, 10.0, 11)
+    hist = np.c_[0.01 * t, -0.02 * t, 0.03 + 0 * t]
+    sig = np.full((11, 3), 0.005)
+    fig = imu_bias_figure({"accel": (t, hist)}, {
+        "history": {"accel": (t, hist + 0.001, sig)},
+        "final": {"accel": (np.array([10.0]), hist[-1:] - 0.002, sig[-1:] * 2)}}, "t", sigmas=2.0)
+    ax = fig.axes[1]  # accel y
+    band = next(c for c in ax.collections if isinstance(c, PolyCollection))
+    y = band.get_paths()[0].vertices[:, 1]
+    np.testing.assert_allclose([y.min(), y.max()], [hist[-1, 1] + 0.001 - 0.01, 0.001 + 0.01], atol=1e-12)
+    # the final value's marker and its two caps (single points, no legend label)
+    points = sorted(float(ln.get_ydata()[0]) for ln in ax.get_lines()
+                    if ln.get_label().startswith("_") and len(ln.get_ydata()) == 1)
+    final = hist[-1, 1] - 0.002
+    np.testing.assert_allclose(points, [final - 0.02, final, final + 0.02], atol=1e-12)
+
+
+def test_step_time_figure_names_median_and_p95():
+    from app.core.figures import step_time_figure
+
+    rng = np.random.default_rng(0)
+    step_s = rng.uniform(1e-3, 5e-2, 200)
+    ax = step_time_figure({"msckf": step_s}, "frame", "t", budget_ms=50.0).axes[0]
+    med, p95 = np.percentile(1e3 * step_s, [50, 95])
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == [f"msckf (median {med:.3g}, p95 {p95:.3g} ms)", "real time: 50 ms per frame"]
+    assert ax.get_yscale() == "log"

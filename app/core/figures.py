@@ -190,8 +190,9 @@ def imu_bias_figure(reference: dict[str, tuple[np.ndarray, np.ndarray]] | None,
                         ax.fill_between(t, b[:, i] - sigmas * s[:, i], b[:, i] + sigmas * s[:, i], color=c,
                                         alpha=0.2, lw=0)
                 else:
-                    ax.errorbar(t + dodge * (k - (len(estimates) - 1) / 2), b[:, i], yerr=None if s is None else sigmas * s[:, i], color=c, fmt="o",
-                                ms=4, capsize=3, label=name)
+                    ax.errorbar(t + dodge * (k - (len(estimates) - 1) / 2), b[:, i],
+                                yerr=None if s is None else sigmas * s[:, i], color=c, fmt="o", ms=4, capsize=3,
+                                label=name)
             ax.set_title(f"{part} {axis}", fontsize=9)
             ax.grid(True, alpha=0.3)
             if i == 0:

@@ -15,7 +15,7 @@ from app.core.errors import ConfigError, DataError
 from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from app.vislam.ekf import DeadReckoning, ViSlamEkf, VisualMapping
 from app.vislam.smoothers import ViBatch, ViFixedLag, ViIsam2
-from app.vislam.vio_pipeline import final_bias_tracks, frame_period_ms, real_time_ratios, yaw_aligned_ate
+from app.vislam.vio_pipeline import frame_period_ms, real_time_ratios, yaw_aligned_ate
 from app.core.ground_truth import annotate_scoring
 from app.core.consistency import nees_band
 from app.core.trajectory_metrics import (NO_MEASUREMENTS_USED, add_flag, ate, equals_dead_reckoning, rpe_per_second,
@@ -170,8 +170,8 @@ class VislamPipeline(Pipeline):
                  "done once at the end (batch LM solve, marginals); iteration_ms: the batch LM's iterations "
                  "inside finish.",
                  f"initial pose: {seq.info.get('initial_pose', '')}"]
-        if gt.accel_bias_mps2 is not None and not any("final_accel_bias_mps2" in r.extra for r in results):
-            notes.append("IMU biases: the data has ground-truth biases, but no estimator here records its bias "
+        if gt.accel_bias_mps2 is not None:
+            notes.append("IMU biases: the data has ground-truth biases, but no stereo estimator records its bias "
                          "estimate (the *_preint graphs estimate them without exporting them): no bias figure.")
         band = nees_band(POSE_DOF, 1)
         dead_reckoning = next((r for r in results if r.kind == DeadReckoning.kind), None)
@@ -271,8 +271,7 @@ class VislamPipeline(Pipeline):
         ax.set_ylabel("y [m]")
         ax.legend(fontsize=8)
         self.run_folder.add_plot(fig, "trajectories_superimposed", "All estimators superimposed (top view)")
-        from app.core.figures import (error_coloured_trajectories, imu_bias_figure, nees_figure, step_time_figure,
-                                      trajectory_and_altitude)
+        from app.core.figures import error_coloured_trajectories, nees_figure, step_time_figure, trajectory_and_altitude
 
         seq = data.sequence
         t0 = seq.stamps_s[0]
@@ -287,16 +286,6 @@ class VislamPipeline(Pipeline):
                                     f"{seq.name}: estimators' world, no alignment"),
             "trajectories_altitude", "Top view and altitude (z over time) of every estimator and the ground truth "
             "(estimators' world: the frame-0 gauge, no alignment)")
-        gt = data.ground_truth
-        tracks = {r.name: final_bias_tracks(r, r.stamps_s[-1] - t0) for r in results}
-        tracks = {n: tr for n, tr in tracks.items() if tr}
-        if tracks and gt.accel_bias_mps2 is not None and seq.raw_imu is not None:
-            # the true biases are given at the raw IMU stamps
-            t_imu = np.asarray(seq.raw_imu.stamps_s) - t0
-            ref = {"accel": (t_imu, gt.accel_bias_mps2), "gyro": (t_imu, gt.gyro_bias_radps)}
-            self.run_folder.add_plot(imu_bias_figure(ref, tracks, f"{seq.name}: IMU biases vs ground truth"),
-                                     "bias_time", "IMU biases per axis over time: the ground truth (dashed) and "
-                                     "each estimator's final bias with ±2 σ")
         if gt_T is None:
             return
 
