@@ -5,7 +5,10 @@ it, evaluate against the EuRoC ground truth (which only this evaluation sees).
 Evaluation per estimator: ATE after an SE(3) (Umeyama, evo) alignment and after a yaw-only (4-DoF: rotation
 about gravity + translation) alignment, the per-second RPE, the pose NEES against the 4-DoF-aligned ground
 truth with its chi-square band, the final IMU biases against the ground-truth biases (within 2 sigma per
-axis), ms per frame (median, p95, mean; the pipeline times each ``step``).
+axis), ms per frame (median, p95, mean; the pipeline times each ``step``) and over the camera period.
+
+Figures (docs/vislam.md, "The run report"): top view and altitude, NEES with its chi-square band, IMU biases over
+time against the ground truth, final bias errors in sigma, ms of every frame's step.
 """
 from __future__ import annotations
 
