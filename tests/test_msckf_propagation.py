@@ -161,3 +161,29 @@ def test_propagate_equals_the_single_steps():
     assert np.allclose(R2, Rr, atol=tol) and np.allclose(v2, vr, atol=tol) and np.allclose(p2, pr, atol=tol)
     assert np.allclose(Phi2, Phi_r, atol=tol)
     assert np.allclose(Q2, Q_r, rtol=1e4 * tol, atol=0.0)  # Q entries span 1e-16..1e-4: relative
+
+
+# a random walk integrated over n intervals: the discrete double sum differs from the continuous T^3 / 3 by
+# O(1/n) (n = 1000: 0.15 %); 1 % leaves room, a density applied per step as sigma^2 dt^2 or sigma^2 is off by
+# a factor 200 or more
+WALK_RTOL = 0.01
+
+
+def test_bias_walk_units_continuous_density_to_variance():
+    """The bias random-walk densities [unit/s/sqrt(Hz)] enter each interval as variance sigma^2 dt: at rest over
+    T = 5 s the bias blocks of Q are sigma_bw^2 T exactly and the attitude picks up the integrated gyro-bias walk
+    sigma_bwg^2 T^3 / 3 (white gyro noise off), the continuous-time values; irregular intervals alike."""
+    rng = np.random.default_rng(8)
+    n = 1000
+    dt = DT_S + rng.uniform(-1e-3, 1e-3, n)
+    T = float(dt.sum())
+    w = np.zeros((n, 3))
+    a = np.tile([0.0, 0.0, G_MPS2], (n, 1))
+    dens = (1e-12, DENSITIES[1], DENSITIES[2], DENSITIES[3])
+    _, _, _, _, Q = propagate(np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), w, a, dt,
+                              gravity_vector(G_MPS2), dens)
+    np.testing.assert_allclose(np.diag(Q)[9:12], DENSITIES[2] ** 2 * T, rtol=1e-12)
+    np.testing.assert_allclose(np.diag(Q)[12:15], DENSITIES[3] ** 2 * T, rtol=1e-12)
+    np.testing.assert_allclose(np.diag(Q)[0:3], DENSITIES[2] ** 2 * T**3 / 3, rtol=WALK_RTOL)
+    # attitude-gyro bias cross-covariance: -sigma^2 T^2 / 2 (the attitude error integrates minus the bias error)
+    np.testing.assert_allclose(np.diag(Q[0:3, 9:12]), -DENSITIES[2] ** 2 * T**2 / 2, rtol=WALK_RTOL)

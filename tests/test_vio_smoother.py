@@ -130,13 +130,14 @@ def _full_run(cls):
                                               "EuRoC V1_01 ground truth"))
     seq = load_eqvio(gtsam.findExampleDataFile("eqvio_processed_30s.csv"))
     init = static_start_init(seq, 4.0, 9.81)
-    r = run_estimator(cls(cls.__name__, NOISE, VioConfig(compute_covariances=False), init), seq)
+    est = cls(cls.__name__, NOISE, VioConfig(compute_covariances=False), init)
+    r = run_estimator(est, seq)
     j = match_ground_truth(seq.stamps_s, gt)
-    return r, ate(r.stamps_s, r.poses, gt.stamps_s[j], gt.T_w_i[j])["rmse_m"], gt, int(j[-1])
+    return r, ate(r.stamps_s, r.poses, gt.stamps_s[j], gt.T_w_i[j])["rmse_m"], gt, int(j[-1]), est
 
 
 def _bias_sigmas(run, part: str) -> np.ndarray:
-    r, _, gt, j = run
+    r, gt, j = run[0], run[2], run[3]
     unit = "mps2" if part == "accel" else "radps"
     truth = gt.accel_bias_mps2[j] if part == "accel" else gt.gyro_bias_radps[j]
     err = np.asarray(r.extra[f"final_{part}_bias_{unit}"]) - truth
@@ -213,3 +214,54 @@ def test_smart_factors_in_pixels_help_on_the_slice(slice_data):
     r = run_estimator(VioIsam2("smart", NOISE, VioConfig(vision_factor="smart", compute_covariances=False), init), seq)
     assert r.extra["smart_factors"] > 0 and r.extra["landmarks"] == 0
     assert _ate(r, seq, gt) < SMOOTHER_ATE_MAX_M
+
+
+# Convergence on the graph (docs/vio_euroc.md, "Batch vs iSAM2"). LM continued from a final estimate on the
+# estimator's own graph with tolerances far below GTSAM's defaults (1e-5):
+TIGHT_LM_ERROR_TOL = 1e-9
+TIGHT_LM_MAX_ITERATIONS = 200
+# a converged estimate: continuing lowers the error by less than this fraction (measured batch 2.1e-6,
+# 1756.5616 -> 1756.5579)
+CONVERGED_ERROR_DECREASE_MAX = 1e-4
+# iSAM2's lazily relinearised estimate (measured 11 %, 2023.4 -> 1800.3); 5 % separates it from converged
+ISAM2_UNCONVERGED_DECREASE_MIN = 0.05
+# the optimum of iSAM2's graph vs the batch's estimate, (est - gt) / sigma per bias axis: the graphs differ only
+# in the projection factors the gate admitted (5548 vs 5524; the same 201 landmark tracks); measured largest
+# difference 0.04 sigma
+SAME_OPTIMUM_BIAS_SIGMAS = 0.2
+
+
+def _tight_lm(graph, values):
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(TIGHT_LM_MAX_ITERATIONS)
+    p.setRelativeErrorTol(TIGHT_LM_ERROR_TOL)
+    p.setAbsoluteErrorTol(TIGHT_LM_ERROR_TOL)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, p).optimize()
+
+
+@pytest.mark.slow
+def test_batch_30s_final_estimate_is_converged(full_batch):
+    r, est = full_batch[0], full_batch[4]
+    e0 = r.extra["final_graph_error"]
+    assert e0 == pytest.approx(est.graph.error(est.est))
+    e1 = est.graph.error(_tight_lm(est.graph, est.est))
+    assert (e0 - e1) / e0 < CONVERGED_ERROR_DECREASE_MAX, (e0, e1)
+
+
+@pytest.mark.slow
+def test_isam2_30s_estimate_is_not_the_optimum_and_the_optimum_is_the_batchs(full_isam2, full_batch):
+    """iSAM2's final estimate is not converged on its own graph; the graph's optimum has the batch's biases
+    (so the batch's accel y outside 2 sigma is the optimum's, not a solver artefact)."""
+    from gtsam.symbol_shorthand import B
+
+    r, gt, j, est = full_isam2[0], full_isam2[2], full_isam2[3], full_isam2[4]
+    graph = est.isam.getFactorsUnsafe()
+    e0 = r.extra["final_graph_error"]
+    opt = _tight_lm(graph, est.est)
+    assert (e0 - graph.error(opt)) / e0 > ISAM2_UNCONVERGED_DECREASE_MIN
+    last = B(est.keyframes[-1])
+    b = opt.atConstantBias(last)
+    sigma = np.sqrt(np.diag(gtsam.Marginals(graph, opt).marginalCovariance(last)))
+    z_opt = (np.r_[b.accelerometer(), b.gyroscope()] - np.r_[gt.accel_bias_mps2[j], gt.gyro_bias_radps[j]]) / sigma
+    z_batch = np.r_[_bias_sigmas(full_batch, "accel"), _bias_sigmas(full_batch, "gyro")]
+    assert np.max(np.abs(z_opt - z_batch)) < SAME_OPTIMUM_BIAS_SIGMAS, (z_opt, z_batch)

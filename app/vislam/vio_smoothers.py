@@ -33,7 +33,11 @@ Graph (keyframes every ``vio.keyframe_every`` frames; k below is a keyframe's fr
   ``VioBatch`` LM on the whole graph every ``vio.batch_every_s`` of camera time (from the previous
   solution + IMU prediction) and at the end (the sliding-batch reference design, all keyframes kept).
 Result poses: keyframes from the final estimate; frames between keyframes are the IMU prediction from the
-previous keyframe's final state. ``extra``: final biases and their sigmas (marginals of the last B).
+previous keyframe's final state. ``extra``: final biases and their sigmas (marginals of the last B);
+``final_graph_error`` (iSAM2 / batch): the graph's error (sum of 0.5 * whitened squared residuals, robust
+kernels applied) at the final estimate. iSAM2 relinearises lazily (``relinearize_threshold`` /
+``relinearize_skip``), so its final estimate is not the optimum of its graph: on V1_01 30 s LM continued from it
+lowers the error by 11 % (docs/vio_euroc.md); the batch's final LM solve is converged.
 """
 from __future__ import annotations
 
@@ -447,7 +451,7 @@ class VioIsam2(_VioGraph):
         bias_cov = self.isam.marginalCovariance(B(self.keyframes[-1]))
         return self._result(est, lambda k: est.atPose3(X(k)).matrix(),
                             lambda k: (gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k))), est.atConstantBias(B(k))),
-                            covs, bias_cov, {})
+                            covs, bias_cov, {"final_graph_error": float(self.isam.getFactorsUnsafe().error(est))})
 
 
 class VioFixedLag(_VioGraph):
@@ -578,7 +582,8 @@ class VioBatch(_VioGraph):
             self.stats["indeterminant_recoveries"] += 1
         return self._result(est, lambda k: est.atPose3(X(k)).matrix(),
                             lambda k: (gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k))), est.atConstantBias(B(k))),
-                            covs, bias_cov, {"lm_solves": len(self.iterations), "lm_iterations": self.iterations})
+                            covs, bias_cov, {"lm_solves": len(self.iterations), "lm_iterations": self.iterations,
+                                             "final_graph_error": float(self.graph.error(est))})
 
 
 class ImuOnly(Estimator):
