@@ -252,7 +252,9 @@ def test_msckf_30s_ate_and_accel_bias(full_run):
 @pytest.mark.xfail(strict=True, reason="measured gyro bias error (-2.08, -0.49, 0.61) sigma at 30 s (before the "
                    "still-start noise: -2.41): x just outside 2 sigma, body x is within 22 deg of vertical (the yaw "
                    "rate); the ground truth's gyro bias disagrees with its own rotation by up to 8e-4 rad/s about "
-                   "x over 5 s windows, twice this sigma (docs/vio_euroc.md)")
+                   "x over 5 s windows, twice this sigma; propagation noise units and Jacobians checked "
+                   "(test_msckf_propagation.py); window_clones 12 / 30 give -0.81 / -1.94 but ATE 0.032 / 0.034 m, "
+                   "over the 0.03 m target (docs/vio_euroc.md)")
 def test_msckf_30s_gyro_bias_within_2_sigma(full_run):
     z = full_run[4]
     assert np.all(np.abs(z["gyro"]) < BIAS_SIGMAS), z["gyro"]

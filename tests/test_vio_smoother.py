@@ -118,7 +118,9 @@ def test_without_zero_velocity_prior_the_slice_is_worse(slice_data):
 #   vio_fixed_lag  ATE 0.0099 m, accel (-0.57, -1.54, 1.02), gyro (-1.61, 0.63, 1.01)
 #   vio_batch      ATE 0.0149 m, accel (-0.45, -2.75, 1.29), gyro (-1.31, -0.35, 1.09)
 # (before, with Kalibr's densities x5 and a 0.005 rad/s gyro-bias prior: gyro x 2.05 / 2.16 / 1.59 sigma, batch
-# accel y 2.84 sigma)
+# accel y 2.84 sigma). The batch is the converged optimum of its graph; iSAM2's estimate is not (LM continued
+# from it on iSAM2's own graph: error 2023.4 -> 1800.3, ATE 0.0140 m, accel (-0.43, -2.76, 1.33), gyro (-1.35,
+# -0.32, 1.11), the batch's values: tests at the end of this file)
 SMOOTHER_30S_ATE_MAX_M = 0.015
 BIAS_SIGMAS = 2.0
 
@@ -200,7 +202,9 @@ def test_batch_30s_gyro_bias_within_2_sigma(full_batch):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured accel bias y at -2.75 sigma from the ground truth at 30 s "
-                   "(x -0.45, z 1.29); the ground truth's own accel bias y drifts 0.09 m/s^2 over these 30 s")
+                   "(x -0.45, z 1.29) at the converged optimum of the graph (iSAM2's graph converged by LM: -2.76; "
+                   "iSAM2's own -1.85 is its unconverged estimate); the ground truth's own accel bias y drifts "
+                   "0.09 m/s^2 over these 30 s")
 def test_batch_30s_accel_bias_within_2_sigma(full_batch):
     z = _bias_sigmas(full_batch, "accel")
     assert np.all(np.abs(z) <= BIAS_SIGMAS), z
