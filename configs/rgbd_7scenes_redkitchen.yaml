@@ -39,4 +39,12 @@ estimators:
     tracking: *track
     loop_closure: {mode: auto}
     pgo: {marginals: true}
+  # the Open3D peer on each depth input, so that we compare against its better one: the dataset's estimated
+  # registration (above) and SOURCE.md's hand-set shift (depth_registration: its own registration of the
+  # raw depth; on 2026-12-17 it was 3.28 cm on the first and 2.68 cm on the second)
   - {kind: open3d_rgbd_odometry, name: open3d_hybrid, backend: legacy, term: hybrid}
+  - kind: open3d_rgbd_odometry
+    name: open3d_hybrid_shift
+    backend: legacy
+    term: hybrid
+    depth_registration: {mode: shift, shift_px: [-16, 18]}

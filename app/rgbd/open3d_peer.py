@@ -12,7 +12,10 @@ Convention (checked in tests/test_open3d_peer.py): Open3D's result maps SOURCE-c
 TARGET camera. We use source = keyframe, target = current frame, so the result is ``T_c_kf``.
 
 Input: an object with ``K`` (3x3) and ``frames(color=True)`` yielding (stamp_s, image, depth_m) —
-:class:`app.rgbd.measurements.RgbdFrames` — or a tuple ``(iterable_of_frames, K)``. Images are
+:class:`app.rgbd.measurements.RgbdFrames` — or a tuple ``(iterable_of_frames, K)``. With
+``depth_registration`` set, the peer registers the sequence's raw depth itself (its own depth input, e.g. the
+hand-set shift on 7-Scenes where the dataset's estimated registration suits our alignment but not Open3D's;
+docs/rgbd_direct_alignment.md "7-Scenes"), which needs an :class:`~app.rgbd.measurements.RgbdFrames` input. Images are
 uint8 RGB (H, W, 3) or float grey in [0, 1] (H, W); frames are decoded by ``frames()`` (the pipeline's
 ``read_s``), a step converts them to Open3D images and runs the odometry.
 """
@@ -21,15 +24,19 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any, Literal
 
+import dataclasses
+
 import cv2
 import numpy as np
 import open3d as o3d
 from pydantic import Field
 
 from app.core.config import StrictModel
+from app.core.errors import ConfigError
 from app.core.estimator import Estimator, EstimatorResult
 from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig, needs_keyframe
-from app.rgbd.measurements import frames_of, intrinsics_of
+from app.rgbd.measurements import RgbdFrames, frames_of, intrinsics_of
+from app.rgbd.tum import DepthRegistrationConfig, TumSequence
 
 
 class Open3DOdometryConfig(StrictModel):
@@ -54,6 +61,11 @@ class Open3DOdometryConfig(StrictModel):
     image_scale: float = Field(1.0, gt=0.0, le=1.0, description="Resize inputs (0.5 = 320x240) for speed.")
     fallback_to_previous: bool = Field(True, description="On failure against the keyframe, try the previous frame.")
     keyframes: KeyframePolicyConfig | None = Field(None, description="null = the experiment's (or the default).")
+    depth_registration: DepthRegistrationConfig | None = Field(
+        None, description="The peer's own depth-to-colour registration of the sequence's raw depth images, "
+        "replacing dataset.registration for this estimator only (each estimator gets the depth input it does "
+        "best on; e.g. 7-Scenes: the hand-set shift of SOURCE.md, on which Open3D is better than on the "
+        "estimated reprojection); null = the dataset's depth. Needs a TUM-format sequence.")
 
 
 def _to_rgb_u8(img: np.ndarray) -> np.ndarray:
@@ -61,6 +73,16 @@ def _to_rgb_u8(img: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(img if img.ndim == 3 else np.repeat(img[:, :, None], 3, axis=2))
     g = np.clip(np.rint(np.asarray(img, dtype=np.float32) * 255.0), 0, 255).astype(np.uint8)
     return np.ascontiguousarray(np.repeat(g[:, :, None], 3, axis=2) if g.ndim == 2 else g)
+
+
+def reregistered(sequence: Any, registration: DepthRegistrationConfig, name: str = "open3d") -> RgbdFrames:
+    """The frames of ``sequence`` (an :class:`RgbdFrames`) with its raw depth registered by
+    ``registration`` instead of the dataset's registration; the ground truth stays removed."""
+    seq = getattr(sequence, "_seq", None) if isinstance(sequence, RgbdFrames) else None
+    if not isinstance(seq, TumSequence):
+        raise ConfigError(f"estimator {name}: depth_registration needs a TUM-format sequence (the raw depth "
+                          f"images), got {type(sequence).__name__}")
+    return RgbdFrames(dataclasses.replace(seq, registration=registration))
 
 
 class Open3DOdometry(Estimator):
@@ -133,7 +155,9 @@ class Open3DOdometry(Estimator):
 
     # -- a sequence: one step per frame
     def frames(self, sequence: Any) -> Iterable:
-        return frames_of(sequence, color=True)
+        if self.cfg.depth_registration is None:
+            return frames_of(sequence, color=True)
+        return reregistered(sequence, self.cfg.depth_registration, self.name).frames(color=True)
 
     def start(self, sequence: Any) -> None:
         self._K = intrinsics_of(sequence)
@@ -181,6 +205,8 @@ class Open3DOdometry(Estimator):
             name=self.name, kind=self.kind, stamps_s=np.asarray(self._stamps),
             poses=np.asarray(self._poses).reshape(-1, 4, 4), step_unit="frame",
             extra={"backend": cfg.backend, "term": cfg.term, "keyframes": len(self._kf_idx),
+                   "depth_registration": ("dataset" if cfg.depth_registration is None
+                                          else cfg.depth_registration.model_dump(mode="json")),
                    "keyframe_indices": list(self._kf_idx), "tracking_failures": self._n_fail,
                    "fallback_successes": self._n_fallback},
         )
