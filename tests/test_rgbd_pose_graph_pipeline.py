@@ -287,3 +287,34 @@ def test_se3_left_nees_is_chi2_with_6_dof_for_sampled_errors():
 
 
 NEES_MEAN_TOL = 0.3  # sd of the mean of 4000 chi2(6) samples is sqrt(12/4000) = 0.055: ~5 sigma
+
+
+def test_odometry_measurement_takes_the_refined_keyframe_poses_or_the_alignment():
+    """The windowed refinement moves a keyframe away from its own alignment: 'keyframe_poses' makes the
+    edge the VO's refined relative pose (an odometry-only graph then keeps the refined keyframes),
+    'alignment' the keyframe's alignment; the information is the alignment's either way, and a lost
+    edge keeps its motion-prior pose and the weak lost-edge information in both modes."""
+    from app.rgbd.backend.keyframe_slam import odometry_from_vo
+    from app.rgbd.frontend.tracker import Keyframe, KeyframeEdge, VOResult
+    from factors.se3 import exp_se3, inv_se3
+
+    T1 = exp_se3(np.array([0.1, 0.0, 0.0, 0.0, 0.02, 0.0]))
+    T2 = T1 @ exp_se3(np.array([0.1, 0.01, 0.0, 0.0, 0.0, 0.03]))
+    kfs = [Keyframe(0, 0, 0.0, np.eye(4)), Keyframe(1, 5, 0.5, T1), Keyframe(2, 9, 0.9, T2)]
+    # the alignment of keyframe 1 against 0 differs from the refined poses by 1 cm / 0.6 deg
+    T_to_from_1 = exp_se3(np.array([0.01, 0.0, 0.0, 0.0, 0.0, 0.01])) @ inv_se3(T1)
+    info = np.diag([4e4, 4e4, 4e4, 1e5, 1e5, 1e5])
+    prior_2 = exp_se3(np.array([0.0, 0.02, 0.0, 0.0, 0.0, 0.0])) @ inv_se3(T2) @ T1  # lost: motion prior
+    edges = [KeyframeEdge(0, 1, T_to_from_1, info, True), KeyframeEdge(1, 2, prior_2, np.zeros((6, 6)), False)]
+    vo = VOResult(np.zeros(10), np.tile(np.eye(4), (10, 1, 1)), kfs, edges, np.zeros(10, int),
+                  np.ones(10, bool), np.zeros(10, int), np.ones(10))
+    _, refined, _ = odometry_from_vo(vo, 1.0, "keyframe_poses")
+    _, aligned, _ = odometry_from_vo(vo, 1.0, "alignment")
+    np.testing.assert_allclose(refined[0].T_i_j, T1, atol=1e-12)
+    np.testing.assert_allclose(aligned[0].T_i_j, inv_se3(T_to_from_1), atol=1e-12)
+    assert np.abs(refined[0].T_i_j - aligned[0].T_i_j).max() > 5e-3
+    np.testing.assert_array_equal(refined[0].information, info)
+    np.testing.assert_array_equal(aligned[0].information, info)
+    for cons in (refined, aligned):  # the lost edge: its motion prior and the lost-edge information
+        np.testing.assert_allclose(cons[1].T_i_j, inv_se3(prior_2), atol=1e-12)
+        np.testing.assert_array_equal(cons[1].information, np.eye(6))

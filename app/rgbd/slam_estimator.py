@@ -136,6 +136,8 @@ class PoseGraphEstimatorConfig(StrictModel):
     lost_edge_var: float = Field(
         1.0, gt=0.0, description="Variance per axis [m^2 / rad^2] of an odometry edge whose alignment failed (or whose "
         "information is singular): weak, so the graph stays connected.")
+    odometry_measurement: Literal["alignment", "keyframe_poses"] = Field(
+        "keyframe_poses", description=KeyframeSLAMConfig.model_fields["odometry_measurement"].description)
     export_map: bool = Field(False, description="Fuse this estimator's keyframes into a TSDF map (mesh + "
                              "cloud PLY, top-view PNG in the report).")
     map: TSDFMapConfig = Field(default_factory=TSDFMapConfig, description="TSDF settings of the map export.")
@@ -214,7 +216,8 @@ def _closure_key(cfg: PoseGraphEstimatorConfig) -> str:
     blob = json.dumps({"loop_closure": cfg.loop_closure.model_dump(mode="json"),
                        "loop_alignment": cfg.loop_alignment.model_dump(mode="json") if cfg.loop_alignment else None,
                        "robust": [p.robust_kernel, p.robust_threshold, p.robust_on],
-                       "lost_edge_var": cfg.lost_edge_var}, sort_keys=True)
+                       "lost_edge_var": cfg.lost_edge_var,
+                       "odometry_measurement": cfg.odometry_measurement}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -234,7 +237,8 @@ class PoseGraphSLAM(Estimator):
         self.cfg = cfg
         self.vo = DirectVO(cfg, K, T_w_c0)
         self.slam_cfg = KeyframeSLAMConfig(pgo=cfg.pgo_config(), loop_closure=cfg.loop_closure,
-                                           lost_edge_var=cfg.lost_edge_var)
+                                           lost_edge_var=cfg.lost_edge_var,
+                                           odometry_measurement=cfg.odometry_measurement)
         self.loop_alignment: DirectAlignmentConfig = cfg.loop_alignment or cfg.alignment
         self.last_slam = None
         self._align_fn = None

@@ -22,7 +22,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -47,6 +47,13 @@ class KeyframeSLAMConfig(StrictModel):
     # information of an odometry edge whose alignment failed (VO used its motion prior): weak, so
     # the graph stays connected; variance per axis in m^2 / rad^2
     lost_edge_var: float = Field(1.0, gt=0.0, description="Variance per axis [m^2 / rad^2] of a lost odometry edge.")
+    odometry_measurement: Literal["alignment", "keyframe_poses"] = Field(
+        "keyframe_poses", description="Measurement of a successful odometry edge: 'alignment' = the keyframe's "
+        "own alignment against its predecessor; 'keyframe_poses' = the VO's relative keyframe pose, which the "
+        "windowed refinement (tracking.window_keyframes) re-estimated from that alignment and the alignments "
+        "against earlier keyframes. Either way the edge keeps the information of the one odometry alignment: "
+        "the window's alignments re-use the keyframe's image, their errors are correlated with it, and counting "
+        "them as extra edges made the 7-Scenes keyframe NEES 125 -> 478. Without a window both are the same.")
 
 
 @dataclass
@@ -74,9 +81,11 @@ class KeyframeSLAMResult:
                 "graph_error_at_result": self.error_at_result, **self.extra}
 
 
-def odometry_from_vo(vo: Any, lost_edge_var: float = 1.0):
+def odometry_from_vo(vo: Any, lost_edge_var: float = 1.0, measurement: str = "alignment"):
     """(keyframe poses (K,4,4), odometry constraints, per-keyframe odometry information list with
-    entry k for edge (k-1, k), None for k = 0) from a VOResult (keyframes + KeyframeEdge list)."""
+    entry k for edge (k-1, k), None for k = 0) from a VOResult (keyframes + KeyframeEdge list).
+    ``measurement`` (KeyframeSLAMConfig.odometry_measurement): 'keyframe_poses' takes a successful edge's
+    relative pose from the VO's keyframe poses (the windowed refinement's), 'alignment' from the edge."""
     index = {kf.id: n for n, kf in enumerate(vo.keyframes)}
     poses = np.stack([np.asarray(kf.T_w_c, dtype=float) for kf in vo.keyframes])
     infos: list[np.ndarray | None] = [None] * len(poses)
@@ -84,9 +93,10 @@ def odometry_from_vo(vo: Any, lost_edge_var: float = 1.0):
     for e in vo.edges:
         i, j = index[e.from_kf], index[e.to_kf]
         info = np.asarray(e.information, dtype=float)
-        if not e.success or np.linalg.eigvalsh(info)[0] <= lc.MIN_INFO_EIG:
+        good = e.success and np.linalg.eigvalsh(info)[0] > lc.MIN_INFO_EIG
+        if not good:
             info = np.eye(6) / lost_edge_var
-        T_i_j = inv_se3(e.T_to_from)
+        T_i_j = inv_se3(poses[i]) @ poses[j] if good and measurement == "keyframe_poses" else inv_se3(e.T_to_from)
         cons.append(KeyframeConstraint(i, j, T_i_j, info, "odometry"))
         if j == i + 1:
             infos[j] = info
@@ -151,7 +161,7 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
     if lcfg.mode != "none" and align_fn is None:
         raise ValueError("loop closure needs an alignment callable")
     t0 = time.perf_counter()
-    kf_init, odo, infos = odometry_from_vo(vo, cfg.lost_edge_var)
+    kf_init, odo, infos = odometry_from_vo(vo, cfg.lost_edge_var, cfg.odometry_measurement)
     # a diverged VO leaves non-finite poses: the graph is built over the finite prefix only, later
     # keyframes (and their frames) keep the VO's poses (the pipeline drops non-finite ones)
     finite = np.isfinite(kf_init).all(axis=(1, 2)) & (
