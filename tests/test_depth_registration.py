@@ -12,7 +12,8 @@ from conftest import data_root_path, require_data
 from app.experiment import load_config
 from app.rgbd.frontend.alignment import DirectAlignmentConfig, align
 from app.rgbd.frontend.pyramid import build_pyramid
-from app.rgbd.frontend.registration import pair_cost, reproject_registration
+from app.rgbd.frontend.registration import (depth_scale_factor, estimate_registration, pair_cost,
+                                          reproject_registration)
 from app.rgbd.tum import DepthRegistrationConfig, load_tum_sequence, register_depth, rgb_to_gray
 
 REPO = Path(__file__).resolve().parents[1]
@@ -95,3 +96,34 @@ def test_reproject_kernel_matches_a_sorting_z_buffer(redkitchen):
     for d in depth[:3]:
         np.testing.assert_array_equal(register_depth(d, cfg.dataset.registration, K, gray[0].shape),
                                       _numpy_reproject(d, cfg.dataset.registration, K, gray[0].shape))
+
+
+# the extended model (rotation about the optical axis, depth focal length, depth scale) -----------------
+K_TEST = np.array([[585.0, 0.0, 320.0], [0.0, 585.0, 240.0], [0.0, 0.0, 1.0]])
+
+
+def test_extended_model_at_its_neutral_values_is_the_basic_one():
+    basic = (336.4, 229.9, 0.0076, -0.0431)
+    a = reproject_registration(K_TEST, basic)
+    b = reproject_registration(K_TEST, basic + (0.0, K_TEST[0, 0], 1.0))
+    assert a == b
+    assert depth_scale_factor(K_TEST, basic) == 1.0 and depth_scale_factor(K_TEST, basic + (0.0, 585.0, 0.98)) == 0.98
+
+
+def test_extended_model_rotates_and_magnifies_about_the_principal_point():
+    """A depth pixel 100 px right of the depth principal point, at 2 m, no translation: with r_z it lands
+    rotated by r_z about the colour principal point, with f_d != f magnified by f / f_d."""
+    depth = np.zeros((480, 640), np.float32)
+    depth[240, 420] = 2.0
+    r_z, f_d = 0.05, 650.0
+    for params, (u, v) in (((320.0, 240.0, 0.0, 0.0, r_z, 585.0, 1.0), (320 + 100 * np.cos(r_z), 240 + 100 * np.sin(r_z))),
+                           ((320.0, 240.0, 0.0, 0.0, 0.0, f_d, 1.0), (320 + 100 * 585.0 / f_d, 240))):
+        out = register_depth(depth, reproject_registration(K_TEST, params), K_TEST, depth.shape)
+        vs, us = np.nonzero(out)
+        assert len(us) == 1 and (int(us[0]), int(vs[0])) == (int(np.rint(u)), int(np.rint(v)))
+        assert out[vs[0], us[0]] == pytest.approx(2.0, abs=1e-6)
+
+
+def test_estimate_registration_rejects_unknown_parameters():
+    with pytest.raises(ValueError, match="unknown or no parameters"):
+        estimate_registration([], [], K_TEST, [], (320.0, 240.0, 0.0, 0.0), free=("c_dx", "focal"))
