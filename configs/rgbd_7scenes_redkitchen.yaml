@@ -32,7 +32,9 @@ estimators:
     name: direct_vo
     alignment: &align {robust: huber}
     tracking: &track {window_keyframes: 3}
-  # keyframe pose graph with automatic loop closure on the same frontend; keyframe marginals -> NEES
+  # keyframe pose graph with automatic loop closure on the same frontend; keyframe marginals -> NEES. Its
+  # odometry edges are the refined keyframe poses (odometry_measurement: keyframe_poses, the default), so
+  # without a closure it keeps the window's gain (2.17 -> 2.06 cm); frames 0-299 contain no true loop
   - kind: pose_graph_gn
     name: pg_gn_auto
     alignment: *align
