@@ -116,8 +116,9 @@ def test_extended_model_rotates_and_magnifies_about_the_principal_point():
     depth = np.zeros((480, 640), np.float32)
     depth[240, 420] = 2.0
     r_z, f_d = 0.05, 650.0
-    for params, (u, v) in (((320.0, 240.0, 0.0, 0.0, r_z, 585.0, 1.0), (320 + 100 * np.cos(r_z), 240 + 100 * np.sin(r_z))),
-                           ((320.0, 240.0, 0.0, 0.0, 0.0, f_d, 1.0), (320 + 100 * 585.0 / f_d, 240))):
+    cases = (((320.0, 240.0, 0.0, 0.0, r_z, 585.0, 1.0), (320 + 100 * np.cos(r_z), 240 + 100 * np.sin(r_z))),
+             ((320.0, 240.0, 0.0, 0.0, 0.0, f_d, 1.0), (320 + 100 * 585.0 / f_d, 240)))
+    for params, (u, v) in cases:
         out = register_depth(depth, reproject_registration(K_TEST, params), K_TEST, depth.shape)
         vs, us = np.nonzero(out)
         assert len(us) == 1 and (int(us[0]), int(vs[0])) == (int(np.rint(u)), int(np.rint(v)))

@@ -97,7 +97,9 @@ def pair_cost(gray: Sequence[np.ndarray], depth_raw_m: Sequence[np.ndarray], K: 
 
     def pyramid(i: int):
         if i not in pyr:
-            d = depth_raw_m[i] if depth_scale == 1.0 else np.asarray(depth_raw_m[i], np.float32) * np.float32(depth_scale)
+            d = depth_raw_m[i]
+            if depth_scale != 1.0:
+                d = np.asarray(d, np.float32) * np.float32(depth_scale)
             pyr[i] = build_pyramid(gray[i], register_depth(d, reg, K, shape), K, alignment.levels)
         return pyr[i]
 
