@@ -115,6 +115,8 @@ def _hand_alternative(key: str, raw: dict[str, Any]) -> Any:
         return [[0, 1]] if node["manual_pairs"] != [[0, 1]] else [[0, 2]]
     if generic == "estimators.*.loop_closure.manual_stamps_s":
         return [[0.0, 1.0]] if node["manual_stamps_s"] != [[0.0, 1.0]] else [[0.0, 2.0]]
+    if generic == "estimators.*.depth_registration":
+        return {"mode": "shift", "shift_px": [1, 0]}
     return None
 
 
