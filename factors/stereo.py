@@ -127,6 +127,28 @@ def stereo_observation(K_s: np.ndarray, T_c_i: np.ndarray, T_w_i: np.ndarray, m_
     return z, H_pose, H_m, front
 
 
+STEREO_ROWS = ("left", "mean")
+
+
+def three_number_measurement(z: np.ndarray, sigma_px: float, row: str = "mean") -> tuple[np.ndarray, np.ndarray]:
+    """The ``(uL, uR, v)`` measurement (N, 3) and its sigmas (3,) [px] of a 3-number rectified stereo factor
+    (GTSAM's StereoPoint2) from 4-number observations ``z = (uL, vL, uR, vR)`` (N, 4) with independent pixel
+    sigma ``sigma_px`` on each number.
+
+    The model predicts ``vL = vR`` (rows 2 and 4 of ``K_s`` are equal), so the two row measurements carry
+    exactly the information of their mean with sigma ``sigma_px / sqrt(2)``: ``row = "mean"`` gives the factor
+    the information matrix of the 4-number model (the EKF's), its squared whitened residual differing from the
+    4-number one by the constant ``(vL - vR)^2 / (2 sigma_px^2)`` only. ``"left"``: ``vL`` alone with
+    ``sigma_px`` (vR's information dropped).
+    """
+    if row not in STEREO_ROWS:
+        raise ValueError(f"row must be one of {STEREO_ROWS}, got {row!r}")
+    z = np.atleast_2d(np.asarray(z, dtype=float))
+    if row == "mean":
+        return np.c_[z[:, 0], z[:, 2], 0.5 * (z[:, 1] + z[:, 3])], np.array([sigma_px, sigma_px, sigma_px / np.sqrt(2.0)])
+    return np.c_[z[:, 0], z[:, 2], z[:, 1]], np.full(3, float(sigma_px))
+
+
 def triangulate(calib: StereoCalib, z: np.ndarray) -> np.ndarray:
     """Camera-frame points (N, 3) from stereo pixels (N, 4); inverse of projection for ``vL == vR``.
 

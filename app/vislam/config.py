@@ -329,6 +329,10 @@ class VislamGtsamConfig(StrictModel):
     sigma_px: PositiveFloat | None = Field(
         None, description="Pixel sigma of the stereo factors [px]; null = noise.sigma_px. The EKF may need an "
         "inflated sigma for its single-frame landmark initialisation, the smoother does not.")
+    stereo_row: Literal["left", "mean"] = Field(
+        "left", description="Row coordinate of the 3-number stereo factor (GTSAM StereoPoint2 (uL, uR, v)): "
+        "'mean' = (vL + vR) / 2 with sigma / sqrt(2), the information of the EKF's 4-number model "
+        "(factors.stereo.three_number_measurement); 'left' = vL with sigma (vR unused).")
     huber_k: PositiveFloat = Field(2.8, description="Huber threshold on the NORM of the whitened 3-vector "
                                    "(GTSAM Robust): sqrt(chi2_3(0.95)) = 2.8; 1.345 down-weights 61 % of inliers. "
                                    "Used when robust_threshold_px is null.")
@@ -363,6 +367,11 @@ class VislamGtsamConfig(StrictModel):
         50.0, description="An observation of a landmark in the graph becomes a factor only if (uL, vL, uR) is "
         "within this of the landmark's initial value reprojected at the current pose [px] "
         "(gated_observations).")
+    factor_gate_reference: Literal["initial", "estimate"] = Field(
+        "initial", description="What factor_gate_px gates an observation against: the landmark's 'initial' "
+        "triangulation, or the solver's current 'estimate' of it (iSAM2 / fixed lag: the estimate before this "
+        "frame's update; batch: the iSAM2 pass's with batch_init isam2, else the initial value), as the EKF's "
+        "innovation gate uses its current state (docs/vislam_real_drives.md).")
     relinearize_threshold: PositiveFloat = Field(0.1, description="iSAM2: relinearise a variable whose "
                                                  "update exceeds this (tangent units: rad, m).")
     relinearize_skip: int = Field(10, ge=1, description="iSAM2: check relinearisation every N updates "

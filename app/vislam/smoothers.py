@@ -8,9 +8,11 @@ Velocity-input graph (identical information to the EKF):
 - ``BetweenFactorPose3(X(k), X(k+1), exp(tau_k hat(u_k)))`` with noise sigmas ``tau_k * sigma`` in
   GTSAM's [rot; trans] order (the EKF's W: the motion noise enters as a body-frame perturbation of the
   pose at k+1, the same as a BetweenFactor's error ``Log(meas^-1 X_k^-1 X_{k+1})``).
-- ``GenericStereoFactor3D(StereoPoint2(uL, uR, vL), Isotropic(3, sigma_px), X(k), L(j),
+- ``GenericStereoFactor3D(StereoPoint2(uL, uR, v), Diagonal(sigma_px, sigma_px, sigma_v), X(k), L(j),
   Cal3_S2Stereo(fx, fy, 0, cx, cy, b), body_P_sensor=T_i_c)`` under a Huber kernel. GTSAM's stereo
-  point has one row coordinate (rectified), so ``vR`` is not used (the EKF uses all four numbers).
+  point has one row coordinate (rectified): ``gtsam.stereo_row = "mean"`` gives it the mean of vL and vR
+  with sigma_px / sqrt(2) (:func:`factors.stereo.three_number_measurement`: exactly the information of the
+  EKF's four numbers), ``"left"`` vL alone (vR unused).
 - A landmark enters the graph once it has >= ``min_observations`` usable observations (a landmark
   seen once is unconstrained along the ray for a Huber-weighted graph -> IndeterminantLinearSystem);
   its initial value is triangulated from its first observation with the current pose estimate.
@@ -57,7 +59,7 @@ from app.vislam.data.sequence import ViFrame, VISequence, first_features, integr
 from app.vislam.outliers import TrackGate
 from factors.gtsam_adapters import pose3, reorder_vw_wv
 from factors.se3 import exp_se3, inv_se3
-from factors.stereo import landmark_from_stereo, project
+from factors.stereo import landmark_from_stereo, project, three_number_measurement
 
 def stereo_sigma_px(n: VislamNoiseConfig, g: VislamGtsamConfig) -> float:
     """The stereo factors' pixel sigma: gtsam.sigma_px, else noise.sigma_px."""
@@ -68,7 +70,7 @@ def stereo_noise_model(n: VislamNoiseConfig, g: VislamGtsamConfig):
     """The stereo factors' noise: isotropic sigma (px) under ``gtsam.robust_kernel``; GTSAM's kernels act on the
     whitened norm, so a threshold in pixels is divided by the sigma."""
     sigma = stereo_sigma_px(n, g)
-    base = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+    base = gtsam.noiseModel.Diagonal.Sigmas(three_number_measurement(np.zeros((1, 4)), sigma, g.stereo_row)[1])
     if g.robust_kernel == "none":
         return base
     k = g.huber_k if g.robust_threshold_px is None else g.robust_threshold_px / sigma
@@ -124,6 +126,7 @@ class _StereoBook:
         self.K = gtsam.Cal3_S2Stereo(c.fx_px, c.fy_px, 0.0, c.cx_px, c.cy_px, c.baseline_m)
         self.K_s = c.K_s
         self.noise = stereo_noise_model(n, g)
+        self.sigma_px = stereo_sigma_px(n, g)
         self.body_P_sensor = pose3(seq.T_i_c)
         if n.landmark_prior_sigma_m is not None:
             self.lm_prior = gtsam.noiseModel.Isotropic.Sigma(3, n.landmark_prior_sigma_m)
@@ -139,7 +142,8 @@ class _StereoBook:
 
     def factor(self, k: int, j: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
         self.stats["stereo_factors"] += 1
-        return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(z[0], z[2], z[1]), self.noise, X(k), L(j),
+        uL, uR, v = three_number_measurement(z, self.sigma_px, self.g.stereo_row)[0][0]
+        return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, v), self.noise, X(k), L(j),
                                            self.K, self.body_P_sensor)
 
     def usable(self, z: np.ndarray) -> np.ndarray:
@@ -153,9 +157,11 @@ class _StereoBook:
         return ok & (depth <= self.g.observation_max_depth_m)
 
     def frame(self, k: int, ids: np.ndarray, z: np.ndarray, T_w_i_of, graph: gtsam.NonlinearFactorGraph,
-              values: gtsam.Values) -> None:
+              values: gtsam.Values, landmark_of=None) -> None:
         """Add frame k's observations (ids (n,), z (n, 4)): factors for landmarks in the graph, new
-        landmarks when ready. ``T_w_i_of(k)`` returns the current estimate of a pose (for triangulation)."""
+        landmarks when ready. ``T_w_i_of(k)`` returns the current estimate of a pose (for triangulation);
+        ``landmark_of(j)`` the solver's current estimate of a landmark in the graph, against which an
+        observation is gated with ``gtsam.factor_gate_reference: estimate`` (None: the initial value)."""
         self.observed.append(ids)
         ok = self.usable(z)
         self.stats["cheirality_skipped"] += int((~ok).sum())
@@ -164,7 +170,10 @@ class _StereoBook:
                 self.stats["obs_of_marginalised_landmarks"] += 1
                 continue
             if j in self.in_graph:
-                if not self._reprojection_ok(self.landmark_init[j], T_w_i_of(k), zz):
+                m_ref = self.landmark_init[j]
+                if self.g.factor_gate_reference == "estimate" and landmark_of is not None:
+                    m_ref = landmark_of(j)
+                if not self._reprojection_ok(m_ref, T_w_i_of(k), zz):
                     self.stats["gated_observations"] += 1
                     continue
                 graph.add(self.factor(k, j, zz))
@@ -444,7 +453,8 @@ class ViIsam2(_GraphEstimator):
                 cache[kk] = isam.calculateEstimatePose3(X(kk)).matrix()
             return cache[kk]
 
-        self.book.frame(k, ids, z, pose_of, graph, values)
+        self.book.frame(k, ids, z, pose_of, graph, values,
+                        lambda j: np.asarray(isam.calculateEstimatePoint3(L(j))))
         self.full_graph.push_back(graph)
         self.full_values.insert(values)
         try:
@@ -551,7 +561,8 @@ class ViBatch(_GraphEstimator):
             if self.preint:
                 values.update(V(k), init.atVector(V(k)))
                 values.update(B(k), init.atConstantBias(B(k)))
-            self.book.frame(k, ids, z, lambda kk: guesses[kk], graph, values)
+            self.book.frame(k, ids, z, lambda kk: guesses[kk], graph, values,
+                            lambda j: np.asarray(init.atPoint3(L(j))) if init.exists(L(j)) else self.book.landmark_init[j])
         # landmarks: iSAM2's estimate (the book triangulated at iSAM2's poses otherwise)
         for j in self.book.in_graph:
             if init.exists(L(j)):
@@ -666,7 +677,7 @@ class ViFixedLag(_GraphEstimator):
                 cache[kk] = left_pose[kk] if kk in left_pose else sm.calculateEstimatePose3(X(kk)).matrix()
             return cache[kk]
 
-        book.frame(k, ids, z, pose_of, graph, values)
+        book.frame(k, ids, z, pose_of, graph, values, lambda j: np.asarray(sm.calculateEstimatePoint3(L(j))))
         new_ts = gtsam.FixedLagSmootherKeyTimestampMap()
         for key in gtsam.KeyVector(values.keys()):
             new_ts[key] = t[k]
