@@ -1,4 +1,5 @@
 # ECE 276A 2019 file of drive 2011_10_03_drive_0042 (KITTI odometry 01, first 500 frames): 500 frames, 104 features.
+# Highway (22 m/s), ~4 features per frame, 62 % of the observations beyond 80 m (docs/vislam_real_drives.md).
 family: vislam
 experiment: vislam_ece276a_2019_0042
 seed: 0
@@ -11,13 +12,24 @@ noise:
   sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
-# the per-frame track gate shared by the EKF and the graphs (this file has no repeated frames: no change)
+# the per-frame track gate shared by the EKF and the graphs (this file has no repeated frames; it splits 248
+# of 1755 checked observations)
 tracks:
   frame_gate: true
 gtsam:
   huber_k: 1.345
-  observation_max_depth_m: 80.0
+  # the three graph changes, each measured (iSAM2 / batch / fixed-lag ATE m; EKF 1.433, docs/vislam_real_drives.md):
+  # before 1.529 / 1.520 / 1.523
+  # stereo_row mean: the vR row's information the EKF already uses          -> 1.491 / 1.478 / 1.489
+  # + factor gate against the current landmark estimate, as the EKF's gate  -> 1.457 / 1.478 / 1.433
+  # + no per-observation depth cut (the EKF has none; it dropped 62 %)      -> 1.151 / 1.387 / 1.255
+  # + batch from the iSAM2 pass                                            -> 1.151 / 1.139 / 1.255
+  stereo_row: mean
+  factor_gate_reference: estimate
+  batch_init: isam2
   relinearize_skip: 10
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   landmark_param: cartesian
+  # max_depth_m: 80 (the default: landmarks initialised from observations up to 80 m). Without it: EKF 1.158 m,
+  # below fixed-lag 1.255 (docs/vislam_real_drives.md, section 5)

@@ -138,3 +138,34 @@ def test_inverse_depth_landmarks():
         assert np.allclose(M[j] @ Mi[j], np.eye(3), atol=1e-9)
         g = lambda yy: _z(T_w_i2, f(yy))
         assert np.allclose(Hw[j] @ M[j], _num_jac(g, y[j]), rtol=JAC_RTOL, atol=JAC_ATOL * 1e2)
+
+
+def test_three_number_measurement_carries_the_four_number_information():
+    """GTSAM's stereo factor takes (uL, uR, v): with v = mean(vL, vR) and sigma / sqrt(2) its Gauss-Newton
+    information and its residual's quadratic form (up to a constant in the state) equal the EKF's 4-number
+    model's; 'left' (vL alone) loses the vR row's information."""
+    from factors.stereo import three_number_measurement
+    sigma = 2.0
+    T_w_i, m_w = _setup(seed=3, n=4)
+    z_hat, H_pose, H_m, _ = stereo_observation(CALIB.K_s, T_C_I, T_w_i, m_w, "report")
+    H4 = np.concatenate([H_pose, H_m], axis=2)                       # (n, 4, 9)
+    H3 = H4[:, [0, 2, 1]]                                            # rows of (uL, uR, v); row v = vL = vR
+    assert np.allclose(H4[:, 1], H4[:, 3])
+    rng = np.random.default_rng(4)
+    z = z_hat + rng.normal(0, sigma, z_hat.shape)
+    z3, s3 = three_number_measurement(z, sigma, "mean")
+    info4 = np.einsum("nri,nrj->nij", H4, H4) / sigma**2
+    info3 = np.einsum("nri,r,nrj->nij", H3, 1 / s3**2, H3)
+    assert np.allclose(info3, info4, rtol=1e-12, atol=1e-9)
+    _, s_left = three_number_measurement(z, sigma, "left")
+    info_left = np.einsum("nri,r,nrj->nij", H3, 1 / s_left**2, H3)
+    assert not np.allclose(info_left, info4, rtol=1e-3)
+    # quadratic forms at two different predictions differ by the same constant (vL - vR)^2 / (2 sigma^2)
+    const = (z[:, 1] - z[:, 3]) ** 2 / (2 * sigma**2)
+    for shift in (np.zeros(4), np.array([3.0, -2.0, 1.0, -2.0])):   # rows 2 and 4 shifted alike
+        zh = z_hat + shift
+        q4 = ((z - zh) ** 2).sum(1) / sigma**2
+        q3 = (((z3 - zh[:, [0, 2, 1]]) / s3) ** 2).sum(1)
+        assert np.allclose(q4 - q3, const)
+    with pytest.raises(ValueError, match="row must be one of"):
+        three_number_measurement(z, sigma, "right")

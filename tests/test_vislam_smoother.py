@@ -387,3 +387,54 @@ def test_each_estimator_is_timed_per_frame_and_the_batch_per_lm_iteration():
     x = r.extra
     assert x["lm_iterations"] >= 2 and len(x["iteration_ms"]) == x["lm_iterations"], x
     assert sum(x["iteration_ms"]) <= 1e3 * r.finish_s
+
+
+def _one_landmark_in_view(seq):
+    """Frame 0's pose and a world point 20 m in front of its left camera, with its exact stereo pixels."""
+    from factors.stereo import project
+    T_w_i = seq.T_w_i0
+    T_w_c = T_w_i @ seq.T_i_c
+    m_w = T_w_c[:3, :3] @ np.array([1.0, 0.5, 20.0]) + T_w_c[:3, 3]
+    z, _ = project(seq.calib.K_s, seq.T_c_i @ np.linalg.inv(T_w_i), m_w[None])
+    return T_w_i, m_w, z[0]
+
+
+@pytest.mark.parametrize("row", ["mean", "left"])
+def test_stereo_factor_row_gives_the_ekf_landmark_information(row):
+    """The GTSAM stereo factor's landmark information (whitened Jacobian of the linearised factor) equals the
+    EKF's 4-number model's with stereo_row 'mean' and is smaller (vR unused) with 'left'."""
+    from factors.stereo import stereo_observation
+    from app.vislam.smoothers import _StereoBook
+    from gtsam.symbol_shorthand import L, X
+    from factors.gtsam_adapters import pose3
+    seq, _ = simulate(ViSimDatasetConfig(duration_s=1.0, num_landmarks=50), 0)
+    n = VislamNoiseConfig(sigma_px=2.0)
+    book = _StereoBook(seq, n, VislamGtsamConfig(stereo_row=row, robust_kernel="none"))
+    T_w_i, m_w, z = _one_landmark_in_view(seq)
+    values = gtsam.Values()
+    values.insert(X(0), pose3(T_w_i))
+    values.insert(L(7), gtsam.Point3(*m_w))
+    A, _ = book.factor(0, 7, z).linearize(values).jacobian()
+    info_graph = A[:, 6:].T @ A[:, 6:]                      # keys (X, L): the landmark block
+    _, _, H_m, _ = stereo_observation(seq.calib.K_s, seq.T_c_i, T_w_i, m_w[None], "report")
+    info_ekf = H_m[0].T @ H_m[0] / n.sigma_px**2
+    if row == "mean":
+        np.testing.assert_allclose(info_graph, info_ekf, rtol=1e-7, atol=1e-9 * np.abs(info_ekf).max())
+    else:
+        assert np.trace(info_graph) < np.trace(info_ekf) * (1 - 1e-3)
+
+
+@pytest.mark.parametrize("reference", ["initial", "estimate"])
+def test_factor_gate_reference(reference):
+    """An observation of a landmark whose initial triangulation is 10 m off: gated against the initial value,
+    a factor when gated against the solver's (here: exact) current estimate."""
+    from app.vislam.smoothers import _StereoBook
+    seq, _ = simulate(ViSimDatasetConfig(duration_s=1.0, num_landmarks=50), 0)
+    book = _StereoBook(seq, _noise(), VislamGtsamConfig(factor_gate_reference=reference))
+    T_w_i, m_w, z = _one_landmark_in_view(seq)
+    book.in_graph.add(7)
+    book.landmark_init[7] = m_w + np.array([0.0, 10.0, 0.0])
+    graph = gtsam.NonlinearFactorGraph()
+    book.frame(0, np.array([7]), z[None], lambda k: T_w_i, graph, gtsam.Values(), lambda j: m_w)
+    assert graph.size() == (1 if reference == "estimate" else 0)
+    assert book.stats["gated_observations"] == (0 if reference == "estimate" else 1)
