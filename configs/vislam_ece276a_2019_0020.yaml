@@ -20,8 +20,13 @@ gtsam:
   # EKF 4.43 -> 3.85 (DR 4.13), iSAM2 3.87 -> 3.79, batch 3.80 -> 3.74, fixed-lag 3.92 -> 3.81 m (docs/vislam_real_drives.md)
   max_depth_m: 40.0
   huber_k: 1.345
-  observation_max_depth_m: 80.0
   relinearize_skip: 10
+  # the 2019/0042 graph changes (docs/vislam_real_drives.md, section 5): the vR row, the gate against the current
+  # landmark estimate, no per-observation depth cut, batch from the iSAM2 pass: iSAM2 / batch / fixed-lag
+  # 3.79 / 3.74 / 3.81 -> 3.75 / 3.67 / 3.79 (EKF 3.85)
+  stereo_row: mean
+  factor_gate_reference: estimate
+  batch_init: isam2
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   landmark_param: cartesian

@@ -20,12 +20,17 @@ gtsam:
   # landmark depth policy, the same 40 m for filter and graphs, per LANDMARK (no per-observation selection):
   # EKF 2.24 -> 1.96, iSAM2 1.96 -> 1.94, batch 2.07 -> 1.95, fixed-lag 1.96 -> 1.92 m (docs/vislam_real_drives.md)
   max_depth_m: 40.0
-  # Huber 1.345 and the per-observation 80 m cut: measured on 2020/0027 before the track gate (docs/vislam.md);
+  # Huber 1.345: measured on 2020/0027 before the track gate (docs/vislam.md);
   # Cauchy 4 px + inverse-depth EKF are worse on this file (EKF 3.13, iSAM2 2.17 m: docs/vislam_real_drives.md)
   huber_k: 1.345
-  observation_max_depth_m: 80.0
   relinearize_skip: 10
-# shipped config: DR 2.34, EKF 1.96, iSAM2 1.94, batch 1.95, fixed-lag 1.92 m (docs/vislam_real_drives.md)
+  # the 2019/0042 graph changes (docs/vislam_real_drives.md, section 5): the vR row, the gate against the current
+  # landmark estimate, no per-observation depth cut, batch from the iSAM2 pass: iSAM2 / batch / fixed-lag
+  # 1.94 / 1.95 / 1.92 -> 1.89 / 1.81 / 1.85 (EKF 1.96)
+  stereo_row: mean
+  factor_gate_reference: estimate
+  batch_init: isam2
+# shipped config: see docs/vislam_real_drives.md, section 6
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   # measured on this file: cartesian ATE 5.72 m (2020) / 2.28 m (2019) vs inverse depth 6.79 / 3.14 m: the real
