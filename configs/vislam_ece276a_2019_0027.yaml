@@ -27,7 +27,6 @@ gtsam:
   # the 2019/0042 graph changes (docs/vislam_real_drives.md, section 5): the vR row, the gate against the current
   # landmark estimate, no per-observation depth cut, batch from the iSAM2 pass: iSAM2 / batch / fixed-lag
   # 1.94 / 1.95 / 1.92 -> 1.89 / 1.81 / 1.85 (EKF 1.96)
-  stereo_row: mean
   factor_gate_reference: estimate
   batch_init: isam2
 # shipped config: see docs/vislam_real_drives.md, section 6

@@ -18,18 +18,17 @@ tracks:
   frame_gate: true
 gtsam:
   huber_k: 1.345
-  # the three graph changes, each measured (iSAM2 / batch / fixed-lag ATE m; EKF 1.433, docs/vislam_real_drives.md):
-  # before 1.529 / 1.520 / 1.523
-  # stereo_row mean: the vR row's information the EKF already uses          -> 1.491 / 1.478 / 1.489
-  # + factor gate against the current landmark estimate, as the EKF's gate  -> 1.457 / 1.478 / 1.433
-  # + no per-observation depth cut (the EKF has none; it dropped 62 %)      -> 1.151 / 1.387 / 1.255
-  # + batch from the iSAM2 pass                                            -> 1.151 / 1.139 / 1.255
-  stereo_row: mean
+  # graph changes, each measured (iSAM2 / batch / fixed-lag ATE m; EKF 1.433, DR 1.640; docs/vislam_real_drives.md
+  # section 5): before 1.529 / 1.520 / 1.523
+  # factor gate against the current landmark estimate, as the EKF's gate   -> 1.497 / 1.520 / 1.480
+  # + no per-observation depth cut (the EKF has none; it dropped 62 %)      -> 1.228 / 1.477 / 1.342
+  # + batch from the iSAM2 pass                                            -> 1.228 / 1.215 / 1.342
+  # stereo_row stays 'left': vL - vR has std 0.39 px here, not the 4.2 px of independent 3 px rows (section 5)
   factor_gate_reference: estimate
   batch_init: isam2
   relinearize_skip: 10
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   landmark_param: cartesian
-  # max_depth_m: 80 (the default: landmarks initialised from observations up to 80 m). Without it: EKF 1.158 m,
-  # below fixed-lag 1.255 (docs/vislam_real_drives.md, section 5)
+  # max_depth_m: 80 (the default: landmarks initialised from observations up to 80 m). NOT the graphs' policy
+  # (none): without it the EKF gives 1.158 m, below all three smoothers (1.228 / 1.215 / 1.342; section 5)
