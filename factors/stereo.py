@@ -139,7 +139,8 @@ def three_number_measurement(z: np.ndarray, sigma_px: float, row: str = "mean") 
     exactly the information of their mean with sigma ``sigma_px / sqrt(2)``: ``row = "mean"`` gives the factor
     the information matrix of the 4-number model (the EKF's), its squared whitened residual differing from the
     4-number one by the constant ``(vL - vR)^2 / (2 sigma_px^2)`` only. ``"left"``: ``vL`` alone with
-    ``sigma_px`` (vR's information dropped).
+    ``sigma_px`` (vR's information dropped) -- the right weight when the two rows' errors are one number (the
+    ECE 276A files: vL - vR has std 0.35-0.40 px, docs/vislam_real_drives.md).
     """
     if row not in STEREO_ROWS:
         raise ValueError(f"row must be one of {STEREO_ROWS}, got {row!r}")

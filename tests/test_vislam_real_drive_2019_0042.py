@@ -39,7 +39,7 @@ def test_ordering_smoother_filter_dead_reckoning(drive):
     for name in ESTIMATORS:
         r = run_estimator(make_estimator(name, cfg), data.sequence)
         rmse[name] = ate(r.stamps_s, r.poses, data.ground_truth.stamps_s, T_gt)["rmse_m"]
-    # measured: DR 1.640, EKF 1.433, iSAM2 1.151, batch 1.139, fixed-lag 1.255 m
+    # measured: DR 1.640, EKF 1.433, iSAM2 1.228, batch 1.215, fixed-lag 1.342 m
     assert rmse["ekf_vislam"] <= rmse["dead_reckoning"], rmse
     for name in SMOOTHERS:
         assert rmse[name] <= rmse["ekf_vislam"], rmse

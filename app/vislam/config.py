@@ -331,8 +331,10 @@ class VislamGtsamConfig(StrictModel):
         "inflated sigma for its single-frame landmark initialisation, the smoother does not.")
     stereo_row: Literal["left", "mean"] = Field(
         "left", description="Row coordinate of the 3-number stereo factor (GTSAM StereoPoint2 (uL, uR, v)): "
-        "'mean' = (vL + vR) / 2 with sigma / sqrt(2), the information of the EKF's 4-number model "
-        "(factors.stereo.three_number_measurement); 'left' = vL with sigma (vR unused).")
+        "'mean' = (vL + vR) / 2 with sigma / sqrt(2), the information of the EKF's 4-number model if the rows' "
+        "noise were independent (factors.stereo.three_number_measurement); 'left' = vL with sigma (vR unused). "
+        "On the ECE 276A files vL - vR has std 0.35-0.40 px, not sqrt(2) sigma: vR repeats vL "
+        "(docs/vislam_real_drives.md).")
     huber_k: PositiveFloat = Field(2.8, description="Huber threshold on the NORM of the whitened 3-vector "
                                    "(GTSAM Robust): sqrt(chi2_3(0.95)) = 2.8; 1.345 down-weights 61 % of inliers. "
                                    "Used when robust_threshold_px is null.")

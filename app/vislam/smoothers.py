@@ -12,7 +12,9 @@ Velocity-input graph (identical information to the EKF):
   Cal3_S2Stereo(fx, fy, 0, cx, cy, b), body_P_sensor=T_i_c)`` under a Huber kernel. GTSAM's stereo
   point has one row coordinate (rectified): ``gtsam.stereo_row = "mean"`` gives it the mean of vL and vR
   with sigma_px / sqrt(2) (:func:`factors.stereo.three_number_measurement`: exactly the information of the
-  EKF's four numbers), ``"left"`` vL alone (vR unused).
+  EKF's four numbers if the rows' noise is independent), ``"left"`` vL alone (vR unused). The reprojection
+  gate (``factor_gate_px``) compares an observation with the landmark's initial triangulation or, with
+  ``factor_gate_reference = "estimate"``, with the solver's current estimate of it.
 - A landmark enters the graph once it has >= ``min_observations`` usable observations (a landmark
   seen once is unconstrained along the ray for a Huber-weighted graph -> IndeterminantLinearSystem);
   its initial value is triangulated from its first observation with the current pose estimate.
