@@ -21,9 +21,9 @@ gtsam:
   max_depth_m: 40.0
   huber_k: 1.345
   relinearize_skip: 10
-  # the 2019/0042 graph changes (docs/vislam_real_drives.md, section 5): the vR row, the gate against the current
-  # landmark estimate, no per-observation depth cut, batch from the iSAM2 pass: iSAM2 / batch / fixed-lag
-  # 3.79 / 3.74 / 3.81 -> 3.75 / 3.67 / 3.79 (EKF 3.85)
+  # the 2019/0042 graph changes (docs/vislam_real_drives.md, sections 5-6): the gate against the current landmark
+  # estimate, no per-observation depth cut, batch from the iSAM2 pass: iSAM2 / batch / fixed-lag
+  # 3.79 / 3.74 / 3.81 -> 3.74 / 3.66 / 3.75 (EKF 3.85)
   factor_gate_reference: estimate
   batch_init: isam2
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]

@@ -24,9 +24,9 @@ gtsam:
   # Cauchy 4 px + inverse-depth EKF are worse on this file (EKF 3.13, iSAM2 2.17 m: docs/vislam_real_drives.md)
   huber_k: 1.345
   relinearize_skip: 10
-  # the 2019/0042 graph changes (docs/vislam_real_drives.md, section 5): the vR row, the gate against the current
-  # landmark estimate, no per-observation depth cut, batch from the iSAM2 pass: iSAM2 / batch / fixed-lag
-  # 1.94 / 1.95 / 1.92 -> 1.89 / 1.81 / 1.85 (EKF 1.96)
+  # the 2019/0042 graph changes (docs/vislam_real_drives.md, sections 5-6): the gate against the current landmark
+  # estimate, no per-observation depth cut, batch from the iSAM2 pass: iSAM2 / batch / fixed-lag
+  # 1.94 / 1.95 / 1.92 -> 1.89 / 1.82 / 1.86 (EKF 1.96)
   factor_gate_reference: estimate
   batch_init: isam2
 # shipped config: see docs/vislam_real_drives.md, section 6
