@@ -69,7 +69,8 @@ def stereo_sigma_px(n: VislamNoiseConfig, g: VislamGtsamConfig) -> float:
 
 
 def stereo_noise_model(n: VislamNoiseConfig, g: VislamGtsamConfig):
-    """The stereo factors' noise: isotropic sigma (px) under ``gtsam.robust_kernel``; GTSAM's kernels act on the
+    """The stereo factors' noise: sigma (px) on (uL, uR, v), the v row's by ``gtsam.stereo_row``
+    (:func:`factors.stereo.three_number_measurement`), under ``gtsam.robust_kernel``; GTSAM's kernels act on the
     whitened norm, so a threshold in pixels is divided by the sigma."""
     sigma = stereo_sigma_px(n, g)
     base = gtsam.noiseModel.Diagonal.Sigmas(three_number_measurement(np.zeros((1, 4)), sigma, g.stereo_row)[1])
