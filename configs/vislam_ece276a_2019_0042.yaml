@@ -1,4 +1,5 @@
 # ECE 276A 2019 file of drive 2011_10_03_drive_0042 (KITTI odometry 01, first 500 frames): 500 frames, 104 features.
+# Highway (22 m/s), ~4 features per frame, 62 % of the observations beyond 80 m (docs/vislam_real_drives.md).
 family: vislam
 experiment: vislam_ece276a_2019_0042
 seed: 0
@@ -11,13 +12,23 @@ noise:
   sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
-# the per-frame track gate shared by the EKF and the graphs (this file has no repeated frames: no change)
+# the per-frame track gate shared by the EKF and the graphs (this file has no repeated frames; it splits 248
+# of 1755 checked observations)
 tracks:
   frame_gate: true
 gtsam:
   huber_k: 1.345
-  observation_max_depth_m: 80.0
+  # graph changes, each measured (iSAM2 / batch / fixed-lag ATE m; EKF 1.433, DR 1.640; docs/vislam_real_drives.md
+  # section 5): before 1.529 / 1.520 / 1.523
+  # factor gate against the current landmark estimate, as the EKF's gate   -> 1.497 / 1.520 / 1.480
+  # + no per-observation depth cut (the EKF has none; it dropped 62 %)      -> 1.228 / 1.477 / 1.342
+  # + batch from the iSAM2 pass                                            -> 1.228 / 1.215 / 1.342
+  # stereo_row stays 'left': vL - vR has std 0.39 px here, not the 4.2 px of independent 3 px rows (section 5)
+  factor_gate_reference: estimate
+  batch_init: isam2
   relinearize_skip: 10
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   landmark_param: cartesian
+  # max_depth_m: 80 (the default: landmarks initialised from observations up to 80 m). NOT the graphs' policy
+  # (none): without it the EKF gives 1.158 m, below all three smoothers (1.228 / 1.215 / 1.342; section 5)
