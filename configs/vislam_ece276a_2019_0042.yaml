@@ -30,5 +30,8 @@ gtsam:
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:
   landmark_param: cartesian
-  # max_depth_m: 80 (the default: landmarks initialised from observations up to 80 m). NOT the graphs' policy
-  # (none): without it the EKF gives 1.158 m, below all three smoothers (1.228 / 1.215 / 1.342; section 5)
+  # the graphs' landmark depth policy (none) for the filter too: one policy for both, so neither is handicapped.
+  # With it the EKF gives 1.158 m, BELOW all three smoothers (1.228 / 1.215 / 1.342); with the EKF's default
+  # 80 m limit it gave 1.433 (docs/vislam_real_drives.md, section 5). The ordering smoother <= filter does not
+  # hold on this drive (pinned in tests/test_vislam_real_drive_2019_0042.py).
+  max_depth_m: 1.0e6

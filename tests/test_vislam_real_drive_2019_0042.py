@@ -1,5 +1,5 @@
-"""ECE 276A 2019/0042 (KITTI 01, first 500 frames, highway): the shipped config's ordering smoother <= filter <=
-dead reckoning, and the graphs and the EKF without landmarks are dead reckoning (docs/vislam_real_drives.md).
+"""ECE 276A 2019/0042 (KITTI 01, first 500 frames, highway): the shipped config (one landmark depth policy for filter
+and graphs): filter and smoothers below dead reckoning, the smoothers NOT below the filter (strict xfail), and the graphs and the EKF without landmarks are dead reckoning (docs/vislam_real_drives.md).
 Needs the data (require_data); ~15 s on an idle 2-core machine."""
 from __future__ import annotations
 
@@ -21,6 +21,8 @@ SMOOTHERS = ("isam2", "batch", "fixed_lag")
 # without landmarks every graph is its chain of between factors = the dead-reckoned poses; measured 2.2e-12 m
 # (round-off of GTSAM's Pose3 compose vs the closed-form exp)
 SAME_AS_DR_M = 1e-8
+# an EKF landmark depth limit at least this far admits every landmark of the drive: the graphs' "none"
+NO_DEPTH_LIMIT_M = 1e5
 
 
 @pytest.fixture(scope="module")
@@ -33,14 +35,32 @@ def drive():
     return cfg, data, ground_truth_in_estimate_world(data.sequence, data.ground_truth)[0]
 
 
-def test_ordering_smoother_filter_dead_reckoning(drive):
+@pytest.fixture(scope="module")
+def rmse(drive):
     cfg, data, T_gt = drive
-    rmse = {}
+    out = {}
     for name in ESTIMATORS:
         r = run_estimator(make_estimator(name, cfg), data.sequence)
-        rmse[name] = ate(r.stamps_s, r.poses, data.ground_truth.stamps_s, T_gt)["rmse_m"]
-    # measured: DR 1.640, EKF 1.433, iSAM2 1.228, batch 1.215, fixed-lag 1.342 m
-    assert rmse["ekf_vislam"] <= rmse["dead_reckoning"], rmse
+        out[name] = ate(r.stamps_s, r.poses, data.ground_truth.stamps_s, T_gt)["rmse_m"]
+    return out
+
+
+def test_filter_and_smoothers_beat_dead_reckoning(rmse):
+    # measured: DR 1.640, EKF 1.158, iSAM2 1.228, batch 1.215, fixed-lag 1.342 m
+    for name in ("ekf_vislam", *SMOOTHERS):
+        assert rmse[name] <= rmse["dead_reckoning"], rmse
+
+
+def test_the_config_gives_filter_and_graphs_one_landmark_depth_policy(drive):
+    cfg = drive[0]
+    assert cfg.gtsam.max_depth_m is None and cfg.gtsam.observation_max_depth_m is None
+    assert cfg.ekf.max_depth_m >= NO_DEPTH_LIMIT_M
+
+
+@pytest.mark.xfail(strict=True, reason="measured with one landmark depth policy (none) for both: EKF 1.158 m, "
+                   "iSAM2 1.228, batch 1.215, fixed-lag 1.342 (with the EKF's 80 m default the EKF gave 1.433 and "
+                   "the smoothers won); docs/vislam_real_drives.md, section 5")
+def test_smoothers_at_or_below_the_filter(rmse):
     for name in SMOOTHERS:
         assert rmse[name] <= rmse["ekf_vislam"], rmse
 
