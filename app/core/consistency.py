@@ -37,3 +37,21 @@ def se3_left_nees(est: np.ndarray, gt: np.ndarray, covs: np.ndarray) -> np.ndarr
     e = log_se3(est @ inv_se3(gt))
     sol = np.linalg.solve(covs, e[:, :, None])[:, :, 0]
     return np.einsum("ni,ni->n", e, sol)
+
+
+def nees_of_errors(errors: np.ndarray, covs: np.ndarray) -> np.ndarray:
+    """Per-step NEES ``e^T P^-1 e`` of (N,d) errors with (N,d,d) covariances (same tangent order)."""
+    e, covs = np.asarray(errors, dtype=float), np.asarray(covs, dtype=float)
+    if e.ndim != 2 or covs.shape != (len(e), e.shape[1], e.shape[1]):
+        raise ValueError(f"nees_of_errors: shapes {e.shape}, {covs.shape} do not match (N,d), (N,d,d)")
+    sol = np.linalg.solve(covs, e[:, :, None])[:, :, 0]
+    return np.einsum("ni,ni->n", e, sol)
+
+
+def block_nees(errors: np.ndarray, covs: np.ndarray, blocks: dict[str, slice]) -> dict[str, np.ndarray]:
+    """Per-step NEES of each named block of the error vector against its MARGINAL covariance block
+    (``P[b, b]``, the block's own uncertainty with the other components unknown), e.g.
+    ``{"position": slice(0, 3), "attitude": slice(3, 6)}`` for ``[v; w]`` pose errors; each is chi-square with
+    the block's size as dof when the whole is consistent."""
+    e, covs = np.asarray(errors, dtype=float), np.asarray(covs, dtype=float)
+    return {name: nees_of_errors(e[:, b], covs[:, b, b]) for name, b in blocks.items()}

@@ -3,12 +3,26 @@ EuRoC tracks + IMU, compute ONE static-start initial state from the measurements
 it, evaluate against the EuRoC ground truth (which only this evaluation sees).
 
 Evaluation per estimator: ATE after an SE(3) (Umeyama, evo) alignment and after a yaw-only (4-DoF: rotation
-about gravity + translation) alignment, the per-second RPE, the pose NEES against the 4-DoF-aligned ground
-truth with its chi-square band, the final IMU biases against the ground-truth biases (within 2 sigma per
-axis), ms per frame (median, p95, mean; the pipeline times each ``step``) and over the camera period.
+about gravity + translation) alignment fitted over the whole trajectory (what the field reports; the trajectory
+figure uses it too), the per-second RPE, the pose NEES with its chi-square band, the final IMU biases against the
+ground-truth biases (within 2 sigma per axis), ms per frame (median, p95, mean; the pipeline times each ``step``)
+and over the camera period.
 
-Figures (docs/vislam.md, "The run report"): top view and altitude, NEES with its chi-square band, IMU biases over
-time against the ground truth, final bias errors in sigma, ms of every frame's step.
+The NEES compares against the ground truth in the ESTIMATOR'S gauge. Every estimator starts from the static-start
+state with a tight prior on frame 0's position and yaw, so its covariances are uncertainties relative to frame 0:
+the ground truth is anchored at frame 0 (:func:`frame0_anchor`: the rotation about gravity + translation that puts
+the ground-truth pose of the first matched frame onto the estimate's position and yaw there; roll and pitch are
+not moved, gravity makes them observable and the estimate's error in them counts). ``nees_mean`` is that
+(``nees_gauge: frame0_anchored``); ``nees_mean_yaw_aligned`` is the NEES against the ground truth after the
+whole-trajectory yaw alignment, kept for comparison (it adds the alignment's residual at the start, where the
+covariance is millimetres). The error is ``log(T_gt^-1 T_est) = [v; w]`` (translation, rotation; body frame),
+the order of every estimator's ``pose_covs`` (the smoothers reorder GTSAM's ``[w; v]`` Pose3 marginals; the
+filter maps its state with ``pose_error_jacobian``); ``nees_position_*`` and ``nees_attitude_*`` are the
+3-dof NEES of the ``v`` and ``w`` blocks against their marginal covariance blocks (3-dof chi-square band).
+
+Figures (docs/vislam.md, "The run report"): top view and altitude, pose NEES with its chi-square band, the
+position and attitude NEES blocks with their 3-dof bands, IMU biases over time against the ground truth, final
+bias errors in sigma, ms of every frame's step.
 """
 from __future__ import annotations
 
@@ -19,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from app.core.consistency import nees_band
+from app.core.consistency import block_nees, nees_band, nees_of_errors
 from app.core.errors import DataError
 from app.core.estimator import Estimator, EstimatorResult, run_estimator
 from app.core.pipeline import require_paths
@@ -37,6 +51,11 @@ GTSAM_PREFIX = "gtsam:"
 # (V1_01: the 20 Hz rows equal the frame stamps within 2.4e-7 s)
 GT_MATCH_TOL_S = 1e-3
 POSE_DOF = 6
+# the [v; w] order of the pose error and of every estimator's pose_covs: translation (rho) first, rotation second
+POSITION, ATTITUDE = slice(0, 3), slice(3, 6)
+NEES_BLOCKS = {"position": POSITION, "attitude": ATTITUDE}
+BLOCK_DOF = 3
+NEES_GAUGE = "frame0_anchored"
 BIAS_SIGMAS = 2.0  # the target: final biases within 2 sigma of the ground truth
 
 
@@ -111,11 +130,50 @@ def yaw_aligned_ate(est_T: np.ndarray, ref_T: np.ndarray) -> tuple[float, np.nda
     return float(np.sqrt(np.mean(np.sum((p - ref_T[:, :3, 3]) ** 2, axis=1)))), T
 
 
+def best_fit_yaw(R_from: np.ndarray, R_to: np.ndarray) -> float:
+    """Angle [rad] of the rotation ``Rz`` about the world z axis that minimises ``|Rz R_from - R_to|_F`` (closed
+    form; well defined at any attitude, unlike a yaw Euler angle, and exact when ``R_to = Rz R_from``)."""
+    M = np.asarray(R_from, dtype=float) @ np.asarray(R_to, dtype=float).T
+    return float(np.arctan2(M[0, 1] - M[1, 0], M[0, 0] + M[1, 1]))
+
+
+def frame0_anchor(est_T0: np.ndarray, gt_T0: np.ndarray) -> np.ndarray:
+    """4x4 ``A`` (rotation about gravity + translation) that maps the ground-truth pose of frame 0 onto the
+    estimate's frame-0 pose in yaw and position: ``A gt_T0`` has ``est_T0``'s position, and its rotation is
+    ``Rz gt_R0`` with the :func:`best_fit_yaw` to ``est_R0`` (roll and pitch stay the ground truth's).
+    ``A gt_T`` is the ground truth in the estimator's gauge (frame 0's position and yaw fixed by its prior)."""
+    psi = best_fit_yaw(gt_T0[:3, :3], est_T0[:3, :3])
+    c, s = np.cos(psi), np.sin(psi)
+    A = np.eye(4)
+    A[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    A[:3, 3] = est_T0[:3, 3] - A[:3, :3] @ gt_T0[:3, 3]
+    return A
+
+
+def right_errors(est_T: np.ndarray, gt_T: np.ndarray) -> np.ndarray:
+    """(N,6) body-frame errors ``log(T_gt^-1 T_est) = [v; w]`` (m, rad)."""
+    return np.array([log_se3(inv_se3(g) @ p) for p, g in zip(est_T, gt_T)])
+
+
 def right_nees(est_T: np.ndarray, gt_T: np.ndarray, covs: np.ndarray) -> np.ndarray:
     """NEES of the body-frame error log(T_gt^-1 T_est) = [v; w] with (N,6,6) covariances (GTSAM's right
     perturbation reordered to [v; w])."""
-    e = np.array([log_se3(inv_se3(g) @ p) for p, g in zip(est_T, gt_T)])
-    return np.einsum("ni,ni->n", e, np.linalg.solve(covs, e[:, :, None])[:, :, 0])
+    return nees_of_errors(right_errors(est_T, gt_T), covs)
+
+
+def anchored_pose_nees(est_T: np.ndarray, gt_T: np.ndarray, covs: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-frame NEES against the ground truth anchored at frame 0 (:func:`frame0_anchor` of the first pose):
+    ``pose`` (6 dof), ``position`` and ``attitude`` (3 dof each, marginal blocks), and ``error_over_sigma``
+    ((N,6) error / marginal sigma per axis, ``[v x y z, w x y z]``)."""
+    A = frame0_anchor(est_T[0], gt_T[0])
+    e = right_errors(est_T, A[None] @ gt_T)
+    sig = np.sqrt(np.diagonal(covs, axis1=1, axis2=2))
+    return {"pose": nees_of_errors(e, covs), **block_nees(e, covs, NEES_BLOCKS), "error_over_sigma": e / sig}
+
+
+def _nees_summary(nees: np.ndarray, band: tuple[float, float], suffix: str = "") -> dict[str, float]:
+    return {f"nees{suffix}_mean": float(np.mean(nees)), f"nees{suffix}_median": float(np.median(nees)),
+            f"nees{suffix}_fraction_in_band": float(np.mean((nees >= band[0]) & (nees <= band[1])))}
 
 
 def make_mono_estimator(name: str, cfg: VislamExperimentConfig, init: StaticInit) -> Estimator:
@@ -136,7 +194,8 @@ class MonoStages:
     def __init__(self, pipeline) -> None:
         self.p = pipeline
         self.cfg: VislamExperimentConfig = pipeline.cfg
-        self.nees_series: dict[str, np.ndarray] = {}  # per-frame NEES of evaluate, for the plot
+        # per-frame NEES of evaluate, for the plots: name -> {"pose", "position", "attitude"}
+        self.nees_series: dict[str, dict[str, np.ndarray]] = {}
 
     def load(self) -> MonoViData:
         d: EurocEqvioDatasetConfig = self.cfg.dataset
@@ -189,7 +248,7 @@ class MonoStages:
         if has_gt:
             kk, jj = self._matched(data)
             gt_T = gt.T_w_i[jj]
-        band = nees_band(POSE_DOF, 1)
+        band, band3 = nees_band(POSE_DOF, 1), nees_band(BLOCK_DOF, 1)
         for r in results:
             m: dict[str, Any] = {"kind": r.kind, "runtime_s": r.runtime_s, "step_ms": step_stats(r.step_s),
                                  "step_ms_mean": float(1e3 * np.mean(r.step_s)) if len(r.step_s) else None,
@@ -204,12 +263,18 @@ class MonoStages:
                 if np.all(np.isfinite(r.poses[kk])):
                     m["ate_yaw_aligned_rmse_m"], T_al = yaw_aligned_ate(r.poses[kk], gt_T)
                     if r.pose_covs is not None:
+                        covs = r.pose_covs[kk]
+                        an = anchored_pose_nees(r.poses[kk], gt_T, covs)
+                        self.nees_series[r.name] = {k: an[k] for k in ("pose", *NEES_BLOCKS)}
+                        m.update(_nees_summary(an["pose"], band))
+                        m["nees_dof"], m["nees_band_95"], m["nees_gauge"] = POSE_DOF, list(band), NEES_GAUGE
+                        for block in NEES_BLOCKS:
+                            m.update(_nees_summary(an[block], band3, f"_{block}"))
+                        m["nees_block_dof"], m["nees_block_band_95"] = BLOCK_DOF, list(band3)
+                        m["nees_error_over_sigma_rms"] = np.sqrt(np.mean(an["error_over_sigma"] ** 2, axis=0)).tolist()
+                        # the same NEES against the whole-trajectory yaw-aligned ground truth, for comparison
                         gt_est = inv_se3(T_al)[None] @ gt_T  # ground truth in the estimate's world
-                        nees = right_nees(r.poses[kk], gt_est, r.pose_covs[kk])
-                        self.nees_series[r.name] = nees
-                        m["nees_mean"], m["nees_median"] = float(np.mean(nees)), float(np.median(nees))
-                        m["nees_dof"], m["nees_band_95"] = POSE_DOF, list(band)
-                        m["nees_fraction_in_band"] = float(np.mean((nees >= band[0]) & (nees <= band[1])))
+                        m.update(_nees_summary(right_nees(r.poses[kk], gt_est, covs), band, "_yaw_aligned"))
                 rpe = rpe_per_second(r.stamps_s, r.poses, gt.stamps_s[jj], gt_T)
                 m["rpe_trans_rmse_m_per_s"], m["rpe_rot_rmse_deg_per_s"] = rpe["trans_rmse_m_per_s"], rpe["rot_rmse_deg_per_s"]
                 m.update(self._bias_check(r, gt, int(jj[-1])))
@@ -228,7 +293,13 @@ class MonoStages:
                  "position 0, velocity 0)" if self.cfg.dataset.initial_state == "static_start"
                  else "GROUND TRUTH at frame 0 (dataset.initial_state: ground_truth, a diagnosis option)"),
                  "ate_rmse_m: SE(3)-aligned (evo Umeyama); ate_yaw_aligned_rmse_m: rotation about gravity + "
-                 "translation only; NEES against the yaw-aligned ground truth, band for 6 dof at 95 %.",
+                 "translation only, fitted over the whole trajectory (also the trajectory figure's alignment).",
+                 "nees_mean: pose NEES (6 dof, body-frame [v; w], band at 95 %) against the ground truth anchored "
+                 "at frame 0 (rotation about gravity + translation putting its first pose on the estimate's "
+                 "position and yaw; roll and pitch not moved): the estimators' gauge, their covariances are "
+                 "relative to frame 0. nees_position_* / nees_attitude_*: its translation and rotation blocks "
+                 "(3 dof each, marginal covariance blocks). nees_mean_yaw_aligned: against the whole-trajectory "
+                 "yaw-aligned ground truth instead (adds the alignment residual at the start), for comparison.",
                  "step_ms: each frame's step (IMU integration, and on keyframes the vision factors and solver "
                  "update; vio_batch: its periodic LM solves)."]
         dataset = {**seq.info, "ground_truth": gt.info or None}
@@ -288,11 +359,20 @@ class MonoStages:
         self.p.run_folder.add_plot(fig, "vio_trajectories", "Top view and altitude (z over time), yaw-aligned to "
                                    "the ground truth (imu_only clipped where it leaves the room)")
         if self.nees_series:
-            curves = {name: (t[: len(series)], series) for name, series in self.nees_series.items()}
-            fig = nees_figure(curves, POSE_DOF, 1, "t [s]", f"{seq.name}: pose NEES against the yaw-aligned "
-                              "ground truth (6 dof, body frame)")
-            self.p.run_folder.add_plot(fig, "vio_nees", "Pose NEES per frame against the yaw-aligned ground truth, "
-                                       f"its expected value {POSE_DOF} and the chi-square 95 % band (6 dof, one run)")
+            def curves(block: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+                return {name: (t[: len(s[block])], s[block]) for name, s in self.nees_series.items()}
+
+            fig = nees_figure(curves("pose"), POSE_DOF, 1, "t [s]", f"{seq.name}: pose NEES against the ground "
+                              "truth anchored at frame 0 (6 dof, body frame)")
+            self.p.run_folder.add_plot(fig, "vio_nees", "Pose NEES per frame against the ground truth anchored at "
+                                       "frame 0 (the estimators' gauge: yaw and position of the first pose), its "
+                                       f"expected value {POSE_DOF} and the chi-square 95 % band (6 dof, one run)")
+            for block in NEES_BLOCKS:
+                fig = nees_figure(curves(block), BLOCK_DOF, 1, "t [s]", f"{seq.name}: {block} block of the pose "
+                                  "NEES (3 dof, ground truth anchored at frame 0)")
+                self.p.run_folder.add_plot(fig, f"vio_nees_{block}", f"The {block} block of the pose NEES per frame "
+                                           f"(3 dof, its marginal covariance), expected value {BLOCK_DOF} and the "
+                                           "chi-square 95 % band")
         if gt.accel_bias_mps2 is not None:
             span = (gt.stamps_s >= t0 - GT_MATCH_TOL_S) & (gt.stamps_s <= seq.stamps_s[-1] + GT_MATCH_TOL_S)
             ref = {"accel": (gt.stamps_s[span] - t0, gt.accel_bias_mps2[span]),
