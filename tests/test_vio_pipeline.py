@@ -93,9 +93,23 @@ def test_end_to_end_short_slice_writes_metrics(tmp_path):
         assert e["ate_rmse_m"] is not None and e["ate_yaw_aligned_rmse_m"] is not None, name
         assert e["step_ms"]["median"] is not None, name
     assert est["vio_isam2"]["nees_mean"] is not None and "gyro_bias_error_sigmas" in est["vio_isam2"]
+    for name in ("msckf", "vio_isam2"):
+        e = est[name]
+        assert e["nees_gauge"] == "frame0_anchored" and e["nees_dof"] == 6 and e["nees_block_dof"] == 3, name
+        # the slice is the still start: in the estimators' gauge (frame 0 anchored) the pose NEES is inside the
+        # 6-dof band (measured msckf 2.30, isam2 2.14), the blocks inside the 3-dof band; a yaw fitted over a
+        # trajectory that barely moves is arbitrary, so the whole-trajectory yaw-aligned NEES is far above
+        # (measured 3.4e4, 3.8e4)
+        lo, hi = e["nees_band_95"]
+        assert lo <= e["nees_mean"] <= hi, (name, e["nees_mean"])
+        for block in ("position", "attitude"):
+            assert e["nees_block_band_95"][0] <= e[f"nees_{block}_mean"] <= e["nees_block_band_95"][1], (name, block)
+        assert e["nees_mean_yaw_aligned"] > 100 * hi, (name, e["nees_mean_yaw_aligned"])
+        assert len(e["nees_error_over_sigma_rms"]) == 6, name
     assert est["vio_isam2"]["keyframe_step_ms"]["median"] is not None and "keyframe_indices" not in est["vio_isam2"]
     assert (out / "trajectories" / "vio_isam2.tum").is_file() and (out / "plots" / "vio_trajectories.png").is_file()
     assert (out / "plots" / "vio_nees.png").is_file() and (out / "plots" / "vio_biases.png").is_file()
+    assert (out / "plots" / "vio_nees_position.png").is_file() and (out / "plots" / "vio_nees_attitude.png").is_file()
 
 
 # ---- every key of the EuRoC config changes what the estimators receive ----

@@ -131,12 +131,8 @@ def test_slamlab_run_writes_what_docs_results_md_documents(tmp_path):
     cfg = load_config(SHORT, [SHORT_S])
     assert list(m["estimators"]) == list(cfg.estimators)
     _check_like({k: v for k, v in doc.items() if k not in ("estimators", "plots")}, m, "metrics")
-    # the plots: docs/results.md's example lists the first ones; docs/vislam.md's report section lists every
-    # figure the report adds; together they name every plot the run writes, and each documented one is written
-    written = {Path(p["file"]).name for p in m["plots"]}
-    in_results = {Path(p["file"]).name for p in doc["plots"]}
-    in_vislam = set(re.findall(r"plots/([a-z_]+\.png)", (ROOT / "docs" / "vislam.md").read_text()))
-    assert in_results <= written and written <= in_results | in_vislam, (written, in_results, in_vislam)
+    # the plots: docs/results.md's example lists every plot the run writes, in the order written
+    assert [p["file"] for p in m["plots"]] == [p["file"] for p in doc["plots"]]
     for name, entry in doc["estimators"].items():
         _check_like(entry, m["estimators"][name], name)
     for name, e in m["estimators"].items():

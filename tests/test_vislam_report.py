@@ -25,7 +25,9 @@ EUROC = (ROOT / "configs" / "vio_euroc_v1_01.yaml",
 STEREO = (ROOT / "configs" / "vislam_sim_short.yaml",
           ["dataset.duration_s=2.0", "estimators=[dead_reckoning,ekf_vislam,isam2,fixed_lag]"])
 HEADLINE_DIGITS_REL = 5e-4  # the headline prints 4 significant digits: rounding of the stored value
+LEGEND_DIGITS_REL = 5e-3  # the NEES legend prints 3 significant digits
 DOF = 6
+BLOCK_DOF = 3  # the position and attitude blocks of the EuRoC pose NEES
 
 
 class _KeepFigures(RunFolder):
@@ -121,6 +123,7 @@ def test_euroc_headline_has_the_bias_errors_in_sigma_and_dashes_where_none(euroc
         # imu_only keeps the static-start bias with no sigma, and has no pose covariance: no number to show
         assert _cell(header, rows["imu_only"], col) == "–"
     assert est["imu_only"]["nees_mean"] is None and _cell(header, rows["imu_only"], "NEES mean") == "–"
+    assert "nees_position_mean" not in est["imu_only"]
     assert _cell(header, rows["imu_only"], "NEES in χ² band") == "–"
 
 
@@ -133,7 +136,8 @@ def test_stereo_fixed_lag_without_marginals_shows_a_dash(stereo_run):
 
 
 @pytest.mark.parametrize("run, names", [
-    ("euroc_run", {"vio_trajectories", "vio_nees", "vio_bias_time", "vio_biases", "vio_step_times"}),
+    ("euroc_run", {"vio_trajectories", "vio_nees", "vio_nees_position", "vio_nees_attitude", "vio_bias_time",
+                   "vio_biases", "vio_step_times"}),
     ("stereo_run", {"trajectories_altitude", "trajectories_superimposed", "nees", "step_times"})])
 def test_the_figures_exist_and_are_embedded(run, names, request):
     metrics, folder = request.getfixturevalue(run)
@@ -145,11 +149,13 @@ def test_the_figures_exist_and_are_embedded(run, names, request):
     assert html.count('src="data:image/png;base64,') == sum(p["file"].endswith(".png") for p in metrics["plots"])
 
 
-@pytest.mark.parametrize("run, plot", [("euroc_run", "vio_nees"), ("stereo_run", "nees")])
-def test_nees_figure_draws_the_chi2_band_and_only_estimators_with_covariances(run, plot, request):
+@pytest.mark.parametrize("run, plot, dof", [("euroc_run", "vio_nees", DOF), ("stereo_run", "nees", DOF),
+                                            ("euroc_run", "vio_nees_position", BLOCK_DOF),
+                                            ("euroc_run", "vio_nees_attitude", BLOCK_DOF)])
+def test_nees_figure_draws_the_chi2_band_and_only_estimators_with_covariances(run, plot, dof, request):
     metrics, folder = request.getfixturevalue(run)
     ax = folder.figures[plot].axes[0]
-    lo, hi = nees_band(DOF, 1)
+    lo, hi = nees_band(dof, 1)
     assert any(np.allclose(s, (lo, hi)) for s in _band_spans(ax)), _band_spans(ax)
     drawn = {t.get_text().split(" (")[0] for t in ax.get_legend().get_texts()}
     with_nees = {n for n, e in metrics["estimators"].items() if e["nees_mean"] is not None}
@@ -204,3 +210,14 @@ def test_step_time_figure_names_median_and_p95():
     labels = [t.get_text() for t in ax.get_legend().get_texts()]
     assert labels == [f"msckf (median {med:.3g}, p95 {p95:.3g} ms)", "real time: 50 ms per frame"]
     assert ax.get_yscale() == "log"
+
+
+def test_euroc_nees_block_figures_show_the_metrics_json_means(euroc_run):
+    """Each block figure's legend carries the mean of the block's curve: the metrics.json nees_<block>_mean."""
+    metrics, folder = euroc_run
+    for block in ("position", "attitude"):
+        texts = [t.get_text() for t in folder.figures[f"vio_nees_{block}"].axes[0].get_legend().get_texts()]
+        for name in ("msckf", "vio_isam2"):
+            label = next(t for t in texts if t.startswith(name + " ("))
+            mean = float(label.split("mean ")[1].split(",")[0])
+            assert math.isclose(mean, metrics["estimators"][name][f"nees_{block}_mean"], rel_tol=LEGEND_DIGITS_REL)

@@ -171,9 +171,11 @@ def anchored_pose_nees(est_T: np.ndarray, gt_T: np.ndarray, covs: np.ndarray) ->
     return {"pose": nees_of_errors(e, covs), **block_nees(e, covs, NEES_BLOCKS), "error_over_sigma": e / sig}
 
 
-def _nees_summary(nees: np.ndarray, band: tuple[float, float], suffix: str = "") -> dict[str, float]:
-    return {f"nees{suffix}_mean": float(np.mean(nees)), f"nees{suffix}_median": float(np.median(nees)),
-            f"nees{suffix}_fraction_in_band": float(np.mean((nees >= band[0]) & (nees <= band[1])))}
+def _nees_summary(nees: np.ndarray, band: tuple[float, float], block: str = "",
+                  variant: str = "") -> dict[str, float]:
+    """``nees{block}_mean{variant}``, ``..._median...``, ``..._fraction_in_band...`` of a per-frame NEES."""
+    return {f"nees{block}_mean{variant}": float(np.mean(nees)), f"nees{block}_median{variant}": float(np.median(nees)),
+            f"nees{block}_fraction_in_band{variant}": float(np.mean((nees >= band[0]) & (nees <= band[1])))}
 
 
 def make_mono_estimator(name: str, cfg: VislamExperimentConfig, init: StaticInit) -> Estimator:
@@ -269,12 +271,12 @@ class MonoStages:
                         m.update(_nees_summary(an["pose"], band))
                         m["nees_dof"], m["nees_band_95"], m["nees_gauge"] = POSE_DOF, list(band), NEES_GAUGE
                         for block in NEES_BLOCKS:
-                            m.update(_nees_summary(an[block], band3, f"_{block}"))
+                            m.update(_nees_summary(an[block], band3, block=f"_{block}"))
                         m["nees_block_dof"], m["nees_block_band_95"] = BLOCK_DOF, list(band3)
                         m["nees_error_over_sigma_rms"] = np.sqrt(np.mean(an["error_over_sigma"] ** 2, axis=0)).tolist()
                         # the same NEES against the whole-trajectory yaw-aligned ground truth, for comparison
                         gt_est = inv_se3(T_al)[None] @ gt_T  # ground truth in the estimate's world
-                        m.update(_nees_summary(right_nees(r.poses[kk], gt_est, covs), band, "_yaw_aligned"))
+                        m.update(_nees_summary(right_nees(r.poses[kk], gt_est, covs), band, variant="_yaw_aligned"))
                 rpe = rpe_per_second(r.stamps_s, r.poses, gt.stamps_s[jj], gt_T)
                 m["rpe_trans_rmse_m_per_s"], m["rpe_rot_rmse_deg_per_s"] = rpe["trans_rmse_m_per_s"], rpe["rot_rmse_deg_per_s"]
                 m.update(self._bias_check(r, gt, int(jj[-1])))
