@@ -30,7 +30,10 @@ Per camera frame (``step``):
 
 Outputs the IMU pose of every frame, its 6x6 covariance in the body-frame ``[v; w]`` tangent of ``T_w_i``
 (:func:`app.vislam.pipeline.pose_nees`: ``T = T_hat exp([rho; dtheta])`` with ``rho = R^T dp``), and the
-final biases with their sigmas in ``extra``.
+final biases with their sigmas in ``extra``, and ``extra["bias_history"]``: the biases after every frame's
+step with their sigmas (square roots of the diagonal of the ``b_g`` / ``b_a`` blocks of ``P``), a dict of
+arrays (``t_s`` (K,), ``accel_mps2``, ``accel_sigma_mps2``, ``gyro_radps``, ``gyro_sigma_radps`` (K, 3)), which
+the run's metrics.json leaves out (it keeps scalar and list extras only).
 """
 from __future__ import annotations
 
@@ -203,6 +206,8 @@ class Msckf(Estimator):
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
         self._covs: list[np.ndarray] = []
+        self._bias: list[np.ndarray] = []        # per frame: [b_g, b_a]
+        self._bias_sigma: list[np.ndarray] = []  # per frame: sqrt(diag P) of [b_g, b_a]
         self.counts = {k: 0 for k in ("tracks_used", "too_short", "triangulation_failed", "depth", "parallax",
                                       "reprojection", "chi2", "zupt_frames", "zupt_rejected", "updates")}
 
@@ -393,6 +398,9 @@ class Msckf(Estimator):
         self._stamps.append(stamp_s)
         self._poses.append(T)
         self._covs.append(J @ self.P[:STATE_DIM, :STATE_DIM] @ J.T)
+        d = np.diag(self.P)
+        self._bias.append(np.r_[self.bg, self.ba])
+        self._bias_sigma.append(np.sqrt(np.r_[d[BG], d[BA]]))
 
     # ------------------------------------------------------------------ finish
     def finish(self) -> EstimatorResult:
@@ -405,5 +413,8 @@ class Msckf(Estimator):
                  # sigma_px and the clone covariance are right) and their rms in pixels per dof
                  "nis_per_dof": self.nis_sum / max(self.nis_dof, 1),
                  "residual_rms_px": float(np.sqrt(self.px_rss / max(self.nis_dof, 1)))}
+        b, sb = np.array(self._bias).reshape(-1, 6), np.array(self._bias_sigma).reshape(-1, 6)
+        extra["bias_history"] = {"t_s": np.array(self._stamps), "accel_mps2": b[:, 3:], "accel_sigma_mps2": sb[:, 3:],
+                                 "gyro_radps": b[:, :3], "gyro_sigma_radps": sb[:, :3]}
         return EstimatorResult(self.name, self.kind, np.array(self._stamps), np.array(self._poses),
                                pose_covs=np.array(self._covs), step_unit="frame", extra=extra)

@@ -303,9 +303,11 @@ class MonoStages:
                 fig = imu_bias_figure(ref, tracks, f"{seq.name}: IMU biases, estimates ±{BIAS_SIGMAS:g} σ vs "
                                       "ground truth")
                 self.p.run_folder.add_plot(fig, "vio_bias_time", "IMU biases per axis over time: the ground truth "
-                                           f"(dashed) and each estimator's final bias with ±{BIAS_SIGMAS:g} σ (the "
-                                           "estimators record no bias history, only the final value and sigma; "
-                                           "imu_only keeps the static-start bias, no sigma)")
+                                           f"(dashed) and each estimator's bias with ±{BIAS_SIGMAS:g} σ: msckf "
+                                           "per frame, the smoothers per keyframe (vio_isam2 / vio_batch: the final "
+                                           "estimate; vio_fixed_lag: each keyframe's estimate when it left the "
+                                           "window; their sigmas only with vio.compute_covariances); imu_only keeps "
+                                           "the static-start bias, no sigma (one marker)")
         est = metrics["estimators"]
         rows = [(n, e) for n, e in est.items() if "gyro_bias_error_sigmas" in e and "accel_bias_error_sigmas" in e]
         if rows:
@@ -342,10 +344,19 @@ def real_time_ratios(step_s: np.ndarray, stamps_s: np.ndarray) -> dict[str, floa
 
 
 def final_bias_tracks(r: EstimatorResult, t_s: float) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
-    """The final IMU biases an estimator records (the smoothers' ``final_*`` keys, the filter's unprefixed ones)
-    as single-sample tracks at ``t_s`` for :func:`app.core.figures.imu_bias_figure`; empty when it records none."""
+    """The IMU biases an estimator records as tracks for :func:`app.core.figures.imu_bias_figure`: its
+    ``extra["bias_history"]`` (per frame / keyframe, sigmas or None) where it has one, its stamps shifted so
+    that the result's last stamp falls at ``t_s``; else the final biases (the smoothers' ``final_*`` keys, the
+    filter's unprefixed ones) as single-sample tracks at ``t_s``; empty when it records none."""
     out = {}
+    hist = r.extra.get("bias_history")
     for part, unit in (("accel", "mps2"), ("gyro", "radps")):
+        if hist is not None and hist.get(f"{part}_{unit}") is not None and len(hist["t_s"]):
+            sig = hist.get(f"{part}_sigma_{unit}")
+            out[part] = (np.asarray(hist["t_s"], dtype=float) - (r.stamps_s[-1] - t_s),
+                         np.asarray(hist[f"{part}_{unit}"], dtype=float),
+                         None if sig is None else np.asarray(sig, dtype=float))
+            continue
         est = r.extra.get(f"final_{part}_bias_{unit}", r.extra.get(f"{part}_bias_{unit}"))
         sig = r.extra.get(f"final_{part}_bias_sigma_{unit}", r.extra.get(f"{part}_bias_sigma_{unit}"))
         if est is not None:

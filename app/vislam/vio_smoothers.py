@@ -34,6 +34,12 @@ Graph (keyframes every ``vio.keyframe_every`` frames; k below is a keyframe's fr
   solution + IMU prediction) and at the end (the sliding-batch reference design, all keyframes kept).
 Result poses: keyframes from the final estimate; frames between keyframes are the IMU prediction from the
 previous keyframe's final state. ``extra``: final biases and their sigmas (marginals of the last B);
+``bias_history``: every keyframe's bias (iSAM2 / batch: of the final estimate; fixed lag: its estimate when it
+left the window, the final one for those still in it) as a dict of arrays (``t_s`` (K,), ``accel_mps2``,
+``accel_sigma_mps2``, ``gyro_radps``, ``gyro_sigma_radps`` (K, 3)); the sigmas are the B(k) marginals computed
+next to the pose marginals, so only with ``vio.compute_covariances`` (iSAM2 / batch: of the final graph; fixed
+lag: right after the keyframe's own update, as its pose covariance), else None. metrics.json leaves the dict out
+(it keeps scalar and list extras only);
 ``final_graph_error`` (iSAM2 / batch): the graph's error (sum of 0.5 * whitened squared residuals, robust
 kernels applied) at the final estimate. iSAM2 relinearises lazily (``relinearize_threshold`` /
 ``relinearize_skip``), so its final estimate is not the optimum of its graph: on V1_01 30 s LM continued from it
@@ -374,9 +380,11 @@ class _VioGraph(Estimator):
 
     # ------------------------------------------------------------------ finish
     def _result(self, est: gtsam.Values, kf_pose, kf_nav_bias, covs: dict[int, np.ndarray] | None,
-                bias_cov: np.ndarray | None, extra: dict) -> EstimatorResult:
+                bias_cov: np.ndarray | None, extra: dict,
+                bias_covs: dict[int, np.ndarray] | None = None) -> EstimatorResult:
         """Poses of every frame: keyframes from ``kf_pose(k)``; other frames predicted from the previous
-        keyframe's (nav, bias) = ``kf_nav_bias(k)``."""
+        keyframe's (nav, bias) = ``kf_nav_bias(k)``. ``bias_covs``: keyframe -> 6x6 marginal of B(k)
+        (accel, gyro) for the bias history's sigmas, or None."""
         poses, pose_covs = [], []
         pim = None
         for k, kf in enumerate(self.kf_of_frame):
@@ -399,6 +407,7 @@ class _VioGraph(Estimator):
             extra["final_accel_bias_sigma_mps2"] = s[:3].tolist()
             extra["final_gyro_bias_sigma_radps"] = s[3:].tolist()
         extra["online_final_position_m"] = self.online[-1][:3, 3].tolist()
+        extra["bias_history"] = self._bias_history(kf_nav_bias, bias_covs)
         landmarks = {}
         for n_idx, tid in self.landmark_track.items():
             if est.exists(L(n_idx)):
@@ -406,6 +415,17 @@ class _VioGraph(Estimator):
         return EstimatorResult(self.name, self.kind, np.asarray(self.stamps), np.array(poses),
                                pose_covs=np.array(pose_covs) if covs is not None else None,
                                landmarks=landmarks, extra=extra)
+
+
+    def _bias_history(self, kf_nav_bias, bias_covs: dict[int, np.ndarray] | None) -> dict[str, np.ndarray | None]:
+        """Every keyframe's bias ``kf_nav_bias(k)[1]`` at its stamp, with the sigmas of ``bias_covs`` (None
+        without)."""
+        b = np.array([np.r_[bb.accelerometer(), bb.gyroscope()] for bb in
+                      (kf_nav_bias(k)[1] for k in self.keyframes)]).reshape(-1, 6)
+        s = None if bias_covs is None else np.sqrt(np.array([np.diag(bias_covs[k]) for k in self.keyframes]))
+        return {"t_s": np.array([self.stamps[k] for k in self.keyframes]),
+                "accel_mps2": b[:, :3], "accel_sigma_mps2": None if s is None else s[:, :3],
+                "gyro_radps": b[:, 3:], "gyro_sigma_radps": None if s is None else s[:, 3:]}
 
 
 def _isam2_params(cfg: VioConfig) -> gtsam.ISAM2Params:
@@ -445,19 +465,23 @@ class VioIsam2(_VioGraph):
 
     def finish(self) -> EstimatorResult:
         est = self.est
-        covs = None
+        covs, bias_covs = None, None
         if self.cfg.compute_covariances:
             covs = {k: reorder_vw_wv(self.isam.marginalCovariance(X(k))) for k in self.keyframes}
+            bias_covs = {k: self.isam.marginalCovariance(B(k)) for k in self.keyframes[:-1]}
         bias_cov = self.isam.marginalCovariance(B(self.keyframes[-1]))
+        if bias_covs is not None:
+            bias_covs[self.keyframes[-1]] = bias_cov
         return self._result(est, lambda k: est.atPose3(X(k)).matrix(),
                             lambda k: (gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k))), est.atConstantBias(B(k))),
-                            covs, bias_cov, {"final_graph_error": float(self.isam.getFactorsUnsafe().error(est))})
+                            covs, bias_cov, {"final_graph_error": float(self.isam.getFactorsUnsafe().error(est))},
+                            bias_covs)
 
 
 class VioFixedLag(_VioGraph):
     """IncrementalFixedLagSmoother over ``vio.fixed_lag_s`` (projection factors only). Each keyframe's result
-    pose is its estimate when it leaves the window (the final estimate for those still in it); covariances
-    are the newest pose's marginal right after its update (``vio.compute_covariances``)."""
+    pose and bias are its estimate when it leaves the window (the final estimate for those still in it);
+    covariances are the newest pose's and bias's marginals right after its update (``vio.compute_covariances``)."""
 
     kind = "gtsam_vio_fixed_lag"
     supports_smart = False
@@ -468,6 +492,7 @@ class VioFixedLag(_VioGraph):
         self.kf_stamp: dict[int, float] = {}
         self.left: dict[int, tuple] = {}   # keyframe -> (Pose3, velocity, bias) when it left the window
         self.covs: dict[int, np.ndarray] = {}
+        self.bias_covs: dict[int, np.ndarray] = {}  # keyframe -> B(k) marginal right after its update
         self.t_now = -np.inf
 
     def _before_vision(self, k: int, stamp: float) -> None:
@@ -507,6 +532,7 @@ class VioFixedLag(_VioGraph):
         self.bias = self.est.atConstantBias(B(k))
         if self.cfg.compute_covariances:
             self.covs[k] = reorder_vw_wv(self.sm.marginalCovariance(X(k)))
+            self.bias_covs[k] = self.sm.marginalCovariance(B(k))
         return []
 
     def _state(self, k: int):
@@ -524,7 +550,8 @@ class VioFixedLag(_VioGraph):
 
         return self._result(self.est, lambda k: self._state(k)[0].matrix(), nav_bias,
                             self.covs if self.cfg.compute_covariances else None, bias_cov,
-                            {"fixed_lag_s": self.cfg.fixed_lag_s, "keyframes_marginalised": len(self.left)})
+                            {"fixed_lag_s": self.cfg.fixed_lag_s, "keyframes_marginalised": len(self.left)},
+                            self.bias_covs if self.cfg.compute_covariances else None)
 
 
 class VioBatch(_VioGraph):
@@ -572,18 +599,20 @@ class VioBatch(_VioGraph):
     def finish(self) -> EstimatorResult:
         self._solve()
         est = self.est
-        covs, bias_cov = None, None
+        covs, bias_cov, bias_covs = None, None, None
         try:
             marg = gtsam.Marginals(self.graph, est)
             bias_cov = marg.marginalCovariance(B(self.keyframes[-1]))
             if self.cfg.compute_covariances:
                 covs = {k: reorder_vw_wv(marg.marginalCovariance(X(k))) for k in self.keyframes}
+                bias_covs = {k: marg.marginalCovariance(B(k)) for k in self.keyframes[:-1]}
+                bias_covs[self.keyframes[-1]] = bias_cov
         except RuntimeError:  # an indeterminant system: no marginals, the estimate is kept
             self.stats["indeterminant_recoveries"] += 1
         return self._result(est, lambda k: est.atPose3(X(k)).matrix(),
                             lambda k: (gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k))), est.atConstantBias(B(k))),
                             covs, bias_cov, {"lm_solves": len(self.iterations), "lm_iterations": self.iterations,
-                                             "final_graph_error": float(self.graph.error(est))})
+                                             "final_graph_error": float(self.graph.error(est))}, bias_covs)
 
 
 class ImuOnly(Estimator):
