@@ -100,8 +100,13 @@ def test_smoother_history_per_keyframe_ends_at_the_final_bias(slice_data, cls):
     assert set(h) == set(HISTORY_KEYS)
     assert np.array_equal(h["t_s"], r.stamps_s[kf])
     for part, unit in (("accel", "mps2"), ("gyro", "radps")):
-        assert h[f"{part}_{unit}"].shape == h[f"{part}_sigma_{unit}"].shape == (len(kf), 3)
+        assert h[f"{part}_{unit}"].shape == (len(kf), 3)
         assert np.array_equal(h[f"{part}_{unit}"][-1], r.extra[f"final_{part}_bias_{unit}"])
+        if cls is VioFixedLag:  # no bias marginals inside its updates: only the final sigma
+            assert h[f"{part}_sigma_{unit}"] is None
+            assert np.all(np.asarray(r.extra[f"final_{part}_bias_sigma_{unit}"]) > 0)
+            continue
+        assert h[f"{part}_sigma_{unit}"].shape == (len(kf), 3)
         assert np.array_equal(h[f"{part}_sigma_{unit}"][-1], r.extra[f"final_{part}_bias_sigma_{unit}"])
         assert np.all(h[f"{part}_sigma_{unit}"] > 0)
     assert np.ptp(h["gyro_radps"], axis=0).min() > 0

@@ -306,8 +306,9 @@ class MonoStages:
                                            f"(dashed) and each estimator's bias with ±{BIAS_SIGMAS:g} σ: msckf "
                                            "per frame, the smoothers per keyframe (vio_isam2 / vio_batch: the final "
                                            "estimate; vio_fixed_lag: each keyframe's estimate when it left the "
-                                           "window; their sigmas only with vio.compute_covariances); imu_only keeps "
-                                           "the static-start bias, no sigma (one marker)")
+                                           "window; sigmas: vio_isam2 / vio_batch with vio.compute_covariances, "
+                                           "none for vio_fixed_lag); imu_only keeps the static-start bias, no sigma "
+                                           "(one marker)")
         est = metrics["estimators"]
         rows = [(n, e) for n, e in est.items() if "gyro_bias_error_sigmas" in e and "accel_bias_error_sigmas" in e]
         if rows:

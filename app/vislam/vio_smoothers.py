@@ -36,10 +36,11 @@ Result poses: keyframes from the final estimate; frames between keyframes are th
 previous keyframe's final state. ``extra``: final biases and their sigmas (marginals of the last B);
 ``bias_history``: every keyframe's bias (iSAM2 / batch: of the final estimate; fixed lag: its estimate when it
 left the window, the final one for those still in it) as a dict of arrays (``t_s`` (K,), ``accel_mps2``,
-``accel_sigma_mps2``, ``gyro_radps``, ``gyro_sigma_radps`` (K, 3)); the sigmas are the B(k) marginals computed
-next to the pose marginals, so only with ``vio.compute_covariances`` (iSAM2 / batch: of the final graph; fixed
-lag: right after the keyframe's own update, as its pose covariance), else None. metrics.json leaves the dict out
-(it keeps scalar and list extras only);
+``accel_sigma_mps2``, ``gyro_radps``, ``gyro_sigma_radps`` (K, 3)); the sigmas (else None) are the B(k)
+marginals of the final factorisation, taken where the pose marginals of every keyframe are taken from it (iSAM2 /
+batch with ``vio.compute_covariances``: on V1_01 30 s they add 1.5 s to iSAM2's 37 s of pose marginals and 0.9 s to
+the batch's 2.7 s); the fixed lag has none (its pose marginal is computed inside each update; one of B(k) there
+measured +24 % of its runtime). metrics.json leaves the dict out (it keeps scalar and list extras only);
 ``final_graph_error`` (iSAM2 / batch): the graph's error (sum of 0.5 * whitened squared residuals, robust
 kernels applied) at the final estimate. iSAM2 relinearises lazily (``relinearize_threshold`` /
 ``relinearize_skip``), so its final estimate is not the optimum of its graph: on V1_01 30 s LM continued from it
@@ -481,7 +482,8 @@ class VioIsam2(_VioGraph):
 class VioFixedLag(_VioGraph):
     """IncrementalFixedLagSmoother over ``vio.fixed_lag_s`` (projection factors only). Each keyframe's result
     pose and bias are its estimate when it leaves the window (the final estimate for those still in it);
-    covariances are the newest pose's and bias's marginals right after its update (``vio.compute_covariances``)."""
+    covariances are the newest pose's marginal right after its update (``vio.compute_covariances``); no bias
+    marginals but the final one (the bias history has no sigmas)."""
 
     kind = "gtsam_vio_fixed_lag"
     supports_smart = False
@@ -492,7 +494,6 @@ class VioFixedLag(_VioGraph):
         self.kf_stamp: dict[int, float] = {}
         self.left: dict[int, tuple] = {}   # keyframe -> (Pose3, velocity, bias) when it left the window
         self.covs: dict[int, np.ndarray] = {}
-        self.bias_covs: dict[int, np.ndarray] = {}  # keyframe -> B(k) marginal right after its update
         self.t_now = -np.inf
 
     def _before_vision(self, k: int, stamp: float) -> None:
@@ -532,7 +533,6 @@ class VioFixedLag(_VioGraph):
         self.bias = self.est.atConstantBias(B(k))
         if self.cfg.compute_covariances:
             self.covs[k] = reorder_vw_wv(self.sm.marginalCovariance(X(k)))
-            self.bias_covs[k] = self.sm.marginalCovariance(B(k))
         return []
 
     def _state(self, k: int):
@@ -550,8 +550,7 @@ class VioFixedLag(_VioGraph):
 
         return self._result(self.est, lambda k: self._state(k)[0].matrix(), nav_bias,
                             self.covs if self.cfg.compute_covariances else None, bias_cov,
-                            {"fixed_lag_s": self.cfg.fixed_lag_s, "keyframes_marginalised": len(self.left)},
-                            self.bias_covs if self.cfg.compute_covariances else None)
+                            {"fixed_lag_s": self.cfg.fixed_lag_s, "keyframes_marginalised": len(self.left)})
 
 
 class VioBatch(_VioGraph):
