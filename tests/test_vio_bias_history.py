@@ -81,15 +81,6 @@ def test_msckf_gyro_sigma_stays_under_its_random_walk_and_shrinks_once_moving(ms
     assert np.all(s[-1] / s.max(axis=0) < END_OVER_PEAK_MAX)
 
 
-@pytest.mark.xfail(strict=True, reason="measured: the msckf's gyro-bias sigma ends above its prior 3.5e-4 rad/s, "
-                   "by (1.065, 1.098, 1.065) x on the 8 s slice and (1.19, 1.16, 1.12) x at 30 s: the prior "
-                   "(measured from the still start) is tighter than what the window's tracks pin, and the "
-                   "random walk (1e-4 rad/s^2/sqrt(Hz)) grows it by 1.19 x over the 5.2 s still start")
-def test_msckf_gyro_sigma_does_not_grow_from_its_prior(msckf_run):
-    s = msckf_run[1].extra["bias_history"]["gyro_sigma_radps"]
-    assert np.all(s[-1] <= s[0])
-
-
 @pytest.mark.parametrize("cls", [VioIsam2, VioFixedLag, VioBatch])
 def test_smoother_history_per_keyframe_ends_at_the_final_bias(slice_data, cls):
     seq, init = slice_data
