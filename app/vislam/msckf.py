@@ -29,7 +29,7 @@ Per camera frame (``step``):
    (on the columns it touches). Then the oldest clone is marginalised (its rows and columns dropped).
 
 Outputs the IMU pose of every frame, its 6x6 covariance in the body-frame ``[v; w]`` tangent of ``T_w_i``
-(:func:`app.vislam.pipeline.pose_nees`: ``T = T_hat exp([rho; dtheta])`` with ``rho = R^T dp``), and the
+(:func:`app.vislam.vio_pipeline.right_nees`: ``T = T_hat exp([rho; dtheta])`` with ``rho = R^T dp``), and the
 final biases with their sigmas in ``extra``, and ``extra["bias_history"]``: the biases after every frame's
 step with their sigmas (square roots of the diagonal of the ``b_g`` / ``b_a`` blocks of ``P``), a dict of
 arrays (``t_s`` (K,), ``accel_mps2``, ``accel_sigma_mps2``, ``gyro_radps``, ``gyro_sigma_radps`` (K, 3)), which
@@ -139,7 +139,7 @@ def fej_transition(Phi: np.ndarray, first_start, first_end, dt_s: float, g_w: np
 
 def pose_error_jacobian(R_w_i: np.ndarray) -> np.ndarray:
     """(6, 15) map from the core error to the body-frame pose error ``[rho; phi]`` of
-    ``T = T_hat exp([rho; phi])`` (:func:`app.vislam.pipeline.pose_nees`'s tangent): ``phi = dtheta``,
+    ``T = T_hat exp([rho; phi])`` (:func:`app.vislam.vio_pipeline.right_nees`'s tangent): ``phi = dtheta``,
     ``rho = R^T dp`` (to first order)."""
     J = np.zeros((6, STATE_DIM))
     J[0:3, POS] = R_w_i.T
