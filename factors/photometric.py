@@ -43,6 +43,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from factors.se3 import _SER_COS, _SER_SIN3, _SER_SINC, SERIES_ANGLE_RAD
 from factors.threads import configure_thread_environment
 
 # Parallel kernels: OpenMP first. numba's default order tries TBB first, and the libtbb Open3D brings
@@ -355,6 +356,32 @@ def warp_residuals(
     return count
 
 
+@njit(cache=True, parallel=True)
+def warp_residuals_only(
+    pts, ref_int, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth, r, rd, zw, flags,
+    occl_rel_tol=OCCLUSION_REL_TOL,
+):
+    """:func:`warp_residuals` without the Jacobians: fills r, rd, zw and flags (same validity rules) and
+    returns the number of valid photometric residuals. For what needs the residuals only (the robust
+    scale fit at the start of a level, the residual statistics of the result): no (N, 6) rows written."""
+    n = pts.shape[0]
+    count = 0
+    for i in prange(n):
+        flag, Z, e, q0, q1, q2, ed, d0, d1, d2, X, Y = _warp_pixel(
+            pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
+            use_depth, occl_rel_tol,
+        )
+        flags[i] = flag
+        zw[i] = Z
+        if flag == 0:
+            continue
+        r[i] = e
+        if flag & 2:
+            rd[i] = ed
+        count += 1
+    return count
+
+
 @njit(cache=True, inline="always", fastmath=_FASTMATH)
 def _acc_row(s, q0, q1, q2, X, Y, Z, e, ws):
     """Return the 27-tuple s (21 upper-triangular H entries row by row, then 6 g entries) plus
@@ -626,3 +653,91 @@ def block_scores(
                 G[b, k] += ws * Jd[i, k]
             cnt[b] += 1
     return G, cnt
+
+
+# ------------------------------------------------------------------------------ Gauss-Newton update
+
+
+@njit(cache=True)
+def _horner(series, t2):
+    acc = series[len(series) - 1]
+    for k in range(len(series) - 2, -1, -1):
+        acc = acc * t2 + series[k]
+    return acc
+
+
+@njit(cache=True)
+def exp_se3_nb(xi):
+    """``exp_se3`` of one twist ``[v; w]`` (factors/se3.py, the same closed forms and Taylor series below
+    SERIES_ANGLE_RAD), compiled: the alignment's update without numpy's per-call overhead."""
+    w0, w1, w2 = xi[3], xi[4], xi[5]
+    t = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    if t < SERIES_ANGLE_RAD:
+        t2 = t * t
+        a = _horner(_SER_SINC, t2)
+        b = _horner(_SER_COS, t2)
+        c = _horner(_SER_SIN3, t2)
+    else:
+        a = np.sin(t) / t
+        b = (1.0 - np.cos(t)) / (t * t)
+        c = (t - np.sin(t)) / (t * t * t)
+    W = np.zeros((3, 3))
+    W[0, 1], W[0, 2] = -w2, w1
+    W[1, 0], W[1, 2] = w2, -w0
+    W[2, 0], W[2, 1] = -w1, w0
+    W2 = W @ W
+    T = np.zeros((4, 4))
+    for i in range(3):
+        for j in range(3):
+            e = 1.0 if i == j else 0.0
+            T[i, j] = e + a * W[i, j] + b * W2[i, j]
+        s = 0.0
+        for j in range(3):
+            e = 1.0 if i == j else 0.0
+            s += (e + b * W[i, j] + c * W2[i, j]) * xi[j]
+        T[i, 3] = s
+    T[3, 3] = 1.0
+    return T
+
+
+@njit(cache=True)
+def gauss_newton_update(H, g, lam, T):
+    """One (damped) Gauss-Newton step: ``delta = -(H + lam diag(H))^-1 g`` by Cholesky and the updated
+    pose ``exp(delta^) T``. Returns ``(ok, T_new, |delta|)``; ``ok`` is False when the matrix is not
+    positive definite (a pivot <= 0 or NaN, where numpy's Cholesky raises) or delta is not finite."""
+    A = H.copy()
+    if lam > 0.0:
+        for i in range(6):
+            A[i, i] += lam * H[i, i]
+    L = np.zeros((6, 6))
+    for j in range(6):
+        d = A[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False, T, np.inf
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, 6):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    y = np.zeros(6)
+    for i in range(6):
+        s = -g[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    delta = np.zeros(6)
+    for i in range(5, -1, -1):
+        s = y[i]
+        for k in range(i + 1, 6):
+            s -= L[k, i] * delta[k]
+        delta[i] = s / L[i, i]
+    nrm = 0.0
+    for i in range(6):
+        nrm += delta[i] * delta[i]
+    nrm = np.sqrt(nrm)
+    if not np.isfinite(nrm):
+        return False, T, np.inf
+    return True, exp_se3_nb(delta) @ T, nrm

@@ -260,8 +260,10 @@ class _LevelProblem:
 
     The first evaluation on a level stores residuals and fits the photometric scale sigma to convergence
     (Student-t fixed point as DVO, Huber 1.4826 MAD, 'none' RMS); sigma is then frozen for the level, so
-    every level minimises one fixed robust cost (exact cost comparisons, plain IRLS convergence), and later
-    evaluations run the fused one-pass kernel. The next level re-fits sigma at the improved pose.
+    every level minimises one fixed robust cost (exact cost comparisons, plain IRLS convergence). The
+    first evaluation warps the residuals alone (no Jacobians stored) for the fit; the normal equations of
+    every evaluation come from the fused one-pass kernel (warp, weight, accumulate). The next level
+    re-fits sigma at the improved pose.
     """
 
     def __init__(self, ref: PyramidLevel, tgt: PyramidLevel, cfg: DirectAlignmentConfig,
@@ -303,6 +305,20 @@ class _LevelProblem:
             r, J, rd, Jd, zw, flags, self.occlusion_rel_tol,
         )
         return r, J, rd, Jd, zw, flags, count
+
+    def residuals_only(self, T: np.ndarray, stride: int = 1) -> tuple[np.ndarray, ...]:
+        """:meth:`residuals` without the Jacobians: (r, rd, zw, flags, n)."""
+        pts, inten = (self.pts, self.inten) if stride == 1 else (
+            np.ascontiguousarray(self.pts[::stride]), np.ascontiguousarray(self.inten[::stride]))
+        n = pts.shape[0]
+        r, rd, zw = np.empty(n), np.empty(n), np.empty(n)
+        flags = np.zeros(n, dtype=np.uint8)
+        fx, fy, cx, cy = self.intr
+        count = ph.warp_residuals_only(
+            pts, inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy, self.cfg.depth_term,
+            r, rd, zw, flags, self.occlusion_rel_tol,
+        )
+        return r, rd, zw, flags, count
 
     def calibrated_information(self, T: np.ndarray, H: np.ndarray, sigma: float, block_px: int
                                ) -> CalibratedInformation:
@@ -347,7 +363,8 @@ class _LevelProblem:
         """Scale and normal equations at T; the cost is normalised by sigma_ref (frozen per level)."""
         cfg = self.cfg
         if self.sigma <= 0.0:
-            r, J, rd, Jd, zw, flags, count = self.residuals(T)
+            # the scales need the residuals at T; the normal equations then come from the fused pass
+            r, rd, zw, flags, count = self.residuals_only(T)
             if cfg.brightness == "affine" and count > 0:
                 r = self._fit_brightness(r, flags)
             sigma = self._fit_scale(r, flags) if count > 0 else 0.0
@@ -361,34 +378,20 @@ class _LevelProblem:
                 rd_1m[m] = rd[m] / (zw[m] * zw[m])
                 sigma_d = max(sigma_d, self._fit_scale(rd_1m, flags, ph.FLAG_DEPTH))
             self.sigma_depth = sigma_d
-            H, g, sw_photo, sw_depth, n_photo, n_depth = ph.accumulate_normal_equations(
-                r, J, rd, Jd, zw, flags, self.kind, self.param, sigma,
-                cfg.depth_weight, sigma_d, self.nchunks,
-            )
         else:
             sigma = self.sigma
-            fx, fy, cx, cy = self.intr
-            H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
-                self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
-                cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
-                self.nchunks, self.occlusion_rel_tol,
-            )
+        fx, fy, cx, cy = self.intr
+        H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
+            self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
+            cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
+            self.nchunks, self.occlusion_rel_tol,
+        )
         if n_photo > 0 and self.sigma <= 0.0:
             self.sigma = sigma  # both scales are frozen for the rest of the level
         s_ref = sigma if sigma_ref is None else sigma_ref
         n_tot = n_photo + n_depth
         cost = (sw_photo / (s_ref * s_ref) + sw_depth) / n_tot if n_tot > 0 else np.inf
         return _Eval(T, H, g, float(cost), float(sigma), int(n_photo), int(n_depth)), s_ref
-
-
-def _solve(H: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray | None:
-    A = H + lam * np.diag(np.diag(H)) if lam > 0.0 else H
-    try:
-        L = np.linalg.cholesky(A)
-    except np.linalg.LinAlgError:
-        return None
-    y = np.linalg.solve(L, -g)
-    return np.linalg.solve(L.T, y)
 
 
 def align(
@@ -464,12 +467,11 @@ def align(
                     lam = max(lam / cfg.lm_lambda_factor, 1e-12)
                 if converged:
                     break
-            delta = _solve(last.H, last.g, lam)
-            if delta is None or not np.all(np.isfinite(delta)):
+            ok, cur, step_norm = ph.gauss_newton_update(last.H, last.g, lam, last.T)
+            if not ok:
                 skipped = "singular normal equations"
                 break
-            cur = exp_se3(delta) @ last.T
-            if np.linalg.norm(delta) < cfg.step_tol:
+            if step_norm < cfg.step_tol:
                 small_step = True
                 break
         if last is not None:
@@ -510,7 +512,7 @@ def align(
     if problem is not None and last is not None:
         # residual statistics at the pose of the last accepted evaluation on the finest processed level;
         # the median from every 4th reference pixel (a statistic, not worth a full pass)
-        r, *_, flags, _ = problem.residuals(last.T, stride=4)
+        r, _, _, flags, _ = problem.residuals_only(last.T, stride=4)
         res.median_abs_residual = float(ph.median_abs(r, flags, ph.FLAG_PHOTO))
         res.robust_scale = last.sigma
         res.relative_residual_scale = float(rel_scale)
@@ -538,5 +540,6 @@ def warm_up() -> float:
     for robust in ("student_t", "huber"):
         cfg = DirectAlignmentConfig(levels=2, finest_level=0, coarsest_level=1, max_iterations=3, robust=robust,
                                     depth_term=robust == "huber", min_valid_pixels=7)
-        align(pyr, pyr, cfg, exp_se3(np.full(6, 1e-3)))
+        res = align(pyr, pyr, cfg, exp_se3(np.full(6, 1e-3)))
+        _ = res.information  # the block-sandwich kernels (keyframe edges)
     return time.perf_counter() - t0
