@@ -58,11 +58,17 @@ class RgbdFrames:
         """(stamp_s, grey float32 in [0, 1], depth_m float32) of frame i."""
         return self._seq.read_frame(i)
 
-    def frames(self, color: bool = False) -> Iterator[tuple[float, np.ndarray, np.ndarray]]:
+    def read_frame_at_level(self, i: int, level: int) -> tuple[float, np.ndarray, np.ndarray]:
+        """(stamp_s, grey, depth_m) of frame i at pyramid level ``level``
+        (:meth:`app.rgbd.tum.TumSequence.read_frame_at_level`)."""
+        return self._seq.read_frame_at_level(i, level)
+
+    def frames(self, color: bool = False, level: int = 0) -> Iterator[tuple[float, np.ndarray, np.ndarray]]:
         """Iterate ``(stamp_s, grey or RGB uint8, depth_m)`` in order, decoded by a prefetch thread
         (:func:`app.rgbd.reader.prefetch`) up to PREFETCH_DEPTH frames ahead of the consumer; a frame
-        that cannot be decoded raises its DataError after every earlier frame was delivered."""
-        return prefetch(self._seq.frames(color=color), PREFETCH_DEPTH)
+        that cannot be decoded raises its DataError after every earlier frame was delivered.
+        ``level > 0``: grey and depth at that pyramid level (decoded at reduced size where possible)."""
+        return prefetch(self._seq.frames(color=color, level=level), PREFETCH_DEPTH)
 
 
 @dataclass(frozen=True)

@@ -336,13 +336,13 @@ def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff_s: float, off
 # ---------------------------------------------------------------------------------------------- images
 
 
-def _imread(path: Path, what: str) -> np.ndarray:
+def _imread(path: Path, what: str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     """cv2.imread of an existing file; what the decoders print on a corrupt file goes into the one-line
     DataError instead of the console (app.core.native_stderr), and OpenCV's own refusals (a header claiming
     an impossible size) are DataErrors too."""
     try:
         with captured_native_stderr() as native:
-            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            img = cv2.imread(str(path), flags)
     except cv2.error as exc:
         native.replay(drop_decoder_lines=True)
         reason = " ".join(str(exc).split())[:NATIVE_TEXT_MAX_CHARS]
@@ -368,6 +368,33 @@ def read_color(path: Path) -> np.ndarray:
     if img.shape[2] != 3:
         raise DataError(path, f"colour image must have 1, 3 or 4 channels, got {img.shape[2]}")
     return np.ascontiguousarray(img[:, :, ::-1])
+
+
+# libjpeg decodes a JPEG directly at 1/2, 1/4 or 1/8 size (scaled inverse DCT): pyramid levels 1..3
+_REDUCED_COLOR = {1: cv2.IMREAD_REDUCED_COLOR_2, 2: cv2.IMREAD_REDUCED_COLOR_4, 3: cv2.IMREAD_REDUCED_COLOR_8}
+_JPEG_SUFFIXES = (".jpg", ".jpeg", ".jpe")
+
+
+def is_jpeg(path: Path) -> bool:
+    return Path(path).suffix.lower() in _JPEG_SUFFIXES
+
+
+def read_gray_reduced_jpeg(path: Path, level: int, full_shape: tuple[int, int]) -> np.ndarray:
+    """float32 grey in [0, 1] of a JPEG of size ``full_shape`` (H, W) decoded at ``1 / 2**level`` of it
+    (level 1..3) by libjpeg's scaled decoding, cropped to the pyramid's size of that level (``H >> level``
+    by ``W >> level``; libjpeg rounds up). Close to, not equal to, the 2x2 means of the full-size grey
+    image (tests/test_rgbd_speed_decode.py)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "image file not found")
+    bgr = _imread(path, "image", _REDUCED_COLOR[level])
+    s = 1 << level
+    H, W = full_shape
+    if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[:2] != (-(-H // s), -(-W // s)):
+        raise DataError(path, f"colour JPEG decoded at 1/{s} size gave {bgr.dtype} {bgr.shape}, expected 8-bit "
+                        f"{-(-W // s)}x{-(-H // s)} (the sequence's {W}x{H} / {s})")
+    gray = cv2.cvtColor(np.ascontiguousarray(bgr[: H >> level, : W >> level]), cv2.COLOR_BGR2GRAY)
+    return gray.astype(np.float32) * np.float32(1.0 / 255.0)
 
 
 def rgb_to_gray(rgb: np.ndarray) -> np.ndarray:
@@ -517,11 +544,43 @@ class TumSequence:
         """(stamp_s, grey float32 [0, 1] (H, W), depth_m float32 (H, W))."""
         return float(self.stamps_s[i]), rgb_to_gray(self.read_rgb(i)), self.read_depth(i)
 
-    def frames(self, color: bool = False):
-        """Iterate (stamp_s, grey or RGB uint8, depth_m) lazily."""
+    def read_frame_at_level(self, i: int, level: int) -> tuple[float, np.ndarray, np.ndarray]:
+        """(stamp_s, grey, depth_m) of frame i at pyramid level ``level`` (0 = :meth:`read_frame`).
+
+        Depth: decoded, registered and undistorted at full size like :meth:`read_depth`, then halved
+        ``level`` times by the pyramid's mean of valid depths (the same image the pyramid would build).
+        Grey: a JPEG without undistortion is decoded at reduced size (:func:`read_gray_reduced_jpeg`,
+        levels 1..3, a few ms less per frame); otherwise the full grey image is halved like the pyramid
+        (2x2 means). Runs on the calling thread only (the serial kernels), for the prefetch thread."""
+        from app.rgbd.frontend.pyramid import downscale
+
+        if level == 0:
+            return self.read_frame(i)
+        if level < 0:
+            raise ValueError(f"pyramid level {level} < 0")
+        depth = self.read_depth(i)
+        reduced = is_jpeg(self.rgb_paths[i]) and level in _REDUCED_COLOR and not (
+            self.undistort and any(self.camera.dist))
+        gray = None if reduced else rgb_to_gray(self.read_rgb(i))
+        K = np.eye(3)  # not used: callers scale the intrinsics themselves (pyramid.level_intrinsics)
+        for _ in range(level):
+            # with a reduced JPEG only the depth is halved (the kernel halves two images; depth twice)
+            g2, depth, _ = downscale(depth if gray is None else gray, depth, K, parallel=False)
+            gray = None if gray is None else g2
+        if reduced:
+            gray = read_gray_reduced_jpeg(self.rgb_paths[i], level, self.shape)
+        return float(self.stamps_s[i]), gray, depth
+
+    def frames(self, color: bool = False, level: int = 0):
+        """Iterate (stamp_s, grey or RGB uint8, depth_m) lazily; ``level > 0``: grey and depth at that
+        pyramid level (:meth:`read_frame_at_level`, grey only)."""
+        if color and level:
+            raise ValueError("colour frames are full resolution only (level 0)")
         for i in range(len(self)):
             if color:
                 yield float(self.stamps_s[i]), self.read_rgb(i), self.read_depth(i)
+            elif level:
+                yield self.read_frame_at_level(i, level)
             else:
                 yield self.read_frame(i)
 

@@ -420,6 +420,10 @@ def align(
     n_levels = min(len(ref_pyramid), len(target_pyramid))
     if cfg.finest_level >= n_levels:
         raise ValueError(f"finest_level {cfg.finest_level} not in pyramids of {n_levels} levels")
+    for name, pyr in (("reference", ref_pyramid), ("target", target_pyramid)):
+        if pyr[cfg.finest_level] is None:
+            first = next(lv.level for lv in pyr if lv is not None)
+            raise ValueError(f"the {name} pyramid starts at level {first}, above finest_level {cfg.finest_level}")
     coarsest = min(cfg.coarsest_level, n_levels - 1)
     T = np.eye(4) if T_init is None else np.array(T_init, dtype=float)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):

@@ -27,8 +27,7 @@ from factors.photometric import select_threading_layer
 from factors.photometric import backproject, depth_gradients, image_gradients, pack_target
 
 
-@njit(cache=True, parallel=True)
-def _downscale_kernel(gray, depth):
+def _downscale_py(gray, depth):
     h = gray.shape[0] // 2
     w = gray.shape[1] // 2
     g2 = np.empty((h, w), dtype=np.float32)
@@ -50,6 +49,14 @@ def _downscale_kernel(gray, depth):
     return g2, d2
 
 
+# one Python body, two compilations: the parallel one for the tracking thread, the serial one for the
+# frame reader's thread (app/rgbd/tum.py, decoding at a pyramid level), which runs beside the alignment on
+# the other core and must not start OpenMP threads of its own; prange is range in the serial one, so both
+# give the same images
+_downscale_kernel = njit(cache=True, parallel=True)(_downscale_py)
+_downscale_serial = njit(cache=True)(_downscale_py)
+
+
 def scale_intrinsics(K: np.ndarray, sx: float = 0.5, sy: float | None = None) -> np.ndarray:
     """Intrinsics of the image resized by ``sx`` horizontally and ``sy`` (default ``sx``) vertically,
     pixel centres at integer coordinates (see the module docstring): ``u' = (u + 0.5) sx - 0.5``, so
@@ -65,16 +72,26 @@ def scale_intrinsics(K: np.ndarray, sx: float = 0.5, sy: float | None = None) ->
     return K2
 
 
-def downscale(gray: np.ndarray, depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Half-resolution ``(gray, depth, K)``: 2x2 intensity mean, mean of valid depths, scaled K."""
+def downscale(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, parallel: bool = True
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Half-resolution ``(gray, depth, K)``: 2x2 intensity mean, mean of valid depths, scaled K.
+    ``parallel=False`` runs the same kernel on the calling thread only (the frame reader)."""
     gray = np.ascontiguousarray(gray, dtype=np.float32)
     depth = np.ascontiguousarray(depth, dtype=np.float32)
     if gray.ndim != 2 or gray.shape != depth.shape:
         raise ValueError(f"gray {gray.shape} and depth {depth.shape} must be 2-D images of one size")
     if gray.shape[0] < 2 or gray.shape[1] < 2:
         raise ValueError(f"image {gray.shape} too small to downscale")
-    g2, d2 = _downscale_kernel(gray, depth)
+    g2, d2 = (_downscale_kernel if parallel else _downscale_serial)(gray, depth)
     return g2, d2, scale_intrinsics(K)
+
+
+def level_intrinsics(K: np.ndarray, level: int) -> np.ndarray:
+    """Intrinsics of pyramid level ``level`` (``level`` halvings of :func:`scale_intrinsics`)."""
+    K = np.asarray(K, dtype=float)
+    for _ in range(level):
+        K = scale_intrinsics(K)
+    return K
 
 
 @dataclass
@@ -131,13 +148,19 @@ class PyramidLevel:
         return self._points
 
 
-def build_pyramid(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, levels: int = 5) -> list[PyramidLevel]:
+def build_pyramid(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, levels: int = 5,
+                  first_level: int = 0) -> list[PyramidLevel | None]:
     """``levels`` levels (the input plus levels-1 downsamplings by 2), finest first.
 
-    The default 5 levels turn 640x480 into 320x240, 160x120, 80x60 and 40x30.
+    The default 5 levels turn 640x480 into 320x240, 160x120, 80x60 and 40x30. ``first_level > 0``: the
+    images are already pyramid level ``first_level`` of the full-resolution frame (e.g. decoded at half
+    size) while ``K`` stays the full-resolution intrinsics; the list still has ``levels`` entries indexed
+    by level, those below ``first_level`` are None (never built).
     """
     if levels < 1:
         raise ValueError("levels must be >= 1")
+    if not 0 <= first_level < levels:
+        raise ValueError(f"first_level {first_level} must be in [0, levels={levels})")
     select_threading_layer()
     g = np.ascontiguousarray(gray, dtype=np.float32)
     d = np.ascontiguousarray(depth, dtype=np.float32)
@@ -146,8 +169,9 @@ def build_pyramid(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, levels: in
     K = np.asarray(K, dtype=float)
     if K.shape != (3, 3):
         raise ValueError(f"K must be 3x3, got {K.shape}")
-    pyr = [PyramidLevel(0, g, d, K.copy())]
-    for lvl in range(1, levels):
-        g, d, K = downscale(g, d, K)
-        pyr.append(PyramidLevel(lvl, g, d, K))
+    pyr: list[PyramidLevel | None] = [None] * first_level
+    pyr.append(PyramidLevel(first_level, g, d, level_intrinsics(K, first_level).copy()))
+    for lvl in range(first_level + 1, levels):
+        g, d, K_l = downscale(g, d, pyr[-1].K)
+        pyr.append(PyramidLevel(lvl, g, d, K_l))
     return pyr

@@ -69,6 +69,13 @@ class TrackingConfig(StrictModel):
         "keyframes before its predecessor, and its pose is re-estimated from all these alignments and the "
         "odometry one (the earlier keyframes fixed; Gauss-Newton on the between residuals weighted by each "
         "alignment's information); later frames are tracked from the refined pose. 0 = off.")
+    decode_at_finest_level: bool = Field(
+        True, description="Frames of a sequence on disk are decoded at the finest aligned level "
+        "(alignment.finest_level; 1 = 320x240 for 640x480 input) instead of full resolution: a JPEG colour "
+        "image by libjpeg's reduced-size decoding (grey within ~0.3 grey levels of the 2x2 means on average), "
+        "a PNG colour image and the depth decoded (and registered) at full size and halved by the pyramid's "
+        "means; the finer levels, which the alignment never reads, are not built. False = decode full "
+        "resolution and build the pyramid from it. Frames given in memory are always full resolution.")
     keyframe_entropy_ratio: float | None = Field(
         None, gt=0.0, le=1.0, description="DVO-SLAM's keyframe test, in addition to the keyframe thresholds: "
         "a frame becomes a keyframe when the differential entropy of its alignment against the keyframe, "
@@ -226,11 +233,14 @@ class Tracker:
                                            res.information.copy() if good else np.zeros((6, 6)), good))
         self.kfs.append(Keyframe(kid, i, float(stamp), T_w.copy()))
 
-    def step(self, stamp: float, img: np.ndarray, depth: np.ndarray) -> np.ndarray:
-        """Track the next frame; returns its pose ``T_w_c``."""
+    def step(self, stamp: float, img: np.ndarray, depth: np.ndarray, level: int = 0) -> np.ndarray:
+        """Track the next frame; returns its pose ``T_w_c``. ``level``: the images are that pyramid level
+        of the frame (decoded at reduced size; K stays the full-resolution one), at most finest_level."""
         acfg, tcfg = self.acfg, self.tcfg
+        if level > acfg.finest_level:
+            raise ValueError(f"frame at pyramid level {level} is coarser than finest_level {acfg.finest_level}")
         i = len(self.stamps)
-        pyr = build_pyramid(_to_gray(img), depth, self.K, acfg.levels)
+        pyr = build_pyramid(_to_gray(img), depth, self.K, acfg.levels, first_level=level)
         if self.kf_pyr is None:
             T_w_cur, res, ref_id, success = self.T_w_kf, None, -1, True
             self._add_keyframe(i, stamp, T_w_cur, None, np.eye(4))
@@ -324,8 +334,16 @@ class DirectVO(Estimator):
         self.tracking: TrackingConfig = getattr(cfg, "tracking", None) or TrackingConfig()
         self.tracker: Tracker | None = None
         self.last_vo: VOResult | None = None
+        self.input_level = 0  # pyramid level of the frames from frames() (set there)
 
     def frames(self, sequence: Any) -> Iterable:
+        """The frames :meth:`step` takes: at the finest aligned level (``tracking.decode_at_finest_level``)
+        when the sequence can decode at a level (``read_frame_at_level``: RgbdFrames), else full size."""
+        level = self.cfg.alignment.finest_level if self.tracking.decode_at_finest_level else 0
+        if level > 0 and hasattr(sequence, "read_frame_at_level"):
+            self.input_level = level
+            return sequence.frames(level=level)
+        self.input_level = 0
         return frames_of(sequence)
 
     def start(self, sequence: Any) -> None:
@@ -334,7 +352,7 @@ class DirectVO(Estimator):
 
     def step(self, k: int, frame: Any) -> None:
         stamp, img, depth = frame
-        self.tracker.step(stamp, img, depth)
+        self.tracker.step(stamp, img, depth, self.input_level)
 
     def finish(self) -> EstimatorResult:
         vo = self.last_vo = self.tracker.result()
