@@ -221,3 +221,57 @@ def test_depth_gradients_drop_edges_and_holes():
     assert np.isnan(gy[1, 0]) and np.isnan(gx[0, 2])  # next to the hole; image border
     ramp = (2.0 + 0.01 * np.arange(6, dtype=np.float32))[None].repeat(5, 0)  # a slanted surface stays
     assert ph.depth_gradients(ramp)[0][2, 2] == pytest.approx(0.01, rel=1e-4)
+
+
+# the compiled update against factors.se3 / numpy: same formulas, so only rounding differs
+EXP_SE3_TOL = 1e-14
+GN_STEP_TOL = 1e-12
+
+
+@pytest.mark.parametrize("scale", [1e-7, 1e-3, 0.3, 0.99, 1.01, 2.5])
+def test_compiled_exp_se3_equals_factors_se3(scale):
+    # both sides of SERIES_ANGLE_RAD (1 rad): the Taylor series and the closed forms
+    xi = np.random.default_rng(int(scale * 1e7)).normal(size=6)
+    xi[3:] *= scale / np.linalg.norm(xi[3:])
+    np.testing.assert_allclose(ph.exp_se3_nb(xi), exp_se3(xi), rtol=0, atol=EXP_SE3_TOL)
+
+
+@pytest.mark.parametrize("lam", [0.0, 1e-3])
+def test_gauss_newton_update_is_the_damped_newton_step(lam):
+    rng = np.random.default_rng(7)
+    A = rng.normal(size=(6, 6))
+    H = A @ A.T + 0.1 * np.eye(6)
+    g = rng.normal(size=6)
+    T = _T0()
+    ok, T_new, norm = ph.gauss_newton_update(H, g, lam, T)
+    delta = -np.linalg.solve(H + lam * np.diag(np.diag(H)), g)
+    assert ok
+    np.testing.assert_allclose(T_new, exp_se3(delta) @ T, rtol=0, atol=GN_STEP_TOL)
+    assert norm == pytest.approx(np.linalg.norm(delta), rel=GN_STEP_TOL)
+
+
+def test_gauss_newton_update_refuses_what_cholesky_refuses():
+    H = np.diag([1.0, 1.0, 1.0, 1.0, 1.0, -1e-3])  # not positive definite: numpy's Cholesky raises
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.cholesky(H)
+    assert not ph.gauss_newton_update(H, np.ones(6), 0.0, np.eye(4))[0]
+    assert not ph.gauss_newton_update(np.full((6, 6), np.nan), np.ones(6), 0.0, np.eye(4))[0]
+
+
+def test_residuals_only_equal_the_stored_residuals():
+    pts, inten = _points(400, seed=5)
+    pts[:20, 2] = -1.0  # behind the camera: invalid
+    for kind in ("linear", "smooth"):
+        tp, depth, dzx, dzy = tgt = _target(kind)
+        for occl in (0.0, ph.OCCLUSION_REL_TOL):
+            r, _, rd, _, flags = _residuals(_T0(), pts, inten, tgt, occl)
+            n = pts.shape[0]
+            r2, rd2, zw2, fl2 = np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, np.uint8)
+            cnt = ph.warp_residuals_only(pts, inten, _T0(), FX, FY, CX, CY, tp, depth, dzx, dzy, True,
+                                         r2, rd2, zw2, fl2, occl)
+            np.testing.assert_array_equal(fl2, flags)
+            assert cnt == int(np.count_nonzero(flags & ph.FLAG_PHOTO)) > 0
+            m = (flags & ph.FLAG_PHOTO) > 0
+            np.testing.assert_array_equal(r2[m], r[m])
+            md = (flags & ph.FLAG_DEPTH) > 0
+            np.testing.assert_array_equal(rd2[md], rd[md])
