@@ -273,13 +273,22 @@ def _bilinear3(tp, x, y):
     return i, gx, gy
 
 
+@njit(cache=True, inline="always")
+def _pose_tuple(T):
+    """The top 3x4 of T as a 12-tuple, row by row: read once before a pixel loop, the entries stay in
+    registers (loads from the array inside the loop are repeated: the loop's stores may alias it)."""
+    return (T[0, 0], T[0, 1], T[0, 2], T[0, 3], T[1, 0], T[1, 1], T[1, 2], T[1, 3],
+            T[2, 0], T[2, 1], T[2, 2], T[2, 3])
+
+
 @njit(cache=True, inline="always", fastmath=_FASTMATH)
-def _warp_pixel(px, py, pz, ref_i, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth, occl_rel_tol):
-    """Warp one reference point: returns ``(flag, Z', r, q0, q1, q2, rd, d0, d1, d2, X, Y)`` with
-    ``q = dr/dP'`` and ``d = dr_d/dP'`` (see the module docstring); flag 0 = invalid."""
-    X = T[0, 0] * px + T[0, 1] * py + T[0, 2] * pz + T[0, 3]
-    Y = T[1, 0] * px + T[1, 1] * py + T[1, 2] * pz + T[1, 3]
-    Z = T[2, 0] * px + T[2, 1] * py + T[2, 2] * pz + T[2, 3]
+def _warp_pixel(px, py, pz, ref_i, Tt, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth, occl_rel_tol):
+    """Warp one reference point with the pose ``Tt`` (:func:`_pose_tuple`): returns
+    ``(flag, Z', r, q0, q1, q2, rd, d0, d1, d2, X, Y)`` with ``q = dr/dP'`` and ``d = dr_d/dP'`` (see the
+    module docstring); flag 0 = invalid."""
+    X = Tt[0] * px + Tt[1] * py + Tt[2] * pz + Tt[3]
+    Y = Tt[4] * px + Tt[5] * py + Tt[6] * pz + Tt[7]
+    Z = Tt[8] * px + Tt[9] * py + Tt[10] * pz + Tt[11]
     if not Z > MIN_DEPTH_M:
         return 0, Z, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, X, Y
     iz = 1.0 / Z
@@ -338,9 +347,10 @@ def warp_residuals(
     """
     n = pts.shape[0]
     count = 0
+    Tt = _pose_tuple(T)
     for i in prange(n):
         flag, Z, e, q0, q1, q2, ed, d0, d1, d2, X, Y = _warp_pixel(
-            pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
+            pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], Tt, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
             use_depth, occl_rel_tol,
         )
         flags[i] = flag
@@ -366,9 +376,10 @@ def warp_residuals_only(
     scale fit at the start of a level, the residual statistics of the result): no (N, 6) rows written."""
     n = pts.shape[0]
     count = 0
+    Tt = _pose_tuple(T)
     for i in prange(n):
         flag, Z, e, q0, q1, q2, ed, d0, d1, d2, X, Y = _warp_pixel(
-            pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
+            pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], Tt, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
             use_depth, occl_rel_tol,
         )
         flags[i] = flag
@@ -430,6 +441,7 @@ def warp_accumulate(
     chunk = (n + nchunks - 1) // nchunks
     inv_sp = 1.0 / sigma_photo if sigma_photo > 0.0 else 1.0
     inv_s2 = inv_sp * inv_sp
+    Tt = _pose_tuple(T)
     for c in prange(nchunks):
         s = _ZERO27
         sw_p = 0.0
@@ -438,7 +450,7 @@ def warp_accumulate(
         n_d = 0
         for i in range(c * chunk, min(n, c * chunk + chunk)):
             flag, Z, e, q0, q1, q2, ed, d0, d1, d2, X, Y = _warp_pixel(
-                pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
+                pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], Tt, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
                 use_depth, occl_rel_tol,
             )
             if flag == 0:

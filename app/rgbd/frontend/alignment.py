@@ -128,6 +128,11 @@ class DirectAlignmentConfig(StrictModel):
         "information_model): the model error the residuals of one pair do not show, calibrated against ground "
         "truth (default 1/220: the mean chi2/6 of 10-keyframe chains of the synthetic fr2/desk sequence under "
         "the block sandwich; docs/rgbd_covariance.md). 1 = the information of the pixel noise alone.")
+    num_threads: int = Field(
+        0, ge=0, description="numba threads of the alignment's parallel kernels (set for the calling thread "
+        "during align, capped at NUMBA_NUM_THREADS); 0 = numba's default, the number of cores. With 2 the "
+        "kernels of a frame are fastest on an idle 2-core machine; 1 leaves the other core to the frame "
+        "decoding and degrades least when other processes compete (docs/rgbd_performance.md).")
     max_relative_residual_scale: float = Field(
         0.5, gt=0.0, description="Failure when the final photometric residual scale exceeds this fraction of "
         "the reference intensities' standard deviation (a wrong basin: measured ~1.4 there vs ~0.05-0.15 "
@@ -416,6 +421,18 @@ def align(
     """
     cfg = config or DirectAlignmentConfig()
     ph.select_threading_layer()
+    if cfg.num_threads <= 0:
+        return _align(ref_pyramid, target_pyramid, cfg, T_init)
+    before = numba.get_num_threads()
+    numba.set_num_threads(min(cfg.num_threads, numba.config.NUMBA_NUM_THREADS))
+    try:
+        return _align(ref_pyramid, target_pyramid, cfg, T_init)
+    finally:
+        numba.set_num_threads(before)
+
+
+def _align(ref_pyramid: list[PyramidLevel], target_pyramid: list[PyramidLevel], cfg: DirectAlignmentConfig,
+           T_init: np.ndarray | None) -> AlignmentResult:
     t0 = time.perf_counter()
     n_levels = min(len(ref_pyramid), len(target_pyramid))
     if cfg.finest_level >= n_levels:
