@@ -12,6 +12,11 @@ docs/rgbd_performance.md). PASSIVE threads sleep at barriers.
 can still choose ACTIVE). It is called by the ``slamlab`` entry point before anything imports numba
 (app/cli.py) and again by :func:`factors.photometric.select_threading_layer`, before the first kernel
 launch, for library users.
+
+Thread split of the RGB-D pipeline (docs/rgbd_performance.md): the tracking thread launches the parallel
+kernels (numba's threads, ``alignment.num_threads``, default all cores); the frame-prefetch thread runs
+serial code only (OpenCV decoders, the serial registration and downscale kernels), so no second OpenMP
+team competes with the alignment's.
 """
 from __future__ import annotations
 
