@@ -90,6 +90,22 @@ def test_bad_frame_stops_cleanly_after_every_earlier_frame(tmp_path):
     assert not _prefetch_threads()  # the decoding thread has ended
 
 
+def test_level_frames_arrive_in_order_and_stop_cleanly_on_a_bad_frame(tmp_path):
+    frames = _frames(tmp_path, bad=BAD_FRAME)
+    got = []
+    with pytest.raises(DataError) as err:
+        for frame in frames.frames(level=1):
+            got.append(frame)
+    assert len(got) == BAD_FRAME
+    w, h = SIZE
+    for k, (t, grey, depth) in enumerate(got):
+        assert t == pytest.approx(0.1 * k) and grey.shape == depth.shape == (h // 2, w // 2)
+        np.testing.assert_allclose(grey, 10 * k / 255, atol=1e-6)  # 2x2 means of a constant image
+        np.testing.assert_allclose(depth, k + 1.0)
+    assert f"{BAD_FRAME}.png" in str(err.value)
+    assert not _prefetch_threads()
+
+
 def test_early_stop_joins_the_thread(tmp_path):
     frames = _frames(tmp_path)
     it = frames.frames()
