@@ -172,7 +172,6 @@ class AlignmentResult:
     reason: str
     iterations: dict[int, int]
     levels: list[LevelStats] = field(default_factory=list)
-    median_abs_residual: float = float("nan")  # photometric, at the finest processed level
     robust_scale: float = float("nan")  # sigma of the photometric residuals there
     relative_residual_scale: float = float("nan")  # robust_scale / std of the reference intensities
     valid_fraction: float = 0.0  # valid warped pixels / pixels of the finest processed level
@@ -185,6 +184,18 @@ class AlignmentResult:
     information_inflation: float = float("nan")
     _calibrate: Callable[[], CalibratedInformation] | None = field(default=None, repr=False)
     _information: np.ndarray | None = field(default=None, repr=False)
+    # median |photometric residual| at the finest processed level: computed on first use (a warp of every
+    # 4th reference pixel, ~4 % of a tracking step that nothing in the tracking loop reads)
+    _median_abs: Callable[[], float] | None = field(default=None, repr=False)
+    _median_abs_value: float = field(default=float("nan"), repr=False)
+
+    @property
+    def median_abs_residual(self) -> float:
+        """Median |photometric residual| at the pose of the last accepted evaluation on the finest processed
+        level (every 4th reference pixel); NaN if there was none."""
+        if self._median_abs is not None:
+            self._median_abs_value, self._median_abs = float(self._median_abs()), None
+        return self._median_abs_value
 
     @property
     def information(self) -> np.ndarray:
@@ -534,8 +545,13 @@ def _align(ref_pyramid: list[PyramidLevel], target_pyramid: list[PyramidLevel], 
     if problem is not None and last is not None:
         # residual statistics at the pose of the last accepted evaluation on the finest processed level;
         # the median from every 4th reference pixel (a statistic, not worth a full pass)
-        r, _, _, flags, _ = problem.residuals_only(last.T, stride=4)
-        res.median_abs_residual = float(ph.median_abs(r, flags, ph.FLAG_PHOTO))
+        fin_problem_m, T_last = problem, last.T
+
+        def median_abs() -> float:
+            r, _, _, flags, _ = fin_problem_m.residuals_only(T_last, stride=4)
+            return float(ph.median_abs(r, flags, ph.FLAG_PHOTO))
+
+        res._median_abs = median_abs
         res.robust_scale = last.sigma
         res.relative_residual_scale = float(rel_scale)
         res.num_valid = last.n_photo
