@@ -33,6 +33,7 @@ from app.core.parsing import parse_float, read_text, strict_float
 from app.core.errors import ConfigError, DataError
 from app.core.native_stderr import NATIVE_TEXT_MAX_CHARS, captured_native_stderr
 from app.core.run_folder import poses_to_tum, write_tum
+from app.rgbd.frontend.pyramid import downscale
 
 DEPTH_SCALE_TUM = 5000.0  # TUM file-formats page: 5000 units = 1 m
 DEPTH_SCALE_7SCENES = 1000.0  # 7-Scenes: millimetres
@@ -552,8 +553,6 @@ class TumSequence:
         Grey: a JPEG without undistortion is decoded at reduced size (:func:`read_gray_reduced_jpeg`,
         levels 1..3, a few ms less per frame); otherwise the full grey image is halved like the pyramid
         (2x2 means). Runs on the calling thread only (the serial kernels), for the prefetch thread."""
-        from app.rgbd.frontend.pyramid import downscale
-
         if level == 0:
             return self.read_frame(i)
         if level < 0:
