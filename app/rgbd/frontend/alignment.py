@@ -63,7 +63,8 @@ class DirectAlignmentConfig(StrictModel):
     coarsest_level: int = Field(4, ge=0, description="Coarsest level processed (clamped to the pyramid).")
     max_iterations: int = Field(30, ge=1, description="Cap on residual evaluations per level.")
     step_tol: float = Field(
-        1e-4, gt=0.0, description="Converged when the update norm |delta| (m and rad mixed) is below this."
+        1e-3, gt=0.0, description="Converged when the update norm |delta| (m and rad mixed) is below this "
+        "(7-Scenes VO, 300 frames: 9.3 evaluations per frame at 1e-3 vs 16.1 at 1e-4, ATE 2.181 vs 2.178 cm)."
     )
     rel_cost_tol: float = Field(
         1e-4, ge=0.0, description="Converged when the cost decreases by less than this fraction."
@@ -128,6 +129,11 @@ class DirectAlignmentConfig(StrictModel):
         "information_model): the model error the residuals of one pair do not show, calibrated against ground "
         "truth (default 1/220: the mean chi2/6 of 10-keyframe chains of the synthetic fr2/desk sequence under "
         "the block sandwich; docs/rgbd_covariance.md). 1 = the information of the pixel noise alone.")
+    num_threads: int = Field(
+        0, ge=0, description="numba threads of the alignment's parallel kernels (set for the calling thread "
+        "during align, capped at NUMBA_NUM_THREADS); 0 = numba's default, the number of cores. With 2 the "
+        "kernels of a frame are fastest on an idle 2-core machine; 1 leaves the other core to the frame "
+        "decoding and degrades least when other processes compete (docs/rgbd_performance.md).")
     max_relative_residual_scale: float = Field(
         0.5, gt=0.0, description="Failure when the final photometric residual scale exceeds this fraction of "
         "the reference intensities' standard deviation (a wrong basin: measured ~1.4 there vs ~0.05-0.15 "
@@ -166,7 +172,6 @@ class AlignmentResult:
     reason: str
     iterations: dict[int, int]
     levels: list[LevelStats] = field(default_factory=list)
-    median_abs_residual: float = float("nan")  # photometric, at the finest processed level
     robust_scale: float = float("nan")  # sigma of the photometric residuals there
     relative_residual_scale: float = float("nan")  # robust_scale / std of the reference intensities
     valid_fraction: float = 0.0  # valid warped pixels / pixels of the finest processed level
@@ -179,6 +184,18 @@ class AlignmentResult:
     information_inflation: float = float("nan")
     _calibrate: Callable[[], CalibratedInformation] | None = field(default=None, repr=False)
     _information: np.ndarray | None = field(default=None, repr=False)
+    # median |photometric residual| at the finest processed level: computed on first use (a warp of every
+    # 4th reference pixel, ~4 % of a tracking step that nothing in the tracking loop reads)
+    _median_abs: Callable[[], float] | None = field(default=None, repr=False)
+    _median_abs_value: float = field(default=float("nan"), repr=False)
+
+    @property
+    def median_abs_residual(self) -> float:
+        """Median |photometric residual| at the pose of the last accepted evaluation on the finest processed
+        level (every 4th reference pixel); NaN if there was none."""
+        if self._median_abs is not None:
+            self._median_abs_value, self._median_abs = float(self._median_abs()), None
+        return self._median_abs_value
 
     @property
     def information(self) -> np.ndarray:
@@ -260,8 +277,10 @@ class _LevelProblem:
 
     The first evaluation on a level stores residuals and fits the photometric scale sigma to convergence
     (Student-t fixed point as DVO, Huber 1.4826 MAD, 'none' RMS); sigma is then frozen for the level, so
-    every level minimises one fixed robust cost (exact cost comparisons, plain IRLS convergence), and later
-    evaluations run the fused one-pass kernel. The next level re-fits sigma at the improved pose.
+    every level minimises one fixed robust cost (exact cost comparisons, plain IRLS convergence). The
+    first evaluation warps the residuals alone (no Jacobians stored) for the fit; the normal equations of
+    every evaluation come from the fused one-pass kernel (warp, weight, accumulate). The next level
+    re-fits sigma at the improved pose.
     """
 
     def __init__(self, ref: PyramidLevel, tgt: PyramidLevel, cfg: DirectAlignmentConfig,
@@ -303,6 +322,20 @@ class _LevelProblem:
             r, J, rd, Jd, zw, flags, self.occlusion_rel_tol,
         )
         return r, J, rd, Jd, zw, flags, count
+
+    def residuals_only(self, T: np.ndarray, stride: int = 1) -> tuple[np.ndarray, ...]:
+        """:meth:`residuals` without the Jacobians: (r, rd, zw, flags, n)."""
+        pts, inten = (self.pts, self.inten) if stride == 1 else (
+            np.ascontiguousarray(self.pts[::stride]), np.ascontiguousarray(self.inten[::stride]))
+        n = pts.shape[0]
+        r, rd, zw = np.empty(n), np.empty(n), np.empty(n)
+        flags = np.zeros(n, dtype=np.uint8)
+        fx, fy, cx, cy = self.intr
+        count = ph.warp_residuals_only(
+            pts, inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy, self.cfg.depth_term,
+            r, rd, zw, flags, self.occlusion_rel_tol,
+        )
+        return r, rd, zw, flags, count
 
     def calibrated_information(self, T: np.ndarray, H: np.ndarray, sigma: float, block_px: int
                                ) -> CalibratedInformation:
@@ -347,7 +380,8 @@ class _LevelProblem:
         """Scale and normal equations at T; the cost is normalised by sigma_ref (frozen per level)."""
         cfg = self.cfg
         if self.sigma <= 0.0:
-            r, J, rd, Jd, zw, flags, count = self.residuals(T)
+            # the scales need the residuals at T; the normal equations then come from the fused pass
+            r, rd, zw, flags, count = self.residuals_only(T)
             if cfg.brightness == "affine" and count > 0:
                 r = self._fit_brightness(r, flags)
             sigma = self._fit_scale(r, flags) if count > 0 else 0.0
@@ -361,34 +395,20 @@ class _LevelProblem:
                 rd_1m[m] = rd[m] / (zw[m] * zw[m])
                 sigma_d = max(sigma_d, self._fit_scale(rd_1m, flags, ph.FLAG_DEPTH))
             self.sigma_depth = sigma_d
-            H, g, sw_photo, sw_depth, n_photo, n_depth = ph.accumulate_normal_equations(
-                r, J, rd, Jd, zw, flags, self.kind, self.param, sigma,
-                cfg.depth_weight, sigma_d, self.nchunks,
-            )
         else:
             sigma = self.sigma
-            fx, fy, cx, cy = self.intr
-            H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
-                self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
-                cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
-                self.nchunks, self.occlusion_rel_tol,
-            )
+        fx, fy, cx, cy = self.intr
+        H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
+            self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
+            cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
+            self.nchunks, self.occlusion_rel_tol,
+        )
         if n_photo > 0 and self.sigma <= 0.0:
             self.sigma = sigma  # both scales are frozen for the rest of the level
         s_ref = sigma if sigma_ref is None else sigma_ref
         n_tot = n_photo + n_depth
         cost = (sw_photo / (s_ref * s_ref) + sw_depth) / n_tot if n_tot > 0 else np.inf
         return _Eval(T, H, g, float(cost), float(sigma), int(n_photo), int(n_depth)), s_ref
-
-
-def _solve(H: np.ndarray, g: np.ndarray, lam: float) -> np.ndarray | None:
-    A = H + lam * np.diag(np.diag(H)) if lam > 0.0 else H
-    try:
-        L = np.linalg.cholesky(A)
-    except np.linalg.LinAlgError:
-        return None
-    y = np.linalg.solve(L, -g)
-    return np.linalg.solve(L.T, y)
 
 
 def align(
@@ -413,10 +433,26 @@ def align(
     """
     cfg = config or DirectAlignmentConfig()
     ph.select_threading_layer()
+    if cfg.num_threads <= 0:
+        return _align(ref_pyramid, target_pyramid, cfg, T_init)
+    before = numba.get_num_threads()
+    numba.set_num_threads(min(cfg.num_threads, numba.config.NUMBA_NUM_THREADS))
+    try:
+        return _align(ref_pyramid, target_pyramid, cfg, T_init)
+    finally:
+        numba.set_num_threads(before)
+
+
+def _align(ref_pyramid: list[PyramidLevel], target_pyramid: list[PyramidLevel], cfg: DirectAlignmentConfig,
+           T_init: np.ndarray | None) -> AlignmentResult:
     t0 = time.perf_counter()
     n_levels = min(len(ref_pyramid), len(target_pyramid))
     if cfg.finest_level >= n_levels:
         raise ValueError(f"finest_level {cfg.finest_level} not in pyramids of {n_levels} levels")
+    for name, pyr in (("reference", ref_pyramid), ("target", target_pyramid)):
+        if pyr[cfg.finest_level] is None:
+            first = next(lv.level for lv in pyr if lv is not None)
+            raise ValueError(f"the {name} pyramid starts at level {first}, above finest_level {cfg.finest_level}")
     coarsest = min(cfg.coarsest_level, n_levels - 1)
     T = np.eye(4) if T_init is None else np.array(T_init, dtype=float)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
@@ -464,12 +500,11 @@ def align(
                     lam = max(lam / cfg.lm_lambda_factor, 1e-12)
                 if converged:
                     break
-            delta = _solve(last.H, last.g, lam)
-            if delta is None or not np.all(np.isfinite(delta)):
+            ok, cur, step_norm = ph.gauss_newton_update(last.H, last.g, lam, last.T)
+            if not ok:
                 skipped = "singular normal equations"
                 break
-            cur = exp_se3(delta) @ last.T
-            if np.linalg.norm(delta) < cfg.step_tol:
+            if step_norm < cfg.step_tol:
                 small_step = True
                 break
         if last is not None:
@@ -510,8 +545,13 @@ def align(
     if problem is not None and last is not None:
         # residual statistics at the pose of the last accepted evaluation on the finest processed level;
         # the median from every 4th reference pixel (a statistic, not worth a full pass)
-        r, *_, flags, _ = problem.residuals(last.T, stride=4)
-        res.median_abs_residual = float(ph.median_abs(r, flags, ph.FLAG_PHOTO))
+        fin_problem_m, T_last = problem, last.T
+
+        def median_abs() -> float:
+            r, _, _, flags, _ = fin_problem_m.residuals_only(T_last, stride=4)
+            return float(ph.median_abs(r, flags, ph.FLAG_PHOTO))
+
+        res._median_abs = median_abs
         res.robust_scale = last.sigma
         res.relative_residual_scale = float(rel_scale)
         res.num_valid = last.n_photo
@@ -538,5 +578,6 @@ def warm_up() -> float:
     for robust in ("student_t", "huber"):
         cfg = DirectAlignmentConfig(levels=2, finest_level=0, coarsest_level=1, max_iterations=3, robust=robust,
                                     depth_term=robust == "huber", min_valid_pixels=7)
-        align(pyr, pyr, cfg, exp_se3(np.full(6, 1e-3)))
+        res = align(pyr, pyr, cfg, exp_se3(np.full(6, 1e-3)))
+        _ = res.information  # the block-sandwich kernels (keyframe edges)
     return time.perf_counter() - t0
