@@ -128,16 +128,55 @@ def stereo_observation(K_s: np.ndarray, T_c_i: np.ndarray, T_w_i: np.ndarray, m_
 
 
 STEREO_ROWS = ("left", "mean")
+# the measurement models of a rectified stereo observation (config key noise.stereo_row): 3 numbers
+# (uL, v, uR) with v = vL ("left") or (vL + vR) / 2 ("mean"), or the 4 numbers as independent ("both")
+STEREO_ROW_MODELS = ("left", "mean", "both")
+
+
+def stereo_rows(row: str) -> np.ndarray:
+    """The (m, 4) linear map ``A`` from ``z = (uL, vL, uR, vR)`` to the measurement of model ``row``:
+    ``"left"`` (uL, vL, uR), ``"mean"`` (uL, (vL + vR) / 2, uR), ``"both"`` the identity (4 numbers).
+
+    With independent pixel sigma ``sigma_px`` on each of the 4 numbers the measurement's noise covariance is
+    ``sigma_px^2 A A^T`` (diagonal: ``"mean"``'s v has sigma_px^2 / 2); its prediction is ``A z_hat`` and its
+    Jacobians ``A H``. ``"mean"`` and ``"both"`` carry the same information (the model predicts vL = vR);
+    ``"left"`` drops vR's -- the right weight when the two rows' errors are one number (the ECE 276A files:
+    vL - vR has std 0.35-0.40 px, docs/vislam_real_drives.md)."""
+    if row not in STEREO_ROW_MODELS:
+        raise ValueError(f"stereo row model must be one of {STEREO_ROW_MODELS}, got {row!r}")
+    if row == "both":
+        return np.eye(4)
+    if row == "left":
+        return np.eye(4)[:3]
+    return np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.5, 0.0, 0.5], [0.0, 0.0, 1.0, 0.0]])
+
+
+def stereo_row_variances_px2(sigma_px: float, row: str) -> np.ndarray:
+    """(m,) noise variances [px^2] of the measurement ``stereo_rows(row) @ z``: ``diag(sigma_px^2 A A^T)``
+    (A A^T is diagonal for every model)."""
+    A = stereo_rows(row)
+    return float(sigma_px) ** 2 * np.einsum("ij,ij->i", A, A)
+
+
+def stereo_pixel_covariance_px2(sigma_px: float, row: str) -> np.ndarray:
+    """(4, 4) covariance [px^2] of the 4-number observation ``z`` under model ``row``: ``sigma_px^2 I`` for
+    ``"mean"`` / ``"both"`` (independent rows), and for ``"left"`` one row error shared by vL and vR
+    (``Cov(vL, vR) = sigma_px^2``), so that a function of both rows (the inverse-depth beta of their mean)
+    gets the variance of ONE row number. ``A C A^T`` is the measurement covariance of every model."""
+    C = float(sigma_px) ** 2 * np.eye(4)
+    if row == "left":
+        C[1, 3] = C[3, 1] = float(sigma_px) ** 2
+    return C
 
 
 def three_number_measurement(z: np.ndarray, sigma_px: float, row: str = "mean") -> tuple[np.ndarray, np.ndarray]:
     """The ``(uL, uR, v)`` measurement (N, 3) and its sigmas (3,) [px] of a 3-number rectified stereo factor
     (GTSAM's StereoPoint2) from 4-number observations ``z = (uL, vL, uR, vR)`` (N, 4) with independent pixel
-    sigma ``sigma_px`` on each number.
+    sigma ``sigma_px`` on each number: :func:`stereo_rows`' measurement, reordered.
 
     The model predicts ``vL = vR`` (rows 2 and 4 of ``K_s`` are equal), so the two row measurements carry
     exactly the information of their mean with sigma ``sigma_px / sqrt(2)``: ``row = "mean"`` gives the factor
-    the information matrix of the 4-number model (the EKF's), its squared whitened residual differing from the
+    the information matrix of the 4-number model, its squared whitened residual differing from the
     4-number one by the constant ``(vL - vR)^2 / (2 sigma_px^2)`` only. ``"left"``: ``vL`` alone with
     ``sigma_px`` (vR's information dropped) -- the right weight when the two rows' errors are one number (the
     ECE 276A files: vL - vR has std 0.35-0.40 px, docs/vislam_real_drives.md).
@@ -145,9 +184,8 @@ def three_number_measurement(z: np.ndarray, sigma_px: float, row: str = "mean") 
     if row not in STEREO_ROWS:
         raise ValueError(f"row must be one of {STEREO_ROWS}, got {row!r}")
     z = np.atleast_2d(np.asarray(z, dtype=float))
-    if row == "mean":
-        return np.c_[z[:, 0], z[:, 2], 0.5 * (z[:, 1] + z[:, 3])], np.array([sigma_px, sigma_px, sigma_px / np.sqrt(2.0)])
-    return np.c_[z[:, 0], z[:, 2], z[:, 1]], np.full(3, float(sigma_px))
+    order = [0, 2, 1]  # (uL, v, uR) -> (uL, uR, v)
+    return (z @ stereo_rows(row).T)[:, order], np.sqrt(stereo_row_variances_px2(sigma_px, row))[order]
 
 
 def triangulate(calib: StereoCalib, z: np.ndarray) -> np.ndarray:

@@ -182,7 +182,7 @@ def test_inverse_depth_removes_scale_bias():
         seq, gt = simulate(ViSimDatasetConfig(duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
                                    velocity_noise_mps=0.0, velocity_noise_radps=0.0), seed)
         for lp in s:
-            ekf = ViSlamEkf("ekf", _noise(1.0), VislamEkfConfig(landmark_param=lp, max_depth_m=1e3))
+            ekf = ViSlamEkf("ekf", _noise(1.0, stereo_row=row), VislamEkfConfig(landmark_param=lp, max_depth_m=1e3))
             s[lp].append(_sim3_scale(ekf.run(seq).poses,
                                      _truth(seq, gt)[0]) - 1)
     med = {lp: float(np.median(v)) for lp, v in s.items()}
@@ -206,22 +206,44 @@ PERTURB_ALPHA_BETA = 0.01
 WARMUP_FRAMES = 10
 # the update reproduced from the spied H: round-off of the same algebra in a different order
 UPDATE_REPRO_TOL = 1e-9
+# the information form inverts the prior covariance (condition number up to ~1e8 here): its round-off
+# is larger than the Kalman form's
+INFO_FORM_TOL = 1e-6
 
 
-def _pixels(calib, T_c_i, T_w_i, m):
-    """(uL, vL, uR, vR) of one world point, written out here (independent of factors.stereo)."""
+STEREO_ROW_MODELS = ("left", "mean", "both")
+
+
+def _measured(z, row):
+    """The measurement of ``noise.stereo_row`` from (uL, vL, uR, vR) (..., 4), written out here (independent of
+    factors.stereo): (uL, vL, uR), (uL, (vL + vR) / 2, uR) or all four."""
+    z = np.asarray(z)
+    if row == "left":
+        return z[..., :3]
+    if row == "mean":
+        return np.stack([z[..., 0], 0.5 * (z[..., 1] + z[..., 3]), z[..., 2]], axis=-1)
+    return z
+
+
+def _row_variances_px2(sigma_px, row):
+    """Noise variances [px^2] of ``_measured``'s numbers for independent sigma_px on each of the 4 pixels."""
+    return sigma_px**2 * {"left": np.ones(3), "mean": np.array([1.0, 0.5, 1.0]), "both": np.ones(4)}[row]
+
+
+def _pixels(calib, T_c_i, T_w_i, m, row="both"):
+    """The measured numbers (``_measured``) of one world point, written out here (independent of factors.stereo)."""
     p_c = (T_c_i @ inv_se3(T_w_i) @ np.r_[m, 1.0])[:3]
     u = calib.fx_px * p_c[0] / p_c[2] + calib.cx_px
     v = calib.fy_px * p_c[1] / p_c[2] + calib.cy_px
-    return np.array([u, v, u - calib.fx_px * calib.baseline_m / p_c[2], v])
+    return _measured(np.array([u, v, u - calib.fx_px * calib.baseline_m / p_c[2], v]), row)
 
 
-def _filter_before_update(pose_error, landmark_param):
+def _filter_before_update(pose_error, landmark_param, row="both"):
     """A VI EKF after WARMUP_FRAMES noisy frames, its state perturbed, predicted to the next frame; returns
     (filter, slots of the active landmarks observed in that frame, their measurements)."""
     seq, _ = simulate(ViSimDatasetConfig(duration_s=3.0, num_landmarks=400, max_features_per_frame=40,
                                outlier_prob=0.0, velocity_noise_mps=0.3, velocity_noise_radps=0.01), 2)
-    ekf = ViSlamEkf("ekf", _noise(1.0), VislamEkfConfig(pose_error=pose_error, landmark_param=landmark_param,
+    ekf = ViSlamEkf("ekf", _noise(1.0, stereo_row=row), VislamEkfConfig(pose_error=pose_error, landmark_param=landmark_param,
                                                         gate_probability=1.0, posterior_check=False))
     frames = list(seq)
     ekf.start(seq)
@@ -256,7 +278,7 @@ def _numeric_H(ekf, seq, T_prior, lm_prior, slot):
         dx[idx] = d
         T, (y, Ra, ta) = ekf.retract(T_prior, lm_prior, dx)
         m = ekf.points(y[slot:slot + 1], Ra[slot:slot + 1], ta[slot:slot + 1])[0]
-        return _pixels(seq.calib, seq.T_c_i, T, m)
+        return _pixels(seq.calib, seq.T_c_i, T, m, ekf.noise.stereo_row)
 
     cols = []
     for i in range(9):
@@ -271,12 +293,12 @@ def _rel_error(H, H_num):
     return float(np.abs(H - H_num).max() / np.abs(H_num).max())
 
 
-def _executed_update(monkeypatch, pose_error, landmark_param):
+def _executed_update(monkeypatch, pose_error, landmark_param, row="both"):
     """Run the filter's update with spies on ``observe`` (what the update linearises with) and on the
     factors.stereo function it must call; returns everything the checks need."""
     import app.vislam.ekf as ekf_module
 
-    ekf, sl, zu, seq = _filter_before_update(pose_error, landmark_param)
+    ekf, sl, zu, seq = _filter_before_update(pose_error, landmark_param, row)
     model_calls, observe_calls = [], []
     real_model, real_observe = ekf_module.stereo_observation, ekf.observe
 
@@ -297,16 +319,21 @@ def _executed_update(monkeypatch, pose_error, landmark_param):
     return ekf, sl, seq, prior, model_calls, observe_calls
 
 
+@pytest.mark.parametrize("row", STEREO_ROW_MODELS)
 @pytest.mark.parametrize("landmark_param", ["inverse_depth", "cartesian"])
 @pytest.mark.parametrize("pose_error", ["invariant", "report"])
-def test_executed_observation_jacobian_matches_central_differences(monkeypatch, pose_error, landmark_param):
-    ekf, sl, seq, prior, model_calls, observe_calls = _executed_update(monkeypatch, pose_error, landmark_param)
+def test_executed_observation_jacobian_matches_central_differences(monkeypatch, pose_error, landmark_param, row):
+    ekf, sl, seq, prior, model_calls, observe_calls = _executed_update(monkeypatch, pose_error, landmark_param, row)
     # the update linearised once (iterations 1) through factors.stereo.stereo_observation, with this error form
     assert len(observe_calls) == 1 and len(model_calls) == 1
     assert model_calls[0][0][4] == pose_error
     Hp, Hl, r, front = observe_calls[0]
     assert front.all()
-    assert np.array_equal(Hp, model_calls[0][1][1])  # the pose block is the factor function's, unchanged
+    m_rows = len(_row_variances_px2(1.0, row))
+    assert Hp.shape[1] == Hl.shape[1] == r.shape[1] == m_rows
+    # the pose block is the factor function's 4-row one, mapped to the measured rows
+    assert np.allclose(Hp, _measured(model_calls[0][1][1].transpose(0, 2, 1), row).transpose(0, 2, 1),
+                       rtol=0.0, atol=UPDATE_REPRO_TOL)
     assert np.abs(r).max() > 1.0  # perturbed state: residuals of pixels, not zero
     for j, s in enumerate(sl):
         Hp_num, Hl_num = _numeric_H(ekf, seq, prior["T"], prior["lm"], s)
@@ -315,17 +342,38 @@ def test_executed_observation_jacobian_matches_central_differences(monkeypatch, 
     # ... and the update's result is the Kalman update with exactly these H and r (gating and the
     # posterior check are off): the executed H is the one tested above
     P0, k = prior["P"], len(sl)
-    H = np.zeros((4 * k, P0.shape[0]))
+    H = np.zeros((m_rows * k, P0.shape[0]))
     for j, s in enumerate(sl):
-        H[4 * j:4 * j + 4, :6] = Hp[j]
-        H[4 * j:4 * j + 4, 6 + 3 * s:9 + 3 * s] = Hl[j]
-    S = H @ P0 @ H.T + ekf.V1 * np.eye(4 * k)
+        H[m_rows * j:m_rows * (j + 1), :6] = Hp[j]
+        H[m_rows * j:m_rows * (j + 1), 6 + 3 * s:9 + 3 * s] = Hl[j]
+    R = np.diag(np.tile(_row_variances_px2(ekf.noise.sigma_px, row), k))
+    S = H @ P0 @ H.T + R
     K = P0 @ H.T @ np.linalg.inv(S)
     T1, lm1 = ekf.retract(prior["T"], prior["lm"], K @ r.reshape(-1))
     P1 = P0 - K @ S @ K.T
     assert np.abs(ekf.T_w_i - T1).max() < UPDATE_REPRO_TOL
     assert np.abs(ekf.act_mean - ekf.points(*lm1)).max() < UPDATE_REPRO_TOL * 1e3  # metres at up to 60 m
     assert np.abs(ekf.P - P1).max() < UPDATE_REPRO_TOL * np.abs(P0).max()
+    # ... and the information form of the same linear-Gaussian update (an independent solution)
+    info = np.linalg.inv(P0) + H.T @ np.linalg.solve(R, H)
+    P_info = np.linalg.inv(info)
+    dx_info = P_info @ H.T @ np.linalg.solve(R, r.reshape(-1))
+    T2, _ = ekf.retract(prior["T"], prior["lm"], dx_info)
+    assert np.abs(ekf.T_w_i - T2).max() < INFO_FORM_TOL
+    assert np.abs(ekf.P - P_info).max() < INFO_FORM_TOL * np.abs(P0).max()
+
+
+@pytest.mark.parametrize("landmark_param", ["inverse_depth", "cartesian"])
+def test_mean_row_update_carries_the_four_number_information(monkeypatch, landmark_param):
+    """'mean' (3 numbers, sigma / sqrt(2) on the row) and 'both' (4 independent numbers) give the same
+    linear-Gaussian update (the model predicts vL = vR); 'left' (vR's information dropped) a different one."""
+    out = {}
+    for row in STEREO_ROW_MODELS:
+        ekf = _executed_update(monkeypatch, "invariant", landmark_param, row)[0]
+        out[row] = (ekf.T_w_i, ekf.P)
+    assert np.abs(out["mean"][0] - out["both"][0]).max() < INFO_FORM_TOL
+    assert np.abs(out["mean"][1] - out["both"][1]).max() < INFO_FORM_TOL * np.abs(out["both"][1]).max()
+    assert np.abs(out["left"][1] - out["both"][1]).max() > 100 * INFO_FORM_TOL * np.abs(out["both"][1]).max()
 
 
 @pytest.mark.parametrize("landmark_param", ["inverse_depth", "cartesian"])

@@ -169,3 +169,26 @@ def test_three_number_measurement_carries_the_four_number_information():
         assert np.allclose(q4 - q3, const)
     with pytest.raises(ValueError, match="row must be one of"):
         three_number_measurement(z, sigma, "right")
+
+
+def test_stereo_row_models_measure_the_rows_with_their_noise():
+    """stereo_rows: 'left' (uL, vL, uR), 'mean' (uL, (vL + vR)/2, uR), 'both' all four; A C A^T (C the
+    model's 4-number pixel covariance) is the measurement noise stereo_row_variances_px2 gives; under
+    'left' a function of the row mean gets the variance of ONE row number (vL, vR one error)."""
+    from factors.stereo import stereo_pixel_covariance_px2, stereo_row_variances_px2, stereo_rows
+    sigma = 2.0
+    z = np.array([[400.0, 200.0, 380.0, 200.4]])
+    np.testing.assert_array_equal(z @ stereo_rows("left").T, [[400.0, 200.0, 380.0]])
+    np.testing.assert_array_equal(z @ stereo_rows("mean").T, [[400.0, 200.2, 380.0]])
+    np.testing.assert_array_equal(z @ stereo_rows("both").T, z)
+    expected_var = {"left": [4.0, 4.0, 4.0], "mean": [4.0, 2.0, 4.0], "both": [4.0] * 4}
+    for row, var in expected_var.items():
+        A, C = stereo_rows(row), stereo_pixel_covariance_px2(sigma, row)
+        np.testing.assert_allclose(stereo_row_variances_px2(sigma, row), var)
+        np.testing.assert_allclose(A @ C @ A.T, np.diag(var), atol=1e-12)
+        assert np.all(np.linalg.eigvalsh(C) >= -1e-12)          # a covariance
+    row_mean = np.array([0.0, 0.5, 0.0, 0.5])
+    assert row_mean @ stereo_pixel_covariance_px2(sigma, "left") @ row_mean == pytest.approx(sigma**2)
+    assert row_mean @ stereo_pixel_covariance_px2(sigma, "both") @ row_mean == pytest.approx(sigma**2 / 2)
+    with pytest.raises(ValueError, match="stereo row model must be one of"):
+        stereo_rows("right")

@@ -130,6 +130,38 @@ def test_gate_rejects_injected_outliers_and_keeps_inliers():
     assert rejected_in / n_in < MAX_INLIER_REJECTION
 
 
+# inliers whose two row errors are ONE number (vR = vL + 0.3 px noise, as on the ECE 276A files): the mean
+# chi-square over this many of them is within a few percent of its degrees of freedom
+ROW_TRIALS = 20
+CHI2_MEAN_REL_TOL = 0.15
+
+
+def test_gate_dimension_follows_the_stereo_rows():
+    """'left' gates the 3 numbers (uL, vL, uR): chi2(3) threshold and, on inliers whose vL and vR share one
+    error, a mean d2 of 3; 'both' the 4 numbers with chi2(4)."""
+    from scipy.stats import chi2
+    rng = np.random.default_rng(7)
+    d2_left = []
+    for _ in range(ROW_TRIALS):
+        p_c, z0, E_true = _scene(rng)
+        T_c1_c0 = T_C_I @ np.linalg.inv(E_true) @ np.linalg.inv(T_C_I)
+        z1, _ = project(KITTI.K_s, T_c1_c0, p_c)
+        ok = np.isfinite(z1[:, 0]) & (z1[:, 0] - z1[:, 2] > 0)
+        z0, z1 = z0[ok], z1[ok]
+        z0n, z1n = (z + rng.normal(0, SIGMA_PX, z.shape) for z in (z0, z1))
+        z0n[:, 3], z1n[:, 3] = (zn[:, 1] + rng.normal(0, 0.3, len(zn)) for zn in (z0n, z1n))
+        W = motion_covariance(TAU_S, NOISE)
+        E_meas = E_true @ exp_se3(rng.multivariate_normal(np.zeros(6), W))
+        d2_left.append(consecutive_frame_d2(KITTI, T_C_I, E_meas, W, SIGMA_PX, z0n, z1n, "left"))
+    d2_left = np.concatenate(d2_left)
+    assert abs(d2_left.mean() / 3.0 - 1.0) < CHI2_MEAN_REL_TOL, d2_left.mean()
+    seq, _ = simulate(ViSimDatasetConfig(duration_s=1.0, num_landmarks=50, outlier_prob=0.0), 1)
+    cfg = VislamTracksConfig(frame_gate=True)
+    for row, dof in (("left", 3), ("mean", 3), ("both", 4)):
+        noise = VislamNoiseConfig(sigma_px=SIGMA_PX, stereo_row=row)
+        assert TrackGate(seq, noise, cfg).threshold == pytest.approx(chi2.ppf(cfg.frame_gate_probability, dof))
+
+
 def test_track_gate_splits_a_rejected_track_and_folds_its_landmarks():
     seq, _ = simulate(ViSimDatasetConfig(duration_s=2.0, num_landmarks=200, outlier_prob=0.0), 1)
     frames = list(seq)

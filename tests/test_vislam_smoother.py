@@ -399,17 +399,18 @@ def _one_landmark_in_view(seq):
     return T_w_i, m_w, z[0]
 
 
-@pytest.mark.parametrize("row", ["mean", "left"])
+@pytest.mark.parametrize("row", ["mean", "both", "left"])
 def test_stereo_factor_row_gives_the_ekf_landmark_information(row):
     """The GTSAM stereo factor's landmark information (whitened Jacobian of the linearised factor) equals the
-    EKF's 4-number model's with stereo_row 'mean' and is smaller (vR unused) with 'left'."""
+    EKF's 4-number model's with noise.stereo_row 'mean' or 'both' and its 3-number (uL, vL, uR) one with
+    'left' (smaller: vR unused)."""
     from factors.stereo import stereo_observation
     from app.vislam.smoothers import _StereoBook
     from gtsam.symbol_shorthand import L, X
     from factors.gtsam_adapters import pose3
     seq, _ = simulate(ViSimDatasetConfig(duration_s=1.0, num_landmarks=50), 0)
-    n = VislamNoiseConfig(sigma_px=2.0)
-    book = _StereoBook(seq, n, VislamGtsamConfig(stereo_row=row, robust_kernel="none"))
+    n = VislamNoiseConfig(sigma_px=2.0, stereo_row=row)
+    book = _StereoBook(seq, n, VislamGtsamConfig(robust_kernel="none"))
     T_w_i, m_w, z = _one_landmark_in_view(seq)
     values = gtsam.Values()
     values.insert(X(0), pose3(T_w_i))
@@ -418,9 +419,11 @@ def test_stereo_factor_row_gives_the_ekf_landmark_information(row):
     info_graph = A[:, 6:].T @ A[:, 6:]                      # keys (X, L): the landmark block
     _, _, H_m, _ = stereo_observation(seq.calib.K_s, seq.T_c_i, T_w_i, m_w[None], "report")
     info_ekf = H_m[0].T @ H_m[0] / n.sigma_px**2
-    if row == "mean":
+    info_left = H_m[0, :3].T @ H_m[0, :3] / n.sigma_px**2       # rows uL, vL, uR
+    if row in ("mean", "both"):
         np.testing.assert_allclose(info_graph, info_ekf, rtol=1e-7, atol=1e-9 * np.abs(info_ekf).max())
     else:
+        np.testing.assert_allclose(info_graph, info_left, rtol=1e-7, atol=1e-9 * np.abs(info_left).max())
         assert np.trace(info_graph) < np.trace(info_ekf) * (1 - 1e-3)
 
 

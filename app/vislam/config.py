@@ -17,6 +17,13 @@ class VislamNoiseConfig(StrictModel):
     IMU, continuous-time densities."""
 
     sigma_px: PositiveFloat = Field(2.0, description="Pixel noise sigma of each of (uL, vL, uR, vR) [px].")
+    stereo_row: Literal["left", "mean", "both"] = Field(
+        "left", description="The stereo measurement of the EKFs, the per-frame track gate and the graphs "
+        "(factors.stereo.stereo_rows): 'left' = the 3 numbers (uL, vL, uR), vR unused; 'mean' = (uL, (vL + vR) / 2, "
+        "uR) with sigma_px / sqrt(2) on the row, the information of independent vL and vR; 'both' = the 4 numbers "
+        "as independent (EKF; the graphs' 3-number StereoPoint2 (uL, uR, v) carries exactly that information as "
+        "'mean' and uses it). On the ECE 276A files vL - vR has std 0.35-0.40 px, not sqrt(2) sigma_px: the two "
+        "rows are one number, and 'mean' / 'both' count it twice (docs/vislam_real_drives.md, section 8).")
     motion_sigma_v_mps: PositiveFloat = Field(
         0.5, description="Linear-velocity noise sigma [m/s]; per step W_v = (tau * sigma)^2 [m^2].")
     motion_sigma_w_radps: PositiveFloat = Field(
@@ -54,7 +61,8 @@ class VislamNoiseConfig(StrictModel):
 
 class VislamEkfConfig(StrictModel):
     gate_probability: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
-        0.999, description="Chi-square(4) Mahalanobis gate probability; 1.0 disables gating.")
+        0.999, description="Chi-square Mahalanobis gate probability (degrees of freedom: the rows of "
+        "noise.stereo_row, 3 or 4); 1.0 disables gating.")
     min_disparity_px: PositiveFloat = Field(1.0, description="Observations with smaller disparity are not "
                                             "triangulated into new landmarks [px].")
     max_depth_m: PositiveFloat = Field(80.0, description="Landmarks triangulated farther are not initialised [m].")
@@ -88,9 +96,10 @@ class VislamTracksConfig(StrictModel):
     frame_gate: bool = Field(
         False, description="Gate each observation of a track seen in the previous frame against its prediction "
         "from that observation and the measured motion (noise.sigma_px on both frames, noise.motion_sigma_* "
-        "over the interval): rejected beyond chi2(4, frame_gate_probability).")
+        "over the interval), on the rows of noise.stereo_row: rejected beyond chi2(3 or 4 rows, frame_gate_probability).")
     frame_gate_probability: Annotated[float, Field(gt=0.0, lt=1.0)] = Field(
-        0.999, description="frame_gate: chi-square(4) probability of the gate (0.999: 18.5).")
+        0.999, description="frame_gate: chi-square probability of the gate (dof = the rows of noise.stereo_row; "
+        "0.999: 16.3 for 3 rows, 18.5 for 4).")
     on_reject: Literal["split", "drop"] = Field(
         "split", description="frame_gate: a rejected observation starts a NEW landmark with the rest of its "
         "track ('split': the tracker re-seeded the track on another scene point) or is discarded and the track "
@@ -329,12 +338,6 @@ class VislamGtsamConfig(StrictModel):
     sigma_px: PositiveFloat | None = Field(
         None, description="Pixel sigma of the stereo factors [px]; null = noise.sigma_px. The EKF may need an "
         "inflated sigma for its single-frame landmark initialisation, the smoother does not.")
-    stereo_row: Literal["left", "mean"] = Field(
-        "left", description="Row coordinate of the 3-number stereo factor (GTSAM StereoPoint2 (uL, uR, v)): "
-        "'mean' = (vL + vR) / 2 with sigma / sqrt(2), the information of the EKF's 4-number model if the rows' "
-        "noise were independent (factors.stereo.three_number_measurement); 'left' = vL with sigma (vR unused). "
-        "On the ECE 276A files vL - vR has std 0.35-0.40 px, not sqrt(2) sigma: vR repeats vL "
-        "(docs/vislam_real_drives.md).")
     huber_k: PositiveFloat = Field(2.8, description="Huber threshold on the NORM of the whitened 3-vector "
                                    "(GTSAM Robust): sqrt(chi2_3(0.95)) = 2.8; 1.345 down-weights 61 % of inliers. "
                                    "Used when robust_threshold_px is null.")

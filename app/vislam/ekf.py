@@ -27,8 +27,13 @@ EKF-SLAM inconsistency of Huang et al.). Measured on the simulator (4 seeds, 12 
 mean NEES 13.7 (invariant) vs 40.7 (report), 6-dof expected; see docs/vislam.md.
 
 Motion noise: W = diag((tau sigma_v)^2 [m^2], (tau sigma_w)^2 [rad^2]) per step, from the velocity
-sigmas (m/s, rad/s) of the config, i.e. per-sample (discrete) velocity noise, not a density;
-pixel noise V = sigma_px^2 I_4. Observations with ``|vL - vR| > max_epipolar_px`` or disparity <= 0
+sigmas (m/s, rad/s) of the config, i.e. per-sample (discrete) velocity noise, not a density.
+The stereo measurement is ``noise.stereo_row``'s (:func:`factors.stereo.stereo_rows`, the graphs' too):
+``A z`` with ``A`` (m, 4), predicted ``A z_hat``, Jacobians ``A H``, noise ``V = sigma_px^2 A A^T`` (diagonal);
+'left' (default) the 3 numbers (uL, vL, uR), 'mean' (uL, (vL + vR)/2, uR), 'both' the 4 numbers
+(uL, vL, uR, vR) with V = sigma_px^2 I_4. The innovation gates are chi-square with m degrees of freedom; a new
+landmark's pixel covariance is the model's 4-number one (:func:`factors.stereo.stereo_pixel_covariance_px2`).
+Observations with ``|vL - vR| > max_epipolar_px`` or disparity <= 0
 are dropped (not a rectified match); landmarks are initialised only with disparity >= min_disparity_px
 and depth <= max_depth_m.
 
@@ -61,6 +66,9 @@ from factors.stereo import (
     landmark_from_stereo,
     landmark_pose_jacobian,
     stereo_observation,
+    stereo_pixel_covariance_px2,
+    stereo_row_variances_px2,
+    stereo_rows,
 )
 
 
@@ -88,7 +96,12 @@ def _initial_cov(n: VislamNoiseConfig) -> np.ndarray:
 
 # the noise keys (config section ``noise``) each estimator uses
 MOTION_NOISE_KEYS = ("motion_sigma_v_mps", "motion_sigma_w_radps", "prior_sigma_m", "prior_sigma_rad")
-FILTER_NOISE_KEYS = ("sigma_px", *MOTION_NOISE_KEYS, "landmark_sigma_floor_m")
+FILTER_NOISE_KEYS = ("sigma_px", "stereo_row", *MOTION_NOISE_KEYS, "landmark_sigma_floor_m")
+
+
+def _gate_threshold(probability: float, rows: int) -> float:
+    """Chi-square threshold of an innovation gate over ``rows`` measurement numbers; probability 1: no gate."""
+    return chi2.ppf(probability, rows) if probability < 1 else np.inf
 
 
 def _epipolar_ok(z: np.ndarray, c: VislamEkfConfig) -> np.ndarray:
@@ -165,15 +178,18 @@ class VisualMapping(Estimator):
         self.dr.start(seq)
         self.calib, self.T_c_i, self.T_i_c = seq.calib, seq.T_c_i, seq.T_i_c
         c = self.cfg
-        self.V = self.noise.sigma_px**2 * np.eye(4)
-        self.gate = chi2.ppf(c.gate_probability, 4) if c.gate_probability < 1 else np.inf
+        row = self.noise.stereo_row
+        self.A = stereo_rows(row)                                       # (m, 4) the measured rows
+        self.R = np.diag(stereo_row_variances_px2(self.noise.sigma_px, row))  # their noise [px^2]
+        self.V = stereo_pixel_covariance_px2(self.noise.sigma_px, row)  # 4-number pixel covariance (initialisation)
+        self.gate = _gate_threshold(c.gate_probability, len(self.A))
         self.mean = np.full((seq.num_landmarks, 3), np.nan)
         self.cov = np.zeros((seq.num_landmarks, 3, 3))
         self.rejected = 0
 
     def step(self, k: int, frame: ViFrame) -> None:
         self.dr.step(k, frame)
-        mean, cov, V = self.mean, self.cov, self.V
+        mean, cov, V, A = self.mean, self.cov, self.V, self.A
         K_s = self.calib.K_s
         ids, z = frame.obs_ids, frame.obs_z
         T_w_i = self.dr.T_w_i
@@ -183,10 +199,10 @@ class VisualMapping(Estimator):
         if len(ku):
             zu = z[known]
             z_hat, _, H, front = stereo_observation(K_s, self.T_c_i, T_w_i, mean[ku], "report")
-            ku, zu, z_hat, H = ku[front], zu[front], z_hat[front], H[front]
-            r = zu - z_hat
+            ku, zu, z_hat, H = ku[front], zu[front], z_hat[front], A @ H[front]
+            r = (zu - z_hat) @ A.T
             Pm = cov[ku]
-            S = H @ Pm @ H.transpose(0, 2, 1) + V
+            S = H @ Pm @ H.transpose(0, 2, 1) + self.R
             Sinv = np.linalg.inv(S)
             d2 = np.einsum("ni,nij,nj->n", r, Sinv, r)
             ok = d2 < self.gate
@@ -247,9 +263,12 @@ class ViSlamEkf(Estimator):
         c = self.cfg
         self.calib, self.K_s = seq.calib, seq.calib.K_s
         self.T_c_i, self.T_i_c = seq.T_c_i, seq.T_i_c
-        self.V1 = self.noise.sigma_px**2
-        self.gate = chi2.ppf(c.gate_probability, 4) if c.gate_probability < 1 else np.inf
-        self.gate3 = chi2.ppf(c.gate_probability, 3) if c.gate_probability < 1 else np.inf
+        row = self.noise.stereo_row
+        self.A = stereo_rows(row)                                        # (m, 4) the measured rows
+        self.R_diag = stereo_row_variances_px2(self.noise.sigma_px, row)  # (m,) their noise [px^2]
+        self.Cz = stereo_pixel_covariance_px2(self.noise.sigma_px, row)   # 4-number pixel covariance [px^2]
+        self.gate = _gate_threshold(c.gate_probability, len(self.A))
+        self.gate3 = _gate_threshold(c.gate_probability, 3)
         self.T_w_i = seq.T_w_i0.copy()
         P = _initial_cov(self.noise)  # body-frame prior; the invariant error is world-frame: Ad(T) P Ad(T)^T
         if self.inv:
@@ -306,12 +325,14 @@ class ViSlamEkf(Estimator):
         return J @ Pth @ J.T + J @ Ptm + Ptm.T @ J.T + Pmm
 
     def observe(self, T_w_i: np.ndarray, m: np.ndarray, M: np.ndarray, zz: np.ndarray, ok: np.ndarray):
-        """Jacobians (k,4,6), (k,4,3) wrt (pose error, landmark state error), residuals (k,4) and
-        valid mask (in front, and ``ok``) at (T_w_i, m); ``M`` = d m / d landmark state error. The model
-        and its Jacobians are :func:`factors.stereo.stereo_observation`'s (rows not valid: NaN, discarded
-        by the caller)."""
+        """Jacobians (k,m,6), (k,m,3) wrt (pose error, landmark state error), residuals (k,m) of the m
+        measured rows (``noise.stereo_row``) and valid mask (in front, and ``ok``) at (T_w_i, m); ``M`` =
+        d m / d landmark state error. The model and its Jacobians are
+        :func:`factors.stereo.stereo_observation`'s, mapped by :func:`factors.stereo.stereo_rows` (rows not
+        valid: NaN, discarded by the caller)."""
+        A = self.A
         z_hat, Hp, Hw, front = stereo_observation(self.K_s, self.T_c_i, T_w_i, m, self.cfg.pose_error)
-        return Hp, Hw @ M, zz - z_hat, front & ok
+        return A @ Hp, A @ (Hw @ M), (zz - z_hat) @ A.T, front & ok
 
     def points(self, y: np.ndarray, Ra: np.ndarray, ta: np.ndarray) -> np.ndarray:
         return inverse_depth_point(Ra, ta, y) if self.idp else y
@@ -380,20 +401,20 @@ class ViSlamEkf(Estimator):
     def update(self, sl: np.ndarray, zu: np.ndarray) -> None:
         """Joint update with the active landmarks in slots ``sl`` observed as ``zu`` (k, 4)."""
         c, stats, idp = self.cfg, self.stats, self.idp
-        V1 = self.V1
+        Rd, m = self.R_diag, len(self.R_diag)
         P = self.P
         Hp, Hl, r, front = self.observe(self.T_w_i, self.act_mean[sl], self.jac_m(sl), zu,
                                         self.act_y[sl, 2] > MIN_INVERSE_DEPTH if idp else np.ones(len(sl), bool))
         stats["behind_camera"] += int((~front).sum())
         sl, zu, Hp, Hl, r = sl[front], zu[front], Hp[front], Hl[front], r[front]
         cols = 6 + 3 * sl[:, None] + np.arange(3)     # (k,3)
-        # per-observation gate with the 4x4 marginal innovation covariance
+        # per-observation gate with the m x m marginal innovation covariance
         Ppp = P[:6, :6]
         Ppl = P[:6][:, cols].transpose(1, 0, 2)       # (k,6,3)
         Pll = P[cols[:, :, None], cols[:, None, :]]   # (k,3,3)
         Sj = (Hp @ Ppp @ Hp.transpose(0, 2, 1) + Hp @ Ppl @ Hl.transpose(0, 2, 1)
               + Hl @ Ppl.transpose(0, 2, 1) @ Hp.transpose(0, 2, 1)
-              + Hl @ Pll @ Hl.transpose(0, 2, 1)) + V1 * np.eye(4)
+              + Hl @ Pll @ Hl.transpose(0, 2, 1)) + np.diag(Rd)
         d2 = np.einsum("ni,nij,nj->n", r, np.linalg.inv(Sj), r)
         ok = d2 < self.gate
         stats["gated_observations"] += int((~ok).sum())
@@ -409,15 +430,15 @@ class ViSlamEkf(Estimator):
         while True:
             # iterated EKF (Gauss-Newton on the MAP of this update): relinearise at the
             # current iterate; dx_{i+1} = K_i (r_i + H_i dx_i), in the prior's error coordinates
-            Hp_s = Hp.reshape(4 * k, 6)
-            PHt = P[:, :6] @ Hp_s.T                                   # P H^T (D, 4k)
+            Hp_s = Hp.reshape(m * k, 6)
+            PHt = P[:, :6] @ Hp_s.T                                   # P H^T (D, mk)
             Pc = P[:, cols.reshape(-1)].reshape(D, k, 3)
-            PHt += np.einsum("dkj,kij->dki", Pc, Hl).reshape(D, 4 * k)
-            PHt_k = PHt.reshape(D, k, 4)
+            PHt += np.einsum("dkj,kij->dki", Pc, Hl).reshape(D, m * k)
+            PHt_k = PHt.reshape(D, k, m)
             S = Hp_s @ PHt[:6]
-            rows = PHt_k[cols.reshape(-1)].reshape(k, 3, k, 4)       # rows of landmark j
-            S += np.einsum("aij,ajbl->aibl", Hl, rows).reshape(4 * k, 4 * k)
-            S = 0.5 * (S + S.T) + V1 * np.eye(4 * k)
+            rows = PHt_k[cols.reshape(-1)].reshape(k, 3, k, m)       # rows of landmark j
+            S += np.einsum("aij,ajbl->aibl", Hl, rows).reshape(m * k, m * k)
+            S = 0.5 * (S + S.T) + np.diag(np.tile(Rd, k))
             cf = cho_factor(S, lower=True, check_finite=False)
             Hdx = Hp @ dx[:6] + np.einsum("kij,kj->ki", Hl, dx[cols])
             dx_new = PHt @ cho_solve(cf, (r + Hdx).reshape(-1), check_finite=False)
@@ -427,7 +448,7 @@ class ViSlamEkf(Estimator):
                 # against the pose fixed by the other observations; drop it, redo the update
                 cleaned = True
                 rp = r - Hp @ dx_new[:6] - np.einsum("kij,kj->ki", Hl, dx_new[cols])
-                bad = np.einsum("ki,ki->k", rp, rp) / V1 > self.gate
+                bad = np.einsum("ki,ki->k", rp, rp / Rd) > self.gate
                 if bad.any() and not bad.all():
                     stats["posterior_rejected"] += int(bad.sum())
                     keep = ~bad
@@ -474,7 +495,7 @@ class ViSlamEkf(Estimator):
     def augment(self, k: int, kn: np.ndarray, zn: np.ndarray) -> None:
         """EKF state augmentation with the new landmarks ``kn`` observed as ``zn`` (keeps the pose
         correlation); with ``delayed_init`` only those whose previous-frame triangulation agrees."""
-        c, n_cfg, stats, idp, V1 = self.cfg, self.noise, self.stats, self.idp, self.V1
+        c, n_cfg, stats, idp, Cz, A = self.cfg, self.noise, self.stats, self.idp, self.Cz, self.A
         K_s, T_c_i, T_i_c, T_w_i = self.K_s, self.T_c_i, self.T_i_c, self.T_w_i
         valid = _valid_for_init(self.calib, zn, c)
         stats["init_rejected"] += int((~valid).sum())
@@ -484,7 +505,7 @@ class ViSlamEkf(Estimator):
             # the one from the previous frame (Mahalanobis, both triangulation covariances plus one
             # step of motion noise); this rejects tracks whose first observation is an outlier
             m_now, G_now = landmark_from_stereo(self.calib, T_w_i @ T_i_c, zn)
-            C_now = V1 * (G_now @ G_now.transpose(0, 2, 1))
+            C_now = G_now @ Cz @ G_now.transpose(0, 2, 1)
             prev = self.pend_frame[kn] == k - 1
             rng_m = np.linalg.norm(m_now - T_w_i[:3, 3], axis=1)
             step_var = ((self.tau_last * n_cfg.motion_sigma_v_mps) ** 2
@@ -497,10 +518,10 @@ class ViSlamEkf(Estimator):
                 prev &= front
                 d2 = np.full(len(kn), np.inf)
                 if prev.any():
-                    Hz = Hz[prev]
+                    Hz = A @ Hz[prev]
                     S = Hz @ (self.pend_cov[kn[prev]] + step_var[prev, None, None] * np.eye(3)) @ Hz.transpose(0, 2, 1)
-                    d = zn[prev] - z_hat[prev]
-                    d2[prev] = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + V1 * np.eye(4)), d)
+                    d = (zn[prev] - z_hat[prev]) @ A.T
+                    d2[prev] = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + np.diag(self.R_diag)), d)
                 agree = prev & (d2 < self.gate)
             else:
                 C = C_now + self.pend_cov[kn] + step_var[:, None, None] * np.eye(3)
@@ -526,12 +547,12 @@ class ViSlamEkf(Estimator):
             ta_new = np.broadcast_to(T_w_c[:3, 3], (n, 3)).copy()
             m_w = inverse_depth_point(Ra_new, ta_new, y_new)
             Minv = inverse_depth_jacobian_inv(Ra_new, y_new)
-            Rz = np.broadcast_to(V1 * (Jy @ Jy.T), (n, 3, 3))
+            Rz = np.broadcast_to(Jy @ Cz @ Jy.T, (n, 3, 3))
         else:
             m_w, Gz = landmark_from_stereo(self.calib, T_w_c, zn)
             y_new, Ra_new, ta_new = m_w, np.zeros((n, 3, 3)), np.zeros((n, 3))
             Minv = np.broadcast_to(np.eye(3), (n, 3, 3))
-            Rz = V1 * (Gz @ Gz.transpose(0, 2, 1))
+            Rz = Gz @ Cz @ Gz.transpose(0, 2, 1)
         # invariant: m = exp(xi) T p ~ m_hat + theta x m_hat + rho  ->  M dy = rho (+ pixel noise)
         p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
         Gx = Minv @ landmark_pose_jacobian(T_w_i, p_i, c.pose_error)

@@ -9,9 +9,12 @@ For an observation ``z1`` of a track whose previous observation ``z0`` is from t
 point triangulated from ``z0`` is moved by the measured motion ``E = exp(tau u_{k-1})`` and projected
 (:func:`factors.stereo.predict_next_observation`); the residual ``r = z1 - z1_hat`` is gated with
 
-    S = J_z0 (sigma_px^2 I_4) J_z0^T + J_delta W J_delta^T + sigma_px^2 I_4,   r^T S^-1 r < chi2_4(p),
+    S = J_z0 C J_z0^T + J_delta W J_delta^T + C,   (A r)^T (A S A^T)^-1 (A r) < chi2_m(p),
 
-``W = motion_covariance(tau, noise)`` (the EKF's per-step process noise, the graphs' between-factor noise).
+``W = motion_covariance(tau, noise)`` (the EKF's per-step process noise, the graphs' between-factor noise),
+``A`` (m, 4) the rows of the estimators' stereo measurement ``noise.stereo_row`` and ``C`` its 4-number pixel
+covariance (:func:`factors.stereo.stereo_rows`, :func:`factors.stereo.stereo_pixel_covariance_px2`): the gate
+counts the rows the estimators use (m = 3 for 'left' / 'mean', 4 for 'both').
 A rejected observation breaks the track (``on_reject``):
 
 - ``split``: it and the rest of the track become a NEW landmark (a fresh id): a tracker that re-seeds a track
@@ -30,9 +33,7 @@ from scipy.stats import chi2
 from app.vislam.config import VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import VISequence
 from factors.se3 import exp_se3
-from factors.stereo import StereoCalib, predict_next_observation
-
-STEREO_DOF = 4  # (uL, vL, uR, vR)
+from factors.stereo import StereoCalib, predict_next_observation, stereo_pixel_covariance_px2, stereo_rows
 
 
 def motion_covariance(tau_s: float, n: VislamNoiseConfig) -> np.ndarray:
@@ -42,15 +43,17 @@ def motion_covariance(tau_s: float, n: VislamNoiseConfig) -> np.ndarray:
 
 
 def consecutive_frame_d2(calib: StereoCalib, T_c_i: np.ndarray, E_i0_i1: np.ndarray, W: np.ndarray,
-                         sigma_px: float, z0: np.ndarray, z1: np.ndarray) -> np.ndarray:
+                         sigma_px: float, z0: np.ndarray, z1: np.ndarray, row: str = "both") -> np.ndarray:
     """Mahalanobis distances (N,) of the observations ``z1`` (N, 4) from their prediction out of the previous
     frame's ``z0`` (N, 4) after the IMU motion ``E_i0_i1`` with motion covariance ``W`` (6, 6, [v; w]) and
-    pixel sigma ``sigma_px`` on both frames' pixels. Rows without a prediction (non-positive disparity in
-    z0, point behind the camera) are +inf."""
+    pixel sigma ``sigma_px`` on both frames' pixels, over the rows of the stereo measurement model ``row``
+    (``noise.stereo_row``; chi-square with ``len(stereo_rows(row))`` degrees of freedom). Rows without a
+    prediction (non-positive disparity in z0, point behind the camera) are +inf."""
     z1_hat, J_z0, J_d = predict_next_observation(calib, T_c_i, E_i0_i1, z0)
-    v = sigma_px**2
-    S = v * (J_z0 @ J_z0.transpose(0, 2, 1)) + J_d @ W @ J_d.transpose(0, 2, 1) + v * np.eye(STEREO_DOF)
-    r = np.asarray(z1, dtype=float) - z1_hat
+    A, C = stereo_rows(row), stereo_pixel_covariance_px2(sigma_px, row)
+    S = J_z0 @ C @ J_z0.transpose(0, 2, 1) + J_d @ W @ J_d.transpose(0, 2, 1) + C
+    S = A @ S @ A.T
+    r = (np.asarray(z1, dtype=float) - z1_hat) @ A.T
     ok = np.all(np.isfinite(r), axis=1) & np.all(np.isfinite(S), axis=(1, 2))
     d2 = np.full(len(r), np.inf)
     if ok.any():
@@ -65,7 +68,7 @@ class TrackGate:
 
     def __init__(self, seq: VISequence, noise: VislamNoiseConfig, cfg: VislamTracksConfig) -> None:
         self.calib, self.T_c_i, self.noise, self.cfg = seq.calib, seq.T_c_i, noise, cfg
-        self.threshold = chi2.ppf(cfg.frame_gate_probability, STEREO_DOF)
+        self.threshold = chi2.ppf(cfg.frame_gate_probability, len(stereo_rows(noise.stereo_row)))
         self.capacity = seq.num_landmarks + sum(len(i) for i in seq.obs_ids)
         self.next_id = seq.num_landmarks
         self.alias: dict[int, int] = {}          # original id -> its current track id (only split ones)
@@ -92,7 +95,7 @@ class TrackGate:
                 E = exp_se3(tau * self.u_prev)
                 z0 = np.array([self.prev[int(j)] for j in ids[has_prev]])
                 d2 = consecutive_frame_d2(self.calib, self.T_c_i, E, motion_covariance(tau, self.noise),
-                                          self.noise.sigma_px, z0, z[has_prev])
+                                          self.noise.sigma_px, z0, z[has_prev], self.noise.stereo_row)
                 bad = np.zeros(len(ids), dtype=bool)
                 bad[has_prev] = ~(d2 < self.threshold)
                 self.stats["frame_gate_checked"] += int(has_prev.sum())

@@ -10,9 +10,10 @@ Velocity-input graph (identical information to the EKF):
   pose at k+1, the same as a BetweenFactor's error ``Log(meas^-1 X_k^-1 X_{k+1})``).
 - ``GenericStereoFactor3D(StereoPoint2(uL, uR, v), Diagonal(sigma_px, sigma_px, sigma_v), X(k), L(j),
   Cal3_S2Stereo(fx, fy, 0, cx, cy, b), body_P_sensor=T_i_c)`` under a Huber kernel. GTSAM's stereo
-  point has one row coordinate (rectified): ``gtsam.stereo_row = "mean"`` gives it the mean of vL and vR
-  with sigma_px / sqrt(2) (:func:`factors.stereo.three_number_measurement`: exactly the information of the
-  EKF's four numbers if the rows' noise is independent), ``"left"`` vL alone (vR unused). The reprojection
+  point has one row coordinate (rectified): ``noise.stereo_row = "mean"`` (and ``"both"``, the EKF's four
+  independent numbers, whose information this is exactly) gives it the mean of vL and vR with sigma_px /
+  sqrt(2) (:func:`factors.stereo.three_number_measurement`), ``"left"`` vL alone (vR unused): the EKF's
+  measurement of the same key. The reprojection
   gate (``factor_gate_px``) compares an observation with the landmark's initial triangulation or, with
   ``factor_gate_reference = "estimate"``, with the solver's current estimate of it.
 - A landmark enters the graph once it has >= ``min_observations`` usable observations (a landmark
@@ -68,12 +69,18 @@ def stereo_sigma_px(n: VislamNoiseConfig, g: VislamGtsamConfig) -> float:
     return n.sigma_px if g.sigma_px is None else g.sigma_px
 
 
+def graph_stereo_row(n: VislamNoiseConfig) -> str:
+    """The row coordinate of the 3-number stereo factor for ``noise.stereo_row``: 'both' (four independent
+    numbers) carries exactly the information of 'mean' in GTSAM's StereoPoint2."""
+    return "mean" if n.stereo_row == "both" else n.stereo_row
+
+
 def stereo_noise_model(n: VislamNoiseConfig, g: VislamGtsamConfig):
-    """The stereo factors' noise: sigma (px) on (uL, uR, v), the v row's by ``gtsam.stereo_row``
+    """The stereo factors' noise: sigma (px) on (uL, uR, v), the v row's by ``noise.stereo_row``
     (:func:`factors.stereo.three_number_measurement`), under ``gtsam.robust_kernel``; GTSAM's kernels act on the
     whitened norm, so a threshold in pixels is divided by the sigma."""
     sigma = stereo_sigma_px(n, g)
-    base = gtsam.noiseModel.Diagonal.Sigmas(three_number_measurement(np.zeros((1, 4)), sigma, g.stereo_row)[1])
+    base = gtsam.noiseModel.Diagonal.Sigmas(three_number_measurement(np.zeros((1, 4)), sigma, graph_stereo_row(n))[1])
     if g.robust_kernel == "none":
         return base
     k = g.huber_k if g.robust_threshold_px is None else g.robust_threshold_px / sigma
@@ -88,7 +95,8 @@ def initial_velocity_sigma_mps(n: VislamNoiseConfig) -> float:
 
 
 # the noise keys (config section ``noise``) a graph uses
-GRAPH_NOISE_KEYS = ("prior_sigma_m", "prior_sigma_rad", "landmark_prior_sigma_m", "recovery_landmark_prior_sigma_m")
+GRAPH_NOISE_KEYS = ("stereo_row", "prior_sigma_m", "prior_sigma_rad", "landmark_prior_sigma_m",
+                    "recovery_landmark_prior_sigma_m")
 PREINT_NOISE_KEYS = ("accel_noise_density", "gyro_noise_density", "accel_bias_rw_density", "gyro_bias_rw_density",
                      "initial_velocity_sigma_mps", "bias_prior_sigma_accel_mps2", "bias_prior_sigma_gyro_radps",
                      "imu_integration_sigma")
@@ -103,9 +111,9 @@ def graph_noise_keys(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -
     return keys + PREINT_NOISE_KEYS + (("motion_sigma_v_mps",) if n.initial_velocity_sigma_mps is None else ())
 
 
-def graph_noise_used(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -> dict[str, float | None]:
+def graph_noise_used(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -> dict[str, float | str | None]:
     """The noise values (sigmas, densities) a graph uses, resolved, under their config key names."""
-    out: dict[str, float | None] = {"sigma_px": stereo_sigma_px(n, g)}
+    out: dict[str, float | str | None] = {"sigma_px": stereo_sigma_px(n, g)}
     for k in graph_noise_keys(n, g, preint):
         if k not in ("sigma_px", "motion_sigma_v_mps") or not preint:
             out[k] = getattr(n, k)
@@ -145,7 +153,7 @@ class _StereoBook:
 
     def factor(self, k: int, j: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
         self.stats["stereo_factors"] += 1
-        uL, uR, v = three_number_measurement(z, self.sigma_px, self.g.stereo_row)[0][0]
+        uL, uR, v = three_number_measurement(z, self.sigma_px, graph_stereo_row(self.n))[0][0]
         return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, v), self.noise, X(k), L(j),
                                            self.K, self.body_P_sensor)
 
