@@ -12,6 +12,10 @@ noise:
   sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
+  # one stereo measurement for the EKF, the track gate and the graphs: the 3 numbers (uL, vL, uR). vL - vR has
+  # std 0.39 px here, not the 4.2 px of independent 3 px rows: the rows are one number (the EKF's former
+  # 4-number model, 'both', gave 1.158 m; docs/vislam_real_drives.md section 8)
+  stereo_row: left
 # the per-frame track gate shared by the EKF and the graphs (this file has no repeated frames; it splits 248
 # of 1755 checked observations)
 tracks:
@@ -23,7 +27,6 @@ gtsam:
   # factor gate against the current landmark estimate, as the EKF's gate   -> 1.497 / 1.520 / 1.480
   # + no per-observation depth cut (the EKF has none; it dropped 62 %)      -> 1.228 / 1.477 / 1.342
   # + batch from the iSAM2 pass                                            -> 1.228 / 1.215 / 1.342
-  # stereo_row stays 'left': vL - vR has std 0.39 px here, not the 4.2 px of independent 3 px rows (section 5)
   factor_gate_reference: estimate
   batch_init: isam2
   relinearize_skip: 10
@@ -31,7 +34,7 @@ estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag
 ekf:
   landmark_param: cartesian
   # the graphs' landmark depth policy (none) for the filter too: one policy for both, so neither is handicapped.
-  # With it the EKF gives 1.158 m, BELOW all three smoothers (1.228 / 1.215 / 1.342); with the EKF's default
+  # With it the EKF gives 1.167 m, BELOW all three smoothers (1.228 / 1.215 / 1.341); with the EKF's default
   # 80 m limit it gave 1.433 (docs/vislam_real_drives.md, section 5). The ordering smoother <= filter does not
   # hold on this drive (pinned in tests/test_vislam_real_drive_2019_0042.py).
   max_depth_m: 1.0e6

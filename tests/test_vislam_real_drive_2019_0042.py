@@ -1,5 +1,5 @@
 """ECE 276A 2019/0042 (KITTI 01, first 500 frames, highway): the shipped config (one landmark depth policy for filter
-and graphs): filter and smoothers below dead reckoning, the smoothers NOT below the filter (strict xfail), and the graphs and the EKF without landmarks are dead reckoning (docs/vislam_real_drives.md).
+and graphs, one stereo measurement): filter and smoothers below dead reckoning, the smoothers NOT below the filter (strict xfail), and the graphs and the EKF without landmarks are dead reckoning (docs/vislam_real_drives.md).
 Needs the data (require_data); ~15 s on an idle 2-core machine."""
 from __future__ import annotations
 
@@ -46,7 +46,8 @@ def rmse(drive):
 
 
 def test_filter_and_smoothers_beat_dead_reckoning(rmse):
-    # measured: DR 1.640, EKF 1.158, iSAM2 1.228, batch 1.215, fixed-lag 1.342 m
+    # measured (noise.stereo_row left, filter and graphs): DR 1.640, EKF 1.167, iSAM2 1.228, batch 1.215,
+    # fixed-lag 1.341 m
     for name in ("ekf_vislam", *SMOOTHERS):
         assert rmse[name] <= rmse["dead_reckoning"], rmse
 
@@ -57,9 +58,20 @@ def test_the_config_gives_filter_and_graphs_one_landmark_depth_policy(drive):
     assert cfg.ekf.max_depth_m >= NO_DEPTH_LIMIT_M
 
 
-@pytest.mark.xfail(strict=True, reason="measured with one landmark depth policy (none) for both: EKF 1.158 m, "
-                   "iSAM2 1.228, batch 1.215, fixed-lag 1.342 (with the EKF's 80 m default the EKF gave 1.433 and "
-                   "the smoothers won); docs/vislam_real_drives.md, section 5")
+def test_filter_and_graphs_measure_the_same_stereo_rows(drive):
+    """One measurement for both: the EKF's rows and the graphs' factor rows are those of noise.stereo_row
+    ('left': uL, vL, uR; this file's vL - vR has std 0.39 px, the rows are one number)."""
+    from app.vislam.smoothers import graph_stereo_row
+    cfg = drive[0]
+    ekf, isam2 = make_estimator("ekf_vislam", cfg), make_estimator("isam2", cfg)
+    assert cfg.noise.stereo_row == "left"
+    assert ekf.noise.stereo_row == graph_stereo_row(isam2.n) == "left"
+
+
+@pytest.mark.xfail(strict=True, reason="measured with one landmark depth policy (none) and one stereo measurement "
+                   "(noise.stereo_row left) for both: EKF 1.167 m, iSAM2 1.228, batch 1.215, fixed-lag 1.341 (the "
+                   "EKF's former 4-number model: 1.158; with the EKF's 80 m default it gave 1.433 and the smoothers "
+                   "won); docs/vislam_real_drives.md, sections 5 and 8")
 def test_smoothers_at_or_below_the_filter(rmse):
     for name in SMOOTHERS:
         assert rmse[name] <= rmse["ekf_vislam"], rmse
