@@ -97,6 +97,8 @@ def _initial_cov(n: VislamNoiseConfig) -> np.ndarray:
 # the noise keys (config section ``noise``) each estimator uses
 MOTION_NOISE_KEYS = ("motion_sigma_v_mps", "motion_sigma_w_radps", "prior_sigma_m", "prior_sigma_rad")
 FILTER_NOISE_KEYS = ("sigma_px", "stereo_row", *MOTION_NOISE_KEYS, "landmark_sigma_floor_m")
+# noise keys that select a model rather than give a value (not in noise_used)
+MODEL_NOISE_KEYS = ("stereo_row",)
 
 
 def _gate_threshold(probability: float, rows: int) -> float:
@@ -171,7 +173,9 @@ class VisualMapping(Estimator):
         return FILTER_NOISE_KEYS
 
     def noise_used(self) -> dict[str, float]:
-        return {k: getattr(self.noise, k) for k in self.noise_keys()}
+        """The noise values (sigmas) this estimator uses, under their config key names (the stereo row
+        model, not a value, is in the saved config)."""
+        return {k: getattr(self.noise, k) for k in self.noise_keys() if k not in MODEL_NOISE_KEYS}
 
     def start(self, seq: VISequence) -> None:
         self.dr = DeadReckoning("dead_reckoning", self.noise)
@@ -256,7 +260,9 @@ class ViSlamEkf(Estimator):
         return FILTER_NOISE_KEYS
 
     def noise_used(self) -> dict[str, float]:
-        return {k: getattr(self.noise, k) for k in self.noise_keys()}
+        """The noise values (sigmas) this estimator uses, under their config key names (the stereo row
+        model, not a value, is in the saved config)."""
+        return {k: getattr(self.noise, k) for k in self.noise_keys() if k not in MODEL_NOISE_KEYS}
 
     # ---------------------------------------------------------------- state
     def start(self, seq: VISequence) -> None:

@@ -111,10 +111,13 @@ def graph_noise_keys(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -
     return keys + PREINT_NOISE_KEYS + (("motion_sigma_v_mps",) if n.initial_velocity_sigma_mps is None else ())
 
 
-def graph_noise_used(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -> dict[str, float | str | None]:
-    """The noise values (sigmas, densities) a graph uses, resolved, under their config key names."""
-    out: dict[str, float | str | None] = {"sigma_px": stereo_sigma_px(n, g)}
+def graph_noise_used(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -> dict[str, float | None]:
+    """The noise values (sigmas, densities) a graph uses, resolved, under their config key names (the stereo
+    row model, not a value, is in the saved config)."""
+    out: dict[str, float | None] = {"sigma_px": stereo_sigma_px(n, g)}
     for k in graph_noise_keys(n, g, preint):
+        if k == "stereo_row":
+            continue
         if k not in ("sigma_px", "motion_sigma_v_mps") or not preint:
             out[k] = getattr(n, k)
     if preint:
