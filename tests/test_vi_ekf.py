@@ -141,11 +141,12 @@ def test_ekf_consistent_and_beats_dead_reckoning():
     assert ekf < (1 - EKF_MIN_GAIN) * dr, (ekf, dr)
 
 
-@pytest.mark.xfail(strict=True, reason="measured NEES 9.42 (4 seeds, 12 s, 1.5x pixel sigma) above the band "
-                   "[4.25, 8.07]: the default inverse-depth VI EKF is overconfident (docs/vislam.md, open item)")
+@pytest.mark.xfail(strict=True, reason="measured NEES 9.84 with the default noise.stereo_row 'left' (9.42 with "
+                   "'both', the simulator's independent-row noise model; 4 seeds, 12 s, 1.5x pixel sigma) above the "
+                   "band [4.20, 8.11]: the default inverse-depth VI EKF is overconfident (docs/vislam.md, open item)")
 def test_default_inverse_depth_ekf_is_consistent():
     """The default filter (inverse-depth landmarks, invariant error) on the same runs: lower ATE than the
-    Cartesian one (0.111 vs 0.153 m, DR 0.210) but not consistent yet."""
+    Cartesian one (0.114 vs 0.152 m with 'left', 0.111 vs 0.153 with 'both'; DR 0.210) but not consistent yet."""
     runs = _seeded_runs(PIXEL_NOISE_INFLATION * 1.0)
     nees, lo, hi = _time_averaged_nees(runs)
     assert lo < nees < hi, (nees, lo, hi)
