@@ -37,4 +37,4 @@ ekf:
   # With it the EKF gives 1.167 m, BELOW all three smoothers (1.228 / 1.215 / 1.341); with the EKF's default
   # 80 m limit it gave 1.433 (docs/vislam_real_drives.md, section 5). The ordering smoother <= filter does not
   # hold on this drive (pinned in tests/test_vislam_real_drive_2019_0042.py).
-  max_depth_m: 1.0e6
+  max_depth_m: 1000000.0
