@@ -28,10 +28,16 @@ keyframes: {max_translation_m: 0.10, max_rotation_deg: 5.0}
 estimators:
   # Huber weights (2.29 -> 2.17 cm) and a new keyframe also aligned against the 3 keyframes before its
   # predecessor (windowed refinement; with Student-t 2.29 -> 2.11 cm, with Huber 2.06 cm)
+  # keyframes by rotation only (3 deg; the translation threshold out of reach, the overlap test still
+  # applies), chosen on frames 0-149 among rotation-only 2/3/4/5 deg (1.685/1.672/1.775/1.854 cm; the
+  # experiment's 0.10 m / 5 deg 1.790 cm), then confirmed on the held-out frames 150-299 (1.616 -> 1.520 cm)
+  # and on 0-299 (2.059 -> 1.993 cm); docs/rgbd_direct_alignment.md "7-Scenes: held-out tuning". Set on our
+  # estimators only: the peer keeps the experiment's keyframes (its own better setting, same doc section)
   - kind: direct_vo
     name: direct_vo
     alignment: &align {robust: huber}
     tracking: &track {window_keyframes: 3}
+    keyframes: &kf {max_translation_m: 100.0, max_rotation_deg: 3.0}
   # keyframe pose graph with automatic loop closure on the same frontend; keyframe marginals -> NEES. Its
   # odometry edges are the refined keyframe poses (odometry_measurement: keyframe_poses, the default), so
   # without a closure it keeps the window's gain (2.17 -> 2.06 cm); frames 0-299 contain no true loop
@@ -39,6 +45,7 @@ estimators:
     name: pg_gn_auto
     alignment: *align
     tracking: *track
+    keyframes: *kf
     loop_closure: {mode: auto}
     pgo: {marginals: true}
   # the Open3D peer on each depth input, so that we compare against its better one: the dataset's estimated
