@@ -151,11 +151,18 @@ def stereo_rows(row: str) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.5, 0.0, 0.5], [0.0, 0.0, 1.0, 0.0]])
 
 
+def _variance_px2(sigma_px: float) -> np.float64:
+    """``sigma_px^2`` as a numpy float: a sigma whose square overflows (1e300) is an infinite variance, i.e. a
+    measurement without weight (the runs flag it), not Python's OverflowError."""
+    with np.errstate(over="ignore"):
+        return np.float64(sigma_px) ** 2
+
+
 def stereo_row_variances_px2(sigma_px: float, row: str) -> np.ndarray:
     """(m,) noise variances [px^2] of the measurement ``stereo_rows(row) @ z``: ``diag(sigma_px^2 A A^T)``
     (A A^T is diagonal for every model)."""
     A = stereo_rows(row)
-    return float(sigma_px) ** 2 * np.einsum("ij,ij->i", A, A)
+    return _variance_px2(sigma_px) * np.einsum("ij,ij->i", A, A)
 
 
 def stereo_pixel_covariance_px2(sigma_px: float, row: str) -> np.ndarray:
@@ -163,9 +170,9 @@ def stereo_pixel_covariance_px2(sigma_px: float, row: str) -> np.ndarray:
     ``"mean"`` / ``"both"`` (independent rows), and for ``"left"`` one row error shared by vL and vR
     (``Cov(vL, vR) = sigma_px^2``), so that a function of both rows (the inverse-depth beta of their mean)
     gets the variance of ONE row number. ``A C A^T`` is the measurement covariance of every model."""
-    C = float(sigma_px) ** 2 * np.eye(4)
+    C = _variance_px2(sigma_px) * np.eye(4)
     if row == "left":
-        C[1, 3] = C[3, 1] = float(sigma_px) ** 2
+        C[1, 3] = C[3, 1] = _variance_px2(sigma_px)
     return C
 
 

@@ -183,7 +183,9 @@ def test_inverse_depth_removes_scale_bias():
         seq, gt = simulate(ViSimDatasetConfig(duration_s=12.0, num_landmarks=800, outlier_prob=0.0,
                                    velocity_noise_mps=0.0, velocity_noise_radps=0.0), seed)
         for lp in s:
-            ekf = ViSlamEkf("ekf", _noise(1.0, stereo_row=row), VislamEkfConfig(landmark_param=lp, max_depth_m=1e3))
+            # the simulator draws independent noise on all four numbers: "both" is its exact model
+            ekf = ViSlamEkf("ekf", _noise(1.0, stereo_row="both"),
+                            VislamEkfConfig(landmark_param=lp, max_depth_m=1e3))
             s[lp].append(_sim3_scale(ekf.run(seq).poses,
                                      _truth(seq, gt)[0]) - 1)
     med = {lp: float(np.median(v)) for lp, v in s.items()}
