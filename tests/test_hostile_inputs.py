@@ -860,8 +860,11 @@ def test_sigint_says_interrupted_on_stderr_and_in_the_log_and_leaves_no_result(t
     # the interpreter running the tests (a checkout need not hold its own .venv)
     cmd = [sys.executable, "-m", "app.cli", "run", str(CONFIG_DIR / "planar_sim.yaml"), "--out", str(out),
            "--set", "monte_carlo.runs=50", "--set", "output.video=false"]
+    # the child starts with Ctrl-C at its default disposition, as from a shell: a SIGINT ignored in this test
+    # process (inherited across exec) would make the child's Python ignore it too and the run finish with 0
     proc = subprocess.Popen(cmd, cwd=tmp_path, env={**os.environ, "MPLBACKEND": "Agg"},
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + INTERRUPT_WAIT_S
         while time.monotonic() < deadline and proc.poll() is None:

@@ -222,7 +222,9 @@ def test_ctrl_c_leaves_consistent_index_and_resume_loses_nothing(tmp_path: Path)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "app.cli", "sweep", str(path), "--out", str(out),
                              "--workers", "2", "--no-report"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            # Ctrl-C at its default disposition, as from a shell, whatever this process ignores
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         def some_done() -> bool:
             return (out / "index.json").is_file() and any(
