@@ -41,6 +41,11 @@ class RgbdFrames:
     def __len__(self) -> int:
         return len(self.stamps_s)
 
+    def with_registration(self, registration: Any) -> RgbdFrames:
+        """The same frames with the raw depth registered to colour by ``registration`` (a
+        ``DepthRegistrationConfig``) instead of the dataset's; still without ground truth."""
+        return RgbdFrames(replace(self._seq, registration=registration))
+
     @property
     def K(self) -> np.ndarray:
         """3x3 intrinsics of the colour camera (depth is registered to it)."""

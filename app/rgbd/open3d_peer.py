@@ -24,7 +24,6 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any, Literal
 
-import dataclasses
 
 import cv2
 import numpy as np
@@ -36,7 +35,7 @@ from app.core.errors import ConfigError
 from app.core.estimator import Estimator, EstimatorResult
 from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig, needs_keyframe
 from app.rgbd.measurements import RgbdFrames, frames_of, intrinsics_of
-from app.rgbd.tum import DepthRegistrationConfig, TumSequence
+from app.rgbd.tum import DepthRegistrationConfig
 
 
 class Open3DOdometryConfig(StrictModel):
@@ -78,11 +77,10 @@ def _to_rgb_u8(img: np.ndarray) -> np.ndarray:
 def reregistered(sequence: Any, registration: DepthRegistrationConfig, name: str = "open3d") -> RgbdFrames:
     """The frames of ``sequence`` (an :class:`RgbdFrames`) with its raw depth registered by
     ``registration`` instead of the dataset's registration; the ground truth stays removed."""
-    seq = getattr(sequence, "_seq", None) if isinstance(sequence, RgbdFrames) else None
-    if not isinstance(seq, TumSequence):
+    if not isinstance(sequence, RgbdFrames):
         raise ConfigError(f"estimator {name}: depth_registration needs a TUM-format sequence (the raw depth "
                           f"images), got {type(sequence).__name__}")
-    return RgbdFrames(dataclasses.replace(seq, registration=registration))
+    return sequence.with_registration(registration)
 
 
 class Open3DOdometry(Estimator):
