@@ -14,11 +14,15 @@ noise:
   # Kalibr's EuRoC ADIS16448 datasheet values x5 were 0.01 / 0.00085
   accel_noise_density: 0.0135
   gyro_noise_density: 0.001
-  # bias random walks: Kalibr's EuRoC values x5 (the still 4 s cannot measure a walk)
+  # bias random walks: EuRoC's published sensor.yaml values (1.9393e-5, 3.0e-3) x5; the still 4 s cannot measure
+  # a walk, and x1 leaves the biases over-confident (msckf worst axis 3.9 sigma, tests/test_msckf.py)
   accel_bias_rw_density: 0.015
   gyro_bias_rw_density: 0.0001
   prior_sigma_m: 0.001
-  prior_sigma_rad: 0.01       # static-start tilt: |b_a| / g ~ 0.008 rad
+  # the static start's tilt sigma (vio_init.tilt_sigma_rad, 0.0102 rad): at rest a horizontal accel bias is a
+  # tilt, so bias_prior_sigma_accel_mps2 / g with the mean specific force's standard error; the msckf also
+  # starts tilt and accel bias fully correlated and uses this as its yaw (heading gauge) sigma
+  prior_sigma_rad: 0.01
   initial_velocity_sigma_mps: 0.01
   bias_prior_sigma_accel_mps2: 0.1
   # the standard error of the still mean gyro (0.5 s batch means), rms over the axes (docs/vio_euroc.md)

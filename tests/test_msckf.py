@@ -194,6 +194,51 @@ def _imu_only(seq, init):
     return np.array(poses)
 
 
+# the still start measures the mean specific force to its standard error (V1_01: at most 0.0088 m/s^2 per
+# axis); the filter's starting covariance must not say the horizontal specific force is less known than twice
+# that, while tilt and accel bias alone each are ~0.1 m/s^2 (independent priors: 0.14 m/s^2)
+START_SPECIFIC_FORCE_SIGMA_MAX_MPS2 = 0.02
+# the tilt sigma is s_b / g with the mean's standard error added in quadrature: sqrt(1 + (0.0088 / 0.1)^2) - 1
+# = 0.4 %
+TILT_SIGMA_REL_TOL = 0.01
+
+
+def test_filter_starts_with_tilt_and_accel_bias_as_one_error():
+    """At the static start the tilt error is the horizontal accel-bias error over g: the filter's initial
+    covariance keeps the predicted horizontal specific force ``g [u]x dtheta + db_a`` at the still mean's
+    precision, with the tilt and the bias each as uncertain as the bias prior says."""
+    import gtsam
+
+    from app.vislam.vio_init import static_start_init, up_direction
+    from factors.imu import BA, TH
+    from factors.se3 import hat3
+
+    from app.vislam.data.euroc import load_eqvio
+
+    seq = load_eqvio(gtsam.findExampleDataFile("eqvio_processed_30s.csv"))
+    init = static_start_init(seq, 4.0, 9.81)
+    est = Msckf("msckf", EUROC_NOISE, MsckfConfig(), init)
+    est.start(seq)
+    u, g = up_direction(init), init.gravity_mps2
+    Ph = np.eye(3) - np.outer(u, u)
+    M = np.zeros((3, len(est.P)))
+    M[:, TH], M[:, BA] = g * hat3(u), np.eye(3)
+    S = Ph @ M @ est.P @ M.T @ Ph
+    assert np.sqrt(np.max(np.linalg.eigvalsh(S))) < START_SPECIFIC_FORCE_SIGMA_MAX_MPS2
+    # each alone: the bias prior, and the tilt it implies (horizontal eigenvalues of the attitude block)
+    assert np.allclose(np.diag(est.P)[BA], EUROC_NOISE.bias_prior_sigma_accel_mps2**2)
+    tilt_var = np.sort(np.linalg.eigvalsh(Ph @ est.P[TH, TH] @ Ph))[1:]
+    np.testing.assert_allclose(np.sqrt(tilt_var), EUROC_NOISE.bias_prior_sigma_accel_mps2 / g, rtol=TILT_SIGMA_REL_TOL)
+    # the heading (about up) keeps the yaw gauge sigma
+    assert float(u @ est.P[TH, TH] @ u) == pytest.approx(EUROC_NOISE.prior_sigma_rad**2)
+    # control: the former independent priors leave that combination as uncertain as the bias prior
+    P_ind = est.P.copy()
+    P_ind[TH, BA] = 0.0
+    P_ind[BA, TH] = 0.0
+    S_ind = Ph @ M @ P_ind @ M.T @ Ph
+    assert np.sqrt(np.max(np.linalg.eigvalsh(S_ind))) > 5 * START_SPECIFIC_FORCE_SIGMA_MAX_MPS2
+
+
 # measured (default config, EUROC_NOISE): first 12 s (5.2 s still, then take-off) MSCKF 0.018 m, IMU-only 0.14 m
 # (ratio 8); the 30 s: MSCKF 0.0198 m, IMU-only 8.8 m (ratio 440); measured again with the still-start noise
 # (docs/vio_euroc.md): 30 s 0.0198 m
@@ -204,7 +249,7 @@ ATE_TARGET_M = 0.03  # the task's filter target on the 30 s
 BIAS_SIGMAS = 2.0  # final biases within 2 sigma of the ground truth (the task's target)
 
 
-def _run(duration_s):
+def _run(duration_s, noise=EUROC_NOISE):
     import gtsam
 
     from app.vislam.data.euroc import load_eqvio, load_euroc_ground_truth
@@ -216,7 +261,7 @@ def _run(duration_s):
     if duration_s is not None:
         seq = seq.window(seq.stamps_s[0], seq.stamps_s[0] + duration_s)
     init = static_start_init(seq, 4.0, 9.81)
-    res = Msckf("msckf", EUROC_NOISE, MsckfConfig(), init).run(seq)
+    res = Msckf("msckf", noise, MsckfConfig(), init).run(seq)
     gt = load_euroc_ground_truth(gt_path)
     e_f = ate(res.stamps_s, res.poses, gt.stamps_s, gt.T_w_i)["rmse_m"]
     e_i = ate(seq.stamps_s, _imu_only(seq, init), gt.stamps_s, gt.T_w_i)["rmse_m"]
@@ -245,19 +290,48 @@ def test_msckf_30s_ate_and_accel_bias(full_run):
     _, _, e_f, e_i, z = full_run
     assert e_f < ATE_TARGET_M
     assert e_i > FULL_IMU_ONLY_RATIO * e_f
-    assert np.all(np.abs(z["accel"]) < BIAS_SIGMAS), z["accel"]  # measured -1.13, -0.93, 0.44 sigma
+    assert np.all(np.abs(z["accel"]) < BIAS_SIGMAS), z["accel"]  # measured -1.14, -0.93, 0.43 sigma
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured gyro bias error (-2.08, -0.49, 0.61) sigma at 30 s (before the "
-                   "still-start noise: -2.41): x just outside 2 sigma, body x is within 22 deg of vertical (the yaw "
-                   "rate); the ground truth's gyro bias disagrees with its own rotation by up to 8e-4 rad/s about "
-                   "x over 5 s windows, twice this sigma; propagation noise units and Jacobians checked "
-                   "(test_msckf_propagation.py); window_clones 12 / 30 give -0.81 / -1.94 but ATE 0.032 / 0.034 m, "
-                   "over the 0.03 m target (docs/vio_euroc.md)")
+@pytest.mark.xfail(strict=True, reason="measured gyro bias error (-2.08, -0.55, 0.62) sigma at 30 s (before the "
+                   "still-start noise: -2.41; the joint tilt / accel-bias start prior leaves x at -2.08): x just "
+                   "outside 2 sigma, body x is within 22 deg of vertical (the yaw rate); the ground truth's gyro bias "
+                   "disagrees with its own rotation by up to 8e-4 rad/s about x over 5 s windows, twice this sigma; "
+                   "propagation noise units and Jacobians checked (test_msckf_propagation.py); window_clones 12 / 30 "
+                   "give -0.81 / -1.94 but ATE 0.032 / 0.034 m, over the 0.03 m target; gyro bias walk 5e-5 / "
+                   "1.9e-5 (published x1) give x -1.70 / -1.46 but z 2.05 / 3.35, 2e-4 gives x -2.29; accel walk "
+                   "0.03 gives x -2.68 and ATE 0.028 m (docs/vio_euroc.md)")
 def test_msckf_30s_gyro_bias_within_2_sigma(full_run):
     z = full_run[4]
     assert np.all(np.abs(z["gyro"]) < BIAS_SIGMAS), z["gyro"]
+
+
+# EuRoC's published ADIS16448 random walks (sensor.yaml: gyroscope_random_walk, accelerometer_random_walk);
+# the config holds them x5
+PUBLISHED_GYRO_RW = 1.9393e-5
+PUBLISHED_ACCEL_RW = 3.0e-3
+RW_ROUNDING_REL = 0.05  # the config rounds 5 x 1.9393e-5 to 1e-4 (3 %)
+# measured on the 30 s, msckf: with the published walks x1 the pose NEES mean is 16.2 and the worst bias axis
+# 3.9 sigma (gyro z; accel (-2.17, -2.31, 1.52)); with x5 10.97 and 2.08 sigma
+PUBLISHED_RW_WORST_BIAS_SIGMAS_MIN = 3.0
+
+
+@pytest.mark.slow
+def test_published_bias_walks_make_the_biases_overconfident(full_run):
+    """The bias random walks are Kalibr's published values x5, not x1: with x1 the filter's bias sigmas at 30 s
+    are about half (gyro 2e-4 vs 4e-4 rad/s) and more bias axes leave 2 sigma (four vs one), at the same ATE."""
+    assert EUROC_NOISE.gyro_bias_rw_density == pytest.approx(5 * PUBLISHED_GYRO_RW, rel=RW_ROUNDING_REL)
+    assert EUROC_NOISE.accel_bias_rw_density == pytest.approx(5 * PUBLISHED_ACCEL_RW, rel=RW_ROUNDING_REL)
+    x1 = EUROC_NOISE.model_copy(update={"gyro_bias_rw_density": PUBLISHED_GYRO_RW,
+                                        "accel_bias_rw_density": PUBLISHED_ACCEL_RW})
+    _, res1, e1, _, z1 = _run(None, x1)
+    _, res5, e5, _, z5 = full_run
+    worst1 = max(np.max(np.abs(z1["accel"])), np.max(np.abs(z1["gyro"])))
+    worst5 = max(np.max(np.abs(z5["accel"])), np.max(np.abs(z5["gyro"])))
+    assert worst1 > PUBLISHED_RW_WORST_BIAS_SIGMAS_MIN > worst5
+    assert np.sum(np.abs(np.r_[z1["accel"], z1["gyro"]]) > BIAS_SIGMAS) > np.sum(np.abs(np.r_[z5["accel"], z5["gyro"]]) > BIAS_SIGMAS)
+    assert e1 < ATE_TARGET_M and e5 < ATE_TARGET_M  # the ATE does not tell them apart
 
 
 FEJ_TOL = 1e-10  # composite blocks from the state differences vs the product of 20 interval Jacobians

@@ -6,8 +6,12 @@ the IMU pose ``(R_w_i, p_w)`` at past camera frames, each with the error ``[dthe
 convention. Configured by the ``msckf`` section (:mod:`app.vislam.msckf_config`); the noise values are the
 shared ``noise`` section's (the same the GTSAM graph uses): ``sigma_px``, the four IMU densities and the priors
 on the static-start state: ``bias_prior_sigma_*``, ``prior_sigma_m`` (position), ``prior_sigma_rad``
-(attitude, every axis: the start's tilt error and its yaw gauge), ``initial_velocity_sigma_mps`` (null:
-``motion_sigma_v_mps``), as the GTSAM graphs' priors.
+(attitude about the up axis: the yaw gauge), ``initial_velocity_sigma_mps`` (null: ``motion_sigma_v_mps``), as
+the GTSAM graphs' priors. The tilt and the accelerometer bias start with one joint covariance
+(:func:`app.vislam.vio_init.static_start_prior_covariance`): the still start measures ``g u + b_a``, so its
+tilt error is its horizontal accel-bias error over g (tilt sigma ``bias_prior_sigma_accel_mps2 / g`` combined
+with the standard error of the mean specific force, fully correlated with the bias); the graphs' isotropic
+``prior_sigma_rad`` is that tilt sigma (tests/test_vio_consistency.py) without the correlation.
 
 Per camera frame (``step``):
 
@@ -47,7 +51,7 @@ from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import VislamNoiseConfig
 from app.vislam.data.euroc import MonoFrame, MonoViSequence
 from app.vislam.msckf_config import MsckfConfig
-from app.vislam.vio_init import StaticInit
+from app.vislam.vio_init import StaticInit, static_start_prior_covariance
 from factors.imu import BA, BG, POS, STATE_DIM, TH, VEL, gravity_vector, propagate
 from factors.monocular import PinholeCalib, observe, triangulate
 from factors.se3 import exp_so3, hat3
@@ -183,7 +187,11 @@ class Msckf(Estimator):
         sig_v = n.initial_velocity_sigma_mps if n.initial_velocity_sigma_mps is not None else n.motion_sigma_v_mps
         sig = np.r_[np.full(3, n.prior_sigma_rad), np.full(3, sig_v), np.full(3, n.prior_sigma_m),
                     np.full(3, n.bias_prior_sigma_gyro_radps), np.full(3, n.bias_prior_sigma_accel_mps2)]
-        self.P = np.diag(sig**2)  # isotropic attitude sigma: the same in the world and the body frame
+        self.P = np.diag(sig**2)
+        # attitude and accelerometer bias jointly: the static start's tilt error IS its horizontal accel-bias
+        # error over g (vio_init.static_start_prior_covariance); prior_sigma_rad is the yaw (heading gauge) sigma
+        J = np.r_[TH, BA]
+        self.P[np.ix_(J, J)] = static_start_prior_covariance(init, n.bias_prior_sigma_accel_mps2, n.prior_sigma_rad)
         self.var_px = n.sigma_px**2
         self.clone_k: list[int] = []
         self.clone_R = np.zeros((0, 3, 3))

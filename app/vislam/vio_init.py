@@ -17,6 +17,14 @@ first exceeds 0.05 m/s 5.2 s after the first frame). Over the first ``still_s`` 
 
 Every estimator (filter and smoothers) starts from the one :class:`StaticInit` the pipeline computes.
 
+The tilt and the horizontal accelerometer bias are ONE error at a static start: the mean specific force gives
+``g u + b_a`` and the start puts all of its horizontal part into the tilt, so a horizontal bias ``b_h`` is a tilt
+error ``dtheta = [u]x (b_h + n) / g`` (``n``: the error of the mean reading, body-frame attitude error
+``R = R_hat Exp(dtheta)``, ``u`` the measured up direction). :func:`static_start_prior_covariance` is the joint
+prior of ``[dtheta; db_a]`` this gives from the accel-bias prior sigma and the standard error of the mean
+specific force; its tilt sigma (:func:`tilt_sigma_rad`) is what an attitude prior that cannot carry the
+correlation (the graphs' isotropic ``prior_sigma_rad``) has to be.
+
 The still samples also measure the IMU noise (:func:`still_noise`, ``info["gyro_still_noise"]`` /
 ``["accel_still_noise"]``): the white-noise density at the keyframe horizon and the standard error of the
 mean gyro, from which the ``noise`` section's densities and gyro-bias prior sigma are derived
@@ -31,6 +39,7 @@ import numpy as np
 
 from app.core.errors import DataError
 from app.vislam.data.euroc import MonoViSequence
+from factors.se3 import hat3
 
 MIN_STILL_SAMPLES = 10  # fewer IMU samples than this cannot average the noise out
 # horizon of the white-noise densities measured from the still samples: the keyframe interval of the smoothers
@@ -65,6 +74,41 @@ def still_noise(stamps_s: np.ndarray, samples: np.ndarray, horizon_s: float = NO
     return {"sample_density": (x.std(axis=0, ddof=1) * np.sqrt(dt)).tolist(),
             "density": (batch_means(horizon_s).std(axis=0, ddof=1) * np.sqrt(horizon_s)).tolist(),
             "mean_standard_error": (b.std(axis=0, ddof=1) / np.sqrt(len(b))).tolist()}
+
+
+def up_direction(init: "StaticInit") -> np.ndarray:
+    """The measured up direction in the body frame ``u = f / |f|`` of the still mean specific force."""
+    f = np.asarray(init.info["mean_specific_force_mps2"], dtype=float)
+    return f / np.linalg.norm(f)
+
+
+def static_start_prior_covariance(init: "StaticInit", accel_bias_sigma_mps2: float,
+                                  yaw_sigma_rad: float) -> np.ndarray:
+    """(6, 6) joint prior covariance of the static start's ``[dtheta; db_a]`` (body-frame attitude error,
+    accelerometer-bias error; module docstring): ``db_a ~ N(0, s_b^2 I)`` (s_b = ``accel_bias_sigma_mps2``),
+    the error of the mean specific force ``n ~ N(0, diag(se^2))`` (``se``: its standard error,
+    ``info["accel_still_noise"]["mean_standard_error"]``), ``dtheta = [u]x (db_a + n) / g + u e_yaw`` with the
+    rotation about the up axis ``e_yaw ~ N(0, yaw_sigma_rad^2)`` (the heading gauge, not measured by the IMU).
+    So ``P_thth = [u]x (s_b^2 I + diag(se^2)) [u]x^T / g^2 + yaw^2 u u^T``, ``P_thb = s_b^2 [u]x / g``,
+    ``P_bb = s_b^2 I``: the predicted horizontal specific force ``g [u]x dtheta + db_a`` keeps only ``n``."""
+    u = up_direction(init)
+    g = float(init.gravity_mps2)
+    se = np.asarray(init.info["accel_still_noise"]["mean_standard_error"], dtype=float)
+    U = hat3(u)
+    sb2 = float(accel_bias_sigma_mps2) ** 2
+    P = np.zeros((6, 6))
+    P[:3, :3] = U @ (sb2 * np.eye(3) + np.diag(se**2)) @ U.T / g**2 + float(yaw_sigma_rad) ** 2 * np.outer(u, u)
+    P[:3, 3:] = sb2 * U / g
+    P[3:, :3] = P[:3, 3:].T
+    P[3:, 3:] = sb2 * np.eye(3)
+    return P
+
+
+def tilt_sigma_rad(init: "StaticInit", accel_bias_sigma_mps2: float) -> float:
+    """The static start's tilt sigma [rad]: the rms over the two horizontal axes of the tilt block of
+    :func:`static_start_prior_covariance` (accel-bias prior and the mean specific force's standard error)."""
+    P = static_start_prior_covariance(init, accel_bias_sigma_mps2, 0.0)[:3, :3]
+    return float(np.sqrt(np.trace(P) / 2.0))  # the up axis carries no tilt variance (yaw 0 here)
 
 
 @dataclass(frozen=True)
