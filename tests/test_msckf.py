@@ -312,15 +312,15 @@ def test_msckf_30s_gyro_bias_within_2_sigma(full_run):
 PUBLISHED_GYRO_RW = 1.9393e-5
 PUBLISHED_ACCEL_RW = 3.0e-3
 RW_ROUNDING_REL = 0.05  # the config rounds 5 x 1.9393e-5 to 1e-4 (3 %)
-# measured on the 30 s, msckf: with the published walks x1 the pose NEES mean is 16.2 and the worst bias axis
-# 3.9 sigma (gyro z; accel (-2.17, -2.31, 1.52)); with x5 10.97 and 2.08 sigma
+# measured on the 30 s, msckf: with the published walks x1 the pose NEES mean is 15.6 and the worst bias axis
+# 4.0 sigma (gyro z; accel (-2.15, -2.28, 1.55)); with x5 10.97 and 2.08 sigma (gyro x)
 PUBLISHED_RW_WORST_BIAS_SIGMAS_MIN = 3.0
 
 
 @pytest.mark.slow
 def test_published_bias_walks_make_the_biases_overconfident(full_run):
     """The bias random walks are Kalibr's published values x5, not x1: with x1 the filter's bias sigmas at 30 s
-    are about half (gyro 2e-4 vs 4e-4 rad/s) and more bias axes leave 2 sigma (four vs one), at the same ATE."""
+    are about half (gyro 2e-4 vs 4e-4 rad/s) and more bias axes leave 2 sigma (three vs one), at the same ATE."""
     assert EUROC_NOISE.gyro_bias_rw_density == pytest.approx(5 * PUBLISHED_GYRO_RW, rel=RW_ROUNDING_REL)
     assert EUROC_NOISE.accel_bias_rw_density == pytest.approx(5 * PUBLISHED_ACCEL_RW, rel=RW_ROUNDING_REL)
     x1 = EUROC_NOISE.model_copy(update={"gyro_bias_rw_density": PUBLISHED_GYRO_RW,
