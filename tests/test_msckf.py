@@ -239,6 +239,25 @@ def test_filter_starts_with_tilt_and_accel_bias_as_one_error():
     assert np.sqrt(np.max(np.linalg.eigvalsh(S_ind))) > 5 * START_SPECIFIC_FORCE_SIGMA_MAX_MPS2
 
 
+def test_ground_truth_diagnosis_start_keeps_independent_priors():
+    """dataset.initial_state ground_truth has no still reading: the filter starts (no error) with the tilt and
+    the accel bias independent, each at its own prior sigma."""
+    import gtsam
+
+    from app.vislam.data.euroc import load_eqvio, load_euroc_ground_truth
+    from app.vislam.vio_pipeline import ground_truth_init
+    from factors.imu import BA, TH
+
+    gt = load_euroc_ground_truth(require_data(data_root_path() / "euroc_mav" / "V1_01_easy" / "groundtruth_20hz.csv",
+                                              "EuRoC V1_01_easy ground truth"))
+    seq = load_eqvio(gtsam.findExampleDataFile("eqvio_processed_30s.csv"))
+    est = Msckf("msckf", EUROC_NOISE, MsckfConfig(), ground_truth_init(seq, gt, 9.81))
+    est.start(seq)
+    assert np.all(est.P[TH, BA] == 0.0)
+    np.testing.assert_allclose(np.diag(est.P)[TH], EUROC_NOISE.prior_sigma_rad**2)
+    np.testing.assert_allclose(np.diag(est.P)[BA], EUROC_NOISE.bias_prior_sigma_accel_mps2**2)
+
+
 # measured (default config, EUROC_NOISE): first 12 s (5.2 s still, then take-off) MSCKF 0.018 m, IMU-only 0.14 m
 # (ratio 8); the 30 s: MSCKF 0.0198 m, IMU-only 8.8 m (ratio 440); measured again with the still-start noise
 # (docs/vio_euroc.md): 30 s 0.0198 m

@@ -51,7 +51,7 @@ from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import VislamNoiseConfig
 from app.vislam.data.euroc import MonoFrame, MonoViSequence
 from app.vislam.msckf_config import MsckfConfig
-from app.vislam.vio_init import StaticInit, static_start_prior_covariance
+from app.vislam.vio_init import StaticInit, has_still_measurement, static_start_prior_covariance
 from factors.imu import BA, BG, POS, STATE_DIM, TH, VEL, gravity_vector, propagate
 from factors.monocular import PinholeCalib, observe, triangulate
 from factors.se3 import exp_so3, hat3
@@ -188,10 +188,13 @@ class Msckf(Estimator):
         sig = np.r_[np.full(3, n.prior_sigma_rad), np.full(3, sig_v), np.full(3, n.prior_sigma_m),
                     np.full(3, n.bias_prior_sigma_gyro_radps), np.full(3, n.bias_prior_sigma_accel_mps2)]
         self.P = np.diag(sig**2)
-        # attitude and accelerometer bias jointly: the static start's tilt error IS its horizontal accel-bias
-        # error over g (vio_init.static_start_prior_covariance); prior_sigma_rad is the yaw (heading gauge) sigma
-        J = np.r_[TH, BA]
-        self.P[np.ix_(J, J)] = static_start_prior_covariance(init, n.bias_prior_sigma_accel_mps2, n.prior_sigma_rad)
+        if has_still_measurement(init):
+            # attitude and accelerometer bias jointly: the static start's tilt error IS its horizontal accel-bias
+            # error over g (vio_init.static_start_prior_covariance); prior_sigma_rad is the yaw (heading gauge)
+            # sigma. A start without a still reading (the ground-truth diagnosis start) keeps independent priors.
+            J = np.r_[TH, BA]
+            self.P[np.ix_(J, J)] = static_start_prior_covariance(init, n.bias_prior_sigma_accel_mps2,
+                                                                 n.prior_sigma_rad)
         self.var_px = n.sigma_px**2
         self.clone_k: list[int] = []
         self.clone_R = np.zeros((0, 3, 3))

@@ -76,6 +76,12 @@ def still_noise(stamps_s: np.ndarray, samples: np.ndarray, horizon_s: float = NO
             "mean_standard_error": (b.std(axis=0, ddof=1) / np.sqrt(len(b))).tolist()}
 
 
+def has_still_measurement(init: "StaticInit") -> bool:
+    """Whether ``init`` comes from still IMU samples (:func:`static_start_init`): only then are its tilt and
+    accel-bias errors one error (the diagnosis start from the ground truth has no still reading)."""
+    return "mean_specific_force_mps2" in init.info and "accel_still_noise" in init.info
+
+
 def up_direction(init: "StaticInit") -> np.ndarray:
     """The measured up direction in the body frame ``u = f / |f|`` of the still mean specific force."""
     f = np.asarray(init.info["mean_specific_force_mps2"], dtype=float)
