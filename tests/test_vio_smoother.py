@@ -204,7 +204,10 @@ def test_batch_30s_gyro_bias_within_2_sigma(full_batch):
 @pytest.mark.xfail(strict=True, reason="measured accel bias y at -2.75 sigma from the ground truth at 30 s "
                    "(x -0.45, z 1.29) at the converged optimum of the graph (iSAM2's graph converged by LM: -2.76; "
                    "iSAM2's own -1.85 is its unconverged estimate); the ground truth's own accel bias y drifts "
-                   "0.09 m/s^2 over these 30 s")
+                   "0.09 m/s^2 over these 30 s; not a sigma too small: accel-bias prior 0.2 gives -2.71, accel "
+                   "walk 0.03 widens the sigma to 0.036 and moves the error to -0.097 m/s^2 (-2.69, ATE 0.0158 m), "
+                   "the published walks x1 give -3.60, a joint tilt / accel-bias start prior -2.73 "
+                   "(docs/vio_euroc.md)")
 def test_batch_30s_accel_bias_within_2_sigma(full_batch):
     z = _bias_sigmas(full_batch, "accel")
     assert np.all(np.abs(z) <= BIAS_SIGMAS), z
