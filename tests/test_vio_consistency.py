@@ -78,7 +78,7 @@ def test_config_noise_is_the_still_measurement(seq):
 def test_config_tilt_prior_is_the_still_start_tilt_sigma(seq):
     """The graphs' isotropic attitude prior ``prior_sigma_rad`` is the static start's tilt sigma: the
     accel-bias prior over g (a horizontal bias is a tilt at rest) with the standard error of the mean specific
-    force (measured 0.0102 rad: 0.1 / 9.81 and 6.7e-4 rad from the mean)."""
+    force (measured 0.0102 rad: 0.1 / 9.81 and 6.6e-4 rad from the mean)."""
     cfg = yaml.safe_load(CONFIG.read_text())
     noise = VislamNoiseConfig(**cfg["noise"])
     init = static_start_init(seq, cfg["dataset"]["still_s"], 9.81)
