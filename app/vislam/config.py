@@ -104,13 +104,20 @@ class VislamTracksConfig(StrictModel):
         "split", description="frame_gate: a rejected observation starts a NEW landmark with the rest of its "
         "track ('split': the tracker re-seeded the track on another scene point) or is discarded and the track "
         "keeps its id ('drop').")
+    split_after_rejections: int = Field(
+        1, ge=1, description="frame_gate with on_reject 'split': a track splits only at its n-th CONSECUTIVE "
+        "rejected observation; the rejected ones before are dropped and its next observation is gated against "
+        "its last accepted one over the gap (the composed measured motion and its covariance). 1 = split at the "
+        "first rejection. The same for the EKF and the graphs (docs/vislam_real_drives.md, section 9).")
 
     @model_validator(mode="after")
     def _gate_keys(self) -> "VislamTracksConfig":
         if not self.frame_gate:
-            for k in ("frame_gate_probability", "on_reject"):
+            for k in ("frame_gate_probability", "on_reject", "split_after_rejections"):
                 if getattr(self, k) != type(self).model_fields[k].default:
                     raise ValueError(f"{k} applies only with frame_gate: true")
+        if self.on_reject != "split" and self.split_after_rejections != 1:
+            raise ValueError("split_after_rejections applies only with on_reject: split")
         return self
 
 

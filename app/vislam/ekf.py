@@ -38,7 +38,8 @@ are dropped (not a rectified match); landmarks are initialised only with dispari
 and depth <= max_depth_m.
 
 VI-SLAM sparsity (the approximation, stated honestly): the joint state holds the pose and only the
-ACTIVE landmarks (observed within the last ``marginalize_after_frames`` frames). A landmark that has
+ACTIVE landmarks (observed within the last ``marginalize_after_frames`` frames, or whose track the per-frame
+gate holds across a dropped observation, ``tracks.split_after_rejections``). A landmark that has
 left view is marginalised out of the Gaussian (drop its rows/columns — exact for a Gaussian) and its
 mean/marginal covariance frozen into the map. This is exact as long as a marginalised landmark is never
 observed again; if it is (not the case in the ECE 276A files, whose tracks have no gaps), it is
@@ -484,8 +485,12 @@ class ViSlamEkf(Estimator):
 
     def marginalise(self, k: int) -> None:
         """Landmarks not seen for ``marginalize_after_frames`` frames leave the joint state (rows/cols of
-        the Gaussian dropped) and are frozen into the map."""
+        the Gaussian dropped) and are frozen into the map. A landmark whose track the per-frame gate holds (its
+        observation dropped, the track kept: ``tracks.split_after_rejections`` > 1) stays in the state."""
         stale = k - self.last_seen >= self.cfg.marginalize_after_frames
+        if self.track_gate is not None and stale.any():
+            held = self.track_gate.held()
+            stale &= ~np.isin(self.act_ids, list(held))
         if not stale.any():
             return
         for s in np.nonzero(stale)[0]:

@@ -19,11 +19,18 @@ A rejected observation breaks the track (``on_reject``):
 
 - ``split``: it and the rest of the track become a NEW landmark (a fresh id): a tracker that re-seeds a track
   at a wrong position follows another scene point from then on (the ECE 276A files: 91 of 1100 frames of
-  2020/0027 repeat the previous frame's pixels of every old track, docs/vislam_real_drives.md);
+  2020/0027 repeat the previous frame's pixels of every old track, docs/vislam_real_drives.md). With
+  ``split_after_rejections`` n > 1 a track splits only at its n-th CONSECUTIVE rejected observation; the
+  rejected ones before it are dropped, and the track's next observation is gated against its last accepted
+  one, predicted over the gap with the composed measured motion ``E = E_1 ... E_g`` and its covariance
+  (``W <- Ad(E_i^-1) W Ad(E_i^-1)^T + W_i``, the right-perturbation of the product): a single bad observation
+  (a copied pixel, a mismatch) costs the track one observation, not its landmark, while a track that really
+  moved to another scene point keeps failing against the old point's prediction and splits n frames later
+  (n = 1: the split at the first rejection);
 - ``drop``: the observation is discarded and the track keeps its id (its next observation is not gated,
   having no previous-frame observation).
 
-A track seen for the first time, or after a gap of more than one frame, is not gated.
+A track seen for the first time, or after a gap of more than one frame in the data, is not gated.
 """
 from __future__ import annotations
 
@@ -32,7 +39,7 @@ from scipy.stats import chi2
 
 from app.vislam.config import VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import VISequence
-from factors.se3 import exp_se3
+from factors.se3 import adjoint, exp_se3, inv_se3
 from factors.stereo import StereoCalib, predict_next_observation, stereo_pixel_covariance_px2, stereo_rows
 
 
@@ -61,6 +68,18 @@ def consecutive_frame_d2(calib: StereoCalib, T_c_i: np.ndarray, E_i0_i1: np.ndar
     return d2
 
 
+def compose_motion(steps: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """The motion ``E = E_1 E_2 ... E_g`` (IMU frame a -> a+g) of consecutive per-step motions ``(E_i, W_i)``
+    and the covariance of its body-frame right perturbation ``E exp(hat(delta))``, ``delta = [v; w]``:
+    ``E_1 exp(d_1) E_2 = E_1 E_2 exp(Ad(E_2^-1) d_1)``, so ``W <- Ad(E_i^-1) W Ad(E_i^-1)^T + W_i``."""
+    E, W = steps[0][0].copy(), steps[0][1].copy()
+    for E_i, W_i in steps[1:]:
+        A = adjoint(inv_se3(E_i))
+        W = A @ W @ A.T + W_i
+        E = E @ E_i
+    return E, W
+
+
 class TrackGate:
     """Stateful per-run gate (one per estimator run): ``frame`` takes a frame's (ids, z) and returns the
     accepted observations under their (possibly new) track ids. New ids start at the sequence's
@@ -73,12 +92,16 @@ class TrackGate:
         self.next_id = seq.num_landmarks
         self.alias: dict[int, int] = {}          # original id -> its current track id (only split ones)
         self.origin: dict[int, int] = {}         # new track id -> original id
-        self.prev: dict[int, np.ndarray] = {}    # original id -> its observation in the previous frame
+        # original id (seen in the previous frame) -> (frame, z) of its last accepted observation, and the
+        # number of its consecutive rejected observations since (all dropped; < split_after_rejections)
+        self.prev: dict[int, tuple[int, np.ndarray, int]] = {}
         self.prev_k = -2
         self.t_prev = 0.0
         self.u_prev = np.zeros(6)
+        self.steps: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # frame k -> (E, W) of the step k-1 -> k
         self.counts: dict[int, int] = {}         # track id -> observations returned
-        self.stats = {"frame_gate_checked": 0, "frame_gate_rejected": 0, "frame_gate_new_tracks": 0}
+        self.stats = {"frame_gate_checked": 0, "frame_gate_rejected": 0, "frame_gate_new_tracks": 0,
+                      "frame_gate_dropped": 0}
 
     def original_id(self, j: int) -> int:
         return self.origin.get(j, j)
@@ -88,32 +111,57 @@ class TrackGate:
         """Gate frame k's observations ``ids (n,)``, ``z (n, 4)``; ``twist`` is this frame's measured
         ``[v; w]`` (used for the motion to the next frame). Returns (track ids, z) of the accepted ones."""
         keep = np.ones(len(ids), dtype=bool)
-        if k == self.prev_k + 1 and len(ids):
-            has_prev = np.array([int(j) in self.prev for j in ids], dtype=bool)
-            if has_prev.any():
-                tau = stamp_s - self.t_prev
-                E = exp_se3(tau * self.u_prev)
-                z0 = np.array([self.prev[int(j)] for j in ids[has_prev]])
-                d2 = consecutive_frame_d2(self.calib, self.T_c_i, E, motion_covariance(tau, self.noise),
-                                          self.noise.sigma_px, z0, z[has_prev], self.noise.stereo_row)
-                bad = np.zeros(len(ids), dtype=bool)
-                bad[has_prev] = ~(d2 < self.threshold)
-                self.stats["frame_gate_checked"] += int(has_prev.sum())
-                self.stats["frame_gate_rejected"] += int(bad.sum())
-                if self.cfg.on_reject == "split":
-                    for j in ids[bad].tolist():
-                        self.alias[j] = self.next_id
-                        self.origin[self.next_id] = j
-                        self.next_id += 1
-                    self.stats["frame_gate_new_tracks"] += int(bad.sum())
-                else:
-                    keep &= ~bad
-        self.prev = {int(j): zz for j, zz, kp in zip(ids.tolist(), z, keep) if kp}
+        split_after = self.cfg.split_after_rejections
+        consecutive = k == self.prev_k + 1
+        if consecutive:
+            tau = stamp_s - self.t_prev
+            self.steps[k] = (exp_se3(tau * self.u_prev), motion_covariance(tau, self.noise))
+        else:
+            self.prev, self.steps = {}, {}
+        for kk in [kk for kk in self.steps if kk <= k - split_after]:
+            del self.steps[kk]
+        state = {}  # original id -> (frame, z, rejections) after this frame
+        if consecutive and len(ids):
+            idx = np.array([i for i, j in enumerate(ids.tolist()) if j in self.prev], dtype=int)
+            bad_ids: list[int] = []
+            for k_acc in sorted({self.prev[int(ids[i])][0] for i in idx}):
+                sel = np.array([i for i in idx if self.prev[int(ids[i])][0] == k_acc], dtype=int)
+                E, W = compose_motion([self.steps[kk] for kk in range(k_acc + 1, k + 1)])
+                z0 = np.array([self.prev[int(ids[i])][1] for i in sel])
+                d2 = consecutive_frame_d2(self.calib, self.T_c_i, E, W, self.noise.sigma_px, z0, z[sel],
+                                          self.noise.stereo_row)
+                self.stats["frame_gate_checked"] += len(sel)
+                bad_ids += ids[sel[~(d2 < self.threshold)]].tolist()
+            self.stats["frame_gate_rejected"] += len(bad_ids)
+            for j in bad_ids:
+                i = int(np.nonzero(ids == j)[0][0])
+                k_acc, z_acc, n_rej = self.prev[j]
+                if self.cfg.on_reject == "drop":
+                    keep[i] = False            # no previous-frame observation: its next one is not gated
+                    self.stats["frame_gate_dropped"] += 1
+                elif n_rej + 1 < split_after:
+                    keep[i] = False            # dropped; the next one is gated against the last accepted
+                    state[j] = (k_acc, z_acc, n_rej + 1)
+                    self.stats["frame_gate_dropped"] += 1
+                else:                          # split: this observation starts a new track
+                    self.alias[j] = self.next_id
+                    self.origin[self.next_id] = j
+                    self.next_id += 1
+                    self.stats["frame_gate_new_tracks"] += 1
+        for j, zz, kp in zip(ids.tolist(), z, keep):
+            if kp:
+                state[int(j)] = (k, zz, 0)
+        self.prev = state
         self.prev_k, self.t_prev, self.u_prev = k, stamp_s, np.asarray(twist, dtype=float)
         out = np.array([self.alias.get(int(j), int(j)) for j in ids[keep]], dtype=int)
         for j in out.tolist():
             self.counts[j] = self.counts.get(j, 0) + 1
         return out, z[keep]
+
+    def held(self) -> set[int]:
+        """Track ids (as returned) whose observation in the last frame was rejected and dropped, the track kept
+        (``split_after_rejections`` > 1): a filter keeps their landmarks in its state, as a graph keeps them."""
+        return {self.alias.get(j, j) for j, (_, _, n_rej) in self.prev.items() if n_rej > 0}
 
     def fold_landmarks(self, landmarks: dict, covs: dict) -> tuple[dict, dict]:
         """Landmarks under their ORIGINAL ids (evaluation compares ids with the ground truth): of the tracks
