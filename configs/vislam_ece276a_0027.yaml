@@ -20,6 +20,9 @@ noise:
 # graphs: 91 of 1100 frames repeat the previous frame's pixels of every old track (docs/vislam_real_drives.md)
 tracks:
   frame_gate: true
+  # split_after_rejections stays 1 (split at the first rejection): 2 (drop one, split at the second) gives EKF 3.19 m
+  # but batch 3.27 m, and 222 of the 229 tracks it continues after a drop are another scene point (ground-truth
+  # check, docs/vislam_real_drives.md section 9); the EKF's 4.31 m (> 4.0 target) is diagnosed there
 gtsam:
   # with the track gate (docs/vislam_real_drives.md): iSAM2 ATE 2.58 m with Cauchy 4 px vs 2.98 m with Huber
   # 1.345 (= 2.7 px at sigma 2 px) and 3.54 m with Huber 2.8; the per-observation depth cut now matters little

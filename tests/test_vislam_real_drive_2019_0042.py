@@ -71,7 +71,11 @@ def test_filter_and_graphs_measure_the_same_stereo_rows(drive):
 @pytest.mark.xfail(strict=True, reason="measured with one landmark depth policy (none) and one stereo measurement "
                    "(noise.stereo_row left) for both: EKF 1.167 m, iSAM2 1.228, batch 1.215, fixed-lag 1.341 (the "
                    "EKF's former 4-number model: 1.158; with the EKF's 80 m default it gave 1.433 and the smoothers "
-                   "won); docs/vislam_real_drives.md, sections 5 and 8")
+                   "won). The filter's lead is vertical (aligned error EKF 0.705 m vs batch 0.863; laterally the batch "
+                   "is better, 0.635 vs 0.715, and its heading error too, RMS 31.2 vs 33.4 mrad); a softer graph kernel "
+                   "trades it back laterally (robust_kernel none: batch 1.424, vertical 0.795, lateral 1.061); "
+                   "tracks.split_after_rejections 2: 1.167 vs 1.223 / 1.211 / 1.334; docs/vislam_real_drives.md, "
+                   "sections 5, 8 and 9")
 def test_smoothers_at_or_below_the_filter(rmse):
     for name in SMOOTHERS:
         assert rmse[name] <= rmse["ekf_vislam"], rmse
