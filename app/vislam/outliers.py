@@ -26,7 +26,9 @@ A rejected observation breaks the track (``on_reject``):
   (``W <- Ad(E_i^-1) W Ad(E_i^-1)^T + W_i``, the right-perturbation of the product): a single bad observation
   (a copied pixel, a mismatch) costs the track one observation, not its landmark, while a track that really
   moved to another scene point keeps failing against the old point's prediction and splits n frames later
-  (n = 1: the split at the first rejection);
+  (n = 1: the split at the first rejection). On the ECE 276A files the premise fails: after a repeated frame
+  222 of the 229 tracks that pass again (n = 2, 2020/0027) are another scene point a few pixels off, which the
+  wider two-step gate lets through, so their configs keep n = 1 (docs/vislam_real_drives.md, section 9);
 - ``drop``: the observation is discarded and the track keeps its id (its next observation is not gated,
   having no previous-frame observation).
 
