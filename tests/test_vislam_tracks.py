@@ -111,3 +111,33 @@ def test_the_ekf_keeps_a_held_track_landmark_in_its_state():
 def test_split_after_rejections_only_where_it_applies(kw):
     with pytest.raises(ValidationError, match="split_after_rejections"):
         VislamTracksConfig(**kw)
+
+
+# measured (seed 1, 8 s, every 8th frame repeats the previous pixels and the track then continues on the SAME point,
+# the premise of the policy; ATE m): EKF 0.112 with n = 1 (573 splits) vs 0.064 with n = 2 (7 splits, 316 dropped);
+# iSAM2 0.138 vs 0.120. On the ECE 276A files the premise fails (docs/vislam_real_drives.md, section 9).
+HELD_VS_SPLIT_EKF = 0.8   # n = 2 at most 0.8x the n = 1 ATE (0.57x measured)
+
+
+@pytest.mark.slow
+def test_dropping_a_repeated_observation_beats_splitting_when_the_track_stays_on_its_point():
+    from test_vislam_outliers import REPEAT_EVERY, _with_repeated_frames
+
+    from app.core.trajectory_metrics import ate
+    from app.vislam.config import VislamGtsamConfig
+    from app.vislam.pipeline import ground_truth_in_estimate_world
+    from app.vislam.smoothers import ViIsam2
+
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=8.0, num_landmarks=400, max_features_per_frame=60,
+                                          velocity_noise_mps=0.3, velocity_noise_radps=0.01, outlier_prob=0.0), 1)
+    rep = _with_repeated_frames(seq, REPEAT_EVERY)
+    T_gt = ground_truth_in_estimate_world(seq, gt)[0]
+    rmse = {}
+    for n in (1, 2):
+        tracks = VislamTracksConfig(frame_gate=True, split_after_rejections=n)
+        for name, est in (("ekf", ViSlamEkf("ekf", NOISE, VislamEkfConfig(), None, tracks)),
+                          ("isam2", ViIsam2("isam2", NOISE, VislamGtsamConfig(), None, False, tracks))):
+            r = est.run(rep)
+            rmse[name, n] = ate(r.stamps_s, r.poses, gt.stamps_s, T_gt)["rmse_m"]
+    assert rmse["ekf", 2] < HELD_VS_SPLIT_EKF * rmse["ekf", 1], rmse
+    assert rmse["isam2", 2] < rmse["isam2", 1], rmse
