@@ -202,7 +202,7 @@ def _with_repeated_frames(seq, every: int):
 
 # measured (seed 1, 8 s, a frame repeated every 8th; ATE m): iSAM2 clean 0.110, repeated frames without the gate
 # 0.351, with it 0.151; the gate on the clean sequence changes nothing (0.110). The EKF: clean 0.048, repeated
-# 0.056 without the gate (its own innovation gate already drops most repeated pixels), 0.124 WITH it: here the
+# 0.058 without the gate (its own innovation gate already drops most repeated pixels), 0.112 WITH it: here the
 # track after a repeat is still the same scene point, so splitting only loses information (on the real files it
 # is another point: docs/vislam_real_drives.md) -- pinned below.
 REPEAT_EVERY = 8
@@ -244,7 +244,7 @@ def test_gate_removes_the_bias_of_repeated_frames():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured: EKF ATE 0.124 m with the gate vs 0.056 m without it on simulated "
+@pytest.mark.xfail(strict=True, reason="measured: EKF ATE 0.112 m with the gate vs 0.058 m without it on simulated "
                    "repeated frames (the track continues on the same point there; splitting loses information)")
 def test_gate_does_not_hurt_the_ekf_on_simulated_repeats():
     _, rep, run = _repeat_case()
