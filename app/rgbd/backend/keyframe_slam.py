@@ -162,6 +162,9 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
         raise ValueError("loop closure needs an alignment callable")
     t0 = time.perf_counter()
     kf_init, odo, infos = odometry_from_vo(vo, cfg.lost_edge_var, cfg.odometry_measurement)
+    # the frontend's model-error covariance (tracking.model_error), already in the odometry edges: closure
+    # alignments get it too
+    Q = getattr(vo, "model_error_cov", None)
     # a diverged VO leaves non-finite poses: the graph is built over the finite prefix only, later
     # keyframes (and their frames) keep the VO's poses (the pipeline drops non-finite ones)
     finite = np.isfinite(kf_init).all(axis=(1, 2)) & (
@@ -222,13 +225,14 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
                     prior_pose=est[0] if j == 0 else None)
         if lcfg.mode == "auto":
             for i in lc.find_candidates(est[: j + 1], j, lcfg):
-                c, rec = lc.verify(i, j, vo.keyframes, est, infos, align_fn, lcfg)
+                c, rec = lc.verify(i, j, vo.keyframes, est, infos, align_fn, lcfg, model_error_cov=Q)
                 lc.record(stats, rec)
                 if c is not None:
                     add_loop(c)
     if lcfg.mode == "manual":
         for i, j in lc.manual_pairs(vo.keyframes, lcfg):
-            c, rec = lc.verify(i, j, vo.keyframes, est, infos, align_fn, lcfg, tests=lcfg.verify_manual)
+            c, rec = lc.verify(i, j, vo.keyframes, est, infos, align_fn, lcfg, tests=lcfg.verify_manual,
+                               model_error_cov=Q)
             lc.record(stats, rec)
             if c is not None:
                 add_loop(c)

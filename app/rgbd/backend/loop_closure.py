@@ -160,8 +160,11 @@ def find_candidates(poses: np.ndarray, j: int, cfg: LoopClosureConfig) -> list[i
 
 def verify(i: int, j: int, keyframes: Sequence[Any], poses: np.ndarray,
            odometry_information: Sequence[np.ndarray | None], align: AlignFn,
-           cfg: LoopClosureConfig, tests: bool = True) -> tuple[LoopConstraint | None, dict]:
-    """Align keyframe j against i and run the quality and consistency tests."""
+           cfg: LoopClosureConfig, tests: bool = True, model_error_cov: np.ndarray | None = None
+           ) -> tuple[LoopConstraint | None, dict]:
+    """Align keyframe j against i and run the quality and consistency tests. ``model_error_cov`` (6x6,
+    [v; w]) is added to the closure alignment's covariance (the frontend's model-error term, already in
+    the odometry informations)."""
     T_i, T_j = poses[i], poses[j]
     T_init = inv_se3(T_j) @ T_i  # T_t_r = T_j^-1 T_i
     res = align(keyframes[i], keyframes[j], T_init)
@@ -170,6 +173,8 @@ def verify(i: int, j: int, keyframes: Sequence[Any], poses: np.ndarray,
         rec.update(accepted=False, reason="alignment")
         return None, rec
     info = np.asarray(res.information, dtype=float)
+    if model_error_cov is not None and np.any(model_error_cov):
+        info = np.linalg.inv(_covariance(info, 1.0) + model_error_cov)
     Z = inv_se3(res.T_t_r)
     info_odo = odometry_information[j] if j < len(odometry_information) else None
     alpha = entropy_ratio(info, info_odo) if info_odo is not None else float("inf")

@@ -19,7 +19,7 @@ increment (``information_gtsam`` gives GTSAM's [w; v] order for
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -38,10 +38,11 @@ from app.rgbd.frontend.pyramid import PyramidLevel, build_pyramid
 from app.rgbd.measurements import frames_of, intrinsics_of
 from app.rgbd.frontend.covariance import entropy
 from factors.between import between_residuals_and_jacobians
-from factors.se3 import exp_se3, inv_se3, project_se3
+from factors.se3 import adjoint, exp_se3, inv_se3, log_se3, project_se3
 
 WINDOW_GN_ITERATIONS = 5  # Gauss-Newton on one free pose from a few relative poses: converges in 2-3
 WINDOW_GN_STEP_TOL = 1e-9  # [m, rad]
+_V, _W = slice(0, 3), slice(3, 6)  # translation / rotation blocks of a [v; w] tangent
 
 
 class TrackingConfig(StrictModel):
@@ -82,6 +83,14 @@ class TrackingConfig(StrictModel):
         "divided by that of the first frame tracked against the keyframe, drops below this (raw information "
         "of the alignment, so both entropies are negative and the ratio falls as the estimate gets less "
         "certain); null = off.")
+    model_error: Literal["none", "window"] = Field(
+        "window", description="Model-error term added to the covariance of every keyframe edge (and, in the "
+        "pose graph, of every closure alignment): 'window' = an additive per-alignment covariance "
+        "diag(q_t I3, q_r I3) [m^2, rad^2] estimated from the data, by the method of moments, from the "
+        "disagreement of the windowed refinement's redundant alignments (each against an earlier keyframe) "
+        "with the chain of odometry alignments, relative to the covariance they claim "
+        "(docs/rgbd_covariance.md, model-error term); it needs window_keyframes > 0 (without a window there "
+        "is nothing to estimate it from and it is zero). 'none' = the alignment's information alone.")
 
 
 @dataclass
@@ -114,6 +123,97 @@ class KeyframeEdge:
 
 
 @dataclass
+class WindowDisagreement:
+    """One redundant alignment of the windowed refinement (window keyframe ``from_kf`` -> new keyframe
+    ``to_kf``, measurement ``Z ~ T_from_to``) against the chain of odometry alignments between them.
+
+    ``residual = log(Z^-1 T_chain)`` (right perturbation at the new keyframe, [v; w]); ``covariance`` is
+    what the alignments claim for it, ``Sigma_Z + sum_k A_k Sigma_k A_k^T``; ``adjoints`` (L, 6, 6) map
+    the error of each of the L alignments involved (the window alignment first, then the chain's edges)
+    into the residual's frame, so that a per-alignment model error Q adds ``sum_a A_a Q A_a^T``."""
+
+    from_kf: int
+    to_kf: int
+    residual: np.ndarray
+    covariance: np.ndarray
+    adjoints: np.ndarray
+
+
+def _cov_of(information: np.ndarray) -> np.ndarray | None:
+    w, V = np.linalg.eigh(np.asarray(information, dtype=float))
+    if not np.isfinite(w).all() or w[0] <= 0:
+        return None
+    return (V / w) @ V.T
+
+
+def window_disagreement(from_kf: int, to_kf: int, Z_m_n: np.ndarray, info_m: np.ndarray,
+                        chain: list[tuple[np.ndarray, np.ndarray]]) -> WindowDisagreement | None:
+    """Disagreement of the alignment ``Z_m_n`` (information ``info_m``) with the chain of alignments
+    ``chain = [(T_{k-1,k}, information_k), ...]`` from keyframe m to the new keyframe n (in order); None
+    if an information is singular (lost edge)."""
+    covs = [_cov_of(info_m)] + [_cov_of(info) for _, info in chain]
+    if any(c is None for c in covs):
+        return None
+    T_m_n = np.eye(4)
+    for T, _ in chain:
+        T_m_n = T_m_n @ T
+    # the error of edge k, exp(e_k) after T_{k-1,k}, moves to the chain's end as Ad(P_k^-1) e_k with
+    # P_k = T_{k,n} the rest of the chain; the window alignment's error enters as -e_m
+    A = [-np.eye(6)]
+    P = np.eye(4)
+    for T, _ in reversed(chain):
+        A.append(adjoint(inv_se3(P)))
+        P = T @ P
+    A = np.stack([A[0]] + A[1:][::-1])
+    S = sum(a @ c @ a.T for a, c in zip(A, covs))
+    r = log_se3(inv_se3(Z_m_n) @ T_m_n)
+    return WindowDisagreement(int(from_kf), int(to_kf), r, S, A)
+
+
+def estimate_model_error(samples: list[WindowDisagreement]) -> tuple[float, float]:
+    """Per-alignment model-error variances ``(q_t [m^2], q_r [rad^2])`` of an additive covariance
+    ``Q = diag(q_t I3, q_r I3)``, by the method of moments on the window disagreements: with
+    ``E[r r^T] = Sigma + sum_a A_a Q A_a^T`` the translation and rotation blocks' traces give
+
+        sum |r_w|^2 - tr Sigma_ww = q_r sum tr(B_r)_ww
+        sum |r_v|^2 - tr Sigma_vv = q_t sum tr(B_t)_vv + q_r sum tr(B_r)_vv,
+
+    ``B_t = sum_a A_a diag(I3, 0) A_a^T``, ``B_r = sum_a A_a diag(0, I3) A_a^T`` (summed over samples;
+    a translation error never enters the rotation block). Each is clipped at 0: a claimed covariance
+    that already explains the spread adds nothing. (0, 0) without samples."""
+    if not samples:
+        return 0.0, 0.0
+    Dt, Dr = np.diag([1.0, 1, 1, 0, 0, 0]), np.diag([0.0, 0, 0, 1, 1, 1])
+    ex_v = ex_w = bt_vv = br_vv = br_ww = 0.0
+    for s in samples:
+        Bt = np.einsum("aij,jk,alk->il", s.adjoints, Dt, s.adjoints)
+        Br = np.einsum("aij,jk,alk->il", s.adjoints, Dr, s.adjoints)
+        ex_v += float(s.residual[_V] @ s.residual[_V] - np.trace(s.covariance[_V, _V]))
+        ex_w += float(s.residual[_W] @ s.residual[_W] - np.trace(s.covariance[_W, _W]))
+        bt_vv += float(np.trace(Bt[_V, _V]))
+        br_vv += float(np.trace(Br[_V, _V]))
+        br_ww += float(np.trace(Br[_W, _W]))
+    q_r = max(0.0, ex_w / br_ww)
+    q_t = max(0.0, (ex_v - q_r * br_vv) / bt_vv)
+    return q_t, q_r
+
+
+def model_error_covariance(q_t: float, q_r: float) -> np.ndarray:
+    """``diag(q_t I3, q_r I3)``, [v; w]."""
+    return np.diag([q_t] * 3 + [q_r] * 3)
+
+
+def add_covariance(information: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Information of ``inv(information) + Q``; a singular information (no measurement) is returned
+    unchanged."""
+    C = _cov_of(information)
+    if C is None or not Q.any():
+        return np.asarray(information, dtype=float).copy()
+    M = C + Q
+    return np.linalg.inv(0.5 * (M + M.T))
+
+
+@dataclass
 class VOResult:
     stamps_s: np.ndarray  # (N,)
     T_w_c: np.ndarray  # (N, 4, 4) camera-to-world
@@ -126,6 +226,10 @@ class VOResult:
     tracking_failures: int = 0  # alignments against the keyframe that failed
     fallback_successes: int = 0  # of those, recovered against the previous frame
     lost_frames: int = 0  # frames that got only the motion prior
+    # the windowed refinement's redundant alignments against the odometry chain, and the model-error
+    # covariance estimated from them (tracking.model_error; zeros = none), already in the edges' information
+    window_disagreements: list[WindowDisagreement] = field(default_factory=list)
+    model_error_cov: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
 
     @property
     def keyframe_indices(self) -> list[int]:
@@ -178,7 +282,9 @@ class Tracker:
         self.T_w_prev = self.T_w_kf
         self.T_w_prev2: np.ndarray | None = None
         self.kf_entropy: float | None = None  # entropy of the first frame tracked against the keyframe
-        self.window: list[tuple[np.ndarray, list[PyramidLevel]]] = []  # (T_w_kf, pyramid) of earlier keyframes
+        # (T_w_kf, pyramid, keyframe id) of earlier keyframes
+        self.window: list[tuple[np.ndarray, list[PyramidLevel], int]] = []
+        self.disagreements: list[WindowDisagreement] = []
         self.window_edges = 0  # accepted extra alignments of the windowed refinement
 
     def _ok(self, res: AlignmentResult) -> bool:
@@ -189,11 +295,13 @@ class Tracker:
         """Pose of a new keyframe from its odometry alignment ``res`` (against the current keyframe) and
         alignments against the earlier keyframes of the window (see TrackingConfig.window_keyframes)."""
         meas = [(self.T_w_kf, inv_se3(res.T_t_r), res.information)]
-        for T_w_m, pyr_m in self.window:
+        new_id = len(self.kfs)
+        for T_w_m, pyr_m, m_id in self.window:
             r = align_pyramids(pyr_m, pyr, self.acfg, inv_se3(T_w_new) @ T_w_m)
             if self._ok(r):
                 meas.append((T_w_m, inv_se3(r.T_t_r), r.information))
                 self.window_edges += 1
+                self._record_disagreement(m_id, new_id, inv_se3(r.T_t_r), r.information, res)
         if len(meas) == 1:
             return T_w_new
         T = T_w_new
@@ -211,6 +319,22 @@ class Tracker:
             if np.linalg.norm(delta) < WINDOW_GN_STEP_TOL:
                 break
         return T
+
+    def _record_disagreement(self, m_id: int, new_id: int, Z_m_n: np.ndarray, info_m: np.ndarray,
+                             res: AlignmentResult) -> None:
+        """Window alignment m -> new against the chain of odometry alignments m -> ... -> current keyframe
+        -> new (the model-error estimate's data); skipped when an edge of the chain was lost."""
+        by_to = {e.to_kf: e for e in self.edges}
+        chain = []
+        for k in range(m_id + 1, new_id - 1 + 1):
+            e = by_to.get(k)
+            if e is None or not e.success or e.from_kf != k - 1:
+                return
+            chain.append((e.T_from_to, e.information))
+        chain.append((inv_se3(res.T_t_r), res.information))
+        d = window_disagreement(m_id, new_id, Z_m_n, info_m, chain)
+        if d is not None:
+            self.disagreements.append(d)
 
     def _entropy_drop(self, res: AlignmentResult) -> bool:
         """keyframe_entropy_ratio test (see TrackingConfig); the first frame after a keyframe sets the
@@ -273,7 +397,7 @@ class Tracker:
                     T_to_from = res.T_t_r
                     T_w_cur = self._refine_in_window(pyr, T_w_cur, res)
                 self._add_keyframe(i, stamp, T_w_cur, res, T_to_from)
-                self.window = (self.window + [(self.T_w_kf, self.kf_pyr)])[-tcfg.window_keyframes:] \
+                self.window = (self.window + [(self.T_w_kf, self.kf_pyr, len(self.kfs) - 2)])[-tcfg.window_keyframes:] \
                     if tcfg.window_keyframes > 0 else []
                 self.kf_pyr, self.kf_frame, self.T_w_kf = pyr, i, T_w_cur
                 self.kf_entropy = None
@@ -289,12 +413,20 @@ class Tracker:
         return T_w_cur
 
     def result(self) -> VOResult:
+        """Poses, keyframes and edges so far; with ``tracking.model_error: window`` the model-error
+        covariance is estimated from all window disagreements so far and added to every edge."""
+        Q = np.zeros((6, 6))
+        edges = list(self.edges)
+        if self.tcfg.model_error == "window":
+            Q = model_error_covariance(*estimate_model_error(self.disagreements))
+            edges = [replace(e, information=add_covariance(e.information, Q)) if e.success else e for e in edges]
         return VOResult(
             stamps_s=np.asarray(self.stamps), T_w_c=np.asarray(self.poses).reshape(-1, 4, 4),
-            keyframes=list(self.kfs), edges=list(self.edges), frame_kf=np.asarray(self.fkf, dtype=int),
+            keyframes=list(self.kfs), edges=edges, frame_kf=np.asarray(self.fkf, dtype=int),
             frame_success=np.asarray(self.fsucc, bool), frame_iterations=np.asarray(self.fit, dtype=int),
             frame_overlap=np.asarray(self.fov), tracking_failures=self.n_fail,
             fallback_successes=self.n_fallback, lost_frames=self.n_lost,
+            window_disagreements=list(self.disagreements), model_error_cov=Q,
         )
 
 
@@ -367,6 +499,9 @@ class DirectVO(Estimator):
                 "fallback_successes": vo.fallback_successes,
                 "lost_frames": vo.lost_frames,
                 "window_edges": self.tracker.window_edges,
+                "window_disagreements": len(vo.window_disagreements),
+                "model_error_sigma_t_m": float(np.sqrt(vo.model_error_cov[0, 0])),
+                "model_error_sigma_r_deg": float(np.degrees(np.sqrt(vo.model_error_cov[3, 3]))),
                 "mean_iterations": float(np.mean(vo.frame_iterations[1:])) if len(vo.stamps_s) > 1 else 0.0,
             },
         )
