@@ -38,6 +38,9 @@ estimators:
     alignment: &align {robust: huber}
     tracking: &track {window_keyframes: 3}
     keyframes: &kf {max_translation_m: 100.0, max_rotation_deg: 3.0}
+  # tracking.model_error is the default 'window': the model-error term estimated from the window's 59
+  # redundant alignments is 0 here (they disagree with the odometry chain by chi2 0.62 for 6 under the
+  # edges' own covariances), so NEES (125) and closures are those of 'none'; docs/rgbd_covariance.md sec. 4
   # keyframe pose graph with automatic loop closure on the same frontend; keyframe marginals -> NEES. Its
   # odometry edges are the refined keyframe poses (odometry_measurement: keyframe_poses, the default), so
   # without a closure it keeps the window's gain (2.17 -> 2.06 cm); frames 0-299 contain no true loop

@@ -15,6 +15,11 @@ into the later one's: the alignment's ``T_t_r``) and its 6x6 information in [v; 
 increment (``information_gtsam`` gives GTSAM's [w; v] order for
 ``BetweenFactorPose3(from, to, Pose3(T_from_to), ...)``). Images are not kept: re-read a keyframe by its
 ``frame_index`` to align it again (loop closures).
+
+Model error (``TrackingConfig.model_error``): with the windowed refinement on, each window alignment's
+disagreement with the chain of odometry alignments is recorded (:class:`WindowDisagreement`); an additive
+per-alignment covariance ``Q`` estimated from them (:func:`estimate_model_error`) is added to every edge's
+covariance when the result is taken (docs/rgbd_covariance.md, section 4).
 """
 from __future__ import annotations
 
