@@ -75,3 +75,44 @@ def test_peer_depth_registration_needs_a_tum_sequence():
     peer = Open3DOdometry(Open3DOdometryConfig(name="peer_shift", depth_registration=SOURCE_SHIFT))
     with pytest.raises(ConfigError, match="peer_shift: depth_registration needs a TUM-format sequence"):
         peer.frames((frames, np.eye(3)))
+
+
+# keyframe NEES target of the pose graph (6 expected; the synthetic fr2/desk sequence's band)
+NEES_BAND = (3.0, 12.0)
+
+
+@pytest.fixture(scope="module")
+def redkitchen_pose_graph(redkitchen):
+    """The config's pg_gn_auto over frames 0-299 (no true loop among them) and the ground truth."""
+    from app.core.estimator import run_estimator
+    from app.rgbd.frontend.alignment import warm_up
+    from app.rgbd.pipeline import make_rgbd_estimator
+
+    cfg, frames, _ = redkitchen
+    _, gt = split_ground_truth(load_tum_sequence(cfg.dataset, data_root_path()))
+    est_cfg = next(e for e in cfg.estimators if e.name == "pg_gn_auto")
+    est = make_rgbd_estimator(est_cfg, cfg)
+    warm_up()
+    return run_estimator(est, frames), est, gt
+
+
+@pytest.mark.slow
+def test_no_false_closure_accepted_with_the_model_error_term(redkitchen_pose_graph):
+    r, est, _ = redkitchen_pose_graph
+    assert est.cfg.tracking.model_error == "window"
+    assert r.extra["window_disagreements"] > 0  # the term was estimated from the window's alignments
+    stats = r.extra["loop_closures"]
+    assert stats["found"] > 0  # candidates were tested (all false: no loop in frames 0-299)
+    assert stats["accepted"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured keyframe NEES 125.2 (median 105.4) with the model-error term "
+                   "estimated 0 from 59 window disagreements (chi2 0.62 for 6): the error of these frames is "
+                   "common to every alignment of an image pair's chain (docs/rgbd_covariance.md section 4)")
+def test_keyframe_nees_in_target_band(redkitchen_pose_graph):
+    from app.rgbd.pipeline import keyframe_nees
+
+    r, _, gt = redkitchen_pose_graph
+    nees = keyframe_nees(r, gt.stamps_s, gt.T_w_c)
+    assert NEES_BAND[0] <= nees["nees_mean"] <= NEES_BAND[1]
