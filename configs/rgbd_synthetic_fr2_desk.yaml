@@ -26,15 +26,21 @@ dataset:
     seed: 0
 keyframes: {max_translation_m: 0.10, max_rotation_deg: 5.0}
 estimators:
-  # 320x240 input: align at full resolution (level 0) from 40x30 (level 3)
-  - {kind: direct_vo, name: direct_vo, alignment: &align {finest_level: 0, coarsest_level: 3}}
-  - {kind: pose_graph_gn, name: pg_gn_none, alignment: *align}
+  # 320x240 input: align at full resolution (level 0) from 40x30 (level 3). Every estimator of ours with the
+  # windowed refinement (each new keyframe also aligned against the 3 keyframes before its predecessor), whose
+  # redundant alignments also give the model-error term (tracking.model_error: window, the default; estimated
+  # 0 here from 519 disagreements, docs/rgbd_covariance.md section 4). Measured 2026-12-17 on this render:
+  # without the window pg_gn_auto had ATE 2.67 cm, keyframe NEES 34.0, 0 of 60 closures accepted (21 by
+  # consistency); with it 0.35 cm, NEES 4.70, 20 accepted (none rejected by consistency)
+  - {kind: direct_vo, name: direct_vo, alignment: &align {finest_level: 0, coarsest_level: 3}, tracking: &track {window_keyframes: 3}}
+  - {kind: pose_graph_gn, name: pg_gn_none, alignment: *align, tracking: *track}
   # manual closure "at the end of the trajectory": the camera returns near its start at ~89 s;
   # keyframes nearest to these times (seconds after the first keyframe) are closed
   - kind: pose_graph_gn
     name: pg_gn_manual
     pgo: {marginals: true}  # keyframe covariances (file) + keyframe NEES vs ground truth
     alignment: *align
+    tracking: *track
     loop_closure: &manual
       mode: manual
       manual_stamps_s: [[0.6, 89.5], [5.0, 92.5]]
@@ -42,11 +48,12 @@ estimators:
       stamp_tolerance_s: 1.0
     export_map: true
     map: {voxel_length_m: 0.02, sdf_trunc_m: 0.06, block_count: 12000}
-  - {kind: pose_graph_gtsam_lm, name: pg_lm_manual, alignment: *align, loop_closure: *manual}
+  - {kind: pose_graph_gtsam_lm, name: pg_lm_manual, alignment: *align, tracking: *track, loop_closure: *manual}
   # iSAM2 relinearises a variable only when its delta exceeds the threshold: GTSAM's default 0.1 (m, rad)
   # leaves the cm-level corrections of this graph unrelinearised (final error 1 % above GN's, measured)
   - {kind: pose_graph_isam2, name: pg_isam2_manual,
-     pgo: &isam2 {isam2: {relinearize_threshold: 0.001, final_updates: 10}}, alignment: *align, loop_closure: *manual}
+     pgo: &isam2 {isam2: {relinearize_threshold: 0.001, final_updates: 10}}, alignment: *align, tracking: *track,
+     loop_closure: *manual}
   # automatic closure: candidates within 0.5 m / 30 deg, 10 most recent keyframes skipped, DVO-SLAM's
   # entropy ratio >= 0.9, consistency chi2 with the frontend's own (calibrated) odometry covariance
   # (odometry_cov_scale 1; docs/rgbd_covariance.md: keyframe NEES 4.5 manual / 5.7 automatic)
@@ -54,7 +61,8 @@ estimators:
     name: pg_gn_auto
     pgo: {marginals: true}
     alignment: *align
+    tracking: *track
     loop_closure: &auto {mode: auto}
-  - {kind: pose_graph_gtsam_lm, name: pg_lm_auto, alignment: *align, loop_closure: *auto}
-  - {kind: pose_graph_isam2, name: pg_isam2_auto, pgo: *isam2, alignment: *align, loop_closure: *auto}
+  - {kind: pose_graph_gtsam_lm, name: pg_lm_auto, alignment: *align, tracking: *track, loop_closure: *auto}
+  - {kind: pose_graph_isam2, name: pg_isam2_auto, pgo: *isam2, alignment: *align, tracking: *track, loop_closure: *auto}
   - {kind: open3d_rgbd_odometry, name: open3d_hybrid, backend: legacy, term: hybrid}
