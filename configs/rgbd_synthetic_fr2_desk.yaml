@@ -56,7 +56,7 @@ estimators:
      loop_closure: *manual}
   # automatic closure: candidates within 0.5 m / 30 deg, 10 most recent keyframes skipped, DVO-SLAM's
   # entropy ratio >= 0.9, consistency chi2 with the frontend's own (calibrated) odometry covariance
-  # (odometry_cov_scale 1; docs/rgbd_covariance.md: keyframe NEES 4.5 manual / 5.7 automatic)
+  # (odometry_cov_scale 1; docs/rgbd_covariance.md section 4: keyframe NEES 3.47 manual / 4.70 automatic)
   - kind: pose_graph_gn
     name: pg_gn_auto
     pgo: {marginals: true}
