@@ -244,7 +244,8 @@ def test_keyframe_nees_is_not_overconfident(short_run):
 @pytest.mark.xfail(strict=True, reason=(
     "measured keyframe NEES 1.69 (pg_gn_manual and pg_isam2_manual) on this 2 s, 160x120 orbit of 5 "
     "keyframe edges: the model-error factor is calibrated on 10-edge chains of the 320x240 fr2/desk render, "
-    "where the NEES is 4.5 / 5.7 (manual / automatic closure); shorter chains are less correlated "
+    "where the NEES is 3.5 / 4.7 (manual / automatic closure, window 3 as in configs/rgbd_synthetic_fr2_desk.yaml); "
+    "shorter chains are less correlated "
     "(chi2/6 178 at 5 edges vs 220 at 10), so the short orbit is ~3x conservative"))
 def test_keyframe_nees_in_target_band_on_the_short_orbit(short_run):
     _, m, _ = short_run
