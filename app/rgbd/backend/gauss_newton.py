@@ -31,14 +31,13 @@ import scipy.sparse.linalg as spla
 from pydantic import Field
 from threadpoolctl import threadpool_limits
 
-from app.core.config import StrictModel
 from app.rgbd.backend.block_cholesky import BlockCholesky
-from app.rgbd.backend.graph import PoseGraph, robust_applies
+from app.rgbd.backend.graph import PoseGraph, SolverRobustKeys, robust_applies
 from factors.between import between_residuals, between_residuals_and_jacobians
 from factors.se3 import exp_se3
 
 
-class GaussNewtonConfig(StrictModel):
+class GaussNewtonConfig(SolverRobustKeys):
     max_iterations: int = Field(100, ge=1, description="Cap on Gauss-Newton iterations.")
     # stopping rules as GTSAM's NonlinearOptimizerParams defaults (relativeErrorTol,
     # absoluteErrorTol, errorTol), so both stop at comparable points of a flat valley:
@@ -55,16 +54,6 @@ class GaussNewtonConfig(StrictModel):
     jacobian_mode: Literal["exact", "first_order"] = Field(
         "exact", description="Between-factor Jacobians: 'exact' = closed-form SE(3) inverse Jacobian; "
         "'first_order' = the approximation J_r^-1(r) ~ I + ad(r)/2.")
-    robust_kernel: Literal["none", "huber", "cauchy"] = Field(
-        "none", description="Robust loss (IRLS): 'none', 'huber' or 'cauchy'. Inside a `pgo` section this is "
-        "replaced by `pgo.robust_kernel`.")
-    robust_threshold: float = Field(
-        1.345, gt=0.0, description="Kernel parameter k in units of the Mahalanobis distance d (dimensionless); "
-        "replaced by `pgo.robust_threshold` inside a `pgo` section.")
-    robust_on: Literal["loops", "all"] = Field(
-        "loops", description="Edges the kernel applies to: 'loops' = loop closures only (odometry stays "
-        "Gaussian, so a wrong closure cannot drag consistent odometry along), 'all' = every edge; replaced by "
-        "`pgo.robust_on` inside a `pgo` section.")
     divergence: Literal["lm", "halving"] = Field(
         "lm", description="When a Gauss-Newton step increases the error: 'lm' = retry with Levenberg-Marquardt "
         "damping (H + lambda diag(H)); 'halving' = retry with the step halved.")

@@ -21,9 +21,12 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import Field
 
+from app.core.config import StrictModel
 from app.core.errors import DataError
 from app.core.parsing import parse_float, parse_int, read_text
 from factors.between import between_residuals
@@ -381,6 +384,40 @@ def resolve_graph_path(spec: str) -> Path:
 # Sigma of the gauge prior GTSAM gets (ours removes the pose from the unknowns instead); with this
 # the prior's error contribution is < 1e-10 at any optimum we compare.
 GAUGE_PRIOR_SIGMA = 1e-6
+
+
+# The robust-kernel settings, defined once: `pgo.robust_*` (PGOConfig, the live keys) and the solver sections'
+# own robust_* (SolverRobustKeys, replaced by pgo.robust_* inside a `pgo` section) share types, defaults, bounds.
+RobustKernelName = Literal["none", "huber", "cauchy"]
+RobustEdges = Literal["loops", "all"]
+RobustThreshold = Annotated[float, Field(gt=0.0)]
+ROBUST_KERNEL_DEFAULT: RobustKernelName = "none"
+# Huber's constant for 95 % efficiency on Gaussian residuals, in units of the Mahalanobis distance d
+ROBUST_THRESHOLD_DEFAULT = 1.345
+ROBUST_ON_DEFAULT: RobustEdges = "loops"
+ROBUST_KEYS = ("robust_kernel", "robust_threshold", "robust_on")
+
+
+class SolverRobustKeys(StrictModel):
+    """The robust_* keys of a solver section (Gauss-Newton, GTSAM LM, iSAM2), for a solver called on its own;
+    inside a `pgo` section `pgo.robust_*` replaces them (:func:`robust_settings`)."""
+
+    robust_kernel: RobustKernelName = Field(
+        ROBUST_KERNEL_DEFAULT, description="Robust loss: 'none', 'huber' or 'cauchy' (GTSAM's mEstimator losses; our "
+        "Gauss-Newton applies them by IRLS). Inside a `pgo` section this is replaced by `pgo.robust_kernel`.")
+    robust_threshold: RobustThreshold = Field(
+        ROBUST_THRESHOLD_DEFAULT, description="Kernel parameter k in units of the Mahalanobis distance d "
+        "(dimensionless), the same for every solver; replaced by `pgo.robust_threshold` inside a `pgo` section.")
+    robust_on: RobustEdges = Field(
+        ROBUST_ON_DEFAULT, description="Edges the kernel applies to: 'loops' = loop closures only (odometry stays "
+        "Gaussian, so a wrong closure cannot drag consistent odometry along), 'all' = every edge; replaced by "
+        "`pgo.robust_on` inside a `pgo` section.")
+
+
+def robust_settings(cfg: Any) -> dict[str, Any]:
+    """``cfg``'s robust_* values (a PGOConfig or a solver section), as a ``model_copy(update=...)`` for a solver
+    section."""
+    return {k: getattr(cfg, k) for k in ROBUST_KEYS}
 
 
 def robust_applies(kind: str, robust_on: str) -> bool:

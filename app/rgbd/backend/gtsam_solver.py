@@ -13,18 +13,17 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 from pydantic import Field
 
-from app.core.config import StrictModel
-from app.rgbd.backend.graph import PoseGraph, edge_factor, gauge_prior, to_gtsam, values_to_poses
+from app.rgbd.backend.graph import (PoseGraph, SolverRobustKeys, edge_factor, gauge_prior, to_gtsam,
+                                    values_to_poses)
 from factors.gtsam_adapters import pose3, pose_matrix, reorder_vw_wv
 from factors.se3 import adjoint
 
 
-class GtsamLMConfig(StrictModel):
+class GtsamLMConfig(SolverRobustKeys):
     max_iterations: int = Field(100, ge=1, description="Cap on Levenberg-Marquardt iterations (setMaxIterations).")
     rel_error_tol: float = Field(
         1e-5, ge=0.0, description="Converged when the relative error decrease is below this (GTSAM relativeErrorTol, "
@@ -32,18 +31,9 @@ class GtsamLMConfig(StrictModel):
     abs_error_tol: float = Field(
         1e-5, ge=0.0, description="Converged when the absolute error decrease is below this (GTSAM absoluteErrorTol, "
         "its default).")
-    robust_kernel: Literal["none", "huber", "cauchy"] = Field(
-        "none", description="Robust loss: 'none', 'huber' or 'cauchy' (GTSAM mEstimator). Inside a `pgo` section "
-        "this is replaced by `pgo.robust_kernel`.")
-    robust_threshold: float = Field(
-        1.345, gt=0.0, description="Kernel parameter k in Mahalanobis-distance units (dimensionless), as in our "
-        "Gauss-Newton; replaced by `pgo.robust_threshold` inside a `pgo` section.")
-    robust_on: Literal["loops", "all"] = Field(
-        "loops", description="Edges the kernel applies to: 'loops' = loop closures only, 'all' = every edge; "
-        "replaced by `pgo.robust_on` inside a `pgo` section.")
 
 
-class Isam2Config(StrictModel):
+class Isam2Config(SolverRobustKeys):
     relinearize_threshold: float = Field(
         0.1, ge=0.0, description="iSAM2 relinearises a variable whose tangent-space update exceeds this "
         "[rad for rotation, m for translation].")
@@ -51,15 +41,6 @@ class Isam2Config(StrictModel):
     final_updates: int = Field(
         5, ge=0, description="Extra update() calls without new factors after the last pose (and closure), to let "
         "relinearisation settle.")
-    robust_kernel: Literal["none", "huber", "cauchy"] = Field(
-        "none", description="Robust loss: 'none', 'huber' or 'cauchy' (GTSAM mEstimator). Inside a `pgo` section "
-        "this is replaced by `pgo.robust_kernel`.")
-    robust_threshold: float = Field(
-        1.345, gt=0.0, description="Kernel parameter k in Mahalanobis-distance units (dimensionless); replaced by "
-        "`pgo.robust_threshold` inside a `pgo` section.")
-    robust_on: Literal["loops", "all"] = Field(
-        "loops", description="Edges the kernel applies to: 'loops' = loop closures only, 'all' = every edge; "
-        "replaced by `pgo.robust_on` inside a `pgo` section.")
 
 
 @dataclass

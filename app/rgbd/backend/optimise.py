@@ -21,7 +21,8 @@ from app.rgbd.backend.gauss_newton import GaussNewtonConfig
 from app.rgbd.backend.gauss_newton import optimise as gn_optimise
 from app.rgbd.backend.gtsam_solver import (GtsamLMConfig, Isam2Config, marginal_covariances, optimise_isam2,
                                    optimise_lm)
-from app.rgbd.backend.graph import PoseGraph
+from app.rgbd.backend.graph import (ROBUST_KERNEL_DEFAULT, ROBUST_ON_DEFAULT, ROBUST_THRESHOLD_DEFAULT, PoseGraph,
+                                    RobustEdges, RobustKernelName, RobustThreshold, robust_settings)
 from app.core.config import StrictModel
 from app.core.errors import EstimatorFailed, one_line
 
@@ -38,14 +39,15 @@ class PGOConfig(StrictModel):
         default_factory=GaussNewtonConfig, description="Settings of the 'gauss-newton' solver.")
     gtsam_lm: GtsamLMConfig = Field(default_factory=GtsamLMConfig, description="Settings of the 'gtsam-lm' solver.")
     isam2: Isam2Config = Field(default_factory=Isam2Config, description="Settings of the 'gtsam-isam2' solver.")
-    robust_kernel: Literal["none", "huber", "cauchy"] = Field(
-        "none", description="Robust loss on the edges, for every solver (replaces the solver sections' own "
-        "robust_* keys): 'none' = plain least squares, 'huber' or 'cauchy' (GTSAM's mEstimator losses).")
-    robust_threshold: float = Field(
-        1.345, gt=0.0, description="Robust kernel parameter k, in units of the edge's Mahalanobis distance "
-        "(dimensionless).")
-    robust_on: Literal["loops", "all"] = Field(
-        "loops", description="Edges the robust kernel applies to: 'loops' = loop-closure edges only "
+    robust_kernel: RobustKernelName = Field(
+        ROBUST_KERNEL_DEFAULT, description="Robust loss on the edges, for every solver (replaces the solver "
+        "sections' own robust_* keys): 'none' = plain least squares, 'huber' or 'cauchy' (GTSAM's mEstimator "
+        "losses).")
+    robust_threshold: RobustThreshold = Field(
+        ROBUST_THRESHOLD_DEFAULT, description="Robust kernel parameter k, in units of the edge's Mahalanobis "
+        "distance (dimensionless).")
+    robust_on: RobustEdges = Field(
+        ROBUST_ON_DEFAULT, description="Edges the robust kernel applies to: 'loops' = loop-closure edges only "
         "(odometry stays Gaussian), 'all' = every edge.")
     marginals: bool = Field(
         False, description="Also compute marginal pose covariances with GTSAM's Marginals (world-frame left "
@@ -113,8 +115,7 @@ def optimise_pose_graph(graph: PoseGraph, cfg: PGOConfig | None = None) -> PGORe
 
 
 def _optimise(graph: PoseGraph, cfg: PGOConfig) -> PGOResult:
-    rk = dict(robust_kernel=cfg.robust_kernel, robust_threshold=cfg.robust_threshold,
-              robust_on=cfg.robust_on)
+    rk = robust_settings(cfg)
     if cfg.solver == "gauss-newton":
         gcfg = cfg.gauss_newton.model_copy(update=rk)
         r = gn_optimise(graph, gcfg)
