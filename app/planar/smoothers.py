@@ -135,6 +135,24 @@ def _result_landmarks(estimate: gtsam.Values, lm_ids: list[int]) -> dict[int, np
     return {lid: np.asarray(estimate.atPoint2(L(lid)), dtype=float).copy() for lid in lm_ids}
 
 
+def _smoother_result(est: Estimator, stamps_s: np.ndarray, estimate: gtsam.Values, n_poses: int,
+                     lm_ids: list[int], pose_covs: np.ndarray | None, lm_covs: dict[int, np.ndarray],
+                     extra: dict) -> EstimatorResult:
+    """The result of a GTSAM smoother: poses X(0) .. X(n_poses - 1) and landmarks ``lm_ids`` read from
+    ``estimate``, with their marginals (:func:`_marginals_into_result`) and the smoother's own ``extra``."""
+    return EstimatorResult(
+        name=est.name,
+        kind=est.kind,
+        stamps_s=stamps_s,
+        poses=np.array([_vec(estimate.atPose2(X(i))) for i in range(n_poses)]),
+        pose_covs=pose_covs,
+        landmarks=_result_landmarks(estimate, lm_ids),
+        landmark_covs=lm_covs,
+        step_unit="step",
+        extra=extra,
+    )
+
+
 def _check_kind(cfg: GtsamBatchEstimatorConfig | GtsamIsam2EstimatorConfig, kind: str, cls: str) -> None:
     if cfg.kind != kind:
         raise ValueError(f"{cls} needs an estimator config of kind {kind!r}, got {cfg.kind!r}")
@@ -260,7 +278,6 @@ class PlanarGtsamBatch(Estimator):
             prev = new
         estimate = optimizer.values()
         n_poses = b.num_steps + 1
-        poses = np.array([_vec(estimate.atPose2(X(i))) for i in range(n_poses)])
         t_marg = time.perf_counter()
         if self.cfg.marginals != "none":
             marginals = gtsam.Marginals(graph, estimate)
@@ -270,15 +287,8 @@ class PlanarGtsamBatch(Estimator):
         else:
             pose_covs, lm_covs = None, {}
         marginals_s = time.perf_counter() - t_marg
-        return EstimatorResult(
-            name=self.name,
-            kind=self.kind,
-            stamps_s=self._stamps_s,
-            poses=poses,
-            pose_covs=pose_covs,
-            landmarks=_result_landmarks(estimate, lm_ids),
-            landmark_covs=lm_covs,
-            step_unit="step",
+        return _smoother_result(
+            self, self._stamps_s, estimate, n_poses, lm_ids, pose_covs, lm_covs,
             extra={
                 "iterations": int(optimizer.iterations()),
                 "iteration_ms": iteration_ms,
@@ -339,21 +349,13 @@ class PlanarGtsamISAM2(Estimator):
             isam.update(b.graph, b.values)
         estimate = isam.calculateEstimate()
         lm_ids = sorted(b.seen)
-        poses = np.array([_vec(estimate.atPose2(X(i))) for i in range(n + 1)])
         t_marg = time.perf_counter()
         pose_covs, lm_covs = _marginals_into_result(
             isam.marginalCovariance, estimate, n + 1, lm_ids, self.cfg.marginals
         )
         marginals_s = time.perf_counter() - t_marg
-        return EstimatorResult(
-            name=self.name,
-            kind=self.kind,
-            stamps_s=self._stamps_s,
-            poses=poses,
-            pose_covs=pose_covs,
-            landmarks=_result_landmarks(estimate, lm_ids),
-            landmark_covs=lm_covs,
-            step_unit="step",
+        return _smoother_result(
+            self, self._stamps_s, estimate, n + 1, lm_ids, pose_covs, lm_covs,
             extra={
                 "relinearize_threshold": float(self.cfg.relinearize_threshold),
                 "online_poses": np.array(self._online).tolist(),
