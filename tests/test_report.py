@@ -124,6 +124,54 @@ def test_headline_columns_units_and_best_marks(tmp_path: Path) -> None:
     assert "| ekf | filter | 0.3 | **3.6** |" in md
 
 
+def test_headline_nees_block_columns_use_the_block_dof_and_band(tmp_path: Path) -> None:
+    """The position / attitude blocks of a pose NEES (3 dof each) get their own headline columns, compared with
+    the block dof (not the pose's 6) and labelled with the block band; an estimator without blocks shows "–"."""
+    pose_band, block_band = list(nees_band(6, 1)), list(nees_band(3, 1))
+    blocks = {"nees_dof": 6, "nees_band_95": pose_band, "nees_block_dof": 3, "nees_block_band_95": block_band}
+    metrics = {"experiment": "vio", "family": "vislam", "dataset": {"name": "euroc"}, "plots": [],
+               "estimators": {
+                   # position 3.3 is nearer 3 (ratio 1.1) than 5.5 (1.83); nearer 6 it would be the other way
+                   "msckf": _entry(kind="msckf", nees_mean=7.0, nees_position_mean=3.3, nees_attitude_mean=1.2,
+                                   **blocks),
+                   "vio_isam2": _entry(kind="gtsam_isam2", nees_mean=9.0, nees_position_mean=5.5,
+                                       nees_attitude_mean=2.5, **blocks),
+                   "imu_only": _entry(kind="imu_dead_reckoning", nees_mean=None),
+               }}
+    run = _run_folder(tmp_path / "run", metrics)
+    render_run_report(run, metrics)
+    headline = _parse(run / "report.html").tables[0]
+    header = [c[0] for c in headline["rows"][0]]
+    band = f"95 % band {block_band[0]:.3g}–{block_band[1]:.3g}"
+    assert f"NEES position meanexpected 3 (dof){band}" in header, header
+    assert f"NEES attitude meanexpected 3 (dof){band}" in header, header
+    position, attitude = _column(headline, "NEES position mean"), _column(headline, "NEES attitude mean")
+    assert [c[0] for c in position] == ["3.3", "5.5", "–"]
+    assert [("best" in c[1]) for c in position] == [True, False, False]
+    assert [c[0] for c in attitude] == ["1.2", "2.5", "–"] and [("best" in c[1]) for c in attitude] == [False, True, False]
+    assert position[0][2].startswith("expected 3, 95 % band")  # the tooltip: the block's expectation
+
+
+def test_headline_leaves_out_the_optional_columns_only_beyond_its_width() -> None:
+    """With every headline column filled (more than HEADLINE_MAX_COLUMNS), the optional NEES block columns are
+    left out and the caption names them; with one column fewer than the budget they are shown."""
+    from app.core.report import HEADLINE_COLUMNS, HEADLINE_MAX_COLUMNS
+
+    keys = [c.key for c in HEADLINE_COLUMNS if "." not in c.key]
+    full = _entry(**{k: 0.5 for k in keys}, iteration_ms={"median": 1.0})
+    table = headline_table([HeadlineRow(None, None, "ekf", full, {})], "d")
+    labels = [c.text for c in table.header]
+    optional = [c for c in HEADLINE_COLUMNS if c.optional]
+    assert {c.key for c in optional} == {"nees_position_mean", "nees_attitude_mean"}
+    assert len(labels) - 2 == HEADLINE_MAX_COLUMNS and not any(c.label in labels for c in optional), labels
+    assert "Left out for width" in table.caption and all(c.key in table.caption for c in optional)
+    fewer = {k: v for k, v in full.items() if k not in ("landmark_rmse_m", "ate_rmse_aligned_m", "finish_s")}
+    table = headline_table([HeadlineRow(None, None, "ekf", fewer, {})], "d")
+    labels = [c.text for c in table.header]
+    assert all(c.label in labels for c in optional) and len(labels) - 2 <= HEADLINE_MAX_COLUMNS, labels
+    assert "Left out" not in table.caption
+
+
 def test_nees_expectation_from_dof_or_the_stored_band() -> None:
     ds = {"monte_carlo_runs": 4}
     assert nees_expectation({"nees_dof": 6}, ds) == (6, None)

@@ -127,6 +127,22 @@ def test_euroc_headline_has_the_bias_errors_in_sigma_and_dashes_where_none(euroc
     assert _cell(header, rows["imu_only"], "NEES in χ² band") == "–"
 
 
+def test_euroc_headline_has_the_nees_blocks_with_their_band(euroc_run):
+    """The position and attitude blocks of the pose NEES (nees_position_mean / nees_attitude_mean, 3 dof) are
+    headline columns with the block's chi-square band in the header; imu_only (no covariance) shows "–"."""
+    metrics, folder = euroc_run
+    header, rows = _headline((folder.path / "report.md").read_text())
+    est = metrics["estimators"]
+    lo, hi = nees_band(BLOCK_DOF, 1)
+    for block in ("position", "attitude"):
+        col = next(h for h in header if h.startswith(f"NEES {block} mean"))
+        assert f"expected {BLOCK_DOF} (dof)" in col and f"95 % band {lo:.3g}–{hi:.3g}" in col, col
+        for name in ("msckf", "vio_isam2"):
+            assert est[name]["nees_block_dof"] == BLOCK_DOF
+            _assert_number_matches(_cell(header, rows[name], f"NEES {block} mean"), est[name][f"nees_{block}_mean"])
+        assert _cell(header, rows["imu_only"], f"NEES {block} mean") == "–"
+
+
 def test_stereo_fixed_lag_without_marginals_shows_a_dash(stereo_run):
     metrics, folder = stereo_run
     header, rows = _headline((folder.path / "report.md").read_text())

@@ -32,6 +32,11 @@ class HeadlineColumn:
     label: str        # header text; "{unit}" is replaced by the estimators' step unit
     best: str | None  # LOWER, HIGHER, NEES (closest to the expected value) or None (not compared)
     scale: float = 1.0  # shown value = stored value * scale (fractions as percent)
+    # NEES columns: the entry keys of the NEES's dof and 95 % chi-square band (nees_expectation)
+    dof_key: str = "nees_dof"
+    band_key: str = "nees_band_95"
+    # True: a detail column, left out when the headline would otherwise hold more than HEADLINE_MAX_COLUMNS
+    optional: bool = False
 
 
 HEADLINE_COLUMNS = (
@@ -43,6 +48,11 @@ HEADLINE_COLUMNS = (
     HeadlineColumn("landmark_rmse_m", "landmark RMSE [m]", LOWER),
     HeadlineColumn("nees_mean", "NEES mean", NEES),
     HeadlineColumn("nees_fraction_in_band", "NEES in χ² band [% of steps]", HIGHER, scale=100.0),
+    # the translation and rotation blocks of a pose NEES (3 dof each: nees_block_dof, nees_block_band_95)
+    HeadlineColumn("nees_position_mean", "NEES position mean", NEES, dof_key="nees_block_dof",
+                   band_key="nees_block_band_95", optional=True),
+    HeadlineColumn("nees_attitude_mean", "NEES attitude mean", NEES, dof_key="nees_block_dof",
+                   band_key="nees_block_band_95", optional=True),
     # IMU bias estimates vs the ground truth at the end: |error| / sigma of the worst axis
     HeadlineColumn("accel_bias_error_sigmas_max", "final accel bias error [σ, worst axis]", LOWER),
     HeadlineColumn("gyro_bias_error_sigmas_max", "final gyro bias error [σ, worst axis]", LOWER),
@@ -52,6 +62,11 @@ HEADLINE_COLUMNS = (
     HeadlineColumn("finish_s", "finish [s]", LOWER),
     HeadlineColumn("runtime_s", "runtime [s]", LOWER),
 )
+# Value columns that fit the 1280 px window at their narrowest (headers wrapped to one word, 4-digit numbers):
+# the 15 non-optional columns all filled need 1172 px of the page's 1200 px box, 17 need 1325 px (headless
+# Chromium at 1280 x 900, tests/test_report_browser.py). Optional columns are shown while the count stays
+# within this; their numbers are always in the all-metrics table.
+HEADLINE_MAX_COLUMNS = 15
 NAME_CHARS = 26       # estimator and run names longer than this are shortened in the headline (full text on hover)
 VALUE_CHARS = 60      # values in the other tables longer than this are shortened (full text on hover)
 METRIC_CHARS = 32     # the same in the all-metrics table (one column per estimator)
@@ -66,7 +81,7 @@ TYPE_RULES = (("odometry", ("dead_reckoning", "odometry", "_vo")),
               ("filter", ("ekf", "filter", "msckf")),
               ("smoother", ("gtsam", "isam2", "batch", "fixed_lag", "pose_graph", "smoother")))
 BEST_NOTE = ("bold: best in its column (lowest error and time, highest share in the χ² band, NEES closest to its "
-             "expected value = the pose dimension, by ratio)")
+             "expected value = the dimension of the pose or of its block, by ratio)")
 
 
 def estimator_type(kind: str) -> str:
@@ -213,16 +228,19 @@ NEES_BAND_MATCH_REL = 1e-9  # a band recomputed for the right dof equals the sto
 NEES_MAX_DOF = 30
 
 
-def nees_expectation(entry: dict[str, Any], dataset: dict[str, Any]) -> tuple[int | None, list[float] | None]:
+def nees_expectation(entry: dict[str, Any], dataset: dict[str, Any], dof_key: str = "nees_dof",
+                     band_key: str = "nees_band_95") -> tuple[int | None, list[float] | None]:
     """(expected NEES = dof, 95 % chi-square band) of an estimator, from metrics.json.
 
     ``nees_dof`` when the family writes it; otherwise the dof whose chi-square band over
     ``dataset.monte_carlo_runs`` runs equals the stored ``nees_band_95`` (the band is
     ``chi2.ppf(.., runs * dof) / runs``, which fixes dof). None where metrics.json holds neither.
+    ``dof_key`` / ``band_key``: the keys of another NEES, e.g. ``nees_block_dof`` / ``nees_block_band_95`` of
+    the position and attitude blocks.
     """
-    band = entry.get("nees_band_95")
+    band = entry.get(band_key)
     band = [float(b) for b in band] if isinstance(band, list) and len(band) == 2 else None
-    dof = entry.get("nees_dof")
+    dof = entry.get(dof_key)
     if isinstance(dof, int) and not isinstance(dof, bool):
         return dof, band
     runs = dataset.get("monte_carlo_runs")
@@ -268,9 +286,10 @@ def _best_indices(values: list[float | None], rule: str, expected: list[int | No
 def headline_table(rows: list[HeadlineRow], label: str) -> Table:
     """Estimators side by side in the comparable columns that have a value, best of each column marked."""
     flat = [_flatten(r.entry) for r in rows]
-    expectations = [nees_expectation(r.entry, r.dataset) for r in rows]
     units = sorted({str(r.entry.get("step_unit", "frame")) for r in rows})
     columns = [c for c in HEADLINE_COLUMNS if any(_number(f.get(c.key)) is not None for f in flat)]
+    left_out = [c for c in columns if c.optional] if len(columns) > HEADLINE_MAX_COLUMNS else []
+    columns = [c for c in columns if c not in left_out]
     with_run = any(r.run is not None and r.run_column for r in rows)
     header = ([Cell("run", css="text")] if with_run else []) + [Cell("estimator", css="text"), Cell("type", css="text")]
     body = []
@@ -288,6 +307,7 @@ def headline_table(rows: list[HeadlineRow], label: str) -> Table:
         body.append(cells)
     for c in columns:
         values = [_number(f.get(c.key)) for f in flat]
+        expectations = [nees_expectation(r.entry, r.dataset, c.dof_key, c.band_key) for r in rows]
         dofs = [e[0] for e in expectations]
         # step times per frame and per step are not compared with each other
         comparable = c.best is not None and not (c.key.startswith("step_ms") and len(units) > 1)
@@ -313,6 +333,8 @@ def headline_table(rows: list[HeadlineRow], label: str) -> Table:
             cells.append(Cell(_headline_number(v * c.scale), title=title,
                               css="num best" if i in best else "num"))
     caption = f"{label}: {BEST_NOTE}; – : not measured."
+    if left_out:
+        caption += (f" Left out for width (in the all-metrics table): {', '.join(c.key for c in left_out)}.")
     if any(c.badges for row in body for c in row):
         caption += (" Badges beside a name: FAILED (no results; the error on hover) and the estimator's flags "
                     "(a metric it could not be scored on, a warning about its input; the reason on hover).")
