@@ -13,6 +13,7 @@ dataset:
   velocity_noise_radps: 0.03
 noise:
   sigma_px: 1.5   # filter: 1.5x the true 1 px absorbs the single-frame triangulation linearisation (tests/test_vi_ekf.py)
+  stereo_row: both   # the simulator draws independent noise on all four of (uL, vL, uR, vR): its exact model
   motion_sigma_v_mps: 1.0
   motion_sigma_w_radps: 0.03
   # *_preint graphs: told the densities the simulator draws with (its dataset defaults), as the velocity

@@ -14,6 +14,7 @@ dataset:
   velocity_noise_radps: 0.01
 noise:
   sigma_px: 1.0
+  stereo_row: both   # the simulator draws independent noise on all four of (uL, vL, uR, vR): its exact model
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.01
   # *_preint graphs: told the densities the simulator draws with (its dataset defaults), as the velocity
