@@ -132,12 +132,13 @@ def short_sim_medians() -> dict[str, float]:
     return {n: float(np.median(v)) for n, v in runs.items()}
 
 
-# Medians measured (seeds 3..7, current simulator): DR 0.116, EKF 0.060, iSAM2 0.046, batch 0.047,
-# iSAM2-preint 0.035, batch-preint 0.034, fixed-lag 0.047, fixed-lag-preint 0.033 m.
+# Medians measured (seeds 3..7, noise.stereo_row both): DR 0.115, EKF 0.060, iSAM2 0.043, batch 0.044,
+# iSAM2-preint 0.023, batch-preint 0.023, fixed-lag 0.044, fixed-lag-preint 0.031 m (with stereo_row left:
+# iSAM2 0.046, batch 0.047, iSAM2-preint 0.035, batch-preint 0.034, fixed-lag 0.047, fixed-lag-preint 0.033).
 # The EKF must remove this fraction of the DR error (median; measured 48 %) ...
 EKF_GAIN_OVER_DR = 0.3
-# ... and every smoother must be below the EKF by this factor (medians; measured 0.77-0.79 velocity graphs,
-# 0.57-0.59 preintegration)
+# ... and every smoother must be below the EKF by this factor (medians; measured 0.71-0.74 velocity graphs,
+# 0.38-0.51 preintegration)
 SMOOTHER_BELOW_EKF = 0.9
 
 
@@ -308,8 +309,9 @@ def test_fixed_lag_recovers_from_an_indeterminant_system(monkeypatch):
 # marginal factor anchored the window there: velocity ATE 0.438 m (2.99x iSAM2), preint 0.210 (1.62x); with
 # fixed_lag_relinearize_skip = 1: 0.147 / 0.126 m (1.00x / 0.97x).
 LONG_SIM_SEED = 1
-BATCH_WITHIN_ISAM2 = 1.2      # batch ATE / iSAM2 ATE on the same graph (measured 0.95-1.03; before 1.67 / 3.97)
-LONG_FIXED_LAG_WITHIN_ISAM2 = 1.3  # fixed-lag ATE / iSAM2 ATE (measured 1.00 / 0.97; before 2.99 / 1.62)
+BATCH_WITHIN_ISAM2 = 1.2      # batch ATE / iSAM2 ATE on the same graph (measured 0.97 / 0.99; before 1.67 / 3.97)
+LONG_FIXED_LAG_WITHIN_ISAM2 = 1.3  # fixed-lag ATE / iSAM2 ATE (measured 1.24 / 1.01 with stereo_row both, 1.00 / 0.97
+# with left; before 2.99 / 1.62)
 
 
 @pytest.fixture(scope="module")
