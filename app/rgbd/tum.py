@@ -371,6 +371,23 @@ def read_color(path: Path) -> np.ndarray:
     return np.ascontiguousarray(img[:, :, ::-1])
 
 
+def read_gray(path: Path) -> np.ndarray:
+    """float32 grey in [0, 1] of an 8-bit image file: ``rgb_to_gray(read_color(path))`` without the
+    BGR->RGB copy in between (OpenCV's BGR->grey on the decoded image; the same weights and rounding, so
+    the same values; a grey file is taken as it is, which its replication to RGB and back also gives)."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(path, "image file not found")
+    img = _imread(path, "image")
+    if img.dtype != np.uint8:
+        raise DataError(path, f"colour image must be 8-bit, got {img.dtype}")
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    elif img.ndim != 2:
+        raise DataError(path, f"colour image must have 1, 3 or 4 channels, got {img.shape[2]}")
+    return img.astype(np.float32) * np.float32(1.0 / 255.0)
+
+
 # libjpeg decodes a JPEG directly at 1/2, 1/4 or 1/8 size (scaled inverse DCT): pyramid levels 1..3
 _REDUCED_COLOR = {1: cv2.IMREAD_REDUCED_COLOR_2, 2: cv2.IMREAD_REDUCED_COLOR_4, 3: cv2.IMREAD_REDUCED_COLOR_8}
 _JPEG_SUFFIXES = (".jpg", ".jpeg", ".jpe")
@@ -415,43 +432,68 @@ def read_depth_raw(path: Path) -> np.ndarray:
 
 
 @njit(cache=True)
-def _reproject_zbuffer(depth, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy, H, W):
+def _reproject_zbuffer(depth, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy, H, W):
     """Depth pixels back-projected with the depth intrinsics, moved by T, projected with the colour
     intrinsics to the nearest colour pixel (round half to even, as np.round); the nearest depth wins
-    (z-buffer). One pass, ~1 ms for 640x480 (the numpy sort it replaces took ~90 ms per frame)."""
+    (z-buffer). ``depth`` is either the file's uint16 image (metres = value / ``units_per_m``, computed in
+    float32 as ``raw.astype(float32) / float32(units_per_m)``) or float32 metres with ``units_per_m`` 1.
+
+    One pass over the depth pixels. The per-column and per-row normalised coordinates are computed once,
+    the pose is read into registers, and the output image is its own z-buffer (a pixel holds float32(Z)
+    and float32 rounding is monotone, so keeping the smaller float32 gives the same image as comparing the
+    float64 depths): the same arithmetic per pixel as the earlier kernel, whose float64 buffer and per-pixel
+    divisions by the depth intrinsics made it ~1.5x slower (docs/rgbd_performance.md)."""
     out = np.zeros((H, W), dtype=np.float32)
-    best = np.full((H, W), np.inf)
     hd, wd = depth.shape
+    xn = np.empty(wd)
+    for u in range(wd):
+        xn[u] = (u - cxd) / fxd
+    t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+    t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+    t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
+    scale = np.float32(units_per_m)
     for v in range(hd):
+        yn = (v - cyd) / fyd
         for u in range(wd):
-            z = np.float64(depth[v, u])
+            z = np.float64(np.float32(depth[v, u]) / scale)
             if not z > 0.0:
                 continue
-            X = (u - cxd) / fxd * z
-            Y = (v - cyd) / fyd * z
-            qx = T[0, 0] * X + T[0, 1] * Y + T[0, 2] * z + T[0, 3]
-            qy = T[1, 0] * X + T[1, 1] * Y + T[1, 2] * z + T[1, 3]
-            qz = T[2, 0] * X + T[2, 1] * Y + T[2, 2] * z + T[2, 3]
+            X = xn[u] * z
+            Y = yn * z
+            qx = t00 * X + t01 * Y + t02 * z + t03
+            qy = t10 * X + t11 * Y + t12 * z + t13
+            qz = t20 * X + t21 * Y + t22 * z + t23
             if not qz > 1e-6:
                 continue
             uc = int(np.rint(fx * qx / qz + cx))
             vc = int(np.rint(fy * qy / qz + cy))
             if uc < 0 or uc >= W or vc < 0 or vc >= H:
                 continue
-            if qz < best[vc, uc]:
-                best[vc, uc] = qz
-                out[vc, uc] = qz
+            zf = np.float32(qz)
+            o = out[vc, uc]
+            if o == 0.0 or zf < o:
+                out[vc, uc] = zf
     return out
 
 
 def register_depth(
-    depth_m: np.ndarray, reg: DepthRegistrationConfig, K_color: np.ndarray, out_shape: tuple[int, int]
+    depth_m: np.ndarray, reg: DepthRegistrationConfig, K_color: np.ndarray, out_shape: tuple[int, int],
+    units_per_m: float = 1.0,
 ) -> np.ndarray:
-    """Depth image in the colour camera (see DepthRegistrationConfig). Vectorised, 0 = invalid."""
+    """Depth image in the colour camera (see DepthRegistrationConfig), float32 metres, 0 = invalid.
+
+    ``depth_m`` is float metres (``units_per_m`` 1) or the file's uint16 image with ``units_per_m`` file
+    units per metre: the result is that of ``raw.astype(float32) / float32(units_per_m)`` registered;
+    ``reproject`` converts inside its kernel (no full-size float copy first)."""
     H, W = out_shape
+    depth_m = np.ascontiguousarray(depth_m)
+    if depth_m.dtype != np.uint16:
+        depth_m = np.ascontiguousarray(depth_m, dtype=np.float32)
+    if reg.mode != "reproject" and (units_per_m != 1.0 or depth_m.dtype == np.uint16):
+        depth_m = depth_m.astype(np.float32) / np.float32(units_per_m)
     if reg.mode == "reproject":
         T = np.asarray(reg.T_c_d, dtype=float) if reg.T_c_d is not None else np.eye(4)
-        depth_m = _reproject_zbuffer(np.ascontiguousarray(depth_m, dtype=np.float32), float(reg.depth_fx),
+        depth_m = _reproject_zbuffer(depth_m, float(units_per_m), float(reg.depth_fx),
                                      float(reg.depth_fy), float(reg.depth_cx), float(reg.depth_cy),
                                      np.ascontiguousarray(T), float(K_color[0, 0]), float(K_color[1, 1]),
                                      float(K_color[0, 2]), float(K_color[1, 2]), int(H), int(W))
@@ -533,9 +575,10 @@ class TumSequence:
         if self.registration is None and raw.shape != self.shape:
             raise DataError(self.depth_paths[i], f"depth size {raw.shape[1]}x{raw.shape[0]} differs from "
                             f"the colour size {self.shape[1]}x{self.shape[0]}")
-        depth_m = raw.astype(np.float32) / np.float32(self.depth_scale)
-        if self.registration is not None:
-            depth_m = register_depth(depth_m, self.registration, self.K, self.shape)
+        if self.registration is not None:  # uint16 in: the conversion to metres happens in the kernel
+            depth_m = register_depth(raw, self.registration, self.K, self.shape, self.depth_scale)
+        else:
+            depth_m = raw.astype(np.float32) / np.float32(self.depth_scale)
         if self.undistort and any(self.camera.dist):
             m1, m2 = self._undistort_maps()
             depth_m = cv2.remap(depth_m, m1, m2, cv2.INTER_NEAREST)
@@ -560,7 +603,15 @@ class TumSequence:
         depth = self.read_depth(i)
         reduced = is_jpeg(self.rgb_paths[i]) and level in _REDUCED_COLOR and not (
             self.undistort and any(self.camera.dist))
-        gray = None if reduced else rgb_to_gray(self.read_rgb(i))
+        if reduced:
+            gray = None
+        elif self.undistort and any(self.camera.dist):
+            gray = rgb_to_gray(self.read_rgb(i))
+        else:  # straight to grey (read_gray: the same values, one full-size copy less)
+            gray = read_gray(self.rgb_paths[i])
+            if gray.shape != self.shape:
+                raise DataError(self.rgb_paths[i], f"image size {gray.shape[1]}x{gray.shape[0]} differs from "
+                                f"the sequence's {self.shape[1]}x{self.shape[0]}")
         K = np.eye(3)  # not used: callers scale the intrinsics themselves (pyramid.level_intrinsics)
         for _ in range(level):
             # with a reduced JPEG only the depth is halved (the kernel halves two images; depth twice)
