@@ -240,6 +240,27 @@ def pack_target(gray, gx, gy, depth):
     return out
 
 
+@njit(cache=True, parallel=True)
+def pack_target_gradients(gray, depth):
+    """:func:`pack_target` of ``gray``, its :func:`image_gradients` and ``depth`` in one pass: the same
+    values (the same central / one-sided differences), without the two gradient images in between (one
+    kernel launch and one (H, W, 4) array per pyramid level instead of two launches and three arrays)."""
+    h, w = gray.shape
+    out = np.zeros((h, w, 4), dtype=np.float32)
+    for y in prange(h):
+        ym = max(y - 1, 0)
+        yp = min(y + 1, h - 1)
+        sy = 1.0 / max(yp - ym, 1)
+        for x in range(w):
+            xm = max(x - 1, 0)
+            xp = min(x + 1, w - 1)
+            out[y, x, 0] = gray[y, x]
+            out[y, x, 1] = (gray[y, xp] - gray[y, xm]) / max(xp - xm, 1)
+            out[y, x, 2] = (gray[yp, x] - gray[ym, x]) * sy
+            out[y, x, 3] = depth[y, x]
+    return out
+
+
 @njit(cache=True, inline="always", fastmath=_FASTMATH)
 def _occluded(tp, x, y, z, tol):
     """True when one of the four target pixels around (x, y) has a valid depth (> 0) off ``z`` by more

@@ -3,7 +3,9 @@
 - 7-Scenes depth registered straight from the file's uint16 image (the conversion to metres inside the
   z-buffer kernel) equals converting first and registering the float image, and a sorting z-buffer;
 - ``read_gray`` (OpenCV's BGR->grey on the decoded image) equals ``rgb_to_gray(read_color(...))`` for
-  3-channel, 4-channel and grey PNGs and JPEGs, with distinct channels (a swapped channel order would show).
+  3-channel, 4-channel and grey PNGs and JPEGs, with distinct channels (a swapped channel order would show);
+- the pyramid's packed target built in one pass (factors/photometric.py ``pack_target_gradients``) equals
+  packing the separately computed gradients.
 """
 from __future__ import annotations
 
@@ -101,3 +103,17 @@ def test_read_gray_refuses_16_bit_images(tmp_path):
     cv2.imwrite(str(path), np.full((8, 8, 3), 1000, np.uint16))
     with pytest.raises(DataError, match="must be 8-bit"):
         read_gray(path)
+
+
+@pytest.mark.parametrize("shape", [(30, 40), (31, 41), (2, 3)])
+def test_fused_gradient_packing_equals_gradients_then_packing(shape):
+    """pack_target_gradients (what PyramidLevel.packed uses) = pack_target of image_gradients, borders
+    included (one-sided differences), on random images of even, odd and minimal size."""
+    from factors.photometric import image_gradients, pack_target, pack_target_gradients
+
+    rng = np.random.default_rng(sum(shape))
+    gray = rng.random(shape, dtype=np.float32)
+    depth = np.where(rng.random(shape) < 0.2, 0.0, rng.uniform(0.5, 4.0, shape)).astype(np.float32)
+    fused = pack_target_gradients(gray, depth)
+    np.testing.assert_array_equal(fused, pack_target(gray, *image_gradients(gray), depth))
+    assert np.abs(fused[:, :, 1]).max() > 0 and np.abs(fused[:, :, 2]).max() > 0

@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit, prange
 
 from factors.photometric import select_threading_layer
-from factors.photometric import backproject, depth_gradients, image_gradients, pack_target
+from factors.photometric import backproject, depth_gradients, image_gradients, pack_target_gradients
 
 
 def _downscale_py(gray, depth):
@@ -126,8 +126,8 @@ class PyramidLevel:
     def packed(self) -> np.ndarray:
         """``(H, W, 4)`` float32 ``[I, gx, gy, Z]``: the layout the alignment kernels read as target."""
         if self._packed is None:
-            gx, gy = self.gradients
-            self._packed = pack_target(self.gray, gx, gy, self.depth)
+            # the intensity gradients in the same pass: the same values as packing self.gradients
+            self._packed = pack_target_gradients(self.gray, self.depth)
         return self._packed
 
     @property
