@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_rgbd_pipeline.py [--input 7scenes tum] [--tum-folder DIR]
         [--wait-policy PASSIVE] [--threads 2] [--competing 0 1] [--frames 300] [--repeats 3]
+        [--reader N]
 
 Each setting is one `slamlab run` in a fresh process per repeat (the OpenMP wait policy and numba's
 thread count are read when numba starts, so they are environment variables of that process), with both
@@ -17,6 +18,11 @@ Printed per run: fps of each estimator (frames / runtime_s, everything: decoding
 their ratio, step / read medians [ms], ATE, the JIT warm-up of the run (outside the fps) and the load
 average before and after; then per setting the medians over the repeats, and the slowdown with one
 competing process. The machine is shared: compare ratios within one invocation.
+
+``--reader N``: instead, the frame reader alone, in this process, on N frames of each input: CPU time
+(``time.thread_time``) per frame of what the prefetch thread runs for the tracker (``read_frame_at_level``
+at level 1) next to its peer in the same loop, decoding full size and halving with the pyramid
+(``read_frame`` + ``downscale``), medians and their ratio.
 """
 from __future__ import annotations
 
@@ -74,6 +80,38 @@ def _run(args, inp: str, policy: str, threads: int, competing: bool, out: Path) 
     return dict(metrics=m, load_before=before, load_after=after)
 
 
+def _reader(args) -> None:
+    import time
+
+    from app.experiment import load_config
+    from app.rgbd.frontend.pyramid import downscale
+    from app.rgbd.tum import TumDatasetConfig, load_tum_sequence
+
+    for inp in args.input:
+        if inp == "7scenes":
+            ds = load_config(REPO / "configs/rgbd_7scenes_redkitchen.yaml", []).dataset
+            seq = load_tum_sequence(ds, Path(args.data_root))
+        else:
+            folder = Path(args.tum_folder).resolve()
+            seq = load_tum_sequence(TumDatasetConfig(path=folder.name, camera="fr2", depth_scale=5000),
+                                    folder.parent)
+        n = min(args.reader, len(seq))
+        seq.read_frame_at_level(0, 1)  # JIT of the serial kernels, outside the timing
+        ours, peer = [], []
+        for i in range(n):
+            t0 = time.thread_time()
+            seq.read_frame_at_level(i, 1)
+            t1 = time.thread_time()
+            _, gray, depth = seq.read_frame(i)
+            downscale(gray, depth, seq.K, parallel=False)
+            t2 = time.thread_time()
+            ours.append(t1 - t0)
+            peer.append(t2 - t1)
+        a, b = 1e3 * float(np.median(ours)), 1e3 * float(np.median(peer))
+        print(f"{inp:7s} reader, {n} frames: read_frame_at_level(1) {a:.2f} ms CPU/frame, full decode + "
+              f"halving {b:.2f} ms, ratio {b / a:.2f}  load {_loadavg()}", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--input", nargs="+", choices=["7scenes", "tum"], default=["7scenes", "tum"])
@@ -84,9 +122,14 @@ def main() -> None:
     ap.add_argument("--competing", nargs="+", type=int, default=[0, 1])
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--reader", type=int, default=0, metavar="N",
+                    help="time the frame reader alone on N frames per input (no slamlab run)")
     args = ap.parse_args()
     if "tum" in args.input and not args.tum_folder:
         ap.error("--input tum needs --tum-folder")
+    if args.reader:
+        _reader(args)
+        return
     runs: dict[tuple, list[tuple[float, float]]] = {}
     with tempfile.TemporaryDirectory(prefix="bench_rgbd_") as tmp:
         for rep in range(args.repeats):  # repeats outermost: a load change hits every setting alike
