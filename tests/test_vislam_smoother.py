@@ -370,7 +370,9 @@ def test_graph_gating_and_the_ekf_use_the_one_stereo_projection(monkeypatch):
     smoothers.ViIsam2("isam2", _noise(), VislamGtsamConfig()).run(seq)
     gate_calls = len(calls)
     ViSlamEkf("ekf", _noise(), VislamEkfConfig()).run(seq)
-    assert gate_calls > seq.num_frames and len(calls) - gate_calls >= seq.num_frames - 1
+    # the gate projects a frame's observations of landmarks in the graph in one call: more points than frames
+    gate_points = sum(len(np.atleast_2d(args[2])) for args in calls[:gate_calls])
+    assert gate_points > seq.num_frames and len(calls) - gate_calls >= seq.num_frames - 1
 
 
 def test_each_estimator_is_timed_per_frame_and_the_batch_per_lm_iteration():

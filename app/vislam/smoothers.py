@@ -62,7 +62,7 @@ from app.vislam.data.sequence import ViFrame, VISequence, first_features, integr
 from app.vislam.outliers import TrackGate
 from factors.gtsam_adapters import pose3, reorder_vw_wv
 from factors.se3 import exp_se3, inv_se3
-from factors.stereo import landmark_from_stereo, project, three_number_measurement
+from factors.stereo import project, three_number_measurement, triangulate
 
 def stereo_sigma_px(n: VislamNoiseConfig, g: VislamGtsamConfig) -> float:
     """The stereo factors' pixel sigma: gtsam.sigma_px, else noise.sigma_px."""
@@ -155,8 +155,17 @@ class _StereoBook:
         self.stats = {"gated_observations": 0, "init_outliers_dropped": 0, "cheirality_skipped": 0, "single_observation_landmarks": 0, "stereo_factors": 0, "far_landmarks_skipped": 0}
 
     def factor(self, k: int, j: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
+        """The stereo factor of one 4-number observation z (4,) of landmark j from frame k."""
+        return self._factor3(k, j, self.measurements(np.atleast_2d(z))[0])
+
+    def measurements(self, z: np.ndarray) -> np.ndarray:
+        """(n, 3) factor measurements (uL, uR, v) of observations z (n, 4): one call of the model for a frame's
+        observations (per observation it cost 9 of the 59 s of iSAM2 on 2020/0027, docs/vislam.md)."""
+        return three_number_measurement(z, self.sigma_px, graph_stereo_row(self.n))[0]
+
+    def _factor3(self, k: int, j: int, m3: np.ndarray) -> gtsam.GenericStereoFactor3D:
         self.stats["stereo_factors"] += 1
-        uL, uR, v = three_number_measurement(z, self.sigma_px, graph_stereo_row(self.n))[0][0]
+        uL, uR, v = m3.tolist()
         return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, v), self.noise, X(k), L(j),
                                            self.K, self.body_P_sensor)
 
@@ -179,39 +188,60 @@ class _StereoBook:
         self.observed.append(ids)
         ok = self.usable(z)
         self.stats["cheirality_skipped"] += int((~ok).sum())
-        for j, zz in zip(ids[ok].tolist(), z[ok]):
+        ids_ok, z_ok = ids[ok].tolist(), z[ok]
+        m3 = self.measurements(z_ok)
+        # the gate of the observations of landmarks in the graph: one projection from frame k's pose for all
+        # of them (the same test as _reprojection_ok, per row)
+        live = [i for i, j in enumerate(ids_ok) if j in self.in_graph and j not in self.gone]
+        passed = np.zeros(len(ids_ok), dtype=bool)
+        live_set = set(live)
+        if live:
+            estimate = self.g.factor_gate_reference == "estimate" and landmark_of is not None
+            m_ref = np.array([landmark_of(ids_ok[i]) if estimate else self.landmark_init[ids_ok[i]] for i in live])
+            passed[live] = self.reprojection_ok(m_ref, T_w_i_of(k), z_ok[live])
+        for i, j in enumerate(ids_ok):
             if j in self.gone:
                 self.stats["obs_of_marginalised_landmarks"] += 1
                 continue
             if j in self.in_graph:
-                m_ref = self.landmark_init[j]
-                if self.g.factor_gate_reference == "estimate" and landmark_of is not None:
-                    m_ref = landmark_of(j)
-                if not self._reprojection_ok(m_ref, T_w_i_of(k), zz):
+                # (not in live: an id repeated in this frame after its landmark was admitted: gated alone)
+                if not (passed[i] if i in live_set else self._gate_one(j, k, z_ok[i], T_w_i_of, landmark_of)):
                     self.stats["gated_observations"] += 1
                     continue
-                graph.add(self.factor(k, j, zz))
+                graph.add(self._factor3(k, j, m3[i]))
                 continue
             buf = self.pending.setdefault(j, [])
-            buf.append((k, zz))
+            buf.append((k, z_ok[i], m3[i]))
             if len(buf) >= self.g.min_observations:
                 self._try_admit(j, k, buf, T_w_i_of, graph, values)
 
+    def _gate_one(self, j: int, k: int, z: np.ndarray, T_w_i_of, landmark_of) -> bool:
+        m_ref = self.landmark_init[j]
+        if self.g.factor_gate_reference == "estimate" and landmark_of is not None:
+            m_ref = landmark_of(j)
+        return self._reprojection_ok(m_ref, T_w_i_of(k), z)
+
+    def reprojection_ok(self, m_w: np.ndarray, T_w_i: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """(n,) bool: (uL, vL, uR) of observations z (n, 4) within factor_gate_px of the projections of the
+        points m_w (n, 3) from the one pose T_w_i (the stereo factor's three numbers); a point behind the
+        camera projects to NaN and fails."""
+        z_hat, _ = project(self.K_s, self.seq.T_c_i @ inv_se3(T_w_i), m_w)
+        return np.linalg.norm(z_hat[:, :3] - z[:, :3], axis=1) <= self.g.factor_gate_px
+
     def _reprojection_ok(self, m_w: np.ndarray, T_w_i: np.ndarray, z: np.ndarray) -> bool:
-        """(uL, vL, uR) within factor_gate_px of the projection (the stereo factor's three numbers); a
-        landmark behind the camera projects to NaN and fails."""
-        z_hat, _ = project(self.K_s, self.seq.T_c_i @ inv_se3(T_w_i), m_w[None])
-        return bool(np.linalg.norm(z_hat[0, :3] - z[:3]) <= self.g.factor_gate_px)
+        """:meth:`reprojection_ok` of one point m_w (3,) and observation z (4,)."""
+        return bool(self.reprojection_ok(m_w[None], T_w_i, z[None])[0])
 
     def _try_admit(self, j: int, k: int, buf, T_w_i_of, graph, values) -> None:
-        """Landmark j enters the graph when >= min_observations triangulations agree with their median."""
-        disp = np.array([zk[0] - zk[2] for _, zk in buf])
-        tri = disp >= self.g.min_disparity_px  # only these are triangulated (depth ~ 1/disparity)
+        """Landmark j enters the graph when >= min_observations triangulations agree with their median.
+        ``buf``: its buffered (frame, z (4,), factor measurement (3,)) observations."""
+        Z = np.array([zk for _, zk, _ in buf])
+        tri = Z[:, 0] - Z[:, 2] >= self.g.min_disparity_px  # only these are triangulated (depth ~ 1/disparity)
         if tri.sum() < self.g.min_observations:
             return
+        T_w_c = np.array([T_w_i_of(kk) @ self.seq.T_i_c for (kk, _, _), t in zip(buf, tri) if t])
         pts = np.full((len(buf), 3), np.nan)
-        pts[tri] = [landmark_from_stereo(self.seq.calib, T_w_i_of(kk) @ self.seq.T_i_c, zk[None])[0][0]
-                    for (kk, zk), t in zip(buf, tri) if t]
+        pts[tri] = np.einsum("nij,nj->ni", T_w_c[:, :3, :3], triangulate(self.seq.calib, Z[tri])) + T_w_c[:, :3, 3]
         med = np.median(pts[tri], axis=0)
         dist = np.linalg.norm(pts - med, axis=1)
         tol = self.g.init_agree_rel * np.linalg.norm(med - T_w_i_of(k)[:3, 3]) + self.g.init_agree_abs_m
@@ -229,17 +259,19 @@ class _StereoBook:
                 del self.pending[j]
                 return
         # low-disparity observations were not triangulated: they join when they reproject near m_w
-        use = agree | (~tri & np.array([self._reprojection_ok(m_w, T_w_i_of(kk), zk) for kk, zk in buf]))
+        use = agree.copy()
+        for i in np.nonzero(~tri)[0].tolist():
+            use[i] = self._reprojection_ok(m_w, T_w_i_of(buf[i][0]), Z[i])
         self.stats["init_outliers_dropped"] += int((~use).sum())
         values.insert(L(j), gtsam.Point3(*m_w))
         self.landmark_init[j] = m_w
         if self.n.landmark_prior_sigma_m is not None:
             graph.add(gtsam.PriorFactorPoint3(L(j), gtsam.Point3(*m_w), self.lm_prior))
-        for (kk, zk), a in zip(buf, use):
+        for (kk, _, mk), a in zip(buf, use):
             if a and kk < self.first_frame:
                 self.stats["obs_outside_window_skipped"] += 1
             elif a:
-                graph.add(self.factor(kk, j, zk))
+                graph.add(self._factor3(kk, j, mk))
         self.in_graph.add(j)
         del self.pending[j]
 
