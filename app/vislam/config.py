@@ -322,6 +322,10 @@ class VioConfig(StrictModel):
         "Without the zero-velocity prior and with keyframes every frame, CHOLESKY threw "
         "IndeterminantLinearSystem on V1_01 once the vehicle moves "
         "(x107; x125 with vision off: an ill-conditioned IMU chain, docs/vislam.md); QR factorised it.")
+    isam2_marginals: Literal["batch", "incremental"] = Field(
+        "batch", description="vio_isam2 with compute_covariances: the final marginals from one batch elimination "
+        "of iSAM2's factors at its linearisation point ('batch': the same Gaussian, V1_01 30 s 5.2 s instead of "
+        "84 s, relative difference <= 4e-10) or from the iSAM2 Bayes tree itself ('incremental').")
     extra_isam2_updates: int = Field(0, ge=0, description="vio_isam2: extra isam.update() calls per keyframe "
                                      "(more Gauss-Newton iterations).")
     fixed_lag_s: PositiveFloat = Field(3.0, description="vio_fixed_lag: window of camera time [s].")

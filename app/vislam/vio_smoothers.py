@@ -464,19 +464,36 @@ class VioIsam2(_VioGraph):
         self.bias = self.est.atConstantBias(B(k))
         return list(res.getNewFactorsIndices())
 
+    def _marginals(self):
+        """The object whose ``marginalCovariance(key)`` gives the final marginals, and its name: with
+        ``vio.isam2_marginals = "batch"`` gtsam.Marginals of iSAM2's factors at its LINEARISATION POINT -- the
+        Gaussian its Bayes tree holds (every cached linear factor is linearised there), eliminated once more
+        in a fill-reducing (COLAMD) order; ``"incremental"`` (or a batch elimination that throws) the iSAM2
+        tree itself, whose incremental order makes each old keyframe's marginal a long walk (V1_01 30 s, 301
+        keyframes' X and B: 84 s vs 5.2 s, relative difference <= 4e-10; at the estimate instead of the
+        linearisation point the sigmas differ by up to 17 %, docs/vio_euroc.md)."""
+        if self.cfg.isam2_marginals == "batch":
+            try:
+                return gtsam.Marginals(self.isam.getFactorsUnsafe(), self.isam.getLinearizationPoint()), "batch"
+            except RuntimeError:  # an indeterminant batch elimination: the iSAM2 tree's own marginals
+                pass
+        return self.isam, "incremental"
+
     def finish(self) -> EstimatorResult:
         est = self.est
         covs, bias_covs = None, None
+        last = self.keyframes[-1]
+        extra = {"final_graph_error": float(self.isam.getFactorsUnsafe().error(est))}
         if self.cfg.compute_covariances:
-            covs = {k: reorder_vw_wv(self.isam.marginalCovariance(X(k))) for k in self.keyframes}
-            bias_covs = {k: self.isam.marginalCovariance(B(k)) for k in self.keyframes[:-1]}
-        bias_cov = self.isam.marginalCovariance(B(self.keyframes[-1]))
-        if bias_covs is not None:
-            bias_covs[self.keyframes[-1]] = bias_cov
+            marg, extra["marginals"] = self._marginals()
+            covs = {k: reorder_vw_wv(marg.marginalCovariance(X(k))) for k in self.keyframes}
+            bias_covs = {k: marg.marginalCovariance(B(k)) for k in self.keyframes}
+            bias_cov = bias_covs[last]
+        else:  # the newest bias only: at the iSAM2 tree's root, cheap
+            bias_cov = self.isam.marginalCovariance(B(last))
         return self._result(est, lambda k: est.atPose3(X(k)).matrix(),
                             lambda k: (gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k))), est.atConstantBias(B(k))),
-                            covs, bias_cov, {"final_graph_error": float(self.isam.getFactorsUnsafe().error(est))},
-                            bias_covs)
+                            covs, bias_cov, extra, bias_covs)
 
 
 class VioFixedLag(_VioGraph):
