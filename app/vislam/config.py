@@ -333,6 +333,10 @@ class VioConfig(StrictModel):
         1.0, description="vio_batch: Levenberg-Marquardt on the whole graph every this much camera time [s] "
         "(and at the end).")
     batch_max_iterations: int = Field(50, ge=1, description="vio_batch: cap on LM iterations per solve.")
+    batch_relative_error_tol: PositiveFloat = Field(
+        1e-3, description="vio_batch: an intermediate LM solve (every batch_every_s) stops when an iteration lowers "
+        "the graph error by less than this fraction (the final solve: GTSAM's default 1e-5). V1_01 30 s: 1e-3 "
+        "instead of 1e-5 took 119 instead of 223 LM iterations (9.2 vs 15.9 s), ATE 0.0149 m both.")
     compute_covariances: bool = Field(
         True, description="Pose marginals for NEES (iSAM2 / batch: of the final graph at the end; fixed lag: of "
         "the newest pose after each update, inside step).")

@@ -589,9 +589,14 @@ class VioBatch(_VioGraph):
     def _landmark_estimate(self, key: int) -> np.ndarray:
         return np.asarray(self.est.atPoint3(key))
 
-    def _solve(self) -> None:
+    def _solve(self, final: bool = False) -> None:
+        """LM on the whole graph; an intermediate solve stops once an iteration lowers the error by less than
+        ``vio.batch_relative_error_tol`` (its later iterations each gained < 0.1 % on V1_01 30 s and took 42 % of
+        the LM time: docs/vio_euroc.md), the final one at GTSAM's default tolerance (converged)."""
         p = gtsam.LevenbergMarquardtParams()
         p.setMaxIterations(self.cfg.batch_max_iterations)
+        if not final:
+            p.setRelativeErrorTol(self.cfg.batch_relative_error_tol)
         opt = gtsam.LevenbergMarquardtOptimizer(self.graph, self.est, p)
         self.est = opt.optimize()
         self.iterations.append(int(opt.iterations()))
@@ -613,7 +618,7 @@ class VioBatch(_VioGraph):
         return list(range(first, first + graph.size()))
 
     def finish(self) -> EstimatorResult:
-        self._solve()
+        self._solve(final=True)
         est = self.est
         covs, bias_cov, bias_covs = None, None, None
         try:
