@@ -3,15 +3,17 @@ the ratio to real time (step median / p95 over the 50 ms camera period; the whol
 over the sequence's duration), with its SE(3)- and yaw-aligned ATE, printed as a table.
 
 Usage: OPENBLAS_NUM_THREADS=1 .venv/bin/python bench/bench_vio.py [--data-root ../shared/data]
-       [--set vio.keyframe_every=2 ...] [--estimators imu_only,msckf,vio_isam2]
+       [--set vio.keyframe_every=2 ...] [--estimators imu_only,msckf,vio_isam2] [--clock cpu]
 Configured by configs/vio_euroc_v1_01.yaml (``--config``) with ``--set`` overrides, as ``slamlab run`` would;
 every estimator starts from the one static-start state. Timings depend on the machine's load: the header
-prints /proc/loadavg; compare estimators of one run, not runs.
+prints /proc/loadavg; compare estimators of one run, not runs. ``--clock cpu`` times with the process's CPU time
+(all its threads) instead of the wall clock (whose frames include the time other processes held the cores).
 """
 from __future__ import annotations
 
 import argparse
 import os
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +25,7 @@ from app.vislam.vio_pipeline import (MonoStages, make_mono_estimator, match_grou
                                      yaw_aligned_ate)
 
 ROOT = Path(__file__).resolve().parents[1]
+CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 FINISH_SHOWN_S = 0.01  # a finish (final solve, marginals) longer than this is printed beside the row
 
 
@@ -41,6 +44,7 @@ def main() -> None:
     ap.add_argument("--config", type=Path, default=ROOT / "configs" / "vio_euroc_v1_01.yaml")
     ap.add_argument("--set", action="append", default=[], help="config override KEY=VALUE (repeatable)")
     ap.add_argument("--estimators", default=None, help="comma-separated subset of the config's estimators")
+    ap.add_argument("--clock", choices=tuple(CLOCKS), default="wall", help="wall clock or process CPU time")
     a = ap.parse_args()
     cfg = load_config(a.config, a.set)
     names = a.estimators.split(",") if a.estimators else list(cfg.estimators)
@@ -50,12 +54,12 @@ def main() -> None:
     duration_s = float(seq.stamps_s[-1] - seq.stamps_s[0])
     period_ms = real_time_ratios(np.zeros(1), seq.stamps_s)["frame_period_ms"]
     print(f"{seq.name}: {seq.num_frames} frames over {duration_s:.1f} s (camera period {period_ms:.1f} ms), "
-          f"{len(seq.raw_imu.stamps_s)} IMU samples; load {_load()}")
+          f"{len(seq.raw_imu.stamps_s)} IMU samples; {a.clock} clock; load {_load()}")
     print(f"{'':14s} {'ms per frame':^26s}  {'step / period':^13s}  {'run / real time':^15s}  {'ATE [m]':^19s}")
     print(f"{'estimator':14s} {'median':>8s} {'p95':>8s} {'mean':>8s}  {'median':>6s} {'p95':>6s}  "
           f"{'total s':>7s} {'ratio':>7s}  {'SE3':>9s} {'yaw':>9s}")
     for name in names:
-        r = run_estimator(make_mono_estimator(name, cfg, data.init), seq)
+        r = run_estimator(make_mono_estimator(name, cfg, data.init), seq, clock=CLOCKS[a.clock])
         s = step_stats(r.step_s)
         rt = real_time_ratios(r.step_s, seq.stamps_s)
         e = ate(r.stamps_s, r.poses, gt.stamps_s[j], gt.T_w_i[j])["rmse_m"]

@@ -38,8 +38,9 @@ previous keyframe's final state. ``extra``: final biases and their sigmas (margi
 left the window, the final one for those still in it) as a dict of arrays (``t_s`` (K,), ``accel_mps2``,
 ``accel_sigma_mps2``, ``gyro_radps``, ``gyro_sigma_radps`` (K, 3)); the sigmas (else None) are the B(k)
 marginals of the final factorisation, taken where the pose marginals of every keyframe are taken from it (iSAM2 /
-batch with ``vio.compute_covariances``: on V1_01 30 s they add 1.5 s to iSAM2's 37 s of pose marginals and 0.9 s to
-the batch's 2.7 s); the fixed lag has none (its pose marginal is computed inside each update; one of B(k) there
+batch with ``vio.compute_covariances``; iSAM2's from one batch elimination of its factors at its linearisation
+point, ``vio.isam2_marginals``: V1_01 30 s, X and B of 301 keyframes 5.2 s instead of 84 s through the iSAM2
+tree); the fixed lag has none (its pose marginal is computed inside each update; one of B(k) there
 measured +24 % of its runtime). metrics.json leaves the dict out (it keeps scalar and list extras only);
 ``final_graph_error`` (iSAM2 / batch): the graph's error (sum of 0.5 * whitened squared residuals, robust
 kernels applied) at the final estimate. iSAM2 relinearises lazily (``relinearize_threshold`` /
