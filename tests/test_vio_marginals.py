@@ -1,6 +1,8 @@
-"""vio_isam2's final marginals (app/vislam/vio_smoothers.py): one batch elimination of iSAM2's factors at its
-linearisation point gives the marginals of the iSAM2 Bayes tree itself (vio.isam2_marginals), with projection
-and with smart factors (the latter leave removed, empty factor slots in iSAM2's graph)."""
+"""The time keys of the EuRoC smoothers (app/vislam/vio_smoothers.py), checked on results, not on times:
+vio_isam2's final marginals from one batch elimination of iSAM2's factors at its linearisation point equal the
+marginals of the iSAM2 Bayes tree itself (vio.isam2_marginals), with projection and with smart factors (the
+latter leave removed, empty factor slots in iSAM2's graph); vio_batch's intermediate LM tolerance
+(vio.batch_relative_error_tol) shortens the intermediate solves and leaves the converged final solve's result."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -14,7 +16,7 @@ from app.core.estimator import run_estimator
 from app.vislam.config import VioConfig, VislamNoiseConfig
 from app.vislam.data.euroc import load_eqvio
 from app.vislam.vio_init import static_start_init
-from app.vislam.vio_smoothers import VioIsam2
+from app.vislam.vio_smoothers import VioBatch, VioIsam2
 
 SLICE_FRAMES = 160  # 8 s of V1_01: 5.2 s standing still, then take-off
 NOISE = VislamNoiseConfig(**yaml.safe_load(
@@ -23,6 +25,9 @@ NOISE = VislamNoiseConfig(**yaml.safe_load(
 # V1_01 30 s: relative difference of the covariance entries <= 4e-10); 1e-6 leaves room for the slice's
 # worse conditioning (standing still)
 MARGINALS_REL_TOL = 1e-6
+# the final solve runs to GTSAM's 1e-5 from either start: measured final graph errors 64.387342697 (1e-3) and
+# 64.387342621 (1e-9) on the slice, 1.2e-9 apart
+FINAL_ERROR_REL_TOL = 1e-6
 
 
 @pytest.fixture(scope="module")
@@ -55,3 +60,15 @@ def test_batch_marginals_equal_the_isam2_trees(slice_seq, vision):
         np.testing.assert_allclose(a, b, rtol=MARGINALS_REL_TOL)
     np.testing.assert_allclose(fast.extra["final_gyro_bias_sigma_radps"], slow.extra["final_gyro_bias_sigma_radps"],
                                rtol=MARGINALS_REL_TOL)
+
+
+@pytest.mark.slow
+def test_batch_intermediate_tolerance_shortens_only_the_intermediate_solves(slice_seq):
+    seq, init = slice_seq
+    runs = {tol: run_estimator(VioBatch("vio_batch", NOISE, VioConfig(compute_covariances=False,
+                                                                      batch_relative_error_tol=tol), init), seq)
+            for tol in (1e-3, 1e-9)}
+    loose, tight = (runs[t].extra for t in (1e-3, 1e-9))
+    assert len(loose["lm_iterations"]) == len(tight["lm_iterations"]) > 2  # solves every 1 s + the final one
+    assert sum(loose["lm_iterations"][:-1]) < sum(tight["lm_iterations"][:-1])  # measured 16 vs 23
+    assert abs(loose["final_graph_error"] / tight["final_graph_error"] - 1.0) < FINAL_ERROR_REL_TOL
