@@ -476,8 +476,8 @@ class VioIsam2(_VioGraph):
         if self.cfg.isam2_marginals == "batch":
             try:
                 return gtsam.Marginals(self.isam.getFactorsUnsafe(), self.isam.getLinearizationPoint()), "batch"
-            except RuntimeError:  # an indeterminant batch elimination: the iSAM2 tree's own marginals
-                pass
+            except RuntimeError:  # an indeterminant batch elimination (counted): the iSAM2 tree's own marginals
+                self.stats["indeterminant_recoveries"] += 1
         return self.isam, "incremental"
 
     def finish(self) -> EstimatorResult:
