@@ -329,6 +329,10 @@ class VioConfig(StrictModel):
         "Without the zero-velocity prior and with keyframes every frame, CHOLESKY threw "
         "IndeterminantLinearSystem on V1_01 once the vehicle moves "
         "(x107; x125 with vision off: an ill-conditioned IMU chain, docs/vislam.md); QR factorised it.")
+    isam2_marginals: Literal["batch", "incremental"] = Field(
+        "batch", description="vio_isam2 with compute_covariances: the final marginals from one batch elimination "
+        "of iSAM2's factors at its linearisation point ('batch': the same Gaussian, V1_01 30 s 5.2 s instead of "
+        "84 s, relative difference <= 4e-10) or from the iSAM2 Bayes tree itself ('incremental').")
     extra_isam2_updates: int = Field(0, ge=0, description="vio_isam2: extra isam.update() calls per keyframe "
                                      "(more Gauss-Newton iterations).")
     fixed_lag_s: PositiveFloat = Field(3.0, description="vio_fixed_lag: window of camera time [s].")
@@ -336,6 +340,10 @@ class VioConfig(StrictModel):
         1.0, description="vio_batch: Levenberg-Marquardt on the whole graph every this much camera time [s] "
         "(and at the end).")
     batch_max_iterations: int = Field(50, ge=1, description="vio_batch: cap on LM iterations per solve.")
+    batch_relative_error_tol: PositiveFloat = Field(
+        1e-3, description="vio_batch: an intermediate LM solve (every batch_every_s) stops when an iteration lowers "
+        "the graph error by less than this fraction (the final solve: GTSAM's default 1e-5). V1_01 30 s: 1e-3 "
+        "instead of 1e-5 took 119 instead of 223 LM iterations (9.2 vs 15.9 s), ATE 0.0149 m both.")
     compute_covariances: bool = Field(
         True, description="Pose marginals for NEES (iSAM2 / batch: of the final graph at the end; fixed lag: of "
         "the newest pose after each update, inside step).")

@@ -38,8 +38,9 @@ previous keyframe's final state. ``extra``: final biases and their sigmas (margi
 left the window, the final one for those still in it) as a dict of arrays (``t_s`` (K,), ``accel_mps2``,
 ``accel_sigma_mps2``, ``gyro_radps``, ``gyro_sigma_radps`` (K, 3)); the sigmas (else None) are the B(k)
 marginals of the final factorisation, taken where the pose marginals of every keyframe are taken from it (iSAM2 /
-batch with ``vio.compute_covariances``: on V1_01 30 s they add 1.5 s to iSAM2's 37 s of pose marginals and 0.9 s to
-the batch's 2.7 s); the fixed lag has none (its pose marginal is computed inside each update; one of B(k) there
+batch with ``vio.compute_covariances``; iSAM2's from one batch elimination of its factors at its linearisation
+point, ``vio.isam2_marginals``: V1_01 30 s, X and B of 301 keyframes 5.2 s instead of 84 s through the iSAM2
+tree); the fixed lag has none (its pose marginal is computed inside each update; one of B(k) there
 measured +24 % of its runtime). metrics.json leaves the dict out (it keeps scalar and list extras only);
 ``final_graph_error`` (iSAM2 / batch): the graph's error (sum of 0.5 * whitened squared residuals, robust
 kernels applied) at the final estimate. iSAM2 relinearises lazily (``relinearize_threshold`` /
@@ -464,19 +465,36 @@ class VioIsam2(_VioGraph):
         self.bias = self.est.atConstantBias(B(k))
         return list(res.getNewFactorsIndices())
 
+    def _marginals(self):
+        """The object whose ``marginalCovariance(key)`` gives the final marginals, and its name: with
+        ``vio.isam2_marginals = "batch"`` gtsam.Marginals of iSAM2's factors at its LINEARISATION POINT -- the
+        Gaussian its Bayes tree holds (every cached linear factor is linearised there), eliminated once more
+        in a fill-reducing (COLAMD) order; ``"incremental"`` (or a batch elimination that throws) the iSAM2
+        tree itself, whose incremental order makes each old keyframe's marginal a long walk (V1_01 30 s, 301
+        keyframes' X and B: 84 s vs 5.2 s, relative difference <= 4e-10; at the estimate instead of the
+        linearisation point the sigmas differ by up to 17 %, docs/vio_euroc.md)."""
+        if self.cfg.isam2_marginals == "batch":
+            try:
+                return gtsam.Marginals(self.isam.getFactorsUnsafe(), self.isam.getLinearizationPoint()), "batch"
+            except RuntimeError:  # an indeterminant batch elimination (counted): the iSAM2 tree's own marginals
+                self.stats["indeterminant_recoveries"] += 1
+        return self.isam, "incremental"
+
     def finish(self) -> EstimatorResult:
         est = self.est
         covs, bias_covs = None, None
+        last = self.keyframes[-1]
+        extra = {"final_graph_error": float(self.isam.getFactorsUnsafe().error(est))}
         if self.cfg.compute_covariances:
-            covs = {k: reorder_vw_wv(self.isam.marginalCovariance(X(k))) for k in self.keyframes}
-            bias_covs = {k: self.isam.marginalCovariance(B(k)) for k in self.keyframes[:-1]}
-        bias_cov = self.isam.marginalCovariance(B(self.keyframes[-1]))
-        if bias_covs is not None:
-            bias_covs[self.keyframes[-1]] = bias_cov
+            marg, extra["marginals"] = self._marginals()
+            covs = {k: reorder_vw_wv(marg.marginalCovariance(X(k))) for k in self.keyframes}
+            bias_covs = {k: marg.marginalCovariance(B(k)) for k in self.keyframes}
+            bias_cov = bias_covs[last]
+        else:  # the newest bias only: at the iSAM2 tree's root, cheap
+            bias_cov = self.isam.marginalCovariance(B(last))
         return self._result(est, lambda k: est.atPose3(X(k)).matrix(),
                             lambda k: (gtsam.NavState(est.atPose3(X(k)), est.atVector(V(k))), est.atConstantBias(B(k))),
-                            covs, bias_cov, {"final_graph_error": float(self.isam.getFactorsUnsafe().error(est))},
-                            bias_covs)
+                            covs, bias_cov, extra, bias_covs)
 
 
 class VioFixedLag(_VioGraph):
@@ -572,9 +590,14 @@ class VioBatch(_VioGraph):
     def _landmark_estimate(self, key: int) -> np.ndarray:
         return np.asarray(self.est.atPoint3(key))
 
-    def _solve(self) -> None:
+    def _solve(self, final: bool = False) -> None:
+        """LM on the whole graph; an intermediate solve stops once an iteration lowers the error by less than
+        ``vio.batch_relative_error_tol`` (its later iterations each gained < 0.1 % on V1_01 30 s and took 42 % of
+        the LM time: docs/vio_euroc.md), the final one at GTSAM's default tolerance (converged)."""
         p = gtsam.LevenbergMarquardtParams()
         p.setMaxIterations(self.cfg.batch_max_iterations)
+        if not final:
+            p.setRelativeErrorTol(self.cfg.batch_relative_error_tol)
         opt = gtsam.LevenbergMarquardtOptimizer(self.graph, self.est, p)
         self.est = opt.optimize()
         self.iterations.append(int(opt.iterations()))
@@ -596,7 +619,7 @@ class VioBatch(_VioGraph):
         return list(range(first, first + graph.size()))
 
     def finish(self) -> EstimatorResult:
-        self._solve()
+        self._solve(final=True)
         est = self.est
         covs, bias_cov, bias_covs = None, None, None
         try:
