@@ -21,7 +21,7 @@ from app.rgbd.frontend.tracker import (
     window_disagreement,
 )
 from factors.se3 import exp_se3, inv_se3
-from tests._rgbd_synth import K_FR1, pose, render
+from _rgbd_synth import K_FR1, pose, render
 
 N_KEYFRAMES = 160
 WINDOW = 3
