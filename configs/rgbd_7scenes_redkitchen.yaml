@@ -10,7 +10,8 @@
 # depth camera held at 585) is 528 px (principal point: the default), with the registration re-fitted there
 # (depth_cx/cy 328.40/234.63, T_c_d translation (-3.9, -17.9, 0) mm). NOT used: it lowers our rotation RPE
 # (0-299: 1.85 -> 1.41 deg/s) and the peer's ATE (open3d_hybrid 3.28 -> 2.30 cm) but our VO ATE gets worse
-# (0-149 1.67 -> 1.74, 150-299 1.52 -> 1.95, 0-299 1.97 -> 4.46 cm; translation RPE 2.86 -> 3.88 cm/s);
+# (0-149 1.67 -> 1.74, 150-299 1.52 -> 1.95, 0-299 1.97 -> 4.46 cm; translation RPE 2.86 -> 3.88 cm/s, a
+# noisier translation, not a scale bias);
 # docs/rgbd_direct_alignment.md "7-Scenes: the colour focal length from the data".
 family: rgbd
 experiment: rgbd_7scenes_redkitchen
