@@ -112,6 +112,25 @@ def test_accelerometer_and_undistort(tmp_path):
     assert not np.allclose(g_und, g_raw)  # barrel distortion removed elsewhere
 
 
+def test_reprojected_depth_is_not_undistorted_twice(tmp_path):
+    """'reproject' projects depth with the pinhole colour K, i.e. into the undistorted colour image: with
+    undistort on, the registered depth must be the same as without (the colour alone is remapped); a remap
+    of it would move this off-centre pixel (x 0.48, y 0.32 normalised, k1 0.3: ~2.5 px) or drop it."""
+    root = _write_seq(tmp_path / "seq", [0.0], [0.0], size=(64, 48))
+    depth = np.zeros((48, 64), np.uint16)
+    depth[40, 56] = 5000
+    cv2.imwrite(str(root / "depth" / "0.000000.png"), depth)
+    reg = DepthRegistrationConfig(mode="reproject", depth_fx=50, depth_fy=50, depth_cx=32, depth_cy=24)
+    cam = dict(camera="custom", fx=50, fy=50, cx=32, cy=24, distortion=(0.3, 0, 0, 0, 0), registration=reg)
+    plain = load_tum_sequence(TumDatasetConfig(path="seq", **cam), tmp_path).read_depth(0)
+    und_seq = load_tum_sequence(TumDatasetConfig(path="seq", undistort=True, **cam), tmp_path)
+    und = und_seq.read_depth(0)
+    assert plain[40, 56] == pytest.approx(1.0) and np.count_nonzero(plain) == 1
+    np.testing.assert_array_equal(und, plain)
+    half = und_seq.read_frame_at_level(0, 1)[2]  # the tracker's level-1 input: the same pixel, halved
+    assert half[20, 28] == pytest.approx(1.0) and np.count_nonzero(half) == 1
+
+
 GOOD_RGB = "0.0 rgb/0.000000.png\n"
 
 

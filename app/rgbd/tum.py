@@ -570,7 +570,8 @@ class TumSequence:
         return rgb
 
     def read_depth(self, i: int) -> np.ndarray:
-        """(H, W) float32 depth [m] of frame i in the colour camera, 0 = invalid."""
+        """(H, W) float32 depth [m] of frame i in the colour camera, 0 = invalid (undistorted with the colour
+        image when configured: a 'shift' registration is remapped, a 'reproject' one is pinhole already)."""
         raw = read_depth_raw(self.depth_paths[i])
         if self.registration is None and raw.shape != self.shape:
             raise DataError(self.depth_paths[i], f"depth size {raw.shape[1]}x{raw.shape[0]} differs from "
@@ -579,7 +580,10 @@ class TumSequence:
             depth_m = register_depth(raw, self.registration, self.K, self.shape, self.depth_scale)
         else:
             depth_m = raw.astype(np.float32) / np.float32(self.depth_scale)
-        if self.undistort and any(self.camera.dist):
+        # 'reproject' projects with the pinhole colour K: its depth is already in the undistorted colour image,
+        # and remapping it again would move every depth pixel by the distortion a second time
+        reprojected = self.registration is not None and self.registration.mode == "reproject"
+        if self.undistort and any(self.camera.dist) and not reprojected:
             m1, m2 = self._undistort_maps()
             depth_m = cv2.remap(depth_m, m1, m2, cv2.INTER_NEAREST)
         return depth_m
