@@ -29,7 +29,7 @@ from pydantic import Field
 
 from app.core.config import StrictModel
 from app.rgbd.backend import loop_closure as lc
-from app.rgbd.backend.graph import PoseEdge, error_of
+from app.rgbd.backend.graph import PoseEdge, error_of, robust_settings
 from app.rgbd.backend.gtsam_solver import IncrementalPoseGraph
 from app.rgbd.backend.optimise import (KeyframeConstraint, PGOConfig, PGOResult, keyframe_marginals,
                                        keyframe_pose_graph, optimise_keyframe_graph)
@@ -181,9 +181,7 @@ def run_keyframe_slam(vo: Any, align_fn: lc.AlignFn | None, cfg: KeyframeSLAMCon
     # marginals are computed once, at the result, for every solver alike (below)
     cfg = cfg.model_copy(update={"pgo": cfg.pgo.model_copy(update={"marginals": False})})
     isam2 = cfg.pgo.solver == "gtsam-isam2"
-    inc = IncrementalPoseGraph(cfg.pgo.isam2.model_copy(update={
-        "robust_kernel": cfg.pgo.robust_kernel, "robust_threshold": cfg.pgo.robust_threshold,
-        "robust_on": cfg.pgo.robust_on})) if isam2 else None
+    inc = IncrementalPoseGraph(cfg.pgo.isam2.model_copy(update=robust_settings(cfg.pgo))) if isam2 else None
     est = kf_init.copy()
     constraints: list[KeyframeConstraint] = []
     loops: list[lc.LoopConstraint] = []
