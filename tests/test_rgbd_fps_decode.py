@@ -20,6 +20,7 @@ from app.core.errors import DataError
 from app.experiment import load_config
 from app.rgbd.tum import (DepthRegistrationConfig, load_tum_sequence, read_color, read_depth_raw, read_gray,
                           register_depth, rgb_to_gray)
+from test_depth_registration import _numpy_reproject  # the independent sorting z-buffer
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = REPO / "configs" / "rgbd_7scenes_redkitchen.yaml"
@@ -34,25 +35,6 @@ def redkitchen():
     return cfg.dataset, seq
 
 
-def _sorting_z_buffer(depth_m, reg, K, shape):
-    """Independent reference: project every valid pixel, write far to near so the nearest stays."""
-    H, W = shape
-    v, u = np.nonzero(depth_m > 0)
-    z = depth_m[v, u].astype(np.float64)
-    p = np.stack([(u - reg.depth_cx) / reg.depth_fx * z, (v - reg.depth_cy) / reg.depth_fy * z, z])
-    T = np.asarray(reg.T_c_d, dtype=float)
-    q = T[:3, :3] @ p + T[:3, 3:4]
-    ok = q[2] > 1e-6
-    uc = np.round(K[0, 0] * q[0, ok] / q[2, ok] + K[0, 2]).astype(np.int64)
-    vc = np.round(K[1, 1] * q[1, ok] / q[2, ok] + K[1, 2]).astype(np.int64)
-    zc = q[2, ok]
-    inside = (uc >= 0) & (uc < W) & (vc >= 0) & (vc < H)
-    order = np.argsort(-zc[inside], kind="stable")
-    out = np.zeros((H, W), dtype=np.float32)
-    out[vc[inside][order], uc[inside][order]] = zc[inside][order]
-    return out
-
-
 def test_uint16_registration_equals_converting_first(redkitchen):
     ds, seq = redkitchen
     assert ds.registration.mode == "reproject"
@@ -63,7 +45,7 @@ def test_uint16_registration_equals_converting_first(redkitchen):
         direct = register_depth(raw, ds.registration, seq.K, seq.shape, ds.depth_scale)
         assert direct.dtype == np.float32 and np.count_nonzero(direct) > 0.5 * direct.size
         np.testing.assert_array_equal(direct, register_depth(metres, ds.registration, seq.K, seq.shape))
-        np.testing.assert_array_equal(direct, _sorting_z_buffer(metres, ds.registration, seq.K, seq.shape))
+        np.testing.assert_array_equal(direct, _numpy_reproject(metres, ds.registration, seq.K, seq.shape))
         np.testing.assert_array_equal(seq.read_depth(i), direct)  # what the sequence reads
 
 
@@ -109,8 +91,9 @@ def test_read_gray_refuses_16_bit_images(tmp_path):
 def test_fused_gradient_packing_equals_gradients_then_packing(shape):
     """pack_target_gradients (what PyramidLevel.packed uses) = pack_target of image_gradients, borders
     included (one-sided differences), on random images of even, odd and minimal size."""
-    from factors.photometric import image_gradients, pack_target, pack_target_gradients
+    from factors.photometric import image_gradients, pack_target, pack_target_gradients, select_threading_layer
 
+    select_threading_layer()  # as the pyramid does before its first parallel launch (no TBB warning)
     rng = np.random.default_rng(sum(shape))
     gray = rng.random(shape, dtype=np.float32)
     depth = np.where(rng.random(shape) < 0.2, 0.0, rng.uniform(0.5, 4.0, shape)).astype(np.float32)

@@ -354,14 +354,20 @@ def _imread(path: Path, what: str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndar
     return img
 
 
-def read_color(path: Path) -> np.ndarray:
-    """8-bit colour image as (H, W, 3) uint8 RGB (grey images are replicated)."""
+def _read_8bit(path: Path) -> np.ndarray:
+    """The decoded 8-bit image file as OpenCV gives it (BGR / BGRA / grey); DataError naming the file."""
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "image file not found")
     img = _imread(path, "image")
     if img.dtype != np.uint8:
         raise DataError(path, f"colour image must be 8-bit, got {img.dtype}")
+    return img
+
+
+def read_color(path: Path) -> np.ndarray:
+    """8-bit colour image as (H, W, 3) uint8 RGB (grey images are replicated)."""
+    img = _read_8bit(path)
     if img.ndim == 2:
         return np.repeat(img[:, :, None], 3, axis=2)
     if img.shape[2] == 4:
@@ -375,12 +381,7 @@ def read_gray(path: Path) -> np.ndarray:
     """float32 grey in [0, 1] of an 8-bit image file: ``rgb_to_gray(read_color(path))`` without the
     BGR->RGB copy in between (OpenCV's BGR->grey on the decoded image; the same weights and rounding, so
     the same values; a grey file is taken as it is, which its replication to RGB and back also gives)."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "image file not found")
-    img = _imread(path, "image")
-    if img.dtype != np.uint8:
-        raise DataError(path, f"colour image must be 8-bit, got {img.dtype}")
+    img = _read_8bit(path)
     if img.ndim == 3 and img.shape[2] in (3, 4):
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
     elif img.ndim != 2:
