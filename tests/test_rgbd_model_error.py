@@ -12,9 +12,9 @@ import numpy as np
 
 from app.rgbd.frontend.alignment import DirectAlignmentConfig
 from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig
+from app.rgbd.frontend.covariance import add_covariance
 from app.rgbd.frontend.tracker import (
     TrackingConfig,
-    add_covariance,
     estimate_model_error,
     model_error_covariance,
     track,

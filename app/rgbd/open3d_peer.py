@@ -24,7 +24,6 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any, Literal
 
-
 import cv2
 import numpy as np
 import open3d as o3d

@@ -354,12 +354,13 @@ def _imread(path: Path, what: str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndar
     return img
 
 
-def _read_8bit(path: Path) -> np.ndarray:
-    """The decoded 8-bit image file as OpenCV gives it (BGR / BGRA / grey); DataError naming the file."""
+def _read_8bit(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
+    """The decoded 8-bit image file as OpenCV gives it (BGR / BGRA / grey, or what ``flags`` ask for);
+    DataError naming the file."""
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "image file not found")
-    img = _imread(path, "image")
+    img = _imread(path, "image", flags)
     if img.dtype != np.uint8:
         raise DataError(path, f"colour image must be 8-bit, got {img.dtype}")
     return img
@@ -403,13 +404,10 @@ def read_gray_reduced_jpeg(path: Path, level: int, full_shape: tuple[int, int]) 
     (level 1..3) by libjpeg's scaled decoding, cropped to the pyramid's size of that level (``H >> level``
     by ``W >> level``; libjpeg rounds up). Close to, not equal to, the 2x2 means of the full-size grey
     image (tests/test_rgbd_speed_decode.py)."""
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(path, "image file not found")
-    bgr = _imread(path, "image", _REDUCED_COLOR[level])
+    bgr = _read_8bit(path, _REDUCED_COLOR[level])
     s = 1 << level
     H, W = full_shape
-    if bgr.dtype != np.uint8 or bgr.ndim != 3 or bgr.shape[:2] != (-(-H // s), -(-W // s)):
+    if bgr.ndim != 3 or bgr.shape[:2] != (-(-H // s), -(-W // s)):
         raise DataError(path, f"colour JPEG decoded at 1/{s} size gave {bgr.dtype} {bgr.shape}, expected 8-bit "
                         f"{-(-W // s)}x{-(-H // s)} (the sequence's {W}x{H} / {s})")
     gray = cv2.cvtColor(np.ascontiguousarray(bgr[: H >> level, : W >> level]), cv2.COLOR_BGR2GRAY)

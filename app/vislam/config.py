@@ -108,7 +108,9 @@ class VislamTracksConfig(StrictModel):
         1, ge=1, description="frame_gate with on_reject 'split': a track splits only at its n-th CONSECUTIVE "
         "rejected observation; the rejected ones before are dropped and its next observation is gated against "
         "its last accepted one over the gap (the composed measured motion and its covariance). 1 = split at the "
-        "first rejection. The same for the EKF and the graphs; the EKF keeps a held track's landmark in its state (docs/vislam_real_drives.md, section 9: on the ECE 276A files most tracks that pass again after a drop are another scene point).")
+        "first rejection. The same for the EKF and the graphs; the EKF keeps a held track's landmark in its state "
+        "(docs/vislam_real_drives.md, section 9: on the ECE 276A files most tracks that pass again after a drop are "
+        "another scene point).")
 
     @model_validator(mode="after")
     def _gate_keys(self) -> "VislamTracksConfig":

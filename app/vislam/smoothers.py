@@ -196,8 +196,7 @@ class _StereoBook:
         passed = np.zeros(len(ids_ok), dtype=bool)
         live_set = set(live)
         if live:
-            estimate = self.g.factor_gate_reference == "estimate" and landmark_of is not None
-            m_ref = np.array([landmark_of(ids_ok[i]) if estimate else self.landmark_init[ids_ok[i]] for i in live])
+            m_ref = np.array([self._gate_reference(ids_ok[i], landmark_of) for i in live])
             passed[live] = self.reprojection_ok(m_ref, T_w_i_of(k), z_ok[live])
         for i, j in enumerate(ids_ok):
             if j in self.gone:
@@ -205,7 +204,8 @@ class _StereoBook:
                 continue
             if j in self.in_graph:
                 # (not in live: an id repeated in this frame after its landmark was admitted: gated alone)
-                if not (passed[i] if i in live_set else self._gate_one(j, k, z_ok[i], T_w_i_of, landmark_of)):
+                if not (passed[i] if i in live_set else
+                        self._reprojection_ok(self._gate_reference(j, landmark_of), T_w_i_of(k), z_ok[i])):
                     self.stats["gated_observations"] += 1
                     continue
                 graph.add(self._factor3(k, j, m3[i]))
@@ -215,11 +215,12 @@ class _StereoBook:
             if len(buf) >= self.g.min_observations:
                 self._try_admit(j, k, buf, T_w_i_of, graph, values)
 
-    def _gate_one(self, j: int, k: int, z: np.ndarray, T_w_i_of, landmark_of) -> bool:
-        m_ref = self.landmark_init[j]
+    def _gate_reference(self, j: int, landmark_of) -> np.ndarray:
+        """The point the factor gate compares landmark j's observations with: its initial triangulation or,
+        with ``factor_gate_reference = "estimate"``, the solver's current estimate."""
         if self.g.factor_gate_reference == "estimate" and landmark_of is not None:
-            m_ref = landmark_of(j)
-        return self._reprojection_ok(m_ref, T_w_i_of(k), z)
+            return landmark_of(j)
+        return self.landmark_init[j]
 
     def reprojection_ok(self, m_w: np.ndarray, T_w_i: np.ndarray, z: np.ndarray) -> np.ndarray:
         """(n,) bool: (uL, vL, uR) of observations z (n, 4) within factor_gate_px of the projections of the

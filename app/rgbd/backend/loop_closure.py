@@ -34,7 +34,7 @@ from pydantic import Field
 
 from app.core.config import StrictModel
 from app.core.errors import ConfigError
-from app.rgbd.frontend.covariance import entropy
+from app.rgbd.frontend.covariance import add_covariance, entropy
 from factors.between import between_residuals
 from factors.se3 import adjoint, inv_se3
 
@@ -173,8 +173,8 @@ def verify(i: int, j: int, keyframes: Sequence[Any], poses: np.ndarray,
         rec.update(accepted=False, reason="alignment")
         return None, rec
     info = np.asarray(res.information, dtype=float)
-    if model_error_cov is not None and np.any(model_error_cov):
-        info = np.linalg.inv(_covariance(info, 1.0) + model_error_cov)
+    if model_error_cov is not None:
+        info = add_covariance(info, model_error_cov)
     Z = inv_se3(res.T_t_r)
     info_odo = odometry_information[j] if j < len(odometry_information) else None
     alpha = entropy_ratio(info, info_odo) if info_odo is not None else float("inf")

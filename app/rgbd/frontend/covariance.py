@@ -71,3 +71,22 @@ def entropy(information: np.ndarray) -> float:
         return float("inf")
     n = information.shape[0]
     return 0.5 * (n * np.log(2 * np.pi * np.e) - logdet)
+
+
+def covariance_of(information: np.ndarray) -> np.ndarray | None:
+    """The covariance ``information^-1`` (by eigen-decomposition); None for a singular or non-finite
+    information (a lost edge, no measurement)."""
+    w, V = np.linalg.eigh(np.asarray(information, dtype=float))
+    if not np.isfinite(w).all() or w[0] <= 0:
+        return None
+    return (V / w) @ V.T
+
+
+def add_covariance(information: np.ndarray, Q: np.ndarray) -> np.ndarray:
+    """Information of ``inv(information) + Q`` (a model-error covariance added to a measurement's); a singular
+    information (no measurement) and a zero ``Q`` return the information unchanged (a copy)."""
+    C = covariance_of(information)
+    if C is None or not Q.any():
+        return np.asarray(information, dtype=float).copy()
+    M = C + Q
+    return np.linalg.inv(0.5 * (M + M.T))

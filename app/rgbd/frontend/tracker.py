@@ -41,7 +41,7 @@ from app.rgbd.frontend.alignment import (
 from app.rgbd.frontend.alignment import align as align_pyramids
 from app.rgbd.frontend.pyramid import PyramidLevel, build_pyramid
 from app.rgbd.measurements import frames_of, intrinsics_of
-from app.rgbd.frontend.covariance import entropy
+from app.rgbd.frontend.covariance import add_covariance, covariance_of, entropy
 from factors.between import between_residuals_and_jacobians
 from factors.se3 import adjoint, exp_se3, inv_se3, log_se3, project_se3
 
@@ -144,19 +144,12 @@ class WindowDisagreement:
     adjoints: np.ndarray
 
 
-def _cov_of(information: np.ndarray) -> np.ndarray | None:
-    w, V = np.linalg.eigh(np.asarray(information, dtype=float))
-    if not np.isfinite(w).all() or w[0] <= 0:
-        return None
-    return (V / w) @ V.T
-
-
 def window_disagreement(from_kf: int, to_kf: int, Z_m_n: np.ndarray, info_m: np.ndarray,
                         chain: list[tuple[np.ndarray, np.ndarray]]) -> WindowDisagreement | None:
     """Disagreement of the alignment ``Z_m_n`` (information ``info_m``) with the chain of alignments
     ``chain = [(T_{k-1,k}, information_k), ...]`` from keyframe m to the new keyframe n (in order); None
     if an information is singular (lost edge)."""
-    covs = [_cov_of(info_m)] + [_cov_of(info) for _, info in chain]
+    covs = [covariance_of(info_m)] + [covariance_of(info) for _, info in chain]
     if any(c is None for c in covs):
         return None
     T_m_n = np.eye(4)
@@ -206,16 +199,6 @@ def estimate_model_error(samples: list[WindowDisagreement]) -> tuple[float, floa
 def model_error_covariance(q_t: float, q_r: float) -> np.ndarray:
     """``diag(q_t I3, q_r I3)``, [v; w]."""
     return np.diag([q_t] * 3 + [q_r] * 3)
-
-
-def add_covariance(information: np.ndarray, Q: np.ndarray) -> np.ndarray:
-    """Information of ``inv(information) + Q``; a singular information (no measurement) is returned
-    unchanged."""
-    C = _cov_of(information)
-    if C is None or not Q.any():
-        return np.asarray(information, dtype=float).copy()
-    M = C + Q
-    return np.linalg.inv(0.5 * (M + M.T))
 
 
 @dataclass
@@ -331,7 +314,7 @@ class Tracker:
         -> new (the model-error estimate's data); skipped when an edge of the chain was lost."""
         by_to = {e.to_kf: e for e in self.edges}
         chain = []
-        for k in range(m_id + 1, new_id - 1 + 1):
+        for k in range(m_id + 1, new_id):
             e = by_to.get(k)
             if e is None or not e.success or e.from_kf != k - 1:
                 return
