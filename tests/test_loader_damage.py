@@ -16,7 +16,8 @@ import pytest
 from app.core.errors import DataError
 from app.rgbd.tum import read_file_list, read_tum_trajectory
 from app.vislam.data.ece276a import load_ece276a, load_kitti_poses
-from app.vislam.data.simulator import T_C_I_KITTI, _read_trajectory_file
+from app.core.trajectory_files import read_pose_file
+from app.vislam.data.simulator import T_C_I_KITTI
 
 FRAMES, FEATURES = 6, 4
 K_GOOD = np.array([[700.0, 0.0, 600.0], [0.0, 700.0, 180.0], [0.0, 0.0, 1.0]])
@@ -162,8 +163,8 @@ def _two_tum(d: Path, tok: str) -> Path:
 TEXT_READERS = {  # name: (writer of two good lines, one number of the 2nd replaced by the token, reader)
     "kitti poses": (_two_kitti, load_kitti_poses),
     "tum groundtruth": (_two_tum, read_tum_trajectory),
-    "vi_sim trajectory (tum)": (_two_tum, _read_trajectory_file),
-    "vi_sim trajectory (kitti)": (_two_kitti, _read_trajectory_file),
+    "vi_sim trajectory (tum)": (_two_tum, read_pose_file),
+    "vi_sim trajectory (kitti)": (_two_kitti, read_pose_file),
     "rgb.txt": (lambda d, tok: _tum(d, f"1.0 rgb/a.png\n{tok} rgb/b.png\n".encode()), read_file_list),
 }
 
@@ -188,7 +189,7 @@ def test_text_pose_files_with_a_non_utf8_byte_name_the_line(tmp_path, reader):
     assert msg.startswith(f"{p}:2:") and "UTF-8" in msg
 
 
-@pytest.mark.parametrize("reader", [load_kitti_poses, read_tum_trajectory, _read_trajectory_file])
+@pytest.mark.parametrize("reader", [load_kitti_poses, read_tum_trajectory, read_pose_file])
 def test_a_folder_given_as_a_pose_file_is_a_data_error(tmp_path, reader):
     (tmp_path / "poses").mkdir()
     assert "folder" in _one_line_error(tmp_path / "poses", reader)
@@ -196,7 +197,7 @@ def test_a_folder_given_as_a_pose_file_is_a_data_error(tmp_path, reader):
 
 def test_vi_sim_trajectory_file_keeps_one_format(tmp_path):
     p = _kitti(tmp_path, (KITTI_LINE + TUM_LINE.format(t="2.0")).encode())
-    assert "one format per file" in _one_line_error(p, _read_trajectory_file)
+    assert "one format per file" in _one_line_error(p, read_pose_file)
 
 
 # ------------------------------------------------------------------ from the command line: one line, exit 2

@@ -16,7 +16,6 @@ depth is float32 metres with 0 where the sensor has no measurement.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -28,11 +27,11 @@ from pydantic import Field, model_validator
 from scipy.spatial.transform import Rotation, Slerp
 
 from app.core.config import StrictModel
-from app.core.ground_truth import check_quaternion_norms
 from app.core.parsing import parse_float, read_text, strict_float
 from app.core.errors import ConfigError, DataError
 from app.core.native_stderr import NATIVE_TEXT_MAX_CHARS, captured_native_stderr
 from app.core.run_folder import poses_to_tum, write_tum
+from app.core.trajectory_files import data_lines, read_tum_trajectory, tum_rows_to_matrices
 from app.rgbd.frontend.pyramid import downscale
 
 DEPTH_SCALE_TUM = 5000.0  # TUM file-formats page: 5000 units = 1 m
@@ -185,17 +184,8 @@ class TumDatasetConfig(StrictModel):
 
 
 def _data_lines(path: Path) -> list[tuple[int, list[str]]]:
-    """(1-based line number, fields) of the non-comment, non-empty lines; commas count as spaces. The file
-    must be UTF-8 text (app.core.parsing.read_text: a non-UTF-8 byte is an error naming its line)."""
-    if not path.exists():
-        raise DataError(path, "file not found")
-    out = []
-    for lineno, raw in enumerate(read_text(path, "text file").splitlines(), start=1):
-        s = raw.strip()
-        if not s or s.startswith("#"):
-            continue
-        out.append((lineno, s.replace(",", " ").split()))
-    return out
+    """(1-based line number, fields) of the data lines: :func:`app.core.trajectory_files.data_lines`."""
+    return data_lines(path)
 
 
 def _parse_float(tok: str, path: Path, lineno: int, what: str) -> float:
@@ -220,30 +210,6 @@ def read_file_list(path: Path) -> tuple[np.ndarray, list[str]]:
     return np.asarray(stamps, dtype=float), names
 
 
-def read_tum_trajectory(path: Path) -> np.ndarray:
-    """TUM trajectory 'timestamp tx ty tz qx qy qz qw' -> (N, 8) float64, quaternions normalised.
-
-    Stamps must not decrease; a repeated stamp (4-decimal rounding in real files) keeps its first pose.
-    """
-    path = Path(path)
-    rows = []
-    for lineno, parts in _data_lines(path):
-        if len(parts) != 8:
-            raise DataError(path, f"expected 8 fields 'timestamp tx ty tz qx qy qz qw', got {len(parts)}", lineno)
-        row = [_parse_float(p, path, lineno, f"value {i + 1}") for i, p in enumerate(parts)]
-        check_quaternion_norms(np.array(row[4:]), path, [lineno])  # a unit quaternion within the tolerance
-        qn = math.sqrt(sum(q * q for q in row[4:]))
-        row[4:] = [q / qn for q in row[4:]]
-        if rows and row[0] < rows[-1][0]:
-            raise DataError(path, f"timestamp {parts[0]} before the previous one", lineno)
-        if rows and row[0] == rows[-1][0]:
-            continue  # the real fr2/desk file repeats 4-decimal stamps: keep the first pose
-        rows.append(row)
-    if not rows:
-        raise DataError(path, "no poses")
-    return np.asarray(rows, dtype=float)
-
-
 def read_accelerometer(path: Path) -> np.ndarray:
     """accelerometer.txt 'timestamp ax ay az' (Kinect accelerometer, m/s^2) -> (M, 4)."""
     path = Path(path)
@@ -256,12 +222,8 @@ def read_accelerometer(path: Path) -> np.ndarray:
 
 
 def tum_to_matrices(traj: np.ndarray) -> np.ndarray:
-    """(N, 8) TUM rows -> (N, 4, 4) T_w_c."""
-    traj = np.asarray(traj, dtype=float).reshape(-1, 8)
-    T = np.tile(np.eye(4), (len(traj), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(traj[:, 4:8]).as_matrix()  # scipy: x, y, z, w
-    T[:, :3, 3] = traj[:, 1:4]
-    return T
+    """(N, 8) TUM rows -> (N, 4, 4) T_w_c: :func:`app.core.trajectory_files.tum_rows_to_matrices`."""
+    return tum_rows_to_matrices(traj)
 
 
 def matrices_to_tum(stamps_s: np.ndarray, T_w_c: np.ndarray) -> np.ndarray:

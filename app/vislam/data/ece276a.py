@@ -23,8 +23,7 @@ from typing import Literal
 import numpy as np
 
 from app.core.errors import DataError
-from app.core.ground_truth import check_rotation_matrices
-from app.core.parsing import parse_float, read_text
+from app.core.trajectory_files import read_kitti_poses
 from app.vislam.data.sequence import ViGroundTruth, VISequence
 from factors.se3 import inv_se3
 from factors.stereo import StereoCalib
@@ -211,28 +210,8 @@ def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISeque
 
 
 def load_kitti_poses(path: str | Path) -> np.ndarray:
-    """KITTI odometry poses: one line per frame, 12 numbers (row-major 3x4), each rotation block a rotation
-    (:func:`app.core.ground_truth.check_rotation_matrices`). Returns (N, 4, 4)."""
-    path = Path(path)
-    text = read_text(path, "KITTI poses file")
-    poses, lines = [], []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        parts = s.split()
-        if len(parts) != 12:
-            raise DataError(path, f"expected 12 numbers, got {len(parts)}", line=lineno)
-        vals = np.array([parse_float(p, path, lineno, f"value {i + 1}") for i, p in enumerate(parts)])
-        T = np.eye(4)
-        T[:3, :] = vals.reshape(3, 4)
-        poses.append(T)
-        lines.append(lineno)
-    if not poses:
-        raise DataError(path, "no poses")
-    out = np.array(poses)
-    check_rotation_matrices(out[:, :3, :3], path, lines)
-    return out
+    """KITTI odometry poses, (N, 4, 4): :func:`app.core.trajectory_files.read_kitti_poses`."""
+    return read_kitti_poses(path)
 
 
 def cam0_to_imu_poses(T_c0_ck: np.ndarray, T_c_i: np.ndarray) -> np.ndarray:

@@ -49,8 +49,7 @@ import numpy as np
 from app.vislam.config import ViSimDatasetConfig
 from app.vislam.data.sequence import ImuSamples, ViGroundTruth, VISequence
 from app.core.errors import DataError
-from app.core.ground_truth import check_quaternion_norms, check_rotation_matrices
-from app.core.parsing import parse_float, read_text
+from app.core.trajectory_files import read_pose_file
 from factors.se3 import inv_se3, log_se3
 from factors.stereo import StereoCalib, project
 
@@ -112,42 +111,6 @@ def _generated_trajectory(p: ViSimDatasetConfig, rng: np.random.Generator, t: np
     return T, v_w, a_w, om
 
 
-def _read_trajectory_file(path: Path) -> tuple[np.ndarray | None, np.ndarray]:
-    """TUM (8 numbers: t x y z qx qy qz qw) or KITTI (12 numbers) lines -> stamps (or None), (N,4,4).
-
-    The same strict reading as every text loader (app.core.parsing: UTF-8, finite numbers as data files
-    write them) and the same ground-truth checks (app.core.ground_truth: unit quaternions, rotation blocks
-    that are rotations); one format per file. Errors name ``file:line``."""
-    from scipy.spatial.transform import Rotation
-
-    text = read_text(path, "trajectory file")
-    rows, lines = [], []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        vals = [parse_float(x, path, lineno, f"value {i + 1}") for i, x in enumerate(s.split())]
-        if len(vals) not in (8, 12):
-            raise DataError(path, f"expected 8 (TUM) or 12 (KITTI) numbers, got {len(vals)}", line=lineno)
-        if rows and len(vals) != len(rows[0]):
-            raise DataError(path, f"{len(vals)} numbers after lines of {len(rows[0])}: one format per file "
-                                  "(8 = TUM, 12 = KITTI)", line=lineno)
-        rows.append(vals)
-        lines.append(lineno)
-    if len(rows) < 2:
-        raise DataError(path, "need at least 2 poses")
-    a = np.array(rows, dtype=float)
-    T = np.tile(np.eye(4), (len(a), 1, 1))
-    if a.shape[1] == 8:
-        check_quaternion_norms(a[:, 4:8], path, lines)
-        T[:, :3, :3] = Rotation.from_quat(a[:, 4:8]).as_matrix()
-        T[:, :3, 3] = a[:, 1:4]
-        return a[:, 0].copy(), T
-    T[:, :3, :] = a.reshape(-1, 3, 4)
-    check_rotation_matrices(T[:, :3, :3], path, lines)
-    return None, T
-
-
 def _interval_twists(stamps: np.ndarray, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Body twists (v (N,3), w (N,3)) with ``T[k+1] = T[k] exp(tau_k [v_k; w_k])`` exactly (last repeated)."""
     xi = np.array([log_se3(inv_se3(T[k]) @ T[k + 1]) / (stamps[k + 1] - stamps[k]) for k in range(len(T) - 1)])
@@ -207,7 +170,9 @@ def simulate(p: ViSimDatasetConfig, seed: int, data_root: Path | None = None) ->
             path = data_root / path
         if not path.is_file():
             raise DataError(path, "file not found")
-        st, T_gt = _read_trajectory_file(path)
+        st, T_gt = read_pose_file(path)
+        if len(T_gt) < 2:
+            raise DataError(path, "need at least 2 poses")
         stamps = st - st[0] if st is not None else np.arange(len(T_gt)) / p.camera_rate_hz
         stamps = np.asarray(stamps, dtype=float)
         if np.any(np.diff(stamps) <= 0):
