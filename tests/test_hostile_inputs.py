@@ -896,12 +896,8 @@ def test_sigint_says_interrupted_on_stderr_and_in_the_log_and_leaves_no_result(t
 def test_every_reachable_config_model_inherits_the_strict_number_rules():
     """The class fix lives in StrictModel: a config section built on BaseModel would accept inf, NaN and
     booleans again."""
-    import sys
-
     from app.core.config import StrictModel
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from test_config import _reachable_config_models
+    from test_config import _reachable_config_models  # tests/ is on the import path, as for _rgbd_synth
 
     models = _reachable_config_models()
     assert len(models) > 30
