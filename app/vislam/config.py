@@ -365,6 +365,11 @@ class VislamGtsamConfig(StrictModel):
     robust_threshold_px: PositiveFloat | None = Field(
         None, description="Threshold of robust_kernel on the norm of the (uL, uR, vL) residual [px] (the kernel "
         "gets it divided by the stereo sigma); null = huber_k whitened units (huber_k * sigma px).")
+    robust_per_row: bool = Field(
+        False, description="Apply robust_kernel to each whitened row (uL, uR, v) of a stereo factor separately "
+        "(a CustomFactor around GenericStereoFactor3D) instead of to the norm of the whitened 3-vector (GTSAM "
+        "Robust): a large uL / uR residual then does not down-weight the v row (docs/vislam_real_drives.md "
+        "section 11). Needs a robust_kernel.")
     max_depth_m: PositiveFloat | None = Field(
         None, description="Skip LANDMARKS whose initial triangulation is farther [m]; null = none. Never applied "
         "per observation (a cut on the measured disparity biases far landmarks near: docs/vislam.md).")
@@ -401,6 +406,13 @@ class VislamGtsamConfig(StrictModel):
     partial_relinearization_check: bool = Field(
         True, description="iSAM2 enablePartialRelinearizationCheck: check only the variables this update "
         "touched (the full check made every relinearize_skip-th frame cost 140-320 ms on 2020/0027).")
+    isam2_final_relinearizations: int = Field(
+        0, ge=0, description="iSAM2 / isam2_preint: at the end of the run, up to this many extra iSAM2 updates "
+        "that relinearise every variable and solve the whole Bayes tree (force_relinearize, forceFullSolve), "
+        "stopping when the graph error falls by less than 1e-5 of itself (LM's default), so the final estimate "
+        "is the optimum of iSAM2's own graph, not stopped by relinearize_threshold and the wildfire threshold "
+        "(2019/0042: graph error 1222.9 -> 1170.7 = LM's optimum of the same graph; docs/vislam_real_drives.md "
+        "section 11). 0 = the incremental estimate. Not used by batch's iSAM2 pass (LM continues from it).")
     batch_max_iterations: int = Field(50, ge=1, description="Batch graphs: cap on Levenberg-Marquardt iterations.")
     batch_lambda_initial: PositiveFloat = Field(
         1e-5, description="Batch graphs: LM's initial damping (GTSAM lambdaInitial). 1.0 from the start avoids "
@@ -435,6 +447,8 @@ class VislamGtsamConfig(StrictModel):
     def _robust_keys(self) -> "VislamGtsamConfig":
         if self.robust_kernel == "none" and self.robust_threshold_px is not None:
             raise ValueError("robust_threshold_px applies only with a robust_kernel (not 'none')")
+        if self.robust_kernel == "none" and self.robust_per_row:
+            raise ValueError("robust_per_row applies only with a robust_kernel (not 'none')")
         if self.robust_kernel == "cauchy" and self.robust_threshold_px is None:
             raise ValueError("robust_kernel 'cauchy' needs robust_threshold_px (its threshold in pixels)")
         return self

@@ -75,18 +75,68 @@ def graph_stereo_row(n: VislamNoiseConfig) -> str:
     return "mean" if n.stereo_row == "both" else n.stereo_row
 
 
-def stereo_noise_model(n: VislamNoiseConfig, g: VislamGtsamConfig):
-    """The stereo factors' noise: sigma (px) on (uL, uR, v), the v row's by ``noise.stereo_row``
-    (:func:`factors.stereo.three_number_measurement`), under ``gtsam.robust_kernel``; GTSAM's kernels act on the
-    whitened norm, so a threshold in pixels is divided by the sigma."""
+def stereo_base_noise(n: VislamNoiseConfig, g: VislamGtsamConfig):
+    """The stereo factors' Gaussian noise: sigma (px) on (uL, uR, v), the v row's by ``noise.stereo_row``
+    (:func:`factors.stereo.three_number_measurement`)."""
     sigma = stereo_sigma_px(n, g)
-    base = gtsam.noiseModel.Diagonal.Sigmas(three_number_measurement(np.zeros((1, 4)), sigma, graph_stereo_row(n))[1])
+    return gtsam.noiseModel.Diagonal.Sigmas(three_number_measurement(np.zeros((1, 4)), sigma, graph_stereo_row(n))[1])
+
+
+def stereo_kernel(n: VislamNoiseConfig, g: VislamGtsamConfig):
+    """``gtsam.robust_kernel`` (a GTSAM mEstimator on whitened units: a threshold in pixels is divided by the
+    sigma), or None."""
     if g.robust_kernel == "none":
-        return base
-    k = g.huber_k if g.robust_threshold_px is None else g.robust_threshold_px / sigma
+        return None
+    k = g.huber_k if g.robust_threshold_px is None else g.robust_threshold_px / stereo_sigma_px(n, g)
     m = gtsam.noiseModel.mEstimator
-    kernel = m.Huber.Create(k) if g.robust_kernel == "huber" else m.Cauchy.Create(k)
-    return gtsam.noiseModel.Robust.Create(kernel, base)
+    return m.Huber.Create(k) if g.robust_kernel == "huber" else m.Cauchy.Create(k)
+
+
+def stereo_noise_model(n: VislamNoiseConfig, g: VislamGtsamConfig):
+    """The stereo factors' noise: :func:`stereo_base_noise` under ``gtsam.robust_kernel`` (GTSAM Robust: the
+    kernel of the NORM of the whitened 3-vector; ``gtsam.robust_per_row`` factors take the base noise and
+    apply the kernel per row, :func:`per_row_robust_factor`)."""
+    base, kernel = stereo_base_noise(n, g), stereo_kernel(n, g)
+    return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
+
+
+def robust_rows(r: np.ndarray, loss: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Square-root form of a per-row robust cost: for whitened rows r (m,) with kernel losses rho(r_i) and
+    weights w(r_i) = rho'(r_i) / r_i, the rows e_i = sign(r_i) sqrt(2 rho(r_i)) (so 0.5 |e|^2 = sum rho(r_i):
+    least squares on e minimises the robust cost exactly) and de_i/dr_i = w_i r_i / e_i (1 where e_i = 0,
+    the limit of every kernel with rho = r^2/2 near 0)."""
+    e = np.sign(r) * np.sqrt(2.0 * np.maximum(loss, 0.0))
+    nz = np.abs(e) > 0.0
+    d = np.ones_like(r)
+    d[nz] = weight[nz] * r[nz] / e[nz]
+    return e, d
+
+
+def per_row_robust_factor(inner: gtsam.NoiseModelFactor, kernel) -> gtsam.CustomFactor:
+    """``inner`` (a factor with Gaussian noise, e.g. GenericStereoFactor3D) with ``kernel`` (GTSAM mEstimator)
+    applied to each whitened row separately instead of to the norm of the whitened vector (GTSAM Robust): a
+    large residual in one row (the stereo factor's uL / uR) does not down-weight the others (v). Error and
+    Jacobians from ``inner.linearize`` (whitened Jacobian A, b = -whitened error) through :func:`robust_rows`;
+    the Jacobians are checked against numerical differences in tests/test_vislam_smoother.py."""
+    keys = inner.keys()
+    cols = np.cumsum([0] + [_key_dim(k) for k in keys])  # the variables' columns of the stacked Jacobian
+
+    def error(this, values, H):
+        A, b = inner.linearize(values).jacobian()
+        r = -b
+        e, d = robust_rows(r, np.array([kernel.loss(x) for x in r.tolist()]),
+                           np.array([kernel.weight(x) for x in r.tolist()]))
+        if H is not None:
+            for i in range(len(keys)):
+                H[i] = d[:, None] * A[:, cols[i]:cols[i + 1]]
+        return e
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(inner.dim()), keys, error)
+
+
+def _key_dim(key: int) -> int:
+    """Tangent dimension of a variable of the stereo factors: Point3 (L) 3, Pose3 (X) 6."""
+    return 3 if gtsam.Symbol(key).chr() == ord("l") else 6
 
 
 def initial_velocity_sigma_mps(n: VislamNoiseConfig) -> float:
@@ -139,7 +189,9 @@ class _StereoBook:
         c = seq.calib
         self.K = gtsam.Cal3_S2Stereo(c.fx_px, c.fy_px, 0.0, c.cx_px, c.cy_px, c.baseline_m)
         self.K_s = c.K_s
-        self.noise = stereo_noise_model(n, g)
+        # gtsam.robust_per_row: Gaussian factors wrapped by per_row_robust_factor with the kernel
+        self.row_kernel = stereo_kernel(n, g) if g.robust_per_row else None
+        self.noise = stereo_base_noise(n, g) if g.robust_per_row else stereo_noise_model(n, g)
         self.sigma_px = stereo_sigma_px(n, g)
         self.body_P_sensor = pose3(seq.T_i_c)
         if n.landmark_prior_sigma_m is not None:
@@ -163,11 +215,12 @@ class _StereoBook:
         observations (per observation it cost 9 of the 59 s of iSAM2 on 2020/0027, docs/vislam.md)."""
         return three_number_measurement(z, self.sigma_px, graph_stereo_row(self.n))[0]
 
-    def _factor3(self, k: int, j: int, m3: np.ndarray) -> gtsam.GenericStereoFactor3D:
+    def _factor3(self, k: int, j: int, m3: np.ndarray) -> gtsam.NoiseModelFactor:
         self.stats["stereo_factors"] += 1
         uL, uR, v = m3.tolist()
-        return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, v), self.noise, X(k), L(j),
-                                           self.K, self.body_P_sensor)
+        f = gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, v), self.noise, X(k), L(j),
+                                        self.K, self.body_P_sensor)
+        return f if self.row_kernel is None else per_row_robust_factor(f, self.row_kernel)
 
     def usable(self, z: np.ndarray) -> np.ndarray:
         """Observations that become factors: positive disparity (no selection on the measured depth unless
@@ -316,8 +369,9 @@ def _stereo_factors_behind(graph: gtsam.NonlinearFactorGraph, values: gtsam.Valu
     bad = 0
     for i in range(graph.size()):
         f = graph.at(i)
-        if isinstance(f, gtsam.GenericStereoFactor3D):
-            kx, kl = f.keys()
+        keys = f.keys()  # a stereo factor (GenericStereoFactor3D or its per-row robust form): (X(k), L(j))
+        if len(keys) == 2 and gtsam.Symbol(keys[0]).chr() == ord("x") and _is_landmark(keys[1]):
+            kx, kl = keys
             T_c_w = T_c_i @ inv_se3(values.atPose3(kx).matrix())
             m = values.atPoint3(kl)
             bad += int((T_c_w[2, :3] @ m + T_c_w[2, 3]) <= 0)
@@ -426,6 +480,11 @@ class _Builder:
         return pred.pose().matrix()
 
 
+# iSAM2's final convergence (gtsam.isam2_final_relinearizations) stops when an update lowers the graph error by
+# less than this fraction: GTSAM's Levenberg-Marquardt default relativeErrorTol, the batch graphs' stopping rule
+FINAL_RELATIVE_ERROR_TOL = 1e-5
+
+
 def _isam2_params(g: VislamGtsamConfig, relinearize_skip: int | None = None) -> gtsam.ISAM2Params:
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(g.relinearize_threshold)
@@ -516,13 +575,37 @@ class ViIsam2(_GraphEstimator):
         self.online.append(isam.calculateEstimatePose3(X(k)).matrix())
         self.stamps.append(frame.stamp_s)
 
+    def _converge_at_end(self) -> int:
+        """Up to ``gtsam.isam2_final_relinearizations`` updates that relinearise every variable and solve the
+        whole tree (Gauss-Newton steps on iSAM2's own graph), until the graph error decreases by less than
+        FINAL_RELATIVE_ERROR_TOL of itself; returns the number of updates done."""
+        if not self.g.isam2_final_relinearizations:
+            return 0
+        err = self.full_graph.error(self.isam.calculateEstimate())
+        done = 0
+        for _ in range(self.g.isam2_final_relinearizations):
+            up = gtsam.ISAM2UpdateParams()
+            up.force_relinearize = True  # every variable, not only those beyond relinearize_threshold
+            up.forceFullSolve = True     # back-substitute the whole tree (no wildfire stop)
+            try:
+                self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), up)
+            except RuntimeError:  # an indeterminant relinearised system: keep the estimate reached so far
+                break
+            done += 1
+            new = self.full_graph.error(self.isam.calculateEstimate())
+            if err - new < FINAL_RELATIVE_ERROR_TOL * err:
+                break
+            err = new
+        return done
+
     def finish(self) -> EstimatorResult:
         self.book.finish()
+        done = self._converge_at_end()
         current = self.isam.calculateEstimate()
         self.final_values = current  # ViBatch(batch_init="isam2") starts from it
         marg = _marginals(self.full_graph, current) if self.g.compute_marginals else None
         res = _result(self.name, self.kind, self.stamps, current, self.book,
-                      {"indeterminant_recoveries": self.recoveries,
+                      {"indeterminant_recoveries": self.recoveries, "final_relinearizations": done,
                        "online_ate_note": "poses = final smoothed estimate; extra.online_final_position_m = "
                                           "the filtered estimate of the last frame"}, marg, self.gate)
         res.extra["online_final_position_m"] = self.online[-1][:3, 3].tolist()
@@ -565,7 +648,8 @@ class ViBatch(_GraphEstimator):
         self.seq = seq
         self._new_gate(seq)
         if self.g.batch_init == "isam2":
-            self.inner = ViIsam2(f"{self.name}_init", self.n, self.g.model_copy(update={"compute_marginals": False}),
+            self.inner = ViIsam2(f"{self.name}_init", self.n, self.g.model_copy(update={"compute_marginals": False,
+                                                                             "isam2_final_relinearizations": 0}),
                                  self.max_features_per_frame, self.preint, self.tracks)
             self.inner.start(seq)
 
