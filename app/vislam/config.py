@@ -365,11 +365,6 @@ class VislamGtsamConfig(StrictModel):
     robust_threshold_px: PositiveFloat | None = Field(
         None, description="Threshold of robust_kernel on the norm of the (uL, uR, vL) residual [px] (the kernel "
         "gets it divided by the stereo sigma); null = huber_k whitened units (huber_k * sigma px).")
-    robust_per_row: bool = Field(
-        False, description="Apply robust_kernel to each whitened row (uL, uR, v) of a stereo factor separately "
-        "(a CustomFactor around GenericStereoFactor3D) instead of to the norm of the whitened 3-vector (GTSAM "
-        "Robust): a large uL / uR residual then does not down-weight the v row (docs/vislam_real_drives.md "
-        "section 11). Needs a robust_kernel.")
     max_depth_m: PositiveFloat | None = Field(
         None, description="Skip LANDMARKS whose initial triangulation is farther [m]; null = none. Never applied "
         "per observation (a cut on the measured disparity biases far landmarks near: docs/vislam.md).")
@@ -447,8 +442,6 @@ class VislamGtsamConfig(StrictModel):
     def _robust_keys(self) -> "VislamGtsamConfig":
         if self.robust_kernel == "none" and self.robust_threshold_px is not None:
             raise ValueError("robust_threshold_px applies only with a robust_kernel (not 'none')")
-        if self.robust_kernel == "none" and self.robust_per_row:
-            raise ValueError("robust_per_row applies only with a robust_kernel (not 'none')")
         if self.robust_kernel == "cauchy" and self.robust_threshold_px is None:
             raise ValueError("robust_kernel 'cauchy' needs robust_threshold_px (its threshold in pixels)")
         return self

@@ -28,8 +28,9 @@ Velocity-input graph (identical information to the EKF):
   optional ``max_depth_m`` is applied per LANDMARK, to the mean of its agreeing triangulations (a landmark
   skipped as too far is retried with its next observations; ``far_landmarks_skipped`` counts attempts);
   ``observation_max_depth_m`` restores the per-observation cut (real-data configs, as an outlier filter).
-- iSAM2: one update per frame; batch: Levenberg-Marquardt on the full graph from the dead-reckoning
-  + triangulation initial values (or, ``batch_init="isam2"``, from an iSAM2 pass); if LM's result has stereo
+- iSAM2: one update per frame (with ``isam2_final_relinearizations``, at the end updates that relinearise
+  everything and solve the whole tree until the error stops falling: the optimum of its graph); batch:
+  Levenberg-Marquardt on the full graph from the dead-reckoning + triangulation initial values (or, ``batch_init="isam2"``, from an iSAM2 pass); if LM's result has stereo
   factors with the landmark behind the camera (flipped by a ~Gauss-Newton first step: constant error, zero
   Jacobian, stuck), LM is re-run with ``batch_retry_lambda`` and the lower-error result kept; fixed-lag
   (``ViFixedLag``): the same per-frame updates into a ``gtsam.IncrementalFixedLagSmoother`` that
@@ -75,68 +76,18 @@ def graph_stereo_row(n: VislamNoiseConfig) -> str:
     return "mean" if n.stereo_row == "both" else n.stereo_row
 
 
-def stereo_base_noise(n: VislamNoiseConfig, g: VislamGtsamConfig):
-    """The stereo factors' Gaussian noise: sigma (px) on (uL, uR, v), the v row's by ``noise.stereo_row``
-    (:func:`factors.stereo.three_number_measurement`)."""
-    sigma = stereo_sigma_px(n, g)
-    return gtsam.noiseModel.Diagonal.Sigmas(three_number_measurement(np.zeros((1, 4)), sigma, graph_stereo_row(n))[1])
-
-
-def stereo_kernel(n: VislamNoiseConfig, g: VislamGtsamConfig):
-    """``gtsam.robust_kernel`` (a GTSAM mEstimator on whitened units: a threshold in pixels is divided by the
-    sigma), or None."""
-    if g.robust_kernel == "none":
-        return None
-    k = g.huber_k if g.robust_threshold_px is None else g.robust_threshold_px / stereo_sigma_px(n, g)
-    m = gtsam.noiseModel.mEstimator
-    return m.Huber.Create(k) if g.robust_kernel == "huber" else m.Cauchy.Create(k)
-
-
 def stereo_noise_model(n: VislamNoiseConfig, g: VislamGtsamConfig):
-    """The stereo factors' noise: :func:`stereo_base_noise` under ``gtsam.robust_kernel`` (GTSAM Robust: the
-    kernel of the NORM of the whitened 3-vector; ``gtsam.robust_per_row`` factors take the base noise and
-    apply the kernel per row, :func:`per_row_robust_factor`)."""
-    base, kernel = stereo_base_noise(n, g), stereo_kernel(n, g)
-    return base if kernel is None else gtsam.noiseModel.Robust.Create(kernel, base)
-
-
-def robust_rows(r: np.ndarray, loss: np.ndarray, weight: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Square-root form of a per-row robust cost: for whitened rows r (m,) with kernel losses rho(r_i) and
-    weights w(r_i) = rho'(r_i) / r_i, the rows e_i = sign(r_i) sqrt(2 rho(r_i)) (so 0.5 |e|^2 = sum rho(r_i):
-    least squares on e minimises the robust cost exactly) and de_i/dr_i = w_i r_i / e_i (1 where e_i = 0,
-    the limit of every kernel with rho = r^2/2 near 0)."""
-    e = np.sign(r) * np.sqrt(2.0 * np.maximum(loss, 0.0))
-    nz = np.abs(e) > 0.0
-    d = np.ones_like(r)
-    d[nz] = weight[nz] * r[nz] / e[nz]
-    return e, d
-
-
-def per_row_robust_factor(inner: gtsam.NoiseModelFactor, kernel) -> gtsam.CustomFactor:
-    """``inner`` (a factor with Gaussian noise, e.g. GenericStereoFactor3D) with ``kernel`` (GTSAM mEstimator)
-    applied to each whitened row separately instead of to the norm of the whitened vector (GTSAM Robust): a
-    large residual in one row (the stereo factor's uL / uR) does not down-weight the others (v). Error and
-    Jacobians from ``inner.linearize`` (whitened Jacobian A, b = -whitened error) through :func:`robust_rows`;
-    the Jacobians are checked against numerical differences in tests/test_vislam_smoother.py."""
-    keys = inner.keys()
-    cols = np.cumsum([0] + [_key_dim(k) for k in keys])  # the variables' columns of the stacked Jacobian
-
-    def error(this, values, H):
-        A, b = inner.linearize(values).jacobian()
-        r = -b
-        e, d = robust_rows(r, np.array([kernel.loss(x) for x in r.tolist()]),
-                           np.array([kernel.weight(x) for x in r.tolist()]))
-        if H is not None:
-            for i in range(len(keys)):
-                H[i] = d[:, None] * A[:, cols[i]:cols[i + 1]]
-        return e
-
-    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(inner.dim()), keys, error)
-
-
-def _key_dim(key: int) -> int:
-    """Tangent dimension of a variable of the stereo factors: Point3 (L) 3, Pose3 (X) 6."""
-    return 3 if gtsam.Symbol(key).chr() == ord("l") else 6
+    """The stereo factors' noise: sigma (px) on (uL, uR, v), the v row's by ``noise.stereo_row``
+    (:func:`factors.stereo.three_number_measurement`), under ``gtsam.robust_kernel``; GTSAM's kernels act on the
+    whitened norm, so a threshold in pixels is divided by the sigma."""
+    sigma = stereo_sigma_px(n, g)
+    base = gtsam.noiseModel.Diagonal.Sigmas(three_number_measurement(np.zeros((1, 4)), sigma, graph_stereo_row(n))[1])
+    if g.robust_kernel == "none":
+        return base
+    k = g.huber_k if g.robust_threshold_px is None else g.robust_threshold_px / sigma
+    m = gtsam.noiseModel.mEstimator
+    kernel = m.Huber.Create(k) if g.robust_kernel == "huber" else m.Cauchy.Create(k)
+    return gtsam.noiseModel.Robust.Create(kernel, base)
 
 
 def initial_velocity_sigma_mps(n: VislamNoiseConfig) -> float:
@@ -189,9 +140,7 @@ class _StereoBook:
         c = seq.calib
         self.K = gtsam.Cal3_S2Stereo(c.fx_px, c.fy_px, 0.0, c.cx_px, c.cy_px, c.baseline_m)
         self.K_s = c.K_s
-        # gtsam.robust_per_row: Gaussian factors wrapped by per_row_robust_factor with the kernel
-        self.row_kernel = stereo_kernel(n, g) if g.robust_per_row else None
-        self.noise = stereo_base_noise(n, g) if g.robust_per_row else stereo_noise_model(n, g)
+        self.noise = stereo_noise_model(n, g)
         self.sigma_px = stereo_sigma_px(n, g)
         self.body_P_sensor = pose3(seq.T_i_c)
         if n.landmark_prior_sigma_m is not None:
@@ -215,12 +164,11 @@ class _StereoBook:
         observations (per observation it cost 9 of the 59 s of iSAM2 on 2020/0027, docs/vislam.md)."""
         return three_number_measurement(z, self.sigma_px, graph_stereo_row(self.n))[0]
 
-    def _factor3(self, k: int, j: int, m3: np.ndarray) -> gtsam.NoiseModelFactor:
+    def _factor3(self, k: int, j: int, m3: np.ndarray) -> gtsam.GenericStereoFactor3D:
         self.stats["stereo_factors"] += 1
         uL, uR, v = m3.tolist()
-        f = gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, v), self.noise, X(k), L(j),
-                                        self.K, self.body_P_sensor)
-        return f if self.row_kernel is None else per_row_robust_factor(f, self.row_kernel)
+        return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, v), self.noise, X(k), L(j),
+                                           self.K, self.body_P_sensor)
 
     def usable(self, z: np.ndarray) -> np.ndarray:
         """Observations that become factors: positive disparity (no selection on the measured depth unless
@@ -369,9 +317,8 @@ def _stereo_factors_behind(graph: gtsam.NonlinearFactorGraph, values: gtsam.Valu
     bad = 0
     for i in range(graph.size()):
         f = graph.at(i)
-        keys = f.keys()  # a stereo factor (GenericStereoFactor3D or its per-row robust form): (X(k), L(j))
-        if len(keys) == 2 and gtsam.Symbol(keys[0]).chr() == ord("x") and _is_landmark(keys[1]):
-            kx, kl = keys
+        if isinstance(f, gtsam.GenericStereoFactor3D):
+            kx, kl = f.keys()
             T_c_w = T_c_i @ inv_se3(values.atPose3(kx).matrix())
             m = values.atPoint3(kl)
             bad += int((T_c_w[2, :3] @ m + T_c_w[2, 3]) <= 0)
