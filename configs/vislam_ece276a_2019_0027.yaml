@@ -29,6 +29,10 @@ gtsam:
   # 1.94 / 1.95 / 1.92 -> 1.89 / 1.82 / 1.86 (EKF 1.96)
   factor_gate_reference: estimate
   batch_init: isam2
+  # iSAM2's final estimate solved to its own graph's optimum (forced relinearisation + full solve until the
+  # error falls by < 1e-5 of itself): iSAM2 ATE 1.898 -> 1.812 m (docs/vislam_real_drives.md, section 11; on
+  # 2020/0027 it made iSAM2 2.315 -> 2.788, so that config keeps the incremental estimate)
+  isam2_final_relinearizations: 20
 # shipped config: see docs/vislam_real_drives.md, section 6
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:

@@ -29,6 +29,10 @@ gtsam:
   # + batch from the iSAM2 pass                                            -> 1.228 / 1.215 / 1.342
   factor_gate_reference: estimate
   batch_init: isam2
+  # iSAM2's final estimate solved to its own graph's optimum (forced relinearisation + full solve until the
+  # error falls by < 1e-5 of itself): iSAM2 ATE 1.228 -> 1.221 m (docs/vislam_real_drives.md, section 11; on
+  # 2020/0027 it made iSAM2 2.315 -> 2.788, so that config keeps the incremental estimate)
+  isam2_final_relinearizations: 20
   relinearize_skip: 10
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 ekf:

@@ -46,8 +46,8 @@ def rmse(drive):
 
 
 def test_filter_and_smoothers_beat_dead_reckoning(rmse):
-    # measured (noise.stereo_row left, filter and graphs): DR 1.640, EKF 1.167, iSAM2 1.228, batch 1.215,
-    # fixed-lag 1.341 m
+    # measured (noise.stereo_row left, filter and graphs): DR 1.640, EKF 1.167, iSAM2 1.221 (converged to its
+    # graph's optimum, gtsam.isam2_final_relinearizations; 1.228 incremental), batch 1.215, fixed-lag 1.341 m
     for name in ("ekf_vislam", *SMOOTHERS):
         assert rmse[name] <= rmse["dead_reckoning"], rmse
 
@@ -69,13 +69,15 @@ def test_filter_and_graphs_measure_the_same_stereo_rows(drive):
 
 
 @pytest.mark.xfail(strict=True, reason="measured with one landmark depth policy (none) and one stereo measurement "
-                   "(noise.stereo_row left) for both: EKF 1.167 m, iSAM2 1.228, batch 1.215, fixed-lag 1.341 (the "
+                   "(noise.stereo_row left) for both: EKF 1.167 m, iSAM2 1.221, batch 1.215, fixed-lag 1.341 (the "
                    "EKF's former 4-number model: 1.158; with the EKF's 80 m default it gave 1.433 and the smoothers "
                    "won). The filter's lead is vertical (aligned error EKF 0.705 m vs batch 0.863; laterally the batch "
                    "is better, 0.635 vs 0.715, and its heading error too, RMS 31.2 vs 33.4 mrad); a softer graph kernel "
                    "trades it back laterally (robust_kernel none: batch 1.424, vertical 0.795, lateral 1.061); "
-                   "tracks.split_after_rejections 2: 1.167 vs 1.223 / 1.211 / 1.334; docs/vislam_real_drives.md, "
-                   "sections 5, 8 and 9")
+                   "tracks.split_after_rejections 2: 1.167 vs 1.223 / 1.211 / 1.334. The batch reaches one "
+                   "optimum of its graph from three starts (iSAM2 pass, the EKF's trajectory and map, ground-truth poses; "
+                   "test below); per-row Huber 1.243, Huber 2.80 (sqrt chi2_3(0.95)) 1.315, the landmark priors "
+                   "centred on the EKF's final map 1.197; docs/vislam_real_drives.md, sections 5, 8, 9 and 11")
 def test_smoothers_at_or_below_the_filter(rmse):
     for name in SMOOTHERS:
         assert rmse[name] <= rmse["ekf_vislam"], rmse
@@ -91,3 +93,50 @@ def test_without_landmarks_every_estimator_is_dead_reckoning(drive):
         p = run_estimator(make_estimator(name, cfg), empty).poses
         assert np.abs(p[:, :3, 3] - dr[:, :3, 3]).max() < SAME_AS_DR_M, name
         assert np.abs(p[:, :3, :3] - dr[:, :3, :3]).max() < SAME_AS_DR_M, name
+
+
+# LM on the shipped batch graph, to convergence (relative error decrease 1e-12), from the batch's own start (the
+# iSAM2 pass) and from the EKF's trajectory and landmark map: measured graph error 1286.19322 from both
+# (the shipped 7-iteration LM 1286.19755), ATE 1.21498 m from both. Relative error / ATE agreement:
+SAME_OPTIMUM_REL = 1e-6   # measured < 1e-8 between the two starts
+SAME_OPTIMUM_ATE_M = 1e-3  # measured < 1e-5 m
+
+
+def _lm_to_convergence(graph, values):
+    import gtsam
+    p = gtsam.LevenbergMarquardtParams()
+    p.setMaxIterations(1000)
+    p.setlambdaInitial(1e-5)
+    p.setRelativeErrorTol(1e-12)
+    p.setAbsoluteErrorTol(0.0)
+    return gtsam.LevenbergMarquardtOptimizer(graph, values, p).optimize()
+
+
+def test_the_batch_optimum_does_not_depend_on_its_start(drive):
+    """Started from the EKF's poses and map (every landmark the EKF has), LM ends where it ends from the iSAM2
+    pass: the smoothers' gap to the filter is the graph's cost function, not its initialisation (and a
+    reparameterisation of the landmarks, e.g. inverse depth, has the same minima)."""
+    import gtsam
+    from gtsam.symbol_shorthand import L, X
+    from factors.gtsam_adapters import pose3
+    cfg, data, T_gt = drive
+    est = make_estimator("batch", cfg)
+    run_estimator(est, data.sequence)
+    ekf = run_estimator(make_estimator("ekf_vislam", cfg), data.sequence)
+    start = gtsam.Values(est.values)
+    for k in range(data.sequence.num_frames):
+        start.update(X(k), pose3(ekf.poses[k]))
+    moved = 0
+    for j in est.book.in_graph:
+        if j in ekf.landmarks:
+            start.update(L(j), gtsam.Point3(*ekf.landmarks[j]))
+            moved += 1
+    assert moved > 0.8 * len(est.book.in_graph)
+    out = {}
+    for name, v in (("isam2", est.values), ("ekf", start)):
+        res = _lm_to_convergence(est.graph, v)
+        P = np.array([res.atPose3(X(k)).matrix() for k in range(data.sequence.num_frames)])
+        out[name] = (est.graph.error(res), ate(data.sequence.stamps_s, P, data.ground_truth.stamps_s, T_gt)["rmse_m"])
+    (e1, a1), (e2, a2) = out["isam2"], out["ekf"]
+    assert abs(e1 - e2) < SAME_OPTIMUM_REL * e1, out
+    assert abs(a1 - a2) < SAME_OPTIMUM_ATE_M, out

@@ -445,3 +445,42 @@ def test_factor_gate_reference(reference):
     book.frame(0, np.array([7]), z[None], lambda k: T_w_i, graph, gtsam.Values(), lambda j: m_w)
     assert graph.size() == (1 if reference == "estimate" else 0)
     assert book.stats["gated_observations"] == (0 if reference == "estimate" else 1)
+
+
+# gtsam.isam2_final_relinearizations on a 4 s noisy simulation with relinearize_threshold 1.0 (the incremental
+# estimate stops short): measured graph error 3953.83 incremental, 3920.9566 after 3 final updates, 3920.9563 LM's
+# optimum of the same graph started there (relative gaps 8.4e-3 and 9e-8)
+FINAL_AT_OPTIMUM_REL = 1e-6   # converged: within this fraction of LM's optimum (10x the measured 9e-8)
+INCREMENTAL_GAP_REL = 1e-3    # the incremental estimate is this far above it, or the test shows nothing
+
+
+def _lm_optimum_error(graph, values) -> float:
+    p = gtsam.LevenbergMarquardtParams()
+    p.setRelativeErrorTol(1e-10)
+    p.setAbsoluteErrorTol(0.0)
+    p.setMaxIterations(200)
+    return graph.error(gtsam.LevenbergMarquardtOptimizer(graph, values, p).optimize())
+
+
+def test_isam2_final_relinearizations_reach_the_optimum_of_its_graph():
+    from app.vislam.smoothers import ViIsam2
+
+    seq, _ = simulate(ViSimDatasetConfig(duration_s=4.0, num_landmarks=300, initial_pose="ground_truth"), 3)
+    errors, optima = {}, {}
+    for n in (0, 20):
+        est = ViIsam2("i", _noise(), VislamGtsamConfig(relinearize_threshold=1.0, isam2_final_relinearizations=n))
+        r = est.run(seq)
+        assert (r.extra["final_relinearizations"] == 0) if n == 0 else (1 <= r.extra["final_relinearizations"] <= n)
+        errors[n] = est.full_graph.error(est.final_values)
+        optima[n] = _lm_optimum_error(est.full_graph, est.final_values)
+    assert errors[0] - optima[0] > INCREMENTAL_GAP_REL * optima[0], (errors, optima)
+    assert errors[20] - optima[20] < FINAL_AT_OPTIMUM_REL * optima[20], (errors, optima)
+
+
+def test_the_batch_iSAM2_pass_ignores_final_relinearizations():
+    """The batch's iSAM2 pass gives LM its start and its gate reference; LM converges from it, so the key is
+    not applied there (the batch result is the same with and without it)."""
+    seq, _ = simulate(ViSimDatasetConfig(duration_s=2.0, num_landmarks=200, initial_pose="ground_truth"), 3)
+    runs = [ViBatch("b", _noise(), VislamGtsamConfig(batch_init="isam2", relinearize_threshold=1.0,
+                                                      isam2_final_relinearizations=n)).run(seq) for n in (0, 20)]
+    assert np.array_equal(runs[0].poses, runs[1].poses)
