@@ -30,12 +30,13 @@ Velocity-input graph (identical information to the EKF):
   ``observation_max_depth_m`` restores the per-observation cut (real-data configs, as an outlier filter).
 - iSAM2: one update per frame (with ``isam2_final_relinearizations``, at the end updates that relinearise
   everything and solve the whole tree until the error stops falling: the optimum of its graph); batch:
-  Levenberg-Marquardt on the full graph from the dead-reckoning + triangulation initial values (or, ``batch_init="isam2"``, from an iSAM2 pass); if LM's result has stereo
-  factors with the landmark behind the camera (flipped by a ~Gauss-Newton first step: constant error, zero
-  Jacobian, stuck), LM is re-run with ``batch_retry_lambda`` and the lower-error result kept; fixed-lag
-  (``ViFixedLag``): the same per-frame updates into a ``gtsam.IncrementalFixedLagSmoother`` that
-  marginalises keys older than ``fixed_lag_s`` (relinearisation checked every ``fixed_lag_relinearize_skip``
-  updates, so leaving keys are not marginalised at a stale linearisation point).
+  Levenberg-Marquardt on the full graph from the dead-reckoning + triangulation initial values (or,
+  ``batch_init="isam2"``, from an iSAM2 pass); if LM's result has stereo factors with the landmark behind the
+  camera (flipped by a ~Gauss-Newton first step: constant error, zero Jacobian, stuck), LM is re-run with
+  ``batch_retry_lambda`` and the lower-error result kept; fixed-lag (``ViFixedLag``): the same per-frame
+  updates into a ``gtsam.IncrementalFixedLagSmoother`` that marginalises keys older than ``fixed_lag_s``
+  (relinearisation checked every ``fixed_lag_relinearize_skip`` updates, so leaving keys are not marginalised
+  at a stale linearisation point).
 If GTSAM throws (IndeterminantLinearSystemException and similar arrive as RuntimeError), the run is
 not aborted: weak priors (``noise.recovery_landmark_prior_sigma_m``) are added on all landmarks, the solver is
 rebuilt, the event is counted in ``extra["indeterminant_recoveries"]``.
@@ -525,7 +526,8 @@ class ViIsam2(_GraphEstimator):
     def _converge_at_end(self) -> int:
         """Up to ``gtsam.isam2_final_relinearizations`` updates that relinearise every variable and solve the
         whole tree (Gauss-Newton steps on iSAM2's own graph), until the graph error decreases by less than
-        FINAL_RELATIVE_ERROR_TOL of itself; returns the number of updates done."""
+        FINAL_RELATIVE_ERROR_TOL of itself (a Gauss-Newton step that raised it would be kept: iSAM2 has no
+        undo); returns the number of updates done."""
         if not self.g.isam2_final_relinearizations:
             return 0
         err = self.full_graph.error(self.isam.calculateEstimate())
@@ -595,8 +597,9 @@ class ViBatch(_GraphEstimator):
         self.seq = seq
         self._new_gate(seq)
         if self.g.batch_init == "isam2":
-            self.inner = ViIsam2(f"{self.name}_init", self.n, self.g.model_copy(update={"compute_marginals": False,
-                                                                             "isam2_final_relinearizations": 0}),
+            # LM continues from the pass: no final convergence of iSAM2 there
+            inner_g = self.g.model_copy(update={"compute_marginals": False, "isam2_final_relinearizations": 0})
+            self.inner = ViIsam2(f"{self.name}_init", self.n, inner_g,
                                  self.max_features_per_frame, self.preint, self.tracks)
             self.inner.start(seq)
 
