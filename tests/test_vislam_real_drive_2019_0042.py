@@ -77,8 +77,9 @@ def test_filter_and_graphs_measure_the_same_stereo_rows(drive):
                    "tracks.split_after_rejections 2: 1.167 vs 1.223 / 1.211 / 1.334. The batch reaches one "
                    "optimum of its graph from three starts (iSAM2 pass, the EKF's trajectory and map, "
                    "ground-truth poses; test below); batch with per-row Huber 1.243, Huber 2.80 (sqrt "
-                   "chi2_3(0.95)) 1.315, the landmark priors centred on the EKF's final map 1.197; "
-                   "docs/vislam_real_drives.md, sections 5, 8, 9 and 11")
+                   "chi2_3(0.95)) 1.315, the landmark priors centred on the EKF's final map 1.197. The shared noise.sigma_px "
+                   "decides it: at 2.5 px for both every smoother is below the filter (1.206 / 1.199 / 1.333 vs "
+                   "1.392), at 3 px none; docs/vislam_real_drives.md, sections 5, 8, 9 and 11")
 def test_smoothers_at_or_below_the_filter(rmse):
     for name in SMOOTHERS:
         assert rmse[name] <= rmse["ekf_vislam"], rmse
