@@ -401,6 +401,13 @@ class VislamGtsamConfig(StrictModel):
     partial_relinearization_check: bool = Field(
         True, description="iSAM2 enablePartialRelinearizationCheck: check only the variables this update "
         "touched (the full check made every relinearize_skip-th frame cost 140-320 ms on 2020/0027).")
+    isam2_final_relinearizations: int = Field(
+        0, ge=0, description="iSAM2 / isam2_preint: at the end of the run, up to this many extra iSAM2 updates "
+        "that relinearise every variable and solve the whole Bayes tree (force_relinearize, forceFullSolve), "
+        "stopping when the graph error falls by less than 1e-5 of itself (LM's default), so the final estimate "
+        "is the optimum of iSAM2's own graph, not stopped by relinearize_threshold and the wildfire threshold "
+        "(2019/0042: graph error 1222.9 -> 1170.7 = LM's optimum of the same graph; docs/vislam_real_drives.md "
+        "section 11). 0 = the incremental estimate. Not used by batch's iSAM2 pass (LM continues from it).")
     batch_max_iterations: int = Field(50, ge=1, description="Batch graphs: cap on Levenberg-Marquardt iterations.")
     batch_lambda_initial: PositiveFloat = Field(
         1e-5, description="Batch graphs: LM's initial damping (GTSAM lambdaInitial). 1.0 from the start avoids "

@@ -28,13 +28,15 @@ Velocity-input graph (identical information to the EKF):
   optional ``max_depth_m`` is applied per LANDMARK, to the mean of its agreeing triangulations (a landmark
   skipped as too far is retried with its next observations; ``far_landmarks_skipped`` counts attempts);
   ``observation_max_depth_m`` restores the per-observation cut (real-data configs, as an outlier filter).
-- iSAM2: one update per frame; batch: Levenberg-Marquardt on the full graph from the dead-reckoning
-  + triangulation initial values (or, ``batch_init="isam2"``, from an iSAM2 pass); if LM's result has stereo
-  factors with the landmark behind the camera (flipped by a ~Gauss-Newton first step: constant error, zero
-  Jacobian, stuck), LM is re-run with ``batch_retry_lambda`` and the lower-error result kept; fixed-lag
-  (``ViFixedLag``): the same per-frame updates into a ``gtsam.IncrementalFixedLagSmoother`` that
-  marginalises keys older than ``fixed_lag_s`` (relinearisation checked every ``fixed_lag_relinearize_skip``
-  updates, so leaving keys are not marginalised at a stale linearisation point).
+- iSAM2: one update per frame (with ``isam2_final_relinearizations``, at the end updates that relinearise
+  everything and solve the whole tree until the error stops falling: the optimum of its graph); batch:
+  Levenberg-Marquardt on the full graph from the dead-reckoning + triangulation initial values (or,
+  ``batch_init="isam2"``, from an iSAM2 pass); if LM's result has stereo factors with the landmark behind the
+  camera (flipped by a ~Gauss-Newton first step: constant error, zero Jacobian, stuck), LM is re-run with
+  ``batch_retry_lambda`` and the lower-error result kept; fixed-lag (``ViFixedLag``): the same per-frame
+  updates into a ``gtsam.IncrementalFixedLagSmoother`` that marginalises keys older than ``fixed_lag_s``
+  (relinearisation checked every ``fixed_lag_relinearize_skip`` updates, so leaving keys are not marginalised
+  at a stale linearisation point).
 If GTSAM throws (IndeterminantLinearSystemException and similar arrive as RuntimeError), the run is
 not aborted: weak priors (``noise.recovery_landmark_prior_sigma_m``) are added on all landmarks, the solver is
 rebuilt, the event is counted in ``extra["indeterminant_recoveries"]``.
@@ -426,6 +428,11 @@ class _Builder:
         return pred.pose().matrix()
 
 
+# iSAM2's final convergence (gtsam.isam2_final_relinearizations) stops when an update lowers the graph error by
+# less than this fraction: GTSAM's Levenberg-Marquardt default relativeErrorTol, the batch graphs' stopping rule
+FINAL_RELATIVE_ERROR_TOL = 1e-5
+
+
 def _isam2_params(g: VislamGtsamConfig, relinearize_skip: int | None = None) -> gtsam.ISAM2Params:
     ip = gtsam.ISAM2Params()
     ip.setRelinearizeThreshold(g.relinearize_threshold)
@@ -516,13 +523,38 @@ class ViIsam2(_GraphEstimator):
         self.online.append(isam.calculateEstimatePose3(X(k)).matrix())
         self.stamps.append(frame.stamp_s)
 
+    def _converge_at_end(self) -> int:
+        """Up to ``gtsam.isam2_final_relinearizations`` updates that relinearise every variable and solve the
+        whole tree (Gauss-Newton steps on iSAM2's own graph), until the graph error decreases by less than
+        FINAL_RELATIVE_ERROR_TOL of itself (a Gauss-Newton step that raised it would be kept: iSAM2 has no
+        undo); returns the number of updates done."""
+        if not self.g.isam2_final_relinearizations:
+            return 0
+        err = self.full_graph.error(self.isam.calculateEstimate())
+        done = 0
+        for _ in range(self.g.isam2_final_relinearizations):
+            up = gtsam.ISAM2UpdateParams()
+            up.force_relinearize = True  # every variable, not only those beyond relinearize_threshold
+            up.forceFullSolve = True     # back-substitute the whole tree (no wildfire stop)
+            try:
+                self.isam.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), up)
+            except RuntimeError:  # an indeterminant relinearised system: keep the estimate reached so far
+                break
+            done += 1
+            new = self.full_graph.error(self.isam.calculateEstimate())
+            if err - new < FINAL_RELATIVE_ERROR_TOL * err:
+                break
+            err = new
+        return done
+
     def finish(self) -> EstimatorResult:
         self.book.finish()
+        done = self._converge_at_end()
         current = self.isam.calculateEstimate()
         self.final_values = current  # ViBatch(batch_init="isam2") starts from it
         marg = _marginals(self.full_graph, current) if self.g.compute_marginals else None
         res = _result(self.name, self.kind, self.stamps, current, self.book,
-                      {"indeterminant_recoveries": self.recoveries,
+                      {"indeterminant_recoveries": self.recoveries, "final_relinearizations": done,
                        "online_ate_note": "poses = final smoothed estimate; extra.online_final_position_m = "
                                           "the filtered estimate of the last frame"}, marg, self.gate)
         res.extra["online_final_position_m"] = self.online[-1][:3, 3].tolist()
@@ -565,7 +597,9 @@ class ViBatch(_GraphEstimator):
         self.seq = seq
         self._new_gate(seq)
         if self.g.batch_init == "isam2":
-            self.inner = ViIsam2(f"{self.name}_init", self.n, self.g.model_copy(update={"compute_marginals": False}),
+            # LM continues from the pass: no final convergence of iSAM2 there
+            inner_g = self.g.model_copy(update={"compute_marginals": False, "isam2_final_relinearizations": 0})
+            self.inner = ViIsam2(f"{self.name}_init", self.n, inner_g,
                                  self.max_features_per_frame, self.preint, self.tracks)
             self.inner.start(seq)
 
