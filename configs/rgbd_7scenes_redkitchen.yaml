@@ -12,7 +12,11 @@
 # (0-299: 1.85 -> 1.41 deg/s) and the peer's ATE (open3d_hybrid 3.28 -> 2.30 cm) but our VO ATE gets worse
 # (0-149 1.67 -> 1.74, 150-299 1.52 -> 1.95, 0-299 1.97 -> 4.46 cm; translation RPE 2.86 -> 3.88 cm/s, a
 # noisier translation, not a scale bias);
-# docs/rgbd_direct_alignment.md "7-Scenes: the colour focal length from the data".
+# docs/rgbd_direct_alignment.md "7-Scenes: the colour focal length from the data". Why: at 528 the
+# translation is over-estimated in proportion to the rotation (10-frame windows rotating >= 6 deg: length
+# 1.32 x the truth, < 2 deg: 1.01), a projection-model error (radial distortion explains part of it) and
+# not the registration (its depth focal re-fitted at 528: 583 px), the decode, the keyframe threshold or a
+# depth scale; docs/rgbd_direct_alignment.md "7-Scenes: why the colour focal length from the data loses".
 family: rgbd
 experiment: rgbd_7scenes_redkitchen
 dataset:
