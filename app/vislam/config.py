@@ -87,6 +87,18 @@ class VislamEkfConfig(StrictModel):
     iteration_step_tol: PositiveFloat = Field(
         1e-6, description="Iterated update (iterations > 1): stop when no state component moves more than "
         "this between iterations (m, rad, inverse-depth units).")
+    first_observation_clone: bool = Field(
+        False, description="delayed_init: keep a clone of the previous frame's pose in the joint state (stochastic "
+        "cloning) and initialise a landmark that passes the two-frame check from its FIRST observation at that "
+        "clone; its second observation then updates it in the same frame (the new landmark constrains the "
+        "previous-to-current motion, as in the graphs). Off: the landmark enters at its second observation "
+        "(docs/vislam_real_drives.md, section 10).")
+
+    @model_validator(mode="after")
+    def _clone_needs_delayed_init(self) -> "VislamEkfConfig":
+        if self.first_observation_clone and not self.delayed_init:
+            raise ValueError("first_observation_clone applies only with delayed_init: true")
+        return self
 
 
 class VislamTracksConfig(StrictModel):

@@ -281,7 +281,12 @@ class ViSlamEkf(Estimator):
         if self.inv:
             A0 = adjoint(self.T_w_i)
             P = A0 @ P @ A0.T
-        self.P = P
+        # first_observation_clone: state rows 6:12 hold the error of a clone of the previous frame's pose
+        # (same error form as the pose); the landmarks follow from row ``off``
+        self.clone = c.first_observation_clone
+        self.off = 12 if self.clone else 6
+        self.P = np.block([[P, P], [P, P]]) if self.clone else P
+        self.T_clone = self.T_w_i.copy()
         self.act_ids = np.zeros(0, dtype=int)       # landmark id of each active slot
         self.act_mean = np.zeros((0, 3))            # world point of each active landmark
         self.act_y = np.zeros((0, 3))               # its state: = act_mean (cartesian) or [alpha, beta, rho]
@@ -296,10 +301,12 @@ class ViSlamEkf(Estimator):
         self.ever = np.zeros(M, dtype=bool)
         self.stats = {"gated_observations": 0, "behind_camera": 0, "reinitialised": 0, "max_active": 0,
                       "updates_used": 0, "init_rejected": 0, "epipolar_rejected": 0,
-                      "iekf_iterations": 0, "posterior_rejected": 0, "init_disagree": 0}
+                      "iekf_iterations": 0, "posterior_rejected": 0, "init_disagree": 0,
+                      "clone_initialised": 0}
         self.pend_frame = np.full(M, -2)      # delayed init: frame of the pending triangulation
         self.pend_mean = np.zeros((M, 3))
         self.pend_cov = np.zeros((M, 3, 3))
+        self.pend_z = np.zeros((M, 4))        # its pixels (first_observation_clone initialises from them)
         self.tau_last = 0.0
         self._t_prev = 0.0
         self._u_prev = np.zeros(6)
@@ -320,7 +327,7 @@ class ViSlamEkf(Estimator):
 
     def world_landmark_cov(self, s: int, m: np.ndarray) -> np.ndarray:
         P = self.P
-        c = 6 + 3 * s
+        c = self.off + 3 * s
         M = self.jac_m(np.array([s]))[0]
         Pmm = M @ P[c:c + 3, c:c + 3] @ M.T
         if not self.inv:
@@ -347,7 +354,7 @@ class ViSlamEkf(Estimator):
     def retract(self, T_w_i: np.ndarray, lm: tuple, dx: np.ndarray):
         """Apply the error dx to (pose, landmarks); ``lm = (y, R_a, t_a)``."""
         y, Ra, ta = lm
-        dy = dx[6:].reshape(-1, 3)
+        dy = dx[self.off:].reshape(-1, 3)
         if not self.inv:  # T_i_w <- exp(dx) T_i_w; additive landmark state
             return T_w_i @ inv_se3(exp_se3(dx[:6])), (y + dy, Ra, ta)
         R = exp_so3(dx[3:6])
@@ -355,6 +362,17 @@ class ViSlamEkf(Estimator):
             return exp_se3(dx[:6]) @ T_w_i, (y + dy, R @ Ra, ta @ R.T)
         # SE_{1+K}(3): T <- exp(xi) T, m <- exp(theta) m + J_l(theta) xi_m
         return exp_se3(dx[:6]) @ T_w_i, (y @ R.T + dy @ left_jacobian_so3(dx[3:6]).T, Ra, ta)
+
+    def retract_pose(self, T_w_i: np.ndarray, dxi: np.ndarray) -> np.ndarray:
+        """A pose alone moved by its 6-vector error (the clone's retraction; the pose's is :meth:`retract`)."""
+        return exp_se3(dxi) @ T_w_i if self.inv else T_w_i @ inv_se3(exp_se3(dxi))
+
+    def set_clone(self) -> None:
+        """The clone := the current pose (its error rows/cols = the pose's), for the next frame."""
+        P = self.P
+        P[6:12, :] = P[:6, :]
+        P[:, 6:12] = P[:, :6]
+        self.T_clone = self.T_w_i.copy()
 
     # ---------------------------------------------------------------- one frame
     def step(self, k: int, frame: ViFrame) -> None:
@@ -368,14 +386,25 @@ class ViSlamEkf(Estimator):
         epi = _epipolar_ok(z, self.cfg)
         self.stats["epipolar_rejected"] += int((~epi).sum())
         ids, z = ids[epi], z[epi]
-        slot_of = {int(j): s for s, j in enumerate(self.act_ids)}
-        slots = np.array([slot_of.get(int(j), -1) for j in ids], dtype=int)
+        upd = self.slots(ids) >= 0
+        if self.clone:
+            # landmarks passing the two-frame check enter from their previous observation at the clone, then
+            # join this frame's update with their current one; the others pend (triangulated after the update)
+            kn, zn = self.valid_new(ids[~upd], z[~upd])
+            agree = self.init_check(k, kn, zn)
+            self.add_landmarks(k, kn[agree], self.pend_z[kn[agree]], from_clone=True)
+            self.stats["clone_initialised"] += int(agree.sum())
+        slots = self.slots(ids)
         upd = slots >= 0
         if upd.any():
             self.update(slots[upd], z[upd])
             self.last_seen[slots[upd]] = k
         self.marginalise(k)
-        self.augment(k, ids[~upd], z[~upd])
+        if self.clone:
+            self.set_pending(k, kn[~agree], zn[~agree])
+            self.set_clone()
+        else:
+            self.augment(k, ids[~upd], z[~upd])
         self.stats["max_active"] = max(self.stats["max_active"], len(self.act_ids))
         self._stamps.append(frame.stamp_s)
         self._poses.append(self.T_w_i.copy())
@@ -385,6 +414,11 @@ class ViSlamEkf(Estimator):
         else:
             self._covs.append(self.P[:6, :6].copy())
         self._t_prev, self._u_prev = frame.stamp_s, frame.twist
+
+    def slots(self, ids: np.ndarray) -> np.ndarray:
+        """The active slot of each landmark id, -1 if not in the state."""
+        slot_of = {int(j): s for s, j in enumerate(self.act_ids)}
+        return np.array([slot_of.get(int(j), -1) for j in ids], dtype=int)
 
     def predict(self, tau: float, u: np.ndarray) -> None:
         W = motion_covariance(tau, self.noise)
@@ -399,7 +433,7 @@ class ViSlamEkf(Estimator):
             G = np.zeros((self.P.shape[0], 6))
             G[:6] = np.eye(6)
             # (inverse depth: M dy absorbs it, dy rows M^-1 hat3(m_j))
-            G[6:, 3:] = (self.jac_m_inv(np.arange(len(self.act_ids))) @ hat3(self.act_mean)).reshape(-1, 3)
+            G[self.off:, 3:] = (self.jac_m_inv(np.arange(len(self.act_ids))) @ hat3(self.act_mean)).reshape(-1, 3)
             GQ = G @ Q
             self.P += GQ @ G.T
         else:
@@ -414,7 +448,7 @@ class ViSlamEkf(Estimator):
                                         self.act_y[sl, 2] > MIN_INVERSE_DEPTH if idp else np.ones(len(sl), bool))
         stats["behind_camera"] += int((~front).sum())
         sl, zu, Hp, Hl, r = sl[front], zu[front], Hp[front], Hl[front], r[front]
-        cols = 6 + 3 * sl[:, None] + np.arange(3)     # (k,3)
+        cols = self.off + 3 * sl[:, None] + np.arange(3)     # (k,3)
         # per-observation gate with the m x m marginal innovation covariance
         Ppp = P[:6, :6]
         Ppl = P[:6][:, cols].transpose(1, 0, 2)       # (k,6,3)
@@ -482,6 +516,8 @@ class ViSlamEkf(Estimator):
         self.P = 0.5 * (P + P.T)
         self.T_w_i, (self.act_y, self.act_Ra, self.act_ta) = self.retract(T_prior, lm_prior, dx)
         self.act_mean = self.points(self.act_y, self.act_Ra, self.act_ta)
+        if self.clone:
+            self.T_clone = self.retract_pose(self.T_clone, dx[6:12])
 
     def marginalise(self, k: int) -> None:
         """Landmarks not seen for ``marginalize_after_frames`` frames leave the joint state (rows/cols of
@@ -498,7 +534,7 @@ class ViSlamEkf(Estimator):
             self.map_mean[j] = self.act_mean[s].copy()
             self.map_cov[j] = self.world_landmark_cov(s, self.act_mean[s])
         keep = ~stale
-        idx = np.r_[np.arange(6), (6 + 3 * np.nonzero(keep)[0][:, None] + np.arange(3)).reshape(-1)]
+        idx = np.r_[np.arange(self.off), (self.off + 3 * np.nonzero(keep)[0][:, None] + np.arange(3)).reshape(-1)]
         self.P = self.P[np.ix_(idx, idx)]
         self.act_ids, self.act_mean, self.last_seen = self.act_ids[keep], self.act_mean[keep], self.last_seen[keep]
         self.act_y, self.act_Ra, self.act_ta = self.act_y[keep], self.act_Ra[keep], self.act_ta[keep]
@@ -506,53 +542,76 @@ class ViSlamEkf(Estimator):
     def augment(self, k: int, kn: np.ndarray, zn: np.ndarray) -> None:
         """EKF state augmentation with the new landmarks ``kn`` observed as ``zn`` (keeps the pose
         correlation); with ``delayed_init`` only those whose previous-frame triangulation agrees."""
-        c, n_cfg, stats, idp, Cz, A = self.cfg, self.noise, self.stats, self.idp, self.Cz, self.A
-        K_s, T_c_i, T_i_c, T_w_i = self.K_s, self.T_c_i, self.T_i_c, self.T_w_i
-        valid = _valid_for_init(self.calib, zn, c)
-        stats["init_rejected"] += int((~valid).sum())
-        kn, zn = kn[valid], zn[valid]
-        if len(kn) and c.delayed_init:
-            # delayed initialisation: a landmark enters only when its triangulation now agrees with
-            # the one from the previous frame (Mahalanobis, both triangulation covariances plus one
-            # step of motion noise); this rejects tracks whose first observation is an outlier
-            m_now, G_now = landmark_from_stereo(self.calib, T_w_i @ T_i_c, zn)
-            C_now = G_now @ Cz @ G_now.transpose(0, 2, 1)
-            prev = self.pend_frame[kn] == k - 1
-            rng_m = np.linalg.norm(m_now - T_w_i[:3, 3], axis=1)
-            step_var = ((self.tau_last * n_cfg.motion_sigma_v_mps) ** 2
-                        + (self.tau_last * n_cfg.motion_sigma_w_radps * rng_m) ** 2)
-            if idp:
-                # in PIXELS: the current measurement vs the projection of the previous triangulation.
-                # The current z initialises the landmark; a gate on its Cartesian triangulation (skewed,
-                # its covariance grows with the measured depth) would favour too-far measurements
-                z_hat, _, Hz, front = stereo_observation(K_s, T_c_i, T_w_i, self.pend_mean[kn], c.pose_error)
-                prev &= front
-                d2 = np.full(len(kn), np.inf)
-                if prev.any():
-                    Hz = A @ Hz[prev]
-                    S = Hz @ (self.pend_cov[kn[prev]] + step_var[prev, None, None] * np.eye(3)) @ Hz.transpose(0, 2, 1)
-                    d = (zn[prev] - z_hat[prev]) @ A.T
-                    d2[prev] = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + np.diag(self.R_diag)), d)
-                agree = prev & (d2 < self.gate)
-            else:
-                C = C_now + self.pend_cov[kn] + step_var[:, None, None] * np.eye(3)
-                d = m_now - self.pend_mean[kn]
-                d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(C), d)
-                agree = prev & (d2 < self.gate3)
-            stats["init_disagree"] += int((prev & ~agree).sum())
-            wait = ~agree
-            self.pend_frame[kn[wait]] = k
-            self.pend_mean[kn[wait]] = m_now[wait]
-            self.pend_cov[kn[wait]] = C_now[wait]
+        kn, zn = self.valid_new(kn, zn)
+        if len(kn) and self.cfg.delayed_init:
+            agree = self.init_check(k, kn, zn)
+            self.set_pending(k, kn[~agree], zn[~agree])
             kn, zn = kn[agree], zn[agree]
+        self.add_landmarks(k, kn, zn)
+
+    def valid_new(self, kn: np.ndarray, zn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The new observations a landmark may be triangulated from (disparity and depth limits)."""
+        valid = _valid_for_init(self.calib, zn, self.cfg)
+        self.stats["init_rejected"] += int((~valid).sum())
+        return kn[valid], zn[valid]
+
+    def init_check(self, k: int, kn: np.ndarray, zn: np.ndarray) -> np.ndarray:
+        """Delayed initialisation: True where the landmark's triangulation now agrees with the one from the
+        previous frame (Mahalanobis, both triangulation covariances plus one step of motion noise); this
+        rejects tracks whose first observation is an outlier."""
+        c, n_cfg, idp, Cz, A = self.cfg, self.noise, self.idp, self.Cz, self.A
+        K_s, T_c_i, T_i_c, T_w_i = self.K_s, self.T_c_i, self.T_i_c, self.T_w_i
+        if not len(kn):
+            return np.zeros(0, dtype=bool)
+        m_now, G_now = landmark_from_stereo(self.calib, T_w_i @ T_i_c, zn)
+        prev = self.pend_frame[kn] == k - 1
+        rng_m = np.linalg.norm(m_now - T_w_i[:3, 3], axis=1)
+        step_var = ((self.tau_last * n_cfg.motion_sigma_v_mps) ** 2
+                    + (self.tau_last * n_cfg.motion_sigma_w_radps * rng_m) ** 2)
+        if idp:
+            # in PIXELS: the current measurement vs the projection of the previous triangulation.
+            # The current z initialises the landmark; a gate on its Cartesian triangulation (skewed,
+            # its covariance grows with the measured depth) would favour too-far measurements
+            z_hat, _, Hz, front = stereo_observation(K_s, T_c_i, T_w_i, self.pend_mean[kn], c.pose_error)
+            prev &= front
+            d2 = np.full(len(kn), np.inf)
+            if prev.any():
+                Hz = A @ Hz[prev]
+                S = Hz @ (self.pend_cov[kn[prev]] + step_var[prev, None, None] * np.eye(3)) @ Hz.transpose(0, 2, 1)
+                d = (zn[prev] - z_hat[prev]) @ A.T
+                d2[prev] = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + np.diag(self.R_diag)), d)
+            agree = prev & (d2 < self.gate)
+        else:
+            C = G_now @ Cz @ G_now.transpose(0, 2, 1) + self.pend_cov[kn] + step_var[:, None, None] * np.eye(3)
+            d = m_now - self.pend_mean[kn]
+            d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(C), d)
+            agree = prev & (d2 < self.gate3)
+        self.stats["init_disagree"] += int((prev & ~agree).sum())
+        return agree
+
+    def set_pending(self, k: int, kn: np.ndarray, zn: np.ndarray) -> None:
+        """Delayed initialisation: remember this frame's triangulation (at the current pose) of ``kn``."""
         if not len(kn):
             return
-        stats["reinitialised"] += int(self.ever[kn].sum())
+        m_now, G_now = landmark_from_stereo(self.calib, self.T_w_i @ self.T_i_c, zn)
+        self.pend_frame[kn] = k
+        self.pend_mean[kn] = m_now
+        self.pend_cov[kn] = G_now @ self.Cz @ G_now.transpose(0, 2, 1)
+        self.pend_z[kn] = zn
+
+    def add_landmarks(self, k: int, kn: np.ndarray, zn: np.ndarray, from_clone: bool = False) -> None:
+        """Augment the state with landmarks triangulated from ``zn`` at the current pose, or (``from_clone``)
+        at the clone of the previous frame's pose, with their correlation to the pose (and clone) errors."""
+        c, n_cfg, idp, Cz = self.cfg, self.noise, self.idp, self.Cz
+        if not len(kn):
+            return
+        self.stats["reinitialised"] += int(self.ever[kn].sum())
         self.ever[kn] = True
-        T_w_c = T_w_i @ T_i_c
+        T_src = self.T_clone if from_clone else self.T_w_i
+        T_w_c = T_src @ self.T_i_c
         n = len(kn)
         if idp:
-            # anchored at the current camera estimate: y is linear in z (exact Gaussian pixel part)
+            # anchored at the camera estimate: y is linear in z (exact Gaussian pixel part)
             y_new, Jy = inverse_depth_from_stereo(self.calib, zn)
             Ra_new = np.broadcast_to(T_w_c[:3, :3], (n, 3, 3)).copy()
             ta_new = np.broadcast_to(T_w_c[:3, 3], (n, 3)).copy()
@@ -564,14 +623,12 @@ class ViSlamEkf(Estimator):
             y_new, Ra_new, ta_new = m_w, np.zeros((n, 3, 3)), np.zeros((n, 3))
             Minv = np.broadcast_to(np.eye(3), (n, 3, 3))
             Rz = Gz @ Cz @ Gz.transpose(0, 2, 1)
-        # invariant: m = exp(xi) T p ~ m_hat + theta x m_hat + rho  ->  M dy = rho (+ pixel noise)
-        p_i = (homogeneous(m_w) @ inv_se3(T_w_i).T)[:, :3]
-        Gx = Minv @ landmark_pose_jacobian(T_w_i, p_i, c.pose_error)
-        Gx = Gx.reshape(-1, 6)                                     # (3n,6)
+        Gx = self.landmark_state_jacobian(T_src, m_w, Minv, from_clone).reshape(-1, self.off)  # (3n, off)
         P = self.P
         D = P.shape[0]
-        cross = Gx @ P[:6, :]                                      # (3n,D)
-        Pmm = Gx @ P[:6, :6] @ Gx.T
+        off = self.off
+        cross = Gx @ P[:off, :]                                    # (3n,D)
+        Pmm = Gx @ P[:off, :off] @ Gx.T
         # the floor is in metres: mapped into the landmark state coordinates by M^-1
         Rz = Rz + n_cfg.landmark_sigma_floor_m**2 * Minv @ Minv.transpose(0, 2, 1)
         for a in range(n):
@@ -588,6 +645,27 @@ class ViSlamEkf(Estimator):
         self.act_Ra = np.concatenate([self.act_Ra, Ra_new])
         self.act_ta = np.vstack([self.act_ta, ta_new])
         self.last_seen = np.r_[self.last_seen, np.full(n, k)]
+
+    def landmark_state_jacobian(self, T_src: np.ndarray, m_w: np.ndarray, Minv: np.ndarray,
+                                from_clone: bool) -> np.ndarray:
+        """(n, 3, off) d(new landmark state error) / d(pose error [, clone error]) of landmarks ``m_w`` triangulated
+        at ``T_src`` (the pose, or the clone: rows 6:12). Invariant error: ``m = exp(xi_src) T_src p`` ~ m_hat +
+        theta_src x m_hat + rho_src and the landmark error is coupled to the CURRENT pose's theta
+        (m = m_hat + theta x m_hat + M dy), so from the clone M dy = rho_c - hat(m) theta_c + hat(m) theta; from
+        the pose it is rho (:func:`factors.stereo.landmark_pose_jacobian`). Report error: the landmark error is
+        additive and depends on the source pose's error only."""
+        n = len(m_w)
+        p_i = (homogeneous(m_w) @ inv_se3(T_src).T)[:, :3]
+        J_src = landmark_pose_jacobian(T_src, p_i, self.cfg.pose_error)   # (n,3,6)
+        J = np.zeros((n, 3, self.off))
+        if not from_clone:
+            J[:, :, :6] = J_src
+            return Minv @ J
+        J[:, :, 6:12] = J_src
+        if self.inv:
+            J[:, :, 9:12] -= hat3(m_w)
+            J[:, :, 3:6] += hat3(m_w)
+        return Minv @ J
 
     def finish(self) -> EstimatorResult:
         for s, j in enumerate(self.act_ids):
