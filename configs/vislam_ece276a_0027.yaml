@@ -39,3 +39,9 @@ max_features_per_frame: null  # all features
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 # ekf: inverse-depth landmarks (the default): with the gate 4.70 m vs Cartesian 5.58 m (before the gate the
 # Cartesian filter was better, 5.72 vs 6.79 m: docs/vislam_real_drives.md)
+ekf:
+  # a gyro bias state (docs/vislam_real_drives.md section 10): this file's gyro = the 2019 file's + 0.0042 / 0.0049 /
+  # 0.0049 rad/s (GT-free, section 1(b)); the filter estimates 0.0044 / 0.0054 / 0.0053 +- 0.0015 without ground
+  # truth; EKF ATE 4.31 -> 2.92 m (prior sigma 0.005 / 0.02: 3.09 / 2.59 m; 0.01 = twice the measured offset, not
+  # chosen on the ATE). NOT on the 2019 files: there the same state takes 1.94 / 3.77 / 1.17 to 11.7 / 12.5 / 27.6 m
+  gyro_bias_prior_sigma_radps: 0.01

@@ -75,8 +75,9 @@ class VislamEkfConfig(StrictModel):
     posterior_check: bool = Field(True, description="Re-gate observations on their posterior residual (pixel "
                                   "noise only), drop outliers and redo the update.")
     iterations: int = Field(1, ge=1, description="Update iterations (>1: iterated EKF). Measured WORSE on the "
-                            "simulator (ATE 0.11 -> 0.96 m at 3): it converges to the MAP of the skewed "
-                            "single-frame landmark prior.")
+                            "simulator (Cartesian landmarks: ATE 0.11 -> 0.96 m at 3; inverse depth, 4 seeds: 0.114 -> "
+                            "0.657 m at 2) and not monotonic on ECE 276A 2020/0027 (1 / 2 / 3 / 5 / 10: 4.31 / 3.30 / "
+                            "3.60 / 4.45 / 4.51 m; docs/vislam_real_drives.md section 10).")
     landmark_param: Literal["inverse_depth", "cartesian"] = Field(
         "inverse_depth", description="'inverse_depth': [alpha, beta, rho] anchored in the first camera (linear in "
         "the stereo pixels, so the initial Gaussian is exact); 'cartesian': world point from one stereo "
@@ -94,10 +95,22 @@ class VislamEkfConfig(StrictModel):
         "previous-to-current motion, as in the graphs). Off: the landmark enters at its second observation "
         "(docs/vislam_real_drives.md, section 10).")
 
+    gyro_bias_prior_sigma_radps: PositiveFloat | None = Field(
+        None, description="A gyro bias state b (3, rad/s, body frame) in the joint state, zero mean with this prior "
+        "sigma per axis: the motion uses u - [0; b]. null: no bias state. Needs pose_error 'invariant'.")
+    gyro_bias_walk_radps_per_sqrt_s: float = Field(
+        0.0, ge=0.0, description="gyro_bias_prior_sigma_radps set: random-walk density of the bias [rad/s/sqrt(s)] "
+        "(per step the bias variance grows by tau times its square); 0 = a constant bias.")
+
     @model_validator(mode="after")
     def _clone_needs_delayed_init(self) -> "VislamEkfConfig":
         if self.first_observation_clone and not self.delayed_init:
             raise ValueError("first_observation_clone applies only with delayed_init: true")
+        if self.gyro_bias_prior_sigma_radps is None:
+            if self.gyro_bias_walk_radps_per_sqrt_s != 0.0:
+                raise ValueError("gyro_bias_walk_radps_per_sqrt_s applies only with gyro_bias_prior_sigma_radps set")
+        elif self.pose_error != "invariant":
+            raise ValueError("gyro_bias_prior_sigma_radps (a gyro bias state) needs pose_error: invariant")
         return self
 
 

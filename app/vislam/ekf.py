@@ -56,7 +56,7 @@ from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import VislamEkfConfig, VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import ViFrame, VISequence, first_features
 from app.vislam.outliers import TrackGate, motion_covariance
-from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_so3
+from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_se3, left_jacobian_so3
 from factors.stereo import (
     POSE_ERRORS,
     homogeneous,
@@ -284,9 +284,21 @@ class ViSlamEkf(Estimator):
         # first_observation_clone: state rows 6:12 hold the error of a clone of the previous frame's pose
         # (same error form as the pose); the landmarks follow from row ``off``
         self.clone = c.first_observation_clone
-        self.off = 12 if self.clone else 6
-        self.P = np.block([[P, P], [P, P]]) if self.clone else P
+        if self.clone:
+            P = np.block([[P, P], [P, P]])
+        # gyro_bias_prior_sigma_radps: rows ib:ib+3 hold the gyro bias error (rad/s, body frame)
+        self.bias = c.gyro_bias_prior_sigma_radps is not None
+        self.ib = P.shape[0]
+        if self.bias:
+            Pn = np.zeros((self.ib + 3, self.ib + 3))
+            Pn[:self.ib, :self.ib] = P
+            Pn[self.ib:, self.ib:] = c.gyro_bias_prior_sigma_radps**2 * np.eye(3)
+            P = Pn
+        self.off = P.shape[0]
+        self.P = P
+        self.bias_walk_var = c.gyro_bias_walk_radps_per_sqrt_s**2   # [(rad/s)^2 / s]
         self.T_clone = self.T_w_i.copy()
+        self.b_w = np.zeros(3)                      # gyro bias estimate [rad/s] (bias state only)
         self.act_ids = np.zeros(0, dtype=int)       # landmark id of each active slot
         self.act_mean = np.zeros((0, 3))            # world point of each active landmark
         self.act_y = np.zeros((0, 3))               # its state: = act_mean (cartesian) or [alpha, beta, rho]
@@ -420,8 +432,17 @@ class ViSlamEkf(Estimator):
         slot_of = {int(j): s for s, j in enumerate(self.act_ids)}
         return np.array([slot_of.get(int(j), -1) for j in ids], dtype=int)
 
+    def bias_jacobian(self, tau: float, u: np.ndarray) -> np.ndarray:
+        """(6, 3) d(world-frame pose error after the step) / d(gyro bias error), at the step's corrected twist
+        ``u`` (already minus the bias estimate) and the NEW pose: exp(tau (u - [0; db])) = exp(tau u)
+        exp(-tau J_r(tau u) [0; db]), and a right perturbation of T' is the left one Ad(T') of it."""
+        J_r = left_jacobian_se3(-tau * u)
+        return -tau * adjoint(self.T_w_i) @ J_r[:, 3:6]
+
     def predict(self, tau: float, u: np.ndarray) -> None:
         W = motion_covariance(tau, self.noise)
+        if self.bias:
+            u = u - np.r_[np.zeros(3), self.b_w]
         if self.inv:
             # T' = T exp(tau (u - n)): the world-frame error is unchanged by the motion
             # (A = I); the noise enters through Ad(T').
@@ -434,6 +455,14 @@ class ViSlamEkf(Estimator):
             G[:6] = np.eye(6)
             # (inverse depth: M dy absorbs it, dy rows M^-1 hat3(m_j))
             G[self.off:, 3:] = (self.jac_m_inv(np.arange(len(self.act_ids))) @ hat3(self.act_mean)).reshape(-1, 3)
+            if self.bias:
+                # the bias error moves the pose error by B db and, through the coupling G, the landmark errors:
+                # x <- x + F db (F = G B), P <- Phi P Phi^T with Phi = I + F e_b^T
+                F = G @ self.bias_jacobian(tau, u)
+                ib = slice(self.ib, self.ib + 3)
+                Pb = self.P[:, ib].copy()
+                self.P += F @ Pb.T + Pb @ F.T + F @ self.P[ib, ib] @ F.T
+                self.P[ib, ib] += tau * self.bias_walk_var * np.eye(3)
             GQ = G @ Q
             self.P += GQ @ G.T
         else:
@@ -518,6 +547,8 @@ class ViSlamEkf(Estimator):
         self.act_mean = self.points(self.act_y, self.act_Ra, self.act_ta)
         if self.clone:
             self.T_clone = self.retract_pose(self.T_clone, dx[6:12])
+        if self.bias:
+            self.b_w = self.b_w + dx[self.ib:self.ib + 3]
 
     def marginalise(self, k: int) -> None:
         """Landmarks not seen for ``marginalize_after_frames`` frames leave the joint state (rows/cols of
@@ -672,6 +703,9 @@ class ViSlamEkf(Estimator):
             self.map_mean[int(j)] = self.act_mean[s].copy()
             self.map_cov[int(j)] = self.world_landmark_cov(s, self.act_mean[s])
         lms, lcovs, extra = self.map_mean, self.map_cov, dict(self.stats)
+        if self.bias:  # the final gyro bias estimate and its sigma [rad/s], body axes
+            extra["gyro_bias_radps"] = [float(b) for b in self.b_w]
+            extra["gyro_bias_sigma_radps"] = [float(v) for v in np.sqrt(np.diag(self.P)[self.ib:self.ib + 3])]
         if self.track_gate is not None:
             lms, lcovs = self.track_gate.fold_landmarks(lms, lcovs)
             extra.update(self.track_gate.stats)
