@@ -1,0 +1,71 @@
+"""ECE 276A 2020/0027 (KITTI 07): the shipped EKF (gyro bias state) meets the filter target, and its GT-free bias
+estimate agrees with the gyro offset measured between the 2020 and 2019 files of the same drive
+(docs/vislam_real_drives.md, sections 1(b) and 10). Needs the data (require_data); ~40 s on an idle 2-core machine."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from app.core.estimator import run_estimator
+from app.core.trajectory_metrics import ate
+from app.experiment import load_config
+from app.vislam.pipeline import ground_truth_in_estimate_world, load_vislam_dataset, make_estimator
+from conftest import data_root_path, require_data
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "configs" / "vislam_ece276a_0027.yaml"
+CONFIG_2019 = REPO / "configs" / "vislam_ece276a_2019_0027.yaml"
+# the filter target on this drive [m] (measured 2.924 with the bias state, 4.309 without)
+TARGET_EKF_ATE_M = 4.0
+# the bias estimate vs the file-difference offset: within this many combined sigmas per axis (the filter's own
+# final sigma and the standard error of the mean difference; measured 0.1-0.3)
+BIAS_SIGMAS = 3.0
+# ... and away from zero by at least this many of its own sigmas per axis (measured 2.9 / 3.6 / 3.6)
+BIAS_NONZERO_SIGMAS = 2.0
+
+
+@pytest.fixture(scope="module")
+def drive():
+    root = data_root_path()
+    cfg = load_config(CONFIG)
+    require_data(root / cfg.dataset.path, "ECE 276A 2020/0027 file")
+    require_data(root / cfg.dataset.ground_truth, "KITTI odometry 07 poses")
+    data = load_vislam_dataset(cfg, root)
+    return root, cfg, data, ground_truth_in_estimate_world(data.sequence, data.ground_truth)[0]
+
+
+@pytest.fixture(scope="module")
+def ekf(drive):
+    _, cfg, data, T_gt = drive
+    r = run_estimator(make_estimator("ekf_vislam", cfg), data.sequence)
+    return r, ate(r.stamps_s, r.poses, data.ground_truth.stamps_s, T_gt)["rmse_m"]
+
+
+def test_the_config_has_a_gyro_bias_state(drive):
+    assert drive[1].ekf.gyro_bias_prior_sigma_radps is not None
+
+
+def test_filter_meets_the_target_and_beats_dead_reckoning(drive, ekf):
+    _, cfg, data, T_gt = drive
+    dr = run_estimator(make_estimator("dead_reckoning", cfg), data.sequence)
+    ate_dr = ate(dr.stamps_s, dr.poses, data.ground_truth.stamps_s, T_gt)["rmse_m"]
+    assert ekf[1] <= TARGET_EKF_ATE_M, ekf[1]
+    assert ekf[1] < ate_dr, (ekf[1], ate_dr)
+
+
+def test_bias_estimate_agrees_with_the_offset_between_the_two_files(drive, ekf):
+    """Ground-truth free: the same drive's 2019 file has the same stamps; the mean of w2020 - w2019 is the 2020
+    gyro's offset relative to it (measured 0.0042 / 0.0049 / 0.0049 rad/s, standard error 0.0015)."""
+    root, _, data, _ = drive
+    cfg19 = load_config(CONFIG_2019)
+    require_data(root / cfg19.dataset.path, "ECE 276A 2019/0027 file")
+    seq19 = load_vislam_dataset(cfg19, root).sequence
+    n = min(data.sequence.num_frames, seq19.num_frames)
+    assert np.allclose(data.sequence.stamps_s[:n], seq19.stamps_s[:n])
+    diff = data.sequence.angular_velocity_radps[:n] - seq19.angular_velocity_radps[:n]
+    offset, se = diff.mean(axis=0), diff.std(axis=0) / np.sqrt(n)
+    b, sigma = np.array(ekf[0].extra["gyro_bias_radps"]), np.array(ekf[0].extra["gyro_bias_sigma_radps"])
+    assert np.all(np.abs(b - offset) < BIAS_SIGMAS * np.hypot(sigma, se)), (b, offset, sigma, se)
+    assert np.all(np.abs(b) > BIAS_NONZERO_SIGMAS * sigma), (b, sigma)  # the estimate is not zero within its sigma
