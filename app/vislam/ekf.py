@@ -45,6 +45,13 @@ mean/marginal covariance frozen into the map. This is exact as long as a margina
 observed again; if it is (not the case in the ECE 276A files, whose tracks have no gaps), it is
 re-initialised as a fresh landmark (its old information is discarded; counted in ``extra``).
 New landmarks are added by EKF state augmentation (triangulation with the pose cross-covariance).
+
+Optional extra states, between the pose and the landmarks (``off`` = the first landmark row):
+``ekf.first_observation_clone``: rows 6:12 are the error of a clone of the previous frame's pose (same error form),
+copied from the pose after each frame; a landmark passing the delayed-init check is triangulated from its previous
+observation at the clone (:meth:`ViSlamEkf.landmark_state_jacobian`) and updated with the current one.
+``ekf.gyro_bias_prior_sigma_radps``: three rows of a body-frame gyro bias b (rad/s), the motion uses ``u - [0; b]``
+(:meth:`ViSlamEkf.bias_jacobian`; invariant error only).
 """
 from __future__ import annotations
 
