@@ -221,6 +221,55 @@ def backproject(gray, depth, fx: float, fy: float, cx: float, cy: float):
     return pts, inten, pix
 
 
+@njit(cache=True)
+def select_gradient_pixels(gray, depth, fraction, block_px):
+    """Mask ``(H, W)`` of the informative pixels: in every ``block_px x block_px`` block the
+    ``ceil(fraction * n)`` of its ``n`` pixels with valid depth (> 0) that have the largest squared
+    intensity-gradient magnitude ``gx^2 + gy^2`` (the central / one-sided differences of
+    :func:`image_gradients`); ties at the block's threshold are all kept. Per block rather than one global
+    threshold, so that weakly textured regions keep their best pixels and the pixels stay spread over the
+    image (DSO's region-adaptive selection, Engel et al. 2018). A photometric residual's Jacobian is
+    proportional to the gradient, so the dropped pixels carry the least information."""
+    h, w = gray.shape
+    mask = np.zeros((h, w), dtype=np.bool_)
+    buf = np.empty(block_px * block_px, dtype=np.float32)
+    for by in range(0, h, block_px):
+        for bx in range(0, w, block_px):
+            n = 0
+            for y in range(by, min(by + block_px, h)):
+                ym = max(y - 1, 0)
+                yp = min(y + 1, h - 1)
+                sy = 1.0 / max(yp - ym, 1)
+                for x in range(bx, min(bx + block_px, w)):
+                    if depth[y, x] > 0.0:
+                        xm = max(x - 1, 0)
+                        xp = min(x + 1, w - 1)
+                        gx = (gray[y, xp] - gray[y, xm]) / max(xp - xm, 1)
+                        gy = (gray[yp, x] - gray[ym, x]) * sy
+                        buf[n] = gx * gx + gy * gy
+                        n += 1
+            if n == 0:
+                continue
+            k = int(np.ceil(fraction * n))
+            if k >= n:
+                thr = -1.0
+            else:
+                thr = np.sort(buf[:n])[n - k]
+            for y in range(by, min(by + block_px, h)):
+                ym = max(y - 1, 0)
+                yp = min(y + 1, h - 1)
+                sy = 1.0 / max(yp - ym, 1)
+                for x in range(bx, min(bx + block_px, w)):
+                    if depth[y, x] > 0.0:
+                        xm = max(x - 1, 0)
+                        xp = min(x + 1, w - 1)
+                        gx = (gray[y, xp] - gray[y, xm]) / max(xp - xm, 1)
+                        gy = (gray[yp, x] - gray[ym, x]) * sy
+                        if np.float32(gx * gx + gy * gy) >= thr:
+                            mask[y, x] = True
+    return mask
+
+
 # --------------------------------------------------------------------------------- warp + residual
 
 

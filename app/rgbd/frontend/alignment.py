@@ -134,6 +134,18 @@ class DirectAlignmentConfig(StrictModel):
         "during align, capped at NUMBA_NUM_THREADS); 0 = numba's default, the number of cores. With 2 the "
         "kernels of a frame are fastest on an idle 2-core machine; 1 leaves the other core to the frame "
         "decoding and degrades least when other processes compete (docs/rgbd_performance.md).")
+    pixel_fraction: float = Field(
+        1.0, gt=0.0, le=1.0, description="Fraction of the reference pixels with valid depth aligned on the "
+        "finest pixel_selection_levels levels: in every block of pixel_block_px the pixels with the largest "
+        "intensity gradient (DSO-style selection, chosen once per reference frame; the rest carry the least "
+        "information, a photometric Jacobian is proportional to the gradient). 1 = every pixel "
+        "(docs/rgbd_performance.md, 'Pixel selection').")
+    pixel_selection_levels: int = Field(
+        1, ge=0, description="Number of pyramid levels, counted from the finest one aligned, where "
+        "pixel_fraction applies (coarser levels use every pixel with depth).")
+    pixel_block_px: int = Field(
+        16, ge=2, description="Side of the blocks [px of the level] in which pixel_fraction of the pixels is "
+        "kept (the selection threshold is per block, so weakly textured regions keep their best pixels).")
     max_relative_residual_scale: float = Field(
         0.5, gt=0.0, description="Failure when the final photometric residual scale exceeds this fraction of "
         "the reference intensities' standard deviation (a wrong basin: measured ~1.4 there vs ~0.05-0.15 "
@@ -284,10 +296,10 @@ class _LevelProblem:
     """
 
     def __init__(self, ref: PyramidLevel, tgt: PyramidLevel, cfg: DirectAlignmentConfig,
-                 occlusion_rel_tol: float) -> None:
+                 occlusion_rel_tol: float, pixel_fraction: float = 1.0) -> None:
         self.cfg = cfg
         self.occlusion_rel_tol = occlusion_rel_tol  # this level's gate (0 = off)
-        self.pts, self.inten = ref.points
+        self.pts, self.inten = ref.selected_points(pixel_fraction, cfg.pixel_block_px)
         self.inten_ref = self.inten  # the reference intensities before the brightness model
         self.brightness = (1.0, 0.0)  # (a, b) of the affine brightness model
         self.n_ref = self.pts.shape[0]
@@ -472,7 +484,8 @@ def _align(ref_pyramid: list[PyramidLevel], target_pyramid: list[PyramidLevel], 
         h, w = tgt.shape
         min_valid = max(12, cfg.min_valid_pixels // (4 ** (lvl - cfg.finest_level)))
         occl = cfg.occlusion_rel_tol if lvl - cfg.finest_level < cfg.occlusion_levels else 0.0
-        problem = _LevelProblem(ref, tgt, cfg, occl)
+        frac = cfg.pixel_fraction if lvl - cfg.finest_level < cfg.pixel_selection_levels else 1.0
+        problem = _LevelProblem(ref, tgt, cfg, occl, frac)
         iterations[lvl] = 0
         last = None
         if problem.n_ref < min_valid:
@@ -577,7 +590,8 @@ def warm_up() -> float:
     pyr = build_pyramid(gray, depth, K, 2)
     for robust in ("student_t", "huber"):
         cfg = DirectAlignmentConfig(levels=2, finest_level=0, coarsest_level=1, max_iterations=3, robust=robust,
-                                    depth_term=robust == "huber", min_valid_pixels=7)
+                                    depth_term=robust == "huber", min_valid_pixels=7,
+                                    pixel_fraction=0.5 if robust == "huber" else 1.0)  # the selection kernel
         res = align(pyr, pyr, cfg, exp_se3(np.full(6, 1e-3)))
         _ = res.information  # the block-sandwich kernels (keyframe edges)
     return time.perf_counter() - t0

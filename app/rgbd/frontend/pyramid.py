@@ -25,6 +25,7 @@ from numba import njit, prange
 
 from factors.photometric import select_threading_layer
 from factors.photometric import backproject, depth_gradients, image_gradients, pack_target_gradients
+from factors.photometric import select_gradient_pixels
 
 
 def _downscale_py(gray, depth):
@@ -110,6 +111,7 @@ class PyramidLevel:
     _dgrad: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _points: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _packed: np.ndarray | None = field(default=None, repr=False)
+    _selected: dict[tuple[float, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -146,6 +148,22 @@ class PyramidLevel:
             pts, inten, _ = backproject(self.gray, self.depth, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
             self._points = (pts, inten)
         return self._points
+
+    def selected_points(self, fraction: float, block_px: int) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`points` of the informative pixels only: per ``block_px`` block the ``fraction`` of the
+        valid-depth pixels with the largest intensity gradient (``factors.photometric.select_gradient_pixels``);
+        ``fraction >= 1`` is :attr:`points`. Built once per (fraction, block_px) and cached: a keyframe is
+        the reference of many alignments."""
+        if fraction >= 1.0:
+            return self.points
+        key = (float(fraction), int(block_px))
+        if key not in self._selected:
+            mask = select_gradient_pixels(self.gray, self.depth, float(fraction), int(block_px))
+            K = self.K
+            pts, inten, _ = backproject(self.gray, np.where(mask, self.depth, np.float32(0.0)),
+                                        K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+            self._selected[key] = (pts, inten)
+        return self._selected[key]
 
 
 def build_pyramid(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, levels: int = 5,
