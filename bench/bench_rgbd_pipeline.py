@@ -19,10 +19,11 @@ their ratio, step / read medians [ms], ATE, the JIT warm-up of the run (outside 
 average before and after; then per setting the medians over the repeats, and the slowdown with one
 competing process. The machine is shared: compare ratios within one invocation.
 
-``--reader N``: instead, the frame reader alone, in this process, on N frames of each input: CPU time
-(``time.thread_time``) per frame of what the prefetch thread runs for the tracker (``read_frame_at_level``
-at level 1) next to its peer in the same loop, decoding full size and halving with the pyramid
-(``read_frame`` + ``downscale``), medians and their ratio.
+``--reader N``: instead, the frame reader alone, in this process, on N frames of each input: wall and
+process CPU time (``time.process_time``, all threads) per frame of what the prefetch thread runs for the
+tracker (``read_frame_at_level`` at level 1: colour and depth decoded on two threads) next to its peer in
+the same loop, the same images with the two files decoded one after the other on one thread, medians and
+the wall ratio.
 """
 from __future__ import annotations
 
@@ -85,7 +86,7 @@ def _reader(args) -> None:
 
     from app.experiment import load_config
     from app.rgbd.frontend.pyramid import downscale
-    from app.rgbd.tum import TumDatasetConfig, load_tum_sequence
+    from app.rgbd.tum import TumDatasetConfig, is_jpeg, load_tum_sequence, read_gray, read_gray_reduced_jpeg
 
     for inp in args.input:
         if inp == "7scenes":
@@ -97,19 +98,27 @@ def _reader(args) -> None:
                                     folder.parent)
         n = min(args.reader, len(seq))
         seq.read_frame_at_level(0, 1)  # JIT of the serial kernels, outside the timing
-        ours, peer = [], []
+        jpeg = is_jpeg(seq.rgb_paths[0])
+        cols: dict[str, list[float]] = {"ours wall": [], "ours CPU": [], "seq wall": [], "seq CPU": []}
         for i in range(n):
-            t0 = time.thread_time()
+            w0, c0 = time.perf_counter(), time.process_time()
             seq.read_frame_at_level(i, 1)
-            t1 = time.thread_time()
-            _, gray, depth = seq.read_frame(i)
-            downscale(gray, depth, seq.K, parallel=False)
-            t2 = time.thread_time()
-            ours.append(t1 - t0)
-            peer.append(t2 - t1)
-        a, b = 1e3 * float(np.median(ours)), 1e3 * float(np.median(peer))
-        print(f"{inp:7s} reader, {n} frames: read_frame_at_level(1) {a:.2f} ms CPU/frame, full decode + "
-              f"halving {b:.2f} ms, ratio {b / a:.2f}  load {_loadavg()}", flush=True)
+            w1, c1 = time.perf_counter(), time.process_time()
+            # the peer: the same images with the two files decoded one after the other on this thread
+            depth = seq.read_depth(i)
+            if jpeg:
+                read_gray_reduced_jpeg(seq.rgb_paths[i], 1, seq.shape)
+                downscale(depth, depth, seq.K, parallel=False)
+            else:
+                downscale(read_gray(seq.rgb_paths[i]), depth, seq.K, parallel=False)
+            w2, c2 = time.perf_counter(), time.process_time()
+            for k, v in (("ours wall", w1 - w0), ("ours CPU", c1 - c0), ("seq wall", w2 - w1), ("seq CPU", c2 - c1)):
+                cols[k].append(v)
+        m = {k: 1e3 * float(np.median(v)) for k, v in cols.items()}
+        print(f"{inp:7s} reader, {n} frames: read_frame_at_level(1) {m['ours wall']:.2f} ms wall / "
+              f"{m['ours CPU']:.2f} ms CPU per frame, one file after the other {m['seq wall']:.2f} ms wall / "
+              f"{m['seq CPU']:.2f} ms CPU, wall ratio {m['seq wall'] / m['ours wall']:.2f}  load {_loadavg()}",
+              flush=True)
 
 
 def main() -> None:

@@ -36,6 +36,8 @@ Robust weights take the residual divided by its scale, ``x = r / sigma``:
 Huber ``w = 1 if |x| <= k else k/|x|``; Student-t ``w = (nu + 1) / (nu + x^2)`` (Kerl et al., DVO 2013).
 
 Kernels never allocate per pixel and never call back into Python; per-pixel loops are ``prange`` loops.
+Every kernel releases the GIL (``nogil``): the frame reader's thread (decoding, depth registration, its
+serial halving) then runs beside the alignment instead of waiting for each kernel to return.
 """
 from __future__ import annotations
 
@@ -88,7 +90,7 @@ _FASTMATH = {"contract", "reassoc", "arcp", "nsz"}
 # ----------------------------------------------------------------------------------- robust weights
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def huber_weight(x: float, k: float) -> float:
     """IRLS weight of the Huber loss for a scale-normalised residual x (threshold k)."""
     a = abs(x)
@@ -97,13 +99,13 @@ def huber_weight(x: float, k: float) -> float:
     return k / a
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def student_t_weight(x: float, nu: float) -> float:
     """IRLS weight of the Student-t loss (nu degrees of freedom) for a scale-normalised residual x."""
     return (nu + 1.0) / (nu + x * x)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def robust_weight(kind: int, x: float, param: float) -> float:
     """``kind`` is ROBUST_NONE | ROBUST_HUBER (param = k) | ROBUST_STUDENT_T (param = nu)."""
     if kind == ROBUST_HUBER:
@@ -116,7 +118,7 @@ def robust_weight(kind: int, x: float, param: float) -> float:
 # ------------------------------------------------------------------------------------ image helpers
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def image_gradients(img):
     """Central-difference gradients ``(gx, gy)`` of a 2-D image (one-sided differences at the border)."""
     h, w = img.shape
@@ -134,7 +136,7 @@ def image_gradients(img):
     return gx, gy
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def depth_gradients(depth, max_rel_step=DEPTH_EDGE_REL_STEP):
     """Central-difference gradients of a depth image [m/px]; NaN where a needed neighbour is invalid (<= 0)
     or where the two neighbours differ by more than ``max_rel_step`` times the depth (a depth edge).
@@ -163,7 +165,7 @@ def depth_gradients(depth, max_rel_step=DEPTH_EDGE_REL_STEP):
     return gx, gy
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def bilinear(img, x: float, y: float) -> float:
     """Bilinear interpolation at (x, y); the caller guarantees ``0 <= x <= W-1``, ``0 <= y <= H-1``."""
     h, w = img.shape
@@ -176,7 +178,7 @@ def bilinear(img, x: float, y: float) -> float:
     return (1.0 - ay) * top + ay * bot
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def bilinear_depth(depth, x: float, y: float) -> float:
     """Bilinear depth at (x, y), NaN unless all four neighbours are valid (> 0)."""
     h, w = depth.shape
@@ -193,7 +195,7 @@ def bilinear_depth(depth, x: float, y: float) -> float:
     return (1.0 - ay) * ((1.0 - ax) * d00 + ax * d01) + ay * ((1.0 - ax) * d10 + ax * d11)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def backproject(gray, depth, fx: float, fy: float, cx: float, cy: float):
     """Points ``(N, 3)`` [m] of every pixel with valid depth (row-major order), their intensities ``(N,)``
     and pixel coordinates ``(N, 2)`` as (u, v)."""
@@ -221,7 +223,7 @@ def backproject(gray, depth, fx: float, fy: float, cx: float, cy: float):
     return pts, inten, pix
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def select_gradient_pixels(gray, depth, fraction, block_px):
     """Mask ``(H, W)`` of the informative pixels: in every ``block_px x block_px`` block the
     ``ceil(fraction * n)`` of its ``n`` pixels with valid depth (> 0) that have the largest squared
@@ -273,7 +275,7 @@ def select_gradient_pixels(gray, depth, fraction, block_px):
 # --------------------------------------------------------------------------------- warp + residual
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def pack_target(gray, gx, gy, depth):
     """Interleave a target image, its gradients and its depth as ``(H, W, 4)`` float32 ``[I, gx, gy, Z]``:
     one bilinear look-up (and the occlusion gate) then reads two contiguous 32-byte runs instead of sixteen
@@ -289,7 +291,7 @@ def pack_target(gray, gx, gy, depth):
     return out
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def pack_target_gradients(gray, depth):
     """:func:`pack_target` of ``gray``, its :func:`image_gradients` and ``depth`` in one pass: the same
     values (the same central / one-sided differences), without the two gradient images in between (one
@@ -391,7 +393,7 @@ def _warp_pixel(px, py, pz, ref_i, Tt, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t
     return flag, Z, it - ref_i, a, b, q2, rd, d0, d1, d2, X, Y
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _jacobian_row(q0: float, q1: float, q2: float, X: float, Y: float, Z: float, out, i: int) -> None:
     """out[i] = [q, P' x q]: the 1x6 Jacobian of a residual with dr/dP' = q under T <- exp(delta^) T."""
     out[i, 0] = q0
@@ -402,7 +404,7 @@ def _jacobian_row(q0: float, q1: float, q2: float, X: float, Y: float, Z: float,
     out[i, 5] = X * q1 - Y * q0
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def warp_residuals(
     pts, ref_int, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth, r, J, rd, Jd, zw, flags,
     occl_rel_tol=OCCLUSION_REL_TOL,
@@ -436,7 +438,7 @@ def warp_residuals(
     return count
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def warp_residuals_only(
     pts, ref_int, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth, r, rd, zw, flags,
     occl_rel_tol=OCCLUSION_REL_TOL,
@@ -493,7 +495,7 @@ def _acc_row(s, q0, q1, q2, X, Y, Z, e, ws):
     )
 
 
-@njit(cache=True, parallel=True, fastmath=_FASTMATH)
+@njit(cache=True, nogil=True, parallel=True, fastmath=_FASTMATH)
 def warp_accumulate(
     pts, ref_int, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth,
     robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m, nchunks,
@@ -548,7 +550,7 @@ def warp_accumulate(
 # ------------------------------------------------------------------------------------ robust scale
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _weighted_sq_sum_student(r, flags, bit, nu, lam):
     # serial: called up to scale_max_iterations times in a row, each call would be a thread barrier
     s = 0.0
@@ -561,7 +563,7 @@ def _weighted_sq_sum_student(r, flags, bit, nu, lam):
     return s, n
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def student_t_scale(r, flags, bit, nu, sigma_init, max_iter, rel_tol):
     """Scale sigma of the Student-t distribution fitted to the flagged residuals, iteratively as DVO:
     ``sigma^2 <- mean(r^2 (nu + 1) / (nu + r^2 / sigma^2))`` until the relative change < rel_tol.
@@ -596,7 +598,7 @@ def student_t_scale(r, flags, bit, nu, sigma_init, max_iter, rel_tol):
     return np.sqrt(var)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def median_abs(r, flags, bit):
     """Median of |r| over the flagged residuals (0 if none)."""
     n = 0
@@ -617,7 +619,7 @@ def median_abs(r, flags, bit):
 # ---------------------------------------------------------------------------- normal equations
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _reduce(acc):
     nchunks = acc.shape[0]
     tot = np.zeros(_N_ACC, dtype=np.float64)
@@ -647,7 +649,7 @@ def _add_stored_row(a, J, i, e, ws):
             k += 1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True, parallel=True)
 def accumulate_normal_equations(
     r, J, rd, Jd, zw, flags, robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m, nchunks
 ):
@@ -688,7 +690,7 @@ def accumulate_normal_equations(
 # ------------------------------------------------------------------ information calibration (scores)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def block_scores(
     pts, r, J, rd, Jd, zw, flags, fx, fy, cx, cy, block_px, n_bx, n_by,
     robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m,
@@ -740,7 +742,7 @@ def block_scores(
 # ------------------------------------------------------------------------------ Gauss-Newton update
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _horner(series, t2):
     acc = series[len(series) - 1]
     for k in range(len(series) - 2, -1, -1):
@@ -748,7 +750,7 @@ def _horner(series, t2):
     return acc
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def exp_se3_nb(xi):
     """``exp_se3`` of one twist ``[v; w]`` (factors/se3.py, the same closed forms and Taylor series below
     SERIES_ANGLE_RAD), compiled: the alignment's update without numpy's per-call overhead."""
@@ -782,7 +784,7 @@ def exp_se3_nb(xi):
     return T
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def gauss_newton_update(H, g, lam, T):
     """One (damped) Gauss-Newton step: ``delta = -(H + lam diag(H))^-1 g`` by Cholesky and the updated
     pose ``exp(delta^) T``. Returns ``(ok, T_new, |delta|)``; ``ok`` is False when the matrix is not

@@ -16,7 +16,9 @@ file for the duration of the call and hands what was written back, so a reader c
 Descriptor 2 belongs to the whole process: while one thread decodes, what other threads write to stderr
 (log lines, a progress bar) lands in the capture too. :meth:`NativeOutput.replay` writes it back to the real
 stderr after the block, so nothing is lost, only delayed by one decode; a lock makes captures from several
-threads (the frame prefetcher and the main thread) take turns instead of nesting descriptors.
+threads (the frame prefetcher and the main thread) take turns instead of nesting descriptors. Decodes that
+should run at the same time (a frame's colour and depth files, app/rgbd/tum.py ``_imread_two``) therefore
+share ONE capture, started and ended by one thread around the decoding threads, rather than one each.
 """
 from __future__ import annotations
 

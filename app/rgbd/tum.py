@@ -17,6 +17,7 @@ depth is float32 metres with 0 where the sensor has no measurement.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -337,20 +338,55 @@ def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff_s: float, off
 # ---------------------------------------------------------------------------------------------- images
 
 
+def _decode(path: Path, flags: int) -> tuple[np.ndarray | None, str | None]:
+    """cv2.imread without a capture of descriptor 2: (image or None, OpenCV's refusal or None)."""
+    try:
+        return cv2.imread(str(path), flags), None
+    except cv2.error as exc:
+        return None, " ".join(str(exc).split())[:NATIVE_TEXT_MAX_CHARS]
+
+
+def _checked(path: Path, what: str, decoded: tuple[np.ndarray | None, str | None], native_text: str) -> np.ndarray:
+    img, refusal = decoded
+    if refusal is not None:
+        raise DataError(path, f"cannot decode {what}: OpenCV refused it ({refusal})")
+    if img is None:
+        raise DataError(path, f"cannot decode {what} ({native_text or 'not a PNG/JPEG?'})")
+    return img
+
+
 def _imread(path: Path, what: str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     """cv2.imread of an existing file; what the decoders print on a corrupt file goes into the one-line
     DataError instead of the console (app.core.native_stderr), and OpenCV's own refusals (a header claiming
     an impossible size) are DataErrors too."""
-    try:
-        with captured_native_stderr() as native:
-            img = cv2.imread(str(path), flags)
-    except cv2.error as exc:
-        native.replay(drop_decoder_lines=True)
-        reason = " ".join(str(exc).split())[:NATIVE_TEXT_MAX_CHARS]
-        raise DataError(path, f"cannot decode {what}: OpenCV refused it ({reason})") from None
-    native.replay(drop_decoder_lines=img is None)
-    if img is None:
-        raise DataError(path, f"cannot decode {what} ({native.text or 'not a PNG/JPEG?'})")
+    with captured_native_stderr() as native:
+        decoded = _decode(path, flags)
+    native.replay(drop_decoder_lines=decoded[0] is None)
+    return _checked(path, what, decoded, native.text)
+
+
+def _imread_two(first: tuple[Path, str, int], second: tuple[Path, str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_imread` of two existing files (path, what, flags) at once: ``second`` decoded on a helper
+    thread while the calling thread decodes ``first`` (``imread`` releases the GIL), both inside ONE
+    capture of descriptor 2 -- two captures would take turns on its lock (app.core.native_stderr) and
+    serialise the decodes. The decoders' lines of both land in the one capture: a failed decode's error
+    carries them all (at most both files' complaints). Errors are raised for ``first`` before ``second``."""
+    box: list[tuple[np.ndarray | None, str | None]] = []
+    helper = threading.Thread(target=lambda: box.append(_decode(second[0], second[2])), name="decode-colour")
+    with captured_native_stderr() as native:
+        helper.start()
+        try:
+            a = _decode(first[0], first[2])
+        finally:
+            helper.join()
+    b = box[0]
+    native.replay(drop_decoder_lines=a[0] is None or b[0] is None)
+    return _checked(first[0], first[1], a, native.text), _checked(second[0], second[1], b, native.text)
+
+
+def _check_8bit(path: Path, img: np.ndarray) -> np.ndarray:
+    if img.dtype != np.uint8:
+        raise DataError(path, f"colour image must be 8-bit, got {img.dtype}")
     return img
 
 
@@ -360,10 +396,7 @@ def _read_8bit(path: Path, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "image file not found")
-    img = _imread(path, "image", flags)
-    if img.dtype != np.uint8:
-        raise DataError(path, f"colour image must be 8-bit, got {img.dtype}")
-    return img
+    return _check_8bit(path, _imread(path, "image", flags))
 
 
 def read_color(path: Path) -> np.ndarray:
@@ -382,7 +415,11 @@ def read_gray(path: Path) -> np.ndarray:
     """float32 grey in [0, 1] of an 8-bit image file: ``rgb_to_gray(read_color(path))`` without the
     BGR->RGB copy in between (OpenCV's BGR->grey on the decoded image; the same weights and rounding, so
     the same values; a grey file is taken as it is, which its replication to RGB and back also gives)."""
-    img = _read_8bit(path)
+    return _gray_of(path, _read_8bit(path))
+
+
+def _gray_of(path: Path, img: np.ndarray) -> np.ndarray:
+    """:func:`read_gray` of the decoded 8-bit image of ``path``."""
     if img.ndim == 3 and img.shape[2] in (3, 4):
         img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
     elif img.ndim != 2:
@@ -404,7 +441,11 @@ def read_gray_reduced_jpeg(path: Path, level: int, full_shape: tuple[int, int]) 
     (level 1..3) by libjpeg's scaled decoding, cropped to the pyramid's size of that level (``H >> level``
     by ``W >> level``; libjpeg rounds up). Close to, not equal to, the 2x2 means of the full-size grey
     image (tests/test_rgbd_speed_decode.py)."""
-    bgr = _read_8bit(path, _REDUCED_COLOR[level])
+    return _reduced_gray_of(path, _read_8bit(path, _REDUCED_COLOR[level]), level, full_shape)
+
+
+def _reduced_gray_of(path: Path, bgr: np.ndarray, level: int, full_shape: tuple[int, int]) -> np.ndarray:
+    """:func:`read_gray_reduced_jpeg` of the decoded reduced-size image of ``path``."""
     s = 1 << level
     H, W = full_shape
     if bgr.ndim != 3 or bgr.shape[:2] != (-(-H // s), -(-W // s)):
@@ -424,13 +465,16 @@ def read_depth_raw(path: Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise DataError(path, "depth file not found")
-    img = _imread(path, "depth image")
+    return _check_depth(path, _imread(path, "depth image"))
+
+
+def _check_depth(path: Path, img: np.ndarray) -> np.ndarray:
     if img.dtype != np.uint16 or img.ndim != 2:
         raise DataError(path, f"depth must be single-channel uint16, got {img.dtype} with shape {img.shape}")
     return img
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _reproject_zbuffer(depth, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy, H, W):
     """Depth pixels back-projected with the depth intrinsics, moved by T, projected with the colour
     intrinsics to the nearest colour pixel (round half to even, as np.round); the nearest depth wins
@@ -571,7 +615,10 @@ class TumSequence:
     def read_depth(self, i: int) -> np.ndarray:
         """(H, W) float32 depth [m] of frame i in the colour camera, 0 = invalid (undistorted with the colour
         image when configured: a 'shift' registration is remapped, a 'reproject' one is pinhole already)."""
-        raw = read_depth_raw(self.depth_paths[i])
+        return self._depth_of(i, read_depth_raw(self.depth_paths[i]))
+
+    def _depth_of(self, i: int, raw: np.ndarray) -> np.ndarray:
+        """:meth:`read_depth` of frame i's decoded uint16 depth image."""
         if self.registration is None and raw.shape != self.shape:
             raise DataError(self.depth_paths[i], f"depth size {raw.shape[1]}x{raw.shape[0]} differs from "
                             f"the colour size {self.shape[1]}x{self.shape[0]}")
@@ -598,30 +645,38 @@ class TumSequence:
         ``level`` times by the pyramid's mean of valid depths (the same image the pyramid would build).
         Grey: a JPEG without undistortion is decoded at reduced size (:func:`read_gray_reduced_jpeg`,
         levels 1..3, a few ms less per frame); otherwise the full grey image is halved like the pyramid
-        (2x2 means). Runs on the calling thread only (the serial kernels), for the prefetch thread."""
+        (2x2 means). Without undistortion the two files are decoded at once, the colour on a helper thread
+        (:func:`_imread_two`); the rest runs on the calling thread only (the serial kernels), for the
+        prefetch thread."""
         if level == 0:
             return self.read_frame(i)
         if level < 0:
             raise ValueError(f"pyramid level {level} < 0")
-        depth = self.read_depth(i)
-        reduced = is_jpeg(self.rgb_paths[i]) and level in _REDUCED_COLOR and not (
-            self.undistort and any(self.camera.dist))
-        if reduced:
-            gray = None
-        elif self.undistort and any(self.camera.dist):
-            gray = rgb_to_gray(self.read_rgb(i))
-        else:  # straight to grey (read_gray: the same values, one full-size copy less)
-            gray = read_gray(self.rgb_paths[i])
+        distorted = self.undistort and any(self.camera.dist)
+        reduced = is_jpeg(self.rgb_paths[i]) and level in _REDUCED_COLOR and not distorted
+        if distorted:
+            depth, gray = self.read_depth(i), rgb_to_gray(self.read_rgb(i))
+        else:
+            # colour and depth decoded at once, on two threads (_imread_two)
+            dpath, cpath = self.depth_paths[i], self.rgb_paths[i]
+            for p, what in ((dpath, "depth file"), (cpath, "image file")):
+                if not p.is_file():
+                    raise DataError(p, f"{what} not found")
+            raw, img = _imread_two((dpath, "depth image", cv2.IMREAD_UNCHANGED),
+                                   (cpath, "image", _REDUCED_COLOR[level] if reduced else cv2.IMREAD_UNCHANGED))
+            depth = self._depth_of(i, _check_depth(dpath, raw))
+            img = _check_8bit(cpath, img)
+            # straight to grey (the same values as read_gray / read_gray_reduced_jpeg)
+            gray = _reduced_gray_of(cpath, img, level, self.shape) if reduced else _gray_of(cpath, img)
+        if not reduced:
             if gray.shape != self.shape:
                 raise DataError(self.rgb_paths[i], f"image size {gray.shape[1]}x{gray.shape[0]} differs from "
                                 f"the sequence's {self.shape[1]}x{self.shape[0]}")
         K = np.eye(3)  # not used: callers scale the intrinsics themselves (pyramid.level_intrinsics)
         for _ in range(level):
             # with a reduced JPEG only the depth is halved (the kernel halves two images; depth twice)
-            g2, depth, _ = downscale(depth if gray is None else gray, depth, K, parallel=False)
-            gray = None if gray is None else g2
-        if reduced:
-            gray = read_gray_reduced_jpeg(self.rgb_paths[i], level, self.shape)
+            g2, depth, _ = downscale(depth if reduced else gray, depth, K, parallel=False)
+            gray = gray if reduced else g2
         return float(self.stamps_s[i]), gray, depth
 
     def frames(self, color: bool = False, level: int = 0):

@@ -54,8 +54,8 @@ def _downscale_py(gray, depth):
 # frame reader's thread (app/rgbd/tum.py, decoding at a pyramid level), which runs beside the alignment on
 # the other core and must not start OpenMP threads of its own; prange is range in the serial one, so both
 # give the same images
-_downscale_kernel = njit(cache=True, parallel=True)(_downscale_py)
-_downscale_serial = njit(cache=True)(_downscale_py)
+_downscale_kernel = njit(cache=True, nogil=True, parallel=True)(_downscale_py)
+_downscale_serial = njit(cache=True, nogil=True)(_downscale_py)
 
 
 def scale_intrinsics(K: np.ndarray, sx: float = 0.5, sy: float | None = None) -> np.ndarray:
