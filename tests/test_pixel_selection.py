@@ -17,8 +17,9 @@ T_REF_TGT = pose([0.03, -0.02, 0.04], [0.02, 0.03, -0.015])
 IMAGE_NOISE_SIGMA = 0.01  # 8-bit-like noise of each image (as tests/test_alignment_covariance.py)
 MC_DRAWS = 10
 FRACTION = 0.5  # the setting measured in docs/rgbd_performance.md ("Pixel selection")
-SELECTED = DirectAlignmentConfig(pixel_fraction=FRACTION, information_scale=1.0)
-EVERY_PIXEL = DirectAlignmentConfig(information_scale=1.0)
+# the finest level only here (the default selects on 2), so that the level above shows the difference
+SELECTED = DirectAlignmentConfig(pixel_fraction=FRACTION, pixel_selection_levels=1, information_scale=1.0)
+EVERY_PIXEL = DirectAlignmentConfig(pixel_fraction=1.0, information_scale=1.0)
 # NEES target of the pose graph (docs/rgbd_covariance.md), as in tests/test_alignment_covariance.py: a
 # consistent information gives chi2 ~6 per draw; the selection must keep the calibrated one in [3, 12]
 CHI2_BAND = (3.0, 12.0)
@@ -52,6 +53,14 @@ def _reference_mask(gray: np.ndarray, depth: np.ndarray, fraction: float, block:
             thr = np.sort(mag[sl][valid])[n - k]
             mask[sl] = valid & (mag[sl] >= thr)
     return mask
+
+
+def test_default_aligns_every_pixel_and_the_levels_default_to_two():
+    cfg = DirectAlignmentConfig()
+    assert cfg.pixel_fraction == 1.0 and cfg.pixel_selection_levels == 2
+    gr, zr = render(T_W_REF)
+    lvl = build_pyramid(gr, zr, K_FR1, 5)[1]
+    assert lvl.selected_points(cfg.pixel_fraction, cfg.pixel_block_px)[0] is lvl.points[0]
 
 
 @pytest.mark.parametrize("fraction, block", [(0.5, 16), (0.3, 8), (0.25, 7), (1.0, 16)])
@@ -92,6 +101,8 @@ def test_selection_applies_to_the_configured_levels_only():
     full = align(ref, tgt, EVERY_PIXEL)
     sel = align(ref, tgt, SELECTED)
     sel2 = align(ref, tgt, SELECTED.model_copy(update={"pixel_selection_levels": 2}))
+    none = align(ref, tgt, SELECTED.model_copy(update={"pixel_selection_levels": 0}))
+    np.testing.assert_array_equal(none.T_t_r, full.T_t_r)  # 0 levels: every pixel, the same alignment
     n1 = ref[1].points[0].shape[0]
     assert full.overlap_fraction > 0.9 and sel.overlap_fraction > 0.9
     # level 1 aligned on about half the pixels, level 2 on all of them unless selected there too

@@ -138,14 +138,19 @@ class DirectAlignmentConfig(StrictModel):
         1.0, gt=0.0, le=1.0, description="Fraction of the reference pixels with valid depth aligned on the "
         "finest pixel_selection_levels levels: in every block of pixel_block_px the pixels with the largest "
         "intensity gradient (DSO-style selection, chosen once per reference frame; the rest carry the least "
-        "information, a photometric Jacobian is proportional to the gradient). 1 = every pixel "
-        "(docs/rgbd_performance.md, 'Pixel selection').")
+        "information, a photometric Jacobian is proportional to the gradient). 1 = every pixel (the default: "
+        "information_scale is calibrated on every pixel, and with 0.5 the keyframe NEES of the short "
+        "synthetic orbit drops from 1.69 to 0.64). 0.5 on 2 levels, 300 frames each: alignment CPU per frame "
+        "7-Scenes 13.8 -> 7.4 ms, TUM render 16.8 -> 7.9 ms (one thread); ATE 7-Scenes (Huber) 2.181 -> "
+        "2.119 cm, its shipped config 1.969 -> 1.985 cm, TUM render 0.188 -> 0.144 cm; 0.3 on one level: "
+        "7-Scenes 2.535 cm (docs/rgbd_performance.md, 'Pixel selection').")
     pixel_selection_levels: int = Field(
-        1, ge=0, description="Number of pyramid levels, counted from the finest one aligned, where "
-        "pixel_fraction applies (coarser levels use every pixel with depth).")
+        2, ge=0, description="Number of pyramid levels, counted from the finest one aligned, where "
+        "pixel_fraction applies (coarser levels use every pixel with depth); 0 = no selection.")
     pixel_block_px: int = Field(
         16, ge=2, description="Side of the blocks [px of the level] in which pixel_fraction of the pixels is "
-        "kept (the selection threshold is per block, so weakly textured regions keep their best pixels).")
+        "kept (the selection threshold is per block, so weakly textured regions keep their best pixels; "
+        "7-Scenes ATE at fraction 0.5 on one level: 8 px 2.183, 16 px 2.167, 32 px 2.159 cm).")
     max_relative_residual_scale: float = Field(
         0.5, gt=0.0, description="Failure when the final photometric residual scale exceeds this fraction of "
         "the reference intensities' standard deviation (a wrong basin: measured ~1.4 there vs ~0.05-0.15 "
