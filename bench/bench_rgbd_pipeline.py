@@ -100,10 +100,7 @@ def _reader(args) -> None:
         seq.read_frame_at_level(0, 1)  # JIT of the serial kernels, outside the timing
         jpeg = is_jpeg(seq.rgb_paths[0])
         cols: dict[str, list[float]] = {"ours wall": [], "ours CPU": [], "seq wall": [], "seq CPU": []}
-        for i in range(n):
-            w0, c0 = time.perf_counter(), time.process_time()
-            seq.read_frame_at_level(i, 1)
-            w1, c1 = time.perf_counter(), time.process_time()
+        def sequential(i: int) -> None:
             # the peer: the same images with the two files decoded one after the other on this thread
             depth = seq.read_depth(i)
             if jpeg:
@@ -111,9 +108,15 @@ def _reader(args) -> None:
                 downscale(depth, depth, seq.K, parallel=False)
             else:
                 downscale(read_gray(seq.rgb_paths[i]), depth, seq.K, parallel=False)
-            w2, c2 = time.perf_counter(), time.process_time()
-            for k, v in (("ours wall", w1 - w0), ("ours CPU", c1 - c0), ("seq wall", w2 - w1), ("seq CPU", c2 - c1)):
-                cols[k].append(v)
+
+        for i in range(n):
+            # alternate which of the two reads the frame's files first (the second finds them in the page cache)
+            order = (("ours", lambda: seq.read_frame_at_level(i, 1)), ("seq", lambda: sequential(i)))
+            for name, fn in (order if i % 2 == 0 else order[::-1]):
+                w0, c0 = time.perf_counter(), time.process_time()
+                fn()
+                cols[f"{name} wall"].append(time.perf_counter() - w0)
+                cols[f"{name} CPU"].append(time.process_time() - c0)
         m = {k: 1e3 * float(np.median(v)) for k, v in cols.items()}
         print(f"{inp:7s} reader, {n} frames: read_frame_at_level(1) {m['ours wall']:.2f} ms wall / "
               f"{m['ours CPU']:.2f} ms CPU per frame, one file after the other {m['seq wall']:.2f} ms wall / "

@@ -1,7 +1,7 @@
 """A frame's colour and depth files decoded at once on two threads inside one capture of descriptor 2
 (app/rgbd/tum.py ``_imread_two``, used by ``read_frame_at_level``): the same images as decoding them one
-after the other, one capture (not one per file: captures take turns on a lock), the colour decoded on a
-second thread, and a corrupt file still a one-line DataError naming it with nothing on the console."""
+after the other, one capture (not one per file: captures take turns on a lock), the colour decoded on one
+long-lived second thread, and a corrupt file still a one-line DataError naming it with nothing on the console."""
 from __future__ import annotations
 
 import threading
@@ -69,13 +69,13 @@ def test_two_thread_decode_gives_the_sequential_images(tmp_path, suffix, level):
 
 
 def test_both_files_are_decoded_in_one_capture_on_two_threads(tmp_path, monkeypatch):
-    seq = _sequence(tmp_path, ".png", 1)
-    threads: dict[str, int] = {}
+    seq = _sequence(tmp_path, ".png", 2)
+    threads: dict[str, list[int]] = {}
     captures = []
     real_decode, real_capture = tum._decode, tum.captured_native_stderr
 
     def recording_decode(path, flags):
-        threads[Path(path).parent.name] = threading.get_ident()
+        threads.setdefault(Path(path).parent.name, []).append(threading.get_ident())
         return real_decode(path, flags)
 
     def counting_capture():
@@ -85,9 +85,12 @@ def test_both_files_are_decoded_in_one_capture_on_two_threads(tmp_path, monkeypa
     monkeypatch.setattr(tum, "_decode", recording_decode)
     monkeypatch.setattr(tum, "captured_native_stderr", counting_capture)
     seq.read_frame_at_level(0, 1)
-    assert len(captures) == 1
-    assert set(threads) == {"rgb", "depth"} and threads["rgb"] != threads["depth"]
-    assert threads["depth"] == threading.get_ident()  # the depth on the calling thread
+    seq.read_frame_at_level(1, 1)
+    assert len(captures) == 2  # one per frame, not one per file
+    assert set(threads) == {"rgb", "depth"}
+    assert threads["depth"] == [threading.get_ident()] * 2  # the depth on the calling thread
+    # the colour on another thread, the same one for every frame (no thread set-up per frame)
+    assert len(set(threads["rgb"])) == 1 and threads["rgb"][0] != threading.get_ident()
 
 
 @pytest.mark.parametrize("bad", ["rgb", "depth", "both"])

@@ -17,7 +17,7 @@ depth is float32 metres with 0 where the sensor has no measurement.
 from __future__ import annotations
 
 import math
-import threading
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -365,21 +365,21 @@ def _imread(path: Path, what: str, flags: int = cv2.IMREAD_UNCHANGED) -> np.ndar
     return _checked(path, what, decoded, native.text)
 
 
-def _imread_two(first: tuple[Path, str, int], second: tuple[Path, str, int]) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_imread` of two existing files (path, what, flags) at once: ``second`` decoded on a helper
-    thread while the calling thread decodes ``first`` (``imread`` releases the GIL), both inside ONE
-    capture of descriptor 2 -- two captures would take turns on its lock (app.core.native_stderr) and
-    serialise the decodes. The decoders' lines of both land in the one capture: a failed decode's error
-    carries them all (at most both files' complaints). Errors are raised for ``first`` before ``second``."""
-    box: list[tuple[np.ndarray | None, str | None]] = []
-    helper = threading.Thread(target=lambda: box.append(_decode(second[0], second[2])), name="decode-colour")
+def _imread_two(first: tuple[Path, str, int], second: tuple[Path, str, int], helper: Executor
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_imread` of two existing files (path, what, flags) at once: ``second`` decoded on the
+    ``helper`` thread while the calling thread decodes ``first`` (``imread`` releases the GIL), both inside
+    ONE capture of descriptor 2 -- two captures would take turns on its lock (app.core.native_stderr) and
+    serialise the decodes. The helper is a long-lived thread (a 1-worker executor): a new thread per frame
+    cost ~11 ms CPU of OpenCV's per-thread set-up for a 1 ms reduced JPEG (measured, 7-Scenes). The
+    decoders' lines of both land in the one capture: a failed decode's error carries them all (at most
+    both files' complaints). Errors are raised for ``first`` before ``second``."""
     with captured_native_stderr() as native:
-        helper.start()
+        pending = helper.submit(_decode, second[0], second[2])
         try:
             a = _decode(first[0], first[2])
         finally:
-            helper.join()
-    b = box[0]
+            b = pending.result()
     native.replay(drop_decoder_lines=a[0] is None or b[0] is None)
     return _checked(first[0], first[1], a, native.text), _checked(second[0], second[1], b, native.text)
 
@@ -578,6 +578,7 @@ class TumSequence:
     info: dict[str, Any] = field(default_factory=dict)
     _shape: tuple[int, int] | None = field(default=None, repr=False)
     _maps: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    _decoder: ThreadPoolExecutor | None = field(default=None, repr=False)  # the colour-decoding thread
 
     def __len__(self) -> int:
         return len(self.stamps_s)
@@ -662,8 +663,11 @@ class TumSequence:
             for p, what in ((dpath, "depth file"), (cpath, "image file")):
                 if not p.is_file():
                     raise DataError(p, f"{what} not found")
+            if self._decoder is None:
+                self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode-colour")
             raw, img = _imread_two((dpath, "depth image", cv2.IMREAD_UNCHANGED),
-                                   (cpath, "image", _REDUCED_COLOR[level] if reduced else cv2.IMREAD_UNCHANGED))
+                                   (cpath, "image", _REDUCED_COLOR[level] if reduced else cv2.IMREAD_UNCHANGED),
+                                   self._decoder)
             depth = self._depth_of(i, _check_depth(dpath, raw))
             img = _check_8bit(cpath, img)
             # straight to grey (the same values as read_gray / read_gray_reduced_jpeg)

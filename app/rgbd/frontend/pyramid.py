@@ -18,6 +18,7 @@ uses — slamlab's loaders give [0, 1]; depth in metres, 0 = invalid); K is 3x3 
 """
 from __future__ import annotations
 
+import types
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -53,9 +54,14 @@ def _downscale_py(gray, depth):
 # one Python body, two compilations: the parallel one for the tracking thread, the serial one for the
 # frame reader's thread (app/rgbd/tum.py, decoding at a pyramid level), which runs beside the alignment on
 # the other core and must not start OpenMP threads of its own; prange is range in the serial one, so both
-# give the same images
+# give the same images. numba's on-disk cache is keyed by the function's qualified name and first line, so
+# the serial compilation gets its own name: with one name both compilations shared one cache entry and the
+# reader's "serial" halving could load the parallel code (measured: 3.98 ms thread / 7.98 ms process CPU
+# per 640x480 frame, OpenMP threads started from the reader's thread)
+_downscale_serial_py = types.FunctionType(_downscale_py.__code__, _downscale_py.__globals__, "_downscale_serial_py")
+_downscale_serial_py.__qualname__ = "_downscale_serial_py"
 _downscale_kernel = njit(cache=True, nogil=True, parallel=True)(_downscale_py)
-_downscale_serial = njit(cache=True, nogil=True)(_downscale_py)
+_downscale_serial = njit(cache=True, nogil=True)(_downscale_serial_py)
 
 
 def scale_intrinsics(K: np.ndarray, sx: float = 0.5, sy: float | None = None) -> np.ndarray:
