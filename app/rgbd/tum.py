@@ -370,9 +370,9 @@ def _imread_two(first: tuple[Path, str, int], second: tuple[Path, str, int], hel
     """:func:`_imread` of two existing files (path, what, flags) at once: ``second`` decoded on the
     ``helper`` thread while the calling thread decodes ``first`` (``imread`` releases the GIL), both inside
     ONE capture of descriptor 2 -- two captures would take turns on its lock (app.core.native_stderr) and
-    serialise the decodes. The helper is a long-lived thread (a 1-worker executor): a new thread per frame
-    cost ~11 ms CPU of OpenCV's per-thread set-up for a 1 ms reduced JPEG (measured, 7-Scenes). The
-    decoders' lines of both land in the one capture: a failed decode's error carries them all (at most
+    serialise the decodes. The helper is one long-lived thread (a 1-worker executor of the sequence), not
+    a thread started per frame (per TUM PNG pair, load 1.9: 8.1-10.2 ms vs 9.4-9.6 ms, no clear
+    difference; it saves the start-up and keeps the decoding on one thread). The decoders' lines of both land in the one capture: a failed decode's error carries them all (at most
     both files' complaints). Errors are raised for ``first`` before ``second``."""
     with captured_native_stderr() as native:
         pending = helper.submit(_decode, second[0], second[2])
