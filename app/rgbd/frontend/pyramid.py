@@ -18,6 +18,7 @@ uses — slamlab's loaders give [0, 1]; depth in metres, 0 = invalid); K is 3x3 
 """
 from __future__ import annotations
 
+import types
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,6 +26,7 @@ from numba import njit, prange
 
 from factors.photometric import select_threading_layer
 from factors.photometric import backproject, depth_gradients, image_gradients, pack_target_gradients
+from factors.photometric import select_gradient_pixels
 
 
 def _downscale_py(gray, depth):
@@ -52,9 +54,14 @@ def _downscale_py(gray, depth):
 # one Python body, two compilations: the parallel one for the tracking thread, the serial one for the
 # frame reader's thread (app/rgbd/tum.py, decoding at a pyramid level), which runs beside the alignment on
 # the other core and must not start OpenMP threads of its own; prange is range in the serial one, so both
-# give the same images
-_downscale_kernel = njit(cache=True, parallel=True)(_downscale_py)
-_downscale_serial = njit(cache=True)(_downscale_py)
+# give the same images. numba's on-disk cache is keyed by the function's qualified name and first line, so
+# the serial compilation gets its own name: with one name both compilations shared one cache entry and the
+# reader's "serial" halving could load the parallel code (measured: 3.98 ms thread / 7.98 ms process CPU
+# per 640x480 frame, OpenMP threads started from the reader's thread)
+_downscale_serial_py = types.FunctionType(_downscale_py.__code__, _downscale_py.__globals__, "_downscale_serial_py")
+_downscale_serial_py.__qualname__ = "_downscale_serial_py"
+_downscale_kernel = njit(cache=True, nogil=True, parallel=True)(_downscale_py)
+_downscale_serial = njit(cache=True, nogil=True)(_downscale_serial_py)
 
 
 def scale_intrinsics(K: np.ndarray, sx: float = 0.5, sy: float | None = None) -> np.ndarray:
@@ -110,6 +117,7 @@ class PyramidLevel:
     _dgrad: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _points: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _packed: np.ndarray | None = field(default=None, repr=False)
+    _selected: dict[tuple[float, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -146,6 +154,22 @@ class PyramidLevel:
             pts, inten, _ = backproject(self.gray, self.depth, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
             self._points = (pts, inten)
         return self._points
+
+    def selected_points(self, fraction: float, block_px: int) -> tuple[np.ndarray, np.ndarray]:
+        """:attr:`points` of the informative pixels only: per ``block_px`` block the ``fraction`` of the
+        valid-depth pixels with the largest intensity gradient (``factors.photometric.select_gradient_pixels``);
+        ``fraction >= 1`` is :attr:`points`. Built once per (fraction, block_px) and cached: a keyframe is
+        the reference of many alignments."""
+        if fraction >= 1.0:
+            return self.points
+        key = (float(fraction), int(block_px))
+        if key not in self._selected:
+            mask = select_gradient_pixels(self.gray, self.depth, float(fraction), int(block_px))
+            K = self.K
+            pts, inten, _ = backproject(self.gray, np.where(mask, self.depth, np.float32(0.0)),
+                                        K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+            self._selected[key] = (pts, inten)
+        return self._selected[key]
 
 
 def build_pyramid(gray: np.ndarray, depth: np.ndarray, K: np.ndarray, levels: int = 5,
