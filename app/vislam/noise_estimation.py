@@ -1,0 +1,379 @@
+"""The pixel noise (and the velocity noise) of a drive estimated from its own residuals, without ground truth.
+
+Variance-component estimation (Helmert / method of moments) at the batch optimum of the velocity-input graph
+(:class:`app.vislam.smoothers.ViBatch`, configured by the config's ``noise`` / ``gtsam`` / ``tracks``
+sections): for a group g of rows whitened with the assumed sigma_g,
+
+    sigma_hat_g^2 = sigma_g^2 * sum_{rows in g} r_w^2 / r_g,   r_g = sum_{rows in g} (1 - h_ii),
+
+where h_ii are the diagonal entries of the hat matrix ``J (J^T J)^-1 J^T`` of the whitened Jacobian J of
+every accepted row at the optimum (r_g is the group's part of the redundancy rows - parameters; the residual
+projector's trace restricted to the group). The trace is computed by Hutchinson's estimator
+``E[z^T J_g N^-1 J_g^T z]`` with Rademacher probes z (seeded from the config), one sparse factorisation of
+``N = J^T J``: its relative error is below ``sqrt(2 / (probes * trace))`` (eigenvalues in [0, 1]).
+
+Groups: the stereo rows (sigma_px; every row of the 3-number factor, whitened per row, so one pixel sigma
+scales all of them), the motion factors' rotation rows (motion_sigma_w_radps) and translation rows
+(motion_sigma_v_mps); the priors enter J (parameters) but are not estimated.
+
+Accepted stereo observations: a factor whose whitened 3-vector has ``||r_w||^2 <= chi2_3(gate_probability)``
+at the current sigma (not the graph's robust kernel: Huber 1.345 on a 3-vector norm would cut Gaussian
+residuals, chi2_3's median is 2.37 = 1.54^2). Rejected factors leave J (outliers); the accepted residuals are
+those of a chi2_3 truncated at the gate, whose mean is ``3 * F_5(g) / F_3(g)``, so the sum is divided by that
+factor too (the estimate is then unbiased for Gaussian rows plus far outliers). The gate moves with the
+estimate: with the solve fixed, gate and sigma are iterated to a fixed point (the redundancy per accepted row
+held at the solve's value); the graph is then re-solved at the new sigma, until the sigma changes by less than
+``OUTER_RELATIVE_TOL``.
+
+Robust check: ``1.4826 * median(|r_w|)`` of the accepted and rejected stereo rows together (every usable
+observation), times ``sigma * sqrt(rows / redundancy)`` (the rows' residual variance is (1 - h) sigma^2).
+
+Pure functions (residuals in, sigma out) first; :func:`estimate_noise` runs the solves on a config, and
+``python -m app.vislam.noise_estimation <config.yaml> --data-root <dir>`` prints the estimate. Ground truth is
+never loaded (the simulator generates its own, which is dropped).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.stats import chi2
+
+from app.core.errors import ConfigError, DataError, SlamlabError
+from app.core.estimator import run_estimator
+from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
+from app.vislam.data.ece276a import load_ece276a
+from app.vislam.data.sequence import VISequence
+from app.vislam.data.simulator import simulate
+from app.vislam.smoothers import ViBatch, graph_stereo_row, stereo_sigma_px
+from factors.gtsam_adapters import pose3
+from factors.stereo import three_number_measurement
+
+# Gaussian sigma from the median absolute deviation: 1 / Phi^-1(3/4)
+MAD_TO_SIGMA = 1.482602218505602
+# accepted stereo observations: whitened squared 3-vector norm below chi2_3 at this probability (1 % of Gaussian
+# observations are rejected, and the truncation is corrected for; 0.999 lets more of a heavy tail in)
+GATE_PROBABILITY = 0.99
+STEREO_DOF = 3
+# Hutchinson probes of the redundancy trace: relative error < sqrt(2 / (probes * trace)), < 1 % for traces > 400
+HUTCHINSON_PROBES = 64
+# re-solve until the pixel sigma changes by less than this fraction (the estimate's own sampling error on the
+# 2019 drives, ~1800-4000 observations, is 1-2 %)
+OUTER_RELATIVE_TOL = 0.02
+OUTER_MAX_SOLVES = 12
+# the gate/sigma fixed point with the solve fixed: stop at this relative change
+INNER_RELATIVE_TOL = 1e-6
+INNER_MAX_ITERATIONS = 100
+# the poses of the batch result held fixed while its landmarks are re-solved (the result reports landmarks under
+# their original ids only): sigma of the prior holding them [rad, m]
+POSE_HOLD_SIGMA = 1e-7
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# pure functions
+
+
+def helmert_sigma(sigma: float, sum_rw2: float, redundancy: float, truncation: float = 1.0) -> float:
+    """One variance-component step: ``sigma * sqrt(sum r_w^2 / (redundancy * truncation))`` (r_w whitened with
+    ``sigma``; ``truncation`` = the mean of the accepted rows' chi2 per degree of freedom, 1 without a gate)."""
+    if redundancy <= 0.0:
+        raise ValueError(f"redundancy must be positive, got {redundancy}")
+    return float(sigma * np.sqrt(sum_rw2 / (redundancy * truncation)))
+
+
+def gate_chi2(probability: float, dof: int = STEREO_DOF) -> float:
+    """The chi2 quantile of the acceptance gate."""
+    return float(chi2.ppf(probability, dof))
+
+
+def truncation_factor(gate: float, dof: int = STEREO_DOF) -> float:
+    """E[X | X <= gate] / dof for X ~ chi2_dof: ``F_{dof+2}(gate) / F_dof(gate)``."""
+    return float(chi2.cdf(gate, dof + 2) / chi2.cdf(gate, dof))
+
+
+def gated_fixed_point(r2_px2: np.ndarray, rows_per_obs: int, redundancy_per_row: float, sigma0: float,
+                      probability: float = GATE_PROBABILITY) -> tuple[float, np.ndarray]:
+    """The pixel sigma with the residuals fixed: accepted = ``r2_px2 / sigma^2 <= chi2(probability)``,
+    ``sigma^2 = sum_accepted r2 / (n_accepted * rows_per_obs * redundancy_per_row * truncation)``, iterated
+    from ``sigma0``. ``r2_px2``: squared residual norm of each observation in px^2 (rows whitened to px: each
+    row divided by its relative sigma). Returns the sigma and the accepted mask."""
+    g = gate_chi2(probability, rows_per_obs)
+    c = truncation_factor(g, rows_per_obs)
+    s = float(sigma0)
+    for _ in range(INNER_MAX_ITERATIONS):
+        acc = r2_px2 <= g * s * s
+        if not acc.any():
+            raise ValueError(f"no observation within the gate at sigma {s} px")
+        s_new = float(np.sqrt(r2_px2[acc].sum() / (acc.sum() * rows_per_obs * redundancy_per_row * c)))
+        if abs(s_new - s) <= INNER_RELATIVE_TOL * s:
+            s = s_new
+            break
+        s = s_new
+    return s, r2_px2 <= g * s * s
+
+
+def mad_sigma(sigma: float, r_w_rows: np.ndarray, rows: int, redundancy: float) -> float:
+    """Robust check: ``sigma * 1.4826 * median(|r_w|) * sqrt(rows / redundancy)``."""
+    return float(sigma * MAD_TO_SIGMA * np.median(np.abs(r_w_rows)) * np.sqrt(rows / redundancy))
+
+
+def group_redundancies(J: sp.csr_matrix, groups: dict[str, np.ndarray], rng: np.random.Generator,
+                       probes: int = HUTCHINSON_PROBES) -> dict[str, float]:
+    """Each group's redundancy ``rows_g - trace(J_g N^-1 J_g^T)``, ``N = J^T J`` (J whitened, every row of the
+    adjustment), the trace by Hutchinson's estimator with ``probes`` Rademacher vectors. ``groups``: name ->
+    row indices of J."""
+    J = sp.csr_matrix(J)
+    N = (J.T @ J).tocsc()
+    lu = spla.splu(N, permc_spec="COLAMD")
+    out = {}
+    for name, idx in groups.items():
+        Jg = J[idx]
+        Z = rng.choice([-1.0, 1.0], size=(len(idx), probes))
+        Y = lu.solve(np.asarray(Jg.T @ Z))
+        tr = float(np.mean(np.einsum("ip,ip->p", Z, np.asarray(Jg @ Y))))
+        out[name] = len(idx) - tr
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# residuals of a solved graph
+
+
+@dataclass
+class SolveResiduals:
+    """Whitened residuals of one batch optimum (at the sigmas it was solved with)."""
+
+    sigma_px: float
+    stereo_rw: np.ndarray          # (n_obs, 3) whitened stereo rows of every usable factor
+    stereo_rel_sigma: np.ndarray   # (3,) the rows' sigma / sigma_px (the 'mean' row model: 1/sqrt(2) on v)
+    accepted: np.ndarray           # (n_obs,) bool, the gate at the estimate
+    motion_rw: np.ndarray          # (n_steps, 6) whitened motion rows, GTSAM order [w; v]
+    redundancy: dict[str, float] = field(default_factory=dict)
+
+
+def _column_offsets(values: gtsam.Values) -> tuple[dict[int, int], int]:
+    off, n = {}, 0
+    for key in gtsam.KeyVector(values.keys()):
+        off[int(key)] = n
+        n += _key_dim(int(key))
+    return off, n
+
+
+def _key_dim(key: int) -> int:
+    """Tangent dimension of a velocity-graph key: Pose3 X(k) 6, Point3 L(j) 3."""
+    return 6 if gtsam.Symbol(key).chr() == ord("x") else 3
+
+
+def _append_rows(rows, cols, data, b_list, jf: gtsam.JacobianFactor, off: dict[int, int], row0: int) -> int:
+    A, b = jf.jacobian()
+    keys = [int(k) for k in jf.keys()]
+    colmap = np.concatenate([np.arange(off[k], off[k] + _key_dim(k)) for k in keys])
+    r, cc = np.nonzero(A)
+    rows.append(r + row0)
+    cols.append(colmap[cc])
+    data.append(A[r, cc])
+    b_list.append(b)
+    return row0 + A.shape[0]
+
+
+def graph_residuals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, sigma_px: float,
+                    stereo_sigmas_px: np.ndarray, probability: float, rng: np.random.Generator) -> SolveResiduals:
+    """The whitened residuals of ``graph`` at ``values`` (its optimum) and the redundancy of each group, the
+    stereo factors re-whitened with the Gaussian sigmas ``stereo_sigmas_px`` (no robust weight) and gated at
+    the gate/sigma fixed point."""
+    stereo, motion, other = [], [], []
+    for i in range(graph.size()):
+        f = graph.at(i)
+        if isinstance(f, gtsam.GenericStereoFactor3D):
+            stereo.append(f)
+        elif isinstance(f, gtsam.BetweenFactorPose3):
+            motion.append(f)
+        else:
+            other.append(f)
+    base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(stereo_sigmas_px, dtype=float))
+    rel = np.asarray(stereo_sigmas_px, dtype=float) / sigma_px
+    plain = [f.cloneWithNewNoiseModel(base) for f in stereo]
+    rw = np.array([base.whiten(f.unwhitenedError(values)) for f in plain]).reshape(-1, 3)
+    motion_rw = np.array([f.noiseModel().whiten(f.unwhitenedError(values)) for f in motion]).reshape(-1, 6)
+    # the gate with the redundancy per row of a first pass (every observation within the gate at sigma_px)
+    r2_px2 = (rw**2).sum(axis=1) * sigma_px**2
+    _, acc0 = gated_fixed_point(r2_px2, STEREO_DOF, 1.0, sigma_px, probability)
+    red = _redundancies(values, [plain[i] for i in np.flatnonzero(acc0)], motion, other, rng)
+    per_row = red["stereo"] / (STEREO_DOF * acc0.sum())
+    _, acc = gated_fixed_point(r2_px2, STEREO_DOF, per_row, sigma_px, probability)
+    if not np.array_equal(acc, acc0):
+        red = _redundancies(values, [plain[i] for i in np.flatnonzero(acc)], motion, other, rng)
+    return SolveResiduals(sigma_px, rw, rel, acc, motion_rw, red)
+
+
+def _redundancies(values, stereo, motion, other, rng) -> dict[str, float]:
+    off, ncol = _column_offsets(values)
+    rows, cols, data, bs = [], [], [], []
+    r0 = 0
+    groups: dict[str, list[np.ndarray]] = {"stereo": [], "motion_w": [], "motion_v": []}
+    for f in stereo:
+        start = r0
+        r0 = _append_rows(rows, cols, data, bs, f.linearize(values), off, r0)
+        groups["stereo"].append(np.arange(start, r0))
+    for f in motion:
+        start = r0
+        r0 = _append_rows(rows, cols, data, bs, f.linearize(values), off, r0)
+        groups["motion_w"].append(np.arange(start, start + 3))
+        groups["motion_v"].append(np.arange(start + 3, start + 6))
+    for f in other:
+        r0 = _append_rows(rows, cols, data, bs, f.linearize(values), off, r0)
+    J = sp.csr_matrix((np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, ncol))
+    idx = {k: np.concatenate(v) for k, v in groups.items() if v}
+    return group_redundancies(J, idx, rng)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the solves on a config
+
+
+@dataclass
+class NoiseEstimate:
+    """The estimate and its history: one entry per solve (sigma_px solved with -> Helmert estimate)."""
+
+    sigma_px: float
+    sigma_px_mad: float
+    motion_sigma_v_mps: float
+    motion_sigma_w_radps: float
+    history: list[dict] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        return {"sigma_px": self.sigma_px, "sigma_px_mad": self.sigma_px_mad,
+                "motion_sigma_v_mps": self.motion_sigma_v_mps, "motion_sigma_w_radps": self.motion_sigma_w_radps,
+                "solves": self.history}
+
+
+def load_measurements(cfg: VislamExperimentConfig, data_root: Path) -> VISequence:
+    """The measurements of the config's dataset (stereo ECE 276A file or simulator); no ground truth is read
+    (the simulator's is generated with the sequence and dropped here)."""
+    d = cfg.dataset
+    if isinstance(d, Ece276aDatasetConfig):
+        seq = load_ece276a(Path(data_root) / d.path, d.extrinsic)
+        return seq.truncated(min(d.max_frames, seq.num_frames)) if d.max_frames else seq
+    if d.kind != "vi_sim":
+        raise ConfigError(f"key 'dataset.kind': noise estimation needs a stereo dataset (ece276a, vi_sim), got {d.kind!r}")
+    return simulate(d, cfg.seed, data_root)[0]
+
+
+def solve_batch(cfg: VislamExperimentConfig, seq: VISequence, sigmas: dict[str, float]) -> tuple[ViBatch, gtsam.Values]:
+    """The batch graph of the config with the noise ``sigmas`` (noise key -> value: sigma_px and the motion
+    sigmas) solved; returns the estimator (its graph) and the optimum's values (poses of the result; landmarks
+    re-solved with the poses held, which is the optimum's landmarks: the result keeps only one landmark per
+    original id)."""
+    n = cfg.noise.model_copy(update=sigmas)
+    g = cfg.gtsam.model_copy(update={"compute_marginals": False, "sigma_px": None})
+    est = ViBatch("batch", n, g, cfg.max_features_per_frame, False, cfg.tracks)
+    res = run_estimator(est, seq)
+    values = gtsam.Values(est.values)
+    for k, T in enumerate(res.poses):
+        values.update(gtsam.symbol("x", k), pose3(T))
+    held = gtsam.NonlinearFactorGraph(est.graph)
+    hold = gtsam.noiseModel.Isotropic.Sigma(6, POSE_HOLD_SIGMA)
+    for k, T in enumerate(res.poses):
+        held.add(gtsam.PriorFactorPose3(gtsam.symbol("x", k), pose3(T), hold))
+    values = gtsam.LevenbergMarquardtOptimizer(held, values, gtsam.LevenbergMarquardtParams()).optimize()
+    return est, values
+
+
+MOTION_KEYS = ("motion_sigma_v_mps", "motion_sigma_w_radps")
+
+
+def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: float = GATE_PROBABILITY,
+                   max_solves: int = OUTER_MAX_SOLVES, joint: bool = False, sigma_px_start: float | None = None,
+                   log=None) -> NoiseEstimate:
+    """The variance-component fixed point, starting from the config's noise (``sigma_px_start`` instead of
+    ``noise.sigma_px`` if given; the graphs' sigma is ``gtsam.sigma_px`` if that is set). ``joint=False``: the
+    pixel sigma alone is iterated, the config's motion sigmas kept in every solve (their Helmert estimates at
+    the last solve are reported); ``joint=True``: all three components are updated after every solve (Helmert's
+    iteration), until each changes by less than ``OUTER_RELATIVE_TOL``."""
+    sigmas = {"sigma_px": stereo_sigma_px(cfg.noise, cfg.gtsam) if sigma_px_start is None else float(sigma_px_start),
+              "motion_sigma_v_mps": cfg.noise.motion_sigma_v_mps,
+              "motion_sigma_w_radps": cfg.noise.motion_sigma_w_radps}
+    history = []
+    for _ in range(max_solves):
+        sigma = sigmas["sigma_px"]
+        est, values = solve_batch(cfg, seq, sigmas)
+        rng = np.random.default_rng(cfg.seed)
+        sig3 = three_number_measurement(np.zeros((1, 4)), sigma, graph_stereo_row(cfg.noise))[1]
+        res = graph_residuals(est.graph, values, sigma, sig3, probability, rng)
+        acc = res.accepted
+        g = gate_chi2(probability)
+        s_hat = helmert_sigma(sigma, float((res.stereo_rw[acc] ** 2).sum()), res.redundancy["stereo"],
+                              truncation_factor(g))
+        rows = res.stereo_rw.size
+        red_all = res.redundancy["stereo"] / (STEREO_DOF * acc.sum()) * rows
+        s_mad = mad_sigma(sigma, res.stereo_rw.ravel(), rows, red_all)
+        mr = res.motion_rw
+        sw = helmert_sigma(sigmas["motion_sigma_w_radps"], float((mr[:, :3] ** 2).sum()), res.redundancy["motion_w"])
+        sv = helmert_sigma(sigmas["motion_sigma_v_mps"], float((mr[:, 3:] ** 2).sum()), res.redundancy["motion_v"])
+        h = {"solved_sigma_px": sigma, "solved_motion_sigma_v_mps": sigmas["motion_sigma_v_mps"],
+             "solved_motion_sigma_w_radps": sigmas["motion_sigma_w_radps"],
+             "sigma_px_hat": s_hat, "sigma_px_mad": s_mad,
+             "observations": int(len(acc)), "accepted": int(acc.sum()),
+             "stereo_rows_accepted": int(STEREO_DOF * acc.sum()), "redundancy_stereo": res.redundancy["stereo"],
+             "motion_rows_each": int(3 * len(mr)), "redundancy_motion_w": res.redundancy["motion_w"],
+             "redundancy_motion_v": res.redundancy["motion_v"],
+             "motion_sigma_w_radps_hat": sw, "motion_sigma_v_mps_hat": sv,
+             "rms_whitened_stereo_accepted": float(np.sqrt((res.stereo_rw[acc] ** 2).mean())),
+             "rms_whitened_motion_w": float(np.sqrt((mr[:, :3] ** 2).mean())),
+             "rms_whitened_motion_v": float(np.sqrt((mr[:, 3:] ** 2).mean()))}
+        history.append(h)
+        if log is not None:
+            log(h)
+        new = {"sigma_px": s_hat, "motion_sigma_v_mps": sv, "motion_sigma_w_radps": sw}
+        keys = ("sigma_px",) + (MOTION_KEYS if joint else ())
+        done = all(abs(new[k] - sigmas[k]) <= OUTER_RELATIVE_TOL * sigmas[k] for k in keys)
+        sigmas.update({k: new[k] for k in keys})
+        if done:
+            break
+    last = history[-1]
+    return NoiseEstimate(last["sigma_px_hat"], last["sigma_px_mad"], last["motion_sigma_v_mps_hat"],
+                         last["motion_sigma_w_radps_hat"], history)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from app.experiment import load_config
+
+    p = argparse.ArgumentParser(prog="python -m app.vislam.noise_estimation",
+                                description="Estimate noise.sigma_px (and the motion sigmas) of a vislam config's "
+                                "drive from the batch optimum's residuals (no ground truth).")
+    p.add_argument("config", type=Path)
+    p.add_argument("--data-root", type=Path, default=Path("data"))
+    p.add_argument("--gate-probability", type=float, default=GATE_PROBABILITY)
+    p.add_argument("--max-solves", type=int, default=OUTER_MAX_SOLVES)
+    p.add_argument("--joint", action="store_true",
+                   help="update the motion sigmas with the pixel sigma after every solve (default: pixel sigma only)")
+    p.add_argument("--sigma-px-start", type=float, default=None,
+                   help="start the iteration here instead of at the config's noise.sigma_px")
+    a = p.parse_args(argv)
+    try:
+        cfg = load_config(a.config, family="vislam")
+        if not isinstance(cfg, VislamExperimentConfig):
+            raise ConfigError(f"{a.config}: key 'family': noise estimation needs a vislam config")
+        if not 0.0 < a.gate_probability < 1.0:
+            raise ConfigError(f"--gate-probability must be in (0, 1), got {a.gate_probability}")
+        seq = load_measurements(cfg, a.data_root)
+        if a.sigma_px_start is not None and not a.sigma_px_start > 0.0:
+            raise ConfigError(f"--sigma-px-start must be positive, got {a.sigma_px_start}")
+        est = estimate_noise(cfg, seq, a.gate_probability, a.max_solves, a.joint, a.sigma_px_start,
+                             log=lambda h: print(" ".join(f"{k}={v:.6g}" for k, v in h.items()), flush=True))
+    except (SlamlabError, DataError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"sigma_px_hat={est.sigma_px:.4f} sigma_px_mad={est.sigma_px_mad:.4f} "
+          f"motion_sigma_v_mps_hat={est.motion_sigma_v_mps:.4g} motion_sigma_w_radps_hat={est.motion_sigma_w_radps:.4g}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

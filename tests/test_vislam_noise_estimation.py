@@ -1,0 +1,113 @@
+"""The pixel-noise estimate from the batch optimum's residuals (app/vislam/noise_estimation.py)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from app.experiment import load_config
+from app.vislam.noise_estimation import (GATE_PROBABILITY, estimate_noise, gate_chi2, gated_fixed_point,
+                                         group_redundancies, helmert_sigma, load_measurements, mad_sigma, main,
+                                         truncation_factor)
+
+ROOT = Path(__file__).resolve().parents[1]
+SIM_CONFIG = ROOT / "configs" / "vislam_sim_short.yaml"
+
+# simulator (8 s, ~3500 observations, 1 % outliers): the estimate's sampling error is ~1 % (sqrt(2 / 9500
+# redundant rows) = 1.5 % per seed, less for the median of three); 5 % leaves room for the gate's approximation
+# (truncation of chi2_3 instead of the (1 - h) scaled one) and the nonlinearity of the far points
+SIM_RELATIVE_TOL = 0.05
+# the motion sigmas from 80 motion steps (~140-170 redundant rows per group): sampling error ~6 %
+SIM_MOTION_RELATIVE_TOL = 0.15
+SIM_SEEDS = (3, 4, 5)
+# linear toy problems: Monte Carlo over 20000 rows / 200 probes
+TOY_RELATIVE_TOL = 0.03
+
+
+def _sim_estimate(true_px: float, start_px: float, seed: int):
+    cfg = load_config(SIM_CONFIG, [f"dataset.sigma_px={true_px}", f"noise.sigma_px={start_px}", f"seed={seed}"])
+    return estimate_noise(cfg, load_measurements(cfg, ROOT / "data"))
+
+
+def test_truncation_factor_matches_monte_carlo():
+    rng = np.random.default_rng(0)
+    x = rng.chisquare(3, 400_000)
+    g = gate_chi2(GATE_PROBABILITY)
+    assert truncation_factor(g) == pytest.approx(x[x <= g].mean() / 3, rel=0.005)
+    assert truncation_factor(1e9) == pytest.approx(1.0)
+
+
+def test_group_redundancies_sum_to_rows_minus_parameters_and_match_the_exact_trace():
+    rng = np.random.default_rng(1)
+    n_rows, n_par = 600, 80
+    J = sp.random(n_rows, n_par, density=0.1, random_state=2, format="csr") + sp.eye(n_rows, n_par, format="csr")
+    groups = {"a": np.arange(0, 400), "b": np.arange(400, n_rows)}
+    red = group_redundancies(J, groups, rng, probes=400)
+    Jd = J.toarray()
+    H = Jd @ np.linalg.solve(Jd.T @ Jd, Jd.T)
+    for name, idx in groups.items():
+        assert red[name] == pytest.approx(len(idx) - np.trace(H[np.ix_(idx, idx)]), rel=TOY_RELATIVE_TOL)
+    assert red["a"] + red["b"] == pytest.approx(n_rows - n_par, rel=TOY_RELATIVE_TOL)
+
+
+def test_helmert_on_a_linear_model_recovers_the_noise_and_the_control_differs():
+    rng = np.random.default_rng(3)
+    n_rows, n_par = 20_000, 2_000
+    A = rng.normal(size=(n_rows, n_par)) / np.sqrt(n_par)
+    x = rng.normal(size=n_par)
+    for true_sigma in (0.5, 2.0):
+        y = A @ x + true_sigma * rng.normal(size=n_rows)
+        assumed = 1.0
+        r = (y - A @ np.linalg.lstsq(A, y, rcond=None)[0]) / assumed
+        est = helmert_sigma(assumed, float(r @ r), n_rows - n_par)
+        assert est == pytest.approx(true_sigma, rel=TOY_RELATIVE_TOL)
+        # without the redundancy (rows only) the estimate is low by sqrt(18000 / 20000)
+        assert helmert_sigma(assumed, float(r @ r), n_rows) < 0.96 * true_sigma
+        assert mad_sigma(assumed, r, n_rows, n_rows - n_par) == pytest.approx(true_sigma, rel=TOY_RELATIVE_TOL)
+
+
+def test_gated_fixed_point_ignores_far_outliers_from_a_wrong_start():
+    rng = np.random.default_rng(4)
+    r = 1.7 * rng.normal(size=(20_000, 3))
+    r[:400] = rng.uniform(20.0, 60.0, size=(400, 3))  # 2 % outliers, far beyond the gate
+    r2 = (r**2).sum(axis=1)
+    for start in (0.5, 5.0):
+        s, acc = gated_fixed_point(r2, 3, 1.0, start)
+        assert s == pytest.approx(1.7, rel=TOY_RELATIVE_TOL)
+        assert not acc[:400].any()
+    # the ungated moment estimate is dominated by the outliers
+    assert np.sqrt(r2.mean() / 3) > 3.0
+
+
+def test_simulator_pixel_noise_recovered_from_a_wrong_start_and_control():
+    """True pixel noise 1 px, estimator told 2 px: the estimate is 1 px; control: true 2 px told 1 px."""
+    one = [_sim_estimate(1.0, 2.0, s) for s in SIM_SEEDS]
+    two = [_sim_estimate(2.0, 1.0, s) for s in SIM_SEEDS]
+    med1 = float(np.median([e.sigma_px for e in one]))
+    med2 = float(np.median([e.sigma_px for e in two]))
+    assert med1 == pytest.approx(1.0, rel=SIM_RELATIVE_TOL)
+    assert med2 == pytest.approx(2.0, rel=SIM_RELATIVE_TOL)
+    assert float(np.median([e.sigma_px_mad for e in one])) == pytest.approx(1.0, rel=SIM_RELATIVE_TOL)
+    # the fixed point was iterated: more than one solve, the last one at (about) the estimate
+    assert all(len(e.history) >= 2 for e in one + two)
+    assert all(abs(e.history[-1]["solved_sigma_px"] - e.sigma_px) <= 0.02 * e.sigma_px for e in one + two)
+
+
+def test_simulator_motion_noise_recovered():
+    """vislam_sim_short draws velocity noise 0.3 m/s and 0.01 rad/s (dataset section), the config assumes the
+    same; the motion factors' Helmert estimates give them back."""
+    est = [_sim_estimate(1.0, 1.0, s) for s in SIM_SEEDS]
+    assert float(np.median([e.motion_sigma_v_mps for e in est])) == pytest.approx(0.3, rel=SIM_MOTION_RELATIVE_TOL)
+    assert float(np.median([e.motion_sigma_w_radps for e in est])) == pytest.approx(0.01, rel=SIM_MOTION_RELATIVE_TOL)
+
+
+def test_cli_prints_the_estimate_and_bad_input_is_one_line(capsys, tmp_path):
+    assert main([str(SIM_CONFIG), "--data-root", str(ROOT / "data"), "--max-solves", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "sigma_px_hat=" in out and "motion_sigma_v_mps_hat=" in out
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("family: vislam\nnoise:\n  sigma_pix: 2.0\n")
+    assert main([str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "sigma_pix" in err and "Traceback" not in err
+    assert main([str(SIM_CONFIG), "--gate-probability", "1.5"]) == 2
