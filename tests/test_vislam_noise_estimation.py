@@ -24,9 +24,13 @@ SIM_SEEDS = (3, 4, 5)
 TOY_RELATIVE_TOL = 0.03
 
 
-def _sim_estimate(true_px: float, start_px: float, seed: int):
-    cfg = load_config(SIM_CONFIG, [f"dataset.sigma_px={true_px}", f"noise.sigma_px={start_px}", f"seed={seed}"])
-    return estimate_noise(cfg, load_measurements(cfg, ROOT / "data"))
+def _sim_estimate(true_px: float, start_px: float, seed: int, joint: bool = False, motion_factor: float = 1.0):
+    """The estimate on vislam_sim_short with true pixel noise ``true_px``, the estimator starting at
+    ``start_px`` and at ``motion_factor`` times the simulator's velocity noise (0.3 m/s, 0.01 rad/s)."""
+    cfg = load_config(SIM_CONFIG, [f"dataset.sigma_px={true_px}", f"noise.sigma_px={start_px}", f"seed={seed}",
+                                   f"noise.motion_sigma_v_mps={0.3 * motion_factor}",
+                                   f"noise.motion_sigma_w_radps={0.01 * motion_factor}"])
+    return estimate_noise(cfg, load_measurements(cfg, ROOT / "data"), joint=joint)
 
 
 def test_truncation_factor_matches_monte_carlo():
@@ -99,6 +103,19 @@ def test_simulator_motion_noise_recovered():
     est = [_sim_estimate(1.0, 1.0, s) for s in SIM_SEEDS]
     assert float(np.median([e.motion_sigma_v_mps for e in est])) == pytest.approx(0.3, rel=SIM_MOTION_RELATIVE_TOL)
     assert float(np.median([e.motion_sigma_w_radps for e in est])) == pytest.approx(0.01, rel=SIM_MOTION_RELATIVE_TOL)
+
+
+def test_simulator_joint_estimate_from_wrong_motion_sigmas():
+    """Estimator told 2 px (true 1) and twice the true velocity noise: the joint iteration gives back all three;
+    the pixel-only iteration keeps the told motion sigmas in its solves but still reports estimates near the
+    truth."""
+    est = [_sim_estimate(1.0, 2.0, s, joint=True, motion_factor=2.0) for s in SIM_SEEDS]
+    assert float(np.median([e.sigma_px for e in est])) == pytest.approx(1.0, rel=SIM_RELATIVE_TOL)
+    assert float(np.median([e.motion_sigma_v_mps for e in est])) == pytest.approx(0.3, rel=SIM_MOTION_RELATIVE_TOL)
+    assert float(np.median([e.motion_sigma_w_radps for e in est])) == pytest.approx(0.01, rel=SIM_MOTION_RELATIVE_TOL)
+    assert all(e.history[-1]["solved_motion_sigma_v_mps"] < 0.4 for e in est)  # the solves followed the estimate
+    only_px = _sim_estimate(1.0, 2.0, SIM_SEEDS[0], joint=False, motion_factor=2.0)
+    assert all(h["solved_motion_sigma_v_mps"] == pytest.approx(0.6) for h in only_px.history)
 
 
 def test_cli_prints_the_estimate_and_bad_input_is_one_line(capsys, tmp_path):

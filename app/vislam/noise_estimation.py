@@ -43,8 +43,10 @@ import gtsam
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from pydantic import ValidationError
 from scipy.stats import chi2
 
+from app.core.config import format_validation_error, read_yaml
 from app.core.errors import ConfigError, DataError, SlamlabError
 from app.core.estimator import run_estimator
 from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
@@ -341,9 +343,20 @@ def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: fl
                          last["motion_sigma_w_radps_hat"], history)
 
 
-def main(argv: list[str] | None = None) -> int:
-    from app.experiment import load_config
+def load_vislam_config(path: Path) -> VislamExperimentConfig:
+    """The vislam config at ``path``, validated (errors name the file and the key)."""
+    raw = read_yaml(path)
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    if raw.get("family", "vislam") != "vislam":
+        raise ConfigError(f"{path}: key 'family': noise estimation needs a vislam config, got {raw.get('family')!r}")
+    try:
+        return VislamExperimentConfig.model_validate({**raw, "family": "vislam"})
+    except ValidationError as exc:
+        raise ConfigError(format_validation_error(exc, str(path))) from None
 
+
+def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m app.vislam.noise_estimation",
                                 description="Estimate noise.sigma_px (and the motion sigmas) of a vislam config's "
                                 "drive from the batch optimum's residuals (no ground truth).")
@@ -357,9 +370,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="start the iteration here instead of at the config's noise.sigma_px")
     a = p.parse_args(argv)
     try:
-        cfg = load_config(a.config, family="vislam")
-        if not isinstance(cfg, VislamExperimentConfig):
-            raise ConfigError(f"{a.config}: key 'family': noise estimation needs a vislam config")
+        cfg = load_vislam_config(a.config)
         if not 0.0 < a.gate_probability < 1.0:
             raise ConfigError(f"--gate-probability must be in (0, 1), got {a.gate_probability}")
         seq = load_measurements(cfg, a.data_root)
