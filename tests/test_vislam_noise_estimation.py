@@ -6,9 +6,9 @@ import pytest
 import scipy.sparse as sp
 
 from app.experiment import load_config
-from app.vislam.noise_estimation import (GATE_PROBABILITY, estimate_noise, gate_chi2, gated_fixed_point,
-                                         group_redundancies, helmert_sigma, load_measurements, mad_sigma, main,
-                                         truncation_factor)
+from app.vislam.noise_estimation import (GATE_PROBABILITY, MAX_TRACK_AUTOCORRELATION, estimate_noise, gate_chi2,
+                                         gated_fixed_point, group_redundancies, helmert_sigma, load_measurements,
+                                         mad_sigma, main, track_lag1_autocorrelation, truncation_factor)
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "configs" / "vislam_sim_short.yaml"
@@ -121,10 +121,42 @@ def test_simulator_joint_estimate_from_wrong_motion_sigmas():
 def test_cli_prints_the_estimate_and_bad_input_is_one_line(capsys, tmp_path):
     assert main([str(SIM_CONFIG), "--data-root", str(ROOT / "data"), "--max-solves", "1"]) == 0
     out = capsys.readouterr().out
-    assert "sigma_px_hat=" in out and "motion_sigma_v_mps_hat=" in out
+    assert "sigma_px_hat=" in out and "motion_sigma_v_mps_hat=" in out and "residuals white: yes" in out
     bad = tmp_path / "bad.yaml"
     bad.write_text("family: vislam\nnoise:\n  sigma_pix: 2.0\n")
     assert main([str(bad)]) == 2
     err = capsys.readouterr().err
     assert "sigma_pix" in err and "Traceback" not in err
     assert main([str(SIM_CONFIG), "--gate-probability", "1.5"]) == 2
+
+
+# AR(1) along 4000 tracks of 10 frames: the sample correlation's error is ~1 / sqrt(36000 pairs) = 0.005
+AUTOCORR_TOL = 0.03
+
+
+def test_track_autocorrelation_of_white_and_of_correlated_rows():
+    rng = np.random.default_rng(5)
+    n_tracks, length = 4000, 10
+    lid = np.repeat(np.arange(n_tracks), length)
+    fr = np.tile(np.arange(length), n_tracks) + 3 * lid  # tracks start at different frames
+    white = rng.normal(size=(n_tracks * length, 2))
+    rho = 0.8
+    ar = np.empty_like(white)
+    for t in range(n_tracks):
+        e = rng.normal(size=(length, 2))
+        x = np.empty_like(e)
+        x[0] = e[0]
+        for k in range(1, length):
+            x[k] = rho * x[k - 1] + np.sqrt(1 - rho**2) * e[k]
+        ar[t * length:(t + 1) * length] = x
+    perm = rng.permutation(len(lid))  # the row order does not matter
+    np.testing.assert_allclose(track_lag1_autocorrelation(lid[perm], fr[perm], white[perm]), 0.0, atol=AUTOCORR_TOL)
+    np.testing.assert_allclose(track_lag1_autocorrelation(lid[perm], fr[perm], ar[perm]), rho, atol=AUTOCORR_TOL)
+    # a gap in the frames is not a pair
+    assert np.isnan(track_lag1_autocorrelation(np.array([0, 0]), np.array([0, 2]), np.ones((2, 1)))).all()
+
+
+def test_simulator_residuals_pass_the_whiteness_check():
+    est = _sim_estimate(1.0, 1.0, SIM_SEEDS[0])
+    assert est.white, est.track_autocorrelation
+    assert all(abs(a) < MAX_TRACK_AUTOCORRELATION for a in est.track_autocorrelation)

@@ -28,6 +28,11 @@ held at the solve's value); the graph is then re-solved at the new sigma, until 
 Robust check: ``1.4826 * median(|r_w|)`` of the accepted and rejected stereo rows together (every usable
 observation), times ``sigma * sqrt(rows / redundancy)`` (the rows' residual variance is (1 - h) sigma^2).
 
+Whiteness check: the estimate assumes independent rows. The lag-1 autocorrelation of the accepted residuals of
+one landmark in consecutive frames (:func:`track_lag1_autocorrelation`) is ~0 for white noise (simulator -0.03
+to -0.08); above ``MAX_TRACK_AUTOCORRELATION`` the estimate is flagged (``NoiseEstimate.white`` False): the
+rows are a correlated process whose white-noise scatter is not the weight the estimators need.
+
 Pure functions (residuals in, sigma out) first; :func:`estimate_noise` runs the solves on a config, and
 ``python -m app.vislam.noise_estimation <config.yaml> --data-root <dir>`` prints the estimate. Ground truth is
 never loaded (the simulator generates its own, which is dropped).
@@ -72,6 +77,11 @@ OUTER_MAX_SOLVES = 12
 # the gate/sigma fixed point with the solve fixed: stop at this relative change
 INNER_RELATIVE_TOL = 1e-6
 INNER_MAX_ITERATIONS = 100
+# whiteness check: the lag-1 autocorrelation of the accepted stereo residuals of one landmark in consecutive frames.
+# White rows give ~0 (slightly negative from the landmark fit: -0.03 to -0.08 on the simulator); above this the rows
+# are not independent, and the Helmert sigma (every row counted as independent information) is not the sigma of
+# the white-noise model the estimators assume
+MAX_TRACK_AUTOCORRELATION = 0.3
 # the poses of the batch result held fixed while its landmarks are re-solved (the result reports landmarks under
 # their original ids only): sigma of the prior holding them [rad, m]
 POSE_HOLD_SIGMA = 1e-7
@@ -125,6 +135,20 @@ def mad_sigma(sigma: float, r_w_rows: np.ndarray, rows: int, redundancy: float) 
     return float(sigma * MAD_TO_SIGMA * np.median(np.abs(r_w_rows)) * np.sqrt(rows / redundancy))
 
 
+def track_lag1_autocorrelation(landmark_ids: np.ndarray, frames: np.ndarray, residuals: np.ndarray) -> np.ndarray:
+    """Per column of ``residuals`` (n, m): the correlation of the residuals of one landmark in frames k and k+1
+    over every such pair (``landmark_ids``, ``frames``: (n,) of each row); NaN without pairs."""
+    lid, fr = np.asarray(landmark_ids), np.asarray(frames)
+    r = np.asarray(residuals, dtype=float).reshape(len(lid), -1)
+    o = np.lexsort((fr, lid))
+    lid, fr, r = lid[o], fr[o], r[o]
+    pair = (lid[1:] == lid[:-1]) & (fr[1:] == fr[:-1] + 1)
+    if pair.sum() < 2:
+        return np.full(r.shape[1], np.nan)
+    a, b = r[:-1][pair], r[1:][pair]
+    return np.array([np.corrcoef(a[:, c], b[:, c])[0, 1] for c in range(r.shape[1])])
+
+
 def group_redundancies(J: sp.csr_matrix, groups: dict[str, np.ndarray], rng: np.random.Generator,
                        probes: int = HUTCHINSON_PROBES) -> dict[str, float]:
     """Each group's redundancy ``rows_g - trace(J_g N^-1 J_g^T)``, ``N = J^T J`` (J whitened, every row of the
@@ -154,6 +178,8 @@ class SolveResiduals:
     sigma_px: float
     stereo_rw: np.ndarray          # (n_obs, 3) whitened stereo rows of every usable factor
     stereo_rel_sigma: np.ndarray   # (3,) the rows' sigma / sigma_px (the 'mean' row model: 1/sqrt(2) on v)
+    stereo_frame: np.ndarray       # (n_obs,) frame index k of each factor (key X(k))
+    stereo_landmark: np.ndarray    # (n_obs,) landmark index j of each factor (key L(j))
     accepted: np.ndarray           # (n_obs,) bool, the gate at the estimate
     motion_rw: np.ndarray          # (n_steps, 6) whitened motion rows, GTSAM order [w; v]
     redundancy: dict[str, float] = field(default_factory=dict)
@@ -211,7 +237,8 @@ def graph_residuals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, sig
     _, acc = gated_fixed_point(r2_px2, STEREO_DOF, per_row, sigma_px, probability)
     if not np.array_equal(acc, acc0):
         red = _redundancies(values, [plain[i] for i in np.flatnonzero(acc)], motion, other, rng)
-    return SolveResiduals(sigma_px, rw, rel, acc, motion_rw, red)
+    keys = np.array([[gtsam.Symbol(int(k)).index() for k in f.keys()] for f in stereo], dtype=np.int64).reshape(-1, 2)
+    return SolveResiduals(sigma_px, rw, rel, keys[:, 0], keys[:, 1], acc, motion_rw, red)
 
 
 def _redundancies(values, stereo, motion, other, rng) -> dict[str, float]:
@@ -247,10 +274,18 @@ class NoiseEstimate:
     sigma_px_mad: float
     motion_sigma_v_mps: float
     motion_sigma_w_radps: float
+    track_autocorrelation: tuple[float, float, float] = (float("nan"),) * 3
     history: list[dict] = field(default_factory=list)
 
+    @property
+    def white(self) -> bool:
+        """The accepted stereo residuals pass the whiteness check (every row's lag-1 autocorrelation along
+        tracks <= MAX_TRACK_AUTOCORRELATION): the estimate is a white-noise sigma."""
+        return bool(np.all(np.asarray(self.track_autocorrelation) <= MAX_TRACK_AUTOCORRELATION))
+
     def summary(self) -> dict:
-        return {"sigma_px": self.sigma_px, "sigma_px_mad": self.sigma_px_mad,
+        return {"sigma_px": self.sigma_px, "sigma_px_mad": self.sigma_px_mad, "white": self.white,
+                "track_autocorrelation": list(self.track_autocorrelation),
                 "motion_sigma_v_mps": self.motion_sigma_v_mps, "motion_sigma_w_radps": self.motion_sigma_w_radps,
                 "solves": self.history}
 
@@ -327,6 +362,9 @@ def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: fl
              "redundancy_motion_v": res.redundancy["motion_v"],
              "motion_sigma_w_radps_hat": sw, "motion_sigma_v_mps_hat": sv,
              "rms_whitened_stereo_accepted": float(np.sqrt((res.stereo_rw[acc] ** 2).mean())),
+             **dict(zip(("track_autocorr_uL", "track_autocorr_uR", "track_autocorr_v"),
+                        track_lag1_autocorrelation(res.stereo_landmark[acc], res.stereo_frame[acc],
+                                                   res.stereo_rw[acc]).tolist())),
              "rms_whitened_motion_w": float(np.sqrt((mr[:, :3] ** 2).mean())),
              "rms_whitened_motion_v": float(np.sqrt((mr[:, 3:] ** 2).mean()))}
         history.append(h)
@@ -339,8 +377,9 @@ def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: fl
         if done:
             break
     last = history[-1]
+    ac = (last["track_autocorr_uL"], last["track_autocorr_uR"], last["track_autocorr_v"])
     return NoiseEstimate(last["sigma_px_hat"], last["sigma_px_mad"], last["motion_sigma_v_mps_hat"],
-                         last["motion_sigma_w_radps_hat"], history)
+                         last["motion_sigma_w_radps_hat"], ac, history)
 
 
 def load_vislam_config(path: Path) -> VislamExperimentConfig:
@@ -383,6 +422,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(f"sigma_px_hat={est.sigma_px:.4f} sigma_px_mad={est.sigma_px_mad:.4f} "
           f"motion_sigma_v_mps_hat={est.motion_sigma_v_mps:.4g} motion_sigma_w_radps_hat={est.motion_sigma_w_radps:.4g}")
+    ac = " / ".join(f"{v:.3f}" for v in est.track_autocorrelation)
+    if est.white:
+        print(f"residuals white: yes (lag-1 autocorrelation along tracks uL / uR / v {ac} <= {MAX_TRACK_AUTOCORRELATION})")
+    else:
+        print(f"residuals white: NO (lag-1 autocorrelation along tracks uL / uR / v {ac} > {MAX_TRACK_AUTOCORRELATION}): "
+              "the rows are not independent; the estimate is not the sigma of a white-noise model")
     return 0
 
 
