@@ -11,11 +11,12 @@ dataset:
 # (docs/vislam_real_drives.md). The old sigma_w 0.01 (tuned for EKF ATE) compensated for the repeated frames
 # the track gate now rejects: without the gate sigma_w 0.05 gives EKF 14.6 m / iSAM2 17.8 m.
 noise:
-  # pixel sigma estimated from this drive's residuals (no ground truth): variance-component (Helmert) fixed point at
-  # the batch optimum, accepted observations chi2_3(0.99), motion sigmas as below -- 0.584 px (MAD check 0.544;
-  # `python -m app.vislam.noise_estimation`, docs/vislam_real_drives.md section 12). Was 2.5, chosen on this
-  # drive's ground truth from 2 / 2.5 / 3 px (EKF / iSAM2 4.70 / 2.58, 3.60 / -, 3.90 / 2.16 m).
-  sigma_px: 0.58
+  # pixel sigma: the one value tried that serves both (inverse-depth EKF / Cauchy-4-px iSAM2 ATE): 2 px 4.70 / 2.58,
+  # 2.5 px 3.60 / -, 3 px 3.90 / 2.16 m (docs/vislam_real_drives.md); no per-estimator inflation
+  # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.584 px) is
+  # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.885 (uL; white noise ~0), so they
+  # are no white-noise sigma (docs/vislam_real_drives.md section 12)
+  sigma_px: 2.5
   motion_sigma_v_mps: 0.5
   motion_sigma_w_radps: 0.05
 # the per-frame track gate against the measured motion (app/vislam/outliers.py), the same for the EKF and the

@@ -8,10 +8,10 @@ dataset:
   ground_truth: kitti_odometry/poses/06.txt
 # the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:
-  # pixel sigma estimated from this drive's residuals (no ground truth): variance-component (Helmert) fixed point at
-  # the batch optimum, accepted observations chi2_3(0.99), motion sigmas as below -- 0.630 px (MAD check 0.457;
-  # `python -m app.vislam.noise_estimation`, docs/vislam_real_drives.md section 12). Was 3.0 (not measured).
-  sigma_px: 0.63
+  # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.630 px) is
+  # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.60 (uL; white noise ~0), so they
+  # are no white-noise sigma (docs/vislam_real_drives.md section 12)
+  sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
 # the per-frame track gate shared by the EKF and the graphs: 151 of 1100 frames repeat the previous

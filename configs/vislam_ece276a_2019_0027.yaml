@@ -9,10 +9,10 @@ dataset:
 # noise tuned against KITTI 07 (docs/vislam.md): the 2019 velocities are good and this file has few
 # features (<= 7 active per frame), so the best EKF is one that trusts the IMU: ATE 2.23 m vs DR 2.34 m
 noise:
-  # pixel sigma estimated from this drive's residuals (no ground truth): variance-component (Helmert) fixed point at
-  # the batch optimum, accepted observations chi2_3(0.99), motion sigmas as below -- 0.555 px (MAD check 0.420;
-  # `python -m app.vislam.noise_estimation`, docs/vislam_real_drives.md section 12). Was 3.0 (not measured).
-  sigma_px: 0.55
+  # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.555 px) is
+  # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.66 (uL; white noise ~0), so they
+  # are no white-noise sigma (docs/vislam_real_drives.md section 12)
+  sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
 # the per-frame track gate shared by the EKF and the graphs: the same 91 repeated frames as the 2020 file;

@@ -7,12 +7,12 @@ dataset:
   kind: ece276a
   path: ece276a/2019/0042.npz
   ground_truth: kitti_odometry/poses/01.txt
-# the noise of the 2019/0027 config (same course year, same sensor processing), except the pixel sigma
+# the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:
-  # pixel sigma estimated from this drive's residuals (no ground truth): variance-component (Helmert) fixed point at
-  # the batch optimum, accepted observations chi2_3(0.99), motion sigmas as below -- 0.687 px (MAD check 0.673;
-  # `python -m app.vislam.noise_estimation`, docs/vislam_real_drives.md section 12). Was 3.0 (not measured).
-  sigma_px: 0.69
+  # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.687 px) is
+  # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.86 (uL; white noise ~0), so they
+  # are no white-noise sigma (docs/vislam_real_drives.md section 12)
+  sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
   # one stereo measurement for the EKF, the track gate and the graphs: the 3 numbers (uL, vL, uR). vL - vR has
