@@ -52,7 +52,7 @@ from pydantic import ValidationError
 from scipy.stats import chi2
 
 from app.core.config import format_validation_error, read_yaml
-from app.core.errors import ConfigError, DataError, SlamlabError
+from app.core.errors import ConfigError, SlamlabError
 from app.core.estimator import run_estimator
 from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
 from app.vislam.data.ece276a import load_ece276a
@@ -417,7 +417,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--sigma-px-start must be positive, got {a.sigma_px_start}")
         est = estimate_noise(cfg, seq, a.gate_probability, a.max_solves, a.joint, a.sigma_px_start,
                              log=lambda h: print(" ".join(f"{k}={v:.6g}" for k, v in h.items()), flush=True))
-    except (SlamlabError, DataError) as exc:
+    except SlamlabError as exc:  # config, data file (DataError names the file)
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"sigma_px_hat={est.sigma_px:.4f} sigma_px_mad={est.sigma_px_mad:.4f} "
