@@ -9,6 +9,9 @@ dataset:
   ground_truth: kitti_odometry/poses/01.txt
 # the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:
+  # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.687 px) is
+  # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.86 (uL; white noise ~0), so they
+  # are no white-noise sigma (docs/vislam_real_drives.md section 12)
   sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
