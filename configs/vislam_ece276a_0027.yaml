@@ -16,6 +16,12 @@ noise:
   sigma_px: 2.5
   motion_sigma_v_mps: 0.5
   motion_sigma_w_radps: 0.05
+  # a gyro bias b, the same model for the EKF (a state) and the graphs (a Vector3 variable; docs/vislam_real_drives.md
+  # sections 10 and 12b): this file's gyro = the 2019 file's + 0.0042 / 0.0049 / 0.0049 rad/s (GT-free, section
+  # 1(b)); the filter estimates 0.0044 / 0.0054 / 0.0053 +- 0.0015 without ground truth; EKF ATE 4.31 -> 2.92 m
+  # (prior sigma 0.005 / 0.02: 3.09 / 2.59 m; 0.01 = twice the measured offset, not chosen on the ATE). NOT on the
+  # 2019 files: there the EKF's bias state takes 1.94 / 3.77 / 1.17 to 11.7 / 12.5 / 27.6 m
+  gyro_bias_prior_sigma_radps: 0.01
 # the per-frame track gate against the measured motion (app/vislam/outliers.py), the same for the EKF and the
 # graphs: 91 of 1100 frames repeat the previous frame's pixels of every old track (docs/vislam_real_drives.md)
 tracks:
@@ -39,9 +45,3 @@ max_features_per_frame: null  # all features
 estimators: [dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, fixed_lag]
 # ekf: inverse-depth landmarks (the default): with the gate 4.70 m vs Cartesian 5.58 m (before the gate the
 # Cartesian filter was better, 5.72 vs 6.79 m: docs/vislam_real_drives.md)
-ekf:
-  # a gyro bias state (docs/vislam_real_drives.md section 10): this file's gyro = the 2019 file's + 0.0042 / 0.0049 /
-  # 0.0049 rad/s (GT-free, section 1(b)); the filter estimates 0.0044 / 0.0054 / 0.0053 +- 0.0015 without ground
-  # truth; EKF ATE 4.31 -> 2.92 m (prior sigma 0.005 / 0.02: 3.09 / 2.59 m; 0.01 = twice the measured offset, not
-  # chosen on the ATE). NOT on the 2019 files: there the same state takes 1.94 / 3.77 / 1.17 to 11.7 / 12.5 / 27.6 m
-  gyro_bias_prior_sigma_radps: 0.01

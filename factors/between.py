@@ -26,7 +26,8 @@ from typing import Literal
 
 import numpy as np
 
-from factors.se3 import adjoint, curly_hat, inv_se3, log_se3, right_jacobian_inv_se3
+from factors.se3 import (adjoint, curly_hat, exp_se3, inv_se3, left_jacobian_inv_se3, left_jacobian_se3, log_se3,
+                         right_jacobian_inv_se3)
 
 JacobianMode = Literal["exact", "first_order"]
 
@@ -53,3 +54,29 @@ def between_residuals_and_jacobians(
     r = between_residuals(T_i, T_j, Z_ij)
     J_j = residual_jacobian(r, mode) @ adjoint(inv_se3(T_j))
     return r, -J_j, J_j
+
+
+def biased_motion_residual_and_jacobians(
+    T_i: np.ndarray, T_j: np.ndarray, u: np.ndarray, tau_s: float, b_radps: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The velocity-input motion error with a gyro bias b (body frame, rad/s) on the measured twist
+    ``u = [v; w]`` held over ``tau_s``::
+
+        xi = tau (u - [0; b]),   r = log(exp(xi)^-1 T_i^-1 T_j)   ([v; w])
+
+    and its Jacobians wrt RIGHT increments ``T <- T exp(d)`` (GTSAM's Pose3 retraction; d = [v; w]) and wrt b.
+    With ``H = T_i^-1 T_j`` and ``J_r(x) = J_l(-x)``::
+
+        dr/dd_j = J_r^-1(r)
+        dr/dd_i = -J_r^-1(r) Ad_{H^-1}                      (T_i^-1 <- exp(-d_i) T_i^-1)
+        dr/db   = tau J_l^-1(r) J_r(xi) [0; I]              (exp(xi - tau [0; db]) = exp(xi) exp(-tau J_r(xi) [0; db]))
+
+    Returns r (6,), dr/dd_i (6, 6), dr/dd_j (6, 6), dr/db (6, 3). At b = 0 the residual is that of
+    :func:`between_residuals` with ``Z = exp(tau u)``."""
+    xi = tau_s * (np.asarray(u, dtype=float) - np.r_[np.zeros(3), np.asarray(b_radps, dtype=float)])
+    H = inv_se3(T_i) @ T_j
+    r = log_se3(inv_se3(exp_se3(xi)) @ H)
+    J_j = right_jacobian_inv_se3(r)
+    J_i = -J_j @ adjoint(inv_se3(H))
+    J_b = tau_s * left_jacobian_inv_se3(r) @ left_jacobian_se3(-xi)[:, 3:]
+    return r, J_i, J_j, J_b

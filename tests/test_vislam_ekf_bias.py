@@ -1,4 +1,4 @@
-"""The VI EKF's gyro bias state (``ekf.gyro_bias_prior_sigma_radps``): its motion Jacobian against central
+"""The VI EKF's gyro bias state (``noise.gyro_bias_prior_sigma_radps``): its motion Jacobian against central
 differences, the executed prediction uses it, a constant gyro offset added to a simulated drive is recovered and
 its cost removed, and a noise-free run still tracks the ground truth exactly."""
 import dataclasses
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from app.core.trajectory_metrics import ate
-from app.vislam.config import ViSimDatasetConfig, VislamEkfConfig, VislamNoiseConfig
+from app.vislam.config import ViSimDatasetConfig, VislamEkfConfig, VislamExperimentConfig, VislamNoiseConfig
 from app.vislam.data.simulator import simulate
 from app.vislam.ekf import ViSlamEkf
 from app.vislam.pipeline import ground_truth_in_estimate_world
@@ -34,14 +34,14 @@ OFFSET_SEED = 1
 EXACT_POS_M = 1e-5
 
 
-def _noise(sigma_px=1.0, sigma_v=0.3, sigma_w=0.01):
-    return VislamNoiseConfig(sigma_px=sigma_px, motion_sigma_v_mps=sigma_v, motion_sigma_w_radps=sigma_w)
+def _noise(sigma_px=1.0, sigma_v=0.3, sigma_w=0.01, **bias):
+    return VislamNoiseConfig(sigma_px=sigma_px, motion_sigma_v_mps=sigma_v, motion_sigma_w_radps=sigma_w, **bias)
 
 
 def _bias_filter():
     seq, _ = simulate(ViSimDatasetConfig(duration_s=2.0, num_landmarks=400, max_features_per_frame=40,
                                          outlier_prob=0.0, velocity_noise_mps=0.3, velocity_noise_radps=0.01), 2)
-    ekf = ViSlamEkf("ekf", _noise(), VislamEkfConfig(gyro_bias_prior_sigma_radps=PRIOR_SIGMA_RADPS))
+    ekf = ViSlamEkf("ekf", _noise(gyro_bias_prior_sigma_radps=PRIOR_SIGMA_RADPS), VislamEkfConfig())
     frames = list(seq)
     ekf.start(seq)
     for k in range(5):
@@ -95,7 +95,7 @@ def test_bias_state_recovers_a_gyro_offset():
     T_gt = ground_truth_in_estimate_world(seq, gt)[0]
 
     def run(s, **kw):
-        r = ViSlamEkf("ekf", _noise(1.5), VislamEkfConfig(**kw)).run(s)
+        r = ViSlamEkf("ekf", _noise(1.5, **kw), VislamEkfConfig()).run(s)
         return r, ate(r.stamps_s, r.poses, gt.stamps_s, T_gt)["rmse_m"]
 
     r_b, ate_b = run(biased, gyro_bias_prior_sigma_radps=PRIOR_SIGMA_RADPS)
@@ -112,8 +112,8 @@ def test_bias_filter_noise_free_tracks_ground_truth_exactly(clone):
     seq, gt = simulate(ViSimDatasetConfig(duration_s=6.0, num_landmarks=400, max_features_per_frame=40, sigma_px=1e-9,
                                           outlier_prob=0.0, velocity_noise_mps=0.0, velocity_noise_radps=0.0), 1)
     gt_T = ground_truth_in_estimate_world(seq, gt)[0]
-    r = ViSlamEkf("ekf", _noise(1e-3, 1e-3, 1e-4), VislamEkfConfig(gyro_bias_prior_sigma_radps=PRIOR_SIGMA_RADPS,
-                                                                   first_observation_clone=clone)).run(seq)
+    r = ViSlamEkf("ekf", _noise(1e-3, 1e-3, 1e-4, gyro_bias_prior_sigma_radps=PRIOR_SIGMA_RADPS),
+                  VislamEkfConfig(first_observation_clone=clone)).run(seq)
     assert r.extra["updates_used"] > 1000 and r.extra["gated_observations"] == 0
     assert np.linalg.norm(r.poses[:, :3, 3] - gt_T[:, :3, 3], axis=1).max() < EXACT_POS_M
     assert np.abs(r.extra["gyro_bias_radps"]).max() < EXACT_POS_M
@@ -121,6 +121,13 @@ def test_bias_filter_noise_free_tracks_ground_truth_exactly(clone):
 
 def test_bias_keys_are_validated():
     with pytest.raises(ValueError, match="pose_error"):
-        VislamEkfConfig(gyro_bias_prior_sigma_radps=0.01, pose_error="report")
+        ViSlamEkf("ekf", _noise(gyro_bias_prior_sigma_radps=0.01), VislamEkfConfig(pose_error="report"))
     with pytest.raises(ValueError, match="gyro_bias_walk"):
-        VislamEkfConfig(gyro_bias_walk_radps_per_sqrt_s=1e-4)
+        VislamNoiseConfig(gyro_bias_walk_radps_per_sqrt_s=1e-4)
+    base = {"experiment": "x", "dataset": {"kind": "vi_sim"}, "noise": {"gyro_bias_prior_sigma_radps": 0.01}}
+    with pytest.raises(ValueError, match="pose_error"):
+        VislamExperimentConfig(**base, ekf={"pose_error": "report"}, estimators=["ekf_vislam"])
+    with pytest.raises(ValueError, match="applies only to the estimators"):
+        VislamExperimentConfig(**base, estimators=["dead_reckoning", "isam2_preint"])
+    assert VislamExperimentConfig(**base, ekf={"pose_error": "report"}, estimators=["isam2"]).noise == \
+        VislamNoiseConfig(gyro_bias_prior_sigma_radps=0.01)  # the graphs alone need no EKF error form

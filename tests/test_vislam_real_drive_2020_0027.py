@@ -44,7 +44,7 @@ def ekf(drive):
 
 
 def test_the_config_has_a_gyro_bias_state(drive):
-    assert drive[1].ekf.gyro_bias_prior_sigma_radps is not None
+    assert drive[1].noise.gyro_bias_prior_sigma_radps is not None
 
 
 def test_filter_meets_the_target_and_beats_dead_reckoning(drive, ekf):

@@ -58,6 +58,22 @@ class VislamNoiseConfig(StrictModel):
         1e-4, description="*_preint: GTSAM's integration-uncertainty sigma (setIntegrationCovariance gets its "
         "square): the error of integrating the samples, on top of the sensor noise.")
 
+    gyro_bias_prior_sigma_radps: PositiveFloat | None = Field(
+        None, description="Velocity input (ekf_vislam and the graphs isam2 / batch / fixed_lag, one model): a gyro "
+        "bias b (3, rad/s, body frame) estimated with a zero-mean prior of this sigma per axis; the motion uses "
+        "u - [0; b]. The EKF holds it in its joint state (needs ekf.pose_error 'invariant'), the graphs as a "
+        "Vector3 variable. null: no bias. (The *_preint graphs have their own biases: bias_prior_sigma_gyro_radps.)")
+    gyro_bias_walk_radps_per_sqrt_s: float = Field(
+        0.0, ge=0.0, description="gyro_bias_prior_sigma_radps set: random-walk density of that bias "
+        "[rad/s/sqrt(s)]: per step the EKF's bias variance grows by tau times its square, and the graphs get one "
+        "bias variable per frame joined by a random walk of sigma density * sqrt(tau); 0 = one constant bias.")
+
+    @model_validator(mode="after")
+    def _walk_needs_bias(self) -> "VislamNoiseConfig":
+        if self.gyro_bias_prior_sigma_radps is None and self.gyro_bias_walk_radps_per_sqrt_s != 0.0:
+            raise ValueError("gyro_bias_walk_radps_per_sqrt_s applies only with gyro_bias_prior_sigma_radps set")
+        return self
+
 
 class VislamEkfConfig(StrictModel):
     gate_probability: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
@@ -95,22 +111,10 @@ class VislamEkfConfig(StrictModel):
         "previous-to-current motion, as in the graphs). Off: the landmark enters at its second observation "
         "(docs/vislam_real_drives.md, section 10).")
 
-    gyro_bias_prior_sigma_radps: PositiveFloat | None = Field(
-        None, description="A gyro bias state b (3, rad/s, body frame) in the joint state, zero mean with this prior "
-        "sigma per axis: the motion uses u - [0; b]. null: no bias state. Needs pose_error 'invariant'.")
-    gyro_bias_walk_radps_per_sqrt_s: float = Field(
-        0.0, ge=0.0, description="gyro_bias_prior_sigma_radps set: random-walk density of the bias [rad/s/sqrt(s)] "
-        "(per step the bias variance grows by tau times its square); 0 = a constant bias.")
-
     @model_validator(mode="after")
     def _clone_needs_delayed_init(self) -> "VislamEkfConfig":
         if self.first_observation_clone and not self.delayed_init:
             raise ValueError("first_observation_clone applies only with delayed_init: true")
-        if self.gyro_bias_prior_sigma_radps is None:
-            if self.gyro_bias_walk_radps_per_sqrt_s != 0.0:
-                raise ValueError("gyro_bias_walk_radps_per_sqrt_s applies only with gyro_bias_prior_sigma_radps set")
-        elif self.pose_error != "invariant":
-            raise ValueError("gyro_bias_prior_sigma_radps (a gyro bias state) needs pose_error: invariant")
         return self
 
 
@@ -297,6 +301,10 @@ VIO_NOISE_KEYS = ("sigma_px", "accel_noise_density", "gyro_noise_density", "acce
                   "initial_velocity_sigma_mps", "bias_prior_sigma_accel_mps2", "bias_prior_sigma_gyro_radps")
 # the monocular visual-inertial estimators (dataset kind euroc_eqvio, and only they run on it)
 MONO_ESTIMATORS = ("imu_only", "vio_isam2", "vio_fixed_lag", "vio_batch", "msckf")
+# the velocity-input estimators that estimate a gyro bias with noise.gyro_bias_prior_sigma_radps
+GYRO_BIAS_ESTIMATORS = ("ekf_vislam", "isam2", "batch", "fixed_lag")
+# ... and the noise keys of that bias model (one for the filter and the graphs)
+GYRO_BIAS_NOISE_KEYS = ("gyro_bias_prior_sigma_radps", "gyro_bias_walk_radps_per_sqrt_s")
 # the VIO smoothers (config section vio)
 VIO_GRAPH_ESTIMATORS = ("vio_isam2", "vio_fixed_lag", "vio_batch")
 
@@ -509,6 +517,13 @@ class VislamExperimentConfig(StrictModel):
                              f"randomness), got seed={self.seed}")
         mono = [n for n in self.estimators if n in MONO_ESTIMATORS]
         other = [n for n in self.estimators if n not in MONO_ESTIMATORS]
+        if self.noise.gyro_bias_prior_sigma_radps is not None:
+            if not any(n in GYRO_BIAS_ESTIMATORS for n in self.estimators):
+                raise ValueError("noise.gyro_bias_prior_sigma_radps applies only to the estimators "
+                                 f"{', '.join(GYRO_BIAS_ESTIMATORS)}, none is in 'estimators'")
+            if "ekf_vislam" in self.estimators and self.ekf.pose_error != "invariant":
+                raise ValueError("noise.gyro_bias_prior_sigma_radps (a gyro bias state of ekf_vislam) needs "
+                                 "ekf.pose_error: invariant")
         if isinstance(self.dataset, EurocEqvioDatasetConfig):
             if other:
                 raise ValueError(f"estimator {other[0]!r} needs stereo data (dataset kind ece276a / vi_sim); "

@@ -50,7 +50,7 @@ Optional extra states, between the pose and the landmarks (``off`` = the first l
 ``ekf.first_observation_clone``: rows 6:12 are the error of a clone of the previous frame's pose (same error form),
 copied from the pose after each frame; a landmark passing the delayed-init check is triangulated from its previous
 observation at the clone (:meth:`ViSlamEkf.landmark_state_jacobian`) and updated with the current one.
-``ekf.gyro_bias_prior_sigma_radps``: three rows of a body-frame gyro bias b (rad/s), the motion uses ``u - [0; b]``
+``noise.gyro_bias_prior_sigma_radps``: three rows of a body-frame gyro bias b (rad/s), the motion uses ``u - [0; b]``
 (:meth:`ViSlamEkf.bias_jacobian`; invariant error only).
 """
 from __future__ import annotations
@@ -60,7 +60,7 @@ from scipy.linalg import cho_factor, cho_solve
 from scipy.stats import chi2
 
 from app.core.estimator import Estimator, EstimatorResult
-from app.vislam.config import VislamEkfConfig, VislamNoiseConfig, VislamTracksConfig
+from app.vislam.config import GYRO_BIAS_NOISE_KEYS, VislamEkfConfig, VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import ViFrame, VISequence, first_features
 from app.vislam.outliers import TrackGate, motion_covariance
 from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_se3, left_jacobian_so3
@@ -262,12 +262,14 @@ class ViSlamEkf(Estimator):
             raise ValueError(f"landmark_param must be one of {LANDMARK_PARAMS}, got {ekf.landmark_param!r}")
         self.noise, self.cfg, self.max_features_per_frame = noise, ekf, max_features_per_frame
         self.inv = ekf.pose_error == "invariant"
+        if noise.gyro_bias_prior_sigma_radps is not None and not self.inv:
+            raise ValueError("noise.gyro_bias_prior_sigma_radps (a gyro bias state) needs ekf.pose_error: invariant")
         self.idp = ekf.landmark_param == "inverse_depth"
 
     def noise_keys(self) -> tuple[str, ...]:
-        return FILTER_NOISE_KEYS
+        return FILTER_NOISE_KEYS + GYRO_BIAS_NOISE_KEYS
 
-    def noise_used(self) -> dict[str, float]:
+    def noise_used(self) -> dict[str, float | None]:
         """The noise values (sigmas) this estimator uses, under their config key names (the stereo row
         model, not a value, is in the saved config)."""
         return {k: getattr(self.noise, k) for k in self.noise_keys() if k not in MODEL_NOISE_KEYS}
@@ -293,17 +295,17 @@ class ViSlamEkf(Estimator):
         self.clone = c.first_observation_clone
         if self.clone:
             P = np.block([[P, P], [P, P]])
-        # gyro_bias_prior_sigma_radps: rows ib:ib+3 hold the gyro bias error (rad/s, body frame)
-        self.bias = c.gyro_bias_prior_sigma_radps is not None
+        # noise.gyro_bias_prior_sigma_radps: rows ib:ib+3 hold the gyro bias error (rad/s, body frame)
+        self.bias = self.noise.gyro_bias_prior_sigma_radps is not None
         self.ib = P.shape[0]
         if self.bias:
             Pn = np.zeros((self.ib + 3, self.ib + 3))
             Pn[:self.ib, :self.ib] = P
-            Pn[self.ib:, self.ib:] = c.gyro_bias_prior_sigma_radps**2 * np.eye(3)
+            Pn[self.ib:, self.ib:] = self.noise.gyro_bias_prior_sigma_radps**2 * np.eye(3)
             P = Pn
         self.off = P.shape[0]
         self.P = P
-        self.bias_walk_var = c.gyro_bias_walk_radps_per_sqrt_s**2   # [(rad/s)^2 / s]
+        self.bias_walk_var = self.noise.gyro_bias_walk_radps_per_sqrt_s**2   # [(rad/s)^2 / s]
         self.T_clone = self.T_w_i.copy()
         self.b_w = np.zeros(3)                      # gyro bias estimate [rad/s] (bias state only)
         self.act_ids = np.zeros(0, dtype=int)       # landmark id of each active slot

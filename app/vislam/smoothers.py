@@ -8,6 +8,12 @@ Velocity-input graph (identical information to the EKF):
 - ``BetweenFactorPose3(X(k), X(k+1), exp(tau_k hat(u_k)))`` with noise sigmas ``tau_k * sigma`` in
   GTSAM's [rot; trans] order (the EKF's W: the motion noise enters as a body-frame perturbation of the
   pose at k+1, the same as a BetweenFactor's error ``Log(meas^-1 X_k^-1 X_{k+1})``).
+- ``noise.gyro_bias_prior_sigma_radps`` set (the EKF's gyro bias model): a gyro bias variable ``G`` (Vector3,
+  rad/s, body frame) with a zero prior of that sigma, one ``G(0)`` if ``noise.gyro_bias_walk_radps_per_sqrt_s`` is 0,
+  else ``G(k)`` per frame joined by ``BetweenFactorVector(G(k-1), G(k), 0)`` of sigma ``walk * sqrt(tau_k)``; the
+  between factor is then replaced by :func:`biased_motion_factor` (the same noise), error
+  ``Log(exp(tau_k (u_k - [0; b]))^-1 X_k^-1 X_{k+1})`` with b = G(0) or G(k). The fixed-lag smoother keeps G(0) in
+  its window (its stamp is refreshed each frame) and marginalises G(k) with X(k). Unset: exactly the factors above.
 - ``GenericStereoFactor3D(StereoPoint2(uL, uR, v), Diagonal(sigma_px, sigma_px, sigma_v), X(k), L(j),
   Cal3_S2Stereo(fx, fy, 0, cx, cy, b), body_P_sensor=T_i_c)`` under a Huber kernel. GTSAM's stereo
   point has one row coordinate (rectified): ``noise.stereo_row = "mean"`` (and ``"both"``, the EKF's four
@@ -56,13 +62,14 @@ import time
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import B, L, V, X
+from gtsam.symbol_shorthand import B, G, L, V, X
 
 from app.core.estimator import Estimator, EstimatorResult
-from app.vislam.config import VislamGtsamConfig, VislamNoiseConfig, VislamTracksConfig
+from app.vislam.config import GYRO_BIAS_NOISE_KEYS, VislamGtsamConfig, VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import ViFrame, VISequence, first_features, integrate_interval
 from app.vislam.outliers import TrackGate
-from factors.gtsam_adapters import pose3, reorder_vw_wv
+from factors.between import biased_motion_residual_and_jacobians
+from factors.gtsam_adapters import PERM_VW_WV, pose3, reorder_vw_wv, twist_vw_wv
 from factors.se3 import exp_se3, inv_se3
 from factors.stereo import project, three_number_measurement, triangulate
 
@@ -109,7 +116,7 @@ def graph_noise_keys(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -
     sigma of a preintegration graph only as the default of its initial-velocity prior)."""
     keys = GRAPH_NOISE_KEYS + (("sigma_px",) if g.sigma_px is None else ())
     if not preint:
-        return keys + ("motion_sigma_v_mps", "motion_sigma_w_radps")
+        return keys + ("motion_sigma_v_mps", "motion_sigma_w_radps") + GYRO_BIAS_NOISE_KEYS
     return keys + PREINT_NOISE_KEYS + (("motion_sigma_v_mps",) if n.initial_velocity_sigma_mps is None else ())
 
 
@@ -286,6 +293,41 @@ def _between_noise(tau: float, n: VislamNoiseConfig):
     return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, tau * n.motion_sigma_w_radps), np.full(3, tau * n.motion_sigma_v_mps)])
 
 
+def biased_motion_factor(key_i: int, key_j: int, key_b: int, u: np.ndarray, tau_s: float, noise) -> gtsam.CustomFactor:
+    """The velocity-input motion factor with a gyro bias variable ``key_b`` (Vector3, rad/s, body frame) on the
+    measured twist u = [v; w] (slamlab order) held over tau_s: error ``Log(exp(tau (u - [0; b]))^-1 X_i^-1 X_j)``
+    in GTSAM's [w; v] order with analytic Jacobians (:func:`factors.between.biased_motion_residual_and_jacobians`,
+    right increments = GTSAM's Pose3 retraction). At b = 0 its error is BetweenFactorPose3's with
+    ``exp(tau u)``; ``noise`` is that factor's (:func:`_between_noise`)."""
+    u = np.asarray(u, dtype=float).copy()
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        ki, kj, kb = this.keys()
+        r, J_i, J_j, J_b = biased_motion_residual_and_jacobians(
+            values.atPose3(ki).matrix(), values.atPose3(kj).matrix(), u, tau_s, values.atVector(kb))
+        if jacobians is not None:
+            jacobians[0] = reorder_vw_wv(J_i)
+            jacobians[1] = reorder_vw_wv(J_j)
+            jacobians[2] = J_b[list(PERM_VW_WV), :]
+        return twist_vw_wv(r)
+
+    return gtsam.CustomFactor(noise, gtsam.KeyVector([key_i, key_j, key_b]), error)
+
+
+def _gyro_bias_extra(values: gtsam.Values, key: int, cov_of) -> dict[str, list[float] | None]:
+    """The final gyro bias estimate [rad/s] of a velocity-input graph with a bias variable and its marginal sigma
+    (``cov_of(key)`` -> 3x3, None where the solver gives no marginal)."""
+    out: dict[str, list[float] | None] = {"gyro_bias_radps": np.asarray(values.atVector(key), float).tolist(),
+                                          "gyro_bias_sigma_radps": None}
+    try:
+        cov = cov_of(key)
+    except RuntimeError:
+        cov = None
+    if cov is not None:
+        out["gyro_bias_sigma_radps"] = np.sqrt(np.diag(np.asarray(cov))).tolist()
+    return out
+
+
 def _prior_noise(n: VislamNoiseConfig):
     return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, n.prior_sigma_rad), np.full(3, n.prior_sigma_m)])
 
@@ -359,6 +401,10 @@ class _Builder:
         self.T_w_i0, self.n, self.g, self.preint = seq.T_w_i0, n, g, preint
         self.t_prev = 0.0          # stamp and measured twist of the previous frame (velocity input)
         self.u_prev = np.zeros(6)
+        # velocity input with noise.gyro_bias_prior_sigma_radps: the gyro bias variables (module docstring)
+        self.gyro_bias_sigma = None if preint else n.gyro_bias_prior_sigma_radps
+        self.gyro_bias_walk = n.gyro_bias_walk_radps_per_sqrt_s
+        self.gyro_bias_guess = np.zeros(3)  # the latest bias estimate handed in (initial values of the next)
         if preint:
             if seq.raw_imu is None:
                 raise ValueError("the IMU-preintegration graph needs raw IMU (simulator dataset)")
@@ -374,12 +420,24 @@ class _Builder:
             self.prm = prm
             self.bias = gtsam.imuBias.ConstantBias()
 
+    @property
+    def gyro_bias(self) -> bool:
+        """Whether the velocity-input graph has gyro bias variables."""
+        return self.gyro_bias_sigma is not None
+
+    def gyro_bias_key(self, k: int) -> int:
+        """The gyro bias variable of the interval that starts at frame k: G(k) with a random walk, else G(0)."""
+        return G(k) if self.gyro_bias_walk > 0.0 else G(0)
+
     def initial(self, frame: ViFrame, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> None:
         """Priors and initial values of frame 0. Preintegration: the initial world velocity is the first
         measured body velocity rotated by the initial pose, with the prior sigma of that measurement."""
         n = self.n
         graph.add(gtsam.PriorFactorPose3(X(0), pose3(self.T_w_i0), _prior_noise(n)))
         values.insert(X(0), pose3(self.T_w_i0))
+        if self.gyro_bias:
+            graph.add(gtsam.PriorFactorVector(G(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, self.gyro_bias_sigma)))
+            values.insert(G(0), np.zeros(3))
         if self.preint:
             v0 = self.T_w_i0[:3, :3] @ frame.linear_velocity_mps
             graph.add(gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, initial_velocity_sigma_mps(n))))
@@ -397,6 +455,8 @@ class _Builder:
             self.initial(frame, graph, values)
             return self.T_w_i0
         nav_prev = bias_prev = None
+        if self.gyro_bias:
+            self.gyro_bias_guess = np.asarray(smoother.calculateEstimateVector(self.gyro_bias_key(k - 1)), float)
         if self.preint:
             nav_prev = gtsam.NavState(smoother.calculateEstimatePose3(X(k - 1)),
                                       smoother.calculateEstimateVector(V(k - 1)))
@@ -408,8 +468,18 @@ class _Builder:
         """Add the factor(s) from frame k-1 to k and initial values of frame k; returns the guess T_w_i(k)."""
         tau = frame.stamp_s - self.t_prev
         if not self.preint:
-            E = exp_se3(tau * self.u_prev)
-            graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), pose3(E), _between_noise(tau, self.n)))
+            if not self.gyro_bias:
+                E = exp_se3(tau * self.u_prev)
+                graph.add(gtsam.BetweenFactorPose3(X(k - 1), X(k), pose3(E), _between_noise(tau, self.n)))
+            else:
+                b = self.gyro_bias_guess
+                graph.add(biased_motion_factor(X(k - 1), X(k), self.gyro_bias_key(k - 1), self.u_prev, tau,
+                                               _between_noise(tau, self.n)))
+                if self.gyro_bias_walk > 0.0:
+                    graph.add(gtsam.BetweenFactorVector(G(k - 1), G(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(
+                        3, self.gyro_bias_walk * np.sqrt(tau))))
+                    values.insert(G(k), b)
+                E = exp_se3(tau * (self.u_prev - np.r_[np.zeros(3), b]))
             guess = T_prev @ E
             values.insert(X(k), pose3(guess))
             self.t_prev, self.u_prev = frame.stamp_s, frame.twist
@@ -558,6 +628,9 @@ class ViIsam2(_GraphEstimator):
                        "online_ate_note": "poses = final smoothed estimate; extra.online_final_position_m = "
                                           "the filtered estimate of the last frame"}, marg, self.gate)
         res.extra["online_final_position_m"] = self.online[-1][:3, 3].tolist()
+        if self.builder.gyro_bias:
+            res.extra.update(_gyro_bias_extra(current, self.builder.gyro_bias_key(len(self.stamps) - 1),
+                                              marg.marginalCovariance if marg is not None else self.isam.marginalCovariance))
         return res
 
 
@@ -644,6 +717,10 @@ class ViBatch(_GraphEstimator):
                 values.update(B(k), init.atConstantBias(B(k)))
             self.book.frame(k, ids, z, lambda kk: guesses[kk], graph, values,
                             lambda j: np.asarray(init.atPoint3(L(j))) if init.exists(L(j)) else self.book.landmark_init[j])
+        if self.builder.gyro_bias:  # gyro bias variables: iSAM2's estimate
+            for key in gtsam.KeyVector(values.keys()):
+                if gtsam.Symbol(key).chr() == ord("g"):
+                    values.update(key, init.atVector(key))
         # landmarks: iSAM2's estimate (the book triangulated at iSAM2's poses otherwise)
         for j in self.book.in_graph:
             if init.exists(L(j)):
@@ -673,11 +750,16 @@ class ViBatch(_GraphEstimator):
             if e2 < e1:
                 current = cur2
         marg = _marginals(graph, current) if g.compute_marginals else None
-        return _result(self.name, self.kind, self.stamps, current, self.book,
-                       {"indeterminant_recoveries": recoveries, "lm_iterations": iters,
-                        "iteration_ms": iteration_ms,
-                        "final_error": float(graph.error(current)), "batch_init": g.batch_init,
-                        "lm_retry": retry, "lm_behind_factors_first": behind}, marg, self.gate)
+        res = _result(self.name, self.kind, self.stamps, current, self.book,
+                      {"indeterminant_recoveries": recoveries, "lm_iterations": iters,
+                       "iteration_ms": iteration_ms,
+                       "final_error": float(graph.error(current)), "batch_init": g.batch_init,
+                       "lm_retry": retry, "lm_behind_factors_first": behind}, marg, self.gate)
+        if self.builder.gyro_bias:
+            m = marg if marg is not None else _marginals(graph, current)
+            res.extra.update(_gyro_bias_extra(current, self.builder.gyro_bias_key(len(self.stamps) - 1),
+                                              m.marginalCovariance if m is not None else (lambda key: None)))
+        return res
 
 
 def _is_landmark(key: int) -> bool:
@@ -742,7 +824,9 @@ class ViFixedLag(_GraphEstimator):
         self._new_gate(seq)
 
     def _frame_keys(self, kk: int) -> tuple[int, ...]:
-        return (X(kk), V(kk), B(kk)) if self.preint else (X(kk),)
+        if self.preint:
+            return (X(kk), V(kk), B(kk))
+        return (X(kk), G(kk)) if self.builder.gyro_bias and self.builder.gyro_bias_walk > 0.0 else (X(kk),)
 
     def step(self, k: int, frame: ViFrame) -> None:
         g, book, stamp, heap, left_pose, t = self.g, self.book, self.stamp, self.heap, self.left_pose, self.t
@@ -762,6 +846,8 @@ class ViFixedLag(_GraphEstimator):
         new_ts = gtsam.FixedLagSmootherKeyTimestampMap()
         for key in gtsam.KeyVector(values.keys()):
             new_ts[key] = t[k]
+        if self.builder.gyro_bias and self.builder.gyro_bias_walk == 0.0:
+            new_ts[G(0)] = t[k]  # the one constant bias stays in the window
         for j in ids.tolist():  # every landmark in the window observed now (also by an
             if j in book.in_graph and j not in book.gone:  # observation the gate dropped): refreshed
                 new_ts[L(j)] = t[k]
@@ -818,4 +904,6 @@ class ViFixedLag(_GraphEstimator):
                        "window_key_mismatch": len(window_keys ^ set(self.stamp)),
                        "online_ate_note": "poses = estimate when the frame left the window"}, gate=self.gate)
         res.extra["online_final_position_m"] = self.online[-1][:3, 3].tolist()
+        if self.builder.gyro_bias:
+            res.extra.update(_gyro_bias_extra(final, self.builder.gyro_bias_key(n - 1), sm.marginalCovariance))
         return res
