@@ -26,8 +26,7 @@ from typing import Literal
 
 import numpy as np
 
-from factors.se3 import (adjoint, curly_hat, exp_se3, inv_se3, left_jacobian_inv_se3, left_jacobian_se3, log_se3,
-                         right_jacobian_inv_se3)
+from factors.se3 import adjoint, curly_hat, inv_se3, log_se3, right_jacobian_inv_se3
 
 JacobianMode = Literal["exact", "first_order"]
 
@@ -56,27 +55,34 @@ def between_residuals_and_jacobians(
     return r, -J_j, J_j
 
 
-def biased_motion_residual_and_jacobians(
-    T_i: np.ndarray, T_j: np.ndarray, u: np.ndarray, tau_s: float, b_radps: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+
+def biased_motion_error_gtsam(X_i, X_j, u: np.ndarray, tau_s: float, b_radps: np.ndarray, jacobians: bool = True):
     """The velocity-input motion error with a gyro bias b (body frame, rad/s) on the measured twist
-    ``u = [v; w]`` held over ``tau_s``::
+    ``u = [v; w]`` (slamlab order) held over ``tau_s``, on ``gtsam.Pose3`` X_i, X_j, in GTSAM's conventions
+    (tangent order [w; v], right increments ``X <- X Exp(d)``: Pose3's retraction)::
 
-        xi = tau (u - [0; b]),   r = log(exp(xi)^-1 T_i^-1 T_j)   ([v; w])
+        xi = tau (u - [0; b])  (as [w - b; v]),   M = Exp(xi)^-1 X_i^-1 X_j,   e = Log(M)
 
-    and its Jacobians wrt RIGHT increments ``T <- T exp(d)`` (GTSAM's Pose3 retraction; d = [v; w]) and wrt b.
-    With ``H = T_i^-1 T_j`` and ``J_r(x) = J_l(-x)``::
+    Jacobians, with ``H = X_i^-1 X_j``, ``J_r^-1(e)`` = ``Pose3.LogmapDerivative(M)``, ``J_r(xi)`` =
+    ``Pose3.ExpmapDerivative(xi)``::
 
-        dr/dd_j = J_r^-1(r)
-        dr/dd_i = -J_r^-1(r) Ad_{H^-1}                      (T_i^-1 <- exp(-d_i) T_i^-1)
-        dr/db   = tau J_l^-1(r) J_r(xi) [0; I]              (exp(xi - tau [0; db]) = exp(xi) exp(-tau J_r(xi) [0; db]))
+        de/dd_j = J_r^-1(e)
+        de/dd_i = -J_r^-1(e) Ad_{H^-1}                          (X_i^-1 <- Exp(-d_i) X_i^-1)
+        de/db   = tau J_r^-1(e) Ad_{M^-1} J_r(xi) [I; 0]         (Exp(xi - tau [db; 0]) = Exp(xi) Exp(-tau J_r(xi) [db; 0]),
+                                                                 Exp(a) M = M Exp(Ad_{M^-1} a))
 
-    Returns r (6,), dr/dd_i (6, 6), dr/dd_j (6, 6), dr/db (6, 3). At b = 0 the residual is that of
-    :func:`between_residuals` with ``Z = exp(tau u)``."""
-    xi = tau_s * (np.asarray(u, dtype=float) - np.r_[np.zeros(3), np.asarray(b_radps, dtype=float)])
-    H = inv_se3(T_i) @ T_j
-    r = log_se3(inv_se3(exp_se3(xi)) @ H)
-    J_j = right_jacobian_inv_se3(r)
-    J_i = -J_j @ adjoint(inv_se3(H))
-    J_b = tau_s * left_jacobian_inv_se3(r) @ left_jacobian_se3(-xi)[:, 3:]
-    return r, J_i, J_j, J_b
+    Returns e (6,) and, with ``jacobians``, de/dd_i (6, 6), de/dd_j (6, 6), de/db (6, 3) (else None). At b = 0, e is
+    BetweenFactorPose3's error with the measurement Exp(tau u)."""
+    import gtsam
+
+    u = np.asarray(u, dtype=float)
+    xi = tau_s * np.r_[u[3:] - np.asarray(b_radps, dtype=float), u[:3]]
+    H = X_i.between(X_j)
+    M = gtsam.Pose3.Expmap(xi).between(H)
+    e = gtsam.Pose3.Logmap(M)
+    if not jacobians:
+        return e, None, None, None
+    J_j = gtsam.Pose3.LogmapDerivative(M)
+    J_i = -J_j @ H.inverse().AdjointMap()
+    J_b = tau_s * J_j @ M.inverse().AdjointMap() @ gtsam.Pose3.ExpmapDerivative(xi)[:, :3]
+    return e, J_i, J_j, J_b

@@ -68,8 +68,8 @@ from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import GYRO_BIAS_NOISE_KEYS, VislamGtsamConfig, VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import ViFrame, VISequence, first_features, integrate_interval
 from app.vislam.outliers import TrackGate
-from factors.between import biased_motion_residual_and_jacobians
-from factors.gtsam_adapters import PERM_VW_WV, pose3, reorder_vw_wv, twist_vw_wv
+from factors.between import biased_motion_error_gtsam
+from factors.gtsam_adapters import pose3, reorder_vw_wv
 from factors.se3 import exp_se3, inv_se3
 from factors.stereo import project, three_number_measurement, triangulate
 
@@ -296,20 +296,18 @@ def _between_noise(tau: float, n: VislamNoiseConfig):
 def biased_motion_factor(key_i: int, key_j: int, key_b: int, u: np.ndarray, tau_s: float, noise) -> gtsam.CustomFactor:
     """The velocity-input motion factor with a gyro bias variable ``key_b`` (Vector3, rad/s, body frame) on the
     measured twist u = [v; w] (slamlab order) held over tau_s: error ``Log(exp(tau (u - [0; b]))^-1 X_i^-1 X_j)``
-    in GTSAM's [w; v] order with analytic Jacobians (:func:`factors.between.biased_motion_residual_and_jacobians`,
-    right increments = GTSAM's Pose3 retraction). At b = 0 its error is BetweenFactorPose3's with
+    in GTSAM's [w; v] order with analytic Jacobians (:func:`factors.between.biased_motion_error_gtsam`, right
+    increments = GTSAM's Pose3 retraction). At b = 0 its error is BetweenFactorPose3's with
     ``exp(tau u)``; ``noise`` is that factor's (:func:`_between_noise`)."""
     u = np.asarray(u, dtype=float).copy()
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         ki, kj, kb = this.keys()
-        r, J_i, J_j, J_b = biased_motion_residual_and_jacobians(
-            values.atPose3(ki).matrix(), values.atPose3(kj).matrix(), u, tau_s, values.atVector(kb))
+        e, J_i, J_j, J_b = biased_motion_error_gtsam(values.atPose3(ki), values.atPose3(kj), u, tau_s,
+                                                     values.atVector(kb), jacobians is not None)
         if jacobians is not None:
-            jacobians[0] = reorder_vw_wv(J_i)
-            jacobians[1] = reorder_vw_wv(J_j)
-            jacobians[2] = J_b[list(PERM_VW_WV), :]
-        return twist_vw_wv(r)
+            jacobians[0], jacobians[1], jacobians[2] = J_i, J_j, J_b
+        return e
 
     return gtsam.CustomFactor(noise, gtsam.KeyVector([key_i, key_j, key_b]), error)
 
