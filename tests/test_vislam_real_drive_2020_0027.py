@@ -1,6 +1,7 @@
 """ECE 276A 2020/0027 (KITTI 07): the shipped EKF (gyro bias state) meets the filter target, and its GT-free bias
-estimate agrees with the gyro offset measured between the 2020 and 2019 files of the same drive
-(docs/vislam_real_drives.md, sections 1(b) and 10). Needs the data (require_data); ~40 s on an idle 2-core machine."""
+estimate (and the iSAM2 graph's, the same noise key) agrees with the gyro offset measured between the 2020 and 2019
+files of the same drive
+(docs/vislam_real_drives.md, sections 1(b), 10 and 12b). Needs the data (require_data); ~60 s on an idle 2-core machine."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -55,7 +56,7 @@ def test_filter_meets_the_target_and_beats_dead_reckoning(drive, ekf):
     assert ekf[1] < ate_dr, (ekf[1], ate_dr)
 
 
-def test_bias_estimate_agrees_with_the_offset_between_the_two_files(drive, ekf):
+def _file_offset(drive):
     """Ground-truth free: the same drive's 2019 file has the same stamps; the mean of w2020 - w2019 is the 2020
     gyro's offset relative to it (measured 0.0042 / 0.0049 / 0.0049 rad/s, standard error 0.0015)."""
     root, _, data, _ = drive
@@ -65,7 +66,23 @@ def test_bias_estimate_agrees_with_the_offset_between_the_two_files(drive, ekf):
     n = min(data.sequence.num_frames, seq19.num_frames)
     assert np.allclose(data.sequence.stamps_s[:n], seq19.stamps_s[:n])
     diff = data.sequence.angular_velocity_radps[:n] - seq19.angular_velocity_radps[:n]
-    offset, se = diff.mean(axis=0), diff.std(axis=0) / np.sqrt(n)
+    return diff.mean(axis=0), diff.std(axis=0) / np.sqrt(n)
+
+
+def test_bias_estimate_agrees_with_the_offset_between_the_two_files(drive, ekf):
+    offset, se = _file_offset(drive)
     b, sigma = np.array(ekf[0].extra["gyro_bias_radps"]), np.array(ekf[0].extra["gyro_bias_sigma_radps"])
     assert np.all(np.abs(b - offset) < BIAS_SIGMAS * np.hypot(sigma, se)), (b, offset, sigma, se)
     assert np.all(np.abs(b) > BIAS_NONZERO_SIGMAS * sigma), (b, sigma)  # the estimate is not zero within its sigma
+
+
+def test_graph_has_the_same_bias_model_and_estimates_the_same_offset(drive, ekf):
+    """The velocity-input graph reads the same noise key (one model): iSAM2's bias variable agrees with the
+    file-difference offset and with the filter's estimate (measured 0.0043 / 0.0051 / 0.0052 +- 0.0015 rad/s)."""
+    _, cfg, data, _ = drive
+    r = run_estimator(make_estimator("isam2", cfg), data.sequence)
+    offset, se = _file_offset(drive)
+    b, sigma = np.array(r.extra["gyro_bias_radps"]), np.array(r.extra["gyro_bias_sigma_radps"])
+    assert np.all(np.abs(b - offset) < BIAS_SIGMAS * np.hypot(sigma, se)), (b, offset, sigma, se)
+    assert np.all(np.abs(b - np.array(ekf[0].extra["gyro_bias_radps"])) < BIAS_SIGMAS * sigma)
+    assert np.all(np.abs(b) > BIAS_NONZERO_SIGMAS * sigma), (b, sigma)
