@@ -20,7 +20,9 @@ noise:
   # sections 10 and 12b): this file's gyro = the 2019 file's + 0.0042 / 0.0049 / 0.0049 rad/s (GT-free, section
   # 1(b)); the filter estimates 0.0044 / 0.0054 / 0.0053 +- 0.0015 without ground truth; EKF ATE 4.31 -> 2.92 m
   # (prior sigma 0.005 / 0.02: 3.09 / 2.59 m; 0.01 = twice the measured offset, not chosen on the ATE). NOT on the
-  # 2019 files: there the EKF's bias state takes 1.94 / 3.77 / 1.17 to 11.7 / 12.5 / 27.6 m
+  # 2019 files: there the EKF's bias state takes 1.94 / 3.77 / 1.17 to 11.7 / 12.5 / 27.6 m (the batch graph's
+  # optimum too: 1.82 / 3.64 / 1.22 -> 11.0 / 15.3 / 4.3 m). Here the graphs estimate the same bias but lose: iSAM2 /
+  # batch / fixed-lag 2.315 / 2.764 / 2.427 -> 2.777 / 3.241 / 2.711 m (the offset removal itself does that, 12b)
   gyro_bias_prior_sigma_radps: 0.01
 # the per-frame track gate against the measured motion (app/vislam/outliers.py), the same for the EKF and the
 # graphs: 91 of 1100 frames repeat the previous frame's pixels of every old track (docs/vislam_real_drives.md)
