@@ -53,3 +53,35 @@ def between_residuals_and_jacobians(
     r = between_residuals(T_i, T_j, Z_ij)
     J_j = residual_jacobian(r, mode) @ adjoint(inv_se3(T_j))
     return r, -J_j, J_j
+
+
+def biased_motion_error_gtsam(X_i, X_j, u: np.ndarray, tau_s: float, b_radps: np.ndarray, jacobians: bool = True):
+    """The velocity-input motion error with a gyro bias b (body frame, rad/s) on the measured twist
+    ``u = [v; w]`` (slamlab order) held over ``tau_s``, on ``gtsam.Pose3`` X_i, X_j, in GTSAM's conventions
+    (tangent order [w; v], right increments ``X <- X Exp(d)``: Pose3's retraction)::
+
+        xi = tau (u - [0; b])  (as [w - b; v]),   M = Exp(xi)^-1 X_i^-1 X_j,   e = Log(M)
+
+    Jacobians, with ``H = X_i^-1 X_j``, ``J_r^-1(e)`` = ``Pose3.LogmapDerivative(M)``, ``J_r(xi)`` =
+    ``Pose3.ExpmapDerivative(xi)``::
+
+        de/dd_j = J_r^-1(e)
+        de/dd_i = -J_r^-1(e) Ad_{H^-1}                          (X_i^-1 <- Exp(-d_i) X_i^-1)
+        de/db   = tau J_r^-1(e) Ad_{M^-1} J_r(xi) [I; 0]         (Exp(xi - tau [db; 0]) = Exp(xi) Exp(-tau J_r(xi) [db; 0]),
+                                                                 Exp(a) M = M Exp(Ad_{M^-1} a))
+
+    Returns e (6,) and, with ``jacobians``, de/dd_i (6, 6), de/dd_j (6, 6), de/db (6, 3) (else None). At b = 0, e is
+    BetweenFactorPose3's error with the measurement Exp(tau u)."""
+    import gtsam
+
+    u = np.asarray(u, dtype=float)
+    xi = tau_s * np.r_[u[3:] - np.asarray(b_radps, dtype=float), u[:3]]
+    H = X_i.between(X_j)
+    M = gtsam.Pose3.Expmap(xi).between(H)
+    e = gtsam.Pose3.Logmap(M)
+    if not jacobians:
+        return e, None, None, None
+    J_j = gtsam.Pose3.LogmapDerivative(M)
+    J_i = -J_j @ H.inverse().AdjointMap()
+    J_b = tau_s * J_j @ M.inverse().AdjointMap() @ gtsam.Pose3.ExpmapDerivative(xi)[:, :3]
+    return e, J_i, J_j, J_b
