@@ -25,8 +25,11 @@ MC_DRAWS = 10  # fresh noise on both images of the same rendered pair
 CHI2_BAND = (3.0, 12.0)
 RAW_CHI2_MIN = 12.0  # the raw information is measured at 14.85: it must stay outside the band
 # the information of the pixel noise alone: without the model-error factor information_scale (calibrated on
-# whole sequences, where model error dominates; docs/rgbd_covariance.md)
-PIXEL_NOISE_ONLY = DirectAlignmentConfig(information_scale=1.0)
+# whole sequences, where model error dominates; docs/rgbd_covariance.md), on every pixel: the figures above
+# are for every pixel; with the default selection (half the pixels on 2 levels) the raw information's mean
+# chi2 is 11.8, inside the band, so the raw-vs-calibrated contrast this test checks needs every pixel (the
+# selection's calibrated information: tests/test_pixel_selection.py)
+PIXEL_NOISE_ONLY = DirectAlignmentConfig(information_scale=1.0, pixel_fraction=1.0)
 
 
 @pytest.fixture(scope="module")

@@ -151,9 +151,10 @@ INFO_DRAWS = 4  # fresh image noise on the same pair
 # is a factor 2 around the measured value: it catches a sigma / variance mix-up (~100x) or a lost robust weight.
 CHI2_MEAN_MEASURED = 15.6
 CHI2_WINDOW_FACTOR = 2.0
-# these tests are about the raw normal-equation information (the calibrated default is tested in
-# tests/test_alignment_covariance.py)
-RAW_INFORMATION = DirectAlignmentConfig(information_model="raw", information_scale=1.0)
+# these tests are about the raw normal-equation information of every pixel (the figures above; the calibrated
+# default is tested in tests/test_alignment_covariance.py, the default pixel selection in
+# tests/test_pixel_selection.py)
+RAW_INFORMATION = DirectAlignmentConfig(information_model="raw", information_scale=1.0, pixel_fraction=1.0)
 
 
 @pytest.fixture(scope="module")

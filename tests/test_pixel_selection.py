@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 from _rgbd_synth import K_FR1, pose, render
 
-from app.rgbd.frontend.alignment import DirectAlignmentConfig, align
+from app.rgbd.frontend.alignment import (
+    INFORMATION_SCALE,
+    INFORMATION_SCALE_EVERY_PIXEL,
+    DirectAlignmentConfig,
+    align,
+)
 from app.rgbd.frontend.pyramid import build_pyramid
 from factors.photometric import select_gradient_pixels
 from factors.se3 import inv_se3, log_se3
@@ -55,12 +60,18 @@ def _reference_mask(gray: np.ndarray, depth: np.ndarray, fraction: float, block:
     return mask
 
 
-def test_default_aligns_every_pixel_and_the_levels_default_to_two():
+def test_default_selects_half_the_pixels_on_two_levels_with_its_own_calibration():
     cfg = DirectAlignmentConfig()
-    assert cfg.pixel_fraction == 1.0 and cfg.pixel_selection_levels == 2
+    assert cfg.pixel_fraction == FRACTION and cfg.pixel_selection_levels == 2
+    # the information scale is calibrated per selection: the default is the selection's value, and the every-pixel
+    # value is a named constant (docs/rgbd_covariance.md, "Recalibration with the pixel selection")
+    assert cfg.information_scale == INFORMATION_SCALE and INFORMATION_SCALE != INFORMATION_SCALE_EVERY_PIXEL
     gr, zr = render(T_W_REF)
     lvl = build_pyramid(gr, zr, K_FR1, 5)[1]
-    assert lvl.selected_points(cfg.pixel_fraction, cfg.pixel_block_px)[0] is lvl.points[0]
+    n_all = lvl.points[0].shape[0]
+    n_sel = lvl.selected_points(cfg.pixel_fraction, cfg.pixel_block_px)[0].shape[0]
+    assert FRACTION * n_all <= n_sel < n_all  # ceil(f n) per block: at least half, fewer than all
+    assert lvl.selected_points(1.0, cfg.pixel_block_px)[0] is lvl.points[0]  # 1 = every pixel
 
 
 @pytest.mark.parametrize("fraction, block", [(0.5, 16), (0.3, 8), (0.25, 7), (1.0, 16)])
@@ -144,3 +155,21 @@ def test_selected_pixels_keep_the_pose_accuracy(mc_draws):
     err_all = np.array([np.linalg.norm(e) for _, _, e, _ in mc_draws])
     assert np.sqrt(np.mean(err_sel ** 2)) <= max(POSE_ERROR_RATIO_MAX * np.sqrt(np.mean(err_all ** 2)),
                                                  POSE_ERROR_FLOOR), (err_sel, err_all)
+
+
+# valid_fraction with the selection is the every-pixel statistic (valid warped pixels / pixels of the level)
+# estimated on the selected pixels; on this pair the selected pixels' valid share differs from every pixel's
+# (high-gradient pixels are not spread uniformly over the overlap): measured 0.9000 vs 0.9041, 0.004; the old
+# count (selected valid pixels / all pixels) gave ~0.45
+VALID_FRACTION_SELECTION_TOL = 0.01
+
+
+def test_valid_fraction_counts_relative_to_the_selected_pixels():
+    gr, zr = render(T_W_REF)
+    gt, zt = render(T_W_REF @ T_REF_TGT)
+    ref, tgt = build_pyramid(gr, zr, K_FR1, 5), build_pyramid(gt, zt, K_FR1, 5)
+    full, sel = align(ref, tgt, EVERY_PIXEL), align(ref, tgt, SELECTED)
+    assert full.num_aligned == full.num_reference == ref[1].points[0].shape[0]
+    assert sel.num_reference == full.num_reference and sel.num_aligned < 0.6 * sel.num_reference
+    assert sel.num_valid < 0.6 * full.num_valid  # the count itself is of the selected pixels
+    assert sel.valid_fraction == pytest.approx(full.valid_fraction, abs=VALID_FRACTION_SELECTION_TOL)

@@ -48,11 +48,16 @@ from factors.se3 import exp_se3, inv_se3, log_se3, project_se3
 
 _ROBUST_KIND = {"none": ph.ROBUST_NONE, "huber": ph.ROBUST_HUBER, "student_t": ph.ROBUST_STUDENT_T}
 _MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian = 1.4826 * median absolute deviation
-# model-error factor of the information (docs/rgbd_covariance.md): on the synthetic fr2/desk sequence (994
-# frames, 176 keyframes) the block-sandwich information of the keyframe edges gives chi2/6 = 78 for single
-# edges and 220 for chains of 10 edges (errors of consecutive edges are correlated), 1/220 makes the
-# keyframe NEES 4.5 (manual closures) / 5.7 (automatic) for 6 expected
-INFORMATION_SCALE = 1.0 / 220.0
+# model-error factor of the information (docs/rgbd_covariance.md): 6 / the mean chi2 of 10-keyframe chains of
+# the synthetic fr2/desk sequence (994 frames, 176 keyframes) under the block sandwich. It depends on the pixels
+# aligned (fewer pixels: a smaller H, the same error), so it is calibrated per selection:
+# every pixel (pixel_fraction 1): chi2/6 = 78 for single edges and 220 for chains of 10 edges (errors of
+# consecutive edges are correlated); 1/220 makes the keyframe NEES 3.5 (manual closures) / 4.7 (automatic)
+INFORMATION_SCALE_EVERY_PIXEL = 1.0 / 220.0
+# the default selection (pixel_fraction 0.5 on pixel_selection_levels 2, pixel_block_px 16), same sequence, same
+# procedure with the windowed refinement of the shipped config (window_keyframes 3): chi2/6 = 43.5 for chains
+# of 10 edges (22.6 single edges; every pixel in the same run 182.8), section 3 "Recalibration"
+INFORMATION_SCALE = 1.0 / 43.5
 
 
 class DirectAlignmentConfig(StrictModel):
@@ -127,23 +132,26 @@ class DirectAlignmentConfig(StrictModel):
     information_scale: float = Field(
         INFORMATION_SCALE, gt=0.0, description="Multiplies the returned information matrix (after "
         "information_model): the model error the residuals of one pair do not show, calibrated against ground "
-        "truth (default 1/220: the mean chi2/6 of 10-keyframe chains of the synthetic fr2/desk sequence under "
-        "the block sandwich; docs/rgbd_covariance.md). 1 = the information of the pixel noise alone.")
+        "truth as 6 / the mean chi2 of 10-keyframe chains of the synthetic fr2/desk sequence under the block "
+        "sandwich (docs/rgbd_covariance.md). It depends on the pixels aligned: the default 1/43.5 is the value "
+        "for the default pixel selection (pixel_fraction 0.5 on 2 levels); with pixel_fraction 1 (every pixel) "
+        "set 1/220 (INFORMATION_SCALE_EVERY_PIXEL of app/rgbd/frontend/alignment.py), else the information is "
+        "~4x optimistic. 1 = the information of the pixel noise alone.")
     num_threads: int = Field(
         0, ge=0, description="numba threads of the alignment's parallel kernels (set for the calling thread "
         "during align, capped at NUMBA_NUM_THREADS); 0 = numba's default, the number of cores. With 2 the "
         "kernels of a frame are fastest on an idle 2-core machine; 1 leaves the other core to the frame "
         "decoding and degrades least when other processes compete (docs/rgbd_performance.md).")
     pixel_fraction: float = Field(
-        1.0, gt=0.0, le=1.0, description="Fraction of the reference pixels with valid depth aligned on the "
+        0.5, gt=0.0, le=1.0, description="Fraction of the reference pixels with valid depth aligned on the "
         "finest pixel_selection_levels levels: in every block of pixel_block_px the pixels with the largest "
         "intensity gradient (DSO-style selection, chosen once per reference frame; the rest carry the least "
-        "information, a photometric Jacobian is proportional to the gradient). 1 = every pixel (the default: "
-        "information_scale is calibrated on every pixel, and with 0.5 the keyframe NEES of the short "
-        "synthetic orbit drops from 1.69 to 0.64). 0.5 on 2 levels, 300 frames each: alignment CPU per frame "
-        "7-Scenes 13.8 -> 7.4 ms, TUM render 16.8 -> 7.9 ms (one thread); ATE 7-Scenes (Huber) 2.181 -> "
-        "2.119 cm, its shipped config 1.969 -> 1.985 cm, TUM render 0.188 -> 0.144 cm; 0.3 on one level: "
-        "7-Scenes 2.535 cm (docs/rgbd_performance.md, 'Pixel selection').")
+        "information, a photometric Jacobian is proportional to the gradient). 1 = every pixel; then set "
+        "information_scale to 1/220 (its calibration for every pixel; the default 1/43.5 is calibrated for "
+        "0.5 on 2 levels). 0.5 on 2 levels, 300 frames each: alignment CPU per frame 7-Scenes 13.8 -> 7.4 ms, "
+        "TUM render 16.8 -> 7.9 ms (one thread); ATE 7-Scenes (Huber) 2.181 -> 2.119 cm, its shipped config "
+        "1.969 -> 1.985 cm, TUM render 0.188 -> 0.144 cm; 0.3 on one level: 7-Scenes 2.535 cm "
+        "(docs/rgbd_performance.md, 'Pixel selection').")
     pixel_selection_levels: int = Field(
         2, ge=0, description="Number of pyramid levels, counted from the finest one aligned, where "
         "pixel_fraction applies (coarser levels use every pixel with depth); 0 = no selection.")
@@ -191,10 +199,15 @@ class AlignmentResult:
     levels: list[LevelStats] = field(default_factory=list)
     robust_scale: float = float("nan")  # sigma of the photometric residuals there
     relative_residual_scale: float = float("nan")  # robust_scale / std of the reference intensities
-    valid_fraction: float = 0.0  # valid warped pixels / pixels of the finest processed level
+    # valid warped pixels / pixels of the finest processed level; with pixel selection (pixel_fraction < 1)
+    # the valid share of the selected pixels times the share of the level's pixels with depth, i.e. the same
+    # statistic as without selection, estimated on the selected pixels (num_valid counts selected pixels only)
+    valid_fraction: float = 0.0
     overlap_fraction: float = 0.0  # valid warped pixels / reference pixels with depth (same level)
     num_valid: int = 0
     num_depth_valid: int = 0
+    num_aligned: int = 0  # reference pixels with depth aligned on the finest processed level (the selected ones)
+    num_reference: int = 0  # every reference pixel with depth on that level (= num_aligned without selection)
     time_s: float = 0.0
     # information_model 'block_sandwich': computed on first use of `information` (only keyframe edges and
     # closures need it), then trace(H^-1 S) / 6 is in information_inflation
@@ -307,7 +320,8 @@ class _LevelProblem:
         self.pts, self.inten = ref.selected_points(pixel_fraction, cfg.pixel_block_px)
         self.inten_ref = self.inten  # the reference intensities before the brightness model
         self.brightness = (1.0, 0.0)  # (a, b) of the affine brightness model
-        self.n_ref = self.pts.shape[0]
+        self.n_ref = self.pts.shape[0]  # reference points aligned (the selected ones)
+        self.n_ref_all = ref.points[0].shape[0]  # every reference pixel with depth on this level
         self.tp = tgt.packed
         Kr = ref.K
         self.ref_intr = (float(Kr[0, 0]), float(Kr[1, 1]), float(Kr[0, 2]), float(Kr[1, 2]))
@@ -575,8 +589,9 @@ def _align(ref_pyramid: list[PyramidLevel], target_pyramid: list[PyramidLevel], 
         res.num_valid = last.n_photo
         res.num_depth_valid = last.n_depth
         h, w = problem.tp.shape[:2]
-        res.valid_fraction = last.n_photo / float(h * w)
+        res.num_aligned, res.num_reference = problem.n_ref, problem.n_ref_all
         res.overlap_fraction = last.n_photo / float(max(problem.n_ref, 1))
+        res.valid_fraction = res.overlap_fraction * problem.n_ref_all / float(h * w)
     res.time_s = time.perf_counter() - t0
     return res
 
