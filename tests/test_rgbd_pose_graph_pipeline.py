@@ -39,7 +39,8 @@ RPE_TOL_M_PER_S = 0.01  # measured ~2 mm/s; the orbit moves ~0.27 m/s
 # a consistent 6-dof keyframe NEES averages 6; the target band of docs/rgbd_covariance.md is [3, 12] (the raw
 # information gave 749 here, 2358 / 2884 on the synthetic fr2/desk sequence)
 NEES_BAND = (3.0, 12.0)
-# on the tiny orbit of this config: not overconfident (<= 12) and not 100x pessimistic either (measured 1.69)
+# on the tiny orbit of this config: not overconfident (<= 12) and not 100x pessimistic either (measured 3.26;
+# 1.69 with every pixel at information_scale 1/220)
 NEES_SHORT_BAND = (1.0, 12.0)
 # the recomputation below and the pipeline's agree to rounding
 NEES_RECOMPUTE_REL_TOL = 1e-6
@@ -241,12 +242,10 @@ def test_keyframe_nees_is_not_overconfident(short_run):
         assert NEES_SHORT_BAND[0] <= m["estimators"][name]["nees_mean"] <= NEES_SHORT_BAND[1], name
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured keyframe NEES 1.69 (pg_gn_manual and pg_isam2_manual) on this 2 s, 160x120 orbit of 5 "
-    "keyframe edges: the model-error factor is calibrated on 10-edge chains of the 320x240 fr2/desk render, "
-    "where the NEES is 3.5 / 4.7 (manual / automatic closure, window 3 as in configs/rgbd_synthetic_fr2_desk.yaml); "
-    "shorter chains are less correlated "
-    "(chi2/6 178 at 5 edges vs 220 at 10), so the short orbit is ~3x conservative"))
+# With every pixel (pixel_fraction 1, information_scale 1/220) this orbit's NEES was 1.69 (~3.5x conservative,
+# pinned as xfail): shorter chains are less correlated than the 10-edge chains the factor is calibrated on. With
+# the default pixel selection and its own calibration (1/43.5; chi2/6 of 5-edge chains 35.9 vs 43.5 at 10 edges,
+# a flatter curve than every pixel's 142.5 vs 182.8) it is measured 3.26 (pg_gn_manual and pg_isam2_manual)
 def test_keyframe_nees_in_target_band_on_the_short_orbit(short_run):
     _, m, _ = short_run
     for name in ("pg_gn_manual", "pg_isam2_manual"):
