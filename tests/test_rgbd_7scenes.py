@@ -107,9 +107,10 @@ def test_no_false_closure_accepted_with_the_model_error_term(redkitchen_pose_gra
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured keyframe NEES 125.2 (median 105.4) with the model-error term "
-                   "estimated 0 from 59 window disagreements (chi2 0.62 for 6): the error of these frames is "
-                   "common to every alignment of an image pair's chain (docs/rgbd_covariance.md section 4)")
+@pytest.mark.xfail(strict=True, reason="measured keyframe NEES 115.9 (median 96.3) with the default pixel selection "
+                   "and its information_scale (every pixel at 1/220: 125.2, median 105.4), the model-error term "
+                   "estimated 0 from 57 window disagreements: the error of these frames is common to every "
+                   "alignment of an image pair's chain (docs/rgbd_covariance.md section 4)")
 def test_keyframe_nees_in_target_band(redkitchen_pose_graph):
     from app.rgbd.pipeline import keyframe_nees
 
