@@ -45,6 +45,9 @@ estimators:
   # experiment's 0.10 m / 5 deg 1.790 cm), then confirmed on the held-out frames 150-299 (1.616 -> 1.520 cm)
   # and on 0-299 (2.059 -> 1.993 cm); docs/rgbd_direct_alignment.md "7-Scenes: held-out tuning". Set on our
   # estimators only: the peer keeps the experiment's keyframes (its own better setting, same doc section)
+  # The alignment's default pixel selection (pixel_fraction 0.5 on 2 levels, information_scale 1/43.5) applies:
+  # ATE 0-299 1.969 cm on every pixel -> 1.985 cm, alignment CPU per frame 13.8 -> 7.4 ms
+  # (docs/rgbd_performance.md "Pixel selection"; docs/rgbd_covariance.md "Recalibration with the pixel selection")
   - kind: direct_vo
     name: direct_vo
     alignment: &align {robust: huber}
@@ -52,7 +55,8 @@ estimators:
     keyframes: &kf {max_translation_m: 100.0, max_rotation_deg: 3.0}
   # tracking.model_error is the default 'window': the model-error term estimated from the window's 59
   # redundant alignments is 0 here (they disagree with the odometry chain by chi2 0.62 for 6 under the
-  # edges' own covariances), so NEES (125) and closures are those of 'none'; docs/rgbd_covariance.md sec. 4
+  # edges' own covariances), so NEES and closures are those of 'none'; docs/rgbd_covariance.md sec. 4
+  # (NEES 125 on every pixel; 115.9, median 96.3, 57 disagreements, 0 of 26 closures with the default selection)
   # keyframe pose graph with automatic loop closure on the same frontend; keyframe marginals -> NEES. Its
   # odometry edges are the refined keyframe poses (odometry_measurement: keyframe_poses, the default), so
   # without a closure it keeps the window's gain (2.17 -> 2.06 cm); frames 0-299 contain no true loop
