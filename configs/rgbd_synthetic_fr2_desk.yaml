@@ -32,6 +32,9 @@ estimators:
   # 0 here from 519 disagreements, docs/rgbd_covariance.md section 4). Measured 2026-12-17 on this render:
   # without the window pg_gn_auto had ATE 2.67 cm, keyframe NEES 34.0, 0 of 60 closures accepted (21 by
   # consistency); with it 0.35 cm, NEES 4.70, 20 accepted (none rejected by consistency)
+  # (every pixel). With the alignment's default pixel selection (0.5 on 2 levels, information_scale 1/43.5
+  # calibrated for it): pg_gn_manual / pg_gn_auto ATE 0.266 / 0.256 cm, NEES 4.58 / 5.84, 28 of 61 closures
+  # accepted, none rejected by consistency (docs/rgbd_covariance.md "Recalibration with the pixel selection")
   - {kind: direct_vo, name: direct_vo, alignment: &align {finest_level: 0, coarsest_level: 3}, tracking: &track {window_keyframes: 3}}
   - {kind: pose_graph_gn, name: pg_gn_none, alignment: *align, tracking: *track}
   # manual closure "at the end of the trajectory": the camera returns near its start at ~89 s;
@@ -56,7 +59,7 @@ estimators:
      loop_closure: *manual}
   # automatic closure: candidates within 0.5 m / 30 deg, 10 most recent keyframes skipped, DVO-SLAM's
   # entropy ratio >= 0.9, consistency chi2 with the frontend's own (calibrated) odometry covariance
-  # (odometry_cov_scale 1; docs/rgbd_covariance.md section 4: keyframe NEES 3.47 manual / 4.70 automatic)
+  # (odometry_cov_scale 1; docs/rgbd_covariance.md: keyframe NEES 4.58 manual / 5.84 automatic; 3.47 / 4.70 on every pixel)
   - kind: pose_graph_gn
     name: pg_gn_auto
     pgo: {marginals: true}
