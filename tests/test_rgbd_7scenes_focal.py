@@ -72,8 +72,9 @@ def test_depth_focal_refitted_at_the_colour_focal_stays_the_datasets(redkitchen_
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured at f = 528 with the re-fitted registration, frames 0-299: "
-                   "translation length ratio 1.321 in the windows rotating >= 6 deg against 1.013 in those "
-                   "rotating < 2 deg (excess 0.31; at the config's 585: 1.082 against 0.940)")
+                   "translation length ratio 1.323 in the windows rotating >= 6 deg against 1.015 in those "
+                   "rotating < 2 deg (excess 0.31) with the default pixel selection (every pixel: 1.321 against "
+                   "1.013; at the config's 585, every pixel: 1.082 against 0.940)")
 def test_translation_scale_does_not_grow_with_the_rotation_at_the_calibrated_focal(redkitchen_cfg):
     ds = _dataset(redkitchen_cfg, fx=F_COLOUR_PX, fy=F_COLOUR_PX, registration=_registration(*REG_528))
     seq = load_tum_sequence(ds, data_root_path())
