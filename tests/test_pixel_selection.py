@@ -173,3 +173,5 @@ def test_valid_fraction_counts_relative_to_the_selected_pixels():
     assert sel.num_reference == full.num_reference and sel.num_aligned < 0.6 * sel.num_reference
     assert sel.num_valid < 0.6 * full.num_valid  # the count itself is of the selected pixels
     assert sel.valid_fraction == pytest.approx(full.valid_fraction, abs=VALID_FRACTION_SELECTION_TOL)
+    d = sel.to_dict()  # both counts reported with the statistic
+    assert (d["num_aligned"], d["num_reference"]) == (sel.num_aligned, sel.num_reference)

@@ -271,6 +271,8 @@ class AlignmentResult:
             "relative_residual_scale": float(self.relative_residual_scale),
             "valid_fraction": float(self.valid_fraction),
             "overlap_fraction": float(self.overlap_fraction),
+            "num_aligned": int(self.num_aligned),
+            "num_reference": int(self.num_reference),
             "time_s": float(self.time_s),
         }
 
