@@ -223,6 +223,18 @@ def backproject(gray, depth, fx: float, fy: float, cx: float, cy: float):
     return pts, inten, pix
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _gradient_sq(gray, y, x, h, w):
+    """gx^2 + gy^2 at (y, x): central differences inside, one-sided at the border (as image_gradients)."""
+    ym = max(y - 1, 0)
+    yp = min(y + 1, h - 1)
+    xm = max(x - 1, 0)
+    xp = min(x + 1, w - 1)
+    gx = (gray[y, xp] - gray[y, xm]) / max(xp - xm, 1)
+    gy = (gray[yp, x] - gray[ym, x]) * (1.0 / max(yp - ym, 1))
+    return gx * gx + gy * gy
+
+
 @njit(cache=True, nogil=True)
 def select_gradient_pixels(gray, depth, fraction, block_px):
     """Mask ``(H, W)`` of the informative pixels: in every ``block_px x block_px`` block the
@@ -239,16 +251,9 @@ def select_gradient_pixels(gray, depth, fraction, block_px):
         for bx in range(0, w, block_px):
             n = 0
             for y in range(by, min(by + block_px, h)):
-                ym = max(y - 1, 0)
-                yp = min(y + 1, h - 1)
-                sy = 1.0 / max(yp - ym, 1)
                 for x in range(bx, min(bx + block_px, w)):
                     if depth[y, x] > 0.0:
-                        xm = max(x - 1, 0)
-                        xp = min(x + 1, w - 1)
-                        gx = (gray[y, xp] - gray[y, xm]) / max(xp - xm, 1)
-                        gy = (gray[yp, x] - gray[ym, x]) * sy
-                        buf[n] = gx * gx + gy * gy
+                        buf[n] = _gradient_sq(gray, y, x, h, w)
                         n += 1
             if n == 0:
                 continue
@@ -258,17 +263,9 @@ def select_gradient_pixels(gray, depth, fraction, block_px):
             else:
                 thr = np.sort(buf[:n])[n - k]
             for y in range(by, min(by + block_px, h)):
-                ym = max(y - 1, 0)
-                yp = min(y + 1, h - 1)
-                sy = 1.0 / max(yp - ym, 1)
                 for x in range(bx, min(bx + block_px, w)):
-                    if depth[y, x] > 0.0:
-                        xm = max(x - 1, 0)
-                        xp = min(x + 1, w - 1)
-                        gx = (gray[y, xp] - gray[y, xm]) / max(xp - xm, 1)
-                        gy = (gray[yp, x] - gray[ym, x]) * sy
-                        if np.float32(gx * gx + gy * gy) >= thr:
-                            mask[y, x] = True
+                    if depth[y, x] > 0.0 and np.float32(_gradient_sq(gray, y, x, h, w)) >= thr:
+                        mask[y, x] = True
     return mask
 
 

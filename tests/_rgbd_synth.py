@@ -70,3 +70,31 @@ def pose(t_xyz, rotvec) -> np.ndarray:
     T[:3, :3] = exp_so3(np.asarray(rotvec, dtype=float))
     T[:3, 3] = t_xyz
     return T
+
+
+def noisy_pair_alignments(T_w_ref: np.ndarray, T_ref_tgt: np.ndarray, configs, draws: int, noise_sigma: float,
+                          levels: int = 5, seed: int = 0) -> list[list[tuple[np.ndarray, object]]]:
+    """Monte Carlo of pixel noise on one rendered pair: per draw, fresh Gaussian noise of ``noise_sigma`` on
+    both images, then one alignment per config of ``configs`` on the same noisy pyramids. Returns, per draw,
+    ``[(e, result), ...]`` in the order of ``configs``, with ``e = log(T_t_r T_true^-1)`` the left pose error."""
+    from app.rgbd.frontend.alignment import align
+    from app.rgbd.frontend.pyramid import build_pyramid
+    from factors.se3 import inv_se3, log_se3
+
+    T_w_tgt = T_w_ref @ T_ref_tgt
+    gr, zr = render(T_w_ref)
+    gt, zt = render(T_w_tgt)
+    T_true = inv_se3(T_w_tgt) @ T_w_ref
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(draws):
+        a = np.clip(gr + rng.normal(0, noise_sigma, gr.shape), 0, 1).astype(np.float32)
+        b = np.clip(gt + rng.normal(0, noise_sigma, gt.shape), 0, 1).astype(np.float32)
+        pa, pb = build_pyramid(a, zr, K_FR1, levels), build_pyramid(b, zt, K_FR1, levels)
+        row = []
+        for cfg in configs:
+            res = align(pa, pb, cfg)
+            assert res.success
+            row.append((log_se3(res.T_t_r @ inv_se3(T_true)), res))
+        out.append(row)
+    return out

@@ -6,12 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
-from _rgbd_synth import K_FR1, pose, render
+from _rgbd_synth import K_FR1, noisy_pair_alignments, pose, render
 
 from app.rgbd.frontend.alignment import INFORMATION_SCALE, DirectAlignmentConfig, align
 from app.rgbd.frontend.covariance import MIN_BLOCKS, sandwich_information
 from app.rgbd.frontend.pyramid import build_pyramid
-from factors.se3 import inv_se3, log_se3
 
 T_W_REF = pose([0.1, -0.2, 0.0], [0.05, -0.1, 0.02])
 T_REF_TGT = pose([0.03, -0.02, 0.04], [0.02, 0.03, -0.015])
@@ -34,19 +33,8 @@ PIXEL_NOISE_ONLY = DirectAlignmentConfig(information_scale=1.0, pixel_fraction=1
 
 @pytest.fixture(scope="module")
 def mc_draws():
-    T_w_tgt = T_W_REF @ T_REF_TGT
-    gr, zr = render(T_W_REF)
-    gt, zt = render(T_w_tgt)
-    T_true = inv_se3(T_w_tgt) @ T_W_REF
-    rng = np.random.default_rng(0)
-    out = []
-    for _ in range(MC_DRAWS):
-        a = np.clip(gr + rng.normal(0, IMAGE_NOISE_SIGMA, gr.shape), 0, 1).astype(np.float32)
-        b = np.clip(gt + rng.normal(0, IMAGE_NOISE_SIGMA, gt.shape), 0, 1).astype(np.float32)
-        res = align(build_pyramid(a, zr, K_FR1, 5), build_pyramid(b, zt, K_FR1, 5), PIXEL_NOISE_ONLY)
-        assert res.success
-        out.append((log_se3(res.T_t_r @ inv_se3(T_true)), res))
-    return out
+    return [row[0] for row in noisy_pair_alignments(T_W_REF, T_REF_TGT, [PIXEL_NOISE_ONLY], MC_DRAWS,
+                                                    IMAGE_NOISE_SIGMA)]
 
 
 def test_calibrated_information_matches_monte_carlo_of_pixel_noise(mc_draws):

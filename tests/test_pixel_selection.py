@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _rgbd_synth import K_FR1, pose, render
+from _rgbd_synth import K_FR1, noisy_pair_alignments, pose, render
 
 from app.rgbd.frontend.alignment import (
     INFORMATION_SCALE,
@@ -15,7 +15,6 @@ from app.rgbd.frontend.alignment import (
 )
 from app.rgbd.frontend.pyramid import build_pyramid
 from factors.photometric import select_gradient_pixels
-from factors.se3 import inv_se3, log_se3
 
 T_W_REF = pose([0.1, -0.2, 0.0], [0.05, -0.1, 0.02])
 T_REF_TGT = pose([0.03, -0.02, 0.04], [0.02, 0.03, -0.015])
@@ -125,21 +124,8 @@ def test_selection_applies_to_the_configured_levels_only():
 
 @pytest.fixture(scope="module")
 def mc_draws():
-    T_w_tgt = T_W_REF @ T_REF_TGT
-    gr, zr = render(T_W_REF)
-    gt, zt = render(T_w_tgt)
-    T_true = inv_se3(T_w_tgt) @ T_W_REF
-    rng = np.random.default_rng(0)
-    out = []
-    for _ in range(MC_DRAWS):
-        a = np.clip(gr + rng.normal(0, IMAGE_NOISE_SIGMA, gr.shape), 0, 1).astype(np.float32)
-        b = np.clip(gt + rng.normal(0, IMAGE_NOISE_SIGMA, gt.shape), 0, 1).astype(np.float32)
-        pa, pb = build_pyramid(a, zr, K_FR1, 5), build_pyramid(b, zt, K_FR1, 5)
-        res_sel, res_all = align(pa, pb, SELECTED), align(pa, pb, EVERY_PIXEL)
-        assert res_sel.success and res_all.success
-        out.append((log_se3(res_sel.T_t_r @ inv_se3(T_true)), res_sel,
-                    log_se3(res_all.T_t_r @ inv_se3(T_true)), res_all))
-    return out
+    return [(e_sel, r_sel, e_all, r_all) for (e_sel, r_sel), (e_all, r_all) in
+            noisy_pair_alignments(T_W_REF, T_REF_TGT, [SELECTED, EVERY_PIXEL], MC_DRAWS, IMAGE_NOISE_SIGMA)]
 
 
 def test_calibrated_information_of_the_selected_pixels_matches_monte_carlo(mc_draws):
