@@ -20,6 +20,8 @@ CONFIG = REPO / "configs" / "vislam_ece276a_0027.yaml"
 CONFIG_2019 = REPO / "configs" / "vislam_ece276a_2019_0027.yaml"
 # the filter target on this drive [m] (measured 2.924 with the bias state, 4.309 without)
 TARGET_EKF_ATE_M = 4.0
+# the smoother target on this drive [m] (issue 10: <= 3.0 m and below the filter)
+TARGET_SMOOTHER_ATE_M = 3.0
 # the bias estimate vs the file-difference offset: within this many combined sigmas per axis (the filter's own
 # final sigma and the standard error of the mean difference; measured 0.1-0.3)
 BIAS_SIGMAS = 3.0
@@ -76,13 +78,35 @@ def test_bias_estimate_agrees_with_the_offset_between_the_two_files(drive, ekf):
     assert np.all(np.abs(b) > BIAS_NONZERO_SIGMAS * sigma), (b, sigma)  # the estimate is not zero within its sigma
 
 
-def test_graph_has_the_same_bias_model_and_estimates_the_same_offset(drive, ekf):
+@pytest.fixture(scope="module")
+def smoothers(drive):
+    """The velocity-input smoothers of the config, run once each on demand: kind -> (result, ATE m)."""
+    _, cfg, data, T_gt = drive
+    done = {}
+
+    def run(kind: str):
+        if kind not in done:
+            r = run_estimator(make_estimator(kind, cfg), data.sequence)
+            done[kind] = (r, ate(r.stamps_s, r.poses, data.ground_truth.stamps_s, T_gt)["rmse_m"])
+        return done[kind]
+    return run
+
+
+def test_graph_has_the_same_bias_model_and_estimates_the_same_offset(drive, ekf, smoothers):
     """The velocity-input graph reads the same noise key (one model): iSAM2's bias variable agrees with the
     file-difference offset and with the filter's estimate (measured 0.0043 / 0.0051 / 0.0052 +- 0.0015 rad/s)."""
-    _, cfg, data, _ = drive
-    r = run_estimator(make_estimator("isam2", cfg), data.sequence)
+    r = smoothers("isam2")[0]
     offset, se = _file_offset(drive)
     b, sigma = np.array(r.extra["gyro_bias_radps"]), np.array(r.extra["gyro_bias_sigma_radps"])
     assert np.all(np.abs(b - offset) < BIAS_SIGMAS * np.hypot(sigma, se)), (b, offset, sigma, se)
     assert np.all(np.abs(b - np.array(ekf[0].extra["gyro_bias_radps"])) < BIAS_SIGMAS * sigma)
     assert np.all(np.abs(b) > BIAS_NONZERO_SIGMAS * sigma), (b, sigma)
+
+
+@pytest.mark.parametrize("kind", ["isam2", "fixed_lag", pytest.param("batch", marks=pytest.mark.xfail(
+    strict=True, reason="measured with the shared gyro bias model: batch 3.241 m, above the EKF's 2.924 and the "
+    "3.0 m target (iSAM2 2.777, fixed-lag 2.711; without the bias model batch 2.764 but the EKF 4.309); removing "
+    "the offset from the gyro by hand costs the graphs the same (docs/vislam_real_drives.md section 12b)"))])
+def test_smoother_meets_the_target_below_the_filter(ekf, smoothers, kind):
+    ate_m = smoothers(kind)[1]
+    assert ate_m <= TARGET_SMOOTHER_ATE_M and ate_m < ekf[1], (kind, ate_m, ekf[1])
