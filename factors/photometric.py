@@ -118,6 +118,18 @@ def robust_weight(kind: int, x: float, param: float) -> float:
 # ------------------------------------------------------------------------------------ image helpers
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _gradient_at(img, y, x, h, w):
+    """``(gx, gy)`` of ``img`` at (y, x): central differences inside, one-sided at the border. The one
+    definition of the image gradient for every kernel (:func:`image_gradients`, the pixel selection, the packed
+    target)."""
+    ym = max(y - 1, 0)
+    yp = min(y + 1, h - 1)
+    xm = max(x - 1, 0)
+    xp = min(x + 1, w - 1)
+    return (img[y, xp] - img[y, xm]) / max(xp - xm, 1), (img[yp, x] - img[ym, x]) * (1.0 / max(yp - ym, 1))
+
+
 @njit(cache=True, nogil=True, parallel=True)
 def image_gradients(img):
     """Central-difference gradients ``(gx, gy)`` of a 2-D image (one-sided differences at the border)."""
@@ -125,14 +137,8 @@ def image_gradients(img):
     gx = np.zeros((h, w), dtype=np.float32)
     gy = np.zeros((h, w), dtype=np.float32)
     for y in prange(h):
-        ym = max(y - 1, 0)
-        yp = min(y + 1, h - 1)
-        sy = 1.0 / max(yp - ym, 1)
         for x in range(w):
-            xm = max(x - 1, 0)
-            xp = min(x + 1, w - 1)
-            gx[y, x] = (img[y, xp] - img[y, xm]) / max(xp - xm, 1)
-            gy[y, x] = (img[yp, x] - img[ym, x]) * sy
+            gx[y, x], gy[y, x] = _gradient_at(img, y, x, h, w)
     return gx, gy
 
 
@@ -225,13 +231,8 @@ def backproject(gray, depth, fx: float, fy: float, cx: float, cy: float):
 
 @njit(cache=True, nogil=True, inline="always")
 def _gradient_sq(gray, y, x, h, w):
-    """gx^2 + gy^2 at (y, x): central differences inside, one-sided at the border (as image_gradients)."""
-    ym = max(y - 1, 0)
-    yp = min(y + 1, h - 1)
-    xm = max(x - 1, 0)
-    xp = min(x + 1, w - 1)
-    gx = (gray[y, xp] - gray[y, xm]) / max(xp - xm, 1)
-    gy = (gray[yp, x] - gray[ym, x]) * (1.0 / max(yp - ym, 1))
+    """gx^2 + gy^2 at (y, x) (:func:`_gradient_at`)."""
+    gx, gy = _gradient_at(gray, y, x, h, w)
     return gx * gx + gy * gy
 
 
@@ -296,15 +297,9 @@ def pack_target_gradients(gray, depth):
     h, w = gray.shape
     out = np.zeros((h, w, 4), dtype=np.float32)
     for y in prange(h):
-        ym = max(y - 1, 0)
-        yp = min(y + 1, h - 1)
-        sy = 1.0 / max(yp - ym, 1)
         for x in range(w):
-            xm = max(x - 1, 0)
-            xp = min(x + 1, w - 1)
             out[y, x, 0] = gray[y, x]
-            out[y, x, 1] = (gray[y, xp] - gray[y, xm]) / max(xp - xm, 1)
-            out[y, x, 2] = (gray[yp, x] - gray[ym, x]) * sy
+            out[y, x, 1], out[y, x, 2] = _gradient_at(gray, y, x, h, w)
             out[y, x, 3] = depth[y, x]
     return out
 

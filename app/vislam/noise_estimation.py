@@ -55,9 +55,9 @@ from app.core.config import format_validation_error, read_yaml
 from app.core.errors import ConfigError, SlamlabError
 from app.core.estimator import run_estimator
 from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
-from app.vislam.data.ece276a import load_ece276a
 from app.vislam.data.sequence import VISequence
 from app.vislam.data.simulator import simulate
+from app.vislam.pipeline import load_ece276a_sequence
 from app.vislam.smoothers import ViBatch, graph_stereo_row, stereo_sigma_px
 from factors.gtsam_adapters import pose3
 from factors.stereo import three_number_measurement
@@ -295,8 +295,7 @@ def load_measurements(cfg: VislamExperimentConfig, data_root: Path) -> VISequenc
     (the simulator's is generated with the sequence and dropped here)."""
     d = cfg.dataset
     if isinstance(d, Ece276aDatasetConfig):
-        seq = load_ece276a(Path(data_root) / d.path, d.extrinsic)
-        return seq.truncated(min(d.max_frames, seq.num_frames)) if d.max_frames else seq
+        return load_ece276a_sequence(d, data_root)
     if d.kind != "vi_sim":
         raise ConfigError(f"key 'dataset.kind': noise estimation needs a stereo dataset (ece276a, vi_sim), got {d.kind!r}")
     return simulate(d, cfg.seed, data_root)[0]

@@ -3,6 +3,7 @@ fixed-lag smoothing."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -37,12 +38,16 @@ class ViData:
     ground_truth: ViGroundTruth
 
 
+def load_ece276a_sequence(d: Ece276aDatasetConfig, data_root) -> VISequence:
+    """The measurements of an ECE 276A dataset section (its ``max_frames`` applied); no ground truth."""
+    seq = load_ece276a(Path(data_root) / d.path, d.extrinsic)
+    return seq.truncated(min(d.max_frames, seq.num_frames)) if d.max_frames else seq
+
+
 def load_vislam_dataset(cfg: VislamExperimentConfig, data_root) -> ViData:
     d = cfg.dataset
     if isinstance(d, Ece276aDatasetConfig):
-        seq = load_ece276a(data_root / d.path, d.extrinsic)
-        if d.max_frames:
-            seq = seq.truncated(min(d.max_frames, seq.num_frames))
+        seq = load_ece276a_sequence(d, data_root)
         gt = load_kitti_ground_truth(seq, data_root / d.ground_truth) if d.ground_truth else ViGroundTruth()
         return ViData(seq, gt)
     return ViData(*simulate(d, cfg.seed, data_root))
