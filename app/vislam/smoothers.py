@@ -633,9 +633,12 @@ class ViIsam2(_GraphEstimator):
 
 
 def _optimize_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
-                 lambda_initial: float) -> tuple[gtsam.Values, int, list[float]]:
+                 lambda_initial: float, python_loop: bool = False) -> tuple[gtsam.Values, int, list[float]]:
     """Levenberg-Marquardt; returns the result, the iteration count and each iteration's wall time [ms]
-    (GTSAM's iteration hook; the first also holds the optimizer's start)."""
+    (GTSAM's iteration hook; the first also holds the optimizer's start). ``python_loop``: the same algorithm
+    driven from Python (:func:`_lm_python_loop`), for graphs with Python ``CustomFactor``s."""
+    if python_loop:
+        return _lm_python_loop(graph, values, max_iterations, lambda_initial)
     prm = gtsam.LevenbergMarquardtParams()
     prm.setMaxIterations(max_iterations)
     prm.setlambdaInitial(lambda_initial)
@@ -646,6 +649,71 @@ def _optimize_lm(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_it
     result = opt.optimize()
     ms = list(1e3 * np.diff(np.r_[t0, marks]))
     return result, int(opt.iterations()), ms
+
+
+def _lm_python_loop(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max_iterations: int,
+                    lambda_initial: float) -> tuple[gtsam.Values, int, list[float]]:
+    """GTSAM's Levenberg-Marquardt (default LevenbergMarquardtParams but ``max_iterations`` / ``lambda_initial``:
+    COLAMD ordering of the nonlinear graph, multifrontal Cholesky, damping ``lambda I`` on every variable, lambda
+    / 10 after an accepted step and * 10 after a rejected one up to 1e5, a step accepted when the model fidelity
+    exceeds 1e-3, the trials of an iteration stopped when the cost changes by less than 1e-5 of itself, the
+    iterations stopped by the relative / absolute decrease tolerances 1e-5) with every linearisation and error
+    evaluation called from Python on a Python-held ``gtsam.Values``.
+
+    Why: a ``gtsam.CustomFactor`` called from inside a GTSAM optimizer receives that optimizer's Values as a COPY
+    (pybind11 copies an unregistered C++ object handed to Python), one copy of every variable per factor call;
+    called with a Python-held Values it gets a reference. On 2020/0027 (1105 bias motion factors, 5626
+    variables) that made one LM iteration 7-12x the CPU time of its linearisation + solve + error
+    (docs/vislam_real_drives.md section 14)."""
+    lambda_factor, lambda_upper, min_fidelity, rel_tol, abs_tol = 10.0, 1e5, 1e-3, 1e-5, 1e-5
+    ordering = graph.orderingCOLAMD()
+    current = gtsam.Values(values)
+    error = graph.error(current)
+    lam = lambda_initial
+    zero = current.zeroVectors()
+    keys = list(current.keys())
+    dims = [len(zero.at(k)) for k in keys]
+    iterations, ms = 0, []
+    t0 = time.perf_counter()
+    while iterations < max_iterations and error > 0.0:
+        previous = error
+        linear = graph.linearize(current)
+        old_linear_error = linear.error(zero)
+        while True:  # one iteration: lambda trials until a step is accepted or the search stops
+            damped = gtsam.GaussianFactorGraph()
+            damped.push_back(linear)
+            for k, d in zip(keys, dims):
+                damped.push_back(gtsam.JacobianFactor(k, np.eye(d), np.zeros(d),
+                                                      gtsam.noiseModel.Isotropic.Sigma(d, 1.0 / np.sqrt(lam))))
+            accepted = stop = False
+            try:
+                delta = damped.optimize(ordering)
+            except RuntimeError:  # indeterminant damped system: a failed trial (a larger lambda is tried)
+                delta = None
+            if delta is not None:
+                linear_change = old_linear_error - linear.error(delta)
+                if linear_change >= 0.0:
+                    trial = current.retract(delta)
+                    trial_error = graph.error(trial)
+                    cost_change = error - trial_error
+                    if linear_change > np.finfo(float).eps * old_linear_error:
+                        accepted = cost_change / linear_change > min_fidelity
+                    stop = abs(cost_change) < rel_tol * error
+            if accepted:
+                current, error = trial, trial_error
+                lam /= lambda_factor
+                iterations += 1
+                break
+            if stop:
+                break
+            lam *= lambda_factor
+            if lam >= lambda_upper:
+                break
+        ms.append(1e3 * (time.perf_counter() - t0))
+        decrease = previous - error
+        if error <= 0.0 or decrease <= abs_tol or decrease / previous <= rel_tol:
+            break
+    return current, iterations, list(np.diff(np.r_[0.0, ms]))
 
 
 class ViBatch(_GraphEstimator):
@@ -731,16 +799,17 @@ class ViBatch(_GraphEstimator):
         self.book.finish()
         graph, values = self.graph, self.values
         recoveries = 0
+        py = self.builder.gyro_bias  # the bias motion factors are Python CustomFactors: LM driven from Python
         try:
-            current, iters, iteration_ms = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_lambda_initial)
+            current, iters, iteration_ms = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_lambda_initial, py)
         except RuntimeError:
             recoveries += 1
             graph.push_back(_landmark_priors(values, self.n.recovery_landmark_prior_sigma_m))
-            current, iters, iteration_ms = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_lambda_initial)
+            current, iters, iteration_ms = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_lambda_initial, py)
         behind = _stereo_factors_behind(graph, current, self.T_c_i) if g.batch_retry_lambda is not None else 0
         retry = "none"
         if behind:
-            cur2, iters2, ms2 = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_retry_lambda)
+            cur2, iters2, ms2 = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_retry_lambda, py)
             e1, e2 = graph.error(current), graph.error(cur2)
             retry = "kept_retry" if e2 < e1 else "kept_first"
             iters += iters2
