@@ -88,3 +88,30 @@ def test_the_batch_estimator_drives_lm_from_python_only_with_the_bias_factors(mo
         r = ViBatch("batch", n, VislamGtsamConfig(batch_retry_lambda=None)).run(seq)
         assert r.extra["lm_iterations"] > 0
         assert len(calls) == want
+
+
+def test_a_custom_factor_gets_the_python_values_from_python_and_a_copy_from_a_gtsam_optimizer():
+    """Why the loop is in Python: a CustomFactor evaluated by a Python call receives the caller's Values object
+    itself; evaluated inside a GTSAM optimizer at the optimizer's own Values it receives a new Python object per call
+    (a copy of that Values: its cost grows with the number of variables, docs/vislam_real_drives.md section 14)."""
+    seen = []
+
+    def error(this, values, jacobians):
+        seen.append(values)
+        x = values.atVector(this.keys()[0])
+        if jacobians is not None:
+            jacobians[0] = np.eye(1)
+        return x - 1.0
+
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(1), gtsam.KeyVector([0]), error))
+    values = gtsam.Values()
+    values.insert(0, np.zeros(1))
+    graph.error(values)
+    graph.linearize(values)
+    assert len(seen) == 2 and all(v is values for v in seen)
+    seen.clear()
+    gtsam.GaussNewtonOptimizer(graph, values).optimize()
+    at_optimizer_values = [v for v in seen if v.atVector(0)[0] != 0.0]  # after its first step (x = 1)
+    assert at_optimizer_values and not any(v is values for v in at_optimizer_values)
+    assert len({id(v) for v in at_optimizer_values}) == len(at_optimizer_values)  # a new object per call

@@ -37,8 +37,10 @@ Velocity-input graph (identical information to the EKF):
 - iSAM2: one update per frame (with ``isam2_final_relinearizations``, at the end updates that relinearise
   everything and solve the whole tree until the error stops falling: the optimum of its graph); batch:
   Levenberg-Marquardt on the full graph from the dead-reckoning + triangulation initial values (or,
-  ``batch_init="isam2"``, from an iSAM2 pass); if LM's result has stereo factors with the landmark behind the
-  camera (flipped by a ~Gauss-Newton first step: constant error, zero Jacobian, stuck), LM is re-run with
+  ``batch_init="isam2"``, from an iSAM2 pass; with the gyro bias factors, Python CustomFactors, LM's loop runs
+  in Python on a Python-held Values, :func:`_lm_python_loop`: the same iterations and result, several times
+  faster); if LM's result has stereo factors with the landmark behind the camera (flipped by a ~Gauss-Newton
+  first step: constant error, zero Jacobian, stuck), LM is re-run with
   ``batch_retry_lambda`` and the lower-error result kept; fixed-lag (``ViFixedLag``): the same per-frame
   updates into a ``gtsam.IncrementalFixedLagSmoother`` that marginalises keys older than ``fixed_lag_s``
   (relinearisation checked every ``fixed_lag_relinearize_skip`` updates, so leaving keys are not marginalised
