@@ -57,15 +57,17 @@ def main() -> None:
         print(f"{r.name:15s} ms/frame median {s['median']:7.2f}  p95 {s['p95']:7.2f}  max {s['max']:7.1f}  "
               f"(p95 < 100 ms: {ok})  ATE {e:7.4f} m  total {r.runtime_s:6.1f} s")
         if "lm_iterations" in r.extra:
-            print(f"{'':15s} LM {r.extra['lm_iterations']} iterations, median {np.median(r.extra['iteration_ms']):.0f} ms "
+            print(f"{'':15s} LM {r.extra['lm_iterations']} iterations, median {np.median(r.extra['iteration_ms']):.0f} ms (wall) "
                   f"each; finish {r.finish_s:.1f} s")
     if a.batch_lm:
-        _batch_lm(cfg, seq, CLOCKS[a.clock])
+        _batch_lm(cfg, seq, a.clock)
     print(f"load at the end {_load()}")
 
 
-def _batch_lm(cfg, seq, clock) -> None:
-    """The batch graph solved by both LM drivers in this process (the graph is built once)."""
+def _batch_lm(cfg, seq, clock_name: str) -> None:
+    """The batch graph solved by both LM drivers in this process (the graph is built once); total times on the
+    chosen clock, per-iteration times on the wall clock."""
+    clock = CLOCKS[clock_name]
     est = make_estimator("batch", cfg)
     est.start(seq)
     for k, frame in enumerate(est.frames(seq)):
@@ -78,8 +80,8 @@ def _batch_lm(cfg, seq, clock) -> None:
         t0 = clock()
         res, its, ms = _optimize_lm(est.graph, est.values, g.batch_max_iterations, g.batch_lambda_initial, python_loop)
         out[python_loop] = (clock() - t0, res)
-        print(f"batch LM {'Python-driven' if python_loop else 'GTSAM       '}: {out[python_loop][0]:7.1f} s, {its} iterations, "
-              f"median {np.median(ms):6.0f} ms each, final error {est.graph.error(res):.6f}  (load {_load()})")
+        print(f"batch LM {'Python-driven' if python_loop else 'GTSAM       '}: {out[python_loop][0]:7.1f} s ({clock_name}), {its} iterations, "
+              f"median {np.median(ms):6.0f} ms (wall) each, final error {est.graph.error(res):.6f}  (load {_load()})")
     (t_py, r_py), (t_gt, r_gt) = out[True], out[False]
     dx = max(np.abs(r_py.atPose3(X(k)).translation() - r_gt.atPose3(X(k)).translation()).max()
              for k in range(len(est.stamps)))
