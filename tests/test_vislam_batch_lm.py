@@ -20,7 +20,9 @@ POSE_TOL = 1e-7       # [m] and [rad]
 BIAS_TOL_RADPS = 1e-9
 # a gyro offset on the simulated twist [rad/s] (of the order of the 2020/0027 file's, as tests/test_vislam_graph_bias.py)
 GYRO_OFFSET_RADPS = np.array([0.004, -0.005, 0.005])
-SEED = 3
+# the simulation seed: with it GTSAM's LM from dead reckoning at lambda_initial 1e-5 rejects 3 trials
+# (setVerbosityLM("TRYLAMBDA")), so the comparison covers the lambda increase too
+SEED = 4
 
 
 def _noise(**kw):

@@ -690,7 +690,9 @@ def _lm_python_loop(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, max
             accepted = stop = False
             try:
                 delta = damped.optimize(ordering)
-            except RuntimeError:  # indeterminant damped system: a failed trial (a larger lambda is tried)
+            except RuntimeError as exc:  # an indeterminate damped system: a failed trial (GTSAM's LM tries a
+                if "ndetermina" not in str(exc):  # larger lambda); any other error propagates, as from GTSAM
+                    raise
                 delta = None
             if delta is not None:
                 linear_change = old_linear_error - linear.error(delta)
