@@ -203,6 +203,11 @@ class ViSimDatasetConfig(StrictModel):
     max_features_per_frame: int = Field(
         200, ge=1, description="Observations per frame at most (live tracks first, then new ones at random).")
     sigma_px: PositiveFloat = Field(1.0, description="True pixel noise sigma [px].")
+    pixel_noise_autocorrelation: Annotated[float, Field(ge=0.0, lt=1.0)] = Field(
+        0.0, description="Lag-1 autocorrelation rho of the pixel noise along a track: per landmark and pixel "
+        "number an AR(1) across consecutive frames, e_k = rho e_(k-1) + sqrt(1 - rho^2) n_k with n_k ~ "
+        "N(0, sigma_px^2), so the marginal sigma stays sigma_px (a track's first frame draws n_k alone). "
+        "0 = independent noise (the draws of earlier versions, bit for bit).")
     outlier_prob: Annotated[float, Field(ge=0.0, le=1.0)] = Field(
         0.01, description="Probability that an observation is replaced by a random pixel (same row in both "
         "images, positive disparity).")

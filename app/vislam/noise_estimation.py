@@ -33,6 +33,25 @@ one landmark in consecutive frames (:func:`track_lag1_autocorrelation`) is ~0 fo
 to -0.08); above ``MAX_TRACK_AUTOCORRELATION`` the estimate is flagged (``NoiseEstimate.white`` False): the
 rows are a correlated process whose white-noise scatter is not the weight the estimators need.
 
+Effective sigma for correlated track errors: if the errors along a track are an AR(1) process with lag-1
+autocorrelation rho and marginal sigma s, the mean of n of them has variance ``s^2 / n * (1 + rho) / (1 - rho)``
+for n >> 1 / (1 - rho) (the sum of the autocovariances ``s^2 (1 + 2 sum_k rho^k)``), i.e. a track carries the
+information about a constant (its landmark) of n white rows of sigma
+
+    sigma_eff = sigma_hat * sqrt((1 + rho) / (1 - rho)).
+
+The estimators assume white rows, so this is the sigma at which their weight of a track's information matches
+its variance. The procedure (deterministic, no choice after the fact): ``sigma_hat`` = the Helmert fixed point
+above; ``rho`` = the POOLED lag-1 autocorrelation of the accepted, whitened stereo rows (uL, uR, v stacked: one
+correlation over every (k, k+1) pair of every row, i.e. the three rows weighted by their pairs, which are the
+same pairs) at the last solve of that fixed point (solved within ``OUTER_RELATIVE_TOL`` of sigma_hat); one
+rho because one pixel sigma scales all three rows; clipped at 0 (white rows give a slightly negative lag-1
+from the landmark fit, -1 / (n - 1) for a fitted mean: a deflation would be an artefact of the fit, not of the
+noise); the factor is applied once, not iterated (rho measured at sigma_eff instead differs: the residuals
+of a solve depend on its weights). Caveats: the residuals are those after the landmark fit, which absorbs
+part of a slowly varying error (both sigma_hat and rho are then low), and tracks of n frames carry a little
+more than the asymptotic factor says (the finite-n term ``-2 rho (1 - rho^n) / (n (1 - rho)^2)``, not used).
+
 Pure functions (residuals in, sigma out) first; :func:`estimate_noise` runs the solves on a config, and
 ``python -m app.vislam.noise_estimation <config.yaml> --data-root <dir>`` prints the estimate. Ground truth is
 never loaded (the simulator generates its own, which is dropped).
@@ -138,15 +157,45 @@ def mad_sigma(sigma: float, r_w_rows: np.ndarray, rows: int, redundancy: float) 
 def track_lag1_autocorrelation(landmark_ids: np.ndarray, frames: np.ndarray, residuals: np.ndarray) -> np.ndarray:
     """Per column of ``residuals`` (n, m): the correlation of the residuals of one landmark in frames k and k+1
     over every such pair (``landmark_ids``, ``frames``: (n,) of each row); NaN without pairs."""
+    a, b = track_pairs(landmark_ids, frames, residuals)
+    if len(a) < 2:
+        return np.full(a.shape[1], np.nan)
+    return np.array([np.corrcoef(a[:, c], b[:, c])[0, 1] for c in range(a.shape[1])])
+
+
+def track_pairs(landmark_ids: np.ndarray, frames: np.ndarray, residuals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of one landmark in frames k and k+1: (a, b), each (pairs, m), over every such pair."""
     lid, fr = np.asarray(landmark_ids), np.asarray(frames)
     r = np.asarray(residuals, dtype=float).reshape(len(lid), -1)
     o = np.lexsort((fr, lid))
     lid, fr, r = lid[o], fr[o], r[o]
     pair = (lid[1:] == lid[:-1]) & (fr[1:] == fr[:-1] + 1)
-    if pair.sum() < 2:
-        return np.full(r.shape[1], np.nan)
-    a, b = r[:-1][pair], r[1:][pair]
-    return np.array([np.corrcoef(a[:, c], b[:, c])[0, 1] for c in range(r.shape[1])])
+    return r[:-1][pair], r[1:][pair]
+
+
+def pooled_lag1_autocorrelation(landmark_ids: np.ndarray, frames: np.ndarray, residuals: np.ndarray) -> float:
+    """One lag-1 autocorrelation along tracks over every column of ``residuals`` (n, m) (whitened rows on one
+    scale): the correlation of the stacked (k, k+1) pairs of all columns; NaN with fewer than 2 pairs."""
+    a, b = track_pairs(landmark_ids, frames, residuals)
+    if len(a) < 2:
+        return float("nan")
+    return float(np.corrcoef(a.ravel(), b.ravel())[0, 1])
+
+
+def ar1_information_factor(rho: float) -> float:
+    """``sqrt((1 + rho) / (1 - rho))`` with rho clipped to [0, 1): the sigma inflation at which n white rows
+    carry the information about a constant of n AR(1) rows of lag-1 autocorrelation rho."""
+    if np.isnan(rho):
+        return float("nan")  # no pairs: no correlation measured
+    if not rho < 1.0:
+        raise ValueError(f"lag-1 autocorrelation must be < 1, got {rho}")
+    r = max(float(rho), 0.0)
+    return float(np.sqrt((1.0 + r) / (1.0 - r)))
+
+
+def effective_sigma_px(sigma_hat_px: float, rho: float) -> float:
+    """The white-noise sigma of AR(1) rows: ``sigma_hat_px * sqrt((1 + rho) / (1 - rho))`` (rho clipped at 0)."""
+    return float(sigma_hat_px * ar1_information_factor(rho))
 
 
 def group_redundancies(J: sp.csr_matrix, groups: dict[str, np.ndarray], rng: np.random.Generator,
@@ -275,6 +324,9 @@ class NoiseEstimate:
     motion_sigma_v_mps: float
     motion_sigma_w_radps: float
     track_autocorrelation: tuple[float, float, float] = (float("nan"),) * 3
+    # pooled over the three rows, at the last solve (the fixed point); sigma_eff from it and sigma_px
+    track_autocorrelation_pooled: float = float("nan")
+    effective_sigma_px: float = float("nan")
     history: list[dict] = field(default_factory=list)
 
     @property
@@ -286,6 +338,8 @@ class NoiseEstimate:
     def summary(self) -> dict:
         return {"sigma_px": self.sigma_px, "sigma_px_mad": self.sigma_px_mad, "white": self.white,
                 "track_autocorrelation": list(self.track_autocorrelation),
+                "track_autocorrelation_pooled": self.track_autocorrelation_pooled,
+                "effective_sigma_px": self.effective_sigma_px,
                 "motion_sigma_v_mps": self.motion_sigma_v_mps, "motion_sigma_w_radps": self.motion_sigma_w_radps,
                 "solves": self.history}
 
@@ -349,6 +403,8 @@ def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: fl
         rows = res.stereo_rw.size
         red_all = res.redundancy["stereo"] / (STEREO_DOF * acc.sum()) * rows
         s_mad = mad_sigma(sigma, res.stereo_rw.ravel(), rows, red_all)
+        rho_pooled = pooled_lag1_autocorrelation(res.stereo_landmark[acc], res.stereo_frame[acc],
+                                                 res.stereo_rw[acc])
         mr = res.motion_rw
         sw = helmert_sigma(sigmas["motion_sigma_w_radps"], float((mr[:, :3] ** 2).sum()), res.redundancy["motion_w"])
         sv = helmert_sigma(sigmas["motion_sigma_v_mps"], float((mr[:, 3:] ** 2).sum()), res.redundancy["motion_v"])
@@ -364,6 +420,9 @@ def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: fl
              **dict(zip(("track_autocorr_uL", "track_autocorr_uR", "track_autocorr_v"),
                         track_lag1_autocorrelation(res.stereo_landmark[acc], res.stereo_frame[acc],
                                                    res.stereo_rw[acc]).tolist())),
+             "track_pairs": int(len(track_pairs(res.stereo_landmark[acc], res.stereo_frame[acc],
+                                                res.stereo_rw[acc])[0])),
+             "track_autocorr_pooled": rho_pooled, "effective_sigma_px": effective_sigma_px(s_hat, rho_pooled),
              "rms_whitened_motion_w": float(np.sqrt((mr[:, :3] ** 2).mean())),
              "rms_whitened_motion_v": float(np.sqrt((mr[:, 3:] ** 2).mean()))}
         history.append(h)
@@ -378,7 +437,8 @@ def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: fl
     last = history[-1]
     ac = (last["track_autocorr_uL"], last["track_autocorr_uR"], last["track_autocorr_v"])
     return NoiseEstimate(last["sigma_px_hat"], last["sigma_px_mad"], last["motion_sigma_v_mps_hat"],
-                         last["motion_sigma_w_radps_hat"], ac, history)
+                         last["motion_sigma_w_radps_hat"], ac, last["track_autocorr_pooled"],
+                         last["effective_sigma_px"], history)
 
 
 def load_vislam_config(path: Path) -> VislamExperimentConfig:
@@ -422,6 +482,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"sigma_px_hat={est.sigma_px:.4f} sigma_px_mad={est.sigma_px_mad:.4f} "
           f"motion_sigma_v_mps_hat={est.motion_sigma_v_mps:.4g} motion_sigma_w_radps_hat={est.motion_sigma_w_radps:.4g}")
     ac = " / ".join(f"{v:.3f}" for v in est.track_autocorrelation)
+    print(f"effective_sigma_px={est.effective_sigma_px:.4f} (sigma_px_hat * sqrt((1 + rho) / (1 - rho)), pooled "
+          f"lag-1 autocorrelation along tracks rho={est.track_autocorrelation_pooled:.4f} at the fixed point)")
     if est.white:
         print(f"residuals white: yes (lag-1 autocorrelation along tracks uL / uR / v {ac} <= {MAX_TRACK_AUTOCORRELATION})")
     else:

@@ -19,7 +19,9 @@ Sensors (all noise from independent streams of ``numpy.random.SeedSequence(seed)
   inside the image (``image_width_px`` x ``image_height_px``), disparity >= min_disparity_px, and within
   its track-length budget
   (each landmark is observable for at most ``track_length_frames`` consecutive frames after first seen);
-  pixels get N(0, sigma_px^2) on each of (uL, vL, uR, vR); with probability ``outlier_prob`` an
+  pixels get N(0, sigma_px^2) on each of (uL, vL, uR, vR) (independent, or with
+  ``pixel_noise_autocorrelation`` rho > 0 an AR(1) per landmark along its track, marginal sigma sigma_px,
+  the error before the outlier replacement); with probability ``outlier_prob`` an
   observation is replaced by a random pixel (same row in both images, positive disparity).
 - body velocities at each camera frame (the npz kind): true twist + N(0, sigma^2) white noise
   (``velocity_noise_mps`` / ``velocity_noise_radps`` are per-sample sigmas). ``velocity_sampling``:
@@ -196,6 +198,9 @@ def simulate(p: ViSimDatasetConfig, seed: int, data_root: Path | None = None) ->
     track_ended = np.zeros(p.num_landmarks, dtype=bool)  # budget used or lost: never observed again
     obs_ids, obs_z = [], []
     n_outliers = 0
+    # AR(1) pixel noise state (pixel_noise_autocorrelation > 0): each landmark's last error and its frame
+    pixel_err = np.zeros((p.num_landmarks, 4))
+    last_seen = np.full(p.num_landmarks, -2)
     for k in range(n_cam):
         T_c_w = T_c_i @ inv_se3(T_gt[k])
         z, q = project(K_s, T_c_w, L)
@@ -221,7 +226,16 @@ def simulate(p: ViSimDatasetConfig, seed: int, data_root: Path | None = None) ->
         # (an earlier version marked this by moving first_seen back by track_length_frames, which went
         # negative — "never seen" — for tracks lost in the first frames, so those tracks restarted later)
         track_ended |= lost
-        zk = z[ids] + rng_obs.normal(0, p.sigma_px, (len(ids), 4))
+        noise = rng_obs.normal(0, p.sigma_px, (len(ids), 4))
+        if p.pixel_noise_autocorrelation > 0.0:
+            # AR(1) along the track: a landmark observed in the previous frame continues its error (the same
+            # draws as white noise, so the other streams are unchanged; a track never skips a frame)
+            rho = p.pixel_noise_autocorrelation
+            cont = last_seen[ids] == k - 1
+            noise[cont] = rho * pixel_err[ids[cont]] + np.sqrt(1.0 - rho * rho) * noise[cont]
+            pixel_err[ids] = noise
+            last_seen[ids] = k
+        zk = z[ids] + noise
         out = rng_obs.random(len(ids)) < p.outlier_prob
         if out.any():
             n_out = int(out.sum())
