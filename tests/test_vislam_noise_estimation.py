@@ -122,6 +122,7 @@ def test_cli_prints_the_estimate_and_bad_input_is_one_line(capsys, tmp_path):
     assert main([str(SIM_CONFIG), "--data-root", str(ROOT / "data"), "--max-solves", "1"]) == 0
     out = capsys.readouterr().out
     assert "sigma_px_hat=" in out and "motion_sigma_v_mps_hat=" in out and "residuals white: yes" in out
+    assert "effective_sigma_px=" in out
     bad = tmp_path / "bad.yaml"
     bad.write_text("family: vislam\nnoise:\n  sigma_pix: 2.0\n")
     assert main([str(bad)]) == 2

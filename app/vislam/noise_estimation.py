@@ -454,6 +454,23 @@ def load_vislam_config(path: Path) -> VislamExperimentConfig:
         raise ConfigError(format_validation_error(exc, str(path))) from None
 
 
+def format_estimate(est: NoiseEstimate) -> list[str]:
+    """The estimate as printed lines: the sigmas, the effective sigma and its rho, the whiteness check."""
+    ac = " / ".join(f"{v:.3f}" for v in est.track_autocorrelation)
+    lines = [f"sigma_px_hat={est.sigma_px:.4f} sigma_px_mad={est.sigma_px_mad:.4f} "
+             f"motion_sigma_v_mps_hat={est.motion_sigma_v_mps:.4g} motion_sigma_w_radps_hat={est.motion_sigma_w_radps:.4g}",
+             f"effective_sigma_px={est.effective_sigma_px:.4f} (sigma_px_hat * sqrt((1 + rho) / (1 - rho)), pooled "
+             f"lag-1 autocorrelation along tracks rho={est.track_autocorrelation_pooled:.4f} at the fixed point)"]
+    if est.white:
+        lines.append(f"residuals white: yes (lag-1 autocorrelation along tracks uL / uR / v {ac} <= "
+                     f"{MAX_TRACK_AUTOCORRELATION})")
+    else:
+        lines.append(f"residuals white: NO (lag-1 autocorrelation along tracks uL / uR / v {ac} > "
+                     f"{MAX_TRACK_AUTOCORRELATION}): the rows are not independent; the white estimate is not the sigma "
+                     "of a white-noise model (effective_sigma_px is)")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m app.vislam.noise_estimation",
                                 description="Estimate noise.sigma_px (and the motion sigmas) of a vislam config's "
@@ -479,16 +496,8 @@ def main(argv: list[str] | None = None) -> int:
     except SlamlabError as exc:  # config, data file (DataError names the file)
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(f"sigma_px_hat={est.sigma_px:.4f} sigma_px_mad={est.sigma_px_mad:.4f} "
-          f"motion_sigma_v_mps_hat={est.motion_sigma_v_mps:.4g} motion_sigma_w_radps_hat={est.motion_sigma_w_radps:.4g}")
-    ac = " / ".join(f"{v:.3f}" for v in est.track_autocorrelation)
-    print(f"effective_sigma_px={est.effective_sigma_px:.4f} (sigma_px_hat * sqrt((1 + rho) / (1 - rho)), pooled "
-          f"lag-1 autocorrelation along tracks rho={est.track_autocorrelation_pooled:.4f} at the fixed point)")
-    if est.white:
-        print(f"residuals white: yes (lag-1 autocorrelation along tracks uL / uR / v {ac} <= {MAX_TRACK_AUTOCORRELATION})")
-    else:
-        print(f"residuals white: NO (lag-1 autocorrelation along tracks uL / uR / v {ac} > {MAX_TRACK_AUTOCORRELATION}): "
-              "the rows are not independent; the estimate is not the sigma of a white-noise model")
+    for line in format_estimate(est):
+        print(line)
     return 0
 
 
