@@ -161,3 +161,23 @@ def test_simulator_residuals_pass_the_whiteness_check():
     est = _sim_estimate(1.0, 1.0, SIM_SEEDS[0])
     assert est.white, est.track_autocorrelation
     assert all(abs(a) < MAX_TRACK_AUTOCORRELATION for a in est.track_autocorrelation)
+
+
+# one solve with and without a (free) gyro bias variable on data without a bias: the pixel estimates agree to
+# 2e-5 (measured 0.982507 / 0.982494), the rotation rows lose the bias' 3 parameters of ~170 redundant rows
+SAME_SOLVE_RELATIVE_TOL = 0.01
+MOTION_WITH_BIAS_RELATIVE_TOL = 0.05
+
+
+def test_the_gyro_bias_models_motion_factors_are_counted_as_motion_rows():
+    """With noise.gyro_bias_prior_sigma_radps the motion factors are CustomFactors on X(k-1), X(k), G(0)
+    (app/vislam/smoothers.py biased_motion_factor): they are the motion groups as BetweenFactorPose3 is."""
+    est = {}
+    for bias in (None, 0.01):
+        cfg = load_config(SIM_CONFIG, ["noise.sigma_px=2.0", f"noise.gyro_bias_prior_sigma_radps={bias or 'null'}"])
+        est[bias] = estimate_noise(cfg, load_measurements(cfg, ROOT / "data"), max_solves=1)
+    plain, biased = est[None].history[0], est[0.01].history[0]
+    assert biased["motion_rows_each"] == plain["motion_rows_each"] > 0
+    assert biased["sigma_px_hat"] == pytest.approx(plain["sigma_px_hat"], rel=SAME_SOLVE_RELATIVE_TOL)
+    for k in ("motion_sigma_w_radps_hat", "motion_sigma_v_mps_hat", "redundancy_motion_w", "redundancy_motion_v"):
+        assert biased[k] == pytest.approx(plain[k], rel=MOTION_WITH_BIAS_RELATIVE_TOL), k

@@ -269,7 +269,7 @@ def graph_residuals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, sig
         f = graph.at(i)
         if isinstance(f, gtsam.GenericStereoFactor3D):
             stereo.append(f)
-        elif isinstance(f, gtsam.BetweenFactorPose3):
+        elif _is_motion_factor(f):
             motion.append(f)
         else:
             other.append(f)
@@ -288,6 +288,18 @@ def graph_residuals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, sig
         red = _redundancies(values, [plain[i] for i in np.flatnonzero(acc)], motion, other, rng)
     keys = np.array([[gtsam.Symbol(int(k)).index() for k in f.keys()] for f in stereo], dtype=np.int64).reshape(-1, 2)
     return SolveResiduals(sigma_px, rw, rel, keys[:, 0], keys[:, 1], acc, motion_rw, red)
+
+
+def _is_motion_factor(f) -> bool:
+    """A velocity-input motion factor: BetweenFactorPose3 X(k-1) -> X(k), or (with the gyro bias model,
+    ``noise.gyro_bias_prior_sigma_radps``) the 6-row CustomFactor on X(k-1), X(k) and the bias G(.)
+    (:func:`app.vislam.smoothers.biased_motion_factor`); its rows are [w; v] in both."""
+    if isinstance(f, gtsam.BetweenFactorPose3):
+        return True
+    if not isinstance(f, gtsam.CustomFactor) or f.dim() != 6:
+        return False
+    chars = [chr(gtsam.Symbol(int(k)).chr()) for k in f.keys()]
+    return chars == ["x", "x", "g"]
 
 
 def _redundancies(values, stereo, motion, other, rng) -> dict[str, float]:
