@@ -16,6 +16,9 @@ noise:
   # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.584 px) is
   # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.885 (uL; white noise ~0), so they
   # are no white-noise sigma (docs/vislam_real_drives.md section 12)
+  # effective sigma for AR(1) track errors (sigma_hat * sqrt((1 + rho) / (1 - rho)), rho pooled over the uL / uR /
+  # v rows at the fixed point; docs/vislam_real_drives.md section 13): sigma_hat 0.584 px, rho 0.883 -> 2.348 px;
+  # NOT shipped: at 2.35 px every smoother is above the EKF here (section 13)
   sigma_px: 2.5
   motion_sigma_v_mps: 0.5
   motion_sigma_w_radps: 0.05

@@ -12,6 +12,11 @@ noise:
   # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.555 px) is
   # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.66 (uL; white noise ~0), so they
   # are no white-noise sigma (docs/vislam_real_drives.md section 12)
+  # effective sigma for AR(1) track errors (sigma_hat * sqrt((1 + rho) / (1 - rho)), rho pooled over the uL / uR /
+  # v rows at the fixed point; docs/vislam_real_drives.md section 13): sigma_hat 0.555 px, rho 0.530 -> 1.002 px;
+  # here EKF 1.902 / iSAM2 1.667 / batch 1.672 / fixed-lag 1.711 m
+  # (shipped 3 px: section 13's table); NOT shipped: one rule for every drive, and on 2020/0027 it puts the
+  # smoothers above the EKF
   sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002

@@ -53,7 +53,8 @@ part of a slowly varying error (both sigma_hat and rho are then low), and tracks
 more than the asymptotic factor says (the finite-n term ``-2 rho (1 - rho^n) / (n (1 - rho)^2)``, not used).
 
 Pure functions (residuals in, sigma out) first; :func:`estimate_noise` runs the solves on a config, and
-``python -m app.vislam.noise_estimation <config.yaml> --data-root <dir>`` prints the estimate. Ground truth is
+``python -m app.vislam.noise_estimation <config.yaml> --data-root <dir>`` prints the estimate (as does the
+``slamlab noise-estimate`` command of app/commands/noise.py, through the experiment loader with ``--set``). Ground truth is
 never loaded (the simulator generates its own, which is dropped).
 """
 from __future__ import annotations
@@ -472,7 +473,8 @@ def format_estimate(est: NoiseEstimate) -> list[str]:
     lines = [f"sigma_px_hat={est.sigma_px:.4f} sigma_px_mad={est.sigma_px_mad:.4f} "
              f"motion_sigma_v_mps_hat={est.motion_sigma_v_mps:.4g} motion_sigma_w_radps_hat={est.motion_sigma_w_radps:.4g}",
              f"effective_sigma_px={est.effective_sigma_px:.4f} (sigma_px_hat * sqrt((1 + rho) / (1 - rho)), pooled "
-             f"lag-1 autocorrelation along tracks rho={est.track_autocorrelation_pooled:.4f} at the fixed point)"]
+             f"lag-1 autocorrelation along tracks rho={est.track_autocorrelation_pooled:.4f} at the last solve, "
+             f"solved at {est.history[-1]['solved_sigma_px']:.4f} px)"]
     if est.white:
         lines.append(f"residuals white: yes (lag-1 autocorrelation along tracks uL / uR / v {ac} <= "
                      f"{MAX_TRACK_AUTOCORRELATION})")
