@@ -18,7 +18,8 @@ noise:
   # are no white-noise sigma (docs/vislam_real_drives.md section 12)
   # effective sigma for AR(1) track errors (sigma_hat * sqrt((1 + rho) / (1 - rho)), rho pooled over the uL / uR /
   # v rows at the fixed point; docs/vislam_real_drives.md section 13): sigma_hat 0.584 px, rho 0.883 -> 2.348 px;
-  # NOT shipped: at 2.35 px every smoother is above the EKF here (section 13)
+  # NOT shipped: at 2.35 px EKF 2.722, iSAM2 2.906, batch 3.386, fixed-lag 2.654 m: iSAM2 and batch above the EKF
+  # (shipped 2.5 px: 2.924 / 2.777 / 3.241 / 2.711; section 13)
   sigma_px: 2.5
   motion_sigma_v_mps: 0.5
   motion_sigma_w_radps: 0.05

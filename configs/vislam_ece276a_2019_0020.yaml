@@ -15,7 +15,7 @@ noise:
   # v rows at the fixed point; docs/vislam_real_drives.md section 13): sigma_hat 0.630 px, rho 0.489 -> 1.074 px;
   # here EKF 3.860 / iSAM2 3.454 / batch 3.454 / fixed-lag 3.377 m
   # (shipped 3 px: section 13's table); NOT shipped: one rule for every drive, and on 2020/0027 it puts the
-  # smoothers above the EKF
+  # smoother iSAM2 above the EKF (2.906 vs 2.722 m; shipped 2.777 vs 2.924)
   sigma_px: 3.0
   motion_sigma_v_mps: 0.3
   motion_sigma_w_radps: 0.002
