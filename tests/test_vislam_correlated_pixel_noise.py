@@ -23,7 +23,7 @@ RHO = 0.8  # the drives' uL rows: 0.60-0.89 (docs/vislam_real_drives.md section 
 TRUE_SIGMA_PX = 1.0
 # the simulator's own noise: ~3000 (k, k+1) pairs per pixel number, the correlation's standard error
 # (1 - rho^2) / sqrt(n) ~ 0.007 at rho 0.8; the marginal std from ~3500 samples that are AR(1)-correlated
-# (effective ~400 at rho 0.8): ~3.5 % standard error
+# (effective ~400-800 at rho 0.8): 2.5-3.5 % standard error; measured 0.95-1.08 px over the 12 numbers of seeds 3-5
 SIM_RHO_ABS_TOL = 0.03
 SIM_SIGMA_REL_TOL = 0.10
 # the estimator's residual autocorrelation: the landmark fit absorbs each track's slowly varying part (tracks
