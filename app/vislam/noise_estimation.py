@@ -54,8 +54,8 @@ more than the asymptotic factor says (the finite-n term ``-2 rho (1 - rho^n) / (
 
 Pure functions (residuals in, sigma out) first; :func:`estimate_noise` runs the solves on a config, and
 ``python -m app.vislam.noise_estimation <config.yaml> --data-root <dir>`` prints the estimate (as does the
-``slamlab noise-estimate`` command of app/commands/noise.py, through the experiment loader with ``--set``). Ground truth is
-never loaded (the simulator generates its own, which is dropped).
+``slamlab noise-estimate`` command of app/commands/noise.py, through the experiment loader with ``--set``).
+Ground truth is never loaded (the simulator generates its own, which is dropped).
 """
 from __future__ import annotations
 
