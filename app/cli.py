@@ -36,6 +36,7 @@ LAZY_COMMANDS: dict[str, str] = {
     "pyramid": "app.commands.align",
     "align": "app.commands.align",
     "data": "app.commands.data",
+    "noise-estimate": "app.commands.noise",
     "main": "app.commands.main",
 }
 

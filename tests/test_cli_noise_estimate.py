@@ -1,6 +1,5 @@
 """``slamlab noise-estimate`` (app/commands/noise.py) through the CLI's entry point: the estimate printed and
-written, bad input one line on stderr with exit code 2. The command is looked up under its name as
-app.cli.LAZY_COMMANDS would list it."""
+written, bad input one line on stderr with exit code 2; the command is listed in app.cli.LAZY_COMMANDS."""
 import json
 from pathlib import Path
 
@@ -13,8 +12,8 @@ SIM_CONFIG = ROOT / "configs" / "vislam_sim_short.yaml"
 
 
 @pytest.fixture
-def slamlab(monkeypatch):
-    monkeypatch.setitem(cli.LAZY_COMMANDS, "noise-estimate", "app.commands.noise")
+def slamlab():
+    assert cli.LAZY_COMMANDS["noise-estimate"] == "app.commands.noise"
     return cli.main
 
 
