@@ -16,12 +16,16 @@ depth is float32 metres with 0 where the sensor has no measurement.
 """
 from __future__ import annotations
 
+import struct
+import sys
+import zlib
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import cv2
+import deflate
 import numpy as np
 from numba import njit
 from pydantic import Field, model_validator
@@ -300,8 +304,155 @@ def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff_s: float, off
 # ---------------------------------------------------------------------------------------------- images
 
 
+# PNG files of the kinds a TUM-layout folder holds -- 8-bit grey / RGB / RGBA colour, 16-bit grey depth, not
+# interlaced -- are decoded here instead of by OpenCV's libpng: the chunks are read in Python (CRCs checked),
+# the image data inflated by libdeflate (the ``deflate`` package, adler-32 checked, GIL released) and the
+# scanline filters undone by a nogil numba kernel that writes OpenCV's channel order (BGR / BGRA) and native
+# 16-bit byte order directly. The array is the one ``cv2.imread(path, IMREAD_UNCHANGED)`` gives (PNG is
+# lossless; tests/test_rgbd_png_decode.py), at about half the CPU (docs/rgbd_performance.md). Anything else
+# -- another kind, an unknown chunk that could change the decoded values, a CRC / inflate / size mismatch,
+# a truncated file -- is left to OpenCV, which decodes it or refuses it exactly as before.
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# (bit depth, colour type) -> bytes per pixel of the kinds decoded here
+_PNG_BYTES_PER_PIXEL = {(8, 0): 1, (8, 2): 3, (8, 6): 4, (16, 0): 2}
+# ancillary chunks that do not change the pixel values OpenCV returns (text, time stamp, pixel size)
+_PNG_NEUTRAL_CHUNKS = frozenset({b"tEXt", b"zTXt", b"iTXt", b"tIME", b"pHYs"})
+# larger images are left to OpenCV (its own size limit and refusal; libdeflate's size argument is 32-bit)
+_PNG_MAX_INFLATED_BYTES = 1 << 30
+
+
+# how _png_unfilter orders the bytes of a pixel in its output
+_PNG_COPY, _PNG_SWAP_PAIRS, _PNG_RGB_TO_BGR, _PNG_RGBA_TO_BGRA = 0, 1, 2, 3
+
+
+@njit(cache=True, nogil=True)
+def _png_unfilter(src, height, stride, bpp, layout, dst):
+    """Undo the PNG scanline filters of ``src`` (the inflated image data: ``height`` rows of one filter-type
+    byte and ``stride`` bytes of ``bpp``-byte pixels; overwritten) and copy the rows to ``dst`` ((height,
+    stride) uint8) in the byte order ``layout`` (_PNG_COPY, _PNG_SWAP_PAIRS: big-endian 16-bit -> little,
+    _PNG_RGB_TO_BGR, _PNG_RGBA_TO_BGRA). Each row is unfiltered in place in file order, one loop per filter
+    type (the neighbours a, b, c of the specification are ``bpp`` bytes left, one row up, both; the
+    Paeth choice is written with selects, not branches), then copied. Returns the first row with an unknown
+    filter type, or -1."""
+    for y in range(height):
+        s = y * (stride + 1) + 1
+        f = src[s - 1]
+        r = src[s: s + stride]
+        if f > 4:
+            return y
+        if y == 0 and f == 4:
+            f = 1  # b = c = 0: the Paeth predictor is a (Sub)
+        if y == 0 and f == 2:
+            f = 0  # b = 0: Up adds nothing
+        if f == 1:
+            for i in range(bpp, stride):
+                r[i] = (r[i] + r[i - bpp]) & 0xFF
+        elif f >= 2:
+            p = src[s - stride - 1: s - 1]  # the previous row (unfiltered already); zeros above row 0
+            if y == 0:
+                p = np.zeros(stride, dtype=np.uint8)
+            if f == 2:
+                for i in range(stride):
+                    r[i] = (r[i] + p[i]) & 0xFF
+            elif f == 3:
+                for i in range(bpp):
+                    r[i] = (r[i] + (p[i] >> 1)) & 0xFF
+                for i in range(bpp, stride):
+                    r[i] = (r[i] + ((np.int32(r[i - bpp]) + np.int32(p[i])) >> 1)) & 0xFF
+            else:
+                for i in range(bpp):  # a = c = 0: the predictor is b
+                    r[i] = (r[i] + p[i]) & 0xFF
+                for i in range(bpp, stride):
+                    a = np.int32(r[i - bpp])
+                    b = np.int32(p[i])
+                    c = np.int32(p[i - bpp])
+                    pa = abs(b - c)
+                    pb = abs(a - c)
+                    pc = abs(a + b - 2 * c)
+                    bc = b if pb <= pc else c
+                    r[i] = (np.int32(r[i]) + (a if (pa <= pb) & (pa <= pc) else bc)) & 0xFF
+        o = dst[y]
+        if layout == 0:
+            o[:] = r
+        elif layout == 1:
+            for i in range(0, stride, 2):
+                o[i] = r[i + 1]
+                o[i + 1] = r[i]
+        elif layout == 2:
+            for i in range(0, stride, 3):
+                o[i] = r[i + 2]
+                o[i + 1] = r[i + 1]
+                o[i + 2] = r[i]
+        else:
+            for i in range(0, stride, 4):
+                o[i] = r[i + 2]
+                o[i + 1] = r[i + 1]
+                o[i + 2] = r[i]
+                o[i + 3] = r[i + 3]
+    return -1
+
+
+def _png_decode(path: Path) -> np.ndarray | None:
+    """``cv2.imread(path, IMREAD_UNCHANGED)`` of a PNG of the kinds above, or None (OpenCV decodes it)."""
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return None
+    if not data.startswith(_PNG_SIGNATURE):
+        return None
+    view = memoryview(data)
+    pos, header, idat = len(_PNG_SIGNATURE), None, []
+    while True:
+        if pos + 12 > len(data):
+            return None  # truncated (no IEND)
+        n = int.from_bytes(view[pos: pos + 4], "big")
+        kind = bytes(view[pos + 4: pos + 8])
+        end = pos + 12 + n
+        if end > len(data) or zlib.crc32(view[pos + 4: end - 4]) != int.from_bytes(view[end - 4: end], "big"):
+            return None
+        if header is None:
+            if kind != b"IHDR" or n != 13:
+                return None
+            header = struct.unpack(">IIBBBBB", view[pos + 8: pos + 21])
+        elif kind == b"IDAT":
+            idat.append(view[pos + 8: end - 4])
+        elif kind == b"IEND":
+            break
+        elif kind not in _PNG_NEUTRAL_CHUNKS:
+            return None
+        pos = end
+    width, height, bit_depth, colour_type, compression, filter_method, interlace = header
+    bpp = _PNG_BYTES_PER_PIXEL.get((bit_depth, colour_type))
+    if bpp is None or compression or filter_method or interlace or not idat or width == 0 or height == 0:
+        return None
+    size = height * (1 + width * bpp)
+    if size > _PNG_MAX_INFLATED_BYTES:
+        return None
+    try:
+        raw = deflate.zlib_decompress(b"".join(idat), size)
+    except deflate.DeflateError:
+        return None
+    if len(raw) != size:
+        return None
+    if bit_depth == 16:
+        out = np.empty((height, width), dtype=np.uint16)
+        layout = _PNG_SWAP_PAIRS if sys.byteorder == "little" else _PNG_COPY
+    else:
+        out = np.empty((height, width, bpp) if bpp > 1 else (height, width), dtype=np.uint8)
+        layout = {1: _PNG_COPY, 3: _PNG_RGB_TO_BGR, 4: _PNG_RGBA_TO_BGRA}[bpp]
+    if _png_unfilter(np.frombuffer(raw, dtype=np.uint8), height, width * bpp, bpp, layout,
+                     out.reshape(height, -1).view(np.uint8)) >= 0:
+        return None
+    return out
+
+
 def _decode(path: Path, flags: int) -> tuple[np.ndarray | None, str | None]:
-    """cv2.imread without a capture of descriptor 2: (image or None, OpenCV's refusal or None)."""
+    """cv2.imread without a capture of descriptor 2: (image or None, OpenCV's refusal or None); a PNG read
+    unchanged goes through :func:`_png_decode` first (the same array)."""
+    if flags == cv2.IMREAD_UNCHANGED and Path(path).suffix.lower() == ".png":
+        img = _png_decode(path)
+        if img is not None:
+            return img, None
     try:
         return cv2.imread(str(path), flags), None
     except cv2.error as exc:
