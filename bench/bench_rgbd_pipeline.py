@@ -22,8 +22,9 @@ competing process. The machine is shared: compare ratios within one invocation.
 ``--reader N``: instead, the frame reader alone, in this process, on N frames of each input: wall and
 process CPU time (``time.process_time``, all threads) per frame of what the prefetch thread runs for the
 tracker (``read_frame_at_level`` at level 1: colour and depth decoded on two threads) next to its peer in
-the same loop, the same images with the two files decoded one after the other on one thread, medians and
-the wall ratio.
+the same loop, the same images with the two files decoded one after the other on one thread, and the same
+one after the other with OpenCV's decoders (``cv2.imread``; app/rgbd/tum.py decodes PNG frames with
+libdeflate and its own unfiltering, the same arrays): medians, the wall ratio and the CPU ratio of the decoders.
 """
 from __future__ import annotations
 
@@ -86,7 +87,10 @@ def _reader(args) -> None:
 
     from app.experiment import load_config
     from app.rgbd.frontend.pyramid import downscale
-    from app.rgbd.tum import TumDatasetConfig, is_jpeg, load_tum_sequence, read_gray, read_gray_reduced_jpeg
+    import cv2
+
+    from app.rgbd.tum import (TumDatasetConfig, _gray_of, is_jpeg, load_tum_sequence, read_gray,
+                              read_gray_reduced_jpeg)
 
     for inp in args.input:
         if inp == "7scenes":
@@ -99,7 +103,7 @@ def _reader(args) -> None:
         n = min(args.reader, len(seq))
         seq.read_frame_at_level(0, 1)  # JIT of the serial kernels, outside the timing
         jpeg = is_jpeg(seq.rgb_paths[0])
-        cols: dict[str, list[float]] = {"ours wall": [], "ours CPU": [], "seq wall": [], "seq CPU": []}
+        cols: dict[str, list[float]] = {f"{k} {q}": [] for k in ("ours", "seq", "opencv") for q in ("wall", "CPU")}
         def sequential(i: int) -> None:
             # the peer: the same images with the two files decoded one after the other on this thread
             depth = seq.read_depth(i)
@@ -109,10 +113,21 @@ def _reader(args) -> None:
             else:
                 downscale(read_gray(seq.rgb_paths[i]), depth, seq.K, parallel=False)
 
+        def opencv(i: int) -> None:
+            # the peer of the decoders: ``sequential`` with both files decoded by cv2.imread (the same images)
+            depth = seq._depth_of(i, cv2.imread(str(seq.depth_paths[i]), cv2.IMREAD_UNCHANGED))
+            if jpeg:
+                read_gray_reduced_jpeg(seq.rgb_paths[i], 1, seq.shape)
+                downscale(depth, depth, seq.K, parallel=False)
+            else:
+                gray = _gray_of(seq.rgb_paths[i], cv2.imread(str(seq.rgb_paths[i]), cv2.IMREAD_UNCHANGED))
+                downscale(gray, depth, seq.K, parallel=False)
+
         for i in range(n):
-            # alternate which of the two reads the frame's files first (the second finds them in the page cache)
-            order = (("ours", lambda: seq.read_frame_at_level(i, 1)), ("seq", lambda: sequential(i)))
-            for name, fn in (order if i % 2 == 0 else order[::-1]):
+            # rotate which one reads the frame's files first (the others find them in the page cache)
+            order = (("ours", lambda: seq.read_frame_at_level(i, 1)), ("seq", lambda: sequential(i)),
+                     ("opencv", lambda: opencv(i)))
+            for name, fn in order[i % 3:] + order[: i % 3]:
                 w0, c0 = time.perf_counter(), time.process_time()
                 fn()
                 cols[f"{name} wall"].append(time.perf_counter() - w0)
@@ -120,8 +135,9 @@ def _reader(args) -> None:
         m = {k: 1e3 * float(np.median(v)) for k, v in cols.items()}
         print(f"{inp:7s} reader, {n} frames: read_frame_at_level(1) {m['ours wall']:.2f} ms wall / "
               f"{m['ours CPU']:.2f} ms CPU per frame, one file after the other {m['seq wall']:.2f} ms wall / "
-              f"{m['seq CPU']:.2f} ms CPU, wall ratio {m['seq wall'] / m['ours wall']:.2f}  load {_loadavg()}",
-              flush=True)
+              f"{m['seq CPU']:.2f} ms CPU, wall ratio {m['seq wall'] / m['ours wall']:.2f}; the same with OpenCV's "
+              f"decoders {m['opencv wall']:.2f} ms wall / {m['opencv CPU']:.2f} ms CPU, CPU ratio one after the "
+              f"other ours / OpenCV {m['seq CPU'] / m['opencv CPU']:.2f}  load {_loadavg()}", flush=True)
 
 
 def main() -> None:

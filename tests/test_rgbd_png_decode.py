@@ -1,10 +1,14 @@
 """The PNG decoder of app/rgbd/tum.py (``_png_decode``: chunks read in Python, libdeflate inflate, nogil
 numba unfiltering) gives exactly the array ``cv2.imread(path, IMREAD_UNCHANGED)`` gives -- every filter type,
 8-bit grey / BGR / BGRA and 16-bit grey, the benchmark's real files -- and leaves every other PNG (another
-kind, an unknown chunk, a bad CRC, a truncated file) to OpenCV, so a bad file is still a DataError naming it."""
+kind, an unknown chunk, a bad CRC, a truncated file) to OpenCV, so a bad file is still a DataError naming it.
+Also: frame buffers freed on a reader thread are reused, not faulted in again (app/rgbd/reader.py)."""
 from __future__ import annotations
 
+import os
 import struct
+import subprocess
+import sys
 import zlib
 from pathlib import Path
 
@@ -13,7 +17,7 @@ import numpy as np
 import pytest
 
 from app.core.errors import DataError
-from app.rgbd import tum
+from app.rgbd import reader, tum
 
 H, W = 37, 53  # odd sizes: no row or pixel count that a stride or a block size could hide
 
@@ -147,3 +151,77 @@ def test_real_benchmark_files_decode_to_opencvs_array(folder):
         fast = tum._png_decode(path)
         assert fast is not None, path
         np.testing.assert_array_equal(fast, cv2.imread(str(path), cv2.IMREAD_UNCHANGED))
+
+
+# the reader's per-frame pattern: the colour PNG decoded on a helper thread (its image freed on the reader's
+# thread), the depth PNG on the reader's thread, both to grey / metres and halved, the halves handed to the main
+# thread; prints the median minor page faults per frame of the two decoding threads after three warm-up frames
+_READER_PATTERN = """
+import queue, resource, sys, threading
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+import numpy as np
+from app.rgbd import reader, tum
+from app.rgbd.frontend.pyramid import downscale
+folder, keep = Path(sys.argv[1]), sys.argv[2] == "keep"
+if keep and not reader.keep_freed_frame_memory():
+    print("unsupported")
+    sys.exit(0)
+pairs = list(zip(sorted((folder / "rgb").glob("*.png")), sorted((folder / "depth").glob("*.png"))))
+q, faults, helper = queue.Queue(maxsize=2), [], ThreadPoolExecutor(1)
+def minflt():
+    return resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
+def colour(path):
+    before = minflt()
+    return tum._png_decode(path), minflt() - before
+def produce():
+    for c, d in pairs:
+        pending = helper.submit(colour, c)
+        before = minflt()
+        depth = tum.read_depth_raw(d).astype(np.float32) / np.float32(5000)
+        img, helper_faults = pending.result()
+        g, dd, _ = downscale(tum._gray_of(c, img), depth, np.eye(3), parallel=False)
+        del img
+        faults.append(minflt() - before + helper_faults)
+        q.put((g, dd))
+    q.put(None)
+t = threading.Thread(target=produce)
+t.start()
+while q.get() is not None:
+    pass
+t.join()
+print(int(np.median(faults[3:])))
+"""
+# a 640x480 frame's buffers are ~1000 pages; faulted in anew per frame they cost ~270 faults here (measured 268
+# on the rendered TUM folder), reused they cost none (measured 0): the bound leaves room for bookkeeping pages
+REUSED_BUFFERS_MAX_FAULTS = 30
+FRESH_BUFFERS_MIN_FAULTS = 100
+
+
+def _reader_pattern_faults(folder: Path, keep: bool) -> str:
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    done = subprocess.run([sys.executable, "-c", _READER_PATTERN, str(folder), "keep" if keep else "plain"],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return done.stdout.strip()
+
+
+def test_frame_buffers_freed_on_reader_threads_are_reused_not_faulted_in_again(tmp_path):
+    if not sys.platform.startswith("linux"):
+        pytest.skip("minor page faults per thread: Linux")
+    rng = np.random.default_rng(3)
+    for sub in ("rgb", "depth"):
+        (tmp_path / sub).mkdir()
+    ramp = np.add.outer(np.arange(480), np.arange(640))
+    for i in range(8):  # 640x480 like a TUM frame, structure and noise: files of ~0.5 MB like the rendered ones
+        bgr = ((ramp[:, :, None] // 3 + rng.integers(0, 48, (480, 640, 3))) % 256).astype(np.uint8)
+        depth = (5000 + 10 * ramp + rng.integers(0, 256, (480, 640))).astype(np.uint16)
+        _write(tmp_path / "rgb" / f"{i}.png", bgr, cv2.IMWRITE_PNG_FILTER_SUB)
+        _write(tmp_path / "depth" / f"{i}.png", depth, cv2.IMWRITE_PNG_FILTER_SUB)
+    kept = _reader_pattern_faults(tmp_path, keep=True)
+    if kept == "unsupported":
+        pytest.skip("no glibc mallopt here")
+    fresh = int(_reader_pattern_faults(tmp_path, keep=False))
+    print(f"minor page faults per frame: {fresh} as glibc has it, {kept} with the freed memory kept")
+    assert fresh >= FRESH_BUFFERS_MIN_FAULTS  # the pattern does reproduce the re-faulting without it
+    assert int(kept) <= REUSED_BUFFERS_MAX_FAULTS

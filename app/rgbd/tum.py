@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import struct
 import sys
-import zlib
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +37,7 @@ from app.core.native_stderr import NATIVE_TEXT_MAX_CHARS, captured_native_stderr
 from app.core.run_folder import poses_to_tum, write_tum
 from app.core.trajectory_files import data_lines, read_tum_trajectory, tum_rows_to_matrices
 from app.rgbd.frontend.pyramid import downscale
+from app.rgbd.reader import keep_freed_frame_memory
 
 DEPTH_SCALE_TUM = 5000.0  # TUM file-formats page: 5000 units = 1 m
 DEPTH_SCALE_7SCENES = 1000.0  # 7-Scenes: millimetres
@@ -344,6 +344,33 @@ def _png_unfilter(src, height, stride, bpp, layout, dst):
             f = 1  # b = c = 0: the Paeth predictor is a (Sub)
         if y == 0 and f == 2:
             f = 0  # b = 0: Up adds nothing
+        o = dst[y]
+        if f <= 1 and layout == 2:  # None / Sub of RGB, fused with the copy to BGR (running sums in registers)
+            s0 = 0
+            s1 = 0
+            s2 = 0
+            for i in range(0, stride, 3):
+                if f == 1:
+                    s0 = (s0 + r[i]) & 0xFF
+                    s1 = (s1 + r[i + 1]) & 0xFF
+                    s2 = (s2 + r[i + 2]) & 0xFF
+                else:
+                    s0, s1, s2 = r[i], r[i + 1], r[i + 2]
+                r[i], r[i + 1], r[i + 2] = s0, s1, s2
+                o[i], o[i + 1], o[i + 2] = s2, s1, s0
+            continue
+        if f <= 1 and layout == 1:  # None / Sub of 16-bit grey, fused with the byte swap
+            s0 = 0
+            s1 = 0
+            for i in range(0, stride, 2):
+                if f == 1:
+                    s0 = (s0 + r[i]) & 0xFF
+                    s1 = (s1 + r[i + 1]) & 0xFF
+                else:
+                    s0, s1 = r[i], r[i + 1]
+                r[i], r[i + 1] = s0, s1
+                o[i], o[i + 1] = s1, s0
+            continue
         if f == 1:
             for i in range(bpp, stride):
                 r[i] = (r[i] + r[i - bpp]) & 0xFF
@@ -371,7 +398,6 @@ def _png_unfilter(src, height, stride, bpp, layout, dst):
                     pc = abs(a + b - 2 * c)
                     bc = b if pb <= pc else c
                     r[i] = (np.int32(r[i]) + (a if (pa <= pb) & (pa <= pc) else bc)) & 0xFF
-        o = dst[y]
         if layout == 0:
             o[:] = r
         elif layout == 1:
@@ -408,7 +434,7 @@ def _png_decode(path: Path) -> np.ndarray | None:
         n = int.from_bytes(view[pos: pos + 4], "big")
         kind = bytes(view[pos + 4: pos + 8])
         end = pos + 12 + n
-        if end > len(data) or zlib.crc32(view[pos + 4: end - 4]) != int.from_bytes(view[end - 4: end], "big"):
+        if end > len(data) or deflate.crc32(view[pos + 4: end - 4]) != int.from_bytes(view[end - 4: end], "big"):
             return None
         if header is None:
             if kind != b"IHDR" or n != 13:
@@ -777,6 +803,7 @@ class TumSequence:
                 if not p.is_file():
                     raise DataError(p, f"{what} not found")
             if self._decoder is None:
+                keep_freed_frame_memory()  # the helper's arena keeps its freed frame buffers (app/rgbd/reader.py)
                 self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode-colour")
             raw, img = _imread_two((dpath, "depth image", cv2.IMREAD_UNCHANGED),
                                    (cpath, "image", _REDUCED_COLOR[level] if reduced else cv2.IMREAD_UNCHANGED),
