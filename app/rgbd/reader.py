@@ -14,8 +14,9 @@ glibc's malloc gives every thread but the main one its own arena, whose freed to
 system once it exceeds the trim threshold, and serves blocks above the mmap threshold (128 KiB at first)
 with fresh mappings; so each 0.4-1.2 MB buffer of a 640x480 frame (file bytes, inflated PNG data, decoded
 image, float32 grey and depth, halved levels) allocated on the prefetch or colour-decoding thread was
-faulted in page by page again on every frame: 840 minor page faults per TUM PNG frame with OpenCV's
-decoders, 1230 with the libdeflate ones, ~5 ms of the reader's ~15 ms CPU (docs/rgbd_performance.md).
+faulted in page by page again on every frame: 790-840 minor page faults per TUM PNG frame with OpenCV's
+decoders (2-4 ms of the reader's 17-19 ms CPU), 1040-1230 with the libdeflate ones (~6 ms of 15.5-16.5 ms);
+3-5 with the memory kept (docs/rgbd_performance.md, "Reader CPU on TUM PNG").
 """
 from __future__ import annotations
 

@@ -309,7 +309,8 @@ def associate(stamps_a: np.ndarray, stamps_b: np.ndarray, max_diff_s: float, off
 # the image data inflated by libdeflate (the ``deflate`` package, adler-32 checked, GIL released) and the
 # scanline filters undone by a nogil numba kernel that writes OpenCV's channel order (BGR / BGRA) and native
 # 16-bit byte order directly. The array is the one ``cv2.imread(path, IMREAD_UNCHANGED)`` gives (PNG is
-# lossless; tests/test_rgbd_png_decode.py), at about half the CPU (docs/rgbd_performance.md). Anything else
+# lossless; tests/test_rgbd_png_decode.py), at 0.6-0.75x OpenCV's CPU for 16-bit depth and 0.8-0.9x for
+# colour (docs/rgbd_performance.md, "Reader CPU on TUM PNG"). Anything else
 # -- another kind, an unknown chunk that could change the decoded values, a CRC / inflate / size mismatch,
 # a truncated file -- is left to OpenCV, which decodes it or refuses it exactly as before.
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
