@@ -88,7 +88,27 @@ def test_neutral_chunks_are_skipped(tmp_path):
     np.testing.assert_array_equal(tum._png_decode(path), img)
 
 
-@pytest.mark.parametrize("make", ["gamma_chunk", "palette", "rgb16", "bad_crc", "truncated", "jpeg_named_png"])
+def _split_idat_around_text(data: bytes) -> bytes:
+    """The same PNG with its image data split into two IDAT chunks and a tEXt chunk between them."""
+    pos = data.find(b"IDAT") - 4
+    n = int.from_bytes(data[pos: pos + 4], "big")
+    body = data[pos + 8: pos + 8 + n]
+    half = n // 2
+    return (data[:pos] + _chunk(b"IDAT", body[:half]) + _chunk(b"tEXt", b"a\x00b") + _chunk(b"IDAT", body[half:])
+            + data[pos + 12 + n:])
+
+
+def _bad_filter_type(data: bytes) -> bytes:
+    """The same PNG with the first row's filter type 5 (none such), recompressed with valid CRC and adler-32."""
+    pos = data.find(b"IDAT") - 4
+    n = int.from_bytes(data[pos: pos + 4], "big")
+    raw = bytearray(zlib.decompress(data[pos + 8: pos + 8 + n]))
+    raw[0] = 5
+    return data[:pos] + _chunk(b"IDAT", zlib.compress(bytes(raw))) + data[pos + 12 + n:]
+
+
+@pytest.mark.parametrize("make", ["gamma_chunk", "palette", "rgb16", "bad_crc", "truncated", "jpeg_named_png",
+                                  "idat_not_consecutive", "unknown_filter_type"])
 def test_other_files_are_left_to_opencv(tmp_path, make):
     path = tmp_path / "x.png"
     if make == "gamma_chunk":  # could change decoded values: OpenCV decides
@@ -104,6 +124,10 @@ def test_other_files_are_left_to_opencv(tmp_path, make):
         path.write_bytes(bytes(data))
     elif make == "truncated":
         path.write_bytes(_write(path, _image("depth")).read_bytes()[:-200])
+    elif make == "idat_not_consecutive":
+        path.write_bytes(_split_idat_around_text(_write(path, _image("bgr")).read_bytes()))
+    elif make == "unknown_filter_type":
+        path.write_bytes(_bad_filter_type(_write(path, _image("depth")).read_bytes()))
     else:
         ok, jpg = cv2.imencode(".jpg", _image("bgr"))
         path.write_bytes(jpg.tobytes())

@@ -428,7 +428,7 @@ def _png_decode(path: Path) -> np.ndarray | None:
     if not data.startswith(_PNG_SIGNATURE):
         return None
     view = memoryview(data)
-    pos, header, idat = len(_PNG_SIGNATURE), None, []
+    pos, header, idat, previous = len(_PNG_SIGNATURE), None, [], b""
     while True:
         if pos + 12 > len(data):
             return None  # truncated (no IEND)
@@ -442,12 +442,14 @@ def _png_decode(path: Path) -> np.ndarray | None:
                 return None
             header = struct.unpack(">IIBBBBB", view[pos + 8: pos + 21])
         elif kind == b"IDAT":
+            if idat and previous != b"IDAT":
+                return None  # the image data must be consecutive chunks
             idat.append(view[pos + 8: end - 4])
         elif kind == b"IEND":
             break
         elif kind not in _PNG_NEUTRAL_CHUNKS:
             return None
-        pos = end
+        pos, previous = end, kind
     width, height, bit_depth, colour_type, compression, filter_method, interlace = header
     bpp = _PNG_BYTES_PER_PIXEL.get((bit_depth, colour_type))
     if bpp is None or compression or filter_method or interlace or not idat or width == 0 or height == 0:
