@@ -18,6 +18,7 @@ import pytest
 
 from app.core.errors import DataError
 from app.rgbd import reader, tum
+from conftest import data_root_path, require_data
 
 H, W = 37, 53  # odd sizes: no row or pixel count that a stride or a block size could hide
 
@@ -34,7 +35,6 @@ REAL_FOLDERS = [
     "tum_rgbd/rgbd_dataset_freiburg2_desk/rgb", "tum_rgbd/rgbd_dataset_freiburg2_desk/depth",
     "7scenes_redkitchen/depth",
 ]
-DATA = Path("/work/shared/data")
 
 
 def _image(kind: str, seed: int = 0) -> np.ndarray:
@@ -168,9 +168,8 @@ def test_not_a_png_is_a_data_error_naming_the_file(tmp_path):
 
 @pytest.mark.parametrize("folder", REAL_FOLDERS)
 def test_real_benchmark_files_decode_to_opencvs_array(folder):
-    files = sorted((DATA / folder).glob("*.png"))
-    if not files:
-        pytest.skip(f"{DATA / folder} not present")
+    files = sorted(require_data(data_root_path() / folder, "benchmark PNG folder").glob("*.png"))
+    assert files, folder
     for path in files[:: max(1, len(files) // 10)]:
         fast = tum._png_decode(path)
         assert fast is not None, path
