@@ -138,3 +138,58 @@ def test_prefetched_level_frames_arrive_in_order(jpeg_seq):
         _, g_ref, d_ref = jpeg_seq.read_frame_at_level(i, 1)
         np.testing.assert_array_equal(g, g_ref)
         np.testing.assert_array_equal(d, d_ref)
+
+
+class _Keyframe:
+    """What the closure aligner reads of a keyframe."""
+
+    def __init__(self, frame_index: int) -> None:
+        self.frame_index = frame_index
+
+
+class _CountingSequence:
+    """The sequence with its two random-access reads counted (level of every read)."""
+
+    def __init__(self, seq) -> None:
+        self._seq, self.levels_read = seq, []
+
+    def __getattr__(self, name):
+        return getattr(self._seq, name)
+
+    def read_frame(self, i):
+        self.levels_read.append(0)
+        return self._seq.read_frame(i)
+
+    def read_frame_at_level(self, i, level):
+        self.levels_read.append(level)
+        return self._seq.read_frame_at_level(i, level)
+
+
+def test_closure_aligner_on_level_one_frames_equals_it_on_full_size_frames(png_seq):
+    from app.rgbd.backend.keyframe_slam import make_sequence_aligner
+
+    cfg = DirectAlignmentConfig(finest_level=1, coarsest_level=3)
+    full = make_sequence_aligner(png_seq.read_frame, png_seq.K, cfg)
+    at_level = make_sequence_aligner(lambda i: png_seq.read_frame_at_level(i, 1), png_seq.K, cfg, first_level=1)
+    a = full(_Keyframe(0), _Keyframe(2), np.eye(4))
+    b = at_level(_Keyframe(0), _Keyframe(2), np.eye(4))
+    assert a.success and b.success
+    # PNG: level 1 read = the pyramid's level 1 exactly (test above), so the same alignment to the last bit
+    np.testing.assert_array_equal(a.T_t_r, b.T_t_r)
+    assert np.linalg.norm(a.T_t_r[:3, 3]) > 0.015  # two frames apart: 2 cm, not the identity
+    with pytest.raises(ValueError, match="finest_level"):
+        make_sequence_aligner(png_seq.read_frame, png_seq.K, cfg, first_level=2)
+
+
+@pytest.mark.parametrize("decode_at_finest_level, level", [(True, 1), (False, 0)])
+def test_loop_closure_reads_keyframes_at_the_level_the_tracker_decodes(png_seq, decode_at_finest_level, level):
+    from app.rgbd.slam_estimator import PoseGraphGNConfig, PoseGraphSLAM
+
+    cfg = PoseGraphGNConfig(name="pg", alignment={"finest_level": 1, "coarsest_level": 3},
+                            tracking={"decode_at_finest_level": decode_at_finest_level},
+                            loop_closure={"mode": "manual", "manual_pairs": [[0, -1]]})
+    est = PoseGraphSLAM(cfg, png_seq.K)
+    seq = _CountingSequence(png_seq)
+    est.start(seq)
+    assert est._align_fn(_Keyframe(0), _Keyframe(3), np.eye(4)).success
+    assert seq.levels_read == [level, level]

@@ -254,9 +254,16 @@ class PoseGraphSLAM(Estimator):
             if not hasattr(sequence, "read_frame"):
                 raise ConfigError(f"estimator {self.name}: loop closure needs a sequence with "
                                   "random access (read_frame), e.g. RgbdFrames")
-            # keyframes are re-read by frame index when a closure candidate is aligned (in finish)
-            self._align_fn = make_sequence_aligner(sequence.read_frame, np.asarray(sequence.K, float),
-                                                   self.loop_alignment)
+            # keyframes are re-read by frame index when a closure candidate is aligned (in finish), at the
+            # level the tracker decoded (the same images as its alignments) when the sequence can decode there
+            level = self.loop_alignment.finest_level if self.vo.tracking.decode_at_finest_level else 0
+            if level > 0 and hasattr(sequence, "read_frame_at_level"):
+                def read(i: int, _level: int = level):
+                    return sequence.read_frame_at_level(i, _level)
+            else:
+                read, level = sequence.read_frame, 0
+            self._align_fn = make_sequence_aligner(read, np.asarray(sequence.K, float), self.loop_alignment,
+                                                   first_level=level)
 
     def step(self, k: int, frame: Any) -> None:
         self.vo.step(k, frame)

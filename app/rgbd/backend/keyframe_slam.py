@@ -105,15 +105,19 @@ def odometry_from_vo(vo: Any, lost_edge_var: float = 1.0, measurement: str = "al
 
 def make_sequence_aligner(read_frame: Callable[[int], tuple[float, np.ndarray, np.ndarray]],
                           K: np.ndarray, alignment_config: Any = None, levels: int | None = None,
-                          cache_size: int = 32) -> lc.AlignFn:
+                          cache_size: int = 32, first_level: int = 0) -> lc.AlignFn:
     """Alignment callable for loop closure over keyframes with a ``frame_index`` (the tracker's
     Keyframe): builds (and caches, LRU) the pyramids of the frames ``read_frame(i) -> (stamp,
-    gray, depth_m)`` and calls :func:`app.rgbd.frontend.alignment.align`."""
+    gray, depth_m)`` and calls :func:`app.rgbd.frontend.alignment.align`. ``first_level > 0``: ``read_frame``
+    returns pyramid level ``first_level`` of the frame (e.g. ``RgbdFrames.read_frame_at_level``, the images the
+    tracker aligned) and ``K`` stays the full-resolution intrinsics; at most the alignment's finest level."""
     from app.rgbd.frontend.alignment import DirectAlignmentConfig, align
     from app.rgbd.frontend.pyramid import build_pyramid
 
     cfg = alignment_config or DirectAlignmentConfig()
     n_levels = levels or cfg.levels
+    if not 0 <= first_level <= cfg.finest_level:
+        raise ValueError(f"first_level {first_level} must be in [0, finest_level={cfg.finest_level}]")
     cache: OrderedDict[int, Any] = OrderedDict()
 
     def pyramid(frame_index: int):
@@ -121,7 +125,7 @@ def make_sequence_aligner(read_frame: Callable[[int], tuple[float, np.ndarray, n
             cache.move_to_end(frame_index)
             return cache[frame_index]
         _, gray, depth = read_frame(frame_index)
-        pyr = build_pyramid(gray, depth, K, n_levels)
+        pyr = build_pyramid(gray, depth, K, n_levels, first_level=first_level)
         cache[frame_index] = pyr
         if len(cache) > cache_size:
             cache.popitem(last=False)
