@@ -13,7 +13,7 @@ dataset:
 noise:
   # pixel sigma: the one value tried that serves both (inverse-depth EKF / Cauchy-4-px iSAM2 ATE): 2 px 4.70 / 2.58,
   # 2.5 px 3.60 / -, 3 px 3.90 / 2.16 m (docs/vislam_real_drives.md); no per-estimator inflation
-  # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.584 px) is
+  # not re-measured: the estimate from this drive's residuals (slamlab noise-estimate, 0.584 px) is
   # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.885 (uL; white noise ~0), so they
   # are no white-noise sigma (docs/vislam_real_drives.md section 12)
   # effective sigma for AR(1) track errors (sigma_hat * sqrt((1 + rho) / (1 - rho)), rho pooled over the uL / uR /

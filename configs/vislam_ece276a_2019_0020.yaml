@@ -8,7 +8,7 @@ dataset:
   ground_truth: kitti_odometry/poses/06.txt
 # the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:
-  # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.630 px) is
+  # not re-measured: the estimate from this drive's residuals (slamlab noise-estimate, 0.630 px) is
   # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.60 (uL; white noise ~0), so they
   # are no white-noise sigma (docs/vislam_real_drives.md section 12)
   # effective sigma for AR(1) track errors (sigma_hat * sqrt((1 + rho) / (1 - rho)), rho pooled over the uL / uR /

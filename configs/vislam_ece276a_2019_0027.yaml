@@ -9,7 +9,7 @@ dataset:
 # noise tuned against KITTI 07 (docs/vislam.md): the 2019 velocities are good and this file has few
 # features (<= 7 active per frame), so the best EKF is one that trusts the IMU: ATE 2.23 m vs DR 2.34 m
 noise:
-  # not re-measured: the estimate from this drive's residuals (python -m app.vislam.noise_estimation, 0.555 px) is
+  # not re-measured: the estimate from this drive's residuals (slamlab noise-estimate, 0.555 px) is
   # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.66 (uL; white noise ~0), so they
   # are no white-noise sigma (docs/vislam_real_drives.md section 12)
   # effective sigma for AR(1) track errors (sigma_hat * sqrt((1 + rho) / (1 - rho)), rho pooled over the uL / uR /

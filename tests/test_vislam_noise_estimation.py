@@ -8,7 +8,7 @@ import scipy.sparse as sp
 from app.experiment import load_config
 from app.vislam.noise_estimation import (GATE_PROBABILITY, MAX_TRACK_AUTOCORRELATION, estimate_noise, gate_chi2,
                                          gated_fixed_point, group_redundancies, helmert_sigma, load_measurements,
-                                         mad_sigma, main, track_lag1_autocorrelation, truncation_factor)
+                                         mad_sigma, track_lag1_autocorrelation, truncation_factor)
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_CONFIG = ROOT / "configs" / "vislam_sim_short.yaml"
@@ -116,19 +116,6 @@ def test_simulator_joint_estimate_from_wrong_motion_sigmas():
     assert all(e.history[-1]["solved_motion_sigma_v_mps"] < 0.4 for e in est)  # the solves followed the estimate
     only_px = _sim_estimate(1.0, 2.0, SIM_SEEDS[0], joint=False, motion_factor=2.0)
     assert all(h["solved_motion_sigma_v_mps"] == pytest.approx(0.6) for h in only_px.history)
-
-
-def test_cli_prints_the_estimate_and_bad_input_is_one_line(capsys, tmp_path):
-    assert main([str(SIM_CONFIG), "--data-root", str(ROOT / "data"), "--max-solves", "1"]) == 0
-    out = capsys.readouterr().out
-    assert "sigma_px_hat=" in out and "motion_sigma_v_mps_hat=" in out and "residuals white: yes" in out
-    assert "effective_sigma_px=" in out
-    bad = tmp_path / "bad.yaml"
-    bad.write_text("family: vislam\nnoise:\n  sigma_pix: 2.0\n")
-    assert main([str(bad)]) == 2
-    err = capsys.readouterr().err
-    assert "sigma_pix" in err and "Traceback" not in err
-    assert main([str(SIM_CONFIG), "--gate-probability", "1.5"]) == 2
 
 
 # AR(1) along 4000 tracks of 10 frames: the sample correlation's error is ~1 / sqrt(36000 pairs) = 0.005

@@ -52,15 +52,12 @@ of a solve depend on its weights). Caveats: the residuals are those after the la
 part of a slowly varying error (both sigma_hat and rho are then low), and tracks of n frames carry a little
 more than the asymptotic factor says (the finite-n term ``-2 rho (1 - rho^n) / (n (1 - rho)^2)``, not used).
 
-Pure functions (residuals in, sigma out) first; :func:`estimate_noise` runs the solves on a config, and
-``python -m app.vislam.noise_estimation <config.yaml> --data-root <dir>`` prints the estimate (as does the
-``slamlab noise-estimate`` command of app/commands/noise.py, through the experiment loader with ``--set``).
-Ground truth is never loaded (the simulator generates its own, which is dropped).
+Pure functions (residuals in, sigma out) first; :func:`estimate_noise` runs the solves on a config. The module
+knows no files or command line: ``slamlab noise-estimate <config.yaml> --data-root <dir>`` (app/commands/noise.py,
+the config through the experiment loader with ``--set``) prints the estimate. Ground truth is never loaded (the simulator generates its own, which is dropped).
 """
 from __future__ import annotations
 
-import argparse
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -68,11 +65,9 @@ import gtsam
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from pydantic import ValidationError
 from scipy.stats import chi2
 
-from app.core.config import format_validation_error, read_yaml
-from app.core.errors import ConfigError, SlamlabError
+from app.core.errors import ConfigError
 from app.core.estimator import run_estimator
 from app.vislam.config import Ece276aDatasetConfig, VislamExperimentConfig
 from app.vislam.data.sequence import VISequence
@@ -454,19 +449,6 @@ def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: fl
                          last["effective_sigma_px"], history)
 
 
-def load_vislam_config(path: Path) -> VislamExperimentConfig:
-    """The vislam config at ``path``, validated (errors name the file and the key)."""
-    raw = read_yaml(path)
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: top level must be a mapping")
-    if raw.get("family", "vislam") != "vislam":
-        raise ConfigError(f"{path}: key 'family': noise estimation needs a vislam config, got {raw.get('family')!r}")
-    try:
-        return VislamExperimentConfig.model_validate({**raw, "family": "vislam"})
-    except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, str(path))) from None
-
-
 def format_estimate(est: NoiseEstimate) -> list[str]:
     """The estimate as printed lines: the sigmas, the effective sigma and its rho, the whiteness check."""
     ac = " / ".join(f"{v:.3f}" for v in est.track_autocorrelation)
@@ -484,36 +466,3 @@ def format_estimate(est: NoiseEstimate) -> list[str]:
                      "of a white-noise model (effective_sigma_px is)")
     return lines
 
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m app.vislam.noise_estimation",
-                                description="Estimate noise.sigma_px (and the motion sigmas) of a vislam config's "
-                                "drive from the batch optimum's residuals (no ground truth).")
-    p.add_argument("config", type=Path)
-    p.add_argument("--data-root", type=Path, default=Path("data"))
-    p.add_argument("--gate-probability", type=float, default=GATE_PROBABILITY)
-    p.add_argument("--max-solves", type=int, default=OUTER_MAX_SOLVES)
-    p.add_argument("--joint", action="store_true",
-                   help="update the motion sigmas with the pixel sigma after every solve (default: pixel sigma only)")
-    p.add_argument("--sigma-px-start", type=float, default=None,
-                   help="start the iteration here instead of at the config's noise.sigma_px")
-    a = p.parse_args(argv)
-    try:
-        cfg = load_vislam_config(a.config)
-        if not 0.0 < a.gate_probability < 1.0:
-            raise ConfigError(f"--gate-probability must be in (0, 1), got {a.gate_probability}")
-        seq = load_measurements(cfg, a.data_root)
-        if a.sigma_px_start is not None and not a.sigma_px_start > 0.0:
-            raise ConfigError(f"--sigma-px-start must be positive, got {a.sigma_px_start}")
-        est = estimate_noise(cfg, seq, a.gate_probability, a.max_solves, a.joint, a.sigma_px_start,
-                             log=lambda h: print(" ".join(f"{k}={v:.6g}" for k, v in h.items()), flush=True))
-    except SlamlabError as exc:  # config, data file (DataError names the file)
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    for line in format_estimate(est):
-        print(line)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
