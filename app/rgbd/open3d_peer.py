@@ -33,6 +33,7 @@ from app.core.config import StrictModel
 from app.core.errors import ConfigError
 from app.core.estimator import Estimator, EstimatorResult
 from app.rgbd.frontend.keyframe_policy import KeyframePolicyConfig, needs_keyframe
+from app.rgbd.frontend.vignetting import VignettingConfig, correct_rgb_u8, gain_image
 from app.rgbd.measurements import RgbdFrames, frames_of, intrinsics_of
 from app.rgbd.tum import DepthRegistrationConfig
 
@@ -64,6 +65,12 @@ class Open3DOdometryConfig(StrictModel):
         "replacing dataset.registration for this estimator only (each estimator gets the depth input it does "
         "best on; e.g. 7-Scenes: the hand-set shift of SOURCE.md, on which Open3D is better than on the "
         "estimated reprojection); null = the dataset's depth. Needs a TUM-format sequence.")
+    vignetting: VignettingConfig = Field(
+        default_factory=VignettingConfig, description="Colour-camera vignetting correction of the peer's "
+        "input: every colour image (full resolution) is divided by the radial gain V(r), rounded and "
+        "clipped to 8 bits, before Open3D converts it to intensity (app.rgbd.frontend.vignetting; the same "
+        "key as tracking.vignetting of our estimators, so both can get the same corrected images); "
+        "'off' (default) = the images as decoded.")
 
 
 def _to_rgb_u8(img: np.ndarray) -> np.ndarray:
@@ -167,11 +174,21 @@ class Open3DOdometry(Estimator):
         self._kf = self._prev = None
         self._T_w_kf = self._T_w_prev = np.eye(4) if self.T_w_c0 is None else self.T_w_c0.copy()
         self._T_kf_prev = np.eye(4)
+        self._gain: np.ndarray | None = None  # vignetting gain of the frames' size
+
+    def _corrected(self, img: np.ndarray) -> np.ndarray:
+        """The frame as 8-bit RGB, divided by the vignetting gain when ``vignetting`` is on."""
+        rgb = _to_rgb_u8(img)
+        if self.cfg.vignetting.mode == "off":
+            return rgb
+        if self._gain is None or self._gain.shape != rgb.shape[:2]:
+            self._gain = gain_image(rgb.shape[:2], self._K, 0, self.cfg.vignetting)
+        return correct_rgb_u8(rgb, self._gain)
 
     def step(self, k: int, frame: Any) -> None:
         cfg = self.cfg
         stamp, img, depth_m = frame
-        cur, shape = self._prepare(_to_rgb_u8(img), depth_m, self._K)
+        cur, shape = self._prepare(self._corrected(img), depth_m, self._K)
         if self._kf is None:
             T_w_cur, new_kf = self._T_w_kf, True
         else:

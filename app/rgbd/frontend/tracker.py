@@ -40,6 +40,7 @@ from app.rgbd.frontend.alignment import (
 )
 from app.rgbd.frontend.alignment import align as align_pyramids
 from app.rgbd.frontend.pyramid import PyramidLevel, build_pyramid
+from app.rgbd.frontend.vignetting import VignettingConfig, correct_gray, gain_image
 from app.rgbd.measurements import frames_of, intrinsics_of
 from app.rgbd.frontend.covariance import add_covariance, covariance_of, entropy
 from factors.between import between_residuals_and_jacobians
@@ -96,6 +97,11 @@ class TrackingConfig(StrictModel):
         "with the chain of odometry alignments, relative to the covariance they claim "
         "(docs/rgbd_covariance.md, model-error term); it needs window_keyframes > 0 (without a window there "
         "is nothing to estimate it from and it is zero). 'none' = the alignment's information alone.")
+    vignetting: VignettingConfig = Field(
+        default_factory=VignettingConfig, description="Colour-camera vignetting correction: each grey image "
+        "is divided by the radial gain V(r) at the level it is decoded at, before its pyramid is built "
+        "(app.rgbd.frontend.vignetting; the coefficients estimated from the sequence, no ground truth). "
+        "mode 'off' (default) = the images as decoded. Loop-closure re-reads of keyframes are not corrected.")
 
 
 @dataclass
@@ -274,6 +280,18 @@ class Tracker:
         self.window: list[tuple[np.ndarray, list[PyramidLevel], int]] = []
         self.disagreements: list[WindowDisagreement] = []
         self.window_edges = 0  # accepted extra alignments of the windowed refinement
+        self._gains: dict[tuple[int, int, int], np.ndarray] = {}  # vignetting gain per (h, w, level)
+
+    def _gray(self, img: np.ndarray, level: int) -> np.ndarray:
+        """The frame's grey image, divided by the vignetting gain when ``tracking.vignetting`` is on."""
+        gray = _to_gray(img)
+        vcfg = self.tcfg.vignetting
+        if vcfg.mode == "off":
+            return gray
+        key = (gray.shape[0], gray.shape[1], level)
+        if key not in self._gains:
+            self._gains[key] = gain_image(gray.shape, self.K, level, vcfg)
+        return correct_gray(gray, self._gains[key])
 
     def _ok(self, res: AlignmentResult) -> bool:
         return res.success and res.overlap_fraction >= self.tcfg.min_success_overlap_fraction
@@ -352,7 +370,7 @@ class Tracker:
         if level > acfg.finest_level:
             raise ValueError(f"frame at pyramid level {level} is coarser than finest_level {acfg.finest_level}")
         i = len(self.stamps)
-        pyr = build_pyramid(_to_gray(img), depth, self.K, acfg.levels, first_level=level)
+        pyr = build_pyramid(self._gray(img, level), depth, self.K, acfg.levels, first_level=level)
         if self.kf_pyr is None:
             T_w_cur, res, ref_id, success = self.T_w_kf, None, -1, True
             self._add_keyframe(i, stamp, T_w_cur, None, np.eye(4))
