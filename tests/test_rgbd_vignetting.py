@@ -79,18 +79,21 @@ def test_injected_vignetting_is_recovered(renders):
     est = estimate_vignetting(S, K_FR1, (480, 640), n_coefficients=2)
     assert max_gain_difference(est.coefficients, V_TRUE) < GAIN_TOL, est.coefficients
     assert est.rms_log_residual < est.rms_log_residual_initial
+    cfg = est.config(K_FR1)  # ready for tracking.vignetting: centre = the principal point (not fitted)
+    assert cfg.mode == "radial" and cfg.center_offset_px == (0.0, 0.0)
+    assert cfg.coefficients == list(est.coefficients)
     one = estimate_vignetting(S, K_FR1, (480, 640), n_coefficients=1)
     assert max_gain_difference(one.coefficients, V_TRUE) > ONE_TERM_MIN_ERROR
 
 
 def test_gain_at_a_level_is_the_mean_of_the_full_resolution_gain():
-    cfg = VignettingConfig(mode="radial", coefficients=[-0.3, 0.05, 0.01], center_px=(330.0, 230.0))
+    cfg = VignettingConfig(mode="radial", coefficients=[-0.3, 0.05, 0.01], center_offset_px=(11.4, -25.3))
     g0 = gain_image((480, 640), K_FR1, 0, cfg)
     g1 = gain_image((240, 320), K_FR1, 1, cfg)
     means = g0.reshape(240, 2, 320, 2).mean(axis=(1, 3))
     # the gain is smooth: a 2x2 mean differs from the centre value by the curvature only (< 1e-5 here)
     np.testing.assert_allclose(g1, means, atol=1e-5)
-    assert g0[230, 330] == pytest.approx(1.0, abs=1e-4)  # the centre
+    assert g0[230, 330] == pytest.approx(1.0, abs=1e-4)  # the centre: K_FR1's (318.6, 255.3) + the offset
     assert g0[0, 0] < 0.8
 
 

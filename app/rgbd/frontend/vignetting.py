@@ -6,7 +6,7 @@ point seen at image radius ``r`` is its radiance times a gain
 
     V(r) = 1 + v1 r^2 + v2 r^4 + v3 r^6,     r = |x - c| / (half image diagonal),
 
-``x`` the full-resolution pixel, ``c`` the centre (default: the principal point), so ``r = 1`` at the
+``x`` the full-resolution pixel, ``c`` the centre (the principal point plus an offset, default 0), so ``r = 1`` at the
 corners of an image whose centre is the principal point. The gain is applied to the 8-bit grey values as
 they are (a camera response ``g(E) = E^(1/gamma)`` turns a gain on the irradiance into a gain of the same
 radial form on the grey values, so the grey-space gain is what the correction must divide out).
@@ -56,13 +56,13 @@ class VignettingConfig(StrictModel):
 
     mode: Literal["off", "radial"] = Field(
         "off", description="'radial': every grey image is divided by V(r) = 1 + v1 r^2 + v2 r^4 + v3 r^6 "
-        "(r normalised by the half image diagonal, centre = the principal point or center_px) before the "
-        "pyramid is built; 'off': images as decoded (identity).")
+        "(r normalised by the half image diagonal, centre = the principal point + center_offset_px) before "
+        "the pyramid is built; 'off': images as decoded (identity).")
     coefficients: list[float] = Field(
         default_factory=lambda: [0.0, 0.0, 0.0], description="(v1, v2, v3) of V(r), 1 to 3 values (missing "
         "ones are 0); estimated from the sequence by app.rgbd.frontend.vignetting.estimate_vignetting.")
-    center_px: tuple[float, float] | None = Field(
-        None, description="Centre of V at full resolution [px] (u, v); null = the principal point of K.")
+    center_offset_px: tuple[float, float] = Field(
+        (0.0, 0.0), description="Centre of V minus the principal point of K, at full resolution [px] (u, v).")
 
     @field_validator("coefficients")
     @classmethod
@@ -110,10 +110,8 @@ def normalised_radius(u0: np.ndarray, v0: np.ndarray, center_px: Sequence[float]
 
 
 def center_of(cfg: VignettingConfig, K: np.ndarray) -> tuple[float, float]:
-    """The centre of V at full resolution: ``cfg.center_px`` or K's principal point (K = full resolution)."""
-    if cfg.center_px is not None:
-        return float(cfg.center_px[0]), float(cfg.center_px[1])
-    return float(K[0, 2]), float(K[1, 2])
+    """The centre of V at full resolution: K's principal point (K = full resolution) + ``center_offset_px``."""
+    return float(K[0, 2]) + float(cfg.center_offset_px[0]), float(K[1, 2]) + float(cfg.center_offset_px[1])
 
 
 def gain_image(shape: tuple[int, int], K: np.ndarray, level: int, cfg: VignettingConfig) -> np.ndarray:
@@ -217,10 +215,11 @@ class VignettingEstimate:
     rms_log_residual: float  # after the fit, over all samples (robust fit: outliers included)
     rms_log_residual_initial: float  # with V = 1 and the exposure ratios alone fitted (the median ratio)
 
-    def config(self, center_from_estimate: bool = False) -> VignettingConfig:
-        """The correction ready for ``tracking.vignetting``."""
-        return VignettingConfig(mode="radial", coefficients=list(self.coefficients),
-                                center_px=self.center_px if center_from_estimate else None)
+    def config(self, K: np.ndarray) -> VignettingConfig:
+        """The correction ready for ``tracking.vignetting`` (K: the full-resolution intrinsics the estimate
+        was made with; the centre becomes an offset from its principal point)."""
+        off = (self.center_px[0] - float(K[0, 2]), self.center_px[1] - float(K[1, 2]))
+        return VignettingConfig(mode="radial", coefficients=list(self.coefficients), center_offset_px=off)
 
 
 def estimate_vignetting(samples: Sequence[PairSamples], K: np.ndarray, full_shape: tuple[int, int],
