@@ -153,3 +153,41 @@ def test_open3d_peer_gets_the_corrected_colour():
     off = Open3DOdometry(Open3DOdometryConfig())
     off._K, off._gain = K_FR1, None
     assert np.array_equal(off._corrected(rgb), rgb)
+
+
+# 7-Scenes redkitchen (real frames): measured 1-term fit from pairs 5 frames apart of frames 0-149, poses of
+# the config's own first tracking pass: v1 = -0.0144 (V = 0.986 at the corners); 0.03 bounds "little
+# vignetting" with room for the first pass's pose error (gap 20 gives -0.028)
+REDKITCHEN_MAX_CORNER_LOSS = 0.03
+REDKITCHEN_GAP = 5
+# the fit removes 0.1 % of the robust RMS of the log ratios (0.03907 -> 0.03903): under 1 %
+REDKITCHEN_MAX_EXPLAINED = 0.01
+
+
+def test_redkitchen_colour_camera_has_little_vignetting():
+    from pathlib import Path
+
+    from conftest import data_root_path, require_data
+
+    from app.experiment import load_config
+    from app.rgbd.frontend.pyramid import level_intrinsics
+    from app.rgbd.tum import load_tum_sequence
+    from factors.se3 import inv_se3
+
+    require_data(data_root_path() / "7scenes_redkitchen" / "rgb.txt", "7-Scenes redkitchen (TUM layout)")
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "rgbd_7scenes_redkitchen.yaml", [])
+    est_cfg = cfg.estimators[0]
+    assert est_cfg.tracking.vignetting.mode == "off"  # measured not to help (docs/rgbd_direct_alignment.md)
+    seq = load_tum_sequence(cfg.dataset, data_root_path())
+    frames = [seq.read_frame_at_level(i, 1) for i in range(150)]
+    tr = Tracker(seq.K, est_cfg.alignment, est_cfg.keyframes, est_cfg.tracking)
+    for stamp, g, d in frames:
+        tr.step(stamp, g, d, 1)
+    T = tr.result().T_w_c
+    K1 = level_intrinsics(seq.K, 1)
+    S = [pair_samples(frames[a][1], frames[a][2], frames[a + REDKITCHEN_GAP][1], frames[a + REDKITCHEN_GAP][2], K1,
+                      inv_se3(T[a + REDKITCHEN_GAP]) @ T[a], level=1) for a in range(0, 150 - REDKITCHEN_GAP, 5)]
+    est = estimate_vignetting(S, seq.K, seq.shape, n_coefficients=1)
+    corner = float(radial_gain(np.array([1.0]), est.coefficients)[0])
+    assert 1.0 - REDKITCHEN_MAX_CORNER_LOSS < corner <= 1.0, est.coefficients
+    assert est.rms_log_residual > (1.0 - REDKITCHEN_MAX_EXPLAINED) * est.rms_log_residual_initial
