@@ -48,6 +48,11 @@ estimators:
   # The alignment's default pixel selection (pixel_fraction 0.5 on 2 levels, information_scale 1/43.5) applies:
   # ATE 0-299 1.969 cm on every pixel -> 1.985 cm, alignment CPU per frame 13.8 -> 7.4 ms
   # (docs/rgbd_performance.md "Pixel selection"; docs/rgbd_covariance.md "Recalibration with the pixel selection")
+  # tracking.vignetting stays off: the colour camera's vignetting estimated from frames 0-149
+  # (app/rgbd/frontend/vignetting.py, first-pass poses, no ground truth) is 1-3 % at the corners; divided out
+  # (the tuning split's best, v1 = -0.028): 0-149 1.635 -> 1.613, held-out 150-299 1.473 -> 1.508, 0-299
+  # 1.985 -> 2.018 cm, and the held-out pairs' photometric cost rises 0.01922 -> 0.01974;
+  # docs/rgbd_direct_alignment.md "7-Scenes: the colour camera's vignetting from the data"
   - kind: direct_vo
     name: direct_vo
     alignment: &align {robust: huber}
