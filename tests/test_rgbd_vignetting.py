@@ -191,3 +191,42 @@ def test_redkitchen_colour_camera_has_little_vignetting():
     corner = float(radial_gain(np.array([1.0]), est.coefficients)[0])
     assert 1.0 - REDKITCHEN_MAX_CORNER_LOSS < corner <= 1.0, est.coefficients
     assert est.rms_log_residual > (1.0 - REDKITCHEN_MAX_EXPLAINED) * est.rms_log_residual_initial
+
+
+class _Frames:
+    """Random-access frames (grey, depth) for the pose graph's loop-closure reads."""
+
+    def __init__(self, frames, K):
+        self.frames, self.K = frames, K
+
+    def read_frame(self, i):
+        g, d = self.frames[i]
+        return 0.1 * i, g, d
+
+
+class _Keyframe:
+    def __init__(self, frame_index: int) -> None:
+        self.frame_index = frame_index
+
+
+def test_loop_closure_reads_are_corrected_like_the_tracker(renders):
+    """With tracking.vignetting on, the pose graph's closure alignment of vignetted keyframes equals the
+    alignment of the clean keyframes with it off; without the correction the closure sees the gain."""
+    from app.rgbd.slam_estimator import PoseGraphGNConfig, PoseGraphSLAM
+
+    gain = gain_image((480, 640), K_FR1, 0, TRUE_GAIN)
+    clean = list(renders[1])
+    vignetted = [(g * gain, d) for g, d in clean]
+
+    def closure(frames, vignetting):
+        cfg = PoseGraphGNConfig(name="pg", alignment={"robust": "huber"}, tracking={"vignetting": vignetting},
+                                loop_closure={"mode": "manual", "manual_pairs": [[0, -1]]})
+        est = PoseGraphSLAM(cfg, K_FR1)
+        est.start(_Frames(frames, K_FR1))
+        res = est._align_fn(_Keyframe(0), _Keyframe(1), np.eye(4))
+        assert res.success
+        return res.T_t_r
+
+    expected = closure(clean, VignettingConfig())
+    np.testing.assert_allclose(closure(vignetted, TRUE_GAIN), expected, atol=SAME_POSE_TOL)
+    assert np.abs(closure(vignetted, VignettingConfig()) - expected).max() > BIAS_MIN

@@ -113,6 +113,24 @@ class Isam2PGO(_PGOCommon):
     isam2: Isam2Section = Field(default_factory=Isam2Section, description="Settings of GTSAM's iSAM2.")
 
 
+def _vignetting_corrected(read: Any, K: np.ndarray, level: int, vcfg: Any) -> Any:
+    """``read`` whose grey image is divided by the vignetting gain, as the tracker divides its own
+    (``tracking.vignetting``): loop-closure alignments then see the images the odometry aligned."""
+    from app.rgbd.frontend.tracker import _to_gray
+    from app.rgbd.frontend.vignetting import correct_gray, gain_image
+
+    gains: dict[tuple[int, ...], np.ndarray] = {}
+
+    def corrected(i: int):
+        stamp, img, depth = read(i)
+        gray = _to_gray(img)
+        if gray.shape not in gains:
+            gains[gray.shape] = gain_image(gray.shape, K, level, vcfg)
+        return stamp, correct_gray(gray, gains[gray.shape]), depth
+
+    return corrected
+
+
 class PoseGraphEstimatorConfig(StrictModel):
     """Keyframe pose-graph SLAM on the direct VO; the subclasses fix the solver (``kind``) and the
     matching `pgo` section."""
@@ -262,6 +280,8 @@ class PoseGraphSLAM(Estimator):
                     return sequence.read_frame_at_level(i, _level)
             else:
                 read, level = sequence.read_frame, 0
+            if self.vo.tracking.vignetting.mode != "off":
+                read = _vignetting_corrected(read, np.asarray(sequence.K, float), level, self.vo.tracking.vignetting)
             self._align_fn = make_sequence_aligner(read, np.asarray(sequence.K, float), self.loop_alignment,
                                                    first_level=level)
 
