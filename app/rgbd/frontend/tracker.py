@@ -101,7 +101,8 @@ class TrackingConfig(StrictModel):
         default_factory=VignettingConfig, description="Colour-camera vignetting correction: each grey image "
         "is divided by the radial gain V(r) at the level it is decoded at, before its pyramid is built "
         "(app.rgbd.frontend.vignetting; the coefficients estimated from the sequence, no ground truth). "
-        "mode 'off' (default) = the images as decoded. Loop-closure re-reads of keyframes are not corrected.")
+        "mode 'off' (default) = the images as decoded. The pose graph divides its loop-closure re-reads of "
+        "keyframes by the same gain.")
 
 
 @dataclass
