@@ -161,6 +161,14 @@ class Ece276aDatasetConfig(StrictModel):
     extrinsic: Literal["auto", "as_stored", "inverted"] = Field(
         "auto", description="'auto': key name checked against geometry; the others override the detection.")
     max_frames: int | None = Field(None, ge=2, description="Use only the first N frames.")
+    twist_sample: Literal["start", "end"] = Field(
+        "start", description="Which of the file's twist samples (linear_velocity, rotational_velocity) carries the "
+        "motion from frame k to k+1, for every estimator and the track gate: 'start' the sample at frame k (the "
+        "file read as stored), 'end' the sample at frame k+1 (the file's twist at frame t is the motion of the "
+        "interval ending at t; the last frame keeps its own sample, no interval starts there). Measured without "
+        "ground truth on the 2019 files: each track's next pixels predicted from the twist, median |uL error| "
+        "0.646 -> 0.283 px (2019/0027), 0.612 -> 0.433 (2019/0020), 0.890 -> 0.759 (2019/0042) from 'start' to "
+        "'end' (docs/vislam_real_drives.md section 15).")
 
 
 class ViSimDatasetConfig(StrictModel):

@@ -2,6 +2,7 @@
 fixed-lag smoothing."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,9 +39,22 @@ class ViData:
     ground_truth: ViGroundTruth
 
 
+def twist_from_interval_end(seq: VISequence) -> VISequence:
+    """The sequence whose frame-k twist is the stored sample of frame k+1 (``dataset.twist_sample: end``): the
+    motion from frame k to k+1 is then the one measured at the end of that interval. The last frame keeps its
+    own sample (no interval starts there, so no estimator applies it)."""
+    v, w = seq.linear_velocity_mps, seq.angular_velocity_radps
+    return dataclasses.replace(seq, linear_velocity_mps=np.concatenate([v[1:], v[-1:]]),
+                               angular_velocity_radps=np.concatenate([w[1:], w[-1:]]),
+                               info={**seq.info, "twist_sample": "end (frame k+1's sample drives k -> k+1)"})
+
+
 def load_ece276a_sequence(d: Ece276aDatasetConfig, data_root) -> VISequence:
-    """The measurements of an ECE 276A dataset section (its ``max_frames`` applied); no ground truth."""
+    """The measurements of an ECE 276A dataset section (its ``twist_sample`` and ``max_frames`` applied, in that
+    order: a truncated sequence's last interval still uses the sample after it); no ground truth."""
     seq = load_ece276a(Path(data_root) / d.path, d.extrinsic)
+    if d.twist_sample == "end":
+        seq = twist_from_interval_end(seq)
     return seq.truncated(min(d.max_frames, seq.num_frames)) if d.max_frames else seq
 
 
