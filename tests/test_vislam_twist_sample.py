@@ -5,9 +5,13 @@ On a generated file: 'end' hands every estimator the stored sample of frame k+1 
 track are predicted better from the sample at the END of the interval; against ground truth (evaluation only) the
 gyro error shrinks 2.4-4x; and the gyro-bias model's EKF, which on 2019/0042 locks a z bias of -12 mrad/s onto the
 turn at the start of the drive with the stored alignment, no longer does (docs/vislam_real_drives.md section 15).
+Simulator controls in the 2019 files' regime (6 features per frame, Cartesian landmarks): the bias model recovers a
+gyro offset and costs little without one; a drive stored with its twist at the interval end costs every run read as
+stored and is the aligned run when read as 'end'.
 """
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -16,9 +20,11 @@ import pytest
 from app.core.estimator import run_estimator
 from app.core.trajectory_metrics import ate
 from app.experiment import load_config
-from app.vislam.config import Ece276aDatasetConfig
-from app.vislam.data.simulator import T_C_I_KITTI
-from app.vislam.pipeline import ground_truth_in_estimate_world, load_ece276a_sequence, load_vislam_dataset, make_estimator
+from app.vislam.config import Ece276aDatasetConfig, ViSimDatasetConfig, VislamEkfConfig, VislamNoiseConfig
+from app.vislam.data.simulator import T_C_I_KITTI, simulate
+from app.vislam.ekf import ViSlamEkf
+from app.vislam.pipeline import (ground_truth_in_estimate_world, load_ece276a_sequence, load_vislam_dataset,
+                                 make_estimator, twist_from_interval_end)
 from conftest import data_root_path, require_data
 from factors.se3 import exp_se3, inv_se3, log_so3
 from factors.stereo import predict_next_observation
@@ -40,6 +46,16 @@ MIN_DISPARITY_PX = 1.0
 LOCKED_BIAS_MIN_RADPS = 0.01
 ALIGNED_BIAS_MAX_RADPS = 0.003
 BIAS_PRIOR_RADPS = 0.01
+# simulator controls in the 2019 files' regime (6 features per frame, Cartesian landmarks as their configs), 20 s:
+# a gyro offset of the 2020 file's size; the bias within this many of its own sigmas of the truth (measured 0.1-1.5
+# seeds 0-1, offset and none); with no offset the bias state costs at most this factor of ATE (measured 1.15 / 1.08)
+SIM_SEEDS = (0, 1)
+SIM_OFFSET_RADPS = np.array([0.004, -0.005, 0.005])
+SIM_BIAS_SIGMAS = 3.0
+SIM_FREE_BIAS_COST = 1.25
+# a simulated drive stored with each twist at the end of its interval, read as stored: the bias EKF's ATE at least
+# this factor of the aligned run's (measured 0.643 / 0.229 = 2.8 seed 0, 0.456 / 0.240 = 1.9 seed 1)
+SIM_MISALIGNED_COST = 1.5
 
 
 def _write(path: Path, T: int = 8, M: int = 3) -> Path:
@@ -138,3 +154,43 @@ def test_the_bias_model_no_longer_locks_the_start_turns_misalignment():
 def test_the_bias_model_ekf_beats_dead_reckoning_on_2019_0042():
     _, ekf, dr = _bias_ekf("end")
     assert ekf <= dr, (ekf, dr)
+
+
+def _sim(seed: int):
+    seq, gt = simulate(ViSimDatasetConfig(duration_s=20.0, num_landmarks=600, max_features_per_frame=6,
+                                          velocity_noise_mps=0.3, velocity_noise_radps=0.01), seed)
+    return seq, gt, ground_truth_in_estimate_world(seq, gt)[0]
+
+
+def _sim_ekf(seq, gt, T_gt, bias: float | None):
+    n = VislamNoiseConfig(sigma_px=1.5, motion_sigma_v_mps=0.3, motion_sigma_w_radps=0.01,
+                          gyro_bias_prior_sigma_radps=bias)
+    r = ViSlamEkf("ekf", n, VislamEkfConfig(landmark_param="cartesian")).run(seq)
+    return r, ate(r.stamps_s, r.poses, gt.stamps_s, T_gt)["rmse_m"]
+
+
+@pytest.mark.parametrize("seed", SIM_SEEDS)
+def test_simulator_few_features_the_bias_recovers_an_offset_and_costs_little_without_one(seed):
+    seq, gt, T_gt = _sim(seed)
+    offset = dataclasses.replace(seq, angular_velocity_radps=seq.angular_velocity_radps + SIM_OFFSET_RADPS)
+    for s, truth in ((seq, np.zeros(3)), (offset, SIM_OFFSET_RADPS)):
+        r, _ = _sim_ekf(s, gt, T_gt, BIAS_PRIOR_RADPS)
+        err = np.array(r.extra["gyro_bias_radps"]) - truth
+        assert np.all(np.abs(err) < SIM_BIAS_SIGMAS * np.array(r.extra["gyro_bias_sigma_radps"])), (seed, truth, err)
+    with_bias = _sim_ekf(seq, gt, T_gt, BIAS_PRIOR_RADPS)[1]
+    without = _sim_ekf(seq, gt, T_gt, None)[1]
+    assert with_bias < SIM_FREE_BIAS_COST * without, (with_bias, without)
+
+
+@pytest.mark.parametrize("seed", SIM_SEEDS)
+def test_simulator_twist_stored_at_the_interval_end_costs_unless_read_as_end(seed):
+    seq, gt, T_gt = _sim(seed)
+    v, w = seq.linear_velocity_mps, seq.angular_velocity_radps
+    stored_end = dataclasses.replace(seq, linear_velocity_mps=np.concatenate([v[:1], v[:-1]]),
+                                     angular_velocity_radps=np.concatenate([w[:1], w[:-1]]))
+    aligned_r, aligned = _sim_ekf(seq, gt, T_gt, BIAS_PRIOR_RADPS)
+    misread = _sim_ekf(stored_end, gt, T_gt, BIAS_PRIOR_RADPS)[1]
+    read_end_r, read_end = _sim_ekf(twist_from_interval_end(stored_end), gt, T_gt, BIAS_PRIOR_RADPS)
+    assert misread > SIM_MISALIGNED_COST * aligned, (misread, aligned)
+    # the true last sample is lost in the storage (frame T-1 has no interval): the poses are the aligned ones
+    assert np.array_equal(read_end_r.poses, aligned_r.poses) and read_end == aligned
