@@ -6,6 +6,10 @@ dataset:
   kind: ece276a
   path: ece276a/2019/0020.npz
   ground_truth: kitti_odometry/poses/06.txt
+  # the file's twist at frame t is the motion of the interval ENDING at t (GT-free: each track's next pixels
+  # predicted from the sample at the interval's end, median |uL error| 0.612 -> 0.433 px; docs/vislam_real_drives.md
+  # section 15): DR 4.128, EKF 3.774, iSAM2 3.640, batch 3.640, fixed-lag 3.732 -> 3.519 / 3.147 / 3.069 / 3.069 / 3.132 m
+  twist_sample: end
 # the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:
   # not re-measured: the estimate from this drive's residuals (slamlab noise-estimate, 0.630 px) is

@@ -61,8 +61,10 @@ def test_filter_meets_the_target_and_beats_dead_reckoning(drive, ekf):
 def _file_offset(drive):
     """Ground-truth free: the same drive's 2019 file has the same stamps; the mean of w2020 - w2019 is the 2020
     gyro's offset relative to it (measured 0.0042 / 0.0049 / 0.0049 rad/s, standard error 0.0015)."""
-    root, _, data, _ = drive
-    cfg19 = load_config(CONFIG_2019)
+    root, cfg, data, _ = drive
+    # both files with the twist alignment of this drive's config (the 2019 config reads its file with
+    # dataset.twist_sample end, docs/vislam_real_drives.md section 15): sample k of one minus sample k of the other
+    cfg19 = load_config(CONFIG_2019, [f"dataset.twist_sample={cfg.dataset.twist_sample}"])
     require_data(root / cfg19.dataset.path, "ECE 276A 2019/0027 file")
     seq19 = load_vislam_dataset(cfg19, root).sequence
     n = min(data.sequence.num_frames, seq19.num_frames)
