@@ -160,6 +160,16 @@ class Ece276aDatasetConfig(StrictModel):
     ground_truth: str | None = Field(None, description="Optional KITTI odometry poses file (relative to the data root).")
     extrinsic: Literal["auto", "as_stored", "inverted"] = Field(
         "auto", description="'auto': key name checked against geometry; the others override the detection.")
+    extrinsic_translation: Literal["as_stored", "camera_position_in_imu"] = Field(
+        "as_stored", description="How the stored extrinsic's translation column t is read (the rotation's "
+        "direction is `extrinsic`'s): 'as_stored' keeps t as the translation of the normalised T_c_i; "
+        "'camera_position_in_imu' takes t as the camera's position in IMU axes, T_c_i = [R | -R t]. The ECE 276A "
+        "files store t = (1.144, -0.313, 0.727) m: as T_c_i's translation the camera sits 0.73 m behind, 1.14 m "
+        "left of and 0.31 m below the IMU; as the camera's position it is 1.14 m forward, 0.31 m right and 0.73 m "
+        "up, the KITTI rig's layout (KITTI calibration: ~1.08 m forward, ~0.32 m right, ~0.72 m up). Measured "
+        "without ground truth: each track's next pixels in turns predicted 2.7x better with the second reading on "
+        "2019/0027 and 2019/0020 (docs/vislam_real_drives.md sections 15.6, 16). The ground-truth IMU poses are "
+        "converted through the same extrinsic.")
     max_frames: int | None = Field(None, ge=2, description="Use only the first N frames.")
     twist_sample: Literal["start", "end"] = Field(
         "start", description="Which of the file's twist samples (linear_velocity, rotational_velocity) carries the "

@@ -52,7 +52,7 @@ def twist_from_interval_end(seq: VISequence) -> VISequence:
 def load_ece276a_sequence(d: Ece276aDatasetConfig, data_root) -> VISequence:
     """The measurements of an ECE 276A dataset section (its ``twist_sample`` and ``max_frames`` applied, in that
     order: a truncated sequence's last interval still uses the sample after it); no ground truth."""
-    seq = load_ece276a(Path(data_root) / d.path, d.extrinsic)
+    seq = load_ece276a(Path(data_root) / d.path, d.extrinsic, d.extrinsic_translation)
     if d.twist_sample == "end":
         seq = twist_from_interval_end(seq)
     return seq.truncated(min(d.max_frames, seq.num_frames)) if d.max_frames else seq

@@ -12,6 +12,17 @@ A file whose key contradicts its matrix raises :class:`DataError` unless ``extri
 ``"inverted"`` overrides the detection (``metrics.json`` records which rule was used).
 All four real files (2019/0020, 2019/0027, 2019/0042, 2020/0027) carry ``cam_T_imu`` = ``T_c_i``
 (checked: ``R[2, 0] = 0.99996``), and ``rotational_velocity``.
+
+Extrinsic translation. The rotation's direction is checked from the geometry, the translation's frame is a
+separate rule (``dataset.extrinsic_translation``): ``"as_stored"`` keeps the stored column as the translation of
+the normalised matrix; ``"camera_position_in_imu"`` reads the stored column ``t`` as the camera's position in IMU
+axes and builds ``T_c_i = [R_c_i | -R_c_i t]``. The four real files store t = (1.144, -0.313, 0.727) m
+(2019/0042: (1.102, -0.319, 0.746)) next to a rotation taking IMU x (forward) to camera z: as ``T_c_i``'s
+translation that puts the camera 0.73 m behind, 1.14 m left of and 0.31 m below the IMU; as the camera's position
+in IMU axes it is 1.14 m forward, 0.31 m right and 0.73 m up, the KITTI rig's layout (calib_imu_to_velo +
+calib_velo_to_cam: the camera ~1.08 m forward, ~0.32 m right, ~0.72 m up of the IMU). Without ground truth, each
+track's next pixels in turns are predicted 2.7x better with the second reading on 2019/0027 and 2019/0020
+(docs/vislam_real_drives.md, sections 15.6 and 16).
 """
 from __future__ import annotations
 
@@ -36,6 +47,7 @@ ANGULAR_KEYS = ("rotational_velocity", "angular_velocity")
 EXTRINSIC_KEYS = {"cam_T_imu": "T_c_i", "imu_T_cam": "T_i_c"}
 
 ExtrinsicRule = Literal["auto", "as_stored", "inverted"]
+TranslationRule = Literal["as_stored", "camera_position_in_imu"]
 
 
 # what np.load raises on a damaged (truncated, bit-flipped, empty) or renamed file
@@ -126,7 +138,27 @@ def detect_extrinsic(path: Path, key: str, E: np.ndarray, rule: ExtrinsicRule = 
     return T_c_i, how
 
 
-def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISequence:
+def apply_extrinsic_translation(T_c_i: np.ndarray, stored_t: np.ndarray,
+                                rule: TranslationRule = "as_stored") -> tuple[np.ndarray, str]:
+    """The extrinsic ``T_c_i`` with its translation read per ``rule`` from the stored matrix's column
+    ``stored_t``: ``"as_stored"`` returns ``T_c_i`` unchanged; ``"camera_position_in_imu"`` takes ``stored_t`` as
+    the camera's position in IMU axes, ``T_c_i = [R_c_i | -R_c_i stored_t]``. Returns the matrix and a
+    description naming the reading and the camera's resulting position in the IMU frame."""
+    if rule == "as_stored":
+        out = np.array(T_c_i, dtype=float)
+        how = "translation as stored"
+    elif rule == "camera_position_in_imu":
+        out = np.array(T_c_i, dtype=float)
+        out[:3, 3] = -out[:3, :3] @ np.asarray(stored_t, dtype=float)
+        how = "translation read as the camera's position in IMU axes (T_c_i = [R | -R t])"
+    else:
+        raise ValueError(f"unknown extrinsic translation rule {rule!r}")
+    p_i_c = -out[:3, :3].T @ out[:3, 3]
+    return out, f"{how}; camera at ({p_i_c[0]:.3f}, {p_i_c[1]:.3f}, {p_i_c[2]:.3f}) m in the IMU frame"
+
+
+def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto",
+                 extrinsic_translation: TranslationRule = "as_stored") -> VISequence:
     path = Path(path)
     if path.is_dir():
         raise DataError(path, "is a folder, not an .npz file")
@@ -176,6 +208,8 @@ def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto") -> VISeque
         raise DataError(path, f"key '{k_b}' must be one positive number (metres), got {b.ravel()[:3]}")
     k_e = need(*EXTRINSIC_KEYS)
     T_c_i, how = detect_extrinsic(path, k_e, data[k_e], extrinsic)
+    T_c_i, how_t = apply_extrinsic_translation(T_c_i, _numbers(path, k_e, data[k_e])[:3, 3], extrinsic_translation)
+    how = f"{how}; {how_t}"
     for name, arr in ((k_v, v), (k_w, w), (k_t, stamps)):
         if not np.all(np.isfinite(arr)):
             raise DataError(path, f"key '{name}' contains non-finite values")
