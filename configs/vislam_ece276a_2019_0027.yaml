@@ -6,6 +6,11 @@ dataset:
   kind: ece276a
   path: ece276a/2019/0027.npz
   ground_truth: kitti_odometry/poses/07.txt
+  # the stored cam_T_imu translation is the camera's position in IMU axes, not T_c_i's translation: read as stored
+  # the camera would sit behind, left of and below the IMU; read this way it is 1.144 m forward, 0.313 m right,
+  # 0.727 m up, the KITTI rig's layout (a correctness fix, docs/vislam_real_drives.md section 16; GT-free: next
+  # pixels in turns 1.269 -> 0.463 px median)
+  extrinsic_translation: camera_position_in_imu
   # the file's twist at frame t is the motion of the interval ENDING at t (GT-free: each track's next pixels
   # predicted from the sample at the interval's end, median |uL error| 0.646 -> 0.283 px; docs/vislam_real_drives.md
   # section 15): DR 2.337, EKF 1.942, iSAM2 1.812, batch 1.819, fixed-lag 1.872 -> 2.030 / 1.786 / 1.702 / 1.702 / 1.733 m

@@ -7,6 +7,14 @@ dataset:
   kind: ece276a
   path: ece276a/2019/0042.npz
   ground_truth: kitti_odometry/poses/01.txt
+  # the stored cam_T_imu translation is the camera's position in IMU axes, not T_c_i's translation: read as stored
+  # the camera would sit behind, left of and below the IMU; read this way it is 1.102 m forward, 0.319 m right,
+  # 0.746 m up, the KITTI rig's layout (a correctness fix, docs/vislam_real_drives.md section 16; GT-free: next
+  # pixels in turns 0.322 -> 0.590 px median, worse here: a highway with 149 turning observations)
+  extrinsic_translation: camera_position_in_imu
+  # the twist sample by the GT-free next-pixel rule of section 15.3, the same for every drive (with the corrected
+  # extrinsic the sample at the interval's end fits best on every file: median 0.940 -> 0.791 px)
+  twist_sample: end
 # the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:
   # not re-measured: the estimate from this drive's residuals (slamlab noise-estimate, 0.687 px) is

@@ -46,8 +46,9 @@ def rmse(drive):
 
 
 def test_filter_and_smoothers_beat_dead_reckoning(rmse):
-    # measured (noise.stereo_row left, filter and graphs): DR 1.640, EKF 1.167, iSAM2 1.221 (converged to its
-    # graph's optimum, gtsam.isam2_final_relinearizations; 1.228 incremental), batch 1.215, fixed-lag 1.341 m
+    # measured with the shipped extrinsic translation (the camera's position in IMU axes) and twist sample (end),
+    # docs/vislam_real_drives.md section 16: DR 1.714, EKF 1.168, iSAM2 1.292, batch 1.286, fixed-lag 1.471 m
+    # (translation as stored, twist start: 1.640 / 1.167 / 1.221 / 1.215 / 1.341)
     for name in ("ekf_vislam", *SMOOTHERS):
         assert rmse[name] <= rmse["dead_reckoning"], rmse
 
@@ -68,7 +69,10 @@ def test_filter_and_graphs_measure_the_same_stereo_rows(drive):
     assert ekf.noise.stereo_row == graph_stereo_row(isam2.n) == "left"
 
 
-@pytest.mark.xfail(strict=True, reason="measured with one landmark depth policy (none) and one stereo measurement "
+@pytest.mark.xfail(strict=True, reason="measured with the shipped extrinsic translation (camera position in IMU "
+                   "axes) and twist sample end (section 16): EKF 1.168 m, iSAM2 1.292, batch 1.286, fixed-lag 1.471. "
+                   "Before (translation as stored, twist start), "
+                   "with one landmark depth policy (none) and one stereo measurement "
                    "(noise.stereo_row left) for both: EKF 1.167 m, iSAM2 1.221, batch 1.215, fixed-lag 1.341 (the "
                    "EKF's former 4-number model: 1.158; with the EKF's 80 m default it gave 1.433 and the smoothers "
                    "won). The filter's lead is vertical (aligned error EKF 0.705 m vs batch 0.863; laterally the batch "
@@ -98,7 +102,8 @@ def test_without_landmarks_every_estimator_is_dead_reckoning(drive):
 
 
 # LM on the shipped batch graph, to convergence (relative error decrease 1e-12), from the batch's own start (the
-# iSAM2 pass) and from the EKF's trajectory and landmark map: measured graph error 1286.19322 from both
+# iSAM2 pass) and from the EKF's trajectory and landmark map (translation as stored, twist start, before section
+# 16): measured graph error 1286.19322 from both
 # (the shipped 7-iteration LM 1286.19755), ATE 1.21498 m from both. Relative error / ATE agreement:
 SAME_OPTIMUM_REL = 1e-6   # measured < 1e-8 between the two starts
 SAME_OPTIMUM_ATE_M = 1e-3  # measured < 1e-5 m

@@ -32,8 +32,9 @@ from factors.stereo import predict_next_observation
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DRIVES_2019 = ("2019_0027", "2019_0020", "2019_0042")
 # GT-free: median |uL - predicted uL| with the sample at the end of the interval over the one at its start,
-# at most this ratio; measured 0.283 / 0.646 = 0.44 (2019/0027), 0.433 / 0.612 = 0.71 (2019/0020),
-# 0.759 / 0.890 = 0.85 (2019/0042)
+# at most this ratio; measured with the shipped extrinsic (the camera's position in IMU axes, section 16)
+# 0.211 / 0.580 = 0.36 (2019/0027), 0.394 / 0.596 = 0.66 (2019/0020), 0.791 / 0.940 = 0.84 (2019/0042); with the
+# translation as stored 0.283 / 0.646 = 0.44, 0.433 / 0.612 = 0.71, 0.759 / 0.890 = 0.85
 PREDICTION_RATIO_MAX = 0.9
 # evaluation only: RMS over the three axes of (gyro - ground-truth rate) with 'end' over 'start', at most;
 # measured 0.24 (2019/0027), 0.41 (2019/0020), 0.26 (2019/0042)
@@ -134,7 +135,11 @@ def test_the_gyro_error_against_ground_truth_shrinks_with_the_end_sample(drive):
 
 
 def _bias_ekf(sample: str):
-    cfg, data = _sequence("2019_0042", sample, [f"noise.gyro_bias_prior_sigma_radps={BIAS_PRIOR_RADPS}"])
+    # the extrinsic translation as stored, the reading these figures were measured with (section 15): with the
+    # camera at its position in IMU axes (the shipped configs, section 16) the yaw bias follows the lever arm
+    # instead, 'end' z -0.00440 +- 0.00028 rad/s and the EKF 17.677 m (dead reckoning 1.714)
+    cfg, data = _sequence("2019_0042", sample, [f"noise.gyro_bias_prior_sigma_radps={BIAS_PRIOR_RADPS}",
+                                                "dataset.extrinsic_translation=as_stored"])
     r = run_estimator(make_estimator("ekf_vislam", cfg), data.sequence)
     T_gt = ground_truth_in_estimate_world(data.sequence, data.ground_truth)[0]
     dr = run_estimator(make_estimator("dead_reckoning", cfg), data.sequence)
@@ -149,8 +154,10 @@ def test_the_bias_model_no_longer_locks_the_start_turns_misalignment():
     assert np.all(np.abs(b_end) < ALIGNED_BIAS_MAX_RADPS), b_end
 
 
-@pytest.mark.xfail(strict=True, reason="measured: with twist_sample end the bias-model EKF on 2019/0042 gives "
-                   "10.878 m (dead reckoning 1.696 m); stored alignment 27.568 m (docs/vislam_real_drives.md section 15)")
+@pytest.mark.xfail(strict=True, reason="measured (extrinsic translation as stored): with twist_sample end the bias-model "
+                   "EKF on 2019/0042 gives 10.878 m (dead reckoning 1.696 m); stored alignment 27.568 m "
+                   "(docs/vislam_real_drives.md section 15); with the shipped camera-position reading 17.677 m vs 1.714 "
+                   "(section 16)")
 def test_the_bias_model_ekf_beats_dead_reckoning_on_2019_0042():
     _, ekf, dr = _bias_ekf("end")
     assert ekf <= dr, (ekf, dr)
