@@ -6,6 +6,16 @@ dataset:
   kind: ece276a
   path: ece276a/2020/0027.npz
   ground_truth: kitti_odometry/poses/07.txt
+  # the stored cam_T_imu translation is the camera's position in IMU axes, not T_c_i's translation: read as stored
+  # the camera would sit behind, left of and below the IMU; read this way it is 1.144 m forward, 0.313 m right,
+  # 0.727 m up, the KITTI rig's layout (a correctness fix, docs/vislam_real_drives.md section 16; GT-free: next
+  # pixels in turns 3.847 -> 4.073 px median, worse here: this file's gyro carries 0.05 rad/s white noise)
+  extrinsic_translation: camera_position_in_imu
+  # the twist sample by the GT-free next-pixel rule of section 15.3, the same for every drive (with the corrected
+  # extrinsic the sample at the interval's end fits best on every file: median 3.323 -> 3.096 px)
+  # DR / EKF / iSAM2 / batch / fixed-lag 15.756 / 2.392 / 4.313 / 4.641 / 4.498 m (twist start, not by the rule:
+  # 15.779 / 2.535 / 3.078 / 3.538 / 2.829; translation as stored, start: 16.424 / 2.924 / 2.777 / 3.241 / 2.711)
+  twist_sample: end
 # one noise section for the EKF and the graphs (gtsam.sigma_px unset). The velocity sigmas are MEASURED, not
 # tuned: this file = the 2019 file of the same drive + white noise of std 0.50 m/s and 0.050 rad/s per axis
 # (docs/vislam_real_drives.md). The old sigma_w 0.01 (tuned for EKF ATE) compensated for the repeated frames
@@ -20,6 +30,8 @@ noise:
   # v rows at the fixed point; docs/vislam_real_drives.md section 13): sigma_hat 0.584 px, rho 0.883 -> 2.348 px;
   # NOT shipped: at 2.35 px EKF 2.722, iSAM2 2.906, batch 3.386, fixed-lag 2.654 m: iSAM2 and batch above the EKF
   # (shipped 2.5 px: 2.924 / 2.777 / 3.241 / 2.711; section 13)
+  # sigma_px 2.5 was chosen on the ATE with the extrinsic translation as stored and twist start (sections 2, 4, 13):
+  # not re-tuned for the camera-position reading (section 16); the bias prior below is twice the GT-free offset
   sigma_px: 2.5
   motion_sigma_v_mps: 0.5
   motion_sigma_w_radps: 0.05

@@ -14,6 +14,8 @@ dataset:
   # the file's twist at frame t is the motion of the interval ENDING at t (GT-free: each track's next pixels
   # predicted from the sample at the interval's end, median |uL error| 0.612 -> 0.433 px; docs/vislam_real_drives.md
   # section 15): DR 4.128, EKF 3.774, iSAM2 3.640, batch 3.640, fixed-lag 3.732 -> 3.519 / 3.147 / 3.069 / 3.069 / 3.132 m
+  # (those figures with the translation as stored); with the camera-position reading above (section 16): DR / EKF /
+  # iSAM2 / batch / fixed-lag 2.869 / 2.741 / 2.699 / 2.699 / 2.709 m (the ordering holds)
   twist_sample: end
 # the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:

@@ -14,6 +14,9 @@ dataset:
   # the file's twist at frame t is the motion of the interval ENDING at t (GT-free: each track's next pixels
   # predicted from the sample at the interval's end, median |uL error| 0.646 -> 0.283 px; docs/vislam_real_drives.md
   # section 15): DR 2.337, EKF 1.942, iSAM2 1.812, batch 1.819, fixed-lag 1.872 -> 2.030 / 1.786 / 1.702 / 1.702 / 1.733 m
+  # (those figures with the translation as stored); with the camera-position reading above (section 16): DR / EKF /
+  # iSAM2 / batch / fixed-lag 0.775 / 0.962 / 1.046 / 1.045 / 1.012 m (every estimator above dead
+  # reckoning)
   twist_sample: end
 # noise tuned against KITTI 07 (docs/vislam.md): the 2019 velocities are good and this file has few
 # features (<= 7 active per frame), so the best EKF is one that trusts the IMU: ATE 2.23 m vs DR 2.34 m

@@ -14,6 +14,9 @@ dataset:
   extrinsic_translation: camera_position_in_imu
   # the twist sample by the GT-free next-pixel rule of section 15.3, the same for every drive (with the corrected
   # extrinsic the sample at the interval's end fits best on every file: median 0.940 -> 0.791 px)
+  # DR / EKF / iSAM2 / batch / fixed-lag 1.714 / 1.168 / 1.292 / 1.286 / 1.471 m (twist
+  # start, not by the rule: 1.606 / 1.106 / 1.181 / 1.175 / 1.328; translation as stored, start: 1.640 / 1.166 / 1.221 /
+  # 1.215 / 1.341; section 16)
   twist_sample: end
 # the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:
