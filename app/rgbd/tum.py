@@ -616,19 +616,23 @@ def _check_depth(path: Path, img: np.ndarray) -> np.ndarray:
     return img
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def _reproject_zbuffer(depth, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy, H, W):
     """Depth pixels back-projected with the depth intrinsics, moved by T, projected with the colour
     intrinsics to the nearest colour pixel (round half to even, as np.round); the nearest depth wins
     (z-buffer). ``depth`` is either the file's uint16 image (metres = value / ``units_per_m``, computed in
     float32 as ``raw.astype(float32) / float32(units_per_m)``) or float32 metres with ``units_per_m`` 1.
 
-    One pass over the depth pixels. The per-column and per-row normalised coordinates are computed once,
-    the pose is read into registers, and the output image is its own z-buffer (a pixel holds float32(Z)
-    and float32 rounding is monotone, so keeping the smaller float32 gives the same image as comparing the
-    float64 depths): the same arithmetic per pixel as the earlier kernel, whose float64 buffer and per-pixel
-    divisions by the depth intrinsics made it ~1.5x slower (docs/rgbd_performance.md)."""
+    Two passes per depth row. The first projects every pixel of the row without a branch (an invalid depth,
+    a point behind the camera or outside the image gets the index -1; the division by a zero depth gives
+    inf / nan, hence numba's numpy error model, and nan fails every comparison), so LLVM vectorises it (AVX
+    divisions and roundings); the second scatters the valid ones into the output, which is its own z-buffer (a
+    pixel holds float32(Z) and float32 rounding is monotone, so keeping the smaller float32 gives the same
+    image as comparing the float64 depths). The same arithmetic per pixel as the one-pass kernel before it,
+    whose branches kept it scalar: 3.7 -> 2.0 ms per 640x480 7-Scenes frame, the same images
+    (docs/rgbd_performance.md, "Reader CPU per stage")."""
     out = np.zeros((H, W), dtype=np.float32)
+    flat = out.reshape(-1)
     hd, wd = depth.shape
     xn = np.empty(wd)
     for u in range(wd):
@@ -637,27 +641,34 @@ def _reproject_zbuffer(depth, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy
     t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
     t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
     scale = np.float32(units_per_m)
+    W_f = np.float64(W)
+    H_f = np.float64(H)
+    index = np.empty(wd, dtype=np.int64)  # flat output index of each pixel of the row, -1 = none
+    z_row = np.empty(wd, dtype=np.float32)
     for v in range(hd):
         yn = (v - cyd) / fyd
+        row = depth[v]
         for u in range(wd):
-            z = np.float64(np.float32(depth[v, u]) / scale)
-            if not z > 0.0:
-                continue
+            z = np.float64(np.float32(row[u]) / scale)
             X = xn[u] * z
             Y = yn * z
             qx = t00 * X + t01 * Y + t02 * z + t03
             qy = t10 * X + t11 * Y + t12 * z + t13
             qz = t20 * X + t21 * Y + t22 * z + t23
-            if not qz > 1e-6:
-                continue
-            uc = int(np.rint(fx * qx / qz + cx))
-            vc = int(np.rint(fy * qy / qz + cy))
-            if uc < 0 or uc >= W or vc < 0 or vc >= H:
-                continue
-            zf = np.float32(qz)
-            o = out[vc, uc]
-            if o == 0.0 or zf < o:
-                out[vc, uc] = zf
+            uc = np.rint(fx * qx / qz + cx)
+            vc = np.rint(fy * qy / qz + cy)
+            ok = (z > 0.0) & (qz > 1e-6) & (uc >= 0.0) & (uc < W_f) & (vc >= 0.0) & (vc < H_f)
+            uc = uc if ok else 0.0  # whole numbers in range before the conversion to int
+            vc = vc if ok else -1.0
+            index[u] = np.int64(vc) * W + np.int64(uc)
+            z_row[u] = np.float32(qz)
+        for u in range(wd):
+            k = index[u]
+            if k >= 0:
+                zf = z_row[u]
+                o = flat[k]
+                if o == 0.0 or zf < o:
+                    flat[k] = zf
     return out
 
 
