@@ -176,16 +176,16 @@ def test_real_benchmark_files_decode_to_opencvs_array(folder):
         np.testing.assert_array_equal(fast, cv2.imread(str(path), cv2.IMREAD_UNCHANGED))
 
 
-# the reader's per-frame pattern: the colour PNG decoded on a helper thread (its image freed on the reader's
-# thread), the depth PNG on the reader's thread, both to grey / metres and halved, the halves handed to the main
-# thread; prints the median minor page faults per frame of the two decoding threads after three warm-up frames
+# the reader's per-frame pattern at level 1: the colour PNG decoded to level-1 grey on a helper thread (its image
+# freed on the reader's thread), the depth PNG to level-1 metres on the reader's thread (tum._HalfSize, as
+# read_frame_at_level asks for them), the halves handed to the main thread; prints the median minor page faults
+# per frame of the two decoding threads after three warm-up frames
 _READER_PATTERN = """
 import queue, resource, sys, threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 import numpy as np
 from app.rgbd import reader, tum
-from app.rgbd.frontend.pyramid import downscale
 folder, keep = Path(sys.argv[1]), sys.argv[2] == "keep"
 if keep and not reader.keep_freed_frame_memory():
     print("unsupported")
@@ -196,14 +196,15 @@ def minflt():
     return resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
 def colour(path):
     before = minflt()
-    return tum._png_decode(path), minflt() - before
+    return tum._decode(path, tum._HalfSize())[0], minflt() - before
 def produce():
     for c, d in pairs:
         pending = helper.submit(colour, c)
         before = minflt()
-        depth = tum.read_depth_raw(d).astype(np.float32) / np.float32(5000)
+        depth = tum._decode(d, tum._HalfSize(5000))[0]
         img, helper_faults = pending.result()
-        g, dd, _ = downscale(tum._gray_of(c, img), depth, np.eye(3), parallel=False)
+        assert isinstance(img, tum._HalfImage) and isinstance(depth, tum._HalfImage)
+        g, dd = img.image, depth.image
         del img
         faults.append(minflt() - before + helper_faults)
         q.put((g, dd))
@@ -215,8 +216,8 @@ while q.get() is not None:
 t.join()
 print(int(np.median(faults[3:])))
 """
-# a 640x480 frame's buffers are ~1000 pages; faulted in anew per frame they cost ~270 faults here (measured 268
-# on the rendered TUM folder), reused they cost none (measured 0): the bound leaves room for bookkeeping pages
+# a 640x480 frame's buffers (file bytes, joined image data, inflated data, the level-1 images) are ~600 pages;
+# faulted in anew per frame they cost ~370 faults here (measured 372), reused they cost none (measured 0): the bound leaves room for bookkeeping pages
 REUSED_BUFFERS_MAX_FAULTS = 30
 FRESH_BUFFERS_MIN_FAULTS = 100
 

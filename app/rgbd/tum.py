@@ -327,24 +327,83 @@ _PNG_COPY, _PNG_SWAP_PAIRS, _PNG_RGB_TO_BGR, _PNG_RGBA_TO_BGRA = 0, 1, 2, 3
 
 
 @njit(cache=True, nogil=True)
+def _png_unfilter_row(src, s, stride, bpp, f, y):
+    """Undo filter type ``f`` (0..4) of the row ``src[s: s + stride]`` in place (``y`` its index; the previous
+    row, above it in ``src``, is unfiltered already; zeros above row 0). One loop per filter type (the
+    neighbours a, b, c of the specification are ``bpp`` bytes left, one row up, both; the Paeth choice is
+    written with selects, not branches); Paeth of 2-byte pixels (16-bit depth, most rows of 7-Scenes' files)
+    keeps the left and upper-left pixel in registers instead of re-reading the bytes just written (the whole
+    unfiltering of a 7-Scenes depth image 1.87 -> 1.56 ms, docs/rgbd_performance.md "Reader CPU per stage")."""
+    r = src[s: s + stride]
+    if y == 0 and f == 4:
+        f = 1  # b = c = 0: the Paeth predictor is a (Sub)
+    if y == 0 and f == 2:
+        f = 0  # b = 0: Up adds nothing
+    if f == 1:
+        for i in range(bpp, stride):
+            r[i] = (r[i] + r[i - bpp]) & 0xFF
+        return
+    if f == 0:
+        return
+    if y == 0:
+        p = np.zeros(stride, dtype=np.uint8)
+    else:
+        p = src[s - stride - 1: s - 1]
+    if f == 2:
+        for i in range(stride):
+            r[i] = (r[i] + p[i]) & 0xFF
+    elif f == 3:
+        for i in range(bpp):
+            r[i] = (r[i] + (p[i] >> 1)) & 0xFF
+        for i in range(bpp, stride):
+            r[i] = (r[i] + ((np.int32(r[i - bpp]) + np.int32(p[i])) >> 1)) & 0xFF
+    elif bpp == 2:
+        a0 = np.int32(0)  # a and c of the two bytes of a pixel; 0 left of the first pixel
+        a1 = np.int32(0)
+        c0 = np.int32(0)
+        c1 = np.int32(0)
+        for i in range(0, stride, 2):
+            b0 = np.int32(p[i])
+            b1 = np.int32(p[i + 1])
+            pa = abs(b0 - c0)
+            pb = abs(a0 - c0)
+            pc = abs(a0 + b0 - 2 * c0)
+            x0 = (np.int32(r[i]) + (a0 if (pa <= pb) & (pa <= pc) else (b0 if pb <= pc else c0))) & 0xFF
+            pa = abs(b1 - c1)
+            pb = abs(a1 - c1)
+            pc = abs(a1 + b1 - 2 * c1)
+            x1 = (np.int32(r[i + 1]) + (a1 if (pa <= pb) & (pa <= pc) else (b1 if pb <= pc else c1))) & 0xFF
+            r[i] = x0
+            r[i + 1] = x1
+            a0, a1, c0, c1 = x0, x1, b0, b1
+    else:
+        for i in range(bpp):  # a = c = 0: the predictor is b
+            r[i] = (r[i] + p[i]) & 0xFF
+        for i in range(bpp, stride):
+            a = np.int32(r[i - bpp])
+            b = np.int32(p[i])
+            c = np.int32(p[i - bpp])
+            pa = abs(b - c)
+            pb = abs(a - c)
+            pc = abs(a + b - 2 * c)
+            bc = b if pb <= pc else c
+            r[i] = (np.int32(r[i]) + (a if (pa <= pb) & (pa <= pc) else bc)) & 0xFF
+
+
+@njit(cache=True, nogil=True)
 def _png_unfilter(src, height, stride, bpp, layout, dst):
     """Undo the PNG scanline filters of ``src`` (the inflated image data: ``height`` rows of one filter-type
     byte and ``stride`` bytes of ``bpp``-byte pixels; overwritten) and copy the rows to ``dst`` ((height,
     stride) uint8) in the byte order ``layout`` (_PNG_COPY, _PNG_SWAP_PAIRS: big-endian 16-bit -> little,
-    _PNG_RGB_TO_BGR, _PNG_RGBA_TO_BGRA). Each row is unfiltered in place in file order, one loop per filter
-    type (the neighbours a, b, c of the specification are ``bpp`` bytes left, one row up, both; the
-    Paeth choice is written with selects, not branches), then copied. Returns the first row with an unknown
-    filter type, or -1."""
+    _PNG_RGB_TO_BGR, _PNG_RGBA_TO_BGRA). Each row is unfiltered in place in file order
+    (:func:`_png_unfilter_row`; None / Sub rows of RGB and 16-bit grey fused with the copy), then copied.
+    Returns the first row with an unknown filter type, or -1."""
     for y in range(height):
         s = y * (stride + 1) + 1
         f = src[s - 1]
         r = src[s: s + stride]
         if f > 4:
             return y
-        if y == 0 and f == 4:
-            f = 1  # b = c = 0: the Paeth predictor is a (Sub)
-        if y == 0 and f == 2:
-            f = 0  # b = 0: Up adds nothing
         o = dst[y]
         if f <= 1 and layout == 2:  # None / Sub of RGB, fused with the copy to BGR (running sums in registers)
             s0 = 0
@@ -372,33 +431,7 @@ def _png_unfilter(src, height, stride, bpp, layout, dst):
                 r[i], r[i + 1] = s0, s1
                 o[i], o[i + 1] = s1, s0
             continue
-        if f == 1:
-            for i in range(bpp, stride):
-                r[i] = (r[i] + r[i - bpp]) & 0xFF
-        elif f >= 2:
-            p = src[s - stride - 1: s - 1]  # the previous row (unfiltered already); zeros above row 0
-            if y == 0:
-                p = np.zeros(stride, dtype=np.uint8)
-            if f == 2:
-                for i in range(stride):
-                    r[i] = (r[i] + p[i]) & 0xFF
-            elif f == 3:
-                for i in range(bpp):
-                    r[i] = (r[i] + (p[i] >> 1)) & 0xFF
-                for i in range(bpp, stride):
-                    r[i] = (r[i] + ((np.int32(r[i - bpp]) + np.int32(p[i])) >> 1)) & 0xFF
-            else:
-                for i in range(bpp):  # a = c = 0: the predictor is b
-                    r[i] = (r[i] + p[i]) & 0xFF
-                for i in range(bpp, stride):
-                    a = np.int32(r[i - bpp])
-                    b = np.int32(p[i])
-                    c = np.int32(p[i - bpp])
-                    pa = abs(b - c)
-                    pb = abs(a - c)
-                    pc = abs(a + b - 2 * c)
-                    bc = b if pb <= pc else c
-                    r[i] = (np.int32(r[i]) + (a if (pa <= pb) & (pa <= pc) else bc)) & 0xFF
+        _png_unfilter_row(src, s, stride, bpp, f, y)
         if layout == 0:
             o[:] = r
         elif layout == 1:
@@ -419,8 +452,135 @@ def _png_unfilter(src, height, stride, bpp, layout, dst):
     return -1
 
 
-def _png_decode(path: Path) -> np.ndarray | None:
-    """``cv2.imread(path, IMREAD_UNCHANGED)`` of a PNG of the kinds above, or None (OpenCV decodes it)."""
+# OpenCV's BGR->grey of 8-bit pixels (cv2.cvtColor COLOR_BGR2GRAY / COLOR_BGRA2GRAY, which ignores alpha):
+# fixed point with 15 fractional bits, rounded, (9798 R + 19235 G + 3735 B + 2^14) >> 15; the same value as
+# OpenCV on all 2^24 colours (tests/test_rgbd_reader_half_decode.py checks that against the installed cv2)
+_GRAY_R15, _GRAY_G15, _GRAY_B15, _GRAY_ROUND15, _GRAY_SHIFT = 9798, 19235, 3735, 1 << 14, 15
+
+
+@njit(cache=True, nogil=True)
+def _png_unfilter_gray_half(src, height, width, bpp, half):
+    """Pyramid level 1 of the grey image of an 8-bit grey / RGB / RGBA PNG straight from its inflated data
+    ``src`` (overwritten), without the full-size image: each row is unfiltered in place
+    (:func:`_png_unfilter_row`; None / Sub rows of RGB fused with the grey, running sums in registers), turned
+    into OpenCV's uint8 grey (the formula above), and every second row is combined with the one before into
+    ``half`` ((height // 2, width // 2) float32): per 2x2 block ``0.25 * (((g00 + g01) + g10) + g11)`` of the
+    float32 values ``float32(grey) * float32(1 / 255)``. The same operations in the same order as
+    ``cvtColor`` -> ``astype(float32) * float32(1 / 255)`` -> ``pyramid.downscale`` (whose ``0.25 *`` in
+    float64 of a float32 sum is exact), so the same float32 values. Returns the first row with an unknown
+    filter type, or -1."""
+    stride = width * bpp
+    lut = np.empty(256, dtype=np.float32)
+    for k in range(256):
+        lut[k] = np.float32(k) * np.float32(1.0 / 255.0)
+    rows = np.empty((2, width), dtype=np.uint8)  # the grey of the even and the odd row
+    h2, w2 = half.shape
+    quarter = np.float32(0.25)
+    for y in range(height):
+        s = y * (stride + 1) + 1
+        f = src[s - 1]
+        if f > 4:
+            return y
+        r = src[s: s + stride]
+        g = rows[y & 1]
+        if f <= 1 and bpp == 3:
+            s0 = 0
+            s1 = 0
+            s2 = 0
+            for x in range(width):
+                i = 3 * x
+                if f == 1:
+                    s0 = (s0 + r[i]) & 0xFF
+                    s1 = (s1 + r[i + 1]) & 0xFF
+                    s2 = (s2 + r[i + 2]) & 0xFF
+                else:
+                    s0, s1, s2 = r[i], r[i + 1], r[i + 2]
+                r[i], r[i + 1], r[i + 2] = s0, s1, s2
+                g[x] = (_GRAY_R15 * s0 + _GRAY_G15 * s1 + _GRAY_B15 * s2 + _GRAY_ROUND15) >> _GRAY_SHIFT
+        else:
+            _png_unfilter_row(src, s, stride, bpp, f, y)
+            if bpp == 1:
+                g[:] = r
+            else:
+                for x in range(width):
+                    i = bpp * x
+                    g[x] = (_GRAY_R15 * np.int32(r[i]) + _GRAY_G15 * np.int32(r[i + 1])
+                            + _GRAY_B15 * np.int32(r[i + 2]) + _GRAY_ROUND15) >> _GRAY_SHIFT
+        if y & 1 and (y >> 1) < h2:
+            e = rows[0]
+            o = rows[1]
+            out = half[y >> 1]
+            for x in range(w2):
+                out[x] = quarter * (((lut[e[2 * x]] + lut[e[2 * x + 1]]) + lut[o[2 * x]]) + lut[o[2 * x + 1]])
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _png_unfilter_depth_half(src, height, width, units_per_m, half):
+    """Pyramid level 1 of the depth [m] of a 16-bit grey PNG straight from its inflated data ``src``
+    (overwritten), without the full-size images: each row unfiltered in place (None / Sub fused), its
+    big-endian values turned into ``float32(value) / float32(units_per_m)`` (what ``raw.astype(float32) /
+    float32(units_per_m)`` gives), and every second row combined with the one before into ``half``
+    ((height // 2, width // 2) float32) as ``pyramid.downscale`` does: the float64 mean of the valid
+    (> 0) depths of each 2x2 block, taken in the same order, 0 where none is valid. Returns the first row with
+    an unknown filter type, or -1."""
+    stride = 2 * width
+    scale = np.float32(units_per_m)
+    rows = np.empty((2, width), dtype=np.float32)  # the metres of the even and the odd row
+    h2, w2 = half.shape
+    for y in range(height):
+        s = y * (stride + 1) + 1
+        f = src[s - 1]
+        if f > 4:
+            return y
+        r = src[s: s + stride]
+        m = rows[y & 1]
+        if f <= 1:
+            s0 = 0
+            s1 = 0
+            for x in range(width):
+                i = 2 * x
+                if f == 1:
+                    s0 = (s0 + r[i]) & 0xFF
+                    s1 = (s1 + r[i + 1]) & 0xFF
+                else:
+                    s0, s1 = r[i], r[i + 1]
+                r[i], r[i + 1] = s0, s1
+                m[x] = np.float32((s0 << 8) | s1) / scale
+        else:
+            _png_unfilter_row(src, s, stride, 2, f, y)
+            for x in range(width):
+                m[x] = np.float32((np.int32(r[2 * x]) << 8) | np.int32(r[2 * x + 1])) / scale
+        if y & 1 and (y >> 1) < h2:
+            e = rows[0]
+            o = rows[1]
+            out = half[y >> 1]
+            for x in range(w2):
+                acc = 0.0
+                n = 0
+                d = e[2 * x]
+                if d > 0.0:
+                    acc += d
+                    n += 1
+                d = e[2 * x + 1]
+                if d > 0.0:
+                    acc += d
+                    n += 1
+                d = o[2 * x]
+                if d > 0.0:
+                    acc += d
+                    n += 1
+                d = o[2 * x + 1]
+                if d > 0.0:
+                    acc += d
+                    n += 1
+                out[x] = acc / n if n > 0 else 0.0
+    return -1
+
+
+def _png_inflate(path: Path) -> tuple[int, int, int, int, np.ndarray] | None:
+    """(width, height, bit depth, bytes per pixel, inflated image data as a writable uint8 array) of a PNG of
+    the kinds above, or None (another kind, an unknown chunk, a CRC / inflate / size mismatch, truncated)."""
     try:
         data = Path(path).read_bytes()
     except OSError:
@@ -463,21 +623,72 @@ def _png_decode(path: Path) -> np.ndarray | None:
         return None
     if len(raw) != size:
         return None
+    return width, height, bit_depth, bpp, np.frombuffer(raw, dtype=np.uint8)
+
+
+def _png_decode(path: Path) -> np.ndarray | None:
+    """``cv2.imread(path, IMREAD_UNCHANGED)`` of a PNG of the kinds above, or None (OpenCV decodes it)."""
+    inflated = _png_inflate(path)
+    if inflated is None:
+        return None
+    width, height, bit_depth, bpp, src = inflated
     if bit_depth == 16:
         out = np.empty((height, width), dtype=np.uint16)
         layout = _PNG_SWAP_PAIRS if sys.byteorder == "little" else _PNG_COPY
     else:
         out = np.empty((height, width, bpp) if bpp > 1 else (height, width), dtype=np.uint8)
         layout = {1: _PNG_COPY, 3: _PNG_RGB_TO_BGR, 4: _PNG_RGBA_TO_BGRA}[bpp]
-    if _png_unfilter(np.frombuffer(raw, dtype=np.uint8), height, width * bpp, bpp, layout,
-                     out.reshape(height, -1).view(np.uint8)) >= 0:
+    if _png_unfilter(src, height, width * bpp, bpp, layout, out.reshape(height, -1).view(np.uint8)) >= 0:
         return None
     return out
 
 
-def _decode(path: Path, flags: int) -> tuple[np.ndarray | None, str | None]:
+@dataclass(frozen=True)
+class _HalfSize:
+    """A ``flags`` of :func:`_decode`: a PNG at pyramid level 1 straight from the file -- the grey image
+    (``units_per_m`` None) or the depth in metres (``units_per_m`` file units per metre) -- as a
+    :class:`_HalfImage`; any other file, or a PNG this decoder does not read, is decoded unchanged as with
+    ``cv2.IMREAD_UNCHANGED``."""
+
+    units_per_m: float | None = None
+
+
+@dataclass(frozen=True)
+class _HalfImage:
+    """Pyramid level 1 (``image``, float32 (H // 2, W // 2)) of a PNG of size ``full_shape`` (H, W)."""
+
+    image: np.ndarray
+    full_shape: tuple[int, int]
+
+
+def _png_decode_half(path: Path, request: _HalfSize) -> _HalfImage | None:
+    """:class:`_HalfSize` of a PNG of the kinds above, or None: the file is then to be decoded unchanged (not a
+    PNG read here, an 8-bit file asked for depth or a 16-bit one for grey -- the unchanged decode gives the
+    reader's usual error --, or smaller than 2x2)."""
+    inflated = _png_inflate(path)
+    if inflated is None:
+        return None
+    width, height, bit_depth, bpp, src = inflated
+    if height < 2 or width < 2 or (bit_depth == 16) != (request.units_per_m is not None):
+        return None
+    half = np.empty((height // 2, width // 2), dtype=np.float32)
+    if request.units_per_m is None:
+        bad_row = _png_unfilter_gray_half(src, height, width, bpp, half)
+    else:
+        bad_row = _png_unfilter_depth_half(src, height, width, float(request.units_per_m), half)
+    return None if bad_row >= 0 else _HalfImage(half, (height, width))
+
+
+def _decode(path: Path, flags: int | _HalfSize) -> tuple[np.ndarray | _HalfImage | None, str | None]:
     """cv2.imread without a capture of descriptor 2: (image or None, OpenCV's refusal or None); a PNG read
-    unchanged goes through :func:`_png_decode` first (the same array)."""
+    unchanged goes through :func:`_png_decode` first (the same array). ``flags`` a :class:`_HalfSize`: a PNG
+    through :func:`_png_decode_half` first (a :class:`_HalfImage`), else the file read unchanged."""
+    if isinstance(flags, _HalfSize):
+        if Path(path).suffix.lower() == ".png":
+            half = _png_decode_half(path, flags)
+            if half is not None:
+                return half, None
+        flags = cv2.IMREAD_UNCHANGED
     if flags == cv2.IMREAD_UNCHANGED and Path(path).suffix.lower() == ".png":
         img = _png_decode(path)
         if img is not None:
@@ -795,19 +1006,21 @@ class TumSequence:
     def read_frame_at_level(self, i: int, level: int) -> tuple[float, np.ndarray, np.ndarray]:
         """(stamp_s, grey, depth_m) of frame i at pyramid level ``level`` (0 = :meth:`read_frame`).
 
-        Depth: decoded, registered and undistorted at full size like :meth:`read_depth`, then halved
-        ``level`` times by the pyramid's mean of valid depths (the same image the pyramid would build).
-        Grey: a JPEG without undistortion is decoded at reduced size (:func:`read_gray_reduced_jpeg`,
-        levels 1..3, a few ms less per frame); otherwise the full grey image is halved like the pyramid
-        (2x2 means). Without undistortion the two files are decoded at once, the colour on a helper thread
-        (:func:`_imread_two`); the rest runs on the calling thread only (the serial kernels), for the
-        prefetch thread."""
+        Depth: the pyramid's mean of valid depths of the depth image :meth:`read_depth` gives, halved
+        ``level`` times (the same image the pyramid would build). Grey: a JPEG without undistortion is decoded
+        at reduced size (:func:`read_gray_reduced_jpeg`, levels 1..3, a few ms less per frame); otherwise the
+        pyramid's 2x2 means of the full grey image. Without undistortion the two files are decoded at once, the
+        colour on a helper thread (:func:`_imread_two`), and a PNG colour image -- and a PNG depth image that
+        needs no registration -- goes to level 1 straight from the file's rows (:func:`_png_decode_half`: the
+        same float32 values as decoding it full size and halving, without the full-size arrays); the rest runs
+        on the calling thread only (the serial kernels), for the prefetch thread."""
         if level == 0:
             return self.read_frame(i)
         if level < 0:
             raise ValueError(f"pyramid level {level} < 0")
         distorted = self.undistort and any(self.camera.dist)
         reduced = is_jpeg(self.rgb_paths[i]) and level in _REDUCED_COLOR and not distorted
+        gray_level = depth_level = 0  # the pyramid level each image is at
         if distorted:
             depth, gray = self.read_depth(i), rgb_to_gray(self.read_rgb(i))
         else:
@@ -819,22 +1032,43 @@ class TumSequence:
             if self._decoder is None:
                 keep_freed_frame_memory()  # the helper's arena keeps its freed frame buffers (app/rgbd/reader.py)
                 self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode-colour")
-            raw, img = _imread_two((dpath, "depth image", cv2.IMREAD_UNCHANGED),
-                                   (cpath, "image", _REDUCED_COLOR[level] if reduced else cv2.IMREAD_UNCHANGED),
-                                   self._decoder)
-            depth = self._depth_of(i, _check_depth(dpath, raw))
-            img = _check_8bit(cpath, img)
-            # straight to grey (the same values as read_gray / read_gray_reduced_jpeg)
-            gray = _reduced_gray_of(cpath, img, level, self.shape) if reduced else _gray_of(cpath, img)
-        if not reduced:
-            if gray.shape != self.shape:
-                raise DataError(self.rgb_paths[i], f"image size {gray.shape[1]}x{gray.shape[0]} differs from "
-                                f"the sequence's {self.shape[1]}x{self.shape[0]}")
+            dflags = _HalfSize(self.depth_scale) if self.registration is None else cv2.IMREAD_UNCHANGED
+            cflags = _REDUCED_COLOR[level] if reduced else _HalfSize()
+            raw, img = _imread_two((dpath, "depth image", dflags), (cpath, "image", cflags), self._decoder)
+            if isinstance(raw, _HalfImage):
+                if raw.full_shape != self.shape:
+                    raise DataError(dpath, f"depth size {raw.full_shape[1]}x{raw.full_shape[0]} differs from "
+                                    f"the colour size {self.shape[1]}x{self.shape[0]}")
+                depth, depth_level = raw.image, 1
+            else:
+                depth = self._depth_of(i, _check_depth(dpath, raw))
+            if isinstance(img, _HalfImage):
+                if img.full_shape != self.shape:
+                    raise DataError(cpath, f"image size {img.full_shape[1]}x{img.full_shape[0]} differs from "
+                                    f"the sequence's {self.shape[1]}x{self.shape[0]}")
+                gray, gray_level = img.image, 1
+            else:
+                img = _check_8bit(cpath, img)
+                # straight to grey (the same values as read_gray / read_gray_reduced_jpeg)
+                if reduced:
+                    gray, gray_level = _reduced_gray_of(cpath, img, level, self.shape), level
+                else:
+                    gray = _gray_of(cpath, img)
+        if gray_level == 0 and gray.shape != self.shape:
+            raise DataError(self.rgb_paths[i], f"image size {gray.shape[1]}x{gray.shape[0]} differs from "
+                            f"the sequence's {self.shape[1]}x{self.shape[0]}")
         K = np.eye(3)  # not used: callers scale the intrinsics themselves (pyramid.level_intrinsics)
-        for _ in range(level):
-            # with a reduced JPEG only the depth is halved (the kernel halves two images; depth twice)
-            g2, depth, _ = downscale(depth if reduced else gray, depth, K, parallel=False)
-            gray = gray if reduced else g2
+        while gray_level < level or depth_level < level:
+            # the kernel halves two images: both when they are at one level, else the coarser one is passed twice
+            if gray_level == depth_level:
+                gray, depth, _ = downscale(gray, depth, K, parallel=False)
+                gray_level, depth_level = gray_level + 1, depth_level + 1
+            elif gray_level < depth_level:
+                gray, _, _ = downscale(gray, gray, K, parallel=False)
+                gray_level += 1
+            else:
+                _, depth, _ = downscale(depth, depth, K, parallel=False)
+                depth_level += 1
         return float(self.stamps_s[i]), gray, depth
 
     def frames(self, color: bool = False, level: int = 0):
