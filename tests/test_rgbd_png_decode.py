@@ -176,38 +176,52 @@ def test_real_benchmark_files_decode_to_opencvs_array(folder):
         np.testing.assert_array_equal(fast, cv2.imread(str(path), cv2.IMREAD_UNCHANGED))
 
 
-# the reader's per-frame pattern at level 1: the colour PNG decoded to level-1 grey on a helper thread (its image
-# freed on the reader's thread), the depth PNG to level-1 metres on the reader's thread (tum._HalfSize, as
-# read_frame_at_level asks for them), the halves handed to the main thread; prints the median minor page faults
-# per frame of the two decoding threads after three warm-up frames
+# the reader's per-frame allocations, by size and thread: the colour file's bytes, inflated data and decoded
+# image on a helper thread (the image freed on the reader's thread), the depth's on the reader's thread, both
+# to float32 and halved, the halves handed to the main thread; every page written as a decoder writes it. Prints
+# the median minor page faults per frame of the two decoding threads after three warm-up frames. Buffers of
+# these sizes, not the decoders themselves: whether glibc's own adaptive thresholds happen to keep a decoder's
+# buffers depends on the order it frees them in (the decoder of app/rgbd/tum.py faulted 268 times per frame
+# here as glibc has it before its chunk reading and inflate were split into two functions, 0 after; the level-1
+# decode, tum._HalfSize, 0 too), while this pattern faults on every frame as glibc has it (measured 965)
 _READER_PATTERN = """
 import queue, resource, sys, threading
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 import numpy as np
-from app.rgbd import reader, tum
-folder, keep = Path(sys.argv[1]), sys.argv[2] == "keep"
+from app.rgbd import reader
+keep = sys.argv[1] == "keep"
 if keep and not reader.keep_freed_frame_memory():
     print("unsupported")
     sys.exit(0)
-pairs = list(zip(sorted((folder / "rgb").glob("*.png")), sorted((folder / "depth").glob("*.png"))))
+H, W = 480, 640
 q, faults, helper = queue.Queue(maxsize=2), [], ThreadPoolExecutor(1)
 def minflt():
     return resource.getrusage(resource.RUSAGE_THREAD).ru_minflt
-def colour(path):
+def buffers(sizes):
+    out = []
+    for n in sizes:
+        b = np.empty(n, dtype=np.uint8)
+        b[::4096] = 1  # every page touched, as a decoder writes it
+        out.append(b)
+    return out
+def colour():
     before = minflt()
-    return tum._decode(path, tum._HalfSize())[0], minflt() - before
+    file_bytes, inflated, image = buffers([500_000, H * (1 + 3 * W), 3 * H * W])
+    del file_bytes, inflated
+    return image, minflt() - before
 def produce():
-    for c, d in pairs:
-        pending = helper.submit(colour, c)
+    for _ in range(12):
+        pending = helper.submit(colour)
         before = minflt()
-        depth = tum._decode(d, tum._HalfSize(5000))[0]
-        img, helper_faults = pending.result()
-        assert isinstance(img, tum._HalfImage) and isinstance(depth, tum._HalfImage)
-        g, dd = img.image, depth.image
-        del img
+        file_bytes, inflated, raw = buffers([400_000, H * (1 + 2 * W), 2 * H * W])
+        del file_bytes, inflated
+        depth = raw.view(np.uint16).astype(np.float32)
+        image, helper_faults = pending.result()
+        grey = image[::3].astype(np.float32)
+        half = (grey[: H * W // 4].copy(), depth[: H * W // 4].copy())
+        del image, raw, grey, depth
         faults.append(minflt() - before + helper_faults)
-        q.put((g, dd))
+        q.put(half)
     q.put(None)
 t = threading.Thread(target=produce)
 t.start()
@@ -216,36 +230,27 @@ while q.get() is not None:
 t.join()
 print(int(np.median(faults[3:])))
 """
-# a 640x480 frame's buffers (file bytes, joined image data, inflated data, the level-1 images) are ~600 pages;
-# faulted in anew per frame they cost ~370 faults here (measured 372), reused they cost none (measured 0): the bound leaves room for bookkeeping pages
+# a 640x480 frame's buffers are ~1000 pages; faulted in anew per frame they cost ~1000 faults here (measured
+# 965), reused they cost none (measured 0): the bound leaves room for bookkeeping pages
 REUSED_BUFFERS_MAX_FAULTS = 30
 FRESH_BUFFERS_MIN_FAULTS = 100
 
 
-def _reader_pattern_faults(folder: Path, keep: bool) -> str:
+def _reader_pattern_faults(keep: bool) -> str:
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-    done = subprocess.run([sys.executable, "-c", _READER_PATTERN, str(folder), "keep" if keep else "plain"],
+    done = subprocess.run([sys.executable, "-c", _READER_PATTERN, "keep" if keep else "plain"],
                           capture_output=True, text=True, env=env, timeout=300)
     assert done.returncode == 0, done.stderr
     return done.stdout.strip()
 
 
-def test_frame_buffers_freed_on_reader_threads_are_reused_not_faulted_in_again(tmp_path):
+def test_frame_buffers_freed_on_reader_threads_are_reused_not_faulted_in_again():
     if not sys.platform.startswith("linux"):
         pytest.skip("minor page faults per thread: Linux")
-    rng = np.random.default_rng(3)
-    for sub in ("rgb", "depth"):
-        (tmp_path / sub).mkdir()
-    ramp = np.add.outer(np.arange(480), np.arange(640))
-    for i in range(8):  # 640x480 like a TUM frame, structure and noise: files of ~0.5 MB like the rendered ones
-        bgr = ((ramp[:, :, None] // 3 + rng.integers(0, 48, (480, 640, 3))) % 256).astype(np.uint8)
-        depth = (5000 + 10 * ramp + rng.integers(0, 256, (480, 640))).astype(np.uint16)
-        _write(tmp_path / "rgb" / f"{i}.png", bgr, cv2.IMWRITE_PNG_FILTER_SUB)
-        _write(tmp_path / "depth" / f"{i}.png", depth, cv2.IMWRITE_PNG_FILTER_SUB)
-    kept = _reader_pattern_faults(tmp_path, keep=True)
+    kept = _reader_pattern_faults(keep=True)
     if kept == "unsupported":
         pytest.skip("no glibc mallopt here")
-    fresh = int(_reader_pattern_faults(tmp_path, keep=False))
+    fresh = int(_reader_pattern_faults(keep=False))
     print(f"minor page faults per frame: {fresh} as glibc has it, {kept} with the freed memory kept")
     assert fresh >= FRESH_BUFFERS_MIN_FAULTS  # the pattern does reproduce the re-faulting without it
     assert int(kept) <= REUSED_BUFFERS_MAX_FAULTS

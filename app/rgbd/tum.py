@@ -578,9 +578,9 @@ def _png_unfilter_depth_half(src, height, width, units_per_m, half):
     return -1
 
 
-def _png_inflate(path: Path) -> tuple[int, int, int, int, np.ndarray] | None:
-    """(width, height, bit depth, bytes per pixel, inflated image data as a writable uint8 array) of a PNG of
-    the kinds above, or None (another kind, an unknown chunk, a CRC / inflate / size mismatch, truncated)."""
+def _png_image_data(path: Path) -> tuple[int, int, int, int, bytes] | None:
+    """(width, height, bit depth, bytes per pixel, the zlib stream of the IDAT chunks joined) of a PNG of the
+    kinds above, or None (another kind, an unknown chunk, a CRC mismatch, truncated)."""
     try:
         data = Path(path).read_bytes()
     except OSError:
@@ -614,11 +614,22 @@ def _png_inflate(path: Path) -> tuple[int, int, int, int, np.ndarray] | None:
     bpp = _PNG_BYTES_PER_PIXEL.get((bit_depth, colour_type))
     if bpp is None or compression or filter_method or interlace or not idat or width == 0 or height == 0:
         return None
-    size = height * (1 + width * bpp)
-    if size > _PNG_MAX_INFLATED_BYTES:
+    if height * (1 + width * bpp) > _PNG_MAX_INFLATED_BYTES:
         return None
+    return width, height, bit_depth, bpp, b"".join(idat)
+
+
+def _png_inflate(path: Path) -> tuple[int, int, int, int, np.ndarray] | None:
+    """(width, height, bit depth, bytes per pixel, inflated image data as a uint8 array the unfiltering
+    overwrites) of a PNG of the kinds above (:func:`_png_image_data`), or None (also for an inflate or size
+    mismatch)."""
+    found = _png_image_data(path)
+    if found is None:
+        return None
+    width, height, bit_depth, bpp, zdata = found
+    size = height * (1 + width * bpp)
     try:
-        raw = deflate.zlib_decompress(b"".join(idat), size)
+        raw = deflate.zlib_decompress(zdata, size)
     except deflate.DeflateError:
         return None
     if len(raw) != size:
