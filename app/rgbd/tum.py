@@ -339,6 +339,15 @@ def _png_unfilter_row(src, s, stride, bpp, f, y):
         f = 1  # b = c = 0: the Paeth predictor is a (Sub)
     if y == 0 and f == 2:
         f = 0  # b = 0: Up adds nothing
+    if f == 1 and bpp == 2:  # running sums in registers
+        s0 = np.int64(r[0])
+        s1 = np.int64(r[1])
+        for i in range(2, stride, 2):
+            s0 = (s0 + r[i]) & 0xFF
+            s1 = (s1 + r[i + 1]) & 0xFF
+            r[i] = s0
+            r[i + 1] = s1
+        return
     if f == 1:
         for i in range(bpp, stride):
             r[i] = (r[i] + r[i - bpp]) & 0xFF
@@ -518,9 +527,9 @@ def _png_unfilter_gray_half(src, height, width, bpp, half):
 @njit(cache=True, nogil=True)
 def _png_unfilter_depth_half(src, height, width, units_per_m, half):
     """Pyramid level 1 of the depth [m] of a 16-bit grey PNG straight from its inflated data ``src``
-    (overwritten), without the full-size images: each row unfiltered in place (None / Sub fused), its
-    big-endian values turned into ``float32(value) / float32(units_per_m)`` (what ``raw.astype(float32) /
-    float32(units_per_m)`` gives), and every second row combined with the one before into ``half``
+    (overwritten), without the full-size images: each row unfiltered in place, its big-endian values turned
+    into ``float32(value) / float32(units_per_m)`` (what ``raw.astype(float32) / float32(units_per_m)``
+    gives), and every second row combined with the one before into ``half``
     ((height // 2, width // 2) float32) as ``pyramid.downscale`` does: the float64 mean of the valid
     (> 0) depths of each 2x2 block, taken in the same order, 0 where none is valid. Returns the first row with
     an unknown filter type, or -1."""
@@ -535,22 +544,10 @@ def _png_unfilter_depth_half(src, height, width, units_per_m, half):
             return y
         r = src[s: s + stride]
         m = rows[y & 1]
-        if f <= 1:
-            s0 = 0
-            s1 = 0
-            for x in range(width):
-                i = 2 * x
-                if f == 1:
-                    s0 = (s0 + r[i]) & 0xFF
-                    s1 = (s1 + r[i + 1]) & 0xFF
-                else:
-                    s0, s1 = r[i], r[i + 1]
-                r[i], r[i + 1] = s0, s1
-                m[x] = np.float32((s0 << 8) | s1) / scale
-        else:
-            _png_unfilter_row(src, s, stride, 2, f, y)
-            for x in range(width):
-                m[x] = np.float32((np.int32(r[2 * x]) << 8) | np.int32(r[2 * x + 1])) / scale
+        _png_unfilter_row(src, s, stride, 2, f, y)
+        # apart from the serial unfiltering, so that it vectorises (the divisions): 0.71 -> 0.48 ms per TUM depth
+        for x in range(width):
+            m[x] = np.float32((np.int32(r[2 * x]) << 8) | np.int32(r[2 * x + 1])) / scale
         if y & 1 and (y >> 1) < h2:
             e = rows[0]
             o = rows[1]
@@ -658,21 +655,35 @@ def _png_decode(path: Path) -> np.ndarray | None:
 class _HalfSize:
     """A ``flags`` of :func:`_decode`: a PNG at pyramid level 1 straight from the file -- the grey image
     (``units_per_m`` None) or the depth in metres (``units_per_m`` file units per metre) -- as a
-    :class:`_HalfImage`; any other file, or a PNG this decoder does not read, is decoded unchanged as with
+    :class:`_LevelImage`; any other file, or a PNG this decoder does not read, is decoded unchanged as with
     ``cv2.IMREAD_UNCHANGED``."""
 
     units_per_m: float | None = None
 
 
+@dataclass(frozen=True, eq=False)
+class _Reprojected:
+    """A ``flags`` of :func:`_decode`: a 16-bit PNG depth image registered into the colour camera by a
+    'reproject' registration straight from the file (:func:`_png_unfilter_reproject`, then ``shift_px``) -- the
+    image ``register_depth(raw, registration, K_color, out_shape, units_per_m)`` gives -- as a
+    :class:`_LevelImage` of level 0; any other file decoded unchanged as with ``cv2.IMREAD_UNCHANGED``."""
+
+    units_per_m: float
+    registration: DepthRegistrationConfig
+    K_color: np.ndarray
+    out_shape: tuple[int, int]
+
+
 @dataclass(frozen=True)
-class _HalfImage:
-    """Pyramid level 1 (``image``, float32 (H // 2, W // 2)) of a PNG of size ``full_shape`` (H, W)."""
+class _LevelImage:
+    """A decoded float32 image (grey or depth [m]) at pyramid level ``level`` of a file of size ``file_shape``."""
 
     image: np.ndarray
-    full_shape: tuple[int, int]
+    level: int
+    file_shape: tuple[int, int]
 
 
-def _png_decode_half(path: Path, request: _HalfSize) -> _HalfImage | None:
+def _png_decode_half(path: Path, request: _HalfSize) -> _LevelImage | None:
     """:class:`_HalfSize` of a PNG of the kinds above, or None: the file is then to be decoded unchanged (not a
     PNG read here, an 8-bit file asked for depth or a 16-bit one for grey -- the unchanged decode gives the
     reader's usual error --, or smaller than 2x2)."""
@@ -687,18 +698,40 @@ def _png_decode_half(path: Path, request: _HalfSize) -> _HalfImage | None:
         bad_row = _png_unfilter_gray_half(src, height, width, bpp, half)
     else:
         bad_row = _png_unfilter_depth_half(src, height, width, float(request.units_per_m), half)
-    return None if bad_row >= 0 else _HalfImage(half, (height, width))
+    return None if bad_row >= 0 else _LevelImage(half, 1, (height, width))
 
 
-def _decode(path: Path, flags: int | _HalfSize) -> tuple[np.ndarray | _HalfImage | None, str | None]:
+def _png_decode_reprojected(path: Path, request: _Reprojected) -> _LevelImage | None:
+    """:class:`_Reprojected` of a 16-bit PNG of the kinds above, or None (the file is then decoded unchanged)."""
+    inflated = _png_inflate(path)
+    if inflated is None:
+        return None
+    width, height, bit_depth, _bpp, src = inflated
+    if bit_depth != 16:
+        return None
+    reg, K = request.registration, request.K_color
+    T = np.asarray(reg.T_c_d, dtype=float) if reg.T_c_d is not None else np.eye(4)
+    out = np.zeros(request.out_shape, dtype=np.float32)
+    if _png_unfilter_reproject(src, height, width, float(request.units_per_m), float(reg.depth_fx),
+                               float(reg.depth_fy), float(reg.depth_cx), float(reg.depth_cy),
+                               np.ascontiguousarray(T), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+                               float(K[1, 2]), out) >= 0:
+        return None
+    return _LevelImage(_shift_depth(out, reg.shift_px, request.out_shape), 0, (height, width))
+
+
+def _decode(path: Path, flags: int | _HalfSize | _Reprojected
+            ) -> tuple[np.ndarray | _LevelImage | None, str | None]:
     """cv2.imread without a capture of descriptor 2: (image or None, OpenCV's refusal or None); a PNG read
-    unchanged goes through :func:`_png_decode` first (the same array). ``flags`` a :class:`_HalfSize`: a PNG
-    through :func:`_png_decode_half` first (a :class:`_HalfImage`), else the file read unchanged."""
-    if isinstance(flags, _HalfSize):
+    unchanged goes through :func:`_png_decode` first (the same array). ``flags`` a :class:`_HalfSize` or
+    :class:`_Reprojected`: a PNG through :func:`_png_decode_half` / :func:`_png_decode_reprojected` first (a
+    :class:`_LevelImage`), else the file read unchanged."""
+    if isinstance(flags, (_HalfSize, _Reprojected)):
         if Path(path).suffix.lower() == ".png":
-            half = _png_decode_half(path, flags)
-            if half is not None:
-                return half, None
+            done = (_png_decode_half(path, flags) if isinstance(flags, _HalfSize)
+                    else _png_decode_reprojected(path, flags))
+            if done is not None:
+                return done, None
         flags = cv2.IMREAD_UNCHANGED
     if flags == cv2.IMREAD_UNCHANGED and Path(path).suffix.lower() == ".png":
         img = _png_decode(path)
@@ -839,59 +872,99 @@ def _check_depth(path: Path, img: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _zbuffer_row(z_m, yn, xn, T, fx, fy, cx, cy, H, W, index, z_row, flat):
+    """One depth row of :func:`_reproject_zbuffer`: ``z_m`` (float32 metres, 0 = invalid) at normalised
+    coordinates (``xn[u]``, ``yn``) moved by T into the colour camera, projected to the nearest pixel and kept
+    in ``flat`` (the (H, W) output, raveled) where it is nearer than what is there. Two passes: the first
+    projects every pixel without a branch (an invalid depth, a point behind the camera or outside the image
+    gets the index -1; the division by a zero depth gives inf / nan, hence numba's numpy error model, and nan
+    fails every comparison), so LLVM vectorises it (AVX divisions and roundings); the second scatters."""
+    t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+    t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+    t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
+    W_f = np.float64(W)
+    H_f = np.float64(H)
+    for u in range(z_m.shape[0]):
+        z = np.float64(z_m[u])
+        X = xn[u] * z
+        Y = yn * z
+        qx = t00 * X + t01 * Y + t02 * z + t03
+        qy = t10 * X + t11 * Y + t12 * z + t13
+        qz = t20 * X + t21 * Y + t22 * z + t23
+        uc = np.rint(fx * qx / qz + cx)
+        vc = np.rint(fy * qy / qz + cy)
+        ok = (z > 0.0) & (qz > 1e-6) & (uc >= 0.0) & (uc < W_f) & (vc >= 0.0) & (vc < H_f)
+        uc = uc if ok else 0.0  # whole numbers in range before the conversion to int
+        vc = vc if ok else -1.0
+        index[u] = np.int64(vc) * W + np.int64(uc)
+        z_row[u] = np.float32(qz)
+    for u in range(z_m.shape[0]):
+        k = index[u]
+        if k >= 0:
+            zf = z_row[u]
+            o = flat[k]
+            if o == 0.0 or zf < o:
+                flat[k] = zf
+
+
+@njit(cache=True, nogil=True)
 def _reproject_zbuffer(depth, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy, H, W):
     """Depth pixels back-projected with the depth intrinsics, moved by T, projected with the colour
     intrinsics to the nearest colour pixel (round half to even, as np.round); the nearest depth wins
     (z-buffer). ``depth`` is either the file's uint16 image (metres = value / ``units_per_m``, computed in
     float32 as ``raw.astype(float32) / float32(units_per_m)``) or float32 metres with ``units_per_m`` 1.
 
-    Two passes per depth row. The first projects every pixel of the row without a branch (an invalid depth,
-    a point behind the camera or outside the image gets the index -1; the division by a zero depth gives
-    inf / nan, hence numba's numpy error model, and nan fails every comparison), so LLVM vectorises it (AVX
-    divisions and roundings); the second scatters the valid ones into the output, which is its own z-buffer (a
-    pixel holds float32(Z) and float32 rounding is monotone, so keeping the smaller float32 gives the same
-    image as comparing the float64 depths). The same arithmetic per pixel as the one-pass kernel before it,
-    whose branches kept it scalar: 3.7 -> 2.0 ms per 640x480 7-Scenes frame, the same images
-    (docs/rgbd_performance.md, "Reader CPU per stage")."""
+    Row by row (:func:`_zbuffer_row`): the row's metres, then its projection without branches, then the
+    scatter into the output, which is its own z-buffer (a pixel holds float32(Z) and float32 rounding is
+    monotone, so keeping the smaller float32 gives the same image as comparing the float64 depths). The same
+    arithmetic per pixel as the one-pass kernel before it, whose branches kept it scalar: 3.7 -> 2.0 ms per
+    640x480 7-Scenes frame, the same images (docs/rgbd_performance.md, "Reader CPU per stage")."""
     out = np.zeros((H, W), dtype=np.float32)
-    flat = out.reshape(-1)
     hd, wd = depth.shape
     xn = np.empty(wd)
     for u in range(wd):
         xn[u] = (u - cxd) / fxd
-    t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
-    t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
-    t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
     scale = np.float32(units_per_m)
-    W_f = np.float64(W)
-    H_f = np.float64(H)
+    z_m = np.empty(wd, dtype=np.float32)
     index = np.empty(wd, dtype=np.int64)  # flat output index of each pixel of the row, -1 = none
     z_row = np.empty(wd, dtype=np.float32)
+    flat = out.reshape(-1)
     for v in range(hd):
-        yn = (v - cyd) / fyd
         row = depth[v]
         for u in range(wd):
-            z = np.float64(np.float32(row[u]) / scale)
-            X = xn[u] * z
-            Y = yn * z
-            qx = t00 * X + t01 * Y + t02 * z + t03
-            qy = t10 * X + t11 * Y + t12 * z + t13
-            qz = t20 * X + t21 * Y + t22 * z + t23
-            uc = np.rint(fx * qx / qz + cx)
-            vc = np.rint(fy * qy / qz + cy)
-            ok = (z > 0.0) & (qz > 1e-6) & (uc >= 0.0) & (uc < W_f) & (vc >= 0.0) & (vc < H_f)
-            uc = uc if ok else 0.0  # whole numbers in range before the conversion to int
-            vc = vc if ok else -1.0
-            index[u] = np.int64(vc) * W + np.int64(uc)
-            z_row[u] = np.float32(qz)
-        for u in range(wd):
-            k = index[u]
-            if k >= 0:
-                zf = z_row[u]
-                o = flat[k]
-                if o == 0.0 or zf < o:
-                    flat[k] = zf
+            z_m[u] = np.float32(row[u]) / scale
+        _zbuffer_row(z_m, (v - cyd) / fyd, xn, T, fx, fy, cx, cy, H, W, index, z_row, flat)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _png_unfilter_reproject(src, height, width, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy, out):
+    """:func:`_reproject_zbuffer` of a 16-bit grey PNG straight from its inflated data ``src`` (overwritten),
+    without the uint16 image: each row unfiltered in place (:func:`_png_unfilter_row`), its big-endian values
+    turned into ``float32(value) / float32(units_per_m)``, then projected and kept in ``out`` ((H, W) float32,
+    zeros on entry). The same images as decoding the file and registering it (saves the uint16 image and the
+    byte swap, ~0.35 ms per 7-Scenes frame). Returns the first row with an unknown filter type, or -1."""
+    stride = 2 * width
+    H, W = out.shape
+    xn = np.empty(width)
+    for u in range(width):
+        xn[u] = (u - cxd) / fxd
+    scale = np.float32(units_per_m)
+    z_m = np.empty(width, dtype=np.float32)
+    index = np.empty(width, dtype=np.int64)
+    z_row = np.empty(width, dtype=np.float32)
+    flat = out.reshape(-1)
+    for y in range(height):
+        s = y * (stride + 1) + 1
+        f = src[s - 1]
+        if f > 4:
+            return y
+        _png_unfilter_row(src, s, stride, 2, f, y)
+        r = src[s: s + stride]
+        for u in range(width):
+            z_m[u] = np.float32((np.int32(r[2 * u]) << 8) | np.int32(r[2 * u + 1])) / scale
+        _zbuffer_row(z_m, (y - cyd) / fyd, xn, T, fx, fy, cx, cy, H, W, index, z_row, flat)
+    return -1
 
 
 def register_depth(
@@ -915,16 +988,21 @@ def register_depth(
                                      float(reg.depth_fy), float(reg.depth_cx), float(reg.depth_cy),
                                      np.ascontiguousarray(T), float(K_color[0, 0]), float(K_color[1, 1]),
                                      float(K_color[0, 2]), float(K_color[1, 2]), int(H), int(W))
-    dx, dy = reg.shift_px
-    if dx or dy:
-        src = depth_m
-        out = np.zeros((H, W), dtype=np.float32)
-        h, w = src.shape
-        ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
-        xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
-        out[yd, xd] = src[ys, xs]
-        depth_m = out
-    return depth_m
+    return _shift_depth(depth_m, reg.shift_px, out_shape)
+
+
+def _shift_depth(depth_m: np.ndarray, shift_px: tuple[int, int], out_shape: tuple[int, int]) -> np.ndarray:
+    """``depth_m`` translated by ``shift_px`` (dx, dy) into an ``out_shape`` image, vacated pixels 0; no shift:
+    ``depth_m`` itself."""
+    dx, dy = shift_px
+    if not (dx or dy):
+        return depth_m
+    out = np.zeros(out_shape, dtype=np.float32)
+    h, w = depth_m.shape
+    ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
+    xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
+    out[yd, xd] = depth_m[ys, xs]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- sequence
@@ -1023,8 +1101,10 @@ class TumSequence:
         pyramid's 2x2 means of the full grey image. Without undistortion the two files are decoded at once, the
         colour on a helper thread (:func:`_imread_two`), and a PNG colour image -- and a PNG depth image that
         needs no registration -- goes to level 1 straight from the file's rows (:func:`_png_decode_half`: the
-        same float32 values as decoding it full size and halving, without the full-size arrays); the rest runs
-        on the calling thread only (the serial kernels), for the prefetch thread."""
+        same float32 values as decoding it full size and halving, without the full-size arrays); a PNG depth
+        image with a 'reproject' registration is registered straight from its rows
+        (:func:`_png_decode_reprojected`, the same image without the uint16 one). The rest runs on the calling
+        thread only (the serial kernels), for the prefetch thread."""
         if level == 0:
             return self.read_frame(i)
         if level < 0:
@@ -1043,21 +1123,27 @@ class TumSequence:
             if self._decoder is None:
                 keep_freed_frame_memory()  # the helper's arena keeps its freed frame buffers (app/rgbd/reader.py)
                 self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode-colour")
-            dflags = _HalfSize(self.depth_scale) if self.registration is None else cv2.IMREAD_UNCHANGED
+            reg = self.registration
+            if reg is None:
+                dflags: int | _HalfSize | _Reprojected = _HalfSize(self.depth_scale)
+            elif reg.mode == "reproject":
+                dflags = _Reprojected(self.depth_scale, reg, self.K, self.shape)
+            else:
+                dflags = cv2.IMREAD_UNCHANGED
             cflags = _REDUCED_COLOR[level] if reduced else _HalfSize()
             raw, img = _imread_two((dpath, "depth image", dflags), (cpath, "image", cflags), self._decoder)
-            if isinstance(raw, _HalfImage):
-                if raw.full_shape != self.shape:
-                    raise DataError(dpath, f"depth size {raw.full_shape[1]}x{raw.full_shape[0]} differs from "
+            if isinstance(raw, _LevelImage):
+                if reg is None and raw.file_shape != self.shape:
+                    raise DataError(dpath, f"depth size {raw.file_shape[1]}x{raw.file_shape[0]} differs from "
                                     f"the colour size {self.shape[1]}x{self.shape[0]}")
-                depth, depth_level = raw.image, 1
+                depth, depth_level = raw.image, raw.level
             else:
                 depth = self._depth_of(i, _check_depth(dpath, raw))
-            if isinstance(img, _HalfImage):
-                if img.full_shape != self.shape:
-                    raise DataError(cpath, f"image size {img.full_shape[1]}x{img.full_shape[0]} differs from "
+            if isinstance(img, _LevelImage):
+                if img.file_shape != self.shape:
+                    raise DataError(cpath, f"image size {img.file_shape[1]}x{img.file_shape[0]} differs from "
                                     f"the sequence's {self.shape[1]}x{self.shape[0]}")
-                gray, gray_level = img.image, 1
+                gray, gray_level = img.image, img.level
             else:
                 img = _check_8bit(cpath, img)
                 # straight to grey (the same values as read_gray / read_gray_reduced_jpeg)
