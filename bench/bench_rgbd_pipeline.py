@@ -132,12 +132,93 @@ def _reader(args) -> None:
                 fn()
                 cols[f"{name} wall"].append(time.perf_counter() - w0)
                 cols[f"{name} CPU"].append(time.process_time() - c0)
+        _stages(seq, n, inp)
         m = {k: 1e3 * float(np.median(v)) for k, v in cols.items()}
         print(f"{inp:7s} reader, {n} frames: read_frame_at_level(1) {m['ours wall']:.2f} ms wall / "
               f"{m['ours CPU']:.2f} ms CPU per frame, one file after the other {m['seq wall']:.2f} ms wall / "
               f"{m['seq CPU']:.2f} ms CPU, wall ratio {m['seq wall'] / m['ours wall']:.2f}; the same with OpenCV's "
               f"decoders {m['opencv wall']:.2f} ms wall / {m['opencv CPU']:.2f} ms CPU, CPU ratio one after the "
               f"other ours / OpenCV {m['seq CPU'] / m['opencv CPU']:.2f}  load {_loadavg()}", flush=True)
+
+
+def _stages(seq, n: int, inp: str) -> None:
+    """Thread CPU time (``time.thread_time``) of each stage of reading a frame at level 1, medians over ``n``
+    frames, all on this thread: the level-1 decode (``read_frame_at_level`` as it runs, the PNG colour and
+    unregistered PNG depth straight to level 1) and the full-size path of the same images as its peer (PNG
+    unfiltered to the full image, BGR->grey, to metres, registration, the pyramid's halving)."""
+    import time
+
+    import cv2
+    import deflate
+
+    from app.rgbd.frontend.pyramid import downscale
+    from app.rgbd.tum import (_REDUCED_COLOR, _gray_of, _png_image_data, _png_unfilter, _png_unfilter_depth_half,
+                              _png_unfilter_gray_half, _png_unfilter_reproject, _reduced_gray_of, is_jpeg)
+
+    st: dict[str, list[float]] = {}
+    reg = seq.registration
+    T_c_d = np.ascontiguousarray(np.asarray(reg.T_c_d if reg is not None and reg.T_c_d is not None else np.eye(4),
+                                            dtype=float))
+
+    def _png_decode_reprojected_of(src, h, w):
+        out = np.zeros(seq.shape, dtype=np.float32)
+        K = seq.K
+        _png_unfilter_reproject(src, h, w, float(seq.depth_scale), reg.depth_fx, reg.depth_fy, reg.depth_cx,
+                                reg.depth_cy, T_c_d, K[0, 0], K[1, 1], K[0, 2], K[1, 2], out)
+        return out
+
+    def timed(name: str, fn, *a):
+        t0 = time.thread_time()
+        out = fn(*a)
+        st.setdefault(name, []).append(time.thread_time() - t0)
+        return out
+
+    def png_stages(path, what: str, units_per_m: float | None):
+        """The level-1 decode's stages of a PNG and the full-size peer's; returns the full-size image."""
+        w, h, bit_depth, bpp, zdata = timed(f"{what}: file, chunks, CRC", _png_image_data, path)
+        size = h * (1 + w * bpp)
+        half = np.empty((h // 2, w // 2), dtype=np.float32)
+        src = np.frombuffer(timed(f"{what}: inflate", deflate.zlib_decompress, zdata, size), dtype=np.uint8)
+        if units_per_m is None:
+            timed(f"{what}: level 1 straight from the rows (unfilter + grey + 2x2)", _png_unfilter_gray_half,
+                  src, h, w, bpp, half)
+        elif seq.registration is None:
+            timed(f"{what}: level 1 straight from the rows (unfilter + metres + 2x2)", _png_unfilter_depth_half,
+                  src, h, w, float(units_per_m), half)
+        elif seq.registration.mode == "reproject":
+            timed(f"{what}: registered straight from the rows (unfilter + metres + z-buffer)",
+                  _png_decode_reprojected_of, src, h, w)
+        src = np.frombuffer(deflate.zlib_decompress(zdata, size), dtype=np.uint8)
+        if bit_depth == 16:
+            img = np.empty((h, w), dtype=np.uint16)
+            layout = 1
+        else:
+            img = np.empty((h, w, bpp) if bpp > 1 else (h, w), dtype=np.uint8)
+            layout = {1: 0, 3: 2, 4: 3}[bpp]
+        timed(f"{what}: unfilter to the full image", _png_unfilter, src, h, w * bpp, bpp, layout,
+              img.reshape(h, -1).view(np.uint8))
+        return img
+
+    for i in range(n):
+        cpath, dpath = seq.rgb_paths[i], seq.depth_paths[i]
+        raw = png_stages(dpath, "depth", seq.depth_scale)
+        depth = timed("depth: registration of the full image (with the conversion to metres)" if reg is not None
+                      else "depth: to metres (full size)", seq._depth_of, i, raw)
+        if is_jpeg(cpath):
+            bgr = timed("colour: JPEG decoded at 1/2 size", cv2.imread, str(cpath), _REDUCED_COLOR[1])
+            timed("colour: JPEG BGR->grey", _reduced_gray_of, cpath, bgr, 1, seq.shape)
+            timed("depth: 2x2 halving (full size -> level 1)", downscale, depth, depth, seq.K, False)
+        else:
+            img = png_stages(cpath, "colour", None)
+            gray = timed("colour: BGR->grey float32 (full size)", _gray_of, cpath, img)
+            timed("grey + depth: 2x2 halving (full size -> level 1)", downscale, gray, depth, seq.K, False)
+        t0, c0 = time.thread_time(), time.process_time()
+        seq.read_frame_at_level(i, 1)
+        st.setdefault("read_frame_at_level(1): calling thread", []).append(time.thread_time() - t0)
+        st.setdefault("read_frame_at_level(1): process (both threads)", []).append(time.process_time() - c0)
+    print(f"{inp:7s} reader stages, thread CPU, median of {n} frames (load {_loadavg()}):")
+    for name, v in st.items():
+        print(f"    {name:64s} {1e3 * float(np.median(v)):6.2f} ms")
 
 
 def main() -> None:
