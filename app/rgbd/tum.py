@@ -549,30 +549,47 @@ def _png_unfilter_depth_half(src, height, width, units_per_m, half):
         for x in range(width):
             m[x] = np.float32((np.int32(r[2 * x]) << 8) | np.int32(r[2 * x + 1])) / scale
         if y & 1 and (y >> 1) < h2:
-            e = rows[0]
-            o = rows[1]
-            out = half[y >> 1]
-            for x in range(w2):
-                acc = 0.0
-                n = 0
-                d = e[2 * x]
-                if d > 0.0:
-                    acc += d
-                    n += 1
-                d = e[2 * x + 1]
-                if d > 0.0:
-                    acc += d
-                    n += 1
-                d = o[2 * x]
-                if d > 0.0:
-                    acc += d
-                    n += 1
-                d = o[2 * x + 1]
-                if d > 0.0:
-                    acc += d
-                    n += 1
-                out[x] = acc / n if n > 0 else 0.0
+            _halve_depth_rows(rows[0], rows[1], half[y >> 1])
     return -1
+
+
+@njit(cache=True, nogil=True)
+def _halve_depth_rows(even, odd, out):
+    """``out[x]``: the mean of the valid (> 0) depths of ``even[2x], even[2x + 1], odd[2x], odd[2x + 1]``
+    exactly as ``pyramid.downscale`` takes it (float64 sum in that order, divided by the count; 0 where none
+    is valid)."""
+    for x in range(out.shape[0]):
+        acc = 0.0
+        n = 0
+        d = even[2 * x]
+        if d > 0.0:
+            acc += d
+            n += 1
+        d = even[2 * x + 1]
+        if d > 0.0:
+            acc += d
+            n += 1
+        d = odd[2 * x]
+        if d > 0.0:
+            acc += d
+            n += 1
+        d = odd[2 * x + 1]
+        if d > 0.0:
+            acc += d
+            n += 1
+        out[x] = acc / n if n > 0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _halve_depth(depth):
+    """The depth half of ``pyramid.downscale(gray, depth)`` alone (the same values; serial): the reader halves
+    a depth image without a grey one beside it (7-Scenes' reduced JPEG grey is at its level already)."""
+    h = depth.shape[0] // 2
+    w = depth.shape[1] // 2
+    out = np.empty((h, w), dtype=np.float32)
+    for y in range(h):
+        _halve_depth_rows(depth[2 * y], depth[2 * y + 1], out[y])
+    return out
 
 
 def _png_image_data(path: Path) -> tuple[int, int, int, int, bytes] | None:
@@ -1156,7 +1173,7 @@ class TumSequence:
                             f"the sequence's {self.shape[1]}x{self.shape[0]}")
         K = np.eye(3)  # not used: callers scale the intrinsics themselves (pyramid.level_intrinsics)
         while gray_level < level or depth_level < level:
-            # the kernel halves two images: both when they are at one level, else the coarser one is passed twice
+            # the pyramid's kernel halves both images when they are at one level; else the finer one alone
             if gray_level == depth_level:
                 gray, depth, _ = downscale(gray, depth, K, parallel=False)
                 gray_level, depth_level = gray_level + 1, depth_level + 1
@@ -1164,7 +1181,8 @@ class TumSequence:
                 gray, _, _ = downscale(gray, gray, K, parallel=False)
                 gray_level += 1
             else:
-                _, depth, _ = downscale(depth, depth, K, parallel=False)
+                depth = (_halve_depth(np.ascontiguousarray(depth, dtype=np.float32)) if min(depth.shape) >= 2
+                         else downscale(depth, depth, K, parallel=False)[1])  # too small: downscale's error
                 depth_level += 1
         return float(self.stamps_s[i]), gray, depth
 
