@@ -25,6 +25,12 @@ tracker (``read_frame_at_level`` at level 1: colour and depth decoded on two thr
 the same loop, the same images with the two files decoded one after the other on one thread, and the same
 one after the other with OpenCV's decoders (``cv2.imread``; app/rgbd/tum.py decodes PNG frames with
 libdeflate and its own unfiltering, the same arrays): medians, the wall ratio and the CPU ratio of the decoders.
+Before that, per input, the thread CPU time (``time.thread_time``) of each stage, all on this thread: the file's
+chunks, the inflate, the decode straight from the rows to level 1 (PNG colour: unfilter + grey + 2x2 mean; PNG
+depth without registration: unfilter + metres + mean of valid depths; with a 'reproject' registration:
+unfilter + metres + z-buffer), next to the full-size path of the same images (unfilter to the full image,
+BGR->grey, metres / registration, the pyramid's halving), the JPEG's reduced decode, and
+``read_frame_at_level(1)`` on the calling thread and the process (both decoding threads).
 """
 from __future__ import annotations
 
