@@ -299,3 +299,9 @@ def test_real_7scenes_frames_at_a_level_are_the_long_way(redkitchen, level):
             d = downscale(d, d, np.eye(3), parallel=False)[1]
         np.testing.assert_array_equal(depth, d)
         np.testing.assert_array_equal(gray, tum.read_gray_reduced_jpeg(seq.rgb_paths[i], level, seq.shape))
+
+
+def test_a_registration_into_2_31_pixels_or_more_is_refused_before_allocating():
+    reg = _turned_registration((0, 0))
+    with pytest.raises(ValueError, match="too large"):  # its int32 pixel index would overflow
+        register_depth(np.ones((2, 2), dtype=np.uint16), reg, np.eye(3), (1 << 16, 1 << 15), 1000.0)

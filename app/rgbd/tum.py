@@ -888,6 +888,11 @@ def _check_depth(path: Path, img: np.ndarray) -> np.ndarray:
     return img
 
 
+# the z-buffer kernels index the output image with int32 (vectorised conversions); OpenCV decodes at most 2**30
+# pixels per image, so no colour image the reader meets comes near it
+_ZBUFFER_MAX_PIXELS = (1 << 31) - 1
+
+
 @njit(cache=True, nogil=True, error_model="numpy")
 def _zbuffer_row(z_m, yn, xn, T, fx, fy, cx, cy, H, W, index, z_row, flat):
     """One depth row of :func:`_reproject_zbuffer`: ``z_m`` (float32 metres, 0 = invalid) at normalised
@@ -901,6 +906,7 @@ def _zbuffer_row(z_m, yn, xn, T, fx, fy, cx, cy, H, W, index, z_row, flat):
     t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
     W_f = np.float64(W)
     H_f = np.float64(H)
+    W_i = np.int32(W)
     for u in range(z_m.shape[0]):
         z = np.float64(z_m[u])
         X = xn[u] * z
@@ -913,7 +919,9 @@ def _zbuffer_row(z_m, yn, xn, T, fx, fy, cx, cy, H, W, index, z_row, flat):
         ok = (z > 0.0) & (qz > 1e-6) & (uc >= 0.0) & (uc < W_f) & (vc >= 0.0) & (vc < H_f)
         uc = uc if ok else 0.0  # whole numbers in range before the conversion to int
         vc = vc if ok else -1.0
-        index[u] = np.int64(vc) * W + np.int64(uc)
+        # int32: AVX2 converts doubles to int32 in vectors, to int64 one by one (1.72 -> 1.37 ms per 7-Scenes
+        # frame); the image has fewer than 2**31 pixels (_ZBUFFER_MAX_PIXELS)
+        index[u] = np.int32(vc) * W_i + np.int32(uc)
         z_row[u] = np.float32(qz)
     for u in range(z_m.shape[0]):
         k = index[u]
@@ -934,8 +942,10 @@ def _reproject_zbuffer(depth, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy
     Row by row (:func:`_zbuffer_row`): the row's metres, then its projection without branches, then the
     scatter into the output, which is its own z-buffer (a pixel holds float32(Z) and float32 rounding is
     monotone, so keeping the smaller float32 gives the same image as comparing the float64 depths). The same
-    arithmetic per pixel as the one-pass kernel before it, whose branches kept it scalar: 3.7 -> 2.0 ms per
+    arithmetic per pixel as the one-pass kernel before it, whose branches kept it scalar: 3.7 -> 1.4 ms per
     640x480 7-Scenes frame, the same images (docs/rgbd_performance.md, "Reader CPU per stage")."""
+    if H * W > _ZBUFFER_MAX_PIXELS:
+        raise ValueError("registered depth image too large: 2**31 pixels or more")
     out = np.zeros((H, W), dtype=np.float32)
     hd, wd = depth.shape
     xn = np.empty(wd)
@@ -943,7 +953,7 @@ def _reproject_zbuffer(depth, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy
         xn[u] = (u - cxd) / fxd
     scale = np.float32(units_per_m)
     z_m = np.empty(wd, dtype=np.float32)
-    index = np.empty(wd, dtype=np.int64)  # flat output index of each pixel of the row, -1 = none
+    index = np.empty(wd, dtype=np.int32)  # flat output index of each pixel of the row, -1 = none
     z_row = np.empty(wd, dtype=np.float32)
     flat = out.reshape(-1)
     for v in range(hd):
@@ -963,12 +973,14 @@ def _png_unfilter_reproject(src, height, width, units_per_m, fxd, fyd, cxd, cyd,
     byte swap, ~0.35 ms per 7-Scenes frame). Returns the first row with an unknown filter type, or -1."""
     stride = 2 * width
     H, W = out.shape
+    if H * W > _ZBUFFER_MAX_PIXELS:
+        raise ValueError("registered depth image too large: 2**31 pixels or more")
     xn = np.empty(width)
     for u in range(width):
         xn[u] = (u - cxd) / fxd
     scale = np.float32(units_per_m)
     z_m = np.empty(width, dtype=np.float32)
-    index = np.empty(width, dtype=np.int64)
+    index = np.empty(width, dtype=np.int32)
     z_row = np.empty(width, dtype=np.float32)
     flat = out.reshape(-1)
     for y in range(height):
