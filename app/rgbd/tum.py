@@ -327,24 +327,92 @@ _PNG_COPY, _PNG_SWAP_PAIRS, _PNG_RGB_TO_BGR, _PNG_RGBA_TO_BGRA = 0, 1, 2, 3
 
 
 @njit(cache=True, nogil=True)
+def _png_unfilter_row(src, s, stride, bpp, f, y):
+    """Undo filter type ``f`` (0..4) of the row ``src[s: s + stride]`` in place (``y`` its index; the previous
+    row, above it in ``src``, is unfiltered already; zeros above row 0). One loop per filter type (the
+    neighbours a, b, c of the specification are ``bpp`` bytes left, one row up, both; the Paeth choice is
+    written with selects, not branches); Paeth of 2-byte pixels (16-bit depth, most rows of 7-Scenes' files)
+    keeps the left and upper-left pixel in registers instead of re-reading the bytes just written (the whole
+    unfiltering of a 7-Scenes depth image 1.87 -> 1.56 ms, docs/rgbd_performance.md "Reader CPU per stage")."""
+    r = src[s: s + stride]
+    if y == 0 and f == 4:
+        f = 1  # b = c = 0: the Paeth predictor is a (Sub)
+    if y == 0 and f == 2:
+        f = 0  # b = 0: Up adds nothing
+    if f == 1 and bpp == 2:  # running sums in registers
+        s0 = np.int64(r[0])
+        s1 = np.int64(r[1])
+        for i in range(2, stride, 2):
+            s0 = (s0 + r[i]) & 0xFF
+            s1 = (s1 + r[i + 1]) & 0xFF
+            r[i] = s0
+            r[i + 1] = s1
+        return
+    if f == 1:
+        for i in range(bpp, stride):
+            r[i] = (r[i] + r[i - bpp]) & 0xFF
+        return
+    if f == 0:
+        return
+    if y == 0:
+        p = np.zeros(stride, dtype=np.uint8)
+    else:
+        p = src[s - stride - 1: s - 1]
+    if f == 2:
+        for i in range(stride):
+            r[i] = (r[i] + p[i]) & 0xFF
+    elif f == 3:
+        for i in range(bpp):
+            r[i] = (r[i] + (p[i] >> 1)) & 0xFF
+        for i in range(bpp, stride):
+            r[i] = (r[i] + ((np.int32(r[i - bpp]) + np.int32(p[i])) >> 1)) & 0xFF
+    elif bpp == 2:
+        a0 = np.int32(0)  # a and c of the two bytes of a pixel; 0 left of the first pixel
+        a1 = np.int32(0)
+        c0 = np.int32(0)
+        c1 = np.int32(0)
+        for i in range(0, stride, 2):
+            b0 = np.int32(p[i])
+            b1 = np.int32(p[i + 1])
+            pa = abs(b0 - c0)
+            pb = abs(a0 - c0)
+            pc = abs(a0 + b0 - 2 * c0)
+            x0 = (np.int32(r[i]) + (a0 if (pa <= pb) & (pa <= pc) else (b0 if pb <= pc else c0))) & 0xFF
+            pa = abs(b1 - c1)
+            pb = abs(a1 - c1)
+            pc = abs(a1 + b1 - 2 * c1)
+            x1 = (np.int32(r[i + 1]) + (a1 if (pa <= pb) & (pa <= pc) else (b1 if pb <= pc else c1))) & 0xFF
+            r[i] = x0
+            r[i + 1] = x1
+            a0, a1, c0, c1 = x0, x1, b0, b1
+    else:
+        for i in range(bpp):  # a = c = 0: the predictor is b
+            r[i] = (r[i] + p[i]) & 0xFF
+        for i in range(bpp, stride):
+            a = np.int32(r[i - bpp])
+            b = np.int32(p[i])
+            c = np.int32(p[i - bpp])
+            pa = abs(b - c)
+            pb = abs(a - c)
+            pc = abs(a + b - 2 * c)
+            bc = b if pb <= pc else c
+            r[i] = (np.int32(r[i]) + (a if (pa <= pb) & (pa <= pc) else bc)) & 0xFF
+
+
+@njit(cache=True, nogil=True)
 def _png_unfilter(src, height, stride, bpp, layout, dst):
     """Undo the PNG scanline filters of ``src`` (the inflated image data: ``height`` rows of one filter-type
     byte and ``stride`` bytes of ``bpp``-byte pixels; overwritten) and copy the rows to ``dst`` ((height,
     stride) uint8) in the byte order ``layout`` (_PNG_COPY, _PNG_SWAP_PAIRS: big-endian 16-bit -> little,
-    _PNG_RGB_TO_BGR, _PNG_RGBA_TO_BGRA). Each row is unfiltered in place in file order, one loop per filter
-    type (the neighbours a, b, c of the specification are ``bpp`` bytes left, one row up, both; the
-    Paeth choice is written with selects, not branches), then copied. Returns the first row with an unknown
-    filter type, or -1."""
+    _PNG_RGB_TO_BGR, _PNG_RGBA_TO_BGRA). Each row is unfiltered in place in file order
+    (:func:`_png_unfilter_row`; None / Sub rows of RGB and 16-bit grey fused with the copy), then copied.
+    Returns the first row with an unknown filter type, or -1."""
     for y in range(height):
         s = y * (stride + 1) + 1
         f = src[s - 1]
         r = src[s: s + stride]
         if f > 4:
             return y
-        if y == 0 and f == 4:
-            f = 1  # b = c = 0: the Paeth predictor is a (Sub)
-        if y == 0 and f == 2:
-            f = 0  # b = 0: Up adds nothing
         o = dst[y]
         if f <= 1 and layout == 2:  # None / Sub of RGB, fused with the copy to BGR (running sums in registers)
             s0 = 0
@@ -372,33 +440,7 @@ def _png_unfilter(src, height, stride, bpp, layout, dst):
                 r[i], r[i + 1] = s0, s1
                 o[i], o[i + 1] = s1, s0
             continue
-        if f == 1:
-            for i in range(bpp, stride):
-                r[i] = (r[i] + r[i - bpp]) & 0xFF
-        elif f >= 2:
-            p = src[s - stride - 1: s - 1]  # the previous row (unfiltered already); zeros above row 0
-            if y == 0:
-                p = np.zeros(stride, dtype=np.uint8)
-            if f == 2:
-                for i in range(stride):
-                    r[i] = (r[i] + p[i]) & 0xFF
-            elif f == 3:
-                for i in range(bpp):
-                    r[i] = (r[i] + (p[i] >> 1)) & 0xFF
-                for i in range(bpp, stride):
-                    r[i] = (r[i] + ((np.int32(r[i - bpp]) + np.int32(p[i])) >> 1)) & 0xFF
-            else:
-                for i in range(bpp):  # a = c = 0: the predictor is b
-                    r[i] = (r[i] + p[i]) & 0xFF
-                for i in range(bpp, stride):
-                    a = np.int32(r[i - bpp])
-                    b = np.int32(p[i])
-                    c = np.int32(p[i - bpp])
-                    pa = abs(b - c)
-                    pb = abs(a - c)
-                    pc = abs(a + b - 2 * c)
-                    bc = b if pb <= pc else c
-                    r[i] = (np.int32(r[i]) + (a if (pa <= pb) & (pa <= pc) else bc)) & 0xFF
+        _png_unfilter_row(src, s, stride, bpp, f, y)
         if layout == 0:
             o[:] = r
         elif layout == 1:
@@ -419,8 +461,140 @@ def _png_unfilter(src, height, stride, bpp, layout, dst):
     return -1
 
 
-def _png_decode(path: Path) -> np.ndarray | None:
-    """``cv2.imread(path, IMREAD_UNCHANGED)`` of a PNG of the kinds above, or None (OpenCV decodes it)."""
+# OpenCV's BGR->grey of 8-bit pixels (cv2.cvtColor COLOR_BGR2GRAY / COLOR_BGRA2GRAY, which ignores alpha):
+# fixed point with 15 fractional bits, rounded, (9798 R + 19235 G + 3735 B + 2^14) >> 15; the same value as
+# OpenCV on all 2^24 colours (tests/test_rgbd_reader_half_decode.py checks that against the installed cv2)
+_GRAY_R15, _GRAY_G15, _GRAY_B15, _GRAY_ROUND15, _GRAY_SHIFT = 9798, 19235, 3735, 1 << 14, 15
+
+
+@njit(cache=True, nogil=True)
+def _png_unfilter_gray_half(src, height, width, bpp, half):
+    """Pyramid level 1 of the grey image of an 8-bit grey / RGB / RGBA PNG straight from its inflated data
+    ``src`` (overwritten), without the full-size image: each row is unfiltered in place
+    (:func:`_png_unfilter_row`; None / Sub rows of RGB fused with the grey, running sums in registers), turned
+    into OpenCV's uint8 grey (the formula above), and every second row is combined with the one before into
+    ``half`` ((height // 2, width // 2) float32): per 2x2 block ``0.25 * (((g00 + g01) + g10) + g11)`` of the
+    float32 values ``float32(grey) * float32(1 / 255)``. The same operations in the same order as
+    ``cvtColor`` -> ``astype(float32) * float32(1 / 255)`` -> ``pyramid.downscale`` (whose ``0.25 *`` in
+    float64 of a float32 sum is exact), so the same float32 values. Returns the first row with an unknown
+    filter type, or -1."""
+    stride = width * bpp
+    lut = np.empty(256, dtype=np.float32)
+    for k in range(256):
+        lut[k] = np.float32(k) * np.float32(1.0 / 255.0)
+    rows = np.empty((2, width), dtype=np.uint8)  # the grey of the even and the odd row
+    h2, w2 = half.shape
+    quarter = np.float32(0.25)
+    for y in range(height):
+        s = y * (stride + 1) + 1
+        f = src[s - 1]
+        if f > 4:
+            return y
+        r = src[s: s + stride]
+        g = rows[y & 1]
+        if f <= 1 and bpp == 3:
+            s0 = 0
+            s1 = 0
+            s2 = 0
+            for x in range(width):
+                i = 3 * x
+                if f == 1:
+                    s0 = (s0 + r[i]) & 0xFF
+                    s1 = (s1 + r[i + 1]) & 0xFF
+                    s2 = (s2 + r[i + 2]) & 0xFF
+                else:
+                    s0, s1, s2 = r[i], r[i + 1], r[i + 2]
+                r[i], r[i + 1], r[i + 2] = s0, s1, s2
+                g[x] = (_GRAY_R15 * s0 + _GRAY_G15 * s1 + _GRAY_B15 * s2 + _GRAY_ROUND15) >> _GRAY_SHIFT
+        else:
+            _png_unfilter_row(src, s, stride, bpp, f, y)
+            if bpp == 1:
+                g[:] = r
+            else:
+                for x in range(width):
+                    i = bpp * x
+                    g[x] = (_GRAY_R15 * np.int32(r[i]) + _GRAY_G15 * np.int32(r[i + 1])
+                            + _GRAY_B15 * np.int32(r[i + 2]) + _GRAY_ROUND15) >> _GRAY_SHIFT
+        if y & 1 and (y >> 1) < h2:
+            e = rows[0]
+            o = rows[1]
+            out = half[y >> 1]
+            for x in range(w2):
+                out[x] = quarter * (((lut[e[2 * x]] + lut[e[2 * x + 1]]) + lut[o[2 * x]]) + lut[o[2 * x + 1]])
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _png_unfilter_depth_half(src, height, width, units_per_m, half):
+    """Pyramid level 1 of the depth [m] of a 16-bit grey PNG straight from its inflated data ``src``
+    (overwritten), without the full-size images: each row unfiltered in place, its big-endian values turned
+    into ``float32(value) / float32(units_per_m)`` (what ``raw.astype(float32) / float32(units_per_m)``
+    gives), and every second row combined with the one before into ``half``
+    ((height // 2, width // 2) float32) as ``pyramid.downscale`` does: the float64 mean of the valid
+    (> 0) depths of each 2x2 block, taken in the same order, 0 where none is valid. Returns the first row with
+    an unknown filter type, or -1."""
+    stride = 2 * width
+    scale = np.float32(units_per_m)
+    rows = np.empty((2, width), dtype=np.float32)  # the metres of the even and the odd row
+    h2, w2 = half.shape
+    for y in range(height):
+        s = y * (stride + 1) + 1
+        f = src[s - 1]
+        if f > 4:
+            return y
+        r = src[s: s + stride]
+        m = rows[y & 1]
+        _png_unfilter_row(src, s, stride, 2, f, y)
+        # apart from the serial unfiltering, so that it vectorises (the divisions): 0.71 -> 0.48 ms per TUM depth
+        for x in range(width):
+            m[x] = np.float32((np.int32(r[2 * x]) << 8) | np.int32(r[2 * x + 1])) / scale
+        if y & 1 and (y >> 1) < h2:
+            _halve_depth_rows(rows[0], rows[1], half[y >> 1])
+    return -1
+
+
+@njit(cache=True, nogil=True)
+def _halve_depth_rows(even, odd, out):
+    """``out[x]``: the mean of the valid (> 0) depths of ``even[2x], even[2x + 1], odd[2x], odd[2x + 1]``
+    exactly as ``pyramid.downscale`` takes it (float64 sum in that order, divided by the count; 0 where none
+    is valid)."""
+    for x in range(out.shape[0]):
+        acc = 0.0
+        n = 0
+        d = even[2 * x]
+        if d > 0.0:
+            acc += d
+            n += 1
+        d = even[2 * x + 1]
+        if d > 0.0:
+            acc += d
+            n += 1
+        d = odd[2 * x]
+        if d > 0.0:
+            acc += d
+            n += 1
+        d = odd[2 * x + 1]
+        if d > 0.0:
+            acc += d
+            n += 1
+        out[x] = acc / n if n > 0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _halve_depth(depth):
+    """The depth half of ``pyramid.downscale(gray, depth)`` alone (the same values; serial): the reader halves
+    a depth image without a grey one beside it (7-Scenes' reduced JPEG grey is at its level already)."""
+    h = depth.shape[0] // 2
+    w = depth.shape[1] // 2
+    out = np.empty((h, w), dtype=np.float32)
+    for y in range(h):
+        _halve_depth_rows(depth[2 * y], depth[2 * y + 1], out[y])
+    return out
+
+
+def _png_image_data(path: Path) -> tuple[int, int, int, int, bytes] | None:
+    """(width, height, bit depth, bytes per pixel, the zlib stream of the IDAT chunks joined) of a PNG of the
+    kinds above, or None (another kind, an unknown chunk, a CRC mismatch, truncated)."""
     try:
         data = Path(path).read_bytes()
     except OSError:
@@ -454,30 +628,128 @@ def _png_decode(path: Path) -> np.ndarray | None:
     bpp = _PNG_BYTES_PER_PIXEL.get((bit_depth, colour_type))
     if bpp is None or compression or filter_method or interlace or not idat or width == 0 or height == 0:
         return None
-    size = height * (1 + width * bpp)
-    if size > _PNG_MAX_INFLATED_BYTES:
+    if height * (1 + width * bpp) > _PNG_MAX_INFLATED_BYTES:
         return None
+    return width, height, bit_depth, bpp, b"".join(idat)
+
+
+def _png_inflate(path: Path) -> tuple[int, int, int, int, np.ndarray] | None:
+    """(width, height, bit depth, bytes per pixel, inflated image data as a uint8 array the unfiltering
+    overwrites) of a PNG of the kinds above (:func:`_png_image_data`), or None (also for an inflate or size
+    mismatch)."""
+    found = _png_image_data(path)
+    if found is None:
+        return None
+    width, height, bit_depth, bpp, zdata = found
+    size = height * (1 + width * bpp)
     try:
-        raw = deflate.zlib_decompress(b"".join(idat), size)
+        raw = deflate.zlib_decompress(zdata, size)
     except deflate.DeflateError:
         return None
     if len(raw) != size:
         return None
+    return width, height, bit_depth, bpp, np.frombuffer(raw, dtype=np.uint8)
+
+
+def _png_decode(path: Path) -> np.ndarray | None:
+    """``cv2.imread(path, IMREAD_UNCHANGED)`` of a PNG of the kinds above, or None (OpenCV decodes it)."""
+    inflated = _png_inflate(path)
+    if inflated is None:
+        return None
+    width, height, bit_depth, bpp, src = inflated
     if bit_depth == 16:
         out = np.empty((height, width), dtype=np.uint16)
         layout = _PNG_SWAP_PAIRS if sys.byteorder == "little" else _PNG_COPY
     else:
         out = np.empty((height, width, bpp) if bpp > 1 else (height, width), dtype=np.uint8)
         layout = {1: _PNG_COPY, 3: _PNG_RGB_TO_BGR, 4: _PNG_RGBA_TO_BGRA}[bpp]
-    if _png_unfilter(np.frombuffer(raw, dtype=np.uint8), height, width * bpp, bpp, layout,
-                     out.reshape(height, -1).view(np.uint8)) >= 0:
+    if _png_unfilter(src, height, width * bpp, bpp, layout, out.reshape(height, -1).view(np.uint8)) >= 0:
         return None
     return out
 
 
-def _decode(path: Path, flags: int) -> tuple[np.ndarray | None, str | None]:
+@dataclass(frozen=True)
+class _HalfSize:
+    """A ``flags`` of :func:`_decode`: a PNG at pyramid level 1 straight from the file -- the grey image
+    (``units_per_m`` None) or the depth in metres (``units_per_m`` file units per metre) -- as a
+    :class:`_LevelImage`; any other file, or a PNG this decoder does not read, is decoded unchanged as with
+    ``cv2.IMREAD_UNCHANGED``."""
+
+    units_per_m: float | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class _Reprojected:
+    """A ``flags`` of :func:`_decode`: a 16-bit PNG depth image registered into the colour camera by a
+    'reproject' registration straight from the file (:func:`_png_unfilter_reproject`, then ``shift_px``) -- the
+    image ``register_depth(raw, registration, K_color, out_shape, units_per_m)`` gives -- as a
+    :class:`_LevelImage` of level 0; any other file decoded unchanged as with ``cv2.IMREAD_UNCHANGED``."""
+
+    units_per_m: float
+    registration: DepthRegistrationConfig
+    K_color: np.ndarray
+    out_shape: tuple[int, int]
+
+
+@dataclass(frozen=True)
+class _LevelImage:
+    """A decoded float32 image (grey or depth [m]) at pyramid level ``level`` of a file of size ``file_shape``."""
+
+    image: np.ndarray
+    level: int
+    file_shape: tuple[int, int]
+
+
+def _png_decode_half(path: Path, request: _HalfSize) -> _LevelImage | None:
+    """:class:`_HalfSize` of a PNG of the kinds above, or None: the file is then to be decoded unchanged (not a
+    PNG read here, an 8-bit file asked for depth or a 16-bit one for grey -- the unchanged decode gives the
+    reader's usual error --, or smaller than 2x2)."""
+    inflated = _png_inflate(path)
+    if inflated is None:
+        return None
+    width, height, bit_depth, bpp, src = inflated
+    if height < 2 or width < 2 or (bit_depth == 16) != (request.units_per_m is not None):
+        return None
+    half = np.empty((height // 2, width // 2), dtype=np.float32)
+    if request.units_per_m is None:
+        bad_row = _png_unfilter_gray_half(src, height, width, bpp, half)
+    else:
+        bad_row = _png_unfilter_depth_half(src, height, width, float(request.units_per_m), half)
+    return None if bad_row >= 0 else _LevelImage(half, 1, (height, width))
+
+
+def _png_decode_reprojected(path: Path, request: _Reprojected) -> _LevelImage | None:
+    """:class:`_Reprojected` of a 16-bit PNG of the kinds above, or None (the file is then decoded unchanged)."""
+    inflated = _png_inflate(path)
+    if inflated is None:
+        return None
+    width, height, bit_depth, _bpp, src = inflated
+    if bit_depth != 16:
+        return None
+    reg, K = request.registration, request.K_color
+    T = np.asarray(reg.T_c_d, dtype=float) if reg.T_c_d is not None else np.eye(4)
+    out = np.zeros(request.out_shape, dtype=np.float32)
+    if _png_unfilter_reproject(src, height, width, float(request.units_per_m), float(reg.depth_fx),
+                               float(reg.depth_fy), float(reg.depth_cx), float(reg.depth_cy),
+                               np.ascontiguousarray(T), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+                               float(K[1, 2]), out) >= 0:
+        return None
+    return _LevelImage(_shift_depth(out, reg.shift_px, request.out_shape), 0, (height, width))
+
+
+def _decode(path: Path, flags: int | _HalfSize | _Reprojected
+            ) -> tuple[np.ndarray | _LevelImage | None, str | None]:
     """cv2.imread without a capture of descriptor 2: (image or None, OpenCV's refusal or None); a PNG read
-    unchanged goes through :func:`_png_decode` first (the same array)."""
+    unchanged goes through :func:`_png_decode` first (the same array). ``flags`` a :class:`_HalfSize` or
+    :class:`_Reprojected`: a PNG through :func:`_png_decode_half` / :func:`_png_decode_reprojected` first (a
+    :class:`_LevelImage`), else the file read unchanged."""
+    if isinstance(flags, (_HalfSize, _Reprojected)):
+        if Path(path).suffix.lower() == ".png":
+            done = (_png_decode_half(path, flags) if isinstance(flags, _HalfSize)
+                    else _png_decode_reprojected(path, flags))
+            if done is not None:
+                return done, None
+        flags = cv2.IMREAD_UNCHANGED
     if flags == cv2.IMREAD_UNCHANGED and Path(path).suffix.lower() == ".png":
         img = _png_decode(path)
         if img is not None:
@@ -616,6 +888,50 @@ def _check_depth(path: Path, img: np.ndarray) -> np.ndarray:
     return img
 
 
+# the z-buffer kernels index the output image with int32 (vectorised conversions); OpenCV decodes at most 2**30
+# pixels per image, so no colour image the reader meets comes near it
+_ZBUFFER_MAX_PIXELS = (1 << 31) - 1
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _zbuffer_row(z_m, yn, xn, T, fx, fy, cx, cy, H, W, index, z_row, flat):
+    """One depth row of :func:`_reproject_zbuffer`: ``z_m`` (float32 metres, 0 = invalid) at normalised
+    coordinates (``xn[u]``, ``yn``) moved by T into the colour camera, projected to the nearest pixel and kept
+    in ``flat`` (the (H, W) output, raveled) where it is nearer than what is there. Two passes: the first
+    projects every pixel without a branch (an invalid depth, a point behind the camera or outside the image
+    gets the index -1; the division by a zero depth gives inf / nan, hence numba's numpy error model, and nan
+    fails every comparison), so LLVM vectorises it (AVX divisions and roundings); the second scatters."""
+    t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
+    t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
+    t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
+    W_f = np.float64(W)
+    H_f = np.float64(H)
+    W_i = np.int32(W)
+    for u in range(z_m.shape[0]):
+        z = np.float64(z_m[u])
+        X = xn[u] * z
+        Y = yn * z
+        qx = t00 * X + t01 * Y + t02 * z + t03
+        qy = t10 * X + t11 * Y + t12 * z + t13
+        qz = t20 * X + t21 * Y + t22 * z + t23
+        uc = np.rint(fx * qx / qz + cx)
+        vc = np.rint(fy * qy / qz + cy)
+        ok = (z > 0.0) & (qz > 1e-6) & (uc >= 0.0) & (uc < W_f) & (vc >= 0.0) & (vc < H_f)
+        uc = uc if ok else 0.0  # whole numbers in range before the conversion to int
+        vc = vc if ok else -1.0
+        # int32: AVX2 converts doubles to int32 in vectors, to int64 one by one (1.72 -> 1.37 ms per 7-Scenes
+        # frame); the image has fewer than 2**31 pixels (_ZBUFFER_MAX_PIXELS)
+        index[u] = np.int32(vc) * W_i + np.int32(uc)
+        z_row[u] = np.float32(qz)
+    for u in range(z_m.shape[0]):
+        k = index[u]
+        if k >= 0:
+            zf = z_row[u]
+            o = flat[k]
+            if o == 0.0 or zf < o:
+                flat[k] = zf
+
+
 @njit(cache=True, nogil=True)
 def _reproject_zbuffer(depth, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy, H, W):
     """Depth pixels back-projected with the depth intrinsics, moved by T, projected with the colour
@@ -623,42 +939,61 @@ def _reproject_zbuffer(depth, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy
     (z-buffer). ``depth`` is either the file's uint16 image (metres = value / ``units_per_m``, computed in
     float32 as ``raw.astype(float32) / float32(units_per_m)``) or float32 metres with ``units_per_m`` 1.
 
-    One pass over the depth pixels. The per-column and per-row normalised coordinates are computed once,
-    the pose is read into registers, and the output image is its own z-buffer (a pixel holds float32(Z)
-    and float32 rounding is monotone, so keeping the smaller float32 gives the same image as comparing the
-    float64 depths): the same arithmetic per pixel as the earlier kernel, whose float64 buffer and per-pixel
-    divisions by the depth intrinsics made it ~1.5x slower (docs/rgbd_performance.md)."""
+    Row by row (:func:`_zbuffer_row`): the row's metres, then its projection without branches, then the
+    scatter into the output, which is its own z-buffer (a pixel holds float32(Z) and float32 rounding is
+    monotone, so keeping the smaller float32 gives the same image as comparing the float64 depths). The same
+    arithmetic per pixel as the one-pass kernel before it, whose branches kept it scalar: 3.7 -> 1.4 ms per
+    640x480 7-Scenes frame, the same images (docs/rgbd_performance.md, "Reader CPU per stage")."""
+    if H * W > _ZBUFFER_MAX_PIXELS:
+        raise ValueError("registered depth image too large: 2**31 pixels or more")
     out = np.zeros((H, W), dtype=np.float32)
     hd, wd = depth.shape
     xn = np.empty(wd)
     for u in range(wd):
         xn[u] = (u - cxd) / fxd
-    t00, t01, t02, t03 = T[0, 0], T[0, 1], T[0, 2], T[0, 3]
-    t10, t11, t12, t13 = T[1, 0], T[1, 1], T[1, 2], T[1, 3]
-    t20, t21, t22, t23 = T[2, 0], T[2, 1], T[2, 2], T[2, 3]
     scale = np.float32(units_per_m)
+    z_m = np.empty(wd, dtype=np.float32)
+    index = np.empty(wd, dtype=np.int32)  # flat output index of each pixel of the row, -1 = none
+    z_row = np.empty(wd, dtype=np.float32)
+    flat = out.reshape(-1)
     for v in range(hd):
-        yn = (v - cyd) / fyd
+        row = depth[v]
         for u in range(wd):
-            z = np.float64(np.float32(depth[v, u]) / scale)
-            if not z > 0.0:
-                continue
-            X = xn[u] * z
-            Y = yn * z
-            qx = t00 * X + t01 * Y + t02 * z + t03
-            qy = t10 * X + t11 * Y + t12 * z + t13
-            qz = t20 * X + t21 * Y + t22 * z + t23
-            if not qz > 1e-6:
-                continue
-            uc = int(np.rint(fx * qx / qz + cx))
-            vc = int(np.rint(fy * qy / qz + cy))
-            if uc < 0 or uc >= W or vc < 0 or vc >= H:
-                continue
-            zf = np.float32(qz)
-            o = out[vc, uc]
-            if o == 0.0 or zf < o:
-                out[vc, uc] = zf
+            z_m[u] = np.float32(row[u]) / scale
+        _zbuffer_row(z_m, (v - cyd) / fyd, xn, T, fx, fy, cx, cy, H, W, index, z_row, flat)
     return out
+
+
+@njit(cache=True, nogil=True)
+def _png_unfilter_reproject(src, height, width, units_per_m, fxd, fyd, cxd, cyd, T, fx, fy, cx, cy, out):
+    """:func:`_reproject_zbuffer` of a 16-bit grey PNG straight from its inflated data ``src`` (overwritten),
+    without the uint16 image: each row unfiltered in place (:func:`_png_unfilter_row`), its big-endian values
+    turned into ``float32(value) / float32(units_per_m)``, then projected and kept in ``out`` ((H, W) float32,
+    zeros on entry). The same images as decoding the file and registering it (saves the uint16 image and the
+    byte swap, ~0.35 ms per 7-Scenes frame). Returns the first row with an unknown filter type, or -1."""
+    stride = 2 * width
+    H, W = out.shape
+    if H * W > _ZBUFFER_MAX_PIXELS:
+        raise ValueError("registered depth image too large: 2**31 pixels or more")
+    xn = np.empty(width)
+    for u in range(width):
+        xn[u] = (u - cxd) / fxd
+    scale = np.float32(units_per_m)
+    z_m = np.empty(width, dtype=np.float32)
+    index = np.empty(width, dtype=np.int32)
+    z_row = np.empty(width, dtype=np.float32)
+    flat = out.reshape(-1)
+    for y in range(height):
+        s = y * (stride + 1) + 1
+        f = src[s - 1]
+        if f > 4:
+            return y
+        _png_unfilter_row(src, s, stride, 2, f, y)
+        r = src[s: s + stride]
+        for u in range(width):
+            z_m[u] = np.float32((np.int32(r[2 * u]) << 8) | np.int32(r[2 * u + 1])) / scale
+        _zbuffer_row(z_m, (y - cyd) / fyd, xn, T, fx, fy, cx, cy, H, W, index, z_row, flat)
+    return -1
 
 
 def register_depth(
@@ -682,16 +1017,21 @@ def register_depth(
                                      float(reg.depth_fy), float(reg.depth_cx), float(reg.depth_cy),
                                      np.ascontiguousarray(T), float(K_color[0, 0]), float(K_color[1, 1]),
                                      float(K_color[0, 2]), float(K_color[1, 2]), int(H), int(W))
-    dx, dy = reg.shift_px
-    if dx or dy:
-        src = depth_m
-        out = np.zeros((H, W), dtype=np.float32)
-        h, w = src.shape
-        ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
-        xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
-        out[yd, xd] = src[ys, xs]
-        depth_m = out
-    return depth_m
+    return _shift_depth(depth_m, reg.shift_px, out_shape)
+
+
+def _shift_depth(depth_m: np.ndarray, shift_px: tuple[int, int], out_shape: tuple[int, int]) -> np.ndarray:
+    """``depth_m`` translated by ``shift_px`` (dx, dy) into an ``out_shape`` image, vacated pixels 0; no shift:
+    ``depth_m`` itself."""
+    dx, dy = shift_px
+    if not (dx or dy):
+        return depth_m
+    out = np.zeros(out_shape, dtype=np.float32)
+    h, w = depth_m.shape
+    ys, yd = (slice(0, h - dy), slice(dy, h)) if dy >= 0 else (slice(-dy, h), slice(0, h + dy))
+    xs, xd = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(-dx, w), slice(0, w + dx))
+    out[yd, xd] = depth_m[ys, xs]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- sequence
@@ -784,19 +1124,23 @@ class TumSequence:
     def read_frame_at_level(self, i: int, level: int) -> tuple[float, np.ndarray, np.ndarray]:
         """(stamp_s, grey, depth_m) of frame i at pyramid level ``level`` (0 = :meth:`read_frame`).
 
-        Depth: decoded, registered and undistorted at full size like :meth:`read_depth`, then halved
-        ``level`` times by the pyramid's mean of valid depths (the same image the pyramid would build).
-        Grey: a JPEG without undistortion is decoded at reduced size (:func:`read_gray_reduced_jpeg`,
-        levels 1..3, a few ms less per frame); otherwise the full grey image is halved like the pyramid
-        (2x2 means). Without undistortion the two files are decoded at once, the colour on a helper thread
-        (:func:`_imread_two`); the rest runs on the calling thread only (the serial kernels), for the
-        prefetch thread."""
+        Depth: the pyramid's mean of valid depths of the depth image :meth:`read_depth` gives, halved
+        ``level`` times (the same image the pyramid would build). Grey: a JPEG without undistortion is decoded
+        at reduced size (:func:`read_gray_reduced_jpeg`, levels 1..3, a few ms less per frame); otherwise the
+        pyramid's 2x2 means of the full grey image. Without undistortion the two files are decoded at once, the
+        colour on a helper thread (:func:`_imread_two`), and a PNG colour image -- and a PNG depth image that
+        needs no registration -- goes to level 1 straight from the file's rows (:func:`_png_decode_half`: the
+        same float32 values as decoding it full size and halving, without the full-size arrays); a PNG depth
+        image with a 'reproject' registration is registered straight from its rows
+        (:func:`_png_decode_reprojected`, the same image without the uint16 one). The rest runs on the calling
+        thread only (the serial kernels), for the prefetch thread."""
         if level == 0:
             return self.read_frame(i)
         if level < 0:
             raise ValueError(f"pyramid level {level} < 0")
         distorted = self.undistort and any(self.camera.dist)
         reduced = is_jpeg(self.rgb_paths[i]) and level in _REDUCED_COLOR and not distorted
+        gray_level = depth_level = 0  # the pyramid level each image is at
         if distorted:
             depth, gray = self.read_depth(i), rgb_to_gray(self.read_rgb(i))
         else:
@@ -808,22 +1152,50 @@ class TumSequence:
             if self._decoder is None:
                 keep_freed_frame_memory()  # the helper's arena keeps its freed frame buffers (app/rgbd/reader.py)
                 self._decoder = ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode-colour")
-            raw, img = _imread_two((dpath, "depth image", cv2.IMREAD_UNCHANGED),
-                                   (cpath, "image", _REDUCED_COLOR[level] if reduced else cv2.IMREAD_UNCHANGED),
-                                   self._decoder)
-            depth = self._depth_of(i, _check_depth(dpath, raw))
-            img = _check_8bit(cpath, img)
-            # straight to grey (the same values as read_gray / read_gray_reduced_jpeg)
-            gray = _reduced_gray_of(cpath, img, level, self.shape) if reduced else _gray_of(cpath, img)
-        if not reduced:
-            if gray.shape != self.shape:
-                raise DataError(self.rgb_paths[i], f"image size {gray.shape[1]}x{gray.shape[0]} differs from "
-                                f"the sequence's {self.shape[1]}x{self.shape[0]}")
+            reg = self.registration
+            if reg is None:
+                dflags: int | _HalfSize | _Reprojected = _HalfSize(self.depth_scale)
+            elif reg.mode == "reproject":
+                dflags = _Reprojected(self.depth_scale, reg, self.K, self.shape)
+            else:
+                dflags = cv2.IMREAD_UNCHANGED
+            cflags = _REDUCED_COLOR[level] if reduced else _HalfSize()
+            raw, img = _imread_two((dpath, "depth image", dflags), (cpath, "image", cflags), self._decoder)
+            if isinstance(raw, _LevelImage):
+                if reg is None and raw.file_shape != self.shape:
+                    raise DataError(dpath, f"depth size {raw.file_shape[1]}x{raw.file_shape[0]} differs from "
+                                    f"the colour size {self.shape[1]}x{self.shape[0]}")
+                depth, depth_level = raw.image, raw.level
+            else:
+                depth = self._depth_of(i, _check_depth(dpath, raw))
+            if isinstance(img, _LevelImage):
+                if img.file_shape != self.shape:
+                    raise DataError(cpath, f"image size {img.file_shape[1]}x{img.file_shape[0]} differs from "
+                                    f"the sequence's {self.shape[1]}x{self.shape[0]}")
+                gray, gray_level = img.image, img.level
+            else:
+                img = _check_8bit(cpath, img)
+                # straight to grey (the same values as read_gray / read_gray_reduced_jpeg)
+                if reduced:
+                    gray, gray_level = _reduced_gray_of(cpath, img, level, self.shape), level
+                else:
+                    gray = _gray_of(cpath, img)
+        if gray_level == 0 and gray.shape != self.shape:
+            raise DataError(self.rgb_paths[i], f"image size {gray.shape[1]}x{gray.shape[0]} differs from "
+                            f"the sequence's {self.shape[1]}x{self.shape[0]}")
         K = np.eye(3)  # not used: callers scale the intrinsics themselves (pyramid.level_intrinsics)
-        for _ in range(level):
-            # with a reduced JPEG only the depth is halved (the kernel halves two images; depth twice)
-            g2, depth, _ = downscale(depth if reduced else gray, depth, K, parallel=False)
-            gray = gray if reduced else g2
+        while gray_level < level or depth_level < level:
+            # the pyramid's kernel halves both images when they are at one level; else the finer one alone
+            if gray_level == depth_level:
+                gray, depth, _ = downscale(gray, depth, K, parallel=False)
+                gray_level, depth_level = gray_level + 1, depth_level + 1
+            elif gray_level < depth_level:
+                gray, _, _ = downscale(gray, gray, K, parallel=False)
+                gray_level += 1
+            else:
+                depth = (_halve_depth(np.ascontiguousarray(depth, dtype=np.float32)) if min(depth.shape) >= 2
+                         else downscale(depth, depth, K, parallel=False)[1])  # too small: downscale's error
+                depth_level += 1
         return float(self.stamps_s[i]), gray, depth
 
     def frames(self, color: bool = False, level: int = 0):
