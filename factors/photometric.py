@@ -539,6 +539,57 @@ def warp_accumulate(
     return _reduce(acc)
 
 
+@njit(cache=True, nogil=True, parallel=True, fastmath=_FASTMATH)
+def warp_accumulate_scaled(
+    pts, ref_int, inv_s_pix, T, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t, use_depth,
+    robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m, nchunks,
+    occl_rel_tol=OCCLUSION_REL_TOL,
+):
+    """:func:`warp_accumulate` with a per-pixel photometric scale: the residual of reference point i has
+    the scale ``sigma_photo / inv_s_pix[i]`` (heteroscedastic noise, app/rgbd/frontend/radial_weights.py).
+    Its robust weight is that of ``r inv_s_pix[i] / sigma_photo``, its normal-equation weight carries
+    ``inv_s_pix[i]^2`` as well, and ``sw_photo = sum w (r inv_s_pix)^2``. The depth term is unchanged.
+    A separate kernel so that :func:`warp_accumulate` (no per-pixel scale) stays as it is."""
+    n = pts.shape[0]
+    acc = np.zeros((nchunks, _N_ACC), dtype=np.float64)
+    chunk = (n + nchunks - 1) // nchunks
+    inv_sp = 1.0 / sigma_photo if sigma_photo > 0.0 else 1.0
+    inv_s2 = inv_sp * inv_sp
+    Tt = _pose_tuple(T)
+    for c in prange(nchunks):
+        s = _ZERO27
+        sw_p = 0.0
+        sw_d = 0.0
+        n_p = 0
+        n_d = 0
+        for i in range(c * chunk, min(n, c * chunk + chunk)):
+            flag, Z, e, q0, q1, q2, ed, d0, d1, d2, X, Y = _warp_pixel(
+                pts[i, 0], pts[i, 1], pts[i, 2], ref_int[i], Tt, fx, fy, cx, cy, tp, depth_t, dzx_t, dzy_t,
+                use_depth, occl_rel_tol,
+            )
+            if flag == 0:
+                continue
+            k2 = inv_s_pix[i] * inv_s_pix[i]
+            wgt = robust_weight(robust_kind, e * inv_s_pix[i] * inv_sp, robust_param)
+            sw_p += wgt * k2 * e * e
+            n_p += 1
+            s = _acc_row(s, q0, q1, q2, X, Y, Z, e, wgt * k2 * inv_s2)
+            if flag & 2:
+                inv_sd = 1.0 / (depth_sigma_m * Z * Z)
+                wgt = robust_weight(robust_kind, ed * inv_sd, robust_param)
+                ws = depth_weight * wgt * inv_sd * inv_sd
+                sw_d += ws * ed * ed
+                n_d += 1
+                s = _acc_row(s, d0, d1, d2, X, Y, Z, ed, ws)
+        for k in range(27):
+            acc[c, k] = s[k]
+        acc[c, _I_SWRR_PHOTO] = sw_p
+        acc[c, _I_SWRR_DEPTH] = sw_d
+        acc[c, _I_N_PHOTO] = n_p
+        acc[c, _I_N_DEPTH] = n_d
+    return _reduce(acc)
+
+
 # ------------------------------------------------------------------------------------ robust scale
 
 
@@ -727,6 +778,47 @@ def block_scores(
             ws = depth_weight * robust_weight(robust_kind, e * inv_sd, robust_param) * inv_sd * inv_sd * e
             for k in range(6):
                 G[b, k] += ws * Jd[i, k]
+            cnt[b] += 1
+    return G, cnt
+
+
+@njit(cache=True, nogil=True)
+def block_scores_scaled(
+    pts, inv_s_pix, r, J, rd, Jd, zw, flags, fx, fy, cx, cy, block_px, n_bx, n_by,
+    robust_kind, robust_param, sigma_photo, depth_weight, depth_sigma_m,
+):
+    """:func:`block_scores` with the per-pixel photometric scale of :func:`warp_accumulate_scaled`: the
+    photometric score of point i is ``w (r inv_s_pix[i]^2) J / sigma^2`` with the robust weight of
+    ``r inv_s_pix[i] / sigma`` (the gradient of the cost that kernel minimises)."""
+    nb = n_bx * n_by
+    G = np.zeros((nb, 6), dtype=np.float64)
+    cnt = np.zeros(nb, dtype=np.int64)
+    inv_sp = 1.0 / sigma_photo if sigma_photo > 0.0 else 1.0
+    inv_s2 = inv_sp * inv_sp
+    for i in range(r.shape[0]):
+        f = flags[i]
+        if f == 0:
+            continue
+        z = pts[i, 2]
+        u = fx * pts[i, 0] / z + cx
+        v = fy * pts[i, 1] / z + cy
+        bx = min(max(int(u / block_px), 0), n_bx - 1)
+        by = min(max(int(v / block_px), 0), n_by - 1)
+        b = by * n_bx + bx
+        if f & FLAG_PHOTO:
+            e = r[i]
+            k = inv_s_pix[i]
+            ws = robust_weight(robust_kind, e * k * inv_sp, robust_param) * inv_s2 * k * k * e
+            for j in range(6):
+                G[b, j] += ws * J[i, j]
+            cnt[b] += 1
+        if f & FLAG_DEPTH:
+            zt = zw[i]
+            inv_sd = 1.0 / (depth_sigma_m * zt * zt)
+            e = rd[i]
+            ws = depth_weight * robust_weight(robust_kind, e * inv_sd, robust_param) * inv_sd * inv_sd * e
+            for j in range(6):
+                G[b, j] += ws * Jd[i, j]
             cnt[b] += 1
     return G, cnt
 

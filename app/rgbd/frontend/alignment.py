@@ -41,6 +41,7 @@ from pydantic import Field, model_validator
 from app.core.config import StrictModel
 from app.rgbd.frontend.covariance import CalibratedInformation, sandwich_information
 from app.rgbd.frontend.pyramid import PyramidLevel
+from app.rgbd.frontend.radial_weights import RadialWeightConfig, inverse_scale, points_radius
 from factors import photometric as ph
 from factors.gtsam_adapters import between_factor
 from factors.gtsam_adapters import reorder_vw_wv as information_vw_to_wv  # the name the frontend uses
@@ -159,6 +160,12 @@ class DirectAlignmentConfig(StrictModel):
         16, ge=2, description="Side of the blocks [px of the level] in which pixel_fraction of the pixels is "
         "kept (the selection threshold is per block, so weakly textured regions keep their best pixels; "
         "7-Scenes ATE at fraction 0.5 on one level: 8 px 2.183, 16 px 2.167, 32 px 2.159 cm).")
+    radial_weight: RadialWeightConfig = Field(
+        default_factory=RadialWeightConfig, description="Photometric residual scale by image radius "
+        "(heteroscedastic noise, app/rgbd/frontend/radial_weights.py): mode 'profile' normalises the residual "
+        "of a reference pixel at normalised radius r by sigma * s(r), s(r) = 1 + c1 r^2 + c2 r^4 (+ c3 r^6), "
+        "in the robust weight, the normal equations, the scale fit and the information; 'off' (default) = "
+        "one scale for every pixel.")
     max_relative_residual_scale: float = Field(
         0.5, gt=0.0, description="Failure when the final photometric residual scale exceeds this fraction of "
         "the reference intensities' standard deviation (a wrong basin: measured ~1.4 there vs ~0.05-0.15 "
@@ -324,6 +331,9 @@ class _LevelProblem:
         self.brightness = (1.0, 0.0)  # (a, b) of the affine brightness model
         self.n_ref = self.pts.shape[0]  # reference points aligned (the selected ones)
         self.n_ref_all = ref.points[0].shape[0]  # every reference pixel with depth on this level
+        # 1 / s(r) per reference point (radial_weight 'profile'), None = one scale for every pixel
+        self.inv_s = inverse_scale(self.pts, ref.K, ref.shape, cfg.radial_weight) \
+            if cfg.radial_weight.enabled else None
         self.tp = tgt.packed
         Kr = ref.K
         self.ref_intr = (float(Kr[0, 0]), float(Kr[1, 1]), float(Kr[0, 2]), float(Kr[1, 2]))
@@ -377,8 +387,13 @@ class _LevelProblem:
         fx, fy, cx, cy = self.ref_intr
         h, w = self.ref_shape
         n_bx, n_by = -(-w // block_px), -(-h // block_px)
-        G, cnt = ph.block_scores(self.pts, r, J, rd, Jd, zw, flags, fx, fy, cx, cy, float(block_px), n_bx, n_by,
-                                 self.kind, self.param, sigma, self.cfg.depth_weight, self.sigma_depth)
+        if self.inv_s is None:
+            G, cnt = ph.block_scores(self.pts, r, J, rd, Jd, zw, flags, fx, fy, cx, cy, float(block_px), n_bx,
+                                     n_by, self.kind, self.param, sigma, self.cfg.depth_weight, self.sigma_depth)
+        else:
+            G, cnt = ph.block_scores_scaled(self.pts, self.inv_s, r, J, rd, Jd, zw, flags, fx, fy, cx, cy,
+                                            float(block_px), n_bx, n_by, self.kind, self.param, sigma,
+                                            self.cfg.depth_weight, self.sigma_depth)
         return sandwich_information(H, G, cnt)
 
     def _fit_brightness(self, r: np.ndarray, flags: np.ndarray) -> np.ndarray:
@@ -417,6 +432,8 @@ class _LevelProblem:
             r, rd, zw, flags, count = self.residuals_only(T)
             if cfg.brightness == "affine" and count > 0:
                 r = self._fit_brightness(r, flags)
+            if self.inv_s is not None:
+                r = r * self.inv_s  # the scale of the normalised residuals r / s(radius)
             sigma = self._fit_scale(r, flags) if count > 0 else 0.0
             sigma = sigma if sigma > 0.0 else 1e-12
             sigma_d = cfg.depth_sigma_m
@@ -431,11 +448,18 @@ class _LevelProblem:
         else:
             sigma = self.sigma
         fx, fy, cx, cy = self.intr
-        H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
-            self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
-            cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
-            self.nchunks, self.occlusion_rel_tol,
-        )
+        if self.inv_s is None:
+            H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate(
+                self.pts, self.inten, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
+                cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
+                self.nchunks, self.occlusion_rel_tol,
+            )
+        else:
+            H, g, sw_photo, sw_depth, n_photo, n_depth = ph.warp_accumulate_scaled(
+                self.pts, self.inten, self.inv_s, T, fx, fy, cx, cy, self.tp, self.depth, self.dzx, self.dzy,
+                cfg.depth_term, self.kind, self.param, sigma, cfg.depth_weight, self.sigma_depth,
+                self.nchunks, self.occlusion_rel_tol,
+            )
         if n_photo > 0 and self.sigma <= 0.0:
             self.sigma = sigma  # both scales are frozen for the rest of the level
         s_ref = sigma if sigma_ref is None else sigma_ref
@@ -597,6 +621,24 @@ def _align(ref_pyramid: list[PyramidLevel], target_pyramid: list[PyramidLevel], 
     res.time_s = time.perf_counter() - t0
     return res
 
+
+def photometric_residuals_by_radius(ref_pyramid: list[PyramidLevel], target_pyramid: list[PyramidLevel],
+                                    T_t_r: np.ndarray, config: DirectAlignmentConfig | None = None,
+                                    level: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Photometric residuals ``I_t(w(p)) - I_r(p)`` at the pose ``T_t_r`` (e.g. a converged alignment's) on
+    pyramid ``level`` (default the finest aligned), with the reference pixels, occlusion gate and pixel
+    selection the alignment uses there, and the normalised image radius of each reference pixel
+    (app/rgbd/frontend/radial_weights.py): ``(radius, residual)`` of the valid warps. Input of
+    :func:`app.rgbd.frontend.radial_weights.residual_scale_profile`."""
+    cfg = config or DirectAlignmentConfig()
+    lvl = cfg.finest_level if level is None else level
+    occl = cfg.occlusion_rel_tol if lvl - cfg.finest_level < cfg.occlusion_levels else 0.0
+    frac = cfg.pixel_fraction if lvl - cfg.finest_level < cfg.pixel_selection_levels else 1.0
+    ref = ref_pyramid[lvl]
+    problem = _LevelProblem(ref, target_pyramid[lvl], cfg, occl, frac)
+    r, _, _, flags, _ = problem.residuals_only(np.asarray(T_t_r, dtype=float))
+    m = (flags & ph.FLAG_PHOTO) > 0
+    return points_radius(problem.pts[m], ref.K, ref.shape), r[m]
 
 
 def warm_up() -> float:
