@@ -53,6 +53,11 @@ estimators:
   # (the tuning split's best, v1 = -0.028): 0-149 1.635 -> 1.613, held-out 150-299 1.473 -> 1.508, 0-299
   # 1.985 -> 2.018 cm, and the held-out pairs' photometric cost rises 0.01922 -> 0.01974;
   # docs/rgbd_direct_alignment.md "7-Scenes: the colour camera's vignetting from the data"
+  # alignment.radial_weight stays off: the converged residuals' robust scale rises towards the border (frames
+  # 0-149, level 1: 1.42x the centre at the corners, s(r) = 1 + 0.169 r^2 fitted, no ground truth), but
+  # weighting by it is worse on the tuning split (1.635 -> 1.646 cm; every strength tried worse) and on the
+  # held-out 150-299 (1.473 -> 1.486); 0-299 1.985 -> 1.903 cm alone; docs/rgbd_direct_alignment.md
+  # "7-Scenes: the photometric residual's scale by image radius"
   - kind: direct_vo
     name: direct_vo
     alignment: &align {robust: huber}
