@@ -28,7 +28,9 @@ N_SYNTH = 1_000_000
 # at most 0.7 %, a homoscedastic sample's c1 is within 0.006 of 0; 0.025 is over twice the worst
 PROFILE_TOL = 0.025
 # exact renders of the textured room (no lens error), 4 pairs, level 1: the 1-coefficient fit is c1 = -0.027
-# (measured; the 7-Scenes first pass gives +0.17 at level 1 and +0.39 at level 2); |c1| < 0.1 is "flat"
+# (measured; the 7-Scenes first pass gives +0.17 at level 1 and +0.39 at level 2); |c1| < 0.1 is "flat".
+# The room's texture and depth structure fill the image evenly; the rendered fr2/desk does not and its
+# profile falls towards the border (c1 = -0.32, docs/rgbd_direct_alignment.md), so it is not used here
 FLAT_C1_TOL = 0.1
 # pans and tilts of 5-6 deg with a few cm of translation (those of tests/test_rgbd_vignetting.py)
 MOTIONS = (
