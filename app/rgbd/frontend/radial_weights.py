@@ -38,7 +38,8 @@ class RadialWeightConfig(StrictModel):
         "s(r) = 1 + c1 r^2 + c2 r^4 (+ c3 r^6) with c = coefficients: its residual is normalised by it "
         "(robust weight and information weight 1 / s(r)^2), on every level aligned.")
     coefficients: list[float] = Field(
-        default_factory=list, description="(c1[, c2[, c3]]) of s(r) for mode 'profile', e.g. fitted by "
+        default_factory=lambda: [0.0, 0.0, 0.0], description="(c1[, c2[, c3]]) of s(r) for mode 'profile' "
+        "(the default zeros: s = 1, every pixel the same scale through the weighted kernels), e.g. fitted by "
         "app.rgbd.frontend.radial_weights.fit_profile to the radial profile of converged residuals "
         "(docs/rgbd_direct_alignment.md, 'residual scale by image radius'). s must stay above 0.05 on "
         "r in [0, sqrt 2].")
