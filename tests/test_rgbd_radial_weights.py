@@ -109,7 +109,7 @@ def test_profile_flat_on_renders(pairs):
 
 def test_config_validation():
     with pytest.raises(ValidationError, match="needs coefficients"):
-        RadialWeightConfig(mode="profile")
+        RadialWeightConfig(mode="profile", coefficients=[])
     with pytest.raises(ValidationError, match="s\\(r\\)"):
         RadialWeightConfig(mode="profile", coefficients=[-0.6])  # s(sqrt 2) = -0.2
     with pytest.raises(ValidationError, match="at most 3"):
