@@ -28,6 +28,11 @@ TARGET_SMOOTHER_ATE_M = 3.0
 BIAS_SIGMAS = 3.0
 # ... and away from zero by at least this many of its own sigmas per axis (measured 2.9 / 3.6 / 3.6)
 BIAS_NONZERO_SIGMAS = 2.0
+# the config's velocity sigmas vs the std of (2020 file - 2019 file), paired at the same frame with the config's
+# twist sample on both: relative agreement per axis (measured 0.504 / 0.506 / 0.496 m/s against 0.5 and 50.4 /
+# 51.2 / 49.5 mrad/s against 0.05 with twist end, docs/vislam_real_drives.md section 17; the 2019 file's own
+# error, ~0.04-0.1 m/s and ~2-6 mrad/s against ground truth, adds under 3 % in quadrature)
+VELOCITY_SIGMA_REL = 0.05
 
 
 @pytest.fixture(scope="module")
@@ -72,6 +77,33 @@ def _file_offset(drive):
     assert np.allclose(data.sequence.stamps_s[:n], seq19.stamps_s[:n])
     diff = data.sequence.angular_velocity_radps[:n] - seq19.angular_velocity_radps[:n]
     return diff.mean(axis=0), diff.std(axis=0) / np.sqrt(n)
+
+
+def _file_difference(drive, lag: int = 0):
+    """Ground-truth free: (v, w) of the 2020 file at frame k + lag minus the 2019 file's at frame k, both read with
+    this config's twist sample and extrinsic translation."""
+    root, cfg, data, _ = drive
+    cfg19 = load_config(CONFIG_2019, [f"dataset.twist_sample={cfg.dataset.twist_sample}",
+                                      f"dataset.extrinsic_translation={cfg.dataset.extrinsic_translation}"])
+    require_data(root / cfg19.dataset.path, "ECE 276A 2019/0027 file")
+    s19, s20 = load_vislam_dataset(cfg19, root).sequence, data.sequence
+    n = min(s20.num_frames, s19.num_frames) - abs(lag)
+    a, b = max(lag, 0), max(-lag, 0)
+    return (s20.linear_velocity_mps[a:a + n] - s19.linear_velocity_mps[b:b + n],
+            s20.angular_velocity_radps[a:a + n] - s19.angular_velocity_radps[b:b + n])
+
+
+def test_velocity_sigmas_are_the_noise_between_the_two_files_at_the_same_alignment(drive):
+    """The config's motion_sigma_v_mps / motion_sigma_w_radps are the white noise the 2020 file adds to the 2019
+    file: the difference paired at the same frame (both files with the config's twist sample) has those stds per
+    axis, and pairing one frame apart gives a larger difference (the files share their alignment)."""
+    n = drive[1].noise
+    dv, dw = _file_difference(drive)
+    assert np.all(np.abs(dv.std(axis=0) / n.motion_sigma_v_mps - 1.0) < VELOCITY_SIGMA_REL), dv.std(axis=0)
+    assert np.all(np.abs(dw.std(axis=0) / n.motion_sigma_w_radps - 1.0) < VELOCITY_SIGMA_REL), dw.std(axis=0)
+    for lag in (-1, 1):
+        dw_lag = _file_difference(drive, lag)[1]
+        assert np.all(dw_lag.std(axis=0) > dw.std(axis=0)), (lag, dw_lag.std(axis=0), dw.std(axis=0))
 
 
 def test_bias_estimate_agrees_with_the_offset_between_the_two_files(drive, ekf):
