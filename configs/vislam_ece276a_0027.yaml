@@ -32,7 +32,11 @@ noise:
   # (shipped 2.5 px: 2.924 / 2.777 / 3.241 / 2.711; section 13)
   # sigma_px 2.5 was chosen on the ATE with the extrinsic translation as stored and twist start (sections 2, 4, 13):
   # not re-tuned for the camera-position reading (section 16); the bias prior below is twice the GT-free offset
+  # re-measured GT-free with the camera-position reading and twist end (section 17.2): sigma_hat 0.583 px, rho 0.8845
+  # -> effective 2.357 px (within 6 % of 2.5); run with it EKF 2.477 / iSAM2 4.379 m, so 2.5 is kept
   sigma_px: 2.5
+  # re-measured with both files read with twist end and the camera-position reading, paired at the same frame
+  # (section 17.2): std 0.504 / 0.506 / 0.496 m/s and 0.0504 / 0.0512 / 0.0495 rad/s
   motion_sigma_v_mps: 0.5
   motion_sigma_w_radps: 0.05
   # a gyro bias b, the same model for the EKF (a state) and the graphs (a Vector3 variable; docs/vislam_real_drives.md

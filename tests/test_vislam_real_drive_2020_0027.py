@@ -142,8 +142,10 @@ def test_graph_has_the_same_bias_model_and_estimates_the_same_offset(drive, ekf,
 @pytest.mark.xfail(strict=True, reason="measured with the shared gyro bias model, the extrinsic translation read as the "
                    "camera's position in IMU axes and twist sample end (docs/vislam_real_drives.md section 16): iSAM2 "
                    "4.313 m, batch 4.641, fixed-lag 4.498, all above the EKF's 2.392 and the 3.0 m target (translation "
-                   "as stored, twist start: 2.777 / 3.241 / 2.711 vs EKF 2.924; sigma_px 2.5 and the bias prior were "
-                   "chosen under that reading)")
+                   "as stored, twist start: 2.777 / 3.241 / 2.711 vs EKF 2.924). Section 17: the graph's own optimum "
+                   "(iSAM2 relinearised to convergence 4.640 m = batch) carries a vertical error (iSAM2 z 3.71 vs EKF "
+                   "1.75 m) that no pixel sigma (1.5-4 px), robust kernel, bias setting or the GT-free re-measured "
+                   "noise removes")
 def test_smoother_meets_the_target_below_the_filter(ekf, smoothers, kind):
     ate_m = smoothers(kind)[1]
     assert ate_m <= TARGET_SMOOTHER_ATE_M and ate_m < ekf[1], (kind, ate_m, ekf[1])
