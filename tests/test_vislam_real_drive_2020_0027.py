@@ -145,7 +145,7 @@ def test_graph_has_the_same_bias_model_and_estimates_the_same_offset(drive, ekf,
                    "as stored, twist start: 2.777 / 3.241 / 2.711 vs EKF 2.924). Section 17: the graph's own optimum "
                    "(iSAM2 relinearised to convergence 4.640 m = batch) carries a vertical error (iSAM2 z 3.71 vs EKF "
                    "1.75 m) that no pixel sigma (1.5-4 px), robust kernel, bias setting or the GT-free re-measured "
-                   "noise removes")
+                   "noise removes; the EKF with Cartesian landmarks has the same tilt (5.249 m)")
 def test_smoother_meets_the_target_below_the_filter(ekf, smoothers, kind):
     ate_m = smoothers(kind)[1]
     assert ate_m <= TARGET_SMOOTHER_ATE_M and ate_m < ekf[1], (kind, ate_m, ekf[1])
