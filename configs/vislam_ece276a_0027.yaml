@@ -33,7 +33,7 @@ noise:
   # sigma_px 2.5 was chosen on the ATE with the extrinsic translation as stored and twist start (sections 2, 4, 13):
   # not re-tuned for the camera-position reading (section 16); the bias prior below is twice the GT-free offset
   # re-measured GT-free with the camera-position reading and twist end (section 17.2): sigma_hat 0.583 px, rho 0.8845
-  # -> effective 2.357 px (within 6 % of 2.5); run with it EKF 2.477 / iSAM2 4.379 m, so 2.5 is kept
+  # -> effective 2.357 px; 2.5 is kept as within 6 % of it (at 2.357: EKF 2.477 / iSAM2 4.379 m, the gap unchanged)
   sigma_px: 2.5
   # re-measured with both files read with twist end and the camera-position reading, paired at the same frame
   # (section 17.2): std 0.504 / 0.506 / 0.496 m/s and 0.0504 / 0.0512 / 0.0495 rad/s
