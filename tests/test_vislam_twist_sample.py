@@ -70,7 +70,7 @@ def _write(path: Path, T: int = 8, M: int = 3) -> Path:
 
 def test_interval_end_hands_each_frame_the_next_frames_twist(tmp_path):
     _write(tmp_path / "d.npz")
-    start = load_ece276a_sequence(Ece276aDatasetConfig(path="d.npz"), tmp_path)
+    start = load_ece276a_sequence(Ece276aDatasetConfig(path="d.npz", twist_sample="start"), tmp_path)
     end = load_ece276a_sequence(Ece276aDatasetConfig(path="d.npz", twist_sample="end"), tmp_path)
     for name in ("linear_velocity_mps", "angular_velocity_radps"):
         a, b = getattr(start, name), getattr(end, name)

@@ -161,7 +161,7 @@ class Ece276aDatasetConfig(StrictModel):
     extrinsic: Literal["auto", "as_stored", "inverted"] = Field(
         "auto", description="'auto': key name checked against geometry; the others override the detection.")
     extrinsic_translation: Literal["as_stored", "camera_position_in_imu"] = Field(
-        "as_stored", description="How the stored extrinsic's translation column t is read (the rotation's "
+        "camera_position_in_imu", description="How the stored extrinsic's translation column t is read (the rotation's "
         "direction is `extrinsic`'s): 'as_stored' keeps t as the translation of the normalised T_c_i; "
         "'camera_position_in_imu' takes t as the camera's position in IMU axes, T_c_i = [R | -R t]. The ECE 276A "
         "files store t = (1.144, -0.313, 0.727) m: as T_c_i's translation the camera sits 0.73 m behind, 1.14 m "
@@ -169,16 +169,18 @@ class Ece276aDatasetConfig(StrictModel):
         "up, the KITTI rig's layout (KITTI calibration: ~1.08 m forward, ~0.32 m right, ~0.72 m up). Measured "
         "without ground truth: each track's next pixels in turns predicted 2.7x better with the second reading on "
         "2019/0027 and 2019/0020 (docs/vislam_real_drives.md sections 15.6, 16). The ground-truth IMU poses are "
-        "converted through the same extrinsic.")
+        "converted through the same extrinsic. The default is the reading all four known files need (for a "
+        "stored imu_T_cam both readings agree); 'as_stored' reproduces the reading used before.")
     max_frames: int | None = Field(None, ge=2, description="Use only the first N frames.")
     twist_sample: Literal["start", "end"] = Field(
-        "start", description="Which of the file's twist samples (linear_velocity, rotational_velocity) carries the "
+        "end", description="Which of the file's twist samples (linear_velocity, rotational_velocity) carries the "
         "motion from frame k to k+1, for every estimator and the track gate: 'start' the sample at frame k (the "
         "file read as stored), 'end' the sample at frame k+1 (the file's twist at frame t is the motion of the "
         "interval ending at t; the last frame keeps its own sample, no interval starts there). Measured without "
         "ground truth on the 2019 files: each track's next pixels predicted from the twist, median |uL error| "
         "0.646 -> 0.283 px (2019/0027), 0.612 -> 0.433 (2019/0020), 0.890 -> 0.759 (2019/0042) from 'start' to "
-        "'end' (docs/vislam_real_drives.md section 15).")
+        "'end' (docs/vislam_real_drives.md section 15); with the camera-position extrinsic 'end' fits best on all "
+        "four files (section 16), hence the default.")
 
 
 class ViSimDatasetConfig(StrictModel):
