@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import pytest
 from conftest import data_root_path, require_data
+from test_rgbd_png_decode import FILTERS  # every PNG filter type, and libpng's per-row mix
 
 from app.core.errors import DataError
 from app.experiment import load_config
@@ -27,14 +28,6 @@ from app.rgbd.frontend.pyramid import downscale
 from app.rgbd.tum import DepthRegistrationConfig, TumDatasetConfig, load_tum_sequence, register_depth
 
 REPO = Path(__file__).resolve().parents[1]
-FILTERS = {
-    "none": cv2.IMWRITE_PNG_FILTER_NONE,
-    "sub": cv2.IMWRITE_PNG_FILTER_SUB,
-    "up": cv2.IMWRITE_PNG_FILTER_UP,
-    "avg": cv2.IMWRITE_PNG_FILTER_AVG,
-    "paeth": cv2.IMWRITE_PNG_FILTER_PAETH,
-    "all": cv2.IMWRITE_PNG_ALL_FILTERS,  # libpng chooses per row: mixed filter types in one file
-}
 SIZES = [(37, 53), (48, 64)]  # odd (the last row and column are dropped by the halving) and even
 DEPTH_SCALE = 5000.0
 REAL_PAIRS = [  # (rgb folder, depth folder) of real benchmark files

@@ -22,6 +22,8 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from app.core.config import StrictModel
+from app.rgbd.frontend.vignetting import normalised_radius as vignetting_radius
+from app.rgbd.frontend.vignetting import radial_gain
 
 _MAD_TO_SIGMA = 1.4826  # sigma of a Gaussian = 1.4826 * median absolute deviation
 _MIN_SCALE = 0.05  # s(r) must stay above this on r in [0, R_MAX] (a weight of at most 400)
@@ -63,22 +65,14 @@ class RadialWeightConfig(StrictModel):
 
 
 def relative_scale(r: np.ndarray, coefficients: Sequence[float]) -> np.ndarray:
-    """``s(r) = 1 + sum_k c_k r^(2k)``."""
-    r2 = np.asarray(r, dtype=np.float64) ** 2
-    s = np.ones_like(r2)
-    p = np.ones_like(r2)
-    for c in coefficients:
-        p = p * r2
-        s = s + float(c) * p
-    return s
+    """``s(r) = 1 + sum_k c_k r^(2k)``: the even polynomial of the vignetting gain, with other coefficients."""
+    return radial_gain(r, coefficients)
 
 
 def normalised_radius(u: np.ndarray, v: np.ndarray, cx: float, cy: float, shape: tuple[int, int]) -> np.ndarray:
     """Distance of pixels ``(u, v)`` from the principal point ``(cx, cy)`` over the half diagonal of an image
     of ``shape`` (h, w), all in the same level's pixels."""
-    h, w = shape
-    return np.hypot(np.asarray(u, dtype=np.float64) - cx, np.asarray(v, dtype=np.float64) - cy) / (
-        0.5 * float(np.hypot(w, h)))
+    return vignetting_radius(np.asarray(u, dtype=np.float64), np.asarray(v, dtype=np.float64), (cx, cy), shape)
 
 
 def points_radius(pts: np.ndarray, K: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
