@@ -28,6 +28,16 @@ class VislamNoiseConfig(StrictModel):
         0.5, description="Linear-velocity noise sigma [m/s]; per step W_v = (tau * sigma)^2 [m^2].")
     motion_sigma_w_radps: PositiveFloat = Field(
         0.05, description="Angular-velocity noise sigma [rad/s]; per step W_w = (tau * sigma)^2 [rad^2].")
+    nonholonomic_sigma_mps: tuple[PositiveFloat, PositiveFloat] | None = Field(
+        None, description="Velocity-input estimators (dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, "
+        "fixed_lag; the *_preint graphs integrate raw IMU and reject the key): [sigma_lateral, sigma_vertical] [m/s] "
+        "of the non-holonomic constraint of a ground vehicle, a zero pseudo-measurement of the body y and z "
+        "velocity fused per axis with the measured one of sigma motion_sigma_v_mps (factors/vehicle_motion.py): "
+        "v' = v s_n^2 / (s_m^2 + s_n^2), sigma'^2 = s_m^2 s_n^2 / (s_m^2 + s_n^2). The fusion is applied to the "
+        "sequence's velocities by every estimator before its first frame (app.vislam.outliers.nonholonomic_sequence: "
+        "the fused twist drives its motion and its track gate), and the per-axis sigma is the one motion noise of "
+        "the EKF's W, the track gate and the graphs' between factors (app.vislam.outliers.motion_step_sigmas). "
+        "null: no constraint (the measured velocity, sigma motion_sigma_v_mps on every axis).")
     prior_sigma_m: PositiveFloat = Field(1e-3, description="Initial-pose sigma, translation [m].")
     prior_sigma_rad: PositiveFloat = Field(1e-4, description="Initial-pose sigma, rotation [rad].")
     landmark_sigma_floor_m: float = Field(
@@ -549,6 +559,10 @@ class VislamExperimentConfig(StrictModel):
             if "ekf_vislam" in self.estimators and self.ekf.pose_error != "invariant":
                 raise ValueError("noise.gyro_bias_prior_sigma_radps (a gyro bias state of ekf_vislam) needs "
                                  "ekf.pose_error: invariant")
+        preint = [n for n in self.estimators if n.endswith("_preint")]
+        if self.noise.nonholonomic_sigma_mps is not None and preint:
+            raise ValueError(f"noise.nonholonomic_sigma_mps applies only to the velocity-input estimators; "
+                             f"{preint[0]!r} integrates raw IMU and would ignore it")
         if isinstance(self.dataset, EurocEqvioDatasetConfig):
             if other:
                 raise ValueError(f"estimator {other[0]!r} needs stereo data (dataset kind ece276a / vi_sim); "

@@ -27,7 +27,9 @@ EKF-SLAM inconsistency of Huang et al.). Measured on the simulator (4 seeds, 12 
 mean NEES 13.7 (invariant) vs 40.7 (report), 6-dof expected; see docs/vislam.md.
 
 Motion noise: W = diag((tau sigma_v)^2 [m^2], (tau sigma_w)^2 [rad^2]) per step, from the velocity
-sigmas (m/s, rad/s) of the config, i.e. per-sample (discrete) velocity noise, not a density.
+sigmas (m/s, rad/s) of the config, i.e. per-sample (discrete) velocity noise, not a density; with
+``noise.nonholonomic_sigma_mps`` the body velocity and its y / z sigmas are the NHC-fused ones
+(:func:`app.vislam.outliers.nonholonomic_sequence`, :func:`app.vislam.outliers.motion_step_sigmas`).
 The stereo measurement is ``noise.stereo_row``'s (:func:`factors.stereo.stereo_rows`, the graphs' too):
 ``A z`` with ``A`` (m, 4), predicted ``A z_hat``, Jacobians ``A H``, noise ``V = sigma_px^2 A A^T`` (diagonal);
 'left' (default) the 3 numbers (uL, vL, uR), 'mean' (uL, (vL + vR)/2, uR), 'both' the 4 numbers
@@ -62,7 +64,7 @@ from scipy.stats import chi2
 from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import GYRO_BIAS_NOISE_KEYS, VislamEkfConfig, VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import ViFrame, VISequence, first_features
-from app.vislam.outliers import TrackGate, motion_covariance
+from app.vislam.outliers import TrackGate, motion_covariance, nonholonomic_sequence, velocity_sigmas
 from factors.se3 import adjoint, exp_se3, exp_so3, hat3, inv_se3, left_jacobian_se3, left_jacobian_so3
 from factors.stereo import (
     POSE_ERRORS,
@@ -103,7 +105,8 @@ def _initial_cov(n: VislamNoiseConfig) -> np.ndarray:
 
 
 # the noise keys (config section ``noise``) each estimator uses
-MOTION_NOISE_KEYS = ("motion_sigma_v_mps", "motion_sigma_w_radps", "prior_sigma_m", "prior_sigma_rad")
+MOTION_NOISE_KEYS = ("motion_sigma_v_mps", "motion_sigma_w_radps", "nonholonomic_sigma_mps", "prior_sigma_m",
+                     "prior_sigma_rad")
 FILTER_NOISE_KEYS = ("sigma_px", "stereo_row", *MOTION_NOISE_KEYS, "landmark_sigma_floor_m")
 # noise keys that select a model rather than give a value (not in noise_used)
 MODEL_NOISE_KEYS = ("stereo_row",)
@@ -138,6 +141,10 @@ class DeadReckoning(Estimator):
     def noise_keys(self) -> tuple[str, ...]:
         """The keys of the ``noise`` section this estimator uses."""
         return MOTION_NOISE_KEYS
+
+    def frames(self, sequence: VISequence):
+        """The frames with the NHC-fused body velocity (noise.nonholonomic_sigma_mps; as given when null)."""
+        return iter(nonholonomic_sequence(sequence, self.noise))
 
     def noise_used(self) -> dict[str, float]:
         """The noise values (sigmas) this estimator uses, under their config key names."""
@@ -179,6 +186,10 @@ class VisualMapping(Estimator):
 
     def noise_keys(self) -> tuple[str, ...]:
         return FILTER_NOISE_KEYS
+
+    def frames(self, sequence: VISequence):
+        """The frames with the NHC-fused body velocity (noise.nonholonomic_sigma_mps; as given when null)."""
+        return iter(nonholonomic_sequence(sequence, self.noise))
 
     def noise_used(self) -> dict[str, float]:
         """The noise values (sigmas) this estimator uses, under their config key names (the stereo row
@@ -268,6 +279,10 @@ class ViSlamEkf(Estimator):
 
     def noise_keys(self) -> tuple[str, ...]:
         return FILTER_NOISE_KEYS + GYRO_BIAS_NOISE_KEYS
+
+    def frames(self, sequence: VISequence):
+        """The frames with the NHC-fused body velocity (noise.nonholonomic_sigma_mps; as given when null)."""
+        return iter(nonholonomic_sequence(sequence, self.noise))
 
     def noise_used(self) -> dict[str, float | None]:
         """The noise values (sigmas) this estimator uses, under their config key names (the stereo row
@@ -608,6 +623,13 @@ class ViSlamEkf(Estimator):
         rng_m = np.linalg.norm(m_now - T_w_i[:3, 3], axis=1)
         step_var = ((self.tau_last * n_cfg.motion_sigma_v_mps) ** 2
                     + (self.tau_last * n_cfg.motion_sigma_w_radps * rng_m) ** 2)
+        # one step of motion noise on the landmark position (world frame): isotropic translation without the
+        # NHC, else the per-axis body-frame velocity sigmas rotated into the world
+        step_cov = step_var[:, None, None] * np.eye(3)
+        if n_cfg.nonholonomic_sigma_mps is not None:
+            R = T_w_i[:3, :3]
+            step_cov = ((self.tau_last * n_cfg.motion_sigma_w_radps * rng_m) ** 2)[:, None, None] * np.eye(3) \
+                + (R * (self.tau_last * velocity_sigmas(n_cfg)) ** 2) @ R.T
         if idp:
             # in PIXELS: the current measurement vs the projection of the previous triangulation.
             # The current z initialises the landmark; a gate on its Cartesian triangulation (skewed,
@@ -617,12 +639,12 @@ class ViSlamEkf(Estimator):
             d2 = np.full(len(kn), np.inf)
             if prev.any():
                 Hz = A @ Hz[prev]
-                S = Hz @ (self.pend_cov[kn[prev]] + step_var[prev, None, None] * np.eye(3)) @ Hz.transpose(0, 2, 1)
+                S = Hz @ (self.pend_cov[kn[prev]] + step_cov[prev]) @ Hz.transpose(0, 2, 1)
                 d = (zn[prev] - z_hat[prev]) @ A.T
                 d2[prev] = np.einsum("ni,nij,nj->n", d, np.linalg.inv(S + np.diag(self.R_diag)), d)
             agree = prev & (d2 < self.gate)
         else:
-            C = G_now @ Cz @ G_now.transpose(0, 2, 1) + self.pend_cov[kn] + step_var[:, None, None] * np.eye(3)
+            C = G_now @ Cz @ G_now.transpose(0, 2, 1) + self.pend_cov[kn] + step_cov
             d = m_now - self.pend_mean[kn]
             d2 = np.einsum("ni,nij,nj->n", d, np.linalg.inv(C), d)
             agree = prev & (d2 < self.gate3)

@@ -11,7 +11,9 @@ point triangulated from ``z0`` is moved by the measured motion ``E = exp(tau u_{
 
     S = J_z0 C J_z0^T + J_delta W J_delta^T + C,   (A r)^T (A S A^T)^-1 (A r) < chi2_m(p),
 
-``W = motion_covariance(tau, noise)`` (the EKF's per-step process noise, the graphs' between-factor noise),
+``W = motion_covariance(tau, noise)`` (the EKF's per-step process noise, the graphs' between-factor noise, per
+axis with ``noise.nonholonomic_sigma_mps``; the twist is the estimator's, the NHC-fused one of
+:func:`nonholonomic_sequence`),
 ``A`` (m, 4) the rows of the estimators' stereo measurement ``noise.stereo_row`` and ``C`` its 4-number pixel
 covariance (:func:`factors.stereo.stereo_rows`, :func:`factors.stereo.stereo_pixel_covariance_px2`): the gate
 counts the rows the estimators use (m = 3 for 'left' / 'mean', 4 for 'both').
@@ -36,6 +38,8 @@ A track seen for the first time, or after a gap of more than one frame in the da
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy.stats import chi2
 
@@ -43,12 +47,39 @@ from app.vislam.config import VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import VISequence
 from factors.se3 import adjoint, exp_se3, inv_se3
 from factors.stereo import StereoCalib, predict_next_observation, stereo_pixel_covariance_px2, stereo_rows
+from factors.vehicle_motion import motion_step_sigmas as vehicle_motion_step_sigmas
+from factors.vehicle_motion import nonholonomic_velocity, velocity_sigmas_mps
+
+
+def velocity_sigmas(n: VislamNoiseConfig) -> np.ndarray:
+    """Per-axis body-velocity sigma (3,) [m/s] of the velocity input: ``noise.motion_sigma_v_mps``, on y and z
+    fused with ``noise.nonholonomic_sigma_mps`` (:func:`factors.vehicle_motion.nonholonomic_velocity`)."""
+    return velocity_sigmas_mps(n.motion_sigma_v_mps, n.nonholonomic_sigma_mps)
+
+
+def motion_step_sigmas(tau_s: float, n: VislamNoiseConfig) -> np.ndarray:
+    """Per-step sigmas (6,) of the body-frame motion error ``[v; w]``: ``tau * sigma`` per axis from the velocity
+    sigmas (:func:`velocity_sigmas`, ``noise.motion_sigma_w_radps``) -- the one motion noise of the EKF's W, the
+    track gate and the graphs' between factors (:func:`factors.vehicle_motion.motion_step_sigmas`)."""
+    return vehicle_motion_step_sigmas(tau_s, velocity_sigmas(n), n.motion_sigma_w_radps)
 
 
 def motion_covariance(tau_s: float, n: VislamNoiseConfig) -> np.ndarray:
-    """Per-step covariance of the body-frame motion error ``[v; w]`` from the velocity sigmas (m/s, rad/s):
-    ``diag((tau sigma_v)^2, (tau sigma_w)^2)`` -- the EKF's W and the between factors' noise."""
-    return np.diag(np.r_[np.full(3, (tau_s * n.motion_sigma_v_mps) ** 2), np.full(3, (tau_s * n.motion_sigma_w_radps) ** 2)])
+    """Per-step covariance of the body-frame motion error ``[v; w]``: ``diag(motion_step_sigmas)^2``
+    (without the NHC ``diag((tau sigma_v)^2, (tau sigma_w)^2)``) -- the EKF's W and the track gate's."""
+    return np.diag(motion_step_sigmas(tau_s, n) ** 2)
+
+
+def nonholonomic_sequence(seq: VISequence, n: VislamNoiseConfig) -> VISequence:
+    """The sequence the velocity-input estimators run on: its body velocities fused with the NHC
+    (``noise.nonholonomic_sigma_mps``, :func:`factors.vehicle_motion.nonholonomic_velocity`), the same fused
+    velocity every estimator (dead reckoning, the EKFs, the graphs) and its track gate apply; the sequence
+    itself (no copy) when the key is null."""
+    if n.nonholonomic_sigma_mps is None:
+        return seq
+    v, _ = nonholonomic_velocity(seq.linear_velocity_mps, n.motion_sigma_v_mps, n.nonholonomic_sigma_mps)
+    return dataclasses.replace(seq, linear_velocity_mps=v,
+                               info={**seq.info, "nonholonomic_sigma_mps": list(n.nonholonomic_sigma_mps)})
 
 
 def consecutive_frame_d2(calib: StereoCalib, T_c_i: np.ndarray, E_i0_i1: np.ndarray, W: np.ndarray,

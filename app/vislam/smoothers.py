@@ -66,10 +66,11 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, G, L, V, X
 
+from app.core.errors import ConfigError
 from app.core.estimator import Estimator, EstimatorResult
 from app.vislam.config import GYRO_BIAS_NOISE_KEYS, VislamGtsamConfig, VislamNoiseConfig, VislamTracksConfig
 from app.vislam.data.sequence import ViFrame, VISequence, first_features, integrate_interval
-from app.vislam.outliers import TrackGate
+from app.vislam.outliers import TrackGate, motion_step_sigmas, nonholonomic_sequence
 from factors.between import biased_motion_error_gtsam
 from factors.gtsam_adapters import pose3, reorder_vw_wv
 from factors.se3 import exp_se3, inv_se3
@@ -118,7 +119,7 @@ def graph_noise_keys(n: VislamNoiseConfig, g: VislamGtsamConfig, preint: bool) -
     sigma of a preintegration graph only as the default of its initial-velocity prior)."""
     keys = GRAPH_NOISE_KEYS + (("sigma_px",) if g.sigma_px is None else ())
     if not preint:
-        return keys + ("motion_sigma_v_mps", "motion_sigma_w_radps") + GYRO_BIAS_NOISE_KEYS
+        return keys + ("motion_sigma_v_mps", "motion_sigma_w_radps", "nonholonomic_sigma_mps") + GYRO_BIAS_NOISE_KEYS
     return keys + PREINT_NOISE_KEYS + (("motion_sigma_v_mps",) if n.initial_velocity_sigma_mps is None else ())
 
 
@@ -292,7 +293,11 @@ class _StereoBook:
 
 
 def _between_noise(tau: float, n: VislamNoiseConfig):
-    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, tau * n.motion_sigma_w_radps), np.full(3, tau * n.motion_sigma_v_mps)])
+    """The velocity-input motion factor's noise: the EKF's and the track gate's per-step sigmas
+    (:func:`app.vislam.outliers.motion_step_sigmas`, per axis with noise.nonholonomic_sigma_mps) in GTSAM's
+    [w; v] order."""
+    s = motion_step_sigmas(tau, n)
+    return gtsam.noiseModel.Diagonal.Sigmas(np.r_[s[3:], s[:3]])
 
 
 def biased_motion_factor(key_i: int, key_j: int, key_b: int, u: np.ndarray, tau_s: float, noise) -> gtsam.CustomFactor:
@@ -525,6 +530,14 @@ class _GraphEstimator(Estimator):
         self.gate: TrackGate | None = None
         if preintegration:
             self.kind = f"{self.kind}_preint"
+            if noise.nonholonomic_sigma_mps is not None:
+                raise ConfigError("key 'noise.nonholonomic_sigma_mps': applies only to the velocity-input "
+                                  f"estimators; {name!r} integrates raw IMU and would ignore it")
+
+    def frames(self, sequence: VISequence):
+        """The frames with the NHC-fused body velocity (noise.nonholonomic_sigma_mps; the sequence as given when
+        null): the velocity-input graph's motion factors and its track gate use the same fused twist."""
+        return iter(sequence if self.preint else nonholonomic_sequence(sequence, self.n))
 
     def _new_gate(self, seq: VISequence) -> None:
         """The per-frame track gate shared with the EKF (app/vislam/outliers.py), if enabled."""
