@@ -98,6 +98,15 @@ def ground_truth_in_estimate_world(seq: VISequence, gt: ViGroundTruth) -> tuple[
     return T, L
 
 
+def _noise_text(v) -> str:
+    """A noise value of the notes: 'none', a number, or a list of numbers (noise.nonholonomic_sigma_mps)."""
+    if v is None:
+        return "none"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(f"{x:g}" for x in v) + "]"
+    return f"{v:g}"
+
+
 def final_pose_tum(T_w_i: np.ndarray) -> list[float]:
     """``[x, y, z, qx, qy, qz, qw]`` of one pose (the TUM line without its stamp, full precision)."""
     return [float(v) for v in se3_to_tum_line(0.0, T_w_i).split()[1:]]
@@ -246,8 +255,7 @@ class VislamPipeline(Pipeline):
             m.update({k: v for k, v in r.extra.items()
                       if k not in ("iteration_ms", "noise") and isinstance(v, (int, float, str, bool, list))})
             m["noise"] = r.extra["noise"]  # the noise values this estimator used (sigmas, densities)
-            notes.append(f"{r.name} noise: " + ", ".join(f"{k} {'none' if v is None else f'{v:g}'}"
-                                                           for k, v in r.extra["noise"].items()))
+            notes.append(f"{r.name} noise: " + ", ".join(f"{k} {_noise_text(v)}" for k, v in r.extra["noise"].items()))
             out[r.name] = m
         dataset = {**seq.info, "ground_truth": gt.info or None}
         return {"experiment": self.cfg.experiment, "family": "vislam", "dataset": dataset, "estimators": out,
