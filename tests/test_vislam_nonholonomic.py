@@ -58,6 +58,10 @@ def test_bad_sigmas_are_rejected():
         nonholonomic_velocity(np.zeros((2, 3)), 0.5, (0.1, -0.1))
     with pytest.raises(ValueError):
         VislamNoiseConfig(nonholonomic_sigma_mps=[0.1])
+    with pytest.raises(ValueError):
+        VislamNoiseConfig(nonholonomic_sigma_mps=[0.1, 0.0])
+    # one number: the same sigma on both axes
+    assert VislamNoiseConfig(nonholonomic_sigma_mps=0.2).nonholonomic_sigma_mps == (0.2, 0.2)
 
 
 def test_null_is_the_measured_sequence_and_the_old_motion_noise_bit_for_bit():

@@ -28,9 +28,10 @@ class VislamNoiseConfig(StrictModel):
         0.5, description="Linear-velocity noise sigma [m/s]; per step W_v = (tau * sigma)^2 [m^2].")
     motion_sigma_w_radps: PositiveFloat = Field(
         0.05, description="Angular-velocity noise sigma [rad/s]; per step W_w = (tau * sigma)^2 [rad^2].")
-    nonholonomic_sigma_mps: tuple[PositiveFloat, PositiveFloat] | None = Field(
+    nonholonomic_sigma_mps: tuple[PositiveFloat, PositiveFloat] | PositiveFloat | None = Field(
         None, description="Velocity-input estimators (dead_reckoning, visual_mapping, ekf_vislam, isam2, batch, "
         "fixed_lag; the *_preint graphs integrate raw IMU and reject the key): [sigma_lateral, sigma_vertical] [m/s] "
+        "(one number: the same sigma on both) "
         "of the non-holonomic constraint of a ground vehicle, a zero pseudo-measurement of the body y and z "
         "velocity fused per axis with the measured one of sigma motion_sigma_v_mps (factors/vehicle_motion.py): "
         "v' = v s_n^2 / (s_m^2 + s_n^2), sigma'^2 = s_m^2 s_n^2 / (s_m^2 + s_n^2). The fusion is applied to the "
@@ -77,6 +78,11 @@ class VislamNoiseConfig(StrictModel):
         0.0, ge=0.0, description="gyro_bias_prior_sigma_radps set: random-walk density of that bias "
         "[rad/s/sqrt(s)]: per step the EKF's bias variance grows by tau times its square, and the graphs get one "
         "bias variable per frame joined by a random walk of sigma density * sqrt(tau); 0 = one constant bias.")
+
+    @field_validator("nonholonomic_sigma_mps")
+    @classmethod
+    def _both_axes(cls, v: tuple[float, float] | float | None) -> tuple[float, float] | None:
+        return (v, v) if isinstance(v, float) else v
 
     @model_validator(mode="after")
     def _walk_needs_bias(self) -> "VislamNoiseConfig":
