@@ -7,7 +7,9 @@ Velocity-input graph (identical information to the EKF):
 - ``X(k)``: Pose3 = ``T_w_i`` at frame k; prior on X(0) = the known initial pose (EKF prior sigmas).
 - ``BetweenFactorPose3(X(k), X(k+1), exp(tau_k hat(u_k)))`` with noise sigmas ``tau_k * sigma`` in
   GTSAM's [rot; trans] order (the EKF's W: the motion noise enters as a body-frame perturbation of the
-  pose at k+1, the same as a BetweenFactor's error ``Log(meas^-1 X_k^-1 X_{k+1})``).
+  pose at k+1, the same as a BetweenFactor's error ``Log(meas^-1 X_k^-1 X_{k+1})``). With
+  ``noise.nonholonomic_sigma_mps`` u_k's body y / z velocity and their sigmas are the NHC-fused ones, the EKF's
+  (:func:`app.vislam.outliers.nonholonomic_sequence`, :func:`app.vislam.outliers.motion_step_sigmas`).
 - ``noise.gyro_bias_prior_sigma_radps`` set (the EKF's gyro bias model): a gyro bias variable ``G`` (Vector3,
   rad/s, body frame) with a zero prior of that sigma, one ``G(0)`` if ``noise.gyro_bias_walk_radps_per_sqrt_s`` is 0,
   else ``G(k)`` per frame joined by ``BetweenFactorVector(G(k-1), G(k), 0)`` of sigma ``walk * sqrt(tau_k)``; the
