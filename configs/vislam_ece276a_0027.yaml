@@ -21,6 +21,10 @@ dataset:
 # (docs/vislam_real_drives.md). The old sigma_w 0.01 (tuned for EKF ATE) compensated for the repeated frames
 # the track gate now rejects: without the gate sigma_w 0.05 gives EKF 14.6 m / iSAM2 17.8 m.
 noise:
+  # nonholonomic_sigma_mps stays null (docs/vislam_real_drives.md section 18): the GT-free sigmas [0.066, 0.126] m/s
+  # (RMS body y / z velocity of the clean 2019 files) cost the 2020/0027 filter 2.8 m and 2019/0020 its ordering;
+  # here DR / EKF / iSAM2 / batch / fixed-lag 15.756 / 2.392 / 4.313 / 4.641 / 4.498 ->
+  # 15.967 / 5.214 / 4.225 / 4.420 / 4.121 m
   # pixel sigma: the one value tried that serves both (inverse-depth EKF / Cauchy-4-px iSAM2 ATE): 2 px 4.70 / 2.58,
   # 2.5 px 3.60 / -, 3 px 3.90 / 2.16 m (docs/vislam_real_drives.md); no per-estimator inflation
   # not re-measured: the estimate from this drive's residuals (slamlab noise-estimate, 0.584 px) is

@@ -19,6 +19,10 @@ dataset:
   twist_sample: end
 # the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:
+  # nonholonomic_sigma_mps stays null (docs/vislam_real_drives.md section 18): the GT-free sigmas [0.066, 0.126] m/s
+  # (RMS body y / z velocity of the clean 2019 files) cost the 2020/0027 filter 2.8 m and 2019/0020 its ordering;
+  # here DR / EKF / iSAM2 / batch / fixed-lag 2.869 / 2.741 / 2.699 / 2.699 / 2.709 ->
+  # 2.810 / 2.792 / 2.806 / 2.806 / 2.827 m (the ordering lost)
   # not re-measured: the estimate from this drive's residuals (slamlab noise-estimate, 0.630 px) is
   # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.60 (uL; white noise ~0), so they
   # are no white-noise sigma (docs/vislam_real_drives.md section 12)

@@ -21,6 +21,10 @@ dataset:
 # noise tuned against KITTI 07 (docs/vislam.md): the 2019 velocities are good and this file has few
 # features (<= 7 active per frame), so the best EKF is one that trusts the IMU: ATE 2.23 m vs DR 2.34 m
 noise:
+  # nonholonomic_sigma_mps stays null (docs/vislam_real_drives.md section 18): the GT-free sigmas [0.066, 0.126] m/s
+  # (RMS body y / z velocity of the clean 2019 files) cost the 2020/0027 filter 2.8 m and 2019/0020 its ordering;
+  # here DR / EKF / iSAM2 / batch / fixed-lag 0.775 / 0.962 / 1.046 / 1.045 / 1.012 ->
+  # 0.664 / 0.648 / 0.697 / 0.697 / 0.696 m
   # not re-measured: the estimate from this drive's residuals (slamlab noise-estimate, 0.555 px) is
   # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.66 (uL; white noise ~0), so they
   # are no white-noise sigma (docs/vislam_real_drives.md section 12)

@@ -20,6 +20,10 @@ dataset:
   twist_sample: end
 # the noise of the 2019/0027 config (same course year, same sensor processing)
 noise:
+  # nonholonomic_sigma_mps stays null (docs/vislam_real_drives.md section 18): the GT-free sigmas [0.066, 0.126] m/s
+  # (RMS body y / z velocity of the clean 2019 files) cost the 2020/0027 filter 2.8 m and 2019/0020 its ordering;
+  # here DR / EKF / iSAM2 / batch / fixed-lag 1.714 / 1.168 / 1.292 / 1.286 / 1.471 ->
+  # 0.678 / 1.355 / 0.949 / 0.929 / 1.022 m
   # not re-measured: the estimate from this drive's residuals (slamlab noise-estimate, 0.687 px) is
   # not usable, its stereo residuals along a track have lag-1 autocorrelation 0.86 (uL; white noise ~0), so they
   # are no white-noise sigma (docs/vislam_real_drives.md section 12)
