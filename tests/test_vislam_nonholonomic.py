@@ -138,7 +138,7 @@ def _dead_reckoning_rmse(seq, truth_T, nhc) -> float:
 
 def _pooled_rmse(seq, truth_T, nhc) -> float:
     """Dead-reckoning position RMSE [m] pooled over NOISE_SEEDS draws of the velocity noise on ``seq``'s velocities
-    (one draw is dominated by the forward random walk the constraint leaves, ~1.2-6x on single seeds)."""
+    (one draw is dominated by the forward random walk the constraint leaves: 1.1-6.2x on single seeds)."""
     v = seq.linear_velocity_mps
     mse = [_dead_reckoning_rmse(dataclasses.replace(seq, linear_velocity_mps=v + np.random.default_rng(s).normal(
         0.0, SIGMA_V_MPS, v.shape)), truth_T, nhc) ** 2 for s in NOISE_SEEDS]
