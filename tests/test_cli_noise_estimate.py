@@ -36,6 +36,10 @@ def test_prints_and_writes_the_estimate(slamlab, capsys, tmp_path):
     ([str(SIM_CONFIG), "--max-solves", "0"], "--max-solves"),
     ([str(SIM_CONFIG), "--sigma-px-start", "-1"], "--sigma-px-start"),
     ([str(ROOT / "configs" / "planar_sim.yaml")], "vislam"),
+    # the estimate models every velocity axis with motion_sigma_v_mps, not the NHC-fused per-axis sigmas
+    ([str(SIM_CONFIG), "--set", "dataset.duration_s=2.0", "--set", "estimators=[isam2]", "--set",
+      "noise.nonholonomic_sigma_mps=[0.1, 0.2]"],
+     "noise estimation models"),
 ])
 def test_bad_input_is_one_line(slamlab, capsys, args, named):
     assert slamlab(["noise-estimate", *args]) == 2

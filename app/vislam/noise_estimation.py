@@ -394,6 +394,12 @@ def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: fl
     pixel sigma alone is iterated, the config's motion sigmas kept in every solve (their Helmert estimates at
     the last solve are reported); ``joint=True``: all three components are updated after every solve (Helmert's
     iteration), until each changes by less than ``OUTER_RELATIVE_TOL``."""
+    if cfg.noise.nonholonomic_sigma_mps is not None:
+        # the batch here uses the measured velocity with motion_sigma_v_mps on every axis; with the NHC the
+        # estimators use fused per-axis sigmas, so a Helmert figure for motion_sigma_v_mps would be a scale on
+        # those, reported under the wrong name
+        raise ConfigError("key 'noise.nonholonomic_sigma_mps': noise estimation models the measured velocity "
+                          "with motion_sigma_v_mps on every axis; set the key to null to estimate the noise")
     sigmas = {"sigma_px": stereo_sigma_px(cfg.noise, cfg.gtsam) if sigma_px_start is None else float(sigma_px_start),
               "motion_sigma_v_mps": cfg.noise.motion_sigma_v_mps,
               "motion_sigma_w_radps": cfg.noise.motion_sigma_w_radps}
