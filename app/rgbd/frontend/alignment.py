@@ -105,6 +105,24 @@ class DirectAlignmentConfig(StrictModel):
         "pair 1->2 failed; on the 2 finest: 1.13 and 0.80 cm). Synthetic fr2/desk VO ATE: every level 1.09 cm, "
         "2 finest 1.22 cm, finest only 2.12 cm, no gate 3.13 cm (docs/rgbd_direct_alignment.md).",
     )
+    reference_edge_rel_tol: float = Field(
+        0.0, ge=0.0, description="Reference-side depth-edge mask: a reference pixel whose 3x3 neighbourhood "
+        "holds a pixel without depth or with a depth off its own by more than this fraction (then dilated by "
+        "reference_edge_dilation_px) is not aligned, on the finest reference_edge_levels levels "
+        "(app.rgbd.frontend.pyramid.reference_depth_edges): with depth registered to the colour image only "
+        "approximately such a pixel may carry the other surface's depth. Complements the occlusion gate, "
+        "which tests the target side. 0 = off (every reference pixel with depth). 7-Scenes redkitchen "
+        "(docs/rgbd_direct_alignment.md, 'reference-side depth-edge mask'): 0.03 with 2 px on 2 levels, "
+        "ATE 0-149 1.635 -> 1.399, held-out 150-299 1.473 -> 1.450, 0-299 1.985 -> 1.808 cm.")
+    reference_edge_dilation_px: int = Field(
+        0, ge=0, description="Dilation of the reference depth-edge mask [px of each level]: the marked pixels "
+        "grow by a square of this Chebyshev radius (the registration error is a few pixels wide). Only with "
+        "reference_edge_rel_tol > 0.")
+    reference_edge_levels: int = Field(
+        2, ge=0, description="Number of pyramid levels, counted from the finest one aligned, where the "
+        "reference depth-edge mask applies (coarser levels keep every pixel: there a pixel spans more of the "
+        "surface and a 3 % step between neighbours marks most of a 7-Scenes frame, 51 % of the depth pixels "
+        "at 80x60 and 94 % at 40x30 without dilation). Only with reference_edge_rel_tol > 0.")
     brightness: Literal["fixed", "affine"] = Field(
         "fixed", description="'affine': the reference intensities are mapped by a x I_r + b before the residual, "
         "(a, b) matching the mean and standard deviation of the warped target intensities over the valid pixels "
@@ -323,10 +341,12 @@ class _LevelProblem:
     """
 
     def __init__(self, ref: PyramidLevel, tgt: PyramidLevel, cfg: DirectAlignmentConfig,
-                 occlusion_rel_tol: float, pixel_fraction: float = 1.0) -> None:
+                 occlusion_rel_tol: float, pixel_fraction: float = 1.0, edge_rel_tol: float = 0.0) -> None:
         self.cfg = cfg
         self.occlusion_rel_tol = occlusion_rel_tol  # this level's gate (0 = off)
-        self.pts, self.inten = ref.selected_points(pixel_fraction, cfg.pixel_block_px)
+        # edge_rel_tol: this level's reference depth-edge mask (0 = off)
+        self.pts, self.inten = ref.selected_points(pixel_fraction, cfg.pixel_block_px, edge_rel_tol,
+                                                   cfg.reference_edge_dilation_px)
         self.inten_ref = self.inten  # the reference intensities before the brightness model
         self.brightness = (1.0, 0.0)  # (a, b) of the affine brightness model
         self.n_ref = self.pts.shape[0]  # reference points aligned (the selected ones)
@@ -468,6 +488,11 @@ class _LevelProblem:
         return _Eval(T, H, g, float(cost), float(sigma), int(n_photo), int(n_depth)), s_ref
 
 
+def _edge_rel_tol(cfg: DirectAlignmentConfig, lvl: int) -> float:
+    """The reference depth-edge mask's tolerance on pyramid level ``lvl`` (0 = no mask there)."""
+    return cfg.reference_edge_rel_tol if lvl - cfg.finest_level < cfg.reference_edge_levels else 0.0
+
+
 def align(
     ref_pyramid: list[PyramidLevel],
     target_pyramid: list[PyramidLevel],
@@ -530,7 +555,7 @@ def _align(ref_pyramid: list[PyramidLevel], target_pyramid: list[PyramidLevel], 
         min_valid = max(12, cfg.min_valid_pixels // (4 ** (lvl - cfg.finest_level)))
         occl = cfg.occlusion_rel_tol if lvl - cfg.finest_level < cfg.occlusion_levels else 0.0
         frac = cfg.pixel_fraction if lvl - cfg.finest_level < cfg.pixel_selection_levels else 1.0
-        problem = _LevelProblem(ref, tgt, cfg, occl, frac)
+        problem = _LevelProblem(ref, tgt, cfg, occl, frac, _edge_rel_tol(cfg, lvl))
         iterations[lvl] = 0
         last = None
         if problem.n_ref < min_valid:
@@ -635,7 +660,7 @@ def photometric_residuals_by_radius(ref_pyramid: list[PyramidLevel], target_pyra
     occl = cfg.occlusion_rel_tol if lvl - cfg.finest_level < cfg.occlusion_levels else 0.0
     frac = cfg.pixel_fraction if lvl - cfg.finest_level < cfg.pixel_selection_levels else 1.0
     ref = ref_pyramid[lvl]
-    problem = _LevelProblem(ref, target_pyramid[lvl], cfg, occl, frac)
+    problem = _LevelProblem(ref, target_pyramid[lvl], cfg, occl, frac, _edge_rel_tol(cfg, lvl))
     r, _, _, flags, _ = problem.residuals_only(np.asarray(T_t_r, dtype=float))
     m = (flags & ph.FLAG_PHOTO) > 0
     return points_radius(problem.pts[m], ref.K, ref.shape), r[m]
@@ -655,7 +680,8 @@ def warm_up() -> float:
     for robust in ("student_t", "huber"):
         cfg = DirectAlignmentConfig(levels=2, finest_level=0, coarsest_level=1, max_iterations=3, robust=robust,
                                     depth_term=robust == "huber", min_valid_pixels=7,
-                                    pixel_fraction=0.5 if robust == "huber" else 1.0)  # the selection kernel
+                                    pixel_fraction=0.5 if robust == "huber" else 1.0,  # the selection kernel
+                                    reference_edge_rel_tol=0.05 if robust == "huber" else 0.0)  # the edge mask
         res = align(pyr, pyr, cfg, exp_se3(np.full(6, 1e-3)))
         _ = res.information  # the block-sandwich kernels (keyframe edges)
     return time.perf_counter() - t0

@@ -64,6 +64,50 @@ _downscale_kernel = njit(cache=True, nogil=True, parallel=True)(_downscale_py)
 _downscale_serial = njit(cache=True, nogil=True)(_downscale_serial_py)
 
 
+@njit(cache=True, nogil=True)
+def reference_depth_edges(depth, rel_tol, dilation_px):
+    """Mask of the pixels with valid depth next to a depth discontinuity: a pixel ``Z > 0`` is marked when
+    one of its 8 neighbours inside the image has no depth (``<= 0``) or a depth off ``Z`` by more than
+    ``rel_tol * Z``; the marks are then dilated by a square of ``dilation_px`` pixels (Chebyshev radius),
+    restricted to the pixels with depth. Neighbours outside the image do not mark (the border is not an
+    edge). A reference pixel there may carry the other surface's depth when the depth is registered to
+    the colour image only approximately (7-Scenes: two unregistered cameras)."""
+    h, w = depth.shape
+    edge = np.zeros((h, w), dtype=np.bool_)
+    for y in range(h):
+        for x in range(w):
+            z = depth[y, x]
+            if not z > 0.0:
+                continue
+            tol = rel_tol * z
+            hit = False
+            for dy in range(-1, 2):
+                yy = y + dy
+                if yy < 0 or yy >= h:
+                    continue
+                for dx in range(-1, 2):
+                    xx = x + dx
+                    if xx < 0 or xx >= w or (dy == 0 and dx == 0):
+                        continue
+                    zn = depth[yy, xx]
+                    if not zn > 0.0 or abs(zn - z) > tol:
+                        hit = True
+            edge[y, x] = hit
+    if dilation_px <= 0:
+        return edge
+    out = np.zeros((h, w), dtype=np.bool_)
+    k = dilation_px
+    for y in range(h):
+        for x in range(w):
+            if not edge[y, x]:
+                continue
+            for yy in range(max(0, y - k), min(h, y + k + 1)):
+                for xx in range(max(0, x - k), min(w, x + k + 1)):
+                    if depth[yy, xx] > 0.0:
+                        out[yy, xx] = True
+    return out
+
+
 def scale_intrinsics(K: np.ndarray, sx: float = 0.5, sy: float | None = None) -> np.ndarray:
     """Intrinsics of the image resized by ``sx`` horizontally and ``sy`` (default ``sx``) vertically,
     pixel centres at integer coordinates (see the module docstring): ``u' = (u + 0.5) sx - 0.5``, so
@@ -117,7 +161,7 @@ class PyramidLevel:
     _dgrad: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _points: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     _packed: np.ndarray | None = field(default=None, repr=False)
-    _selected: dict[tuple[float, int], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
+    _selected: dict[tuple, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -155,19 +199,31 @@ class PyramidLevel:
             self._points = (pts, inten)
         return self._points
 
-    def selected_points(self, fraction: float, block_px: int) -> tuple[np.ndarray, np.ndarray]:
+    def selected_points(self, fraction: float, block_px: int, edge_rel_tol: float = 0.0,
+                        edge_dilation_px: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """:attr:`points` of the informative pixels only: per ``block_px`` block the ``fraction`` of the
         valid-depth pixels with the largest intensity gradient (``factors.photometric.select_gradient_pixels``);
-        ``fraction >= 1`` is :attr:`points`. Built once per (fraction, block_px) and cached: a keyframe is
-        the reference of many alignments."""
-        if fraction >= 1.0:
-            return self.points
-        key = (float(fraction), int(block_px))
+        ``fraction >= 1`` is :attr:`points`. ``edge_rel_tol > 0``: the pixels of
+        :func:`reference_depth_edges` (``edge_rel_tol``, ``edge_dilation_px``) are removed first, so the
+        selection picks among the others; 0 = no mask. Built once per argument tuple and cached: a keyframe
+        is the reference of many alignments."""
+        if edge_rel_tol <= 0.0:
+            if fraction >= 1.0:
+                return self.points
+            key = (float(fraction), int(block_px))
+            depth = self.depth
+        else:
+            key = (float(fraction), int(block_px), float(edge_rel_tol), int(edge_dilation_px))
+            depth = None
         if key not in self._selected:
-            mask = select_gradient_pixels(self.gray, self.depth, float(fraction), int(block_px))
+            if depth is None:
+                edges = reference_depth_edges(self.depth, float(edge_rel_tol), int(edge_dilation_px))
+                depth = np.where(edges, np.float32(0.0), self.depth)
+            if fraction < 1.0:
+                mask = select_gradient_pixels(self.gray, depth, float(fraction), int(block_px))
+                depth = np.where(mask, depth, np.float32(0.0))
             K = self.K
-            pts, inten, _ = backproject(self.gray, np.where(mask, self.depth, np.float32(0.0)),
-                                        K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+            pts, inten, _ = backproject(self.gray, depth, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
             self._selected[key] = (pts, inten)
         return self._selected[key]
 
