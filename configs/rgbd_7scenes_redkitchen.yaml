@@ -58,9 +58,15 @@ estimators:
   # weighting by it is worse on the tuning split (1.635 -> 1.646 cm; every strength tried worse) and on the
   # held-out 150-299 (1.473 -> 1.486); 0-299 1.985 -> 1.903 cm alone; docs/rgbd_direct_alignment.md
   # "7-Scenes: the photometric residual's scale by image radius"
+  # alignment.reference_edge_*: reference pixels next to a depth discontinuity (a 3x3 neighbour without
+  # depth or off by > 3 %, dilated by 2 px) are not aligned on the 2 finest levels: the registration is
+  # approximate, so such a pixel may carry the other surface's depth (the occlusion gate tests the target
+  # side only). Chosen on frames 0-149 among 3/5/10 % x 0/1/2 px (0.03, 2 px: 1.635 -> 1.399 cm), held out
+  # 150-299 1.473 -> 1.450, 0-299 1.985 -> 1.808 cm; docs/rgbd_direct_alignment.md "7-Scenes: a
+  # reference-side depth-edge mask"
   - kind: direct_vo
     name: direct_vo
-    alignment: &align {robust: huber}
+    alignment: &align {robust: huber, reference_edge_rel_tol: 0.03, reference_edge_dilation_px: 2, reference_edge_levels: 2}
     tracking: &track {window_keyframes: 3}
     keyframes: &kf {max_translation_m: 100.0, max_rotation_deg: 3.0}
   # tracking.model_error is the default 'window': the model-error term estimated from the window's 59
