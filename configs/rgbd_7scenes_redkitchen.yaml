@@ -69,10 +69,13 @@ estimators:
     alignment: &align {robust: huber, reference_edge_rel_tol: 0.03, reference_edge_dilation_px: 2, reference_edge_levels: 2}
     tracking: &track {window_keyframes: 3}
     keyframes: &kf {max_translation_m: 100.0, max_rotation_deg: 3.0}
-  # tracking.model_error is the default 'window': the model-error term estimated from the window's 59
-  # redundant alignments is 0 here (they disagree with the odometry chain by chi2 0.62 for 6 under the
-  # edges' own covariances), so NEES and closures are those of 'none'; docs/rgbd_covariance.md sec. 4
-  # (NEES 125 on every pixel; 115.9, median 96.3, 57 disagreements, 0 of 26 closures with the default selection)
+  # tracking.model_error is the default 'window': without the reference depth-edge mask the model-error term
+  # estimated from the window's redundant alignments was 0 here (they disagreed with the odometry chain by
+  # chi2 0.62 for 6 under the edges' own covariances), so NEES and closures were those of 'none';
+  # docs/rgbd_covariance.md sec. 4 (NEES 125 on every pixel; 115.9, median 96.3, 57 disagreements, 0 of 26
+  # closures with the default selection). With the mask: sigma_t 3.16 mm, sigma_r 0.125 deg from 59
+  # disagreements, keyframe NEES 38.0 (median 28.9), 0 of 26 closures (docs/rgbd_direct_alignment.md
+  # "7-Scenes: a reference-side depth-edge mask")
   # keyframe pose graph with automatic loop closure on the same frontend; keyframe marginals -> NEES. Its
   # odometry edges are the refined keyframe poses (odometry_measurement: keyframe_poses, the default), so
   # without a closure it keeps the window's gain (2.17 -> 2.06 cm); frames 0-299 contain no true loop
