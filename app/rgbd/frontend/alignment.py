@@ -121,8 +121,8 @@ class DirectAlignmentConfig(StrictModel):
     reference_edge_levels: int = Field(
         2, ge=0, description="Number of pyramid levels, counted from the finest one aligned, where the "
         "reference depth-edge mask applies (coarser levels keep every pixel: there a pixel spans more of the "
-        "surface and a 3 % step between neighbours marks most of a 7-Scenes frame, 51 % of the depth pixels "
-        "at 80x60 and 94 % at 40x30 without dilation). Only with reference_edge_rel_tol > 0.")
+        "surface and a 3 % step between neighbours marks much of a 7-Scenes frame: 48 % of frame 0's depth "
+        "pixels at 80x60 and 92 % at 40x30 without dilation, 13 % at 320x240). Only with reference_edge_rel_tol > 0.")
     brightness: Literal["fixed", "affine"] = Field(
         "fixed", description="'affine': the reference intensities are mapped by a x I_r + b before the residual, "
         "(a, b) matching the mean and standard deviation of the warped target intensities over the valid pixels "
