@@ -106,11 +106,32 @@ def test_no_false_closure_accepted_with_the_model_error_term(redkitchen_pose_gra
     assert stats["accepted"] == 0
 
 
+# the target for real frames: our best estimator's ATE at most this fraction of the Open3D peer's better one
+# (on SOURCE.md's shift), both over frames 0-299 in the same process
+PEER_ATE_RATIO_TARGET = 0.7
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured keyframe NEES 115.9 (median 96.3) with the default pixel selection "
-                   "and its information_scale (every pixel at 1/220: 125.2, median 105.4), the model-error term "
-                   "estimated 0 from 57 window disagreements: the error of these frames is common to every "
-                   "alignment of an image pair's chain (docs/rgbd_covariance.md section 4)")
+def test_pose_graph_ate_is_within_the_target_ratio_of_the_better_peer(redkitchen, redkitchen_pose_graph):
+    """Measured 1.808 cm against the peer's 2.676 cm (0.676x; docs/rgbd_direct_alignment.md, the reference-side
+    depth-edge mask); 1.985 cm (0.742x) without the mask."""
+    from app.core.trajectory_metrics import ate
+
+    cfg, frames, _ = redkitchen
+    r, _, gt = redkitchen_pose_graph
+    peer_cfg = next(p for p in _peers(cfg) if p.depth_registration is not None)
+    peer = Open3DOdometry(peer_cfg).run(frames)
+    ours = ate(r.stamps_s, r.poses, gt.stamps_s, gt.T_w_c)["rmse_m"]
+    theirs = ate(peer.stamps_s, peer.poses, gt.stamps_s, gt.T_w_c)["rmse_m"]
+    assert ours <= PEER_ATE_RATIO_TARGET * theirs, (ours, theirs)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="measured keyframe NEES 38.0 (median 28.9) with the config's reference-side "
+                   "depth-edge mask and the default pixel selection, the model-error term estimated from the "
+                   "window's disagreements at sigma_t 3.16 mm (115.9, median 96.3, and a term estimated 0 without "
+                   "the mask): the error of these frames is mostly common to every alignment of an image pair's "
+                   "chain (docs/rgbd_covariance.md section 4)")
 def test_keyframe_nees_in_target_band(redkitchen_pose_graph):
     from app.rgbd.pipeline import keyframe_nees
 
