@@ -29,7 +29,10 @@ def _write(path, T=6, M=3, angular="rotational_velocity", extrinsic="cam_T_imu",
 @pytest.mark.parametrize("extrinsic", ["cam_T_imu", "imu_T_cam"])
 @pytest.mark.parametrize("transpose", [False, True])
 def test_variants_normalise_to_T_c_i(tmp_path, angular, extrinsic, transpose):
-    seq = load_ece276a(_write(tmp_path / "a.npz", angular=angular, extrinsic=extrinsic, transpose=transpose))
+    # the stored matrix read as T_c_i itself ('as_stored'; the default reading moves the translation, see
+    # tests/test_vislam_extrinsic_translation.py): the variants differ only in names, layout and direction
+    seq = load_ece276a(_write(tmp_path / "a.npz", angular=angular, extrinsic=extrinsic, transpose=transpose),
+                       "auto", "as_stored")
     assert np.allclose(seq.T_c_i, T_C_I_KITTI)
     assert seq.linear_velocity_mps.shape == (6, 3) and seq.angular_velocity_radps.shape == (6, 3)
     assert seq.stamps_s[0] == 0.0

@@ -158,7 +158,10 @@ def apply_extrinsic_translation(T_c_i: np.ndarray, stored_t: np.ndarray,
 
 
 def load_ece276a(path: str | Path, extrinsic: ExtrinsicRule = "auto",
-                 extrinsic_translation: TranslationRule = "as_stored") -> VISequence:
+                 extrinsic_translation: TranslationRule = "camera_position_in_imu") -> VISequence:
+    """The ECE 276A drive at ``path``. The defaults are the config's (``dataset.extrinsic`` 'auto',
+    ``dataset.extrinsic_translation`` 'camera_position_in_imu': the reading every known file needs, so that a
+    caller of the library gets the same rig as a config that sets neither key)."""
     path = Path(path)
     if path.is_dir():
         raise DataError(path, "is a folder, not an .npz file")
