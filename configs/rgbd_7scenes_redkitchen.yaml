@@ -63,7 +63,8 @@ estimators:
   # approximate, so such a pixel may carry the other surface's depth (the occlusion gate tests the target
   # side only). Chosen on frames 0-149 among 3/5/10 % x 0/1/2 px (0.03, 2 px: 1.635 -> 1.399 cm), held out
   # 150-299 1.473 -> 1.450, 0-299 1.985 -> 1.808 cm; docs/rgbd_direct_alignment.md "7-Scenes: a
-  # reference-side depth-edge mask"
+  # reference-side depth-edge mask". Chosen with the window and keyframes below: on a plain Huber tracker
+  # (no window, 0.10 m / 5 deg keyframes) it is worse, 2.119 -> 2.342 cm (docs/rgbd_performance.md)
   - kind: direct_vo
     name: direct_vo
     alignment: &align {robust: huber, reference_edge_rel_tol: 0.03, reference_edge_dilation_px: 2, reference_edge_levels: 2}
