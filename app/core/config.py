@@ -7,7 +7,9 @@ Every :class:`StrictModel` (every config section of every family) also rejects, 
   silently turn every estimator into dead reckoning;
 - a boolean where a number belongs (pydantic's lax mode reads ``true`` as ``1``) and anything but a
   boolean where a boolean belongs (lax mode reads ``1`` or ``"yes"`` as ``True``), also inside tuples,
-  lists and mappings.
+  lists and mappings;
+- a negative integer in a field named ``seed`` (:data:`SEED_FIELD`): every seed key seeds a numpy
+  generator, which refuses negative seeds (a traceback in the middle of the run otherwise).
 """
 from __future__ import annotations
 
@@ -113,6 +115,14 @@ PathName = Annotated[str, AfterValidator(check_path_name)]
 MISPLACED_BOOL_ERRORS = ("bool_not_number", "not_a_bool")
 # an estimator name checked by the experiment (check_estimator_names): its key is in the context too
 UNSAFE_NAME_ERROR = "unsafe_name"
+# any other check of a model validator about one of its keys (the key in the context, message "{why}")
+KEYED_ERROR = "keyed_value_error"
+
+
+# the field name of every random seed in every config section (numpy.random.default_rng / SeedSequence
+# take a non-negative integer only)
+SEED_FIELD = "seed"
+NEGATIVE_SEED_ERROR = "negative_seed"
 
 
 def _item(value: Any, where: str) -> Any:
@@ -147,13 +157,25 @@ class StrictModel(BaseModel):
                                       {**ctx, "item": repr(item)})
         return data
 
+    @model_validator(mode="before")
+    @classmethod
+    def _seeds_are_not_negative(cls, data: Any) -> Any:
+        if not isinstance(data, dict) or SEED_FIELD not in cls.model_fields:
+            return data
+        value = data.get(SEED_FIELD)
+        if isinstance(value, int) and not isinstance(value, bool) and value < 0:
+            raise PydanticCustomError(NEGATIVE_SEED_ERROR, "seed {item} is negative (a random generator's seed is "
+                                      "an integer >= 0)", {"key": SEED_FIELD, "item": value})
+        return data
+
 
 def _parse_value(text: str) -> Any:
     """An override value is a YAML scalar/flow value: ``3``, ``0.1``, ``true``, ``[1, 2]``, ``null``."""
     try:
         return yaml.safe_load(text) if text != "" else ""
     except yaml.YAMLError as exc:
-        raise ConfigError(f"--set value {text!r} is not valid YAML: {exc}") from exc
+        problem = getattr(exc, "problem", None) or " ".join(str(exc).split())
+        raise ConfigError(f"--set value {text!r} is not valid YAML: {problem}") from None
 
 
 def apply_override(raw: dict[str, Any], assignment: str, defaults: dict[str, Any] | None = None) -> None:
@@ -168,6 +190,8 @@ def apply_override(raw: dict[str, Any], assignment: str, defaults: dict[str, Any
     if not sep or not key:
         raise ConfigError(f"--set expects KEY=VALUE, got {assignment!r}")
     parts = key.split(".")
+    if "" in parts:
+        raise ConfigError(f"--set key {key!r}: empty part between dots (expected e.g. dataset.num_steps)")
     node: Any = raw
     default: Any = defaults
     for depth, part in enumerate(parts[:-1]):
@@ -223,12 +247,15 @@ def format_validation_error(exc: ValidationError, source: str, union_tags: froze
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in union_tags))
         # raised for the model: the key inside it is in the context
-        if err["type"] in (*MISPLACED_BOOL_ERRORS, UNSAFE_NAME_ERROR):
+        if err["type"] in (*MISPLACED_BOOL_ERRORS, UNSAFE_NAME_ERROR, KEYED_ERROR, NEGATIVE_SEED_ERROR):
             loc = ".".join(p for p in (loc, str(err.get("ctx", {}).get("key", ""))) if p)
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
-        problems.append(f"key '{loc}': {msg}")
+        if err["type"] == "value_error":  # pydantic prefixes a validator's ValueError with "Value error, "
+            msg = msg.removeprefix("Value error, ")
+        # an error of a whole model (its own validator) has no key to name
+        problems.append(f"key '{loc}': {msg}" if loc else msg)
     return f"{source}: " + "; ".join(problems)
 
 
@@ -272,6 +299,12 @@ def check_estimator_names(names: list[str]) -> None:
                                       ) from None
     dup = {n for n in names if names.count(n) > 1}
     if dup:
-        raise ValueError(f"estimator names must be unique, repeated: {sorted(dup)}")
+        raise keyed_error("estimators", f"estimator names must be unique, repeated: {sorted(dup)}")
     if not names:
-        raise ValueError("at least one estimator is required")
+        raise keyed_error("estimators", "at least one estimator is required")
+
+
+def keyed_error(key: str, why: str) -> PydanticCustomError:
+    """An error a model validator raises about its key ``key`` (dotted, inside the model): the one-line
+    message names it as ``key '<model's location>.<key>': <why>``."""
+    return PydanticCustomError(KEYED_ERROR, "{why}", {"key": key, "why": why})

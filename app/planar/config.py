@@ -8,6 +8,13 @@ from pydantic import Field, model_validator
 from app.core.config import PathName, StrictModel, check_estimator_names
 
 PositiveFloat = Annotated[float, Field(gt=0.0)]
+# upper bounds of the simulator's sizes, far above any experiment here (the shipped configs: 150-300 steps,
+# 40 landmarks, 20 seeds) and low enough that the arrays fit in memory: the EKF's dense covariance of
+# 3 + 2 * 5000 states is 0.8 GB; 10^6 steps of poses and odometry are ~50 MB. Above them numpy fails
+# mid-run ("Maximum allowed dimension exceeded", MemoryError) instead of the config naming the key.
+MAX_SIM_STEPS = 1_000_000
+MAX_SIM_LANDMARKS = 5_000
+MAX_MONTE_CARLO_RUNS = 10_000
 
 
 class PlanarNoiseConfig(StrictModel):
@@ -55,8 +62,8 @@ class VictoriaParkDatasetConfig(StrictModel):
 
 class PlanarSimDatasetConfig(StrictModel):
     kind: Literal["planar_sim"] = Field("planar_sim", description="Seeded simulator with exact ground truth.")
-    num_steps: int = Field(200, ge=1, description="Time steps (odometry + measurements each).")
-    num_landmarks: int = Field(40, ge=1, description="Landmarks placed in the world.")
+    num_steps: int = Field(200, ge=1, le=MAX_SIM_STEPS, description="Time steps (odometry + measurements each).")
+    num_landmarks: int = Field(40, ge=1, le=MAX_SIM_LANDMARKS, description="Landmarks placed in the world.")
     world_size_m: PositiveFloat = Field(20.0, description="Landmarks uniform in a square of this side [m].")
     trajectory: Literal["loop", "random"] = Field(
         "loop", description="'loop': counter-clockwise laps of a circle of radius 0.3 * world_size_m about the "
@@ -139,7 +146,7 @@ PlanarEstimatorConfig = Annotated[
 
 
 class MonteCarloConfig(StrictModel):
-    runs: int = Field(1, ge=1, description="Number of seeds (seed, seed+1, ...); more than 1 only for the "
+    runs: int = Field(1, ge=1, le=MAX_MONTE_CARLO_RUNS, description="Number of seeds (seed, seed+1, ...); more than 1 only for the "
                       "simulator (a real dataset is one run).")
 
 
@@ -165,7 +172,7 @@ def _default_planar_estimators() -> list[PlanarEstimatorConfig]:
 class PlanarExperimentConfig(StrictModel):
     family: Literal["planar"] = Field("planar", description="Experiment family (picks this schema).")
     experiment: PathName = Field("planar_sim", description="Name used for the run folder and reports.")
-    seed: int = Field(0, description="Seeds the simulator (Monte Carlo run k uses seed + k); real datasets have "
+    seed: int = Field(0, ge=0, description="Seeds the simulator (Monte Carlo run k uses seed + k); real datasets have "
                       "no randomness and accept only 0.")
     dataset: PlanarDatasetConfig = Field(
         default_factory=PlanarSimDatasetConfig, description="Tagged by `kind`: freiburg | victoria_park | planar_sim."
