@@ -84,11 +84,17 @@ def validate_raw(raw: dict[str, Any], source: str) -> BaseModel:
     family = raw.get("family", DEFAULT_FAMILY)
     if not isinstance(family, str):
         raise ConfigError(f"{source}: key 'family': must be a string")
+    if family not in FAMILY_CONFIGS:
+        raise ConfigError(f"{source}: key 'family': unknown family {family!r}; known: {sorted(FAMILY_CONFIGS)}")
     model = experiment_model(family)
     try:
         return model.model_validate(raw)
     except ValidationError as exc:
-        raise ConfigError(format_validation_error(exc, source, model)) from None
+        message = format_validation_error(exc, source, model)
+        if "family" not in raw:  # the keys of another family's file read as planar keys: say why
+            message += (f" (the file has no 'family' key, so it is read as a {DEFAULT_FAMILY} config; known "
+                        f"families: {sorted(FAMILY_CONFIGS)})")
+        raise ConfigError(message) from None
 
 
 def load_config(path: Path | None, overrides: list[str] | None = None, family: str | None = None) -> BaseModel:
@@ -96,7 +102,9 @@ def load_config(path: Path | None, overrides: list[str] | None = None, family: s
     if path is None:
         raw: dict[str, Any] = default_raw(family or DEFAULT_FAMILY)
     else:
-        raw = read_yaml(path)
+        # an empty (or all-comment) file would silently run the default planar experiment
+        raw = read_yaml(path, empty=(f"an experiment file names at least its family, e.g. 'family: "
+                                     f"{DEFAULT_FAMILY}' (slamlab dump-config --family F prints every key)"))
         if not isinstance(raw, dict):
             raise ConfigError(f"{path}: top level must be a mapping")
         if family is not None:

@@ -259,7 +259,39 @@ def format_validation_error(exc: ValidationError, source: str, union_tags: froze
     return f"{source}: " + "; ".join(problems)
 
 
-def read_yaml(path: Path) -> dict[str, Any]:
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that refuses a key repeated in one mapping (PyYAML keeps the last value silently:
+    ``seed: 0`` ... ``seed: 5`` would run seed 5 with no word)."""
+
+
+def _construct_unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode, deep: bool = False) -> Any:
+    seen: dict[Any, int] = {}
+    for key_node, _ in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":  # '<<: *anchor' merges, it is no key
+            continue
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            first = seen.setdefault(key, key_node.start_mark.line + 1)
+        except TypeError:  # an unhashable key (a list): the config validation names it
+            continue
+        if first != key_node.start_mark.line + 1:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"key {key!r} appears twice in one mapping (first at line {first})", key_node.start_mark)
+    return loader.construct_mapping(node, deep=deep)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_unique_mapping)
+
+
+def load_yaml_text(text: str) -> Any:
+    """YAML text as Python objects (safe tags only), refusing a key repeated in one mapping."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+
+
+def read_yaml(path: Path, empty: str | None = None) -> dict[str, Any]:
+    """The YAML mapping of ``path`` ({} for an empty file, or, with ``empty``, a ConfigError saying the file
+    holds no document followed by ``empty``, what the file should hold); a one-line ConfigError naming
+    ``file:line`` for unreadable, non-UTF-8 or invalid YAML (a key repeated in one mapping included)."""
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{path}: is a folder, not a config file")
@@ -275,12 +307,14 @@ def read_yaml(path: Path) -> dict[str, Any]:
         line, what = utf8_error(data, exc)
         raise ConfigError(f"{path}:{line}: {what}") from None
     try:
-        raw = yaml.safe_load(text)
+        raw = load_yaml_text(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{path}:{mark.line + 1}" if mark is not None else str(path)
         problem = getattr(exc, "problem", None) or str(exc)
         raise ConfigError(f"{where}: invalid YAML: {problem}") from None
+    if raw is None and empty is not None:
+        raise ConfigError(f"{path}: holds no keys (empty or only comments); {empty}")
     return {} if raw is None else raw
 
 
