@@ -518,14 +518,52 @@ def dataset_key(metrics: dict[str, Any]) -> str:
     return json.dumps(data_identity(metrics), sort_keys=True, default=str)
 
 
-def load_metrics(run_dir: Path) -> dict[str, Any]:
+# the sections of a metrics.json the reports read, and the JSON type each must have (a hand-edited or
+# foreign file of another shape would otherwise fail deep inside the report with an AttributeError)
+METRICS_SECTION_TYPES: dict[str, tuple[type, ...]] = {"estimators": (dict,), "dataset": (dict, type(None)),
+                                                      "plots": (list,), "notes": (list,)}
+_JSON_TYPE_NAMES = {dict: "an object", list: "a list", str: "a string", int: "a number", float: "a number",
+                    bool: "a boolean", type(None): "null"}
+
+
+def _json_type(value: Any) -> str:
+    return _JSON_TYPE_NAMES.get(type(value), type(value).__name__)
+
+
+def check_metrics_shape(path: Path, doc: Any, require_estimators: bool = False) -> dict[str, Any]:
+    """``doc`` (the parsed ``path``) if it has the shape of a run's metrics.json: an object whose sections
+    (:data:`METRICS_SECTION_TYPES`) have their types, every estimator entry and plot an object; else a
+    DataError naming the file and the key. ``require_estimators``: the file must hold ``estimators`` (a
+    run folder's; a pose-graph solve's metrics.json has none)."""
+    if not isinstance(doc, dict):
+        raise DataError(path, f"expected a JSON object (a slamlab metrics.json), got {_json_type(doc)}")
+    if require_estimators and "estimators" not in doc:
+        raise DataError(path, "key 'estimators' missing: not the metrics.json of a finished slamlab run")
+    for key, types in METRICS_SECTION_TYPES.items():
+        if key in doc and not isinstance(doc[key], types):
+            wanted = " or ".join(_JSON_TYPE_NAMES[t] for t in types)
+            raise DataError(path, f"key '{key}': expected {wanted}, got {_json_type(doc[key])}")
+    for name, entry in doc.get("estimators", {}).items():
+        if not isinstance(entry, dict):
+            raise DataError(path, f"key 'estimators.{name}': expected an object, got {_json_type(entry)}")
+    for i, plot in enumerate(doc.get("plots", [])):
+        if not isinstance(plot, dict) or not isinstance(plot.get("file"), str):
+            raise DataError(path, f"key 'plots.{i}': expected an object with a 'file' string")
+    return doc
+
+
+def load_metrics(run_dir: Path, require_estimators: bool = False) -> dict[str, Any]:
+    """The metrics.json of ``run_dir``, checked by :func:`check_metrics_shape`."""
     path = Path(run_dir) / "metrics.json"
     if not path.is_file():
         raise DataError(path, "not found: is this a finished slamlab run folder?")
     try:
-        return json.loads(path.read_text())
+        doc = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise DataError(path, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+    except UnicodeDecodeError as exc:
+        raise DataError(path, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    return check_metrics_shape(path, doc, require_estimators)
 
 
 def _lead(metrics: dict[str, Any], label: str) -> str:
@@ -684,7 +722,7 @@ def render_comparison(run_dirs: list[Path], out_dir: Path) -> tuple[Path, Path]:
     """Compare saved runs: per dataset, one headline row per (run, estimator); what differs in the configs."""
     run_dirs = [Path(d) for d in run_dirs]
     out_dir = Path(out_dir)
-    runs = [(d, load_metrics(d), read_config(d)) for d in run_dirs]
+    runs = [(d, load_metrics(d, require_estimators=True), read_config(d)) for d in run_dirs]
     labels = _run_labels(run_dirs)
     sections, plots, combined = dataset_sections(runs, labels, out_dir)
     diff = config_differences([c for _, _, c in runs])

@@ -69,13 +69,45 @@ def _log_axis_if(ax: Any, metric: str, values: Any, axis: str = "y") -> None:
             (ax.set_ylabel if axis == "y" else ax.set_xlabel)(f"{label}, log scale")
 
 
+# what the report reads of every run row of index.json (app.sweep.runner writes them) and its JSON type
+INDEX_RUN_KEYS: dict[str, tuple[type, ...]] = {"id": (str,), "status": (str,), "path": (str,), "dataset": (str,),
+                                               "estimators": (str,), "params": (dict,),
+                                               "seed": (int, type(None)), "attempts": (int,), "error": (str,)}
+
+
 def _read_json(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise DataError(path, "not found: is this a slamlab sweep folder?")
     try:
-        return json.loads(path.read_text())
+        doc = json.loads(path.read_text())
     except json.JSONDecodeError as exc:
         raise DataError(path, f"invalid JSON: {exc.msg}", line=exc.lineno) from None
+    except UnicodeDecodeError as exc:
+        raise DataError(path, f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    if not isinstance(doc, dict):
+        raise DataError(path, f"expected a JSON object, got {type(doc).__name__}")
+    return doc
+
+
+def check_index_shape(path: Path, index: dict[str, Any]) -> dict[str, Any]:
+    """``index`` (the parsed index.json at ``path``) if its ``runs`` is a list of rows holding
+    :data:`INDEX_RUN_KEYS` with their types and ``grid_keys`` a list of strings; else a DataError naming
+    the key (a damaged or hand-edited index would otherwise fail inside the report)."""
+    runs = index.get("runs")
+    if not isinstance(runs, list):
+        raise DataError(path, "key 'runs': missing or not a list (not a slamlab sweep index)")
+    grid_keys = index.get("grid_keys", [])
+    if not isinstance(grid_keys, list) or not all(isinstance(k, str) for k in grid_keys):
+        raise DataError(path, "key 'grid_keys': expected a list of strings")
+    for i, row in enumerate(runs):
+        if not isinstance(row, dict):
+            raise DataError(path, f"key 'runs.{i}': expected an object")
+        for key, types in INDEX_RUN_KEYS.items():
+            if key not in row:
+                raise DataError(path, f"key 'runs.{i}.{key}' missing")
+            if not isinstance(row[key], types) or isinstance(row[key], bool):
+                raise DataError(path, f"key 'runs.{i}.{key}': {row[key]!r} has the wrong type")
+    return index
 
 
 def _param_columns(runs: list[dict[str, Any]], grid_keys: list[str]) -> dict[str, list[Any]]:
@@ -91,7 +123,7 @@ def _param_columns(runs: list[dict[str, Any]], grid_keys: list[str]) -> dict[str
 def per_run_table(sweep_dir: Path) -> tuple[pd.DataFrame, dict[str, Any]]:
     """One row per (finished run, estimator): labels, grid values and every numeric metric."""
     sweep_dir = Path(sweep_dir)
-    index = _read_json(sweep_dir / "index.json")
+    index = check_index_shape(sweep_dir / "index.json", _read_json(sweep_dir / "index.json"))
     grid_keys = list(index.get("grid_keys", []))
     ok_runs = [r for r in index["runs"] if r["status"] == "ok"]
     params = _param_columns(ok_runs, grid_keys)
