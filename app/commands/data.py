@@ -23,11 +23,18 @@ def register(app: typer.Typer) -> None:
         data_root: Annotated[Optional[Path], typer.Option("--data-root")] = None,
     ) -> None:
         """Download (resumable) and unpack rgbd_dataset_<sequence>.tgz; never leaves a half-unpacked folder."""
+        from app.core.errors import RunFolderError
+        from app.core.output_guard import check_output_location
         from app.core.paths import resolve_data_root
         from app.rgbd.fetch import DEFAULT_BASE_URL, fetch_tum
         from app.core.progress import progress
 
         target = dest if dest is not None else resolve_data_root(data_root) / "tum_rgbd"
+        # a destination that can never hold the sequence is refused before the download
+        if target.exists() and not target.is_dir():
+            raise RunFolderError(f"{target}: exists and is not a folder (--dest is the folder the sequence "
+                                 f"is unpacked into)")
+        check_output_location(target)
         state = {"last": 0}
         with progress(1000, f"fetch {sequence}") as advance:
             def on_bytes(done: int, total: int | None) -> None:

@@ -28,7 +28,8 @@ def register(app: typer.Typer) -> None:
         sigma_px_start: Annotated[Optional[float], typer.Option(
             "--sigma-px-start", help="Start the iteration here instead of at the config's noise.sigma_px.")] = None,
         json_out: Annotated[Optional[Path], typer.Option("--json", help="Also write the estimate (summary and "
-                                                         "every solve) to this JSON file.")] = None,
+                                                         "every solve) to this JSON file (an existing one is "
+                                                         "moved aside, never overwritten).")] = None,
     ) -> None:
         """Estimate noise.sigma_px of a vislam drive from its own residuals (no ground truth) and the
         effective sigma for correlated track errors."""
@@ -50,6 +51,10 @@ def register(app: typer.Typer) -> None:
             raise ConfigError(f"--max-solves must be at least 1, got {max_solves}")
         if sigma_px_start is not None and not sigma_px_start > 0.0:
             raise ConfigError(f"--sigma-px-start must be positive, got {sigma_px_start}")
+        if json_out is not None:  # a --json that can never be written is refused before the solves
+            from app.core.output_guard import check_output_file
+
+            check_output_file(json_out, force=True, option="--json")
         seq = load_measurements(cfg, resolve_data_root(data_root))
         est = estimate_noise(cfg, seq, p, OUTER_MAX_SOLVES if max_solves is None else max_solves, joint,
                              sigma_px_start,
@@ -57,6 +62,7 @@ def register(app: typer.Typer) -> None:
         for line in format_estimate(est):
             typer.echo(line)
         if json_out is not None:
-            json_out.parent.mkdir(parents=True, exist_ok=True)
-            json_out.write_text(json.dumps({"config": str(config), **est.summary()}, indent=2))
+            from app.core.output_guard import prepare_output_file
+
+            prepare_output_file(json_out, force=True).write_text(json.dumps({"config": str(config), **est.summary()}, indent=2))
             typer.echo(f"written: {json_out}")

@@ -174,12 +174,12 @@ def check_output_location(path: Path, in_place: bool = True) -> None:
             raise RunFolderError(f"{path}: is not writable ({why})")
 
 
-def check_output_file(path: Path, force: bool) -> None:
+def check_output_file(path: Path, force: bool, option: str = "--out") -> None:
     """Refuse an output file that cannot be written as asked: a folder, below a dataset folder, or an
-    existing file without ``force``. Call before doing the work."""
+    existing file without ``force``. Call before doing the work (``option``: the one that named the file)."""
     path = Path(path)
     if path.is_dir():
-        raise RunFolderError(f"{path}: is a folder; --out needs a file name")
+        raise RunFolderError(f"{path}: is a folder; {option} needs a file name")
     refuse_dataset_folder(path.parent)
     check_output_location(path, in_place=False)  # after: its probe file must not land in a dataset
     if path.exists() and not force:
