@@ -71,6 +71,13 @@ def run(
             raise
         hint = missing_data_hint(config, set_ or [], data_root, root, Path(str(exc.path)))
         raise SlamlabError(f"{exc} {hint}") from None
+    except SlamlabError:
+        raise
+    except Exception as exc:
+        err = internal_error(exc)
+        if err is exc:
+            raise
+        raise err from exc
     typer.echo("\n".join(result.summary_lines))
     if result.failed:
         from app.core.errors import EXIT_ESTIMATOR_FAILED
@@ -78,6 +85,24 @@ def run(
         typer.echo(f"slamlab: {len(result.failed)} estimator(s) failed: {', '.join(result.failed)} (see "
                    f"{result.path / 'metrics.json'})", err=True)
         raise typer.Exit(EXIT_ESTIMATOR_FAILED)
+
+
+def internal_error(exc: Exception) -> Exception:
+    """What ``slamlab run`` raises for an exception that is neither a user error nor an estimator failure
+    (a bug) once the run's folder was kept (the runner's note names it; its FAILED marker holds the
+    traceback): an InternalError, one line on stderr. Without a kept folder (raised before one was made)
+    ``exc`` itself, so the traceback is not lost."""
+    from app.core.errors import InternalError, one_line
+    from app.runner import KEPT_FOLDER_NOTE
+
+    notes = list(getattr(exc, "__notes__", ()))
+    if not any(KEPT_FOLDER_NOTE in n for n in notes):
+        return exc
+    err = InternalError(f"internal error (a bug, not the input; please report it): {one_line(exc)}; the "
+                        f"traceback is in the kept folder's FAILED file and log.txt")
+    for note in notes:
+        err.add_note(note)
+    return err
 
 
 def missing_data_hint(config: Path, overrides: list[str], data_root_opt: Path | None, root: Path,

@@ -42,6 +42,8 @@ SUMMARY_COLUMNS: tuple[tuple[str, str], ...] = (
     ("ms/frame", "step_ms.median"))
 SUMMARY_MAX_WARNINGS = 20  # more are counted, all are in log.txt and metrics.json
 # what log.txt and the FAILED marker of a run stopped by Ctrl-C (SIGINT) say
+# the note a failed run's exception gets (after "the failed run's " / "the interrupted run's "), then the path
+KEPT_FOLDER_NOTE = "folder is kept for inspection: "
 INTERRUPTED = "interrupted (SIGINT / Ctrl-C): the run is incomplete, nothing of it is a result"
 
 
@@ -189,7 +191,7 @@ def run_experiment(config_path: Path | None, overrides: list[str], data_root: Pa
         run.close()
         kept = keep_failed(placement, reason)
         what = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
-        exc.add_note(f"the {what} run's folder is kept for inspection: {kept}")
+        exc.add_note(f"the {what} run's {KEPT_FOLDER_NOTE}{kept}")
         raise
     run.close()
     return RunResult(place_run(placement), metrics, run.warnings)

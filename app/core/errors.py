@@ -5,7 +5,8 @@ Exit codes of every command: 0 success; 1 a sweep with failed or timed-out runs;
 data, arguments, output folder); 3 an estimator or solver failed on its input (numerically singular,
 overflow) or diverged: ``slamlab run`` writes the run (the other estimators' results kept, the failure in
 metrics.json and the report) and exits with 3; ``slamlab pgo`` writes nothing and exits with 3;
-130 interrupted (Ctrl-C).
+70 (``EX_SOFTWARE``) ``slamlab run`` stopped by an internal error (a bug, not the input): one line, the
+traceback in the kept ``<out>.failed-<time>/FAILED``; 130 interrupted (Ctrl-C).
 """
 from __future__ import annotations
 
@@ -35,6 +36,7 @@ class RunFolderError(SlamlabError):
 EXIT_USER_ERROR = 2
 EXIT_ESTIMATOR_FAILED = 3
 EXIT_INTERRUPTED = 130
+EXIT_INTERNAL_ERROR = 70  # sysexits.h EX_SOFTWARE
 
 
 class EstimatorFailed(SlamlabError):
@@ -48,3 +50,10 @@ def one_line(exc: BaseException) -> str:
     """``Type: message`` on one line (gtsam's messages span several)."""
     text = " ".join(str(exc).split())
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+class InternalError(SlamlabError):
+    """A run stopped by an exception that is no user error and no estimator failure (a bug): the message
+    says what was raised, the run's kept folder holds the traceback (its FAILED marker and log.txt)."""
+
+    exit_code = EXIT_INTERNAL_ERROR
