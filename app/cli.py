@@ -140,12 +140,18 @@ def report(
 
         if len(run_dirs) != 1:
             raise SlamlabError("give exactly one sweep folder (a folder with index.json) to report on")
+        from app.sweep.report import read_index
+
+        read_index(run_dirs[0])  # checked before the output folder is made
         html_path = render_sweep_report(run_dirs[0], prepare_output_dir(out, "sweep_report", force=force))
         typer.echo(f"report: {html_path}")
         return
-    for d in run_dirs:
+    from app.core.report import load_metrics
+
+    for d in run_dirs:  # every input checked before the output folder is made
         if not (d / "metrics.json").is_file():
             raise SlamlabError(f"{d}: not a finished run folder (no metrics.json)")
+        load_metrics(d, require_estimators=True)
     out_dir = prepare_output_dir(out, "report", force=force)
     _, html_path = render_comparison(run_dirs, out_dir)
     typer.echo(f"report: {html_path}")

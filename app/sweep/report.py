@@ -89,6 +89,12 @@ def _read_json(path: Path) -> dict[str, Any]:
     return doc
 
 
+def read_index(sweep_dir: Path) -> dict[str, Any]:
+    """The index.json of ``sweep_dir``, checked by :func:`check_index_shape`."""
+    path = Path(sweep_dir) / "index.json"
+    return check_index_shape(path, _read_json(path))
+
+
 def check_index_shape(path: Path, index: dict[str, Any]) -> dict[str, Any]:
     """``index`` (the parsed index.json at ``path``) if its ``runs`` is a list of rows holding
     :data:`INDEX_RUN_KEYS` with their types and ``grid_keys`` a list of strings; else a DataError naming
@@ -123,7 +129,7 @@ def _param_columns(runs: list[dict[str, Any]], grid_keys: list[str]) -> dict[str
 def per_run_table(sweep_dir: Path) -> tuple[pd.DataFrame, dict[str, Any]]:
     """One row per (finished run, estimator): labels, grid values and every numeric metric."""
     sweep_dir = Path(sweep_dir)
-    index = check_index_shape(sweep_dir / "index.json", _read_json(sweep_dir / "index.json"))
+    index = read_index(sweep_dir)
     grid_keys = list(index.get("grid_keys", []))
     ok_runs = [r for r in index["runs"] if r["status"] == "ok"]
     params = _param_columns(ok_runs, grid_keys)
