@@ -323,3 +323,18 @@ def test_an_error_before_the_run_folder_exists_keeps_its_traceback():
     err = internal_error(late)
     assert isinstance(err, InternalError) and "KeyError: 'mid-run'" in str(err)
     assert err.__notes__ == late.__notes__
+
+
+@pytest.mark.parametrize("config, estimators", [
+    ("vislam_sim_short.yaml", "[ekf_vislam, isam2]"),
+    ("vio_euroc_v1_01.yaml", "[imu_only, msckf]"),
+])
+def test_an_estimator_named_twice_in_a_vislam_list_names_the_key(config, estimators):
+    """Before: both ran, the second result replaced the first in metrics.json without a word."""
+    first = estimators.strip("[]").split(", ")[0]
+    repeated = estimators.replace("]", f", {first}]")
+    with pytest.raises(ConfigError, match=rf"key 'estimators': estimator names must be unique, repeated: "
+                                          rf"\['{first}'\]"):
+        load_config(CONFIG_DIR / config, [f"estimators={repeated}"])
+    assert list(load_config(CONFIG_DIR / config, [f"estimators={estimators}"]).estimators) == \
+        estimators.strip("[]").split(", ")  # control
