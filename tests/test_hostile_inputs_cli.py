@@ -338,3 +338,24 @@ def test_an_estimator_named_twice_in_a_vislam_list_names_the_key(config, estimat
         load_config(CONFIG_DIR / config, [f"estimators={repeated}"])
     assert list(load_config(CONFIG_DIR / config, [f"estimators={estimators}"]).estimators) == \
         estimators.strip("[]").split(", ")  # control
+
+
+def test_a_freiburg_landmark_missing_from_the_world_file_names_its_line(tmp_path, capsys):
+    """Before: the run finished and the landmark RMSE silently left the unknown landmark out."""
+    root = tmp_path / "root"
+    (root / "fr").mkdir(parents=True)
+    (root / "fr" / "world.dat").write_text("1 2 1\n2 0 4\n")
+    sensor = root / "fr" / "sensor.dat"
+    cfg = tmp_path / "fr.yaml"
+    cfg.write_text("family: planar\ndataset: {kind: freiburg, sensor_file: fr/sensor.dat, world_file: fr/world.dat}\n"
+                   "output: {video: false}\nestimators: [{name: ekf, kind: ekf}]\n")
+    steps = "ODOMETRY 0.1 0.1 0.0\nSENSOR 1 1.9 0.37\nODOMETRY 0.1 0.1 0.0\nSENSOR 2 3.8 1.5\n"
+    sensor.write_text(steps + "ODOMETRY 0.1 0.1 0.0\nSENSOR 99 1.0 0.3\nSENSOR 1 1.8 0.36\n")
+    argv = ["run", str(cfg), "--data-root", str(root), "--out", str(tmp_path / "o")]
+    assert main(argv) == EXIT_USER_ERROR
+    err = _one_line_error(capsys)
+    assert f"{sensor}:6: landmark 99 is not in the world file {root / 'fr' / 'world.dat'}" in err
+    sensor.write_text(steps + "ODOMETRY 0.1 0.1 0.0\nSENSOR 1 1.8 0.36\n")  # control
+    assert main(argv) == 0
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["estimators"]["ekf"]["num_landmarks"] == 2

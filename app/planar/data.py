@@ -156,8 +156,8 @@ def load_freiburg(
     as the ground truth, the landmarks of ``world_path`` (no ground-truth poses).
 
     Raises DataError (``file:line``) on a wrong token count, a non-number, NaN/inf, an unknown record
-    type, a SENSOR line before the first ODOMETRY, a landmark observed twice in one step, a missing
-    file, and (``negative_range="error"``) on a range <= 0. See the module docstring.
+    type, a SENSOR line before the first ODOMETRY, a landmark observed twice in one step, a landmark
+    missing from ``world_path``, a missing file, and (``negative_range="error"``) on a range <= 0. See the module docstring.
     ``max_steps``: stop reading at the ODOMETRY line that would start step ``max_steps + 1``.
     """
     if negative_range not in ("drop", "error"):
@@ -167,6 +167,7 @@ def load_freiburg(
     path = pathlib.Path(sensor_path)
     builders: list[_StepBuilder] = []
     dropped: list[dict[str, object]] = []
+    first_seen: dict[int, int] = {}  # landmark id -> line of its first observation
     for lineno, toks in _lines(path):
         tag = toks[0]
         if tag == "ODOMETRY":
@@ -192,12 +193,22 @@ def load_freiburg(
                 )
                 continue
             builders[-1].add(lid, rng, bearing, path, lineno)
+            first_seen.setdefault(lid, lineno)
         else:
             raise DataError(path, f"unknown record type {tag!r} (expected ODOMETRY or SENSOR)", lineno)
     if not builders:
         raise DataError(path, "no ODOMETRY lines in file")
     steps = [b.build() for b in builders]
     gt_landmarks = None if world_path is None else load_freiburg_world(world_path)
+    if gt_landmarks is not None:
+        # an observed landmark the ground truth lacks would be left out of the landmark RMSE unsaid
+        unknown = sorted(set(first_seen) - set(gt_landmarks))
+        if unknown:
+            lid = unknown[0]
+            more = f" ({len(unknown)} such ids: {unknown[:10]})" if len(unknown) > 1 else ""
+            raise DataError(path, f"landmark {lid} is not in the world file {world_path}{more}: another map's "
+                            "world file? (dataset.world_file: null runs without landmark ground truth)",
+                            first_seen[lid])
     info: dict[str, object] = {
         "name": "freiburg",
         "kind": "freiburg",
