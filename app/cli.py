@@ -1,7 +1,8 @@
 """The ``slamlab`` command line: thin entry points over the library (evo style).
 
 Every user error (config, data, output folder) is one line on stderr and exit code 2; an estimator that
-failed gives exit code 3 (the exit codes: :mod:`app.core.errors`).
+failed gives exit code 3; a run stopped by an internal error after its folder was kept, one line naming the
+folder and exit code 70 (the exit codes: :mod:`app.core.errors`).
 """
 from __future__ import annotations
 
