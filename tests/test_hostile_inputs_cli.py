@@ -168,7 +168,8 @@ def test_malformed_set_is_one_line(capsys, assignment, fragment):
 def _finished_run(tmp_path: Path) -> Path:
     from app.runner import run_experiment
 
-    return run_experiment(PLANAR_SIM, FAST_PLANAR[1::2], tmp_path, tmp_path / "run").path
+    overrides = [*FAST_PLANAR[1::2], "estimators=[{name: ekf, kind: ekf}]"]
+    return run_experiment(PLANAR_SIM, overrides, tmp_path, tmp_path / "run").path
 
 
 @pytest.mark.parametrize("doc, fragment", [
@@ -250,16 +251,15 @@ def test_noise_estimate_json_that_is_a_folder_is_refused_before_the_solves(tmp_p
     assert main(["noise-estimate", cfg, "--max-solves", "1", "--json", str(tmp_path)]) == EXIT_USER_ERROR
     assert f"{tmp_path}: is a folder; --json needs a file name" in _one_line_error(capsys)
     assert loaded == []
-    # control: a file is written; a second estimate moves the first aside instead of overwriting it
+    # control: the estimate is written, an earlier file there is moved aside instead of overwritten
     out = tmp_path / "est" / "sigma.json"
+    out.parent.mkdir()
+    out.write_text(json.dumps({"marker": "earlier"}))
     assert main(["noise-estimate", cfg, "--max-solves", "1", "--json", str(out)]) == 0
-    first = json.loads(out.read_text())
-    assert first["config"] == cfg and len(loaded) == 1
-    out.write_text(json.dumps({**first, "marker": "first"}))
-    assert main(["noise-estimate", cfg, "--max-solves", "1", "--json", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert written["config"] == cfg and "marker" not in written and len(loaded) == 1
     kept = [p for p in out.parent.iterdir() if p != out]
-    assert len(kept) == 1 and json.loads(kept[0].read_text())["marker"] == "first"
-    assert "marker" not in json.loads(out.read_text())
+    assert len(kept) == 1 and json.loads(kept[0].read_text()) == {"marker": "earlier"}
 
 
 # ------------------------------------------------------------------------------ an estimator raising mid-run
