@@ -1,7 +1,8 @@
 """The ``slamlab`` command line: thin entry points over the library (evo style).
 
 Every user error (config, data, output folder) is one line on stderr and exit code 2; an estimator that
-failed gives exit code 3 (the exit codes: :mod:`app.core.errors`).
+failed gives exit code 3; a run stopped by an internal error after its folder was kept, one line naming the
+folder and exit code 70 (the exit codes: :mod:`app.core.errors`).
 """
 from __future__ import annotations
 
@@ -71,6 +72,13 @@ def run(
             raise
         hint = missing_data_hint(config, set_ or [], data_root, root, Path(str(exc.path)))
         raise SlamlabError(f"{exc} {hint}") from None
+    except SlamlabError:
+        raise
+    except Exception as exc:
+        err = internal_error(exc)
+        if err is exc:
+            raise
+        raise err from exc
     typer.echo("\n".join(result.summary_lines))
     if result.failed:
         from app.core.errors import EXIT_ESTIMATOR_FAILED
@@ -78,6 +86,24 @@ def run(
         typer.echo(f"slamlab: {len(result.failed)} estimator(s) failed: {', '.join(result.failed)} (see "
                    f"{result.path / 'metrics.json'})", err=True)
         raise typer.Exit(EXIT_ESTIMATOR_FAILED)
+
+
+def internal_error(exc: Exception) -> Exception:
+    """What ``slamlab run`` raises for an exception that is neither a user error nor an estimator failure
+    (a bug) once the run's folder was kept (the runner's note names it; its FAILED marker holds the
+    traceback): an InternalError, one line on stderr. Without a kept folder (raised before one was made)
+    ``exc`` itself, so the traceback is not lost."""
+    from app.core.errors import InternalError, one_line
+    from app.runner import KEPT_FOLDER_NOTE
+
+    notes = list(getattr(exc, "__notes__", ()))
+    if not any(KEPT_FOLDER_NOTE in n for n in notes):
+        return exc
+    err = InternalError(f"internal error (a bug, not the input; please report it): {one_line(exc)}; the "
+                        f"traceback is in the kept folder's FAILED file and log.txt")
+    for note in notes:
+        err.add_note(note)
+    return err
 
 
 def missing_data_hint(config: Path, overrides: list[str], data_root_opt: Path | None, root: Path,
@@ -115,12 +141,18 @@ def report(
 
         if len(run_dirs) != 1:
             raise SlamlabError("give exactly one sweep folder (a folder with index.json) to report on")
+        from app.sweep.report import read_index
+
+        read_index(run_dirs[0])  # checked before the output folder is made
         html_path = render_sweep_report(run_dirs[0], prepare_output_dir(out, "sweep_report", force=force))
         typer.echo(f"report: {html_path}")
         return
-    for d in run_dirs:
+    from app.core.report import load_metrics
+
+    for d in run_dirs:  # every input checked before the output folder is made
         if not (d / "metrics.json").is_file():
             raise SlamlabError(f"{d}: not a finished run folder (no metrics.json)")
+        load_metrics(d, require_estimators=True)
     out_dir = prepare_output_dir(out, "report", force=force)
     _, html_path = render_comparison(run_dirs, out_dir)
     typer.echo(f"report: {html_path}")
