@@ -359,3 +359,28 @@ def test_a_freiburg_landmark_missing_from_the_world_file_names_its_line(tmp_path
     assert main(argv) == 0
     metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert metrics["estimators"]["ekf"]["num_landmarks"] == 2
+
+
+# ------------------------------------------------------------------------------------------------ RGB-D
+
+def test_a_tum_folder_without_ground_truth_says_nothing_is_scored(tmp_path):
+    """A folder without groundtruth.txt runs (a user's own recording), and the run says why ATE / RPE are null;
+    the control with the ground truth scores it and has no such note."""
+    from conftest import data_root_path, require_data
+
+    src = require_data(data_root_path() / "7scenes_redkitchen" / "rgb.txt", "7-Scenes redkitchen").parent
+    notes = {}
+    for name, keep in (("with_gt", True), ("without_gt", False)):
+        seq = tmp_path / name / "seq"
+        seq.mkdir(parents=True)
+        for part in ("rgb", "depth", "rgb.txt", "depth.txt") + (("groundtruth.txt",) if keep else ()):
+            (seq / part).symlink_to(src / part)
+        out = tmp_path / f"run_{name}"
+        assert main(["run", str(CONFIG_DIR / "rgbd_7scenes_redkitchen.yaml"), "--data-root", str(seq.parent),
+                     "--out", str(out), "--set", "dataset.path=seq", "--set", "dataset.max_frames=8",
+                     "--set", "estimators=[{kind: direct_vo, name: direct_vo}]"]) == 0
+        metrics = json.loads((out / "metrics.json").read_text())
+        notes[name] = [n for n in metrics["notes"] if n.startswith("no ground truth")]
+        assert (metrics["estimators"]["direct_vo"]["ate_rmse_m"] is None) == (not keep)
+    assert notes["with_gt"] == [] and len(notes["without_gt"]) == 1
+    assert "ATE, RPE and NEES are not computed" in notes["without_gt"][0]

@@ -40,6 +40,7 @@ from app.rgbd.slam_estimator import (
 from app.rgbd.tum import TumDatasetConfig, load_tum_sequence, matrices_to_tum, read_tum_trajectory
 
 BUILTIN_ORBIT = "builtin:orbit"
+MIN_SCORED_POSES = 3  # an SE(3)-aligned ATE needs at least 3 matched poses (evo's Umeyama fit)
 
 
 @dataclass
@@ -238,7 +239,7 @@ class RgbdPipeline(Pipeline):
                 "nees_mean": None,  # defined for pose graphs with pgo.marginals (keyframe NEES)
             }
             a = None
-            if len(data.gt_stamps_s) >= 3 and len(r.poses) >= 3:
+            if len(data.gt_stamps_s) >= MIN_SCORED_POSES and len(r.poses) >= MIN_SCORED_POSES:
                 a = ate(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c, align="se3")
                 rpe = rpe_per_second(r.stamps_s, r.poses, data.gt_stamps_s, data.gt_T_w_c)
                 diverged = r.extra.get("invalid_poses", 0) > 0
@@ -272,6 +273,11 @@ class RgbdPipeline(Pipeline):
             "optimisation); fps = frames / runtime_s (all of it). The alignment's numba kernels are loaded "
             "once before the estimators (jit_warmup_s), outside every estimator's time.",
         ]
+        if len(data.gt_stamps_s) < MIN_SCORED_POSES:
+            msg = (f"no ground truth to score against ({len(data.gt_stamps_s)} ground-truth poses; the folder has no "
+                   "groundtruth.txt or none of its poses): ATE, RPE and NEES are not computed")
+            self.log.warning(msg)
+            notes.append(msg)
         if initialised:
             notes.append("initialise_from_ground_truth: every estimate starts at the ground-truth pose of the "
                          "first frame (the only ground truth the estimators received); ATE / RPE do not "

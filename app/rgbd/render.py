@@ -98,7 +98,7 @@ class RenderConfig(StrictModel):
     fps: float = Field(30.0, gt=0.0, description="Frame rate of the rendered sequence [Hz].")
     start_s: float = Field(0.0, ge=0.0, description="Offset from the trajectory's first stamp [s].")
     duration_s: float | None = Field(None, gt=0.0, description="null = to the end of the trajectory.")
-    seed: int = Field(0, description="Seeds the scene layout and textures and the per-frame sensor noise.")
+    seed: int = Field(0, ge=0, description="Seeds the scene layout and textures and the per-frame sensor noise.")
     depth_scale: float = Field(
         DEPTH_SCALE_TUM, gt=0.0, description="Depth PNG units per metre (TUM: 5000); depth is quantised to "
         "1/depth_scale [m].")
