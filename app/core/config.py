@@ -240,12 +240,24 @@ def _list_item(node: list[Any], part: str, key: str) -> Any:
     return node[_index(node, part, key)]
 
 
+# the labels pydantic puts into an error's location for the members of a plain union (``tuple[...] | float``:
+# 'tuple[constrained-float, constrained-float]', 'constrained-float', 'float', ...); a field name never has a
+# bracket or a hyphen, nor is it one of the scalar type names
+_UNION_MEMBER_TYPES = frozenset({"float", "int", "str", "bool", "none", "bytes", "dict", "list", "tuple", "set"})
+
+
+def _is_union_member_label(part: object) -> bool:
+    return isinstance(part, str) and ("[" in part or "-" in part or part in _UNION_MEMBER_TYPES)
+
+
 def format_validation_error(exc: ValidationError, source: str, union_tags: frozenset[str] = frozenset()) -> str:
     """One line per problem, each naming the dotted key (``union_tags``: discriminator values pydantic
-    inserts into the locations of tagged unions, dropped from the dotted key)."""
+    inserts into the locations of tagged unions, dropped from the dotted key, as are the member labels of
+    plain unions; a problem repeated word for word is given once)."""
     problems = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"] if not (isinstance(p, str) and p in union_tags))
+        loc = ".".join(str(p) for p in err["loc"]
+                       if not (isinstance(p, str) and p in union_tags) and not _is_union_member_label(p))
         # raised for the model: the key inside it is in the context
         if err["type"] in (*MISPLACED_BOOL_ERRORS, UNSAFE_NAME_ERROR, KEYED_ERROR, NEGATIVE_SEED_ERROR):
             loc = ".".join(p for p in (loc, str(err.get("ctx", {}).get("key", ""))) if p)
@@ -255,7 +267,9 @@ def format_validation_error(exc: ValidationError, source: str, union_tags: froze
         if err["type"] == "value_error":  # pydantic prefixes a validator's ValueError with "Value error, "
             msg = msg.removeprefix("Value error, ")
         # an error of a whole model (its own validator) has no key to name
-        problems.append(f"key '{loc}': {msg}" if loc else msg)
+        problem = f"key '{loc}': {msg}" if loc else msg
+        if problem not in problems:
+            problems.append(problem)
     return f"{source}: " + "; ".join(problems)
 
 
