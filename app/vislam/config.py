@@ -499,6 +499,22 @@ class VislamGtsamConfig(StrictModel):
         1, ge=1, description="fixed_lag*: check relinearisation every N updates (null = relinearize_skip). A "
         "key leaves the window with a marginal linearised at its current point; checked only every 10th update "
         "it may leave still at its first guess and anchor the window there (docs/vislam.md).")
+    track_error_model: Literal["white", "ar1"] = Field(
+        "white", description="Graphs only (isam2, batch, fixed_lag and their *_preint kinds; the EKF keeps white "
+        "per-frame pixel errors): 'white' = every stereo observation its own GenericStereoFactor3D with independent "
+        "errors; 'ar1' = the errors of a track are AR(1) across consecutive frames, e_k = rho e_{k-1} + eta_k "
+        "(rho = track_autocorrelation), and the graph holds their exact prewhitened (Prais-Winsten) likelihood: a "
+        "track's first factor (and the first after a gap: an observation not in the frame after the track's previous "
+        "factor) is the marginal GenericStereoFactor3D, every later one the CustomFactor r_k - rho r_{k-1} on "
+        "(X(k-1), X(k), L(j)) with the stereo sigmas times sqrt(1 - rho^2) (factors/stereo_ar1.py). The robust "
+        "kernel acts on each factor's whitened residual (the prewhitened one for the CustomFactors; a threshold in "
+        "pixels applies to its px residual: divided by that factor's sigma); factor_gate_px still gates each "
+        "observation's own reprojection (one frame, px) before it becomes a factor.")
+    track_autocorrelation: Annotated[float, Field(ge=0.0, lt=1.0)] = Field(
+        0.5, description="track_error_model 'ar1': rho, the lag-1 autocorrelation of a track's pixel errors "
+        "between consecutive frames (GT-free: slamlab noise-estimate's track_autocorrelation_pooled); the stereo "
+        "sigma (gtsam.sigma_px or noise.sigma_px) is the errors' marginal sigma. Read only with 'ar1' (with 'white' no "
+        "factor depends on it).")
     compute_marginals: bool = Field(False, description="Pose marginals for NEES (slow on long runs; not for "
                                     "fixed_lag*, whose full graph no longer exists).")
     gravity_mps2: PositiveFloat = Field(

@@ -77,6 +77,7 @@ from factors.between import biased_motion_error_gtsam
 from factors.gtsam_adapters import pose3, reorder_vw_wv
 from factors.se3 import exp_se3, inv_se3
 from factors.stereo import project, three_number_measurement, triangulate
+from factors.stereo_ar1 import prewhitened_stereo_factor
 
 def stereo_sigma_px(n: VislamNoiseConfig, g: VislamGtsamConfig) -> float:
     """The stereo factors' pixel sigma: gtsam.sigma_px, else noise.sigma_px."""
@@ -89,11 +90,12 @@ def graph_stereo_row(n: VislamNoiseConfig) -> str:
     return "mean" if n.stereo_row == "both" else n.stereo_row
 
 
-def stereo_noise_model(n: VislamNoiseConfig, g: VislamGtsamConfig):
+def stereo_noise_model(n: VislamNoiseConfig, g: VislamGtsamConfig, sigma_scale: float = 1.0):
     """The stereo factors' noise: sigma (px) on (uL, uR, v), the v row's by ``noise.stereo_row``
     (:func:`factors.stereo.three_number_measurement`), under ``gtsam.robust_kernel``; GTSAM's kernels act on the
-    whitened norm, so a threshold in pixels is divided by the sigma."""
-    sigma = stereo_sigma_px(n, g)
+    whitened norm, so a threshold in pixels is divided by the sigma. ``sigma_scale``: every sigma times this (the
+    prewhitened AR(1) factors' sqrt(1 - rho^2)), the pixel threshold divided by the scaled sigma."""
+    sigma = stereo_sigma_px(n, g) * sigma_scale
     base = gtsam.noiseModel.Diagonal.Sigmas(three_number_measurement(np.zeros((1, 4)), sigma, graph_stereo_row(n))[1])
     if g.robust_kernel == "none":
         return base
@@ -156,6 +158,13 @@ class _StereoBook:
         self.noise = stereo_noise_model(n, g)
         self.sigma_px = stereo_sigma_px(n, g)
         self.body_P_sensor = pose3(seq.T_i_c)
+        # gtsam.track_error_model "ar1": each landmark's latest factor (frame, measurement), so that an observation
+        # in the next frame becomes the prewhitened factor r_k - rho r_{k-1} (sigmas times sqrt(1 - rho^2))
+        self.ar1 = g.track_error_model == "ar1"
+        if self.ar1:
+            self.rho = g.track_autocorrelation
+            self.noise_ar1 = stereo_noise_model(n, g, float(np.sqrt(1.0 - self.rho**2)))
+            self.last_factor: dict[int, tuple[int, np.ndarray]] = {}
         if n.landmark_prior_sigma_m is not None:
             self.lm_prior = gtsam.noiseModel.Isotropic.Sigma(3, n.landmark_prior_sigma_m)
         self.pending: dict[int, list[tuple[int, np.ndarray]]] = {}
@@ -167,6 +176,8 @@ class _StereoBook:
         self.gone: set[int] = set()
         self.first_frame = 0
         self.stats = {"gated_observations": 0, "init_outliers_dropped": 0, "cheirality_skipped": 0, "single_observation_landmarks": 0, "stereo_factors": 0, "far_landmarks_skipped": 0}
+        if self.ar1:
+            self.stats["prewhitened_stereo_factors"] = 0
 
     def factor(self, k: int, j: int, z: np.ndarray) -> gtsam.GenericStereoFactor3D:
         """The stereo factor of one 4-number observation z (4,) of landmark j from frame k."""
@@ -177,8 +188,19 @@ class _StereoBook:
         observations (per observation it cost 9 of the 59 s of iSAM2 on 2020/0027, docs/vislam.md)."""
         return three_number_measurement(z, self.sigma_px, graph_stereo_row(self.n))[0]
 
-    def _factor3(self, k: int, j: int, m3: np.ndarray) -> gtsam.GenericStereoFactor3D:
+    def _factor3(self, k: int, j: int, m3: np.ndarray) -> gtsam.NonlinearFactor:
+        """Landmark j's factor of measurement m3 (uL, uR, v) from frame k. White errors: GenericStereoFactor3D.
+        ``track_error_model: ar1``: the prewhitened CustomFactor on (X(k-1), X(k), L(j)) if the landmark's previous
+        factor is from frame k-1 (still in the solver's window), else (a track's first factor, or after a gap)
+        the marginal GenericStereoFactor3D; the factors of a landmark must be made in frame order."""
         self.stats["stereo_factors"] += 1
+        if self.ar1:
+            prev = self.last_factor.get(j)
+            self.last_factor[j] = (k, m3)
+            if prev is not None and prev[0] == k - 1 and k - 1 >= self.first_frame:
+                self.stats["prewhitened_stereo_factors"] += 1
+                return prewhitened_stereo_factor(self.noise_ar1, X(k - 1), X(k), L(j), prev[1], m3, self.rho,
+                                                 self.K, self.seq.T_i_c)
         uL, uR, v = m3.tolist()
         return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, v), self.noise, X(k), L(j),
                                            self.K, self.body_P_sensor)
@@ -367,8 +389,10 @@ def _stereo_factors_behind(graph: gtsam.NonlinearFactorGraph, values: gtsam.Valu
     bad = 0
     for i in range(graph.size()):
         f = graph.at(i)
-        if isinstance(f, gtsam.GenericStereoFactor3D):
-            kx, kl = f.keys()
+        keys = f.keys() if f is not None else []
+        if isinstance(f, gtsam.GenericStereoFactor3D) or (  # or a prewhitened one: (X(k-1), X(k), L(j))
+                isinstance(f, gtsam.CustomFactor) and len(keys) == 3 and _is_landmark(keys[2])):
+            kx, kl = keys[-2], keys[-1]
             T_c_w = T_c_i @ inv_se3(values.atPose3(kx).matrix())
             m = values.atPoint3(kl)
             bad += int((T_c_w[2, :3] @ m + T_c_w[2, 3]) <= 0)
@@ -818,7 +842,8 @@ class ViBatch(_GraphEstimator):
         self.book.finish()
         graph, values = self.graph, self.values
         recoveries = 0
-        py = self.builder.gyro_bias  # the bias motion factors are Python CustomFactors: LM driven from Python
+        # the bias motion factors and the prewhitened stereo factors are Python CustomFactors: LM driven from Python
+        py = self.builder.gyro_bias or self.book.ar1
         try:
             current, iters, iteration_ms = _optimize_lm(graph, values, g.batch_max_iterations, g.batch_lambda_initial, py)
         except RuntimeError:
