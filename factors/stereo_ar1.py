@@ -91,12 +91,15 @@ def calib_tuple(K: gtsam.Cal3_S2Stereo) -> np.ndarray:
 
 
 def prewhitened_stereo_factor(noise, key_prev: int, key_pose: int, key_landmark: int, z3_prev: np.ndarray,
-                              z3: np.ndarray, rho: float, K: gtsam.Cal3_S2Stereo, T_i_c: np.ndarray) -> gtsam.CustomFactor:
+                              z3: np.ndarray, rho: float, K: gtsam.Cal3_S2Stereo, body_P_sensor) -> gtsam.CustomFactor:
     """A ``gtsam.CustomFactor`` on (X_{k-1}, X_k, L_j) with error :func:`prewhitened_stereo_residual` and
     ``noise`` (sigma_eta per row, under the graphs' robust kernel: the kernel acts on this prewhitened residual
-    in its whitened units)."""
+    in its whitened units). ``body_P_sensor``: the camera in the IMU frame, T_i_c, as the Pose3 the graphs' own
+    GenericStereoFactor3D gets (a 4x4 array is converted the same way: GTSAM's Pose3 of a slightly non-orthonormal
+    matrix differs from it at 1e-6, so the residual uses GTSAM's)."""
     Kt = calib_tuple(K)
-    T_c_i = np.linalg.inv(np.asarray(T_i_c, dtype=float))
+    bPs = body_P_sensor if isinstance(body_P_sensor, gtsam.Pose3) else gtsam.Pose3(np.asarray(body_P_sensor, float))
+    T_c_i = bPs.inverse().matrix()
     z_prev = np.asarray(z3_prev, dtype=float).copy()
     z_cur = np.asarray(z3, dtype=float).copy()
     rho = float(rho)

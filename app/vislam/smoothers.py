@@ -200,7 +200,7 @@ class _StereoBook:
             if prev is not None and prev[0] == k - 1 and k - 1 >= self.first_frame:
                 self.stats["prewhitened_stereo_factors"] += 1
                 return prewhitened_stereo_factor(self.noise_ar1, X(k - 1), X(k), L(j), prev[1], m3, self.rho,
-                                                 self.K, self.seq.T_i_c)
+                                                 self.K, self.body_P_sensor)
         uL, uR, v = m3.tolist()
         return gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uL, uR, v), self.noise, X(k), L(j),
                                            self.K, self.body_P_sensor)
