@@ -21,7 +21,11 @@ Velocity-input graph (identical information to the EKF):
   point has one row coordinate (rectified): ``noise.stereo_row = "mean"`` (and ``"both"``, the EKF's four
   independent numbers, whose information this is exactly) gives it the mean of vL and vR with sigma_px /
   sqrt(2) (:func:`factors.stereo.three_number_measurement`), ``"left"`` vL alone (vR unused): the EKF's
-  measurement of the same key. The reprojection
+  measurement of the same key. With ``gtsam.track_error_model = "ar1"`` (graphs only; the EKF keeps white
+  errors) a track's errors are AR(1) with ``gtsam.track_autocorrelation`` rho: its first factor (and the first
+  after a gap) is this factor, every observation in the frame after the track's previous factor is the
+  prewhitened CustomFactor ``r_k - rho r_{k-1}`` on (X(k-1), X(k), L(j)) with the sigmas times sqrt(1 - rho^2)
+  under the same kernel (:func:`factors.stereo_ar1.prewhitened_stereo_factor`). The reprojection
   gate (``factor_gate_px``) compares an observation with the landmark's initial triangulation or, with
   ``factor_gate_reference = "estimate"``, with the solver's current estimate of it.
 - A landmark enters the graph once it has >= ``min_observations`` usable observations (a landmark
