@@ -39,6 +39,8 @@ noise:
 tracks:
   frame_gate: true
 gtsam:
+  # track_error_model stays white: the AR(1) prewhitened factors (docs/vislam_real_drives.md section 19) at the
+  # GT-free sigma_hat 0.630 px / rho 0.489 give iSAM2 2.906 m (white at 0.630 px: 3.149; shipped 2.699); at 3 px 2.709
   # landmark depth policy, the same 40 m for filter and graphs, per LANDMARK (no per-observation selection):
   # EKF 4.43 -> 3.85 (DR 4.13), iSAM2 3.87 -> 3.79, batch 3.80 -> 3.74, fixed-lag 3.92 -> 3.81 m (docs/vislam_real_drives.md)
   max_depth_m: 40.0

@@ -41,6 +41,9 @@ noise:
 tracks:
   frame_gate: true
 gtsam:
+  # track_error_model stays white: the AR(1) prewhitened factors (docs/vislam_real_drives.md section 19) at the
+  # GT-free sigma_hat 0.555 px / rho 0.530 give iSAM2 1.310 m (white at 0.555 px: 1.408; shipped 1.046); at 3 px 0.927
+  # (below the EKF's 0.962, still above DR 0.775; 3 px is not a GT-free value for the whitened model)
   # landmark depth policy, the same 40 m for filter and graphs, per LANDMARK (no per-observation selection):
   # EKF 2.24 -> 1.96, iSAM2 1.96 -> 1.94, batch 2.07 -> 1.95, fixed-lag 1.96 -> 1.92 m (docs/vislam_real_drives.md)
   max_depth_m: 40.0

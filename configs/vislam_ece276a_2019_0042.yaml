@@ -44,6 +44,8 @@ noise:
 tracks:
   frame_gate: true
 gtsam:
+  # track_error_model stays white: the AR(1) prewhitened factors (docs/vislam_real_drives.md section 19) at the
+  # GT-free sigma_hat 0.687 px / rho 0.715 give iSAM2 1.293 m (white at 0.687 px: 1.749; shipped 1.292); at 3 px 1.341
   huber_k: 1.345
   # graph changes, each measured (iSAM2 / batch / fixed-lag ATE m; EKF 1.433, DR 1.640; docs/vislam_real_drives.md
   # section 5): before 1.529 / 1.520 / 1.523
