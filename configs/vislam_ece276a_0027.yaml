@@ -60,8 +60,9 @@ tracks:
   # check, docs/vislam_real_drives.md section 9); the EKF's 4.31 m (> 4.0 target) is diagnosed there
 gtsam:
   # track_error_model stays white: the AR(1) prewhitened factors (docs/vislam_real_drives.md section 19) with the
-  # GT-free sigma_hat 0.5834 px / rho 0.8845 give iSAM2 / batch 6.414 / 6.771 m (white at 0.5834 px: 6.274 / 6.813;
-  # shipped 4.313 / 4.641), at 2.5 px 5.150 / 5.453, and cost 229-256 ms per iSAM2 frame (white 43-59)
+  # GT-free sigma_hat 0.5834 px / rho 0.8845 give iSAM2 / batch / fixed-lag 6.414 / 6.771 / 5.715 m (white at 0.5834 px:
+  # 6.274 / 6.813 / 6.056; shipped 4.313 / 4.641 / 4.498), at 2.5 px 5.150 / 5.453 / 5.081, and cost 229-256 ms per
+  # iSAM2 frame (white 43-59)
   # with the track gate (docs/vislam_real_drives.md): iSAM2 ATE 2.58 m with Cauchy 4 px vs 2.98 m with Huber
   # 1.345 (= 2.7 px at sigma 2 px) and 3.54 m with Huber 2.8; the per-observation depth cut now matters little
   # (iSAM2 3.02 m without it, Huber)
