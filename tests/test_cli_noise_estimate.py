@@ -40,6 +40,8 @@ def test_prints_and_writes_the_estimate(slamlab, capsys, tmp_path):
     ([str(SIM_CONFIG), "--set", "dataset.duration_s=2.0", "--set", "estimators=[isam2]", "--set",
       "noise.nonholonomic_sigma_mps=[0.1, 0.2]"],
      "noise estimation models"),
+    ([str(SIM_CONFIG), "--set", "dataset.duration_s=2.0", "--set", "estimators=[isam2]", "--set",
+      "gtsam.track_error_model=ar1"], "gtsam.track_error_model"),
 ])
 def test_bad_input_is_one_line(slamlab, capsys, args, named):
     assert slamlab(["noise-estimate", *args]) == 2

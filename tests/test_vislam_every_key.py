@@ -263,7 +263,8 @@ READ_SCENARIOS = (
     ["ekf.landmark_param=cartesian", "ekf.pose_error=report", "ekf.iterations=3", "gtsam.batch_init=isam2",
      "gtsam.observation_max_depth_m=80.0", "gtsam.max_depth_m=50.0", "gtsam.sigma_px=1.5",
      "noise.initial_velocity_sigma_mps=0.5", "gtsam.imu_integration=euler", "max_features_per_frame=30"],
-    ["tracks.frame_gate=true", "tracks.on_reject=drop", "gtsam.robust_kernel=cauchy", "gtsam.robust_threshold_px=3.0"],
+    ["tracks.frame_gate=true", "tracks.on_reject=drop", "gtsam.robust_kernel=cauchy", "gtsam.robust_threshold_px=3.0",
+     "gtsam.track_error_model=ar1"],
 )
 
 

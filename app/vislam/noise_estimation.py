@@ -400,6 +400,11 @@ def estimate_noise(cfg: VislamExperimentConfig, seq: VISequence, probability: fl
         # those, reported under the wrong name
         raise ConfigError("key 'noise.nonholonomic_sigma_mps': noise estimation models the measured velocity "
                           "with motion_sigma_v_mps on every axis; set the key to null to estimate the noise")
+    if cfg.gtsam.track_error_model != "white":
+        # the residual walk reads the graph's GenericStereoFactor3D rows; the prewhitened AR(1) factors are
+        # CustomFactors on two poses it would not see
+        raise ConfigError(f"key 'gtsam.track_error_model': noise estimation reads white stereo factors; "
+                          f"{cfg.gtsam.track_error_model!r} graphs are not supported (set it to 'white')")
     sigmas = {"sigma_px": stereo_sigma_px(cfg.noise, cfg.gtsam) if sigma_px_start is None else float(sigma_px_start),
               "motion_sigma_v_mps": cfg.noise.motion_sigma_v_mps,
               "motion_sigma_w_radps": cfg.noise.motion_sigma_w_radps}
