@@ -13,6 +13,7 @@ import pytest
 from app.rgbd.frontend.alignment import DirectAlignmentConfig, _edge_rel_tol, _LevelProblem, align
 from app.rgbd.frontend.pyramid import build_pyramid, reference_depth_edges
 from factors.se3 import inv_se3, log_se3
+from test_occlusion_bias import _texture  # the same bars-and-wall texture as the target-side gate's test
 
 K = np.array([[260.0, 0.0, 159.5], [0.0, 260.0, 119.5], [0.0, 0.0, 1.0]])
 W, H = 320, 240
@@ -27,11 +28,6 @@ MASK = dict(reference_edge_rel_tol=0.03, reference_edge_dilation_px=2, reference
 # 1.5x the largest unbiased rotation error, under a third / under half of the biased ones.
 TRANS_X_TOL_MM = 0.3
 ROT_Y_TOL_MDEG = 5.0
-
-
-def _texture(x, y, phase):
-    return (0.5 + 0.18 * np.sin(2 * np.pi * x / 0.25 + phase) * np.cos(2 * np.pi * y / 0.33)
-            + 0.12 * np.sin(2 * np.pi * (x + 0.6 * y) / 0.11 + 2 * phase))
 
 
 def _render(cam_x, noise_seed):
