@@ -540,7 +540,7 @@ class VislamGtsamConfig(StrictModel):
 class VislamExperimentConfig(StrictModel):
     family: Literal["vislam"] = Field("vislam", description="Experiment family (picks this schema).")
     experiment: PathName = Field(description="Name used for the run folder and reports.")
-    seed: int = Field(0, description="Seed of the simulator (dataset kind vi_sim); must stay 0 for ece276a (a "
+    seed: int = Field(0, ge=0, description="Seed of the simulator (dataset kind vi_sim); must stay 0 for ece276a (a "
                       "recorded file has no randomness).")
     dataset: VislamDatasetConfig = Field(description="Tagged by `kind`: ece276a | vi_sim | euroc_eqvio.")
     noise: VislamNoiseConfig = Field(
