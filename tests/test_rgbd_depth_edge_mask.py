@@ -13,13 +13,9 @@ import pytest
 from app.rgbd.frontend.alignment import DirectAlignmentConfig, _edge_rel_tol, _LevelProblem, align
 from app.rgbd.frontend.pyramid import build_pyramid, reference_depth_edges
 from factors.se3 import inv_se3, log_se3
-from test_occlusion_bias import _texture  # the same bars-and-wall texture as the target-side gate's test
-
-K = np.array([[260.0, 0.0, 159.5], [0.0, 260.0, 119.5], [0.0, 0.0, 1.0]])
-W, H = 320, 240
-Z_BAR, Z_WALL = 1.0, 3.0
-BAR_PERIOD_M, BAR_WIDTH_M = 0.24, 0.10  # vertical bars every 24 cm in front of a wall
-TX_M = 0.04  # sideways camera motion: ~7 px parallax between bars and wall at level 0
+# the target-side gate's scene: vertical bars every 24 cm, 1 m in front of a wall at 3 m, a 4 cm sideways move
+# (~7 px parallax between bars and wall at level 0), point-sampled grey image and depth
+from test_occlusion_bias import K, TX_M, _render
 SHIFT_PX = 2  # the depth images' registration error against the colour images
 MASK = dict(reference_edge_rel_tol=0.03, reference_edge_dilation_px=2, reference_edge_levels=2)
 # Errors of this pair, measured (x translation / rotation about y): shifted depth, no mask -1.02 mm /
@@ -28,19 +24,6 @@ MASK = dict(reference_edge_rel_tol=0.03, reference_edge_dilation_px=2, reference
 # 1.5x the largest unbiased rotation error, under a third / under half of the biased ones.
 TRANS_X_TOL_MM = 0.3
 ROT_Y_TOL_MDEG = 5.0
-
-
-def _render(cam_x, noise_seed):
-    """Point-sampled grey image and depth of the bars + wall scene, the camera at x = cam_x."""
-    u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
-    dx, dy = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
-    on_bar = np.mod(cam_x + dx * Z_BAR, BAR_PERIOD_M) < BAR_WIDTH_M
-    z = np.where(on_bar, Z_BAR, Z_WALL)
-    X, Y = cam_x + dx * z, dy * z
-    gray = np.where(on_bar, 0.25 + 0.6 * _texture(X, Y, 1.0), 0.15 + 0.7 * _texture(X, Y, 4.0))
-    gray = gray + np.random.default_rng(noise_seed).normal(0.0, 1.5 / 255.0, gray.shape)
-    gray = np.round(np.clip(gray, 0, 1) * 255.0) / 255.0
-    return gray.astype(np.float32), z.astype(np.float32)
 
 
 def _misregistered(depth, shift_px):
