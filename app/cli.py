@@ -159,17 +159,38 @@ def report(
 
 
 def list_() -> None:
-    """List experiment configs and, per family, the dataset and estimator kinds its schema accepts."""
+    """List experiment configs and sweep files, and, per family, the dataset and estimator kinds its schema
+    accepts."""
     from app.experiment import catalogue
 
-    typer.echo("experiments (configs/):")
-    for p in sorted(CONFIG_DIR.glob("*.yaml")):
+    files = sorted(CONFIG_DIR.glob("*.yaml"))
+    sweeps = [p for p in files if is_sweep_file(p)]
+    typer.echo("experiments (configs/; slamlab run FILE):")
+    for p in files:
+        if p not in sweeps:
+            typer.echo(f"  {p.name}")
+    typer.echo("sweeps (configs/; slamlab sweep FILE --out DIR):")
+    for p in sweeps:
         typer.echo(f"  {p.name}")
     for family in FAMILY_CONFIGS:
         cat = catalogue(family)
         typer.echo(f"family {family}:")
         typer.echo(f"  datasets:   {', '.join(cat['datasets'])}")
         typer.echo(f"  estimators: {', '.join(cat['estimators'])}")
+
+
+def is_sweep_file(path: Path) -> bool:
+    """Whether ``path`` holds a sweep (its top level has the sweep file's required key ``base``, which no
+    experiment config has); a file that does not read as YAML is listed with the experiments, whose
+    loader names its error."""
+    from app.core.config import read_yaml
+    from app.core.errors import ConfigError
+
+    try:
+        raw = read_yaml(path)
+    except ConfigError:
+        return False
+    return isinstance(raw, dict) and "base" in raw
 
 
 Family = choice_enum("Family", list(FAMILY_CONFIGS))

@@ -242,3 +242,37 @@ def test_control_mutated_readme_lines_are_rejected():
     [problem] = check_line(sweep_line.replace(sweep_file, experiment_file, 1))
     assert "does not load" in problem and "'base'" in problem
     assert check_line("make no-such-target") == ["no Makefile target 'no-such-target'"]
+
+
+def listed_files(out: str) -> dict[str, list[str]]:
+    """The sections of ``slamlab list`` that name files ('experiments', 'sweeps') -> the file names."""
+    sections: dict[str, list[str]] = {}
+    current = None
+    for line in out.splitlines():
+        if not line.startswith(" "):
+            current = line.split(" ", 1)[0] if "(configs/" in line else None
+            if current is not None:
+                sections[current] = []
+        elif current is not None:
+            sections[current].append(line.strip())
+    return sections
+
+
+def test_list_names_each_file_under_the_command_that_loads_it(capsys):
+    from app.cli import main
+    from app.experiment import load_config
+    from app.sweep.spec import expand
+
+    assert main(["list"]) == 0
+    sections = listed_files(capsys.readouterr().out)
+    assert set(sections) == {"experiments", "sweeps"}
+    for name in sections["experiments"]:
+        load_config(REPO / "configs" / name)
+    for name in sections["sweeps"]:
+        expand(REPO / "configs" / name)
+    # the files README runs are listed under their command
+    for d in readme_lines():
+        args = slamlab_args(d.text)
+        if args and args[0] in ("run", "sweep") and args[1].startswith("configs/"):
+            section = "experiments" if args[0] == "run" else "sweeps"
+            assert Path(args[1]).name in sections[section], (d.source, sections)
