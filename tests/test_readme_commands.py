@@ -276,3 +276,21 @@ def test_list_names_each_file_under_the_command_that_loads_it(capsys):
         if args and args[0] in ("run", "sweep") and args[1].startswith("configs/"):
             section = "experiments" if args[0] == "run" else "sweeps"
             assert Path(args[1]).name in sections[section], (d.source, sections)
+
+
+def test_running_the_readme_sweep_file_as_an_experiment_names_every_key(tmp_path, capsys):
+    # the error for `slamlab run SWEEP_FILE` names each of its keys, also those spelt like a type ('set')
+    from app.cli import main
+
+    sweep_file = slamlab_args(first_readme_line("sweep"))[1]
+    assert main(["run", str(REPO / sweep_file), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1
+    for key in ("base", "set", "matrix"):
+        assert f"key '{key}': unknown key" in err, err
+    assert not (tmp_path / "out").exists()
+    odd = tmp_path / "odd.yaml"
+    odd.write_text("family: planar\nnum-steps: 5\ndataset: {kind: planar_sim, list: 3}\n")
+    assert main(["run", str(odd), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "key 'num-steps': unknown key" in err and "key 'dataset.list': unknown key" in err, err

@@ -246,6 +246,11 @@ def _list_item(node: list[Any], part: str, key: str) -> Any:
 _UNION_MEMBER_TYPES = frozenset({"float", "int", "str", "bool", "none", "bytes", "dict", "list", "tuple", "set"})
 
 
+# pydantic's error type for a key a StrictModel forbids, and the type app.experiment gives it once it has added
+# the nearest valid key ("did you mean") to the message
+UNKNOWN_KEY_ERRORS = ("extra_forbidden", "unknown_key")
+
+
 def _is_union_member_label(part: object) -> bool:
     return isinstance(part, str) and ("[" in part or "-" in part or part in _UNION_MEMBER_TYPES)
 
@@ -256,8 +261,12 @@ def format_validation_error(exc: ValidationError, source: str, union_tags: froze
     plain unions; a problem repeated word for word is given once)."""
     problems = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]
-                       if not (isinstance(p, str) and p in union_tags) and not _is_union_member_label(p))
+        parts = list(err["loc"])
+        # the last part of an unknown key's location is the user's key itself, never a union label, whatever
+        # it is called ('set', 'list', 'num-steps')
+        key = [str(parts.pop())] if err["type"] in UNKNOWN_KEY_ERRORS and parts else []
+        loc = ".".join([str(p) for p in parts
+                        if not (isinstance(p, str) and p in union_tags) and not _is_union_member_label(p)] + key)
         # raised for the model: the key inside it is in the context
         if err["type"] in (*MISPLACED_BOOL_ERRORS, UNSAFE_NAME_ERROR, KEYED_ERROR, NEGATIVE_SEED_ERROR):
             loc = ".".join(p for p in (loc, str(err.get("ctx", {}).get("key", ""))) if p)
