@@ -192,6 +192,41 @@ def command_lines() -> list[DocLine]:
     return lines
 
 
+INLINE_CODE = re.compile(r"`([^`\n]+)`")
+# an inline span with one of these is a synopsis or a placeholder (`run <config>`, `[--set K=V]`, `a|b`)
+PLACEHOLDER = re.compile(r"[<\[|…]")
+INLINE_DOCS = (README, REPO / "docs" / "experiments.md")  # the files whose prose gives commands to run
+
+
+def inline_command_lines(text: str, source: str) -> list[DocLine]:
+    """The inline code spans outside the fenced blocks that are slamlab command lines with arguments beyond
+    the sub-command (a bare `slamlab sweep` names the command) and without placeholders."""
+    out = []
+    for m in INLINE_CODE.finditer(FENCE.sub(lambda b: "\n" * b.group(0).count("\n"), text)):
+        span = m.group(1)
+        args = slamlab_args(span) if span.count('"') % 2 == 0 and span.count("'") % 2 == 0 else None
+        if args is not None and len(args) >= 2 and not PLACEHOLDER.search(span):
+            out.append(DocLine(f"{source}:{text.count(chr(10), 0, m.start()) + 1}", span))
+    return out
+
+
+def inline_doc_lines() -> list[DocLine]:
+    return [d for p in INLINE_DOCS for d in inline_command_lines(p.read_text(encoding="utf-8"),
+                                                                 str(p.relative_to(REPO)))]
+
+
+@pytest.mark.parametrize("doc_line", inline_doc_lines(), ids=lambda d: d.source)
+def test_inline_command_parses_with_the_cli(doc_line):
+    assert check_line(doc_line.text) == [], f"{doc_line.source}: {doc_line.text}"
+
+
+def test_control_inline_synopsis_and_mention_are_skipped_a_wrong_span_is_not():
+    text = "`slamlab sweep` needs pandas; `slamlab run <config>`;\nrun `slamlab run configs/planar_sim.yaml --nope`\n"
+    [line] = inline_command_lines(text, "control.md")
+    assert line == DocLine("control.md:2", "slamlab run configs/planar_sim.yaml --nope")
+    assert "rejected by the CLI parser" in check_line(line.text)[0]
+
+
 def test_readme_shell_blocks_hold_only_slamlab_and_make_lines():
     # guards the extraction: a line the checker does not recognise would otherwise go unchecked
     lines = readme_lines()
