@@ -6,7 +6,9 @@ The fenced ``sh`` / ``bash`` blocks of README.md and docs/*.md are read, every `
 missing argument, a bad choice are rejected exactly as on the command line, nothing is run), every
 ``configs/...`` path it names must exist, and an experiment config, main job file or sweep file given to
 ``run`` / ``dump-config`` / ``noise-estimate``, ``main`` or ``sweep`` goes through the loader that command
-uses (with the line's ``--set`` overrides). ``make TARGET`` lines name a Makefile target. The controls feed
+uses (with the line's ``--set`` overrides). ``make TARGET`` lines name a Makefile target. The inline code
+spans of README.md and docs/experiments.md that are slamlab command lines (with arguments, no placeholders)
+get the same check, and each file ``slamlab list`` names loads with its command's loader. The controls feed
 wrong lines through the same extraction and checks.
 """
 from __future__ import annotations
@@ -28,7 +30,7 @@ README = REPO / "README.md"
 DOCS = sorted((REPO / "docs").glob("*.md"))
 FENCE = re.compile(r"^```(?:sh|bash|shell)[ \t]*\n(.*?)^```[ \t]*$", re.MULTILINE | re.DOTALL)
 ENV_ASSIGNMENT = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*=")
-# wrappers that may precede the command on a documented line: (name, number of arguments they take)
+# wrappers that may precede the command on a documented line: name -> {its option: arguments the option takes}
 WRAPPERS = {"nice": {"-n": 1}, "env": {}, "time": {}, "/usr/bin/time": {"-v": 0}, "timeout": {}}
 # the sub-commands whose positional file goes through a config loader, and the parameter naming it
 CONFIG_PARAMS = {"run": "config", "dump-config": "config", "noise-estimate": "config", "main": "job_file",
