@@ -1,5 +1,5 @@
-# Example sweep: EKF vs batch GTSAM vs iSAM2 on the planar simulator, over two measurement-noise
-# levels and 5 seeds (30 runs). `slamlab sweep configs/sweep_planar_noise.yaml --out results/sweep_noise`
+# Example sweep: EKF vs batch GTSAM vs iSAM2 on the planar simulator, over three measurement-noise
+# levels and 10 seeds (30 runs). `slamlab sweep configs/sweep_planar_noise.yaml --out results/sweep_noise`
 name: planar_noise
 base: planar_sim.yaml                      # relative to this file
 set:                                       # every run: one Monte Carlo seed per run, no video

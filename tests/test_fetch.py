@@ -117,3 +117,27 @@ def test_http_error_is_clear(server, tmp_path):
     base, _files, _log = server
     with pytest.raises(FetchError, match="HTTP 404"):
         fetch_tum("fr3/missing", tmp_path, base)
+
+
+def test_failed_fetch_leaves_no_folder_it_made(server, tmp_path):
+    base, _files, _log = server
+    dest = tmp_path / "data" / "tum_rgbd"
+    with pytest.raises(FetchError, match="HTTP 404"):
+        fetch_tum("fr3/missing", dest, base)
+    assert not (tmp_path / "data").exists()  # both folders were made by the call, both are gone
+    # control: a folder that was there before the call stays, empty or not
+    dest.mkdir(parents=True)
+    with pytest.raises(FetchError, match="HTTP 404"):
+        fetch_tum("fr3/missing", dest, base)
+    assert dest.is_dir()
+
+
+def test_unreachable_server_says_a_network_is_needed(tmp_path):
+    import socket
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(FetchError, match="needs a network connection"):
+        fetch_tum("fr2/tiny", tmp_path / "dest", f"http://127.0.0.1:{port}/rgbd/dataset")
+    assert not (tmp_path / "dest").exists()

@@ -122,12 +122,17 @@ def register(app: typer.Typer) -> None:
             cfg = DirectAlignmentConfig(finest_level=finest_level, robust=robust.value, depth_term=depth_term)
         except ValidationError as exc:
             raise ConfigError(f"align options: {exc.errors()[0]['msg']}") from None
+        from app.rgbd.frontend.alignment import warm_up
+
+        # the numba kernels load (or compile, the first time on a machine) before the timed alignment
+        jit_s = warm_up()
         res = align_files(ref_rgb, ref_depth, target_rgb, target_depth, camera, depth_scale, cfg)
         xi = ", ".join(f"{x:+.6f}" for x in res.xi)
         typer.echo(f"xi = [v; w] = [{xi}]")
         typer.echo(f"success: {res.success} ({res.reason}); iterations per level: "
                    f"{dict(sorted(res.iterations.items(), reverse=True))}; valid pixels: "
-                   f"{100 * res.valid_fraction:.1f}%; {1e3 * res.time_s:.1f} ms")
+                   f"{100 * res.valid_fraction:.1f}%; {1e3 * res.time_s:.1f} ms (kernels loaded or compiled "
+                   f"before it in {jit_s:.1f} s, not counted)")
         if out is not None:
             prepare_output_file(out, force).write_text(json.dumps(res.to_dict(), indent=2) + "\n")
             typer.echo(f"wrote {out}")

@@ -59,7 +59,8 @@ def download(url: str, part: Path, on_bytes: Callable[[int, int | None], None] |
             return download(url, part, on_bytes)
         raise FetchError(f"{url}: HTTP {exc.code} {exc.reason}") from None
     except (urllib.error.URLError, OSError) as exc:
-        raise FetchError(f"{url}: {getattr(exc, 'reason', exc)}") from None
+        raise FetchError(f"{url}: {getattr(exc, 'reason', exc)} (the download needs a network connection to that "
+                         "server; a sequence already unpacked under --dest is used without one)") from None
     with resp:
         if resp.status == 206:
             m = re.match(r"bytes (\d+)-\d+/(\d+|\*)", resp.headers.get("Content-Range", ""))
@@ -144,7 +145,20 @@ def fetch_tum(sequence: str, dest: Path, base_url: str = DEFAULT_BASE_URL, sha25
         if log:
             log(f"{final} already exists; nothing to do")
         return final
+    made = [q for q in (dest, *dest.parents) if not q.exists()]  # the folders this call creates
     dest.mkdir(parents=True, exist_ok=True)
+    try:
+        return _fetch_into(sequence, name, dest, final, base_url, sha256, keep_archive, on_bytes, log)
+    except BaseException:
+        for q in made:  # a failed fetch leaves no empty folder behind (a partial download is kept: it resumes)
+            if q.is_dir() and not any(q.iterdir()):
+                q.rmdir()
+        raise
+
+
+def _fetch_into(sequence: str, name: str, dest: Path, final: Path, base_url: str, sha256: str | None,
+                keep_archive: bool, on_bytes: Callable[[int, int | None], None] | None,
+                log: Callable[[str], None] | None) -> Path:
     url = sequence_url(sequence, base_url)
     part = dest / f"{name}.tgz.part"
     archive = dest / f"{name}.tgz"

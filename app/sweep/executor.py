@@ -204,19 +204,28 @@ class LocalExecutor:
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
+DASK_CONNECT_TIMEOUT_S = 30.0  # a remote scheduler may be slow to answer; an absent one fails after this
+
+
 class DaskExecutor:
     """Runs on a Dask cluster: a LocalCluster of N worker processes, or the scheduler at ``address``."""
 
     name = "dask"
 
-    def __init__(self, workers: int, address: str | None = None) -> None:
+    def __init__(self, workers: int, address: str | None = None,
+                 connect_timeout_s: float = DASK_CONNECT_TIMEOUT_S) -> None:
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError as exc:  # pragma: no cover - dask is a declared dependency
             raise SlamlabError(f"--executor dask needs dask[distributed]: {exc}") from None
         self._cluster = None
         if address:
-            self._client = Client(address, timeout="30s")
+            try:
+                self._client = Client(address, timeout=f"{connect_timeout_s}s")
+            except (OSError, TimeoutError) as exc:  # dask raises OSError("Timed out trying to connect ...")
+                raise SlamlabError(f"--scheduler {address}: no Dask scheduler answered within "
+                                   f"{connect_timeout_s:g} s ({exc}); start it (dask scheduler) or check the "
+                                   "address; no run was started, and the same command resumes the sweep") from None
         else:
             self._cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                          dashboard_address=None, silence_logs=40)
