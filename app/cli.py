@@ -6,8 +6,10 @@ folder and exit code 70 (the exit codes: :mod:`app.core.errors`).
 """
 from __future__ import annotations
 
+import atexit
 import importlib
 import importlib.metadata
+import os
 import re
 import sys
 from pathlib import Path
@@ -312,11 +314,17 @@ def usage_error_line(exc: Any, exceptions: ModuleType) -> str:
     return f"slamlab: error: {line}"
 
 
+# exit code of a command stopped by Ctrl-C (SIGINT): 128 + 2, what a shell reports for it
+INTERRUPTED_EXIT_CODE = 130
+
+
 def main(argv: list[str] | None = None) -> int:
     """Console-script entry point; returns the exit code (2 for user errors: one line on stderr)."""
     exceptions = click_exceptions()
-    command = typer.main.get_command(make_app())
     try:
+        # building the command group (typer parses every command's annotations) is inside the try, so
+        # that a Ctrl-C there is "slamlab: interrupted" and 130, not a traceback
+        command = typer.main.get_command(make_app())
         # standalone_mode=False: click raises usage errors instead of printing them over several lines
         # and *returns* the code of a typer.Exit(code) (and of --help, --version: 0)
         rv = command.main(args=argv, prog_name="slamlab", standalone_mode=False)
@@ -337,10 +345,10 @@ def main(argv: list[str] | None = None) -> int:
             _interrupted(exc.__cause__)
         else:
             print("slamlab: aborted", file=sys.stderr)
-        return 130
+        return INTERRUPTED_EXIT_CODE
     except KeyboardInterrupt as exc:
         _interrupted(exc)
-        return 130
+        return INTERRUPTED_EXIT_CODE
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 
 
@@ -351,7 +359,26 @@ def _interrupted(exc: KeyboardInterrupt) -> None:
 
 
 def entry() -> None:
-    sys.exit(main())
+    code = main()
+    if code == INTERRUPTED_EXIT_CODE:
+        exit_interrupted()
+    sys.exit(code)
+
+
+def exit_interrupted() -> None:
+    """Leave with :data:`INTERRUPTED_EXIT_CODE` after a Ctrl-C that :func:`main` handled.
+
+    A KeyboardInterrupt that passed through source run by ``exec`` (dataclasses' generated methods,
+    scipy's module cloning: both run while the lazily imported estimators load) sets CPython's
+    process-wide "unhandled KeyboardInterrupt" flag although :func:`main` catches it; under
+    ``python -m app.cli`` CPython 3.11 then re-raises SIGINT at its very end, and the caller sees death by
+    SIGINT (return code -2) instead of 130 (measured: 4 of 6 Ctrl-Cs landing in ``import scipy.stats``; every
+    one 130 once that flag was cleared). So the exit handlers run here and the process ends with
+    ``os._exit``, which that check does not follow."""
+    atexit._run_exitfuncs()  # what interpreter shutdown would run first (logging.shutdown among them)
+    for stream in (sys.stdout, sys.stderr):
+        stream.flush()
+    os._exit(INTERRUPTED_EXIT_CODE)
 
 
 if __name__ == "__main__":

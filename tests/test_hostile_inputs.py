@@ -893,6 +893,56 @@ def test_sigint_says_interrupted_on_stderr_and_in_the_log_and_leaves_no_result(t
         check_finished(kept)
 
 
+# A Ctrl-C at a chosen point of `python -m app.cli`, made deterministic: a module run with -m (as the CLI is)
+# replaces one function of the app with one that raises KeyboardInterrupt, then starts the CLI's entry point.
+# INTERRUPT_IN_EXEC: raised inside source run by exec(), as a real Ctrl-C is inside a dataclass's generated
+# __init__ or scipy's module cloning while the estimators' modules load; CPython 3.11 then sets its
+# "unhandled KeyboardInterrupt" flag although the CLI catches the exception.
+INTERRUPT_IN_EXEC = 'exec("raise KeyboardInterrupt")'
+INTERRUPTING_CHILD = """\
+import app.runner
+from app import cli
+
+
+def interrupted(*args, **kwargs):
+    {raise_it}
+
+
+{target} = interrupted
+cli.entry()
+"""
+
+
+def _interrupted_cli(tmp_path, target: str, raise_it: str):
+    """Run the CLI (``run planar_sim``) under ``python -m`` with ``target`` raising via ``raise_it``; Ctrl-C
+    at its default disposition, as from a shell. Returns (return code, stderr)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    (tmp_path / "interrupting_cli.py").write_text(INTERRUPTING_CHILD.format(target=target, raise_it=raise_it))
+    cmd = [sys.executable, "-m", "interrupting_cli", "run", str(CONFIG_DIR / "planar_sim.yaml"),
+           "--out", str(tmp_path / "run")]
+    proc = subprocess.run(cmd, cwd=tmp_path, env={**os.environ, "MPLBACKEND": "Agg"}, capture_output=True,
+                          text=True, timeout=INTERRUPT_WAIT_S,
+                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    return proc.returncode, proc.stderr
+
+
+def test_ctrl_c_inside_exec_run_source_exits_130_not_by_sigint(tmp_path):
+    """Without the CLI's own exit, CPython kills the process with SIGINT at its end (return code -2)."""
+    code, err = _interrupted_cli(tmp_path, "app.runner.run_experiment", INTERRUPT_IN_EXEC)
+    assert code == 130, err
+    assert "slamlab: interrupted" in err and "Traceback" not in err
+
+
+def test_ctrl_c_while_the_command_group_is_built_is_interrupted_not_a_traceback(tmp_path):
+    code, err = _interrupted_cli(tmp_path, "cli.make_app", "raise KeyboardInterrupt")
+    assert code == 130, err
+    assert "slamlab: interrupted" in err and "Traceback" not in err
+
+
 def test_every_reachable_config_model_inherits_the_strict_number_rules():
     """The class fix lives in StrictModel: a config section built on BaseModel would accept inf, NaN and
     booleans again."""
