@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 import typing
 from pathlib import Path
 from typing import Any
@@ -843,6 +844,10 @@ def test_report_refuses_a_run_whose_metrics_json_is_broken(tmp_path):
 # ---------------------------------------------------------------------------- class 9: SIGINT
 
 INTERRUPT_WAIT_S = 120.0  # the run must reach its estimators; generous when both cores are busy
+# the log line of an estimator of the second Monte Carlo run ("ekf_seed1: 0.070 s"): every estimator has run
+# once, so every module the run imports lazily is loaded and the Ctrl-C lands in the estimation itself, with
+# 48 of the 50 runs still to go (measured at load 1.3: 22 s of estimation and 11 s of evaluation after it)
+SECOND_MC_RUN_LINE = re.compile(r"^\S+ \S+ INFO \w+_seed1: ", re.MULTILINE)
 
 
 def test_sigint_says_interrupted_on_stderr_and_in_the_log_and_leaves_no_result(tmp_path):
@@ -870,7 +875,7 @@ def test_sigint_says_interrupted_on_stderr_and_in_the_log_and_leaves_no_result(t
         while time.monotonic() < deadline and proc.poll() is None:
             staging = unfinished_beside(out)
             log = staging[0] / "log.txt" if staging else None
-            if log is not None and log.is_file() and "dataset planar_sim" in log.read_text():
+            if log is not None and log.is_file() and SECOND_MC_RUN_LINE.search(log.read_text()):
                 break
             time.sleep(0.05)
         assert proc.poll() is None, proc.stderr.read().decode()
