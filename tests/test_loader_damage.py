@@ -17,7 +17,7 @@ from app.core.errors import DataError
 from app.rgbd.tum import read_file_list, read_tum_trajectory
 from app.vislam.data.ece276a import load_ece276a, load_kitti_poses
 from app.core.trajectory_files import read_pose_file
-from app.vislam.data.simulator import T_C_I_KITTI
+from app.vislam.data.simulator import CAM_T_IMU_STORED_ECE276A
 
 FRAMES, FEATURES = 6, 4
 K_GOOD = np.array([[700.0, 0.0, 600.0], [0.0, 700.0, 180.0], [0.0, 0.0, 1.0]])
@@ -33,7 +33,7 @@ def _arrays() -> dict[str, np.ndarray]:
     feats[3] = feats[1]
     return {"time_stamps": (1e9 + 0.1 * np.arange(FRAMES))[None], "linear_velocity": np.ones((3, FRAMES)),
             "rotational_velocity": np.array([[0.0], [0.0], [0.5]]) * np.ones((3, FRAMES)),
-            "features": feats, "K": K_GOOD.copy(), "b": np.array(0.54), "cam_T_imu": T_C_I_KITTI.copy()}
+            "features": feats, "K": K_GOOD.copy(), "b": np.array(0.54), "cam_T_imu": CAM_T_IMU_STORED_ECE276A.copy()}
 
 
 def _npz(tmp_path: Path, name: str = "good.npz", compressed: bool = False, **changes) -> Path:
@@ -129,7 +129,7 @@ def test_non_finite_velocities_and_extrinsic_are_a_data_error(tmp_path):
     v = np.ones((3, FRAMES))
     v[0, 3] = np.nan
     assert "'linear_velocity'" in _one_line_error(_npz(tmp_path, linear_velocity=v))
-    E = T_C_I_KITTI.copy()
+    E = CAM_T_IMU_STORED_ECE276A.copy()
     E[0, 3] = np.inf
     assert "'cam_T_imu'" in _one_line_error(_npz(tmp_path, "e.npz", cam_T_imu=E))
 

@@ -4,7 +4,7 @@ import pytest
 from pydantic import ValidationError
 
 from app.vislam.data.ece276a import cam0_to_imu_poses, load_ece276a, load_kitti_ground_truth, load_kitti_poses
-from app.vislam.data.simulator import T_C_I_KITTI
+from app.vislam.data.simulator import CAM_T_IMU_STORED_ECE276A
 from app.core.errors import DataError
 from factors.se3 import exp_se3, inv_se3
 
@@ -15,7 +15,7 @@ def _write(path, T=6, M=3, angular="rotational_velocity", extrinsic="cam_T_imu",
     d = {"time_stamps": (1e9 + 0.1 * np.arange(T))[None], "linear_velocity": rng.normal(size=(3, T)),
          angular: rng.normal(size=(3, T)), "features": F, "K": np.array([[700, 0, 600], [0, 700, 180], [0, 0, 1.0]]),
          "b": np.array(0.5)}
-    d[extrinsic] = T_C_I_KITTI if extrinsic == "cam_T_imu" else inv_se3(T_C_I_KITTI)
+    d[extrinsic] = CAM_T_IMU_STORED_ECE276A if extrinsic == "cam_T_imu" else inv_se3(CAM_T_IMU_STORED_ECE276A)
     if transpose:
         d["linear_velocity"] = d["linear_velocity"].T
         d[angular] = d[angular].T
@@ -33,7 +33,7 @@ def test_variants_normalise_to_T_c_i(tmp_path, angular, extrinsic, transpose):
     # tests/test_vislam_extrinsic_translation.py): the variants differ only in names, layout and direction
     seq = load_ece276a(_write(tmp_path / "a.npz", angular=angular, extrinsic=extrinsic, transpose=transpose),
                        "auto", "as_stored")
-    assert np.allclose(seq.T_c_i, T_C_I_KITTI)
+    assert np.allclose(seq.T_c_i, CAM_T_IMU_STORED_ECE276A)
     assert seq.linear_velocity_mps.shape == (6, 3) and seq.angular_velocity_radps.shape == (6, 3)
     assert seq.stamps_s[0] == 0.0
     assert list(seq.obs_ids[2]) == [0, 2]  # -1 = not seen
@@ -41,10 +41,10 @@ def test_variants_normalise_to_T_c_i(tmp_path, angular, extrinsic, transpose):
 
 
 def test_key_contradicting_geometry_is_refused_unless_overridden(tmp_path):
-    p = _write(tmp_path / "b.npz", cam_T_imu=inv_se3(T_C_I_KITTI))
+    p = _write(tmp_path / "b.npz", cam_T_imu=inv_se3(CAM_T_IMU_STORED_ECE276A))
     with pytest.raises(DataError, match="b.npz.*cam_T_imu"):
         load_ece276a(p)
-    assert np.allclose(load_ece276a(p, extrinsic="inverted").T_c_i, T_C_I_KITTI)
+    assert np.allclose(load_ece276a(p, extrinsic="inverted").T_c_i, CAM_T_IMU_STORED_ECE276A)
 
 
 @pytest.mark.parametrize("over,key", [({"features": np.zeros((4, 3, 5))}, "features"),
@@ -68,7 +68,7 @@ def test_kitti_poses_and_frame_conversion(tmp_path):
     p.write_text("\n".join(" ".join(f"{v:.9f}" for v in T[:3].ravel()) for T in T_c) + "\n")
     loaded = load_kitti_poses(p)
     assert np.allclose(loaded, T_c, atol=1e-8)
-    T_w_i = cam0_to_imu_poses(loaded, T_C_I_KITTI)
+    T_w_i = cam0_to_imu_poses(loaded, CAM_T_IMU_STORED_ECE276A)
     assert np.allclose(T_w_i[0], np.eye(4), atol=1e-8)
     # camera forward (z) motion is IMU forward (x) motion
     assert (inv_se3(T_w_i[0]) @ T_w_i[1])[0, 3] > 0.9

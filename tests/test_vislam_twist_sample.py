@@ -21,7 +21,7 @@ from app.core.estimator import run_estimator
 from app.core.trajectory_metrics import ate
 from app.experiment import load_config
 from app.vislam.config import Ece276aDatasetConfig, ViSimDatasetConfig, VislamEkfConfig, VislamNoiseConfig
-from app.vislam.data.simulator import T_C_I_KITTI, simulate
+from app.vislam.data.simulator import CAM_T_IMU_STORED_ECE276A, simulate
 from app.vislam.ekf import ViSlamEkf
 from app.vislam.pipeline import (ground_truth_in_estimate_world, load_ece276a_sequence, load_vislam_dataset,
                                  make_estimator, twist_from_interval_end)
@@ -64,7 +64,8 @@ def _write(path: Path, T: int = 8, M: int = 3) -> Path:
     F = rng.uniform(10, 500, (4, M, T))
     np.savez(path, time_stamps=(1e9 + 0.1 * np.arange(T))[None], linear_velocity=rng.normal(size=(3, T)),
              rotational_velocity=rng.normal(size=(3, T)), features=F,
-             K=np.array([[700, 0, 600], [0, 700, 180], [0, 0, 1.0]]), b=np.array(0.5), cam_T_imu=T_C_I_KITTI)
+             K=np.array([[700, 0, 600], [0, 700, 180], [0, 0, 1.0]]), b=np.array(0.5),
+             cam_T_imu=CAM_T_IMU_STORED_ECE276A)
     return path
 
 

@@ -1,7 +1,8 @@
 """Seeded visual-inertial simulator: smooth car-like drive, landmark field, KITTI-like stereo, IMU.
 
-World: z-up, gravity ``g_w = (0, 0, -g)``. Body = IMU: x forward, y left, z up. The camera looks along
-the IMU x axis with the extrinsic of the real ECE 276A files (``T_c_i``, camera x right, y down, z fwd).
+World: z-up, gravity ``g_w = (0, 0, -g)``. Body = IMU: x forward, y left, z up. The camera (x right, y down,
+z forward) looks along the IMU x axis with ``T_C_I_SIM``: the real ECE 276A files' stored ``cam_T_imu`` read as
+T_c_i, i.e. the camera 0.73 m behind, 1.14 m left of and 0.31 m below the IMU (not the KITTI rig: see there).
 
 Trajectory ``generated``: yaw ``psi(t)``, pitch ``theta(t)`` (small), speed ``s(t)`` and height ``h(t)``
 are sums of sinusoids; ``R_w_i = Rz(psi) Ry(theta)``, world velocity ``s (cos psi, sin psi, 0) + h' e_z``.
@@ -56,8 +57,10 @@ from factors.se3 import inv_se3, log_se3
 from factors.stereo import StereoCalib, project
 
 KITTI_CALIB = StereoCalib(707.0912, 707.0912, 601.8873, 183.1104, 0.537)
-# T_c_i of the real ECE 276A files (2019/2020, drives of 2011_09_30)
-T_C_I_KITTI = np.array(
+# ``cam_T_imu`` as stored in the real ECE 276A files (2019/2020, drives of 2011_09_30): the rotation of T_c_i
+# (IMU x forward -> camera z) and, in the last column, the camera's POSITION IN IMU AXES (1.144 m forward,
+# 0.313 m right, 0.727 m up), not T_c_i's translation (docs/vislam_real_drives.md section 16)
+CAM_T_IMU_STORED_ECE276A = np.array(
     [
         [-1.08863514e-03, -9.99976347e-01, 6.78718180e-03, 1.14389871e00],
         [-8.51207214e-03, -6.77767115e-03, -9.99940872e-01, -3.12718471e-01],
@@ -65,6 +68,15 @@ T_C_I_KITTI = np.array(
         [0.0, 0.0, 0.0, 1.0],
     ]
 )
+# The simulated rig's T_c_i: that stored matrix read AS T_c_i (the loader's ``dataset.extrinsic_translation:
+# as_stored``), which puts the left camera 0.728 m behind, 1.143 m left of and 0.314 m below the IMU, looking
+# forward. It is not KITTI's rig: the loader's reading of the files (``camera_position_in_imu``,
+# ``app.vislam.data.ece276a.apply_extrinsic_translation``, T_c_i = [R | -R t]) puts the camera 1.144 m forward,
+# 0.313 m right and 0.727 m up. The simulator keeps this rig because its tests are measured on it: with the
+# loader's rig, tests/test_vislam_smoother.py::test_stereo_factor_row_gives_the_ekf_landmark_information[mean]
+# and [both] fail (graph vs EKF landmark information 1.53e-7 apart relative, rtol 1e-7) and the measured values
+# move (docs/vislam.md, "Simulator").
+T_C_I_SIM = CAM_T_IMU_STORED_ECE276A
 
 
 def _rz(a: np.ndarray) -> np.ndarray:
@@ -128,7 +140,7 @@ def simulate(p: ViSimDatasetConfig, seed: int, data_root: Path | None = None) ->
     # landmark map, the observations and the velocity noise from spawned child streams
     rng_motion = np.random.default_rng(seed)
     rng_map, rng_obs, rng_vel = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
-    T_c_i = T_C_I_KITTI.copy()
+    T_c_i = T_C_I_SIM.copy()
     calib = KITTI_CALIB
     raw_imu = None
     v_w_cam = None
