@@ -72,10 +72,13 @@ CAM_T_IMU_STORED_ECE276A = np.array(
 # as_stored``), which puts the left camera 0.728 m behind, 1.143 m left of and 0.314 m below the IMU, looking
 # forward. It is not KITTI's rig: the loader's reading of the files (``camera_position_in_imu``,
 # ``app.vislam.data.ece276a.apply_extrinsic_translation``, T_c_i = [R | -R t]) puts the camera 1.144 m forward,
-# 0.313 m right and 0.727 m up. The simulator keeps this rig because its tests are measured on it: with the
-# loader's rig, tests/test_vislam_smoother.py::test_stereo_factor_row_gives_the_ekf_landmark_information[mean]
-# and [both] fail (graph vs EKF landmark information 1.53e-7 apart relative, rtol 1e-7) and the measured values
-# move (docs/vislam.md, "Simulator").
+# 0.313 m right and 0.727 m up. The simulator keeps this rig because its tests are measured on it; with the
+# loader's rig five fail in tests/test_vislam_smoother.py: test_stereo_factor_row_gives_the_ekf_landmark_information
+# [mean] and [both] (graph vs EKF landmark information 1.53e-7 apart relative, rtol 1e-7; 1.42e-7 on this rig, which
+# its atol still admits: the stored rotation is orthonormal only to 1.4e-7, orthonormalised both rigs agree to
+# 2.4e-15) and the three
+# test_batch_lm_reaches_the_isam2_minimum_on_the_long_simulation cases (14, 12 and 14 landmarks behind the
+# camera at the batch's result instead of 0); the measured values move (docs/vislam.md, "Simulator").
 T_C_I_SIM = CAM_T_IMU_STORED_ECE276A
 
 
