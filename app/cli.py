@@ -369,12 +369,12 @@ def exit_interrupted() -> None:
     """Leave with :data:`INTERRUPTED_EXIT_CODE` after a Ctrl-C that :func:`main` handled.
 
     A KeyboardInterrupt that passed through source run by ``exec`` (dataclasses' generated methods,
-    scipy's module cloning: both run while the lazily imported estimators load) sets CPython's
+    scipy's module cloning: both run while a command's lazily imported modules load) sets CPython's
     process-wide "unhandled KeyboardInterrupt" flag although :func:`main` catches it; under
     ``python -m app.cli`` CPython 3.11 then re-raises SIGINT at its very end, and the caller sees death by
-    SIGINT (return code -2) instead of 130 (measured: 4 of 6 Ctrl-Cs landing in ``import scipy.stats``; every
-    one 130 once that flag was cleared). So the exit handlers run here and the process ends with
-    ``os._exit``, which that check does not follow."""
+    SIGINT (return code -2) instead of 130, after "slamlab: interrupted" (measured: 5 of 32 Ctrl-Cs sent
+    0.5-2.0 s after the start of ``run planar_sim``, load 2.4; 0 of 32 with this exit). So the exit handlers
+    run here and the process ends with ``os._exit``, which that check does not follow."""
     atexit._run_exitfuncs()  # what interpreter shutdown would run first (logging.shutdown among them)
     for stream in (sys.stdout, sys.stderr):
         stream.flush()
