@@ -74,7 +74,7 @@ def test_graphs_beat_dead_reckoning():
 # The EKF initialises each landmark from ONE stereo frame with the linearised triangulation covariance;
 # at 20-60 m (disparity 6-19 px) that Gaussian is skewed and the linearisation error is not in the
 # model. Inflating the filter's pixel sigma by this factor over the true 1 px absorbs it for Cartesian
-# landmarks (measured NEES 6.81 at 1.5x over the 4 seeds below; docs/vislam.md).
+# landmarks (measured NEES 6.56 at 1.5x over the 4 seeds below; docs/vislam.md).
 PIXEL_NOISE_INFLATION = 1.5
 # The EKF must remove at least this fraction of dead reckoning's mean ATE over the seeds (measured 27 %:
 # Cartesian 0.153 vs DR 0.210 m).
@@ -132,7 +132,7 @@ def _time_averaged_nees(runs) -> tuple[float, float, float]:
 
 def test_ekf_consistent_and_beats_dead_reckoning():
     """Cartesian landmarks at 1.5x pixel sigma: the seed- and time-averaged NEES inside the band of its
-    effective sample count (measured 6.81 in [4.25, 8.07]); mean ATE clearly below dead reckoning."""
+    effective sample count (measured 6.56 in [4.20, 8.11]); mean ATE clearly below dead reckoning."""
     runs = _seeded_runs(PIXEL_NOISE_INFLATION * 1.0, landmark_param="cartesian")
     nees, lo, hi = _time_averaged_nees(runs)
     assert lo < nees < hi, (nees, lo, hi)
