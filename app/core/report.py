@@ -6,7 +6,9 @@ can compare saved runs without re-running anything. Pages are built from the Jin
 
 Every page starts with one headline table per dataset: the estimators side by side (filters, smoothers,
 odometry) in the columns that compare them, with units in the headers and the best value of each column
-marked. The headline table fits a 1280 px window; the detailed tables below it scroll inside their own box.
+marked, and under it one sentence with the plain answer: the best smoother's error against the best
+filter's (:func:`verdict_sentence`). The headline table fits a 1280 px window; the detailed tables below it
+scroll inside their own box.
 """
 from __future__ import annotations
 
@@ -341,6 +343,126 @@ def headline_table(rows: list[HeadlineRow], label: str) -> Table:
     return Table(header, body, caption=caption, fit=True, css="headline")
 
 
+# --- the plain answer under each headline: filter vs smoother ------------------------------------------
+# Accuracy metrics the sentence may use, in order of preference (keys of HEADLINE_COLUMNS): the SE(3)-aligned
+# ATE where the family reports it (it removes the arbitrary start frame), else the ATE RMSE as stored.
+VERDICT_METRICS = ("ate_rmse_aligned_m", "ate_rmse_m")
+# the smoother's and the filter's errors count as equal when their ratio is within this of 1 (0.5 %: below
+# the run-to-run spread of an estimate, and 2-decimal ratios never show 1.00x outside it)
+VERDICT_EQUAL_REL = 0.005
+# items of a ``flags`` list that take an estimator out of the comparison: its result is not its own
+# (dead reckoning passed off as a filter or smoother) or its error was not scored. A ground-truth coverage
+# below the minimum (low_ground_truth_coverage) only warns: every estimator on the data shares it.
+# (the names of app.core.trajectory_metrics and app.core.ground_truth; tests/test_report.py checks them)
+VERDICT_EXCLUDING_FLAGS = frozenset({"no_measurements_used", "equals_dead_reckoning", "tracking_lost",
+                                     "alignment_failed", "no_ground_truth_matched"})
+VERDICT_TYPES = ("filter", "smoother")
+
+
+def _metric_flag(entry: dict[str, Any], metric: str) -> str | None:
+    """The ``<prefix>_flag`` of ``entry`` that covers ``metric`` (``ate_flag`` covers ``ate_rmse_m`` and
+    ``ate_rmse_aligned_m``), as the badge shows it (``ate: tracking_lost``); None if there is none."""
+    for key, value in entry.items():
+        if key.endswith(FLAG_SUFFIX) and isinstance(value, str) and value:
+            prefix = key.removesuffix(FLAG_SUFFIX)
+            if metric == prefix or metric.startswith(prefix + "_"):
+                return f"{prefix}: {value}"
+    return None
+
+
+def _excluding_flags(entry: dict[str, Any]) -> list[str]:
+    flags = entry.get("flags")
+    names = list(flags) if isinstance(flags, (list, dict)) else []
+    return [str(f) for f in names if str(f) in VERDICT_EXCLUDING_FLAGS]
+
+
+def _not_compared(entry: dict[str, Any], metric: str) -> str | None:
+    """Why ``entry`` does not compete on ``metric`` (failed, a flag on the metric, an excluding flag, no
+    value), None if it does."""
+    if entry.get("status") == "failed":
+        return "failed"
+    reasons = [r for r in [_metric_flag(entry, metric), *_excluding_flags(entry)] if r]
+    if reasons:
+        return ", ".join(dict.fromkeys(reasons))
+    if _number(entry.get(metric)) is None:
+        return "no value"
+    return None
+
+
+def _verdict_number(v: float) -> str:
+    """Millimetres shown from 0.1 m up (``4.313``), four significant digits below."""
+    return f"{v:.3f}" if 0.1 <= abs(v) < 1e5 else _headline_number(v)
+
+
+def verdict_sentence(rows: list[HeadlineRow]) -> str:
+    """The plain answer under a dataset's headline table: the best smoother against the best filter.
+
+    "Filter vs smoother (ATE RMSE, SE(3)-aligned): best smoother isam2 4.313 m, best filter ekf_vislam
+    2.392 m; the smoother's error is 1.80x the filter's (the filter's is lower). Odometry: dead_reckoning
+    15.756 m."
+
+    - The metric: the first of VERDICT_METRICS on which at least one filter and one smoother compete, named
+      with its unit (its HEADLINE_COLUMNS label).
+    - Types by :func:`estimator_type`; in each type the lowest value wins (the first row on a tie).
+      Estimators that failed, carry a ``<metric>_flag`` covering the metric (FLAG_SUFFIX) or an item of
+      VERDICT_EXCLUDING_FLAGS in their ``flags``, or have no value, do not compete and are named
+      ("not compared: ekf (failed)").
+    - The ratio smoother / filter with 2 decimals; within VERDICT_EQUAL_REL of 1 the two are "within 0.5 %
+      of each other".
+    - "" when the rows hold no filter or no smoother; the odometry clause (every odometry row) only when
+      there is an odometry row.
+    - Rows of more than one run: each estimator is named with its run ("isam2 (run B)").
+    """
+    typed = [(r, estimator_type(str(r.entry.get("kind", r.name)))) for r in rows]
+    if not all(any(t == want for _, t in typed) for want in VERDICT_TYPES):
+        return ""
+    several_runs = len({r.run for r in rows}) > 1
+
+    def name(r: HeadlineRow) -> str:
+        return f"{r.name} (run {r.run})" if several_runs and r.run is not None else r.name
+
+    contenders = [(r, t) for r, t in typed if t in VERDICT_TYPES]
+    metric = next((m for m in VERDICT_METRICS
+                   if all(any(t == want and _not_compared(r.entry, m) is None for r, t in contenders)
+                          for want in VERDICT_TYPES)), None)
+    column = next(c for c in HEADLINE_COLUMNS if c.key == (metric or VERDICT_METRICS[-1]))
+    what, _, unit = column.label.partition(" [")
+    unit = unit.rstrip("]")
+    excluded = [f"{name(r)} ({why})" for r, _ in contenders
+                if (why := _not_compared(r.entry, column.key)) is not None]
+    if metric is None:
+        text = f"Filter vs smoother: no {what} on which a filter and a smoother can both be compared"
+    else:
+        best = {}
+        for want in VERDICT_TYPES:
+            scored = [(_number(r.entry.get(metric)), i, r) for i, (r, t) in enumerate(contenders)
+                      if t == want and _not_compared(r.entry, metric) is None]
+            best[want] = min(scored, key=lambda s: (s[0], s[1]))
+        (f_val, _, f_row), (s_val, _, s_row) = best["filter"], best["smoother"]
+        text = (f"Filter vs smoother ({what}): best smoother {name(s_row)} {_verdict_number(s_val)} {unit}, "
+                f"best filter {name(f_row)} {_verdict_number(f_val)} {unit}; ")
+        if f_val == 0 or s_val == 0:
+            text += ("both errors are 0" if f_val == s_val else
+                     f"the {'filter' if f_val == 0 else 'smoother'}'s error is 0, the other's is not")
+        elif abs(s_val / f_val - 1) <= VERDICT_EQUAL_REL:
+            text += f"the two are within {100 * VERDICT_EQUAL_REL:g} % of each other"
+        else:
+            lower = "smoother" if s_val < f_val else "filter"
+            text += f"the smoother's error is {s_val / f_val:.2f}x the filter's (the {lower}'s is lower)"
+    if excluded:
+        text += "; not compared: " + ", ".join(excluded)
+    text += "."
+    odometry = [r for r, t in typed if t == "odometry"]
+    if odometry:
+        parts = []
+        for r in odometry:
+            why = _not_compared(r.entry, column.key)
+            parts.append(f"{name(r)} ({why})" if why else
+                         f"{name(r)} {_verdict_number(_number(r.entry[column.key]))} {unit}")
+        text += " Odometry: " + ", ".join(parts) + "."
+    return text
+
+
 # --- other tables -------------------------------------------------------------------------------------
 def all_metrics_table(rows: list[HeadlineRow]) -> Table:
     """Every metric (rows) of every estimator (columns); the table scrolls inside its box."""
@@ -459,9 +581,11 @@ class Section:
     landmarks: Table | None = field(init=False)
     media: list[Media] = field(default_factory=list)
     note: str = ""  # which runs the section holds; what tells it apart from a section of the same name
+    verdict: str = field(init=False)  # the filter-vs-smoother sentence under the headline ("" without one)
 
     def __post_init__(self) -> None:
         self.headline = headline_table(self.rows, self.label)
+        self.verdict = verdict_sentence(self.rows)
         self.all_metrics = all_metrics_table(self.rows)
         self.final_poses = final_pose_table(self.rows)
         self.landmarks = landmark_table(self.rows)
@@ -742,7 +866,8 @@ def render_comparison(run_dirs: list[Path], out_dir: Path) -> tuple[Path, Path]:
     summary = {
         "experiment": "comparison",
         "dataset": {"runs": [str(d) for d in run_dirs], "experiments": [m.get("experiment") for _, m, _ in runs]},
-        "sections": [{"dataset": s.label, "runs": sorted({r.run for r in s.rows if r.run})} for s in sections],
+        "sections": [{"dataset": s.label, "runs": sorted({r.run for r in s.rows if r.run}), "verdict": s.verdict}
+                     for s in sections],
         "config_differences": {k: [None if v is ABSENT else v for v in vals] for k, vals in diff.items()},
         "estimators": combined,
         "plots": plots,
