@@ -429,3 +429,128 @@ def test_planar_video_embedded_and_png_frames_opt_in(tmp_path: Path, frames_png:
     frames = sorted((run / "plots").glob("frames_ekf/frame_*.png"))
     assert len(frames) == (len(video_frame_indices(steps + 1, stride, None)) if frames_png else 0)
     assert (run / "plots" / "frames_ekf").exists() == frames_png
+
+
+# --- the filter-vs-smoother sentence under each headline ---------------------------------------------
+def _rows(entries: dict[str, dict], run: str | None = None) -> list[HeadlineRow]:
+    return [HeadlineRow(run, None, name, e, {}) for name, e in entries.items()]
+
+
+def test_verdict_filter_lower_with_the_aligned_ate_and_odometry() -> None:
+    rows = _rows({"ekf_vislam": _entry(kind="ekf_vislam", ate_rmse_m=3.0, ate_rmse_aligned_m=2.392),
+                  "ekf_second": _entry(kind="ekf", ate_rmse_m=2.0, ate_rmse_aligned_m=2.5),
+                  "isam2": _entry(kind="gtsam_isam2_preint", ate_rmse_m=5.0, ate_rmse_aligned_m=4.3056),
+                  "gtsam_batch": _entry(kind="gtsam_batch", ate_rmse_m=6.0, ate_rmse_aligned_m=4.9),
+                  "dead_reckoning": _entry(kind="dead_reckoning", ate_rmse_m=20.0, ate_rmse_aligned_m=15.756)})
+    # 4.3056 / 2.392 = 1.8000; the aligned ATE decides although ekf_second has the lower unaligned one
+    assert report.verdict_sentence(rows) == (
+        "Filter vs smoother (ATE RMSE, SE(3)-aligned): best smoother isam2 4.306 m, best filter ekf_vislam 2.392 m; "
+        "the smoother's error is 1.80x the filter's (the filter's is lower). Odometry: dead_reckoning 15.756 m.")
+
+
+def test_verdict_smoother_lower_without_odometry() -> None:
+    rows = _rows({"ekf": _entry(ate_rmse_m=0.5), "gtsam_batch": _entry(kind="gtsam_batch", ate_rmse_m=0.28)})
+    assert report.verdict_sentence(rows) == (
+        "Filter vs smoother (ATE RMSE): best smoother gtsam_batch 0.280 m, best filter ekf 0.500 m; "
+        "the smoother's error is 0.56x the filter's (the smoother's is lower).")
+
+
+@pytest.mark.parametrize("smoother_m, equal", [(1.004, True), (0.9951, True), (1.006, False), (0.994, False)])
+def test_verdict_equal_within_the_tolerance(smoother_m: float, equal: bool) -> None:
+    assert report.VERDICT_EQUAL_REL == 0.005
+    rows = _rows({"ekf": _entry(ate_rmse_m=1.0), "isam2": _entry(kind="gtsam_isam2", ate_rmse_m=smoother_m)})
+    text = report.verdict_sentence(rows)
+    assert ("the two are within 0.5 % of each other" in text) == equal
+    assert ("the smoother's error is" in text) == (not equal)
+    if not equal:
+        assert f"is {smoother_m:.2f}x the filter's" in text and ("1.01x" in text or "0.99x" in text)
+
+
+def test_verdict_skips_and_names_failed_and_flagged_estimators() -> None:
+    rows = _rows({"ekf": _entry(ate_rmse_m=2.0),
+                  "ekf_blind": _entry(kind="ekf", ate_rmse_m=1.0, flags=["no_measurements_used"]),
+                  "isam2": {"kind": "gtsam_isam2", "status": "failed", "error": "IndeterminantLinearSystem"},
+                  "pose_graph": _entry(kind="pose_graph_gn", ate_rmse_m=0.5, ate_flag="tracking_lost"),
+                  "gtsam_batch": _entry(kind="gtsam_batch", ate_rmse_m=3.0,
+                                        flags=["low_ground_truth_coverage"])})  # a warning only: it competes
+    assert report.verdict_sentence(rows) == (
+        "Filter vs smoother (ATE RMSE): best smoother gtsam_batch 3.000 m, best filter ekf 2.000 m; "
+        "the smoother's error is 1.50x the filter's (the filter's is lower); not compared: "
+        "ekf_blind (no_measurements_used), isam2 (failed), pose_graph (ate: tracking_lost).")
+
+
+def test_verdict_needs_a_filter_and_a_smoother() -> None:
+    no_smoother = _rows({"ekf": _entry(ate_rmse_m=1.0), "dead_reckoning": _entry(kind="dead_reckoning", ate_rmse_m=9.0)})
+    assert report.verdict_sentence(no_smoother) == ""
+    no_filter = _rows({"isam2": _entry(kind="gtsam_isam2", ate_rmse_m=1.0)})
+    assert report.verdict_sentence(no_filter) == ""
+    # both present, but no smoother can compete: said so, with the reason
+    all_failed = _rows({"ekf": _entry(ate_rmse_m=1.0), "isam2": {"kind": "gtsam_isam2", "status": "failed"}})
+    assert report.verdict_sentence(all_failed) == (
+        "Filter vs smoother: no ATE RMSE on which a filter and a smoother can both be compared; "
+        "not compared: isam2 (failed).")
+
+
+def test_verdict_falls_back_to_the_ate_rmse_when_one_side_lacks_the_aligned_one() -> None:
+    rows = _rows({"ekf": _entry(ate_rmse_m=2.0, ate_rmse_aligned_m=1.0),
+                  "gtsam_batch": _entry(kind="gtsam_batch", ate_rmse_m=1.5),
+                  "dead_reckoning": _entry(kind="dead_reckoning", ate_rmse_m=8.0, ate_rmse_aligned_m=7.0)})
+    assert report.verdict_sentence(rows) == (
+        "Filter vs smoother (ATE RMSE): best smoother gtsam_batch 1.500 m, best filter ekf 2.000 m; "
+        "the smoother's error is 0.75x the filter's (the smoother's is lower). Odometry: dead_reckoning 8.000 m.")
+
+
+def test_verdict_names_the_run_when_a_section_holds_several() -> None:
+    rows = (_rows({"ekf": _entry(ate_rmse_m=1.0), "isam2": _entry(kind="gtsam_isam2", ate_rmse_m=0.9)}, run="A")
+            + _rows({"ekf": _entry(ate_rmse_m=0.8), "isam2": _entry(kind="gtsam_isam2", ate_rmse_m=1.2)}, run="B"))
+    assert report.verdict_sentence(rows) == (
+        "Filter vs smoother (ATE RMSE): best smoother isam2 (run A) 0.900 m, best filter ekf (run B) 0.800 m; "
+        "the smoother's error is 1.12x the filter's (the filter's is lower).")
+
+
+def test_verdict_excluding_flags_are_the_names_the_pipelines_write() -> None:
+    from app.core import ground_truth, trajectory_metrics
+
+    written = {trajectory_metrics.NO_MEASUREMENTS_USED, trajectory_metrics.TRACKING_LOST,
+               trajectory_metrics.ALIGNMENT_FAILED, ground_truth.NO_GROUND_TRUTH_MATCHED}
+    assert written <= report.VERDICT_EXCLUDING_FLAGS
+    assert ground_truth.LOW_GROUND_TRUTH_COVERAGE not in report.VERDICT_EXCLUDING_FLAGS
+
+
+def test_run_report_has_the_verdict_under_the_headline(tmp_path: Path) -> None:
+    m = _planar_metrics()  # ekf 0.30 m, gtsam_batch 0.20 m, gtsam_isam2 0.25 m
+    run = _run_folder(tmp_path / "run", m)
+    render_run_report(run, m)
+    sentence = ("Filter vs smoother (ATE RMSE): best smoother gtsam_batch 0.200 m, best filter ekf 0.300 m; "
+                "the smoother's error is 0.67x the filter's (the smoother's is lower).")
+    md = (run / "report.md").read_text()
+    assert sentence in md and md.index("| gtsam_isam2 |") < md.index(sentence) < md.index("## Notes")
+    html = (run / "report.html").read_text()
+    headline_end = html.index("</table>", html.index('<table class="headline"'))
+    assert html.index(f'<p class="verdict">{sentence.replace(chr(39), "&#39;")}</p>') > headline_end
+
+
+def test_comparison_and_index_have_one_verdict_per_dataset(tmp_path: Path) -> None:
+    a = _run_folder(tmp_path / "a", _planar_metrics())
+    other = _planar_metrics()
+    other["dataset"] = dict(PLANAR_DS, seed=7, seeds=[7])
+    other["estimators"]["ekf"]["ate_rmse_m"] = 0.1  # 0.20 / 0.10 = 2.00
+    b = _run_folder(tmp_path / "b", other)
+    out = tmp_path / "cmp"
+    out.mkdir()
+    render_comparison([a, b], out)
+    md = (out / "report.md").read_text()
+    assert md.count("Filter vs smoother (ATE RMSE)") == 2
+    assert "the smoother's error is 0.67x the filter's" in md and "the smoother's error is 2.00x the filter's" in md
+    html = (out / "report.html").read_text()
+    assert html.count('<p class="verdict">') == 2
+    summary = json.loads((out / "metrics.json").read_text())
+    assert [s["verdict"].split("; ")[1] for s in summary["sections"]] == [
+        "the smoother's error is 0.67x the filter's (the smoother's is lower).",
+        "the smoother's error is 2.00x the filter's (the filter's is lower)."]
+    index_dir = tmp_path / "job"
+    index_dir.mkdir()
+    report.render_index([report.IndexPart("a", "demo.yaml", 1.0, folder=a),
+                         report.IndexPart("b", "demo.yaml", 1.0, folder=b)], index_dir)
+    assert (index_dir / "index.md").read_text().count("Filter vs smoother (ATE RMSE)") == 2
+    assert (index_dir / "index.html").read_text().count('<p class="verdict">') == 2
