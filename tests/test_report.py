@@ -484,11 +484,17 @@ def test_verdict_needs_a_filter_and_a_smoother() -> None:
     assert report.verdict_sentence(no_smoother) == ""
     no_filter = _rows({"isam2": _entry(kind="gtsam_isam2", ate_rmse_m=1.0)})
     assert report.verdict_sentence(no_filter) == ""
-    # both present, but no smoother can compete: said so, with the reason
-    all_failed = _rows({"ekf": _entry(ate_rmse_m=1.0), "isam2": {"kind": "gtsam_isam2", "status": "failed"}})
+    # both present, but no smoother can compete: said so, with the reason (no odometry clause without a metric)
+    all_failed = _rows({"ekf": _entry(ate_rmse_m=1.0), "isam2": {"kind": "gtsam_isam2", "status": "failed"},
+                        "dead_reckoning": _entry(kind="dead_reckoning", ate_rmse_m=9.0)})
     assert report.verdict_sentence(all_failed) == (
-        "Filter vs smoother: no ATE RMSE on which a filter and a smoother can both be compared; "
+        "Filter vs smoother: no ATE RMSE that both a filter and a smoother have; "
         "not compared: isam2 (failed).")
+    # no ground truth (planar victoria_park: every ATE null): no list of estimators without a value
+    no_truth = _rows({"ekf": _entry(ate_rmse_m=None, ate_rmse_aligned_m=None),
+                      "gtsam_batch": _entry(kind="gtsam_batch", ate_rmse_m=None, ate_rmse_aligned_m=None)})
+    assert report.verdict_sentence(no_truth) == (
+        "Filter vs smoother: no ATE RMSE that both a filter and a smoother have.")
 
 
 def test_verdict_falls_back_to_the_ate_rmse_when_one_side_lacks_the_aligned_one() -> None:

@@ -357,6 +357,7 @@ VERDICT_EQUAL_REL = 0.005
 VERDICT_EXCLUDING_FLAGS = frozenset({"no_measurements_used", "equals_dead_reckoning", "tracking_lost",
                                      "alignment_failed", "no_ground_truth_matched"})
 VERDICT_TYPES = ("filter", "smoother")
+NO_VALUE = "no value"  # the reason given for an estimator without the metric
 
 
 def _metric_flag(entry: dict[str, Any], metric: str) -> str | None:
@@ -385,7 +386,7 @@ def _not_compared(entry: dict[str, Any], metric: str) -> str | None:
     if reasons:
         return ", ".join(dict.fromkeys(reasons))
     if _number(entry.get(metric)) is None:
-        return "no value"
+        return NO_VALUE
     return None
 
 
@@ -409,8 +410,9 @@ def verdict_sentence(rows: list[HeadlineRow]) -> str:
       ("not compared: ekf (failed)").
     - The ratio smoother / filter with 2 decimals; within VERDICT_EQUAL_REL of 1 the two are "within 0.5 %
       of each other".
-    - "" when the rows hold no filter or no smoother; the odometry clause (every odometry row) only when
-      there is an odometry row.
+    - "" when the rows hold no filter or no smoother. When no metric has both (data without ground truth)
+      the sentence says so and names only the failed and flagged estimators. The odometry clause (every
+      odometry row, on the same metric) only when there is an odometry row and a metric.
     - Rows of more than one run: each estimator is named with its run ("isam2 (run B)").
     """
     typed = [(r, estimator_type(str(r.entry.get("kind", r.name)))) for r in rows]
@@ -429,9 +431,9 @@ def verdict_sentence(rows: list[HeadlineRow]) -> str:
     what, _, unit = column.label.partition(" [")
     unit = unit.rstrip("]")
     excluded = [f"{name(r)} ({why})" for r, _ in contenders
-                if (why := _not_compared(r.entry, column.key)) is not None]
-    if metric is None:
-        text = f"Filter vs smoother: no {what} on which a filter and a smoother can both be compared"
+                if (why := _not_compared(r.entry, column.key)) is not None and (metric or why != NO_VALUE)]
+    if metric is None:  # e.g. data without ground truth: no estimator has an ATE
+        text = f"Filter vs smoother: no {what} that both a filter and a smoother have"
     else:
         best = {}
         for want in VERDICT_TYPES:
@@ -453,7 +455,7 @@ def verdict_sentence(rows: list[HeadlineRow]) -> str:
         text += "; not compared: " + ", ".join(excluded)
     text += "."
     odometry = [r for r, t in typed if t == "odometry"]
-    if odometry:
+    if odometry and metric is not None:
         parts = []
         for r in odometry:
             why = _not_compared(r.entry, column.key)
