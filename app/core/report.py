@@ -347,13 +347,14 @@ def headline_table(rows: list[HeadlineRow], label: str) -> Table:
 # Accuracy metrics the sentence may use, in order of preference (keys of HEADLINE_COLUMNS): the SE(3)-aligned
 # ATE where the family reports it (it removes the arbitrary start frame), else the ATE RMSE as stored.
 VERDICT_METRICS = ("ate_rmse_aligned_m", "ate_rmse_m")
-# the smoother's and the filter's errors count as equal when their ratio is within this of 1 (0.5 %: below
-# the run-to-run spread of an estimate, and 2-decimal ratios never show 1.00x outside it)
+# the smoother's and the filter's errors count as equal when their ratio is within this of 1 (0.5 %: the
+# resolution of the 2-decimal ratio the sentence prints, so "1.00x" never appears outside it)
 VERDICT_EQUAL_REL = 0.005
 # items of a ``flags`` list that take an estimator out of the comparison: its result is not its own
 # (dead reckoning passed off as a filter or smoother) or its error was not scored. A ground-truth coverage
-# below the minimum (low_ground_truth_coverage) only warns: every estimator on the data shares it.
-# (the names of app.core.trajectory_metrics and app.core.ground_truth; tests/test_report.py checks them)
+# below the minimum (low_ground_truth_coverage) only warns (the error covers part of the run; its badge says
+# so). The names of app.core.trajectory_metrics and app.core.ground_truth (tests/test_report.py checks them);
+# equals_dead_reckoning is the check whose failure vislam records as no_measurements_used.
 VERDICT_EXCLUDING_FLAGS = frozenset({"no_measurements_used", "equals_dead_reckoning", "tracking_lost",
                                      "alignment_failed", "no_ground_truth_matched"})
 VERDICT_TYPES = ("filter", "smoother")
@@ -391,7 +392,7 @@ def _not_compared(entry: dict[str, Any], metric: str) -> str | None:
 
 
 def _verdict_number(v: float) -> str:
-    """Millimetres shown from 0.1 m up (``4.313``), four significant digits below."""
+    """Three decimals from 0.1 up (``4.313`` m: millimetres), four significant digits below."""
     return f"{v:.3f}" if 0.1 <= abs(v) < 1e5 else _headline_number(v)
 
 
