@@ -480,7 +480,8 @@ def test_verdict_skips_and_names_failed_and_flagged_estimators() -> None:
 
 
 def test_verdict_needs_a_filter_and_a_smoother() -> None:
-    no_smoother = _rows({"ekf": _entry(ate_rmse_m=1.0), "dead_reckoning": _entry(kind="dead_reckoning", ate_rmse_m=9.0)})
+    no_smoother = _rows({"ekf": _entry(ate_rmse_m=1.0),
+                         "dead_reckoning": _entry(kind="dead_reckoning", ate_rmse_m=9.0)})
     assert report.verdict_sentence(no_smoother) == ""
     no_filter = _rows({"isam2": _entry(kind="gtsam_isam2", ate_rmse_m=1.0)})
     assert report.verdict_sentence(no_filter) == ""
