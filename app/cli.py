@@ -20,7 +20,7 @@ import typer
 from typer.core import TyperGroup
 
 from app.config_schema import choice_enum
-from app.core.errors import SlamlabError
+from app.core.errors import EXIT_INTERRUPTED, SlamlabError
 from app.core.paths import DATA_ROOT_ENV, resolve_data_root
 from app.experiment import DEFAULT_FAMILY, FAMILY_CONFIGS
 from factors.threads import configure_thread_environment
@@ -335,10 +335,6 @@ def usage_error_line(exc: Any, exceptions: ModuleType) -> str:
     return f"slamlab: error: {line}"
 
 
-# exit code of a command stopped by Ctrl-C (SIGINT): 128 + 2, what a shell reports for it
-INTERRUPTED_EXIT_CODE = 130
-
-
 def main(argv: list[str] | None = None) -> int:
     """Console-script entry point; returns the exit code (2 for user errors: one line on stderr)."""
     exceptions = click_exceptions()
@@ -366,10 +362,10 @@ def main(argv: list[str] | None = None) -> int:
             _interrupted(exc.__cause__)
         else:
             print("slamlab: aborted", file=sys.stderr)
-        return INTERRUPTED_EXIT_CODE
+        return EXIT_INTERRUPTED
     except KeyboardInterrupt as exc:
         _interrupted(exc)
-        return INTERRUPTED_EXIT_CODE
+        return EXIT_INTERRUPTED
     return rv if isinstance(rv, int) and not isinstance(rv, bool) else 0
 
 
@@ -381,13 +377,13 @@ def _interrupted(exc: KeyboardInterrupt) -> None:
 
 def entry() -> None:
     code = main()
-    if code == INTERRUPTED_EXIT_CODE:
+    if code == EXIT_INTERRUPTED:
         exit_interrupted()
     sys.exit(code)
 
 
 def exit_interrupted() -> None:
-    """Leave with :data:`INTERRUPTED_EXIT_CODE` after a Ctrl-C that :func:`main` handled.
+    """Leave with :data:`EXIT_INTERRUPTED` after a Ctrl-C that :func:`main` handled.
 
     A KeyboardInterrupt that passed through source run by ``exec`` (dataclasses' generated methods,
     scipy's module cloning: both run while a command's lazily imported modules load) sets CPython's
@@ -399,7 +395,7 @@ def exit_interrupted() -> None:
     atexit._run_exitfuncs()  # what interpreter shutdown would run first (logging.shutdown among them)
     for stream in (sys.stdout, sys.stderr):
         stream.flush()
-    os._exit(INTERRUPTED_EXIT_CODE)
+    os._exit(EXIT_INTERRUPTED)
 
 
 if __name__ == "__main__":

@@ -88,24 +88,13 @@ def validate_raw(raw: dict[str, Any], source: str) -> BaseModel:
         raise ConfigError(f"{source}: key 'family': unknown family {family!r}; known: {sorted(FAMILY_CONFIGS)}")
     model = experiment_model(family)
     try:
-        cfg = model.model_validate(raw)
+        return model.model_validate(raw)
     except ValidationError as exc:
         message = format_validation_error(exc, source, model)
         if "family" not in raw:  # the keys of another family's file read as planar keys: say why
             message += (f" (the file has no 'family' key, so it is read as a {DEFAULT_FAMILY} config; known "
                         f"families: {sorted(FAMILY_CONFIGS)})")
         raise ConfigError(message) from None
-    check_unique_estimators(cfg, source)
-    return cfg
-
-
-def check_unique_estimators(cfg: BaseModel, source: str) -> None:
-    """Every family's estimators by their names (a vislam list of names, or sections with a ``name``): a
-    name given twice would run twice, the second result replacing the first in metrics.json unsaid."""
-    names = [e if isinstance(e, str) else getattr(e, "name", None) for e in getattr(cfg, "estimators", [])]
-    repeated = sorted({n for n in names if n is not None and names.count(n) > 1})
-    if repeated:
-        raise ConfigError(f"{source}: key 'estimators': estimator names must be unique, repeated: {repeated}")
 
 
 def load_config(path: Path | None, overrides: list[str] | None = None, family: str | None = None) -> BaseModel:

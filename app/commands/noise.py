@@ -64,5 +64,6 @@ def register(app: typer.Typer) -> None:
         if json_out is not None:
             from app.core.output_guard import prepare_output_file
 
-            prepare_output_file(json_out, force=True).write_text(json.dumps({"config": str(config), **est.summary()}, indent=2))
+            doc = {"config": str(config), **est.summary()}
+            prepare_output_file(json_out, force=True).write_text(json.dumps(doc, indent=2))
             typer.echo(f"written: {json_out}")

@@ -355,11 +355,17 @@ def check_estimator_names(names: list[str]) -> None:
         except ValueError as exc:
             raise PydanticCustomError(UNSAFE_NAME_ERROR, "{why}", {"key": f"estimators.{i}.name", "why": str(exc)}
                                       ) from None
+    check_unique_estimator_names(names)
+    if not names:
+        raise keyed_error("estimators", "at least one estimator is required")
+
+
+def check_unique_estimator_names(names: list[str]) -> None:
+    """Each estimator name once: a name given twice would run twice, the second result replacing the first in
+    metrics.json unsaid (every family's experiment validator calls this)."""
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise keyed_error("estimators", f"estimator names must be unique, repeated: {sorted(dup)}")
-    if not names:
-        raise keyed_error("estimators", "at least one estimator is required")
 
 
 def keyed_error(key: str, why: str) -> PydanticCustomError:

@@ -5,7 +5,7 @@ from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 
-from app.core.config import PathName, StrictModel
+from app.core.config import PathName, StrictModel, check_unique_estimator_names
 from app.vislam.msckf_config import MsckfConfig
 
 PositiveFloat = Annotated[float, Field(gt=0.0)]
@@ -568,6 +568,7 @@ class VislamExperimentConfig(StrictModel):
 
     @model_validator(mode="after")
     def _keys_that_apply(self) -> "VislamExperimentConfig":
+        check_unique_estimator_names(list(self.estimators))
         # a key accepted where it does nothing would make runs that differ only in it identical
         if not isinstance(self.dataset, ViSimDatasetConfig) and self.seed != 0:
             raise ValueError(f"seed applies only to dataset kind vi_sim (the {self.dataset.kind} file has no "
